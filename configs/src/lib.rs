@@ -1,0 +1,438 @@
+//! The experiment configuration: one TOML file per run.
+//!
+//! Every field is documented here, where it is defined; the files in `configs/` are the
+//! worked examples and a test loads each one. Unknown fields are an error that names the
+//! field and the file. Defaults are chosen so that a file only states what it changes.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config {path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("invalid config {path}:\n{message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("invalid config {path}: {field}: {message}")]
+    Invalid {
+        path: PathBuf,
+        field: &'static str,
+        message: String,
+    },
+}
+
+/// A whole experiment.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    #[serde(default)]
+    pub run: RunSection,
+    pub env: EnvSection,
+    #[serde(default)]
+    pub policy: PolicySection,
+    #[serde(default)]
+    pub algorithm: AlgorithmSection,
+    #[serde(default)]
+    pub train: TrainSection,
+    #[serde(default)]
+    pub eval: EvalSection,
+    #[serde(default)]
+    pub actor: ActorSection,
+}
+
+/// `[run]`: naming, seeding and process counts.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunSection {
+    /// Name of the run directory under the output folder (`--name` overrides it).
+    pub name: String,
+    /// Master seed: episode seeds, beta mixing, weight init and minibatch order derive from it.
+    /// With the same seed a run collects the same data whatever the number of actors.
+    pub seed: u64,
+    /// Number of actor processes (`--actors` overrides it).
+    pub actors: usize,
+}
+
+impl Default for RunSection {
+    fn default() -> Self {
+        Self {
+            name: "run".into(),
+            seed: 0,
+            actors: 2,
+        }
+    }
+}
+
+/// `[env]`: which environment.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnvSection {
+    /// Registry id (`imitate envs` lists them), e.g. `reacher`.
+    pub id: String,
+}
+
+/// Which policy family.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PolicyKind {
+    /// Diagonal Gaussian with a state-dependent mean and a learned, state-independent
+    /// log-std; trained by negative log-likelihood, evaluated with the mean.
+    Gaussian,
+    /// A plain MLP trained with mean squared error; acts with its output.
+    Deterministic,
+}
+
+impl PolicyKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PolicyKind::Gaussian => "gaussian",
+            PolicyKind::Deterministic => "deterministic",
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Activation {
+    Tanh,
+    Relu,
+}
+
+impl Activation {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Activation::Tanh => "tanh",
+            Activation::Relu => "relu",
+        }
+    }
+}
+
+/// `[policy]`: the network.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PolicySection {
+    /// `gaussian` or `deterministic`.
+    pub kind: PolicyKind,
+    /// Hidden layer widths, e.g. `[64, 64]`.
+    pub hidden: Vec<usize>,
+    /// Hidden activation: `tanh` or `relu`.
+    pub activation: Activation,
+    /// Initial log standard deviation of the Gaussian (ignored by `deterministic`).
+    pub init_log_std: f32,
+    /// Lower clamp of the learned log-std, so the likelihood cannot collapse to a spike.
+    pub min_log_std: f32,
+}
+
+impl Default for PolicySection {
+    fn default() -> Self {
+        Self {
+            kind: PolicyKind::Gaussian,
+            hidden: vec![64, 64],
+            activation: Activation::Tanh,
+            init_log_std: -0.5,
+            min_log_std: -5.0,
+        }
+    }
+}
+
+/// Which imitation algorithm.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AlgorithmKind {
+    /// Behaviour cloning: round 0 only (expert demonstrations), then train.
+    Bc,
+    /// DAgger: round 0 as BC, then `rounds` rounds of rolling out the current policy,
+    /// labelling every visited state with the expert, aggregating and retraining.
+    Dagger,
+}
+
+/// How much of the expert is executed in DAgger round `i >= 1` (round 0 is always beta = 1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BetaSchedule {
+    /// beta = 0: always execute the policy (the common practical choice).
+    Zero,
+    /// beta = max(0, 1 - i / rounds).
+    Linear,
+    /// beta = beta_decay ^ i.
+    Exponential,
+}
+
+/// `[algorithm]`: BC or DAgger and its round structure.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AlgorithmSection {
+    /// `bc` or `dagger`.
+    pub kind: AlgorithmKind,
+    /// DAgger rounds after round 0 (ignored by `bc`, which has none).
+    pub rounds: u32,
+    /// Expert demonstration episodes collected in round 0.
+    pub expert_episodes: u32,
+    /// Policy rollout episodes per DAgger round (all of them labelled).
+    pub episodes_per_round: u32,
+    /// Mixing schedule for rounds >= 1.
+    pub beta: BetaSchedule,
+    /// Base of the `exponential` schedule.
+    pub beta_decay: f32,
+    /// Keep training the previous round's network (true) or start from fresh weights (false).
+    pub warm_start: bool,
+}
+
+impl Default for AlgorithmSection {
+    fn default() -> Self {
+        Self {
+            kind: AlgorithmKind::Dagger,
+            rounds: 5,
+            expert_episodes: 20,
+            episodes_per_round: 20,
+            beta: BetaSchedule::Zero,
+            beta_decay: 0.5,
+            warm_start: true,
+        }
+    }
+}
+
+impl AlgorithmSection {
+    /// Rounds after round 0 that this algorithm runs.
+    pub fn dagger_rounds(&self) -> u32 {
+        match self.kind {
+            AlgorithmKind::Bc => 0,
+            AlgorithmKind::Dagger => self.rounds,
+        }
+    }
+
+    /// Probability of executing the expert's action in round `round`.
+    pub fn beta(&self, round: u32) -> f32 {
+        if round == 0 {
+            return 1.0;
+        }
+        match self.beta {
+            BetaSchedule::Zero => 0.0,
+            BetaSchedule::Linear => (1.0 - round as f32 / self.rounds.max(1) as f32).max(0.0),
+            BetaSchedule::Exponential => self.beta_decay.powi(round as i32),
+        }
+    }
+}
+
+/// `[train]`: the supervised learning step run after every round.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainSection {
+    /// Gradient steps after each round.
+    pub steps_per_round: u32,
+    /// Minibatch size (sampled with replacement from the aggregated dataset).
+    pub batch_size: usize,
+    /// Adam learning rate.
+    pub lr: f64,
+    /// Fraction of episodes held out to report a validation loss (0 disables it).
+    pub validation_fraction: f32,
+    /// Threads for the learner's tensor kernels. 1 is fastest for small nets here: a
+    /// thread pool costs more than it gives on tiny matmuls, and actors need the cores.
+    pub threads: usize,
+}
+
+impl Default for TrainSection {
+    fn default() -> Self {
+        Self {
+            steps_per_round: 1000,
+            batch_size: 256,
+            lr: 1e-3,
+            validation_fraction: 0.0,
+            threads: 1,
+        }
+    }
+}
+
+/// `[eval]`: evaluation episodes, run by the actors with the deterministic policy.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalSection {
+    /// Episodes after every round (the final round's figures are the run's result).
+    pub episodes: u32,
+}
+
+impl Default for EvalSection {
+    fn default() -> Self {
+        Self { episodes: 100 }
+    }
+}
+
+/// `[actor]`: the rollout processes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorSection {
+    /// Envs stepped together in one actor process (batched inference).
+    pub envs_per_actor: usize,
+    /// Rows per published transition batch.
+    pub batch_rows: usize,
+}
+
+impl Default for ActorSection {
+    fn default() -> Self {
+        Self {
+            envs_per_actor: 8,
+            batch_rows: 256,
+        }
+    }
+}
+
+impl Config {
+    /// Reads, parses and checks a config file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        Self::parse(&text, path)
+    }
+
+    /// Parses and checks config text; `path` is only used in messages.
+    pub fn parse(text: &str, path: &Path) -> Result<Self, ConfigError> {
+        let config: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: path.to_owned(),
+            message: e.to_string(),
+        })?;
+        config.check(path)?;
+        Ok(config)
+    }
+
+    /// Semantic checks that serde cannot express.
+    pub fn check(&self, path: &Path) -> Result<(), ConfigError> {
+        let invalid = |field: &'static str, message: &str| {
+            Err(ConfigError::Invalid {
+                path: path.to_owned(),
+                field,
+                message: message.to_owned(),
+            })
+        };
+        if self.run.actors == 0 || self.run.actors > 64 {
+            return invalid("run.actors", "must be between 1 and 64");
+        }
+        if self.run.name.is_empty()
+            || !self
+                .run
+                .name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.')
+        {
+            return invalid("run.name", "use letters, digits, '-', '_' and '.' only");
+        }
+        if self.policy.hidden.is_empty() || self.policy.hidden.contains(&0) {
+            return invalid("policy.hidden", "needs at least one layer, each wider than 0");
+        }
+        if self.policy.min_log_std > self.policy.init_log_std {
+            return invalid("policy.min_log_std", "must not exceed policy.init_log_std");
+        }
+        if self.algorithm.expert_episodes == 0 {
+            return invalid("algorithm.expert_episodes", "must be at least 1");
+        }
+        if self.algorithm.kind == AlgorithmKind::Dagger && self.algorithm.episodes_per_round == 0
+        {
+            return invalid("algorithm.episodes_per_round", "must be at least 1 for dagger");
+        }
+        if !(0.0..=1.0).contains(&self.algorithm.beta_decay) {
+            return invalid("algorithm.beta_decay", "must be in [0, 1]");
+        }
+        if self.train.batch_size == 0 {
+            return invalid("train.batch_size", "must be at least 1");
+        }
+        if !(self.train.lr > 0.0 && self.train.lr.is_finite()) {
+            return invalid("train.lr", "must be a positive number");
+        }
+        if !(0.0..0.9).contains(&self.train.validation_fraction) {
+            return invalid("train.validation_fraction", "must be in [0, 0.9)");
+        }
+        if self.train.threads == 0 {
+            return invalid("train.threads", "must be at least 1");
+        }
+        if self.actor.envs_per_actor == 0 || self.actor.envs_per_actor > 1024 {
+            return invalid("actor.envs_per_actor", "must be between 1 and 1024");
+        }
+        if self.actor.batch_rows == 0 || self.actor.batch_rows > 65536 {
+            return invalid("actor.batch_rows", "must be between 1 and 65536");
+        }
+        Ok(())
+    }
+
+    /// The resolved config as TOML, as written to `runs/<name>/config.toml`.
+    pub fn to_toml(&self) -> String {
+        // Serialising plain data structs cannot fail.
+        toml::to_string_pretty(self).unwrap_or_default()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn configs_dir() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).to_owned()
+    }
+
+    #[test]
+    fn every_shipped_config_loads() {
+        let mut n = 0;
+        for entry in std::fs::read_dir(configs_dir()).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") && !path.ends_with("Cargo.toml") {
+                let c = Config::load(&path).unwrap_or_else(|e| panic!("{e}"));
+                // The resolved form round-trips.
+                let again = Config::parse(&c.to_toml(), &path).unwrap();
+                assert_eq!(c, again);
+                n += 1;
+            }
+        }
+        assert!(n >= 2, "expected the shipped configs, found {n}");
+    }
+
+    #[test]
+    fn unknown_field_names_field_and_file() {
+        let err = Config::parse(
+            "[env]\nid = \"reacher\"\n[train]\nlearning_rate = 0.1\n",
+            Path::new("my.toml"),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("my.toml"), "{err}");
+        assert!(err.contains("learning_rate"), "{err}");
+    }
+
+    #[test]
+    fn ill_typed_field_is_an_error() {
+        let err = Config::parse(
+            "[env]\nid = \"reacher\"\n[train]\nbatch_size = \"big\"\n",
+            Path::new("t.toml"),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("batch_size"), "{err}");
+    }
+
+    #[test]
+    fn semantic_check_names_the_field() {
+        let err = Config::parse("[env]\nid = \"reacher\"\n[run]\nactors = 0\n", Path::new("t.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("run.actors"), "{err}");
+    }
+
+    #[test]
+    fn beta_schedules() {
+        let mut a = AlgorithmSection {
+            rounds: 4,
+            ..Default::default()
+        };
+        assert_eq!(a.beta(0), 1.0);
+        assert_eq!(a.beta(2), 0.0);
+        a.beta = BetaSchedule::Linear;
+        assert_eq!(a.beta(2), 0.5);
+        a.beta = BetaSchedule::Exponential;
+        assert_eq!(a.beta(2), 0.25);
+        a.kind = AlgorithmKind::Bc;
+        assert_eq!(a.dagger_rounds(), 0);
+    }
+}

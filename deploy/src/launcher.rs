@@ -1,0 +1,240 @@
+//! `imitate run`: prepare the run directory, start every role as a child process,
+//! supervise them, shut down on completion, failure, Ctrl-C or SIGTERM, and sweep the
+//! run's shared-memory namespace.
+//!
+//! Shutdown is one path: a reason to stop (the learner finished, a role failed, a
+//! signal) sends SIGTERM to every child still running, waits a grace period, then
+//! SIGKILLs stragglers; every child is reaped before the namespace is swept.
+
+use std::path::{Path, PathBuf};
+use std::process::{ExitCode, ExitStatus, Stdio};
+use std::time::Duration;
+
+use anyhow::Context;
+use imitate_config::Config;
+use tokio::process::Command;
+use tokio::signal::unix::{SignalKind, signal};
+use tokio::sync::mpsc;
+use tokio::time::{Instant, sleep_until};
+
+use crate::roles::EXIT_SIGNALLED;
+use crate::rundir::RunDir;
+
+/// How long children get to exit after the learner finished or after SIGTERM.
+const GRACE: Duration = Duration::from_secs(10);
+
+pub fn run(
+    config_path: &Path,
+    actors: Option<usize>,
+    name: Option<String>,
+    out: &Path,
+    seed: Option<u64>,
+) -> anyhow::Result<ExitCode> {
+    let mut config = Config::load(config_path)?;
+    if let Some(a) = actors {
+        config.run.actors = a;
+    }
+    if let Some(n) = name {
+        config.run.name = n;
+    }
+    if let Some(s) = seed {
+        config.run.seed = s;
+    }
+    config.check(config_path)?;
+    imitate_envs::spec(&config.env.id).with_context(|| format!("in {}", config_path.display()))?;
+    let run = RunDir::create(out, config)?;
+    println!(
+        "run {} -> {} (namespace {}, {} actor(s))",
+        config_path.display(),
+        run.path.display(),
+        run.namespace.id(),
+        run.config.run.actors
+    );
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?;
+    let outcome = rt.block_on(supervise(&run));
+    // Every child is reaped by now: nothing of the run can be using the namespace.
+    let removed = run.namespace.remove_residue();
+    let left = run.namespace.residue();
+    if !left.is_empty() {
+        eprintln!("warning: shared-memory files of this run remain: {left:?}");
+    }
+    if removed > 1 {
+        // More than iceoryx2's one management segment: some process did not exit cleanly.
+        println!("cleaned {removed} shared-memory files left by stopped processes");
+    }
+    outcome
+}
+
+struct ChildInfo {
+    name: String,
+    pid: Option<u32>,
+    status: Option<ExitStatus>,
+}
+
+fn spawn_role(
+    exe: &Path,
+    run: &RunDir,
+    name: &str,
+    args: &[String],
+    threads: usize,
+    inherit_stdout: bool,
+) -> anyhow::Result<tokio::process::Child> {
+    let stderr_path = run.path.join("logs").join(format!("{name}.stderr"));
+    let stderr = std::fs::File::create(&stderr_path)
+        .with_context(|| format!("cannot create {}", stderr_path.display()))?;
+    let mut cmd = Command::new(exe);
+    cmd.args(args)
+        .arg("--run")
+        .arg(&run.path)
+        .env("RAYON_NUM_THREADS", threads.to_string())
+        .stdin(Stdio::null())
+        .stdout(if inherit_stdout {
+            Stdio::inherit()
+        } else {
+            Stdio::null()
+        })
+        .stderr(stderr)
+        .kill_on_drop(true);
+    cmd.spawn()
+        .with_context(|| format!("cannot start the {name} process ({})", exe.display()))
+}
+
+fn signal_child(pid: Option<u32>, sig: libc::c_int) {
+    if let Some(pid) = pid {
+        // SAFETY: kill(2) with a pid we spawned and have not yet reaped (its status is
+        // still unknown), so the pid cannot have been reused.
+        unsafe {
+            libc::kill(pid as libc::pid_t, sig);
+        }
+    }
+}
+
+fn tail(path: &PathBuf, lines: usize) -> String {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let all: Vec<&str> = text.lines().collect();
+    all[all.len().saturating_sub(lines)..].join("\n    ")
+}
+
+async fn supervise(run: &RunDir) -> anyhow::Result<ExitCode> {
+    let exe = std::env::current_exe().context("cannot find the imitate executable")?;
+    let threads = run.config.train.threads;
+    let mut roles: Vec<(String, Vec<String>, usize, bool)> = vec![
+        ("learner".into(), vec!["learner".into()], threads, true),
+        ("expert".into(), vec!["expert".into()], 1, false),
+    ];
+    for i in 0..run.config.run.actors {
+        roles.push((
+            format!("actor-{i}"),
+            vec!["actor".into(), "--index".into(), i.to_string()],
+            1,
+            false,
+        ));
+    }
+    let (tx, mut rx) = mpsc::unbounded_channel::<(usize, std::io::Result<ExitStatus>)>();
+    let mut children: Vec<ChildInfo> = Vec::new();
+    for (i, (name, args, threads, stdout)) in roles.iter().enumerate() {
+        let mut child = match spawn_role(&exe, run, name, args, *threads, *stdout) {
+            Ok(c) => c,
+            Err(e) => {
+                for c in &children {
+                    signal_child(c.pid, libc::SIGKILL);
+                }
+                return Err(e);
+            }
+        };
+        children.push(ChildInfo {
+            name: name.clone(),
+            pid: child.id(),
+            status: None,
+        });
+        let tx = tx.clone();
+        tokio::spawn(async move {
+            let status = child.wait().await;
+            let _ = tx.send((i, status));
+        });
+    }
+    drop(tx);
+
+    let mut sigint = signal(SignalKind::interrupt()).context("cannot handle SIGINT")?;
+    let mut sigterm = signal(SignalKind::terminate()).context("cannot handle SIGTERM")?;
+    let mut deadline: Option<Instant> = None;
+    let mut killed = false;
+    let mut failure: Option<String> = None;
+    let mut interrupted = false;
+    let mut learner_done = false;
+
+    let stop_all = |children: &[ChildInfo]| {
+        for c in children.iter().filter(|c| c.status.is_none()) {
+            signal_child(c.pid, libc::SIGTERM);
+        }
+    };
+
+    while children.iter().any(|c| c.status.is_none()) {
+        tokio::select! {
+            msg = rx.recv() => {
+                let Some((i, status)) = msg else { break };
+                let status = status.with_context(|| format!("cannot wait for {}", children[i].name))?;
+                children[i].status = Some(status);
+                children[i].pid = None;
+                if i == 0 && status.success() {
+                    // The learner sent STOP; the others exit by themselves.
+                    learner_done = true;
+                    deadline.get_or_insert(Instant::now() + GRACE);
+                } else if interrupted || (learner_done && status.success()) {
+                    // Expected: stopping on a signal, or leaving after the learner's STOP.
+                } else if failure.is_none() {
+                    let name = &children[i].name;
+                    let why = if status.success() {
+                        "exited before the run finished".to_owned()
+                    } else {
+                        format!("failed ({status})")
+                    };
+                    let stderr = run.path.join("logs").join(format!("{name}.stderr"));
+                    failure = Some(format!(
+                        "{name} {why}; its log: {}\n    {}",
+                        run.log_path(name).display(),
+                        tail(&stderr, 6)
+                    ));
+                    stop_all(&children);
+                    deadline.get_or_insert(Instant::now() + GRACE);
+                }
+            }
+            _ = sigint.recv() => {
+                // The terminal sent SIGINT to the children too; make sure of it.
+                interrupted = true;
+                eprintln!("interrupted: stopping every role ...");
+                stop_all(&children);
+                deadline = Some(Instant::now() + GRACE);
+            }
+            _ = sigterm.recv() => {
+                interrupted = true;
+                eprintln!("terminated: stopping every role ...");
+                stop_all(&children);
+                deadline = Some(Instant::now() + GRACE);
+            }
+            _ = async { sleep_until(deadline.unwrap_or_else(Instant::now)).await }, if deadline.is_some() && !killed => {
+                for c in children.iter().filter(|c| c.status.is_none()) {
+                    eprintln!("{} did not exit within {:?}: killing it", c.name, GRACE);
+                    signal_child(c.pid, libc::SIGKILL);
+                }
+                killed = true;
+            }
+        }
+    }
+
+    if let Some(f) = failure {
+        eprintln!("run failed: {f}");
+        return Ok(ExitCode::FAILURE);
+    }
+    if interrupted {
+        eprintln!("run stopped; partial results in {}", run.path.display());
+        return Ok(ExitCode::from(EXIT_SIGNALLED));
+    }
+    if !learner_done {
+        anyhow::bail!("the learner ended without finishing the run");
+    }
+    Ok(ExitCode::SUCCESS)
+}

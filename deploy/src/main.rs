@@ -1,0 +1,123 @@
+//! `imitate`: every role of the system as a subcommand, plus the launcher.
+//!
+//! `imitate run` prepares a run directory and re-executes this binary once per role
+//! (`imitate learner|expert|actor --run DIR`), so each role is a separate OS process that
+//! a user can also start by hand.
+
+mod launcher;
+mod rundir;
+mod roles;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// Imitation learning on rapier physics: behaviour cloning and DAgger with actor,
+/// expert-labeller and learner processes talking over iceoryx2 shared memory.
+#[derive(Parser)]
+#[command(name = "imitate", version, about, long_about = None, after_help = EXAMPLES)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+const EXAMPLES: &str = "Examples:
+  imitate run configs/reacher-dagger.toml              # learner + expert + 2 actors
+  imitate run configs/reacher-dagger.toml --actors 4
+  imitate run configs/reacher-bc.toml --name bc-baseline --out runs
+  imitate eval runs/bc-baseline/policy.safetensors --episodes 100
+  imitate envs
+
+Logs of every role go to <run dir>/logs/<role>.log (level from RUST_LOG, default info).";
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run an experiment: start the learner, the expert and N actors, supervise them, and
+    /// leave config.toml, log.csv and policy.safetensors in the run directory.
+    Run {
+        /// Experiment config (TOML); see configs/ for documented examples.
+        config: PathBuf,
+        /// Number of actor processes (overrides run.actors).
+        #[arg(long)]
+        actors: Option<usize>,
+        /// Run name (overrides run.name); the run directory is <out>/<name>, with a numeric
+        /// suffix if that exists already.
+        #[arg(long)]
+        name: Option<String>,
+        /// Folder that holds run directories.
+        #[arg(long, default_value = "runs")]
+        out: PathBuf,
+        /// Master seed (overrides run.seed).
+        #[arg(long)]
+        seed: Option<u64>,
+    },
+    /// Evaluate a checkpoint in this process: success rate, returns, final distance.
+    Eval {
+        /// A policy.safetensors written by imitate.
+        checkpoint: PathBuf,
+        /// Number of evaluation episodes.
+        #[arg(long, default_value_t = 100)]
+        episodes: u32,
+        /// Seed of the evaluation episodes (runs evaluate with their run.seed; 0 by default).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Envs stepped together.
+        #[arg(long, default_value_t = 16)]
+        envs: usize,
+    },
+    /// List the environments with their spaces, limits and success rule.
+    Envs,
+    /// Role: the learner of a prepared run directory (started by `run`, or by hand).
+    Learner {
+        /// Run directory holding config.toml and namespace.
+        #[arg(long)]
+        run: PathBuf,
+    },
+    /// Role: the expert labeller of a run.
+    Expert {
+        #[arg(long)]
+        run: PathBuf,
+    },
+    /// Role: an actor of a run.
+    Actor {
+        #[arg(long)]
+        run: PathBuf,
+        /// This actor's index, 0 .. run.actors - 1 (it runs episodes j with j % actors == index).
+        #[arg(long)]
+        index: u32,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Run {
+            config,
+            actors,
+            name,
+            out,
+            seed,
+        } => launcher::run(&config, actors, name, &out, seed),
+        Command::Eval {
+            checkpoint,
+            episodes,
+            seed,
+            envs,
+        } => roles::eval(&checkpoint, episodes, seed, envs).map(|_| ExitCode::SUCCESS),
+        Command::Envs => {
+            roles::list_envs();
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Learner { run } => roles::learner(&run),
+        Command::Expert { run } => roles::expert(&run),
+        Command::Actor { run, index } => roles::actor(&run, index),
+    };
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,238 @@
+//! The role subcommands: each connects to its run, runs one library loop, and reports.
+
+use std::path::Path;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use imitate_learner::role::Progress;
+use imitate_policy::{ActMode, Policy};
+use imitate_protocol::{Role, Wire};
+use tracing::{error, info};
+
+use crate::rundir::{RunDir, schema};
+
+/// Exit code of a role stopped by SIGINT/SIGTERM (128 + SIGINT, as shells report it).
+pub const EXIT_SIGNALLED: u8 = 130;
+
+fn init_logging(run: &RunDir, role: &str) -> anyhow::Result<()> {
+    let path = run.log_path(role);
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&path)
+        .with_context(|| format!("cannot open log file {}", path.display()))?;
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::sync::Mutex::new(file))
+        .with_ansi(false)
+        .init();
+    Ok(())
+}
+
+/// Connects a role; logs and returns the error if it cannot.
+fn connect(run: &RunDir, role: Role) -> anyhow::Result<Wire> {
+    let schema = schema(&run.config)?;
+    let wire = Wire::connect(&run.namespace, schema, role).inspect_err(|e| error!("{e}"))?;
+    info!(role = %role.name(), namespace = run.namespace.id(), "connected");
+    Ok(wire)
+}
+
+pub fn learner(dir: &Path) -> anyhow::Result<ExitCode> {
+    let run = RunDir::open(dir)?;
+    init_logging(&run, "learner")?;
+    let spec = imitate_envs::spec(&run.config.env.id)?;
+    let wire = connect(&run, Role::Learner)?;
+    let mut progress = |p: Progress| match p {
+        Progress::Status(s) => println!("{s}"),
+        Progress::Round(r) => println!(
+            "round {:>2}  beta {:.2}  samples {:>6}  loss {:>8.4}  success {:.2} (<{}: {:.2})  return {:>7.2} ± {:.2}  dist {:.4}  [{:.1} s: collect {:.2}, train {:.2}, eval {:.2}]",
+            r.round,
+            r.beta,
+            r.samples,
+            r.train_loss,
+            r.eval.success_rate,
+            spec.loose_success_radius,
+            r.eval.loose_success_rate,
+            r.eval.return_mean,
+            r.eval.return_std,
+            r.eval.final_distance_mean,
+            r.wall_seconds,
+            r.collect_seconds,
+            r.train_seconds,
+            r.eval_seconds
+        ),
+    };
+    match imitate_learner::role::run(&wire, &run.config, &spec, &run.path, &mut progress) {
+        Ok(s) => {
+            let e = &s.final_eval;
+            let rows = &s.rows;
+            println!();
+            println!("run finished in {:.1} s: {}", s.wall_seconds, run.path.display());
+            println!(
+                "  evaluation ({} episodes): success {:.2} at {} m, {:.2} at {} m",
+                e.episodes,
+                e.success_rate,
+                spec.success_radius,
+                e.loose_success_rate,
+                spec.loose_success_radius
+            );
+            println!(
+                "  return {:.2} ± {:.2} (successful episodes {:.2}), final distance {:.4} ± {:.4}",
+                e.return_mean,
+                e.return_std,
+                e.success_return_mean,
+                e.final_distance_mean,
+                e.final_distance_std
+            );
+            println!(
+                "  rows: produced {}, labelled {}, stored {}, dropped {} (expert {}, stale {})",
+                rows.produced,
+                rows.labelled,
+                rows.stored,
+                rows.dropped(),
+                rows.dropped_by_expert,
+                rows.dropped_stale
+            );
+            println!(
+                "  files: config.toml, log.csv, policy.safetensors, checkpoints/, logs/"
+            );
+            info!(?rows, wall = s.wall_seconds, "learner finished");
+            Ok(ExitCode::SUCCESS)
+        }
+        Err(imitate_learner::LearnerError::Stopped { round, stage }) => {
+            info!(round, stage, "learner stopped by signal");
+            eprintln!("learner: stopped by signal in round {round} ({stage})");
+            Ok(ExitCode::from(EXIT_SIGNALLED))
+        }
+        Err(e) => {
+            error!("{e}");
+            Err(e.into())
+        }
+    }
+}
+
+pub fn expert(dir: &Path) -> anyhow::Result<ExitCode> {
+    let run = RunDir::open(dir)?;
+    init_logging(&run, "expert")?;
+    let spec = imitate_envs::spec(&run.config.env.id)?;
+    let wire = connect(&run, Role::Labeller)?;
+    let batch = run.config.actor.batch_rows;
+    match imitate_expert::labeller::run(&wire, spec.id, spec.obs_dim, spec.act_dim, batch) {
+        Ok(s) => {
+            info!(?s, "expert finished");
+            Ok(if s.stopped_by_signal {
+                ExitCode::from(EXIT_SIGNALLED)
+            } else {
+                ExitCode::SUCCESS
+            })
+        }
+        Err(e) => {
+            error!("{e}");
+            Err(e.into())
+        }
+    }
+}
+
+pub fn actor(dir: &Path, index: u32) -> anyhow::Result<ExitCode> {
+    let run = RunDir::open(dir)?;
+    let name = format!("actor-{index}");
+    init_logging(&run, &name)?;
+    anyhow::ensure!(
+        (index as usize) < run.config.run.actors,
+        "actor index {index} is out of range: the run has {} actor(s)",
+        run.config.run.actors
+    );
+    let wire = connect(&run, Role::Actor(index))?;
+    match imitate_actor::role::run(&wire, &run.config, index) {
+        Ok(s) => {
+            info!(?s, "actor finished");
+            Ok(if s.stopped_by_signal {
+                ExitCode::from(EXIT_SIGNALLED)
+            } else {
+                ExitCode::SUCCESS
+            })
+        }
+        Err(e) => {
+            error!("{e}");
+            Err(e.into())
+        }
+    }
+}
+
+/// `imitate eval`: runs episodes in this process with the deterministic policy.
+pub fn eval(checkpoint: &Path, episodes: u32, seed: u64, envs: usize) -> anyhow::Result<()> {
+    let mut policy = Policy::load(checkpoint, None)
+        .with_context(|| format!("cannot load {}", checkpoint.display()))?;
+    let env_id = policy.meta.env_id.clone();
+    let mut rollout = imitate_actor::Rollout::new(&env_id, envs.clamp(1, 1024))?;
+    let spec = rollout.spec().clone();
+    let ids: Vec<u32> = (0..episodes).collect();
+    let mut results = Vec::new();
+    let mut failed = 0;
+    let start = std::time::Instant::now();
+    rollout.run(
+        &ids,
+        imitate_actor::RolloutSettings {
+            seed: imitate_protocol::seeds::eval_seed(seed),
+            beta: 0.0,
+            mode: ActMode::Deterministic,
+            record_rows: false,
+        },
+        Some(&mut policy),
+        None,
+        |_| true,
+        |rec| match rec.error {
+            None => results.push((rec.end.episode_return, rec.end.final_distance)),
+            Some(_) => failed += 1,
+        },
+    )?;
+    let s = imitate_envs::EvalSummary::new(&spec, &results, failed);
+    println!("{}: {}", checkpoint.display(), policy.meta.describe());
+    println!(
+        "  weights version {}, trained after round {}",
+        policy.meta.weights_version, policy.meta.round
+    );
+    println!("  episodes               {}", s.episodes);
+    println!(
+        "  success rate           {:.2}  (final distance < {})",
+        s.success_rate, spec.success_radius
+    );
+    println!(
+        "  success rate (loose)   {:.2}  (final distance < {})",
+        s.loose_success_rate, spec.loose_success_radius
+    );
+    println!("  return, all episodes   {:.3} ± {:.3}", s.return_mean, s.return_std);
+    println!("  return, successful     {:.3}", s.success_return_mean);
+    println!(
+        "  final distance to goal {:.4} ± {:.4}",
+        s.final_distance_mean, s.final_distance_std
+    );
+    if s.failed > 0 {
+        println!("  failed episodes        {} (non-finite action or state)", s.failed);
+    }
+    println!("  ({:.2} s)", start.elapsed().as_secs_f64());
+    Ok(())
+}
+
+pub fn list_envs() {
+    for entry in imitate_envs::REGISTRY {
+        let s = (entry.spec)();
+        println!("{}", s.id);
+        println!("  observation  {} : {}", s.obs_dim, s.observation);
+        println!(
+            "  action       {} in [{:?}, {:?}] (clipped, counted)",
+            s.act_dim, s.action_low, s.action_high
+        );
+        println!(
+            "  time         {} s per step ({} physics steps), {} steps per episode",
+            s.step_dt, s.frame_skip, s.max_episode_steps
+        );
+        println!("  reward       {}", s.reward);
+        println!(
+            "  success      final distance < {} (also reported: < {})",
+            s.success_radius, s.loose_success_radius
+        );
+    }
+}

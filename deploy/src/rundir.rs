@@ -1,0 +1,87 @@
+//! The run directory: `config.toml` (resolved), `namespace`, `logs/`, and what the learner
+//! writes (`log.csv`, `policy.safetensors`, `checkpoints/`).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use imitate_config::Config;
+use imitate_protocol::{Namespace, Schema};
+
+/// A prepared run directory, as every role reads it.
+pub struct RunDir {
+    pub path: PathBuf,
+    pub config: Config,
+    pub namespace: Namespace,
+}
+
+impl RunDir {
+    /// Creates `<out>/<name>` (or `<name>-2`, `-3`, ... if taken) with the resolved config
+    /// and a fresh namespace.
+    pub fn create(out: &Path, config: Config) -> anyhow::Result<Self> {
+        std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+        let base = config.run.name.clone();
+        let mut path = out.join(&base);
+        let mut n = 1;
+        // create_dir (not _all) fails if it exists, so two launchers never share a directory.
+        while let Err(e) = std::fs::create_dir(&path) {
+            if e.kind() != std::io::ErrorKind::AlreadyExists {
+                return Err(e).with_context(|| format!("cannot create {}", path.display()));
+            }
+            n += 1;
+            path = out.join(format!("{base}-{n}"));
+        }
+        std::fs::create_dir_all(path.join("logs"))?;
+        let namespace = Namespace::fresh();
+        std::fs::write(path.join("config.toml"), config.to_toml())
+            .with_context(|| format!("cannot write {}/config.toml", path.display()))?;
+        std::fs::write(path.join("namespace"), format!("{}\n", namespace.id()))?;
+        Ok(Self {
+            path,
+            config,
+            namespace,
+        })
+    }
+
+    /// Opens a run directory prepared by `create`.
+    pub fn open(path: &Path) -> anyhow::Result<Self> {
+        let config_path = path.join("config.toml");
+        if !config_path.exists() {
+            bail!(
+                "{} is not a run directory (no config.toml); `imitate run` prepares one",
+                path.display()
+            );
+        }
+        let config = Config::load(&config_path)?;
+        let ns_path = path.join("namespace");
+        let text = std::fs::read_to_string(&ns_path)
+            .with_context(|| format!("cannot read {}", ns_path.display()))?;
+        let namespace = Namespace::parse(&text)
+            .with_context(|| format!("{} does not hold a valid run id", ns_path.display()))?;
+        Ok(Self {
+            path: path.to_owned(),
+            config,
+            namespace,
+        })
+    }
+
+    pub fn log_path(&self, role: &str) -> PathBuf {
+        self.path.join("logs").join(format!("{role}.log"))
+    }
+}
+
+/// The schema of a config's services.
+pub fn schema(config: &Config) -> anyhow::Result<Schema> {
+    let spec = imitate_envs::spec(&config.env.id)?;
+    let hidden: Vec<String> = config.policy.hidden.iter().map(|h| h.to_string()).collect();
+    Ok(Schema {
+        env_id: spec.id.to_owned(),
+        obs_dim: spec.obs_dim,
+        act_dim: spec.act_dim,
+        policy: format!(
+            "{} {} {}",
+            config.policy.kind.as_str(),
+            hidden.join("x"),
+            config.policy.activation.as_str()
+        ),
+    })
+}

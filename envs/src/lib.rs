@@ -1,0 +1,254 @@
+//! Environments behind one [`Env`] trait, with Gymnasium semantics.
+//!
+//! - [`Env`]: `reset(seed)` then `step(action)` until `terminated` or `truncated`.
+//!   Observations are written into caller-owned buffers so a rollout loop never
+//!   allocates per step.
+//! - [`EnvSpec`]: the spaces, bounds, time step, limits and success rule of an env.
+//! - [`VecEnv`]: K envs of one kind stepped together over flat row-major buffers.
+//! - [`make`] / [`REGISTRY`]: envs by id.
+//! - [`reacher`]: planar 2-link arm on rapier2d.
+//!
+//! This crate knows nothing of processes, policies or the wire.
+
+pub mod reacher;
+mod vec_env;
+
+pub use vec_env::{EpisodeEnd, VecEnv};
+
+/// What an env is: every number a user needs to know about the task.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EnvSpec {
+    /// Registry id, e.g. `reacher`.
+    pub id: &'static str,
+    /// Length of the observation vector.
+    pub obs_dim: usize,
+    /// Length of the action vector.
+    pub act_dim: usize,
+    /// Lower action bound per dimension (actions below are clipped and counted).
+    pub action_low: Vec<f32>,
+    /// Upper action bound per dimension.
+    pub action_high: Vec<f32>,
+    /// Simulated seconds per `step` (physics dt times frame skip).
+    pub step_dt: f32,
+    /// Physics steps per `step`.
+    pub frame_skip: u32,
+    /// Steps after which an episode is truncated.
+    pub max_episode_steps: u32,
+    /// Success radius: the episode succeeds when the final distance to goal is below it.
+    pub success_radius: f32,
+    /// A looser radius also reported by evaluation (one seed course grades with it).
+    pub loose_success_radius: f32,
+    /// One line on the reward.
+    pub reward: &'static str,
+    /// One line per observation component.
+    pub observation: &'static str,
+}
+
+/// What one `step` returned besides the observation.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StepOutcome {
+    pub reward: f32,
+    /// The task ended by itself (goal state or failure); no bootstrapping past it.
+    pub terminated: bool,
+    /// The episode hit its step limit.
+    pub truncated: bool,
+    pub info: StepInfo,
+}
+
+impl StepOutcome {
+    pub fn done(&self) -> bool {
+        self.terminated || self.truncated
+    }
+}
+
+/// Per-step diagnostics (Gymnasium's `info`).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StepInfo {
+    /// Distance from the effector (fingertip, ball, puck) to the goal after this step.
+    pub distance: f32,
+    /// `distance < success_radius` now.
+    pub success: bool,
+    /// Number of action components that were outside the bounds and got clipped.
+    pub clipped: u32,
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum EnvError {
+    #[error("unknown env `{0}`; known envs: {known}", known = known_ids())]
+    UnknownEnv(String),
+    #[error("{env}: action has {got} components, expected {expected}")]
+    ActionDim {
+        env: &'static str,
+        got: usize,
+        expected: usize,
+    },
+    #[error("{env}: action component {index} is {value} (NaN or infinite actions are refused)")]
+    NonFiniteAction {
+        env: &'static str,
+        index: usize,
+        value: f32,
+    },
+    #[error(
+        "{env}: the physics state became non-finite at step {step} (a blow-up); the episode is discarded"
+    )]
+    NonFiniteState { env: &'static str, step: u32 },
+    #[error("{env}: step called before reset or after the episode ended")]
+    NotRunning { env: &'static str },
+}
+
+/// A Gymnasium-style environment.
+pub trait Env: Send {
+    fn spec(&self) -> &EnvSpec;
+    /// Starts an episode; the same seed gives the same initial state and, with the same
+    /// actions, the same trajectory. Writes the first observation into `obs`.
+    fn reset(&mut self, seed: u64, obs: &mut [f32]);
+    /// Advances one step; writes the next observation into `obs`.
+    fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Result<StepOutcome, EnvError>;
+}
+
+/// An entry of the env registry.
+pub struct EnvEntry {
+    pub id: &'static str,
+    pub make: fn() -> Box<dyn Env>,
+    pub spec: fn() -> EnvSpec,
+}
+
+/// Every env this build knows.
+pub const REGISTRY: &[EnvEntry] = &[EnvEntry {
+    id: reacher::ID,
+    make: || Box::new(reacher::Reacher::new()),
+    spec: reacher::spec,
+}];
+
+fn known_ids() -> String {
+    REGISTRY.iter().map(|e| e.id).collect::<Vec<_>>().join(", ")
+}
+
+/// Builds an env by id.
+pub fn make(id: &str) -> Result<Box<dyn Env>, EnvError> {
+    REGISTRY
+        .iter()
+        .find(|e| e.id == id)
+        .map(|e| (e.make)())
+        .ok_or_else(|| EnvError::UnknownEnv(id.to_owned()))
+}
+
+/// The spec of an env by id, without building it.
+pub fn spec(id: &str) -> Result<EnvSpec, EnvError> {
+    REGISTRY
+        .iter()
+        .find(|e| e.id == id)
+        .map(|e| (e.spec)())
+        .ok_or_else(|| EnvError::UnknownEnv(id.to_owned()))
+}
+
+/// Checks an action, clips it into the bounds and returns the clipped copy's count.
+/// NaN or infinite components are an error, never data.
+pub fn clip_action(spec: &EnvSpec, action: &[f32], out: &mut [f32]) -> Result<u32, EnvError> {
+    if action.len() != spec.act_dim {
+        return Err(EnvError::ActionDim {
+            env: spec.id,
+            got: action.len(),
+            expected: spec.act_dim,
+        });
+    }
+    let mut clipped = 0;
+    for (i, (&a, o)) in action.iter().zip(out.iter_mut()).enumerate() {
+        if !a.is_finite() {
+            return Err(EnvError::NonFiniteAction {
+                env: spec.id,
+                index: i,
+                value: a,
+            });
+        }
+        let c = a.clamp(spec.action_low[i], spec.action_high[i]);
+        if c != a {
+            clipped += 1;
+        }
+        *o = c;
+    }
+    Ok(clipped)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unknown_env_names_the_known_ones() {
+        let err = make("cartpole").err().unwrap().to_string();
+        assert!(err.contains("cartpole") && err.contains("reacher"), "{err}");
+    }
+
+    #[test]
+    fn clip_counts_and_refuses_nan() {
+        let spec = reacher::spec();
+        let mut out = [0.0; 2];
+        assert_eq!(clip_action(&spec, &[2.0, -0.5], &mut out), Ok(1));
+        assert_eq!(out, [1.0, -0.5]);
+        assert!(matches!(
+            clip_action(&spec, &[f32::NAN, 0.0], &mut out),
+            Err(EnvError::NonFiniteAction { index: 0, .. })
+        ));
+        assert!(matches!(
+            clip_action(&spec, &[0.0], &mut out),
+            Err(EnvError::ActionDim { got: 1, .. })
+        ));
+    }
+}
+
+/// What evaluation reports over a set of episodes, in the terms the env's users read.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct EvalSummary {
+    pub episodes: usize,
+    /// Fraction with final distance below the env's success radius.
+    pub success_rate: f64,
+    /// Fraction with final distance below the looser radius.
+    pub loose_success_rate: f64,
+    pub return_mean: f64,
+    pub return_std: f64,
+    /// Mean return over successful episodes (NaN when none succeeded).
+    pub success_return_mean: f64,
+    pub final_distance_mean: f64,
+    pub final_distance_std: f64,
+    /// Episodes that ended in an error (non-finite action or state).
+    pub failed: usize,
+}
+
+impl EvalSummary {
+    /// `(return, final distance)` per finished episode; `failed` counts the others.
+    pub fn new(spec: &EnvSpec, episodes: &[(f32, f32)], failed: usize) -> Self {
+        let n = episodes.len();
+        let mean_std = |xs: &mut dyn Iterator<Item = f64>| {
+            let v: Vec<f64> = xs.collect();
+            if v.is_empty() {
+                return (f64::NAN, f64::NAN);
+            }
+            let m = v.iter().sum::<f64>() / v.len() as f64;
+            let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64;
+            (m, var.sqrt())
+        };
+        let total = (n + failed).max(1) as f64;
+        let (return_mean, return_std) = mean_std(&mut episodes.iter().map(|e| e.0 as f64));
+        let (final_distance_mean, final_distance_std) =
+            mean_std(&mut episodes.iter().map(|e| e.1 as f64));
+        let (success_return_mean, _) = mean_std(
+            &mut episodes
+                .iter()
+                .filter(|e| e.1 < spec.success_radius)
+                .map(|e| e.0 as f64),
+        );
+        let count = |r: f32| episodes.iter().filter(|e| e.1 < r).count() as f64 / total;
+        Self {
+            episodes: n + failed,
+            success_rate: count(spec.success_radius),
+            loose_success_rate: count(spec.loose_success_radius),
+            return_mean,
+            return_std,
+            success_return_mean,
+            final_distance_mean,
+            final_distance_std,
+            failed,
+        }
+    }
+}

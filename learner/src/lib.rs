@@ -1,0 +1,14 @@
+//! The learner: DAgger rounds (BC is DAgger with no rounds after round 0), dataset
+//! aggregation, training, weight broadcast, evaluation bookkeeping, logs and checkpoints.
+//!
+//! - [`dataset`]: the aggregated labelled rows and their accounting.
+//! - [`log`]: `log.csv`, one row per round.
+//! - [`role`]: the `imitate learner` process loop.
+
+pub mod dataset;
+pub mod log;
+pub mod role;
+
+pub use dataset::{Dataset, RowAccounting};
+pub use log::{RoundRecord, RunLog};
+pub use role::{LearnerError, RunSummary};

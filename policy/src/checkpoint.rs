@@ -1,0 +1,207 @@
+//! The checkpoint format: safetensors with JSON metadata under the key `imitate`.
+//!
+//! Tensors (all `F32`, readable from Python with `safetensors.numpy.load_file`):
+//! `layers.{i}.weight` `[out, in]`, `layers.{i}.bias` `[out]`, `log_std` `[act_dim]`
+//! (Gaussian only), `obs_mean` and `obs_std` `[obs_dim]`. Files are written to a
+//! temporary name, fsynced and renamed, so a crash never leaves a torn checkpoint.
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use imitate_config::PolicyKind;
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+
+use crate::meta::{FORMAT_VERSION, Normaliser, PolicyMeta};
+use crate::mlp::{Dense, Policy};
+
+const META_KEY: &str = "imitate";
+
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error("cannot read checkpoint {path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("cannot write checkpoint {path}: {source}")]
+    Write {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("not a valid safetensors file (truncated or corrupt?): {0}")]
+    Corrupt(String),
+    #[error("safetensors file has no `imitate` metadata: it was not written by imitate")]
+    NoMetadata,
+    #[error("checkpoint metadata is unreadable: {0}")]
+    BadMetadata(String),
+    #[error(
+        "checkpoint format version {found} is not supported (this build reads {FORMAT_VERSION})"
+    )]
+    FormatVersion { found: u32 },
+    #[error("checkpoint was made for env `{found}`, but this run uses env `{expected}`")]
+    EnvMismatch { found: String, expected: String },
+    #[error("checkpoint tensor `{name}` is missing")]
+    MissingTensor { name: String },
+    #[error("checkpoint tensor `{name}` has shape {found:?} and dtype {dtype}, expected {expected:?} F32")]
+    TensorShape {
+        name: String,
+        found: Vec<usize>,
+        expected: Vec<usize>,
+        dtype: String,
+    },
+    #[error("checkpoint tensor `{name}` holds non-finite values")]
+    NonFinite { name: String },
+}
+
+fn f32_bytes(xs: &[f32]) -> Vec<u8> {
+    xs.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+impl Policy {
+    /// The policy as safetensors bytes (what the learner broadcasts and saves).
+    pub fn to_safetensors(&self) -> Vec<u8> {
+        let mut named: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+        for (i, l) in self.layers.iter().enumerate() {
+            named.push((
+                format!("layers.{i}.weight"),
+                vec![l.outputs, l.inputs],
+                f32_bytes(&l.weight),
+            ));
+            named.push((format!("layers.{i}.bias"), vec![l.outputs], f32_bytes(&l.bias)));
+        }
+        if self.meta.kind == PolicyKind::Gaussian {
+            named.push(("log_std".into(), vec![self.meta.act_dim], f32_bytes(&self.log_std)));
+        }
+        let d = self.meta.obs_dim;
+        named.push(("obs_mean".into(), vec![d], f32_bytes(&self.normaliser.mean)));
+        named.push(("obs_std".into(), vec![d], f32_bytes(&self.normaliser.std)));
+        let views: Vec<(String, TensorView<'_>)> = named
+            .iter()
+            .map(|(n, s, b)| {
+                // Shapes and byte lengths are built together above, so a view always fits.
+                let view = TensorView::new(Dtype::F32, s.clone(), b)
+                    .unwrap_or_else(|e| unreachable!("tensor view {n}: {e}"));
+                (n.clone(), view)
+            })
+            .collect();
+        let meta_json = serde_json::to_string(&self.meta).unwrap_or_default();
+        let info = HashMap::from([(META_KEY.to_owned(), meta_json)]);
+        safetensors::serialize(views, Some(info))
+            .unwrap_or_else(|e| unreachable!("serialising a well-formed tensor set: {e}"))
+    }
+
+    /// Reads a policy from safetensors bytes; `expected_env` refuses a checkpoint made for
+    /// another env.
+    pub fn from_safetensors(
+        bytes: &[u8],
+        expected_env: Option<&str>,
+    ) -> Result<Self, CheckpointError> {
+        let meta = read_meta(bytes)?;
+        if let Some(env) = expected_env
+            && env != meta.env_id
+        {
+            return Err(CheckpointError::EnvMismatch {
+                found: meta.env_id,
+                expected: env.to_owned(),
+            });
+        }
+        let st = SafeTensors::deserialize(bytes).map_err(|e| CheckpointError::Corrupt(e.to_string()))?;
+        let get = |name: &str, shape: &[usize]| -> Result<Vec<f32>, CheckpointError> {
+            let t = st.tensor(name).map_err(|_| CheckpointError::MissingTensor {
+                name: name.to_owned(),
+            })?;
+            if t.dtype() != Dtype::F32 || t.shape() != shape {
+                return Err(CheckpointError::TensorShape {
+                    name: name.to_owned(),
+                    found: t.shape().to_vec(),
+                    expected: shape.to_vec(),
+                    dtype: format!("{:?}", t.dtype()),
+                });
+            }
+            let xs: Vec<f32> = t
+                .data()
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
+            if !xs.iter().all(|x| x.is_finite()) {
+                return Err(CheckpointError::NonFinite {
+                    name: name.to_owned(),
+                });
+            }
+            Ok(xs)
+        };
+        let dims = meta.layer_dims();
+        let mut layers = Vec::new();
+        for (i, w) in dims.windows(2).enumerate() {
+            layers.push(Dense {
+                weight: get(&format!("layers.{i}.weight"), &[w[1], w[0]])?,
+                bias: get(&format!("layers.{i}.bias"), &[w[1]])?,
+                inputs: w[0],
+                outputs: w[1],
+            });
+        }
+        let log_std = match meta.kind {
+            PolicyKind::Gaussian => get("log_std", &[meta.act_dim])?,
+            PolicyKind::Deterministic => Vec::new(),
+        };
+        let normaliser = Normaliser {
+            mean: get("obs_mean", &[meta.obs_dim])?,
+            std: get("obs_std", &[meta.obs_dim])?,
+        };
+        if normaliser.std.iter().any(|&s| s <= 0.0) {
+            return Err(CheckpointError::NonFinite {
+                name: "obs_std".into(),
+            });
+        }
+        Ok(Policy::from_parts(meta, normaliser, layers, log_std))
+    }
+
+    pub fn load(path: &Path, expected_env: Option<&str>) -> Result<Self, CheckpointError> {
+        let bytes = std::fs::read(path).map_err(|source| CheckpointError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        Self::from_safetensors(&bytes, expected_env)
+    }
+
+    /// Writes the checkpoint atomically (temporary file, fsync, rename).
+    pub fn save(&self, path: &Path) -> Result<(), CheckpointError> {
+        write_atomically(path, &self.to_safetensors()).map_err(|source| CheckpointError::Write {
+            path: path.to_owned(),
+            source,
+        })
+    }
+}
+
+/// Reads only the metadata of a checkpoint.
+pub fn read_meta(bytes: &[u8]) -> Result<PolicyMeta, CheckpointError> {
+    let (_, header) =
+        SafeTensors::read_metadata(bytes).map_err(|e| CheckpointError::Corrupt(e.to_string()))?;
+    let json = header
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get(META_KEY))
+        .ok_or(CheckpointError::NoMetadata)?;
+    let version: serde_json::Value =
+        serde_json::from_str(json).map_err(|e| CheckpointError::BadMetadata(e.to_string()))?;
+    let found = version
+        .get("format_version")
+        .and_then(|v| v.as_u64())
+        .unwrap_or(0) as u32;
+    if found != FORMAT_VERSION {
+        return Err(CheckpointError::FormatVersion { found });
+    }
+    serde_json::from_str(json).map_err(|e| CheckpointError::BadMetadata(e.to_string()))
+}
+
+/// Writes `bytes` to `path` so that readers see the old file or the whole new one.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let tmp = path.with_extension("tmp");
+    {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+    }
+    std::fs::rename(&tmp, path)
+}

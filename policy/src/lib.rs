@@ -1,0 +1,25 @@
+//! Policies: the networks, their normalisers, the checkpoint format, inference and training.
+//!
+//! - [`PolicyMeta`]: what a checkpoint is (format version, env, dims, kind and sizes,
+//!   weights version); stored as JSON in the safetensors metadata.
+//! - [`Policy`]: inference without autograd on plain `f32` buffers, used by actors and
+//!   evaluation; loaded from and saved to safetensors ([`checkpoint`]).
+//! - [`Trainer`]: the candle model and Adam optimiser used by the learner; exports a
+//!   [`Policy`] with identical outputs.
+//! - [`Normaliser`], [`ActionScale`]: observation whitening and action-bound mapping; the
+//!   network sees normalised observations and predicts actions in [-1, 1] units.
+//!
+//! This crate knows nothing of processes or the wire.
+
+pub mod checkpoint;
+mod meta;
+mod mlp;
+mod train;
+
+pub use checkpoint::CheckpointError;
+pub use meta::{ActionScale, FORMAT_VERSION, Normaliser, PolicyMeta};
+pub use mlp::{ActMode, Policy};
+pub use train::{TrainError, TrainStats, Trainer};
+
+#[cfg(test)]
+mod tests;

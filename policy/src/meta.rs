@@ -1,0 +1,179 @@
+//! Checkpoint metadata and the fixed input/output transforms of a policy.
+
+use imitate_config::{Activation, PolicyKind};
+use serde::{Deserialize, Serialize};
+
+/// Version of the checkpoint layout; bumped on any incompatible change.
+pub const FORMAT_VERSION: u32 = 1;
+
+/// Everything needed to rebuild a policy from its tensors, and to refuse a wrong one.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyMeta {
+    pub format_version: u32,
+    pub env_id: String,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub kind: PolicyKind,
+    pub hidden: Vec<usize>,
+    pub activation: Activation,
+    pub min_log_std: f32,
+    /// Lower and upper action bounds of the env.
+    pub action_low: Vec<f32>,
+    pub action_high: Vec<f32>,
+    /// Monotone version of these weights within a run (0 = untrained).
+    pub weights_version: u64,
+    /// DAgger round after which these weights were trained.
+    pub round: u32,
+}
+
+impl PolicyMeta {
+    /// Layer widths from input to output.
+    pub fn layer_dims(&self) -> Vec<usize> {
+        let mut dims = vec![self.obs_dim];
+        dims.extend_from_slice(&self.hidden);
+        dims.push(self.act_dim);
+        dims
+    }
+
+    /// Number of trainable parameters.
+    pub fn parameter_count(&self) -> usize {
+        let dims = self.layer_dims();
+        let layers: usize = dims.windows(2).map(|w| w[0] * w[1] + w[1]).sum();
+        layers
+            + match self.kind {
+                PolicyKind::Gaussian => self.act_dim,
+                PolicyKind::Deterministic => 0,
+            }
+    }
+
+    /// One line describing the architecture, for logs and error messages.
+    pub fn describe(&self) -> String {
+        format!(
+            "{} policy for {} ({} -> {:?} -> {}, {})",
+            self.kind.as_str(),
+            self.env_id,
+            self.obs_dim,
+            self.hidden,
+            self.act_dim,
+            self.activation.as_str()
+        )
+    }
+}
+
+/// Observation whitening: `(obs - mean) / std`, with std floored so constant features
+/// stay finite.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Normaliser {
+    pub mean: Vec<f32>,
+    pub std: Vec<f32>,
+}
+
+impl Normaliser {
+    pub const MIN_STD: f32 = 1e-3;
+
+    pub fn identity(dim: usize) -> Self {
+        Self {
+            mean: vec![0.0; dim],
+            std: vec![1.0; dim],
+        }
+    }
+
+    /// Statistics of rows of `data` (`[n * dim]`); identity when there are no rows.
+    pub fn fit(data: &[f32], dim: usize) -> Self {
+        let n = data.len() / dim;
+        if n == 0 {
+            return Self::identity(dim);
+        }
+        let mut mean = vec![0.0f64; dim];
+        for row in data.chunks_exact(dim) {
+            for (m, &x) in mean.iter_mut().zip(row) {
+                *m += x as f64;
+            }
+        }
+        mean.iter_mut().for_each(|m| *m /= n as f64);
+        let mut var = vec![0.0f64; dim];
+        for row in data.chunks_exact(dim) {
+            for ((v, &x), m) in var.iter_mut().zip(row).zip(&mean) {
+                *v += (x as f64 - m).powi(2);
+            }
+        }
+        Self {
+            mean: mean.iter().map(|&m| m as f32).collect(),
+            std: var
+                .iter()
+                .map(|&v| ((v / n as f64).sqrt() as f32).max(Self::MIN_STD))
+                .collect(),
+        }
+    }
+
+    pub fn apply(&self, obs: &[f32], out: &mut [f32]) {
+        let d = self.mean.len();
+        for (o, x) in out.chunks_exact_mut(d).zip(obs.chunks_exact(d)) {
+            for i in 0..d {
+                o[i] = (x[i] - self.mean[i]) / self.std[i];
+            }
+        }
+    }
+}
+
+/// Maps network outputs in [-1, 1] units to env actions: `centre + half * y`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActionScale {
+    pub centre: Vec<f32>,
+    pub half: Vec<f32>,
+}
+
+impl ActionScale {
+    pub fn new(low: &[f32], high: &[f32]) -> Self {
+        Self {
+            centre: low.iter().zip(high).map(|(l, h)| (h + l) / 2.0).collect(),
+            half: low.iter().zip(high).map(|(l, h)| (h - l) / 2.0).collect(),
+        }
+    }
+
+    /// Env action rows to network units, in place.
+    pub fn to_unit(&self, actions: &mut [f32]) {
+        let d = self.centre.len();
+        for row in actions.chunks_exact_mut(d) {
+            for i in 0..d {
+                row[i] = (row[i] - self.centre[i]) / self.half[i];
+            }
+        }
+    }
+
+    /// Network-unit rows to env actions, in place.
+    pub fn from_unit(&self, actions: &mut [f32]) {
+        let d = self.centre.len();
+        for row in actions.chunks_exact_mut(d) {
+            for i in 0..d {
+                row[i] = self.centre[i] + self.half[i] * row[i];
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn normaliser_whitens() {
+        let data = [1.0, 10.0, 3.0, 10.0];
+        let n = Normaliser::fit(&data, 2);
+        assert_eq!(n.mean, vec![2.0, 10.0]);
+        assert_eq!(n.std, vec![1.0, Normaliser::MIN_STD]);
+        let mut out = [0.0; 4];
+        n.apply(&data, &mut out);
+        assert_eq!(out, [-1.0, 0.0, 1.0, 0.0]);
+    }
+
+    #[test]
+    fn action_scale_round_trip() {
+        let s = ActionScale::new(&[-2.0, 0.0], &[2.0, 1.0]);
+        let mut a = [1.0, 0.25];
+        s.to_unit(&mut a);
+        assert_eq!(a, [0.5, -0.5]);
+        s.from_unit(&mut a);
+        assert_eq!(a, [1.0, 0.25]);
+    }
+}

@@ -1,0 +1,124 @@
+//! Round trips and agreement between the trainer and the inference path.
+
+use imitate_config::{Activation, PolicyKind};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::{ActMode, CheckpointError, Normaliser, Policy, PolicyMeta, Trainer};
+
+fn meta(kind: PolicyKind) -> PolicyMeta {
+    PolicyMeta {
+        format_version: crate::FORMAT_VERSION,
+        env_id: "reacher".into(),
+        obs_dim: 3,
+        act_dim: 2,
+        kind,
+        hidden: vec![16, 8],
+        activation: Activation::Tanh,
+        min_log_std: -5.0,
+        action_low: vec![-1.0, -2.0],
+        action_high: vec![1.0, 2.0],
+        weights_version: 0,
+        round: 0,
+    }
+}
+
+/// A target function the nets can learn: a = (tanh(x0 + x1), 2 * x2 * 0.5).
+fn dataset(n: usize) -> (Vec<f32>, Vec<f32>) {
+    let mut obs = Vec::new();
+    let mut act = Vec::new();
+    for i in 0..n {
+        let x = [(i % 7) as f32 * 0.3 - 1.0, (i % 5) as f32 * 0.2, (i % 3) as f32 - 1.0];
+        obs.extend_from_slice(&x);
+        act.extend_from_slice(&[(x[0] + x[1]).tanh(), x[2]]);
+    }
+    (obs, act)
+}
+
+fn trained(kind: PolicyKind) -> Trainer {
+    let (obs, act) = dataset(500);
+    let mut t = Trainer::new(meta(kind), -0.5, 3e-3, 1).unwrap();
+    t.set_normaliser(Normaliser::fit(&obs, 3));
+    let (o, a) = t.prepare(&obs, &act);
+    let first = t.evaluate_loss(&o, &a).unwrap();
+    let stats = t.train(&o, &a, 300, 64).unwrap();
+    assert!(stats.loss < first, "{kind:?}: loss {first} -> {}", stats.loss);
+    t
+}
+
+#[test]
+fn training_lowers_the_loss_and_export_acts_like_the_trainer() {
+    for kind in [PolicyKind::Gaussian, PolicyKind::Deterministic] {
+        let t = trained(kind);
+        let mut p = t.export(3, 1).unwrap();
+        let (obs, act) = dataset(50);
+        let mut out = vec![0.0; 100];
+        p.act(&obs, &mut out, ActMode::Deterministic, &mut ChaCha8Rng::seed_from_u64(0));
+        let err: f32 = out.iter().zip(&act).map(|(a, b)| (a - b).abs()).sum::<f32>() / 100.0;
+        assert!(err < 0.15, "{kind:?}: mean abs error {err}");
+        assert_eq!(p.meta.weights_version, 3);
+    }
+}
+
+#[test]
+fn checkpoint_round_trip_gives_identical_actions() {
+    let p = trained(PolicyKind::Gaussian).export(1, 0).unwrap();
+    let dir = std::env::temp_dir().join(format!("imitate-ckpt-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("p.safetensors");
+    p.save(&path).unwrap();
+    let mut q = Policy::load(&path, Some("reacher")).unwrap();
+    let mut p = p;
+    let (obs, _) = dataset(20);
+    for mode in [ActMode::Deterministic, ActMode::Sample] {
+        let (mut a, mut b) = (vec![0.0; 40], vec![0.0; 40]);
+        p.act(&obs, &mut a, mode, &mut ChaCha8Rng::seed_from_u64(9));
+        q.act(&obs, &mut b, mode, &mut ChaCha8Rng::seed_from_u64(9));
+        assert_eq!(a, b);
+    }
+    assert_eq!(p.meta, q.meta);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn bad_checkpoints_are_clear_errors() {
+    let bytes = trained(PolicyKind::Deterministic).export(1, 0).unwrap().to_safetensors();
+    // Truncated.
+    let err = Policy::from_safetensors(&bytes[..bytes.len() / 2], None).unwrap_err();
+    assert!(matches!(err, CheckpointError::Corrupt(_)), "{err}");
+    // Garbage.
+    let err = Policy::from_safetensors(b"not a checkpoint at all", None).unwrap_err();
+    assert!(matches!(err, CheckpointError::Corrupt(_)), "{err}");
+    // Made for another env.
+    let err = Policy::from_safetensors(&bytes, Some("pusher")).unwrap_err();
+    assert!(err.to_string().contains("reacher") && err.to_string().contains("pusher"), "{err}");
+    // Corrupt weights: flip the last float to NaN.
+    let mut nan = bytes.clone();
+    let n = nan.len();
+    nan[n - 4..].copy_from_slice(&f32::NAN.to_le_bytes());
+    let err = Policy::from_safetensors(&nan, None).unwrap_err();
+    assert!(matches!(err, CheckpointError::NonFinite { .. }), "{err}");
+}
+
+#[test]
+fn sampling_spreads_around_the_mean() {
+    let mut p = Trainer::new(meta(PolicyKind::Gaussian), 0.0, 1e-3, 5)
+        .unwrap()
+        .export(0, 0)
+        .unwrap();
+    let obs = vec![0.1; 3 * 2000];
+    let mut mean = vec![0.0; 4000];
+    let mut sample = vec![0.0; 4000];
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    p.act(&obs, &mut mean, ActMode::Deterministic, &mut rng);
+    p.act(&obs, &mut sample, ActMode::Sample, &mut rng);
+    // log_std 0 -> std 1 in unit space -> 2 for the second dimension (half-range 2).
+    let var: f32 = sample
+        .chunks(2)
+        .zip(mean.chunks(2))
+        .map(|(s, m)| (s[1] - m[1]).powi(2))
+        .sum::<f32>()
+        / 2000.0;
+    assert!((var.sqrt() - 2.0).abs() < 0.15, "std {}", var.sqrt());
+    assert_eq!(p.action_std(), vec![1.0, 2.0]);
+}

@@ -1,0 +1,36 @@
+//! The wire between roles: iceoryx2 services, row layouts, schema attributes and
+//! per-run namespaces.
+//!
+//! - [`Namespace`]: the iceoryx2 file prefix of one run, so two runs never meet, and the
+//!   sweep that leaves nothing of a run in `/dev/shm` or `/tmp/iceoryx2`.
+//! - [`Schema`]: what both ends of every service must agree on (protocol version, env,
+//!   dims, policy); a peer with another schema fails at start with both sides named.
+//! - [`messages`]: the `#[repr(C)]` headers and fixed messages, and the row layouts of
+//!   the `[f32]` slices that carry transitions and labelled rows.
+//! - [`seeds`]: how every process derives the same episode seeds from a command.
+//! - [`Wire`]: one role's node and its ports; [`Sender`] / [`Receiver`] pair a pub/sub
+//!   port with the consumer's wake-up event, so every wait is event-driven.
+//!
+//! The services of a run (all under its prefix):
+//!
+//! | service | payload | from -> to | QoS |
+//! |---|---|---|---|
+//! | `transitions` | `[f32]` rows + [`messages::BatchHeader`] | actors -> labeller | no overflow, publisher blocks |
+//! | `labelled` | `[f32]` rows + [`messages::BatchHeader`] | labeller -> learner | no overflow, publisher blocks |
+//! | `weights` | `[u8]` safetensors + [`messages::WeightsHeader`] | learner -> actors | history 1, newest wins |
+//! | `control` | [`messages::RoundCommand`] | learner -> actors, labeller | history 1, newest wins |
+//! | `reports` | [`messages::ActorReport`] | actors -> learner | no overflow, publisher blocks |
+//! | `wake/<role>` | event | any -> role | one listener per process |
+
+pub mod messages;
+pub mod seeds;
+mod namespace;
+mod schema;
+mod wire;
+
+pub use namespace::Namespace;
+pub use schema::Schema;
+pub use wire::{Receiver, Role, Sender, WaitOutcome, Wire, WireError};
+
+/// Version of the wire format; part of every service's schema.
+pub const PROTOCOL_VERSION: u32 = 1;

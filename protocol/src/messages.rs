@@ -1,0 +1,254 @@
+//! Headers, fixed messages and row layouts. Everything here is `#[repr(C)]` plain data
+//! that travels through shared memory without serialisation.
+//!
+//! Rows are `f32` slices. Integer fields of a row (flags, episode, step) are stored as
+//! the bit patterns of `u32`s (`f32::from_bits`), never as converted numbers, so they
+//! survive exactly; nothing does arithmetic on them in float form.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// What a batch on `transitions` or `labelled` is.
+pub mod batch_kind {
+    /// `rows` rows follow.
+    pub const ROWS: u32 = 0;
+    /// The source has sent every row of `round`; `total_rows` and `dropped` count them.
+    pub const END_OF_ROUND: u32 = 1;
+    /// The source is connected and ready (no rows).
+    pub const HELLO: u32 = 2;
+}
+
+/// Header of a batch of rows.
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("imitate.BatchHeader.v1")]
+pub struct BatchHeader {
+    /// One of [`batch_kind`].
+    pub kind: u32,
+    /// The actor index the rows came from (labelled rows keep it).
+    pub actor: u32,
+    pub round: u32,
+    /// Rows in this batch.
+    pub rows: u32,
+    /// Version of the weights that acted (0: none, the expert acted).
+    pub weights_version: u64,
+    /// For `END_OF_ROUND`: rows the source sent this round.
+    pub total_rows: u64,
+    /// For `END_OF_ROUND` from a labeller: rows of this actor and round it dropped.
+    pub dropped: u64,
+}
+
+/// Header of a weights message; the payload is a whole safetensors checkpoint.
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("imitate.WeightsHeader.v1")]
+pub struct WeightsHeader {
+    pub version: u64,
+    pub round: u32,
+    pub bytes: u32,
+}
+
+/// What the learner asks for.
+pub mod phase {
+    /// Nothing to do yet.
+    pub const IDLE: u32 = 0;
+    /// Collect `episodes` episodes (split over actors), label every visited state.
+    pub const COLLECT: u32 = 1;
+    /// Run `episodes` evaluation episodes with the deterministic policy.
+    pub const EVALUATE: u32 = 2;
+    /// The run is over: exit cleanly.
+    pub const STOP: u32 = 3;
+
+    pub fn name(p: u32) -> &'static str {
+        match p {
+            IDLE => "idle",
+            COLLECT => "collect",
+            EVALUATE => "evaluate",
+            STOP => "stop",
+            _ => "unknown",
+        }
+    }
+}
+
+/// The learner's current instruction; `seq` grows with every new command.
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("imitate.RoundCommand.v1")]
+pub struct RoundCommand {
+    pub seq: u64,
+    /// Weights every actor must hold before acting with the policy (0: expert only).
+    pub weights_version: u64,
+    /// Seed for this command's episodes (episode `j` uses a seed derived from it and `j`).
+    pub seed: u64,
+    /// One of [`phase`].
+    pub phase: u32,
+    pub round: u32,
+    /// Probability of executing the expert's action (DAgger's beta).
+    pub beta: f32,
+    /// Episodes in all; actor `i` of `actors` runs episodes `j` with `j % actors == i`.
+    pub episodes: u32,
+    pub actors: u32,
+    pub _reserved: u32,
+}
+
+/// What an [`ActorReport`] says.
+pub mod report_kind {
+    /// The actor is connected and ready.
+    pub const HELLO: u32 = 0;
+    /// One episode ended.
+    pub const EPISODE: u32 = 1;
+    /// The actor finished its share of command `seq`.
+    pub const DONE: u32 = 2;
+    /// The actor is leaving (after `STOP`, or on a signal).
+    pub const BYE: u32 = 3;
+}
+
+/// Episode statistics and status from actors.
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("imitate.ActorReport.v1")]
+pub struct ActorReport {
+    /// The command this report answers.
+    pub seq: u64,
+    /// For `DONE` after `COLLECT`: rows published.
+    pub rows: u64,
+    /// One of [`report_kind`].
+    pub kind: u32,
+    pub actor: u32,
+    pub round: u32,
+    pub phase: u32,
+    pub episode: u32,
+    pub length: u32,
+    /// 1 when the final distance was within the env's success radius.
+    pub success: u32,
+    /// Action components clipped in the episode.
+    pub clipped: u32,
+    pub episode_return: f32,
+    pub final_distance: f32,
+    /// For `EPISODE`: 0, or why it stopped early (1 non-finite action, 2 non-finite state,
+    /// 3 other env error).
+    pub error: u32,
+    pub _reserved: u32,
+}
+
+/// Flags of a transition row.
+pub mod row_flags {
+    pub const TERMINATED: u32 = 1;
+    pub const TRUNCATED: u32 = 2;
+    /// The executed action was the expert's (beta mixing).
+    pub const EXPERT_ACTED: u32 = 4;
+}
+
+/// Layout of a transition row: obs, executed action, reward, flags, episode, step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TransitionLayout {
+    pub obs_dim: usize,
+    pub act_dim: usize,
+}
+
+impl TransitionLayout {
+    pub fn stride(&self) -> usize {
+        self.obs_dim + self.act_dim + 4
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    pub fn write(
+        &self,
+        row: &mut [f32],
+        obs: &[f32],
+        action: &[f32],
+        reward: f32,
+        flags: u32,
+        episode: u32,
+        step: u32,
+    ) {
+        let (o, a) = (self.obs_dim, self.act_dim);
+        row[..o].copy_from_slice(obs);
+        row[o..o + a].copy_from_slice(action);
+        row[o + a] = reward;
+        row[o + a + 1] = f32::from_bits(flags);
+        row[o + a + 2] = f32::from_bits(episode);
+        row[o + a + 3] = f32::from_bits(step);
+    }
+
+    pub fn obs<'a>(&self, row: &'a [f32]) -> &'a [f32] {
+        &row[..self.obs_dim]
+    }
+
+    pub fn action<'a>(&self, row: &'a [f32]) -> &'a [f32] {
+        &row[self.obs_dim..self.obs_dim + self.act_dim]
+    }
+
+    pub fn reward(&self, row: &[f32]) -> f32 {
+        row[self.obs_dim + self.act_dim]
+    }
+
+    pub fn flags(&self, row: &[f32]) -> u32 {
+        row[self.obs_dim + self.act_dim + 1].to_bits()
+    }
+
+    pub fn episode(&self, row: &[f32]) -> u32 {
+        row[self.obs_dim + self.act_dim + 2].to_bits()
+    }
+
+    pub fn step(&self, row: &[f32]) -> u32 {
+        row[self.obs_dim + self.act_dim + 3].to_bits()
+    }
+}
+
+/// Layout of a labelled row: obs, expert action, episode, step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LabelledLayout {
+    pub obs_dim: usize,
+    pub act_dim: usize,
+}
+
+impl LabelledLayout {
+    pub fn stride(&self) -> usize {
+        self.obs_dim + self.act_dim + 2
+    }
+
+    pub fn write(&self, row: &mut [f32], obs: &[f32], label: &[f32], episode: u32, step: u32) {
+        let (o, a) = (self.obs_dim, self.act_dim);
+        row[..o].copy_from_slice(obs);
+        row[o..o + a].copy_from_slice(label);
+        row[o + a] = f32::from_bits(episode);
+        row[o + a + 1] = f32::from_bits(step);
+    }
+
+    pub fn obs<'a>(&self, row: &'a [f32]) -> &'a [f32] {
+        &row[..self.obs_dim]
+    }
+
+    pub fn label<'a>(&self, row: &'a [f32]) -> &'a [f32] {
+        &row[self.obs_dim..self.obs_dim + self.act_dim]
+    }
+
+    pub fn episode(&self, row: &[f32]) -> u32 {
+        row[self.obs_dim + self.act_dim].to_bits()
+    }
+
+    pub fn step(&self, row: &[f32]) -> u32 {
+        row[self.obs_dim + self.act_dim + 1].to_bits()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn integer_fields_survive_exactly() {
+        let l = TransitionLayout {
+            obs_dim: 2,
+            act_dim: 1,
+        };
+        let mut row = vec![0.0; l.stride()];
+        // Bit patterns that are NaN or subnormal as floats must still come back unchanged.
+        let (flags, episode, step) = (row_flags::TRUNCATED, 0x7fc0_0001, 3);
+        l.write(&mut row, &[1.0, 2.0], &[0.5], -1.5, flags, episode, step);
+        assert_eq!(l.obs(&row), &[1.0, 2.0]);
+        assert_eq!(l.action(&row), &[0.5]);
+        assert_eq!(l.reward(&row), -1.5);
+        assert_eq!((l.flags(&row), l.episode(&row), l.step(&row)), (flags, episode, step));
+    }
+}

@@ -1,0 +1,129 @@
+//! Run isolation: every run's iceoryx2 files carry the run's own prefix.
+
+use std::path::{Path, PathBuf};
+
+use iceoryx2::prelude::*;
+
+/// The iceoryx2 namespace of one run: a file prefix such as `imx_3fa2c1d09b_`.
+///
+/// iceoryx2 puts the prefix on every file and shared-memory object it makes, and nodes
+/// under one prefix cannot see services under another, so two runs on one machine never
+/// meet. After a run, [`Namespace::remove_residue`] deletes what iceoryx2 keeps by design
+/// (one small management segment per prefix) and anything a killed process left.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Namespace {
+    prefix: String,
+}
+
+/// Where iceoryx2 keeps its non-shm files by default.
+const IOX2_ROOT: &str = "/tmp/iceoryx2";
+const SHM_DIR: &str = "/dev/shm";
+
+impl Namespace {
+    /// A fresh namespace for a new run, unique on this machine.
+    pub fn fresh() -> Self {
+        use std::time::{SystemTime, UNIX_EPOCH};
+        let nanos = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map(|d| d.as_nanos())
+            .unwrap_or(0);
+        // Mix time and pid so runs started in the same nanosecond still differ.
+        let id = (nanos as u64) ^ ((std::process::id() as u64) << 40) ^ ((nanos >> 64) as u64);
+        Self::from_id(&format!("{:010x}", id & 0xff_ffff_ffff))
+    }
+
+    /// The namespace of run id `id` (letters and digits, at most 16).
+    pub fn from_id(id: &str) -> Self {
+        let clean: String = id
+            .chars()
+            .filter(|c| c.is_ascii_alphanumeric())
+            .take(16)
+            .collect();
+        Self {
+            prefix: format!("imx_{clean}_"),
+        }
+    }
+
+    /// Parses what [`Namespace::id`] printed (as stored in a run directory).
+    pub fn parse(text: &str) -> Option<Self> {
+        let id = text.trim();
+        (!id.is_empty() && id.len() <= 16 && id.chars().all(|c| c.is_ascii_alphanumeric()))
+            .then(|| Self::from_id(id))
+    }
+
+    /// The run id inside the prefix.
+    pub fn id(&self) -> &str {
+        &self.prefix[4..self.prefix.len() - 1]
+    }
+
+    pub fn prefix(&self) -> &str {
+        &self.prefix
+    }
+
+    /// The iceoryx2 config of this namespace.
+    pub fn config(&self) -> Result<Config, String> {
+        let mut cfg = Config::default();
+        cfg.global.prefix = FileName::new(self.prefix.as_bytes())
+            .map_err(|e| format!("invalid iceoryx2 prefix {}: {e:?}", self.prefix))?;
+        Ok(cfg)
+    }
+
+    /// Paths of every file of this namespace that exists now.
+    pub fn residue(&self) -> Vec<PathBuf> {
+        let mut found = Vec::new();
+        collect_prefixed(Path::new(SHM_DIR), &self.prefix, false, &mut found);
+        collect_prefixed(Path::new(IOX2_ROOT), &self.prefix, true, &mut found);
+        found
+    }
+
+    /// Removes every file of this namespace; call it only when no process of the run is
+    /// left. Dead nodes' stale resources are released first, then files are swept by prefix.
+    /// Returns how many files were removed.
+    pub fn remove_residue(&self) -> usize {
+        if let Ok(cfg) = self.config() {
+            let _ = Node::<ipc::Service>::list(&cfg, |state| {
+                if let NodeState::Dead(view) = state {
+                    let _ = view.try_remove_stale_resources();
+                }
+                CallbackProgression::Continue
+            });
+        }
+        let files = self.residue();
+        files
+            .iter()
+            .filter(|p| std::fs::remove_file(p).is_ok())
+            .count()
+    }
+}
+
+fn collect_prefixed(dir: &Path, prefix: &str, recurse: bool, out: &mut Vec<PathBuf>) {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let path = entry.path();
+        let is_dir = entry.file_type().map(|t| t.is_dir()).unwrap_or(false);
+        if is_dir {
+            if recurse {
+                collect_prefixed(&path, prefix, true, out);
+            }
+        } else if entry.file_name().to_string_lossy().starts_with(prefix) {
+            out.push(path);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ids_round_trip_and_differ() {
+        let a = Namespace::fresh();
+        let b = Namespace::parse(a.id()).unwrap();
+        assert_eq!(a, b);
+        assert!(a.prefix().starts_with("imx_") && a.prefix().ends_with('_'));
+        assert!(Namespace::parse("../etc").is_none());
+        assert_ne!(Namespace::from_id("a1"), Namespace::from_id("a2"));
+    }
+}

@@ -1,0 +1,25 @@
+//! Seeds shared by every process of a run: episode `j` of a command gets the same seed
+//! whichever actor runs it, so the data of a run does not depend on the actor count.
+
+/// SplitMix64: a well-mixed 64-bit value from any input.
+pub fn splitmix(x: u64) -> u64 {
+    let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Seed of episode `j` of a command whose seed is `base`.
+pub fn episode_seed(base: u64, j: u32) -> u64 {
+    splitmix(base ^ splitmix(j as u64 + 1))
+}
+
+/// Seed of a command of `phase` in `round` of a run with master seed `run_seed`.
+pub fn command_seed(run_seed: u64, round: u32, phase: u32) -> u64 {
+    splitmix(run_seed ^ ((round as u64) << 8) ^ phase as u64)
+}
+
+/// Seed of the evaluation episodes: the same set every round, so rounds are comparable.
+pub fn eval_seed(run_seed: u64) -> u64 {
+    splitmix(run_seed ^ 0xE7A1_0000_0000_0000)
+}
