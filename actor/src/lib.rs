@@ -11,4 +11,3 @@ pub mod rollout;
 
 pub use role::{ActorError, ActorSummary};
 pub use rollout::{EpisodeRecord, Rollout, RolloutError, RolloutSettings};
-

@@ -5,7 +5,7 @@
 
 use std::time::Duration;
 
-use imitate_config::Config;
+use imitate_config::{Config, RolloutActions};
 use imitate_policy::{ActMode, Policy};
 use imitate_protocol::messages::{
     ActorReport, BatchHeader, RoundCommand, batch_kind, phase, report_kind,
@@ -71,7 +71,9 @@ pub fn run(wire: &Wire, config: &Config, index: u32) -> Result<ActorSummary, Act
             }
         })?;
         if let Some(bytes) = newest
-            && policy.as_ref().is_none_or(|p| p.meta.weights_version < newest_version)
+            && policy
+                .as_ref()
+                .is_none_or(|p| p.meta.weights_version < newest_version)
         {
             let p = Policy::from_safetensors(&bytes, Some(&config.env.id)).map_err(|source| {
                 ActorError::Weights {
@@ -117,6 +119,7 @@ pub fn run(wire: &Wire, config: &Config, index: u32) -> Result<ActorSummary, Act
                     &transitions,
                     &reports,
                     batch_rows,
+                    config.algorithm.rollout_actions,
                     &mut summary,
                 )?;
                 if !ok {
@@ -170,6 +173,7 @@ fn run_command(
     transitions: &imitate_protocol::Sender<[f32], BatchHeader>,
     reports: &imitate_protocol::Sender<ActorReport, ()>,
     batch_rows: usize,
+    rollout_mode: RolloutActions,
     summary: &mut ActorSummary,
 ) -> Result<bool, ActorError> {
     let collect = cmd.phase == phase::COLLECT;
@@ -178,10 +182,9 @@ fn run_command(
     let settings = RolloutSettings {
         seed: cmd.seed,
         beta: if collect { cmd.beta } else { 0.0 },
-        mode: if collect {
-            ActMode::Sample
-        } else {
-            ActMode::Deterministic
+        mode: match (collect, rollout_mode) {
+            (true, RolloutActions::Sample) => ActMode::Sample,
+            _ => ActMode::Deterministic,
         },
         record_rows: collect,
     };
@@ -224,7 +227,12 @@ fn run_command(
                 steps += rec.end.length as u64;
                 if let Some(kind) = rec.error {
                     failed += 1;
-                    warn!(actor = index, episode = rec.episode, ?kind, "episode failed");
+                    warn!(
+                        actor = index,
+                        episode = rec.episode,
+                        ?kind,
+                        "episode failed"
+                    );
                 }
                 let r = reports.send(ActorReport {
                     seq: cmd.seq,
@@ -275,6 +283,13 @@ fn run_command(
         )?;
     }
     send_report(reports, index, cmd, report_kind::DONE, rows_sent)?;
-    debug!(actor = index, seq = cmd.seq, phase = phase::name(cmd.phase), episodes, rows_sent, "command done");
+    debug!(
+        actor = index,
+        seq = cmd.seq,
+        phase = phase::name(cmd.phase),
+        episodes,
+        rows_sent,
+        "command done"
+    );
     Ok(true)
 }

@@ -201,7 +201,8 @@ impl Rollout {
             if settings.record_rows {
                 let stride = self.layout.stride();
                 for slot in 0..k {
-                    let (Some(out), Some(j)) = (self.envs.outcome(slot), self.slot_episode[slot]) else {
+                    let (Some(out), Some(j)) = (self.envs.outcome(slot), self.slot_episode[slot])
+                    else {
                         continue;
                     };
                     let mut flags = 0;
@@ -231,7 +232,14 @@ impl Rollout {
                 .filter_map(|slot| {
                     let j = self.slot_episode[slot]?;
                     if let Some(end) = self.envs.episode_end(slot) {
-                        return Some((slot, EpisodeRecord { episode: j, end, error: None }));
+                        return Some((
+                            slot,
+                            EpisodeRecord {
+                                episode: j,
+                                end,
+                                error: None,
+                            },
+                        ));
                     }
                     match failed {
                         Some((s, kind)) if s == slot => Some((
@@ -319,7 +327,10 @@ mod tests {
         assert_eq!(eps1, eps3);
         // Same multiset of rows (slot interleaving differs).
         let key = |rows: &[f32]| {
-            let mut v: Vec<Vec<u32>> = rows.chunks(16).map(|r| r.iter().map(|x| x.to_bits()).collect()).collect();
+            let mut v: Vec<Vec<u32>> = rows
+                .chunks(16)
+                .map(|r| r.iter().map(|x| x.to_bits()).collect())
+                .collect();
             v.sort();
             v
         };

@@ -180,6 +180,17 @@ pub struct AlgorithmSection {
     pub beta_decay: f32,
     /// Keep training the previous round's network (true) or start from fresh weights (false).
     pub warm_start: bool,
+    /// How the policy acts in DAgger rollouts: `sample` from its distribution (explores
+    /// around its own path) or take the `mean` (the states evaluation will see).
+    pub rollout_actions: RolloutActions,
+}
+
+/// How the policy picks actions while collecting data.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RolloutActions {
+    Sample,
+    Mean,
 }
 
 impl Default for AlgorithmSection {
@@ -192,6 +203,7 @@ impl Default for AlgorithmSection {
             beta: BetaSchedule::Zero,
             beta_decay: 0.5,
             warm_start: true,
+            rollout_actions: RolloutActions::Sample,
         }
     }
 }
@@ -322,7 +334,10 @@ impl Config {
             return invalid("run.name", "use letters, digits, '-', '_' and '.' only");
         }
         if self.policy.hidden.is_empty() || self.policy.hidden.contains(&0) {
-            return invalid("policy.hidden", "needs at least one layer, each wider than 0");
+            return invalid(
+                "policy.hidden",
+                "needs at least one layer, each wider than 0",
+            );
         }
         if self.policy.min_log_std > self.policy.init_log_std {
             return invalid("policy.min_log_std", "must not exceed policy.init_log_std");
@@ -330,9 +345,11 @@ impl Config {
         if self.algorithm.expert_episodes == 0 {
             return invalid("algorithm.expert_episodes", "must be at least 1");
         }
-        if self.algorithm.kind == AlgorithmKind::Dagger && self.algorithm.episodes_per_round == 0
-        {
-            return invalid("algorithm.episodes_per_round", "must be at least 1 for dagger");
+        if self.algorithm.kind == AlgorithmKind::Dagger && self.algorithm.episodes_per_round == 0 {
+            return invalid(
+                "algorithm.episodes_per_round",
+                "must be at least 1 for dagger",
+            );
         }
         if !(0.0..=1.0).contains(&self.algorithm.beta_decay) {
             return invalid("algorithm.beta_decay", "must be in [0, 1]");
@@ -414,9 +431,12 @@ mod tests {
 
     #[test]
     fn semantic_check_names_the_field() {
-        let err = Config::parse("[env]\nid = \"reacher\"\n[run]\nactors = 0\n", Path::new("t.toml"))
-            .unwrap_err()
-            .to_string();
+        let err = Config::parse(
+            "[env]\nid = \"reacher\"\n[run]\nactors = 0\n",
+            Path::new("t.toml"),
+        )
+        .unwrap_err()
+        .to_string();
         assert!(err.contains("run.actors"), "{err}");
     }
 

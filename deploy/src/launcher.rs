@@ -17,32 +17,34 @@ use tokio::signal::unix::{SignalKind, signal};
 use tokio::sync::mpsc;
 use tokio::time::{Instant, sleep_until};
 
+use crate::RunArgs;
 use crate::roles::EXIT_SIGNALLED;
 use crate::rundir::RunDir;
 
 /// How long children get to exit after the learner finished or after SIGTERM.
 const GRACE: Duration = Duration::from_secs(10);
 
-pub fn run(
-    config_path: &Path,
-    actors: Option<usize>,
-    name: Option<String>,
-    out: &Path,
-    seed: Option<u64>,
-) -> anyhow::Result<ExitCode> {
+/// Loads a config, applies the command-line overrides and creates its run directory.
+pub fn prepare(args: &RunArgs) -> anyhow::Result<RunDir> {
+    let config_path = &args.config;
     let mut config = Config::load(config_path)?;
-    if let Some(a) = actors {
+    if let Some(a) = args.actors {
         config.run.actors = a;
     }
-    if let Some(n) = name {
-        config.run.name = n;
+    if let Some(n) = &args.name {
+        config.run.name = n.clone();
     }
-    if let Some(s) = seed {
+    if let Some(s) = args.seed {
         config.run.seed = s;
     }
     config.check(config_path)?;
     imitate_envs::spec(&config.env.id).with_context(|| format!("in {}", config_path.display()))?;
-    let run = RunDir::create(out, config)?;
+    RunDir::create(&args.out, config)
+}
+
+pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
+    let run = prepare(args)?;
+    let config_path = &args.config;
     println!(
         "run {} -> {} (namespace {}, {} actor(s))",
         config_path.display(),
@@ -183,15 +185,12 @@ async fn supervise(run: &RunDir) -> anyhow::Result<ExitCode> {
                     // The learner sent STOP; the others exit by themselves.
                     learner_done = true;
                     deadline.get_or_insert(Instant::now() + GRACE);
-                } else if interrupted || (learner_done && status.success()) {
-                    // Expected: stopping on a signal, or leaving after the learner's STOP.
+                } else if interrupted || status.success() {
+                    // Expected: stopping on a signal, or leaving after the learner's STOP
+                    // (roles exit 0 only then; the learner may still be writing its files).
                 } else if failure.is_none() {
                     let name = &children[i].name;
-                    let why = if status.success() {
-                        "exited before the run finished".to_owned()
-                    } else {
-                        format!("failed ({status})")
-                    };
+                    let why = format!("failed ({status})");
                     let stderr = run.path.join("logs").join(format!("{name}.stderr"));
                     failure = Some(format!(
                         "{name} {why}; its log: {}\n    {}",

@@ -5,13 +5,13 @@
 //! a user can also start by hand.
 
 mod launcher;
-mod rundir;
 mod roles;
+mod rundir;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand};
 
 /// Imitation learning on rapier physics: behaviour cloning and DAgger with actor,
 /// expert-labeller and learner processes talking over iceoryx2 shared memory.
@@ -31,26 +31,39 @@ const EXAMPLES: &str = "Examples:
 
 Logs of every role go to <run dir>/logs/<role>.log (level from RUST_LOG, default info).";
 
+/// What `run` and `prepare` take: a config and its command-line overrides.
+#[derive(Args)]
+pub struct RunArgs {
+    /// Experiment config (TOML); see configs/ for documented examples.
+    pub config: PathBuf,
+    /// Number of actor processes (overrides run.actors).
+    #[arg(long)]
+    pub actors: Option<usize>,
+    /// Run name (overrides run.name); the run directory is <out>/<name>, with a numeric
+    /// suffix if that exists already.
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Folder that holds run directories.
+    #[arg(long, default_value = "runs")]
+    pub out: PathBuf,
+    /// Master seed (overrides run.seed).
+    #[arg(long)]
+    pub seed: Option<u64>,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Run an experiment: start the learner, the expert and N actors, supervise them, and
     /// leave config.toml, log.csv and policy.safetensors in the run directory.
-    Run {
-        /// Experiment config (TOML); see configs/ for documented examples.
-        config: PathBuf,
-        /// Number of actor processes (overrides run.actors).
+    Run(RunArgs),
+    /// Prepare a run directory without starting anything, for starting roles by hand:
+    /// prints the directory; then `imitate learner|expert|actor --run DIR ...`.
+    Prepare(RunArgs),
+    /// Remove what a run left in shared memory (for runs whose roles were started by hand;
+    /// `run` cleans up by itself). Refuses while a process of the run is alive.
+    Clean {
         #[arg(long)]
-        actors: Option<usize>,
-        /// Run name (overrides run.name); the run directory is <out>/<name>, with a numeric
-        /// suffix if that exists already.
-        #[arg(long)]
-        name: Option<String>,
-        /// Folder that holds run directories.
-        #[arg(long, default_value = "runs")]
-        out: PathBuf,
-        /// Master seed (overrides run.seed).
-        #[arg(long)]
-        seed: Option<u64>,
+        run: PathBuf,
     },
     /// Evaluate a checkpoint in this process: success rate, returns, final distance.
     Eval {
@@ -92,13 +105,12 @@ enum Command {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Run {
-            config,
-            actors,
-            name,
-            out,
-            seed,
-        } => launcher::run(&config, actors, name, &out, seed),
+        Command::Run(args) => launcher::run(&args),
+        Command::Prepare(args) => launcher::prepare(&args).map(|run| {
+            println!("{}", run.path.display());
+            ExitCode::SUCCESS
+        }),
+        Command::Clean { run } => roles::clean(&run),
         Command::Eval {
             checkpoint,
             episodes,

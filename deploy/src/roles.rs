@@ -69,7 +69,11 @@ pub fn learner(dir: &Path) -> anyhow::Result<ExitCode> {
             let e = &s.final_eval;
             let rows = &s.rows;
             println!();
-            println!("run finished in {:.1} s: {}", s.wall_seconds, run.path.display());
+            println!(
+                "run finished in {:.1} s: {}",
+                s.wall_seconds,
+                run.path.display()
+            );
             println!(
                 "  evaluation ({} episodes): success {:.2} at {} m, {:.2} at {} m",
                 e.episodes,
@@ -95,9 +99,7 @@ pub fn learner(dir: &Path) -> anyhow::Result<ExitCode> {
                 rows.dropped_by_expert,
                 rows.dropped_stale
             );
-            println!(
-                "  files: config.toml, log.csv, policy.safetensors, checkpoints/, logs/"
-            );
+            println!("  files: config.toml, log.csv, policy.safetensors, checkpoints/, logs/");
             info!(?rows, wall = s.wall_seconds, "learner finished");
             Ok(ExitCode::SUCCESS)
         }
@@ -203,17 +205,37 @@ pub fn eval(checkpoint: &Path, episodes: u32, seed: u64, envs: usize) -> anyhow:
         "  success rate (loose)   {:.2}  (final distance < {})",
         s.loose_success_rate, spec.loose_success_radius
     );
-    println!("  return, all episodes   {:.3} ± {:.3}", s.return_mean, s.return_std);
+    println!(
+        "  return, all episodes   {:.3} ± {:.3}",
+        s.return_mean, s.return_std
+    );
     println!("  return, successful     {:.3}", s.success_return_mean);
     println!(
         "  final distance to goal {:.4} ± {:.4}",
         s.final_distance_mean, s.final_distance_std
     );
     if s.failed > 0 {
-        println!("  failed episodes        {} (non-finite action or state)", s.failed);
+        println!(
+            "  failed episodes        {} (non-finite action or state)",
+            s.failed
+        );
     }
     println!("  ({:.2} s)", start.elapsed().as_secs_f64());
     Ok(())
+}
+
+/// `imitate clean`: sweep a run's namespace once none of its processes is alive.
+pub fn clean(dir: &Path) -> anyhow::Result<ExitCode> {
+    let run = RunDir::open(dir)?;
+    let alive = run.namespace.alive_nodes();
+    anyhow::ensure!(
+        alive == 0,
+        "{alive} process(es) of run {} are still alive; stop them first",
+        run.namespace.id()
+    );
+    let removed = run.namespace.remove_residue();
+    println!("removed {removed} file(s) of run {}", run.namespace.id());
+    Ok(ExitCode::SUCCESS)
 }
 
 pub fn list_envs() {

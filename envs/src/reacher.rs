@@ -4,7 +4,7 @@
 //!
 //! - **Arm**: base fixed at the origin, link 1 of length 0.1 m, link 2 of length 0.11 m,
 //!   both uniform rods of 1 kg, revolute joints without limits, no gravity (seen from above),
-//!   no collisions between links. Viscous joint damping 0.1 and 0.015 N·m·s/rad.
+//!   no collisions between links. Viscous joint damping 0.02 and 0.003 N·m·s/rad.
 //! - **Action** (2): joint torques in [-1, 1]^2, scaled by the gears 4.0 and 0.6 N·m.
 //!   Out-of-bound actions are clipped and counted in `info.clipped`; NaN is an error.
 //! - **Time**: physics dt 0.01 s, frame skip 2, so one step is 0.02 s; episodes are
@@ -29,7 +29,7 @@ pub const LINK2: f32 = 0.11;
 pub const MASS1: f32 = 1.0;
 pub const MASS2: f32 = 1.0;
 pub const GEAR: [f32; 2] = [4.0, 0.6];
-pub const DAMPING: [f32; 2] = [0.1, 0.015];
+pub const DAMPING: [f32; 2] = [0.02, 0.003];
 pub const PHYSICS_DT: f32 = 0.01;
 pub const FRAME_SKIP: u32 = 2;
 pub const MAX_STEPS: u32 = 50;
@@ -115,7 +115,10 @@ impl Arm {
                 .additional_mass_properties(rod(MASS2, LINK2))
                 .can_sleep(false),
         );
-        world.insert_impulse_joint(
+        // Reduced-coordinate (multibody) joints: the links can never drift apart, which
+        // impulse joints did by up to a millimetre under full torque. The chain is fixed
+        // and acyclic, so insertion cannot fail.
+        world.insert_multibody_joint(
             base,
             link1,
             RevoluteJointBuilder::new()
@@ -123,7 +126,7 @@ impl Arm {
                 .local_anchor2(Vector::ZERO)
                 .contacts_enabled(false),
         );
-        world.insert_impulse_joint(
+        world.insert_multibody_joint(
             link1,
             link2,
             RevoluteJointBuilder::new()
@@ -343,8 +346,28 @@ mod tests {
                 LINK1 * q1.sin() + LINK2 * (q1 + q2).sin(),
             );
             let tip = Vector::new(obs[8] + obs[4], obs[9] + obs[5]);
-            assert!((fk - tip).length() < 2e-3, "step {t}: joint drift {}", (fk - tip).length());
+            assert!(
+                (fk - tip).length() < 1e-5,
+                "step {t}: joint drift {}",
+                (fk - tip).length()
+            );
         }
+    }
+
+    #[test]
+    fn reset_follows_the_spec() {
+        let mut env = Reacher::new();
+        let mut obs = [0.0; OBS_DIM];
+        let mut moving = 0;
+        for seed in 0..50 {
+            env.reset(seed, &mut obs);
+            let (q1, q2) = (obs[2].atan2(obs[0]), obs[3].atan2(obs[1]));
+            assert!(q1.abs() <= 0.1 && q2.abs() <= 0.1, "q = ({q1}, {q2})");
+            assert!(obs[6].abs() <= 0.005 && obs[7].abs() <= 0.005);
+            moving += (obs[6] != 0.0) as u32;
+            assert!(obs[4].hypot(obs[5]) < TARGET_RADIUS);
+        }
+        assert!(moving > 40, "initial joint velocities are not applied");
     }
 
     #[test]

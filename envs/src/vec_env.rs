@@ -183,7 +183,9 @@ mod tests {
             assert!(v.step(&actions).is_none());
             ends += (0..3).filter(|&i| v.episode_end(i).is_some()).count();
             for i in 0..3 {
-                singles[i].step(&actions[i * 2..i * 2 + 2], &mut obs[i]).unwrap();
+                singles[i]
+                    .step(&actions[i * 2..i * 2 + 2], &mut obs[i])
+                    .unwrap();
                 assert_eq!(v.slot_obs(i), &obs[i][..]);
             }
         }

@@ -103,12 +103,23 @@ pub fn run(
                     }
                     let n = out.len() / ll.stride();
                     summary.labelled += n as u64;
-                    labelled.send(BatchHeader { rows: n as u32, ..*h }, &out)
+                    labelled.send(
+                        BatchHeader {
+                            rows: n as u32,
+                            ..*h
+                        },
+                        &out,
+                    )
                 }
                 batch_kind::END_OF_ROUND => {
                     let d = dropped.remove(&(h.actor, h.round)).unwrap_or(0);
                     if d > 0 {
-                        warn!(actor = h.actor, round = h.round, dropped = d, "rows dropped");
+                        warn!(
+                            actor = h.actor,
+                            round = h.round,
+                            dropped = d,
+                            "rows dropped"
+                        );
                     }
                     labelled.send(BatchHeader { dropped: d, ..*h }, &[])
                 }

@@ -15,7 +15,10 @@ pub trait Oracle: Send {
 
     /// Labels a batch of rows: `obs` is `[n * obs_dim]`, `actions` is `[n * act_dim]`.
     fn act_batch(&self, obs: &[f32], obs_dim: usize, actions: &mut [f32], act_dim: usize) {
-        for (o, a) in obs.chunks_exact(obs_dim).zip(actions.chunks_exact_mut(act_dim)) {
+        for (o, a) in obs
+            .chunks_exact(obs_dim)
+            .zip(actions.chunks_exact_mut(act_dim))
+        {
             self.act(o, a);
         }
     }

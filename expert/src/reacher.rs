@@ -19,7 +19,7 @@ pub struct ReacherOracle {
 impl Default for ReacherOracle {
     fn default() -> Self {
         Self {
-            kp: [1.5, 1.5],
+            kp: [1.0, 1.0],
             kd: [0.1, 0.1],
         }
     }
@@ -83,6 +83,9 @@ mod tests {
                 }
             }
         }
-        assert!(successes >= 99, "{successes}/100 (worst final distance {worst})");
+        assert!(
+            successes >= 99,
+            "{successes}/100 (worst final distance {worst})"
+        );
     }
 }

@@ -100,7 +100,15 @@ struct Learner<'a> {
 }
 
 impl Learner<'_> {
-    fn command(&mut self, phase: u32, round: u32, beta: f32, episodes: u32, version: u64, seed: u64) -> Result<u64, WireError> {
+    fn command(
+        &mut self,
+        phase: u32,
+        round: u32,
+        beta: f32,
+        episodes: u32,
+        version: u64,
+        seed: u64,
+    ) -> Result<u64, WireError> {
         self.seq += 1;
         self.ports.control.send(RoundCommand {
             seq: self.seq,
@@ -149,7 +157,9 @@ impl Learner<'_> {
                     actors.insert(r.actor);
                 }
             })?;
-            self.ports.labelled.drain(|h, _| labeller |= h.kind == batch_kind::HELLO)?;
+            self.ports
+                .labelled
+                .drain(|h, _| labeller |= h.kind == batch_kind::HELLO)?;
             if labeller && actors.len() as u32 >= self.actors {
                 progress(Progress::Status(&format!(
                     "connected: expert and {} actor(s) in {:.2} s",
@@ -374,7 +384,9 @@ pub fn run(
         let chunk = 100.min(config.train.steps_per_round.max(1));
         while trained < config.train.steps_per_round {
             let steps = chunk.min(config.train.steps_per_round - trained);
-            loss = trainer.train(&obs, &act, steps, config.train.batch_size)?.loss;
+            loss = trainer
+                .train(&obs, &act, steps, config.train.batch_size)?
+                .loss;
             trained += steps;
             if wire.stop_requested() {
                 return Err(LearnerError::Stopped {
@@ -403,7 +415,11 @@ pub fn run(
             &bytes,
         )?;
         policy.save(&run_dir.join("policy.safetensors"))?;
-        policy.save(&run_dir.join("checkpoints").join(format!("round-{round:03}.safetensors")))?;
+        policy.save(
+            &run_dir
+                .join("checkpoints")
+                .join(format!("round-{round:03}.safetensors")),
+        )?;
 
         let t2 = Instant::now();
         let eval = l.evaluate(round, version)?;

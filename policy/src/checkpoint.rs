@@ -43,7 +43,9 @@ pub enum CheckpointError {
     EnvMismatch { found: String, expected: String },
     #[error("checkpoint tensor `{name}` is missing")]
     MissingTensor { name: String },
-    #[error("checkpoint tensor `{name}` has shape {found:?} and dtype {dtype}, expected {expected:?} F32")]
+    #[error(
+        "checkpoint tensor `{name}` has shape {found:?} and dtype {dtype}, expected {expected:?} F32"
+    )]
     TensorShape {
         name: String,
         found: Vec<usize>,
@@ -68,10 +70,18 @@ impl Policy {
                 vec![l.outputs, l.inputs],
                 f32_bytes(&l.weight),
             ));
-            named.push((format!("layers.{i}.bias"), vec![l.outputs], f32_bytes(&l.bias)));
+            named.push((
+                format!("layers.{i}.bias"),
+                vec![l.outputs],
+                f32_bytes(&l.bias),
+            ));
         }
         if self.meta.kind == PolicyKind::Gaussian {
-            named.push(("log_std".into(), vec![self.meta.act_dim], f32_bytes(&self.log_std)));
+            named.push((
+                "log_std".into(),
+                vec![self.meta.act_dim],
+                f32_bytes(&self.log_std),
+            ));
         }
         let d = self.meta.obs_dim;
         named.push(("obs_mean".into(), vec![d], f32_bytes(&self.normaliser.mean)));
@@ -106,11 +116,14 @@ impl Policy {
                 expected: env.to_owned(),
             });
         }
-        let st = SafeTensors::deserialize(bytes).map_err(|e| CheckpointError::Corrupt(e.to_string()))?;
+        let st =
+            SafeTensors::deserialize(bytes).map_err(|e| CheckpointError::Corrupt(e.to_string()))?;
         let get = |name: &str, shape: &[usize]| -> Result<Vec<f32>, CheckpointError> {
-            let t = st.tensor(name).map_err(|_| CheckpointError::MissingTensor {
-                name: name.to_owned(),
-            })?;
+            let t = st
+                .tensor(name)
+                .map_err(|_| CheckpointError::MissingTensor {
+                    name: name.to_owned(),
+                })?;
             if t.dtype() != Dtype::F32 || t.shape() != shape {
                 return Err(CheckpointError::TensorShape {
                     name: name.to_owned(),

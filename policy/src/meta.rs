@@ -109,8 +109,8 @@ impl Normaliser {
     pub fn apply(&self, obs: &[f32], out: &mut [f32]) {
         let d = self.mean.len();
         for (o, x) in out.chunks_exact_mut(d).zip(obs.chunks_exact(d)) {
-            for i in 0..d {
-                o[i] = (x[i] - self.mean[i]) / self.std[i];
+            for (((o, x), m), s) in o.iter_mut().zip(x).zip(&self.mean).zip(&self.std) {
+                *o = (x - m) / s;
             }
         }
     }
@@ -135,8 +135,8 @@ impl ActionScale {
     pub fn to_unit(&self, actions: &mut [f32]) {
         let d = self.centre.len();
         for row in actions.chunks_exact_mut(d) {
-            for i in 0..d {
-                row[i] = (row[i] - self.centre[i]) / self.half[i];
+            for ((a, c), h) in row.iter_mut().zip(&self.centre).zip(&self.half) {
+                *a = (*a - c) / h;
             }
         }
     }
@@ -145,8 +145,8 @@ impl ActionScale {
     pub fn from_unit(&self, actions: &mut [f32]) {
         let d = self.centre.len();
         for row in actions.chunks_exact_mut(d) {
-            for i in 0..d {
-                row[i] = self.centre[i] + self.half[i] * row[i];
+            for ((a, c), h) in row.iter_mut().zip(&self.centre).zip(&self.half) {
+                *a = c + h * *a;
             }
         }
     }

@@ -138,8 +138,10 @@ impl Policy {
             a.resize(need, 0.0);
             b.resize(need, 0.0);
         }
-        self.normaliser
-            .apply(&obs[..n * self.meta.obs_dim], &mut a[..n * self.meta.obs_dim]);
+        self.normaliser.apply(
+            &obs[..n * self.meta.obs_dim],
+            &mut a[..n * self.meta.obs_dim],
+        );
         let last = self.layers.len() - 1;
         let (mut src, mut dst) = (a, b);
         for (i, layer) in self.layers.iter().enumerate() {

@@ -28,7 +28,11 @@ fn dataset(n: usize) -> (Vec<f32>, Vec<f32>) {
     let mut obs = Vec::new();
     let mut act = Vec::new();
     for i in 0..n {
-        let x = [(i % 7) as f32 * 0.3 - 1.0, (i % 5) as f32 * 0.2, (i % 3) as f32 - 1.0];
+        let x = [
+            (i % 7) as f32 * 0.3 - 1.0,
+            (i % 5) as f32 * 0.2,
+            (i % 3) as f32 - 1.0,
+        ];
         obs.extend_from_slice(&x);
         act.extend_from_slice(&[(x[0] + x[1]).tanh(), x[2]]);
     }
@@ -42,7 +46,11 @@ fn trained(kind: PolicyKind) -> Trainer {
     let (o, a) = t.prepare(&obs, &act);
     let first = t.evaluate_loss(&o, &a).unwrap();
     let stats = t.train(&o, &a, 300, 64).unwrap();
-    assert!(stats.loss < first, "{kind:?}: loss {first} -> {}", stats.loss);
+    assert!(
+        stats.loss < first,
+        "{kind:?}: loss {first} -> {}",
+        stats.loss
+    );
     t
 }
 
@@ -53,8 +61,18 @@ fn training_lowers_the_loss_and_export_acts_like_the_trainer() {
         let mut p = t.export(3, 1).unwrap();
         let (obs, act) = dataset(50);
         let mut out = vec![0.0; 100];
-        p.act(&obs, &mut out, ActMode::Deterministic, &mut ChaCha8Rng::seed_from_u64(0));
-        let err: f32 = out.iter().zip(&act).map(|(a, b)| (a - b).abs()).sum::<f32>() / 100.0;
+        p.act(
+            &obs,
+            &mut out,
+            ActMode::Deterministic,
+            &mut ChaCha8Rng::seed_from_u64(0),
+        );
+        let err: f32 = out
+            .iter()
+            .zip(&act)
+            .map(|(a, b)| (a - b).abs())
+            .sum::<f32>()
+            / 100.0;
         assert!(err < 0.15, "{kind:?}: mean abs error {err}");
         assert_eq!(p.meta.weights_version, 3);
     }
@@ -82,7 +100,10 @@ fn checkpoint_round_trip_gives_identical_actions() {
 
 #[test]
 fn bad_checkpoints_are_clear_errors() {
-    let bytes = trained(PolicyKind::Deterministic).export(1, 0).unwrap().to_safetensors();
+    let bytes = trained(PolicyKind::Deterministic)
+        .export(1, 0)
+        .unwrap()
+        .to_safetensors();
     // Truncated.
     let err = Policy::from_safetensors(&bytes[..bytes.len() / 2], None).unwrap_err();
     assert!(matches!(err, CheckpointError::Corrupt(_)), "{err}");
@@ -91,7 +112,10 @@ fn bad_checkpoints_are_clear_errors() {
     assert!(matches!(err, CheckpointError::Corrupt(_)), "{err}");
     // Made for another env.
     let err = Policy::from_safetensors(&bytes, Some("pusher")).unwrap_err();
-    assert!(err.to_string().contains("reacher") && err.to_string().contains("pusher"), "{err}");
+    assert!(
+        err.to_string().contains("reacher") && err.to_string().contains("pusher"),
+        "{err}"
+    );
     // Corrupt weights: flip the last float to NaN.
     let mut nan = bytes.clone();
     let n = nan.len();

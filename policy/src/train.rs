@@ -48,7 +48,12 @@ pub struct Trainer {
 
 impl Trainer {
     /// A freshly initialised model (PyTorch's default uniform init, seeded).
-    pub fn new(meta: PolicyMeta, init_log_std: f32, lr: f64, seed: u64) -> Result<Self, TrainError> {
+    pub fn new(
+        meta: PolicyMeta,
+        init_log_std: f32,
+        lr: f64,
+        seed: u64,
+    ) -> Result<Self, TrainError> {
         let device = Device::Cpu;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let (layers, log_std) = init_params(&meta, init_log_std, &mut rng, &device)?;
@@ -81,7 +86,8 @@ impl Trainer {
 
     /// Fresh weights and optimiser state (DAgger with `warm_start = false`).
     pub fn reinitialise(&mut self) -> Result<(), TrainError> {
-        let (layers, log_std) = init_params(&self.meta, self.init_log_std, &mut self.rng, &self.device)?;
+        let (layers, log_std) =
+            init_params(&self.meta, self.init_log_std, &mut self.rng, &self.device)?;
         self.opt = make_opt(&layers, &log_std, self.lr)?;
         self.layers = layers;
         self.log_std = log_std;
@@ -101,7 +107,9 @@ impl Trainer {
         let mut h = x.clone();
         let last = self.layers.len() - 1;
         for (i, (w, b)) in self.layers.iter().enumerate() {
-            h = h.matmul(&w.as_tensor().t()?)?.broadcast_add(b.as_tensor())?;
+            h = h
+                .matmul(&w.as_tensor().t()?)?
+                .broadcast_add(b.as_tensor())?;
             if i != last {
                 h = match self.meta.activation {
                     Activation::Tanh => h.tanh()?,
@@ -116,11 +124,10 @@ impl Trainer {
         let mu = self.forward(x)?;
         let loss = match (&self.meta.kind, &self.log_std) {
             (PolicyKind::Gaussian, Some(log_std)) => {
-                let ls = log_std
-                    .as_tensor()
-                    .clamp(self.meta.min_log_std, 4.0f32)?;
+                let ls = log_std.as_tensor().clamp(self.meta.min_log_std, 4.0f32)?;
                 let z = (y - &mu)?.broadcast_div(&ls.exp()?)?;
-                let half_ln_2pi = 0.5 * (2.0 * std::f64::consts::PI).ln() * self.meta.act_dim as f64;
+                let half_ln_2pi =
+                    0.5 * (2.0 * std::f64::consts::PI).ln() * self.meta.act_dim as f64;
                 let quad = (z.sqr()?.sum(1)?.mean(0)? * 0.5)?;
                 (quad + ls.sum_all()?)?.affine(1.0, half_ln_2pi)?
             }
@@ -129,7 +136,12 @@ impl Trainer {
         Ok(loss)
     }
 
-    fn batch(&mut self, obs: &[f32], act: &[f32], size: usize) -> Result<(Tensor, Tensor), TrainError> {
+    fn batch(
+        &mut self,
+        obs: &[f32],
+        act: &[f32],
+        size: usize,
+    ) -> Result<(Tensor, Tensor), TrainError> {
         let (od, ad) = (self.meta.obs_dim, self.meta.act_dim);
         let n = obs.len() / od;
         let mut xb = Vec::with_capacity(size * od);
@@ -212,7 +224,12 @@ impl Trainer {
         let mut meta = self.meta.clone();
         meta.weights_version = version;
         meta.round = round;
-        Ok(Policy::from_parts(meta, self.normaliser.clone(), layers, log_std))
+        Ok(Policy::from_parts(
+            meta,
+            self.normaliser.clone(),
+            layers,
+            log_std,
+        ))
     }
 }
 
@@ -228,7 +245,8 @@ fn init_params(
     let mut layers = Vec::new();
     for w in dims.windows(2) {
         let bound = 1.0 / (w[0] as f32).sqrt();
-        let mut uniform = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-bound..bound)).collect() };
+        let mut uniform =
+            |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-bound..bound)).collect() };
         let weight = Var::from_tensor(&Tensor::from_vec(uniform(w[0] * w[1]), (w[1], w[0]), dev)?)?;
         let bias = Var::from_tensor(&Tensor::from_vec(uniform(w[1]), w[1], dev)?)?;
         layers.push((weight, bias));
@@ -245,7 +263,10 @@ fn init_params(
 }
 
 fn make_opt(layers: &[(Var, Var)], log_std: &Option<Var>, lr: f64) -> Result<AdamW, TrainError> {
-    let mut vars: Vec<Var> = layers.iter().flat_map(|(w, b)| [w.clone(), b.clone()]).collect();
+    let mut vars: Vec<Var> = layers
+        .iter()
+        .flat_map(|(w, b)| [w.clone(), b.clone()])
+        .collect();
     vars.extend(log_std.iter().cloned());
     Ok(AdamW::new(
         vars,

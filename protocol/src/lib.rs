@@ -23,9 +23,9 @@
 //! | `wake/<role>` | event | any -> role | one listener per process |
 
 pub mod messages;
-pub mod seeds;
 mod namespace;
 mod schema;
+pub mod seeds;
 mod wire;
 
 pub use namespace::Namespace;

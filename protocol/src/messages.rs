@@ -249,6 +249,9 @@ mod tests {
         assert_eq!(l.obs(&row), &[1.0, 2.0]);
         assert_eq!(l.action(&row), &[0.5]);
         assert_eq!(l.reward(&row), -1.5);
-        assert_eq!((l.flags(&row), l.episode(&row), l.step(&row)), (flags, episode, step));
+        assert_eq!(
+            (l.flags(&row), l.episode(&row), l.step(&row)),
+            (flags, episode, step)
+        );
     }
 }

@@ -76,6 +76,20 @@ impl Namespace {
         found
     }
 
+    /// Number of live iceoryx2 nodes (processes) of this namespace.
+    pub fn alive_nodes(&self) -> usize {
+        let mut alive = 0;
+        if let Ok(cfg) = self.config() {
+            let _ = Node::<ipc::Service>::list(&cfg, |state| {
+                if let NodeState::Alive(_) = state {
+                    alive += 1;
+                }
+                CallbackProgression::Continue
+            });
+        }
+        alive
+    }
+
     /// Removes every file of this namespace; call it only when no process of the run is
     /// left. Dead nodes' stale resources are released first, then files are swept by prefix.
     /// Returns how many files were removed.

@@ -29,7 +29,9 @@ impl Schema {
     pub fn verifier(&self) -> Result<AttributeVerifier, String> {
         let mut v = AttributeVerifier::new();
         for (k, val) in self.pairs() {
-            let key = k.try_into().map_err(|e| format!("attribute key {k}: {e:?}"))?;
+            let key = k
+                .try_into()
+                .map_err(|e| format!("attribute key {k}: {e:?}"))?;
             let value = val
                 .as_str()
                 .try_into()

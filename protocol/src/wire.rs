@@ -162,8 +162,7 @@ pub struct Sender<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopy
 }
 
 /// A subscriber; its role's wake-up listener lives in the [`Wire`].
-pub struct Receiver<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'static>
-{
+pub struct Receiver<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'static> {
     subscriber: Subscriber<S, P, H>,
     role: String,
     service: &'static str,
@@ -320,7 +319,9 @@ impl Wire {
         use PublishSubscribeOpenError as O;
         let role = self.role.name();
         match e {
-            PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(O::IncompatibleAttributes) => {
+            PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
+                O::IncompatibleAttributes,
+            ) => {
                 let details =
                     S::details(name, self.node.config(), MessagingPattern::PublishSubscribe);
                 let theirs: Vec<(String, String)> = details
@@ -441,7 +442,10 @@ impl Wire {
     }
 
     /// Actor side of `transitions`: batches of up to `max_rows * stride` floats.
-    pub fn transitions_sender(&self, max_floats: usize) -> Result<Sender<[f32], BatchHeader>, WireError> {
+    pub fn transitions_sender(
+        &self,
+        max_floats: usize,
+    ) -> Result<Sender<[f32], BatchHeader>, WireError> {
         self.slice_sender(&TRANSITIONS, max_floats, &[WAKE_LABELLER])
     }
 
@@ -449,7 +453,10 @@ impl Wire {
         self.slice_receiver(&TRANSITIONS)
     }
 
-    pub fn labelled_sender(&self, max_floats: usize) -> Result<Sender<[f32], BatchHeader>, WireError> {
+    pub fn labelled_sender(
+        &self,
+        max_floats: usize,
+    ) -> Result<Sender<[f32], BatchHeader>, WireError> {
         self.slice_sender(&LABELLED, max_floats, &[WAKE_LEARNER])
     }
 
@@ -457,7 +464,10 @@ impl Wire {
         self.slice_receiver(&LABELLED)
     }
 
-    pub fn weights_sender(&self, initial_bytes: usize) -> Result<Sender<[u8], WeightsHeader>, WireError> {
+    pub fn weights_sender(
+        &self,
+        initial_bytes: usize,
+    ) -> Result<Sender<[u8], WeightsHeader>, WireError> {
         self.slice_sender(&WEIGHTS, initial_bytes, &[WAKE_ACTORS])
     }
 
@@ -547,7 +557,10 @@ impl<T: Debug + ZeroCopySend + Copy + 'static, H: Debug + ZeroCopySend + Default
 
 impl<T: Debug + ZeroCopySend + Copy + 'static> Sender<T, ()> {
     pub fn send(&self, msg: T) -> Result<usize, WireError> {
-        let sample = self.publisher.loan_uninit().map_err(|e| self.err("loan", e))?;
+        let sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| self.err("loan", e))?;
         let delivered = sample
             .write_payload(msg)
             .send()

@@ -1,0 +1,406 @@
+//! End-to-end tests: the real `imitate` binary, real processes, small budgets.
+//!
+//! Every test synchronises on process exits and on lines the processes print, with
+//! deadlines; none sleeps to wait for something to happen.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_owned()
+}
+
+/// The imitate binary built beside this test (cargo builds workspace binaries for tests).
+fn imitate() -> Command {
+    let exe = std::env::current_exe().unwrap();
+    let dir = exe.parent().unwrap().parent().unwrap();
+    let bin = dir.join("imitate");
+    assert!(
+        bin.exists(),
+        "{} is missing: build it with `cargo build -p imitate` (cargo test --workspace does)",
+        bin.display()
+    );
+    let mut cmd = Command::new(bin);
+    cmd.current_dir(repo());
+    cmd
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("imitate-e2e-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn text(out: &Output) -> String {
+    format!(
+        "status {}\n--- stdout\n{}\n--- stderr\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    )
+}
+
+/// Last row of a run's log.csv as (header -> value).
+fn last_log_row(run_dir: &Path) -> std::collections::HashMap<String, String> {
+    let log = std::fs::read_to_string(run_dir.join("log.csv")).unwrap();
+    let mut lines = log.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let last: Vec<&str> = lines
+        .last()
+        .expect("log.csv has no rounds")
+        .split(',')
+        .collect();
+    header
+        .iter()
+        .zip(last)
+        .map(|(h, v)| (h.to_string(), v.to_string()))
+        .collect()
+}
+
+fn field(row: &std::collections::HashMap<String, String>, k: &str) -> f64 {
+    row[k]
+        .parse()
+        .unwrap_or_else(|_| panic!("{k} = {}", row[k]))
+}
+
+/// Files of a run's namespace left in /dev/shm or /tmp/iceoryx2.
+fn residue(run_dir: &Path) -> Vec<PathBuf> {
+    let id = std::fs::read_to_string(run_dir.join("namespace")).unwrap();
+    let prefix = format!("imx_{}_", id.trim());
+    let mut found = Vec::new();
+    let mut stack = vec![PathBuf::from("/dev/shm"), PathBuf::from("/tmp/iceoryx2")];
+    while let Some(d) = stack.pop() {
+        let Ok(entries) = std::fs::read_dir(&d) else {
+            continue;
+        };
+        for e in entries.flatten() {
+            if e.file_type().map(|t| t.is_dir()).unwrap_or(false) {
+                stack.push(e.path());
+            } else if e.file_name().to_string_lossy().starts_with(&prefix) {
+                found.push(e.path());
+            }
+        }
+    }
+    found
+}
+
+/// Runs `imitate run` and returns its output.
+fn run(config: &str, out: &Path, extra: &[&str]) -> Child {
+    imitate()
+        .args(["run", config, "--out"])
+        .arg(out)
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// DAgger beats BC given the same demonstrations and gradient steps, and two runs at
+/// once do not see each other (each one's row counts are exactly its own budget).
+#[test]
+fn dagger_beats_bc_and_concurrent_runs_stay_apart() {
+    let out = scratch("dagger-bc");
+    let dagger = run("tests/configs/e2e-dagger.toml", &out, &["--actors", "2"]);
+    let bc = run("tests/configs/e2e-bc.toml", &out, &["--actors", "2"]);
+    let dagger = dagger.wait_with_output().unwrap();
+    let bc = bc.wait_with_output().unwrap();
+    assert!(dagger.status.success(), "{}", text(&dagger));
+    assert!(bc.status.success(), "{}", text(&bc));
+    let d = last_log_row(&out.join("e2e-dagger"));
+    let b = last_log_row(&out.join("e2e-bc"));
+    // 10 demonstrations + 4 rounds x 10 rollouts, 50 steps each; BC has only the 10.
+    assert_eq!(field(&d, "rows_produced"), 2500.0, "{d:?}");
+    assert_eq!(field(&d, "rows_stored"), 2500.0, "{d:?}");
+    assert_eq!(field(&d, "rows_dropped"), 0.0, "{d:?}");
+    assert_eq!(field(&b, "rows_produced"), 500.0, "{b:?}");
+    assert_eq!(field(&b, "rows_stored"), 500.0, "{b:?}");
+    let (ds, bs) = (field(&d, "success_rate"), field(&b, "success_rate"));
+    // Measured with seeds 0-2: DAgger 0.84-0.94, BC 0.02-0.30 (50 episodes each).
+    assert!(ds >= 0.7, "DAgger success {ds} (BC {bs})");
+    assert!(
+        ds >= bs + 0.3,
+        "DAgger success {ds} does not clearly beat BC {bs}"
+    );
+    for name in ["e2e-dagger", "e2e-bc"] {
+        let dir = out.join(name);
+        for f in [
+            "config.toml",
+            "log.csv",
+            "policy.safetensors",
+            "logs/learner.log",
+            "logs/actor-1.log",
+        ] {
+            assert!(dir.join(f).exists(), "{name}/{f} missing");
+        }
+        assert_eq!(
+            residue(&dir),
+            Vec::<PathBuf>::new(),
+            "{name} left shared memory behind"
+        );
+    }
+    // The trained checkpoint evaluates in-process to the same kind of figure.
+    let eval = imitate()
+        .arg("eval")
+        .arg(out.join("e2e-dagger/policy.safetensors"))
+        .args(["--episodes", "20"])
+        .output()
+        .unwrap();
+    assert!(eval.status.success(), "{}", text(&eval));
+    assert!(
+        String::from_utf8_lossy(&eval.stdout).contains("success rate"),
+        "{}",
+        text(&eval)
+    );
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// Reads a child's stdout lines on a thread so the test can wait for one with a deadline.
+fn lines(child: &mut Child) -> mpsc::Receiver<String> {
+    let (tx, rx) = mpsc::channel();
+    let stdout = child.stdout.take().unwrap();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    rx
+}
+
+fn wait_for_line(rx: &mpsc::Receiver<String>, needle: &str, limit: Duration) -> String {
+    let deadline = Instant::now() + limit;
+    let mut seen = String::new();
+    while let Some(left) = deadline.checked_duration_since(Instant::now()) {
+        match rx.recv_timeout(left) {
+            Ok(line) if line.contains(needle) => return line,
+            Ok(line) => {
+                seen.push_str(&line);
+                seen.push('\n');
+            }
+            Err(_) => break,
+        }
+    }
+    panic!("no line containing {needle:?} within {limit:?}; saw:\n{seen}");
+}
+
+fn wait_with_deadline(child: &mut Child, limit: Duration) -> std::process::ExitStatus {
+    let deadline = Instant::now() + limit;
+    loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            return s;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("process did not exit within {limit:?}");
+        }
+        // Polling a child's exit status has no event to wait on in std; keep it short.
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Pids of the processes whose command line has every one of `parts`.
+fn pids_with(parts: &[&str]) -> Vec<i32> {
+    let mut pids = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
+            continue;
+        };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else {
+            continue;
+        };
+        let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+        if parts.iter().all(|p| cmd.contains(p)) {
+            pids.push(pid);
+        }
+    }
+    pids
+}
+
+fn kill(pid: i32, sig: &str) {
+    let ok = Command::new("kill")
+        .args([sig, "--", &pid.to_string()])
+        .status()
+        .unwrap();
+    assert!(ok.success());
+}
+
+/// A role killed mid-run stops the run with a message naming it; nothing is left behind.
+#[test]
+fn a_killed_actor_stops_the_run_and_is_named() {
+    let out = scratch("killed");
+    let mut child = run(
+        "configs/reacher-dagger.toml",
+        &out,
+        &["--name", "killed", "--actors", "2"],
+    );
+    let rx = lines(&mut child);
+    wait_for_line(&rx, "connected", Duration::from_secs(60));
+    let dir = out.join("killed");
+    let pids = pids_with(&["actor", "--index", "1", dir.to_str().unwrap()]);
+    assert_eq!(pids.len(), 1, "{pids:?}");
+    kill(pids[0], "-KILL");
+    let status = wait_with_deadline(&mut child, Duration::from_secs(60));
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    assert!(!status.success(), "{stderr}");
+    assert!(
+        stderr.contains("actor-1") && stderr.contains("signal: 9"),
+        "{stderr}"
+    );
+    assert_eq!(residue(&dir), Vec::<PathBuf>::new());
+    assert!(
+        pids_with(&[dir.to_str().unwrap()]).is_empty(),
+        "processes of the run survive"
+    );
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// Ctrl-C (SIGINT to the whole process group, as a terminal sends it) stops every role
+/// cleanly and leaves no shared memory.
+#[test]
+fn ctrl_c_stops_everything_cleanly() {
+    use std::os::unix::process::CommandExt;
+    let out = scratch("ctrlc");
+    let mut child = imitate()
+        .args([
+            "run",
+            "configs/reacher-dagger.toml",
+            "--name",
+            "ctrlc",
+            "--out",
+        ])
+        .arg(&out)
+        .process_group(0)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let rx = lines(&mut child);
+    wait_for_line(&rx, "round  0", Duration::from_secs(60));
+    let pgid = child.id() as i32;
+    kill(-pgid, "-INT");
+    let status = wait_with_deadline(&mut child, Duration::from_secs(30));
+    assert_eq!(status.code(), Some(130), "{status}");
+    let dir = out.join("ctrlc");
+    assert_eq!(residue(&dir), Vec::<PathBuf>::new());
+    assert!(
+        pids_with(&[dir.to_str().unwrap()]).is_empty(),
+        "processes of the run survive"
+    );
+    // Every role logged an orderly stop rather than dying.
+    for role in ["learner", "expert", "actor-0", "actor-1"] {
+        let log = std::fs::read_to_string(dir.join(format!("logs/{role}.log"))).unwrap();
+        assert!(
+            log.contains("signal") || log.contains("stop"),
+            "{role}: {log}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// A peer started with another schema is refused at start, naming both sides.
+#[test]
+fn a_peer_with_another_schema_is_refused() {
+    let out = scratch("schema");
+    let prepared = imitate()
+        .args([
+            "prepare",
+            "configs/reacher-dagger.toml",
+            "--name",
+            "schema",
+            "--actors",
+            "1",
+            "--out",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(prepared.status.success(), "{}", text(&prepared));
+    let dir = out.join("schema");
+    let mut learner = imitate()
+        .args(["learner", "--run"])
+        .arg(&dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let rx = lines(&mut learner);
+    wait_for_line(&rx, "waiting for the expert", Duration::from_secs(30));
+    // Same run (same namespace), but a deterministic policy instead of a Gaussian one.
+    let other = out.join("other");
+    std::fs::create_dir_all(other.join("logs")).unwrap();
+    std::fs::copy(dir.join("namespace"), other.join("namespace")).unwrap();
+    let cfg = std::fs::read_to_string(dir.join("config.toml"))
+        .unwrap()
+        .replace("kind = \"gaussian\"", "kind = \"deterministic\"");
+    std::fs::write(other.join("config.toml"), cfg).unwrap();
+    let actor = imitate()
+        .args(["actor", "--index", "0", "--run"])
+        .arg(&other)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&actor.stderr);
+    assert!(!actor.status.success(), "{}", text(&actor));
+    assert!(err.contains("another schema"), "{err}");
+    assert!(
+        err.contains("gaussian") && err.contains("deterministic"),
+        "{err}"
+    );
+    assert!(err.contains("differing: policy"), "{err}");
+    kill(learner.id() as i32, "-TERM");
+    let status = wait_with_deadline(&mut learner, Duration::from_secs(20));
+    assert_eq!(status.code(), Some(130));
+    let cleaned = imitate()
+        .args(["clean", "--run"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(cleaned.status.success(), "{}", text(&cleaned));
+    assert_eq!(residue(&dir), Vec::<PathBuf>::new());
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// Bad configs and checkpoints are clear errors from the binary.
+#[test]
+fn bad_inputs_are_clear_errors() {
+    let dir = scratch("bad");
+    let cfg = dir.join("typo.toml");
+    // `imitate run` on a config with this text fails; returns its stderr.
+    let fails = |toml: &str| {
+        std::fs::write(&cfg, toml).unwrap();
+        let o = imitate()
+            .arg("run")
+            .arg(&cfg)
+            .arg("--out")
+            .arg(&dir)
+            .output()
+            .unwrap();
+        assert!(!o.status.success(), "{}", text(&o));
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    let err = fails("[env]\nid = \"reacher\"\n[train]\nlearning_rate = 0.1\n");
+    assert!(
+        err.contains("learning_rate") && err.contains("typo.toml"),
+        "{err}"
+    );
+    let err = fails("[env]\nid = \"reacher\"\n[run]\nactors = \"two\"\n");
+    assert!(err.contains("actors"), "{err}");
+    let err = fails("[env]\nid = \"cartpole\"\n");
+    assert!(err.contains("cartpole") && err.contains("reacher"), "{err}");
+
+    let ckpt = dir.join("broken.safetensors");
+    std::fs::write(&ckpt, b"\x10\x00\x00\x00\x00\x00\x00\x00{\"a\":").unwrap();
+    let o = imitate().arg("eval").arg(&ckpt).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("corrupt"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
