@@ -242,6 +242,9 @@ pub struct TrainSection {
     pub lr: f64,
     /// Fraction of episodes held out to report a validation loss (0 disables it).
     pub validation_fraction: f32,
+    /// `native` (hand-written forward/backward over gemm: fastest for MLPs) or `candle`
+    /// (candle autograd; the reference implementation).
+    pub backend: TrainBackend,
     /// Threads for the learner's tensor kernels. 1 is fastest for small nets here: a
     /// thread pool costs more than it gives on tiny matmuls, and actors need the cores.
     pub threads: usize,
@@ -254,9 +257,18 @@ impl Default for TrainSection {
             batch_size: 256,
             lr: 1e-3,
             validation_fraction: 0.0,
+            backend: TrainBackend::Native,
             threads: 1,
         }
     }
+}
+
+/// Which implementation trains MLP policies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrainBackend {
+    Native,
+    Candle,
 }
 
 /// `[eval]`: evaluation episodes, run by the actors with the deterministic policy.

@@ -320,11 +320,12 @@ pub fn run(
 ) -> Result<RunSummary, LearnerError> {
     let start = Instant::now();
     let meta = policy_meta(config, spec);
-    let mut trainer = Trainer::new(
+    let mut trainer = Trainer::with_backend(
         meta.clone(),
         config.policy.init_log_std,
         config.train.lr,
         splitmix(config.run.seed ^ 0x7EA1),
+        config.train.backend,
     )?;
     let probe = trainer.export(0, 0)?.to_safetensors();
     let ports = Ports {

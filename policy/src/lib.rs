@@ -14,12 +14,13 @@
 pub mod checkpoint;
 mod meta;
 mod mlp;
+mod native;
 mod train;
 
 pub use checkpoint::CheckpointError;
 pub use meta::{ActionScale, FORMAT_VERSION, Normaliser, PolicyMeta};
 pub use mlp::{ActMode, Policy};
-pub use train::{TrainError, TrainStats, Trainer};
+pub use train::{TrainBackend, TrainError, TrainStats, Trainer};
 
 #[cfg(test)]
 mod tests;

@@ -158,7 +158,32 @@ impl Policy {
 
 pub(crate) fn activate(act: Activation, xs: &mut [f32]) {
     match act {
-        Activation::Tanh => xs.iter_mut().for_each(|x| *x = x.tanh()),
+        Activation::Tanh => xs.iter_mut().for_each(|x| *x = fast_tanh(*x)),
         Activation::Relu => xs.iter_mut().for_each(|x| *x = x.max(0.0)),
     }
+}
+
+/// tanh as a rational function (odd degree-13 over even degree-6 polynomial, the
+/// classic minimax fit used by Eigen and XLA), clamped where tanh rounds to +-1 in f32.
+/// Branch-free, so loops over it vectorise; within 5e-7 of `f32::tanh` (tested), about
+/// ten times cheaper than the libm call that dominated small-MLP steps.
+#[inline]
+pub fn fast_tanh(x: f32) -> f32 {
+    const CLAMP: f32 = 7.905_311;
+    const A1: f32 = 4.893_524_6e-3;
+    const A3: f32 = 6.372_619e-4;
+    const A5: f32 = 1.485_722_4e-5;
+    const A7: f32 = 5.122_297e-8;
+    const A9: f32 = -8.604_672e-11;
+    const A11: f32 = 2.000_188e-13;
+    const A13: f32 = -2.760_768_5e-16;
+    const B0: f32 = 4.893_525e-3;
+    const B2: f32 = 2.268_434_6e-3;
+    const B4: f32 = 1.185_347e-4;
+    const B6: f32 = 1.198_258_4e-6;
+    let x = x.clamp(-CLAMP, CLAMP);
+    let x2 = x * x;
+    let p = x2 * (x2 * (x2 * (x2 * (x2 * (x2 * A13 + A11) + A9) + A7) + A5) + A3) + A1;
+    let q = x2 * (x2 * (x2 * B6 + B4) + B2) + B0;
+    x * p / q
 }

@@ -146,3 +146,44 @@ fn sampling_spreads_around_the_mean() {
     assert!((var.sqrt() - 2.0).abs() < 0.15, "std {}", var.sqrt());
     assert_eq!(p.action_std(), vec![1.0, 2.0]);
 }
+
+#[test]
+fn fast_tanh_matches_libm() {
+    let mut worst = 0.0f32;
+    let mut x = -12.0f32;
+    while x < 12.0 {
+        worst = worst.max((crate::mlp::fast_tanh(x) - x.tanh()).abs());
+        x += 1e-3;
+    }
+    assert!(worst < 5e-7, "max error {worst}");
+    assert_eq!(crate::mlp::fast_tanh(0.0), 0.0);
+    assert!(crate::mlp::fast_tanh(f32::INFINITY) <= 1.0);
+}
+
+#[test]
+fn native_and_candle_backends_agree_step_for_step() {
+    use crate::TrainBackend;
+    let (obs, act) = dataset(300);
+    for kind in [PolicyKind::Gaussian, PolicyKind::Deterministic] {
+        let mut losses = Vec::new();
+        for backend in [TrainBackend::Native, TrainBackend::Candle] {
+            let mut t = Trainer::with_backend(meta(kind), -0.5, 3e-3, 7, backend).unwrap();
+            t.set_normaliser(Normaliser::fit(&obs, 3));
+            let (o, a) = t.prepare(&obs, &act);
+            let mut l = vec![t.evaluate_loss(&o, &a).unwrap()];
+            for _ in 0..5 {
+                t.train(&o, &a, 20, 32).unwrap();
+                l.push(t.evaluate_loss(&o, &a).unwrap());
+            }
+            losses.push(l);
+        }
+        for (n, c) in losses[0].iter().zip(&losses[1]) {
+            assert!(
+                (n - c).abs() < 2e-3 * (1.0 + c.abs()),
+                "{kind:?}: native {:?} candle {:?}",
+                losses[0],
+                losses[1]
+            );
+        }
+    }
+}

@@ -1,16 +1,19 @@
-//! Training with candle: the same MLP as [`Policy`] as candle `Var`s, Adam, and the
-//! family's loss (Gaussian negative log-likelihood, or MSE for the deterministic MLP).
+//! Training: the same MLP as [`Policy`], Adam, and the family's loss (Gaussian negative
+//! log-likelihood, or MSE for the deterministic MLP), on one of two backends: candle
+//! autograd (the reference) or the hand-written native step (the default; `native.rs`).
 
 use std::time::Instant;
 
 use candle_core::{Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+pub use imitate_config::TrainBackend;
 use imitate_config::{Activation, PolicyKind};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::meta::{ActionScale, Normaliser, PolicyMeta};
 use crate::mlp::{Dense, Policy};
+use crate::native::NativeMlp;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
@@ -32,43 +35,67 @@ pub struct TrainStats {
     pub samples_per_second: f64,
 }
 
-/// The learner's model: parameters as candle variables plus the optimiser state.
+enum Backend {
+    /// candle tensors and autograd, AdamW without weight decay.
+    Candle {
+        layers: Vec<(Var, Var)>,
+        log_std: Option<Var>,
+        opt: AdamW,
+    },
+    /// The same mathematics by hand on flat buffers.
+    Native(NativeMlp),
+}
+
+/// The learner's model: parameters and optimiser state on one backend.
 pub struct Trainer {
     meta: PolicyMeta,
     normaliser: Normaliser,
     scale: ActionScale,
-    layers: Vec<(Var, Var)>,
-    log_std: Option<Var>,
-    opt: AdamW,
+    backend: Backend,
+    kind: TrainBackend,
     lr: f64,
     init_log_std: f32,
     rng: ChaCha8Rng,
     device: Device,
+    xb: Vec<f32>,
+    yb: Vec<f32>,
 }
 
 impl Trainer {
-    /// A freshly initialised model (PyTorch's default uniform init, seeded).
+    /// A freshly initialised model (PyTorch's default uniform init, seeded) on the native
+    /// backend.
     pub fn new(
         meta: PolicyMeta,
         init_log_std: f32,
         lr: f64,
         seed: u64,
     ) -> Result<Self, TrainError> {
+        Self::with_backend(meta, init_log_std, lr, seed, TrainBackend::Native)
+    }
+
+    /// The same on a chosen backend; both start from identical parameters for a seed.
+    pub fn with_backend(
+        meta: PolicyMeta,
+        init_log_std: f32,
+        lr: f64,
+        seed: u64,
+        kind: TrainBackend,
+    ) -> Result<Self, TrainError> {
         let device = Device::Cpu;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let (layers, log_std) = init_params(&meta, init_log_std, &mut rng, &device)?;
-        let opt = make_opt(&layers, &log_std, lr)?;
+        let backend = make_backend(&meta, init_log_std, lr, kind, &mut rng, &device)?;
         Ok(Self {
             normaliser: Normaliser::identity(meta.obs_dim),
             scale: ActionScale::new(&meta.action_low, &meta.action_high),
             meta,
-            layers,
-            log_std,
-            opt,
+            backend,
+            kind,
             lr,
             init_log_std,
             rng,
             device,
+            xb: Vec::new(),
+            yb: Vec::new(),
         })
     }
 
@@ -86,11 +113,14 @@ impl Trainer {
 
     /// Fresh weights and optimiser state (DAgger with `warm_start = false`).
     pub fn reinitialise(&mut self) -> Result<(), TrainError> {
-        let (layers, log_std) =
-            init_params(&self.meta, self.init_log_std, &mut self.rng, &self.device)?;
-        self.opt = make_opt(&layers, &log_std, self.lr)?;
-        self.layers = layers;
-        self.log_std = log_std;
+        self.backend = make_backend(
+            &self.meta,
+            self.init_log_std,
+            self.lr,
+            self.kind,
+            &mut self.rng,
+            &self.device,
+        )?;
         Ok(())
     }
 
@@ -103,58 +133,17 @@ impl Trainer {
         (o, a)
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor, TrainError> {
-        let mut h = x.clone();
-        let last = self.layers.len() - 1;
-        for (i, (w, b)) in self.layers.iter().enumerate() {
-            h = h
-                .matmul(&w.as_tensor().t()?)?
-                .broadcast_add(b.as_tensor())?;
-            if i != last {
-                h = match self.meta.activation {
-                    Activation::Tanh => h.tanh()?,
-                    Activation::Relu => h.relu()?,
-                };
-            }
-        }
-        Ok(h)
-    }
-
-    fn loss(&self, x: &Tensor, y: &Tensor) -> Result<Tensor, TrainError> {
-        let mu = self.forward(x)?;
-        let loss = match (&self.meta.kind, &self.log_std) {
-            (PolicyKind::Gaussian, Some(log_std)) => {
-                let ls = log_std.as_tensor().clamp(self.meta.min_log_std, 4.0f32)?;
-                let z = (y - &mu)?.broadcast_div(&ls.exp()?)?;
-                let half_ln_2pi =
-                    0.5 * (2.0 * std::f64::consts::PI).ln() * self.meta.act_dim as f64;
-                let quad = (z.sqr()?.sum(1)?.mean(0)? * 0.5)?;
-                (quad + ls.sum_all()?)?.affine(1.0, half_ln_2pi)?
-            }
-            _ => (y - &mu)?.sqr()?.sum(1)?.mean(0)?,
-        };
-        Ok(loss)
-    }
-
-    fn batch(
-        &mut self,
-        obs: &[f32],
-        act: &[f32],
-        size: usize,
-    ) -> Result<(Tensor, Tensor), TrainError> {
+    /// Gathers a minibatch (with replacement) into the reusable buffers.
+    fn gather(&mut self, obs: &[f32], act: &[f32], size: usize) {
         let (od, ad) = (self.meta.obs_dim, self.meta.act_dim);
         let n = obs.len() / od;
-        let mut xb = Vec::with_capacity(size * od);
-        let mut yb = Vec::with_capacity(size * ad);
+        self.xb.clear();
+        self.yb.clear();
         for _ in 0..size {
             let i = self.rng.random_range(0..n);
-            xb.extend_from_slice(&obs[i * od..(i + 1) * od]);
-            yb.extend_from_slice(&act[i * ad..(i + 1) * ad]);
+            self.xb.extend_from_slice(&obs[i * od..(i + 1) * od]);
+            self.yb.extend_from_slice(&act[i * ad..(i + 1) * ad]);
         }
-        Ok((
-            Tensor::from_vec(xb, (size, od), &self.device)?,
-            Tensor::from_vec(yb, (size, ad), &self.device)?,
-        ))
     }
 
     /// `steps` Adam steps on minibatches drawn with replacement from prepared data.
@@ -171,16 +160,34 @@ impl Trainer {
         let start = Instant::now();
         let tail_from = steps - steps.div_ceil(10);
         let (mut tail_sum, mut tail_n) = (0.0f64, 0u32);
+        let (od, ad) = (self.meta.obs_dim, self.meta.act_dim);
         for step in 0..steps {
-            let (x, y) = self.batch(obs, act, batch_size)?;
-            let loss = self.loss(&x, &y)?;
-            self.opt.backward_step(&loss)?;
-            if step >= tail_from || step + 1 == steps {
-                let l = loss.to_scalar::<f32>()?;
-                if !l.is_finite() {
-                    return Err(TrainError::Diverged { loss: l, step });
+            self.gather(obs, act, batch_size);
+            let in_tail = step >= tail_from;
+            let loss = match &mut self.backend {
+                Backend::Native(mlp) => mlp.step(&self.xb, &self.yb, batch_size, self.lr as f32),
+                Backend::Candle {
+                    layers,
+                    log_std,
+                    opt,
+                } => {
+                    let x = Tensor::from_slice(&self.xb, (batch_size, od), &self.device)?;
+                    let y = Tensor::from_slice(&self.yb, (batch_size, ad), &self.device)?;
+                    let loss = candle_loss(&self.meta, layers, log_std, &x, &y)?;
+                    opt.backward_step(&loss)?;
+                    // Reading the scalar synchronises; only the tail is reported.
+                    if in_tail {
+                        loss.to_scalar::<f32>()?
+                    } else {
+                        0.0
+                    }
                 }
-                tail_sum += l as f64;
+            };
+            if in_tail {
+                if !loss.is_finite() {
+                    return Err(TrainError::Diverged { loss, step });
+                }
+                tail_sum += loss as f64;
                 tail_n += 1;
             }
         }
@@ -194,32 +201,47 @@ impl Trainer {
     }
 
     /// Mean loss over prepared data (e.g. a validation split).
-    pub fn evaluate_loss(&self, obs: &[f32], act: &[f32]) -> Result<f32, TrainError> {
+    pub fn evaluate_loss(&mut self, obs: &[f32], act: &[f32]) -> Result<f32, TrainError> {
         let (od, ad) = (self.meta.obs_dim, self.meta.act_dim);
         let n = obs.len() / od;
         if n == 0 {
             return Err(TrainError::EmptyDataset);
         }
-        let x = Tensor::from_slice(obs, (n, od), &self.device)?;
-        let y = Tensor::from_slice(act, (n, ad), &self.device)?;
-        Ok(self.loss(&x, &y)?.to_scalar::<f32>()?)
+        match &mut self.backend {
+            Backend::Native(mlp) => Ok(mlp.loss(obs, act, n)),
+            Backend::Candle {
+                layers, log_std, ..
+            } => {
+                let x = Tensor::from_slice(obs, (n, od), &self.device)?;
+                let y = Tensor::from_slice(act, (n, ad), &self.device)?;
+                Ok(candle_loss(&self.meta, layers, log_std, &x, &y)?.to_scalar::<f32>()?)
+            }
+        }
     }
 
     /// The current weights as an inference [`Policy`] stamped with `version` and `round`.
     pub fn export(&self, version: u64, round: u32) -> Result<Policy, TrainError> {
-        let mut layers = Vec::with_capacity(self.layers.len());
-        for (w, b) in &self.layers {
-            let (outputs, inputs) = w.as_tensor().dims2()?;
-            layers.push(Dense {
-                weight: w.as_tensor().flatten_all()?.to_vec1::<f32>()?,
-                bias: b.as_tensor().to_vec1::<f32>()?,
-                inputs,
-                outputs,
-            });
-        }
-        let log_std = match &self.log_std {
-            Some(v) => v.as_tensor().to_vec1::<f32>()?,
-            None => Vec::new(),
+        let (layers, log_std) = match &self.backend {
+            Backend::Native(mlp) => mlp.export(),
+            Backend::Candle {
+                layers, log_std, ..
+            } => {
+                let mut dense = Vec::with_capacity(layers.len());
+                for (w, b) in layers {
+                    let (outputs, inputs) = w.as_tensor().dims2()?;
+                    dense.push(Dense {
+                        weight: w.as_tensor().flatten_all()?.to_vec1::<f32>()?,
+                        bias: b.as_tensor().to_vec1::<f32>()?,
+                        inputs,
+                        outputs,
+                    });
+                }
+                let ls = match log_std {
+                    Some(v) => v.as_tensor().to_vec1::<f32>()?,
+                    None => Vec::new(),
+                };
+                (dense, ls)
+            }
         };
         let mut meta = self.meta.clone();
         meta.weights_version = version;
@@ -233,47 +255,118 @@ impl Trainer {
     }
 }
 
-type Params = (Vec<(Var, Var)>, Option<Var>);
+fn candle_forward(
+    layers: &[(Var, Var)],
+    activation: Activation,
+    x: &Tensor,
+) -> Result<Tensor, TrainError> {
+    let mut h = x.clone();
+    let last = layers.len() - 1;
+    for (i, (w, b)) in layers.iter().enumerate() {
+        h = h
+            .matmul(&w.as_tensor().t()?)?
+            .broadcast_add(b.as_tensor())?;
+        if i != last {
+            h = match activation {
+                Activation::Tanh => h.tanh()?,
+                Activation::Relu => h.relu()?,
+            };
+        }
+    }
+    Ok(h)
+}
 
-fn init_params(
+fn candle_loss(
+    meta: &PolicyMeta,
+    layers: &[(Var, Var)],
+    log_std: &Option<Var>,
+    x: &Tensor,
+    y: &Tensor,
+) -> Result<Tensor, TrainError> {
+    let mu = candle_forward(layers, meta.activation, x)?;
+    let loss = match (meta.kind, log_std) {
+        (PolicyKind::Gaussian, Some(log_std)) => {
+            let ls = log_std.as_tensor().clamp(meta.min_log_std, 4.0f32)?;
+            let z = (y - &mu)?.broadcast_div(&ls.exp()?)?;
+            let half_ln_2pi = 0.5 * (2.0 * std::f64::consts::PI).ln() * meta.act_dim as f64;
+            let quad = (z.sqr()?.sum(1)?.mean(0)? * 0.5)?;
+            (quad + ls.sum_all()?)?.affine(1.0, half_ln_2pi)?
+        }
+        _ => (y - &mu)?.sqr()?.sum(1)?.mean(0)?,
+    };
+    Ok(loss)
+}
+
+/// Seeded initial parameters (uniform in +-1/sqrt(fan_in)), the same for both backends.
+fn init_layers(
     meta: &PolicyMeta,
     init_log_std: f32,
     rng: &mut ChaCha8Rng,
-    dev: &Device,
-) -> Result<Params, TrainError> {
+) -> (Vec<Dense>, Vec<f32>) {
     let dims = meta.layer_dims();
     let mut layers = Vec::new();
     for w in dims.windows(2) {
         let bound = 1.0 / (w[0] as f32).sqrt();
         let mut uniform =
             |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-bound..bound)).collect() };
-        let weight = Var::from_tensor(&Tensor::from_vec(uniform(w[0] * w[1]), (w[1], w[0]), dev)?)?;
-        let bias = Var::from_tensor(&Tensor::from_vec(uniform(w[1]), w[1], dev)?)?;
-        layers.push((weight, bias));
+        layers.push(Dense {
+            weight: uniform(w[0] * w[1]),
+            bias: uniform(w[1]),
+            inputs: w[0],
+            outputs: w[1],
+        });
     }
     let log_std = match meta.kind {
-        PolicyKind::Gaussian => Some(Var::from_tensor(&Tensor::full(
-            init_log_std.max(meta.min_log_std),
-            meta.act_dim,
-            dev,
-        )?)?),
-        PolicyKind::Deterministic => None,
+        PolicyKind::Gaussian => vec![init_log_std.max(meta.min_log_std); meta.act_dim],
+        PolicyKind::Deterministic => Vec::new(),
     };
-    Ok((layers, log_std))
+    (layers, log_std)
 }
 
-fn make_opt(layers: &[(Var, Var)], log_std: &Option<Var>, lr: f64) -> Result<AdamW, TrainError> {
-    let mut vars: Vec<Var> = layers
-        .iter()
-        .flat_map(|(w, b)| [w.clone(), b.clone()])
-        .collect();
-    vars.extend(log_std.iter().cloned());
-    Ok(AdamW::new(
-        vars,
-        ParamsAdamW {
-            lr,
-            weight_decay: 0.0,
-            ..Default::default()
-        },
-    )?)
+fn make_backend(
+    meta: &PolicyMeta,
+    init_log_std: f32,
+    lr: f64,
+    kind: TrainBackend,
+    rng: &mut ChaCha8Rng,
+    dev: &Device,
+) -> Result<Backend, TrainError> {
+    let (dense, log_std) = init_layers(meta, init_log_std, rng);
+    Ok(match kind {
+        TrainBackend::Native => Backend::Native(NativeMlp::new(meta, &dense, &log_std)),
+        TrainBackend::Candle => {
+            let mut layers = Vec::new();
+            for d in &dense {
+                let w = Tensor::from_slice(&d.weight, (d.outputs, d.inputs), dev)?;
+                let b = Tensor::from_slice(&d.bias, d.outputs, dev)?;
+                layers.push((Var::from_tensor(&w)?, Var::from_tensor(&b)?));
+            }
+            let log_std = match meta.kind {
+                PolicyKind::Gaussian => Some(Var::from_tensor(&Tensor::from_slice(
+                    &log_std,
+                    meta.act_dim,
+                    dev,
+                )?)?),
+                PolicyKind::Deterministic => None,
+            };
+            let mut vars: Vec<Var> = layers
+                .iter()
+                .flat_map(|(w, b)| [w.clone(), b.clone()])
+                .collect();
+            vars.extend(log_std.iter().cloned());
+            let opt = AdamW::new(
+                vars,
+                ParamsAdamW {
+                    lr,
+                    weight_decay: 0.0,
+                    ..Default::default()
+                },
+            )?;
+            Backend::Candle {
+                layers,
+                log_std,
+                opt,
+            }
+        }
+    })
 }

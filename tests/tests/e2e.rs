@@ -225,6 +225,20 @@ fn pids_with(parts: &[&str]) -> Vec<i32> {
     pids
 }
 
+/// A DAgger config with many rounds, so the run is still going when a test interrupts it.
+fn long_config(dir: &Path) -> String {
+    let text = std::fs::read_to_string(repo().join("configs/reacher-dagger.toml"))
+        .unwrap()
+        .replace("rounds = 5 ", "rounds = 200 ");
+    assert!(
+        text.contains("rounds = 200"),
+        "configs/reacher-dagger.toml changed shape"
+    );
+    let path = dir.join("long.toml");
+    std::fs::write(&path, text).unwrap();
+    path.to_str().unwrap().to_owned()
+}
+
 fn kill(pid: i32, sig: &str) {
     let ok = Command::new("kill")
         .args([sig, "--", &pid.to_string()])
@@ -237,15 +251,12 @@ fn kill(pid: i32, sig: &str) {
 #[test]
 fn a_killed_actor_stops_the_run_and_is_named() {
     let out = scratch("killed");
-    let mut child = run(
-        "configs/reacher-dagger.toml",
-        &out,
-        &["--name", "killed", "--actors", "2"],
-    );
+    let config = long_config(&out);
+    let mut child = run(&config, &out, &["--name", "killed", "--actors", "2"]);
     let rx = lines(&mut child);
     wait_for_line(&rx, "connected", Duration::from_secs(60));
     let dir = out.join("killed");
-    let pids = pids_with(&["actor", "--index", "1", dir.to_str().unwrap()]);
+    let pids = pids_with(&["actor --index 1 --run", dir.to_str().unwrap()]);
     assert_eq!(pids.len(), 1, "{pids:?}");
     kill(pids[0], "-KILL");
     let status = wait_with_deadline(&mut child, Duration::from_secs(60));

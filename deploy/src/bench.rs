@@ -1,0 +1,756 @@
+//! `imitate bench`: the figures users feel, each beside its reference and goal.
+//!
+//! Every figure is the median of repeated measurements. Ratios compare with a reference
+//! measured in the same run where the peer can run here (PyTorch, when importable);
+//! otherwise with the reference figure quoted from a measurement on this kind of machine.
+//! Benchmarks print and write files; they never fail on a time.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use imitate_config::{Activation, PolicyKind};
+use imitate_policy::{ActMode, Policy, PolicyMeta, Trainer};
+use imitate_protocol::messages::{BatchHeader, WeightsHeader, batch_kind, report_kind};
+use imitate_protocol::{Namespace, Role, Schema, WaitOutcome, Wire};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+/// One line of the table.
+#[derive(Debug, Clone, Serialize)]
+pub struct Figure {
+    pub group: &'static str,
+    pub figure: String,
+    pub unit: &'static str,
+    pub measured: f64,
+    /// The figure it is compared with, and where that comes from.
+    pub reference: Option<f64>,
+    pub reference_note: String,
+    pub goal: String,
+    /// measured / reference (or reference / measured for latencies, so > 1 is better).
+    pub ratio: Option<f64>,
+    pub goal_met: Option<bool>,
+}
+
+pub struct Settings {
+    pub quick: bool,
+    pub out: PathBuf,
+}
+
+impl Settings {
+    fn repeats(&self) -> usize {
+        if self.quick { 3 } else { 5 }
+    }
+
+    fn seconds(&self) -> f64 {
+        if self.quick { 0.2 } else { 1.0 }
+    }
+}
+
+fn median(mut xs: Vec<f64>) -> f64 {
+    xs.sort_by(|a, b| a.total_cmp(b));
+    xs[xs.len() / 2]
+}
+
+fn percentile(xs: &[f64], p: f64) -> f64 {
+    let mut v = xs.to_vec();
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[((v.len() - 1) as f64 * p).round() as usize]
+}
+
+/// Runs `f` (which returns a rate) `n` times; the median.
+fn repeat(n: usize, mut f: impl FnMut() -> anyhow::Result<f64>) -> anyhow::Result<f64> {
+    let mut xs = Vec::with_capacity(n);
+    for _ in 0..n {
+        xs.push(f()?);
+    }
+    Ok(median(xs))
+}
+
+/// The benchmark MLP of the issue: obs 11 -> 256 -> 256 -> 2, tanh, Gaussian.
+fn bench_meta(hidden: Vec<usize>) -> PolicyMeta {
+    PolicyMeta {
+        format_version: imitate_policy::FORMAT_VERSION,
+        env_id: "reacher".into(),
+        obs_dim: 11,
+        act_dim: 2,
+        kind: PolicyKind::Gaussian,
+        hidden,
+        activation: Activation::Tanh,
+        min_log_std: -5.0,
+        action_low: vec![-1.0; 2],
+        action_high: vec![1.0; 2],
+        weights_version: 0,
+        round: 0,
+    }
+}
+
+/// A reacher-sized policy as the default config trains it.
+fn reacher_policy() -> anyhow::Result<Policy> {
+    let mut meta = bench_meta(vec![64, 64]);
+    meta.obs_dim = imitate_envs::reacher::OBS_DIM;
+    Ok(Trainer::new(meta, -0.5, 1e-3, 1)?.export(1, 0)?)
+}
+
+/// Raw env steps per second on this thread, random actions.
+fn env_rate(seconds: f64) -> anyhow::Result<f64> {
+    let mut env = imitate_envs::make("reacher")?;
+    let mut obs = vec![0.0; env.spec().obs_dim];
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut action = [0.0f32; 2];
+    let (mut steps, mut seed) = (0u64, 0u64);
+    env.reset(seed, &mut obs);
+    let start = Instant::now();
+    while start.elapsed().as_secs_f64() < seconds {
+        for _ in 0..50 {
+            action[0] = rng.random_range(-1.0..1.0);
+            action[1] = rng.random_range(-1.0..1.0);
+            if env.step(&action, &mut obs)?.done() {
+                seed += 1;
+                env.reset(seed, &mut obs);
+            }
+            steps += 1;
+        }
+    }
+    Ok(steps as f64 / start.elapsed().as_secs_f64())
+}
+
+/// Actor steps per second with K envs, batched policy inference (or the expert, with
+/// `beta = 1`), row writing and publishing into shared memory (drained in-process).
+fn actor_rate(seconds: f64, k: usize, beta: f32) -> anyhow::Result<f64> {
+    let ns = Namespace::fresh();
+    let result = (|| {
+        let schema = Schema {
+            env_id: "reacher".into(),
+            obs_dim: 10,
+            act_dim: 2,
+            policy: "bench".into(),
+        };
+        let wire = Wire::connect(&ns, schema, Role::Actor(0))?;
+        let mut rollout = imitate_actor::Rollout::new("reacher", k)?;
+        let stride = rollout.layout().stride();
+        let tx = wire.transitions_sender(256 * stride)?;
+        let rx = wire.transitions_receiver()?;
+        let mut policy = reacher_policy()?;
+        let expert = imitate_expert::oracle_for("reacher")?;
+        let episodes: Vec<u32> = (0..100_000).collect();
+        let start = Instant::now();
+        let mut steps = 0u64;
+        let mut error = None;
+        rollout.run(
+            &episodes,
+            imitate_actor::RolloutSettings {
+                seed: 1,
+                beta,
+                mode: ActMode::Sample,
+                record_rows: true,
+            },
+            Some(&mut policy),
+            Some(expert.as_ref()),
+            |buf| {
+                if buf.len() >= 256 * stride {
+                    let n = buf.len() / stride;
+                    let header = BatchHeader {
+                        kind: batch_kind::ROWS,
+                        rows: n as u32,
+                        ..Default::default()
+                    };
+                    if let Err(e) = tx.send(header, buf) {
+                        error = Some(e);
+                        return false;
+                    }
+                    steps += n as u64;
+                    buf.clear();
+                    let _ = rx.drain(|_, _| {});
+                }
+                start.elapsed().as_secs_f64() < seconds
+            },
+            |_| {},
+        )?;
+        if let Some(e) = error {
+            return Err(e.into());
+        }
+        Ok(steps as f64 / start.elapsed().as_secs_f64())
+    })();
+    ns.remove_residue();
+    result
+}
+
+/// Median latency in microseconds of one batch-1 inference.
+fn inference_latency_us(calls: usize, hidden: Vec<usize>) -> anyhow::Result<f64> {
+    let mut p = Trainer::new(bench_meta(hidden), -0.5, 1e-3, 1)?.export(1, 0)?;
+    let obs = [0.1f32; 11];
+    let mut act = [0.0f32; 2];
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut times = Vec::with_capacity(calls);
+    for _ in 0..calls {
+        let t = Instant::now();
+        p.act(&obs, &mut act, ActMode::Deterministic, &mut rng);
+        times.push(t.elapsed().as_secs_f64() * 1e6);
+    }
+    std::hint::black_box(act);
+    Ok(median(times))
+}
+
+/// Learner BC samples per second on the benchmark MLP (batch 256).
+fn learner_rate(seconds: f64) -> anyhow::Result<f64> {
+    let meta = bench_meta(vec![256, 256]);
+    let mut t = Trainer::new(meta, -0.5, 1e-3, 1)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let n = 10_000;
+    let obs: Vec<f32> = (0..n * 11).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let act: Vec<f32> = (0..n * 2).map(|_| rng.random_range(-1.0..1.0)).collect();
+    t.train(&obs, &act, 5, 256)?; // warm-up
+    let start = Instant::now();
+    let mut steps = 0;
+    while start.elapsed().as_secs_f64() < seconds {
+        t.train(&obs, &act, 10, 256)?;
+        steps += 10;
+    }
+    Ok(steps as f64 * 256.0 / start.elapsed().as_secs_f64())
+}
+
+/// PyTorch's samples/s and batch-1 latency for the same net, if `torch` imports.
+fn torch_reference(settings: &Settings) -> Option<(f64, f64)> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../bench/torch_mlp.py");
+    let out = Command::new("python3")
+        .arg(&script)
+        .arg(if settings.quick { "--quick" } else { "--full" })
+        .env("OMP_NUM_THREADS", "1")
+        .stderr(Stdio::null())
+        .output()
+        .ok()?;
+    if !out.status.success() {
+        return None;
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    let get = |key: &str| {
+        text.lines()
+            .find_map(|l| l.strip_prefix(key))
+            .and_then(|v| v.trim().parse::<f64>().ok())
+    };
+    Some((get("samples_per_second")?, get("latency_us")?))
+}
+
+/// Spawns `imitate bench-peer` processes and waits for them.
+fn peers(kind: &str, n: usize, extra: &[String]) -> anyhow::Result<Vec<std::process::Child>> {
+    let exe = std::env::current_exe()?;
+    (0..n)
+        .map(|i| {
+            Command::new(&exe)
+                .args(["bench-peer", kind, "--index", &i.to_string()])
+                .args(extra)
+                .env("RAYON_NUM_THREADS", "1")
+                .stdin(Stdio::null())
+                .stdout(Stdio::piped())
+                .stderr(Stdio::inherit())
+                .spawn()
+                .context("cannot start a bench peer")
+        })
+        .collect()
+}
+
+/// Total actor steps/s of `n` actor processes running at once.
+fn scaling_rate(n: usize, seconds: f64) -> anyhow::Result<f64> {
+    let children = peers("actor", n, &["--seconds".into(), seconds.to_string()])?;
+    let mut total = 0.0;
+    for c in children {
+        let out = c.wait_with_output()?;
+        anyhow::ensure!(out.status.success(), "bench peer failed: {}", out.status);
+        total += String::from_utf8_lossy(&out.stdout).trim().parse::<f64>()?;
+    }
+    Ok(total)
+}
+
+/// p50 and p99 (microseconds) from publishing weights of a ~100k-parameter policy until
+/// all `n` actor processes hold (have parsed) the new version.
+fn weights_latency(n: usize, versions: usize) -> anyhow::Result<(f64, f64, usize)> {
+    let ns = Namespace::fresh();
+    let result = (|| {
+        let meta = bench_meta(vec![256, 384]);
+        let params = meta.parameter_count();
+        let policy = Trainer::new(meta, -0.5, 1e-3, 1)?.export(1, 0)?;
+        let wire = Wire::connect(&ns, bench_schema(), Role::Learner)?;
+        let reports = wire.reports_receiver()?;
+        let bytes = policy.to_safetensors();
+        let weights = wire.weights_sender(bytes.len())?;
+        let mut children = peers("weights", n, &["--namespace".into(), ns.id().into()])?;
+        // Hello from every peer first.
+        wait_reports(&wire, &reports, n, |r| r.kind == report_kind::HELLO)?;
+        let mut lat = Vec::with_capacity(versions);
+        for v in 1..=versions as u64 {
+            let start = Instant::now();
+            weights.send(
+                WeightsHeader {
+                    version: v,
+                    round: 0,
+                    bytes: bytes.len() as u32,
+                },
+                &bytes,
+            )?;
+            wait_reports(&wire, &reports, n, |r| r.seq == v)?;
+            lat.push(start.elapsed().as_secs_f64() * 1e6);
+        }
+        for c in &mut children {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+        Ok((percentile(&lat, 0.5), percentile(&lat, 0.99), params))
+    })();
+    ns.remove_residue();
+    result
+}
+
+fn bench_schema() -> Schema {
+    Schema {
+        env_id: "reacher".into(),
+        obs_dim: 11,
+        act_dim: 2,
+        policy: "bench".into(),
+    }
+}
+
+fn wait_reports(
+    wire: &Wire,
+    reports: &imitate_protocol::Receiver<imitate_protocol::messages::ActorReport, ()>,
+    n: usize,
+    pred: impl Fn(&imitate_protocol::messages::ActorReport) -> bool,
+) -> anyhow::Result<()> {
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let mut seen = std::collections::BTreeSet::new();
+    while seen.len() < n {
+        reports.drain(|r| {
+            if pred(&r) {
+                seen.insert(r.actor);
+            }
+        })?;
+        if seen.len() >= n {
+            break;
+        }
+        anyhow::ensure!(
+            Instant::now() < deadline,
+            "bench peers did not answer in 30 s"
+        );
+        if wire.wait(Duration::from_millis(100)) == WaitOutcome::Stop {
+            anyhow::bail!("interrupted");
+        }
+    }
+    Ok(())
+}
+
+/// The hidden `bench-peer` subcommand: one process of a multi-process benchmark.
+pub fn peer(kind: &str, index: u32, seconds: f64, namespace: Option<&str>) -> anyhow::Result<()> {
+    match kind {
+        "actor" => {
+            println!("{}", actor_rate(seconds, 8, 0.0)?);
+            Ok(())
+        }
+        "weights" => {
+            let ns = Namespace::parse(namespace.context("--namespace is required")?)
+                .context("bad namespace")?;
+            let wire = Wire::connect(&ns, bench_schema(), Role::Actor(index))?;
+            let weights = wire.weights_receiver()?;
+            let reports = wire.reports_sender()?;
+            let report = |seq: u64, kind: u32| {
+                reports.send(imitate_protocol::messages::ActorReport {
+                    seq,
+                    kind,
+                    actor: index,
+                    ..Default::default()
+                })
+            };
+            report(0, report_kind::HELLO)?;
+            loop {
+                let mut got = None;
+                weights.drain(|h, bytes| {
+                    got = Some((h.version, Policy::from_safetensors(bytes, None)));
+                })?;
+                if let Some((v, p)) = got {
+                    p?;
+                    report(v, report_kind::DONE)?;
+                }
+                if wire.wait(Duration::from_millis(500)) == WaitOutcome::Stop {
+                    return Ok(());
+                }
+            }
+        }
+        other => anyhow::bail!("unknown bench peer `{other}`"),
+    }
+}
+
+/// Wall time of the default DAgger run until its evaluation first reaches success >= 0.9.
+fn e2e_wall(settings: &Settings) -> anyhow::Result<(f64, f64, f64)> {
+    let exe = std::env::current_exe()?;
+    let out = settings.out.join("e2e-runs");
+    let start = Instant::now();
+    let status = Command::new(&exe)
+        .args([
+            "run",
+            "configs/reacher-dagger.toml",
+            "--name",
+            "bench",
+            "--out",
+        ])
+        .arg(&out)
+        .stdout(Stdio::null())
+        .status()?;
+    let total = start.elapsed().as_secs_f64();
+    anyhow::ensure!(status.success(), "the e2e run failed ({status})");
+    // The newest bench run directory.
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(&out)?
+        .flatten()
+        .map(|e| e.path())
+        .collect();
+    dirs.sort_by_key(|p| std::fs::metadata(p).and_then(|m| m.modified()).ok());
+    let log = std::fs::read_to_string(dirs.last().context("no run")?.join("log.csv"))?;
+    let mut lines = log.lines();
+    let header: Vec<&str> = lines.next().context("empty log")?.split(',').collect();
+    let col = |k: &str| header.iter().position(|h| *h == k).context("log column");
+    let (sc, wc) = (col("success_rate")?, col("wall_seconds")?);
+    let mut to_threshold = f64::NAN;
+    let mut last_success = 0.0;
+    for l in lines {
+        let f: Vec<&str> = l.split(',').collect();
+        let s: f64 = f[sc].parse()?;
+        last_success = s;
+        if s >= 0.9 && to_threshold.is_nan() {
+            to_threshold = f[wc].parse()?;
+        }
+    }
+    Ok((to_threshold, total, last_success))
+}
+
+impl Figure {
+    fn new(
+        group: &'static str,
+        figure: impl Into<String>,
+        unit: &'static str,
+        measured: f64,
+    ) -> Self {
+        Self {
+            group,
+            figure: figure.into(),
+            unit,
+            measured,
+            reference: None,
+            reference_note: String::new(),
+            goal: String::new(),
+            ratio: None,
+            goal_met: None,
+        }
+    }
+
+    /// The reference and the ratio to it (> 1 is better).
+    fn against(mut self, reference: f64, note: impl Into<String>, ratio: f64) -> Self {
+        self.reference = Some(reference);
+        self.reference_note = note.into();
+        self.ratio = Some(ratio);
+        self
+    }
+
+    fn goal(mut self, goal: impl Into<String>, met: bool) -> Self {
+        self.goal = goal.into();
+        self.goal_met = Some(met);
+        self
+    }
+}
+
+/// Runs the selected groups and writes `bench.json` and `bench.md` under `settings.out`.
+pub fn run(which: &str, settings: &Settings) -> anyhow::Result<Vec<Figure>> {
+    let all = which == "all";
+    let want = |g: &str| all || which == g;
+    anyhow::ensure!(
+        ["all", "env", "wire", "weights", "learner", "scaling", "e2e"].contains(&which),
+        "unknown benchmark group `{which}`: all, env, wire, weights, learner, scaling, e2e"
+    );
+    let mut figs = Vec::new();
+    let (r, secs) = (settings.repeats(), settings.seconds());
+    if want("env") {
+        let env = repeat(r, || env_rate(secs))?;
+        eprintln!("env: {env:.0} steps/s");
+        figs.push(
+            Figure::new(
+                "env",
+                "reacher env steps/s, one core, random actions",
+                "steps/s",
+                env,
+            )
+            .against(
+                32_000.0,
+                "Gymnasium Reacher-v5 on MuJoCo, Python loop",
+                env / 32_000.0,
+            )
+            .goal(">= 5x reference", env >= 5.0 * 32_000.0),
+        );
+        let actor = repeat(r, || actor_rate(secs, 8, 0.0))?;
+        eprintln!("actor: {actor:.0} steps/s");
+        figs.push(
+            Figure::new(
+                "env",
+                "actor steps/s, one core, K = 8, policy 64x64 + publishing",
+                "steps/s",
+                actor,
+            )
+            .against(env, "raw env rate measured above", actor / env)
+            .goal(">= 50% of raw env rate", actor >= 0.5 * env),
+        );
+        let calls = if settings.quick { 2000 } else { 20_000 };
+        let lat = repeat(r, || inference_latency_us(calls, vec![256, 256]))?;
+        figs.push(
+            Figure::new(
+                "env",
+                "policy inference latency, batch 1, 11-256-256-2",
+                "us",
+                lat,
+            )
+            .against(31.0, "PyTorch, one thread (quoted)", 31.0 / lat)
+            .goal("<= 10 us", lat <= 10.0),
+        );
+    }
+    if want("learner") {
+        let ours = repeat(r, || learner_rate(secs * 2.0))?;
+        eprintln!("learner: {ours:.0} samples/s");
+        let torch = torch_reference(settings);
+        let (reference, note) = match torch {
+            Some((sps, _)) => (sps, "PyTorch measured now, same net, one thread".to_owned()),
+            None => (
+                117_000.0,
+                "PyTorch 2.15 quoted; torch not importable here".to_owned(),
+            ),
+        };
+        // Training costs ~3x the forward FLOPs; 65 GFLOP/s is the measured single-core
+        // matmul rate on this machine.
+        let flops = 3.0 * 2.0 * (11.0 * 256.0 + 256.0 * 256.0 + 256.0 * 2.0);
+        let limit = 65e9 / flops;
+        figs.push(
+            Figure::new(
+                "learner",
+                format!("BC samples/s, 11-256-256-2 tanh, batch 256, one thread (FLOP limit ~{limit:.0})"),
+                "samples/s",
+                ours,
+            )
+            .against(reference, note, ours / reference)
+            .goal(">= 1.1x PyTorch", ours >= 1.1 * reference),
+        );
+        if let Some((_, tl)) = torch {
+            let lat = inference_latency_us(5000, vec![256, 256])?;
+            figs.push(
+                Figure::new(
+                    "learner",
+                    "inference latency beside PyTorch, batch 1",
+                    "us",
+                    lat,
+                )
+                .against(tl, "PyTorch measured now", tl / lat)
+                .goal("<= 10 us", lat <= 10.0),
+            );
+        }
+    }
+    if want("wire") {
+        let (rows_per_s, actor_bound) = wire_rows(settings)?;
+        figs.push(
+            Figure::new(
+                "wire",
+                "rows/s actors -> expert -> learner dataset (2 actors, oracle)",
+                "rows/s",
+                rows_per_s,
+            )
+            .against(
+                actor_bound,
+                "2 x one actor's expert-acting rate, measured now",
+                rows_per_s / actor_bound,
+            )
+            .goal(
+                "actor-bound (ratio >= 0.8)",
+                rows_per_s >= 0.8 * actor_bound,
+            ),
+        );
+    }
+    if want("weights") {
+        let (p50, p99, params) = weights_latency(8, if settings.quick { 50 } else { 300 })?;
+        figs.push(Figure::new(
+            "weights",
+            format!("weight broadcast to 8 actors, {params} parameters, p50"),
+            "us",
+            p50,
+        ));
+        figs.push(
+            Figure::new(
+                "weights",
+                format!("weight broadcast to 8 actors, {params} parameters, p99"),
+                "us",
+                p99,
+            )
+            .goal("p99 < 1000 us", p99 < 1000.0),
+        );
+    }
+    if want("scaling") {
+        let s = if settings.quick { 0.5 } else { 2.0 };
+        let one = repeat(r.min(3), || scaling_rate(1, s))?;
+        let two = repeat(r.min(3), || scaling_rate(2, s))?;
+        let four = repeat(r.min(3), || scaling_rate(4, s))?;
+        figs.push(Figure::new(
+            "scaling",
+            "actor env steps/s, N = 1 process",
+            "steps/s",
+            one,
+        ));
+        figs.push(
+            Figure::new(
+                "scaling",
+                "actor env steps/s, N = 2 processes",
+                "steps/s",
+                two,
+            )
+            .against(one, "N = 1", two / one)
+            .goal(">= 1.8x N = 1", two >= 1.8 * one),
+        );
+        figs.push(
+            Figure::new(
+                "scaling",
+                "actor env steps/s, N = 4 processes",
+                "steps/s",
+                four,
+            )
+            .against(two, "N = 2", four / two)
+            .goal("no collapse (>= 0.9x N = 2)", four >= 0.9 * two),
+        );
+    }
+    if want("e2e") {
+        let (to_090, total, last) = e2e_wall(settings)?;
+        figs.push(
+            Figure::new(
+                "e2e",
+                format!("reacher-dagger wall time to success >= 0.9 (final {last:.2})"),
+                "s",
+                to_090,
+            )
+            .against(
+                16.0,
+                "Python imitation library DAgger on MuJoCo: 16 s for 0.73",
+                16.0 / to_090,
+            )
+            .goal("<= 5 s on 2 cores", to_090 <= 5.0),
+        );
+        figs.push(Figure::new(
+            "e2e",
+            "reacher-dagger whole run, launcher included",
+            "s",
+            total,
+        ));
+    }
+    write_outputs(&figs, settings)?;
+    Ok(figs)
+}
+
+/// Rows/s through the wire with 2 actors and the oracle, from a real run's round 0.
+fn wire_rows(settings: &Settings) -> anyhow::Result<(f64, f64)> {
+    let episodes = if settings.quick { 200 } else { 2000 };
+    let cfg = format!(
+        "[run]\nname = \"bench-wire\"\nactors = 2\n[env]\nid = \"reacher\"\n\
+         [algorithm]\nkind = \"bc\"\nexpert_episodes = {episodes}\n\
+         [train]\nsteps_per_round = 1\n[eval]\nepisodes = 2\n"
+    );
+    let dir = settings.out.join("wire");
+    std::fs::create_dir_all(&dir)?;
+    let path = dir.join("bench-wire.toml");
+    std::fs::write(&path, cfg)?;
+    let exe = std::env::current_exe()?;
+    let status = Command::new(&exe)
+        .arg("run")
+        .arg(&path)
+        .arg("--out")
+        .arg(&dir)
+        .stdout(Stdio::null())
+        .status()?;
+    anyhow::ensure!(status.success(), "the wire run failed ({status})");
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(&dir)?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.is_dir())
+        .collect();
+    dirs.sort_by_key(|p| std::fs::metadata(p).and_then(|m| m.modified()).ok());
+    let log = std::fs::read_to_string(dirs.last().context("no run")?.join("log.csv"))?;
+    let mut lines = log.lines();
+    let header: Vec<&str> = lines.next().context("empty log")?.split(',').collect();
+    let row: Vec<&str> = lines.next().context("no round")?.split(',').collect();
+    let col = |k: &str| header.iter().position(|h| *h == k).context("log column");
+    let rows: f64 = row[col("rows_stored")?].parse()?;
+    let secs: f64 = row[col("collect_seconds")?].parse()?;
+    let one = repeat(settings.repeats(), || {
+        actor_rate(settings.seconds(), 8, 1.0)
+    })?;
+    Ok((rows / secs, 2.0 * one))
+}
+
+fn write_outputs(figs: &[Figure], settings: &Settings) -> anyhow::Result<()> {
+    std::fs::create_dir_all(&settings.out)?;
+    std::fs::write(
+        settings.out.join("bench.json"),
+        serde_json::to_string_pretty(figs)?,
+    )?;
+    std::fs::write(settings.out.join("bench.md"), markdown(figs))?;
+    Ok(())
+}
+
+fn num(x: f64) -> String {
+    if !x.is_finite() {
+        "n/a".into()
+    } else if x.abs() >= 1000.0 {
+        format!("{x:.0}")
+    } else if x.abs() >= 10.0 {
+        format!("{x:.1}")
+    } else {
+        format!("{x:.3}")
+    }
+}
+
+pub fn markdown(figs: &[Figure]) -> String {
+    let mut s = String::from(
+        "| figure | unit | measured | reference | goal | ratio | goal met |\n|---|---|---|---|---|---|---|\n",
+    );
+    for f in figs {
+        s.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {} |\n",
+            f.figure,
+            f.unit,
+            num(f.measured),
+            f.reference
+                .map(|r| format!("{} ({})", num(r), f.reference_note))
+                .unwrap_or_default(),
+            f.goal,
+            f.ratio.map(|r| format!("{r:.2}")).unwrap_or_default(),
+            match f.goal_met {
+                Some(true) => "yes",
+                Some(false) => "no",
+                None => "",
+            }
+        ));
+    }
+    s
+}
+
+pub fn print(figs: &[Figure]) {
+    println!(
+        "{:<72} {:>10} {:>12} {:>12} {:>7}  goal",
+        "figure", "unit", "measured", "reference", "ratio"
+    );
+    for f in figs {
+        println!(
+            "{:<72} {:>10} {:>12} {:>12} {:>7}  {}{}",
+            f.figure,
+            f.unit,
+            num(f.measured),
+            f.reference.map(num).unwrap_or_default(),
+            f.ratio.map(|r| format!("{r:.2}")).unwrap_or_default(),
+            f.goal,
+            match f.goal_met {
+                Some(true) => " [met]",
+                Some(false) => " [not met]",
+                None => "",
+            }
+        );
+    }
+}

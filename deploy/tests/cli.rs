@@ -1,0 +1,46 @@
+//! The CLI's own surface. (Having an integration test here also makes
+//! `cargo test --workspace` build the `imitate` binary that `tests/` drives.)
+
+use std::process::Command;
+
+fn imitate(args: &[&str]) -> (bool, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_imitate"))
+        .args(args)
+        .output()
+        .unwrap();
+    let text =
+        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
+    (out.status.success(), text)
+}
+
+#[test]
+fn help_explains_every_command() {
+    let (ok, text) = imitate(&["--help"]);
+    assert!(ok, "{text}");
+    for cmd in [
+        "run", "eval", "envs", "bench", "prepare", "clean", "learner", "expert", "actor",
+    ] {
+        assert!(text.contains(cmd), "--help does not mention {cmd}:\n{text}");
+    }
+    assert!(
+        !text.contains("bench-peer"),
+        "internal commands stay hidden"
+    );
+}
+
+#[test]
+fn envs_lists_reacher_with_its_spec() {
+    let (ok, text) = imitate(&["envs"]);
+    assert!(ok, "{text}");
+    assert!(
+        text.contains("reacher") && text.contains("0.02") && text.contains("50 steps"),
+        "{text}"
+    );
+}
+
+#[test]
+fn a_missing_config_is_a_clear_error() {
+    let (ok, text) = imitate(&["run", "no/such/config.toml"]);
+    assert!(!ok);
+    assert!(text.contains("no/such/config.toml"), "{text}");
+}

@@ -1,0 +1,311 @@
+//! A hand-written MLP training step: forward, loss, backward and Adam on flat `f32`
+//! buffers, with the matrix products done by `gemm` (the kernel crate candle itself uses).
+//!
+//! Why: candle's per-operation overhead (a tensor allocation per op, ~40 ops per step)
+//! and its ~20 ns `tanh` cost more than the arithmetic for the small MLPs of imitation
+//! learning; this path does the same mathematics with no allocation per step, and a test
+//! checks that its losses match the candle path's step for step.
+
+use gemm::{Parallelism, gemm};
+use imitate_config::{Activation, PolicyKind};
+
+use crate::meta::PolicyMeta;
+use crate::mlp::{Dense, activate};
+
+/// Parameters, gradients and Adam moments of one MLP, plus per-batch scratch.
+pub(crate) struct NativeMlp {
+    dims: Vec<usize>,
+    activation: Activation,
+    kind: PolicyKind,
+    min_log_std: f32,
+    /// `(weight offset, bias offset)` per layer inside `params`.
+    offsets: Vec<(usize, usize)>,
+    log_std_at: usize,
+    pub params: Vec<f32>,
+    grads: Vec<f32>,
+    m: Vec<f32>,
+    v: Vec<f32>,
+    t: i32,
+    /// Layer outputs for the current batch: `acts[0]` is the input.
+    acts: Vec<Vec<f32>>,
+    delta: Vec<f32>,
+    delta_prev: Vec<f32>,
+}
+
+/// `dst[m, n] (+)= lhs[m, k] * rhs[k, n]` with explicit row and column strides.
+#[allow(clippy::too_many_arguments)]
+fn matmul(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    accumulate: bool,
+    lhs: &[f32],
+    lhs_rs: usize,
+    lhs_cs: usize,
+    rhs: &[f32],
+    rhs_rs: usize,
+    rhs_cs: usize,
+) {
+    assert!(dst.len() >= m * n);
+    assert!(m == 0 || k == 0 || lhs.len() > (m - 1) * lhs_rs + (k - 1) * lhs_cs);
+    assert!(k == 0 || n == 0 || rhs.len() > (k - 1) * rhs_rs + (n - 1) * rhs_cs);
+    // SAFETY: the asserts above keep every index gemm touches inside the three slices;
+    // dst does not alias lhs or rhs (a &mut and two & borrows).
+    unsafe {
+        gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            lhs.as_ptr(),
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            rhs_cs as isize,
+            rhs_rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            Parallelism::None,
+        );
+    }
+}
+
+impl NativeMlp {
+    /// From initial parameters laid out as `Dense` layers plus the log-std.
+    pub fn new(meta: &PolicyMeta, layers: &[Dense], log_std: &[f32]) -> Self {
+        let dims = meta.layer_dims();
+        let mut params = Vec::new();
+        let mut offsets = Vec::new();
+        for l in layers {
+            let w = params.len();
+            params.extend_from_slice(&l.weight);
+            let b = params.len();
+            params.extend_from_slice(&l.bias);
+            offsets.push((w, b));
+        }
+        let log_std_at = params.len();
+        params.extend_from_slice(log_std);
+        let n = params.len();
+        Self {
+            acts: vec![Vec::new(); dims.len()],
+            dims,
+            activation: meta.activation,
+            kind: meta.kind,
+            min_log_std: meta.min_log_std,
+            offsets,
+            log_std_at,
+            params,
+            grads: vec![0.0; n],
+            m: vec![0.0; n],
+            v: vec![0.0; n],
+            t: 0,
+            delta: Vec::new(),
+            delta_prev: Vec::new(),
+        }
+    }
+
+    /// The current weights as inference layers and log-std.
+    pub fn export(&self) -> (Vec<Dense>, Vec<f32>) {
+        let layers = self
+            .offsets
+            .iter()
+            .zip(self.dims.windows(2))
+            .map(|(&(w, b), d)| Dense {
+                weight: self.params[w..w + d[0] * d[1]].to_vec(),
+                bias: self.params[b..b + d[1]].to_vec(),
+                inputs: d[0],
+                outputs: d[1],
+            })
+            .collect();
+        (layers, self.params[self.log_std_at..].to_vec())
+    }
+
+    fn forward(&mut self, x: &[f32], batch: usize) {
+        let last = self.dims.len() - 2;
+        self.acts[0].clear();
+        self.acts[0].extend_from_slice(x);
+        for l in 0..=last {
+            let (din, dout) = (self.dims[l], self.dims[l + 1]);
+            let (w, b) = self.offsets[l];
+            let (done, rest) = self.acts.split_at_mut(l + 1);
+            let out = &mut rest[0];
+            out.resize(batch * dout, 0.0);
+            // Z[B, out] = H[B, in] * W^T; W is [out, in] row-major.
+            matmul(
+                batch,
+                dout,
+                din,
+                out,
+                false,
+                &done[l],
+                din,
+                1,
+                &self.params[w..w + din * dout],
+                1,
+                din,
+            );
+            let bias = &self.params[b..b + dout];
+            for row in out.chunks_exact_mut(dout) {
+                row.iter_mut().zip(bias).for_each(|(o, b)| *o += b);
+            }
+            if l != last {
+                activate(self.activation, out);
+            }
+        }
+    }
+
+    /// Loss of the current forward pass and its gradient w.r.t. the output into `delta`.
+    fn loss_and_output_grad(&mut self, y: &[f32], batch: usize) -> f32 {
+        let ad = *self.dims.last().unwrap_or(&0);
+        let mu = &self.acts[self.dims.len() - 1];
+        self.delta.resize(batch * ad, 0.0);
+        let inv_b = 1.0 / batch as f32;
+        match self.kind {
+            PolicyKind::Gaussian => {
+                let raw = &self.params[self.log_std_at..self.log_std_at + ad];
+                let ls: Vec<f32> = raw.iter().map(|l| l.clamp(self.min_log_std, 4.0)).collect();
+                let inv_var: Vec<f32> = ls.iter().map(|l| (-2.0 * l).exp()).collect();
+                let mut quad = 0.0f64;
+                let mut per_dim = vec![0.0f32; ad];
+                for ((d, m), t) in self
+                    .delta
+                    .chunks_exact_mut(ad)
+                    .zip(mu.chunks_exact(ad))
+                    .zip(y.chunks_exact(ad))
+                {
+                    for j in 0..ad {
+                        let e = m[j] - t[j];
+                        let z2 = e * e * inv_var[j];
+                        quad += z2 as f64;
+                        per_dim[j] += z2;
+                        d[j] = e * inv_var[j] * inv_b;
+                    }
+                }
+                for j in 0..ad {
+                    let inside = raw[j] > self.min_log_std && raw[j] < 4.0;
+                    self.grads[self.log_std_at + j] = if inside {
+                        1.0 - per_dim[j] * inv_b
+                    } else {
+                        0.0
+                    };
+                }
+                let half_ln_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln() * ad as f32;
+                (0.5 * quad as f32 * inv_b) + ls.iter().sum::<f32>() + half_ln_2pi
+            }
+            PolicyKind::Deterministic => {
+                let mut sq = 0.0f64;
+                for ((d, m), t) in self
+                    .delta
+                    .chunks_exact_mut(ad)
+                    .zip(mu.chunks_exact(ad))
+                    .zip(y.chunks_exact(ad))
+                {
+                    for j in 0..ad {
+                        let e = m[j] - t[j];
+                        sq += (e * e) as f64;
+                        d[j] = 2.0 * e * inv_b;
+                    }
+                }
+                sq as f32 * inv_b
+            }
+        }
+    }
+
+    /// Mean loss on a batch without changing anything.
+    pub fn loss(&mut self, x: &[f32], y: &[f32], batch: usize) -> f32 {
+        self.forward(x, batch);
+        self.loss_and_output_grad(y, batch)
+    }
+
+    /// One Adam step on a batch; returns the loss before the step.
+    pub fn step(&mut self, x: &[f32], y: &[f32], batch: usize, lr: f32) -> f32 {
+        self.forward(x, batch);
+        let loss = self.loss_and_output_grad(y, batch);
+        let last = self.dims.len() - 2;
+        for l in (0..=last).rev() {
+            let (din, dout) = (self.dims[l], self.dims[l + 1]);
+            let (w, b) = self.offsets[l];
+            // dW[out, in] = delta^T[out, B] * H[B, in]
+            matmul(
+                dout,
+                din,
+                batch,
+                &mut self.grads[w..w + din * dout],
+                false,
+                &self.delta,
+                1,
+                dout,
+                &self.acts[l],
+                din,
+                1,
+            );
+            let db = &mut self.grads[b..b + dout];
+            db.iter_mut().for_each(|g| *g = 0.0);
+            for row in self.delta.chunks_exact(dout) {
+                db.iter_mut().zip(row).for_each(|(g, d)| *g += d);
+            }
+            if l > 0 {
+                // dH[B, in] = delta[B, out] * W[out, in], then through the activation.
+                self.delta_prev.resize(batch * din, 0.0);
+                matmul(
+                    batch,
+                    din,
+                    dout,
+                    &mut self.delta_prev,
+                    false,
+                    &self.delta,
+                    dout,
+                    1,
+                    &self.params[w..w + din * dout],
+                    din,
+                    1,
+                );
+                let h = &self.acts[l];
+                match self.activation {
+                    Activation::Tanh => self
+                        .delta_prev
+                        .iter_mut()
+                        .zip(h)
+                        .for_each(|(d, h)| *d *= 1.0 - h * h),
+                    Activation::Relu => self
+                        .delta_prev
+                        .iter_mut()
+                        .zip(h)
+                        .for_each(|(d, h)| *d = if *h > 0.0 { *d } else { 0.0 }),
+                }
+                std::mem::swap(&mut self.delta, &mut self.delta_prev);
+            }
+        }
+        self.adam(lr);
+        loss
+    }
+
+    fn adam(&mut self, lr: f32) {
+        const B1: f32 = 0.9;
+        const B2: f32 = 0.999;
+        const EPS: f32 = 1e-8;
+        self.t += 1;
+        let c1 = 1.0 / (1.0 - B1.powi(self.t));
+        let c2 = 1.0 / (1.0 - B2.powi(self.t));
+        let n = if self.kind == PolicyKind::Gaussian {
+            self.params.len()
+        } else {
+            self.log_std_at
+        };
+        for i in 0..n {
+            let g = self.grads[i];
+            let m = B1 * self.m[i] + (1.0 - B1) * g;
+            let v = B2 * self.v[i] + (1.0 - B2) * g * g;
+            self.m[i] = m;
+            self.v[i] = v;
+            self.params[i] -= lr * (m * c1) / ((v * c2).sqrt() + EPS);
+        }
+    }
+}
