@@ -178,6 +178,81 @@ fn actor_rate(seconds: f64, k: usize, beta: f32) -> anyhow::Result<f64> {
     result
 }
 
+/// Rows/s through one `transitions` publisher and subscriber in this process
+/// (256-row batches): the wire alone, without envs or labelling.
+fn wire_alone_rate(seconds: f64) -> anyhow::Result<f64> {
+    let ns = Namespace::fresh();
+    let result = (|| {
+        let schema = Schema {
+            env_id: "reacher".into(),
+            obs_dim: 10,
+            act_dim: 2,
+            policy: "bench".into(),
+        };
+        let wire = Wire::connect(&ns, schema, Role::Actor(0))?;
+        let stride = 16;
+        let tx = wire.transitions_sender(256 * stride)?;
+        let rx = wire.transitions_receiver()?;
+        let batch = vec![0.5f32; 256 * stride];
+        let header = BatchHeader {
+            kind: batch_kind::ROWS,
+            rows: 256,
+            ..Default::default()
+        };
+        let mut rows = 0u64;
+        let mut sink = 0.0f32;
+        let start = Instant::now();
+        while start.elapsed().as_secs_f64() < seconds {
+            for _ in 0..32 {
+                tx.send(header, &batch)?;
+            }
+            rx.drain(|h, data| {
+                rows += h.rows as u64;
+                sink += data[0];
+            })?;
+        }
+        std::hint::black_box(sink);
+        Ok(rows as f64 / start.elapsed().as_secs_f64())
+    })();
+    ns.remove_residue();
+    result
+}
+
+/// Oracle labels per second on this thread (reacher observations from real episodes).
+fn label_rate(seconds: f64) -> anyhow::Result<f64> {
+    let oracle = imitate_expert::oracle_for("reacher")?;
+    let mut env = imitate_envs::make("reacher")?;
+    let mut obs = vec![0.0; 10 * 50];
+    for (seed, o) in obs.chunks_exact_mut(10).enumerate() {
+        env.reset(seed as u64, o);
+    }
+    let mut labels = vec![0.0f32; 2 * 50];
+    let mut n = 0u64;
+    let start = Instant::now();
+    while start.elapsed().as_secs_f64() < seconds {
+        for _ in 0..100 {
+            oracle.act_batch(&obs, 10, &mut labels, 2);
+            n += 50;
+        }
+    }
+    std::hint::black_box(&labels);
+    Ok(n as f64 / start.elapsed().as_secs_f64())
+}
+
+/// Microseconds to parse a checkpoint of a ~100k-parameter policy.
+fn parse_latency_us(calls: usize) -> anyhow::Result<f64> {
+    let bytes = Trainer::new(bench_meta(vec![256, 384]), -0.5, 1e-3, 1)?
+        .export(1, 0)?
+        .to_safetensors();
+    let mut times = Vec::with_capacity(calls);
+    for _ in 0..calls {
+        let t = Instant::now();
+        std::hint::black_box(Policy::from_safetensors(&bytes, None)?);
+        times.push(t.elapsed().as_secs_f64() * 1e6);
+    }
+    Ok(median(times))
+}
+
 /// Median latency in microseconds of one batch-1 inference.
 fn inference_latency_us(calls: usize, hidden: Vec<usize>) -> anyhow::Result<f64> {
     let mut p = Trainer::new(bench_meta(hidden), -0.5, 1e-3, 1)?.export(1, 0)?;
@@ -568,7 +643,30 @@ pub fn run(which: &str, settings: &Settings) -> anyhow::Result<Vec<Figure>> {
             ),
         );
     }
+    if want("wire") {
+        let wire = repeat(r, || wire_alone_rate(secs))?;
+        figs.push(Figure::new(
+            "wire",
+            "wire alone: rows/s publish + receive, 256-row batches, one core",
+            "rows/s",
+            wire,
+        ));
+        let labels = repeat(r, || label_rate(secs))?;
+        figs.push(Figure::new(
+            "wire",
+            "oracle labels/s, one core",
+            "rows/s",
+            labels,
+        ));
+    }
     if want("weights") {
+        let parse = parse_latency_us(if settings.quick { 50 } else { 300 })?;
+        figs.push(Figure::new(
+            "weights",
+            "checkpoint parse, ~100k parameters (part of each actor's update)",
+            "us",
+            parse,
+        ));
         let (p50, p99, params) = weights_latency(8, if settings.quick { 50 } else { 300 })?;
         figs.push(Figure::new(
             "weights",

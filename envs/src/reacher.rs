@@ -81,6 +81,7 @@ impl Arm {
         world.gravity = Vector::ZERO;
         world.integration_parameters.dt = PHYSICS_DT;
         world.integration_parameters.length_unit = 0.1;
+        world.integration_parameters.num_solver_iterations = 1;
         let a1 = s.q[0];
         let a2 = s.q[0] + s.q[1];
         let w1 = s.qd[0];

@@ -26,6 +26,30 @@ impl RowAccounting {
     }
 }
 
+/// One round's rows as they arrive: flat buffers plus `(episode, step)` per row.
+#[derive(Debug, Clone, Default)]
+pub struct RoundRows {
+    pub obs: Vec<f32>,
+    pub actions: Vec<f32>,
+    pub keys: Vec<(u32, u32)>,
+}
+
+impl RoundRows {
+    pub fn push(&mut self, episode: u32, step: u32, obs: &[f32], action: &[f32]) {
+        self.obs.extend_from_slice(obs);
+        self.actions.extend_from_slice(action);
+        self.keys.push((episode, step));
+    }
+
+    pub fn len(&self) -> usize {
+        self.keys.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.keys.is_empty()
+    }
+}
+
 /// Observations and expert actions, row-major, with their episode keys.
 #[derive(Debug, Clone, Default)]
 pub struct Dataset {
@@ -54,14 +78,19 @@ impl Dataset {
         self.keys.is_empty()
     }
 
-    /// Appends one round's rows, `(episode, step, obs, action)`, sorted by episode and step
-    /// so the dataset does not depend on the order in which actors delivered them.
-    pub fn append_round(&mut self, round: u32, mut rows: Vec<(u32, u32, Vec<f32>, Vec<f32>)>) {
-        rows.sort_by_key(|r| (r.0, r.1));
-        for (episode, _, obs, act) in rows {
-            self.obs.extend_from_slice(&obs);
-            self.actions.extend_from_slice(&act);
-            self.keys.push((round, episode));
+    /// Appends one round's rows, sorted by (episode, step) so the dataset does not depend
+    /// on the order in which actors delivered them.
+    pub fn append_round(&mut self, round: u32, rows: &RoundRows) {
+        let mut order: Vec<usize> = (0..rows.keys.len()).collect();
+        order.sort_by_key(|&i| rows.keys[i]);
+        let (od, ad) = (self.obs_dim, self.act_dim);
+        self.obs.reserve(order.len() * od);
+        self.actions.reserve(order.len() * ad);
+        for i in order {
+            self.obs.extend_from_slice(&rows.obs[i * od..(i + 1) * od]);
+            self.actions
+                .extend_from_slice(&rows.actions[i * ad..(i + 1) * ad]);
+            self.keys.push((round, rows.keys[i].0));
         }
     }
 
@@ -95,14 +124,11 @@ mod tests {
     #[test]
     fn rows_are_ordered_by_episode_and_step() {
         let mut d = Dataset::new(1, 1);
-        d.append_round(
-            0,
-            vec![
-                (1, 0, vec![10.0], vec![0.0]),
-                (0, 1, vec![1.0], vec![0.0]),
-                (0, 0, vec![0.0], vec![0.0]),
-            ],
-        );
+        let mut rows = RoundRows::default();
+        rows.push(1, 0, &[10.0], &[0.0]);
+        rows.push(0, 1, &[1.0], &[0.0]);
+        rows.push(0, 0, &[0.0], &[0.0]);
+        d.append_round(0, &rows);
         assert_eq!(d.obs, vec![0.0, 1.0, 10.0]);
         assert_eq!(d.keys, vec![(0, 0), (0, 0), (0, 1)]);
     }
@@ -110,10 +136,13 @@ mod tests {
     #[test]
     fn split_keeps_episodes_whole() {
         let mut d = Dataset::new(1, 1);
-        let rows = (0..200u32)
-            .flat_map(|e| (0..5u32).map(move |s| (e, s, vec![e as f32], vec![0.0])))
-            .collect();
-        d.append_round(0, rows);
+        let mut rows = RoundRows::default();
+        for e in 0..200u32 {
+            for s in 0..5u32 {
+                rows.push(e, s, &[e as f32], &[0.0]);
+            }
+        }
+        d.append_round(0, &rows);
         let (train, val) = d.split(0.2);
         assert_eq!(train.len() + val.len(), 1000);
         assert!(val.len() > 100 && val.len() < 320, "{}", val.len());

@@ -9,6 +9,6 @@ pub mod dataset;
 pub mod log;
 pub mod role;
 
-pub use dataset::{Dataset, RowAccounting};
+pub use dataset::{Dataset, RoundRows, RowAccounting};
 pub use log::{RoundRecord, RunLog};
 pub use role::{LearnerError, RunSummary};

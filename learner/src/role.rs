@@ -22,7 +22,7 @@ use imitate_protocol::seeds::{command_seed, eval_seed, splitmix};
 use imitate_protocol::{Receiver, Sender, WaitOutcome, Wire, WireError};
 use tracing::{info, warn};
 
-use crate::dataset::{Dataset, RowAccounting};
+use crate::dataset::{Dataset, RoundRows, RowAccounting};
 use crate::log::{RoundRecord, RunLog};
 
 #[derive(Debug, thiserror::Error)]
@@ -199,21 +199,20 @@ impl Learner<'_> {
     }
 
     /// Runs one COLLECT command and returns its rows and the rollout return mean.
-    #[allow(clippy::type_complexity)]
     fn collect(
         &mut self,
         round: u32,
         beta: f32,
         episodes: u32,
         version: u64,
-    ) -> Result<(Vec<(u32, u32, Vec<f32>, Vec<f32>)>, f64), LearnerError> {
+    ) -> Result<(RoundRows, f64), LearnerError> {
         let seed = command_seed(self.config.run.seed, round, phase::COLLECT);
         let seq = self.command(phase::COLLECT, round, beta, episodes, version, seed)?;
         let layout = LabelledLayout {
             obs_dim: self.spec.obs_dim,
             act_dim: self.spec.act_dim,
         };
-        let mut rows = Vec::new();
+        let mut rows = RoundRows::default();
         let mut ended = BTreeSet::new();
         let mut done = BTreeSet::new();
         let mut returns = Vec::new();
@@ -227,12 +226,12 @@ impl Learner<'_> {
                 match h.kind {
                     batch_kind::ROWS => {
                         for row in data.chunks_exact(layout.stride()) {
-                            rows.push((
+                            rows.push(
                                 layout.episode(row),
                                 layout.step(row),
-                                layout.obs(row).to_vec(),
-                                layout.label(row).to_vec(),
-                            ));
+                                layout.obs(row),
+                                layout.label(row),
+                            );
                         }
                         acc.labelled += h.rows as u64;
                     }
@@ -369,7 +368,7 @@ pub fn run(
         let t0 = Instant::now();
         let (rows, rollout_return) = l.collect(round, beta, episodes, version)?;
         let collect_seconds = t0.elapsed().as_secs_f64();
-        data.append_round(round, rows);
+        data.append_round(round, &rows);
         if round == 0 {
             // Fixed after the demonstrations, so warm-started weights keep their meaning.
             trainer.set_normaliser(Normaliser::fit(&data.obs, spec.obs_dim));
