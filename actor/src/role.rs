@@ -187,6 +187,7 @@ fn run_command(
             _ => ActMode::Deterministic,
         },
         record_rows: collect,
+        round: cmd.round,
     };
     let version = policy.as_ref().map_or(0, |p| p.meta.weights_version);
     let stride = rollout.layout().stride();
@@ -247,6 +248,7 @@ fn run_command(
                     episode_return: rec.end.episode_return,
                     final_distance: rec.end.final_distance,
                     error: rec.error.map_or(0, |k| k as u32),
+                    blocked: rec.end.blocked as u32,
                     ..Default::default()
                 });
                 if let Err(e) = r {

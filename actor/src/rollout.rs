@@ -2,7 +2,7 @@
 //! the expert, and one RNG per episode so results do not depend on slot or process.
 
 use imitate_envs::{EnvError, VecEnv};
-use imitate_expert::Oracle;
+use imitate_expert::{Oracle, episode_key};
 use imitate_policy::{ActMode, Policy};
 use imitate_protocol::messages::{TransitionLayout, row_flags};
 use rand::{Rng, SeedableRng};
@@ -36,6 +36,8 @@ pub struct RolloutSettings {
     pub mode: ActMode,
     /// Write transition rows (collection) or only episode records (evaluation).
     pub record_rows: bool,
+    /// The DAgger round, for the expert's per-episode key ([`imitate_expert::episode_key`]).
+    pub round: u32,
 }
 
 /// One finished (or failed) episode.
@@ -179,12 +181,17 @@ impl Rollout {
                 if !self.envs.running(slot) {
                     continue;
                 }
+                let j = self.slot_episode[slot].unwrap_or_default();
                 let rng = &mut self.slot_rng[slot];
                 let use_expert = settings.beta >= 1.0 || rng.random::<f32>() < settings.beta;
                 let row = &mut self.actions[slot * ad..(slot + 1) * ad];
                 if use_expert {
                     if let Some(e) = expert {
-                        e.act(self.envs.slot_obs(slot), row);
+                        e.act(
+                            self.envs.slot_obs(slot),
+                            episode_key(settings.round, j),
+                            row,
+                        );
                     }
                 } else if settings.mode == ActMode::Sample
                     && let Some(p) = policy.as_deref()
@@ -299,6 +306,7 @@ mod tests {
             beta: 1.0,
             mode: ActMode::Deterministic,
             record_rows: true,
+            round: 0,
         };
         let done = r
             .run(

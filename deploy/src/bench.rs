@@ -95,8 +95,8 @@ fn reacher_policy() -> anyhow::Result<Policy> {
 }
 
 /// Raw env steps per second on this thread, random actions.
-fn env_rate(seconds: f64) -> anyhow::Result<f64> {
-    let mut env = imitate_envs::make("reacher")?;
+fn env_rate(id: &str, seconds: f64) -> anyhow::Result<f64> {
+    let mut env = imitate_envs::make(id)?;
     let mut obs = vec![0.0; env.spec().obs_dim];
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut action = [0.0f32; 2];
@@ -146,6 +146,7 @@ fn actor_rate(seconds: f64, k: usize, beta: f32) -> anyhow::Result<f64> {
                 beta,
                 mode: ActMode::Sample,
                 record_rows: true,
+                round: 0,
             },
             Some(&mut policy),
             Some(expert.as_ref()),
@@ -231,7 +232,13 @@ fn label_rate(seconds: f64) -> anyhow::Result<f64> {
     let start = Instant::now();
     while start.elapsed().as_secs_f64() < seconds {
         for _ in 0..100 {
-            oracle.act_batch(&obs, 10, &mut labels, 2);
+            for (i, (o, a)) in obs
+                .chunks_exact(10)
+                .zip(labels.chunks_exact_mut(2))
+                .enumerate()
+            {
+                oracle.act(o, i as u64, a);
+            }
             n += 50;
         }
     }
@@ -543,7 +550,7 @@ pub fn run(which: &str, settings: &Settings) -> anyhow::Result<Vec<Figure>> {
     let mut figs = Vec::new();
     let (r, secs) = (settings.repeats(), settings.seconds());
     if want("env") {
-        let env = repeat(r, || env_rate(secs))?;
+        let env = repeat(r, || env_rate("reacher", secs))?;
         eprintln!("env: {env:.0} steps/s");
         figs.push(
             Figure::new(
@@ -559,6 +566,20 @@ pub fn run(which: &str, settings: &Settings) -> anyhow::Result<Vec<Figure>> {
             )
             .goal(">= 5x reference", env >= 5.0 * 32_000.0),
         );
+        for id in [
+            "pointmaze-umaze",
+            "pointmaze-medium",
+            "pointmaze-fork",
+            "pusher",
+        ] {
+            let rate = repeat(r, || env_rate(id, secs))?;
+            figs.push(Figure::new(
+                "env",
+                format!("{id} env steps/s, one core, random actions"),
+                "steps/s",
+                rate,
+            ));
+        }
         let actor = repeat(r, || actor_rate(secs, 8, 0.0))?;
         eprintln!("actor: {actor:.0} steps/s");
         figs.push(

@@ -185,6 +185,13 @@ async fn supervise(run: &RunDir) -> anyhow::Result<ExitCode> {
                     // The learner sent STOP; the others exit by themselves.
                     learner_done = true;
                     deadline.get_or_insert(Instant::now() + GRACE);
+                } else if !interrupted && status.code() == Some(EXIT_SIGNALLED as i32) {
+                    // A role stopped on SIGINT/SIGTERM before this process saw its own
+                    // (the terminal signals the whole group): the run is being stopped.
+                    interrupted = true;
+                    eprintln!("{} stopped by a signal: stopping every role ...", children[i].name);
+                    stop_all(&children);
+                    deadline = Some(Instant::now() + GRACE);
                 } else if interrupted || status.success() {
                     // Expected: stopping on a signal, or leaving after the learner's STOP
                     // (roles exit 0 only then; the learner may still be writing its files).

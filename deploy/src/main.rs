@@ -28,6 +28,7 @@ const EXAMPLES: &str = "Examples:
   imitate run configs/reacher-dagger.toml --actors 4
   imitate run configs/reacher-bc.toml --name bc-baseline --out runs
   imitate eval runs/bc-baseline/policy.safetensors --episodes 100
+  imitate eval --expert pointmaze-medium                # the oracle's own figures
   imitate envs
 
 Logs of every role go to <run dir>/logs/<role>.log (level from RUST_LOG, default info).";
@@ -69,7 +70,11 @@ enum Command {
     /// Evaluate a checkpoint in this process: success rate, returns, final distance.
     Eval {
         /// A policy.safetensors written by imitate.
-        checkpoint: PathBuf,
+        #[arg(required_unless_present = "expert", conflicts_with = "expert")]
+        checkpoint: Option<PathBuf>,
+        /// Evaluate the oracle expert of this env instead of a checkpoint.
+        #[arg(long, value_name = "ENV")]
+        expert: Option<String>,
         /// Number of evaluation episodes.
         #[arg(long, default_value_t = 100)]
         episodes: u32,
@@ -181,10 +186,18 @@ fn main() -> ExitCode {
         Command::Clean { run } => roles::clean(&run),
         Command::Eval {
             checkpoint,
+            expert,
             episodes,
             seed,
             envs,
-        } => roles::eval(&checkpoint, episodes, seed, envs).map(|_| ExitCode::SUCCESS),
+        } => roles::eval(
+            checkpoint.as_deref(),
+            expert.as_deref(),
+            episodes,
+            seed,
+            envs,
+        )
+        .map(|_| ExitCode::SUCCESS),
         Command::Envs => {
             roles::list_envs();
             Ok(ExitCode::SUCCESS)

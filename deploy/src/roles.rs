@@ -164,10 +164,32 @@ pub fn actor(dir: &Path, index: u32) -> anyhow::Result<ExitCode> {
 }
 
 /// `imitate eval`: runs episodes in this process with the deterministic policy.
-pub fn eval(checkpoint: &Path, episodes: u32, seed: u64, envs: usize) -> anyhow::Result<()> {
-    let mut policy = Policy::load(checkpoint, None)
-        .with_context(|| format!("cannot load {}", checkpoint.display()))?;
-    let env_id = policy.meta.env_id.clone();
+pub fn eval(
+    checkpoint: Option<&Path>,
+    expert: Option<&str>,
+    episodes: u32,
+    seed: u64,
+    envs: usize,
+) -> anyhow::Result<()> {
+    let (mut policy, oracle, env_id, what) = match (checkpoint, expert) {
+        (Some(path), _) => {
+            let p = Policy::load(path, None)
+                .with_context(|| format!("cannot load {}", path.display()))?;
+            let env = p.meta.env_id.clone();
+            let what = format!("{}: {}", path.display(), p.meta.describe());
+            (Some(p), None, env, what)
+        }
+        (None, Some(env)) => {
+            let oracle = imitate_expert::oracle_for(env)?;
+            (
+                None,
+                Some(oracle),
+                env.to_owned(),
+                format!("oracle expert of {env}"),
+            )
+        }
+        (None, None) => anyhow::bail!("give a checkpoint or --expert ENV"),
+    };
     let mut rollout = imitate_actor::Rollout::new(&env_id, envs.clamp(1, 1024))?;
     let spec = rollout.spec().clone();
     let ids: Vec<u32> = (0..episodes).collect();
@@ -178,24 +200,31 @@ pub fn eval(checkpoint: &Path, episodes: u32, seed: u64, envs: usize) -> anyhow:
         &ids,
         imitate_actor::RolloutSettings {
             seed: imitate_protocol::seeds::eval_seed(seed),
-            beta: 0.0,
+            beta: if oracle.is_some() { 1.0 } else { 0.0 },
             mode: ActMode::Deterministic,
             record_rows: false,
+            round: 0,
         },
-        Some(&mut policy),
-        None,
+        policy.as_mut(),
+        oracle.as_deref(),
         |_| true,
         |rec| match rec.error {
-            None => results.push((rec.end.episode_return, rec.end.final_distance)),
+            None => results.push((
+                rec.end.episode_return,
+                rec.end.final_distance,
+                rec.end.blocked,
+            )),
             Some(_) => failed += 1,
         },
     )?;
     let s = imitate_envs::EvalSummary::new(&spec, &results, failed);
-    println!("{}: {}", checkpoint.display(), policy.meta.describe());
-    println!(
-        "  weights version {}, trained after round {}",
-        policy.meta.weights_version, policy.meta.round
-    );
+    println!("{what}");
+    if let Some(p) = &policy {
+        println!(
+            "  weights version {}, trained after round {}",
+            p.meta.weights_version, p.meta.round
+        );
+    }
     println!("  episodes               {}", s.episodes);
     println!(
         "  success rate           {:.2}  (final distance < {})",
@@ -214,6 +243,14 @@ pub fn eval(checkpoint: &Path, episodes: u32, seed: u64, envs: usize) -> anyhow:
         "  final distance to goal {:.4} ± {:.4}",
         s.final_distance_mean, s.final_distance_std
     );
+    if spec.id.starts_with("pointmaze-fork") {
+        println!(
+            "  ended against the wall between the routes {:.2}",
+            s.blocked_rate
+        );
+    } else if s.blocked_rate > 0.0 {
+        println!("  ended blocked against a wall  {:.2}", s.blocked_rate);
+    }
     if s.failed > 0 {
         println!(
             "  failed episodes        {} (non-finite action or state)",

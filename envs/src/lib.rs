@@ -10,6 +10,8 @@
 //!
 //! This crate knows nothing of processes, policies or the wire.
 
+pub mod maze;
+pub mod pusher;
 pub mod reacher;
 mod vec_env;
 
@@ -70,6 +72,8 @@ pub struct StepInfo {
     pub success: bool,
     /// Number of action components that were outside the bounds and got clipped.
     pub clipped: u32,
+    /// The effector is pressed against an obstacle (per-env meaning, in its spec).
+    pub blocked: bool,
 }
 
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -114,11 +118,55 @@ pub struct EnvEntry {
 }
 
 /// Every env this build knows.
-pub const REGISTRY: &[EnvEntry] = &[EnvEntry {
-    id: reacher::ID,
-    make: || Box::new(reacher::Reacher::new()),
-    spec: reacher::spec,
-}];
+pub const REGISTRY: &[EnvEntry] = &[
+    EnvEntry {
+        id: reacher::ID,
+        make: || Box::new(reacher::Reacher::new()),
+        spec: reacher::spec,
+    },
+    EnvEntry {
+        id: "pointmaze-umaze",
+        make: || Box::new(maze::PointMaze::new(&maze::UMAZE, false)),
+        spec: || maze::UMAZE.spec(false),
+    },
+    EnvEntry {
+        id: "pointmaze-umaze-dense",
+        make: || Box::new(maze::PointMaze::new(&maze::UMAZE, true)),
+        spec: || maze::UMAZE.spec(true),
+    },
+    EnvEntry {
+        id: "pointmaze-medium",
+        make: || Box::new(maze::PointMaze::new(&maze::MEDIUM, false)),
+        spec: || maze::MEDIUM.spec(false),
+    },
+    EnvEntry {
+        id: "pointmaze-medium-dense",
+        make: || Box::new(maze::PointMaze::new(&maze::MEDIUM, true)),
+        spec: || maze::MEDIUM.spec(true),
+    },
+    EnvEntry {
+        id: "pointmaze-fork",
+        make: || Box::new(maze::PointMaze::new(&maze::FORK, false)),
+        spec: || maze::FORK.spec(false),
+    },
+    EnvEntry {
+        id: "pointmaze-fork-dense",
+        make: || Box::new(maze::PointMaze::new(&maze::FORK, true)),
+        spec: || maze::FORK.spec(true),
+    },
+    EnvEntry {
+        id: pusher::ID,
+        make: || Box::new(pusher::Pusher::new()),
+        spec: pusher::spec,
+    },
+];
+
+/// The maze layout of a `pointmaze-*` id (for planners and analysis).
+pub fn maze_layout(id: &str) -> Option<&'static maze::Layout> {
+    [&maze::UMAZE, &maze::MEDIUM, &maze::FORK]
+        .into_iter()
+        .find(|l| id == l.name || id.strip_suffix("-dense") == Some(l.name))
+}
 
 fn known_ids() -> String {
     REGISTRY.iter().map(|e| e.id).collect::<Vec<_>>().join(", ")
@@ -213,11 +261,15 @@ pub struct EvalSummary {
     pub final_distance_std: f64,
     /// Episodes that ended in an error (non-finite action or state).
     pub failed: usize,
+    /// Fraction that ended blocked against an obstacle (`info.blocked`; for
+    /// pointmaze-fork: against the wall between the routes).
+    pub blocked_rate: f64,
 }
 
 impl EvalSummary {
-    /// `(return, final distance)` per finished episode; `failed` counts the others.
-    pub fn new(spec: &EnvSpec, episodes: &[(f32, f32)], failed: usize) -> Self {
+    /// `(return, final distance, ended blocked)` per finished episode; `failed` counts
+    /// the others.
+    pub fn new(spec: &EnvSpec, episodes: &[(f32, f32, bool)], failed: usize) -> Self {
         let n = episodes.len();
         let mean_std = |xs: &mut dyn Iterator<Item = f64>| {
             let v: Vec<f64> = xs.collect();
@@ -249,6 +301,7 @@ impl EvalSummary {
             final_distance_mean,
             final_distance_std,
             failed,
+            blocked_rate: episodes.iter().filter(|e| e.2).count() as f64 / total,
         }
     }
 }

@@ -285,6 +285,7 @@ impl Env for Reacher {
                 distance,
                 success: distance < SUCCESS_RADIUS,
                 clipped,
+                blocked: false,
             },
         })
     }

@@ -12,6 +12,8 @@ pub struct EpisodeEnd {
     pub success: bool,
     /// Action components clipped over the episode.
     pub clipped: u32,
+    /// The last step's `info.blocked`.
+    pub blocked: bool,
 }
 
 struct Slot {
@@ -138,6 +140,7 @@ impl VecEnv {
                             final_distance: out.info.distance,
                             success: out.info.success,
                             clipped: slot.clipped,
+                            blocked: out.info.blocked,
                         });
                     }
                     self.outcomes[i] = Some(out);

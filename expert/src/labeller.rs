@@ -13,7 +13,7 @@ use imitate_protocol::messages::{
 use imitate_protocol::{WaitOutcome, Wire, WireError};
 use tracing::{info, warn};
 
-use crate::{ExpertError, oracle_for};
+use crate::{ExpertError, episode_key, oracle_for};
 
 #[derive(Debug, thiserror::Error)]
 pub enum LabellerError {
@@ -91,7 +91,7 @@ pub fn run(
                             *dropped.entry((h.actor, h.round)).or_default() += 1;
                             continue;
                         }
-                        oracle.act(obs, &mut label);
+                        oracle.act(obs, episode_key(h.round, tl.episode(row)), &mut label);
                         if !label.iter().all(|x| x.is_finite()) {
                             summary.dropped_non_finite_label += 1;
                             *dropped.entry((h.actor, h.round)).or_default() += 1;

@@ -6,22 +6,25 @@
 //! - [`labeller`]: the `imitate expert` role: transitions in, labelled rows out.
 
 pub mod labeller;
+pub mod maze;
+pub mod pusher;
 pub mod reacher;
 
 /// An expert that labels observations.
+///
+/// `episode` identifies the episode the observation belongs to ([`episode_key`]); an
+/// oracle that must make one random choice per episode (the fork maze's route) derives
+/// it from this key, so the actor executing the expert and the labeller relabelling the
+/// same state agree. Oracles without such a choice ignore it.
 pub trait Oracle: Send {
     /// Writes the expert action for `obs` into `action`.
-    fn act(&self, obs: &[f32], action: &mut [f32]);
+    fn act(&self, obs: &[f32], episode: u64, action: &mut [f32]);
+}
 
-    /// Labels a batch of rows: `obs` is `[n * obs_dim]`, `actions` is `[n * act_dim]`.
-    fn act_batch(&self, obs: &[f32], obs_dim: usize, actions: &mut [f32], act_dim: usize) {
-        for (o, a) in obs
-            .chunks_exact(obs_dim)
-            .zip(actions.chunks_exact_mut(act_dim))
-        {
-            self.act(o, a);
-        }
-    }
+/// The key of episode `episode` of DAgger round `round`, as both actors and labellers
+/// compute it.
+pub fn episode_key(round: u32, episode: u32) -> u64 {
+    ((round as u64) << 32) | episode as u64
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -34,6 +37,10 @@ pub enum ExpertError {
 pub fn oracle_for(env_id: &str) -> Result<Box<dyn Oracle>, ExpertError> {
     match env_id {
         imitate_envs::reacher::ID => Ok(Box::new(reacher::ReacherOracle::default())),
-        other => Err(ExpertError::NoOracle(other.to_owned())),
+        imitate_envs::pusher::ID => Ok(Box::new(pusher::PusherOracle::default())),
+        other => match imitate_envs::maze_layout(other) {
+            Some(layout) => Ok(Box::new(maze::MazeOracle::new(layout))),
+            None => Err(ExpertError::NoOracle(other.to_owned())),
+        },
     }
 }

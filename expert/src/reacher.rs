@@ -36,7 +36,7 @@ pub fn inverse_kinematics(x: f32, y: f32) -> [f32; 2] {
 }
 
 impl Oracle for ReacherOracle {
-    fn act(&self, obs: &[f32], action: &mut [f32]) {
+    fn act(&self, obs: &[f32], _episode: u64, action: &mut [f32]) {
         let q = [obs[2].atan2(obs[0]), obs[3].atan2(obs[1])];
         let qd = [obs[6], obs[7]];
         let goal = inverse_kinematics(obs[4], obs[5]);
@@ -74,7 +74,7 @@ mod tests {
         for seed in 0..100 {
             env.reset(10_000 + seed, &mut obs);
             loop {
-                oracle.act(&obs, &mut act);
+                oracle.act(&obs, 0, &mut act);
                 let out = env.step(&act, &mut obs).unwrap();
                 if out.done() {
                     successes += out.info.success as u32;

@@ -34,7 +34,7 @@ pub struct RoundRecord {
 pub const HEADER: &str = "round,beta,samples,wall_seconds,collect_seconds,train_seconds,eval_seconds,\
 train_loss,validation_loss,train_samples_per_second,rollout_return,test_return_mean,test_return_std,\
 test_return_success_mean,success_rate,success_rate_loose,final_distance_mean,final_distance_std,\
-eval_episodes,eval_failed,rows_produced,rows_labelled,rows_stored,rows_dropped,\
+eval_episodes,eval_failed,eval_blocked_rate,rows_produced,rows_labelled,rows_stored,rows_dropped,\
 rows_dropped_by_expert,rows_dropped_stale,weights_version";
 
 impl RoundRecord {
@@ -42,7 +42,7 @@ impl RoundRecord {
         let e = &self.eval;
         let r = &self.rows;
         format!(
-            "{},{:.3},{},{:.3},{:.3},{:.3},{:.3},{:.6},{:.6},{:.0},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{:.5},{},{},{},{},{},{},{},{},{}",
+            "{},{:.3},{},{:.3},{:.3},{:.3},{:.3},{:.6},{:.6},{:.0},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{:.5},{},{},{:.4},{},{},{},{},{},{},{}",
             self.round,
             self.beta,
             self.samples,
@@ -63,6 +63,7 @@ impl RoundRecord {
             e.final_distance_std,
             e.episodes,
             e.failed,
+            e.blocked_rate,
             r.produced,
             r.labelled,
             r.stored,

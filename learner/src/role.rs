@@ -286,7 +286,7 @@ impl Learner<'_> {
                 }
                 match r.kind {
                     report_kind::EPISODE if r.error == 0 => {
-                        results.push((r.episode_return, r.final_distance))
+                        results.push((r.episode_return, r.final_distance, r.blocked != 0))
                     }
                     report_kind::EPISODE => failed += 1,
                     report_kind::DONE => {

@@ -1,0 +1,437 @@
+//! `pointmaze-*`: a force-actuated ball in a maze of unit cells, after the D4RL /
+//! Gymnasium-Robotics point mazes, on rapier2d.
+//!
+//! Spec (shared by every layout):
+//!
+//! - **Maze**: unit cells, `#` a static wall, `.` free; cell `(row, col)` has its centre at
+//!   `x = col - (cols - 1) / 2`, `y = (rows - 1) / 2 - row`. Walls are merged per row into
+//!   boxes, so the ball slides along them without catching on seams.
+//! - **Ball**: radius 0.1, mass 1 kg, linear damping 2 s^-1 (rolling friction), no
+//!   gravity (top-down); continuous collision detection on, so it cannot tunnel.
+//! - **Action** (2): force in [-1, 1]^2, scaled by 5 N. Out-of-bound actions are clipped
+//!   and counted; NaN is an error.
+//! - **Time**: physics dt 0.02 s, frame skip 2, so one step is 0.04 s.
+//! - **Observation** (6): ball x, y, ball vx, vy, goal x, goal y.
+//! - **Reset**: start and goal cells drawn uniformly from the free cells (distinct), or
+//!   fixed by the layout (`pointmaze-fork`); positions are cell centres plus uniform
+//!   noise in +-0.25 on each axis; the ball starts at rest.
+//! - **Reward**: sparse (1 on reaching the goal, else 0), or dense (`-dense` ids:
+//!   `exp(-distance)` per step).
+//! - **Success / termination**: the episode terminates, successfully, when the ball's
+//!   centre is within 0.45 of the goal; otherwise it is truncated at the layout's limit.
+//! - **Blocked** (`info.blocked`): the ball touches a wall; for `pointmaze-fork` only the
+//!   wall between the two routes counts.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rapier2d::prelude::*;
+
+use crate::{Env, EnvError, EnvSpec, StepInfo, StepOutcome, clip_action};
+
+pub const BALL_RADIUS: f32 = 0.1;
+pub const FORCE: f32 = 5.0;
+pub const DAMPING: f32 = 2.0;
+pub const PHYSICS_DT: f32 = 0.02;
+pub const FRAME_SKIP: u32 = 2;
+pub const SUCCESS_RADIUS: f32 = 0.45;
+pub const RESET_NOISE: f32 = 0.25;
+pub const OBS_DIM: usize = 6;
+
+/// A maze: its cells, episode limit, and optionally fixed start and goal cells.
+#[derive(Debug)]
+pub struct Layout {
+    pub name: &'static str,
+    pub rows: &'static [&'static str],
+    pub max_steps: u32,
+    pub start: Option<(usize, usize)>,
+    pub goal: Option<(usize, usize)>,
+    /// For the fork: the wall cells between the routes (`blocked` counts only these).
+    pub divider: &'static [(usize, usize)],
+}
+
+pub const UMAZE: Layout = Layout {
+    name: "pointmaze-umaze",
+    rows: &["#####", "#...#", "###.#", "#...#", "#####"],
+    max_steps: 300,
+    start: None,
+    goal: None,
+    divider: &[],
+};
+
+pub const MEDIUM: Layout = Layout {
+    name: "pointmaze-medium",
+    rows: &[
+        "########", "#..##..#", "#..#...#", "##...###", "#..#...#", "#.#..#.#", "#...#..#",
+        "########",
+    ],
+    max_steps: 600,
+    start: None,
+    goal: None,
+    divider: &[],
+};
+
+/// Two equally short routes (9 cells each) around a central block. The ball starts at
+/// the top of a corridor that leads straight down to a T-junction above the block, so
+/// the route is chosen only at the junction, where the state does not reveal it.
+pub const FORK: Layout = Layout {
+    name: "pointmaze-fork",
+    rows: &[
+        "#######", "###.###", "###.###", "#.....#", "#.###.#", "#.###.#", "#.....#", "#######",
+    ],
+    max_steps: 300,
+    start: Some((1, 3)),
+    goal: Some((6, 3)),
+    divider: &[(4, 2), (4, 3), (4, 4), (5, 2), (5, 3), (5, 4)],
+};
+
+impl Layout {
+    pub fn height(&self) -> usize {
+        self.rows.len()
+    }
+
+    pub fn width(&self) -> usize {
+        self.rows[0].len()
+    }
+
+    pub fn is_wall(&self, r: usize, c: usize) -> bool {
+        self.rows[r].as_bytes()[c] == b'#'
+    }
+
+    pub fn free_cells(&self) -> Vec<(usize, usize)> {
+        (0..self.height())
+            .flat_map(|r| (0..self.width()).map(move |c| (r, c)))
+            .filter(|&(r, c)| !self.is_wall(r, c))
+            .collect()
+    }
+
+    pub fn centre(&self, (r, c): (usize, usize)) -> [f32; 2] {
+        [
+            c as f32 - (self.width() as f32 - 1.0) / 2.0,
+            (self.height() as f32 - 1.0) / 2.0 - r as f32,
+        ]
+    }
+
+    /// The cell containing point `(x, y)` (clamped to the grid).
+    pub fn cell_of(&self, x: f32, y: f32) -> (usize, usize) {
+        let c = (x + (self.width() as f32 - 1.0) / 2.0).round();
+        let r = ((self.height() as f32 - 1.0) / 2.0 - y).round();
+        (
+            (r.max(0.0) as usize).min(self.height() - 1),
+            (c.max(0.0) as usize).min(self.width() - 1),
+        )
+    }
+
+    /// Distance from `(x, y)` to the nearest point of wall cell `(r, c)`.
+    pub fn distance_to_cell(&self, x: f32, y: f32, cell: (usize, usize)) -> f32 {
+        let [cx, cy] = self.centre(cell);
+        let dx = ((x - cx).abs() - 0.5).max(0.0);
+        let dy = ((y - cy).abs() - 0.5).max(0.0);
+        dx.hypot(dy)
+    }
+
+    pub fn spec(&self, dense: bool) -> EnvSpec {
+        EnvSpec {
+            id: if dense {
+                dense_id(self.name)
+            } else {
+                self.name
+            },
+            obs_dim: OBS_DIM,
+            act_dim: 2,
+            action_low: vec![-1.0; 2],
+            action_high: vec![1.0; 2],
+            step_dt: PHYSICS_DT * FRAME_SKIP as f32,
+            frame_skip: FRAME_SKIP,
+            max_episode_steps: self.max_steps,
+            success_radius: SUCCESS_RADIUS,
+            loose_success_radius: 1.0,
+            reward: if dense {
+                "exp(-distance to goal) per step"
+            } else {
+                "1 on reaching the goal (distance < 0.45), else 0"
+            },
+            observation: "ball x, y, ball vx, vy, goal x, goal y",
+        }
+    }
+}
+
+fn dense_id(name: &str) -> &'static str {
+    match name {
+        "pointmaze-umaze" => "pointmaze-umaze-dense",
+        "pointmaze-medium" => "pointmaze-medium-dense",
+        _ => "pointmaze-fork-dense",
+    }
+}
+
+/// The point-maze env on one layout; see the module docs for its spec.
+pub struct PointMaze {
+    layout: &'static Layout,
+    spec: EnvSpec,
+    dense: bool,
+    world: Option<(PhysicsWorld, RigidBodyHandle)>,
+    goal: [f32; 2],
+    steps: u32,
+    clipped: [f32; 2],
+}
+
+impl PointMaze {
+    pub fn new(layout: &'static Layout, dense: bool) -> Self {
+        Self {
+            spec: layout.spec(dense),
+            layout,
+            dense,
+            world: None,
+            goal: [0.0; 2],
+            steps: 0,
+            clipped: [0.0; 2],
+        }
+    }
+
+    pub fn layout(&self) -> &'static Layout {
+        self.layout
+    }
+
+    fn build(&self, start: [f32; 2]) -> (PhysicsWorld, RigidBodyHandle) {
+        let mut world = PhysicsWorld::new();
+        world.gravity = Vector::ZERO;
+        world.integration_parameters.dt = PHYSICS_DT;
+        let l = self.layout;
+        for r in 0..l.height() {
+            let mut c = 0;
+            while c < l.width() {
+                if !l.is_wall(r, c) {
+                    c += 1;
+                    continue;
+                }
+                let first = c;
+                while c < l.width() && l.is_wall(r, c) {
+                    c += 1;
+                }
+                let [x0, y] = l.centre((r, first));
+                let len = (c - first) as f32;
+                world.insert_collider(
+                    ColliderBuilder::cuboid(len / 2.0, 0.5)
+                        .translation(Vector::new(x0 - 0.5 + len / 2.0, y))
+                        .friction(0.0),
+                    None,
+                );
+            }
+        }
+        let (ball, _) = world.insert(
+            RigidBodyBuilder::dynamic()
+                .translation(Vector::new(start[0], start[1]))
+                .linear_damping(DAMPING)
+                .lock_rotations()
+                .ccd_enabled(true)
+                .can_sleep(false),
+            ColliderBuilder::ball(BALL_RADIUS)
+                .density(1.0 / (std::f32::consts::PI * BALL_RADIUS * BALL_RADIUS))
+                .friction(0.0)
+                .restitution(0.0),
+        );
+        (world, ball)
+    }
+
+    fn observe(&self, world: &PhysicsWorld, ball: RigidBodyHandle, obs: &mut [f32]) -> f32 {
+        let b = &world.bodies[ball];
+        let (p, v) = (b.translation(), b.linvel());
+        obs[..OBS_DIM].copy_from_slice(&[p.x, p.y, v.x, v.y, self.goal[0], self.goal[1]]);
+        (p.x - self.goal[0]).hypot(p.y - self.goal[1])
+    }
+
+    fn blocked(&self, x: f32, y: f32) -> bool {
+        let near = |cell| self.layout.distance_to_cell(x, y, cell) < BALL_RADIUS + 0.02;
+        if !self.layout.divider.is_empty() {
+            return self.layout.divider.iter().any(|&c| near(c));
+        }
+        let (r, c) = self.layout.cell_of(x, y);
+        (r.saturating_sub(1)..=(r + 1).min(self.layout.height() - 1))
+            .flat_map(|rr| {
+                (c.saturating_sub(1)..=(c + 1).min(self.layout.width() - 1)).map(move |cc| (rr, cc))
+            })
+            .any(|cell| self.layout.is_wall(cell.0, cell.1) && near(cell))
+    }
+}
+
+impl Env for PointMaze {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn reset(&mut self, seed: u64, obs: &mut [f32]) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let free = self.layout.free_cells();
+        let start_cell = self
+            .layout
+            .start
+            .unwrap_or_else(|| free[rng.random_range(0..free.len())]);
+        let goal_cell = self.layout.goal.unwrap_or_else(|| {
+            loop {
+                let g = free[rng.random_range(0..free.len())];
+                if g != start_cell {
+                    break g;
+                }
+            }
+        });
+        let mut jitter = |p: [f32; 2]| {
+            [
+                p[0] + rng.random_range(-RESET_NOISE..RESET_NOISE),
+                p[1] + rng.random_range(-RESET_NOISE..RESET_NOISE),
+            ]
+        };
+        let start = jitter(self.layout.centre(start_cell));
+        self.goal = jitter(self.layout.centre(goal_cell));
+        let (world, ball) = self.build(start);
+        self.observe(&world, ball, obs);
+        self.world = Some((world, ball));
+        self.steps = 0;
+    }
+
+    fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Result<StepOutcome, EnvError> {
+        let clipped = clip_action(&self.spec, action, &mut self.clipped)?;
+        let a = self.clipped;
+        let Some((mut world, ball)) = self.world.take() else {
+            return Err(EnvError::NotRunning { env: self.spec.id });
+        };
+        for _ in 0..FRAME_SKIP {
+            let b = &mut world.bodies[ball];
+            b.reset_forces(false);
+            b.add_force(Vector::new(a[0] * FORCE, a[1] * FORCE), false);
+            world.step();
+        }
+        self.steps += 1;
+        let distance = self.observe(&world, ball, obs);
+        if !obs[..OBS_DIM].iter().all(|x| x.is_finite()) {
+            return Err(EnvError::NonFiniteState {
+                env: self.spec.id,
+                step: self.steps,
+            });
+        }
+        let success = distance < SUCCESS_RADIUS;
+        let truncated = !success && self.steps >= self.layout.max_steps;
+        let reward = if self.dense {
+            (-distance).exp()
+        } else {
+            success as u8 as f32
+        };
+        let blocked = self.blocked(obs[0], obs[1]);
+        if !(success || truncated) {
+            self.world = Some((world, ball));
+        }
+        Ok(StepOutcome {
+            reward,
+            terminated: success,
+            truncated,
+            info: StepInfo {
+                distance,
+                success,
+                clipped,
+                blocked,
+            },
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rollout(layout: &'static Layout, seed: u64) -> Vec<f32> {
+        let mut env = PointMaze::new(layout, false);
+        let mut obs = [0.0; OBS_DIM];
+        env.reset(seed, &mut obs);
+        let mut trace = obs.to_vec();
+        for t in 0..100 {
+            let a = [((t as f32) * 0.21).sin(), ((t as f32) * 0.13).cos()];
+            let out = env.step(&a, &mut obs).unwrap();
+            trace.extend_from_slice(&obs);
+            if out.done() {
+                break;
+            }
+        }
+        trace
+    }
+
+    #[test]
+    fn same_seed_same_trajectory() {
+        for layout in [&UMAZE, &MEDIUM, &FORK] {
+            assert_eq!(rollout(layout, 5), rollout(layout, 5));
+            assert_ne!(rollout(layout, 5), rollout(layout, 6));
+        }
+    }
+
+    /// Full-force actions, switching often, never put the ball inside a wall.
+    #[test]
+    fn the_ball_never_passes_through_a_wall() {
+        for layout in [&UMAZE, &MEDIUM, &FORK] {
+            let walls: Vec<(usize, usize)> = (0..layout.height())
+                .flat_map(|r| (0..layout.width()).map(move |c| (r, c)))
+                .filter(|&(r, c)| layout.is_wall(r, c))
+                .collect();
+            let mut env = PointMaze::new(layout, false);
+            let mut obs = [0.0; OBS_DIM];
+            let mut rng = ChaCha8Rng::seed_from_u64(1);
+            let mut worst = f32::INFINITY;
+            for seed in 0..40 {
+                env.reset(seed, &mut obs);
+                let mut a = [1.0f32, 1.0];
+                for t in 0..layout.max_steps {
+                    if t % 7 == 0 {
+                        a = [
+                            if rng.random::<bool>() { 1.0 } else { -1.0 },
+                            if rng.random::<bool>() { 1.0 } else { -1.0 },
+                        ];
+                    }
+                    let out = env.step(&a, &mut obs).unwrap();
+                    for &w in &walls {
+                        worst = worst.min(layout.distance_to_cell(obs[0], obs[1], w));
+                    }
+                    if out.done() {
+                        break;
+                    }
+                }
+            }
+            // Penetration may be a little under the radius (soft contacts), never through.
+            assert!(
+                worst > BALL_RADIUS * 0.5,
+                "{}: ball centre {worst} from a wall",
+                layout.name
+            );
+        }
+    }
+
+    #[test]
+    fn reset_draws_distinct_free_cells() {
+        let mut env = PointMaze::new(&MEDIUM, true);
+        let mut obs = [0.0; OBS_DIM];
+        for seed in 0..50 {
+            env.reset(seed, &mut obs);
+            let s = MEDIUM.cell_of(obs[0], obs[1]);
+            let g = MEDIUM.cell_of(obs[4], obs[5]);
+            assert!(!MEDIUM.is_wall(s.0, s.1) && !MEDIUM.is_wall(g.0, g.1));
+            assert_ne!(s, g);
+            assert_eq!(&obs[2..4], &[0.0, 0.0]);
+        }
+    }
+
+    #[test]
+    fn reaching_the_goal_terminates_with_success() {
+        let mut env = PointMaze::new(&UMAZE, false);
+        let mut obs = [0.0; OBS_DIM];
+        env.reset(3, &mut obs);
+        // Push straight at the goal; in the U-maze some seeds have a straight line.
+        let mut done = None;
+        for _ in 0..300 {
+            let (dx, dy) = (obs[4] - obs[0], obs[5] - obs[1]);
+            let n = dx.hypot(dy).max(1e-6);
+            let out = env.step(&[dx / n, dy / n], &mut obs).unwrap();
+            if out.done() {
+                done = Some(out);
+                break;
+            }
+        }
+        let out = done.unwrap();
+        assert_eq!(out.terminated, out.info.success);
+        assert_eq!(out.reward, out.info.success as u8 as f32);
+    }
+}

@@ -1,0 +1,291 @@
+//! `pusher`: a force-controlled disk must push a puck onto a goal on a table, on rapier2d.
+//!
+//! Spec:
+//!
+//! - **Table**: the square [-1, 1]^2 seen from above (no gravity), bounded by walls; table
+//!   friction is modelled as linear damping: 4 s^-1 on the pusher, 3 s^-1 on the puck.
+//! - **Pusher**: disk of radius 0.05 m and 1 kg; **puck**: disk of radius 0.05 m and
+//!   0.5 kg; neither rotates; contact friction 0.2, no restitution; CCD on both.
+//! - **Action** (2): force on the pusher in [-1, 1]^2, scaled by 3 N; out-of-bound actions
+//!   are clipped and counted; NaN is an error.
+//! - **Time**: physics dt 0.02 s, frame skip 2 (0.04 s per step); 200 steps per episode,
+//!   never terminated early.
+//! - **Observation** (10): pusher x, y, vx, vy, puck x, y, vx, vy, goal x, goal y.
+//! - **Reset**: puck uniform in [-0.4, 0.4]^2, goal uniform in [-0.6, 0.6]^2 at least
+//!   0.3 from the puck, pusher uniform in [-0.6, 0.6]^2 at least 0.2 from the puck; all at rest.
+//! - **Reward**: -|puck - goal| - 0.1 |pusher - puck| per step.
+//! - **Figure of merit**: the final puck-goal distance; success when it is below 0.05 m
+//!   (evaluation also reports the looser 0.1 m).
+//! - **Blocked** (`info.blocked`): the puck touches a table wall.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rapier2d::prelude::*;
+
+use crate::{Env, EnvError, EnvSpec, StepInfo, StepOutcome, clip_action};
+
+pub const ID: &str = "pusher";
+pub const PUSHER_RADIUS: f32 = 0.05;
+pub const PUCK_RADIUS: f32 = 0.05;
+pub const FORCE: f32 = 3.0;
+pub const PUSHER_DAMPING: f32 = 4.0;
+pub const PUCK_DAMPING: f32 = 3.0;
+pub const HALF_TABLE: f32 = 1.0;
+pub const PHYSICS_DT: f32 = 0.02;
+pub const FRAME_SKIP: u32 = 2;
+pub const MAX_STEPS: u32 = 200;
+pub const SUCCESS_RADIUS: f32 = 0.05;
+pub const OBS_DIM: usize = 10;
+
+pub fn spec() -> EnvSpec {
+    EnvSpec {
+        id: ID,
+        obs_dim: OBS_DIM,
+        act_dim: 2,
+        action_low: vec![-1.0; 2],
+        action_high: vec![1.0; 2],
+        step_dt: PHYSICS_DT * FRAME_SKIP as f32,
+        frame_skip: FRAME_SKIP,
+        max_episode_steps: MAX_STEPS,
+        success_radius: SUCCESS_RADIUS,
+        loose_success_radius: 0.1,
+        reward: "-|puck - goal| - 0.1 |pusher - puck| per step",
+        observation: "pusher x, y, vx, vy, puck x, y, vx, vy, goal x, goal y",
+    }
+}
+
+struct Table {
+    world: PhysicsWorld,
+    pusher: RigidBodyHandle,
+    puck: RigidBodyHandle,
+}
+
+/// The pusher env; see the module docs for its spec.
+pub struct Pusher {
+    spec: EnvSpec,
+    table: Option<Table>,
+    goal: [f32; 2],
+    steps: u32,
+    clipped: [f32; 2],
+}
+
+impl Default for Pusher {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+fn disk(at: [f32; 2], radius: f32, mass: f32, damping: f32) -> (RigidBodyBuilder, ColliderBuilder) {
+    (
+        RigidBodyBuilder::dynamic()
+            .translation(Vector::new(at[0], at[1]))
+            .linear_damping(damping)
+            .lock_rotations()
+            .ccd_enabled(true)
+            .can_sleep(false),
+        ColliderBuilder::ball(radius)
+            .density(mass / (std::f32::consts::PI * radius * radius))
+            .friction(0.2)
+            .restitution(0.0),
+    )
+}
+
+impl Pusher {
+    pub fn new() -> Self {
+        Self {
+            spec: spec(),
+            table: None,
+            goal: [0.0; 2],
+            steps: 0,
+            clipped: [0.0; 2],
+        }
+    }
+
+    fn build(pusher_at: [f32; 2], puck_at: [f32; 2]) -> Table {
+        let mut world = PhysicsWorld::new();
+        world.gravity = Vector::ZERO;
+        world.integration_parameters.dt = PHYSICS_DT;
+        world.integration_parameters.length_unit = 0.1;
+        let (h, t) = (HALF_TABLE, 0.5);
+        for (x, y, hx, hy) in [
+            (0.0, h + t, h + 2.0 * t, t),
+            (0.0, -h - t, h + 2.0 * t, t),
+            (h + t, 0.0, t, h),
+            (-h - t, 0.0, t, h),
+        ] {
+            world.insert_collider(
+                ColliderBuilder::cuboid(hx, hy)
+                    .translation(Vector::new(x, y))
+                    .friction(0.0),
+                None,
+            );
+        }
+        let (b, c) = disk(pusher_at, PUSHER_RADIUS, 1.0, PUSHER_DAMPING);
+        let (pusher, _) = world.insert(b, c);
+        let (b, c) = disk(puck_at, PUCK_RADIUS, 0.5, PUCK_DAMPING);
+        let (puck, _) = world.insert(b, c);
+        Table {
+            world,
+            pusher,
+            puck,
+        }
+    }
+
+    fn observe(&self, t: &Table, obs: &mut [f32]) -> (f32, f32) {
+        let (p, pv) = (
+            t.world.bodies[t.pusher].translation(),
+            t.world.bodies[t.pusher].linvel(),
+        );
+        let (q, qv) = (
+            t.world.bodies[t.puck].translation(),
+            t.world.bodies[t.puck].linvel(),
+        );
+        obs[..OBS_DIM].copy_from_slice(&[
+            p.x,
+            p.y,
+            pv.x,
+            pv.y,
+            q.x,
+            q.y,
+            qv.x,
+            qv.y,
+            self.goal[0],
+            self.goal[1],
+        ]);
+        (
+            (q.x - self.goal[0]).hypot(q.y - self.goal[1]),
+            (p.x - q.x).hypot(p.y - q.y),
+        )
+    }
+}
+
+impl Env for Pusher {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn reset(&mut self, seed: u64, obs: &mut [f32]) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut point = |r: f32| [rng.random_range(-r..r), rng.random_range(-r..r)];
+        let dist = |a: [f32; 2], b: [f32; 2]| (a[0] - b[0]).hypot(a[1] - b[1]);
+        let puck = point(0.4);
+        let goal = loop {
+            let g = point(0.6);
+            if dist(g, puck) >= 0.3 {
+                break g;
+            }
+        };
+        let pusher = loop {
+            let p = point(0.6);
+            if dist(p, puck) >= 0.2 {
+                break p;
+            }
+        };
+        self.goal = goal;
+        let table = Self::build(pusher, puck);
+        self.observe(&table, obs);
+        self.table = Some(table);
+        self.steps = 0;
+    }
+
+    fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Result<StepOutcome, EnvError> {
+        let clipped = clip_action(&self.spec, action, &mut self.clipped)?;
+        let a = self.clipped;
+        let Some(mut t) = self.table.take() else {
+            return Err(EnvError::NotRunning { env: ID });
+        };
+        for _ in 0..FRAME_SKIP {
+            let b = &mut t.world.bodies[t.pusher];
+            b.reset_forces(false);
+            b.add_force(Vector::new(a[0] * FORCE, a[1] * FORCE), false);
+            t.world.step();
+        }
+        self.steps += 1;
+        let (distance, reach) = self.observe(&t, obs);
+        if !obs[..OBS_DIM].iter().all(|x| x.is_finite()) {
+            return Err(EnvError::NonFiniteState {
+                env: ID,
+                step: self.steps,
+            });
+        }
+        let blocked = obs[4].abs().max(obs[5].abs()) > HALF_TABLE - PUCK_RADIUS - 0.01;
+        let truncated = self.steps >= MAX_STEPS;
+        if !truncated {
+            self.table = Some(t);
+        }
+        Ok(StepOutcome {
+            reward: -distance - 0.1 * reach,
+            terminated: false,
+            truncated,
+            info: StepInfo {
+                distance,
+                success: distance < SUCCESS_RADIUS,
+                clipped,
+                blocked,
+            },
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rollout(seed: u64) -> Vec<f32> {
+        let mut env = Pusher::new();
+        let mut obs = [0.0; OBS_DIM];
+        env.reset(seed, &mut obs);
+        let mut trace = obs.to_vec();
+        for t in 0..MAX_STEPS {
+            // Drive at the puck so contacts happen.
+            let (dx, dy) = (obs[4] - obs[0], obs[5] - obs[1]);
+            let n = dx.hypot(dy).max(1e-6);
+            let wobble = 0.3 * ((t as f32) * 0.1).sin();
+            let a = [dx / n + wobble, dy / n - wobble];
+            env.step(&a, &mut obs).unwrap();
+            trace.extend_from_slice(&obs);
+        }
+        trace
+    }
+
+    #[test]
+    fn same_seed_same_trajectory_with_contacts() {
+        let a = rollout(11);
+        assert_eq!(a, rollout(11));
+        assert_ne!(a, rollout(12));
+        // The puck moved: contacts happened.
+        assert!((a[4] - a[a.len() - 6]).abs() + (a[5] - a[a.len() - 5]).abs() > 0.01);
+    }
+
+    /// Full force into the walls and the puck never leaves the table or overlaps.
+    #[test]
+    fn bodies_stay_on_the_table_and_apart() {
+        let mut env = Pusher::new();
+        let mut obs = [0.0; OBS_DIM];
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        for seed in 0..30 {
+            env.reset(seed, &mut obs);
+            let mut a = [1.0f32, 1.0];
+            for t in 0..MAX_STEPS {
+                if t % 15 == 0 {
+                    a = [
+                        rng.random_range(-1.0..1.0f32).signum(),
+                        rng.random_range(-1.0..1.0f32).signum(),
+                    ];
+                }
+                env.step(&a, &mut obs).unwrap();
+                for i in [0, 1, 4, 5] {
+                    assert!(
+                        obs[i].abs() < HALF_TABLE,
+                        "seed {seed} step {t}: left the table {obs:?}"
+                    );
+                }
+                let gap = (obs[0] - obs[4]).hypot(obs[1] - obs[5]);
+                assert!(
+                    gap > 0.5 * (PUSHER_RADIUS + PUCK_RADIUS),
+                    "seed {seed}: disks overlap ({gap})"
+                );
+            }
+        }
+    }
+}
