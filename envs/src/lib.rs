@@ -190,6 +190,15 @@ pub fn spec(id: &str) -> Result<EnvSpec, EnvError> {
         .ok_or_else(|| EnvError::UnknownEnv(id.to_owned()))
 }
 
+/// A non-finite observation after a step is a physics blow-up: an error, never data.
+pub(crate) fn ensure_finite(obs: &[f32], env: &'static str, step: u32) -> Result<(), EnvError> {
+    if obs.iter().all(|x| x.is_finite()) {
+        Ok(())
+    } else {
+        Err(EnvError::NonFiniteState { env, step })
+    }
+}
+
 /// Checks an action, clips it into the bounds and returns the clipped copy's count.
 /// NaN or infinite components are an error, never data.
 pub fn clip_action(spec: &EnvSpec, action: &[f32], out: &mut [f32]) -> Result<u32, EnvError> {

@@ -26,7 +26,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rapier2d::prelude::*;
 
-use crate::{Env, EnvError, EnvSpec, StepInfo, StepOutcome, clip_action};
+use crate::{Env, EnvError, EnvSpec, StepInfo, StepOutcome, clip_action, ensure_finite};
 
 pub const BALL_RADIUS: f32 = 0.1;
 pub const FORCE: f32 = 5.0;
@@ -301,12 +301,7 @@ impl Env for PointMaze {
         }
         self.steps += 1;
         let distance = self.observe(&world, ball, obs);
-        if !obs[..OBS_DIM].iter().all(|x| x.is_finite()) {
-            return Err(EnvError::NonFiniteState {
-                env: self.spec.id,
-                step: self.steps,
-            });
-        }
+        ensure_finite(&obs[..OBS_DIM], self.spec.id, self.steps)?;
         let success = distance < SUCCESS_RADIUS;
         let truncated = !success && self.steps >= self.layout.max_steps;
         let reward = if self.dense {

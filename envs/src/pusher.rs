@@ -22,7 +22,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rapier2d::prelude::*;
 
-use crate::{Env, EnvError, EnvSpec, StepInfo, StepOutcome, clip_action};
+use crate::{Env, EnvError, EnvSpec, StepInfo, StepOutcome, clip_action, ensure_finite};
 
 pub const ID: &str = "pusher";
 pub const PUSHER_RADIUS: f32 = 0.05;
@@ -202,12 +202,7 @@ impl Env for Pusher {
         }
         self.steps += 1;
         let (distance, reach) = self.observe(&t, obs);
-        if !obs[..OBS_DIM].iter().all(|x| x.is_finite()) {
-            return Err(EnvError::NonFiniteState {
-                env: ID,
-                step: self.steps,
-            });
-        }
+        ensure_finite(&obs[..OBS_DIM], ID, self.steps)?;
         let blocked = obs[4].abs().max(obs[5].abs()) > HALF_TABLE - PUCK_RADIUS - 0.01;
         let truncated = self.steps >= MAX_STEPS;
         if !truncated {

@@ -21,7 +21,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rapier2d::prelude::*;
 
-use crate::{Env, EnvError, EnvSpec, StepInfo, StepOutcome, clip_action};
+use crate::{Env, EnvError, EnvSpec, StepInfo, StepOutcome, clip_action, ensure_finite};
 
 pub const ID: &str = "reacher";
 pub const LINK1: f32 = 0.1;
@@ -267,12 +267,7 @@ impl Env for Reacher {
         }
         self.steps += 1;
         let distance = self.observe(&arm, obs);
-        if !obs[..OBS_DIM].iter().all(|x| x.is_finite()) || !distance.is_finite() {
-            return Err(EnvError::NonFiniteState {
-                env: ID,
-                step: self.steps,
-            });
-        }
+        ensure_finite(&obs[..OBS_DIM], ID, self.steps)?;
         let truncated = self.steps >= MAX_STEPS;
         if !truncated {
             self.arm = Some(arm);
