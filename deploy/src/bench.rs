@@ -277,9 +277,9 @@ fn inference_latency_us(calls: usize, hidden: Vec<usize>) -> anyhow::Result<f64>
 }
 
 /// Learner BC samples per second on the benchmark MLP (batch 256).
-fn learner_rate(seconds: f64) -> anyhow::Result<f64> {
+fn learner_rate(seconds: f64, backend: imitate_policy::TrainBackend) -> anyhow::Result<f64> {
     let meta = bench_meta(vec![256, 256]);
-    let mut t = Trainer::new(meta, -0.5, 1e-3, 1)?;
+    let mut t = Trainer::with_backend(meta, -0.5, 1e-3, 1, backend)?;
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let n = 10_000;
     let obs: Vec<f32> = (0..n * 11).map(|_| rng.random_range(-1.0..1.0)).collect();
@@ -466,15 +466,15 @@ pub fn peer(kind: &str, index: u32, seconds: f64, namespace: Option<&str>) -> an
 fn e2e_wall(settings: &Settings) -> anyhow::Result<(f64, f64, f64)> {
     let exe = std::env::current_exe()?;
     let out = settings.out.join("e2e-runs");
+    std::fs::create_dir_all(&out)?;
+    // The shipped default, embedded so the benchmark runs from any folder.
+    let config = out.join("reacher-dagger.toml");
+    std::fs::write(&config, include_str!("../../configs/reacher-dagger.toml"))?;
     let start = Instant::now();
     let status = Command::new(&exe)
-        .args([
-            "run",
-            "configs/reacher-dagger.toml",
-            "--name",
-            "bench",
-            "--out",
-        ])
+        .arg("run")
+        .arg(&config)
+        .args(["--name", "bench", "--out"])
         .arg(&out)
         .stdout(Stdio::null())
         .status()?;
@@ -484,6 +484,7 @@ fn e2e_wall(settings: &Settings) -> anyhow::Result<(f64, f64, f64)> {
     let mut dirs: Vec<PathBuf> = std::fs::read_dir(&out)?
         .flatten()
         .map(|e| e.path())
+        .filter(|p| p.is_dir())
         .collect();
     dirs.sort_by_key(|p| std::fs::metadata(p).and_then(|m| m.modified()).ok());
     let log = std::fs::read_to_string(dirs.last().context("no run")?.join("log.csv"))?;
@@ -606,7 +607,12 @@ pub fn run(which: &str, settings: &Settings) -> anyhow::Result<Vec<Figure>> {
         );
     }
     if want("learner") {
-        let ours = repeat(r, || learner_rate(secs * 2.0))?;
+        let ours = repeat(r, || {
+            learner_rate(secs * 2.0, imitate_policy::TrainBackend::Native)
+        })?;
+        let candle = repeat(r, || {
+            learner_rate(secs * 2.0, imitate_policy::TrainBackend::Candle)
+        })?;
         eprintln!("learner: {ours:.0} samples/s");
         let torch = torch_reference(settings);
         let (reference, note) = match torch {
@@ -629,6 +635,15 @@ pub fn run(which: &str, settings: &Settings) -> anyhow::Result<Vec<Figure>> {
             )
             .against(reference, note, ours / reference)
             .goal(">= 1.1x PyTorch", ours >= 1.1 * reference),
+        );
+        figs.push(
+            Figure::new(
+                "learner",
+                "BC samples/s, same net, candle backend (train.backend = candle)",
+                "samples/s",
+                candle,
+            )
+            .against(ours, "native backend above", candle / ours),
         );
         if let Some((_, tl)) = torch {
             let lat = inference_latency_us(5000, vec![256, 256])?;

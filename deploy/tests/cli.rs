@@ -44,3 +44,28 @@ fn a_missing_config_is_a_clear_error() {
     assert!(!ok);
     assert!(text.contains("no/such/config.toml"), "{text}");
 }
+
+/// The benchmarks run (tiny budgets) and write their table; no figure is judged here.
+#[test]
+fn every_benchmark_group_runs() {
+    let out = std::env::temp_dir().join(format!("imitate-bench-{}", std::process::id()));
+    let (ok, text) = imitate(&["bench", "all", "--quick", "--out", out.to_str().unwrap()]);
+    assert!(ok, "{text}");
+    let json = std::fs::read_to_string(out.join("bench.json")).unwrap();
+    for group in [
+        "\"env\"",
+        "\"learner\"",
+        "\"wire\"",
+        "\"weights\"",
+        "\"scaling\"",
+        "\"e2e\"",
+    ] {
+        assert!(json.contains(group), "no {group} figures in {json}");
+    }
+    assert!(
+        std::fs::read_to_string(out.join("bench.md"))
+            .unwrap()
+            .contains("| figure |")
+    );
+    let _ = std::fs::remove_dir_all(&out);
+}
