@@ -235,52 +235,35 @@ impl Rollout {
                     );
                 }
             }
-            let finished: Vec<(usize, EpisodeRecord)> = (0..k)
-                .filter_map(|slot| {
-                    let j = self.slot_episode[slot]?;
-                    if let Some(end) = self.envs.episode_end(slot) {
-                        return Some((
-                            slot,
-                            EpisodeRecord {
-                                episode: j,
-                                end,
-                                error: None,
-                            },
-                        ));
-                    }
-                    match failed {
-                        Some((s, kind)) if s == slot => Some((
-                            slot,
-                            EpisodeRecord {
-                                episode: j,
-                                end: imitate_envs::EpisodeEnd {
-                                    length: self.envs.episode_step(slot),
-                                    final_distance: f32::NAN,
-                                    ..Default::default()
-                                },
-                                error: Some(kind),
-                            },
-                        )),
-                        _ => None,
-                    }
-                })
-                .collect();
-            // Only the first error of a step is returned by the VecEnv; abandon any other
-            // slot that stopped without an end, so no slot is left unaccounted.
+            // Report every slot whose episode ended (or failed) this step and start its
+            // next episode. The VecEnv returns only the first error of a step; any other
+            // slot that stopped without an end is reported as an env error too.
             for slot in 0..k {
-                if self.slot_episode[slot].is_some()
-                    && !self.envs.running(slot)
-                    && !finished.iter().any(|(s, _)| *s == slot)
-                {
-                    on_episode(EpisodeRecord {
-                        episode: self.slot_episode[slot].unwrap_or_default(),
-                        end: Default::default(),
-                        error: Some(ErrorKind::Other),
-                    });
-                    start(self, slot, &mut next);
+                let Some(j) = self.slot_episode[slot] else {
+                    continue;
+                };
+                if self.envs.running(slot) {
+                    continue;
                 }
-            }
-            for (slot, record) in finished {
+                let record = match self.envs.episode_end(slot) {
+                    Some(end) => EpisodeRecord {
+                        episode: j,
+                        end,
+                        error: None,
+                    },
+                    None => EpisodeRecord {
+                        episode: j,
+                        end: imitate_envs::EpisodeEnd {
+                            length: self.envs.episode_step(slot),
+                            final_distance: f32::NAN,
+                            ..Default::default()
+                        },
+                        error: Some(match failed {
+                            Some((s, kind)) if s == slot => kind,
+                            _ => ErrorKind::Other,
+                        }),
+                    },
+                };
                 on_episode(record);
                 start(self, slot, &mut next);
             }
@@ -344,5 +327,54 @@ mod tests {
         };
         assert_eq!(key(&rows1), key(&rows3));
         assert!(eps1.iter().all(|e| e.end.success && e.error.is_none()));
+    }
+
+    #[test]
+    fn a_policy_that_outputs_nan_fails_episodes_and_writes_no_rows() {
+        let meta = imitate_policy::PolicyMeta {
+            format_version: imitate_policy::FORMAT_VERSION,
+            env_id: "reacher".into(),
+            obs_dim: 10,
+            act_dim: 2,
+            kind: imitate_config::PolicyKind::Deterministic,
+            hidden: vec![8],
+            activation: imitate_config::Activation::Tanh,
+            min_log_std: -5.0,
+            action_low: vec![-1.0; 2],
+            action_high: vec![1.0; 2],
+            weights_version: 1,
+            round: 0,
+        };
+        let mut policy = imitate_policy::Trainer::new(meta, -0.5, 1e-3, 0)
+            .unwrap()
+            .export(1, 0)
+            .unwrap();
+        // A zero std turns every observation into +-inf, and the net's sums into NaN.
+        policy.normaliser.std = vec![0.0; 10];
+        let mut r = Rollout::new("reacher", 2).unwrap();
+        let settings = RolloutSettings {
+            seed: 1,
+            beta: 0.0,
+            mode: ActMode::Deterministic,
+            record_rows: true,
+            round: 1,
+        };
+        let mut rows = Vec::new();
+        let mut eps = Vec::new();
+        r.run(
+            &[0, 1, 2],
+            settings,
+            Some(&mut policy),
+            None,
+            |buf| {
+                rows.append(buf);
+                true
+            },
+            |e| eps.push(e),
+        )
+        .unwrap();
+        assert_eq!(eps.len(), 3);
+        assert!(eps.iter().all(|e| e.error.is_some()), "{eps:?}");
+        assert!(rows.is_empty(), "rows with NaN actions were recorded");
     }
 }
