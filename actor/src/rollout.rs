@@ -194,9 +194,14 @@ impl Rollout {
                         );
                     }
                 } else if settings.mode == ActMode::Sample
-                    && let Some(p) = policy.as_deref()
+                    && let Some(p) = policy.as_deref_mut()
                 {
-                    p.add_noise(row, rng);
+                    if p.samples_per_row() {
+                        // Sequential sampling per dimension, from this episode's own RNG.
+                        p.act(self.envs.slot_obs(slot), row, ActMode::Sample, rng);
+                    } else {
+                        p.add_noise(row, rng);
+                    }
                 }
                 self.expert_acted[slot] = use_expert;
             }
@@ -344,6 +349,7 @@ mod tests {
             action_high: vec![1.0; 2],
             weights_version: 1,
             round: 0,
+            bins: 0,
         };
         let mut policy = imitate_policy::Trainer::new(meta, -0.5, 1e-3, 0)
             .unwrap()

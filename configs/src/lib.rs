@@ -84,6 +84,12 @@ pub enum PolicyKind {
     Gaussian,
     /// A plain MLP trained with mean squared error; acts with its output.
     Deterministic,
+    /// Each action dimension split into `bins` bins; p(a|s) = prod_i p(a_i | a_<i, s), one
+    /// categorical MLP head per dimension that sees the state and the earlier dimensions.
+    /// Trained by cross-entropy with the true earlier bins as inputs; acts by sampling one
+    /// dimension after another (evaluation: the most likely bin of each dimension in
+    /// turn); a bin maps to its centre.
+    Autoregressive,
 }
 
 impl PolicyKind {
@@ -91,6 +97,7 @@ impl PolicyKind {
         match self {
             PolicyKind::Gaussian => "gaussian",
             PolicyKind::Deterministic => "deterministic",
+            PolicyKind::Autoregressive => "autoregressive",
         }
     }
 }
@@ -115,7 +122,7 @@ impl Activation {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PolicySection {
-    /// `gaussian` or `deterministic`.
+    /// `gaussian`, `deterministic` or `autoregressive`.
     pub kind: PolicyKind,
     /// Hidden layer widths, e.g. `[64, 64]`.
     pub hidden: Vec<usize>,
@@ -125,6 +132,8 @@ pub struct PolicySection {
     pub init_log_std: f32,
     /// Lower clamp of the learned log-std, so the likelihood cannot collapse to a spike.
     pub min_log_std: f32,
+    /// Bins per action dimension (`autoregressive`), spanning the env's action bounds.
+    pub bins: usize,
 }
 
 impl Default for PolicySection {
@@ -135,6 +144,7 @@ impl Default for PolicySection {
             activation: Activation::Tanh,
             init_log_std: -0.5,
             min_log_std: -5.0,
+            bins: 10,
         }
     }
 }
@@ -353,6 +363,17 @@ impl Config {
         }
         if self.policy.min_log_std > self.policy.init_log_std {
             return invalid("policy.min_log_std", "must not exceed policy.init_log_std");
+        }
+        if !(2..=256).contains(&self.policy.bins) {
+            return invalid("policy.bins", "must be between 2 and 256");
+        }
+        if self.policy.kind == PolicyKind::Autoregressive
+            && self.train.backend == TrainBackend::Candle
+        {
+            return invalid(
+                "train.backend",
+                "the candle backend trains gaussian and deterministic policies; use native",
+            );
         }
         if self.algorithm.expert_episodes == 0 {
             return invalid("algorithm.expert_episodes", "must be at least 1");

@@ -84,6 +84,7 @@ fn bench_meta(hidden: Vec<usize>) -> PolicyMeta {
         action_high: vec![1.0; 2],
         weights_version: 0,
         round: 0,
+        bins: 0,
     }
 }
 
@@ -262,23 +263,43 @@ fn parse_latency_us(calls: usize) -> anyhow::Result<f64> {
 
 /// Median latency in microseconds of one batch-1 inference.
 fn inference_latency_us(calls: usize, hidden: Vec<usize>) -> anyhow::Result<f64> {
-    let mut p = Trainer::new(bench_meta(hidden), -0.5, 1e-3, 1)?.export(1, 0)?;
+    inference_latency_of(bench_meta(hidden), calls, ActMode::Deterministic)
+}
+
+fn inference_latency_of(meta: PolicyMeta, calls: usize, mode: ActMode) -> anyhow::Result<f64> {
+    let mut p = Trainer::new(meta, -0.5, 1e-3, 1)?.export(1, 0)?;
     let obs = [0.1f32; 11];
     let mut act = [0.0f32; 2];
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut times = Vec::with_capacity(calls);
     for _ in 0..calls {
         let t = Instant::now();
-        p.act(&obs, &mut act, ActMode::Deterministic, &mut rng);
+        p.act(&obs, &mut act, mode, &mut rng);
         times.push(t.elapsed().as_secs_f64() * 1e6);
     }
     std::hint::black_box(act);
     Ok(median(times))
 }
 
+/// The benchmark net as an autoregressive policy (10 bins per dimension).
+fn bench_ar_meta() -> PolicyMeta {
+    PolicyMeta {
+        kind: PolicyKind::Autoregressive,
+        bins: 10,
+        ..bench_meta(vec![256, 256])
+    }
+}
+
 /// Learner BC samples per second on the benchmark MLP (batch 256).
 fn learner_rate(seconds: f64, backend: imitate_policy::TrainBackend) -> anyhow::Result<f64> {
-    let meta = bench_meta(vec![256, 256]);
+    learner_rate_of(bench_meta(vec![256, 256]), seconds, backend)
+}
+
+fn learner_rate_of(
+    meta: PolicyMeta,
+    seconds: f64,
+    backend: imitate_policy::TrainBackend,
+) -> anyhow::Result<f64> {
     let mut t = Trainer::with_backend(meta, -0.5, 1e-3, 1, backend)?;
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let n = 10_000;
@@ -636,6 +657,29 @@ pub fn run(which: &str, settings: &Settings) -> anyhow::Result<Vec<Figure>> {
             .against(reference, note, ours / reference)
             .goal(">= 1.1x PyTorch", ours >= 1.1 * reference),
         );
+        let ar = repeat(r, || {
+            learner_rate_of(
+                bench_ar_meta(),
+                secs * 2.0,
+                imitate_policy::TrainBackend::Native,
+            )
+        })?;
+        figs.push(Figure::new(
+            "learner",
+            "BC samples/s, autoregressive 2 heads x 256-256, 10 bins",
+            "samples/s",
+            ar,
+        ));
+        let calls = if settings.quick { 2000 } else { 20_000 };
+        let ar_lat = repeat(r, || {
+            inference_latency_of(bench_ar_meta(), calls, ActMode::Sample)
+        })?;
+        figs.push(Figure::new(
+            "learner",
+            "autoregressive inference latency, batch 1, sampled",
+            "us",
+            ar_lat,
+        ));
         figs.push(
             Figure::new(
                 "learner",

@@ -84,6 +84,9 @@ enum Command {
         /// Envs stepped together.
         #[arg(long, default_value_t = 16)]
         envs: usize,
+        /// Sample actions from the policy's distribution instead of its most likely one.
+        #[arg(long)]
+        sample: bool,
     },
     /// List the environments with their spaces, limits and success rule.
     Envs,
@@ -206,12 +209,14 @@ fn main() -> ExitCode {
             episodes,
             seed,
             envs,
+            sample,
         } => roles::eval(
             checkpoint.as_deref(),
             expert.as_deref(),
             episodes,
             seed,
             envs,
+            sample,
         )
         .map(|_| ExitCode::SUCCESS),
         Command::Envs => {

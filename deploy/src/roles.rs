@@ -170,6 +170,7 @@ pub fn eval(
     episodes: u32,
     seed: u64,
     envs: usize,
+    sample: bool,
 ) -> anyhow::Result<()> {
     let (mut policy, oracle, env_id, what) = match (checkpoint, expert) {
         (Some(path), _) => {
@@ -201,7 +202,11 @@ pub fn eval(
         imitate_actor::RolloutSettings {
             seed: imitate_protocol::seeds::eval_seed(seed),
             beta: if oracle.is_some() { 1.0 } else { 0.0 },
-            mode: ActMode::Deterministic,
+            mode: if sample {
+                ActMode::Sample
+            } else {
+                ActMode::Deterministic
+            },
             record_rows: false,
             round: 0,
         },

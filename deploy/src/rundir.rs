@@ -78,10 +78,15 @@ pub fn schema(config: &Config) -> anyhow::Result<Schema> {
         obs_dim: spec.obs_dim,
         act_dim: spec.act_dim,
         policy: format!(
-            "{} {} {}",
+            "{} {} {}{}",
             config.policy.kind.as_str(),
             hidden.join("x"),
-            config.policy.activation.as_str()
+            config.policy.activation.as_str(),
+            match config.policy.kind {
+                imitate_config::PolicyKind::Autoregressive =>
+                    format!(" {} bins", config.policy.bins),
+                _ => String::new(),
+            }
         ),
     })
 }

@@ -270,7 +270,7 @@ pub struct EvalSummary {
     pub final_distance_std: f64,
     /// Episodes that ended in an error (non-finite action or state).
     pub failed: usize,
-    /// Fraction that ended blocked against an obstacle (`info.blocked`; for
+    /// Fraction that failed and ended blocked against an obstacle (`info.blocked`; for
     /// pointmaze-fork: against the wall between the routes).
     pub blocked_rate: f64,
 }
@@ -310,7 +310,11 @@ impl EvalSummary {
             final_distance_mean,
             final_distance_std,
             failed,
-            blocked_rate: episodes.iter().filter(|e| e.2).count() as f64 / total,
+            blocked_rate: episodes
+                .iter()
+                .filter(|e| e.2 && e.1 >= spec.success_radius)
+                .count() as f64
+                / total,
         }
     }
 }

@@ -86,6 +86,10 @@ pub fn policy_meta(config: &Config, spec: &EnvSpec) -> PolicyMeta {
         action_high: spec.action_high.clone(),
         weights_version: 0,
         round: 0,
+        bins: match config.policy.kind {
+            imitate_config::PolicyKind::Autoregressive => config.policy.bins,
+            _ => 0,
+        },
     }
 }
 

@@ -1,8 +1,9 @@
 //! The checkpoint format: safetensors with JSON metadata under the key `imitate`.
 //!
 //! Tensors (all `F32`, readable from Python with `safetensors.numpy.load_file`):
-//! `layers.{i}.weight` `[out, in]`, `layers.{i}.bias` `[out]`, `log_std` `[act_dim]`
-//! (Gaussian only), `obs_mean` and `obs_std` `[obs_dim]`. Files are written to a
+//! `layers.{i}.weight` `[out, in]`, `layers.{i}.bias` `[out]` (MLP kinds), or
+//! `heads.{d}.layers.{i}.*` (one head per action dimension, autoregressive), `log_std`
+//! `[act_dim]` (Gaussian only), `obs_mean` and `obs_std` `[obs_dim]`. Files are written to a
 //! temporary name, fsynced and renamed, so a crash never leaves a torn checkpoint.
 
 use std::collections::HashMap;
@@ -64,17 +65,23 @@ impl Policy {
     /// The policy as safetensors bytes (what the learner broadcasts and saves).
     pub fn to_safetensors(&self) -> Vec<u8> {
         let mut named: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
-        for (i, l) in self.layers.iter().enumerate() {
-            named.push((
-                format!("layers.{i}.weight"),
-                vec![l.outputs, l.inputs],
-                f32_bytes(&l.weight),
-            ));
-            named.push((
-                format!("layers.{i}.bias"),
-                vec![l.outputs],
-                f32_bytes(&l.bias),
-            ));
+        let mut push_layers = |prefix: &str, layers: &[Dense]| {
+            for (i, l) in layers.iter().enumerate() {
+                named.push((
+                    format!("{prefix}layers.{i}.weight"),
+                    vec![l.outputs, l.inputs],
+                    f32_bytes(&l.weight),
+                ));
+                named.push((
+                    format!("{prefix}layers.{i}.bias"),
+                    vec![l.outputs],
+                    f32_bytes(&l.bias),
+                ));
+            }
+        };
+        push_layers("", &self.layers);
+        for (h, head) in self.heads.iter().enumerate() {
+            push_layers(&format!("heads.{h}."), head);
         }
         if self.meta.kind == PolicyKind::Gaussian {
             named.push((
@@ -144,19 +151,37 @@ impl Policy {
             }
             Ok(xs)
         };
-        let dims = meta.layer_dims();
-        let mut layers = Vec::new();
-        for (i, w) in dims.windows(2).enumerate() {
-            layers.push(Dense {
-                weight: get(&format!("layers.{i}.weight"), &[w[1], w[0]])?,
-                bias: get(&format!("layers.{i}.bias"), &[w[1]])?,
-                inputs: w[0],
-                outputs: w[1],
-            });
-        }
+        let read_layers = |prefix: &str, dims: &[usize]| -> Result<Vec<Dense>, CheckpointError> {
+            dims.windows(2)
+                .enumerate()
+                .map(|(i, w)| {
+                    Ok(Dense {
+                        weight: get(&format!("{prefix}layers.{i}.weight"), &[w[1], w[0]])?,
+                        bias: get(&format!("{prefix}layers.{i}.bias"), &[w[1]])?,
+                        inputs: w[0],
+                        outputs: w[1],
+                    })
+                })
+                .collect()
+        };
+        let (layers, heads) = match meta.kind {
+            PolicyKind::Autoregressive => {
+                if meta.bins < 2 {
+                    return Err(CheckpointError::BadMetadata(format!(
+                        "autoregressive checkpoint with {} bins",
+                        meta.bins
+                    )));
+                }
+                let heads = (0..meta.act_dim)
+                    .map(|h| read_layers(&format!("heads.{h}."), &meta.head_dims(h)))
+                    .collect::<Result<Vec<_>, _>>()?;
+                (Vec::new(), heads)
+            }
+            _ => (read_layers("", &meta.layer_dims())?, Vec::new()),
+        };
         let log_std = match meta.kind {
             PolicyKind::Gaussian => get("log_std", &[meta.act_dim])?,
-            PolicyKind::Deterministic => Vec::new(),
+            PolicyKind::Deterministic | PolicyKind::Autoregressive => Vec::new(),
         };
         let normaliser = Normaliser {
             mean: get("obs_mean", &[meta.obs_dim])?,
@@ -167,7 +192,7 @@ impl Policy {
                 name: "obs_std".into(),
             });
         }
-        Ok(Policy::from_parts(meta, normaliser, layers, log_std))
+        Ok(Policy::from_parts(meta, normaliser, layers, heads, log_std))
     }
 
     pub fn load(path: &Path, expected_env: Option<&str>) -> Result<Self, CheckpointError> {

@@ -24,10 +24,13 @@ pub struct PolicyMeta {
     pub weights_version: u64,
     /// DAgger round after which these weights were trained.
     pub round: u32,
+    /// Bins per action dimension (`autoregressive` only; 0 otherwise).
+    #[serde(default)]
+    pub bins: usize,
 }
 
 impl PolicyMeta {
-    /// Layer widths from input to output.
+    /// Layer widths from input to output of the MLP (gaussian, deterministic).
     pub fn layer_dims(&self) -> Vec<usize> {
         let mut dims = vec![self.obs_dim];
         dims.extend_from_slice(&self.hidden);
@@ -35,21 +38,45 @@ impl PolicyMeta {
         dims
     }
 
+    /// Layer widths of autoregressive head `i`: the observation and the `i` earlier action
+    /// dimensions in, `bins` logits out.
+    pub fn head_dims(&self, i: usize) -> Vec<usize> {
+        let mut dims = vec![self.obs_dim + i];
+        dims.extend_from_slice(&self.hidden);
+        dims.push(self.bins);
+        dims
+    }
+
     /// Number of trainable parameters.
     pub fn parameter_count(&self) -> usize {
-        let dims = self.layer_dims();
-        let layers: usize = dims.windows(2).map(|w| w[0] * w[1] + w[1]).sum();
-        layers
-            + match self.kind {
-                PolicyKind::Gaussian => self.act_dim,
-                PolicyKind::Deterministic => 0,
-            }
+        let count =
+            |dims: Vec<usize>| -> usize { dims.windows(2).map(|w| w[0] * w[1] + w[1]).sum() };
+        match self.kind {
+            PolicyKind::Gaussian => count(self.layer_dims()) + self.act_dim,
+            PolicyKind::Deterministic => count(self.layer_dims()),
+            PolicyKind::Autoregressive => (0..self.act_dim).map(|i| count(self.head_dims(i))).sum(),
+        }
+    }
+
+    /// Centre of bin `b` in [-1, 1] network units.
+    pub fn bin_centre(&self, b: usize) -> f32 {
+        -1.0 + (2 * b + 1) as f32 / self.bins as f32
+    }
+
+    /// The bin of a value in [-1, 1] network units (values outside go to the end bins).
+    pub fn bin_of(&self, x: f32) -> usize {
+        (((x + 1.0) * 0.5 * self.bins as f32).floor().max(0.0) as usize).min(self.bins - 1)
     }
 
     /// One line describing the architecture, for logs and error messages.
     pub fn describe(&self) -> String {
+        let bins = if self.kind == PolicyKind::Autoregressive {
+            format!(", {} bins per dimension", self.bins)
+        } else {
+            String::new()
+        };
         format!(
-            "{} policy for {} ({} -> {:?} -> {}, {})",
+            "{} policy for {} ({} -> {:?} -> {}, {}{bins})",
             self.kind.as_str(),
             self.env_id,
             self.obs_dim,

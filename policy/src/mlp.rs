@@ -58,16 +58,62 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
     s
 }
 
+/// Reusable buffers, so acting never allocates once warm.
+#[derive(Debug, Clone, Default)]
+struct Scratch {
+    a: Vec<f32>,
+    b: Vec<f32>,
+    norm: Vec<f32>,
+    input: Vec<f32>,
+    logits: Vec<f32>,
+}
+
+fn grow(v: &mut Vec<f32>, n: usize) {
+    if v.len() < n {
+        v.resize(n, 0.0);
+    }
+}
+
+/// Runs `layers` on `n` rows of `input`, writing the last layer's outputs into `out`.
+fn forward_layers(
+    layers: &[Dense],
+    activation: Activation,
+    input: &[f32],
+    n: usize,
+    out: &mut [f32],
+    a: &mut Vec<f32>,
+    b: &mut Vec<f32>,
+) {
+    let widest = layers.iter().map(|l| l.outputs).max().unwrap_or(0);
+    grow(a, n * widest.max(layers[0].inputs));
+    grow(b, n * widest);
+    a[..n * layers[0].inputs].copy_from_slice(&input[..n * layers[0].inputs]);
+    let last = layers.len() - 1;
+    let (mut src, mut dst) = (a, b);
+    for (i, layer) in layers.iter().enumerate() {
+        if i == last {
+            layer.forward(src, n, &mut out[..n * layer.outputs]);
+        } else {
+            layer.forward(src, n, dst);
+            activate(activation, &mut dst[..n * layer.outputs]);
+            std::mem::swap(&mut src, &mut dst);
+        }
+    }
+}
+
 /// A policy ready to act: metadata, normaliser, layers, and scratch space.
 #[derive(Debug, Clone)]
 pub struct Policy {
     pub meta: PolicyMeta,
     pub normaliser: Normaliser,
+    /// The MLP (gaussian, deterministic).
     pub(crate) layers: Vec<Dense>,
+    /// One categorical head per action dimension (autoregressive).
+    pub(crate) heads: Vec<Vec<Dense>>,
     /// Learned log standard deviation (Gaussian only), in network units.
     pub(crate) log_std: Vec<f32>,
     pub(crate) scale: ActionScale,
-    scratch: [Vec<f32>; 2],
+    scratch: Scratch,
 }
 
 impl Policy {
@@ -75,6 +121,7 @@ impl Policy {
         meta: PolicyMeta,
         normaliser: Normaliser,
         layers: Vec<Dense>,
+        heads: Vec<Vec<Dense>>,
         log_std: Vec<f32>,
     ) -> Self {
         let scale = ActionScale::new(&meta.action_low, &meta.action_high);
@@ -82,13 +129,15 @@ impl Policy {
             meta,
             normaliser,
             layers,
+            heads,
             log_std,
             scale,
-            scratch: [Vec::new(), Vec::new()],
+            scratch: Scratch::default(),
         }
     }
 
-    /// Standard deviation per action dimension in env units (zero for deterministic).
+    /// Standard deviation per action dimension in env units (zero for deterministic; for
+    /// autoregressive policies, the spread of one bin).
     pub fn action_std(&self) -> Vec<f32> {
         match self.meta.kind {
             PolicyKind::Gaussian => self
@@ -98,27 +147,45 @@ impl Policy {
                 .map(|(l, h)| l.max(self.meta.min_log_std).exp() * h)
                 .collect(),
             PolicyKind::Deterministic => vec![0.0; self.meta.act_dim],
+            PolicyKind::Autoregressive => self
+                .scale
+                .half
+                .iter()
+                .map(|h| 2.0 * h / self.meta.bins as f32)
+                .collect(),
         }
     }
 
     /// Acts on `n = obs.len() / obs_dim` observations, writing `[n * act_dim]` env actions.
+    /// With [`ActMode::Sample`], the rows draw from `rng` in order.
     pub fn act(&mut self, obs: &[f32], actions: &mut [f32], mode: ActMode, rng: &mut impl Rng) {
         let n = obs.len() / self.meta.obs_dim;
-        self.mean_unit(obs, n, actions);
-        if mode == ActMode::Sample && self.meta.kind == PolicyKind::Gaussian {
-            let ad = self.meta.act_dim;
-            for row in actions[..n * ad].chunks_exact_mut(ad) {
-                for (a, l) in row.iter_mut().zip(&self.log_std) {
-                    let z: f32 = rng.sample(StandardNormal);
-                    *a += l.max(self.meta.min_log_std).exp() * z;
+        let ad = self.meta.act_dim;
+        match self.meta.kind {
+            PolicyKind::Autoregressive => self.act_autoregressive(obs, n, actions, mode, rng),
+            _ => {
+                self.mean_unit(obs, n, actions);
+                if mode == ActMode::Sample && self.meta.kind == PolicyKind::Gaussian {
+                    for row in actions[..n * ad].chunks_exact_mut(ad) {
+                        for (a, l) in row.iter_mut().zip(&self.log_std) {
+                            let z: f32 = rng.sample(StandardNormal);
+                            *a += l.max(self.meta.min_log_std).exp() * z;
+                        }
+                    }
                 }
             }
         }
-        self.scale.from_unit(&mut actions[..n * self.meta.act_dim]);
+        self.scale.from_unit(&mut actions[..n * ad]);
+    }
+
+    /// Whether sampling needs the policy itself per row (autoregressive), rather than noise
+    /// added to the deterministic action ([`Policy::add_noise`]).
+    pub fn samples_per_row(&self) -> bool {
+        self.meta.kind == PolicyKind::Autoregressive
     }
 
     /// Adds the Gaussian's exploration noise to one row of deterministic env actions, so
-    /// each env slot can draw from its own seeded RNG. No-op for deterministic policies.
+    /// each env slot can draw from its own seeded RNG. No-op for other kinds.
     pub fn add_noise(&self, action: &mut [f32], rng: &mut impl Rng) {
         if self.meta.kind != PolicyKind::Gaussian {
             return;
@@ -131,29 +198,129 @@ impl Policy {
 
     /// Network output (the mean, in [-1, 1] units) for `n` observations.
     fn mean_unit(&mut self, obs: &[f32], n: usize, out: &mut [f32]) {
-        let widest = self.layers.iter().map(|l| l.outputs).max().unwrap_or(0);
-        let need = n * widest.max(self.meta.obs_dim);
-        let [a, b] = &mut self.scratch;
-        if a.len() < need {
-            a.resize(need, 0.0);
-            b.resize(need, 0.0);
-        }
-        self.normaliser.apply(
-            &obs[..n * self.meta.obs_dim],
-            &mut a[..n * self.meta.obs_dim],
+        let od = self.meta.obs_dim;
+        let sc = &mut self.scratch;
+        grow(&mut sc.norm, n * od);
+        self.normaliser
+            .apply(&obs[..n * od], &mut sc.norm[..n * od]);
+        forward_layers(
+            &self.layers,
+            self.meta.activation,
+            &sc.norm,
+            n,
+            out,
+            &mut sc.a,
+            &mut sc.b,
         );
-        let last = self.layers.len() - 1;
-        let (mut src, mut dst) = (a, b);
-        for (i, layer) in self.layers.iter().enumerate() {
-            if i == last {
-                layer.forward(src, n, &mut out[..n * layer.outputs]);
-            } else {
-                layer.forward(src, n, dst);
-                activate(self.meta.activation, &mut dst[..n * layer.outputs]);
-                std::mem::swap(&mut src, &mut dst);
+    }
+
+    /// Logits of head `i` for `n` rows whose earlier dimensions are `chosen` (`[n * ad]`
+    /// unit values; only the first `i` of each row are read) into `scratch.logits`.
+    fn head_logits(&mut self, i: usize, n: usize, chosen: &[f32]) {
+        let (od, ad, bins) = (self.meta.obs_dim, self.meta.act_dim, self.meta.bins);
+        let sc = &mut self.scratch;
+        let w = od + i;
+        grow(&mut sc.input, n * w);
+        grow(&mut sc.logits, n * bins);
+        for r in 0..n {
+            let row = &mut sc.input[r * w..(r + 1) * w];
+            row[..od].copy_from_slice(&sc.norm[r * od..(r + 1) * od]);
+            row[od..].copy_from_slice(&chosen[r * ad..r * ad + i]);
+        }
+        forward_layers(
+            &self.heads[i],
+            self.meta.activation,
+            &sc.input,
+            n,
+            &mut sc.logits,
+            &mut sc.a,
+            &mut sc.b,
+        );
+    }
+
+    fn act_autoregressive(
+        &mut self,
+        obs: &[f32],
+        n: usize,
+        out: &mut [f32],
+        mode: ActMode,
+        rng: &mut impl Rng,
+    ) {
+        let (od, ad, bins) = (self.meta.obs_dim, self.meta.act_dim, self.meta.bins);
+        {
+            let sc = &mut self.scratch;
+            grow(&mut sc.norm, n * od);
+            self.normaliser
+                .apply(&obs[..n * od], &mut sc.norm[..n * od]);
+        }
+        // One dimension at a time for the whole batch; each conditions on those chosen.
+        for i in 0..ad {
+            self.head_logits(i, n, out);
+            for r in 0..n {
+                let z = &self.scratch.logits[r * bins..(r + 1) * bins];
+                // A broken network must not turn into a valid-looking bin: NaN goes on,
+                // and the env refuses it.
+                out[r * ad + i] = if !z.iter().all(|v| v.is_finite()) {
+                    f32::NAN
+                } else {
+                    self.meta.bin_centre(match mode {
+                        ActMode::Deterministic => argmax(z),
+                        ActMode::Sample => sample_softmax(z, rng),
+                    })
+                };
             }
         }
     }
+
+    /// log p(bins | obs) of one observation and one bin per dimension, by the chain rule:
+    /// the sum over dimensions of log p(b_i | b_<i, obs).
+    pub fn log_prob_bins(&mut self, obs: &[f32], bins_chosen: &[usize]) -> f32 {
+        let (od, ad, bins) = (self.meta.obs_dim, self.meta.act_dim, self.meta.bins);
+        {
+            let sc = &mut self.scratch;
+            grow(&mut sc.norm, od);
+            self.normaliser.apply(&obs[..od], &mut sc.norm[..od]);
+        }
+        let chosen: Vec<f32> = bins_chosen
+            .iter()
+            .map(|&b| self.meta.bin_centre(b))
+            .collect();
+        let mut total = 0.0;
+        for (i, &b) in bins_chosen.iter().enumerate().take(ad) {
+            self.head_logits(i, 1, &chosen);
+            total += log_softmax_at(&self.scratch.logits[..bins], b);
+        }
+        total
+    }
+}
+
+fn argmax(z: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, &v) in z.iter().enumerate() {
+        if v > z[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+fn log_softmax_at(z: &[f32], i: usize) -> f32 {
+    let max = z.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+    let sum: f32 = z.iter().map(|v| (v - max).exp()).sum();
+    z[i] - max - sum.ln()
+}
+
+fn sample_softmax(z: &[f32], rng: &mut impl Rng) -> usize {
+    let max = z.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+    let sum: f32 = z.iter().map(|v| (v - max).exp()).sum();
+    let mut u = rng.random::<f32>() * sum;
+    for (i, v) in z.iter().enumerate() {
+        u -= (v - max).exp();
+        if u <= 0.0 {
+            return i;
+        }
+    }
+    z.len() - 1
 }
 
 pub(crate) fn activate(act: Activation, xs: &mut [f32]) {

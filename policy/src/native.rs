@@ -12,11 +12,32 @@ use imitate_config::{Activation, PolicyKind};
 use crate::meta::PolicyMeta;
 use crate::mlp::{Dense, activate};
 
+/// What the network's output is trained against.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Loss {
+    /// Diagonal Gaussian NLL with the learned, state-independent log-std.
+    Gaussian,
+    /// Mean squared error (summed over output dimensions).
+    Mse,
+    /// Softmax cross-entropy; targets are class indices stored as `f32`, one per row.
+    CrossEntropy,
+}
+
+impl Loss {
+    pub fn of(kind: PolicyKind) -> Self {
+        match kind {
+            PolicyKind::Gaussian => Loss::Gaussian,
+            PolicyKind::Deterministic => Loss::Mse,
+            PolicyKind::Autoregressive => Loss::CrossEntropy,
+        }
+    }
+}
+
 /// Parameters, gradients and Adam moments of one MLP, plus per-batch scratch.
 pub(crate) struct NativeMlp {
     dims: Vec<usize>,
     activation: Activation,
-    kind: PolicyKind,
+    kind: Loss,
     min_log_std: f32,
     /// `(weight offset, bias offset)` per layer inside `params`.
     offsets: Vec<(usize, usize)>,
@@ -78,9 +99,10 @@ fn matmul(
 }
 
 impl NativeMlp {
-    /// From initial parameters laid out as `Dense` layers plus the log-std.
-    pub fn new(meta: &PolicyMeta, layers: &[Dense], log_std: &[f32]) -> Self {
-        let dims = meta.layer_dims();
+    /// From initial parameters laid out as `Dense` layers plus the log-std (Gaussian only).
+    pub fn new(meta: &PolicyMeta, loss: Loss, layers: &[Dense], log_std: &[f32]) -> Self {
+        let mut dims = vec![layers[0].inputs];
+        dims.extend(layers.iter().map(|l| l.outputs));
         let mut params = Vec::new();
         let mut offsets = Vec::new();
         for l in layers {
@@ -97,7 +119,7 @@ impl NativeMlp {
             acts: vec![Vec::new(); dims.len()],
             dims,
             activation: meta.activation,
-            kind: meta.kind,
+            kind: loss,
             min_log_std: meta.min_log_std,
             offsets,
             log_std_at,
@@ -168,7 +190,30 @@ impl NativeMlp {
         self.delta.resize(batch * ad, 0.0);
         let inv_b = 1.0 / batch as f32;
         match self.kind {
-            PolicyKind::Gaussian => {
+            Loss::CrossEntropy => {
+                let mut nll = 0.0f64;
+                for ((d, z), t) in self
+                    .delta
+                    .chunks_exact_mut(ad)
+                    .zip(mu.chunks_exact(ad))
+                    .zip(y)
+                {
+                    let target = *t as usize;
+                    let max = z.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+                    let mut sum = 0.0f32;
+                    for (di, &zi) in d.iter_mut().zip(z) {
+                        *di = (zi - max).exp();
+                        sum += *di;
+                    }
+                    nll += (sum.ln() - (z[target] - max)) as f64;
+                    for di in d.iter_mut() {
+                        *di = *di / sum * inv_b;
+                    }
+                    d[target] -= inv_b;
+                }
+                nll as f32 * inv_b
+            }
+            Loss::Gaussian => {
                 let raw = &self.params[self.log_std_at..self.log_std_at + ad];
                 let ls: Vec<f32> = raw.iter().map(|l| l.clamp(self.min_log_std, 4.0)).collect();
                 let inv_var: Vec<f32> = ls.iter().map(|l| (-2.0 * l).exp()).collect();
@@ -199,7 +244,7 @@ impl NativeMlp {
                 let half_ln_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln() * ad as f32;
                 (0.5 * quad as f32 * inv_b) + ls.iter().sum::<f32>() + half_ln_2pi
             }
-            PolicyKind::Deterministic => {
+            Loss::Mse => {
                 let mut sq = 0.0f64;
                 for ((d, m), t) in self
                     .delta
@@ -294,7 +339,7 @@ impl NativeMlp {
         self.t += 1;
         let c1 = 1.0 / (1.0 - B1.powi(self.t));
         let c2 = 1.0 / (1.0 - B2.powi(self.t));
-        let n = if self.kind == PolicyKind::Gaussian {
+        let n = if self.kind == Loss::Gaussian {
             self.params.len()
         } else {
             self.log_std_at

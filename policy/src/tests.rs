@@ -20,6 +20,7 @@ fn meta(kind: PolicyKind) -> PolicyMeta {
         action_high: vec![1.0, 2.0],
         weights_version: 0,
         round: 0,
+        bins: 0,
     }
 }
 
@@ -186,4 +187,122 @@ fn native_and_candle_backends_agree_step_for_step() {
             );
         }
     }
+}
+
+fn ar_meta(bins: usize) -> PolicyMeta {
+    PolicyMeta {
+        kind: PolicyKind::Autoregressive,
+        bins,
+        action_low: vec![-1.0; 2],
+        action_high: vec![1.0; 2],
+        ..meta(PolicyKind::Autoregressive)
+    }
+}
+
+/// The chain rule is exact: on an enumerable case (3 bins x 2 dims) the joint from the
+/// per-dimension log-probs sums to one and matches what sequential sampling produces.
+#[test]
+fn autoregressive_factorisation_is_exact() {
+    let mut p = Trainer::new(ar_meta(3), -0.5, 1e-3, 4)
+        .unwrap()
+        .export(1, 0)
+        .unwrap();
+    let obs = [0.3, -0.2, 0.9];
+    let mut joint = [[0.0f32; 3]; 3];
+    let mut total = 0.0;
+    for (b0, row) in joint.iter_mut().enumerate() {
+        for (b1, cell) in row.iter_mut().enumerate() {
+            *cell = p.log_prob_bins(&obs, &[b0, b1]).exp();
+            total += *cell;
+        }
+    }
+    assert!((total - 1.0).abs() < 1e-5, "joint sums to {total}");
+    let mut counts = [[0u32; 3]; 3];
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let n = 30_000;
+    let mut a = [0.0f32; 2];
+    for _ in 0..n {
+        p.act(&obs, &mut a, ActMode::Sample, &mut rng);
+        let (b0, b1) = (p.meta.bin_of(a[0]), p.meta.bin_of(a[1]));
+        counts[b0][b1] += 1;
+    }
+    for b0 in 0..3 {
+        for b1 in 0..3 {
+            let f = counts[b0][b1] as f32 / n as f32;
+            assert!(
+                (f - joint[b0][b1]).abs() < 0.015,
+                "({b0},{b1}): sampled {f}, p {}",
+                joint[b0][b1]
+            );
+        }
+    }
+}
+
+/// Sampling order matters: with demonstrations whose two action dimensions are equal and
+/// bimodal (both +0.8 or both -0.8), sampling the second dimension conditioned on the first
+/// keeps them together; independent per-dimension sampling would mix them half the time.
+#[test]
+fn autoregressive_sampling_keeps_modes_together() {
+    let mut obs = Vec::new();
+    let mut act = Vec::new();
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    for _ in 0..2000 {
+        let s: f32 = if rand::Rng::random::<bool>(&mut rng) {
+            0.8
+        } else {
+            -0.8
+        };
+        obs.extend_from_slice(&[rand::Rng::random_range(&mut rng, -1.0..1.0f32), 0.5, -0.5]);
+        act.extend_from_slice(&[s, s]);
+    }
+    let mut t = Trainer::new(ar_meta(10), -0.5, 3e-3, 2).unwrap();
+    t.set_normaliser(Normaliser::fit(&obs, 3));
+    let (o, a) = t.prepare(&obs, &act);
+    t.train(&o, &a, 600, 128).unwrap();
+    let mut p = t.export(1, 0).unwrap();
+    let (mut together, mut positive) = (0, 0);
+    let mut out = [0.0f32; 2];
+    for i in 0..1000 {
+        p.act(&obs[3 * i..3 * i + 3], &mut out, ActMode::Sample, &mut rng);
+        together += (out[0].signum() == out[1].signum()) as u32;
+        positive += (out[0] > 0.0) as u32;
+    }
+    assert!(together >= 950, "dims agree in {together}/1000 samples");
+    assert!(
+        (300..=700).contains(&positive),
+        "first dim positive in {positive}/1000"
+    );
+    // The mean of the two modes (0) is never produced.
+    p.act(&obs[..3], &mut out, ActMode::Deterministic, &mut rng);
+    assert!(
+        out[0].abs() > 0.5 && out[0].signum() == out[1].signum(),
+        "{out:?}"
+    );
+}
+
+#[test]
+fn autoregressive_checkpoint_round_trip() {
+    let p = Trainer::new(ar_meta(7), -0.5, 1e-3, 9)
+        .unwrap()
+        .export(2, 1)
+        .unwrap();
+    let bytes = p.to_safetensors();
+    let mut q = Policy::from_safetensors(&bytes, Some("reacher")).unwrap();
+    let mut p = p;
+    let (obs, _) = dataset(30);
+    let (mut a, mut b) = (vec![0.0; 60], vec![0.0; 60]);
+    p.act(
+        &obs,
+        &mut a,
+        ActMode::Sample,
+        &mut ChaCha8Rng::seed_from_u64(5),
+    );
+    q.act(
+        &obs,
+        &mut b,
+        ActMode::Sample,
+        &mut ChaCha8Rng::seed_from_u64(5),
+    );
+    assert_eq!(a, b);
+    assert_eq!(q.meta.bins, 7);
 }

@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::meta::{ActionScale, Normaliser, PolicyMeta};
 use crate::mlp::{Dense, Policy};
-use crate::native::NativeMlp;
+use crate::native::{Loss, NativeMlp};
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
@@ -23,6 +23,8 @@ pub enum TrainError {
     EmptyDataset,
     #[error("training diverged: loss became {loss} at step {step} (try a lower train.lr)")]
     Diverged { loss: f32, step: u32 },
+    #[error("unsupported: {0}")]
+    Unsupported(&'static str),
 }
 
 /// Figures from one call to [`Trainer::train`].
@@ -44,6 +46,28 @@ enum Backend {
     },
     /// The same mathematics by hand on flat buffers.
     Native(NativeMlp),
+    /// One native categorical head per action dimension.
+    Autoregressive(Vec<NativeMlp>),
+}
+
+/// Per-head inputs `[obs, earlier dims as bin centres]` and bin targets for a batch of
+/// normalised observations `x` and unit actions `y` (teacher forcing).
+fn head_batch(
+    meta: &PolicyMeta,
+    i: usize,
+    x: &[f32],
+    y: &[f32],
+    input: &mut Vec<f32>,
+    target: &mut Vec<f32>,
+) {
+    let (od, ad) = (meta.obs_dim, meta.act_dim);
+    input.clear();
+    target.clear();
+    for (xr, yr) in x.chunks_exact(od).zip(y.chunks_exact(ad)) {
+        input.extend_from_slice(xr);
+        input.extend(yr[..i].iter().map(|&v| meta.bin_centre(meta.bin_of(v))));
+        target.push(meta.bin_of(yr[i]) as f32);
+    }
 }
 
 /// The learner's model: parameters and optimiser state on one backend.
@@ -59,6 +83,9 @@ pub struct Trainer {
     device: Device,
     xb: Vec<f32>,
     yb: Vec<f32>,
+    /// Autoregressive head inputs and targets.
+    hb: Vec<f32>,
+    tb: Vec<f32>,
 }
 
 impl Trainer {
@@ -96,6 +123,8 @@ impl Trainer {
             device,
             xb: Vec::new(),
             yb: Vec::new(),
+            hb: Vec::new(),
+            tb: Vec::new(),
         })
     }
 
@@ -166,6 +195,21 @@ impl Trainer {
             let in_tail = step >= tail_from;
             let loss = match &mut self.backend {
                 Backend::Native(mlp) => mlp.step(&self.xb, &self.yb, batch_size, self.lr as f32),
+                Backend::Autoregressive(heads) => {
+                    let mut total = 0.0;
+                    for (i, head) in heads.iter_mut().enumerate() {
+                        head_batch(
+                            &self.meta,
+                            i,
+                            &self.xb,
+                            &self.yb,
+                            &mut self.hb,
+                            &mut self.tb,
+                        );
+                        total += head.step(&self.hb, &self.tb, batch_size, self.lr as f32);
+                    }
+                    total
+                }
                 Backend::Candle {
                     layers,
                     log_std,
@@ -209,6 +253,14 @@ impl Trainer {
         }
         match &mut self.backend {
             Backend::Native(mlp) => Ok(mlp.loss(obs, act, n)),
+            Backend::Autoregressive(heads) => {
+                let mut total = 0.0;
+                for (i, head) in heads.iter_mut().enumerate() {
+                    head_batch(&self.meta, i, obs, act, &mut self.hb, &mut self.tb);
+                    total += head.loss(&self.hb, &self.tb, n);
+                }
+                Ok(total)
+            }
             Backend::Candle {
                 layers, log_std, ..
             } => {
@@ -221,8 +273,13 @@ impl Trainer {
 
     /// The current weights as an inference [`Policy`] stamped with `version` and `round`.
     pub fn export(&self, version: u64, round: u32) -> Result<Policy, TrainError> {
+        let mut heads = Vec::new();
         let (layers, log_std) = match &self.backend {
             Backend::Native(mlp) => mlp.export(),
+            Backend::Autoregressive(h) => {
+                heads = h.iter().map(|m| m.export().0).collect();
+                (Vec::new(), Vec::new())
+            }
             Backend::Candle {
                 layers, log_std, ..
             } => {
@@ -250,6 +307,7 @@ impl Trainer {
             meta,
             self.normaliser.clone(),
             layers,
+            heads,
             log_std,
         ))
     }
@@ -303,7 +361,14 @@ fn init_layers(
     init_log_std: f32,
     rng: &mut ChaCha8Rng,
 ) -> (Vec<Dense>, Vec<f32>) {
-    let dims = meta.layer_dims();
+    let log_std = match meta.kind {
+        PolicyKind::Gaussian => vec![init_log_std.max(meta.min_log_std); meta.act_dim],
+        PolicyKind::Deterministic | PolicyKind::Autoregressive => Vec::new(),
+    };
+    (init_dense(&meta.layer_dims(), rng), log_std)
+}
+
+fn init_dense(dims: &[usize], rng: &mut ChaCha8Rng) -> Vec<Dense> {
     let mut layers = Vec::new();
     for w in dims.windows(2) {
         let bound = 1.0 / (w[0] as f32).sqrt();
@@ -316,11 +381,7 @@ fn init_layers(
             outputs: w[1],
         });
     }
-    let log_std = match meta.kind {
-        PolicyKind::Gaussian => vec![init_log_std.max(meta.min_log_std); meta.act_dim],
-        PolicyKind::Deterministic => Vec::new(),
-    };
-    (layers, log_std)
+    layers
 }
 
 fn make_backend(
@@ -331,9 +392,29 @@ fn make_backend(
     rng: &mut ChaCha8Rng,
     dev: &Device,
 ) -> Result<Backend, TrainError> {
+    if meta.kind == PolicyKind::Autoregressive {
+        if kind == TrainBackend::Candle {
+            return Err(TrainError::Unsupported(
+                "autoregressive policies train on the native backend",
+            ));
+        }
+        let heads = (0..meta.act_dim)
+            .map(|i| {
+                NativeMlp::new(
+                    meta,
+                    Loss::CrossEntropy,
+                    &init_dense(&meta.head_dims(i), rng),
+                    &[],
+                )
+            })
+            .collect();
+        return Ok(Backend::Autoregressive(heads));
+    }
     let (dense, log_std) = init_layers(meta, init_log_std, rng);
     Ok(match kind {
-        TrainBackend::Native => Backend::Native(NativeMlp::new(meta, &dense, &log_std)),
+        TrainBackend::Native => {
+            Backend::Native(NativeMlp::new(meta, Loss::of(meta.kind), &dense, &log_std))
+        }
         TrainBackend::Candle => {
             let mut layers = Vec::new();
             for d in &dense {
@@ -347,7 +428,7 @@ fn make_backend(
                     meta.act_dim,
                     dev,
                 )?)?),
-                PolicyKind::Deterministic => None,
+                PolicyKind::Deterministic | PolicyKind::Autoregressive => None,
             };
             let mut vars: Vec<Var> = layers
                 .iter()

@@ -423,7 +423,7 @@ fn every_env_runs_end_to_end() {
     let out = scratch("envs");
     for name in [
         "pointmaze-umaze-dagger",
-        "pointmaze-fork-bc",
+        "pointmaze-fork-gaussian-bc",
         "pusher-dagger",
     ] {
         let small = std::fs::read_to_string(repo().join(format!("configs/{name}.toml")))
