@@ -75,6 +75,12 @@ pub struct Rollout {
     expert_acted: Vec<bool>,
     slot_episode: Vec<Option<u32>>,
     slot_rng: Vec<ChaCha8Rng>,
+    /// Diffusion policies: each slot's observation history (oldest first), its current
+    /// plan, and how many of the plan's actions were executed / may be.
+    history: Vec<f32>,
+    plan: Vec<f32>,
+    plan_pos: Vec<usize>,
+    plan_len: Vec<usize>,
     policy_rng: ChaCha8Rng,
     /// Rows written since the last flush, `[n * stride]`.
     pub rows: Vec<f32>,
@@ -94,6 +100,10 @@ impl Rollout {
             expert_acted: vec![false; k],
             slot_episode: vec![None; k],
             slot_rng: (0..k).map(|_| ChaCha8Rng::seed_from_u64(0)).collect(),
+            history: Vec::new(),
+            plan: Vec::new(),
+            plan_pos: vec![0; k],
+            plan_len: vec![0; k],
             policy_rng: ChaCha8Rng::seed_from_u64(0),
             rows: Vec::new(),
             envs,
@@ -151,13 +161,35 @@ impl Rollout {
             }
         }
         let mut next = 0;
+        // Diffusion: observation stacks and action chunks, re-planned every `action_horizon`.
+        let chunking = policy
+            .as_deref()
+            .and_then(|p| {
+                p.meta
+                    .diffusion
+                    .map(|d| (d.obs_horizon, d.pred_horizon, d.action_horizon))
+            })
+            .filter(|_| settings.beta < 1.0);
+        if let Some((ho, hp, _)) = chunking {
+            self.history.resize(k * ho * od, 0.0);
+            self.plan.resize(k * hp * ad, 0.0);
+        }
         let start = |this: &mut Self, slot: usize, next: &mut usize| {
+            this.plan_len[slot] = 0;
             if let Some(&j) = episodes.get(*next) {
                 *next += 1;
                 let seed = episode_seed(settings.seed, j);
                 this.envs.reset_slot(slot, seed);
                 this.slot_episode[slot] = Some(j);
                 this.slot_rng[slot] = ChaCha8Rng::seed_from_u64(seed ^ 0xA5A5_5A5A);
+                if let Some((ho, _, _)) = chunking {
+                    // The first observation stands for the history before the episode.
+                    let obs = this.envs.slot_obs(slot).to_vec();
+                    for h in this.history[slot * ho * od..(slot + 1) * ho * od].chunks_exact_mut(od)
+                    {
+                        h.copy_from_slice(&obs);
+                    }
+                }
             } else {
                 this.slot_episode[slot] = None;
             }
@@ -168,6 +200,7 @@ impl Rollout {
         while self.envs.any_running() {
             // Policy actions for the whole batch in one call, then per-slot mixing and noise.
             if settings.beta < 1.0
+                && chunking.is_none()
                 && let Some(p) = policy.as_deref_mut()
             {
                 p.act(
@@ -186,6 +219,8 @@ impl Rollout {
                 let use_expert = settings.beta >= 1.0 || rng.random::<f32>() < settings.beta;
                 let row = &mut self.actions[slot * ad..(slot + 1) * ad];
                 if use_expert {
+                    // An executed expert action interrupts the plan.
+                    self.plan_len[slot] = 0;
                     if let Some(e) = expert {
                         e.act(
                             self.envs.slot_obs(slot),
@@ -193,6 +228,19 @@ impl Rollout {
                             row,
                         );
                     }
+                } else if let (Some((ho, hp, ha)), Some(p)) = (chunking, policy.as_deref_mut()) {
+                    if self.plan_pos[slot] >= self.plan_len[slot] {
+                        p.plan(
+                            &self.history[slot * ho * od..(slot + 1) * ho * od],
+                            &mut self.plan[slot * hp * ad..(slot + 1) * hp * ad],
+                            rng,
+                        );
+                        self.plan_pos[slot] = 0;
+                        self.plan_len[slot] = ha;
+                    }
+                    let at = (slot * hp + self.plan_pos[slot]) * ad;
+                    row.copy_from_slice(&self.plan[at..at + ad]);
+                    self.plan_pos[slot] += 1;
                 } else if settings.mode == ActMode::Sample
                     && let Some(p) = policy.as_deref_mut()
                 {
@@ -210,6 +258,13 @@ impl Rollout {
             }
             let error = self.envs.step(&self.actions);
             let failed = error.map(|(slot, e)| (slot, ErrorKind::of(&e)));
+            if let Some((ho, _, _)) = chunking {
+                for slot in (0..k).filter(|&s| self.envs.running(s)) {
+                    let h = &mut self.history[slot * ho * od..(slot + 1) * ho * od];
+                    h.copy_within(od.., 0);
+                    h[(ho - 1) * od..].copy_from_slice(self.envs.slot_obs(slot));
+                }
+            }
             if settings.record_rows {
                 let stride = self.layout.stride();
                 for slot in 0..k {
@@ -350,6 +405,7 @@ mod tests {
             weights_version: 1,
             round: 0,
             bins: 0,
+            diffusion: None,
         };
         let mut policy = imitate_policy::Trainer::new(meta, -0.5, 1e-3, 0)
             .unwrap()

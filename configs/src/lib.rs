@@ -90,6 +90,20 @@ pub enum PolicyKind {
     /// dimension after another (evaluation: the most likely bin of each dimension in
     /// turn); a bin maps to its centre.
     Autoregressive,
+    /// A noise-prediction network eps(x_k, k, observation stack) trained with MSE on a
+    /// cosine DDPM schedule; acts by denoising an action chunk (DDPM or DDIM), executing
+    /// `action_horizon` of its `pred_horizon` actions, then re-planning. Acts with EMA weights.
+    Diffusion,
+}
+
+/// How a diffusion policy samples an action chunk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Sampler {
+    /// Ancestral sampling through every training step.
+    Ddpm,
+    /// Deterministic DDIM (eta = 0) through `sampler_steps` evenly spaced steps.
+    Ddim,
 }
 
 impl PolicyKind {
@@ -98,6 +112,7 @@ impl PolicyKind {
             PolicyKind::Gaussian => "gaussian",
             PolicyKind::Deterministic => "deterministic",
             PolicyKind::Autoregressive => "autoregressive",
+            PolicyKind::Diffusion => "diffusion",
         }
     }
 }
@@ -122,7 +137,7 @@ impl Activation {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PolicySection {
-    /// `gaussian`, `deterministic` or `autoregressive`.
+    /// `gaussian`, `deterministic`, `autoregressive` or `diffusion`.
     pub kind: PolicyKind,
     /// Hidden layer widths, e.g. `[64, 64]`.
     pub hidden: Vec<usize>,
@@ -134,6 +149,20 @@ pub struct PolicySection {
     pub min_log_std: f32,
     /// Bins per action dimension (`autoregressive`), spanning the env's action bounds.
     pub bins: usize,
+    /// Observations stacked as the diffusion policy's condition (`diffusion`).
+    pub obs_horizon: usize,
+    /// Actions predicted per plan (`diffusion`).
+    pub pred_horizon: usize,
+    /// Actions executed from each plan before re-planning (`diffusion`).
+    pub action_horizon: usize,
+    /// Training noise steps of the cosine DDPM schedule (`diffusion`).
+    pub diffusion_steps: usize,
+    /// `ddim` (few steps, deterministic given the initial noise) or `ddpm` (all steps).
+    pub sampler: Sampler,
+    /// Denoising steps of the DDIM sampler.
+    pub sampler_steps: usize,
+    /// Decay of the exponential moving average of the weights used for acting.
+    pub ema_decay: f32,
 }
 
 impl Default for PolicySection {
@@ -145,6 +174,13 @@ impl Default for PolicySection {
             init_log_std: -0.5,
             min_log_std: -5.0,
             bins: 10,
+            obs_horizon: 2,
+            pred_horizon: 16,
+            action_horizon: 8,
+            diffusion_steps: 100,
+            sampler: Sampler::Ddim,
+            sampler_steps: 10,
+            ema_decay: 0.995,
         }
     }
 }
@@ -367,8 +403,35 @@ impl Config {
         if !(2..=256).contains(&self.policy.bins) {
             return invalid("policy.bins", "must be between 2 and 256");
         }
-        if self.policy.kind == PolicyKind::Autoregressive
-            && self.train.backend == TrainBackend::Candle
+        let p = &self.policy;
+        if p.obs_horizon == 0 || p.obs_horizon > 16 {
+            return invalid("policy.obs_horizon", "must be between 1 and 16");
+        }
+        if p.pred_horizon == 0 || p.pred_horizon > 64 {
+            return invalid("policy.pred_horizon", "must be between 1 and 64");
+        }
+        if p.action_horizon == 0 || p.action_horizon > p.pred_horizon {
+            return invalid(
+                "policy.action_horizon",
+                "must be between 1 and policy.pred_horizon",
+            );
+        }
+        if p.diffusion_steps < 2 || p.diffusion_steps > 1000 {
+            return invalid("policy.diffusion_steps", "must be between 2 and 1000");
+        }
+        if p.sampler_steps == 0 || p.sampler_steps > p.diffusion_steps {
+            return invalid(
+                "policy.sampler_steps",
+                "must be between 1 and policy.diffusion_steps",
+            );
+        }
+        if !(0.0..1.0).contains(&p.ema_decay) {
+            return invalid("policy.ema_decay", "must be in [0, 1)");
+        }
+        if matches!(
+            self.policy.kind,
+            PolicyKind::Autoregressive | PolicyKind::Diffusion
+        ) && self.train.backend == TrainBackend::Candle
         {
             return invalid(
                 "train.backend",

@@ -85,6 +85,7 @@ fn bench_meta(hidden: Vec<usize>) -> PolicyMeta {
         weights_version: 0,
         round: 0,
         bins: 0,
+        diffusion: None,
     }
 }
 
@@ -288,6 +289,62 @@ fn bench_ar_meta() -> PolicyMeta {
         bins: 10,
         ..bench_meta(vec![256, 256])
     }
+}
+
+/// A diffusion policy on a reacher-sized problem (obs 11, act 2), 256-256 relu.
+fn bench_diffusion_meta(sampler: imitate_config::Sampler) -> PolicyMeta {
+    PolicyMeta {
+        kind: PolicyKind::Diffusion,
+        activation: Activation::Relu,
+        diffusion: Some(imitate_policy::DiffusionMeta {
+            obs_horizon: 2,
+            pred_horizon: 16,
+            action_horizon: 8,
+            steps: 100,
+            sampler,
+            sampler_steps: 10,
+            time_dim: 16,
+        }),
+        ..bench_meta(vec![256, 256])
+    }
+}
+
+/// Median microseconds of one diffusion decision (a whole chunk) on this thread.
+fn plan_latency_us(sampler: imitate_config::Sampler, calls: usize) -> anyhow::Result<f64> {
+    let mut p = Trainer::new(bench_diffusion_meta(sampler), -0.5, 1e-3, 1)?.export(1, 0)?;
+    let stack = [0.1f32; 22];
+    let mut chunk = [0.0f32; 32];
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut times = Vec::with_capacity(calls);
+    for _ in 0..calls {
+        let t = Instant::now();
+        p.plan(&stack, &mut chunk, &mut rng);
+        times.push(t.elapsed().as_secs_f64() * 1e6);
+    }
+    std::hint::black_box(chunk);
+    Ok(median(times))
+}
+
+/// Diffusion training samples/s: the learner's rows are (observation stack, chunk).
+fn diffusion_train_rate(seconds: f64) -> anyhow::Result<f64> {
+    let mut t = Trainer::new(
+        bench_diffusion_meta(imitate_config::Sampler::Ddim),
+        -0.5,
+        1e-3,
+        1,
+    )?;
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let n = 5_000;
+    let cond: Vec<f32> = (0..n * 22).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let chunks: Vec<f32> = (0..n * 32).map(|_| rng.random_range(-1.0..1.0)).collect();
+    t.train(&cond, &chunks, 5, 256)?;
+    let start = Instant::now();
+    let mut steps = 0;
+    while start.elapsed().as_secs_f64() < seconds {
+        t.train(&cond, &chunks, 10, 256)?;
+        steps += 10;
+    }
+    Ok(steps as f64 * 256.0 / start.elapsed().as_secs_f64())
 }
 
 /// Learner BC samples per second on the benchmark MLP (batch 256).
@@ -670,6 +727,31 @@ pub fn run(which: &str, settings: &Settings) -> anyhow::Result<Vec<Figure>> {
             "samples/s",
             ar,
         ));
+        let dtrain = repeat(r, || diffusion_train_rate(secs * 2.0))?;
+        figs.push(Figure::new(
+            "learner",
+            "BC samples/s, diffusion 256-256 relu, chunk 16 x 2, obs stack 2",
+            "samples/s",
+            dtrain,
+        ));
+        for (sampler, calls) in [
+            (
+                imitate_config::Sampler::Ddim,
+                if settings.quick { 50 } else { 500 },
+            ),
+            (
+                imitate_config::Sampler::Ddpm,
+                if settings.quick { 10 } else { 100 },
+            ),
+        ] {
+            let lat = repeat(r, || plan_latency_us(sampler, calls))?;
+            figs.push(Figure::new(
+                "learner",
+                format!("diffusion decision latency (one 16-step chunk), {sampler:?}"),
+                "us",
+                lat,
+            ));
+        }
         let calls = if settings.quick { 2000 } else { 20_000 };
         let ar_lat = repeat(r, || {
             inference_latency_of(bench_ar_meta(), calls, ActMode::Sample)

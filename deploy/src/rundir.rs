@@ -85,6 +85,13 @@ pub fn schema(config: &Config) -> anyhow::Result<Schema> {
             match config.policy.kind {
                 imitate_config::PolicyKind::Autoregressive =>
                     format!(" {} bins", config.policy.bins),
+                imitate_config::PolicyKind::Diffusion => format!(
+                    " obs{} pred{} exec{} T{}",
+                    config.policy.obs_horizon,
+                    config.policy.pred_horizon,
+                    config.policy.action_horizon,
+                    config.policy.diffusion_steps
+                ),
                 _ => String::new(),
             }
         ),

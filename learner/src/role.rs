@@ -90,6 +90,8 @@ pub fn policy_meta(config: &Config, spec: &EnvSpec) -> PolicyMeta {
             imitate_config::PolicyKind::Autoregressive => config.policy.bins,
             _ => 0,
         },
+        diffusion: (config.policy.kind == imitate_config::PolicyKind::Diffusion)
+            .then(|| imitate_policy::DiffusionMeta::from_config(&config.policy)),
     }
 }
 
@@ -330,6 +332,7 @@ pub fn run(
         splitmix(config.run.seed ^ 0x7EA1),
         config.train.backend,
     )?;
+    trainer.set_ema_decay(config.policy.ema_decay);
     let probe = trainer.export(0, 0)?.to_safetensors();
     let ports = Ports {
         labelled: wire.labelled_receiver()?,
@@ -382,7 +385,8 @@ pub fn run(
 
         let t1 = Instant::now();
         let (train_set, val_set) = data.split(config.train.validation_fraction);
-        let (obs, act) = trainer.prepare(&train_set.obs, &train_set.actions);
+        let (obs, act) =
+            trainer.prepare_dataset(&train_set.obs, &train_set.actions, &train_set.keys);
         let mut loss = f32::NAN;
         let mut trained = 0;
         let chunk = 100.min(config.train.steps_per_round.max(1));
@@ -403,7 +407,7 @@ pub fn run(
         let validation_loss = if val_set.is_empty() {
             f32::NAN
         } else {
-            let (vo, va) = trainer.prepare(&val_set.obs, &val_set.actions);
+            let (vo, va) = trainer.prepare_dataset(&val_set.obs, &val_set.actions, &val_set.keys);
             trainer.evaluate_loss(&vo, &va)?
         };
 

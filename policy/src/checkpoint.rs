@@ -177,11 +177,21 @@ impl Policy {
                     .collect::<Result<Vec<_>, _>>()?;
                 (Vec::new(), heads)
             }
+            PolicyKind::Diffusion => {
+                if meta.diffusion.is_none() {
+                    return Err(CheckpointError::BadMetadata(
+                        "diffusion checkpoint without its horizons".into(),
+                    ));
+                }
+                (read_layers("", &meta.diffusion_dims())?, Vec::new())
+            }
             _ => (read_layers("", &meta.layer_dims())?, Vec::new()),
         };
         let log_std = match meta.kind {
             PolicyKind::Gaussian => get("log_std", &[meta.act_dim])?,
-            PolicyKind::Deterministic | PolicyKind::Autoregressive => Vec::new(),
+            PolicyKind::Deterministic | PolicyKind::Autoregressive | PolicyKind::Diffusion => {
+                Vec::new()
+            }
         };
         let normaliser = Normaliser {
             mean: get("obs_mean", &[meta.obs_dim])?,

@@ -12,13 +12,14 @@
 //! This crate knows nothing of processes or the wire.
 
 pub mod checkpoint;
+pub mod diffusion;
 mod meta;
 mod mlp;
 mod native;
 mod train;
 
 pub use checkpoint::CheckpointError;
-pub use meta::{ActionScale, FORMAT_VERSION, Normaliser, PolicyMeta};
+pub use meta::{ActionScale, DiffusionMeta, FORMAT_VERSION, Normaliser, PolicyMeta};
 pub use mlp::{ActMode, Policy};
 pub use train::{TrainBackend, TrainError, TrainStats, Trainer};
 

@@ -27,6 +27,37 @@ pub struct PolicyMeta {
     /// Bins per action dimension (`autoregressive` only; 0 otherwise).
     #[serde(default)]
     pub bins: usize,
+    /// Horizons and sampler (`diffusion` only).
+    #[serde(default)]
+    pub diffusion: Option<DiffusionMeta>,
+}
+
+/// The hyperparameters a diffusion policy needs to act.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct DiffusionMeta {
+    pub obs_horizon: usize,
+    pub pred_horizon: usize,
+    pub action_horizon: usize,
+    /// Training noise steps of the cosine schedule.
+    pub steps: usize,
+    pub sampler: imitate_config::Sampler,
+    pub sampler_steps: usize,
+    /// Width of the sinusoidal noise-step embedding.
+    pub time_dim: usize,
+}
+
+impl DiffusionMeta {
+    pub fn from_config(p: &imitate_config::PolicySection) -> Self {
+        Self {
+            obs_horizon: p.obs_horizon,
+            pred_horizon: p.pred_horizon,
+            action_horizon: p.action_horizon,
+            steps: p.diffusion_steps,
+            sampler: p.sampler,
+            sampler_steps: p.sampler_steps,
+            time_dim: 16,
+        }
+    }
 }
 
 impl PolicyMeta {
@@ -47,6 +78,18 @@ impl PolicyMeta {
         dims
     }
 
+    /// Layer widths of the diffusion noise predictor: noisy chunk, step embedding and
+    /// observation stack in; predicted noise out. (Zero-sized without diffusion metadata.)
+    pub fn diffusion_dims(&self) -> Vec<usize> {
+        let (ho, hp, td) = self
+            .diffusion
+            .map_or((0, 0, 0), |d| (d.obs_horizon, d.pred_horizon, d.time_dim));
+        let mut dims = vec![hp * self.act_dim + td + ho * self.obs_dim];
+        dims.extend_from_slice(&self.hidden);
+        dims.push(hp * self.act_dim);
+        dims
+    }
+
     /// Number of trainable parameters.
     pub fn parameter_count(&self) -> usize {
         let count =
@@ -55,6 +98,7 @@ impl PolicyMeta {
             PolicyKind::Gaussian => count(self.layer_dims()) + self.act_dim,
             PolicyKind::Deterministic => count(self.layer_dims()),
             PolicyKind::Autoregressive => (0..self.act_dim).map(|i| count(self.head_dims(i))).sum(),
+            PolicyKind::Diffusion => count(self.diffusion_dims()),
         }
     }
 
@@ -70,10 +114,18 @@ impl PolicyMeta {
 
     /// One line describing the architecture, for logs and error messages.
     pub fn describe(&self) -> String {
-        let bins = if self.kind == PolicyKind::Autoregressive {
-            format!(", {} bins per dimension", self.bins)
-        } else {
-            String::new()
+        let bins = match (self.kind, &self.diffusion) {
+            (PolicyKind::Autoregressive, _) => format!(", {} bins per dimension", self.bins),
+            (PolicyKind::Diffusion, Some(d)) => format!(
+                ", obs {} / predict {} / execute {}, {:?} {} of {} steps",
+                d.obs_horizon,
+                d.pred_horizon,
+                d.action_horizon,
+                d.sampler,
+                d.sampler_steps,
+                d.steps
+            ),
+            _ => String::new(),
         };
         format!(
             "{} policy for {} ({} -> {:?} -> {}, {}{bins})",

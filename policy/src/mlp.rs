@@ -4,6 +4,7 @@ use imitate_config::{Activation, PolicyKind};
 use rand::Rng;
 use rand_distr::StandardNormal;
 
+use crate::diffusion::{self, Schedule};
 use crate::meta::{ActionScale, Normaliser, PolicyMeta};
 
 /// How a policy turns its distribution into an action.
@@ -66,6 +67,10 @@ struct Scratch {
     norm: Vec<f32>,
     input: Vec<f32>,
     logits: Vec<f32>,
+    /// Diffusion: the chunk being denoised, the predicted noise, the condition.
+    x: Vec<f32>,
+    eps: Vec<f32>,
+    cond: Vec<f32>,
 }
 
 fn grow(v: &mut Vec<f32>, n: usize) {
@@ -113,6 +118,8 @@ pub struct Policy {
     /// Learned log standard deviation (Gaussian only), in network units.
     pub(crate) log_std: Vec<f32>,
     pub(crate) scale: ActionScale,
+    /// The noise schedule (diffusion only).
+    schedule: Option<Schedule>,
     scratch: Scratch,
 }
 
@@ -125,7 +132,9 @@ impl Policy {
         log_std: Vec<f32>,
     ) -> Self {
         let scale = ActionScale::new(&meta.action_low, &meta.action_high);
+        let schedule = meta.diffusion.map(|d| Schedule::cosine(d.steps));
         Self {
+            schedule,
             meta,
             normaliser,
             layers,
@@ -153,7 +162,54 @@ impl Policy {
                 .iter()
                 .map(|h| 2.0 * h / self.meta.bins as f32)
                 .collect(),
+            PolicyKind::Diffusion => vec![0.0; self.meta.act_dim],
         }
+    }
+
+    /// Diffusion: plans an action chunk from the last `obs_horizon` raw observations
+    /// (oldest first), writing `pred_horizon * act_dim` env actions. The sampler's noise
+    /// comes from `rng`, so a seeded RNG gives the same plan. Other kinds (or a policy
+    /// without diffusion metadata) write NaN, which envs refuse.
+    pub fn plan(&mut self, obs_stack: &[f32], chunk: &mut [f32], rng: &mut impl Rng) {
+        let (Some(d), Some(schedule)) = (self.meta.diffusion, self.schedule.as_ref()) else {
+            chunk.iter_mut().for_each(|v| *v = f32::NAN);
+            return;
+        };
+        let (od, ad) = (self.meta.obs_dim, self.meta.act_dim);
+        let n = d.pred_horizon * ad;
+        let Scratch {
+            a,
+            b,
+            input,
+            x,
+            eps,
+            cond,
+            ..
+        } = &mut self.scratch;
+        grow(cond, d.obs_horizon * od);
+        self.normaliser.apply(
+            &obs_stack[..d.obs_horizon * od],
+            &mut cond[..d.obs_horizon * od],
+        );
+        grow(x, n);
+        grow(eps, n);
+        let width = n + d.time_dim + d.obs_horizon * od;
+        grow(input, width);
+        let (layers, act) = (&self.layers, self.meta.activation);
+        diffusion::sample(
+            &d,
+            schedule,
+            &cond[..d.obs_horizon * od],
+            rng,
+            diffusion::Work {
+                x: &mut x[..n],
+                input: &mut input[..width],
+                eps: &mut eps[..n],
+            },
+            |inp, out| forward_layers(layers, act, inp, 1, out, a, b),
+        );
+        chunk[..n].copy_from_slice(&x[..n]);
+        self.scale.from_unit(&mut chunk[..n]);
     }
 
     /// Acts on `n = obs.len() / obs_dim` observations, writing `[n * act_dim]` env actions.
@@ -163,6 +219,26 @@ impl Policy {
         let ad = self.meta.act_dim;
         match self.meta.kind {
             PolicyKind::Autoregressive => self.act_autoregressive(obs, n, actions, mode, rng),
+            PolicyKind::Diffusion => {
+                // Without a history, each observation stands for its whole stack; the
+                // first action of the plan is the action. (Actors use `plan` with the real
+                // history and execute several actions per plan.)
+                let (od, hp) = (
+                    self.meta.obs_dim,
+                    self.meta.diffusion.map_or(1, |d| d.pred_horizon),
+                );
+                let ho = self.meta.diffusion.map_or(1, |d| d.obs_horizon);
+                let mut stack = vec![0.0; ho * od];
+                let mut chunk = vec![0.0; hp * ad];
+                for r in 0..n {
+                    for s in stack.chunks_exact_mut(od) {
+                        s.copy_from_slice(&obs[r * od..(r + 1) * od]);
+                    }
+                    self.plan(&stack, &mut chunk, rng);
+                    actions[r * ad..(r + 1) * ad].copy_from_slice(&chunk[..ad]);
+                }
+                return;
+            }
             _ => {
                 self.mean_unit(obs, n, actions);
                 if mode == ActMode::Sample && self.meta.kind == PolicyKind::Gaussian {

@@ -27,7 +27,7 @@ impl Loss {
     pub fn of(kind: PolicyKind) -> Self {
         match kind {
             PolicyKind::Gaussian => Loss::Gaussian,
-            PolicyKind::Deterministic => Loss::Mse,
+            PolicyKind::Deterministic | PolicyKind::Diffusion => Loss::Mse,
             PolicyKind::Autoregressive => Loss::CrossEntropy,
         }
     }
@@ -135,18 +135,23 @@ impl NativeMlp {
 
     /// The current weights as inference layers and log-std.
     pub fn export(&self) -> (Vec<Dense>, Vec<f32>) {
+        self.export_with(&self.params)
+    }
+
+    /// Inference layers from another parameter vector of this layout (e.g. an EMA).
+    pub fn export_with(&self, params: &[f32]) -> (Vec<Dense>, Vec<f32>) {
         let layers = self
             .offsets
             .iter()
             .zip(self.dims.windows(2))
             .map(|(&(w, b), d)| Dense {
-                weight: self.params[w..w + d[0] * d[1]].to_vec(),
-                bias: self.params[b..b + d[1]].to_vec(),
+                weight: params[w..w + d[0] * d[1]].to_vec(),
+                bias: params[b..b + d[1]].to_vec(),
                 inputs: d[0],
                 outputs: d[1],
             })
             .collect();
-        (layers, self.params[self.log_std_at..].to_vec())
+        (layers, params[self.log_std_at..].to_vec())
     }
 
     fn forward(&mut self, x: &[f32], batch: usize) {

@@ -21,6 +21,7 @@ fn meta(kind: PolicyKind) -> PolicyMeta {
         weights_version: 0,
         round: 0,
         bins: 0,
+        diffusion: None,
     }
 }
 
@@ -305,4 +306,81 @@ fn autoregressive_checkpoint_round_trip() {
     );
     assert_eq!(a, b);
     assert_eq!(q.meta.bins, 7);
+}
+
+fn diffusion_meta(sampler: imitate_config::Sampler) -> PolicyMeta {
+    PolicyMeta {
+        kind: PolicyKind::Diffusion,
+        hidden: vec![128, 128],
+        activation: Activation::Relu,
+        action_low: vec![-1.0; 2],
+        action_high: vec![1.0; 2],
+        diffusion: Some(crate::DiffusionMeta {
+            obs_horizon: 2,
+            pred_horizon: 4,
+            action_horizon: 2,
+            steps: 50,
+            sampler,
+            sampler_steps: 10,
+            time_dim: 16,
+        }),
+        ..meta(PolicyKind::Diffusion)
+    }
+}
+
+/// Trained on demonstrations whose actions are +0.8 or -0.8 at random (the same state
+/// distribution for both), the diffusion policy produces both modes and not their mean,
+/// with either sampler; a checkpoint plans the same chunk for the same seed.
+#[test]
+fn diffusion_learns_both_modes_and_round_trips() {
+    use imitate_config::Sampler;
+    let mut rng = ChaCha8Rng::seed_from_u64(6);
+    let mut obs = Vec::new();
+    let mut act = Vec::new();
+    let mut keys = Vec::new();
+    for e in 0..300u32 {
+        let s: f32 = if rand::Rng::random::<bool>(&mut rng) {
+            0.8
+        } else {
+            -0.8
+        };
+        for _ in 0..4 {
+            obs.extend_from_slice(&[rand::Rng::random_range(&mut rng, -1.0..1.0f32), 0.2, -0.3]);
+            act.extend_from_slice(&[s, -s]);
+            keys.push((0, e));
+        }
+    }
+    for sampler in [Sampler::Ddim, Sampler::Ddpm] {
+        let mut t = Trainer::new(diffusion_meta(sampler), -0.5, 2e-3, 3).unwrap();
+        t.set_normaliser(Normaliser::fit(&obs, 3));
+        let (c, a) = t.prepare_dataset(&obs, &act, &keys);
+        assert_eq!(c.len(), keys.len() * 2 * 3);
+        assert_eq!(a.len(), keys.len() * 4 * 2);
+        let before = t.evaluate_loss(&c, &a).unwrap();
+        t.train(&c, &a, 1500, 128).unwrap();
+        let after = t.evaluate_loss(&c, &a).unwrap();
+        assert!(after < before, "{sampler:?}: loss {before} -> {after}");
+        let mut p = t.export(1, 0).unwrap();
+        let stack = [0.1, 0.2, -0.3, 0.1, 0.2, -0.3];
+        let mut chunk = [0.0f32; 8];
+        let (mut pos, mut neg, mut mid) = (0, 0, 0);
+        for _ in 0..200 {
+            p.plan(&stack, &mut chunk, &mut rng);
+            match chunk[0] {
+                x if x > 0.5 => pos += 1,
+                x if x < -0.5 => neg += 1,
+                _ => mid += 1,
+            }
+        }
+        assert!(
+            pos >= 40 && neg >= 40 && mid <= 30,
+            "{sampler:?}: +{pos} -{neg} mid {mid}"
+        );
+        let mut q = Policy::from_safetensors(&p.to_safetensors(), None).unwrap();
+        let (mut c1, mut c2) = ([0.0f32; 8], [0.0f32; 8]);
+        p.plan(&stack, &mut c1, &mut ChaCha8Rng::seed_from_u64(1));
+        q.plan(&stack, &mut c2, &mut ChaCha8Rng::seed_from_u64(1));
+        assert_eq!(c1, c2);
+        assert_eq!(q.meta.diffusion, p.meta.diffusion);
+    }
 }

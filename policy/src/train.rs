@@ -11,6 +11,7 @@ use imitate_config::{Activation, PolicyKind};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use crate::diffusion::{self, Schedule};
 use crate::meta::{ActionScale, Normaliser, PolicyMeta};
 use crate::mlp::{Dense, Policy};
 use crate::native::{Loss, NativeMlp};
@@ -48,6 +49,12 @@ enum Backend {
     Native(NativeMlp),
     /// One native categorical head per action dimension.
     Autoregressive(Vec<NativeMlp>),
+    /// A native noise predictor, the EMA of its parameters (what acts), the schedule.
+    Diffusion {
+        net: NativeMlp,
+        ema: Vec<f32>,
+        schedule: Schedule,
+    },
 }
 
 /// Per-head inputs `[obs, earlier dims as bin centres]` and bin targets for a batch of
@@ -81,9 +88,10 @@ pub struct Trainer {
     init_log_std: f32,
     rng: ChaCha8Rng,
     device: Device,
+    ema_decay: f32,
     xb: Vec<f32>,
     yb: Vec<f32>,
-    /// Autoregressive head inputs and targets.
+    /// Autoregressive head inputs and targets; diffusion inputs and noise targets.
     hb: Vec<f32>,
     tb: Vec<f32>,
 }
@@ -121,6 +129,7 @@ impl Trainer {
             init_log_std,
             rng,
             device,
+            ema_decay: 0.995,
             xb: Vec::new(),
             yb: Vec::new(),
             hb: Vec::new(),
@@ -162,9 +171,97 @@ impl Trainer {
         (o, a)
     }
 
+    /// Decay of the weight average a diffusion policy acts with (default 0.995).
+    pub fn set_ema_decay(&mut self, decay: f32) {
+        self.ema_decay = decay;
+    }
+
+    /// Widths of one prepared input row and one prepared target row.
+    fn row_widths(&self) -> (usize, usize) {
+        match self.meta.diffusion {
+            Some(d) if self.meta.kind == PolicyKind::Diffusion => (
+                d.obs_horizon * self.meta.obs_dim,
+                d.pred_horizon * self.meta.act_dim,
+            ),
+            _ => (self.meta.obs_dim, self.meta.act_dim),
+        }
+    }
+
+    /// Prepared training data from dataset rows in episode order: consecutive rows with
+    /// the same key form one episode. Diffusion rows become (observation stack, action
+    /// chunk) pairs, padded at episode ends by repeating the first observation and the last
+    /// action; other kinds use [`Trainer::prepare`].
+    pub fn prepare_dataset(
+        &self,
+        obs: &[f32],
+        actions: &[f32],
+        keys: &[(u32, u32)],
+    ) -> (Vec<f32>, Vec<f32>) {
+        let (o, a) = self.prepare(obs, actions);
+        let Some(d) = self
+            .meta
+            .diffusion
+            .filter(|_| self.meta.kind == PolicyKind::Diffusion)
+        else {
+            return (o, a);
+        };
+        let (od, ad) = (self.meta.obs_dim, self.meta.act_dim);
+        let mut cond = Vec::with_capacity(keys.len() * d.obs_horizon * od);
+        let mut chunks = Vec::with_capacity(keys.len() * d.pred_horizon * ad);
+        let mut start = 0;
+        while start < keys.len() {
+            let mut end = start + 1;
+            while end < keys.len() && keys[end] == keys[start] {
+                end += 1;
+            }
+            for i in start..end {
+                for j in (0..d.obs_horizon).rev() {
+                    let r = i.saturating_sub(j).max(start);
+                    cond.extend_from_slice(&o[r * od..(r + 1) * od]);
+                }
+                for j in 0..d.pred_horizon {
+                    let r = (i + j).min(end - 1);
+                    chunks.extend_from_slice(&a[r * ad..(r + 1) * ad]);
+                }
+            }
+            start = end;
+        }
+        (cond, chunks)
+    }
+
+    /// Diffusion training inputs and noise targets for the rows of `cond` / `chunks`.
+    fn diffusion_rows(&mut self, cond: &[f32], chunks: &[f32], fixed_seed: Option<u64>) {
+        let Some(d) = self.meta.diffusion else { return };
+        let (cw, aw) = self.row_widths();
+        let Backend::Diffusion { schedule, .. } = &self.backend else {
+            return;
+        };
+        let width = aw + d.time_dim + cw;
+        let n = cond.len() / cw;
+        self.hb.resize(n * width, 0.0);
+        self.tb.resize(n * aw, 0.0);
+        let mut noisy = vec![0.0; aw];
+        let mut fixed = fixed_seed.map(ChaCha8Rng::seed_from_u64);
+        for r in 0..n {
+            let rng = fixed.as_mut().unwrap_or(&mut self.rng);
+            diffusion::training_row(
+                &d,
+                schedule,
+                &chunks[r * aw..(r + 1) * aw],
+                &cond[r * cw..(r + 1) * cw],
+                rng,
+                diffusion::Work {
+                    x: &mut noisy,
+                    input: &mut self.hb[r * width..(r + 1) * width],
+                    eps: &mut self.tb[r * aw..(r + 1) * aw],
+                },
+            );
+        }
+    }
+
     /// Gathers a minibatch (with replacement) into the reusable buffers.
     fn gather(&mut self, obs: &[f32], act: &[f32], size: usize) {
-        let (od, ad) = (self.meta.obs_dim, self.meta.act_dim);
+        let (od, ad) = self.row_widths();
         let n = obs.len() / od;
         self.xb.clear();
         self.yb.clear();
@@ -192,9 +289,22 @@ impl Trainer {
         let (od, ad) = (self.meta.obs_dim, self.meta.act_dim);
         for step in 0..steps {
             self.gather(obs, act, batch_size);
+            if self.meta.kind == PolicyKind::Diffusion {
+                let (xb, yb) = (std::mem::take(&mut self.xb), std::mem::take(&mut self.yb));
+                self.diffusion_rows(&xb, &yb, None);
+                (self.xb, self.yb) = (xb, yb);
+            }
             let in_tail = step >= tail_from;
             let loss = match &mut self.backend {
                 Backend::Native(mlp) => mlp.step(&self.xb, &self.yb, batch_size, self.lr as f32),
+                Backend::Diffusion { net, ema, .. } => {
+                    let l = net.step(&self.hb, &self.tb, batch_size, self.lr as f32);
+                    let d = self.ema_decay;
+                    for (e, p) in ema.iter_mut().zip(&net.params) {
+                        *e = d * *e + (1.0 - d) * p;
+                    }
+                    l
+                }
                 Backend::Autoregressive(heads) => {
                     let mut total = 0.0;
                     for (i, head) in heads.iter_mut().enumerate() {
@@ -247,12 +357,17 @@ impl Trainer {
     /// Mean loss over prepared data (e.g. a validation split).
     pub fn evaluate_loss(&mut self, obs: &[f32], act: &[f32]) -> Result<f32, TrainError> {
         let (od, ad) = (self.meta.obs_dim, self.meta.act_dim);
-        let n = obs.len() / od;
+        let n = obs.len() / self.row_widths().0;
         if n == 0 {
             return Err(TrainError::EmptyDataset);
         }
+        if self.meta.kind == PolicyKind::Diffusion {
+            // The same noise every call, so validation losses are comparable.
+            self.diffusion_rows(obs, act, Some(0x5EED));
+        }
         match &mut self.backend {
             Backend::Native(mlp) => Ok(mlp.loss(obs, act, n)),
+            Backend::Diffusion { net, .. } => Ok(net.loss(&self.hb, &self.tb, n)),
             Backend::Autoregressive(heads) => {
                 let mut total = 0.0;
                 for (i, head) in heads.iter_mut().enumerate() {
@@ -280,6 +395,7 @@ impl Trainer {
                 heads = h.iter().map(|m| m.export().0).collect();
                 (Vec::new(), Vec::new())
             }
+            Backend::Diffusion { net, ema, .. } => net.export_with(ema),
             Backend::Candle {
                 layers, log_std, ..
             } => {
@@ -363,9 +479,15 @@ fn init_layers(
 ) -> (Vec<Dense>, Vec<f32>) {
     let log_std = match meta.kind {
         PolicyKind::Gaussian => vec![init_log_std.max(meta.min_log_std); meta.act_dim],
-        PolicyKind::Deterministic | PolicyKind::Autoregressive => Vec::new(),
+        PolicyKind::Deterministic | PolicyKind::Autoregressive | PolicyKind::Diffusion => {
+            Vec::new()
+        }
     };
-    (init_dense(&meta.layer_dims(), rng), log_std)
+    let dims = match meta.kind {
+        PolicyKind::Diffusion => meta.diffusion_dims(),
+        _ => meta.layer_dims(),
+    };
+    (init_dense(&dims, rng), log_std)
 }
 
 fn init_dense(dims: &[usize], rng: &mut ChaCha8Rng) -> Vec<Dense> {
@@ -410,6 +532,26 @@ fn make_backend(
             .collect();
         return Ok(Backend::Autoregressive(heads));
     }
+    if meta.kind == PolicyKind::Diffusion {
+        let Some(d) = meta.diffusion else {
+            return Err(TrainError::Unsupported(
+                "a diffusion policy needs its horizons",
+            ));
+        };
+        if kind == TrainBackend::Candle {
+            return Err(TrainError::Unsupported(
+                "diffusion policies train on the native backend",
+            ));
+        }
+        let (dense, _) = init_layers(meta, init_log_std, rng);
+        let net = NativeMlp::new(meta, Loss::Mse, &dense, &[]);
+        let ema = net.params.clone();
+        return Ok(Backend::Diffusion {
+            net,
+            ema,
+            schedule: Schedule::cosine(d.steps),
+        });
+    }
     let (dense, log_std) = init_layers(meta, init_log_std, rng);
     Ok(match kind {
         TrainBackend::Native => {
@@ -428,7 +570,9 @@ fn make_backend(
                     meta.act_dim,
                     dev,
                 )?)?),
-                PolicyKind::Deterministic | PolicyKind::Autoregressive => None,
+                PolicyKind::Deterministic | PolicyKind::Autoregressive | PolicyKind::Diffusion => {
+                    None
+                }
             };
             let mut vars: Vec<Var> = layers
                 .iter()

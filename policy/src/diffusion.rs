@@ -1,0 +1,169 @@
+//! Diffusion policy pieces: the cosine noise schedule, the step embedding, training rows
+//! and the DDPM / DDIM samplers, all on plain buffers around the MLP noise predictor.
+//!
+//! Chunks live in [-1, 1] network units, `pred_horizon * act_dim` values, step-major.
+//! The predictor's input is `[x_k, embed(k), observation stack]`; its output is the noise.
+
+use imitate_config::Sampler;
+use rand::Rng;
+use rand_distr::StandardNormal;
+
+use crate::meta::DiffusionMeta;
+
+/// The cosine schedule of Nichol & Dhariwal: `alpha_bar(t) = cos^2(((t/T + s)/(1 + s)) pi/2)`.
+#[derive(Debug, Clone)]
+pub struct Schedule {
+    /// Cumulative signal fraction after step `k` (k = 0 is the least noisy).
+    pub alpha_bar: Vec<f32>,
+    pub beta: Vec<f32>,
+}
+
+impl Schedule {
+    pub fn cosine(steps: usize) -> Self {
+        const S: f64 = 0.008;
+        let f = |t: f64| {
+            (((t / steps as f64 + S) / (1.0 + S)) * std::f64::consts::FRAC_PI_2)
+                .cos()
+                .powi(2)
+        };
+        let mut alpha_bar = Vec::with_capacity(steps);
+        let mut beta = Vec::with_capacity(steps);
+        let mut prev = 1.0f64;
+        for k in 0..steps {
+            let b = (1.0 - f((k + 1) as f64) / f(k as f64)).min(0.999);
+            prev *= 1.0 - b;
+            beta.push(b as f32);
+            alpha_bar.push(prev as f32);
+        }
+        Self { alpha_bar, beta }
+    }
+}
+
+/// Sinusoidal embedding of noise step `k` into `out` (`out.len()` even).
+pub fn embed_step(k: usize, out: &mut [f32]) {
+    let half = out.len() / 2;
+    for i in 0..half {
+        let freq = (-(10_000f32.ln()) * i as f32 / half as f32).exp();
+        out[i] = (k as f32 * freq).sin();
+        out[half + i] = (k as f32 * freq).cos();
+    }
+}
+
+/// Writes the predictor input `[x_k, embed(k), cond]` into `row`.
+pub fn write_input(row: &mut [f32], x: &[f32], k: usize, cond: &[f32], time_dim: usize) {
+    let n = x.len();
+    row[..n].copy_from_slice(x);
+    embed_step(k, &mut row[n..n + time_dim]);
+    row[n + time_dim..].copy_from_slice(cond);
+}
+
+/// Buffers of one chunk: the noisy chunk `x`, the predictor input and the noise.
+pub struct Work<'a> {
+    pub x: &'a mut [f32],
+    pub input: &'a mut [f32],
+    pub eps: &'a mut [f32],
+}
+
+/// One training row: a random step `k` and noise; writes the predictor input into
+/// `work.input` and the target noise into `work.eps` (`work.x` gets the noisy chunk).
+pub fn training_row(
+    meta: &DiffusionMeta,
+    schedule: &Schedule,
+    chunk: &[f32],
+    cond: &[f32],
+    rng: &mut impl Rng,
+    work: Work<'_>,
+) {
+    let Work {
+        x: noisy,
+        input,
+        eps: target,
+    } = work;
+    let k = rng.random_range(0..meta.steps);
+    let (a, s) = (
+        schedule.alpha_bar[k].sqrt(),
+        (1.0 - schedule.alpha_bar[k]).sqrt(),
+    );
+    for ((t, x), c) in target.iter_mut().zip(noisy.iter_mut()).zip(chunk) {
+        let e: f32 = rng.sample(StandardNormal);
+        *t = e;
+        *x = a * c + s * e;
+    }
+    write_input(input, noisy, k, cond, meta.time_dim);
+}
+
+/// Samples one chunk given a noise predictor `eps(input) -> noise`, into `x`.
+pub fn sample(
+    meta: &DiffusionMeta,
+    schedule: &Schedule,
+    cond: &[f32],
+    rng: &mut impl Rng,
+    work: Work<'_>,
+    mut predict: impl FnMut(&[f32], &mut [f32]),
+) {
+    let Work { x, input, eps } = work;
+    for v in x.iter_mut() {
+        *v = rng.sample(StandardNormal);
+    }
+    let clip = |v: f32| v.clamp(-1.0, 1.0);
+    match meta.sampler {
+        Sampler::Ddpm => {
+            for k in (0..meta.steps).rev() {
+                write_input(input, x, k, cond, meta.time_dim);
+                predict(input, eps);
+                let ab = schedule.alpha_bar[k];
+                let ab_prev = if k == 0 {
+                    1.0
+                } else {
+                    schedule.alpha_bar[k - 1]
+                };
+                let b = schedule.beta[k];
+                let c0 = ab_prev.sqrt() * b / (1.0 - ab);
+                let ct = (1.0 - b).sqrt() * (1.0 - ab_prev) / (1.0 - ab);
+                let var = b * (1.0 - ab_prev) / (1.0 - ab);
+                for (v, e) in x.iter_mut().zip(eps.iter()) {
+                    let x0 = clip((*v - (1.0 - ab).sqrt() * e) / ab.sqrt());
+                    let mean = c0 * x0 + ct * *v;
+                    let z: f32 = if k > 0 {
+                        rng.sample(StandardNormal)
+                    } else {
+                        0.0
+                    };
+                    *v = mean + var.sqrt() * z;
+                }
+            }
+        }
+        Sampler::Ddim => {
+            let n = meta.sampler_steps.max(1);
+            let steps: Vec<usize> = (0..n)
+                .map(|i| ((meta.steps - 1) as f32 * (1.0 - i as f32 / n as f32)).round() as usize)
+                .collect();
+            for (i, &k) in steps.iter().enumerate() {
+                write_input(input, x, k, cond, meta.time_dim);
+                predict(input, eps);
+                let ab = schedule.alpha_bar[k];
+                let ab_next = steps.get(i + 1).map_or(1.0, |&kn| schedule.alpha_bar[kn]);
+                for (v, e) in x.iter_mut().zip(eps.iter()) {
+                    let x0 = clip((*v - (1.0 - ab).sqrt() * e) / ab.sqrt());
+                    *v = ab_next.sqrt() * x0 + (1.0 - ab_next).sqrt() * e;
+                }
+            }
+        }
+    }
+    for v in x.iter_mut() {
+        *v = clip(*v);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cosine_schedule_goes_from_signal_to_noise() {
+        let s = Schedule::cosine(100);
+        assert!(s.alpha_bar[0] > 0.99 && s.alpha_bar[99] < 1e-3);
+        assert!(s.alpha_bar.windows(2).all(|w| w[1] < w[0]));
+        assert!(s.beta.iter().all(|&b| b > 0.0 && b <= 0.999));
+    }
+}
