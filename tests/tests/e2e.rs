@@ -421,17 +421,40 @@ fn bad_inputs_are_clear_errors() {
 #[test]
 fn every_env_runs_end_to_end() {
     let out = scratch("envs");
-    for name in [
-        "pointmaze-umaze-dagger",
-        "pointmaze-fork-gaussian-bc",
-        "pusher-dagger",
-    ] {
-        let small = std::fs::read_to_string(repo().join(format!("configs/{name}.toml")))
+    // (shipped config, run name, policy kind override): every env, and DAgger with every
+    // policy family (the diffusion actor plans chunks while the expert labels each step).
+    let runs = [
+        ("pointmaze-umaze-dagger", "umaze-gaussian-dagger", None),
+        (
+            "pointmaze-umaze-dagger",
+            "umaze-autoregressive-dagger",
+            Some("autoregressive"),
+        ),
+        (
+            "pointmaze-umaze-dagger",
+            "umaze-diffusion-dagger",
+            Some("diffusion"),
+        ),
+        ("pointmaze-fork-gaussian-bc", "fork-gaussian-bc", None),
+        ("pusher-dagger", "pusher-dagger", None),
+        (
+            "reacher-dagger",
+            "reacher-deterministic-dagger",
+            Some("deterministic"),
+        ),
+    ];
+    for (config, name, kind) in runs {
+        let small = std::fs::read_to_string(repo().join(format!("configs/{config}.toml")))
             .unwrap()
             .lines()
             .map(|l| {
                 let key = l.split('=').next().unwrap_or("").trim();
                 match key {
+                    "name" => format!("name = \"{name}\""),
+                    "kind" if l.contains("gaussian") => match kind {
+                        Some(k) => format!("kind = \"{k}\""),
+                        None => l.to_owned(),
+                    },
                     "rounds" => "rounds = 1".to_owned(),
                     "expert_episodes" | "episodes_per_round" => format!("{key} = 4"),
                     "steps_per_round" => "steps_per_round = 50".to_owned(),
@@ -452,6 +475,13 @@ fn every_env_runs_end_to_end() {
         assert!(field(&row, "rows_stored") > 0.0, "{name}: {row:?}");
         assert_eq!(field(&row, "eval_episodes"), 4.0, "{name}: {row:?}");
         assert_eq!(residue(&out.join(name)), Vec::<PathBuf>::new(), "{name}");
+        if let Some(k) = kind {
+            let resolved = std::fs::read_to_string(out.join(name).join("config.toml")).unwrap();
+            assert!(
+                resolved.contains(&format!("kind = \"{k}\"")),
+                "{name}: {resolved}"
+            );
+        }
     }
     let _ = std::fs::remove_dir_all(&out);
 }
