@@ -75,15 +75,20 @@ pub fn run(wire: &Wire, config: &Config, index: u32) -> Result<ActorSummary, Act
                 .as_ref()
                 .is_none_or(|p| p.meta.weights_version < newest_version)
         {
-            let p = Policy::from_safetensors(&bytes, Some(&config.env.id)).map_err(|source| {
-                ActorError::Weights {
-                    actor: index,
-                    version: newest_version,
-                    source,
+            let err = |source| ActorError::Weights {
+                actor: index,
+                version: newest_version,
+                source,
+            };
+            match policy.as_mut() {
+                // Same architecture every round: reuse the buffers.
+                Some(p) => p.update_from_safetensors(&bytes).map_err(err)?,
+                None => {
+                    policy =
+                        Some(Policy::from_safetensors(&bytes, Some(&config.env.id)).map_err(err)?)
                 }
-            })?;
+            }
             debug!(actor = index, version = newest_version, "weights updated");
-            policy = Some(p);
         }
         control.drain(|c| {
             if c.seq > last_seq && pending.is_none_or(|p| c.seq > p.seq) {

@@ -248,17 +248,19 @@ fn label_rate(seconds: f64) -> anyhow::Result<f64> {
     Ok(n as f64 / start.elapsed().as_secs_f64())
 }
 
-/// Microseconds to parse a checkpoint of a ~100k-parameter policy.
+/// Microseconds to take a ~100k-parameter checkpoint into a held policy (in place).
 fn parse_latency_us(calls: usize) -> anyhow::Result<f64> {
     let bytes = Trainer::new(bench_meta(vec![256, 384]), -0.5, 1e-3, 1)?
         .export(1, 0)?
         .to_safetensors();
+    let mut held = Policy::from_safetensors(&bytes, None)?;
     let mut times = Vec::with_capacity(calls);
     for _ in 0..calls {
         let t = Instant::now();
-        std::hint::black_box(Policy::from_safetensors(&bytes, None)?);
+        held.update_from_safetensors(&bytes)?;
         times.push(t.elapsed().as_secs_f64() * 1e6);
     }
+    std::hint::black_box(&held);
     Ok(median(times))
 }
 
@@ -522,13 +524,21 @@ pub fn peer(kind: &str, index: u32, seconds: f64, namespace: Option<&str>) -> an
                 })
             };
             report(0, report_kind::HELLO)?;
+            let mut held: Option<Policy> = None;
             loop {
                 let mut got = None;
                 weights.drain(|h, bytes| {
-                    got = Some((h.version, Policy::from_safetensors(bytes, None)));
+                    // As the actor role does: parse the first, update in place after.
+                    let r = match held.as_mut() {
+                        Some(p) => p.update_from_safetensors(bytes),
+                        None => Policy::from_safetensors(bytes, None).map(|p| {
+                            held = Some(p);
+                        }),
+                    };
+                    got = Some((h.version, r));
                 })?;
-                if let Some((v, p)) = got {
-                    p?;
+                if let Some((v, r)) = got {
+                    r?;
                     report(v, report_kind::DONE)?;
                 }
                 if wire.wait(Duration::from_millis(500)) == WaitOutcome::Stop {
@@ -825,7 +835,7 @@ pub fn run(which: &str, settings: &Settings) -> anyhow::Result<Vec<Figure>> {
         let parse = parse_latency_us(if settings.quick { 50 } else { 300 })?;
         figs.push(Figure::new(
             "weights",
-            "checkpoint parse, ~100k parameters (part of each actor's update)",
+            "checkpoint update in place, ~100k parameters (each actor, each version)",
             "us",
             parse,
         ));

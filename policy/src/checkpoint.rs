@@ -53,6 +53,8 @@ pub enum CheckpointError {
         expected: Vec<usize>,
         dtype: String,
     },
+    #[error("checkpoint is a {found}, but this process holds a {expected}")]
+    Architecture { found: String, expected: String },
     #[error("checkpoint tensor `{name}` holds non-finite values")]
     NonFinite { name: String },
 }
@@ -203,6 +205,87 @@ impl Policy {
             });
         }
         Ok(Policy::from_parts(meta, normaliser, layers, heads, log_std))
+    }
+
+    /// Takes the weights of a checkpoint with this policy's architecture into this policy's
+    /// own buffers (no allocation: what an actor does on every weights update). Every
+    /// tensor is checked before any is copied, so a bad checkpoint changes nothing.
+    pub fn update_from_safetensors(&mut self, bytes: &[u8]) -> Result<(), CheckpointError> {
+        let meta = read_meta(bytes)?;
+        let same = |a: &PolicyMeta, b: &PolicyMeta| {
+            (
+                &a.env_id,
+                a.obs_dim,
+                a.act_dim,
+                a.kind,
+                &a.hidden,
+                a.activation,
+                a.bins,
+                a.diffusion,
+            ) == (
+                &b.env_id,
+                b.obs_dim,
+                b.act_dim,
+                b.kind,
+                &b.hidden,
+                b.activation,
+                b.bins,
+                b.diffusion,
+            )
+        };
+        if !same(&meta, &self.meta) {
+            return Err(CheckpointError::Architecture {
+                found: meta.describe(),
+                expected: self.meta.describe(),
+            });
+        }
+        let st =
+            SafeTensors::deserialize(bytes).map_err(|e| CheckpointError::Corrupt(e.to_string()))?;
+        let mut targets: Vec<(String, &mut Vec<f32>)> = Vec::new();
+        for (i, l) in self.layers.iter_mut().enumerate() {
+            targets.push((format!("layers.{i}.weight"), &mut l.weight));
+            targets.push((format!("layers.{i}.bias"), &mut l.bias));
+        }
+        for (h, head) in self.heads.iter_mut().enumerate() {
+            for (i, l) in head.iter_mut().enumerate() {
+                targets.push((format!("heads.{h}.layers.{i}.weight"), &mut l.weight));
+                targets.push((format!("heads.{h}.layers.{i}.bias"), &mut l.bias));
+            }
+        }
+        if !self.log_std.is_empty() {
+            targets.push(("log_std".into(), &mut self.log_std));
+        }
+        targets.push(("obs_mean".into(), &mut self.normaliser.mean));
+        targets.push(("obs_std".into(), &mut self.normaliser.std));
+        let mut views = Vec::with_capacity(targets.len());
+        for (name, dst) in &targets {
+            let t = st
+                .tensor(name)
+                .map_err(|_| CheckpointError::MissingTensor { name: name.clone() })?;
+            if t.dtype() != Dtype::F32 || t.data().len() != dst.len() * 4 {
+                return Err(CheckpointError::TensorShape {
+                    name: name.clone(),
+                    found: t.shape().to_vec(),
+                    expected: vec![dst.len()],
+                    dtype: format!("{:?}", t.dtype()),
+                });
+            }
+            let finite = t
+                .data()
+                .chunks_exact(4)
+                .all(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]).is_finite());
+            if !finite {
+                return Err(CheckpointError::NonFinite { name: name.clone() });
+            }
+            views.push(t);
+        }
+        for ((_, dst), t) in targets.iter_mut().zip(&views) {
+            for (d, c) in dst.iter_mut().zip(t.data().chunks_exact(4)) {
+                *d = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+            }
+        }
+        self.meta = meta;
+        Ok(())
     }
 
     pub fn load(path: &Path, expected_env: Option<&str>) -> Result<Self, CheckpointError> {

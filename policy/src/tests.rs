@@ -384,3 +384,51 @@ fn diffusion_learns_both_modes_and_round_trips() {
         assert_eq!(q.meta.diffusion, p.meta.diffusion);
     }
 }
+
+#[test]
+fn in_place_update_takes_new_weights_and_refuses_other_architectures() {
+    let a = trained(PolicyKind::Gaussian).export(1, 0).unwrap();
+    let mut t = trained(PolicyKind::Gaussian);
+    let (obs, act) = dataset(100);
+    let (o, y) = t.prepare(&obs, &act);
+    t.train(&o, &y, 50, 32).unwrap();
+    let mut b = t.export(2, 1).unwrap();
+    let mut held = a.clone();
+    held.update_from_safetensors(&b.to_safetensors()).unwrap();
+    let (mut x1, mut x2) = (vec![0.0; 200], vec![0.0; 200]);
+    held.act(
+        &obs,
+        &mut x1,
+        ActMode::Deterministic,
+        &mut ChaCha8Rng::seed_from_u64(0),
+    );
+    b.act(
+        &obs,
+        &mut x2,
+        ActMode::Deterministic,
+        &mut ChaCha8Rng::seed_from_u64(0),
+    );
+    assert_eq!(x1, x2);
+    assert_eq!(held.meta.weights_version, 2);
+    // Another architecture, or a corrupt tensor, changes nothing.
+    let other = trained(PolicyKind::Deterministic)
+        .export(3, 2)
+        .unwrap()
+        .to_safetensors();
+    assert!(matches!(
+        held.update_from_safetensors(&other),
+        Err(CheckpointError::Architecture { .. })
+    ));
+    let mut nan = b.to_safetensors();
+    let n = nan.len();
+    nan[n - 4..].copy_from_slice(&f32::NAN.to_le_bytes());
+    assert!(held.update_from_safetensors(&nan).is_err());
+    held.act(
+        &obs,
+        &mut x1,
+        ActMode::Deterministic,
+        &mut ChaCha8Rng::seed_from_u64(0),
+    );
+    assert_eq!(x1, x2);
+    assert_eq!(held.meta.weights_version, 2);
+}
