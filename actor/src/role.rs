@@ -199,6 +199,7 @@ fn run_command(
     let batch_floats = stride * batch_rows;
     let mut rows_sent = 0u64;
     let mut send_error: Option<WireError> = None;
+    let mut polls = 0u32;
     let header = |rows: usize| BatchHeader {
         kind: batch_kind::ROWS,
         actor: index,
@@ -227,7 +228,11 @@ fn run_command(
             settings,
             policy,
             Some(expert),
-            |buf| flush(buf, false) && !wire.stop_requested(),
+            |buf| {
+                // The signal check is a syscall: once per batch-sized stretch of steps.
+                polls += 1;
+                flush(buf, false) && (!polls.is_multiple_of(32) || !wire.stop_requested())
+            },
             |rec| {
                 episodes += 1;
                 steps += rec.end.length as u64;
@@ -267,6 +272,10 @@ fn run_command(
         })?;
     let mut leftover = std::mem::take(&mut rollout.rows);
     let flushed = ok && flush(&mut leftover, true);
+    if wire.stop_requested() {
+        // Sends fail on purpose once a signal arrived: this is a stop, not an error.
+        return Ok(false);
+    }
     if let Some(e) = send_error.or(report_error) {
         return Err(e.into());
     }

@@ -291,8 +291,9 @@ pub struct TrainSection {
     /// `native` (hand-written forward/backward over gemm: fastest for MLPs) or `candle`
     /// (candle autograd; the reference implementation).
     pub backend: TrainBackend,
-    /// Threads for the learner's tensor kernels. 1 is fastest for small nets here: a
-    /// thread pool costs more than it gives on tiny matmuls, and actors need the cores.
+    /// Threads for the candle backend's kernels (`RAYON_NUM_THREADS` of the learner; the
+    /// native backend is single-threaded). 1 is fastest for small nets here: a thread pool
+    /// costs more than it gives on tiny matmuls, and actors need the cores.
     pub threads: usize,
 }
 
@@ -397,8 +398,18 @@ impl Config {
                 "needs at least one layer, each wider than 0",
             );
         }
-        if self.policy.min_log_std > self.policy.init_log_std {
-            return invalid("policy.min_log_std", "must not exceed policy.init_log_std");
+        let (init, min) = (self.policy.init_log_std, self.policy.min_log_std);
+        if !(init.is_finite() && min.is_finite()) {
+            return invalid(
+                "policy.init_log_std",
+                "init_log_std and min_log_std must be numbers",
+            );
+        }
+        if min >= init || init >= 4.0 {
+            return invalid(
+                "policy.min_log_std",
+                "needs min_log_std < init_log_std < 4 (the log-std is clamped to [min, 4])",
+            );
         }
         if !(2..=256).contains(&self.policy.bins) {
             return invalid("policy.bins", "must be between 2 and 256");

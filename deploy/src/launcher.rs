@@ -6,6 +6,7 @@
 //! signal) sends SIGTERM to every child still running, waits a grace period, then
 //! SIGKILLs stragglers; every child is reaped before the namespace is swept.
 
+use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
 use std::process::{ExitCode, ExitStatus, Stdio};
 use std::time::Duration;
@@ -106,8 +107,10 @@ fn spawn_role(
 
 fn signal_child(pid: Option<u32>, sig: libc::c_int) {
     if let Some(pid) = pid {
-        // SAFETY: kill(2) with a pid we spawned and have not yet reaped (its status is
-        // still unknown), so the pid cannot have been reused.
+        // SAFETY: kill(2) only. The pid is one we spawned whose exit the loop has not yet
+        // seen; exits are handled before signals (`biased`), so the only window for reuse
+        // is between the reaper task's wait and its message, which a new process would have
+        // to fill with the same pid.
         unsafe {
             libc::kill(pid as libc::pid_t, sig);
         }
@@ -135,6 +138,9 @@ async fn supervise(run: &RunDir) -> anyhow::Result<ExitCode> {
             false,
         ));
     }
+    // Signal streams first: a Ctrl-C while children start must still reach the stop path.
+    let mut sigint = signal(SignalKind::interrupt()).context("cannot handle SIGINT")?;
+    let mut sigterm = signal(SignalKind::terminate()).context("cannot handle SIGTERM")?;
     let (tx, mut rx) = mpsc::unbounded_channel::<(usize, std::io::Result<ExitStatus>)>();
     let mut children: Vec<ChildInfo> = Vec::new();
     for (i, (name, args, threads, stdout)) in roles.iter().enumerate() {
@@ -160,12 +166,13 @@ async fn supervise(run: &RunDir) -> anyhow::Result<ExitCode> {
     }
     drop(tx);
 
-    let mut sigint = signal(SignalKind::interrupt()).context("cannot handle SIGINT")?;
-    let mut sigterm = signal(SignalKind::terminate()).context("cannot handle SIGTERM")?;
     let mut deadline: Option<Instant> = None;
     let mut killed = false;
     let mut failure: Option<String> = None;
     let mut interrupted = false;
+    // SIGINTs this process received itself (a child exiting on the terminal's SIGINT
+    // first does not count as the first Ctrl-C).
+    let mut ctrl_c = 0u32;
     let mut learner_done = false;
 
     let stop_all = |children: &[ChildInfo]| {
@@ -174,24 +181,46 @@ async fn supervise(run: &RunDir) -> anyhow::Result<ExitCode> {
         }
     };
 
+    let kill_all = |children: &[ChildInfo]| {
+        for c in children.iter().filter(|c| c.status.is_none()) {
+            signal_child(c.pid, libc::SIGKILL);
+        }
+    };
+
     while children.iter().any(|c| c.status.is_none()) {
         tokio::select! {
+            // Exits first, so a child that has just been reaped is marked before any
+            // signal branch could address its pid.
+            biased;
             msg = rx.recv() => {
                 let Some((i, status)) = msg else { break };
-                let status = status.with_context(|| format!("cannot wait for {}", children[i].name))?;
-                children[i].status = Some(status);
                 children[i].pid = None;
+                let status = match status {
+                    Ok(s) => s,
+                    Err(e) => {
+                        // Cannot happen for a child we spawned; count it as failed.
+                        failure.get_or_insert(format!("cannot wait for {}: {e}", children[i].name));
+                        stop_all(&children);
+                        deadline.get_or_insert(Instant::now() + GRACE);
+                        children[i].status = Some(ExitStatus::from_raw(1 << 8));
+                        continue;
+                    }
+                };
+                children[i].status = Some(status);
                 if i == 0 && status.success() {
                     // The learner sent STOP; the others exit by themselves.
                     learner_done = true;
                     deadline.get_or_insert(Instant::now() + GRACE);
-                } else if !interrupted && status.code() == Some(EXIT_SIGNALLED as i32) {
+                } else if !interrupted
+                    && failure.is_none()
+                    && status.code() == Some(EXIT_SIGNALLED as i32)
+                {
                     // A role stopped on SIGINT/SIGTERM before this process saw its own
                     // (the terminal signals the whole group): the run is being stopped.
                     interrupted = true;
                     eprintln!("{} stopped by a signal: stopping every role ...", children[i].name);
                     stop_all(&children);
-                    deadline = Some(Instant::now() + GRACE);
+                    deadline.get_or_insert(Instant::now() + GRACE);
                 } else if interrupted || status.success() {
                     // Expected: stopping on a signal, or leaving after the learner's STOP
                     // (roles exit 0 only then; the learner may still be writing its files).
@@ -209,17 +238,24 @@ async fn supervise(run: &RunDir) -> anyhow::Result<ExitCode> {
                 }
             }
             _ = sigint.recv() => {
-                // The terminal sent SIGINT to the children too; make sure of it.
-                interrupted = true;
-                eprintln!("interrupted: stopping every role ...");
-                stop_all(&children);
-                deadline = Some(Instant::now() + GRACE);
+                ctrl_c += 1;
+                if ctrl_c > 1 {
+                    eprintln!("interrupted again: killing every role");
+                    kill_all(&children);
+                    killed = true;
+                } else {
+                    // The terminal sent SIGINT to the children too; make sure of it.
+                    interrupted = true;
+                    eprintln!("interrupted: stopping every role (Ctrl-C again to kill) ...");
+                    stop_all(&children);
+                    deadline.get_or_insert(Instant::now() + GRACE);
+                }
             }
             _ = sigterm.recv() => {
                 interrupted = true;
                 eprintln!("terminated: stopping every role ...");
                 stop_all(&children);
-                deadline = Some(Instant::now() + GRACE);
+                deadline.get_or_insert(Instant::now() + GRACE);
             }
             _ = async { sleep_until(deadline.unwrap_or_else(Instant::now)).await }, if deadline.is_some() && !killed => {
                 for c in children.iter().filter(|c| c.status.is_none()) {

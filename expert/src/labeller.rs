@@ -129,14 +129,19 @@ pub fn run(
                 send_error = Some(e);
             }
         })?;
-        if let Some(e) = send_error {
+        // A send that failed because a signal arrived is a stop, not an error.
+        let signalled = wire.stop_requested();
+        if let Some(e) = send_error
+            && !signalled
+        {
             return Err(e.into());
         }
         if stop {
             info!(?summary, "stop requested by the learner");
             return Ok(summary);
         }
-        if batches == 0 && wire.wait(Duration::from_millis(200)) == WaitOutcome::Stop {
+        if signalled || (batches == 0 && wire.wait(Duration::from_millis(200)) == WaitOutcome::Stop)
+        {
             summary.stopped_by_signal = true;
             info!(?summary, "stopping on signal");
             return Ok(summary);

@@ -65,11 +65,16 @@ impl MazeOracle {
         if best == u16::MAX {
             return goal;
         }
-        let options: Vec<(usize, usize)> = neighbours(l, here.0, here.1)
-            .filter(|&(r, c)| d[r * w + c] == best)
-            .collect();
+        let is_best = |&(r, c): &(usize, usize)| d[r * w + c] == best;
+        let count = neighbours(l, here.0, here.1).filter(is_best).count();
         let coin = imitate_protocol::seeds::splitmix(episode) as usize;
-        l.centre(options[coin % options.len()])
+        match neighbours(l, here.0, here.1)
+            .filter(is_best)
+            .nth(coin % count.max(1))
+        {
+            Some(cell) => l.centre(cell),
+            None => goal,
+        }
     }
 }
 

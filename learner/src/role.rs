@@ -253,7 +253,7 @@ impl Learner<'_> {
                     return;
                 }
                 match r.kind {
-                    report_kind::EPISODE => returns.push(r.episode_return as f64),
+                    report_kind::EPISODE if r.error == 0 => returns.push(r.episode_return as f64),
                     report_kind::DONE => {
                         acc.produced += r.rows;
                         done.insert(r.actor);
@@ -397,6 +397,7 @@ pub fn run(
                 .loss;
             trained += steps;
             if wire.stop_requested() {
+                let _ = l.command(phase::STOP, round, 0.0, 0, version, 0);
                 return Err(LearnerError::Stopped {
                     round,
                     stage: "training",

@@ -208,7 +208,7 @@ impl Policy {
     }
 
     /// Takes the weights of a checkpoint with this policy's architecture into this policy's
-    /// own buffers (no allocation: what an actor does on every weights update). Every
+    /// own weight buffers (none is reallocated: what an actor does on every update). Every
     /// tensor is checked before any is copied, so a bad checkpoint changes nothing.
     pub fn update_from_safetensors(&mut self, bytes: &[u8]) -> Result<(), CheckpointError> {
         let meta = read_meta(bytes)?;
@@ -323,7 +323,10 @@ pub fn read_meta(bytes: &[u8]) -> Result<PolicyMeta, CheckpointError> {
     if found != FORMAT_VERSION {
         return Err(CheckpointError::FormatVersion { found });
     }
-    serde_json::from_str(json).map_err(|e| CheckpointError::BadMetadata(e.to_string()))
+    let meta: PolicyMeta =
+        serde_json::from_str(json).map_err(|e| CheckpointError::BadMetadata(e.to_string()))?;
+    meta.validate().map_err(CheckpointError::BadMetadata)?;
+    Ok(meta)
 }
 
 /// Writes `bytes` to `path` so that readers see the old file or the whole new one.

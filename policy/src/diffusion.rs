@@ -16,10 +16,13 @@ pub struct Schedule {
     /// Cumulative signal fraction after step `k` (k = 0 is the least noisy).
     pub alpha_bar: Vec<f32>,
     pub beta: Vec<f32>,
+    /// The DDIM steps, from the noisiest down, distinct.
+    pub ddim: Vec<usize>,
 }
 
 impl Schedule {
-    pub fn cosine(steps: usize) -> Self {
+    /// The cosine schedule with `steps` training steps and `ddim_steps` sampling steps.
+    pub fn cosine(steps: usize, ddim_steps: usize) -> Self {
         const S: f64 = 0.008;
         let f = |t: f64| {
             (((t / steps as f64 + S) / (1.0 + S)) * std::f64::consts::FRAC_PI_2)
@@ -35,7 +38,24 @@ impl Schedule {
             beta.push(b as f32);
             alpha_bar.push(prev as f32);
         }
-        Self { alpha_bar, beta }
+        let n = ddim_steps.clamp(1, steps);
+        // Evenly spaced from the noisiest step down to step 0 (distinct while n <= steps).
+        let mut ddim: Vec<usize> = (0..n)
+            .map(|i| {
+                let frac = if n == 1 {
+                    1.0
+                } else {
+                    (n - 1 - i) as f64 / (n - 1) as f64
+                };
+                ((steps - 1) as f64 * frac).round() as usize
+            })
+            .collect();
+        ddim.dedup();
+        Self {
+            alpha_bar,
+            beta,
+            ddim,
+        }
     }
 }
 
@@ -134,10 +154,7 @@ pub fn sample(
             }
         }
         Sampler::Ddim => {
-            let n = meta.sampler_steps.max(1);
-            let steps: Vec<usize> = (0..n)
-                .map(|i| ((meta.steps - 1) as f32 * (1.0 - i as f32 / n as f32)).round() as usize)
-                .collect();
+            let steps = &schedule.ddim;
             for (i, &k) in steps.iter().enumerate() {
                 write_input(input, x, k, cond, meta.time_dim);
                 predict(input, eps);
@@ -161,7 +178,10 @@ mod tests {
 
     #[test]
     fn cosine_schedule_goes_from_signal_to_noise() {
-        let s = Schedule::cosine(100);
+        let s = Schedule::cosine(100, 100);
+        assert_eq!(s.ddim.len(), 100, "{:?}", s.ddim);
+        let ten = Schedule::cosine(100, 10).ddim;
+        assert_eq!((ten.len(), ten[0], ten[9]), (10, 99, 0), "{ten:?}");
         assert!(s.alpha_bar[0] > 0.99 && s.alpha_bar[99] < 1e-3);
         assert!(s.alpha_bar.windows(2).all(|w| w[1] < w[0]));
         assert!(s.beta.iter().all(|&b| b > 0.0 && b <= 0.999));

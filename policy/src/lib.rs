@@ -4,8 +4,8 @@
 //!   weights version); stored as JSON in the safetensors metadata.
 //! - [`Policy`]: inference without autograd on plain `f32` buffers, used by actors and
 //!   evaluation; loaded from and saved to safetensors ([`checkpoint`]).
-//! - [`Trainer`]: the candle model and Adam optimiser used by the learner; exports a
-//!   [`Policy`] with identical outputs.
+//! - [`Trainer`]: the learner's model and Adam state, on the native backend (every
+//!   family) or candle (the MLP kinds); exports a [`Policy`] with identical outputs.
 //! - [`Normaliser`], [`ActionScale`]: observation whitening and action-bound mapping; the
 //!   network sees normalised observations and predicts actions in [-1, 1] units.
 //!

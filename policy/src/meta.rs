@@ -3,6 +3,9 @@
 use imitate_config::{Activation, PolicyKind};
 use serde::{Deserialize, Serialize};
 
+/// Upper clamp of a Gaussian's log-std, in training and in inference alike.
+pub const MAX_LOG_STD: f32 = 4.0;
+
 /// Version of the checkpoint layout; bumped on any incompatible change.
 pub const FORMAT_VERSION: u32 = 1;
 
@@ -61,6 +64,51 @@ impl DiffusionMeta {
 }
 
 impl PolicyMeta {
+    /// Checks what a checkpoint's metadata claims before anything is built from it.
+    pub fn validate(&self) -> Result<(), String> {
+        let fail = |m: String| Err(m);
+        if self.obs_dim == 0 || self.act_dim == 0 {
+            return fail(format!("dims obs {} / act {}", self.obs_dim, self.act_dim));
+        }
+        if self.action_low.len() != self.act_dim || self.action_high.len() != self.act_dim {
+            return fail("action bounds do not match act_dim".into());
+        }
+        if self
+            .action_low
+            .iter()
+            .zip(&self.action_high)
+            .any(|(l, h)| !(l.is_finite() && h.is_finite() && l < h))
+        {
+            return fail("action bounds are not finite, increasing pairs".into());
+        }
+        if self.hidden.contains(&0) || !(self.min_log_std.is_finite()) {
+            return fail("hidden widths or min_log_std are invalid".into());
+        }
+        match self.kind {
+            PolicyKind::Autoregressive if !(2..=256).contains(&self.bins) => {
+                fail(format!("autoregressive checkpoint with {} bins", self.bins))
+            }
+            PolicyKind::Diffusion => match self.diffusion {
+                None => fail("diffusion checkpoint without its horizons".into()),
+                Some(d)
+                    if d.obs_horizon == 0
+                        || d.pred_horizon == 0
+                        || d.action_horizon == 0
+                        || d.action_horizon > d.pred_horizon
+                        || d.steps < 2
+                        || d.sampler_steps == 0
+                        || d.sampler_steps > d.steps
+                        || d.time_dim == 0
+                        || !d.time_dim.is_multiple_of(2) =>
+                {
+                    fail(format!("inconsistent diffusion horizons {d:?}"))
+                }
+                Some(_) => Ok(()),
+            },
+            _ => Ok(()),
+        }
+    }
+
     /// Layer widths from input to output of the MLP (gaussian, deterministic).
     pub fn layer_dims(&self) -> Vec<usize> {
         let mut dims = vec![self.obs_dim];

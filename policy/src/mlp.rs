@@ -5,6 +5,7 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 
 use crate::diffusion::{self, Schedule};
+use crate::meta::MAX_LOG_STD;
 use crate::meta::{ActionScale, Normaliser, PolicyMeta};
 
 /// How a policy turns its distribution into an action.
@@ -132,7 +133,9 @@ impl Policy {
         log_std: Vec<f32>,
     ) -> Self {
         let scale = ActionScale::new(&meta.action_low, &meta.action_high);
-        let schedule = meta.diffusion.map(|d| Schedule::cosine(d.steps));
+        let schedule = meta
+            .diffusion
+            .map(|d| Schedule::cosine(d.steps, d.sampler_steps));
         Self {
             schedule,
             meta,
@@ -153,7 +156,7 @@ impl Policy {
                 .log_std
                 .iter()
                 .zip(&self.scale.half)
-                .map(|(l, h)| l.max(self.meta.min_log_std).exp() * h)
+                .map(|(l, h)| l.clamp(self.meta.min_log_std, MAX_LOG_STD).exp() * h)
                 .collect(),
             PolicyKind::Deterministic => vec![0.0; self.meta.act_dim],
             PolicyKind::Autoregressive => self
@@ -245,7 +248,7 @@ impl Policy {
                     for row in actions[..n * ad].chunks_exact_mut(ad) {
                         for (a, l) in row.iter_mut().zip(&self.log_std) {
                             let z: f32 = rng.sample(StandardNormal);
-                            *a += l.max(self.meta.min_log_std).exp() * z;
+                            *a += l.clamp(self.meta.min_log_std, MAX_LOG_STD).exp() * z;
                         }
                     }
                 }
@@ -268,7 +271,7 @@ impl Policy {
         }
         for ((a, l), h) in action.iter_mut().zip(&self.log_std).zip(&self.scale.half) {
             let z: f32 = rng.sample(StandardNormal);
-            *a += h * l.max(self.meta.min_log_std).exp() * z;
+            *a += h * l.clamp(self.meta.min_log_std, MAX_LOG_STD).exp() * z;
         }
     }
 

@@ -9,7 +9,7 @@
 use gemm::{Parallelism, gemm};
 use imitate_config::{Activation, PolicyKind};
 
-use crate::meta::PolicyMeta;
+use crate::meta::{MAX_LOG_STD, PolicyMeta};
 use crate::mlp::{Dense, activate};
 
 /// What the network's output is trained against.
@@ -220,7 +220,10 @@ impl NativeMlp {
             }
             Loss::Gaussian => {
                 let raw = &self.params[self.log_std_at..self.log_std_at + ad];
-                let ls: Vec<f32> = raw.iter().map(|l| l.clamp(self.min_log_std, 4.0)).collect();
+                let ls: Vec<f32> = raw
+                    .iter()
+                    .map(|l| l.clamp(self.min_log_std, MAX_LOG_STD))
+                    .collect();
                 let inv_var: Vec<f32> = ls.iter().map(|l| (-2.0 * l).exp()).collect();
                 let mut quad = 0.0f64;
                 let mut per_dim = vec![0.0f32; ad];
@@ -239,7 +242,7 @@ impl NativeMlp {
                     }
                 }
                 for j in 0..ad {
-                    let inside = raw[j] > self.min_log_std && raw[j] < 4.0;
+                    let inside = raw[j] > self.min_log_std && raw[j] < MAX_LOG_STD;
                     self.grads[self.log_std_at + j] = if inside {
                         1.0 - per_dim[j] * inv_b
                     } else {

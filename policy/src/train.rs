@@ -460,7 +460,9 @@ fn candle_loss(
     let mu = candle_forward(layers, meta.activation, x)?;
     let loss = match (meta.kind, log_std) {
         (PolicyKind::Gaussian, Some(log_std)) => {
-            let ls = log_std.as_tensor().clamp(meta.min_log_std, 4.0f32)?;
+            let ls = log_std
+                .as_tensor()
+                .clamp(meta.min_log_std, crate::meta::MAX_LOG_STD)?;
             let z = (y - &mu)?.broadcast_div(&ls.exp()?)?;
             let half_ln_2pi = 0.5 * (2.0 * std::f64::consts::PI).ln() * meta.act_dim as f64;
             let quad = (z.sqr()?.sum(1)?.mean(0)? * 0.5)?;
@@ -549,7 +551,7 @@ fn make_backend(
         return Ok(Backend::Diffusion {
             net,
             ema,
-            schedule: Schedule::cosine(d.steps),
+            schedule: Schedule::cosine(d.steps, d.sampler_steps),
         });
     }
     let (dense, log_std) = init_layers(meta, init_log_std, rng);

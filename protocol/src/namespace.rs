@@ -27,9 +27,11 @@ impl Namespace {
             .duration_since(UNIX_EPOCH)
             .map(|d| d.as_nanos())
             .unwrap_or(0);
-        // Mix time and pid so runs started in the same nanosecond still differ.
-        let id = (nanos as u64) ^ ((std::process::id() as u64) << 40) ^ ((nanos >> 64) as u64);
-        Self::from_id(&format!("{:010x}", id & 0xff_ffff_ffff))
+        // Mix time and pid, then keep 40 well-mixed bits: runs started in the same
+        // nanosecond by different processes still differ.
+        let seed = (nanos as u64) ^ ((std::process::id() as u64) << 20);
+        let id = crate::seeds::splitmix(seed) & 0xff_ffff_ffff;
+        Self::from_id(&format!("{id:010x}"))
     }
 
     /// The namespace of run id `id` (letters and digits, at most 16).

@@ -6,9 +6,12 @@
 //! (`wake/<role>`); every [`Sender`] notifies its consumers' wake-up service after a send,
 //! so a role sleeps in exactly one place ([`Wire::wait`]) until something arrives.
 
-use std::cell::Cell;
 use std::fmt::Debug;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
+
+use iceoryx2::port::{BackpressureAction, BackpressureInfo};
+use iceoryx2_bb_posix::signal::SignalHandler;
 
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -174,7 +177,27 @@ pub struct Wire {
     schema: Schema,
     role: Role,
     listener: Listener<S>,
-    stop: Cell<bool>,
+}
+
+/// Set once SIGINT or SIGTERM arrived in this process. iceoryx2's handlers only record the
+/// signal, and reading it consumes it, so whoever reads it first records it here.
+static STOP: AtomicBool = AtomicBool::new(false);
+
+/// How long a publisher waits for a consumer whose buffer stays full before it fails.
+const STALL_LIMIT: Duration = Duration::from_secs(60);
+
+/// Data publishers block while a consumer is full (rows are never dropped on the wire),
+/// but not forever: a stop signal, or a consumer stalled past [`STALL_LIMIT`], makes the
+/// send fail instead, so every role can still shut down.
+fn backpressure(info: &BackpressureInfo) -> BackpressureAction {
+    if STOP.load(Ordering::Relaxed) || SignalHandler::termination_requested() {
+        STOP.store(true, Ordering::Relaxed);
+        return BackpressureAction::DiscardDataAndFail;
+    }
+    if info.elapsed_time > STALL_LIMIT {
+        return BackpressureAction::DiscardDataAndFail;
+    }
+    BackpressureAction::Retry
 }
 
 fn ipc_err(role: &Role, what: &'static str, e: impl std::fmt::Display) -> WireError {
@@ -208,7 +231,6 @@ impl Wire {
             schema,
             role,
             listener,
-            stop: Cell::new(false),
         };
         // The first wait installs iceoryx2's handlers for SIGINT and SIGTERM, which from then
         // on only raise a flag that every loop checks: shutdown is always orderly.
@@ -226,10 +248,10 @@ impl Wire {
 
     /// True once SIGINT or SIGTERM arrived (the flag stays set).
     pub fn stop_requested(&self) -> bool {
-        if !self.stop.get() && self.node.wait(Duration::ZERO).is_err() {
-            self.stop.set(true);
+        if !STOP.load(Ordering::Relaxed) && self.node.wait(Duration::ZERO).is_err() {
+            STOP.store(true, Ordering::Relaxed);
         }
-        self.stop.get()
+        STOP.load(Ordering::Relaxed)
     }
 
     /// Sleeps until something is sent to this role, `timeout` passes, or a stop signal.
@@ -386,7 +408,7 @@ impl Wire {
             .publisher_builder()
             .initial_max_slice_len(initial_len.max(1))
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(backpressure)
             .create()
             .map_err(|e| ipc_err(&self.role, "publisher creation", e))?;
         self.sender(publisher, spec.name, consumers)
@@ -400,7 +422,7 @@ impl Wire {
         let publisher = self
             .open_fixed::<T>(spec)?
             .publisher_builder()
-            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(backpressure)
             .create()
             .map_err(|e| ipc_err(&self.role, "publisher creation", e))?;
         self.sender(publisher, spec.name, consumers)
