@@ -397,6 +397,18 @@ fn torch_reference(settings: &Settings) -> Option<(f64, f64)> {
 }
 
 /// Spawns `imitate bench-peer` processes and waits for them.
+/// Child processes that are killed and reaped when this goes out of scope.
+struct KillOnDrop(Vec<std::process::Child>);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
 fn peers(kind: &str, n: usize, extra: &[String]) -> anyhow::Result<Vec<std::process::Child>> {
     let exe = std::env::current_exe()?;
     (0..n)
@@ -438,7 +450,13 @@ fn weights_latency(n: usize, versions: usize) -> anyhow::Result<(f64, f64, usize
         let reports = wire.reports_receiver()?;
         let bytes = policy.to_safetensors();
         let weights = wire.weights_sender(bytes.len())?;
-        let mut children = peers("weights", n, &["--namespace".into(), ns.id().into()])?;
+        // Killed and reaped on every path out of here, errors included, so the namespace
+        // sweep below never races a live peer.
+        let _peers = KillOnDrop(peers(
+            "weights",
+            n,
+            &["--namespace".into(), ns.id().into()],
+        )?);
         // Hello from every peer first.
         wait_reports(&wire, &reports, n, |r| r.kind == report_kind::HELLO)?;
         let mut lat = Vec::with_capacity(versions);
@@ -454,10 +472,6 @@ fn weights_latency(n: usize, versions: usize) -> anyhow::Result<(f64, f64, usize
             )?;
             wait_reports(&wire, &reports, n, |r| r.seq == v)?;
             lat.push(start.elapsed().as_secs_f64() * 1e6);
-        }
-        for c in &mut children {
-            let _ = c.kill();
-            let _ = c.wait();
         }
         Ok((percentile(&lat, 0.5), percentile(&lat, 0.99), params))
     })();
