@@ -51,6 +51,8 @@ pub(crate) struct NativeMlp {
     acts: Vec<Vec<f32>>,
     delta: Vec<f32>,
     delta_prev: Vec<f32>,
+    /// Per-dimension scratch of the Gaussian loss.
+    stats: Vec<f32>,
 }
 
 /// `dst[m, n] (+)= lhs[m, k] * rhs[k, n]` with explicit row and column strides.
@@ -130,6 +132,7 @@ impl NativeMlp {
             t: 0,
             delta: Vec::new(),
             delta_prev: Vec::new(),
+            stats: Vec::new(),
         }
     }
 
@@ -220,13 +223,16 @@ impl NativeMlp {
             }
             Loss::Gaussian => {
                 let raw = &self.params[self.log_std_at..self.log_std_at + ad];
-                let ls: Vec<f32> = raw
-                    .iter()
-                    .map(|l| l.clamp(self.min_log_std, MAX_LOG_STD))
-                    .collect();
-                let inv_var: Vec<f32> = ls.iter().map(|l| (-2.0 * l).exp()).collect();
+                // [clamped log-std | inverse variance | per-dimension sum of z^2], reused.
+                self.stats.resize(3 * ad, 0.0);
+                let (ls, rest) = self.stats.split_at_mut(ad);
+                let (inv_var, per_dim) = rest.split_at_mut(ad);
+                for ((l, iv), r) in ls.iter_mut().zip(inv_var.iter_mut()).zip(raw) {
+                    *l = r.clamp(self.min_log_std, MAX_LOG_STD);
+                    *iv = (-2.0 * *l).exp();
+                }
+                per_dim.iter_mut().for_each(|p| *p = 0.0);
                 let mut quad = 0.0f64;
-                let mut per_dim = vec![0.0f32; ad];
                 for ((d, m), t) in self
                     .delta
                     .chunks_exact_mut(ad)

@@ -89,6 +89,8 @@ pub struct Trainer {
     rng: ChaCha8Rng,
     device: Device,
     ema_decay: f32,
+    /// Diffusion: one noisy chunk, reused.
+    noisy: Vec<f32>,
     xb: Vec<f32>,
     yb: Vec<f32>,
     /// Autoregressive head inputs and targets; diffusion inputs and noise targets.
@@ -130,6 +132,7 @@ impl Trainer {
             rng,
             device,
             ema_decay: 0.995,
+            noisy: Vec::new(),
             xb: Vec::new(),
             yb: Vec::new(),
             hb: Vec::new(),
@@ -240,7 +243,8 @@ impl Trainer {
         let n = cond.len() / cw;
         self.hb.resize(n * width, 0.0);
         self.tb.resize(n * aw, 0.0);
-        let mut noisy = vec![0.0; aw];
+        let mut noisy = std::mem::take(&mut self.noisy);
+        noisy.resize(aw, 0.0);
         let mut fixed = fixed_seed.map(ChaCha8Rng::seed_from_u64);
         for r in 0..n {
             let rng = fixed.as_mut().unwrap_or(&mut self.rng);
@@ -257,6 +261,7 @@ impl Trainer {
                 },
             );
         }
+        self.noisy = noisy;
     }
 
     /// Gathers a minibatch (with replacement) into the reusable buffers.
