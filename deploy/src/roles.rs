@@ -121,20 +121,8 @@ pub fn expert(dir: &Path) -> anyhow::Result<ExitCode> {
     let spec = imitate_envs::spec(&run.config.env.id)?;
     let wire = connect(&run, Role::Labeller)?;
     let batch = run.config.actor.batch_rows;
-    match imitate_expert::labeller::run(&wire, spec.id, spec.obs_dim, spec.act_dim, batch) {
-        Ok(s) => {
-            info!(?s, "expert finished");
-            Ok(if s.stopped_by_signal {
-                ExitCode::from(EXIT_SIGNALLED)
-            } else {
-                ExitCode::SUCCESS
-            })
-        }
-        Err(e) => {
-            error!("{e}");
-            Err(e.into())
-        }
-    }
+    let result = imitate_expert::labeller::run(&wire, spec.id, spec.obs_dim, spec.act_dim, batch);
+    finish("expert", result, |s| s.stopped_by_signal)
 }
 
 pub fn actor(dir: &Path, index: u32) -> anyhow::Result<ExitCode> {
@@ -147,10 +135,21 @@ pub fn actor(dir: &Path, index: u32) -> anyhow::Result<ExitCode> {
         run.config.run.actors
     );
     let wire = connect(&run, Role::Actor(index))?;
-    match imitate_actor::role::run(&wire, &run.config, index) {
+    let result = imitate_actor::role::run(&wire, &run.config, index);
+    finish(&name, result, |s| s.stopped_by_signal)
+}
+
+/// Logs how a role's loop ended and turns it into the process's exit code (130 when a
+/// signal stopped it); an error is logged to the role's file and reported by `main`.
+fn finish<S: std::fmt::Debug, E: std::error::Error + Send + Sync + 'static>(
+    role: &str,
+    result: Result<S, E>,
+    stopped_by_signal: impl Fn(&S) -> bool,
+) -> anyhow::Result<ExitCode> {
+    match result {
         Ok(s) => {
-            info!(?s, "actor finished");
-            Ok(if s.stopped_by_signal {
+            info!(?s, "{role} finished");
+            Ok(if stopped_by_signal(&s) {
                 ExitCode::from(EXIT_SIGNALLED)
             } else {
                 ExitCode::SUCCESS
