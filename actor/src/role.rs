@@ -270,8 +270,9 @@ fn run_command(
             actor: index,
             source,
         })?;
-    let mut leftover = std::mem::take(&mut rollout.rows);
-    let flushed = ok && flush(&mut leftover, true);
+    // Flush the tail in place: the buffer keeps its capacity for the next command.
+    let flushed = ok && flush(&mut rollout.rows, true);
+    rollout.rows.clear();
     if wire.stop_requested() {
         // Sends fail on purpose once a signal arrived: this is a stop, not an error.
         return Ok(false);

@@ -564,47 +564,82 @@ pub fn peer(kind: &str, index: u32, seconds: f64, namespace: Option<&str>) -> an
     }
 }
 
+/// `log.csv` of a finished run, by column name.
+struct RunLogTable {
+    header: Vec<String>,
+    rows: Vec<Vec<String>>,
+}
+
+impl RunLogTable {
+    /// Column `k` of every round, as numbers.
+    fn column(&self, k: &str) -> anyhow::Result<Vec<f64>> {
+        let i = self
+            .header
+            .iter()
+            .position(|h| h == k)
+            .with_context(|| format!("log.csv has no column {k}"))?;
+        self.rows
+            .iter()
+            .map(|r| {
+                let v = r
+                    .get(i)
+                    .with_context(|| format!("log.csv row without {k}"))?;
+                v.parse::<f64>()
+                    .with_context(|| format!("log.csv: {k} = {v} is not a number"))
+            })
+            .collect()
+    }
+}
+
+/// Runs `imitate run CONFIG` as the run `bench` in a fresh `out` folder; returns its
+/// log and the wall time of the whole command.
+fn run_and_read_log(config: &Path, out: &Path) -> anyhow::Result<(RunLogTable, f64)> {
+    let _ = std::fs::remove_dir_all(out.join("bench"));
+    std::fs::create_dir_all(out)?;
+    let start = Instant::now();
+    let status = Command::new(std::env::current_exe()?)
+        .arg("run")
+        .arg(config)
+        .args(["--name", "bench", "--out"])
+        .arg(out)
+        .stdout(Stdio::null())
+        .status()?;
+    let seconds = start.elapsed().as_secs_f64();
+    anyhow::ensure!(
+        status.success(),
+        "the benchmark run of {} failed ({status})",
+        config.display()
+    );
+    let text = std::fs::read_to_string(out.join("bench").join("log.csv"))?;
+    let mut lines = text.lines();
+    let header = lines
+        .next()
+        .context("empty log.csv")?
+        .split(',')
+        .map(str::to_owned)
+        .collect();
+    let rows = lines
+        .map(|l| l.split(',').map(str::to_owned).collect())
+        .collect();
+    Ok((RunLogTable { header, rows }, seconds))
+}
+
 /// Wall time of the default DAgger run until its evaluation first reaches success >= 0.9.
 fn e2e_wall(settings: &Settings) -> anyhow::Result<(f64, f64, f64)> {
-    let exe = std::env::current_exe()?;
     let out = settings.out.join("e2e-runs");
     std::fs::create_dir_all(&out)?;
     // The shipped default, embedded so the benchmark runs from any folder.
     let config = out.join("reacher-dagger.toml");
     std::fs::write(&config, include_str!("../../configs/reacher-dagger.toml"))?;
-    let start = Instant::now();
-    let status = Command::new(&exe)
-        .arg("run")
-        .arg(&config)
-        .args(["--name", "bench", "--out"])
-        .arg(&out)
-        .stdout(Stdio::null())
-        .status()?;
-    let total = start.elapsed().as_secs_f64();
-    anyhow::ensure!(status.success(), "the e2e run failed ({status})");
-    // The newest bench run directory.
-    let mut dirs: Vec<PathBuf> = std::fs::read_dir(&out)?
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.is_dir())
-        .collect();
-    dirs.sort_by_key(|p| std::fs::metadata(p).and_then(|m| m.modified()).ok());
-    let log = std::fs::read_to_string(dirs.last().context("no run")?.join("log.csv"))?;
-    let mut lines = log.lines();
-    let header: Vec<&str> = lines.next().context("empty log")?.split(',').collect();
-    let col = |k: &str| header.iter().position(|h| *h == k).context("log column");
-    let (sc, wc) = (col("success_rate")?, col("wall_seconds")?);
-    let mut to_threshold = f64::NAN;
-    let mut last_success = 0.0;
-    for l in lines {
-        let f: Vec<&str> = l.split(',').collect();
-        let s: f64 = f[sc].parse()?;
-        last_success = s;
-        if s >= 0.9 && to_threshold.is_nan() {
-            to_threshold = f[wc].parse()?;
-        }
-    }
-    Ok((to_threshold, total, last_success))
+    let (log, total) = run_and_read_log(&config, &out)?;
+    let success = log.column("success_rate")?;
+    let wall = log.column("wall_seconds")?;
+    let to_threshold = success
+        .iter()
+        .zip(&wall)
+        .find(|(s, _)| **s >= 0.9)
+        .map_or(f64::NAN, |(_, w)| *w);
+    Ok((to_threshold, total, success.last().copied().unwrap_or(0.0)))
 }
 
 impl Figure {
@@ -941,28 +976,17 @@ fn wire_rows(settings: &Settings) -> anyhow::Result<(f64, f64)> {
     std::fs::create_dir_all(&dir)?;
     let path = dir.join("bench-wire.toml");
     std::fs::write(&path, cfg)?;
-    let exe = std::env::current_exe()?;
-    let status = Command::new(&exe)
-        .arg("run")
-        .arg(&path)
-        .arg("--out")
-        .arg(&dir)
-        .stdout(Stdio::null())
-        .status()?;
-    anyhow::ensure!(status.success(), "the wire run failed ({status})");
-    let mut dirs: Vec<PathBuf> = std::fs::read_dir(&dir)?
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.is_dir())
-        .collect();
-    dirs.sort_by_key(|p| std::fs::metadata(p).and_then(|m| m.modified()).ok());
-    let log = std::fs::read_to_string(dirs.last().context("no run")?.join("log.csv"))?;
-    let mut lines = log.lines();
-    let header: Vec<&str> = lines.next().context("empty log")?.split(',').collect();
-    let row: Vec<&str> = lines.next().context("no round")?.split(',').collect();
-    let col = |k: &str| header.iter().position(|h| *h == k).context("log column");
-    let rows: f64 = row[col("rows_stored")?].parse()?;
-    let secs: f64 = row[col("collect_seconds")?].parse()?;
+    let (log, _) = run_and_read_log(&path, &dir)?;
+    let rows = log
+        .column("rows_stored")?
+        .first()
+        .copied()
+        .context("no round")?;
+    let secs = log
+        .column("collect_seconds")?
+        .first()
+        .copied()
+        .context("no round")?;
     let one = repeat(settings.repeats(), || {
         actor_rate(settings.seconds(), 8, 1.0)
     })?;

@@ -20,6 +20,8 @@ pub struct RoundRecord {
     pub collect_seconds: f64,
     pub train_seconds: f64,
     pub eval_seconds: f64,
+    /// Mean training loss over the round's last 10 gradient steps (the learner trains in
+    /// chunks of 100 and reports the tail of the last chunk).
     pub train_loss: f32,
     /// NaN when no validation split is configured.
     pub validation_loss: f32,

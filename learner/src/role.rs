@@ -38,6 +38,11 @@ pub enum LearnerError {
         what: &'static str,
         source: std::io::Error,
     },
+    #[error(
+        "learner: round {round} has no training rows ({rows} rows in all): every episode fell \
+         in the validation split; lower train.validation_fraction or collect more episodes"
+    )]
+    NothingToTrain { round: u32, rows: usize },
     #[error("learner: stopped by a signal during round {round} ({stage})")]
     Stopped { round: u32, stage: &'static str },
     #[error(
@@ -385,6 +390,12 @@ pub fn run(
 
         let t1 = Instant::now();
         let (train_set, val_set) = data.split(config.train.validation_fraction);
+        if train_set.is_empty() {
+            return Err(LearnerError::NothingToTrain {
+                round,
+                rows: data.len(),
+            });
+        }
         let (obs, act) =
             trainer.prepare_dataset(&train_set.obs, &train_set.actions, &train_set.keys);
         let mut loss = f32::NAN;

@@ -72,6 +72,9 @@ struct Scratch {
     x: Vec<f32>,
     eps: Vec<f32>,
     cond: Vec<f32>,
+    /// Diffusion `act`: one repeated observation stack and one plan.
+    stack: Vec<f32>,
+    chunk: Vec<f32>,
 }
 
 fn grow(v: &mut Vec<f32>, n: usize) {
@@ -231,8 +234,13 @@ impl Policy {
                     self.meta.diffusion.map_or(1, |d| d.pred_horizon),
                 );
                 let ho = self.meta.diffusion.map_or(1, |d| d.obs_horizon);
-                let mut stack = vec![0.0; ho * od];
-                let mut chunk = vec![0.0; hp * ad];
+                // Buffers taken out of the scratch for the call, and put back.
+                let (mut stack, mut chunk) = (
+                    std::mem::take(&mut self.scratch.stack),
+                    std::mem::take(&mut self.scratch.chunk),
+                );
+                stack.resize(ho * od, 0.0);
+                chunk.resize(hp * ad, 0.0);
                 for r in 0..n {
                     for s in stack.chunks_exact_mut(od) {
                         s.copy_from_slice(&obs[r * od..(r + 1) * od]);
@@ -240,6 +248,7 @@ impl Policy {
                     self.plan(&stack, &mut chunk, rng);
                     actions[r * ad..(r + 1) * ad].copy_from_slice(&chunk[..ad]);
                 }
+                (self.scratch.stack, self.scratch.chunk) = (stack, chunk);
                 return;
             }
             _ => {

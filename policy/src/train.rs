@@ -31,7 +31,7 @@ pub enum TrainError {
 /// Figures from one call to [`Trainer::train`].
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct TrainStats {
-    /// Mean loss over the last 10% of steps.
+    /// Mean loss over the last 10% of this call's steps.
     pub loss: f32,
     pub steps: u32,
     pub seconds: f64,
@@ -359,7 +359,8 @@ impl Trainer {
         })
     }
 
-    /// Mean loss over prepared data (e.g. a validation split).
+    /// Mean loss over prepared data (e.g. a validation split). For diffusion: of the
+    /// trained weights on fixed noise (acting uses their moving average).
     pub fn evaluate_loss(&mut self, obs: &[f32], act: &[f32]) -> Result<f32, TrainError> {
         let (od, ad) = (self.meta.obs_dim, self.meta.act_dim);
         let n = obs.len() / self.row_widths().0;
