@@ -87,6 +87,9 @@ enum Command {
         /// Sample actions from the policy's distribution instead of its most likely one.
         #[arg(long)]
         sample: bool,
+        /// Also write every step (episode, step, observation, action, reward) to this CSV.
+        #[arg(long, value_name = "FILE")]
+        trace: Option<PathBuf>,
     },
     /// List the environments with their spaces, limits and success rule.
     Envs,
@@ -210,13 +213,17 @@ fn main() -> ExitCode {
             seed,
             envs,
             sample,
+            trace,
         } => roles::eval(
             checkpoint.as_deref(),
             expert.as_deref(),
-            episodes,
-            seed,
-            envs,
-            sample,
+            roles::EvalOptions {
+                episodes,
+                seed,
+                envs,
+                sample,
+                trace: trace.as_deref(),
+            },
         )
         .map(|_| ExitCode::SUCCESS),
         Command::Envs => {

@@ -162,15 +162,29 @@ fn finish<S: std::fmt::Debug, E: std::error::Error + Send + Sync + 'static>(
     }
 }
 
+/// What `imitate eval` runs and writes besides the checkpoint or expert.
+pub struct EvalOptions<'a> {
+    pub episodes: u32,
+    pub seed: u64,
+    pub envs: usize,
+    pub sample: bool,
+    /// A CSV of every step, for plotting trajectories.
+    pub trace: Option<&'a Path>,
+}
+
 /// `imitate eval`: runs episodes in this process with the deterministic policy.
 pub fn eval(
     checkpoint: Option<&Path>,
     expert: Option<&str>,
-    episodes: u32,
-    seed: u64,
-    envs: usize,
-    sample: bool,
+    options: EvalOptions,
 ) -> anyhow::Result<()> {
+    let EvalOptions {
+        episodes,
+        seed,
+        envs,
+        sample,
+        trace,
+    } = options;
     let (mut policy, oracle, env_id, what) = match (checkpoint, expert) {
         (Some(path), _) => {
             let p = Policy::load(path, None)
@@ -195,6 +209,15 @@ pub fn eval(
     let ids: Vec<u32> = (0..episodes).collect();
     let mut results = Vec::new();
     let mut failed = 0;
+    let mut trace = match trace {
+        Some(path) => Some((
+            Trace::create(path, spec.obs_dim, spec.act_dim)
+                .with_context(|| format!("cannot write the trace {}", path.display()))?,
+            path,
+        )),
+        None => None,
+    };
+    let layout = rollout.layout();
     let start = std::time::Instant::now();
     rollout.run(
         &ids,
@@ -206,12 +229,21 @@ pub fn eval(
             } else {
                 ActMode::Deterministic
             },
-            record_rows: false,
+            record_rows: trace.is_some(),
             round: 0,
         },
         policy.as_mut(),
         oracle.as_deref(),
-        |_| true,
+        |rows| {
+            if let Some((t, path)) = &mut trace {
+                if let Err(e) = t.write(&layout, rows) {
+                    eprintln!("cannot write the trace {}: {e}", path.display());
+                    return false;
+                }
+                rows.clear();
+            }
+            true
+        },
         |rec| match rec.error {
             None => results.push((
                 rec.end.episode_return,
@@ -249,7 +281,7 @@ pub fn eval(
     );
     if spec.id.starts_with("pointmaze-fork") {
         println!(
-            "  ended against the wall between the routes {:.2}",
+            "  ended between the routes, on neither  {:.2}",
             s.blocked_rate
         );
     } else if s.blocked_rate > 0.0 {
@@ -262,7 +294,57 @@ pub fn eval(
         );
     }
     println!("  ({:.2} s)", start.elapsed().as_secs_f64());
+    if let Some((t, path)) = trace {
+        t.finish()
+            .with_context(|| format!("cannot write the trace {}", path.display()))?;
+        println!("  every step written to {}", path.display());
+    }
     Ok(())
+}
+
+/// The CSV behind `imitate eval --trace`: one line per step.
+struct Trace {
+    out: std::io::BufWriter<std::fs::File>,
+    line: String,
+}
+
+impl Trace {
+    fn create(path: &Path, obs_dim: usize, act_dim: usize) -> std::io::Result<Self> {
+        use std::io::Write;
+        let mut out = std::io::BufWriter::new(std::fs::File::create(path)?);
+        let obs = (0..obs_dim).map(|i| format!(",obs{i}"));
+        let act = (0..act_dim).map(|i| format!(",act{i}"));
+        let header: String = obs.chain(act).collect();
+        writeln!(out, "episode,step{header},reward")?;
+        Ok(Self {
+            out,
+            line: String::new(),
+        })
+    }
+
+    fn write(
+        &mut self,
+        layout: &imitate_protocol::messages::TransitionLayout,
+        rows: &[f32],
+    ) -> std::io::Result<()> {
+        use std::fmt::Write as _;
+        use std::io::Write;
+        for row in rows.chunks_exact(layout.stride()) {
+            self.line.clear();
+            let _ = write!(self.line, "{},{}", layout.episode(row), layout.step(row));
+            for v in layout.obs(row).iter().chain(layout.action(row)) {
+                let _ = write!(self.line, ",{v}");
+            }
+            let _ = write!(self.line, ",{}", layout.reward(row));
+            writeln!(self.out, "{}", self.line)?;
+        }
+        Ok(())
+    }
+
+    fn finish(mut self) -> std::io::Result<()> {
+        use std::io::Write;
+        self.out.flush()
+    }
 }
 
 /// `imitate clean`: sweep a run's namespace once none of its processes is alive.

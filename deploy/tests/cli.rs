@@ -45,6 +45,44 @@ fn a_missing_config_is_a_clear_error() {
     assert!(text.contains("no/such/config.toml"), "{text}");
 }
 
+/// `eval --trace` writes one CSV line per step, consistent with the summary it prints.
+#[test]
+fn eval_trace_has_every_step() {
+    let dir = std::env::temp_dir().join(format!("imitate-trace-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("trace.csv");
+    let (ok, text) = imitate(&[
+        "eval",
+        "--expert",
+        "pointmaze-fork",
+        "--episodes",
+        "3",
+        "--trace",
+        path.to_str().unwrap(),
+    ]);
+    assert!(ok, "{text}");
+    assert!(text.contains("success rate           1.00"), "{text}");
+    let csv = std::fs::read_to_string(&path).unwrap();
+    let mut lines = csv.lines();
+    assert_eq!(
+        lines.next(),
+        Some("episode,step,obs0,obs1,obs2,obs3,obs4,obs5,act0,act1,reward")
+    );
+    let rows: Vec<Vec<f32>> = lines
+        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect();
+    for episode in 0..3 {
+        let steps: Vec<&Vec<f32>> = rows.iter().filter(|r| r[0] == episode as f32).collect();
+        assert!(!steps.is_empty(), "episode {episode} is missing");
+        for (t, r) in steps.iter().enumerate() {
+            assert_eq!(r[1], t as f32, "episode {episode}: steps in order");
+        }
+        // The fork's sparse reward: 1 on the last step (success), 0 before.
+        assert_eq!(steps.last().unwrap()[10], 1.0);
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// The benchmarks run (tiny budgets) and write their table; no figure is judged here.
 #[test]
 fn every_benchmark_group_runs() {

@@ -72,7 +72,8 @@ pub struct StepInfo {
     pub success: bool,
     /// Number of action components that were outside the bounds and got clipped.
     pub clipped: u32,
-    /// The effector is pressed against an obstacle (per-env meaning, in its spec).
+    /// The effector is stuck at an obstacle (per-env meaning, in its spec; for
+    /// pointmaze-fork: between the two routes, on neither).
     pub blocked: bool,
 }
 
@@ -271,7 +272,7 @@ pub struct EvalSummary {
     /// Episodes that ended in an error (non-finite action or state).
     pub failed: usize,
     /// Fraction that failed and ended blocked against an obstacle (`info.blocked`; for
-    /// pointmaze-fork: against the wall between the routes).
+    /// pointmaze-fork: above the block between the routes, on neither).
     pub blocked_rate: f64,
 }
 

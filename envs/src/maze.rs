@@ -14,13 +14,16 @@
 //! - **Observation** (6): ball x, y, ball vx, vy, goal x, goal y.
 //! - **Reset**: start and goal cells drawn uniformly from the free cells (distinct), or
 //!   fixed by the layout (`pointmaze-fork`); positions are cell centres plus uniform
-//!   noise in +-0.25 on each axis; the ball starts at rest.
+//!   noise in +-0.25 on each axis (the fork's start: on x only); the ball starts at rest.
+//! - **Static friction** (`pointmaze-fork` only): a ball at rest (speed under 0.05) stays
+//!   at rest while the commanded force is at most 1.5 N (0.3 of the full force).
 //! - **Reward**: sparse (1 on reaching the goal, else 0), or dense (`-dense` ids:
 //!   `exp(-distance)` per step).
 //! - **Success / termination**: the episode terminates, successfully, when the ball's
 //!   centre is within 0.45 of the goal; otherwise it is truncated at the layout's limit.
-//! - **Blocked** (`info.blocked`): the ball touches a wall; for `pointmaze-fork` only the
-//!   wall between the two routes counts.
+//! - **Blocked** (`info.blocked`): the ball touches a wall; for `pointmaze-fork`, the ball
+//!   is above the block between the two routes, on neither route (where a policy that
+//!   averages the two routes' actions stays).
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -36,6 +39,8 @@ pub const FRAME_SKIP: u32 = 2;
 pub const SUCCESS_RADIUS: f32 = 0.45;
 pub const RESET_NOISE: f32 = 0.25;
 pub const OBS_DIM: usize = 6;
+/// Speed under which a ball counts as at rest for static friction.
+pub const REST_SPEED: f32 = 0.05;
 
 /// A maze: its cells, episode limit, and optionally fixed start and goal cells.
 #[derive(Debug)]
@@ -45,8 +50,13 @@ pub struct Layout {
     pub max_steps: u32,
     pub start: Option<(usize, usize)>,
     pub goal: Option<(usize, usize)>,
-    /// For the fork: the wall cells between the routes (`blocked` counts only these).
+    /// For the fork: the wall cells between the routes (`blocked`: the ball is above them).
     pub divider: &'static [(usize, usize)],
+    /// Half-widths (x, y) of the uniform noise added to the start and goal cell centres.
+    pub start_noise: [f32; 2],
+    pub goal_noise: [f32; 2],
+    /// Largest force (N) that leaves a ball at rest where it is (0: none).
+    pub static_friction: f32,
 }
 
 pub const UMAZE: Layout = Layout {
@@ -56,6 +66,9 @@ pub const UMAZE: Layout = Layout {
     start: None,
     goal: None,
     divider: &[],
+    start_noise: [RESET_NOISE; 2],
+    goal_noise: [RESET_NOISE; 2],
+    static_friction: 0.0,
 };
 
 pub const MEDIUM: Layout = Layout {
@@ -68,20 +81,29 @@ pub const MEDIUM: Layout = Layout {
     start: None,
     goal: None,
     divider: &[],
+    start_noise: [RESET_NOISE; 2],
+    goal_noise: [RESET_NOISE; 2],
+    static_friction: 0.0,
 };
 
-/// Two equally short routes (9 cells each) around a central block. The ball starts at
-/// the top of a corridor that leads straight down to a T-junction above the block, so
-/// the route is chosen only at the junction, where the state does not reveal it.
+/// Two equally short routes around a central block. The ball starts at rest in the
+/// middle of a corridor along the top of the block, so the first thing the demonstrator
+/// does is pick a side: full force left or full force right, from the same state (the
+/// start noise is along the corridor only, so no demonstration starts off its line). The
+/// average of the two is no force at all, and static friction keeps a ball at rest under
+/// a weak push: a policy that averages the routes never leaves the start.
 pub const FORK: Layout = Layout {
     name: "pointmaze-fork",
     rows: &[
-        "#######", "###.###", "###.###", "#.....#", "#.###.#", "#.###.#", "#.....#", "#######",
+        "#######", "#.....#", "#.###.#", "#.###.#", "#.....#", "#######",
     ],
-    max_steps: 300,
+    max_steps: 200,
     start: Some((1, 3)),
-    goal: Some((6, 3)),
-    divider: &[(4, 2), (4, 3), (4, 4), (5, 2), (5, 3), (5, 4)],
+    goal: Some((4, 3)),
+    divider: &[(2, 2), (2, 3), (2, 4), (3, 2), (3, 3), (3, 4)],
+    start_noise: [RESET_NOISE, 0.0],
+    goal_noise: [RESET_NOISE; 2],
+    static_friction: 0.3 * FORCE,
 };
 
 impl Layout {
@@ -241,8 +263,14 @@ impl PointMaze {
 
     fn blocked(&self, x: f32, y: f32) -> bool {
         let near = |cell| self.layout.distance_to_cell(x, y, cell) < BALL_RADIUS + 0.02;
-        if !self.layout.divider.is_empty() {
-            return self.layout.divider.iter().any(|&c| near(c));
+        let d = self.layout.divider;
+        if let (Some(top), Some(left), Some(right)) = (
+            d.iter().map(|c| c.0).min(),
+            d.iter().map(|c| c.1).min(),
+            d.iter().map(|c| c.1).max(),
+        ) {
+            let (r, c) = self.layout.cell_of(x, y);
+            return r < top && (left..=right).contains(&c);
         }
         let (r, c) = self.layout.cell_of(x, y);
         (r.saturating_sub(1)..=(r + 1).min(self.layout.height() - 1))
@@ -273,14 +301,18 @@ impl Env for PointMaze {
                 }
             }
         });
-        let mut jitter = |p: [f32; 2]| {
-            [
-                p[0] + rng.random_range(-RESET_NOISE..RESET_NOISE),
-                p[1] + rng.random_range(-RESET_NOISE..RESET_NOISE),
-            ]
+        let mut jitter = |p: [f32; 2], noise: [f32; 2]| {
+            let mut axis = |v: f32, n: f32| {
+                if n > 0.0 {
+                    v + rng.random_range(-n..n)
+                } else {
+                    v
+                }
+            };
+            [axis(p[0], noise[0]), axis(p[1], noise[1])]
         };
-        let start = jitter(self.layout.centre(start_cell));
-        self.goal = jitter(self.layout.centre(goal_cell));
+        let start = jitter(self.layout.centre(start_cell), self.layout.start_noise);
+        self.goal = jitter(self.layout.centre(goal_cell), self.layout.goal_noise);
         let (world, ball) = self.build(start);
         self.observe(&world, ball, obs);
         self.world = Some((world, ball));
@@ -293,10 +325,16 @@ impl Env for PointMaze {
         let Some((mut world, ball)) = self.world.take() else {
             return Err(EnvError::NotRunning { env: self.spec.id });
         };
+        let force = Vector::new(a[0] * FORCE, a[1] * FORCE);
+        let stick = force.length() <= self.layout.static_friction;
         for _ in 0..FRAME_SKIP {
             let b = &mut world.bodies[ball];
             b.reset_forces(false);
-            b.add_force(Vector::new(a[0] * FORCE, a[1] * FORCE), false);
+            if stick && b.linvel().length() < REST_SPEED {
+                b.set_linvel(Vector::ZERO, false);
+            } else {
+                b.add_force(force, false);
+            }
             world.step();
         }
         self.steps += 1;
@@ -352,6 +390,41 @@ mod tests {
         for layout in [&UMAZE, &MEDIUM, &FORK] {
             assert_eq!(rollout(layout, 5), rollout(layout, 5));
             assert_ne!(rollout(layout, 5), rollout(layout, 6));
+        }
+    }
+
+    /// A ball at rest stays under a push of at most the static friction and moves under a
+    /// stronger one; the fork's start is the same state for either route, and the average
+    /// of the two routes' first actions (no force) leaves the ball between the routes.
+    #[test]
+    fn fork_static_friction_holds_the_average_of_the_routes() {
+        let mut env = PointMaze::new(&FORK, false);
+        let mut obs = [0.0; OBS_DIM];
+        for seed in 0..20 {
+            env.reset(seed, &mut obs);
+            let start = obs;
+            assert_eq!(start[1], FORK.centre(FORK.start.unwrap())[1]);
+            let weak = FORK.static_friction / FORCE;
+            for t in 0..FORK.max_steps {
+                let out = env.step(&[weak, 0.0], &mut obs).unwrap();
+                assert!(out.info.blocked, "between the routes at step {t}");
+                if out.done() {
+                    assert!(out.truncated && !out.info.success);
+                }
+            }
+            assert_eq!(&obs[..4], &start[..4], "seed {seed}: the ball moved");
+            env.reset(seed, &mut obs);
+            for _ in 0..10 {
+                env.step(&[weak * 1.1, 0.0], &mut obs).unwrap();
+            }
+            assert!(
+                obs[0] > start[0] + 0.01 && obs[2] > 0.0,
+                "a stronger push moves it"
+            );
+            // Once moving, a weak push keeps acting (friction only holds a ball at rest).
+            let before = obs[2];
+            env.step(&[weak * 0.5, 0.0], &mut obs).unwrap();
+            assert!(obs[2] > 0.5 * before);
         }
     }
 

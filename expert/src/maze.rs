@@ -137,6 +137,26 @@ mod tests {
         }
     }
 
+    /// The fork's two routes begin at the same state with opposite full-force pushes, so
+    /// their average is no force at all.
+    #[test]
+    fn fork_routes_start_with_opposite_pushes_from_one_state() {
+        let oracle = MazeOracle::new(&FORK);
+        let mut env = PointMaze::new(&FORK, false);
+        let mut obs = [0.0; 6];
+        for seed in 0..10 {
+            env.reset(seed, &mut obs);
+            let mut seen = [false; 2];
+            for episode in 0..20 {
+                let mut a = [0.0; 2];
+                oracle.act(&obs, episode, &mut a);
+                assert_eq!((a[0].abs(), a[1]), (1.0, 0.0), "seed {seed}: {a:?}");
+                seen[(a[0] > 0.0) as usize] = true;
+            }
+            assert_eq!(seen, [true, true]);
+        }
+    }
+
     #[test]
     fn fork_expert_uses_both_routes() {
         let (ok, left) = run(&FORK, 100);
