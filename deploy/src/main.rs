@@ -87,7 +87,8 @@ enum Command {
         /// Sample actions from the policy's distribution instead of its most likely one.
         #[arg(long)]
         sample: bool,
-        /// Also write every step (episode, step, observation, action, reward) to this CSV.
+        /// Also write every step to this CSV: episode, step, the observation acted in, the
+        /// action, reward, terminated, truncated (episodes interleave; sort to read one).
         #[arg(long, value_name = "FILE")]
         trace: Option<PathBuf>,
     },

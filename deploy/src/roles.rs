@@ -6,6 +6,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 use imitate_learner::role::Progress;
 use imitate_policy::{ActMode, Policy};
+use imitate_protocol::messages::row_flags;
 use imitate_protocol::{Role, Wire};
 use tracing::{error, info};
 
@@ -99,7 +100,9 @@ pub fn learner(dir: &Path) -> anyhow::Result<ExitCode> {
                 rows.dropped_by_expert,
                 rows.dropped_stale
             );
-            println!("  files: config.toml, log.csv, policy.safetensors, checkpoints/, logs/");
+            println!(
+                "  files: config.toml, log.csv, curve.svg, policy.safetensors, checkpoints/, logs/"
+            );
             info!(?rows, wall = s.wall_seconds, "learner finished");
             Ok(ExitCode::SUCCESS)
         }
@@ -209,6 +212,17 @@ pub fn eval(
     let ids: Vec<u32> = (0..episodes).collect();
     let mut results = Vec::new();
     let mut failed = 0;
+    if let (Some(t), Some(c)) = (trace, checkpoint)
+        && (t == c
+            || t.canonicalize()
+                .ok()
+                .is_some_and(|t| Some(t) == c.canonicalize().ok()))
+    {
+        anyhow::bail!(
+            "--trace {} is the checkpoint itself; give another file",
+            t.display()
+        );
+    }
     let mut trace = match trace {
         Some(path) => Some((
             Trace::create(path, spec.obs_dim, spec.act_dim)
@@ -218,6 +232,7 @@ pub fn eval(
         None => None,
     };
     let layout = rollout.layout();
+    let mut trace_error = None;
     let start = std::time::Instant::now();
     rollout.run(
         &ids,
@@ -235,9 +250,9 @@ pub fn eval(
         policy.as_mut(),
         oracle.as_deref(),
         |rows| {
-            if let Some((t, path)) = &mut trace {
+            if let Some((t, _)) = &mut trace {
                 if let Err(e) = t.write(&layout, rows) {
-                    eprintln!("cannot write the trace {}: {e}", path.display());
+                    trace_error = Some(e);
                     return false;
                 }
                 rows.clear();
@@ -253,6 +268,11 @@ pub fn eval(
             Some(_) => failed += 1,
         },
     )?;
+    if let (Some(e), Some((_, path))) = (trace_error, &trace) {
+        return Err(
+            anyhow::Error::new(e).context(format!("cannot write the trace {}", path.display()))
+        );
+    }
     let s = imitate_envs::EvalSummary::new(&spec, &results, failed);
     println!("{what}");
     if let Some(p) = &policy {
@@ -281,7 +301,7 @@ pub fn eval(
     );
     if spec.id.starts_with("pointmaze-fork") {
         println!(
-            "  ended between the routes, on neither  {:.2}",
+            "  ended between routes   {:.2}  (above the block, in neither route)",
             s.blocked_rate
         );
     } else if s.blocked_rate > 0.0 {
@@ -302,7 +322,10 @@ pub fn eval(
     Ok(())
 }
 
-/// The CSV behind `imitate eval --trace`: one line per step.
+/// The CSV behind `imitate eval --trace`: one line per step, with the observation the
+/// action was taken in, the action as the policy (or expert) gave it, the reward and
+/// whether the episode ended there. Envs step together, so episodes interleave: sort by
+/// (episode, step) to read one.
 struct Trace {
     out: std::io::BufWriter<std::fs::File>,
     line: String,
@@ -315,7 +338,7 @@ impl Trace {
         let obs = (0..obs_dim).map(|i| format!(",obs{i}"));
         let act = (0..act_dim).map(|i| format!(",act{i}"));
         let header: String = obs.chain(act).collect();
-        writeln!(out, "episode,step{header},reward")?;
+        writeln!(out, "episode,step{header},reward,terminated,truncated")?;
         Ok(Self {
             out,
             line: String::new(),
@@ -335,7 +358,14 @@ impl Trace {
             for v in layout.obs(row).iter().chain(layout.action(row)) {
                 let _ = write!(self.line, ",{v}");
             }
-            let _ = write!(self.line, ",{}", layout.reward(row));
+            let flags = layout.flags(row);
+            let _ = write!(
+                self.line,
+                ",{},{},{}",
+                layout.reward(row),
+                (flags & row_flags::TERMINATED != 0) as u8,
+                (flags & row_flags::TRUNCATED != 0) as u8
+            );
             writeln!(self.out, "{}", self.line)?;
         }
         Ok(())

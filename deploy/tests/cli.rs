@@ -66,7 +66,7 @@ fn eval_trace_has_every_step() {
     let mut lines = csv.lines();
     assert_eq!(
         lines.next(),
-        Some("episode,step,obs0,obs1,obs2,obs3,obs4,obs5,act0,act1,reward")
+        Some("episode,step,obs0,obs1,obs2,obs3,obs4,obs5,act0,act1,reward,terminated,truncated")
     );
     let rows: Vec<Vec<f32>> = lines
         .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
@@ -77,8 +77,14 @@ fn eval_trace_has_every_step() {
         for (t, r) in steps.iter().enumerate() {
             assert_eq!(r[1], t as f32, "episode {episode}: steps in order");
         }
-        // The fork's sparse reward: 1 on the last step (success), 0 before.
-        assert_eq!(steps.last().unwrap()[10], 1.0);
+        // The fork's sparse reward: 1 on the last step (success, terminated), 0 before.
+        let (last, before) = steps.split_last().unwrap();
+        assert_eq!((last[10], last[11], last[12]), (1.0, 1.0, 0.0));
+        assert!(
+            before
+                .iter()
+                .all(|r| r[10] == 0.0 && r[11] == 0.0 && r[12] == 0.0)
+        );
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -22,8 +22,8 @@
 //! - **Success / termination**: the episode terminates, successfully, when the ball's
 //!   centre is within 0.45 of the goal; otherwise it is truncated at the layout's limit.
 //! - **Blocked** (`info.blocked`): the ball touches a wall; for `pointmaze-fork`, the ball
-//!   is above the block between the two routes, on neither route (where a policy that
-//!   averages the two routes' actions stays).
+//!   is above the block, not in either route's column (where a policy that averages the
+//!   two routes' actions stays).
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -50,12 +50,13 @@ pub struct Layout {
     pub max_steps: u32,
     pub start: Option<(usize, usize)>,
     pub goal: Option<(usize, usize)>,
-    /// For the fork: the wall cells between the routes (`blocked`: the ball is above them).
+    /// For the fork: the wall cells between the routes (`blocked`: the ball is in a cell
+    /// above them, in none of the routes' columns).
     pub divider: &'static [(usize, usize)],
     /// Half-widths (x, y) of the uniform noise added to the start and goal cell centres.
     pub start_noise: [f32; 2],
     pub goal_noise: [f32; 2],
-    /// Largest force (N) that leaves a ball at rest where it is (0: none).
+    /// Largest force (N) that leaves a ball at rest where it is (0.0: no static friction).
     pub static_friction: f32,
 }
 
@@ -88,10 +89,11 @@ pub const MEDIUM: Layout = Layout {
 
 /// Two equally short routes around a central block. The ball starts at rest in the
 /// middle of a corridor along the top of the block, so the first thing the demonstrator
-/// does is pick a side: full force left or full force right, from the same state (the
-/// start noise is along the corridor only, so no demonstration starts off its line). The
-/// average of the two is no force at all, and static friction keeps a ball at rest under
-/// a weak push: a policy that averages the routes never leaves the start.
+/// does is pick a side: full force left or full force right, from the start state itself
+/// (the start noise is along the corridor only, and the goal noise does not change the
+/// choice, so both routes begin at every start). The average of the two is no force at
+/// all, and static friction keeps a ball at rest under a push of up to 0.3 of full force:
+/// a policy that averages the routes stays at the start, above the block.
 pub const FORK: Layout = Layout {
     name: "pointmaze-fork",
     rows: &[
@@ -326,7 +328,8 @@ impl Env for PointMaze {
             return Err(EnvError::NotRunning { env: self.spec.id });
         };
         let force = Vector::new(a[0] * FORCE, a[1] * FORCE);
-        let stick = force.length() <= self.layout.static_friction;
+        let stick =
+            self.layout.static_friction > 0.0 && force.length() <= self.layout.static_friction;
         for _ in 0..FRAME_SKIP {
             let b = &mut world.bodies[ball];
             b.reset_forces(false);
@@ -421,10 +424,51 @@ mod tests {
                 obs[0] > start[0] + 0.01 && obs[2] > 0.0,
                 "a stronger push moves it"
             );
-            // Once moving, a weak push keeps acting (friction only holds a ball at rest).
-            let before = obs[2];
+            // Once moving, a weak push keeps acting (friction only holds a ball at rest):
+            // the same history, then a weak push versus none.
+            let mut twin = PointMaze::new(&FORK, false);
+            let mut twin_obs = [0.0; OBS_DIM];
+            twin.reset(seed, &mut twin_obs);
+            for _ in 0..10 {
+                twin.step(&[weak * 1.1, 0.0], &mut twin_obs).unwrap();
+            }
             env.step(&[weak * 0.5, 0.0], &mut obs).unwrap();
-            assert!(obs[2] > 0.5 * before);
+            twin.step(&[0.0, 0.0], &mut twin_obs).unwrap();
+            assert!(
+                obs[2] > twin_obs[2] && twin_obs[2] > 0.0,
+                "{obs:?} {twin_obs:?}"
+            );
+            // In a route's column the ball is no longer between the routes.
+            env.reset(seed, &mut obs);
+            let mut left = false;
+            for _ in 0..60 {
+                let out = env.step(&[-1.0, 0.0], &mut obs).unwrap();
+                if obs[0] < -1.5 {
+                    assert!(!out.info.blocked, "x = {}", obs[0]);
+                    left = true;
+                }
+            }
+            assert!(left, "full force reaches the left route");
+        }
+    }
+
+    /// The other layouts have no static friction: a slow ball with no force keeps rolling.
+    #[test]
+    fn only_the_fork_has_static_friction() {
+        for layout in [&UMAZE, &MEDIUM] {
+            assert_eq!(layout.static_friction, 0.0);
+            let mut env = PointMaze::new(layout, false);
+            let mut obs = [0.0; OBS_DIM];
+            env.reset(2, &mut obs);
+            env.step(&[0.1, 0.0], &mut obs).unwrap();
+            let (x, v) = (obs[0], obs[2]);
+            assert!(v > 0.0 && v < REST_SPEED, "v = {v}");
+            env.step(&[0.0, 0.0], &mut obs).unwrap();
+            assert!(
+                obs[0] > x && obs[2] > 0.0,
+                "{}: a slow ball froze",
+                layout.name
+            );
         }
     }
 

@@ -3,8 +3,10 @@
 //!
 //! - [`dataset`]: the aggregated labelled rows and their accounting.
 //! - [`log`]: `log.csv`, one row per round.
+//! - [`curve`]: `curve.svg`, the learning curve, redrawn after every round.
 //! - [`role`]: the `imitate learner` process loop.
 
+pub mod curve;
 pub mod dataset;
 pub mod log;
 pub mod role;

@@ -77,9 +77,10 @@ impl RoundRecord {
     }
 }
 
-/// The open `log.csv` of a run.
+/// The open `log.csv` of a run, and the rounds so far for its `curve.svg`.
 pub struct RunLog {
     out: BufWriter<File>,
+    records: Vec<RoundRecord>,
 }
 
 impl RunLog {
@@ -87,12 +88,21 @@ impl RunLog {
         let mut out = BufWriter::new(File::create(path)?);
         writeln!(out, "{HEADER}")?;
         out.flush()?;
-        Ok(Self { out })
+        Ok(Self {
+            out,
+            records: Vec::new(),
+        })
     }
 
     pub fn append(&mut self, rec: &RoundRecord) -> std::io::Result<()> {
+        self.records.push(*rec);
         writeln!(self.out, "{}", rec.csv())?;
         self.out.flush()
+    }
+
+    /// Redraws the learning curve of the rounds so far into `path` (an SVG).
+    pub fn draw_curve(&self, path: &Path, title: &str) -> std::io::Result<()> {
+        crate::curve::write(path, title, &self.records)
     }
 }
 

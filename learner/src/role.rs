@@ -347,6 +347,16 @@ pub fn run(
     };
     let io = |what: &'static str| move |source| LearnerError::Io { what, source };
     let mut log = RunLog::create(&run_dir.join("log.csv")).map_err(io("log.csv"))?;
+    let curve_title = format!(
+        "{}: {} on {}, {} policy",
+        config.run.name,
+        match config.algorithm.kind {
+            imitate_config::AlgorithmKind::Bc => "BC",
+            imitate_config::AlgorithmKind::Dagger => "DAgger",
+        },
+        config.env.id,
+        config.policy.kind.as_str()
+    );
     std::fs::create_dir_all(run_dir.join("checkpoints")).map_err(io("checkpoints/"))?;
     let mut l = Learner {
         wire,
@@ -463,6 +473,8 @@ pub fn run(
             weights_version: version,
         };
         log.append(&rec).map_err(io("log.csv"))?;
+        log.draw_curve(&run_dir.join("curve.svg"), &curve_title)
+            .map_err(io("curve.svg"))?;
         if l.rows.unaccounted() != 0 {
             warn!(rows = ?l.rows, "row accounting does not balance");
         }

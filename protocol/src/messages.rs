@@ -127,7 +127,8 @@ pub struct ActorReport {
     /// For `EPISODE`: 0, or why it stopped early (1 non-finite action, 2 non-finite state,
     /// 3 other env error).
     pub error: u32,
-    /// For `EPISODE`: 1 when the episode ended blocked against an obstacle.
+    /// For `EPISODE`: 1 when the episode ended blocked (the env's `info.blocked`: against
+    /// an obstacle, or for pointmaze-fork between the routes).
     pub blocked: u32,
 }
 

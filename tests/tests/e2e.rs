@@ -134,12 +134,24 @@ fn dagger_beats_bc_and_concurrent_runs_stay_apart() {
         for f in [
             "config.toml",
             "log.csv",
+            "curve.svg",
             "policy.safetensors",
             "logs/learner.log",
             "logs/actor-1.log",
         ] {
             assert!(dir.join(f).exists(), "{name}/{f} missing");
         }
+        // The learning curve has one dot per round of log.csv in its success panel.
+        let rounds = std::fs::read_to_string(dir.join("log.csv"))
+            .unwrap()
+            .lines()
+            .count()
+            - 1;
+        let svg = std::fs::read_to_string(dir.join("curve.svg")).unwrap();
+        assert!(
+            svg.matches("<circle").count() >= rounds,
+            "{name}/curve.svg: {rounds} rounds"
+        );
         assert_eq!(
             residue(&dir),
             Vec::<PathBuf>::new(),

@@ -1,0 +1,243 @@
+//! `curve.svg`: the learning curve of a run, redrawn after every round.
+//!
+//! Two panels over the dataset size (labelled rows after each round's aggregation):
+//! evaluation success rate (and the loose-radius rate, dashed), and the training loss.
+//! SVG is plain text, opens in any browser and needs no image library.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use crate::log::RoundRecord;
+
+const WIDTH: f64 = 640.0;
+const PANEL: f64 = 220.0;
+const LEFT: f64 = 70.0;
+const RIGHT: f64 = 20.0;
+const TOP: f64 = 40.0;
+const GAP: f64 = 60.0;
+
+/// Writes the curve of `records` to `path` (through a temporary file and a rename, so a
+/// reader never sees half a picture).
+pub fn write(path: &Path, title: &str, records: &[RoundRecord]) -> std::io::Result<()> {
+    let tmp = path.with_extension("svg.tmp");
+    std::fs::write(&tmp, render(title, records))?;
+    std::fs::rename(&tmp, path)
+}
+
+/// The SVG text of the curve.
+pub fn render(title: &str, records: &[RoundRecord]) -> String {
+    let height = TOP + 2.0 * PANEL + GAP + 50.0;
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{WIDTH}" height="{height}" font-family="sans-serif" font-size="12">"#
+    );
+    let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
+    let _ = writeln!(
+        s,
+        r#"<text x="{}" y="22" font-size="14" text-anchor="middle">{}</text>"#,
+        WIDTH / 2.0,
+        escape(title)
+    );
+    let xs: Vec<f64> = records.iter().map(|r| r.samples as f64).collect();
+    let x_max = xs.iter().cloned().fold(1.0, f64::max);
+    let success: Vec<f64> = records.iter().map(|r| r.eval.success_rate).collect();
+    let loose: Vec<f64> = records.iter().map(|r| r.eval.loose_success_rate).collect();
+    let loss: Vec<f64> = records.iter().map(|r| r.train_loss as f64).collect();
+    let finite = |v: &[f64]| {
+        v.iter()
+            .cloned()
+            .filter(|x| x.is_finite())
+            .collect::<Vec<_>>()
+    };
+    let l = finite(&loss);
+    let (lo, hi) = match (
+        l.iter().cloned().reduce(f64::min),
+        l.iter().cloned().reduce(f64::max),
+    ) {
+        (Some(a), Some(b)) if b > a => (a, b),
+        (Some(a), _) => (a - 1.0, a + 1.0),
+        _ => (0.0, 1.0),
+    };
+    let top = Panel {
+        y0: TOP,
+        x_max,
+        y_min: 0.0,
+        y_max: 1.0,
+        label: "success rate",
+    };
+    let bottom = Panel {
+        y0: TOP + PANEL + GAP,
+        x_max,
+        y_min: lo,
+        y_max: hi,
+        label: "train loss",
+    };
+    top.axes(&mut s);
+    bottom.axes(&mut s);
+    top.line(&mut s, &xs, &loose, "#1f77b4", true);
+    top.line(&mut s, &xs, &success, "#1f77b4", false);
+    bottom.line(&mut s, &xs, &loss, "#d62728", false);
+    let _ = writeln!(
+        s,
+        r#"<text x="{}" y="{}" text-anchor="middle">labelled rows in the dataset</text>"#,
+        LEFT + (WIDTH - LEFT - RIGHT) / 2.0,
+        height - 12.0
+    );
+    let _ = writeln!(
+        s,
+        r##"<text x="{}" y="{}" fill="#1f77b4">solid: success radius, dashed: loose radius</text>"##,
+        LEFT + 8.0,
+        TOP + 14.0
+    );
+    s.push_str("</svg>\n");
+    s
+}
+
+struct Panel {
+    y0: f64,
+    x_max: f64,
+    y_min: f64,
+    y_max: f64,
+    label: &'static str,
+}
+
+impl Panel {
+    fn px(&self, x: f64) -> f64 {
+        LEFT + x / self.x_max * (WIDTH - LEFT - RIGHT)
+    }
+
+    fn py(&self, y: f64) -> f64 {
+        self.y0 + PANEL - (y - self.y_min) / (self.y_max - self.y_min) * PANEL
+    }
+
+    fn axes(&self, s: &mut String) {
+        let (x1, x2) = (LEFT, WIDTH - RIGHT);
+        let _ = writeln!(
+            s,
+            r##"<rect x="{x1}" y="{}" width="{}" height="{PANEL}" fill="none" stroke="#888"/>"##,
+            self.y0,
+            x2 - x1
+        );
+        for i in 0..=4 {
+            let f = i as f64 / 4.0;
+            let y = self.y_min + f * (self.y_max - self.y_min);
+            let py = self.py(y);
+            let _ = writeln!(
+                s,
+                r##"<line x1="{x1}" y1="{py}" x2="{x2}" y2="{py}" stroke="#eee"/><text x="{}" y="{}" text-anchor="end">{}</text>"##,
+                x1 - 6.0,
+                py + 4.0,
+                tick(y)
+            );
+            let x = f * self.x_max;
+            let _ = writeln!(
+                s,
+                r#"<text x="{}" y="{}" text-anchor="middle">{}</text>"#,
+                self.px(x),
+                self.y0 + PANEL + 16.0,
+                tick(x)
+            );
+        }
+        let _ = writeln!(
+            s,
+            r#"<text x="16" y="{}" transform="rotate(-90 16 {})" text-anchor="middle">{}</text>"#,
+            self.y0 + PANEL / 2.0,
+            self.y0 + PANEL / 2.0,
+            self.label
+        );
+    }
+
+    /// A polyline with a dot per round; non-finite points are left out.
+    fn line(&self, s: &mut String, xs: &[f64], ys: &[f64], colour: &str, dashed: bool) {
+        let points: Vec<(f64, f64)> = xs
+            .iter()
+            .zip(ys)
+            .filter(|(x, y)| x.is_finite() && y.is_finite())
+            .map(|(&x, &y)| (self.px(x), self.py(y)))
+            .collect();
+        let path: Vec<String> = points
+            .iter()
+            .map(|(x, y)| format!("{x:.1},{y:.1}"))
+            .collect();
+        let dash = if dashed {
+            r#" stroke-dasharray="5,4""#
+        } else {
+            ""
+        };
+        let _ = writeln!(
+            s,
+            r#"<polyline points="{}" fill="none" stroke="{colour}" stroke-width="2"{dash}/>"#,
+            path.join(" ")
+        );
+        if !dashed {
+            for (x, y) in points {
+                let _ = writeln!(
+                    s,
+                    r#"<circle cx="{x:.1}" cy="{y:.1}" r="3" fill="{colour}"/>"#
+                );
+            }
+        }
+    }
+}
+
+fn tick(v: f64) -> String {
+    if v.abs() >= 10_000.0 {
+        format!("{:.0}k", v / 1000.0)
+    } else if v.abs() >= 100.0 || v == v.round() {
+        format!("{v:.0}")
+    } else {
+        format!("{v:.2}")
+    }
+}
+
+fn escape(text: &str) -> String {
+    text.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_curve_has_a_point_per_round_and_survives_nan() {
+        let mut records: Vec<RoundRecord> = (0..4)
+            .map(|i| {
+                let mut r = RoundRecord {
+                    round: i,
+                    samples: 1000 * (i as usize + 1),
+                    train_loss: 1.0 / (i as f32 + 1.0),
+                    ..Default::default()
+                };
+                r.eval.success_rate = 0.25 * i as f64;
+                r.eval.loose_success_rate = 0.3 * i as f64;
+                r
+            })
+            .collect();
+        records[2].train_loss = f32::NAN;
+        let svg = render("reacher <dagger>", &records);
+        assert!(svg.starts_with("<svg") && svg.ends_with("</svg>\n"));
+        assert!(svg.contains("reacher &lt;dagger&gt;"));
+        // 4 success dots + 3 finite loss dots.
+        assert_eq!(svg.matches("<circle").count(), 7);
+        assert!(!svg.contains("NaN") && !svg.contains("inf"));
+        // Full success sits on the top edge of the upper panel.
+        let top = Panel {
+            y0: TOP,
+            x_max: 4000.0,
+            y_min: 0.0,
+            y_max: 1.0,
+            label: "",
+        };
+        assert_eq!(top.py(1.0), TOP);
+        assert_eq!(top.px(4000.0), WIDTH - RIGHT);
+    }
+
+    #[test]
+    fn an_empty_run_still_draws_axes() {
+        let svg = render("empty", &[]);
+        assert!(svg.contains("success rate") && svg.contains("train loss"));
+    }
+}
