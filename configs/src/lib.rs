@@ -229,6 +229,12 @@ pub struct AlgorithmSection {
     /// How the policy acts in DAgger rollouts: `sample` from its distribution (explores
     /// around its own path) or take the `mean` (the states evaluation will see).
     pub rollout_actions: RolloutActions,
+    /// Round 0 trains on the rows of a saved dataset (a run directory or its `dataset/`
+    /// folder, recorded on the same env) instead of collecting `expert_episodes`
+    /// demonstrations. A relative path is taken from the current directory; the run's
+    /// config.toml stores it absolute. `imitate run --dataset DIR` sets it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub dataset: Option<std::path::PathBuf>,
 }
 
 /// How the policy picks actions while collecting data.
@@ -250,6 +256,7 @@ impl Default for AlgorithmSection {
             beta_decay: 0.5,
             warm_start: true,
             rollout_actions: RolloutActions::Sample,
+            dataset: None,
         }
     }
 }

@@ -38,8 +38,20 @@ pub fn prepare(args: &RunArgs) -> anyhow::Result<RunDir> {
     if let Some(s) = args.seed {
         config.run.seed = s;
     }
+    if let Some(d) = &args.dataset {
+        config.algorithm.dataset = Some(d.clone());
+    }
     config.check(config_path)?;
-    imitate_envs::spec(&config.env.id).with_context(|| format!("in {}", config_path.display()))?;
+    let spec = imitate_envs::spec(&config.env.id)
+        .with_context(|| format!("in {}", config_path.display()))?;
+    if let Some(d) = &config.algorithm.dataset {
+        // Checked before any process starts, and stored absolute so every role finds it.
+        imitate_learner::shards::open(d, spec.id, spec.obs_dim, spec.act_dim)?;
+        let abs = d
+            .canonicalize()
+            .with_context(|| format!("cannot resolve the dataset folder {}", d.display()))?;
+        config.algorithm.dataset = Some(abs);
+    }
     RunDir::create(&args.out, config)
 }
 

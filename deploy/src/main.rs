@@ -51,6 +51,10 @@ pub struct RunArgs {
     /// Master seed (overrides run.seed).
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Train round 0 on a saved dataset (a run directory or its dataset/ folder) instead
+    /// of collecting expert demonstrations (overrides algorithm.dataset).
+    #[arg(long, value_name = "DIR")]
+    pub dataset: Option<PathBuf>,
 }
 
 #[derive(Subcommand)]

@@ -100,8 +100,11 @@ pub fn learner(dir: &Path) -> anyhow::Result<ExitCode> {
                 rows.dropped_by_expert,
                 rows.dropped_stale
             );
+            if rows.loaded > 0 {
+                println!("  rows loaded from the dataset: {}", rows.loaded);
+            }
             println!(
-                "  files: config.toml, log.csv, curve.svg, policy.safetensors, checkpoints/, logs/"
+                "  files: config.toml, log.csv, curve.svg, policy.safetensors, checkpoints/, dataset/, logs/"
             );
             info!(?rows, wall = s.wall_seconds, "learner finished");
             Ok(ExitCode::SUCCESS)

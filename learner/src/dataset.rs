@@ -13,6 +13,8 @@ pub struct RowAccounting {
     pub dropped_by_expert: u64,
     /// Rows that arrived for a round other than the current one.
     pub dropped_stale: u64,
+    /// Rows read from a saved dataset (`--dataset`) instead of collected.
+    pub loaded: u64,
 }
 
 impl RowAccounting {
@@ -20,9 +22,11 @@ impl RowAccounting {
         self.dropped_by_expert + self.dropped_stale
     }
 
-    /// Rows produced but neither stored nor accounted as dropped (should be 0).
+    /// Rows produced or loaded but neither stored nor accounted as dropped (should be 0).
     pub fn unaccounted(&self) -> i64 {
-        self.produced as i64 - self.stored as i64 - self.dropped_by_expert as i64
+        self.produced as i64 + self.loaded as i64
+            - self.stored as i64
+            - self.dropped_by_expert as i64
     }
 }
 

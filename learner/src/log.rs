@@ -37,14 +37,14 @@ pub const HEADER: &str = "round,beta,samples,wall_seconds,collect_seconds,train_
 train_loss,validation_loss,train_samples_per_second,rollout_return,test_return_mean,test_return_std,\
 test_return_success_mean,success_rate,success_rate_loose,final_distance_mean,final_distance_std,\
 eval_episodes,eval_failed,eval_blocked_rate,rows_produced,rows_labelled,rows_stored,rows_dropped,\
-rows_dropped_by_expert,rows_dropped_stale,weights_version";
+rows_dropped_by_expert,rows_dropped_stale,weights_version,rows_loaded";
 
 impl RoundRecord {
     pub fn csv(&self) -> String {
         let e = &self.eval;
         let r = &self.rows;
         format!(
-            "{},{:.3},{},{:.3},{:.3},{:.3},{:.3},{:.6},{:.6},{:.0},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{:.5},{},{},{:.4},{},{},{},{},{},{},{}",
+            "{},{:.3},{},{:.3},{:.3},{:.3},{:.3},{:.6},{:.6},{:.0},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{:.5},{},{},{:.4},{},{},{},{},{},{},{},{}",
             self.round,
             self.beta,
             self.samples,
@@ -72,7 +72,8 @@ impl RoundRecord {
             r.dropped(),
             r.dropped_by_expert,
             r.dropped_stale,
-            self.weights_version
+            self.weights_version,
+            r.loaded
         )
     }
 }

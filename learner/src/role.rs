@@ -24,6 +24,7 @@ use tracing::{info, warn};
 
 use crate::dataset::{Dataset, RoundRows, RowAccounting};
 use crate::log::{RoundRecord, RunLog};
+use crate::shards::{self, ShardError, ShardWriter};
 
 #[derive(Debug, thiserror::Error)]
 pub enum LearnerError {
@@ -43,6 +44,8 @@ pub enum LearnerError {
          in the validation split; lower train.validation_fraction or collect more episodes"
     )]
     NothingToTrain { round: u32, rows: usize },
+    #[error("learner: dataset: {0}")]
+    Dataset(#[from] ShardError),
     #[error("learner: stopped by a signal during round {round} ({stage})")]
     Stopped { round: u32, stage: &'static str },
     #[error(
@@ -347,6 +350,12 @@ pub fn run(
     };
     let io = |what: &'static str| move |source| LearnerError::Io { what, source };
     let mut log = RunLog::create(&run_dir.join("log.csv")).map_err(io("log.csv"))?;
+    let mut shards = ShardWriter::create(
+        &run_dir.join("dataset"),
+        spec.id,
+        spec.obs_dim,
+        spec.act_dim,
+    )?;
     let curve_title = format!(
         "{}: {} on {}, {} policy",
         config.run.name,
@@ -388,9 +397,23 @@ pub fn run(
             config.algorithm.episodes_per_round
         };
         let t0 = Instant::now();
-        let (rows, rollout_return) = l.collect(round, beta, episodes, version)?;
+        let (rows, rollout_return) = match (&config.algorithm.dataset, round) {
+            (Some(dir), 0) => {
+                let rows = shards::load(dir, spec.id, spec.obs_dim, spec.act_dim)?;
+                progress(Progress::Status(&format!(
+                    "learner: round 0 trains on {} rows loaded from {}",
+                    rows.len(),
+                    dir.display()
+                )));
+                l.rows.loaded += rows.len() as u64;
+                l.rows.stored += rows.len() as u64;
+                (rows, f64::NAN)
+            }
+            _ => l.collect(round, beta, episodes, version)?,
+        };
         let collect_seconds = t0.elapsed().as_secs_f64();
         data.append_round(round, &rows);
+        shards.append(round, &rows)?;
         if round == 0 {
             // Fixed after the demonstrations, so warm-started weights keep their meaning.
             trainer.set_normaliser(Normaliser::fit(&data.obs, spec.obs_dim));

@@ -497,3 +497,55 @@ fn every_env_runs_end_to_end() {
     }
     let _ = std::fs::remove_dir_all(&out);
 }
+
+/// A run's `dataset/` trains another run (`--dataset`): the second run collects nothing in
+/// round 0, stores the same rows (its round-0 shard is byte-for-byte the first run's),
+/// and with the same config and seed trains the same policy.
+#[test]
+fn a_saved_dataset_trains_another_run() {
+    let out = scratch("dataset");
+    let first = run("tests/configs/e2e-bc.toml", &out, &["--name", "first"])
+        .wait_with_output()
+        .unwrap();
+    assert!(first.status.success(), "{}", text(&first));
+    let src = out.join("first");
+    let again = run(
+        "tests/configs/e2e-bc.toml",
+        &out,
+        &["--name", "again", "--dataset", src.to_str().unwrap()],
+    )
+    .wait_with_output()
+    .unwrap();
+    assert!(again.status.success(), "{}", text(&again));
+    let dst = out.join("again");
+    let (a, b) = (last_log_row(&src), last_log_row(&dst));
+    assert_eq!(field(&b, "rows_produced"), 0.0);
+    assert_eq!(field(&b, "rows_loaded"), field(&a, "rows_stored"));
+    assert_eq!(field(&b, "rows_stored"), field(&a, "rows_stored"));
+    assert_eq!(field(&b, "rows_dropped"), 0.0);
+    let shard = "dataset/round-000.safetensors";
+    assert_eq!(
+        std::fs::read(src.join(shard)).unwrap(),
+        std::fs::read(dst.join(shard)).unwrap(),
+        "the loaded rows differ from the saved ones"
+    );
+    assert_eq!(
+        std::fs::read(src.join("policy.safetensors")).unwrap(),
+        std::fs::read(dst.join("policy.safetensors")).unwrap(),
+        "same rows, config and seed, different policy"
+    );
+    // A dataset from another env is refused before anything starts.
+    let wrong = imitate()
+        .args(["run", "configs/pointmaze-umaze-bc.toml", "--out"])
+        .arg(&out)
+        .args(["--dataset", src.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!wrong.status.success());
+    let t = text(&wrong);
+    assert!(
+        t.contains("recorded on reacher") && t.contains("pointmaze-umaze"),
+        "{t}"
+    );
+    let _ = std::fs::remove_dir_all(&out);
+}

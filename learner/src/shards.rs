@@ -1,0 +1,415 @@
+//! `dataset/`: the aggregated rows on disk, one safetensors shard per round plus a
+//! manifest, so a dataset outlives its run (read it from Python, or train another run on
+//! it with `--dataset`).
+//!
+//! - `dataset/round-RRR.safetensors`: `obs` F32 `[rows, obs_dim]`, `actions` F32
+//!   `[rows, act_dim]` (the expert's labels), `episode` U32 `[rows]`, `step` U32 `[rows]`,
+//!   rows sorted by (episode, step); metadata key `imitate` holds the [`ShardMeta`] JSON.
+//! - `dataset/manifest.json`: the [`Manifest`]: env, dims and the complete shards.
+//!
+//! Every file is written to a temporary name, fsynced and renamed, and the manifest only
+//! names shards that are complete: a crash never leaves a torn shard in the dataset.
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use safetensors::tensor::{Dtype, TensorView};
+use safetensors::{SafeTensors, serialize};
+use serde::{Deserialize, Serialize};
+
+use crate::dataset::RoundRows;
+
+pub const FORMAT: u32 = 1;
+const META_KEY: &str = "imitate";
+const MANIFEST: &str = "manifest.json";
+
+#[derive(Debug, thiserror::Error)]
+pub enum ShardError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error(
+        "{dir} holds no dataset (no {MANIFEST}); give a run directory or its dataset/ folder, \
+         written by `imitate run`"
+    )]
+    NoManifest { dir: PathBuf },
+    #[error("{path} is not a valid imitate dataset file: {message}")]
+    Corrupt { path: PathBuf, message: String },
+    #[error(
+        "the dataset in {dir} was recorded on {found} (obs {found_obs}, act {found_act}); this \
+         run is {expected} (obs {obs}, act {act})"
+    )]
+    Mismatch {
+        dir: PathBuf,
+        found: String,
+        found_obs: usize,
+        found_act: usize,
+        expected: String,
+        obs: usize,
+        act: usize,
+    },
+}
+
+/// What the manifest says about one shard.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ShardEntry {
+    pub file: String,
+    pub round: u32,
+    pub rows: usize,
+}
+
+/// `dataset/manifest.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub format: u32,
+    pub env_id: String,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub shards: Vec<ShardEntry>,
+}
+
+/// The metadata inside each shard.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ShardMeta {
+    pub format: u32,
+    pub env_id: String,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub round: u32,
+    pub rows: usize,
+}
+
+/// The dataset folder of a run being written.
+pub struct ShardWriter {
+    dir: PathBuf,
+    manifest: Manifest,
+}
+
+impl ShardWriter {
+    /// Creates `dir` (with an empty manifest).
+    pub fn create(
+        dir: &Path,
+        env_id: &str,
+        obs_dim: usize,
+        act_dim: usize,
+    ) -> Result<Self, ShardError> {
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
+        let w = Self {
+            dir: dir.to_owned(),
+            manifest: Manifest {
+                format: FORMAT,
+                env_id: env_id.to_owned(),
+                obs_dim,
+                act_dim,
+                shards: Vec::new(),
+            },
+        };
+        w.write_manifest()?;
+        Ok(w)
+    }
+
+    /// Writes one round's rows (sorted by episode and step) as a shard, then the manifest.
+    pub fn append(&mut self, round: u32, rows: &RoundRows) -> Result<(), ShardError> {
+        let m = &self.manifest;
+        let (od, ad) = (m.obs_dim, m.act_dim);
+        let mut order: Vec<usize> = (0..rows.len()).collect();
+        order.sort_by_key(|&i| rows.keys[i]);
+        let mut obs = Vec::with_capacity(order.len() * od * 4);
+        let mut act = Vec::with_capacity(order.len() * ad * 4);
+        let (mut episode, mut step) = (Vec::new(), Vec::new());
+        for &i in &order {
+            obs.extend(
+                rows.obs[i * od..(i + 1) * od]
+                    .iter()
+                    .flat_map(|v| v.to_le_bytes()),
+            );
+            act.extend(
+                rows.actions[i * ad..(i + 1) * ad]
+                    .iter()
+                    .flat_map(|v| v.to_le_bytes()),
+            );
+            episode.extend(rows.keys[i].0.to_le_bytes());
+            step.extend(rows.keys[i].1.to_le_bytes());
+        }
+        let n = order.len();
+        let meta = ShardMeta {
+            format: FORMAT,
+            env_id: m.env_id.clone(),
+            obs_dim: od,
+            act_dim: ad,
+            round,
+            rows: n,
+        };
+        let tensors = [
+            ("obs", Dtype::F32, vec![n, od], &obs),
+            ("actions", Dtype::F32, vec![n, ad], &act),
+            ("episode", Dtype::U32, vec![n], &episode),
+            ("step", Dtype::U32, vec![n], &step),
+        ];
+        let views: Vec<(&str, TensorView<'_>)> = tensors
+            .iter()
+            .map(|(name, dtype, shape, bytes)| {
+                // Shapes and byte lengths are built together above, so a view always fits.
+                let view = TensorView::new(*dtype, shape.clone(), bytes)
+                    .unwrap_or_else(|e| unreachable!("tensor view {name}: {e}"));
+                (*name, view)
+            })
+            .collect();
+        let info = HashMap::from([(
+            META_KEY.to_owned(),
+            serde_json::to_string(&meta).unwrap_or_default(),
+        )]);
+        let bytes = serialize(views, Some(info))
+            .unwrap_or_else(|e| unreachable!("serialising a well-formed tensor set: {e}"));
+        let file = format!("round-{round:03}.safetensors");
+        write_durably(&self.dir.join(&file), &bytes)?;
+        self.manifest.shards.retain(|s| s.file != file);
+        self.manifest.shards.push(ShardEntry {
+            file,
+            round,
+            rows: n,
+        });
+        self.write_manifest()
+    }
+
+    fn write_manifest(&self) -> Result<(), ShardError> {
+        let text = serde_json::to_string_pretty(&self.manifest).unwrap_or_default();
+        write_durably(&self.dir.join(MANIFEST), text.as_bytes())
+    }
+}
+
+/// Writes `bytes` to `path` through a temporary file: written, fsynced, renamed, and the
+/// folder fsynced, so `path` is either the old file or the whole new one.
+fn write_durably(path: &Path, bytes: &[u8]) -> Result<(), ShardError> {
+    let tmp = path.with_extension("tmp");
+    let mut f = std::fs::File::create(&tmp).map_err(io(&tmp))?;
+    f.write_all(bytes).map_err(io(&tmp))?;
+    f.sync_all().map_err(io(&tmp))?;
+    drop(f);
+    std::fs::rename(&tmp, path).map_err(io(path))?;
+    if let Some(dir) = path.parent()
+        && let Ok(d) = std::fs::File::open(dir)
+    {
+        // Makes the rename itself durable; not every filesystem allows it on a folder.
+        let _ = d.sync_all();
+    }
+    Ok(())
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ShardError + '_ {
+    move |source| ShardError::Io {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+/// Where the manifest of `dir` is: `dir` itself or `dir/dataset`.
+pub fn dataset_dir(dir: &Path) -> Result<PathBuf, ShardError> {
+    for d in [dir.to_owned(), dir.join("dataset")] {
+        if d.join(MANIFEST).is_file() {
+            return Ok(d);
+        }
+    }
+    Err(ShardError::NoManifest {
+        dir: dir.to_owned(),
+    })
+}
+
+/// Reads the manifest of `dir` (a run directory or its `dataset/`) and checks that it was
+/// recorded on `env_id` with these dimensions.
+pub fn open(
+    dir: &Path,
+    env_id: &str,
+    obs_dim: usize,
+    act_dim: usize,
+) -> Result<(PathBuf, Manifest), ShardError> {
+    let d = dataset_dir(dir)?;
+    let path = d.join(MANIFEST);
+    let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+    let m: Manifest = serde_json::from_str(&text).map_err(|e| ShardError::Corrupt {
+        path: path.clone(),
+        message: e.to_string(),
+    })?;
+    if m.format != FORMAT {
+        return Err(ShardError::Corrupt {
+            path,
+            message: format!("format {} (this build reads {FORMAT})", m.format),
+        });
+    }
+    if m.env_id != env_id || m.obs_dim != obs_dim || m.act_dim != act_dim {
+        return Err(ShardError::Mismatch {
+            dir: d,
+            found: m.env_id,
+            found_obs: m.obs_dim,
+            found_act: m.act_dim,
+            expected: env_id.to_owned(),
+            obs: obs_dim,
+            act: act_dim,
+        });
+    }
+    Ok((d, m))
+}
+
+/// Loads every shard the manifest names, in round order, as one set of rows whose
+/// episodes are renumbered `0..` in (round, episode) order (so episodes of different
+/// source rounds stay apart).
+pub fn load(
+    dir: &Path,
+    env_id: &str,
+    obs_dim: usize,
+    act_dim: usize,
+) -> Result<RoundRows, ShardError> {
+    let (d, mut m) = open(dir, env_id, obs_dim, act_dim)?;
+    m.shards.sort_by_key(|s| s.round);
+    let mut out = RoundRows::default();
+    let mut next_episode = 0u32;
+    for entry in &m.shards {
+        let path = d.join(&entry.file);
+        let bytes = std::fs::read(&path).map_err(io(&path))?;
+        let bad = |message: String| ShardError::Corrupt {
+            path: path.clone(),
+            message,
+        };
+        let (_, info) = SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
+        let meta: ShardMeta = info
+            .metadata()
+            .as_ref()
+            .and_then(|h| h.get(META_KEY))
+            .ok_or_else(|| bad("no imitate metadata".into()))
+            .and_then(|s| serde_json::from_str(s).map_err(|e| bad(e.to_string())))?;
+        if (meta.env_id.as_str(), meta.obs_dim, meta.act_dim, meta.rows)
+            != (env_id, obs_dim, act_dim, entry.rows)
+        {
+            return Err(bad(format!(
+                "holds {} rows of {} (obs {}, act {}); the manifest says {} rows of {env_id} (obs {obs_dim}, act {act_dim})",
+                meta.rows, meta.env_id, meta.obs_dim, meta.act_dim, entry.rows
+            )));
+        }
+        let st = SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
+        let n = meta.rows;
+        let get = |name: &str, dtype: Dtype, shape: &[usize]| {
+            let t = st
+                .tensor(name)
+                .map_err(|_| bad(format!("no tensor {name}")))?;
+            if t.dtype() != dtype || t.shape() != shape {
+                return Err(bad(format!(
+                    "tensor {name} is {:?} {:?}, expected {dtype:?} {shape:?}",
+                    t.dtype(),
+                    t.shape()
+                )));
+            }
+            Ok(t.data()
+                .chunks_exact(4)
+                .map(|c| [c[0], c[1], c[2], c[3]])
+                .collect::<Vec<[u8; 4]>>())
+        };
+        let obs: Vec<f32> = get("obs", Dtype::F32, &[n, obs_dim])?
+            .into_iter()
+            .map(f32::from_le_bytes)
+            .collect();
+        let act: Vec<f32> = get("actions", Dtype::F32, &[n, act_dim])?
+            .into_iter()
+            .map(f32::from_le_bytes)
+            .collect();
+        if !obs.iter().chain(&act).all(|v| v.is_finite()) {
+            return Err(bad("non-finite observation or action".into()));
+        }
+        let episode: Vec<u32> = get("episode", Dtype::U32, &[n])?
+            .into_iter()
+            .map(u32::from_le_bytes)
+            .collect();
+        let step: Vec<u32> = get("step", Dtype::U32, &[n])?
+            .into_iter()
+            .map(u32::from_le_bytes)
+            .collect();
+        let mut renumber = HashMap::new();
+        for i in 0..n {
+            let e = *renumber.entry(episode[i]).or_insert_with(|| {
+                next_episode += 1;
+                next_episode - 1
+            });
+            out.push(
+                e,
+                step[i],
+                &obs[i * obs_dim..(i + 1) * obs_dim],
+                &act[i * act_dim..(i + 1) * act_dim],
+            );
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rows(round: u32) -> RoundRows {
+        let mut r = RoundRows::default();
+        // Out of order on purpose: shards are sorted by (episode, step).
+        for (e, s) in [(1, 0), (0, 1), (0, 0), (1, 1)] {
+            let v = (round * 100 + e * 10 + s) as f32;
+            r.push(e, s, &[v, -v, 0.5], &[v * 0.01]);
+        }
+        r
+    }
+
+    fn temp(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("imitate-shards-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        d
+    }
+
+    #[test]
+    fn shards_round_trip_with_episodes_kept_apart() {
+        let dir = temp("roundtrip");
+        let mut w = ShardWriter::create(&dir.join("dataset"), "pointmaze-umaze", 3, 1).unwrap();
+        w.append(0, &rows(0)).unwrap();
+        w.append(1, &rows(1)).unwrap();
+        // The run directory or its dataset/ folder both work.
+        let back = load(&dir, "pointmaze-umaze", 3, 1).unwrap();
+        assert_eq!(back.len(), 8);
+        assert_eq!(
+            back.keys,
+            vec![
+                (0, 0),
+                (0, 1),
+                (1, 0),
+                (1, 1),
+                (2, 0),
+                (2, 1),
+                (3, 0),
+                (3, 1)
+            ]
+        );
+        assert_eq!(&back.obs[..6], &[0.0, -0.0, 0.5, 1.0, -1.0, 0.5]);
+        assert_eq!(back.actions[7], 111.0f32 * 0.01);
+        assert!(!dir.join("dataset/manifest.tmp").exists());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn wrong_env_missing_and_corrupt_datasets_are_clear_errors() {
+        let dir = temp("errors");
+        let e = load(&dir, "reacher", 3, 1).unwrap_err().to_string();
+        assert!(e.contains("no manifest.json"), "{e}");
+        let mut w = ShardWriter::create(&dir, "pointmaze-umaze", 3, 1).unwrap();
+        w.append(0, &rows(0)).unwrap();
+        let e = load(&dir, "reacher", 10, 2).unwrap_err().to_string();
+        assert!(
+            e.contains("pointmaze-umaze") && e.contains("reacher"),
+            "{e}"
+        );
+        let shard = dir.join("round-000.safetensors");
+        let bytes = std::fs::read(&shard).unwrap();
+        std::fs::write(&shard, &bytes[..bytes.len() / 2]).unwrap();
+        let e = load(&dir, "pointmaze-umaze", 3, 1).unwrap_err().to_string();
+        assert!(e.contains("round-000.safetensors"), "{e}");
+        std::fs::write(dir.join("manifest.json"), "{").unwrap();
+        let e = load(&dir, "pointmaze-umaze", 3, 1).unwrap_err().to_string();
+        assert!(e.contains("manifest.json"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
