@@ -302,6 +302,12 @@ pub struct TrainSection {
     /// native backend is single-threaded). 1 is fastest for small nets here: a thread pool
     /// costs more than it gives on tiny matmuls, and actors need the cores.
     pub threads: usize,
+    /// Start from a checkpoint's weights and observation normaliser instead of a random
+    /// init (same env and architecture; a fresh optimiser). A relative path is taken from
+    /// the current directory; the run's config.toml stores it absolute. `imitate run
+    /// --init-from CKPT` sets it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub init_from: Option<std::path::PathBuf>,
 }
 
 impl Default for TrainSection {
@@ -313,6 +319,7 @@ impl Default for TrainSection {
             validation_fraction: 0.0,
             backend: TrainBackend::Native,
             threads: 1,
+            init_from: None,
         }
     }
 }

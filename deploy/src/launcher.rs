@@ -41,6 +41,9 @@ pub fn prepare(args: &RunArgs) -> anyhow::Result<RunDir> {
     if let Some(d) = &args.dataset {
         config.algorithm.dataset = Some(d.clone());
     }
+    if let Some(c) = &args.init_from {
+        config.train.init_from = Some(c.clone());
+    }
     config.check(config_path)?;
     let spec = imitate_envs::spec(&config.env.id)
         .with_context(|| format!("in {}", config_path.display()))?;
@@ -51,6 +54,20 @@ pub fn prepare(args: &RunArgs) -> anyhow::Result<RunDir> {
             .canonicalize()
             .with_context(|| format!("cannot resolve the dataset folder {}", d.display()))?;
         config.algorithm.dataset = Some(abs);
+    }
+    if let Some(c) = &config.train.init_from {
+        let p = imitate_policy::Policy::load(c, Some(spec.id))
+            .with_context(|| format!("cannot start from {}", c.display()))?;
+        let differences =
+            imitate_learner::role::policy_meta(&config, &spec).architecture_differences(&p.meta);
+        if !differences.is_empty() {
+            anyhow::bail!(
+                "cannot start from {}: it does not fit this run's policy: {}",
+                c.display(),
+                differences.join("; ")
+            );
+        }
+        config.train.init_from = Some(c.canonicalize()?);
     }
     RunDir::create(&args.out, config)
 }

@@ -55,6 +55,10 @@ pub struct RunArgs {
     /// of collecting expert demonstrations (overrides algorithm.dataset).
     #[arg(long, value_name = "DIR")]
     pub dataset: Option<PathBuf>,
+    /// Start training from this checkpoint's weights and normaliser (same env and
+    /// architecture) instead of a random init (overrides train.init_from).
+    #[arg(long, value_name = "CKPT")]
+    pub init_from: Option<PathBuf>,
 }
 
 #[derive(Subcommand)]

@@ -333,13 +333,26 @@ pub fn run(
 ) -> Result<RunSummary, LearnerError> {
     let start = Instant::now();
     let meta = policy_meta(config, spec);
-    let mut trainer = Trainer::with_backend(
-        meta.clone(),
-        config.policy.init_log_std,
-        config.train.lr,
-        splitmix(config.run.seed ^ 0x7EA1),
-        config.train.backend,
-    )?;
+    let seed = splitmix(config.run.seed ^ 0x7EA1);
+    let mut trainer = match &config.train.init_from {
+        Some(path) => {
+            let p = Policy::load(path, Some(spec.id))?;
+            progress(Progress::Status(&format!(
+                "learner: starting from {} (weights version {}, round {})",
+                path.display(),
+                p.meta.weights_version,
+                p.meta.round
+            )));
+            Trainer::from_policy(meta.clone(), p, config.train.lr, seed, config.train.backend)?
+        }
+        None => Trainer::with_backend(
+            meta.clone(),
+            config.policy.init_log_std,
+            config.train.lr,
+            seed,
+            config.train.backend,
+        )?,
+    };
     trainer.set_ema_decay(config.policy.ema_decay);
     let probe = trainer.export(0, 0)?.to_safetensors();
     let ports = Ports {
@@ -414,8 +427,9 @@ pub fn run(
         let collect_seconds = t0.elapsed().as_secs_f64();
         data.append_round(round, &rows);
         shards.append(round, &rows)?;
-        if round == 0 {
-            // Fixed after the demonstrations, so warm-started weights keep their meaning.
+        if round == 0 && !trainer.initialised_from_checkpoint() {
+            // Fixed after the demonstrations, so warm-started weights keep their meaning
+            // (a checkpoint's weights keep the normaliser they were trained with).
             trainer.set_normaliser(Normaliser::fit(&data.obs, spec.obs_dim));
         } else if !config.algorithm.warm_start {
             trainer.reinitialise()?;

@@ -64,6 +64,54 @@ impl DiffusionMeta {
 }
 
 impl PolicyMeta {
+    /// What makes `other`'s weights unusable as this policy's: env, kind, dimensions,
+    /// layers, activation, action bounds, bins, diffusion horizons. Empty when they fit.
+    pub fn architecture_differences(&self, other: &PolicyMeta) -> Vec<String> {
+        let mut out = Vec::new();
+        let mut check = |what: &str, here: String, there: String| {
+            if here != there {
+                out.push(format!("{what} {there} in the checkpoint, {here} here"));
+            }
+        };
+        check("env", self.env_id.clone(), other.env_id.clone());
+        check(
+            "policy.kind",
+            self.kind.as_str().into(),
+            other.kind.as_str().into(),
+        );
+        check(
+            "observation/action dims",
+            format!("{}/{}", self.obs_dim, self.act_dim),
+            format!("{}/{}", other.obs_dim, other.act_dim),
+        );
+        check(
+            "policy.hidden",
+            format!("{:?}", self.hidden),
+            format!("{:?}", other.hidden),
+        );
+        check(
+            "policy.activation",
+            self.activation.as_str().into(),
+            other.activation.as_str().into(),
+        );
+        check(
+            "action bounds",
+            format!("{:?}..{:?}", self.action_low, self.action_high),
+            format!("{:?}..{:?}", other.action_low, other.action_high),
+        );
+        check("policy.bins", self.bins.to_string(), other.bins.to_string());
+        let horizons = |m: &PolicyMeta| {
+            m.diffusion.map_or("none".to_owned(), |d| {
+                format!(
+                    "obs_horizon {}, pred_horizon {}, diffusion_steps {}, time embedding {}",
+                    d.obs_horizon, d.pred_horizon, d.steps, d.time_dim
+                )
+            })
+        };
+        check("diffusion", horizons(self), horizons(other));
+        out
+    }
+
     /// Checks what a checkpoint's metadata claims before anything is built from it.
     pub fn validate(&self) -> Result<(), String> {
         let fail = |m: String| Err(m);

@@ -432,3 +432,61 @@ fn in_place_update_takes_new_weights_and_refuses_other_architectures() {
     assert_eq!(x1, x2);
     assert_eq!(held.meta.weights_version, 2);
 }
+
+/// A trainer started from a checkpoint exports that checkpoint again (weights and
+/// normaliser, every family), keeps learning from there, returns to it on
+/// `reinitialise`, and refuses a checkpoint of another architecture, naming the fields.
+#[test]
+fn a_trainer_starts_from_a_checkpoint() {
+    use imitate_config::Sampler;
+    let (obs, act) = dataset(200);
+    for m in [
+        meta(PolicyKind::Gaussian),
+        ar_meta(5),
+        diffusion_meta(Sampler::Ddim),
+    ] {
+        let mut src = Trainer::new(m.clone(), -0.5, 3e-3, 1).unwrap();
+        src.set_normaliser(Normaliser::fit(&obs, 3));
+        let (o, a) = src.prepare_dataset(&obs, &act, &vec![(0, 0); 200]);
+        src.train(&o, &a, 50, 32).unwrap();
+        let saved = src.export(3, 1).unwrap();
+        let bytes = saved.to_safetensors();
+        let mut t = Trainer::from_policy(
+            m.clone(),
+            Policy::from_safetensors(&bytes, None).unwrap(),
+            3e-3,
+            9,
+            crate::TrainBackend::Native,
+        )
+        .unwrap();
+        assert!(t.initialised_from_checkpoint());
+        let again = |t: &Trainer| {
+            let mut p = t.export(3, 1).unwrap();
+            // The EMA of a diffusion trainer starts at the checkpoint's (EMA) weights.
+            p.meta = saved.meta.clone();
+            p.to_safetensors()
+        };
+        assert_eq!(again(&t), bytes, "{:?}: not the checkpoint", m.kind);
+        let (o, a) = t.prepare_dataset(&obs, &act, &vec![(0, 0); 200]);
+        let before = t.evaluate_loss(&o, &a).unwrap();
+        t.train(&o, &a, 50, 32).unwrap();
+        assert_ne!(again(&t), bytes, "{:?}: training changed nothing", m.kind);
+        assert!(before.is_finite());
+        t.reinitialise().unwrap();
+        assert_eq!(again(&t), bytes, "{:?}: reinitialise", m.kind);
+    }
+    let gaussian = trained(PolicyKind::Gaussian).export(1, 0).unwrap();
+    let other = PolicyMeta {
+        hidden: vec![16, 16],
+        ..meta(PolicyKind::Deterministic)
+    };
+    let e = Trainer::from_policy(other, gaussian, 1e-3, 1, crate::TrainBackend::Native)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("policy.kind gaussian in the checkpoint, deterministic here")
+            && e.contains("policy.hidden [16, 8] in the checkpoint, [16, 16] here"),
+        "{e}"
+    );
+}

@@ -26,6 +26,16 @@ pub enum TrainError {
     Diverged { loss: f32, step: u32 },
     #[error("unsupported: {0}")]
     Unsupported(&'static str),
+    #[error("the checkpoint does not fit this run's policy: {0}")]
+    Incompatible(String),
+}
+
+/// Where a backend's first parameters come from.
+enum Init<'a> {
+    /// PyTorch's default uniform init, from this RNG.
+    Random(&'a mut ChaCha8Rng),
+    /// A trained policy's weights (for a diffusion policy: its EMA weights).
+    From(&'a Policy),
 }
 
 /// Figures from one call to [`Trainer::train`].
@@ -96,6 +106,9 @@ pub struct Trainer {
     /// Autoregressive head inputs and targets; diffusion inputs and noise targets.
     hb: Vec<f32>,
     tb: Vec<f32>,
+    /// The checkpoint this model started from (`--init-from`), which `reinitialise`
+    /// returns to.
+    init: Option<Policy>,
 }
 
 impl Trainer {
@@ -120,7 +133,14 @@ impl Trainer {
     ) -> Result<Self, TrainError> {
         let device = Device::Cpu;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let backend = make_backend(&meta, init_log_std, lr, kind, &mut rng, &device)?;
+        let backend = make_backend(
+            &meta,
+            init_log_std,
+            lr,
+            kind,
+            Init::Random(&mut rng),
+            &device,
+        )?;
         Ok(Self {
             normaliser: Normaliser::identity(meta.obs_dim),
             scale: ActionScale::new(&meta.action_low, &meta.action_high),
@@ -137,7 +157,42 @@ impl Trainer {
             yb: Vec::new(),
             hb: Vec::new(),
             tb: Vec::new(),
+            init: None,
         })
+    }
+
+    /// A model that starts from a trained policy's weights and normaliser (fresh optimiser
+    /// state). The policy must have this run's architecture: env, kind, dims, layers,
+    /// activation, bins and diffusion horizons; acting settings (the sampler) come from
+    /// `meta`.
+    pub fn from_policy(
+        meta: PolicyMeta,
+        policy: Policy,
+        lr: f64,
+        seed: u64,
+        kind: TrainBackend,
+    ) -> Result<Self, TrainError> {
+        let differences = meta.architecture_differences(&policy.meta);
+        if !differences.is_empty() {
+            return Err(TrainError::Incompatible(differences.join("; ")));
+        }
+        let mut t = Self::with_backend(meta, -0.5, lr, seed, kind)?;
+        t.backend = make_backend(
+            &t.meta,
+            t.init_log_std,
+            lr,
+            kind,
+            Init::From(&policy),
+            &t.device,
+        )?;
+        t.normaliser = policy.normaliser.clone();
+        t.init = Some(policy);
+        Ok(t)
+    }
+
+    /// Whether this model started from a checkpoint (its normaliser is then fixed).
+    pub fn initialised_from_checkpoint(&self) -> bool {
+        self.init.is_some()
     }
 
     pub fn meta(&self) -> &PolicyMeta {
@@ -152,14 +207,19 @@ impl Trainer {
         self.normaliser = n;
     }
 
-    /// Fresh weights and optimiser state (DAgger with `warm_start = false`).
+    /// Fresh weights and optimiser state (DAgger with `warm_start = false`): new random
+    /// weights, or the checkpoint's again for a model made by [`Trainer::from_policy`].
     pub fn reinitialise(&mut self) -> Result<(), TrainError> {
+        let init = match &self.init {
+            Some(p) => Init::From(p),
+            None => Init::Random(&mut self.rng),
+        };
         self.backend = make_backend(
             &self.meta,
             self.init_log_std,
             self.lr,
             self.kind,
-            &mut self.rng,
+            init,
             &self.device,
         )?;
         Ok(())
@@ -519,7 +579,7 @@ fn make_backend(
     init_log_std: f32,
     lr: f64,
     kind: TrainBackend,
-    rng: &mut ChaCha8Rng,
+    init: Init<'_>,
     dev: &Device,
 ) -> Result<Backend, TrainError> {
     if meta.kind == PolicyKind::Autoregressive {
@@ -528,16 +588,19 @@ fn make_backend(
                 "autoregressive policies train on the native backend",
             ));
         }
-        let heads = (0..meta.act_dim)
-            .map(|i| {
-                NativeMlp::new(
-                    meta,
-                    Loss::CrossEntropy,
-                    &init_dense(&meta.head_dims(i), rng),
-                    &[],
-                )
-            })
-            .collect();
+        let heads = match init {
+            Init::Random(rng) => (0..meta.act_dim)
+                .map(|i| {
+                    let dense = init_dense(&meta.head_dims(i), rng);
+                    NativeMlp::new(meta, Loss::CrossEntropy, &dense, &[])
+                })
+                .collect(),
+            Init::From(p) => p
+                .heads
+                .iter()
+                .map(|h| NativeMlp::new(meta, Loss::CrossEntropy, h, &[]))
+                .collect(),
+        };
         return Ok(Backend::Autoregressive(heads));
     }
     if meta.kind == PolicyKind::Diffusion {
@@ -551,7 +614,10 @@ fn make_backend(
                 "diffusion policies train on the native backend",
             ));
         }
-        let (dense, _) = init_layers(meta, init_log_std, rng);
+        let (dense, _) = match init {
+            Init::Random(rng) => init_layers(meta, init_log_std, rng),
+            Init::From(p) => (p.layers.clone(), Vec::new()),
+        };
         let net = NativeMlp::new(meta, Loss::Mse, &dense, &[]);
         let ema = net.params.clone();
         return Ok(Backend::Diffusion {
@@ -560,7 +626,10 @@ fn make_backend(
             schedule: Schedule::cosine(d.steps, d.sampler_steps),
         });
     }
-    let (dense, log_std) = init_layers(meta, init_log_std, rng);
+    let (dense, log_std) = match init {
+        Init::Random(rng) => init_layers(meta, init_log_std, rng),
+        Init::From(p) => (p.layers.clone(), p.log_std.clone()),
+    };
     Ok(match kind {
         TrainBackend::Native => {
             Backend::Native(NativeMlp::new(meta, Loss::of(meta.kind), &dense, &log_std))

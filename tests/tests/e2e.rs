@@ -500,7 +500,8 @@ fn every_env_runs_end_to_end() {
 
 /// A run's `dataset/` trains another run (`--dataset`): the second run collects nothing in
 /// round 0, stores the same rows (its round-0 shard is byte-for-byte the first run's),
-/// and with the same config and seed trains the same policy.
+/// and with the same config and seed trains the same policy. A run's policy starts
+/// another (`--init-from`). Both refuse another env's files before anything starts.
 #[test]
 fn a_saved_dataset_trains_another_run() {
     let out = scratch("dataset");
@@ -546,6 +547,37 @@ fn a_saved_dataset_trains_another_run() {
     assert!(
         t.contains("recorded on reacher") && t.contains("pointmaze-umaze"),
         "{t}"
+    );
+    // --init-from: training continues from the first run's policy, so round 0 starts at
+    // (and ends below) the loss the first run ended with.
+    let ckpt = src.join("policy.safetensors");
+    let init = run(
+        "tests/configs/e2e-bc.toml",
+        &out,
+        &["--name", "init", "--init-from", ckpt.to_str().unwrap()],
+    )
+    .wait_with_output()
+    .unwrap();
+    assert!(init.status.success(), "{}", text(&init));
+    assert!(text(&init).contains("starting from"), "{}", text(&init));
+    let c = last_log_row(&out.join("init"));
+    assert!(
+        field(&c, "train_loss") < field(&a, "train_loss"),
+        "loss {} after starting from a policy at {}",
+        field(&c, "train_loss"),
+        field(&a, "train_loss")
+    );
+    let wrong = imitate()
+        .args(["run", "configs/pointmaze-umaze-bc.toml", "--out"])
+        .arg(&out)
+        .args(["--init-from", ckpt.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!wrong.status.success());
+    assert!(
+        text(&wrong).contains("made for env `reacher`"),
+        "{}",
+        text(&wrong)
     );
     let _ = std::fs::remove_dir_all(&out);
 }
