@@ -82,11 +82,49 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         run.namespace.id(),
         run.config.run.actors
     );
+    launch(&run)
+}
+
+/// `imitate resume DIR`: starts every role again on an interrupted run directory, under a
+/// fresh namespace; the learner goes on after the last round in log.csv.
+pub fn resume(dir: &Path) -> anyhow::Result<ExitCode> {
+    let mut run = RunDir::open(dir)?;
+    let alive = run.namespace.alive_nodes();
+    anyhow::ensure!(
+        alive == 0,
+        "{alive} process(es) of run {} are still alive; stop them before resuming",
+        run.namespace.id()
+    );
+    let log = run.path.join("log.csv");
+    let done = imitate_learner::log::read(&log)
+        .with_context(|| format!("cannot read {}", log.display()))?;
+    let rounds = run.config.algorithm.dagger_rounds();
+    if let Some(last) = done.last()
+        && last.round >= rounds
+    {
+        anyhow::bail!(
+            "nothing to resume: {} finished all its rounds (0 to {rounds}); start a new run",
+            run.path.display()
+        );
+    }
+    run.namespace.remove_residue();
+    run.renew_namespace()?;
+    println!(
+        "resume {} (namespace {}, {} actor(s))",
+        run.path.display(),
+        run.namespace.id(),
+        run.config.run.actors
+    );
+    launch(&run)
+}
+
+/// Supervises every role of a prepared run directory, then sweeps its namespace.
+fn launch(run: &RunDir) -> anyhow::Result<ExitCode> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .context("cannot start the async runtime")?;
-    let outcome = rt.block_on(supervise(&run));
+    let outcome = rt.block_on(supervise(run));
     // Every child is reaped by now: nothing of the run can be using the namespace.
     let removed = run.namespace.remove_residue();
     let left = run.namespace.residue();
@@ -115,7 +153,11 @@ fn spawn_role(
     inherit_stdout: bool,
 ) -> anyhow::Result<tokio::process::Child> {
     let stderr_path = run.path.join("logs").join(format!("{name}.stderr"));
-    let stderr = std::fs::File::create(&stderr_path)
+    // Appended to, so a resumed run keeps what its first processes said.
+    let stderr = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&stderr_path)
         .with_context(|| format!("cannot create {}", stderr_path.display()))?;
     let mut cmd = Command::new(exe);
     cmd.args(args)

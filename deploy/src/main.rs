@@ -66,6 +66,13 @@ enum Command {
     /// Run an experiment: start the learner, the expert and N actors, supervise them, and
     /// leave config.toml, log.csv and policy.safetensors in the run directory.
     Run(RunArgs),
+    /// Go on with an interrupted run (killed, crashed, Ctrl-C): starts every role again on
+    /// its directory; training resumes after the last round in log.csv from that round's
+    /// checkpoint and the dataset on disk (the interrupted round is done again).
+    Resume {
+        /// The run directory (runs/<name>).
+        run: PathBuf,
+    },
     /// Prepare a run directory without starting anything, for starting roles by hand:
     /// prints the directory; then `imitate learner|expert|actor --run DIR ...`.
     Prepare(RunArgs),
@@ -215,6 +222,7 @@ fn main() -> ExitCode {
             ExitCode::SUCCESS
         }),
         Command::Clean { run } => roles::clean(&run),
+        Command::Resume { run } => launcher::resume(&run),
         Command::Eval {
             checkpoint,
             expert,

@@ -64,6 +64,19 @@ impl RunDir {
         })
     }
 
+    /// A fresh namespace for this directory (resuming: the old one may hold residue of
+    /// killed processes).
+    pub fn renew_namespace(&mut self) -> anyhow::Result<()> {
+        let namespace = Namespace::fresh();
+        let path = self.path.join("namespace");
+        let tmp = self.path.join("namespace.tmp");
+        std::fs::write(&tmp, format!("{}\n", namespace.id()))
+            .and_then(|_| std::fs::rename(&tmp, &path))
+            .with_context(|| format!("cannot write {}", path.display()))?;
+        self.namespace = namespace;
+        Ok(())
+    }
+
     pub fn log_path(&self, role: &str) -> PathBuf {
         self.path.join("logs").join(format!("{role}.log"))
     }

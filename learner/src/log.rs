@@ -101,15 +101,150 @@ impl RunLog {
         self.out.flush()
     }
 
+    /// Reopens the `log.csv` of an interrupted run for appending: reads its rounds (for
+    /// the curve and for resuming) and keeps them. A torn last line (a crash while
+    /// writing it) is dropped from the file.
+    pub fn reopen(path: &Path) -> std::io::Result<Self> {
+        let records = read(path)?;
+        let mut text = format!("{HEADER}\n");
+        for r in &records {
+            text.push_str(&r.csv());
+            text.push('\n');
+        }
+        let tmp = path.with_extension("csv.tmp");
+        std::fs::write(&tmp, text)?;
+        std::fs::rename(&tmp, path)?;
+        let out = BufWriter::new(std::fs::OpenOptions::new().append(true).open(path)?);
+        Ok(Self { out, records })
+    }
+
+    /// The rounds written so far.
+    pub fn records(&self) -> &[RoundRecord] {
+        &self.records
+    }
+
     /// Redraws the learning curve of the rounds so far into `path` (an SVG).
     pub fn draw_curve(&self, path: &Path, title: &str) -> std::io::Result<()> {
         crate::curve::write(path, title, &self.records)
     }
 }
 
+/// Reads the rounds of a `log.csv` written by [`RunLog`] (columns by name; a line that
+/// does not parse whole, such as one torn by a crash, ends the read).
+pub fn read(path: &Path) -> std::io::Result<Vec<RoundRecord>> {
+    let text = std::fs::read_to_string(path)?;
+    let mut lines = text.lines();
+    let bad = |m: String| std::io::Error::new(std::io::ErrorKind::InvalidData, m);
+    let header: Vec<&str> = lines
+        .next()
+        .ok_or_else(|| bad(format!("{} is empty", path.display())))?
+        .split(',')
+        .collect();
+    if header != HEADER.split(',').collect::<Vec<_>>() {
+        return Err(bad(format!(
+            "{} has other columns than this build writes",
+            path.display()
+        )));
+    }
+    let mut out = Vec::new();
+    for line in lines {
+        match parse(&header, line) {
+            Some(r) => out.push(r),
+            None => break,
+        }
+    }
+    Ok(out)
+}
+
+fn parse(header: &[&str], line: &str) -> Option<RoundRecord> {
+    let values: Vec<&str> = line.split(',').collect();
+    if values.len() != header.len() {
+        return None;
+    }
+    let get =
+        |name: &str| -> Option<&str> { header.iter().position(|h| *h == name).map(|i| values[i]) };
+    let f = |name: &str| get(name)?.parse::<f64>().ok();
+    let u = |name: &str| get(name)?.parse::<u64>().ok();
+    let mut r = RoundRecord {
+        round: u("round")? as u32,
+        beta: f("beta")? as f32,
+        samples: u("samples")? as usize,
+        wall_seconds: f("wall_seconds")?,
+        collect_seconds: f("collect_seconds")?,
+        train_seconds: f("train_seconds")?,
+        eval_seconds: f("eval_seconds")?,
+        train_loss: f("train_loss")? as f32,
+        validation_loss: f("validation_loss")? as f32,
+        train_samples_per_second: f("train_samples_per_second")?,
+        rollout_return: f("rollout_return")?,
+        weights_version: u("weights_version")?,
+        ..Default::default()
+    };
+    let e = &mut r.eval;
+    e.return_mean = f("test_return_mean")?;
+    e.return_std = f("test_return_std")?;
+    e.success_return_mean = f("test_return_success_mean")?;
+    e.success_rate = f("success_rate")?;
+    e.loose_success_rate = f("success_rate_loose")?;
+    e.final_distance_mean = f("final_distance_mean")?;
+    e.final_distance_std = f("final_distance_std")?;
+    e.episodes = u("eval_episodes")? as usize;
+    e.failed = u("eval_failed")? as usize;
+    e.blocked_rate = f("eval_blocked_rate")?;
+    let rows = &mut r.rows;
+    rows.produced = u("rows_produced")?;
+    rows.labelled = u("rows_labelled")?;
+    rows.stored = u("rows_stored")?;
+    rows.dropped_by_expert = u("rows_dropped_by_expert")?;
+    rows.dropped_stale = u("rows_dropped_stale")?;
+    rows.loaded = u("rows_loaded")?;
+    Some(r)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// What `append` writes, `read` gives back (to the printed precision), and a torn last
+    /// line is dropped by `reopen`.
+    #[test]
+    fn the_log_reads_back_and_survives_a_torn_line() {
+        let dir = std::env::temp_dir().join(format!("imitate-log-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("log.csv");
+        let mut log = RunLog::create(&path).unwrap();
+        for round in 0..3 {
+            let mut r = RoundRecord {
+                round,
+                samples: 100 * (round as usize + 1),
+                train_loss: -1.5,
+                weights_version: round as u64 + 1,
+                ..Default::default()
+            };
+            r.eval.success_rate = 0.25;
+            r.rows.produced = 7;
+            r.rows.loaded = 3;
+            log.append(&r).unwrap();
+        }
+        drop(log);
+        let mut text = std::fs::read_to_string(&path).unwrap();
+        text.push_str("3,0.000,400,1.2");
+        std::fs::write(&path, text).unwrap();
+        let log = RunLog::reopen(&path).unwrap();
+        let back = log.records();
+        assert_eq!(back.len(), 3);
+        assert_eq!(
+            (back[2].round, back[2].samples, back[2].weights_version),
+            (2, 300, 3)
+        );
+        assert_eq!(
+            (back[1].eval.success_rate, back[1].train_loss),
+            (0.25, -1.5)
+        );
+        assert_eq!((back[0].rows.produced, back[0].rows.loaded), (7, 3));
+        assert_eq!(read(&path).unwrap().len(), 3, "the torn line is gone");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn csv_row_has_as_many_fields_as_the_header() {

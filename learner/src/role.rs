@@ -46,6 +46,23 @@ pub enum LearnerError {
     NothingToTrain { round: u32, rows: usize },
     #[error("learner: dataset: {0}")]
     Dataset(#[from] ShardError),
+    #[error(
+        "learner: nothing to resume: {dir} finished all its rounds (last: {rounds}); start a \
+         new run"
+    )]
+    AlreadyFinished {
+        rounds: u32,
+        dir: std::path::PathBuf,
+    },
+    #[error(
+        "learner: cannot resume: the dataset holds {rows} rows up to round {round}, log.csv \
+         says {logged}"
+    )]
+    ResumeMismatch {
+        rows: usize,
+        logged: usize,
+        round: u32,
+    },
     #[error("learner: stopped by a signal during round {round} ({stage})")]
     Stopped { round: u32, stage: &'static str },
     #[error(
@@ -362,13 +379,34 @@ pub fn run(
         control: wire.control_sender()?,
     };
     let io = |what: &'static str| move |source| LearnerError::Io { what, source };
-    let mut log = RunLog::create(&run_dir.join("log.csv")).map_err(io("log.csv"))?;
-    let mut shards = ShardWriter::create(
-        &run_dir.join("dataset"),
-        spec.id,
-        spec.obs_dim,
-        spec.act_dim,
-    )?;
+    // A run directory with finished rounds is resumed after its last one (the round that
+    // was interrupted, if any, is done again: its rows come from the same seeds).
+    let log_path = run_dir.join("log.csv");
+    let resumed = log_path.exists()
+        && !crate::log::read(&log_path)
+            .map_err(io("log.csv"))?
+            .is_empty();
+    let (mut log, mut shards) = if resumed {
+        let log = RunLog::reopen(&log_path).map_err(io("log.csv"))?;
+        let last = log.records().last().map_or(0, |r| r.round);
+        let shards = ShardWriter::reopen(
+            &run_dir.join("dataset"),
+            spec.id,
+            spec.obs_dim,
+            spec.act_dim,
+            last,
+        )?;
+        (log, shards)
+    } else {
+        let log = RunLog::create(&log_path).map_err(io("log.csv"))?;
+        let shards = ShardWriter::create(
+            &run_dir.join("dataset"),
+            spec.id,
+            spec.obs_dim,
+            spec.act_dim,
+        )?;
+        (log, shards)
+    };
     let curve_title = format!(
         "{}: {} on {}, {} policy",
         config.run.name,
@@ -396,13 +434,64 @@ pub fn run(
         meta.parameter_count(),
         l.actors
     )));
-    l.connect(progress)?;
-
     let mut data = Dataset::new(spec.obs_dim, spec.act_dim);
     let mut summary = RunSummary::default();
     let mut version = 0u64;
     let rounds = config.algorithm.dagger_rounds();
-    for round in 0..=rounds {
+    let mut first_round = 0;
+    let mut wall_before = 0.0;
+    if let Some(last) = log.records().last().copied() {
+        if last.round >= rounds {
+            return Err(LearnerError::AlreadyFinished {
+                rounds: last.round,
+                dir: run_dir.to_owned(),
+            });
+        }
+        let ckpt = run_dir
+            .join("checkpoints")
+            .join(format!("round-{:03}.safetensors", last.round));
+        let policy = Policy::load(&ckpt, Some(spec.id))?;
+        trainer.set_weights_from(&policy)?;
+        for (round, rows) in shards::load_rounds(
+            &run_dir.join("dataset"),
+            spec.id,
+            spec.obs_dim,
+            spec.act_dim,
+        )? {
+            data.append_round(round, &rows);
+        }
+        if data.len() != last.samples {
+            return Err(LearnerError::ResumeMismatch {
+                rows: data.len(),
+                logged: last.samples,
+                round: last.round,
+            });
+        }
+        l.rows = last.rows;
+        version = last.weights_version;
+        first_round = last.round + 1;
+        wall_before = last.wall_seconds;
+        summary.rounds = log.records().to_vec();
+        progress(Progress::Status(&format!(
+            "learner: resuming after round {} ({} rows, weights version {version})",
+            last.round,
+            data.len()
+        )));
+    }
+    l.connect(progress)?;
+    if first_round > 0 {
+        // Actors acting in the next round need the weights it starts from.
+        let bytes = trainer.export(version, first_round - 1)?.to_safetensors();
+        l.ports.weights.send(
+            WeightsHeader {
+                version,
+                round: first_round - 1,
+                bytes: bytes.len() as u32,
+            },
+            &bytes,
+        )?;
+    }
+    for round in first_round..=rounds {
         let beta = config.algorithm.beta(round);
         let episodes = if round == 0 {
             config.algorithm.expert_episodes
@@ -495,7 +584,7 @@ pub fn run(
             round,
             beta,
             samples: data.len(),
-            wall_seconds: start.elapsed().as_secs_f64(),
+            wall_seconds: wall_before + start.elapsed().as_secs_f64(),
             collect_seconds,
             train_seconds,
             eval_seconds,

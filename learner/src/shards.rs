@@ -111,6 +111,22 @@ impl ShardWriter {
         Ok(w)
     }
 
+    /// Reopens the dataset of an interrupted run, keeping the shards of rounds up to
+    /// `last_round` (a later one belongs to a round that did not finish and is redone).
+    pub fn reopen(
+        dir: &Path,
+        env_id: &str,
+        obs_dim: usize,
+        act_dim: usize,
+        last_round: u32,
+    ) -> Result<Self, ShardError> {
+        let (dir, mut manifest) = open(dir, env_id, obs_dim, act_dim)?;
+        manifest.shards.retain(|s| s.round <= last_round);
+        let w = Self { dir, manifest };
+        w.write_manifest()?;
+        Ok(w)
+    }
+
     /// Writes one round's rows (sorted by episode and step) as a shard, then the manifest.
     pub fn append(&mut self, round: u32, rows: &RoundRows) -> Result<(), ShardError> {
         let m = &self.manifest;
@@ -262,82 +278,116 @@ pub fn load(
     obs_dim: usize,
     act_dim: usize,
 ) -> Result<RoundRows, ShardError> {
-    let (d, mut m) = open(dir, env_id, obs_dim, act_dim)?;
-    m.shards.sort_by_key(|s| s.round);
     let mut out = RoundRows::default();
     let mut next_episode = 0u32;
-    for entry in &m.shards {
-        let path = d.join(&entry.file);
-        let bytes = std::fs::read(&path).map_err(io(&path))?;
-        let bad = |message: String| ShardError::Corrupt {
-            path: path.clone(),
-            message,
-        };
-        let (_, info) = SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
-        let meta: ShardMeta = info
-            .metadata()
-            .as_ref()
-            .and_then(|h| h.get(META_KEY))
-            .ok_or_else(|| bad("no imitate metadata".into()))
-            .and_then(|s| serde_json::from_str(s).map_err(|e| bad(e.to_string())))?;
-        if (meta.env_id.as_str(), meta.obs_dim, meta.act_dim, meta.rows)
-            != (env_id, obs_dim, act_dim, entry.rows)
-        {
-            return Err(bad(format!(
-                "holds {} rows of {} (obs {}, act {}); the manifest says {} rows of {env_id} (obs {obs_dim}, act {act_dim})",
-                meta.rows, meta.env_id, meta.obs_dim, meta.act_dim, entry.rows
-            )));
-        }
-        let st = SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
-        let n = meta.rows;
-        let get = |name: &str, dtype: Dtype, shape: &[usize]| {
-            let t = st
-                .tensor(name)
-                .map_err(|_| bad(format!("no tensor {name}")))?;
-            if t.dtype() != dtype || t.shape() != shape {
-                return Err(bad(format!(
-                    "tensor {name} is {:?} {:?}, expected {dtype:?} {shape:?}",
-                    t.dtype(),
-                    t.shape()
-                )));
-            }
-            Ok(t.data()
-                .chunks_exact(4)
-                .map(|c| [c[0], c[1], c[2], c[3]])
-                .collect::<Vec<[u8; 4]>>())
-        };
-        let obs: Vec<f32> = get("obs", Dtype::F32, &[n, obs_dim])?
-            .into_iter()
-            .map(f32::from_le_bytes)
-            .collect();
-        let act: Vec<f32> = get("actions", Dtype::F32, &[n, act_dim])?
-            .into_iter()
-            .map(f32::from_le_bytes)
-            .collect();
-        if !obs.iter().chain(&act).all(|v| v.is_finite()) {
-            return Err(bad("non-finite observation or action".into()));
-        }
-        let episode: Vec<u32> = get("episode", Dtype::U32, &[n])?
-            .into_iter()
-            .map(u32::from_le_bytes)
-            .collect();
-        let step: Vec<u32> = get("step", Dtype::U32, &[n])?
-            .into_iter()
-            .map(u32::from_le_bytes)
-            .collect();
+    for (_, rows) in load_rounds(dir, env_id, obs_dim, act_dim)? {
         let mut renumber = HashMap::new();
-        for i in 0..n {
-            let e = *renumber.entry(episode[i]).or_insert_with(|| {
+        for (i, &(episode, step)) in rows.keys.iter().enumerate() {
+            let e = *renumber.entry(episode).or_insert_with(|| {
                 next_episode += 1;
                 next_episode - 1
             });
             out.push(
                 e,
-                step[i],
-                &obs[i * obs_dim..(i + 1) * obs_dim],
-                &act[i * act_dim..(i + 1) * act_dim],
+                step,
+                &rows.obs[i * obs_dim..(i + 1) * obs_dim],
+                &rows.actions[i * act_dim..(i + 1) * act_dim],
             );
         }
+    }
+    Ok(out)
+}
+
+/// Loads every shard the manifest names as `(round, rows)`, in round order, with the
+/// episode numbers as recorded.
+pub fn load_rounds(
+    dir: &Path,
+    env_id: &str,
+    obs_dim: usize,
+    act_dim: usize,
+) -> Result<Vec<(u32, RoundRows)>, ShardError> {
+    let (d, mut m) = open(dir, env_id, obs_dim, act_dim)?;
+    m.shards.sort_by_key(|s| s.round);
+    m.shards
+        .iter()
+        .map(|entry| Ok((entry.round, read_shard(&d.join(&entry.file), &m, entry)?)))
+        .collect()
+}
+
+fn read_shard(path: &Path, m: &Manifest, entry: &ShardEntry) -> Result<RoundRows, ShardError> {
+    let (obs_dim, act_dim) = (m.obs_dim, m.act_dim);
+    let bytes = std::fs::read(path).map_err(io(path))?;
+    let bad = |message: String| ShardError::Corrupt {
+        path: path.to_owned(),
+        message,
+    };
+    let (_, info) = SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
+    let meta: ShardMeta = info
+        .metadata()
+        .as_ref()
+        .and_then(|h| h.get(META_KEY))
+        .ok_or_else(|| bad("no imitate metadata".into()))
+        .and_then(|s| serde_json::from_str(s).map_err(|e| bad(e.to_string())))?;
+    if (
+        &meta.env_id,
+        meta.obs_dim,
+        meta.act_dim,
+        meta.rows,
+        meta.round,
+    ) != (&m.env_id, obs_dim, act_dim, entry.rows, entry.round)
+    {
+        return Err(bad(format!(
+            "holds {} rows of {} (obs {}, act {}, round {}); the manifest says {} rows of {} \
+             (obs {obs_dim}, act {act_dim}, round {})",
+            meta.rows,
+            meta.env_id,
+            meta.obs_dim,
+            meta.act_dim,
+            meta.round,
+            entry.rows,
+            m.env_id,
+            entry.round
+        )));
+    }
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
+    let n = meta.rows;
+    let get = |name: &str, dtype: Dtype, shape: &[usize]| {
+        let t = st
+            .tensor(name)
+            .map_err(|_| bad(format!("no tensor {name}")))?;
+        if t.dtype() != dtype || t.shape() != shape {
+            return Err(bad(format!(
+                "tensor {name} is {:?} {:?}, expected {dtype:?} {shape:?}",
+                t.dtype(),
+                t.shape()
+            )));
+        }
+        Ok(t.data()
+            .chunks_exact(4)
+            .map(|c| [c[0], c[1], c[2], c[3]])
+            .collect::<Vec<[u8; 4]>>())
+    };
+    let obs: Vec<f32> = get("obs", Dtype::F32, &[n, obs_dim])?
+        .into_iter()
+        .map(f32::from_le_bytes)
+        .collect();
+    let act: Vec<f32> = get("actions", Dtype::F32, &[n, act_dim])?
+        .into_iter()
+        .map(f32::from_le_bytes)
+        .collect();
+    if !obs.iter().chain(&act).all(|v| v.is_finite()) {
+        return Err(bad("non-finite observation or action".into()));
+    }
+    let episode = get("episode", Dtype::U32, &[n])?;
+    let step = get("step", Dtype::U32, &[n])?;
+    let mut out = RoundRows::default();
+    for i in 0..n {
+        out.push(
+            u32::from_le_bytes(episode[i]),
+            u32::from_le_bytes(step[i]),
+            &obs[i * obs_dim..(i + 1) * obs_dim],
+            &act[i * act_dim..(i + 1) * act_dim],
+        );
     }
     Ok(out)
 }

@@ -190,6 +190,26 @@ impl Trainer {
         Ok(t)
     }
 
+    /// Takes a checkpoint's weights and normaliser (fresh optimiser state) without making
+    /// it the model's starting point: resuming an interrupted run from its last round.
+    /// (A diffusion checkpoint holds the EMA weights; training goes on from those.)
+    pub fn set_weights_from(&mut self, policy: &Policy) -> Result<(), TrainError> {
+        let differences = self.meta.architecture_differences(&policy.meta);
+        if !differences.is_empty() {
+            return Err(TrainError::Incompatible(differences.join("; ")));
+        }
+        self.backend = make_backend(
+            &self.meta,
+            self.init_log_std,
+            self.lr,
+            self.kind,
+            Init::From(policy),
+            &self.device,
+        )?;
+        self.normaliser = policy.normaliser.clone();
+        Ok(())
+    }
+
     /// Whether this model started from a checkpoint (its normaliser is then fixed).
     pub fn initialised_from_checkpoint(&self) -> bool {
         self.init.is_some()

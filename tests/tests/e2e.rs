@@ -251,6 +251,25 @@ fn long_config(dir: &Path) -> String {
     path.to_str().unwrap().to_owned()
 }
 
+/// Runs `config` as run `name` in its own process group, sends the group SIGINT (as a
+/// terminal's Ctrl-C) once a line containing `after` is printed, and checks the exit code.
+fn interrupt_run(config: &str, name: &str, out: &Path, after: &str) {
+    use std::os::unix::process::CommandExt;
+    let mut child = imitate()
+        .args(["run", config, "--name", name, "--out"])
+        .arg(out)
+        .process_group(0)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let rx = lines(&mut child);
+    wait_for_line(&rx, after, Duration::from_secs(120));
+    kill(-(child.id() as i32), "-INT");
+    let status = wait_with_deadline(&mut child, Duration::from_secs(30));
+    assert_eq!(status.code(), Some(130), "{status}");
+}
+
 fn kill(pid: i32, sig: &str) {
     let ok = Command::new("kill")
         .args([sig, "--", &pid.to_string()])
@@ -291,28 +310,8 @@ fn a_killed_actor_stops_the_run_and_is_named() {
 /// cleanly and leaves no shared memory.
 #[test]
 fn ctrl_c_stops_everything_cleanly() {
-    use std::os::unix::process::CommandExt;
     let out = scratch("ctrlc");
-    let mut child = imitate()
-        .args([
-            "run",
-            "configs/reacher-dagger.toml",
-            "--name",
-            "ctrlc",
-            "--out",
-        ])
-        .arg(&out)
-        .process_group(0)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let rx = lines(&mut child);
-    wait_for_line(&rx, "round  0", Duration::from_secs(60));
-    let pgid = child.id() as i32;
-    kill(-pgid, "-INT");
-    let status = wait_with_deadline(&mut child, Duration::from_secs(30));
-    assert_eq!(status.code(), Some(130), "{status}");
+    interrupt_run("configs/reacher-dagger.toml", "ctrlc", &out, "round  0");
     let dir = out.join("ctrlc");
     assert_eq!(residue(&dir), Vec::<PathBuf>::new());
     assert!(
@@ -579,5 +578,51 @@ fn a_saved_dataset_trains_another_run() {
         "{}",
         text(&wrong)
     );
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// An interrupted run goes on with `imitate resume`: every round appears once in log.csv,
+/// the dataset and row counts agree, nothing is left in shared memory, and a finished run
+/// has nothing to resume.
+#[test]
+fn an_interrupted_run_resumes_where_it_stopped() {
+    let out = scratch("resume");
+    // Rounds slow enough that the interrupt lands mid-run.
+    let slow = std::fs::read_to_string(repo().join("configs/reacher-dagger.toml"))
+        .unwrap()
+        .replace("steps_per_round = 1000 ", "steps_per_round = 4000 ");
+    assert!(slow.contains("steps_per_round = 4000"));
+    let config = out.join("slow.toml");
+    std::fs::write(&config, slow).unwrap();
+    interrupt_run(config.to_str().unwrap(), "r", &out, "round  1");
+    let dir = out.join("r");
+    let rounds_logged = |dir: &Path| -> Vec<u32> {
+        std::fs::read_to_string(dir.join("log.csv"))
+            .unwrap()
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').next().unwrap().parse().unwrap())
+            .collect()
+    };
+    let before = rounds_logged(&dir);
+    assert!(!before.is_empty() && before.len() < 6, "{before:?}");
+    let again = imitate().args(["resume"]).arg(&dir).output().unwrap();
+    assert!(again.status.success(), "{}", text(&again));
+    assert!(
+        text(&again).contains(&format!("resuming after round {}", before.len() - 1)),
+        "{}",
+        text(&again)
+    );
+    assert_eq!(rounds_logged(&dir), (0..=5).collect::<Vec<u32>>());
+    let last = last_log_row(&dir);
+    assert_eq!(field(&last, "rows_stored"), field(&last, "samples"));
+    assert_eq!(field(&last, "rows_produced"), field(&last, "rows_stored"));
+    assert_eq!(field(&last, "weights_version"), 6.0);
+    let manifest = std::fs::read_to_string(dir.join("dataset/manifest.json")).unwrap();
+    assert_eq!(manifest.matches("\"file\"").count(), 6, "{manifest}");
+    assert_eq!(residue(&dir), Vec::<PathBuf>::new());
+    let done = imitate().args(["resume"]).arg(&dir).output().unwrap();
+    assert!(!done.status.success());
+    assert!(text(&done).contains("nothing to resume"), "{}", text(&done));
     let _ = std::fs::remove_dir_all(&out);
 }
