@@ -143,7 +143,8 @@ pub struct PolicySection {
     pub hidden: Vec<usize>,
     /// Hidden activation: `tanh` or `relu`.
     pub activation: Activation,
-    /// Initial log standard deviation of the Gaussian (ignored by `deterministic`).
+    /// Initial log standard deviation of the Gaussian (ignored by `deterministic`, and
+    /// with `train.init_from`, whose checkpoint brings its own).
     pub init_log_std: f32,
     /// Lower clamp of the learned log-std, so the likelihood cannot collapse to a spike.
     pub min_log_std: f32,
@@ -224,7 +225,8 @@ pub struct AlgorithmSection {
     pub beta: BetaSchedule,
     /// Base of the `exponential` schedule.
     pub beta_decay: f32,
-    /// Keep training the previous round's network (true) or start from fresh weights (false).
+    /// Keep training the previous round's network (true) or start each round from fresh
+    /// weights (false; with `train.init_from`, from that checkpoint's weights again).
     pub warm_start: bool,
     /// How the policy acts in DAgger rollouts: `sample` from its distribution (explores
     /// around its own path) or take the `mean` (the states evaluation will see).

@@ -49,7 +49,13 @@ pub fn prepare(args: &RunArgs) -> anyhow::Result<RunDir> {
         .with_context(|| format!("in {}", config_path.display()))?;
     if let Some(d) = &config.algorithm.dataset {
         // Checked before any process starts, and stored absolute so every role finds it.
-        imitate_learner::shards::open(d, spec.id, spec.obs_dim, spec.act_dim)?;
+        let (_, manifest) = imitate_learner::shards::open(d, spec.id, spec.obs_dim, spec.act_dim)?;
+        if manifest.shards.iter().all(|s| s.rows == 0) {
+            anyhow::bail!(
+                "the dataset in {} holds no rows (its run stopped before round 0 finished)",
+                d.display()
+            );
+        }
         let abs = d
             .canonicalize()
             .with_context(|| format!("cannot resolve the dataset folder {}", d.display()))?;
@@ -67,9 +73,18 @@ pub fn prepare(args: &RunArgs) -> anyhow::Result<RunDir> {
                 differences.join("; ")
             );
         }
-        config.train.init_from = Some(c.canonicalize()?);
     }
-    RunDir::create(&args.out, config)
+    let mut run = RunDir::create(&args.out, config)?;
+    if let Some(src) = run.config.train.init_from.clone() {
+        // A copy in the run directory: the source may be overwritten (a live run's
+        // policy.safetensors) or moved, and a resume must start from the same weights.
+        let dst = run.path.join("init.safetensors");
+        std::fs::copy(&src, &dst)
+            .with_context(|| format!("cannot copy {} into the run", src.display()))?;
+        run.config.train.init_from = Some(dst.canonicalize()?);
+        run.write_config()?;
+    }
+    Ok(run)
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
@@ -82,13 +97,17 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
         run.namespace.id(),
         run.config.run.actors
     );
-    launch(&run)
+    let lock = run.lock()?;
+    launch(&run, false, lock)
 }
 
 /// `imitate resume DIR`: starts every role again on an interrupted run directory, under a
 /// fresh namespace; the learner goes on after the last round in log.csv.
 pub fn resume(dir: &Path) -> anyhow::Result<ExitCode> {
     let mut run = RunDir::open(dir)?;
+    // Taken before the liveness check, so a second `resume` of the same run waits for
+    // nothing and is refused at once.
+    let lock = run.lock()?;
     let alive = run.namespace.alive_nodes();
     anyhow::ensure!(
         alive == 0,
@@ -115,16 +134,18 @@ pub fn resume(dir: &Path) -> anyhow::Result<ExitCode> {
         run.namespace.id(),
         run.config.run.actors
     );
-    launch(&run)
+    launch(&run, true, lock)
 }
 
-/// Supervises every role of a prepared run directory, then sweeps its namespace.
-fn launch(run: &RunDir) -> anyhow::Result<ExitCode> {
+/// Supervises every role of a prepared run directory (the learner told to `resume` or
+/// not), then sweeps its namespace. Holds the directory's lock throughout, so two
+/// launchers never drive one run.
+fn launch(run: &RunDir, resume: bool, _lock: std::fs::File) -> anyhow::Result<ExitCode> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .context("cannot start the async runtime")?;
-    let outcome = rt.block_on(supervise(run));
+    let outcome = rt.block_on(supervise(run, resume));
     // Every child is reaped by now: nothing of the run can be using the namespace.
     let removed = run.namespace.remove_residue();
     let left = run.namespace.residue();
@@ -140,6 +161,8 @@ fn launch(run: &RunDir) -> anyhow::Result<ExitCode> {
 
 struct ChildInfo {
     name: String,
+    /// Length of its stderr file when it started (the file is appended to by resumes).
+    stderr_from: u64,
     pid: Option<u32>,
     status: Option<ExitStatus>,
 }
@@ -188,17 +211,23 @@ fn signal_child(pid: Option<u32>, sig: libc::c_int) {
     }
 }
 
-fn tail(path: &PathBuf, lines: usize) -> String {
-    let text = std::fs::read_to_string(path).unwrap_or_default();
+/// The last `lines` lines written to `path` after byte `from`.
+fn tail(path: &PathBuf, from: u64, lines: usize) -> String {
+    let bytes = std::fs::read(path).unwrap_or_default();
+    let text = String::from_utf8_lossy(bytes.get(from as usize..).unwrap_or_default());
     let all: Vec<&str> = text.lines().collect();
     all[all.len().saturating_sub(lines)..].join("\n    ")
 }
 
-async fn supervise(run: &RunDir) -> anyhow::Result<ExitCode> {
+async fn supervise(run: &RunDir, resume: bool) -> anyhow::Result<ExitCode> {
     let exe = std::env::current_exe().context("cannot find the imitate executable")?;
     let threads = run.config.train.threads;
+    let mut learner = vec!["learner".to_owned()];
+    if resume {
+        learner.push("--resume".into());
+    }
     let mut roles: Vec<(String, Vec<String>, usize, bool)> = vec![
-        ("learner".into(), vec!["learner".into()], threads, true),
+        ("learner".into(), learner, threads, true),
         ("expert".into(), vec!["expert".into()], 1, false),
     ];
     for i in 0..run.config.run.actors {
@@ -215,6 +244,8 @@ async fn supervise(run: &RunDir) -> anyhow::Result<ExitCode> {
     let (tx, mut rx) = mpsc::unbounded_channel::<(usize, std::io::Result<ExitStatus>)>();
     let mut children: Vec<ChildInfo> = Vec::new();
     for (i, (name, args, threads, stdout)) in roles.iter().enumerate() {
+        let stderr_from = std::fs::metadata(run.path.join("logs").join(format!("{name}.stderr")))
+            .map_or(0, |m| m.len());
         let mut child = match spawn_role(&exe, run, name, args, *threads, *stdout) {
             Ok(c) => c,
             Err(e) => {
@@ -226,6 +257,7 @@ async fn supervise(run: &RunDir) -> anyhow::Result<ExitCode> {
         };
         children.push(ChildInfo {
             name: name.clone(),
+            stderr_from,
             pid: child.id(),
             status: None,
         });
@@ -302,7 +334,7 @@ async fn supervise(run: &RunDir) -> anyhow::Result<ExitCode> {
                     failure = Some(format!(
                         "{name} {why}; its log: {}\n    {}",
                         run.log_path(name).display(),
-                        tail(&stderr, 6)
+                        tail(&stderr, children[i].stderr_from, 6)
                     ));
                     stop_all(&children);
                     deadline.get_or_insert(Instant::now() + GRACE);

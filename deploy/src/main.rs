@@ -64,7 +64,8 @@ pub struct RunArgs {
 #[derive(Subcommand)]
 enum Command {
     /// Run an experiment: start the learner, the expert and N actors, supervise them, and
-    /// leave config.toml, log.csv and policy.safetensors in the run directory.
+    /// leave config.toml, log.csv, curve.svg, policy.safetensors, checkpoints/ and
+    /// dataset/ in the run directory.
     Run(RunArgs),
     /// Go on with an interrupted run (killed, crashed, Ctrl-C): starts every role again on
     /// its directory; training resumes after the last round in log.csv from that round's
@@ -142,6 +143,10 @@ enum Command {
         /// Run directory holding config.toml and namespace.
         #[arg(long)]
         run: PathBuf,
+        /// Go on after the last round in the directory's log.csv (without it, a directory
+        /// that already holds rounds is refused).
+        #[arg(long)]
+        resume: bool,
     },
     /// Role: the expert labeller of a run.
     Expert {
@@ -259,7 +264,7 @@ fn main() -> ExitCode {
             seconds,
             namespace,
         } => bench::peer(&kind, index, seconds, namespace.as_deref()).map(|_| ExitCode::SUCCESS),
-        Command::Learner { run } => roles::learner(&run),
+        Command::Learner { run, resume } => roles::learner(&run, resume),
         Command::Expert { run } => roles::expert(&run),
         Command::Actor { run, index } => roles::actor(&run, index),
     };

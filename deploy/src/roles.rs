@@ -40,7 +40,7 @@ fn connect(run: &RunDir, role: Role) -> anyhow::Result<Wire> {
     Ok(wire)
 }
 
-pub fn learner(dir: &Path) -> anyhow::Result<ExitCode> {
+pub fn learner(dir: &Path, resume: bool) -> anyhow::Result<ExitCode> {
     let run = RunDir::open(dir)?;
     init_logging(&run, "learner")?;
     let spec = imitate_envs::spec(&run.config.env.id)?;
@@ -65,7 +65,7 @@ pub fn learner(dir: &Path) -> anyhow::Result<ExitCode> {
             r.eval_seconds
         ),
     };
-    match imitate_learner::role::run(&wire, &run.config, &spec, &run.path, &mut progress) {
+    match imitate_learner::role::run(&wire, &run.config, &spec, &run.path, resume, &mut progress) {
         Ok(s) => {
             let e = &s.final_eval;
             let rows = &s.rows;

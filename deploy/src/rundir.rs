@@ -1,5 +1,6 @@
-//! The run directory: `config.toml` (resolved), `namespace`, `logs/`, and what the learner
-//! writes (`log.csv`, `policy.safetensors`, `checkpoints/`).
+//! The run directory: `config.toml` (resolved), `namespace`, `lock`, `logs/`,
+//! `init.safetensors` (a copy of `--init-from`), and what the learner writes (`log.csv`,
+//! `curve.svg`, `policy.safetensors`, `checkpoints/`, `dataset/`).
 
 use std::path::{Path, PathBuf};
 
@@ -62,6 +63,35 @@ impl RunDir {
             config,
             namespace,
         })
+    }
+
+    /// Rewrites `config.toml` from `self.config`.
+    pub fn write_config(&self) -> anyhow::Result<()> {
+        let path = self.path.join("config.toml");
+        std::fs::write(&path, self.config.to_toml())
+            .with_context(|| format!("cannot write {}", path.display()))
+    }
+
+    /// An exclusive lock on the directory (`lock` file, flock), held while the returned
+    /// file lives: one launcher at a time drives a run.
+    pub fn lock(&self) -> anyhow::Result<std::fs::File> {
+        use std::os::fd::AsRawFd;
+        let path = self.path.join("lock");
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&path)
+            .with_context(|| format!("cannot open {}", path.display()))?;
+        // SAFETY: flock(2) on a file descriptor this function owns; no memory involved.
+        let r = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
+        if r != 0 {
+            bail!(
+                "{} is in use by another imitate launcher (run or resume); wait for it to end",
+                self.path.display()
+            );
+        }
+        Ok(file)
     }
 
     /// A fresh namespace for this directory (resuming: the old one may hold residue of

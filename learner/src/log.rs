@@ -15,7 +15,8 @@ pub struct RoundRecord {
     pub beta: f32,
     /// Dataset size after this round's aggregation.
     pub samples: usize,
-    /// Seconds since the run started.
+    /// Seconds since the run started (after a resume: the logged time of the last finished
+    /// round plus the resumed run's own time; downtime and the redone round not counted).
     pub wall_seconds: f64,
     pub collect_seconds: f64,
     pub train_seconds: f64,
@@ -129,29 +130,49 @@ impl RunLog {
     }
 }
 
-/// Reads the rounds of a `log.csv` written by [`RunLog`] (columns by name; a line that
-/// does not parse whole, such as one torn by a crash, ends the read).
+/// Reads the rounds of a `log.csv` written by [`RunLog`] (columns by name). A missing or
+/// empty file has no rounds; a last line without its newline was torn by a crash and is
+/// left out; any other line that does not parse, or rounds that do not run 0, 1, 2, ...
+/// are an error naming the line (nothing is guessed).
 pub fn read(path: &Path) -> std::io::Result<Vec<RoundRecord>> {
-    let text = std::fs::read_to_string(path)?;
-    let mut lines = text.lines();
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(e),
+    };
+    let complete = match text.rfind('\n') {
+        Some(end) => &text[..end],
+        None => return Ok(Vec::new()),
+    };
+    let mut lines = complete.lines();
     let bad = |m: String| std::io::Error::new(std::io::ErrorKind::InvalidData, m);
-    let header: Vec<&str> = lines
-        .next()
-        .ok_or_else(|| bad(format!("{} is empty", path.display())))?
-        .split(',')
-        .collect();
+    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
     if header != HEADER.split(',').collect::<Vec<_>>() {
         return Err(bad(format!(
-            "{} has other columns than this build writes",
+            "{} has other columns than this build writes (another version of imitate?); \
+             it cannot be resumed",
             path.display()
         )));
     }
     let mut out = Vec::new();
-    for line in lines {
-        match parse(&header, line) {
-            Some(r) => out.push(r),
-            None => break,
+    for (i, line) in lines.enumerate() {
+        let r = parse(&header, line).ok_or_else(|| {
+            bad(format!(
+                "{} line {}: not a round this build wrote: {line:?}",
+                path.display(),
+                i + 2
+            ))
+        })?;
+        if r.round as usize != out.len() {
+            return Err(bad(format!(
+                "{} line {}: round {} where round {} was due",
+                path.display(),
+                i + 2,
+                r.round,
+                out.len()
+            )));
         }
+        out.push(r);
     }
     Ok(out)
 }
@@ -228,8 +249,9 @@ mod tests {
         }
         drop(log);
         let mut text = std::fs::read_to_string(&path).unwrap();
+        let whole = text.clone();
         text.push_str("3,0.000,400,1.2");
-        std::fs::write(&path, text).unwrap();
+        std::fs::write(&path, &text).unwrap();
         let log = RunLog::reopen(&path).unwrap();
         let back = log.records();
         assert_eq!(back.len(), 3);
@@ -243,6 +265,19 @@ mod tests {
         );
         assert_eq!((back[0].rows.produced, back[0].rows.loaded), (7, 3));
         assert_eq!(read(&path).unwrap().len(), 3, "the torn line is gone");
+        // A bad line in the middle, or a gap in the rounds, is an error, not a truncation.
+        let lines: Vec<&str> = whole.lines().collect();
+        let broken = format!("{}\n{}\nnot a round\n{}\n", lines[0], lines[1], lines[3]);
+        std::fs::write(&path, broken).unwrap();
+        let e = read(&path).unwrap_err().to_string();
+        assert!(e.contains("line 3"), "{e}");
+        let gap = format!("{}\n{}\n{}\n", lines[0], lines[1], lines[3]);
+        std::fs::write(&path, gap).unwrap();
+        let e = read(&path).unwrap_err().to_string();
+        assert!(e.contains("round 2 where round 1 was due"), "{e}");
+        std::fs::write(&path, "").unwrap();
+        assert!(read(&path).unwrap().is_empty());
+        assert!(read(&dir.join("missing.csv")).unwrap().is_empty());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

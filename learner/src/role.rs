@@ -46,6 +46,8 @@ pub enum LearnerError {
     NothingToTrain { round: u32, rows: usize },
     #[error("learner: dataset: {0}")]
     Dataset(#[from] ShardError),
+    #[error("learner: cannot resume: {message}")]
+    Resume { message: String },
     #[error(
         "learner: nothing to resume: {dir} finished all its rounds (last: {rounds}); start a \
          new run"
@@ -340,12 +342,15 @@ impl Learner<'_> {
     }
 }
 
-/// Runs a whole experiment as the learner of `wire`'s run, writing into `run_dir`.
+/// Runs a whole experiment as the learner of `wire`'s run, writing into `run_dir`; with
+/// `resume`, goes on after the last round its log.csv holds (without, a directory that
+/// already holds rounds is refused).
 pub fn run(
     wire: &Wire,
     config: &Config,
     spec: &EnvSpec,
     run_dir: &Path,
+    resume: bool,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<RunSummary, LearnerError> {
     let start = Instant::now();
@@ -379,33 +384,86 @@ pub fn run(
         control: wire.control_sender()?,
     };
     let io = |what: &'static str| move |source| LearnerError::Io { what, source };
-    // A run directory with finished rounds is resumed after its last one (the round that
-    // was interrupted, if any, is done again: its rows come from the same seeds).
+    // `resume`: go on after the last round in log.csv (the round that was interrupted, if
+    // any, is done again: its rows come from the same seeds). Everything is checked
+    // before any file of the run is rewritten.
     let log_path = run_dir.join("log.csv");
-    let resumed = log_path.exists()
-        && !crate::log::read(&log_path)
-            .map_err(io("log.csv"))?
-            .is_empty();
-    let (mut log, mut shards) = if resumed {
-        let log = RunLog::reopen(&log_path).map_err(io("log.csv"))?;
-        let last = log.records().last().map_or(0, |r| r.round);
-        let shards = ShardWriter::reopen(
-            &run_dir.join("dataset"),
-            spec.id,
-            spec.obs_dim,
-            spec.act_dim,
-            last,
-        )?;
-        (log, shards)
-    } else {
-        let log = RunLog::create(&log_path).map_err(io("log.csv"))?;
-        let shards = ShardWriter::create(
-            &run_dir.join("dataset"),
-            spec.id,
-            spec.obs_dim,
-            spec.act_dim,
-        )?;
-        (log, shards)
+    let previous = crate::log::read(&log_path).map_err(|e| LearnerError::Resume {
+        message: e.to_string(),
+    })?;
+    let rounds = config.algorithm.dagger_rounds();
+    let mut data = Dataset::new(spec.obs_dim, spec.act_dim);
+    let mut resumed_from = None;
+    if let Some(last) = previous.last().copied() {
+        if !resume {
+            return Err(LearnerError::Resume {
+                message: format!(
+                    "{} already holds {} finished round(s); `imitate resume {}` goes on with it",
+                    run_dir.display(),
+                    previous.len(),
+                    run_dir.display()
+                ),
+            });
+        }
+        if last.round >= rounds {
+            return Err(LearnerError::AlreadyFinished {
+                rounds: last.round,
+                dir: run_dir.to_owned(),
+            });
+        }
+        let ckpt = run_dir
+            .join("checkpoints")
+            .join(format!("round-{:03}.safetensors", last.round));
+        let policy = Policy::load(&ckpt, Some(spec.id)).map_err(|e| LearnerError::Resume {
+            message: format!("{}: {e}", ckpt.display()),
+        })?;
+        if policy.meta.weights_version != last.weights_version {
+            return Err(LearnerError::Resume {
+                message: format!(
+                    "{} holds weights version {}, log.csv says {}",
+                    ckpt.display(),
+                    policy.meta.weights_version,
+                    last.weights_version
+                ),
+            });
+        }
+        trainer.set_weights_from(&policy)?;
+        let dataset_dir = run_dir.join("dataset");
+        for (round, rows) in shards::load_rounds(&dataset_dir, spec.id, spec.obs_dim, spec.act_dim)?
+        {
+            if round <= last.round {
+                data.append_round(round, &rows);
+            }
+        }
+        if data.len() != last.samples {
+            return Err(LearnerError::ResumeMismatch {
+                rows: data.len(),
+                logged: last.samples,
+                round: last.round,
+            });
+        }
+        resumed_from = Some(last);
+    }
+    let (mut log, mut shards) = match resumed_from {
+        Some(last) => (
+            RunLog::reopen(&log_path).map_err(io("log.csv"))?,
+            ShardWriter::reopen(
+                &run_dir.join("dataset"),
+                spec.id,
+                spec.obs_dim,
+                spec.act_dim,
+                last.round,
+            )?,
+        ),
+        None => (
+            RunLog::create(&log_path).map_err(io("log.csv"))?,
+            ShardWriter::create(
+                &run_dir.join("dataset"),
+                spec.id,
+                spec.obs_dim,
+                spec.act_dim,
+            )?,
+        ),
     };
     let curve_title = format!(
         "{}: {} on {}, {} policy",
@@ -434,39 +492,11 @@ pub fn run(
         meta.parameter_count(),
         l.actors
     )));
-    let mut data = Dataset::new(spec.obs_dim, spec.act_dim);
     let mut summary = RunSummary::default();
     let mut version = 0u64;
-    let rounds = config.algorithm.dagger_rounds();
     let mut first_round = 0;
     let mut wall_before = 0.0;
-    if let Some(last) = log.records().last().copied() {
-        if last.round >= rounds {
-            return Err(LearnerError::AlreadyFinished {
-                rounds: last.round,
-                dir: run_dir.to_owned(),
-            });
-        }
-        let ckpt = run_dir
-            .join("checkpoints")
-            .join(format!("round-{:03}.safetensors", last.round));
-        let policy = Policy::load(&ckpt, Some(spec.id))?;
-        trainer.set_weights_from(&policy)?;
-        for (round, rows) in shards::load_rounds(
-            &run_dir.join("dataset"),
-            spec.id,
-            spec.obs_dim,
-            spec.act_dim,
-        )? {
-            data.append_round(round, &rows);
-        }
-        if data.len() != last.samples {
-            return Err(LearnerError::ResumeMismatch {
-                rows: data.len(),
-                logged: last.samples,
-                round: last.round,
-            });
-        }
+    if let Some(last) = resumed_from {
         l.rows = last.rows;
         version = last.weights_version;
         first_round = last.round + 1;
@@ -570,7 +600,6 @@ pub fn run(
             },
             &bytes,
         )?;
-        policy.save(&run_dir.join("policy.safetensors"))?;
         policy.save(
             &run_dir
                 .join("checkpoints")
@@ -601,6 +630,8 @@ pub fn run(
         log.append(&rec).map_err(io("log.csv"))?;
         log.draw_curve(&run_dir.join("curve.svg"), &curve_title)
             .map_err(io("curve.svg"))?;
+        // The latest policy, once its round is complete (checkpoints/ has every round).
+        policy.save(&run_dir.join("policy.safetensors"))?;
         if l.rows.unaccounted() != 0 {
             warn!(rows = ?l.rows, "row accounting does not balance");
         }

@@ -124,6 +124,18 @@ impl ShardWriter {
         manifest.shards.retain(|s| s.round <= last_round);
         let w = Self { dir, manifest };
         w.write_manifest()?;
+        // Shards of unfinished rounds are not part of the dataset: remove them, so what is
+        // on disk is what the manifest says.
+        let listed: Vec<&str> = w.manifest.shards.iter().map(|s| s.file.as_str()).collect();
+        for e in std::fs::read_dir(&w.dir).map_err(io(&w.dir))?.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if name.starts_with("round-")
+                && (name.ends_with(".safetensors") || name.ends_with(".tmp"))
+                && !listed.contains(&name.as_str())
+            {
+                std::fs::remove_file(e.path()).map_err(io(&e.path()))?;
+            }
+        }
         Ok(w)
     }
 
@@ -437,6 +449,23 @@ mod tests {
         assert_eq!(&back.obs[..6], &[0.0, -0.0, 0.5, 1.0, -1.0, 0.5]);
         assert_eq!(back.actions[7], 111.0f32 * 0.01);
         assert!(!dir.join("dataset/manifest.tmp").exists());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// Reopening keeps the shards up to the last finished round and removes later ones.
+    #[test]
+    fn reopen_drops_shards_of_unfinished_rounds() {
+        let dir = temp("reopen");
+        let mut w = ShardWriter::create(&dir, "pointmaze-umaze", 3, 1).unwrap();
+        for round in 0..3 {
+            w.append(round, &rows(round)).unwrap();
+        }
+        let w = ShardWriter::reopen(&dir, "pointmaze-umaze", 3, 1, 1).unwrap();
+        assert_eq!(w.manifest.shards.len(), 2);
+        assert!(!dir.join("round-002.safetensors").exists());
+        let back = load_rounds(&dir, "pointmaze-umaze", 3, 1).unwrap();
+        assert_eq!(back.iter().map(|r| r.0).collect::<Vec<_>>(), vec![0, 1]);
+        assert_eq!(back[1].1.obs[0], 100.0);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -462,7 +462,8 @@ fn a_trainer_starts_from_a_checkpoint() {
         assert!(t.initialised_from_checkpoint());
         let again = |t: &Trainer| {
             let mut p = t.export(3, 1).unwrap();
-            // The EMA of a diffusion trainer starts at the checkpoint's (EMA) weights.
+            // The trainer writes its own (the run's) metadata; what is compared is the
+            // weights and normaliser. A diffusion trainer's EMA starts at the checkpoint's.
             p.meta = saved.meta.clone();
             p.to_safetensors()
         };
@@ -489,4 +490,34 @@ fn a_trainer_starts_from_a_checkpoint() {
             && e.contains("policy.hidden [16, 8] in the checkpoint, [16, 16] here"),
         "{e}"
     );
+}
+
+/// Resuming: `set_weights_from` takes a checkpoint's weights and normaliser but keeps the
+/// model's own starting point, so `reinitialise` does not return to the checkpoint.
+#[test]
+fn set_weights_from_takes_a_checkpoint_without_making_it_the_start() {
+    let saved = trained(PolicyKind::Gaussian).export(4, 2).unwrap();
+    let mut t = Trainer::new(meta(PolicyKind::Gaussian), -0.5, 1e-3, 5).unwrap();
+    t.set_weights_from(&saved).unwrap();
+    assert!(!t.initialised_from_checkpoint());
+    assert_eq!(t.normaliser(), &saved.normaliser);
+    let bytes = |t: &Trainer| {
+        let mut p = t.export(4, 2).unwrap();
+        p.meta = saved.meta.clone();
+        p.to_safetensors()
+    };
+    assert_eq!(bytes(&t), saved.to_safetensors());
+    t.reinitialise().unwrap();
+    assert_ne!(bytes(&t), saved.to_safetensors());
+    let other = Policy::from_parts(
+        PolicyMeta {
+            hidden: vec![4],
+            ..meta(PolicyKind::Gaussian)
+        },
+        saved.normaliser.clone(),
+        Vec::new(),
+        Vec::new(),
+        Vec::new(),
+    );
+    assert!(t.set_weights_from(&other).is_err());
 }

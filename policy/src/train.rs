@@ -163,8 +163,9 @@ impl Trainer {
 
     /// A model that starts from a trained policy's weights and normaliser (fresh optimiser
     /// state). The policy must have this run's architecture: env, kind, dims, layers,
-    /// activation, bins and diffusion horizons; acting settings (the sampler) come from
-    /// `meta`.
+    /// activation, bins and diffusion horizons; acting settings (the sampler) and the
+    /// log-std bounds come from `meta` (`init_log_std` does not apply: the checkpoint's
+    /// log-std is kept, within this run's bounds).
     pub fn from_policy(
         meta: PolicyMeta,
         policy: Policy,
@@ -648,7 +649,14 @@ fn make_backend(
     }
     let (dense, log_std) = match init {
         Init::Random(rng) => init_layers(meta, init_log_std, rng),
-        Init::From(p) => (p.layers.clone(), p.log_std.clone()),
+        // Inside this run's bounds (a log-std at its clamp would get no gradient).
+        Init::From(p) => (
+            p.layers.clone(),
+            p.log_std
+                .iter()
+                .map(|&v| v.clamp(meta.min_log_std + 1e-3, crate::meta::MAX_LOG_STD - 1e-3))
+                .collect(),
+        ),
     };
     Ok(match kind {
         TrainBackend::Native => {

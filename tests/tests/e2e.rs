@@ -621,8 +621,30 @@ fn an_interrupted_run_resumes_where_it_stopped() {
     let manifest = std::fs::read_to_string(dir.join("dataset/manifest.json")).unwrap();
     assert_eq!(manifest.matches("\"file\"").count(), 6, "{manifest}");
     assert_eq!(residue(&dir), Vec::<PathBuf>::new());
+    // The resumed rounds trained on: the policy is as good as an uninterrupted run's
+    // (0.96 at 0.02 m with 1000 steps per round).
+    assert!(field(&last, "success_rate") >= 0.7, "{last:?}");
     let done = imitate().args(["resume"]).arg(&dir).output().unwrap();
     assert!(!done.status.success());
     assert!(text(&done).contains("nothing to resume"), "{}", text(&done));
+    // A learner started by hand on a directory with rounds refuses unless told to resume.
+    let by_hand = imitate()
+        .args(["learner", "--run"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(!by_hand.status.success());
+    assert!(
+        text(&by_hand).contains("imitate resume"),
+        "{}",
+        text(&by_hand)
+    );
+    let cleaned = imitate()
+        .args(["clean", "--run"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(cleaned.status.success(), "{}", text(&cleaned));
+    assert_eq!(residue(&dir), Vec::<PathBuf>::new());
     let _ = std::fs::remove_dir_all(&out);
 }
