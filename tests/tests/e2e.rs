@@ -270,6 +270,13 @@ fn interrupt_run(config: &str, name: &str, out: &Path, after: &str) {
     assert_eq!(status.code(), Some(130), "{status}");
 }
 
+/// `imitate ARGS` fails, and says `needle`.
+fn fails_with(args: &[&str], needle: &str) {
+    let out = imitate().args(args).output().unwrap();
+    assert!(!out.status.success(), "{args:?} succeeded");
+    assert!(text(&out).contains(needle), "{args:?}: {}", text(&out));
+}
+
 fn kill(pid: i32, sig: &str) {
     let ok = Command::new("kill")
         .args([sig, "--", &pid.to_string()])
@@ -566,17 +573,16 @@ fn a_saved_dataset_trains_another_run() {
         field(&c, "train_loss"),
         field(&a, "train_loss")
     );
-    let wrong = imitate()
-        .args(["run", "configs/pointmaze-umaze-bc.toml", "--out"])
-        .arg(&out)
-        .args(["--init-from", ckpt.to_str().unwrap()])
-        .output()
-        .unwrap();
-    assert!(!wrong.status.success());
-    assert!(
-        text(&wrong).contains("made for env `reacher`"),
-        "{}",
-        text(&wrong)
+    fails_with(
+        &[
+            "run",
+            "configs/pointmaze-umaze-bc.toml",
+            "--out",
+            out.to_str().unwrap(),
+            "--init-from",
+            ckpt.to_str().unwrap(),
+        ],
+        "made for env `reacher`",
     );
     let _ = std::fs::remove_dir_all(&out);
 }
@@ -624,20 +630,11 @@ fn an_interrupted_run_resumes_where_it_stopped() {
     // The resumed rounds trained on: the policy is as good as an uninterrupted run's
     // (0.96 at 0.02 m with 1000 steps per round).
     assert!(field(&last, "success_rate") >= 0.7, "{last:?}");
-    let done = imitate().args(["resume"]).arg(&dir).output().unwrap();
-    assert!(!done.status.success());
-    assert!(text(&done).contains("nothing to resume"), "{}", text(&done));
+    fails_with(&["resume", dir.to_str().unwrap()], "nothing to resume");
     // A learner started by hand on a directory with rounds refuses unless told to resume.
-    let by_hand = imitate()
-        .args(["learner", "--run"])
-        .arg(&dir)
-        .output()
-        .unwrap();
-    assert!(!by_hand.status.success());
-    assert!(
-        text(&by_hand).contains("imitate resume"),
-        "{}",
-        text(&by_hand)
+    fails_with(
+        &["learner", "--run", dir.to_str().unwrap()],
+        "imitate resume",
     );
     let cleaned = imitate()
         .args(["clean", "--run"])
