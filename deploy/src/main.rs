@@ -29,6 +29,10 @@ const EXAMPLES: &str = "Examples:
   imitate run configs/reacher-bc.toml --name bc-baseline --out runs
   imitate eval runs/bc-baseline/policy.safetensors --episodes 100
   imitate eval --expert pointmaze-medium                # the oracle's own figures
+  imitate eval runs/bc-baseline/policy.safetensors --trace steps.csv
+  imitate run configs/pointmaze-fork-diffusion-bc.toml --dataset runs/pointmaze-fork-gaussian-bc
+  imitate run configs/reacher-dagger.toml --init-from runs/bc-baseline/policy.safetensors
+  imitate resume runs/reacher-dagger                    # after Ctrl-C or a crash
   imitate envs
 
 Logs of every role go to <run dir>/logs/<role>.log (level from RUST_LOG, default info).";
