@@ -270,9 +270,19 @@ fn inference_latency_us(calls: usize, hidden: Vec<usize>) -> anyhow::Result<f64>
 }
 
 fn inference_latency_of(meta: PolicyMeta, calls: usize, mode: ActMode) -> anyhow::Result<f64> {
+    batch_latency_of(meta, 1, calls, mode)
+}
+
+/// Median microseconds of one inference call on `rows` observations at once.
+fn batch_latency_of(
+    meta: PolicyMeta,
+    rows: usize,
+    calls: usize,
+    mode: ActMode,
+) -> anyhow::Result<f64> {
     let mut p = Trainer::new(meta, -0.5, 1e-3, 1)?.export(1, 0)?;
-    let obs = [0.1f32; 11];
-    let mut act = [0.0f32; 2];
+    let obs: Vec<f32> = (0..rows * 11).map(|i| (i % 7) as f32 * 0.1).collect();
+    let mut act = vec![0.0f32; rows * 2];
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut times = Vec::with_capacity(calls);
     for _ in 0..calls {
@@ -741,6 +751,23 @@ pub fn run(which: &str, settings: &Settings) -> anyhow::Result<Vec<Figure>> {
             )
             .against(31.0, "PyTorch, one thread (quoted)", 31.0 / lat)
             .goal("<= 10 us", lat <= 10.0),
+        );
+        let batch = repeat(r, || {
+            batch_latency_of(
+                bench_meta(vec![256, 256]),
+                8,
+                calls / 4,
+                ActMode::Deterministic,
+            )
+        })?;
+        figs.push(
+            Figure::new(
+                "env",
+                "policy inference per row, batch 8 (an actor's K), 11-256-256-2",
+                "us",
+                batch / 8.0,
+            )
+            .against(lat, "batch 1 above", lat / (batch / 8.0)),
         );
     }
     if want("learner") {

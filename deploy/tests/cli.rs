@@ -18,8 +18,19 @@ fn help_explains_every_command() {
     let (ok, text) = imitate(&["--help"]);
     assert!(ok, "{text}");
     for cmd in [
-        "run", "resume", "eval", "envs", "bench", "prepare", "clean", "learner", "expert",
-        "actor", "--dataset", "--init-from", "--trace",
+        "run",
+        "resume",
+        "eval",
+        "envs",
+        "bench",
+        "prepare",
+        "clean",
+        "learner",
+        "expert",
+        "actor",
+        "--dataset",
+        "--init-from",
+        "--trace",
     ] {
         assert!(text.contains(cmd), "--help does not mention {cmd}:\n{text}");
     }

@@ -521,3 +521,41 @@ fn set_weights_from_takes_a_checkpoint_without_making_it_the_start() {
     );
     assert!(t.set_weights_from(&other).is_err());
 }
+
+/// A row's action does not depend on the batch it is computed in (what keeps runs
+/// identical for any actor count and envs per actor): the same bits alone and in batches
+/// of every size, for layer widths below, at and off multiples of 8. (A kernel that reads
+/// each weight row once for four rows was tried, summing each row in the same order; on
+/// this machine it was 2x slower per row, so inference stays one row at a time.)
+#[test]
+fn batched_inference_is_bit_identical_to_one_row_at_a_time() {
+    let m = PolicyMeta {
+        hidden: vec![13, 16, 9],
+        ..meta(PolicyKind::Gaussian)
+    };
+    let (obs, act) = dataset(64);
+    let mut t = Trainer::new(m, -0.5, 3e-3, 2).unwrap();
+    t.set_normaliser(Normaliser::fit(&obs, 3));
+    let (o, a) = t.prepare(&obs, &act);
+    t.train(&o, &a, 20, 16).unwrap();
+    let mut p = t.export(1, 0).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut alone = vec![0.0f32; 2 * 11];
+    for r in 0..11 {
+        p.act(
+            &obs[r * 3..(r + 1) * 3],
+            &mut alone[r * 2..(r + 1) * 2],
+            ActMode::Deterministic,
+            &mut rng,
+        );
+    }
+    for n in 1..=11 {
+        let mut batch = vec![0.0f32; 2 * n];
+        p.act(&obs[..n * 3], &mut batch, ActMode::Deterministic, &mut rng);
+        let same = batch
+            .iter()
+            .zip(&alone)
+            .all(|(x, y)| x.to_bits() == y.to_bits());
+        assert!(same, "batch of {n}: {batch:?} vs {:?}", &alone[..2 * n]);
+    }
+}
