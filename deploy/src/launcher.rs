@@ -103,7 +103,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
 
 /// `imitate resume DIR`: starts every role again on an interrupted run directory, under a
 /// fresh namespace; the learner goes on after the last round in log.csv.
-pub fn resume(dir: &Path) -> anyhow::Result<ExitCode> {
+pub fn resume(dir: &Path, actors: Option<usize>) -> anyhow::Result<ExitCode> {
     let mut run = RunDir::open(dir)?;
     // Taken before the liveness check, so a second `resume` of the same run waits for
     // nothing and is refused at once.
@@ -125,6 +125,11 @@ pub fn resume(dir: &Path) -> anyhow::Result<ExitCode> {
             "nothing to resume: {} finished all its rounds (0 to {rounds}); start a new run",
             run.path.display()
         );
+    }
+    if let Some(n) = actors {
+        run.config.run.actors = n;
+        run.config.check(&run.path.join("config.toml"))?;
+        run.write_config()?;
     }
     run.namespace.remove_residue();
     run.renew_namespace()?;

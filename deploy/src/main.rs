@@ -77,6 +77,10 @@ enum Command {
     Resume {
         /// The run directory (runs/<name>).
         run: PathBuf,
+        /// Number of actor processes from now on (overrides run.actors in its config.toml;
+        /// the data do not depend on it).
+        #[arg(long)]
+        actors: Option<usize>,
     },
     /// Prepare a run directory without starting anything, for starting roles by hand:
     /// prints the directory; then `imitate learner|expert|actor --run DIR ...`.
@@ -231,7 +235,7 @@ fn main() -> ExitCode {
             ExitCode::SUCCESS
         }),
         Command::Clean { run } => roles::clean(&run),
-        Command::Resume { run } => launcher::resume(&run),
+        Command::Resume { run, actors } => launcher::resume(&run, actors),
         Command::Eval {
             checkpoint,
             expert,
