@@ -180,7 +180,7 @@ fn spawn_role(
     threads: usize,
     inherit_stdout: bool,
 ) -> anyhow::Result<tokio::process::Child> {
-    let stderr_path = run.path.join("logs").join(format!("{name}.stderr"));
+    let stderr_path = run.stderr_path(name);
     // Appended to, so a resumed run keeps what its first processes said.
     let stderr = std::fs::OpenOptions::new()
         .create(true)
@@ -249,8 +249,7 @@ async fn supervise(run: &RunDir, resume: bool) -> anyhow::Result<ExitCode> {
     let (tx, mut rx) = mpsc::unbounded_channel::<(usize, std::io::Result<ExitStatus>)>();
     let mut children: Vec<ChildInfo> = Vec::new();
     for (i, (name, args, threads, stdout)) in roles.iter().enumerate() {
-        let stderr_from = std::fs::metadata(run.path.join("logs").join(format!("{name}.stderr")))
-            .map_or(0, |m| m.len());
+        let stderr_from = std::fs::metadata(run.stderr_path(name)).map_or(0, |m| m.len());
         let mut child = match spawn_role(&exe, run, name, args, *threads, *stdout) {
             Ok(c) => c,
             Err(e) => {
@@ -335,7 +334,7 @@ async fn supervise(run: &RunDir, resume: bool) -> anyhow::Result<ExitCode> {
                 } else if failure.is_none() {
                     let name = &children[i].name;
                     let why = format!("failed ({status})");
-                    let stderr = run.path.join("logs").join(format!("{name}.stderr"));
+                    let stderr = run.stderr_path(name);
                     failure = Some(format!(
                         "{name} {why}; its log: {}\n    {}",
                         run.log_path(name).display(),

@@ -331,7 +331,6 @@ pub fn eval(
 /// (episode, step) to read one.
 struct Trace {
     out: std::io::BufWriter<std::fs::File>,
-    line: String,
 }
 
 impl Trace {
@@ -342,10 +341,7 @@ impl Trace {
         let act = (0..act_dim).map(|i| format!(",act{i}"));
         let header: String = obs.chain(act).collect();
         writeln!(out, "episode,step{header},reward,terminated,truncated")?;
-        Ok(Self {
-            out,
-            line: String::new(),
-        })
+        Ok(Self { out })
     }
 
     fn write(
@@ -353,23 +349,20 @@ impl Trace {
         layout: &imitate_protocol::messages::TransitionLayout,
         rows: &[f32],
     ) -> std::io::Result<()> {
-        use std::fmt::Write as _;
         use std::io::Write;
         for row in rows.chunks_exact(layout.stride()) {
-            self.line.clear();
-            let _ = write!(self.line, "{},{}", layout.episode(row), layout.step(row));
+            write!(self.out, "{},{}", layout.episode(row), layout.step(row))?;
             for v in layout.obs(row).iter().chain(layout.action(row)) {
-                let _ = write!(self.line, ",{v}");
+                write!(self.out, ",{v}")?;
             }
             let flags = layout.flags(row);
-            let _ = write!(
-                self.line,
+            writeln!(
+                self.out,
                 ",{},{},{}",
                 layout.reward(row),
                 (flags & row_flags::TERMINATED != 0) as u8,
                 (flags & row_flags::TRUNCATED != 0) as u8
-            );
-            writeln!(self.out, "{}", self.line)?;
+            )?;
         }
         Ok(())
     }

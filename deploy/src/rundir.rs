@@ -99,16 +99,22 @@ impl RunDir {
     pub fn renew_namespace(&mut self) -> anyhow::Result<()> {
         let namespace = Namespace::fresh();
         let path = self.path.join("namespace");
-        let tmp = self.path.join("namespace.tmp");
-        std::fs::write(&tmp, format!("{}\n", namespace.id()))
-            .and_then(|_| std::fs::rename(&tmp, &path))
-            .with_context(|| format!("cannot write {}", path.display()))?;
+        imitate_policy::checkpoint::write_atomically(
+            &path,
+            format!("{}\n", namespace.id()).as_bytes(),
+        )
+        .with_context(|| format!("cannot write {}", path.display()))?;
         self.namespace = namespace;
         Ok(())
     }
 
     pub fn log_path(&self, role: &str) -> PathBuf {
         self.path.join("logs").join(format!("{role}.log"))
+    }
+
+    /// Where the launcher sends a role's stderr (appended to across resumes).
+    pub fn stderr_path(&self, role: &str) -> PathBuf {
+        self.path.join("logs").join(format!("{role}.stderr"))
     }
 }
 

@@ -196,11 +196,24 @@ pub struct PointMaze {
     goal: [f32; 2],
     steps: u32,
     clipped: [f32; 2],
+    /// For a layout with a divider: its top row and its first and last columns (the
+    /// cells above them, between the routes, are what `blocked` means there).
+    between: Option<(usize, usize, usize)>,
 }
 
 impl PointMaze {
     pub fn new(layout: &'static Layout, dense: bool) -> Self {
+        let d = layout.divider;
+        let between = match (
+            d.iter().map(|c| c.0).min(),
+            d.iter().map(|c| c.1).min(),
+            d.iter().map(|c| c.1).max(),
+        ) {
+            (Some(top), Some(left), Some(right)) => Some((top, left, right)),
+            _ => None,
+        };
         Self {
+            between,
             spec: layout.spec(dense),
             layout,
             dense,
@@ -264,17 +277,11 @@ impl PointMaze {
     }
 
     fn blocked(&self, x: f32, y: f32) -> bool {
-        let near = |cell| self.layout.distance_to_cell(x, y, cell) < BALL_RADIUS + 0.02;
-        let d = self.layout.divider;
-        if let (Some(top), Some(left), Some(right)) = (
-            d.iter().map(|c| c.0).min(),
-            d.iter().map(|c| c.1).min(),
-            d.iter().map(|c| c.1).max(),
-        ) {
-            let (r, c) = self.layout.cell_of(x, y);
+        let (r, c) = self.layout.cell_of(x, y);
+        if let Some((top, left, right)) = self.between {
             return r < top && (left..=right).contains(&c);
         }
-        let (r, c) = self.layout.cell_of(x, y);
+        let near = |cell| self.layout.distance_to_cell(x, y, cell) < BALL_RADIUS + 0.02;
         (r.saturating_sub(1)..=(r + 1).min(self.layout.height() - 1))
             .flat_map(|rr| {
                 (c.saturating_sub(1)..=(c + 1).min(self.layout.width() - 1)).map(move |cc| (rr, cc))

@@ -102,19 +102,16 @@ impl RunLog {
         self.out.flush()
     }
 
-    /// Reopens the `log.csv` of an interrupted run for appending: reads its rounds (for
-    /// the curve and for resuming) and keeps them. A torn last line (a crash while
-    /// writing it) is dropped from the file.
-    pub fn reopen(path: &Path) -> std::io::Result<Self> {
-        let records = read(path)?;
+    /// Reopens the `log.csv` of an interrupted run for appending, with `records`, its
+    /// rounds as [`read`] gave them: the file is rewritten with exactly those (a torn last
+    /// line is gone) and they are kept for the curve.
+    pub fn reopen(path: &Path, records: Vec<RoundRecord>) -> std::io::Result<Self> {
         let mut text = format!("{HEADER}\n");
         for r in &records {
             text.push_str(&r.csv());
             text.push('\n');
         }
-        let tmp = path.with_extension("csv.tmp");
-        std::fs::write(&tmp, text)?;
-        std::fs::rename(&tmp, path)?;
+        imitate_policy::checkpoint::write_atomically(path, text.as_bytes())?;
         let out = BufWriter::new(std::fs::OpenOptions::new().append(true).open(path)?);
         Ok(Self { out, records })
     }
@@ -227,7 +224,7 @@ mod tests {
     use super::*;
 
     /// What `append` writes, `read` gives back (to the printed precision), and a torn last
-    /// line is dropped by `reopen`.
+    /// line is left out by `read` and dropped from the file by `reopen`.
     #[test]
     fn the_log_reads_back_and_survives_a_torn_line() {
         let dir = std::env::temp_dir().join(format!("imitate-log-{}", std::process::id()));
@@ -252,7 +249,7 @@ mod tests {
         let whole = text.clone();
         text.push_str("3,0.000,400,1.2");
         std::fs::write(&path, &text).unwrap();
-        let log = RunLog::reopen(&path).unwrap();
+        let log = RunLog::reopen(&path, read(&path).unwrap()).unwrap();
         let back = log.records();
         assert_eq!(back.len(), 3);
         assert_eq!(

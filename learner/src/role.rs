@@ -56,15 +56,6 @@ pub enum LearnerError {
         rounds: u32,
         dir: std::path::PathBuf,
     },
-    #[error(
-        "learner: cannot resume: the dataset holds {rows} rows up to round {round}, log.csv \
-         says {logged}"
-    )]
-    ResumeMismatch {
-        rows: usize,
-        logged: usize,
-        round: u32,
-    },
     #[error("learner: stopped by a signal during round {round} ({stage})")]
     Stopped { round: u32, stage: &'static str },
     #[error(
@@ -393,6 +384,7 @@ pub fn run(
     })?;
     let rounds = config.algorithm.dagger_rounds();
     let mut data = Dataset::new(spec.obs_dim, spec.act_dim);
+    let dataset_dir = run_dir.join("dataset");
     let mut resumed_from = None;
     if let Some(last) = previous.last().copied() {
         if !resume {
@@ -428,7 +420,6 @@ pub fn run(
             });
         }
         trainer.set_weights_from(&policy)?;
-        let dataset_dir = run_dir.join("dataset");
         for (round, rows) in shards::load_rounds(&dataset_dir, spec.id, spec.obs_dim, spec.act_dim)?
         {
             if round <= last.round {
@@ -436,19 +427,22 @@ pub fn run(
             }
         }
         if data.len() != last.samples {
-            return Err(LearnerError::ResumeMismatch {
-                rows: data.len(),
-                logged: last.samples,
-                round: last.round,
+            return Err(LearnerError::Resume {
+                message: format!(
+                    "the dataset holds {} rows up to round {}, log.csv says {}",
+                    data.len(),
+                    last.round,
+                    last.samples
+                ),
             });
         }
         resumed_from = Some(last);
     }
     let (mut log, mut shards) = match resumed_from {
         Some(last) => (
-            RunLog::reopen(&log_path).map_err(io("log.csv"))?,
+            RunLog::reopen(&log_path, previous).map_err(io("log.csv"))?,
             ShardWriter::reopen(
-                &run_dir.join("dataset"),
+                &dataset_dir,
                 spec.id,
                 spec.obs_dim,
                 spec.act_dim,
@@ -457,12 +451,7 @@ pub fn run(
         ),
         None => (
             RunLog::create(&log_path).map_err(io("log.csv"))?,
-            ShardWriter::create(
-                &run_dir.join("dataset"),
-                spec.id,
-                spec.obs_dim,
-                spec.act_dim,
-            )?,
+            ShardWriter::create(&dataset_dir, spec.id, spec.obs_dim, spec.act_dim)?,
         ),
     };
     let curve_title = format!(

@@ -11,8 +11,9 @@
 //! names shards that are complete: a crash never leaves a torn shard in the dataset.
 
 use std::collections::HashMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
+
+use imitate_policy::checkpoint::write_atomically;
 
 use safetensors::tensor::{Dtype, TensorView};
 use safetensors::{SafeTensors, serialize};
@@ -209,22 +210,8 @@ impl ShardWriter {
     }
 }
 
-/// Writes `bytes` to `path` through a temporary file: written, fsynced, renamed, and the
-/// folder fsynced, so `path` is either the old file or the whole new one.
 fn write_durably(path: &Path, bytes: &[u8]) -> Result<(), ShardError> {
-    let tmp = path.with_extension("tmp");
-    let mut f = std::fs::File::create(&tmp).map_err(io(&tmp))?;
-    f.write_all(bytes).map_err(io(&tmp))?;
-    f.sync_all().map_err(io(&tmp))?;
-    drop(f);
-    std::fs::rename(&tmp, path).map_err(io(path))?;
-    if let Some(dir) = path.parent()
-        && let Ok(d) = std::fs::File::open(dir)
-    {
-        // Makes the rename itself durable; not every filesystem allows it on a folder.
-        let _ = d.sync_all();
-    }
-    Ok(())
+    write_atomically(path, bytes).map_err(io(path))
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ShardError + '_ {

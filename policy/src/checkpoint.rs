@@ -329,7 +329,9 @@ pub fn read_meta(bytes: &[u8]) -> Result<PolicyMeta, CheckpointError> {
     Ok(meta)
 }
 
-/// Writes `bytes` to `path` so that readers see the old file or the whole new one.
+/// Writes `bytes` to `path` so that readers see the old file or the whole new one: a
+/// temporary file (`path` with extension `tmp`), fsynced, renamed, and the folder fsynced
+/// so the rename itself survives a crash. Every durable file of a run is written this way.
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let tmp = path.with_extension("tmp");
     {
@@ -337,5 +339,12 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
         f.write_all(bytes)?;
         f.sync_all()?;
     }
-    std::fs::rename(&tmp, path)
+    std::fs::rename(&tmp, path)?;
+    if let Some(dir) = path.parent()
+        && let Ok(d) = std::fs::File::open(dir)
+    {
+        // Not every filesystem allows fsync on a folder; the rename is done either way.
+        let _ = d.sync_all();
+    }
+    Ok(())
 }

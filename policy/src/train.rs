@@ -173,20 +173,8 @@ impl Trainer {
         seed: u64,
         kind: TrainBackend,
     ) -> Result<Self, TrainError> {
-        let differences = meta.architecture_differences(&policy.meta);
-        if !differences.is_empty() {
-            return Err(TrainError::Incompatible(differences.join("; ")));
-        }
         let mut t = Self::with_backend(meta, -0.5, lr, seed, kind)?;
-        t.backend = make_backend(
-            &t.meta,
-            t.init_log_std,
-            lr,
-            kind,
-            Init::From(&policy),
-            &t.device,
-        )?;
-        t.normaliser = policy.normaliser.clone();
+        t.set_weights_from(&policy)?;
         t.init = Some(policy);
         Ok(t)
     }

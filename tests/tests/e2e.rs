@@ -270,6 +270,13 @@ fn interrupt_run(config: &str, name: &str, out: &Path, after: &str) {
     assert_eq!(status.code(), Some(130), "{status}");
 }
 
+/// `imitate run CONFIG --out OUT EXTRA...` to the end; it must succeed.
+fn run_ok(config: &str, out: &Path, extra: &[&str]) -> Output {
+    let o = run(config, out, extra).wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    o
+}
+
 /// `imitate ARGS` fails, and says `needle`.
 fn fails_with(args: &[&str], needle: &str) {
     let out = imitate().args(args).output().unwrap();
@@ -511,19 +518,14 @@ fn every_env_runs_end_to_end() {
 #[test]
 fn a_saved_dataset_trains_another_run() {
     let out = scratch("dataset");
-    let first = run("tests/configs/e2e-bc.toml", &out, &["--name", "first"])
-        .wait_with_output()
-        .unwrap();
-    assert!(first.status.success(), "{}", text(&first));
+    let bc = "tests/configs/e2e-bc.toml";
+    run_ok(bc, &out, &["--name", "first"]);
     let src = out.join("first");
-    let again = run(
-        "tests/configs/e2e-bc.toml",
+    run_ok(
+        bc,
         &out,
         &["--name", "again", "--dataset", src.to_str().unwrap()],
-    )
-    .wait_with_output()
-    .unwrap();
-    assert!(again.status.success(), "{}", text(&again));
+    );
     let dst = out.join("again");
     let (a, b) = (last_log_row(&src), last_log_row(&dst));
     assert_eq!(field(&b, "rows_produced"), 0.0);
@@ -542,29 +544,25 @@ fn a_saved_dataset_trains_another_run() {
         "same rows, config and seed, different policy"
     );
     // A dataset from another env is refused before anything starts.
-    let wrong = imitate()
-        .args(["run", "configs/pointmaze-umaze-bc.toml", "--out"])
-        .arg(&out)
-        .args(["--dataset", src.to_str().unwrap()])
-        .output()
-        .unwrap();
-    assert!(!wrong.status.success());
-    let t = text(&wrong);
-    assert!(
-        t.contains("recorded on reacher") && t.contains("pointmaze-umaze"),
-        "{t}"
+    fails_with(
+        &[
+            "run",
+            "configs/pointmaze-umaze-bc.toml",
+            "--out",
+            out.to_str().unwrap(),
+            "--dataset",
+            src.to_str().unwrap(),
+        ],
+        "recorded on reacher (obs 10, act 2); this run is pointmaze-umaze",
     );
-    // --init-from: training continues from the first run's policy, so round 0 starts at
-    // (and ends below) the loss the first run ended with.
+    // --init-from: training continues from the first run's policy, so it ends below the
+    // loss the first run ended with.
     let ckpt = src.join("policy.safetensors");
-    let init = run(
-        "tests/configs/e2e-bc.toml",
+    let init = run_ok(
+        bc,
         &out,
         &["--name", "init", "--init-from", ckpt.to_str().unwrap()],
-    )
-    .wait_with_output()
-    .unwrap();
-    assert!(init.status.success(), "{}", text(&init));
+    );
     assert!(text(&init).contains("starting from"), "{}", text(&init));
     let c = last_log_row(&out.join("init"));
     assert!(
