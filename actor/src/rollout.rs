@@ -2,13 +2,12 @@
 //! the expert, and one RNG per episode so results do not depend on slot or process.
 
 use imitate_envs::{EnvError, VecEnv};
-use imitate_expert::{Oracle, episode_key};
-use imitate_policy::{ActMode, Policy};
+use imitate_expert::Oracle;
+use imitate_policy::{ActMode, DiffusionMeta, Policy};
 use imitate_protocol::messages::{TransitionLayout, row_flags};
+use imitate_protocol::seeds::{episode_key, episode_seed};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-
-use imitate_protocol::seeds::episode_seed;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RolloutError {
@@ -36,7 +35,8 @@ pub struct RolloutSettings {
     pub mode: ActMode,
     /// Write transition rows (collection) or only episode records (evaluation).
     pub record_rows: bool,
-    /// The DAgger round, for the expert's per-episode key ([`imitate_expert::episode_key`]).
+    /// The DAgger round, for the expert's per-episode key
+    /// ([`imitate_protocol::seeds::episode_key`]).
     pub round: u32,
 }
 
@@ -75,15 +75,100 @@ pub struct Rollout {
     expert_acted: Vec<bool>,
     slot_episode: Vec<Option<u32>>,
     slot_rng: Vec<ChaCha8Rng>,
-    /// Diffusion policies: each slot's observation history (oldest first), its current
-    /// plan, and how many of the plan's actions were executed / may be.
-    history: Vec<f32>,
-    plan: Vec<f32>,
-    plan_pos: Vec<usize>,
-    plan_len: Vec<usize>,
+    /// Diffusion policies' per-slot observation stacks and plans (kept between runs so
+    /// their buffers are reused).
+    chunks: ChunkPlans,
     policy_rng: ChaCha8Rng,
     /// Rows written since the last flush, `[n * stride]`.
     pub rows: Vec<f32>,
+}
+
+/// A diffusion policy acts on a stack of its last `obs_horizon` observations and executes
+/// `action_horizon` actions of each `pred_horizon`-long plan before planning again. This
+/// holds that state for every slot; an executed expert action interrupts the plan.
+#[derive(Debug, Default)]
+struct ChunkPlans {
+    obs_horizon: usize,
+    pred_horizon: usize,
+    action_horizon: usize,
+    obs_dim: usize,
+    act_dim: usize,
+    /// `[k * obs_horizon * obs_dim]`, each slot's observations oldest first.
+    history: Vec<f32>,
+    /// `[k * pred_horizon * act_dim]`, each slot's current plan.
+    plan: Vec<f32>,
+    /// Actions of the plan executed so far, and how many may be.
+    pos: Vec<usize>,
+    len: Vec<usize>,
+}
+
+impl ChunkPlans {
+    /// Shapes the buffers for `k` slots of a policy with these horizons.
+    fn configure(&mut self, d: &DiffusionMeta, k: usize, obs_dim: usize, act_dim: usize) {
+        self.obs_horizon = d.obs_horizon;
+        self.pred_horizon = d.pred_horizon;
+        self.action_horizon = d.action_horizon;
+        self.obs_dim = obs_dim;
+        self.act_dim = act_dim;
+        self.history.resize(k * d.obs_horizon * obs_dim, 0.0);
+        self.plan.resize(k * d.pred_horizon * act_dim, 0.0);
+        self.pos.resize(k, 0);
+        self.len.resize(k, 0);
+    }
+
+    fn history_mut(&mut self, slot: usize) -> &mut [f32] {
+        let n = self.obs_horizon * self.obs_dim;
+        &mut self.history[slot * n..(slot + 1) * n]
+    }
+
+    /// A new episode: its first observation stands for the history before it.
+    fn start(&mut self, slot: usize, first_obs: &[f32]) {
+        self.len[slot] = 0;
+        for h in self.history_mut(slot).chunks_exact_mut(first_obs.len()) {
+            h.copy_from_slice(first_obs);
+        }
+    }
+
+    /// The expert acted: the next policy action plans afresh.
+    fn interrupt(&mut self, slot: usize) {
+        self.len[slot] = 0;
+    }
+
+    /// The slot's next action: the plan's next one, planning first when it is used up.
+    fn next_action(
+        &mut self,
+        slot: usize,
+        policy: &mut Policy,
+        rng: &mut ChaCha8Rng,
+        out: &mut [f32],
+    ) {
+        let (ho, hp, ad) = (
+            self.obs_horizon * self.obs_dim,
+            self.pred_horizon * self.act_dim,
+            self.act_dim,
+        );
+        if self.pos[slot] >= self.len[slot] {
+            policy.plan(
+                &self.history[slot * ho..(slot + 1) * ho],
+                &mut self.plan[slot * hp..(slot + 1) * hp],
+                rng,
+            );
+            self.pos[slot] = 0;
+            self.len[slot] = self.action_horizon;
+        }
+        let at = slot * hp + self.pos[slot] * ad;
+        out.copy_from_slice(&self.plan[at..at + ad]);
+        self.pos[slot] += 1;
+    }
+
+    /// After a step: the slot's new observation joins its stack.
+    fn observe(&mut self, slot: usize, obs: &[f32]) {
+        let od = self.obs_dim;
+        let h = self.history_mut(slot);
+        h.copy_within(od.., 0);
+        let n = h.len();
+        h[n - od..].copy_from_slice(obs);
+    }
 }
 
 impl Rollout {
@@ -100,10 +185,7 @@ impl Rollout {
             expert_acted: vec![false; k],
             slot_episode: vec![None; k],
             slot_rng: (0..k).map(|_| ChaCha8Rng::seed_from_u64(0)).collect(),
-            history: Vec::new(),
-            plan: Vec::new(),
-            plan_pos: vec![0; k],
-            plan_len: vec![0; k],
+            chunks: ChunkPlans::default(),
             policy_rng: ChaCha8Rng::seed_from_u64(0),
             rows: Vec::new(),
             envs,
@@ -135,15 +217,72 @@ impl Rollout {
         mut on_step: impl FnMut(&mut Vec<f32>) -> bool,
         mut on_episode: impl FnMut(EpisodeRecord),
     ) -> Result<bool, RolloutError> {
-        let spec = self.envs.spec().clone();
-        let (od, ad, k) = (spec.obs_dim, spec.act_dim, self.envs.len());
+        self.check(&settings, policy.as_deref(), expert)?;
+        let (od, ad, k) = (self.layout.obs_dim, self.layout.act_dim, self.envs.len());
+        // Diffusion policies plan chunks from observation stacks (unless only the expert acts).
+        let chunking = policy
+            .as_deref()
+            .and_then(|p| p.meta.diffusion)
+            .filter(|_| settings.beta < 1.0);
+        if let Some(d) = &chunking {
+            self.chunks.configure(d, k, od, ad);
+        }
+        let chunking = chunking.is_some();
+        let mut next = 0;
+        for slot in 0..k {
+            self.start_next(slot, episodes, &mut next, &settings, chunking);
+        }
+        while self.envs.any_running() {
+            self.choose_actions(&settings, policy.as_deref_mut(), expert, chunking);
+            if settings.record_rows {
+                self.prev_obs.copy_from_slice(self.envs.obs());
+            }
+            let error = self.envs.step(&self.actions);
+            let failed = error.map(|(slot, e)| (slot, ErrorKind::of(&e)));
+            if chunking {
+                for slot in (0..k).filter(|&s| self.envs.running(s)) {
+                    self.chunks.observe(slot, self.envs.slot_obs(slot));
+                }
+            }
+            if settings.record_rows {
+                self.write_rows();
+            }
+            // Report every slot whose episode ended (or failed) this step and start its
+            // next episode. The VecEnv returns only the first error of a step; any other
+            // slot that stopped without an end is reported as an env error too.
+            for slot in 0..k {
+                let Some(j) = self.slot_episode[slot] else {
+                    continue;
+                };
+                if self.envs.running(slot) {
+                    continue;
+                }
+                on_episode(self.episode_record(slot, j, failed));
+                self.start_next(slot, episodes, &mut next, &settings, chunking);
+            }
+            if !on_step(&mut self.rows) {
+                return Ok(false);
+            }
+        }
+        Ok(true)
+    }
+
+    /// Refuses settings this rollout cannot run: an expert or a policy that is missing, or
+    /// a policy for other dimensions.
+    fn check(
+        &self,
+        settings: &RolloutSettings,
+        policy: Option<&Policy>,
+        expert: Option<&dyn Oracle>,
+    ) -> Result<(), RolloutError> {
+        let (od, ad) = (self.layout.obs_dim, self.layout.act_dim);
         if settings.beta > 0.0 && expert.is_none() {
             return Err(RolloutError::NoExpert {
                 beta: settings.beta,
             });
         }
         if settings.beta < 1.0 {
-            match &policy {
+            match policy {
                 None => {
                     return Err(RolloutError::NoPolicy {
                         beta: settings.beta,
@@ -160,178 +299,150 @@ impl Rollout {
                 _ => {}
             }
         }
-        let mut next = 0;
-        // Diffusion: observation stacks and action chunks, re-planned every `action_horizon`.
-        let chunking = policy
-            .as_deref()
-            .and_then(|p| {
-                p.meta
-                    .diffusion
-                    .map(|d| (d.obs_horizon, d.pred_horizon, d.action_horizon))
-            })
-            .filter(|_| settings.beta < 1.0);
-        if let Some((ho, hp, _)) = chunking {
-            self.history.resize(k * ho * od, 0.0);
-            self.plan.resize(k * hp * ad, 0.0);
-        }
-        let start = |this: &mut Self, slot: usize, next: &mut usize| {
-            this.plan_len[slot] = 0;
-            if let Some(&j) = episodes.get(*next) {
-                *next += 1;
-                let seed = episode_seed(settings.seed, j);
-                this.envs.reset_slot(slot, seed);
-                this.slot_episode[slot] = Some(j);
-                this.slot_rng[slot] = ChaCha8Rng::seed_from_u64(seed ^ 0xA5A5_5A5A);
-                if let Some((ho, _, _)) = chunking {
-                    // The first observation stands for the history before the episode.
-                    let obs = this.envs.slot_obs(slot).to_vec();
-                    for h in this.history[slot * ho * od..(slot + 1) * ho * od].chunks_exact_mut(od)
-                    {
-                        h.copy_from_slice(&obs);
-                    }
-                }
-            } else {
-                this.slot_episode[slot] = None;
-            }
+        Ok(())
+    }
+
+    /// Starts the next of `episodes` in `slot`, or leaves the slot idle when none is left.
+    fn start_next(
+        &mut self,
+        slot: usize,
+        episodes: &[u32],
+        next: &mut usize,
+        settings: &RolloutSettings,
+        chunking: bool,
+    ) {
+        let Some(&j) = episodes.get(*next) else {
+            self.slot_episode[slot] = None;
+            return;
         };
-        for slot in 0..k {
-            start(self, slot, &mut next);
+        *next += 1;
+        let seed = episode_seed(settings.seed, j);
+        self.envs.reset_slot(slot, seed);
+        self.slot_episode[slot] = Some(j);
+        self.slot_rng[slot] = ChaCha8Rng::seed_from_u64(seed ^ 0xA5A5_5A5A);
+        if chunking {
+            self.chunks.start(slot, self.envs.slot_obs(slot));
         }
-        while self.envs.any_running() {
-            // Policy actions for the whole batch in one call, then per-slot mixing and noise.
-            if settings.beta < 1.0
-                && chunking.is_none()
-                && let Some(p) = policy.as_deref_mut()
-            {
-                p.act(
-                    self.envs.obs(),
-                    &mut self.actions,
-                    ActMode::Deterministic,
-                    &mut self.policy_rng,
-                );
+    }
+
+    /// Writes every running slot's action for this step into `self.actions`: the policy's
+    /// (one batched call, or the slot's plan), or with probability beta the expert's, then
+    /// per-slot exploration noise or sampling, each from the episode's own RNG.
+    fn choose_actions(
+        &mut self,
+        settings: &RolloutSettings,
+        mut policy: Option<&mut Policy>,
+        expert: Option<&dyn Oracle>,
+        chunking: bool,
+    ) {
+        let ad = self.layout.act_dim;
+        if settings.beta < 1.0
+            && !chunking
+            && let Some(p) = policy.as_deref_mut()
+        {
+            p.act(
+                self.envs.obs(),
+                &mut self.actions,
+                ActMode::Deterministic,
+                &mut self.policy_rng,
+            );
+        }
+        for slot in 0..self.envs.len() {
+            if !self.envs.running(slot) {
+                continue;
             }
-            for slot in 0..k {
-                if !self.envs.running(slot) {
-                    continue;
+            let j = self.slot_episode[slot].unwrap_or_default();
+            let rng = &mut self.slot_rng[slot];
+            let use_expert = settings.beta >= 1.0 || rng.random::<f32>() < settings.beta;
+            let row = &mut self.actions[slot * ad..(slot + 1) * ad];
+            if use_expert {
+                if chunking {
+                    self.chunks.interrupt(slot);
                 }
-                let j = self.slot_episode[slot].unwrap_or_default();
-                let rng = &mut self.slot_rng[slot];
-                let use_expert = settings.beta >= 1.0 || rng.random::<f32>() < settings.beta;
-                let row = &mut self.actions[slot * ad..(slot + 1) * ad];
-                if use_expert {
-                    // An executed expert action interrupts the plan.
-                    self.plan_len[slot] = 0;
-                    if let Some(e) = expert {
-                        e.act(
-                            self.envs.slot_obs(slot),
-                            episode_key(settings.round, j),
-                            row,
-                        );
-                    }
-                } else if let (Some((ho, hp, ha)), Some(p)) = (chunking, policy.as_deref_mut()) {
-                    if self.plan_pos[slot] >= self.plan_len[slot] {
-                        p.plan(
-                            &self.history[slot * ho * od..(slot + 1) * ho * od],
-                            &mut self.plan[slot * hp * ad..(slot + 1) * hp * ad],
-                            rng,
-                        );
-                        self.plan_pos[slot] = 0;
-                        self.plan_len[slot] = ha;
-                    }
-                    let at = (slot * hp + self.plan_pos[slot]) * ad;
-                    row.copy_from_slice(&self.plan[at..at + ad]);
-                    self.plan_pos[slot] += 1;
-                } else if settings.mode == ActMode::Sample
-                    && let Some(p) = policy.as_deref_mut()
-                {
-                    if p.samples_per_row() {
-                        // Sequential sampling per dimension, from this episode's own RNG.
-                        p.act(self.envs.slot_obs(slot), row, ActMode::Sample, rng);
-                    } else {
-                        p.add_noise(row, rng);
-                    }
-                }
-                self.expert_acted[slot] = use_expert;
-            }
-            if settings.record_rows {
-                self.prev_obs.copy_from_slice(self.envs.obs());
-            }
-            let error = self.envs.step(&self.actions);
-            let failed = error.map(|(slot, e)| (slot, ErrorKind::of(&e)));
-            if let Some((ho, _, _)) = chunking {
-                for slot in (0..k).filter(|&s| self.envs.running(s)) {
-                    let h = &mut self.history[slot * ho * od..(slot + 1) * ho * od];
-                    h.copy_within(od.., 0);
-                    h[(ho - 1) * od..].copy_from_slice(self.envs.slot_obs(slot));
-                }
-            }
-            if settings.record_rows {
-                let stride = self.layout.stride();
-                for slot in 0..k {
-                    let (Some(out), Some(j)) = (self.envs.outcome(slot), self.slot_episode[slot])
-                    else {
-                        continue;
-                    };
-                    let mut flags = 0;
-                    if out.terminated {
-                        flags |= row_flags::TERMINATED;
-                    }
-                    if out.truncated {
-                        flags |= row_flags::TRUNCATED;
-                    }
-                    if self.expert_acted[slot] {
-                        flags |= row_flags::EXPERT_ACTED;
-                    }
-                    let at = self.rows.len();
-                    self.rows.resize(at + stride, 0.0);
-                    self.layout.write(
-                        &mut self.rows[at..],
-                        &self.prev_obs[slot * od..(slot + 1) * od],
-                        &self.actions[slot * ad..(slot + 1) * ad],
-                        out.reward,
-                        flags,
-                        j,
-                        self.envs.episode_step(slot) - 1,
+                if let Some(e) = expert {
+                    e.act(
+                        self.envs.slot_obs(slot),
+                        episode_key(settings.round, j),
+                        row,
                     );
                 }
-            }
-            // Report every slot whose episode ended (or failed) this step and start its
-            // next episode. The VecEnv returns only the first error of a step; any other
-            // slot that stopped without an end is reported as an env error too.
-            for slot in 0..k {
-                let Some(j) = self.slot_episode[slot] else {
-                    continue;
-                };
-                if self.envs.running(slot) {
-                    continue;
+            } else if let (true, Some(p)) = (chunking, policy.as_deref_mut()) {
+                self.chunks.next_action(slot, p, rng, row);
+            } else if settings.mode == ActMode::Sample
+                && let Some(p) = policy.as_deref_mut()
+            {
+                if p.samples_per_row() {
+                    // Sequential sampling per dimension, from this episode's own RNG.
+                    p.act(self.envs.slot_obs(slot), row, ActMode::Sample, rng);
+                } else {
+                    p.add_noise(row, rng);
                 }
-                let record = match self.envs.episode_end(slot) {
-                    Some(end) => EpisodeRecord {
-                        episode: j,
-                        end,
-                        error: None,
-                    },
-                    None => EpisodeRecord {
-                        episode: j,
-                        end: imitate_envs::EpisodeEnd {
-                            length: self.envs.episode_step(slot),
-                            final_distance: f32::NAN,
-                            ..Default::default()
-                        },
-                        error: Some(match failed {
-                            Some((s, kind)) if s == slot => kind,
-                            _ => ErrorKind::Other,
-                        }),
-                    },
-                };
-                on_episode(record);
-                start(self, slot, &mut next);
             }
-            if !on_step(&mut self.rows) {
-                return Ok(false);
-            }
+            self.expert_acted[slot] = use_expert;
         }
-        Ok(true)
+    }
+
+    /// Appends a transition row for every slot that stepped.
+    fn write_rows(&mut self) {
+        let (od, ad, stride) = (
+            self.layout.obs_dim,
+            self.layout.act_dim,
+            self.layout.stride(),
+        );
+        for slot in 0..self.envs.len() {
+            let (Some(out), Some(j)) = (self.envs.outcome(slot), self.slot_episode[slot]) else {
+                continue;
+            };
+            let mut flags = 0;
+            if out.terminated {
+                flags |= row_flags::TERMINATED;
+            }
+            if out.truncated {
+                flags |= row_flags::TRUNCATED;
+            }
+            if self.expert_acted[slot] {
+                flags |= row_flags::EXPERT_ACTED;
+            }
+            let at = self.rows.len();
+            self.rows.resize(at + stride, 0.0);
+            self.layout.write(
+                &mut self.rows[at..],
+                &self.prev_obs[slot * od..(slot + 1) * od],
+                &self.actions[slot * ad..(slot + 1) * ad],
+                out.reward,
+                flags,
+                j,
+                self.envs.episode_step(slot) - 1,
+            );
+        }
+    }
+
+    /// How episode `j` in `slot` ended: its end, or the error that stopped it.
+    fn episode_record(
+        &self,
+        slot: usize,
+        j: u32,
+        failed: Option<(usize, ErrorKind)>,
+    ) -> EpisodeRecord {
+        match self.envs.episode_end(slot) {
+            Some(end) => EpisodeRecord {
+                episode: j,
+                end,
+                error: None,
+            },
+            None => EpisodeRecord {
+                episode: j,
+                end: imitate_envs::EpisodeEnd {
+                    length: self.envs.episode_step(slot),
+                    final_distance: f32::NAN,
+                    ..Default::default()
+                },
+                error: Some(match failed {
+                    Some((s, kind)) if s == slot => kind,
+                    _ => ErrorKind::Other,
+                }),
+            },
+        }
     }
 }
 

@@ -1,10 +1,11 @@
-//! `imitate run`: prepare the run directory, start every role as a child process,
-//! supervise them, shut down on completion, failure, Ctrl-C or SIGTERM, and sweep the
-//! run's shared-memory namespace.
+//! `imitate run`: prepare the run directory, start every role as a child process (or,
+//! with `--in-process`, as a thread of this one), supervise them, shut down on
+//! completion, failure, Ctrl-C or SIGTERM, and sweep the run's shared-memory namespace.
 //!
-//! Shutdown is one path: a reason to stop (the learner finished, a role failed, a
-//! signal) sends SIGTERM to every child still running, waits a grace period, then
-//! SIGKILLs stragglers; every child is reaped before the namespace is swept.
+//! Shutdown is one path, [`Supervisor::begin_stop`]: a reason to stop (the learner
+//! finished, a role failed, a signal) sends SIGTERM to every child still running (unless
+//! the learner finished: they exit on its `STOP`), waits a grace period, then SIGKILLs
+//! stragglers; every child is reaped before the namespace is swept.
 
 use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
@@ -17,6 +18,8 @@ use tokio::process::Command;
 use tokio::signal::unix::{SignalKind, signal};
 use tokio::sync::mpsc;
 use tokio::time::{Instant, sleep_until};
+
+use imitate_protocol::Shutdown;
 
 use crate::RunArgs;
 use crate::roles::EXIT_SIGNALLED;
@@ -47,32 +50,14 @@ pub fn prepare(args: &RunArgs) -> anyhow::Result<RunDir> {
     config.check(config_path)?;
     let spec = imitate_envs::spec(&config.env.id)
         .with_context(|| format!("in {}", config_path.display()))?;
+    // Checked before any process starts.
+    imitate_learner::check_inputs(&config, &spec)?;
     if let Some(d) = &config.algorithm.dataset {
-        // Checked before any process starts, and stored absolute so every role finds it.
-        let (_, manifest) = imitate_learner::shards::open(d, spec.id, spec.obs_dim, spec.act_dim)?;
-        if manifest.shards.iter().all(|s| s.rows == 0) {
-            anyhow::bail!(
-                "the dataset in {} holds no rows (its run stopped before round 0 finished)",
-                d.display()
-            );
-        }
+        // Stored absolute, so every role finds it.
         let abs = d
             .canonicalize()
             .with_context(|| format!("cannot resolve the dataset folder {}", d.display()))?;
         config.algorithm.dataset = Some(abs);
-    }
-    if let Some(c) = &config.train.init_from {
-        let p = imitate_policy::Policy::load(c, Some(spec.id))
-            .with_context(|| format!("cannot start from {}", c.display()))?;
-        let differences =
-            imitate_learner::role::policy_meta(&config, &spec).architecture_differences(&p.meta);
-        if !differences.is_empty() {
-            anyhow::bail!(
-                "cannot start from {}: it does not fit this run's policy: {}",
-                c.display(),
-                differences.join("; ")
-            );
-        }
     }
     let mut run = RunDir::create(&args.out, config)?;
     if let Some(src) = run.config.train.init_from.clone() {
@@ -87,23 +72,36 @@ pub fn prepare(args: &RunArgs) -> anyhow::Result<RunDir> {
     Ok(run)
 }
 
-pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
+/// How the roles of a run are started: one process each (`ipc` services), or one
+/// thread each in this process (`local` services).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    Processes,
+    InProcess,
+}
+
+pub fn run(args: &RunArgs, mode: Mode) -> anyhow::Result<ExitCode> {
     let run = prepare(args)?;
     let config_path = &args.config;
     println!(
-        "run {} -> {} (namespace {}, {} actor(s))",
+        "run {} -> {} (namespace {}, {} actor(s){})",
         config_path.display(),
         run.path.display(),
         run.namespace.id(),
-        run.config.run.actors
+        run.config.run.actors,
+        if mode == Mode::InProcess {
+            ", in this process"
+        } else {
+            ""
+        }
     );
     let lock = run.lock()?;
-    launch(&run, false, lock)
+    launch(&run, false, mode, lock)
 }
 
 /// `imitate resume DIR`: starts every role again on an interrupted run directory, under a
 /// fresh namespace; the learner goes on after the last round in log.csv.
-pub fn resume(dir: &Path, actors: Option<usize>) -> anyhow::Result<ExitCode> {
+pub fn resume(dir: &Path, actors: Option<usize>, mode: Mode) -> anyhow::Result<ExitCode> {
     let mut run = RunDir::open(dir)?;
     // Taken before the liveness check, so a second `resume` of the same run waits for
     // nothing and is refused at once.
@@ -114,18 +112,10 @@ pub fn resume(dir: &Path, actors: Option<usize>) -> anyhow::Result<ExitCode> {
         "{alive} process(es) of run {} are still alive; stop them before resuming",
         run.namespace.id()
     );
-    let log = run.path.join("log.csv");
-    let done = imitate_learner::log::read(&log)
-        .with_context(|| format!("cannot read {}", log.display()))?;
-    let rounds = run.config.algorithm.dagger_rounds();
-    if let Some(last) = done.last()
-        && last.round >= rounds
-    {
-        anyhow::bail!(
-            "nothing to resume: {} finished all its rounds (0 to {rounds}); start a new run",
-            run.path.display()
-        );
-    }
+    // The learner's own check, before anything starts: a finished run, a torn dataset or
+    // a checkpoint that does not match its log is reported now.
+    let spec = imitate_envs::spec(&run.config.env.id)?;
+    imitate_learner::ResumePoint::load(&run.path, &run.config, &spec)?;
     if let Some(n) = actors {
         run.config.run.actors = n;
         run.config.check(&run.path.join("config.toml"))?;
@@ -139,18 +129,28 @@ pub fn resume(dir: &Path, actors: Option<usize>) -> anyhow::Result<ExitCode> {
         run.namespace.id(),
         run.config.run.actors
     );
-    launch(&run, true, lock)
+    launch(&run, true, mode, lock)
 }
 
-/// Supervises every role of a prepared run directory (the learner told to `resume` or
-/// not), then sweeps its namespace. Holds the directory's lock throughout, so two
-/// launchers never drive one run.
-fn launch(run: &RunDir, resume: bool, _lock: std::fs::File) -> anyhow::Result<ExitCode> {
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .context("cannot start the async runtime")?;
-    let outcome = rt.block_on(supervise(run, resume));
+/// Runs every role of a prepared run directory (the learner told to `resume` or not),
+/// then sweeps its namespace. Holds the directory's lock throughout, so two launchers
+/// never drive one run.
+fn launch(
+    run: &RunDir,
+    resume: bool,
+    mode: Mode,
+    _lock: std::fs::File,
+) -> anyhow::Result<ExitCode> {
+    let outcome = match mode {
+        Mode::Processes => {
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .context("cannot start the async runtime")?;
+            rt.block_on(supervise(run, resume))
+        }
+        Mode::InProcess => run_in_process(run, resume),
+    };
     // Every child is reaped by now: nothing of the run can be using the namespace.
     let removed = run.namespace.remove_residue();
     let left = run.namespace.residue();
@@ -162,6 +162,36 @@ fn launch(run: &RunDir, resume: bool, _lock: std::fs::File) -> anyhow::Result<Ex
         println!("cleaned {removed} shared-memory files left by stopped processes");
     }
     outcome
+}
+
+/// Every role on a thread of this process; Ctrl-C or SIGTERM stops them all. Reports the
+/// learner's result, or the first role that failed.
+fn run_in_process(run: &RunDir, resume: bool) -> anyhow::Result<ExitCode> {
+    crate::roles::init_logging(run, "in-process")?;
+    let spec = imitate_envs::spec(&run.config.env.id)?;
+    let handles = crate::in_process::Handles::shared(Shutdown::on_signals(), run.config.run.actors);
+    let mut progress = crate::roles::print_progress(&spec);
+    let outcome = crate::in_process::run(run, resume, &handles, &mut progress)?;
+    let failures: Vec<String> = std::iter::once(
+        outcome
+            .expert
+            .as_ref()
+            .err()
+            .map(|e| format!("expert: {e}")),
+    )
+    .chain(
+        outcome
+            .actors
+            .iter()
+            .enumerate()
+            .map(|(i, a)| a.as_ref().err().map(|e| format!("actor-{i}: {e}"))),
+    )
+    .flatten()
+    .collect();
+    if !failures.is_empty() {
+        anyhow::bail!("run failed: {}", failures.join("; "));
+    }
+    crate::roles::report_learner(run, &spec, outcome.learner)
 }
 
 struct ChildInfo {
@@ -224,15 +254,154 @@ fn tail(path: &PathBuf, from: u64, lines: usize) -> String {
     all[all.len().saturating_sub(lines)..].join("\n    ")
 }
 
-async fn supervise(run: &RunDir, resume: bool) -> anyhow::Result<ExitCode> {
-    let exe = std::env::current_exe().context("cannot find the imitate executable")?;
-    let threads = run.config.train.threads;
+/// Why the supervisor stops the run.
+enum Stop {
+    /// The learner finished and sent `STOP`: the others exit by themselves.
+    Finished,
+    /// A signal, to this process or to a role (the terminal signals the whole group).
+    Interrupted(String),
+    /// A role failed: the run cannot go on.
+    Failed(String),
+}
+
+/// The launcher's children and the one path by which the run stops.
+struct Supervisor<'a> {
+    run: &'a RunDir,
+    children: Vec<ChildInfo>,
+    learner_done: bool,
+    interrupted: bool,
+    failure: Option<String>,
+    /// When stragglers get SIGKILL.
+    deadline: Option<Instant>,
+    killed: bool,
+    /// SIGINTs this process received itself (a child exiting on the terminal's SIGINT
+    /// first does not count as the first Ctrl-C).
+    ctrl_c: u32,
+}
+
+impl Supervisor<'_> {
+    fn live(&self) -> impl Iterator<Item = &ChildInfo> {
+        self.children.iter().filter(|c| c.status.is_none())
+    }
+
+    fn signal_all(&self, sig: libc::c_int) {
+        for c in self.live() {
+            signal_child(c.pid, sig);
+        }
+    }
+
+    /// The one stop path: records why (the first failure is the one reported), sends
+    /// SIGTERM to every child still running unless the learner finished (they exit on its
+    /// `STOP`), and gives them [`GRACE`] before SIGKILL.
+    fn begin_stop(&mut self, stop: Stop) {
+        match stop {
+            Stop::Finished => self.learner_done = true,
+            Stop::Interrupted(note) => {
+                if !self.interrupted {
+                    eprintln!("{note}");
+                }
+                self.interrupted = true;
+                self.signal_all(libc::SIGTERM);
+            }
+            Stop::Failed(why) => {
+                self.failure.get_or_insert(why);
+                self.signal_all(libc::SIGTERM);
+            }
+        }
+        self.deadline.get_or_insert(Instant::now() + GRACE);
+    }
+
+    /// Child `i` exited with `status`.
+    fn exited(&mut self, i: usize, status: std::io::Result<ExitStatus>) {
+        self.children[i].pid = None;
+        let status = match status {
+            Ok(s) => s,
+            Err(e) => {
+                // Cannot happen for a child we spawned; count it as failed.
+                self.children[i].status = Some(ExitStatus::from_raw(1 << 8));
+                let why = format!("cannot wait for {}: {e}", self.children[i].name);
+                return self.begin_stop(Stop::Failed(why));
+            }
+        };
+        self.children[i].status = Some(status);
+        let name = self.children[i].name.clone();
+        if i == 0 && status.success() {
+            self.begin_stop(Stop::Finished);
+        } else if !self.interrupted
+            && self.failure.is_none()
+            && status.code() == Some(EXIT_SIGNALLED as i32)
+        {
+            // A role stopped on SIGINT/SIGTERM before this process saw its own.
+            self.begin_stop(Stop::Interrupted(format!(
+                "{name} stopped by a signal: stopping every role ..."
+            )));
+        } else if self.interrupted || status.success() {
+            // Expected: stopping on a signal, or leaving after the learner's STOP (roles
+            // exit 0 only then; the learner may still be writing its files).
+        } else if self.failure.is_none() {
+            let why = format!(
+                "{name} failed ({status}); its log: {}\n    {}",
+                self.run.log_path(&name).display(),
+                tail(
+                    &self.run.stderr_path(&name),
+                    self.children[i].stderr_from,
+                    6
+                )
+            );
+            self.begin_stop(Stop::Failed(why));
+        }
+    }
+
+    fn sigint(&mut self) {
+        self.ctrl_c += 1;
+        if self.ctrl_c > 1 {
+            eprintln!("interrupted again: killing every role");
+            self.signal_all(libc::SIGKILL);
+            self.killed = true;
+        } else {
+            // The terminal sent SIGINT to the children too; make sure of it.
+            self.begin_stop(Stop::Interrupted(
+                "interrupted: stopping every role (Ctrl-C again to kill) ...".into(),
+            ));
+        }
+    }
+
+    fn deadline_passed(&mut self) {
+        for c in self.live() {
+            eprintln!("{} did not exit within {:?}: killing it", c.name, GRACE);
+            signal_child(c.pid, libc::SIGKILL);
+        }
+        self.killed = true;
+    }
+
+    /// The run's exit code once every child is reaped.
+    fn outcome(self) -> anyhow::Result<ExitCode> {
+        if let Some(f) = self.failure {
+            eprintln!("run failed: {f}");
+            return Ok(ExitCode::FAILURE);
+        }
+        if self.interrupted {
+            eprintln!(
+                "run stopped; partial results in {}",
+                self.run.path.display()
+            );
+            return Ok(ExitCode::from(EXIT_SIGNALLED));
+        }
+        if !self.learner_done {
+            anyhow::bail!("the learner ended without finishing the run");
+        }
+        Ok(ExitCode::SUCCESS)
+    }
+}
+
+/// The processes of a run: the learner first, then the expert and the actors.
+fn role_commands(run: &RunDir, resume: bool) -> Vec<(String, Vec<String>, usize, bool)> {
     let mut learner = vec!["learner".to_owned()];
     if resume {
         learner.push("--resume".into());
     }
     let mut roles: Vec<(String, Vec<String>, usize, bool)> = vec![
-        ("learner".into(), learner, threads, true),
+        ("learner".into(), learner, run.config.train.threads, true),
         ("expert".into(), vec!["expert".into()], 1, false),
     ];
     for i in 0..run.config.run.actors {
@@ -243,23 +412,35 @@ async fn supervise(run: &RunDir, resume: bool) -> anyhow::Result<ExitCode> {
             false,
         ));
     }
+    roles
+}
+
+async fn supervise(run: &RunDir, resume: bool) -> anyhow::Result<ExitCode> {
+    let exe = std::env::current_exe().context("cannot find the imitate executable")?;
     // Signal streams first: a Ctrl-C while children start must still reach the stop path.
     let mut sigint = signal(SignalKind::interrupt()).context("cannot handle SIGINT")?;
     let mut sigterm = signal(SignalKind::terminate()).context("cannot handle SIGTERM")?;
     let (tx, mut rx) = mpsc::unbounded_channel::<(usize, std::io::Result<ExitStatus>)>();
-    let mut children: Vec<ChildInfo> = Vec::new();
-    for (i, (name, args, threads, stdout)) in roles.iter().enumerate() {
+    let mut sup = Supervisor {
+        run,
+        children: Vec::new(),
+        learner_done: false,
+        interrupted: false,
+        failure: None,
+        deadline: None,
+        killed: false,
+        ctrl_c: 0,
+    };
+    for (i, (name, args, threads, stdout)) in role_commands(run, resume).iter().enumerate() {
         let stderr_from = std::fs::metadata(run.stderr_path(name)).map_or(0, |m| m.len());
         let mut child = match spawn_role(&exe, run, name, args, *threads, *stdout) {
             Ok(c) => c,
             Err(e) => {
-                for c in &children {
-                    signal_child(c.pid, libc::SIGKILL);
-                }
+                sup.signal_all(libc::SIGKILL);
                 return Err(e);
             }
         };
-        children.push(ChildInfo {
+        sup.children.push(ChildInfo {
             name: name.clone(),
             stderr_from,
             pid: child.id(),
@@ -273,117 +454,22 @@ async fn supervise(run: &RunDir, resume: bool) -> anyhow::Result<ExitCode> {
     }
     drop(tx);
 
-    let mut deadline: Option<Instant> = None;
-    let mut killed = false;
-    let mut failure: Option<String> = None;
-    let mut interrupted = false;
-    // SIGINTs this process received itself (a child exiting on the terminal's SIGINT
-    // first does not count as the first Ctrl-C).
-    let mut ctrl_c = 0u32;
-    let mut learner_done = false;
-
-    let stop_all = |children: &[ChildInfo]| {
-        for c in children.iter().filter(|c| c.status.is_none()) {
-            signal_child(c.pid, libc::SIGTERM);
-        }
-    };
-
-    let kill_all = |children: &[ChildInfo]| {
-        for c in children.iter().filter(|c| c.status.is_none()) {
-            signal_child(c.pid, libc::SIGKILL);
-        }
-    };
-
-    while children.iter().any(|c| c.status.is_none()) {
+    while sup.live().next().is_some() {
+        let deadline = sup.deadline;
         tokio::select! {
             // Exits first, so a child that has just been reaped is marked before any
             // signal branch could address its pid.
             biased;
             msg = rx.recv() => {
                 let Some((i, status)) = msg else { break };
-                children[i].pid = None;
-                let status = match status {
-                    Ok(s) => s,
-                    Err(e) => {
-                        // Cannot happen for a child we spawned; count it as failed.
-                        failure.get_or_insert(format!("cannot wait for {}: {e}", children[i].name));
-                        stop_all(&children);
-                        deadline.get_or_insert(Instant::now() + GRACE);
-                        children[i].status = Some(ExitStatus::from_raw(1 << 8));
-                        continue;
-                    }
-                };
-                children[i].status = Some(status);
-                if i == 0 && status.success() {
-                    // The learner sent STOP; the others exit by themselves.
-                    learner_done = true;
-                    deadline.get_or_insert(Instant::now() + GRACE);
-                } else if !interrupted
-                    && failure.is_none()
-                    && status.code() == Some(EXIT_SIGNALLED as i32)
-                {
-                    // A role stopped on SIGINT/SIGTERM before this process saw its own
-                    // (the terminal signals the whole group): the run is being stopped.
-                    interrupted = true;
-                    eprintln!("{} stopped by a signal: stopping every role ...", children[i].name);
-                    stop_all(&children);
-                    deadline.get_or_insert(Instant::now() + GRACE);
-                } else if interrupted || status.success() {
-                    // Expected: stopping on a signal, or leaving after the learner's STOP
-                    // (roles exit 0 only then; the learner may still be writing its files).
-                } else if failure.is_none() {
-                    let name = &children[i].name;
-                    let why = format!("failed ({status})");
-                    let stderr = run.stderr_path(name);
-                    failure = Some(format!(
-                        "{name} {why}; its log: {}\n    {}",
-                        run.log_path(name).display(),
-                        tail(&stderr, children[i].stderr_from, 6)
-                    ));
-                    stop_all(&children);
-                    deadline.get_or_insert(Instant::now() + GRACE);
-                }
+                sup.exited(i, status);
             }
-            _ = sigint.recv() => {
-                ctrl_c += 1;
-                if ctrl_c > 1 {
-                    eprintln!("interrupted again: killing every role");
-                    kill_all(&children);
-                    killed = true;
-                } else {
-                    // The terminal sent SIGINT to the children too; make sure of it.
-                    interrupted = true;
-                    eprintln!("interrupted: stopping every role (Ctrl-C again to kill) ...");
-                    stop_all(&children);
-                    deadline.get_or_insert(Instant::now() + GRACE);
-                }
-            }
-            _ = sigterm.recv() => {
-                interrupted = true;
-                eprintln!("terminated: stopping every role ...");
-                stop_all(&children);
-                deadline.get_or_insert(Instant::now() + GRACE);
-            }
-            _ = async { sleep_until(deadline.unwrap_or_else(Instant::now)).await }, if deadline.is_some() && !killed => {
-                for c in children.iter().filter(|c| c.status.is_none()) {
-                    eprintln!("{} did not exit within {:?}: killing it", c.name, GRACE);
-                    signal_child(c.pid, libc::SIGKILL);
-                }
-                killed = true;
+            _ = sigint.recv() => sup.sigint(),
+            _ = sigterm.recv() => sup.begin_stop(Stop::Interrupted("terminated: stopping every role ...".into())),
+            _ = async { sleep_until(deadline.unwrap_or_else(Instant::now)).await }, if deadline.is_some() && !sup.killed => {
+                sup.deadline_passed();
             }
         }
     }
-
-    if let Some(f) = failure {
-        eprintln!("run failed: {f}");
-        return Ok(ExitCode::FAILURE);
-    }
-    if interrupted {
-        eprintln!("run stopped; partial results in {}", run.path.display());
-        return Ok(ExitCode::from(EXIT_SIGNALLED));
-    }
-    if !learner_done {
-        anyhow::bail!("the learner ended without finishing the run");
-    }
-    Ok(ExitCode::SUCCESS)
+    sup.outcome()
 }

@@ -99,11 +99,8 @@ impl RunDir {
     pub fn renew_namespace(&mut self) -> anyhow::Result<()> {
         let namespace = Namespace::fresh();
         let path = self.path.join("namespace");
-        imitate_policy::checkpoint::write_atomically(
-            &path,
-            format!("{}\n", namespace.id()).as_bytes(),
-        )
-        .with_context(|| format!("cannot write {}", path.display()))?;
+        imitate_durable::write_atomically(&path, format!("{}\n", namespace.id()).as_bytes())
+            .with_context(|| format!("cannot write {}", path.display()))?;
         self.namespace = namespace;
         Ok(())
     }
@@ -118,31 +115,13 @@ impl RunDir {
     }
 }
 
-/// The schema of a config's services.
+/// The schema of a config's services: env, dims and the policy's architecture.
 pub fn schema(config: &Config) -> anyhow::Result<Schema> {
     let spec = imitate_envs::spec(&config.env.id)?;
-    let hidden: Vec<String> = config.policy.hidden.iter().map(|h| h.to_string()).collect();
     Ok(Schema {
         env_id: spec.id.to_owned(),
         obs_dim: spec.obs_dim,
         act_dim: spec.act_dim,
-        policy: format!(
-            "{} {} {}{}",
-            config.policy.kind.as_str(),
-            hidden.join("x"),
-            config.policy.activation.as_str(),
-            match config.policy.kind {
-                imitate_config::PolicyKind::Autoregressive =>
-                    format!(" {} bins", config.policy.bins),
-                imitate_config::PolicyKind::Diffusion => format!(
-                    " obs{} pred{} exec{} T{}",
-                    config.policy.obs_horizon,
-                    config.policy.pred_horizon,
-                    config.policy.action_horizon,
-                    config.policy.diffusion_steps
-                ),
-                _ => String::new(),
-            }
-        ),
+        policy: imitate_learner::policy_meta(config, &spec).architecture(),
     })
 }

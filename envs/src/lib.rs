@@ -44,6 +44,19 @@ pub struct EnvSpec {
     pub reward: &'static str,
     /// One line per observation component.
     pub observation: &'static str,
+    /// What `info.blocked` means in this env, as evaluation reports it.
+    pub blocked: BlockedReport,
+}
+
+/// How evaluation names the episodes that ended blocked (`info.blocked`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BlockedReport {
+    /// What such an episode is called, e.g. `ended between routes`.
+    pub label: &'static str,
+    /// Where the effector is then, e.g. `above the block, in neither route`.
+    pub meaning: &'static str,
+    /// Report the rate even when it is 0: it is the failure this env is built to show.
+    pub always: bool,
 }
 
 /// What one `step` returned besides the observation.

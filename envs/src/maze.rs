@@ -175,6 +175,19 @@ impl Layout {
                 "1 on reaching the goal (distance < 0.45), else 0"
             },
             observation: "ball x, y, ball vx, vy, goal x, goal y",
+            blocked: if self.divider.is_empty() {
+                crate::BlockedReport {
+                    label: "ended blocked",
+                    meaning: "the ball against a wall",
+                    always: false,
+                }
+            } else {
+                crate::BlockedReport {
+                    label: "ended between routes",
+                    meaning: "above the block, in neither route",
+                    always: true,
+                }
+            },
         }
     }
 }

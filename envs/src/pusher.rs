@@ -51,6 +51,11 @@ pub fn spec() -> EnvSpec {
         loose_success_radius: 0.1,
         reward: "-|puck - goal| - 0.1 |pusher - puck| per step",
         observation: "pusher x, y, vx, vy, puck x, y, vx, vy, goal x, goal y",
+        blocked: crate::BlockedReport {
+            label: "ended blocked",
+            meaning: "the puck against a table wall",
+            always: false,
+        },
     }
 }
 

@@ -51,6 +51,11 @@ pub fn spec() -> EnvSpec {
         success_radius: SUCCESS_RADIUS,
         loose_success_radius: 0.1,
         reward: "-|fingertip - target| - |action|^2 per step",
+        blocked: crate::BlockedReport {
+            label: "ended blocked",
+            meaning: "never: the arm has no obstacle",
+            always: false,
+        },
         observation: "cos q1, cos q2, sin q1, sin q2, target x, target y, q1', q2', \
                       fingertip - target (x, y)",
     }

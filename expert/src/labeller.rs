@@ -8,23 +8,24 @@ use std::collections::HashMap;
 use std::time::Duration;
 
 use imitate_protocol::messages::{
-    BatchHeader, LabelledLayout, TransitionLayout, batch_kind, phase,
+    BatchHeader, LabelledLayout, RoundCommand, TransitionLayout, batch_kind, phase,
 };
-use imitate_protocol::{WaitOutcome, Wire, WireError};
+use imitate_protocol::seeds::episode_key;
+use imitate_protocol::{Receiver, Role, Sender, Service, StopCause, WaitOutcome, Wire, WireError};
 use tracing::{info, warn};
 
-use crate::{ExpertError, episode_key, oracle_for};
+use crate::Oracle;
 
 #[derive(Debug, thiserror::Error)]
 pub enum LabellerError {
     #[error(transparent)]
     Wire(#[from] WireError),
     #[error(transparent)]
-    Expert(#[from] ExpertError),
+    Expert(#[from] crate::ExpertError),
 }
 
 /// Row counts of a labeller's life.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct LabellerSummary {
     pub received: u64,
     pub labelled: u64,
@@ -32,87 +33,131 @@ pub struct LabellerSummary {
     pub dropped_non_finite_obs: u64,
     /// Rows whose expert label was not finite.
     pub dropped_non_finite_label: u64,
-    pub stopped_by_signal: bool,
+    /// Why the labeller stopped before the learner's `STOP` (`None`: it was told to).
+    pub stopped: Option<StopCause>,
 }
 
-/// Labels until the learner says stop or a signal arrives.
-pub fn run(
-    wire: &Wire,
-    env_id: &str,
+/// The labeller's ports and what it keeps between batches.
+struct Labeller<'a, S: Service> {
+    wire: &'a Wire<S>,
+    transitions: Receiver<S, [f32], BatchHeader>,
+    control: Receiver<S, RoundCommand, ()>,
+    labelled: Sender<S, [f32], BatchHeader>,
+    relabel: Relabel<'a>,
+    /// Rows dropped per (actor, round) until that actor's end-of-round marker.
+    dropped: HashMap<(u32, u32), u64>,
+    last_seq: u64,
+}
+
+/// Turns transition rows into labelled rows (the oracle, the layouts, scratch buffers).
+struct Relabel<'a> {
+    oracle: &'a dyn Oracle,
+    tl: TransitionLayout,
+    ll: LabelledLayout,
+    out: Vec<f32>,
+    label: Vec<f32>,
+    summary: LabellerSummary,
+}
+
+/// Labels with `oracle` until the learner says stop or the role must stop
+/// ([`imitate_protocol::Shutdown`]); the summary says which.
+pub fn run<S: Service>(
+    wire: &Wire<S>,
+    oracle: &dyn Oracle,
     obs_dim: usize,
     act_dim: usize,
     max_batch_rows: usize,
 ) -> Result<LabellerSummary, LabellerError> {
-    let oracle = oracle_for(env_id)?;
-    let tl = TransitionLayout { obs_dim, act_dim };
     let ll = LabelledLayout { obs_dim, act_dim };
-    let transitions = wire.transitions_receiver()?;
-    let control = wire.control_receiver()?;
-    let labelled = wire.labelled_sender(max_batch_rows * ll.stride())?;
-    let mut out: Vec<f32> = Vec::with_capacity(max_batch_rows * ll.stride());
-    let mut label = vec![0.0f32; act_dim];
-    let mut dropped: HashMap<(u32, u32), u64> = HashMap::new();
-    let mut summary = LabellerSummary::default();
-    let mut last_seq = 0;
-    info!(env = env_id, "labeller ready");
-
-    loop {
-        let mut stop = false;
-        let mut hello = false;
-        control.drain(|c| {
-            if c.seq > last_seq {
-                last_seq = c.seq;
-                stop |= c.phase == phase::STOP;
-                hello |= c.phase == phase::IDLE;
+    let mut l = Labeller {
+        wire,
+        transitions: wire.transitions_receiver()?,
+        control: wire.control_receiver()?,
+        labelled: wire.labelled_sender(max_batch_rows * ll.stride())?,
+        relabel: Relabel {
+            oracle,
+            tl: TransitionLayout { obs_dim, act_dim },
+            ll,
+            out: Vec::with_capacity(max_batch_rows * ll.stride()),
+            label: vec![0.0; act_dim],
+            summary: LabellerSummary::default(),
+        },
+        dropped: HashMap::new(),
+        last_seq: 0,
+    };
+    info!("labeller ready");
+    // Announced at once: a learner waiting for its peers wakes and counts this labeller.
+    let hello = BatchHeader {
+        kind: batch_kind::HELLO,
+        ..Default::default()
+    };
+    l.labelled.send(hello, &[])?;
+    let result = l.serve();
+    let mut summary = l.relabel.summary;
+    match result {
+        Ok(()) => info!(?summary, "stop requested by the learner"),
+        Err(e) => match e.stop_cause() {
+            Some(cause) => {
+                info!(?summary, %cause, "stopping");
+                summary.stopped = Some(cause.clone());
             }
-        })?;
-        if hello {
-            labelled.send(
-                BatchHeader {
+            None => return Err(e.into()),
+        },
+    }
+    Ok(summary)
+}
+
+impl<S: Service> Labeller<'_, S> {
+    /// Until the learner's `STOP` (Ok) or a stop of this role (`WireError::Stopped`).
+    fn serve(&mut self) -> Result<(), WireError> {
+        loop {
+            let (mut stop, mut hello) = (false, false);
+            let last_seq = &mut self.last_seq;
+            self.control.drain(|c| {
+                if c.seq > *last_seq {
+                    *last_seq = c.seq;
+                    stop |= c.phase == phase::STOP;
+                    hello |= c.phase == phase::IDLE;
+                }
+            })?;
+            if hello {
+                // The learner is up: from now on its leaving stops this role too.
+                self.wire.watch(Role::Learner);
+                let header = BatchHeader {
                     kind: batch_kind::HELLO,
                     ..Default::default()
-                },
-                &[],
-            )?;
+                };
+                self.labelled.send(header, &[])?;
+            }
+            let batches = self.relabel_waiting()?;
+            if stop {
+                return Ok(());
+            }
+            if batches == 0 && self.wire.wait(Duration::from_millis(200)) == WaitOutcome::Stop {
+                return Err(self.wire.stopped());
+            }
         }
+    }
+
+    /// Relabels and forwards every batch waiting now; returns how many there were.
+    fn relabel_waiting(&mut self) -> Result<usize, WireError> {
         let mut send_error = None;
-        let batches = transitions.drain(|h, rows| {
+        let batches = self.transitions.drain(|h, rows| {
             if send_error.is_some() {
                 return;
             }
             let result = match h.kind {
                 batch_kind::ROWS => {
-                    out.clear();
-                    for row in rows.chunks_exact(tl.stride()) {
-                        summary.received += 1;
-                        let obs = tl.obs(row);
-                        if !obs.iter().all(|x| x.is_finite()) {
-                            summary.dropped_non_finite_obs += 1;
-                            *dropped.entry((h.actor, h.round)).or_default() += 1;
-                            continue;
-                        }
-                        oracle.act(obs, episode_key(h.round, tl.episode(row)), &mut label);
-                        if !label.iter().all(|x| x.is_finite()) {
-                            summary.dropped_non_finite_label += 1;
-                            *dropped.entry((h.actor, h.round)).or_default() += 1;
-                            continue;
-                        }
-                        let at = out.len();
-                        out.resize(at + ll.stride(), 0.0);
-                        ll.write(&mut out[at..], obs, &label, tl.episode(row), tl.step(row));
+                    let dropped = self.relabel.batch(h.round, rows);
+                    if dropped > 0 {
+                        *self.dropped.entry((h.actor, h.round)).or_default() += dropped;
                     }
-                    let n = out.len() / ll.stride();
-                    summary.labelled += n as u64;
-                    labelled.send(
-                        BatchHeader {
-                            rows: n as u32,
-                            ..*h
-                        },
-                        &out,
-                    )
+                    let out = &self.relabel.out;
+                    let rows = (out.len() / self.relabel.ll.stride()) as u32;
+                    self.labelled.send(BatchHeader { rows, ..*h }, out)
                 }
                 batch_kind::END_OF_ROUND => {
-                    let d = dropped.remove(&(h.actor, h.round)).unwrap_or(0);
+                    let d = self.dropped.remove(&(h.actor, h.round)).unwrap_or(0);
                     if d > 0 {
                         warn!(
                             actor = h.actor,
@@ -121,7 +166,7 @@ pub fn run(
                             "rows dropped"
                         );
                     }
-                    labelled.send(BatchHeader { dropped: d, ..*h }, &[])
+                    self.labelled.send(BatchHeader { dropped: d, ..*h }, &[])
                 }
                 _ => Ok(0),
             };
@@ -129,22 +174,47 @@ pub fn run(
                 send_error = Some(e);
             }
         })?;
-        // A send that failed because a signal arrived is a stop, not an error.
-        let signalled = wire.stop_requested();
-        if let Some(e) = send_error
-            && !signalled
-        {
-            return Err(e.into());
+        match send_error {
+            Some(e) => Err(e),
+            None => Ok(batches),
         }
-        if stop {
-            info!(?summary, "stop requested by the learner");
-            return Ok(summary);
+    }
+}
+
+impl Relabel<'_> {
+    /// Labels the transition rows of one batch of `round` into `self.out`; rows whose
+    /// observation or label is not finite are left out and counted. Returns how many.
+    fn batch(&mut self, round: u32, rows: &[f32]) -> u64 {
+        let (tl, ll) = (self.tl, self.ll);
+        let s = &mut self.summary;
+        self.out.clear();
+        let mut dropped = 0;
+        for row in rows.chunks_exact(tl.stride()) {
+            s.received += 1;
+            let obs = tl.obs(row);
+            if !obs.iter().all(|x| x.is_finite()) {
+                s.dropped_non_finite_obs += 1;
+                dropped += 1;
+                continue;
+            }
+            self.oracle
+                .act(obs, episode_key(round, tl.episode(row)), &mut self.label);
+            if !self.label.iter().all(|x| x.is_finite()) {
+                s.dropped_non_finite_label += 1;
+                dropped += 1;
+                continue;
+            }
+            let at = self.out.len();
+            self.out.resize(at + ll.stride(), 0.0);
+            ll.write(
+                &mut self.out[at..],
+                obs,
+                &self.label,
+                tl.episode(row),
+                tl.step(row),
+            );
         }
-        if signalled || (batches == 0 && wire.wait(Duration::from_millis(200)) == WaitOutcome::Stop)
-        {
-            summary.stopped_by_signal = true;
-            info!(?summary, "stopping on signal");
-            return Ok(summary);
-        }
+        s.labelled += rows.len() as u64 / tl.stride() as u64 - dropped;
+        dropped
     }
 }

@@ -12,19 +12,14 @@ pub mod reacher;
 
 /// An expert that labels observations.
 ///
-/// `episode` identifies the episode the observation belongs to ([`episode_key`]); an
+/// `episode` identifies the episode the observation belongs to
+/// ([`imitate_protocol::seeds::episode_key`]); an
 /// oracle that must make one random choice per episode (the fork maze's route) derives
 /// it from this key, so the actor executing the expert and the labeller relabelling the
 /// same state agree. Oracles without such a choice ignore it.
 pub trait Oracle: Send {
     /// Writes the expert action for `obs` into `action`.
     fn act(&self, obs: &[f32], episode: u64, action: &mut [f32]);
-}
-
-/// The key of episode `episode` of DAgger round `round`, as both actors and labellers
-/// compute it.
-pub fn episode_key(round: u32, episode: u32) -> u64 {
-    ((round as u64) << 32) | episode as u64
 }
 
 #[derive(Debug, thiserror::Error)]

@@ -19,7 +19,7 @@ const GAP: f64 = 60.0;
 /// Writes the curve of `records` to `path` (through a temporary file and a rename, so a
 /// reader never sees half a picture).
 pub fn write(path: &Path, title: &str, records: &[RoundRecord]) -> std::io::Result<()> {
-    imitate_policy::checkpoint::write_atomically(path, render(title, records).as_bytes())
+    imitate_durable::write_atomically(path, render(title, records).as_bytes())
 }
 
 /// The SVG text of the curve.

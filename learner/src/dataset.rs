@@ -52,6 +52,37 @@ impl RoundRows {
     pub fn is_empty(&self) -> bool {
         self.keys.is_empty()
     }
+
+    /// Orders the rows by (episode, step), so what follows does not depend on the order
+    /// in which actors delivered them. Done once per round, when its collection ends.
+    pub fn sort(&mut self) {
+        if self.is_sorted() {
+            return;
+        }
+        let mut order: Vec<usize> = (0..self.keys.len()).collect();
+        order.sort_by_key(|&i| self.keys[i]);
+        let od = self.obs.len() / self.keys.len();
+        let ad = self.actions.len() / self.keys.len();
+        let mut sorted = RoundRows {
+            obs: Vec::with_capacity(self.obs.len()),
+            actions: Vec::with_capacity(self.actions.len()),
+            keys: Vec::with_capacity(self.keys.len()),
+        };
+        for i in order {
+            sorted.push(
+                self.keys[i].0,
+                self.keys[i].1,
+                &self.obs[i * od..(i + 1) * od],
+                &self.actions[i * ad..(i + 1) * ad],
+            );
+        }
+        *self = sorted;
+    }
+
+    /// Whether the rows are in (episode, step) order.
+    pub fn is_sorted(&self) -> bool {
+        self.keys.is_sorted()
+    }
 }
 
 /// Observations and expert actions, row-major, with their episode keys.
@@ -82,20 +113,18 @@ impl Dataset {
         self.keys.is_empty()
     }
 
-    /// Appends one round's rows, sorted by (episode, step) so the dataset does not depend
-    /// on the order in which actors delivered them.
+    /// Appends one round's rows, which must be sorted by (episode, step)
+    /// ([`RoundRows::sort`]), so the dataset does not depend on the order in which actors
+    /// delivered them.
     pub fn append_round(&mut self, round: u32, rows: &RoundRows) {
-        let mut order: Vec<usize> = (0..rows.keys.len()).collect();
-        order.sort_by_key(|&i| rows.keys[i]);
-        let (od, ad) = (self.obs_dim, self.act_dim);
-        self.obs.reserve(order.len() * od);
-        self.actions.reserve(order.len() * ad);
-        for i in order {
-            self.obs.extend_from_slice(&rows.obs[i * od..(i + 1) * od]);
-            self.actions
-                .extend_from_slice(&rows.actions[i * ad..(i + 1) * ad]);
-            self.keys.push((round, rows.keys[i].0));
-        }
+        assert!(
+            rows.is_sorted(),
+            "a round's rows are sorted before they are aggregated"
+        );
+        self.obs.extend_from_slice(&rows.obs);
+        self.actions.extend_from_slice(&rows.actions);
+        self.keys
+            .extend(rows.keys.iter().map(|&(episode, _)| (round, episode)));
     }
 
     /// Splits rows by episode: every `1/fraction`-th episode (by a hash) is held out.
@@ -132,6 +161,9 @@ mod tests {
         rows.push(1, 0, &[10.0], &[0.0]);
         rows.push(0, 1, &[1.0], &[0.0]);
         rows.push(0, 0, &[0.0], &[0.0]);
+        assert!(!rows.is_sorted());
+        rows.sort();
+        assert!(rows.is_sorted());
         d.append_round(0, &rows);
         assert_eq!(d.obs, vec![0.0, 1.0, 10.0]);
         assert_eq!(d.keys, vec![(0, 0), (0, 0), (0, 1)]);
@@ -146,6 +178,7 @@ mod tests {
                 rows.push(e, s, &[e as f32], &[0.0]);
             }
         }
+        rows.sort();
         d.append_round(0, &rows);
         let (train, val) = d.split(0.2);
         assert_eq!(train.len() + val.len(), 1000);

@@ -111,7 +111,7 @@ impl RunLog {
             text.push_str(&r.csv());
             text.push('\n');
         }
-        imitate_policy::checkpoint::write_atomically(path, text.as_bytes())?;
+        imitate_durable::write_atomically(path, text.as_bytes())?;
         let out = BufWriter::new(std::fs::OpenOptions::new().append(true).open(path)?);
         Ok(Self { out, records })
     }
@@ -119,11 +119,6 @@ impl RunLog {
     /// The rounds written so far.
     pub fn records(&self) -> &[RoundRecord] {
         &self.records
-    }
-
-    /// Redraws the learning curve of the rounds so far into `path` (an SVG).
-    pub fn draw_curve(&self, path: &Path, title: &str) -> std::io::Result<()> {
-        crate::curve::write(path, title, &self.records)
     }
 }
 

@@ -6,6 +6,10 @@
 //! labelled. A round's collection is complete when every actor's end-of-round marker has
 //! come through the expert (so every row it sent is stored or counted as dropped) and
 //! every actor has reported it done.
+//!
+//! [`run`] is a short loop over named phases: build the trainer, find the resume point,
+//! open the run's files, connect, then per round [`Dagger::round`]: gather the rows,
+//! aggregate them, train, publish and checkpoint, evaluate, log.
 
 use std::collections::BTreeSet;
 use std::path::Path;
@@ -19,12 +23,15 @@ use imitate_protocol::messages::{
     report_kind,
 };
 use imitate_protocol::seeds::{command_seed, eval_seed, splitmix};
-use imitate_protocol::{Receiver, Sender, WaitOutcome, Wire, WireError};
+use imitate_protocol::{Receiver, Role, Sender, Service, StopCause, WaitOutcome, Wire, WireError};
 use tracing::{info, warn};
 
 use crate::dataset::{Dataset, RoundRows, RowAccounting};
-use crate::log::{RoundRecord, RunLog};
-use crate::shards::{self, ShardError, ShardWriter};
+use crate::inputs::policy_meta;
+use crate::log::RoundRecord;
+use crate::resume::{ResumePoint, refuse_finished_rounds};
+use crate::run_files::RunFiles;
+use crate::shards::{self, ShardError};
 
 #[derive(Debug, thiserror::Error)]
 pub enum LearnerError {
@@ -46,6 +53,9 @@ pub enum LearnerError {
     NothingToTrain { round: u32, rows: usize },
     #[error("learner: dataset: {0}")]
     Dataset(#[from] ShardError),
+    /// A run input (`--dataset`, `--init-from`) that cannot be used.
+    #[error("{message}")]
+    Input { message: String },
     #[error("learner: cannot resume: {message}")]
     Resume { message: String },
     #[error(
@@ -56,8 +66,14 @@ pub enum LearnerError {
         rounds: u32,
         dir: std::path::PathBuf,
     },
-    #[error("learner: stopped by a signal during round {round} ({stage})")]
-    Stopped { round: u32, stage: &'static str },
+    /// The run stopped early: a signal or a request ([`StopCause::Signal`],
+    /// [`StopCause::Requested`]), or a peer that left ([`StopCause::PeerGone`]).
+    #[error("learner: {cause} during round {round} ({stage})")]
+    Stopped {
+        round: u32,
+        stage: &'static str,
+        cause: StopCause,
+    },
     #[error(
         "learner: no {missing} after {seconds} s; is every role running? (see the logs folder)"
     )]
@@ -82,48 +98,134 @@ pub enum Progress<'a> {
 /// How long the learner waits for all roles to connect.
 pub const CONNECT_TIMEOUT: Duration = Duration::from_secs(60);
 
-struct Ports {
-    labelled: Receiver<[f32], BatchHeader>,
-    reports: Receiver<ActorReport, ()>,
-    weights: Sender<[u8], WeightsHeader>,
-    control: Sender<RoundCommand, ()>,
+/// Runs a whole experiment as the learner of `wire`'s run, writing into `run_dir`; with
+/// `resume`, goes on after the last round its log.csv holds (without, a directory that
+/// already holds rounds is refused). Whatever ends the run, the learner's last word to
+/// its peers is `STOP`.
+pub fn run<S: Service>(
+    wire: &Wire<S>,
+    config: &Config,
+    spec: &EnvSpec,
+    run_dir: &Path,
+    resume: bool,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<RunSummary, LearnerError> {
+    let start = Instant::now();
+    let meta = policy_meta(config, spec);
+    let trainer = build_trainer(config, &meta, progress)?;
+    // Everything is checked before any file of the run is rewritten.
+    let resumed = if resume {
+        ResumePoint::load(run_dir, config, spec)?
+    } else {
+        refuse_finished_rounds(run_dir)?;
+        None
+    };
+    let files = RunFiles::open(run_dir, config, spec, resumed.as_ref())?;
+    let probe = trainer.export(0, 0)?.to_safetensors().len();
+    let peers = Peers::open(wire, config, spec, probe)?;
+    progress(Progress::Status(&format!(
+        "learner: {} on {}, {} parameters, waiting for the expert and {} actor(s)",
+        meta.describe(),
+        spec.id,
+        meta.parameter_count(),
+        peers.actors
+    )));
+    let mut dagger = Dagger::new(
+        peers, config, spec, trainer, files, start, resumed, progress,
+    )?;
+    let result = dagger.run_rounds();
+    // Finished or not, every peer is told: nothing waits on a learner that is gone.
+    let rounds = config.algorithm.dagger_rounds();
+    let _ = dagger
+        .peers
+        .command(phase::STOP, rounds, 0.0, 0, dagger.version, 0);
+    result.map_err(|e| dagger.peers.explain(e))?;
+    let rounds = dagger.files.records().to_vec();
+    Ok(RunSummary {
+        final_eval: rounds.last().map(|r| r.eval).unwrap_or_default(),
+        rounds,
+        rows: dagger.peers.rows,
+        wall_seconds: start.elapsed().as_secs_f64(),
+    })
 }
 
-/// The policy metadata a config implies.
-pub fn policy_meta(config: &Config, spec: &EnvSpec) -> PolicyMeta {
-    PolicyMeta {
-        format_version: imitate_policy::FORMAT_VERSION,
-        env_id: spec.id.to_owned(),
-        obs_dim: spec.obs_dim,
-        act_dim: spec.act_dim,
-        kind: config.policy.kind,
-        hidden: config.policy.hidden.clone(),
-        activation: config.policy.activation,
-        min_log_std: config.policy.min_log_std,
-        action_low: spec.action_low.clone(),
-        action_high: spec.action_high.clone(),
-        weights_version: 0,
-        round: 0,
-        bins: match config.policy.kind {
-            imitate_config::PolicyKind::Autoregressive => config.policy.bins,
-            _ => 0,
-        },
-        diffusion: (config.policy.kind == imitate_config::PolicyKind::Diffusion)
-            .then(|| imitate_policy::DiffusionMeta::from_config(&config.policy)),
-    }
+/// The model the run trains: fresh, or from `train.init_from`'s checkpoint.
+fn build_trainer(
+    config: &Config,
+    meta: &PolicyMeta,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<Trainer, LearnerError> {
+    let seed = splitmix(config.run.seed ^ 0x7EA1);
+    let t = &config.train;
+    let mut trainer = match &t.init_from {
+        Some(path) => {
+            let p = Policy::load(path, Some(&meta.env_id))?;
+            progress(Progress::Status(&format!(
+                "learner: starting from {} (weights version {}, round {})",
+                path.display(),
+                p.meta.weights_version,
+                p.meta.round
+            )));
+            Trainer::from_policy(meta.clone(), p, t.lr, seed, t.backend)?
+        }
+        None => Trainer::with_backend(
+            meta.clone(),
+            config.policy.init_log_std,
+            t.lr,
+            seed,
+            t.backend,
+        )?,
+    };
+    trainer.set_ema_decay(config.policy.ema_decay);
+    Ok(trainer)
 }
 
-struct Learner<'a> {
-    wire: &'a Wire,
-    config: &'a Config,
-    spec: EnvSpec,
-    ports: Ports,
+/// The learner's side of the wire: its ports, the commands it has sent, the peers it
+/// waits on, and the row accounting of what arrived.
+struct Peers<'a, S: Service> {
+    wire: &'a Wire<S>,
+    labelled: Receiver<S, [f32], BatchHeader>,
+    reports: Receiver<S, ActorReport, ()>,
+    weights: Sender<S, [u8], WeightsHeader>,
+    control: Sender<S, RoundCommand, ()>,
+    layout: LabelledLayout,
     seq: u64,
     actors: u32,
     rows: RowAccounting,
+    /// Where the run is, for a stop's message.
+    at: (u32, &'static str),
 }
 
-impl Learner<'_> {
+/// Rows of one COLLECT command and the mean return of its episodes.
+struct Collected {
+    rows: RoundRows,
+    rollout_return: f64,
+}
+
+impl<'a, S: Service> Peers<'a, S> {
+    fn open(
+        wire: &'a Wire<S>,
+        config: &Config,
+        spec: &EnvSpec,
+        weights_bytes: usize,
+    ) -> Result<Self, LearnerError> {
+        Ok(Self {
+            labelled: wire.labelled_receiver()?,
+            reports: wire.reports_receiver()?,
+            weights: wire.weights_sender(weights_bytes * 2)?,
+            control: wire.control_sender()?,
+            layout: LabelledLayout {
+                obs_dim: spec.obs_dim,
+                act_dim: spec.act_dim,
+            },
+            wire,
+            seq: 0,
+            actors: config.run.actors as u32,
+            rows: RowAccounting::default(),
+            at: (0, "starting"),
+        })
+    }
+
     fn command(
         &mut self,
         phase: u32,
@@ -134,7 +236,7 @@ impl Learner<'_> {
         seed: u64,
     ) -> Result<u64, WireError> {
         self.seq += 1;
-        self.ports.control.send(RoundCommand {
+        self.control.send(RoundCommand {
             seq: self.seq,
             weights_version: version,
             seed,
@@ -148,43 +250,85 @@ impl Learner<'_> {
         Ok(self.seq)
     }
 
-    /// Sleeps until something arrives; a signal ends the run.
-    fn wait(&self, round: u32, stage: &'static str) -> Result<(), LearnerError> {
+    fn publish(&self, policy: &Policy) -> Result<(), WireError> {
+        let bytes = policy.to_safetensors();
+        let header = WeightsHeader {
+            version: policy.meta.weights_version,
+            round: policy.meta.round,
+            bytes: bytes.len() as u32,
+        };
+        self.weights.send(header, &bytes)?;
+        Ok(())
+    }
+
+    /// The error that says the run stopped here, for `cause`.
+    fn stopped(&self, cause: StopCause) -> LearnerError {
+        LearnerError::Stopped {
+            round: self.at.0,
+            stage: self.at.1,
+            cause,
+        }
+    }
+
+    /// A wire error that only says the role must stop becomes the run's stop.
+    fn explain(&self, e: LearnerError) -> LearnerError {
+        match &e {
+            LearnerError::Wire(w) => match w.stop_cause() {
+                Some(cause) => self.stopped(cause.clone()),
+                None => e,
+            },
+            _ => e,
+        }
+    }
+
+    /// Sleeps until something arrives; a stop of this role (a signal, a watched peer
+    /// gone) ends the run.
+    fn wait(&self) -> Result<(), LearnerError> {
         // Late subscribers get the newest command and weights (history 1) on connect.
-        self.ports.control.update_connections();
-        self.ports.weights.update_connections();
+        self.control.update_connections();
+        self.weights.update_connections();
         match self.wire.wait(Duration::from_millis(200)) {
             WaitOutcome::Stop => {
-                // Tell every peer, in case the signal reached only this process.
-                let _ = self.ports.control.send(RoundCommand {
-                    seq: self.seq + 1,
-                    phase: phase::STOP,
-                    round,
-                    ..Default::default()
-                });
-                Err(LearnerError::Stopped { round, stage })
+                Err(self.stopped(self.wire.shutdown().cause().unwrap_or(StopCause::Requested)))
             }
             _ => Ok(()),
         }
     }
 
-    /// Waits for the labeller's and every actor's hello.
+    /// An actor that says it leaves while the run needs it ends the run (unless this role
+    /// was stopping already: the first cause is the one reported).
+    fn left(&self, r: &ActorReport) -> Result<(), LearnerError> {
+        let shutdown = self.wire.shutdown();
+        shutdown.stop(StopCause::PeerGone(Role::Actor(r.actor).name()));
+        Err(self.stopped(shutdown.cause().unwrap_or(StopCause::Requested)))
+    }
+
+    /// Waits for the labeller's and every actor's hello; from then on each of them is
+    /// watched, so one that leaves ends the run instead of stalling it.
     fn connect(&mut self, progress: &mut dyn FnMut(Progress)) -> Result<(), LearnerError> {
+        self.at = (0, "connecting");
         let start = Instant::now();
         let seq = self.command(phase::IDLE, 0, 0.0, 0, 0, 0)?;
         let mut actors = BTreeSet::new();
         let mut labeller = false;
         let mut last_note = Instant::now();
         loop {
-            self.ports.reports.drain(|r| {
-                if r.kind == report_kind::HELLO && r.seq == seq {
+            self.reports.drain(|r| match r.kind {
+                report_kind::HELLO if r.seq == seq => {
                     actors.insert(r.actor);
                 }
+                report_kind::BYE => {
+                    actors.remove(&r.actor);
+                }
+                _ => {}
             })?;
-            self.ports
-                .labelled
+            self.labelled
                 .drain(|h, _| labeller |= h.kind == batch_kind::HELLO)?;
             if labeller && actors.len() as u32 >= self.actors {
+                self.wire.watch(Role::Labeller);
+                for &a in &actors {
+                    self.wire.watch(Role::Actor(a));
+                }
                 progress(Progress::Status(&format!(
                     "connected: expert and {} actor(s) in {:.2} s",
                     actors.len(),
@@ -207,6 +351,9 @@ impl Learner<'_> {
                     seconds: CONNECT_TIMEOUT.as_secs(),
                 });
             }
+            // A peer that subscribed after the IDLE command was sent gets it now; peers
+            // announce themselves when they start, which wakes this loop.
+            self.control.deliver_history();
             if last_note.elapsed() > Duration::from_secs(5) {
                 last_note = Instant::now();
                 progress(Progress::Status(&format!(
@@ -216,34 +363,34 @@ impl Learner<'_> {
                     self.actors
                 )));
             }
-            // Re-announce so a peer that connected after the first command answers too.
-            self.ports.control.update_connections();
-            self.wait(0, "connecting")?;
+            self.wait()?;
         }
     }
 
-    /// Runs one COLLECT command and returns its rows and the rollout return mean.
+    /// Runs one COLLECT command. Rows must carry the weights version the command named
+    /// (0 where only the expert acts); others are counted as stale and left out.
     fn collect(
         &mut self,
         round: u32,
         beta: f32,
         episodes: u32,
         version: u64,
-    ) -> Result<(RoundRows, f64), LearnerError> {
-        let seed = command_seed(self.config.run.seed, round, phase::COLLECT);
+        run_seed: u64,
+    ) -> Result<Collected, LearnerError> {
+        self.at = (round, "collecting");
+        let seed = command_seed(run_seed, round, phase::COLLECT);
         let seq = self.command(phase::COLLECT, round, beta, episodes, version, seed)?;
-        let layout = LabelledLayout {
-            obs_dim: self.spec.obs_dim,
-            act_dim: self.spec.act_dim,
-        };
+        let stamped = if beta >= 1.0 { 0 } else { version };
+        let layout = self.layout;
         let mut rows = RoundRows::default();
-        let mut ended = BTreeSet::new();
-        let mut done = BTreeSet::new();
+        let (mut ended, mut done) = (BTreeSet::new(), BTreeSet::new());
         let mut returns = Vec::new();
         let mut acc = self.rows;
+        let mut left = None;
         while ended.len() < self.actors as usize || done.len() < self.actors as usize {
-            let n = self.ports.labelled.drain(|h, data| {
-                if h.round != round {
+            let n = self.labelled.drain(|h, data| {
+                if h.round != round || (h.kind == batch_kind::ROWS && h.weights_version != stamped)
+                {
                     acc.dropped_stale += h.rows as u64;
                     return;
                 }
@@ -266,7 +413,10 @@ impl Learner<'_> {
                     _ => {}
                 }
             })?;
-            let m = self.ports.reports.drain(|r| {
+            let m = self.reports.drain(|r| {
+                if r.kind == report_kind::BYE {
+                    left.get_or_insert(r);
+                }
                 if r.seq != seq {
                     return;
                 }
@@ -279,32 +429,49 @@ impl Learner<'_> {
                     _ => {}
                 }
             })?;
+            if let Some(r) = left {
+                self.left(&r)?;
+            }
             if n + m == 0 {
-                self.wait(round, "collecting")?;
+                self.wait()?;
             }
         }
+        rows.sort();
         acc.stored += rows.len() as u64;
         self.rows = acc;
-        let mean = returns.iter().sum::<f64>() / returns.len().max(1) as f64;
-        Ok((rows, mean))
+        Ok(Collected {
+            rollout_return: returns.iter().sum::<f64>() / returns.len().max(1) as f64,
+            rows,
+        })
     }
 
     /// Runs one EVALUATE command with the weights of `version`.
-    fn evaluate(&mut self, round: u32, version: u64) -> Result<EvalSummary, LearnerError> {
-        let episodes = self.config.eval.episodes;
+    fn evaluate(
+        &mut self,
+        round: u32,
+        version: u64,
+        episodes: u32,
+        run_seed: u64,
+        spec: &EnvSpec,
+    ) -> Result<EvalSummary, LearnerError> {
+        self.at = (round, "evaluating");
         let seq = self.command(
             phase::EVALUATE,
             round,
             0.0,
             episodes,
             version,
-            eval_seed(self.config.run.seed),
+            eval_seed(run_seed),
         )?;
         let mut results = Vec::new();
         let mut failed = 0;
         let mut done = BTreeSet::new();
+        let mut left = None;
         while done.len() < self.actors as usize {
-            let m = self.ports.reports.drain(|r| {
+            let m = self.reports.drain(|r| {
+                if r.kind == report_kind::BYE {
+                    left.get_or_insert(r);
+                }
                 if r.seq != seq {
                     return;
                 }
@@ -319,318 +486,241 @@ impl Learner<'_> {
                     _ => {}
                 }
             })?;
+            if let Some(r) = left {
+                self.left(&r)?;
+            }
             // Labelled rows never arrive during evaluation; drain to keep the expert moving.
-            let n = self.ports.labelled.drain(|h, _| {
+            let rows = &mut self.rows;
+            let n = self.labelled.drain(|h, _| {
                 if h.kind == batch_kind::ROWS {
-                    self.rows.dropped_stale += h.rows as u64;
+                    rows.dropped_stale += h.rows as u64;
                 }
             })?;
             if m + n == 0 {
-                self.wait(round, "evaluating")?;
+                self.wait()?;
             }
         }
-        Ok(EvalSummary::new(&self.spec, &results, failed))
+        Ok(EvalSummary::new(spec, &results, failed))
     }
 }
 
-/// Runs a whole experiment as the learner of `wire`'s run, writing into `run_dir`; with
-/// `resume`, goes on after the last round its log.csv holds (without, a directory that
-/// already holds rounds is refused).
-pub fn run(
-    wire: &Wire,
-    config: &Config,
-    spec: &EnvSpec,
-    run_dir: &Path,
-    resume: bool,
-    progress: &mut dyn FnMut(Progress),
-) -> Result<RunSummary, LearnerError> {
-    let start = Instant::now();
-    let meta = policy_meta(config, spec);
-    let seed = splitmix(config.run.seed ^ 0x7EA1);
-    let mut trainer = match &config.train.init_from {
-        Some(path) => {
-            let p = Policy::load(path, Some(spec.id))?;
-            progress(Progress::Status(&format!(
-                "learner: starting from {} (weights version {}, round {})",
-                path.display(),
-                p.meta.weights_version,
-                p.meta.round
-            )));
-            Trainer::from_policy(meta.clone(), p, config.train.lr, seed, config.train.backend)?
+/// A DAgger run in progress: the peers, the model, the dataset and the run's files.
+struct Dagger<'a, 'p, S: Service> {
+    peers: Peers<'a, S>,
+    config: &'a Config,
+    spec: &'a EnvSpec,
+    trainer: Trainer,
+    data: Dataset,
+    files: RunFiles,
+    /// Weights version of the newest policy (0: none trained yet).
+    version: u64,
+    first_round: u32,
+    start: Instant,
+    /// Logged wall time before this process started (a resumed run).
+    wall_before: f64,
+    progress: &'p mut dyn FnMut(Progress),
+}
+
+/// What training after a round gave.
+struct Training {
+    loss: f32,
+    validation_loss: f32,
+    seconds: f64,
+}
+
+impl<'a, 'p, S: Service> Dagger<'a, 'p, S> {
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        peers: Peers<'a, S>,
+        config: &'a Config,
+        spec: &'a EnvSpec,
+        mut trainer: Trainer,
+        files: RunFiles,
+        start: Instant,
+        resumed: Option<ResumePoint>,
+        progress: &'p mut dyn FnMut(Progress),
+    ) -> Result<Self, LearnerError> {
+        if let Some(point) = &resumed {
+            trainer.set_weights_from(&point.policy)?;
         }
-        None => Trainer::with_backend(
-            meta.clone(),
-            config.policy.init_log_std,
-            config.train.lr,
-            seed,
-            config.train.backend,
-        )?,
-    };
-    trainer.set_ema_decay(config.policy.ema_decay);
-    let probe = trainer.export(0, 0)?.to_safetensors();
-    let ports = Ports {
-        labelled: wire.labelled_receiver()?,
-        reports: wire.reports_receiver()?,
-        weights: wire.weights_sender(probe.len() * 2)?,
-        control: wire.control_sender()?,
-    };
-    let io = |what: &'static str| move |source| LearnerError::Io { what, source };
-    // `resume`: go on after the last round in log.csv (the round that was interrupted, if
-    // any, is done again: its rows come from the same seeds). Everything is checked
-    // before any file of the run is rewritten.
-    let log_path = run_dir.join("log.csv");
-    let previous = crate::log::read(&log_path).map_err(|e| LearnerError::Resume {
-        message: e.to_string(),
-    })?;
-    let rounds = config.algorithm.dagger_rounds();
-    let mut data = Dataset::new(spec.obs_dim, spec.act_dim);
-    let dataset_dir = run_dir.join("dataset");
-    let mut resumed_from = None;
-    if let Some(last) = previous.last().copied() {
-        if !resume {
-            return Err(LearnerError::Resume {
-                message: format!(
-                    "{} already holds {} finished round(s); `imitate resume {}` goes on with it",
-                    run_dir.display(),
-                    previous.len(),
-                    run_dir.display()
-                ),
-            });
-        }
-        if last.round >= rounds {
-            return Err(LearnerError::AlreadyFinished {
-                rounds: last.round,
-                dir: run_dir.to_owned(),
-            });
-        }
-        let ckpt = run_dir
-            .join("checkpoints")
-            .join(format!("round-{:03}.safetensors", last.round));
-        let policy = Policy::load(&ckpt, Some(spec.id)).map_err(|e| LearnerError::Resume {
-            message: format!("{}: {e}", ckpt.display()),
-        })?;
-        if policy.meta.weights_version != last.weights_version {
-            return Err(LearnerError::Resume {
-                message: format!(
-                    "{} holds weights version {}, log.csv says {}",
-                    ckpt.display(),
-                    policy.meta.weights_version,
-                    last.weights_version
-                ),
-            });
-        }
-        trainer.set_weights_from(&policy)?;
-        for (round, rows) in shards::load_rounds(&dataset_dir, spec.id, spec.obs_dim, spec.act_dim)?
-        {
-            if round <= last.round {
-                data.append_round(round, &rows);
-            }
-        }
-        if data.len() != last.samples {
-            return Err(LearnerError::Resume {
-                message: format!(
-                    "the dataset holds {} rows up to round {}, log.csv says {}",
-                    data.len(),
-                    last.round,
-                    last.samples
-                ),
-            });
-        }
-        resumed_from = Some(last);
-    }
-    let (mut log, mut shards) = match resumed_from {
-        Some(last) => (
-            RunLog::reopen(&log_path, previous).map_err(io("log.csv"))?,
-            ShardWriter::reopen(
-                &dataset_dir,
-                spec.id,
-                spec.obs_dim,
-                spec.act_dim,
+        let mut d = Self {
+            peers,
+            config,
+            spec,
+            data: Dataset::new(spec.obs_dim, spec.act_dim),
+            files,
+            version: 0,
+            first_round: 0,
+            start,
+            wall_before: 0.0,
+            trainer,
+            progress,
+        };
+        if let Some(point) = resumed {
+            let last = *point.last();
+            d.peers.rows = last.rows;
+            d.version = last.weights_version;
+            d.first_round = last.round + 1;
+            d.wall_before = last.wall_seconds;
+            d.data = point.data;
+            (d.progress)(Progress::Status(&format!(
+                "learner: resuming after round {} ({} rows, weights version {})",
                 last.round,
-            )?,
-        ),
-        None => (
-            RunLog::create(&log_path).map_err(io("log.csv"))?,
-            ShardWriter::create(&dataset_dir, spec.id, spec.obs_dim, spec.act_dim)?,
-        ),
-    };
-    let curve_title = format!(
-        "{}: {} on {}, {} policy",
-        config.run.name,
-        match config.algorithm.kind {
-            imitate_config::AlgorithmKind::Bc => "BC",
-            imitate_config::AlgorithmKind::Dagger => "DAgger",
-        },
-        config.env.id,
-        config.policy.kind.as_str()
-    );
-    std::fs::create_dir_all(run_dir.join("checkpoints")).map_err(io("checkpoints/"))?;
-    let mut l = Learner {
-        wire,
-        config,
-        spec: spec.clone(),
-        ports,
-        seq: 0,
-        actors: config.run.actors as u32,
-        rows: RowAccounting::default(),
-    };
-    progress(Progress::Status(&format!(
-        "learner: {} on {}, {} parameters, waiting for the expert and {} actor(s)",
-        meta.describe(),
-        spec.id,
-        meta.parameter_count(),
-        l.actors
-    )));
-    let mut summary = RunSummary::default();
-    let mut version = 0u64;
-    let mut first_round = 0;
-    let mut wall_before = 0.0;
-    if let Some(last) = resumed_from {
-        l.rows = last.rows;
-        version = last.weights_version;
-        first_round = last.round + 1;
-        wall_before = last.wall_seconds;
-        summary.rounds = log.records().to_vec();
-        progress(Progress::Status(&format!(
-            "learner: resuming after round {} ({} rows, weights version {version})",
-            last.round,
-            data.len()
-        )));
+                d.data.len(),
+                d.version
+            )));
+        }
+        Ok(d)
     }
-    l.connect(progress)?;
-    if first_round > 0 {
-        // Actors acting in the next round need the weights it starts from.
-        let bytes = trainer.export(version, first_round - 1)?.to_safetensors();
-        l.ports.weights.send(
-            WeightsHeader {
-                version,
-                round: first_round - 1,
-                bytes: bytes.len() as u32,
-            },
-            &bytes,
-        )?;
+
+    /// Connects, then runs every round left.
+    fn run_rounds(&mut self) -> Result<(), LearnerError> {
+        self.peers.connect(&mut *self.progress)?;
+        if self.first_round > 0 {
+            // Actors acting in the next round need the weights it starts from.
+            let policy = self.trainer.export(self.version, self.first_round - 1)?;
+            self.peers.publish(&policy)?;
+        }
+        for round in self.first_round..=self.config.algorithm.dagger_rounds() {
+            let rec = self.round(round)?;
+            info!(?rec, "round done");
+            (self.progress)(Progress::Round(&rec));
+        }
+        Ok(())
     }
-    for round in first_round..=rounds {
-        let beta = config.algorithm.beta(round);
-        let episodes = if round == 0 {
-            config.algorithm.expert_episodes
-        } else {
-            config.algorithm.episodes_per_round
-        };
+
+    /// One round: gather its rows, aggregate them, train, publish and checkpoint the new
+    /// weights, evaluate them, and log the round (which completes it).
+    fn round(&mut self, round: u32) -> Result<RoundRecord, LearnerError> {
+        let beta = self.config.algorithm.beta(round);
         let t0 = Instant::now();
-        let (rows, rollout_return) = match (&config.algorithm.dataset, round) {
-            (Some(dir), 0) => {
-                let rows = shards::load(dir, spec.id, spec.obs_dim, spec.act_dim)?;
-                progress(Progress::Status(&format!(
-                    "learner: round 0 trains on {} rows loaded from {}",
-                    rows.len(),
-                    dir.display()
-                )));
-                l.rows.loaded += rows.len() as u64;
-                l.rows.stored += rows.len() as u64;
-                (rows, f64::NAN)
-            }
-            _ => l.collect(round, beta, episodes, version)?,
-        };
+        let collected = self.gather(round, beta)?;
         let collect_seconds = t0.elapsed().as_secs_f64();
-        data.append_round(round, &rows);
-        shards.append(round, &rows)?;
-        if round == 0 && !trainer.initialised_from_checkpoint() {
-            // Fixed after the demonstrations, so warm-started weights keep their meaning
-            // (a checkpoint's weights keep the normaliser they were trained with).
-            trainer.set_normaliser(Normaliser::fit(&data.obs, spec.obs_dim));
-        } else if !config.algorithm.warm_start {
-            trainer.reinitialise()?;
-        }
-
-        let t1 = Instant::now();
-        let (train_set, val_set) = data.split(config.train.validation_fraction);
-        if train_set.is_empty() {
-            return Err(LearnerError::NothingToTrain {
-                round,
-                rows: data.len(),
-            });
-        }
-        let (obs, act) =
-            trainer.prepare_dataset(&train_set.obs, &train_set.actions, &train_set.keys);
-        let mut loss = f32::NAN;
-        let mut trained = 0;
-        let chunk = 100.min(config.train.steps_per_round.max(1));
-        while trained < config.train.steps_per_round {
-            let steps = chunk.min(config.train.steps_per_round - trained);
-            loss = trainer
-                .train(&obs, &act, steps, config.train.batch_size)?
-                .loss;
-            trained += steps;
-            if wire.stop_requested() {
-                let _ = l.command(phase::STOP, round, 0.0, 0, version, 0);
-                return Err(LearnerError::Stopped {
-                    round,
-                    stage: "training",
-                });
-            }
-        }
-        let train_seconds = t1.elapsed().as_secs_f64();
-        let validation_loss = if val_set.is_empty() {
-            f32::NAN
-        } else {
-            let (vo, va) = trainer.prepare_dataset(&val_set.obs, &val_set.actions, &val_set.keys);
-            trainer.evaluate_loss(&vo, &va)?
-        };
-
-        version += 1;
-        let policy: Policy = trainer.export(version, round)?;
-        let bytes = policy.to_safetensors();
-        l.ports.weights.send(
-            WeightsHeader {
-                version,
-                round,
-                bytes: bytes.len() as u32,
-            },
-            &bytes,
-        )?;
-        policy.save(
-            &run_dir
-                .join("checkpoints")
-                .join(format!("round-{round:03}.safetensors")),
-        )?;
-
+        self.aggregate(round, &collected.rows)?;
+        let training = self.train(round)?;
+        let policy = self.publish_and_checkpoint(round)?;
         let t2 = Instant::now();
-        let eval = l.evaluate(round, version)?;
-        let eval_seconds = t2.elapsed().as_secs_f64();
+        let c = self.config;
+        let eval =
+            self.peers
+                .evaluate(round, self.version, c.eval.episodes, c.run.seed, self.spec)?;
         let rec = RoundRecord {
             round,
             beta,
-            samples: data.len(),
-            wall_seconds: wall_before + start.elapsed().as_secs_f64(),
+            samples: self.data.len(),
+            wall_seconds: self.wall_before + self.start.elapsed().as_secs_f64(),
             collect_seconds,
-            train_seconds,
-            eval_seconds,
-            train_loss: loss,
-            validation_loss,
-            train_samples_per_second: (config.train.steps_per_round as f64
-                * config.train.batch_size as f64)
-                / train_seconds.max(1e-9),
-            rollout_return,
+            train_seconds: training.seconds,
+            eval_seconds: t2.elapsed().as_secs_f64(),
+            train_loss: training.loss,
+            validation_loss: training.validation_loss,
+            train_samples_per_second: (c.train.steps_per_round as f64 * c.train.batch_size as f64)
+                / training.seconds.max(1e-9),
+            rollout_return: collected.rollout_return,
             eval,
-            rows: l.rows,
-            weights_version: version,
+            rows: self.peers.rows,
+            weights_version: self.version,
         };
-        log.append(&rec).map_err(io("log.csv"))?;
-        log.draw_curve(&run_dir.join("curve.svg"), &curve_title)
-            .map_err(io("curve.svg"))?;
-        // The latest policy, once its round is complete (checkpoints/ has every round).
-        policy.save(&run_dir.join("policy.safetensors"))?;
-        if l.rows.unaccounted() != 0 {
-            warn!(rows = ?l.rows, "row accounting does not balance");
+        self.files.finish_round(&rec, &policy)?;
+        if self.peers.rows.unaccounted() != 0 {
+            warn!(rows = ?self.peers.rows, "row accounting does not balance");
         }
-        info!(?rec, "round done");
-        progress(Progress::Round(&rec));
-        summary.rounds.push(rec);
+        Ok(rec)
     }
-    l.command(phase::STOP, rounds, 0.0, 0, version, 0)?;
-    summary.rows = l.rows;
-    summary.wall_seconds = start.elapsed().as_secs_f64();
-    summary.final_eval = summary.rounds.last().map(|r| r.eval).unwrap_or_default();
-    Ok(summary)
+
+    /// The round's rows: collected by the actors (beta from the schedule, round 0 the
+    /// expert's demonstrations), or for round 0 of a run with `algorithm.dataset`, loaded.
+    fn gather(&mut self, round: u32, beta: f32) -> Result<Collected, LearnerError> {
+        let a = &self.config.algorithm;
+        if let (Some(dir), 0) = (&a.dataset, round) {
+            let rows = shards::load(dir, self.spec.id, self.spec.obs_dim, self.spec.act_dim)?;
+            (self.progress)(Progress::Status(&format!(
+                "learner: round 0 trains on {} rows loaded from {}",
+                rows.len(),
+                dir.display()
+            )));
+            self.peers.rows.loaded += rows.len() as u64;
+            self.peers.rows.stored += rows.len() as u64;
+            return Ok(Collected {
+                rows,
+                rollout_return: f64::NAN,
+            });
+        }
+        let episodes = if round == 0 {
+            a.expert_episodes
+        } else {
+            a.episodes_per_round
+        };
+        self.peers
+            .collect(round, beta, episodes, self.version, self.config.run.seed)
+    }
+
+    /// Adds the round's rows to the dataset and its shard; fits the normaliser after the
+    /// demonstrations, or starts the model afresh each round without `warm_start`.
+    fn aggregate(&mut self, round: u32, rows: &RoundRows) -> Result<(), LearnerError> {
+        self.data.append_round(round, rows);
+        self.files.store_rows(round, rows)?;
+        if round == 0 && !self.trainer.initialised_from_checkpoint() {
+            // Fixed after the demonstrations, so warm-started weights keep their meaning
+            // (a checkpoint's weights keep the normaliser they were trained with).
+            self.trainer
+                .set_normaliser(Normaliser::fit(&self.data.obs, self.spec.obs_dim));
+        } else if !self.config.algorithm.warm_start {
+            self.trainer.reinitialise()?;
+        }
+        Ok(())
+    }
+
+    /// `train.steps_per_round` steps on the dataset (in chunks, a stop checked between
+    /// them), then the validation loss.
+    fn train(&mut self, round: u32) -> Result<Training, LearnerError> {
+        self.peers.at = (round, "training");
+        let t = &self.config.train;
+        let start = Instant::now();
+        let (train_set, val_set) = self.data.split(t.validation_fraction);
+        if train_set.is_empty() {
+            return Err(LearnerError::NothingToTrain {
+                round,
+                rows: self.data.len(),
+            });
+        }
+        let (obs, act) =
+            self.trainer
+                .prepare_dataset(&train_set.obs, &train_set.actions, &train_set.keys);
+        let mut loss = f32::NAN;
+        let mut trained = 0;
+        let chunk = 100.min(t.steps_per_round.max(1));
+        while trained < t.steps_per_round {
+            let steps = chunk.min(t.steps_per_round - trained);
+            loss = self.trainer.train(&obs, &act, steps, t.batch_size)?.loss;
+            trained += steps;
+            if let Some(cause) = self.peers.wire.shutdown().cause() {
+                return Err(self.peers.stopped(cause));
+            }
+        }
+        let seconds = start.elapsed().as_secs_f64();
+        let validation_loss = if val_set.is_empty() {
+            f32::NAN
+        } else {
+            let (vo, va) =
+                self.trainer
+                    .prepare_dataset(&val_set.obs, &val_set.actions, &val_set.keys);
+            self.trainer.evaluate_loss(&vo, &va)?
+        };
+        Ok(Training {
+            loss,
+            validation_loss,
+            seconds,
+        })
+    }
+
+    /// The trained weights as version `v + 1`: broadcast to the actors (history 1, so a
+    /// late one starts from them) and saved as the round's checkpoint.
+    fn publish_and_checkpoint(&mut self, round: u32) -> Result<Policy, LearnerError> {
+        self.version += 1;
+        let policy = self.trainer.export(self.version, round)?;
+        self.peers.publish(&policy)?;
+        self.files.checkpoint(round, &policy)?;
+        Ok(policy)
+    }
 }

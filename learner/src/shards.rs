@@ -13,7 +13,7 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use imitate_policy::checkpoint::write_atomically;
+use imitate_durable::write_atomically;
 
 use safetensors::tensor::{Dtype, TensorView};
 use safetensors::{SafeTensors, serialize};
@@ -140,30 +140,20 @@ impl ShardWriter {
         Ok(w)
     }
 
-    /// Writes one round's rows (sorted by episode and step) as a shard, then the manifest.
+    /// Writes one round's rows as a shard, then the manifest. The rows must be sorted by
+    /// (episode, step) ([`RoundRows::sort`]), as the shard stores them.
     pub fn append(&mut self, round: u32, rows: &RoundRows) -> Result<(), ShardError> {
+        assert!(
+            rows.is_sorted(),
+            "a round's rows are sorted before they are stored"
+        );
         let m = &self.manifest;
         let (od, ad) = (m.obs_dim, m.act_dim);
-        let mut order: Vec<usize> = (0..rows.len()).collect();
-        order.sort_by_key(|&i| rows.keys[i]);
-        let mut obs = Vec::with_capacity(order.len() * od * 4);
-        let mut act = Vec::with_capacity(order.len() * ad * 4);
-        let (mut episode, mut step) = (Vec::new(), Vec::new());
-        for &i in &order {
-            obs.extend(
-                rows.obs[i * od..(i + 1) * od]
-                    .iter()
-                    .flat_map(|v| v.to_le_bytes()),
-            );
-            act.extend(
-                rows.actions[i * ad..(i + 1) * ad]
-                    .iter()
-                    .flat_map(|v| v.to_le_bytes()),
-            );
-            episode.extend(rows.keys[i].0.to_le_bytes());
-            step.extend(rows.keys[i].1.to_le_bytes());
-        }
-        let n = order.len();
+        let le = |xs: &[f32]| -> Vec<u8> { xs.iter().flat_map(|v| v.to_le_bytes()).collect() };
+        let (obs, act) = (le(&rows.obs), le(&rows.actions));
+        let episode: Vec<u8> = rows.keys.iter().flat_map(|k| k.0.to_le_bytes()).collect();
+        let step: Vec<u8> = rows.keys.iter().flat_map(|k| k.1.to_le_bytes()).collect();
+        let n = rows.len();
         let meta = ShardMeta {
             format: FORMAT,
             env_id: m.env_id.clone(),
@@ -388,6 +378,9 @@ fn read_shard(path: &Path, m: &Manifest, entry: &ShardEntry) -> Result<RoundRows
             &act[i * act_dim..(i + 1) * act_dim],
         );
     }
+    if !out.is_sorted() {
+        return Err(bad("rows are not sorted by (episode, step)".into()));
+    }
     Ok(out)
 }
 
@@ -397,11 +390,12 @@ mod tests {
 
     fn rows(round: u32) -> RoundRows {
         let mut r = RoundRows::default();
-        // Out of order on purpose: shards are sorted by (episode, step).
+        // Arrival order is any order; a round is sorted by (episode, step) once.
         for (e, s) in [(1, 0), (0, 1), (0, 0), (1, 1)] {
             let v = (round * 100 + e * 10 + s) as f32;
             r.push(e, s, &[v, -v, 0.5], &[v * 0.01]);
         }
+        r.sort();
         r
     }
 

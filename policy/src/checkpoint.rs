@@ -7,7 +7,6 @@
 //! temporary name, fsynced and renamed, so a crash never leaves a torn checkpoint.
 
 use std::collections::HashMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use imitate_config::PolicyKind;
@@ -298,9 +297,11 @@ impl Policy {
 
     /// Writes the checkpoint atomically (temporary file, fsync, rename).
     pub fn save(&self, path: &Path) -> Result<(), CheckpointError> {
-        write_atomically(path, &self.to_safetensors()).map_err(|source| CheckpointError::Write {
-            path: path.to_owned(),
-            source,
+        imitate_durable::write_atomically(path, &self.to_safetensors()).map_err(|source| {
+            CheckpointError::Write {
+                path: path.to_owned(),
+                source,
+            }
         })
     }
 }
@@ -327,24 +328,4 @@ pub fn read_meta(bytes: &[u8]) -> Result<PolicyMeta, CheckpointError> {
         serde_json::from_str(json).map_err(|e| CheckpointError::BadMetadata(e.to_string()))?;
     meta.validate().map_err(CheckpointError::BadMetadata)?;
     Ok(meta)
-}
-
-/// Writes `bytes` to `path` so that readers see the old file or the whole new one: a
-/// temporary file (`path` with extension `tmp`), fsynced, renamed, and the folder fsynced
-/// so the rename itself survives a crash. Every durable file of a run is written this way.
-pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let tmp = path.with_extension("tmp");
-    {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-    }
-    std::fs::rename(&tmp, path)?;
-    if let Some(dir) = path.parent()
-        && let Ok(d) = std::fs::File::open(dir)
-    {
-        // Not every filesystem allows fsync on a folder; the rename is done either way.
-        let _ = d.sync_all();
-    }
-    Ok(())
 }

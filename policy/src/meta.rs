@@ -49,20 +49,6 @@ pub struct DiffusionMeta {
     pub time_dim: usize,
 }
 
-impl DiffusionMeta {
-    pub fn from_config(p: &imitate_config::PolicySection) -> Self {
-        Self {
-            obs_horizon: p.obs_horizon,
-            pred_horizon: p.pred_horizon,
-            action_horizon: p.action_horizon,
-            steps: p.diffusion_steps,
-            sampler: p.sampler,
-            sampler_steps: p.sampler_steps,
-            time_dim: 16,
-        }
-    }
-}
-
 impl PolicyMeta {
     /// What makes `other`'s weights unusable as this policy's: env, kind, dimensions,
     /// layers, activation, action bounds, bins, diffusion horizons. Empty when they fit.
@@ -206,6 +192,28 @@ impl PolicyMeta {
     /// The bin of a value in [-1, 1] network units (values outside go to the end bins).
     pub fn bin_of(&self, x: f32) -> usize {
         (((x + 1.0) * 0.5 * self.bins as f32).floor().max(0.0) as usize).min(self.bins - 1)
+    }
+
+    /// The architecture in one short line, e.g. `gaussian 64x64 tanh`, `autoregressive
+    /// 256x256 relu 10 bins`, `diffusion 256x256 relu obs2 pred16 exec8 T100`: what every
+    /// service of a run carries as its policy schema, so a peer that would act with
+    /// another policy is refused.
+    pub fn architecture(&self) -> String {
+        let hidden: Vec<String> = self.hidden.iter().map(|h| h.to_string()).collect();
+        let extra = match (self.kind, &self.diffusion) {
+            (PolicyKind::Autoregressive, _) => format!(" {} bins", self.bins),
+            (PolicyKind::Diffusion, Some(d)) => format!(
+                " obs{} pred{} exec{} T{}",
+                d.obs_horizon, d.pred_horizon, d.action_horizon, d.steps
+            ),
+            _ => String::new(),
+        };
+        format!(
+            "{} {} {}{extra}",
+            self.kind.as_str(),
+            hidden.join("x"),
+            self.activation.as_str()
+        )
     }
 
     /// One line describing the architecture, for logs and error messages.

@@ -7,9 +7,12 @@
 //!   dims, policy); a peer with another schema fails at start with both sides named.
 //! - [`messages`]: the `#[repr(C)]` headers and fixed messages, and the row layouts of
 //!   the `[f32]` slices that carry transitions and labelled rows.
-//! - [`seeds`]: how every process derives the same episode seeds from a command.
-//! - [`Wire`]: one role's node and its ports; [`Sender`] / [`Receiver`] pair a pub/sub
-//!   port with the consumer's wake-up event, so every wait is event-driven.
+//! - [`seeds`]: how every process derives the same episode seeds and keys from a command.
+//! - [`Wire`]: one role's node and its ports, generic over the iceoryx2 service type
+//!   ([`ipc`] between processes, [`local`] between threads of one process);
+//!   [`Sender`] / [`Receiver`] pair a pub/sub port with the consumer's wake-up event, so
+//!   every wait is event-driven.
+//! - [`Shutdown`]: the one place that decides a role stops, and why ([`StopCause`]).
 //!
 //! The services of a run (all under its prefix):
 //!
@@ -26,11 +29,16 @@ pub mod messages;
 mod namespace;
 mod schema;
 pub mod seeds;
+mod shutdown;
 mod wire;
 
-pub use namespace::Namespace;
+pub use iceoryx2::service::Service;
+/// iceoryx2's service types: `ipc::Service` (processes), `local::Service` (threads).
+pub use iceoryx2::service::{ipc, local};
+pub use namespace::{Namespace, ScratchNamespace};
 pub use schema::Schema;
-pub use wire::{Receiver, Role, Sender, WaitOutcome, Wire, WireError};
+pub use shutdown::{Shutdown, StopCause};
+pub use wire::{Receiver, Role, SchemaMismatch, Sender, WaitOutcome, Wire, WireError};
 
 /// Version of the wire format; part of every service's schema.
 pub const PROTOCOL_VERSION: u32 = 1;

@@ -34,6 +34,12 @@ impl Namespace {
         Self::from_id(&format!("{id:010x}"))
     }
 
+    /// A fresh namespace that sweeps itself when dropped: for benchmarks and tests that
+    /// open services of their own.
+    pub fn scratch() -> ScratchNamespace {
+        ScratchNamespace(Self::fresh())
+    }
+
     /// The namespace of run id `id` (letters and digits, at most 16).
     pub fn from_id(id: &str) -> Self {
         let clean: String = id
@@ -109,6 +115,25 @@ impl Namespace {
             .iter()
             .filter(|p| std::fs::remove_file(p).is_ok())
             .count()
+    }
+}
+
+/// A [`Namespace`] whose files are removed when it goes out of scope ([`Namespace::scratch`]).
+/// Drop every port and node of it first (declare them after the guard).
+#[derive(Debug)]
+pub struct ScratchNamespace(Namespace);
+
+impl std::ops::Deref for ScratchNamespace {
+    type Target = Namespace;
+
+    fn deref(&self) -> &Namespace {
+        &self.0
+    }
+}
+
+impl Drop for ScratchNamespace {
+    fn drop(&mut self) {
+        self.0.remove_residue();
     }
 }
 

@@ -1,5 +1,6 @@
-//! Seeds shared by every process of a run: episode `j` of a command gets the same seed
-//! whichever actor runs it, so the data of a run does not depend on the actor count.
+//! Seeds and keys shared by every process of a run: episode `j` of a command gets the
+//! same seed whichever actor runs it, so the data of a run does not depend on the actor
+//! count, and the same key wherever it is labelled.
 
 /// SplitMix64: a well-mixed 64-bit value from any input.
 pub fn splitmix(x: u64) -> u64 {
@@ -22,4 +23,12 @@ pub fn command_seed(run_seed: u64, round: u32, phase: u32) -> u64 {
 /// Seed of the evaluation episodes: the same set every round, so rounds are comparable.
 pub fn eval_seed(run_seed: u64) -> u64 {
     splitmix(run_seed ^ 0xE7A1_0000_0000_0000)
+}
+
+/// The key of episode `episode` of DAgger round `round`, as actors and labellers both
+/// compute it: an expert that makes one random choice per episode (the fork maze's route)
+/// derives it from this key, so the actor executing the expert and the labeller
+/// relabelling the same state agree.
+pub fn episode_key(round: u32, episode: u32) -> u64 {
+    ((round as u64) << 32) | episode as u64
 }

@@ -6,19 +6,20 @@
 //! (`wake/<role>`); every [`Sender`] notifies its consumers' wake-up service after a send,
 //! so a role sleeps in exactly one place ([`Wire::wait`]) until something arrives.
 
+use std::cell::RefCell;
 use std::fmt::Debug;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use iceoryx2::port::{BackpressureAction, BackpressureInfo};
-use iceoryx2_bb_posix::signal::SignalHandler;
 
+use iceoryx2::node::NodeView;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
+use iceoryx2::service::Service;
 use iceoryx2::service::builder::publish_subscribe::{
     PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
 };
@@ -26,24 +27,12 @@ use iceoryx2::service::messaging_pattern::MessagingPattern;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 
 use crate::messages::{ActorReport, BatchHeader, RoundCommand, WeightsHeader};
-use crate::{Namespace, Schema};
-
-type S = ipc::Service;
+use crate::{Namespace, Schema, Shutdown, StopCause};
 
 #[derive(Debug, thiserror::Error)]
 pub enum WireError {
-    #[error(
-        "{role}: service `{service}` of this run has another schema.\n  \
-         the run has:  {theirs}\n  this {role} has: {ours}\n  \
-         differing: {diff}. Start every role of a run from the same config."
-    )]
-    SchemaMismatch {
-        role: String,
-        service: String,
-        ours: String,
-        theirs: String,
-        diff: String,
-    },
+    #[error("{0}")]
+    SchemaMismatch(Box<SchemaMismatch>),
     #[error("{role}: cannot open service `{service}`: {message}")]
     Service {
         role: String,
@@ -56,8 +45,35 @@ pub enum WireError {
         what: &'static str,
         message: String,
     },
-    #[error("{role}: termination requested")]
-    Terminated { role: String },
+    /// The role must stop ([`Shutdown`]): a send gave up or a wait returned for it.
+    #[error("{role}: {cause}")]
+    Stopped { role: String, cause: StopCause },
+}
+
+impl WireError {
+    /// Why the role stops, when this error only says that it must.
+    pub fn stop_cause(&self) -> Option<&StopCause> {
+        match self {
+            WireError::Stopped { cause, .. } => Some(cause),
+            _ => None,
+        }
+    }
+}
+
+/// A peer whose service has other schema attributes than this role's (boxed in
+/// [`WireError`]: it is rare, and large).
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "{role}: service `{service}` of this run has another schema.\n  \
+     the run has:  {theirs}\n  this {role} has: {ours}\n  \
+     differing: {diff}. Start every role of a run from the same config."
+)]
+pub struct SchemaMismatch {
+    pub role: String,
+    pub service: String,
+    pub ours: String,
+    pub theirs: String,
+    pub diff: String,
 }
 
 /// Which role a process plays (used in node names and messages).
@@ -152,52 +168,63 @@ pub enum WaitOutcome {
     Woken,
     /// The timeout passed with nothing sent.
     TimedOut,
-    /// SIGINT or SIGTERM: shut down.
+    /// The role must stop (see [`Wire::shutdown`] for why).
     Stop,
 }
 
 /// A publisher and the notifiers of the roles that consume it.
-pub struct Sender<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'static> {
+pub struct Sender<
+    S: Service,
+    P: Debug + IceoryxSend + ?Sized + 'static,
+    H: Debug + ZeroCopySend + 'static,
+> {
     publisher: Publisher<S, P, H>,
     notifiers: Vec<Notifier<S>>,
     role: String,
     service: &'static str,
+    shutdown: Shutdown,
 }
 
 /// A subscriber; its role's wake-up listener lives in the [`Wire`].
-pub struct Receiver<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'static> {
+pub struct Receiver<
+    S: Service,
+    P: Debug + IceoryxSend + ?Sized + 'static,
+    H: Debug + ZeroCopySend + 'static,
+> {
     subscriber: Subscriber<S, P, H>,
     role: String,
     service: &'static str,
 }
 
-/// A role's connection to its run.
-pub struct Wire {
+/// A role's connection to its run, over iceoryx2 service type `S`: `ipc::Service` between
+/// processes, `local::Service` between threads of one process. The role loops are generic
+/// over it, so the same loop runs as a process and in an in-process test.
+pub struct Wire<S: Service> {
     node: Node<S>,
     schema: Schema,
     role: Role,
     listener: Listener<S>,
+    shutdown: Shutdown,
+    /// Peers whose departure stops this role (checked when a wait times out).
+    watched: RefCell<Vec<String>>,
 }
-
-/// Set once SIGINT or SIGTERM arrived in this process. iceoryx2's handlers only record the
-/// signal, and reading it consumes it, so whoever reads it first records it here.
-static STOP: AtomicBool = AtomicBool::new(false);
 
 /// How long a publisher waits for a consumer whose buffer stays full before it fails.
 const STALL_LIMIT: Duration = Duration::from_secs(60);
 
 /// Data publishers block while a consumer is full (rows are never dropped on the wire),
-/// but not forever: a stop signal, or a consumer stalled past [`STALL_LIMIT`], makes the
-/// send fail instead, so every role can still shut down.
-fn backpressure(info: &BackpressureInfo) -> BackpressureAction {
-    if STOP.load(Ordering::Relaxed) || SignalHandler::termination_requested() {
-        STOP.store(true, Ordering::Relaxed);
-        return BackpressureAction::DiscardDataAndFail;
+/// but not forever: a stop of the role, or a consumer stalled past [`STALL_LIMIT`], makes
+/// the send fail instead, so every role can still shut down.
+fn backpressure(
+    shutdown: Shutdown,
+) -> impl Fn(&BackpressureInfo) -> BackpressureAction + Send + 'static {
+    move |info| {
+        if shutdown.requested() || info.elapsed_time > STALL_LIMIT {
+            BackpressureAction::DiscardDataAndFail
+        } else {
+            BackpressureAction::Retry
+        }
     }
-    if info.elapsed_time > STALL_LIMIT {
-        return BackpressureAction::DiscardDataAndFail;
-    }
-    BackpressureAction::Retry
 }
 
 fn ipc_err(role: &Role, what: &'static str, e: impl std::fmt::Display) -> WireError {
@@ -208,34 +235,45 @@ fn ipc_err(role: &Role, what: &'static str, e: impl std::fmt::Display) -> WireEr
     }
 }
 
-impl Wire {
-    /// Joins the run of namespace `ns` as `role`, speaking `schema`.
-    pub fn connect(ns: &Namespace, schema: Schema, role: Role) -> Result<Self, WireError> {
+impl<S: Service> Wire<S> {
+    /// Joins the run of namespace `ns` as `role`, speaking `schema`; the role stops when
+    /// `shutdown` says so.
+    pub fn connect(
+        ns: &Namespace,
+        schema: Schema,
+        role: Role,
+        shutdown: Shutdown,
+    ) -> Result<Self, WireError> {
         let cfg = ns.config().map_err(|m| ipc_err(&role, "config", m))?;
         let node_name: NodeName = role
             .name()
             .as_str()
             .try_into()
             .map_err(|e| ipc_err(&role, "node name", format!("{e:?}")))?;
+        // Signals belong to the Shutdown: a node on a thread must not act on them.
+        let signals = if shutdown.watches_signals() {
+            SignalHandlingMode::HandleTerminationRequests
+        } else {
+            SignalHandlingMode::Disabled
+        };
         let node = NodeBuilder::new()
             .name(&node_name)
             .config(&cfg)
+            .signal_handling_mode(signals)
             .create::<S>()
             .map_err(|e| ipc_err(&role, "node creation", e))?;
         let listener = open_event(&node, &role, role.wake_service())?
             .listener_builder()
             .create()
             .map_err(|e| ipc_err(&role, "listener creation", e))?;
-        let wire = Self {
+        Ok(Self {
             node,
             schema,
             role,
             listener,
-        };
-        // The first wait installs iceoryx2's handlers for SIGINT and SIGTERM, which from then
-        // on only raise a flag that every loop checks: shutdown is always orderly.
-        wire.stop_requested();
-        Ok(wire)
+            shutdown,
+            watched: RefCell::new(Vec::new()),
+        })
     }
 
     pub fn role(&self) -> Role {
@@ -246,15 +284,56 @@ impl Wire {
         &self.schema
     }
 
-    /// True once SIGINT or SIGTERM arrived (the flag stays set).
-    pub fn stop_requested(&self) -> bool {
-        if !STOP.load(Ordering::Relaxed) && self.node.wait(Duration::ZERO).is_err() {
-            STOP.store(true, Ordering::Relaxed);
-        }
-        STOP.load(Ordering::Relaxed)
+    /// The handle that decides when this role stops.
+    pub fn shutdown(&self) -> &Shutdown {
+        &self.shutdown
     }
 
-    /// Sleeps until something is sent to this role, `timeout` passes, or a stop signal.
+    /// True once the role must stop (the cause stays).
+    pub fn stop_requested(&self) -> bool {
+        self.shutdown.requested()
+    }
+
+    /// The error that says this role stops, with the recorded cause.
+    pub fn stopped(&self) -> WireError {
+        WireError::Stopped {
+            role: self.role.name(),
+            cause: self.shutdown.cause().unwrap_or(StopCause::Requested),
+        }
+    }
+
+    /// From now on, `peer` leaving the run (its node gone, found when a wait times out)
+    /// stops this role with [`StopCause::PeerGone`].
+    pub fn watch(&self, peer: Role) {
+        let name = peer.name();
+        let mut w = self.watched.borrow_mut();
+        if !w.contains(&name) {
+            w.push(name);
+        }
+    }
+
+    /// Stops watching `peer` (it said it leaves).
+    pub fn unwatch(&self, peer: Role) {
+        let name = peer.name();
+        self.watched.borrow_mut().retain(|w| *w != name);
+    }
+
+    /// Names of the live nodes of this run (every role's node is named after its role).
+    pub fn live_peers(&self) -> Vec<String> {
+        let mut names = Vec::new();
+        let _ = Node::<S>::list(self.node.config(), |state| {
+            if let NodeState::Alive(view) = &state
+                && let Some(d) = view.details()
+            {
+                names.push(d.name().as_str().to_owned());
+            }
+            CallbackProgression::Continue
+        });
+        names
+    }
+
+    /// Sleeps until something is sent to this role, `timeout` passes, or the role must
+    /// stop. A timeout is when watched peers are checked: one that is gone stops the role.
     pub fn wait(&self, timeout: Duration) -> WaitOutcome {
         if self.stop_requested() {
             return WaitOutcome::Stop;
@@ -264,9 +343,24 @@ impl Wire {
             return WaitOutcome::Stop;
         }
         match woken {
-            Ok(0) => WaitOutcome::TimedOut,
+            Ok(0) => {
+                if !self.watched.borrow().is_empty() {
+                    let live = self.live_peers();
+                    let gone = self
+                        .watched
+                        .borrow()
+                        .iter()
+                        .find(|w| !live.contains(w))
+                        .cloned();
+                    if let Some(peer) = gone {
+                        self.shutdown.stop(StopCause::PeerGone(peer));
+                        return WaitOutcome::Stop;
+                    }
+                }
+                WaitOutcome::TimedOut
+            }
             Ok(_) => WaitOutcome::Woken,
-            // An interrupted wait is followed by the stop check on the next call.
+            // An interrupted wait (a signal) is followed by the stop check on the next call.
             Err(_) => WaitOutcome::TimedOut,
         }
     }
@@ -357,13 +451,13 @@ impl Wire {
                             .collect()
                     })
                     .unwrap_or_default();
-                WireError::SchemaMismatch {
+                WireError::SchemaMismatch(Box::new(SchemaMismatch {
                     role,
                     service: service.into(),
                     ours: self.schema.describe(),
                     theirs: Schema::describe_pairs(&theirs),
                     diff: self.schema.differences(&theirs).join(", "),
-                }
+                }))
             }
             PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(O::IncompatibleTypes) => {
                 WireError::Service {
@@ -385,12 +479,13 @@ impl Wire {
         publisher: Publisher<S, P, H>,
         service: &'static str,
         consumers: &[&'static str],
-    ) -> Result<Sender<P, H>, WireError> {
+    ) -> Result<Sender<S, P, H>, WireError> {
         Ok(Sender {
             publisher,
             notifiers: self.notifiers(consumers)?,
             role: self.role.name(),
             service,
+            shutdown: self.shutdown.clone(),
         })
     }
 
@@ -399,7 +494,7 @@ impl Wire {
         spec: &ChannelSpec,
         initial_len: usize,
         consumers: &[&'static str],
-    ) -> Result<Sender<[T], H>, WireError>
+    ) -> Result<Sender<S, [T], H>, WireError>
     where
         H: Debug + ZeroCopySend + Default + 'static,
     {
@@ -408,7 +503,7 @@ impl Wire {
             .publisher_builder()
             .initial_max_slice_len(initial_len.max(1))
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .set_backpressure_handler(backpressure)
+            .set_backpressure_handler(backpressure(self.shutdown.clone()))
             .create()
             .map_err(|e| ipc_err(&self.role, "publisher creation", e))?;
         self.sender(publisher, spec.name, consumers)
@@ -418,11 +513,11 @@ impl Wire {
         &self,
         spec: &ChannelSpec,
         consumers: &[&'static str],
-    ) -> Result<Sender<T, ()>, WireError> {
+    ) -> Result<Sender<S, T, ()>, WireError> {
         let publisher = self
             .open_fixed::<T>(spec)?
             .publisher_builder()
-            .set_backpressure_handler(backpressure)
+            .set_backpressure_handler(backpressure(self.shutdown.clone()))
             .create()
             .map_err(|e| ipc_err(&self.role, "publisher creation", e))?;
         self.sender(publisher, spec.name, consumers)
@@ -431,7 +526,7 @@ impl Wire {
     fn slice_receiver<T: Debug + ZeroCopySend + Copy + 'static, H>(
         &self,
         spec: &ChannelSpec,
-    ) -> Result<Receiver<[T], H>, WireError>
+    ) -> Result<Receiver<S, [T], H>, WireError>
     where
         H: Debug + ZeroCopySend + 'static,
     {
@@ -450,7 +545,7 @@ impl Wire {
     fn fixed_receiver<T: Debug + ZeroCopySend + Copy + 'static>(
         &self,
         spec: &ChannelSpec,
-    ) -> Result<Receiver<T, ()>, WireError> {
+    ) -> Result<Receiver<S, T, ()>, WireError> {
         let subscriber = self
             .open_fixed::<T>(spec)?
             .subscriber_builder()
@@ -467,49 +562,49 @@ impl Wire {
     pub fn transitions_sender(
         &self,
         max_floats: usize,
-    ) -> Result<Sender<[f32], BatchHeader>, WireError> {
+    ) -> Result<Sender<S, [f32], BatchHeader>, WireError> {
         self.slice_sender(&TRANSITIONS, max_floats, &[WAKE_LABELLER])
     }
 
-    pub fn transitions_receiver(&self) -> Result<Receiver<[f32], BatchHeader>, WireError> {
+    pub fn transitions_receiver(&self) -> Result<Receiver<S, [f32], BatchHeader>, WireError> {
         self.slice_receiver(&TRANSITIONS)
     }
 
     pub fn labelled_sender(
         &self,
         max_floats: usize,
-    ) -> Result<Sender<[f32], BatchHeader>, WireError> {
+    ) -> Result<Sender<S, [f32], BatchHeader>, WireError> {
         self.slice_sender(&LABELLED, max_floats, &[WAKE_LEARNER])
     }
 
-    pub fn labelled_receiver(&self) -> Result<Receiver<[f32], BatchHeader>, WireError> {
+    pub fn labelled_receiver(&self) -> Result<Receiver<S, [f32], BatchHeader>, WireError> {
         self.slice_receiver(&LABELLED)
     }
 
     pub fn weights_sender(
         &self,
         initial_bytes: usize,
-    ) -> Result<Sender<[u8], WeightsHeader>, WireError> {
+    ) -> Result<Sender<S, [u8], WeightsHeader>, WireError> {
         self.slice_sender(&WEIGHTS, initial_bytes, &[WAKE_ACTORS])
     }
 
-    pub fn weights_receiver(&self) -> Result<Receiver<[u8], WeightsHeader>, WireError> {
+    pub fn weights_receiver(&self) -> Result<Receiver<S, [u8], WeightsHeader>, WireError> {
         self.slice_receiver(&WEIGHTS)
     }
 
-    pub fn control_sender(&self) -> Result<Sender<RoundCommand, ()>, WireError> {
+    pub fn control_sender(&self) -> Result<Sender<S, RoundCommand, ()>, WireError> {
         self.fixed_sender(&CONTROL, &[WAKE_ACTORS, WAKE_LABELLER])
     }
 
-    pub fn control_receiver(&self) -> Result<Receiver<RoundCommand, ()>, WireError> {
+    pub fn control_receiver(&self) -> Result<Receiver<S, RoundCommand, ()>, WireError> {
         self.fixed_receiver(&CONTROL)
     }
 
-    pub fn reports_sender(&self) -> Result<Sender<ActorReport, ()>, WireError> {
+    pub fn reports_sender(&self) -> Result<Sender<S, ActorReport, ()>, WireError> {
         self.fixed_sender(&REPORTS, &[WAKE_LEARNER])
     }
 
-    pub fn reports_receiver(&self) -> Result<Receiver<ActorReport, ()>, WireError> {
+    pub fn reports_receiver(&self) -> Result<Receiver<S, ActorReport, ()>, WireError> {
         self.fixed_receiver(&REPORTS)
     }
 }
@@ -519,7 +614,7 @@ fn service_name(role: &Role, name: &str) -> Result<ServiceName, WireError> {
         .map_err(|e| ipc_err(role, "service name", format!("{e:?}")))
 }
 
-fn open_event(
+fn open_event<S: Service>(
     node: &Node<S>,
     role: &Role,
     name: &'static str,
@@ -537,7 +632,9 @@ fn open_event(
         })
 }
 
-impl<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'static> Sender<P, H> {
+impl<S: Service, P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'static>
+    Sender<S, P, H>
+{
     fn notify(&self) {
         // A consumer that is not listening yet will find the data when it first looks.
         for n in &self.notifiers {
@@ -545,11 +642,19 @@ impl<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'stati
         }
     }
 
+    /// A failed loan or send: a stop when the role must stop (the backpressure handler gave
+    /// up for it), an error otherwise.
     fn err(&self, what: &'static str, e: impl std::fmt::Display) -> WireError {
-        WireError::Ipc {
-            role: self.role.clone(),
-            what,
-            message: format!("{} on `{}`", e, self.service),
+        match self.shutdown.cause() {
+            Some(cause) => WireError::Stopped {
+                role: self.role.clone(),
+                cause,
+            },
+            None => WireError::Ipc {
+                role: self.role.clone(),
+                what,
+                message: format!("{} on `{}`", e, self.service),
+            },
         }
     }
 
@@ -557,10 +662,21 @@ impl<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'stati
     pub fn update_connections(&self) {
         let _ = self.publisher.update_connections();
     }
+
+    /// Connects subscribers that arrived since the last send and wakes the consumers, so
+    /// one that subscribed after the newest message was sent finds it now (history) rather
+    /// than at its next timeout.
+    pub fn deliver_history(&self) {
+        self.update_connections();
+        self.notify();
+    }
 }
 
-impl<T: Debug + ZeroCopySend + Copy + 'static, H: Debug + ZeroCopySend + Default + 'static>
-    Sender<[T], H>
+impl<
+    S: Service,
+    T: Debug + ZeroCopySend + Copy + 'static,
+    H: Debug + ZeroCopySend + Default + 'static,
+> Sender<S, [T], H>
 {
     /// Copies `data` into one loaned shared-memory slice, sends it and wakes the consumers.
     /// Blocks while a consumer's buffer is full (rows are never dropped on the wire).
@@ -577,7 +693,7 @@ impl<T: Debug + ZeroCopySend + Copy + 'static, H: Debug + ZeroCopySend + Default
     }
 }
 
-impl<T: Debug + ZeroCopySend + Copy + 'static> Sender<T, ()> {
+impl<S: Service, T: Debug + ZeroCopySend + Copy + 'static> Sender<S, T, ()> {
     pub fn send(&self, msg: T) -> Result<usize, WireError> {
         let sample = self
             .publisher
@@ -592,8 +708,8 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Sender<T, ()> {
     }
 }
 
-impl<T: Debug + ZeroCopySend + Copy + 'static, H: Debug + ZeroCopySend + Copy + 'static>
-    Receiver<[T], H>
+impl<S: Service, T: Debug + ZeroCopySend + Copy + 'static, H: Debug + ZeroCopySend + Copy + 'static>
+    Receiver<S, [T], H>
 {
     /// Calls `f(header, rows)` for every batch waiting now; returns how many there were.
     pub fn drain(&self, mut f: impl FnMut(&H, &[T])) -> Result<usize, WireError> {
@@ -617,7 +733,7 @@ impl<T: Debug + ZeroCopySend + Copy + 'static, H: Debug + ZeroCopySend + Copy + 
     }
 }
 
-impl<T: Debug + ZeroCopySend + Copy + 'static> Receiver<T, ()> {
+impl<S: Service, T: Debug + ZeroCopySend + Copy + 'static> Receiver<S, T, ()> {
     /// Every message waiting now, oldest first.
     pub fn drain(&self, mut f: impl FnMut(T)) -> Result<usize, WireError> {
         let mut n = 0;

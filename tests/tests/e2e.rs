@@ -1,4 +1,6 @@
-//! End-to-end tests: the real `imitate` binary, real processes, small budgets.
+//! End-to-end tests: the real `imitate` binary, real processes, small budgets. They test
+//! the binary and the launcher; the round protocol itself is tested in-process, with the
+//! role loops on threads (`deploy/src/in_process.rs`).
 //!
 //! Every test synchronises on process exits and on lines the processes print, with
 //! deadlines; none sleeps to wait for something to happen.
@@ -8,6 +10,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
+
+use imitate_learner::RoundRecord;
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -47,27 +51,19 @@ fn text(out: &Output) -> String {
     )
 }
 
-/// Last row of a run's log.csv as (header -> value).
-fn last_log_row(run_dir: &Path) -> std::collections::HashMap<String, String> {
-    let log = std::fs::read_to_string(run_dir.join("log.csv")).unwrap();
-    let mut lines = log.lines();
-    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let last: Vec<&str> = lines
-        .last()
-        .expect("log.csv has no rounds")
-        .split(',')
-        .collect();
-    header
-        .iter()
-        .zip(last)
-        .map(|(h, v)| (h.to_string(), v.to_string()))
-        .collect()
+/// The last round of a run's log.csv, read as the learner writes it.
+fn last_round(run_dir: &Path) -> RoundRecord {
+    let rounds = imitate_learner::log::read(&run_dir.join("log.csv")).unwrap();
+    *rounds.last().expect("log.csv has no rounds")
 }
 
-fn field(row: &std::collections::HashMap<String, String>, k: &str) -> f64 {
-    row[k]
-        .parse()
-        .unwrap_or_else(|_| panic!("{k} = {}", row[k]))
+/// Every round logged in a run's log.csv.
+fn rounds_logged(run_dir: &Path) -> Vec<u32> {
+    imitate_learner::log::read(&run_dir.join("log.csv"))
+        .unwrap()
+        .iter()
+        .map(|r| r.round)
+        .collect()
 }
 
 /// Files of a run's namespace left in /dev/shm or /tmp/iceoryx2.
@@ -114,15 +110,15 @@ fn dagger_beats_bc_and_concurrent_runs_stay_apart() {
     let bc = bc.wait_with_output().unwrap();
     assert!(dagger.status.success(), "{}", text(&dagger));
     assert!(bc.status.success(), "{}", text(&bc));
-    let d = last_log_row(&out.join("e2e-dagger"));
-    let b = last_log_row(&out.join("e2e-bc"));
+    let d = last_round(&out.join("e2e-dagger"));
+    let b = last_round(&out.join("e2e-bc"));
     // 10 demonstrations + 4 rounds x 10 rollouts, 50 steps each; BC has only the 10.
-    assert_eq!(field(&d, "rows_produced"), 2500.0, "{d:?}");
-    assert_eq!(field(&d, "rows_stored"), 2500.0, "{d:?}");
-    assert_eq!(field(&d, "rows_dropped"), 0.0, "{d:?}");
-    assert_eq!(field(&b, "rows_produced"), 500.0, "{b:?}");
-    assert_eq!(field(&b, "rows_stored"), 500.0, "{b:?}");
-    let (ds, bs) = (field(&d, "success_rate"), field(&b, "success_rate"));
+    assert_eq!(d.rows.produced, 2500, "{d:?}");
+    assert_eq!(d.rows.stored, 2500, "{d:?}");
+    assert_eq!(d.rows.dropped(), 0, "{d:?}");
+    assert_eq!(b.rows.produced, 500, "{b:?}");
+    assert_eq!(b.rows.stored, 500, "{b:?}");
+    let (ds, bs) = (d.eval.success_rate, b.eval.success_rate);
     // Measured with seeds 0-3: DAgger 0.68-0.80, BC 0.00-0.34 (50 episodes each).
     assert!(ds >= 0.6, "DAgger success {ds} (BC {bs})");
     assert!(
@@ -495,10 +491,10 @@ fn every_env_runs_end_to_end() {
             .wait_with_output()
             .unwrap();
         assert!(o.status.success(), "{name}: {}", text(&o));
-        let row = last_log_row(&out.join(name));
-        assert_eq!(row["rows_produced"], row["rows_stored"], "{name}: {row:?}");
-        assert!(field(&row, "rows_stored") > 0.0, "{name}: {row:?}");
-        assert_eq!(field(&row, "eval_episodes"), 4.0, "{name}: {row:?}");
+        let row = last_round(&out.join(name));
+        assert_eq!(row.rows.produced, row.rows.stored, "{name}: {row:?}");
+        assert!(row.rows.stored > 0, "{name}: {row:?}");
+        assert_eq!(row.eval.episodes, 4, "{name}: {row:?}");
         assert_eq!(residue(&out.join(name)), Vec::<PathBuf>::new(), "{name}");
         if let Some(k) = kind {
             let resolved = std::fs::read_to_string(out.join(name).join("config.toml")).unwrap();
@@ -508,6 +504,28 @@ fn every_env_runs_end_to_end() {
             );
         }
     }
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// `--in-process` runs the same loops on threads: the same rows, the same policy, and no
+/// shared memory left behind.
+#[test]
+fn a_run_in_one_process_gives_what_processes_give() {
+    let out = scratch("in-process");
+    let bc = "tests/configs/e2e-bc.toml";
+    run_ok(bc, &out, &["--name", "processes"]);
+    let o = run_ok(bc, &out, &["--name", "threads", "--in-process"]);
+    assert!(text(&o).contains("in this process"), "{}", text(&o));
+    let (p, t) = (out.join("processes"), out.join("threads"));
+    for f in ["dataset/round-000.safetensors", "policy.safetensors"] {
+        assert_eq!(
+            std::fs::read(p.join(f)).unwrap(),
+            std::fs::read(t.join(f)).unwrap(),
+            "{f} differs between processes and threads"
+        );
+    }
+    assert_eq!(last_round(&t).rows, last_round(&p).rows);
+    assert_eq!(residue(&t), Vec::<PathBuf>::new());
     let _ = std::fs::remove_dir_all(&out);
 }
 
@@ -527,11 +545,11 @@ fn a_saved_dataset_trains_another_run() {
         &["--name", "again", "--dataset", src.to_str().unwrap()],
     );
     let dst = out.join("again");
-    let (a, b) = (last_log_row(&src), last_log_row(&dst));
-    assert_eq!(field(&b, "rows_produced"), 0.0);
-    assert_eq!(field(&b, "rows_loaded"), field(&a, "rows_stored"));
-    assert_eq!(field(&b, "rows_stored"), field(&a, "rows_stored"));
-    assert_eq!(field(&b, "rows_dropped"), 0.0);
+    let (a, b) = (last_round(&src), last_round(&dst));
+    assert_eq!(b.rows.produced, 0);
+    assert_eq!(b.rows.loaded, a.rows.stored);
+    assert_eq!(b.rows.stored, a.rows.stored);
+    assert_eq!(b.rows.dropped(), 0);
     let shard = "dataset/round-000.safetensors";
     assert_eq!(
         std::fs::read(src.join(shard)).unwrap(),
@@ -564,12 +582,12 @@ fn a_saved_dataset_trains_another_run() {
         &["--name", "init", "--init-from", ckpt.to_str().unwrap()],
     );
     assert!(text(&init).contains("starting from"), "{}", text(&init));
-    let c = last_log_row(&out.join("init"));
+    let c = last_round(&out.join("init"));
     assert!(
-        field(&c, "train_loss") < field(&a, "train_loss"),
+        c.train_loss < a.train_loss,
         "loss {} after starting from a policy at {}",
-        field(&c, "train_loss"),
-        field(&a, "train_loss")
+        c.train_loss,
+        a.train_loss
     );
     fails_with(
         &[
@@ -600,14 +618,6 @@ fn an_interrupted_run_resumes_where_it_stopped() {
     std::fs::write(&config, slow).unwrap();
     interrupt_run(config.to_str().unwrap(), "r", &out, "round  1");
     let dir = out.join("r");
-    let rounds_logged = |dir: &Path| -> Vec<u32> {
-        std::fs::read_to_string(dir.join("log.csv"))
-            .unwrap()
-            .lines()
-            .skip(1)
-            .map(|l| l.split(',').next().unwrap().parse().unwrap())
-            .collect()
-    };
     let before = rounds_logged(&dir);
     assert!(!before.is_empty() && before.len() < 6, "{before:?}");
     let again = imitate().args(["resume"]).arg(&dir).output().unwrap();
@@ -618,16 +628,16 @@ fn an_interrupted_run_resumes_where_it_stopped() {
         text(&again)
     );
     assert_eq!(rounds_logged(&dir), (0..=5).collect::<Vec<u32>>());
-    let last = last_log_row(&dir);
-    assert_eq!(field(&last, "rows_stored"), field(&last, "samples"));
-    assert_eq!(field(&last, "rows_produced"), field(&last, "rows_stored"));
-    assert_eq!(field(&last, "weights_version"), 6.0);
+    let last = last_round(&dir);
+    assert_eq!(last.rows.stored, last.samples as u64);
+    assert_eq!(last.rows.produced, last.rows.stored);
+    assert_eq!(last.weights_version, 6);
     let manifest = std::fs::read_to_string(dir.join("dataset/manifest.json")).unwrap();
     assert_eq!(manifest.matches("\"file\"").count(), 6, "{manifest}");
     assert_eq!(residue(&dir), Vec::<PathBuf>::new());
     // The resumed rounds trained on: the policy is as good as an uninterrupted run's
     // (0.96 at 0.02 m with 1000 steps per round).
-    assert!(field(&last, "success_rate") >= 0.7, "{last:?}");
+    assert!(last.eval.success_rate >= 0.7, "{last:?}");
     fails_with(&["resume", dir.to_str().unwrap()], "nothing to resume");
     // A learner started by hand on a directory with rounds refuses unless told to resume.
     fails_with(

@@ -4,6 +4,12 @@
 //! measured in the same run where the peer can run here (PyTorch, when importable);
 //! otherwise with the reference figure quoted from a measurement on this kind of machine.
 //! Benchmarks print and write files; they never fail on a time.
+//!
+//! This library runs inside the `imitate` binary (`imitate bench`): multi-process figures
+//! re-execute it, as `imitate bench-peer` processes and as real `imitate run`s. It uses the
+//! product's own pieces: the actor's [`imitate_actor::Rollout`] and weight swap
+//! ([`imitate_actor::HeldPolicy`]), the learner's `log.csv` reader, and
+//! [`Namespace::scratch`] for every namespace of its own.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -11,12 +17,18 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use imitate_config::{Activation, PolicyKind};
+use imitate_learner::RoundRecord;
 use imitate_policy::{ActMode, Policy, PolicyMeta, Trainer};
 use imitate_protocol::messages::{BatchHeader, WeightsHeader, batch_kind, report_kind};
-use imitate_protocol::{Namespace, Role, Schema, WaitOutcome, Wire};
+use imitate_protocol::{Namespace, Role, Schema, Shutdown, WaitOutcome, Wire, ipc};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
+
+/// A benchmark's connection to its own namespace, as a process of it (stops on Ctrl-C).
+fn connect(ns: &Namespace, schema: Schema, role: Role) -> anyhow::Result<Wire<ipc::Service>> {
+    Ok(Wire::connect(ns, schema, role, Shutdown::on_signals())?)
+}
 
 /// One line of the table.
 #[derive(Debug, Clone, Serialize)]
@@ -122,103 +134,93 @@ fn env_rate(id: &str, seconds: f64) -> anyhow::Result<f64> {
 /// Actor steps per second with K envs, batched policy inference (or the expert, with
 /// `beta = 1`), row writing and publishing into shared memory (drained in-process).
 fn actor_rate(seconds: f64, k: usize, beta: f32) -> anyhow::Result<f64> {
-    let ns = Namespace::fresh();
-    let result = (|| {
-        let schema = Schema {
-            env_id: "reacher".into(),
-            obs_dim: 10,
-            act_dim: 2,
-            policy: "bench".into(),
-        };
-        let wire = Wire::connect(&ns, schema, Role::Actor(0))?;
-        let mut rollout = imitate_actor::Rollout::new("reacher", k)?;
-        let stride = rollout.layout().stride();
-        let tx = wire.transitions_sender(256 * stride)?;
-        let rx = wire.transitions_receiver()?;
-        let mut policy = reacher_policy()?;
-        let expert = imitate_expert::oracle_for("reacher")?;
-        let episodes: Vec<u32> = (0..100_000).collect();
-        let start = Instant::now();
-        let mut steps = 0u64;
-        let mut error = None;
-        rollout.run(
-            &episodes,
-            imitate_actor::RolloutSettings {
-                seed: 1,
-                beta,
-                mode: ActMode::Sample,
-                record_rows: true,
-                round: 0,
-            },
-            Some(&mut policy),
-            Some(expert.as_ref()),
-            |buf| {
-                if buf.len() >= 256 * stride {
-                    let n = buf.len() / stride;
-                    let header = BatchHeader {
-                        kind: batch_kind::ROWS,
-                        rows: n as u32,
-                        ..Default::default()
-                    };
-                    if let Err(e) = tx.send(header, buf) {
-                        error = Some(e);
-                        return false;
-                    }
-                    steps += n as u64;
-                    buf.clear();
-                    let _ = rx.drain(|_, _| {});
+    // The guard is declared first, so every port is gone before it sweeps.
+    let ns = Namespace::scratch();
+    let wire = connect(
+        &ns,
+        bench_schema(imitate_envs::reacher::OBS_DIM),
+        Role::Actor(0),
+    )?;
+    let mut rollout = imitate_actor::Rollout::new("reacher", k)?;
+    let stride = rollout.layout().stride();
+    let tx = wire.transitions_sender(256 * stride)?;
+    let rx = wire.transitions_receiver()?;
+    let mut policy = reacher_policy()?;
+    let expert = imitate_expert::oracle_for("reacher")?;
+    let episodes: Vec<u32> = (0..100_000).collect();
+    let start = Instant::now();
+    let mut steps = 0u64;
+    let mut error = None;
+    rollout.run(
+        &episodes,
+        imitate_actor::RolloutSettings {
+            seed: 1,
+            beta,
+            mode: ActMode::Sample,
+            record_rows: true,
+            round: 0,
+        },
+        Some(&mut policy),
+        Some(expert.as_ref()),
+        |buf| {
+            if buf.len() >= 256 * stride {
+                let n = buf.len() / stride;
+                let header = BatchHeader {
+                    kind: batch_kind::ROWS,
+                    rows: n as u32,
+                    ..Default::default()
+                };
+                if let Err(e) = tx.send(header, buf) {
+                    error = Some(e);
+                    return false;
                 }
-                start.elapsed().as_secs_f64() < seconds
-            },
-            |_| {},
-        )?;
-        if let Some(e) = error {
-            return Err(e.into());
-        }
-        Ok(steps as f64 / start.elapsed().as_secs_f64())
-    })();
-    ns.remove_residue();
-    result
+                steps += n as u64;
+                buf.clear();
+                let _ = rx.drain(|_, _| {});
+            }
+            start.elapsed().as_secs_f64() < seconds
+        },
+        |_| {},
+    )?;
+    if let Some(e) = error {
+        return Err(e.into());
+    }
+    Ok(steps as f64 / start.elapsed().as_secs_f64())
 }
 
 /// Rows/s through one `transitions` publisher and subscriber in this process
 /// (256-row batches): the wire alone, without envs or labelling.
 fn wire_alone_rate(seconds: f64) -> anyhow::Result<f64> {
-    let ns = Namespace::fresh();
-    let result = (|| {
-        let schema = Schema {
-            env_id: "reacher".into(),
-            obs_dim: 10,
-            act_dim: 2,
-            policy: "bench".into(),
-        };
-        let wire = Wire::connect(&ns, schema, Role::Actor(0))?;
-        let stride = 16;
-        let tx = wire.transitions_sender(256 * stride)?;
-        let rx = wire.transitions_receiver()?;
-        let batch = vec![0.5f32; 256 * stride];
-        let header = BatchHeader {
-            kind: batch_kind::ROWS,
-            rows: 256,
-            ..Default::default()
-        };
-        let mut rows = 0u64;
-        let mut sink = 0.0f32;
-        let start = Instant::now();
-        while start.elapsed().as_secs_f64() < seconds {
-            for _ in 0..32 {
-                tx.send(header, &batch)?;
-            }
-            rx.drain(|h, data| {
-                rows += h.rows as u64;
-                sink += data[0];
-            })?;
+    // The guard is declared first, so every port is gone before it sweeps.
+    let ns = Namespace::scratch();
+    let wire = connect(
+        &ns,
+        bench_schema(imitate_envs::reacher::OBS_DIM),
+        Role::Actor(0),
+    )?;
+    let stride = 16;
+    let tx = wire.transitions_sender(256 * stride)?;
+    let rx = wire.transitions_receiver()?;
+    let batch = vec![0.5f32; 256 * stride];
+    let header = BatchHeader {
+        kind: batch_kind::ROWS,
+        rows: 256,
+        ..Default::default()
+    };
+    let mut rows = 0u64;
+    let mut sink = 0.0f32;
+    let start = Instant::now();
+    while start.elapsed().as_secs_f64() < seconds {
+        for _ in 0..32 {
+            tx.send(header, &batch)?;
         }
-        std::hint::black_box(sink);
-        Ok(rows as f64 / start.elapsed().as_secs_f64())
-    })();
-    ns.remove_residue();
-    result
+        rx.drain(|h, data| {
+            rows += h.rows as u64;
+            sink += data[0];
+        })?;
+    }
+    std::hint::black_box(sink);
+    Ok(rows as f64 / start.elapsed().as_secs_f64())
 }
 
 /// Oracle labels per second on this thread (reacher observations from real episodes).
@@ -349,14 +351,7 @@ fn diffusion_train_rate(seconds: f64) -> anyhow::Result<f64> {
     let n = 5_000;
     let cond: Vec<f32> = (0..n * 22).map(|_| rng.random_range(-1.0..1.0)).collect();
     let chunks: Vec<f32> = (0..n * 32).map(|_| rng.random_range(-1.0..1.0)).collect();
-    t.train(&cond, &chunks, 5, 256)?;
-    let start = Instant::now();
-    let mut steps = 0;
-    while start.elapsed().as_secs_f64() < seconds {
-        t.train(&cond, &chunks, 10, 256)?;
-        steps += 10;
-    }
-    Ok(steps as f64 * 256.0 / start.elapsed().as_secs_f64())
+    train_rate(&mut t, &cond, &chunks, seconds)
 }
 
 /// Learner BC samples per second on the benchmark MLP (batch 256).
@@ -374,11 +369,16 @@ fn learner_rate_of(
     let n = 10_000;
     let obs: Vec<f32> = (0..n * 11).map(|_| rng.random_range(-1.0..1.0)).collect();
     let act: Vec<f32> = (0..n * 2).map(|_| rng.random_range(-1.0..1.0)).collect();
-    t.train(&obs, &act, 5, 256)?; // warm-up
+    train_rate(&mut t, &obs, &act, seconds)
+}
+
+/// Training samples/s of `t` on rows `(x, y)` at batch 256, after a few warm-up steps.
+fn train_rate(t: &mut Trainer, x: &[f32], y: &[f32], seconds: f64) -> anyhow::Result<f64> {
+    t.train(x, y, 5, 256)?;
     let start = Instant::now();
     let mut steps = 0;
     while start.elapsed().as_secs_f64() < seconds {
-        t.train(&obs, &act, 10, 256)?;
+        t.train(x, y, 10, 256)?;
         steps += 10;
     }
     Ok(steps as f64 * 256.0 / start.elapsed().as_secs_f64())
@@ -386,7 +386,7 @@ fn learner_rate_of(
 
 /// PyTorch's samples/s and batch-1 latency for the same net, if `torch` imports.
 fn torch_reference(settings: &Settings) -> Option<(f64, f64)> {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../bench/torch_mlp.py");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("torch_mlp.py");
     let out = Command::new("python3")
         .arg(&script)
         .arg(if settings.quick { "--quick" } else { "--full" })
@@ -451,56 +451,56 @@ fn scaling_rate(n: usize, seconds: f64) -> anyhow::Result<f64> {
 /// p50 and p99 (microseconds) from publishing weights of a ~100k-parameter policy until
 /// all `n` actor processes hold (have parsed) the new version.
 fn weights_latency(n: usize, versions: usize) -> anyhow::Result<(f64, f64, usize)> {
-    let ns = Namespace::fresh();
-    let result = (|| {
-        let meta = bench_meta(vec![256, 384]);
-        let params = meta.parameter_count();
-        let policy = Trainer::new(meta, -0.5, 1e-3, 1)?.export(1, 0)?;
-        let wire = Wire::connect(&ns, bench_schema(), Role::Learner)?;
-        let reports = wire.reports_receiver()?;
+    // The guard is declared first, so every port is gone before it sweeps.
+    let ns = Namespace::scratch();
+    let meta = bench_meta(vec![256, 384]);
+    let params = meta.parameter_count();
+    let mut policy = Trainer::new(meta, -0.5, 1e-3, 1)?.export(1, 0)?;
+    let wire = connect(&ns, bench_schema(11), Role::Learner)?;
+    let reports = wire.reports_receiver()?;
+    let weights = wire.weights_sender(policy.to_safetensors().len())?;
+    // Killed and reaped on every path out of here, errors included, so the namespace
+    // sweep below never races a live peer.
+    let _peers = KillOnDrop(peers(
+        "weights",
+        n,
+        &["--namespace".into(), ns.id().into()],
+    )?);
+    // Hello from every peer first.
+    wait_reports(&wire, &reports, n, |r| r.kind == report_kind::HELLO)?;
+    let mut lat = Vec::with_capacity(versions);
+    for v in 1..=versions as u64 {
+        // As the learner sends them: the checkpoint names the version its header does.
+        policy.meta.weights_version = v;
         let bytes = policy.to_safetensors();
-        let weights = wire.weights_sender(bytes.len())?;
-        // Killed and reaped on every path out of here, errors included, so the namespace
-        // sweep below never races a live peer.
-        let _peers = KillOnDrop(peers(
-            "weights",
-            n,
-            &["--namespace".into(), ns.id().into()],
-        )?);
-        // Hello from every peer first.
-        wait_reports(&wire, &reports, n, |r| r.kind == report_kind::HELLO)?;
-        let mut lat = Vec::with_capacity(versions);
-        for v in 1..=versions as u64 {
-            let start = Instant::now();
-            weights.send(
-                WeightsHeader {
-                    version: v,
-                    round: 0,
-                    bytes: bytes.len() as u32,
-                },
-                &bytes,
-            )?;
-            wait_reports(&wire, &reports, n, |r| r.seq == v)?;
-            lat.push(start.elapsed().as_secs_f64() * 1e6);
-        }
-        Ok((percentile(&lat, 0.5), percentile(&lat, 0.99), params))
-    })();
-    ns.remove_residue();
-    result
+        let start = Instant::now();
+        weights.send(
+            WeightsHeader {
+                version: v,
+                round: 0,
+                bytes: bytes.len() as u32,
+            },
+            &bytes,
+        )?;
+        wait_reports(&wire, &reports, n, |r| r.seq == v)?;
+        lat.push(start.elapsed().as_secs_f64() * 1e6);
+    }
+    Ok((percentile(&lat, 0.5), percentile(&lat, 0.99), params))
 }
 
-fn bench_schema() -> Schema {
+/// The schema of a benchmark's own namespace (only its own peers meet there).
+fn bench_schema(obs_dim: usize) -> Schema {
     Schema {
         env_id: "reacher".into(),
-        obs_dim: 11,
+        obs_dim,
         act_dim: 2,
         policy: "bench".into(),
     }
 }
 
 fn wait_reports(
-    wire: &Wire,
-    reports: &imitate_protocol::Receiver<imitate_protocol::messages::ActorReport, ()>,
+    wire: &Wire<ipc::Service>,
+    reports: &imitate_protocol::Receiver<ipc::Service, imitate_protocol::messages::ActorReport, ()>,
     n: usize,
     pred: impl Fn(&imitate_protocol::messages::ActorReport) -> bool,
 ) -> anyhow::Result<()> {
@@ -536,7 +536,7 @@ pub fn peer(kind: &str, index: u32, seconds: f64, namespace: Option<&str>) -> an
         "weights" => {
             let ns = Namespace::parse(namespace.context("--namespace is required")?)
                 .context("bad namespace")?;
-            let wire = Wire::connect(&ns, bench_schema(), Role::Actor(index))?;
+            let wire = connect(&ns, bench_schema(11), Role::Actor(index))?;
             let weights = wire.weights_receiver()?;
             let reports = wire.reports_sender()?;
             let report = |seq: u64, kind: u32| {
@@ -548,21 +548,10 @@ pub fn peer(kind: &str, index: u32, seconds: f64, namespace: Option<&str>) -> an
                 })
             };
             report(0, report_kind::HELLO)?;
-            let mut held: Option<Policy> = None;
+            // The actor role's own weight swap: parse the first, update in place after.
+            let mut held = imitate_actor::HeldPolicy::new(None);
             loop {
-                let mut got = None;
-                weights.drain(|h, bytes| {
-                    // As the actor role does: parse the first, update in place after.
-                    let r = match held.as_mut() {
-                        Some(p) => p.update_from_safetensors(bytes),
-                        None => Policy::from_safetensors(bytes, None).map(|p| {
-                            held = Some(p);
-                        }),
-                    };
-                    got = Some((h.version, r));
-                })?;
-                if let Some((v, r)) = got {
-                    r?;
+                if let Some(v) = held.take_newest(&weights)? {
                     report(v, report_kind::DONE)?;
                 }
                 if wire.wait(Duration::from_millis(500)) == WaitOutcome::Stop {
@@ -574,36 +563,9 @@ pub fn peer(kind: &str, index: u32, seconds: f64, namespace: Option<&str>) -> an
     }
 }
 
-/// `log.csv` of a finished run, by column name.
-struct RunLogTable {
-    header: Vec<String>,
-    rows: Vec<Vec<String>>,
-}
-
-impl RunLogTable {
-    /// Column `k` of every round, as numbers.
-    fn column(&self, k: &str) -> anyhow::Result<Vec<f64>> {
-        let i = self
-            .header
-            .iter()
-            .position(|h| h == k)
-            .with_context(|| format!("log.csv has no column {k}"))?;
-        self.rows
-            .iter()
-            .map(|r| {
-                let v = r
-                    .get(i)
-                    .with_context(|| format!("log.csv row without {k}"))?;
-                v.parse::<f64>()
-                    .with_context(|| format!("log.csv: {k} = {v} is not a number"))
-            })
-            .collect()
-    }
-}
-
 /// Runs `imitate run CONFIG` as the run `bench` in a fresh `out` folder; returns its
-/// log and the wall time of the whole command.
-fn run_and_read_log(config: &Path, out: &Path) -> anyhow::Result<(RunLogTable, f64)> {
+/// rounds (read as the learner writes them) and the wall time of the whole command.
+fn run_and_read_log(config: &Path, out: &Path) -> anyhow::Result<(Vec<RoundRecord>, f64)> {
     let _ = std::fs::remove_dir_all(out.join("bench"));
     std::fs::create_dir_all(out)?;
     let start = Instant::now();
@@ -620,18 +582,11 @@ fn run_and_read_log(config: &Path, out: &Path) -> anyhow::Result<(RunLogTable, f
         "the benchmark run of {} failed ({status})",
         config.display()
     );
-    let text = std::fs::read_to_string(out.join("bench").join("log.csv"))?;
-    let mut lines = text.lines();
-    let header = lines
-        .next()
-        .context("empty log.csv")?
-        .split(',')
-        .map(str::to_owned)
-        .collect();
-    let rows = lines
-        .map(|l| l.split(',').map(str::to_owned).collect())
-        .collect();
-    Ok((RunLogTable { header, rows }, seconds))
+    let log = out.join("bench").join("log.csv");
+    let rounds = imitate_learner::log::read(&log)
+        .with_context(|| format!("cannot read {}", log.display()))?;
+    anyhow::ensure!(!rounds.is_empty(), "{} holds no round", log.display());
+    Ok((rounds, seconds))
 }
 
 /// Wall time of the default DAgger run until its evaluation first reaches success >= 0.9.
@@ -641,15 +596,13 @@ fn e2e_wall(settings: &Settings) -> anyhow::Result<(f64, f64, f64)> {
     // The shipped default, embedded so the benchmark runs from any folder.
     let config = out.join("reacher-dagger.toml");
     std::fs::write(&config, include_str!("../../configs/reacher-dagger.toml"))?;
-    let (log, total) = run_and_read_log(&config, &out)?;
-    let success = log.column("success_rate")?;
-    let wall = log.column("wall_seconds")?;
-    let to_threshold = success
+    let (rounds, total) = run_and_read_log(&config, &out)?;
+    let to_threshold = rounds
         .iter()
-        .zip(&wall)
-        .find(|(s, _)| **s >= 0.9)
-        .map_or(f64::NAN, |(_, w)| *w);
-    Ok((to_threshold, total, success.last().copied().unwrap_or(0.0)))
+        .find(|r| r.eval.success_rate >= 0.9)
+        .map_or(f64::NAN, |r| r.wall_seconds);
+    let last = rounds.last().map_or(0.0, |r| r.eval.success_rate);
+    Ok((to_threshold, total, last))
 }
 
 impl Figure {
@@ -687,308 +640,347 @@ impl Figure {
     }
 }
 
-/// Runs the selected groups and writes `bench.json` and `bench.md` under `settings.out`.
+/// The benchmark groups, in the order `all` runs them.
+const GROUPS: [(&str, Group); 6] = [
+    ("env", env_figures),
+    ("learner", learner_figures),
+    ("wire", wire_figures),
+    ("weights", weights_figures),
+    ("scaling", scaling_figures),
+    ("e2e", e2e_figures),
+];
+
+type Group = fn(&Settings, &mut Vec<Figure>) -> anyhow::Result<()>;
+
+/// Runs the selected groups (`all`, or one name of [`GROUPS`]) and writes `bench.json`
+/// and `bench.md` under `settings.out`.
 pub fn run(which: &str, settings: &Settings) -> anyhow::Result<Vec<Figure>> {
-    let all = which == "all";
-    let want = |g: &str| all || which == g;
+    let names: Vec<&str> = GROUPS.iter().map(|(n, _)| *n).collect();
     anyhow::ensure!(
-        ["all", "env", "wire", "weights", "learner", "scaling", "e2e"].contains(&which),
-        "unknown benchmark group `{which}`: all, env, wire, weights, learner, scaling, e2e"
+        which == "all" || names.contains(&which),
+        "unknown benchmark group `{which}`: all, {}",
+        names.join(", ")
     );
     let mut figs = Vec::new();
-    let (r, secs) = (settings.repeats(), settings.seconds());
-    if want("env") {
-        let env = repeat(r, || env_rate("reacher", secs))?;
-        eprintln!("env: {env:.0} steps/s");
-        figs.push(
-            Figure::new(
-                "env",
-                "reacher env steps/s, one core, random actions",
-                "steps/s",
-                env,
-            )
-            .against(
-                32_000.0,
-                "Gymnasium Reacher-v5 on MuJoCo, Python loop",
-                env / 32_000.0,
-            )
-            .goal(">= 5x reference", env >= 5.0 * 32_000.0),
-        );
-        for id in [
-            "pointmaze-umaze",
-            "pointmaze-medium",
-            "pointmaze-fork",
-            "pusher",
-        ] {
-            let rate = repeat(r, || env_rate(id, secs))?;
-            figs.push(Figure::new(
-                "env",
-                format!("{id} env steps/s, one core, random actions"),
-                "steps/s",
-                rate,
-            ));
+    for (name, group) in GROUPS {
+        if which == "all" || which == name {
+            group(settings, &mut figs)?;
         }
-        let actor = repeat(r, || actor_rate(secs, 8, 0.0))?;
-        eprintln!("actor: {actor:.0} steps/s");
-        figs.push(
-            Figure::new(
-                "env",
-                "actor steps/s, one core, K = 8, policy 64x64 + publishing",
-                "steps/s",
-                actor,
-            )
-            .against(env, "raw env rate measured above", actor / env)
-            .goal(">= 50% of raw env rate", actor >= 0.5 * env),
-        );
-        let calls = if settings.quick { 2000 } else { 20_000 };
-        let lat = repeat(r, || inference_latency_us(calls, vec![256, 256]))?;
-        figs.push(
-            Figure::new(
-                "env",
-                "policy inference latency, batch 1, 11-256-256-2",
-                "us",
-                lat,
-            )
-            .against(31.0, "PyTorch, one thread (quoted)", 31.0 / lat)
-            .goal("<= 10 us", lat <= 10.0),
-        );
-        let batch = repeat(r, || {
-            batch_latency_of(
-                bench_meta(vec![256, 256]),
-                8,
-                calls / 4,
-                ActMode::Deterministic,
-            )
-        })?;
-        figs.push(
-            Figure::new(
-                "env",
-                "policy inference per row, batch 8 (an actor's K), 11-256-256-2",
-                "us",
-                batch / 8.0,
-            )
-            .against(lat, "batch 1 above", lat / (batch / 8.0)),
-        );
-    }
-    if want("learner") {
-        let ours = repeat(r, || {
-            learner_rate(secs * 2.0, imitate_policy::TrainBackend::Native)
-        })?;
-        let candle = repeat(r, || {
-            learner_rate(secs * 2.0, imitate_policy::TrainBackend::Candle)
-        })?;
-        eprintln!("learner: {ours:.0} samples/s");
-        let torch = torch_reference(settings);
-        let (reference, note) = match torch {
-            Some((sps, _)) => (sps, "PyTorch measured now, same net, one thread".to_owned()),
-            None => (
-                117_000.0,
-                "PyTorch 2.15 quoted; torch not importable here".to_owned(),
-            ),
-        };
-        // Training costs ~3x the forward FLOPs; 65 GFLOP/s is the measured single-core
-        // matmul rate on this machine.
-        let flops = 3.0 * 2.0 * (11.0 * 256.0 + 256.0 * 256.0 + 256.0 * 2.0);
-        let limit = 65e9 / flops;
-        figs.push(
-            Figure::new(
-                "learner",
-                format!("BC samples/s, 11-256-256-2 tanh, batch 256, one thread (FLOP limit ~{limit:.0})"),
-                "samples/s",
-                ours,
-            )
-            .against(reference, note, ours / reference)
-            .goal(">= 1.1x PyTorch", ours >= 1.1 * reference),
-        );
-        let ar = repeat(r, || {
-            learner_rate_of(
-                bench_ar_meta(),
-                secs * 2.0,
-                imitate_policy::TrainBackend::Native,
-            )
-        })?;
-        figs.push(Figure::new(
-            "learner",
-            "BC samples/s, autoregressive 2 heads x 256-256, 10 bins",
-            "samples/s",
-            ar,
-        ));
-        let dtrain = repeat(r, || diffusion_train_rate(secs * 2.0))?;
-        figs.push(Figure::new(
-            "learner",
-            "BC samples/s, diffusion 256-256 relu, chunk 16 x 2, obs stack 2",
-            "samples/s",
-            dtrain,
-        ));
-        for (sampler, calls) in [
-            (
-                imitate_config::Sampler::Ddim,
-                if settings.quick { 50 } else { 500 },
-            ),
-            (
-                imitate_config::Sampler::Ddpm,
-                if settings.quick { 10 } else { 100 },
-            ),
-        ] {
-            let lat = repeat(r, || plan_latency_us(sampler, calls))?;
-            figs.push(Figure::new(
-                "learner",
-                format!("diffusion decision latency (one 16-step chunk), {sampler:?}"),
-                "us",
-                lat,
-            ));
-        }
-        let calls = if settings.quick { 2000 } else { 20_000 };
-        let ar_lat = repeat(r, || {
-            inference_latency_of(bench_ar_meta(), calls, ActMode::Sample)
-        })?;
-        figs.push(Figure::new(
-            "learner",
-            "autoregressive inference latency, batch 1, sampled",
-            "us",
-            ar_lat,
-        ));
-        figs.push(
-            Figure::new(
-                "learner",
-                "BC samples/s, same net, candle backend (train.backend = candle)",
-                "samples/s",
-                candle,
-            )
-            .against(ours, "native backend above", candle / ours),
-        );
-        if let Some((_, tl)) = torch {
-            let lat = inference_latency_us(5000, vec![256, 256])?;
-            figs.push(
-                Figure::new(
-                    "learner",
-                    "inference latency beside PyTorch, batch 1",
-                    "us",
-                    lat,
-                )
-                .against(tl, "PyTorch measured now", tl / lat)
-                .goal("<= 10 us", lat <= 10.0),
-            );
-        }
-    }
-    if want("wire") {
-        let (rows_per_s, actor_bound) = wire_rows(settings)?;
-        figs.push(
-            Figure::new(
-                "wire",
-                "rows/s actors -> expert -> learner dataset (2 actors, oracle)",
-                "rows/s",
-                rows_per_s,
-            )
-            .against(
-                actor_bound,
-                "2 x one actor's expert-acting rate, measured now",
-                rows_per_s / actor_bound,
-            )
-            .goal(
-                "actor-bound (ratio >= 0.8)",
-                rows_per_s >= 0.8 * actor_bound,
-            ),
-        );
-    }
-    if want("wire") {
-        let wire = repeat(r, || wire_alone_rate(secs))?;
-        figs.push(Figure::new(
-            "wire",
-            "wire alone: rows/s publish + receive, 256-row batches, one core",
-            "rows/s",
-            wire,
-        ));
-        let labels = repeat(r, || label_rate(secs))?;
-        figs.push(Figure::new(
-            "wire",
-            "oracle labels/s, one core",
-            "rows/s",
-            labels,
-        ));
-    }
-    if want("weights") {
-        let parse = parse_latency_us(if settings.quick { 50 } else { 300 })?;
-        figs.push(Figure::new(
-            "weights",
-            "checkpoint update in place, ~100k parameters (each actor, each version)",
-            "us",
-            parse,
-        ));
-        let (p50, p99, params) = weights_latency(8, if settings.quick { 50 } else { 300 })?;
-        figs.push(Figure::new(
-            "weights",
-            format!("weight broadcast to 8 actors, {params} parameters, p50"),
-            "us",
-            p50,
-        ));
-        figs.push(
-            Figure::new(
-                "weights",
-                format!("weight broadcast to 8 actors, {params} parameters, p99"),
-                "us",
-                p99,
-            )
-            .goal("p99 < 1000 us", p99 < 1000.0),
-        );
-    }
-    if want("scaling") {
-        let s = if settings.quick { 0.5 } else { 2.0 };
-        let one = repeat(r.min(3), || scaling_rate(1, s))?;
-        let two = repeat(r.min(3), || scaling_rate(2, s))?;
-        let four = repeat(r.min(3), || scaling_rate(4, s))?;
-        figs.push(Figure::new(
-            "scaling",
-            "actor env steps/s, N = 1 process",
-            "steps/s",
-            one,
-        ));
-        figs.push(
-            Figure::new(
-                "scaling",
-                "actor env steps/s, N = 2 processes",
-                "steps/s",
-                two,
-            )
-            .against(one, "N = 1", two / one)
-            .goal(">= 1.8x N = 1", two >= 1.8 * one),
-        );
-        figs.push(
-            Figure::new(
-                "scaling",
-                "actor env steps/s, N = 4 processes",
-                "steps/s",
-                four,
-            )
-            .against(two, "N = 2", four / two)
-            .goal("no collapse (>= 0.9x N = 2)", four >= 0.9 * two),
-        );
-    }
-    if want("e2e") {
-        let (to_090, total, last) = e2e_wall(settings)?;
-        figs.push(
-            Figure::new(
-                "e2e",
-                format!("reacher-dagger wall time to success >= 0.9 (final {last:.2})"),
-                "s",
-                to_090,
-            )
-            .against(
-                16.0,
-                "Python imitation library DAgger on MuJoCo: 16 s for 0.73",
-                16.0 / to_090,
-            )
-            .goal("<= 5 s on 2 cores", to_090 <= 5.0),
-        );
-        figs.push(Figure::new(
-            "e2e",
-            "reacher-dagger whole run, launcher included",
-            "s",
-            total,
-        ));
     }
     write_outputs(&figs, settings)?;
     Ok(figs)
+}
+
+/// Env steps/s per core, actor steps/s, batch-1 and batch-8 inference.
+fn env_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
+    let (r, secs) = (settings.repeats(), settings.seconds());
+    let env = repeat(r, || env_rate("reacher", secs))?;
+    eprintln!("env: {env:.0} steps/s");
+    figs.push(
+        Figure::new(
+            "env",
+            "reacher env steps/s, one core, random actions",
+            "steps/s",
+            env,
+        )
+        .against(
+            32_000.0,
+            "Gymnasium Reacher-v5 on MuJoCo, Python loop",
+            env / 32_000.0,
+        )
+        .goal(">= 5x reference", env >= 5.0 * 32_000.0),
+    );
+    for id in [
+        "pointmaze-umaze",
+        "pointmaze-medium",
+        "pointmaze-fork",
+        "pusher",
+    ] {
+        let rate = repeat(r, || env_rate(id, secs))?;
+        figs.push(Figure::new(
+            "env",
+            format!("{id} env steps/s, one core, random actions"),
+            "steps/s",
+            rate,
+        ));
+    }
+    let actor = repeat(r, || actor_rate(secs, 8, 0.0))?;
+    eprintln!("actor: {actor:.0} steps/s");
+    figs.push(
+        Figure::new(
+            "env",
+            "actor steps/s, one core, K = 8, policy 64x64 + publishing",
+            "steps/s",
+            actor,
+        )
+        .against(env, "raw env rate measured above", actor / env)
+        .goal(">= 50% of raw env rate", actor >= 0.5 * env),
+    );
+    let calls = if settings.quick { 2000 } else { 20_000 };
+    let lat = repeat(r, || inference_latency_us(calls, vec![256, 256]))?;
+    figs.push(
+        Figure::new(
+            "env",
+            "policy inference latency, batch 1, 11-256-256-2",
+            "us",
+            lat,
+        )
+        .against(31.0, "PyTorch, one thread (quoted)", 31.0 / lat)
+        .goal("<= 10 us", lat <= 10.0),
+    );
+    let batch = repeat(r, || {
+        batch_latency_of(
+            bench_meta(vec![256, 256]),
+            8,
+            calls / 4,
+            ActMode::Deterministic,
+        )
+    })?;
+    figs.push(
+        Figure::new(
+            "env",
+            "policy inference per row, batch 8 (an actor's K), 11-256-256-2",
+            "us",
+            batch / 8.0,
+        )
+        .against(lat, "batch 1 above", lat / (batch / 8.0)),
+    );
+    Ok(())
+}
+
+/// Training samples/s per family and backend (beside PyTorch), decision latencies.
+fn learner_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
+    let (r, secs) = (settings.repeats(), settings.seconds());
+    let ours = repeat(r, || {
+        learner_rate(secs * 2.0, imitate_policy::TrainBackend::Native)
+    })?;
+    let candle = repeat(r, || {
+        learner_rate(secs * 2.0, imitate_policy::TrainBackend::Candle)
+    })?;
+    eprintln!("learner: {ours:.0} samples/s");
+    let torch = torch_reference(settings);
+    let (reference, note) = match torch {
+        Some((sps, _)) => (sps, "PyTorch measured now, same net, one thread".to_owned()),
+        None => (
+            117_000.0,
+            "PyTorch 2.15 quoted; torch not importable here".to_owned(),
+        ),
+    };
+    // Training costs ~3x the forward FLOPs; 65 GFLOP/s is the measured single-core
+    // matmul rate on this machine.
+    let flops = 3.0 * 2.0 * (11.0 * 256.0 + 256.0 * 256.0 + 256.0 * 2.0);
+    let limit = 65e9 / flops;
+    figs.push(
+        Figure::new(
+            "learner",
+            format!(
+                "BC samples/s, 11-256-256-2 tanh, batch 256, one thread (FLOP limit ~{limit:.0})"
+            ),
+            "samples/s",
+            ours,
+        )
+        .against(reference, note, ours / reference)
+        .goal(">= 1.1x PyTorch", ours >= 1.1 * reference),
+    );
+    let ar = repeat(r, || {
+        learner_rate_of(
+            bench_ar_meta(),
+            secs * 2.0,
+            imitate_policy::TrainBackend::Native,
+        )
+    })?;
+    figs.push(Figure::new(
+        "learner",
+        "BC samples/s, autoregressive 2 heads x 256-256, 10 bins",
+        "samples/s",
+        ar,
+    ));
+    let dtrain = repeat(r, || diffusion_train_rate(secs * 2.0))?;
+    figs.push(Figure::new(
+        "learner",
+        "BC samples/s, diffusion 256-256 relu, chunk 16 x 2, obs stack 2",
+        "samples/s",
+        dtrain,
+    ));
+    for (sampler, calls) in [
+        (
+            imitate_config::Sampler::Ddim,
+            if settings.quick { 50 } else { 500 },
+        ),
+        (
+            imitate_config::Sampler::Ddpm,
+            if settings.quick { 10 } else { 100 },
+        ),
+    ] {
+        let lat = repeat(r, || plan_latency_us(sampler, calls))?;
+        figs.push(Figure::new(
+            "learner",
+            format!("diffusion decision latency (one 16-step chunk), {sampler:?}"),
+            "us",
+            lat,
+        ));
+    }
+    let calls = if settings.quick { 2000 } else { 20_000 };
+    let ar_lat = repeat(r, || {
+        inference_latency_of(bench_ar_meta(), calls, ActMode::Sample)
+    })?;
+    figs.push(Figure::new(
+        "learner",
+        "autoregressive inference latency, batch 1, sampled",
+        "us",
+        ar_lat,
+    ));
+    figs.push(
+        Figure::new(
+            "learner",
+            "BC samples/s, same net, candle backend (train.backend = candle)",
+            "samples/s",
+            candle,
+        )
+        .against(ours, "native backend above", candle / ours),
+    );
+    if let Some((_, tl)) = torch {
+        let lat = inference_latency_us(5000, vec![256, 256])?;
+        figs.push(
+            Figure::new(
+                "learner",
+                "inference latency beside PyTorch, batch 1",
+                "us",
+                lat,
+            )
+            .against(tl, "PyTorch measured now", tl / lat)
+            .goal("<= 10 us", lat <= 10.0),
+        );
+    }
+    Ok(())
+}
+
+/// Rows/s through the real processes, the wire alone, oracle labels/s.
+fn wire_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
+    let (r, secs) = (settings.repeats(), settings.seconds());
+    let (rows_per_s, actor_bound) = wire_rows(settings)?;
+    figs.push(
+        Figure::new(
+            "wire",
+            "rows/s actors -> expert -> learner dataset (2 actors, oracle)",
+            "rows/s",
+            rows_per_s,
+        )
+        .against(
+            actor_bound,
+            "2 x one actor's expert-acting rate, measured now",
+            rows_per_s / actor_bound,
+        )
+        .goal(
+            "actor-bound (ratio >= 0.8)",
+            rows_per_s >= 0.8 * actor_bound,
+        ),
+    );
+    let wire = repeat(r, || wire_alone_rate(secs))?;
+    figs.push(Figure::new(
+        "wire",
+        "wire alone: rows/s publish + receive, 256-row batches, one core",
+        "rows/s",
+        wire,
+    ));
+    let labels = repeat(r, || label_rate(secs))?;
+    figs.push(Figure::new(
+        "wire",
+        "oracle labels/s, one core",
+        "rows/s",
+        labels,
+    ));
+    Ok(())
+}
+
+/// Checkpoint update in place and weight-broadcast latency to 8 actor processes.
+fn weights_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
+    let parse = parse_latency_us(if settings.quick { 50 } else { 300 })?;
+    figs.push(Figure::new(
+        "weights",
+        "checkpoint update in place, ~100k parameters (each actor, each version)",
+        "us",
+        parse,
+    ));
+    let (p50, p99, params) = weights_latency(8, if settings.quick { 50 } else { 300 })?;
+    figs.push(Figure::new(
+        "weights",
+        format!("weight broadcast to 8 actors, {params} parameters, p50"),
+        "us",
+        p50,
+    ));
+    figs.push(
+        Figure::new(
+            "weights",
+            format!("weight broadcast to 8 actors, {params} parameters, p99"),
+            "us",
+            p99,
+        )
+        .goal("p99 < 1000 us", p99 < 1000.0),
+    );
+    Ok(())
+}
+
+/// Actor env steps/s with N = 1, 2, 4 processes.
+fn scaling_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
+    let r = settings.repeats();
+    let s = if settings.quick { 0.5 } else { 2.0 };
+    let one = repeat(r.min(3), || scaling_rate(1, s))?;
+    let two = repeat(r.min(3), || scaling_rate(2, s))?;
+    let four = repeat(r.min(3), || scaling_rate(4, s))?;
+    figs.push(Figure::new(
+        "scaling",
+        "actor env steps/s, N = 1 process",
+        "steps/s",
+        one,
+    ));
+    figs.push(
+        Figure::new(
+            "scaling",
+            "actor env steps/s, N = 2 processes",
+            "steps/s",
+            two,
+        )
+        .against(one, "N = 1", two / one)
+        .goal(">= 1.8x N = 1", two >= 1.8 * one),
+    );
+    figs.push(
+        Figure::new(
+            "scaling",
+            "actor env steps/s, N = 4 processes",
+            "steps/s",
+            four,
+        )
+        .against(two, "N = 2", four / two)
+        .goal("no collapse (>= 0.9x N = 2)", four >= 0.9 * two),
+    );
+    Ok(())
+}
+
+/// Wall time of the default DAgger run.
+fn e2e_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
+    let (to_090, total, last) = e2e_wall(settings)?;
+    figs.push(
+        Figure::new(
+            "e2e",
+            format!("reacher-dagger wall time to success >= 0.9 (final {last:.2})"),
+            "s",
+            to_090,
+        )
+        .against(
+            16.0,
+            "Python imitation library DAgger on MuJoCo: 16 s for 0.73",
+            16.0 / to_090,
+        )
+        .goal("<= 5 s on 2 cores", to_090 <= 5.0),
+    );
+    figs.push(Figure::new(
+        "e2e",
+        "reacher-dagger whole run, launcher included",
+        "s",
+        total,
+    ));
+    Ok(())
 }
 
 /// Rows/s through the wire with 2 actors and the oracle, from a real run's round 0.
@@ -1003,17 +995,8 @@ fn wire_rows(settings: &Settings) -> anyhow::Result<(f64, f64)> {
     std::fs::create_dir_all(&dir)?;
     let path = dir.join("bench-wire.toml");
     std::fs::write(&path, cfg)?;
-    let (log, _) = run_and_read_log(&path, &dir)?;
-    let rows = log
-        .column("rows_stored")?
-        .first()
-        .copied()
-        .context("no round")?;
-    let secs = log
-        .column("collect_seconds")?
-        .first()
-        .copied()
-        .context("no round")?;
+    let (rounds, _) = run_and_read_log(&path, &dir)?;
+    let (rows, secs) = (rounds[0].rows.stored as f64, rounds[0].collect_seconds);
     let one = repeat(settings.repeats(), || {
         actor_rate(settings.seconds(), 8, 1.0)
     })?;
@@ -1026,7 +1009,7 @@ fn write_outputs(figs: &[Figure], settings: &Settings) -> anyhow::Result<()> {
         settings.out.join("bench.json"),
         serde_json::to_string_pretty(figs)?,
     )?;
-    std::fs::write(settings.out.join("bench.md"), markdown(figs))?;
+    std::fs::write(settings.out.join("bench.md"), markdown_table(figs))?;
     Ok(())
 }
 
@@ -1042,7 +1025,7 @@ fn num(x: f64) -> String {
     }
 }
 
-pub fn markdown(figs: &[Figure]) -> String {
+pub fn markdown_table(figs: &[Figure]) -> String {
     let mut s = String::from(
         "| figure | unit | measured | reference | goal | ratio | goal met |\n|---|---|---|---|---|---|---|\n",
     );
@@ -1088,4 +1071,45 @@ pub fn print(figs: &[Figure]) {
             }
         );
     }
+}
+
+/// `imitate bench WHICH`: runs the groups, prints the table, writes `bench.json` and
+/// `bench.md` under `out` and, with `markdown`, the table with the machine's load there.
+pub fn run_and_report(
+    which: &str,
+    quick: bool,
+    out: PathBuf,
+    markdown: Option<PathBuf>,
+) -> anyhow::Result<()> {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        // SAFETY: called before any thread exists (the benchmarks start none before this),
+        // so nothing can read the environment concurrently. One thread is what the roles
+        // use; candle's pool must see it before it starts.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
+    }
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    let figs = run(
+        which,
+        &Settings {
+            quick,
+            out: out.clone(),
+        },
+    )?;
+    print(&figs);
+    println!("\nwritten: {0}/bench.json, {0}/bench.md", out.display());
+    if let Some(path) = markdown {
+        let text = format!(
+            "# Benchmarks\n\nGenerated by `imitate bench {which}{}` on {} cores; load average before the run: {}.\n\n{}",
+            if quick { " --quick" } else { "" },
+            std::thread::available_parallelism().map_or(0, |n| n.get()),
+            load.split_whitespace()
+                .take(3)
+                .collect::<Vec<_>>()
+                .join(" "),
+            markdown_table(&figs)
+        );
+        std::fs::write(&path, text)?;
+        println!("written: {}", path.display());
+    }
+    Ok(())
 }

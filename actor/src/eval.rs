@@ -1,0 +1,183 @@
+//! Evaluation in this process (`imitate eval`): episodes of a checkpoint or an oracle on
+//! a [`Rollout`], the figures users read ([`EvalSummary`]), and optionally every step as
+//! CSV ([`Trace`]).
+
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use imitate_envs::{EnvSpec, EvalSummary};
+use imitate_expert::Oracle;
+use imitate_policy::{ActMode, Policy};
+use imitate_protocol::messages::{TransitionLayout, row_flags};
+
+use crate::rollout::{Rollout, RolloutError, RolloutSettings};
+
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error(transparent)]
+    Env(#[from] imitate_envs::EnvError),
+    #[error(transparent)]
+    Rollout(#[from] RolloutError),
+    #[error("cannot write the trace {path}: {source}")]
+    Trace {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+}
+
+/// What acts in the evaluated episodes.
+pub enum Subject<'a> {
+    /// A policy, with its deterministic action or (`sample`) drawn from its distribution.
+    Policy {
+        policy: &'a mut Policy,
+        sample: bool,
+    },
+    /// An oracle expert.
+    Expert(&'a dyn Oracle),
+}
+
+/// How many episodes, from which seed, on how many envs at once, and where to trace.
+#[derive(Debug, Clone, Copy)]
+pub struct EvalOptions<'a> {
+    pub episodes: u32,
+    /// Episode seeds derive from [`imitate_protocol::seeds::eval_seed`] of it, as a run's
+    /// evaluation does from its `run.seed`.
+    pub seed: u64,
+    /// Envs stepped together (clamped to 1..=1024).
+    pub envs: usize,
+    /// A CSV of every step, for plotting trajectories.
+    pub trace: Option<&'a Path>,
+}
+
+/// What evaluation found.
+#[derive(Debug, Clone)]
+pub struct EvalReport {
+    pub spec: EnvSpec,
+    pub summary: EvalSummary,
+    pub seconds: f64,
+}
+
+/// Runs `options.episodes` episodes of `env_id` with `subject` in this process.
+pub fn evaluate(
+    env_id: &str,
+    subject: Subject,
+    options: EvalOptions,
+) -> Result<EvalReport, EvalError> {
+    let mut rollout = Rollout::new(env_id, options.envs.clamp(1, 1024))?;
+    let spec = rollout.spec().clone();
+    let ids: Vec<u32> = (0..options.episodes).collect();
+    let trace_error = |path: &Path| {
+        let path = path.to_owned();
+        move |source| EvalError::Trace { path, source }
+    };
+    let mut trace = match options.trace {
+        Some(path) => {
+            Some(Trace::create(path, spec.obs_dim, spec.act_dim).map_err(trace_error(path))?)
+        }
+        None => None,
+    };
+    let (policy, expert, beta, mode) = match subject {
+        Subject::Policy { policy, sample } => (
+            Some(policy),
+            None,
+            0.0,
+            if sample {
+                ActMode::Sample
+            } else {
+                ActMode::Deterministic
+            },
+        ),
+        Subject::Expert(oracle) => (None, Some(oracle), 1.0, ActMode::Deterministic),
+    };
+    let layout = rollout.layout();
+    let mut results = Vec::new();
+    let mut failed = 0;
+    let mut write_error = None;
+    let start = Instant::now();
+    rollout.run(
+        &ids,
+        RolloutSettings {
+            seed: imitate_protocol::seeds::eval_seed(options.seed),
+            beta,
+            mode,
+            record_rows: trace.is_some(),
+            round: 0,
+        },
+        policy,
+        expert,
+        |rows| {
+            if let Some(t) = &mut trace {
+                if let Err(e) = t.write(&layout, rows) {
+                    write_error = Some(e);
+                    return false;
+                }
+                rows.clear();
+            }
+            true
+        },
+        |rec| match rec.error {
+            None => results.push((
+                rec.end.episode_return,
+                rec.end.final_distance,
+                rec.end.blocked,
+            )),
+            Some(_) => failed += 1,
+        },
+    )?;
+    if let (Some(path), Some(e)) = (options.trace, write_error) {
+        return Err(trace_error(path)(e));
+    }
+    if let (Some(path), Some(t)) = (options.trace, trace) {
+        t.finish().map_err(trace_error(path))?;
+    }
+    Ok(EvalReport {
+        summary: EvalSummary::new(&spec, &results, failed),
+        spec,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// The CSV behind `imitate eval --trace`: one line per step, with the observation the
+/// action was taken in, the action as the policy (or expert) gave it, the reward and
+/// whether the episode ended there. Envs step together, so episodes interleave: sort by
+/// (episode, step) to read one.
+pub struct Trace {
+    out: BufWriter<std::fs::File>,
+}
+
+impl Trace {
+    /// Creates `path` with the header `episode,step,obs0..,act0..,reward,terminated,truncated`.
+    pub fn create(path: &Path, obs_dim: usize, act_dim: usize) -> std::io::Result<Self> {
+        let mut out = BufWriter::new(std::fs::File::create(path)?);
+        let obs = (0..obs_dim).map(|i| format!(",obs{i}"));
+        let act = (0..act_dim).map(|i| format!(",act{i}"));
+        let header: String = obs.chain(act).collect();
+        writeln!(out, "episode,step{header},reward,terminated,truncated")?;
+        Ok(Self { out })
+    }
+
+    /// Appends transition rows (as a [`Rollout`] records them).
+    pub fn write(&mut self, layout: &TransitionLayout, rows: &[f32]) -> std::io::Result<()> {
+        for row in rows.chunks_exact(layout.stride()) {
+            write!(self.out, "{},{}", layout.episode(row), layout.step(row))?;
+            for v in layout.obs(row).iter().chain(layout.action(row)) {
+                write!(self.out, ",{v}")?;
+            }
+            let flags = layout.flags(row);
+            writeln!(
+                self.out,
+                ",{},{},{}",
+                layout.reward(row),
+                (flags & row_flags::TERMINATED != 0) as u8,
+                (flags & row_flags::TRUNCATED != 0) as u8
+            )?;
+        }
+        Ok(())
+    }
+
+    /// Flushes what is buffered.
+    pub fn finish(mut self) -> std::io::Result<()> {
+        self.out.flush()
+    }
+}

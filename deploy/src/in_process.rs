@@ -1,0 +1,635 @@
+//! Every role of a run as a thread of one process (`imitate run --in-process`), over
+//! iceoryx2 `local` services: the same loops as the role processes, the same data, one
+//! process to debug or profile. The protocol's tests run here too.
+//!
+//! Each role has its own [`Shutdown`] handle ([`Handles`]), so a role can be stopped
+//! alone (as a test makes an actor vanish); a role that fails or panics stops all the
+//! others, and is reported.
+
+use std::thread;
+
+use imitate_actor::{ActorError, ActorSummary};
+use imitate_expert::labeller::{LabellerError, LabellerSummary};
+use imitate_learner::{LearnerError, Progress, RunSummary};
+use imitate_protocol::{Role, Shutdown, Wire, local};
+
+use crate::rundir::{RunDir, schema};
+
+/// The stop handles of a run's roles.
+#[derive(Debug, Clone)]
+pub struct Handles {
+    pub learner: Shutdown,
+    pub expert: Shutdown,
+    pub actors: Vec<Shutdown>,
+}
+
+impl Handles {
+    /// One handle for every role: they stop together (on the process's signals, with
+    /// [`Shutdown::on_signals`]).
+    pub fn shared(shutdown: Shutdown, actors: usize) -> Self {
+        Self {
+            learner: shutdown.clone(),
+            expert: shutdown.clone(),
+            actors: vec![shutdown; actors],
+        }
+    }
+
+    fn trigger_all(&self) {
+        self.learner.trigger();
+        self.expert.trigger();
+        self.actors.iter().for_each(Shutdown::trigger);
+    }
+}
+
+/// How each role's loop ended.
+#[derive(Debug)]
+pub struct Outcome {
+    pub learner: Result<RunSummary, LearnerError>,
+    pub expert: Result<LabellerSummary, RoleFailure>,
+    pub actors: Vec<Result<ActorSummary, RoleFailure>>,
+}
+
+/// Why a role thread ended without a summary.
+#[derive(Debug, thiserror::Error)]
+pub enum RoleFailure {
+    #[error(transparent)]
+    Wire(#[from] imitate_protocol::WireError),
+    #[error(transparent)]
+    Labeller(#[from] LabellerError),
+    #[error(transparent)]
+    Actor(#[from] ActorError),
+    #[error(transparent)]
+    Expert(#[from] imitate_expert::ExpertError),
+    #[error("{role} panicked: {message}")]
+    Panicked { role: String, message: String },
+}
+
+/// Runs one role's loop; if it fails or panics, every other role is stopped too, so
+/// nothing is left waiting on it (the failure itself is returned, or the panic goes on).
+fn stops_all_on_failure<T, E>(
+    handles: &Handles,
+    role: impl FnOnce() -> Result<T, E>,
+) -> Result<T, E> {
+    struct Guard<'a>(&'a Handles, bool);
+    impl Drop for Guard<'_> {
+        fn drop(&mut self) {
+            if self.1 {
+                self.0.trigger_all();
+            }
+        }
+    }
+    let mut guard = Guard(handles, true);
+    let result = role();
+    guard.1 = result.is_err();
+    result
+}
+
+/// Runs the roles of `run` (its config, directory and namespace) on threads until the
+/// learner ends; `progress` gets the learner's reports.
+pub fn run(
+    run: &RunDir,
+    resume: bool,
+    handles: &Handles,
+    progress: &mut (dyn FnMut(Progress) + Send),
+) -> anyhow::Result<Outcome> {
+    let config = &run.config;
+    let spec = imitate_envs::spec(&config.env.id)?;
+    let schema = schema(config)?;
+    // Checked here once; each role builds its own (an oracle is not shared between threads,
+    // as it is not between processes).
+    imitate_expert::oracle_for(spec.id)?;
+    anyhow::ensure!(
+        handles.actors.len() == config.run.actors,
+        "{} actor handles for {} actors",
+        handles.actors.len(),
+        config.run.actors
+    );
+    let oracle = || imitate_expert::oracle_for(spec.id);
+    let ns = &run.namespace;
+    let connect = |role: Role, shutdown: &Shutdown| {
+        Wire::<local::Service>::connect(ns, schema.clone(), role, shutdown.clone())
+    };
+    Ok(thread::scope(|scope| {
+        let expert = scope.spawn(|| {
+            stops_all_on_failure(handles, || {
+                let oracle = oracle().map_err(LabellerError::from)?;
+                let wire = connect(Role::Labeller, &handles.expert)?;
+                let (od, ad, batch) = (spec.obs_dim, spec.act_dim, config.actor.batch_rows);
+                Ok::<_, RoleFailure>(imitate_expert::labeller::run(
+                    &wire,
+                    oracle.as_ref(),
+                    od,
+                    ad,
+                    batch,
+                )?)
+            })
+        });
+        let actors: Vec<_> = (0..config.run.actors)
+            .map(|i| {
+                let shutdown = &handles.actors[i];
+                scope.spawn(move || {
+                    stops_all_on_failure(handles, || {
+                        let oracle = oracle()?;
+                        let wire = connect(Role::Actor(i as u32), shutdown)?;
+                        let index = i as u32;
+                        Ok::<_, RoleFailure>(imitate_actor::role::run(
+                            &wire,
+                            config,
+                            index,
+                            oracle.as_ref(),
+                        )?)
+                    })
+                })
+            })
+            .collect();
+        let learner = scope.spawn(|| {
+            stops_all_on_failure(handles, || {
+                let wire = connect(Role::Learner, &handles.learner)?;
+                imitate_learner::role::run(&wire, config, &spec, &run.path, resume, progress)
+            })
+        });
+        let learner = learner.join().unwrap_or_else(|p| {
+            Err(LearnerError::Input {
+                message: format!("the learner panicked: {}", panic_message(&p)),
+            })
+        });
+        let expert = expert.join().unwrap_or_else(|p| {
+            Err(RoleFailure::Panicked {
+                role: "expert".into(),
+                message: panic_message(&p),
+            })
+        });
+        let actors = actors
+            .into_iter()
+            .enumerate()
+            .map(|(i, a)| {
+                a.join().unwrap_or_else(|p| {
+                    Err(RoleFailure::Panicked {
+                        role: format!("actor-{i}"),
+                        message: panic_message(&p),
+                    })
+                })
+            })
+            .collect();
+        Outcome {
+            learner,
+            expert,
+            actors,
+        }
+    }))
+}
+
+fn panic_message(p: &Box<dyn std::any::Any + Send>) -> String {
+    p.downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| p.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "(no message)".into())
+}
+
+#[cfg(test)]
+mod tests {
+    //! The round protocol between real role loops on threads (local services): fast, and
+    //! with fakes where a test needs a peer that misbehaves.
+
+    use std::path::Path;
+    use std::sync::mpsc;
+    use std::time::Duration;
+
+    use imitate_config::Config;
+    use imitate_protocol::messages::{
+        ActorReport, BatchHeader, RoundCommand, TransitionLayout, batch_kind, phase, report_kind,
+    };
+    use imitate_protocol::{Schema, Sender, StopCause, WaitOutcome, WireError};
+
+    use super::*;
+
+    impl Handles {
+        /// A separate manual handle per role, each stopped alone by [`Shutdown::trigger`].
+        fn separate(actors: usize) -> Self {
+            Self {
+                learner: Shutdown::manual(),
+                expert: Shutdown::manual(),
+                actors: (0..actors).map(|_| Shutdown::manual()).collect(),
+            }
+        }
+    }
+
+    /// A reacher DAgger run small enough to take well under a second per round.
+    fn config(name: &str, actors: usize, rounds: u32) -> Config {
+        let text = format!(
+            "[run]\nname = \"{name}\"\nactors = {actors}\n[env]\nid = \"reacher\"\n\
+             [algorithm]\nkind = \"dagger\"\nrounds = {rounds}\nexpert_episodes = 6\n\
+             episodes_per_round = 6\n[train]\nsteps_per_round = 50\n[eval]\nepisodes = 4\n\
+             [actor]\nenvs_per_actor = 4\nbatch_rows = 64\n"
+        );
+        Config::parse(&text, Path::new("test.toml")).unwrap()
+    }
+
+    /// Runs `test` in a fresh folder (removed afterwards), failing if it takes longer than
+    /// `limit`.
+    fn in_scratch(name: &str, limit: Duration, test: impl FnOnce(&Path) + Send + 'static) {
+        let dir =
+            std::env::temp_dir().join(format!("imitate-threads-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let out = dir.clone();
+        within(limit, move || test(&out));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Runs `f` on a thread and fails the test if it takes longer than `limit` (a hang
+    /// is a failure, not a stuck test run).
+    fn within<T: Send + 'static>(limit: Duration, f: impl FnOnce() -> T + Send + 'static) -> T {
+        let (tx, rx) = mpsc::channel();
+        let test = std::thread::spawn(move || {
+            let r = f();
+            let _ = tx.send(());
+            r
+        });
+        if let Err(mpsc::RecvTimeoutError::Timeout) = rx.recv_timeout(limit) {
+            panic!("did not finish within {limit:?}");
+        }
+        test.join().unwrap_or_else(|p| std::panic::resume_unwind(p))
+    }
+
+    /// Every role of `run` on threads; `on_progress` sees the learner's reports.
+    fn run_threads(
+        run: &RunDir,
+        handles: &Handles,
+        mut on_progress: impl FnMut(Progress) + Send,
+    ) -> Outcome {
+        super::run(run, false, handles, &mut on_progress).unwrap()
+    }
+
+    #[test]
+    fn a_dagger_run_stores_every_row_once_whatever_the_actor_count() {
+        in_scratch("dagger", Duration::from_secs(120), |out| {
+            let mut shards = Vec::new();
+            for actors in [2, 1] {
+                let run = RunDir::create(out, config(&format!("n{actors}"), actors, 1)).unwrap();
+                let handles = Handles::separate(actors);
+                let o = run_threads(&run, &handles, |_| {});
+                let s = o.learner.expect("the learner finishes");
+                // 6 demonstrations + 6 rollouts, 50 steps each, every row once.
+                let r = s.rows;
+                assert_eq!((r.produced, r.labelled, r.stored), (600, 600, 600), "{r:?}");
+                assert_eq!(
+                    (r.dropped_by_expert, r.dropped_stale, r.unaccounted()),
+                    (0, 0, 0)
+                );
+                assert_eq!(s.rounds.len(), 2);
+                assert_eq!(s.rounds[1].weights_version, 2);
+                assert_eq!(s.final_eval.episodes, 4);
+                // Every peer left on the learner's STOP, and between them sent every row.
+                assert_eq!(o.expert.unwrap().stopped, None);
+                let actors: Vec<ActorSummary> = o.actors.into_iter().map(Result::unwrap).collect();
+                assert!(actors.iter().all(|a| a.stopped.is_none()), "{actors:?}");
+                assert_eq!(actors.iter().map(|a| a.rows).sum::<u64>(), 600);
+                let logged = imitate_learner::log::read(&run.path.join("log.csv")).unwrap();
+                assert_eq!(logged.len(), 2);
+                assert_eq!(logged[1].rows, r);
+                shards.push(["round-000", "round-001"].map(|f| {
+                    std::fs::read(run.path.join(format!("dataset/{f}.safetensors"))).unwrap()
+                }));
+            }
+            assert!(
+                shards[0] == shards[1],
+                "the dataset depends on the number of actors"
+            );
+        });
+    }
+
+    #[test]
+    fn a_stop_in_the_middle_of_a_round_stops_every_role() {
+        in_scratch("stop", Duration::from_secs(120), |out| {
+            let run = RunDir::create(out, config("stop", 2, 50)).unwrap();
+            // One handle for all, as a Ctrl-C reaches every role of a process.
+            let handles = Handles::shared(Shutdown::manual(), 2);
+            let all = handles.learner.clone();
+            let o = run_threads(&run, &handles, move |p| {
+                // Round 0 is logged; the learner is about to collect round 1.
+                if matches!(p, Progress::Round(r) if r.round == 0) {
+                    all.trigger();
+                }
+            });
+            match o.learner {
+                Err(LearnerError::Stopped {
+                    round: 1,
+                    stage: "collecting",
+                    cause: StopCause::Requested,
+                }) => {}
+                other => panic!("{other:?}"),
+            }
+            assert!(o.expert.is_ok(), "{:?}", o.expert);
+            assert!(o.actors.iter().all(Result::is_ok), "{:?}", o.actors);
+            let logged = imitate_learner::log::read(&run.path.join("log.csv")).unwrap();
+            assert_eq!(logged.len(), 1, "only the finished round is logged");
+        });
+    }
+
+    #[test]
+    fn an_actor_that_leaves_mid_run_ends_it_naming_the_actor() {
+        in_scratch("leave", Duration::from_secs(120), |out| {
+            let run = RunDir::create(out, config("leave", 2, 50)).unwrap();
+            let handles = Handles::separate(2);
+            let actor_1 = handles.actors[1].clone();
+            let o = run_threads(&run, &handles, move |p| {
+                if matches!(p, Progress::Round(r) if r.round == 0) {
+                    actor_1.trigger();
+                }
+            });
+            match o.learner {
+                Err(LearnerError::Stopped {
+                    round: 1,
+                    cause: StopCause::PeerGone(ref peer),
+                    ..
+                }) if peer == "actor-1" => {}
+                other => panic!("{other:?}"),
+            }
+            let a1 = o.actors[1].as_ref().unwrap();
+            assert_eq!(a1.stopped, Some(StopCause::Requested));
+            // The others leave on the learner's STOP, or on the stop the failed learner's
+            // thread gives every role; neither fails.
+            let told = |s: &Option<StopCause>| matches!(s, None | Some(StopCause::Requested));
+            assert!(
+                told(&o.actors[0].as_ref().unwrap().stopped),
+                "{:?}",
+                o.actors[0]
+            );
+            assert!(told(&o.expert.as_ref().unwrap().stopped), "{:?}", o.expert);
+        });
+    }
+
+    fn connect_as(run: &RunDir, role: Role, shutdown: &Shutdown) -> Wire<local::Service> {
+        let schema = schema(&run.config).unwrap();
+        Wire::connect(&run.namespace, schema, role, shutdown.clone()).unwrap()
+    }
+
+    /// How a real role's loop ended (the test runs the others as fakes).
+    #[derive(Debug)]
+    enum Ended {
+        Learner(Result<RunSummary, LearnerError>),
+        Expert(Result<LabellerSummary, LabellerError>),
+        Actor(Result<ActorSummary, ActorError>),
+    }
+
+    /// Runs the real loop of `role` of `run` on this thread.
+    fn real(run: &RunDir, role: Role, shutdown: &Shutdown) -> Ended {
+        let wire = connect_as(run, role, shutdown);
+        let spec = imitate_envs::spec(&run.config.env.id).unwrap();
+        let oracle = imitate_expert::oracle_for(spec.id).unwrap();
+        match role {
+            Role::Learner => Ended::Learner(imitate_learner::role::run(
+                &wire,
+                &run.config,
+                &spec,
+                &run.path,
+                false,
+                &mut |_| {},
+            )),
+            Role::Labeller => Ended::Expert(imitate_expert::labeller::run(
+                &wire,
+                oracle.as_ref(),
+                spec.obs_dim,
+                spec.act_dim,
+                run.config.actor.batch_rows,
+            )),
+            Role::Actor(i) => Ended::Actor(imitate_actor::role::run(
+                &wire,
+                &run.config,
+                i,
+                oracle.as_ref(),
+            )),
+        }
+    }
+
+    /// What a fake actor does with a COLLECT command.
+    enum Collect {
+        /// Sent these rows; report DONE with their count.
+        Sent(u64),
+        /// Drop the node there and then: no BYE, no DONE.
+        Vanish,
+    }
+
+    /// A fake actor `index`: says hello, answers EVALUATE with a DONE of no episodes, and
+    /// hands each COLLECT to `on_collect` (with its transitions sender).
+    fn fake_actor(
+        run: &RunDir,
+        index: u32,
+        mut on_collect: impl FnMut(
+            &Sender<local::Service, [f32], BatchHeader>,
+            &RoundCommand,
+        ) -> Collect,
+    ) -> Result<(), WireError> {
+        let wire = connect_as(run, Role::Actor(index), &Shutdown::manual());
+        let control = wire.control_receiver()?;
+        let reports = wire.reports_sender()?;
+        let stride = TransitionLayout {
+            obs_dim: 10,
+            act_dim: 2,
+        }
+        .stride();
+        let transitions = wire.transitions_sender(64 * stride)?;
+        let report = |c: &RoundCommand, kind: u32, rows: u64| {
+            reports.send(ActorReport {
+                seq: c.seq,
+                rows,
+                kind,
+                actor: index,
+                round: c.round,
+                phase: c.phase,
+                ..Default::default()
+            })
+        };
+        let mut last = 0;
+        loop {
+            let mut newest = None;
+            control.drain(|c| {
+                if c.seq > last {
+                    last = c.seq;
+                    newest = Some(c);
+                }
+            })?;
+            if let Some(c) = newest {
+                match c.phase {
+                    phase::IDLE => {
+                        report(&c, report_kind::HELLO, 0)?;
+                    }
+                    phase::COLLECT => match on_collect(&transitions, &c) {
+                        Collect::Sent(rows) => {
+                            let end = BatchHeader {
+                                kind: batch_kind::END_OF_ROUND,
+                                actor: index,
+                                round: c.round,
+                                total_rows: rows,
+                                ..Default::default()
+                            };
+                            transitions.send(end, &[])?;
+                            report(&c, report_kind::DONE, rows)?;
+                        }
+                        Collect::Vanish => return Ok(()),
+                    },
+                    phase::EVALUATE => {
+                        report(&c, report_kind::DONE, 0)?;
+                    }
+                    _ => return Ok(()),
+                }
+            }
+            if wire.wait(Duration::from_millis(50)) == WaitOutcome::Stop {
+                return Err(wire.stopped());
+            }
+        }
+    }
+
+    #[test]
+    fn an_actor_gone_without_a_word_is_noticed_and_named() {
+        in_scratch("gone", Duration::from_secs(120), |out| {
+            let run = RunDir::create(out, config("gone", 2, 1)).unwrap();
+            let handles = Handles::separate(2);
+            let (learner, expert, actor) = std::thread::scope(|s| {
+                let fake = s.spawn(|| fake_actor(&run, 1, |_, _| Collect::Vanish));
+                let learner = s.spawn(|| real(&run, Role::Learner, &handles.learner));
+                let expert = s.spawn(|| real(&run, Role::Labeller, &handles.expert));
+                let actor = s.spawn(|| real(&run, Role::Actor(0), &handles.actors[0]));
+                fake.join().unwrap().unwrap();
+                (
+                    learner.join().unwrap(),
+                    expert.join().unwrap(),
+                    actor.join().unwrap(),
+                )
+            });
+            match learner {
+                Ended::Learner(Err(LearnerError::Stopped {
+                    round: 0,
+                    stage: "collecting",
+                    cause: StopCause::PeerGone(ref peer),
+                })) if peer == "actor-1" => {}
+                other => panic!("{other:?}"),
+            }
+            // The others leave on the learner's STOP.
+            assert!(
+                matches!(expert, Ended::Expert(Ok(ref s)) if s.stopped.is_none()),
+                "{expert:?}"
+            );
+            assert!(
+                matches!(actor, Ended::Actor(Ok(ref s)) if s.stopped.is_none()),
+                "{actor:?}"
+            );
+        });
+    }
+
+    #[test]
+    fn rows_stamped_with_another_weights_version_are_counted_stale() {
+        in_scratch("stale", Duration::from_secs(120), |out| {
+            let mut cfg = config("stale", 1, 0);
+            cfg.algorithm.kind = imitate_config::AlgorithmKind::Bc;
+            let run = RunDir::create(out, cfg).unwrap();
+            let handles = Handles::separate(1);
+            let layout = TransitionLayout {
+                obs_dim: 10,
+                act_dim: 2,
+            };
+            // Round 0 executes the expert, so its rows must say weights version 0: the
+            // fake sends 3 rows that do and 2 that claim version 5.
+            let collect = |tx: &Sender<local::Service, [f32], BatchHeader>, c: &RoundCommand| {
+                let mut env = imitate_envs::make("reacher").unwrap();
+                let mut obs = vec![0.0; 10];
+                for (episode, version, rows) in [(0u32, 0u64, 3u32), (1, 5, 2)] {
+                    env.reset(episode as u64, &mut obs);
+                    let mut data = vec![0.0; rows as usize * layout.stride()];
+                    for (step, row) in data.chunks_exact_mut(layout.stride()).enumerate() {
+                        layout.write(row, &obs, &[0.0, 0.0], 0.0, 0, episode, step as u32);
+                    }
+                    let header = BatchHeader {
+                        kind: batch_kind::ROWS,
+                        round: c.round,
+                        rows,
+                        weights_version: version,
+                        ..Default::default()
+                    };
+                    tx.send(header, &data).unwrap();
+                }
+                Collect::Sent(5)
+            };
+            let learner = std::thread::scope(|s| {
+                let fake = s.spawn(|| fake_actor(&run, 0, collect));
+                let learner = s.spawn(|| real(&run, Role::Learner, &handles.learner));
+                let expert = s.spawn(|| real(&run, Role::Labeller, &handles.expert));
+                fake.join().unwrap().unwrap();
+                expert.join().unwrap();
+                learner.join().unwrap()
+            });
+            let Ended::Learner(Ok(summary)) = learner else {
+                panic!("{learner:?}");
+            };
+            let r = summary.rows;
+            assert_eq!((r.produced, r.labelled, r.stored), (5, 3, 3), "{r:?}");
+            assert_eq!(r.dropped_stale, 2, "{r:?}");
+        });
+    }
+
+    #[test]
+    fn a_peer_with_another_schema_is_refused_naming_both_sides() {
+        in_scratch("schema", Duration::from_secs(60), |out| {
+            let run = RunDir::create(out, config("schema", 1, 1)).unwrap();
+            let handles = Handles::separate(1);
+            let (ready_tx, ready_rx) = mpsc::channel();
+            let learner = std::thread::scope(|s| {
+                let learner = s.spawn(|| {
+                    let wire = connect_as(&run, Role::Learner, &handles.learner);
+                    let spec = imitate_envs::spec("reacher").unwrap();
+                    imitate_learner::role::run(
+                        &wire,
+                        &run.config,
+                        &spec,
+                        &run.path,
+                        false,
+                        &mut |p| {
+                            if let Progress::Status(s) = p
+                                && s.contains("waiting for the expert")
+                            {
+                                let _ = ready_tx.send(());
+                            }
+                        },
+                    )
+                });
+                ready_rx.recv().unwrap();
+                // Same run, but a deterministic policy where the run has a Gaussian one.
+                let mut other = run.config.clone();
+                other.policy.kind = imitate_config::PolicyKind::Deterministic;
+                let theirs: Schema = schema(&other).unwrap();
+                let wire = Wire::<local::Service>::connect(
+                    &run.namespace,
+                    theirs,
+                    Role::Actor(0),
+                    Shutdown::manual(),
+                )
+                .unwrap();
+                let err = wire
+                    .control_receiver()
+                    .err()
+                    .expect("the peer is refused")
+                    .to_string();
+                assert!(err.contains("another schema"), "{err}");
+                assert!(
+                    err.contains("gaussian") && err.contains("deterministic"),
+                    "{err}"
+                );
+                assert!(err.contains("differing: policy"), "{err}");
+                handles.learner.trigger();
+                learner.join().unwrap()
+            });
+            assert!(
+                matches!(
+                    learner,
+                    Err(LearnerError::Stopped {
+                        stage: "connecting",
+                        cause: StopCause::Requested,
+                        ..
+                    })
+                ),
+                "{learner:?}"
+            );
+        });
+    }
+}

@@ -1,0 +1,109 @@
+//! Where an interrupted run goes on: after the last round its `log.csv` holds, from that
+//! round's checkpoint and the dataset on disk. The one check of a run directory's
+//! consistency, used by the learner when it resumes and by the launcher before it starts
+//! anything.
+
+use std::path::Path;
+
+use imitate_config::Config;
+use imitate_envs::EnvSpec;
+use imitate_policy::Policy;
+
+use crate::dataset::Dataset;
+use crate::log::{self, RoundRecord};
+use crate::run_files::RunFiles;
+use crate::{LearnerError, shards};
+
+/// The state of a run after its last finished round.
+#[derive(Debug)]
+pub struct ResumePoint {
+    /// Every finished round, as `log.csv` holds them (a torn last line left out).
+    pub records: Vec<RoundRecord>,
+    /// The last finished round's checkpoint.
+    pub policy: Policy,
+    /// The dataset up to and including that round.
+    pub data: Dataset,
+}
+
+impl ResumePoint {
+    /// The last finished round.
+    pub fn last(&self) -> &RoundRecord {
+        // `load` only builds a point with at least one round.
+        &self.records[self.records.len() - 1]
+    }
+
+    /// Where the run in `run_dir` goes on: `None` when no round finished (it starts
+    /// over). A run that finished every round is an error ([`LearnerError::AlreadyFinished`]),
+    /// and so is anything that does not agree: a log line that does not parse, a round
+    /// missing, a checkpoint of another version, a dataset of another size.
+    pub fn load(
+        run_dir: &Path,
+        config: &Config,
+        spec: &EnvSpec,
+    ) -> Result<Option<Self>, LearnerError> {
+        let records = read_log(run_dir)?;
+        let Some(last) = records.last().copied() else {
+            return Ok(None);
+        };
+        if last.round >= config.algorithm.dagger_rounds() {
+            return Err(LearnerError::AlreadyFinished {
+                rounds: last.round,
+                dir: run_dir.to_owned(),
+            });
+        }
+        let resume = |message: String| LearnerError::Resume { message };
+        let ckpt = RunFiles::checkpoint_path(run_dir, last.round);
+        let policy = Policy::load(&ckpt, Some(spec.id))
+            .map_err(|e| resume(format!("{}: {e}", ckpt.display())))?;
+        if policy.meta.weights_version != last.weights_version {
+            return Err(resume(format!(
+                "{} holds weights version {}, log.csv says {}",
+                ckpt.display(),
+                policy.meta.weights_version,
+                last.weights_version
+            )));
+        }
+        let mut data = Dataset::new(spec.obs_dim, spec.act_dim);
+        let dataset = RunFiles::dataset_dir(run_dir);
+        for (round, rows) in shards::load_rounds(&dataset, spec.id, spec.obs_dim, spec.act_dim)? {
+            if round <= last.round {
+                data.append_round(round, &rows);
+            }
+        }
+        if data.len() != last.samples {
+            return Err(resume(format!(
+                "the dataset holds {} rows up to round {}, log.csv says {}",
+                data.len(),
+                last.round,
+                last.samples
+            )));
+        }
+        Ok(Some(Self {
+            records,
+            policy,
+            data,
+        }))
+    }
+}
+
+/// Refuses to start a new run over a directory that already holds finished rounds.
+pub fn refuse_finished_rounds(run_dir: &Path) -> Result<(), LearnerError> {
+    let records = read_log(run_dir)?;
+    if records.is_empty() {
+        return Ok(());
+    }
+    Err(LearnerError::Resume {
+        message: format!(
+            "{} already holds {} finished round(s); `imitate resume {}` goes on with it",
+            run_dir.display(),
+            records.len(),
+            run_dir.display()
+        ),
+    })
+}
+
+fn read_log(run_dir: &Path) -> Result<Vec<RoundRecord>, LearnerError> {
+    log::read(&RunFiles::log_path(run_dir)).map_err(|e| LearnerError::Resume {
+        message: e.to_string(),
+    })
+}
