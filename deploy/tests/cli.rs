@@ -31,6 +31,7 @@ fn help_explains_every_command() {
         "--dataset",
         "--init-from",
         "--trace",
+        "--in-process",
     ] {
         assert!(text.contains(cmd), "--help does not mention {cmd}:\n{text}");
     }
