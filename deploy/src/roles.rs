@@ -251,11 +251,12 @@ pub fn eval(
     }
     println!("  episodes               {}", s.episodes);
     println!(
-        "  success rate           {:.2}  (final distance < {})",
-        s.success_rate, spec.success_radius
+        "  success rate           {:.2}  ({})",
+        s.success_rate,
+        spec.success.describe(spec.success_radius)
     );
     println!(
-        "  success rate (loose)   {:.2}  (final distance < {})",
+        "  success rate (loose)   {:.2}  (final distance <= {})",
         s.loose_success_rate, spec.loose_success_radius
     );
     println!(
@@ -316,9 +317,11 @@ pub fn list_envs() {
         );
         println!("  reward       {}", s.reward);
         println!(
-            "  success      final distance < {} (also reported: < {})",
-            s.success_radius, s.loose_success_radius
+            "  success      {} (also reported: final distance <= {})",
+            s.success.describe(s.success_radius),
+            s.loose_success_radius
         );
+        println!("  modelled on  {}", s.reference);
         println!("  blocked      {}: {}", s.blocked.label, s.blocked.meaning);
     }
 }

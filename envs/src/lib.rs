@@ -36,16 +36,62 @@ pub struct EnvSpec {
     pub frame_skip: u32,
     /// Steps after which an episode is truncated.
     pub max_episode_steps: u32,
-    /// Success radius: the episode succeeds when the final distance to goal is below it.
+    /// Success radius: see [`EnvSpec::success`] for when the distance is judged; a distance
+    /// counts when it is at most this ([`within`]).
     pub success_radius: f32,
     /// A looser radius also reported by evaluation (one seed course grades with it).
     pub loose_success_radius: f32,
+    /// When success is judged: at the end of the episode, or the first time the goal is
+    /// reached (which ends the episode).
+    pub success: SuccessRule,
+    /// The task this env is modelled on, and how it differs.
+    pub reference: &'static str,
     /// One line on the reward.
     pub reward: &'static str,
     /// One line per observation component.
     pub observation: &'static str,
     /// What `info.blocked` means in this env, as evaluation reports it.
     pub blocked: BlockedReport,
+}
+
+/// When an env judges success.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SuccessRule {
+    /// The episode runs to its step limit; it succeeded when its final distance to the goal
+    /// is within the radius (Reacher, the 6.884 pusher).
+    FinalDistance,
+    /// The episode terminates, successfully, the first time the distance is within the
+    /// radius (D4RL / Gymnasium-Robotics point mazes).
+    ReachedGoal,
+}
+
+impl SuccessRule {
+    /// One line for `imitate envs` and `imitate eval`.
+    pub fn describe(self, radius: f32) -> String {
+        match self {
+            SuccessRule::FinalDistance => {
+                format!("final distance to the goal <= {radius} at the end of the episode")
+            }
+            SuccessRule::ReachedGoal => {
+                format!(
+                    "distance to the goal <= {radius} at any step (the episode then terminates)"
+                )
+            }
+        }
+    }
+}
+
+/// The one distance test of every success rule: `distance <= radius`, as the reference
+/// tasks write it.
+pub fn within(distance: f32, radius: f32) -> bool {
+    distance <= radius
+}
+
+impl EnvSpec {
+    /// Whether `distance` to the goal counts as success.
+    pub fn is_success(&self, distance: f32) -> bool {
+        within(distance, self.success_radius)
+    }
 }
 
 /// How evaluation names the episodes that ended blocked (`info.blocked`).
@@ -81,7 +127,7 @@ impl StepOutcome {
 pub struct StepInfo {
     /// Distance from the effector (fingertip, ball, puck) to the goal after this step.
     pub distance: f32,
-    /// `distance < success_radius` now.
+    /// The distance is within the success radius now ([`EnvSpec::is_success`]).
     pub success: bool,
     /// Number of action components that were outside the bounds and got clipped.
     pub clipped: u32,
@@ -272,9 +318,10 @@ mod tests {
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct EvalSummary {
     pub episodes: usize,
-    /// Fraction with final distance below the env's success radius.
+    /// Fraction whose final distance is within the env's success radius (for an env that
+    /// ends on reaching the goal, that is the fraction that reached it).
     pub success_rate: f64,
-    /// Fraction with final distance below the looser radius.
+    /// Fraction whose final distance is within the looser radius.
     pub loose_success_rate: f64,
     pub return_mean: f64,
     pub return_std: f64,
@@ -310,10 +357,10 @@ impl EvalSummary {
         let (success_return_mean, _) = mean_std(
             &mut episodes
                 .iter()
-                .filter(|e| e.1 < spec.success_radius)
+                .filter(|e| spec.is_success(e.1))
                 .map(|e| e.0 as f64),
         );
-        let count = |r: f32| episodes.iter().filter(|e| e.1 < r).count() as f64 / total;
+        let count = |r: f32| episodes.iter().filter(|e| within(e.1, r)).count() as f64 / total;
         Self {
             episodes: n + failed,
             success_rate: count(spec.success_radius),
@@ -326,7 +373,7 @@ impl EvalSummary {
             failed,
             blocked_rate: episodes
                 .iter()
-                .filter(|e| e.2 && e.1 >= spec.success_radius)
+                .filter(|e| e.2 && !spec.is_success(e.1))
                 .count() as f64
                 / total,
         }

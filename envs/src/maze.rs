@@ -19,8 +19,9 @@
 //!   at rest while the commanded force is at most 1.5 N (0.3 of the full force).
 //! - **Reward**: sparse (1 on reaching the goal, else 0), or dense (`-dense` ids:
 //!   `exp(-distance)` per step).
-//! - **Success / termination**: the episode terminates, successfully, when the ball's
-//!   centre is within 0.45 of the goal; otherwise it is truncated at the layout's limit.
+//! - **Success / termination**: the episode terminates, successfully, the first time the
+//!   ball's centre is within 0.45 of the goal (distance <= 0.45, as D4RL writes it);
+//!   otherwise it is truncated at the layout's limit.
 //! - **Blocked** (`info.blocked`): the ball touches a wall; for `pointmaze-fork`, the ball
 //!   is above the block, not in either route's column (where a policy that averages the
 //!   two routes' actions stays).
@@ -169,10 +170,19 @@ impl Layout {
             max_episode_steps: self.max_steps,
             success_radius: SUCCESS_RADIUS,
             loose_success_radius: 1.0,
+            success: crate::SuccessRule::ReachedGoal,
+            reference: if self.divider.is_empty() {
+                "D4RL / Gymnasium-Robotics PointMaze (same layouts, goal radius 0.45 and \
+                 sparse or dense reward) on rapier2d: a disk pushed by a force, not MuJoCo's \
+                 ball with slide joints"
+            } else {
+                "built here on the PointMaze rules: two equally short routes for multimodal \
+                 demonstrations"
+            },
             reward: if dense {
                 "exp(-distance to goal) per step"
             } else {
-                "1 on reaching the goal (distance < 0.45), else 0"
+                "1 on reaching the goal (distance <= 0.45), else 0"
             },
             observation: "ball x, y, ball vx, vy, goal x, goal y",
             blocked: if self.divider.is_empty() {
@@ -363,7 +373,7 @@ impl Env for PointMaze {
         self.steps += 1;
         let distance = self.observe(&world, ball, obs);
         ensure_finite(&obs[..OBS_DIM], self.spec.id, self.steps)?;
-        let success = distance < SUCCESS_RADIUS;
+        let success = self.spec.is_success(distance);
         let truncated = !success && self.steps >= self.layout.max_steps;
         let reward = if self.dense {
             (-distance).exp()

@@ -1,5 +1,9 @@
 //! `pusher`: a force-controlled disk must push a puck onto a goal on a table, on rapier2d.
 //!
+//! This is the planar puck-pushing task of the 6.884 exercise (behaviour cloning, then
+//! PPO fine-tuning; its metric is the final puck-goal L2 distance), not Gymnasium's
+//! Pusher-v5 (a 7-joint arm in 3D).
+//!
 //! Spec:
 //!
 //! - **Table**: the square [-1, 1]^2 seen from above (no gravity), bounded by walls; table
@@ -14,8 +18,8 @@
 //! - **Reset**: puck uniform in [-0.4, 0.4]^2, goal uniform in [-0.6, 0.6]^2 at least
 //!   0.3 from the puck, pusher uniform in [-0.6, 0.6]^2 at least 0.2 from the puck; all at rest.
 //! - **Reward**: -|puck - goal| - 0.1 |pusher - puck| per step.
-//! - **Figure of merit**: the final puck-goal distance; success when it is below 0.05 m
-//!   (evaluation also reports the looser 0.1 m).
+//! - **Figure of merit**: the final puck-goal distance; success when it is within 0.05 m
+//!   (distance <= 0.05) at the end of the episode (evaluation also reports the looser 0.1 m).
 //! - **Blocked** (`info.blocked`): the puck touches a table wall.
 
 use rand::{Rng, SeedableRng};
@@ -49,6 +53,10 @@ pub fn spec() -> EnvSpec {
         max_episode_steps: MAX_STEPS,
         success_radius: SUCCESS_RADIUS,
         loose_success_radius: 0.1,
+        success: crate::SuccessRule::FinalDistance,
+        reference: "the planar puck-pushing task of the 6.884 behaviour-cloning and PPO \
+                    exercise (its metric: the final puck-goal L2 distance), not Gymnasium's \
+                    7-joint Pusher-v5",
         reward: "-|puck - goal| - 0.1 |pusher - puck| per step",
         observation: "pusher x, y, vx, vy, puck x, y, vx, vy, goal x, goal y",
         blocked: crate::BlockedReport {
@@ -219,7 +227,7 @@ impl Env for Pusher {
             truncated,
             info: StepInfo {
                 distance,
-                success: distance < SUCCESS_RADIUS,
+                success: self.spec.is_success(distance),
                 clipped,
                 blocked,
             },

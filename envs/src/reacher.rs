@@ -1,21 +1,32 @@
 //! `reacher`: a planar two-link arm must put its fingertip on a target.
 //!
-//! Spec (after Gymnasium's Reacher, rebuilt on rapier2d):
+//! Spec (after Gymnasium's Reacher-v5, rebuilt on rapier2d):
 //!
 //! - **Arm**: base fixed at the origin, link 1 of length 0.1 m, link 2 of length 0.11 m,
-//!   both uniform rods of 1 kg, revolute joints without limits, no gravity (seen from above),
-//!   no collisions between links. Viscous joint damping 0.02 and 0.003 N·m·s/rad.
+//!   both uniform rods of 1 kg, no gravity (seen from above), no collisions between links.
+//!   Reduced-coordinate (multibody) revolute joints: the shoulder turns freely, the elbow
+//!   is limited to q2 in [-3.0, 3.0] rad (as Reacher-v5's `joint1`). Viscous joint damping
+//!   0.02 and 0.003 N·m·s/rad, applied by rapier's multibody solver (its default damping of
+//!   0.1 per joint is replaced), and nothing else.
 //! - **Action** (2): joint torques in [-1, 1]^2, scaled by the gears 4.0 and 0.6 N·m.
-//!   Out-of-bound actions are clipped and counted in `info.clipped`; NaN is an error.
+//!   Out-of-bound actions are clipped for the physics and counted in `info.clipped`; NaN
+//!   is an error.
 //! - **Time**: physics dt 0.01 s, frame skip 2, so one step is 0.02 s; episodes are
 //!   truncated after 50 steps (1 s) and never terminate early.
 //! - **Observation** (10): cos q1, cos q2, sin q1, sin q2, target x, target y, q1', q2',
 //!   fingertip x - target x, fingertip y - target y.
-//! - **Reset**: q1, q2 ~ U(-0.1, 0.1), joint velocities ~ U(-0.005, 0.005); the target is
-//!   uniform in the disk of radius 0.2 around the base.
-//! - **Reward**: -|fingertip - target| - |action|^2 per step.
-//! - **Success**: fingertip within 0.02 m of the target at the end of the episode
-//!   (evaluation also reports the looser 0.1 m rule).
+//! - **Reset**: q1, q2 ~ U(-0.1, 0.1), joint velocities ~ U(-0.005, 0.005), set as the
+//!   multibody's joint coordinates and rates (the physics starts from exactly the state
+//!   the first observation shows); the target is uniform in the disk of radius 0.2 around
+//!   the base.
+//! - **Reward**: -|fingertip - target| - |action|^2 per step, the distance after the step
+//!   and the control cost on the action as given (unclipped), as Reacher-v5 computes them.
+//! - **Success**: fingertip within 0.02 m (distance <= 0.02) of the target at the end of the
+//!   episode (evaluation also reports the looser 0.1 m rule). Reacher-v5 has no success
+//!   rule; this one is the course's (CSE 579).
+//! - **Differences from Reacher-v5** (also in `imitate envs`): masses (1 kg rods, not
+//!   capsules of density 1000), gears (4.0, 0.6 instead of 200), damping (0.02, 0.003
+//!   instead of 1, and no armature), rapier's semi-implicit integrator instead of RK4.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -36,6 +47,8 @@ pub const MAX_STEPS: u32 = 50;
 pub const TARGET_RADIUS: f32 = 0.2;
 pub const SUCCESS_RADIUS: f32 = 0.02;
 pub const OBS_DIM: usize = 10;
+/// Range of the elbow joint (Reacher-v5's `joint1`): q2 in [-3.0, 3.0] rad.
+pub const Q2_LIMIT: f32 = 3.0;
 pub const ACT_DIM: usize = 2;
 
 pub fn spec() -> EnvSpec {
@@ -50,7 +63,13 @@ pub fn spec() -> EnvSpec {
         max_episode_steps: MAX_STEPS,
         success_radius: SUCCESS_RADIUS,
         loose_success_radius: 0.1,
-        reward: "-|fingertip - target| - |action|^2 per step",
+        success: crate::SuccessRule::FinalDistance,
+        reference: "Gymnasium Reacher-v5 on rapier2d: the same observation, reward (control \
+                    cost on the action as given), reset, elbow limit, step and horizon; other \
+                    masses (1 kg rods), gears (4.0, 0.6), damping (0.02, 0.003) and no armature, \
+                    a semi-implicit integrator instead of RK4, and a success rule (Reacher-v5 has \
+                    none)",
+        reward: "-|fingertip - target| - |action|^2 per step (the action as given, unclipped)",
         blocked: crate::BlockedReport {
             label: "ended blocked",
             meaning: "never: the arm has no obstacle",
@@ -61,101 +80,100 @@ pub fn spec() -> EnvSpec {
     }
 }
 
-/// Joint-space state, used to place the bodies at reset.
-#[derive(Debug, Clone, Copy)]
+/// Joint-space state: angles (q1 absolute, q2 relative to link 1) and their rates.
+#[derive(Debug, Clone, Copy, PartialEq)]
 struct JointState {
     q: [f32; 2],
     qd: [f32; 2],
 }
 
+/// The arm's rapier world. The joints are reduced-coordinate (multibody) joints, so the
+/// links can never drift apart (impulse joints did by up to a millimetre under full
+/// torque); the multibody's generalized coordinates and velocities are the state.
 struct Arm {
     world: PhysicsWorld,
-    link1: RigidBodyHandle,
     link2: RigidBodyHandle,
-}
-
-fn perp(v: Vector) -> Vector {
-    Vector::new(-v.y, v.x)
+    /// A joint of the arm's multibody (which holds both).
+    elbow: MultibodyJointHandle,
 }
 
 impl Arm {
-    /// Builds a fresh world in the given joint state. A fresh world per episode keeps no
-    /// solver warm-start from the previous one, so a seed alone fixes the trajectory.
+    /// Builds a fresh world in joint state `s`. A fresh world per episode keeps no solver
+    /// warm-start from the previous one, so a seed alone fixes the trajectory.
     fn new(s: JointState) -> Self {
         let mut world = PhysicsWorld::new();
         world.gravity = Vector::ZERO;
         world.integration_parameters.dt = PHYSICS_DT;
         world.integration_parameters.length_unit = 0.1;
         world.integration_parameters.num_solver_iterations = 1;
-        let a1 = s.q[0];
-        let a2 = s.q[0] + s.q[1];
-        let w1 = s.qd[0];
-        let w2 = s.qd[0] + s.qd[1];
-        let dir1 = Vector::new(a1.cos(), a1.sin());
-        let dir2 = Vector::new(a2.cos(), a2.sin());
-        let elbow = dir1 * LINK1;
-        // rapier's linear velocity is that of the centre of mass.
-        let v_com1 = perp(dir1 * (LINK1 / 2.0)) * w1;
-        let v_elbow = perp(elbow) * w1;
-        let v_com2 = v_elbow + perp(dir2 * (LINK2 / 2.0)) * w2;
-
         let base = world.insert_body(RigidBodyBuilder::fixed());
         let rod = |mass: f32, len: f32| {
             MassProperties::new(Vector::new(len / 2.0, 0.0), mass, mass * len * len / 12.0)
         };
-        let link1 = world.insert_body(
+        // The bodies' poses here do not matter: forward kinematics below places them.
+        let link = |mass, len| {
             RigidBodyBuilder::dynamic()
-                .translation(Vector::ZERO)
-                .rotation(a1)
-                .linvel(v_com1)
-                .angvel(w1)
-                .additional_mass_properties(rod(MASS1, LINK1))
-                .can_sleep(false),
-        );
-        let link2 = world.insert_body(
-            RigidBodyBuilder::dynamic()
-                .translation(elbow)
-                .rotation(a2)
-                .linvel(v_com2)
-                .angvel(w2)
-                .additional_mass_properties(rod(MASS2, LINK2))
-                .can_sleep(false),
-        );
-        // Reduced-coordinate (multibody) joints: the links can never drift apart, which
-        // impulse joints did by up to a millimetre under full torque. The chain is fixed
-        // and acyclic, so insertion cannot fail.
-        world.insert_multibody_joint(
-            base,
-            link1,
-            RevoluteJointBuilder::new()
-                .local_anchor1(Vector::ZERO)
-                .local_anchor2(Vector::ZERO)
-                .contacts_enabled(false),
-        );
-        world.insert_multibody_joint(
-            link1,
-            link2,
-            RevoluteJointBuilder::new()
-                .local_anchor1(Vector::new(LINK1, 0.0))
-                .local_anchor2(Vector::ZERO)
-                .contacts_enabled(false),
-        );
-        Self {
+                .additional_mass_properties(rod(mass, len))
+                .can_sleep(false)
+        };
+        let link1 = world.insert_body(link(MASS1, LINK1));
+        let link2 = world.insert_body(link(MASS2, LINK2));
+        let shoulder = RevoluteJointBuilder::new()
+            .local_anchor1(Vector::ZERO)
+            .local_anchor2(Vector::ZERO)
+            .contacts_enabled(false);
+        let elbow = RevoluteJointBuilder::new()
+            .local_anchor1(Vector::new(LINK1, 0.0))
+            .local_anchor2(Vector::ZERO)
+            .limits([-Q2_LIMIT, Q2_LIMIT])
+            .contacts_enabled(false);
+        // The chain is fixed and acyclic, so insertion cannot fail.
+        world.insert_multibody_joint(base, link1, shoulder);
+        let elbow = world
+            .insert_multibody_joint(link1, link2, elbow)
+            .unwrap_or_else(|| unreachable!("a two-joint chain is a valid multibody"));
+        let mut arm = Self {
             world,
-            link1,
             link2,
-        }
+            elbow,
+        };
+        let PhysicsWorld {
+            bodies,
+            multibody_joints,
+            ..
+        } = &mut arm.world;
+        let (mb, _) = multibody_joints
+            .get_mut(elbow)
+            .unwrap_or_else(|| unreachable!("the joint was just inserted"));
+        // The multibody takes its root (the fixed base) as fixed on its first forward
+        // kinematics; from then on its generalized coordinates are (q1, q2).
+        mb.forward_kinematics(bodies, false);
+        assert_eq!(mb.ndofs(), 2, "the arm has two joint coordinates");
+        // A new multibody joint starts at angle 0 and rate 0, and rapier places the links
+        // from the joint coordinates: the state goes into the coordinates, then forward
+        // kinematics moves the bodies there.
+        mb.apply_displacements(&s.q);
+        mb.generalized_velocity_mut().copy_from_slice(&s.qd);
+        // rapier gives every angular multibody joint a damping of 0.1 by default; the
+        // spec's viscous damping replaces it (applied implicitly by the solver).
+        mb.damping_mut().copy_from_slice(&DAMPING);
+        mb.forward_kinematics(bodies, false);
+        mb.update_rigid_bodies(bodies, true);
+        arm
     }
 
+    /// The joint coordinates and rates, from the multibody itself.
     fn joint_state(&self) -> JointState {
-        let b1 = &self.world.bodies[self.link1];
-        let b2 = &self.world.bodies[self.link2];
-        let a1 = b1.rotation().angle();
-        let a2 = b2.rotation().angle();
-        let q2 = wrap_angle(a2 - a1);
+        let (mb, _) = self
+            .world
+            .multibody_joints
+            .get(self.elbow)
+            .unwrap_or_else(|| unreachable!("the arm's joints are never removed"));
+        let angle = |link: usize| mb.link(link).map_or(0.0, |l| l.joint.coords()[2]);
+        let v = mb.generalized_velocity();
         JointState {
-            q: [a1, q2],
-            qd: [b1.angvel(), b2.angvel() - b1.angvel()],
+            q: [wrap_angle(angle(1)), angle(2)],
+            qd: [v[0], v[1]],
         }
     }
 
@@ -165,18 +183,27 @@ impl Arm {
             .transform_point(Vector::new(LINK2, 0.0))
     }
 
-    /// One physics step with joint torques `tau` (N·m) plus joint damping.
+    /// One physics step with joint torques `tau` (N·m); the solver applies the damping.
     fn physics_step(&mut self, tau: [f32; 2]) {
-        let s = self.joint_state();
-        let t1 = tau[0] - DAMPING[0] * s.qd[0];
-        let t2 = tau[1] - DAMPING[1] * s.qd[1];
+        let (link1, _) =
+            self.world
+                .multibody_joints
+                .get(self.elbow)
+                .map_or((None, None), |(mb, _)| {
+                    (
+                        mb.link(1).map(|l| l.rigid_body_handle()),
+                        mb.link(2).map(|l| l.rigid_body_handle()),
+                    )
+                });
         // A joint torque acts on the child link and, opposite, on the parent.
-        let b1 = &mut self.world.bodies[self.link1];
-        b1.reset_torques(false);
-        b1.add_torque(t1 - t2, false);
+        if let Some(h) = link1 {
+            let b1 = &mut self.world.bodies[h];
+            b1.reset_torques(false);
+            b1.add_torque(tau[0] - tau[1], false);
+        }
         let b2 = &mut self.world.bodies[self.link2];
         b2.reset_torques(false);
-        b2.add_torque(t2, false);
+        b2.add_torque(tau[1], false);
         self.world.step();
     }
 }
@@ -234,6 +261,16 @@ impl Reacher {
     }
 }
 
+impl Reacher {
+    /// Starts an episode from joint state `state` (the target already set).
+    fn start(&mut self, state: JointState, obs: &mut [f32]) {
+        let arm = Arm::new(state);
+        self.observe(&arm, obs);
+        self.arm = Some(arm);
+        self.steps = 0;
+    }
+}
+
 impl Env for Reacher {
     fn spec(&self) -> &EnvSpec {
         &self.spec
@@ -255,10 +292,7 @@ impl Env for Reacher {
                 break t;
             }
         };
-        let arm = Arm::new(state);
-        self.observe(&arm, obs);
-        self.arm = Some(arm);
-        self.steps = 0;
+        self.start(state, obs);
     }
 
     fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Result<StepOutcome, EnvError> {
@@ -278,12 +312,14 @@ impl Env for Reacher {
             self.arm = Some(arm);
         }
         Ok(StepOutcome {
-            reward: -distance - (a[0] * a[0] + a[1] * a[1]),
+            // The control cost is on the action as given (Gymnasium's Reacher-v5 does the
+            // same); the physics gets it clipped.
+            reward: -distance - (action[0] * action[0] + action[1] * action[1]),
             terminated: false,
             truncated,
             info: StepInfo {
                 distance,
-                success: distance < SUCCESS_RADIUS,
+                success: self.spec.is_success(distance),
                 clipped,
                 blocked: false,
             },
@@ -370,6 +406,155 @@ mod tests {
             assert!(obs[4].hypot(obs[5]) < TARGET_RADIUS);
         }
         assert!(moving > 40, "initial joint velocities are not applied");
+    }
+
+    /// Kinetic energy of the arm in joint state `s`: two uniform rods, the mass matrix of a
+    /// planar two-link arm.
+    fn kinetic_energy(s: JointState) -> f32 {
+        let [m11, m12, m22] = mass_matrix(s.q[1]);
+        let [w1, w2] = s.qd;
+        0.5 * (m11 * w1 * w1 + 2.0 * m12 * w1 * w2 + m22 * w2 * w2)
+    }
+
+    /// The arm's mass matrix `[m11, m12, m22]` at elbow angle `q2`.
+    fn mass_matrix(q2: f32) -> [f32; 3] {
+        let (i1, i2) = (MASS1 * LINK1 * LINK1 / 12.0, MASS2 * LINK2 * LINK2 / 12.0);
+        let (c1, c2) = (LINK1 / 2.0, LINK2 / 2.0);
+        let cos2 = q2.cos();
+        [
+            i1 + MASS1 * c1 * c1 + i2 + MASS2 * (LINK1 * LINK1 + c2 * c2 + 2.0 * LINK1 * c2 * cos2),
+            i2 + MASS2 * (c2 * c2 + LINK1 * c2 * cos2),
+            i2 + MASS2 * c2 * c2,
+        ]
+    }
+
+    /// Joint accelerations with zero torque: M q'' = (h (2 q1' q2' + q2'^2) - c1 q1',
+    /// -h q1'^2 - c2 q2') with h = m2 l1 (l2 / 2) sin q2.
+    fn acceleration(s: JointState) -> [f32; 2] {
+        let [m11, m12, m22] = mass_matrix(s.q[1]);
+        let h = MASS2 * LINK1 * (LINK2 / 2.0) * s.q[1].sin();
+        let [w1, w2] = s.qd;
+        let b1 = h * (2.0 * w1 * w2 + w2 * w2) - DAMPING[0] * w1;
+        let b2 = -h * w1 * w1 - DAMPING[1] * w2;
+        let det = m11 * m22 - m12 * m12;
+        [(m22 * b1 - m12 * b2) / det, (m11 * b2 - m12 * b1) / det]
+    }
+
+    fn observed(obs: &[f32]) -> JointState {
+        JointState {
+            q: [obs[2].atan2(obs[0]), obs[3].atan2(obs[1])],
+            qd: [obs[6], obs[7]],
+        }
+    }
+
+    fn started(q: [f32; 2], qd: [f32; 2]) -> (Reacher, [f32; OBS_DIM]) {
+        let mut env = Reacher::new();
+        let mut obs = [0.0; OBS_DIM];
+        env.target = Vector::new(0.1, 0.05);
+        env.start(JointState { q, qd }, &mut obs);
+        (env, obs)
+    }
+
+    /// The state a reset reports is the state the physics holds: one zero-torque step
+    /// lands at q0 + q0' dt (to the integrator's tolerance), and the observed fingertip is
+    /// where forward kinematics of the observed angles puts it.
+    #[test]
+    fn the_reset_state_is_the_state_the_first_step_starts_from() {
+        let (q0, qd0) = ([0.3, -0.5], [1.0, -2.0]);
+        let (mut env, mut obs) = started(q0, qd0);
+        let s = observed(&obs);
+        for j in 0..2 {
+            assert!(
+                (s.q[j] - q0[j]).abs() < 1e-6 && (s.qd[j] - qd0[j]).abs() < 1e-6,
+                "{s:?}"
+            );
+        }
+        let fk = |q: [f32; 2]| {
+            Vector::new(
+                LINK1 * q[0].cos() + LINK2 * (q[0] + q[1]).cos(),
+                LINK1 * q[0].sin() + LINK2 * (q[0] + q[1]).sin(),
+            )
+        };
+        let tip = |obs: &[f32]| Vector::new(obs[8] + obs[4], obs[9] + obs[5]);
+        assert!(
+            (fk(q0) - tip(&obs)).length() < 1e-6,
+            "fingertip not at FK(q0)"
+        );
+        env.step(&[0.0, 0.0], &mut obs).unwrap();
+        // To second order: q0 + q0' T + q0'' T^2 / 2, with q0'' from the arm's equations
+        // of motion (zero torque: damping and the velocity-product terms only). The
+        // semi-implicit integrator (two sub-steps) differs from that expansion by about
+        // q'' T^2 / 4, here about 1e-3 rad; a physics that ignored the start state would be
+        // off by the whole 0.3 rad.
+        let t = PHYSICS_DT * FRAME_SKIP as f32;
+        let qdd = acceleration(JointState { q: q0, qd: qd0 });
+        let s = observed(&obs);
+        for j in 0..2 {
+            let expected = q0[j] + qd0[j] * t + 0.5 * qdd[j] * t * t;
+            assert!(
+                (s.q[j] - expected).abs() < 1.5e-3,
+                "joint {j}: q = {} after one step from {} at {} rad/s (expected {expected})",
+                s.q[j],
+                q0[j],
+                qd0[j]
+            );
+        }
+        assert!((fk(s.q) - tip(&obs)).length() < 1e-5);
+    }
+
+    /// Free swinging (no torque) loses kinetic energy at the documented viscous rate,
+    /// dE/dt = -(c1 q1'^2 + c2 q2'^2), and no faster: there is no damping but the spec's.
+    #[test]
+    fn a_free_swinging_arm_loses_energy_at_the_documented_rate() {
+        let (mut env, mut obs) = started([0.2, 0.8], [3.0, -4.0]);
+        let dt = PHYSICS_DT * FRAME_SKIP as f32;
+        let e0 = kinetic_energy(observed(&obs));
+        let mut expected_loss = 0.0;
+        let mut prev = observed(&obs);
+        for _ in 0..10 {
+            env.step(&[0.0, 0.0], &mut obs).unwrap();
+            let s = observed(&obs);
+            // Trapezoid over the step of the dissipated power.
+            let power = |s: JointState| DAMPING[0] * s.qd[0].powi(2) + DAMPING[1] * s.qd[1].powi(2);
+            expected_loss += 0.5 * dt * (power(prev) + power(s));
+            prev = s;
+        }
+        let loss = e0 - kinetic_energy(prev);
+        assert!(
+            (loss - expected_loss).abs() < 0.1 * expected_loss,
+            "lost {loss} J of {e0} J in 0.2 s; the documented damping dissipates {expected_loss} J"
+        );
+    }
+
+    /// Joint 2 stops at +-3.0 rad, as Reacher-v5's `joint1` does.
+    #[test]
+    fn the_elbow_stops_at_its_limit() {
+        let (mut env, mut obs) = started([0.0, 2.8], [0.0, 0.0]);
+        let mut most: f32 = 0.0;
+        for _ in 0..MAX_STEPS {
+            env.step(&[0.0, 1.0], &mut obs).unwrap();
+            most = most.max(observed(&obs).q[1]);
+        }
+        assert!(most <= Q2_LIMIT + 0.02, "q2 reached {most}");
+        assert!(most > Q2_LIMIT - 0.1, "q2 did not reach its limit: {most}");
+    }
+
+    /// The control cost is on the action as given, as Gymnasium's is; the physics gets it
+    /// clipped.
+    #[test]
+    fn the_control_cost_is_on_the_action_as_given() {
+        let (mut a, mut obs_a) = started([0.1, 0.2], [0.0, 0.0]);
+        let (mut b, mut obs_b) = started([0.1, 0.2], [0.0, 0.0]);
+        let ra = a.step(&[2.0, 0.0], &mut obs_a).unwrap();
+        let rb = b.step(&[1.0, 0.0], &mut obs_b).unwrap();
+        assert_eq!(obs_a, obs_b, "the physics sees the clipped action");
+        assert_eq!(ra.info.clipped, 1);
+        assert!(
+            (ra.reward - (-ra.info.distance - 4.0)).abs() < 1e-6,
+            "{}",
+            ra.reward
+        );
+        assert!((rb.reward - (-rb.info.distance - 1.0)).abs() < 1e-6);
     }
 
     #[test]

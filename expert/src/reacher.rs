@@ -4,9 +4,12 @@
 //! of the target (switching branches by the current pose would make the expert
 //! discontinuous, which a small network cannot imitate). The PD law saturates at the
 //! torque bounds; gains are set for a fast, nearly critically damped approach within the
-//! 1 s episode.
+//! 1 s episode. The shoulder's error is taken the shorter way round; the elbow stops at
+//! +-3 rad, so its error is not wrapped (the arm cannot go round: a wrapped error once
+//! drove the elbow into its far limit in 4% of episodes) and its goal is capped at the
+//! limit.
 
-use imitate_envs::reacher::{LINK1, LINK2, wrap_angle};
+use imitate_envs::reacher::{LINK1, LINK2, Q2_LIMIT, wrap_angle};
 
 use crate::Oracle;
 
@@ -40,9 +43,12 @@ impl Oracle for ReacherOracle {
         let q = [obs[2].atan2(obs[0]), obs[3].atan2(obs[1])];
         let qd = [obs[6], obs[7]];
         let goal = inverse_kinematics(obs[4], obs[5]);
+        // The shoulder turns freely: the shorter way round. The elbow stops at +-3 rad, so
+        // it cannot go round: straight to the goal, which the limit caps (a target this
+        // close to the base is out of reach).
+        let err = [wrap_angle(goal[0] - q[0]), goal[1].min(Q2_LIMIT) - q[1]];
         for j in 0..2 {
-            let err = wrap_angle(goal[j] - q[j]);
-            action[j] = (self.kp[j] * err - self.kd[j] * qd[j]).clamp(-1.0, 1.0);
+            action[j] = (self.kp[j] * err[j] - self.kd[j] * qd[j]).clamp(-1.0, 1.0);
         }
     }
 }

@@ -112,18 +112,27 @@ pub fn training_row(
     write_input(input, noisy, k, cond, meta.time_dim);
 }
 
-/// Samples one chunk given a noise predictor `eps(input) -> noise`, into `x`.
+/// Samples one chunk given a noise predictor `eps(input) -> noise`, into `x`. With
+/// `stochastic`, the start `x_T` is drawn from `rng` (and DDPM's steps add their noise);
+/// without, `x_T = 0`, the prior's mean, and no noise is added: the chunk is a
+/// deterministic function of the condition (DDIM is then the probability-flow ODE, DDPM
+/// the path of posterior means).
 pub fn sample(
     meta: &DiffusionMeta,
     schedule: &Schedule,
     cond: &[f32],
+    stochastic: bool,
     rng: &mut impl Rng,
     work: Work<'_>,
     mut predict: impl FnMut(&[f32], &mut [f32]),
 ) {
     let Work { x, input, eps } = work;
     for v in x.iter_mut() {
-        *v = rng.sample(StandardNormal);
+        *v = if stochastic {
+            rng.sample(StandardNormal)
+        } else {
+            0.0
+        };
     }
     let clip = |v: f32| v.clamp(-1.0, 1.0);
     match meta.sampler {
@@ -144,7 +153,7 @@ pub fn sample(
                 for (v, e) in x.iter_mut().zip(eps.iter()) {
                     let x0 = clip((*v - (1.0 - ab).sqrt() * e) / ab.sqrt());
                     let mean = c0 * x0 + ct * *v;
-                    let z: f32 = if k > 0 {
+                    let z: f32 = if k > 0 && stochastic {
                         rng.sample(StandardNormal)
                     } else {
                         0.0

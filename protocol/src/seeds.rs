@@ -10,19 +10,35 @@ pub fn splitmix(x: u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// A hash of a tuple of words: SplitMix64 applied after each word is folded in, so the
+/// order matters and no two short tuples of small numbers meet (XOR-folding them did:
+/// `a ^ b` is symmetric and cancels).
+pub fn combine(words: &[u64]) -> u64 {
+    words
+        .iter()
+        .fold(0x243F_6A88_85A3_08D3, |h, &w| splitmix(h.wrapping_add(w)))
+}
+
+/// What a seed is for (the first word of its tuple), so seeds of different uses never meet.
+mod domain {
+    pub const EPISODE: u64 = 1;
+    pub const COMMAND: u64 = 2;
+    pub const EVAL: u64 = 3;
+}
+
 /// Seed of episode `j` of a command whose seed is `base`.
 pub fn episode_seed(base: u64, j: u32) -> u64 {
-    splitmix(base ^ splitmix(j as u64 + 1))
+    combine(&[domain::EPISODE, base, j as u64])
 }
 
 /// Seed of a command of `phase` in `round` of a run with master seed `run_seed`.
 pub fn command_seed(run_seed: u64, round: u32, phase: u32) -> u64 {
-    splitmix(run_seed ^ ((round as u64) << 8) ^ phase as u64)
+    combine(&[domain::COMMAND, run_seed, round as u64, phase as u64])
 }
 
 /// Seed of the evaluation episodes: the same set every round, so rounds are comparable.
 pub fn eval_seed(run_seed: u64) -> u64 {
-    splitmix(run_seed ^ 0xE7A1_0000_0000_0000)
+    combine(&[domain::EVAL, run_seed])
 }
 
 /// The key of episode `episode` of DAgger round `round`, as actors and labellers both
@@ -31,4 +47,34 @@ pub fn eval_seed(run_seed: u64) -> u64 {
 /// relabelling the same state agree.
 pub fn episode_key(round: u32, episode: u32) -> u64 {
     ((round as u64) << 32) | episode as u64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::HashMap;
+
+    /// Every (run seed, round, episode) of a wide range gets its own episode seed, for
+    /// collection and evaluation alike: no run replays another's episodes.
+    #[test]
+    fn no_two_episodes_of_a_wide_range_share_a_seed() {
+        let mut seen: HashMap<u64, (u64, u32, u32, u32)> = HashMap::new();
+        for run in 0..48u64 {
+            let mut add = |seed: u64, what: (u64, u32, u32, u32)| {
+                if let Some(other) = seen.insert(seed, what) {
+                    panic!("{what:?} and {other:?} share episode seed {seed:#x}");
+                }
+            };
+            for round in 0..24u32 {
+                let c = command_seed(run, round, crate::messages::phase::COLLECT);
+                for j in 0..300u32 {
+                    add(episode_seed(c, j), (run, round, j, 1));
+                }
+            }
+            let e = eval_seed(run);
+            for j in 0..300u32 {
+                add(episode_seed(e, j), (run, 0, j, 2));
+            }
+        }
+    }
 }
