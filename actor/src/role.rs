@@ -140,6 +140,10 @@ impl<S: Service> Actor<'_, S> {
             if let Some(cmd) = pending {
                 let needs_policy = cmd.phase == phase::EVALUATE || cmd.beta < 1.0;
                 match cmd.phase {
+                    // A signal of our own that came with the learner's STOP is the cause.
+                    phase::STOP if self.wire.stop_requested() => {
+                        return Err(self.wire.stopped().into());
+                    }
                     phase::STOP => return Ok(()),
                     phase::IDLE => {
                         // The learner is up: from now on its leaving stops this role too.

@@ -453,23 +453,22 @@ impl Rollout {
 mod tests {
     use super::*;
 
-    fn run_expert(k: usize, episodes: &[u32]) -> (Vec<f32>, Vec<EpisodeRecord>) {
+    /// Runs `episodes` of reacher on `k` slots; rows and episode records.
+    fn run_with(
+        k: usize,
+        episodes: &[u32],
+        settings: RolloutSettings,
+        mut policy: Option<Policy>,
+    ) -> (Vec<f32>, Vec<EpisodeRecord>) {
         let mut r = Rollout::new("reacher", k).unwrap();
         let oracle = imitate_expert::oracle_for("reacher").unwrap();
         let mut rows = Vec::new();
         let mut eps = Vec::new();
-        let settings = RolloutSettings {
-            seed: 42,
-            beta: 1.0,
-            mode: ActMode::Deterministic,
-            record_rows: true,
-            round: 0,
-        };
         let done = r
             .run(
                 episodes,
                 settings,
-                None,
+                policy.as_mut(),
                 Some(oracle.as_ref()),
                 |buf| {
                     rows.append(buf);
@@ -480,6 +479,142 @@ mod tests {
             .unwrap();
         assert!(done);
         (rows, eps)
+    }
+
+    fn run_expert(k: usize, episodes: &[u32]) -> (Vec<f32>, Vec<EpisodeRecord>) {
+        let settings = RolloutSettings {
+            seed: 42,
+            beta: 1.0,
+            mode: ActMode::Deterministic,
+            record_rows: true,
+            round: 0,
+        };
+        run_with(k, episodes, settings, None)
+    }
+
+    /// An untrained reacher policy of `kind` (what matters here is that it acts).
+    fn policy(kind: imitate_config::PolicyKind) -> Policy {
+        let meta = imitate_policy::PolicyMeta {
+            format_version: imitate_policy::FORMAT_VERSION,
+            env_id: "reacher".into(),
+            obs_dim: 10,
+            act_dim: 2,
+            kind,
+            hidden: vec![16],
+            activation: imitate_config::Activation::Tanh,
+            min_log_std: -5.0,
+            action_low: vec![-1.0; 2],
+            action_high: vec![1.0; 2],
+            weights_version: 1,
+            round: 0,
+            bins: if kind == imitate_config::PolicyKind::Autoregressive {
+                5
+            } else {
+                0
+            },
+            diffusion: (kind == imitate_config::PolicyKind::Diffusion).then_some(
+                imitate_policy::DiffusionMeta {
+                    obs_horizon: 2,
+                    pred_horizon: 4,
+                    action_horizon: 3,
+                    steps: 10,
+                    sampler: imitate_config::Sampler::Ddpm,
+                    sampler_steps: 10,
+                    time_dim: 4,
+                },
+            ),
+        };
+        imitate_policy::Trainer::new(meta, -0.5, 1e-3, 3)
+            .unwrap()
+            .export(1, 0)
+            .unwrap()
+    }
+
+    /// Rows as sortable bit patterns (slot interleaving differs with the slot count).
+    fn row_set(rows: &[f32]) -> Vec<Vec<u32>> {
+        let mut v: Vec<Vec<u32>> = rows
+            .chunks(16)
+            .map(|r| r.iter().map(|x| x.to_bits()).collect())
+            .collect();
+        v.sort();
+        v
+    }
+
+    /// With the policy sampling, the expert mixed in at beta = 0.5 and, for diffusion,
+    /// chunks planned per slot, every episode's rows are the same on 1 slot as on 3: each
+    /// episode draws from its own RNG, whatever slot runs it.
+    #[test]
+    fn sampled_and_mixed_rollouts_do_not_depend_on_the_number_of_slots() {
+        use imitate_config::PolicyKind;
+        for kind in [
+            PolicyKind::Gaussian,
+            PolicyKind::Autoregressive,
+            PolicyKind::Diffusion,
+        ] {
+            let settings = RolloutSettings {
+                seed: 7,
+                beta: 0.5,
+                mode: ActMode::Sample,
+                record_rows: true,
+                round: 2,
+            };
+            let episodes = [0, 1, 2, 3, 4];
+            let (rows1, mut eps1) = run_with(1, &episodes, settings, Some(policy(kind)));
+            let (rows3, mut eps3) = run_with(3, &episodes, settings, Some(policy(kind)));
+            eps1.sort_by_key(|e| e.episode);
+            eps3.sort_by_key(|e| e.episode);
+            assert_eq!(eps1, eps3, "{kind:?}");
+            assert_eq!(rows1.len(), 5 * 50 * 16, "{kind:?}");
+            assert_eq!(row_set(&rows1), row_set(&rows3), "{kind:?}");
+        }
+    }
+
+    /// With beta strictly between 0 and 1, about that fraction of steps executes the
+    /// expert, and those rows hold exactly the expert's action for their observation.
+    #[test]
+    fn mixed_rows_mark_and_hold_the_experts_actions() {
+        let settings = RolloutSettings {
+            seed: 3,
+            beta: 0.3,
+            mode: ActMode::Sample,
+            record_rows: true,
+            round: 1,
+        };
+        let episodes: Vec<u32> = (0..20).collect();
+        let (rows, _) = run_with(
+            4,
+            &episodes,
+            settings,
+            Some(policy(imitate_config::PolicyKind::Gaussian)),
+        );
+        let layout = TransitionLayout {
+            obs_dim: 10,
+            act_dim: 2,
+        };
+        let oracle = imitate_expert::oracle_for("reacher").unwrap();
+        let (mut expert, mut total) = (0, 0);
+        let mut label = [0.0f32; 2];
+        for row in rows.chunks_exact(layout.stride()) {
+            total += 1;
+            if layout.flags(row) & row_flags::EXPERT_ACTED != 0 {
+                expert += 1;
+                oracle.act(
+                    layout.obs(row),
+                    episode_key(1, layout.episode(row)),
+                    &mut label,
+                );
+                assert_eq!(
+                    layout.action(row),
+                    label,
+                    "an expert-acted row with another action"
+                );
+            }
+        }
+        let share = expert as f64 / total as f64;
+        assert!(
+            (0.25..0.35).contains(&share),
+            "{expert} of {total} rows expert-acted"
+        );
     }
 
     #[test]

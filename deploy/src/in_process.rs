@@ -299,6 +299,68 @@ mod tests {
         });
     }
 
+    /// DAgger with beta strictly between 0 and 1 (linear: 0.5 in round 1): the rows the
+    /// expert executed are labelled and stored like the others.
+    #[test]
+    fn mixed_rounds_store_every_row_the_expert_executed_too() {
+        in_scratch("mixed", Duration::from_secs(120), |out| {
+            let mut cfg = config("mixed", 2, 2);
+            cfg.algorithm.beta = imitate_config::BetaSchedule::Linear;
+            let run = RunDir::create(out, cfg).unwrap();
+            let s = run_threads(&run, &Handles::separate(2), |_| {})
+                .learner
+                .unwrap();
+            assert_eq!(s.rounds[1].beta, 0.5);
+            let r = s.rows;
+            assert_eq!((r.produced, r.labelled, r.stored), (900, 900, 900), "{r:?}");
+            assert_eq!(r.dropped(), 0);
+        });
+    }
+
+    /// `warm_start = false` starts every round from fresh weights; `true` goes on from the
+    /// last round's. Either way the normaliser is fitted once, after round 0, and stays.
+    #[test]
+    fn warm_start_and_the_frozen_normaliser() {
+        in_scratch("warm", Duration::from_secs(120), |out| {
+            let mut moved = Vec::new();
+            for warm in [true, false] {
+                let mut cfg = config(&format!("warm-{warm}"), 1, 2);
+                cfg.algorithm.warm_start = warm;
+                // One Adam step per round: warm weights move by about lr, fresh ones by
+                // their whole initial scale.
+                cfg.train.steps_per_round = 1;
+                let run = RunDir::create(out, cfg).unwrap();
+                run_threads(&run, &Handles::separate(1), |_| {})
+                    .learner
+                    .unwrap();
+                let ckpt = |round: u32| {
+                    imitate_policy::Policy::load(
+                        &imitate_learner::RunFiles::checkpoint_path(&run.path, round),
+                        Some("reacher"),
+                    )
+                    .unwrap()
+                };
+                let rounds: Vec<_> = (0..3).map(ckpt).collect();
+                for p in &rounds[1..] {
+                    assert_eq!(p.normaliser, rounds[0].normaliser, "the normaliser moved");
+                }
+                let (a, b) = (rounds[1].parameters(), rounds[2].parameters());
+                let step = a
+                    .iter()
+                    .zip(&b)
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0.0, f32::max);
+                moved.push(step);
+            }
+            assert!(moved[0] < 2e-3, "warm start moved a weight by {}", moved[0]);
+            assert!(
+                moved[1] > 5e-2,
+                "a fresh start moved no weight by more than {}",
+                moved[1]
+            );
+        });
+    }
+
     #[test]
     fn a_stop_in_the_middle_of_a_round_stops_every_role() {
         in_scratch("stop", Duration::from_secs(120), |out| {
@@ -565,6 +627,58 @@ mod tests {
             let r = summary.rows;
             assert_eq!((r.produced, r.labelled, r.stored), (5, 3, 3), "{r:?}");
             assert_eq!(r.dropped_stale, 2, "{r:?}");
+        });
+    }
+
+    /// Rows whose observation is not finite are dropped by the labeller and counted as
+    /// such in the learner's accounting.
+    #[test]
+    fn rows_the_expert_cannot_label_are_counted_as_dropped_by_it() {
+        in_scratch("dropped", Duration::from_secs(120), |out| {
+            let mut cfg = config("dropped", 1, 0);
+            cfg.algorithm.kind = imitate_config::AlgorithmKind::Bc;
+            let run = RunDir::create(out, cfg).unwrap();
+            let handles = Handles::separate(1);
+            let layout = TransitionLayout {
+                obs_dim: 10,
+                act_dim: 2,
+            };
+            // 4 rows, the middle two with a NaN observation.
+            let collect = |tx: &Sender<local::Service, [f32], BatchHeader>, c: &RoundCommand| {
+                let mut env = imitate_envs::make("reacher").unwrap();
+                let mut obs = vec![0.0; 10];
+                env.reset(3, &mut obs);
+                let mut data = vec![0.0; 4 * layout.stride()];
+                for (step, row) in data.chunks_exact_mut(layout.stride()).enumerate() {
+                    let mut o = obs.clone();
+                    if step == 1 || step == 2 {
+                        o[0] = f32::NAN;
+                    }
+                    layout.write(row, &o, &[0.0, 0.0], 0.0, 0, 0, step as u32);
+                }
+                let header = BatchHeader {
+                    kind: batch_kind::ROWS,
+                    round: c.round,
+                    rows: 4,
+                    ..Default::default()
+                };
+                tx.send(header, &data).unwrap();
+                Collect::Sent(4)
+            };
+            let learner = std::thread::scope(|s| {
+                let fake = s.spawn(|| fake_actor(&run, 0, collect));
+                let learner = s.spawn(|| real(&run, Role::Learner, &handles.learner));
+                let expert = s.spawn(|| real(&run, Role::Labeller, &handles.expert));
+                fake.join().unwrap().unwrap();
+                expert.join().unwrap();
+                learner.join().unwrap()
+            });
+            let Ended::Learner(Ok(summary)) = learner else {
+                panic!("{learner:?}");
+            };
+            let r = summary.rows;
+            assert_eq!((r.produced, r.labelled, r.stored), (4, 2, 2), "{r:?}");
+            assert_eq!((r.dropped_by_expert, r.unaccounted()), (2, 0), "{r:?}");
         });
     }
 

@@ -131,6 +131,10 @@ impl<S: Service> Labeller<'_, S> {
             }
             let batches = self.relabel_waiting()?;
             if stop {
+                // A signal of our own that came with the learner's STOP is the cause.
+                if self.wire.stop_requested() {
+                    return Err(self.wire.stopped());
+                }
                 return Ok(());
             }
             if batches == 0 && self.wire.wait(Duration::from_millis(200)) == WaitOutcome::Stop {

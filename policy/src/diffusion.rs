@@ -195,4 +195,62 @@ mod tests {
         assert!(s.alpha_bar.windows(2).all(|w| w[1] < w[0]));
         assert!(s.beta.iter().all(|&b| b > 0.0 && b <= 0.999));
     }
+
+    /// For data that is one point x0, the exact noise predictor is
+    /// eps(x_k, k) = (x_k - sqrt(alpha_bar_k) x0) / sqrt(1 - alpha_bar_k); given it, both
+    /// samplers, stochastic or not, must return x0.
+    #[test]
+    fn both_samplers_return_the_data_point_given_the_exact_noise_predictor() {
+        use rand::SeedableRng;
+        let x0 = [0.3f32, -0.7, 0.1, 0.9, -0.2, 0.5];
+        for sampler in [Sampler::Ddpm, Sampler::Ddim] {
+            for stochastic in [false, true] {
+                let meta = DiffusionMeta {
+                    obs_horizon: 1,
+                    pred_horizon: 3,
+                    action_horizon: 1,
+                    steps: 50,
+                    sampler,
+                    sampler_steps: 10,
+                    time_dim: 4,
+                };
+                let schedule = Schedule::cosine(meta.steps, meta.sampler_steps);
+                // The steps in the order the sampler visits them.
+                let order: Vec<usize> = match sampler {
+                    Sampler::Ddpm => (0..meta.steps).rev().collect(),
+                    Sampler::Ddim => schedule.ddim.clone(),
+                };
+                let mut calls = 0;
+                let (mut x, mut input, mut eps) = ([0.0; 6], [0.0; 6 + 4 + 2], [0.0; 6]);
+                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+                sample(
+                    &meta,
+                    &schedule,
+                    &[0.0, 0.0],
+                    stochastic,
+                    &mut rng,
+                    Work {
+                        x: &mut x,
+                        input: &mut input,
+                        eps: &mut eps,
+                    },
+                    |inp, out| {
+                        let k = order[calls];
+                        calls += 1;
+                        let ab = schedule.alpha_bar[k];
+                        for ((o, xk), c) in out.iter_mut().zip(&inp[..6]).zip(&x0) {
+                            *o = (xk - ab.sqrt() * c) / (1.0 - ab).sqrt();
+                        }
+                    },
+                );
+                assert_eq!(calls, order.len());
+                for (got, want) in x.iter().zip(&x0) {
+                    assert!(
+                        (got - want).abs() < 1e-4,
+                        "{sampler:?}, stochastic {stochastic}: {x:?} instead of {x0:?}"
+                    );
+                }
+            }
+        }
+    }
 }

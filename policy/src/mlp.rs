@@ -154,6 +154,18 @@ impl Policy {
         }
     }
 
+    /// Every trainable parameter in checkpoint order (layers, heads, log-std), to compare
+    /// checkpoints: how far training moved the weights from one round to the next.
+    pub fn parameters(&self) -> Vec<f32> {
+        let dense = |l: &Dense| l.weight.iter().chain(&l.bias).copied().collect::<Vec<_>>();
+        self.layers
+            .iter()
+            .chain(self.heads.iter().flatten())
+            .flat_map(dense)
+            .chain(self.log_std.iter().copied())
+            .collect()
+    }
+
     /// Standard deviation per action dimension in env units (zero for deterministic; for
     /// autoregressive policies, the spread of one bin).
     pub fn action_std(&self) -> Vec<f32> {

@@ -34,6 +34,7 @@ impl Loss {
 }
 
 /// Parameters, gradients and Adam moments of one MLP, plus per-batch scratch.
+#[derive(Clone)]
 pub(crate) struct NativeMlp {
     dims: Vec<usize>,
     activation: Activation,
@@ -247,13 +248,13 @@ impl NativeMlp {
                         d[j] = e * inv_var[j] * inv_b;
                     }
                 }
-                for j in 0..ad {
-                    let inside = raw[j] > self.min_log_std && raw[j] < MAX_LOG_STD;
-                    self.grads[self.log_std_at + j] = if inside {
-                        1.0 - per_dim[j] * inv_b
-                    } else {
-                        0.0
-                    };
+                // The raw log-std is kept inside its bounds by projection after every step
+                // (`adam`), so the clamp above is the identity in training and this is the
+                // true gradient even at a bound: a log-std at its lower bound comes back up
+                // as soon as the data want a wider policy.
+                let at = self.log_std_at;
+                for (g, p) in self.grads[at..at + ad].iter_mut().zip(per_dim.iter()) {
+                    *g = 1.0 - p * inv_b;
                 }
                 let half_ln_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln() * ad as f32;
                 (0.5 * quad as f32 * inv_b) + ls.iter().sum::<f32>() + half_ln_2pi
@@ -277,6 +278,13 @@ impl NativeMlp {
         }
     }
 
+    /// The network's outputs for a batch (what the loss is computed on).
+    #[cfg(test)]
+    pub fn output(&mut self, x: &[f32], batch: usize) -> &[f32] {
+        self.forward(x, batch);
+        &self.acts[self.dims.len() - 1]
+    }
+
     /// Mean loss on a batch without changing anything.
     pub fn loss(&mut self, x: &[f32], y: &[f32], batch: usize) -> f32 {
         self.forward(x, batch);
@@ -285,6 +293,13 @@ impl NativeMlp {
 
     /// One Adam step on a batch; returns the loss before the step.
     pub fn step(&mut self, x: &[f32], y: &[f32], batch: usize, lr: f32) -> f32 {
+        let loss = self.backward(x, y, batch);
+        self.adam(lr);
+        loss
+    }
+
+    /// The loss of a batch and its gradient w.r.t. every parameter, into `self.grads`.
+    fn backward(&mut self, x: &[f32], y: &[f32], batch: usize) -> f32 {
         self.forward(x, batch);
         let loss = self.loss_and_output_grad(y, batch);
         let last = self.dims.len() - 2;
@@ -342,7 +357,6 @@ impl NativeMlp {
                 std::mem::swap(&mut self.delta, &mut self.delta_prev);
             }
         }
-        self.adam(lr);
         loss
     }
 
@@ -366,5 +380,152 @@ impl NativeMlp {
             self.v[i] = v;
             self.params[i] -= lr * (m * c1) / ((v * c2).sqrt() + EPS);
         }
+        if self.kind == Loss::Gaussian {
+            // Projected: the raw log-std never leaves [min, max], so it is never past its
+            // clamp, where its gradient would be zero for good.
+            for p in &mut self.params[self.log_std_at..] {
+                *p = p.clamp(self.min_log_std, MAX_LOG_STD);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    //! Finite-difference checks of every loss's gradient.
+
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    use super::*;
+
+    fn net(kind: Loss, dims: &[usize], log_std: &[f32]) -> NativeMlp {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let layers: Vec<Dense> = dims
+            .windows(2)
+            .map(|w| Dense {
+                weight: (0..w[0] * w[1])
+                    .map(|_| rng.random_range(-0.8..0.8))
+                    .collect(),
+                bias: (0..w[1]).map(|_| rng.random_range(-0.3..0.3)).collect(),
+                inputs: w[0],
+                outputs: w[1],
+            })
+            .collect();
+        let meta = PolicyMeta {
+            format_version: crate::FORMAT_VERSION,
+            env_id: "test".into(),
+            obs_dim: dims[0],
+            act_dim: *dims.last().unwrap(),
+            kind: PolicyKind::Gaussian,
+            hidden: dims[1..dims.len() - 1].to_vec(),
+            activation: Activation::Tanh,
+            min_log_std: -2.0,
+            action_low: vec![-1.0; *dims.last().unwrap()],
+            action_high: vec![1.0; *dims.last().unwrap()],
+            weights_version: 0,
+            round: 0,
+            bins: 0,
+            diffusion: None,
+        };
+        NativeMlp::new(&meta, kind, &layers, log_std)
+    }
+
+    /// Central differences (in f64 around the f32 loss) against `backward`, on every
+    /// parameter; `one_sided` lists parameters checked from above only (at a bound).
+    pub(crate) fn check(mut n: NativeMlp, x: &[f32], y: &[f32], batch: usize, one_sided: &[usize]) {
+        n.backward(x, y, batch);
+        let analytic = n.grads.clone();
+        let count = if n.kind == Loss::Gaussian {
+            n.params.len()
+        } else {
+            n.log_std_at
+        };
+        let h = 1e-2f32;
+        let mut worst = 0.0f32;
+        for (i, &grad) in analytic.iter().enumerate().take(count) {
+            let p = n.params[i];
+            n.params[i] = p + h;
+            let up = n.loss(x, y, batch);
+            let fd = if one_sided.contains(&i) {
+                n.params[i] = p;
+                (up - n.loss(x, y, batch)) / h
+            } else {
+                n.params[i] = p - h;
+                (up - n.loss(x, y, batch)) / (2.0 * h)
+            };
+            n.params[i] = p;
+            let err = (fd - grad).abs() / (1e-2 + fd.abs().max(grad.abs()));
+            worst = worst.max(err);
+            assert!(
+                err < 3e-2,
+                "{:?}: parameter {i}: finite difference {fd}, backward {grad}",
+                n.kind
+            );
+        }
+        assert!(worst.is_finite());
+    }
+
+    fn batch(rows: usize, width: usize, seed: u64) -> Vec<f32> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        (0..rows * width)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect()
+    }
+
+    #[test]
+    fn mse_gradient_matches_finite_differences() {
+        let (x, y) = (batch(6, 3, 1), batch(6, 2, 2));
+        check(net(Loss::Mse, &[3, 5, 4, 2], &[]), &x, &y, 6, &[]);
+    }
+
+    #[test]
+    fn gaussian_nll_gradient_matches_finite_differences_inside_and_at_the_bound() {
+        let (x, y) = (batch(6, 3, 3), batch(6, 2, 4));
+        check(
+            net(Loss::Gaussian, &[3, 5, 2], &[-0.3, 0.4]),
+            &x,
+            &y,
+            6,
+            &[],
+        );
+        // The first log-std at its lower bound (-2): the loss is smooth from above, and the
+        // gradient there is the one-sided derivative, not zero.
+        let at = net(Loss::Gaussian, &[3, 5, 2], &[-2.0, 0.4]);
+        let first_log_std = at.log_std_at;
+        check(at, &x, &y, 6, &[first_log_std]);
+    }
+
+    #[test]
+    fn cross_entropy_gradient_matches_finite_differences() {
+        let x = batch(6, 4, 5);
+        let y: Vec<f32> = [0, 3, 1, 2, 3, 0].iter().map(|&c| c as f32).collect();
+        check(net(Loss::CrossEntropy, &[4, 6, 4], &[]), &x, &y, 6, &[]);
+    }
+
+    /// A log-std pushed to its lower bound by data with no spread rises again as soon as
+    /// the data spread: the bound does not freeze it.
+    #[test]
+    fn a_log_std_at_its_bound_comes_back() {
+        let mut n = net(Loss::Gaussian, &[3, 4, 2], &[0.0, 0.0]);
+        let x = batch(32, 3, 6);
+        // Targets the mean can match exactly: the NLL wants the smallest std.
+        n.forward(&x, 32);
+        let exact = n.acts.last().unwrap().clone();
+        for _ in 0..3000 {
+            n.step(&x, &exact, 32, 1e-2);
+        }
+        let at = n.log_std_at;
+        assert_eq!(n.params[at], -2.0, "the log-std reached its bound");
+        // Now targets with a spread of about 1: the NLL wants log-std near 0.
+        let wide: Vec<f32> = exact
+            .iter()
+            .zip(batch(32, 2, 7))
+            .map(|(m, e)| m + 2.0 * e)
+            .collect();
+        for _ in 0..200 {
+            n.step(&x, &wide, 32, 1e-2);
+        }
+        assert!(n.params[at] > -1.0, "log-std stuck at {}", n.params[at]);
     }
 }

@@ -403,6 +403,11 @@ impl Trainer {
                     let y = Tensor::from_slice(&self.yb, (batch_size, ad), &self.device)?;
                     let loss = candle_loss(&self.meta, layers, log_std, &x, &y)?;
                     opt.backward_step(&loss)?;
+                    if let Some(ls) = log_std {
+                        // Projected, as the native step does: never past its clamp.
+                        let min = self.meta.min_log_std as f64;
+                        ls.set(&ls.as_tensor().clamp(min, crate::meta::MAX_LOG_STD as f64)?)?;
+                    }
                     // Reading the scalar synchronises; only the tail is reported.
                     if in_tail {
                         loss.to_scalar::<f32>()?
@@ -637,12 +642,12 @@ fn make_backend(
     }
     let (dense, log_std) = match init {
         Init::Random(rng) => init_layers(meta, init_log_std, rng),
-        // Inside this run's bounds (a log-std at its clamp would get no gradient).
+        // Inside this run's bounds, where training keeps it.
         Init::From(p) => (
             p.layers.clone(),
             p.log_std
                 .iter()
-                .map(|&v| v.clamp(meta.min_log_std + 1e-3, crate::meta::MAX_LOG_STD - 1e-3))
+                .map(|&v| v.clamp(meta.min_log_std, crate::meta::MAX_LOG_STD))
                 .collect(),
         ),
     };
@@ -687,4 +692,231 @@ fn make_backend(
             }
         }
     })
+}
+
+#[cfg(test)]
+mod tests {
+    //! The trainer's own forward pass against the exported policy, and the two backends'
+    //! parameters against each other.
+
+    use imitate_config::Sampler;
+
+    use super::*;
+    use crate::ActMode;
+    use crate::meta::DiffusionMeta;
+
+    fn meta(kind: PolicyKind) -> PolicyMeta {
+        PolicyMeta {
+            format_version: crate::FORMAT_VERSION,
+            env_id: "reacher".into(),
+            obs_dim: 3,
+            act_dim: 2,
+            kind,
+            hidden: vec![16, 8],
+            activation: Activation::Tanh,
+            min_log_std: -5.0,
+            action_low: vec![-1.0, -2.0],
+            action_high: vec![1.0, 2.0],
+            weights_version: 0,
+            round: 0,
+            bins: if kind == PolicyKind::Autoregressive {
+                6
+            } else {
+                0
+            },
+            diffusion: (kind == PolicyKind::Diffusion).then_some(DiffusionMeta {
+                obs_horizon: 2,
+                pred_horizon: 4,
+                action_horizon: 2,
+                steps: 20,
+                sampler: Sampler::Ddim,
+                sampler_steps: 5,
+                time_dim: 8,
+            }),
+        }
+    }
+
+    fn data(n: usize, seed: u64) -> (Vec<f32>, Vec<f32>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let obs: Vec<f32> = (0..n * 3).map(|_| rng.random_range(-2.0..2.0)).collect();
+        let act: Vec<f32> = obs
+            .chunks_exact(3)
+            .flat_map(|o| [(o[0] + o[1]).tanh(), (o[2] * 0.8).clamp(-2.0, 2.0)])
+            .collect();
+        (obs, act)
+    }
+
+    fn trained(kind: PolicyKind, backend: TrainBackend) -> Trainer {
+        let (obs, act) = data(200, 1);
+        let mut t = Trainer::with_backend(meta(kind), -0.5, 3e-3, 5, backend).unwrap();
+        t.set_normaliser(Normaliser::fit(&obs, 3));
+        let keys: Vec<(u32, u32)> = (0..200).map(|i| (0, i / 20)).collect();
+        let (o, a) = t.prepare_dataset(&obs, &act, &keys);
+        t.train(&o, &a, 50, 32).unwrap();
+        t
+    }
+
+    fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+        assert_eq!(a.len(), b.len());
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max)
+    }
+
+    /// For every family and backend, the exported policy's deterministic action is what
+    /// the trainer's own network computes for the same observations.
+    #[test]
+    fn the_exported_policy_acts_exactly_like_the_trainer() {
+        let (obs, _) = data(40, 9);
+        let n = 40;
+        let cases = [
+            (PolicyKind::Gaussian, TrainBackend::Native),
+            (PolicyKind::Gaussian, TrainBackend::Candle),
+            (PolicyKind::Deterministic, TrainBackend::Native),
+            (PolicyKind::Deterministic, TrainBackend::Candle),
+            (PolicyKind::Autoregressive, TrainBackend::Native),
+            (PolicyKind::Diffusion, TrainBackend::Native),
+        ];
+        for (kind, backend) in cases {
+            let mut t = trained(kind, backend);
+            let mut p = t.export(1, 0).unwrap();
+            let mut x = vec![0.0; obs.len()];
+            t.normaliser.apply(&obs, &mut x);
+            let rng = &mut ChaCha8Rng::seed_from_u64(0);
+            let (theirs, ours) = match &mut t.backend {
+                Backend::Native(mlp) => {
+                    let mut mean = mlp.output(&x, n).to_vec();
+                    t.scale.from_unit(&mut mean);
+                    let mut act = vec![0.0; n * 2];
+                    p.act(&obs, &mut act, ActMode::Deterministic, rng);
+                    (mean, act)
+                }
+                Backend::Candle { layers, .. } => {
+                    let xt = Tensor::from_slice(&x, (n, 3), &t.device).unwrap();
+                    let mut mean = candle_forward(layers, t.meta.activation, &xt)
+                        .unwrap()
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1::<f32>()
+                        .unwrap();
+                    t.scale.from_unit(&mut mean);
+                    let mut act = vec![0.0; n * 2];
+                    p.act(&obs, &mut act, ActMode::Deterministic, rng);
+                    (mean, act)
+                }
+                Backend::Autoregressive(heads) => {
+                    // Each dimension's most likely bin given the bins chosen before it.
+                    let mut chosen = vec![0.0f32; n * 2];
+                    for (i, head) in heads.iter_mut().enumerate() {
+                        let input: Vec<f32> = (0..n)
+                            .flat_map(|r| {
+                                let mut row = x[r * 3..(r + 1) * 3].to_vec();
+                                row.extend_from_slice(&chosen[r * 2..r * 2 + i]);
+                                row
+                            })
+                            .collect();
+                        let logits = head.output(&input, n).to_vec();
+                        for r in 0..n {
+                            let z = &logits[r * 6..(r + 1) * 6];
+                            let best = (0..6).fold(0, |b, j| if z[j] > z[b] { j } else { b });
+                            chosen[r * 2 + i] = t.meta.bin_centre(best);
+                        }
+                    }
+                    t.scale.from_unit(&mut chosen);
+                    let mut act = vec![0.0; n * 2];
+                    p.act(&obs, &mut act, ActMode::Deterministic, rng);
+                    (chosen, act)
+                }
+                Backend::Diffusion { net, ema, schedule } => {
+                    // The sampler driven by the trainer's EMA network, against the policy's
+                    // deterministic plan, for each observation stack.
+                    let d = t.meta.diffusion.unwrap();
+                    let mut acting = net.clone();
+                    acting.params.copy_from_slice(ema);
+                    let (mut theirs, mut ours) = (Vec::new(), Vec::new());
+                    for r in 0..n - 1 {
+                        let stack = &obs[r * 3..(r + 2) * 3];
+                        let cond = &x[r * 3..(r + 2) * 3];
+                        let mut chunk = vec![0.0; 8];
+                        let (mut input, mut eps) = (vec![0.0; 8 + 8 + 6], vec![0.0; 8]);
+                        diffusion::sample(
+                            &d,
+                            schedule,
+                            cond,
+                            false,
+                            rng,
+                            diffusion::Work {
+                                x: &mut chunk,
+                                input: &mut input,
+                                eps: &mut eps,
+                            },
+                            |inp, out| out.copy_from_slice(acting.output(inp, 1)),
+                        );
+                        t.scale.from_unit(&mut chunk);
+                        theirs.extend_from_slice(&chunk);
+                        let mut plan = vec![0.0; 8];
+                        p.plan(stack, &mut plan, ActMode::Deterministic, rng);
+                        ours.extend_from_slice(&plan);
+                    }
+                    (theirs, ours)
+                }
+            };
+            let err = max_diff(&theirs, &ours);
+            assert!(
+                err <= 1e-5,
+                "{kind:?} on {backend:?}: export differs by {err}"
+            );
+        }
+    }
+
+    /// The diffusion loss (noise-prediction MSE on rows of random steps and noise) has the
+    /// gradient finite differences give, on the rows training draws.
+    #[test]
+    fn the_diffusion_loss_gradient_matches_finite_differences() {
+        let mut t = trained(PolicyKind::Diffusion, TrainBackend::Native);
+        let (obs, act) = data(60, 4);
+        let keys: Vec<(u32, u32)> = (0..60).map(|i| (0, i / 20)).collect();
+        let (cond, chunks) = t.prepare_dataset(&obs, &act, &keys);
+        let rows = cond.len() / 6;
+        t.diffusion_rows(&cond[..8 * 6], &chunks[..8 * 8], Some(3));
+        assert!(rows >= 8);
+        let Backend::Diffusion { net, .. } = &t.backend else {
+            unreachable!()
+        };
+        crate::native::tests::check(net.clone(), &t.hb, &t.tb, 8, &[]);
+    }
+
+    /// The native step and candle autograd + AdamW end with the same parameters, not only
+    /// the same losses, after 100 steps on the same minibatches.
+    #[test]
+    fn native_and_candle_parameters_agree_after_training() {
+        for kind in [PolicyKind::Gaussian, PolicyKind::Deterministic] {
+            let mut exported = Vec::new();
+            for backend in [TrainBackend::Native, TrainBackend::Candle] {
+                let (obs, act) = data(300, 3);
+                let mut t = Trainer::with_backend(meta(kind), -0.5, 3e-3, 7, backend).unwrap();
+                t.set_normaliser(Normaliser::fit(&obs, 3));
+                let (o, a) = t.prepare(&obs, &act);
+                t.train(&o, &a, 100, 32).unwrap();
+                exported.push(t.export(1, 0).unwrap());
+            }
+            let (native, candle) = (&exported[0], &exported[1]);
+            for (l, (a, b)) in native.layers.iter().zip(&candle.layers).enumerate() {
+                let (w, bias) = (max_diff(&a.weight, &b.weight), max_diff(&a.bias, &b.bias));
+                assert!(
+                    w < 1e-4 && bias < 1e-4,
+                    "{kind:?} layer {l}: weights differ by {w}, biases by {bias}"
+                );
+            }
+            let ls = max_diff(&native.log_std, &candle.log_std);
+            assert!(ls < 1e-4, "{kind:?}: log-std differs by {ls}");
+            // And training moved them: the comparison is not of two initial states.
+            let fresh = Trainer::new(meta(kind), -0.5, 3e-3, 7)
+                .unwrap()
+                .export(0, 0)
+                .unwrap();
+            assert!(max_diff(&fresh.layers[0].weight, &native.layers[0].weight) > 1e-2);
+        }
+    }
 }

@@ -328,11 +328,16 @@ fn ctrl_c_stops_everything_cleanly() {
         pids_with(&[dir.to_str().unwrap()]).is_empty(),
         "processes of the run survive"
     );
-    // Every role logged an orderly stop rather than dying.
-    for role in ["learner", "expert", "actor-0", "actor-1"] {
-        let log = std::fs::read_to_string(dir.join(format!("logs/{role}.log"))).unwrap();
+    // Every role took the signal path (not the learner's normal STOP, which logs "stop
+    // requested by the learner") and stopped in order rather than dying.
+    let log = |role: &str| std::fs::read_to_string(dir.join(format!("logs/{role}.log"))).unwrap();
+    let learner = log("learner");
+    assert!(learner.contains("learner stopped by signal"), "{learner}");
+    for role in ["expert", "actor-0", "actor-1"] {
+        let log = log(role);
+        assert!(log.contains("cause=stopped by a signal"), "{role}: {log}");
         assert!(
-            log.contains("signal") || log.contains("stop"),
+            !log.contains("stop requested by the learner"),
             "{role}: {log}"
         );
     }
