@@ -134,13 +134,12 @@ impl ChunkPlans {
         self.len[slot] = 0;
     }
 
-    /// The slot's next action: the plan's next one, planning first (in `mode`, any noise
-    /// from the episode's `rng`) when it is used up.
+    /// The slot's next action: the plan's next one, planning first (its noise from the
+    /// episode's `rng`) when it is used up.
     fn next_action(
         &mut self,
         slot: usize,
         policy: &mut Policy,
-        mode: ActMode,
         rng: &mut ChaCha8Rng,
         out: &mut [f32],
     ) {
@@ -153,7 +152,6 @@ impl ChunkPlans {
             policy.plan(
                 &self.history[slot * ho..(slot + 1) * ho],
                 &mut self.plan[slot * hp..(slot + 1) * hp],
-                mode,
                 rng,
             );
             self.pos[slot] = 0;
@@ -370,7 +368,7 @@ impl Rollout {
                     );
                 }
             } else if let (true, Some(p)) = (chunking, policy.as_deref_mut()) {
-                self.chunks.next_action(slot, p, settings.mode, rng, row);
+                self.chunks.next_action(slot, p, rng, row);
             } else if settings.mode == ActMode::Sample
                 && let Some(p) = policy.as_deref_mut()
             {

@@ -332,7 +332,7 @@ fn plan_latency_us(sampler: imitate_config::Sampler, calls: usize) -> anyhow::Re
     let mut times = Vec::with_capacity(calls);
     for _ in 0..calls {
         let t = Instant::now();
-        p.plan(&stack, &mut chunk, ActMode::Sample, &mut rng);
+        p.plan(&stack, &mut chunk, &mut rng);
         times.push(t.elapsed().as_secs_f64() * 1e6);
     }
     std::hint::black_box(chunk);

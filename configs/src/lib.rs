@@ -229,7 +229,8 @@ pub struct AlgorithmSection {
     /// weights (false; with `train.init_from`, from that checkpoint's weights again).
     pub warm_start: bool,
     /// How the policy acts in DAgger rollouts: `sample` from its distribution (explores
-    /// around its own path) or take the `mean` (the states evaluation will see).
+    /// around its own path) or take the `mean` (the states evaluation will see). A
+    /// diffusion policy samples either way (its noise from each episode's seeded RNG).
     pub rollout_actions: RolloutActions,
     /// Round 0 trains on the rows of a saved dataset (a run directory or its `dataset/`
     /// folder, recorded on the same env) instead of collecting `expert_episodes`

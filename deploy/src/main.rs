@@ -138,10 +138,9 @@ enum Command {
         /// Envs stepped together.
         #[arg(long, default_value_t = 16)]
         envs: usize,
-        /// Sample actions from the policy's distribution instead of acting deterministically
-        /// (Gaussian: mean; autoregressive: most likely bins; diffusion: each plan from the
-        /// prior's mean without noise, where --sample draws its noise from the episode's
-        /// seeded RNG).
+        /// Sample actions from the policy's distribution instead of its most likely one
+        /// (Gaussian: the mean; autoregressive: each dimension's most likely bin). Refused
+        /// for diffusion policies, which always sample (from each episode's seeded RNG).
         #[arg(long)]
         sample: bool,
         /// Also write every step to this CSV: episode, step, the observation acted in, the

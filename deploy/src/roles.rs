@@ -225,6 +225,11 @@ pub fn eval(
         EvalTarget::Checkpoint(path) => {
             let mut p = Policy::load(path, None)
                 .with_context(|| format!("cannot load {}", path.display()))?;
+            anyhow::ensure!(
+                !(sample && p.meta.kind == imitate_config::PolicyKind::Diffusion),
+                "--sample changes nothing for a diffusion policy: it always samples, its noise \
+                 drawn from each episode's seeded RNG (so its evaluation is reproducible)"
+            );
             let env = p.meta.env_id.clone();
             let subject = imitate_actor::Subject::Policy {
                 policy: &mut p,

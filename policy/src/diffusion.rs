@@ -112,27 +112,23 @@ pub fn training_row(
     write_input(input, noisy, k, cond, meta.time_dim);
 }
 
-/// Samples one chunk given a noise predictor `eps(input) -> noise`, into `x`. With
-/// `stochastic`, the start `x_T` is drawn from `rng` (and DDPM's steps add their noise);
-/// without, `x_T = 0`, the prior's mean, and no noise is added: the chunk is a
-/// deterministic function of the condition (DDIM is then the probability-flow ODE, DDPM
-/// the path of posterior means).
+/// Samples one chunk given a noise predictor `eps(input) -> noise`, into `x`: the start
+/// `x_T` is drawn from `rng`, and DDPM's steps add their noise from it too, so a seeded
+/// RNG gives the same chunk. (Starting from `x_T = 0` instead, the prior's mean, makes the
+/// chunk a function of the observation alone, but for a multimodal policy that start sits
+/// between the modes: on pointmaze-fork, seed 1, it ended between the routes in 63% of
+/// episodes where sampling succeeded in all.)
 pub fn sample(
     meta: &DiffusionMeta,
     schedule: &Schedule,
     cond: &[f32],
-    stochastic: bool,
     rng: &mut impl Rng,
     work: Work<'_>,
     mut predict: impl FnMut(&[f32], &mut [f32]),
 ) {
     let Work { x, input, eps } = work;
     for v in x.iter_mut() {
-        *v = if stochastic {
-            rng.sample(StandardNormal)
-        } else {
-            0.0
-        };
+        *v = rng.sample(StandardNormal);
     }
     let clip = |v: f32| v.clamp(-1.0, 1.0);
     match meta.sampler {
@@ -153,7 +149,7 @@ pub fn sample(
                 for (v, e) in x.iter_mut().zip(eps.iter()) {
                     let x0 = clip((*v - (1.0 - ab).sqrt() * e) / ab.sqrt());
                     let mean = c0 * x0 + ct * *v;
-                    let z: f32 = if k > 0 && stochastic {
+                    let z: f32 = if k > 0 {
                         rng.sample(StandardNormal)
                     } else {
                         0.0
@@ -198,13 +194,13 @@ mod tests {
 
     /// For data that is one point x0, the exact noise predictor is
     /// eps(x_k, k) = (x_k - sqrt(alpha_bar_k) x0) / sqrt(1 - alpha_bar_k); given it, both
-    /// samplers, stochastic or not, must return x0.
+    /// samplers must return x0, whatever noise they start from.
     #[test]
     fn both_samplers_return_the_data_point_given_the_exact_noise_predictor() {
         use rand::SeedableRng;
         let x0 = [0.3f32, -0.7, 0.1, 0.9, -0.2, 0.5];
         for sampler in [Sampler::Ddpm, Sampler::Ddim] {
-            for stochastic in [false, true] {
+            for seed in [4, 5] {
                 let meta = DiffusionMeta {
                     obs_horizon: 1,
                     pred_horizon: 3,
@@ -222,12 +218,11 @@ mod tests {
                 };
                 let mut calls = 0;
                 let (mut x, mut input, mut eps) = ([0.0; 6], [0.0; 6 + 4 + 2], [0.0; 6]);
-                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
                 sample(
                     &meta,
                     &schedule,
                     &[0.0, 0.0],
-                    stochastic,
                     &mut rng,
                     Work {
                         x: &mut x,
@@ -247,7 +242,7 @@ mod tests {
                 for (got, want) in x.iter().zip(&x0) {
                     assert!(
                         (got - want).abs() < 1e-4,
-                        "{sampler:?}, stochastic {stochastic}: {x:?} instead of {x0:?}"
+                        "{sampler:?}, noise seed {seed}: {x:?} instead of {x0:?}"
                     );
                 }
             }

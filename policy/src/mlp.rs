@@ -11,9 +11,9 @@ use crate::meta::{ActionScale, Normaliser, PolicyMeta};
 /// How a policy turns its distribution into an action.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ActMode {
-    /// A deterministic function of the observation, evaluation's mode: the Gaussian's
-    /// mean, each autoregressive dimension's most likely bin in turn, a diffusion plan from
-    /// the prior's mean with no noise added.
+    /// Evaluation's mode: the Gaussian's mean, each autoregressive dimension's most likely
+    /// bin in turn. (A diffusion policy samples in either mode, from the RNG it is given:
+    /// seeded per episode, so its evaluation is reproducible.)
     Deterministic,
     /// A sample from the policy's distribution: exploration in DAgger rollouts,
     /// `imitate eval --sample`.
@@ -188,18 +188,11 @@ impl Policy {
     }
 
     /// Diffusion: plans an action chunk from the last `obs_horizon` raw observations
-    /// (oldest first), writing `pred_horizon * act_dim` env actions. [`ActMode::Sample`]
-    /// draws the sampler's noise from `rng` (a seeded RNG gives the same plan);
-    /// [`ActMode::Deterministic`] starts from the prior's mean and adds no noise, so the
-    /// plan depends on the observations alone. Other kinds (or a policy without diffusion
+    /// (oldest first), writing `pred_horizon * act_dim` env actions. A diffusion policy
+    /// always samples: the sampler's noise comes from `rng`, so a seeded RNG gives the same
+    /// plan (evaluation seeds it per episode). Other kinds (or a policy without diffusion
     /// metadata) write NaN, which envs refuse.
-    pub fn plan(
-        &mut self,
-        obs_stack: &[f32],
-        chunk: &mut [f32],
-        mode: ActMode,
-        rng: &mut impl Rng,
-    ) {
+    pub fn plan(&mut self, obs_stack: &[f32], chunk: &mut [f32], rng: &mut impl Rng) {
         let (Some(d), Some(schedule)) = (self.meta.diffusion, self.schedule.as_ref()) else {
             chunk.iter_mut().for_each(|v| *v = f32::NAN);
             return;
@@ -229,7 +222,6 @@ impl Policy {
             &d,
             schedule,
             &cond[..d.obs_horizon * od],
-            mode == ActMode::Sample,
             rng,
             diffusion::Work {
                 x: &mut x[..n],
@@ -269,7 +261,7 @@ impl Policy {
                     for s in stack.chunks_exact_mut(od) {
                         s.copy_from_slice(&obs[r * od..(r + 1) * od]);
                     }
-                    self.plan(&stack, &mut chunk, mode, rng);
+                    self.plan(&stack, &mut chunk, rng);
                     actions[r * ad..(r + 1) * ad].copy_from_slice(&chunk[..ad]);
                 }
                 (self.scratch.stack, self.scratch.chunk) = (stack, chunk);

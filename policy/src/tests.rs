@@ -365,7 +365,7 @@ fn diffusion_learns_both_modes_and_round_trips() {
         let mut chunk = [0.0f32; 8];
         let (mut pos, mut neg, mut mid) = (0, 0, 0);
         for _ in 0..200 {
-            p.plan(&stack, &mut chunk, ActMode::Sample, &mut rng);
+            p.plan(&stack, &mut chunk, &mut rng);
             match chunk[0] {
                 x if x > 0.5 => pos += 1,
                 x if x < -0.5 => neg += 1,
@@ -378,18 +378,8 @@ fn diffusion_learns_both_modes_and_round_trips() {
         );
         let mut q = Policy::from_safetensors(&p.to_safetensors(), None).unwrap();
         let (mut c1, mut c2) = ([0.0f32; 8], [0.0f32; 8]);
-        p.plan(
-            &stack,
-            &mut c1,
-            ActMode::Sample,
-            &mut ChaCha8Rng::seed_from_u64(1),
-        );
-        q.plan(
-            &stack,
-            &mut c2,
-            ActMode::Sample,
-            &mut ChaCha8Rng::seed_from_u64(1),
-        );
+        p.plan(&stack, &mut c1, &mut ChaCha8Rng::seed_from_u64(1));
+        q.plan(&stack, &mut c2, &mut ChaCha8Rng::seed_from_u64(1));
         assert_eq!(c1, c2);
         assert_eq!(q.meta.diffusion, p.meta.diffusion);
     }

@@ -840,12 +840,13 @@ mod tests {
                         let cond = &x[r * 3..(r + 2) * 3];
                         let mut chunk = vec![0.0; 8];
                         let (mut input, mut eps) = (vec![0.0; 8 + 8 + 6], vec![0.0; 8]);
+                        // The same noise on both sides.
+                        let mut noise = ChaCha8Rng::seed_from_u64(r as u64);
                         diffusion::sample(
                             &d,
                             schedule,
                             cond,
-                            false,
-                            rng,
+                            &mut noise,
                             diffusion::Work {
                                 x: &mut chunk,
                                 input: &mut input,
@@ -856,7 +857,7 @@ mod tests {
                         t.scale.from_unit(&mut chunk);
                         theirs.extend_from_slice(&chunk);
                         let mut plan = vec![0.0; 8];
-                        p.plan(stack, &mut plan, ActMode::Deterministic, rng);
+                        p.plan(stack, &mut plan, &mut ChaCha8Rng::seed_from_u64(r as u64));
                         ours.extend_from_slice(&plan);
                     }
                     (theirs, ours)

@@ -509,6 +509,12 @@ fn every_env_runs_end_to_end() {
             );
         }
     }
+    // A diffusion policy always samples: `eval --sample` would change nothing.
+    let diffusion = out.join("umaze-diffusion-dagger/policy.safetensors");
+    fails_with(
+        &["eval", diffusion.to_str().unwrap(), "--sample"],
+        "changes nothing for a diffusion policy",
+    );
     let _ = std::fs::remove_dir_all(&out);
 }
 
