@@ -119,7 +119,7 @@ fn dagger_beats_bc_and_concurrent_runs_stay_apart() {
     assert_eq!(b.rows.produced, 500, "{b:?}");
     assert_eq!(b.rows.stored, 500, "{b:?}");
     let (ds, bs) = (d.eval.success_rate, b.eval.success_rate);
-    // Measured with seeds 0-3: DAgger 0.68-0.80, BC 0.00-0.34 (50 episodes each).
+    // Measured with seeds 0-5: DAgger 0.78-0.98, BC 0.16-0.38 (50 episodes each).
     assert!(ds >= 0.6, "DAgger success {ds} (BC {bs})");
     assert!(
         ds >= bs + 0.3,
