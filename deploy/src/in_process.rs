@@ -543,6 +543,28 @@ mod tests {
         }
     }
 
+    /// The real learner and labeller of `run` with fake actor 0 collecting by `collect`;
+    /// the learner's summary.
+    fn with_fake_actor(
+        run: &RunDir,
+        collect: impl FnMut(&Sender<local::Service, [f32], BatchHeader>, &RoundCommand) -> Collect
+        + Send,
+    ) -> RunSummary {
+        let handles = Handles::separate(1);
+        let learner = std::thread::scope(|s| {
+            let fake = s.spawn(|| fake_actor(run, 0, collect));
+            let learner = s.spawn(|| real(run, Role::Learner, &handles.learner));
+            let expert = s.spawn(|| real(run, Role::Labeller, &handles.expert));
+            fake.join().unwrap().unwrap();
+            expert.join().unwrap();
+            learner.join().unwrap()
+        });
+        match learner {
+            Ended::Learner(Ok(summary)) => summary,
+            other => panic!("{other:?}"),
+        }
+    }
+
     #[test]
     fn an_actor_gone_without_a_word_is_noticed_and_named() {
         in_scratch("gone", Duration::from_secs(120), |out| {
@@ -586,7 +608,6 @@ mod tests {
             let mut cfg = config("stale", 1, 0);
             cfg.algorithm.kind = imitate_config::AlgorithmKind::Bc;
             let run = RunDir::create(out, cfg).unwrap();
-            let handles = Handles::separate(1);
             let layout = TransitionLayout {
                 obs_dim: 10,
                 act_dim: 2,
@@ -613,18 +634,7 @@ mod tests {
                 }
                 Collect::Sent(5)
             };
-            let learner = std::thread::scope(|s| {
-                let fake = s.spawn(|| fake_actor(&run, 0, collect));
-                let learner = s.spawn(|| real(&run, Role::Learner, &handles.learner));
-                let expert = s.spawn(|| real(&run, Role::Labeller, &handles.expert));
-                fake.join().unwrap().unwrap();
-                expert.join().unwrap();
-                learner.join().unwrap()
-            });
-            let Ended::Learner(Ok(summary)) = learner else {
-                panic!("{learner:?}");
-            };
-            let r = summary.rows;
+            let r = with_fake_actor(&run, collect).rows;
             assert_eq!((r.produced, r.labelled, r.stored), (5, 3, 3), "{r:?}");
             assert_eq!(r.dropped_stale, 2, "{r:?}");
         });
@@ -638,7 +648,6 @@ mod tests {
             let mut cfg = config("dropped", 1, 0);
             cfg.algorithm.kind = imitate_config::AlgorithmKind::Bc;
             let run = RunDir::create(out, cfg).unwrap();
-            let handles = Handles::separate(1);
             let layout = TransitionLayout {
                 obs_dim: 10,
                 act_dim: 2,
@@ -665,18 +674,7 @@ mod tests {
                 tx.send(header, &data).unwrap();
                 Collect::Sent(4)
             };
-            let learner = std::thread::scope(|s| {
-                let fake = s.spawn(|| fake_actor(&run, 0, collect));
-                let learner = s.spawn(|| real(&run, Role::Learner, &handles.learner));
-                let expert = s.spawn(|| real(&run, Role::Labeller, &handles.expert));
-                fake.join().unwrap().unwrap();
-                expert.join().unwrap();
-                learner.join().unwrap()
-            });
-            let Ended::Learner(Ok(summary)) = learner else {
-                panic!("{learner:?}");
-            };
-            let r = summary.rows;
+            let r = with_fake_actor(&run, collect).rows;
             assert_eq!((r.produced, r.labelled, r.stored), (4, 2, 2), "{r:?}");
             assert_eq!((r.dropped_by_expert, r.unaccounted()), (2, 0), "{r:?}");
         });
