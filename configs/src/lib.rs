@@ -368,6 +368,18 @@ impl Default for ActorSection {
     }
 }
 
+/// Largest minibatch (rows per gradient step).
+pub const MAX_BATCH: usize = 65_536;
+/// Most gradient steps after one round.
+pub const MAX_STEPS_PER_ROUND: u32 = 10_000_000;
+/// Most hidden layers, and units per hidden layer.
+pub const MAX_LAYERS: usize = 16;
+pub const MAX_WIDTH: usize = 8_192;
+/// Most episodes one command may ask for (demonstrations, rollouts or evaluation).
+pub const MAX_EPISODES: u32 = 1_000_000;
+/// Most DAgger rounds after round 0.
+pub const MAX_ROUNDS: u32 = 100_000;
+
 impl Config {
     /// Reads, parses and checks a config file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
@@ -478,8 +490,43 @@ impl Config {
         if !(0.0..=1.0).contains(&self.algorithm.beta_decay) {
             return invalid("algorithm.beta_decay", "must be in [0, 1]");
         }
-        if self.train.batch_size == 0 {
-            return invalid("train.batch_size", "must be at least 1");
+        // Sizes are bounded up front: a size the machine cannot hold must be an error here,
+        // not an allocation that grows until the process is killed.
+        if self.train.batch_size == 0 || self.train.batch_size > MAX_BATCH {
+            return invalid(
+                "train.batch_size",
+                &format!("must be between 1 and {MAX_BATCH}"),
+            );
+        }
+        if self.train.steps_per_round > MAX_STEPS_PER_ROUND {
+            return invalid(
+                "train.steps_per_round",
+                &format!("must be at most {MAX_STEPS_PER_ROUND}"),
+            );
+        }
+        if self.policy.hidden.len() > MAX_LAYERS
+            || self.policy.hidden.iter().any(|&w| w > MAX_WIDTH)
+        {
+            return invalid(
+                "policy.hidden",
+                &format!("at most {MAX_LAYERS} layers of at most {MAX_WIDTH} units"),
+            );
+        }
+        let a = &self.algorithm;
+        if a.expert_episodes > MAX_EPISODES || a.episodes_per_round > MAX_EPISODES {
+            return invalid(
+                "algorithm.expert_episodes",
+                &format!("expert_episodes and episodes_per_round must be at most {MAX_EPISODES}"),
+            );
+        }
+        if a.rounds > MAX_ROUNDS {
+            return invalid("algorithm.rounds", &format!("must be at most {MAX_ROUNDS}"));
+        }
+        if self.eval.episodes == 0 || self.eval.episodes > MAX_EPISODES {
+            return invalid(
+                "eval.episodes",
+                &format!("must be between 1 and {MAX_EPISODES}"),
+            );
         }
         if !(self.train.lr > 0.0 && self.train.lr.is_finite()) {
             return invalid("train.lr", "must be a positive number");
@@ -562,6 +609,26 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(err.contains("run.actors"), "{err}");
+    }
+
+    /// Sizes a machine cannot hold are refused up front, naming the field (a batch of
+    /// 999999999999 was once accepted and grew the learner to 18.5 GB).
+    #[test]
+    fn oversized_fields_are_refused_naming_them() {
+        for (section, field, value) in [
+            ("train", "batch_size", "999999999999"),
+            ("train", "steps_per_round", "4000000000"),
+            ("policy", "hidden", "[100000]"),
+            ("algorithm", "expert_episodes", "4000000000"),
+            ("algorithm", "rounds", "4000000000"),
+            ("eval", "episodes", "0"),
+        ] {
+            let text = format!("[env]\nid = \"reacher\"\n[{section}]\n{field} = {value}\n");
+            let err = Config::parse(&text, Path::new("big.toml"))
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains(field), "{section}.{field} = {value}: {err}");
+        }
     }
 
     #[test]
