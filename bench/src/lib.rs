@@ -1,8 +1,8 @@
 //! `imitate bench`: the figures users feel, each beside its reference and goal.
 //!
 //! Every figure is the median of repeated measurements. Ratios compare with a reference
-//! measured in the same run where the peer can run here (PyTorch, when importable);
-//! otherwise with the reference figure quoted from a measurement on this kind of machine.
+//! measured in the same run (PyTorch, when importable); a peer that did not run here is
+//! printed as "quoted: source", with no ratio and no verdict relative to it.
 //! Benchmarks print and write files; they never fail on a time.
 //!
 //! This library runs inside the `imitate` binary (`imitate bench`): multi-process figures
@@ -625,6 +625,14 @@ impl Figure {
         }
     }
 
+    /// A peer's figure that was not measured in this run: printed as "quoted: source",
+    /// with no ratio (nor any goal relative to it).
+    fn quoted(mut self, reference: f64, source: &str) -> Self {
+        self.reference = Some(reference);
+        self.reference_note = format!("quoted: {source}");
+        self
+    }
+
     /// The reference and the ratio to it (> 1 is better).
     fn against(mut self, reference: f64, note: impl Into<String>, ratio: f64) -> Self {
         self.reference = Some(reference);
@@ -683,12 +691,7 @@ fn env_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()
             "steps/s",
             env,
         )
-        .against(
-            32_000.0,
-            "Gymnasium Reacher-v5 on MuJoCo, Python loop",
-            env / 32_000.0,
-        )
-        .goal(">= 5x reference", env >= 5.0 * 32_000.0),
+        .quoted(32_000.0, "Gymnasium Reacher-v5 on MuJoCo, Python loop"),
     );
     for id in [
         "pointmaze-umaze",
@@ -725,7 +728,7 @@ fn env_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()
             "us",
             lat,
         )
-        .against(31.0, "PyTorch, one thread (quoted)", 31.0 / lat)
+        .quoted(31.0, "PyTorch, one thread")
         .goal("<= 10 us", lat <= 10.0),
     );
     let batch = repeat(r, || {
@@ -759,29 +762,22 @@ fn learner_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Resul
     })?;
     eprintln!("learner: {ours:.0} samples/s");
     let torch = torch_reference(settings);
-    let (reference, note) = match torch {
-        Some((sps, _)) => (sps, "PyTorch measured now, same net, one thread".to_owned()),
-        None => (
-            117_000.0,
-            "PyTorch 2.15 quoted; torch not importable here".to_owned(),
-        ),
-    };
-    // Training costs ~3x the forward FLOPs; 65 GFLOP/s is the measured single-core
-    // matmul rate on this machine.
-    let flops = 3.0 * 2.0 * (11.0 * 256.0 + 256.0 * 256.0 + 256.0 * 2.0);
-    let limit = 65e9 / flops;
-    figs.push(
-        Figure::new(
-            "learner",
-            format!(
-                "BC samples/s, 11-256-256-2 tanh, batch 256, one thread (FLOP limit ~{limit:.0})"
-            ),
-            "samples/s",
-            ours,
-        )
-        .against(reference, note, ours / reference)
-        .goal(">= 1.1x PyTorch", ours >= 1.1 * reference),
+    let bc = Figure::new(
+        "learner",
+        "BC samples/s, 11-256-256-2 tanh, batch 256, one thread",
+        "samples/s",
+        ours,
     );
+    figs.push(match torch {
+        Some((sps, _)) => bc
+            .against(
+                sps,
+                "PyTorch measured now, same net, one thread",
+                ours / sps,
+            )
+            .goal(">= 1.1x PyTorch", ours >= 1.1 * sps),
+        None => bc.quoted(117_000.0, "PyTorch 2.15; torch not importable here"),
+    });
     let ar = repeat(r, || {
         learner_rate_of(
             bench_ar_meta(),
@@ -963,14 +959,15 @@ fn e2e_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()
     figs.push(
         Figure::new(
             "e2e",
-            format!("reacher-dagger wall time to success >= 0.9 (final {last:.2})"),
+            format!(
+                "reacher-dagger learner time to success >= 0.9 (final {last:.2}; the learner's clock: process start and launcher excluded)"
+            ),
             "s",
             to_090,
         )
-        .against(
+        .quoted(
             16.0,
             "Python imitation library DAgger on MuJoCo: 16 s for 0.73",
-            16.0 / to_090,
         )
         .goal("<= 5 s on 2 cores", to_090 <= 5.0),
     );
