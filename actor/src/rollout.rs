@@ -201,11 +201,6 @@ impl Rollout {
         self.layout
     }
 
-    /// Rows currently buffered.
-    pub fn buffered_rows(&self) -> usize {
-        self.rows.len() / self.layout.stride()
-    }
-
     /// Runs `episodes` to the end. After each env step `on_step(self_rows)` may flush the
     /// buffered rows (return `false` to abort, e.g. on a stop signal); each finished
     /// episode goes to `on_episode`. Returns `false` if aborted.

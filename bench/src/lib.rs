@@ -926,14 +926,14 @@ fn scaling_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Resul
     let four = repeat(r.min(3), || scaling_rate(4, s))?;
     figs.push(Figure::new(
         "scaling",
-        "actor env steps/s, N = 1 process",
+        "actor env steps/s, N = 1 process (its own namespace: no expert, no learner)",
         "steps/s",
         one,
     ));
     figs.push(
         Figure::new(
             "scaling",
-            "actor env steps/s, N = 2 processes",
+            "actor env steps/s, N = 2 processes side by side (each its own namespace: no expert, no learner)",
             "steps/s",
             two,
         )
@@ -943,7 +943,7 @@ fn scaling_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Resul
     figs.push(
         Figure::new(
             "scaling",
-            "actor env steps/s, N = 4 processes",
+            "actor env steps/s, N = 4 processes side by side (each its own namespace: no expert, no learner)",
             "steps/s",
             four,
         )

@@ -88,19 +88,22 @@ impl Shutdown {
 
     /// Why the role must stop, once it must (the cause stays).
     pub fn cause(&self) -> Option<StopCause> {
-        if let Some(c) = self.inner.cause.get() {
-            return Some(c.clone());
-        }
-        // iceoryx2 keeps the last signal until it is read; reading it here records it.
-        if self.inner.signals && SignalHandler::termination_requested() {
-            self.stop(StopCause::Signal);
-        }
-        self.inner.cause.get().cloned()
+        self.requested()
+            .then(|| self.inner.cause.get().cloned())
+            .flatten()
     }
 
-    /// True once the role must stop.
+    /// True once the role must stop. Cheap: an atomic load, and for a handle that watches
+    /// signals one read of iceoryx2's signal flag (reading it records it here).
     pub fn requested(&self) -> bool {
-        self.inner.cause.get().is_some() || self.cause().is_some()
+        if self.inner.cause.get().is_some() {
+            return true;
+        }
+        if self.inner.signals && SignalHandler::termination_requested() {
+            self.stop(StopCause::Signal);
+            return true;
+        }
+        false
     }
 }
 

@@ -312,12 +312,6 @@ impl<S: Service> Wire<S> {
         }
     }
 
-    /// Stops watching `peer` (it said it leaves).
-    pub fn unwatch(&self, peer: Role) {
-        let name = peer.name();
-        self.watched.borrow_mut().retain(|w| *w != name);
-    }
-
     /// Names of the live nodes of this run (every role's node is named after its role).
     pub fn live_peers(&self) -> Vec<String> {
         let mut names = Vec::new();
