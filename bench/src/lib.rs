@@ -351,37 +351,46 @@ fn diffusion_train_rate(seconds: f64) -> anyhow::Result<f64> {
     let n = 5_000;
     let cond: Vec<f32> = (0..n * 22).map(|_| rng.random_range(-1.0..1.0)).collect();
     let chunks: Vec<f32> = (0..n * 32).map(|_| rng.random_range(-1.0..1.0)).collect();
-    train_rate(&mut t, &cond, &chunks, seconds)
+    train_rate(&mut t, &cond, &chunks, seconds, 256)
 }
 
-/// Learner BC samples per second on the benchmark MLP (batch 256).
+/// Learner BC samples per second on the benchmark MLP (batch 256, one thread).
 fn learner_rate(seconds: f64, backend: imitate_policy::TrainBackend) -> anyhow::Result<f64> {
-    learner_rate_of(bench_meta(vec![256, 256]), seconds, backend)
+    learner_rate_of(bench_meta(vec![256, 256]), seconds, backend, 1, 256)
 }
 
 fn learner_rate_of(
     meta: PolicyMeta,
     seconds: f64,
     backend: imitate_policy::TrainBackend,
+    threads: usize,
+    batch: usize,
 ) -> anyhow::Result<f64> {
     let mut t = Trainer::with_backend(meta, -0.5, 1e-3, 1, backend)?;
+    t.set_threads(threads)?;
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let n = 10_000;
     let obs: Vec<f32> = (0..n * 11).map(|_| rng.random_range(-1.0..1.0)).collect();
     let act: Vec<f32> = (0..n * 2).map(|_| rng.random_range(-1.0..1.0)).collect();
-    train_rate(&mut t, &obs, &act, seconds)
+    train_rate(&mut t, &obs, &act, seconds, batch)
 }
 
-/// Training samples/s of `t` on rows `(x, y)` at batch 256, after a few warm-up steps.
-fn train_rate(t: &mut Trainer, x: &[f32], y: &[f32], seconds: f64) -> anyhow::Result<f64> {
-    t.train(x, y, 5, 256)?;
+/// Training samples/s of `t` on rows `(x, y)`, after a few warm-up steps.
+fn train_rate(
+    t: &mut Trainer,
+    x: &[f32],
+    y: &[f32],
+    seconds: f64,
+    batch: usize,
+) -> anyhow::Result<f64> {
+    t.train(x, y, 5, batch)?;
     let start = Instant::now();
     let mut steps = 0;
     while start.elapsed().as_secs_f64() < seconds {
-        t.train(x, y, 10, 256)?;
+        t.train(x, y, 10, batch)?;
         steps += 10;
     }
-    Ok(steps as f64 * 256.0 / start.elapsed().as_secs_f64())
+    Ok(steps as f64 * batch as f64 / start.elapsed().as_secs_f64())
 }
 
 /// PyTorch's samples/s and batch-1 latency for the same net, if `torch` imports.
@@ -778,11 +787,31 @@ fn learner_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Resul
             .goal(">= 1.1x PyTorch", ours >= 1.1 * sps),
         None => bc.quoted(117_000.0, "PyTorch 2.15; torch not importable here"),
     });
+    for (threads, batch) in [(2, 256), (1, 1024), (2, 1024)] {
+        let rate = repeat(r, || {
+            learner_rate_of(
+                bench_meta(vec![256, 256]),
+                secs * 2.0,
+                imitate_policy::TrainBackend::Native,
+                threads,
+                batch,
+            )
+        })?;
+        eprintln!("learner: {rate:.0} samples/s at {threads} thread(s), batch {batch}");
+        figs.push(Figure::new(
+            "learner",
+            format!("BC samples/s, same net, batch {batch}, {threads} thread(s)"),
+            "samples/s",
+            rate,
+        ));
+    }
     let ar = repeat(r, || {
         learner_rate_of(
             bench_ar_meta(),
             secs * 2.0,
             imitate_policy::TrainBackend::Native,
+            1,
+            256,
         )
     })?;
     figs.push(Figure::new(

@@ -301,10 +301,19 @@ pub struct TrainSection {
     /// `native` (hand-written forward/backward over gemm: fastest for MLPs) or `candle`
     /// (candle autograd; the reference implementation).
     pub backend: TrainBackend,
-    /// Threads for the candle backend's kernels (`RAYON_NUM_THREADS` of the learner; the
-    /// native backend is single-threaded). 1 is fastest for small nets here: a thread pool
-    /// costs more than it gives on tiny matmuls, and actors need the cores.
+    /// Threads the learner trains with: the native backend splits each minibatch's
+    /// matrix products over them, candle's kernels use them (`RAYON_NUM_THREADS`). Actors
+    /// sit idle while the learner trains, so on a workstation the cores are free then; 1
+    /// keeps the learner to one core.
     pub threads: usize,
+    /// The most memory, in MiB, the learner's dataset may take (its prepared rows). A run
+    /// whose rows could exceed it is refused before it starts, naming the sizes; unset,
+    /// half of this machine's memory.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub memory_budget_mb: Option<u64>,
+    /// Round checkpoints kept in `checkpoints/`: the last `keep_checkpoints` and the best
+    /// by evaluation (the final `policy.safetensors` is always kept). 0 keeps every one.
+    pub keep_checkpoints: u32,
     /// Start from a checkpoint's weights and observation normaliser instead of a random
     /// init (same env and architecture; a fresh optimiser). A relative path is taken from
     /// the current directory; the run's config.toml stores it absolute. `imitate run
@@ -322,6 +331,8 @@ impl Default for TrainSection {
             validation_fraction: 0.0,
             backend: TrainBackend::Native,
             threads: 1,
+            memory_budget_mb: None,
+            keep_checkpoints: 3,
             init_from: None,
         }
     }
@@ -370,6 +381,8 @@ impl Default for ActorSection {
 
 /// Largest minibatch (rows per gradient step).
 pub const MAX_BATCH: usize = 65_536;
+/// Most learner threads.
+pub const MAX_THREADS: usize = 256;
 /// Most gradient steps after one round.
 pub const MAX_STEPS_PER_ROUND: u32 = 10_000_000;
 /// Most hidden layers, and units per hidden layer.
@@ -534,8 +547,14 @@ impl Config {
         if !(0.0..0.9).contains(&self.train.validation_fraction) {
             return invalid("train.validation_fraction", "must be in [0, 0.9)");
         }
-        if self.train.threads == 0 {
-            return invalid("train.threads", "must be at least 1");
+        if self.train.threads == 0 || self.train.threads > MAX_THREADS {
+            return invalid(
+                "train.threads",
+                &format!("must be between 1 and {MAX_THREADS}"),
+            );
+        }
+        if self.train.memory_budget_mb == Some(0) {
+            return invalid("train.memory_budget_mb", "must be at least 1");
         }
         if self.actor.envs_per_actor == 0 || self.actor.envs_per_actor > 1024 {
             return invalid("actor.envs_per_actor", "must be between 1 and 1024");

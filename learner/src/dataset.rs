@@ -1,4 +1,6 @@
-//! The aggregated dataset: every labelled row of every round, in memory.
+//! The aggregated dataset: every labelled row of every round, prepared for training.
+
+use imitate_policy::{Normaliser, Rows, Trainer};
 
 /// Rows counted at every stage, so nothing is lost silently.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -31,7 +33,7 @@ impl RowAccounting {
 }
 
 /// One round's rows as they arrive: flat buffers plus `(episode, step)` per row.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct RoundRows {
     pub obs: Vec<f32>,
     pub actions: Vec<f32>,
@@ -85,68 +87,95 @@ impl RoundRows {
     }
 }
 
-/// Observations and expert actions, row-major, with their episode keys.
-#[derive(Debug, Clone, Default)]
+/// Whether episode `episode` of round `round` is held out for validation: every
+/// `1/fraction`-th episode, by a hash, so a split keeps episodes whole and does not depend
+/// on what else is stored.
+pub fn held_out(round: u32, episode: u32, fraction: f32) -> bool {
+    let h = ((round as u64) << 32 | episode as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40;
+    fraction > 0.0 && (h as f32 / (1u64 << 24) as f32) < fraction
+}
+
+/// The aggregated dataset as training reads it: every stored row, prepared once (the
+/// normaliser applied, diffusion rows stacked) when its round is aggregated, and split by
+/// episode into training and validation rows. Aggregating a round costs that round's rows
+/// only, and the raw rows are not kept (they are on disk, in the run's shards).
+#[derive(Debug, Clone)]
 pub struct Dataset {
-    pub obs_dim: usize,
-    pub act_dim: usize,
-    pub obs: Vec<f32>,
-    pub actions: Vec<f32>,
-    /// `(round, episode)` of each row, for held-out splits.
-    pub keys: Vec<(u32, u32)>,
+    pub train: Rows,
+    pub validation: Rows,
+    validation_fraction: f32,
+    stored: usize,
+    /// The normaliser the rows were prepared with (it is fixed once the first rows are).
+    prepared_with: Option<Normaliser>,
 }
 
 impl Dataset {
-    pub fn new(obs_dim: usize, act_dim: usize) -> Self {
+    /// An empty dataset prepared for `trainer`'s model.
+    pub fn new(trainer: &Trainer, validation_fraction: f32) -> Self {
+        let (xw, yw) = trainer.prepared_widths();
         Self {
-            obs_dim,
-            act_dim,
-            ..Default::default()
+            train: Rows::new(xw, yw),
+            validation: Rows::new(xw, yw),
+            validation_fraction,
+            stored: 0,
+            prepared_with: None,
         }
     }
 
+    /// Rows stored (as collected, before preparation).
     pub fn len(&self) -> usize {
-        self.keys.len()
+        self.stored
     }
 
     pub fn is_empty(&self) -> bool {
-        self.keys.is_empty()
+        self.stored == 0
     }
 
-    /// Appends one round's rows, which must be sorted by (episode, step)
+    /// Bytes of prepared rows held.
+    pub fn bytes(&self) -> usize {
+        self.train.bytes() + self.validation.bytes()
+    }
+
+    /// Prepares and appends one round's rows, which must be sorted by (episode, step)
     /// ([`RoundRows::sort`]), so the dataset does not depend on the order in which actors
     /// delivered them.
-    pub fn append_round(&mut self, round: u32, rows: &RoundRows) {
+    pub fn append_round(&mut self, round: u32, rows: &RoundRows, trainer: &Trainer) {
         assert!(
             rows.is_sorted(),
             "a round's rows are sorted before they are aggregated"
         );
-        self.obs.extend_from_slice(&rows.obs);
-        self.actions.extend_from_slice(&rows.actions);
-        self.keys
-            .extend(rows.keys.iter().map(|&(episode, _)| (round, episode)));
-    }
-
-    /// Splits rows by episode: every `1/fraction`-th episode (by a hash) is held out.
-    pub fn split(&self, fraction: f32) -> (Dataset, Dataset) {
-        let mut train = Dataset::new(self.obs_dim, self.act_dim);
-        let mut val = Dataset::new(self.obs_dim, self.act_dim);
-        for (i, &(r, e)) in self.keys.iter().enumerate() {
-            let h = ((r as u64) << 32 | e as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40;
-            let target = if fraction > 0.0 && (h as f32 / (1u64 << 24) as f32) < fraction {
-                &mut val
-            } else {
-                &mut train
-            };
-            target
-                .obs
-                .extend_from_slice(&self.obs[i * self.obs_dim..(i + 1) * self.obs_dim]);
-            target
-                .actions
-                .extend_from_slice(&self.actions[i * self.act_dim..(i + 1) * self.act_dim]);
-            target.keys.push((r, e));
+        match &self.prepared_with {
+            Some(n) => assert_eq!(
+                n,
+                trainer.normaliser(),
+                "the normaliser is fixed once rows are prepared with it"
+            ),
+            None => self.prepared_with = Some(trainer.normaliser().clone()),
         }
-        (train, val)
+        let n = rows.len();
+        if n == 0 {
+            return;
+        }
+        let (od, ad) = (rows.obs.len() / n, rows.actions.len() / n);
+        let mut parts = [RoundRows::default(), RoundRows::default()];
+        for (i, &(episode, step)) in rows.keys.iter().enumerate() {
+            let part = &mut parts[held_out(round, episode, self.validation_fraction) as usize];
+            part.push(
+                episode,
+                step,
+                &rows.obs[i * od..(i + 1) * od],
+                &rows.actions[i * ad..(i + 1) * ad],
+            );
+        }
+        for (part, store) in parts.iter().zip([&mut self.train, &mut self.validation]) {
+            if part.is_empty() {
+                continue;
+            }
+            let keys: Vec<(u32, u32)> = part.keys.iter().map(|&(e, _)| (round, e)).collect();
+            let (x, y) = trainer.prepare_dataset(&part.obs, &part.actions, &keys);
+            store.extend(&x, &y);
+        }
+        self.stored += n;
     }
 }
 
@@ -156,7 +185,6 @@ mod tests {
 
     #[test]
     fn rows_are_ordered_by_episode_and_step() {
-        let mut d = Dataset::new(1, 1);
         let mut rows = RoundRows::default();
         rows.push(1, 0, &[10.0], &[0.0]);
         rows.push(0, 1, &[1.0], &[0.0]);
@@ -164,27 +192,69 @@ mod tests {
         assert!(!rows.is_sorted());
         rows.sort();
         assert!(rows.is_sorted());
-        d.append_round(0, &rows);
-        assert_eq!(d.obs, vec![0.0, 1.0, 10.0]);
-        assert_eq!(d.keys, vec![(0, 0), (0, 0), (0, 1)]);
+        assert_eq!(rows.obs, vec![0.0, 1.0, 10.0]);
+        assert_eq!(rows.keys, vec![(0, 0), (0, 1), (1, 0)]);
     }
 
     #[test]
-    fn split_keeps_episodes_whole() {
-        let mut d = Dataset::new(1, 1);
-        let mut rows = RoundRows::default();
-        for e in 0..200u32 {
-            for s in 0..5u32 {
-                rows.push(e, s, &[e as f32], &[0.0]);
+    fn held_out_episodes_are_about_the_fraction() {
+        let held = (0..1000u32).filter(|&e| held_out(3, e, 0.2)).count();
+        assert!(held > 140 && held < 260, "{held}");
+        assert!((0..1000u32).all(|e| !held_out(3, e, 0.0)));
+    }
+
+    /// Aggregating round by round gives exactly the rows that preparing the whole
+    /// dataset at once and splitting it would (diffusion, whose rows stack across steps).
+    #[test]
+    fn rounds_prepared_one_at_a_time_equal_the_whole_set_prepared_at_once() {
+        use imitate_config::Config;
+        use imitate_policy::{RowSource, Rows};
+        let config = Config::parse(
+            "[env]\nid = \"reacher\"\n[policy]\nkind = \"diffusion\"\nhidden = [8]\n",
+            std::path::Path::new("test.toml"),
+        )
+        .unwrap();
+        let spec = imitate_envs::spec("reacher").unwrap();
+        let meta = crate::inputs::policy_meta(&config, &spec);
+        let trainer = Trainer::new(meta, -0.5, 1e-3, 1).unwrap();
+        let (od, ad) = (spec.obs_dim, spec.act_dim);
+        let mut data = Dataset::new(&trainer, 0.3);
+        let (mut all_obs, mut all_act, mut all_keys) = (vec![], vec![], vec![]);
+        let mut held = vec![];
+        for round in 0..3u32 {
+            let mut rows = RoundRows::default();
+            for e in (0..12u32).rev() {
+                for step in 0..(3 + e % 4) {
+                    let v = (round * 1000 + e * 10 + step) as f32 * 1e-3;
+                    rows.push(e, step, &vec![v; od], &vec![-v; ad]);
+                }
             }
+            rows.sort();
+            for (i, &(e, _)) in rows.keys.iter().enumerate() {
+                all_obs.extend_from_slice(&rows.obs[i * od..(i + 1) * od]);
+                all_act.extend_from_slice(&rows.actions[i * ad..(i + 1) * ad]);
+                all_keys.push((round, e));
+                held.push(held_out(round, e, 0.3));
+            }
+            data.append_round(round, &rows, &trainer);
         }
-        rows.sort();
-        d.append_round(0, &rows);
-        let (train, val) = d.split(0.2);
-        assert_eq!(train.len() + val.len(), 1000);
-        assert!(val.len() > 100 && val.len() < 320, "{}", val.len());
-        for (_, e) in &val.keys {
-            assert!(!train.keys.contains(&(0, *e)));
+        assert_eq!(data.len(), all_keys.len());
+        for (part, want_held) in [(&data.train, false), (&data.validation, true)] {
+            let pick = |v: &[f32], w: usize| -> Vec<f32> {
+                (0..held.len())
+                    .filter(|&i| held[i] == want_held)
+                    .flat_map(|i| v[i * w..(i + 1) * w].to_vec())
+                    .collect()
+            };
+            let keys: Vec<(u32, u32)> = (0..held.len())
+                .filter(|&i| held[i] == want_held)
+                .map(|i| all_keys[i])
+                .collect();
+            let (x, y) = trainer.prepare_dataset(&pick(&all_obs, od), &pick(&all_act, ad), &keys);
+            let (xw, yw) = trainer.prepared_widths();
+            assert!(!keys.is_empty());
+            assert_eq!(*part, Rows::from_flat(&x, &y, xw, yw));
+            assert_eq!(part.rows(), keys.len());
         }
     }
 }

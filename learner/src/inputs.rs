@@ -47,13 +47,15 @@ pub fn policy_meta(config: &Config, spec: &EnvSpec) -> PolicyMeta {
 /// (`algorithm.dataset`: recorded on this env, with rows) and its initial checkpoint
 /// (`train.init_from`: loads, and fits this run's policy).
 pub fn check_inputs(config: &Config, spec: &EnvSpec) -> Result<(), LearnerError> {
+    let mut loaded_rows = None;
     if let Some(d) = &config.algorithm.dataset {
         let (_, manifest) = shards::open(d, spec.id, spec.obs_dim, spec.act_dim).map_err(|e| {
             LearnerError::Input {
                 message: format!("algorithm.dataset: {e}"),
             }
         })?;
-        if manifest.shards.iter().all(|s| s.rows == 0) {
+        loaded_rows = Some(manifest.shards.iter().map(|s| s.rows as u64).sum::<u64>());
+        if loaded_rows == Some(0) {
             return Err(LearnerError::Input {
                 message: format!(
                     "the dataset in {} holds no rows (its run stopped before round 0 finished)",
@@ -62,6 +64,7 @@ pub fn check_inputs(config: &Config, spec: &EnvSpec) -> Result<(), LearnerError>
             });
         }
     }
+    check_memory(config, spec, loaded_rows)?;
     if let Some(c) = &config.train.init_from {
         let p = Policy::load(c, Some(spec.id)).map_err(|e| LearnerError::Input {
             message: format!("cannot start from {}: {e}", c.display()),
@@ -78,4 +81,111 @@ pub fn check_inputs(config: &Config, spec: &EnvSpec) -> Result<(), LearnerError>
         }
     }
     Ok(())
+}
+
+/// The learner's memory budget for its dataset, in bytes: `train.memory_budget_mb`, or
+/// half of this machine's memory (`None` where that cannot be read).
+pub fn memory_budget(config: &Config) -> Option<u64> {
+    if let Some(mb) = config.train.memory_budget_mb {
+        return Some(mb << 20);
+    }
+    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let kb: u64 = info
+        .lines()
+        .find_map(|l| l.strip_prefix("MemTotal:"))?
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    Some(kb * 1024 / 2)
+}
+
+/// The most rows a run can store and the bytes they take once prepared: every episode
+/// it collects at its longest (`env.max_episode_steps`), plus a loaded dataset's rows.
+pub fn dataset_bound(config: &Config, spec: &EnvSpec, loaded_rows: Option<u64>) -> (u64, u64) {
+    let a = &config.algorithm;
+    let steps = spec.max_episode_steps as u64;
+    let first = loaded_rows.unwrap_or(a.expert_episodes as u64 * steps);
+    let rows = first + a.dagger_rounds() as u64 * a.episodes_per_round as u64 * steps;
+    let meta = policy_meta(config, spec);
+    let (x, y) = match meta.diffusion {
+        Some(d) => (d.obs_horizon * spec.obs_dim, d.pred_horizon * spec.act_dim),
+        None => (spec.obs_dim, spec.act_dim),
+    };
+    (rows, rows * (x + y) as u64 * 4)
+}
+
+/// Refuses a run whose dataset could outgrow the learner's memory budget.
+fn check_memory(
+    config: &Config,
+    spec: &EnvSpec,
+    loaded_rows: Option<u64>,
+) -> Result<(), LearnerError> {
+    let Some(budget) = memory_budget(config) else {
+        return Ok(());
+    };
+    let (rows, bytes) = dataset_bound(config, spec, loaded_rows);
+    if bytes <= budget {
+        return Ok(());
+    }
+    let a = &config.algorithm;
+    let first = match loaded_rows {
+        Some(n) => format!("{n} rows loaded"),
+        None => format!("{} expert episodes", a.expert_episodes),
+    };
+    Err(LearnerError::Input {
+        message: format!(
+            "this run can store up to {rows} rows ({first} + {} rounds x {} episodes, of up \
+             to {} steps each), {} MiB prepared for training, more than the learner's memory \
+             budget of {} MiB (train.memory_budget_mb{}): collect fewer episodes or rounds, \
+             or raise the budget",
+            a.dagger_rounds(),
+            a.episodes_per_round,
+            spec.max_episode_steps,
+            bytes >> 20,
+            budget >> 20,
+            if config.train.memory_budget_mb.is_some() {
+                ""
+            } else {
+                "; unset, half of this machine's memory"
+            },
+        ),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config(extra: &str) -> Config {
+        Config::parse(
+            &format!("[env]\nid = \"reacher\"\n{extra}"),
+            std::path::Path::new("t.toml"),
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn a_dataset_past_the_memory_budget_is_refused_up_front_naming_the_sizes() {
+        let spec = imitate_envs::spec("reacher").unwrap();
+        let fits = config("[train]\nmemory_budget_mb = 64\n");
+        check_inputs(&fits, &spec).unwrap();
+        let big = config(
+            "[algorithm]\nkind = \"dagger\"\nrounds = 1000\nepisodes_per_round = 100000\n\
+             [train]\nmemory_budget_mb = 64\n",
+        );
+        let (rows, bytes) = dataset_bound(&big, &spec, None);
+        assert_eq!(rows % spec.max_episode_steps as u64, 0);
+        assert_eq!(bytes, rows * (spec.obs_dim + spec.act_dim) as u64 * 4);
+        let e = check_inputs(&big, &spec).unwrap_err().to_string();
+        assert!(e.contains("memory budget of 64 MiB"), "{e}");
+        assert!(e.contains(&format!("{rows} rows")), "{e}");
+        // The default is half of this machine's memory, which this run exceeds too.
+        let unset = config(
+            "[algorithm]\nkind = \"dagger\"\nrounds = 100000\nepisodes_per_round = 1000000\n",
+        );
+        let e = check_inputs(&unset, &spec).unwrap_err().to_string();
+        assert!(e.contains("half of this machine's memory"), "{e}");
+    }
 }

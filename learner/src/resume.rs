@@ -9,7 +9,7 @@ use imitate_config::Config;
 use imitate_envs::EnvSpec;
 use imitate_policy::Policy;
 
-use crate::dataset::Dataset;
+use crate::dataset::RoundRows;
 use crate::log::{self, RoundRecord};
 use crate::run_files::RunFiles;
 use crate::{LearnerError, shards};
@@ -21,8 +21,8 @@ pub struct ResumePoint {
     pub records: Vec<RoundRecord>,
     /// The last finished round's checkpoint.
     pub policy: Policy,
-    /// The dataset up to and including that round.
-    pub data: Dataset,
+    /// The stored rows of every round up to and including that round, in round order.
+    pub rounds: Vec<(u32, RoundRows)>,
 }
 
 impl ResumePoint {
@@ -63,25 +63,20 @@ impl ResumePoint {
                 last.weights_version
             )));
         }
-        let mut data = Dataset::new(spec.obs_dim, spec.act_dim);
         let dataset = RunFiles::dataset_dir(run_dir);
-        for (round, rows) in shards::load_rounds(&dataset, spec.id, spec.obs_dim, spec.act_dim)? {
-            if round <= last.round {
-                data.append_round(round, &rows);
-            }
-        }
-        if data.len() != last.samples {
+        let mut rounds = shards::load_rounds(&dataset, spec.id, spec.obs_dim, spec.act_dim)?;
+        rounds.retain(|(round, _)| *round <= last.round);
+        let stored: usize = rounds.iter().map(|(_, rows)| rows.len()).sum();
+        if stored != last.samples {
             return Err(resume(format!(
                 "the dataset holds {} rows up to round {}, log.csv says {}",
-                data.len(),
-                last.round,
-                last.samples
+                stored, last.round, last.samples
             )));
         }
         Ok(Some(Self {
             records,
             policy,
-            data,
+            rounds,
         }))
     }
 }

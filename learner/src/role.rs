@@ -111,6 +111,8 @@ pub fn run<S: Service>(
     progress: &mut dyn FnMut(Progress),
 ) -> Result<RunSummary, LearnerError> {
     let start = Instant::now();
+    // The launcher checks these before it starts anything; a learner started by hand too.
+    crate::inputs::check_inputs(config, spec)?;
     let meta = policy_meta(config, spec);
     let trainer = build_trainer(config, &meta, progress)?;
     // Everything is checked before any file of the run is rewritten.
@@ -177,6 +179,7 @@ fn build_trainer(
         )?,
     };
     trainer.set_ema_decay(config.policy.ema_decay);
+    trainer.set_threads(t.threads)?;
     Ok(trainer)
 }
 
@@ -547,7 +550,7 @@ impl<'a, 'p, S: Service> Dagger<'a, 'p, S> {
             peers,
             config,
             spec,
-            data: Dataset::new(spec.obs_dim, spec.act_dim),
+            data: Dataset::new(&trainer, config.train.validation_fraction),
             files,
             version: 0,
             first_round: 0,
@@ -562,7 +565,10 @@ impl<'a, 'p, S: Service> Dagger<'a, 'p, S> {
             d.version = last.weights_version;
             d.first_round = last.round + 1;
             d.wall_before = last.wall_seconds;
-            d.data = point.data;
+            // Prepared with the checkpoint's normaliser, one round at a time.
+            for (round, rows) in point.rounds {
+                d.data.append_round(round, &rows, &d.trainer);
+            }
             (d.progress)(Progress::Status(&format!(
                 "learner: resuming after round {} ({} rows, weights version {})",
                 last.round,
@@ -658,16 +664,17 @@ impl<'a, 'p, S: Service> Dagger<'a, 'p, S> {
     /// Adds the round's rows to the dataset and its shard; fits the normaliser after the
     /// demonstrations, or starts the model afresh each round without `warm_start`.
     fn aggregate(&mut self, round: u32, rows: &RoundRows) -> Result<(), LearnerError> {
-        self.data.append_round(round, rows);
-        self.files.store_rows(round, rows)?;
         if round == 0 && !self.trainer.initialised_from_checkpoint() {
             // Fixed after the demonstrations, so warm-started weights keep their meaning
-            // (a checkpoint's weights keep the normaliser they were trained with).
+            // (a checkpoint's weights keep the normaliser they were trained with), and
+            // every row is prepared once, with it.
             self.trainer
-                .set_normaliser(Normaliser::fit(&self.data.obs, self.spec.obs_dim));
+                .set_normaliser(Normaliser::fit(&rows.obs, self.spec.obs_dim));
         } else if !self.config.algorithm.warm_start {
             self.trainer.reinitialise()?;
         }
+        self.data.append_round(round, rows, &self.trainer);
+        self.files.store_rows(round, rows)?;
         Ok(())
     }
 
@@ -677,35 +684,31 @@ impl<'a, 'p, S: Service> Dagger<'a, 'p, S> {
         self.peers.at = (round, "training");
         let t = &self.config.train;
         let start = Instant::now();
-        let (train_set, val_set) = self.data.split(t.validation_fraction);
-        if train_set.is_empty() {
+        if self.data.train.is_empty() {
             return Err(LearnerError::NothingToTrain {
                 round,
                 rows: self.data.len(),
             });
         }
-        let (obs, act) =
-            self.trainer
-                .prepare_dataset(&train_set.obs, &train_set.actions, &train_set.keys);
         let mut loss = f32::NAN;
         let mut trained = 0;
         let chunk = 100.min(t.steps_per_round.max(1));
         while trained < t.steps_per_round {
             let steps = chunk.min(t.steps_per_round - trained);
-            loss = self.trainer.train(&obs, &act, steps, t.batch_size)?.loss;
+            loss = self
+                .trainer
+                .train_on(&self.data.train, steps, t.batch_size)?
+                .loss;
             trained += steps;
             if let Some(cause) = self.peers.wire.shutdown().cause() {
                 return Err(self.peers.stopped(cause));
             }
         }
         let seconds = start.elapsed().as_secs_f64();
-        let validation_loss = if val_set.is_empty() {
+        let validation_loss = if self.data.validation.is_empty() {
             f32::NAN
         } else {
-            let (vo, va) =
-                self.trainer
-                    .prepare_dataset(&val_set.obs, &val_set.actions, &val_set.keys);
-            self.trainer.evaluate_loss(&vo, &va)?
+            self.trainer.evaluate_loss_on(&self.data.validation)?
         };
         Ok(Training {
             loss,

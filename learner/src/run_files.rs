@@ -20,6 +20,8 @@ pub struct RunFiles {
     log: RunLog,
     shards: ShardWriter,
     curve_title: String,
+    /// `train.keep_checkpoints` (0: all).
+    keep_checkpoints: u32,
 }
 
 fn io(what: &'static str) -> impl FnOnce(std::io::Error) -> LearnerError {
@@ -71,6 +73,7 @@ impl RunFiles {
             dir: dir.to_owned(),
             log,
             shards,
+            keep_checkpoints: config.train.keep_checkpoints,
             curve_title: format!(
                 "{}: {algorithm} on {}, {} policy",
                 config.run.name,
@@ -96,7 +99,8 @@ impl RunFiles {
     }
 
     /// Completes a round: its `log.csv` line, the redrawn curve, and `policy.safetensors`
-    /// (the latest policy, once its round is logged).
+    /// (the latest policy, once its round is logged); then, the round being finished, the
+    /// dataset's shards are compacted and old checkpoints pruned.
     pub fn finish_round(&mut self, rec: &RoundRecord, policy: &Policy) -> Result<(), LearnerError> {
         self.log.append(rec).map_err(io("log.csv"))?;
         crate::curve::write(
@@ -105,6 +109,100 @@ impl RunFiles {
             self.log.records(),
         )
         .map_err(io("curve.svg"))?;
-        Ok(policy.save(&self.dir.join("policy.safetensors"))?)
+        policy.save(&self.dir.join("policy.safetensors"))?;
+        self.shards.compact()?;
+        self.prune_checkpoints()
+    }
+
+    /// Removes the checkpoints of finished rounds that are neither among the last
+    /// `keep_checkpoints` nor the best by evaluation (success rate, then return). The last
+    /// finished round's is always kept: a resume starts from it.
+    fn prune_checkpoints(&self) -> Result<(), LearnerError> {
+        let records = self.log.records();
+        let k = self.keep_checkpoints as usize;
+        if k == 0 || records.len() <= k {
+            return Ok(());
+        }
+        let best = |rs: &[RoundRecord]| {
+            rs.iter()
+                .max_by(|a, b| {
+                    (a.eval.success_rate, a.eval.return_mean)
+                        .partial_cmp(&(b.eval.success_rate, b.eval.return_mean))
+                        .unwrap_or(std::cmp::Ordering::Equal)
+                })
+                .map(|r| r.round)
+        };
+        let now_best = best(records);
+        let kept = &records[records.len() - k..];
+        // What this round can have made redundant: the round that just left the window, and
+        // the best before this round, if it no longer is.
+        let candidates = [
+            Some(records[records.len() - k - 1].round),
+            best(&records[..records.len() - 1]),
+        ];
+        for round in candidates.into_iter().flatten() {
+            if Some(round) == now_best || kept.iter().any(|r| r.round == round) {
+                continue;
+            }
+            let path = Self::checkpoint_path(&self.dir, round);
+            match std::fs::remove_file(&path) {
+                Ok(()) => {}
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(e) => return Err(io("checkpoints/")(e)),
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Retention keeps the last `keep_checkpoints` and the best by evaluation; the best
+    /// moving on frees the old best.
+    #[test]
+    fn checkpoints_kept_are_the_last_k_and_the_best() {
+        let dir = std::env::temp_dir().join(format!("imitate-runfiles-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let config = Config::parse(
+            "[env]\nid = \"reacher\"\n[train]\nkeep_checkpoints = 2\n",
+            Path::new("t.toml"),
+        )
+        .unwrap();
+        let spec = imitate_envs::spec("reacher").unwrap();
+        let meta = crate::inputs::policy_meta(&config, &spec);
+        let policy = imitate_policy::Trainer::new(meta, -0.5, 1e-3, 0)
+            .unwrap()
+            .export(1, 0)
+            .unwrap();
+        let mut files = RunFiles::open(&dir, &config, &spec, None).unwrap();
+        let kept = |dir: &Path| -> Vec<u32> {
+            (0..10)
+                .filter(|&r| RunFiles::checkpoint_path(dir, r).exists())
+                .collect()
+        };
+        for (round, success) in [0.1, 0.9, 0.2, 0.3, 0.4, 0.5].into_iter().enumerate() {
+            let round = round as u32;
+            files.checkpoint(round, &policy).unwrap();
+            let mut rec = RoundRecord {
+                round,
+                ..Default::default()
+            };
+            rec.eval.success_rate = success;
+            files.finish_round(&rec, &policy).unwrap();
+        }
+        assert_eq!(kept(&dir), vec![1, 4, 5]);
+        files.checkpoint(6, &policy).unwrap();
+        let mut rec = RoundRecord {
+            round: 6,
+            ..Default::default()
+        };
+        rec.eval.success_rate = 0.95;
+        files.finish_round(&rec, &policy).unwrap();
+        assert_eq!(kept(&dir), vec![5, 6]);
+        assert!(dir.join("policy.safetensors").exists());
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

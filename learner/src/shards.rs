@@ -5,10 +5,19 @@
 //! - `dataset/round-RRR.safetensors`: `obs` F32 `[rows, obs_dim]`, `actions` F32
 //!   `[rows, act_dim]` (the expert's labels), `episode` U32 `[rows]`, `step` U32 `[rows]`,
 //!   rows sorted by (episode, step); metadata key `imitate` holds the [`ShardMeta`] JSON.
+//! - `dataset/rounds-FFFFFF-LLLLLL.safetensors`: rounds F to L compacted into one shard,
+//!   the same tensors plus `round` U32 `[rows]`, rows sorted by (round, episode, step).
 //! - `dataset/manifest.json`: the [`Manifest`]: env, dims and the complete shards.
 //!
 //! Every file is written to a temporary name, fsynced and renamed, and the manifest only
 //! names shards that are complete: a crash never leaves a torn shard in the dataset.
+//!
+//! Compaction keeps the number of files proportional to the data, not to the rounds: once
+//! [`Compaction::fan_in`] shards at the end of the dataset have the same level (how many
+//! merges made them) and together hold at most [`Compaction::max_bytes`], they are merged
+//! into one shard of the next level (the new file first, then the manifest naming it, then
+//! the old files removed). Each row is rewritten at most a few times (log base fan-in of
+//! max_bytes over a round's bytes).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -58,8 +67,25 @@ pub enum ShardError {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ShardEntry {
     pub file: String,
+    /// The (last) round the shard holds.
     pub round: u32,
     pub rows: usize,
+    /// A compacted shard's first round (absent: it holds `round` alone).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub first_round: Option<u32>,
+    /// How many merges made the shard (0: written by its round).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub level: u32,
+}
+
+fn is_zero(v: &u32) -> bool {
+    *v == 0
+}
+
+impl ShardEntry {
+    fn rounds(&self) -> std::ops::RangeInclusive<u32> {
+        self.first_round.unwrap_or(self.round)..=self.round
+    }
 }
 
 /// `dataset/manifest.json`.
@@ -81,12 +107,31 @@ pub struct ShardMeta {
     pub act_dim: usize,
     pub round: u32,
     pub rows: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub first_round: Option<u32>,
+}
+
+/// When shards are merged (see the module documentation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Compaction {
+    pub fan_in: usize,
+    pub max_bytes: usize,
+}
+
+impl Default for Compaction {
+    fn default() -> Self {
+        Self {
+            fan_in: 8,
+            max_bytes: 64 << 20,
+        }
+    }
 }
 
 /// The dataset folder of a run being written.
 pub struct ShardWriter {
     dir: PathBuf,
     manifest: Manifest,
+    compaction: Compaction,
 }
 
 impl ShardWriter {
@@ -100,6 +145,7 @@ impl ShardWriter {
         std::fs::create_dir_all(dir).map_err(io(dir))?;
         let w = Self {
             dir: dir.to_owned(),
+            compaction: Compaction::default(),
             manifest: Manifest {
                 format: FORMAT,
                 env_id: env_id.to_owned(),
@@ -122,15 +168,33 @@ impl ShardWriter {
         last_round: u32,
     ) -> Result<Self, ShardError> {
         let (dir, mut manifest) = open(dir, env_id, obs_dim, act_dim)?;
+        if let Some(s) = manifest
+            .shards
+            .iter()
+            .find(|s| s.rounds().contains(&last_round) && s.round != last_round)
+        {
+            // Only finished rounds are compacted, so this is not a crash's leftover.
+            return Err(ShardError::Corrupt {
+                path: dir.join(&s.file),
+                message: format!(
+                    "it holds rounds {:?}, past the last finished round {last_round}",
+                    s.rounds()
+                ),
+            });
+        }
         manifest.shards.retain(|s| s.round <= last_round);
-        let w = Self { dir, manifest };
+        let w = Self {
+            dir,
+            manifest,
+            compaction: Compaction::default(),
+        };
         w.write_manifest()?;
         // Shards of unfinished rounds are not part of the dataset: remove them, so what is
         // on disk is what the manifest says.
         let listed: Vec<&str> = w.manifest.shards.iter().map(|s| s.file.as_str()).collect();
         for e in std::fs::read_dir(&w.dir).map_err(io(&w.dir))?.flatten() {
             let name = e.file_name().to_string_lossy().into_owned();
-            if name.starts_with("round-")
+            if name.starts_with("round")
                 && (name.ends_with(".safetensors") || name.ends_with(".tmp"))
                 && !listed.contains(&name.as_str())
             {
@@ -140,6 +204,16 @@ impl ShardWriter {
         Ok(w)
     }
 
+    /// Sets when shards are merged.
+    pub fn set_compaction(&mut self, c: Compaction) {
+        self.compaction = c;
+    }
+
+    /// The shards the manifest names, in round order.
+    pub fn shards(&self) -> &[ShardEntry] {
+        &self.manifest.shards
+    }
+
     /// Writes one round's rows as a shard, then the manifest. The rows must be sorted by
     /// (episode, step) ([`RoundRows::sort`]), as the shard stores them.
     pub fn append(&mut self, round: u32, rows: &RoundRows) -> Result<(), ShardError> {
@@ -147,27 +221,106 @@ impl ShardWriter {
             rows.is_sorted(),
             "a round's rows are sorted before they are stored"
         );
+        let file = format!("round-{round:03}.safetensors");
+        self.write_shard(&file, &[(round, rows)])?;
+        self.manifest.shards.retain(|s| s.file != file);
+        self.manifest.shards.push(ShardEntry {
+            file,
+            round,
+            rows: rows.len(),
+            first_round: None,
+            level: 0,
+        });
+        self.write_manifest()
+    }
+
+    /// Merges shards at the end of the dataset while [`Compaction`]'s rule allows. Call it
+    /// only once every round it may merge is finished (its log line written).
+    pub fn compact(&mut self) -> Result<(), ShardError> {
+        let Compaction { fan_in, max_bytes } = self.compaction;
+        let row_bytes = (self.manifest.obs_dim + self.manifest.act_dim + 2) * 4;
+        loop {
+            let shards = &self.manifest.shards;
+            if fan_in < 2 || shards.len() < fan_in {
+                return Ok(());
+            }
+            let tail = &shards[shards.len() - fan_in..];
+            let level = tail[0].level;
+            let bytes: usize = tail.iter().map(|s| s.rows * row_bytes).sum();
+            if tail.iter().any(|s| s.level != level) || bytes > max_bytes {
+                return Ok(());
+            }
+            let mut rounds = Vec::new();
+            for entry in tail {
+                rounds.extend(read_shard(
+                    &self.dir.join(&entry.file),
+                    &self.manifest,
+                    entry,
+                )?);
+            }
+            let (first, last) = (*tail[0].rounds().start(), tail[fan_in - 1].round);
+            let file = format!("rounds-{first:06}-{last:06}.safetensors");
+            let parts: Vec<(u32, &RoundRows)> = rounds.iter().map(|(r, rows)| (*r, rows)).collect();
+            self.write_shard(&file, &parts)?;
+            let old: Vec<String> = tail.iter().map(|s| s.file.clone()).collect();
+            let keep = self.manifest.shards.len() - fan_in;
+            self.manifest.shards.truncate(keep);
+            self.manifest.shards.push(ShardEntry {
+                file,
+                round: last,
+                rows: rounds.iter().map(|(_, r)| r.len()).sum(),
+                first_round: Some(first),
+                level: level + 1,
+            });
+            self.write_manifest()?;
+            for f in old {
+                let path = self.dir.join(f);
+                std::fs::remove_file(&path).map_err(io(&path))?;
+            }
+        }
+    }
+
+    /// Writes `rounds` (each sorted by (episode, step), in round order) as one shard.
+    fn write_shard(&self, file: &str, rounds: &[(u32, &RoundRows)]) -> Result<(), ShardError> {
         let m = &self.manifest;
         let (od, ad) = (m.obs_dim, m.act_dim);
-        let le = |xs: &[f32]| -> Vec<u8> { xs.iter().flat_map(|v| v.to_le_bytes()).collect() };
-        let (obs, act) = (le(&rows.obs), le(&rows.actions));
-        let episode: Vec<u8> = rows.keys.iter().flat_map(|k| k.0.to_le_bytes()).collect();
-        let step: Vec<u8> = rows.keys.iter().flat_map(|k| k.1.to_le_bytes()).collect();
-        let n = rows.len();
+        let n: usize = rounds.iter().map(|(_, r)| r.len()).sum();
+        let (mut obs, mut act) = (
+            Vec::with_capacity(n * od * 4),
+            Vec::with_capacity(n * ad * 4),
+        );
+        let (mut episode, mut step, mut round) = (
+            Vec::with_capacity(n * 4),
+            Vec::with_capacity(n * 4),
+            Vec::with_capacity(n * 4),
+        );
+        for (r, rows) in rounds {
+            obs.extend(rows.obs.iter().flat_map(|v| v.to_le_bytes()));
+            act.extend(rows.actions.iter().flat_map(|v| v.to_le_bytes()));
+            episode.extend(rows.keys.iter().flat_map(|k| k.0.to_le_bytes()));
+            step.extend(rows.keys.iter().flat_map(|k| k.1.to_le_bytes()));
+            round.extend(std::iter::repeat_n(r.to_le_bytes(), rows.len()).flatten());
+        }
+        let (first, last) = (rounds[0].0, rounds[rounds.len() - 1].0);
+        let compacted = rounds.len() > 1;
         let meta = ShardMeta {
             format: FORMAT,
             env_id: m.env_id.clone(),
             obs_dim: od,
             act_dim: ad,
-            round,
+            round: last,
             rows: n,
+            first_round: compacted.then_some(first),
         };
-        let tensors = [
+        let mut tensors = vec![
             ("obs", Dtype::F32, vec![n, od], &obs),
             ("actions", Dtype::F32, vec![n, ad], &act),
             ("episode", Dtype::U32, vec![n], &episode),
             ("step", Dtype::U32, vec![n], &step),
         ];
+        if compacted {
+            tensors.push(("round", Dtype::U32, vec![n], &round));
+        }
         let views: Vec<(&str, TensorView<'_>)> = tensors
             .iter()
             .map(|(name, dtype, shape, bytes)| {
@@ -183,15 +336,7 @@ impl ShardWriter {
         )]);
         let bytes = serialize(views, Some(info))
             .unwrap_or_else(|e| unreachable!("serialising a well-formed tensor set: {e}"));
-        let file = format!("round-{round:03}.safetensors");
-        write_durably(&self.dir.join(&file), &bytes)?;
-        self.manifest.shards.retain(|s| s.file != file);
-        self.manifest.shards.push(ShardEntry {
-            file,
-            round,
-            rows: n,
-        });
-        self.write_manifest()
+        write_durably(&self.dir.join(file), &bytes)
     }
 
     fn write_manifest(&self) -> Result<(), ShardError> {
@@ -297,13 +442,19 @@ pub fn load_rounds(
 ) -> Result<Vec<(u32, RoundRows)>, ShardError> {
     let (d, mut m) = open(dir, env_id, obs_dim, act_dim)?;
     m.shards.sort_by_key(|s| s.round);
-    m.shards
-        .iter()
-        .map(|entry| Ok((entry.round, read_shard(&d.join(&entry.file), &m, entry)?)))
-        .collect()
+    let mut out = Vec::new();
+    for entry in &m.shards {
+        out.extend(read_shard(&d.join(&entry.file), &m, entry)?);
+    }
+    Ok(out)
 }
 
-fn read_shard(path: &Path, m: &Manifest, entry: &ShardEntry) -> Result<RoundRows, ShardError> {
+/// One shard's rows as `(round, rows)` (several rounds for a compacted shard).
+fn read_shard(
+    path: &Path,
+    m: &Manifest,
+    entry: &ShardEntry,
+) -> Result<Vec<(u32, RoundRows)>, ShardError> {
     let (obs_dim, act_dim) = (m.obs_dim, m.act_dim);
     let bytes = std::fs::read(path).map_err(io(path))?;
     let bad = |message: String| ShardError::Corrupt {
@@ -323,8 +474,15 @@ fn read_shard(path: &Path, m: &Manifest, entry: &ShardEntry) -> Result<RoundRows
         meta.act_dim,
         meta.rows,
         meta.round,
-    ) != (&m.env_id, obs_dim, act_dim, entry.rows, entry.round)
-    {
+        meta.first_round,
+    ) != (
+        &m.env_id,
+        obs_dim,
+        act_dim,
+        entry.rows,
+        entry.round,
+        entry.first_round,
+    ) {
         return Err(bad(format!(
             "holds {} rows of {} (obs {}, act {}, round {}); the manifest says {} rows of {} \
              (obs {obs_dim}, act {act_dim}, round {})",
@@ -369,17 +527,39 @@ fn read_shard(path: &Path, m: &Manifest, entry: &ShardEntry) -> Result<RoundRows
     }
     let episode = get("episode", Dtype::U32, &[n])?;
     let step = get("step", Dtype::U32, &[n])?;
-    let mut out = RoundRows::default();
+    let round = match meta.first_round {
+        Some(_) => get("round", Dtype::U32, &[n])?
+            .into_iter()
+            .map(u32::from_le_bytes)
+            .collect(),
+        None => vec![meta.round; n],
+    };
+    let mut out: Vec<(u32, RoundRows)> = Vec::new();
     for i in 0..n {
-        out.push(
+        let r = round[i];
+        match out.last() {
+            Some((last, _)) if *last == r => {}
+            Some((last, _)) if *last > r => {
+                return Err(bad("rows are not sorted by round".into()));
+            }
+            _ => out.push((r, RoundRows::default())),
+        }
+        let rows = &mut out.last_mut().expect("a round just pushed").1;
+        rows.push(
             u32::from_le_bytes(episode[i]),
             u32::from_le_bytes(step[i]),
             &obs[i * obs_dim..(i + 1) * obs_dim],
             &act[i * act_dim..(i + 1) * act_dim],
         );
     }
-    if !out.is_sorted() {
-        return Err(bad("rows are not sorted by (episode, step)".into()));
+    if out
+        .iter()
+        .any(|(r, rows)| !entry.rounds().contains(r) || !rows.is_sorted())
+    {
+        return Err(bad(format!(
+            "rows are not sorted by (episode, step) within rounds {:?}",
+            entry.rounds()
+        )));
     }
     Ok(out)
 }
@@ -471,5 +651,57 @@ mod tests {
         let e = load(&dir, "pointmaze-umaze", 3, 1).unwrap_err().to_string();
         assert!(e.contains("manifest.json"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// Compaction merges the shards at the end once `fan_in` of one level fit, keeps the
+    /// rows and their rounds exactly, leaves only the files the manifest names, and a
+    /// reopened dataset keeps compacted and single shards alike.
+    #[test]
+    fn compaction_keeps_every_row_in_fewer_files() {
+        let dir = temp("compact");
+        let mut w = ShardWriter::create(&dir, "pointmaze-umaze", 3, 1).unwrap();
+        w.set_compaction(Compaction {
+            fan_in: 2,
+            max_bytes: 1 << 20,
+        });
+        for round in 0..7 {
+            w.append(round, &rows(round)).unwrap();
+            w.compact().unwrap();
+        }
+        // 7 = 4 + 2 + 1: one shard per binary digit.
+        let levels: Vec<u32> = w.shards().iter().map(|s| s.level).collect();
+        assert_eq!(levels, vec![2, 1, 0]);
+        assert_eq!(w.shards()[0].file, "rounds-000000-000003.safetensors");
+        let files = std::fs::read_dir(&dir).unwrap().count();
+        assert_eq!(files, 4, "three shards and the manifest");
+        let back = load_rounds(&dir, "pointmaze-umaze", 3, 1).unwrap();
+        assert_eq!(
+            back.iter().map(|r| r.0).collect::<Vec<_>>(),
+            (0..7).collect::<Vec<_>>()
+        );
+        for (round, r) in &back {
+            assert_eq!(*r, rows(*round));
+        }
+        let w = ShardWriter::reopen(&dir, "pointmaze-umaze", 3, 1, 6).unwrap();
+        assert_eq!(w.shards().len(), 3);
+        // A compacted shard past the last finished round is not silently cut.
+        let e = ShardWriter::reopen(&dir, "pointmaze-umaze", 3, 1, 2)
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("rounds-000000-000003"), "{e}");
+        // Too big to merge: nothing changes.
+        let dir2 = temp("compact-big");
+        let mut w = ShardWriter::create(&dir2, "pointmaze-umaze", 3, 1).unwrap();
+        w.set_compaction(Compaction {
+            fan_in: 2,
+            max_bytes: 10,
+        });
+        for round in 0..3 {
+            w.append(round, &rows(round)).unwrap();
+            w.compact().unwrap();
+        }
+        assert_eq!(w.shards().len(), 3);
+        std::fs::remove_dir_all(&dir).unwrap();
+        std::fs::remove_dir_all(&dir2).unwrap();
     }
 }

@@ -16,12 +16,14 @@ pub mod diffusion;
 mod meta;
 mod mlp;
 mod native;
+mod rows;
 mod train;
 
 pub use checkpoint::CheckpointError;
 pub use meta::{ActionScale, DiffusionMeta, FORMAT_VERSION, Normaliser, PolicyMeta};
 pub use mlp::{ActMode, Policy};
-pub use train::{TrainBackend, TrainError, TrainStats, Trainer};
+pub use rows::{Flat, RowSource, Rows};
+pub use train::{EVAL_BATCH, TrainBackend, TrainError, TrainStats, Trainer};
 
 #[cfg(test)]
 mod tests;

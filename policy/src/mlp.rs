@@ -31,6 +31,7 @@ pub(crate) struct Dense {
 
 impl Dense {
     fn forward(&self, x: &[f32], n: usize, out: &mut [f32]) {
+        let dot = dot_kernel();
         for r in 0..n {
             let xr = &x[r * self.inputs..(r + 1) * self.inputs];
             let or = &mut out[r * self.outputs..(r + 1) * self.outputs];
@@ -42,6 +43,19 @@ impl Dense {
             }
         }
     }
+}
+
+/// The fastest dot product this CPU runs: AVX-512 where the CPU has it (decided once per
+/// layer call; the check is a cached load), else the portable one.
+fn dot_kernel() -> fn(&[f32], &[f32]) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        return |a, b| {
+            // SAFETY: the CPU has AVX-512F (checked just above).
+            unsafe { dot_avx512(a, b) }
+        };
+    }
+    dot
 }
 
 /// A dot product written so the compiler vectorises it (8 independent accumulators).
@@ -61,6 +75,50 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
         s += x * y;
     }
     s
+}
+
+/// The dot product on 16-lane fused multiply-adds, two accumulators, the tail masked.
+///
+/// # Safety
+/// The CPU must have AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn dot_avx512(a: &[f32], b: &[f32]) -> f32 {
+    use std::arch::x86_64::*;
+    let n = a.len().min(b.len());
+    let (pa, pb) = (a.as_ptr(), b.as_ptr());
+    let (mut s0, mut s1) = (_mm512_setzero_ps(), _mm512_setzero_ps());
+    let mut i = 0;
+    // SAFETY (all loads): every offset read is below `n`, the length of both slices; the
+    // tail's mask covers only the `n - i` lanes left.
+    while i + 32 <= n {
+        unsafe {
+            s0 = _mm512_fmadd_ps(_mm512_loadu_ps(pa.add(i)), _mm512_loadu_ps(pb.add(i)), s0);
+            s1 = _mm512_fmadd_ps(
+                _mm512_loadu_ps(pa.add(i + 16)),
+                _mm512_loadu_ps(pb.add(i + 16)),
+                s1,
+            );
+        }
+        i += 32;
+    }
+    while i < n {
+        let left = (n - i).min(16);
+        let mask: __mmask16 = if left == 16 {
+            0xFFFF
+        } else {
+            (1u16 << left) - 1
+        };
+        unsafe {
+            s0 = _mm512_fmadd_ps(
+                _mm512_maskz_loadu_ps(mask, pa.add(i)),
+                _mm512_maskz_loadu_ps(mask, pb.add(i)),
+                s0,
+            );
+        }
+        i += left;
+    }
+    _mm512_reduce_add_ps(_mm512_add_ps(s0, s1))
 }
 
 /// Reusable buffers, so acting never allocates once warm.
@@ -457,4 +515,23 @@ pub fn fast_tanh(x: f32) -> f32 {
     let p = x2 * (x2 * (x2 * (x2 * (x2 * (x2 * A13 + A11) + A9) + A7) + A5) + A3) + A1;
     let q = x2 * (x2 * (x2 * B6 + B4) + B2) + B0;
     x * p / q
+}
+
+#[cfg(test)]
+mod kernel_tests {
+    /// The dispatched dot product agrees with the portable one at every length, tails
+    /// included (on a CPU without AVX-512 both are the portable one).
+    #[test]
+    fn the_dispatched_dot_product_matches_the_portable_one() {
+        let kernel = super::dot_kernel();
+        for n in 0..100 {
+            let a: Vec<f32> = (0..n).map(|i| ((i * 7 % 13) as f32 - 6.0) * 0.1).collect();
+            let b: Vec<f32> = (0..n).map(|i| ((i * 5 % 11) as f32 - 5.0) * 0.3).collect();
+            let (want, got) = (super::dot(&a, &b), kernel(&a, &b));
+            assert!(
+                (want - got).abs() <= 1e-5 * want.abs().max(1.0),
+                "{n}: {want} {got}"
+            );
+        }
+    }
 }

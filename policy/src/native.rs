@@ -6,6 +6,8 @@
 //! learning; this path does the same mathematics with no allocation per step, and a test
 //! checks that its losses match the candle path's step for step.
 
+use std::sync::Arc;
+
 use gemm::{Parallelism, gemm};
 use imitate_config::{Activation, PolicyKind};
 
@@ -33,30 +35,257 @@ impl Loss {
     }
 }
 
-/// Parameters, gradients and Adam moments of one MLP, plus per-batch scratch.
+/// What every part of a batch needs to know about the network's shape.
 #[derive(Clone)]
-pub(crate) struct NativeMlp {
+struct Layout {
     dims: Vec<usize>,
     activation: Activation,
     kind: Loss,
     min_log_std: f32,
-    /// `(weight offset, bias offset)` per layer inside `params`.
+    /// `(weight offset, bias offset)` per layer inside the parameters.
     offsets: Vec<(usize, usize)>,
     log_std_at: usize,
-    pub params: Vec<f32>,
-    grads: Vec<f32>,
-    m: Vec<f32>,
-    v: Vec<f32>,
-    t: i32,
-    /// Layer outputs for the current batch: `acts[0]` is the input.
+}
+
+/// One part of a batch's forward and backward buffers, and the gradient of that part.
+#[derive(Clone, Default)]
+struct Scratch {
+    /// Layer outputs for the part: `acts[0]` is the input.
     acts: Vec<Vec<f32>>,
     delta: Vec<f32>,
     delta_prev: Vec<f32>,
     /// Per-dimension scratch of the Gaussian loss.
     stats: Vec<f32>,
+    /// The part's gradient (part 0 writes the network's own `grads` instead).
+    grads: Vec<f32>,
 }
 
-/// `dst[m, n] (+)= lhs[m, k] * rhs[k, n]` with explicit row and column strides.
+/// Parameters, gradients and Adam moments of one MLP, plus per-batch scratch.
+///
+/// With [`NativeMlp::set_threads`] above 1 a batch is cut into that many contiguous parts
+/// of rows, each part's forward and backward run on its own thread (rayon's pool), and the
+/// parts' gradients are summed in part order before Adam. Every term of the loss is
+/// scaled by the whole batch, so the sum is the batch's gradient: the same mathematics as
+/// one thread, with float sums grouped per part (deterministic for a thread count).
+#[derive(Clone)]
+pub(crate) struct NativeMlp {
+    layout: Layout,
+    pub params: Vec<f32>,
+    grads: Vec<f32>,
+    m: Vec<f32>,
+    v: Vec<f32>,
+    t: i32,
+    /// One per part; `scratch[0]` is the calling thread's.
+    scratch: Vec<Scratch>,
+    threads: usize,
+    /// The threads parts run on (their own pool: the process's global one may be sized
+    /// for something else).
+    pool: Option<Arc<rayon::ThreadPool>>,
+}
+
+/// Rows of a part below which a batch is not split further (a thread's start costs more
+/// than the arithmetic of a few rows).
+const MIN_ROWS_PER_PART: usize = 32;
+
+impl NativeMlp {
+    /// From initial parameters laid out as `Dense` layers plus the log-std (Gaussian only).
+    pub fn new(meta: &PolicyMeta, loss: Loss, layers: &[Dense], log_std: &[f32]) -> Self {
+        let mut dims = vec![layers[0].inputs];
+        dims.extend(layers.iter().map(|l| l.outputs));
+        let mut params = Vec::new();
+        let mut offsets = Vec::new();
+        for l in layers {
+            let w = params.len();
+            params.extend_from_slice(&l.weight);
+            let b = params.len();
+            params.extend_from_slice(&l.bias);
+            offsets.push((w, b));
+        }
+        let log_std_at = params.len();
+        params.extend_from_slice(log_std);
+        let n = params.len();
+        let scratch = Scratch {
+            acts: vec![Vec::new(); dims.len()],
+            ..Default::default()
+        };
+        Self {
+            layout: Layout {
+                dims,
+                activation: meta.activation,
+                kind: loss,
+                min_log_std: meta.min_log_std,
+                offsets,
+                log_std_at,
+            },
+            params,
+            grads: vec![0.0; n],
+            m: vec![0.0; n],
+            v: vec![0.0; n],
+            t: 0,
+            scratch: vec![scratch],
+            threads: 1,
+            pool: None,
+        }
+    }
+
+    /// Splits each batch over the threads of `pool` (see the type's documentation); `None`
+    /// runs on the calling thread alone.
+    pub fn set_pool(&mut self, pool: Option<Arc<rayon::ThreadPool>>) {
+        self.threads = pool.as_ref().map_or(1, |p| p.current_num_threads().max(1));
+        self.pool = pool;
+        let template = Scratch {
+            acts: vec![Vec::new(); self.layout.dims.len()],
+            ..Default::default()
+        };
+        self.scratch.resize(self.threads, template);
+    }
+
+    /// The current weights as inference layers and log-std.
+    pub fn export(&self) -> (Vec<Dense>, Vec<f32>) {
+        self.export_with(&self.params)
+    }
+
+    /// Inference layers from another parameter vector of this layout (e.g. an EMA).
+    pub fn export_with(&self, params: &[f32]) -> (Vec<Dense>, Vec<f32>) {
+        let l = &self.layout;
+        let layers = l
+            .offsets
+            .iter()
+            .zip(l.dims.windows(2))
+            .map(|(&(w, b), d)| Dense {
+                weight: params[w..w + d[0] * d[1]].to_vec(),
+                bias: params[b..b + d[1]].to_vec(),
+                inputs: d[0],
+                outputs: d[1],
+            })
+            .collect();
+        (layers, params[l.log_std_at..].to_vec())
+    }
+
+    /// The network's outputs for a batch (what the loss is computed on).
+    #[cfg(test)]
+    pub fn output(&mut self, x: &[f32], batch: usize) -> &[f32] {
+        let s = &mut self.scratch[0];
+        self.layout.forward(&self.params, s, x, batch);
+        &s.acts[self.layout.dims.len() - 1]
+    }
+
+    /// Mean loss on a batch without changing anything.
+    pub fn loss(&mut self, x: &[f32], y: &[f32], batch: usize) -> f32 {
+        let s = &mut self.scratch[0];
+        self.layout.forward(&self.params, s, x, batch);
+        let mut g = std::mem::take(&mut s.grads);
+        g.resize(self.params.len(), 0.0);
+        let loss = self
+            .layout
+            .loss_and_output_grad(&self.params, s, &mut g, y, batch, batch);
+        s.grads = g;
+        loss
+    }
+
+    /// One Adam step on a batch; returns the loss before the step.
+    pub fn step(&mut self, x: &[f32], y: &[f32], batch: usize, lr: f32) -> f32 {
+        let loss = self.backward(x, y, batch);
+        self.adam(lr);
+        loss
+    }
+
+    /// The loss of a batch and its gradient w.r.t. every parameter, into `self.grads`.
+    fn backward(&mut self, x: &[f32], y: &[f32], batch: usize) -> f32 {
+        let parts = self.threads.min(batch / MIN_ROWS_PER_PART).max(1);
+        let (xw, yw) = (x.len() / batch.max(1), y.len() / batch.max(1));
+        let pool = match &self.pool {
+            Some(pool) if parts > 1 => pool.clone(),
+            _ => {
+                let grads = &mut self.grads;
+                return self.layout.backward(
+                    &self.params,
+                    &mut self.scratch[0],
+                    grads,
+                    x,
+                    y,
+                    batch,
+                    batch,
+                );
+            }
+        };
+        let per = batch.div_ceil(parts);
+        let (layout, params) = (&self.layout, &self.params);
+        let n = params.len();
+        let (first, rest) = self.scratch[..parts].split_at_mut(1);
+        let grads = &mut self.grads;
+        let mut losses = vec![0.0f32; parts];
+        let (loss0, rest_losses) = losses.split_at_mut(1);
+        pool.scope(|scope| {
+            for (i, (s, loss)) in rest.iter_mut().zip(rest_losses.iter_mut()).enumerate() {
+                let p = i + 1;
+                let (lo, hi) = (p * per, ((p + 1) * per).min(batch));
+                scope.spawn(move |_| {
+                    let mut g = std::mem::take(&mut s.grads);
+                    g.resize(n, 0.0);
+                    *loss = layout.backward(
+                        params,
+                        s,
+                        &mut g,
+                        &x[lo * xw..hi * xw],
+                        &y[lo * yw..hi * yw],
+                        hi - lo,
+                        batch,
+                    );
+                    s.grads = g;
+                });
+            }
+            let hi = per.min(batch);
+            loss0[0] = layout.backward(
+                params,
+                &mut first[0],
+                grads,
+                &x[..hi * xw],
+                &y[..hi * yw],
+                hi,
+                batch,
+            );
+        });
+        for s in &self.scratch[1..parts] {
+            self.grads
+                .iter_mut()
+                .zip(&s.grads)
+                .for_each(|(g, p)| *g += p);
+        }
+        losses.iter().sum()
+    }
+
+    fn adam(&mut self, lr: f32) {
+        const B1: f32 = 0.9;
+        const B2: f32 = 0.999;
+        const EPS: f32 = 1e-8;
+        self.t += 1;
+        let c1 = 1.0 / (1.0 - B1.powi(self.t));
+        let c2 = 1.0 / (1.0 - B2.powi(self.t));
+        let l = &self.layout;
+        let n = if l.kind == Loss::Gaussian {
+            self.params.len()
+        } else {
+            l.log_std_at
+        };
+        for i in 0..n {
+            let g = self.grads[i];
+            let m = B1 * self.m[i] + (1.0 - B1) * g;
+            let v = B2 * self.v[i] + (1.0 - B2) * g * g;
+            self.m[i] = m;
+            self.v[i] = v;
+            self.params[i] -= lr * (m * c1) / ((v * c2).sqrt() + EPS);
+        }
+        if l.kind == Loss::Gaussian {
+            // Projected: the raw log-std never leaves [min, max], so it is never past its
+            // clamp, where its gradient would be zero for good.
+            for p in &mut self.params[l.log_std_at..] {
+                *p = p.clamp(l.min_log_std, MAX_LOG_STD);
+            }
+        }
+    }
+}
+
 #[allow(clippy::too_many_arguments)]
 fn matmul(
     m: usize,
@@ -70,6 +299,7 @@ fn matmul(
     rhs: &[f32],
     rhs_rs: usize,
     rhs_cs: usize,
+    parallelism: Parallelism,
 ) {
     assert!(dst.len() >= m * n);
     assert!(m == 0 || k == 0 || lhs.len() > (m - 1) * lhs_rs + (k - 1) * lhs_cs);
@@ -96,81 +326,25 @@ fn matmul(
             false,
             false,
             false,
-            Parallelism::None,
+            parallelism,
         );
     }
 }
 
-impl NativeMlp {
-    /// From initial parameters laid out as `Dense` layers plus the log-std (Gaussian only).
-    pub fn new(meta: &PolicyMeta, loss: Loss, layers: &[Dense], log_std: &[f32]) -> Self {
-        let mut dims = vec![layers[0].inputs];
-        dims.extend(layers.iter().map(|l| l.outputs));
-        let mut params = Vec::new();
-        let mut offsets = Vec::new();
-        for l in layers {
-            let w = params.len();
-            params.extend_from_slice(&l.weight);
-            let b = params.len();
-            params.extend_from_slice(&l.bias);
-            offsets.push((w, b));
-        }
-        let log_std_at = params.len();
-        params.extend_from_slice(log_std);
-        let n = params.len();
-        Self {
-            acts: vec![Vec::new(); dims.len()],
-            dims,
-            activation: meta.activation,
-            kind: loss,
-            min_log_std: meta.min_log_std,
-            offsets,
-            log_std_at,
-            params,
-            grads: vec![0.0; n],
-            m: vec![0.0; n],
-            v: vec![0.0; n],
-            t: 0,
-            delta: Vec::new(),
-            delta_prev: Vec::new(),
-            stats: Vec::new(),
-        }
-    }
-
-    /// The current weights as inference layers and log-std.
-    pub fn export(&self) -> (Vec<Dense>, Vec<f32>) {
-        self.export_with(&self.params)
-    }
-
-    /// Inference layers from another parameter vector of this layout (e.g. an EMA).
-    pub fn export_with(&self, params: &[f32]) -> (Vec<Dense>, Vec<f32>) {
-        let layers = self
-            .offsets
-            .iter()
-            .zip(self.dims.windows(2))
-            .map(|(&(w, b), d)| Dense {
-                weight: params[w..w + d[0] * d[1]].to_vec(),
-                bias: params[b..b + d[1]].to_vec(),
-                inputs: d[0],
-                outputs: d[1],
-            })
-            .collect();
-        (layers, params[self.log_std_at..].to_vec())
-    }
-
-    fn forward(&mut self, x: &[f32], batch: usize) {
+impl Layout {
+    fn forward(&self, params: &[f32], s: &mut Scratch, x: &[f32], rows: usize) {
         let last = self.dims.len() - 2;
-        self.acts[0].clear();
-        self.acts[0].extend_from_slice(x);
+        s.acts[0].clear();
+        s.acts[0].extend_from_slice(x);
         for l in 0..=last {
             let (din, dout) = (self.dims[l], self.dims[l + 1]);
             let (w, b) = self.offsets[l];
-            let (done, rest) = self.acts.split_at_mut(l + 1);
+            let (done, rest) = s.acts.split_at_mut(l + 1);
             let out = &mut rest[0];
-            out.resize(batch * dout, 0.0);
+            out.resize(rows * dout, 0.0);
             // Z[B, out] = H[B, in] * W^T; W is [out, in] row-major.
             matmul(
-                batch,
+                rows,
                 dout,
                 din,
                 out,
@@ -178,11 +352,12 @@ impl NativeMlp {
                 &done[l],
                 din,
                 1,
-                &self.params[w..w + din * dout],
+                &params[w..w + din * dout],
                 1,
                 din,
+                Parallelism::None,
             );
-            let bias = &self.params[b..b + dout];
+            let bias = &params[b..b + dout];
             for row in out.chunks_exact_mut(dout) {
                 row.iter_mut().zip(bias).for_each(|(o, b)| *o += b);
             }
@@ -192,21 +367,29 @@ impl NativeMlp {
         }
     }
 
-    /// Loss of the current forward pass and its gradient w.r.t. the output into `delta`.
-    fn loss_and_output_grad(&mut self, y: &[f32], batch: usize) -> f32 {
+    /// Loss of the current forward pass over a part of `rows` rows of a batch of `batch`,
+    /// and its gradient w.r.t. the output into `s.delta` (and, for the Gaussian, w.r.t. the
+    /// log-std into `grads`). Every term is scaled so that the parts of a batch sum to the
+    /// batch's mean loss and its gradient.
+    fn loss_and_output_grad(
+        &self,
+        params: &[f32],
+        s: &mut Scratch,
+        grads: &mut [f32],
+        y: &[f32],
+        rows: usize,
+        batch: usize,
+    ) -> f32 {
         let ad = *self.dims.last().unwrap_or(&0);
-        let mu = &self.acts[self.dims.len() - 1];
-        self.delta.resize(batch * ad, 0.0);
+        let mu = &s.acts[self.dims.len() - 1];
+        s.delta.resize(rows * ad, 0.0);
         let inv_b = 1.0 / batch as f32;
+        // The share of the batch-level terms (the Gaussian's log-std) this part carries.
+        let share = rows as f32 * inv_b;
         match self.kind {
             Loss::CrossEntropy => {
                 let mut nll = 0.0f64;
-                for ((d, z), t) in self
-                    .delta
-                    .chunks_exact_mut(ad)
-                    .zip(mu.chunks_exact(ad))
-                    .zip(y)
-                {
+                for ((d, z), t) in s.delta.chunks_exact_mut(ad).zip(mu.chunks_exact(ad)).zip(y) {
                     let target = *t as usize;
                     let max = z.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
                     let mut sum = 0.0f32;
@@ -223,10 +406,10 @@ impl NativeMlp {
                 nll as f32 * inv_b
             }
             Loss::Gaussian => {
-                let raw = &self.params[self.log_std_at..self.log_std_at + ad];
+                let raw = &params[self.log_std_at..self.log_std_at + ad];
                 // [clamped log-std | inverse variance | per-dimension sum of z^2], reused.
-                self.stats.resize(3 * ad, 0.0);
-                let (ls, rest) = self.stats.split_at_mut(ad);
+                s.stats.resize(3 * ad, 0.0);
+                let (ls, rest) = s.stats.split_at_mut(ad);
                 let (inv_var, per_dim) = rest.split_at_mut(ad);
                 for ((l, iv), r) in ls.iter_mut().zip(inv_var.iter_mut()).zip(raw) {
                     *l = r.clamp(self.min_log_std, MAX_LOG_STD);
@@ -234,7 +417,7 @@ impl NativeMlp {
                 }
                 per_dim.iter_mut().for_each(|p| *p = 0.0);
                 let mut quad = 0.0f64;
-                for ((d, m), t) in self
+                for ((d, m), t) in s
                     .delta
                     .chunks_exact_mut(ad)
                     .zip(mu.chunks_exact(ad))
@@ -253,15 +436,15 @@ impl NativeMlp {
                 // true gradient even at a bound: a log-std at its lower bound comes back up
                 // as soon as the data want a wider policy.
                 let at = self.log_std_at;
-                for (g, p) in self.grads[at..at + ad].iter_mut().zip(per_dim.iter()) {
-                    *g = 1.0 - p * inv_b;
+                for (g, p) in grads[at..at + ad].iter_mut().zip(per_dim.iter()) {
+                    *g = share - p * inv_b;
                 }
                 let half_ln_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln() * ad as f32;
-                (0.5 * quad as f32 * inv_b) + ls.iter().sum::<f32>() + half_ln_2pi
+                (0.5 * quad as f32 * inv_b) + (ls.iter().sum::<f32>() + half_ln_2pi) * share
             }
             Loss::Mse => {
                 let mut sq = 0.0f64;
-                for ((d, m), t) in self
+                for ((d, m), t) in s
                     .delta
                     .chunks_exact_mut(ad)
                     .zip(mu.chunks_exact(ad))
@@ -278,30 +461,21 @@ impl NativeMlp {
         }
     }
 
-    /// The network's outputs for a batch (what the loss is computed on).
-    #[cfg(test)]
-    pub fn output(&mut self, x: &[f32], batch: usize) -> &[f32] {
-        self.forward(x, batch);
-        &self.acts[self.dims.len() - 1]
-    }
-
-    /// Mean loss on a batch without changing anything.
-    pub fn loss(&mut self, x: &[f32], y: &[f32], batch: usize) -> f32 {
-        self.forward(x, batch);
-        self.loss_and_output_grad(y, batch)
-    }
-
-    /// One Adam step on a batch; returns the loss before the step.
-    pub fn step(&mut self, x: &[f32], y: &[f32], batch: usize, lr: f32) -> f32 {
-        let loss = self.backward(x, y, batch);
-        self.adam(lr);
-        loss
-    }
-
-    /// The loss of a batch and its gradient w.r.t. every parameter, into `self.grads`.
-    fn backward(&mut self, x: &[f32], y: &[f32], batch: usize) -> f32 {
-        self.forward(x, batch);
-        let loss = self.loss_and_output_grad(y, batch);
+    /// The loss of a part of `rows` rows of a batch of `batch` and its gradient w.r.t.
+    /// every parameter, into `grads`.
+    #[allow(clippy::too_many_arguments)]
+    fn backward(
+        &self,
+        params: &[f32],
+        s: &mut Scratch,
+        grads: &mut [f32],
+        x: &[f32],
+        y: &[f32],
+        rows: usize,
+        batch: usize,
+    ) -> f32 {
+        self.forward(params, s, x, rows);
+        let loss = self.loss_and_output_grad(params, s, grads, y, rows, batch);
         let last = self.dims.len() - 2;
         for l in (0..=last).rev() {
             let (din, dout) = (self.dims[l], self.dims[l + 1]);
@@ -310,83 +484,56 @@ impl NativeMlp {
             matmul(
                 dout,
                 din,
-                batch,
-                &mut self.grads[w..w + din * dout],
+                rows,
+                &mut grads[w..w + din * dout],
                 false,
-                &self.delta,
+                &s.delta,
                 1,
                 dout,
-                &self.acts[l],
+                &s.acts[l],
                 din,
                 1,
+                Parallelism::None,
             );
-            let db = &mut self.grads[b..b + dout];
+            let db = &mut grads[b..b + dout];
             db.iter_mut().for_each(|g| *g = 0.0);
-            for row in self.delta.chunks_exact(dout) {
+            for row in s.delta.chunks_exact(dout) {
                 db.iter_mut().zip(row).for_each(|(g, d)| *g += d);
             }
             if l > 0 {
                 // dH[B, in] = delta[B, out] * W[out, in], then through the activation.
-                self.delta_prev.resize(batch * din, 0.0);
+                s.delta_prev.resize(rows * din, 0.0);
                 matmul(
-                    batch,
+                    rows,
                     din,
                     dout,
-                    &mut self.delta_prev,
+                    &mut s.delta_prev,
                     false,
-                    &self.delta,
+                    &s.delta,
                     dout,
                     1,
-                    &self.params[w..w + din * dout],
+                    &params[w..w + din * dout],
                     din,
                     1,
+                    Parallelism::None,
                 );
-                let h = &self.acts[l];
+                let h = &s.acts[l];
                 match self.activation {
-                    Activation::Tanh => self
+                    Activation::Tanh => s
                         .delta_prev
                         .iter_mut()
                         .zip(h)
                         .for_each(|(d, h)| *d *= 1.0 - h * h),
-                    Activation::Relu => self
+                    Activation::Relu => s
                         .delta_prev
                         .iter_mut()
                         .zip(h)
                         .for_each(|(d, h)| *d = if *h > 0.0 { *d } else { 0.0 }),
                 }
-                std::mem::swap(&mut self.delta, &mut self.delta_prev);
+                std::mem::swap(&mut s.delta, &mut s.delta_prev);
             }
         }
         loss
-    }
-
-    fn adam(&mut self, lr: f32) {
-        const B1: f32 = 0.9;
-        const B2: f32 = 0.999;
-        const EPS: f32 = 1e-8;
-        self.t += 1;
-        let c1 = 1.0 / (1.0 - B1.powi(self.t));
-        let c2 = 1.0 / (1.0 - B2.powi(self.t));
-        let n = if self.kind == Loss::Gaussian {
-            self.params.len()
-        } else {
-            self.log_std_at
-        };
-        for i in 0..n {
-            let g = self.grads[i];
-            let m = B1 * self.m[i] + (1.0 - B1) * g;
-            let v = B2 * self.v[i] + (1.0 - B2) * g * g;
-            self.m[i] = m;
-            self.v[i] = v;
-            self.params[i] -= lr * (m * c1) / ((v * c2).sqrt() + EPS);
-        }
-        if self.kind == Loss::Gaussian {
-            // Projected: the raw log-std never leaves [min, max], so it is never past its
-            // clamp, where its gradient would be zero for good.
-            for p in &mut self.params[self.log_std_at..] {
-                *p = p.clamp(self.min_log_std, MAX_LOG_STD);
-            }
-        }
     }
 }
 
@@ -436,10 +583,10 @@ pub(crate) mod tests {
     pub(crate) fn check(mut n: NativeMlp, x: &[f32], y: &[f32], batch: usize, one_sided: &[usize]) {
         n.backward(x, y, batch);
         let analytic = n.grads.clone();
-        let count = if n.kind == Loss::Gaussian {
+        let count = if n.layout.kind == Loss::Gaussian {
             n.params.len()
         } else {
-            n.log_std_at
+            n.layout.log_std_at
         };
         let h = 1e-2f32;
         let mut worst = 0.0f32;
@@ -460,7 +607,7 @@ pub(crate) mod tests {
             assert!(
                 err < 3e-2,
                 "{:?}: parameter {i}: finite difference {fd}, backward {grad}",
-                n.kind
+                n.layout.kind
             );
         }
         assert!(worst.is_finite());
@@ -492,7 +639,7 @@ pub(crate) mod tests {
         // The first log-std at its lower bound (-2): the loss is smooth from above, and the
         // gradient there is the one-sided derivative, not zero.
         let at = net(Loss::Gaussian, &[3, 5, 2], &[-2.0, 0.4]);
-        let first_log_std = at.log_std_at;
+        let first_log_std = at.layout.log_std_at;
         check(at, &x, &y, 6, &[first_log_std]);
     }
 
@@ -510,12 +657,11 @@ pub(crate) mod tests {
         let mut n = net(Loss::Gaussian, &[3, 4, 2], &[0.0, 0.0]);
         let x = batch(32, 3, 6);
         // Targets the mean can match exactly: the NLL wants the smallest std.
-        n.forward(&x, 32);
-        let exact = n.acts.last().unwrap().clone();
+        let exact = n.output(&x, 32).to_vec();
         for _ in 0..3000 {
             n.step(&x, &exact, 32, 1e-2);
         }
-        let at = n.log_std_at;
+        let at = n.layout.log_std_at;
         assert_eq!(n.params[at], -2.0, "the log-std reached its bound");
         // Now targets with a spread of about 1: the NLL wants log-std near 0.
         let wide: Vec<f32> = exact
@@ -527,5 +673,41 @@ pub(crate) mod tests {
             n.step(&x, &wide, 32, 1e-2);
         }
         assert!(n.params[at] > -1.0, "log-std stuck at {}", n.params[at]);
+    }
+
+    /// A batch split over threads has the loss and gradient of the whole batch on one.
+    #[test]
+    fn a_batch_split_over_threads_has_the_whole_batch_gradient() {
+        let x = batch(100, 3, 21);
+        for (kind, out) in [(Loss::Gaussian, 2), (Loss::Mse, 2), (Loss::CrossEntropy, 4)] {
+            let y: Vec<f32> = match kind {
+                Loss::CrossEntropy => (0..100).map(|i| (i % 4) as f32).collect(),
+                _ => batch(100, 2, 22),
+            };
+            let log_std: &[f32] = if kind == Loss::Gaussian {
+                &[-0.3, 0.2]
+            } else {
+                &[]
+            };
+            let mut one = net(kind, &[3, 8, 8, out], log_std);
+            let mut split = one.clone();
+            split.set_pool(Some(Arc::new(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(3)
+                    .build()
+                    .unwrap(),
+            )));
+            let (l1, l3) = (one.backward(&x, &y, 100), split.backward(&x, &y, 100));
+            assert!(
+                (l1 - l3).abs() <= 1e-5 * l1.abs().max(1.0),
+                "{kind:?}: {l1} vs {l3}"
+            );
+            for (a, b) in one.grads.iter().zip(&split.grads) {
+                assert!(
+                    (a - b).abs() <= 1e-5 * a.abs().max(1e-2),
+                    "{kind:?}: {a} vs {b}"
+                );
+            }
+        }
     }
 }

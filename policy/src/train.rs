@@ -2,6 +2,7 @@
 //! log-likelihood, or MSE for the deterministic MLP), on one of two backends: candle
 //! autograd (the reference) or the hand-written native step (the default; `native.rs`).
 
+use std::sync::Arc;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor, Var};
@@ -15,6 +16,10 @@ use crate::diffusion::{self, Schedule};
 use crate::meta::{ActionScale, Normaliser, PolicyMeta};
 use crate::mlp::{Dense, Policy};
 use crate::native::{Loss, NativeMlp};
+use crate::rows::{Flat, RowSource};
+
+/// Rows per batch when a loss is evaluated over a whole set.
+pub const EVAL_BATCH: usize = 4096;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
@@ -28,6 +33,8 @@ pub enum TrainError {
     Unsupported(&'static str),
     #[error("the checkpoint does not fit this run's policy: {0}")]
     Incompatible(String),
+    #[error("cannot start the training threads: {0}")]
+    Threads(String),
 }
 
 /// Where a backend's first parameters come from.
@@ -109,6 +116,8 @@ pub struct Trainer {
     /// The checkpoint this model started from (`--init-from`), which `reinitialise`
     /// returns to.
     init: Option<Policy>,
+    /// [`Trainer::set_threads`].
+    pool: Option<Arc<rayon::ThreadPool>>,
 }
 
 impl Trainer {
@@ -158,6 +167,7 @@ impl Trainer {
             hb: Vec::new(),
             tb: Vec::new(),
             init: None,
+            pool: None,
         })
     }
 
@@ -195,6 +205,7 @@ impl Trainer {
             Init::From(policy),
             &self.device,
         )?;
+        self.apply_threads();
         self.normaliser = policy.normaliser.clone();
         Ok(())
     }
@@ -231,6 +242,7 @@ impl Trainer {
             init,
             &self.device,
         )?;
+        self.apply_threads();
         Ok(())
     }
 
@@ -243,13 +255,42 @@ impl Trainer {
         (o, a)
     }
 
+    /// Trains on `threads` threads: the native backend splits each minibatch into that
+    /// many parts, each on a thread of a pool of its own (candle's kernels take their
+    /// threads from `RAYON_NUM_THREADS`). Fails only if the threads cannot be started.
+    pub fn set_threads(&mut self, threads: usize) -> Result<(), TrainError> {
+        self.pool = match threads {
+            0 | 1 => None,
+            n => Some(Arc::new(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(n)
+                    .thread_name(|i| format!("imitate-train-{i}"))
+                    .build()
+                    .map_err(|e| TrainError::Threads(e.to_string()))?,
+            )),
+        };
+        self.apply_threads();
+        Ok(())
+    }
+
+    fn apply_threads(&mut self) {
+        let pool = self.pool.clone();
+        match &mut self.backend {
+            Backend::Native(mlp) | Backend::Diffusion { net: mlp, .. } => mlp.set_pool(pool),
+            Backend::Autoregressive(heads) => {
+                heads.iter_mut().for_each(|h| h.set_pool(pool.clone()))
+            }
+            Backend::Candle { .. } => {}
+        }
+    }
+
     /// Decay of the weight average a diffusion policy acts with (default 0.995).
     pub fn set_ema_decay(&mut self, decay: f32) {
         self.ema_decay = decay;
     }
 
     /// Widths of one prepared input row and one prepared target row.
-    fn row_widths(&self) -> (usize, usize) {
+    pub fn prepared_widths(&self) -> (usize, usize) {
         match self.meta.diffusion {
             Some(d) if self.meta.kind == PolicyKind::Diffusion => (
                 d.obs_horizon * self.meta.obs_dim,
@@ -302,9 +343,9 @@ impl Trainer {
     }
 
     /// Diffusion training inputs and noise targets for the rows of `cond` / `chunks`.
-    fn diffusion_rows(&mut self, cond: &[f32], chunks: &[f32], fixed_seed: Option<u64>) {
+    fn diffusion_rows(&mut self, cond: &[f32], chunks: &[f32], fixed: Option<&mut ChaCha8Rng>) {
         let Some(d) = self.meta.diffusion else { return };
-        let (cw, aw) = self.row_widths();
+        let (cw, aw) = self.prepared_widths();
         let Backend::Diffusion { schedule, .. } = &self.backend else {
             return;
         };
@@ -314,9 +355,12 @@ impl Trainer {
         self.tb.resize(n * aw, 0.0);
         let mut noisy = std::mem::take(&mut self.noisy);
         noisy.resize(aw, 0.0);
-        let mut fixed = fixed_seed.map(ChaCha8Rng::seed_from_u64);
+        let mut fixed = fixed;
         for r in 0..n {
-            let rng = fixed.as_mut().unwrap_or(&mut self.rng);
+            let rng: &mut ChaCha8Rng = match fixed.as_deref_mut() {
+                Some(r) => r,
+                None => &mut self.rng,
+            };
             diffusion::training_row(
                 &d,
                 schedule,
@@ -334,19 +378,19 @@ impl Trainer {
     }
 
     /// Gathers a minibatch (with replacement) into the reusable buffers.
-    fn gather(&mut self, obs: &[f32], act: &[f32], size: usize) {
-        let (od, ad) = self.row_widths();
-        let n = obs.len() / od;
+    fn gather<R: RowSource + ?Sized>(&mut self, data: &R, size: usize) {
+        let n = data.rows();
         self.xb.clear();
         self.yb.clear();
         for _ in 0..size {
-            let i = self.rng.random_range(0..n);
-            self.xb.extend_from_slice(&obs[i * od..(i + 1) * od]);
-            self.yb.extend_from_slice(&act[i * ad..(i + 1) * ad]);
+            let (x, y) = data.row(self.rng.random_range(0..n));
+            self.xb.extend_from_slice(x);
+            self.yb.extend_from_slice(y);
         }
     }
 
-    /// `steps` Adam steps on minibatches drawn with replacement from prepared data.
+    /// `steps` Adam steps on minibatches drawn with replacement from prepared data in
+    /// flat buffers.
     pub fn train(
         &mut self,
         obs: &[f32],
@@ -354,7 +398,29 @@ impl Trainer {
         steps: u32,
         batch_size: usize,
     ) -> Result<TrainStats, TrainError> {
-        if obs.is_empty() {
+        let flat = self.flat(obs, act);
+        self.train_on(&flat, steps, batch_size)
+    }
+
+    /// Prepared flat buffers as a [`RowSource`].
+    fn flat<'d>(&self, x: &'d [f32], y: &'d [f32]) -> Flat<'d> {
+        let (x_width, y_width) = self.prepared_widths();
+        Flat {
+            x,
+            y,
+            x_width,
+            y_width,
+        }
+    }
+
+    /// `steps` Adam steps on minibatches drawn with replacement from prepared rows.
+    pub fn train_on<R: RowSource + ?Sized>(
+        &mut self,
+        data: &R,
+        steps: u32,
+        batch_size: usize,
+    ) -> Result<TrainStats, TrainError> {
+        if data.rows() == 0 {
             return Err(TrainError::EmptyDataset);
         }
         let start = Instant::now();
@@ -362,7 +428,7 @@ impl Trainer {
         let (mut tail_sum, mut tail_n) = (0.0f64, 0u32);
         let (od, ad) = (self.meta.obs_dim, self.meta.act_dim);
         for step in 0..steps {
-            self.gather(obs, act, batch_size);
+            self.gather(data, batch_size);
             if self.meta.kind == PolicyKind::Diffusion {
                 let (xb, yb) = (std::mem::take(&mut self.xb), std::mem::take(&mut self.yb));
                 self.diffusion_rows(&xb, &yb, None);
@@ -433,17 +499,41 @@ impl Trainer {
         })
     }
 
-    /// Mean loss over prepared data (e.g. a validation split). For diffusion: of the
-    /// trained weights on fixed noise (acting uses their moving average).
+    /// Mean loss over prepared data in flat buffers (e.g. a validation split). For
+    /// diffusion: of the trained weights on fixed noise (acting uses their moving average).
     pub fn evaluate_loss(&mut self, obs: &[f32], act: &[f32]) -> Result<f32, TrainError> {
-        let (od, ad) = (self.meta.obs_dim, self.meta.act_dim);
-        let n = obs.len() / self.row_widths().0;
-        if n == 0 {
+        let flat = self.flat(obs, act);
+        self.evaluate_loss_on(&flat)
+    }
+
+    /// Mean loss over prepared rows, in batches of at most [`EVAL_BATCH`] rows, so the
+    /// memory it needs does not grow with the rows.
+    pub fn evaluate_loss_on<R: RowSource + ?Sized>(&mut self, data: &R) -> Result<f32, TrainError> {
+        let total = data.rows();
+        if total == 0 {
             return Err(TrainError::EmptyDataset);
         }
+        // The same noise every call, so diffusion validation losses are comparable.
+        let mut noise = ChaCha8Rng::seed_from_u64(0x5EED);
+        let mut sum = 0.0f64;
+        for (x, y) in data.runs(EVAL_BATCH) {
+            let n = x.len() / self.prepared_widths().0;
+            sum += self.batch_loss(x, y, n, &mut noise)? as f64 * n as f64;
+        }
+        Ok((sum / total as f64) as f32)
+    }
+
+    /// Mean loss over `n` prepared rows.
+    fn batch_loss(
+        &mut self,
+        obs: &[f32],
+        act: &[f32],
+        n: usize,
+        noise: &mut ChaCha8Rng,
+    ) -> Result<f32, TrainError> {
+        let (od, ad) = (self.meta.obs_dim, self.meta.act_dim);
         if self.meta.kind == PolicyKind::Diffusion {
-            // The same noise every call, so validation losses are comparable.
-            self.diffusion_rows(obs, act, Some(0x5EED));
+            self.diffusion_rows(obs, act, Some(noise));
         }
         match &mut self.backend {
             Backend::Native(mlp) => Ok(mlp.loss(obs, act, n)),
@@ -880,7 +970,11 @@ mod tests {
         let keys: Vec<(u32, u32)> = (0..60).map(|i| (0, i / 20)).collect();
         let (cond, chunks) = t.prepare_dataset(&obs, &act, &keys);
         let rows = cond.len() / 6;
-        t.diffusion_rows(&cond[..8 * 6], &chunks[..8 * 8], Some(3));
+        t.diffusion_rows(
+            &cond[..8 * 6],
+            &chunks[..8 * 8],
+            Some(&mut ChaCha8Rng::seed_from_u64(3)),
+        );
         assert!(rows >= 8);
         let Backend::Diffusion { net, .. } = &t.backend else {
             unreachable!()
