@@ -49,6 +49,113 @@ pub struct Figure {
 pub struct Settings {
     pub quick: bool,
     pub out: PathBuf,
+    /// The Python that runs `bench/python/peers.py` (a venv made by
+    /// `bench/python/setup.sh`, or its `bin/python`); `None`: peers are quoted.
+    pub python: Option<PathBuf>,
+    /// The peers' figures, measured once per bench run when first needed.
+    peers: std::cell::OnceCell<Option<PythonPeers>>,
+}
+
+impl Settings {
+    pub fn new(quick: bool, out: PathBuf, python: Option<PathBuf>) -> Self {
+        Self {
+            quick,
+            out,
+            python,
+            peers: std::cell::OnceCell::new(),
+        }
+    }
+
+    /// The Python peers' figures, measured in this bench run (once), if a Python was given
+    /// and the script ran.
+    fn peers(&self) -> Option<&PythonPeers> {
+        self.peers
+            .get_or_init(|| {
+                let python = self.python.as_ref()?;
+                match PythonPeers::measure(python, self.quick) {
+                    Ok(p) => Some(p),
+                    Err(e) => {
+                        eprintln!("python peers: {e:#}; their figures are quoted");
+                        None
+                    }
+                }
+            })
+            .as_ref()
+    }
+}
+
+/// What `bench/python/peers.py` measured: `key value` lines, `skip.KEY reason` for a peer
+/// that could not run, `version.PKG V` and `python V`.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct PythonPeers {
+    pub values: std::collections::BTreeMap<String, f64>,
+    pub skipped: std::collections::BTreeMap<String, String>,
+    pub versions: std::collections::BTreeMap<String, String>,
+}
+
+impl PythonPeers {
+    /// Runs the peers script with `python` (a venv folder or an interpreter).
+    fn measure(python: &Path, quick: bool) -> anyhow::Result<Self> {
+        let exe = if python.is_dir() {
+            python.join("bin").join("python")
+        } else {
+            python.to_owned()
+        };
+        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/peers.py");
+        anyhow::ensure!(
+            script.is_file(),
+            "{} is missing (the benchmarks run from a checkout)",
+            script.display()
+        );
+        eprintln!(
+            "python peers: running {} {}",
+            exe.display(),
+            script.display()
+        );
+        let mut cmd = Command::new(&exe);
+        cmd.arg(&script).stderr(Stdio::inherit());
+        if quick {
+            cmd.arg("--quick");
+        }
+        let out = cmd
+            .output()
+            .with_context(|| format!("cannot run {}", exe.display()))?;
+        anyhow::ensure!(out.status.success(), "peers.py failed ({})", out.status);
+        Ok(Self::parse(&String::from_utf8_lossy(&out.stdout)))
+    }
+
+    fn parse(text: &str) -> Self {
+        let mut p = Self::default();
+        for line in text.lines() {
+            let Some((key, value)) = line.trim().split_once(char::is_whitespace) else {
+                continue;
+            };
+            let value = value.trim();
+            if let Some(k) = key.strip_prefix("skip.") {
+                p.skipped.insert(k.to_owned(), value.to_owned());
+            } else if let Some(k) = key.strip_prefix("version.") {
+                p.versions.insert(k.to_owned(), value.to_owned());
+            } else if key == "python" {
+                p.versions.insert("python".into(), value.to_owned());
+            } else if let Ok(v) = value.parse::<f64>() {
+                p.values.insert(key.to_owned(), v);
+            }
+        }
+        p
+    }
+
+    fn get(&self, key: &str) -> Option<f64> {
+        self.values.get(key).copied().filter(|v| v.is_finite())
+    }
+
+    /// `torch 2.15.0, gymnasium 1.4.0, ...`
+    pub fn describe(&self) -> String {
+        self.versions
+            .iter()
+            .map(|(k, v)| format!("{k} {v}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
 }
 
 impl Settings {
@@ -393,26 +500,59 @@ fn train_rate(
     Ok(steps as f64 * batch as f64 / start.elapsed().as_secs_f64())
 }
 
-/// PyTorch's samples/s and batch-1 latency for the same net, if `torch` imports.
-fn torch_reference(settings: &Settings) -> Option<(f64, f64)> {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("torch_mlp.py");
-    let out = Command::new("python3")
-        .arg(&script)
-        .arg(if settings.quick { "--quick" } else { "--full" })
-        .env("OMP_NUM_THREADS", "1")
-        .stderr(Stdio::null())
-        .output()
-        .ok()?;
-    if !out.status.success() {
-        return None;
-    }
-    let text = String::from_utf8_lossy(&out.stdout);
-    let get = |key: &str| {
-        text.lines()
-            .find_map(|l| l.strip_prefix(key))
-            .and_then(|v| v.trim().parse::<f64>().ok())
+/// Floating-point operations one training sample costs in the native step's matrix
+/// products, for layer widths `dims`: the forward (2 in x out per layer), the weight
+/// gradients (the same again) and the input gradients of every layer but the first (which
+/// the step does not compute).
+fn train_flops_per_sample(dims: &[usize]) -> f64 {
+    let layers: Vec<f64> = dims.windows(2).map(|w| (w[0] * w[1]) as f64).collect();
+    let all: f64 = layers.iter().sum();
+    2.0 * all + 2.0 * all + 2.0 * (all - layers[0])
+}
+
+/// This core's f32 matrix-product rate: one 1024x256 by 256x256 product through the same
+/// gemm the trainer uses, repeated for `seconds`, in GFLOP/s.
+fn gemm_probe_gflops(seconds: f64) -> f64 {
+    let (m, k, n) = (1024usize, 256usize, 256usize);
+    let a: Vec<f32> = (0..m * k).map(|i| (i % 7) as f32 * 0.1).collect();
+    let b: Vec<f32> = (0..k * n).map(|i| (i % 5) as f32 * 0.1).collect();
+    let mut c = vec![0.0f32; m * n];
+    let mut run = || {
+        // SAFETY: row-major m x k, k x n and m x n buffers of exactly those sizes.
+        unsafe {
+            gemm::gemm(
+                m,
+                n,
+                k,
+                c.as_mut_ptr(),
+                1,
+                n as isize,
+                false,
+                a.as_ptr(),
+                1,
+                k as isize,
+                b.as_ptr(),
+                1,
+                n as isize,
+                1.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            )
+        }
     };
-    Some((get("samples_per_second")?, get("latency_us")?))
+    for _ in 0..5 {
+        run();
+    }
+    let start = Instant::now();
+    let mut calls = 0u64;
+    while start.elapsed().as_secs_f64() < seconds {
+        run();
+        calls += 1;
+    }
+    calls as f64 * 2.0 * (m * k * n) as f64 / start.elapsed().as_secs_f64() / 1e9
 }
 
 /// Spawns `imitate bench-peer` processes and waits for them.
@@ -443,18 +583,6 @@ fn peers(kind: &str, n: usize, extra: &[String]) -> anyhow::Result<Vec<std::proc
                 .context("cannot start a bench peer")
         })
         .collect()
-}
-
-/// Total actor steps/s of `n` actor processes running at once.
-fn scaling_rate(n: usize, seconds: f64) -> anyhow::Result<f64> {
-    let children = peers("actor", n, &["--seconds".into(), seconds.to_string()])?;
-    let mut total = 0.0;
-    for c in children {
-        let out = c.wait_with_output()?;
-        anyhow::ensure!(out.status.success(), "bench peer failed: {}", out.status);
-        total += String::from_utf8_lossy(&out.stdout).trim().parse::<f64>()?;
-    }
-    Ok(total)
 }
 
 /// p50 and p99 (microseconds) from publishing weights of a ~100k-parameter policy until
@@ -536,12 +664,8 @@ fn wait_reports(
 }
 
 /// The hidden `bench-peer` subcommand: one process of a multi-process benchmark.
-pub fn peer(kind: &str, index: u32, seconds: f64, namespace: Option<&str>) -> anyhow::Result<()> {
+pub fn peer(kind: &str, index: u32, namespace: Option<&str>) -> anyhow::Result<()> {
     match kind {
-        "actor" => {
-            println!("{}", actor_rate(seconds, 8, 0.0)?);
-            Ok(())
-        }
         "weights" => {
             let ns = Namespace::parse(namespace.context("--namespace is required")?)
                 .context("bad namespace")?;
@@ -568,50 +692,254 @@ pub fn peer(kind: &str, index: u32, seconds: f64, namespace: Option<&str>) -> an
                 }
             }
         }
+        "dataset" => {
+            // `index`: the rows to grow the dataset to, in thousands.
+            let report = dataset_growth(index as usize * 1000, 100_000)?;
+            println!("{}", serde_json::to_string(&report)?);
+            Ok(())
+        }
         other => anyhow::bail!("unknown bench peer `{other}`"),
     }
 }
 
-/// Runs `imitate run CONFIG` as the run `bench` in a fresh `out` folder; returns its
-/// rounds (read as the learner writes them) and the wall time of the whole command.
-fn run_and_read_log(config: &Path, out: &Path) -> anyhow::Result<(Vec<RoundRecord>, f64)> {
-    let _ = std::fs::remove_dir_all(out.join("bench"));
-    std::fs::create_dir_all(out)?;
-    let start = Instant::now();
-    let status = Command::new(std::env::current_exe()?)
-        .arg("run")
-        .arg(config)
-        .args(["--name", "bench", "--out"])
-        .arg(out)
-        .stdout(Stdio::null())
-        .status()?;
-    let seconds = start.elapsed().as_secs_f64();
-    anyhow::ensure!(
-        status.success(),
-        "the benchmark run of {} failed ({status})",
-        config.display()
-    );
-    let log = out.join("bench").join("log.csv");
-    let rounds = imitate_learner::log::read(&log)
-        .with_context(|| format!("cannot read {}", log.display()))?;
-    anyhow::ensure!(!rounds.is_empty(), "{} holds no round", log.display());
-    Ok((rounds, seconds))
+/// What growing a learner's dataset round by round costs, measured in its own process.
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
+struct DatasetGrowth {
+    /// `(rows stored after the round, seconds of learner work besides the gradient steps)`
+    /// per round: aggregating the round (split, normalise, append) and its validation loss.
+    overhead: Vec<(usize, f64)>,
+    /// Seconds of the round's 50 gradient steps, for scale.
+    train: Vec<f64>,
+    /// Bytes of prepared rows held at the end.
+    data_bytes: usize,
+    /// The model's parameter bytes (parameters, gradients, two Adam moments).
+    model_bytes: usize,
+    /// Peak resident memory of the process (VmHWM) and its resident memory before the
+    /// first round (the binary, its libraries, the model).
+    peak_rss: usize,
+    base_rss: usize,
 }
 
-/// Wall time of the default DAgger run until its evaluation first reaches success >= 0.9.
-fn e2e_wall(settings: &Settings) -> anyhow::Result<(f64, f64, f64)> {
+fn proc_status_kb(key: &str) -> usize {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find_map(|l| l.strip_prefix(key))
+                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        })
+        .unwrap_or(0)
+}
+
+/// Grows a reacher learner's dataset to `target` rows in rounds of `per_round` (episodes
+/// of 50 steps, 10% held out), as the learner does: per round, aggregate, validation loss
+/// and 50 Adam steps of batch 256 on the default 64x64 policy.
+fn dataset_growth(target: usize, per_round: usize) -> anyhow::Result<DatasetGrowth> {
+    use imitate_learner::{Dataset, RoundRows};
+    let mut meta = bench_meta(vec![64, 64]);
+    meta.obs_dim = imitate_envs::reacher::OBS_DIM;
+    let (od, ad) = (meta.obs_dim, meta.act_dim);
+    let params = meta.parameter_count();
+    let mut trainer = Trainer::new(meta, -0.5, 1e-3, 1)?;
+    let mut data = Dataset::new(&trainer, 0.1);
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let base_rss = proc_status_kb("VmRSS:") * 1024;
+    let (mut overhead, mut train) = (Vec::new(), Vec::new());
+    let mut round = 0u32;
+    while data.len() < target {
+        let mut rows = RoundRows::default();
+        let (mut obs, mut act) = (vec![0.0f32; od], vec![0.0f32; ad]);
+        for i in 0..per_round {
+            obs.iter_mut()
+                .for_each(|v| *v = rng.random_range(-1.0..1.0));
+            act.iter_mut()
+                .for_each(|v| *v = rng.random_range(-1.0..1.0));
+            rows.push((i / 50) as u32, (i % 50) as u32, &obs, &act);
+        }
+        let start = Instant::now();
+        if round == 0 {
+            trainer.set_normaliser(imitate_policy::Normaliser::fit(&rows.obs, od));
+        }
+        rows.sort();
+        data.append_round(round, &rows, &trainer);
+        drop(rows);
+        let sample =
+            imitate_policy::Strided::new(&data.validation, imitate_learner::VALIDATION_ROWS);
+        trainer.evaluate_loss_on(&sample)?;
+        overhead.push((data.len(), start.elapsed().as_secs_f64()));
+        let t = Instant::now();
+        trainer.train_on(&data.train, 50, 256)?;
+        train.push(t.elapsed().as_secs_f64());
+        round += 1;
+    }
+    Ok(DatasetGrowth {
+        overhead,
+        train,
+        data_bytes: data.bytes(),
+        model_bytes: params * 4 * 4,
+        peak_rss: proc_status_kb("VmHWM:") * 1024,
+        base_rss,
+    })
+}
+
+/// Runs the dataset growth peer to `rows` rows in a process of its own.
+fn dataset_growth_in_process_of_its_own(rows: usize) -> anyhow::Result<DatasetGrowth> {
+    let out = Command::new(std::env::current_exe()?)
+        .args(["bench-peer", "dataset", "--index"])
+        .arg((rows / 1000).to_string())
+        .stderr(Stdio::inherit())
+        .output()?;
+    anyhow::ensure!(out.status.success(), "dataset peer failed: {}", out.status);
+    Ok(serde_json::from_slice(&out.stdout)?)
+}
+
+/// The default DAgger run timed from outside: `(seconds from starting the command until
+/// the round whose evaluation first reached success >= 0.9 was reported, the learner's own
+/// clock at that round, the whole command, the final success)`.
+fn e2e_wall(settings: &Settings) -> anyhow::Result<(f64, f64, f64, f64)> {
     let out = settings.out.join("e2e-runs");
     std::fs::create_dir_all(&out)?;
     // The shipped default, embedded so the benchmark runs from any folder.
     let config = out.join("reacher-dagger.toml");
     std::fs::write(&config, include_str!("../../configs/reacher-dagger.toml"))?;
-    let (rounds, total) = run_and_read_log(&config, &out)?;
-    let to_threshold = rounds
-        .iter()
-        .find(|r| r.eval.success_rate >= 0.9)
-        .map_or(f64::NAN, |r| r.wall_seconds);
+    let (rounds, total, _) = run_and_watch(&config, &out)?;
+    let first = rounds.iter().find(|r| r.eval.success_rate >= 0.9);
+    let outside = first.map_or(f64::NAN, |r| r.arrived);
     let last = rounds.last().map_or(0.0, |r| r.eval.success_rate);
-    Ok((to_threshold, total, last))
+    Ok((
+        outside,
+        first.map_or(f64::NAN, |r| r.wall_seconds),
+        total,
+        last,
+    ))
+}
+
+/// A round as a watched run reported it: its log.csv record, and when (seconds since the
+/// command started) the launcher printed it.
+struct Watched {
+    record: RoundRecord,
+    arrived: f64,
+}
+
+impl std::ops::Deref for Watched {
+    type Target = RoundRecord;
+    fn deref(&self) -> &RoundRecord {
+        &self.record
+    }
+}
+
+/// Runs `imitate run CONFIG` as the run `bench` in a fresh `out` folder, reading its
+/// output as it comes: each round with the moment it was reported, the whole command's
+/// wall time, and the CPU seconds of each role process (sampled every 20 ms from /proc).
+fn run_and_watch(
+    config: &Path,
+    out: &Path,
+) -> anyhow::Result<(Vec<Watched>, f64, std::collections::BTreeMap<String, f64>)> {
+    use std::io::BufRead;
+    let _ = std::fs::remove_dir_all(out.join("bench"));
+    std::fs::create_dir_all(out)?;
+    let start = Instant::now();
+    let mut child = Command::new(std::env::current_exe()?)
+        .arg("run")
+        .arg(config)
+        .args(["--name", "bench", "--out"])
+        .arg(out)
+        .stdout(Stdio::piped())
+        .spawn()?;
+    let pid = child.id();
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let sampler = {
+        let stop = stop.clone();
+        std::thread::spawn(move || {
+            let mut cpu = std::collections::BTreeMap::new();
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                for (role, seconds) in role_cpu(pid) {
+                    cpu.insert(role, seconds);
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            cpu
+        })
+    };
+    let log = out.join("bench").join("log.csv");
+    let mut arrivals = Vec::new();
+    let stdout = child.stdout.take().context("no stdout")?;
+    for line in std::io::BufReader::new(stdout).lines() {
+        if line?.starts_with("round ") {
+            arrivals.push(start.elapsed().as_secs_f64());
+        }
+    }
+    let status = child.wait()?;
+    let seconds = start.elapsed().as_secs_f64();
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let cpu = sampler.join().unwrap_or_default();
+    anyhow::ensure!(
+        status.success(),
+        "the benchmark run of {} failed ({status})",
+        config.display()
+    );
+    let records = imitate_learner::log::read(&log)
+        .with_context(|| format!("cannot read {}", log.display()))?;
+    anyhow::ensure!(!records.is_empty(), "{} holds no round", log.display());
+    anyhow::ensure!(
+        records.len() == arrivals.len(),
+        "{} rounds logged, {} reported",
+        records.len(),
+        arrivals.len()
+    );
+    let rounds = records
+        .into_iter()
+        .zip(arrivals)
+        .map(|(record, arrived)| Watched { record, arrived })
+        .collect();
+    Ok((rounds, seconds, cpu))
+}
+
+/// CPU seconds (user + system) of each child process of `parent`, named by its role
+/// (`learner`, `expert`, `actor-1`, ...), from /proc.
+fn role_cpu(parent: u32) -> Vec<(String, f64)> {
+    let tick = 100.0; // USER_HZ on Linux
+    let mut out = Vec::new();
+    let Ok(dir) = std::fs::read_dir("/proc") else {
+        return out;
+    };
+    for e in dir.flatten() {
+        let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<u32>().ok()) else {
+            continue;
+        };
+        let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+            continue;
+        };
+        // Fields after the command name, which is in parentheses and may hold spaces.
+        let Some(rest) = stat.rsplit_once(')').map(|(_, r)| r) else {
+            continue;
+        };
+        let f: Vec<&str> = rest.split_whitespace().collect();
+        if f.len() < 13 || f[1].parse::<u32>().ok() != Some(parent) {
+            continue;
+        }
+        let ticks: f64 = f[11].parse::<f64>().unwrap_or(0.0) + f[12].parse::<f64>().unwrap_or(0.0);
+        let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+        let args: Vec<String> = cmdline
+            .split(|b| *b == 0)
+            .map(|a| String::from_utf8_lossy(a).into_owned())
+            .collect();
+        let role = match args.get(1).map(String::as_str) {
+            Some("actor") => {
+                let index = args
+                    .iter()
+                    .position(|a| a == "--index")
+                    .and_then(|i| args.get(i + 1))
+                    .cloned()
+                    .unwrap_or_default();
+                format!("actor-{index}")
+            }
+            Some(r) => r.to_owned(),
+            None => continue,
+        };
+        out.push((role, ticks / tick));
+    }
+    out
 }
 
 impl Figure {
@@ -693,14 +1021,22 @@ fn env_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()
     let (r, secs) = (settings.repeats(), settings.seconds());
     let env = repeat(r, || env_rate("reacher", secs))?;
     eprintln!("env: {env:.0} steps/s");
+    let peers = settings.peers();
+    let reacher = Figure::new(
+        "env",
+        "reacher env steps/s, one core, random actions",
+        "steps/s",
+        env,
+    );
     figs.push(
-        Figure::new(
-            "env",
-            "reacher env steps/s, one core, random actions",
-            "steps/s",
-            env,
-        )
-        .quoted(32_000.0, "Gymnasium Reacher-v5 on MuJoCo, Python loop"),
+        match peers.and_then(|p| p.get("gym.reacher_v5.steps_per_s")) {
+            Some(gym) => reacher.against(
+                gym,
+                "Gymnasium Reacher-v5 on MuJoCo, Python loop, measured now",
+                env / gym,
+            ),
+            None => reacher.quoted(32_000.0, "Gymnasium Reacher-v5 on MuJoCo, Python loop"),
+        },
     );
     for id in [
         "pointmaze-umaze",
@@ -709,12 +1045,23 @@ fn env_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()
         "pusher",
     ] {
         let rate = repeat(r, || env_rate(id, secs))?;
-        figs.push(Figure::new(
+        let fig = Figure::new(
             "env",
             format!("{id} env steps/s, one core, random actions"),
             "steps/s",
             rate,
-        ));
+        );
+        let gym = (id == "pointmaze-umaze")
+            .then(|| peers.and_then(|p| p.get("gym.pointmaze_umaze.steps_per_s")))
+            .flatten();
+        figs.push(match gym {
+            Some(g) => fig.against(
+                g,
+                "Gymnasium-Robotics PointMaze_UMaze-v3 on MuJoCo, Python loop, measured now",
+                rate / g,
+            ),
+            None => fig,
+        });
     }
     let actor = repeat(r, || actor_rate(secs, 8, 0.0))?;
     eprintln!("actor: {actor:.0} steps/s");
@@ -730,15 +1077,18 @@ fn env_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()
     );
     let calls = if settings.quick { 2000 } else { 20_000 };
     let lat = repeat(r, || inference_latency_us(calls, vec![256, 256]))?;
+    let fig = Figure::new(
+        "env",
+        "policy inference latency, batch 1, 11-256-256-2",
+        "us",
+        lat,
+    );
     figs.push(
-        Figure::new(
-            "env",
-            "policy inference latency, batch 1, 11-256-256-2",
-            "us",
-            lat,
-        )
-        .quoted(31.0, "PyTorch, one thread")
-        .goal("<= 10 us", lat <= 10.0),
+        match peers.and_then(|p| p.get("torch.infer.b1_us")) {
+            Some(t) => fig.against(t, "PyTorch, one thread, no_grad, measured now", t / lat),
+            None => fig.quoted(26.4, "PyTorch 2.15, one thread, no_grad"),
+        }
+        .goal("<= 4 us", lat <= 4.0),
     );
     let batch = repeat(r, || {
         batch_latency_of(
@@ -770,40 +1120,60 @@ fn learner_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Resul
         learner_rate(secs * 2.0, imitate_policy::TrainBackend::Candle)
     })?;
     eprintln!("learner: {ours:.0} samples/s");
-    let torch = torch_reference(settings);
-    let bc = Figure::new(
-        "learner",
-        "BC samples/s, 11-256-256-2 tanh, batch 256, one thread",
-        "samples/s",
-        ours,
-    );
-    figs.push(match torch {
-        Some((sps, _)) => bc
-            .against(
-                sps,
-                "PyTorch measured now, same net, one thread",
-                ours / sps,
-            )
-            .goal(">= 1.1x PyTorch", ours >= 1.1 * sps),
-        None => bc.quoted(117_000.0, "PyTorch 2.15; torch not importable here"),
-    });
-    for (threads, batch) in [(2, 256), (1, 1024), (2, 1024)] {
-        let rate = repeat(r, || {
-            learner_rate_of(
-                bench_meta(vec![256, 256]),
-                secs * 2.0,
-                imitate_policy::TrainBackend::Native,
-                threads,
-                batch,
-            )
-        })?;
+    let peers = settings.peers();
+    let probe = gemm_probe_gflops(if settings.quick { 0.3 } else { 1.0 });
+    for (threads, batch) in [(1, 256), (2, 256), (1, 1024), (2, 1024)] {
+        let rate = if (threads, batch) == (1, 256) {
+            ours
+        } else {
+            repeat(r, || {
+                learner_rate_of(
+                    bench_meta(vec![256, 256]),
+                    secs * 2.0,
+                    imitate_policy::TrainBackend::Native,
+                    threads,
+                    batch,
+                )
+            })?
+        };
         eprintln!("learner: {rate:.0} samples/s at {threads} thread(s), batch {batch}");
-        figs.push(Figure::new(
+        let fig = Figure::new(
             "learner",
-            format!("BC samples/s, same net, batch {batch}, {threads} thread(s)"),
+            format!("BC samples/s, 11-256-256-2 tanh, batch {batch}, {threads} thread(s)"),
             "samples/s",
             rate,
-        ));
+        );
+        figs.push(
+            match peers.and_then(|p| p.get(&format!("torch.train.t{threads}.b{batch}"))) {
+                Some(t) => fig
+                    .against(t, "PyTorch, same net and settings, measured now", rate / t)
+                    .goal(">= 1.1x PyTorch", rate >= 1.1 * t),
+                None => match (threads, batch) {
+                    (1, 256) => fig.quoted(127_000.0, "PyTorch 2.15, one thread"),
+                    (2, 256) => fig.quoted(152_000.0, "PyTorch 2.15, two threads"),
+                    (1, 1024) => fig.quoted(190_000.0, "PyTorch 2.15, one thread"),
+                    _ => fig.quoted(284_000.0, "PyTorch 2.15, two threads"),
+                },
+            },
+        );
+        if threads == 1 {
+            let gflops = rate * train_flops_per_sample(&[11, 256, 256, 2]) / 1e9;
+            figs.push(
+                Figure::new(
+                    "learner",
+                    format!(
+                        "  arithmetic of that step (matrix products it computes), batch {batch}"
+                    ),
+                    "GFLOP/s",
+                    gflops,
+                )
+                .against(
+                    probe,
+                    "one gemm 1024x256x256 on this core, measured now",
+                    gflops / probe,
+                ),
+            );
+        }
     }
     let ar = repeat(r, || {
         learner_rate_of(
@@ -864,19 +1234,6 @@ fn learner_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Resul
         )
         .against(ours, "native backend above", candle / ours),
     );
-    if let Some((_, tl)) = torch {
-        let lat = inference_latency_us(5000, vec![256, 256])?;
-        figs.push(
-            Figure::new(
-                "learner",
-                "inference latency beside PyTorch, batch 1",
-                "us",
-                lat,
-            )
-            .against(tl, "PyTorch measured now", tl / lat)
-            .goal("<= 10 us", lat <= 10.0),
-        );
-    }
     Ok(())
 }
 
@@ -946,66 +1303,179 @@ fn weights_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Resul
     Ok(())
 }
 
-/// Actor env steps/s with N = 1, 2, 4 processes.
+/// Collect-phase rows/s of a real `imitate run` (reacher DAgger, the real expert and
+/// learner, rounds of `episodes` episodes) with `actors` actors: the median over its
+/// DAgger rounds of rows stored in the round / the round's collect time (log.csv), and the
+/// CPU seconds each role process used (sampled from /proc while it ran).
+fn run_scaling(
+    settings: &Settings,
+    actors: usize,
+    episodes: u32,
+    rounds: u32,
+) -> anyhow::Result<(f64, std::collections::BTreeMap<String, f64>)> {
+    let cfg = format!(
+        "[run]\nname = \"bench-scaling\"\nactors = {actors}\n[env]\nid = \"reacher\"\n\
+         [algorithm]\nkind = \"dagger\"\nrounds = {rounds}\nexpert_episodes = 200\n\
+         episodes_per_round = {episodes}\n[train]\nsteps_per_round = 50\n[eval]\nepisodes = 10\n"
+    );
+    let dir = settings.out.join(format!("scaling-{actors}"));
+    std::fs::create_dir_all(&dir)?;
+    let path = dir.join("bench-scaling.toml");
+    std::fs::write(&path, cfg)?;
+    let (records, _, cpu) = run_and_watch(&path, &dir)?;
+    let mut rates: Vec<f64> = records
+        .windows(2)
+        .map(|w| (w[1].samples - w[0].samples) as f64 / w[1].collect_seconds.max(1e-9))
+        .collect();
+    anyhow::ensure!(!rates.is_empty(), "the scaling run logged no DAgger round");
+    rates.sort_by(f64::total_cmp);
+    Ok((rates[rates.len() / 2], cpu))
+}
+
+/// Actor scaling through the real system: N = 1, 2, 4, 8 actors in real runs.
 fn scaling_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
-    let r = settings.repeats();
-    let s = if settings.quick { 0.5 } else { 2.0 };
-    let one = repeat(r.min(3), || scaling_rate(1, s))?;
-    let two = repeat(r.min(3), || scaling_rate(2, s))?;
-    let four = repeat(r.min(3), || scaling_rate(4, s))?;
-    figs.push(Figure::new(
-        "scaling",
-        "actor env steps/s, N = 1 process (its own namespace: no expert, no learner)",
-        "steps/s",
-        one,
-    ));
-    figs.push(
-        Figure::new(
+    let (episodes, rounds) = if settings.quick { (400, 2) } else { (3000, 6) };
+    let mut rates = Vec::new();
+    for n in [1usize, 2, 4, 8] {
+        let (rate, cpu) = run_scaling(settings, n, episodes, rounds)?;
+        let roles: Vec<String> = cpu.iter().map(|(k, v)| format!("{k} {v:.2}")).collect();
+        eprintln!(
+            "scaling: N = {n}: {rate:.0} rows/s; CPU seconds per role: {}",
+            roles.join(", ")
+        );
+        rates.push((n, rate, roles));
+    }
+    let one = rates[0].1;
+    let two = rates[1].1;
+    for (n, rate, roles) in &rates {
+        let fig = Figure::new(
             "scaling",
-            "actor env steps/s, N = 2 processes side by side (each its own namespace: no expert, no learner)",
-            "steps/s",
-            two,
-        )
-        .against(one, "N = 1", two / one)
-        .goal(">= 1.8x N = 1", two >= 1.8 * one),
-    );
-    figs.push(
-        Figure::new(
-            "scaling",
-            "actor env steps/s, N = 4 processes side by side (each its own namespace: no expert, no learner)",
-            "steps/s",
-            four,
-        )
-        .against(two, "N = 2", four / two)
-        .goal("no collapse (>= 0.9x N = 2)", four >= 0.9 * two),
-    );
+            format!(
+                "real run, N = {n} actor(s): collect rows/s (reacher DAgger, {episodes} episodes a round, real expert and learner; median round)"
+            ),
+            "rows/s",
+            *rate,
+        );
+        figs.push(match n {
+            1 => fig,
+            2 => fig
+                .against(one, "N = 1, same run settings", rate / one)
+                .goal(">= 1.8x N = 1", *rate >= 1.8 * one),
+            _ => fig
+                .against(two, "N = 2", rate / two)
+                .goal("no worse than N = 2 (>= 0.95x)", *rate >= 0.95 * two),
+        });
+        if *n == 2 {
+            figs.push(Figure::new(
+                "scaling",
+                format!("  CPU seconds per role at N = 2: {}", roles.join(", ")),
+                "",
+                f64::NAN,
+            ));
+        }
+    }
     Ok(())
 }
 
-/// Wall time of the default DAgger run.
+/// The default DAgger run timed from outside, and what the learner's dataset costs as
+/// it grows.
 fn e2e_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
-    let (to_090, total, last) = e2e_wall(settings)?;
+    let mut runs = Vec::new();
+    for _ in 0..if settings.quick { 1 } else { 3 } {
+        runs.push(e2e_wall(settings)?);
+    }
+    let med = |f: fn(&(f64, f64, f64, f64)) -> f64| median(runs.iter().map(f).collect());
+    let (outside, learner, total) = (med(|r| r.0), med(|r| r.1), med(|r| r.2));
+    let last = runs.last().map_or(f64::NAN, |r| r.3);
     figs.push(
         Figure::new(
             "e2e",
             format!(
-                "reacher-dagger learner time to success >= 0.9 (final {last:.2}; the learner's clock: process start and launcher excluded)"
+                "reacher-dagger: `imitate run` started -> success >= 0.9 at 0.02 reported (from outside; final {last:.2})"
             ),
             "s",
-            to_090,
+            outside,
         )
         .quoted(
             16.0,
             "Python imitation library DAgger on MuJoCo: 16 s for 0.73",
         )
-        .goal("<= 5 s on 2 cores", to_090 <= 5.0),
+        .goal("<= 1 s", outside <= 1.0),
     );
     figs.push(Figure::new(
         "e2e",
-        "reacher-dagger whole run, launcher included",
+        "  the same, the learner's own clock",
         "s",
-        total,
+        learner,
     ));
+    figs.push(
+        Figure::new(
+            "e2e",
+            "reacher-dagger whole `imitate run` command (launcher, processes, teardown)",
+            "s",
+            total,
+        )
+        .goal("<= 1 s", total <= 1.0),
+    );
+    let target = if settings.quick { 1_000_000 } else { 6_000_000 };
+    let g = dataset_growth_in_process_of_its_own(target)?;
+    let at = |rows: usize| -> f64 {
+        // The median of the rounds nearest `rows` (within 3 of it), so one slow round
+        // does not decide the figure.
+        let i = g
+            .overhead
+            .iter()
+            .position(|&(n, _)| n >= rows)
+            .unwrap_or(g.overhead.len() - 1);
+        let lo = i.saturating_sub(1);
+        let hi = (i + 2).min(g.overhead.len());
+        median(g.overhead[lo..hi].iter().map(|&(_, s)| s).collect())
+    };
+    let small = at(100_000);
+    for rows in [100_000, 1_000_000, 6_000_000] {
+        if rows > target {
+            continue;
+        }
+        let o = at(rows);
+        let fig = Figure::new(
+            "learner",
+            format!(
+                "learner round overhead besides gradient steps at {}M rows stored (aggregate 100k new rows + validation; in a process of its own)",
+                rows as f64 / 1e6
+            ),
+            "ms",
+            o * 1e3,
+        );
+        figs.push(if rows == 100_000 {
+            fig
+        } else {
+            fig.against(small * 1e3, "at 0.1M rows", o / small)
+                .goal("<= 2x the overhead at 0.1M", o <= 2.0 * small)
+        });
+    }
+    let limit = 1.5 * g.data_bytes as f64 + g.model_bytes as f64 + g.base_rss as f64;
+    figs.push(
+        Figure::new(
+            "learner",
+            format!(
+                "learner peak RSS with {:.1}M rows ({} MB of prepared rows, {} MB at start)",
+                g.overhead.last().map_or(0.0, |o| o.0 as f64 / 1e6),
+                g.data_bytes >> 20,
+                g.base_rss >> 20
+            ),
+            "MB",
+            g.peak_rss as f64 / 1e6,
+        )
+        .against(
+            (g.data_bytes as f64) / 1e6,
+            "the prepared rows' bytes",
+            g.peak_rss as f64 / g.data_bytes as f64,
+        )
+        .goal(
+            "<= 1.5x the data + the model (+ the process at start)",
+            (g.peak_rss as f64) <= limit,
+        ),
+    );
     Ok(())
 }
 
@@ -1021,7 +1491,7 @@ fn wire_rows(settings: &Settings) -> anyhow::Result<(f64, f64)> {
     std::fs::create_dir_all(&dir)?;
     let path = dir.join("bench-wire.toml");
     std::fs::write(&path, cfg)?;
-    let (rounds, _) = run_and_read_log(&path, &dir)?;
+    let (rounds, _, _) = run_and_watch(&path, &dir)?;
     let (rows, secs) = (rounds[0].rows.stored as f64, rounds[0].collect_seconds);
     let one = repeat(settings.repeats(), || {
         actor_rate(settings.seconds(), 8, 1.0)
@@ -1103,8 +1573,7 @@ pub fn print(figs: &[Figure]) {
 /// `bench.md` under `out` and, with `markdown`, the table with the machine's load there.
 pub fn run_and_report(
     which: &str,
-    quick: bool,
-    out: PathBuf,
+    settings: Settings,
     markdown: Option<PathBuf>,
 ) -> anyhow::Result<()> {
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
@@ -1114,20 +1583,43 @@ pub fn run_and_report(
         unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
     }
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
-    let figs = run(
-        which,
-        &Settings {
-            quick,
-            out: out.clone(),
-        },
-    )?;
+    let figs = run(which, &settings)?;
+    let out = &settings.out;
     print(&figs);
-    println!("\nwritten: {0}/bench.json, {0}/bench.md", out.display());
+    let peers = match settings.peers.get() {
+        Some(Some(p)) => format!(
+            "Python peers measured in this run: {}.{}",
+            p.describe(),
+            if p.skipped.is_empty() {
+                String::new()
+            } else {
+                format!(
+                    " Skipped: {}.",
+                    p.skipped
+                        .iter()
+                        .map(|(k, v)| format!("{k} ({v})"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )
+            }
+        ),
+        _ => "No Python peers in this run: their figures are quoted (no ratio, no verdict); \
+              `bench/python/setup.sh VENV` then `--python VENV` measures them."
+            .into(),
+    };
+    println!("\n{peers}");
+    println!("written: {0}/bench.json, {0}/bench.md", out.display());
     if let Some(path) = markdown {
         let text = format!(
-            "# Benchmarks\n\nGenerated by `imitate bench {which}{}` on {} cores; load average before the run: {}.\n\n{}",
-            if quick { " --quick" } else { "" },
+            "# Benchmarks\n\nGenerated by `imitate bench {which}{}{}` on {} cores ({}); load average before the run: {}.\n{peers}\n\n{}",
+            if settings.quick { " --quick" } else { "" },
+            if settings.python.is_some() {
+                " --python VENV"
+            } else {
+                ""
+            },
             std::thread::available_parallelism().map_or(0, |n| n.get()),
+            cpu_model(),
             load.split_whitespace()
                 .take(3)
                 .collect::<Vec<_>>()
@@ -1138,4 +1630,16 @@ pub fn run_and_report(
         println!("written: {}", path.display());
     }
     Ok(())
+}
+
+/// The CPU's model name, as /proc/cpuinfo gives it.
+fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find_map(|l| l.strip_prefix("model name"))
+                .map(|v| v.trim_start_matches([' ', '\t', ':']).trim().to_owned())
+        })
+        .unwrap_or_else(|| "unknown CPU".into())
 }

@@ -296,7 +296,9 @@ pub struct TrainSection {
     pub batch_size: usize,
     /// Adam learning rate.
     pub lr: f64,
-    /// Fraction of episodes held out to report a validation loss (0 disables it).
+    /// Fraction of episodes held out to report a validation loss (0 disables it). The loss
+    /// is computed on at most 65536 of their rows, an even stride through them, so a
+    /// round's cost does not grow with the dataset.
     pub validation_fraction: f32,
     /// `native` (hand-written forward/backward over gemm: fastest for MLPs) or `candle`
     /// (candle autograd; the reference implementation).

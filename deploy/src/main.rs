@@ -166,6 +166,11 @@ enum Command {
         /// (e.g. BENCHMARKS.md).
         #[arg(long)]
         markdown: Option<PathBuf>,
+        /// Measure the Python peers (PyTorch, Gymnasium) in this run with this Python: a
+        /// venv made by `bench/python/setup.sh VENV`, or an interpreter. Without it, peer
+        /// figures are quoted, with no ratio and no verdict.
+        #[arg(long, value_name = "VENV_OR_PYTHON")]
+        python: Option<PathBuf>,
     },
     /// One process of a multi-process benchmark (started by `bench`).
     #[command(hide = true)]
@@ -173,8 +178,6 @@ enum Command {
         kind: String,
         #[arg(long, default_value_t = 0)]
         index: u32,
-        #[arg(long, default_value_t = 1.0)]
-        seconds: f64,
         #[arg(long)]
         namespace: Option<String>,
     },
@@ -263,14 +266,18 @@ fn main() -> ExitCode {
             quick,
             out,
             markdown,
-        } => imitate_bench::run_and_report(&which, quick, out, markdown).map(|_| ExitCode::SUCCESS),
+            python,
+        } => imitate_bench::run_and_report(
+            &which,
+            imitate_bench::Settings::new(quick, out, python),
+            markdown,
+        )
+        .map(|_| ExitCode::SUCCESS),
         Command::BenchPeer {
             kind,
             index,
-            seconds,
             namespace,
-        } => imitate_bench::peer(&kind, index, seconds, namespace.as_deref())
-            .map(|_| ExitCode::SUCCESS),
+        } => imitate_bench::peer(&kind, index, namespace.as_deref()).map(|_| ExitCode::SUCCESS),
         Command::Learner { run, resume } => roles::learner(&run, resume),
         Command::Expert { run } => roles::expert(&run),
         Command::Actor { run, index } => roles::actor(&run, index),

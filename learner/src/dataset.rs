@@ -157,23 +157,29 @@ impl Dataset {
             return;
         }
         let (od, ad) = (rows.obs.len() / n, rows.actions.len() / n);
-        let mut parts = [RoundRows::default(), RoundRows::default()];
-        for (i, &(episode, step)) in rows.keys.iter().enumerate() {
-            let part = &mut parts[held_out(round, episode, self.validation_fraction) as usize];
-            part.push(
-                episode,
-                step,
-                &rows.obs[i * od..(i + 1) * od],
-                &rows.actions[i * ad..(i + 1) * ad],
-            );
-        }
-        for (part, store) in parts.iter().zip([&mut self.train, &mut self.validation]) {
-            if part.is_empty() {
-                continue;
+        // Episode by episode, so nothing of the round is copied whole: an episode's rows
+        // are prepared (and, for diffusion, stacked) on their own, as they would be among
+        // all the others.
+        let mut start = 0;
+        while start < n {
+            let episode = rows.keys[start].0;
+            let mut end = start + 1;
+            while end < n && rows.keys[end].0 == episode {
+                end += 1;
             }
-            let keys: Vec<(u32, u32)> = part.keys.iter().map(|&(e, _)| (round, e)).collect();
-            let (x, y) = trainer.prepare_dataset(&part.obs, &part.actions, &keys);
+            let keys = vec![(round, episode); end - start];
+            let (x, y) = trainer.prepare_dataset(
+                &rows.obs[start * od..end * od],
+                &rows.actions[start * ad..end * ad],
+                &keys,
+            );
+            let store = if held_out(round, episode, self.validation_fraction) {
+                &mut self.validation
+            } else {
+                &mut self.train
+            };
             store.extend(&x, &y);
+            start = end;
         }
         self.stored += n;
     }

@@ -26,5 +26,5 @@ pub use dataset::{Dataset, RoundRows, RowAccounting};
 pub use inputs::{check_inputs, policy_meta};
 pub use log::{RoundRecord, RunLog};
 pub use resume::ResumePoint;
-pub use role::{LearnerError, Progress, RunSummary};
+pub use role::{LearnerError, Progress, RunSummary, VALIDATION_ROWS};
 pub use run_files::RunFiles;

@@ -27,6 +27,11 @@ use imitate_protocol::{Receiver, Role, Sender, Service, StopCause, WaitOutcome, 
 use tracing::{info, warn};
 
 use crate::dataset::{Dataset, RoundRows, RowAccounting};
+use imitate_policy::Strided;
+
+/// Held-out rows a round's validation loss is computed on, at most (an even stride
+/// through all of them).
+pub const VALIDATION_ROWS: usize = 1 << 16;
 use crate::inputs::policy_meta;
 use crate::log::RoundRecord;
 use crate::resume::{ResumePoint, refuse_finished_rounds};
@@ -708,7 +713,10 @@ impl<'a, 'p, S: Service> Dagger<'a, 'p, S> {
         let validation_loss = if self.data.validation.is_empty() {
             f32::NAN
         } else {
-            self.trainer.evaluate_loss_on(&self.data.validation)?
+            // A bounded, even sample of the held-out rows: the round's cost must not grow
+            // with everything stored.
+            let sample = Strided::new(&self.data.validation, VALIDATION_ROWS);
+            self.trainer.evaluate_loss_on(&sample)?
         };
         Ok(Training {
             loss,

@@ -283,6 +283,8 @@ impl Policy {
                 *d = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
             }
         }
+        drop(targets);
+        self.weights_changed();
         self.meta = meta;
         Ok(())
     }

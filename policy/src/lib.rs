@@ -22,7 +22,7 @@ mod train;
 pub use checkpoint::CheckpointError;
 pub use meta::{ActionScale, DiffusionMeta, FORMAT_VERSION, Normaliser, PolicyMeta};
 pub use mlp::{ActMode, Policy};
-pub use rows::{Flat, RowSource, Rows};
+pub use rows::{Flat, RowSource, Rows, Strided};
 pub use train::{EVAL_BATCH, TrainBackend, TrainError, TrainStats, Trainer};
 
 #[cfg(test)]

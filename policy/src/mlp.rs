@@ -45,6 +45,108 @@ impl Dense {
     }
 }
 
+impl Dense {
+    /// The same as [`Dense::forward`] with the weights also given transposed (`[in, out]`,
+    /// see [`Transposed`]): on AVX-512, for a layer of at least 16 outputs, each row is a
+    /// sum of scaled weight rows with the outputs in registers, which needs no horizontal
+    /// sums (a narrow layer is a few dot products, which the other kernel does better).
+    fn forward_t(&self, wt: &[f32], x: &[f32], n: usize, out: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if self.outputs >= 16
+            && wt.len() == self.weight.len()
+            && std::arch::is_x86_feature_detected!("avx512f")
+        {
+            for r in 0..n {
+                let xr = &x[r * self.inputs..(r + 1) * self.inputs];
+                let or = &mut out[r * self.outputs..(r + 1) * self.outputs];
+                // SAFETY: the CPU has AVX-512F (checked above); `wt` holds inputs x outputs.
+                unsafe { matvec_t_avx512(wt, &self.bias, xr, or) };
+            }
+            return;
+        }
+        let _ = wt;
+        self.forward(x, n, out)
+    }
+}
+
+/// `out = bias + x W` for weights transposed to `[in, out]`: outputs in blocks of 256 (16
+/// accumulators of 16 lanes, the tail masked), one broadcast input at a time.
+///
+/// # Safety
+/// The CPU must have AVX-512F; `wt.len() == x.len() * out.len()`, `bias.len() == out.len()`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn matvec_t_avx512(wt: &[f32], bias: &[f32], x: &[f32], out: &mut [f32]) {
+    use std::arch::x86_64::*;
+    const ACC: usize = 16;
+    let (inputs, outputs) = (x.len(), out.len());
+    assert!(wt.len() == inputs * outputs && bias.len() == outputs);
+    let lanes = |start: usize| -> __mmask16 {
+        let left = outputs.saturating_sub(start).min(16);
+        if left == 16 {
+            0xFFFF
+        } else {
+            ((1u32 << left) - 1) as __mmask16
+        }
+    };
+    let mut block = 0;
+    while block < outputs {
+        let mut masks = [0 as __mmask16; ACC];
+        let mut acc = [_mm512_setzero_ps(); ACC];
+        // SAFETY (all loads and stores): a lane is read or written only where its mask is
+        // set, i.e. at an output index below `outputs`, and input rows are below `inputs`.
+        for j in 0..ACC {
+            masks[j] = lanes(block + 16 * j);
+            acc[j] = unsafe { _mm512_maskz_loadu_ps(masks[j], bias.as_ptr().add(block + 16 * j)) };
+        }
+        for (i, &xi) in x.iter().enumerate() {
+            let xv = _mm512_set1_ps(xi);
+            let row = unsafe { wt.as_ptr().add(i * outputs + block) };
+            for j in 0..ACC {
+                if masks[j] != 0 {
+                    let w = unsafe { _mm512_maskz_loadu_ps(masks[j], row.add(16 * j)) };
+                    acc[j] = _mm512_fmadd_ps(w, xv, acc[j]);
+                }
+            }
+        }
+        for j in 0..ACC {
+            if masks[j] != 0 {
+                unsafe {
+                    _mm512_mask_storeu_ps(out.as_mut_ptr().add(block + 16 * j), masks[j], acc[j])
+                };
+            }
+        }
+        block += 16 * ACC;
+    }
+}
+
+/// Each layer's weights transposed to `[in, out]`, built on first use after the weights
+/// change (an actor's update in place only marks them stale, so a weight broadcast does
+/// not pay for it).
+#[derive(Debug, Clone, Default)]
+struct Transposed {
+    fresh: bool,
+    layers: Vec<Vec<f32>>,
+}
+
+impl Transposed {
+    fn of<'a>(&'a mut self, layers: &[Dense]) -> &'a [Vec<f32>] {
+        if !self.fresh {
+            self.layers.resize(layers.len(), Vec::new());
+            for (t, l) in self.layers.iter_mut().zip(layers) {
+                t.resize(l.weight.len(), 0.0);
+                for (o, row) in l.weight.chunks_exact(l.inputs).enumerate() {
+                    for (i, w) in row.iter().enumerate() {
+                        t[i * l.outputs + o] = *w;
+                    }
+                }
+            }
+            self.fresh = true;
+        }
+        &self.layers
+    }
+}
+
 /// The fastest dot product this CPU runs: AVX-512 where the CPU has it (decided once per
 /// layer call; the check is a cached load), else the portable one.
 fn dot_kernel() -> fn(&[f32], &[f32]) -> f32 {
@@ -144,16 +246,29 @@ fn grow(v: &mut Vec<f32>, n: usize) {
     }
 }
 
-/// Runs `layers` on `n` rows of `input`, writing the last layer's outputs into `out`.
-fn forward_layers(
-    layers: &[Dense],
+/// A network to run: its layers, their transposed weights (empty: not used), the
+/// activation between layers.
+#[derive(Clone, Copy)]
+struct Net<'a> {
+    layers: &'a [Dense],
+    transposed: &'a [Vec<f32>],
     activation: Activation,
+}
+
+/// Runs `net` on `n` rows of `input`, writing the last layer's outputs into `out`.
+fn forward_layers(
+    net: Net<'_>,
     input: &[f32],
     n: usize,
     out: &mut [f32],
     a: &mut Vec<f32>,
     b: &mut Vec<f32>,
 ) {
+    let Net {
+        layers,
+        transposed,
+        activation,
+    } = net;
     let widest = layers.iter().map(|l| l.outputs).max().unwrap_or(0);
     grow(a, n * widest.max(layers[0].inputs));
     grow(b, n * widest);
@@ -161,10 +276,11 @@ fn forward_layers(
     let last = layers.len() - 1;
     let (mut src, mut dst) = (a, b);
     for (i, layer) in layers.iter().enumerate() {
+        let wt = transposed.get(i).map_or(&[][..], Vec::as_slice);
         if i == last {
-            layer.forward(src, n, &mut out[..n * layer.outputs]);
+            layer.forward_t(wt, src, n, &mut out[..n * layer.outputs]);
         } else {
-            layer.forward(src, n, dst);
+            layer.forward_t(wt, src, n, dst);
             activate(activation, &mut dst[..n * layer.outputs]);
             std::mem::swap(&mut src, &mut dst);
         }
@@ -186,6 +302,8 @@ pub struct Policy {
     /// The noise schedule (diffusion only).
     schedule: Option<Schedule>,
     scratch: Scratch,
+    /// `layers` transposed, for the batch-1 kernel.
+    transposed: Transposed,
 }
 
 impl Policy {
@@ -209,7 +327,13 @@ impl Policy {
             log_std,
             scale,
             scratch: Scratch::default(),
+            transposed: Transposed::default(),
         }
+    }
+
+    /// Marks the transposed weights stale (the layers' weights changed in place).
+    pub(crate) fn weights_changed(&mut self) {
+        self.transposed.fresh = false;
     }
 
     /// Every trainable parameter in checkpoint order (layers, heads, log-std), to compare
@@ -276,6 +400,7 @@ impl Policy {
         let width = n + d.time_dim + d.obs_horizon * od;
         grow(input, width);
         let (layers, act) = (&self.layers, self.meta.activation);
+        let wt = self.transposed.of(layers);
         diffusion::sample(
             &d,
             schedule,
@@ -286,7 +411,14 @@ impl Policy {
                 input: &mut input[..width],
                 eps: &mut eps[..n],
             },
-            |inp, out| forward_layers(layers, act, inp, 1, out, a, b),
+            |inp, out| {
+                let net = Net {
+                    layers,
+                    transposed: wt,
+                    activation: act,
+                };
+                forward_layers(net, inp, 1, out, a, b)
+            },
         );
         chunk[..n].copy_from_slice(&x[..n]);
         self.scale.from_unit(&mut chunk[..n]);
@@ -365,15 +497,13 @@ impl Policy {
         grow(&mut sc.norm, n * od);
         self.normaliser
             .apply(&obs[..n * od], &mut sc.norm[..n * od]);
-        forward_layers(
-            &self.layers,
-            self.meta.activation,
-            &sc.norm,
-            n,
-            out,
-            &mut sc.a,
-            &mut sc.b,
-        );
+        let wt = self.transposed.of(&self.layers);
+        let net = Net {
+            layers: &self.layers,
+            transposed: wt,
+            activation: self.meta.activation,
+        };
+        forward_layers(net, &sc.norm, n, out, &mut sc.a, &mut sc.b);
     }
 
     /// Logits of head `i` for `n` rows whose earlier dimensions are `chosen` (`[n * ad]`
@@ -389,15 +519,12 @@ impl Policy {
             row[..od].copy_from_slice(&sc.norm[r * od..(r + 1) * od]);
             row[od..].copy_from_slice(&chosen[r * ad..r * ad + i]);
         }
-        forward_layers(
-            &self.heads[i],
-            self.meta.activation,
-            &sc.input,
-            n,
-            &mut sc.logits,
-            &mut sc.a,
-            &mut sc.b,
-        );
+        let net = Net {
+            layers: &self.heads[i],
+            transposed: &[],
+            activation: self.meta.activation,
+        };
+        forward_layers(net, &sc.input, n, &mut sc.logits, &mut sc.a, &mut sc.b);
     }
 
     fn act_autoregressive(
@@ -486,6 +613,27 @@ fn sample_softmax(z: &[f32], rng: &mut impl Rng) -> usize {
 }
 
 pub(crate) fn activate(act: Activation, xs: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has AVX-512F (checked just above).
+        return unsafe { activate_avx512(act, xs) };
+    }
+    activate_portable(act, xs)
+}
+
+/// The same loop compiled for 16-lane vectors: each element's arithmetic is unchanged
+/// (no reassociation, no fused multiply-add), so the results are bit-identical.
+///
+/// # Safety
+/// The CPU must have AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn activate_avx512(act: Activation, xs: &mut [f32]) {
+    activate_portable(act, xs)
+}
+
+#[inline(always)]
+fn activate_portable(act: Activation, xs: &mut [f32]) {
     match act {
         Activation::Tanh => xs.iter_mut().for_each(|x| *x = fast_tanh(*x)),
         Activation::Relu => xs.iter_mut().for_each(|x| *x = x.max(0.0)),
@@ -532,6 +680,19 @@ mod kernel_tests {
                 (want - got).abs() <= 1e-5 * want.abs().max(1.0),
                 "{n}: {want} {got}"
             );
+        }
+    }
+
+    /// The dispatched activation is bit-identical to the portable loop.
+    #[test]
+    fn the_dispatched_activation_is_bit_identical() {
+        use imitate_config::Activation;
+        let xs: Vec<f32> = (0..1000).map(|i| (i as f32 - 500.0) * 0.021).collect();
+        for act in [Activation::Tanh, Activation::Relu] {
+            let (mut a, mut b) = (xs.clone(), xs.clone());
+            super::activate(act, &mut a);
+            super::activate_portable(act, &mut b);
+            assert_eq!(a, b);
         }
     }
 }

@@ -18,9 +18,37 @@ pub trait RowSource {
     fn rows(&self) -> usize;
     /// Input `i` and its target.
     fn row(&self, i: usize) -> (&[f32], &[f32]);
-    /// Consecutive runs of whole rows covering all of them in order, each at most `max`
-    /// rows: `(inputs, targets)` as flat slices.
-    fn runs(&self, max: usize) -> Vec<(&[f32], &[f32])>;
+}
+
+/// At most `cap` rows of a source, evenly strided through it (all of them when it holds
+/// no more): a bounded, deterministic sample, e.g. for a validation loss whose cost must
+/// not grow with the data.
+pub struct Strided<'a, R: RowSource + ?Sized> {
+    inner: &'a R,
+    stride: usize,
+    rows: usize,
+}
+
+impl<'a, R: RowSource + ?Sized> Strided<'a, R> {
+    pub fn new(inner: &'a R, cap: usize) -> Self {
+        let n = inner.rows();
+        let stride = n.div_ceil(cap.max(1)).max(1);
+        Self {
+            inner,
+            stride,
+            rows: n.div_ceil(stride),
+        }
+    }
+}
+
+impl<R: RowSource + ?Sized> RowSource for Strided<'_, R> {
+    fn rows(&self) -> usize {
+        self.rows
+    }
+
+    fn row(&self, i: usize) -> (&[f32], &[f32]) {
+        self.inner.row(i * self.stride)
+    }
 }
 
 impl Rows {
@@ -103,18 +131,6 @@ impl RowSource for Rows {
             &by[j * self.y_width..(j + 1) * self.y_width],
         )
     }
-
-    fn runs(&self, max: usize) -> Vec<(&[f32], &[f32])> {
-        let max = max.max(1);
-        let mut out = Vec::new();
-        for (bx, by) in &self.blocks {
-            out.extend(
-                bx.chunks(max * self.x_width)
-                    .zip(by.chunks(max * self.y_width)),
-            );
-        }
-        out
-    }
 }
 
 /// Two flat slices of whole rows, borrowed.
@@ -136,14 +152,6 @@ impl RowSource for Flat<'_> {
             &self.x[i * self.x_width..(i + 1) * self.x_width],
             &self.y[i * self.y_width..(i + 1) * self.y_width],
         )
-    }
-
-    fn runs(&self, max: usize) -> Vec<(&[f32], &[f32])> {
-        let max = max.max(1);
-        self.x
-            .chunks(max * self.x_width)
-            .zip(self.y.chunks(max * self.y_width))
-            .collect()
     }
 }
 
@@ -176,11 +184,15 @@ mod tests {
             y_width: 1,
         };
         for source in [&r as &dyn RowSource, &flat] {
-            let runs = source.runs(1000);
-            assert!(runs.iter().all(|(a, _)| a.len() <= 2000));
-            let xs: Vec<f32> = runs.iter().flat_map(|(a, _)| a.iter().copied()).collect();
-            let ys: Vec<f32> = runs.iter().flat_map(|(_, b)| b.iter().copied()).collect();
-            assert_eq!((xs, ys), (x.clone(), y.clone()));
+            let all: Vec<f32> = (0..source.rows())
+                .flat_map(|i| source.row(i).0.to_vec())
+                .collect();
+            assert_eq!(all, x);
+            let s = Strided::new(source, 1000);
+            assert!(s.rows() <= 1000 && s.rows() > 900, "{}", s.rows());
+            let stride = n.div_ceil(1000);
+            assert_eq!(s.row(3).1, &[-((3 * stride) as f32)]);
+            assert_eq!(Strided::new(source, n + 5).rows(), n);
         }
     }
 }

@@ -118,6 +118,9 @@ pub struct Trainer {
     init: Option<Policy>,
     /// [`Trainer::set_threads`].
     pool: Option<Arc<rayon::ThreadPool>>,
+    /// Batches of [`Trainer::evaluate_loss_on`], reused.
+    eval_x: Vec<f32>,
+    eval_y: Vec<f32>,
 }
 
 impl Trainer {
@@ -168,6 +171,8 @@ impl Trainer {
             tb: Vec::new(),
             init: None,
             pool: None,
+            eval_x: Vec::new(),
+            eval_y: Vec::new(),
         })
     }
 
@@ -506,8 +511,8 @@ impl Trainer {
         self.evaluate_loss_on(&flat)
     }
 
-    /// Mean loss over prepared rows, in batches of at most [`EVAL_BATCH`] rows, so the
-    /// memory it needs does not grow with the rows.
+    /// Mean loss over prepared rows, in batches of at most [`EVAL_BATCH`] rows gathered
+    /// into reused buffers, so the memory it needs does not grow with the rows.
     pub fn evaluate_loss_on<R: RowSource + ?Sized>(&mut self, data: &R) -> Result<f32, TrainError> {
         let total = data.rows();
         if total == 0 {
@@ -515,11 +520,32 @@ impl Trainer {
         }
         // The same noise every call, so diffusion validation losses are comparable.
         let mut noise = ChaCha8Rng::seed_from_u64(0x5EED);
+        let (mut xs, mut ys) = (
+            std::mem::take(&mut self.eval_x),
+            std::mem::take(&mut self.eval_y),
+        );
         let mut sum = 0.0f64;
-        for (x, y) in data.runs(EVAL_BATCH) {
-            let n = x.len() / self.prepared_widths().0;
-            sum += self.batch_loss(x, y, n, &mut noise)? as f64 * n as f64;
+        let mut start = 0;
+        while start < total {
+            let n = EVAL_BATCH.min(total - start);
+            xs.clear();
+            ys.clear();
+            for i in start..start + n {
+                let (x, y) = data.row(i);
+                xs.extend_from_slice(x);
+                ys.extend_from_slice(y);
+            }
+            let loss = self.batch_loss(&xs, &ys, n, &mut noise);
+            match loss {
+                Ok(l) => sum += l as f64 * n as f64,
+                Err(e) => {
+                    (self.eval_x, self.eval_y) = (xs, ys);
+                    return Err(e);
+                }
+            }
+            start += n;
         }
+        (self.eval_x, self.eval_y) = (xs, ys);
         Ok((sum / total as f64) as f32)
     }
 
