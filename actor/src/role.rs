@@ -239,7 +239,8 @@ impl<S: Service> Actor<'_, S> {
                             "episode failed"
                         );
                     }
-                    if let Err(e) = reports.send(episode_report(cmd, index, &rec)) {
+                    // Quietly: the command's DONE, sent after it, wakes the learner.
+                    if let Err(e) = reports.send_quietly(episode_report(cmd, index, &rec)) {
                         report_error.get_or_insert(e);
                     }
                 },

@@ -61,14 +61,14 @@ impl RoundRows {
         if self.is_sorted() {
             return;
         }
-        let mut order: Vec<usize> = (0..self.keys.len()).collect();
-        order.sort_by_key(|&i| self.keys[i]);
-        let od = self.obs.len() / self.keys.len();
-        let ad = self.actions.len() / self.keys.len();
+        let order = self.order();
+        let n = self.keys.len();
+        let od = self.obs.len() / n;
+        let ad = self.actions.len() / n;
         let mut sorted = RoundRows {
             obs: Vec::with_capacity(self.obs.len()),
             actions: Vec::with_capacity(self.actions.len()),
-            keys: Vec::with_capacity(self.keys.len()),
+            keys: Vec::with_capacity(n),
         };
         for i in order {
             sorted.push(
@@ -79,6 +79,35 @@ impl RoundRows {
             );
         }
         *self = sorted;
+    }
+
+    /// The row indices in (episode, step) order. An episode's rows arrive in step order
+    /// (one env slot steps it, and each hop is first in, first out), so a counting sort by
+    /// episode, which keeps arrival order within one, is the whole sort: O(rows). Should
+    /// that not hold, or the episode numbers be sparse, a comparison sort decides.
+    fn order(&self) -> Vec<usize> {
+        let n = self.keys.len();
+        let episodes = self.keys.iter().map(|k| k.0 as usize).max().unwrap_or(0) + 1;
+        if episodes <= 4 * n + 16 {
+            let mut start = vec![0usize; episodes + 1];
+            for &(e, _) in &self.keys {
+                start[e as usize + 1] += 1;
+            }
+            for e in 0..episodes {
+                start[e + 1] += start[e];
+            }
+            let mut order = vec![0usize; n];
+            for (i, &(e, _)) in self.keys.iter().enumerate() {
+                order[start[e as usize]] = i;
+                start[e as usize] += 1;
+            }
+            if order.windows(2).all(|w| self.keys[w[0]] <= self.keys[w[1]]) {
+                return order;
+            }
+        }
+        let mut order: Vec<usize> = (0..n).collect();
+        order.sort_by_key(|&i| self.keys[i]);
+        order
     }
 
     /// Whether the rows are in (episode, step) order.
@@ -200,6 +229,32 @@ mod tests {
         assert!(rows.is_sorted());
         assert_eq!(rows.obs, vec![0.0, 1.0, 10.0]);
         assert_eq!(rows.keys, vec![(0, 0), (0, 1), (1, 0)]);
+    }
+
+    /// Rows interleaved as actors deliver them sort by (episode, step), by the counting
+    /// path or, when steps of an episode arrive out of order, the comparison one.
+    #[test]
+    fn interleaved_and_out_of_order_rows_sort_the_same() {
+        let mut arrivals = Vec::new();
+        for step in 0..5u32 {
+            for e in [3u32, 0, 7, 1] {
+                arrivals.push((e, step));
+            }
+        }
+        let mut swapped = arrivals.clone();
+        swapped.swap(0, 4);
+        for keys in [arrivals, swapped] {
+            let mut rows = RoundRows::default();
+            for &(e, s) in &keys {
+                rows.push(e, s, &[(e * 10 + s) as f32], &[s as f32]);
+            }
+            rows.sort();
+            assert!(rows.is_sorted());
+            assert_eq!(rows.len(), 20);
+            for (i, &(e, s)) in rows.keys.iter().enumerate() {
+                assert_eq!(rows.obs[i], (e * 10 + s) as f32);
+            }
+        }
     }
 
     #[test]

@@ -269,19 +269,13 @@ impl Policy {
                     dtype: format!("{:?}", t.dtype()),
                 });
             }
-            let finite = t
-                .data()
-                .chunks_exact(4)
-                .all(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]).is_finite());
-            if !finite {
+            if !all_finite_le(t.data()) {
                 return Err(CheckpointError::NonFinite { name: name.clone() });
             }
             views.push(t);
         }
         for ((_, dst), t) in targets.iter_mut().zip(&views) {
-            for (d, c) in dst.iter_mut().zip(t.data().chunks_exact(4)) {
-                *d = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
-            }
+            copy_le(dst, t.data());
         }
         drop(targets);
         self.weights_changed();
@@ -330,4 +324,70 @@ pub fn read_meta(bytes: &[u8]) -> Result<PolicyMeta, CheckpointError> {
         serde_json::from_str(json).map_err(|e| CheckpointError::BadMetadata(e.to_string()))?;
     meta.validate().map_err(CheckpointError::BadMetadata)?;
     Ok(meta)
+}
+
+/// Whether every little-endian f32 in `bytes` is finite: a branch-free pass (no early
+/// exit, so it vectorises), on 16-lane vectors where the CPU has AVX-512. An actor runs it
+/// over every tensor of every weight update.
+fn all_finite_le(bytes: &[u8]) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has AVX-512F (checked just above).
+        return unsafe { all_finite_le_avx512(bytes) };
+    }
+    all_finite_le_portable(bytes)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn all_finite_le_avx512(bytes: &[u8]) -> bool {
+    all_finite_le_portable(bytes)
+}
+
+#[inline(always)]
+fn all_finite_le_portable(bytes: &[u8]) -> bool {
+    // An f32 is not finite exactly when its exponent bits are all ones.
+    const EXP: u32 = 0x7f80_0000;
+    let bad = bytes.chunks_exact(4).fold(0u32, |acc, c| {
+        let bits = u32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+        acc | ((bits & EXP) == EXP) as u32
+    });
+    bad == 0
+}
+
+/// Copies little-endian f32 `bytes` into `dst` (as many as both hold).
+fn copy_le(dst: &mut [f32], bytes: &[u8]) {
+    let n = dst.len().min(bytes.len() / 4);
+    #[cfg(target_endian = "little")]
+    {
+        // SAFETY: `n` f32s fit both buffers; the byte layout of a little-endian f32 is its
+        // in-memory layout here, and the buffers do not overlap (a & and a &mut).
+        unsafe {
+            std::ptr::copy_nonoverlapping(bytes.as_ptr(), dst.as_mut_ptr().cast::<u8>(), n * 4)
+        };
+    }
+    #[cfg(not(target_endian = "little"))]
+    for (d, c) in dst[..n].iter_mut().zip(bytes.chunks_exact(4)) {
+        *d = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn non_finite_values_are_found_anywhere_and_finite_ones_copy_exactly() {
+        let xs: Vec<f32> = (0..1000).map(|i| i as f32 * 0.37 - 100.0).collect();
+        let bytes: Vec<u8> = xs.iter().flat_map(|v| v.to_le_bytes()).collect();
+        assert!(super::all_finite_le(&bytes));
+        let mut back = vec![0.0f32; 1000];
+        super::copy_le(&mut back, &bytes);
+        assert_eq!(back, xs);
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            for at in [0, 17, 999] {
+                let mut b = bytes.clone();
+                b[at * 4..at * 4 + 4].copy_from_slice(&bad.to_le_bytes());
+                assert!(!super::all_finite_le(&b), "{bad} at {at}");
+            }
+        }
+    }
 }

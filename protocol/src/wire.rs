@@ -689,16 +689,24 @@ impl<
 
 impl<S: Service, T: Debug + ZeroCopySend + Copy + 'static> Sender<S, T, ()> {
     pub fn send(&self, msg: T) -> Result<usize, WireError> {
+        let delivered = self.send_quietly(msg)?;
+        self.notify();
+        Ok(delivered)
+    }
+
+    /// Sends without waking the consumers: for a message they may read whenever they next
+    /// wake, because a message sent after it (on this sender, so behind it in the queue)
+    /// will wake them, or other traffic does. An actor's per-episode reports go this way,
+    /// its DONE with [`Sender::send`]: thousands of wake-ups a second fewer for the learner.
+    pub fn send_quietly(&self, msg: T) -> Result<usize, WireError> {
         let sample = self
             .publisher
             .loan_uninit()
             .map_err(|e| self.err("loan", e))?;
-        let delivered = sample
+        sample
             .write_payload(msg)
             .send()
-            .map_err(|e| self.err("send", e))?;
-        self.notify();
-        Ok(delivered)
+            .map_err(|e| self.err("send", e))
     }
 }
 
