@@ -697,7 +697,10 @@ impl<'a, 'p, S: Service> Dagger<'a, 'p, S> {
         }
         let mut loss = f32::NAN;
         let mut trained = 0;
-        let chunk = 100.min(t.steps_per_round.max(1));
+        // Chunks of at most 100 steps and about 100k samples (a few tenths of a second),
+        // so a stop is seen promptly whatever the batch size.
+        let chunk = (100_000 / t.batch_size.max(1)).clamp(1, 100) as u32;
+        let chunk = chunk.min(t.steps_per_round.max(1));
         while trained < t.steps_per_round {
             let steps = chunk.min(t.steps_per_round - trained);
             loss = self
