@@ -22,6 +22,11 @@ pub struct RunFiles {
     curve_title: String,
     /// `train.keep_checkpoints` (0: all).
     keep_checkpoints: u32,
+    /// The run's last round, and when the curve was last drawn (it is redrawn at most
+    /// once a second, and after the last round, so a run of many short rounds does not
+    /// spend O(rounds) per round drawing it).
+    last_round: u32,
+    curve_drawn: Option<std::time::Instant>,
 }
 
 fn io(what: &'static str) -> impl FnOnce(std::io::Error) -> LearnerError {
@@ -74,6 +79,8 @@ impl RunFiles {
             log,
             shards,
             keep_checkpoints: config.train.keep_checkpoints,
+            last_round: config.algorithm.dagger_rounds(),
+            curve_drawn: None,
             curve_title: format!(
                 "{}: {algorithm} on {}, {} policy",
                 config.run.name,
@@ -98,17 +105,24 @@ impl RunFiles {
         Ok(policy.save(&Self::checkpoint_path(&self.dir, round))?)
     }
 
-    /// Completes a round: its `log.csv` line, the redrawn curve, and `policy.safetensors`
-    /// (the latest policy, once its round is logged); then, the round being finished, the
-    /// dataset's shards are compacted and old checkpoints pruned.
+    /// Completes a round: its `log.csv` line, the curve (redrawn at most once a second and
+    /// after the last round), and `policy.safetensors` (the latest policy, once its round
+    /// is logged); then, the round being finished, the dataset's shards are compacted and
+    /// old checkpoints pruned.
     pub fn finish_round(&mut self, rec: &RoundRecord, policy: &Policy) -> Result<(), LearnerError> {
         self.log.append(rec).map_err(io("log.csv"))?;
-        crate::curve::write(
-            &self.dir.join("curve.svg"),
-            &self.curve_title,
-            self.log.records(),
-        )
-        .map_err(io("curve.svg"))?;
+        let due = self
+            .curve_drawn
+            .is_none_or(|t| t.elapsed() >= std::time::Duration::from_secs(1));
+        if due || rec.round >= self.last_round {
+            crate::curve::write(
+                &self.dir.join("curve.svg"),
+                &self.curve_title,
+                self.log.records(),
+            )
+            .map_err(io("curve.svg"))?;
+            self.curve_drawn = Some(std::time::Instant::now());
+        }
         policy.save(&self.dir.join("policy.safetensors"))?;
         self.shards.compact()?;
         self.prune_checkpoints()
