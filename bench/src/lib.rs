@@ -1284,7 +1284,16 @@ fn weights_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Resul
         "us",
         parse,
     ));
-    let (p50, p99, params) = weights_latency(8, if settings.quick { 50 } else { 300 })?;
+    let versions = if settings.quick { 50 } else { 300 };
+    // One actor first: the cost of one wake-up, update and report, for scale.
+    let (one50, one99, _) = weights_latency(1, versions)?;
+    figs.push(Figure::new(
+        "weights",
+        format!("weight broadcast to 1 actor, p50 / p99 {one99:.0} us"),
+        "us",
+        one50,
+    ));
+    let (p50, p99, params) = weights_latency(8, versions)?;
     figs.push(Figure::new(
         "weights",
         format!("weight broadcast to 8 actors, {params} parameters, p50"),
