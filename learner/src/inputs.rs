@@ -87,7 +87,7 @@ pub fn check_inputs(config: &Config, spec: &EnvSpec) -> Result<(), LearnerError>
 /// half of this machine's memory (`None` where that cannot be read).
 pub fn memory_budget(config: &Config) -> Option<u64> {
     if let Some(mb) = config.train.memory_budget_mb {
-        return Some(mb << 20);
+        return Some(mb.saturating_mul(1 << 20));
     }
     let info = std::fs::read_to_string("/proc/meminfo").ok()?;
     let kb: u64 = info
@@ -106,14 +106,17 @@ pub fn memory_budget(config: &Config) -> Option<u64> {
 pub fn dataset_bound(config: &Config, spec: &EnvSpec, loaded_rows: Option<u64>) -> (u64, u64) {
     let a = &config.algorithm;
     let steps = spec.max_episode_steps as u64;
-    let first = loaded_rows.unwrap_or(a.expert_episodes as u64 * steps);
-    let rows = first + a.dagger_rounds() as u64 * a.episodes_per_round as u64 * steps;
+    let first = loaded_rows.unwrap_or((a.expert_episodes as u64).saturating_mul(steps));
+    let later = (a.dagger_rounds() as u64)
+        .saturating_mul(a.episodes_per_round as u64)
+        .saturating_mul(steps);
+    let rows = first.saturating_add(later);
     let meta = policy_meta(config, spec);
     let (x, y) = match meta.diffusion {
         Some(d) => (d.obs_horizon * spec.obs_dim, d.pred_horizon * spec.act_dim),
         None => (spec.obs_dim, spec.act_dim),
     };
-    (rows, rows * (x + y) as u64 * 4)
+    (rows, rows.saturating_mul((x + y) as u64 * 4))
 }
 
 /// Refuses a run whose dataset could outgrow the learner's memory budget.

@@ -96,10 +96,14 @@ impl RunLog {
         })
     }
 
+    /// Appends a round's line and syncs it to disk: what follows a logged round (shard
+    /// compaction, checkpoint pruning) is durable, so the line must be too, or a crash could
+    /// leave files that only a lost line accounts for.
     pub fn append(&mut self, rec: &RoundRecord) -> std::io::Result<()> {
         self.records.push(*rec);
         writeln!(self.out, "{}", rec.csv())?;
-        self.out.flush()
+        self.out.flush()?;
+        self.out.get_ref().sync_data()
     }
 
     /// Reopens the `log.csv` of an interrupted run for appending, with `records`, its

@@ -9,7 +9,6 @@ use imitate_config::Config;
 use imitate_envs::EnvSpec;
 use imitate_policy::Policy;
 
-use crate::dataset::RoundRows;
 use crate::log::{self, RoundRecord};
 use crate::run_files::RunFiles;
 use crate::{LearnerError, shards};
@@ -21,8 +20,9 @@ pub struct ResumePoint {
     pub records: Vec<RoundRecord>,
     /// The last finished round's checkpoint.
     pub policy: Policy,
-    /// The stored rows of every round up to and including that round, in round order.
-    pub rounds: Vec<(u32, RoundRows)>,
+    /// The run's dataset folder; its rounds up to and including that round are the
+    /// dataset (checked against log.csv from the manifest, read later one shard at a time).
+    pub dataset: std::path::PathBuf,
 }
 
 impl ResumePoint {
@@ -64,9 +64,25 @@ impl ResumePoint {
             )));
         }
         let dataset = RunFiles::dataset_dir(run_dir);
-        let mut rounds = shards::load_rounds(&dataset, spec.id, spec.obs_dim, spec.act_dim)?;
-        rounds.retain(|(round, _)| *round <= last.round);
-        let stored: usize = rounds.iter().map(|(_, rows)| rows.len()).sum();
+        let (_, manifest) = shards::open(&dataset, spec.id, spec.obs_dim, spec.act_dim)?;
+        if let Some(s) = manifest
+            .shards
+            .iter()
+            .find(|s| s.rounds().contains(&last.round) && s.round != last.round)
+        {
+            return Err(resume(format!(
+                "{} holds rounds {:?}, past the last finished round {}",
+                s.file,
+                s.rounds(),
+                last.round
+            )));
+        }
+        let stored: usize = manifest
+            .shards
+            .iter()
+            .filter(|s| s.round <= last.round)
+            .map(|s| s.rows)
+            .sum();
         if stored != last.samples {
             return Err(resume(format!(
                 "the dataset holds {} rows up to round {}, log.csv says {}",
@@ -76,7 +92,7 @@ impl ResumePoint {
         Ok(Some(Self {
             records,
             policy,
-            rounds,
+            dataset,
         }))
     }
 }

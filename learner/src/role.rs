@@ -570,10 +570,19 @@ impl<'a, 'p, S: Service> Dagger<'a, 'p, S> {
             d.version = last.weights_version;
             d.first_round = last.round + 1;
             d.wall_before = last.wall_seconds;
-            // Prepared with the checkpoint's normaliser, one round at a time.
-            for (round, rows) in point.rounds {
-                d.data.append_round(round, &rows, &d.trainer);
-            }
+            // Prepared with the checkpoint's normaliser, one shard at a time.
+            let (data, trainer) = (&mut d.data, &d.trainer);
+            shards::visit_rounds(
+                &point.dataset,
+                spec.id,
+                spec.obs_dim,
+                spec.act_dim,
+                |round, rows| {
+                    if round <= last.round {
+                        data.append_round(round, &rows, trainer);
+                    }
+                },
+            )?;
             (d.progress)(Progress::Status(&format!(
                 "learner: resuming after round {} ({} rows, weights version {})",
                 last.round,

@@ -137,12 +137,16 @@ impl RunFiles {
         if k == 0 || records.len() <= k {
             return Ok(());
         }
+        // Success rate, then return; NaN (every evaluation episode failed) ranks lowest. On
+        // a tie the earlier round stays the best, so the kept checkpoint does not churn.
+        let key = |v: f64| if v.is_nan() { f64::NEG_INFINITY } else { v };
         let best = |rs: &[RoundRecord]| {
             rs.iter()
+                .rev()
                 .max_by(|a, b| {
-                    (a.eval.success_rate, a.eval.return_mean)
-                        .partial_cmp(&(b.eval.success_rate, b.eval.return_mean))
-                        .unwrap_or(std::cmp::Ordering::Equal)
+                    key(a.eval.success_rate)
+                        .total_cmp(&key(b.eval.success_rate))
+                        .then(key(a.eval.return_mean).total_cmp(&key(b.eval.return_mean)))
                 })
                 .map(|r| r.round)
         };
@@ -217,6 +221,46 @@ mod tests {
         files.finish_round(&rec, &policy).unwrap();
         assert_eq!(kept(&dir), vec![5, 6]);
         assert!(dir.join("policy.safetensors").exists());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// A round whose evaluation failed entirely (return NaN) never displaces the best, and
+    /// on a tie the earlier best stays.
+    #[test]
+    fn a_failed_evaluation_never_becomes_the_best_checkpoint() {
+        let dir = std::env::temp_dir().join(format!("imitate-runfiles-nan-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let config = Config::parse(
+            "[env]\nid = \"reacher\"\n[train]\nkeep_checkpoints = 1\n",
+            Path::new("t.toml"),
+        )
+        .unwrap();
+        let spec = imitate_envs::spec("reacher").unwrap();
+        let meta = crate::inputs::policy_meta(&config, &spec);
+        let policy = imitate_policy::Trainer::new(meta, -0.5, 1e-3, 0)
+            .unwrap()
+            .export(1, 0)
+            .unwrap();
+        let mut files = RunFiles::open(&dir, &config, &spec, None).unwrap();
+        for (round, (success, ret)) in [(0.5, -3.0), (0.5, f64::NAN), (0.5, -3.0), (0.2, -1.0)]
+            .into_iter()
+            .enumerate()
+        {
+            let round = round as u32;
+            files.checkpoint(round, &policy).unwrap();
+            let mut rec = RoundRecord {
+                round,
+                ..Default::default()
+            };
+            rec.eval.success_rate = success;
+            rec.eval.return_mean = ret;
+            files.finish_round(&rec, &policy).unwrap();
+        }
+        let kept: Vec<u32> = (0..4)
+            .filter(|&r| RunFiles::checkpoint_path(&dir, r).exists())
+            .collect();
+        assert_eq!(kept, vec![0, 3]);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

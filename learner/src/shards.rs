@@ -83,7 +83,8 @@ fn is_zero(v: &u32) -> bool {
 }
 
 impl ShardEntry {
-    fn rounds(&self) -> std::ops::RangeInclusive<u32> {
+    /// The rounds the shard holds.
+    pub fn rounds(&self) -> std::ops::RangeInclusive<u32> {
         self.first_round.unwrap_or(self.round)..=self.round
     }
 }
@@ -440,13 +441,30 @@ pub fn load_rounds(
     obs_dim: usize,
     act_dim: usize,
 ) -> Result<Vec<(u32, RoundRows)>, ShardError> {
+    let mut out = Vec::new();
+    visit_rounds(dir, env_id, obs_dim, act_dim, |round, rows| {
+        out.push((round, rows))
+    })?;
+    Ok(out)
+}
+
+/// Reads the shards the manifest names one at a time, in round order, handing each
+/// round's rows to `f`: memory for one shard, not the whole dataset.
+pub fn visit_rounds(
+    dir: &Path,
+    env_id: &str,
+    obs_dim: usize,
+    act_dim: usize,
+    mut f: impl FnMut(u32, RoundRows),
+) -> Result<(), ShardError> {
     let (d, mut m) = open(dir, env_id, obs_dim, act_dim)?;
     m.shards.sort_by_key(|s| s.round);
-    let mut out = Vec::new();
     for entry in &m.shards {
-        out.extend(read_shard(&d.join(&entry.file), &m, entry)?);
+        for (round, rows) in read_shard(&d.join(&entry.file), &m, entry)? {
+            f(round, rows);
+        }
     }
-    Ok(out)
+    Ok(())
 }
 
 /// One shard's rows as `(round, rows)` (several rounds for a compacted shard).

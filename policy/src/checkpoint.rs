@@ -210,7 +210,10 @@ impl Policy {
     /// own weight buffers (none is reallocated: what an actor does on every update). Every
     /// tensor is checked before any is copied, so a bad checkpoint changes nothing.
     pub fn update_from_safetensors(&mut self, bytes: &[u8]) -> Result<(), CheckpointError> {
-        let meta = read_meta(bytes)?;
+        // The header is parsed once (an actor does this for every version it takes).
+        let (header_len, header) = SafeTensors::read_metadata(bytes)
+            .map_err(|e| CheckpointError::Corrupt(e.to_string()))?;
+        let meta = meta_of(&header)?;
         let same = |a: &PolicyMeta, b: &PolicyMeta| {
             (
                 &a.env_id,
@@ -238,8 +241,8 @@ impl Policy {
                 expected: self.meta.describe(),
             });
         }
-        let st =
-            SafeTensors::deserialize(bytes).map_err(|e| CheckpointError::Corrupt(e.to_string()))?;
+        // `read_metadata` checked that the offsets tile the data section exactly.
+        let data = &bytes[8 + header_len..];
         let mut targets: Vec<(String, &mut Vec<f32>)> = Vec::new();
         for (i, l) in self.layers.iter_mut().enumerate() {
             targets.push((format!("layers.{i}.weight"), &mut l.weight));
@@ -258,24 +261,26 @@ impl Policy {
         targets.push(("obs_std".into(), &mut self.normaliser.std));
         let mut views = Vec::with_capacity(targets.len());
         for (name, dst) in &targets {
-            let t = st
-                .tensor(name)
-                .map_err(|_| CheckpointError::MissingTensor { name: name.clone() })?;
-            if t.dtype() != Dtype::F32 || t.data().len() != dst.len() * 4 {
+            let t = header
+                .info(name)
+                .ok_or_else(|| CheckpointError::MissingTensor { name: name.clone() })?;
+            let (start, end) = t.data_offsets;
+            let bytes = &data[start..end];
+            if t.dtype != Dtype::F32 || bytes.len() != dst.len() * 4 {
                 return Err(CheckpointError::TensorShape {
                     name: name.clone(),
-                    found: t.shape().to_vec(),
+                    found: t.shape.clone(),
                     expected: vec![dst.len()],
-                    dtype: format!("{:?}", t.dtype()),
+                    dtype: format!("{:?}", t.dtype),
                 });
             }
-            if !all_finite_le(t.data()) {
+            if !all_finite_le(bytes) {
                 return Err(CheckpointError::NonFinite { name: name.clone() });
             }
-            views.push(t);
+            views.push(bytes);
         }
-        for ((_, dst), t) in targets.iter_mut().zip(&views) {
-            copy_le(dst, t.data());
+        for ((_, dst), bytes) in targets.iter_mut().zip(&views) {
+            copy_le(dst, bytes);
         }
         drop(targets);
         self.weights_changed();
@@ -306,6 +311,29 @@ impl Policy {
 pub fn read_meta(bytes: &[u8]) -> Result<PolicyMeta, CheckpointError> {
     let (_, header) =
         SafeTensors::read_metadata(bytes).map_err(|e| CheckpointError::Corrupt(e.to_string()))?;
+    read_meta_of(&header)
+}
+
+/// The metadata of an already parsed header: parsed straight into a [`PolicyMeta`] when it
+/// is one of this format version (the common case), else through [`read_meta_of`], which
+/// names what is wrong.
+fn meta_of(header: &safetensors::tensor::Metadata) -> Result<PolicyMeta, CheckpointError> {
+    let fast = header
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get(META_KEY))
+        .and_then(|json| serde_json::from_str::<PolicyMeta>(json).ok())
+        .filter(|m| m.format_version == FORMAT_VERSION);
+    match fast {
+        Some(meta) => {
+            meta.validate().map_err(CheckpointError::BadMetadata)?;
+            Ok(meta)
+        }
+        None => read_meta_of(header),
+    }
+}
+
+fn read_meta_of(header: &safetensors::tensor::Metadata) -> Result<PolicyMeta, CheckpointError> {
     let json = header
         .metadata()
         .as_ref()

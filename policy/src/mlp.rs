@@ -97,7 +97,10 @@ unsafe fn matvec_t_avx512(wt: &[f32], bias: &[f32], x: &[f32], out: &mut [f32]) 
         // set, i.e. at an output index below `outputs`, and input rows are below `inputs`.
         for j in 0..ACC {
             masks[j] = lanes(block + 16 * j);
-            acc[j] = unsafe { _mm512_maskz_loadu_ps(masks[j], bias.as_ptr().add(block + 16 * j)) };
+            if masks[j] != 0 {
+                acc[j] =
+                    unsafe { _mm512_maskz_loadu_ps(masks[j], bias.as_ptr().add(block + 16 * j)) };
+            }
         }
         for (i, &xi) in x.iter().enumerate() {
             let xv = _mm512_set1_ps(xi);

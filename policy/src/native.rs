@@ -209,7 +209,9 @@ impl NativeMlp {
                 );
             }
         };
-        let per = batch.div_ceil(parts);
+        // Part p holds rows [p * batch / parts, (p + 1) * batch / parts): never empty, since
+        // parts <= batch / MIN_ROWS_PER_PART.
+        let bound = |p: usize| p * batch / parts;
         let (layout, params) = (&self.layout, &self.params);
         let n = params.len();
         let (first, rest) = self.scratch[..parts].split_at_mut(1);
@@ -219,7 +221,7 @@ impl NativeMlp {
         pool.scope(|scope| {
             for (i, (s, loss)) in rest.iter_mut().zip(rest_losses.iter_mut()).enumerate() {
                 let p = i + 1;
-                let (lo, hi) = (p * per, ((p + 1) * per).min(batch));
+                let (lo, hi) = (bound(p), bound(p + 1));
                 scope.spawn(move |_| {
                     let mut g = std::mem::take(&mut s.grads);
                     g.resize(n, 0.0);
@@ -235,7 +237,7 @@ impl NativeMlp {
                     s.grads = g;
                 });
             }
-            let hi = per.min(batch);
+            let hi = bound(1);
             loss0[0] = layout.backward(
                 params,
                 &mut first[0],

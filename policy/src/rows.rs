@@ -96,18 +96,16 @@ impl Rows {
         assert_eq!(x.len(), n * self.x_width, "whole input rows");
         assert_eq!(y.len(), n * self.y_width, "one target row per input row");
         while !x.is_empty() {
-            if self
-                .blocks
-                .last()
-                .is_none_or(|(bx, _)| bx.len() == bx.capacity())
-            {
+            // A block is full at BLOCK rows (not at its capacity, which a clone shrinks).
+            let full = Self::BLOCK * self.x_width;
+            if self.blocks.last().is_none_or(|(bx, _)| bx.len() == full) {
                 self.blocks.push((
                     Vec::with_capacity(Self::BLOCK * self.x_width),
                     Vec::with_capacity(Self::BLOCK * self.y_width),
                 ));
             }
             let (bx, by) = self.blocks.last_mut().expect("a block with room");
-            let room = (bx.capacity() - bx.len()) / self.x_width;
+            let room = Self::BLOCK - bx.len() / self.x_width;
             let take = room.min(x.len() / self.x_width);
             bx.extend_from_slice(&x[..take * self.x_width]);
             by.extend_from_slice(&y[..take * self.y_width]);
@@ -172,6 +170,13 @@ mod tests {
         }
         assert_eq!(r.len(), n);
         assert_eq!(r.blocks.len(), 2);
+        // A clone (whose blocks' capacity is their length) grows the same way.
+        let mut c = Rows::new(2, 1);
+        c.extend(&x[..14], &y[..7]);
+        let mut c = c.clone();
+        c.extend(&x[14..40], &y[7..20]);
+        assert_eq!(c.blocks.len(), 1);
+        assert_eq!(c.row(19).1, &[-19.0]);
         for i in [0, 1, Rows::BLOCK - 1, Rows::BLOCK, n - 1] {
             let (a, b) = r.row(i);
             assert_eq!(a, &x[i * 2..i * 2 + 2]);
