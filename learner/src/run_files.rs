@@ -177,90 +177,82 @@ impl RunFiles {
 mod tests {
     use super::*;
 
-    /// Retention keeps the last `keep_checkpoints` and the best by evaluation; the best
-    /// moving on frees the old best.
-    #[test]
-    fn checkpoints_kept_are_the_last_k_and_the_best() {
-        let dir = std::env::temp_dir().join(format!("imitate-runfiles-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        let config = Config::parse(
-            "[env]\nid = \"reacher\"\n[train]\nkeep_checkpoints = 2\n",
-            Path::new("t.toml"),
-        )
-        .unwrap();
-        let spec = imitate_envs::spec("reacher").unwrap();
-        let meta = crate::inputs::policy_meta(&config, &spec);
-        let policy = imitate_policy::Trainer::new(meta, -0.5, 1e-3, 0)
-            .unwrap()
-            .export(1, 0)
-            .unwrap();
-        let mut files = RunFiles::open(&dir, &config, &spec, None).unwrap();
-        let kept = |dir: &Path| -> Vec<u32> {
-            (0..10)
-                .filter(|&r| RunFiles::checkpoint_path(dir, r).exists())
-                .collect()
-        };
-        for (round, success) in [0.1, 0.9, 0.2, 0.3, 0.4, 0.5].into_iter().enumerate() {
-            let round = round as u32;
-            files.checkpoint(round, &policy).unwrap();
+    /// A fresh run directory with `train.keep_checkpoints = keep`, its files, and a policy
+    /// to save as every round's checkpoint.
+    struct Fixture {
+        dir: PathBuf,
+        files: RunFiles,
+        policy: Policy,
+    }
+
+    impl Fixture {
+        fn new(name: &str, keep: u32) -> Self {
+            let dir = std::env::temp_dir()
+                .join(format!("imitate-runfiles-{name}-{}", std::process::id()));
+            let _ = std::fs::remove_dir_all(&dir);
+            std::fs::create_dir_all(&dir).unwrap();
+            let text = format!("[env]\nid = \"reacher\"\n[train]\nkeep_checkpoints = {keep}\n");
+            let config = Config::parse(&text, Path::new("t.toml")).unwrap();
+            let spec = imitate_envs::spec("reacher").unwrap();
+            let meta = crate::inputs::policy_meta(&config, &spec);
+            let policy = imitate_policy::Trainer::new(meta, -0.5, 1e-3, 0)
+                .unwrap()
+                .export(1, 0)
+                .unwrap();
+            let files = RunFiles::open(&dir, &config, &spec, None).unwrap();
+            Self { dir, files, policy }
+        }
+
+        /// Checkpoints and logs `round` with these evaluation figures.
+        fn round(&mut self, round: u32, success: f64, return_mean: f64) {
+            self.files.checkpoint(round, &self.policy).unwrap();
             let mut rec = RoundRecord {
                 round,
                 ..Default::default()
             };
             rec.eval.success_rate = success;
-            files.finish_round(&rec, &policy).unwrap();
+            rec.eval.return_mean = return_mean;
+            self.files.finish_round(&rec, &self.policy).unwrap();
         }
-        assert_eq!(kept(&dir), vec![1, 4, 5]);
-        files.checkpoint(6, &policy).unwrap();
-        let mut rec = RoundRecord {
-            round: 6,
-            ..Default::default()
-        };
-        rec.eval.success_rate = 0.95;
-        files.finish_round(&rec, &policy).unwrap();
-        assert_eq!(kept(&dir), vec![5, 6]);
-        assert!(dir.join("policy.safetensors").exists());
-        std::fs::remove_dir_all(&dir).unwrap();
+
+        fn kept(&self) -> Vec<u32> {
+            (0..10)
+                .filter(|&r| RunFiles::checkpoint_path(&self.dir, r).exists())
+                .collect()
+        }
+    }
+
+    impl Drop for Fixture {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_dir_all(&self.dir);
+        }
+    }
+
+    /// Retention keeps the last `keep_checkpoints` and the best by evaluation; the best
+    /// moving on frees the old best.
+    #[test]
+    fn checkpoints_kept_are_the_last_k_and_the_best() {
+        let mut f = Fixture::new("best", 2);
+        for (round, success) in [0.1, 0.9, 0.2, 0.3, 0.4, 0.5].into_iter().enumerate() {
+            f.round(round as u32, success, 0.0);
+        }
+        assert_eq!(f.kept(), vec![1, 4, 5]);
+        f.round(6, 0.95, 0.0);
+        assert_eq!(f.kept(), vec![5, 6]);
+        assert!(f.dir.join("policy.safetensors").exists());
     }
 
     /// A round whose evaluation failed entirely (return NaN) never displaces the best, and
     /// on a tie the earlier best stays.
     #[test]
     fn a_failed_evaluation_never_becomes_the_best_checkpoint() {
-        let dir = std::env::temp_dir().join(format!("imitate-runfiles-nan-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        let config = Config::parse(
-            "[env]\nid = \"reacher\"\n[train]\nkeep_checkpoints = 1\n",
-            Path::new("t.toml"),
-        )
-        .unwrap();
-        let spec = imitate_envs::spec("reacher").unwrap();
-        let meta = crate::inputs::policy_meta(&config, &spec);
-        let policy = imitate_policy::Trainer::new(meta, -0.5, 1e-3, 0)
-            .unwrap()
-            .export(1, 0)
-            .unwrap();
-        let mut files = RunFiles::open(&dir, &config, &spec, None).unwrap();
+        let mut f = Fixture::new("nan", 1);
         for (round, (success, ret)) in [(0.5, -3.0), (0.5, f64::NAN), (0.5, -3.0), (0.2, -1.0)]
             .into_iter()
             .enumerate()
         {
-            let round = round as u32;
-            files.checkpoint(round, &policy).unwrap();
-            let mut rec = RoundRecord {
-                round,
-                ..Default::default()
-            };
-            rec.eval.success_rate = success;
-            rec.eval.return_mean = ret;
-            files.finish_round(&rec, &policy).unwrap();
+            f.round(round as u32, success, ret);
         }
-        let kept: Vec<u32> = (0..4)
-            .filter(|&r| RunFiles::checkpoint_path(&dir, r).exists())
-            .collect();
-        assert_eq!(kept, vec![0, 3]);
-        std::fs::remove_dir_all(&dir).unwrap();
+        assert_eq!(f.kept(), vec![0, 3]);
     }
 }
