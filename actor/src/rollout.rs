@@ -633,26 +633,7 @@ mod tests {
 
     #[test]
     fn a_policy_that_outputs_nan_fails_episodes_and_writes_no_rows() {
-        let meta = imitate_policy::PolicyMeta {
-            format_version: imitate_policy::FORMAT_VERSION,
-            env_id: "reacher".into(),
-            obs_dim: 10,
-            act_dim: 2,
-            kind: imitate_config::PolicyKind::Deterministic,
-            hidden: vec![8],
-            activation: imitate_config::Activation::Tanh,
-            min_log_std: -5.0,
-            action_low: vec![-1.0; 2],
-            action_high: vec![1.0; 2],
-            weights_version: 1,
-            round: 0,
-            bins: 0,
-            diffusion: None,
-        };
-        let mut policy = imitate_policy::Trainer::new(meta, -0.5, 1e-3, 0)
-            .unwrap()
-            .export(1, 0)
-            .unwrap();
+        let mut policy = policy(imitate_config::PolicyKind::Deterministic);
         // A zero std turns every observation into +-inf, and the net's sums into NaN.
         policy.normaliser.std = vec![0.0; 10];
         let mut r = Rollout::new("reacher", 2).unwrap();

@@ -602,16 +602,22 @@ mod tests {
         });
     }
 
+    /// A one-round BC run on reacher for one fake actor (no demonstrations of its own:
+    /// the fake sends the rows), and the layout its rows are written in.
+    fn bc_run_with_fake_actor(out: &Path, name: &str) -> (RunDir, TransitionLayout) {
+        let mut cfg = config(name, 1, 0);
+        cfg.algorithm.kind = imitate_config::AlgorithmKind::Bc;
+        let layout = TransitionLayout {
+            obs_dim: 10,
+            act_dim: 2,
+        };
+        (RunDir::create(out, cfg).unwrap(), layout)
+    }
+
     #[test]
     fn rows_stamped_with_another_weights_version_are_counted_stale() {
         in_scratch("stale", Duration::from_secs(120), |out| {
-            let mut cfg = config("stale", 1, 0);
-            cfg.algorithm.kind = imitate_config::AlgorithmKind::Bc;
-            let run = RunDir::create(out, cfg).unwrap();
-            let layout = TransitionLayout {
-                obs_dim: 10,
-                act_dim: 2,
-            };
+            let (run, layout) = bc_run_with_fake_actor(out, "stale");
             // Round 0 executes the expert, so its rows must say weights version 0: the
             // fake sends 3 rows that do and 2 that claim version 5.
             let collect = |tx: &Sender<local::Service, [f32], BatchHeader>, c: &RoundCommand| {
@@ -645,13 +651,7 @@ mod tests {
     #[test]
     fn rows_the_expert_cannot_label_are_counted_as_dropped_by_it() {
         in_scratch("dropped", Duration::from_secs(120), |out| {
-            let mut cfg = config("dropped", 1, 0);
-            cfg.algorithm.kind = imitate_config::AlgorithmKind::Bc;
-            let run = RunDir::create(out, cfg).unwrap();
-            let layout = TransitionLayout {
-                obs_dim: 10,
-                act_dim: 2,
-            };
+            let (run, layout) = bc_run_with_fake_actor(out, "dropped");
             // 4 rows, the middle two with a NaN observation.
             let collect = |tx: &Sender<local::Service, [f32], BatchHeader>, c: &RoundCommand| {
                 let mut env = imitate_envs::make("reacher").unwrap();

@@ -133,7 +133,16 @@ struct Transposed {
 }
 
 impl Transposed {
+    /// The transposed weights of `layers`; none (nothing built, nothing copied) on a CPU
+    /// without the kernel that reads them.
     fn of<'a>(&'a mut self, layers: &[Dense]) -> &'a [Vec<f32>] {
+        #[cfg(target_arch = "x86_64")]
+        let kernel = std::arch::is_x86_feature_detected!("avx512f");
+        #[cfg(not(target_arch = "x86_64"))]
+        let kernel = false;
+        if !kernel {
+            return &[];
+        }
         if !self.fresh {
             self.layers.resize(layers.len(), Vec::new());
             for (t, l) in self.layers.iter_mut().zip(layers) {

@@ -6,24 +6,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::{ActMode, CheckpointError, Normaliser, Policy, PolicyMeta, Trainer};
 
-fn meta(kind: PolicyKind) -> PolicyMeta {
-    PolicyMeta {
-        format_version: crate::FORMAT_VERSION,
-        env_id: "reacher".into(),
-        obs_dim: 3,
-        act_dim: 2,
-        kind,
-        hidden: vec![16, 8],
-        activation: Activation::Tanh,
-        min_log_std: -5.0,
-        action_low: vec![-1.0, -2.0],
-        action_high: vec![1.0, 2.0],
-        weights_version: 0,
-        round: 0,
-        bins: 0,
-        diffusion: None,
-    }
-}
+use crate::train::tests::meta;
 
 /// A target function the nets can learn: a = (tanh(x0 + x1), 2 * x2 * 0.5).
 fn dataset(n: usize) -> (Vec<f32>, Vec<f32>) {

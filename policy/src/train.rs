@@ -811,7 +811,7 @@ fn make_backend(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     //! The trainer's own forward pass against the exported policy, and the two backends'
     //! parameters against each other.
 
@@ -821,7 +821,9 @@ mod tests {
     use crate::ActMode;
     use crate::meta::DiffusionMeta;
 
-    fn meta(kind: PolicyKind) -> PolicyMeta {
+    /// A small meta of `kind` (3 -> [16, 8] -> 2), its bins and horizons set when the
+    /// kind has them; the other test modules build on it.
+    pub(crate) fn meta(kind: PolicyKind) -> PolicyMeta {
         PolicyMeta {
             format_version: crate::FORMAT_VERSION,
             env_id: "reacher".into(),
