@@ -176,6 +176,7 @@ impl<S: Service> Actor<'_, S> {
             actor: self.index,
             round: cmd.round,
             phase: cmd.phase,
+            weights_us: self.held.broadcast_us(),
             ..Default::default()
         })?;
         Ok(())

@@ -1,7 +1,7 @@
 //! The policy an actor acts with, as the learner last broadcast it.
 
 use imitate_policy::{CheckpointError, Policy};
-use imitate_protocol::messages::WeightsHeader;
+use imitate_protocol::messages::{UNKNOWN_US, WeightsHeader, micros_since};
 use imitate_protocol::{Receiver, Service, WireError};
 
 #[derive(Debug, thiserror::Error)]
@@ -27,6 +27,8 @@ pub enum WeightsError {
 pub struct HeldPolicy {
     policy: Option<Policy>,
     env_id: Option<String>,
+    /// Microseconds from the learner sending the held version to this process holding it.
+    broadcast_us: u32,
 }
 
 impl HeldPolicy {
@@ -35,12 +37,19 @@ impl HeldPolicy {
         Self {
             policy: None,
             env_id: env_id.map(str::to_owned),
+            broadcast_us: UNKNOWN_US,
         }
     }
 
     /// The version held (0: none yet).
     pub fn version(&self) -> u64 {
         self.policy.as_ref().map_or(0, |p| p.meta.weights_version)
+    }
+
+    /// Microseconds from the learner sending the version held to this actor holding it
+    /// ([`UNKNOWN_US`]: none held, or the header was not stamped).
+    pub fn broadcast_us(&self) -> u32 {
+        self.broadcast_us
     }
 
     pub fn policy_mut(&mut self) -> Option<&mut Policy> {
@@ -55,6 +64,7 @@ impl HeldPolicy {
     ) -> Result<Option<u64>, WeightsError> {
         let before = self.version();
         let mut failed = None;
+        let mut published = None;
         weights.drain(|h, bytes| {
             if failed.is_some() || h.version <= self.version() {
                 return;
@@ -72,11 +82,14 @@ impl HeldPolicy {
                         checkpoint: self.version(),
                     })
                 }
-                Ok(()) => {}
+                Ok(()) => published = Some(h.published_ns),
             }
         })?;
         if let Some(e) = failed {
             return Err(e);
+        }
+        if let Some(ns) = published {
+            self.broadcast_us = micros_since(ns);
         }
         Ok((self.version() != before).then(|| self.version()))
     }

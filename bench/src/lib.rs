@@ -587,7 +587,7 @@ fn peers(kind: &str, n: usize, extra: &[String]) -> anyhow::Result<Vec<std::proc
 
 /// p50 and p99 (microseconds) from publishing weights of a ~100k-parameter policy until
 /// all `n` actor processes hold (have parsed) the new version.
-fn weights_latency(n: usize, versions: usize) -> anyhow::Result<(f64, f64, usize)> {
+fn weights_latency(n: usize, versions: usize) -> anyhow::Result<Broadcast> {
     // The guard is declared first, so every port is gone before it sweeps.
     let ns = Namespace::scratch();
     let meta = bench_meta(vec![256, 384]);
@@ -605,8 +605,12 @@ fn weights_latency(n: usize, versions: usize) -> anyhow::Result<(f64, f64, usize
     )?);
     // Hello from every peer first.
     wait_reports(&wire, &reports, n, |r| r.kind == report_kind::HELLO)?;
+    // The first versions are cold: each actor parses its first checkpoint (a real actor
+    // does that once, at connect) and faults in the pages of the few shared-memory chunks
+    // the publisher rotates through. They are timed apart: `cold` is the first one's.
     let mut lat = Vec::with_capacity(versions);
-    for v in 1..=versions as u64 {
+    let mut cold = f64::NAN;
+    for v in 1..=(WARM_UP_VERSIONS + versions) as u64 {
         // As the learner sends them: the checkpoint names the version its header does.
         policy.meta.weights_version = v;
         let bytes = policy.to_safetensors();
@@ -616,13 +620,37 @@ fn weights_latency(n: usize, versions: usize) -> anyhow::Result<(f64, f64, usize
                 version: v,
                 round: 0,
                 bytes: bytes.len() as u32,
+                published_ns: imitate_protocol::messages::monotonic_ns(),
             },
             &bytes,
         )?;
         wait_reports(&wire, &reports, n, |r| r.seq == v)?;
-        lat.push(start.elapsed().as_secs_f64() * 1e6);
+        let us = start.elapsed().as_secs_f64() * 1e6;
+        match v as usize {
+            1 => cold = us,
+            w if w <= WARM_UP_VERSIONS => {}
+            _ => lat.push(us),
+        }
     }
-    Ok((percentile(&lat, 0.5), percentile(&lat, 0.99), params))
+    Ok(Broadcast {
+        p50: percentile(&lat, 0.5),
+        p99: percentile(&lat, 0.99),
+        cold,
+        params,
+    })
+}
+
+/// Versions sent before [`weights_latency`] starts timing: more than the chunks the
+/// weights publisher rotates through (its history holds one while the next is written).
+const WARM_UP_VERSIONS: usize = 4;
+
+/// Weight-broadcast latency, publish to every actor's report that it holds the version.
+struct Broadcast {
+    p50: f64,
+    p99: f64,
+    /// The first version's (the actors' first parse, cold shared-memory pages).
+    cold: f64,
+    params: usize,
 }
 
 /// The schema of a benchmark's own namespace (only its own peers meet there).
@@ -802,7 +830,7 @@ fn e2e_wall(settings: &Settings) -> anyhow::Result<(f64, f64, f64, f64)> {
     // The shipped default, embedded so the benchmark runs from any folder.
     let config = out.join("reacher-dagger.toml");
     std::fs::write(&config, include_str!("../../configs/reacher-dagger.toml"))?;
-    let (rounds, total, _) = run_and_watch(&config, &out)?;
+    let (rounds, total, _) = run_and_watch(&config, &out, false)?;
     let first = rounds.iter().find(|r| r.eval.success_rate >= 0.9);
     let outside = first.map_or(f64::NAN, |r| r.arrived);
     let last = rounds.last().map_or(0.0, |r| r.eval.success_rate);
@@ -830,10 +858,13 @@ impl std::ops::Deref for Watched {
 
 /// Runs `imitate run CONFIG` as the run `bench` in a fresh `out` folder, reading its
 /// output as it comes: each round with the moment it was reported, the whole command's
-/// wall time, and the CPU seconds of each role process (sampled every 20 ms from /proc).
+/// wall time, and with `sample_cpu` the CPU seconds of each role process (sampled every
+/// 20 ms from /proc: the sampling takes CPU of its own, so only the runs whose figure is
+/// the CPU split pay for it).
 fn run_and_watch(
     config: &Path,
     out: &Path,
+    sample_cpu: bool,
 ) -> anyhow::Result<(Vec<Watched>, f64, std::collections::BTreeMap<String, f64>)> {
     use std::io::BufRead;
     let _ = std::fs::remove_dir_all(out.join("bench"));
@@ -852,7 +883,7 @@ fn run_and_watch(
         let stop = stop.clone();
         std::thread::spawn(move || {
             let mut cpu = std::collections::BTreeMap::new();
-            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+            while sample_cpu && !stop.load(std::sync::atomic::Ordering::Relaxed) {
                 for (role, seconds) in role_cpu(pid) {
                     cpu.insert(role, seconds);
                 }
@@ -1284,32 +1315,93 @@ fn weights_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Resul
         "us",
         parse,
     ));
-    let versions = if settings.quick { 50 } else { 300 };
+    let versions = if settings.quick { 100 } else { 1000 };
     // One actor first: the cost of one wake-up, update and report, for scale.
-    let (one50, one99, _) = weights_latency(1, versions)?;
+    let one = weights_latency(1, versions)?;
     figs.push(Figure::new(
         "weights",
-        format!("weight broadcast to 1 actor, p50 / p99 {one99:.0} us"),
+        format!(
+            "weight broadcast to 1 actor, p50 / p99 {:.0} us ({versions} versions after {WARM_UP_VERSIONS} warm-up)",
+            one.p99
+        ),
         "us",
-        one50,
+        one.p50,
     ));
-    let (p50, p99, params) = weights_latency(8, versions)?;
+    let eight = weights_latency(8, versions)?;
+    let params = eight.params;
+    figs.push(Figure::new(
+        "weights",
+        format!("weight broadcast to 8 actors, {params} parameters, first version (cold)"),
+        "us",
+        eight.cold,
+    ));
     figs.push(Figure::new(
         "weights",
         format!("weight broadcast to 8 actors, {params} parameters, p50"),
+        "us",
+        eight.p50,
+    ));
+    figs.push(Figure::new(
+        "weights",
+        format!("weight broadcast to 8 actors, {params} parameters, p99"),
+        "us",
+        eight.p99,
+    ));
+    // The same through one actor: the floor, one process woken on an idle core.
+    let (rounds, p50, p99) = run_broadcast(settings, 1)?;
+    figs.push(Figure::new(
+        "weights",
+        format!(
+            "real run, 1 actor: broadcast publish -> actor holds it, p50 / p99 {p99:.0} us ({rounds} rounds)"
+        ),
+        "us",
+        p50,
+    ));
+    let (rounds, p50, p99) = run_broadcast(settings, 8)?;
+    figs.push(Figure::new(
+        "weights",
+        format!(
+            "real run, 8 actors: broadcast publish -> slowest actor holds it, p50 / p99 {p99:.0} us ({rounds} rounds)"
+        ),
         "us",
         p50,
     ));
     figs.push(
         Figure::new(
             "weights",
-            format!("weight broadcast to 8 actors, {params} parameters, p99"),
+            format!("real run, 8 actors: broadcast p99 over {rounds} rounds"),
             "us",
             p99,
         )
         .goal("p99 < 1000 us", p99 < 1000.0),
     );
     Ok(())
+}
+
+/// Weight-broadcast latency inside a real `imitate run` (reacher DAgger, `actors` actor
+/// processes, the real expert and learner, short rounds so there are many broadcasts):
+/// each round's `broadcast_us` (the learner's publish to the slowest actor holding the
+/// weights, on the host's monotonic clock) from log.csv. Returns the rounds measured and
+/// their p50 and p99.
+fn run_broadcast(settings: &Settings, actors: usize) -> anyhow::Result<(usize, f64, f64)> {
+    let rounds = if settings.quick { 40 } else { 400 };
+    let cfg = format!(
+        "[run]\nname = \"bench-broadcast\"\nactors = {actors}\n[env]\nid = \"reacher\"\n\
+         [algorithm]\nkind = \"dagger\"\nrounds = {rounds}\nexpert_episodes = 16\n\
+         episodes_per_round = 16\n[train]\nsteps_per_round = 100\nkeep_checkpoints = 2\n\
+         [eval]\nepisodes = 8\n"
+    );
+    let dir = settings.out.join(format!("broadcast-{actors}"));
+    std::fs::create_dir_all(&dir)?;
+    let path = dir.join("bench-broadcast.toml");
+    std::fs::write(&path, cfg)?;
+    let (records, _, _) = run_and_watch(&path, &dir, false)?;
+    let lat: Vec<f64> = records.iter().map(|w| w.record.broadcast_us).collect();
+    anyhow::ensure!(
+        lat.iter().all(|us| us.is_finite()),
+        "a round of the broadcast run has no broadcast latency from every actor"
+    );
+    Ok((lat.len(), percentile(&lat, 0.5), percentile(&lat, 0.99)))
 }
 
 /// Collect-phase rows/s of a real `imitate run` (reacher DAgger, the real expert and
@@ -1331,7 +1423,7 @@ fn run_scaling(
     std::fs::create_dir_all(&dir)?;
     let path = dir.join("bench-scaling.toml");
     std::fs::write(&path, cfg)?;
-    let (records, _, cpu) = run_and_watch(&path, &dir)?;
+    let (records, _, cpu) = run_and_watch(&path, &dir, true)?;
     let mut rates: Vec<f64> = records
         .windows(2)
         .map(|w| (w[1].samples - w[0].samples) as f64 / w[1].collect_seconds.max(1e-9))
@@ -1500,7 +1592,7 @@ fn wire_rows(settings: &Settings) -> anyhow::Result<(f64, f64)> {
     std::fs::create_dir_all(&dir)?;
     let path = dir.join("bench-wire.toml");
     std::fs::write(&path, cfg)?;
-    let (rounds, _, _) = run_and_watch(&path, &dir)?;
+    let (rounds, _, _) = run_and_watch(&path, &dir, false)?;
     let (rows, secs) = (rounds[0].rows.stored as f64, rounds[0].collect_seconds);
     let one = repeat(settings.repeats(), || {
         actor_rate(settings.seconds(), 8, 1.0)

@@ -500,6 +500,7 @@ mod tests {
                 actor: index,
                 round: c.round,
                 phase: c.phase,
+                weights_us: imitate_protocol::messages::UNKNOWN_US,
                 ..Default::default()
             })
         };

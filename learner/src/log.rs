@@ -32,20 +32,23 @@ pub struct RoundRecord {
     pub eval: EvalSummary,
     pub rows: RowAccounting,
     pub weights_version: u64,
+    /// Microseconds from publishing this round's weights to the slowest actor holding them
+    /// (NaN: not measured by every actor).
+    pub broadcast_us: f64,
 }
 
 pub const HEADER: &str = "round,beta,samples,wall_seconds,collect_seconds,train_seconds,eval_seconds,\
 train_loss,validation_loss,train_samples_per_second,rollout_return,test_return_mean,test_return_std,\
 test_return_success_mean,success_rate,success_rate_loose,final_distance_mean,final_distance_std,\
 eval_episodes,eval_failed,eval_blocked_rate,rows_produced,rows_labelled,rows_stored,rows_dropped,\
-rows_dropped_by_expert,rows_dropped_stale,weights_version,rows_loaded";
+rows_dropped_by_expert,rows_dropped_stale,weights_version,rows_loaded,broadcast_us";
 
 impl RoundRecord {
     pub fn csv(&self) -> String {
         let e = &self.eval;
         let r = &self.rows;
         format!(
-            "{},{:.3},{},{:.3},{:.3},{:.3},{:.3},{:.6},{:.6},{:.0},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{:.5},{},{},{:.4},{},{},{},{},{},{},{},{}",
+            "{},{:.3},{},{:.3},{:.3},{:.3},{:.3},{:.6},{:.6},{:.0},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{:.5},{},{},{:.4},{},{},{},{},{},{},{},{},{:.0}",
             self.round,
             self.beta,
             self.samples,
@@ -74,7 +77,8 @@ impl RoundRecord {
             r.dropped_by_expert,
             r.dropped_stale,
             self.weights_version,
-            r.loaded
+            r.loaded,
+            self.broadcast_us
         )
     }
 }
@@ -195,6 +199,7 @@ fn parse(header: &[&str], line: &str) -> Option<RoundRecord> {
         train_samples_per_second: f("train_samples_per_second")?,
         rollout_return: f("rollout_return")?,
         weights_version: u("weights_version")?,
+        broadcast_us: f("broadcast_us")?,
         ..Default::default()
     };
     let e = &mut r.eval;

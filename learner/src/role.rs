@@ -19,8 +19,8 @@ use imitate_config::Config;
 use imitate_envs::{EnvSpec, EvalSummary};
 use imitate_policy::{Normaliser, Policy, PolicyMeta, Trainer};
 use imitate_protocol::messages::{
-    ActorReport, BatchHeader, LabelledLayout, RoundCommand, WeightsHeader, batch_kind, phase,
-    report_kind,
+    ActorReport, BatchHeader, LabelledLayout, RoundCommand, UNKNOWN_US, WeightsHeader, batch_kind,
+    monotonic_ns, phase, report_kind,
 };
 use imitate_protocol::seeds::{command_seed, eval_seed, splitmix};
 use imitate_protocol::{Receiver, Role, Sender, Service, StopCause, WaitOutcome, Wire, WireError};
@@ -264,6 +264,7 @@ impl<'a, S: Service> Peers<'a, S> {
             version: policy.meta.weights_version,
             round: policy.meta.round,
             bytes: bytes.len() as u32,
+            published_ns: monotonic_ns(),
         };
         self.weights.send(header, &bytes)?;
         Ok(())
@@ -453,7 +454,9 @@ impl<'a, S: Service> Peers<'a, S> {
         })
     }
 
-    /// Runs one EVALUATE command with the weights of `version`.
+    /// Runs one EVALUATE command with the weights of `version`. Also returns the
+    /// broadcast latency of those weights: the slowest actor's microseconds from their
+    /// publication to it holding them (NaN when an actor did not measure it).
     fn evaluate(
         &mut self,
         round: u32,
@@ -461,7 +464,7 @@ impl<'a, S: Service> Peers<'a, S> {
         episodes: u32,
         run_seed: u64,
         spec: &EnvSpec,
-    ) -> Result<EvalSummary, LearnerError> {
+    ) -> Result<(EvalSummary, f64), LearnerError> {
         self.at = (round, "evaluating");
         let seq = self.command(
             phase::EVALUATE,
@@ -475,6 +478,7 @@ impl<'a, S: Service> Peers<'a, S> {
         let mut failed = 0;
         let mut done = BTreeSet::new();
         let mut left = None;
+        let mut broadcast_us = 0.0f64;
         while done.len() < self.actors as usize {
             let m = self.reports.drain(|r| {
                 if r.kind == report_kind::BYE {
@@ -490,6 +494,10 @@ impl<'a, S: Service> Peers<'a, S> {
                     report_kind::EPISODE => failed += 1,
                     report_kind::DONE => {
                         done.insert(r.actor);
+                        broadcast_us = match r.weights_us {
+                            UNKNOWN_US => f64::NAN,
+                            us => broadcast_us.max(f64::from(us)),
+                        };
                     }
                     _ => {}
                 }
@@ -508,7 +516,7 @@ impl<'a, S: Service> Peers<'a, S> {
                 self.wait()?;
             }
         }
-        Ok(EvalSummary::new(spec, &results, failed))
+        Ok((EvalSummary::new(spec, &results, failed), broadcast_us))
     }
 }
 
@@ -621,7 +629,7 @@ impl<'a, 'p, S: Service> Dagger<'a, 'p, S> {
         let policy = self.publish_and_checkpoint(round)?;
         let t2 = Instant::now();
         let c = self.config;
-        let eval =
+        let (eval, broadcast_us) =
             self.peers
                 .evaluate(round, self.version, c.eval.episodes, c.run.seed, self.spec)?;
         let rec = RoundRecord {
@@ -640,6 +648,7 @@ impl<'a, 'p, S: Service> Dagger<'a, 'p, S> {
             eval,
             rows: self.peers.rows,
             weights_version: self.version,
+            broadcast_us,
         };
         self.files.finish_round(&rec, &policy)?;
         if self.peers.rows.unaccounted() != 0 {

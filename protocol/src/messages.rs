@@ -40,12 +40,38 @@ pub struct BatchHeader {
 /// Header of a weights message; the payload is a whole safetensors checkpoint.
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("imitate.WeightsHeader.v1")]
+#[type_name("imitate.WeightsHeader.v2")]
 pub struct WeightsHeader {
     pub version: u64,
     pub round: u32,
     pub bytes: u32,
+    /// [`monotonic_ns`] when the learner sent it (0: not stamped): actors measure the
+    /// broadcast's latency against it.
+    pub published_ns: u64,
 }
+
+/// Nanoseconds on the host's monotonic clock (`CLOCK_MONOTONIC`, one clock for every
+/// process of the host), for latencies measured from one process to another; 0 where the
+/// clock cannot be read.
+pub fn monotonic_ns() -> u64 {
+    use iceoryx2_bb_posix::clock::{ClockType, Time};
+    Time::now_with_clock(ClockType::Monotonic).map_or(0, |t| {
+        t.seconds() * 1_000_000_000 + u64::from(t.nanoseconds())
+    })
+}
+
+/// Microseconds from `since_ns` ([`monotonic_ns`]) to now, saturating at
+/// [`UNKNOWN_US`] - 1; [`UNKNOWN_US`] when `since_ns` is 0 (not stamped).
+pub fn micros_since(since_ns: u64) -> u32 {
+    if since_ns == 0 {
+        return UNKNOWN_US;
+    }
+    let us = monotonic_ns().saturating_sub(since_ns) / 1000;
+    us.min(u64::from(UNKNOWN_US - 1)) as u32
+}
+
+/// A latency in microseconds that was not measured.
+pub const UNKNOWN_US: u32 = u32::MAX;
 
 /// What the learner asks for.
 pub mod phase {
@@ -105,7 +131,7 @@ pub mod report_kind {
 /// Episode statistics and status from actors.
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("imitate.ActorReport.v1")]
+#[type_name("imitate.ActorReport.v2")]
 pub struct ActorReport {
     /// The command this report answers.
     pub seq: u64,
@@ -130,6 +156,10 @@ pub struct ActorReport {
     /// For `EPISODE`: 1 when the episode ended blocked (the env's `info.blocked`: against
     /// an obstacle, or for pointmaze-fork between the routes).
     pub blocked: u32,
+    /// Microseconds from the learner sending the weights this actor holds to the actor
+    /// holding them ([`UNKNOWN_US`]: none held, or not stamped).
+    pub weights_us: u32,
+    pub _reserved: u32,
 }
 
 /// Flags of a transition row.

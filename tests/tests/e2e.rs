@@ -118,6 +118,15 @@ fn dagger_beats_bc_and_concurrent_runs_stay_apart() {
     assert_eq!(d.rows.dropped(), 0, "{d:?}");
     assert_eq!(b.rows.produced, 500, "{b:?}");
     assert_eq!(b.rows.stored, 500, "{b:?}");
+    // Every round's weights reached both actors, timed on the host's monotonic clock.
+    for r in imitate_learner::log::read(&out.join("e2e-dagger").join("log.csv")).unwrap() {
+        let us = r.broadcast_us;
+        assert!(
+            us.is_finite() && us > 0.0 && us < 10e6,
+            "round {}: {us} us",
+            r.round
+        );
+    }
     let (ds, bs) = (d.eval.success_rate, b.eval.success_rate);
     // Measured with seeds 0-5: DAgger 0.78-0.98, BC 0.16-0.38 (50 episodes each).
     assert!(ds >= 0.6, "DAgger success {ds} (BC {bs})");
