@@ -13,6 +13,7 @@
 //! - [`curve`]: `curve.svg`, the learning curve, redrawn after every round.
 //! - [`shards`]: `dataset/`, every round's rows on disk (and `--dataset` to train on them).
 
+pub mod advantage;
 pub mod curve;
 pub mod dataset;
 pub mod inputs;

@@ -15,7 +15,7 @@ use crate::meta::{MAX_LOG_STD, PolicyMeta};
 use crate::mlp::{Dense, activate};
 
 /// What the network's output is trained against.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) enum Loss {
     /// Diagonal Gaussian NLL with the learned, state-independent log-std.
     Gaussian,
@@ -23,9 +23,21 @@ pub(crate) enum Loss {
     Mse,
     /// Softmax cross-entropy; targets are class indices stored as `f32`, one per row.
     CrossEntropy,
+    /// PPO's clipped surrogate for the Gaussian policy (learned, state-independent
+    /// log-std), minus `entropy` times the policy's entropy. Target rows are
+    /// `[action (act_dim), old log-probability, advantage]`; per row, with
+    /// `r = exp(log p(a) - old)`, the loss is `-min(r A, clip(r, 1 - clip, 1 + clip) A)`,
+    /// averaged over the batch. (The building block of the PPO issue; not yet reachable
+    /// from a config.)
+    PpoClip { clip: f32, entropy: f32 },
 }
 
 impl Loss {
+    /// Whether the loss trains the state-independent log-std after the layers.
+    fn has_log_std(&self) -> bool {
+        matches!(self, Loss::Gaussian | Loss::PpoClip { .. })
+    }
+
     pub fn of(kind: PolicyKind) -> Self {
         match kind {
             PolicyKind::Gaussian => Loss::Gaussian,
@@ -265,7 +277,7 @@ impl NativeMlp {
         let c1 = 1.0 / (1.0 - B1.powi(self.t));
         let c2 = 1.0 / (1.0 - B2.powi(self.t));
         let l = &self.layout;
-        let n = if l.kind == Loss::Gaussian {
+        let n = if l.kind.has_log_std() {
             self.params.len()
         } else {
             l.log_std_at
@@ -278,7 +290,7 @@ impl NativeMlp {
             self.v[i] = v;
             self.params[i] -= lr * (m * c1) / ((v * c2).sqrt() + EPS);
         }
-        if l.kind == Loss::Gaussian {
+        if l.kind.has_log_std() {
             // Projected: the raw log-std never leaves [min, max], so it is never past its
             // clamp, where its gradient would be zero for good.
             for p in &mut self.params[l.log_std_at..] {
@@ -444,6 +456,58 @@ impl Layout {
                 let half_ln_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln() * ad as f32;
                 (0.5 * quad as f32 * inv_b) + (ls.iter().sum::<f32>() + half_ln_2pi) * share
             }
+            Loss::PpoClip { clip, entropy } => {
+                let raw = &params[self.log_std_at..self.log_std_at + ad];
+                // [clamped log-std | 1 / std | per-dimension log-std gradient], reused.
+                s.stats.resize(3 * ad, 0.0);
+                let (ls, rest) = s.stats.split_at_mut(ad);
+                let (inv_std, g_ls) = rest.split_at_mut(ad);
+                for ((l, is), r) in ls.iter_mut().zip(inv_std.iter_mut()).zip(raw) {
+                    *l = r.clamp(self.min_log_std, MAX_LOG_STD);
+                    *is = (-*l).exp();
+                }
+                g_ls.iter_mut().for_each(|g| *g = 0.0);
+                let half_ln_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln();
+                let ls_sum: f32 = ls.iter().sum();
+                let mut surrogate = 0.0f64;
+                for ((d, m), t) in s
+                    .delta
+                    .chunks_exact_mut(ad)
+                    .zip(mu.chunks_exact(ad))
+                    .zip(y.chunks_exact(ad + 2))
+                {
+                    let (a, old, adv) = (&t[..ad], t[ad], t[ad + 1]);
+                    let mut logp = -ls_sum - half_ln_2pi * ad as f32;
+                    for j in 0..ad {
+                        let z = (a[j] - m[j]) * inv_std[j];
+                        logp -= 0.5 * z * z;
+                    }
+                    let ratio = (logp - old).exp();
+                    let unclipped = ratio * adv;
+                    let clipped = ratio.clamp(1.0 - clip, 1.0 + clip) * adv;
+                    surrogate += unclipped.min(clipped) as f64;
+                    // d(-min)/d log p: the unclipped term's when it is the smaller one,
+                    // else zero (the clipped term does not depend on the parameters).
+                    let g = if unclipped <= clipped {
+                        -unclipped * inv_b
+                    } else {
+                        0.0
+                    };
+                    for j in 0..ad {
+                        let z = (a[j] - m[j]) * inv_std[j];
+                        // d log p / d mu = z / std; d log p / d log-std = z^2 - 1.
+                        d[j] = g * z * inv_std[j];
+                        g_ls[j] += g * (z * z - 1.0);
+                    }
+                }
+                // The entropy, sum(log-std) + const per dimension, is a batch-level term.
+                let at = self.log_std_at;
+                for (gr, g) in grads[at..at + ad].iter_mut().zip(g_ls.iter()) {
+                    *gr = g - entropy * share;
+                }
+                let ent = ls_sum + ad as f32 * (0.5 + half_ln_2pi);
+                -(surrogate as f32) * inv_b - entropy * ent * share
+            }
             Loss::Mse => {
                 let mut sq = 0.0f64;
                 for ((d, m), t) in s
@@ -585,7 +649,7 @@ pub(crate) mod tests {
     pub(crate) fn check(mut n: NativeMlp, x: &[f32], y: &[f32], batch: usize, one_sided: &[usize]) {
         n.backward(x, y, batch);
         let analytic = n.grads.clone();
-        let count = if n.layout.kind == Loss::Gaussian {
+        let count = if n.layout.kind.has_log_std() {
             n.params.len()
         } else {
             n.layout.log_std_at
@@ -711,5 +775,41 @@ pub(crate) mod tests {
                 );
             }
         }
+    }
+
+    /// PPO's clipped surrogate has the gradient finite differences give, for rows inside
+    /// the clip range, rows clipped above and below, and both signs of the advantage.
+    #[test]
+    fn ppo_clipped_surrogate_gradient_matches_finite_differences() {
+        let x = batch(8, 3, 31);
+        let mut n = net(
+            Loss::PpoClip {
+                clip: 0.2,
+                entropy: 0.01,
+            },
+            &[3, 5, 2],
+            &[-0.3, 0.2],
+        );
+        let actions = batch(8, 2, 32);
+        // The current log-probabilities, then old ones that put each row's ratio well
+        // inside or outside [0.8, 1.2] (away from the kinks, where differences would jump).
+        let mu = n.output(&x, 8).to_vec();
+        let ls = [-0.3f32, 0.2];
+        let shifts = [-0.5f32, -0.3, -0.05, 0.05, 0.3, 0.5, 0.6, -0.6];
+        let advantages = [1.0f32, -0.7, 0.4, -1.2, 0.9, -0.3, -0.8, 1.1];
+        let mut y = Vec::new();
+        for r in 0..8 {
+            let mut logp = 0.0f32;
+            for j in 0..2 {
+                let z = (actions[r * 2 + j] - mu[r * 2 + j]) / ls[j].exp();
+                logp += -0.5 * z * z - ls[j] - 0.5 * (2.0 * std::f32::consts::PI).ln();
+            }
+            y.extend_from_slice(&actions[r * 2..r * 2 + 2]);
+            y.push(logp - shifts[r]);
+            y.push(advantages[r]);
+        }
+        // At the start every ratio is exp(shift): clipped rows give no gradient.
+        n.backward(&x, &y, 8);
+        check(n, &x, &y, 8, &[]);
     }
 }
