@@ -13,6 +13,7 @@
 
 pub mod checkpoint;
 pub mod diffusion;
+pub mod init;
 mod meta;
 mod mlp;
 mod native;

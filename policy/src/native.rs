@@ -30,6 +30,10 @@ pub(crate) enum Loss {
     /// averaged over the batch. (The building block of the PPO issue; not yet reachable
     /// from a config.)
     PpoClip { clip: f32, entropy: f32 },
+    /// PPO's clipped value loss for a one-output value network (CleanRL's): target rows
+    /// `[return, old value]`, per row `0.5 max((v - R)^2, (v_old + clip(v - v_old, -clip,
+    /// clip) - R)^2)`, averaged over the batch.
+    ValueClip { clip: f32 },
 }
 
 impl Loss {
@@ -93,6 +97,10 @@ pub(crate) struct NativeMlp {
     /// The threads parts run on (their own pool: the process's global one may be sized
     /// for something else).
     pool: Option<Arc<rayon::ThreadPool>>,
+    /// Adam's epsilon (1e-8, PyTorch's default; PPO uses 1e-5).
+    adam_eps: f32,
+    /// Rescale the gradient to this global L2 norm when it is longer (PPO: 0.5).
+    max_grad_norm: Option<f32>,
 }
 
 /// Rows of a part below which a batch is not split further (a thread's start costs more
@@ -137,7 +145,15 @@ impl NativeMlp {
             scratch: vec![scratch],
             threads: 1,
             pool: None,
+            adam_eps: 1e-8,
+            max_grad_norm: None,
         }
+    }
+
+    /// Adam's epsilon and the global gradient-norm clip (PPO's 1e-5 and 0.5).
+    pub fn set_optimiser(&mut self, adam_eps: f32, max_grad_norm: Option<f32>) {
+        self.adam_eps = adam_eps;
+        self.max_grad_norm = max_grad_norm;
     }
 
     /// Splits each batch over the threads of `pool` (see the type's documentation); `None`
@@ -272,10 +288,11 @@ impl NativeMlp {
     fn adam(&mut self, lr: f32) {
         const B1: f32 = 0.9;
         const B2: f32 = 0.999;
-        const EPS: f32 = 1e-8;
+        let eps = self.adam_eps;
         self.t += 1;
         let c1 = 1.0 / (1.0 - B1.powi(self.t));
         let c2 = 1.0 / (1.0 - B2.powi(self.t));
+        self.clip_gradient();
         let l = &self.layout;
         let n = if l.kind.has_log_std() {
             self.params.len()
@@ -288,7 +305,7 @@ impl NativeMlp {
             let v = B2 * self.v[i] + (1.0 - B2) * g * g;
             self.m[i] = m;
             self.v[i] = v;
-            self.params[i] -= lr * (m * c1) / ((v * c2).sqrt() + EPS);
+            self.params[i] -= lr * (m * c1) / ((v * c2).sqrt() + eps);
         }
         if l.kind.has_log_std() {
             // Projected: the raw log-std never leaves [min, max], so it is never past its
@@ -342,6 +359,29 @@ fn matmul(
             false,
             parallelism,
         );
+    }
+}
+
+impl NativeMlp {
+    /// Rescales the trained gradient to `max_grad_norm` when its global L2 norm is longer.
+    fn clip_gradient(&mut self) {
+        let Some(max) = self.max_grad_norm else {
+            return;
+        };
+        let n = if self.layout.kind.has_log_std() {
+            self.grads.len()
+        } else {
+            self.layout.log_std_at
+        };
+        let norm = self.grads[..n]
+            .iter()
+            .map(|g| (g * g) as f64)
+            .sum::<f64>()
+            .sqrt() as f32;
+        if norm > max {
+            let scale = max / norm;
+            self.grads[..n].iter_mut().for_each(|g| *g *= scale);
+        }
     }
 }
 
@@ -507,6 +547,27 @@ impl Layout {
                 }
                 let ent = ls_sum + ad as f32 * (0.5 + half_ln_2pi);
                 -(surrogate as f32) * inv_b - entropy * ent * share
+            }
+            Loss::ValueClip { clip } => {
+                let mut total = 0.0f64;
+                for ((d, v), t) in s.delta.iter_mut().zip(mu.iter()).zip(y.chunks_exact(2)) {
+                    let (ret, old) = (t[0], t[1]);
+                    let unclipped = v - ret;
+                    let moved = (v - old).clamp(-clip, clip);
+                    let clipped = old + moved - ret;
+                    // The larger of the two; the clipped one depends on v only inside the
+                    // clip range.
+                    let (e, grad) = if unclipped * unclipped >= clipped * clipped {
+                        (unclipped, unclipped)
+                    } else if (v - old).abs() < clip {
+                        (clipped, clipped)
+                    } else {
+                        (clipped, 0.0)
+                    };
+                    total += 0.5 * (e * e) as f64;
+                    *d = grad * inv_b;
+                }
+                total as f32 * inv_b
             }
             Loss::Mse => {
                 let mut sq = 0.0f64;
@@ -811,5 +872,40 @@ pub(crate) mod tests {
         // At the start every ratio is exp(shift): clipped rows give no gradient.
         n.backward(&x, &y, 8);
         check(n, &x, &y, 8, &[]);
+    }
+
+    /// The clipped value loss has the gradient finite differences give, with rows whose
+    /// value moved inside and outside the clip range from the old one.
+    #[test]
+    fn clipped_value_loss_gradient_matches_finite_differences() {
+        let x = batch(8, 3, 41);
+        let mut n = net(Loss::ValueClip { clip: 0.2 }, &[3, 5, 1], &[]);
+        let v = n.output(&x, 8).to_vec();
+        let moves = [-0.5f32, -0.1, 0.05, 0.4, 0.6, -0.35, 0.1, -0.6];
+        let returns = [1.0f32, -0.5, 0.3, -1.0, 2.0, 0.0, -0.2, 0.8];
+        let mut y = Vec::new();
+        for r in 0..8 {
+            y.push(returns[r] + v[r]);
+            y.push(v[r] - moves[r]);
+        }
+        check(n, &x, &y, 8, &[]);
+    }
+
+    /// Gradient-norm clipping rescales a long gradient to the bound and leaves a short
+    /// one alone.
+    #[test]
+    fn a_gradient_longer_than_the_bound_is_rescaled_to_it() {
+        let (x, y) = (batch(6, 3, 1), batch(6, 2, 2));
+        let mut n = net(Loss::Mse, &[3, 5, 2], &[]);
+        n.backward(&x, &y, 6);
+        let norm = |g: &[f32]| g.iter().map(|v| v * v).sum::<f32>().sqrt();
+        let full = norm(&n.grads[..n.layout.log_std_at]);
+        n.set_optimiser(1e-5, Some(full / 2.0));
+        n.clip_gradient();
+        assert!((norm(&n.grads[..n.layout.log_std_at]) - full / 2.0).abs() < 1e-4 * full);
+        let before = n.grads.clone();
+        n.set_optimiser(1e-5, Some(full * 10.0));
+        n.clip_gradient();
+        assert_eq!(n.grads, before);
     }
 }
