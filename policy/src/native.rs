@@ -15,7 +15,7 @@ use crate::meta::{MAX_LOG_STD, PolicyMeta};
 use crate::mlp::{Dense, activate};
 
 /// What the network's output is trained against.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) enum Loss {
     /// Diagonal Gaussian NLL with the learned, state-independent log-std.
     Gaussian,
@@ -23,9 +23,25 @@ pub(crate) enum Loss {
     Mse,
     /// Softmax cross-entropy; targets are class indices stored as `f32`, one per row.
     CrossEntropy,
+    /// PPO's clipped surrogate for the Gaussian policy (learned, state-independent
+    /// log-std), minus `entropy` times the policy's entropy. Target rows are
+    /// `[action (act_dim), old log-probability, advantage]`; per row, with
+    /// `r = exp(log p(a) - old)`, the loss is `-min(r A, clip(r, 1 - clip, 1 + clip) A)`,
+    /// averaged over the batch. (The building block of the PPO issue; not yet reachable
+    /// from a config.)
+    PpoClip { clip: f32, entropy: f32 },
+    /// PPO's clipped value loss for a one-output value network (CleanRL's): target rows
+    /// `[return, old value]`, per row `0.5 max((v - R)^2, (v_old + clip(v - v_old, -clip,
+    /// clip) - R)^2)`, averaged over the batch.
+    ValueClip { clip: f32 },
 }
 
 impl Loss {
+    /// Whether the loss trains the state-independent log-std after the layers.
+    fn has_log_std(&self) -> bool {
+        matches!(self, Loss::Gaussian | Loss::PpoClip { .. })
+    }
+
     pub fn of(kind: PolicyKind) -> Self {
         match kind {
             PolicyKind::Gaussian => Loss::Gaussian,
@@ -81,6 +97,10 @@ pub(crate) struct NativeMlp {
     /// The threads parts run on (their own pool: the process's global one may be sized
     /// for something else).
     pool: Option<Arc<rayon::ThreadPool>>,
+    /// Adam's epsilon (1e-8, PyTorch's default; PPO uses 1e-5).
+    adam_eps: f32,
+    /// Rescale the gradient to this global L2 norm when it is longer (PPO: 0.5).
+    max_grad_norm: Option<f32>,
 }
 
 /// Rows of a part below which a batch is not split further (a thread's start costs more
@@ -125,7 +145,15 @@ impl NativeMlp {
             scratch: vec![scratch],
             threads: 1,
             pool: None,
+            adam_eps: 1e-8,
+            max_grad_norm: None,
         }
+    }
+
+    /// Adam's epsilon and the global gradient-norm clip (PPO's 1e-5 and 0.5).
+    pub fn set_optimiser(&mut self, adam_eps: f32, max_grad_norm: Option<f32>) {
+        self.adam_eps = adam_eps;
+        self.max_grad_norm = max_grad_norm;
     }
 
     /// Splits each batch over the threads of `pool` (see the type's documentation); `None`
@@ -260,12 +288,13 @@ impl NativeMlp {
     fn adam(&mut self, lr: f32) {
         const B1: f32 = 0.9;
         const B2: f32 = 0.999;
-        const EPS: f32 = 1e-8;
+        let eps = self.adam_eps;
         self.t += 1;
         let c1 = 1.0 / (1.0 - B1.powi(self.t));
         let c2 = 1.0 / (1.0 - B2.powi(self.t));
+        self.clip_gradient();
         let l = &self.layout;
-        let n = if l.kind == Loss::Gaussian {
+        let n = if l.kind.has_log_std() {
             self.params.len()
         } else {
             l.log_std_at
@@ -276,9 +305,9 @@ impl NativeMlp {
             let v = B2 * self.v[i] + (1.0 - B2) * g * g;
             self.m[i] = m;
             self.v[i] = v;
-            self.params[i] -= lr * (m * c1) / ((v * c2).sqrt() + EPS);
+            self.params[i] -= lr * (m * c1) / ((v * c2).sqrt() + eps);
         }
-        if l.kind == Loss::Gaussian {
+        if l.kind.has_log_std() {
             // Projected: the raw log-std never leaves [min, max], so it is never past its
             // clamp, where its gradient would be zero for good.
             for p in &mut self.params[l.log_std_at..] {
@@ -330,6 +359,29 @@ fn matmul(
             false,
             parallelism,
         );
+    }
+}
+
+impl NativeMlp {
+    /// Rescales the trained gradient to `max_grad_norm` when its global L2 norm is longer.
+    fn clip_gradient(&mut self) {
+        let Some(max) = self.max_grad_norm else {
+            return;
+        };
+        let n = if self.layout.kind.has_log_std() {
+            self.grads.len()
+        } else {
+            self.layout.log_std_at
+        };
+        let norm = self.grads[..n]
+            .iter()
+            .map(|g| (g * g) as f64)
+            .sum::<f64>()
+            .sqrt() as f32;
+        if norm > max {
+            let scale = max / norm;
+            self.grads[..n].iter_mut().for_each(|g| *g *= scale);
+        }
     }
 }
 
@@ -443,6 +495,79 @@ impl Layout {
                 }
                 let half_ln_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln() * ad as f32;
                 (0.5 * quad as f32 * inv_b) + (ls.iter().sum::<f32>() + half_ln_2pi) * share
+            }
+            Loss::PpoClip { clip, entropy } => {
+                let raw = &params[self.log_std_at..self.log_std_at + ad];
+                // [clamped log-std | 1 / std | per-dimension log-std gradient], reused.
+                s.stats.resize(3 * ad, 0.0);
+                let (ls, rest) = s.stats.split_at_mut(ad);
+                let (inv_std, g_ls) = rest.split_at_mut(ad);
+                for ((l, is), r) in ls.iter_mut().zip(inv_std.iter_mut()).zip(raw) {
+                    *l = r.clamp(self.min_log_std, MAX_LOG_STD);
+                    *is = (-*l).exp();
+                }
+                g_ls.iter_mut().for_each(|g| *g = 0.0);
+                let half_ln_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln();
+                let ls_sum: f32 = ls.iter().sum();
+                let mut surrogate = 0.0f64;
+                for ((d, m), t) in s
+                    .delta
+                    .chunks_exact_mut(ad)
+                    .zip(mu.chunks_exact(ad))
+                    .zip(y.chunks_exact(ad + 2))
+                {
+                    let (a, old, adv) = (&t[..ad], t[ad], t[ad + 1]);
+                    let mut logp = -ls_sum - half_ln_2pi * ad as f32;
+                    for j in 0..ad {
+                        let z = (a[j] - m[j]) * inv_std[j];
+                        logp -= 0.5 * z * z;
+                    }
+                    let ratio = (logp - old).exp();
+                    let unclipped = ratio * adv;
+                    let clipped = ratio.clamp(1.0 - clip, 1.0 + clip) * adv;
+                    surrogate += unclipped.min(clipped) as f64;
+                    // d(-min)/d log p: the unclipped term's when it is the smaller one,
+                    // else zero (the clipped term does not depend on the parameters).
+                    let g = if unclipped <= clipped {
+                        -unclipped * inv_b
+                    } else {
+                        0.0
+                    };
+                    for j in 0..ad {
+                        let z = (a[j] - m[j]) * inv_std[j];
+                        // d log p / d mu = z / std; d log p / d log-std = z^2 - 1.
+                        d[j] = g * z * inv_std[j];
+                        g_ls[j] += g * (z * z - 1.0);
+                    }
+                }
+                // The entropy, sum(log-std) + const per dimension, is a batch-level term.
+                let at = self.log_std_at;
+                for (gr, g) in grads[at..at + ad].iter_mut().zip(g_ls.iter()) {
+                    *gr = g - entropy * share;
+                }
+                let ent = ls_sum + ad as f32 * (0.5 + half_ln_2pi);
+                -(surrogate as f32) * inv_b - entropy * ent * share
+            }
+            Loss::ValueClip { clip } => {
+                let mut total = 0.0f64;
+                for ((d, v), t) in s.delta.iter_mut().zip(mu.iter()).zip(y.chunks_exact(2)) {
+                    let (ret, old) = (t[0], t[1]);
+                    let unclipped = v - ret;
+                    let moved = (v - old).clamp(-clip, clip);
+                    let clipped = old + moved - ret;
+                    // The larger of the two; the clipped one depends on v only inside the
+                    // clip range.
+                    let (e, grad) = if unclipped * unclipped >= clipped * clipped {
+                        (unclipped, unclipped)
+                    } else if (v - old).abs() < clip {
+                        (clipped, clipped)
+                    } else {
+                        (clipped, 0.0)
+                    };
+                    total += 0.5 * (e * e) as f64;
+                    *d = grad * inv_b;
+                }
+                total as f32 * inv_b
             }
             Loss::Mse => {
                 let mut sq = 0.0f64;
@@ -585,7 +710,7 @@ pub(crate) mod tests {
     pub(crate) fn check(mut n: NativeMlp, x: &[f32], y: &[f32], batch: usize, one_sided: &[usize]) {
         n.backward(x, y, batch);
         let analytic = n.grads.clone();
-        let count = if n.layout.kind == Loss::Gaussian {
+        let count = if n.layout.kind.has_log_std() {
             n.params.len()
         } else {
             n.layout.log_std_at
@@ -711,5 +836,76 @@ pub(crate) mod tests {
                 );
             }
         }
+    }
+
+    /// PPO's clipped surrogate has the gradient finite differences give, for rows inside
+    /// the clip range, rows clipped above and below, and both signs of the advantage.
+    #[test]
+    fn ppo_clipped_surrogate_gradient_matches_finite_differences() {
+        let x = batch(8, 3, 31);
+        let mut n = net(
+            Loss::PpoClip {
+                clip: 0.2,
+                entropy: 0.01,
+            },
+            &[3, 5, 2],
+            &[-0.3, 0.2],
+        );
+        let actions = batch(8, 2, 32);
+        // The current log-probabilities, then old ones that put each row's ratio well
+        // inside or outside [0.8, 1.2] (away from the kinks, where differences would jump).
+        let mu = n.output(&x, 8).to_vec();
+        let ls = [-0.3f32, 0.2];
+        let shifts = [-0.5f32, -0.3, -0.05, 0.05, 0.3, 0.5, 0.6, -0.6];
+        let advantages = [1.0f32, -0.7, 0.4, -1.2, 0.9, -0.3, -0.8, 1.1];
+        let mut y = Vec::new();
+        for r in 0..8 {
+            let mut logp = 0.0f32;
+            for j in 0..2 {
+                let z = (actions[r * 2 + j] - mu[r * 2 + j]) / ls[j].exp();
+                logp += -0.5 * z * z - ls[j] - 0.5 * (2.0 * std::f32::consts::PI).ln();
+            }
+            y.extend_from_slice(&actions[r * 2..r * 2 + 2]);
+            y.push(logp - shifts[r]);
+            y.push(advantages[r]);
+        }
+        // At the start every ratio is exp(shift): clipped rows give no gradient.
+        n.backward(&x, &y, 8);
+        check(n, &x, &y, 8, &[]);
+    }
+
+    /// The clipped value loss has the gradient finite differences give, with rows whose
+    /// value moved inside and outside the clip range from the old one.
+    #[test]
+    fn clipped_value_loss_gradient_matches_finite_differences() {
+        let x = batch(8, 3, 41);
+        let mut n = net(Loss::ValueClip { clip: 0.2 }, &[3, 5, 1], &[]);
+        let v = n.output(&x, 8).to_vec();
+        let moves = [-0.5f32, -0.1, 0.05, 0.4, 0.6, -0.35, 0.1, -0.6];
+        let returns = [1.0f32, -0.5, 0.3, -1.0, 2.0, 0.0, -0.2, 0.8];
+        let mut y = Vec::new();
+        for r in 0..8 {
+            y.push(returns[r] + v[r]);
+            y.push(v[r] - moves[r]);
+        }
+        check(n, &x, &y, 8, &[]);
+    }
+
+    /// Gradient-norm clipping rescales a long gradient to the bound and leaves a short
+    /// one alone.
+    #[test]
+    fn a_gradient_longer_than_the_bound_is_rescaled_to_it() {
+        let (x, y) = (batch(6, 3, 1), batch(6, 2, 2));
+        let mut n = net(Loss::Mse, &[3, 5, 2], &[]);
+        n.backward(&x, &y, 6);
+        let norm = |g: &[f32]| g.iter().map(|v| v * v).sum::<f32>().sqrt();
+        let full = norm(&n.grads[..n.layout.log_std_at]);
+        n.set_optimiser(1e-5, Some(full / 2.0));
+        n.clip_gradient();
+        assert!((norm(&n.grads[..n.layout.log_std_at]) - full / 2.0).abs() < 1e-4 * full);
+        let before = n.grads.clone();
+        n.set_optimiser(1e-5, Some(full * 10.0));
+        n.clip_gradient();
+        assert_eq!(n.grads, before);
     }
 }
