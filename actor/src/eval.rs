@@ -103,6 +103,7 @@ pub fn evaluate(
             mode,
             record_rows: trace.is_some(),
             round: 0,
+            on_policy: false,
         },
         policy,
         expert,

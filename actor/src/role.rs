@@ -5,7 +5,7 @@
 
 use std::time::Duration;
 
-use imitate_config::{Config, RolloutActions};
+use imitate_config::{AlgorithmKind, Config, RolloutActions};
 use imitate_expert::Oracle;
 use imitate_policy::ActMode;
 use imitate_protocol::messages::{
@@ -87,7 +87,11 @@ pub fn run<S: Service>(
         held: HeldPolicy::new(Some(&config.env.id)),
         control: wire.control_receiver()?,
         weights: wire.weights_receiver()?,
-        transitions: wire.transitions_sender(config.actor.batch_rows * stride)?,
+        transitions: if config.algorithm.kind == AlgorithmKind::Ppo {
+            wire.on_policy_sender(config.actor.batch_rows * stride)?
+        } else {
+            wire.transitions_sender(config.actor.batch_rows * stride)?
+        },
         reports: wire.reports_sender()?,
         batch_rows: config.actor.batch_rows,
         rollout_actions: config.algorithm.rollout_actions,
@@ -187,7 +191,7 @@ impl<S: Service> Actor<'_, S> {
     /// episode, then the end-of-round marker and `DONE`.
     fn run_command(&mut self, cmd: &RoundCommand) -> Result<(), ActorError> {
         let index = self.index;
-        let collect = cmd.phase == phase::COLLECT;
+        let collect = matches!(cmd.phase, phase::COLLECT | phase::ROLLOUT);
         let actors = cmd.actors.max(1);
         let mine: Vec<u32> = (0..cmd.episodes).filter(|j| j % actors == index).collect();
         let settings = rollout_settings(cmd, self.rollout_actions);
@@ -295,15 +299,18 @@ impl<S: Service> Actor<'_, S> {
 /// deterministically with the policy alone.
 fn rollout_settings(cmd: &RoundCommand, actions: RolloutActions) -> RolloutSettings {
     let collect = cmd.phase == phase::COLLECT;
+    let on_policy = cmd.phase == phase::ROLLOUT;
     RolloutSettings {
         seed: cmd.seed,
         beta: if collect { cmd.beta } else { 0.0 },
         mode: match (collect, actions) {
+            _ if on_policy => ActMode::Sample,
             (true, RolloutActions::Sample) => ActMode::Sample,
             _ => ActMode::Deterministic,
         },
-        record_rows: collect,
+        record_rows: collect || on_policy,
         round: cmd.round,
+        on_policy,
     }
 }
 

@@ -38,6 +38,10 @@ pub struct RolloutSettings {
     /// The DAgger round, for the expert's per-episode key
     /// ([`imitate_protocol::seeds::episode_key`]).
     pub round: u32,
+    /// On-policy rows (PPO): each row carries the sampled action's log-probability, and a
+    /// truncated episode's last row is followed by a
+    /// [`row_flags::FINAL_OBS`] row holding the observation it ended in.
+    pub on_policy: bool,
 }
 
 /// One finished (or failed) episode.
@@ -73,6 +77,8 @@ pub struct Rollout {
     actions: Vec<f32>,
     prev_obs: Vec<f32>,
     expert_acted: Vec<bool>,
+    /// Log-probability of each slot's sampled action this step (on-policy rollouts).
+    logp: Vec<f32>,
     slot_episode: Vec<Option<u32>>,
     slot_rng: Vec<ChaCha8Rng>,
     /// Diffusion policies' per-slot observation stacks and plans (kept between runs so
@@ -184,6 +190,7 @@ impl Rollout {
             actions: vec![0.0; k * ad],
             prev_obs: vec![0.0; k * od],
             expert_acted: vec![false; k],
+            logp: vec![f32::NAN; k],
             slot_episode: vec![None; k],
             slot_rng: (0..k).map(|_| ChaCha8Rng::seed_from_u64(0)).collect(),
             chunks: ChunkPlans::default(),
@@ -241,7 +248,7 @@ impl Rollout {
                 }
             }
             if settings.record_rows {
-                self.write_rows();
+                self.write_rows(settings.on_policy);
             }
             // Report every slot whose episode ended (or failed) this step and start its
             // next episode. The VecEnv returns only the first error of a step; any other
@@ -367,7 +374,9 @@ impl Rollout {
             } else if settings.mode == ActMode::Sample
                 && let Some(p) = policy.as_deref_mut()
             {
-                if p.samples_per_row() {
+                if settings.on_policy {
+                    self.logp[slot] = p.add_noise_logp(row, rng);
+                } else if p.samples_per_row() {
                     // Sequential sampling per dimension, from this episode's own RNG.
                     p.act(self.envs.slot_obs(slot), row, ActMode::Sample, rng);
                 } else {
@@ -378,8 +387,9 @@ impl Rollout {
         }
     }
 
-    /// Appends a transition row for every slot that stepped.
-    fn write_rows(&mut self) {
+    /// Appends a transition row for every slot that stepped (on-policy: with its
+    /// log-probability, and after a truncated episode's last row its final observation).
+    fn write_rows(&mut self, on_policy: bool) {
         let (od, ad, stride) = (
             self.layout.obs_dim,
             self.layout.act_dim,
@@ -410,6 +420,23 @@ impl Rollout {
                 j,
                 self.envs.episode_step(slot) - 1,
             );
+            if !on_policy {
+                continue;
+            }
+            self.layout.set_logp(&mut self.rows[at..], self.logp[slot]);
+            if out.truncated && !out.terminated {
+                let at = self.rows.len();
+                self.rows.resize(at + stride, 0.0);
+                self.layout.write(
+                    &mut self.rows[at..],
+                    self.envs.slot_obs(slot),
+                    &self.actions[slot * ad..(slot + 1) * ad],
+                    0.0,
+                    row_flags::FINAL_OBS,
+                    j,
+                    self.envs.episode_step(slot),
+                );
+            }
         }
     }
 
@@ -481,6 +508,7 @@ mod tests {
             mode: ActMode::Deterministic,
             record_rows: true,
             round: 0,
+            on_policy: false,
         };
         run_with(k, episodes, settings, None)
     }
@@ -526,7 +554,7 @@ mod tests {
     /// Rows as sortable bit patterns (slot interleaving differs with the slot count).
     fn row_set(rows: &[f32]) -> Vec<Vec<u32>> {
         let mut v: Vec<Vec<u32>> = rows
-            .chunks(16)
+            .chunks(17)
             .map(|r| r.iter().map(|x| x.to_bits()).collect())
             .collect();
         v.sort();
@@ -550,6 +578,7 @@ mod tests {
                 mode: ActMode::Sample,
                 record_rows: true,
                 round: 2,
+                on_policy: false,
             };
             let episodes = [0, 1, 2, 3, 4];
             let (rows1, mut eps1) = run_with(1, &episodes, settings, Some(policy(kind)));
@@ -557,8 +586,69 @@ mod tests {
             eps1.sort_by_key(|e| e.episode);
             eps3.sort_by_key(|e| e.episode);
             assert_eq!(eps1, eps3, "{kind:?}");
-            assert_eq!(rows1.len(), 5 * 50 * 16, "{kind:?}");
+            assert_eq!(rows1.len(), 5 * 50 * 17, "{kind:?}");
             assert_eq!(row_set(&rows1), row_set(&rows3), "{kind:?}");
+        }
+    }
+
+    /// On-policy rows carry the log-probability of their action under the acting
+    /// Gaussian (recomputed here from the row in the policy's unit action space), and a
+    /// truncated episode's last row is followed by its final observation.
+    #[test]
+    fn on_policy_rows_carry_log_probabilities_and_final_observations() {
+        let settings = RolloutSettings {
+            seed: 5,
+            beta: 0.0,
+            mode: ActMode::Sample,
+            record_rows: true,
+            round: 1,
+            on_policy: true,
+        };
+        let mut p = policy(imitate_config::PolicyKind::Gaussian);
+        let (rows, eps) = run_with(3, &[0, 1, 2, 3, 4], settings, Some(p.clone()));
+        let layout = TransitionLayout {
+            obs_dim: 10,
+            act_dim: 2,
+        };
+        let rows: Vec<&[f32]> = rows.chunks_exact(layout.stride()).collect();
+        let finals: Vec<usize> = (0..rows.len())
+            .filter(|&i| layout.flags(rows[i]) & row_flags::FINAL_OBS != 0)
+            .collect();
+        let truncated = rows
+            .iter()
+            .filter(|r| {
+                layout.flags(r) & (row_flags::TRUNCATED | row_flags::TERMINATED)
+                    == row_flags::TRUNCATED
+            })
+            .count();
+        assert!(truncated > 0, "{eps:?}");
+        assert_eq!(finals.len(), truncated);
+        let steps: usize = eps.iter().map(|e| e.end.length as usize).sum();
+        assert_eq!(rows.len(), steps + truncated);
+        let (ls, half) = (p.log_std().to_vec(), p.action_scale().half.clone());
+        let mut mean = [0.0f32; 2];
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        for (i, row) in rows.iter().enumerate() {
+            if finals.contains(&i) {
+                // Right after its episode's last step, which was truncated.
+                let last = rows[i - 1];
+                assert_eq!(layout.episode(last), layout.episode(row));
+                assert_eq!(layout.step(last) + 1, layout.step(row));
+                assert!(layout.flags(last) & row_flags::TRUNCATED != 0);
+                assert_ne!(layout.obs(last), layout.obs(row));
+                continue;
+            }
+            p.act(layout.obs(row), &mut mean, ActMode::Deterministic, &mut rng);
+            let mut logp = 0.0f32;
+            for j in 0..2 {
+                let z = (layout.action(row)[j] - mean[j]) / (half[j] * ls[j].exp());
+                logp -= 0.5 * z * z + ls[j] + 0.5 * (2.0 * std::f32::consts::PI).ln();
+            }
+            assert!(
+                (logp - layout.logp(row)).abs() < 1e-3,
+                "{logp} vs {}",
+                layout.logp(row)
+            );
         }
     }
 
@@ -572,6 +662,7 @@ mod tests {
             mode: ActMode::Sample,
             record_rows: true,
             round: 1,
+            on_policy: false,
         };
         let episodes: Vec<u32> = (0..20).collect();
         let (rows, _) = run_with(
@@ -614,14 +705,14 @@ mod tests {
     fn results_do_not_depend_on_the_number_of_slots() {
         let (rows1, mut eps1) = run_expert(1, &[0, 1, 2, 3, 4]);
         let (rows3, mut eps3) = run_expert(3, &[0, 1, 2, 3, 4]);
-        assert_eq!(rows1.len(), 5 * 50 * 16);
+        assert_eq!(rows1.len(), 5 * 50 * 17);
         eps1.sort_by_key(|e| e.episode);
         eps3.sort_by_key(|e| e.episode);
         assert_eq!(eps1, eps3);
         // Same multiset of rows (slot interleaving differs).
         let key = |rows: &[f32]| {
             let mut v: Vec<Vec<u32>> = rows
-                .chunks(16)
+                .chunks(17)
                 .map(|r| r.iter().map(|x| x.to_bits()).collect())
                 .collect();
             v.sort();
@@ -643,6 +734,7 @@ mod tests {
             mode: ActMode::Deterministic,
             record_rows: true,
             round: 1,
+            on_policy: false,
         };
         let mut rows = Vec::new();
         let mut eps = Vec::new();

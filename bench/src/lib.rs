@@ -266,6 +266,7 @@ fn actor_rate(seconds: f64, k: usize, beta: f32) -> anyhow::Result<f64> {
             mode: ActMode::Sample,
             record_rows: true,
             round: 0,
+            on_policy: false,
         },
         Some(&mut policy),
         Some(expert.as_ref()),

@@ -42,6 +42,9 @@ pub struct Config {
     pub eval: EvalSection,
     #[serde(default)]
     pub actor: ActorSection,
+    /// Only read when `algorithm.kind = "ppo"`.
+    #[serde(default)]
+    pub ppo: PpoSection,
 }
 
 /// `[run]`: naming, seeding and process counts.
@@ -195,6 +198,11 @@ pub enum AlgorithmKind {
     /// DAgger: round 0 as BC, then `rounds` rounds of rolling out the current policy,
     /// labelling every visited state with the expert, aggregating and retraining.
     Dagger,
+    /// PPO: `rounds` updates, each on `episodes_per_round` on-policy episodes the actors
+    /// roll out with the newest weights (no expert; settings in `[ppo]`). From a BC
+    /// checkpoint with `train.init_from`, optionally with `bc_weight` x the BC loss on
+    /// `bc_dataset`'s demonstrations added to the PPO loss.
+    Ppo,
 }
 
 /// How much of the expert is executed in DAgger round `i >= 1` (round 0 is always beta = 1).
@@ -238,6 +246,15 @@ pub struct AlgorithmSection {
     /// config.toml stores it absolute. `imitate run --dataset DIR` sets it.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub dataset: Option<std::path::PathBuf>,
+    /// PPO: weight of the joint behaviour-cloning loss (the demonstrations' negative
+    /// log-likelihood, averaged over a minibatch of them) added to every PPO minibatch's
+    /// loss; 0 turns it off. Needs `bc_dataset`.
+    pub bc_weight: f32,
+    /// PPO with `bc_weight > 0`: the demonstrations (a run directory or its `dataset/`
+    /// folder, e.g. the BC run the policy was initialised from). A relative path is taken
+    /// from the current directory; the run's config.toml stores it absolute.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bc_dataset: Option<std::path::PathBuf>,
 }
 
 /// How the policy picks actions while collecting data.
@@ -260,6 +277,72 @@ impl Default for AlgorithmSection {
             warm_start: true,
             rollout_actions: RolloutActions::Sample,
             dataset: None,
+            bc_weight: 0.0,
+            bc_dataset: None,
+        }
+    }
+}
+
+/// `[ppo]`: PPO's settings. The defaults are CleanRL's `ppo_continuous_action.py`
+/// (MuJoCo): GAE(0.99, 0.95), 10 epochs of 32 minibatches, clip 0.2 for the surrogate and
+/// the value, value coefficient 0.5, no entropy bonus, gradient norm 0.5, Adam epsilon
+/// 1e-5, the learning rate (`train.lr`, 3e-4 there) annealed linearly to 0, running
+/// observation normalisation and reward scaling. Rollouts are whole episodes
+/// (`algorithm.episodes_per_round` of them; CleanRL's 2048 steps are about 41 reacher
+/// episodes of 50 steps), so a run's data do not depend on the actor count.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoSection {
+    /// Discount.
+    pub gamma: f32,
+    /// GAE's lambda.
+    pub gae_lambda: f32,
+    /// Passes over each rollout.
+    pub epochs: u32,
+    /// Minibatches each pass is split into (a minibatch: the rollout's rows / this).
+    pub minibatches: u32,
+    /// The surrogate's clip range: ratios outside [1 - clip, 1 + clip] give no gradient.
+    pub clip: f32,
+    /// The value loss's clip range around the rollout's values (0: unclipped loss).
+    pub value_clip: f32,
+    /// Weight of the value loss.
+    pub vf_coef: f32,
+    /// Weight of the entropy bonus.
+    pub entropy: f32,
+    /// Each network's gradient is rescaled to at most this global L2 norm.
+    pub max_grad_norm: f32,
+    /// Adam's epsilon.
+    pub adam_eps: f32,
+    /// Anneal the learning rate linearly from `train.lr` to 0 over the run's updates.
+    pub anneal_lr: bool,
+    /// Hidden layers of the value network (same activation as the policy). The value
+    /// network lives in the learner only: actors never need it.
+    pub value_hidden: Vec<usize>,
+    /// Normalise observations by running statistics over every rollout so far (frozen
+    /// into each checkpoint's normaliser; a run from `train.init_from` keeps the
+    /// checkpoint's normaliser fixed, the inputs its weights were trained on).
+    pub normalise_observations: bool,
+    /// Divide rewards by the running standard deviation of the discounted return.
+    pub scale_rewards: bool,
+}
+
+impl Default for PpoSection {
+    fn default() -> Self {
+        Self {
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            epochs: 10,
+            minibatches: 32,
+            clip: 0.2,
+            value_clip: 0.2,
+            vf_coef: 0.5,
+            entropy: 0.0,
+            max_grad_norm: 0.5,
+            adam_eps: 1e-5,
+            anneal_lr: true,
+            value_hidden: vec![64, 64],
+            normalise_observations: true,
+            scale_rewards: true,
         }
     }
 }
@@ -269,7 +352,7 @@ impl AlgorithmSection {
     pub fn dagger_rounds(&self) -> u32 {
         match self.kind {
             AlgorithmKind::Bc => 0,
-            AlgorithmKind::Dagger => self.rounds,
+            AlgorithmKind::Dagger | AlgorithmKind::Ppo => self.rounds,
         }
     }
 
@@ -496,12 +579,13 @@ impl Config {
         if self.algorithm.expert_episodes == 0 {
             return invalid("algorithm.expert_episodes", "must be at least 1");
         }
-        if self.algorithm.kind == AlgorithmKind::Dagger && self.algorithm.episodes_per_round == 0 {
+        if self.algorithm.kind != AlgorithmKind::Bc && self.algorithm.episodes_per_round == 0 {
             return invalid(
                 "algorithm.episodes_per_round",
-                "must be at least 1 for dagger",
+                "must be at least 1 for dagger and ppo",
             );
         }
+        self.check_ppo(path)?;
         if !(0.0..=1.0).contains(&self.algorithm.beta_decay) {
             return invalid("algorithm.beta_decay", "must be in [0, 1]");
         }
@@ -563,6 +647,96 @@ impl Config {
         }
         if self.actor.batch_rows == 0 || self.actor.batch_rows > 65536 {
             return invalid("actor.batch_rows", "must be between 1 and 65536");
+        }
+        Ok(())
+    }
+
+    /// The `[ppo]` section and PPO's fields of `[algorithm]`.
+    fn check_ppo(&self, path: &Path) -> Result<(), ConfigError> {
+        let invalid = |field: &'static str, message: &str| {
+            Err(ConfigError::Invalid {
+                path: path.to_owned(),
+                field,
+                message: message.to_owned(),
+            })
+        };
+        let (a, p) = (&self.algorithm, &self.ppo);
+        let ppo = a.kind == AlgorithmKind::Ppo;
+        if !(a.bc_weight.is_finite() && a.bc_weight >= 0.0) {
+            return invalid("algorithm.bc_weight", "must be a number >= 0");
+        }
+        if !ppo && (a.bc_weight > 0.0 || a.bc_dataset.is_some()) {
+            return invalid(
+                "algorithm.bc_weight",
+                "bc_weight and bc_dataset are PPO's joint loss: set algorithm.kind = \"ppo\"",
+            );
+        }
+        if !ppo {
+            return Ok(());
+        }
+        if a.bc_weight > 0.0 && a.bc_dataset.is_none() {
+            return invalid(
+                "algorithm.bc_dataset",
+                "bc_weight > 0 needs the demonstrations: bc_dataset = \"runs/<bc run>\"",
+            );
+        }
+        if a.dataset.is_some() {
+            return invalid(
+                "algorithm.dataset",
+                "PPO collects its own rollouts; for demonstrations use bc_dataset",
+            );
+        }
+        if self.policy.kind != PolicyKind::Gaussian {
+            return invalid(
+                "policy.kind",
+                "PPO trains a gaussian policy (its log-probabilities are the surrogate's)",
+            );
+        }
+        if self.train.backend != TrainBackend::Native {
+            return invalid("train.backend", "PPO trains on the native backend");
+        }
+        if p.value_hidden.is_empty() || p.value_hidden.contains(&0) {
+            return invalid(
+                "ppo.value_hidden",
+                "PPO needs a value network: at least one hidden layer, each wider than 0",
+            );
+        }
+        if p.value_hidden.len() > MAX_LAYERS || p.value_hidden.iter().any(|&w| w > MAX_WIDTH) {
+            return invalid(
+                "ppo.value_hidden",
+                &format!("at most {MAX_LAYERS} layers of at most {MAX_WIDTH} units"),
+            );
+        }
+        let unit = |v: f32| v.is_finite() && (0.0..=1.0).contains(&v);
+        if !unit(p.gamma) {
+            return invalid("ppo.gamma", "must be in [0, 1]");
+        }
+        if !unit(p.gae_lambda) {
+            return invalid("ppo.gae_lambda", "must be in [0, 1]");
+        }
+        if !(p.clip.is_finite() && p.clip > 0.0 && p.clip < 1.0) {
+            return invalid("ppo.clip", "must be in (0, 1)");
+        }
+        if !(p.value_clip.is_finite() && p.value_clip >= 0.0) {
+            return invalid("ppo.value_clip", "must be >= 0 (0: unclipped value loss)");
+        }
+        for (field, v) in [
+            ("ppo.vf_coef", p.vf_coef),
+            ("ppo.entropy", p.entropy),
+            ("ppo.max_grad_norm", p.max_grad_norm),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return invalid(field, "must be a number >= 0");
+            }
+        }
+        if !(p.adam_eps.is_finite() && p.adam_eps > 0.0) {
+            return invalid("ppo.adam_eps", "must be a positive number");
+        }
+        if p.epochs == 0 || p.epochs > 1000 {
+            return invalid("ppo.epochs", "must be between 1 and 1000");
+        }
+        if p.minibatches == 0 || p.minibatches > 65_536 {
+            return invalid("ppo.minibatches", "must be between 1 and 65536");
         }
         Ok(())
     }

@@ -110,8 +110,13 @@ pub fn run(
         Wire::<local::Service>::connect(ns, schema.clone(), role, shutdown.clone())
     };
     Ok(thread::scope(|scope| {
-        let expert = scope.spawn(|| {
+        let labels = config.algorithm.kind != imitate_config::AlgorithmKind::Ppo;
+        let expert = scope.spawn(move || {
             stops_all_on_failure(handles, || {
+                // PPO's rows go to the learner: no expert runs.
+                if !labels {
+                    return Ok(LabellerSummary::default());
+                }
                 let oracle = oracle().map_err(LabellerError::from)?;
                 let wire = connect(Role::Labeller, &handles.expert)?;
                 let (od, ad, batch) = (spec.obs_dim, spec.act_dim, config.actor.batch_rows);

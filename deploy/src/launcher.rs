@@ -394,16 +394,18 @@ impl Supervisor<'_> {
     }
 }
 
-/// The processes of a run: the learner first, then the expert and the actors.
+/// The processes of a run: the learner first, then the expert (unless PPO) and the actors.
 fn role_commands(run: &RunDir, resume: bool) -> Vec<(String, Vec<String>, usize, bool)> {
     let mut learner = vec!["learner".to_owned()];
     if resume {
         learner.push("--resume".into());
     }
-    let mut roles: Vec<(String, Vec<String>, usize, bool)> = vec![
-        ("learner".into(), learner, run.config.train.threads, true),
-        ("expert".into(), vec!["expert".into()], 1, false),
-    ];
+    let mut roles: Vec<(String, Vec<String>, usize, bool)> =
+        vec![("learner".into(), learner, run.config.train.threads, true)];
+    // Only an algorithm whose rows the expert labels needs it (PPO's go to the learner).
+    if run.config.algorithm.kind != imitate_config::AlgorithmKind::Ppo {
+        roles.push(("expert".into(), vec!["expert".into()], 1, false));
+    }
     for i in 0..run.config.run.actors {
         roles.push((
             format!("actor-{i}"),

@@ -146,6 +146,11 @@ pub fn learner(dir: &Path, resume: bool) -> anyhow::Result<ExitCode> {
 
 pub fn expert(dir: &Path) -> anyhow::Result<ExitCode> {
     let run = RunDir::open(dir)?;
+    anyhow::ensure!(
+        run.config.algorithm.kind != imitate_config::AlgorithmKind::Ppo,
+        "{} is a PPO run: its actors' rows go to the learner and no expert labels them",
+        dir.display()
+    );
     init_logging(&run, "expert")?;
     let spec = imitate_envs::spec(&run.config.env.id)?;
     let oracle = imitate_expert::oracle_for(spec.id)?;

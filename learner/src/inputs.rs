@@ -64,6 +64,23 @@ pub fn check_inputs(config: &Config, spec: &EnvSpec) -> Result<(), LearnerError>
             });
         }
     }
+    if let Some(d) = &config.algorithm.bc_dataset {
+        let (_, manifest) = shards::open(d, spec.id, spec.obs_dim, spec.act_dim).map_err(|e| {
+            LearnerError::Input {
+                message: format!("algorithm.bc_dataset: {e}"),
+            }
+        })?;
+        let rows = manifest.shards.iter().map(|s| s.rows as u64).sum::<u64>();
+        if rows == 0 {
+            return Err(LearnerError::Input {
+                message: format!(
+                    "algorithm.bc_dataset: the dataset in {} holds no rows",
+                    d.display()
+                ),
+            });
+        }
+        loaded_rows = Some(rows);
+    }
     check_memory(config, spec, loaded_rows)?;
     if let Some(c) = &config.train.init_from {
         let p = Policy::load(c, Some(spec.id)).map_err(|e| LearnerError::Input {
@@ -106,11 +123,17 @@ pub fn memory_budget(config: &Config) -> Option<u64> {
 pub fn dataset_bound(config: &Config, spec: &EnvSpec, loaded_rows: Option<u64>) -> (u64, u64) {
     let a = &config.algorithm;
     let steps = spec.max_episode_steps as u64;
-    let first = loaded_rows.unwrap_or((a.expert_episodes as u64).saturating_mul(steps));
-    let later = (a.dagger_rounds() as u64)
-        .saturating_mul(a.episodes_per_round as u64)
-        .saturating_mul(steps);
-    let rows = first.saturating_add(later);
+    let rows = if a.kind == imitate_config::AlgorithmKind::Ppo {
+        // One rollout at a time (with its final observations), plus the demonstrations.
+        let rollout = (a.episodes_per_round as u64).saturating_mul(steps + 1);
+        rollout.saturating_add(loaded_rows.unwrap_or(0))
+    } else {
+        let first = loaded_rows.unwrap_or((a.expert_episodes as u64).saturating_mul(steps));
+        let later = (a.dagger_rounds() as u64)
+            .saturating_mul(a.episodes_per_round as u64)
+            .saturating_mul(steps);
+        first.saturating_add(later)
+    };
     let meta = policy_meta(config, spec);
     let (x, y) = match meta.diffusion {
         Some(d) => (d.obs_horizon * spec.obs_dim, d.pred_horizon * spec.act_dim),

@@ -1,8 +1,12 @@
 //! The learner: DAgger rounds (BC is DAgger with no rounds after round 0), dataset
-//! aggregation, training, weight broadcast, evaluation bookkeeping, logs and checkpoints.
+//! aggregation, training, PPO updates, weight broadcast, evaluation bookkeeping, logs
+//! and checkpoints.
 //!
 //! - [`role`]: the `imitate learner` loop, generic over the transport (processes or
 //!   threads): connect, then rounds of gather, aggregate, train, publish, evaluate.
+//! - [`ppo`]: the same role for `algorithm.kind = "ppo"`: rounds of on-policy rollout,
+//!   GAE, one PPO update, publish, evaluate.
+//! - [`advantage`]: GAE with truncation bootstrapping.
 //! - [`inputs`]: the policy a config describes, and the checks of `--dataset` and
 //!   `--init-from` before anything starts.
 //! - [`resume`]: where an interrupted run goes on, checked once for the learner and the
@@ -18,6 +22,7 @@ pub mod curve;
 pub mod dataset;
 pub mod inputs;
 pub mod log;
+pub mod ppo;
 pub mod resume;
 pub mod role;
 pub mod run_files;

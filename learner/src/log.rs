@@ -35,20 +35,60 @@ pub struct RoundRecord {
     /// Microseconds from publishing this round's weights to the slowest actor holding them
     /// (NaN: not measured by every actor).
     pub broadcast_us: f64,
+    /// Env steps the actors took in collection so far (every round's rows).
+    pub env_steps: u64,
+    /// PPO's update figures (NaN for BC and DAgger).
+    pub ppo: PpoColumns,
+}
+
+/// What a PPO update reports in log.csv.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PpoColumns {
+    /// Standard deviation of the rollout's episode returns (the mean: `rollout_return`).
+    pub rollout_return_std: f64,
+    /// Fraction of the rollout's episodes that succeeded.
+    pub rollout_success: f64,
+    pub policy_loss: f32,
+    pub value_loss: f32,
+    pub entropy: f32,
+    pub approx_kl: f32,
+    pub clip_fraction: f32,
+    pub explained_variance: f32,
+    /// Env steps of this round over the round's wall time (collection, update,
+    /// publication and evaluation).
+    pub steps_per_second: f64,
+}
+
+impl Default for PpoColumns {
+    fn default() -> Self {
+        Self {
+            rollout_return_std: f64::NAN,
+            rollout_success: f64::NAN,
+            policy_loss: f32::NAN,
+            value_loss: f32::NAN,
+            entropy: f32::NAN,
+            approx_kl: f32::NAN,
+            clip_fraction: f32::NAN,
+            explained_variance: f32::NAN,
+            steps_per_second: f64::NAN,
+        }
+    }
 }
 
 pub const HEADER: &str = "round,beta,samples,wall_seconds,collect_seconds,train_seconds,eval_seconds,\
 train_loss,validation_loss,train_samples_per_second,rollout_return,test_return_mean,test_return_std,\
 test_return_success_mean,success_rate,success_rate_loose,final_distance_mean,final_distance_std,\
 eval_episodes,eval_failed,eval_blocked_rate,rows_produced,rows_labelled,rows_stored,rows_dropped,\
-rows_dropped_by_expert,rows_dropped_stale,weights_version,rows_loaded,broadcast_us";
+rows_dropped_by_expert,rows_dropped_stale,weights_version,rows_loaded,broadcast_us,\
+env_steps,rollout_return_std,rollout_success,policy_loss,value_loss,entropy,approx_kl,clip_fraction,\
+explained_variance,steps_per_second";
 
 impl RoundRecord {
     pub fn csv(&self) -> String {
         let e = &self.eval;
         let r = &self.rows;
         format!(
-            "{},{:.3},{},{:.3},{:.3},{:.3},{:.3},{:.6},{:.6},{:.0},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{:.5},{},{},{:.4},{},{},{},{},{},{},{},{},{:.0}",
+            "{},{:.3},{},{:.3},{:.3},{:.3},{:.3},{:.6},{:.6},{:.0},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{:.5},{},{},{:.4},{},{},{},{},{},{},{},{},{:.0},{},{:.4},{:.4},{:.6},{:.6},{:.5},{:.6},{:.5},{:.5},{:.0}",
             self.round,
             self.beta,
             self.samples,
@@ -78,7 +118,17 @@ impl RoundRecord {
             r.dropped_stale,
             self.weights_version,
             r.loaded,
-            self.broadcast_us
+            self.broadcast_us,
+            self.env_steps,
+            self.ppo.rollout_return_std,
+            self.ppo.rollout_success,
+            self.ppo.policy_loss,
+            self.ppo.value_loss,
+            self.ppo.entropy,
+            self.ppo.approx_kl,
+            self.ppo.clip_fraction,
+            self.ppo.explained_variance,
+            self.ppo.steps_per_second
         )
     }
 }
@@ -200,6 +250,18 @@ fn parse(header: &[&str], line: &str) -> Option<RoundRecord> {
         rollout_return: f("rollout_return")?,
         weights_version: u("weights_version")?,
         broadcast_us: f("broadcast_us")?,
+        env_steps: u("env_steps")?,
+        ppo: PpoColumns {
+            rollout_return_std: f("rollout_return_std")?,
+            rollout_success: f("rollout_success")?,
+            policy_loss: f("policy_loss")? as f32,
+            value_loss: f("value_loss")? as f32,
+            entropy: f("entropy")? as f32,
+            approx_kl: f("approx_kl")? as f32,
+            clip_fraction: f("clip_fraction")? as f32,
+            explained_variance: f("explained_variance")? as f32,
+            steps_per_second: f("steps_per_second")?,
+        },
         ..Default::default()
     };
     let e = &mut r.eval;

@@ -15,7 +15,7 @@ use std::collections::BTreeSet;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use imitate_config::Config;
+use imitate_config::{AlgorithmKind, Config};
 use imitate_envs::{EnvSpec, EvalSummary};
 use imitate_policy::{Normaliser, Policy, PolicyMeta, Trainer};
 use imitate_protocol::messages::{
@@ -115,6 +115,9 @@ pub fn run<S: Service>(
     resume: bool,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<RunSummary, LearnerError> {
+    if config.algorithm.kind == AlgorithmKind::Ppo {
+        return crate::ppo::run(wire, config, spec, run_dir, resume, progress);
+    }
     let start = Instant::now();
     // The launcher checks these before it starts anything; a learner started by hand too.
     crate::inputs::check_inputs(config, spec)?;
@@ -190,18 +193,20 @@ fn build_trainer(
 
 /// The learner's side of the wire: its ports, the commands it has sent, the peers it
 /// waits on, and the row accounting of what arrived.
-struct Peers<'a, S: Service> {
-    wire: &'a Wire<S>,
+pub(crate) struct Peers<'a, S: Service> {
+    pub(crate) wire: &'a Wire<S>,
     labelled: Receiver<S, [f32], BatchHeader>,
-    reports: Receiver<S, ActorReport, ()>,
+    /// The actors' rows, read directly (PPO: no labeller runs).
+    pub(crate) transitions: Option<Receiver<S, [f32], BatchHeader>>,
+    pub(crate) reports: Receiver<S, ActorReport, ()>,
     weights: Sender<S, [u8], WeightsHeader>,
     control: Sender<S, RoundCommand, ()>,
     layout: LabelledLayout,
     seq: u64,
-    actors: u32,
-    rows: RowAccounting,
+    pub(crate) actors: u32,
+    pub(crate) rows: RowAccounting,
     /// Where the run is, for a stop's message.
-    at: (u32, &'static str),
+    pub(crate) at: (u32, &'static str),
 }
 
 /// Rows of one COLLECT command and the mean return of its episodes.
@@ -211,14 +216,20 @@ struct Collected {
 }
 
 impl<'a, S: Service> Peers<'a, S> {
-    fn open(
+    pub(crate) fn open(
         wire: &'a Wire<S>,
         config: &Config,
         spec: &EnvSpec,
         weights_bytes: usize,
     ) -> Result<Self, LearnerError> {
+        let on_policy = config.algorithm.kind == AlgorithmKind::Ppo;
         Ok(Self {
             labelled: wire.labelled_receiver()?,
+            transitions: if on_policy {
+                Some(wire.transitions_receiver()?)
+            } else {
+                None
+            },
             reports: wire.reports_receiver()?,
             weights: wire.weights_sender(weights_bytes * 2)?,
             control: wire.control_sender()?,
@@ -234,7 +245,7 @@ impl<'a, S: Service> Peers<'a, S> {
         })
     }
 
-    fn command(
+    pub(crate) fn command(
         &mut self,
         phase: u32,
         round: u32,
@@ -258,7 +269,7 @@ impl<'a, S: Service> Peers<'a, S> {
         Ok(self.seq)
     }
 
-    fn publish(&self, policy: &Policy) -> Result<(), WireError> {
+    pub(crate) fn publish(&self, policy: &Policy) -> Result<(), WireError> {
         let bytes = policy.to_safetensors();
         let header = WeightsHeader {
             version: policy.meta.weights_version,
@@ -271,7 +282,7 @@ impl<'a, S: Service> Peers<'a, S> {
     }
 
     /// The error that says the run stopped here, for `cause`.
-    fn stopped(&self, cause: StopCause) -> LearnerError {
+    pub(crate) fn stopped(&self, cause: StopCause) -> LearnerError {
         LearnerError::Stopped {
             round: self.at.0,
             stage: self.at.1,
@@ -280,7 +291,7 @@ impl<'a, S: Service> Peers<'a, S> {
     }
 
     /// A wire error that only says the role must stop becomes the run's stop.
-    fn explain(&self, e: LearnerError) -> LearnerError {
+    pub(crate) fn explain(&self, e: LearnerError) -> LearnerError {
         match &e {
             LearnerError::Wire(w) => match w.stop_cause() {
                 Some(cause) => self.stopped(cause.clone()),
@@ -292,7 +303,7 @@ impl<'a, S: Service> Peers<'a, S> {
 
     /// Sleeps until something arrives; a stop of this role (a signal, a watched peer
     /// gone) ends the run.
-    fn wait(&self) -> Result<(), LearnerError> {
+    pub(crate) fn wait(&self) -> Result<(), LearnerError> {
         // Late subscribers get the newest command and weights (history 1) on connect.
         self.control.update_connections();
         self.weights.update_connections();
@@ -306,7 +317,7 @@ impl<'a, S: Service> Peers<'a, S> {
 
     /// An actor that says it leaves while the run needs it ends the run (unless this role
     /// was stopping already: the first cause is the one reported).
-    fn left(&self, r: &ActorReport) -> Result<(), LearnerError> {
+    pub(crate) fn left(&self, r: &ActorReport) -> Result<(), LearnerError> {
         let shutdown = self.wire.shutdown();
         shutdown.stop(StopCause::PeerGone(Role::Actor(r.actor).name()));
         Err(self.stopped(shutdown.cause().unwrap_or(StopCause::Requested)))
@@ -314,12 +325,16 @@ impl<'a, S: Service> Peers<'a, S> {
 
     /// Waits for the labeller's and every actor's hello; from then on each of them is
     /// watched, so one that leaves ends the run instead of stalling it.
-    fn connect(&mut self, progress: &mut dyn FnMut(Progress)) -> Result<(), LearnerError> {
+    pub(crate) fn connect(
+        &mut self,
+        progress: &mut dyn FnMut(Progress),
+    ) -> Result<(), LearnerError> {
         self.at = (0, "connecting");
         let start = Instant::now();
         let seq = self.command(phase::IDLE, 0, 0.0, 0, 0, 0)?;
         let mut actors = BTreeSet::new();
-        let mut labeller = false;
+        // Only collection that the expert labels needs it (PPO's rows come directly).
+        let mut labeller = self.transitions.is_some();
         let mut last_note = Instant::now();
         loop {
             self.reports.drain(|r| match r.kind {
@@ -334,7 +349,9 @@ impl<'a, S: Service> Peers<'a, S> {
             self.labelled
                 .drain(|h, _| labeller |= h.kind == batch_kind::HELLO)?;
             if labeller && actors.len() as u32 >= self.actors {
-                self.wire.watch(Role::Labeller);
+                if self.transitions.is_none() {
+                    self.wire.watch(Role::Labeller);
+                }
                 for &a in &actors {
                     self.wire.watch(Role::Actor(a));
                 }
@@ -457,7 +474,7 @@ impl<'a, S: Service> Peers<'a, S> {
     /// Runs one EVALUATE command with the weights of `version`. Also returns the
     /// broadcast latency of those weights: the slowest actor's microseconds from their
     /// publication to it holding them (NaN when an actor did not measure it).
-    fn evaluate(
+    pub(crate) fn evaluate(
         &mut self,
         round: u32,
         version: u64,
@@ -649,6 +666,8 @@ impl<'a, 'p, S: Service> Dagger<'a, 'p, S> {
             rows: self.peers.rows,
             weights_version: self.version,
             broadcast_us,
+            env_steps: self.peers.rows.produced,
+            ppo: Default::default(),
         };
         self.files.finish_round(&rec, &policy)?;
         if self.peers.rows.unaccounted() != 0 {

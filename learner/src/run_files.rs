@@ -73,6 +73,7 @@ impl RunFiles {
         let algorithm = match config.algorithm.kind {
             AlgorithmKind::Bc => "BC",
             AlgorithmKind::Dagger => "DAgger",
+            AlgorithmKind::Ppo => "PPO",
         };
         Ok(Self {
             dir: dir.to_owned(),

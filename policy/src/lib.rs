@@ -17,6 +17,7 @@ pub mod init;
 mod meta;
 mod mlp;
 mod native;
+pub mod ppo;
 mod rows;
 mod train;
 

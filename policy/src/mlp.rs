@@ -502,6 +502,36 @@ impl Policy {
         }
     }
 
+    /// The Gaussian's learned log-std per action dimension (empty for other kinds), as
+    /// stored (acting clamps it to `[min_log_std, MAX_LOG_STD]`).
+    pub fn log_std(&self) -> &[f32] {
+        &self.log_std
+    }
+
+    /// How env actions map to the network's `[-1, 1]` units.
+    pub fn action_scale(&self) -> &ActionScale {
+        &self.scale
+    }
+
+    /// [`Policy::add_noise`] that also returns the log-probability of the action drawn,
+    /// in the unit action space (the network's, where PPO computes its ratios): the
+    /// Gaussian's density of `z`, with the log-std clamped as acting clamps it. NaN for
+    /// kinds other than Gaussian (nothing is drawn).
+    pub fn add_noise_logp(&self, action: &mut [f32], rng: &mut impl Rng) -> f32 {
+        if self.meta.kind != PolicyKind::Gaussian {
+            return f32::NAN;
+        }
+        let half_ln_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln();
+        let mut logp = 0.0f32;
+        for ((a, l), h) in action.iter_mut().zip(&self.log_std).zip(&self.scale.half) {
+            let z: f32 = rng.sample(StandardNormal);
+            let l = l.clamp(self.meta.min_log_std, MAX_LOG_STD);
+            *a += h * l.exp() * z;
+            logp -= 0.5 * z * z + l + half_ln_2pi;
+        }
+        logp
+    }
+
     /// Network output (the mean, in [-1, 1] units) for `n` observations.
     fn mean_unit(&mut self, obs: &[f32], n: usize, out: &mut [f32]) {
         let od = self.meta.obs_dim;

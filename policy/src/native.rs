@@ -14,6 +14,9 @@ use imitate_config::{Activation, PolicyKind};
 use crate::meta::{MAX_LOG_STD, PolicyMeta};
 use crate::mlp::{Dense, activate};
 
+/// Columns of a [`Loss::PpoClip`] target row after the action.
+pub(crate) const PPO_TARGET_EXTRA: usize = 4;
+
 /// What the network's output is trained against.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) enum Loss {
@@ -24,16 +27,19 @@ pub(crate) enum Loss {
     /// Softmax cross-entropy; targets are class indices stored as `f32`, one per row.
     CrossEntropy,
     /// PPO's clipped surrogate for the Gaussian policy (learned, state-independent
-    /// log-std), minus `entropy` times the policy's entropy. Target rows are
-    /// `[action (act_dim), old log-probability, advantage]`; per row, with
-    /// `r = exp(log p(a) - old)`, the loss is `-min(r A, clip(r, 1 - clip, 1 + clip) A)`,
-    /// averaged over the batch. (The building block of the PPO issue; not yet reachable
-    /// from a config.)
+    /// log-std), minus `entropy` times the policy's entropy, plus behaviour-cloning rows.
+    /// Target rows are [`PPO_TARGET_EXTRA`] + act_dim wide:
+    /// `[action (act_dim), old log-probability, advantage, weight, bc]`. A PPO row
+    /// (`bc = 0`) adds `-weight min(r A, clip(r, 1 - clip, 1 + clip) A)` with
+    /// `r = exp(log p(a) - old)`; a BC row (`bc = 1`) adds `-weight log p(a)`, its action
+    /// being the demonstration's. The caller sets the weights (1 / PPO rows, lambda / BC
+    /// rows), so the loss is the same however a batch is split over threads.
     PpoClip { clip: f32, entropy: f32 },
     /// PPO's clipped value loss for a one-output value network (CleanRL's): target rows
-    /// `[return, old value]`, per row `0.5 max((v - R)^2, (v_old + clip(v - v_old, -clip,
-    /// clip) - R)^2)`, averaged over the batch.
-    ValueClip { clip: f32 },
+    /// `[return, old value]`, per row `coef 0.5 max((v - R)^2, (v_old + clip(v - v_old,
+    /// -clip, clip) - R)^2)`, averaged over the batch; `clip <= 0` is the plain
+    /// `coef 0.5 (v - R)^2`.
+    ValueClip { clip: f32, coef: f32 },
 }
 
 impl Loss {
@@ -53,14 +59,14 @@ impl Loss {
 
 /// What every part of a batch needs to know about the network's shape.
 #[derive(Clone)]
-struct Layout {
+pub(crate) struct Layout {
     dims: Vec<usize>,
     activation: Activation,
     kind: Loss,
     min_log_std: f32,
     /// `(weight offset, bias offset)` per layer inside the parameters.
     offsets: Vec<(usize, usize)>,
-    log_std_at: usize,
+    pub(crate) log_std_at: usize,
 }
 
 /// One part of a batch's forward and backward buffers, and the gradient of that part.
@@ -85,7 +91,7 @@ struct Scratch {
 /// one thread, with float sums grouped per part (deterministic for a thread count).
 #[derive(Clone)]
 pub(crate) struct NativeMlp {
-    layout: Layout,
+    pub(crate) layout: Layout,
     pub params: Vec<f32>,
     grads: Vec<f32>,
     m: Vec<f32>,
@@ -191,8 +197,7 @@ impl NativeMlp {
     }
 
     /// The network's outputs for a batch (what the loss is computed on).
-    #[cfg(test)]
-    pub fn output(&mut self, x: &[f32], batch: usize) -> &[f32] {
+    pub fn forward(&mut self, x: &[f32], batch: usize) -> &[f32] {
         let s = &mut self.scratch[0];
         self.layout.forward(&self.params, s, x, batch);
         &s.acts[self.layout.dims.len() - 1]
@@ -514,25 +519,31 @@ impl Layout {
                     .delta
                     .chunks_exact_mut(ad)
                     .zip(mu.chunks_exact(ad))
-                    .zip(y.chunks_exact(ad + 2))
+                    .zip(y.chunks_exact(ad + PPO_TARGET_EXTRA))
                 {
-                    let (a, old, adv) = (&t[..ad], t[ad], t[ad + 1]);
+                    let (a, old, adv, w, bc) = (&t[..ad], t[ad], t[ad + 1], t[ad + 2], t[ad + 3]);
                     let mut logp = -ls_sum - half_ln_2pi * ad as f32;
                     for j in 0..ad {
                         let z = (a[j] - m[j]) * inv_std[j];
                         logp -= 0.5 * z * z;
                     }
-                    let ratio = (logp - old).exp();
-                    let unclipped = ratio * adv;
-                    let clipped = ratio.clamp(1.0 - clip, 1.0 + clip) * adv;
-                    surrogate += unclipped.min(clipped) as f64;
-                    // d(-min)/d log p: the unclipped term's when it is the smaller one,
-                    // else zero (the clipped term does not depend on the parameters).
-                    let g = if unclipped <= clipped {
-                        -unclipped * inv_b
+                    // The row's loss and its derivative by log p(a).
+                    let (loss, g) = if bc != 0.0 {
+                        (-w * logp, -w)
                     } else {
-                        0.0
+                        let ratio = (logp - old).exp();
+                        let unclipped = ratio * adv;
+                        let clipped = ratio.clamp(1.0 - clip, 1.0 + clip) * adv;
+                        // d(-min)/d log p: the unclipped term's when it is the smaller
+                        // one, else zero (the clipped term does not depend on the
+                        // parameters).
+                        if unclipped <= clipped {
+                            (-w * unclipped, -w * unclipped)
+                        } else {
+                            (-w * clipped, 0.0)
+                        }
                     };
+                    surrogate += loss as f64;
                     for j in 0..ad {
                         let z = (a[j] - m[j]) * inv_std[j];
                         // d log p / d mu = z / std; d log p / d log-std = z^2 - 1.
@@ -546,9 +557,9 @@ impl Layout {
                     *gr = g - entropy * share;
                 }
                 let ent = ls_sum + ad as f32 * (0.5 + half_ln_2pi);
-                -(surrogate as f32) * inv_b - entropy * ent * share
+                surrogate as f32 - entropy * ent * share
             }
-            Loss::ValueClip { clip } => {
+            Loss::ValueClip { clip, coef } => {
                 let mut total = 0.0f64;
                 for ((d, v), t) in s.delta.iter_mut().zip(mu.iter()).zip(y.chunks_exact(2)) {
                     let (ret, old) = (t[0], t[1]);
@@ -557,7 +568,7 @@ impl Layout {
                     let clipped = old + moved - ret;
                     // The larger of the two; the clipped one depends on v only inside the
                     // clip range.
-                    let (e, grad) = if unclipped * unclipped >= clipped * clipped {
+                    let (e, grad) = if clip <= 0.0 || unclipped * unclipped >= clipped * clipped {
                         (unclipped, unclipped)
                     } else if (v - old).abs() < clip {
                         (clipped, clipped)
@@ -565,9 +576,9 @@ impl Layout {
                         (clipped, 0.0)
                     };
                     total += 0.5 * (e * e) as f64;
-                    *d = grad * inv_b;
+                    *d = coef * grad * inv_b;
                 }
-                total as f32 * inv_b
+                coef * total as f32 * inv_b
             }
             Loss::Mse => {
                 let mut sq = 0.0f64;
@@ -784,7 +795,7 @@ pub(crate) mod tests {
         let mut n = net(Loss::Gaussian, &[3, 4, 2], &[0.0, 0.0]);
         let x = batch(32, 3, 6);
         // Targets the mean can match exactly: the NLL wants the smallest std.
-        let exact = n.output(&x, 32).to_vec();
+        let exact = n.forward(&x, 32).to_vec();
         for _ in 0..3000 {
             n.step(&x, &exact, 32, 1e-2);
         }
@@ -854,7 +865,7 @@ pub(crate) mod tests {
         let actions = batch(8, 2, 32);
         // The current log-probabilities, then old ones that put each row's ratio well
         // inside or outside [0.8, 1.2] (away from the kinks, where differences would jump).
-        let mu = n.output(&x, 8).to_vec();
+        let mu = n.forward(&x, 8).to_vec();
         let ls = [-0.3f32, 0.2];
         let shifts = [-0.5f32, -0.3, -0.05, 0.05, 0.3, 0.5, 0.6, -0.6];
         let advantages = [1.0f32, -0.7, 0.4, -1.2, 0.9, -0.3, -0.8, 1.1];
@@ -866,12 +877,51 @@ pub(crate) mod tests {
                 logp += -0.5 * z * z - ls[j] - 0.5 * (2.0 * std::f32::consts::PI).ln();
             }
             y.extend_from_slice(&actions[r * 2..r * 2 + 2]);
-            y.push(logp - shifts[r]);
-            y.push(advantages[r]);
+            // Rows 6 and 7 are demonstrations (the joint BC term, weight 0.1 / 2).
+            let bc = r >= 6;
+            y.extend_from_slice(&[
+                logp - shifts[r],
+                advantages[r],
+                if bc { 0.05 } else { 1.0 / 6.0 },
+                bc as u8 as f32,
+            ]);
         }
         // At the start every ratio is exp(shift): clipped rows give no gradient.
         n.backward(&x, &y, 8);
         check(n, &x, &y, 8, &[]);
+    }
+
+    /// A behaviour-cloning row of the joint loss pulls the mean towards its action by
+    /// `weight` times the NLL's gradient, whatever its advantage column holds; a PPO row
+    /// with zero advantage contributes nothing.
+    #[test]
+    fn bc_rows_of_the_joint_loss_are_weighted_nll() {
+        let x = batch(2, 3, 51);
+        let mut ppo = net(
+            Loss::PpoClip {
+                clip: 0.2,
+                entropy: 0.0,
+            },
+            &[3, 5, 2],
+            &[-0.3, 0.2],
+        );
+        let mut nll = net(Loss::Gaussian, &[3, 5, 2], &[-0.3, 0.2]);
+        let actions = batch(2, 2, 52);
+        // Row 0: BC with weight 0.3 (its old log-prob and advantage are junk); row 1: a PPO
+        // row with zero advantage.
+        let mut y = actions[..2].to_vec();
+        y.extend_from_slice(&[123.0, -9.0, 0.3, 1.0]);
+        y.extend_from_slice(&actions[2..]);
+        y.extend_from_slice(&[0.0, 0.0, 0.5, 0.0]);
+        ppo.backward(&x, &y, 2);
+        // The Gaussian NLL of row 0 alone (its batch of one averages nothing away).
+        nll.backward(&x[..3], &actions[..2], 1);
+        for (a, b) in ppo.grads.iter().zip(&nll.grads) {
+            assert!(
+                (a - 0.3 * b).abs() <= 1e-5 * b.abs().max(1e-3),
+                "{a} vs 0.3 x {b}"
+            );
+        }
     }
 
     /// The clipped value loss has the gradient finite differences give, with rows whose
@@ -879,8 +929,15 @@ pub(crate) mod tests {
     #[test]
     fn clipped_value_loss_gradient_matches_finite_differences() {
         let x = batch(8, 3, 41);
-        let mut n = net(Loss::ValueClip { clip: 0.2 }, &[3, 5, 1], &[]);
-        let v = n.output(&x, 8).to_vec();
+        let mut n = net(
+            Loss::ValueClip {
+                clip: 0.2,
+                coef: 0.5,
+            },
+            &[3, 5, 1],
+            &[],
+        );
+        let v = n.forward(&x, 8).to_vec();
         let moves = [-0.5f32, -0.1, 0.05, 0.4, 0.6, -0.35, 0.1, -0.6];
         let returns = [1.0f32, -0.5, 0.3, -1.0, 2.0, 0.0, -0.2, 0.8];
         let mut y = Vec::new();

@@ -904,7 +904,7 @@ pub(crate) mod tests {
             let rng = &mut ChaCha8Rng::seed_from_u64(0);
             let (theirs, ours) = match &mut t.backend {
                 Backend::Native(mlp) => {
-                    let mut mean = mlp.output(&x, n).to_vec();
+                    let mut mean = mlp.forward(&x, n).to_vec();
                     t.scale.from_unit(&mut mean);
                     let mut act = vec![0.0; n * 2];
                     p.act(&obs, &mut act, ActMode::Deterministic, rng);
@@ -934,7 +934,7 @@ pub(crate) mod tests {
                                 row
                             })
                             .collect();
-                        let logits = head.output(&input, n).to_vec();
+                        let logits = head.forward(&input, n).to_vec();
                         for r in 0..n {
                             let z = &logits[r * 6..(r + 1) * 6];
                             let best = (0..6).fold(0, |b, j| if z[j] > z[b] { j } else { b });
@@ -970,7 +970,7 @@ pub(crate) mod tests {
                                 input: &mut input,
                                 eps: &mut eps,
                             },
-                            |inp, out| out.copy_from_slice(acting.output(inp, 1)),
+                            |inp, out| out.copy_from_slice(acting.forward(inp, 1)),
                         );
                         t.scale.from_unit(&mut chunk);
                         theirs.extend_from_slice(&chunk);

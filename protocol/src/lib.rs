@@ -41,4 +41,4 @@ pub use shutdown::{Shutdown, StopCause};
 pub use wire::{Receiver, Role, SchemaMismatch, Sender, WaitOutcome, Wire, WireError};
 
 /// Version of the wire format; part of every service's schema.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;

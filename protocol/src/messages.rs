@@ -83,6 +83,11 @@ pub mod phase {
     pub const EVALUATE: u32 = 2;
     /// The run is over: exit cleanly.
     pub const STOP: u32 = 3;
+    /// On-policy collection (PPO): `episodes` episodes with actions sampled from the
+    /// policy, each row carrying the action's log-probability, a truncated episode
+    /// followed by a [`super::row_flags::FINAL_OBS`] row; the rows go to the learner
+    /// directly (no expert labels them).
+    pub const ROLLOUT: u32 = 4;
 
     pub fn name(p: u32) -> &'static str {
         match p {
@@ -90,6 +95,7 @@ pub mod phase {
             COLLECT => "collect",
             EVALUATE => "evaluate",
             STOP => "stop",
+            ROLLOUT => "rollout",
             _ => "unknown",
         }
     }
@@ -168,9 +174,14 @@ pub mod row_flags {
     pub const TRUNCATED: u32 = 2;
     /// The executed action was the expert's (beta mixing).
     pub const EXPERT_ACTED: u32 = 4;
+    /// Not a step: the observation a truncated episode ended in (its step is the
+    /// episode's length), for bootstrapping its value. Only [`super::phase::ROLLOUT`]
+    /// sends these.
+    pub const FINAL_OBS: u32 = 8;
 }
 
-/// Layout of a transition row: obs, executed action, reward, flags, episode, step.
+/// Layout of a transition row: obs, executed action, reward, flags, episode, step, and
+/// the log-probability of the action (on-policy rollouts; NaN otherwise).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TransitionLayout {
     pub obs_dim: usize,
@@ -179,7 +190,16 @@ pub struct TransitionLayout {
 
 impl TransitionLayout {
     pub fn stride(&self) -> usize {
-        self.obs_dim + self.act_dim + 4
+        self.obs_dim + self.act_dim + 5
+    }
+
+    /// The log-probability column (written after [`TransitionLayout::write`]).
+    pub fn logp(&self, row: &[f32]) -> f32 {
+        row[self.obs_dim + self.act_dim + 4]
+    }
+
+    pub fn set_logp(&self, row: &mut [f32], logp: f32) {
+        row[self.obs_dim + self.act_dim + 4] = logp;
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -200,6 +220,7 @@ impl TransitionLayout {
         row[o + a + 1] = f32::from_bits(flags);
         row[o + a + 2] = f32::from_bits(episode);
         row[o + a + 3] = f32::from_bits(step);
+        row[o + a + 4] = f32::NAN;
     }
 
     pub fn obs<'a>(&self, row: &'a [f32]) -> &'a [f32] {
@@ -281,6 +302,9 @@ mod tests {
         assert_eq!(l.obs(&row), &[1.0, 2.0]);
         assert_eq!(l.action(&row), &[0.5]);
         assert_eq!(l.reward(&row), -1.5);
+        assert!(l.logp(&row).is_nan());
+        l.set_logp(&mut row, -0.25);
+        assert_eq!(l.logp(&row), -0.25);
         assert_eq!(
             (l.flags(&row), l.episode(&row), l.step(&row)),
             (flags, episode, step)

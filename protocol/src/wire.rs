@@ -552,12 +552,21 @@ impl<S: Service> Wire<S> {
         })
     }
 
-    /// Actor side of `transitions`: batches of up to `max_rows * stride` floats.
+    /// Actor side of `transitions`: batches of up to `max_rows * stride` floats, for the
+    /// labeller (DAgger, BC).
     pub fn transitions_sender(
         &self,
         max_floats: usize,
     ) -> Result<Sender<S, [f32], BatchHeader>, WireError> {
         self.slice_sender(&TRANSITIONS, max_floats, &[WAKE_LABELLER])
+    }
+
+    /// The same for on-policy rows the learner reads itself (PPO: no labeller runs).
+    pub fn on_policy_sender(
+        &self,
+        max_floats: usize,
+    ) -> Result<Sender<S, [f32], BatchHeader>, WireError> {
+        self.slice_sender(&TRANSITIONS, max_floats, &[WAKE_LEARNER])
     }
 
     pub fn transitions_receiver(&self) -> Result<Receiver<S, [f32], BatchHeader>, WireError> {

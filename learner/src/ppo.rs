@@ -1,0 +1,585 @@
+//! The `imitate learner` role for PPO: synchronous on-policy rounds over the same wire.
+//!
+//! Round 0 evaluates the initial policy (fresh, or `train.init_from`'s checkpoint). Each
+//! round `r >= 1` then: the actors roll out `episodes_per_round` whole episodes with the
+//! newest weights (`ROLLOUT`: sampled actions, each row with its log-probability, a
+//! truncated episode followed by its final observation); the learner drops and counts
+//! rows stamped with another weights version, computes values, scales rewards, computes
+//! GAE (truncations bootstrap from the final observation's value, see
+//! [`crate::advantage`]), runs one PPO update ([`imitate_policy::ppo::PpoModel`]),
+//! publishes and checkpoints the new weights, evaluates them and logs the round. Episode
+//! `j` of a round is seeded from the run seed, the round and `j` alone and runs on actor
+//! `j % N`, so a run's data depend on its seed, not on the actor count.
+
+use std::collections::BTreeSet;
+use std::path::Path;
+use std::time::Instant;
+
+use imitate_config::Config;
+use imitate_envs::EnvSpec;
+use imitate_policy::Policy;
+use imitate_policy::ppo::{PpoModel, PpoSettings, Rollout};
+use imitate_protocol::messages::{TransitionLayout, batch_kind, phase, report_kind, row_flags};
+use imitate_protocol::seeds::{command_seed, splitmix};
+use imitate_protocol::{Service, Wire};
+
+use crate::advantage::{Step, gae};
+use crate::inputs::policy_meta;
+use crate::log::{PpoColumns, RoundRecord};
+use crate::resume::refuse_finished_rounds;
+use crate::role::{LearnerError, Peers, Progress, RunSummary};
+use crate::run_files::RunFiles;
+
+/// Runs a PPO experiment as the learner of `wire`'s run, writing into `run_dir`.
+pub(crate) fn run<S: Service>(
+    wire: &Wire<S>,
+    config: &Config,
+    spec: &EnvSpec,
+    run_dir: &Path,
+    resume: bool,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<RunSummary, LearnerError> {
+    let start = Instant::now();
+    if resume {
+        return Err(LearnerError::Resume {
+            message: "PPO runs cannot be resumed yet (the optimiser, value network and \
+                      reward statistics are not checkpointed); start a new run, e.g. \
+                      with --init-from this run's policy.safetensors"
+                .into(),
+        });
+    }
+    crate::inputs::check_inputs(config, spec)?;
+    let mut model = build_model(config, spec, progress)?;
+    refuse_finished_rounds(run_dir)?;
+    let files = RunFiles::open(run_dir, config, spec, None)?;
+    let probe = model.export(0, 0).to_safetensors().len();
+    let peers = Peers::open(wire, config, spec, probe)?;
+    let meta = model.meta().clone();
+    progress(Progress::Status(&format!(
+        "learner: PPO, {} on {}, {} parameters, waiting for {} actor(s)",
+        meta.describe(),
+        spec.id,
+        meta.parameter_count(),
+        peers.actors
+    )));
+    let mut ppo = Ppo {
+        peers,
+        config,
+        spec,
+        files,
+        start,
+        version: 0,
+        rewards: RewardScaler::new(config.ppo.gamma),
+        progress,
+        layout: TransitionLayout {
+            obs_dim: spec.obs_dim,
+            act_dim: spec.act_dim,
+        },
+    };
+    let result = ppo.run_rounds(&mut model);
+    let rounds = config.algorithm.rounds;
+    let _ = ppo
+        .peers
+        .command(phase::STOP, rounds, 0.0, 0, ppo.version, 0);
+    result.map_err(|e| ppo.peers.explain(e))?;
+    let rounds = ppo.files.records().to_vec();
+    Ok(RunSummary {
+        final_eval: rounds.last().map(|r| r.eval).unwrap_or_default(),
+        rounds,
+        rows: ppo.peers.rows,
+        wall_seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// The PPO settings of `config`.
+pub fn settings(config: &Config) -> PpoSettings {
+    let p = &config.ppo;
+    PpoSettings {
+        epochs: p.epochs,
+        minibatches: p.minibatches,
+        clip: p.clip,
+        value_clip: p.value_clip,
+        vf_coef: p.vf_coef,
+        entropy: p.entropy,
+        max_grad_norm: p.max_grad_norm,
+        adam_eps: p.adam_eps,
+        lr: config.train.lr as f32,
+        bc_weight: config.algorithm.bc_weight,
+    }
+}
+
+/// The model: fresh, or the policy of `train.init_from` with a fresh value network; with
+/// `algorithm.bc_weight`, the demonstrations of `algorithm.bc_dataset`.
+fn build_model(
+    config: &Config,
+    spec: &EnvSpec,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<PpoModel, LearnerError> {
+    let meta = policy_meta(config, spec);
+    let seed = splitmix(config.run.seed ^ 0x9907);
+    let (s, p) = (settings(config), &config.ppo);
+    let mut model = match &config.train.init_from {
+        Some(path) => {
+            let policy = Policy::load(path, Some(spec.id))?;
+            progress(Progress::Status(&format!(
+                "learner: fine-tuning {} (its log-std and normaliser kept; a fresh value network)",
+                path.display()
+            )));
+            PpoModel::from_policy(meta, &policy, &p.value_hidden, s, seed)?
+        }
+        None => PpoModel::new(
+            meta,
+            &p.value_hidden,
+            config.policy.init_log_std,
+            p.normalise_observations,
+            s,
+            seed,
+        ),
+    };
+    if let (true, Some(dir)) = (
+        config.algorithm.bc_weight > 0.0,
+        &config.algorithm.bc_dataset,
+    ) {
+        let rows = crate::shards::load(dir, spec.id, spec.obs_dim, spec.act_dim)?;
+        progress(Progress::Status(&format!(
+            "learner: joint loss {} x BC on {} demonstration rows from {}",
+            config.algorithm.bc_weight,
+            rows.len(),
+            dir.display()
+        )));
+        model.set_demonstrations(&rows.obs, &rows.actions);
+    }
+    Ok(model)
+}
+
+/// A PPO run in progress.
+struct Ppo<'a, 'p, S: Service> {
+    peers: Peers<'a, S>,
+    config: &'a Config,
+    spec: &'a EnvSpec,
+    files: RunFiles,
+    start: Instant,
+    version: u64,
+    rewards: RewardScaler,
+    progress: &'p mut dyn FnMut(Progress),
+    layout: TransitionLayout,
+}
+
+/// One round's on-policy rows and what its episodes reported.
+struct Gathered {
+    /// Whole rows, sorted by (episode, step).
+    rows: Vec<f32>,
+    returns: Vec<f64>,
+    successes: usize,
+    episodes: usize,
+}
+
+impl<S: Service> Ppo<'_, '_, S> {
+    fn run_rounds(&mut self, model: &mut PpoModel) -> Result<(), LearnerError> {
+        self.peers.connect(&mut *self.progress)?;
+        // Round 0: the initial policy, evaluated as it is.
+        let t0 = Instant::now();
+        self.version = 1;
+        let policy = model.export(self.version, 0);
+        self.peers.publish(&policy)?;
+        self.files.checkpoint(0, &policy)?;
+        let rec = self.evaluate_and_log(0, t0, &policy, None)?;
+        (self.progress)(Progress::Round(&rec));
+        for round in 1..=self.config.algorithm.rounds {
+            let rec = self.round(round, model)?;
+            (self.progress)(Progress::Round(&rec));
+        }
+        Ok(())
+    }
+
+    /// One round: roll out, update, publish and checkpoint, evaluate, log.
+    fn round(&mut self, round: u32, model: &mut PpoModel) -> Result<RoundRecord, LearnerError> {
+        let t0 = Instant::now();
+        let episodes = self.config.algorithm.episodes_per_round;
+        let g = self.gather(round, episodes)?;
+        let collect_seconds = t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        let batch = self.prepare(&g.rows, model);
+        if batch.logp.is_empty() {
+            return Err(LearnerError::NothingToTrain {
+                round,
+                rows: g.rows.len() / self.layout.stride(),
+            });
+        }
+        let rounds = self.config.algorithm.rounds.max(1);
+        let fraction = if self.config.ppo.anneal_lr {
+            1.0 - (round - 1) as f32 / rounds as f32
+        } else {
+            1.0
+        };
+        let stats = model.update(&batch.rollout(), fraction)?;
+        let train_seconds = t1.elapsed().as_secs_f64();
+        self.version += 1;
+        let policy = model.export(self.version, round);
+        self.peers.publish(&policy)?;
+        self.files.checkpoint(round, &policy)?;
+        let steps = batch.logp.len() as u64;
+        let n = g.returns.len().max(1) as f64;
+        let mean = g.returns.iter().sum::<f64>() / n;
+        let std = (g.returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt();
+        let ppo = PpoColumns {
+            rollout_return_std: std,
+            rollout_success: g.successes as f64 / g.episodes.max(1) as f64,
+            policy_loss: stats.policy_loss,
+            value_loss: stats.value_loss,
+            entropy: stats.entropy,
+            approx_kl: stats.approx_kl,
+            clip_fraction: stats.clip_fraction,
+            explained_variance: stats.explained_variance,
+            steps_per_second: f64::NAN,
+        };
+        let mut rec = self.evaluate_and_log(
+            round,
+            t0,
+            &policy,
+            Some(RoundParts {
+                collect_seconds,
+                train_seconds,
+                rollout_return: mean,
+                steps,
+                ppo,
+            }),
+        )?;
+        rec.ppo.steps_per_second = steps as f64 / t0.elapsed().as_secs_f64().max(1e-9);
+        Ok(rec)
+    }
+
+    /// Evaluates the weights just published and logs the round.
+    fn evaluate_and_log(
+        &mut self,
+        round: u32,
+        t0: Instant,
+        policy: &Policy,
+        parts: Option<RoundParts>,
+    ) -> Result<RoundRecord, LearnerError> {
+        let t2 = Instant::now();
+        let c = self.config;
+        let (eval, broadcast_us) =
+            self.peers
+                .evaluate(round, self.version, c.eval.episodes, c.run.seed, self.spec)?;
+        let eval_seconds = t2.elapsed().as_secs_f64();
+        let before = self.files.records().last().map_or(0, |r| r.env_steps);
+        let mut rec = RoundRecord {
+            round,
+            beta: 0.0,
+            samples: 0,
+            wall_seconds: self.start.elapsed().as_secs_f64(),
+            collect_seconds: 0.0,
+            train_seconds: 0.0,
+            eval_seconds,
+            train_loss: f32::NAN,
+            validation_loss: f32::NAN,
+            train_samples_per_second: f64::NAN,
+            rollout_return: f64::NAN,
+            eval,
+            rows: self.peers.rows,
+            weights_version: self.version,
+            broadcast_us,
+            env_steps: before,
+            ppo: PpoColumns::default(),
+        };
+        if let Some(p) = parts {
+            let c = self.config;
+            let steps_per_update = (c.ppo.epochs * c.ppo.minibatches) as f64;
+            rec.samples = p.steps as usize;
+            rec.collect_seconds = p.collect_seconds;
+            rec.train_seconds = p.train_seconds;
+            rec.train_loss = p.ppo.policy_loss;
+            rec.train_samples_per_second = steps_per_update * p.steps as f64
+                / c.ppo.minibatches.max(1) as f64
+                / p.train_seconds.max(1e-9);
+            rec.rollout_return = p.rollout_return;
+            rec.env_steps = before + p.steps;
+            rec.ppo = p.ppo;
+        }
+        rec.ppo.steps_per_second = (rec.env_steps - before) as f64 / t0.elapsed().as_secs_f64();
+        self.files.finish_round(&rec, policy)?;
+        Ok(rec)
+    }
+
+    /// Sends `ROLLOUT` and gathers its rows: every actor's end-of-round marker and `DONE`.
+    /// Rows of another round or weights version are counted stale and left out.
+    fn gather(&mut self, round: u32, episodes: u32) -> Result<Gathered, LearnerError> {
+        let peers = &mut self.peers;
+        peers.at = (round, "rolling out");
+        let seed = command_seed(self.config.run.seed, round, phase::ROLLOUT);
+        let version = self.version;
+        let seq = peers.command(phase::ROLLOUT, round, 0.0, episodes, version, seed)?;
+        let stride = self.layout.stride();
+        let mut rows = Vec::new();
+        let (mut ended, mut done) = (BTreeSet::new(), BTreeSet::new());
+        let (mut returns, mut successes, mut reported) = (Vec::new(), 0, 0);
+        let mut acc = peers.rows;
+        let mut left = None;
+        let actors = peers.actors as usize;
+        while ended.len() < actors || done.len() < actors {
+            let Some(transitions) = &peers.transitions else {
+                unreachable!("a PPO learner opens the transitions it reads")
+            };
+            let n = transitions.drain(|h, data| {
+                if h.round != round || (h.kind == batch_kind::ROWS && h.weights_version != version)
+                {
+                    acc.dropped_stale += h.rows as u64;
+                    return;
+                }
+                match h.kind {
+                    batch_kind::ROWS => rows.extend_from_slice(&data[..h.rows as usize * stride]),
+                    batch_kind::END_OF_ROUND => {
+                        ended.insert(h.actor);
+                    }
+                    _ => {}
+                }
+            })?;
+            let m = peers.reports.drain(|r| {
+                if r.kind == report_kind::BYE {
+                    left.get_or_insert(r);
+                }
+                if r.seq != seq {
+                    return;
+                }
+                match r.kind {
+                    report_kind::EPISODE => {
+                        reported += 1;
+                        if r.error == 0 {
+                            returns.push(r.episode_return as f64);
+                            successes += r.success as usize;
+                        }
+                    }
+                    report_kind::DONE => {
+                        acc.produced += r.rows;
+                        done.insert(r.actor);
+                    }
+                    _ => {}
+                }
+            })?;
+            if let Some(r) = left {
+                peers.left(&r)?;
+            }
+            if n + m == 0 {
+                peers.wait()?;
+            }
+        }
+        let count = rows.len() / stride;
+        acc.stored += count as u64;
+        peers.rows = acc;
+        Ok(Gathered {
+            rows: sort_rows(rows, self.layout),
+            returns,
+            successes,
+            episodes: reported,
+        })
+    }
+
+    /// Values, scaled rewards, GAE and returns of a round's sorted rows.
+    fn prepare(&mut self, rows: &[f32], model: &mut PpoModel) -> Batch {
+        let l = self.layout;
+        let (od, ad, stride) = (l.obs_dim, l.act_dim, l.stride());
+        let mut b = Batch::default();
+        // Final observations, by the index of the step row they follow.
+        let mut finals: Vec<(usize, Vec<f32>)> = Vec::new();
+        let mut rewards = Vec::new();
+        let mut flags = Vec::new();
+        let mut episodes = Vec::new();
+        for row in rows.chunks_exact(stride) {
+            let f = l.flags(row);
+            if f & row_flags::FINAL_OBS != 0 {
+                if let Some(last) = b.logp.len().checked_sub(1)
+                    && episodes.last() == Some(&l.episode(row))
+                {
+                    finals.push((last, l.obs(row).to_vec()));
+                }
+                continue;
+            }
+            b.obs.extend_from_slice(l.obs(row));
+            b.actions.extend_from_slice(l.action(row));
+            b.logp.push(l.logp(row));
+            rewards.push(l.reward(row));
+            flags.push(f);
+            episodes.push(l.episode(row));
+        }
+        debug_assert_eq!(b.actions.len(), b.logp.len() * ad);
+        let n = b.logp.len();
+        model.values(&b.obs, &mut b.values);
+        let final_obs: Vec<f32> = finals.iter().flat_map(|(_, o)| o.iter().copied()).collect();
+        let mut final_values = Vec::new();
+        model.values(&final_obs, &mut final_values);
+        let mut next_value = vec![f32::NAN; n];
+        for ((i, _), v) in finals.iter().zip(&final_values) {
+            next_value[*i] = *v;
+        }
+        if self.config.ppo.scale_rewards {
+            self.rewards.scale(&mut rewards, &episodes);
+        }
+        let steps: Vec<Step> = (0..n)
+            .map(|i| {
+                let same_next = i + 1 < n && episodes[i + 1] == episodes[i];
+                let terminated = flags[i] & row_flags::TERMINATED != 0;
+                // An episode that stopped without an end (an env error) is cut like a
+                // truncation that bootstraps from its own last value.
+                let truncated = flags[i] & row_flags::TRUNCATED != 0 || !same_next;
+                let next = if same_next {
+                    b.values[i + 1]
+                } else if next_value[i].is_finite() {
+                    next_value[i]
+                } else {
+                    b.values[i]
+                };
+                Step {
+                    reward: rewards[i],
+                    value: b.values[i],
+                    next_value: next,
+                    terminated,
+                    truncated,
+                }
+            })
+            .collect();
+        let p = &self.config.ppo;
+        (b.advantages, b.returns) = gae(&steps, p.gamma, p.gae_lambda);
+        let _ = od;
+        b
+    }
+}
+
+/// What a rollout round adds to its log line.
+struct RoundParts {
+    collect_seconds: f64,
+    train_seconds: f64,
+    rollout_return: f64,
+    steps: u64,
+    ppo: PpoColumns,
+}
+
+/// A round's training rows (the final-observation rows left out).
+#[derive(Default)]
+struct Batch {
+    obs: Vec<f32>,
+    actions: Vec<f32>,
+    logp: Vec<f32>,
+    values: Vec<f32>,
+    advantages: Vec<f32>,
+    returns: Vec<f32>,
+}
+
+impl Batch {
+    fn rollout(&self) -> Rollout<'_> {
+        Rollout {
+            obs: &self.obs,
+            actions: &self.actions,
+            logp: &self.logp,
+            advantages: &self.advantages,
+            returns: &self.returns,
+            values: &self.values,
+        }
+    }
+}
+
+/// Rows sorted by (episode, step): a stable sort of row indices, then one gather.
+fn sort_rows(rows: Vec<f32>, l: TransitionLayout) -> Vec<f32> {
+    let stride = l.stride();
+    let mut order: Vec<usize> = (0..rows.len() / stride).collect();
+    let key = |i: usize| {
+        let r = &rows[i * stride..(i + 1) * stride];
+        (l.episode(r), l.step(r))
+    };
+    if order.windows(2).all(|w| key(w[0]) <= key(w[1])) {
+        return rows;
+    }
+    order.sort_by_key(|&i| key(i));
+    let mut out = Vec::with_capacity(rows.len());
+    for i in order {
+        out.extend_from_slice(&rows[i * stride..(i + 1) * stride]);
+    }
+    out
+}
+
+/// Reward scaling (gymnasium's `NormalizeReward`, as CleanRL uses it): rewards divided by
+/// the running standard deviation of the discounted return, accumulated per episode in
+/// step order over every rollout so far.
+struct RewardScaler {
+    gamma: f64,
+    count: f64,
+    mean: f64,
+    m2: f64,
+}
+
+impl RewardScaler {
+    fn new(gamma: f32) -> Self {
+        Self {
+            gamma: gamma as f64,
+            count: 0.0,
+            mean: 0.0,
+            m2: 0.0,
+        }
+    }
+
+    /// Updates the statistics with this rollout's discounted returns, then scales
+    /// `rewards` (rows in (episode, step) order, `episodes` their episode ids).
+    fn scale(&mut self, rewards: &mut [f32], episodes: &[u32]) {
+        let mut g = 0.0f64;
+        for (i, &r) in rewards.iter().enumerate() {
+            if i == 0 || episodes[i] != episodes[i - 1] {
+                g = 0.0;
+            }
+            g = g * self.gamma + r as f64;
+            self.count += 1.0;
+            let delta = g - self.mean;
+            self.mean += delta / self.count;
+            self.m2 += delta * (g - self.mean);
+        }
+        let var = if self.count > 1.0 {
+            self.m2 / self.count
+        } else {
+            1.0
+        };
+        let inv = 1.0 / (var + 1e-8).sqrt();
+        for r in rewards.iter_mut() {
+            *r = (*r as f64 * inv) as f32;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Rewards are divided by the standard deviation of the discounted returns, which
+    /// restart with every episode.
+    #[test]
+    fn rewards_scale_by_the_discounted_returns_spread() {
+        let mut s = RewardScaler::new(0.5);
+        let mut r = [1.0f32, 1.0, 2.0, 0.0];
+        // Episode 0: g = 1, 1.5; episode 1: g = 2, 1.
+        s.scale(&mut r, &[0, 0, 1, 1]);
+        let g = [1.0f64, 1.5, 2.0, 1.0];
+        let m = g.iter().sum::<f64>() / 4.0;
+        let var = g.iter().map(|x| (x - m).powi(2)).sum::<f64>() / 4.0;
+        let want = 1.0 / var.sqrt();
+        assert!((r[0] as f64 - want).abs() < 1e-5, "{} vs {want}", r[0]);
+        assert!((r[2] as f64 - 2.0 * want).abs() < 1e-5);
+    }
+
+    #[test]
+    fn rows_sort_by_episode_then_step() {
+        let l = TransitionLayout {
+            obs_dim: 1,
+            act_dim: 1,
+        };
+        let mut rows = Vec::new();
+        for (e, s) in [(1u32, 0u32), (0, 1), (0, 0), (1, 1)] {
+            let mut row = vec![0.0; l.stride()];
+            l.write(&mut row, &[e as f32], &[s as f32], 0.0, 0, e, s);
+            rows.extend(row);
+        }
+        let sorted = sort_rows(rows, l);
+        let keys: Vec<(u32, u32)> = sorted
+            .chunks_exact(l.stride())
+            .map(|r| (l.episode(r), l.step(r)))
+            .collect();
+        assert_eq!(keys, [(0, 0), (0, 1), (1, 0), (1, 1)]);
+    }
+}

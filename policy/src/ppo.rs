@@ -1,0 +1,639 @@
+//! PPO's learner-side model: the Gaussian policy and a value network, each on the native
+//! step with its own Adam, trained on one rollout at a time with the clipped surrogate
+//! (plus an optional behaviour-cloning term on demonstrations) and the clipped value loss.
+//!
+//! Conventions (CleanRL's `ppo_continuous_action.py` where it has one): orthogonal
+//! initialisation (hidden layers gain sqrt(2), policy head 0.01, value head 1, biases 0)
+//! for fresh networks; advantages normalised per minibatch; minibatches are a fresh
+//! permutation of the rollout each epoch; actions and log-probabilities in the policy's
+//! unit action space (the network's output space, `[-1, 1]` per dimension), where the
+//! actors computed them. One difference: each network's gradient is clipped to
+//! `max_grad_norm` on its own (CleanRL clips the two together; they share one optimiser
+//! there).
+
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+
+use crate::meta::{ActionScale, MAX_LOG_STD, Normaliser, PolicyMeta};
+use crate::mlp::{Dense, Policy};
+use crate::native::{Loss, NativeMlp, PPO_TARGET_EXTRA};
+use crate::train::TrainError;
+
+/// PPO's optimisation settings (the `[ppo]` config section's, resolved).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PpoSettings {
+    pub epochs: u32,
+    pub minibatches: u32,
+    pub clip: f32,
+    /// 0: the plain squared error.
+    pub value_clip: f32,
+    pub vf_coef: f32,
+    pub entropy: f32,
+    /// 0: no clipping.
+    pub max_grad_norm: f32,
+    pub adam_eps: f32,
+    /// Initial learning rate.
+    pub lr: f32,
+    /// Weight of the joint behaviour-cloning loss (0: none).
+    pub bc_weight: f32,
+}
+
+/// One rollout, rows in (episode, step) order, ready for [`PpoModel::update`].
+#[derive(Debug, Clone, Copy)]
+pub struct Rollout<'a> {
+    /// Raw observations `[n * obs_dim]`.
+    pub obs: &'a [f32],
+    /// Executed actions in env units `[n * act_dim]` (before the env's clipping).
+    pub actions: &'a [f32],
+    /// Log-probabilities of the actions (unit space) under the policy that acted.
+    pub logp: &'a [f32],
+    pub advantages: &'a [f32],
+    pub returns: &'a [f32],
+    /// The value network's values of `obs` when the rollout was gathered.
+    pub values: &'a [f32],
+}
+
+/// What one update did (means over its minibatch steps, or over the rollout after it).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PpoStats {
+    /// Mean surrogate loss (BC term included) over the update's minibatch steps.
+    pub policy_loss: f32,
+    /// Mean value loss (without `vf_coef`) over the update's steps.
+    pub value_loss: f32,
+    /// The policy's entropy after the update (per action, nats).
+    pub entropy: f32,
+    /// `mean((r - 1) - ln r)` over the rollout after the update (Schulman's estimator).
+    pub approx_kl: f32,
+    /// Fraction of the rollout's rows whose ratio left `[1 - clip, 1 + clip]`.
+    pub clip_fraction: f32,
+    /// `1 - Var(R - V) / Var(R)` of the values the rollout was gathered with.
+    pub explained_variance: f32,
+    /// Learning rate of this update.
+    pub lr: f32,
+}
+
+/// The policy and value networks, the observation normaliser and the optimisers.
+pub struct PpoModel {
+    meta: PolicyMeta,
+    normaliser: Normaliser,
+    /// Running observation statistics (None: the normaliser is fixed).
+    running: Option<RunningMoments>,
+    scale: ActionScale,
+    policy: NativeMlp,
+    value: NativeMlp,
+    settings: PpoSettings,
+    rng: ChaCha8Rng,
+    /// Demonstrations of the joint loss: normalised observations and unit actions.
+    demos: Option<(Vec<f32>, Vec<f32>)>,
+    xb: Vec<f32>,
+    yb: Vec<f32>,
+    vb: Vec<f32>,
+    norm: Vec<f32>,
+}
+
+impl PpoModel {
+    /// Fresh networks, orthogonally initialised; the log-std starts at `init_log_std`.
+    /// `running_norm`: normalise observations by running statistics of the rollouts.
+    pub fn new(
+        meta: PolicyMeta,
+        value_hidden: &[usize],
+        init_log_std: f32,
+        running_norm: bool,
+        settings: PpoSettings,
+        seed: u64,
+    ) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let policy_layers = orthogonal_layers(&meta.layer_dims(), 0.01, &mut rng);
+        let log_std = vec![init_log_std.clamp(meta.min_log_std, MAX_LOG_STD); meta.act_dim];
+        let od = meta.obs_dim;
+        Self::assemble(
+            meta,
+            Normaliser::identity(od),
+            running_norm,
+            policy_layers,
+            log_std,
+            value_hidden,
+            settings,
+            rng,
+        )
+    }
+
+    /// Fine-tuning: the policy's weights, log-std and normaliser from a checkpoint (its
+    /// normaliser stays fixed: the weights were trained on those inputs), a fresh value
+    /// network.
+    pub fn from_policy(
+        meta: PolicyMeta,
+        policy: &Policy,
+        value_hidden: &[usize],
+        settings: PpoSettings,
+        seed: u64,
+    ) -> Result<Self, TrainError> {
+        let differences = meta.architecture_differences(&policy.meta);
+        if !differences.is_empty() {
+            return Err(TrainError::Incompatible(differences.join("; ")));
+        }
+        let rng = ChaCha8Rng::seed_from_u64(seed);
+        let log_std = policy
+            .log_std
+            .iter()
+            .map(|&v| v.clamp(meta.min_log_std, MAX_LOG_STD))
+            .collect();
+        Ok(Self::assemble(
+            meta,
+            policy.normaliser.clone(),
+            false,
+            policy.layers.clone(),
+            log_std,
+            value_hidden,
+            settings,
+            rng,
+        ))
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn assemble(
+        meta: PolicyMeta,
+        normaliser: Normaliser,
+        running_norm: bool,
+        policy_layers: Vec<Dense>,
+        log_std: Vec<f32>,
+        value_hidden: &[usize],
+        settings: PpoSettings,
+        mut rng: ChaCha8Rng,
+    ) -> Self {
+        let mut dims = vec![meta.obs_dim];
+        dims.extend_from_slice(value_hidden);
+        dims.push(1);
+        let value_layers = orthogonal_layers(&dims, 1.0, &mut rng);
+        let surrogate = Loss::PpoClip {
+            clip: settings.clip,
+            entropy: settings.entropy,
+        };
+        let mut policy = NativeMlp::new(&meta, surrogate, &policy_layers, &log_std);
+        let value_loss = Loss::ValueClip {
+            clip: settings.value_clip,
+            coef: settings.vf_coef,
+        };
+        let mut value = NativeMlp::new(&meta, value_loss, &value_layers, &[]);
+        let max_norm = (settings.max_grad_norm > 0.0).then_some(settings.max_grad_norm);
+        policy.set_optimiser(settings.adam_eps, max_norm);
+        value.set_optimiser(settings.adam_eps, max_norm);
+        Self {
+            scale: ActionScale::new(&meta.action_low, &meta.action_high),
+            running: running_norm.then(|| RunningMoments::new(meta.obs_dim)),
+            meta,
+            normaliser,
+            policy,
+            value,
+            settings,
+            rng,
+            demos: None,
+            xb: Vec::new(),
+            yb: Vec::new(),
+            vb: Vec::new(),
+            norm: Vec::new(),
+        }
+    }
+
+    pub fn meta(&self) -> &PolicyMeta {
+        &self.meta
+    }
+
+    pub fn normaliser(&self) -> &Normaliser {
+        &self.normaliser
+    }
+
+    /// The demonstrations of the joint BC loss (raw observations, env-unit actions),
+    /// normalised with the normaliser as it is now (the fixed one of a fine-tuned run).
+    pub fn set_demonstrations(&mut self, obs: &[f32], actions: &[f32]) {
+        let mut o = vec![0.0; obs.len()];
+        self.normaliser.apply(obs, &mut o);
+        let mut a = actions.to_vec();
+        self.scale.to_unit(&mut a);
+        self.demos = Some((o, a));
+    }
+
+    /// The value network's values of raw observations `obs` (`[n * obs_dim]`) into `out`.
+    pub fn values(&mut self, obs: &[f32], out: &mut Vec<f32>) {
+        let n = obs.len() / self.meta.obs_dim.max(1);
+        self.norm.resize(obs.len(), 0.0);
+        self.normaliser.apply(obs, &mut self.norm);
+        out.clear();
+        for chunk in (0..n).step_by(VALUE_CHUNK) {
+            let rows = VALUE_CHUNK.min(n - chunk);
+            let od = self.meta.obs_dim;
+            let x = &self.norm[chunk * od..(chunk + rows) * od];
+            out.extend_from_slice(self.value.forward(x, rows));
+        }
+    }
+
+    /// One PPO update on a rollout: `epochs` passes of `minibatches` minibatches, each a
+    /// step of both networks, at learning rate `lr_fraction` x the initial one. Then, with
+    /// running normalisation, the rollout's observations join the statistics the next
+    /// checkpoint's normaliser is made from.
+    pub fn update(&mut self, r: &Rollout<'_>, lr_fraction: f32) -> Result<PpoStats, TrainError> {
+        let (od, ad) = (self.meta.obs_dim, self.meta.act_dim);
+        let n = r.logp.len();
+        if n == 0 {
+            return Err(TrainError::EmptyDataset);
+        }
+        let lr = self.settings.lr * lr_fraction.clamp(0.0, 1.0);
+        // Inputs as the acting policy saw them; actions in its unit space.
+        let mut x = vec![0.0; n * od];
+        self.normaliser.apply(r.obs, &mut x);
+        let mut a = r.actions.to_vec();
+        self.scale.to_unit(&mut a);
+        let parts = (self.settings.minibatches as usize).clamp(1, n);
+        let mut order: Vec<usize> = (0..n).collect();
+        let (mut policy_loss, mut value_loss, mut steps) = (0.0f64, 0.0f64, 0usize);
+        for _ in 0..self.settings.epochs {
+            order.shuffle(&mut self.rng);
+            for p in 0..parts {
+                let rows = &order[p * n / parts..(p + 1) * n / parts];
+                let (pl, vl) = self.minibatch(r, &x, &a, rows, lr);
+                policy_loss += pl as f64;
+                value_loss += vl as f64;
+                steps += 1;
+            }
+        }
+        let (approx_kl, clip_fraction) = self.ratio_stats(&x, &a, r.logp);
+        if let Some(m) = &mut self.running {
+            m.add(r.obs);
+            self.normaliser = m.normaliser();
+        }
+        let ls = &self.policy.params[self.policy.layout.log_std_at..];
+        let half_ln_2pi_e = 0.5 * (2.0 * std::f32::consts::PI * std::f32::consts::E).ln();
+        let entropy = ls
+            .iter()
+            .map(|l| l.clamp(self.meta.min_log_std, MAX_LOG_STD) + half_ln_2pi_e)
+            .sum::<f32>();
+        let _ = ad;
+        Ok(PpoStats {
+            policy_loss: (policy_loss / steps.max(1) as f64) as f32,
+            value_loss: (value_loss / steps.max(1) as f64) as f32,
+            entropy,
+            approx_kl,
+            clip_fraction,
+            explained_variance: explained_variance(r.returns, r.values),
+            lr,
+        })
+    }
+
+    /// One step of each network on the rollout rows `rows`: returns their losses.
+    fn minibatch(
+        &mut self,
+        r: &Rollout<'_>,
+        x: &[f32],
+        a: &[f32],
+        rows: &[usize],
+        lr: f32,
+    ) -> (f32, f32) {
+        let (od, ad) = (self.meta.obs_dim, self.meta.act_dim);
+        let m = rows.len();
+        // Advantages normalised over the minibatch.
+        let (mut mean, mut sq) = (0.0f64, 0.0f64);
+        for &i in rows {
+            mean += r.advantages[i] as f64;
+        }
+        mean /= m as f64;
+        for &i in rows {
+            sq += (r.advantages[i] as f64 - mean).powi(2);
+        }
+        // The unbiased standard deviation, as torch's `std()` gives it.
+        let std = (sq / (m.max(2) - 1) as f64).sqrt() + 1e-8;
+        let demos = match &self.demos {
+            Some(d) if self.settings.bc_weight > 0.0 => d.1.len() / ad.max(1),
+            _ => 0,
+        };
+        // As many demonstrations as rollout rows, drawn with replacement.
+        let bc_rows = if demos > 0 { m } else { 0 };
+        let total = m + bc_rows;
+        self.xb.clear();
+        self.yb.clear();
+        self.vb.clear();
+        let w_ppo = 1.0 / m as f32;
+        for &i in rows {
+            self.xb.extend_from_slice(&x[i * od..(i + 1) * od]);
+            self.yb.extend_from_slice(&a[i * ad..(i + 1) * ad]);
+            let adv = ((r.advantages[i] as f64 - mean) / std) as f32;
+            self.yb.extend_from_slice(&[r.logp[i], adv, w_ppo, 0.0]);
+            self.vb.extend_from_slice(&[r.returns[i], r.values[i]]);
+        }
+        if bc_rows > 0 {
+            use rand::Rng;
+            let w_bc = self.settings.bc_weight / bc_rows as f32;
+            if let Some((dx, da)) = &self.demos {
+                for _ in 0..bc_rows {
+                    let j = self.rng.random_range(0..demos);
+                    self.xb.extend_from_slice(&dx[j * od..(j + 1) * od]);
+                    self.yb.extend_from_slice(&da[j * ad..(j + 1) * ad]);
+                    self.yb.extend_from_slice(&[0.0, 0.0, w_bc, 1.0]);
+                }
+            }
+        }
+        debug_assert_eq!(self.yb.len(), total * (ad + PPO_TARGET_EXTRA));
+        let pl = self.policy.step(&self.xb, &self.yb, total, lr);
+        let vl = self.value.step(&self.xb[..m * od], &self.vb, m, lr);
+        (pl, vl)
+    }
+
+    /// Approximate KL and clip fraction of the current policy against the rollout's.
+    fn ratio_stats(&mut self, x: &[f32], a: &[f32], old: &[f32]) -> (f32, f32) {
+        let (od, ad) = (self.meta.obs_dim, self.meta.act_dim);
+        let n = old.len();
+        let ls: Vec<f32> = self.policy.params[self.policy.layout.log_std_at..]
+            .iter()
+            .map(|l| l.clamp(self.meta.min_log_std, MAX_LOG_STD))
+            .collect();
+        let half_ln_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln();
+        let (mut kl, mut clipped) = (0.0f64, 0usize);
+        for chunk in (0..n).step_by(VALUE_CHUNK) {
+            let rows = VALUE_CHUNK.min(n - chunk);
+            let mu = self
+                .policy
+                .forward(&x[chunk * od..(chunk + rows) * od], rows);
+            for r in 0..rows {
+                let i = chunk + r;
+                let mut logp = 0.0f32;
+                for j in 0..ad {
+                    let z = (a[i * ad + j] - mu[r * ad + j]) * (-ls[j]).exp();
+                    logp -= 0.5 * z * z + ls[j] + half_ln_2pi;
+                }
+                let log_ratio = (logp - old[i]) as f64;
+                kl += log_ratio.exp() - 1.0 - log_ratio;
+                if (log_ratio.exp() - 1.0).abs() > self.settings.clip as f64 {
+                    clipped += 1;
+                }
+            }
+        }
+        ((kl / n as f64) as f32, clipped as f32 / n as f32)
+    }
+
+    /// The policy as a checkpoint actors can act with.
+    pub fn export(&self, version: u64, round: u32) -> Policy {
+        let (layers, log_std) = self.policy.export();
+        let mut meta = self.meta.clone();
+        meta.weights_version = version;
+        meta.round = round;
+        Policy::from_parts(meta, self.normaliser.clone(), layers, Vec::new(), log_std)
+    }
+}
+
+/// Rows per forward pass when computing values and ratios.
+const VALUE_CHUNK: usize = 4096;
+
+/// `1 - Var(returns - values) / Var(returns)`; NaN when the returns do not vary.
+pub fn explained_variance(returns: &[f32], values: &[f32]) -> f32 {
+    let n = returns.len().max(1) as f64;
+    let var = |xs: &mut dyn Iterator<Item = f64>| {
+        let v: Vec<f64> = xs.collect();
+        let m = v.iter().sum::<f64>() / n;
+        v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n
+    };
+    let vr = var(&mut returns.iter().map(|&r| r as f64));
+    if vr == 0.0 {
+        return f32::NAN;
+    }
+    let vd = var(&mut returns.iter().zip(values).map(|(&r, &v)| (r - v) as f64));
+    (1.0 - vd / vr) as f32
+}
+
+/// Orthogonally initialised layers of `dims` (hidden gain sqrt(2), the last `head_gain`),
+/// biases zero.
+fn orthogonal_layers(dims: &[usize], head_gain: f32, rng: &mut ChaCha8Rng) -> Vec<Dense> {
+    let last = dims.len().saturating_sub(2);
+    dims.windows(2)
+        .enumerate()
+        .map(|(i, w)| {
+            let gain = if i == last {
+                head_gain
+            } else {
+                std::f32::consts::SQRT_2
+            };
+            Dense {
+                weight: crate::init::orthogonal(w[1], w[0], gain, rng),
+                bias: vec![0.0; w[1]],
+                inputs: w[0],
+                outputs: w[1],
+            }
+        })
+        .collect()
+}
+
+/// Running mean and variance over every row seen (Chan et al.'s parallel update, as
+/// gymnasium's `RunningMeanStd`).
+#[derive(Debug, Clone)]
+struct RunningMoments {
+    count: f64,
+    mean: Vec<f64>,
+    var: Vec<f64>,
+}
+
+impl RunningMoments {
+    fn new(dim: usize) -> Self {
+        Self {
+            count: 0.0,
+            mean: vec![0.0; dim],
+            var: vec![1.0; dim],
+        }
+    }
+
+    fn add(&mut self, rows: &[f32]) {
+        let dim = self.mean.len();
+        let n = (rows.len() / dim.max(1)) as f64;
+        if n == 0.0 {
+            return;
+        }
+        let mut mean = vec![0.0f64; dim];
+        for row in rows.chunks_exact(dim) {
+            for (m, &x) in mean.iter_mut().zip(row) {
+                *m += x as f64 / n;
+            }
+        }
+        let mut var = vec![0.0f64; dim];
+        for row in rows.chunks_exact(dim) {
+            for ((v, &x), m) in var.iter_mut().zip(row).zip(&mean) {
+                *v += (x as f64 - m).powi(2) / n;
+            }
+        }
+        let total = self.count + n;
+        for j in 0..dim {
+            let delta = mean[j] - self.mean[j];
+            let m2 = self.var[j] * self.count + var[j] * n + delta * delta * self.count * n / total;
+            self.mean[j] += delta * n / total;
+            self.var[j] = m2 / total;
+        }
+        self.count = total;
+    }
+
+    fn normaliser(&self) -> Normaliser {
+        Normaliser {
+            mean: self.mean.iter().map(|&m| m as f32).collect(),
+            std: self
+                .var
+                .iter()
+                .map(|&v| ((v + 1e-8).sqrt() as f32).max(Normaliser::MIN_STD))
+                .collect(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ActMode;
+    use imitate_config::PolicyKind;
+    use rand::Rng;
+
+    fn settings(bc_weight: f32) -> PpoSettings {
+        PpoSettings {
+            epochs: 10,
+            minibatches: 4,
+            clip: 0.2,
+            value_clip: 0.2,
+            vf_coef: 0.5,
+            entropy: 0.0,
+            max_grad_norm: 0.5,
+            adam_eps: 1e-5,
+            lr: 3e-3,
+            bc_weight,
+        }
+    }
+
+    /// A one-step task: reward `-|a - target(obs)|^2` in unit actions. Returns the mean
+    /// reward of the policy's sampled actions over `n` fresh observations, and the rollout.
+    fn rollout(model: &PpoModel, n: usize, rng: &mut ChaCha8Rng) -> (f32, Vec<Vec<f32>>) {
+        let mut policy = model.export(1, 0);
+        let (mut obs, mut act, mut logp, mut rew) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..n {
+            let o: Vec<f32> = (0..3).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let mut a = vec![0.0; 2];
+            policy.act(&o, &mut a, ActMode::Deterministic, rng);
+            logp.push(policy.add_noise_logp(&mut a, rng));
+            let target = [0.5 * o[0], -0.4 * o[1] + 0.2];
+            // Unit actions: the second dimension's range is [-2, 2].
+            let r = -((a[0] - target[0]).powi(2) + (a[1] / 2.0 - target[1]).powi(2));
+            obs.extend_from_slice(&o);
+            act.extend_from_slice(&a);
+            rew.push(r);
+        }
+        let mean = rew.iter().sum::<f32>() / n as f32;
+        (mean, vec![obs, act, logp, rew])
+    }
+
+    /// PPO improves the one-step task's reward well past what the initial policy gets
+    /// (a sign error in the surrogate would make it worse).
+    #[test]
+    fn ppo_updates_raise_the_reward_of_a_one_step_task() {
+        let meta = crate::train::tests::meta(PolicyKind::Gaussian);
+        let mut model = PpoModel::new(meta, &[16], 0.0, true, settings(0.0), 3);
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let (first, _) = rollout(&model, 2000, &mut rng);
+        for _ in 0..40 {
+            let (_, r) = rollout(&model, 256, &mut rng);
+            let mut values = Vec::new();
+            model.values(&r[0], &mut values);
+            let adv: Vec<f32> = r[3].iter().zip(&values).map(|(r, v)| r - v).collect();
+            let stats = model
+                .update(
+                    &Rollout {
+                        obs: &r[0],
+                        actions: &r[1],
+                        logp: &r[2],
+                        advantages: &adv,
+                        returns: &r[3],
+                        values: &values,
+                    },
+                    1.0,
+                )
+                .unwrap();
+            assert!(
+                stats.approx_kl.is_finite() && stats.approx_kl >= 0.0,
+                "{stats:?}"
+            );
+            assert!((0.0..=1.0).contains(&stats.clip_fraction), "{stats:?}");
+        }
+        let (last, _) = rollout(&model, 2000, &mut rng);
+        assert!(last > 0.3 * first, "reward {first} -> {last}");
+    }
+
+    /// With the joint loss on demonstrations of the target and no advantage signal, the
+    /// policy's mean moves to the demonstrations.
+    #[test]
+    fn the_joint_bc_term_pulls_the_policy_to_the_demonstrations() {
+        let meta = crate::train::tests::meta(PolicyKind::Gaussian);
+        let mut model = PpoModel::new(meta, &[16], 0.0, false, settings(1.0), 4);
+        let mut rng = ChaCha8Rng::seed_from_u64(10);
+        let (obs, act): (Vec<f32>, Vec<f32>) = {
+            let o: Vec<f32> = (0..3 * 512).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let a = o
+                .chunks_exact(3)
+                .flat_map(|o| [0.5 * o[0], 2.0 * (-0.4 * o[1] + 0.2)])
+                .collect();
+            (o, a)
+        };
+        model.set_demonstrations(&obs, &act);
+        let error = |m: &PpoModel| {
+            let mut p = m.export(1, 0);
+            let mut out = vec![0.0; act.len()];
+            let mut r = ChaCha8Rng::seed_from_u64(0);
+            p.act(&obs, &mut out, ActMode::Deterministic, &mut r);
+            out.iter()
+                .zip(&act)
+                .map(|(a, b)| (a - b).powi(2))
+                .sum::<f32>()
+                / act.len() as f32
+        };
+        let before = error(&model);
+        for _ in 0..30 {
+            let (_, r) = rollout(&model, 128, &mut rng);
+            let zeros = vec![0.0; 128];
+            model
+                .update(
+                    &Rollout {
+                        obs: &r[0],
+                        actions: &r[1],
+                        logp: &r[2],
+                        advantages: &zeros,
+                        returns: &zeros,
+                        values: &zeros,
+                    },
+                    1.0,
+                )
+                .unwrap();
+        }
+        let after = error(&model);
+        assert!(
+            after < 0.2 * before,
+            "demonstration error {before} -> {after}"
+        );
+    }
+
+    #[test]
+    fn running_moments_match_the_whole_data() {
+        let data: Vec<f32> = (0..60)
+            .map(|i| ((i * 37) % 11) as f32 * 0.3 - 1.0)
+            .collect();
+        let mut m = RunningMoments::new(3);
+        m.count = 0.0;
+        m.add(&data[..18]);
+        m.add(&data[18..]);
+        let whole = Normaliser::fit(&data, 3);
+        let got = m.normaliser();
+        for j in 0..3 {
+            assert!((got.mean[j] - whole.mean[j]).abs() < 1e-5);
+            assert!((got.std[j] - whole.std[j]).abs() < 1e-4);
+        }
+    }
+
+    #[test]
+    fn explained_variance_is_one_for_exact_values_and_zero_for_the_mean() {
+        let r = [1.0f32, 2.0, 4.0, -1.0];
+        assert!((explained_variance(&r, &r) - 1.0).abs() < 1e-6);
+        let mean = [1.5f32; 4];
+        assert!(explained_variance(&r, &mean).abs() < 1e-6);
+        assert!(explained_variance(&[2.0; 3], &[0.0; 3]).is_nan());
+    }
+}
