@@ -13,7 +13,13 @@ Prints one `key value` line per figure (values are plain floats):
                                  actions, resetting on terminated/truncated (reset time counts),
                                  median of 3 windows of 2 s. Envs: Reacher-v5, HalfCheetah-v5,
                                  gymnasium_robotics PointMaze_UMaze-v3.
---quick: 3 windows of 0.4 s for training, 2,000 inference calls, 0.5 s gym windows.
+  sb3.ppo.reacher_v5.steps_per_s env steps/s of Stable-Baselines3 PPO with its defaults
+                                 ("MlpPolicy", one Reacher-v5 env, CPU, torch's default threads:
+                                 2048-step rollouts, 10 epochs of 64-row minibatches), timed from
+                                 building the model to the end of learn(): 5 rollouts (10,240
+                                 steps) after one untimed rollout of warm-up.
+--quick: 3 windows of 0.4 s for training, 2,000 inference calls, 0.5 s gym windows, 2 PPO
+rollouts.
 A peer whose imports fail prints `skip.<key> <reason>` instead. Also prints `python <version>`
 and `version.<pkg> <version>` lines.
 """
@@ -146,10 +152,31 @@ def gym_peer(key, env_id, robotics=False):
     print(f"{key} {rate}", flush=True)
 
 
+def sb3_peer(key, env_id):
+    try:
+        import gymnasium as gym
+        from stable_baselines3 import PPO
+
+        env = gym.make(env_id)
+    except Exception as e:
+        print(f"skip.{key} {word(type(e).__name__)}:{word(e)[:80]}")
+        return
+    # One rollout first, so imports and first-call costs are not in the window.
+    PPO("MlpPolicy", env, device="cpu", seed=0, verbose=0).learn(total_timesteps=2048)
+    steps = 2048 * (2 if QUICK else 5)
+    t = time.perf_counter()
+    model = PPO("MlpPolicy", env, device="cpu", seed=1, verbose=0)
+    model.learn(total_timesteps=steps)
+    rate = steps / (time.perf_counter() - t)
+    env.close()
+    print(f"{key} {rate}", flush=True)
+
+
 def versions():
     print(f"python {platform.python_version()}")
     for pkg, dist in [("torch", "torch"), ("gymnasium", "gymnasium"), ("mujoco", "mujoco"),
-                      ("gymnasium_robotics", "gymnasium-robotics"), ("numpy", "numpy")]:
+                      ("gymnasium_robotics", "gymnasium-robotics"), ("numpy", "numpy"),
+                      ("stable_baselines3", "stable-baselines3")]:
         try:
             v = version(dist)
         except PackageNotFoundError:
@@ -168,3 +195,4 @@ if __name__ == "__main__":
     gym_peer("gym.reacher_v5.steps_per_s", "Reacher-v5")
     gym_peer("gym.pointmaze_umaze.steps_per_s", "PointMaze_UMaze-v3", robotics=True)
     gym_peer("gym.halfcheetah_v5.steps_per_s", "HalfCheetah-v5")
+    sb3_peer("sb3.ppo.reacher_v5.steps_per_s", "Reacher-v5")

@@ -17,6 +17,7 @@ pins=(
     "mujoco==4.0.1"   # 4.1.0 needs mujoco-core==4.1.0, which PyPI here lacks
     "gymnasium-robotics==1.4.2"
     "numpy==2.4.6"
+    "stable-baselines3==2.9.2"
 )
 
 # Prints nothing and exits 0 when every pin is installed at its version.

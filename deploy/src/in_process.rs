@@ -479,7 +479,7 @@ mod tests {
     }
 
     /// A fake actor `index`: says hello, answers EVALUATE with a DONE of no episodes, and
-    /// hands each COLLECT to `on_collect` (with its transitions sender).
+    /// hands each COLLECT or ROLLOUT to `on_collect` (with its transitions sender).
     fn fake_actor(
         run: &RunDir,
         index: u32,
@@ -496,7 +496,11 @@ mod tests {
             act_dim: 2,
         }
         .stride();
-        let transitions = wire.transitions_sender(64 * stride)?;
+        let transitions = if run.config.algorithm.kind == imitate_config::AlgorithmKind::Ppo {
+            wire.on_policy_sender(64 * stride)?
+        } else {
+            wire.transitions_sender(64 * stride)?
+        };
         let report = |c: &RoundCommand, kind: u32, rows: u64| {
             reports.send(ActorReport {
                 seq: c.seq,
@@ -523,7 +527,7 @@ mod tests {
                     phase::IDLE => {
                         report(&c, report_kind::HELLO, 0)?;
                     }
-                    phase::COLLECT => match on_collect(&transitions, &c) {
+                    phase::COLLECT | phase::ROLLOUT => match on_collect(&transitions, &c) {
                         Collect::Sent(rows) => {
                             let end = BatchHeader {
                                 kind: batch_kind::END_OF_ROUND,
@@ -557,12 +561,16 @@ mod tests {
         + Send,
     ) -> RunSummary {
         let handles = Handles::separate(1);
+        let labels = run.config.algorithm.kind != imitate_config::AlgorithmKind::Ppo;
         let learner = std::thread::scope(|s| {
             let fake = s.spawn(|| fake_actor(run, 0, collect));
             let learner = s.spawn(|| real(run, Role::Learner, &handles.learner));
-            let expert = s.spawn(|| real(run, Role::Labeller, &handles.expert));
+            // PPO runs no expert.
+            let expert = labels.then(|| s.spawn(|| real(run, Role::Labeller, &handles.expert)));
             fake.join().unwrap().unwrap();
-            expert.join().unwrap();
+            if let Some(e) = expert {
+                e.join().unwrap();
+            }
             learner.join().unwrap()
         });
         match learner {
@@ -648,7 +656,62 @@ mod tests {
             };
             let r = with_fake_actor(&run, collect).rows;
             assert_eq!((r.produced, r.labelled, r.stored), (5, 3, 3), "{r:?}");
-            assert_eq!(r.dropped_stale, 2, "{r:?}");
+            assert_eq!((r.dropped_stale, r.unaccounted()), (2, 0), "{r:?}");
+        });
+    }
+
+    /// A PPO rollout's rows stamped with another weights version than the command's (an
+    /// actor behind) are dropped and counted stale; the update trains on the rest.
+    #[test]
+    fn ppo_rows_from_an_older_policy_are_counted_stale() {
+        in_scratch("ppo-stale", Duration::from_secs(120), |out| {
+            let mut cfg = config("ppo-stale", 1, 1);
+            cfg.algorithm.kind = imitate_config::AlgorithmKind::Ppo;
+            cfg.algorithm.episodes_per_round = 2;
+            cfg.ppo.minibatches = 2;
+            cfg.ppo.epochs = 2;
+            let run = RunDir::create(out, cfg).unwrap();
+            let layout = TransitionLayout {
+                obs_dim: 10,
+                act_dim: 2,
+            };
+            let collect = |tx: &Sender<local::Service, [f32], BatchHeader>, c: &RoundCommand| {
+                assert_eq!(c.phase, phase::ROLLOUT);
+                let mut env = imitate_envs::make("reacher").unwrap();
+                let mut obs = vec![0.0; 10];
+                // Episode 0 with the commanded weights; episode 1 from an older version.
+                let behind = c.weights_version - 1;
+                for (episode, version, rows) in [(0u32, c.weights_version, 3u32), (1, behind, 2)] {
+                    env.reset(episode as u64, &mut obs);
+                    let mut data = vec![0.0; rows as usize * layout.stride()];
+                    for (step, row) in data.chunks_exact_mut(layout.stride()).enumerate() {
+                        let flags = if step as u32 == rows - 1 {
+                            imitate_protocol::messages::row_flags::TERMINATED
+                        } else {
+                            0
+                        };
+                        layout.write(row, &obs, &[0.1, -0.1], -1.0, flags, episode, step as u32);
+                        layout.set_logp(row, -1.5);
+                    }
+                    let header = BatchHeader {
+                        kind: batch_kind::ROWS,
+                        round: c.round,
+                        rows,
+                        weights_version: version,
+                        ..Default::default()
+                    };
+                    tx.send(header, &data).unwrap();
+                }
+                Collect::Sent(5)
+            };
+            let s = with_fake_actor(&run, collect);
+            let r = s.rows;
+            assert_eq!((r.produced, r.stored, r.dropped_stale), (5, 3, 2), "{r:?}");
+            assert_eq!(r.unaccounted(), 0, "{r:?}");
+            // Round 0 evaluates the initial policy; round 1 trained on the 3 fresh rows.
+            assert_eq!(s.rounds.len(), 2);
+            assert_eq!((s.rounds[1].samples, s.rounds[1].env_steps), (3, 3));
+            assert!(s.rounds[1].ppo.value_loss.is_finite(), "{:?}", s.rounds[1]);
         });
     }
 

@@ -47,6 +47,9 @@ pub fn prepare(args: &RunArgs) -> anyhow::Result<RunDir> {
     if let Some(c) = &args.init_from {
         config.train.init_from = Some(c.clone());
     }
+    if let Some(d) = &args.bc_dataset {
+        config.algorithm.bc_dataset = Some(d.clone());
+    }
     config.check(config_path)?;
     let spec = imitate_envs::spec(&config.env.id)
         .with_context(|| format!("in {}", config_path.display()))?;
@@ -58,6 +61,12 @@ pub fn prepare(args: &RunArgs) -> anyhow::Result<RunDir> {
             .canonicalize()
             .with_context(|| format!("cannot resolve the dataset folder {}", d.display()))?;
         config.algorithm.dataset = Some(abs);
+    }
+    if let Some(d) = &config.algorithm.bc_dataset {
+        let abs = d
+            .canonicalize()
+            .with_context(|| format!("cannot resolve the demonstrations folder {}", d.display()))?;
+        config.algorithm.bc_dataset = Some(abs);
     }
     let mut run = RunDir::create(&args.out, config)?;
     if let Some(src) = run.config.train.init_from.clone() {

@@ -67,6 +67,10 @@ pub struct RunArgs {
     /// architecture) instead of a random init (overrides train.init_from).
     #[arg(long, value_name = "CKPT")]
     pub init_from: Option<PathBuf>,
+    /// PPO's joint loss: the demonstrations (a run directory or its dataset/ folder) the
+    /// BC term is computed on (overrides algorithm.bc_dataset).
+    #[arg(long, value_name = "DIR")]
+    pub bc_dataset: Option<PathBuf>,
 }
 
 /// How `run` and `resume` start the roles.

@@ -25,10 +25,13 @@ impl RowAccounting {
     }
 
     /// Rows produced or loaded but neither stored nor accounted as dropped (should be 0).
+    /// A stale row was produced for the command it arrived in (stamped with another
+    /// weights version), so it is accounted by `dropped_stale`.
     pub fn unaccounted(&self) -> i64 {
         self.produced as i64 + self.loaded as i64
             - self.stored as i64
             - self.dropped_by_expert as i64
+            - self.dropped_stale as i64
     }
 }
 

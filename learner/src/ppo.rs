@@ -378,7 +378,7 @@ impl<S: Service> Ppo<'_, '_, S> {
     /// Values, scaled rewards, GAE and returns of a round's sorted rows.
     fn prepare(&mut self, rows: &[f32], model: &mut PpoModel) -> Batch {
         let l = self.layout;
-        let (od, ad, stride) = (l.obs_dim, l.act_dim, l.stride());
+        let (ad, stride) = (l.act_dim, l.stride());
         let mut b = Batch::default();
         // Final observations, by the index of the step row they follow.
         let mut finals: Vec<(usize, Vec<f32>)> = Vec::new();
@@ -440,7 +440,6 @@ impl<S: Service> Ppo<'_, '_, S> {
             .collect();
         let p = &self.config.ppo;
         (b.advantages, b.returns) = gae(&steps, p.gamma, p.gae_lambda);
-        let _ = od;
         b
     }
 }

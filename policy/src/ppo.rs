@@ -233,7 +233,7 @@ impl PpoModel {
     /// running normalisation, the rollout's observations join the statistics the next
     /// checkpoint's normaliser is made from.
     pub fn update(&mut self, r: &Rollout<'_>, lr_fraction: f32) -> Result<PpoStats, TrainError> {
-        let (od, ad) = (self.meta.obs_dim, self.meta.act_dim);
+        let od = self.meta.obs_dim;
         let n = r.logp.len();
         if n == 0 {
             return Err(TrainError::EmptyDataset);
@@ -268,7 +268,6 @@ impl PpoModel {
             .iter()
             .map(|l| l.clamp(self.meta.min_log_std, MAX_LOG_STD) + half_ln_2pi_e)
             .sum::<f32>();
-        let _ = ad;
         Ok(PpoStats {
             policy_loss: (policy_loss / steps.max(1) as f64) as f32,
             value_loss: (value_loss / steps.max(1) as f64) as f32,

@@ -442,6 +442,25 @@ fn bad_inputs_are_clear_errors() {
     assert!(err.contains("actors"), "{err}");
     let err = fails("[env]\nid = \"cartpole\"\n");
     assert!(err.contains("cartpole") && err.contains("reacher"), "{err}");
+    // PPO's own checks.
+    let ppo = "[env]\nid = \"reacher\"\n[algorithm]\nkind = \"ppo\"\n";
+    let err = fails(&format!("{ppo}[ppo]\nvalue_hidden = []\n"));
+    assert!(
+        err.contains("ppo.value_hidden") && err.contains("value network"),
+        "{err}"
+    );
+    let err = fails(&format!("{ppo}[ppo]\nclip = -0.2\n"));
+    assert!(err.contains("ppo.clip"), "{err}");
+    let err = fails("[env]\nid = \"reacher\"\n[algorithm]\nkind = \"ppo\"\nbc_weight = 0.1\n");
+    assert!(err.contains("algorithm.bc_dataset"), "{err}");
+    let err = fails(&format!(
+        "[env]\nid = \"reacher\"\n[algorithm]\nkind = \"ppo\"\nbc_weight = 0.1\nbc_dataset = \"{}\"\n",
+        dir.join("nowhere").display()
+    ));
+    assert!(
+        err.contains("bc_dataset") && err.contains("nowhere"),
+        "{err}"
+    );
 
     let ckpt = dir.join("broken.safetensors");
     std::fs::write(&ckpt, b"\x10\x00\x00\x00\x00\x00\x00\x00{\"a\":").unwrap();
@@ -671,5 +690,92 @@ fn an_interrupted_run_resumes_where_it_stopped() {
         .unwrap();
     assert!(cleaned.status.success(), "{}", text(&cleaned));
     assert_eq!(residue(&dir), Vec::<PathBuf>::new());
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// PPO from scratch through the real processes (no expert process runs): on a small
+/// budget the deterministic policy's return and final distance improve well past the
+/// initial policy's (a sign error in the surrogate makes them worse). Measured with seeds
+/// 0-2: return -10.4 / -12.6 / -10.3 at round 0, -6.5 / -8.2 / -7.3 after 40 updates.
+#[test]
+fn ppo_from_scratch_learns_through_real_processes() {
+    let out = scratch("ppo");
+    let o = run_ok("tests/configs/e2e-ppo.toml", &out, &[]);
+    let dir = out.join("e2e-ppo");
+    let rounds = imitate_learner::log::read(&dir.join("log.csv")).unwrap();
+    assert_eq!(rounds.len(), 41, "{}", text(&o));
+    let (first, last) = (&rounds[0], &rounds[40]);
+    assert!(
+        last.eval.return_mean >= first.eval.return_mean + 2.0,
+        "return {} -> {}",
+        first.eval.return_mean,
+        last.eval.return_mean
+    );
+    assert!(
+        last.eval.final_distance_mean <= 0.8 * first.eval.final_distance_mean,
+        "final distance {} -> {}",
+        first.eval.final_distance_mean,
+        last.eval.final_distance_mean
+    );
+    // 40 rollouts of 40 episodes of 50 steps, every row used, none stale.
+    assert_eq!(last.env_steps, 40 * 40 * 50);
+    assert_eq!((last.rows.dropped_stale, last.rows.unaccounted()), (0, 0));
+    for r in &rounds[1..] {
+        let p = &r.ppo;
+        assert!(
+            p.approx_kl.is_finite() && p.clip_fraction.is_finite() && p.value_loss.is_finite(),
+            "round {}: {p:?}",
+            r.round
+        );
+    }
+    assert!(
+        !dir.join("logs/expert.log").exists(),
+        "PPO started an expert process"
+    );
+    assert_eq!(residue(&dir), Vec::<PathBuf>::new());
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// A PPO run's data and results depend on its seed, not on its actor count: the same
+/// seed with 1 and 3 actors logs the same returns and losses, and trains the same policy.
+#[test]
+fn ppo_results_do_not_depend_on_the_actor_count() {
+    let out = scratch("ppo-actors");
+    let cfg = "tests/configs/e2e-ppo.toml";
+    let short = ["--seed", "3", "--name"];
+    let a = run(
+        cfg,
+        &out,
+        &[short[0], short[1], short[2], "one", "--actors", "1"],
+    );
+    let a = a.wait_with_output().unwrap();
+    assert!(a.status.success(), "{}", text(&a));
+    let b = run(
+        cfg,
+        &out,
+        &[short[0], short[1], short[2], "three", "--actors", "3"],
+    );
+    let b = b.wait_with_output().unwrap();
+    assert!(b.status.success(), "{}", text(&b));
+    let read = |n: &str| imitate_learner::log::read(&out.join(n).join("log.csv")).unwrap();
+    let (one, three) = (read("one"), read("three"));
+    assert_eq!(one.len(), three.len());
+    for (x, y) in one.iter().zip(&three) {
+        let key = |r: &RoundRecord| {
+            [
+                r.eval.return_mean,
+                r.eval.final_distance_mean,
+                r.rollout_return,
+                r.ppo.policy_loss as f64,
+                r.ppo.value_loss as f64,
+            ]
+            .map(f64::to_bits)
+        };
+        assert_eq!(key(x), key(y), "round {}", x.round);
+    }
+    assert_eq!(
+        std::fs::read(out.join("one/policy.safetensors")).unwrap(),
+        std::fs::read(out.join("three/policy.safetensors")).unwrap()
+    );
     let _ = std::fs::remove_dir_all(&out);
 }
