@@ -149,6 +149,7 @@ fn build_model(
         )));
         model.set_demonstrations(&rows.obs, &rows.actions);
     }
+    model.set_threads(config.train.threads)?;
     Ok(model)
 }
 

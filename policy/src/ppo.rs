@@ -90,6 +90,9 @@ pub struct PpoModel {
     yb: Vec<f32>,
     vb: Vec<f32>,
     norm: Vec<f32>,
+    /// [`PpoModel::set_threads`]: the policy and value steps of a minibatch run on two
+    /// threads of this pool.
+    pool: Option<rayon::ThreadPool>,
 }
 
 impl PpoModel {
@@ -193,7 +196,24 @@ impl PpoModel {
             yb: Vec::new(),
             vb: Vec::new(),
             norm: Vec::new(),
+            pool: None,
         }
+    }
+
+    /// With 2 or more threads, each minibatch steps the policy and the value network at
+    /// once, on two threads (the same arithmetic as on one: the networks share nothing).
+    pub fn set_threads(&mut self, threads: usize) -> Result<(), TrainError> {
+        self.pool = match threads {
+            0 | 1 => None,
+            _ => Some(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(2)
+                    .thread_name(|i| format!("imitate-ppo-{i}"))
+                    .build()
+                    .map_err(|e| TrainError::Threads(e.to_string()))?,
+            ),
+        };
+        Ok(())
     }
 
     pub fn meta(&self) -> &PolicyMeta {
@@ -245,18 +265,55 @@ impl PpoModel {
         let mut a = r.actions.to_vec();
         self.scale.to_unit(&mut a);
         let parts = (self.settings.minibatches as usize).clamp(1, n);
+        // Every epoch's permutation first: the two networks then walk the same minibatches
+        // independently (on two threads with `set_threads`), joined once per update.
         let mut order: Vec<usize> = (0..n).collect();
-        let (mut policy_loss, mut value_loss, mut steps) = (0.0f64, 0.0f64, 0usize);
-        for _ in 0..self.settings.epochs {
-            order.shuffle(&mut self.rng);
-            for p in 0..parts {
-                let rows = &order[p * n / parts..(p + 1) * n / parts];
-                let (pl, vl) = self.minibatch(r, &x, &a, rows, lr);
-                policy_loss += pl as f64;
-                value_loss += vl as f64;
-                steps += 1;
+        let orders: Vec<Vec<usize>> = (0..self.settings.epochs)
+            .map(|_| {
+                order.shuffle(&mut self.rng);
+                order.clone()
+            })
+            .collect();
+        let minibatches = || {
+            orders
+                .iter()
+                .flat_map(move |o| (0..parts).map(move |p| &o[p * n / parts..(p + 1) * n / parts]))
+        };
+        let steps = orders.len() * parts;
+        let mut policy_pass = PolicyPass {
+            net: &mut self.policy,
+            settings: &self.settings,
+            demos: self.demos.as_ref(),
+            rng: &mut self.rng,
+            xb: &mut self.xb,
+            yb: &mut self.yb,
+            od,
+            ad: self.meta.act_dim,
+        };
+        let mut value_pass = ValuePass {
+            net: &mut self.value,
+            xb: &mut self.norm,
+            yb: &mut self.vb,
+            od,
+        };
+        let run_policy = || {
+            minibatches()
+                .map(|rows| policy_pass.step(r, &x, &a, rows, lr) as f64)
+                .sum::<f64>()
+        };
+        let run_value = || {
+            minibatches()
+                .map(|rows| value_pass.step(r, &x, rows, lr) as f64)
+                .sum::<f64>()
+        };
+        let (policy_loss, value_loss) = match &self.pool {
+            Some(pool) => pool.join(run_policy, run_value),
+            None => {
+                let mut run_policy = run_policy;
+                let mut run_value = run_value;
+                (run_policy(), run_value())
             }
-        }
+        };
         let (approx_kl, clip_fraction) = self.ratio_stats(&x, &a, r.logp);
         if let Some(m) = &mut self.running {
             m.add(r.obs);
@@ -277,64 +334,6 @@ impl PpoModel {
             explained_variance: explained_variance(r.returns, r.values),
             lr,
         })
-    }
-
-    /// One step of each network on the rollout rows `rows`: returns their losses.
-    fn minibatch(
-        &mut self,
-        r: &Rollout<'_>,
-        x: &[f32],
-        a: &[f32],
-        rows: &[usize],
-        lr: f32,
-    ) -> (f32, f32) {
-        let (od, ad) = (self.meta.obs_dim, self.meta.act_dim);
-        let m = rows.len();
-        // Advantages normalised over the minibatch.
-        let (mut mean, mut sq) = (0.0f64, 0.0f64);
-        for &i in rows {
-            mean += r.advantages[i] as f64;
-        }
-        mean /= m as f64;
-        for &i in rows {
-            sq += (r.advantages[i] as f64 - mean).powi(2);
-        }
-        // The unbiased standard deviation, as torch's `std()` gives it.
-        let std = (sq / (m.max(2) - 1) as f64).sqrt() + 1e-8;
-        let demos = match &self.demos {
-            Some(d) if self.settings.bc_weight > 0.0 => d.1.len() / ad.max(1),
-            _ => 0,
-        };
-        // As many demonstrations as rollout rows, drawn with replacement.
-        let bc_rows = if demos > 0 { m } else { 0 };
-        let total = m + bc_rows;
-        self.xb.clear();
-        self.yb.clear();
-        self.vb.clear();
-        let w_ppo = 1.0 / m as f32;
-        for &i in rows {
-            self.xb.extend_from_slice(&x[i * od..(i + 1) * od]);
-            self.yb.extend_from_slice(&a[i * ad..(i + 1) * ad]);
-            let adv = ((r.advantages[i] as f64 - mean) / std) as f32;
-            self.yb.extend_from_slice(&[r.logp[i], adv, w_ppo, 0.0]);
-            self.vb.extend_from_slice(&[r.returns[i], r.values[i]]);
-        }
-        if bc_rows > 0 {
-            use rand::Rng;
-            let w_bc = self.settings.bc_weight / bc_rows as f32;
-            if let Some((dx, da)) = &self.demos {
-                for _ in 0..bc_rows {
-                    let j = self.rng.random_range(0..demos);
-                    self.xb.extend_from_slice(&dx[j * od..(j + 1) * od]);
-                    self.yb.extend_from_slice(&da[j * ad..(j + 1) * ad]);
-                    self.yb.extend_from_slice(&[0.0, 0.0, w_bc, 1.0]);
-                }
-            }
-        }
-        debug_assert_eq!(self.yb.len(), total * (ad + PPO_TARGET_EXTRA));
-        let pl = self.policy.step(&self.xb, &self.yb, total, lr);
-        let vl = self.value.step(&self.xb[..m * od], &self.vb, m, lr);
-        (pl, vl)
     }
 
     /// Approximate KL and clip fraction of the current policy against the rollout's.
@@ -376,6 +375,86 @@ impl PpoModel {
         meta.weights_version = version;
         meta.round = round;
         Policy::from_parts(meta, self.normaliser.clone(), layers, Vec::new(), log_std)
+    }
+}
+
+/// The policy's side of an update: minibatches of the surrogate (and the BC term).
+struct PolicyPass<'a> {
+    net: &'a mut NativeMlp,
+    settings: &'a PpoSettings,
+    demos: Option<&'a (Vec<f32>, Vec<f32>)>,
+    rng: &'a mut ChaCha8Rng,
+    xb: &'a mut Vec<f32>,
+    yb: &'a mut Vec<f32>,
+    od: usize,
+    ad: usize,
+}
+
+impl PolicyPass<'_> {
+    /// One step on the rollout rows `rows` (normalised inputs `x`, unit actions `a`):
+    /// their advantages normalised over the minibatch, plus as many demonstrations
+    /// (drawn with replacement) with the joint loss. Returns the loss.
+    fn step(&mut self, r: &Rollout<'_>, x: &[f32], a: &[f32], rows: &[usize], lr: f32) -> f32 {
+        let (od, ad) = (self.od, self.ad);
+        let m = rows.len();
+        let (mut mean, mut sq) = (0.0f64, 0.0f64);
+        for &i in rows {
+            mean += r.advantages[i] as f64;
+        }
+        mean /= m as f64;
+        for &i in rows {
+            sq += (r.advantages[i] as f64 - mean).powi(2);
+        }
+        // The unbiased standard deviation, as torch's `std()` gives it.
+        let std = (sq / (m.max(2) - 1) as f64).sqrt() + 1e-8;
+        let demos = match self.demos {
+            Some(d) if self.settings.bc_weight > 0.0 => d.1.len() / ad.max(1),
+            _ => 0,
+        };
+        let bc_rows = if demos > 0 { m } else { 0 };
+        self.xb.clear();
+        self.yb.clear();
+        let w_ppo = 1.0 / m as f32;
+        for &i in rows {
+            self.xb.extend_from_slice(&x[i * od..(i + 1) * od]);
+            self.yb.extend_from_slice(&a[i * ad..(i + 1) * ad]);
+            let adv = ((r.advantages[i] as f64 - mean) / std) as f32;
+            self.yb.extend_from_slice(&[r.logp[i], adv, w_ppo, 0.0]);
+        }
+        if let (true, Some((dx, da))) = (bc_rows > 0, self.demos) {
+            use rand::Rng;
+            let w_bc = self.settings.bc_weight / bc_rows as f32;
+            for _ in 0..bc_rows {
+                let j = self.rng.random_range(0..demos);
+                self.xb.extend_from_slice(&dx[j * od..(j + 1) * od]);
+                self.yb.extend_from_slice(&da[j * ad..(j + 1) * ad]);
+                self.yb.extend_from_slice(&[0.0, 0.0, w_bc, 1.0]);
+            }
+        }
+        let total = m + bc_rows;
+        debug_assert_eq!(self.yb.len(), total * (ad + PPO_TARGET_EXTRA));
+        self.net.step(self.xb, self.yb, total, lr)
+    }
+}
+
+/// The value network's side of an update: minibatches of the (clipped) value loss.
+struct ValuePass<'a> {
+    net: &'a mut NativeMlp,
+    xb: &'a mut Vec<f32>,
+    yb: &'a mut Vec<f32>,
+    od: usize,
+}
+
+impl ValuePass<'_> {
+    fn step(&mut self, r: &Rollout<'_>, x: &[f32], rows: &[usize], lr: f32) -> f32 {
+        let od = self.od;
+        self.xb.clear();
+        self.yb.clear();
+        for &i in rows {
+            self.xb.extend_from_slice(&x[i * od..(i + 1) * od]);
+            self.yb.extend_from_slice(&[r.returns[i], r.values[i]]);
+        }
+        self.net.step(self.xb, self.yb, rows.len(), lr)
     }
 }
 
