@@ -324,6 +324,20 @@ pub struct PpoSection {
     pub normalise_observations: bool,
     /// Divide rewards by the running standard deviation of the discounted return.
     pub scale_rewards: bool,
+    /// Updates at the start that train the value network alone, the policy held as it is
+    /// (a critic warm-up: fine-tuning a good policy with a fresh value network otherwise
+    /// starts from noise advantages). Their rollouts count in the run's env steps.
+    pub value_warmup: u32,
+    /// Stop an update's policy epochs early once the approximate KL between the updated
+    /// policy and the rollout's passes this (CleanRL's `target_kl`, unset by default);
+    /// checked after every epoch on the whole rollout.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub target_kl: Option<f32>,
+    /// Fine-tuning (`train.init_from`): start the policy's log-std here instead of at the
+    /// checkpoint's (a BC policy's is small, and PPO's steps are then large against it).
+    /// Unset: the checkpoint's.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub init_log_std: Option<f32>,
 }
 
 impl Default for PpoSection {
@@ -343,6 +357,9 @@ impl Default for PpoSection {
             value_hidden: vec![64, 64],
             normalise_observations: true,
             scale_rewards: true,
+            value_warmup: 0,
+            target_kl: None,
+            init_log_std: None,
         }
     }
 }
@@ -738,6 +755,23 @@ impl Config {
         if p.minibatches == 0 || p.minibatches > 65_536 {
             return invalid("ppo.minibatches", "must be between 1 and 65536");
         }
+        if let Some(l) = p.init_log_std
+            && !(l.is_finite() && l > self.policy.min_log_std && l < 4.0)
+        {
+            return invalid(
+                "ppo.init_log_std",
+                "must be between policy.min_log_std and 4 (the log-std is clamped there)",
+            );
+        }
+        if p.target_kl.is_some_and(|k| !(k.is_finite() && k > 0.0)) {
+            return invalid("ppo.target_kl", "must be a positive number");
+        }
+        if p.value_warmup >= a.rounds.max(1) {
+            return invalid(
+                "ppo.value_warmup",
+                "must be fewer than algorithm.rounds (the policy would never be trained)",
+            );
+        }
         Ok(())
     }
 
@@ -824,6 +858,31 @@ mod tests {
                 .to_string();
             assert!(err.contains(field), "{section}.{field} = {value}: {err}");
         }
+    }
+
+    /// PPO's own fields are checked, naming the field.
+    #[test]
+    fn ppo_fields_are_checked() {
+        let ppo = "[env]\nid = \"reacher\"\n[algorithm]\nkind = \"ppo\"\nrounds = 5\n";
+        for (extra, field) in [
+            ("[ppo]\nvalue_hidden = []\n", "ppo.value_hidden"),
+            ("[ppo]\nclip = 0\n", "ppo.clip"),
+            ("[ppo]\ngamma = 1.5\n", "ppo.gamma"),
+            ("[ppo]\nvalue_warmup = 5\n", "ppo.value_warmup"),
+            ("[ppo]\ntarget_kl = -1.0\n", "ppo.target_kl"),
+            ("[ppo]\ninit_log_std = -9.0\n", "ppo.init_log_std"),
+            ("[policy]\nkind = \"deterministic\"\n", "policy.kind"),
+        ] {
+            let e = Config::parse(&format!("{ppo}{extra}"), Path::new("p.toml")).unwrap_err();
+            assert!(e.to_string().contains(field), "{extra}: {e}");
+        }
+        let e = Config::parse(
+            "[env]\nid = \"reacher\"\n[algorithm]\nkind = \"dagger\"\nbc_weight = 0.1\n",
+            Path::new("d.toml"),
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("ppo"), "{e}");
+        Config::parse(ppo, Path::new("ok.toml")).unwrap();
     }
 
     #[test]

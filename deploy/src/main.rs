@@ -152,6 +152,22 @@ enum Command {
         #[arg(long, value_name = "FILE")]
         trace: Option<PathBuf>,
     },
+    /// Draw one log.csv column of several runs against their env steps, one line per run,
+    /// into an SVG (e.g. the four curves of BC and PPO fine-tuning).
+    Compare {
+        /// Runs as NAME=RUN_DIR (or RUN_DIR, named by its folder).
+        #[arg(required = true)]
+        runs: Vec<String>,
+        /// The log.csv column to draw.
+        #[arg(long, default_value = "final_distance_mean")]
+        metric: String,
+        /// The SVG to write.
+        #[arg(long, default_value = "compare.svg")]
+        out: PathBuf,
+        /// Title above the panel.
+        #[arg(long, default_value = "")]
+        title: String,
+    },
     /// List the environments with their spaces, limits and success rule.
     Envs,
     /// Benchmarks: print each figure beside its reference and goal, and write
@@ -261,6 +277,12 @@ fn main() -> ExitCode {
             };
             roles::eval(target, sample, options).map(|_| ExitCode::SUCCESS)
         }
+        Command::Compare {
+            runs,
+            metric,
+            out,
+            title,
+        } => roles::compare(&runs, &metric, &out, &title),
         Command::Envs => {
             roles::list_envs();
             Ok(ExitCode::SUCCESS)

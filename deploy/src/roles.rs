@@ -1,6 +1,6 @@
 //! The role subcommands: each connects to its run, runs one library loop, and reports.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Context;
@@ -334,4 +334,49 @@ pub fn list_envs() {
         println!("  modelled on  {}", s.reference);
         println!("  blocked      {}: {}", s.blocked.label, s.blocked.meaning);
     }
+}
+
+/// `imitate compare`: one log.csv column of several runs against their env steps.
+pub fn compare(runs: &[String], metric: &str, out: &Path, title: &str) -> anyhow::Result<ExitCode> {
+    let mut series = Vec::new();
+    for arg in runs {
+        let (name, dir) = match arg.split_once('=') {
+            Some((n, d)) => (n.to_owned(), PathBuf::from(d)),
+            None => {
+                let d = PathBuf::from(arg);
+                let n = d
+                    .file_name()
+                    .map_or(arg.clone(), |f| f.to_string_lossy().into_owned());
+                (n, d)
+            }
+        };
+        let log = dir.join("log.csv");
+        let text = std::fs::read_to_string(&log)
+            .with_context(|| format!("cannot read {}", log.display()))?;
+        let mut lines = text.lines();
+        let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+        let column = |c: &str| header.iter().position(|h| *h == c);
+        let Some(y) = column(metric) else {
+            anyhow::bail!(
+                "{} has no column `{metric}`; it has: {}",
+                log.display(),
+                header.join(", ")
+            );
+        };
+        let x = column("env_steps").or_else(|| column("round"));
+        let mut points = Vec::new();
+        for line in lines {
+            let v: Vec<&str> = line.split(',').collect();
+            let get = |i: usize| v.get(i).and_then(|s| s.parse::<f64>().ok());
+            if let (Some(px), Some(py)) = (x.and_then(get), get(y)) {
+                points.push((px, py));
+            }
+        }
+        series.push((name, points));
+    }
+    let svg = imitate_learner::curve::compare(title, metric, &series);
+    std::fs::write(out, svg.as_bytes())
+        .with_context(|| format!("cannot write {}", out.display()))?;
+    println!("wrote {} ({} runs)", out.display(), series.len());
+    Ok(ExitCode::SUCCESS)
 }

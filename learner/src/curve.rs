@@ -37,7 +37,18 @@ pub fn render(title: &str, records: &[RoundRecord]) -> String {
         WIDTH / 2.0,
         escape(title)
     );
-    let xs: Vec<f64> = records.iter().map(|r| r.samples as f64).collect();
+    // PPO's rounds are updates on fresh rollouts: its x axis is the env steps so far.
+    let ppo = records.iter().any(|r| r.ppo.approx_kl.is_finite());
+    let xs: Vec<f64> = records
+        .iter()
+        .map(|r| {
+            if ppo {
+                r.env_steps as f64
+            } else {
+                r.samples as f64
+            }
+        })
+        .collect();
     let x_max = xs.iter().cloned().fold(1.0, f64::max);
     let success: Vec<f64> = records.iter().map(|r| r.eval.success_rate).collect();
     let loose: Vec<f64> = records.iter().map(|r| r.eval.loose_success_rate).collect();
@@ -62,14 +73,14 @@ pub fn render(title: &str, records: &[RoundRecord]) -> String {
         x_max,
         y_min: 0.0,
         y_max: 1.0,
-        label: "success rate",
+        label: "success rate".into(),
     };
     let bottom = Panel {
         y0: TOP + PANEL + GAP,
         x_max,
         y_min: lo,
         y_max: hi,
-        label: "train loss",
+        label: "train loss".into(),
     };
     top.axes(&mut s);
     bottom.axes(&mut s);
@@ -78,9 +89,14 @@ pub fn render(title: &str, records: &[RoundRecord]) -> String {
     bottom.line(&mut s, &xs, &loss, "#d62728", false);
     let _ = writeln!(
         s,
-        r#"<text x="{}" y="{}" text-anchor="middle">labelled rows in the dataset</text>"#,
+        r#"<text x="{}" y="{}" text-anchor="middle">{}</text>"#,
         LEFT + (WIDTH - LEFT - RIGHT) / 2.0,
-        height - 12.0
+        height - 12.0,
+        if ppo {
+            "env steps (PPO: the bottom panel is the surrogate loss)"
+        } else {
+            "labelled rows in the dataset"
+        }
     );
     let _ = writeln!(
         s,
@@ -92,12 +108,79 @@ pub fn render(title: &str, records: &[RoundRecord]) -> String {
     s
 }
 
+/// One panel comparing runs: `metric` of each run's rounds against its env steps (or
+/// its round, for a run that logged none), one coloured line per run with a legend.
+pub fn compare(title: &str, metric: &str, runs: &[(String, Vec<(f64, f64)>)]) -> String {
+    const COLOURS: [&str; 8] = [
+        "#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f",
+    ];
+    let height = TOP + PANEL + 50.0 + 18.0 * runs.len() as f64;
+    let points = || {
+        runs.iter()
+            .flat_map(|(_, p)| p.iter())
+            .filter(|p| p.1.is_finite())
+    };
+    let x_max = points().map(|p| p.0).fold(1.0, f64::max);
+    let (lo, hi) = points().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
+        (lo.min(p.1), hi.max(p.1))
+    });
+    let (lo, hi) = match (lo.is_finite(), hi > lo) {
+        (true, true) => (lo.min(0.0), hi),
+        (true, false) => (lo - 1.0, lo + 1.0),
+        _ => (0.0, 1.0),
+    };
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{WIDTH}" height="{height}" font-family="sans-serif" font-size="12">"#
+    );
+    let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
+    let _ = writeln!(
+        s,
+        r#"<text x="{}" y="22" font-size="14" text-anchor="middle">{}</text>"#,
+        WIDTH / 2.0,
+        escape(title)
+    );
+    let panel = Panel {
+        y0: TOP,
+        x_max,
+        y_min: lo,
+        y_max: hi,
+        label: escape(metric),
+    };
+    panel.axes(&mut s);
+    for (i, (name, pts)) in runs.iter().enumerate() {
+        let colour = COLOURS[i % COLOURS.len()];
+        let xs: Vec<f64> = pts.iter().map(|p| p.0).collect();
+        let ys: Vec<f64> = pts.iter().map(|p| p.1).collect();
+        panel.line(&mut s, &xs, &ys, colour, false);
+        let y = TOP + PANEL + 40.0 + 18.0 * i as f64;
+        let _ = writeln!(
+            s,
+            r#"<rect x="{}" y="{}" width="14" height="4" fill="{colour}"/><text x="{}" y="{}">{}</text>"#,
+            LEFT,
+            y - 6.0,
+            LEFT + 20.0,
+            y,
+            escape(name)
+        );
+    }
+    let _ = writeln!(
+        s,
+        r#"<text x="{}" y="{}" text-anchor="middle">env steps</text>"#,
+        WIDTH - RIGHT - 40.0,
+        TOP + PANEL + 30.0
+    );
+    s.push_str("</svg>\n");
+    s
+}
+
 struct Panel {
     y0: f64,
     x_max: f64,
     y_min: f64,
     y_max: f64,
-    label: &'static str,
+    label: String,
 }
 
 impl Panel {
@@ -227,7 +310,7 @@ mod tests {
             x_max: 4000.0,
             y_min: 0.0,
             y_max: 1.0,
-            label: "",
+            label: String::new(),
         };
         assert_eq!(top.py(1.0), TOP);
         assert_eq!(top.px(4000.0), WIDTH - RIGHT);
@@ -237,5 +320,30 @@ mod tests {
     fn an_empty_run_still_draws_axes() {
         let svg = render("empty", &[]);
         assert!(svg.contains("success rate") && svg.contains("train loss"));
+    }
+
+    /// A comparison draws one line per run, named in the legend, and leaves NaN out.
+    #[test]
+    fn a_comparison_has_a_line_and_a_legend_entry_per_run() {
+        let runs = vec![
+            ("bc <1>".to_owned(), vec![(0.0, 0.2)]),
+            ("ppo".to_owned(), vec![(0.0, 0.6), (1e5, f64::NAN), (2e5, 0.1)]),
+        ];
+        let svg = compare("t", "final_distance_mean", &runs);
+        assert_eq!(svg.matches("<polyline").count(), 2);
+        assert!(svg.contains("bc &lt;1&gt;") && svg.contains(">ppo<"), "{svg}");
+        assert!(!svg.contains("NaN"), "{svg}");
+    }
+
+    /// A PPO run is drawn against its env steps.
+    #[test]
+    fn a_ppo_run_is_drawn_against_env_steps() {
+        let mut r = RoundRecord {
+            env_steps: 4000,
+            samples: 2000,
+            ..Default::default()
+        };
+        r.ppo.approx_kl = 0.01;
+        assert!(render("ppo", &[r]).contains("env steps"));
     }
 }

@@ -105,6 +105,7 @@ pub fn settings(config: &Config) -> PpoSettings {
         adam_eps: p.adam_eps,
         lr: config.train.lr as f32,
         bc_weight: config.algorithm.bc_weight,
+        target_kl: p.target_kl,
     }
 }
 
@@ -121,11 +122,15 @@ fn build_model(
     let mut model = match &config.train.init_from {
         Some(path) => {
             let policy = Policy::load(path, Some(spec.id))?;
+            let log_std = match p.init_log_std {
+                Some(l) => format!("log-std set to {l}"),
+                None => "its log-std".into(),
+            };
             progress(Progress::Status(&format!(
-                "learner: fine-tuning {} (its log-std and normaliser kept; a fresh value network)",
+                "learner: fine-tuning {} ({log_std}, its normaliser; a fresh value network)",
                 path.display()
             )));
-            PpoModel::from_policy(meta, &policy, &p.value_hidden, s, seed)?
+            PpoModel::from_policy(meta, &policy, p.init_log_std, &p.value_hidden, s, seed)?
         }
         None => PpoModel::new(
             meta,
@@ -213,7 +218,8 @@ impl<S: Service> Ppo<'_, '_, S> {
         } else {
             1.0
         };
-        let stats = model.update(&batch.rollout(), fraction)?;
+        let warming = round <= self.config.ppo.value_warmup;
+        let stats = model.update_parts(&batch.rollout(), fraction, !warming)?;
         let train_seconds = t1.elapsed().as_secs_f64();
         self.version += 1;
         let policy = model.export(self.version, round);

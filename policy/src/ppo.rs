@@ -37,6 +37,8 @@ pub struct PpoSettings {
     pub lr: f32,
     /// Weight of the joint behaviour-cloning loss (0: none).
     pub bc_weight: f32,
+    /// Stop an update's epochs once the approximate KL to the rollout's policy passes it.
+    pub target_kl: Option<f32>,
 }
 
 /// One rollout, rows in (episode, step) order, ready for [`PpoModel::update`].
@@ -71,6 +73,9 @@ pub struct PpoStats {
     pub explained_variance: f32,
     /// Learning rate of this update.
     pub lr: f32,
+    /// Epochs the policy trained (fewer than configured when `target_kl` stopped it; 0 in
+    /// a value warm-up).
+    pub policy_epochs: u32,
 }
 
 /// The policy and value networks, the observation normaliser and the optimisers.
@@ -122,12 +127,13 @@ impl PpoModel {
         )
     }
 
-    /// Fine-tuning: the policy's weights, log-std and normaliser from a checkpoint (its
-    /// normaliser stays fixed: the weights were trained on those inputs), a fresh value
-    /// network.
+    /// Fine-tuning: the policy's weights, log-std (or `log_std` for every dimension) and
+    /// normaliser from a checkpoint (its normaliser stays fixed: the weights were trained
+    /// on those inputs), a fresh value network.
     pub fn from_policy(
         meta: PolicyMeta,
         policy: &Policy,
+        log_std: Option<f32>,
         value_hidden: &[usize],
         settings: PpoSettings,
         seed: u64,
@@ -140,7 +146,7 @@ impl PpoModel {
         let log_std = policy
             .log_std
             .iter()
-            .map(|&v| v.clamp(meta.min_log_std, MAX_LOG_STD))
+            .map(|&v| log_std.unwrap_or(v).clamp(meta.min_log_std, MAX_LOG_STD))
             .collect();
         Ok(Self::assemble(
             meta,
@@ -253,6 +259,17 @@ impl PpoModel {
     /// running normalisation, the rollout's observations join the statistics the next
     /// checkpoint's normaliser is made from.
     pub fn update(&mut self, r: &Rollout<'_>, lr_fraction: f32) -> Result<PpoStats, TrainError> {
+        self.update_parts(r, lr_fraction, true)
+    }
+
+    /// [`PpoModel::update`], with `train_policy = false` stepping the value network alone
+    /// (a critic warm-up: the policy, and the normaliser, stay as they are).
+    pub fn update_parts(
+        &mut self,
+        r: &Rollout<'_>,
+        lr_fraction: f32,
+        train_policy: bool,
+    ) -> Result<PpoStats, TrainError> {
         let od = self.meta.obs_dim;
         let n = r.logp.len();
         if n == 0 {
@@ -296,17 +313,35 @@ impl PpoModel {
             yb: &mut self.vb,
             od,
         };
+        let meta = &self.meta;
         let run_policy = || {
-            minibatches()
-                .map(|rows| policy_pass.step(r, &x, &a, rows, lr) as f64)
-                .sum::<f64>()
+            if !train_policy {
+                return (f64::NAN, 0);
+            }
+            let (mut loss, mut epochs) = (0.0f64, 0);
+            for o in &orders {
+                for p in 0..parts {
+                    let rows = &o[p * n / parts..(p + 1) * n / parts];
+                    loss += policy_pass.step(r, &x, &a, rows, lr) as f64;
+                }
+                epochs += 1;
+                // CleanRL's `target_kl`: no further epoch once the policy has moved this far.
+                if let Some(target) = policy_pass.settings.target_kl {
+                    let clip = policy_pass.settings.clip;
+                    let (kl, _) = ratio_stats(policy_pass.net, meta, clip, &x, &a, r.logp);
+                    if kl > target {
+                        break;
+                    }
+                }
+            }
+            (loss / (epochs * parts).max(1) as f64, epochs)
         };
         let run_value = || {
             minibatches()
                 .map(|rows| value_pass.step(r, &x, rows, lr) as f64)
                 .sum::<f64>()
         };
-        let (policy_loss, value_loss) = match &self.pool {
+        let ((policy_loss, epochs), value_loss) = match &self.pool {
             Some(pool) => pool.join(run_policy, run_value),
             None => {
                 let mut run_policy = run_policy;
@@ -314,8 +349,15 @@ impl PpoModel {
                 (run_policy(), run_value())
             }
         };
-        let (approx_kl, clip_fraction) = self.ratio_stats(&x, &a, r.logp);
-        if let Some(m) = &mut self.running {
+        let (approx_kl, clip_fraction) = ratio_stats(
+            &mut self.policy,
+            &self.meta,
+            self.settings.clip,
+            &x,
+            &a,
+            r.logp,
+        );
+        if let (true, Some(m)) = (train_policy, &mut self.running) {
             m.add(r.obs);
             self.normaliser = m.normaliser();
         }
@@ -326,46 +368,15 @@ impl PpoModel {
             .map(|l| l.clamp(self.meta.min_log_std, MAX_LOG_STD) + half_ln_2pi_e)
             .sum::<f32>();
         Ok(PpoStats {
-            policy_loss: (policy_loss / steps.max(1) as f64) as f32,
+            policy_loss: policy_loss as f32,
             value_loss: (value_loss / steps.max(1) as f64) as f32,
+            policy_epochs: epochs as u32,
             entropy,
             approx_kl,
             clip_fraction,
             explained_variance: explained_variance(r.returns, r.values),
             lr,
         })
-    }
-
-    /// Approximate KL and clip fraction of the current policy against the rollout's.
-    fn ratio_stats(&mut self, x: &[f32], a: &[f32], old: &[f32]) -> (f32, f32) {
-        let (od, ad) = (self.meta.obs_dim, self.meta.act_dim);
-        let n = old.len();
-        let ls: Vec<f32> = self.policy.params[self.policy.layout.log_std_at..]
-            .iter()
-            .map(|l| l.clamp(self.meta.min_log_std, MAX_LOG_STD))
-            .collect();
-        let half_ln_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln();
-        let (mut kl, mut clipped) = (0.0f64, 0usize);
-        for chunk in (0..n).step_by(VALUE_CHUNK) {
-            let rows = VALUE_CHUNK.min(n - chunk);
-            let mu = self
-                .policy
-                .forward(&x[chunk * od..(chunk + rows) * od], rows);
-            for r in 0..rows {
-                let i = chunk + r;
-                let mut logp = 0.0f32;
-                for j in 0..ad {
-                    let z = (a[i * ad + j] - mu[r * ad + j]) * (-ls[j]).exp();
-                    logp -= 0.5 * z * z + ls[j] + half_ln_2pi;
-                }
-                let log_ratio = (logp - old[i]) as f64;
-                kl += log_ratio.exp() - 1.0 - log_ratio;
-                if (log_ratio.exp() - 1.0).abs() > self.settings.clip as f64 {
-                    clipped += 1;
-                }
-            }
-        }
-        ((kl / n as f64) as f32, clipped as f32 / n as f32)
     }
 
     /// The policy as a checkpoint actors can act with.
@@ -456,6 +467,44 @@ impl ValuePass<'_> {
         }
         self.net.step(self.xb, self.yb, rows.len(), lr)
     }
+}
+
+/// Approximate KL (`mean((r - 1) - ln r)`) and clip fraction of `policy` against the
+/// rollout's log-probabilities `old`, on its normalised inputs `x` and unit actions `a`.
+fn ratio_stats(
+    policy: &mut NativeMlp,
+    meta: &PolicyMeta,
+    clip: f32,
+    x: &[f32],
+    a: &[f32],
+    old: &[f32],
+) -> (f32, f32) {
+    let (od, ad) = (meta.obs_dim, meta.act_dim);
+    let n = old.len();
+    let ls: Vec<f32> = policy.params[policy.layout.log_std_at..]
+        .iter()
+        .map(|l| l.clamp(meta.min_log_std, MAX_LOG_STD))
+        .collect();
+    let half_ln_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln();
+    let (mut kl, mut clipped) = (0.0f64, 0usize);
+    for chunk in (0..n).step_by(VALUE_CHUNK) {
+        let rows = VALUE_CHUNK.min(n - chunk);
+        let mu = policy.forward(&x[chunk * od..(chunk + rows) * od], rows);
+        for r in 0..rows {
+            let i = chunk + r;
+            let mut logp = 0.0f32;
+            for j in 0..ad {
+                let z = (a[i * ad + j] - mu[r * ad + j]) * (-ls[j]).exp();
+                logp -= 0.5 * z * z + ls[j] + half_ln_2pi;
+            }
+            let log_ratio = (logp - old[i]) as f64;
+            kl += log_ratio.exp() - 1.0 - log_ratio;
+            if (log_ratio.exp() - 1.0).abs() > clip as f64 {
+                clipped += 1;
+            }
+        }
+    }
+    ((kl / n as f64) as f32, clipped as f32 / n as f32)
 }
 
 /// Rows per forward pass when computing values and ratios.
@@ -576,6 +625,7 @@ mod tests {
             adam_eps: 1e-5,
             lr: 3e-3,
             bc_weight,
+            target_kl: None,
         }
     }
 
