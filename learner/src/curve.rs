@@ -25,18 +25,7 @@ pub fn write(path: &Path, title: &str, records: &[RoundRecord]) -> std::io::Resu
 /// The SVG text of the curve.
 pub fn render(title: &str, records: &[RoundRecord]) -> String {
     let height = TOP + 2.0 * PANEL + GAP + 50.0;
-    let mut s = String::new();
-    let _ = writeln!(
-        s,
-        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{WIDTH}" height="{height}" font-family="sans-serif" font-size="12">"#
-    );
-    let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
-    let _ = writeln!(
-        s,
-        r#"<text x="{}" y="22" font-size="14" text-anchor="middle">{}</text>"#,
-        WIDTH / 2.0,
-        escape(title)
-    );
+    let mut s = open_svg(height, title);
     // PPO's rounds are updates on fresh rollouts: its x axis is the env steps so far.
     let ppo = records.iter().any(|r| r.ppo.approx_kl.is_finite());
     let xs: Vec<f64> = records
@@ -129,18 +118,7 @@ pub fn compare(title: &str, metric: &str, runs: &[(String, Vec<(f64, f64)>)]) ->
         (true, false) => (lo - 1.0, lo + 1.0),
         _ => (0.0, 1.0),
     };
-    let mut s = String::new();
-    let _ = writeln!(
-        s,
-        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{WIDTH}" height="{height}" font-family="sans-serif" font-size="12">"#
-    );
-    let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
-    let _ = writeln!(
-        s,
-        r#"<text x="{}" y="22" font-size="14" text-anchor="middle">{}</text>"#,
-        WIDTH / 2.0,
-        escape(title)
-    );
+    let mut s = open_svg(height, title);
     let panel = Panel {
         y0: TOP,
         x_max,
@@ -172,6 +150,23 @@ pub fn compare(title: &str, metric: &str, runs: &[(String, Vec<(f64, f64)>)]) ->
         TOP + PANEL + 30.0
     );
     s.push_str("</svg>\n");
+    s
+}
+
+/// An SVG's opening tag, white background and title.
+fn open_svg(height: f64, title: &str) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{WIDTH}" height="{height}" font-family="sans-serif" font-size="12">"#
+    );
+    let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
+    let _ = writeln!(
+        s,
+        r#"<text x="{}" y="22" font-size="14" text-anchor="middle">{}</text>"#,
+        WIDTH / 2.0,
+        escape(title)
+    );
     s
 }
 
@@ -327,11 +322,17 @@ mod tests {
     fn a_comparison_has_a_line_and_a_legend_entry_per_run() {
         let runs = vec![
             ("bc <1>".to_owned(), vec![(0.0, 0.2)]),
-            ("ppo".to_owned(), vec![(0.0, 0.6), (1e5, f64::NAN), (2e5, 0.1)]),
+            (
+                "ppo".to_owned(),
+                vec![(0.0, 0.6), (1e5, f64::NAN), (2e5, 0.1)],
+            ),
         ];
         let svg = compare("t", "final_distance_mean", &runs);
         assert_eq!(svg.matches("<polyline").count(), 2);
-        assert!(svg.contains("bc &lt;1&gt;") && svg.contains(">ppo<"), "{svg}");
+        assert!(
+            svg.contains("bc &lt;1&gt;") && svg.contains(">ppo<"),
+            "{svg}"
+        );
         assert!(!svg.contains("NaN"), "{svg}");
     }
 

@@ -322,7 +322,6 @@ impl<S: Service> Ppo<'_, '_, S> {
         let (mut ended, mut done) = (BTreeSet::new(), BTreeSet::new());
         let (mut returns, mut successes, mut reported) = (Vec::new(), 0, 0);
         let mut acc = peers.rows;
-        let mut left = None;
         let actors = peers.actors as usize;
         while ended.len() < actors || done.len() < actors {
             let Some(transitions) = &peers.transitions else {
@@ -342,31 +341,20 @@ impl<S: Service> Ppo<'_, '_, S> {
                     _ => {}
                 }
             })?;
-            let m = peers.reports.drain(|r| {
-                if r.kind == report_kind::BYE {
-                    left.get_or_insert(r);
-                }
-                if r.seq != seq {
-                    return;
-                }
-                match r.kind {
-                    report_kind::EPISODE => {
-                        reported += 1;
-                        if r.error == 0 {
-                            returns.push(r.episode_return as f64);
-                            successes += r.success as usize;
-                        }
+            let m = peers.drain_reports(seq, |r| match r.kind {
+                report_kind::EPISODE => {
+                    reported += 1;
+                    if r.error == 0 {
+                        returns.push(r.episode_return as f64);
+                        successes += r.success as usize;
                     }
-                    report_kind::DONE => {
-                        acc.produced += r.rows;
-                        done.insert(r.actor);
-                    }
-                    _ => {}
                 }
+                report_kind::DONE => {
+                    acc.produced += r.rows;
+                    done.insert(r.actor);
+                }
+                _ => {}
             })?;
-            if let Some(r) = left {
-                peers.left(&r)?;
-            }
             if n + m == 0 {
                 peers.wait()?;
             }

@@ -315,6 +315,29 @@ impl<'a, S: Service> Peers<'a, S> {
         }
     }
 
+    /// Drains the actors' reports: `f` sees each one that answers command `seq`; an actor
+    /// that said BYE ends the run (after the drain, see [`Peers::left`]). Returns how many
+    /// reports there were.
+    pub(crate) fn drain_reports(
+        &self,
+        seq: u64,
+        mut f: impl FnMut(&ActorReport),
+    ) -> Result<usize, LearnerError> {
+        let mut left = None;
+        let n = self.reports.drain(|r| {
+            if r.kind == report_kind::BYE {
+                left.get_or_insert(r);
+            }
+            if r.seq == seq {
+                f(&r);
+            }
+        })?;
+        if let Some(r) = left {
+            self.left(&r)?;
+        }
+        Ok(n)
+    }
+
     /// An actor that says it leaves while the run needs it ends the run (unless this role
     /// was stopping already: the first cause is the one reported).
     pub(crate) fn left(&self, r: &ActorReport) -> Result<(), LearnerError> {
@@ -412,7 +435,6 @@ impl<'a, S: Service> Peers<'a, S> {
         let (mut ended, mut done) = (BTreeSet::new(), BTreeSet::new());
         let mut returns = Vec::new();
         let mut acc = self.rows;
-        let mut left = None;
         while ended.len() < self.actors as usize || done.len() < self.actors as usize {
             let n = self.labelled.drain(|h, data| {
                 if h.round != round || (h.kind == batch_kind::ROWS && h.weights_version != stamped)
@@ -439,25 +461,14 @@ impl<'a, S: Service> Peers<'a, S> {
                     _ => {}
                 }
             })?;
-            let m = self.reports.drain(|r| {
-                if r.kind == report_kind::BYE {
-                    left.get_or_insert(r);
+            let m = self.drain_reports(seq, |r| match r.kind {
+                report_kind::EPISODE if r.error == 0 => returns.push(r.episode_return as f64),
+                report_kind::DONE => {
+                    acc.produced += r.rows;
+                    done.insert(r.actor);
                 }
-                if r.seq != seq {
-                    return;
-                }
-                match r.kind {
-                    report_kind::EPISODE if r.error == 0 => returns.push(r.episode_return as f64),
-                    report_kind::DONE => {
-                        acc.produced += r.rows;
-                        done.insert(r.actor);
-                    }
-                    _ => {}
-                }
+                _ => {}
             })?;
-            if let Some(r) = left {
-                self.left(&r)?;
-            }
             if n + m == 0 {
                 self.wait()?;
             }
@@ -494,34 +505,22 @@ impl<'a, S: Service> Peers<'a, S> {
         let mut results = Vec::new();
         let mut failed = 0;
         let mut done = BTreeSet::new();
-        let mut left = None;
         let mut broadcast_us = 0.0f64;
         while done.len() < self.actors as usize {
-            let m = self.reports.drain(|r| {
-                if r.kind == report_kind::BYE {
-                    left.get_or_insert(r);
+            let m = self.drain_reports(seq, |r| match r.kind {
+                report_kind::EPISODE if r.error == 0 => {
+                    results.push((r.episode_return, r.final_distance, r.blocked != 0))
                 }
-                if r.seq != seq {
-                    return;
+                report_kind::EPISODE => failed += 1,
+                report_kind::DONE => {
+                    done.insert(r.actor);
+                    broadcast_us = match r.weights_us {
+                        UNKNOWN_US => f64::NAN,
+                        us => broadcast_us.max(f64::from(us)),
+                    };
                 }
-                match r.kind {
-                    report_kind::EPISODE if r.error == 0 => {
-                        results.push((r.episode_return, r.final_distance, r.blocked != 0))
-                    }
-                    report_kind::EPISODE => failed += 1,
-                    report_kind::DONE => {
-                        done.insert(r.actor);
-                        broadcast_us = match r.weights_us {
-                            UNKNOWN_US => f64::NAN,
-                            us => broadcast_us.max(f64::from(us)),
-                        };
-                    }
-                    _ => {}
-                }
+                _ => {}
             })?;
-            if let Some(r) = left {
-                self.left(&r)?;
-            }
             // Labelled rows never arrive during evaluation; drain to keep the expert moving.
             let rows = &mut self.rows;
             let n = self.labelled.drain(|h, _| {
