@@ -77,18 +77,9 @@ pub(crate) fn run<S: Service>(
         },
     };
     let result = ppo.run_rounds(&mut model);
+    let version = ppo.version;
     let rounds = config.algorithm.rounds;
-    let _ = ppo
-        .peers
-        .command(phase::STOP, rounds, 0.0, 0, ppo.version, 0);
-    result.map_err(|e| ppo.peers.explain(e))?;
-    let rounds = ppo.files.records().to_vec();
-    Ok(RunSummary {
-        final_eval: rounds.last().map(|r| r.eval).unwrap_or_default(),
-        rounds,
-        rows: ppo.peers.rows,
-        wall_seconds: start.elapsed().as_secs_f64(),
-    })
+    ppo.peers.finish(result, rounds, version, &ppo.files, start)
 }
 
 /// The PPO settings of `config`.

@@ -144,19 +144,11 @@ pub fn run<S: Service>(
         peers, config, spec, trainer, files, start, resumed, progress,
     )?;
     let result = dagger.run_rounds();
-    // Finished or not, every peer is told: nothing waits on a learner that is gone.
     let rounds = config.algorithm.dagger_rounds();
-    let _ = dagger
+    let version = dagger.version;
+    dagger
         .peers
-        .command(phase::STOP, rounds, 0.0, 0, dagger.version, 0);
-    result.map_err(|e| dagger.peers.explain(e))?;
-    let rounds = dagger.files.records().to_vec();
-    Ok(RunSummary {
-        final_eval: rounds.last().map(|r| r.eval).unwrap_or_default(),
-        rounds,
-        rows: dagger.peers.rows,
-        wall_seconds: start.elapsed().as_secs_f64(),
-    })
+        .finish(result, rounds, version, &dagger.files, start)
 }
 
 /// The model the run trains: fresh, or from `train.init_from`'s checkpoint.
@@ -313,6 +305,27 @@ impl<'a, S: Service> Peers<'a, S> {
             }
             _ => Ok(()),
         }
+    }
+
+    /// The end of a run, finished or not: every peer is told to stop (nothing waits on a
+    /// learner that is gone), then the run's error, or its summary from its files.
+    pub(crate) fn finish(
+        &mut self,
+        result: Result<(), LearnerError>,
+        rounds: u32,
+        version: u64,
+        files: &RunFiles,
+        start: Instant,
+    ) -> Result<RunSummary, LearnerError> {
+        let _ = self.command(phase::STOP, rounds, 0.0, 0, version, 0);
+        result.map_err(|e| self.explain(e))?;
+        let rounds = files.records().to_vec();
+        Ok(RunSummary {
+            final_eval: rounds.last().map(|r| r.eval).unwrap_or_default(),
+            rounds,
+            rows: self.rows,
+            wall_seconds: start.elapsed().as_secs_f64(),
+        })
     }
 
     /// Drains the actors' reports: `f` sees each one that answers command `seq`; an actor
