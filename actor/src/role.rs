@@ -58,7 +58,7 @@ pub struct ActorSummary {
 struct Actor<'a, S: Service> {
     wire: &'a Wire<S>,
     index: u32,
-    expert: &'a dyn Oracle,
+    expert: Option<&'a dyn Oracle>,
     rollout: Rollout,
     held: HeldPolicy,
     control: Receiver<S, RoundCommand, ()>,
@@ -70,13 +70,14 @@ struct Actor<'a, S: Service> {
     summary: ActorSummary,
 }
 
-/// Runs actor `index` of `config`'s run, executing `expert` where beta says so, until
+/// Runs actor `index` of `config`'s run, executing `expert` where beta says so (PPO runs
+/// have none: their actors only act with the policy), until
 /// the learner says stop or the role must stop ([`imitate_protocol::Shutdown`]).
 pub fn run<S: Service>(
     wire: &Wire<S>,
     config: &Config,
     index: u32,
-    expert: &dyn Oracle,
+    expert: Option<&dyn Oracle>,
 ) -> Result<ActorSummary, ActorError> {
     let rollout = Rollout::new(&config.env.id, config.actor.envs_per_actor)?;
     let stride = rollout.layout().stride();
@@ -225,7 +226,7 @@ impl<S: Service> Actor<'_, S> {
                 &mine,
                 settings,
                 self.held.policy_mut(),
-                Some(self.expert),
+                self.expert,
                 |buf| {
                     // The stop check may be a syscall: once per batch-sized stretch of steps.
                     polls += 1;

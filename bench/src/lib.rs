@@ -358,6 +358,31 @@ fn label_rate(seconds: f64) -> anyhow::Result<f64> {
     Ok(n as f64 / start.elapsed().as_secs_f64())
 }
 
+/// Labels/s of a 64x64 Gaussian policy as the expert (`expert.kind = "policy"`), as the
+/// labeller calls it: one `act_batch` per 256-row batch of reacher observations.
+fn policy_label_rate(seconds: f64) -> anyhow::Result<f64> {
+    use imitate_expert::Oracle as _;
+    let policy = Trainer::new(bench_meta(vec![64, 64]), -0.5, 1e-3, 1)?.export(1, 0)?;
+    let (od, ad) = (policy.meta.obs_dim, policy.meta.act_dim);
+    let expert = imitate_expert::PolicyExpert::new(policy);
+    let rows = 256;
+    let obs: Vec<f32> = (0..rows * od)
+        .map(|i| ((i * 37) % 19) as f32 * 0.1 - 0.9)
+        .collect();
+    let keys = vec![0u64; rows];
+    let mut labels = vec![0.0f32; rows * ad];
+    let mut n = 0u64;
+    let start = Instant::now();
+    while start.elapsed().as_secs_f64() < seconds {
+        for _ in 0..20 {
+            expert.act_batch(&obs, &keys, &mut labels);
+            n += rows as u64;
+        }
+    }
+    std::hint::black_box(&labels);
+    Ok(n as f64 / start.elapsed().as_secs_f64())
+}
+
 /// Microseconds to take a ~100k-parameter checkpoint into a held policy (in place).
 fn parse_latency_us(calls: usize) -> anyhow::Result<f64> {
     let bytes = Trainer::new(bench_meta(vec![256, 384]), -0.5, 1e-3, 1)?
@@ -1305,6 +1330,16 @@ fn wire_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<(
         "rows/s",
         labels,
     ));
+    let network = repeat(r, || policy_label_rate(secs))?;
+    figs.push(
+        Figure::new(
+            "wire",
+            "policy-expert labels/s, 11-64-64-2 Gaussian, 256-row batches, one core",
+            "rows/s",
+            network,
+        )
+        .goal(">= 1M rows/s", network >= 1e6),
+    );
     Ok(())
 }
 

@@ -45,6 +45,33 @@ pub struct Config {
     /// Only read when `algorithm.kind = "ppo"`.
     #[serde(default)]
     pub ppo: PpoSection,
+    #[serde(default)]
+    pub expert: ExpertSection,
+}
+
+/// Which expert labels states (BC, DAgger) and acts where beta says so.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ExpertKind {
+    /// The env's analytic oracle (`imitate eval --expert ENV`).
+    #[default]
+    Oracle,
+    /// A trained policy (`expert.checkpoint`), acting deterministically: the Gaussian's
+    /// mean, each dimension's most likely bin.
+    Policy,
+}
+
+/// `[expert]`: the expert of BC and DAgger runs.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ExpertSection {
+    /// `oracle` (default) or `policy`.
+    pub kind: ExpertKind,
+    /// `kind = "policy"`: the checkpoint (a `policy.safetensors` of this env, e.g. a PPO
+    /// run's). A relative path is taken from the current directory; the run's config.toml
+    /// stores it absolute. `imitate run --expert CKPT` sets both fields.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub checkpoint: Option<std::path::PathBuf>,
 }
 
 /// `[run]`: naming, seeding and process counts.
@@ -603,6 +630,24 @@ impl Config {
             );
         }
         self.check_ppo(path)?;
+        match (self.expert.kind, &self.expert.checkpoint) {
+            (ExpertKind::Policy, None) => {
+                return invalid(
+                    "expert.checkpoint",
+                    "expert.kind = \"policy\" needs the checkpoint (a policy.safetensors)",
+                );
+            }
+            (ExpertKind::Oracle, Some(_)) => {
+                return invalid(
+                    "expert.kind",
+                    "expert.checkpoint is set: say kind = \"policy\" to label with it",
+                );
+            }
+            (ExpertKind::Policy, Some(_)) if self.algorithm.kind == AlgorithmKind::Ppo => {
+                return invalid("expert.kind", "PPO runs use no expert");
+            }
+            _ => {}
+        }
         if !(0.0..=1.0).contains(&self.algorithm.beta_decay) {
             return invalid("algorithm.beta_decay", "must be in [0, 1]");
         }
@@ -858,6 +903,31 @@ mod tests {
                 .to_string();
             assert!(err.contains(field), "{section}.{field} = {value}: {err}");
         }
+    }
+
+    /// A policy expert needs its checkpoint, a checkpoint needs `kind = "policy"`.
+    #[test]
+    fn expert_fields_are_checked() {
+        let base = "[env]\nid = \"reacher\"\n";
+        for (extra, field) in [
+            ("[expert]\nkind = \"policy\"\n", "expert.checkpoint"),
+            ("[expert]\ncheckpoint = \"e.safetensors\"\n", "expert.kind"),
+            (
+                "[algorithm]\nkind = \"ppo\"\n[expert]\nkind = \"policy\"\ncheckpoint = \"e\"\n",
+                "expert.kind",
+            ),
+        ] {
+            let e = Config::parse(&format!("{base}{extra}"), Path::new("x.toml")).unwrap_err();
+            assert!(e.to_string().contains(field), "{extra}: {e}");
+        }
+        let ok = format!("{base}[expert]\nkind = \"policy\"\ncheckpoint = \"e.safetensors\"\n");
+        assert_eq!(
+            Config::parse(&ok, Path::new("ok.toml"))
+                .unwrap()
+                .expert
+                .kind,
+            ExpertKind::Policy
+        );
     }
 
     /// PPO's own fields are checked, naming the field.

@@ -95,16 +95,16 @@ pub fn run(
     let config = &run.config;
     let spec = imitate_envs::spec(&config.env.id)?;
     let schema = schema(config)?;
-    // Checked here once; each role builds its own (an oracle is not shared between threads,
+    // Checked here once; each role builds its own (an expert is not shared between threads,
     // as it is not between processes).
-    imitate_expert::oracle_for(spec.id)?;
+    crate::roles::actor_expert(config)?;
     anyhow::ensure!(
         handles.actors.len() == config.run.actors,
         "{} actor handles for {} actors",
         handles.actors.len(),
         config.run.actors
     );
-    let oracle = || imitate_expert::oracle_for(spec.id);
+    let oracle = || imitate_expert::expert_for(config);
     let ns = &run.namespace;
     let connect = |role: Role, shutdown: &Shutdown| {
         Wire::<local::Service>::connect(ns, schema.clone(), role, shutdown.clone())
@@ -134,14 +134,14 @@ pub fn run(
                 let shutdown = &handles.actors[i];
                 scope.spawn(move || {
                     stops_all_on_failure(handles, || {
-                        let oracle = oracle()?;
+                        let expert = crate::roles::actor_expert(config)?;
                         let wire = connect(Role::Actor(i as u32), shutdown)?;
                         let index = i as u32;
                         Ok::<_, RoleFailure>(imitate_actor::role::run(
                             &wire,
                             config,
                             index,
-                            oracle.as_ref(),
+                            expert.as_deref(),
                         )?)
                     })
                 })
@@ -444,7 +444,7 @@ mod tests {
     fn real(run: &RunDir, role: Role, shutdown: &Shutdown) -> Ended {
         let wire = connect_as(run, role, shutdown);
         let spec = imitate_envs::spec(&run.config.env.id).unwrap();
-        let oracle = imitate_expert::oracle_for(spec.id).unwrap();
+        let oracle = imitate_expert::expert_for(&run.config).unwrap();
         match role {
             Role::Learner => Ended::Learner(imitate_learner::role::run(
                 &wire,
@@ -465,7 +465,7 @@ mod tests {
                 &wire,
                 &run.config,
                 i,
-                oracle.as_ref(),
+                Some(oracle.as_ref()),
             )),
         }
     }
@@ -657,6 +657,42 @@ mod tests {
             let r = with_fake_actor(&run, collect).rows;
             assert_eq!((r.produced, r.labelled, r.stored), (5, 3, 3), "{r:?}");
             assert_eq!((r.dropped_stale, r.unaccounted()), (2, 0), "{r:?}");
+        });
+    }
+
+    /// With `expert.kind = "policy"` the labeller and the actors' beta-mixing use the
+    /// checkpoint: every stored label is that policy's deterministic action on its row's
+    /// observation, bit for bit (here an untrained policy, so no oracle could agree).
+    #[test]
+    fn a_policy_expert_labels_every_row() {
+        in_scratch("policy-expert", Duration::from_secs(120), |out| {
+            let mut cfg = config("policy-expert", 2, 1);
+            let spec = imitate_envs::spec("reacher").unwrap();
+            let meta = imitate_learner::policy_meta(&cfg, &spec);
+            let expert = imitate_policy::Trainer::new(meta, -0.5, 1e-3, 11)
+                .unwrap()
+                .export(1, 0)
+                .unwrap();
+            let path = out.join("expert.safetensors");
+            expert.save(&path).unwrap();
+            cfg.expert.kind = imitate_config::ExpertKind::Policy;
+            cfg.expert.checkpoint = Some(path);
+            let run = RunDir::create(out, cfg).unwrap();
+            let s = run_threads(&run, &Handles::separate(2), |_| {})
+                .learner
+                .expect("the learner finishes");
+            assert_eq!(s.rows.stored, 600, "{:?}", s.rows);
+            let rows =
+                imitate_learner::shards::load(&run.path.join("dataset"), "reacher", 10, 2).unwrap();
+            assert_eq!(rows.len(), 600);
+            use imitate_expert::Oracle as _;
+            let one = imitate_expert::PolicyExpert::new(expert);
+            let mut want = [0.0f32; 2];
+            for (o, a) in rows.obs.chunks_exact(10).zip(rows.actions.chunks_exact(2)) {
+                one.act(o, 0, &mut want);
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(a), bits(&want));
+            }
         });
     }
 

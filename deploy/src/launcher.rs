@@ -50,6 +50,10 @@ pub fn prepare(args: &RunArgs) -> anyhow::Result<RunDir> {
     if let Some(d) = &args.bc_dataset {
         config.algorithm.bc_dataset = Some(d.clone());
     }
+    if let Some(c) = &args.expert {
+        config.expert.kind = imitate_config::ExpertKind::Policy;
+        config.expert.checkpoint = Some(c.clone());
+    }
     config.check(config_path)?;
     let spec = imitate_envs::spec(&config.env.id)
         .with_context(|| format!("in {}", config_path.display()))?;
@@ -61,6 +65,14 @@ pub fn prepare(args: &RunArgs) -> anyhow::Result<RunDir> {
             .canonicalize()
             .with_context(|| format!("cannot resolve the dataset folder {}", d.display()))?;
         config.algorithm.dataset = Some(abs);
+    }
+    // The expert is loaded and checked before any process starts.
+    crate::roles::actor_expert(&config)?;
+    if let Some(c) = &config.expert.checkpoint {
+        let abs = c
+            .canonicalize()
+            .with_context(|| format!("cannot resolve the expert checkpoint {}", c.display()))?;
+        config.expert.checkpoint = Some(abs);
     }
     if let Some(d) = &config.algorithm.bc_dataset {
         let abs = d

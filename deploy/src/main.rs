@@ -71,6 +71,10 @@ pub struct RunArgs {
     /// BC term is computed on (overrides algorithm.bc_dataset).
     #[arg(long, value_name = "DIR")]
     pub bc_dataset: Option<PathBuf>,
+    /// Label with this trained policy instead of the env's oracle (a policy.safetensors
+    /// of the same env; sets expert.kind = "policy" and expert.checkpoint).
+    #[arg(long, value_name = "CKPT")]
+    pub expert: Option<PathBuf>,
 }
 
 /// How `run` and `resume` start the roles.

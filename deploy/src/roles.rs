@@ -153,7 +153,7 @@ pub fn expert(dir: &Path) -> anyhow::Result<ExitCode> {
     );
     init_logging(&run, "expert")?;
     let spec = imitate_envs::spec(&run.config.env.id)?;
-    let oracle = imitate_expert::oracle_for(spec.id)?;
+    let oracle = imitate_expert::expert_for(&run.config)?;
     let wire = connect(&run, Role::Labeller)?;
     let batch = run.config.actor.batch_rows;
     let result =
@@ -170,10 +170,21 @@ pub fn actor(dir: &Path, index: u32) -> anyhow::Result<ExitCode> {
         "actor index {index} is out of range: the run has {} actor(s)",
         run.config.run.actors
     );
-    let oracle = imitate_expert::oracle_for(&run.config.env.id)?;
+    let oracle = actor_expert(&run.config)?;
     let wire = connect(&run, Role::Actor(index))?;
-    let result = imitate_actor::role::run(&wire, &run.config, index, oracle.as_ref());
+    let result = imitate_actor::role::run(&wire, &run.config, index, oracle.as_deref());
     finish(&name, result.map(|s| s.stopped))
+}
+
+/// The expert an actor executes where beta says so: none for PPO (its actors only act
+/// with the policy, so an env without an oracle can still be trained).
+pub fn actor_expert(
+    config: &imitate_config::Config,
+) -> Result<Option<Box<dyn imitate_expert::Oracle>>, imitate_expert::ExpertError> {
+    if config.algorithm.kind == imitate_config::AlgorithmKind::Ppo {
+        return Ok(None);
+    }
+    imitate_expert::expert_for(config).map(Some)
 }
 
 /// Turns how a role's loop ended into the process's exit code: 0 when the learner said

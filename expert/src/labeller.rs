@@ -55,7 +55,10 @@ struct Relabel<'a> {
     tl: TransitionLayout,
     ll: LabelledLayout,
     out: Vec<f32>,
-    label: Vec<f32>,
+    /// The batch's finite observations, their episode keys, and their labels.
+    obs: Vec<f32>,
+    keys: Vec<u64>,
+    labels: Vec<f32>,
     summary: LabellerSummary,
 }
 
@@ -79,7 +82,9 @@ pub fn run<S: Service>(
             tl: TransitionLayout { obs_dim, act_dim },
             ll,
             out: Vec::with_capacity(max_batch_rows * ll.stride()),
-            label: vec![0.0; act_dim],
+            obs: Vec::with_capacity(max_batch_rows * obs_dim),
+            keys: Vec::with_capacity(max_batch_rows),
+            labels: Vec::with_capacity(max_batch_rows * act_dim),
             summary: LabellerSummary::default(),
         },
         dropped: HashMap::new(),
@@ -186,12 +191,15 @@ impl<S: Service> Labeller<'_, S> {
 }
 
 impl Relabel<'_> {
-    /// Labels the transition rows of one batch of `round` into `self.out`; rows whose
-    /// observation or label is not finite are left out and counted. Returns how many.
+    /// Labels the transition rows of one batch of `round` into `self.out` (the expert
+    /// labels the batch's finite observations in one call); rows whose observation or
+    /// label is not finite are left out and counted. Returns how many.
     fn batch(&mut self, round: u32, rows: &[f32]) -> u64 {
         let (tl, ll) = (self.tl, self.ll);
         let s = &mut self.summary;
         self.out.clear();
+        self.obs.clear();
+        self.keys.clear();
         let mut dropped = 0;
         for row in rows.chunks_exact(tl.stride()) {
             s.received += 1;
@@ -201,9 +209,22 @@ impl Relabel<'_> {
                 dropped += 1;
                 continue;
             }
+            self.obs.extend_from_slice(obs);
+            self.keys.push(episode_key(round, tl.episode(row)));
+        }
+        self.labels.resize(self.keys.len() * ll.act_dim, 0.0);
+        if !self.keys.is_empty() {
             self.oracle
-                .act(obs, episode_key(round, tl.episode(row)), &mut self.label);
-            if !self.label.iter().all(|x| x.is_finite()) {
+                .act_batch(&self.obs, &self.keys, &mut self.labels);
+        }
+        let mut labels = self.labels.chunks_exact(ll.act_dim);
+        for row in rows.chunks_exact(tl.stride()) {
+            let obs = tl.obs(row);
+            if !obs.iter().all(|x| x.is_finite()) {
+                continue;
+            }
+            let Some(label) = labels.next() else { break };
+            if !label.iter().all(|x| x.is_finite()) {
                 s.dropped_non_finite_label += 1;
                 dropped += 1;
                 continue;
@@ -213,7 +234,7 @@ impl Relabel<'_> {
             ll.write(
                 &mut self.out[at..],
                 obs,
-                &self.label,
+                label,
                 tl.episode(row),
                 tl.step(row),
             );

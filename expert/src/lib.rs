@@ -3,12 +3,17 @@
 //! - [`Oracle`]: an expert that maps an observation to an action, with no state of its own,
 //!   so any process (the labeller, or an actor executing the expert) gives the same label.
 //! - [`oracle_for`]: the oracle of an env id.
+//! - [`expert_for`]: the expert a config names: its env's oracle, or a trained policy
+//!   ([`PolicyExpert`], `expert.kind = "policy"`).
 //! - [`labeller`]: the `imitate expert` role: transitions in, labelled rows out.
 
 pub mod labeller;
 pub mod maze;
+mod network;
 pub mod pusher;
 pub mod reacher;
+
+pub use network::{PolicyExpert, expert_for};
 
 /// An expert that labels observations.
 ///
@@ -20,12 +25,51 @@ pub mod reacher;
 pub trait Oracle: Send {
     /// Writes the expert action for `obs` into `action`.
     fn act(&self, obs: &[f32], episode: u64, action: &mut [f32]);
+
+    /// Labels `episodes.len()` observations (`obs` row after row) into `actions`, the same
+    /// labels [`Oracle::act`] gives one by one; a network expert infers them as one batch.
+    fn act_batch(&self, obs: &[f32], episodes: &[u64], actions: &mut [f32]) {
+        let n = episodes.len().max(1);
+        let (od, ad) = (obs.len() / n, actions.len() / n);
+        for ((o, a), &e) in obs
+            .chunks_exact(od)
+            .zip(actions.chunks_exact_mut(ad))
+            .zip(episodes)
+        {
+            self.act(o, e, a);
+        }
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
 pub enum ExpertError {
     #[error("no oracle expert for env `{0}`")]
     NoOracle(String),
+    #[error("expert.checkpoint {path}: {source}")]
+    Checkpoint {
+        path: std::path::PathBuf,
+        source: imitate_policy::CheckpointError,
+    },
+    #[error(
+        "expert.checkpoint {path} is a policy for obs {obs} / act {act}; env `{env}` has obs \
+         {env_obs} / act {env_act}"
+    )]
+    Dims {
+        path: std::path::PathBuf,
+        env: String,
+        obs: usize,
+        act: usize,
+        env_obs: usize,
+        env_act: usize,
+    },
+    #[error("expert.kind = \"policy\" needs expert.checkpoint = PATH (a policy.safetensors)")]
+    NoCheckpoint,
+    #[error(
+        "expert.checkpoint {path} is a diffusion policy, which samples every action: an \
+         expert must give the same label wherever it runs (use a gaussian, deterministic or \
+         autoregressive policy)"
+    )]
+    Sampling { path: std::path::PathBuf },
 }
 
 /// The oracle expert of an env.

@@ -13,7 +13,8 @@ use crate::dataset::RowAccounting;
 pub struct RoundRecord {
     pub round: u32,
     pub beta: f32,
-    /// Dataset size after this round's aggregation.
+    /// Dataset size after this round's aggregation (PPO: the rows this round's update
+    /// trained on).
     pub samples: usize,
     /// Seconds since the run started (after a resume: the logged time of the last finished
     /// round plus the resumed run's own time; downtime and the redone round not counted).

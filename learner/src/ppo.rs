@@ -198,9 +198,26 @@ impl<S: Service> Ppo<'_, '_, S> {
         let t1 = Instant::now();
         let batch = self.prepare(&g.rows, model);
         if batch.logp.is_empty() {
-            return Err(LearnerError::NothingToTrain {
+            return Err(LearnerError::Rollout {
                 round,
-                rows: g.rows.len() / self.layout.stride(),
+                message: "the rollout brought no rows of this weights version to train on".into(),
+            });
+        }
+        // Actors stop an episode at a non-finite action or state; anything else is a bug
+        // to report, not to train on.
+        let bad = (0..batch.logp.len()).find(|&i| {
+            !(batch.logp[i].is_finite()
+                && batch.advantages[i].is_finite()
+                && batch.returns[i].is_finite())
+        });
+        if let Some(i) = bad {
+            return Err(LearnerError::Rollout {
+                round,
+                message: format!(
+                    "row {i} of the rollout has a non-finite log-probability, advantage or \
+                     return (log-probability {}, advantage {}, return {})",
+                    batch.logp[i], batch.advantages[i], batch.returns[i]
+                ),
             });
         }
         let rounds = self.config.algorithm.rounds.max(1);

@@ -56,6 +56,9 @@ pub enum LearnerError {
          in the validation split; lower train.validation_fraction or collect more episodes"
     )]
     NothingToTrain { round: u32, rows: usize },
+    /// A PPO rollout that cannot be trained on.
+    #[error("learner: round {round}: {message}")]
+    Rollout { round: u32, message: String },
     #[error("learner: dataset: {0}")]
     Dataset(#[from] ShardError),
     /// A run input (`--dataset`, `--init-from`) that cannot be used.

@@ -639,6 +639,18 @@ fn a_saved_dataset_trains_another_run() {
         ],
         "made for env `reacher`",
     );
+    // The same policy as another env's expert is refused before anything starts.
+    fails_with(
+        &[
+            "run",
+            "configs/pointmaze-umaze-bc.toml",
+            "--out",
+            out.to_str().unwrap(),
+            "--expert",
+            ckpt.to_str().unwrap(),
+        ],
+        "made for env `reacher`",
+    );
     let _ = std::fs::remove_dir_all(&out);
 }
 

@@ -1,0 +1,175 @@
+//! A trained policy as the expert (`expert.kind = "policy"`): its deterministic action
+//! labels every state, inferred in batches by the labeller and row by row by an actor's
+//! beta-mixing (the same numbers: inference of a row does not depend on its batch).
+
+use std::cell::RefCell;
+use std::path::Path;
+
+use imitate_config::{Config, ExpertKind};
+use imitate_policy::{ActMode, Policy};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::{ExpertError, Oracle, oracle_for};
+
+/// The expert a config names: `expert.kind = "oracle"` (the default) gives the env's
+/// oracle, `"policy"` the checkpoint at `expert.checkpoint`, refused unless it is a policy
+/// of this env with this env's dimensions.
+pub fn expert_for(config: &Config) -> Result<Box<dyn Oracle>, ExpertError> {
+    match config.expert.kind {
+        ExpertKind::Oracle => oracle_for(&config.env.id),
+        ExpertKind::Policy => {
+            let path = config
+                .expert
+                .checkpoint
+                .as_deref()
+                .ok_or(ExpertError::NoCheckpoint)?;
+            Ok(Box::new(PolicyExpert::load(path, &config.env.id)?))
+        }
+    }
+}
+
+/// A trained policy acting deterministically (the Gaussian's mean, each dimension's most
+/// likely bin) as the expert.
+pub struct PolicyExpert {
+    /// Inference needs scratch space; an expert lives on one thread.
+    policy: RefCell<Policy>,
+    rng: RefCell<ChaCha8Rng>,
+}
+
+impl PolicyExpert {
+    /// The checkpoint at `path`, which must be a policy of `env_id` with its dimensions.
+    pub fn load(path: &Path, env_id: &str) -> Result<Self, ExpertError> {
+        let policy =
+            Policy::load(path, Some(env_id)).map_err(|source| ExpertError::Checkpoint {
+                path: path.to_owned(),
+                source,
+            })?;
+        let spec = imitate_envs::spec(env_id).map_err(|_| ExpertError::NoOracle(env_id.into()))?;
+        if policy.meta.kind == imitate_config::PolicyKind::Diffusion {
+            return Err(ExpertError::Sampling {
+                path: path.to_owned(),
+            });
+        }
+        if policy.meta.obs_dim != spec.obs_dim || policy.meta.act_dim != spec.act_dim {
+            return Err(ExpertError::Dims {
+                path: path.to_owned(),
+                env: env_id.to_owned(),
+                obs: policy.meta.obs_dim,
+                act: policy.meta.act_dim,
+                env_obs: spec.obs_dim,
+                env_act: spec.act_dim,
+            });
+        }
+        Ok(Self::new(policy))
+    }
+
+    pub fn new(policy: Policy) -> Self {
+        Self {
+            policy: RefCell::new(policy),
+            rng: RefCell::new(ChaCha8Rng::seed_from_u64(0)),
+        }
+    }
+}
+
+impl Oracle for PolicyExpert {
+    fn act(&self, obs: &[f32], _episode: u64, action: &mut [f32]) {
+        self.policy.borrow_mut().act(
+            obs,
+            action,
+            ActMode::Deterministic,
+            &mut *self.rng.borrow_mut(),
+        );
+    }
+
+    fn act_batch(&self, obs: &[f32], _episodes: &[u64], actions: &mut [f32]) {
+        self.policy.borrow_mut().act(
+            obs,
+            actions,
+            ActMode::Deterministic,
+            &mut *self.rng.borrow_mut(),
+        );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use imitate_config::{Activation, PolicyKind};
+    use imitate_policy::{PolicyMeta, Trainer};
+    use rand::Rng;
+
+    fn reacher_policy(kind: PolicyKind) -> Policy {
+        let spec = imitate_envs::spec("reacher").unwrap();
+        let meta = PolicyMeta {
+            format_version: imitate_policy::FORMAT_VERSION,
+            env_id: "reacher".into(),
+            obs_dim: spec.obs_dim,
+            act_dim: spec.act_dim,
+            kind,
+            hidden: vec![32, 32],
+            activation: Activation::Tanh,
+            min_log_std: -5.0,
+            action_low: spec.action_low.to_vec(),
+            action_high: spec.action_high.to_vec(),
+            weights_version: 1,
+            round: 0,
+            bins: if kind == PolicyKind::Autoregressive {
+                7
+            } else {
+                0
+            },
+            diffusion: None,
+        };
+        Trainer::new(meta, -0.5, 1e-3, 3)
+            .unwrap()
+            .export(1, 0)
+            .unwrap()
+    }
+
+    /// The labeller's batched labels, and an actor's one-row labels, are exactly the
+    /// policy's own deterministic actions.
+    #[test]
+    fn labels_are_the_policys_deterministic_actions_bit_for_bit() {
+        for kind in [PolicyKind::Gaussian, PolicyKind::Autoregressive] {
+            let policy = reacher_policy(kind);
+            let (od, ad) = (policy.meta.obs_dim, policy.meta.act_dim);
+            let expert = PolicyExpert::new(policy.clone());
+            let mut rng = ChaCha8Rng::seed_from_u64(1);
+            let n = 37;
+            let obs: Vec<f32> = (0..n * od).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let mut batch = vec![0.0; n * ad];
+            expert.act_batch(&obs, &vec![0; n], &mut batch);
+            let mut own = policy;
+            let mut want = vec![0.0; ad];
+            for (i, o) in obs.chunks_exact(od).enumerate() {
+                own.act(o, &mut want, ActMode::Deterministic, &mut rng);
+                let mut one = vec![0.0; ad];
+                expert.act(o, 9, &mut one);
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(
+                    bits(&batch[i * ad..(i + 1) * ad]),
+                    bits(&want),
+                    "{kind:?} row {i}"
+                );
+                assert_eq!(bits(&one), bits(&want), "{kind:?} row {i}");
+            }
+        }
+    }
+
+    /// A checkpoint of another env is refused up front, naming both envs.
+    #[test]
+    fn an_expert_of_another_env_is_refused() {
+        let dir = std::env::temp_dir().join(format!("imitate-expert-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("reacher.safetensors");
+        reacher_policy(PolicyKind::Gaussian).save(&path).unwrap();
+        let e = PolicyExpert::load(&path, "pusher")
+            .err()
+            .expect("refused")
+            .to_string();
+        assert!(e.contains("reacher") && e.contains("pusher"), "{e}");
+        assert!(PolicyExpert::load(&path, "reacher").is_ok());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
