@@ -47,6 +47,30 @@ fn connect(run: &RunDir, role: Role) -> anyhow::Result<Wire<ipc::Service>> {
 pub fn print_progress(spec: &EnvSpec) -> impl FnMut(Progress) + Send + '_ {
     move |p| match p {
         Progress::Status(s) => println!("{s}"),
+        // A PPO update, or PPO's round 0 (the initial policy evaluated, nothing trained).
+        Progress::Round(r)
+            if r.ppo.value_loss.is_finite() || (r.samples == 0 && r.train_loss.is_nan()) =>
+        {
+            println!(
+                "round {:>2}  steps {:>8}  return {:>7.2} ± {:.2} (rollout {:.2})  success {:.2} (<{}: {:.2})  dist {:.4}  kl {:.4}  clip {:.2}  ev {:.2}  [{:.1} s: rollout {:.3}, update {:.3}, eval {:.3}]",
+                r.round,
+                r.env_steps,
+                r.eval.return_mean,
+                r.eval.return_std,
+                r.rollout_return,
+                r.eval.success_rate,
+                spec.loose_success_radius,
+                r.eval.loose_success_rate,
+                r.eval.final_distance_mean,
+                r.ppo.approx_kl,
+                r.ppo.clip_fraction,
+                r.ppo.explained_variance,
+                r.wall_seconds,
+                r.collect_seconds,
+                r.train_seconds,
+                r.eval_seconds
+            )
+        }
         Progress::Round(r) => println!(
             "round {:>2}  beta {:.2}  samples {:>6}  loss {:>8.4}  success {:.2} (<{}: {:.2})  return {:>7.2} ± {:.2}  dist {:.4}  [{:.1} s: collect {:.2}, train {:.2}, eval {:.2}]",
             r.round,

@@ -395,7 +395,12 @@ impl<'a, S: Service> Peers<'a, S> {
                     self.wire.watch(Role::Actor(a));
                 }
                 progress(Progress::Status(&format!(
-                    "connected: expert and {} actor(s) in {:.2} s",
+                    "connected: {}{} actor(s) in {:.2} s",
+                    if self.transitions.is_none() {
+                        "expert and "
+                    } else {
+                        ""
+                    },
                     actors.len(),
                     start.elapsed().as_secs_f64()
                 )));

@@ -83,6 +83,12 @@ impl Shutdown {
 
     /// Records `cause` unless another was recorded first.
     pub fn stop(&self, cause: StopCause) {
+        // A signal this process already received is the first cause, even if nothing has
+        // looked at the flag since: a Ctrl-C reaches every role at once, and a peer's BYE
+        // (it took the signal too) must not be reported as the reason the run stopped.
+        if self.inner.signals && SignalHandler::termination_requested() {
+            let _ = self.inner.cause.set(StopCause::Signal);
+        }
         let _ = self.inner.cause.set(cause);
     }
 
