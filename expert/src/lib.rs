@@ -29,7 +29,10 @@ pub trait Oracle: Send {
     /// Labels `episodes.len()` observations (`obs` row after row) into `actions`, the same
     /// labels [`Oracle::act`] gives one by one; a network expert infers them as one batch.
     fn act_batch(&self, obs: &[f32], episodes: &[u64], actions: &mut [f32]) {
-        let n = episodes.len().max(1);
+        let n = episodes.len();
+        if n == 0 {
+            return;
+        }
         let (od, ad) = (obs.len() / n, actions.len() / n);
         for ((o, a), &e) in obs
             .chunks_exact(od)
