@@ -628,6 +628,40 @@ mod tests {
         (RunDir::create(out, cfg).unwrap(), layout)
     }
 
+    /// Sends, for command `c`, one batch per `(episode, weights version, rows)`: reacher
+    /// rows from the episode's reset state, the last one terminated, each with a
+    /// log-probability (which only PPO reads).
+    fn send_episodes(
+        tx: &Sender<local::Service, [f32], BatchHeader>,
+        c: &RoundCommand,
+        layout: TransitionLayout,
+        episodes: &[(u32, u64, u32)],
+    ) {
+        let mut env = imitate_envs::make("reacher").unwrap();
+        let mut obs = vec![0.0; layout.obs_dim];
+        for &(episode, version, rows) in episodes {
+            env.reset(episode as u64, &mut obs);
+            let mut data = vec![0.0; rows as usize * layout.stride()];
+            for (step, row) in data.chunks_exact_mut(layout.stride()).enumerate() {
+                let flags = if step as u32 == rows - 1 {
+                    imitate_protocol::messages::row_flags::TERMINATED
+                } else {
+                    0
+                };
+                layout.write(row, &obs, &[0.1, -0.1], -1.0, flags, episode, step as u32);
+                layout.set_logp(row, -1.5);
+            }
+            let header = BatchHeader {
+                kind: batch_kind::ROWS,
+                round: c.round,
+                rows,
+                weights_version: version,
+                ..Default::default()
+            };
+            tx.send(header, &data).unwrap();
+        }
+    }
+
     #[test]
     fn rows_stamped_with_another_weights_version_are_counted_stale() {
         in_scratch("stale", Duration::from_secs(120), |out| {
@@ -635,23 +669,7 @@ mod tests {
             // Round 0 executes the expert, so its rows must say weights version 0: the
             // fake sends 3 rows that do and 2 that claim version 5.
             let collect = |tx: &Sender<local::Service, [f32], BatchHeader>, c: &RoundCommand| {
-                let mut env = imitate_envs::make("reacher").unwrap();
-                let mut obs = vec![0.0; 10];
-                for (episode, version, rows) in [(0u32, 0u64, 3u32), (1, 5, 2)] {
-                    env.reset(episode as u64, &mut obs);
-                    let mut data = vec![0.0; rows as usize * layout.stride()];
-                    for (step, row) in data.chunks_exact_mut(layout.stride()).enumerate() {
-                        layout.write(row, &obs, &[0.0, 0.0], 0.0, 0, episode, step as u32);
-                    }
-                    let header = BatchHeader {
-                        kind: batch_kind::ROWS,
-                        round: c.round,
-                        rows,
-                        weights_version: version,
-                        ..Default::default()
-                    };
-                    tx.send(header, &data).unwrap();
-                }
+                send_episodes(tx, c, layout, &[(0, 0, 3), (1, 5, 2)]);
                 Collect::Sent(5)
             };
             let r = with_fake_actor(&run, collect).rows;
@@ -713,31 +731,9 @@ mod tests {
             };
             let collect = |tx: &Sender<local::Service, [f32], BatchHeader>, c: &RoundCommand| {
                 assert_eq!(c.phase, phase::ROLLOUT);
-                let mut env = imitate_envs::make("reacher").unwrap();
-                let mut obs = vec![0.0; 10];
                 // Episode 0 with the commanded weights; episode 1 from an older version.
-                let behind = c.weights_version - 1;
-                for (episode, version, rows) in [(0u32, c.weights_version, 3u32), (1, behind, 2)] {
-                    env.reset(episode as u64, &mut obs);
-                    let mut data = vec![0.0; rows as usize * layout.stride()];
-                    for (step, row) in data.chunks_exact_mut(layout.stride()).enumerate() {
-                        let flags = if step as u32 == rows - 1 {
-                            imitate_protocol::messages::row_flags::TERMINATED
-                        } else {
-                            0
-                        };
-                        layout.write(row, &obs, &[0.1, -0.1], -1.0, flags, episode, step as u32);
-                        layout.set_logp(row, -1.5);
-                    }
-                    let header = BatchHeader {
-                        kind: batch_kind::ROWS,
-                        round: c.round,
-                        rows,
-                        weights_version: version,
-                        ..Default::default()
-                    };
-                    tx.send(header, &data).unwrap();
-                }
+                let (now, behind) = (c.weights_version, c.weights_version - 1);
+                send_episodes(tx, c, layout, &[(0, now, 3), (1, behind, 2)]);
                 Collect::Sent(5)
             };
             let s = with_fake_actor(&run, collect);

@@ -246,9 +246,10 @@ impl<S: Service> Ppo<'_, '_, S> {
             approx_kl: stats.approx_kl,
             clip_fraction: stats.clip_fraction,
             explained_variance: stats.explained_variance,
+            // Set with the round's log line, over the round's whole wall time.
             steps_per_second: f64::NAN,
         };
-        let mut rec = self.evaluate_and_log(
+        self.evaluate_and_log(
             round,
             t0,
             &policy,
@@ -259,9 +260,7 @@ impl<S: Service> Ppo<'_, '_, S> {
                 steps,
                 ppo,
             }),
-        )?;
-        rec.ppo.steps_per_second = steps as f64 / t0.elapsed().as_secs_f64().max(1e-9);
-        Ok(rec)
+        )
     }
 
     /// Evaluates the weights just published and logs the round.
@@ -312,7 +311,8 @@ impl<S: Service> Ppo<'_, '_, S> {
             rec.env_steps = before + p.steps;
             rec.ppo = p.ppo;
         }
-        rec.ppo.steps_per_second = (rec.env_steps - before) as f64 / t0.elapsed().as_secs_f64();
+        let seconds = t0.elapsed().as_secs_f64().max(1e-9);
+        rec.ppo.steps_per_second = (rec.env_steps - before) as f64 / seconds;
         self.files.finish_round(&rec, policy)?;
         Ok(rec)
     }
@@ -383,8 +383,8 @@ impl<S: Service> Ppo<'_, '_, S> {
         let l = self.layout;
         let (ad, stride) = (l.act_dim, l.stride());
         let mut b = Batch::default();
-        // Final observations, by the index of the step row they follow.
-        let mut finals: Vec<(usize, Vec<f32>)> = Vec::new();
+        // Final observations (flat) and the index of the step row each follows.
+        let (mut final_obs, mut final_at) = (Vec::new(), Vec::new());
         let mut rewards = Vec::new();
         let mut flags = Vec::new();
         let mut episodes = Vec::new();
@@ -394,7 +394,8 @@ impl<S: Service> Ppo<'_, '_, S> {
                 if let Some(last) = b.logp.len().checked_sub(1)
                     && episodes.last() == Some(&l.episode(row))
                 {
-                    finals.push((last, l.obs(row).to_vec()));
+                    final_obs.extend_from_slice(l.obs(row));
+                    final_at.push(last);
                 }
                 continue;
             }
@@ -408,12 +409,11 @@ impl<S: Service> Ppo<'_, '_, S> {
         debug_assert_eq!(b.actions.len(), b.logp.len() * ad);
         let n = b.logp.len();
         model.values(&b.obs, &mut b.values);
-        let final_obs: Vec<f32> = finals.iter().flat_map(|(_, o)| o.iter().copied()).collect();
         let mut final_values = Vec::new();
         model.values(&final_obs, &mut final_values);
         let mut next_value = vec![f32::NAN; n];
-        for ((i, _), v) in finals.iter().zip(&final_values) {
-            next_value[*i] = *v;
+        for (&i, &v) in final_at.iter().zip(&final_values) {
+            next_value[i] = v;
         }
         if self.config.ppo.scale_rewards {
             self.rewards.scale(&mut rewards, &episodes);
