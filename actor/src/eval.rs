@@ -118,11 +118,12 @@ pub fn evaluate(
             true
         },
         |rec| match rec.error {
-            None => results.push((
-                rec.end.episode_return,
-                rec.end.final_distance,
-                rec.end.blocked,
-            )),
+            None => results.push(imitate_envs::EpisodeResult {
+                episode_return: rec.end.episode_return,
+                final_distance: rec.end.final_distance,
+                success: rec.end.success,
+                blocked: rec.end.blocked,
+            }),
             Some(_) => failed += 1,
         },
     )?;

@@ -11,7 +11,7 @@ Prints one `key value` line per figure (values are plain floats):
                                  over 20,000 calls.
   gym.<env>.steps_per_s          env.step calls/s in a plain Python loop with pre-generated random
                                  actions, resetting on terminated/truncated (reset time counts),
-                                 median of 3 windows of 2 s. Envs: Reacher-v5, HalfCheetah-v5,
+                                 median of 3 windows of 2 s. Envs: Reacher-v5, HalfCheetah-v5, Hopper-v5, Walker2d-v5,
                                  gymnasium_robotics PointMaze_UMaze-v3.
   sb3.ppo.reacher_v5.steps_per_s env steps/s of Stable-Baselines3 PPO with its defaults
                                  ("MlpPolicy", one Reacher-v5 env, CPU, torch's default threads:
@@ -195,4 +195,6 @@ if __name__ == "__main__":
     gym_peer("gym.reacher_v5.steps_per_s", "Reacher-v5")
     gym_peer("gym.pointmaze_umaze.steps_per_s", "PointMaze_UMaze-v3", robotics=True)
     gym_peer("gym.halfcheetah_v5.steps_per_s", "HalfCheetah-v5")
+    gym_peer("gym.hopper_v5.steps_per_s", "Hopper-v5")
+    gym_peer("gym.walker2d_v5.steps_per_s", "Walker2d-v5")
     sb3_peer("sb3.ppo.reacher_v5.steps_per_s", "Reacher-v5")

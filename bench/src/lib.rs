@@ -220,14 +220,15 @@ fn env_rate(id: &str, seconds: f64) -> anyhow::Result<f64> {
     let mut env = imitate_envs::make(id)?;
     let mut obs = vec![0.0; env.spec().obs_dim];
     let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let mut action = [0.0f32; 2];
+    let mut action = vec![0.0f32; env.spec().act_dim];
     let (mut steps, mut seed) = (0u64, 0u64);
     env.reset(seed, &mut obs);
     let start = Instant::now();
     while start.elapsed().as_secs_f64() < seconds {
         for _ in 0..50 {
-            action[0] = rng.random_range(-1.0..1.0);
-            action[1] = rng.random_range(-1.0..1.0);
+            for a in action.iter_mut() {
+                *a = rng.random_range(-1.0..1.0);
+            }
             if env.step(&action, &mut obs)?.done() {
                 seed += 1;
                 env.reset(seed, &mut obs);
@@ -1118,6 +1119,36 @@ fn env_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()
                 "Gymnasium-Robotics PointMaze_UMaze-v3 on MuJoCo, Python loop, measured now",
                 rate / g,
             ),
+            None => fig,
+        });
+    }
+    // The legged robots against Gymnasium's MuJoCo models, random actions (hopper and
+    // walker fall within ~20 steps, so resets are in both figures).
+    for (id, key, peer) in [
+        ("hopper", "gym.hopper_v5.steps_per_s", "Hopper-v5"),
+        ("walker", "gym.walker2d_v5.steps_per_s", "Walker2d-v5"),
+        (
+            "cheetah",
+            "gym.halfcheetah_v5.steps_per_s",
+            "HalfCheetah-v5",
+        ),
+    ] {
+        let rate = repeat(r, || env_rate(id, secs))?;
+        eprintln!("{id}: {rate:.0} steps/s");
+        let fig = Figure::new(
+            "env",
+            format!("{id} env steps/s, one core, random actions"),
+            "steps/s",
+            rate,
+        );
+        figs.push(match peers.and_then(|p| p.get(key)) {
+            Some(g) => fig
+                .against(
+                    g,
+                    format!("Gymnasium {peer} on MuJoCo, Python loop, measured now"),
+                    rate / g,
+                )
+                .goal(format!(">= 1x Gymnasium {peer}"), rate >= g),
             None => fig,
         });
     }

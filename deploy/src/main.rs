@@ -156,15 +156,23 @@ enum Command {
         #[arg(long, value_name = "FILE")]
         trace: Option<PathBuf>,
     },
-    /// Draw one log.csv column of several runs against their env steps, one line per run,
-    /// into an SVG (e.g. the four curves of BC and PPO fine-tuning).
+    /// Draw one log.csv column of several runs against their env steps (or rounds), one
+    /// line per run or per seed group, into an SVG (e.g. the four curves of BC and PPO
+    /// fine-tuning, or DAgger's return per round over three seeds against the expert's).
     Compare {
-        /// Runs as NAME=RUN_DIR (or RUN_DIR, named by its folder).
+        /// Runs as NAME=RUN_DIR, NAME=DIR1,DIR2,... (their mean, with error bars of one
+        /// standard deviation over the runs), or RUN_DIR (named by its folder).
         #[arg(required = true)]
         runs: Vec<String>,
         /// The log.csv column to draw.
         #[arg(long, default_value = "final_distance_mean")]
         metric: String,
+        /// The log.csv column along x (default: env_steps, or round for runs without).
+        #[arg(long)]
+        x: Option<String>,
+        /// A dashed horizontal line NAME=VALUE (repeatable), e.g. --level expert=3400.
+        #[arg(long = "level", value_name = "NAME=VALUE")]
+        levels: Vec<String>,
         /// The SVG to write.
         #[arg(long, default_value = "compare.svg")]
         out: PathBuf,
@@ -284,9 +292,18 @@ fn main() -> ExitCode {
         Command::Compare {
             runs,
             metric,
+            x,
+            levels,
             out,
             title,
-        } => roles::compare(&runs, &metric, &out, &title),
+        } => roles::compare(&roles::CompareArgs {
+            runs: &runs,
+            metric: &metric,
+            x: x.as_deref(),
+            levels: &levels,
+            out: &out,
+            title: &title,
+        }),
         Command::Envs => {
             roles::list_envs();
             Ok(ExitCode::SUCCESS)

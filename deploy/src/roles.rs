@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Context;
-use imitate_envs::EnvSpec;
+use imitate_envs::{EnvSpec, EvalSummary};
 use imitate_learner::{LearnerError, Progress, RunSummary};
 use imitate_policy::Policy;
 use imitate_protocol::{Role, Shutdown, StopCause, Wire, ipc};
@@ -52,16 +52,13 @@ pub fn print_progress(spec: &EnvSpec) -> impl FnMut(Progress) + Send + '_ {
             if r.ppo.value_loss.is_finite() || (r.samples == 0 && r.train_loss.is_nan()) =>
         {
             println!(
-                "round {:>2}  steps {:>8}  return {:>7.2} ± {:.2} (rollout {:.2})  success {:.2} (<{}: {:.2})  dist {:.4}  kl {:.4}  clip {:.2}  ev {:.2}  [{:.1} s: rollout {:.3}, update {:.3}, eval {:.3}]",
+                "round {:>2}  steps {:>8}  return {:>7.2} ± {:.2} (rollout {:.2})  {}  kl {:.4}  clip {:.2}  ev {:.2}  [{:.1} s: rollout {:.3}, update {:.3}, eval {:.3}]",
                 r.round,
                 r.env_steps,
                 r.eval.return_mean,
                 r.eval.return_std,
                 r.rollout_return,
-                r.eval.success_rate,
-                spec.loose_success_radius,
-                r.eval.loose_success_rate,
-                r.eval.final_distance_mean,
+                success_brief(spec, &r.eval),
                 r.ppo.approx_kl,
                 r.ppo.clip_fraction,
                 r.ppo.explained_variance,
@@ -72,22 +69,32 @@ pub fn print_progress(spec: &EnvSpec) -> impl FnMut(Progress) + Send + '_ {
             )
         }
         Progress::Round(r) => println!(
-            "round {:>2}  beta {:.2}  samples {:>6}  loss {:>8.4}  success {:.2} (<{}: {:.2})  return {:>7.2} ± {:.2}  dist {:.4}  [{:.1} s: collect {:.2}, train {:.2}, eval {:.2}]",
+            "round {:>2}  beta {:.2}  samples {:>6}  loss {:>8.4}  {}  return {:>7.2} ± {:.2}  [{:.1} s: collect {:.2}, train {:.2}, eval {:.2}]",
             r.round,
             r.beta,
             r.samples,
             r.train_loss,
-            r.eval.success_rate,
-            spec.loose_success_radius,
-            r.eval.loose_success_rate,
+            success_brief(spec, &r.eval),
             r.eval.return_mean,
             r.eval.return_std,
-            r.eval.final_distance_mean,
             r.wall_seconds,
             r.collect_seconds,
             r.train_seconds,
             r.eval_seconds
         ),
+    }
+}
+
+/// A round line's success figures: the rates and mean final distance of a goal env, the
+/// no-fall rate of a legged robot.
+fn success_brief(spec: &EnvSpec, e: &EvalSummary) -> String {
+    if spec.success.uses_distance() {
+        format!(
+            "success {:.2} (<{}: {:.2})  dist {:.4}",
+            e.success_rate, spec.loose_success_radius, e.loose_success_rate, e.final_distance_mean
+        )
+    } else {
+        format!("no fall {:.2}", e.success_rate)
     }
 }
 
@@ -122,22 +129,29 @@ pub fn report_learner(
         s.wall_seconds,
         run.path.display()
     );
-    println!(
-        "  evaluation ({} episodes): success {:.2} at {} m, {:.2} at {} m",
-        e.episodes,
-        e.success_rate,
-        spec.success_radius,
-        e.loose_success_rate,
-        spec.loose_success_radius
-    );
-    println!(
-        "  return {:.2} ± {:.2} (successful episodes {:.2}), final distance {:.4} ± {:.4}",
-        e.return_mean,
-        e.return_std,
-        e.success_return_mean,
-        e.final_distance_mean,
-        e.final_distance_std
-    );
+    if spec.success.uses_distance() {
+        println!(
+            "  evaluation ({} episodes): success {:.2} at {} m, {:.2} at {} m",
+            e.episodes,
+            e.success_rate,
+            spec.success_radius,
+            e.loose_success_rate,
+            spec.loose_success_radius
+        );
+        println!(
+            "  return {:.2} ± {:.2} (successful episodes {:.2}), final distance {:.4} ± {:.4}",
+            e.return_mean,
+            e.return_std,
+            e.success_return_mean,
+            e.final_distance_mean,
+            e.final_distance_std
+        );
+    } else {
+        println!(
+            "  evaluation ({} episodes): return {:.2} ± {:.2}, {:.2} ran to the step limit without falling",
+            e.episodes, e.return_mean, e.return_std, e.success_rate
+        );
+    }
     println!(
         "  rows: produced {}, labelled {}, stored {}, dropped {} (expert {}, stale {})",
         rows.produced,
@@ -300,19 +314,23 @@ pub fn eval(
         s.success_rate,
         spec.success.describe(spec.success_radius)
     );
-    println!(
-        "  success rate (loose)   {:.2}  (final distance <= {})",
-        s.loose_success_rate, spec.loose_success_radius
-    );
+    if spec.success.uses_distance() {
+        println!(
+            "  success rate (loose)   {:.2}  (final distance <= {})",
+            s.loose_success_rate, spec.loose_success_radius
+        );
+    }
     println!(
         "  return, all episodes   {:.3} ± {:.3}",
         s.return_mean, s.return_std
     );
     println!("  return, successful     {:.3}", s.success_return_mean);
-    println!(
-        "  final distance to goal {:.4} ± {:.4}",
-        s.final_distance_mean, s.final_distance_std
-    );
+    if spec.success.uses_distance() {
+        println!(
+            "  final distance to goal {:.4} ± {:.4}",
+            s.final_distance_mean, s.final_distance_std
+        );
+    }
     let blocked = &spec.blocked;
     if blocked.always || s.blocked_rate > 0.0 {
         println!(
@@ -361,57 +379,135 @@ pub fn list_envs() {
             s.step_dt, s.frame_skip, s.max_episode_steps
         );
         println!("  reward       {}", s.reward);
-        println!(
-            "  success      {} (also reported: final distance <= {})",
-            s.success.describe(s.success_radius),
-            s.loose_success_radius
-        );
+        if s.success.uses_distance() {
+            println!(
+                "  success      {} (also reported: final distance <= {})",
+                s.success.describe(s.success_radius),
+                s.loose_success_radius
+            );
+        } else {
+            println!("  success      {}", s.success.describe(s.success_radius));
+        }
         println!("  modelled on  {}", s.reference);
         println!("  blocked      {}: {}", s.blocked.label, s.blocked.meaning);
     }
 }
 
-/// `imitate compare`: one log.csv column of several runs against their env steps.
-pub fn compare(runs: &[String], metric: &str, out: &Path, title: &str) -> anyhow::Result<ExitCode> {
+/// What `imitate compare` draws.
+pub struct CompareArgs<'a> {
+    /// `NAME=DIR[,DIR...]` (several dirs: their mean with error bars) or `DIR`.
+    pub runs: &'a [String],
+    pub metric: &'a str,
+    /// The log.csv column along x; `None`: env steps, or the round where there are none.
+    pub x: Option<&'a str>,
+    /// `NAME=VALUE` horizontal lines.
+    pub levels: &'a [String],
+    pub out: &'a Path,
+    pub title: &'a str,
+}
+
+/// `imitate compare`: one log.csv column of several runs (or seed groups) against their
+/// env steps or rounds.
+pub fn compare(args: &CompareArgs) -> anyhow::Result<ExitCode> {
     let mut series = Vec::new();
-    for arg in runs {
-        let (name, dir) = match arg.split_once('=') {
-            Some((n, d)) => (n.to_owned(), PathBuf::from(d)),
+    let mut x_label = String::new();
+    for arg in args.runs {
+        let (name, dirs): (String, Vec<PathBuf>) = match arg.split_once('=') {
+            Some((n, d)) => (n.to_owned(), d.split(',').map(PathBuf::from).collect()),
             None => {
                 let d = PathBuf::from(arg);
                 let n = d
                     .file_name()
                     .map_or(arg.clone(), |f| f.to_string_lossy().into_owned());
-                (n, d)
+                (n, vec![d])
             }
         };
-        let log = dir.join("log.csv");
-        let text = std::fs::read_to_string(&log)
-            .with_context(|| format!("cannot read {}", log.display()))?;
-        let mut lines = text.lines();
-        let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
-        let column = |c: &str| header.iter().position(|h| *h == c);
-        let Some(y) = column(metric) else {
-            anyhow::bail!(
-                "{} has no column `{metric}`; it has: {}",
-                log.display(),
-                header.join(", ")
-            );
-        };
-        let x = column("env_steps").or_else(|| column("round"));
-        let mut points = Vec::new();
-        for line in lines {
-            let v: Vec<&str> = line.split(',').collect();
-            let get = |i: usize| v.get(i).and_then(|s| s.parse::<f64>().ok());
-            if let (Some(px), Some(py)) = (x.and_then(get), get(y)) {
-                points.push((px, py));
-            }
+        let mut runs = Vec::new();
+        for dir in &dirs {
+            let (x, points) = log_column(dir, args.metric, args.x)?;
+            x_label = x;
+            runs.push(points);
         }
-        series.push((name, points));
+        series.push(imitate_learner::curve::Series {
+            name,
+            points: mean_over_runs(&runs),
+        });
     }
-    let svg = imitate_learner::curve::compare(title, metric, &series);
-    std::fs::write(out, svg.as_bytes())
-        .with_context(|| format!("cannot write {}", out.display()))?;
-    println!("wrote {} ({} runs)", out.display(), series.len());
+    let mut levels = Vec::new();
+    for l in args.levels {
+        let parsed = l
+            .split_once('=')
+            .and_then(|(n, v)| v.trim().parse::<f64>().ok().map(|v| (n.to_owned(), v)));
+        let Some(level) = parsed else {
+            anyhow::bail!("--level {l}: expected NAME=VALUE, e.g. expert=3400");
+        };
+        levels.push(level);
+    }
+    let x_label = x_label.replace('_', " ");
+    let svg = imitate_learner::curve::compare(args.title, args.metric, &x_label, &series, &levels);
+    std::fs::write(args.out, svg.as_bytes())
+        .with_context(|| format!("cannot write {}", args.out.display()))?;
+    println!("wrote {} ({} lines)", args.out.display(), series.len());
     Ok(ExitCode::SUCCESS)
+}
+
+/// `(x column, [(x, metric)])` of a run's log.csv.
+fn log_column(
+    dir: &Path,
+    metric: &str,
+    x: Option<&str>,
+) -> anyhow::Result<(String, Vec<(f64, f64)>)> {
+    let log = dir.join("log.csv");
+    let text =
+        std::fs::read_to_string(&log).with_context(|| format!("cannot read {}", log.display()))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+    let column = |c: &str| header.iter().position(|h| *h == c);
+    let missing = |c: &str| {
+        anyhow::anyhow!(
+            "{} has no column `{c}`; it has: {}",
+            log.display(),
+            header.join(", ")
+        )
+    };
+    let y = column(metric).ok_or_else(|| missing(metric))?;
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    let get = |v: &[&str], i: usize| v.get(i).and_then(|s| s.parse::<f64>().ok());
+    let (x_name, xi) = match x {
+        Some(c) => (c, column(c).ok_or_else(|| missing(c))?),
+        // A BC or DAgger run steps no env for training (env_steps 0): draw it by round.
+        None => match column("env_steps") {
+            Some(i) if rows.iter().any(|v| get(v, i).is_some_and(|s| s > 0.0)) => ("env_steps", i),
+            _ => ("round", column("round").ok_or_else(|| missing("round"))?),
+        },
+    };
+    let points = rows
+        .iter()
+        .filter_map(|v| Some((get(v, xi)?, get(v, y)?)))
+        .collect();
+    Ok((x_name.to_owned(), points))
+}
+
+/// The mean and (population) std over runs at each x any of them has (runs of one
+/// group may cover different x: BC runs on growing datasets make one line); a single
+/// run's points with no spread.
+fn mean_over_runs(runs: &[Vec<(f64, f64)>]) -> Vec<(f64, f64, f64)> {
+    let mut xs: Vec<f64> = runs.iter().flatten().map(|p| p.0).collect();
+    xs.sort_by(f64::total_cmp);
+    xs.dedup();
+    xs.into_iter()
+        .map(|x| {
+            let ys: Vec<f64> = runs
+                .iter()
+                .filter_map(|r| r.iter().find(|p| p.0 == x).map(|p| p.1))
+                .filter(|y| y.is_finite())
+                .collect();
+            if ys.is_empty() {
+                return (x, f64::NAN, 0.0);
+            }
+            let m = ys.iter().sum::<f64>() / ys.len() as f64;
+            let var = ys.iter().map(|y| (y - m).powi(2)).sum::<f64>() / ys.len() as f64;
+            (x, m, if ys.len() > 1 { var.sqrt() } else { 0.0 })
+        })
+        .collect()
 }

@@ -6,14 +6,21 @@
 //! - [`EnvSpec`]: the spaces, bounds, time step, limits and success rule of an env.
 //! - [`VecEnv`]: K envs of one kind stepped together over flat row-major buffers.
 //! - [`make`] / [`REGISTRY`]: envs by id.
-//! - [`reacher`]: planar 2-link arm on rapier2d.
+//! - [`reacher`]: planar 2-link arm on rapier2d; [`pusher`]: the 6.884 puck pusher;
+//!   [`maze`]: D4RL-style point mazes.
+//! - [`hopper`], [`walker`], [`cheetah`]: Gymnasium v5's planar legged robots on rapier2d
+//!   multibodies ([`locomotion`] holds what they share).
 //!
 //! This crate knows nothing of processes, policies or the wire.
 
+pub mod cheetah;
+pub mod hopper;
+pub mod locomotion;
 pub mod maze;
 pub mod pusher;
 pub mod reacher;
 mod vec_env;
+pub mod walker;
 
 pub use vec_env::{EpisodeEnd, VecEnv};
 
@@ -63,6 +70,9 @@ pub enum SuccessRule {
     /// The episode terminates, successfully, the first time the distance is within the
     /// radius (D4RL / Gymnasium-Robotics point mazes).
     ReachedGoal,
+    /// No goal: an episode succeeds when it runs to its step limit without terminating
+    /// (a legged robot that did not fall). Returns are the figure to read.
+    Survived,
 }
 
 impl SuccessRule {
@@ -77,7 +87,15 @@ impl SuccessRule {
                     "distance to the goal <= {radius} at any step (the episode then terminates)"
                 )
             }
+            SuccessRule::Survived => {
+                "the episode reaches its step limit without terminating (no fall)".to_owned()
+            }
         }
+    }
+
+    /// Whether success is judged by a distance to a goal (and distances mean anything).
+    pub fn uses_distance(self) -> bool {
+        !matches!(self, SuccessRule::Survived)
     }
 }
 
@@ -219,6 +237,21 @@ pub const REGISTRY: &[EnvEntry] = &[
         make: || Box::new(pusher::Pusher::new()),
         spec: pusher::spec,
     },
+    EnvEntry {
+        id: hopper::ID,
+        make: || Box::new(locomotion::Legged::new(&hopper::TASK)),
+        spec: hopper::spec,
+    },
+    EnvEntry {
+        id: walker::ID,
+        make: || Box::new(locomotion::Legged::new(&walker::TASK)),
+        spec: walker::spec,
+    },
+    EnvEntry {
+        id: cheetah::ID,
+        make: || Box::new(locomotion::Legged::new(&cheetah::TASK)),
+        spec: cheetah::spec,
+    },
 ];
 
 /// The maze layout of a `pointmaze-*` id (for planners and analysis).
@@ -318,10 +351,11 @@ mod tests {
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct EvalSummary {
     pub episodes: usize,
-    /// Fraction whose final distance is within the env's success radius (for an env that
-    /// ends on reaching the goal, that is the fraction that reached it).
+    /// Fraction that succeeded by the env's [`SuccessRule`]: final distance within the
+    /// success radius, the goal reached, or (legged robots) no fall.
     pub success_rate: f64,
-    /// Fraction whose final distance is within the looser radius.
+    /// Fraction whose final distance is within the looser radius (the success rate for
+    /// an env without a goal).
     pub loose_success_rate: f64,
     pub return_mean: f64,
     pub return_std: f64,
@@ -336,10 +370,20 @@ pub struct EvalSummary {
     pub blocked_rate: f64,
 }
 
+/// How one evaluation episode ended.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct EpisodeResult {
+    pub episode_return: f32,
+    pub final_distance: f32,
+    /// The env's `info.success` at the last step (its [`SuccessRule`]).
+    pub success: bool,
+    /// `info.blocked` at the last step.
+    pub blocked: bool,
+}
+
 impl EvalSummary {
-    /// `(return, final distance, ended blocked)` per finished episode; `failed` counts
-    /// the others.
-    pub fn new(spec: &EnvSpec, episodes: &[(f32, f32, bool)], failed: usize) -> Self {
+    /// One result per finished episode; `failed` counts the others.
+    pub fn new(spec: &EnvSpec, episodes: &[EpisodeResult], failed: usize) -> Self {
         let n = episodes.len();
         let mean_std = |xs: &mut dyn Iterator<Item = f64>| {
             let v: Vec<f64> = xs.collect();
@@ -351,31 +395,35 @@ impl EvalSummary {
             (m, var.sqrt())
         };
         let total = (n + failed).max(1) as f64;
-        let (return_mean, return_std) = mean_std(&mut episodes.iter().map(|e| e.0 as f64));
+        let (return_mean, return_std) =
+            mean_std(&mut episodes.iter().map(|e| e.episode_return as f64));
         let (final_distance_mean, final_distance_std) =
-            mean_std(&mut episodes.iter().map(|e| e.1 as f64));
+            mean_std(&mut episodes.iter().map(|e| e.final_distance as f64));
         let (success_return_mean, _) = mean_std(
             &mut episodes
                 .iter()
-                .filter(|e| spec.is_success(e.1))
-                .map(|e| e.0 as f64),
+                .filter(|e| e.success)
+                .map(|e| e.episode_return as f64),
         );
-        let count = |r: f32| episodes.iter().filter(|e| within(e.1, r)).count() as f64 / total;
+        let rate = |f: &dyn Fn(&EpisodeResult) -> bool| {
+            episodes.iter().filter(|e| f(e)).count() as f64 / total
+        };
+        let loose = spec.loose_success_radius;
         Self {
             episodes: n + failed,
-            success_rate: count(spec.success_radius),
-            loose_success_rate: count(spec.loose_success_radius),
+            success_rate: rate(&|e| e.success),
+            loose_success_rate: if spec.success.uses_distance() {
+                rate(&|e| within(e.final_distance, loose))
+            } else {
+                rate(&|e| e.success)
+            },
             return_mean,
             return_std,
             success_return_mean,
             final_distance_mean,
             final_distance_std,
             failed,
-            blocked_rate: episodes
-                .iter()
-                .filter(|e| e.2 && !spec.is_success(e.1))
-                .count() as f64
-                / total,
+            blocked_rate: rate(&|e| e.blocked && !e.success),
         }
     }
 }

@@ -46,7 +46,9 @@ pub trait Oracle: Send {
 
 #[derive(Debug, thiserror::Error)]
 pub enum ExpertError {
-    #[error("no oracle expert for env `{0}`")]
+    #[error(
+        "env `{0}` has no oracle expert: label with a trained policy instead ([expert] kind = \"policy\", checkpoint = \"experts/{0}.safetensors\", or --expert CKPT)"
+    )]
     NoOracle(String),
     #[error("expert.checkpoint {path}: {source}")]
     Checkpoint {

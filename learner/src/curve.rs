@@ -97,22 +97,42 @@ pub fn render(title: &str, records: &[RoundRecord]) -> String {
     s
 }
 
-/// One panel comparing runs: `metric` of each run's rounds against its env steps (or
-/// its round, for a run that logged none), one coloured line per run with a legend.
-pub fn compare(title: &str, metric: &str, runs: &[(String, Vec<(f64, f64)>)]) -> String {
+/// One line of [`compare`]: `(x, mean, std)` points; a std above 0 draws an error bar
+/// (the spread over the seeds a line averages).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Series {
+    pub name: String,
+    pub points: Vec<(f64, f64, f64)>,
+}
+
+/// Several runs' values of one metric against `x_label`, one coloured line each (with
+/// error bars where a line averages seeds), and `levels` as dashed horizontal lines (e.g.
+/// the expert's and BC's returns).
+pub fn compare(
+    title: &str,
+    metric: &str,
+    x_label: &str,
+    runs: &[Series],
+    levels: &[(String, f64)],
+) -> String {
     const COLOURS: [&str; 8] = [
         "#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f",
     ];
-    let height = TOP + PANEL + 50.0 + 18.0 * runs.len() as f64;
-    let points = || {
+    let entries = runs.len() + levels.len();
+    let height = TOP + PANEL + 50.0 + 18.0 * entries as f64;
+    let spread = |p: &(f64, f64, f64)| if p.2.is_finite() { p.2 } else { 0.0 };
+    let finite = || {
         runs.iter()
-            .flat_map(|(_, p)| p.iter())
+            .flat_map(|r| r.points.iter())
             .filter(|p| p.1.is_finite())
     };
-    let x_max = points().map(|p| p.0).fold(1.0, f64::max);
-    let (lo, hi) = points().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
-        (lo.min(p.1), hi.max(p.1))
-    });
+    let x_max = finite().map(|p| p.0).fold(1.0, f64::max);
+    let (lo, hi) = finite()
+        .flat_map(|p| [p.1 - spread(p), p.1 + spread(p)])
+        .chain(levels.iter().map(|l| l.1).filter(|v| v.is_finite()))
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| {
+            (lo.min(v), hi.max(v))
+        });
     let (lo, hi) = match (lo.is_finite(), hi > lo) {
         (true, true) => (lo.min(0.0), hi),
         (true, false) => (lo - 1.0, lo + 1.0),
@@ -127,11 +147,7 @@ pub fn compare(title: &str, metric: &str, runs: &[(String, Vec<(f64, f64)>)]) ->
         label: escape(metric),
     };
     panel.axes(&mut s);
-    for (i, (name, pts)) in runs.iter().enumerate() {
-        let colour = COLOURS[i % COLOURS.len()];
-        let xs: Vec<f64> = pts.iter().map(|p| p.0).collect();
-        let ys: Vec<f64> = pts.iter().map(|p| p.1).collect();
-        panel.line(&mut s, &xs, &ys, colour, false);
+    let legend = |s: &mut String, i: usize, colour: &str, name: &str| {
         let y = TOP + PANEL + 40.0 + 18.0 * i as f64;
         let _ = writeln!(
             s,
@@ -142,12 +158,40 @@ pub fn compare(title: &str, metric: &str, runs: &[(String, Vec<(f64, f64)>)]) ->
             y,
             escape(name)
         );
+    };
+    for (i, run) in runs.iter().enumerate() {
+        let colour = COLOURS[i % COLOURS.len()];
+        let xs: Vec<f64> = run.points.iter().map(|p| p.0).collect();
+        let ys: Vec<f64> = run.points.iter().map(|p| p.1).collect();
+        panel.line(&mut s, &xs, &ys, colour, false);
+        for p in run
+            .points
+            .iter()
+            .filter(|p| p.1.is_finite() && spread(p) > 0.0)
+        {
+            let (x, a, b) = (panel.px(p.0), panel.py(p.1 - p.2), panel.py(p.1 + p.2));
+            let _ = writeln!(
+                s,
+                r#"<path class="errorbar" d="M{x:.1},{a:.1}V{b:.1}M{:.1},{a:.1}h8M{:.1},{b:.1}h8" stroke="{colour}" fill="none"/>"#,
+                x - 4.0,
+                x - 4.0
+            );
+        }
+        legend(&mut s, i, colour, &run.name);
+    }
+    for (j, (name, value)) in levels.iter().enumerate() {
+        let colour = COLOURS[(runs.len() + j) % COLOURS.len()];
+        if value.is_finite() {
+            panel.line(&mut s, &[0.0, x_max], &[*value, *value], colour, true);
+        }
+        legend(&mut s, runs.len() + j, colour, name);
     }
     let _ = writeln!(
         s,
-        r#"<text x="{}" y="{}" text-anchor="middle">env steps</text>"#,
+        r#"<text x="{}" y="{}" text-anchor="middle">{}</text>"#,
         WIDTH - RIGHT - 40.0,
-        TOP + PANEL + 30.0
+        TOP + PANEL + 30.0,
+        escape(x_label)
     );
     s.push_str("</svg>\n");
     s
@@ -317,20 +361,28 @@ mod tests {
         assert!(svg.contains("success rate") && svg.contains("train loss"));
     }
 
-    /// A comparison draws one line per run, named in the legend, and leaves NaN out.
+    /// A comparison draws one line per run, named in the legend, and leaves NaN out;
+    /// averaged lines get an error bar per point with a spread, levels a dashed line.
     #[test]
     fn a_comparison_has_a_line_and_a_legend_entry_per_run() {
+        let series = |name: &str, points: Vec<(f64, f64, f64)>| Series {
+            name: name.to_owned(),
+            points,
+        };
         let runs = vec![
-            ("bc <1>".to_owned(), vec![(0.0, 0.2)]),
-            (
-                "ppo".to_owned(),
-                vec![(0.0, 0.6), (1e5, f64::NAN), (2e5, 0.1)],
+            series("bc <1>", vec![(0.0, 0.2, 0.0)]),
+            series(
+                "ppo",
+                vec![(0.0, 0.6, 0.1), (1e5, f64::NAN, 0.0), (2e5, 0.1, 0.05)],
             ),
         ];
-        let svg = compare("t", "final_distance_mean", &runs);
-        assert_eq!(svg.matches("<polyline").count(), 2);
+        let levels = [("expert".to_owned(), 0.9)];
+        let svg = compare("t", "final_distance_mean", "env steps", &runs, &levels);
+        assert_eq!(svg.matches("<polyline").count(), 3);
+        assert_eq!(svg.matches("stroke-dasharray").count(), 1);
+        assert_eq!(svg.matches(r#"class="errorbar""#).count(), 2);
         assert!(
-            svg.contains("bc &lt;1&gt;") && svg.contains(">ppo<"),
+            svg.contains("bc &lt;1&gt;") && svg.contains(">ppo<") && svg.contains(">expert<"),
             "{svg}"
         );
         assert!(!svg.contains("NaN"), "{svg}");

@@ -529,9 +529,12 @@ impl<'a, S: Service> Peers<'a, S> {
         let mut broadcast_us = 0.0f64;
         while done.len() < self.actors as usize {
             let m = self.drain_reports(seq, |r| match r.kind {
-                report_kind::EPISODE if r.error == 0 => {
-                    results.push((r.episode_return, r.final_distance, r.blocked != 0))
-                }
+                report_kind::EPISODE if r.error == 0 => results.push(imitate_envs::EpisodeResult {
+                    episode_return: r.episode_return,
+                    final_distance: r.final_distance,
+                    success: r.success != 0,
+                    blocked: r.blocked != 0,
+                }),
                 report_kind::EPISODE => failed += 1,
                 report_kind::DONE => {
                     done.insert(r.actor);

@@ -546,6 +546,44 @@ fn every_env_runs_end_to_end() {
     let _ = std::fs::remove_dir_all(&out);
 }
 
+/// DAgger on hopper, labelled by the shipped PPO network expert in the expert process,
+/// beats BC on the same small budget (the same 2 demonstrations and gradient steps):
+/// the legged robot, the network expert and the three roles end to end.
+#[test]
+fn hopper_dagger_with_the_shipped_expert_beats_bc() {
+    let out = scratch("hopper");
+    let dagger = run("tests/configs/e2e-hopper-dagger.toml", &out, &[]);
+    let bc = run("tests/configs/e2e-hopper-bc.toml", &out, &[]);
+    let dagger = dagger.wait_with_output().unwrap();
+    let bc = bc.wait_with_output().unwrap();
+    assert!(dagger.status.success(), "{}", text(&dagger));
+    assert!(bc.status.success(), "{}", text(&bc));
+    assert!(
+        String::from_utf8_lossy(&dagger.stdout).contains("no fall"),
+        "{}",
+        text(&dagger)
+    );
+    let d = last_round(&out.join("e2e-hopper-dagger"));
+    let b = last_round(&out.join("e2e-hopper-bc"));
+    for r in [&d, &b] {
+        assert_eq!(r.rows.produced, r.rows.labelled, "{r:?}");
+        assert_eq!(r.rows.labelled, r.rows.stored, "{r:?}");
+        assert_eq!(r.eval.episodes, 10, "{r:?}");
+    }
+    assert!(d.rows.stored > b.rows.stored, "{d:?} {b:?}");
+    let (dr, br) = (d.eval.return_mean, b.eval.return_mean);
+    // Measured with seeds 0-4 (10 episodes each): DAgger 1292-2626, BC 580-1958, DAgger
+    // ahead by 423-1439 (seed 0, the config's: 1292 against 735).
+    assert!(
+        dr > br + 200.0,
+        "DAgger return {dr} does not beat BC's {br}"
+    );
+    for name in ["e2e-hopper-dagger", "e2e-hopper-bc"] {
+        assert_eq!(residue(&out.join(name)), Vec::<PathBuf>::new(), "{name}");
+    }
+    let _ = std::fs::remove_dir_all(&out);
+}
+
 /// `--in-process` runs the same loops on threads: the same rows, the same policy, and no
 /// shared memory left behind.
 #[test]

@@ -1,0 +1,85 @@
+//! Probe: env steps/s of the legged robots under other rapier step layouts.
+use imitate_envs::locomotion::{Model, Robot, Task};
+use imitate_envs::{cheetah, hopper, walker};
+use rand::{Rng, SeedableRng};
+use std::time::Instant;
+
+fn run(name: &str, task: &'static Task, model: &'static Model) {
+    let (q, qd) = task.reset_state(0);
+    let mut robot = Robot::new(model, &q, &qd);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+    let mut a = vec![0.0; model.act_dim()];
+    let n = 10_000;
+    let t0 = Instant::now();
+    let (mut maxq, mut gap, mut low, mut high) = (0.0f32, 0.0f32, 0.0f32, 0.0f32);
+    let mut qpos = vec![0.0; model.nq()];
+    let mut qvel = vec![0.0; model.nq()];
+    for t in 0..n {
+        for x in a.iter_mut() {
+            *x = if t % 2000 < 1000 {
+                rng.random_range(-1.0..1.0)
+            } else if (t / 7) % 2 == 0 {
+                1.0
+            } else {
+                -1.0
+            };
+        }
+        robot.step(&a);
+        robot.state(&mut qpos, &mut qvel);
+        maxq = qpos[2..]
+            .iter()
+            .chain(&qvel)
+            .fold(maxq, |m, x| m.max(x.abs()));
+        gap = gap.max(robot.joint_gap());
+        low = low.min(robot.lowest_point());
+        high = high.max(qpos[1]);
+    }
+    let s = t0.elapsed().as_secs_f64();
+    let (q, qd) = task.reset_state(0);
+    let mut still = Robot::new(model, &q, &qd);
+    for _ in 0..200 {
+        still.step(&vec![0.0; model.act_dim()]);
+    }
+    still.state(&mut qpos, &mut qvel);
+    println!(
+        "{name:<28} {:>7.0} steps/s  max|q,qd| {maxq:6.1}  gap {gap:.1e}  lowest {low:.4}  max z {high:.2}  rest z {:.4} blew {}",
+        n as f64 / s,
+        qpos[1],
+        robot.blew_up()
+    );
+}
+
+fn variant(
+    task: &'static Task,
+    dt: f32,
+    steps: u32,
+    sub: usize,
+) -> (&'static Task, &'static Model) {
+    let m: &'static Model = Box::leak(Box::new(Model {
+        physics_dt: dt,
+        physics_steps: steps,
+        substeps: sub,
+        ..*task.model
+    }));
+    let t: &'static Task = Box::leak(Box::new(Task { model: m, ..*task }));
+    (t, m)
+}
+
+fn main() {
+    for (task, dt) in [
+        (&hopper::TASK, 0.008f32),
+        (&walker::TASK, 0.008),
+        (&cheetah::TASK, 0.05),
+    ] {
+        let base = task.model;
+        run(&format!("{} as shipped", task.id), task, base);
+        for (steps, sub) in [(1u32, 4usize), (1, 5), (2, 2), (1, 2), (1, 1)] {
+            let (t, m) = variant(task, dt / steps as f32, steps, sub);
+            run(
+                &format!("{} dt {:.4} x{steps} sub {sub}", task.id, dt / steps as f32),
+                t,
+                m,
+            );
+        }
+    }
+}

@@ -1,0 +1,1069 @@
+//! Planar legged robots on rapier2d multibodies: what `hopper`, `walker` and `cheetah`
+//! share.
+//!
+//! A [`Model`] is a MuJoCo planar robot written down as data, in MuJoCo's own frame: every
+//! position is a world (x, z) point of the robot at joint angles 0, every joint angle has
+//! MuJoCo's sign. [`Robot`] builds it as one rapier multibody:
+//!
+//! - the torso is the multibody's **free root** (a dynamic root body: 3 generalized
+//!   coordinates x, y, angle), with its frame at its centre of mass (rapier integrates a
+//!   free root's frame with its COM velocity, so the two must coincide);
+//! - every other link hangs from its parent on a reduced-coordinate revolute joint with
+//!   MuJoCo's range (a hard limit in rapier, soft in MuJoCo), armature, damping and
+//!   stiffness (rapier's implicit per-DoF spring at rest angle 0); rapier's default damping
+//!   of 0.1 on every angular coordinate, the root's included, is replaced by the model's;
+//! - motors are joint torques `gear * action`, applied as `+tau` on the child link and
+//!   `-tau` on its parent (a generalized force on that joint's coordinate only);
+//! - capsules collide with a long ground cuboid whose top is at y = 0; frictions combine by
+//!   their maximum, as MuJoCo's do; rapier's CCD is off (it moves link poses outside the
+//!   multibody and pulled links off their joints), speculative contacts remain.
+//!
+//! [`Legged`] is the env over a [`Task`]: Gymnasium v5's observation, reward, health rule
+//! and reset noise for that robot. MuJoCo's generalized coordinates (`qpos`, `qvel`: root
+//! x, root z, root pitch, then the joints) are converted from and to rapier's on every
+//! read and write, so the observation is Gymnasium's, sign for sign.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use rapier2d::prelude::*;
+
+use crate::{Env, EnvError, EnvSpec, StepInfo, StepOutcome, clip_action, ensure_finite};
+
+/// A capsule between two world points (at joint angles 0), MuJoCo's `fromto`.
+#[derive(Debug, Clone, Copy)]
+pub struct Capsule {
+    pub a: [f32; 2],
+    pub b: [f32; 2],
+    pub radius: f32,
+}
+
+/// Mass, world COM (at joint angles 0) and the inertia about the COM, of one body.
+#[derive(Debug, Clone, Copy)]
+pub struct Inertial {
+    pub mass: f32,
+    pub com: [f32; 2],
+    pub inertia: f32,
+}
+
+/// A link's body: one capsule and its mass properties.
+#[derive(Debug, Clone, Copy)]
+pub struct Part {
+    pub capsule: Capsule,
+    pub inertial: Inertial,
+}
+
+/// A joint's actuator and passive terms, all per MuJoCo's `<joint>` and `<motor>`.
+#[derive(Debug, Clone, Copy)]
+pub struct Drive {
+    /// +1 when MuJoCo's hinge axis is `0 -1 0` (its angle is rapier's), -1 for `0 1 0`.
+    pub sign: f32,
+    pub gear: f32,
+    pub damping: f32,
+    pub armature: f32,
+    pub stiffness: f32,
+}
+
+/// One actuated link below the torso.
+#[derive(Debug, Clone, Copy)]
+pub struct Link {
+    pub name: &'static str,
+    /// Index of the parent in [`Model::links`], or `None` for the torso.
+    pub parent: Option<usize>,
+    /// The joint's world position at joint angles 0; the link's frame sits there.
+    pub joint: [f32; 2],
+    /// Joint range in MuJoCo's sign (radians).
+    pub range: [f32; 2],
+    pub drive: Drive,
+    pub friction: f32,
+    pub part: Part,
+}
+
+impl Link {
+    pub const fn new(
+        name: &'static str,
+        parent: Option<usize>,
+        joint: [f32; 2],
+        range: [f32; 2],
+        drive: Drive,
+        part: Part,
+        friction: f32,
+    ) -> Self {
+        Self {
+            name,
+            parent,
+            joint,
+            range,
+            drive,
+            friction,
+            part,
+        }
+    }
+}
+
+/// Which pairs of the robot's own links may touch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SelfContacts {
+    /// None (MuJoCo's `conaffinity = 0` on the robot).
+    None,
+    /// Every pair but a parent and its child (MuJoCo's default parent filter).
+    NonAdjacent,
+}
+
+/// A planar robot: a free torso and a tree of actuated links.
+#[derive(Debug, Clone, Copy)]
+pub struct Model {
+    pub torso_capsules: &'static [Capsule],
+    pub torso: Inertial,
+    pub torso_friction: f32,
+    /// The torso frame point MuJoCo's root joints sit at (world, joint angles 0).
+    pub pivot: [f32; 2],
+    /// MuJoCo's `rootz` is the pivot height minus this (0 when `rootz` has `ref` equal to
+    /// the body's height, as hopper and walker; the body's height when it has none).
+    pub z_offset: f32,
+    /// Sign of MuJoCo's `rooty` (-1: axis `0 1 0`, as in all three robots).
+    pub pitch_sign: f32,
+    pub links: &'static [Link],
+    pub floor_friction: f32,
+    pub self_contacts: SelfContacts,
+    /// Physics time step (seconds) of one rapier step.
+    pub physics_dt: f32,
+    /// rapier steps per env step (MuJoCo's frame skip when `physics_dt` is its timestep).
+    pub physics_steps: u32,
+    /// rapier substeps per step (`num_solver_iterations`).
+    pub substeps: usize,
+}
+
+impl Model {
+    /// Generalized coordinates: root x, root z, root pitch, then one per link.
+    pub const fn nq(&self) -> usize {
+        3 + self.links.len()
+    }
+
+    pub const fn act_dim(&self) -> usize {
+        self.links.len()
+    }
+
+    /// Seconds of simulated time per env step.
+    pub fn step_dt(&self) -> f32 {
+        self.physics_dt * self.physics_steps as f32
+    }
+
+    /// The torso's COM relative to its pivot, at pitch 0.
+    fn com_offset(&self) -> Vector {
+        Vector::new(
+            self.torso.com[0] - self.pivot[0],
+            self.torso.com[1] - self.pivot[1],
+        )
+    }
+
+    /// World frame origin of body `i` at joint angles 0 (0 is the torso, `i` is link `i - 1`).
+    fn origin(&self, body: usize) -> Vector {
+        match body {
+            0 => v(self.torso.com),
+            i => v(self.links[i - 1].joint),
+        }
+    }
+}
+
+fn v(p: [f32; 2]) -> Vector {
+    Vector::new(p[0], p[1])
+}
+
+/// `omega x r` in the plane.
+fn cross(omega: f32, r: Vector) -> Vector {
+    Vector::new(-omega * r.y, omega * r.x)
+}
+
+fn rotate(angle: f32, r: Vector) -> Vector {
+    let (s, c) = angle.sin_cos();
+    Vector::new(c * r.x - s * r.y, s * r.x + c * r.y)
+}
+
+/// Half the ground's length: the cheetah covers a few hundred metres an episode.
+pub const GROUND_HALF_LENGTH: f32 = 5_000.0;
+
+/// A robot in its own rapier world.
+pub struct Robot {
+    model: &'static Model,
+    world: PhysicsWorld,
+    /// Torso first, then one per link.
+    bodies: Vec<RigidBodyHandle>,
+    /// A joint of the multibody (which holds every link).
+    handle: MultibodyJointHandle,
+    /// The multibody link id of each body, in `bodies` order.
+    link_ids: Vec<usize>,
+}
+
+impl Robot {
+    /// Builds a fresh world with the robot in MuJoCo state (`qpos`, `qvel`). A fresh world
+    /// per episode keeps no solver warm start from the last one, so a seed alone fixes the
+    /// trajectory.
+    pub fn new(model: &'static Model, qpos: &[f32], qvel: &[f32]) -> Self {
+        assert_eq!(qpos.len(), model.nq(), "qpos length");
+        assert_eq!(qvel.len(), model.nq(), "qvel length");
+        let mut world = PhysicsWorld::new();
+        let p = &mut world.integration_parameters;
+        p.dt = model.physics_dt;
+        p.num_solver_iterations = model.substeps;
+        p.length_unit = 1.0;
+        // rapier's CCD moves a fast link's body pose by itself, behind the multibody's back:
+        // with it on, the cheetah's links drifted up to 4 cm off their joints under random
+        // torques (the next step reads the moved root pose back). Speculative contacts
+        // still keep links out of the ground.
+        p.max_ccd_substeps = 0;
+        let ground = world.insert_body(RigidBodyBuilder::fixed());
+        world.insert_collider(
+            ColliderBuilder::cuboid(GROUND_HALF_LENGTH, 1.0)
+                .translation(Vector::new(0.0, -1.0))
+                .friction(model.floor_friction)
+                .friction_combine_rule(CoefficientCombineRule::Max),
+            Some(ground),
+        );
+        let mut bodies = Vec::with_capacity(model.links.len() + 1);
+        let parts = std::iter::once((model.torso_capsules, model.torso, model.torso_friction))
+            .chain(model.links.iter().map(|l| {
+                (
+                    std::slice::from_ref(&l.part.capsule),
+                    l.part.inertial,
+                    l.friction,
+                )
+            }));
+        for (i, (capsules, inertial, friction)) in parts.enumerate() {
+            let origin = model.origin(i);
+            // Poses here do not matter: forward kinematics below places every body.
+            let body = world.insert_body(
+                RigidBodyBuilder::dynamic()
+                    .additional_mass_properties(MassProperties::new(
+                        v(inertial.com) - origin,
+                        inertial.mass,
+                        inertial.inertia,
+                    ))
+                    .can_sleep(false),
+            );
+            for c in capsules {
+                world.insert_collider(
+                    ColliderBuilder::capsule_from_endpoints(
+                        v(c.a) - origin,
+                        v(c.b) - origin,
+                        c.radius,
+                    )
+                    .density(0.0)
+                    .friction(friction)
+                    .friction_combine_rule(CoefficientCombineRule::Max),
+                    Some(body),
+                );
+            }
+            bodies.push(body);
+        }
+        let mut handle = None;
+        for (i, link) in model.links.iter().enumerate() {
+            let parent = link.parent.map_or(0, |p| p + 1);
+            let r = link.range;
+            let limits = if link.drive.sign > 0.0 {
+                [r[0], r[1]]
+            } else {
+                [-r[1], -r[0]]
+            };
+            let joint = RevoluteJointBuilder::new()
+                .local_anchor1(v(link.joint) - model.origin(parent))
+                .local_anchor2(Vector::ZERO)
+                .limits(limits)
+                .contacts_enabled(false);
+            handle = world.insert_multibody_joint(bodies[parent], bodies[i + 1], joint);
+            assert!(
+                handle.is_some(),
+                "{}: a tree is a valid multibody",
+                link.name
+            );
+        }
+        let handle = handle.unwrap_or_else(|| unreachable!("every model has a link"));
+        let mut robot = Self {
+            model,
+            world,
+            bodies,
+            handle,
+            link_ids: Vec::new(),
+        };
+        robot.set_state(qpos, qvel);
+        robot
+    }
+
+    fn multibody(&self) -> &Multibody {
+        self.world
+            .multibody_joints
+            .get(self.handle)
+            .unwrap_or_else(|| unreachable!("the robot's joints are never removed"))
+            .0
+    }
+
+    /// Writes MuJoCo state into the fresh multibody (every coordinate still 0).
+    fn set_state(&mut self, qpos: &[f32], qvel: &[f32]) {
+        let model = self.model;
+        let PhysicsWorld {
+            bodies,
+            colliders,
+            multibody_joints,
+            ..
+        } = &mut self.world;
+        // The first forward kinematics below must see the links' COMs.
+        for &h in &self.bodies {
+            bodies[h].recompute_mass_properties_from_colliders(colliders);
+        }
+        let (mb, _) = multibody_joints
+            .get_mut(self.handle)
+            .unwrap_or_else(|| unreachable!("the joint was just inserted"));
+        mb.set_self_contacts_enabled(model.self_contacts == SelfContacts::NonAdjacent);
+        mb.forward_kinematics(bodies, false);
+        let n = model.nq();
+        assert_eq!(mb.ndofs(), n, "a free torso and one coordinate per link");
+        self.link_ids = self
+            .bodies
+            .iter()
+            .map(|&h| {
+                mb.links()
+                    .position(|l| l.rigid_body_handle() == h)
+                    .unwrap_or_else(|| unreachable!("every body is a link"))
+            })
+            .collect();
+        let (disp, vel) = to_rapier(model, qpos, qvel);
+        // Coordinates are laid out by link insertion order: the root's three first, then
+        // one per link in the order the joints were inserted (the model's order).
+        mb.apply_displacements(&disp);
+        mb.generalized_velocity_mut().copy_from_slice(&vel);
+        let mut damping = vec![0.0; n];
+        let mut armature = vec![0.0; n];
+        for (i, l) in model.links.iter().enumerate() {
+            damping[3 + i] = l.drive.damping;
+            armature[3 + i] = l.drive.armature;
+        }
+        mb.damping_mut().copy_from_slice(&damping);
+        mb.armature_mut().copy_from_slice(&armature);
+        for (i, l) in model.links.iter().enumerate() {
+            if l.drive.stiffness != 0.0 {
+                let id = self.link_ids[i + 1];
+                if let Some(link) = mb.link_mut(id) {
+                    // Axis 2 is a 2D revolute joint's angle; the spring rests at angle 0.
+                    link.joint.set_spring(2, l.drive.stiffness, 0.0);
+                }
+            }
+        }
+        mb.forward_kinematics(bodies, false);
+        mb.update_rigid_bodies(bodies, true);
+    }
+
+    /// The MuJoCo state (`qpos`, `qvel`, each [`Model::nq`] long).
+    pub fn state(&self, qpos: &mut [f32], qvel: &mut [f32]) {
+        let mb = self.multibody();
+        let model = self.model;
+        let c = mb.root().joint.coords();
+        let g = mb.generalized_velocity();
+        let theta = c[2];
+        let omega = g[2];
+        let arm = rotate(theta, model.com_offset());
+        let pivot = Vector::new(c[0], c[1]) - arm;
+        let vpivot = Vector::new(g[0], g[1]) - cross(omega, arm);
+        qpos[0] = pivot.x - model.pivot[0];
+        qpos[1] = pivot.y - model.z_offset;
+        qpos[2] = model.pitch_sign * theta;
+        qvel[0] = vpivot.x;
+        qvel[1] = vpivot.y;
+        qvel[2] = model.pitch_sign * omega;
+        for (i, l) in model.links.iter().enumerate() {
+            let id = self.link_ids[i + 1];
+            let link = mb
+                .link(id)
+                .unwrap_or_else(|| unreachable!("link ids are valid"));
+            qpos[3 + i] = l.drive.sign * link.joint.coords()[2];
+            qvel[3 + i] = l.drive.sign * g[link.assembly_id()];
+        }
+    }
+
+    /// One env step: the model's rapier steps with joint torques `gear * action` (the
+    /// action already clipped to [-1, 1]).
+    pub fn step(&mut self, action: &[f32]) {
+        let model = self.model;
+        let mut torque = [0.0f32; 8];
+        let torque = &mut torque[..=model.links.len()];
+        for (i, l) in model.links.iter().enumerate() {
+            let tau = l.drive.sign * l.drive.gear * action[i];
+            torque[i + 1] += tau;
+            torque[l.parent.map_or(0, |p| p + 1)] -= tau;
+        }
+        // User torques persist across steps: set them once, they hold for the frame skip.
+        for (&h, &t) in self.bodies.iter().zip(torque.iter()) {
+            let b = &mut self.world.bodies[h];
+            b.reset_torques(false);
+            b.add_torque(t, false);
+        }
+        for _ in 0..model.physics_steps {
+            self.world.step();
+        }
+    }
+
+    /// rapier quarantined a body (its state became non-finite).
+    pub fn blew_up(&self) -> bool {
+        !self.world.quarantine().is_empty()
+    }
+
+    /// The world pose of every body, torso first (for tests and pictures).
+    pub fn poses(&self) -> Vec<Pose> {
+        self.bodies
+            .iter()
+            .map(|&h| *self.world.bodies[h].position())
+            .collect()
+    }
+
+    /// The largest distance between a joint's point as seen from its parent and from its
+    /// child: 0 for joined bodies, up to rounding.
+    pub fn joint_gap(&self) -> f32 {
+        let poses = self.poses();
+        let model = self.model;
+        model
+            .links
+            .iter()
+            .enumerate()
+            .map(|(i, l)| {
+                let parent = l.parent.map_or(0, |p| p + 1);
+                let anchor = v(l.joint) - model.origin(parent);
+                let from_parent = poses[parent].transform_point(anchor);
+                let from_child = poses[i + 1].translation;
+                (from_parent - from_child).length()
+            })
+            .fold(0.0, f32::max)
+    }
+
+    /// The lowest point of any capsule (metres above the ground's top).
+    pub fn lowest_point(&self) -> f32 {
+        let poses = self.poses();
+        let model = self.model;
+        let capsules = std::iter::once(model.torso_capsules)
+            .chain(
+                model
+                    .links
+                    .iter()
+                    .map(|l| std::slice::from_ref(&l.part.capsule)),
+            )
+            .enumerate();
+        let mut low = f32::INFINITY;
+        for (i, caps) in capsules {
+            let origin = model.origin(i);
+            for c in caps {
+                for p in [c.a, c.b] {
+                    let w = poses[i].transform_point(v(p) - origin);
+                    low = low.min(w.y - c.radius);
+                }
+            }
+        }
+        low
+    }
+}
+
+/// MuJoCo (`qpos`, `qvel`) to rapier generalized coordinates and velocities.
+fn to_rapier(model: &Model, qpos: &[f32], qvel: &[f32]) -> (Vec<f32>, Vec<f32>) {
+    let theta = model.pitch_sign * qpos[2];
+    let omega = model.pitch_sign * qvel[2];
+    let arm = rotate(theta, model.com_offset());
+    let pivot = Vector::new(qpos[0] + model.pivot[0], qpos[1] + model.z_offset);
+    let com = pivot + arm;
+    let vcom = Vector::new(qvel[0], qvel[1]) + cross(omega, arm);
+    let mut disp = vec![com.x, com.y, theta];
+    let mut vel = vec![vcom.x, vcom.y, omega];
+    for (i, l) in model.links.iter().enumerate() {
+        disp.push(l.drive.sign * qpos[3 + i]);
+        vel.push(l.drive.sign * qvel[3 + i]);
+    }
+    (disp, vel)
+}
+
+/// How reset perturbs the velocities.
+#[derive(Debug, Clone, Copy)]
+pub enum VelocityNoise {
+    /// `U(-scale, scale)` (Hopper-v5, Walker2d-v5).
+    Uniform,
+    /// `scale * N(0, 1)` (HalfCheetah-v5).
+    Normal,
+}
+
+/// Gymnasium v5's task over a [`Model`].
+pub struct Task {
+    pub id: &'static str,
+    pub model: &'static Model,
+    /// MuJoCo's `init_qpos`.
+    pub init_qpos: &'static [f32],
+    pub reset_noise: f32,
+    pub velocity_noise: VelocityNoise,
+    pub forward_weight: f32,
+    pub ctrl_cost_weight: f32,
+    /// Paid every step the robot is healthy (0 for the cheetah).
+    pub healthy_reward: f32,
+    /// Whether an unhealthy state ends the episode (`terminated`).
+    pub terminates: bool,
+    /// The health rule, on the MuJoCo state after the step.
+    pub healthy: fn(qpos: &[f32], qvel: &[f32]) -> bool,
+    /// Velocities in the observation are clipped to +-this (`f32::INFINITY`: not clipped).
+    pub obs_velocity_clip: f32,
+    pub max_steps: u32,
+    pub spec: fn() -> EnvSpec,
+}
+
+impl Task {
+    pub fn obs_dim(&self) -> usize {
+        2 * self.model.nq() - 1
+    }
+
+    /// Gymnasium's observation: `qpos[1..]`, then `qvel` (clipped for hopper and walker).
+    pub fn observe(&self, qpos: &[f32], qvel: &[f32], obs: &mut [f32]) {
+        let n = self.model.nq();
+        obs[..n - 1].copy_from_slice(&qpos[1..]);
+        let c = self.obs_velocity_clip;
+        for (o, &q) in obs[n - 1..2 * n - 1].iter_mut().zip(qvel) {
+            *o = q.clamp(-c, c);
+        }
+    }
+
+    /// `forward_weight * dx / dt + healthy_reward * healthy - ctrl_cost_weight * |a|^2`,
+    /// with the action as given (unclipped), as Gymnasium computes it.
+    pub fn reward(&self, x_before: f32, x_after: f32, healthy: bool, action: &[f32]) -> f32 {
+        let velocity = (x_after - x_before) / self.model.step_dt();
+        let ctrl: f32 = action.iter().map(|a| a * a).sum();
+        self.forward_weight * velocity + if healthy { self.healthy_reward } else { 0.0 }
+            - self.ctrl_cost_weight * ctrl
+    }
+
+    /// Draws a reset state: `init_qpos + U(+-noise)`, velocities per [`VelocityNoise`].
+    pub fn reset_state(&self, seed: u64) -> (Vec<f32>, Vec<f32>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let s = self.reset_noise;
+        let qpos: Vec<f32> = self
+            .init_qpos
+            .iter()
+            .map(|&q| q + rng.random_range(-s..s))
+            .collect();
+        let qvel = (0..self.model.nq())
+            .map(|_| match self.velocity_noise {
+                VelocityNoise::Uniform => rng.random_range(-s..s),
+                VelocityNoise::Normal => {
+                    let z: f32 = StandardNormal.sample(&mut rng);
+                    s * z
+                }
+            })
+            .collect();
+        (qpos, qvel)
+    }
+}
+
+/// A legged env: a [`Task`] stepped on a [`Robot`].
+pub struct Legged {
+    task: &'static Task,
+    spec: EnvSpec,
+    robot: Option<Robot>,
+    qpos: Vec<f32>,
+    qvel: Vec<f32>,
+    steps: u32,
+    clipped: Vec<f32>,
+}
+
+impl Legged {
+    pub fn new(task: &'static Task) -> Self {
+        let n = task.model.nq();
+        Self {
+            task,
+            spec: (task.spec)(),
+            robot: None,
+            qpos: vec![0.0; n],
+            qvel: vec![0.0; n],
+            steps: 0,
+            clipped: vec![0.0; task.model.act_dim()],
+        }
+    }
+
+    /// Starts an episode from MuJoCo state (`qpos`, `qvel`); writes the observation.
+    pub fn start(&mut self, qpos: &[f32], qvel: &[f32], obs: &mut [f32]) {
+        let robot = Robot::new(self.task.model, qpos, qvel);
+        robot.state(&mut self.qpos, &mut self.qvel);
+        self.task.observe(&self.qpos, &self.qvel, obs);
+        self.robot = Some(robot);
+        self.steps = 0;
+    }
+
+    /// The robot of the running episode.
+    pub fn robot(&self) -> Option<&Robot> {
+        self.robot.as_ref()
+    }
+
+    /// The MuJoCo state after the last reset or step.
+    pub fn state(&self) -> (&[f32], &[f32]) {
+        (&self.qpos, &self.qvel)
+    }
+}
+
+impl Env for Legged {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn reset(&mut self, seed: u64, obs: &mut [f32]) {
+        let (qpos, qvel) = self.task.reset_state(seed);
+        self.start(&qpos, &qvel, obs);
+    }
+
+    fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Result<StepOutcome, EnvError> {
+        let id = self.spec.id;
+        let clipped = clip_action(&self.spec, action, &mut self.clipped)?;
+        let Some(mut robot) = self.robot.take() else {
+            return Err(EnvError::NotRunning { env: id });
+        };
+        let x_before = self.qpos[0];
+        robot.step(&self.clipped);
+        self.steps += 1;
+        if robot.blew_up() {
+            return Err(EnvError::NonFiniteState {
+                env: id,
+                step: self.steps,
+            });
+        }
+        robot.state(&mut self.qpos, &mut self.qvel);
+        ensure_finite(&self.qpos, id, self.steps)?;
+        ensure_finite(&self.qvel, id, self.steps)?;
+        self.task.observe(&self.qpos, &self.qvel, obs);
+        let healthy = (self.task.healthy)(&self.qpos, &self.qvel);
+        let terminated = self.task.terminates && !healthy;
+        let truncated = !terminated && self.steps >= self.task.max_steps;
+        if !(terminated || truncated) {
+            self.robot = Some(robot);
+        }
+        Ok(StepOutcome {
+            reward: self.task.reward(x_before, self.qpos[0], healthy, action),
+            terminated,
+            truncated,
+            info: StepInfo {
+                distance: 0.0,
+                success: !terminated,
+                clipped,
+                blocked: false,
+            },
+        })
+    }
+}
+
+/// The [`EnvSpec`] of a legged task: actions in [-1, 1], success = not fallen.
+pub fn spec(
+    task: &Task,
+    reference: &'static str,
+    reward: &'static str,
+    observation: &'static str,
+) -> EnvSpec {
+    let ad = task.model.act_dim();
+    EnvSpec {
+        id: task.id,
+        obs_dim: task.obs_dim(),
+        act_dim: ad,
+        action_low: vec![-1.0; ad],
+        action_high: vec![1.0; ad],
+        step_dt: task.model.step_dt(),
+        frame_skip: task.model.physics_steps,
+        max_episode_steps: task.max_steps,
+        success_radius: 0.0,
+        loose_success_radius: 0.0,
+        success: crate::SuccessRule::Survived,
+        reference,
+        reward,
+        observation,
+        blocked: crate::BlockedReport {
+            label: "ended blocked",
+            meaning: "never: the robot has no obstacle",
+            always: false,
+        },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{cheetah, hopper, walker};
+
+    const TASKS: [&Task; 3] = [&hopper::TASK, &walker::TASK, &cheetah::TASK];
+
+    fn random_actions(n: usize, dim: usize, seed: u64) -> Vec<Vec<f32>> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        (0..n)
+            .map(|_| (0..dim).map(|_| rng.random_range(-1.0..1.0)).collect())
+            .collect()
+    }
+
+    #[test]
+    fn specs_have_gymnasiums_dims_and_times() {
+        let dims = [(hopper::ID, 11, 3, 0.008), (walker::ID, 17, 6, 0.008)];
+        for (id, od, ad, dt) in dims.into_iter().chain([(cheetah::ID, 17, 6, 0.05)]) {
+            let s = crate::spec(id).unwrap();
+            assert_eq!(
+                (s.obs_dim, s.act_dim, s.max_episode_steps),
+                (od, ad, 1000),
+                "{id}"
+            );
+            assert!((s.step_dt - dt).abs() < 1e-7, "{id}: {}", s.step_dt);
+            let env = crate::make(id).unwrap();
+            assert_eq!(env.spec(), &s);
+        }
+        assert_eq!(hopper::OBS_DIM, hopper::TASK.obs_dim());
+        assert_eq!(walker::ACT_DIM, walker::MODEL.act_dim());
+    }
+
+    #[test]
+    fn a_seed_fixes_the_trajectory() {
+        for task in TASKS {
+            let run = |seed| {
+                let mut env = Legged::new(task);
+                let mut obs = vec![0.0; task.obs_dim()];
+                env.reset(seed, &mut obs);
+                let mut trace = obs.clone();
+                for a in random_actions(200, task.model.act_dim(), 9) {
+                    let out = env.step(&a, &mut obs).unwrap();
+                    trace.extend_from_slice(&obs);
+                    trace.push(out.reward);
+                    if out.done() {
+                        break;
+                    }
+                }
+                trace
+            };
+            assert_eq!(run(3), run(3), "{}", task.id);
+            assert_ne!(run(3), run(4), "{}", task.id);
+        }
+    }
+
+    /// The state written at reset is the state the physics holds (and the next step
+    /// starts from), whatever the pitch and the cheetah's COM offset.
+    #[test]
+    fn the_reset_state_is_the_physics_state() {
+        for task in TASKS {
+            let n = task.model.nq();
+            let mut rng = ChaCha8Rng::seed_from_u64(5);
+            let mut qpos: Vec<f32> = task.init_qpos.to_vec();
+            qpos[0] += 0.3;
+            qpos[1] += 0.8;
+            qpos[2] = 0.15;
+            let mut qvel: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+            for (i, l) in task.model.links.iter().enumerate() {
+                qpos[3 + i] = 0.5 * (l.range[0] + l.range[1]);
+                qvel[3 + i] *= 0.5;
+            }
+            let robot = Robot::new(task.model, &qpos, &qvel);
+            let (mut q, mut qd) = (vec![0.0; n], vec![0.0; n]);
+            robot.state(&mut q, &mut qd);
+            for i in 0..n {
+                assert!((q[i] - qpos[i]).abs() < 1e-5, "{} qpos[{i}] {q:?}", task.id);
+                assert!(
+                    (qd[i] - qvel[i]).abs() < 1e-5,
+                    "{} qvel[{i}] {qd:?}",
+                    task.id
+                );
+            }
+            // The pivot MuJoCo's root joints sit at is where qpos puts it.
+            let m = task.model;
+            let torso = robot.poses()[0];
+            let pivot = torso.transform_point(v(m.pivot) - v(m.torso.com));
+            assert!(
+                (pivot.x - (qpos[0] + m.pivot[0])).abs() < 1e-5,
+                "{}",
+                task.id
+            );
+            assert!(
+                (pivot.y - (qpos[1] + m.z_offset)).abs() < 1e-5,
+                "{}",
+                task.id
+            );
+            assert!((torso.rotation.angle() - m.pitch_sign * qpos[2]).abs() < 1e-5);
+            assert!(robot.joint_gap() < 1e-5, "{}", task.id);
+            // The first observation is Gymnasium's: qpos without x, then qvel.
+            let mut env = Legged::new(task);
+            let mut obs = vec![0.0; task.obs_dim()];
+            env.start(&qpos, &qvel, &mut obs);
+            assert_eq!(env.state().0, &q[..]);
+            assert_eq!(&obs[..n - 1], &q[1..]);
+        }
+    }
+
+    /// Before any contact, a robot with zero torques falls as one body: its root height
+    /// follows the parabola (rapier's semi-implicit Euler, exactly), its pitch holds.
+    #[test]
+    fn free_fall_follows_gravity() {
+        for task in TASKS {
+            let n = task.model.nq();
+            let mut qpos = task.init_qpos.to_vec();
+            qpos[1] += 3.0;
+            qpos[2] = 0.1;
+            let mut robot = Robot::new(task.model, &qpos, &vec![0.0; n]);
+            let steps = 10;
+            for _ in 0..steps {
+                robot.step(&vec![0.0; task.model.act_dim()]);
+            }
+            let (mut q, mut qd) = (vec![0.0; n], vec![0.0; n]);
+            robot.state(&mut q, &mut qd);
+            let h = task.model.physics_dt / task.model.substeps as f32;
+            let k = (steps as u32 * task.model.physics_steps) as f32 * task.model.substeps as f32;
+            let drop = 9.81 * h * h * k * (k + 1.0) / 2.0;
+            assert!(
+                ((qpos[1] - q[1]) - drop).abs() < 0.01 * drop,
+                "{}: fell {} not {drop}",
+                task.id,
+                qpos[1] - q[1]
+            );
+            assert!((q[2] - 0.1).abs() < 1e-3, "{}: pitch {}", task.id, q[2]);
+            assert!(q[0].abs() < 1e-3, "{}: drifted to x {}", task.id, q[0]);
+        }
+    }
+
+    /// Ten thousand steps of random and bang-bang torques (no termination: the robot falls
+    /// and flails on the ground): the state stays finite, the links joined, above the
+    /// floor and on the ground.
+    #[test]
+    fn extreme_actions_keep_the_robot_whole() {
+        for task in TASKS {
+            let m = task.model;
+            let (qpos, qvel) = task.reset_state(1);
+            let mut robot = Robot::new(m, &qpos, &qvel);
+            let (mut q, mut qd) = (vec![0.0; m.nq()], vec![0.0; m.nq()]);
+            let mut rng = ChaCha8Rng::seed_from_u64(2);
+            let mut a = vec![0.0; m.act_dim()];
+            let (mut low, mut high, mut fastest) = (f32::INFINITY, 0.0f32, 0.0f32);
+            for t in 0..10_000 {
+                for (i, x) in a.iter_mut().enumerate() {
+                    *x = if t < 5_000 {
+                        rng.random_range(-1.0..1.0)
+                    } else if (t / (3 + i)) % 2 == 0 {
+                        1.0
+                    } else {
+                        -1.0
+                    };
+                }
+                robot.step(&a);
+                assert!(!robot.blew_up(), "{} quarantined at {t}", task.id);
+                robot.state(&mut q, &mut qd);
+                assert!(
+                    q.iter().chain(&qd).all(|x| x.is_finite()),
+                    "{} at {t}",
+                    task.id
+                );
+                let gap = robot.joint_gap();
+                assert!(gap < 1e-3, "{}: joints {gap} m apart at {t}", task.id);
+                low = low.min(robot.lowest_point());
+                high = high.max(q[1] + m.z_offset);
+                fastest = qd.iter().fold(fastest, |f, x| f.max(x.abs()));
+            }
+            assert!(low > -0.1, "{}: sank {low} m into the floor", task.id);
+            assert!(high < 2.0, "{}: flew to {high} m", task.id);
+            assert!(fastest < 200.0, "{}: a rate of {fastest}", task.id);
+        }
+    }
+
+    #[test]
+    fn torques_turn_the_joints_their_mujoco_way() {
+        for task in TASKS {
+            let m = task.model;
+            for (i, l) in m.links.iter().enumerate() {
+                // Mid-range, in the air: a positive action raises MuJoCo's angle.
+                let mut qpos = task.init_qpos.to_vec();
+                qpos[1] += 2.0;
+                qpos[3 + i] = 0.5 * (l.range[0] + l.range[1]);
+                let mut robot = Robot::new(m, &qpos, &vec![0.0; m.nq()]);
+                let mut a = vec![0.0; m.act_dim()];
+                a[i] = 1.0;
+                robot.step(&a);
+                let (mut q, mut qd) = (vec![0.0; m.nq()], vec![0.0; m.nq()]);
+                robot.state(&mut q, &mut qd);
+                assert!(
+                    qd[3 + i] > 0.1,
+                    "{} {}: rate {}",
+                    task.id,
+                    l.name,
+                    qd[3 + i]
+                );
+                assert!(q[3 + i] > qpos[3 + i], "{} {}", task.id, l.name);
+            }
+        }
+    }
+
+    /// rapier's limits act once a joint is past them, so a joint swung into its limit at
+    /// full torque overshoots by about its rate times the step (MuJoCo's soft limits give
+    /// way too): under 0.04 rad with hopper's and walker's 2 ms steps (walker's light feet
+    /// reach 0.021), 0.08 rad with the cheetah's 10 ms (0.058), and never through.
+    #[test]
+    fn joint_limits_hold_under_full_torque() {
+        for (task, slack) in [
+            (&hopper::TASK, 0.04),
+            (&walker::TASK, 0.04),
+            (&cheetah::TASK, 0.08),
+        ] {
+            let m = task.model;
+            let mut worst = 0.0f32;
+            for sign in [1.0f32, -1.0] {
+                let (qpos, qvel) = task.reset_state(0);
+                let mut qpos = qpos;
+                qpos[1] += 2.0;
+                let mut robot = Robot::new(m, &qpos, &qvel);
+                let (mut q, mut qd) = (vec![0.0; m.nq()], vec![0.0; m.nq()]);
+                for _ in 0..40 {
+                    robot.step(&vec![sign; m.act_dim()]);
+                    robot.state(&mut q, &mut qd);
+                    for (i, l) in m.links.iter().enumerate() {
+                        let over = (l.range[0] - q[3 + i]).max(q[3 + i] - l.range[1]);
+                        worst = worst.max(over);
+                        assert!(
+                            over < slack,
+                            "{} {} at {} outside {:?}",
+                            task.id,
+                            l.name,
+                            q[3 + i],
+                            l.range
+                        );
+                    }
+                }
+                // Held at the limit, the joints settle back within it.
+                for (i, l) in m.links.iter().enumerate() {
+                    let over = (l.range[0] - q[3 + i]).max(q[3 + i] - l.range[1]);
+                    assert!(
+                        over < slack / 2.0,
+                        "{} {} rests {over} past",
+                        task.id,
+                        l.name
+                    );
+                }
+            }
+            eprintln!("{}: worst overshoot {worst} rad", task.id);
+            assert!(worst > 0.0, "{}: full torque reaches the limits", task.id);
+        }
+    }
+
+    #[test]
+    fn reward_is_velocity_health_and_control_cost() {
+        // Hand-made: 8 mm forward in one 0.008 s hopper step at full thigh action.
+        let r = hopper::TASK.reward(0.0, 0.008, true, &[1.0, 0.0, 0.0]);
+        assert!((r - (1.0 + 1.0 - 1e-3)).abs() < 1e-6, "{r}");
+        assert_eq!(hopper::TASK.reward(0.0, 0.0, false, &[0.0; 3]), 0.0);
+        let r = cheetah::TASK.reward(1.0, 1.1, true, &[0.5; 6]);
+        assert!((r - (0.1 / 0.05 - 0.1 * 1.5)).abs() < 1e-5, "{r}");
+        let r = walker::TASK.reward(0.0, -0.008, true, &[2.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        assert!((r - (-1.0 + 1.0 - 4e-3)).abs() < 1e-6, "{r}");
+        // Through a step: the reward is rebuilt from the state before and after, with the
+        // control cost on the action as given (2.0 is clipped for the physics only).
+        for task in TASKS {
+            let mut env = Legged::new(task);
+            let mut obs = vec![0.0; task.obs_dim()];
+            env.reset(7, &mut obs);
+            let mut a = vec![0.3; task.model.act_dim()];
+            a[0] = 2.0;
+            for _ in 0..5 {
+                let x0 = env.state().0[0];
+                let out = env.step(&a, &mut obs).unwrap();
+                let (q, qd) = env.state();
+                let healthy = (task.healthy)(q, qd);
+                let want = task.forward_weight * (q[0] - x0) / task.model.step_dt()
+                    + if healthy { task.healthy_reward } else { 0.0 }
+                    - task.ctrl_cost_weight * a.iter().map(|x| x * x).sum::<f32>();
+                assert!((out.reward - want).abs() < 1e-4, "{}", task.id);
+                assert_eq!(out.info.clipped, 1);
+            }
+        }
+    }
+
+    #[test]
+    fn health_rules_are_gymnasiums() {
+        let q = [0.0, 1.25, 0.0, 0.0, 0.0, 0.0];
+        let qd = [0.0; 6];
+        assert!(hopper::healthy(&q, &qd));
+        let with = |i: usize, x: f32| {
+            let mut q = q;
+            q[i] = x;
+            q
+        };
+        assert!(!hopper::healthy(&with(1, 0.7), &qd), "z > 0.7, strictly");
+        assert!(hopper::healthy(&with(1, 0.71), &qd));
+        assert!(!hopper::healthy(&with(2, 0.2), &qd), "|pitch| < 0.2");
+        assert!(!hopper::healthy(&with(2, -0.21), &qd));
+        let mut fast = qd;
+        fast[0] = 100.0;
+        assert!(!hopper::healthy(&q, &fast), "every velocity in (-100, 100)");
+        // x and z are outside hopper's state check: only the elements from pitch on.
+        assert!(hopper::healthy(&with(0, 500.0), &qd));
+        let w = [0.0, 1.25, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+        let wd = [0.0; 9];
+        let wwith = |i: usize, x: f32| {
+            let mut q = w;
+            q[i] = x;
+            q
+        };
+        assert!(walker::healthy(&w, &wd));
+        assert!(!walker::healthy(&wwith(1, 0.8), &wd));
+        assert!(!walker::healthy(&wwith(1, 2.0), &wd));
+        assert!(!walker::healthy(&wwith(2, 1.0), &wd));
+        assert!(walker::healthy(&wwith(2, -0.99), &wd));
+        let mut wfast = wd;
+        wfast[4] = 1e4;
+        assert!(
+            walker::healthy(&w, &wfast),
+            "walker has no state-range check"
+        );
+    }
+
+    #[test]
+    fn falling_terminates_and_the_cheetah_runs_to_its_limit() {
+        for task in [&hopper::TASK, &walker::TASK] {
+            // Pitched past the healthy range: the first step terminates, unsuccessfully.
+            let mut qpos = task.init_qpos.to_vec();
+            qpos[2] = 1.1;
+            let mut env = Legged::new(task);
+            let mut obs = vec![0.0; task.obs_dim()];
+            env.start(&qpos, &vec![0.0; task.model.nq()], &mut obs);
+            let out = env
+                .step(&vec![0.0; task.model.act_dim()], &mut obs)
+                .unwrap();
+            assert!(
+                out.terminated && !out.truncated && !out.info.success,
+                "{}",
+                task.id
+            );
+            assert!(
+                (out.reward - qpos_dx(&env, &qpos)).abs() < 1e-4,
+                "{}",
+                task.id
+            );
+            assert!(matches!(
+                env.step(&vec![0.0; task.model.act_dim()], &mut obs),
+                Err(EnvError::NotRunning { .. })
+            ));
+        }
+        let mut env = Legged::new(&cheetah::TASK);
+        let mut obs = vec![0.0; 17];
+        env.reset(0, &mut obs);
+        let actions = random_actions(1000, 6, 1);
+        for (t, a) in actions.iter().enumerate() {
+            let out = env.step(a, &mut obs).unwrap();
+            assert!(!out.terminated);
+            assert_eq!(out.truncated, t == 999);
+            assert!(out.info.success);
+        }
+    }
+
+    /// The forward-velocity term alone of the last step (the fallen robot earns no health
+    /// reward and the zero action costs nothing).
+    fn qpos_dx(env: &Legged, before: &[f32]) -> f32 {
+        (env.state().0[0] - before[0]) / env.task.model.step_dt()
+    }
+
+    #[test]
+    fn nan_actions_are_refused() {
+        for task in TASKS {
+            let mut env = Legged::new(task);
+            let mut obs = vec![0.0; task.obs_dim()];
+            env.reset(0, &mut obs);
+            let mut a = vec![0.0; task.model.act_dim()];
+            a[1] = f32::NAN;
+            assert!(matches!(
+                env.step(&a, &mut obs),
+                Err(EnvError::NonFiniteAction { index: 1, .. })
+            ));
+        }
+    }
+}
