@@ -54,32 +54,51 @@ fn variant(
     dt: f32,
     steps: u32,
     sub: usize,
+    pred: f32,
 ) -> (&'static Task, &'static Model) {
     let m: &'static Model = Box::leak(Box::new(Model {
         physics_dt: dt,
         physics_steps: steps,
         substeps: sub,
+        prediction_distance: pred,
         ..*task.model
     }));
     let t: &'static Task = Box::leak(Box::new(Task { model: m, ..*task }));
     (t, m)
 }
 
+/// `layout_probe [ENV]`: each env as shipped, then under other step layouts (rapier dt x
+/// steps per env step, substeps, contact prediction distance).
 fn main() {
+    let only = std::env::args().nth(1);
     for (task, dt) in [
         (&hopper::TASK, 0.008f32),
         (&walker::TASK, 0.008),
         (&cheetah::TASK, 0.05),
     ] {
-        let base = task.model;
-        run(&format!("{} as shipped", task.id), task, base);
-        for (steps, sub) in [(1u32, 4usize), (1, 5), (2, 2), (1, 2), (1, 1)] {
-            let (t, m) = variant(task, dt / steps as f32, steps, sub);
+        if only.as_deref().is_some_and(|id| id != task.id) {
+            continue;
+        }
+        run(&format!("{} as shipped", task.id), task, task.model);
+        let layouts = [
+            (5u32, 1usize, 0.1f32),
+            (1, 5, 0.02),
+            (1, 5, 0.1),
+            (1, 5, 0.3),
+            (1, 4, 0.3),
+            (2, 2, 0.1),
+            (2, 2, 0.3),
+            (1, 3, 0.3),
+        ];
+        for (steps, sub, pred) in layouts {
+            let h = task.model.step_dt() / steps as f32;
+            let (t, m) = variant(task, h, steps, sub, pred);
             run(
-                &format!("{} dt {:.4} x{steps} sub {sub}", task.id, dt / steps as f32),
+                &format!("{} dt {h:.4} x{steps} sub {sub} pred {pred}", task.id),
                 t,
                 m,
             );
         }
+        let _ = dt;
     }
 }

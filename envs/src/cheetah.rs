@@ -14,7 +14,8 @@
 //! - **Action** (6): torques in [-1, 1]^6 times the gears 120, 90, 60, 120, 60, 30 N·m, in
 //!   the joint order above. Clipped for the physics and counted; NaN is an error.
 //! - **Time**: physics dt 0.01 s, frame skip 5, so one step is 0.05 s; 1000 steps, no
-//!   termination.
+//!   termination. Contacts are predicted 0.1 m ahead (rapier's default 0.02 let fast feet
+//!   sink 9 cm into the floor at this step).
 //! - **Observation** (17): `qpos[1..]` (root z relative to its start height 0.7, pitch, six
 //!   joint angles) and `qvel` (x', z', pitch', six joint rates), not clipped. Angles carry
 //!   MuJoCo's sign (its hinges turn about +y, so a positive pitch lowers the nose).
@@ -186,6 +187,10 @@ pub static MODEL: Model = Model {
     physics_dt: 0.01,
     physics_steps: 5,
     substeps: 1,
+    // At 10 ms steps a foot closes 5 cm a step: predicted 2 cm ahead (rapier's default)
+    // feet sank up to 8.7 cm into the floor under bang-bang torques, 10 cm ahead 4.0 cm,
+    // for 5% more time a step (envs/examples/layout_probe.rs).
+    prediction_distance: 0.1,
 };
 
 pub static TASK: Task = Task {

@@ -136,6 +136,7 @@ pub const fn model(
         physics_dt: 0.002,
         physics_steps: 4,
         substeps: 1,
+        prediction_distance: 0.02,
     }
 }
 

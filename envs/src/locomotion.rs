@@ -132,6 +132,10 @@ pub struct Model {
     pub physics_steps: u32,
     /// rapier substeps per step (`num_solver_iterations`).
     pub substeps: usize,
+    /// How far apart (metres) two colliders start to get contact constraints (rapier's
+    /// `normalized_prediction_distance`, default 0.02): with few collision passes per
+    /// second, fast feet need contacts predicted further ahead.
+    pub prediction_distance: f32,
 }
 
 impl Model {
@@ -212,6 +216,7 @@ impl Robot {
         // torques (the next step reads the moved root pose back). Speculative contacts
         // still keep links out of the ground.
         p.max_ccd_substeps = 0;
+        p.normalized_prediction_distance = model.prediction_distance;
         let ground = world.insert_body(RigidBodyBuilder::fixed());
         world.insert_collider(
             ColliderBuilder::cuboid(GROUND_HALF_LENGTH, 1.0)
@@ -852,7 +857,7 @@ mod tests {
                 high = high.max(q[1] + m.z_offset);
                 fastest = qd.iter().fold(fastest, |f, x| f.max(x.abs()));
             }
-            assert!(low > -0.1, "{}: sank {low} m into the floor", task.id);
+            assert!(low > -0.05, "{}: sank {low} m into the floor", task.id);
             assert!(high < 2.0, "{}: flew to {high} m", task.id);
             assert!(fastest < 200.0, "{}: a rate of {fastest}", task.id);
         }
