@@ -76,6 +76,12 @@ pub struct ShardEntry {
     /// How many merges made the shard (0: written by its round).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub level: u32,
+    /// CRC-32 of the shard file's bytes, recorded when it was written and checked on
+    /// every read: a byte changed anywhere in the file (its data included) is an error
+    /// naming the file, never training data. Absent in datasets written before it was
+    /// recorded (those are read unchecked).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub crc32: Option<u32>,
 }
 
 fn is_zero(v: &u32) -> bool {
@@ -223,7 +229,7 @@ impl ShardWriter {
             "a round's rows are sorted before they are stored"
         );
         let file = format!("round-{round:03}.safetensors");
-        self.write_shard(&file, &[(round, rows)])?;
+        let crc32 = self.write_shard(&file, &[(round, rows)])?;
         self.manifest.shards.retain(|s| s.file != file);
         self.manifest.shards.push(ShardEntry {
             file,
@@ -231,6 +237,7 @@ impl ShardWriter {
             rows: rows.len(),
             first_round: None,
             level: 0,
+            crc32: Some(crc32),
         });
         self.write_manifest()
     }
@@ -262,7 +269,7 @@ impl ShardWriter {
             let (first, last) = (*tail[0].rounds().start(), tail[fan_in - 1].round);
             let file = format!("rounds-{first:06}-{last:06}.safetensors");
             let parts: Vec<(u32, &RoundRows)> = rounds.iter().map(|(r, rows)| (*r, rows)).collect();
-            self.write_shard(&file, &parts)?;
+            let crc32 = self.write_shard(&file, &parts)?;
             let old: Vec<String> = tail.iter().map(|s| s.file.clone()).collect();
             let keep = self.manifest.shards.len() - fan_in;
             self.manifest.shards.truncate(keep);
@@ -272,6 +279,7 @@ impl ShardWriter {
                 rows: rounds.iter().map(|(_, r)| r.len()).sum(),
                 first_round: Some(first),
                 level: level + 1,
+                crc32: Some(crc32),
             });
             self.write_manifest()?;
             for f in old {
@@ -281,8 +289,9 @@ impl ShardWriter {
         }
     }
 
-    /// Writes `rounds` (each sorted by (episode, step), in round order) as one shard.
-    fn write_shard(&self, file: &str, rounds: &[(u32, &RoundRows)]) -> Result<(), ShardError> {
+    /// Writes `rounds` (each sorted by (episode, step), in round order) as one shard;
+    /// returns the CRC-32 of its bytes.
+    fn write_shard(&self, file: &str, rounds: &[(u32, &RoundRows)]) -> Result<u32, ShardError> {
         let m = &self.manifest;
         let (od, ad) = (m.obs_dim, m.act_dim);
         let n: usize = rounds.iter().map(|(_, r)| r.len()).sum();
@@ -337,7 +346,8 @@ impl ShardWriter {
         )]);
         let bytes = serialize(views, Some(info))
             .unwrap_or_else(|e| unreachable!("serialising a well-formed tensor set: {e}"));
-        write_durably(&self.dir.join(file), &bytes)
+        write_durably(&self.dir.join(file), &bytes)?;
+        Ok(crc32fast::hash(&bytes))
     }
 
     fn write_manifest(&self) -> Result<(), ShardError> {
@@ -479,6 +489,15 @@ fn read_shard(
         path: path.to_owned(),
         message,
     };
+    if let Some(want) = entry.crc32 {
+        let got = crc32fast::hash(&bytes);
+        if got != want {
+            return Err(bad(format!(
+                "its CRC-32 is {got:08x}, the manifest recorded {want:08x} when it was \
+                 written: the file changed since (refused, not trained on)"
+            )));
+        }
+    }
     let (_, info) = SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
     let meta: ShardMeta = info
         .metadata()
@@ -662,6 +681,16 @@ mod tests {
         );
         let shard = dir.join("round-000.safetensors");
         let bytes = std::fs::read(&shard).unwrap();
+        // One bit flipped inside the tensor data (the last byte: an action's float) is
+        // still a well-formed shard; the checksum catches it.
+        let mut flipped = bytes.clone();
+        *flipped.last_mut().unwrap() ^= 0x10;
+        std::fs::write(&shard, &flipped).unwrap();
+        let e = load(&dir, "pointmaze-umaze", 3, 1).unwrap_err().to_string();
+        assert!(
+            e.contains("round-000.safetensors") && e.contains("CRC-32"),
+            "{e}"
+        );
         std::fs::write(&shard, &bytes[..bytes.len() / 2]).unwrap();
         let e = load(&dir, "pointmaze-umaze", 3, 1).unwrap_err().to_string();
         assert!(e.contains("round-000.safetensors"), "{e}");

@@ -4,7 +4,10 @@
 //! `layers.{i}.weight` `[out, in]`, `layers.{i}.bias` `[out]` (MLP kinds), or
 //! `heads.{d}.layers.{i}.*` (one head per action dimension, autoregressive), `log_std`
 //! `[act_dim]` (Gaussian only), `obs_mean` and `obs_std` `[obs_dim]`. Files are written to a
-//! temporary name, fsynced and renamed, so a crash never leaves a torn checkpoint.
+//! temporary name, fsynced and renamed, so a crash never leaves a torn checkpoint. The
+//! metadata's field `crc32` holds the CRC-32 of every tensor (name and bytes, in name
+//! order), checked when a checkpoint file is loaded: a flipped byte in the weights is an
+//! error, not a policy (files written before it was recorded load unchecked).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -16,6 +19,9 @@ use crate::meta::{FORMAT_VERSION, Normaliser, PolicyMeta};
 use crate::mlp::{Dense, Policy};
 
 const META_KEY: &str = "imitate";
+/// The field of the metadata JSON that holds the tensors' CRC-32 (outside [`PolicyMeta`]:
+/// it describes the file, not the policy).
+const CRC_FIELD: &str = "crc32";
 
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
@@ -56,6 +62,22 @@ pub enum CheckpointError {
     Architecture { found: String, expected: String },
     #[error("checkpoint tensor `{name}` holds non-finite values")]
     NonFinite { name: String },
+    #[error(
+        "checkpoint tensors have CRC-32 {found:08x}, but {recorded:08x} was recorded when it \
+         was written: the file changed since (refused)"
+    )]
+    Checksum { found: u32, recorded: u32 },
+}
+
+/// CRC-32 over `(name, bytes)` tensors taken in name order.
+fn tensors_crc<'a>(mut tensors: Vec<(&'a str, &'a [u8])>) -> u32 {
+    tensors.sort_by_key(|t| t.0);
+    let mut h = crc32fast::Hasher::new();
+    for (name, bytes) in tensors {
+        h.update(name.as_bytes());
+        h.update(bytes);
+    }
+    h.finalize()
 }
 
 fn f32_bytes(xs: &[f32]) -> Vec<u8> {
@@ -103,8 +125,14 @@ impl Policy {
                 (n.clone(), view)
             })
             .collect();
-        let meta_json = serde_json::to_string(&self.meta).unwrap_or_default();
-        let info = HashMap::from([(META_KEY.to_owned(), meta_json)]);
+        // One metadata key: safetensors writes its metadata map in hash order, and the
+        // bytes of a policy must depend on the policy only.
+        let crc = tensors_crc(named.iter().map(|(n, _, b)| (n.as_str(), &b[..])).collect());
+        let mut meta = serde_json::to_value(&self.meta).unwrap_or_default();
+        if let Some(fields) = meta.as_object_mut() {
+            fields.insert(CRC_FIELD.to_owned(), crc.into());
+        }
+        let info = HashMap::from([(META_KEY.to_owned(), meta.to_string())]);
         safetensors::serialize(views, Some(info))
             .unwrap_or_else(|e| unreachable!("serialising a well-formed tensor set: {e}"))
     }
@@ -288,11 +316,13 @@ impl Policy {
         Ok(())
     }
 
+    /// Reads a checkpoint file, checking its tensors against the CRC-32 recorded in it.
     pub fn load(path: &Path, expected_env: Option<&str>) -> Result<Self, CheckpointError> {
         let bytes = std::fs::read(path).map_err(|source| CheckpointError::Read {
             path: path.to_owned(),
             source,
         })?;
+        verify_crc(&bytes)?;
         Self::from_safetensors(&bytes, expected_env)
     }
 
@@ -304,6 +334,39 @@ impl Policy {
                 source,
             }
         })
+    }
+}
+
+/// Checks the tensors of checkpoint `bytes` against their recorded CRC-32 (if any).
+fn verify_crc(bytes: &[u8]) -> Result<(), CheckpointError> {
+    let st =
+        SafeTensors::deserialize(bytes).map_err(|e| CheckpointError::Corrupt(e.to_string()))?;
+    let (_, header) =
+        SafeTensors::read_metadata(bytes).map_err(|e| CheckpointError::Corrupt(e.to_string()))?;
+    let json = header
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get(META_KEY))
+        .ok_or(CheckpointError::NoMetadata)?;
+    let fields: serde_json::Value =
+        serde_json::from_str(json).map_err(|e| CheckpointError::BadMetadata(e.to_string()))?;
+    let Some(value) = fields.get(CRC_FIELD) else {
+        return Ok(());
+    };
+    let recorded = value
+        .as_u64()
+        .and_then(|v| u32::try_from(v).ok())
+        .ok_or_else(|| CheckpointError::BadMetadata(format!("{CRC_FIELD} is {value}")))?;
+    let found = tensors_crc(
+        st.tensors()
+            .iter()
+            .map(|(n, t)| (n.as_str(), t.data()))
+            .collect(),
+    );
+    if found == recorded {
+        Ok(())
+    } else {
+        Err(CheckpointError::Checksum { found, recorded })
     }
 }
 

@@ -80,6 +80,14 @@ fn checkpoint_round_trip_gives_identical_actions() {
         assert_eq!(a, b);
     }
     assert_eq!(p.meta, q.meta);
+    // A finite float flipped in the weights is caught by the recorded CRC-32.
+    let mut bytes = std::fs::read(&path).unwrap();
+    let n = bytes.len();
+    bytes[n - 6] ^= 0x01;
+    std::fs::write(&path, &bytes).unwrap();
+    let err = Policy::load(&path, Some("reacher")).unwrap_err();
+    assert!(matches!(err, CheckpointError::Checksum { .. }), "{err}");
+    assert!(err.to_string().contains("CRC-32"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
 
