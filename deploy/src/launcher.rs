@@ -104,7 +104,7 @@ pub enum Mode {
 pub fn run(args: &RunArgs, mode: Mode) -> anyhow::Result<ExitCode> {
     let run = prepare(args)?;
     let config_path = &args.config;
-    println!(
+    say!(
         "run {} -> {} (namespace {}, {} actor(s){})",
         config_path.display(),
         run.path.display(),
@@ -144,7 +144,7 @@ pub fn resume(dir: &Path, actors: Option<usize>, mode: Mode) -> anyhow::Result<E
     }
     run.namespace.remove_residue();
     run.renew_namespace()?;
-    println!(
+    say!(
         "resume {} (namespace {}, {} actor(s))",
         run.path.display(),
         run.namespace.id(),
@@ -180,7 +180,7 @@ fn launch(
     }
     if removed > 1 {
         // More than iceoryx2's one management segment: some process did not exit cleanly.
-        println!("cleaned {removed} shared-memory files left by stopped processes");
+        say!("cleaned {removed} shared-memory files left by stopped processes");
     }
     outcome
 }
@@ -251,8 +251,36 @@ fn spawn_role(
         })
         .stderr(stderr)
         .kill_on_drop(true);
+    exit_with_parent(&mut cmd);
     cmd.spawn()
         .with_context(|| format!("cannot start the {name} process ({})", exe.display()))
+}
+
+/// The role gets SIGTERM when this launcher dies, however it dies (`kill -9` included), and
+/// stops cleanly as on Ctrl-C instead of running on alone. Linux's parent-death signal
+/// follows the thread that spawned the child: the launcher spawns every role from its
+/// one runtime thread, the main thread, which lives until the run is over.
+fn exit_with_parent(cmd: &mut Command) {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: getpid(2) here; prctl(2), getppid(2) and raise(3) between fork and exec
+        // are async-signal-safe and touch no memory of the parent.
+        let parent = unsafe { libc::getpid() };
+        unsafe {
+            cmd.pre_exec(move || {
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                // The launcher died before prctl: the signal would never come.
+                if libc::getppid() != parent {
+                    libc::raise(libc::SIGTERM);
+                }
+                Ok(())
+            });
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = cmd;
 }
 
 fn signal_child(pid: Option<u32>, sig: libc::c_int) {

@@ -6,6 +6,18 @@
 //! one process instead. The binary only wires and supervises: the loops live in the
 //! `actor`, `expert` and `learner` crates, the benchmarks in `bench`.
 
+/// `println!` for what a user reads: a closed stdout (`imitate run ... | head -3`) must
+/// not stop or crash a run, so a failed write is dropped (log.csv and `logs/` keep it all).
+macro_rules! say {
+    () => {
+        say!("")
+    };
+    ($($t:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stdout(), $($t)*);
+    }};
+}
+
 mod in_process;
 mod launcher;
 mod roles;
@@ -259,7 +271,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Run { args, mode } => launcher::run(&args, mode.mode()),
         Command::Prepare(args) => launcher::prepare(&args).map(|run| {
-            println!("{}", run.path.display());
+            say!("{}", run.path.display());
             ExitCode::SUCCESS
         }),
         Command::Clean { run } => roles::clean(&run),

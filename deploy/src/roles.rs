@@ -46,12 +46,12 @@ fn connect(run: &RunDir, role: Role) -> anyhow::Result<Wire<ipc::Service>> {
 /// Prints the learner's progress: status lines as they are, one line per round.
 pub fn print_progress(spec: &EnvSpec) -> impl FnMut(Progress) + Send + '_ {
     move |p| match p {
-        Progress::Status(s) => println!("{s}"),
+        Progress::Status(s) => say!("{s}"),
         // A PPO update, or PPO's round 0 (the initial policy evaluated, nothing trained).
         Progress::Round(r)
             if r.ppo.value_loss.is_finite() || (r.samples == 0 && r.train_loss.is_nan()) =>
         {
-            println!(
+            say!(
                 "round {:>2}  steps {:>8}  return {:>7.2} ± {:.2} (rollout {:.2})  {}  kl {:.4}  clip {:.2}  ev {:.2}  [{:.1} s: rollout {:.3}, update {:.3}, eval {:.3}]",
                 r.round,
                 r.env_steps,
@@ -68,7 +68,7 @@ pub fn print_progress(spec: &EnvSpec) -> impl FnMut(Progress) + Send + '_ {
                 r.eval_seconds
             )
         }
-        Progress::Round(r) => println!(
+        Progress::Round(r) => say!(
             "round {:>2}  beta {:.2}  samples {:>6}  loss {:>8.4}  {}  return {:>7.2} ± {:.2}  [{:.1} s: collect {:.2}, train {:.2}, eval {:.2}]",
             r.round,
             r.beta,
@@ -123,14 +123,14 @@ pub fn report_learner(
     };
     let e = &s.final_eval;
     let rows = &s.rows;
-    println!();
-    println!(
+    say!();
+    say!(
         "run finished in {:.1} s: {}",
         s.wall_seconds,
         run.path.display()
     );
     if spec.success.uses_distance() {
-        println!(
+        say!(
             "  evaluation ({} episodes): success {:.2} at {} m, {:.2} at {} m",
             e.episodes,
             e.success_rate,
@@ -138,7 +138,7 @@ pub fn report_learner(
             e.loose_success_rate,
             spec.loose_success_radius
         );
-        println!(
+        say!(
             "  return {:.2} ± {:.2} (successful episodes {:.2}), final distance {:.4} ± {:.4}",
             e.return_mean,
             e.return_std,
@@ -147,12 +147,15 @@ pub fn report_learner(
             e.final_distance_std
         );
     } else {
-        println!(
+        say!(
             "  evaluation ({} episodes): return {:.2} ± {:.2}, {:.2} ran to the step limit without falling",
-            e.episodes, e.return_mean, e.return_std, e.success_rate
+            e.episodes,
+            e.return_mean,
+            e.return_std,
+            e.success_rate
         );
     }
-    println!(
+    say!(
         "  rows: produced {}, labelled {}, stored {}, dropped {} (expert {}, stale {})",
         rows.produced,
         rows.labelled,
@@ -162,9 +165,9 @@ pub fn report_learner(
         rows.dropped_stale
     );
     if rows.loaded > 0 {
-        println!("  rows loaded from the dataset: {}", rows.loaded);
+        say!("  rows loaded from the dataset: {}", rows.loaded);
     }
-    println!(
+    say!(
         "  files: config.toml, log.csv, curve.svg, policy.safetensors, checkpoints/, dataset/, logs/"
     );
     info!(?rows, wall = s.wall_seconds, "learner finished");
@@ -301,52 +304,58 @@ pub fn eval(
         }
     };
     let (spec, s) = (&report.spec, &report.summary);
-    println!("{what}");
+    say!("{what}");
     if let Some(p) = &policy {
-        println!(
+        say!(
             "  weights version {}, trained after round {}",
-            p.meta.weights_version, p.meta.round
+            p.meta.weights_version,
+            p.meta.round
         );
     }
-    println!("  episodes               {}", s.episodes);
-    println!(
+    say!("  episodes               {}", s.episodes);
+    say!(
         "  success rate           {:.2}  ({})",
         s.success_rate,
         spec.success.describe(spec.success_radius)
     );
     if spec.success.uses_distance() {
-        println!(
+        say!(
             "  success rate (loose)   {:.2}  (final distance <= {})",
-            s.loose_success_rate, spec.loose_success_radius
+            s.loose_success_rate,
+            spec.loose_success_radius
         );
     }
-    println!(
+    say!(
         "  return, all episodes   {:.3} ± {:.3}",
-        s.return_mean, s.return_std
+        s.return_mean,
+        s.return_std
     );
-    println!("  return, successful     {:.3}", s.success_return_mean);
+    say!("  return, successful     {:.3}", s.success_return_mean);
     if spec.success.uses_distance() {
-        println!(
+        say!(
             "  final distance to goal {:.4} ± {:.4}",
-            s.final_distance_mean, s.final_distance_std
+            s.final_distance_mean,
+            s.final_distance_std
         );
     }
     let blocked = &spec.blocked;
     if blocked.always || s.blocked_rate > 0.0 {
-        println!(
+        say!(
             "  {:<23}{:.2}  ({})",
-            blocked.label, s.blocked_rate, blocked.meaning
+            blocked.label,
+            s.blocked_rate,
+            blocked.meaning
         );
     }
     if s.failed > 0 {
-        println!(
+        say!(
             "  failed episodes        {} (non-finite action or state)",
             s.failed
         );
     }
-    println!("  ({:.2} s)", report.seconds);
+    say!("  ({:.2} s)", report.seconds);
     if let Some(path) = options.trace {
-        println!("  every step written to {}", path.display());
+        say!("  every step written to {}", path.display());
     }
     Ok(())
 }
@@ -361,35 +370,39 @@ pub fn clean(dir: &Path) -> anyhow::Result<ExitCode> {
         run.namespace.id()
     );
     let removed = run.namespace.remove_residue();
-    println!("removed {removed} file(s) of run {}", run.namespace.id());
+    say!("removed {removed} file(s) of run {}", run.namespace.id());
     Ok(ExitCode::SUCCESS)
 }
 
 pub fn list_envs() {
     for entry in imitate_envs::REGISTRY {
         let s = (entry.spec)();
-        println!("{}", s.id);
-        println!("  observation  {} : {}", s.obs_dim, s.observation);
-        println!(
+        say!("{}", s.id);
+        say!("  observation  {} : {}", s.obs_dim, s.observation);
+        say!(
             "  action       {} in [{:?}, {:?}] (clipped, counted)",
-            s.act_dim, s.action_low, s.action_high
+            s.act_dim,
+            s.action_low,
+            s.action_high
         );
-        println!(
+        say!(
             "  time         {} s per step ({} physics steps), {} steps per episode",
-            s.step_dt, s.frame_skip, s.max_episode_steps
+            s.step_dt,
+            s.frame_skip,
+            s.max_episode_steps
         );
-        println!("  reward       {}", s.reward);
+        say!("  reward       {}", s.reward);
         if s.success.uses_distance() {
-            println!(
+            say!(
                 "  success      {} (also reported: final distance <= {})",
                 s.success.describe(s.success_radius),
                 s.loose_success_radius
             );
         } else {
-            println!("  success      {}", s.success.describe(s.success_radius));
+            say!("  success      {}", s.success.describe(s.success_radius));
         }
-        println!("  modelled on  {}", s.reference);
-        println!("  blocked      {}: {}", s.blocked.label, s.blocked.meaning);
+        say!("  modelled on  {}", s.reference);
+        say!("  blocked      {}: {}", s.blocked.label, s.blocked.meaning);
     }
 }
 
@@ -447,7 +460,7 @@ pub fn compare(args: &CompareArgs) -> anyhow::Result<ExitCode> {
     let svg = imitate_learner::curve::compare(args.title, args.metric, &x_label, &series, &levels);
     std::fs::write(args.out, svg.as_bytes())
         .with_context(|| format!("cannot write {}", args.out.display()))?;
-    println!("wrote {} ({} lines)", args.out.display(), series.len());
+    say!("wrote {} ({} lines)", args.out.display(), series.len());
     Ok(ExitCode::SUCCESS)
 }
 

@@ -325,6 +325,66 @@ fn a_killed_actor_stops_the_run_and_is_named() {
     let _ = std::fs::remove_dir_all(&out);
 }
 
+/// A closed stdout (`imitate run ... | head -1`) does not stop the run: it finishes,
+/// writes its files and leaves no shared memory behind.
+#[test]
+fn a_closed_stdout_does_not_stop_the_run() {
+    let out = scratch("closed-stdout");
+    let mut child = run("tests/configs/e2e-bc.toml", &out, &["--name", "closed"]);
+    {
+        let mut first = String::new();
+        BufReader::new(child.stdout.take().unwrap())
+            .read_line(&mut first)
+            .unwrap();
+        assert!(!first.is_empty());
+    } // The reader goes: every later write to the launcher's stdout fails.
+    let status = wait_with_deadline(&mut child, Duration::from_secs(120));
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    assert!(status.success(), "{status}: {stderr}");
+    let dir = out.join("closed");
+    let row = last_round(&dir);
+    assert_eq!(row.rows.produced, row.rows.stored, "{row:?}");
+    assert!(dir.join("policy.safetensors").exists());
+    assert_eq!(residue(&dir), Vec::<PathBuf>::new());
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// A launcher killed with SIGKILL takes its roles with it: each gets SIGTERM (the parent-
+/// death signal) and stops cleanly instead of running on alone; `imitate clean` then
+/// sweeps what the dead launcher would have.
+#[test]
+fn roles_stop_when_their_launcher_is_killed() {
+    let out = scratch("orphans");
+    let config = long_config(&out);
+    let mut child = run(&config, &out, &["--name", "orphans"]);
+    let rx = lines(&mut child);
+    wait_for_line(&rx, "round  0", Duration::from_secs(60));
+    let dir = out.join("orphans");
+    assert!(pids_with(&["learner --run", dir.to_str().unwrap()]).len() == 1);
+    kill(child.id() as i32, "-KILL");
+    let _ = child.wait();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while !pids_with(&[dir.to_str().unwrap()]).is_empty() {
+        assert!(
+            Instant::now() < deadline,
+            "roles outlived their launcher by 30 s"
+        );
+        // /proc has no event to wait on; poll briefly.
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let learner = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
+    assert!(learner.contains("learner stopped by signal"), "{learner}");
+    let o = imitate()
+        .args(["clean", "--run"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(residue(&dir), Vec::<PathBuf>::new());
+    let _ = std::fs::remove_dir_all(&out);
+}
+
 /// Ctrl-C (SIGINT to the whole process group, as a terminal sends it) stops every role
 /// cleanly and leaves no shared memory.
 #[test]
