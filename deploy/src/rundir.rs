@@ -1,4 +1,5 @@
-//! The run directory: `config.toml` (resolved), `namespace`, `lock`, `logs/`,
+//! The run directory: `config.toml` (resolved), `namespace`, `config/iceoryx2.toml` (the
+//! namespace as iceoryx2's tools read it), `lock`, `logs/`,
 //! `init.safetensors` (a copy of `--init-from`), and what the learner writes (`log.csv`,
 //! `curve.svg`, `policy.safetensors`, `checkpoints/`, `dataset/`).
 
@@ -36,11 +37,26 @@ impl RunDir {
         std::fs::write(path.join("config.toml"), config.to_toml())
             .with_context(|| format!("cannot write {}/config.toml", path.display()))?;
         std::fs::write(path.join("namespace"), format!("{}\n", namespace.id()))?;
-        Ok(Self {
+        let run = Self {
             path,
             config,
             namespace,
-        })
+        };
+        run.write_iceoryx2_config()?;
+        Ok(run)
+    }
+
+    /// Writes `config/iceoryx2.toml`: iceoryx2's config with this run's prefix, so
+    /// iceoryx2's tools started in the run directory (`iox2 service list`, `iox2 node
+    /// list`) see its services and nodes.
+    pub fn write_iceoryx2_config(&self) -> anyhow::Result<()> {
+        let dir = self.path.join("config");
+        std::fs::create_dir_all(&dir)
+            .with_context(|| format!("cannot create {}", dir.display()))?;
+        let text = self.namespace.config_file().map_err(anyhow::Error::msg)?;
+        let path = dir.join("iceoryx2.toml");
+        imitate_durable::write_atomically(&path, text.as_bytes())
+            .with_context(|| format!("cannot write {}", path.display()))
     }
 
     /// Opens a run directory prepared by `create`.
@@ -102,7 +118,7 @@ impl RunDir {
         imitate_durable::write_atomically(&path, format!("{}\n", namespace.id()).as_bytes())
             .with_context(|| format!("cannot write {}", path.display()))?;
         self.namespace = namespace;
-        Ok(())
+        self.write_iceoryx2_config()
     }
 
     pub fn log_path(&self, role: &str) -> PathBuf {

@@ -76,6 +76,14 @@ impl Namespace {
         Ok(cfg)
     }
 
+    /// This namespace's iceoryx2 config as iceoryx2's own TOML file format: written to a
+    /// run directory's `config/iceoryx2.toml`, it lets iceoryx2's tools (`iox2 service
+    /// list`, `iox2 node list`, run from that directory) see the run's services and nodes.
+    pub fn config_file(&self) -> Result<String, String> {
+        let cfg = self.config()?;
+        toml::to_string(&cfg).map_err(|e| format!("cannot write the iceoryx2 config: {e}"))
+    }
+
     /// Paths of every file of this namespace that exists now.
     pub fn residue(&self) -> Vec<PathBuf> {
         let mut found = Vec::new();
@@ -157,6 +165,21 @@ fn collect_prefixed(dir: &Path, prefix: &str, recurse: bool, out: &mut Vec<PathB
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// iceoryx2's own config loader reads the written file back as this namespace's
+    /// config: its tools run from a run directory see the run's prefix.
+    #[test]
+    fn the_config_file_is_iceoryx2s_config_of_the_run() {
+        let ns = Namespace::fresh();
+        let dir = std::env::temp_dir().join(format!("imitate-iox2cfg-{}", ns.id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("iceoryx2.toml");
+        std::fs::write(&path, ns.config_file().unwrap()).unwrap();
+        let file = iceoryx2::prelude::FilePath::new(path.to_str().unwrap().as_bytes()).unwrap();
+        let back = Config::from_file(&file).unwrap();
+        assert_eq!(back, ns.config().unwrap());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn ids_round_trip_and_differ() {

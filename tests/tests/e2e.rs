@@ -143,9 +143,17 @@ fn dagger_beats_bc_and_concurrent_runs_stay_apart() {
             "policy.safetensors",
             "logs/learner.log",
             "logs/actor-1.log",
+            "config/iceoryx2.toml",
         ] {
             assert!(dir.join(f).exists(), "{name}/{f} missing");
         }
+        // iceoryx2's tools started in the run directory read the run's prefix there.
+        let id = std::fs::read_to_string(dir.join("namespace")).unwrap();
+        let iox2 = std::fs::read_to_string(dir.join("config/iceoryx2.toml")).unwrap();
+        assert!(
+            iox2.contains(&format!("prefix = \"imx_{}_\"", id.trim())),
+            "{iox2}"
+        );
         // The learning curve has one dot per round of log.csv in its success panel.
         let rounds = std::fs::read_to_string(dir.join("log.csv"))
             .unwrap()
