@@ -19,7 +19,7 @@ use tokio::signal::unix::{SignalKind, signal};
 use tokio::sync::mpsc;
 use tokio::time::{Instant, sleep_until};
 
-use imitate_protocol::Shutdown;
+use imitate_protocol::{Namespace, Shutdown};
 
 use crate::RunArgs;
 use crate::roles::EXIT_SIGNALLED;
@@ -102,6 +102,7 @@ pub enum Mode {
 }
 
 pub fn run(args: &RunArgs, mode: Mode) -> anyhow::Result<ExitCode> {
+    sweep_abandoned();
     let run = prepare(args)?;
     let config_path = &args.config;
     say!(
@@ -123,6 +124,7 @@ pub fn run(args: &RunArgs, mode: Mode) -> anyhow::Result<ExitCode> {
 /// `imitate resume DIR`: starts every role again on an interrupted run directory, under a
 /// fresh namespace; the learner goes on after the last round in log.csv.
 pub fn resume(dir: &Path, actors: Option<usize>, mode: Mode) -> anyhow::Result<ExitCode> {
+    sweep_abandoned();
     let mut run = RunDir::open(dir)?;
     // Taken before the liveness check, so a second `resume` of the same run waits for
     // nothing and is refused at once.
@@ -254,6 +256,28 @@ fn spawn_role(
     exit_with_parent(&mut cmd);
     cmd.spawn()
         .with_context(|| format!("cannot start the {name} process ({})", exe.display()))
+}
+
+/// How long a dead run's files must have been left alone before a sweep removes them: a
+/// run that is just starting has files before its first node is listed alive.
+const ABANDONED_AFTER: Duration = Duration::from_secs(60);
+
+/// Removes the shared-memory files of every run whose processes are all gone (killed,
+/// crashed, or outlived by their files), wherever its run directory is; `run`, `resume`
+/// and `clean` call it first.
+pub fn sweep_abandoned() {
+    for ns in Namespace::abandoned(ABANDONED_AFTER) {
+        // iceoryx2 releases a dead node's resources itself first; count them all.
+        let before = ns.residue().len();
+        ns.remove_residue();
+        let removed = before.saturating_sub(ns.residue().len());
+        if removed > 0 {
+            say!(
+                "swept {removed} shared-memory file(s) of dead run {} (its processes are gone)",
+                ns.id()
+            );
+        }
+    }
 }
 
 /// The role gets SIGTERM when this launcher dies, however it dies (`kill -9` included), and

@@ -126,6 +126,53 @@ impl Namespace {
     }
 }
 
+impl Namespace {
+    /// Whether no process of this namespace lives or is starting: every node it lists is
+    /// dead (none alive, none half-made or unreadable).
+    fn every_node_dead(&self) -> bool {
+        let Ok(cfg) = self.config() else {
+            return false;
+        };
+        let mut dead = true;
+        let listed = Node::<ipc::Service>::list(&cfg, |state| {
+            if !matches!(state, NodeState::Dead(_)) {
+                dead = false;
+            }
+            CallbackProgression::Continue
+        });
+        listed.is_ok() && dead
+    }
+
+    /// The namespaces of runs that are gone but left files: every node dead and no file
+    /// touched for `quiet` (a run that is just starting has fresh files before its first
+    /// node is listed alive, so young residue is left for a later sweep).
+    pub fn abandoned(quiet: std::time::Duration) -> Vec<Namespace> {
+        let mut files = Vec::new();
+        collect_prefixed(Path::new(SHM_DIR), "imx_", false, &mut files);
+        collect_prefixed(Path::new(IOX2_ROOT), "imx_", true, &mut files);
+        let mut by_id: std::collections::BTreeMap<String, bool> = Default::default();
+        for f in &files {
+            let name = f.file_name().map(|n| n.to_string_lossy().into_owned());
+            let Some(id) = name
+                .as_deref()
+                .and_then(|n| n.strip_prefix("imx_")?.split('_').next())
+            else {
+                continue;
+            };
+            let young = std::fs::metadata(f)
+                .and_then(|m| m.modified())
+                .map_or(true, |t| t.elapsed().map_or(true, |age| age < quiet));
+            *by_id.entry(id.to_owned()).or_default() |= young;
+        }
+        by_id
+            .into_iter()
+            .filter(|(_, young)| !young)
+            .filter_map(|(id, _)| Namespace::parse(&id))
+            .filter(|ns| ns.every_node_dead())
+            .collect()
+    }
+}
+
 /// A [`Namespace`] whose files are removed when it goes out of scope ([`Namespace::scratch`]).
 /// Drop every port and node of it first (declare them after the guard).
 #[derive(Debug)]
@@ -179,6 +226,30 @@ mod tests {
         let back = Config::from_file(&file).unwrap();
         assert_eq!(back, ns.config().unwrap());
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// Files of a namespace with no node, untouched for longer than the quiet time, are
+    /// abandoned; fresh ones (a run starting) are not.
+    #[test]
+    fn only_quiet_residue_without_live_nodes_is_abandoned() {
+        let old = Namespace::fresh();
+        let young = Namespace::fresh();
+        let path = |ns: &Namespace| Path::new(SHM_DIR).join(format!("{}test_residue", ns.prefix()));
+        for ns in [&old, &young] {
+            std::fs::write(path(ns), b"x").unwrap();
+        }
+        let long_ago = std::time::SystemTime::now() - std::time::Duration::from_secs(3600);
+        std::fs::File::options()
+            .write(true)
+            .open(path(&old))
+            .unwrap()
+            .set_modified(long_ago)
+            .unwrap();
+        let found = Namespace::abandoned(std::time::Duration::from_secs(60));
+        assert!(found.contains(&old), "{found:?}");
+        assert!(!found.contains(&young), "{found:?}");
+        assert_eq!(old.remove_residue(), 1);
+        assert_eq!(young.remove_residue(), 1);
     }
 
     #[test]

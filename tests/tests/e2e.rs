@@ -264,9 +264,9 @@ fn long_config(dir: &Path) -> String {
     path.to_str().unwrap().to_owned()
 }
 
-/// Runs `config` as run `name` in its own process group, sends the group SIGINT (as a
-/// terminal's Ctrl-C) once a line containing `after` is printed, and checks the exit code.
-fn interrupt_run(config: &str, name: &str, out: &Path, after: &str) {
+/// Runs `config` as run `name` in its own process group and sends the whole group `sig`
+/// (e.g. `-INT`, as a terminal's Ctrl-C) once a line containing `after` is printed.
+fn signal_run_group(config: &str, name: &str, out: &Path, after: &str, sig: &str) -> Child {
     use std::os::unix::process::CommandExt;
     let mut child = imitate()
         .args(["run", config, "--name", name, "--out"])
@@ -278,7 +278,13 @@ fn interrupt_run(config: &str, name: &str, out: &Path, after: &str) {
         .unwrap();
     let rx = lines(&mut child);
     wait_for_line(&rx, after, Duration::from_secs(120));
-    kill(-(child.id() as i32), "-INT");
+    kill(-(child.id() as i32), sig);
+    child
+}
+
+/// Ctrl-C of run `name` once `after` is printed: it exits with 130.
+fn interrupt_run(config: &str, name: &str, out: &Path, after: &str) {
+    let mut child = signal_run_group(config, name, out, after, "-INT");
     let status = wait_with_deadline(&mut child, Duration::from_secs(30));
     assert_eq!(status.code(), Some(130), "{status}");
 }
@@ -389,6 +395,41 @@ fn roles_stop_when_their_launcher_is_killed() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(residue(&dir), Vec::<PathBuf>::new());
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// A run killed outright (SIGKILL to the launcher and every role at once) leaves its
+/// shared memory behind; the next `imitate run`, anywhere, sweeps it once it has been left
+/// alone for a minute (here its files are aged instead of waited for), and never touches a
+/// live run's.
+#[test]
+fn the_next_run_sweeps_a_dead_runs_shared_memory() {
+    let out = scratch("dead-run");
+    let config = long_config(&out);
+    let mut child = signal_run_group(&config, "dead", &out, "round  0", "-KILL");
+    let _ = child.wait();
+    let dir = out.join("dead");
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !pids_with(&[dir.to_str().unwrap()]).is_empty() {
+        assert!(Instant::now() < deadline, "killed roles still listed");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let left = residue(&dir);
+    assert!(!left.is_empty(), "SIGKILL left nothing to sweep");
+    // touch(1) sets the time by path: event services are sockets, which open(2) refuses.
+    let aged = Command::new("touch")
+        .args(["-d", "2 hours ago"])
+        .args(&left)
+        .status()
+        .unwrap();
+    assert!(aged.success());
+    let o = run_ok("tests/configs/e2e-bc.toml", &out, &["--name", "next"]);
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("of dead run"),
+        "{}",
+        text(&o)
+    );
     assert_eq!(residue(&dir), Vec::<PathBuf>::new());
     let _ = std::fs::remove_dir_all(&out);
 }
