@@ -71,11 +71,7 @@ fn variant(
 /// steps per env step, substeps, contact prediction distance).
 fn main() {
     let only = std::env::args().nth(1);
-    for (task, dt) in [
-        (&hopper::TASK, 0.008f32),
-        (&walker::TASK, 0.008),
-        (&cheetah::TASK, 0.05),
-    ] {
+    for task in [&hopper::TASK, &walker::TASK, &cheetah::TASK] {
         if only.as_deref().is_some_and(|id| id != task.id) {
             continue;
         }
@@ -99,6 +95,5 @@ fn main() {
                 m,
             );
         }
-        let _ = dt;
     }
 }

@@ -184,6 +184,9 @@ fn rotate(angle: f32, r: Vector) -> Vector {
     Vector::new(c * r.x - s * r.y, s * r.x + c * r.y)
 }
 
+/// Bodies a model may have, torso included (the torques of one step live on the stack).
+pub const MAX_BODIES: usize = 8;
+
 /// Half the ground's length: the cheetah covers a few hundred metres an episode.
 pub const GROUND_HALF_LENGTH: f32 = 5_000.0;
 
@@ -206,6 +209,11 @@ impl Robot {
     pub fn new(model: &'static Model, qpos: &[f32], qvel: &[f32]) -> Self {
         assert_eq!(qpos.len(), model.nq(), "qpos length");
         assert_eq!(qvel.len(), model.nq(), "qvel length");
+        assert!(
+            model.links.len() < MAX_BODIES,
+            "a model has at most {} links below its torso",
+            MAX_BODIES - 1
+        );
         let mut world = PhysicsWorld::new();
         let p = &mut world.integration_parameters;
         p.dt = model.physics_dt;
@@ -388,7 +396,7 @@ impl Robot {
     /// action already clipped to [-1, 1]).
     pub fn step(&mut self, action: &[f32]) {
         let model = self.model;
-        let mut torque = [0.0f32; 8];
+        let mut torque = [0.0f32; MAX_BODIES];
         let torque = &mut torque[..=model.links.len()];
         for (i, l) in model.links.iter().enumerate() {
             let tau = l.drive.sign * l.drive.gear * action[i];

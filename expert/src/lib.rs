@@ -47,7 +47,7 @@ pub trait Oracle: Send {
 #[derive(Debug, thiserror::Error)]
 pub enum ExpertError {
     #[error(
-        "env `{0}` has no oracle expert: label with a trained policy instead ([expert] kind = \"policy\", checkpoint = \"experts/{0}.safetensors\", or --expert CKPT)"
+        "env `{0}` has no oracle expert, only a trained one: label with it in a config ([expert] kind = \"policy\", checkpoint = \"experts/{0}.safetensors\", or `imitate run CONFIG --expert CKPT`), or evaluate it with `imitate eval experts/{0}.safetensors`"
     )]
     NoOracle(String),
     #[error("expert.checkpoint {path}: {source}")]

@@ -343,13 +343,7 @@ fn verify_crc(bytes: &[u8]) -> Result<(), CheckpointError> {
         SafeTensors::deserialize(bytes).map_err(|e| CheckpointError::Corrupt(e.to_string()))?;
     let (_, header) =
         SafeTensors::read_metadata(bytes).map_err(|e| CheckpointError::Corrupt(e.to_string()))?;
-    let json = header
-        .metadata()
-        .as_ref()
-        .and_then(|m| m.get(META_KEY))
-        .ok_or(CheckpointError::NoMetadata)?;
-    let fields: serde_json::Value =
-        serde_json::from_str(json).map_err(|e| CheckpointError::BadMetadata(e.to_string()))?;
+    let (_, fields) = meta_json(&header)?;
     let Some(value) = fields.get(CRC_FIELD) else {
         return Ok(());
     };
@@ -396,14 +390,22 @@ fn meta_of(header: &safetensors::tensor::Metadata) -> Result<PolicyMeta, Checkpo
     }
 }
 
-fn read_meta_of(header: &safetensors::tensor::Metadata) -> Result<PolicyMeta, CheckpointError> {
+/// The `imitate` metadata of a header: its text and its parsed JSON.
+fn meta_json(
+    header: &safetensors::tensor::Metadata,
+) -> Result<(&str, serde_json::Value), CheckpointError> {
     let json = header
         .metadata()
         .as_ref()
         .and_then(|m| m.get(META_KEY))
         .ok_or(CheckpointError::NoMetadata)?;
-    let version: serde_json::Value =
+    let value =
         serde_json::from_str(json).map_err(|e| CheckpointError::BadMetadata(e.to_string()))?;
+    Ok((json, value))
+}
+
+fn read_meta_of(header: &safetensors::tensor::Metadata) -> Result<PolicyMeta, CheckpointError> {
+    let (json, version) = meta_json(header)?;
     let found = version
         .get("format_version")
         .and_then(|v| v.as_u64())

@@ -296,6 +296,17 @@ fn run_ok(config: &str, out: &Path, extra: &[&str]) -> Output {
     o
 }
 
+/// `imitate clean --run DIR` succeeds and leaves none of the run's shared memory.
+fn clean_ok(dir: &Path) {
+    let o = imitate()
+        .args(["clean", "--run"])
+        .arg(dir)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(residue(dir), Vec::<PathBuf>::new());
+}
+
 /// `imitate ARGS` fails, and says `needle`.
 fn fails_with(args: &[&str], needle: &str) {
     let out = imitate().args(args).output().unwrap();
@@ -389,13 +400,7 @@ fn roles_stop_when_their_launcher_is_killed() {
     }
     let learner = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
     assert!(learner.contains("learner stopped by signal"), "{learner}");
-    let o = imitate()
-        .args(["clean", "--run"])
-        .arg(&dir)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", text(&o));
-    assert_eq!(residue(&dir), Vec::<PathBuf>::new());
+    clean_ok(&dir);
     let _ = std::fs::remove_dir_all(&out);
 }
 
@@ -514,13 +519,7 @@ fn a_peer_with_another_schema_is_refused() {
     kill(learner.id() as i32, "-TERM");
     let status = wait_with_deadline(&mut learner, Duration::from_secs(20));
     assert_eq!(status.code(), Some(130));
-    let cleaned = imitate()
-        .args(["clean", "--run"])
-        .arg(&dir)
-        .output()
-        .unwrap();
-    assert!(cleaned.status.success(), "{}", text(&cleaned));
-    assert_eq!(residue(&dir), Vec::<PathBuf>::new());
+    clean_ok(&dir);
     let _ = std::fs::remove_dir_all(&out);
 }
 
@@ -842,13 +841,7 @@ fn an_interrupted_run_resumes_where_it_stopped() {
         &["learner", "--run", dir.to_str().unwrap()],
         "imitate resume",
     );
-    let cleaned = imitate()
-        .args(["clean", "--run"])
-        .arg(&dir)
-        .output()
-        .unwrap();
-    assert!(cleaned.status.success(), "{}", text(&cleaned));
-    assert_eq!(residue(&dir), Vec::<PathBuf>::new());
+    clean_ok(&dir);
     let _ = std::fs::remove_dir_all(&out);
 }
 
