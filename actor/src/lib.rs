@@ -16,5 +16,5 @@ pub mod weights;
 
 pub use eval::{EvalError, EvalOptions, EvalReport, Subject, Trace, evaluate};
 pub use role::{ActorError, ActorSummary};
-pub use rollout::{EpisodeRecord, Rollout, RolloutError, RolloutSettings};
+pub use rollout::{EpisodeRecord, Feed, Rollout, RolloutError, RolloutSettings};
 pub use weights::{HeldPolicy, WeightsError};

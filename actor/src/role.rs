@@ -1,7 +1,11 @@
 //! The `imitate actor` role: follow the learner's commands until `STOP`.
 //!
-//! Each command runs to completion before the next is read, and weights are swapped only
-//! between commands, so every row of a phase was produced by one known weights version.
+//! A command's episodes are claimed, not assigned: the actor asks the learner for blocks
+//! (`CLAIM` reports) as its env slots need them, runs the blocks it is granted, and ends
+//! each with an end-of-block marker and a `DONE` report. Which actor runs which block does
+//! not change the data: an episode's seed and RNG streams come from its index alone.
+//! Weights are swapped only between commands, so every row of a phase was produced by one
+//! known weights version.
 
 use std::time::Duration;
 
@@ -9,12 +13,13 @@ use imitate_config::{AlgorithmKind, Config, RolloutActions};
 use imitate_expert::Oracle;
 use imitate_policy::ActMode;
 use imitate_protocol::messages::{
-    ActorReport, BatchHeader, RoundCommand, WeightsHeader, batch_kind, phase, report_kind,
+    ActorReport, BatchHeader, Grant, RoundCommand, TransitionLayout, WeightsHeader, batch_kind,
+    phase, report_kind,
 };
 use imitate_protocol::{Receiver, Role, Sender, Service, StopCause, WaitOutcome, Wire, WireError};
 use tracing::{debug, info, warn};
 
-use crate::rollout::{EpisodeRecord, Rollout, RolloutError, RolloutSettings};
+use crate::rollout::{EpisodeRecord, Feed, Rollout, RolloutError, RolloutSettings};
 use crate::weights::{HeldPolicy, WeightsError};
 
 #[derive(Debug, thiserror::Error)]
@@ -62,10 +67,13 @@ struct Actor<'a, S: Service> {
     rollout: Rollout,
     held: HeldPolicy,
     control: Receiver<S, RoundCommand, ()>,
+    grants: Receiver<S, Grant, ()>,
     weights: Receiver<S, [u8], WeightsHeader>,
     transitions: Sender<S, [f32], BatchHeader>,
     reports: Sender<S, ActorReport, ()>,
     batch_rows: usize,
+    /// Env slots: episodes run at once.
+    slots: u32,
     rollout_actions: RolloutActions,
     summary: ActorSummary,
 }
@@ -87,6 +95,7 @@ pub fn run<S: Service>(
         expert,
         held: HeldPolicy::new(Some(&config.env.id)),
         control: wire.control_receiver()?,
+        grants: wire.grants_receiver()?,
         weights: wire.weights_receiver()?,
         transitions: if config.algorithm.kind == AlgorithmKind::Ppo {
             wire.on_policy_sender(config.actor.batch_rows * stride)?
@@ -95,6 +104,7 @@ pub fn run<S: Service>(
         },
         reports: wire.reports_sender()?,
         batch_rows: config.actor.batch_rows,
+        slots: config.actor.envs_per_actor as u32,
         rollout_actions: config.algorithm.rollout_actions,
         rollout,
         summary: ActorSummary::default(),
@@ -125,6 +135,7 @@ impl<S: Service> Actor<'_, S> {
     fn serve(&mut self) -> Result<(), ActorError> {
         let mut last_seq = 0u64;
         let mut pending: Option<RoundCommand> = None;
+        let mut work: Option<Work> = None;
         loop {
             // Newest weights first: a command may require them.
             if let Some(version) =
@@ -154,17 +165,25 @@ impl<S: Service> Actor<'_, S> {
                         // The learner is up: from now on its leaving stops this role too.
                         self.wire.watch(Role::Learner);
                         self.report(&cmd, report_kind::HELLO, 0)?;
-                        (last_seq, pending) = (cmd.seq, None);
+                        (last_seq, pending, work) = (cmd.seq, None, None);
                         continue;
                     }
                     _ if !needs_policy || self.held.version() >= cmd.weights_version => {
                         (last_seq, pending) = (cmd.seq, None);
                         self.summary.commands += 1;
-                        self.run_command(&cmd)?;
-                        continue;
+                        work = Some(Work::new(cmd));
                     }
-                    // Wait for the weights this command needs.
-                    _ => {}
+                    // Wait for the weights this command needs; the old one is over.
+                    _ => work = None,
+                }
+            }
+            if let Some(w) = &mut work {
+                let me = self.me();
+                take_grants(&self.grants, me, w)?;
+                top_up(&self.reports, me, self.slots, w)?;
+                if w.unstarted() > 0 {
+                    self.run_claims(w)?;
+                    continue;
                 }
             }
             if self.wire.wait(Duration::from_millis(200)) == WaitOutcome::Stop {
@@ -173,125 +192,363 @@ impl<S: Service> Actor<'_, S> {
         }
     }
 
-    fn report(&self, cmd: &RoundCommand, kind: u32, rows: u64) -> Result<(), WireError> {
-        self.reports.send(ActorReport {
-            seq: cmd.seq,
-            rows,
-            kind,
-            actor: self.index,
-            round: cmd.round,
-            phase: cmd.phase,
+    fn me(&self) -> Me {
+        Me {
+            index: self.index,
+            incarnation: self.wire.incarnation(),
             weights_us: self.held.broadcast_us(),
-            ..Default::default()
-        })?;
+        }
+    }
+
+    fn report(&self, cmd: &RoundCommand, kind: u32, rows: u64) -> Result<(), WireError> {
+        self.reports.send(self.me().report(cmd, kind, rows, 0))?;
         Ok(())
     }
 
-    /// Runs this actor's share of one COLLECT or EVALUATE command: episodes `j` with
-    /// `j % actors == index`, rows published in batches (collection), one report per
-    /// episode, then the end-of-round marker and `DONE`.
-    fn run_command(&mut self, cmd: &RoundCommand) -> Result<(), ActorError> {
+    /// Runs the claimed blocks of `work` (taking and asking for more as it goes) until
+    /// none is left to start: each block's rows in batches of their own, one report per
+    /// episode, then the block's end-of-block marker and its `DONE`.
+    fn run_claims(&mut self, work: &mut Work) -> Result<(), ActorError> {
         let index = self.index;
-        let collect = matches!(cmd.phase, phase::COLLECT | phase::ROLLOUT);
-        let actors = cmd.actors.max(1);
-        let mine: Vec<u32> = (0..cmd.episodes).filter(|j| j % actors == index).collect();
-        let settings = rollout_settings(cmd, self.rollout_actions);
-        let header = BatchHeader {
-            kind: batch_kind::ROWS,
-            actor: index,
-            round: cmd.round,
-            weights_version: if cmd.beta >= 1.0 {
-                0
-            } else {
-                self.held.version()
-            },
-            ..Default::default()
-        };
+        let cmd = work.cmd;
+        let settings = rollout_settings(&cmd, self.rollout_actions);
         let stride = self.rollout.layout().stride();
-        let mut batches = RowBatches {
+        let mut feed = ClaimFeed {
+            wire: self.wire,
             transitions: &self.transitions,
-            header,
+            reports: &self.reports,
+            grants: &self.grants,
+            me: self.me(),
+            header: BatchHeader {
+                kind: batch_kind::ROWS,
+                actor: index,
+                round: cmd.round,
+                incarnation: self.wire.incarnation(),
+                weights_version: if cmd.beta >= 1.0 {
+                    0
+                } else {
+                    self.held.version()
+                },
+                ..Default::default()
+            },
+            layout: self.rollout.layout(),
             stride,
             batch_floats: stride * self.batch_rows,
-            sent: 0,
+            slots: self.slots,
+            markers: matches!(cmd.phase, phase::COLLECT | phase::ROLLOUT),
+            work,
             error: None,
+            polls: 0,
+            stopping: false,
+            done: ActorSummary::default(),
         };
-        let mut report_error: Option<WireError> = None;
-        let (mut episodes, mut failed, mut steps) = (0u64, 0u64, 0u64);
-        let mut polls = 0u32;
-        let (wire, reports) = (self.wire, &self.reports);
         let finished = self
             .rollout
-            .run(
-                &mine,
-                settings,
-                self.held.policy_mut(),
-                self.expert,
-                |buf| {
-                    // The stop check may be a syscall: once per batch-sized stretch of steps.
-                    polls += 1;
-                    batches.flush(buf, false)
-                        && (!polls.is_multiple_of(32) || !wire.stop_requested())
-                },
-                |rec| {
-                    episodes += 1;
-                    steps += rec.end.length as u64;
-                    if let Some(kind) = rec.error {
-                        failed += 1;
-                        warn!(
-                            actor = index,
-                            episode = rec.episode,
-                            ?kind,
-                            "episode failed"
-                        );
-                    }
-                    // Quietly: the command's DONE, sent after it, wakes the learner.
-                    if let Err(e) = reports.send_quietly(episode_report(cmd, index, &rec)) {
-                        report_error.get_or_insert(e);
-                    }
-                },
-            )
+            .run_from(&mut feed, settings, self.held.policy_mut(), self.expert)
             .map_err(|source| ActorError::Rollout {
                 actor: index,
                 source,
             })?;
-        // Flush the tail in place: the buffer keeps its capacity for the next command.
-        let flushed = finished && batches.flush(&mut self.rollout.rows, true);
-        self.rollout.rows.clear();
-        let rows_sent = batches.sent;
-        if let Some(e) = batches.error.or(report_error) {
+        let (done, error, stopping) = (feed.done, feed.error, feed.stopping);
+        let s = &mut self.summary;
+        s.episodes += done.episodes;
+        s.failed_episodes += done.failed_episodes;
+        s.rows += done.rows;
+        s.env_steps += done.env_steps;
+        if let Some(e) = error {
             return Err(e.into());
         }
-        if !flushed {
+        if !finished || stopping {
             return Err(self.wire.stopped().into());
         }
-        let s = &mut self.summary;
-        s.episodes += episodes;
-        s.failed_episodes += failed;
-        s.rows += rows_sent;
-        s.env_steps += steps;
-        if collect {
-            self.transitions.send(
-                BatchHeader {
-                    kind: batch_kind::END_OF_ROUND,
-                    actor: index,
-                    round: cmd.round,
-                    total_rows: rows_sent,
-                    ..Default::default()
-                },
-                &[],
-            )?;
-        }
-        self.report(cmd, report_kind::DONE, rows_sent)?;
         debug!(
             actor = index,
             seq = cmd.seq,
             phase = phase::name(cmd.phase),
-            episodes,
-            rows_sent,
-            "command done"
+            episodes = done.episodes,
+            rows = done.rows,
+            "claims done"
         );
         Ok(())
+    }
+}
+
+/// Who is reporting: the actor's index and node, and its weights' broadcast latency.
+#[derive(Debug, Clone, Copy)]
+struct Me {
+    index: u32,
+    incarnation: u64,
+    weights_us: u32,
+}
+
+impl Me {
+    fn report(&self, cmd: &RoundCommand, kind: u32, rows: u64, claim: u32) -> ActorReport {
+        ActorReport {
+            seq: cmd.seq,
+            rows,
+            incarnation: self.incarnation,
+            kind,
+            actor: self.index,
+            round: cmd.round,
+            phase: cmd.phase,
+            weights_us: self.weights_us,
+            claim,
+            ..Default::default()
+        }
+    }
+}
+
+/// One granted block this actor runs.
+struct Claimed {
+    grant: Grant,
+    /// The next episode to start, and the end of the episodes still to start (moved to
+    /// `next` when the claim is cancelled).
+    next: u32,
+    last: u32,
+    ended: u32,
+    rows: Vec<f32>,
+    sent: u64,
+    cancelled: bool,
+}
+
+impl Claimed {
+    fn holds(&self, episode: u32) -> bool {
+        (self.grant.first_episode..self.grant.first_episode + self.grant.episodes)
+            .contains(&episode)
+    }
+
+    /// Every started episode ended and none is left to start.
+    fn finished(&self) -> bool {
+        self.next == self.last && self.ended == self.next - self.grant.first_episode
+    }
+}
+
+/// The command an actor serves, its claims, and how many claims it asked for that the
+/// learner has not answered yet.
+struct Work {
+    cmd: RoundCommand,
+    claims: Vec<Claimed>,
+    asked: u32,
+}
+
+impl Work {
+    fn new(cmd: RoundCommand) -> Self {
+        Self {
+            cmd,
+            claims: Vec::new(),
+            asked: 0,
+        }
+    }
+
+    fn unstarted(&self) -> u32 {
+        self.claims.iter().map(|c| c.last - c.next).sum()
+    }
+}
+
+/// Takes the grants addressed to this actor for `work`'s command (a grant of no
+/// episodes cancels a claim: another actor did that block).
+fn take_grants<S: Service>(
+    grants: &Receiver<S, Grant, ()>,
+    me: Me,
+    work: &mut Work,
+) -> Result<(), WireError> {
+    grants.drain(|g| {
+        if g.incarnation != me.incarnation || g.seq != work.cmd.seq {
+            return;
+        }
+        if g.episodes == 0 {
+            if let Some(c) = work.claims.iter_mut().find(|c| c.grant.claim == g.claim) {
+                debug!(actor = me.index, claim = g.claim, "claim cancelled");
+                c.cancelled = true;
+                c.last = c.next;
+                c.rows.clear();
+            }
+            return;
+        }
+        work.asked = work.asked.saturating_sub(1);
+        work.claims.push(Claimed {
+            grant: g,
+            next: g.first_episode,
+            last: g.first_episode + g.episodes,
+            ended: 0,
+            rows: Vec::new(),
+            sent: 0,
+            cancelled: false,
+        });
+    })?;
+    Ok(())
+}
+
+/// Asks for blocks until the episodes granted but not started, and those asked for, fill
+/// every slot once more: the next blocks are there before the slots free up.
+fn top_up<S: Service>(
+    reports: &Sender<S, ActorReport, ()>,
+    me: Me,
+    slots: u32,
+    work: &mut Work,
+) -> Result<(), WireError> {
+    let block = work.cmd.block.max(1);
+    while work.unstarted() + work.asked * block < slots && work.asked < MAX_ASKED {
+        reports.send(me.report(&work.cmd, report_kind::CLAIM, 0, 0))?;
+        work.asked += 1;
+    }
+    Ok(())
+}
+
+/// Most unanswered claims an actor holds (the learner answers when it has a block).
+const MAX_ASKED: u32 = 64;
+
+/// A rollout's episodes from an actor's claims: rows sorted into their claim's batches,
+/// reports and markers sent as blocks finish, grants taken as they come.
+struct ClaimFeed<'a, S: Service> {
+    wire: &'a Wire<S>,
+    transitions: &'a Sender<S, [f32], BatchHeader>,
+    reports: &'a Sender<S, ActorReport, ()>,
+    grants: &'a Receiver<S, Grant, ()>,
+    me: Me,
+    header: BatchHeader,
+    layout: TransitionLayout,
+    stride: usize,
+    batch_floats: usize,
+    slots: u32,
+    /// Whether blocks end with an end-of-block marker on `transitions` (collection).
+    markers: bool,
+    work: &'a mut Work,
+    error: Option<WireError>,
+    polls: u32,
+    stopping: bool,
+    done: ActorSummary,
+}
+
+impl<S: Service> ClaimFeed<'_, S> {
+    fn send(&mut self, header: BatchHeader, data: &[f32]) {
+        if self.error.is_none()
+            && let Err(e) = self.transitions.send(header, data)
+        {
+            self.error = Some(e);
+        }
+    }
+
+    /// Publishes claim `i`'s buffered rows (all of them with `force`, else whole batches).
+    fn flush(&mut self, i: usize, force: bool) {
+        let c = &self.work.claims[i];
+        if c.rows.is_empty() || (!force && c.rows.len() < self.batch_floats) {
+            return;
+        }
+        let mut rows = std::mem::take(&mut self.work.claims[i].rows);
+        let c = &self.work.claims[i];
+        let header = BatchHeader {
+            rows: (rows.len() / self.stride) as u32,
+            claim: c.grant.claim,
+            block: c.grant.block,
+            ..self.header
+        };
+        self.send(header, &rows);
+        self.work.claims[i].sent += header.rows as u64;
+        rows.clear();
+        self.work.claims[i].rows = rows;
+    }
+
+    /// Ends every finished claim: its last rows, its marker, its `DONE`.
+    fn finish_claims(&mut self) {
+        let mut i = 0;
+        while i < self.work.claims.len() {
+            if !self.work.claims[i].finished() {
+                i += 1;
+                continue;
+            }
+            if !self.work.claims[i].cancelled {
+                self.flush(i, true);
+                let c = &self.work.claims[i];
+                let (claim, block, sent) = (c.grant.claim, c.grant.block, c.sent);
+                if self.markers {
+                    let marker = BatchHeader {
+                        kind: batch_kind::END_OF_BLOCK,
+                        claim,
+                        block,
+                        total_rows: sent,
+                        ..self.header
+                    };
+                    self.send(marker, &[]);
+                }
+                let report = self
+                    .me
+                    .report(&self.work.cmd, report_kind::DONE, sent, claim);
+                if self.error.is_none()
+                    && let Err(e) = self.reports.send(report)
+                {
+                    self.error = Some(e);
+                }
+                self.done.rows += sent;
+            }
+            self.work.claims.remove(i);
+        }
+    }
+}
+
+impl<S: Service> Feed for ClaimFeed<'_, S> {
+    fn next_episode(&mut self) -> Option<u32> {
+        let c = self.work.claims.iter_mut().find(|c| c.next < c.last)?;
+        c.next += 1;
+        Some(c.next - 1)
+    }
+
+    fn ended(&mut self, rec: EpisodeRecord) {
+        let Some(c) = self.work.claims.iter_mut().find(|c| c.holds(rec.episode)) else {
+            return;
+        };
+        c.ended += 1;
+        if c.cancelled {
+            return;
+        }
+        let claim = c.grant.claim;
+        self.done.episodes += 1;
+        self.done.env_steps += rec.end.length as u64;
+        if let Some(kind) = rec.error {
+            self.done.failed_episodes += 1;
+            warn!(
+                actor = self.me.index,
+                episode = rec.episode,
+                ?kind,
+                "episode failed"
+            );
+        }
+        // Quietly: the block's DONE, sent after it, wakes the learner.
+        let report = episode_report(&self.work.cmd, self.me, claim, &rec);
+        if self.error.is_none()
+            && let Err(e) = self.reports.send_quietly(report)
+        {
+            self.error = Some(e);
+        }
+    }
+
+    fn step(&mut self, rows: &mut Vec<f32>) -> bool {
+        for row in rows.chunks_exact(self.stride) {
+            let j = self.layout.episode(row);
+            if let Some(c) = self.work.claims.iter_mut().find(|c| c.holds(j))
+                && !c.cancelled
+            {
+                c.rows.extend_from_slice(row);
+            }
+        }
+        rows.clear();
+        for i in 0..self.work.claims.len() {
+            self.flush(i, false);
+        }
+        self.finish_claims();
+        if self.error.is_none() {
+            let fed = take_grants(self.grants, self.me, self.work)
+                .and_then(|()| top_up(self.reports, self.me, self.slots, self.work));
+            if let Err(e) = fed {
+                self.error = Some(e);
+            }
+        }
+        // The stop check may be a syscall: once per 32 steps.
+        self.polls += 1;
+        if self.polls.is_multiple_of(32) && self.wire.stop_requested() {
+            self.stopping = true;
+        }
+        self.error.is_none() && !self.stopping
     }
 }
 
@@ -315,14 +572,10 @@ fn rollout_settings(cmd: &RoundCommand, actions: RolloutActions) -> RolloutSetti
     }
 }
 
-/// The report of one finished (or failed) episode of command `cmd`.
-fn episode_report(cmd: &RoundCommand, actor: u32, rec: &EpisodeRecord) -> ActorReport {
+/// The report of one finished (or failed) episode of claim `claim` of command `cmd`.
+fn episode_report(cmd: &RoundCommand, me: Me, claim: u32, rec: &EpisodeRecord) -> ActorReport {
     ActorReport {
-        seq: cmd.seq,
         kind: report_kind::EPISODE,
-        actor,
-        round: cmd.round,
-        phase: cmd.phase,
         episode: rec.episode,
         length: rec.end.length,
         success: rec.end.success as u32,
@@ -331,40 +584,6 @@ fn episode_report(cmd: &RoundCommand, actor: u32, rec: &EpisodeRecord) -> ActorR
         final_distance: rec.end.final_distance,
         error: rec.error.map_or(0, |k| k as u32),
         blocked: rec.end.blocked as u32,
-        ..Default::default()
-    }
-}
-
-/// Publishes a command's rows in batches of `batch_floats` floats, all with one header.
-struct RowBatches<'a, S: Service> {
-    transitions: &'a Sender<S, [f32], BatchHeader>,
-    header: BatchHeader,
-    stride: usize,
-    batch_floats: usize,
-    sent: u64,
-    error: Option<WireError>,
-}
-
-impl<S: Service> RowBatches<'_, S> {
-    /// Sends `buf` once it holds a whole batch (or, with `force`, any rows) and empties
-    /// it; false once a send failed (the error is kept).
-    fn flush(&mut self, buf: &mut Vec<f32>, force: bool) -> bool {
-        if self.error.is_some() {
-            return false;
-        }
-        if buf.len() >= self.batch_floats || (force && !buf.is_empty()) {
-            let n = buf.len() / self.stride;
-            let header = BatchHeader {
-                rows: n as u32,
-                ..self.header
-            };
-            if let Err(e) = self.transitions.send(header, buf) {
-                self.error = Some(e);
-                return false;
-            }
-            self.sent += n as u64;
-            buf.clear();
-        }
-        true
+        ..me.report(cmd, report_kind::EPISODE, 0, claim)
     }
 }

@@ -70,6 +70,38 @@ impl ErrorKind {
     }
 }
 
+/// Where a [`Rollout`] gets its episodes and sends what they produce.
+pub trait Feed {
+    /// The next episode to start, if one is available now.
+    fn next_episode(&mut self) -> Option<u32>;
+    /// After every env step, with the rows written since the last call (take them, or
+    /// leave them to accumulate); `false` aborts the rollout.
+    fn step(&mut self, rows: &mut Vec<f32>) -> bool;
+    /// An episode ended (or failed); its last rows are in the next [`Feed::step`]'s rows.
+    fn ended(&mut self, record: EpisodeRecord);
+}
+
+/// A fixed list of episodes, for [`Rollout::run`].
+struct List<'a, F, G> {
+    episodes: std::slice::Iter<'a, u32>,
+    on_step: F,
+    on_episode: G,
+}
+
+impl<F: FnMut(&mut Vec<f32>) -> bool, G: FnMut(EpisodeRecord)> Feed for List<'_, F, G> {
+    fn next_episode(&mut self) -> Option<u32> {
+        self.episodes.next().copied()
+    }
+
+    fn step(&mut self, rows: &mut Vec<f32>) -> bool {
+        (self.on_step)(rows)
+    }
+
+    fn ended(&mut self, record: EpisodeRecord) {
+        (self.on_episode)(record)
+    }
+}
+
 /// Reusable rollout state for one process: envs, buffers, per-slot RNGs.
 pub struct Rollout {
     envs: VecEnv,
@@ -215,10 +247,29 @@ impl Rollout {
         &mut self,
         episodes: &[u32],
         settings: RolloutSettings,
+        policy: Option<&mut Policy>,
+        expert: Option<&dyn Oracle>,
+        on_step: impl FnMut(&mut Vec<f32>) -> bool,
+        on_episode: impl FnMut(EpisodeRecord),
+    ) -> Result<bool, RolloutError> {
+        let mut list = List {
+            episodes: episodes.iter(),
+            on_step,
+            on_episode,
+        };
+        self.run_from(&mut list, settings, policy, expert)
+    }
+
+    /// Runs the episodes `feed` hands out, starting one in every free slot whenever the
+    /// feed has one (it may have more later: an actor's claimed blocks arrive while it
+    /// runs), until no slot is running and the feed has none. Returns `false` if the feed
+    /// aborted.
+    pub fn run_from(
+        &mut self,
+        feed: &mut dyn Feed,
+        settings: RolloutSettings,
         mut policy: Option<&mut Policy>,
         expert: Option<&dyn Oracle>,
-        mut on_step: impl FnMut(&mut Vec<f32>) -> bool,
-        mut on_episode: impl FnMut(EpisodeRecord),
     ) -> Result<bool, RolloutError> {
         self.check(&settings, policy.as_deref(), expert)?;
         let (od, ad, k) = (self.layout.obs_dim, self.layout.act_dim, self.envs.len());
@@ -231,9 +282,8 @@ impl Rollout {
             self.chunks.configure(d, k, od, ad);
         }
         let chunking = chunking.is_some();
-        let mut next = 0;
         for slot in 0..k {
-            self.start_next(slot, episodes, &mut next, &settings, chunking);
+            self.start_next(slot, feed, &settings, chunking);
         }
         while self.envs.any_running() {
             self.choose_actions(&settings, policy.as_deref_mut(), expert, chunking);
@@ -250,9 +300,9 @@ impl Rollout {
             if settings.record_rows {
                 self.write_rows(settings.on_policy);
             }
-            // Report every slot whose episode ended (or failed) this step and start its
-            // next episode. The VecEnv returns only the first error of a step; any other
-            // slot that stopped without an end is reported as an env error too.
+            // Report every slot whose episode ended (or failed) this step. The VecEnv
+            // returns only the first error of a step; any other slot that stopped without
+            // an end is reported as an env error too.
             for slot in 0..k {
                 let Some(j) = self.slot_episode[slot] else {
                     continue;
@@ -260,11 +310,18 @@ impl Rollout {
                 if self.envs.running(slot) {
                     continue;
                 }
-                on_episode(self.episode_record(slot, j, failed));
-                self.start_next(slot, episodes, &mut next, &settings, chunking);
+                feed.ended(self.episode_record(slot, j, failed));
+                self.slot_episode[slot] = None;
             }
-            if !on_step(&mut self.rows) {
+            if !feed.step(&mut self.rows) {
                 return Ok(false);
+            }
+            // Every free slot takes the feed's next episode (which may have arrived
+            // during the step).
+            for slot in 0..k {
+                if self.slot_episode[slot].is_none() {
+                    self.start_next(slot, feed, &settings, chunking);
+                }
             }
         }
         Ok(true)
@@ -305,20 +362,18 @@ impl Rollout {
         Ok(())
     }
 
-    /// Starts the next of `episodes` in `slot`, or leaves the slot idle when none is left.
+    /// Starts the feed's next episode in `slot`, or leaves the slot idle when it has none.
     fn start_next(
         &mut self,
         slot: usize,
-        episodes: &[u32],
-        next: &mut usize,
+        feed: &mut dyn Feed,
         settings: &RolloutSettings,
         chunking: bool,
     ) {
-        let Some(&j) = episodes.get(*next) else {
+        let Some(j) = feed.next_episode() else {
             self.slot_episode[slot] = None;
             return;
         };
-        *next += 1;
         let seed = episode_seed(settings.seed, j);
         self.envs.reset_slot(slot, seed);
         self.slot_episode[slot] = Some(j);

@@ -62,7 +62,7 @@ pub enum ExpertKind {
 }
 
 /// `[expert]`: the expert of BC and DAgger runs.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ExpertSection {
     /// `oracle` (default) or `policy`.
@@ -72,6 +72,20 @@ pub struct ExpertSection {
     /// stores it absolute. `imitate run --expert CKPT` sets both fields.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub checkpoint: Option<std::path::PathBuf>,
+    /// Labeller processes (1 to 8): labeller `m` labels the blocks `b` with
+    /// `b % processes == m`, so rows are labelled exactly as by one. More than one helps
+    /// when the expert is a network and labelling is the bottleneck.
+    pub processes: usize,
+}
+
+impl Default for ExpertSection {
+    fn default() -> Self {
+        Self {
+            kind: ExpertKind::Oracle,
+            checkpoint: None,
+            processes: 1,
+        }
+    }
 }
 
 /// `[run]`: naming, seeding and process counts.
@@ -83,8 +97,16 @@ pub struct RunSection {
     /// Master seed: episode seeds, beta mixing, weight init and minibatch order derive from it.
     /// With the same seed a run collects the same data whatever the number of actors.
     pub seed: u64,
-    /// Number of actor processes (`--actors` overrides it).
+    /// Number of actor processes (`--actors` overrides it; `imitate scale DIR --actors N`
+    /// changes it while the run goes on).
     pub actors: usize,
+    /// Restarts the launcher may make of each role when its process dies (actor `i`,
+    /// labeller `m` and the learner each have this budget), after a back-off of 0.5 s that
+    /// doubles with each restart of that role (at most 8 s). A dead actor or labeller is
+    /// replaced and the round goes on (its blocks are done again); a dead learner is
+    /// restarted by resuming the run. Once a role's budget is spent, its next death stops
+    /// the run. 0: any death stops the run.
+    pub restarts: u32,
 }
 
 impl Default for RunSection {
@@ -93,6 +115,7 @@ impl Default for RunSection {
             name: "run".into(),
             seed: 0,
             actors: 2,
+            restarts: 3,
         }
     }
 }
@@ -497,6 +520,11 @@ pub struct ActorSection {
     pub envs_per_actor: usize,
     /// Rows per published transition batch.
     pub batch_rows: usize,
+    /// Episodes per claimed block (0: automatic, a quarter of `envs_per_actor`, at least
+    /// 1). Actors claim blocks from the learner as their env slots free up, so a slow or
+    /// lost actor holds up at most the blocks it claimed; smaller blocks balance better,
+    /// larger ones cost fewer messages. The data do not depend on it.
+    pub block_episodes: usize,
 }
 
 impl Default for ActorSection {
@@ -504,6 +532,17 @@ impl Default for ActorSection {
         Self {
             envs_per_actor: 8,
             batch_rows: 256,
+            block_episodes: 0,
+        }
+    }
+}
+
+impl ActorSection {
+    /// Episodes per claimed block.
+    pub fn block(&self) -> u32 {
+        match self.block_episodes {
+            0 => (self.envs_per_actor / 4).max(1) as u32,
+            n => n as u32,
         }
     }
 }
@@ -709,6 +748,18 @@ impl Config {
         }
         if self.actor.batch_rows == 0 || self.actor.batch_rows > 65536 {
             return invalid("actor.batch_rows", "must be between 1 and 65536");
+        }
+        if self.actor.block_episodes > 65536 {
+            return invalid(
+                "actor.block_episodes",
+                "must be at most 65536 (0: automatic)",
+            );
+        }
+        if self.expert.processes == 0 || self.expert.processes > 8 {
+            return invalid("expert.processes", "must be between 1 and 8");
+        }
+        if self.run.restarts > 1000 {
+            return invalid("run.restarts", "must be at most 1000");
         }
         Ok(())
     }

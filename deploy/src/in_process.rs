@@ -45,6 +45,7 @@ impl Handles {
 #[derive(Debug)]
 pub struct Outcome {
     pub learner: Result<RunSummary, LearnerError>,
+    /// The labellers' summaries added up, or the first labeller's failure.
     pub expert: Result<LabellerSummary, RoleFailure>,
     pub actors: Vec<Result<ActorSummary, RoleFailure>>,
 }
@@ -111,24 +112,35 @@ pub fn run(
     };
     Ok(thread::scope(|scope| {
         let labels = config.algorithm.kind != imitate_config::AlgorithmKind::Ppo;
-        let expert = scope.spawn(move || {
-            stops_all_on_failure(handles, || {
-                // PPO's rows go to the learner: no expert runs.
-                if !labels {
-                    return Ok(LabellerSummary::default());
-                }
-                let oracle = oracle().map_err(LabellerError::from)?;
-                let wire = connect(Role::Labeller, &handles.expert)?;
-                let (od, ad, batch) = (spec.obs_dim, spec.act_dim, config.actor.batch_rows);
-                Ok::<_, RoleFailure>(imitate_expert::labeller::run(
-                    &wire,
-                    oracle.as_ref(),
-                    od,
-                    ad,
-                    batch,
-                )?)
+        // One thread per labeller (`expert.processes`), each labelling its partition.
+        let processes = config.expert.processes as u32;
+        let experts: Vec<_> = (0..processes)
+            .map(|m| {
+                scope.spawn(move || {
+                    stops_all_on_failure(handles, || {
+                        // PPO's rows go to the learner: no expert runs.
+                        if !labels {
+                            return Ok(LabellerSummary::default());
+                        }
+                        let oracle = oracle().map_err(LabellerError::from)?;
+                        let wire = connect(Role::Labeller(m), &handles.expert)?;
+                        let (od, ad, batch) = (spec.obs_dim, spec.act_dim, config.actor.batch_rows);
+                        let partition = imitate_expert::labeller::Partition {
+                            index: m,
+                            of: processes,
+                        };
+                        Ok::<_, RoleFailure>(imitate_expert::labeller::run(
+                            &wire,
+                            oracle.as_ref(),
+                            od,
+                            ad,
+                            batch,
+                            partition,
+                        )?)
+                    })
+                })
             })
-        });
+            .collect();
         let actors: Vec<_> = (0..config.run.actors)
             .map(|i| {
                 let shutdown = &handles.actors[i];
@@ -158,12 +170,27 @@ pub fn run(
                 message: format!("the learner panicked: {}", panic_message(&p)),
             })
         });
-        let expert = expert.join().unwrap_or_else(|p| {
-            Err(RoleFailure::Panicked {
-                role: "expert".into(),
-                message: panic_message(&p),
-            })
-        });
+        // The labellers' summaries added up; the first that failed, if one did.
+        let mut expert = Ok(LabellerSummary::default());
+        for (m, e) in experts.into_iter().enumerate() {
+            let e = e.join().unwrap_or_else(|p| {
+                Err(RoleFailure::Panicked {
+                    role: Role::Labeller(m as u32).name(),
+                    message: panic_message(&p),
+                })
+            });
+            expert = match (expert, e) {
+                (Ok(sum), Ok(one)) => Ok(LabellerSummary {
+                    received: sum.received + one.received,
+                    labelled: sum.labelled + one.labelled,
+                    dropped_non_finite_obs: sum.dropped_non_finite_obs + one.dropped_non_finite_obs,
+                    dropped_non_finite_label: sum.dropped_non_finite_label
+                        + one.dropped_non_finite_label,
+                    stopped: sum.stopped.or(one.stopped),
+                }),
+                (Err(e), _) | (_, Err(e)) => Err(e),
+            };
+        }
         let actors = actors
             .into_iter()
             .enumerate()
@@ -394,10 +421,12 @@ mod tests {
         });
     }
 
+    /// An actor asked to leave after round 0 (its stop handle: SIGTERM for a process)
+    /// says BYE; the run goes on with the other and stores every row, as without it.
     #[test]
-    fn an_actor_that_leaves_mid_run_ends_it_naming_the_actor() {
+    fn an_actor_that_leaves_mid_run_leaves_the_data_unchanged() {
         in_scratch("leave", Duration::from_secs(120), |out| {
-            let run = RunDir::create(out, config("leave", 2, 50)).unwrap();
+            let run = RunDir::create(out, config("leave", 2, 3)).unwrap();
             let handles = Handles::separate(2);
             let actor_1 = handles.actors[1].clone();
             let o = run_threads(&run, &handles, move |p| {
@@ -405,25 +434,39 @@ mod tests {
                     actor_1.trigger();
                 }
             });
-            match o.learner {
-                Err(LearnerError::Stopped {
-                    round: 1,
-                    cause: StopCause::PeerGone(ref peer),
-                    ..
-                }) if peer == "actor-1" => {}
-                other => panic!("{other:?}"),
-            }
+            let s = o.learner.expect("the run goes on without actor-1");
+            let r = s.rows;
+            assert_eq!(
+                (r.produced, r.stored, r.unaccounted()),
+                (1200, 1200, 0),
+                "{r:?}"
+            );
+            assert_eq!(s.rounds.last().unwrap().peers_left, 1);
             let a1 = o.actors[1].as_ref().unwrap();
             assert_eq!(a1.stopped, Some(StopCause::Requested));
-            // The others leave on the learner's STOP, or on the stop the failed learner's
-            // thread gives every role; neither fails.
-            let told = |s: &Option<StopCause>| matches!(s, None | Some(StopCause::Requested));
-            assert!(
-                told(&o.actors[0].as_ref().unwrap().stopped),
-                "{:?}",
-                o.actors[0]
-            );
-            assert!(told(&o.expert.as_ref().unwrap().stopped), "{:?}", o.expert);
+            assert!(o.actors[0].as_ref().unwrap().stopped.is_none());
+        });
+    }
+
+    /// Two labellers (`expert.processes = 2`) each label their partition of the blocks:
+    /// the dataset is byte for byte the one labeller's.
+    #[test]
+    fn two_labellers_store_the_dataset_of_one() {
+        in_scratch("labellers", Duration::from_secs(120), |out| {
+            let mut shards = Vec::new();
+            for m in [1, 2] {
+                let mut cfg = config(&format!("m{m}"), 2, 1);
+                cfg.expert.processes = m;
+                let run = RunDir::create(out, cfg).unwrap();
+                let s = run_threads(&run, &Handles::separate(2), |_| {})
+                    .learner
+                    .expect("the learner finishes");
+                assert_eq!((s.rows.stored, s.rows.unaccounted()), (600, 0));
+                shards.push(["round-000", "round-001"].map(|f| {
+                    std::fs::read(run.path.join(format!("dataset/{f}.safetensors"))).unwrap()
+                }));
+            }
+            assert!(shards[0] == shards[1], "two labellers changed the dataset");
         });
     }
 
@@ -454,12 +497,16 @@ mod tests {
                 false,
                 &mut |_| {},
             )),
-            Role::Labeller => Ended::Expert(imitate_expert::labeller::run(
+            Role::Labeller(m) => Ended::Expert(imitate_expert::labeller::run(
                 &wire,
                 oracle.as_ref(),
                 spec.obs_dim,
                 spec.act_dim,
                 run.config.actor.batch_rows,
+                imitate_expert::labeller::Partition {
+                    index: m,
+                    of: run.config.expert.processes as u32,
+                },
             )),
             Role::Actor(i) => Ended::Actor(imitate_actor::role::run(
                 &wire,
@@ -470,7 +517,7 @@ mod tests {
         }
     }
 
-    /// What a fake actor does with a COLLECT command.
+    /// What a fake actor does with the one block it claims of a COLLECT command.
     enum Collect {
         /// Sent these rows; report DONE with their count.
         Sent(u64),
@@ -478,19 +525,24 @@ mod tests {
         Vanish,
     }
 
-    /// A fake actor `index`: says hello, answers EVALUATE with a DONE of no episodes, and
-    /// hands each COLLECT or ROLLOUT to `on_collect` (with its transitions sender).
+    /// A fake actor `index`: says hello, claims one block of each command at a time (the
+    /// tests' configs make a command one block), answers an EVALUATE block with a DONE of
+    /// no episodes, and hands each COLLECT or ROLLOUT block to `on_collect` (with its
+    /// transitions sender and the header its rows must carry).
     fn fake_actor(
         run: &RunDir,
         index: u32,
         mut on_collect: impl FnMut(
             &Sender<local::Service, [f32], BatchHeader>,
             &RoundCommand,
+            BatchHeader,
         ) -> Collect,
     ) -> Result<(), WireError> {
         let wire = connect_as(run, Role::Actor(index), &Shutdown::manual());
         let control = wire.control_receiver()?;
+        let grants = wire.grants_receiver()?;
         let reports = wire.reports_sender()?;
+        let me = wire.incarnation();
         let stride = TransitionLayout {
             obs_dim: 10,
             act_dim: 2,
@@ -501,51 +553,79 @@ mod tests {
         } else {
             wire.transitions_sender(64 * stride)?
         };
-        let report = |c: &RoundCommand, kind: u32, rows: u64| {
+        let report = |c: &RoundCommand, kind: u32, rows: u64, claim: u32| {
             reports.send(ActorReport {
                 seq: c.seq,
                 rows,
+                incarnation: me,
                 kind,
                 actor: index,
                 round: c.round,
                 phase: c.phase,
                 weights_us: imitate_protocol::messages::UNKNOWN_US,
+                claim,
                 ..Default::default()
             })
         };
-        let mut last = 0;
+        report(&RoundCommand::default(), report_kind::HELLO, 0, 0)?;
+        let (mut last, mut current, mut asked) = (0, None::<RoundCommand>, false);
         loop {
-            let mut newest = None;
             control.drain(|c| {
                 if c.seq > last {
                     last = c.seq;
-                    newest = Some(c);
+                    current = Some(c);
+                    asked = false;
                 }
             })?;
-            if let Some(c) = newest {
+            let mut granted = Vec::new();
+            grants.drain(|g| {
+                if g.incarnation == me && current.is_some_and(|c| c.seq == g.seq) && g.episodes > 0
+                {
+                    granted.push(g);
+                }
+            })?;
+            if let Some(c) = current {
                 match c.phase {
                     phase::IDLE => {
-                        report(&c, report_kind::HELLO, 0)?;
+                        report(&c, report_kind::HELLO, 0, 0)?;
+                        current = None;
                     }
-                    phase::COLLECT | phase::ROLLOUT => match on_collect(&transitions, &c) {
-                        Collect::Sent(rows) => {
-                            let end = BatchHeader {
-                                kind: batch_kind::END_OF_ROUND,
-                                actor: index,
-                                round: c.round,
-                                total_rows: rows,
-                                ..Default::default()
-                            };
-                            transitions.send(end, &[])?;
-                            report(&c, report_kind::DONE, rows)?;
-                        }
-                        Collect::Vanish => return Ok(()),
-                    },
-                    phase::EVALUATE => {
-                        report(&c, report_kind::DONE, 0)?;
+                    phase::COLLECT | phase::ROLLOUT | phase::EVALUATE if !asked => {
+                        report(&c, report_kind::CLAIM, 0, 0)?;
+                        asked = true;
                     }
+                    phase::COLLECT | phase::ROLLOUT | phase::EVALUATE => {}
                     _ => return Ok(()),
                 }
+            }
+            for g in granted {
+                let Some(c) = current else { break };
+                let header = BatchHeader {
+                    kind: batch_kind::ROWS,
+                    actor: index,
+                    round: c.round,
+                    claim: g.claim,
+                    block: g.block,
+                    incarnation: me,
+                    ..Default::default()
+                };
+                if c.phase == phase::EVALUATE {
+                    report(&c, report_kind::DONE, 0, g.claim)?;
+                } else {
+                    match on_collect(&transitions, &c, header) {
+                        Collect::Sent(rows) => {
+                            let end = BatchHeader {
+                                kind: batch_kind::END_OF_BLOCK,
+                                total_rows: rows,
+                                ..header
+                            };
+                            transitions.send(end, &[])?;
+                            report(&c, report_kind::DONE, rows, g.claim)?;
+                        }
+                        Collect::Vanish => return Ok(()),
+                    }
+                }
+                // One block a command: the next is asked for only by a new command.
             }
             if wire.wait(Duration::from_millis(50)) == WaitOutcome::Stop {
                 return Err(wire.stopped());
@@ -557,7 +637,11 @@ mod tests {
     /// the learner's summary.
     fn with_fake_actor(
         run: &RunDir,
-        collect: impl FnMut(&Sender<local::Service, [f32], BatchHeader>, &RoundCommand) -> Collect
+        collect: impl FnMut(
+            &Sender<local::Service, [f32], BatchHeader>,
+            &RoundCommand,
+            BatchHeader,
+        ) -> Collect
         + Send,
     ) -> RunSummary {
         let handles = Handles::separate(1);
@@ -566,7 +650,7 @@ mod tests {
             let fake = s.spawn(|| fake_actor(run, 0, collect));
             let learner = s.spawn(|| real(run, Role::Learner, &handles.learner));
             // PPO runs no expert.
-            let expert = labels.then(|| s.spawn(|| real(run, Role::Labeller, &handles.expert)));
+            let expert = labels.then(|| s.spawn(|| real(run, Role::Labeller(0), &handles.expert)));
             fake.join().unwrap().unwrap();
             if let Some(e) = expert {
                 e.join().unwrap();
@@ -579,15 +663,17 @@ mod tests {
         }
     }
 
+    /// An actor that claims a block and vanishes (its node dropped, no BYE): the learner
+    /// notices, gives its block to the other actor, and the run finishes with every row.
     #[test]
-    fn an_actor_gone_without_a_word_is_noticed_and_named() {
+    fn an_actor_gone_without_a_word_gives_its_block_to_the_others() {
         in_scratch("gone", Duration::from_secs(120), |out| {
             let run = RunDir::create(out, config("gone", 2, 1)).unwrap();
             let handles = Handles::separate(2);
             let (learner, expert, actor) = std::thread::scope(|s| {
-                let fake = s.spawn(|| fake_actor(&run, 1, |_, _| Collect::Vanish));
+                let fake = s.spawn(|| fake_actor(&run, 1, |_, _, _| Collect::Vanish));
                 let learner = s.spawn(|| real(&run, Role::Learner, &handles.learner));
-                let expert = s.spawn(|| real(&run, Role::Labeller, &handles.expert));
+                let expert = s.spawn(|| real(&run, Role::Labeller(0), &handles.expert));
                 let actor = s.spawn(|| real(&run, Role::Actor(0), &handles.actors[0]));
                 fake.join().unwrap().unwrap();
                 (
@@ -596,14 +682,13 @@ mod tests {
                     actor.join().unwrap(),
                 )
             });
-            match learner {
-                Ended::Learner(Err(LearnerError::Stopped {
-                    round: 0,
-                    stage: "collecting",
-                    cause: StopCause::PeerGone(ref peer),
-                })) if peer == "actor-1" => {}
-                other => panic!("{other:?}"),
-            }
+            let Ended::Learner(Ok(s)) = learner else {
+                panic!("{learner:?}")
+            };
+            let r = s.rows;
+            assert_eq!((r.produced, r.labelled, r.stored), (600, 600, 600), "{r:?}");
+            assert_eq!(r.unaccounted(), 0);
+            assert_eq!(s.rounds.last().unwrap().peers_left, 1);
             // The others leave on the learner's STOP.
             assert!(
                 matches!(expert, Ended::Expert(Ok(ref s)) if s.stopped.is_none()),
@@ -621,6 +706,8 @@ mod tests {
     fn bc_run_with_fake_actor(out: &Path, name: &str) -> (RunDir, TransitionLayout) {
         let mut cfg = config(name, 1, 0);
         cfg.algorithm.kind = imitate_config::AlgorithmKind::Bc;
+        // Every command one block: the fake claims once.
+        cfg.actor.block_episodes = 64;
         let layout = TransitionLayout {
             obs_dim: 10,
             act_dim: 2,
@@ -633,7 +720,7 @@ mod tests {
     /// log-probability (which only PPO reads).
     fn send_episodes(
         tx: &Sender<local::Service, [f32], BatchHeader>,
-        c: &RoundCommand,
+        block: BatchHeader,
         layout: TransitionLayout,
         episodes: &[(u32, u64, u32)],
     ) {
@@ -652,11 +739,9 @@ mod tests {
                 layout.set_logp(row, -1.5);
             }
             let header = BatchHeader {
-                kind: batch_kind::ROWS,
-                round: c.round,
                 rows,
                 weights_version: version,
-                ..Default::default()
+                ..block
             };
             tx.send(header, &data).unwrap();
         }
@@ -668,8 +753,10 @@ mod tests {
             let (run, layout) = bc_run_with_fake_actor(out, "stale");
             // Round 0 executes the expert, so its rows must say weights version 0: the
             // fake sends 3 rows that do and 2 that claim version 5.
-            let collect = |tx: &Sender<local::Service, [f32], BatchHeader>, c: &RoundCommand| {
-                send_episodes(tx, c, layout, &[(0, 0, 3), (1, 5, 2)]);
+            let collect = |tx: &Sender<local::Service, [f32], BatchHeader>,
+                           _: &RoundCommand,
+                           block: BatchHeader| {
+                send_episodes(tx, block, layout, &[(0, 0, 3), (1, 5, 2)]);
                 Collect::Sent(5)
             };
             let r = with_fake_actor(&run, collect).rows;
@@ -724,16 +811,19 @@ mod tests {
             cfg.algorithm.episodes_per_round = 2;
             cfg.ppo.minibatches = 2;
             cfg.ppo.epochs = 2;
+            cfg.actor.block_episodes = 64;
             let run = RunDir::create(out, cfg).unwrap();
             let layout = TransitionLayout {
                 obs_dim: 10,
                 act_dim: 2,
             };
-            let collect = |tx: &Sender<local::Service, [f32], BatchHeader>, c: &RoundCommand| {
+            let collect = |tx: &Sender<local::Service, [f32], BatchHeader>,
+                           c: &RoundCommand,
+                           block: BatchHeader| {
                 assert_eq!(c.phase, phase::ROLLOUT);
                 // Episode 0 with the commanded weights; episode 1 from an older version.
                 let (now, behind) = (c.weights_version, c.weights_version - 1);
-                send_episodes(tx, c, layout, &[(0, now, 3), (1, behind, 2)]);
+                send_episodes(tx, block, layout, &[(0, now, 3), (1, behind, 2)]);
                 Collect::Sent(5)
             };
             let s = with_fake_actor(&run, collect);
@@ -754,7 +844,9 @@ mod tests {
         in_scratch("dropped", Duration::from_secs(120), |out| {
             let (run, layout) = bc_run_with_fake_actor(out, "dropped");
             // 4 rows, the middle two with a NaN observation.
-            let collect = |tx: &Sender<local::Service, [f32], BatchHeader>, c: &RoundCommand| {
+            let collect = |tx: &Sender<local::Service, [f32], BatchHeader>,
+                           _: &RoundCommand,
+                           block: BatchHeader| {
                 let mut env = imitate_envs::make("reacher").unwrap();
                 let mut obs = vec![0.0; 10];
                 env.reset(3, &mut obs);
@@ -766,12 +858,7 @@ mod tests {
                     }
                     layout.write(row, &o, &[0.0, 0.0], 0.0, 0, 0, step as u32);
                 }
-                let header = BatchHeader {
-                    kind: batch_kind::ROWS,
-                    round: c.round,
-                    rows: 4,
-                    ..Default::default()
-                };
+                let header = BatchHeader { rows: 4, ..block };
                 tx.send(header, &data).unwrap();
                 Collect::Sent(4)
             };

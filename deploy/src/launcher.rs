@@ -118,7 +118,8 @@ pub fn run(args: &RunArgs, mode: Mode) -> anyhow::Result<ExitCode> {
         }
     );
     let lock = run.lock()?;
-    launch(&run, false, mode, lock)
+    let mut run = run;
+    launch(&mut run, false, mode, lock)
 }
 
 /// `imitate resume DIR`: starts every role again on an interrupted run directory, under a
@@ -152,14 +153,14 @@ pub fn resume(dir: &Path, actors: Option<usize>, mode: Mode) -> anyhow::Result<E
         run.namespace.id(),
         run.config.run.actors
     );
-    launch(&run, true, mode, lock)
+    launch(&mut run, true, mode, lock)
 }
 
 /// Runs every role of a prepared run directory (the learner told to `resume` or not),
 /// then sweeps its namespace. Holds the directory's lock throughout, so two launchers
 /// never drive one run.
 fn launch(
-    run: &RunDir,
+    run: &mut RunDir,
     resume: bool,
     mode: Mode,
     _lock: std::fs::File,
@@ -219,6 +220,9 @@ fn run_in_process(run: &RunDir, resume: bool) -> anyhow::Result<ExitCode> {
 
 struct ChildInfo {
     name: String,
+    kind: Kind,
+    /// Asked to leave (`imitate scale` down): its exit is expected.
+    leaving: bool,
     /// Length of its stderr file when it started (the file is appended to by resumes).
     stderr_from: u64,
     pid: Option<u32>,
@@ -337,9 +341,55 @@ enum Stop {
     Failed(String),
 }
 
+/// What a child process is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Kind {
+    Learner,
+    Expert(u32),
+    Actor(u32),
+}
+
+impl Kind {
+    fn name(&self) -> String {
+        match self {
+            Kind::Learner => "learner".into(),
+            Kind::Expert(m) => imitate_protocol::Role::Labeller(*m).name(),
+            Kind::Actor(i) => imitate_protocol::Role::Actor(*i).name(),
+        }
+    }
+
+    /// The role's command line (before `--run DIR`), its training threads, and whether
+    /// its stdout is the launcher's (the learner's progress is what users read).
+    fn command(&self, resume: bool, config: &Config) -> (Vec<String>, usize, bool) {
+        match self {
+            Kind::Learner => {
+                let mut args = vec!["learner".to_owned()];
+                if resume {
+                    args.push("--resume".into());
+                }
+                (args, config.train.threads, true)
+            }
+            Kind::Expert(m) => (
+                vec!["expert".into(), "--index".into(), m.to_string()],
+                1,
+                false,
+            ),
+            Kind::Actor(i) => (
+                vec!["actor".into(), "--index".into(), i.to_string()],
+                1,
+                false,
+            ),
+        }
+    }
+}
+
+/// How long a role waits before its `k`-th restart (k from 0): 0.5 s, doubling, at most 8 s.
+fn backoff(k: u32) -> Duration {
+    Duration::from_millis(500u64.saturating_mul(1 << k.min(4)))
+}
+
 /// The launcher's children and the one path by which the run stops.
-struct Supervisor<'a> {
-    run: &'a RunDir,
+struct Supervisor {
     children: Vec<ChildInfo>,
     learner_done: bool,
     interrupted: bool,
@@ -350,9 +400,20 @@ struct Supervisor<'a> {
     /// SIGINTs this process received itself (a child exiting on the terminal's SIGINT
     /// first does not count as the first Ctrl-C).
     ctrl_c: u32,
+    /// Restarts each role had (by name), and the budget per role (`run.restarts`).
+    restarts: std::collections::BTreeMap<String, u32>,
+    budget: u32,
+    /// Roles to start again, and when.
+    respawn: Vec<(Instant, Kind)>,
+    /// The learner died: once every child is gone, the run resumes (at this moment).
+    relaunch: Option<Instant>,
+    /// Actors the launcher keeps alive (`imitate scale` changes it).
+    target_actors: usize,
+    /// A role left after the learner's `STOP`: the run is ending, nothing is replaced.
+    finishing: bool,
 }
 
-impl Supervisor<'_> {
+impl Supervisor {
     fn live(&self) -> impl Iterator<Item = &ChildInfo> {
         self.children.iter().filter(|c| c.status.is_none())
     }
@@ -363,9 +424,13 @@ impl Supervisor<'_> {
         }
     }
 
+    fn stopping(&self) -> bool {
+        self.learner_done || self.interrupted || self.failure.is_some() || self.finishing
+    }
+
     /// The one stop path: records why (the first failure is the one reported), sends
     /// SIGTERM to every child still running unless the learner finished (they exit on its
-    /// `STOP`), and gives them [`GRACE`] before SIGKILL.
+    /// `STOP`), and gives them [`GRACE`] before SIGKILL. Restarts due are cancelled.
     fn begin_stop(&mut self, stop: Stop) {
         match stop {
             Stop::Finished => self.learner_done = true,
@@ -381,11 +446,23 @@ impl Supervisor<'_> {
                 self.signal_all(libc::SIGTERM);
             }
         }
+        self.respawn.clear();
+        self.relaunch = None;
         self.deadline.get_or_insert(Instant::now() + GRACE);
     }
 
+    /// Counts a restart of `name` if its budget allows one; the back-off before it.
+    fn take_restart(&mut self, name: &str) -> Option<(u32, Duration)> {
+        let used = self.restarts.entry(name.to_owned()).or_default();
+        if *used >= self.budget {
+            return None;
+        }
+        *used += 1;
+        Some((*used, backoff(*used - 1)))
+    }
+
     /// Child `i` exited with `status`.
-    fn exited(&mut self, i: usize, status: std::io::Result<ExitStatus>) {
+    fn exited(&mut self, run: &RunDir, i: usize, status: std::io::Result<ExitStatus>) {
         self.children[i].pid = None;
         let status = match status {
             Ok(s) => s,
@@ -397,31 +474,74 @@ impl Supervisor<'_> {
             }
         };
         self.children[i].status = Some(status);
-        let name = self.children[i].name.clone();
-        if i == 0 && status.success() {
-            self.begin_stop(Stop::Finished);
-        } else if !self.interrupted
-            && self.failure.is_none()
-            && status.code() == Some(EXIT_SIGNALLED as i32)
-        {
+        let (name, kind) = (self.children[i].name.clone(), self.children[i].kind);
+        let signalled = status.code() == Some(EXIT_SIGNALLED as i32);
+        let stopped = self.learner_done || self.interrupted || self.failure.is_some();
+        if kind == Kind::Learner && status.success() {
+            return self.begin_stop(Stop::Finished);
+        }
+        if stopped || self.relaunch.is_some() || self.children[i].leaving {
+            // Expected: stopping, restarting the learner, or an actor asked to leave.
+            return;
+        }
+        if status.success() {
+            // A role leaves with 0 only after the learner's STOP; the learner may still
+            // be writing its files.
+            self.finishing = true;
+            return;
+        }
+        if signalled && !matches!(kind, Kind::Actor(_)) {
             // A role stopped on SIGINT/SIGTERM before this process saw its own.
-            self.begin_stop(Stop::Interrupted(format!(
+            return self.begin_stop(Stop::Interrupted(format!(
                 "{name} stopped by a signal: stopping every role ..."
             )));
-        } else if self.interrupted || status.success() {
-            // Expected: stopping on a signal, or leaving after the learner's STOP (roles
-            // exit 0 only then; the learner may still be writing its files).
-        } else if self.failure.is_none() {
+        }
+        if signalled {
+            // An actor asked to leave by someone (kill -TERM): it gave its blocks back.
+            say!("{name} left the run (stopped by a signal); not replaced");
+            self.target_actors = self.target_actors.saturating_sub(1);
+            return;
+        }
+        let tail = tail(&run.stderr_path(&name), self.children[i].stderr_from, 6);
+        if kind != Kind::Learner && tail.contains("learner left the run") {
+            // The learner died: its exit, which follows, restarts every role.
+            return;
+        }
+        // A learner that reported an error of its own would meet it again: only a crash
+        // (killed, or a panic) is restarted. Actors and labellers are replaced either way.
+        let crashed = status.signal().is_some() || status.code() == Some(101);
+        let restart = if kind == Kind::Learner && (!crashed || self.finishing) {
+            None
+        } else {
+            self.take_restart(&name)
+        };
+        let Some((k, wait)) = restart else {
+            let spent = if self.budget > 0 && (crashed || kind != Kind::Learner) {
+                format!(" (its {} restart(s) are spent)", self.budget)
+            } else {
+                String::new()
+            };
             let why = format!(
-                "{name} failed ({status}); its log: {}\n    {}",
-                self.run.log_path(&name).display(),
-                tail(
-                    &self.run.stderr_path(&name),
-                    self.children[i].stderr_from,
-                    6
-                )
+                "{name} failed ({status}){spent}; its log: {}\n    {tail}",
+                run.log_path(&name).display(),
             );
-            self.begin_stop(Stop::Failed(why));
+            return self.begin_stop(Stop::Failed(why));
+        };
+        let budget = self.budget;
+        let at = Instant::now() + wait;
+        if kind == Kind::Learner {
+            say!(
+                "learner failed ({status}); resuming the run from its last finished round in \
+                 {wait:.1?} (restart {k} of {budget}); its log: {}",
+                run.log_path(&name).display()
+            );
+            // Every role goes, then the run resumes under a fresh namespace.
+            self.signal_all(libc::SIGTERM);
+            self.deadline = Some(Instant::now() + GRACE);
+            self.relaunch = Some(at);
+        } else {
+            say!("{name} died ({status}); replacing it in {wait:.1?} (restart {k} of {budget})");
+            self.respawn.push((at, kind));
         }
     }
 
@@ -445,19 +565,68 @@ impl Supervisor<'_> {
             signal_child(c.pid, libc::SIGKILL);
         }
         self.killed = true;
+        self.deadline = None;
+    }
+
+    /// The live actors that are not leaving, and the actors about to be started again.
+    fn actors(&self) -> Vec<u32> {
+        let mut a: Vec<u32> = self
+            .live()
+            .filter(|c| !c.leaving)
+            .chain(std::iter::empty())
+            .filter_map(|c| match c.kind {
+                Kind::Actor(i) => Some(i),
+                _ => None,
+            })
+            .chain(self.respawn.iter().filter_map(|(_, k)| match k {
+                Kind::Actor(i) => Some(*i),
+                _ => None,
+            }))
+            .collect();
+        a.sort_unstable();
+        a
+    }
+
+    /// Starts or asks to leave actors until [`Supervisor::target_actors`] are kept alive:
+    /// new ones take the lowest free indices, the highest indices leave first (SIGTERM:
+    /// each gives its blocks back and exits).
+    fn reconcile_actors(&mut self) -> Vec<Kind> {
+        let mut have = self.actors();
+        let mut start = Vec::new();
+        while have.len() < self.target_actors {
+            let i = (0..).find(|i| !have.contains(i)).unwrap_or_default();
+            have.push(i);
+            start.push(Kind::Actor(i));
+        }
+        while have.len() > self.target_actors {
+            let Some(i) = have.pop() else { break };
+            self.respawn.retain(|(_, k)| *k != Kind::Actor(i));
+            for c in self.children.iter_mut() {
+                if c.kind == Kind::Actor(i) && c.status.is_none() && !c.leaving {
+                    c.leaving = true;
+                    signal_child(c.pid, libc::SIGTERM);
+                }
+            }
+        }
+        start
     }
 
     /// The run's exit code once every child is reaped.
-    fn outcome(self) -> anyhow::Result<ExitCode> {
+    fn outcome(self, run: &RunDir) -> anyhow::Result<ExitCode> {
+        if !self.restarts.is_empty() {
+            let list: Vec<String> = self
+                .restarts
+                .iter()
+                .map(|(name, n)| format!("{name} {n}"))
+                .collect();
+            say!("restarts: {}", list.join(", "));
+        }
         if let Some(f) = self.failure {
             eprintln!("run failed: {f}");
             return Ok(ExitCode::FAILURE);
         }
         if self.interrupted {
-            eprintln!(
-                "run stopped; partial results in {}",
-                self.run.path.display()
-            );
+            eprintln!("run stopped; partial results in {}", run.path.display());
             return Ok(ExitCode::from(EXIT_SIGNALLED));
         }
         if !self.learner_done {
@@ -467,37 +636,75 @@ impl Supervisor<'_> {
     }
 }
 
-/// The processes of a run: the learner first, then the expert (unless PPO) and the actors.
-fn role_commands(run: &RunDir, resume: bool) -> Vec<(String, Vec<String>, usize, bool)> {
-    let mut learner = vec!["learner".to_owned()];
-    if resume {
-        learner.push("--resume".into());
-    }
-    let mut roles: Vec<(String, Vec<String>, usize, bool)> =
-        vec![("learner".into(), learner, run.config.train.threads, true)];
+/// The processes of a run: the learner first, then the labellers (unless PPO) and the
+/// actors.
+fn role_kinds(config: &Config) -> Vec<Kind> {
+    let mut roles = vec![Kind::Learner];
     // Only an algorithm whose rows the expert labels needs it (PPO's go to the learner).
-    if run.config.algorithm.kind != imitate_config::AlgorithmKind::Ppo {
-        roles.push(("expert".into(), vec!["expert".into()], 1, false));
+    if config.algorithm.kind != imitate_config::AlgorithmKind::Ppo {
+        roles.extend((0..config.expert.processes as u32).map(Kind::Expert));
     }
-    for i in 0..run.config.run.actors {
-        roles.push((
-            format!("actor-{i}"),
-            vec!["actor".into(), "--index".into(), i.to_string()],
-            1,
-            false,
-        ));
-    }
+    roles.extend((0..config.run.actors as u32).map(Kind::Actor));
     roles
 }
 
-async fn supervise(run: &RunDir, resume: bool) -> anyhow::Result<ExitCode> {
+/// The file `imitate scale` writes: the number of actors the launcher should keep.
+pub fn scale_file(run_dir: &Path) -> PathBuf {
+    run_dir.join("scale")
+}
+
+/// Starts role `kind` and a task that reports its exit on `tx`.
+fn start(
+    sup: &mut Supervisor,
+    exe: &Path,
+    run: &RunDir,
+    kind: Kind,
+    resume: bool,
+    tx: &mpsc::UnboundedSender<(usize, std::io::Result<ExitStatus>)>,
+) -> anyhow::Result<()> {
+    let name = kind.name();
+    let (args, threads, stdout) = kind.command(resume, &run.config);
+    let stderr_from = std::fs::metadata(run.stderr_path(&name)).map_or(0, |m| m.len());
+    let mut child = spawn_role(exe, run, &name, &args, threads, stdout)?;
+    let i = sup.children.len();
+    sup.children.push(ChildInfo {
+        name,
+        kind,
+        stderr_from,
+        pid: child.id(),
+        status: None,
+        leaving: false,
+    });
+    let tx = tx.clone();
+    tokio::spawn(async move {
+        let status = child.wait().await;
+        let _ = tx.send((i, status));
+    });
+    Ok(())
+}
+
+/// After the learner died and every role is gone: sweeps the namespace and checks the
+/// run can resume (a learner that finished its last round but died before exiting leaves
+/// nothing to resume: the run is finished).
+fn prepare_relaunch(run: &mut RunDir) -> anyhow::Result<bool> {
+    run.namespace.remove_residue();
+    let spec = imitate_envs::spec(&run.config.env.id)?;
+    match imitate_learner::ResumePoint::load(&run.path, &run.config, &spec) {
+        Err(imitate_learner::LearnerError::AlreadyFinished { .. }) => return Ok(false),
+        Err(e) => return Err(e.into()),
+        Ok(_) => {}
+    }
+    run.renew_namespace()?;
+    Ok(true)
+}
+
+async fn supervise(run: &mut RunDir, resume: bool) -> anyhow::Result<ExitCode> {
     let exe = std::env::current_exe().context("cannot find the imitate executable")?;
     // Signal streams first: a Ctrl-C while children start must still reach the stop path.
     let mut sigint = signal(SignalKind::interrupt()).context("cannot handle SIGINT")?;
     let mut sigterm = signal(SignalKind::terminate()).context("cannot handle SIGTERM")?;
     let (tx, mut rx) = mpsc::unbounded_channel::<(usize, std::io::Result<ExitStatus>)>();
     let mut sup = Supervisor {
-        run,
         children: Vec::new(),
         learner_done: false,
         interrupted: false,
@@ -505,46 +712,141 @@ async fn supervise(run: &RunDir, resume: bool) -> anyhow::Result<ExitCode> {
         deadline: None,
         killed: false,
         ctrl_c: 0,
+        restarts: Default::default(),
+        budget: run.config.run.restarts,
+        respawn: Vec::new(),
+        relaunch: None,
+        target_actors: run.config.run.actors,
+        finishing: false,
     };
-    for (i, (name, args, threads, stdout)) in role_commands(run, resume).iter().enumerate() {
-        let stderr_from = std::fs::metadata(run.stderr_path(name)).map_or(0, |m| m.len());
-        let mut child = match spawn_role(&exe, run, name, args, *threads, *stdout) {
-            Ok(c) => c,
-            Err(e) => {
-                sup.signal_all(libc::SIGKILL);
-                return Err(e);
-            }
-        };
-        sup.children.push(ChildInfo {
-            name: name.clone(),
-            stderr_from,
-            pid: child.id(),
-            status: None,
-        });
-        let tx = tx.clone();
-        tokio::spawn(async move {
-            let status = child.wait().await;
-            let _ = tx.send((i, status));
-        });
+    // A scale request left by an earlier launcher of this directory is stale.
+    let _ = std::fs::remove_file(scale_file(&run.path));
+    for kind in role_kinds(&run.config) {
+        if let Err(e) = start(&mut sup, &exe, run, kind, resume, &tx) {
+            sup.signal_all(libc::SIGKILL);
+            return Err(e);
+        }
     }
-    drop(tx);
-
-    while sup.live().next().is_some() {
+    let mut tick = tokio::time::interval(Duration::from_millis(500));
+    loop {
+        if sup.live().next().is_none() {
+            match sup.relaunch {
+                Some(at) if !sup.stopping() => {
+                    tokio::time::sleep_until(at).await;
+                    sup.relaunch = None;
+                    sup.deadline = None;
+                    sup.killed = false;
+                    sup.finishing = false;
+                    match prepare_relaunch(run) {
+                        Ok(true) => {}
+                        Ok(false) => {
+                            sup.learner_done = true;
+                            break;
+                        }
+                        Err(e) => {
+                            sup.failure =
+                                Some(format!("cannot resume after the learner died: {e:#}"));
+                            break;
+                        }
+                    }
+                    sup.respawn.clear();
+                    let mut kinds = role_kinds(&run.config);
+                    kinds.retain(|k| !matches!(k, Kind::Actor(_)));
+                    kinds.extend((0..sup.target_actors as u32).map(Kind::Actor));
+                    say!(
+                        "resume {} (namespace {})",
+                        run.path.display(),
+                        run.namespace.id()
+                    );
+                    for kind in kinds {
+                        if let Err(e) = start(&mut sup, &exe, run, kind, true, &tx) {
+                            sup.signal_all(libc::SIGKILL);
+                            return Err(e);
+                        }
+                    }
+                    continue;
+                }
+                _ if sup.respawn.is_empty() || sup.stopping() => break,
+                _ => {}
+            }
+        }
         let deadline = sup.deadline;
+        let next_respawn = sup.respawn.iter().map(|(at, _)| *at).min();
         tokio::select! {
             // Exits first, so a child that has just been reaped is marked before any
             // signal branch could address its pid.
             biased;
             msg = rx.recv() => {
                 let Some((i, status)) = msg else { break };
-                sup.exited(i, status);
+                sup.exited(run, i, status);
             }
             _ = sigint.recv() => sup.sigint(),
             _ = sigterm.recv() => sup.begin_stop(Stop::Interrupted("terminated: stopping every role ...".into())),
             _ = async { sleep_until(deadline.unwrap_or_else(Instant::now)).await }, if deadline.is_some() && !sup.killed => {
                 sup.deadline_passed();
             }
+            _ = async { sleep_until(next_respawn.unwrap_or_else(Instant::now)).await }, if next_respawn.is_some() => {
+                let now = Instant::now();
+                let due: Vec<Kind> = sup.respawn.iter().filter(|(at, _)| *at <= now).map(|(_, k)| *k).collect();
+                sup.respawn.retain(|(at, _)| *at > now);
+                for kind in due {
+                    if let Err(e) = start(&mut sup, &exe, run, kind, resume, &tx) {
+                        sup.begin_stop(Stop::Failed(format!("cannot restart {}: {e:#}", kind.name())));
+                    }
+                }
+            }
+            _ = tick.tick(), if !sup.stopping() && sup.relaunch.is_none() => {
+                if let Some(n) = read_scale(&run.path) && n != sup.target_actors {
+                    say!("scaling to {n} actor(s) (from {})", sup.target_actors);
+                    sup.target_actors = n;
+                    run.config.run.actors = n;
+                    if let Err(e) = run.write_config() {
+                        eprintln!("warning: {e:#}");
+                    }
+                }
+                for kind in sup.reconcile_actors() {
+                    if let Err(e) = start(&mut sup, &exe, run, kind, resume, &tx) {
+                        sup.begin_stop(Stop::Failed(format!("cannot start {}: {e:#}", kind.name())));
+                    }
+                }
+            }
         }
     }
-    sup.outcome()
+    sup.outcome(run)
+}
+
+/// The actor count `imitate scale` asked for, if it asked.
+fn read_scale(run_dir: &Path) -> Option<usize> {
+    let text = std::fs::read_to_string(scale_file(run_dir)).ok()?;
+    text.trim()
+        .parse()
+        .ok()
+        .filter(|n| (1..=imitate_protocol::MAX_ACTORS).contains(n))
+}
+
+/// `imitate scale DIR --actors N`: asks the launcher running DIR to keep N actors (it
+/// starts new ones, or asks the highest-numbered to leave, within half a second).
+pub fn scale(dir: &Path, actors: usize) -> anyhow::Result<()> {
+    let run = RunDir::open(dir)?;
+    anyhow::ensure!(
+        (1..=imitate_protocol::MAX_ACTORS).contains(&actors),
+        "--actors must be between 1 and {}",
+        imitate_protocol::MAX_ACTORS
+    );
+    // The launcher holds the directory's lock while it runs: if it can be taken, no
+    // launcher would read the request.
+    if run.lock().is_ok() {
+        anyhow::bail!(
+            "no launcher is running {} (start it with `imitate run` or `imitate resume`)",
+            dir.display()
+        );
+    }
+    let path = scale_file(dir);
+    imitate_durable::write_atomically(&path, format!("{actors}\n").as_bytes())
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    say!(
+        "asked the launcher of {} for {actors} actor(s); it prints when it scales",
+        dir.display()
+    );
+    Ok(())
 }

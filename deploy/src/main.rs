@@ -132,6 +132,17 @@ enum Command {
         #[command(flatten)]
         mode: ModeArgs,
     },
+    /// Change the number of actors of a live run: its launcher starts new actors, or asks
+    /// the highest-numbered to leave (each gives its claimed blocks back first), within
+    /// half a second. The data do not depend on the actor count. To add an actor by hand
+    /// instead, start `imitate actor --run DIR`.
+    Scale {
+        /// The run directory of a run whose launcher (`imitate run`/`resume`) is running.
+        run: PathBuf,
+        /// Actors to keep alive from now on (1 to 64).
+        #[arg(long)]
+        actors: usize,
+    },
     /// Prepare a run directory without starting anything, for starting roles by hand:
     /// prints the directory; then `imitate learner|expert|actor --run DIR ...`.
     Prepare(RunArgs),
@@ -235,18 +246,25 @@ enum Command {
         #[arg(long)]
         resume: bool,
     },
-    /// Role: the expert labeller of a run.
+    /// Role: an expert labeller of a run.
     Expert {
         #[arg(long)]
         run: PathBuf,
+        /// Which labeller, 0 .. expert.processes - 1: it labels the blocks b with
+        /// b % expert.processes == INDEX.
+        #[arg(long, default_value_t = 0)]
+        index: u32,
     },
-    /// Role: an actor of a run.
+    /// Role: an actor of a run (started by `run`; start one by hand to add an actor to a
+    /// live run, which it joins at its first claim).
     Actor {
         #[arg(long)]
         run: PathBuf,
-        /// This actor's index, 0 .. run.actors - 1 (it runs episodes j with j % actors == index).
+        /// This actor's index (its name, actor-INDEX, in logs/ and to iceoryx2); without
+        /// it, the lowest index no live actor of the run has. Which episodes it runs
+        /// does not depend on it: actors claim blocks of episodes from the learner.
         #[arg(long)]
-        index: u32,
+        index: Option<u32>,
     },
 }
 
@@ -275,6 +293,7 @@ fn main() -> ExitCode {
             ExitCode::SUCCESS
         }),
         Command::Clean { run } => roles::clean(&run),
+        Command::Scale { run, actors } => launcher::scale(&run, actors).map(|()| ExitCode::SUCCESS),
         Command::Resume { run, actors, mode } => launcher::resume(&run, actors, mode.mode()),
         Command::Eval {
             checkpoint,
@@ -338,7 +357,7 @@ fn main() -> ExitCode {
             namespace,
         } => imitate_bench::peer(&kind, index, namespace.as_deref()).map(|_| ExitCode::SUCCESS),
         Command::Learner { run, resume } => roles::learner(&run, resume),
-        Command::Expert { run } => roles::expert(&run),
+        Command::Expert { run, index } => roles::expert(&run, index),
         Command::Actor { run, index } => roles::actor(&run, index),
     };
     match result {

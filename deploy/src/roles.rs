@@ -185,32 +185,63 @@ pub fn learner(dir: &Path, resume: bool) -> anyhow::Result<ExitCode> {
     report_learner(&run, &spec, result)
 }
 
-pub fn expert(dir: &Path) -> anyhow::Result<ExitCode> {
+pub fn expert(dir: &Path, index: u32) -> anyhow::Result<ExitCode> {
     let run = RunDir::open(dir)?;
     anyhow::ensure!(
         run.config.algorithm.kind != imitate_config::AlgorithmKind::Ppo,
         "{} is a PPO run: its actors' rows go to the learner and no expert labels them",
         dir.display()
     );
-    init_logging(&run, "expert")?;
+    let processes = run.config.expert.processes as u32;
+    anyhow::ensure!(
+        index < processes,
+        "expert index {index} is out of range: the run has expert.processes = {processes} \
+         labeller(s), 0 .. {}",
+        processes - 1
+    );
+    let role = Role::Labeller(index);
+    init_logging(&run, &role.name())?;
     let spec = imitate_envs::spec(&run.config.env.id)?;
     let oracle = imitate_expert::expert_for(&run.config)?;
-    let wire = connect(&run, Role::Labeller)?;
+    let wire = connect(&run, role)?;
     let batch = run.config.actor.batch_rows;
-    let result =
-        imitate_expert::labeller::run(&wire, oracle.as_ref(), spec.obs_dim, spec.act_dim, batch);
-    finish("expert", result.map(|s| s.stopped))
+    let partition = imitate_expert::labeller::Partition {
+        index,
+        of: processes,
+    };
+    let result = imitate_expert::labeller::run(
+        &wire,
+        oracle.as_ref(),
+        spec.obs_dim,
+        spec.act_dim,
+        batch,
+        partition,
+    );
+    finish(&role.name(), result.map(|s| s.stopped))
 }
 
-pub fn actor(dir: &Path, index: u32) -> anyhow::Result<ExitCode> {
+/// `imitate actor --run DIR [--index I]`: joins the run (started by the launcher, or by
+/// hand to add an actor to a live run); without an index it takes the lowest one no live
+/// actor of the run has.
+pub fn actor(dir: &Path, index: Option<u32>) -> anyhow::Result<ExitCode> {
     let run = RunDir::open(dir)?;
-    let name = format!("actor-{index}");
-    init_logging(&run, &name)?;
+    let max = imitate_protocol::MAX_ACTORS as u32;
+    let index = match index {
+        Some(i) => i,
+        None => {
+            let live = run.namespace.alive_node_names();
+            (0..max)
+                .find(|i| !live.contains(&Role::Actor(*i).name()))
+                .ok_or_else(|| anyhow::anyhow!("the run already has {max} live actors"))?
+        }
+    };
     anyhow::ensure!(
-        (index as usize) < run.config.run.actors,
-        "actor index {index} is out of range: the run has {} actor(s)",
-        run.config.run.actors
+        index < max,
+        "actor index {index} is out of range: a run has at most {max} actors, 0 .. {}",
+        max - 1
     );
+    let name = Role::Actor(index).name();
+    init_logging(&run, &name)?;
     let oracle = actor_expert(&run.config)?;
     let wire = connect(&run, Role::Actor(index))?;
     let result = imitate_actor::role::run(&wire, &run.config, index, oracle.as_deref());

@@ -1,8 +1,10 @@
 //! The `imitate expert` role: label every transition with the oracle's action.
 //!
 //! Rows are relabelled in arrival order and forwarded in batches of the same size; the
-//! end-of-round marker of each actor is forwarded after that actor's rows (one publisher
-//! is delivered in order), carrying how many of its rows were dropped and why.
+//! end-of-block marker of each claim is forwarded after that claim's rows (one publisher
+//! is delivered in order), carrying how many of its rows were dropped and why. With
+//! several labellers (`expert.processes = M`) labeller `m` takes the batches of blocks
+//! `b` with `b % M == m` and leaves the others to its peers.
 
 use std::collections::HashMap;
 use std::time::Duration;
@@ -44,9 +46,26 @@ struct Labeller<'a, S: Service> {
     control: Receiver<S, RoundCommand, ()>,
     labelled: Sender<S, [f32], BatchHeader>,
     relabel: Relabel<'a>,
-    /// Rows dropped per (actor, round) until that actor's end-of-round marker.
-    dropped: HashMap<(u32, u32), u64>,
+    /// Rows dropped per claim until that claim's end-of-block marker.
+    dropped: HashMap<u32, u64>,
     last_seq: u64,
+    partition: Partition,
+}
+
+/// Which blocks a labeller labels: those with `block % of == index`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Partition {
+    pub index: u32,
+    pub of: u32,
+}
+
+impl Partition {
+    /// The only labeller of its run.
+    pub const ALL: Partition = Partition { index: 0, of: 1 };
+
+    pub fn owns(&self, block: u32) -> bool {
+        block % self.of.max(1) == self.index
+    }
 }
 
 /// Turns transition rows into labelled rows (the oracle, the layouts, scratch buffers).
@@ -70,6 +89,7 @@ pub fn run<S: Service>(
     obs_dim: usize,
     act_dim: usize,
     max_batch_rows: usize,
+    partition: Partition,
 ) -> Result<LabellerSummary, LabellerError> {
     let ll = LabelledLayout { obs_dim, act_dim };
     let mut l = Labeller {
@@ -89,14 +109,11 @@ pub fn run<S: Service>(
         },
         dropped: HashMap::new(),
         last_seq: 0,
+        partition,
     };
-    info!("labeller ready");
+    info!(?partition, "labeller ready");
     // Announced at once: a learner waiting for its peers wakes and counts this labeller.
-    let hello = BatchHeader {
-        kind: batch_kind::HELLO,
-        ..Default::default()
-    };
-    l.labelled.send(hello, &[])?;
+    l.hello()?;
     let result = l.serve();
     let mut summary = l.relabel.summary;
     match result {
@@ -128,11 +145,7 @@ impl<S: Service> Labeller<'_, S> {
             if hello {
                 // The learner is up: from now on its leaving stops this role too.
                 self.wire.watch(Role::Learner);
-                let header = BatchHeader {
-                    kind: batch_kind::HELLO,
-                    ..Default::default()
-                };
-                self.labelled.send(header, &[])?;
+                self.hello()?;
             }
             let batches = self.relabel_waiting()?;
             if stop {
@@ -148,29 +161,42 @@ impl<S: Service> Labeller<'_, S> {
         }
     }
 
+    /// Says this labeller is subscribed and which partition it labels: the learner hands
+    /// out that partition's blocks from then on.
+    fn hello(&self) -> Result<usize, WireError> {
+        let header = BatchHeader {
+            kind: batch_kind::HELLO,
+            actor: self.partition.index,
+            incarnation: self.wire.incarnation(),
+            ..Default::default()
+        };
+        self.labelled.send(header, &[])
+    }
+
     /// Relabels and forwards every batch waiting now; returns how many there were.
     fn relabel_waiting(&mut self) -> Result<usize, WireError> {
         let mut send_error = None;
         let batches = self.transitions.drain(|h, rows| {
-            if send_error.is_some() {
+            if send_error.is_some() || !self.partition.owns(h.block) {
                 return;
             }
             let result = match h.kind {
                 batch_kind::ROWS => {
                     let dropped = self.relabel.batch(h.round, rows);
                     if dropped > 0 {
-                        *self.dropped.entry((h.actor, h.round)).or_default() += dropped;
+                        *self.dropped.entry(h.claim).or_default() += dropped;
                     }
                     let out = &self.relabel.out;
                     let rows = (out.len() / self.relabel.ll.stride()) as u32;
                     self.labelled.send(BatchHeader { rows, ..*h }, out)
                 }
-                batch_kind::END_OF_ROUND => {
-                    let d = self.dropped.remove(&(h.actor, h.round)).unwrap_or(0);
+                batch_kind::END_OF_BLOCK => {
+                    let d = self.dropped.remove(&h.claim).unwrap_or(0);
                     if d > 0 {
                         warn!(
                             actor = h.actor,
                             round = h.round,
+                            block = h.block,
                             dropped = d,
                             "rows dropped"
                         );

@@ -17,6 +17,10 @@ pub struct RowAccounting {
     pub dropped_stale: u64,
     /// Rows read from a saved dataset (`--dataset`) instead of collected.
     pub loaded: u64,
+    /// Rows of attempts that were not kept: a block given back by an actor that left or
+    /// died, or whose labeller died, and the second attempt of a block done twice. They
+    /// are outside the balance: the kept attempt of each block accounts for its rows.
+    pub discarded: u64,
 }
 
 impl RowAccounting {

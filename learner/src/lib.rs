@@ -18,6 +18,7 @@
 //! - [`shards`]: `dataset/`, every round's rows on disk (and `--dataset` to train on them).
 
 pub mod advantage;
+pub mod claims;
 pub mod curve;
 pub mod dataset;
 pub mod inputs;

@@ -40,6 +40,12 @@ pub struct RoundRecord {
     pub env_steps: u64,
     /// PPO's update figures (NaN for BC and DAgger).
     pub ppo: PpoColumns,
+    /// Actors and labellers that left the run or died while it went on, so far (each
+    /// one's unfinished blocks were done again by others).
+    pub peers_left: u64,
+    /// Times the run was resumed so far (by `imitate resume`, or by its launcher after the
+    /// learner died).
+    pub resumes: u64,
 }
 
 /// What a PPO update reports in log.csv.
@@ -82,14 +88,14 @@ test_return_success_mean,success_rate,success_rate_loose,final_distance_mean,fin
 eval_episodes,eval_failed,eval_blocked_rate,rows_produced,rows_labelled,rows_stored,rows_dropped,\
 rows_dropped_by_expert,rows_dropped_stale,weights_version,rows_loaded,broadcast_us,\
 env_steps,rollout_return_std,rollout_success,policy_loss,value_loss,entropy,approx_kl,clip_fraction,\
-explained_variance,steps_per_second";
+explained_variance,steps_per_second,rows_discarded,peers_left,resumes";
 
 impl RoundRecord {
     pub fn csv(&self) -> String {
         let e = &self.eval;
         let r = &self.rows;
         format!(
-            "{},{:.3},{},{:.3},{:.6},{:.6},{:.6},{:.6},{:.6},{:.0},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{:.5},{},{},{:.4},{},{},{},{},{},{},{},{},{:.0},{},{:.4},{:.4},{:.6},{:.6},{:.5},{:.6},{:.5},{:.5},{:.0}",
+            "{},{:.3},{},{:.3},{:.6},{:.6},{:.6},{:.6},{:.6},{:.0},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{:.5},{},{},{:.4},{},{},{},{},{},{},{},{},{:.0},{},{:.4},{:.4},{:.6},{:.6},{:.5},{:.6},{:.5},{:.5},{:.0},{},{},{}",
             self.round,
             self.beta,
             self.samples,
@@ -129,7 +135,10 @@ impl RoundRecord {
             self.ppo.approx_kl,
             self.ppo.clip_fraction,
             self.ppo.explained_variance,
-            self.ppo.steps_per_second
+            self.ppo.steps_per_second,
+            r.discarded,
+            self.peers_left,
+            self.resumes
         )
     }
 }
@@ -263,6 +272,8 @@ fn parse(header: &[&str], line: &str) -> Option<RoundRecord> {
             explained_variance: f("explained_variance")? as f32,
             steps_per_second: f("steps_per_second")?,
         },
+        peers_left: u("peers_left")?,
+        resumes: u("resumes")?,
         ..Default::default()
     };
     let e = &mut r.eval;
@@ -283,6 +294,7 @@ fn parse(header: &[&str], line: &str) -> Option<RoundRecord> {
     rows.dropped_by_expert = u("rows_dropped_by_expert")?;
     rows.dropped_stale = u("rows_dropped_stale")?;
     rows.loaded = u("rows_loaded")?;
+    rows.discarded = u("rows_discarded")?;
     Some(r)
 }
 

@@ -11,7 +11,6 @@
 //! `j` of a round is seeded from the run seed, the round and `j` alone and runs on actor
 //! `j % N`, so a run's data depend on its seed, not on the actor count.
 
-use std::collections::BTreeSet;
 use std::path::Path;
 use std::time::Instant;
 
@@ -19,7 +18,7 @@ use imitate_config::Config;
 use imitate_envs::EnvSpec;
 use imitate_policy::Policy;
 use imitate_policy::ppo::{PpoModel, PpoSettings, Rollout};
-use imitate_protocol::messages::{TransitionLayout, batch_kind, phase, report_kind, row_flags};
+use imitate_protocol::messages::{TransitionLayout, phase, row_flags};
 use imitate_protocol::seeds::{command_seed, splitmix};
 use imitate_protocol::{Service, Wire};
 
@@ -296,7 +295,12 @@ impl<S: Service> Ppo<'_, '_, S> {
             broadcast_us,
             env_steps: before,
             ppo: PpoColumns::default(),
+            peers_left: self.peers.peers_left(),
+            resumes: self.peers.resumes,
         };
+        for e in std::mem::take(&mut self.peers.events) {
+            (self.progress)(Progress::Status(&format!("learner: {e}")));
+        }
         if let Some(p) = parts {
             let c = self.config;
             let steps_per_update = (c.ppo.epochs * c.ppo.minibatches) as f64;
@@ -317,56 +321,40 @@ impl<S: Service> Ppo<'_, '_, S> {
         Ok(rec)
     }
 
-    /// Sends `ROLLOUT` and gathers its rows: every actor's end-of-round marker and `DONE`.
-    /// Rows of another round or weights version are counted stale and left out.
+    /// Sends `ROLLOUT` and gathers its rows: every block's kept attempt (its end-of-block
+    /// marker and `DONE`). Rows of another weights version are counted stale and left out.
     fn gather(&mut self, round: u32, episodes: u32) -> Result<Gathered, LearnerError> {
         let peers = &mut self.peers;
         peers.at = (round, "rolling out");
         let seed = command_seed(self.config.run.seed, round, phase::ROLLOUT);
         let version = self.version;
-        let seq = peers.command(phase::ROLLOUT, round, 0.0, episodes, version, seed)?;
         let stride = self.layout.stride();
         let mut rows = Vec::new();
-        let (mut ended, mut done) = (BTreeSet::new(), BTreeSet::new());
         let (mut returns, mut successes, mut reported) = (Vec::new(), 0, 0);
-        let mut acc = peers.rows;
-        let actors = peers.actors as usize;
-        while ended.len() < actors || done.len() < actors {
-            let Some(transitions) = &peers.transitions else {
-                unreachable!("a PPO learner opens the transitions it reads")
-            };
-            let n = transitions.drain(|h, data| {
-                if h.round != round || (h.kind == batch_kind::ROWS && h.weights_version != version)
-                {
-                    acc.dropped_stale += h.rows as u64;
-                    return;
-                }
-                match h.kind {
-                    batch_kind::ROWS => rows.extend_from_slice(&data[..h.rows as usize * stride]),
-                    batch_kind::END_OF_ROUND => {
-                        ended.insert(h.actor);
-                    }
-                    _ => {}
-                }
-            })?;
-            let m = peers.drain_reports(seq, |r| match r.kind {
-                report_kind::EPISODE => {
+        peers.gather(
+            phase::ROLLOUT,
+            round,
+            0.0,
+            episodes,
+            version,
+            seed,
+            |a, acc| {
+                rows.extend_from_slice(&a.rows);
+                for r in &a.reports {
                     reported += 1;
                     if r.error == 0 {
-                        returns.push(r.episode_return as f64);
+                        returns.push((r.episode, r.episode_return as f64));
                         successes += r.success as usize;
                     }
                 }
-                report_kind::DONE => {
-                    acc.produced += r.rows;
-                    done.insert(r.actor);
-                }
-                _ => {}
-            })?;
-            if n + m == 0 {
-                peers.wait()?;
-            }
-        }
+                acc.dropped_stale += a.stale;
+                acc.produced += a.done.map_or(0, |d| d.rows);
+            },
+        )?;
+        // In episode order, so sums over them do not depend on who ran what.
+        returns.sort_by_key(|(j, _)| *j);
+        let returns: Vec<f64> = returns.into_iter().map(|(_, r)| r).collect();
+        let mut acc = peers.rows;
         let count = rows.len() / stride;
         acc.stored += count as u64;
         peers.rows = acc;

@@ -19,13 +19,14 @@ use imitate_config::{AlgorithmKind, Config};
 use imitate_envs::{EnvSpec, EvalSummary};
 use imitate_policy::{Normaliser, Policy, PolicyMeta, Trainer};
 use imitate_protocol::messages::{
-    ActorReport, BatchHeader, LabelledLayout, RoundCommand, UNKNOWN_US, WeightsHeader, batch_kind,
-    monotonic_ns, phase, report_kind,
+    ActorReport, BatchHeader, Grant, LabelledLayout, RoundCommand, TransitionLayout, UNKNOWN_US,
+    WeightsHeader, batch_kind, monotonic_ns, phase, report_kind,
 };
 use imitate_protocol::seeds::{command_seed, eval_seed, splitmix};
-use imitate_protocol::{Receiver, Role, Sender, Service, StopCause, WaitOutcome, Wire, WireError};
+use imitate_protocol::{Receiver, Sender, Service, StopCause, WaitOutcome, Wire, WireError};
 use tracing::{info, warn};
 
+use crate::claims::{Attempt, Book, PEER_TIMEOUT, Roster, labeller_name};
 use crate::dataset::{Dataset, RoundRows, RowAccounting};
 use imitate_policy::Strided;
 
@@ -196,9 +197,22 @@ pub(crate) struct Peers<'a, S: Service> {
     pub(crate) reports: Receiver<S, ActorReport, ()>,
     weights: Sender<S, [u8], WeightsHeader>,
     control: Sender<S, RoundCommand, ()>,
+    grants: Sender<S, Grant, ()>,
     layout: LabelledLayout,
+    transition_stride: usize,
     seq: u64,
+    /// Episodes per claimed block.
+    block: u32,
+    next_claim: u32,
+    /// Actors the run starts with (the learner waits for them before round 0).
     pub(crate) actors: u32,
+    pub(crate) roster: Roster,
+    /// Peers that came and went since the caller last looked.
+    pub(crate) events: Vec<String>,
+    /// Peers that left before this learner started (a resumed run's log), and the
+    /// resumes so far.
+    pub(crate) left_before: u64,
+    pub(crate) resumes: u64,
     pub(crate) rows: RowAccounting,
     /// Where the run is, for a stop's message.
     pub(crate) at: (u32, &'static str),
@@ -228,18 +242,35 @@ impl<'a, S: Service> Peers<'a, S> {
             reports: wire.reports_receiver()?,
             weights: wire.weights_sender(weights_bytes * 2)?,
             control: wire.control_sender()?,
+            grants: wire.grants_sender()?,
             layout: LabelledLayout {
                 obs_dim: spec.obs_dim,
                 act_dim: spec.act_dim,
             },
+            transition_stride: TransitionLayout {
+                obs_dim: spec.obs_dim,
+                act_dim: spec.act_dim,
+            }
+            .stride(),
             wire,
             seq: 0,
+            block: config.actor.block(),
+            next_claim: 0,
             actors: config.run.actors as u32,
+            roster: Roster::new(if on_policy {
+                0
+            } else {
+                config.expert.processes as u32
+            }),
+            events: Vec::new(),
+            left_before: 0,
+            resumes: 0,
             rows: RowAccounting::default(),
             at: (0, "starting"),
         })
     }
 
+    /// Publishes the next command (history 1: a late subscriber gets it on connect).
     pub(crate) fn command(
         &mut self,
         phase: u32,
@@ -248,9 +279,9 @@ impl<'a, S: Service> Peers<'a, S> {
         episodes: u32,
         version: u64,
         seed: u64,
-    ) -> Result<u64, WireError> {
+    ) -> Result<RoundCommand, WireError> {
         self.seq += 1;
-        self.control.send(RoundCommand {
+        let cmd = RoundCommand {
             seq: self.seq,
             weights_version: version,
             seed,
@@ -258,10 +289,11 @@ impl<'a, S: Service> Peers<'a, S> {
             round,
             beta,
             episodes,
-            actors: self.actors,
+            block: self.block,
             _reserved: 0,
-        })?;
-        Ok(self.seq)
+        };
+        self.control.send(cmd)?;
+        Ok(cmd)
     }
 
     pub(crate) fn publish(&self, policy: &Policy) -> Result<(), WireError> {
@@ -310,6 +342,24 @@ impl<'a, S: Service> Peers<'a, S> {
         }
     }
 
+    /// Actors and labellers that left the run so far (resumes included).
+    pub(crate) fn peers_left(&self) -> u64 {
+        self.left_before + self.roster.left
+    }
+
+    /// Like [`Peers::wait`], but short: a command's gather also looks at the clock (peers
+    /// gone, backups due) between wake-ups.
+    fn wait_briefly(&self) -> Result<(), LearnerError> {
+        self.control.update_connections();
+        self.weights.update_connections();
+        match self.wire.wait(Duration::from_millis(50)) {
+            WaitOutcome::Stop => {
+                Err(self.stopped(self.wire.shutdown().cause().unwrap_or(StopCause::Requested)))
+            }
+            _ => Ok(()),
+        }
+    }
+
     /// The end of a run, finished or not: every peer is told to stop (nothing waits on a
     /// learner that is gone), then the run's error, or its summary from its files.
     pub(crate) fn finish(
@@ -331,88 +381,44 @@ impl<'a, S: Service> Peers<'a, S> {
         })
     }
 
-    /// Drains the actors' reports: `f` sees each one that answers command `seq`; an actor
-    /// that said BYE ends the run (after the drain, see [`Peers::left`]). Returns how many
-    /// reports there were.
-    pub(crate) fn drain_reports(
-        &self,
-        seq: u64,
-        mut f: impl FnMut(&ActorReport),
-    ) -> Result<usize, LearnerError> {
-        let mut left = None;
-        let n = self.reports.drain(|r| {
-            if r.kind == report_kind::BYE {
-                left.get_or_insert(r);
-            }
-            if r.seq == seq {
-                f(&r);
-            }
-        })?;
-        if let Some(r) = left {
-            self.left(&r)?;
-        }
-        Ok(n)
-    }
-
-    /// An actor that says it leaves while the run needs it ends the run (unless this role
-    /// was stopping already: the first cause is the one reported).
-    pub(crate) fn left(&self, r: &ActorReport) -> Result<(), LearnerError> {
-        let shutdown = self.wire.shutdown();
-        shutdown.stop(StopCause::PeerGone(Role::Actor(r.actor).name()));
-        Err(self.stopped(shutdown.cause().unwrap_or(StopCause::Requested)))
-    }
-
-    /// Waits for the labeller's and every actor's hello; from then on each of them is
-    /// watched, so one that leaves ends the run instead of stalling it.
+    /// Waits for the labellers' and the run's actors' hellos (at most
+    /// [`CONNECT_TIMEOUT`]); later arrivals join at their first claim.
     pub(crate) fn connect(
         &mut self,
         progress: &mut dyn FnMut(Progress),
     ) -> Result<(), LearnerError> {
         self.at = (0, "connecting");
         let start = Instant::now();
-        let seq = self.command(phase::IDLE, 0, 0.0, 0, 0, 0)?;
-        let mut actors = BTreeSet::new();
-        // Only collection that the expert labels needs it (PPO's rows come directly).
-        let mut labeller = self.transitions.is_some();
+        self.command(phase::IDLE, 0, 0.0, 0, 0, 0)?;
         let mut last_note = Instant::now();
         loop {
-            self.reports.drain(|r| match r.kind {
-                report_kind::HELLO if r.seq == seq => {
-                    actors.insert(r.actor);
-                }
-                report_kind::BYE => {
-                    actors.remove(&r.actor);
-                }
-                _ => {}
-            })?;
-            self.labelled
-                .drain(|h, _| labeller |= h.kind == batch_kind::HELLO)?;
-            if labeller && actors.len() as u32 >= self.actors {
-                if self.transitions.is_none() {
-                    self.wire.watch(Role::Labeller);
-                }
-                for &a in &actors {
-                    self.wire.watch(Role::Actor(a));
-                }
+            self.drain_hellos(false)?;
+            let labellers = self.roster.labellers.iter().filter(|l| l.is_some()).count();
+            let all_labellers = labellers == self.roster.labellers.len();
+            let actors = self.roster.actors.len() as u32;
+            if all_labellers && actors >= self.actors {
                 progress(Progress::Status(&format!(
                     "connected: {}{} actor(s) in {:.2} s",
-                    if self.transitions.is_none() {
-                        "expert and "
-                    } else {
-                        ""
+                    match labellers {
+                        0 => String::new(),
+                        1 => "expert and ".into(),
+                        m => format!("{m} experts and "),
                     },
-                    actors.len(),
+                    actors,
                     start.elapsed().as_secs_f64()
                 )));
                 return Ok(());
             }
             if start.elapsed() > CONNECT_TIMEOUT {
                 let mut missing = Vec::new();
-                if !labeller {
-                    missing.push("expert".to_owned());
+                for (m, l) in self.roster.labellers.iter().enumerate() {
+                    if l.is_none() {
+                        missing.push(labeller_name(m as u32));
+                    }
                 }
+                let known: BTreeSet<u32> = self.roster.actors.values().copied().collect();
                 for a in 0..self.actors {
-                    if !actors.contains(&a) {
+                    if !known.contains(&a) {
                         missing.push(format!("actor {a}"));
                     }
                 }
@@ -427,14 +433,127 @@ impl<'a, S: Service> Peers<'a, S> {
             if last_note.elapsed() > Duration::from_secs(5) {
                 last_note = Instant::now();
                 progress(Progress::Status(&format!(
-                    "waiting for peers: expert {}, actors {}/{}",
-                    if labeller { "up" } else { "not yet" },
-                    actors.len(),
+                    "waiting for peers: experts {labellers}/{}, actors {actors}/{}",
+                    self.roster.labellers.len(),
                     self.actors
                 )));
             }
             self.wait()?;
         }
+    }
+
+    /// Reads hellos and byes while no command is open (labelled batches and reports of
+    /// older commands are counted and dropped).
+    fn drain_hellos(&mut self, announce: bool) -> Result<usize, LearnerError> {
+        let (roster, acc) = (&mut self.roster, &mut self.rows);
+        let mut n = self.labelled.drain(|h, _| match h.kind {
+            batch_kind::HELLO => {
+                roster.labeller(h, announce);
+            }
+            batch_kind::ROWS => acc.discarded += u64::from(h.rows),
+            _ => {}
+        })?;
+        n += self.reports.drain(|r| match r.kind {
+            report_kind::HELLO => roster.actor(r.actor, r.incarnation, announce),
+            report_kind::BYE => {
+                roster.bye(r.incarnation);
+            }
+            _ => {}
+        })?;
+        Ok(n)
+    }
+
+    /// Runs one command whose episodes the actors claim in blocks, until every block is
+    /// done; `kept` sees the kept attempt of each block (rows, episode reports, `DONE`,
+    /// marker). Peers may come and go meanwhile: a gone actor's or labeller's blocks are
+    /// done by others; a run left without any actor, or without a labeller for some
+    /// partition, for [`PEER_TIMEOUT`] fails naming who is missing.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn gather(
+        &mut self,
+        phase: u32,
+        round: u32,
+        beta: f32,
+        episodes: u32,
+        version: u64,
+        seed: u64,
+        mut kept: impl FnMut(Attempt, &mut RowAccounting),
+    ) -> Result<(), LearnerError> {
+        let cmd = self.command(phase, round, beta, episodes, version, seed)?;
+        // Rows come labelled (collection), directly (PPO rollouts) or not at all.
+        let labelled = phase == phase::COLLECT;
+        let direct = phase == phase::ROLLOUT;
+        let stamped = if beta >= 1.0 && labelled { 0 } else { version };
+        let partitions = if labelled {
+            self.roster.labellers.len() as u32
+        } else {
+            0
+        };
+        let stride = if direct {
+            self.transition_stride
+        } else {
+            self.layout.stride()
+        };
+        let mut book = Book::new(cmd, labelled || direct, partitions, stride);
+        let mut cancel = Vec::new();
+        while !book.finished() {
+            let (roster, acc) = (&mut self.roster, &mut self.rows);
+            let mut gone = Vec::new();
+            let mut n = self.labelled.drain(|h, data| match h.kind {
+                batch_kind::HELLO => gone.extend(roster.labeller(h, true)),
+                _ if labelled => book.batch(h, data, stamped, acc),
+                batch_kind::ROWS => acc.discarded += u64::from(h.rows),
+                _ => {}
+            })?;
+            if let Some(t) = &self.transitions {
+                n += t.drain(|h, data| book.batch(h, data, stamped, acc))?;
+            }
+            n += self.reports.drain(|r| match r.kind {
+                report_kind::HELLO => roster.actor(r.actor, r.incarnation, true),
+                report_kind::BYE => gone.extend(roster.bye(r.incarnation)),
+                report_kind::CLAIM if r.seq == cmd.seq => {
+                    roster.actor(r.actor, r.incarnation, true);
+                    book.claim(r.incarnation);
+                }
+                report_kind::EPISODE | report_kind::DONE if r.seq == cmd.seq => book.report(&r),
+                _ => {}
+            })?;
+            gone.extend(roster.check(|| self.wire.live_incarnations()));
+            for g in gone {
+                book.lose(g, acc);
+            }
+            for a in book.complete(acc, &mut cancel) {
+                kept(a, acc);
+            }
+            for g in cancel
+                .drain(..)
+                .chain(book.grants(roster, &mut self.next_claim))
+            {
+                self.grants.send(g)?;
+            }
+            for e in roster.events.drain(..) {
+                info!(round, "{e}");
+                self.events.push(e);
+            }
+            if let Some((missing, since)) = roster.short(labelled)
+                && since > PEER_TIMEOUT
+            {
+                let (left, running) = book.progress();
+                return Err(LearnerError::PeersMissing {
+                    missing: format!(
+                        "{missing} during round {round} ({}; {left} block(s) of {} left, \
+                         {running} running)",
+                        self.at.1,
+                        cmd.blocks()
+                    ),
+                    seconds: PEER_TIMEOUT.as_secs(),
+                });
+            }
+            if n == 0 {
+                self.wait_briefly()?;
+            }
+        }
+        Ok(())
     }
 
     /// Runs one COLLECT command. Rows must carry the weights version the command named
@@ -449,54 +568,39 @@ impl<'a, S: Service> Peers<'a, S> {
     ) -> Result<Collected, LearnerError> {
         self.at = (round, "collecting");
         let seed = command_seed(run_seed, round, phase::COLLECT);
-        let seq = self.command(phase::COLLECT, round, beta, episodes, version, seed)?;
-        let stamped = if beta >= 1.0 { 0 } else { version };
         let layout = self.layout;
         let mut rows = RoundRows::default();
-        let (mut ended, mut done) = (BTreeSet::new(), BTreeSet::new());
         let mut returns = Vec::new();
-        let mut acc = self.rows;
-        while ended.len() < self.actors as usize || done.len() < self.actors as usize {
-            let n = self.labelled.drain(|h, data| {
-                if h.round != round || (h.kind == batch_kind::ROWS && h.weights_version != stamped)
-                {
-                    acc.dropped_stale += h.rows as u64;
-                    return;
+        self.gather(
+            phase::COLLECT,
+            round,
+            beta,
+            episodes,
+            version,
+            seed,
+            |a, acc| {
+                for row in a.rows.chunks_exact(layout.stride()) {
+                    rows.push(
+                        layout.episode(row),
+                        layout.step(row),
+                        layout.obs(row),
+                        layout.label(row),
+                    );
                 }
-                match h.kind {
-                    batch_kind::ROWS => {
-                        for row in data.chunks_exact(layout.stride()) {
-                            rows.push(
-                                layout.episode(row),
-                                layout.step(row),
-                                layout.obs(row),
-                                layout.label(row),
-                            );
-                        }
-                        acc.labelled += h.rows as u64;
-                    }
-                    batch_kind::END_OF_ROUND => {
-                        acc.dropped_by_expert += h.dropped;
-                        ended.insert(h.actor);
-                    }
-                    _ => {}
-                }
-            })?;
-            let m = self.drain_reports(seq, |r| match r.kind {
-                report_kind::EPISODE if r.error == 0 => returns.push(r.episode_return as f64),
-                report_kind::DONE => {
-                    acc.produced += r.rows;
-                    done.insert(r.actor);
-                }
-                _ => {}
-            })?;
-            if n + m == 0 {
-                self.wait()?;
-            }
-        }
+                returns.extend(
+                    a.reports
+                        .iter()
+                        .filter(|r| r.error == 0)
+                        .map(|r| r.episode_return as f64),
+                );
+                acc.labelled += a.row_count;
+                acc.dropped_stale += a.stale;
+                acc.dropped_by_expert += a.marker.map_or(0, |m| m.dropped);
+                acc.produced += a.done.map_or(0, |d| d.rows);
+            },
+        )?;
         rows.sort();
-        acc.stored += rows.len() as u64;
-        self.rows = acc;
+        self.rows.stored += rows.len() as u64;
         Ok(Collected {
             rollout_return: returns.iter().sum::<f64>() / returns.len().max(1) as f64,
             rows,
@@ -515,47 +619,41 @@ impl<'a, S: Service> Peers<'a, S> {
         spec: &EnvSpec,
     ) -> Result<(EvalSummary, f64), LearnerError> {
         self.at = (round, "evaluating");
-        let seq = self.command(
+        let mut results = Vec::new();
+        let mut failed = 0;
+        let mut broadcast_us = 0.0f64;
+        self.gather(
             phase::EVALUATE,
             round,
             0.0,
             episodes,
             version,
             eval_seed(run_seed),
+            |a, _| {
+                for r in &a.reports {
+                    if r.error == 0 {
+                        results.push((
+                            r.episode,
+                            imitate_envs::EpisodeResult {
+                                episode_return: r.episode_return,
+                                final_distance: r.final_distance,
+                                success: r.success != 0,
+                                blocked: r.blocked != 0,
+                            },
+                        ));
+                    } else {
+                        failed += 1;
+                    }
+                }
+                broadcast_us = match a.done.map_or(UNKNOWN_US, |d| d.weights_us) {
+                    UNKNOWN_US => f64::NAN,
+                    us => broadcast_us.max(f64::from(us)),
+                };
+            },
         )?;
-        let mut results = Vec::new();
-        let mut failed = 0;
-        let mut done = BTreeSet::new();
-        let mut broadcast_us = 0.0f64;
-        while done.len() < self.actors as usize {
-            let m = self.drain_reports(seq, |r| match r.kind {
-                report_kind::EPISODE if r.error == 0 => results.push(imitate_envs::EpisodeResult {
-                    episode_return: r.episode_return,
-                    final_distance: r.final_distance,
-                    success: r.success != 0,
-                    blocked: r.blocked != 0,
-                }),
-                report_kind::EPISODE => failed += 1,
-                report_kind::DONE => {
-                    done.insert(r.actor);
-                    broadcast_us = match r.weights_us {
-                        UNKNOWN_US => f64::NAN,
-                        us => broadcast_us.max(f64::from(us)),
-                    };
-                }
-                _ => {}
-            })?;
-            // Labelled rows never arrive during evaluation; drain to keep the expert moving.
-            let rows = &mut self.rows;
-            let n = self.labelled.drain(|h, _| {
-                if h.kind == batch_kind::ROWS {
-                    rows.dropped_stale += h.rows as u64;
-                }
-            })?;
-            if m + n == 0 {
-                self.wait()?;
-            }
-        }
+        // In episode order, so the summary's sums do not depend on who ran what.
+        results.sort_by_key(|(j, _)| *j);
+        let results: Vec<_> = results.into_iter().map(|(_, r)| r).collect();
         Ok((EvalSummary::new(spec, &results, failed), broadcast_us))
     }
 }
@@ -615,6 +713,8 @@ impl<'a, 'p, S: Service> Dagger<'a, 'p, S> {
         if let Some(point) = resumed {
             let last = *point.last();
             d.peers.rows = last.rows;
+            d.peers.left_before = last.peers_left;
+            d.peers.resumes = last.resumes + 1;
             d.version = last.weights_version;
             d.first_round = last.round + 1;
             d.wall_before = last.wall_seconds;
@@ -664,6 +764,7 @@ impl<'a, 'p, S: Service> Dagger<'a, 'p, S> {
         let t0 = Instant::now();
         let collected = self.gather(round, beta)?;
         let collect_seconds = t0.elapsed().as_secs_f64();
+        self.tell_events();
         self.aggregate(round, &collected.rows)?;
         let training = self.train(round)?;
         let policy = self.publish_and_checkpoint(round)?;
@@ -691,12 +792,21 @@ impl<'a, 'p, S: Service> Dagger<'a, 'p, S> {
             broadcast_us,
             env_steps: self.peers.rows.produced,
             ppo: Default::default(),
+            peers_left: self.peers.peers_left(),
+            resumes: self.peers.resumes,
         };
         self.files.finish_round(&rec, &policy)?;
         if self.peers.rows.unaccounted() != 0 {
             warn!(rows = ?self.peers.rows, "row accounting does not balance");
         }
         Ok(rec)
+    }
+
+    /// Tells the user which peers came and went (the launcher prints it).
+    fn tell_events(&mut self) {
+        for e in std::mem::take(&mut self.peers.events) {
+            (self.progress)(Progress::Status(&format!("learner: {e}")));
+        }
     }
 
     /// The round's rows: collected by the actors (beta from the schedule, round 0 the

@@ -38,7 +38,7 @@ pub use iceoryx2::service::{ipc, local};
 pub use namespace::{Namespace, ScratchNamespace};
 pub use schema::Schema;
 pub use shutdown::{Shutdown, StopCause};
-pub use wire::{Receiver, Role, SchemaMismatch, Sender, WaitOutcome, Wire, WireError};
+pub use wire::{MAX_ACTORS, Receiver, Role, SchemaMismatch, Sender, WaitOutcome, Wire, WireError};
 
 /// Version of the wire format; part of every service's schema.
 pub const PROTOCOL_VERSION: u32 = 2;

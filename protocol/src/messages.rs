@@ -9,18 +9,20 @@ use iceoryx2::prelude::ZeroCopySend;
 
 /// What a batch on `transitions` or `labelled` is.
 pub mod batch_kind {
-    /// `rows` rows follow.
+    /// `rows` rows of claim `claim` follow.
     pub const ROWS: u32 = 0;
-    /// The source has sent every row of `round`; `total_rows` and `dropped` count them.
-    pub const END_OF_ROUND: u32 = 1;
-    /// The source is connected and ready (no rows).
+    /// The source has sent every row of claim `claim`; `total_rows` and `dropped` count
+    /// them.
+    pub const END_OF_BLOCK: u32 = 1;
+    /// The source is connected and ready (no rows). A labeller's hello names its
+    /// partition in `actor` and its node in `incarnation`.
     pub const HELLO: u32 = 2;
 }
 
 /// Header of a batch of rows.
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("imitate.BatchHeader.v1")]
+#[type_name("imitate.BatchHeader.v2")]
 pub struct BatchHeader {
     /// One of [`batch_kind`].
     pub kind: u32,
@@ -29,11 +31,17 @@ pub struct BatchHeader {
     pub round: u32,
     /// Rows in this batch.
     pub rows: u32,
+    /// The claim ([`Grant::claim`]) the rows were produced for (0: none).
+    pub claim: u32,
+    /// The block of episodes that claim covers (labellers partition rows by it).
+    pub block: u32,
+    /// The sending node's incarnation ([`crate::Wire::incarnation`]).
+    pub incarnation: u64,
     /// Version of the weights that acted (0: none, the expert acted).
     pub weights_version: u64,
-    /// For `END_OF_ROUND`: rows the source sent this round.
+    /// For `END_OF_BLOCK`: rows the source sent for the claim.
     pub total_rows: u64,
-    /// For `END_OF_ROUND` from a labeller: rows of this actor and round it dropped.
+    /// For `END_OF_BLOCK` from a labeller: rows of the claim it dropped.
     pub dropped: u64,
 }
 
@@ -77,7 +85,8 @@ pub const UNKNOWN_US: u32 = u32::MAX;
 pub mod phase {
     /// Nothing to do yet.
     pub const IDLE: u32 = 0;
-    /// Collect `episodes` episodes (split over actors), label every visited state.
+    /// Collect `episodes` episodes (claimed by the actors in blocks), label every
+    /// visited state.
     pub const COLLECT: u32 = 1;
     /// Run `episodes` evaluation episodes with the deterministic policy.
     pub const EVALUATE: u32 = 2;
@@ -104,7 +113,7 @@ pub mod phase {
 /// The learner's current instruction; `seq` grows with every new command.
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("imitate.RoundCommand.v1")]
+#[type_name("imitate.RoundCommand.v2")]
 pub struct RoundCommand {
     pub seq: u64,
     /// Weights every actor must hold before acting with the policy (0: expert only).
@@ -116,33 +125,69 @@ pub struct RoundCommand {
     pub round: u32,
     /// Probability of executing the expert's action (DAgger's beta).
     pub beta: f32,
-    /// Episodes in all; actor `i` of `actors` runs episodes `j` with `j % actors == i`.
+    /// Episodes in all, handed out in blocks of `block` episodes: actors claim blocks
+    /// (a [`report_kind::CLAIM`]) and the learner grants them ([`Grant`]).
     pub episodes: u32,
-    pub actors: u32,
+    pub block: u32,
     pub _reserved: u32,
+}
+
+impl RoundCommand {
+    /// Blocks of this command.
+    pub fn blocks(&self) -> u32 {
+        self.episodes.div_ceil(self.block.max(1))
+    }
+
+    /// The episodes of block `b`.
+    pub fn block_episodes(&self, b: u32) -> std::ops::Range<u32> {
+        let n = self.block.max(1);
+        (b * n).min(self.episodes)..((b + 1) * n).min(self.episodes)
+    }
+}
+
+/// The learner's answer to a claim: block `block` of command `seq`, for the actor of
+/// node `incarnation`, under claim id `claim` (unique in the run). A grant of no
+/// episodes (`episodes == 0`) cancels claim `claim`: the block was done by another
+/// actor, so its rows are no longer wanted.
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("imitate.Grant.v1")]
+pub struct Grant {
+    pub seq: u64,
+    pub incarnation: u64,
+    pub claim: u32,
+    pub block: u32,
+    pub first_episode: u32,
+    pub episodes: u32,
 }
 
 /// What an [`ActorReport`] says.
 pub mod report_kind {
     /// The actor is connected and ready.
     pub const HELLO: u32 = 0;
-    /// One episode ended.
+    /// One episode of claim `claim` ended.
     pub const EPISODE: u32 = 1;
-    /// The actor finished its share of command `seq`.
+    /// The actor finished claim `claim` of command `seq` (`rows` rows published), and
+    /// asks for another block.
     pub const DONE: u32 = 2;
-    /// The actor is leaving (after `STOP`, or on a signal).
+    /// The actor is leaving (after `STOP`, or on a signal); its unfinished claims go
+    /// back to the learner.
     pub const BYE: u32 = 3;
+    /// The actor asks for a block of command `seq`.
+    pub const CLAIM: u32 = 4;
 }
 
 /// Episode statistics and status from actors.
 #[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("imitate.ActorReport.v2")]
+#[type_name("imitate.ActorReport.v3")]
 pub struct ActorReport {
     /// The command this report answers.
     pub seq: u64,
     /// For `DONE` after `COLLECT`: rows published.
     pub rows: u64,
+    /// The actor's node ([`crate::Wire::incarnation`]): a restarted actor is another one.
+    pub incarnation: u64,
     /// One of [`report_kind`].
     pub kind: u32,
     pub actor: u32,
@@ -165,7 +210,8 @@ pub struct ActorReport {
     /// Microseconds from the learner sending the weights this actor holds to the actor
     /// holding them ([`UNKNOWN_US`]: none held, or not stamped).
     pub weights_us: u32,
-    pub _reserved: u32,
+    /// For `EPISODE` and `DONE`: the claim the episode belongs to.
+    pub claim: u32,
 }
 
 /// Flags of a transition row.

@@ -2,6 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
+use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
 
 /// The iceoryx2 namespace of one run: a file prefix such as `imx_3fa2c1d09b_`.
@@ -104,6 +105,23 @@ impl Namespace {
             });
         }
         alive
+    }
+
+    /// Names of the live iceoryx2 nodes of this namespace (each role's node is named after
+    /// its role).
+    pub fn alive_node_names(&self) -> Vec<String> {
+        let mut names = Vec::new();
+        if let Ok(cfg) = self.config() {
+            let _ = Node::<ipc::Service>::list(&cfg, |state| {
+                if let NodeState::Alive(view) = &state
+                    && let Some(d) = view.details()
+                {
+                    names.push(d.name().as_str().to_owned());
+                }
+                CallbackProgression::Continue
+            });
+        }
+        names
     }
 
     /// Removes every file of this namespace; call it only when no process of the run is

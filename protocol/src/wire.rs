@@ -26,7 +26,7 @@ use iceoryx2::service::builder::publish_subscribe::{
 use iceoryx2::service::messaging_pattern::MessagingPattern;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 
-use crate::messages::{ActorReport, BatchHeader, RoundCommand, WeightsHeader};
+use crate::messages::{ActorReport, BatchHeader, Grant, RoundCommand, WeightsHeader};
 use crate::{Namespace, Schema, Shutdown, StopCause};
 
 #[derive(Debug, thiserror::Error)]
@@ -80,15 +80,19 @@ pub struct SchemaMismatch {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Role {
     Learner,
-    Labeller,
+    /// Labeller `m` of `expert.processes`: it labels the rows of blocks `b` with
+    /// `b % processes == m`.
+    Labeller(u32),
     Actor(u32),
 }
 
 impl Role {
+    /// The node's name: `learner`, `expert` (labeller 0), `expert-m`, `actor-i`.
     pub fn name(&self) -> String {
         match self {
             Role::Learner => "learner".into(),
-            Role::Labeller => "expert".into(),
+            Role::Labeller(0) => "expert".into(),
+            Role::Labeller(m) => format!("expert-{m}"),
             Role::Actor(i) => format!("actor-{i}"),
         }
     }
@@ -96,7 +100,7 @@ impl Role {
     fn wake_service(&self) -> &'static str {
         match self {
             Role::Learner => WAKE_LEARNER,
-            Role::Labeller => WAKE_LABELLER,
+            Role::Labeller(_) => WAKE_LABELLER,
             Role::Actor(_) => WAKE_ACTORS,
         }
     }
@@ -159,6 +163,18 @@ const REPORTS: ChannelSpec = ChannelSpec {
     history: 0,
     publishers: MAX_ACTORS,
     subscribers: 2,
+};
+
+const GRANTS: ChannelSpec = ChannelSpec {
+    name: "grants",
+    // Every actor reads every grant (each takes those addressed to it): a stopped actor
+    // must not hold the learner up, so the oldest grants make way; a lost grant is only
+    // a claim that stays unanswered, which the learner's backups cover.
+    safe_overflow: true,
+    buffer: 1024,
+    history: 0,
+    publishers: 1,
+    subscribers: MAX_ACTORS + 2,
 };
 
 /// What [`Wire::wait`] saw.
@@ -310,6 +326,24 @@ impl<S: Service> Wire<S> {
         if !w.contains(&name) {
             w.push(name);
         }
+    }
+
+    /// This role's node as a number: the iceoryx2 node id folded to 64 bits. A role that
+    /// is restarted has another, so peers tell its two lives apart.
+    pub fn incarnation(&self) -> u64 {
+        fold_node_id(self.node.id().value())
+    }
+
+    /// The incarnations ([`Wire::incarnation`]) of the live nodes of this run.
+    pub fn live_incarnations(&self) -> Vec<u64> {
+        let mut ids = Vec::new();
+        let _ = Node::<S>::list(self.node.config(), |state| {
+            if let NodeState::Alive(view) = &state {
+                ids.push(fold_node_id(view.id().value()));
+            }
+            CallbackProgression::Continue
+        });
+        ids
     }
 
     /// Names of the live nodes of this run (every role's node is named after its role).
@@ -603,6 +637,15 @@ impl<S: Service> Wire<S> {
         self.fixed_receiver(&CONTROL)
     }
 
+    /// The learner's grants of claimed blocks (and cancellations), read by every actor.
+    pub fn grants_sender(&self) -> Result<Sender<S, Grant, ()>, WireError> {
+        self.fixed_sender(&GRANTS, &[WAKE_ACTORS])
+    }
+
+    pub fn grants_receiver(&self) -> Result<Receiver<S, Grant, ()>, WireError> {
+        self.fixed_receiver(&GRANTS)
+    }
+
     pub fn reports_sender(&self) -> Result<Sender<S, ActorReport, ()>, WireError> {
         self.fixed_sender(&REPORTS, &[WAKE_LEARNER])
     }
@@ -610,6 +653,10 @@ impl<S: Service> Wire<S> {
     pub fn reports_receiver(&self) -> Result<Receiver<S, ActorReport, ()>, WireError> {
         self.fixed_receiver(&REPORTS)
     }
+}
+
+fn fold_node_id(id: u128) -> u64 {
+    (id as u64) ^ ((id >> 64) as u64).rotate_left(32)
 }
 
 fn service_name(role: &Role, name: &str) -> Result<ServiceName, WireError> {

@@ -322,31 +322,109 @@ fn kill(pid: i32, sig: &str) {
     assert!(ok.success());
 }
 
-/// A role killed mid-run stops the run with a message naming it; nothing is left behind.
+/// reacher DAgger with rounds long enough (2000 gradient steps) for a fault to land in
+/// one, and a restart budget for three faults.
+fn fault_config(dir: &Path) -> String {
+    let text = std::fs::read_to_string(repo().join("configs/reacher-dagger.toml"))
+        .unwrap()
+        .replace("rounds = 5 ", "rounds = 12 ")
+        .replace("steps_per_round = 1000 ", "steps_per_round = 2000 ");
+    assert!(
+        text.contains("rounds = 12") && text.contains("steps_per_round = 2000"),
+        "configs/reacher-dagger.toml changed shape"
+    );
+    let path = dir.join("faults.toml");
+    std::fs::write(&path, text).unwrap();
+    path.to_str().unwrap().to_owned()
+}
+
+/// Every file of a run's dataset/ folder, by name.
+fn dataset_files(run_dir: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    std::fs::read_dir(run_dir.join("dataset"))
+        .unwrap()
+        .map(|e| {
+            let e = e.unwrap();
+            (
+                e.file_name().to_string_lossy().into_owned(),
+                std::fs::read(e.path()).unwrap(),
+            )
+        })
+        .collect()
+}
+
+/// The one live process whose command line holds `role` and the run directory.
+fn role_pid(role: &str, dir: &Path) -> i32 {
+    let pids = pids_with(&[role, dir.to_str().unwrap()]);
+    assert_eq!(pids.len(), 1, "{role}: {pids:?}");
+    pids[0]
+}
+
+/// An actor and the labeller killed outright, and an actor stopped for 1.5 s, in one
+/// run: each dead role is replaced, the stopped actor's blocks are backed up by the
+/// other, the run finishes on its own with exact row accounting, and its dataset is byte
+/// for byte an unfaulted run's with the same seed.
 #[test]
-fn a_killed_actor_stops_the_run_and_is_named() {
-    let out = scratch("killed");
-    let config = long_config(&out);
-    let mut child = run(&config, &out, &["--name", "killed", "--actors", "2"]);
+fn killed_and_stopped_roles_are_replaced_and_the_data_do_not_change() {
+    let out = scratch("faults");
+    let config = fault_config(&out);
+    run_ok(&config, &out, &["--name", "clean"]);
+    let mut child = run(&config, &out, &["--name", "faulted"]);
     let rx = lines(&mut child);
-    wait_for_line(&rx, "connected", Duration::from_secs(60));
-    let dir = out.join("killed");
-    let pids = pids_with(&["actor --index 1 --run", dir.to_str().unwrap()]);
-    assert_eq!(pids.len(), 1, "{pids:?}");
-    kill(pids[0], "-KILL");
-    let status = wait_with_deadline(&mut child, Duration::from_secs(60));
+    let dir = out.join("faulted");
+    wait_for_line(&rx, "round  1", Duration::from_secs(60));
+    kill(role_pid("actor --index 1 --run", &dir), "-KILL");
+    wait_for_line(&rx, "replacing it", Duration::from_secs(30));
+    wait_for_line(&rx, "round  4", Duration::from_secs(60));
+    kill(role_pid("expert --index 0 --run", &dir), "-KILL");
+    wait_for_line(&rx, "round  7", Duration::from_secs(60));
+    let actor_0 = role_pid("actor --index 0 --run", &dir);
+    kill(actor_0, "-STOP");
+    std::thread::sleep(Duration::from_millis(1500));
+    kill(actor_0, "-CONT");
+    let status = wait_with_deadline(&mut child, Duration::from_secs(120));
     let mut stderr = String::new();
     std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
-    assert!(!status.success(), "{stderr}");
+    assert!(status.success(), "{status}: {stderr}");
+    let (clean, faulted) = (last_round(&out.join("clean")), last_round(&dir));
+    assert_eq!(faulted.rows.produced, clean.rows.produced, "{faulted:?}");
+    assert_eq!(faulted.rows.stored, faulted.rows.produced, "{faulted:?}");
+    assert_eq!(faulted.rows.unaccounted(), 0, "{faulted:?}");
+    assert!(faulted.peers_left >= 2, "{faulted:?}");
     assert!(
-        stderr.contains("actor-1") && stderr.contains("signal: 9"),
-        "{stderr}"
+        dataset_files(&out.join("clean")) == dataset_files(&dir),
+        "the faulted run's dataset differs from the clean run's"
     );
     assert_eq!(residue(&dir), Vec::<PathBuf>::new());
-    assert!(
-        pids_with(&[dir.to_str().unwrap()]).is_empty(),
-        "processes of the run survive"
+    assert!(pids_with(&[dir.to_str().unwrap()]).is_empty());
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// A learner killed outright is restarted by its launcher, which resumes the run from
+/// its last finished round: every round is logged once, the interrupted one done again.
+#[test]
+fn a_killed_learner_is_resumed_by_its_launcher() {
+    let out = scratch("learner-killed");
+    let config = fault_config(&out);
+    let mut child = run(&config, &out, &["--name", "lk"]);
+    let rx = lines(&mut child);
+    let dir = out.join("lk");
+    wait_for_line(&rx, "round  2", Duration::from_secs(60));
+    kill(role_pid("learner --run", &dir), "-KILL");
+    wait_for_line(&rx, "resuming the run", Duration::from_secs(30));
+    let status = wait_with_deadline(&mut child, Duration::from_secs(120));
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    assert!(status.success(), "{status}: {stderr}");
+    assert_eq!(rounds_logged(&dir), (0..=12).collect::<Vec<_>>());
+    let last = last_round(&dir);
+    assert_eq!(last.resumes, 1, "{last:?}");
+    // 20 demonstrations and 12 x 20 rollouts of 50 steps.
+    assert_eq!(
+        (last.rows.produced, last.rows.stored),
+        (13_000, 13_000),
+        "{last:?}"
     );
+    assert_eq!(residue(&dir), Vec::<PathBuf>::new());
     let _ = std::fs::remove_dir_all(&out);
 }
 
