@@ -124,6 +124,25 @@ impl Namespace {
         names
     }
 
+    /// Makes every file of this namespace that others may write owner-only (mode 0600);
+    /// returns how many it changed. iceoryx2 0.10 creates its management segment
+    /// (`*.global_mgmt`, 16 bytes) readable and writable by everyone, with no setting to
+    /// change that; every role of a run runs as the same user, so owner-only loses nothing.
+    pub fn make_owner_only(&self) -> usize {
+        use std::os::unix::fs::PermissionsExt;
+        self.residue()
+            .iter()
+            .filter(|p| {
+                std::fs::metadata(p).is_ok_and(|m| {
+                    m.is_file()
+                        && m.permissions().mode() & 0o022 != 0
+                        && std::fs::set_permissions(p, std::fs::Permissions::from_mode(0o600))
+                            .is_ok()
+                })
+            })
+            .count()
+    }
+
     /// Removes every file of this namespace; call it only when no process of the run is
     /// left. Dead nodes' stale resources are released first, then files are swept by prefix.
     /// Returns how many files were removed.
