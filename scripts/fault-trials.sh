@@ -4,9 +4,8 @@
 # moment by one fault: kill -9 of a random actor, of the labeller, or of the learner, or
 # SIGSTOP of a random actor for 1-3 s. Every faulted run must finish on its own (exit 0)
 # with exact row accounting (produced = stored, nothing unaccounted) and leave nothing in
-# /dev/shm; a run whose learner survived must have a dataset byte-identical to the clean
-# run's (a killed learner resumes from its last round with a fresh optimiser, so its later
-# DAgger rounds collect other data: only its accounting and round count are checked).
+# /dev/shm, and its dataset and final policy must be byte-identical to the clean run's (a
+# killed learner is resumed from its last round's checkpoint and trainer state).
 #   scripts/fault-trials.sh [N] [OUT_DIR] [ACTORS]   (default 40, /tmp/imitate-faults, 3)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -54,9 +53,11 @@ for t in $(seq 1 "$n"); do
     [ "$produced" = "$stored" ] && [ "$produced" = "$(col "$out/clean" rows_produced)" ] \
       || { verdict=FAIL; why="rows produced $produced stored $stored"; }
     [ "$(tail -n +2 "$dir/log.csv" | wc -l)" = 13 ] || { verdict=FAIL; why="$why rounds"; }
-    if [ "$fault" != 2 ] && ! diff -rq "$out/clean/dataset" "$dir/dataset" > /dev/null; then
+    if ! diff -rq "$out/clean/dataset" "$dir/dataset" > /dev/null; then
       verdict=FAIL; why="$why dataset differs"
     fi
+    cmp -s "$out/clean/policy.safetensors" "$dir/policy.safetensors" \
+      || { verdict=FAIL; why="$why policy differs"; }
     ns=$(cat "$dir/namespace")
     if ls /dev/shm | grep -q "imx_$ns"; then verdict=FAIL; why="$why shm residue"; fi
   fi

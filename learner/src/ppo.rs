@@ -178,7 +178,7 @@ impl<S: Service> Ppo<'_, '_, S> {
         self.version = 1;
         let policy = model.export(self.version, 0);
         self.peers.publish(&policy)?;
-        self.files.checkpoint(0, &policy)?;
+        self.files.checkpoint(0, &policy, None)?;
         let rec = self.evaluate_and_log(0, t0, &policy, None)?;
         (self.progress)(Progress::Round(&rec));
         for round in 1..=self.config.algorithm.rounds {
@@ -231,7 +231,7 @@ impl<S: Service> Ppo<'_, '_, S> {
         self.version += 1;
         let policy = model.export(self.version, round);
         self.peers.publish(&policy)?;
-        self.files.checkpoint(round, &policy)?;
+        self.files.checkpoint(round, &policy, None)?;
         let steps = batch.logp.len() as u64;
         let n = g.returns.len().max(1) as f64;
         let mean = g.returns.iter().sum::<f64>() / n;

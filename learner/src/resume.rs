@@ -23,6 +23,9 @@ pub struct ResumePoint {
     /// The run's dataset folder; its rounds up to and including that round are the
     /// dataset (checked against log.csv from the manifest, read later one shard at a time).
     pub dataset: std::path::PathBuf,
+    /// The trainer's state after that round, when the run has it (native backends): the
+    /// resumed run then trains exactly as if it had not stopped.
+    pub state: Option<imitate_policy::TrainerState>,
 }
 
 impl ResumePoint {
@@ -89,10 +92,27 @@ impl ResumePoint {
                 stored, last.round, last.samples
             )));
         }
+        let state_path = RunFiles::state_path(run_dir, last.round);
+        let state = if state_path.exists() {
+            let s = imitate_policy::TrainerState::load(&state_path)
+                .map_err(|e| resume(format!("{}: {e}", state_path.display())))?;
+            if s.round != last.round {
+                return Err(resume(format!(
+                    "{} is the state of round {}, not {}",
+                    state_path.display(),
+                    s.round,
+                    last.round
+                )));
+            }
+            Some(s)
+        } else {
+            None
+        };
         Ok(Some(Self {
             records,
             policy,
             dataset,
+            state,
         }))
     }
 }

@@ -696,6 +696,9 @@ impl<'a, 'p, S: Service> Dagger<'a, 'p, S> {
     ) -> Result<Self, LearnerError> {
         if let Some(point) = &resumed {
             trainer.set_weights_from(&point.policy)?;
+            if let Some(state) = &point.state {
+                trainer.restore(state)?;
+            }
         }
         let mut d = Self {
             peers,
@@ -732,10 +735,15 @@ impl<'a, 'p, S: Service> Dagger<'a, 'p, S> {
                 },
             )?;
             (d.progress)(Progress::Status(&format!(
-                "learner: resuming after round {} ({} rows, weights version {})",
+                "learner: resuming after round {} ({} rows, weights version {}, {})",
                 last.round,
                 d.data.len(),
-                d.version
+                d.version,
+                if point.state.is_some() {
+                    "optimiser state restored: training goes on exactly"
+                } else {
+                    "no optimiser state saved: fresh Adam moments and minibatch stream"
+                }
             )));
         }
         Ok(d)
@@ -904,7 +912,8 @@ impl<'a, 'p, S: Service> Dagger<'a, 'p, S> {
         self.version += 1;
         let policy = self.trainer.export(self.version, round)?;
         self.peers.publish(&policy)?;
-        self.files.checkpoint(round, &policy)?;
+        self.files
+            .checkpoint(round, &policy, self.trainer.state(round).as_ref())?;
         Ok(policy)
     }
 }

@@ -49,6 +49,14 @@ impl RunFiles {
             .join(format!("round-{round:03}.safetensors"))
     }
 
+    /// The trainer's state after `round` ([`imitate_policy::TrainerState`]): what a
+    /// resume needs to train on exactly as before the stop.
+    pub fn state_path(run_dir: &Path, round: u32) -> PathBuf {
+        run_dir
+            .join("checkpoints")
+            .join(format!("round-{round:03}.trainer.safetensors"))
+    }
+
     /// Creates the files of a new run, or reopens those of `resumed` (the log and the
     /// dataset keep exactly its finished rounds).
     pub fn open(
@@ -101,9 +109,19 @@ impl RunFiles {
         Ok(self.shards.append(round, rows)?)
     }
 
-    /// Saves the policy trained after `round` under `checkpoints/`.
-    pub fn checkpoint(&self, round: u32, policy: &Policy) -> Result<(), LearnerError> {
-        Ok(policy.save(&Self::checkpoint_path(&self.dir, round))?)
+    /// Saves the policy trained after `round` under `checkpoints/`, and with it the
+    /// trainer's state (where the backend has one to give).
+    pub fn checkpoint(
+        &self,
+        round: u32,
+        policy: &Policy,
+        state: Option<&imitate_policy::TrainerState>,
+    ) -> Result<(), LearnerError> {
+        policy.save(&Self::checkpoint_path(&self.dir, round))?;
+        if let Some(s) = state {
+            s.save(&Self::state_path(&self.dir, round))?;
+        }
+        Ok(())
     }
 
     /// Completes a round: its `log.csv` line, the curve (redrawn at most once a second and
@@ -126,7 +144,17 @@ impl RunFiles {
         }
         policy.save(&self.dir.join("policy.safetensors"))?;
         self.shards.compact()?;
-        self.prune_checkpoints()
+        self.prune_checkpoints()?;
+        // A resume needs the state of the last finished round only; the round before it
+        // stays too, for a crash between this round's state and its log line.
+        if let Some(old) = rec.round.checked_sub(2) {
+            match std::fs::remove_file(Self::state_path(&self.dir, old)) {
+                Ok(()) => {}
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(e) => return Err(io("checkpoints/")(e)),
+            }
+        }
+        Ok(())
     }
 
     /// Removes the checkpoints of finished rounds that are neither among the last
@@ -206,7 +234,7 @@ mod tests {
 
         /// Checkpoints and logs `round` with these evaluation figures.
         fn round(&mut self, round: u32, success: f64, return_mean: f64) {
-            self.files.checkpoint(round, &self.policy).unwrap();
+            self.files.checkpoint(round, &self.policy, None).unwrap();
             let mut rec = RoundRecord {
                 round,
                 ..Default::default()

@@ -70,7 +70,7 @@ pub enum CheckpointError {
 }
 
 /// CRC-32 over `(name, bytes)` tensors taken in name order.
-fn tensors_crc<'a>(mut tensors: Vec<(&'a str, &'a [u8])>) -> u32 {
+pub(crate) fn tensors_crc<'a>(mut tensors: Vec<(&'a str, &'a [u8])>) -> u32 {
     tensors.sort_by_key(|t| t.0);
     let mut h = crc32fast::Hasher::new();
     for (name, bytes) in tensors {
@@ -80,7 +80,7 @@ fn tensors_crc<'a>(mut tensors: Vec<(&'a str, &'a [u8])>) -> u32 {
     h.finalize()
 }
 
-fn f32_bytes(xs: &[f32]) -> Vec<u8> {
+pub(crate) fn f32_bytes(xs: &[f32]) -> Vec<u8> {
     xs.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
 

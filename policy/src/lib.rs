@@ -19,12 +19,14 @@ mod mlp;
 mod native;
 pub mod ppo;
 mod rows;
+pub mod state;
 mod train;
 
 pub use checkpoint::CheckpointError;
 pub use meta::{ActionScale, DiffusionMeta, FORMAT_VERSION, Normaliser, PolicyMeta};
 pub use mlp::{ActMode, Policy};
 pub use rows::{Flat, RowSource, Rows, Strided};
+pub use state::{NetState, TrainerState};
 pub use train::{EVAL_BATCH, TrainBackend, TrainError, TrainStats, Trainer};
 
 #[cfg(test)]

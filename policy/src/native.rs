@@ -114,6 +114,29 @@ pub(crate) struct NativeMlp {
 const MIN_ROWS_PER_PART: usize = 32;
 
 impl NativeMlp {
+    /// Its parameters, Adam moments and step count.
+    pub(crate) fn state(&self) -> crate::state::NetState {
+        crate::state::NetState {
+            params: self.params.clone(),
+            m: self.m.clone(),
+            v: self.v.clone(),
+            t: self.t,
+        }
+    }
+
+    /// Takes `s` as its state; false (and nothing changed) if its sizes differ.
+    pub(crate) fn restore(&mut self, s: &crate::state::NetState) -> bool {
+        let n = self.params.len();
+        if s.params.len() != n || s.m.len() != n || s.v.len() != n {
+            return false;
+        }
+        self.params.copy_from_slice(&s.params);
+        self.m.copy_from_slice(&s.m);
+        self.v.copy_from_slice(&s.v);
+        self.t = s.t;
+        true
+    }
+
     /// From initial parameters laid out as `Dense` layers plus the log-std (Gaussian only).
     pub fn new(meta: &PolicyMeta, loss: Loss, layers: &[Dense], log_std: &[f32]) -> Self {
         let mut dims = vec![layers[0].inputs];

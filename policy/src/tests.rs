@@ -550,3 +550,34 @@ fn batched_inference_is_bit_identical_to_one_row_at_a_time() {
         assert!(same, "batch of {n}: {batch:?} vs {:?}", &alone[..2 * n]);
     }
 }
+
+/// A trainer rebuilt from a checkpoint and its saved state trains on exactly as the one
+/// that never stopped: the same parameters after more steps, bit for bit.
+#[test]
+fn a_restored_trainer_state_goes_on_exactly() {
+    for kind in [PolicyKind::Gaussian, PolicyKind::Deterministic] {
+        let (obs, act) = dataset(400);
+        let mut a = Trainer::new(meta(kind), -0.5, 3e-3, 1).unwrap();
+        a.set_normaliser(Normaliser::fit(&obs, 3));
+        let (o, y) = a.prepare(&obs, &act);
+        a.train(&o, &y, 40, 32).unwrap();
+        let checkpoint = a.export(1, 0).unwrap();
+        let state = a.state(0).expect("native trainers have a state");
+        let state = crate::TrainerState::from_safetensors(&state.to_safetensors()).unwrap();
+        // Another seed: everything that matters must come from the checkpoint and state.
+        let mut b = Trainer::new(meta(kind), -0.5, 3e-3, 99).unwrap();
+        b.set_weights_from(&checkpoint).unwrap();
+        b.restore(&state).unwrap();
+        a.train(&o, &y, 40, 32).unwrap();
+        b.train(&o, &y, 40, 32).unwrap();
+        let bits = |t: &Trainer| {
+            t.export(2, 1)
+                .unwrap()
+                .parameters()
+                .iter()
+                .map(|x| x.to_bits())
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(bits(&a), bits(&b), "{kind:?}");
+    }
+}

@@ -17,6 +17,7 @@ use crate::meta::{ActionScale, Normaliser, PolicyMeta};
 use crate::mlp::{Dense, Policy};
 use crate::native::{Loss, NativeMlp};
 use crate::rows::{Flat, RowSource};
+use crate::state::TrainerState;
 
 /// Rows per batch when a loss is evaluated over a whole set.
 pub const EVAL_BATCH: usize = 4096;
@@ -212,6 +213,63 @@ impl Trainer {
         )?;
         self.apply_threads();
         self.normaliser = policy.normaliser.clone();
+        Ok(())
+    }
+
+    /// The whole training state after round `round` ([`TrainerState`]): `None` on the
+    /// candle backend, whose optimiser state stays inside candle.
+    pub fn state(&self, round: u32) -> Option<TrainerState> {
+        let (nets, ema) = match &self.backend {
+            Backend::Candle { .. } => return None,
+            Backend::Native(net) => (vec![net.state()], None),
+            Backend::Autoregressive(heads) => (heads.iter().map(|h| h.state()).collect(), None),
+            Backend::Diffusion { net, ema, .. } => (vec![net.state()], Some(ema.clone())),
+        };
+        Some(TrainerState {
+            round,
+            architecture: self.meta.architecture(),
+            nets,
+            ema,
+            rng_seed: self.rng.get_seed(),
+            rng_stream: self.rng.get_stream(),
+            rng_word_pos: self.rng.get_word_pos(),
+        })
+    }
+
+    /// Goes on from `state` (after [`Trainer::set_weights_from`] with the same round's
+    /// checkpoint): parameters, Adam moments and steps, EMA and the minibatch RNG, so
+    /// training continues exactly as before the stop.
+    pub fn restore(&mut self, state: &TrainerState) -> Result<(), TrainError> {
+        let ours = self.meta.architecture();
+        if state.architecture != ours {
+            return Err(TrainError::Incompatible(format!(
+                "trainer state is for {}, this trainer is {ours}",
+                state.architecture
+            )));
+        }
+        let fits = match &mut self.backend {
+            Backend::Candle { .. } => false,
+            Backend::Native(net) => state.nets.len() == 1 && net.restore(&state.nets[0]),
+            Backend::Autoregressive(heads) => {
+                heads.len() == state.nets.len()
+                    && heads.iter_mut().zip(&state.nets).all(|(h, s)| h.restore(s))
+            }
+            Backend::Diffusion { net, ema, .. } => match &state.ema {
+                Some(e) if e.len() == ema.len() && state.nets.len() == 1 => {
+                    ema.copy_from_slice(e);
+                    net.restore(&state.nets[0])
+                }
+                _ => false,
+            },
+        };
+        if !fits {
+            return Err(TrainError::Incompatible(
+                "trainer state does not fit this trainer's backend or sizes".into(),
+            ));
+        }
+        self.rng = ChaCha8Rng::from_seed(state.rng_seed);
+        self.rng.set_stream(state.rng_stream);
+        self.rng.set_word_pos(state.rng_word_pos);
         Ok(())
     }
 

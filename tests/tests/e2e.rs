@@ -400,11 +400,14 @@ fn killed_and_stopped_roles_are_replaced_and_the_data_do_not_change() {
 }
 
 /// A learner killed outright is restarted by its launcher, which resumes the run from
-/// its last finished round: every round is logged once, the interrupted one done again.
+/// its last finished round with the trainer's saved state: every round is logged once,
+/// the interrupted one done again, and the dataset and final policy are byte for byte an
+/// unfaulted run's.
 #[test]
 fn a_killed_learner_is_resumed_by_its_launcher() {
     let out = scratch("learner-killed");
     let config = fault_config(&out);
+    run_ok(&config, &out, &["--name", "clean"]);
     let mut child = run(&config, &out, &["--name", "lk"]);
     let rx = lines(&mut child);
     let dir = out.join("lk");
@@ -423,6 +426,16 @@ fn a_killed_learner_is_resumed_by_its_launcher() {
         (last.rows.produced, last.rows.stored),
         (13_000, 13_000),
         "{last:?}"
+    );
+    let clean = out.join("clean");
+    assert!(
+        dataset_files(&clean) == dataset_files(&dir),
+        "the resumed run's dataset differs from the clean run's"
+    );
+    assert_eq!(
+        std::fs::read(clean.join("policy.safetensors")).unwrap(),
+        std::fs::read(dir.join("policy.safetensors")).unwrap(),
+        "the resumed run's policy differs from the clean run's"
     );
     assert_eq!(residue(&dir), Vec::<PathBuf>::new());
     let _ = std::fs::remove_dir_all(&out);
