@@ -956,6 +956,14 @@ fn run_and_watch(
 /// CPU seconds (user + system) of each child process of `parent`, named by its role
 /// (`learner`, `expert`, `actor-1`, ...), from /proc.
 fn role_cpu(parent: u32) -> Vec<(String, f64)> {
+    roles_of(parent)
+        .into_iter()
+        .map(|(_, role, cpu)| (role, cpu))
+        .collect()
+}
+
+/// Each child process of `parent`: its pid, its role, its CPU seconds (from /proc).
+fn roles_of(parent: u32) -> Vec<(u32, String, f64)> {
     let tick = 100.0; // USER_HZ on Linux
     let mut out = Vec::new();
     let Ok(dir) = std::fs::read_dir("/proc") else {
@@ -995,7 +1003,7 @@ fn role_cpu(parent: u32) -> Vec<(String, f64)> {
             Some(r) => r.to_owned(),
             None => continue,
         };
-        out.push((role, ticks / tick));
+        out.push((pid, role, ticks / tick));
     }
     out
 }
@@ -1044,12 +1052,13 @@ impl Figure {
 }
 
 /// The benchmark groups, in the order `all` runs them.
-const GROUPS: [(&str, Group); 7] = [
+const GROUPS: [(&str, Group); 8] = [
     ("env", env_figures),
     ("learner", learner_figures),
     ("wire", wire_figures),
     ("weights", weights_figures),
     ("scaling", scaling_figures),
+    ("faults", fault_figures),
     ("e2e", e2e_figures),
     ("ppo", ppo_figures),
 ];
@@ -1543,6 +1552,181 @@ fn scaling_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Resul
             ));
         }
     }
+    Ok(())
+}
+
+/// The pid of the child of `parent` that plays `role` (`actor-1`, `expert`, `learner`).
+fn role_pid(parent: u32, role: &str) -> Option<u32> {
+    roles_of(parent)
+        .into_iter()
+        .find(|(_, r, _)| r == role)
+        .map(|(pid, _, _)| pid)
+}
+
+/// A reacher DAgger run of `actors` actors and `episodes` episodes a round (1M rows at
+/// 20000), with `fault` run on a thread of its own while it goes (given the launcher's
+/// pid and the run directory); its rounds.
+fn fault_run(
+    settings: &Settings,
+    name: &str,
+    actors: usize,
+    episodes: u32,
+    rounds: u32,
+    fault: impl FnOnce(u32, &Path, &std::sync::atomic::AtomicBool) + Send,
+) -> anyhow::Result<Vec<RoundRecord>> {
+    let cfg = format!(
+        "[run]\nname = \"{name}\"\nactors = {actors}\n[env]\nid = \"reacher\"\n\
+         [algorithm]\nkind = \"dagger\"\nrounds = {rounds}\nexpert_episodes = {episodes}\n\
+         episodes_per_round = {episodes}\n[train]\nsteps_per_round = 50\n[eval]\nepisodes = 10\n"
+    );
+    let dir = settings.out.join(format!("faults-{name}"));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir)?;
+    let path = dir.join(format!("{name}.toml"));
+    std::fs::write(&path, cfg)?;
+    let mut child = Command::new(std::env::current_exe()?)
+        .arg("run")
+        .arg(&path)
+        .args(["--name", "bench", "--out"])
+        .arg(&dir)
+        .stdout(Stdio::null())
+        .spawn()?;
+    let (pid, run_dir) = (child.id(), dir.join("bench"));
+    let done = std::sync::atomic::AtomicBool::new(false);
+    let status = std::thread::scope(|s| {
+        s.spawn(|| fault(pid, &run_dir, &done));
+        let status = child.wait();
+        done.store(true, std::sync::atomic::Ordering::Relaxed);
+        status
+    })?;
+    anyhow::ensure!(status.success(), "the fault run {name} failed ({status})");
+    imitate_learner::log::read(&run_dir.join("log.csv"))
+        .with_context(|| format!("cannot read {}", run_dir.join("log.csv").display()))
+}
+
+/// Seconds of the day (UTC) of a tracing log line's timestamp, `2026-12-15T18:52:19.98Z`.
+fn log_time(line: &str) -> Option<f64> {
+    let t = line.split_whitespace().next()?.split_once('T')?.1;
+    let t = t.trim_end_matches('Z');
+    let mut parts = t.split(':');
+    let (h, m, s) = (parts.next()?, parts.next()?, parts.next()?);
+    Some(h.parse::<f64>().ok()? * 3600.0 + m.parse::<f64>().ok()? * 60.0 + s.parse::<f64>().ok()?)
+}
+
+fn now_of_day() -> f64 {
+    let t = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64());
+    t % 86400.0
+}
+
+/// Straggler tolerance and replacement time through real runs (issue 14's figures): a
+/// round with one of three actors stopped for 1 s every 3 s, against two healthy actors
+/// alone (the healthy share of the work); and an actor killed outright, timed to its
+/// replacement's first claim (the launcher's back-off of 0.5 s included).
+fn fault_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let (episodes, rounds) = if settings.quick {
+        (4000, 2)
+    } else {
+        (20000, 5)
+    };
+    let median_collect =
+        |rs: &[RoundRecord]| median(rs.iter().map(|r| r.collect_seconds).collect());
+    let healthy = fault_run(settings, "healthy", 2, episodes, rounds, |_, _, _| {})?;
+    let stops = std::sync::Mutex::new(0u32);
+    let straggler = fault_run(
+        settings,
+        "straggler",
+        3,
+        episodes,
+        rounds,
+        |pid, _, done| {
+            let wait = |d: Duration, done: &AtomicBool| {
+                let until = Instant::now() + d;
+                while Instant::now() < until && !done.load(Ordering::Relaxed) {
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+            };
+            wait(Duration::from_millis(500), done);
+            while !done.load(Ordering::Relaxed) {
+                if let Some(p) = role_pid(pid, "actor-2") {
+                    // SAFETY: kill(2) on a child of the run we started.
+                    unsafe { libc::kill(p as libc::pid_t, libc::SIGSTOP) };
+                    *stops.lock().unwrap_or_else(|e| e.into_inner()) += 1;
+                    wait(Duration::from_secs(1), done);
+                    unsafe { libc::kill(p as libc::pid_t, libc::SIGCONT) };
+                }
+                wait(Duration::from_secs(2), done);
+            }
+        },
+    )?;
+    let stops = *stops.lock().unwrap_or_else(|e| e.into_inner());
+    let (h, st) = (median_collect(&healthy), median_collect(&straggler));
+    let worst = straggler
+        .iter()
+        .map(|r| r.collect_seconds)
+        .fold(0.0, f64::max);
+    // One block: its episodes run as one wave of an actor's slots (50 steps each).
+    let block = h * 2.0 * imitate_config::ActorSection::default().block() as f64
+        / (episodes as f64 / imitate_config::ActorSection::default().envs_per_actor as f64)
+            .max(1.0);
+    figs.push(Figure::new(
+        "faults",
+        format!("real run, 2 healthy actors: collect seconds a round (reacher DAgger, {episodes} episodes; median round)"),
+        "s",
+        h,
+    ));
+    figs.push(
+        Figure::new(
+            "faults",
+            format!("real run, 3 actors, actor-2 stopped 1 s every 3 s ({stops} stops): collect seconds a round (median; worst {worst:.2} s)"),
+            "s",
+            st,
+        )
+        .against(h, "2 healthy actors (their share of the work)", h / st)
+        .goal(format!("<= healthy share + one block ({:.2} s)", h + block), worst <= h + block),
+    );
+    let killed = std::sync::Mutex::new(None::<f64>);
+    let replaced = fault_run(settings, "replaced", 2, episodes, 1, |pid, _, done| {
+        std::thread::sleep(Duration::from_millis(1500));
+        if let (Some(p), false) = (role_pid(pid, "actor-1"), done.load(Ordering::Relaxed)) {
+            *killed.lock().unwrap_or_else(|e| e.into_inner()) = Some(now_of_day());
+            // SAFETY: kill(2) on a child of the run we started.
+            unsafe { libc::kill(p as libc::pid_t, libc::SIGKILL) };
+        }
+    })?;
+    let left = replaced.last().map_or(0, |r| r.peers_left);
+    let log = std::fs::read_to_string(settings.out.join("faults-replaced/bench/logs/learner.log"))
+        .unwrap_or_default();
+    let at = |needle: &str, after: f64| {
+        log.lines()
+            .filter(|l| l.contains(needle))
+            .filter_map(log_time)
+            .find(|t| *t >= after)
+    };
+    let killed = killed.into_inner().unwrap_or_else(|e| e.into_inner());
+    let (noticed, joined) = match killed {
+        Some(k) => (
+            at("actor-1 died", k).map(|t| t - k),
+            at("actor-1 joined", k).map(|t| t - k),
+        ),
+        None => (None, None),
+    };
+    figs.push(Figure::new(
+        "faults",
+        format!(
+            "real run: actor killed (kill -9) to the learner noticing its node gone ({left} peer(s) left)"
+        ),
+        "s",
+        noticed.unwrap_or(f64::NAN),
+    ));
+    figs.push(Figure::new(
+        "faults",
+        "real run: actor killed to its replacement's first claim (0.5 s back-off, process start, connect)",
+        "s",
+        joined.unwrap_or(f64::NAN),
+    ));
     Ok(())
 }
 

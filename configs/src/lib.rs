@@ -520,8 +520,8 @@ pub struct ActorSection {
     pub envs_per_actor: usize,
     /// Rows per published transition batch.
     pub batch_rows: usize,
-    /// Episodes per claimed block (0: automatic, a quarter of `envs_per_actor`, at least
-    /// 1). Actors claim blocks from the learner as their env slots free up, so a slow or
+    /// Episodes per claimed block (0: automatic, `envs_per_actor`: one wave of an
+    /// actor's env slots). Actors claim blocks from the learner as their env slots free up, so a slow or
     /// lost actor holds up at most the blocks it claimed; smaller blocks balance better,
     /// larger ones cost fewer messages. The data do not depend on it.
     pub block_episodes: usize,
@@ -541,7 +541,7 @@ impl ActorSection {
     /// Episodes per claimed block.
     pub fn block(&self) -> u32 {
         match self.block_episodes {
-            0 => (self.envs_per_actor / 4).max(1) as u32,
+            0 => self.envs_per_actor.max(1) as u32,
             n => n as u32,
         }
     }
