@@ -990,16 +990,16 @@ fn roles_of(parent: u32) -> Vec<(u32, String, f64)> {
             .split(|b| *b == 0)
             .map(|a| String::from_utf8_lossy(a).into_owned())
             .collect();
+        let index = args
+            .iter()
+            .position(|a| a == "--index")
+            .and_then(|i| args.get(i + 1))
+            .and_then(|i| i.parse::<u32>().ok())
+            .unwrap_or_default();
+        // Named as the roles name their nodes (actor-1, expert, expert-1).
         let role = match args.get(1).map(String::as_str) {
-            Some("actor") => {
-                let index = args
-                    .iter()
-                    .position(|a| a == "--index")
-                    .and_then(|i| args.get(i + 1))
-                    .cloned()
-                    .unwrap_or_default();
-                format!("actor-{index}")
-            }
+            Some("actor") => imitate_protocol::Role::Actor(index).name(),
+            Some("expert") => imitate_protocol::Role::Labeller(index).name(),
             Some(r) => r.to_owned(),
             None => continue,
         };
@@ -1052,13 +1052,14 @@ impl Figure {
 }
 
 /// The benchmark groups, in the order `all` runs them.
-const GROUPS: [(&str, Group); 8] = [
+const GROUPS: [(&str, Group); 9] = [
     ("env", env_figures),
     ("learner", learner_figures),
     ("wire", wire_figures),
     ("weights", weights_figures),
     ("scaling", scaling_figures),
     ("faults", fault_figures),
+    ("labellers", labeller_figures),
     ("e2e", e2e_figures),
     ("ppo", ppo_figures),
 ];
@@ -1727,6 +1728,63 @@ fn fault_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<
         "s",
         joined.unwrap_or(f64::NAN),
     ));
+    Ok(())
+}
+
+/// Several labellers (`expert.processes`) where the expert is a network: hopper DAgger
+/// labelled by the shipped PPO expert (embedded), 2 actors, M = 1 and 2 labellers, real
+/// runs; collect rows/s of the DAgger rounds (median) and each role's CPU seconds, which
+/// say whether labelling was the bottleneck.
+fn labeller_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
+    let (episodes, rounds) = if settings.quick { (32, 2) } else { (256, 4) };
+    let mut rates = Vec::new();
+    for m in [1usize, 2] {
+        let dir = settings.out.join(format!("labellers-{m}"));
+        std::fs::create_dir_all(&dir)?;
+        let expert = dir.join("hopper.safetensors");
+        std::fs::write(&expert, include_bytes!("../../experts/hopper.safetensors"))?;
+        let cfg = format!(
+            "[run]\nname = \"bench-labellers\"\nactors = 2\n[env]\nid = \"hopper\"\n\
+             [expert]\nkind = \"policy\"\ncheckpoint = \"{}\"\nprocesses = {m}\n\
+             [algorithm]\nkind = \"dagger\"\nrounds = {rounds}\nexpert_episodes = 16\n\
+             episodes_per_round = {episodes}\n[train]\nsteps_per_round = 50\n[eval]\nepisodes = 4\n",
+            expert.display()
+        );
+        let path = dir.join("bench-labellers.toml");
+        std::fs::write(&path, cfg)?;
+        let (records, _, cpu) = run_and_watch(&path, &dir, true)?;
+        let rate = median(
+            records
+                .windows(2)
+                .map(|w| (w[1].samples - w[0].samples) as f64 / w[1].collect_seconds.max(1e-9))
+                .collect(),
+        );
+        let roles: Vec<String> = cpu.iter().map(|(k, v)| format!("{k} {v:.2}")).collect();
+        eprintln!("labellers: M = {m}: {rate:.0} rows/s; CPU seconds: {}", roles.join(", "));
+        rates.push((m, rate, roles));
+    }
+    let one = rates[0].1;
+    for (m, rate, roles) in rates {
+        let fig = Figure::new(
+            "labellers",
+            format!(
+                "real run, M = {m} labeller(s): collect rows/s (hopper DAgger labelled by the PPO expert network, 2 actors, {episodes} episodes a round; median round)"
+            ),
+            "rows/s",
+            rate,
+        );
+        figs.push(if m == 1 {
+            fig
+        } else {
+            fig.against(one, "M = 1, same run settings", rate / one)
+        });
+        figs.push(Figure::new(
+            "labellers",
+            format!("  CPU seconds per role at M = {m}: {}", roles.join(", ")),
+            "",
+            f64::NAN,
+        ));
+    }
     Ok(())
 }
 
