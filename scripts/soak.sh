@@ -18,8 +18,8 @@ bin=$PWD/target/release/imitate
 rm -rf "$out" && mkdir -p "$out"
 sed -e 's/^rounds = 5 /rounds = 100000 /' -e 's/^steps_per_round = 1000 /steps_per_round = 5000 /' \
   -e 's/^episodes = 100 /episodes = 20 /' configs/reacher-dagger.toml > "$out/soak.toml"
-sed -i 's/^actors = 2 .*/actors = 2\nrestarts = 1000/' "$out/soak.toml"
-grep -q '^rounds = 100000' "$out/soak.toml"
+sed -i 's/^restarts = 3 /restarts = 1000 /' "$out/soak.toml"
+grep -q '^rounds = 100000' "$out/soak.toml" && grep -q '^restarts = 1000' "$out/soak.toml"
 "$bin" run "$out/soak.toml" --out "$out" --name soak --actors "$actors" > "$out/soak.out" 2>&1 &
 launcher=$!
 dir=$out/soak

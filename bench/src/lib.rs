@@ -1760,7 +1760,10 @@ fn labeller_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Resu
                 .collect(),
         );
         let roles: Vec<String> = cpu.iter().map(|(k, v)| format!("{k} {v:.2}")).collect();
-        eprintln!("labellers: M = {m}: {rate:.0} rows/s; CPU seconds: {}", roles.join(", "));
+        eprintln!(
+            "labellers: M = {m}: {rate:.0} rows/s; CPU seconds: {}",
+            roles.join(", ")
+        );
         rates.push((m, rate, roles));
     }
     let one = rates[0].1;

@@ -84,7 +84,7 @@ impl RunDir {
     /// Rewrites `config.toml` from `self.config`.
     pub fn write_config(&self) -> anyhow::Result<()> {
         let path = self.path.join("config.toml");
-        std::fs::write(&path, self.config.to_toml())
+        imitate_durable::write_atomically(&path, self.config.to_toml().as_bytes())
             .with_context(|| format!("cannot write {}", path.display()))
     }
 

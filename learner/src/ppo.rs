@@ -272,9 +272,8 @@ impl<S: Service> Ppo<'_, '_, S> {
     ) -> Result<RoundRecord, LearnerError> {
         let t2 = Instant::now();
         let c = self.config;
-        let (eval, broadcast_us) =
-            self.peers
-                .evaluate(round, self.version, c.eval.episodes, c.run.seed, self.spec)?;
+        let at = (round, self.version);
+        let (eval, broadcast_us) = self.peers.evaluate(at, c, self.spec, &mut *self.progress)?;
         let eval_seconds = t2.elapsed().as_secs_f64();
         let before = self.files.records().last().map_or(0, |r| r.env_steps);
         let mut rec = RoundRecord {
@@ -298,9 +297,7 @@ impl<S: Service> Ppo<'_, '_, S> {
             peers_left: self.peers.peers_left(),
             resumes: self.peers.resumes,
         };
-        for e in std::mem::take(&mut self.peers.events) {
-            (self.progress)(Progress::Status(&format!("learner: {e}")));
-        }
+
         if let Some(p) = parts {
             let c = self.config;
             let steps_per_update = (c.ppo.epochs * c.ppo.minibatches) as f64;
@@ -338,6 +335,7 @@ impl<S: Service> Ppo<'_, '_, S> {
             episodes,
             version,
             seed,
+            &mut *self.progress,
             |a, acc| {
                 rows.extend_from_slice(&a.rows);
                 for r in &a.reports {

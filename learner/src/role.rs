@@ -207,8 +207,6 @@ pub(crate) struct Peers<'a, S: Service> {
     /// Actors the run starts with (the learner waits for them before round 0).
     pub(crate) actors: u32,
     pub(crate) roster: Roster,
-    /// Peers that came and went since the caller last looked.
-    pub(crate) events: Vec<String>,
     /// Peers that left before this learner started (a resumed run's log), and the
     /// resumes so far.
     pub(crate) left_before: u64,
@@ -262,7 +260,6 @@ impl<'a, S: Service> Peers<'a, S> {
             } else {
                 config.expert.processes as u32
             }),
-            events: Vec::new(),
             left_before: 0,
             resumes: 0,
             rows: RowAccounting::default(),
@@ -477,6 +474,7 @@ impl<'a, S: Service> Peers<'a, S> {
         episodes: u32,
         version: u64,
         seed: u64,
+        progress: &mut dyn FnMut(Progress),
         mut kept: impl FnMut(Attempt, &mut RowAccounting),
     ) -> Result<(), LearnerError> {
         let cmd = self.command(phase, round, beta, episodes, version, seed)?;
@@ -496,6 +494,7 @@ impl<'a, S: Service> Peers<'a, S> {
         };
         let mut book = Book::new(cmd, labelled || direct, partitions, stride);
         let mut cancel = Vec::new();
+        let mut waiting = false;
         while !book.finished() {
             let (roster, acc) = (&mut self.roster, &mut self.rows);
             let mut gone = Vec::new();
@@ -533,9 +532,19 @@ impl<'a, S: Service> Peers<'a, S> {
             }
             for e in roster.events.drain(..) {
                 info!(round, "{e}");
-                self.events.push(e);
+                progress(Progress::Status(&format!("learner: {e}")));
             }
-            if let Some((missing, since)) = roster.short(labelled)
+            let short = roster.short(labelled);
+            if let Some((missing, _)) = &short
+                && !waiting
+            {
+                progress(Progress::Status(&format!(
+                    "learner: waiting up to {} s for: {missing}",
+                    PEER_TIMEOUT.as_secs()
+                )));
+            }
+            waiting = short.is_some();
+            if let Some((missing, since)) = short
                 && since > PEER_TIMEOUT
             {
                 let (left, running) = book.progress();
@@ -565,6 +574,7 @@ impl<'a, S: Service> Peers<'a, S> {
         episodes: u32,
         version: u64,
         run_seed: u64,
+        progress: &mut dyn FnMut(Progress),
     ) -> Result<Collected, LearnerError> {
         self.at = (round, "collecting");
         let seed = command_seed(run_seed, round, phase::COLLECT);
@@ -578,6 +588,7 @@ impl<'a, S: Service> Peers<'a, S> {
             episodes,
             version,
             seed,
+            progress,
             |a, acc| {
                 for row in a.rows.chunks_exact(layout.stride()) {
                     rows.push(
@@ -612,12 +623,12 @@ impl<'a, S: Service> Peers<'a, S> {
     /// publication to it holding them (NaN when an actor did not measure it).
     pub(crate) fn evaluate(
         &mut self,
-        round: u32,
-        version: u64,
-        episodes: u32,
-        run_seed: u64,
+        (round, version): (u32, u64),
+        config: &Config,
         spec: &EnvSpec,
+        progress: &mut dyn FnMut(Progress),
     ) -> Result<(EvalSummary, f64), LearnerError> {
+        let (episodes, run_seed) = (config.eval.episodes, config.run.seed);
         self.at = (round, "evaluating");
         let mut results = Vec::new();
         let mut failed = 0;
@@ -629,6 +640,7 @@ impl<'a, S: Service> Peers<'a, S> {
             episodes,
             version,
             eval_seed(run_seed),
+            progress,
             |a, _| {
                 for r in &a.reports {
                     if r.error == 0 {
@@ -772,15 +784,13 @@ impl<'a, 'p, S: Service> Dagger<'a, 'p, S> {
         let t0 = Instant::now();
         let collected = self.gather(round, beta)?;
         let collect_seconds = t0.elapsed().as_secs_f64();
-        self.tell_events();
         self.aggregate(round, &collected.rows)?;
         let training = self.train(round)?;
         let policy = self.publish_and_checkpoint(round)?;
         let t2 = Instant::now();
         let c = self.config;
-        let (eval, broadcast_us) =
-            self.peers
-                .evaluate(round, self.version, c.eval.episodes, c.run.seed, self.spec)?;
+        let at = (round, self.version);
+        let (eval, broadcast_us) = self.peers.evaluate(at, c, self.spec, &mut *self.progress)?;
         let rec = RoundRecord {
             round,
             beta,
@@ -810,13 +820,6 @@ impl<'a, 'p, S: Service> Dagger<'a, 'p, S> {
         Ok(rec)
     }
 
-    /// Tells the user which peers came and went (the launcher prints it).
-    fn tell_events(&mut self) {
-        for e in std::mem::take(&mut self.peers.events) {
-            (self.progress)(Progress::Status(&format!("learner: {e}")));
-        }
-    }
-
     /// The round's rows: collected by the actors (beta from the schedule, round 0 the
     /// expert's demonstrations), or for round 0 of a run with `algorithm.dataset`, loaded.
     fn gather(&mut self, round: u32, beta: f32) -> Result<Collected, LearnerError> {
@@ -840,8 +843,14 @@ impl<'a, 'p, S: Service> Dagger<'a, 'p, S> {
         } else {
             a.episodes_per_round
         };
-        self.peers
-            .collect(round, beta, episodes, self.version, self.config.run.seed)
+        self.peers.collect(
+            round,
+            beta,
+            episodes,
+            self.version,
+            self.config.run.seed,
+            &mut *self.progress,
+        )
     }
 
     /// Adds the round's rows to the dataset and its shard; fits the normaliser after the
