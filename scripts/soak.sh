@@ -7,6 +7,9 @@
 # with it by design; everything else should stay flat). At the end: the exit status, the
 # restarts, and whatever the run left in /dev/shm (nothing is the goal).
 #   scripts/soak.sh [MINUTES] [OUT_DIR] [ACTORS] [KILL_EVERY]   (30, /tmp/imitate-soak, 8, 120)
+# The body is one function, read whole before it runs: editing the file during a
+# 30-minute soak must not change what the running script does.
+main() {
 set -euo pipefail
 cd "$(dirname "$0")/.."
 minutes=${1:-30}
@@ -66,3 +69,5 @@ grep -E "^restarts:|failed" "$out/soak.out" || true
 ns=$(cat "$dir/namespace")
 left=$(ls /dev/shm | grep -c "imx_$ns" || true)
 echo "files of the run left in /dev/shm: $left"
+}
+main "$@"
