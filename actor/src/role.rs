@@ -136,6 +136,8 @@ impl<S: Service> Actor<'_, S> {
         let mut last_seq = 0u64;
         let mut pending: Option<RoundCommand> = None;
         let mut work: Option<Work> = None;
+        // Grants that came before their command.
+        let mut early: Vec<Grant> = Vec::new();
         loop {
             // Newest weights first: a command may require them.
             if let Some(version) =
@@ -171,18 +173,20 @@ impl<S: Service> Actor<'_, S> {
                     _ if !needs_policy || self.held.version() >= cmd.weights_version => {
                         (last_seq, pending) = (cmd.seq, None);
                         self.summary.commands += 1;
-                        work = Some(Work::new(cmd));
+                        take_grants(&self.grants, self.me(), None, &mut early)?;
+                        work = Some(Work::new(cmd, self.slots, &mut early));
                     }
                     // Wait for the weights this command needs; the old one is over.
                     _ => work = None,
                 }
             }
+            let me = self.me();
+            take_grants(&self.grants, me, work.as_mut(), &mut early)?;
+            early.retain(|g| g.seq > last_seq || pending.is_some_and(|p| g.seq >= p.seq));
             if let Some(w) = &mut work {
-                let me = self.me();
-                take_grants(&self.grants, me, w)?;
                 top_up(&self.reports, me, self.slots, w)?;
                 if w.unstarted() > 0 {
-                    self.run_claims(w)?;
+                    self.run_claims(w, &mut early)?;
                     continue;
                 }
             }
@@ -208,7 +212,7 @@ impl<S: Service> Actor<'_, S> {
     /// Runs the claimed blocks of `work` (taking and asking for more as it goes) until
     /// none is left to start: each block's rows in batches of their own, one report per
     /// episode, then the block's end-of-block marker and its `DONE`.
-    fn run_claims(&mut self, work: &mut Work) -> Result<(), ActorError> {
+    fn run_claims(&mut self, work: &mut Work, early: &mut Vec<Grant>) -> Result<(), ActorError> {
         let index = self.index;
         let cmd = work.cmd;
         let settings = rollout_settings(&cmd, self.rollout_actions);
@@ -237,6 +241,7 @@ impl<S: Service> Actor<'_, S> {
             slots: self.slots,
             markers: matches!(cmd.phase, phase::COLLECT | phase::ROLLOUT),
             work,
+            early,
             error: None,
             polls: 0,
             stopping: false,
@@ -332,41 +337,35 @@ struct Work {
 }
 
 impl Work {
-    fn new(cmd: RoundCommand) -> Self {
-        Self {
+    /// The work of `cmd`, with the grants that came before it (`early`); the learner
+    /// grants every actor it knows [`RoundCommand::pre_grants`] blocks with the command,
+    /// so they count as asked for.
+    fn new(cmd: RoundCommand, slots: u32, early: &mut Vec<Grant>) -> Self {
+        let mut work = Self {
             cmd,
             claims: Vec::new(),
-            asked: 0,
+            asked: cmd.pre_grants(slots),
+        };
+        for g in early.drain(..).filter(|g| g.seq == cmd.seq) {
+            work.take(g);
         }
+        work
     }
 
-    fn unstarted(&self) -> u32 {
-        self.claims.iter().map(|c| c.last - c.next).sum()
-    }
-}
-
-/// Takes the grants addressed to this actor for `work`'s command (a grant of no
-/// episodes cancels a claim: another actor did that block).
-fn take_grants<S: Service>(
-    grants: &Receiver<S, Grant, ()>,
-    me: Me,
-    work: &mut Work,
-) -> Result<(), WireError> {
-    grants.drain(|g| {
-        if g.incarnation != me.incarnation || g.seq != work.cmd.seq {
-            return;
-        }
+    /// Takes a grant of this command (a grant of no episodes cancels a claim: another
+    /// actor did that block).
+    fn take(&mut self, g: Grant) {
         if g.episodes == 0 {
-            if let Some(c) = work.claims.iter_mut().find(|c| c.grant.claim == g.claim) {
-                debug!(actor = me.index, claim = g.claim, "claim cancelled");
+            if let Some(c) = self.claims.iter_mut().find(|c| c.grant.claim == g.claim) {
+                debug!(claim = g.claim, "claim cancelled");
                 c.cancelled = true;
                 c.last = c.next;
                 c.rows.clear();
             }
             return;
         }
-        work.asked = work.asked.saturating_sub(1);
-        work.claims.push(Claimed {
+        self.asked = self.asked.saturating_sub(1);
+        self.claims.push(Claimed {
             grant: g,
             next: g.first_episode,
             last: g.first_episode + g.episodes,
@@ -375,6 +374,30 @@ fn take_grants<S: Service>(
             sent: 0,
             cancelled: false,
         });
+    }
+
+    fn unstarted(&self) -> u32 {
+        self.claims.iter().map(|c| c.last - c.next).sum()
+    }
+}
+
+/// Takes the grants addressed to this actor: those of `work`'s command, and those of a
+/// later command (it may come after its grants) into `early`.
+fn take_grants<S: Service>(
+    grants: &Receiver<S, Grant, ()>,
+    me: Me,
+    mut work: Option<&mut Work>,
+    early: &mut Vec<Grant>,
+) -> Result<(), WireError> {
+    grants.drain(|g| {
+        if g.incarnation != me.incarnation {
+            return;
+        }
+        match work.as_deref_mut() {
+            Some(w) if g.seq == w.cmd.seq => w.take(g),
+            Some(w) if g.seq < w.cmd.seq => {}
+            _ => early.push(g),
+        }
     })?;
     Ok(())
 }
@@ -414,6 +437,7 @@ struct ClaimFeed<'a, S: Service> {
     /// Whether blocks end with an end-of-block marker on `transitions` (collection).
     markers: bool,
     work: &'a mut Work,
+    early: &'a mut Vec<Grant>,
     error: Option<WireError>,
     polls: u32,
     stopping: bool,
@@ -537,7 +561,7 @@ impl<S: Service> Feed for ClaimFeed<'_, S> {
         }
         self.finish_claims();
         if self.error.is_none() {
-            let fed = take_grants(self.grants, self.me, self.work)
+            let fed = take_grants(self.grants, self.me, Some(self.work), self.early)
                 .and_then(|()| top_up(self.reports, self.me, self.slots, self.work));
             if let Err(e) = fed {
                 self.error = Some(e);

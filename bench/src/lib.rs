@@ -1669,7 +1669,7 @@ fn fault_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<
         .map(|r| r.collect_seconds)
         .fold(0.0, f64::max);
     // One block: its episodes run as one wave of an actor's slots (50 steps each).
-    let block = h * 2.0 * imitate_config::ActorSection::default().block() as f64
+    let block = h * 2.0 * imitate_config::ActorSection::default().block(episodes, 3) as f64
         / (episodes as f64 / imitate_config::ActorSection::default().envs_per_actor as f64)
             .max(1.0);
     figs.push(Figure::new(

@@ -520,8 +520,9 @@ pub struct ActorSection {
     pub envs_per_actor: usize,
     /// Rows per published transition batch.
     pub batch_rows: usize,
-    /// Episodes per claimed block (0: automatic, `envs_per_actor`: one wave of an
-    /// actor's env slots). Actors claim blocks from the learner as their env slots free up, so a slow or
+    /// Episodes per claimed block (0: automatic: `envs_per_actor`, one wave of an
+    /// actor's env slots, or fewer when a command has too few episodes for four blocks
+    /// per actor). Actors claim blocks from the learner as their env slots free up, so a slow or
     /// lost actor holds up at most the blocks it claimed; smaller blocks balance better,
     /// larger ones cost fewer messages. The data do not depend on it.
     pub block_episodes: usize,
@@ -538,10 +539,16 @@ impl Default for ActorSection {
 }
 
 impl ActorSection {
-    /// Episodes per claimed block.
-    pub fn block(&self) -> u32 {
+    /// Episodes per claimed block of a command of `episodes` episodes among `actors`
+    /// actors: `block_episodes`, or automatically one wave of an actor's slots
+    /// (`envs_per_actor`), made smaller when that would leave each actor fewer than four
+    /// blocks (a few large blocks split unevenly between actors).
+    pub fn block(&self, episodes: u32, actors: usize) -> u32 {
         match self.block_episodes {
-            0 => self.envs_per_actor.max(1) as u32,
+            0 => {
+                let share = episodes / (4 * actors.max(1) as u32);
+                share.clamp(1, self.envs_per_actor.max(1) as u32)
+            }
             n => n as u32,
         }
     }

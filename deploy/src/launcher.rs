@@ -411,6 +411,8 @@ struct Supervisor {
     target_actors: usize,
     /// A role left after the learner's `STOP`: the run is ending, nothing is replaced.
     finishing: bool,
+    /// Whether a crashed learner can be resumed (PPO runs cannot yet).
+    resumable: bool,
 }
 
 impl Supervisor {
@@ -510,13 +512,15 @@ impl Supervisor {
         // A learner that reported an error of its own would meet it again: only a crash
         // (killed, or a panic) is restarted. Actors and labellers are replaced either way.
         let crashed = status.signal().is_some() || status.code() == Some(101);
-        let restart = if kind == Kind::Learner && (!crashed || self.finishing) {
+        let restart = if kind == Kind::Learner && (!crashed || self.finishing || !self.resumable) {
             None
         } else {
             self.take_restart(&name)
         };
         let Some((k, wait)) = restart else {
-            let spent = if self.budget > 0 && (crashed || kind != Kind::Learner) {
+            let spent = if kind == Kind::Learner && crashed && !self.resumable {
+                " (a PPO run cannot be resumed yet, so its learner is not restarted)".to_owned()
+            } else if self.budget > 0 && (crashed || kind != Kind::Learner) {
                 format!(" (its {} restart(s) are spent)", self.budget)
             } else {
                 String::new()
@@ -718,6 +722,7 @@ async fn supervise(run: &mut RunDir, resume: bool) -> anyhow::Result<ExitCode> {
         relaunch: None,
         target_actors: run.config.run.actors,
         finishing: false,
+        resumable: run.config.algorithm.kind != imitate_config::AlgorithmKind::Ppo,
     };
     // A scale request left by an earlier launcher of this directory is stale.
     let _ = std::fs::remove_file(scale_file(&run.path));

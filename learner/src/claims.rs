@@ -68,11 +68,13 @@ impl Roster {
     }
 
     /// An actor said hello (or claimed: a hello lost to a restart of the learner's
-    /// subscription is no reason to refuse it work).
-    pub fn actor(&mut self, index: u32, incarnation: u64, announce: bool) {
-        if self.actors.insert(incarnation, index).is_none() && announce {
+    /// subscription is no reason to refuse it work); true if it is new.
+    pub fn actor(&mut self, index: u32, incarnation: u64, announce: bool) -> bool {
+        let new = self.actors.insert(incarnation, index).is_none();
+        if new && announce {
             self.events.push(format!("actor-{index} joined"));
         }
+        new
     }
 
     /// A labeller said hello; returns the partition's previous labeller if this one

@@ -201,8 +201,8 @@ pub(crate) struct Peers<'a, S: Service> {
     layout: LabelledLayout,
     transition_stride: usize,
     seq: u64,
-    /// Episodes per claimed block.
-    block: u32,
+    /// The run's `[actor]` section, for each command's block size.
+    actor: imitate_config::ActorSection,
     next_claim: u32,
     /// Actors the run starts with (the learner waits for them before round 0).
     pub(crate) actors: u32,
@@ -252,7 +252,7 @@ impl<'a, S: Service> Peers<'a, S> {
             .stride(),
             wire,
             seq: 0,
-            block: config.actor.block(),
+            actor: config.actor.clone(),
             next_claim: 0,
             actors: config.run.actors as u32,
             roster: Roster::new(if on_policy {
@@ -286,7 +286,9 @@ impl<'a, S: Service> Peers<'a, S> {
             round,
             beta,
             episodes,
-            block: self.block,
+            block: self
+                .actor
+                .block(episodes, self.roster.actors.len().max(self.actors as usize)),
             _reserved: 0,
         };
         self.control.send(cmd)?;
@@ -451,7 +453,9 @@ impl<'a, S: Service> Peers<'a, S> {
             _ => {}
         })?;
         n += self.reports.drain(|r| match r.kind {
-            report_kind::HELLO => roster.actor(r.actor, r.incarnation, announce),
+            report_kind::HELLO => {
+                roster.actor(r.actor, r.incarnation, announce);
+            }
             report_kind::BYE => {
                 roster.bye(r.incarnation);
             }
@@ -493,6 +497,13 @@ impl<'a, S: Service> Peers<'a, S> {
             self.layout.stride()
         };
         let mut book = Book::new(cmd, labelled || direct, partitions, stride);
+        // Every known actor is granted a wave's worth of blocks with the command, without
+        // waiting for its claims (it expects them: see the actor's `Work`); later blocks
+        // are claimed as its slots free up.
+        let pre = cmd.pre_grants(self.actor.envs_per_actor as u32);
+        for &inc in self.roster.actors.keys() {
+            (0..pre).for_each(|_| book.claim(inc));
+        }
         let mut cancel = Vec::new();
         let mut waiting = false;
         while !book.finished() {
@@ -508,7 +519,10 @@ impl<'a, S: Service> Peers<'a, S> {
                 n += t.drain(|h, data| book.batch(h, data, stamped, acc))?;
             }
             n += self.reports.drain(|r| match r.kind {
-                report_kind::HELLO => roster.actor(r.actor, r.incarnation, true),
+                // A new actor gets its first blocks as those known at the start did.
+                report_kind::HELLO if roster.actor(r.actor, r.incarnation, true) => {
+                    (0..pre).for_each(|_| book.claim(r.incarnation));
+                }
                 report_kind::BYE => gone.extend(roster.bye(r.incarnation)),
                 report_kind::CLAIM if r.seq == cmd.seq => {
                     roster.actor(r.actor, r.incarnation, true);

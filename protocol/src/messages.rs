@@ -138,6 +138,14 @@ impl RoundCommand {
         self.episodes.div_ceil(self.block.max(1))
     }
 
+    /// Claims the learner makes for each actor it knows when it sends the command (and
+    /// for an actor that says hello while it runs), so no actor waits for the answer to
+    /// its first claim: enough blocks to fill `slots` env slots once. An actor counts them
+    /// as claims it has made.
+    pub fn pre_grants(&self, slots: u32) -> u32 {
+        slots.div_ceil(self.block.max(1))
+    }
+
     /// The episodes of block `b`.
     pub fn block_episodes(&self, b: u32) -> std::ops::Range<u32> {
         let n = self.block.max(1);
