@@ -346,8 +346,13 @@ impl Work {
             claims: Vec::new(),
             asked: cmd.pre_grants(slots),
         };
-        for g in early.drain(..).filter(|g| g.seq == cmd.seq) {
-            work.take(g);
+        // This command's grants are taken; a later command's wait for it; older ones go.
+        for g in std::mem::take(early) {
+            match g.seq.cmp(&cmd.seq) {
+                std::cmp::Ordering::Equal => work.take(g),
+                std::cmp::Ordering::Greater => early.push(g),
+                std::cmp::Ordering::Less => {}
+            }
         }
         work
     }

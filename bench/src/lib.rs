@@ -1635,6 +1635,7 @@ fn fault_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<
     let median_collect =
         |rs: &[RoundRecord]| median(rs.iter().map(|r| r.collect_seconds).collect());
     let healthy = fault_run(settings, "healthy", 2, episodes, rounds, |_, _, _| {})?;
+    let three = fault_run(settings, "healthy-3", 3, episodes, rounds, |_, _, _| {})?;
     let stops = std::sync::Mutex::new(0u32);
     let straggler = fault_run(
         settings,
@@ -1678,10 +1679,17 @@ fn fault_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<
         "s",
         h,
     ));
+    let t3 = median_collect(&three);
+    figs.push(Figure::new(
+        "faults",
+        format!("real run, 3 healthy actors: collect seconds a round (the same work; on 2 cores a third actor adds contention, not speed)"),
+        "s",
+        t3,
+    ));
     figs.push(
         Figure::new(
             "faults",
-            format!("real run, 3 actors, actor-2 stopped 1 s every 3 s ({stops} stops): collect seconds a round (median; worst {worst:.2} s)"),
+            format!("real run, 3 actors, actor-2 stopped 1 s every 3 s ({stops} stops): collect seconds a round (median; worst {worst:.2} s; {:.2}x the 3 healthy actors' median)", worst / t3),
             "s",
             st,
         )

@@ -29,7 +29,7 @@ pub const PEER_TIMEOUT: Duration = Duration::from_secs(60);
 /// A backup of a block is granted once its attempt has run this many times the median
 /// time of the command's finished blocks (and at least [`BACKUP_MIN`]).
 const BACKUP_FACTOR: f64 = 3.0;
-const BACKUP_MIN: Duration = Duration::from_millis(250);
+const BACKUP_MIN: Duration = Duration::from_millis(50);
 
 /// A peer that left, found by [`Roster::check`] or said by a `BYE`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
