@@ -1682,7 +1682,7 @@ fn fault_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<
     let t3 = median_collect(&three);
     figs.push(Figure::new(
         "faults",
-        format!("real run, 3 healthy actors: collect seconds a round (the same work; on 2 cores a third actor adds contention, not speed)"),
+        "real run, 3 healthy actors: collect seconds a round (the same work; on 2 cores a third actor adds contention, not speed)",
         "s",
         t3,
     ));
