@@ -325,15 +325,20 @@ fn kill(pid: i32, sig: &str) {
 /// reacher DAgger with rounds long enough (2000 gradient steps) for a fault to land in
 /// one, and a restart budget for three faults.
 fn fault_config(dir: &Path) -> String {
+    rounds_config(dir, 12)
+}
+
+/// reacher DAgger with `rounds` rounds of 2000 gradient steps.
+fn rounds_config(dir: &Path, rounds: u32) -> String {
     let text = std::fs::read_to_string(repo().join("configs/reacher-dagger.toml"))
         .unwrap()
-        .replace("rounds = 5 ", "rounds = 12 ")
+        .replace("rounds = 5 ", &format!("rounds = {rounds} "))
         .replace("steps_per_round = 1000 ", "steps_per_round = 2000 ");
     assert!(
-        text.contains("rounds = 12") && text.contains("steps_per_round = 2000"),
+        text.contains(&format!("rounds = {rounds} ")) && text.contains("steps_per_round = 2000"),
         "configs/reacher-dagger.toml changed shape"
     );
-    let path = dir.join("faults.toml");
+    let path = dir.join(format!("rounds-{rounds}.toml"));
     std::fs::write(&path, text).unwrap();
     path.to_str().unwrap().to_owned()
 }
@@ -437,6 +442,60 @@ fn a_killed_learner_is_resumed_by_its_launcher() {
         std::fs::read(dir.join("policy.safetensors")).unwrap(),
         "the resumed run's policy differs from the clean run's"
     );
+    assert_eq!(residue(&dir), Vec::<PathBuf>::new());
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// `imitate scale` changes a live run's actor count both ways, an actor started by hand
+/// joins it, and none of it changes the data: the dataset is a clean run's byte for byte.
+#[test]
+fn actors_join_and_leave_a_live_run_without_changing_its_data() {
+    let out = scratch("scale");
+    let config = rounds_config(&out, 24);
+    run_ok(&config, &out, &["--name", "clean"]);
+    let mut child = run(&config, &out, &["--name", "scaled"]);
+    let rx = lines(&mut child);
+    let dir = out.join("scaled");
+    wait_for_line(&rx, "round  0", Duration::from_secs(60));
+    let scale = |n: &str| {
+        let o = imitate()
+            .args(["scale"])
+            .arg(&dir)
+            .args(["--actors", n])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", text(&o));
+    };
+    scale("3");
+    wait_for_line(&rx, "scaling to 3 actor(s)", Duration::from_secs(10));
+    wait_for_line(&rx, "actor-2 joined", Duration::from_secs(30));
+    // One more by hand: it takes the lowest free index, 3.
+    let mut hand = imitate()
+        .args(["actor", "--run"])
+        .arg(&dir)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_for_line(&rx, "actor-3 joined", Duration::from_secs(30));
+    scale("1");
+    wait_for_line(&rx, "scaling to 1 actor(s)", Duration::from_secs(10));
+    wait_for_line(&rx, "left", Duration::from_secs(30));
+    let status = wait_with_deadline(&mut child, Duration::from_secs(120));
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    assert!(status.success(), "{status}: {stderr}");
+    // The hand-started actor leaves on the learner's STOP.
+    assert!(wait_with_deadline(&mut hand, Duration::from_secs(30)).success());
+    let last = last_round(&dir);
+    assert_eq!(last.rows.stored, last_round(&out.join("clean")).rows.stored);
+    assert!(last.peers_left >= 2, "{last:?}");
+    assert!(
+        dataset_files(&out.join("clean")) == dataset_files(&dir),
+        "scaling changed the dataset"
+    );
+    let config_toml = std::fs::read_to_string(dir.join("config.toml")).unwrap();
+    assert!(config_toml.contains("actors = 1"), "{config_toml}");
     assert_eq!(residue(&dir), Vec::<PathBuf>::new());
     let _ = std::fs::remove_dir_all(&out);
 }
