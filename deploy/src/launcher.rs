@@ -22,7 +22,7 @@ use tokio::time::{Instant, sleep_until};
 use imitate_protocol::{Namespace, Shutdown};
 
 use crate::RunArgs;
-use crate::roles::EXIT_SIGNALLED;
+use crate::roles::{EXIT_LEARNER_GONE, EXIT_SIGNALLED};
 use crate::rundir::RunDir;
 
 /// How long children get to exit after the learner finished or after SIGTERM.
@@ -504,11 +504,11 @@ impl Supervisor {
             self.target_actors = self.target_actors.saturating_sub(1);
             return;
         }
-        let tail = tail(&run.stderr_path(&name), self.children[i].stderr_from, 6);
-        if kind != Kind::Learner && tail.contains("learner left the run") {
+        if kind != Kind::Learner && status.code() == Some(EXIT_LEARNER_GONE as i32) {
             // The learner died: its exit, which follows, restarts every role.
             return;
         }
+        let tail = tail(&run.stderr_path(&name), self.children[i].stderr_from, 6);
         // A learner that reported an error of its own would meet it again: only a crash
         // (killed, or a panic) is restarted. Actors and labellers are replaced either way.
         let crashed = status.signal().is_some() || status.code() == Some(101);
@@ -577,7 +577,6 @@ impl Supervisor {
         let mut a: Vec<u32> = self
             .live()
             .filter(|c| !c.leaving)
-            .chain(std::iter::empty())
             .filter_map(|c| match c.kind {
                 Kind::Actor(i) => Some(i),
                 _ => None,

@@ -14,6 +14,10 @@ use crate::rundir::{RunDir, schema};
 
 /// Exit code of a role stopped by SIGINT/SIGTERM (128 + SIGINT, as shells report it).
 pub const EXIT_SIGNALLED: u8 = 130;
+/// Exit code of an actor or labeller that stopped because the learner is gone: its
+/// launcher waits for the learner's own exit (which resumes the run, or ends it) instead
+/// of replacing it.
+pub const EXIT_LEARNER_GONE: u8 = 3;
 
 /// Sends the tracing of this process to `logs/<name>.log` of the run (appended to).
 pub fn init_logging(run: &RunDir, name: &str) -> anyhow::Result<()> {
@@ -280,7 +284,9 @@ pub fn finish<E: std::error::Error + Send + Sync + 'static>(
         }
         Ok(Some(StopCause::PeerGone(peer))) => {
             error!("{peer} left the run");
-            anyhow::bail!("{role}: {peer} left the run (its process is gone); stopping")
+            eprintln!("error: {role}: {peer} left the run (its process is gone); stopping");
+            // Actors and labellers watch the learner only: that is who went.
+            Ok(ExitCode::from(EXIT_LEARNER_GONE))
         }
         Err(e) => {
             error!("{e}");
