@@ -330,15 +330,7 @@ impl<'a, S: Service> Peers<'a, S> {
     /// Sleeps until something arrives; a stop of this role (a signal, a watched peer
     /// gone) ends the run.
     pub(crate) fn wait(&self) -> Result<(), LearnerError> {
-        // Late subscribers get the newest command and weights (history 1) on connect.
-        self.control.update_connections();
-        self.weights.update_connections();
-        match self.wire.wait(Duration::from_millis(200)) {
-            WaitOutcome::Stop => {
-                Err(self.stopped(self.wire.shutdown().cause().unwrap_or(StopCause::Requested)))
-            }
-            _ => Ok(()),
-        }
+        self.wait_for(Duration::from_millis(200))
     }
 
     /// Actors and labellers that left the run so far (resumes included).
@@ -349,9 +341,14 @@ impl<'a, S: Service> Peers<'a, S> {
     /// Like [`Peers::wait`], but short: a command's gather also looks at the clock (peers
     /// gone, backups due) between wake-ups.
     fn wait_briefly(&self) -> Result<(), LearnerError> {
+        self.wait_for(Duration::from_millis(50))
+    }
+
+    fn wait_for(&self, timeout: Duration) -> Result<(), LearnerError> {
+        // Late subscribers get the newest command and weights (history 1) on connect.
         self.control.update_connections();
         self.weights.update_connections();
-        match self.wire.wait(Duration::from_millis(50)) {
+        match self.wire.wait(timeout) {
             WaitOutcome::Stop => {
                 Err(self.stopped(self.wire.shutdown().cause().unwrap_or(StopCause::Requested)))
             }
