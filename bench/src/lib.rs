@@ -1502,13 +1502,26 @@ fn run_scaling(
     let path = dir.join("bench-scaling.toml");
     std::fs::write(&path, cfg)?;
     let (records, _, cpu) = run_and_watch(&path, &dir, true)?;
-    let mut rates: Vec<f64> = records
+    Ok((median_collect_rate(&records)?, cpu))
+}
+
+/// The median over a watched run's DAgger rounds of the rows each added over its
+/// collection time.
+fn median_collect_rate(records: &[Watched]) -> anyhow::Result<f64> {
+    let rates: Vec<f64> = records
         .windows(2)
         .map(|w| (w[1].samples - w[0].samples) as f64 / w[1].collect_seconds.max(1e-9))
         .collect();
-    anyhow::ensure!(!rates.is_empty(), "the scaling run logged no DAgger round");
-    rates.sort_by(f64::total_cmp);
-    Ok((rates[rates.len() / 2], cpu))
+    anyhow::ensure!(
+        !rates.is_empty(),
+        "the benchmark run logged no DAgger round"
+    );
+    Ok(median(rates))
+}
+
+/// `role seconds` for each role's CPU seconds.
+fn cpu_list(cpu: &std::collections::BTreeMap<String, f64>) -> Vec<String> {
+    cpu.iter().map(|(k, v)| format!("{k} {v:.2}")).collect()
 }
 
 /// Actor scaling through the real system: N = 1, 2, 4, 8 actors in real runs.
@@ -1517,7 +1530,7 @@ fn scaling_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Resul
     let mut rates = Vec::new();
     for n in [1usize, 2, 4, 8] {
         let (rate, cpu) = run_scaling(settings, n, episodes, rounds)?;
-        let roles: Vec<String> = cpu.iter().map(|(k, v)| format!("{k} {v:.2}")).collect();
+        let roles = cpu_list(&cpu);
         eprintln!(
             "scaling: N = {n}: {rate:.0} rows/s; CPU seconds per role: {}",
             roles.join(", ")
@@ -1761,13 +1774,8 @@ fn labeller_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Resu
         let path = dir.join("bench-labellers.toml");
         std::fs::write(&path, cfg)?;
         let (records, _, cpu) = run_and_watch(&path, &dir, true)?;
-        let rate = median(
-            records
-                .windows(2)
-                .map(|w| (w[1].samples - w[0].samples) as f64 / w[1].collect_seconds.max(1e-9))
-                .collect(),
-        );
-        let roles: Vec<String> = cpu.iter().map(|(k, v)| format!("{k} {v:.2}")).collect();
+        let rate = median_collect_rate(&records)?;
+        let roles = cpu_list(&cpu);
         eprintln!(
             "labellers: M = {m}: {rate:.0} rows/s; CPU seconds: {}",
             roles.join(", ")

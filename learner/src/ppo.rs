@@ -328,27 +328,19 @@ impl<S: Service> Ppo<'_, '_, S> {
         let stride = self.layout.stride();
         let mut rows = Vec::new();
         let (mut returns, mut successes, mut reported) = (Vec::new(), 0, 0);
-        peers.gather(
-            phase::ROLLOUT,
-            round,
-            0.0,
-            episodes,
-            version,
-            seed,
-            &mut *self.progress,
-            |a, acc| {
-                rows.extend_from_slice(&a.rows);
-                for r in &a.reports {
-                    reported += 1;
-                    if r.error == 0 {
-                        returns.push((r.episode, r.episode_return as f64));
-                        successes += r.success as usize;
-                    }
+        let cmd = peers.command(phase::ROLLOUT, round, 0.0, episodes, version, seed)?;
+        peers.gather(cmd, &mut *self.progress, |a, acc| {
+            rows.extend_from_slice(&a.rows);
+            for r in &a.reports {
+                reported += 1;
+                if r.error == 0 {
+                    returns.push((r.episode, r.episode_return as f64));
+                    successes += r.success as usize;
                 }
-                acc.dropped_stale += a.stale;
-                acc.produced += a.done.map_or(0, |d| d.rows);
-            },
-        )?;
+            }
+            acc.dropped_stale += a.stale;
+            acc.produced += a.done.map_or(0, |d| d.rows);
+        })?;
         // In episode order, so sums over them do not depend on who ran what.
         returns.sort_by_key(|(j, _)| *j);
         let returns: Vec<f64> = returns.into_iter().map(|(_, r)| r).collect();

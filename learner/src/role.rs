@@ -461,24 +461,18 @@ impl<'a, S: Service> Peers<'a, S> {
         Ok(n)
     }
 
-    /// Runs one command whose episodes the actors claim in blocks, until every block is
-    /// done; `kept` sees the kept attempt of each block (rows, episode reports, `DONE`,
+    /// Runs command `cmd` (just sent with [`Peers::command`]), whose episodes the actors
+    /// claim in blocks, until every block is done; `kept` sees the kept attempt of each block (rows, episode reports, `DONE`,
     /// marker). Peers may come and go meanwhile: a gone actor's or labeller's blocks are
     /// done by others; a run left without any actor, or without a labeller for some
     /// partition, for [`PEER_TIMEOUT`] fails naming who is missing.
-    #[allow(clippy::too_many_arguments)]
     pub(crate) fn gather(
         &mut self,
-        phase: u32,
-        round: u32,
-        beta: f32,
-        episodes: u32,
-        version: u64,
-        seed: u64,
+        cmd: RoundCommand,
         progress: &mut dyn FnMut(Progress),
         mut kept: impl FnMut(Attempt, &mut RowAccounting),
     ) -> Result<(), LearnerError> {
-        let cmd = self.command(phase, round, beta, episodes, version, seed)?;
+        let (phase, round, beta, version) = (cmd.phase, cmd.round, cmd.beta, cmd.weights_version);
         // Rows come labelled (collection), directly (PPO rollouts) or not at all.
         let labelled = phase == phase::COLLECT;
         let direct = phase == phase::ROLLOUT;
@@ -592,35 +586,27 @@ impl<'a, S: Service> Peers<'a, S> {
         let layout = self.layout;
         let mut rows = RoundRows::default();
         let mut returns = Vec::new();
-        self.gather(
-            phase::COLLECT,
-            round,
-            beta,
-            episodes,
-            version,
-            seed,
-            progress,
-            |a, acc| {
-                for row in a.rows.chunks_exact(layout.stride()) {
-                    rows.push(
-                        layout.episode(row),
-                        layout.step(row),
-                        layout.obs(row),
-                        layout.label(row),
-                    );
-                }
-                returns.extend(
-                    a.reports
-                        .iter()
-                        .filter(|r| r.error == 0)
-                        .map(|r| r.episode_return as f64),
+        let cmd = self.command(phase::COLLECT, round, beta, episodes, version, seed)?;
+        self.gather(cmd, progress, |a, acc| {
+            for row in a.rows.chunks_exact(layout.stride()) {
+                rows.push(
+                    layout.episode(row),
+                    layout.step(row),
+                    layout.obs(row),
+                    layout.label(row),
                 );
-                acc.labelled += a.row_count;
-                acc.dropped_stale += a.stale;
-                acc.dropped_by_expert += a.marker.map_or(0, |m| m.dropped);
-                acc.produced += a.done.map_or(0, |d| d.rows);
-            },
-        )?;
+            }
+            returns.extend(
+                a.reports
+                    .iter()
+                    .filter(|r| r.error == 0)
+                    .map(|r| r.episode_return as f64),
+            );
+            acc.labelled += a.row_count;
+            acc.dropped_stale += a.stale;
+            acc.dropped_by_expert += a.marker.map_or(0, |m| m.dropped);
+            acc.produced += a.done.map_or(0, |d| d.rows);
+        })?;
         rows.sort();
         self.rows.stored += rows.len() as u64;
         Ok(Collected {
@@ -644,36 +630,29 @@ impl<'a, S: Service> Peers<'a, S> {
         let mut results = Vec::new();
         let mut failed = 0;
         let mut broadcast_us = 0.0f64;
-        self.gather(
-            phase::EVALUATE,
-            round,
-            0.0,
-            episodes,
-            version,
-            eval_seed(run_seed),
-            progress,
-            |a, _| {
-                for r in &a.reports {
-                    if r.error == 0 {
-                        results.push((
-                            r.episode,
-                            imitate_envs::EpisodeResult {
-                                episode_return: r.episode_return,
-                                final_distance: r.final_distance,
-                                success: r.success != 0,
-                                blocked: r.blocked != 0,
-                            },
-                        ));
-                    } else {
-                        failed += 1;
-                    }
+        let seed = eval_seed(run_seed);
+        let cmd = self.command(phase::EVALUATE, round, 0.0, episodes, version, seed)?;
+        self.gather(cmd, progress, |a, _| {
+            for r in &a.reports {
+                if r.error == 0 {
+                    results.push((
+                        r.episode,
+                        imitate_envs::EpisodeResult {
+                            episode_return: r.episode_return,
+                            final_distance: r.final_distance,
+                            success: r.success != 0,
+                            blocked: r.blocked != 0,
+                        },
+                    ));
+                } else {
+                    failed += 1;
                 }
-                broadcast_us = match a.done.map_or(UNKNOWN_US, |d| d.weights_us) {
-                    UNKNOWN_US => f64::NAN,
-                    us => broadcast_us.max(f64::from(us)),
-                };
-            },
-        )?;
+            }
+            broadcast_us = match a.done.map_or(UNKNOWN_US, |d| d.weights_us) {
+                UNKNOWN_US => f64::NAN,
+                us => broadcast_us.max(f64::from(us)),
+            };
+        })?;
         // In episode order, so the summary's sums do not depend on who ran what.
         results.sort_by_key(|(j, _)| *j);
         let results: Vec<_> = results.into_iter().map(|(_, r)| r).collect();
