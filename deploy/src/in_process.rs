@@ -668,7 +668,11 @@ mod tests {
     #[test]
     fn an_actor_gone_without_a_word_gives_its_block_to_the_others() {
         in_scratch("gone", Duration::from_secs(120), |out| {
-            let run = RunDir::create(out, config("gone", 2, 1)).unwrap();
+            let mut cfg = config("gone", 2, 1);
+            // Training long enough (more than the learner's 250 ms liveness period) that
+            // the vanished node is found gone, not only its blocks backed up.
+            cfg.train.steps_per_round = 5000;
+            let run = RunDir::create(out, cfg).unwrap();
             let handles = Handles::separate(2);
             let (learner, expert, actor) = std::thread::scope(|s| {
                 let fake = s.spawn(|| fake_actor(&run, 1, |_, _, _| Collect::Vanish));
