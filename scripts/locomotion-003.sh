@@ -42,10 +42,10 @@ for env in hopper walker cheetah; do
   done
   bc_mean=$(awk -v a="$bc_sum" 'BEGIN {print a / 3}')
   runs="$out/$env-dagger-0,$out/$env-dagger-1,$out/$env-dagger-2"
-  "$bin" compare "DAgger (3 seeds)=$runs" --metric test_return_mean --x round \
+  "$bin" plot "DAgger (3 seeds)=$runs" --y test_return_mean --x round \
     --level "expert=$em" --level "BC (3 seeds)=$bc_mean" --out "$out/$env-003.svg" \
     --title "$env: DAgger return per iteration (20 evaluation episodes a round)" > /dev/null
-  "$bin" compare "DAgger (3 seeds)=$runs" --metric test_return_mean --x samples \
+  "$bin" plot "DAgger (3 seeds)=$runs" --y test_return_mean --x samples \
     --level "expert=$em" --level "BC (3 seeds)=$bc_mean" --out "$out/$env-a1.svg" \
     --title "$env: return vs samples" > /dev/null
 done

@@ -22,6 +22,6 @@ for s in 0 1 2; do
     echo "$v $s $d"
   done
 done
-"$bin" compare "BC=$out/bc-0" "PPO scratch=$out/scratch-0" "PPO fine-tuned=$out/ft-0" \
-  "PPO + 0.1 BC loss=$out/joint-0" --metric final_distance_mean --out "$out/curves.svg" \
+"$bin" plot "BC=$out/bc-0" "PPO scratch=$out/scratch-0" "PPO fine-tuned=$out/ft-0" \
+  "PPO + 0.1 BC loss=$out/joint-0" --y final_distance_mean --out "$out/curves.svg" \
   --title "pusher, seed 0: final puck-goal distance (20 evaluation episodes per update)"

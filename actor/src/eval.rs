@@ -11,7 +11,7 @@ use imitate_expert::Oracle;
 use imitate_policy::{ActMode, Policy};
 use imitate_protocol::messages::{TransitionLayout, row_flags};
 
-use crate::rollout::{Rollout, RolloutError, RolloutSettings};
+use crate::rollout::{EpisodeList, Rollout, RolloutError, RolloutSettings};
 
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
@@ -48,6 +48,24 @@ pub struct EvalOptions<'a> {
     pub envs: usize,
     /// A CSV of every step, for plotting trajectories.
     pub trace: Option<&'a Path>,
+    /// Keep every state of the first `watch` episodes ([`EvalReport::frames`]), for
+    /// pictures (`imitate render`, `eval --gif`).
+    pub watch: u32,
+}
+
+/// One state of a watched episode: its reset state (step 0) or the state after a step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeFrame {
+    pub step: u32,
+    pub scene: imitate_envs::Scene,
+    /// The return so far.
+    pub episode_return: f32,
+    /// The distance to the goal after the step (NaN for the reset state).
+    pub distance: f32,
+    /// The episode ended with this step.
+    pub done: bool,
+    /// The env's `info.success` after the step.
+    pub success: bool,
 }
 
 /// What evaluation found.
@@ -56,6 +74,8 @@ pub struct EvalReport {
     pub spec: EnvSpec,
     pub summary: EvalSummary,
     pub seconds: f64,
+    /// Every state of each of the first [`EvalOptions::watch`] episodes, in episode order.
+    pub frames: Vec<Vec<EpisodeFrame>>,
 }
 
 /// Runs `options.episodes` episodes of `env_id` with `subject` in this process.
@@ -95,38 +115,54 @@ pub fn evaluate(
     let mut failed = 0;
     let mut write_error = None;
     let start = Instant::now();
-    rollout.run(
-        &ids,
-        RolloutSettings {
-            seed: imitate_protocol::seeds::eval_seed(options.seed),
-            beta,
-            mode,
-            record_rows: trace.is_some(),
-            round: 0,
-            on_policy: false,
-        },
-        policy,
-        expert,
-        |rows| {
-            if let Some(t) = &mut trace {
-                if let Err(e) = t.write(&layout, rows) {
-                    write_error = Some(e);
-                    return false;
-                }
-                rows.clear();
+    let watched = options.watch.min(options.episodes);
+    let mut frames: Vec<Vec<EpisodeFrame>> = vec![Vec::new(); watched as usize];
+    let mut watch = |slot: usize, episode: u32, envs: &imitate_envs::VecEnv| {
+        let Some(f) = frames.get_mut(episode as usize) else {
+            return;
+        };
+        let outcome = envs.outcome(slot).filter(|_| !f.is_empty());
+        f.push(EpisodeFrame {
+            step: envs.episode_step(slot),
+            scene: envs.scene(slot),
+            episode_return: envs.episode_return(slot),
+            distance: outcome.map_or(f32::NAN, |o| o.info.distance),
+            done: outcome.is_some_and(|o| o.done()),
+            success: outcome.is_some_and(|o| o.info.success),
+        });
+    };
+    let settings = RolloutSettings {
+        seed: imitate_protocol::seeds::eval_seed(options.seed),
+        beta,
+        mode,
+        record_rows: trace.is_some(),
+        round: 0,
+        on_policy: false,
+    };
+    let on_step = |rows: &mut Vec<f32>| {
+        if let Some(t) = &mut trace {
+            if let Err(e) = t.write(&layout, rows) {
+                write_error = Some(e);
+                return false;
             }
-            true
-        },
-        |rec| match rec.error {
-            None => results.push(imitate_envs::EpisodeResult {
-                episode_return: rec.end.episode_return,
-                final_distance: rec.end.final_distance,
-                success: rec.end.success,
-                blocked: rec.end.blocked,
-            }),
-            Some(_) => failed += 1,
-        },
-    )?;
+            rows.clear();
+        }
+        true
+    };
+    let on_episode = |rec: crate::EpisodeRecord| match rec.error {
+        None => results.push(imitate_envs::EpisodeResult {
+            episode_return: rec.end.episode_return,
+            final_distance: rec.end.final_distance,
+            success: rec.end.success,
+            blocked: rec.end.blocked,
+        }),
+        Some(_) => failed += 1,
+    };
+    let mut list = EpisodeList::new(&ids, on_step, on_episode);
+    if watched > 0 {
+        list = list.watched(&mut watch);
+    }
+    rollout.run_from(&mut list, settings, policy, expert)?;
     if let (Some(path), Some(e)) = (options.trace, write_error) {
         return Err(trace_error(path)(e));
     }
@@ -137,6 +173,7 @@ pub fn evaluate(
         summary: EvalSummary::new(&spec, &results, failed),
         spec,
         seconds: start.elapsed().as_secs_f64(),
+        frames,
     })
 }
 

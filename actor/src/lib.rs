@@ -14,7 +14,9 @@ pub mod role;
 pub mod rollout;
 pub mod weights;
 
-pub use eval::{EvalError, EvalOptions, EvalReport, Subject, Trace, evaluate};
+pub use eval::{EpisodeFrame, EvalError, EvalOptions, EvalReport, Subject, Trace, evaluate};
 pub use role::{ActorError, ActorSummary};
-pub use rollout::{EpisodeRecord, Feed, Rollout, RolloutError, RolloutSettings};
+pub use rollout::{
+    EpisodeList, EpisodeRecord, Feed, Rollout, RolloutError, RolloutSettings, Watcher,
+};
 pub use weights::{HeldPolicy, WeightsError};

@@ -79,16 +79,49 @@ pub trait Feed {
     fn step(&mut self, rows: &mut Vec<f32>) -> bool;
     /// An episode ended (or failed); its last rows are in the next [`Feed::step`]'s rows.
     fn ended(&mut self, record: EpisodeRecord);
+    /// Whether [`Feed::watch`] wants to see every state (pictures); off by default, so
+    /// rollouts that only collect pay nothing for it.
+    fn watches(&self) -> bool {
+        false
+    }
+    /// Slot `slot` of `envs`, running episode `episode`, was reset or stepped: its env's
+    /// state can be read ([`VecEnv::scene`]). Called only when [`Feed::watches`].
+    fn watch(&mut self, _slot: usize, _episode: u32, _envs: &VecEnv) {}
 }
 
-/// A fixed list of episodes, for [`Rollout::run`].
-struct List<'a, F, G> {
+/// What a watcher of an [`EpisodeList`] is handed: the slot, its episode and the
+/// envs, after every reset and step.
+pub type Watcher<'a> = &'a mut dyn FnMut(usize, u32, &VecEnv);
+
+/// A fixed list of episodes, for [`Rollout::run`] (or, watched, for
+/// [`Rollout::run_from`]).
+pub struct EpisodeList<'a, 'w, F, G> {
     episodes: std::slice::Iter<'a, u32>,
     on_step: F,
     on_episode: G,
+    watch: Option<Watcher<'w>>,
 }
 
-impl<F: FnMut(&mut Vec<f32>) -> bool, G: FnMut(EpisodeRecord)> Feed for List<'_, F, G> {
+impl<'a, 'w, F: FnMut(&mut Vec<f32>) -> bool, G: FnMut(EpisodeRecord)> EpisodeList<'a, 'w, F, G> {
+    /// `episodes` in order; after each env step `on_step` gets the buffered rows (see
+    /// [`Feed::step`]), each finished episode goes to `on_episode`.
+    pub fn new(episodes: &'a [u32], on_step: F, on_episode: G) -> Self {
+        Self {
+            episodes: episodes.iter(),
+            on_step,
+            on_episode,
+            watch: None,
+        }
+    }
+
+    /// Also hands every reset and step of each slot to `watch` (for pictures).
+    pub fn watched(mut self, watch: Watcher<'w>) -> Self {
+        self.watch = Some(watch);
+        self
+    }
+}
+
+impl<F: FnMut(&mut Vec<f32>) -> bool, G: FnMut(EpisodeRecord)> Feed for EpisodeList<'_, '_, F, G> {
     fn next_episode(&mut self) -> Option<u32> {
         self.episodes.next().copied()
     }
@@ -99,6 +132,16 @@ impl<F: FnMut(&mut Vec<f32>) -> bool, G: FnMut(EpisodeRecord)> Feed for List<'_,
 
     fn ended(&mut self, record: EpisodeRecord) {
         (self.on_episode)(record)
+    }
+
+    fn watches(&self) -> bool {
+        self.watch.is_some()
+    }
+
+    fn watch(&mut self, slot: usize, episode: u32, envs: &VecEnv) {
+        if let Some(w) = &mut self.watch {
+            w(slot, episode, envs);
+        }
     }
 }
 
@@ -252,11 +295,7 @@ impl Rollout {
         on_step: impl FnMut(&mut Vec<f32>) -> bool,
         on_episode: impl FnMut(EpisodeRecord),
     ) -> Result<bool, RolloutError> {
-        let mut list = List {
-            episodes: episodes.iter(),
-            on_step,
-            on_episode,
-        };
+        let mut list = EpisodeList::new(episodes, on_step, on_episode);
         self.run_from(&mut list, settings, policy, expert)
     }
 
@@ -292,6 +331,13 @@ impl Rollout {
             }
             let error = self.envs.step(&self.actions);
             let failed = error.map(|(slot, e)| (slot, ErrorKind::of(&e)));
+            if feed.watches() {
+                for slot in (0..k).filter(|&s| self.envs.outcome(s).is_some()) {
+                    if let Some(j) = self.slot_episode[slot] {
+                        feed.watch(slot, j, &self.envs);
+                    }
+                }
+            }
             if chunking {
                 for slot in (0..k).filter(|&s| self.envs.running(s)) {
                     self.chunks.observe(slot, self.envs.slot_obs(slot));
@@ -377,6 +423,9 @@ impl Rollout {
         let seed = episode_seed(settings.seed, j);
         self.envs.reset_slot(slot, seed);
         self.slot_episode[slot] = Some(j);
+        if feed.watches() {
+            feed.watch(slot, j, &self.envs);
+        }
         self.slot_rng[slot] = ChaCha8Rng::seed_from_u64(seed ^ 0xA5A5_5A5A);
         if chunking {
             self.chunks.start(slot, self.envs.slot_obs(slot));

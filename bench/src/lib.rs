@@ -25,6 +25,24 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
+/// A benchmark's progress note (a figure as it is measured) on stderr, above the
+/// progress bar when one is drawn.
+macro_rules! note {
+    ($($t:tt)*) => {
+        crate::note_line(&format!($($t)*))
+    };
+}
+
+/// The bar over the groups of a `bench` run (drawn only on a terminal).
+static BAR: std::sync::Mutex<Option<imitate_viz::Progress>> = std::sync::Mutex::new(None);
+
+fn note_line(line: &str) {
+    match BAR.lock().ok().as_deref() {
+        Some(Some(bar)) => bar.eprintln(line),
+        _ => eprintln!("{line}"),
+    }
+}
+
 /// A benchmark's connection to its own namespace, as a process of it (stops on Ctrl-C).
 fn connect(ns: &Namespace, schema: Schema, role: Role) -> anyhow::Result<Wire<ipc::Service>> {
     Ok(Wire::connect(ns, schema, role, Shutdown::on_signals())?)
@@ -75,7 +93,7 @@ impl Settings {
                 match PythonPeers::measure(python, self.quick) {
                     Ok(p) => Some(p),
                     Err(e) => {
-                        eprintln!("python peers: {e:#}; their figures are quoted");
+                        note!("python peers: {e:#}; their figures are quoted");
                         None
                     }
                 }
@@ -107,7 +125,7 @@ impl PythonPeers {
             "{} is missing (the benchmarks run from a checkout)",
             script.display()
         );
-        eprintln!(
+        note!(
             "python peers: running {} {}",
             exe.display(),
             script.display()
@@ -1076,10 +1094,26 @@ pub fn run(which: &str, settings: &Settings) -> anyhow::Result<Vec<Figure>> {
         names.join(", ")
     );
     let mut figs = Vec::new();
-    for (name, group) in GROUPS {
-        if which == "all" || which == name {
-            group(settings, &mut figs)?;
+    let chosen: Vec<_> = GROUPS
+        .iter()
+        .filter(|(name, _)| which == "all" || which == *name)
+        .collect();
+    if let Ok(mut bar) = BAR.lock() {
+        *bar = Some(imitate_viz::Progress::on_terminal());
+    }
+    let progress = |done: usize, name: &str| {
+        if let Ok(mut bar) = BAR.lock()
+            && let Some(b) = bar.as_mut()
+        {
+            b.update("bench", done as u64, chosen.len() as u64, name);
         }
+    };
+    for (k, (name, group)) in chosen.iter().enumerate() {
+        progress(k, name);
+        group(settings, &mut figs)?;
+    }
+    if let Ok(mut bar) = BAR.lock() {
+        *bar = None;
     }
     write_outputs(&figs, settings)?;
     Ok(figs)
@@ -1089,7 +1123,7 @@ pub fn run(which: &str, settings: &Settings) -> anyhow::Result<Vec<Figure>> {
 fn env_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
     let (r, secs) = (settings.repeats(), settings.seconds());
     let env = repeat(r, || env_rate("reacher", secs))?;
-    eprintln!("env: {env:.0} steps/s");
+    note!("env: {env:.0} steps/s");
     let peers = settings.peers();
     let reacher = Figure::new(
         "env",
@@ -1144,7 +1178,7 @@ fn env_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()
         ),
     ] {
         let rate = repeat(r, || env_rate(id, secs))?;
-        eprintln!("{id}: {rate:.0} steps/s");
+        note!("{id}: {rate:.0} steps/s");
         let fig = Figure::new(
             "env",
             format!("{id} env steps/s, one core, random actions"),
@@ -1163,7 +1197,7 @@ fn env_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()
         });
     }
     let actor = repeat(r, || actor_rate(secs, 8, 0.0))?;
-    eprintln!("actor: {actor:.0} steps/s");
+    note!("actor: {actor:.0} steps/s");
     figs.push(
         Figure::new(
             "env",
@@ -1218,7 +1252,7 @@ fn learner_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Resul
     let candle = repeat(r, || {
         learner_rate(secs * 2.0, imitate_policy::TrainBackend::Candle)
     })?;
-    eprintln!("learner: {ours:.0} samples/s");
+    note!("learner: {ours:.0} samples/s");
     let peers = settings.peers();
     let probe = gemm_probe_gflops(if settings.quick { 0.3 } else { 1.0 });
     for (threads, batch) in [(1, 256), (2, 256), (1, 1024), (2, 1024)] {
@@ -1235,7 +1269,7 @@ fn learner_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Resul
                 )
             })?
         };
-        eprintln!("learner: {rate:.0} samples/s at {threads} thread(s), batch {batch}");
+        note!("learner: {rate:.0} samples/s at {threads} thread(s), batch {batch}");
         let fig = Figure::new(
             "learner",
             format!("BC samples/s, 11-256-256-2 tanh, batch {batch}, {threads} thread(s)"),
@@ -1531,7 +1565,7 @@ fn scaling_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Resul
     for n in [1usize, 2, 4, 8] {
         let (rate, cpu) = run_scaling(settings, n, episodes, rounds)?;
         let roles = cpu_list(&cpu);
-        eprintln!(
+        note!(
             "scaling: N = {n}: {rate:.0} rows/s; CPU seconds per role: {}",
             roles.join(", ")
         );
@@ -1776,7 +1810,7 @@ fn labeller_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Resu
         let (records, _, cpu) = run_and_watch(&path, &dir, true)?;
         let rate = median_collect_rate(&records)?;
         let roles = cpu_list(&cpu);
-        eprintln!(
+        note!(
             "labellers: M = {m}: {rate:.0} rows/s; CPU seconds: {}",
             roles.join(", ")
         );

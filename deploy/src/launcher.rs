@@ -257,7 +257,7 @@ fn spawn_role(
         })
         .stderr(stderr)
         .kill_on_drop(true);
-    exit_with_parent(&mut cmd);
+    exit_with_parent(cmd.as_std_mut());
     cmd.spawn()
         .with_context(|| format!("cannot start the {name} process ({})", exe.display()))
 }
@@ -287,12 +287,14 @@ pub fn sweep_abandoned() {
 /// The role gets SIGTERM when this launcher dies, however it dies (`kill -9` included), and
 /// stops cleanly as on Ctrl-C instead of running on alone. Linux's parent-death signal
 /// follows the thread that spawned the child: the launcher spawns every role from its
-/// one runtime thread, the main thread, which lives until the run is over.
-fn exit_with_parent(cmd: &mut Command) {
+/// one runtime thread, the main thread, which lives until the run is over (and `sweep`
+/// its runs from its main thread).
+pub(crate) fn exit_with_parent(cmd: &mut std::process::Command) {
     #[cfg(target_os = "linux")]
     {
         // SAFETY: getpid(2) here; prctl(2), getppid(2) and raise(3) between fork and exec
         // are async-signal-safe and touch no memory of the parent.
+        use std::os::unix::process::CommandExt as _;
         let parent = unsafe { libc::getpid() };
         unsafe {
             cmd.pre_exec(move || {

@@ -20,8 +20,11 @@ macro_rules! say {
 
 mod in_process;
 mod launcher;
+mod plots;
+mod render;
 mod roles;
 mod rundir;
+mod sweep;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -48,6 +51,10 @@ const EXAMPLES: &str = "Examples:
   imitate run configs/reacher-dagger.toml --init-from runs/bc-baseline/policy.safetensors
   imitate resume runs/reacher-dagger                    # after Ctrl-C or a crash
   imitate run configs/reacher-dagger.toml --in-process  # every role as a thread of one process
+  imitate plot runs/reacher-dagger runs/reacher-bc --y success_rate --out compare.png
+  imitate sweep configs/reacher-dagger.toml --set train.lr=3e-4,1e-3,3e-3 --seeds 0,1,2 --out sweeps/lr
+  imitate render runs/reacher-dagger/policy.safetensors --episodes 3 --out reacher.gif
+  imitate render --expert pointmaze-medium --out maze.gif
   imitate bench all --markdown BENCHMARKS.md            # the speed figures
   imitate envs
 
@@ -111,8 +118,8 @@ impl ModeArgs {
 #[derive(Subcommand)]
 enum Command {
     /// Run an experiment: start the learner, the expert and N actors, supervise them, and
-    /// leave config.toml, log.csv, curve.svg, policy.safetensors, checkpoints/ and
-    /// dataset/ in the run directory.
+    /// leave config.toml, log.csv, curve.png and curve.svg, policy.safetensors,
+    /// checkpoints/ and dataset/ in the run directory.
     Run {
         #[command(flatten)]
         args: RunArgs,
@@ -178,30 +185,104 @@ enum Command {
         /// action, reward, terminated, truncated (episodes interleave; sort to read one).
         #[arg(long, value_name = "FILE")]
         trace: Option<PathBuf>,
+        /// Also draw the first episodes into this GIF (see `imitate render`).
+        #[arg(long, value_name = "FILE")]
+        gif: Option<PathBuf>,
+        /// Episodes the GIF shows.
+        #[arg(long, default_value_t = 3)]
+        gif_episodes: u32,
+        /// Draw every k-th state into the GIF (and each episode's last).
+        #[arg(long, default_value_t = 1)]
+        frame_skip: u32,
     },
-    /// Draw one log.csv column of several runs against their env steps (or rounds), one
-    /// line per run or per seed group, into an SVG (e.g. the four curves of BC and PPO
-    /// fine-tuning, or DAgger's return per round over three seeds against the expert's).
-    Compare {
-        /// Runs as NAME=RUN_DIR, NAME=DIR1,DIR2,... (their mean, with error bars of one
-        /// standard deviation over the runs), or RUN_DIR (named by its folder).
+    /// Draw one log.csv column of several runs against another into a PNG or SVG, one
+    /// line per run or per seed group (their mean with a band of one standard deviation),
+    /// e.g. BC against DAgger, or DAgger's return per round over three seeds against the
+    /// expert's.
+    #[command(alias = "compare")]
+    Plot {
+        /// Runs as RUN_DIR (runs whose config.toml differ only in run.seed, run.name or
+        /// run.actors are averaged into one line), NAME=DIR1,DIR2,... (one named line,
+        /// their mean), or NAME=RUN_DIR.
         #[arg(required = true)]
         runs: Vec<String>,
-        /// The log.csv column to draw.
-        #[arg(long, default_value = "final_distance_mean")]
-        metric: String,
+        /// The log.csv column along y (e.g. success_rate, return_mean, train_loss).
+        #[arg(long, alias = "metric", default_value = "success_rate")]
+        y: String,
         /// The log.csv column along x (default: env_steps, or round for runs without).
         #[arg(long)]
         x: Option<String>,
         /// A dashed horizontal line NAME=VALUE (repeatable), e.g. --level expert=3400.
         #[arg(long = "level", value_name = "NAME=VALUE")]
         levels: Vec<String>,
-        /// The SVG to write.
-        #[arg(long, default_value = "compare.svg")]
+        /// The picture to write: .png, or .svg (its text stays text).
+        #[arg(long, default_value = "plot.png")]
         out: PathBuf,
-        /// Title above the panel.
+        /// Title above the chart.
         #[arg(long, default_value = "")]
         title: String,
+        /// Width and height in pixels.
+        #[arg(long, default_value = "900x560", value_parser = parse_size)]
+        size: (u32, u32),
+    },
+    /// Sweep config values: run a grid of --set values over --seeds, each run its own set
+    /// of processes in its own namespace, and write sweep.csv (a row per run: the values,
+    /// the seed, the final figures) and sweep.png (the final metric against each value,
+    /// mean ± std over the seeds). Run the same command again to go on after an
+    /// interruption: finished runs are kept, interrupted ones resumed.
+    Sweep {
+        /// The experiment config the values are set in.
+        config: PathBuf,
+        /// FIELD=V1,V2,... (repeatable: the grid is every combination). FIELD is a dotted
+        /// config path (train.lr, policy.hidden, algorithm.dagger_rounds); values are TOML
+        /// (3e-4, true, [64,64], or a bare word for a string). Checked before anything
+        /// starts.
+        #[arg(long = "set", value_name = "FIELD=V1,V2,...", required = true)]
+        sets: Vec<String>,
+        /// Seeds each point runs with (default: the config's run.seed).
+        #[arg(long, value_delimiter = ',')]
+        seeds: Option<Vec<u64>>,
+        /// The sweep's folder (default: sweeps/<run.name>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Runs at once (each with its own learner, expert and actors).
+        #[arg(long, default_value_t = 1)]
+        parallel: usize,
+        /// Actors of each run (overrides run.actors; the data do not depend on it).
+        #[arg(long)]
+        actors: Option<usize>,
+        /// The log.csv column sweep.png draws (its last round's value).
+        #[arg(long, default_value = "success_rate")]
+        metric: String,
+    },
+    /// Draw a few episodes of a checkpoint (or an env's oracle expert) into an animated
+    /// GIF: bodies, joints, target or goal, walls and the effector's trail, with the step,
+    /// return and distance on each frame; also prints the episodes' figures.
+    Render {
+        /// A policy.safetensors written by imitate.
+        #[arg(required_unless_present = "expert", conflicts_with = "expert")]
+        checkpoint: Option<PathBuf>,
+        /// Draw the oracle expert of this env instead of a checkpoint.
+        #[arg(long, value_name = "ENV")]
+        expert: Option<String>,
+        /// Episodes drawn, one after another.
+        #[arg(long, default_value_t = 3)]
+        episodes: u32,
+        /// Seed of the episodes (as `imitate eval --seed`: the same episodes).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// The GIF to write.
+        #[arg(long, default_value = "episodes.gif")]
+        out: PathBuf,
+        /// Draw every k-th state (and each episode's last).
+        #[arg(long, default_value_t = 1)]
+        frame_skip: u32,
+        /// Width of the GIF in pixels (64 to 2048; the height follows the env's view).
+        #[arg(long, default_value_t = 400)]
+        width: u32,
+        /// Sample actions from the policy's distribution (as `imitate eval --sample`).
+        #[arg(long)]
+        sample: bool,
     },
     /// List the environments with their spaces, limits and success rule.
     Envs,
@@ -268,6 +349,19 @@ enum Command {
     },
 }
 
+/// `WIDTHxHEIGHT` in pixels.
+fn parse_size(s: &str) -> Result<(u32, u32), String> {
+    let (w, h) = s
+        .split_once('x')
+        .ok_or_else(|| format!("`{s}`: expected WIDTHxHEIGHT, e.g. 900x560"))?;
+    let n = |v: &str| {
+        v.trim()
+            .parse::<u32>()
+            .map_err(|_| format!("`{s}`: expected WIDTHxHEIGHT, e.g. 900x560"))
+    };
+    Ok((n(w)?, n(h)?))
+}
+
 /// The error and its causes, once each: library errors already name their cause in
 /// their message, so a cause whose text is already shown is not repeated.
 fn report(e: &anyhow::Error) -> String {
@@ -303,37 +397,95 @@ fn main() -> ExitCode {
             envs,
             sample,
             trace,
+            gif,
+            gif_episodes,
+            frame_skip,
         } => {
-            let target = match (&checkpoint, &expert) {
-                (Some(path), _) => roles::EvalTarget::Checkpoint(path),
-                (None, Some(env)) => roles::EvalTarget::Expert(env),
-                (None, None) => {
-                    eprintln!("error: give a checkpoint or --expert ENV");
-                    return ExitCode::FAILURE;
-                }
-            };
             let options = imitate_actor::EvalOptions {
                 episodes,
                 seed,
                 envs,
                 trace: trace.as_deref(),
+                watch: 0,
             };
-            roles::eval(target, sample, options).map(|_| ExitCode::SUCCESS)
+            let gif = gif.as_deref().map(|path| render::GifArgs {
+                path,
+                episodes: gif_episodes,
+                frame_skip,
+                width: 400,
+            });
+            roles::eval_of(
+                checkpoint.as_deref(),
+                expert.as_deref(),
+                sample,
+                options,
+                gif,
+            )
         }
-        Command::Compare {
-            runs,
+        Command::Render {
+            checkpoint,
+            expert,
+            episodes,
+            seed,
+            out,
+            frame_skip,
+            width,
+            sample,
+        } => {
+            let options = imitate_actor::EvalOptions {
+                episodes,
+                seed,
+                envs: 16,
+                trace: None,
+                watch: 0,
+            };
+            let gif = render::GifArgs {
+                path: &out,
+                episodes,
+                frame_skip,
+                width,
+            };
+            roles::eval_of(
+                checkpoint.as_deref(),
+                expert.as_deref(),
+                sample,
+                options,
+                Some(gif),
+            )
+        }
+        Command::Sweep {
+            config,
+            sets,
+            seeds,
+            out,
+            parallel,
+            actors,
             metric,
+        } => sweep::sweep(&sweep::SweepArgs {
+            config: &config,
+            sets: &sets,
+            seeds: seeds.as_deref(),
+            out: out.as_deref(),
+            parallel,
+            actors,
+            metric: &metric,
+        }),
+        Command::Plot {
+            runs,
+            y,
             x,
             levels,
             out,
             title,
-        } => roles::compare(&roles::CompareArgs {
+            size,
+        } => plots::plot(&plots::PlotArgs {
             runs: &runs,
-            metric: &metric,
+            y: &y,
             x: x.as_deref(),
             levels: &levels,
             out: &out,
             title: &title,
+            size,
         }),
         Command::Envs => {
             roles::list_envs();

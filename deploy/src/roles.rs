@@ -1,6 +1,6 @@
 //! The role subcommands: each connects to its run, runs one library loop, and reports.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::ExitCode;
 
 use anyhow::Context;
@@ -50,15 +50,32 @@ fn connect(run: &RunDir, role: Role) -> anyhow::Result<Wire<ipc::Service>> {
     Ok(wire)
 }
 
-/// Prints the learner's progress: status lines as they are, one line per round.
+/// Prints the learner's progress: status lines as they are, one line per round, and on a
+/// terminal a bar for the work within a round (blocks collected or evaluated, steps
+/// trained), cleared when the round's line is printed.
 pub fn print_progress(spec: &EnvSpec) -> impl FnMut(Progress) + Send + '_ {
+    let mut bar = imitate_viz::Progress::on_terminal();
     move |p| match p {
-        Progress::Status(s) => say!("{s}"),
+        Progress::Work {
+            phase,
+            done,
+            total,
+            unit,
+        } => bar.update(phase, done, total, unit),
+        Progress::Status(s) => bar.println(s),
+        Progress::Round(r) => {
+            bar.clear();
+            say!("{}", round_line(spec, r));
+        }
+    }
+}
+
+/// The one line a finished round prints.
+fn round_line(spec: &EnvSpec, r: &imitate_learner::RoundRecord) -> String {
+    match r {
         // A PPO update, or PPO's round 0 (the initial policy evaluated, nothing trained).
-        Progress::Round(r)
-            if r.ppo.value_loss.is_finite() || (r.samples == 0 && r.train_loss.is_nan()) =>
-        {
-            say!(
+        r if r.ppo.value_loss.is_finite() || (r.samples == 0 && r.train_loss.is_nan()) => {
+            format!(
                 "round {:>2}  steps {:>8}  return {:>7.2} ± {:.2} (rollout {:.2})  {}  kl {:.4}  clip {:.2}  ev {:.2}  [{:.1} s: rollout {:.3}, update {:.3}, eval {:.3}]",
                 r.round,
                 r.env_steps,
@@ -75,7 +92,7 @@ pub fn print_progress(spec: &EnvSpec) -> impl FnMut(Progress) + Send + '_ {
                 r.eval_seconds
             )
         }
-        Progress::Round(r) => say!(
+        r => format!(
             "round {:>2}  beta {:.2}  samples {:>6}  loss {:>8.4}  {}  return {:>7.2} ± {:.2}  [{:.1} s: collect {:.2}, train {:.2}, eval {:.2}]",
             r.round,
             r.beta,
@@ -175,7 +192,7 @@ pub fn report_learner(
         say!("  rows loaded from the dataset: {}", rows.loaded);
     }
     say!(
-        "  files: config.toml, log.csv, curve.svg, policy.safetensors, checkpoints/, dataset/, logs/"
+        "  files: config.toml, log.csv, curve.png, curve.svg, policy.safetensors, checkpoints/, dataset/, logs/"
     );
     info!(?rows, wall = s.wall_seconds, "learner finished");
     Ok(ExitCode::SUCCESS)
@@ -301,12 +318,45 @@ pub enum EvalTarget<'a> {
     Expert(&'a str),
 }
 
-/// `imitate eval`: runs episodes in this process and prints what users read.
-pub fn eval(
-    target: EvalTarget,
+/// `imitate eval` and `imitate render`: the checkpoint, or else the env's expert.
+pub fn eval_of(
+    checkpoint: Option<&Path>,
+    expert: Option<&str>,
     sample: bool,
     options: imitate_actor::EvalOptions,
+    gif: Option<crate::render::GifArgs>,
+) -> anyhow::Result<ExitCode> {
+    let target = match (checkpoint, expert) {
+        (Some(path), _) => EvalTarget::Checkpoint(path),
+        (None, Some(env)) => EvalTarget::Expert(env),
+        (None, None) => anyhow::bail!("give a checkpoint or --expert ENV"),
+    };
+    eval(target, sample, options, gif).map(|()| ExitCode::SUCCESS)
+}
+
+/// `imitate eval`: runs episodes in this process and prints what users read.
+fn eval(
+    target: EvalTarget,
+    sample: bool,
+    mut options: imitate_actor::EvalOptions,
+    gif: Option<crate::render::GifArgs>,
 ) -> anyhow::Result<()> {
+    if let Some(g) = &gif {
+        let ext = g.path.extension().and_then(|e| e.to_str());
+        anyhow::ensure!(
+            ext.is_some_and(|e| e.eq_ignore_ascii_case("gif")),
+            "{}: an animation is written as a .gif file",
+            g.path.display()
+        );
+        anyhow::ensure!(g.episodes >= 1, "draw at least 1 episode");
+        anyhow::ensure!(g.frame_skip >= 1, "--frame-skip must be at least 1");
+        anyhow::ensure!(
+            (64..=2048).contains(&g.width),
+            "--width {}: 64 to 2048 pixels",
+            g.width
+        );
+        options.watch = g.episodes.min(options.episodes);
+    }
     if let (Some(t), EvalTarget::Checkpoint(c)) = (options.trace, &target)
         && (t == *c
             || t.canonicalize()
@@ -397,6 +447,23 @@ pub fn eval(
     if let Some(path) = options.trace {
         say!("  every step written to {}", path.display());
     }
+    if let Some(g) = &gif {
+        let title = match &policy {
+            Some(p) => format!(
+                "{}: {} policy, round {}",
+                spec.id,
+                p.meta.kind.as_str(),
+                p.meta.round
+            ),
+            None => format!("{}: oracle expert", spec.id),
+        };
+        let frames = crate::render::write_gif(&report, &title, g)?;
+        say!(
+            "  the first {} episode(s) drawn in {} ({frames} frames)",
+            report.frames.len(),
+            g.path.display()
+        );
+    }
     Ok(())
 }
 
@@ -445,123 +512,4 @@ pub fn list_envs() {
         say!("  modelled on  {}", s.reference);
         say!("  blocked      {}: {}", s.blocked.label, s.blocked.meaning);
     }
-}
-
-/// What `imitate compare` draws.
-pub struct CompareArgs<'a> {
-    /// `NAME=DIR[,DIR...]` (several dirs: their mean with error bars) or `DIR`.
-    pub runs: &'a [String],
-    pub metric: &'a str,
-    /// The log.csv column along x; `None`: env steps, or the round where there are none.
-    pub x: Option<&'a str>,
-    /// `NAME=VALUE` horizontal lines.
-    pub levels: &'a [String],
-    pub out: &'a Path,
-    pub title: &'a str,
-}
-
-/// `imitate compare`: one log.csv column of several runs (or seed groups) against their
-/// env steps or rounds.
-pub fn compare(args: &CompareArgs) -> anyhow::Result<ExitCode> {
-    let mut series = Vec::new();
-    let mut x_label = String::new();
-    for arg in args.runs {
-        let (name, dirs): (String, Vec<PathBuf>) = match arg.split_once('=') {
-            Some((n, d)) => (n.to_owned(), d.split(',').map(PathBuf::from).collect()),
-            None => {
-                let d = PathBuf::from(arg);
-                let n = d
-                    .file_name()
-                    .map_or(arg.clone(), |f| f.to_string_lossy().into_owned());
-                (n, vec![d])
-            }
-        };
-        let mut runs = Vec::new();
-        for dir in &dirs {
-            let (x, points) = log_column(dir, args.metric, args.x)?;
-            x_label = x;
-            runs.push(points);
-        }
-        series.push(imitate_learner::curve::Series {
-            name,
-            points: mean_over_runs(&runs),
-        });
-    }
-    let mut levels = Vec::new();
-    for l in args.levels {
-        let parsed = l
-            .split_once('=')
-            .and_then(|(n, v)| v.trim().parse::<f64>().ok().map(|v| (n.to_owned(), v)));
-        let Some(level) = parsed else {
-            anyhow::bail!("--level {l}: expected NAME=VALUE, e.g. expert=3400");
-        };
-        levels.push(level);
-    }
-    let x_label = x_label.replace('_', " ");
-    let svg = imitate_learner::curve::compare(args.title, args.metric, &x_label, &series, &levels);
-    std::fs::write(args.out, svg.as_bytes())
-        .with_context(|| format!("cannot write {}", args.out.display()))?;
-    say!("wrote {} ({} lines)", args.out.display(), series.len());
-    Ok(ExitCode::SUCCESS)
-}
-
-/// `(x column, [(x, metric)])` of a run's log.csv.
-fn log_column(
-    dir: &Path,
-    metric: &str,
-    x: Option<&str>,
-) -> anyhow::Result<(String, Vec<(f64, f64)>)> {
-    let log = dir.join("log.csv");
-    let text =
-        std::fs::read_to_string(&log).with_context(|| format!("cannot read {}", log.display()))?;
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
-    let column = |c: &str| header.iter().position(|h| *h == c);
-    let missing = |c: &str| {
-        anyhow::anyhow!(
-            "{} has no column `{c}`; it has: {}",
-            log.display(),
-            header.join(", ")
-        )
-    };
-    let y = column(metric).ok_or_else(|| missing(metric))?;
-    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
-    let get = |v: &[&str], i: usize| v.get(i).and_then(|s| s.parse::<f64>().ok());
-    let (x_name, xi) = match x {
-        Some(c) => (c, column(c).ok_or_else(|| missing(c))?),
-        // A BC or DAgger run steps no env for training (env_steps 0): draw it by round.
-        None => match column("env_steps") {
-            Some(i) if rows.iter().any(|v| get(v, i).is_some_and(|s| s > 0.0)) => ("env_steps", i),
-            _ => ("round", column("round").ok_or_else(|| missing("round"))?),
-        },
-    };
-    let points = rows
-        .iter()
-        .filter_map(|v| Some((get(v, xi)?, get(v, y)?)))
-        .collect();
-    Ok((x_name.to_owned(), points))
-}
-
-/// The mean and (population) std over runs at each x any of them has (runs of one
-/// group may cover different x: BC runs on growing datasets make one line); a single
-/// run's points with no spread.
-fn mean_over_runs(runs: &[Vec<(f64, f64)>]) -> Vec<(f64, f64, f64)> {
-    let mut xs: Vec<f64> = runs.iter().flatten().map(|p| p.0).collect();
-    xs.sort_by(f64::total_cmp);
-    xs.dedup();
-    xs.into_iter()
-        .map(|x| {
-            let ys: Vec<f64> = runs
-                .iter()
-                .filter_map(|r| r.iter().find(|p| p.0 == x).map(|p| p.1))
-                .filter(|y| y.is_finite())
-                .collect();
-            if ys.is_empty() {
-                return (x, f64::NAN, 0.0);
-            }
-            let m = ys.iter().sum::<f64>() / ys.len() as f64;
-            let var = ys.iter().map(|y| (y - m).powi(2)).sum::<f64>() / ys.len() as f64;
-            (x, m, if ys.len() > 1 { var.sqrt() } else { 0.0 })
-        })
-        .collect()
 }

@@ -1,7 +1,7 @@
 //! The run directory: `config.toml` (resolved), `namespace`, `config/iceoryx2.toml` (the
 //! namespace as iceoryx2's tools read it), `lock`, `logs/`,
 //! `init.safetensors` (a copy of `--init-from`), and what the learner writes (`log.csv`,
-//! `curve.svg`, `policy.safetensors`, `checkpoints/`, `dataset/`).
+//! `curve.png`, `curve.svg`, `policy.safetensors`, `checkpoints/`, `dataset/`).
 
 use std::path::{Path, PathBuf};
 

@@ -19,9 +19,11 @@ pub mod locomotion;
 pub mod maze;
 pub mod pusher;
 pub mod reacher;
+pub mod scene;
 mod vec_env;
 pub mod walker;
 
+pub use scene::{Colour, Scene, Shape};
 pub use vec_env::{EpisodeEnd, VecEnv};
 
 /// What an env is: every number a user needs to know about the task.
@@ -186,6 +188,10 @@ pub trait Env: Send {
     fn reset(&mut self, seed: u64, obs: &mut [f32]);
     /// Advances one step; writes the next observation into `obs`.
     fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Result<StepOutcome, EnvError>;
+    /// What the env looks like now (after `reset` or `step`), read from its physics
+    /// state: bodies, joints, target or goal, walls. Before the first reset: the
+    /// env's fixed parts only.
+    fn scene(&self) -> Scene;
 }
 
 /// An entry of the env registry.

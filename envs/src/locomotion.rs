@@ -28,6 +28,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use rapier2d::prelude::*;
 
+use crate::scene::{self, Scene, palette};
 use crate::{Env, EnvError, EnvSpec, StepInfo, StepOutcome, clip_action, ensure_finite};
 
 /// A capsule between two world points (at joint angles 0), MuJoCo's `fromto`.
@@ -189,6 +190,21 @@ pub const MAX_BODIES: usize = 8;
 
 /// Half the ground's length: the cheetah covers a few hundred metres an episode.
 pub const GROUND_HALF_LENGTH: f32 = 5_000.0;
+
+/// The window [`Env::scene`] shows, metres: it follows the torso's x, the ground's top
+/// [`VIEW_BELOW_GROUND`] above its bottom edge.
+pub const VIEW_WIDTH: f32 = 4.0;
+pub const VIEW_HEIGHT: f32 = 2.5;
+pub const VIEW_BELOW_GROUND: f32 = 0.3;
+/// Ground tick marks: one every [`TICK_SPACING`] metres of world x, so motion shows while
+/// the view follows the robot.
+pub const TICK_SPACING: f32 = 1.0;
+const TICK_HALF_WIDTH: f32 = 0.015;
+const TICK_DEPTH: f32 = 0.1;
+const JOINT_RADIUS: f32 = 0.025;
+
+/// The suffix of a far-side link's name (walker's left leg), drawn in [`palette::OTHER`].
+pub const FAR_SIDE_SUFFIX: &str = "_left";
 
 /// A robot in its own rapier world.
 pub struct Robot {
@@ -427,6 +443,38 @@ impl Robot {
             .collect()
     }
 
+    /// Every capsule in world coordinates, with the index of its body (0 the torso, `i`
+    /// link `i - 1`): the model's capsules moved by their bodies' current poses.
+    pub fn world_capsules(&self) -> Vec<(usize, Capsule)> {
+        let poses = self.poses();
+        let model = self.model;
+        let capsules = std::iter::once(model.torso_capsules).chain(
+            model
+                .links
+                .iter()
+                .map(|l| std::slice::from_ref(&l.part.capsule)),
+        );
+        let mut out = Vec::with_capacity(model.links.len() + model.torso_capsules.len());
+        for (i, caps) in capsules.enumerate() {
+            let origin = model.origin(i);
+            let at = |p: [f32; 2]| {
+                let w = poses[i].transform_point(v(p) - origin);
+                [w.x, w.y]
+            };
+            for c in caps {
+                out.push((
+                    i,
+                    Capsule {
+                        a: at(c.a),
+                        b: at(c.b),
+                        radius: c.radius,
+                    },
+                ));
+            }
+        }
+        out
+    }
+
     /// The largest distance between a joint's point as seen from its parent and from its
     /// child: 0 for joined bodies, up to rounding.
     pub fn joint_gap(&self) -> f32 {
@@ -570,7 +618,10 @@ impl Task {
 pub struct Legged {
     task: &'static Task,
     spec: EnvSpec,
+    /// The robot of the last episode, kept after it ends so [`Env::scene`] shows its end.
     robot: Option<Robot>,
+    /// An episode is under way (`step` may be called).
+    running: bool,
     qpos: Vec<f32>,
     qvel: Vec<f32>,
     steps: u32,
@@ -584,6 +635,7 @@ impl Legged {
             task,
             spec: (task.spec)(),
             robot: None,
+            running: false,
             qpos: vec![0.0; n],
             qvel: vec![0.0; n],
             steps: 0,
@@ -597,10 +649,11 @@ impl Legged {
         robot.state(&mut self.qpos, &mut self.qvel);
         self.task.observe(&self.qpos, &self.qvel, obs);
         self.robot = Some(robot);
+        self.running = true;
         self.steps = 0;
     }
 
-    /// The robot of the running episode.
+    /// The robot of the last episode (kept after it ends, for [`Env::scene`]), if any.
     pub fn robot(&self) -> Option<&Robot> {
         self.robot.as_ref()
     }
@@ -624,7 +677,7 @@ impl Env for Legged {
     fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Result<StepOutcome, EnvError> {
         let id = self.spec.id;
         let clipped = clip_action(&self.spec, action, &mut self.clipped)?;
-        let Some(mut robot) = self.robot.take() else {
+        let Some(mut robot) = self.robot.take_if(|_| self.running) else {
             return Err(EnvError::NotRunning { env: id });
         };
         let x_before = self.qpos[0];
@@ -643,9 +696,8 @@ impl Env for Legged {
         let healthy = (self.task.healthy)(&self.qpos, &self.qvel);
         let terminated = self.task.terminates && !healthy;
         let truncated = !terminated && self.steps >= self.task.max_steps;
-        if !(terminated || truncated) {
-            self.robot = Some(robot);
-        }
+        self.running = !(terminated || truncated);
+        self.robot = Some(robot);
         Ok(StepOutcome {
             reward: self.task.reward(x_before, self.qpos[0], healthy, action),
             terminated,
@@ -657,6 +709,77 @@ impl Env for Legged {
                 blocked: false,
             },
         })
+    }
+
+    /// The ground (the top of the physics' ground box at y = 0) with tick marks every
+    /// metre, and every capsule of the robot at its body's current pose (a segment as
+    /// wide as the capsule, a disk when it has no length), far-side links (walker's left
+    /// leg) first in [`palette::OTHER`], then the joints. The view is a fixed window
+    /// centred on the torso's x; the effector is the torso's centre of mass. Before the
+    /// first reset: the ground only, the view where the torso stands at reset.
+    fn scene(&self) -> Scene {
+        let model = self.task.model;
+        let robot = self.robot.as_ref();
+        let poses = robot.map(Robot::poses);
+        let torso = poses
+            .as_ref()
+            .map_or(v(model.torso.com), |p| p[0].translation);
+        let cx = if torso.x.is_finite() { torso.x } else { 0.0 };
+        let view = [
+            cx - VIEW_WIDTH / 2.0,
+            -VIEW_BELOW_GROUND,
+            cx + VIEW_WIDTH / 2.0,
+            VIEW_HEIGHT - VIEW_BELOW_GROUND,
+        ];
+        let mut s = Scene::new(view);
+        // The ground box: [-GROUND_HALF_LENGTH, GROUND_HALF_LENGTH] x [-2, 0].
+        let ground = [-GROUND_HALF_LENGTH, -2.0, GROUND_HALF_LENGTH, 0.0];
+        if let Some(g) = scene::clip_rect(ground, view, palette::WALL) {
+            s.push(g);
+        }
+        let first = ((view[0] + TICK_HALF_WIDTH) / TICK_SPACING).ceil() as i64;
+        let last = ((view[2] - TICK_HALF_WIDTH) / TICK_SPACING).floor() as i64;
+        for k in first..=last {
+            let x = k as f32 * TICK_SPACING;
+            if x.abs() + TICK_HALF_WIDTH <= GROUND_HALF_LENGTH {
+                s.push(scene::Shape::Rect {
+                    min: [x - TICK_HALF_WIDTH, -TICK_DEPTH],
+                    max: [x + TICK_HALF_WIDTH, 0.0],
+                    fill: palette::BACKGROUND,
+                });
+            }
+        }
+        let (Some(robot), Some(poses)) = (robot, poses) else {
+            return s;
+        };
+        let far = |body: usize| body > 0 && model.links[body - 1].name.ends_with(FAR_SIDE_SUFFIX);
+        let capsules = robot.world_capsules();
+        for far_pass in [true, false] {
+            for &(_, c) in capsules.iter().filter(|(b, _)| far(*b) == far_pass) {
+                let colour = if far_pass {
+                    palette::OTHER
+                } else {
+                    palette::BODY
+                };
+                s.push(if c.a == c.b {
+                    scene::Shape::disk(c.a, c.radius, colour)
+                } else {
+                    scene::Shape::Segment {
+                        a: c.a,
+                        b: c.b,
+                        width: 2.0 * c.radius,
+                        colour,
+                    }
+                });
+            }
+        }
+        // A link's frame sits on its joint.
+        for p in &poses[1..] {
+            let j = p.translation;
+            s.push(scene::Shape::disk([j.x, j.y], JOINT_RADIUS, palette::JOINT));
+        }
+        s.effector = Some([torso.x, torso.y]);
+        s
     }
 }
 
@@ -1077,6 +1200,122 @@ mod tests {
                 env.step(&a, &mut obs),
                 Err(EnvError::NonFiniteAction { index: 1, .. })
             ));
+        }
+    }
+
+    /// The view follows the torso and holds every shape after 20 steps; the capsules are
+    /// drawn where the bodies are (their lowest edge is the robot's lowest point); walker's
+    /// left leg is told apart; a fallen robot's last frame is still drawn.
+    #[test]
+    fn the_scene_follows_the_torso_and_draws_every_capsule() {
+        use crate::scene::{Shape, tests::inside};
+        for task in TASKS {
+            let m = task.model;
+            let mut env = Legged::new(task);
+            let before = env.scene();
+            assert!(
+                before.effector.is_none() && !before.shapes.is_empty(),
+                "{}",
+                task.id
+            );
+            let mut obs = vec![0.0; task.obs_dim()];
+            env.reset(1, &mut obs);
+            for a in random_actions(20, m.act_dim(), 4) {
+                env.step(&a, &mut obs).unwrap();
+            }
+            let s = env.scene();
+            let robot = env.robot().unwrap();
+            let torso = robot.poses()[0].translation;
+            let [x0, y0, x1, y1] = s.view;
+            assert!(
+                ((x0 + x1) / 2.0 - torso.x).abs() < 1e-4,
+                "{}: view {:?}",
+                task.id,
+                s.view
+            );
+            assert!((x1 - x0 - VIEW_WIDTH).abs() < 1e-4 && (y1 - y0 - VIEW_HEIGHT).abs() < 1e-4);
+            assert!(torso.x.abs() > 0.01, "{}: the robot moved", task.id);
+            assert_eq!(s.effector, Some([torso.x, torso.y]));
+            for sh in &s.shapes {
+                assert!(
+                    inside(sh, s.view, 1e-4),
+                    "{}: {sh:?} outside {:?}",
+                    task.id,
+                    s.view
+                );
+            }
+            let limbs: Vec<&Shape> = s
+                .shapes
+                .iter()
+                .filter(|sh| match sh {
+                    Shape::Segment { colour, .. } => *colour != palette::BACKGROUND,
+                    _ => false,
+                })
+                .collect();
+            assert_eq!(
+                limbs.len(),
+                m.torso_capsules.len() + m.links.len(),
+                "{}",
+                task.id
+            );
+            let low = limbs
+                .iter()
+                .map(|sh| sh.bounds()[1])
+                .fold(f32::INFINITY, f32::min);
+            assert!(
+                (low - robot.lowest_point()).abs() < 1e-5,
+                "{}: {low}",
+                task.id
+            );
+            let far = limbs
+                .iter()
+                .filter(
+                    |sh| matches!(sh, Shape::Segment { colour, .. } if *colour == palette::OTHER),
+                )
+                .count();
+            assert_eq!(
+                far,
+                if task.id == walker::ID { 3 } else { 0 },
+                "{}",
+                task.id
+            );
+            let joints = s
+                .shapes
+                .iter()
+                .filter(|sh| matches!(sh, Shape::Circle { fill, .. } if *fill == palette::JOINT))
+                .count();
+            assert_eq!(joints, m.links.len());
+            // The ground's top is the physics' floor, y = 0, across the view; ticks on it.
+            assert!(s.shapes.iter().any(|sh| matches!(*sh,
+                Shape::Rect { min, max, fill } if fill == palette::WALL && max[1] == 0.0
+                    && min[0] == x0 && max[0] == x1)));
+            let ticks = s
+                .shapes
+                .iter()
+                .filter(|sh| matches!(sh, Shape::Rect { fill, .. } if *fill == palette::BACKGROUND))
+                .count();
+            assert!(ticks >= 3, "{}: {ticks} ticks", task.id);
+            let drawn = limbs.len();
+            if task.terminates {
+                // Pitched past the healthy range: the first step ends the episode.
+                let mut qpos = task.init_qpos.to_vec();
+                qpos[2] = 1.1;
+                env.start(&qpos, &vec![0.0; m.nq()], &mut obs);
+                let out = env.step(&vec![0.0; m.act_dim()], &mut obs).unwrap();
+                assert!(out.terminated);
+                let last = env.scene();
+                assert!(
+                    last.effector.is_some(),
+                    "{}: the last frame is drawn",
+                    task.id
+                );
+                let limbs = last
+                    .shapes
+                    .iter()
+                    .filter(|sh| matches!(sh, Shape::Segment { .. }))
+                    .count();
+                assert_eq!(limbs, drawn, "{}", task.id);
+            }
         }
     }
 }

@@ -30,6 +30,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rapier2d::prelude::*;
 
+use crate::scene::{self, Scene, palette};
 use crate::{Env, EnvError, EnvSpec, StepInfo, StepOutcome, clip_action, ensure_finite};
 
 pub const BALL_RADIUS: f32 = 0.1;
@@ -42,6 +43,9 @@ pub const RESET_NOISE: f32 = 0.25;
 pub const OBS_DIM: usize = 6;
 /// Speed under which a ball counts as at rest for static friction.
 pub const REST_SPEED: f32 = 0.05;
+/// Drawn goal disk and success-ring width (metres).
+const GOAL_DOT: f32 = 0.08;
+const RING_WIDTH: f32 = 0.03;
 
 /// A maze: its cells, episode limit, and optionally fixed start and goal cells.
 #[derive(Debug)]
@@ -136,6 +140,36 @@ impl Layout {
         ]
     }
 
+    /// The wall boxes the physics builds, as (centre, half extents): each row's runs of
+    /// wall cells merged into one box (so the ball slides along them).
+    pub fn wall_boxes(&self) -> Vec<([f32; 2], [f32; 2])> {
+        let mut boxes = Vec::new();
+        for r in 0..self.height() {
+            let mut c = 0;
+            while c < self.width() {
+                if !self.is_wall(r, c) {
+                    c += 1;
+                    continue;
+                }
+                let first = c;
+                while c < self.width() && self.is_wall(r, c) {
+                    c += 1;
+                }
+                let [x0, y] = self.centre((r, first));
+                let len = (c - first) as f32;
+                boxes.push(([x0 - 0.5 + len / 2.0, y], [len / 2.0, 0.5]));
+            }
+        }
+        boxes
+    }
+
+    /// The maze's outer edges, `[x_min, y_min, x_max, y_max]` (unit cells around the
+    /// origin).
+    pub fn bounds(&self) -> [f32; 4] {
+        let (w, h) = (self.width() as f32 / 2.0, self.height() as f32 / 2.0);
+        [-w, -h, w, h]
+    }
+
     /// The cell containing point `(x, y)` (clamped to the grid).
     pub fn cell_of(&self, x: f32, y: f32) -> (usize, usize) {
         let c = (x + (self.width() as f32 - 1.0) / 2.0).round();
@@ -215,7 +249,10 @@ pub struct PointMaze {
     layout: &'static Layout,
     spec: EnvSpec,
     dense: bool,
+    /// The world of the last episode, kept after it ends so [`Env::scene`] shows its end.
     world: Option<(PhysicsWorld, RigidBodyHandle)>,
+    /// An episode is under way (`step` may be called).
+    running: bool,
     goal: [f32; 2],
     steps: u32,
     clipped: [f32; 2],
@@ -241,6 +278,7 @@ impl PointMaze {
             layout,
             dense,
             world: None,
+            running: false,
             goal: [0.0; 2],
             steps: 0,
             clipped: [0.0; 2],
@@ -255,27 +293,13 @@ impl PointMaze {
         let mut world = PhysicsWorld::new();
         world.gravity = Vector::ZERO;
         world.integration_parameters.dt = PHYSICS_DT;
-        let l = self.layout;
-        for r in 0..l.height() {
-            let mut c = 0;
-            while c < l.width() {
-                if !l.is_wall(r, c) {
-                    c += 1;
-                    continue;
-                }
-                let first = c;
-                while c < l.width() && l.is_wall(r, c) {
-                    c += 1;
-                }
-                let [x0, y] = l.centre((r, first));
-                let len = (c - first) as f32;
-                world.insert_collider(
-                    ColliderBuilder::cuboid(len / 2.0, 0.5)
-                        .translation(Vector::new(x0 - 0.5 + len / 2.0, y))
-                        .friction(0.0),
-                    None,
-                );
-            }
+        for (centre, half) in self.layout.wall_boxes() {
+            world.insert_collider(
+                ColliderBuilder::cuboid(half[0], half[1])
+                    .translation(Vector::new(centre[0], centre[1]))
+                    .friction(0.0),
+                None,
+            );
         }
         let (ball, _) = world.insert(
             RigidBodyBuilder::dynamic()
@@ -348,13 +372,14 @@ impl Env for PointMaze {
         let (world, ball) = self.build(start);
         self.observe(&world, ball, obs);
         self.world = Some((world, ball));
+        self.running = true;
         self.steps = 0;
     }
 
     fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Result<StepOutcome, EnvError> {
         let clipped = clip_action(&self.spec, action, &mut self.clipped)?;
         let a = self.clipped;
-        let Some((mut world, ball)) = self.world.take() else {
+        let Some((mut world, ball)) = self.world.take_if(|_| self.running) else {
             return Err(EnvError::NotRunning { env: self.spec.id });
         };
         let force = Vector::new(a[0] * FORCE, a[1] * FORCE);
@@ -381,9 +406,8 @@ impl Env for PointMaze {
             success as u8 as f32
         };
         let blocked = self.blocked(obs[0], obs[1]);
-        if !(success || truncated) {
-            self.world = Some((world, ball));
-        }
+        self.running = !(success || truncated);
+        self.world = Some((world, ball));
         Ok(StepOutcome {
             reward,
             terminated: success,
@@ -395,6 +419,35 @@ impl Env for PointMaze {
                 blocked,
             },
         })
+    }
+
+    /// The walls (the boxes the physics collides with), the goal (a dot and the success
+    /// ring) and the ball at its body's position with its collider's radius (the
+    /// effector); the view is the maze's bounds. Before the first reset: the walls only.
+    fn scene(&self) -> Scene {
+        let mut s = Scene::new(self.layout.bounds());
+        for (c, h) in self.layout.wall_boxes() {
+            s.push(scene::Shape::Rect {
+                min: [c[0] - h[0], c[1] - h[1]],
+                max: [c[0] + h[0], c[1] + h[1]],
+                fill: palette::WALL,
+            });
+        }
+        let Some((world, ball)) = &self.world else {
+            return s;
+        };
+        s.push(scene::Shape::disk(self.goal, GOAL_DOT, palette::GOAL));
+        let p = world.bodies[*ball].translation();
+        let centre = [p.x, p.y];
+        let radius = scene::ball_radius(world, *ball).unwrap_or(BALL_RADIUS);
+        s.push(scene::Shape::disk(centre, radius, palette::EFFECTOR));
+        s.push(scene::Shape::success_ring(
+            self.goal,
+            self.spec.success_radius,
+            RING_WIDTH,
+        ));
+        s.effector = Some(centre);
+        s
     }
 }
 
@@ -575,5 +628,107 @@ mod tests {
         let out = done.unwrap();
         assert_eq!(out.terminated, out.info.success);
         assert_eq!(out.reward, out.info.success as u8 as f32);
+    }
+
+    /// The walls drawn are the fixed colliders; the ball is drawn at its body's position
+    /// with its collider's radius, and that position's distance to the drawn goal is the
+    /// env's distance, to the episode's last frame.
+    #[test]
+    fn the_scene_draws_the_colliders_and_the_ball() {
+        use crate::scene::{
+            Shape,
+            tests::{dist, inside},
+        };
+        let rects = |s: &Scene| -> Vec<[f32; 4]> {
+            s.shapes
+                .iter()
+                .filter_map(|s| match *s {
+                    Shape::Rect { min, max, .. } => Some([min[0], min[1], max[0], max[1]]),
+                    _ => None,
+                })
+                .collect()
+        };
+        for layout in [&UMAZE, &MEDIUM, &FORK] {
+            let mut env = PointMaze::new(layout, false);
+            let before = env.scene();
+            assert_eq!(before.view, layout.bounds());
+            let walls = rects(&before);
+            assert_eq!(walls.len(), before.shapes.len(), "walls only before reset");
+            for r in 0..layout.height() {
+                for c in 0..layout.width() {
+                    let [x, y] = layout.centre((r, c));
+                    let covered = walls
+                        .iter()
+                        .any(|w| w[0] < x && x < w[2] && w[1] < y && y < w[3]);
+                    assert_eq!(
+                        covered,
+                        layout.is_wall(r, c),
+                        "{} cell {r},{c}",
+                        layout.name
+                    );
+                }
+            }
+            let mut obs = [0.0; OBS_DIM];
+            env.reset(2, &mut obs);
+            {
+                let (world, _) = env.world.as_ref().unwrap();
+                let mut fixed: Vec<[f32; 4]> = world
+                    .colliders
+                    .iter()
+                    .filter(|(_, c)| c.parent().is_none())
+                    .map(|(_, c)| {
+                        let a = c.compute_aabb();
+                        [a.mins.x, a.mins.y, a.maxs.x, a.maxs.y]
+                    })
+                    .collect();
+                let mut drawn = rects(&env.scene());
+                let key = |r: &[f32; 4]| (-r[1] * 1e4 + r[0]) as i64;
+                fixed.sort_by_key(key);
+                drawn.sort_by_key(key);
+                assert_eq!(fixed.len(), drawn.len());
+                for (f, d) in fixed.iter().zip(&drawn) {
+                    assert!(
+                        f.iter().zip(d).all(|(a, b)| (a - b).abs() < 1e-5),
+                        "{f:?} {d:?}"
+                    );
+                }
+            }
+            let mut ended = false;
+            for t in 0..layout.max_steps {
+                let (dx, dy) = (obs[4] - obs[0], obs[5] - obs[1]);
+                let a = [dx + 0.5 * (t as f32 * 0.1).sin(), dy];
+                let out = env.step(&a, &mut obs).unwrap();
+                let s = env.scene();
+                let (centre, radius) = s.disk_of(palette::EFFECTOR).expect("the ball");
+                let goal = s
+                    .shapes
+                    .iter()
+                    .find_map(|s| match *s {
+                        Shape::Ring { centre, radius, .. } if radius == SUCCESS_RADIUS => {
+                            Some(centre)
+                        }
+                        _ => None,
+                    })
+                    .expect("the success ring");
+                let (world, ball) = env.world.as_ref().unwrap();
+                let p = world.bodies[*ball].translation();
+                assert_eq!(centre, [p.x, p.y]);
+                assert_eq!(radius, BALL_RADIUS);
+                assert_eq!(s.effector, Some(centre));
+                assert!(
+                    (dist(centre, goal) - out.info.distance).abs() < 1e-5,
+                    "{} step {t}",
+                    layout.name
+                );
+                assert!(s.shapes.iter().all(|sh| inside(sh, s.view, 1e-4)));
+                if out.done() {
+                    ended = true;
+                    break;
+                }
+            }
+            assert!(ended, "{}: the episode ends", layout.name);
+            // Its last frame is still drawn.
+            assert_eq!(env.scene().shapes.len(), before.shapes.len() + 3);
+        }
     }
 }

@@ -26,6 +26,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rapier2d::prelude::*;
 
+use crate::scene::{self, Scene, palette};
 use crate::{Env, EnvError, EnvSpec, StepInfo, StepOutcome, clip_action, ensure_finite};
 
 pub const ID: &str = "pusher";
@@ -40,6 +41,13 @@ pub const FRAME_SKIP: u32 = 2;
 pub const MAX_STEPS: u32 = 200;
 pub const SUCCESS_RADIUS: f32 = 0.05;
 pub const OBS_DIM: usize = 10;
+/// What [`Env::scene`] shows: the table and a strip of its walls.
+pub const VIEW: [f32; 4] = [-1.1, -1.1, 1.1, 1.1];
+/// Half the walls' thickness.
+const WALL_HALF: f32 = 0.5;
+/// Drawn goal dot and success-ring width (metres).
+const GOAL_DOT: f32 = 0.015;
+const RING_WIDTH: f32 = 0.008;
 
 pub fn spec() -> EnvSpec {
     EnvSpec {
@@ -67,6 +75,17 @@ pub fn spec() -> EnvSpec {
     }
 }
 
+/// The table's four walls as the physics builds them: (centre, half extents) of each box.
+pub fn walls() -> [([f32; 2], [f32; 2]); 4] {
+    let (h, t) = (HALF_TABLE, WALL_HALF);
+    [
+        ([0.0, h + t], [h + 2.0 * t, t]),
+        ([0.0, -h - t], [h + 2.0 * t, t]),
+        ([h + t, 0.0], [t, h]),
+        ([-h - t, 0.0], [t, h]),
+    ]
+}
+
 struct Table {
     world: PhysicsWorld,
     pusher: RigidBodyHandle,
@@ -76,7 +95,10 @@ struct Table {
 /// The pusher env; see the module docs for its spec.
 pub struct Pusher {
     spec: EnvSpec,
+    /// The table of the last episode, kept after it ends so [`Env::scene`] shows its end.
     table: Option<Table>,
+    /// An episode is under way (`step` may be called).
+    running: bool,
     goal: [f32; 2],
     steps: u32,
     clipped: [f32; 2],
@@ -108,6 +130,7 @@ impl Pusher {
         Self {
             spec: spec(),
             table: None,
+            running: false,
             goal: [0.0; 2],
             steps: 0,
             clipped: [0.0; 2],
@@ -119,13 +142,7 @@ impl Pusher {
         world.gravity = Vector::ZERO;
         world.integration_parameters.dt = PHYSICS_DT;
         world.integration_parameters.length_unit = 0.1;
-        let (h, t) = (HALF_TABLE, 0.5);
-        for (x, y, hx, hy) in [
-            (0.0, h + t, h + 2.0 * t, t),
-            (0.0, -h - t, h + 2.0 * t, t),
-            (h + t, 0.0, t, h),
-            (-h - t, 0.0, t, h),
-        ] {
+        for ([x, y], [hx, hy]) in walls() {
             world.insert_collider(
                 ColliderBuilder::cuboid(hx, hy)
                     .translation(Vector::new(x, y))
@@ -198,13 +215,14 @@ impl Env for Pusher {
         let table = Self::build(pusher, puck);
         self.observe(&table, obs);
         self.table = Some(table);
+        self.running = true;
         self.steps = 0;
     }
 
     fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Result<StepOutcome, EnvError> {
         let clipped = clip_action(&self.spec, action, &mut self.clipped)?;
         let a = self.clipped;
-        let Some(mut t) = self.table.take() else {
+        let Some(mut t) = self.table.take_if(|_| self.running) else {
             return Err(EnvError::NotRunning { env: ID });
         };
         for _ in 0..FRAME_SKIP {
@@ -218,9 +236,8 @@ impl Env for Pusher {
         ensure_finite(&obs[..OBS_DIM], ID, self.steps)?;
         let blocked = obs[4].abs().max(obs[5].abs()) > HALF_TABLE - PUCK_RADIUS - 0.01;
         let truncated = self.steps >= MAX_STEPS;
-        if !truncated {
-            self.table = Some(t);
-        }
+        self.running = !truncated;
+        self.table = Some(t);
         Ok(StepOutcome {
             reward: -distance - 0.1 * reach,
             terminated: false,
@@ -232,6 +249,39 @@ impl Env for Pusher {
                 blocked,
             },
         })
+    }
+
+    /// The table's walls (the physics' boxes, cut to the view), the goal (a dot and the
+    /// success ring), the pusher and the puck at their bodies' positions with their
+    /// colliders' radii; the effector is the puck (its distance to the goal is the task's).
+    /// Before the first reset: the walls only.
+    fn scene(&self) -> Scene {
+        let mut s = Scene::new(VIEW);
+        for (c, h) in walls() {
+            let rect = [c[0] - h[0], c[1] - h[1], c[0] + h[0], c[1] + h[1]];
+            if let Some(wall) = scene::clip_rect(rect, VIEW, palette::WALL) {
+                s.push(wall);
+            }
+        }
+        let Some(t) = &self.table else {
+            return s;
+        };
+        s.push(scene::Shape::disk(self.goal, GOAL_DOT, palette::GOAL));
+        let mut disk = |body: RigidBodyHandle, radius: f32, fill| {
+            let p = t.world.bodies[body].translation();
+            let r = scene::ball_radius(&t.world, body).unwrap_or(radius);
+            s.push(scene::Shape::disk([p.x, p.y], r, fill));
+            [p.x, p.y]
+        };
+        disk(t.pusher, PUSHER_RADIUS, palette::BODY);
+        let puck = disk(t.puck, PUCK_RADIUS, palette::OTHER);
+        s.push(scene::Shape::success_ring(
+            self.goal,
+            self.spec.success_radius,
+            RING_WIDTH,
+        ));
+        s.effector = Some(puck);
+        s
     }
 }
 
@@ -295,5 +345,78 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// The walls drawn are the fixed colliders (cut to the view); the pusher and the puck
+    /// are drawn at their bodies' positions with their colliders' radii, and the effector
+    /// is the puck, whose distance to the drawn goal is the env's distance.
+    #[test]
+    fn the_scene_draws_the_bodies_the_distance_is_measured_from() {
+        use crate::scene::{
+            Shape, clip_rect,
+            tests::{dist, inside},
+        };
+        let mut env = Pusher::new();
+        let before = env.scene();
+        assert_eq!(before.shapes.len(), 4, "the walls only");
+        let mut obs = [0.0; OBS_DIM];
+        env.reset(5, &mut obs);
+        {
+            let t = env.table.as_ref().unwrap();
+            let fixed: Vec<Shape> = t
+                .world
+                .colliders
+                .iter()
+                .filter(|(_, c)| c.parent().is_none())
+                .filter_map(|(_, c)| {
+                    let a = c.compute_aabb();
+                    clip_rect(
+                        [a.mins.x, a.mins.y, a.maxs.x, a.maxs.y],
+                        VIEW,
+                        palette::WALL,
+                    )
+                })
+                .collect();
+            let drawn = &env.scene().shapes[..4];
+            assert_eq!(fixed.len(), 4);
+            for f in &fixed {
+                let fb = f.bounds();
+                assert!(
+                    drawn.iter().any(|d| d
+                        .bounds()
+                        .iter()
+                        .zip(fb)
+                        .all(|(a, b)| (a - b).abs() < 1e-5)),
+                    "{f:?}"
+                );
+            }
+        }
+        let circle = |s: &Scene, colour| s.disk_of(colour).unwrap();
+        for t in 0..MAX_STEPS {
+            let (dx, dy) = (obs[4] - obs[0], obs[5] - obs[1]);
+            let n = dx.hypot(dy).max(1e-6);
+            let out = env
+                .step(&[dx / n, dy / n + 0.3 * (t as f32 * 0.2).sin()], &mut obs)
+                .unwrap();
+            let s = env.scene();
+            let tb = env.table.as_ref().unwrap();
+            let body = |h: RigidBodyHandle| {
+                let p = tb.world.bodies[h].translation();
+                [p.x, p.y]
+            };
+            let (pusher, pr) = circle(&s, palette::BODY);
+            let (puck, qr) = circle(&s, palette::OTHER);
+            assert_eq!((pusher, pr), (body(tb.pusher), PUSHER_RADIUS));
+            assert_eq!((puck, qr), (body(tb.puck), PUCK_RADIUS));
+            assert_eq!(s.effector, Some(puck));
+            let (goal, _) = circle(&s, palette::GOAL);
+            assert!(
+                (dist(puck, goal) - out.info.distance).abs() < 1e-5,
+                "step {t}"
+            );
+            assert!(s.shapes.iter().all(|sh| inside(sh, s.view, 1e-5)));
+        }
+        // The episode is over; its last frame is still drawn.
+        assert_eq!(env.scene().shapes.len(), 8);
     }
 }

@@ -32,6 +32,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rapier2d::prelude::*;
 
+use crate::scene::{self, Scene, palette};
 use crate::{Env, EnvError, EnvSpec, StepInfo, StepOutcome, clip_action, ensure_finite};
 
 pub const ID: &str = "reacher";
@@ -50,6 +51,16 @@ pub const OBS_DIM: usize = 10;
 /// Range of the elbow joint (Reacher-v5's `joint1`): q2 in [-3.0, 3.0] rad.
 pub const Q2_LIMIT: f32 = 3.0;
 pub const ACT_DIM: usize = 2;
+/// What [`Env::scene`] shows: the full reach (0.21 m) and every target (within 0.2 m, with
+/// its success ring) with a margin.
+pub const VIEW: [f32; 4] = [-0.25, -0.25, 0.25, 0.25];
+/// Drawn link width (Reacher-v5's capsules have radius 0.01).
+const LINK_WIDTH: f32 = 0.02;
+const JOINT_RADIUS: f32 = 0.012;
+/// Drawn target disk (Reacher-v5's target sphere has radius 0.009).
+const TARGET_DOT: f32 = 0.009;
+const TIP_RADIUS: f32 = 0.006;
+const RING_WIDTH: f32 = 0.003;
 
 pub fn spec() -> EnvSpec {
     EnvSpec {
@@ -92,6 +103,7 @@ struct JointState {
 /// torque); the multibody's generalized coordinates and velocities are the state.
 struct Arm {
     world: PhysicsWorld,
+    link1: RigidBodyHandle,
     link2: RigidBodyHandle,
     /// A joint of the arm's multibody (which holds both).
     elbow: MultibodyJointHandle,
@@ -134,6 +146,7 @@ impl Arm {
             .unwrap_or_else(|| unreachable!("a two-joint chain is a valid multibody"));
         let mut arm = Self {
             world,
+            link1,
             link2,
             elbow,
         };
@@ -177,6 +190,17 @@ impl Arm {
         }
     }
 
+    /// Each link's two ends in world coordinates, from its body pose: link 1 from the
+    /// shoulder to the elbow, link 2 from the elbow to the fingertip.
+    fn link_ends(&self) -> [[Vector; 2]; 2] {
+        let p1 = self.world.bodies[self.link1].position();
+        let p2 = self.world.bodies[self.link2].position();
+        [
+            [p1.translation, p1.transform_point(Vector::new(LINK1, 0.0))],
+            [p2.translation, self.fingertip()],
+        ]
+    }
+
     fn fingertip(&self) -> Vector {
         self.world.bodies[self.link2]
             .position()
@@ -218,7 +242,10 @@ pub fn wrap_angle(a: f32) -> f32 {
 /// The reacher env; see the module docs for its spec.
 pub struct Reacher {
     spec: EnvSpec,
+    /// The arm of the last episode, kept after it ends so [`Env::scene`] shows its end.
     arm: Option<Arm>,
+    /// An episode is under way (`step` may be called).
+    running: bool,
     target: Vector,
     steps: u32,
     clipped: [f32; ACT_DIM],
@@ -235,6 +262,7 @@ impl Reacher {
         Self {
             spec: spec(),
             arm: None,
+            running: false,
             target: Vector::ZERO,
             steps: 0,
             clipped: [0.0; ACT_DIM],
@@ -267,6 +295,7 @@ impl Reacher {
         let arm = Arm::new(state);
         self.observe(&arm, obs);
         self.arm = Some(arm);
+        self.running = true;
         self.steps = 0;
     }
 }
@@ -298,7 +327,7 @@ impl Env for Reacher {
     fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Result<StepOutcome, EnvError> {
         let clipped = clip_action(&self.spec, action, &mut self.clipped)?;
         let a = self.clipped;
-        let Some(mut arm) = self.arm.take() else {
+        let Some(mut arm) = self.arm.take_if(|_| self.running) else {
             return Err(EnvError::NotRunning { env: ID });
         };
         for _ in 0..FRAME_SKIP {
@@ -308,9 +337,8 @@ impl Env for Reacher {
         let distance = self.observe(&arm, obs);
         ensure_finite(&obs[..OBS_DIM], ID, self.steps)?;
         let truncated = self.steps >= MAX_STEPS;
-        if !truncated {
-            self.arm = Some(arm);
-        }
+        self.running = !truncated;
+        self.arm = Some(arm);
         Ok(StepOutcome {
             // The control cost is on the action as given (Gymnasium's Reacher-v5 does the
             // same); the physics gets it clipped.
@@ -324,6 +352,45 @@ impl Env for Reacher {
                 blocked: false,
             },
         })
+    }
+
+    /// The target (a dot and the success ring), both links from their body poses, the
+    /// base and elbow joints, and the fingertip (the effector). Before the first reset:
+    /// the base only.
+    fn scene(&self) -> Scene {
+        let mut s = Scene::new(VIEW);
+        let Some(arm) = &self.arm else {
+            s.push(scene::Shape::disk([0.0, 0.0], JOINT_RADIUS, palette::JOINT));
+            return s;
+        };
+        let p = |v: Vector| [v.x, v.y];
+        let target = p(self.target);
+        s.push(scene::Shape::disk(target, TARGET_DOT, palette::GOAL));
+        let links = arm.link_ends();
+        for [a, b] in links {
+            s.push(scene::Shape::Segment {
+                a: p(a),
+                b: p(b),
+                width: LINK_WIDTH,
+                colour: palette::BODY,
+            });
+        }
+        // The base (fixed at the origin) and the elbow, where link 2 hangs.
+        s.push(scene::Shape::disk([0.0, 0.0], JOINT_RADIUS, palette::JOINT));
+        s.push(scene::Shape::disk(
+            p(links[1][0]),
+            JOINT_RADIUS,
+            palette::JOINT,
+        ));
+        let tip = p(links[1][1]);
+        s.push(scene::Shape::disk(tip, TIP_RADIUS, palette::EFFECTOR));
+        s.push(scene::Shape::success_ring(
+            target,
+            self.spec.success_radius,
+            RING_WIDTH,
+        ));
+        s.effector = Some(tip);
+        s
     }
 }
 
@@ -565,5 +632,60 @@ mod tests {
             let turns = (a - w) / std::f32::consts::TAU;
             assert!((turns - turns.round()).abs() < 1e-4);
         }
+    }
+
+    /// The scene's links are the bodies' poses: link 1 from the base, link 2 from link 1's
+    /// end to the fingertip the env measures its distance from; the last frame of an
+    /// episode is still drawn.
+    #[test]
+    fn the_scene_draws_the_arm_the_distance_is_measured_from() {
+        use crate::scene::{
+            Shape,
+            tests::{dist, inside},
+        };
+        let mut env = Reacher::new();
+        let before = env.scene();
+        assert_eq!(before.shapes.len(), 1, "the base only");
+        assert_eq!(before.effector, None);
+        let mut obs = [0.0; OBS_DIM];
+        env.reset(4, &mut obs);
+        for t in 0..MAX_STEPS {
+            let a = [((t as f32) * 0.3).sin(), ((t as f32) * 0.5).cos()];
+            let out = env.step(&a, &mut obs).unwrap();
+            let s = env.scene();
+            let segments: Vec<([f32; 2], [f32; 2])> = s
+                .shapes
+                .iter()
+                .filter_map(|s| match *s {
+                    Shape::Segment { a, b, .. } => Some((a, b)),
+                    _ => None,
+                })
+                .collect();
+            assert_eq!(segments.len(), 2);
+            let (l1, l2) = (segments[0], segments[1]);
+            assert!(dist(l1.0, [0.0, 0.0]) < 1e-5, "link 1 leaves the base");
+            assert!(dist(l1.1, l2.0) < 1e-5, "link 2 hangs from link 1's end");
+            assert!((dist(l1.0, l1.1) - LINK1).abs() < 1e-5);
+            assert!((dist(l2.0, l2.1) - LINK2).abs() < 1e-5);
+            let target = [env.target.x, env.target.y];
+            assert!(
+                (dist(l2.1, target) - out.info.distance).abs() < 1e-5,
+                "step {t}: drawn tip {:?} is {} from the target, the env says {}",
+                l2.1,
+                dist(l2.1, target),
+                out.info.distance
+            );
+            let tip = env.arm.as_ref().unwrap().fingertip();
+            assert!(dist(l2.1, [tip.x, tip.y]) < 1e-6);
+            assert_eq!(s.effector, Some(l2.1));
+            assert!(s.shapes.iter().any(|s| matches!(*s,
+                Shape::Ring { centre, radius, .. } if centre == target && radius == SUCCESS_RADIUS)));
+            assert!(s.shapes.iter().all(|sh| inside(sh, s.view, 0.0)), "{s:?}");
+            assert_eq!(out.truncated, t + 1 == MAX_STEPS);
+        }
+        // The episode is over, and its last frame is still there.
+        assert_eq!(env.scene().shapes.len(), 7);
+        assert!(env.step(&[0.0, 0.0], &mut obs).is_err());
+        assert_eq!(env.scene().shapes.len(), 7);
     }
 }

@@ -161,6 +161,16 @@ impl VecEnv {
         self.outcomes[i]
     }
 
+    /// What slot `i`'s env looks like now (its reset state, or after its last step).
+    pub fn scene(&self, i: usize) -> crate::Scene {
+        self.slots[i].env.scene()
+    }
+
+    /// The return of slot `i`'s episode so far.
+    pub fn episode_return(&self, i: usize) -> f32 {
+        self.slots[i].ret
+    }
+
     /// How slot `i`'s episode ended, if it ended on the last step.
     pub fn episode_end(&self, i: usize) -> Option<EpisodeEnd> {
         self.ends[i]

@@ -14,7 +14,7 @@
 //! - [`run_files`]: the learner's files in the run directory.
 //! - [`dataset`]: the aggregated labelled rows and their accounting.
 //! - [`log`]: `log.csv`, one row per round, and its reader.
-//! - [`curve`]: `curve.svg`, the learning curve, redrawn after every round.
+//! - [`curve`]: `curve.png` and `curve.svg`, the learning curve, redrawn as rounds finish.
 //! - [`shards`]: `dataset/`, every round's rows on disk (and `--dataset` to train on them).
 
 pub mod advantage;

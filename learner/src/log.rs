@@ -143,7 +143,7 @@ impl RoundRecord {
     }
 }
 
-/// The open `log.csv` of a run, and the rounds so far for its `curve.svg`.
+/// The open `log.csv` of a run, and the rounds so far for its curve.
 pub struct RunLog {
     out: BufWriter<File>,
     records: Vec<RoundRecord>,

@@ -102,6 +102,14 @@ pub struct RunSummary {
 pub enum Progress<'a> {
     Status(&'a str),
     Round(&'a RoundRecord),
+    /// Work within a round: `done` of `total` units (blocks of episodes, gradient steps)
+    /// of `phase` (e.g. "round 3 collecting"), for a progress bar.
+    Work {
+        phase: &'a str,
+        done: u64,
+        total: u64,
+        unit: &'a str,
+    },
 }
 
 /// How long the learner waits for all roles to connect.
@@ -497,7 +505,20 @@ impl<'a, S: Service> Peers<'a, S> {
         }
         let mut cancel = Vec::new();
         let mut waiting = false;
+        let phase_name = format!("round {round} {}", self.at.1);
+        let mut shown = None;
         while !book.finished() {
+            let (left, _) = book.progress();
+            if shown != Some(left) {
+                shown = Some(left);
+                let total = u64::from(cmd.blocks());
+                progress(Progress::Work {
+                    phase: &phase_name,
+                    done: total.saturating_sub(u64::from(left)),
+                    total,
+                    unit: "blocks",
+                });
+            }
             let (roster, acc) = (&mut self.roster, &mut self.rows);
             let mut gone = Vec::new();
             let mut n = self.labelled.drain(|h, data| match h.kind {
@@ -878,6 +899,7 @@ impl<'a, 'p, S: Service> Dagger<'a, 'p, S> {
         // so a stop is seen promptly whatever the batch size.
         let chunk = (100_000 / t.batch_size.max(1)).clamp(1, 100) as u32;
         let chunk = chunk.min(t.steps_per_round.max(1));
+        let phase = format!("round {round} training");
         while trained < t.steps_per_round {
             let steps = chunk.min(t.steps_per_round - trained);
             loss = self
@@ -885,6 +907,12 @@ impl<'a, 'p, S: Service> Dagger<'a, 'p, S> {
                 .train_on(&self.data.train, steps, t.batch_size)?
                 .loss;
             trained += steps;
+            (self.progress)(Progress::Work {
+                phase: &phase,
+                done: u64::from(trained),
+                total: u64::from(t.steps_per_round),
+                unit: "steps",
+            });
             if let Some(cause) = self.peers.wire.shutdown().cause() {
                 return Err(self.peers.stopped(cause));
             }

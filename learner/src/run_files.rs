@@ -1,4 +1,4 @@
-//! The learner's files in a run directory: `log.csv`, `curve.svg`, `checkpoints/`,
+//! The learner's files in a run directory: `log.csv`, `curve.png` and `curve.svg`, `checkpoints/`,
 //! `policy.safetensors` and `dataset/`. A round is complete once its `log.csv` line is
 //! written, after its shard, checkpoint and evaluation.
 
@@ -134,12 +134,10 @@ impl RunFiles {
             .curve_drawn
             .is_none_or(|t| t.elapsed() >= std::time::Duration::from_secs(1));
         if due || rec.round >= self.last_round {
-            crate::curve::write(
-                &self.dir.join("curve.svg"),
-                &self.curve_title,
-                self.log.records(),
-            )
-            .map_err(io("curve.svg"))?;
+            // A picture that cannot be drawn costs the run nothing: log.csv holds it all.
+            if let Err(e) = crate::curve::write(&self.dir, &self.curve_title, self.log.records()) {
+                tracing::warn!("the learning curve: {e}");
+            }
             self.curve_drawn = Some(std::time::Instant::now());
         }
         policy.save(&self.dir.join("policy.safetensors"))?;

@@ -87,6 +87,30 @@ fn residue(run_dir: &Path) -> Vec<PathBuf> {
     found
 }
 
+/// A PNG's size and RGB pixels.
+fn png_pixels(path: &Path) -> (u32, u32, Vec<[u8; 3]>) {
+    let bytes = std::fs::read(path).unwrap();
+    let (w, h, px, channels) = imitate_viz::chart::decode_png(&bytes).unwrap();
+    let pixels = px.chunks(channels).map(|p| [p[0], p[1], p[2]]).collect();
+    (w, h, pixels)
+}
+
+/// Pixels of exactly this colour.
+fn colour_count(pixels: &[[u8; 3]], (r, g, b): (u8, u8, u8)) -> usize {
+    pixels.iter().filter(|p| **p == [r, g, b]).count()
+}
+
+/// A GIF's frames: (width, height) of each.
+fn gif_frames(path: &Path) -> Vec<(u16, u16)> {
+    let file = std::fs::File::open(path).unwrap();
+    let mut d = gif::DecodeOptions::new().read_info(file).unwrap();
+    let mut frames = Vec::new();
+    while let Some(f) = d.read_next_frame().unwrap() {
+        frames.push((f.width, f.height));
+    }
+    frames
+}
+
 /// Runs `imitate run` and returns its output.
 fn run(config: &str, out: &Path, extra: &[&str]) -> Child {
     imitate()
@@ -139,6 +163,7 @@ fn dagger_beats_bc_and_concurrent_runs_stay_apart() {
         for f in [
             "config.toml",
             "log.csv",
+            "curve.png",
             "curve.svg",
             "policy.safetensors",
             "logs/learner.log",
@@ -165,12 +190,52 @@ fn dagger_beats_bc_and_concurrent_runs_stay_apart() {
             svg.matches("<circle").count() >= rounds,
             "{name}/curve.svg: {rounds} rounds"
         );
+        // curve.png: the size the learner draws, and the success line's colour in it (a
+        // line over DAgger's rounds; BC's one round is a dot and its legend entry).
+        let (w, h, pixels) = png_pixels(&dir.join("curve.png"));
+        assert_eq!((w, h), (800, 900), "{name}/curve.png");
+        let least = if rounds > 1 { 200 } else { 20 };
+        assert!(
+            colour_count(&pixels, imitate_viz::chart::colour(0)) > least,
+            "{name}/curve.png has no success line"
+        );
         assert_eq!(
             residue(&dir),
             Vec::<PathBuf>::new(),
             "{name} left shared memory behind"
         );
     }
+    // Both runs on one chart, a line of its own colour each; a column no log.csv has is
+    // refused with the columns there are.
+    let chart = out.join("compare.png");
+    let o = imitate()
+        .arg("plot")
+        .arg(out.join("e2e-dagger"))
+        .arg(out.join("e2e-bc"))
+        .args(["--y", "success_rate", "--size", "640x400", "--out"])
+        .arg(&chart)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let (w, h, pixels) = png_pixels(&chart);
+    assert_eq!((w, h), (640, 400));
+    // DAgger's six rounds are a line; BC's one round a dot (and each a legend entry).
+    for (line, least) in [(0, 100), (1, 20)] {
+        let c = imitate_viz::chart::colour(line);
+        assert!(
+            colour_count(&pixels, c) > least,
+            "no pixels of line {line}'s colour {c:?}"
+        );
+    }
+    let dagger = out.join("e2e-dagger");
+    fails_with(
+        &["plot", dagger.to_str().unwrap(), "--y", "sucess_rate"],
+        "has no column `sucess_rate`; it has: round, beta,",
+    );
+    fails_with(
+        &["plot", dagger.to_str().unwrap(), "--out", "/tmp/x.jpg"],
+        "a chart is written as .png or .svg",
+    );
     // The trained checkpoint evaluates in-process to the same kind of figure.
     let eval = imitate()
         .arg("eval")
@@ -1078,6 +1143,194 @@ fn ppo_results_do_not_depend_on_the_actor_count() {
     assert_eq!(
         std::fs::read(out.join("one/policy.safetensors")).unwrap(),
         std::fs::read(out.join("three/policy.safetensors")).unwrap()
+    );
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// Every env draws its episodes into a GIF: one frame per state (the reset state and the
+/// state after each step), or every k-th and each episode's last with `--frame-skip k`,
+/// counted against the steps `--trace` writes for the same episode.
+#[test]
+fn every_env_renders_a_gif_with_a_frame_per_state() {
+    let out = scratch("gifs");
+    let skip = 7;
+    for entry in imitate_envs::REGISTRY {
+        let id = entry.id;
+        let expert = repo().join(format!("experts/{id}.safetensors"));
+        let (gif, trace) = (out.join(format!("{id}.gif")), out.join(format!("{id}.csv")));
+        let mut cmd = imitate();
+        cmd.arg("eval");
+        if expert.exists() {
+            cmd.arg(&expert);
+        } else {
+            cmd.args(["--expert", id]);
+        }
+        let o = cmd
+            .args(["--episodes", "1", "--envs", "1", "--gif-episodes", "1"])
+            .args(["--frame-skip", &skip.to_string(), "--trace"])
+            .arg(&trace)
+            .arg("--gif")
+            .arg(&gif)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{id}: {}", text(&o));
+        let steps = std::fs::read_to_string(&trace).unwrap().lines().count() - 1;
+        let expected = steps / skip + 1 + usize::from(steps % skip != 0);
+        let frames = gif_frames(&gif);
+        assert_eq!(
+            frames.len(),
+            expected,
+            "{id}: {steps} steps, every {skip}th state"
+        );
+        assert!(
+            frames.iter().all(|&(w, h)| w == 400 && h >= 64),
+            "{id}: {frames:?}"
+        );
+    }
+    // `imitate render`: every state of two reacher episodes (50 steps each).
+    let gif = out.join("reacher.gif");
+    let o = imitate()
+        .args([
+            "render",
+            "--expert",
+            "reacher",
+            "--episodes",
+            "2",
+            "--width",
+            "128",
+            "--out",
+        ])
+        .arg(&gif)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("(102 frames)"), "{}", text(&o));
+    assert_eq!(gif_frames(&gif), vec![(128, 128); 102]);
+    fails_with(
+        &["render", "--expert", "reacher", "--out", "/tmp/x.png"],
+        "written as a .gif file",
+    );
+    fails_with(
+        &["render", "--expert", "reacher", "--frame-skip", "0"],
+        "--frame-skip must be at least 1",
+    );
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// A two-value, one-seed sweep runs both runs end to end and writes a CSV row per run
+/// and a chart; run again it keeps what finished and redoes only what is missing; a bad
+/// `--set` or `--metric` is refused before anything starts, naming it.
+#[test]
+fn a_sweep_runs_its_grid_and_goes_on_where_it_stopped() {
+    let out = scratch("sweep");
+    let cfg = out.join("tiny.toml");
+    std::fs::write(
+        &cfg,
+        "[run]\nname = \"tiny\"\nactors = 1\n[env]\nid = \"reacher\"\n[algorithm]\nkind = \"dagger\"\n\
+         rounds = 1\nexpert_episodes = 4\nepisodes_per_round = 4\n[train]\nsteps_per_round = 50\n\
+         [eval]\nepisodes = 4\n",
+    )
+    .unwrap();
+    let folder = out.join("lr");
+    let sweep = |extra: &[&str]| {
+        imitate()
+            .arg("sweep")
+            .arg(&cfg)
+            .args(["--set", "train.lr=1e-3,3e-3", "--seeds", "5", "--out"])
+            .arg(&folder)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let o = sweep(&[]);
+    assert!(o.status.success(), "{}", text(&o));
+    let csv = std::fs::read_to_string(folder.join("sweep.csv")).unwrap();
+    let rows: Vec<Vec<&str>> = csv.lines().map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 3, "{csv}");
+    assert_eq!(&rows[0][..4], ["train.lr", "seed", "run", "round"], "{csv}");
+    assert_eq!(&rows[1][..3], ["1e-3", "5", "train.lr_1e-3-s5"], "{csv}");
+    assert_eq!(&rows[2][..3], ["3e-3", "5", "train.lr_3e-3-s5"], "{csv}");
+    assert!(
+        rows[1..].iter().all(|r| r[3] == "1"),
+        "both runs reached round 1: {csv}"
+    );
+    for r in &rows[1..] {
+        let run = folder.join("runs").join(r[2]);
+        let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
+        let lr = config
+            .lines()
+            .find_map(|l| l.strip_prefix("lr = "))
+            .and_then(|v| v.trim().parse::<f64>().ok());
+        assert_eq!(lr, r[0].parse::<f64>().ok(), "{config}");
+        assert!(config.contains("seed = 5"), "{config}");
+        assert_eq!(last_round(&run).round, 1);
+    }
+    let (w, h, pixels) = png_pixels(&folder.join("sweep.png"));
+    assert_eq!((w, h), (800, 400));
+    assert!(colour_count(&pixels, imitate_viz::chart::colour(0)) > 20);
+    // Interrupted after its first run: the second run's folder is gone. Again, the sweep
+    // keeps the first and runs only the second.
+    std::fs::remove_dir_all(folder.join("runs/train.lr_3e-3-s5")).unwrap();
+    let o = sweep(&[]);
+    assert!(o.status.success(), "{}", text(&o));
+    let said = text(&o);
+    assert!(said.contains("1 run(s) finished before: kept"), "{said}");
+    assert!(said.contains("[2/2] train.lr=3e-3 seed 5"), "{said}");
+    // The same rows, but for the second run's wall time: its data depend on its seed only.
+    let without_time = |text: &str| {
+        let wall = rows[0].iter().position(|c| *c == "wall_seconds").unwrap();
+        text.lines()
+            .map(|l| {
+                let mut f: Vec<&str> = l.split(',').collect();
+                f.remove(wall);
+                f.join(",")
+            })
+            .collect::<Vec<_>>()
+    };
+    let again = std::fs::read_to_string(folder.join("sweep.csv")).unwrap();
+    assert_eq!(without_time(&again), without_time(&csv));
+    // Bad input is refused before a folder is made.
+    let other = out.join("bad");
+    let refused = |set: &str, extra: &[&str], needles: &[&str]| {
+        let o = imitate()
+            .arg("sweep")
+            .arg(&cfg)
+            .args(["--set", set, "--out"])
+            .arg(&other)
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(!o.status.success(), "{set}: {}", text(&o));
+        for n in needles {
+            assert!(text(&o).contains(n), "{set}: no `{n}` in {}", text(&o));
+        }
+        assert!(!other.exists(), "{set}: the sweep made its folder");
+    };
+    refused(
+        "train.lrr=1e-3",
+        &[],
+        &["train.lrr", "unknown field `lrr`", "`lr`", "`batch_size`"],
+    );
+    refused("train.lr=fast", &[], &["train.lr=fast", "invalid type"]);
+    refused("trian.lr=1", &[], &["unknown field `trian`", "`train`"]);
+    refused(
+        "train.lr=1e-3",
+        &["--metric", "sucess"],
+        &["--metric sucess", "success_rate"],
+    );
+    refused("run.seed=1,2", &[], &["--seeds"]);
+    // Another sweep into the same folder is refused, naming why.
+    let o = imitate()
+        .arg("sweep")
+        .arg(&cfg)
+        .args(["--set", "train.lr=1e-2", "--out"])
+        .arg(&folder)
+        .output()
+        .unwrap();
+    assert!(
+        !o.status.success() && text(&o).contains("holds another sweep"),
+        "{}",
+        text(&o)
     );
     let _ = std::fs::remove_dir_all(&out);
 }

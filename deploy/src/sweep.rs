@@ -1,0 +1,736 @@
+//! `imitate sweep`: a grid of config values over seeds, each point a whole run (its own
+//! `imitate run` process with its own roles and namespace), one after another or K at a
+//! time; `sweep.csv` (a row per finished run) and `sweep.png` (the final metric against
+//! each swept value, mean ± std over the seeds).
+//!
+//! The sweep's folder holds `sweep.toml` (what it sweeps), `configs/` (each point's
+//! config), `runs/` and `logs/` (each run's output). Started again on the same folder, a
+//! sweep skips the runs that finished, resumes those that were interrupted (PPO runs,
+//! which cannot resume, start over) and starts the rest.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, ExitCode, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use imitate_config::{AlgorithmKind, Config};
+use imitate_protocol::Shutdown;
+use imitate_viz::{Chart, Panel, Series};
+
+use crate::plots::mean_std;
+
+/// What `imitate sweep` was asked.
+pub struct SweepArgs<'a> {
+    pub config: &'a Path,
+    /// `field=v1,v2,...` (a dotted config path; values in TOML syntax, bare words are
+    /// strings, commas inside brackets belong to the value).
+    pub sets: &'a [String],
+    pub seeds: Option<&'a [u64]>,
+    pub out: Option<&'a Path>,
+    pub parallel: usize,
+    pub actors: Option<usize>,
+    /// The log.csv column `sweep.png` draws.
+    pub metric: &'a str,
+}
+
+/// One swept field and its values.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Axis {
+    pub field: String,
+    /// As given (for names and the CSV) and as TOML.
+    pub values: Vec<(String, toml::Value)>,
+}
+
+/// One run of the grid.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Point {
+    /// Index of each axis' value.
+    pub at: Vec<usize>,
+    pub seed: u64,
+    /// The run's name (its folder under `runs/`).
+    pub name: String,
+}
+
+/// Columns of a run's last log.csv line that `sweep.csv` keeps (the metric is added when
+/// it is not among them).
+const FIGURES: [&str; 10] = [
+    "round",
+    "samples",
+    "env_steps",
+    "success_rate",
+    "success_rate_loose",
+    "test_return_mean",
+    "test_return_std",
+    "final_distance_mean",
+    "wall_seconds",
+    "rows_stored",
+];
+
+/// Splits `field=v1,v2,...` and parses each value as TOML (a bare word is a string).
+pub fn parse_set(arg: &str) -> anyhow::Result<Axis> {
+    let Some((field, values)) = arg.split_once('=') else {
+        bail!("--set {arg}: expected FIELD=VALUE[,VALUE...], e.g. train.lr=3e-4,1e-3");
+    };
+    let field = field.trim();
+    if field.is_empty() || field.split('.').any(str::is_empty) {
+        bail!("--set {arg}: `{field}` is not a dotted config field such as train.lr");
+    }
+    if matches!(field, "run.seed" | "run.name") {
+        bail!("--set {field}: a sweep names its runs itself; give seeds with --seeds");
+    }
+    let mut parts = Vec::new();
+    let (mut depth, mut start) = (0i32, 0);
+    for (i, c) in values.char_indices() {
+        match c {
+            '[' | '{' => depth += 1,
+            ']' | '}' => depth -= 1,
+            ',' if depth == 0 => {
+                parts.push(&values[start..i]);
+                start = i + 1;
+            }
+            _ => {}
+        }
+    }
+    parts.push(&values[start..]);
+    let mut out = Vec::new();
+    for raw in parts {
+        let raw = raw.trim();
+        if raw.is_empty() {
+            bail!("--set {arg}: an empty value");
+        }
+        let value = match format!("v = {raw}").parse::<toml::Table>() {
+            Ok(mut t) => t.remove("v").unwrap_or(toml::Value::String(raw.to_owned())),
+            Err(_) => toml::Value::String(raw.to_owned()),
+        };
+        if out.iter().any(|(r, _): &(String, _)| r == raw) {
+            bail!("--set {field}: the value {raw} is given twice");
+        }
+        out.push((raw.to_owned(), value));
+    }
+    Ok(Axis {
+        field: field.to_owned(),
+        values: out,
+    })
+}
+
+/// Sets `field` (dotted) of `table` to `value`, making the sections it needs.
+fn set_field(table: &mut toml::Table, field: &str, value: toml::Value) -> anyhow::Result<()> {
+    let mut keys: Vec<&str> = field.split('.').collect();
+    let last = keys.pop().unwrap_or_default();
+    let mut t = table;
+    for k in keys {
+        let entry = t
+            .entry(k.to_owned())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        t = match entry {
+            toml::Value::Table(t) => t,
+            _ => bail!("--set {field}: `{k}` is a value, not a section"),
+        };
+    }
+    t.insert(last.to_owned(), value);
+    Ok(())
+}
+
+/// The base config with `values` set, checked as `imitate run` checks a config; an error
+/// names the field and value.
+fn configure(
+    base: &toml::Table,
+    path: &Path,
+    values: &[(&str, &str, &toml::Value)],
+) -> anyhow::Result<Config> {
+    let mut t = base.clone();
+    for (field, _, v) in values {
+        set_field(&mut t, field, (*v).clone())?;
+    }
+    Config::parse(&t.to_string(), path).map_err(|e| {
+        let given = values
+            .iter()
+            .map(|(f, raw, _)| format!("{f}={raw}"))
+            .collect::<Vec<_>>()
+            .join(" ");
+        // serde's message (the last line of toml's) says what is wrong: an unknown field
+        // with the fields that exist, or the type it expected.
+        let text = e.to_string();
+        let why = text
+            .lines()
+            .rev()
+            .find(|l| !l.trim().is_empty())
+            .unwrap_or(&text);
+        anyhow::anyhow!("--set {given}: {}", why.trim())
+    })
+}
+
+/// A value as a file name: letters, digits, `.`, `+`, `-`; anything else `_`.
+fn slug(s: &str) -> String {
+    s.chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || matches!(c, '.' | '+' | '-') {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect()
+}
+
+/// Every point of the grid (the first axis outermost), each over every seed.
+pub fn grid(axes: &[Axis], seeds: &[u64]) -> Vec<Point> {
+    let mut points = vec![Vec::new()];
+    for a in axes {
+        points = points
+            .into_iter()
+            .flat_map(|p: Vec<usize>| {
+                (0..a.values.len()).map(move |i| {
+                    let mut q = p.clone();
+                    q.push(i);
+                    q
+                })
+            })
+            .collect();
+    }
+    points
+        .into_iter()
+        .flat_map(|at| {
+            seeds.iter().map(move |&seed| {
+                let name = axes
+                    .iter()
+                    .zip(&at)
+                    .map(|(a, &i)| format!("{}_{}", a.field, slug(&a.values[i].0)))
+                    .collect::<Vec<_>>()
+                    .join("__");
+                Point {
+                    at: at.clone(),
+                    seed,
+                    name: format!("{name}-s{seed}"),
+                }
+            })
+        })
+        .collect()
+}
+
+/// What a run's folder says about it.
+enum State {
+    Finished,
+    /// Rounds finished, more to do: `imitate resume`.
+    Partial,
+    /// Nothing usable: start (after removing what is there).
+    Fresh,
+}
+
+fn state(dir: &Path, config: &Config) -> State {
+    if !dir.join("log.csv").exists() {
+        return State::Fresh;
+    }
+    let Ok(spec) = imitate_envs::spec(&config.env.id) else {
+        return State::Fresh;
+    };
+    match imitate_learner::ResumePoint::load(dir, config, &spec) {
+        Err(imitate_learner::LearnerError::AlreadyFinished { .. }) => State::Finished,
+        Ok(Some(_)) if config.algorithm.kind != AlgorithmKind::Ppo => State::Partial,
+        _ => State::Fresh,
+    }
+}
+
+/// The last line of a run's log.csv as column -> text.
+fn last_row(dir: &Path) -> anyhow::Result<BTreeMap<String, String>> {
+    let log = dir.join("log.csv");
+    let text =
+        std::fs::read_to_string(&log).with_context(|| format!("cannot read {}", log.display()))?;
+    let mut lines = text.lines().filter(|l| !l.trim().is_empty());
+    let header = lines.next().unwrap_or_default();
+    let last = lines
+        .next_back()
+        .with_context(|| format!("{} has no round", log.display()))?;
+    Ok(header
+        .split(',')
+        .zip(last.split(','))
+        .map(|(h, v)| (h.to_owned(), v.to_owned()))
+        .collect())
+}
+
+/// `imitate sweep`.
+pub fn sweep(args: &SweepArgs) -> anyhow::Result<ExitCode> {
+    // Everything is checked before anything starts.
+    let text = std::fs::read_to_string(args.config)
+        .with_context(|| format!("cannot read config {}", args.config.display()))?;
+    let base_config = Config::parse(&text, args.config)?;
+    let base: toml::Table = text
+        .parse()
+        .with_context(|| format!("invalid config {}", args.config.display()))?;
+    if args.sets.is_empty() {
+        bail!("give at least one --set FIELD=V1,V2,... (e.g. --set train.lr=3e-4,1e-3)");
+    }
+    let axes = args
+        .sets
+        .iter()
+        .map(|s| parse_set(s))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    for (i, a) in axes.iter().enumerate() {
+        if axes[..i].iter().any(|b| b.field == a.field) {
+            bail!("--set {}: the field is swept twice", a.field);
+        }
+        for (raw, v) in &a.values {
+            configure(&base, args.config, &[(&a.field, raw, v)])?;
+        }
+    }
+    let columns: Vec<&str> = imitate_learner::log::HEADER.split(',').collect();
+    if !columns.contains(&args.metric) {
+        bail!(
+            "--metric {}: not a log.csv column; the columns are: {}",
+            args.metric,
+            columns.join(", ")
+        );
+    }
+    let seeds = args
+        .seeds
+        .map(<[u64]>::to_vec)
+        .unwrap_or_else(|| vec![base_config.run.seed]);
+    if seeds.is_empty() {
+        bail!("--seeds: give at least one seed");
+    }
+    if let Some(n) = args.actors
+        && !(1..=64).contains(&n)
+    {
+        bail!("--actors {n}: 1 to 64");
+    }
+    let parallel = args.parallel.clamp(1, 64);
+    let points = grid(&axes, &seeds);
+    let mut configs = Vec::with_capacity(points.len());
+    for p in &points {
+        let values: Vec<(&str, &str, &toml::Value)> = axes
+            .iter()
+            .zip(&p.at)
+            .map(|(a, &i)| (a.field.as_str(), a.values[i].0.as_str(), &a.values[i].1))
+            .collect();
+        let mut c = configure(&base, args.config, &values)?;
+        c.run.seed = p.seed;
+        c.run.name = p.name.clone();
+        if let Some(n) = args.actors {
+            c.run.actors = n;
+        }
+        c.check(args.config)?;
+        configs.push(c);
+    }
+
+    let out = match args.out {
+        Some(o) => o.to_owned(),
+        None => PathBuf::from("sweeps").join(&base_config.run.name),
+    };
+    let definition = definition(args.config, &text, &axes, &seeds);
+    prepare_folder(&out, &definition)?;
+    let exe = std::env::current_exe().context("cannot find this executable")?;
+    let shutdown = Shutdown::on_signals();
+    let total = points.len();
+    say!(
+        "sweep {} -> {} ({} run(s): {} over seed(s) {:?}; {} at a time)",
+        args.config.display(),
+        out.display(),
+        total,
+        axes.iter()
+            .map(|a| format!(
+                "{} in {}",
+                a.field,
+                a.values
+                    .iter()
+                    .map(|v| v.0.as_str())
+                    .collect::<Vec<_>>()
+                    .join("|")
+            ))
+            .collect::<Vec<_>>()
+            .join(", "),
+        seeds,
+        parallel
+    );
+
+    let mut bar = imitate_viz::Progress::on_terminal();
+    let mut done = 0usize;
+    let mut failed: Vec<String> = Vec::new();
+    let mut queue: Vec<usize> = Vec::new();
+    for (i, (p, c)) in points.iter().zip(&configs).enumerate() {
+        let dir = out.join("runs").join(&p.name);
+        match state(&dir, c) {
+            State::Finished => done += 1,
+            _ => queue.push(i),
+        }
+    }
+    if done > 0 {
+        say!("{done} run(s) finished before: kept");
+    }
+    let mut running: Vec<(usize, Child, Instant)> = Vec::new();
+    let mut next = queue.into_iter();
+    let mut interrupted = false;
+    loop {
+        while !interrupted && running.len() < parallel {
+            let Some(i) = next.next() else { break };
+            let child = start(&exe, &out, &points[i], &configs[i], args.actors)?;
+            running.push((i, child, Instant::now()));
+        }
+        if running.is_empty() {
+            break;
+        }
+        bar.update("sweep", done as u64, total as u64, "runs");
+        std::thread::sleep(Duration::from_millis(100));
+        if shutdown.cause().is_some() && !interrupted {
+            interrupted = true;
+            bar.println("sweep: interrupted; stopping the runs in progress");
+            for (_, c, _) in &running {
+                // SAFETY: kill(2) of a child we have not reaped.
+                unsafe {
+                    libc::kill(c.id() as libc::pid_t, libc::SIGTERM);
+                }
+            }
+        }
+        let mut k = 0;
+        while k < running.len() {
+            let status = running[k].1.try_wait().context("cannot wait for a run")?;
+            let Some(status) = status else {
+                k += 1;
+                continue;
+            };
+            let (i, _, t0) = running.remove(k);
+            let p = &points[i];
+            let dir = out.join("runs").join(&p.name);
+            let label = label(&axes, p);
+            if status.success() {
+                done += 1;
+                let brief = last_row(&dir)
+                    .map(|r| {
+                        format!(
+                            "{} {}, return {}",
+                            args.metric,
+                            r.get(args.metric).map_or("?", String::as_str),
+                            r.get("test_return_mean").map_or("?", String::as_str)
+                        )
+                    })
+                    .unwrap_or_else(|e| format!("{e:#}"));
+                bar.println(&format!(
+                    "[{done}/{total}] {label}: {brief} ({:.1} s)",
+                    t0.elapsed().as_secs_f64()
+                ));
+            } else if !interrupted {
+                let log = out.join("logs").join(format!("{}.log", p.name));
+                bar.println(&format!(
+                    "[{done}/{total}] {label}: FAILED ({status}); see {}",
+                    log.display()
+                ));
+                failed.push(p.name.clone());
+            }
+        }
+    }
+    bar.clear();
+    let rows = write_results(&out, &axes, &points, args.metric)?;
+    if interrupted {
+        say!(
+            "sweep interrupted: {done} of {total} run(s) finished; the same command goes on \
+             where it stopped"
+        );
+        return Ok(ExitCode::from(crate::roles::EXIT_SIGNALLED));
+    }
+    say!(
+        "sweep finished: {rows} of {total} run(s) in {}, {}",
+        out.join("sweep.csv").display(),
+        out.join("sweep.png").display()
+    );
+    if !failed.is_empty() {
+        bail!(
+            "{} run(s) failed: {} (their logs are in {})",
+            failed.len(),
+            failed.join(", "),
+            out.join("logs").display()
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `train.lr=3e-4 seed 0`.
+fn label(axes: &[Axis], p: &Point) -> String {
+    let v: Vec<String> = axes
+        .iter()
+        .zip(&p.at)
+        .map(|(a, &i)| format!("{}={}", a.field, a.values[i].0))
+        .collect();
+    format!("{} seed {}", v.join(" "), p.seed)
+}
+
+/// What the sweep is, as `sweep.toml` records it: the same folder only goes on with the
+/// same sweep.
+fn definition(config: &Path, text: &str, axes: &[Axis], seeds: &[u64]) -> String {
+    let mut t = toml::Table::new();
+    t.insert(
+        "config".into(),
+        toml::Value::String(config.display().to_string()),
+    );
+    t.insert(
+        "config_crc32".into(),
+        toml::Value::Integer(i64::from(crc32(text.as_bytes()))),
+    );
+    let mut sets = toml::Table::new();
+    for a in axes {
+        sets.insert(
+            a.field.clone(),
+            toml::Value::Array(a.values.iter().map(|v| v.1.clone()).collect()),
+        );
+    }
+    t.insert("set".into(), toml::Value::Table(sets));
+    t.insert(
+        "seeds".into(),
+        toml::Value::Array(
+            seeds
+                .iter()
+                .map(|&s| toml::Value::Integer(s as i64))
+                .collect(),
+        ),
+    );
+    t.to_string()
+}
+
+fn crc32(bytes: &[u8]) -> u32 {
+    let mut h = crc32fast::Hasher::new();
+    h.update(bytes);
+    h.finalize()
+}
+
+/// Makes the sweep's folder, or checks that the one there holds this same sweep.
+fn prepare_folder(out: &Path, definition: &str) -> anyhow::Result<()> {
+    let file = out.join("sweep.toml");
+    match std::fs::read_to_string(&file) {
+        Ok(old) if old == definition => {}
+        Ok(_) => bail!(
+            "{} holds another sweep (its sweep.toml differs: another config, --set or \
+             --seeds); give another --out, or remove it",
+            out.display()
+        ),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            for sub in ["configs", "runs", "logs"] {
+                let d = out.join(sub);
+                std::fs::create_dir_all(&d)
+                    .with_context(|| format!("cannot create {}", d.display()))?;
+            }
+            imitate_durable::write_atomically(&file, definition.as_bytes())
+                .with_context(|| format!("cannot write {}", file.display()))?;
+        }
+        Err(e) => return Err(e).with_context(|| format!("cannot read {}", file.display())),
+    }
+    Ok(())
+}
+
+/// Starts (or resumes) one run as its own `imitate` process, its output in `logs/`.
+fn start(
+    exe: &Path,
+    out: &Path,
+    p: &Point,
+    config: &Config,
+    actors: Option<usize>,
+) -> anyhow::Result<Child> {
+    let dir = out.join("runs").join(&p.name);
+    let config_path = out.join("configs").join(format!("{}.toml", p.name));
+    imitate_durable::write_atomically(&config_path, config.to_toml().as_bytes())
+        .with_context(|| format!("cannot write {}", config_path.display()))?;
+    let mut cmd = std::process::Command::new(exe);
+    match state(&dir, config) {
+        State::Partial => {
+            cmd.arg("resume").arg(&dir);
+        }
+        State::Fresh | State::Finished => {
+            if dir.exists() {
+                std::fs::remove_dir_all(&dir)
+                    .with_context(|| format!("cannot remove the unusable {}", dir.display()))?;
+            }
+            cmd.arg("run")
+                .arg(&config_path)
+                .arg("--out")
+                .arg(out.join("runs"))
+                .arg("--name")
+                .arg(&p.name);
+        }
+    }
+    if let Some(n) = actors {
+        cmd.arg("--actors").arg(n.to_string());
+    }
+    let log_path = out.join("logs").join(format!("{}.log", p.name));
+    let log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .with_context(|| format!("cannot open {}", log_path.display()))?;
+    let err = log.try_clone().context("cannot share the log file")?;
+    cmd.stdin(Stdio::null()).stdout(log).stderr(err);
+    crate::launcher::exit_with_parent(&mut cmd);
+    cmd.spawn()
+        .with_context(|| format!("cannot start the run {} ({})", p.name, exe.display()))
+}
+
+/// Writes `sweep.csv` (a row per finished run, in grid order) and `sweep.png`; returns
+/// the rows written.
+fn write_results(
+    out: &Path,
+    axes: &[Axis],
+    points: &[Point],
+    metric: &str,
+) -> anyhow::Result<usize> {
+    let mut figures: Vec<&str> = FIGURES.to_vec();
+    if !figures.contains(&metric) {
+        figures.push(metric);
+    }
+    let mut csv = String::new();
+    for a in axes {
+        csv.push_str(&a.field);
+        csv.push(',');
+    }
+    csv.push_str("seed,run,");
+    csv.push_str(&figures.join(","));
+    csv.push('\n');
+    // The metric of each finished run, by point.
+    let mut results: Vec<(&Point, f64)> = Vec::new();
+    for p in points {
+        let dir = out.join("runs").join(&p.name);
+        let Ok(row) = last_row(&dir) else { continue };
+        let Ok(config) = Config::load(&dir.join("config.toml")) else {
+            continue;
+        };
+        if !matches!(state(&dir, &config), State::Finished) {
+            continue;
+        }
+        for (a, &i) in axes.iter().zip(&p.at) {
+            csv.push_str(&csv_field(&a.values[i].0));
+            csv.push(',');
+        }
+        csv.push_str(&format!("{},{}", p.seed, p.name));
+        for f in &figures {
+            csv.push(',');
+            csv.push_str(row.get(*f).map_or("", String::as_str));
+        }
+        csv.push('\n');
+        let y = row
+            .get(metric)
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(f64::NAN);
+        results.push((p, y));
+    }
+    let path = out.join("sweep.csv");
+    imitate_durable::write_atomically(&path, csv.as_bytes())
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    if !results.is_empty() {
+        chart(axes, &results, metric).write(&out.join("sweep.png"))?;
+    }
+    Ok(results.len())
+}
+
+/// A CSV field, quoted where it holds a comma or a quote.
+fn csv_field(s: &str) -> String {
+    if s.contains([',', '"', '\n']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_owned()
+    }
+}
+
+/// One panel per swept field: the metric (mean ± std over seeds) at each of its values,
+/// one line per combination of the other fields' values.
+fn chart(axes: &[Axis], results: &[(&Point, f64)], metric: &str) -> Chart {
+    let height = (340 * axes.len() as u32 + 60).min(4000);
+    let mut chart = Chart::new(
+        format!("{metric} at the end of each run (mean ± std over seeds)"),
+        "",
+        (800, height),
+    );
+    for (k, a) in axes.iter().enumerate() {
+        // Lines: the other axes' value indices.
+        let mut lines: BTreeMap<Vec<usize>, Vec<Vec<f64>>> = BTreeMap::new();
+        for (p, y) in results {
+            let others: Vec<usize> =
+                p.at.iter()
+                    .enumerate()
+                    .filter(|(j, _)| *j != k)
+                    .map(|(_, &i)| i)
+                    .collect();
+            let ys = lines
+                .entry(others)
+                .or_insert_with(|| vec![Vec::new(); a.values.len()]);
+            ys[p.at[k]].push(*y);
+        }
+        let series = lines
+            .into_iter()
+            .enumerate()
+            .map(|(c, (others, ys))| {
+                let name: Vec<String> = axes
+                    .iter()
+                    .enumerate()
+                    .filter(|(j, _)| *j != k)
+                    .zip(&others)
+                    .map(|((_, b), &i)| format!("{}={}", b.field, b.values[i].0))
+                    .collect();
+                Series {
+                    name: if name.is_empty() {
+                        metric.to_owned()
+                    } else {
+                        name.join(" ")
+                    },
+                    points: ys
+                        .iter()
+                        .enumerate()
+                        .map(|(i, v)| {
+                            let (m, s) = mean_std(v);
+                            (i as f64, m, s)
+                        })
+                        .collect(),
+                    colour: c,
+                    dashed: false,
+                    markers: true,
+                }
+            })
+            .collect();
+        chart.panels.push(Panel {
+            y_label: metric.to_owned(),
+            series,
+            levels: Vec::new(),
+            y_range: None,
+            x_axis: Some((
+                a.field.clone(),
+                a.values.iter().map(|v| v.0.clone()).collect(),
+            )),
+        });
+    }
+    chart
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn values_are_toml_and_commas_in_brackets_stay_together() {
+        let a = parse_set("train.lr=3e-4,1e-3").unwrap();
+        assert_eq!(a.field, "train.lr");
+        assert_eq!(a.values[0].1, toml::Value::Float(3e-4));
+        let a = parse_set("policy.hidden=[64,64],[256, 256]").unwrap();
+        assert_eq!(a.values.len(), 2);
+        assert_eq!(a.values[1].0, "[256, 256]");
+        let a = parse_set("policy.kind=gaussian,deterministic").unwrap();
+        assert_eq!(a.values[0].1, toml::Value::String("gaussian".into()));
+        for bad in [
+            "train.lr",
+            "=1",
+            "train..lr=1",
+            "run.seed=1,2",
+            "a.b=1,,2",
+            "a.b=1,1",
+        ] {
+            assert!(parse_set(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn the_grid_is_every_combination_over_every_seed() {
+        let axes = vec![
+            parse_set("train.lr=1e-3,3e-3").unwrap(),
+            parse_set("train.batch_size=64,128,256").unwrap(),
+        ];
+        let g = grid(&axes, &[0, 1]);
+        assert_eq!(g.len(), 12);
+        assert_eq!(g[0].name, "train.lr_1e-3__train.batch_size_64-s0");
+        assert_eq!(g[11].at, vec![1, 2]);
+        assert_eq!(g[11].seed, 1);
+    }
+}
