@@ -234,7 +234,7 @@ enum Command {
         /// The experiment config the values are set in.
         config: PathBuf,
         /// FIELD=V1,V2,... (repeatable: the grid is every combination). FIELD is a dotted
-        /// config path (train.lr, policy.hidden, algorithm.dagger_rounds); values are TOML
+        /// config path (train.lr, policy.hidden, algorithm.rounds); values are TOML
         /// (3e-4, true, [64,64], or a bare word for a string). Checked before anything
         /// starts.
         #[arg(long = "set", value_name = "FIELD=V1,V2,...", required = true)]

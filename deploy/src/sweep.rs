@@ -556,6 +556,10 @@ fn start(
         .with_context(|| format!("cannot open {}", log_path.display()))?;
     let err = log.try_clone().context("cannot share the log file")?;
     cmd.stdin(Stdio::null()).stdout(log).stderr(err);
+    // Its own process group: Ctrl-C reaches the sweep alone, which asks each run to stop
+    // once (a launcher that got the terminal's SIGINT and then the sweep's SIGTERM would
+    // take the second as "interrupted again" and kill its roles).
+    std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
     crate::launcher::exit_with_parent(&mut cmd);
     cmd.spawn()
         .with_context(|| format!("cannot start the run {} ({})", p.name, exe.display()))

@@ -268,6 +268,15 @@ impl Chart {
             .y_label_formatter(&y_format);
         if let Some(n) = n_categories {
             mesh.x_labels(2 * n + 1);
+        } else if x1 - x0 <= 30.0
+            && panel
+                .series
+                .iter()
+                .flat_map(finite_points)
+                .all(|p| p.0.fract() == 0.0)
+        {
+            // Whole numbers (rounds): a tick on each, none between.
+            mesh.x_labels((x1 - x0) as usize + 1);
         }
         if last {
             mesh.x_desc(x_label);
@@ -310,14 +319,8 @@ impl Chart {
                 if !labelled {
                     labelled = true;
                     let dashed = s.dashed;
-                    anno.label(s.name.clone()).legend(move |(x, y)| {
-                        let c = RGBColor(r, g, b);
-                        if dashed {
-                            PathElement::new(vec![(x, y), (x + 8, y)], c.stroke_width(2))
-                        } else {
-                            PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
-                        }
-                    });
+                    anno.label(s.name.clone())
+                        .legend(move |p| legend_line(p, RGBColor(r, g, b).stroke_width(2), dashed));
                 }
                 // A lone point would draw nothing as a line.
                 if s.markers || pts.len() == 1 {
@@ -344,9 +347,7 @@ impl Chart {
                 ))
                 .map_err(draw_error)?
                 .label(format!("{name} ({})", number(*value)))
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(1))
-                });
+                .legend(move |p| legend_line(p, c.stroke_width(1), true));
         }
         let named = panel.series.iter().any(|s| !s.name.is_empty()) || !panel.levels.is_empty();
         if named {
@@ -361,6 +362,16 @@ impl Chart {
         }
         Ok(())
     }
+}
+
+/// A legend entry's sample of a line: 20 pixels, solid or in two dashes.
+fn legend_line(
+    (x, y): (i32, i32),
+    style: ShapeStyle,
+    dashed: bool,
+) -> plotters::element::DashedPathElement<std::vec::IntoIter<(i32, i32)>, i32> {
+    let (dash, gap) = if dashed { (7, 5) } else { (20, 0) };
+    plotters::element::DashedPathElement::new(vec![(x, y), (x + 20, y)], dash, gap, style)
 }
 
 fn band(p: &(f64, f64, f64)) -> f64 {
