@@ -1098,6 +1098,16 @@ pub fn run(which: &str, settings: &Settings) -> anyhow::Result<Vec<Figure>> {
         .iter()
         .filter(|(name, _)| which == "all" || which == *name)
         .collect();
+    /// Takes the bar down however the groups end (a failed benchmark included).
+    struct Clear;
+    impl Drop for Clear {
+        fn drop(&mut self) {
+            if let Ok(mut bar) = BAR.lock() {
+                *bar = None;
+            }
+        }
+    }
+    let _clear = Clear;
     if let Ok(mut bar) = BAR.lock() {
         *bar = Some(imitate_viz::Progress::on_terminal());
     }
@@ -1112,9 +1122,7 @@ pub fn run(which: &str, settings: &Settings) -> anyhow::Result<Vec<Figure>> {
         progress(k, name);
         group(settings, &mut figs)?;
     }
-    if let Ok(mut bar) = BAR.lock() {
-        *bar = None;
-    }
+    drop(_clear);
     write_outputs(&figs, settings)?;
     Ok(figs)
 }

@@ -206,7 +206,7 @@ enum Command {
         /// their mean), or NAME=RUN_DIR.
         #[arg(required = true)]
         runs: Vec<String>,
-        /// The log.csv column along y (e.g. success_rate, return_mean, train_loss).
+        /// The log.csv column along y (e.g. success_rate, test_return_mean, train_loss).
         #[arg(long, alias = "metric", default_value = "success_rate")]
         y: String,
         /// The log.csv column along x (default: env_steps, or round for runs without).

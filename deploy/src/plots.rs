@@ -33,13 +33,24 @@ pub struct Group {
 pub fn plot(args: &PlotArgs) -> anyhow::Result<ExitCode> {
     let groups = groups(args.runs)?;
     let levels = parse_levels(args.levels)?;
-    let mut x_label = String::new();
+    // One x column for every run: env steps if any run has them, else rounds.
+    let all: Vec<&PathBuf> = groups.iter().flat_map(|g| &g.dirs).collect();
+    let x_label = match args.x {
+        Some(x) => x.to_owned(),
+        None => {
+            let mut steps = false;
+            for dir in &all {
+                steps |= log_column(dir, "env_steps", Some("round"))
+                    .is_ok_and(|(_, p)| p.iter().any(|&(_, s)| s > 0.0));
+            }
+            if steps { "env_steps" } else { "round" }.to_owned()
+        }
+    };
     let mut series = Vec::new();
     for (i, g) in groups.iter().enumerate() {
         let mut runs = Vec::new();
         for dir in &g.dirs {
-            let (x, points) = log_column(dir, args.y, args.x)?;
-            x_label = x;
+            let (_, points) = log_column(dir, args.y, Some(&x_label))?;
             runs.push(points);
         }
         series.push(Series {
@@ -122,9 +133,18 @@ pub fn groups(args: &[String]) -> anyhow::Result<Vec<Group>> {
     }
     Ok(groups
         .into_iter()
-        .map(|(_, mut g)| {
-            if g.dirs.len() > 1 && !g.name.contains(' ') {
-                g.name = format!("{} ({} seeds)", strip_seed(&g.name), g.dirs.len());
+        .map(|(key, mut g)| {
+            if key.is_some() && g.dirs.len() > 1 {
+                // Runs of one seed twice (a rerun) are runs, not seeds.
+                let mut seeds: Vec<Option<i64>> = g.dirs.iter().map(|d| seed_of(d)).collect();
+                seeds.sort();
+                seeds.dedup();
+                let what = if seeds.len() == g.dirs.len() {
+                    "seeds"
+                } else {
+                    "runs"
+                };
+                g.name = format!("{} ({} {what})", strip_seed(&g.name), g.dirs.len());
             }
             g
         })
@@ -142,6 +162,13 @@ fn seedless_config(dir: &Path) -> Option<String> {
         }
     }
     Some(table.to_string())
+}
+
+/// A run's `run.seed` from its config.toml.
+fn seed_of(dir: &Path) -> Option<i64> {
+    let text = std::fs::read_to_string(dir.join("config.toml")).ok()?;
+    let table: toml::Table = text.parse().ok()?;
+    table.get("run")?.get("seed")?.as_integer()
 }
 
 /// `reacher-dagger-s3` -> `reacher-dagger`.

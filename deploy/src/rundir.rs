@@ -91,23 +91,7 @@ impl RunDir {
     /// An exclusive lock on the directory (`lock` file, flock), held while the returned
     /// file lives: one launcher at a time drives a run.
     pub fn lock(&self) -> anyhow::Result<std::fs::File> {
-        use std::os::fd::AsRawFd;
-        let path = self.path.join("lock");
-        let file = std::fs::OpenOptions::new()
-            .create(true)
-            .truncate(false)
-            .write(true)
-            .open(&path)
-            .with_context(|| format!("cannot open {}", path.display()))?;
-        // SAFETY: flock(2) on a file descriptor this function owns; no memory involved.
-        let r = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
-        if r != 0 {
-            bail!(
-                "{} is in use by another imitate launcher (run or resume); wait for it to end",
-                self.path.display()
-            );
-        }
-        Ok(file)
+        lock_folder(&self.path, "another imitate launcher (run or resume)")
     }
 
     /// A fresh namespace for this directory (resuming: the old one may hold residue of
@@ -140,4 +124,26 @@ pub fn schema(config: &Config) -> anyhow::Result<Schema> {
         act_dim: spec.act_dim,
         policy: imitate_learner::policy_meta(config, &spec).architecture(),
     })
+}
+
+/// Holds `DIR/lock` exclusively (flock) while the returned file lives; refused at once
+/// when `holder` (named in the error) holds it.
+pub fn lock_folder(dir: &Path, holder: &str) -> anyhow::Result<std::fs::File> {
+    use std::os::fd::AsRawFd;
+    let path = dir.join("lock");
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .with_context(|| format!("cannot open {}", path.display()))?;
+    // SAFETY: flock(2) on a file descriptor this function owns; no memory involved.
+    let r = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
+    if r != 0 {
+        bail!(
+            "{} is in use by {holder}; wait for it to end",
+            dir.display()
+        );
+    }
+    Ok(file)
 }

@@ -80,9 +80,12 @@ pub fn parse_set(arg: &str) -> anyhow::Result<Axis> {
         bail!("--set {field}: a sweep names its runs itself; give seeds with --seeds");
     }
     let mut parts = Vec::new();
-    let (mut depth, mut start) = (0i32, 0);
+    let (mut depth, mut start, mut quote) = (0i32, 0, None::<char>);
     for (i, c) in values.char_indices() {
         match c {
+            '"' | '\'' if quote.is_none() => quote = Some(c),
+            q if quote == Some(q) => quote = None,
+            _ if quote.is_some() => {}
             '[' | '{' => depth += 1,
             ']' | '}' => depth -= 1,
             ',' if depth == 0 => {
@@ -103,8 +106,11 @@ pub fn parse_set(arg: &str) -> anyhow::Result<Axis> {
             Ok(mut t) => t.remove("v").unwrap_or(toml::Value::String(raw.to_owned())),
             Err(_) => toml::Value::String(raw.to_owned()),
         };
-        if out.iter().any(|(r, _): &(String, _)| r == raw) {
-            bail!("--set {field}: the value {raw} is given twice");
+        if let Some((r, _)) = out
+            .iter()
+            .find(|(_, v): &&(String, toml::Value)| *v == value)
+        {
+            bail!("--set {field}: {raw} is the value {r} again");
         }
         out.push((raw.to_owned(), value));
     }
@@ -161,11 +167,12 @@ fn configure(
     })
 }
 
-/// A value as a file name: letters, digits, `.`, `+`, `-`; anything else `_`.
+/// A value as a file name: letters, digits, `.`, `-`; anything else `_`.
 fn slug(s: &str) -> String {
     s.chars()
         .map(|c| {
-            if c.is_ascii_alphanumeric() || matches!(c, '.' | '+' | '-') {
+            // What run.name allows.
+            if c.is_ascii_alphanumeric() || matches!(c, '.' | '-') {
                 c
             } else {
                 '_'
@@ -289,6 +296,13 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<ExitCode> {
     if seeds.is_empty() {
         bail!("--seeds: give at least one seed");
     }
+    if let Some(s) = seeds
+        .iter()
+        .enumerate()
+        .find_map(|(i, s)| seeds[..i].contains(s).then_some(s))
+    {
+        bail!("--seeds: seed {s} is given twice");
+    }
     if let Some(n) = args.actors
         && !(1..=64).contains(&n)
     {
@@ -296,6 +310,26 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<ExitCode> {
     }
     let parallel = args.parallel.clamp(1, 64);
     let points = grid(&axes, &seeds);
+    // Values that differ may still make the same folder name (`a/b` and `a:b`).
+    for (i, p) in points.iter().enumerate() {
+        if let Some(q) = points[..i].iter().find(|q| q.name == p.name) {
+            bail!(
+                "--set: {} and {} would both be run {}; give values that differ in letters, \
+                 digits, '.' or '-'",
+                label(&axes, q),
+                label(&axes, p),
+                p.name
+            );
+        }
+        if p.name.len() > 200 {
+            bail!(
+                "--set: the run name {} is too long for a folder ({} bytes, at most 200); sweep \
+                 fewer fields or shorter values",
+                p.name,
+                p.name.len()
+            );
+        }
+    }
     let mut configs = Vec::with_capacity(points.len());
     for p in &points {
         let values: Vec<(&str, &str, &toml::Value)> = axes
@@ -319,6 +353,9 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<ExitCode> {
     };
     let definition = definition(args.config, &text, &axes, &seeds);
     prepare_folder(&out, &definition)?;
+    // One sweep at a time on a folder: a second would take the first's live runs for
+    // interrupted ones.
+    let _lock = crate::rundir::lock_folder(&out, "another imitate sweep")?;
     let exe = std::env::current_exe().context("cannot find this executable")?;
     let shutdown = Shutdown::on_signals();
     let total = points.len();
@@ -363,8 +400,17 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<ExitCode> {
     loop {
         while !interrupted && running.len() < parallel {
             let Some(i) = next.next() else { break };
-            let child = start(&exe, &out, &points[i], &configs[i], args.actors)?;
-            running.push((i, child, Instant::now()));
+            match start(&exe, &out, &points[i], &configs[i], args.actors) {
+                Ok(child) => running.push((i, child, Instant::now())),
+                // One run that cannot start costs the others nothing.
+                Err(e) => {
+                    bar.println(&format!(
+                        "[{done}/{total}] {}: cannot start: {e:#}",
+                        label(&axes, &points[i])
+                    ));
+                    failed.push(points[i].name.clone());
+                }
+            }
         }
         if running.is_empty() {
             break;
@@ -383,16 +429,21 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<ExitCode> {
         }
         let mut k = 0;
         while k < running.len() {
-            let status = running[k].1.try_wait().context("cannot wait for a run")?;
-            let Some(status) = status else {
-                k += 1;
-                continue;
+            let status = match running[k].1.try_wait() {
+                Ok(Some(status)) => Some(status),
+                Ok(None) => {
+                    k += 1;
+                    continue;
+                }
+                // Not ours to wait for any more (cannot happen for a child we spawned and
+                // did not reap): counted as failed.
+                Err(_) => None,
             };
             let (i, _, t0) = running.remove(k);
             let p = &points[i];
             let dir = out.join("runs").join(&p.name);
             let label = label(&axes, p);
-            if status.success() {
+            if status.is_some_and(|s| s.success()) {
                 done += 1;
                 let brief = last_row(&dir)
                     .map(|r| {
@@ -410,8 +461,9 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<ExitCode> {
                 ));
             } else if !interrupted {
                 let log = out.join("logs").join(format!("{}.log", p.name));
+                let how = status.map_or("its exit was lost".to_owned(), |s| s.to_string());
                 bar.println(&format!(
-                    "[{done}/{total}] {label}: FAILED ({status}); see {}",
+                    "[{done}/{total}] {label}: FAILED ({how}); see {}",
                     log.display()
                 ));
                 failed.push(p.name.clone());
@@ -427,11 +479,15 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<ExitCode> {
         );
         return Ok(ExitCode::from(crate::roles::EXIT_SIGNALLED));
     }
-    say!(
-        "sweep finished: {rows} of {total} run(s) in {}, {}",
-        out.join("sweep.csv").display(),
-        out.join("sweep.png").display()
-    );
+    if rows > 0 {
+        say!(
+            "sweep finished: {rows} of {total} run(s) in {}, {}",
+            out.join("sweep.csv").display(),
+            out.join("sweep.png").display()
+        );
+    } else {
+        say!("sweep finished: no run finished");
+    }
     if !failed.is_empty() {
         bail!(
             "{} run(s) failed: {} (their logs are in {})",
@@ -457,9 +513,14 @@ fn label(axes: &[Axis], p: &Point) -> String {
 /// same sweep.
 fn definition(config: &Path, text: &str, axes: &[Axis], seeds: &[u64]) -> String {
     let mut t = toml::Table::new();
+    // The config by its bytes (its path may be spelt another way next time).
     t.insert(
-        "config".into(),
-        toml::Value::String(config.display().to_string()),
+        "config_name".into(),
+        toml::Value::String(
+            config
+                .file_name()
+                .map_or(String::new(), |f| f.to_string_lossy().into_owned()),
+        ),
     );
     t.insert(
         "config_crc32".into(),
@@ -532,7 +593,8 @@ fn start(
         State::Partial => {
             cmd.arg("resume").arg(&dir);
         }
-        State::Fresh | State::Finished => {
+        State::Finished => bail!("{} has finished already", dir.display()),
+        State::Fresh => {
             if dir.exists() {
                 std::fs::remove_dir_all(&dir)
                     .with_context(|| format!("cannot remove the unusable {}", dir.display()))?;
@@ -615,8 +677,12 @@ fn write_results(
     let path = out.join("sweep.csv");
     imitate_durable::write_atomically(&path, csv.as_bytes())
         .with_context(|| format!("cannot write {}", path.display()))?;
-    if !results.is_empty() {
-        chart(axes, &results, metric).write(&out.join("sweep.png"))?;
+    let png = out.join("sweep.png");
+    if results.is_empty() {
+        // A picture of an earlier attempt would tell of runs that are not in the CSV.
+        let _ = std::fs::remove_file(&png);
+    } else {
+        chart(axes, &results, metric).write(&png)?;
     }
     Ok(results.len())
 }
@@ -713,6 +779,10 @@ mod tests {
         assert_eq!(a.values[1].0, "[256, 256]");
         let a = parse_set("policy.kind=gaussian,deterministic").unwrap();
         assert_eq!(a.values[0].1, toml::Value::String("gaussian".into()));
+        let a = parse_set(r#"env.id="a,b",'c,d'"#).unwrap();
+        assert_eq!(a.values.len(), 2, "commas inside quotes stay in the value");
+        assert_eq!(a.values[0].1, toml::Value::String("a,b".into()));
+        assert_eq!(slug("1e+3"), "1e_3", "run.name allows no '+'");
         for bad in [
             "train.lr",
             "=1",
@@ -720,6 +790,7 @@ mod tests {
             "run.seed=1,2",
             "a.b=1,,2",
             "a.b=1,1",
+            "a.b=1e-3,0.001",
         ] {
             assert!(parse_set(bad).is_err(), "{bad}");
         }
