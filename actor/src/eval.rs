@@ -38,7 +38,7 @@ pub enum Subject<'a> {
 }
 
 /// How many episodes, from which seed, on how many envs at once, and where to trace.
-#[derive(Debug, Clone, Copy)]
+#[derive(Clone, Copy)]
 pub struct EvalOptions<'a> {
     pub episodes: u32,
     /// Episode seeds derive from [`imitate_protocol::seeds::eval_seed`] of it, as a run's
@@ -51,6 +51,8 @@ pub struct EvalOptions<'a> {
     /// Keep every state of the first `watch` episodes ([`EvalReport::frames`]), for
     /// pictures (`imitate render`, `eval --gif`).
     pub watch: u32,
+    /// Told `(episodes done, episodes)` as episodes end (a progress bar).
+    pub progress: Option<&'a dyn Fn(u32, u32)>,
 }
 
 /// One state of a watched episode: its reset state (step 0) or the state after a step.
@@ -149,14 +151,19 @@ pub fn evaluate(
         }
         true
     };
-    let on_episode = |rec: crate::EpisodeRecord| match rec.error {
-        None => results.push(imitate_envs::EpisodeResult {
-            episode_return: rec.end.episode_return,
-            final_distance: rec.end.final_distance,
-            success: rec.end.success,
-            blocked: rec.end.blocked,
-        }),
-        Some(_) => failed += 1,
+    let on_episode = |rec: crate::EpisodeRecord| {
+        match rec.error {
+            None => results.push(imitate_envs::EpisodeResult {
+                episode_return: rec.end.episode_return,
+                final_distance: rec.end.final_distance,
+                success: rec.end.success,
+                blocked: rec.end.blocked,
+            }),
+            Some(_) => failed += 1,
+        }
+        if let Some(p) = options.progress {
+            p((results.len() + failed) as u32, options.episodes);
+        }
     };
     let mut list = EpisodeList::new(&ids, on_step, on_episode);
     if watched > 0 {

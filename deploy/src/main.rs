@@ -13,8 +13,14 @@ macro_rules! say {
         say!("")
     };
     ($($t:tt)*) => {{
-        use std::io::Write as _;
-        let _ = writeln!(std::io::stdout(), $($t)*);
+        use std::io::{IsTerminal as _, Write as _};
+        let mut out = std::io::stdout();
+        // On a terminal another process's progress bar may be on this line (the
+        // learner's, under its launcher's lines): clear it first; the bar redraws itself.
+        if out.is_terminal() {
+            let _ = write!(out, "\r\x1b[2K");
+        }
+        let _ = writeln!(out, $($t)*);
     }};
 }
 
@@ -407,6 +413,7 @@ fn main() -> ExitCode {
                 envs,
                 trace: trace.as_deref(),
                 watch: 0,
+                progress: None,
             };
             let gif = gif.as_deref().map(|path| render::GifArgs {
                 path,
@@ -438,6 +445,7 @@ fn main() -> ExitCode {
                 envs: 16,
                 trace: None,
                 watch: 0,
+                progress: None,
             };
             let gif = render::GifArgs {
                 path: &out,

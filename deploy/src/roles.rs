@@ -368,6 +368,16 @@ fn eval(
             t.display()
         );
     }
+    // A bar over the episodes, on a terminal; cleared before the figures print.
+    let bar = std::cell::RefCell::new(imitate_viz::Progress::on_terminal());
+    let tick = |done: u32, total: u32| {
+        bar.borrow_mut()
+            .update("evaluating", done.into(), total.into(), "episodes");
+    };
+    let options = imitate_actor::EvalOptions {
+        progress: Some(&tick),
+        ..options
+    };
     let (report, what, policy) = match target {
         EvalTarget::Checkpoint(path) => {
             let mut p = Policy::load(path, None)
@@ -393,6 +403,7 @@ fn eval(
             (report, format!("oracle expert of {env}"), None)
         }
     };
+    bar.borrow_mut().clear();
     let (spec, s) = (&report.spec, &report.summary);
     say!("{what}");
     if let Some(p) = &policy {
