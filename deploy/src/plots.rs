@@ -40,8 +40,8 @@ pub fn plot(args: &PlotArgs) -> anyhow::Result<ExitCode> {
         None => {
             let mut steps = false;
             for dir in &all {
-                steps |= log_column(dir, "env_steps", Some("round"))
-                    .is_ok_and(|(_, p)| p.iter().any(|&(_, s)| s > 0.0));
+                steps |= log_column(dir, "env_steps", "round")
+                    .is_ok_and(|p| p.iter().any(|&(_, s)| s > 0.0));
             }
             if steps { "env_steps" } else { "round" }.to_owned()
         }
@@ -50,7 +50,7 @@ pub fn plot(args: &PlotArgs) -> anyhow::Result<ExitCode> {
     for (i, g) in groups.iter().enumerate() {
         let mut runs = Vec::new();
         for dir in &g.dirs {
-            let (_, points) = log_column(dir, args.y, Some(&x_label))?;
+            let points = log_column(dir, args.y, &x_label)?;
             runs.push(points);
         }
         series.push(Series {
@@ -183,42 +183,29 @@ fn strip_seed(name: &str) -> &str {
     }
 }
 
-/// `(x column, [(x, y)])` of a run's log.csv; a column it does not have is an error that
-/// lists those it has.
-pub fn log_column(
-    dir: &Path,
-    y: &str,
-    x: Option<&str>,
-) -> anyhow::Result<(String, Vec<(f64, f64)>)> {
+/// `[(x, y)]` of two columns of a run's log.csv (rows where both parse); a column it
+/// does not have is an error that lists those it has.
+pub fn log_column(dir: &Path, y: &str, x: &str) -> anyhow::Result<Vec<(f64, f64)>> {
     let log = dir.join("log.csv");
     let text =
         std::fs::read_to_string(&log).with_context(|| format!("cannot read {}", log.display()))?;
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
-    let column = |c: &str| header.iter().position(|h| *h == c);
-    let missing = |c: &str| {
-        anyhow::anyhow!(
-            "{} has no column `{c}`; it has: {}",
-            log.display(),
-            header.join(", ")
-        )
+    let column = |c: &str| {
+        header.iter().position(|h| *h == c).ok_or_else(|| {
+            anyhow::anyhow!(
+                "{} has no column `{c}`; it has: {}",
+                log.display(),
+                header.join(", ")
+            )
+        })
     };
-    let yi = column(y).ok_or_else(|| missing(y))?;
-    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    let (xi, yi) = (column(x)?, column(y)?);
     let get = |v: &[&str], i: usize| v.get(i).and_then(|s| s.parse::<f64>().ok());
-    let (x_name, xi) = match x {
-        Some(c) => (c, column(c).ok_or_else(|| missing(c))?),
-        // A run loaded from a dataset steps no env (env_steps 0): draw it by round.
-        None => match column("env_steps") {
-            Some(i) if rows.iter().any(|v| get(v, i).is_some_and(|s| s > 0.0)) => ("env_steps", i),
-            _ => ("round", column("round").ok_or_else(|| missing("round"))?),
-        },
-    };
-    let points = rows
-        .iter()
-        .filter_map(|v| Some((get(v, xi)?, get(v, yi)?)))
-        .collect();
-    Ok((x_name.to_owned(), points))
+    Ok(lines
+        .map(|l| l.split(',').collect::<Vec<_>>())
+        .filter_map(|v| Some((get(&v, xi)?, get(&v, yi)?)))
+        .collect())
 }
 
 /// The mean and (population) std over runs at each x any of them has (runs of one
