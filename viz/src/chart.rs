@@ -87,8 +87,6 @@ pub struct Chart {
     pub title: String,
     pub x_label: String,
     pub panels: Vec<Panel>,
-    /// Names of x = 0, 1, 2, ...: a categorical axis (e.g. a sweep's values).
-    pub x_categories: Option<Vec<String>>,
     pub size: (u32, u32),
 }
 
@@ -120,7 +118,6 @@ impl Chart {
             title: title.into(),
             x_label: x_label.into(),
             panels: Vec::new(),
-            x_categories: None,
             size,
         }
     }
@@ -182,9 +179,6 @@ impl Chart {
     }
 
     fn x_range(&self) -> (f64, f64) {
-        if let Some(c) = &self.x_categories {
-            return (-0.5, c.len().max(1) as f64 - 0.5);
-        }
         let xs = self
             .panels
             .iter()
@@ -231,12 +225,7 @@ impl Chart {
                 (-0.5, c.len().max(1) as f64 - 0.5),
                 true,
             ),
-            None => (
-                self.x_label.as_str(),
-                self.x_categories.clone(),
-                (x0, x1),
-                last,
-            ),
+            None => (self.x_label.as_str(), None, (x0, x1), last),
         };
         let mut chart = ChartBuilder::on(area)
             .margin(12)
@@ -563,8 +552,8 @@ mod tests {
     #[test]
     fn a_categorical_axis_draws() {
         let mut c = sample();
-        c.x_categories = Some(vec!["3e-4".into(), "1e-3".into()]);
         c.panels.truncate(1);
+        c.panels[0].x_axis = Some(("train.lr".into(), vec!["3e-4".into(), "1e-3".into()]));
         c.panels[0].series[0].points = vec![(0.0, 0.5, 0.1), (1.0, 0.7, 0.0)];
         assert!(c.svg().unwrap().contains("1e-3"));
     }
