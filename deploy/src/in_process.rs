@@ -514,6 +514,7 @@ mod tests {
                 i,
                 Some(oracle.as_ref()),
             )),
+            Role::Bridge | Role::BridgeOut => panic!("these tests run no bridge"),
         }
     }
 

@@ -21,9 +21,9 @@ use tokio::time::{Instant, sleep_until};
 
 use imitate_protocol::{Namespace, Shutdown};
 
-use crate::RunArgs;
 use crate::roles::{EXIT_LEARNER_GONE, EXIT_SIGNALLED};
 use crate::rundir::RunDir;
+use crate::{BridgeArgs, RunArgs};
 
 /// How long children get to exit after the learner finished or after SIGTERM.
 const GRACE: Duration = Duration::from_secs(10);
@@ -93,6 +93,46 @@ pub fn prepare(args: &RunArgs) -> anyhow::Result<RunDir> {
     Ok(run)
 }
 
+/// Where a run's bridge to other hosts listens (`--listen`), checked.
+#[derive(Debug, Clone)]
+pub struct Listen {
+    pub endpoint: String,
+    pub secret_file: Option<PathBuf>,
+}
+
+impl BridgeArgs {
+    /// Checks `--listen` and `--secret-file` before anything starts.
+    pub fn check(&self, mode: Mode) -> anyhow::Result<Option<Listen>> {
+        let Some(endpoint) = &self.listen else {
+            anyhow::ensure!(
+                self.secret_file.is_none(),
+                "--secret-file is the secret of --listen: give both"
+            );
+            return Ok(None);
+        };
+        anyhow::ensure!(
+            mode == Mode::Processes,
+            "--listen bridges the run's shared-memory services to other hosts; with \
+             --in-process they are threads' local services: drop one of the two"
+        );
+        let secret_file = match &self.secret_file {
+            Some(f) => {
+                imitate_bridge::read_secret(f)?;
+                Some(
+                    f.canonicalize()
+                        .with_context(|| format!("cannot resolve {}", f.display()))?,
+                )
+            }
+            None => None,
+        };
+        imitate_bridge::check_listen(endpoint, secret_file.is_some())?;
+        Ok(Some(Listen {
+            endpoint: endpoint.clone(),
+            secret_file,
+        }))
+    }
+}
+
 /// How the roles of a run are started: one process each (`ipc` services), or one
 /// thread each in this process (`local` services).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -101,8 +141,9 @@ pub enum Mode {
     InProcess,
 }
 
-pub fn run(args: &RunArgs, mode: Mode) -> anyhow::Result<ExitCode> {
+pub fn run(args: &RunArgs, mode: Mode, bridge: &BridgeArgs) -> anyhow::Result<ExitCode> {
     sweep_abandoned();
+    let bridge = bridge.check(mode)?;
     let run = prepare(args)?;
     let config_path = &args.config;
     say!(
@@ -117,15 +158,33 @@ pub fn run(args: &RunArgs, mode: Mode) -> anyhow::Result<ExitCode> {
             ""
         }
     );
+    if let Some(b) = &bridge {
+        say!(
+            "listening for hosts on {} (join with: imitate join {}{})",
+            b.endpoint,
+            b.endpoint,
+            if b.secret_file.is_some() {
+                " --secret-file FILE"
+            } else {
+                ""
+            }
+        );
+    }
     let lock = run.lock()?;
     let mut run = run;
-    launch(&mut run, false, mode, lock)
+    launch(&mut run, false, mode, lock, bridge)
 }
 
 /// `imitate resume DIR`: starts every role again on an interrupted run directory, under a
 /// fresh namespace; the learner goes on after the last round in log.csv.
-pub fn resume(dir: &Path, actors: Option<usize>, mode: Mode) -> anyhow::Result<ExitCode> {
+pub fn resume(
+    dir: &Path,
+    actors: Option<usize>,
+    mode: Mode,
+    bridge: &BridgeArgs,
+) -> anyhow::Result<ExitCode> {
     sweep_abandoned();
+    let bridge = bridge.check(mode)?;
     let mut run = RunDir::open(dir)?;
     // Taken before the liveness check, so a second `resume` of the same run waits for
     // nothing and is refused at once.
@@ -153,7 +212,7 @@ pub fn resume(dir: &Path, actors: Option<usize>, mode: Mode) -> anyhow::Result<E
         run.namespace.id(),
         run.config.run.actors
     );
-    launch(&mut run, true, mode, lock)
+    launch(&mut run, true, mode, lock, bridge)
 }
 
 /// Runs every role of a prepared run directory (the learner told to `resume` or not),
@@ -164,6 +223,7 @@ fn launch(
     resume: bool,
     mode: Mode,
     _lock: std::fs::File,
+    bridge: Option<Listen>,
 ) -> anyhow::Result<ExitCode> {
     let outcome = match mode {
         Mode::Processes => {
@@ -171,7 +231,7 @@ fn launch(
                 .enable_all()
                 .build()
                 .context("cannot start the async runtime")?;
-            rt.block_on(supervise(run, resume))
+            rt.block_on(supervise(run, resume, bridge))
         }
         Mode::InProcess => run_in_process(run, resume),
     };
@@ -349,6 +409,8 @@ enum Kind {
     Learner,
     Expert(u32),
     Actor(u32),
+    /// The bridge to other hosts (`--listen`).
+    Bridge,
 }
 
 impl Kind {
@@ -357,12 +419,18 @@ impl Kind {
             Kind::Learner => "learner".into(),
             Kind::Expert(m) => imitate_protocol::Role::Labeller(*m).name(),
             Kind::Actor(i) => imitate_protocol::Role::Actor(*i).name(),
+            Kind::Bridge => imitate_protocol::Role::Bridge.name(),
         }
     }
 
     /// The role's command line (before `--run DIR`), its training threads, and whether
     /// its stdout is the launcher's (the learner's progress is what users read).
-    fn command(&self, resume: bool, config: &Config) -> (Vec<String>, usize, bool) {
+    fn command(
+        &self,
+        resume: bool,
+        config: &Config,
+        listen: Option<&Listen>,
+    ) -> (Vec<String>, usize, bool) {
         match self {
             Kind::Learner => {
                 let mut args = vec!["learner".to_owned()];
@@ -381,6 +449,17 @@ impl Kind {
                 1,
                 false,
             ),
+            Kind::Bridge => {
+                let mut args = vec!["bridge".to_owned()];
+                if let Some(l) = listen {
+                    args.extend(["--listen".into(), l.endpoint.clone()]);
+                    if let Some(f) = &l.secret_file {
+                        args.extend(["--secret-file".into(), f.display().to_string()]);
+                    }
+                }
+                // Its notes (hosts joining, leaving, lost) are for the run's user.
+                (args, 1, true)
+            }
         }
     }
 }
@@ -415,6 +494,8 @@ struct Supervisor {
     finishing: bool,
     /// Whether a crashed learner can be resumed (PPO runs cannot yet).
     resumable: bool,
+    /// Where the bridge to other hosts listens, if the run has one.
+    listen: Option<Listen>,
 }
 
 impl Supervisor {
@@ -643,8 +724,12 @@ impl Supervisor {
 
 /// The processes of a run: the learner first, then the labellers (unless PPO) and the
 /// actors.
-fn role_kinds(config: &Config) -> Vec<Kind> {
+fn role_kinds(config: &Config, bridge: bool) -> Vec<Kind> {
     let mut roles = vec![Kind::Learner];
+    if bridge {
+        // Before the others: a joined host's actors find it listening once the run is.
+        roles.push(Kind::Bridge);
+    }
     // Only an algorithm whose rows the expert labels needs it (PPO's go to the learner).
     if config.algorithm.kind != imitate_config::AlgorithmKind::Ppo {
         roles.extend((0..config.expert.processes as u32).map(Kind::Expert));
@@ -668,7 +753,7 @@ fn start(
     tx: &mpsc::UnboundedSender<(usize, std::io::Result<ExitStatus>)>,
 ) -> anyhow::Result<()> {
     let name = kind.name();
-    let (args, threads, stdout) = kind.command(resume, &run.config);
+    let (args, threads, stdout) = kind.command(resume, &run.config, sup.listen.as_ref());
     let stderr_from = std::fs::metadata(run.stderr_path(&name)).map_or(0, |m| m.len());
     let mut child = spawn_role(exe, run, &name, &args, threads, stdout)?;
     let i = sup.children.len();
@@ -703,7 +788,11 @@ fn prepare_relaunch(run: &mut RunDir) -> anyhow::Result<bool> {
     Ok(true)
 }
 
-async fn supervise(run: &mut RunDir, resume: bool) -> anyhow::Result<ExitCode> {
+async fn supervise(
+    run: &mut RunDir,
+    resume: bool,
+    listen: Option<Listen>,
+) -> anyhow::Result<ExitCode> {
     let exe = std::env::current_exe().context("cannot find the imitate executable")?;
     // Signal streams first: a Ctrl-C while children start must still reach the stop path.
     let mut sigint = signal(SignalKind::interrupt()).context("cannot handle SIGINT")?;
@@ -724,10 +813,11 @@ async fn supervise(run: &mut RunDir, resume: bool) -> anyhow::Result<ExitCode> {
         target_actors: run.config.run.actors,
         finishing: false,
         resumable: run.config.algorithm.kind != imitate_config::AlgorithmKind::Ppo,
+        listen,
     };
     // A scale request left by an earlier launcher of this directory is stale.
     let _ = std::fs::remove_file(scale_file(&run.path));
-    for kind in role_kinds(&run.config) {
+    for kind in role_kinds(&run.config, sup.listen.is_some()) {
         if let Err(e) = start(&mut sup, &exe, run, kind, resume, &tx) {
             sup.signal_all(libc::SIGKILL);
             return Err(e);
@@ -756,7 +846,7 @@ async fn supervise(run: &mut RunDir, resume: bool) -> anyhow::Result<ExitCode> {
                         }
                     }
                     sup.respawn.clear();
-                    let mut kinds = role_kinds(&run.config);
+                    let mut kinds = role_kinds(&run.config, sup.listen.is_some());
                     kinds.retain(|k| !matches!(k, Kind::Actor(_)));
                     kinds.extend((0..sup.target_actors as u32).map(Kind::Actor));
                     say!(

@@ -25,6 +25,7 @@ macro_rules! say {
 }
 
 mod in_process;
+mod join;
 mod launcher;
 mod plots;
 mod render;
@@ -56,6 +57,8 @@ const EXAMPLES: &str = "Examples:
   imitate run configs/pointmaze-fork-diffusion-bc.toml --dataset runs/pointmaze-fork-gaussian-bc
   imitate run configs/reacher-dagger.toml --init-from runs/bc-baseline/policy.safetensors
   imitate resume runs/reacher-dagger                    # after Ctrl-C or a crash
+  imitate run configs/reacher-dagger.toml --listen tcp/0.0.0.0:7447 --secret-file key
+  imitate join tcp/hostA:7447 --actors 8 --secret-file key   # on another host
   imitate run configs/reacher-dagger.toml --in-process  # every role as a thread of one process
   imitate plot runs/reacher-dagger runs/reacher-bc --y success_rate --out compare.png
   imitate sweep configs/reacher-dagger.toml --set train.lr=3e-4,1e-3,3e-3 --seeds 0,1,2 --out sweeps/lr
@@ -102,6 +105,21 @@ pub struct RunArgs {
     pub expert: Option<PathBuf>,
 }
 
+/// `run` and `resume`: a bridge for other hosts (`imitate join`).
+#[derive(Args)]
+pub struct BridgeArgs {
+    /// Listen for other hosts on this zenoh endpoint (tcp/HOST:PORT): `imitate join
+    /// ENDPOINT` there adds actors (and labellers) to this run. A loopback address
+    /// (tcp/127.0.0.1:7447) is the default kind; any other needs --secret-file.
+    #[arg(long, value_name = "ENDPOINT")]
+    pub listen: Option<String>,
+    /// The shared secret hosts must present to join (the file's first line; give the
+    /// same file to `imitate join`). Zenoh's user/password authentication: it refuses a
+    /// host without it, but does not encrypt the data.
+    #[arg(long, value_name = "FILE")]
+    pub secret_file: Option<PathBuf>,
+}
+
 /// How `run` and `resume` start the roles.
 #[derive(Args)]
 pub struct ModeArgs {
@@ -131,6 +149,8 @@ enum Command {
         args: RunArgs,
         #[command(flatten)]
         mode: ModeArgs,
+        #[command(flatten)]
+        bridge: BridgeArgs,
     },
     /// Go on with an interrupted run (killed, crashed, Ctrl-C): starts every role again on
     /// its directory; training resumes after the last round in log.csv from that round's
@@ -144,6 +164,50 @@ enum Command {
         actors: Option<usize>,
         #[command(flatten)]
         mode: ModeArgs,
+        #[command(flatten)]
+        bridge: BridgeArgs,
+    },
+    /// Add this host's actors (and labellers) to a run on another host, whose launcher
+    /// listens (`imitate run CONFIG --listen ENDPOINT`). The run's config comes from
+    /// there; this host's build must compute the same schema from it, and infer with the
+    /// same kernels, or the run refuses it (both sides say why). The roles here claim
+    /// blocks, receive weights and send rows through a bridge; Ctrl-C (or this host going
+    /// away) hands their blocks to the run's other actors. Ends when the run does.
+    Join {
+        /// The run's bridge, as its --listen says (tcp/HOST:PORT).
+        endpoint: String,
+        /// Actor processes on this host.
+        #[arg(long, default_value_t = 1)]
+        actors: u32,
+        /// Labeller processes on this host, for this host's rows (the run's own label
+        /// the rest): rows then cross already labelled.
+        #[arg(long, default_value_t = 0)]
+        labellers: u32,
+        /// The run's shared secret (the same file as its --secret-file).
+        #[arg(long, value_name = "FILE")]
+        secret_file: Option<PathBuf>,
+        /// Join only if this config gives the run's schema (env, dims, policy): a check
+        /// that this host is set up for the run it thinks it is.
+        #[arg(long, value_name = "CONFIG")]
+        config: Option<PathBuf>,
+        /// Folder for this host's run directory (<out>/<run name>-joined: its config and
+        /// logs).
+        #[arg(long, default_value = "runs")]
+        out: PathBuf,
+        /// Keep trying to reach the run for this many seconds (a join started before the
+        /// run listens); 0: try once.
+        #[arg(long, value_name = "SECONDS", default_value_t = 0.0)]
+        wait: f64,
+    },
+    /// Role: the bridge of a run to other hosts (started by `run --listen`).
+    #[command(hide = true)]
+    Bridge {
+        #[arg(long)]
+        run: PathBuf,
+        #[arg(long)]
+        listen: String,
+        #[arg(long)]
+        secret_file: Option<PathBuf>,
     },
     /// Change the number of actors of a live run: its launcher starts new actors, or asks
     /// the highest-numbered to leave (each gives its claimed blocks back first), within
@@ -387,14 +451,41 @@ fn report(e: &anyhow::Error) -> String {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Run { args, mode } => launcher::run(&args, mode.mode()),
+        Command::Run { args, mode, bridge } => launcher::run(&args, mode.mode(), &bridge),
         Command::Prepare(args) => launcher::prepare(&args).map(|run| {
             say!("{}", run.path.display());
             ExitCode::SUCCESS
         }),
         Command::Clean { run } => roles::clean(&run),
         Command::Scale { run, actors } => launcher::scale(&run, actors).map(|()| ExitCode::SUCCESS),
-        Command::Resume { run, actors, mode } => launcher::resume(&run, actors, mode.mode()),
+        Command::Resume {
+            run,
+            actors,
+            mode,
+            bridge,
+        } => launcher::resume(&run, actors, mode.mode(), &bridge),
+        Command::Join {
+            endpoint,
+            actors,
+            labellers,
+            secret_file,
+            config,
+            out,
+            wait,
+        } => join::join(&join::JoinArgs {
+            wait: std::time::Duration::from_secs_f64(wait.clamp(0.0, 86_400.0)),
+            endpoint: &endpoint,
+            actors,
+            labellers,
+            secret_file: secret_file.as_deref(),
+            config: config.as_deref(),
+            out: &out,
+        }),
+        Command::Bridge {
+            run,
+            listen,
+            secret_file,
+        } => roles::bridge(&run, &listen, secret_file.as_deref()),
         Command::Eval {
             checkpoint,
             expert,

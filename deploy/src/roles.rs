@@ -27,8 +27,14 @@ pub fn init_logging(run: &RunDir, name: &str) -> anyhow::Result<()> {
         .append(true)
         .open(&path)
         .with_context(|| format!("cannot open log file {}", path.display()))?;
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+    let mut filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    if name == "bridge" {
+        // zenoh says why it refused a host (a wrong or missing secret) only at debug.
+        if let Ok(d) = "zenoh_transport::unicast::establishment::accept=debug".parse() {
+            filter = filter.add_directive(d);
+        }
+    }
     tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::sync::Mutex::new(file))
@@ -270,6 +276,73 @@ pub fn actor(dir: &Path, index: Option<u32>) -> anyhow::Result<ExitCode> {
     let wire = connect(&run, Role::Actor(index))?;
     let result = imitate_actor::role::run(&wire, &run.config, index, oracle.as_deref());
     finish(&name, result.map(|s| s.stopped))
+}
+
+/// `imitate bridge --run DIR --listen ENDPOINT`: the run's bridge to other hosts
+/// (started by `imitate run --listen`); it ends after the run's `STOP` has gone down.
+pub fn bridge(dir: &Path, listen: &str, secret_file: Option<&Path>) -> anyhow::Result<ExitCode> {
+    let run = RunDir::open(dir)?;
+    init_logging(&run, "bridge")?;
+    let schema = schema(&run.config)?;
+    let secret = secret_file.map(imitate_bridge::read_secret).transpose()?;
+    let spec = imitate_envs::spec(&run.config.env.id)?;
+    let stride = imitate_protocol::messages::TransitionLayout {
+        obs_dim: spec.obs_dim,
+        act_dim: spec.act_dim,
+    }
+    .stride();
+    let info = imitate_bridge::RunInfo {
+        run_id: run.namespace.id().to_owned(),
+        name: run.config.run.name.clone(),
+        build: host_build(),
+        config_toml: run.config.to_toml(),
+        schema: schema.describe(),
+        on_policy: run.config.algorithm.kind == imitate_config::AlgorithmKind::Ppo,
+        epoch: random_u64(),
+    };
+    let opts = imitate_bridge::ServeOptions {
+        endpoint: listen.to_owned(),
+        secret,
+        dictionary: run.path.join("bridge.users"),
+        batch_floats: run.config.actor.batch_rows * stride,
+        first_remote_index: (run.config.run.actors as u32).max(32),
+        say: |line| say!("{line}"),
+    };
+    let shutdown = Shutdown::on_signals();
+    let result =
+        imitate_bridge::serve::<ipc::Service>(&run.namespace, schema, info, opts, shutdown);
+    let _ = std::fs::remove_file(run.path.join("bridge.users"));
+    match result {
+        Ok(s) => {
+            info!(
+                joined = s.joined,
+                refused = s.refused,
+                lost = s.lost,
+                batches = s.batches_in,
+                rows = s.rows_in,
+                "bridge finished"
+            );
+            finish("bridge", Ok::<_, imitate_bridge::BridgeError>(s.stopped))
+        }
+        Err(e) => finish("bridge", Err::<Option<StopCause>, _>(e)),
+    }
+}
+
+/// This host's build as the bridge compares it.
+pub fn host_build() -> imitate_bridge::Build {
+    imitate_bridge::Build::here(
+        env!("CARGO_PKG_VERSION"),
+        &imitate_policy::inference_kernel(),
+    )
+}
+
+/// A random number (the bridge's epoch): from the process's hasher keys and the clock.
+pub fn random_u64() -> u64 {
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u64(imitate_protocol::messages::monotonic_ns());
+    h.write_u32(std::process::id());
+    h.finish()
 }
 
 /// The expert an actor executes where beta says so: none for PPO (its actors only act

@@ -24,7 +24,7 @@ mod train;
 
 pub use checkpoint::CheckpointError;
 pub use meta::{ActionScale, DiffusionMeta, FORMAT_VERSION, Normaliser, PolicyMeta};
-pub use mlp::{ActMode, Policy};
+pub use mlp::{ActMode, Policy, inference_kernel};
 pub use rows::{Flat, RowSource, Rows, Strided};
 pub use state::{NetState, TrainerState};
 pub use train::{EVAL_BATCH, TrainBackend, TrainError, TrainStats, Trainer};

@@ -45,6 +45,30 @@ impl Dense {
     }
 }
 
+/// The kernels this CPU's inference takes, as one line: the hand-written AVX-512 paths
+/// and gemm's choice both follow these features, and two kernels sum in another order,
+/// so hosts that act for one run must print the same line (the bridge checks it).
+pub fn inference_kernel() -> String {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let mut f = vec!["x86_64"];
+        for (name, has) in [
+            ("avx512f", std::arch::is_x86_feature_detected!("avx512f")),
+            ("avx2", std::arch::is_x86_feature_detected!("avx2")),
+            ("fma", std::arch::is_x86_feature_detected!("fma")),
+        ] {
+            if has {
+                f.push(name);
+            }
+        }
+        f.join(" ")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        std::env::consts::ARCH.to_owned()
+    }
+}
+
 impl Dense {
     /// The same as [`Dense::forward`] with the weights also given transposed (`[in, out]`,
     /// see [`Transposed`]): on AVX-512, for a layer of at least 16 outputs, each row is a

@@ -339,6 +339,113 @@ impl LabelledLayout {
     }
 }
 
+/// Most nodes one vouch names (every actor of a run, and the other roles).
+pub const MAX_VOUCHED: usize = crate::MAX_ACTORS + 16;
+
+/// One remote node a bridge vouches for: its incarnation and its node name.
+#[derive(Debug, Default, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("imitate.Vouched.v1")]
+pub struct Vouched {
+    pub incarnation: u64,
+    /// The node name, UTF-8, zero-padded.
+    pub name: [u8; 24],
+}
+
+impl Vouched {
+    pub fn new(incarnation: u64, name: &str) -> Self {
+        let mut n = [0u8; 24];
+        let b = name.as_bytes();
+        let len = b.len().min(24);
+        n[..len].copy_from_slice(&b[..len]);
+        Self {
+            incarnation,
+            name: n,
+        }
+    }
+
+    pub fn name(&self) -> &str {
+        let len = self.name.iter().position(|&b| b == 0).unwrap_or(24);
+        std::str::from_utf8(&self.name[..len]).unwrap_or("")
+    }
+}
+
+/// What a host's bridge publishes on `peers`: the live nodes of the other hosts of the
+/// run. While the bridge's own node lives, [`crate::Wire::live_incarnations`] and
+/// [`crate::Wire::live_peers`] count these nodes as live; once it is gone, none of them.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("imitate.Vouch.v1")]
+pub struct Vouch {
+    pub count: u32,
+    pub _reserved: u32,
+    pub entries: [Vouched; MAX_VOUCHED],
+}
+
+impl Default for Vouch {
+    fn default() -> Self {
+        Self {
+            count: 0,
+            _reserved: 0,
+            entries: [Vouched::default(); MAX_VOUCHED],
+        }
+    }
+}
+
+impl Vouch {
+    /// At most [`MAX_VOUCHED`] of `nodes` (the rest are left out: a run has no more).
+    pub fn of(nodes: impl IntoIterator<Item = Vouched>) -> Self {
+        let mut v = Self::default();
+        for n in nodes.into_iter().take(MAX_VOUCHED) {
+            v.entries[v.count as usize] = n;
+            v.count += 1;
+        }
+        v
+    }
+
+    pub fn nodes(&self) -> &[Vouched] {
+        &self.entries[..(self.count as usize).min(MAX_VOUCHED)]
+    }
+}
+
+/// A message that crosses between hosts as its own bytes (`#[repr(C)]`, no padding,
+/// every bit pattern a valid value), so the bridge needs no serialisation.
+///
+/// # Safety
+/// Implement only for `#[repr(C)]` types of integer and float fields without padding.
+pub unsafe trait Plain: Copy + Default + 'static {}
+
+// SAFETY: each is #[repr(C)] of u32/u64/f32 fields whose sizes add up to the type's size
+// (checked below), so there is no padding and every bit pattern is valid.
+unsafe impl Plain for BatchHeader {}
+unsafe impl Plain for WeightsHeader {}
+unsafe impl Plain for RoundCommand {}
+unsafe impl Plain for Grant {}
+unsafe impl Plain for ActorReport {}
+
+const _: () = {
+    assert!(std::mem::size_of::<BatchHeader>() == 6 * 4 + 4 * 8);
+    assert!(std::mem::size_of::<WeightsHeader>() == 8 + 4 + 4 + 8);
+    assert!(std::mem::size_of::<RoundCommand>() == 3 * 8 + 6 * 4);
+    assert!(std::mem::size_of::<Grant>() == 2 * 8 + 4 * 4);
+    assert!(std::mem::size_of::<ActorReport>() == 3 * 8 + 14 * 4);
+};
+
+/// The bytes of `v`, as they lie in memory.
+pub fn plain_bytes<T: Plain>(v: &T) -> &[u8] {
+    // SAFETY: T is Plain: no padding, so every byte is initialised.
+    unsafe { std::slice::from_raw_parts((v as *const T).cast::<u8>(), std::mem::size_of::<T>()) }
+}
+
+/// A `T` read from the front of `bytes`; `None` when `bytes` is too short.
+pub fn plain_from<T: Plain>(bytes: &[u8]) -> Option<T> {
+    if bytes.len() < std::mem::size_of::<T>() {
+        return None;
+    }
+    // SAFETY: long enough (checked); T is Plain, so any bytes are a valid T; unaligned read.
+    Some(unsafe { std::ptr::read_unaligned(bytes.as_ptr().cast::<T>()) })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -362,6 +469,29 @@ mod tests {
         assert_eq!(
             (l.flags(&row), l.episode(&row), l.step(&row)),
             (flags, episode, step)
+        );
+    }
+
+    #[test]
+    fn plain_messages_cross_as_their_bytes() {
+        let r = ActorReport {
+            seq: 7,
+            incarnation: 0xdead_beef_0123_4567,
+            kind: report_kind::DONE,
+            episode_return: -1.25,
+            claim: 9,
+            ..Default::default()
+        };
+        let bytes = plain_bytes(&r).to_vec();
+        assert_eq!(bytes.len(), std::mem::size_of::<ActorReport>());
+        assert_eq!(plain_from::<ActorReport>(&bytes), Some(r));
+        assert_eq!(plain_from::<ActorReport>(&bytes[1..]), None);
+        let v = Vouch::of([Vouched::new(3, "actor-100"), Vouched::new(4, "learner")]);
+        assert_eq!(v.nodes().len(), 2);
+        assert_eq!(v.nodes()[0].name(), "actor-100");
+        assert_eq!(
+            Vouched::new(1, "a-name-longer-than-24-bytes!").name().len(),
+            24
         );
     }
 }

@@ -26,7 +26,7 @@ use iceoryx2::service::builder::publish_subscribe::{
 use iceoryx2::service::messaging_pattern::MessagingPattern;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 
-use crate::messages::{ActorReport, BatchHeader, Grant, RoundCommand, WeightsHeader};
+use crate::messages::{ActorReport, BatchHeader, Grant, RoundCommand, Vouch, WeightsHeader};
 use crate::{Namespace, Schema, Shutdown, StopCause};
 
 #[derive(Debug, thiserror::Error)]
@@ -84,6 +84,11 @@ pub enum Role {
     /// `b % processes == m`.
     Labeller(u32),
     Actor(u32),
+    /// A host's bridge (`imitate-bridge`): the node that publishes what arrives from
+    /// the other hosts, and vouches for their live nodes on `peers`.
+    Bridge,
+    /// The bridge's second node: it reads the services that leave this host.
+    BridgeOut,
 }
 
 impl Role {
@@ -94,6 +99,8 @@ impl Role {
             Role::Labeller(0) => "expert".into(),
             Role::Labeller(m) => format!("expert-{m}"),
             Role::Actor(i) => format!("actor-{i}"),
+            Role::Bridge => BRIDGE_NODE.into(),
+            Role::BridgeOut => "bridge-out".into(),
         }
     }
 
@@ -102,6 +109,7 @@ impl Role {
             Role::Learner => WAKE_LEARNER,
             Role::Labeller(_) => WAKE_LABELLER,
             Role::Actor(_) => WAKE_ACTORS,
+            Role::Bridge | Role::BridgeOut => WAKE_BRIDGE,
         }
     }
 }
@@ -109,6 +117,9 @@ impl Role {
 const WAKE_LEARNER: &str = "wake/learner";
 const WAKE_LABELLER: &str = "wake/labeller";
 const WAKE_ACTORS: &str = "wake/actors";
+const WAKE_BRIDGE: &str = "wake/bridge";
+/// The node name whose life makes the vouches on `peers` count.
+const BRIDGE_NODE: &str = "bridge";
 
 /// Most actors one run may have.
 pub const MAX_ACTORS: usize = 64;
@@ -129,16 +140,16 @@ const TRANSITIONS: ChannelSpec = ChannelSpec {
     safe_overflow: false,
     buffer: 64,
     history: 0,
-    publishers: MAX_ACTORS,
-    subscribers: 4,
+    publishers: MAX_ACTORS + 2,
+    subscribers: 12,
 };
 const LABELLED: ChannelSpec = ChannelSpec {
     name: "labelled",
     safe_overflow: false,
     buffer: 64,
     history: 0,
-    publishers: 4,
-    subscribers: 2,
+    publishers: 12,
+    subscribers: 4,
 };
 const WEIGHTS: ChannelSpec = ChannelSpec {
     name: "weights",
@@ -161,8 +172,18 @@ const REPORTS: ChannelSpec = ChannelSpec {
     safe_overflow: false,
     buffer: 1024,
     history: 0,
-    publishers: MAX_ACTORS,
-    subscribers: 2,
+    publishers: MAX_ACTORS + 2,
+    subscribers: 4,
+};
+
+/// The remote nodes a bridge vouches for (history 1: the newest list is the truth).
+const PEERS: ChannelSpec = ChannelSpec {
+    name: "peers",
+    safe_overflow: true,
+    buffer: 2,
+    history: 1,
+    publishers: 1,
+    subscribers: MAX_NODES,
 };
 
 const GRANTS: ChannelSpec = ChannelSpec {
@@ -223,7 +244,16 @@ pub struct Wire<S: Service> {
     shutdown: Shutdown,
     /// Peers whose departure stops this role (checked when a wait times out).
     watched: RefCell<Vec<String>>,
+    /// `peers`, opened at the first liveness question, and the newest vouch read there.
+    vouches: RefCell<Option<Receiver<S, Vouch, ()>>>,
+    vouched: RefCell<Box<Vouch>>,
+    /// Whether a vouch has arrived since this role subscribed.
+    vouch_seen: std::cell::Cell<bool>,
 }
+
+/// How long a role waits for its first vouch once it sees a bridge (it is republished
+/// every 100 ms).
+const VOUCH_WAIT: Duration = Duration::from_millis(500);
 
 /// How long a publisher waits for a consumer whose buffer stays full before it fails.
 const STALL_LIMIT: Duration = Duration::from_secs(60);
@@ -282,14 +312,21 @@ impl<S: Service> Wire<S> {
             .listener_builder()
             .create()
             .map_err(|e| ipc_err(&role, "listener creation", e))?;
-        Ok(Self {
+        let wire = Self {
             node,
             schema,
             role,
             listener,
             shutdown,
             watched: RefCell::new(Vec::new()),
-        })
+            vouches: RefCell::new(None),
+            vouched: RefCell::new(Box::default()),
+            vouch_seen: std::cell::Cell::new(false),
+        };
+        if !matches!(role, Role::Bridge | Role::BridgeOut) {
+            wire.open_vouches();
+        }
+        Ok(wire)
     }
 
     pub fn role(&self) -> Role {
@@ -334,30 +371,80 @@ impl<S: Service> Wire<S> {
         fold_node_id(self.node.id().value())
     }
 
-    /// The incarnations ([`Wire::incarnation`]) of the live nodes of this run.
-    pub fn live_incarnations(&self) -> Vec<u64> {
-        let mut ids = Vec::new();
+    /// The live nodes of this host's namespace: (incarnation, node name).
+    pub fn local_nodes(&self) -> Vec<(u64, String)> {
+        let mut nodes = Vec::new();
         let _ = Node::<S>::list(self.node.config(), |state| {
             if let NodeState::Alive(view) = &state {
-                ids.push(fold_node_id(view.id().value()));
+                let name = view
+                    .details()
+                    .as_ref()
+                    .map(|d| d.name().as_str().to_owned())
+                    .unwrap_or_default();
+                nodes.push((fold_node_id(view.id().value()), name));
             }
             CallbackProgression::Continue
         });
-        ids
+        nodes
+    }
+
+    /// The live nodes of the run: this host's, and, while this host's bridge lives, the
+    /// other hosts' nodes it vouches for on `peers` (a run on one host has none).
+    fn run_nodes(&self) -> Vec<(u64, String)> {
+        let mut nodes = self.local_nodes();
+        if nodes.iter().any(|(_, n)| n == BRIDGE_NODE) {
+            self.open_vouches();
+            if let Some(r) = self.vouches.borrow().as_ref() {
+                let mut latest = self.vouched.borrow_mut();
+                let mut seen = self.vouch_seen.get();
+                // A subscriber gets the newest vouch at the bridge's next send (every
+                // heartbeat): until it has one, this role cannot tell who lives elsewhere.
+                let deadline = std::time::Instant::now() + VOUCH_WAIT;
+                loop {
+                    let _ = r.drain(|v| {
+                        **latest = v;
+                        seen = true;
+                    });
+                    if seen || std::time::Instant::now() > deadline {
+                        break;
+                    }
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+                self.vouch_seen.set(seen);
+                nodes.extend(
+                    latest
+                        .nodes()
+                        .iter()
+                        .map(|v| (v.incarnation, v.name().to_owned())),
+                );
+            }
+        }
+        nodes
+    }
+
+    /// Subscribes to `peers` (once): at connect, so the bridge's vouches reach this role
+    /// before it first asks who is alive.
+    fn open_vouches(&self) {
+        if self.vouches.borrow().is_none()
+            && let Ok(r) = self.fixed_receiver::<Vouch>(&PEERS)
+        {
+            *self.vouches.borrow_mut() = Some(r);
+        }
+    }
+
+    /// The incarnations ([`Wire::incarnation`]) of the live nodes of this run, on this
+    /// host and (through its bridge) on the others.
+    pub fn live_incarnations(&self) -> Vec<u64> {
+        self.run_nodes().into_iter().map(|(i, _)| i).collect()
     }
 
     /// Names of the live nodes of this run (every role's node is named after its role).
     pub fn live_peers(&self) -> Vec<String> {
-        let mut names = Vec::new();
-        let _ = Node::<S>::list(self.node.config(), |state| {
-            if let NodeState::Alive(view) = &state
-                && let Some(d) = view.details()
-            {
-                names.push(d.name().as_str().to_owned());
-            }
-            CallbackProgression::Continue
-        });
-        names
+        self.run_nodes()
+            .into_iter()
+            .map(|(_, n)| n)
+            .filter(|n| !n.is_empty())
+            .collect()
     }
 
     /// Sleeps until something is sent to this role, `timeout` passes, or the role must
@@ -592,7 +679,7 @@ impl<S: Service> Wire<S> {
         &self,
         max_floats: usize,
     ) -> Result<Sender<S, [f32], BatchHeader>, WireError> {
-        self.slice_sender(&TRANSITIONS, max_floats, &[WAKE_LABELLER])
+        self.slice_sender(&TRANSITIONS, max_floats, &[WAKE_LABELLER, WAKE_BRIDGE])
     }
 
     /// The same for on-policy rows the learner reads itself (PPO: no labeller runs).
@@ -600,7 +687,7 @@ impl<S: Service> Wire<S> {
         &self,
         max_floats: usize,
     ) -> Result<Sender<S, [f32], BatchHeader>, WireError> {
-        self.slice_sender(&TRANSITIONS, max_floats, &[WAKE_LEARNER])
+        self.slice_sender(&TRANSITIONS, max_floats, &[WAKE_LEARNER, WAKE_BRIDGE])
     }
 
     pub fn transitions_receiver(&self) -> Result<Receiver<S, [f32], BatchHeader>, WireError> {
@@ -611,7 +698,7 @@ impl<S: Service> Wire<S> {
         &self,
         max_floats: usize,
     ) -> Result<Sender<S, [f32], BatchHeader>, WireError> {
-        self.slice_sender(&LABELLED, max_floats, &[WAKE_LEARNER])
+        self.slice_sender(&LABELLED, max_floats, &[WAKE_LEARNER, WAKE_BRIDGE])
     }
 
     pub fn labelled_receiver(&self) -> Result<Receiver<S, [f32], BatchHeader>, WireError> {
@@ -622,7 +709,7 @@ impl<S: Service> Wire<S> {
         &self,
         initial_bytes: usize,
     ) -> Result<Sender<S, [u8], WeightsHeader>, WireError> {
-        self.slice_sender(&WEIGHTS, initial_bytes, &[WAKE_ACTORS])
+        self.slice_sender(&WEIGHTS, initial_bytes, &[WAKE_ACTORS, WAKE_BRIDGE])
     }
 
     pub fn weights_receiver(&self) -> Result<Receiver<S, [u8], WeightsHeader>, WireError> {
@@ -630,7 +717,7 @@ impl<S: Service> Wire<S> {
     }
 
     pub fn control_sender(&self) -> Result<Sender<S, RoundCommand, ()>, WireError> {
-        self.fixed_sender(&CONTROL, &[WAKE_ACTORS, WAKE_LABELLER])
+        self.fixed_sender(&CONTROL, &[WAKE_ACTORS, WAKE_LABELLER, WAKE_BRIDGE])
     }
 
     pub fn control_receiver(&self) -> Result<Receiver<S, RoundCommand, ()>, WireError> {
@@ -639,7 +726,7 @@ impl<S: Service> Wire<S> {
 
     /// The learner's grants of claimed blocks (and cancellations), read by every actor.
     pub fn grants_sender(&self) -> Result<Sender<S, Grant, ()>, WireError> {
-        self.fixed_sender(&GRANTS, &[WAKE_ACTORS])
+        self.fixed_sender(&GRANTS, &[WAKE_ACTORS, WAKE_BRIDGE])
     }
 
     pub fn grants_receiver(&self) -> Result<Receiver<S, Grant, ()>, WireError> {
@@ -647,11 +734,17 @@ impl<S: Service> Wire<S> {
     }
 
     pub fn reports_sender(&self) -> Result<Sender<S, ActorReport, ()>, WireError> {
-        self.fixed_sender(&REPORTS, &[WAKE_LEARNER])
+        self.fixed_sender(&REPORTS, &[WAKE_LEARNER, WAKE_BRIDGE])
     }
 
     pub fn reports_receiver(&self) -> Result<Receiver<S, ActorReport, ()>, WireError> {
         self.fixed_receiver(&REPORTS)
+    }
+
+    /// A bridge's vouch for the other hosts' live nodes (read by every role when it asks
+    /// who is alive; nobody is woken for it).
+    pub fn peers_sender(&self) -> Result<Sender<S, Vouch, ()>, WireError> {
+        self.fixed_sender(&PEERS, &[])
     }
 }
 

@@ -1334,3 +1334,198 @@ fn a_sweep_runs_its_grid_and_goes_on_where_it_stopped() {
     );
     let _ = std::fs::remove_dir_all(&out);
 }
+
+/// A free TCP port on loopback (the OS's choice; released for the test to listen on).
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// `imitate join ENDPOINT --actors 1 --out OUT EXTRA...`, waiting for the run to listen.
+fn join(endpoint: &str, out: &Path, extra: &[&str]) -> Child {
+    imitate()
+        .args(["join", endpoint, "--actors", "1", "--wait", "60", "--out"])
+        .arg(out)
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// Two "hosts" on one machine: the run with one actor and a bridge on loopback, and
+/// `imitate join` with another actor in a namespace of its own. The joined host is killed
+/// outright mid-run (its bridge with it) and another joins: the run goes on with what it
+/// has, finishes with exact row accounting, and its dataset is byte for byte that of the
+/// same run on one host.
+#[test]
+fn a_run_across_two_hosts_gives_one_hosts_data_and_survives_losing_one() {
+    let out = scratch("bridge");
+    let config = rounds_config(&out, 24);
+    run_ok(&config, &out, &["--name", "one-host", "--actors", "1"]);
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let mut a = run(
+        &config,
+        &out,
+        &[
+            "--name",
+            "two-hosts",
+            "--actors",
+            "1",
+            "--listen",
+            &endpoint,
+        ],
+    );
+    let rx = lines(&mut a);
+    let b_out = out.join("b");
+    let mut b = join(&endpoint, &b_out, &[]);
+    let rx_b = lines(&mut b);
+    wait_for_line(
+        &rx_b,
+        "joined run two-hosts as host 1",
+        Duration::from_secs(90),
+    );
+    wait_for_line(&rx_b, "first rows sent to the run", Duration::from_secs(60));
+    wait_for_line(&rx, "host 1 (", Duration::from_secs(30));
+    // Host B goes away at once: its bridge with it (its actor follows by parent-death).
+    kill(b.id() as i32, "-KILL");
+    let _ = b.wait();
+    let mut b2 = join(&endpoint, &b_out, &[]);
+    let rx_b2 = lines(&mut b2);
+    wait_for_line(&rx_b2, "as host 2", Duration::from_secs(60));
+    wait_for_line(&rx, ") lost: nothing heard", Duration::from_secs(30));
+    let status = wait_with_deadline(&mut a, Duration::from_secs(240));
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(a.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    assert!(status.success(), "{status}: {stderr}");
+    let status_b2 = wait_with_deadline(&mut b2, Duration::from_secs(60));
+    let b2_said: Vec<String> = rx_b2.try_iter().collect();
+    assert!(status_b2.success(), "{status_b2}: {b2_said:?}");
+    assert!(
+        b2_said.iter().any(|l| l.contains("the run finished")),
+        "{b2_said:?}"
+    );
+    let dir = out.join("two-hosts");
+    let (last, one) = (last_round(&dir), last_round(&out.join("one-host")));
+    assert_eq!(last.rows.stored, one.rows.stored);
+    assert_eq!(last.rows.produced, last.rows.stored, "{last:?}");
+    assert!(
+        last.peers_left >= 1,
+        "the lost host's actor went unnoticed: {last:?}"
+    );
+    assert!(
+        dataset_files(&out.join("one-host")) == dataset_files(&dir),
+        "the dataset depends on which host ran a block"
+    );
+    let learner_log = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
+    assert!(learner_log.contains("actor-32 joined"), "{learner_log}");
+    assert!(learner_log.contains("actor-33 joined"), "{learner_log}");
+    assert_eq!(residue(&dir), Vec::<PathBuf>::new());
+    // The killed host's namespace is left to `imitate clean` (or the next run's sweep);
+    // the host that stayed cleaned up after itself.
+    let joined: Vec<PathBuf> = std::fs::read_dir(&b_out)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(joined.len(), 2, "{joined:?}");
+    for d in &joined {
+        let gone = pids_with(&["actor", d.to_str().unwrap()]);
+        assert!(
+            gone.is_empty(),
+            "actors of {} still run: {gone:?}",
+            d.display()
+        );
+        clean_ok(d);
+    }
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// A host that cannot prove the run's secret, or whose config gives another schema, is
+/// refused, and both sides say why; listening off loopback needs a secret.
+#[test]
+fn hosts_without_the_secret_or_with_another_schema_are_refused() {
+    use std::os::unix::process::CommandExt;
+    let out = scratch("bridge-refusals");
+    let config = long_config(&out);
+    fails_with(
+        &[
+            "run",
+            &config,
+            "--listen",
+            "tcp/0.0.0.0:7447",
+            "--out",
+            "/nonexistent",
+        ],
+        "--secret-file",
+    );
+    let key = out.join("key");
+    std::fs::write(&key, "correct horse\n").unwrap();
+    let wrong = out.join("wrong");
+    std::fs::write(&wrong, "battery staple\n").unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let mut a = imitate()
+        .args([
+            "run",
+            &config,
+            "--actors",
+            "1",
+            "--listen",
+            &endpoint,
+            "--secret-file",
+        ])
+        .arg(&key)
+        .arg("--out")
+        .arg(&out)
+        .process_group(0)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let rx = lines(&mut a);
+    wait_for_line(&rx, "round  0", Duration::from_secs(60));
+    let b_out = out.join("b");
+    let refused = |extra: &[&str], needle: &str| {
+        let o = imitate()
+            .args(["join", &endpoint, "--out"])
+            .arg(&b_out)
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(!o.status.success(), "{extra:?} joined: {}", text(&o));
+        assert!(text(&o).contains(needle), "{extra:?}: {}", text(&o));
+    };
+    refused(&[], "cannot join");
+    refused(&["--secret-file", wrong.to_str().unwrap()], "cannot join");
+    let pusher = repo().join("configs/pusher-dagger.toml");
+    refused(
+        &[
+            "--secret-file",
+            key.to_str().unwrap(),
+            "--config",
+            pusher.to_str().unwrap(),
+        ],
+        "the host has: protocol=2 env=pusher",
+    );
+    let said = wait_for_line(&rx, "refused host", Duration::from_secs(10));
+    assert!(said.contains("schema differs"), "{said}");
+    assert!(
+        !b_out.exists() || std::fs::read_dir(&b_out).unwrap().next().is_none(),
+        "a refused host left a run directory"
+    );
+    kill(-(a.id() as i32), "-INT");
+    let status = wait_with_deadline(&mut a, Duration::from_secs(30));
+    assert_eq!(status.code(), Some(130), "{status}");
+    let dir = out.join("reacher-dagger");
+    let bridge_log = std::fs::read_to_string(dir.join("logs/bridge.log")).unwrap();
+    assert!(bridge_log.contains("Invalid password"), "{bridge_log}");
+    assert!(bridge_log.contains("env=pusher"), "{bridge_log}");
+    assert!(
+        !dir.join("bridge.users").exists(),
+        "the secret's file stayed"
+    );
+    assert_eq!(residue(&dir), Vec::<PathBuf>::new());
+    let _ = std::fs::remove_dir_all(&out);
+}

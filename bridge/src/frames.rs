@@ -1,0 +1,133 @@
+//! What crosses the bridge: a tag byte and the sending host's number, then the message's
+//! `#[repr(C)]` header, in the zenoh sample's attachment; rows, weights or a node list
+//! as its payload.
+
+use imitate_protocol::messages::{Plain, plain_bytes, plain_from};
+use serde::{Deserialize, Serialize};
+
+/// A joined host's transition batch (`BatchHeader`, rows as f32 bytes).
+pub const UP_ROWS: u8 = 1;
+/// A joined host's labelled batch (its own labellers labelled it).
+pub const UP_LABELLED: u8 = 2;
+/// An `ActorReport` (no payload).
+pub const UP_REPORT: u8 = 3;
+/// The joined host's live nodes ([`Roster`] as JSON).
+pub const UP_ROSTER: u8 = 4;
+/// The joined host leaves (its roles have stopped).
+pub const UP_LEAVE: u8 = 5;
+/// A `RoundCommand`.
+pub const DOWN_CONTROL: u8 = 11;
+/// A `WeightsHeader`, the checkpoint bytes as payload.
+pub const DOWN_WEIGHTS: u8 = 12;
+/// A `Grant`.
+pub const DOWN_GRANT: u8 = 13;
+/// Host A's live nodes and the hosts it knows ([`Roster`] as JSON).
+pub const DOWN_ROSTER: u8 = 14;
+/// Data messages of host `host` republished so far (a u64 after the host number).
+pub const DOWN_ACK: u8 = 15;
+
+/// A host's live nodes, sent every heartbeat.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct Roster {
+    /// (incarnation, node name) of every live node but the bridge's own.
+    pub nodes: Vec<(u64, String)>,
+    /// Host A only: the joined hosts it knows, and its epoch.
+    pub hosts: Vec<u32>,
+    pub epoch: u64,
+}
+
+/// The attachment: tag, host, header bytes.
+pub fn attachment<H: Plain>(tag: u8, host: u32, header: &H) -> Vec<u8> {
+    let mut a = Vec::with_capacity(5 + std::mem::size_of::<H>());
+    a.push(tag);
+    a.extend_from_slice(&host.to_le_bytes());
+    a.extend_from_slice(plain_bytes(header));
+    a
+}
+
+/// An attachment without a header.
+pub fn bare(tag: u8, host: u32, extra: &[u8]) -> Vec<u8> {
+    let mut a = Vec::with_capacity(5 + extra.len());
+    a.push(tag);
+    a.extend_from_slice(&host.to_le_bytes());
+    a.extend_from_slice(extra);
+    a
+}
+
+/// One message as it arrived: tag, host, header bytes, payload.
+#[derive(Debug)]
+pub struct Frame {
+    pub tag: u8,
+    pub host: u32,
+    pub header: Vec<u8>,
+    pub payload: Vec<u8>,
+}
+
+impl Frame {
+    /// Splits an attachment; `None` for one too short to hold a tag and a host.
+    pub fn parse(attachment: &[u8], payload: Vec<u8>) -> Option<Self> {
+        if attachment.len() < 5 {
+            return None;
+        }
+        let host = u32::from_le_bytes(attachment[1..5].try_into().ok()?);
+        Some(Self {
+            tag: attachment[0],
+            host,
+            header: attachment[5..].to_vec(),
+            payload,
+        })
+    }
+
+    pub fn header<H: Plain>(&self) -> Option<H> {
+        plain_from(&self.header)
+    }
+
+    /// The payload as f32 rows (a payload of another length is cut to whole floats).
+    pub fn floats(&self, out: &mut Vec<f32>) {
+        let n = self.payload.len() / 4;
+        out.clear();
+        out.resize(n, 0.0);
+        // SAFETY: `out` holds n f32s, 4n bytes; the payload has at least 4n bytes; every
+        // bit pattern is an f32.
+        unsafe {
+            std::ptr::copy_nonoverlapping(
+                self.payload.as_ptr(),
+                out.as_mut_ptr().cast::<u8>(),
+                n * 4,
+            );
+        }
+    }
+}
+
+/// The bytes of f32 rows, as they lie in memory.
+pub fn float_bytes(rows: &[f32]) -> Vec<u8> {
+    // SAFETY: f32 has no padding: its 4 bytes each are initialised.
+    unsafe { std::slice::from_raw_parts(rows.as_ptr().cast::<u8>(), std::mem::size_of_val(rows)) }
+        .to_vec()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use imitate_protocol::messages::BatchHeader;
+
+    #[test]
+    fn a_frame_round_trips() {
+        let h = BatchHeader {
+            kind: 0,
+            rows: 2,
+            claim: 5,
+            incarnation: 77,
+            ..Default::default()
+        };
+        let rows = [1.0f32, -2.5, f32::from_bits(0x7fc0_0001)];
+        let f = Frame::parse(&attachment(UP_ROWS, 3, &h), float_bytes(&rows)).unwrap();
+        assert_eq!((f.tag, f.host), (UP_ROWS, 3));
+        assert_eq!(f.header::<BatchHeader>(), Some(h));
+        let mut out = Vec::new();
+        f.floats(&mut out);
+        assert_eq!(out.len(), 3);
+        assert_eq!(out[2].to_bits(), 0x7fc0_0001);
+        assert!(Frame::parse(&[1, 2], Vec::new()).is_none());
+    }
+}

@@ -1,0 +1,649 @@
+//! A joining host's bridge: a zenoh client of host A's bridge. It asks the run for its
+//! config ([`Joining::connect`]), asks to join with the schema its own build computes
+//! from it ([`Joining::join`]), then republishes the run's control, weights and grants
+//! on this host's services and sends its actors' rows and reports up.
+
+use std::collections::BTreeSet;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{self, RecvTimeoutError};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+use imitate_protocol::messages::{
+    ActorReport, BatchHeader, Grant, RoundCommand, Vouch, Vouched, WeightsHeader, batch_kind,
+    monotonic_ns,
+};
+use imitate_protocol::{Namespace, Role, Schema, Service, Shutdown, WaitOutcome, Wire};
+use tracing::{info, warn};
+use zenoh::Wait;
+use zenoh::qos::CongestionControl;
+
+use crate::frames::{self, Frame, Roster};
+use crate::host::own_nodes;
+use crate::{
+    BridgeError, HEARTBEAT, HOST_TIMEOUT, JoinReply, JoinRequest, RunInfo, USER, WINDOW,
+    base_config, zenoh_config, zerr,
+};
+
+/// How long a joining host waits for each answer of host A.
+const ANSWER_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// Where to join.
+#[derive(Debug, Clone)]
+pub struct JoinOptions {
+    /// Host A's bridge endpoint, `tcp/HOST:PORT`.
+    pub endpoint: String,
+    /// The run's shared secret, when it has one.
+    pub secret: Option<String>,
+}
+
+/// Connected to host A's bridge, told the run's config; not yet part of the run.
+pub struct Joining {
+    session: zenoh::Session,
+    info: RunInfo,
+    endpoint: String,
+}
+
+impl Joining {
+    /// Connects to host A's bridge and asks which run it serves.
+    pub fn connect(opts: &JoinOptions) -> Result<Self, BridgeError> {
+        let mut cfg = base_config();
+        cfg["mode"] = "client".into();
+        cfg["connect"] = serde_json::json!({ "endpoints": [opts.endpoint] });
+        if let Some(secret) = &opts.secret {
+            cfg["transport"]["auth"] =
+                serde_json::json!({ "usrpwd": { "user": USER, "password": secret } });
+        }
+        let session = zenoh::open(zenoh_config(cfg)?).wait().map_err(|e| {
+            // zenoh's message ends with the source line that raised it.
+            let e = e.to_string();
+            let e = e.split(" at /").next().unwrap_or(&e).trim_end_matches('!');
+            BridgeError::Refused(format!(
+                "cannot join {}: {e}. Is `imitate run --listen {}` running there, and do \
+                 both hosts give the same --secret-file (a wrong or missing secret is \
+                 refused)?",
+                opts.endpoint, opts.endpoint
+            ))
+        })?;
+        // A bridge that has just started listening may not answer yet: ask again.
+        let asked = Instant::now();
+        let info = loop {
+            let replies = session
+                .get("imitate/*/hello")
+                .timeout(ANSWER_TIMEOUT)
+                .wait()
+                .map_err(|e| zerr("query", e))?;
+            let mut found = None;
+            while let Ok(reply) = replies.recv() {
+                if let Ok(sample) = reply.result()
+                    && let Ok(info) =
+                        serde_json::from_slice::<RunInfo>(&sample.payload().to_bytes())
+                {
+                    found = Some(info);
+                    break;
+                }
+            }
+            if let Some(info) = found {
+                break info;
+            }
+            if asked.elapsed() > ANSWER_TIMEOUT {
+                let _ = session.close().wait();
+                return Err(BridgeError::Refused(format!(
+                    "{} accepted the connection but no run answered within {ANSWER_TIMEOUT:?}",
+                    opts.endpoint
+                )));
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        Ok(Self {
+            session,
+            info,
+            endpoint: opts.endpoint.clone(),
+        })
+    }
+
+    /// The run host A serves.
+    pub fn info(&self) -> &RunInfo {
+        &self.info
+    }
+
+    /// Asks to join with `req` (host A checks its build and schema and refuses a host
+    /// that differs, naming both sides); once accepted, starts this host's bridge on
+    /// namespace `ns`, whose roles speak `schema`, and returns when the run's node list
+    /// is vouched for here (so local actors see the learner live when they start).
+    pub fn join<S: Service>(
+        self,
+        ns: &Namespace,
+        schema: &Schema,
+        req: JoinRequest,
+    ) -> Result<Joined, BridgeError> {
+        let base = format!("imitate/{}", self.info.run_id);
+        let shared = Arc::new(Shared::default());
+        // Subscribed before asking: what host A sends on accepting must find us.
+        let (tx, rx) = mpsc::channel::<Frame>();
+        let sh = shared.clone();
+        let subscriber = self
+            .session
+            .declare_subscriber(format!("{base}/down"))
+            .callback(move |sample| {
+                let Some(att) = sample.attachment() else {
+                    return;
+                };
+                let att = att.to_bytes();
+                // Acknowledgements go straight to the waiting sender, never through a queue
+                // that data could be stuck behind.
+                if att.first() == Some(&frames::DOWN_ACK) {
+                    if let Some(f) = Frame::parse(&att, Vec::new())
+                        && f.host == sh.host.load(Ordering::SeqCst)
+                        && let Ok(b) = <[u8; 8]>::try_from(&f.header[..f.header.len().min(8)])
+                    {
+                        let mut acked = sh.acked.0.lock().unwrap_or_else(|p| p.into_inner());
+                        *acked = (*acked).max(u64::from_le_bytes(b));
+                        sh.acked.1.notify_all();
+                    }
+                    return;
+                }
+                let payload = sample.payload().to_bytes().into_owned();
+                if let Some(f) = Frame::parse(&att, payload) {
+                    let _ = tx.send(f);
+                }
+            })
+            .wait()
+            .map_err(|e| zerr("subscriber", e))?;
+        let body = serde_json::to_vec(&req).map_err(|e| BridgeError::Setup(e.to_string()))?;
+        let t0 = monotonic_ns();
+        let replies = self
+            .session
+            .get(format!("{base}/join"))
+            .payload(body)
+            .timeout(ANSWER_TIMEOUT)
+            .wait()
+            .map_err(|e| zerr("query", e))?;
+        let reply = replies.recv().map_err(|_| {
+            BridgeError::Refused(format!(
+                "{} did not answer the join request within {ANSWER_TIMEOUT:?}",
+                self.endpoint
+            ))
+        })?;
+        let t1 = monotonic_ns();
+        let reply: JoinReply = match reply.result() {
+            Ok(sample) => serde_json::from_slice(&sample.payload().to_bytes())
+                .map_err(|e| BridgeError::Refused(format!("unreadable join reply: {e}")))?,
+            Err(e) => {
+                let why = String::from_utf8_lossy(&e.payload().to_bytes()).into_owned();
+                let _ = self.session.close().wait();
+                return Err(BridgeError::Refused(why));
+            }
+        };
+        shared.host.store(reply.host, Ordering::SeqCst);
+        // Host A's clock minus ours, to within half the round trip.
+        let offset = reply.now_ns as i64 - ((t0 + t1) / 2) as i64;
+        let rtt_us = (t1 - t0) / 1000;
+        let up = self
+            .session
+            .declare_publisher(format!("{base}/up/{}", reply.host))
+            .congestion_control(CongestionControl::Block)
+            .wait()
+            .map_err(|e| zerr("publisher", e))?;
+        let matched = Instant::now();
+        while !up.matching_status().wait().is_ok_and(|m| m.matching()) {
+            if matched.elapsed() > ANSWER_TIMEOUT {
+                return Err(BridgeError::Zenoh(format!(
+                    "host A's bridge did not subscribe to this host's messages within \
+                     {ANSWER_TIMEOUT:?}"
+                )));
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        info!(
+            host = reply.host,
+            first_actor = reply.index_base,
+            offset_ns = offset,
+            rtt_us,
+            "joined"
+        );
+
+        let stop = Shutdown::manual();
+        let up = Arc::new(up);
+        let down_thread = {
+            let (ns, schema, stop, sh) = (ns.clone(), schema.clone(), stop.clone(), shared.clone());
+            let (endpoint, epoch, host) = (self.endpoint.clone(), reply.epoch, reply.host);
+            std::thread::Builder::new()
+                .name("bridge-in".into())
+                .spawn(move || {
+                    republish_down::<S>(
+                        &ns,
+                        schema,
+                        stop,
+                        &rx,
+                        &sh,
+                        &endpoint,
+                        (epoch, host),
+                        offset,
+                        t1,
+                    )
+                })
+                .map_err(|e| BridgeError::Setup(format!("cannot start a thread: {e}")))?
+        };
+        let up_thread = {
+            let (ns, schema, stop, sh, up) = (
+                ns.clone(),
+                schema.clone(),
+                stop.clone(),
+                shared.clone(),
+                up.clone(),
+            );
+            let (host, labelled) = (reply.host, req.labellers > 0);
+            std::thread::Builder::new()
+                .name("bridge-out".into())
+                .spawn(move || send_up::<S>(&ns, schema, stop, &up, &sh, host, labelled))
+                .map_err(|e| BridgeError::Setup(format!("cannot start a thread: {e}")))?
+        };
+        let joined = Joined {
+            session: self.session,
+            _subscriber: subscriber,
+            info: self.info,
+            reply,
+            offset_ns: offset,
+            rtt_us,
+            stop,
+            shared,
+            threads: vec![down_thread, up_thread],
+        };
+        // The run's nodes vouched for here, or the local actors would find no learner.
+        let wait = Instant::now();
+        while !joined.shared.vouched.load(Ordering::SeqCst) {
+            if let Some(why) = joined.lost() {
+                return Err(BridgeError::Zenoh(why));
+            }
+            if wait.elapsed() > ANSWER_TIMEOUT {
+                return Err(BridgeError::Zenoh(format!(
+                    "the run sent no node list within {ANSWER_TIMEOUT:?}"
+                )));
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        Ok(joined)
+    }
+}
+
+#[derive(Default)]
+struct Shared {
+    host: std::sync::atomic::AtomicU32,
+    /// Data messages host A has republished (its acknowledgements).
+    acked: (Mutex<u64>, Condvar),
+    /// Host A's node list has been vouched for on this host.
+    vouched: AtomicBool,
+    lost: Mutex<Option<String>>,
+    rows_up: AtomicU64,
+    batches_up: AtomicU64,
+    first_rows: Mutex<Option<Instant>>,
+    /// Microseconds from host A publishing each weights version to this host
+    /// republishing it (clock offset corrected).
+    weights_us: Mutex<Vec<u32>>,
+}
+
+impl Shared {
+    fn set_lost(&self, why: String) {
+        let mut l = self.lost.lock().unwrap_or_else(|p| p.into_inner());
+        if l.is_none() {
+            warn!("{why}");
+            *l = Some(why);
+        }
+    }
+}
+
+/// This host's bridge, part of a run.
+pub struct Joined {
+    session: zenoh::Session,
+    _subscriber: zenoh::pubsub::Subscriber<()>,
+    info: RunInfo,
+    reply: JoinReply,
+    offset_ns: i64,
+    rtt_us: u64,
+    stop: Shutdown,
+    shared: Arc<Shared>,
+    threads: Vec<std::thread::JoinHandle<Result<(), BridgeError>>>,
+}
+
+/// What a joined host's bridge did.
+#[derive(Debug, Clone)]
+pub struct JoinSummary {
+    pub host: u32,
+    pub rows_up: u64,
+    pub batches_up: u64,
+    pub first_rows: Option<Instant>,
+    /// Weights broadcast latency, host A's publication to this host's republication.
+    pub weights_us: Vec<u32>,
+    pub offset_ns: i64,
+    pub rtt_us: u64,
+    pub lost: Option<String>,
+}
+
+impl Joined {
+    pub fn info(&self) -> &RunInfo {
+        &self.info
+    }
+
+    pub fn reply(&self) -> &JoinReply {
+        &self.reply
+    }
+
+    /// Host A's monotonic clock minus this host's, as estimated at the join.
+    pub fn offset_ns(&self) -> i64 {
+        self.offset_ns
+    }
+
+    /// The join request's round trip (the offset is good to half of it).
+    pub fn rtt_us(&self) -> u64 {
+        self.rtt_us
+    }
+
+    /// Why the run is lost to this host (host A silent, or its bridge restarted), if it is.
+    pub fn lost(&self) -> Option<String> {
+        self.shared
+            .lost
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+            .or_else(|| {
+                self.threads
+                    .iter()
+                    .any(|t| t.is_finished())
+                    .then(|| "this host's bridge stopped (see its log)".to_owned())
+            })
+    }
+
+    /// When this host first sent rows up.
+    pub fn first_rows(&self) -> Option<Instant> {
+        *self
+            .shared
+            .first_rows
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Leaves the run: tells host A (so its vouch for this host's nodes ends now, not
+    /// after [`HOST_TIMEOUT`]), stops the bridge and closes the session. Call it after the
+    /// local roles have stopped, so their last reports (BYE) have gone up.
+    pub fn leave(self) -> Result<JoinSummary, BridgeError> {
+        self.stop.trigger();
+        let mut first_err = None;
+        for t in self.threads {
+            match t.join() {
+                Ok(Ok(())) => {}
+                Ok(Err(e)) => {
+                    first_err.get_or_insert(e);
+                }
+                Err(_) => {
+                    first_err.get_or_insert(BridgeError::Setup("a bridge thread panicked".into()));
+                }
+            }
+        }
+        let _ = self.session.close().wait();
+        let sh = &self.shared;
+        let lost = sh.lost.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        if let (Some(e), None) = (first_err, &lost) {
+            return Err(e);
+        }
+        Ok(JoinSummary {
+            host: self.reply.host,
+            rows_up: sh.rows_up.load(Ordering::SeqCst),
+            batches_up: sh.batches_up.load(Ordering::SeqCst),
+            first_rows: *sh.first_rows.lock().unwrap_or_else(|p| p.into_inner()),
+            weights_us: sh
+                .weights_us
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .clone(),
+            offset_ns: self.offset_ns,
+            rtt_us: self.rtt_us,
+            lost,
+        })
+    }
+}
+
+/// The receiving thread: the run's control, weights and grants republished on this host,
+/// and host A's nodes vouched for.
+#[allow(clippy::too_many_arguments)]
+fn republish_down<S: Service>(
+    ns: &Namespace,
+    schema: Schema,
+    stop: Shutdown,
+    rx: &mpsc::Receiver<Frame>,
+    sh: &Shared,
+    endpoint: &str,
+    (epoch, host): (u64, u32),
+    offset_ns: i64,
+    joined_ns: u64,
+) -> Result<(), BridgeError> {
+    let wire = Wire::<S>::connect(ns, schema, Role::Bridge, stop.clone())?;
+    let control = wire.control_sender()?;
+    let weights = wire.weights_sender(1 << 16)?;
+    let grants = wire.grants_sender()?;
+    let peers = wire.peers_sender()?;
+    peers.send(Vouch::default())?;
+    let (mut last_seq, mut last_version) = (None::<u64>, None::<u64>);
+    let mut last_seen = Instant::now();
+    let mut tick = Instant::now();
+    let mut local = 0;
+    let mut vouch = Vouch::default();
+    loop {
+        if stop.requested() {
+            return Ok(());
+        }
+        match rx.recv_timeout(HEARTBEAT / 2) {
+            Ok(f) => {
+                if sh.lost.lock().unwrap_or_else(|p| p.into_inner()).is_some() {
+                    continue;
+                }
+                last_seen = Instant::now();
+                let sent = match f.tag {
+                    frames::DOWN_CONTROL => match f.header::<RoundCommand>() {
+                        Some(c) if last_seq.is_none_or(|s| c.seq > s) => {
+                            last_seq = Some(c.seq);
+                            control.send(c).map(|_| ())
+                        }
+                        _ => Ok(()),
+                    },
+                    frames::DOWN_WEIGHTS => match f.header::<WeightsHeader>() {
+                        Some(mut h) if last_version.is_none_or(|v| h.version > v) => {
+                            last_version = Some(h.version);
+                            // Host A's clock, moved to ours, so actors time the broadcast
+                            // from its publication as local ones do.
+                            if h.published_ns != 0 {
+                                h.published_ns = (h.published_ns as i64 - offset_ns).max(1) as u64;
+                                // Weights published before the join were sent again for
+                                // it: their age is no broadcast latency.
+                                if h.published_ns >= joined_ns {
+                                    let us = monotonic_ns().saturating_sub(h.published_ns) / 1000;
+                                    sh.weights_us
+                                        .lock()
+                                        .unwrap_or_else(|p| p.into_inner())
+                                        .push(us.min(u64::from(u32::MAX)) as u32);
+                                }
+                            }
+                            weights.send(h, &f.payload).map(|_| ())
+                        }
+                        _ => Ok(()),
+                    },
+                    frames::DOWN_GRANT => match f.header::<Grant>() {
+                        Some(g) => grants.send(g).map(|_| ()),
+                        None => Ok(()),
+                    },
+                    frames::DOWN_ROSTER => match serde_json::from_slice::<Roster>(&f.payload) {
+                        Ok(r) if r.epoch != epoch || !r.hosts.contains(&host) => {
+                            sh.set_lost(format!(
+                                "the run's bridge at {endpoint} no longer knows this host \
+                                     (it restarted, or took this host for lost); join again"
+                            ));
+                            vouch = Vouch::default();
+                            peers.send(vouch).map(|_| ())
+                        }
+                        Ok(r) => {
+                            vouch = Vouch::of(r.nodes.iter().map(|(i, n)| Vouched::new(*i, n)));
+                            let sent = peers.send(vouch).map(|_| ());
+                            sh.vouched.store(true, Ordering::SeqCst);
+                            sent
+                        }
+                        Err(_) => Ok(()),
+                    },
+                    _ => Ok(()),
+                };
+                if let Err(e) = sent {
+                    if stop.requested() {
+                        return Ok(());
+                    }
+                    return Err(e.into());
+                }
+            }
+            Err(RecvTimeoutError::Timeout) => {}
+            Err(RecvTimeoutError::Disconnected) => {
+                return Err(BridgeError::Zenoh("the session's subscriber closed".into()));
+            }
+        }
+        if tick.elapsed() >= HEARTBEAT {
+            tick = Instant::now();
+            if last_seen.elapsed() > HOST_TIMEOUT
+                && sh.lost.lock().unwrap_or_else(|p| p.into_inner()).is_none()
+            {
+                sh.set_lost(format!(
+                    "lost the run: nothing heard from {endpoint} for {HOST_TIMEOUT:?}"
+                ));
+                vouch = Vouch::default();
+            }
+            peers.send(vouch)?;
+            // A role that started since gets the command in force and the newest weights.
+            let n = wire.local_nodes().len();
+            if n > local {
+                control.deliver_history();
+                weights.deliver_history();
+            }
+            local = n;
+        }
+    }
+}
+
+fn put(
+    up: &zenoh::pubsub::Publisher<'static>,
+    att: Vec<u8>,
+    payload: Vec<u8>,
+) -> Result<(), BridgeError> {
+    up.put(payload)
+        .attachment(att)
+        .wait()
+        .map_err(|e| zerr("put", e))
+}
+
+/// The sending thread: this host's rows (transitions, or labelled rows when it has its
+/// own labellers) and reports up to host A, and its node list every heartbeat.
+fn send_up<S: Service>(
+    ns: &Namespace,
+    schema: Schema,
+    stop: Shutdown,
+    up: &zenoh::pubsub::Publisher<'static>,
+    sh: &Shared,
+    host: u32,
+    labelled: bool,
+) -> Result<(), BridgeError> {
+    let wire = Wire::<S>::connect(ns, schema, Role::BridgeOut, stop.clone())?;
+    let rows = if labelled {
+        wire.labelled_receiver()?
+    } else {
+        wire.transitions_receiver()?
+    };
+    let tag = if labelled {
+        frames::UP_LABELLED
+    } else {
+        frames::UP_ROWS
+    };
+    let reports = wire.reports_receiver()?;
+    let mut vouched: BTreeSet<u64> = BTreeSet::new();
+    let mut sent: u64 = 0;
+    let mut last_roster: Option<Instant> = None;
+    let send_roster = |vouched: &mut BTreeSet<u64>| -> Result<(), BridgeError> {
+        let nodes = own_nodes(&wire);
+        *vouched = nodes.iter().map(|(i, _)| *i).collect();
+        let roster = Roster {
+            nodes,
+            ..Default::default()
+        };
+        put(
+            up,
+            frames::bare(frames::UP_ROSTER, host, &[]),
+            serde_json::to_vec(&roster).unwrap_or_default(),
+        )
+    };
+    loop {
+        let stopping = wire.wait(HEARTBEAT) == WaitOutcome::Stop;
+        // Reports first: an actor's CLAIM and HELLO are how the learner learns of it.
+        let mut rs: Vec<ActorReport> = Vec::new();
+        reports.drain(|r| rs.push(r))?;
+        for r in rs {
+            if !vouched.contains(&r.incarnation) {
+                send_roster(&mut vouched)?;
+                last_roster = Some(Instant::now());
+            }
+            put(
+                up,
+                frames::attachment(frames::UP_REPORT, host, &r),
+                Vec::new(),
+            )?;
+        }
+        let mut failed = None;
+        rows.drain(|h: &BatchHeader, data: &[f32]| {
+            // Our labellers' hellos stay here: the run's labellers are host A's.
+            if failed.is_some() || (labelled && h.kind == batch_kind::HELLO) {
+                return;
+            }
+            if !vouched.contains(&h.incarnation)
+                && let Err(e) = send_roster(&mut vouched)
+            {
+                failed = Some(e);
+                return;
+            }
+            // The credit window: wait while host A has not republished enough of ours.
+            let mut acked = sh.acked.0.lock().unwrap_or_else(|p| p.into_inner());
+            while sent.saturating_sub(*acked) >= WINDOW {
+                if stop.requested() || sh.lost.lock().map(|l| l.is_some()).unwrap_or(true) {
+                    return;
+                }
+                acked = sh
+                    .acked
+                    .1
+                    .wait_timeout(acked, HEARTBEAT)
+                    .unwrap_or_else(|p| p.into_inner())
+                    .0;
+            }
+            drop(acked);
+            if let Err(e) = put(
+                up,
+                frames::attachment(tag, host, h),
+                frames::float_bytes(data),
+            ) {
+                failed = Some(e);
+                return;
+            }
+            sent += 1;
+            if h.kind == batch_kind::ROWS {
+                sh.rows_up.fetch_add(u64::from(h.rows), Ordering::Relaxed);
+                sh.first_rows
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .get_or_insert_with(Instant::now);
+            }
+            sh.batches_up.fetch_add(1, Ordering::Relaxed);
+        })?;
+        if let Some(e) = failed {
+            return Err(e);
+        }
+        if stopping {
+            let _ = put(up, frames::bare(frames::UP_LEAVE, host, &[]), Vec::new());
+            return Ok(());
+        }
+        if last_roster.is_none_or(|t| t.elapsed() >= HEARTBEAT) {
+            send_roster(&mut vouched)?;
+            last_roster = Some(Instant::now());
+        }
+    }
+}
