@@ -1070,7 +1070,7 @@ impl Figure {
 }
 
 /// The benchmark groups, in the order `all` runs them.
-const GROUPS: [(&str, Group); 9] = [
+const GROUPS: [(&str, Group); 10] = [
     ("env", env_figures),
     ("learner", learner_figures),
     ("wire", wire_figures),
@@ -1080,6 +1080,7 @@ const GROUPS: [(&str, Group); 9] = [
     ("labellers", labeller_figures),
     ("e2e", e2e_figures),
     ("ppo", ppo_figures),
+    ("bridge", bridge_figures),
 ];
 
 type Group = fn(&Settings, &mut Vec<Figure>) -> anyhow::Result<()>;
@@ -1940,6 +1941,210 @@ fn ppo_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()
             "N = 1, rollout phase",
             two_rollout / one_rollout,
         ),
+    );
+    Ok(())
+}
+
+/// Lines a child prints, read on a thread (so a wait for one has a deadline).
+fn child_lines(
+    child: &mut std::process::Child,
+) -> anyhow::Result<std::sync::mpsc::Receiver<String>> {
+    use std::io::BufRead;
+    let stdout = child.stdout.take().context("no stdout")?;
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stdout)
+            .lines()
+            .map_while(Result::ok)
+        {
+            if tx.send(line).is_err() {
+                break;
+            }
+        }
+    });
+    Ok(rx)
+}
+
+/// The first line holding `needle` within `limit`.
+fn line_with(
+    rx: &std::sync::mpsc::Receiver<String>,
+    needle: &str,
+    limit: Duration,
+) -> anyhow::Result<String> {
+    let deadline = Instant::now() + limit;
+    while let Some(left) = deadline.checked_duration_since(Instant::now()) {
+        match rx.recv_timeout(left) {
+            Ok(line) if line.contains(needle) => return Ok(line),
+            Ok(_) => {}
+            Err(_) => break,
+        }
+    }
+    anyhow::bail!("no line with {needle:?} within {limit:?}")
+}
+
+/// The number after `before` in `line` (up to the next space).
+fn number_after(line: &str, before: &str) -> Option<f64> {
+    let rest = line.split_once(before)?.1.trim_start();
+    rest.split(|c: char| c.is_whitespace() || c == ',')
+        .next()?
+        .parse()
+        .ok()
+}
+
+/// Collection rows per second over the rounds after `after` (rows collected / collection
+/// seconds, both summed).
+fn collect_rate_after(records: &[RoundRecord], after: u32) -> f64 {
+    let mut rows = 0.0;
+    let mut seconds = 0.0;
+    for w in records.windows(2) {
+        if w[1].round > after {
+            rows += (w[1].samples - w[0].samples) as f64;
+            seconds += w[1].collect_seconds;
+        }
+    }
+    rows / seconds.max(1e-9)
+}
+
+/// `imitate bench bridge`: the same DAgger run (reacher, 400 episodes a round) with two
+/// actors on one host, and with one actor on the run's host and one on a second "host"
+/// (`imitate join`, its own namespace) through the zenoh bridge over loopback; both on
+/// this machine, so the two hosts share its cores.
+fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
+    let out = settings.out.join("bridge");
+    let _ = std::fs::remove_dir_all(&out);
+    std::fs::create_dir_all(&out)?;
+    let rounds = if settings.quick { 5 } else { 12 };
+    let text = include_str!("../../configs/reacher-dagger.toml")
+        .replace("rounds = 5 ", &format!("rounds = {rounds} "))
+        .replace("episodes_per_round = 20 ", "episodes_per_round = 400 ");
+    anyhow::ensure!(
+        text.contains("episodes_per_round = 400"),
+        "configs/reacher-dagger.toml changed shape"
+    );
+    let config = out.join("bridge.toml");
+    std::fs::write(&config, text)?;
+    let exe = std::env::current_exe()?;
+    let start = |args: &[&str]| -> anyhow::Result<std::process::Child> {
+        Ok(Command::new(&exe)
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()?)
+    };
+    let (config_s, out_s) = (config.to_string_lossy(), out.to_string_lossy());
+    note!("bridge: the run on one host (2 actors)");
+    let mut local = start(&[
+        "run", &config_s, "--name", "local", "--actors", "2", "--out", &out_s,
+    ])?;
+    anyhow::ensure!(local.wait()?.success(), "the one-host benchmark run failed");
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    note!("bridge: the run with 1 actor here and 1 joined over {endpoint}");
+    let mut a = start(&[
+        "run", &config_s, "--name", "bridged", "--actors", "1", "--listen", &endpoint, "--out",
+        &out_s,
+    ])?;
+    let rx_a = child_lines(&mut a)?;
+    line_with(&rx_a, "round  0", Duration::from_secs(120))?;
+    let b_out = out.join("joined");
+    let b_out_s = b_out.to_string_lossy();
+    let mut b = start(&["join", &endpoint, "--actors", "1", "--out", &b_out_s])?;
+    let rx_b = child_lines(&mut b)?;
+    let first = line_with(&rx_b, "first rows sent", Duration::from_secs(60))?;
+    let first_s = number_after(&first, "the run").unwrap_or(f64::NAN);
+    let summary = line_with(&rx_b, "weights broadcast", Duration::from_secs(600))?;
+    let (p50, p99) = (
+        number_after(&summary, "p50").unwrap_or(f64::NAN),
+        number_after(&summary, "p99").unwrap_or(f64::NAN),
+    );
+    let versions = number_after(&summary, "over").unwrap_or(0.0);
+    let (sa, sb) = (a.wait()?, b.wait()?);
+    anyhow::ensure!(
+        sa.success() && sb.success(),
+        "the bridged run failed ({sa}, {sb})"
+    );
+    let read = |name: &str| imitate_learner::log::read(&out.join(name).join("log.csv"));
+    let (one, two) = (read("local")?, read("bridged")?);
+    // The rounds the joined actor was there for from their start.
+    let learner_log = std::fs::read_to_string(out.join("bridged/logs/learner.log"))?;
+    let joined = learner_log
+        .lines()
+        .find(|l| l.contains("actor-32 joined"))
+        .and_then(|l| number_after(l, "round="))
+        .context("the joined actor never reached the learner")? as u32;
+    anyhow::ensure!(
+        joined + 1 < rounds,
+        "the joined actor came in round {joined} of {rounds}: no round to measure"
+    );
+    let (r1, r2) = (
+        collect_rate_after(&one, joined),
+        collect_rate_after(&two, joined),
+    );
+    figs.push(
+        Figure::new(
+            "bridge",
+            format!(
+                "DAgger collection, 1 actor here + 1 joined over the loopback bridge (rounds {}..{rounds})",
+                joined + 1
+            ),
+            "rows/s",
+            r2,
+        )
+        .against(r1, "the same run, 2 actors on one host (measured)", r2 / r1)
+        .goal(">= 0.9x the one-host run", r2 >= 0.9 * r1),
+    );
+    let local_bcast = median(
+        one.iter()
+            .skip(1)
+            .map(|r| r.broadcast_us / 1000.0)
+            .collect(),
+    );
+    figs.push(
+        Figure::new(
+            "bridge",
+            format!("weights broadcast across the bridge, p50 ({versions:.0} versions)"),
+            "ms",
+            p50,
+        )
+        .against(
+            local_bcast,
+            "one host: median slowest actor (measured)",
+            local_bcast / p50,
+        ),
+    );
+    figs.push(Figure::new(
+        "bridge",
+        "weights broadcast across the bridge, p99",
+        "ms",
+        p99,
+    ));
+    figs.push(Figure::new(
+        "bridge",
+        "`imitate join` started -> its first rows sent to the run",
+        "s",
+        first_s,
+    ));
+    let files = |run: &str| -> anyhow::Result<Vec<(std::ffi::OsString, Vec<u8>)>> {
+        let mut v: Vec<_> = std::fs::read_dir(out.join(run).join("dataset"))?
+            .map(|e| {
+                let e = e?;
+                Ok((e.file_name(), std::fs::read(e.path())?))
+            })
+            .collect::<anyhow::Result<_>>()?;
+        v.sort();
+        Ok(v)
+    };
+    let same = files("local")? == files("bridged")?;
+    note!(
+        "bridge: rounds {}..{rounds} measured; the two runs' datasets are {}",
+        joined + 1,
+        if same { "byte-identical" } else { "DIFFERENT" }
+    );
+    anyhow::ensure!(
+        same,
+        "the bridged run's dataset differs from the one-host run's"
     );
     Ok(())
 }

@@ -359,7 +359,7 @@ enum Command {
     /// Benchmarks: print each figure beside its reference and goal, and write
     /// bench.json and bench.md (medians over repeated runs; never a pass/fail on time).
     Bench {
-        /// all, env, wire, weights, learner, scaling, faults, labellers, e2e or ppo.
+        /// all, env, wire, weights, learner, scaling, faults, labellers, e2e, ppo or bridge.
         #[arg(default_value = "all")]
         which: String,
         /// Short runs: proves the benchmarks work, figures are noisier.
