@@ -2013,7 +2013,7 @@ fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result
     let out = settings.out.join("bridge");
     let _ = std::fs::remove_dir_all(&out);
     std::fs::create_dir_all(&out)?;
-    let rounds = if settings.quick { 5 } else { 12 };
+    let rounds = if settings.quick { 5 } else { 40 };
     let text = include_str!("../../configs/reacher-dagger.toml")
         .replace("rounds = 5 ", &format!("rounds = {rounds} "))
         .replace("episodes_per_round = 20 ", "episodes_per_round = 400 ");
@@ -2032,100 +2032,7 @@ fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result
             .spawn()?)
     };
     let (config_s, out_s) = (config.to_string_lossy(), out.to_string_lossy());
-    note!("bridge: the run on one host (2 actors)");
-    let mut local = start(&[
-        "run", &config_s, "--name", "local", "--actors", "2", "--out", &out_s,
-    ])?;
-    anyhow::ensure!(local.wait()?.success(), "the one-host benchmark run failed");
-    let port = std::net::TcpListener::bind("127.0.0.1:0")?
-        .local_addr()?
-        .port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    note!("bridge: the run with 1 actor here and 1 joined over {endpoint}");
-    let mut a = start(&[
-        "run", &config_s, "--name", "bridged", "--actors", "1", "--listen", &endpoint, "--out",
-        &out_s,
-    ])?;
-    let rx_a = child_lines(&mut a)?;
-    line_with(&rx_a, "round  0", Duration::from_secs(120))?;
-    let b_out = out.join("joined");
-    let b_out_s = b_out.to_string_lossy();
-    let mut b = start(&["join", &endpoint, "--actors", "1", "--out", &b_out_s])?;
-    let rx_b = child_lines(&mut b)?;
-    let first = line_with(&rx_b, "first rows sent", Duration::from_secs(60))?;
-    let first_s = number_after(&first, "the run").unwrap_or(f64::NAN);
-    let summary = line_with(&rx_b, "weights broadcast", Duration::from_secs(600))?;
-    let (p50, p99) = (
-        number_after(&summary, "p50").unwrap_or(f64::NAN),
-        number_after(&summary, "p99").unwrap_or(f64::NAN),
-    );
-    let versions = number_after(&summary, "over").unwrap_or(0.0);
-    let (sa, sb) = (a.wait()?, b.wait()?);
-    anyhow::ensure!(
-        sa.success() && sb.success(),
-        "the bridged run failed ({sa}, {sb})"
-    );
     let read = |name: &str| imitate_learner::log::read(&out.join(name).join("log.csv"));
-    let (one, two) = (read("local")?, read("bridged")?);
-    // The rounds the joined actor was there for from their start.
-    let learner_log = std::fs::read_to_string(out.join("bridged/logs/learner.log"))?;
-    let joined = learner_log
-        .lines()
-        .find(|l| l.contains("actor-32 joined"))
-        .and_then(|l| number_after(l, "round="))
-        .context("the joined actor never reached the learner")? as u32;
-    anyhow::ensure!(
-        joined + 1 < rounds,
-        "the joined actor came in round {joined} of {rounds}: no round to measure"
-    );
-    let (r1, r2) = (
-        collect_rate_after(&one, joined),
-        collect_rate_after(&two, joined),
-    );
-    figs.push(
-        Figure::new(
-            "bridge",
-            format!(
-                "DAgger collection, 1 actor here + 1 joined over the loopback bridge (rounds {}..{rounds})",
-                joined + 1
-            ),
-            "rows/s",
-            r2,
-        )
-        .against(r1, "the same run, 2 actors on one host (measured)", r2 / r1)
-        .goal(">= 0.9x the one-host run", r2 >= 0.9 * r1),
-    );
-    let local_bcast = median(
-        one.iter()
-            .skip(1)
-            .map(|r| r.broadcast_us / 1000.0)
-            .collect(),
-    );
-    figs.push(
-        Figure::new(
-            "bridge",
-            format!("weights broadcast across the bridge, p50 ({versions:.0} versions)"),
-            "ms",
-            p50,
-        )
-        .against(
-            local_bcast,
-            "one host: median slowest actor (measured)",
-            local_bcast / p50,
-        ),
-    );
-    figs.push(Figure::new(
-        "bridge",
-        "weights broadcast across the bridge, p99",
-        "ms",
-        p99,
-    ));
-    figs.push(Figure::new(
-        "bridge",
-        "`imitate join` started -> its first rows sent to the run",
-        "s",
-        first_s,
-    ));
     let files = |run: &str| -> anyhow::Result<Vec<(std::ffi::OsString, Vec<u8>)>> {
         let mut v: Vec<_> = std::fs::read_dir(out.join(run).join("dataset"))?
             .map(|e| {
@@ -2136,15 +2043,150 @@ fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result
         v.sort();
         Ok(v)
     };
-    let same = files("local")? == files("bridged")?;
+    // Pairs of runs, one host then two, so a change in the machine's load hits both.
+    let pairs = if settings.quick { 1 } else { 5 };
+    let mut m = Vec::new();
+    let mut from = 0;
+    for pair in 0..pairs {
+        let (local_name, bridged_name) = (format!("local-{pair}"), format!("bridged-{pair}"));
+        note!(
+            "bridge: pair {}/{pairs}: the run on one host (2 actors)",
+            pair + 1
+        );
+        let mut local = start(&[
+            "run",
+            &config_s,
+            "--name",
+            &local_name,
+            "--actors",
+            "2",
+            "--out",
+            &out_s,
+        ])?;
+        anyhow::ensure!(local.wait()?.success(), "the one-host benchmark run failed");
+        let port = std::net::TcpListener::bind("127.0.0.1:0")?
+            .local_addr()?
+            .port();
+        let endpoint = format!("tcp/127.0.0.1:{port}");
+        note!(
+            "bridge: pair {}/{pairs}: 1 actor here and 1 joined over {endpoint}",
+            pair + 1
+        );
+        let mut a = start(&[
+            "run",
+            &config_s,
+            "--name",
+            &bridged_name,
+            "--actors",
+            "1",
+            "--listen",
+            &endpoint,
+            "--out",
+            &out_s,
+        ])?;
+        let rx_a = child_lines(&mut a)?;
+        line_with(&rx_a, "round  0", Duration::from_secs(120))?;
+        let b_out = out.join(format!("joined-{pair}"));
+        let b_out_s = b_out.to_string_lossy();
+        let mut b = start(&["join", &endpoint, "--actors", "1", "--out", &b_out_s])?;
+        let rx_b = child_lines(&mut b)?;
+        let first = line_with(&rx_b, "first rows sent", Duration::from_secs(60))?;
+        let summary = line_with(&rx_b, "weights broadcast", Duration::from_secs(600))?;
+        let (sa, sb) = (a.wait()?, b.wait()?);
+        anyhow::ensure!(
+            sa.success() && sb.success(),
+            "the bridged run failed ({sa}, {sb})"
+        );
+        let (one, two) = (read(&local_name)?, read(&bridged_name)?);
+        anyhow::ensure!(
+            files(&local_name)? == files(&bridged_name)?,
+            "the bridged run's dataset differs from the one-host run's"
+        );
+        // The rounds the joined actor was there for from their start.
+        let log = std::fs::read_to_string(out.join(&bridged_name).join("logs/learner.log"))?;
+        let joined = log
+            .lines()
+            .find(|l| l.contains("actor-32 joined"))
+            .and_then(|l| number_after(l, "round="))
+            .context("the joined actor never reached the learner")? as u32;
+        anyhow::ensure!(
+            joined + 1 < rounds,
+            "the joined actor came in round {joined} of {rounds}: no round to measure"
+        );
+        from = from.max(joined + 1);
+        let stored = two.last().map_or(f64::NAN, |r| r.rows.stored as f64);
+        m.push([
+            collect_rate_after(&one, joined),
+            collect_rate_after(&two, joined),
+            number_after(&summary, "p50").unwrap_or(f64::NAN),
+            number_after(&summary, "p99").unwrap_or(f64::NAN),
+            number_after(&first, "the run").unwrap_or(f64::NAN),
+            100.0 * number_after(&summary, ":").unwrap_or(f64::NAN) / stored,
+            median(
+                one.iter()
+                    .skip(1)
+                    .map(|r| r.broadcast_us / 1000.0)
+                    .collect(),
+            ),
+            number_after(&summary, "over").unwrap_or(0.0),
+        ]);
+    }
+    let med = |i: usize| median(m.iter().map(|r| r[i]).collect());
+    let (r1, r2) = (med(0), med(1));
+    let each: Vec<String> = m.iter().map(|r| format!("{:.2}", r[1] / r[0])).collect();
     note!(
-        "bridge: rounds {}..{rounds} measured; the two runs' datasets are {}",
-        joined + 1,
-        if same { "byte-identical" } else { "DIFFERENT" }
+        "bridge: each pair's collection ratio (bridged / one host): {}",
+        each.join(", ")
     );
-    anyhow::ensure!(
-        same,
-        "the bridged run's dataset differs from the one-host run's"
+    figs.push(
+        Figure::new(
+            "bridge",
+            format!(
+                "DAgger collection, 1 actor here + 1 joined over the loopback bridge (median of {pairs})"
+            ),
+            "rows/s",
+            r2,
+        )
+        .against(r1, "the same run, 2 actors on one host (measured)", r2 / r1)
+        .goal(">= 0.9x the one-host run", r2 >= 0.9 * r1),
+    );
+    figs.push(
+        Figure::new(
+            "bridge",
+            format!(
+                "weights broadcast across the bridge, p50 ({:.0} versions a run)",
+                med(7)
+            ),
+            "ms",
+            med(2),
+        )
+        .against(
+            med(6),
+            "one host: median slowest actor (measured)",
+            med(6) / med(2),
+        ),
+    );
+    figs.push(Figure::new(
+        "bridge",
+        "weights broadcast across the bridge, p99",
+        "ms",
+        med(3),
+    ));
+    figs.push(Figure::new(
+        "bridge",
+        "  share of the run's rows that crossed the bridge (the joined host's)",
+        "%",
+        med(5),
+    ));
+    figs.push(Figure::new(
+        "bridge",
+        "`imitate join` started -> its first rows sent to the run",
+        "s",
+        med(4),
+    ));
+    note!(
+        "bridge: rounds {from}..{rounds} measured (the joined actor's); every pair's datasets \
+         byte-identical"
     );
     Ok(())
 }

@@ -57,7 +57,12 @@ impl Joining {
         let session = zenoh::open(zenoh_config(cfg)?).wait().map_err(|e| {
             // zenoh's message ends with the source line that raised it.
             let e = e.to_string();
-            let e = e.split(" at /").next().unwrap_or(&e).trim_end_matches('!');
+            let e = e
+                .split(" at /")
+                .next()
+                .unwrap_or(&e)
+                .trim_end()
+                .trim_end_matches('!');
             BridgeError::Refused(format!(
                 "cannot join {}: {e}. Is `imitate run --listen {}` running there, and do \
                  both hosts give the same --secret-file (a wrong or missing secret is \
@@ -176,8 +181,14 @@ impl Joining {
             }
         };
         shared.host.store(reply.host, Ordering::SeqCst);
-        // Host A's clock minus ours, to within half the round trip.
-        let offset = reply.now_ns as i64 - ((t0 + t1) / 2) as i64;
+        // Host A's clock minus ours: none on one machine (one monotonic clock), else an
+        // estimate good to half the round trip.
+        let same_clock = !self.info.boot_id.is_empty() && self.info.boot_id == crate::boot_id();
+        let offset = if same_clock {
+            0
+        } else {
+            reply.now_ns as i64 - ((t0 + t1) / 2) as i64
+        };
         let rtt_us = (t1 - t0) / 1000;
         let up = self
             .session
@@ -246,6 +257,7 @@ impl Joining {
             reply,
             offset_ns: offset,
             rtt_us,
+            same_clock,
             stop,
             shared,
             threads: vec![down_thread, up_thread],
@@ -301,6 +313,7 @@ pub struct Joined {
     reply: JoinReply,
     offset_ns: i64,
     rtt_us: u64,
+    same_clock: bool,
     stop: Shutdown,
     shared: Arc<Shared>,
     threads: Vec<std::thread::JoinHandle<Result<(), BridgeError>>>,
@@ -317,6 +330,7 @@ pub struct JoinSummary {
     pub weights_us: Vec<u32>,
     pub offset_ns: i64,
     pub rtt_us: u64,
+    pub same_clock: bool,
     pub lost: Option<String>,
 }
 
@@ -334,9 +348,14 @@ impl Joined {
         self.offset_ns
     }
 
-    /// The join request's round trip (the offset is good to half of it).
+    /// The join request's round trip (an estimated offset is good to half of it).
     pub fn rtt_us(&self) -> u64 {
         self.rtt_us
+    }
+
+    /// Whether this host reads host A's monotonic clock (one machine): the offset is 0.
+    pub fn same_clock(&self) -> bool {
+        self.same_clock
     }
 
     /// Why the run is lost to this host (host A silent, or its bridge restarted), if it is.
@@ -398,6 +417,7 @@ impl Joined {
                 .clone(),
             offset_ns: self.offset_ns,
             rtt_us: self.rtt_us,
+            same_clock: self.same_clock,
             lost,
         })
     }

@@ -139,6 +139,18 @@ pub struct RunInfo {
     pub on_policy: bool,
     /// Chosen when host A's bridge starts: a host whose bridge restarted is another.
     pub epoch: u64,
+    /// Host A's boot id ([`boot_id`]): a joining host with the same one shares its
+    /// monotonic clock, so the clock offset is exactly zero, not an estimate.
+    #[serde(default)]
+    pub boot_id: String,
+}
+
+/// This machine's boot id (Linux: `/proc/sys/kernel/random/boot_id`; empty elsewhere):
+/// two processes with the same one read the same monotonic clock.
+pub fn boot_id() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/random/boot_id")
+        .map(|s| s.trim().to_owned())
+        .unwrap_or_default()
 }
 
 /// A joining host's request (the payload of its `imitate/<run>/join` query).
@@ -282,6 +294,7 @@ mod tests {
             schema: "protocol=2 env=reacher obs_dim=10".into(),
             on_policy: false,
             epoch: 1,
+            boot_id: String::new(),
         };
         let mut req = JoinRequest {
             build,

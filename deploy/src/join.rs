@@ -142,8 +142,7 @@ pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
         })
         .collect();
     say!(
-        "joined run {} as host {}: actor-{}..actor-{}{}, clock offset {:.3} ms (±{:.3} ms); \
-         logs in {}",
+        "joined run {} as host {}: actor-{}..actor-{}{}, {}; logs in {}",
         info.name,
         reply.host,
         reply.index_base,
@@ -153,8 +152,7 @@ pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
         } else {
             String::new()
         },
-        joined_offset_ms(&joined),
-        0.0f64.max(joined_rtt_ms(&joined) / 2.0),
+        clock_note(joined.same_clock(), joined.offset_ns(), joined.rtt_us()),
         run.path.join("logs").display()
     );
     info!(host = reply.host, run = %info.run_id, "joined");
@@ -269,14 +267,14 @@ pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
     let mut lat = summary.weights_us.clone();
     say!(
         "host {}: {} rows in {} batches sent to the run; weights broadcast to this host \
-         p50 {:.2} ms, p99 {:.2} ms over {} version(s) (clock offset ±{:.3} ms)",
+         p50 {:.2} ms, p99 {:.2} ms over {} version(s); {}",
         summary.host,
         summary.rows_up,
         summary.batches_up,
         f64::from(imitate_bridge::percentile(&mut lat, 50.0)) / 1000.0,
         f64::from(imitate_bridge::percentile(&mut lat, 99.0)) / 1000.0,
         lat.len(),
-        summary.rtt_us as f64 / 2000.0
+        clock_note(summary.same_clock, summary.offset_ns, summary.rtt_us)
     );
     info!(
         rows = summary.rows_up,
@@ -301,12 +299,17 @@ pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-fn joined_offset_ms(j: &imitate_bridge::Joined) -> f64 {
-    j.offset_ns() as f64 / 1e6
-}
-
-fn joined_rtt_ms(j: &imitate_bridge::Joined) -> f64 {
-    j.rtt_us() as f64 / 1000.0
+/// How this host's clock relates to the run's, for the user.
+fn clock_note(same: bool, offset_ns: i64, rtt_us: u64) -> String {
+    if same {
+        "the run's clock (one machine)".into()
+    } else {
+        format!(
+            "clock offset {:.3} ms (±{:.3} ms)",
+            offset_ns as f64 / 1e6,
+            rtt_us as f64 / 2000.0
+        )
+    }
 }
 
 fn signal(p: &mut Proc, sig: libc::c_int) {

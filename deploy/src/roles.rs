@@ -299,6 +299,7 @@ pub fn bridge(dir: &Path, listen: &str, secret_file: Option<&Path>) -> anyhow::R
         schema: schema.describe(),
         on_policy: run.config.algorithm.kind == imitate_config::AlgorithmKind::Ppo,
         epoch: random_u64(),
+        boot_id: imitate_bridge::boot_id(),
     };
     let opts = imitate_bridge::ServeOptions {
         endpoint: listen.to_owned(),
