@@ -350,6 +350,123 @@ fn wire_alone_rate(seconds: f64) -> anyhow::Result<f64> {
     Ok(rows as f64 / start.elapsed().as_secs_f64())
 }
 
+/// Rows per second one sender pushes through the bridge over loopback, and MB/s: a
+/// source on "host B" (a namespace of its own) publishing 256-row batches on
+/// `transitions` as fast as it can, B's bridge, zenoh over TCP, host A's bridge, and a
+/// sink reading A's `transitions`; all in this process, on this machine's two cores.
+fn bridge_capacity(seconds: f64) -> anyhow::Result<(f64, f64)> {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let (a_ns, b_ns) = (Namespace::scratch(), Namespace::scratch());
+    let schema = bench_schema(imitate_envs::reacher::OBS_DIM);
+    let stride = 16;
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let build = imitate_bridge::Build::here("bench", &imitate_policy::inference_kernel());
+    let info = imitate_bridge::RunInfo {
+        run_id: a_ns.id().to_owned(),
+        name: "bench".into(),
+        build: build.clone(),
+        config_toml: String::new(),
+        schema: schema.describe(),
+        on_policy: false,
+        epoch: 1,
+        boot_id: imitate_bridge::boot_id(),
+    };
+    let opts = imitate_bridge::ServeOptions {
+        endpoint: endpoint.clone(),
+        secret: None,
+        dictionary: std::env::temp_dir().join("imitate-bench-bridge.users"),
+        batch_floats: 256 * stride,
+        first_remote_index: 32,
+        say: |_| {},
+    };
+    let stop = Shutdown::manual();
+    let host_a = {
+        let (ns, schema, stop) = ((*a_ns).clone(), schema.clone(), stop.clone());
+        std::thread::spawn(move || {
+            imitate_bridge::serve::<ipc::Service>(&ns, schema, info, opts, stop)
+        })
+    };
+    let sink = connect(&a_ns, schema.clone(), Role::Labeller(0))?;
+    let rx = sink.transitions_receiver()?;
+    let asked = Instant::now();
+    let joining = loop {
+        match imitate_bridge::Joining::connect(&imitate_bridge::JoinOptions {
+            endpoint: endpoint.clone(),
+            secret: None,
+        }) {
+            Ok(j) => break j,
+            Err(_) if asked.elapsed() < Duration::from_secs(10) => {
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            Err(e) => return Err(e.into()),
+        }
+    };
+    let request = imitate_bridge::JoinRequest {
+        build,
+        schema: schema.describe(),
+        host_name: "bench".into(),
+        actors: 1,
+        labellers: 0,
+    };
+    let joined = joining.join::<ipc::Service>(&b_ns, &schema, request)?;
+    let done = Arc::new(AtomicBool::new(false));
+    let source = {
+        let (ns, schema, done) = ((*b_ns).clone(), schema.clone(), done.clone());
+        std::thread::spawn(move || -> anyhow::Result<()> {
+            let wire =
+                Wire::<ipc::Service>::connect(&ns, schema, Role::Actor(0), Shutdown::manual())?;
+            let tx = wire.transitions_sender(256 * stride)?;
+            let batch = vec![0.5f32; 256 * stride];
+            let header = BatchHeader {
+                kind: batch_kind::ROWS,
+                rows: 256,
+                incarnation: wire.incarnation(),
+                ..Default::default()
+            };
+            while !done.load(Ordering::Relaxed) {
+                tx.send(header, &batch)?;
+            }
+            Ok(())
+        })
+    };
+    // From the first rows on: the join and the source's start are not the bridge's rate.
+    let mut rows = 0u64;
+    let mut started: Option<Instant> = None;
+    while started.is_none_or(|t| t.elapsed().as_secs_f64() < seconds) {
+        if asked.elapsed() > Duration::from_secs(30) && started.is_none() {
+            anyhow::bail!("no rows came through the bridge within 30 s");
+        }
+        sink.wait(Duration::from_millis(10));
+        rx.drain(|h, _| {
+            if started.is_some() {
+                rows += u64::from(h.rows);
+            }
+            started.get_or_insert_with(Instant::now);
+        })?;
+    }
+    let elapsed = started.map_or(1.0, |t| t.elapsed().as_secs_f64());
+    done.store(true, Ordering::Relaxed);
+    // Keep draining until the source has stopped (it may block on a full buffer).
+    while !source.is_finished() {
+        sink.wait(Duration::from_millis(10));
+        rx.drain(|_, _| {})?;
+    }
+    source
+        .join()
+        .map_err(|_| anyhow::anyhow!("the source thread panicked"))??;
+    joined.leave()?;
+    stop.trigger();
+    host_a
+        .join()
+        .map_err(|_| anyhow::anyhow!("host A's bridge thread panicked"))??;
+    let rate = rows as f64 / elapsed;
+    Ok((rate, rate * (stride * 4) as f64 / 1e6))
+}
+
 /// Oracle labels per second on this thread (reacher observations from real episodes).
 fn label_rate(seconds: f64) -> anyhow::Result<f64> {
     let oracle = imitate_expert::oracle_for("reacher")?;
@@ -1976,7 +2093,10 @@ fn line_with(
         match rx.recv_timeout(left) {
             Ok(line) if line.contains(needle) => return Ok(line),
             Ok(_) => {}
-            Err(_) => break,
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => break,
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                anyhow::bail!("the process ended without printing {needle:?}")
+            }
         }
     }
     anyhow::bail!("no line with {needle:?} within {limit:?}")
@@ -2013,7 +2133,7 @@ fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result
     let out = settings.out.join("bridge");
     let _ = std::fs::remove_dir_all(&out);
     std::fs::create_dir_all(&out)?;
-    let rounds = if settings.quick { 5 } else { 40 };
+    let rounds = if settings.quick { 12 } else { 40 };
     let text = include_str!("../../configs/reacher-dagger.toml")
         .replace("rounds = 5 ", &format!("rounds = {rounds} "))
         .replace("episodes_per_round = 20 ", "episodes_per_round = 400 ");
@@ -2031,6 +2151,21 @@ fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result
             .stderr(Stdio::null())
             .spawn()?)
     };
+    let secs = settings.seconds();
+    note!("bridge: capacity, one sender through the loopback bridge");
+    let (capacity, mb) = bridge_capacity(secs)?;
+    let local = wire_alone_rate(secs)?;
+    figs.push(
+        Figure::new(
+            "bridge",
+            format!(
+                "bridge capacity: rows/s of one sender, 256-row batches of 16 floats, over loopback ({mb:.0} MB/s)"
+            ),
+            "rows/s",
+            capacity,
+        )
+        .against(local, "iceoryx2 alone on one host, one core (measured now)", capacity / local),
+    );
     let (config_s, out_s) = (config.to_string_lossy(), out.to_string_lossy());
     let read = |name: &str| imitate_learner::log::read(&out.join(name).join("log.csv"));
     let files = |run: &str| -> anyhow::Result<Vec<(std::ffi::OsString, Vec<u8>)>> {
