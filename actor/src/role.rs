@@ -74,6 +74,8 @@ struct Actor<'a, S: Service> {
     batch_rows: usize,
     /// Env slots: episodes run at once.
     slots: u32,
+    /// Episodes it keeps claimed ahead: `actor.claim_ahead` waves of its slots.
+    ahead: u32,
     rollout_actions: RolloutActions,
     summary: ActorSummary,
 }
@@ -105,6 +107,7 @@ pub fn run<S: Service>(
         reports: wire.reports_sender()?,
         batch_rows: config.actor.batch_rows,
         slots: config.actor.envs_per_actor as u32,
+        ahead: (config.actor.envs_per_actor * config.actor.claim_ahead) as u32,
         rollout_actions: config.algorithm.rollout_actions,
         rollout,
         summary: ActorSummary::default(),
@@ -184,7 +187,7 @@ impl<S: Service> Actor<'_, S> {
             take_grants(&self.grants, me, work.as_mut(), &mut early)?;
             early.retain(|g| g.seq > last_seq || pending.is_some_and(|p| g.seq >= p.seq));
             if let Some(w) = &mut work {
-                top_up(&self.reports, me, self.slots, w)?;
+                top_up(&self.reports, me, self.ahead, w)?;
                 if w.unstarted() > 0 {
                     self.run_claims(w, &mut early)?;
                     continue;
@@ -238,7 +241,7 @@ impl<S: Service> Actor<'_, S> {
             layout: self.rollout.layout(),
             stride,
             batch_floats: stride * self.batch_rows,
-            slots: self.slots,
+            ahead: self.ahead,
             markers: matches!(cmd.phase, phase::COLLECT | phase::ROLLOUT),
             work,
             early,
@@ -407,16 +410,17 @@ fn take_grants<S: Service>(
     Ok(())
 }
 
-/// Asks for blocks until the episodes granted but not started, and those asked for, fill
-/// every slot once more: the next blocks are there before the slots free up.
+/// Asks for blocks until the episodes granted but not started, and those asked for, are
+/// `ahead` (every slot once more, or `actor.claim_ahead` times): the next blocks are
+/// there before the slots free up.
 fn top_up<S: Service>(
     reports: &Sender<S, ActorReport, ()>,
     me: Me,
-    slots: u32,
+    ahead: u32,
     work: &mut Work,
 ) -> Result<(), WireError> {
     let block = work.cmd.block.max(1);
-    while work.unstarted() + work.asked * block < slots && work.asked < MAX_ASKED {
+    while work.unstarted() + work.asked * block < ahead && work.asked < MAX_ASKED {
         reports.send(me.report(&work.cmd, report_kind::CLAIM, 0, 0))?;
         work.asked += 1;
     }
@@ -438,7 +442,8 @@ struct ClaimFeed<'a, S: Service> {
     layout: TransitionLayout,
     stride: usize,
     batch_floats: usize,
-    slots: u32,
+    /// Episodes kept claimed ahead ([`top_up`]).
+    ahead: u32,
     /// Whether blocks end with an end-of-block marker on `transitions` (collection).
     markers: bool,
     work: &'a mut Work,
@@ -567,7 +572,7 @@ impl<S: Service> Feed for ClaimFeed<'_, S> {
         self.finish_claims();
         if self.error.is_none() {
             let fed = take_grants(self.grants, self.me, Some(self.work), self.early)
-                .and_then(|()| top_up(self.reports, self.me, self.slots, self.work));
+                .and_then(|()| top_up(self.reports, self.me, self.ahead, self.work));
             if let Err(e) = fed {
                 self.error = Some(e);
             }

@@ -526,6 +526,11 @@ pub struct ActorSection {
     /// lost actor holds up at most the blocks it claimed; smaller blocks balance better,
     /// larger ones cost fewer messages. The data do not depend on it.
     pub block_episodes: usize,
+    /// Waves of its env slots an actor keeps claimed ahead of the ones running (1 to 16):
+    /// the next blocks are there before the slots free up. A host that joins over the
+    /// network takes more (`imitate join --claim-ahead`), so a claim's round trip through
+    /// the bridges does not leave its slots idle. The data do not depend on it.
+    pub claim_ahead: usize,
 }
 
 impl Default for ActorSection {
@@ -534,6 +539,7 @@ impl Default for ActorSection {
             envs_per_actor: 8,
             batch_rows: 256,
             block_episodes: 0,
+            claim_ahead: 1,
         }
     }
 }
@@ -752,6 +758,9 @@ impl Config {
         }
         if self.actor.envs_per_actor == 0 || self.actor.envs_per_actor > 1024 {
             return invalid("actor.envs_per_actor", "must be between 1 and 1024");
+        }
+        if self.actor.claim_ahead == 0 || self.actor.claim_ahead > 16 {
+            return invalid("actor.claim_ahead", "must be between 1 and 16");
         }
         if self.actor.batch_rows == 0 || self.actor.batch_rows > 65536 {
             return invalid("actor.batch_rows", "must be between 1 and 65536");

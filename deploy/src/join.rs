@@ -30,6 +30,8 @@ pub struct JoinArgs<'a> {
     pub out: &'a Path,
     /// How long to keep trying to reach the run.
     pub wait: Duration,
+    /// `actor.claim_ahead` of this host's actors.
+    pub claim_ahead: usize,
 }
 
 /// Restarts each role may have.
@@ -97,6 +99,10 @@ pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
     };
     config.run.actors = args.actors as usize;
     config.run.name = format!("{}-joined", info.name);
+    config.actor.claim_ahead = args.claim_ahead;
+    config
+        .check(origin)
+        .with_context(|| format!("--claim-ahead {}", args.claim_ahead))?;
     if args.labellers > 0 {
         // This host's labellers split its own blocks among themselves.
         config.expert.processes = args.labellers as usize;

@@ -194,6 +194,11 @@ enum Command {
         /// logs).
         #[arg(long, default_value = "runs")]
         out: PathBuf,
+        /// Waves of each actor's env slots it keeps claimed ahead (actor.claim_ahead): a
+        /// claim's answer crosses both bridges, so a joined actor asks earlier than a local
+        /// one (1 to 16). The data do not depend on it.
+        #[arg(long, default_value_t = 4)]
+        claim_ahead: usize,
         /// Keep trying to reach the run for this many seconds (a join started before the
         /// run listens); 0: try once.
         #[arg(long, value_name = "SECONDS", default_value_t = 0.0)]
@@ -472,7 +477,9 @@ fn main() -> ExitCode {
             config,
             out,
             wait,
+            claim_ahead,
         } => join::join(&join::JoinArgs {
+            claim_ahead,
             wait: std::time::Duration::from_secs_f64(wait.clamp(0.0, 86_400.0)),
             endpoint: &endpoint,
             actors,
