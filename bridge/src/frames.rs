@@ -99,6 +99,20 @@ impl Frame {
     }
 }
 
+/// Sends one message on a bridge's publisher (blocking while zenoh's queue is full).
+pub fn put(
+    publisher: &zenoh::pubsub::Publisher<'static>,
+    attachment: Vec<u8>,
+    payload: Vec<u8>,
+) -> Result<(), crate::BridgeError> {
+    use zenoh::Wait;
+    publisher
+        .put(payload)
+        .attachment(attachment)
+        .wait()
+        .map_err(|e| crate::zerr("put", e))
+}
+
 /// The bytes of f32 rows, as they lie in memory.
 pub fn float_bytes(rows: &[f32]) -> Vec<u8> {
     // SAFETY: f32 has no padding: its 4 bytes each are initialised.

@@ -18,7 +18,7 @@ use tracing::{info, warn};
 use zenoh::Wait;
 use zenoh::qos::CongestionControl;
 
-use crate::frames::{self, Frame, Roster};
+use crate::frames::{self, Frame, Roster, put};
 use crate::{
     ACK_EVERY, BridgeError, HEARTBEAT, HOST_TIMEOUT, JoinReply, JoinRequest, RunInfo, USER,
     base_config, check_listen, join_refusals, zenoh_config, zerr,
@@ -303,17 +303,6 @@ fn write_dictionary(path: &std::path::Path, secret: &str) -> Result<(), BridgeEr
         .map_err(|e| BridgeError::Setup(format!("cannot write {}: {e}", path.display())))?;
     writeln!(f, "{USER}:{secret}")
         .map_err(|e| BridgeError::Setup(format!("cannot write {}: {e}", path.display())))
-}
-
-fn put(
-    down: &zenoh::pubsub::Publisher<'static>,
-    att: Vec<u8>,
-    payload: Vec<u8>,
-) -> Result<(), BridgeError> {
-    down.put(payload)
-        .attachment(att)
-        .wait()
-        .map_err(|e| zerr("put", e))
 }
 
 /// The sending thread: the run's control, weights and grants, and this host's node

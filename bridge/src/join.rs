@@ -18,7 +18,7 @@ use tracing::{info, warn};
 use zenoh::Wait;
 use zenoh::qos::CongestionControl;
 
-use crate::frames::{self, Frame, Roster};
+use crate::frames::{self, Frame, Roster, put};
 use crate::host::own_nodes;
 use crate::{
     BridgeError, HEARTBEAT, HOST_TIMEOUT, JoinReply, JoinRequest, RunInfo, USER, WINDOW,
@@ -542,17 +542,6 @@ fn republish_down<S: Service>(
             local = n;
         }
     }
-}
-
-fn put(
-    up: &zenoh::pubsub::Publisher<'static>,
-    att: Vec<u8>,
-    payload: Vec<u8>,
-) -> Result<(), BridgeError> {
-    up.put(payload)
-        .attachment(att)
-        .wait()
-        .map_err(|e| zerr("put", e))
 }
 
 /// The sending thread: this host's rows (transitions, or labelled rows when it has its
