@@ -11,6 +11,7 @@
 //! ([`imitate_actor::HeldPolicy`]), the learner's `log.csv` reader, and
 //! [`Namespace::scratch`] for every namespace of its own.
 
+use imitate_protocol::exe::SelfExe;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -731,10 +732,10 @@ impl Drop for KillOnDrop {
 }
 
 fn peers(kind: &str, n: usize, extra: &[String]) -> anyhow::Result<Vec<std::process::Child>> {
-    let exe = std::env::current_exe()?;
+    let exe = SelfExe::current()?;
     (0..n)
         .map(|i| {
-            Command::new(&exe)
+            exe.command()
                 .args(["bench-peer", kind, "--index", &i.to_string()])
                 .args(extra)
                 .env("RAYON_NUM_THREADS", "1")
@@ -974,7 +975,8 @@ fn dataset_growth(target: usize, per_round: usize) -> anyhow::Result<DatasetGrow
 
 /// Runs the dataset growth peer to `rows` rows in a process of its own.
 fn dataset_growth_in_process_of_its_own(rows: usize) -> anyhow::Result<DatasetGrowth> {
-    let out = Command::new(std::env::current_exe()?)
+    let out = SelfExe::current()?
+        .command()
         .args(["bench-peer", "dataset", "--index"])
         .arg((rows / 1000).to_string())
         .stderr(Stdio::inherit())
@@ -1032,7 +1034,8 @@ fn run_and_watch(
     let _ = std::fs::remove_dir_all(out.join("bench"));
     std::fs::create_dir_all(out)?;
     let start = Instant::now();
-    let mut child = Command::new(std::env::current_exe()?)
+    let mut child = SelfExe::current()?
+        .command()
         .arg("run")
         .arg(config)
         .args(["--name", "bench", "--out"])
@@ -1758,7 +1761,8 @@ fn fault_run(
     std::fs::create_dir_all(&dir)?;
     let path = dir.join(format!("{name}.toml"));
     std::fs::write(&path, cfg)?;
-    let mut child = Command::new(std::env::current_exe()?)
+    let mut child = SelfExe::current()?
+        .command()
         .arg("run")
         .arg(&path)
         .args(["--name", "bench", "--out"])
@@ -2143,9 +2147,10 @@ fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result
     );
     let config = out.join("bridge.toml");
     std::fs::write(&config, text)?;
-    let exe = std::env::current_exe()?;
+    let exe = SelfExe::current()?;
     let start = |args: &[&str]| -> anyhow::Result<std::process::Child> {
-        Ok(Command::new(&exe)
+        Ok(exe
+            .command()
             .args(args)
             .stdout(Stdio::piped())
             .stderr(Stdio::null())

@@ -7,6 +7,7 @@
 //! signal stops them all (each gives its blocks back) before the bridge leaves, and the
 //! run's end or loss ends the join.
 
+use imitate_protocol::exe::SelfExe;
 use std::path::Path;
 use std::process::{Child, ExitCode, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
@@ -135,7 +136,7 @@ pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
     };
     run.namespace.make_owner_only();
     let reply = joined.reply().clone();
-    let exe = std::env::current_exe().context("cannot find the imitate executable")?;
+    let exe = SelfExe::current().context("cannot find the imitate executable")?;
     let mut procs: Vec<Proc> = (0..args.actors)
         .map(|i| Role::Actor(reply.index_base + i))
         .chain((0..args.labellers).map(Role::Labeller))
@@ -328,7 +329,7 @@ fn signal(p: &mut Proc, sig: libc::c_int) {
 }
 
 /// Starts a role of this host's run directory (it dies with this process).
-fn spawn(exe: &Path, run: &RunDir, role: Role) -> anyhow::Result<Child> {
+fn spawn(exe: &SelfExe, run: &RunDir, role: Role) -> anyhow::Result<Child> {
     let name = role.name();
     let stderr_path = run.stderr_path(&name);
     let stderr = std::fs::OpenOptions::new()
@@ -336,7 +337,7 @@ fn spawn(exe: &Path, run: &RunDir, role: Role) -> anyhow::Result<Child> {
         .append(true)
         .open(&stderr_path)
         .with_context(|| format!("cannot create {}", stderr_path.display()))?;
-    let mut cmd = std::process::Command::new(exe);
+    let mut cmd = exe.command();
     match role {
         Role::Actor(i) => cmd.args(["actor", "--index", &i.to_string()]),
         Role::Labeller(m) => cmd.args(["expert", "--index", &m.to_string()]),
@@ -350,7 +351,7 @@ fn spawn(exe: &Path, run: &RunDir, role: Role) -> anyhow::Result<Child> {
         .stderr(stderr);
     exit_with_parent(&mut cmd);
     cmd.spawn()
-        .with_context(|| format!("cannot start the {name} process ({})", exe.display()))
+        .with_context(|| format!("cannot start the {name} process ({exe})"))
 }
 
 /// This machine's host name, for the run's messages.

@@ -7,6 +7,7 @@
 //! the learner finished: they exit on its `STOP`), waits a grace period, then SIGKILLs
 //! stragglers; every child is reaped before the namespace is swept.
 
+use imitate_protocol::exe::SelfExe;
 use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
 use std::process::{ExitCode, ExitStatus, Stdio};
@@ -142,9 +143,20 @@ pub enum Mode {
 }
 
 pub fn run(args: &RunArgs, mode: Mode, bridge: &BridgeArgs) -> anyhow::Result<ExitCode> {
+    run_reporting(args, mode, bridge, &mut None)
+}
+
+/// [`run`], setting `dir` to the run directory once it is made.
+pub fn run_reporting(
+    args: &RunArgs,
+    mode: Mode,
+    bridge: &BridgeArgs,
+    dir: &mut Option<PathBuf>,
+) -> anyhow::Result<ExitCode> {
     sweep_abandoned();
     let bridge = bridge.check(mode)?;
     let run = prepare(args)?;
+    *dir = Some(run.path.clone());
     let config_path = &args.config;
     say!(
         "run {} -> {} (namespace {}, {} actor(s){})",
@@ -290,7 +302,7 @@ struct ChildInfo {
 }
 
 fn spawn_role(
-    exe: &Path,
+    exe: &SelfExe,
     run: &RunDir,
     name: &str,
     args: &[String],
@@ -304,7 +316,7 @@ fn spawn_role(
         .append(true)
         .open(&stderr_path)
         .with_context(|| format!("cannot create {}", stderr_path.display()))?;
-    let mut cmd = Command::new(exe);
+    let mut cmd = Command::from(exe.command());
     cmd.args(args)
         .arg("--run")
         .arg(&run.path)
@@ -319,7 +331,7 @@ fn spawn_role(
         .kill_on_drop(true);
     exit_with_parent(cmd.as_std_mut());
     cmd.spawn()
-        .with_context(|| format!("cannot start the {name} process ({})", exe.display()))
+        .with_context(|| format!("cannot start the {name} process ({exe})"))
 }
 
 /// How long a dead run's files must have been left alone before a sweep removes them: a
@@ -746,7 +758,7 @@ pub fn scale_file(run_dir: &Path) -> PathBuf {
 /// Starts role `kind` and a task that reports its exit on `tx`.
 fn start(
     sup: &mut Supervisor,
-    exe: &Path,
+    exe: &SelfExe,
     run: &RunDir,
     kind: Kind,
     resume: bool,
@@ -793,7 +805,7 @@ async fn supervise(
     resume: bool,
     listen: Option<Listen>,
 ) -> anyhow::Result<ExitCode> {
-    let exe = std::env::current_exe().context("cannot find the imitate executable")?;
+    let exe = SelfExe::current().context("cannot find the imitate executable")?;
     // Signal streams first: a Ctrl-C while children start must still reach the stop path.
     let mut sigint = signal(SignalKind::interrupt()).context("cannot handle SIGINT")?;
     let mut sigterm = signal(SignalKind::terminate()).context("cannot handle SIGTERM")?;

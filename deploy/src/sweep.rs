@@ -8,6 +8,7 @@
 //! sweep skips the runs that finished, resumes those that were interrupted (PPO runs,
 //! which cannot resume, start over) and starts the rest.
 
+use imitate_protocol::exe::SelfExe;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Child, ExitCode, Stdio};
@@ -356,7 +357,7 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<ExitCode> {
     // One sweep at a time on a folder: a second would take the first's live runs for
     // interrupted ones.
     let _lock = crate::rundir::lock_folder(&out, "another imitate sweep")?;
-    let exe = std::env::current_exe().context("cannot find this executable")?;
+    let exe = SelfExe::current().context("cannot find this executable")?;
     let shutdown = Shutdown::on_signals();
     let total = points.len();
     say!(
@@ -578,7 +579,7 @@ fn prepare_folder(out: &Path, definition: &str) -> anyhow::Result<()> {
 
 /// Starts (or resumes) one run as its own `imitate` process, its output in `logs/`.
 fn start(
-    exe: &Path,
+    exe: &SelfExe,
     out: &Path,
     p: &Point,
     config: &Config,
@@ -588,7 +589,7 @@ fn start(
     let config_path = out.join("configs").join(format!("{}.toml", p.name));
     imitate_durable::write_atomically(&config_path, config.to_toml().as_bytes())
         .with_context(|| format!("cannot write {}", config_path.display()))?;
-    let mut cmd = std::process::Command::new(exe);
+    let mut cmd = exe.command();
     match state(&dir, config) {
         State::Partial => {
             cmd.arg("resume").arg(&dir);
@@ -624,7 +625,7 @@ fn start(
     std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
     crate::launcher::exit_with_parent(&mut cmd);
     cmd.spawn()
-        .with_context(|| format!("cannot start the run {} ({})", p.name, exe.display()))
+        .with_context(|| format!("cannot start the run {} ({exe})", p.name))
 }
 
 /// Writes `sweep.csv` (a row per finished run, in grid order) and `sweep.png`; returns

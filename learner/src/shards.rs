@@ -379,14 +379,9 @@ pub fn dataset_dir(dir: &Path) -> Result<PathBuf, ShardError> {
     })
 }
 
-/// Reads the manifest of `dir` (a run directory or its `dataset/`) and checks that it was
-/// recorded on `env_id` with these dimensions.
-pub fn open(
-    dir: &Path,
-    env_id: &str,
-    obs_dim: usize,
-    act_dim: usize,
-) -> Result<(PathBuf, Manifest), ShardError> {
+/// Reads the manifest of `dir` (a run directory or its `dataset/`), whatever env it was
+/// recorded on: the dataset folder and its manifest.
+pub fn read_manifest(dir: &Path) -> Result<(PathBuf, Manifest), ShardError> {
     let d = dataset_dir(dir)?;
     let path = d.join(MANIFEST);
     let text = std::fs::read_to_string(&path).map_err(io(&path))?;
@@ -400,6 +395,18 @@ pub fn open(
             message: format!("format {} (this build reads {FORMAT})", m.format),
         });
     }
+    Ok((d, m))
+}
+
+/// Reads the manifest of `dir` (a run directory or its `dataset/`) and checks that it was
+/// recorded on `env_id` with these dimensions.
+pub fn open(
+    dir: &Path,
+    env_id: &str,
+    obs_dim: usize,
+    act_dim: usize,
+) -> Result<(PathBuf, Manifest), ShardError> {
+    let (d, m) = read_manifest(dir)?;
     if m.env_id != env_id || m.obs_dim != obs_dim || m.act_dim != act_dim {
         return Err(ShardError::Mismatch {
             dir: d,

@@ -12,6 +12,8 @@
 //!   ([`ipc`] between processes, [`local`] between threads of one process);
 //!   [`Sender`] / [`Receiver`] pair a pub/sub port with the consumer's wake-up event, so
 //!   every wait is event-driven.
+//! - [`exe`]: how a process starts another role (this executable, or the Python
+//!   interpreter hosting the `imitate` package).
 //! - [`Shutdown`]: the one place that decides a role stops, and why ([`StopCause`]).
 //!
 //! The services of a run (all under its prefix):
@@ -25,6 +27,7 @@
 //! | `reports` | [`messages::ActorReport`] | actors -> learner | no overflow, publisher blocks |
 //! | `wake/<role>` | event | any -> role | one listener per process |
 
+pub mod exe;
 pub mod messages;
 mod namespace;
 mod schema;

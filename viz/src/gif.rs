@@ -64,8 +64,15 @@ pub struct GifRecorder {
 
 struct Canvas {
     encoder: ::gif::Encoder<Vec<u8>>,
-    pixmap: Pixmap,
+    painter: Painter,
     rgba: Vec<u8>,
+}
+
+/// One picture of a scene as a GIF frame draws it (bodies, joints, goal, walls, the
+/// effector's trail and a caption), for callers that want the pixels themselves: the
+/// Python package's `render_mode="rgb_array"`.
+pub struct Painter {
+    pixmap: Pixmap,
     font: ab_glyph::FontRef<'static>,
 }
 
@@ -171,16 +178,87 @@ fn paint_of(c: Colour) -> Paint<'static> {
 
 impl Canvas {
     fn new(width: u32, aspect: f32) -> Result<Self, GifError> {
-        let height = ((width as f32 / aspect).round() as u32).clamp(64, 2048) & !1;
-        let pixmap = Pixmap::new(width, height).ok_or(GifError::Width(width))?;
-        let mut encoder = ::gif::Encoder::new(Vec::new(), width as u16, height as u16, &[])?;
+        let painter = Painter::new(width, aspect)?;
+        let (w, h) = (painter.width(), painter.height());
+        let mut encoder = ::gif::Encoder::new(Vec::new(), w as u16, h as u16, &[])?;
         encoder.set_repeat(::gif::Repeat::Infinite)?;
         Ok(Self {
             encoder,
-            rgba: vec![0; (width * height * 4) as usize],
+            rgba: vec![0; (w * h * 4) as usize],
+            painter,
+        })
+    }
+
+    fn paint(&mut self, scene: &Scene, trail: &[[f32; 2]]) {
+        self.painter.paint(scene, trail);
+    }
+
+    fn caption(&mut self, lines: &[String]) {
+        self.painter.caption(lines);
+    }
+
+    fn emit(&mut self, delay: u16) -> Result<(), GifError> {
+        // Every pixel is opaque (the background is), so premultiplied RGBA is plain RGBA.
+        let pixmap = &self.painter.pixmap;
+        self.rgba.copy_from_slice(pixmap.data());
+        let (w, h) = (pixmap.width() as u16, pixmap.height() as u16);
+        let mut frame = ::gif::Frame::from_rgba_speed(w, h, &mut self.rgba, 10);
+        frame.delay = delay;
+        self.encoder.write_frame(&frame)?;
+        Ok(())
+    }
+}
+
+impl Painter {
+    /// A picture `width` pixels wide (64 to 2048) and `width / aspect` high (even, at
+    /// least 64); a scene's [`Scene::aspect`] gives its own shape.
+    pub fn new(width: u32, aspect: f32) -> Result<Self, GifError> {
+        if !(64..=2048).contains(&width) {
+            return Err(GifError::Width(width));
+        }
+        let height = ((width as f32 / aspect).round() as u32).clamp(64, 2048) & !1;
+        let pixmap = Pixmap::new(width, height).ok_or(GifError::Width(width))?;
+        Ok(Self {
             pixmap,
             font: crate::font::face(),
         })
+    }
+
+    pub fn width(&self) -> u32 {
+        self.pixmap.width()
+    }
+
+    pub fn height(&self) -> u32 {
+        self.pixmap.height()
+    }
+
+    /// Draws `scene` with the effector's `trail` (oldest first) and the `caption` lines
+    /// (none: no caption box) over whatever was drawn before.
+    pub fn draw(
+        &mut self,
+        scene: &Scene,
+        trail: &[[f32; 2]],
+        caption: &[String],
+    ) -> Result<(), GifError> {
+        let [x0, y0, x1, y1] = scene.view;
+        if !(x1 > x0 && y1 > y0 && scene.view.iter().all(|v| v.is_finite())) {
+            return Err(GifError::View(scene.view));
+        }
+        self.paint(scene, trail);
+        self.caption(caption);
+        Ok(())
+    }
+
+    /// The picture as RGB bytes, row by row from the top: `out` must hold
+    /// `width * height * 3`.
+    pub fn rgb_into(&self, out: &mut [u8]) {
+        // Every pixel is opaque (the background is), so premultiplied RGBA is plain RGBA.
+        for (o, p) in out
+            .chunks_exact_mut(3)
+            .zip(self.pixmap.data().chunks_exact(4))
+        {
+            o.copy_from_slice(&p[..3]);
+        }
     }
 
     /// World (metres, y up) to pixels: the view fills the picture, centred, aspect kept.
@@ -340,16 +418,6 @@ impl Canvas {
             }
         }
     }
-
-    fn emit(&mut self, delay: u16) -> Result<(), GifError> {
-        // Every pixel is opaque (the background is), so premultiplied RGBA is plain RGBA.
-        self.rgba.copy_from_slice(self.pixmap.data());
-        let (w, h) = (self.pixmap.width() as u16, self.pixmap.height() as u16);
-        let mut frame = ::gif::Frame::from_rgba_speed(w, h, &mut self.rgba, 10);
-        frame.delay = delay;
-        self.encoder.write_frame(&frame)?;
-        Ok(())
-    }
 }
 
 #[cfg(test)]
@@ -420,7 +488,7 @@ mod tests {
         c.paint(&scene(0.0), &[]);
         let body = palette::BODY;
         let at = |c: &Canvas, x: u32, y: u32| {
-            let p = c.pixmap.pixel(x, y).unwrap();
+            let p = c.painter.pixmap.pixel(x, y).unwrap();
             (p.red(), p.green(), p.blue())
         };
         assert_eq!(
@@ -434,9 +502,9 @@ mod tests {
             (wall.0, wall.1, wall.2),
             "the floor, y up"
         );
-        let before = c.pixmap.data().to_vec();
+        let before = c.painter.pixmap.data().to_vec();
         c.caption(&["step 3".into()]);
-        assert_ne!(before, c.pixmap.data(), "the caption drew nothing");
+        assert_ne!(before, c.painter.pixmap.data(), "the caption drew nothing");
     }
 
     #[test]

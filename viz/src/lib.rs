@@ -18,5 +18,5 @@ pub mod gif;
 pub mod progress;
 
 pub use chart::{Chart, ChartError, Panel, Series};
-pub use gif::{GifError, GifOptions, GifRecorder};
+pub use gif::{GifError, GifOptions, GifRecorder, Painter};
 pub use progress::Progress;

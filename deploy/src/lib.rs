@@ -1,0 +1,704 @@
+//! `imitate`: every role of the system as a subcommand, plus the launcher.
+//!
+//! `imitate run` prepares a run directory and re-executes this program once per role
+//! (`imitate learner|expert|actor --run DIR`), so each role is a separate OS process that
+//! a user can also start by hand; `--in-process` runs the same role loops as threads of
+//! one process instead. The binary only wires and supervises: the loops live in the
+//! `actor`, `expert` and `learner` crates, the benchmarks in `bench`.
+//!
+//! A library as well as the binary (`src/main.rs` is [`cli`] on the process's
+//! arguments), so that a host such as the Python package runs the same command line in
+//! its own process ([`cli`], [`run`]); its roles are then started through the host's
+//! program ([`imitate_protocol::exe::SelfExe`]).
+
+/// `println!` for what a user reads: a closed stdout (`imitate run ... | head -3`) must
+/// not stop or crash a run, so a failed write is dropped (log.csv and `logs/` keep it all).
+macro_rules! say {
+    () => {
+        say!("")
+    };
+    ($($t:tt)*) => {{
+        use std::io::{IsTerminal as _, Write as _};
+        let mut out = std::io::stdout();
+        // On a terminal another process's progress bar may be on this line (the
+        // learner's, under its launcher's lines): clear it first; the bar redraws itself.
+        if out.is_terminal() {
+            let _ = write!(out, "\r\x1b[2K");
+        }
+        let _ = writeln!(out, $($t)*);
+    }};
+}
+
+mod in_process;
+mod join;
+mod launcher;
+mod plots;
+mod render;
+mod roles;
+mod rundir;
+mod sweep;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args, Parser, Subcommand};
+
+/// Imitation learning on rapier physics: behaviour cloning and DAgger with actor,
+/// expert-labeller and learner processes talking over iceoryx2 shared memory.
+#[derive(Parser)]
+#[command(name = "imitate", version, about, long_about = None, after_help = EXAMPLES)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+const EXAMPLES: &str = "Examples:
+  imitate run configs/reacher-dagger.toml              # learner + expert + 2 actors
+  imitate run configs/reacher-dagger.toml --actors 4
+  imitate run configs/reacher-bc.toml --name bc-baseline --out runs
+  imitate eval runs/bc-baseline/policy.safetensors --episodes 100
+  imitate eval --expert pointmaze-medium                # the oracle's own figures
+  imitate eval runs/bc-baseline/policy.safetensors --trace steps.csv
+  imitate run configs/pointmaze-fork-diffusion-bc.toml --dataset runs/pointmaze-fork-gaussian-bc
+  imitate run configs/reacher-dagger.toml --init-from runs/bc-baseline/policy.safetensors
+  imitate resume runs/reacher-dagger                    # after Ctrl-C or a crash
+  imitate run configs/reacher-dagger.toml --listen tcp/0.0.0.0:7447 --secret-file key
+  imitate join tcp/hostA:7447 --actors 8 --secret-file key   # on another host
+  imitate run configs/reacher-dagger.toml --in-process  # every role as a thread of one process
+  imitate plot runs/reacher-dagger runs/reacher-bc --y success_rate --out compare.png
+  imitate sweep configs/reacher-dagger.toml --set train.lr=3e-4,1e-3,3e-3 --seeds 0,1,2 --out sweeps/lr
+  imitate render runs/reacher-dagger/policy.safetensors --episodes 3 --out reacher.gif
+  imitate render --expert pointmaze-medium --out maze.gif
+  imitate bench all --markdown BENCHMARKS.md            # the speed figures
+  imitate envs
+
+Logs of every role go to <run dir>/logs/<role>.log (level from RUST_LOG, default info).";
+
+/// What `run` and `prepare` take: a config and its command-line overrides.
+#[derive(Args)]
+pub struct RunArgs {
+    /// Experiment config (TOML); see configs/ for documented examples.
+    pub config: PathBuf,
+    /// Number of actor processes (overrides run.actors).
+    #[arg(long)]
+    pub actors: Option<usize>,
+    /// Run name (overrides run.name); the run directory is <out>/<name>, with a numeric
+    /// suffix if that exists already.
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Folder that holds run directories.
+    #[arg(long, default_value = "runs")]
+    pub out: PathBuf,
+    /// Master seed (overrides run.seed).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Train round 0 on a saved dataset (a run directory or its dataset/ folder) instead
+    /// of collecting expert demonstrations (overrides algorithm.dataset).
+    #[arg(long, value_name = "DIR")]
+    pub dataset: Option<PathBuf>,
+    /// Start training from this checkpoint's weights and normaliser (same env and
+    /// architecture) instead of a random init (overrides train.init_from).
+    #[arg(long, value_name = "CKPT")]
+    pub init_from: Option<PathBuf>,
+    /// PPO's joint loss: the demonstrations (a run directory or its dataset/ folder) the
+    /// BC term is computed on (overrides algorithm.bc_dataset).
+    #[arg(long, value_name = "DIR")]
+    pub bc_dataset: Option<PathBuf>,
+    /// Label with this trained policy instead of the env's oracle (a policy.safetensors
+    /// of the same env; sets expert.kind = "policy" and expert.checkpoint).
+    #[arg(long, value_name = "CKPT")]
+    pub expert: Option<PathBuf>,
+}
+
+/// `run` and `resume`: a bridge for other hosts (`imitate join`).
+#[derive(Args)]
+pub struct BridgeArgs {
+    /// Listen for other hosts on this zenoh endpoint (tcp/HOST:PORT): `imitate join
+    /// ENDPOINT` there adds actors (and labellers) to this run. A loopback address
+    /// (tcp/127.0.0.1:7447) is the default kind; any other needs --secret-file.
+    #[arg(long, value_name = "ENDPOINT")]
+    pub listen: Option<String>,
+    /// The shared secret hosts must present to join (the file's first line; give the
+    /// same file to `imitate join`). Zenoh's user/password authentication: it refuses a
+    /// host without it, but does not encrypt the data.
+    #[arg(long, value_name = "FILE")]
+    pub secret_file: Option<PathBuf>,
+}
+
+/// How `run` and `resume` start the roles.
+#[derive(Args)]
+pub struct ModeArgs {
+    /// Run every role as a thread of this process (iceoryx2 local services) instead of a
+    /// process each: the same loops and the same data, one process to debug or profile.
+    #[arg(long)]
+    pub in_process: bool,
+}
+
+impl ModeArgs {
+    fn mode(&self) -> launcher::Mode {
+        if self.in_process {
+            launcher::Mode::InProcess
+        } else {
+            launcher::Mode::Processes
+        }
+    }
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run an experiment: start the learner, the expert and N actors, supervise them, and
+    /// leave config.toml, log.csv, curve.png and curve.svg, policy.safetensors,
+    /// checkpoints/ and dataset/ in the run directory.
+    Run {
+        #[command(flatten)]
+        args: RunArgs,
+        #[command(flatten)]
+        mode: ModeArgs,
+        #[command(flatten)]
+        bridge: BridgeArgs,
+    },
+    /// Go on with an interrupted run (killed, crashed, Ctrl-C): starts every role again on
+    /// its directory; training resumes after the last round in log.csv from that round's
+    /// checkpoint and the dataset on disk (the interrupted round is done again).
+    Resume {
+        /// The run directory (runs/<name>).
+        run: PathBuf,
+        /// Number of actor processes from now on (overrides run.actors in its config.toml;
+        /// the data do not depend on it).
+        #[arg(long)]
+        actors: Option<usize>,
+        #[command(flatten)]
+        mode: ModeArgs,
+        #[command(flatten)]
+        bridge: BridgeArgs,
+    },
+    /// Add this host's actors (and labellers) to a run on another host, whose launcher
+    /// listens (`imitate run CONFIG --listen ENDPOINT`). The run's config comes from
+    /// there; this host's build must compute the same schema from it, and infer with the
+    /// same kernels, or the run refuses it (both sides say why). The roles here claim
+    /// blocks, receive weights and send rows through a bridge; Ctrl-C (or this host going
+    /// away) hands their blocks to the run's other actors. Ends when the run does.
+    Join {
+        /// The run's bridge, as its --listen says (tcp/HOST:PORT).
+        endpoint: String,
+        /// Actor processes on this host.
+        #[arg(long, default_value_t = 1)]
+        actors: u32,
+        /// Labeller processes on this host, for this host's rows (the run's own label
+        /// the rest): rows then cross already labelled.
+        #[arg(long, default_value_t = 0)]
+        labellers: u32,
+        /// The run's shared secret (the same file as its --secret-file).
+        #[arg(long, value_name = "FILE")]
+        secret_file: Option<PathBuf>,
+        /// Join only if this config gives the run's schema (env, dims, policy): a check
+        /// that this host is set up for the run it thinks it is.
+        #[arg(long, value_name = "CONFIG")]
+        config: Option<PathBuf>,
+        /// Folder for this host's run directory (<out>/<run name>-joined: its config and
+        /// logs).
+        #[arg(long, default_value = "runs")]
+        out: PathBuf,
+        /// Waves of each actor's env slots it keeps claimed ahead (actor.claim_ahead): a
+        /// claim's answer crosses both bridges, so a joined actor asks earlier than a local
+        /// one (1 to 16). The data do not depend on it.
+        #[arg(long, default_value_t = 4)]
+        claim_ahead: usize,
+        /// Keep trying to reach the run for this many seconds (a join started before the
+        /// run listens); 0: try once.
+        #[arg(long, value_name = "SECONDS", default_value_t = 0.0)]
+        wait: f64,
+    },
+    /// Role: the bridge of a run to other hosts (started by `run --listen`).
+    #[command(hide = true)]
+    Bridge {
+        #[arg(long)]
+        run: PathBuf,
+        #[arg(long)]
+        listen: String,
+        #[arg(long)]
+        secret_file: Option<PathBuf>,
+    },
+    /// Change the number of actors of a live run: its launcher starts new actors, or asks
+    /// the highest-numbered to leave (each gives its claimed blocks back first), within
+    /// half a second. The data do not depend on the actor count. To add an actor by hand
+    /// instead, start `imitate actor --run DIR`.
+    Scale {
+        /// The run directory of a run whose launcher (`imitate run`/`resume`) is running.
+        run: PathBuf,
+        /// Actors to keep alive from now on (1 to 64).
+        #[arg(long)]
+        actors: usize,
+    },
+    /// Prepare a run directory without starting anything, for starting roles by hand:
+    /// prints the directory; then `imitate learner|expert|actor --run DIR ...`.
+    Prepare(RunArgs),
+    /// Remove what a run left in shared memory (for runs whose roles were started by hand;
+    /// `run` cleans up by itself). Refuses while a process of the run is alive.
+    Clean {
+        #[arg(long)]
+        run: PathBuf,
+    },
+    /// Evaluate a checkpoint in this process: success rate, returns, final distance.
+    Eval {
+        /// A policy.safetensors written by imitate.
+        #[arg(required_unless_present = "expert", conflicts_with = "expert")]
+        checkpoint: Option<PathBuf>,
+        /// Evaluate the oracle expert of this env instead of a checkpoint.
+        #[arg(long, value_name = "ENV")]
+        expert: Option<String>,
+        /// Number of evaluation episodes.
+        #[arg(long, default_value_t = 100)]
+        episodes: u32,
+        /// Seed of the evaluation episodes (runs evaluate with their run.seed; 0 by default).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Envs stepped together.
+        #[arg(long, default_value_t = 16)]
+        envs: usize,
+        /// Sample actions from the policy's distribution instead of its most likely one
+        /// (Gaussian: the mean; autoregressive: each dimension's most likely bin). Refused
+        /// for diffusion policies, which always sample (from each episode's seeded RNG).
+        #[arg(long)]
+        sample: bool,
+        /// Also write every step to this CSV: episode, step, the observation acted in, the
+        /// action, reward, terminated, truncated (episodes interleave; sort to read one).
+        #[arg(long, value_name = "FILE")]
+        trace: Option<PathBuf>,
+        /// Also draw the first episodes into this GIF (see `imitate render`).
+        #[arg(long, value_name = "FILE")]
+        gif: Option<PathBuf>,
+        /// Episodes the GIF shows.
+        #[arg(long, default_value_t = 3)]
+        gif_episodes: u32,
+        /// Draw every k-th state into the GIF (and each episode's last).
+        #[arg(long, default_value_t = 1)]
+        frame_skip: u32,
+    },
+    /// Draw one log.csv column of several runs against another into a PNG or SVG, one
+    /// line per run or per seed group (their mean with a band of one standard deviation),
+    /// e.g. BC against DAgger, or DAgger's return per round over three seeds against the
+    /// expert's.
+    #[command(alias = "compare")]
+    Plot {
+        /// Runs as RUN_DIR (runs whose config.toml differ only in run.seed, run.name or
+        /// run.actors are averaged into one line), NAME=DIR1,DIR2,... (one named line,
+        /// their mean), or NAME=RUN_DIR.
+        #[arg(required = true)]
+        runs: Vec<String>,
+        /// The log.csv column along y (e.g. success_rate, test_return_mean, train_loss).
+        #[arg(long, alias = "metric", default_value = "success_rate")]
+        y: String,
+        /// The log.csv column along x (default: env_steps, or round for runs without).
+        #[arg(long)]
+        x: Option<String>,
+        /// A dashed horizontal line NAME=VALUE (repeatable), e.g. --level expert=3400.
+        #[arg(long = "level", value_name = "NAME=VALUE")]
+        levels: Vec<String>,
+        /// The picture to write: .png, or .svg (its text stays text).
+        #[arg(long, default_value = "plot.png")]
+        out: PathBuf,
+        /// Title above the chart.
+        #[arg(long, default_value = "")]
+        title: String,
+        /// Width and height in pixels.
+        #[arg(long, default_value = "900x560", value_parser = parse_size)]
+        size: (u32, u32),
+    },
+    /// Sweep config values: run a grid of --set values over --seeds, each run its own set
+    /// of processes in its own namespace, and write sweep.csv (a row per run: the values,
+    /// the seed, the final figures) and sweep.png (the final metric against each value,
+    /// mean ± std over the seeds). Run the same command again to go on after an
+    /// interruption: finished runs are kept, interrupted ones resumed.
+    Sweep {
+        /// The experiment config the values are set in.
+        config: PathBuf,
+        /// FIELD=V1,V2,... (repeatable: the grid is every combination). FIELD is a dotted
+        /// config path (train.lr, policy.hidden, algorithm.rounds); values are TOML
+        /// (3e-4, true, [64,64], or a bare word for a string). Checked before anything
+        /// starts.
+        #[arg(long = "set", value_name = "FIELD=V1,V2,...", required = true)]
+        sets: Vec<String>,
+        /// Seeds each point runs with (default: the config's run.seed).
+        #[arg(long, value_delimiter = ',')]
+        seeds: Option<Vec<u64>>,
+        /// The sweep's folder (default: sweeps/<run.name>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Runs at once (each with its own learner, expert and actors).
+        #[arg(long, default_value_t = 1)]
+        parallel: usize,
+        /// Actors of each run (overrides run.actors; the data do not depend on it).
+        #[arg(long)]
+        actors: Option<usize>,
+        /// The log.csv column sweep.png draws (its last round's value).
+        #[arg(long, default_value = "success_rate")]
+        metric: String,
+    },
+    /// Draw a few episodes of a checkpoint (or an env's oracle expert) into an animated
+    /// GIF: bodies, joints, target or goal, walls and the effector's trail, with the step,
+    /// return and distance on each frame; also prints the episodes' figures.
+    Render {
+        /// A policy.safetensors written by imitate.
+        #[arg(required_unless_present = "expert", conflicts_with = "expert")]
+        checkpoint: Option<PathBuf>,
+        /// Draw the oracle expert of this env instead of a checkpoint.
+        #[arg(long, value_name = "ENV")]
+        expert: Option<String>,
+        /// Episodes drawn, one after another.
+        #[arg(long, default_value_t = 3)]
+        episodes: u32,
+        /// Seed of the episodes (as `imitate eval --seed`: the same episodes).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// The GIF to write.
+        #[arg(long, default_value = "episodes.gif")]
+        out: PathBuf,
+        /// Draw every k-th state (and each episode's last).
+        #[arg(long, default_value_t = 1)]
+        frame_skip: u32,
+        /// Width of the GIF in pixels (64 to 2048; the height follows the env's view).
+        #[arg(long, default_value_t = 400)]
+        width: u32,
+        /// Sample actions from the policy's distribution (as `imitate eval --sample`).
+        #[arg(long)]
+        sample: bool,
+    },
+    /// List the environments with their spaces, limits and success rule.
+    Envs,
+    /// Benchmarks: print each figure beside its reference and goal, and write
+    /// bench.json and bench.md (medians over repeated runs; never a pass/fail on time).
+    Bench {
+        /// all, env, wire, weights, learner, scaling, faults, labellers, e2e, ppo or bridge.
+        #[arg(default_value = "all")]
+        which: String,
+        /// Short runs: proves the benchmarks work, figures are noisier.
+        #[arg(long)]
+        quick: bool,
+        /// Folder for bench.json, bench.md and the runs benchmarks start.
+        #[arg(long, default_value = "target/bench")]
+        out: PathBuf,
+        /// Also write the table, with the machine's load, to this Markdown file
+        /// (e.g. BENCHMARKS.md).
+        #[arg(long)]
+        markdown: Option<PathBuf>,
+        /// Measure the Python peers (PyTorch, Gymnasium) in this run with this Python: a
+        /// venv made by `bench/python/setup.sh VENV`, or an interpreter. Without it, peer
+        /// figures are quoted, with no ratio and no verdict.
+        #[arg(long, value_name = "VENV_OR_PYTHON")]
+        python: Option<PathBuf>,
+    },
+    /// One process of a multi-process benchmark (started by `bench`).
+    #[command(hide = true)]
+    BenchPeer {
+        kind: String,
+        #[arg(long, default_value_t = 0)]
+        index: u32,
+        #[arg(long)]
+        namespace: Option<String>,
+    },
+    /// Role: the learner of a prepared run directory (started by `run`, or by hand).
+    Learner {
+        /// Run directory holding config.toml and namespace.
+        #[arg(long)]
+        run: PathBuf,
+        /// Go on after the last round in the directory's log.csv (without it, a directory
+        /// that already holds rounds is refused).
+        #[arg(long)]
+        resume: bool,
+    },
+    /// Role: an expert labeller of a run.
+    Expert {
+        #[arg(long)]
+        run: PathBuf,
+        /// Which labeller, 0 .. expert.processes - 1: it labels the blocks b with
+        /// b % expert.processes == INDEX.
+        #[arg(long, default_value_t = 0)]
+        index: u32,
+    },
+    /// Role: an actor of a run (started by `run`; start one by hand to add an actor to a
+    /// live run, which it joins at its first claim).
+    Actor {
+        #[arg(long)]
+        run: PathBuf,
+        /// This actor's index (its name, actor-INDEX, in logs/ and to iceoryx2); without
+        /// it, the lowest index no live actor of the run has. Which episodes it runs
+        /// does not depend on it: actors claim blocks of episodes from the learner.
+        #[arg(long)]
+        index: Option<u32>,
+    },
+}
+
+/// `WIDTHxHEIGHT` in pixels.
+fn parse_size(s: &str) -> Result<(u32, u32), String> {
+    let (w, h) = s
+        .split_once('x')
+        .ok_or_else(|| format!("`{s}`: expected WIDTHxHEIGHT, e.g. 900x560"))?;
+    let n = |v: &str| {
+        v.trim()
+            .parse::<u32>()
+            .map_err(|_| format!("`{s}`: expected WIDTHxHEIGHT, e.g. 900x560"))
+    };
+    Ok((n(w)?, n(h)?))
+}
+
+/// The error and its causes, once each: library errors already name their cause in
+/// their message, so a cause whose text is already shown is not repeated.
+fn report(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if !out.contains(&text) {
+            if !out.is_empty() {
+                out.push_str(": ");
+            }
+            out.push_str(&text);
+        }
+    }
+    out
+}
+
+/// The exit status of a command as a number (what `main` exits with).
+fn status_of(code: ExitCode) -> u8 {
+    [0, 1, roles::EXIT_SIGNALLED, roles::EXIT_LEARNER_GONE]
+        .into_iter()
+        .find(|&c| ExitCode::from(c) == code)
+        .unwrap_or(1)
+}
+
+/// Runs the command line `args` (the program name first, as `std::env::args_os`) and
+/// returns its exit status: 0 done, 1 failed (the error printed on stderr), 2 a usage
+/// error, 130 interrupted. `--help` and `--version` print and return 0.
+pub fn cli<I, T>(args: I) -> u8
+where
+    I: IntoIterator<Item = T>,
+    T: Into<std::ffi::OsString> + Clone,
+{
+    let cli = match Cli::try_parse_from(args) {
+        Ok(c) => c,
+        Err(e) => {
+            let _ = e.print();
+            return e.exit_code().clamp(0, 255) as u8;
+        }
+    };
+    match dispatch(cli.command) {
+        Ok(code) => status_of(code),
+        Err(e) => {
+            eprintln!("error: {}", report(&e));
+            1
+        }
+    }
+}
+
+/// How [`run`] ended.
+#[derive(Debug)]
+pub struct RunOutcome {
+    /// The exit status `imitate run` would have (see [`cli`]).
+    pub status: u8,
+    /// The run directory, once it was made.
+    pub dir: Option<PathBuf>,
+    /// The error, as `imitate run` prints it after `error: `.
+    pub error: Option<String>,
+}
+
+/// `imitate run ARGS...` (the arguments after `run`), returning the run directory with
+/// the status; a usage error's text is in `error` (status 2), as is a failed run's.
+pub fn run<I, T>(args: I) -> RunOutcome
+where
+    I: IntoIterator<Item = T>,
+    T: Into<std::ffi::OsString> + Clone,
+{
+    let argv = ["imitate".into(), "run".into()]
+        .into_iter()
+        .chain(args.into_iter().map(Into::into));
+    let failed = |status, error: String| RunOutcome {
+        status,
+        dir: None,
+        error: Some(error),
+    };
+    let (args, mode, bridge) = match Cli::try_parse_from(argv) {
+        Ok(Cli {
+            command: Command::Run { args, mode, bridge },
+        }) => (args, mode, bridge),
+        Ok(_) => unreachable!("the command line starts with `run`"),
+        Err(e) => return failed(2, e.render().to_string().trim_end().to_owned()),
+    };
+    let mut dir = None;
+    match launcher::run_reporting(&args, mode.mode(), &bridge, &mut dir) {
+        Ok(code) => RunOutcome {
+            status: status_of(code),
+            dir,
+            error: None,
+        },
+        Err(e) => RunOutcome {
+            dir,
+            ..failed(1, report(&e))
+        },
+    }
+}
+
+fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
+    match command {
+        Command::Run { args, mode, bridge } => launcher::run(&args, mode.mode(), &bridge),
+        Command::Prepare(args) => launcher::prepare(&args).map(|run| {
+            say!("{}", run.path.display());
+            ExitCode::SUCCESS
+        }),
+        Command::Clean { run } => roles::clean(&run),
+        Command::Scale { run, actors } => launcher::scale(&run, actors).map(|()| ExitCode::SUCCESS),
+        Command::Resume {
+            run,
+            actors,
+            mode,
+            bridge,
+        } => launcher::resume(&run, actors, mode.mode(), &bridge),
+        Command::Join {
+            endpoint,
+            actors,
+            labellers,
+            secret_file,
+            config,
+            out,
+            wait,
+            claim_ahead,
+        } => join::join(&join::JoinArgs {
+            claim_ahead,
+            wait: std::time::Duration::from_secs_f64(wait.clamp(0.0, 86_400.0)),
+            endpoint: &endpoint,
+            actors,
+            labellers,
+            secret_file: secret_file.as_deref(),
+            config: config.as_deref(),
+            out: &out,
+        }),
+        Command::Bridge {
+            run,
+            listen,
+            secret_file,
+        } => roles::bridge(&run, &listen, secret_file.as_deref()),
+        Command::Eval {
+            checkpoint,
+            expert,
+            episodes,
+            seed,
+            envs,
+            sample,
+            trace,
+            gif,
+            gif_episodes,
+            frame_skip,
+        } => {
+            let options = imitate_actor::EvalOptions {
+                episodes,
+                seed,
+                envs,
+                trace: trace.as_deref(),
+                watch: 0,
+                progress: None,
+            };
+            let gif = gif.as_deref().map(|path| render::GifArgs {
+                path,
+                episodes: gif_episodes,
+                frame_skip,
+                width: 400,
+            });
+            roles::eval_of(
+                checkpoint.as_deref(),
+                expert.as_deref(),
+                sample,
+                options,
+                gif,
+            )
+        }
+        Command::Render {
+            checkpoint,
+            expert,
+            episodes,
+            seed,
+            out,
+            frame_skip,
+            width,
+            sample,
+        } => {
+            let options = imitate_actor::EvalOptions {
+                episodes,
+                seed,
+                envs: 16,
+                trace: None,
+                watch: 0,
+                progress: None,
+            };
+            let gif = render::GifArgs {
+                path: &out,
+                episodes,
+                frame_skip,
+                width,
+            };
+            roles::eval_of(
+                checkpoint.as_deref(),
+                expert.as_deref(),
+                sample,
+                options,
+                Some(gif),
+            )
+        }
+        Command::Sweep {
+            config,
+            sets,
+            seeds,
+            out,
+            parallel,
+            actors,
+            metric,
+        } => sweep::sweep(&sweep::SweepArgs {
+            config: &config,
+            sets: &sets,
+            seeds: seeds.as_deref(),
+            out: out.as_deref(),
+            parallel,
+            actors,
+            metric: &metric,
+        }),
+        Command::Plot {
+            runs,
+            y,
+            x,
+            levels,
+            out,
+            title,
+            size,
+        } => plots::plot(&plots::PlotArgs {
+            runs: &runs,
+            y: &y,
+            x: x.as_deref(),
+            levels: &levels,
+            out: &out,
+            title: &title,
+            size,
+        }),
+        Command::Envs => {
+            roles::list_envs();
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Bench {
+            which,
+            quick,
+            out,
+            markdown,
+            python,
+        } => imitate_bench::run_and_report(
+            &which,
+            imitate_bench::Settings::new(quick, out, python),
+            markdown,
+        )
+        .map(|_| ExitCode::SUCCESS),
+        Command::BenchPeer {
+            kind,
+            index,
+            namespace,
+        } => imitate_bench::peer(&kind, index, namespace.as_deref()).map(|_| ExitCode::SUCCESS),
+        Command::Learner { run, resume } => roles::learner(&run, resume),
+        Command::Expert { run, index } => roles::expert(&run, index),
+        Command::Actor { run, index } => roles::actor(&run, index),
+    }
+}

@@ -1,0 +1,729 @@
+//! `imitate._imitate`: the native half of the `imitate` Python package. It wraps the
+//! workspace's crates and adds no second implementation of anything: envs are
+//! `imitate_envs`, policies `imitate_policy`, datasets and logs `imitate_learner`'s
+//! readers and writers, pictures `imitate_viz`, and `cli`/`run` the `imitate` command
+//! line itself (`imitate_cli`).
+//!
+//! Arrays cross as buffers: the Python side (`python/imitate/`) allocates numpy arrays
+//! once and the methods here read and write them in place through the buffer protocol,
+//! so stepping an env allocates nothing on the Rust side. Errors arrive as Python
+//! exceptions carrying the Rust message.
+
+use std::path::PathBuf;
+
+use imitate_envs::{EnvError, EnvSpec};
+use imitate_protocol::exe::SelfExe;
+use pyo3::buffer::{Element, PyBuffer};
+use pyo3::create_exception;
+use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::prelude::*;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+create_exception!(
+    _imitate,
+    CheckpointError,
+    PyValueError,
+    "A policy checkpoint that cannot be used: unreadable, corrupt, or for another env."
+);
+create_exception!(
+    _imitate,
+    DatasetError,
+    PyValueError,
+    "A dataset that cannot be read or written: no manifest, a changed shard, another env."
+);
+create_exception!(
+    _imitate,
+    PhysicsError,
+    PyRuntimeError,
+    "The physics state became non-finite (a blow-up); the episode is over: reset."
+);
+
+fn env_error(e: EnvError) -> PyErr {
+    match e {
+        EnvError::NonFiniteState { .. } => PhysicsError::new_err(e.to_string()),
+        _ => PyValueError::new_err(e.to_string()),
+    }
+}
+
+/// The C-contiguous memory of a buffer of `T` with `len` items, read-only.
+fn view<'a, T: Element + Copy>(
+    _py: Python<'a>,
+    buf: &'a PyBuffer<T>,
+    len: usize,
+    what: &str,
+) -> PyResult<&'a [T]> {
+    let ptr = contiguous(buf, len, what)?;
+    // SAFETY: the buffer holds `len` items of T (checked), stays alive and exported for
+    // 'a, and the GIL is held for 'a; the slice is only read.
+    Ok(unsafe { std::slice::from_raw_parts(ptr.cast::<T>().as_ptr(), len) })
+}
+
+/// The C-contiguous memory of a writable buffer of `T` with `len` items.
+#[allow(clippy::mut_from_ref)]
+fn view_mut<'a, T: Element + Copy>(
+    _py: Python<'a>,
+    buf: &'a PyBuffer<T>,
+    len: usize,
+    what: &str,
+) -> PyResult<&'a mut [T]> {
+    if buf.readonly() {
+        return Err(PyValueError::new_err(format!(
+            "{what}: the array is read-only"
+        )));
+    }
+    let ptr = contiguous(buf, len, what)?;
+    // SAFETY: as in `view`, and the buffer is writable; every caller takes each output
+    // buffer once, after copying its inputs out, so nothing else reads or writes this
+    // memory while the slice lives.
+    Ok(unsafe { std::slice::from_raw_parts_mut(ptr.cast::<T>().as_ptr(), len) })
+}
+
+fn contiguous<T: Element>(
+    buf: &PyBuffer<T>,
+    len: usize,
+    what: &str,
+) -> PyResult<std::ptr::NonNull<[T]>> {
+    let ptr = buf
+        .as_slice_ptr()
+        .ok_or_else(|| PyValueError::new_err(format!("{what}: not a C-contiguous array")))?;
+    if ptr.len() != len {
+        return Err(PyValueError::new_err(format!(
+            "{what}: {} values where {len} were expected",
+            ptr.len()
+        )));
+    }
+    Ok(ptr)
+}
+
+fn spec_dict<'py>(py: Python<'py>, s: &EnvSpec) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
+    let d = pyo3::types::PyDict::new(py);
+    d.set_item("id", s.id)?;
+    d.set_item("obs_dim", s.obs_dim)?;
+    d.set_item("act_dim", s.act_dim)?;
+    d.set_item("action_low", s.action_low.clone())?;
+    d.set_item("action_high", s.action_high.clone())?;
+    d.set_item("step_dt", s.step_dt)?;
+    d.set_item("frame_skip", s.frame_skip)?;
+    d.set_item("max_episode_steps", s.max_episode_steps)?;
+    d.set_item("success_radius", s.success_radius)?;
+    d.set_item("loose_success_radius", s.loose_success_radius)?;
+    d.set_item("success", s.success.describe(s.success_radius))?;
+    d.set_item("uses_distance", s.success.uses_distance())?;
+    d.set_item("reference", s.reference)?;
+    d.set_item("reward", s.reward)?;
+    d.set_item("observation", s.observation)?;
+    Ok(d)
+}
+
+/// The ids of every env, as `imitate envs` lists them.
+#[pyfunction]
+fn env_ids() -> Vec<&'static str> {
+    imitate_envs::REGISTRY.iter().map(|e| e.id).collect()
+}
+
+/// The spec of env `id` as a dict (raises ValueError listing the known ids).
+#[pyfunction]
+fn env_spec<'py>(py: Python<'py>, id: &str) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
+    spec_dict(py, &imitate_envs::spec(id).map_err(env_error)?)
+}
+
+/// Seed of episode `j` of a command whose seed is `base` (what actors reset with).
+#[pyfunction]
+fn episode_seed(base: u64, j: u32) -> u64 {
+    imitate_protocol::seeds::episode_seed(base, j)
+}
+
+/// The base seed of evaluation episodes for `seed` (`imitate eval --seed`); episode `j`
+/// of an evaluation resets with `episode_seed(eval_seed(seed), j)`.
+#[pyfunction]
+fn eval_seed(seed: u64) -> u64 {
+    imitate_protocol::seeds::eval_seed(seed)
+}
+
+/// One env, stepped in place: `reset(seed, obs)` and `step(action, obs)` write the
+/// observation into the float32 array `obs`.
+#[pyclass(unsendable)]
+struct Env {
+    env: Box<dyn imitate_envs::Env>,
+    spec: EnvSpec,
+    action: Vec<f32>,
+    /// The effector's positions this episode, kept only once `render` was called.
+    trail: Option<Vec<[f32; 2]>>,
+    painter: Option<imitate_viz::Painter>,
+}
+
+impl Env {
+    fn remember_effector(&mut self) {
+        if let Some(t) = &mut self.trail
+            && let Some(p) = self.env.scene().effector
+        {
+            t.push(p);
+        }
+    }
+}
+
+#[pymethods]
+impl Env {
+    #[new]
+    fn new(id: &str) -> PyResult<Self> {
+        let env = imitate_envs::make(id).map_err(env_error)?;
+        let spec = env.spec().clone();
+        Ok(Self {
+            action: vec![0.0; spec.act_dim],
+            spec,
+            env,
+            trail: None,
+            painter: None,
+        })
+    }
+
+    #[getter]
+    fn spec<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
+        spec_dict(py, &self.spec)
+    }
+
+    /// Starts an episode from `seed` (the Rust env's `reset(seed)`); writes the first
+    /// observation into `obs`.
+    fn reset(&mut self, py: Python<'_>, seed: u64, obs: &Bound<'_, PyAny>) -> PyResult<()> {
+        let buf = PyBuffer::<f32>::get(obs)?;
+        let out = view_mut(py, &buf, self.spec.obs_dim, "obs")?;
+        self.env.reset(seed, out);
+        if let Some(t) = &mut self.trail {
+            t.clear();
+        }
+        self.remember_effector();
+        Ok(())
+    }
+
+    /// One step with `action` (float32, act_dim); writes the next observation into `obs`
+    /// and returns (reward, terminated, truncated, distance, success, clipped, blocked).
+    #[allow(clippy::type_complexity)]
+    fn step(
+        &mut self,
+        py: Python<'_>,
+        action: &Bound<'_, PyAny>,
+        obs: &Bound<'_, PyAny>,
+    ) -> PyResult<(f64, bool, bool, f32, bool, u32, bool)> {
+        let a = PyBuffer::<f32>::get(action)?;
+        self.action
+            .copy_from_slice(view(py, &a, self.spec.act_dim, "action")?);
+        let o = PyBuffer::<f32>::get(obs)?;
+        let out = view_mut(py, &o, self.spec.obs_dim, "obs")?;
+        let r = self.env.step(&self.action, out).map_err(env_error)?;
+        self.remember_effector();
+        Ok((
+            r.reward as f64,
+            r.terminated,
+            r.truncated,
+            r.info.distance,
+            r.info.success,
+            r.info.clipped,
+            r.info.blocked,
+        ))
+    }
+
+    /// The env now as an RGB picture `width` pixels wide (its height from the scene's
+    /// aspect), drawn as `imitate render` draws a frame: (height, width, bytes).
+    fn render(&mut self, width: u32) -> PyResult<(u32, u32, Vec<u8>)> {
+        let scene = self.env.scene();
+        let fresh = self.painter.as_ref().is_none_or(|p| p.width() != width);
+        if fresh {
+            self.painter = Some(
+                imitate_viz::Painter::new(width, scene.aspect())
+                    .map_err(|e| PyValueError::new_err(e.to_string()))?,
+            );
+        }
+        let trail = self.trail.get_or_insert_with(Vec::new);
+        if trail.is_empty()
+            && let Some(p) = scene.effector
+        {
+            trail.push(p);
+        }
+        let painter = self.painter.as_mut().expect("made above");
+        painter
+            .draw(&scene, trail, &[])
+            .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+        let (w, h) = (painter.width(), painter.height());
+        let mut rgb = vec![0; (w * h * 3) as usize];
+        painter.rgb_into(&mut rgb);
+        Ok((h, w, rgb))
+    }
+}
+
+/// K envs of one id stepped together in Rust, with Gymnasium's next-step autoreset: a
+/// slot whose episode ended is reset by the following `step`, which ignores its action
+/// and reports reward 0 and no termination for it. Slot `i` reset with base seed `s`
+/// runs episodes `s`, then `episode_seed(s, 1)`, `episode_seed(s, 2)`, ... (the single
+/// env's rule for `reset(seed=s)` followed by unseeded resets).
+#[pyclass(unsendable)]
+struct VecEnv {
+    envs: imitate_envs::VecEnv,
+    base: Vec<u64>,
+    next: Vec<u32>,
+    /// The slot's episode ended on the last step: the next step resets it.
+    pending: Vec<bool>,
+    actions: Vec<f32>,
+}
+
+#[pymethods]
+impl VecEnv {
+    #[new]
+    fn new(id: &str, num_envs: usize) -> PyResult<Self> {
+        if num_envs == 0 {
+            return Err(PyValueError::new_err("num_envs must be at least 1"));
+        }
+        let envs = imitate_envs::VecEnv::new(id, num_envs).map_err(env_error)?;
+        let act = envs.spec().act_dim;
+        Ok(Self {
+            envs,
+            base: vec![0; num_envs],
+            next: vec![1; num_envs],
+            pending: vec![false; num_envs],
+            actions: vec![0.0; num_envs * act],
+        })
+    }
+
+    #[getter]
+    fn spec<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
+        spec_dict(py, self.envs.spec())
+    }
+
+    #[getter]
+    fn num_envs(&self) -> usize {
+        self.envs.len()
+    }
+
+    /// Resets slot i from `seeds[i]`; writes the observations into `obs` (K x obs_dim).
+    fn reset(&mut self, py: Python<'_>, seeds: Vec<u64>, obs: &Bound<'_, PyAny>) -> PyResult<()> {
+        let k = self.envs.len();
+        if seeds.len() != k {
+            return Err(PyValueError::new_err(format!(
+                "{} seeds for {k} envs",
+                seeds.len()
+            )));
+        }
+        for (i, &s) in seeds.iter().enumerate() {
+            self.envs.reset_slot(i, s);
+            self.base[i] = s;
+            self.next[i] = 1;
+            self.pending[i] = false;
+        }
+        let buf = PyBuffer::<f32>::get(obs)?;
+        view_mut(py, &buf, self.envs.obs().len(), "obs")?.copy_from_slice(self.envs.obs());
+        Ok(())
+    }
+
+    /// Steps every slot with its row of `actions` (K x act_dim float32) and writes the
+    /// observations (K x obs_dim float32), rewards (K float64), terminated, truncated (K
+    /// uint8 views of bool arrays), distance (K float32) and success (K uint8) in place. An error (a NaN action,
+    /// a physics blow-up) names its slot; reset before stepping again.
+    #[allow(clippy::too_many_arguments)]
+    fn step(
+        &mut self,
+        py: Python<'_>,
+        actions: &Bound<'_, PyAny>,
+        obs: &Bound<'_, PyAny>,
+        rewards: &Bound<'_, PyAny>,
+        terminated: &Bound<'_, PyAny>,
+        truncated: &Bound<'_, PyAny>,
+        distance: &Bound<'_, PyAny>,
+        success: &Bound<'_, PyAny>,
+    ) -> PyResult<()> {
+        let k = self.envs.len();
+        let a = PyBuffer::<f32>::get(actions)?;
+        let n = self.actions.len();
+        self.actions.copy_from_slice(view(py, &a, n, "actions")?);
+        if let Some((i, e)) = self.envs.step(&self.actions) {
+            // The other slots stepped; none is reset here.
+            let message = format!("env {i}: {e}");
+            return Err(match e {
+                EnvError::NonFiniteState { .. } => PhysicsError::new_err(message),
+                _ => PyValueError::new_err(message),
+            });
+        }
+        let (rb, tb, ub, db, sb) = (
+            PyBuffer::<f64>::get(rewards)?,
+            PyBuffer::<u8>::get(terminated)?,
+            PyBuffer::<u8>::get(truncated)?,
+            PyBuffer::<f32>::get(distance)?,
+            PyBuffer::<u8>::get(success)?,
+        );
+        let (r, t, u, d, s) = (
+            view_mut(py, &rb, k, "rewards")?,
+            view_mut(py, &tb, k, "terminated")?,
+            view_mut(py, &ub, k, "truncated")?,
+            view_mut(py, &db, k, "distance")?,
+            view_mut(py, &sb, k, "success")?,
+        );
+        for i in 0..k {
+            if self.pending[i] {
+                let seed = imitate_protocol::seeds::episode_seed(self.base[i], self.next[i]);
+                self.next[i] += 1;
+                self.envs.reset_slot(i, seed);
+                self.pending[i] = false;
+                (r[i], t[i], u[i], d[i], s[i]) = (0.0, 0, 0, f32::NAN, 0);
+                continue;
+            }
+            match self.envs.outcome(i) {
+                Some(o) => {
+                    (r[i], t[i], u[i]) = (o.reward as f64, o.terminated as u8, o.truncated as u8);
+                    (d[i], s[i]) = (o.info.distance, o.info.success as u8);
+                    self.pending[i] = o.done();
+                }
+                None => {
+                    return Err(PyRuntimeError::new_err(format!(
+                        "env {i} is not running (an earlier error stopped it): reset first"
+                    )));
+                }
+            }
+        }
+        let ob = PyBuffer::<f32>::get(obs)?;
+        view_mut(py, &ob, self.envs.obs().len(), "obs")?.copy_from_slice(self.envs.obs());
+        Ok(())
+    }
+}
+
+/// A policy checkpoint loaded for inference, the code actors and `imitate eval` act with.
+#[pyclass(unsendable)]
+struct Policy {
+    policy: imitate_policy::Policy,
+    rng: ChaCha8Rng,
+}
+
+#[pymethods]
+impl Policy {
+    /// Loads `path` (raises CheckpointError; with `env`, a checkpoint of another env is
+    /// refused naming both).
+    #[new]
+    #[pyo3(signature = (path, env=None))]
+    fn new(path: PathBuf, env: Option<&str>) -> PyResult<Self> {
+        if let Some(id) = env {
+            imitate_envs::spec(id).map_err(env_error)?;
+        }
+        let policy = imitate_policy::Policy::load(&path, env)
+            .map_err(|e| CheckpointError::new_err(format!("{}: {e}", path.display())))?;
+        Ok(Self {
+            policy,
+            rng: ChaCha8Rng::seed_from_u64(0),
+        })
+    }
+
+    /// Acts on `n` observations (n x obs_dim float32), writing n x act_dim env actions
+    /// into `out`: deterministic (`sample=False`: the Gaussian's mean, each discretised
+    /// dimension's most likely bin) or sampled from this policy's RNG (`seed`). A
+    /// diffusion policy always samples.
+    fn act(
+        &mut self,
+        py: Python<'_>,
+        obs: &Bound<'_, PyAny>,
+        out: &Bound<'_, PyAny>,
+        n: usize,
+        sample: bool,
+    ) -> PyResult<()> {
+        let (od, ad) = (self.policy.meta.obs_dim, self.policy.meta.act_dim);
+        let ob = PyBuffer::<f32>::get(obs)?;
+        let o = view(py, &ob, n * od, "obs")?.to_vec();
+        let ab = PyBuffer::<f32>::get(out)?;
+        let a = view_mut(py, &ab, n * ad, "out")?;
+        let mode = if sample {
+            imitate_policy::ActMode::Sample
+        } else {
+            imitate_policy::ActMode::Deterministic
+        };
+        self.policy.act(&o, a, mode, &mut self.rng);
+        Ok(())
+    }
+
+    /// Reseeds the RNG that sampled actions draw from.
+    fn seed(&mut self, seed: u64) {
+        self.rng = ChaCha8Rng::seed_from_u64(seed);
+    }
+
+    #[getter]
+    fn env_id(&self) -> String {
+        self.policy.meta.env_id.clone()
+    }
+
+    #[getter]
+    fn obs_dim(&self) -> usize {
+        self.policy.meta.obs_dim
+    }
+
+    #[getter]
+    fn act_dim(&self) -> usize {
+        self.policy.meta.act_dim
+    }
+
+    #[getter]
+    fn kind(&self) -> String {
+        format!("{:?}", self.policy.meta.kind).to_lowercase()
+    }
+
+    #[getter]
+    fn weights_version(&self) -> u64 {
+        self.policy.meta.weights_version
+    }
+
+    #[getter]
+    fn round(&self) -> u32 {
+        self.policy.meta.round
+    }
+
+    /// One line on what the policy is (kind, sizes, env), as `imitate eval` prints it.
+    fn describe(&self) -> String {
+        self.policy.meta.describe()
+    }
+}
+
+fn dataset_error(e: impl std::fmt::Display) -> PyErr {
+    DatasetError::new_err(e.to_string())
+}
+
+/// The manifest of a dataset (a run directory or its `dataset/`):
+/// (dataset folder, env id, obs_dim, act_dim, rows).
+#[pyfunction]
+fn dataset_info(dir: PathBuf) -> PyResult<(PathBuf, String, usize, usize, usize)> {
+    let (d, m) = imitate_learner::shards::read_manifest(&dir).map_err(dataset_error)?;
+    let rows = m.shards.iter().map(|s| s.rows).sum();
+    Ok((d, m.env_id, m.obs_dim, m.act_dim, rows))
+}
+
+/// Reads every shard the manifest names (each checked against its CRC-32) in round order
+/// into the arrays: obs (rows x obs_dim float32), actions (rows x act_dim float32),
+/// episode, step and round (rows uint32).
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn dataset_fill(
+    py: Python<'_>,
+    dir: PathBuf,
+    obs: &Bound<'_, PyAny>,
+    actions: &Bound<'_, PyAny>,
+    episode: &Bound<'_, PyAny>,
+    step: &Bound<'_, PyAny>,
+    round: &Bound<'_, PyAny>,
+) -> PyResult<()> {
+    let (_, env, od, ad, rows) = dataset_info(dir.clone())?;
+    let (ob, ab, eb, sb, rb) = (
+        PyBuffer::<f32>::get(obs)?,
+        PyBuffer::<f32>::get(actions)?,
+        PyBuffer::<u32>::get(episode)?,
+        PyBuffer::<u32>::get(step)?,
+        PyBuffer::<u32>::get(round)?,
+    );
+    let (o, a, e, s, r) = (
+        view_mut(py, &ob, rows * od, "obs")?,
+        view_mut(py, &ab, rows * ad, "actions")?,
+        view_mut(py, &eb, rows, "episode")?,
+        view_mut(py, &sb, rows, "step")?,
+        view_mut(py, &rb, rows, "round")?,
+    );
+    let mut at = 0;
+    let mut overflow = false;
+    imitate_learner::shards::visit_rounds(&dir, &env, od, ad, |round, rows| {
+        let n = rows.len();
+        if at + n > e.len() {
+            overflow = true;
+            return;
+        }
+        o[at * od..(at + n) * od].copy_from_slice(&rows.obs);
+        a[at * ad..(at + n) * ad].copy_from_slice(&rows.actions);
+        for (i, &(ep, st)) in rows.keys.iter().enumerate() {
+            (e[at + i], s[at + i], r[at + i]) = (ep, st, round);
+        }
+        at += n;
+    })
+    .map_err(dataset_error)?;
+    if overflow || at != rows {
+        return Err(DatasetError::new_err(format!(
+            "{}: the shards hold other row counts than the manifest records ({rows})",
+            dir.display()
+        )));
+    }
+    Ok(())
+}
+
+/// Writes a dataset folder `dir` as runs write theirs (one shard per round, the
+/// manifest last), so `imitate run --dataset DIR` trains on it. Refuses a folder that
+/// already holds a dataset, unknown envs, wrong dimensions, non-finite values and a
+/// repeated (round, episode, step).
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn dataset_save(
+    py: Python<'_>,
+    dir: PathBuf,
+    env: &str,
+    n: usize,
+    obs: &Bound<'_, PyAny>,
+    actions: &Bound<'_, PyAny>,
+    episode: &Bound<'_, PyAny>,
+    step: &Bound<'_, PyAny>,
+    round: &Bound<'_, PyAny>,
+) -> PyResult<usize> {
+    let spec = imitate_envs::spec(env).map_err(env_error)?;
+    let (od, ad) = (spec.obs_dim, spec.act_dim);
+    if imitate_learner::shards::dataset_dir(&dir).is_ok() {
+        return Err(DatasetError::new_err(format!(
+            "{} already holds a dataset (a manifest.json): choose another folder",
+            dir.display()
+        )));
+    }
+    let (ob, ab, eb, sb, rb) = (
+        PyBuffer::<f32>::get(obs)?,
+        PyBuffer::<f32>::get(actions)?,
+        PyBuffer::<u32>::get(episode)?,
+        PyBuffer::<u32>::get(step)?,
+        PyBuffer::<u32>::get(round)?,
+    );
+    let (o, a, e, s, r) = (
+        view(py, &ob, n * od, "obs")?,
+        view(py, &ab, n * ad, "actions")?,
+        view(py, &eb, n, "episode")?,
+        view(py, &sb, n, "step")?,
+        view(py, &rb, n, "round")?,
+    );
+    if let Some(i) = o.iter().chain(a).position(|v| !v.is_finite()) {
+        let (what, row) = if i < o.len() {
+            ("obs", i / od)
+        } else {
+            ("actions", (i - o.len()) / ad)
+        };
+        return Err(DatasetError::new_err(format!(
+            "{what} of row {row} is not finite: a dataset holds only finite values"
+        )));
+    }
+    let mut rounds: std::collections::BTreeMap<u32, imitate_learner::RoundRows> =
+        Default::default();
+    for i in 0..n {
+        rounds.entry(r[i]).or_default().push(
+            e[i],
+            s[i],
+            &o[i * od..(i + 1) * od],
+            &a[i * ad..(i + 1) * ad],
+        );
+    }
+    for (round, rows) in &mut rounds {
+        rows.sort();
+        if let Some(k) = rows.keys.windows(2).find(|k| k[0] == k[1]) {
+            return Err(DatasetError::new_err(format!(
+                "round {round} has episode {} step {} twice",
+                k[0].0, k[0].1
+            )));
+        }
+    }
+    let mut w =
+        imitate_learner::shards::ShardWriter::create(&dir, env, od, ad).map_err(dataset_error)?;
+    for (round, rows) in &rounds {
+        w.append(*round, rows).map_err(dataset_error)?;
+    }
+    Ok(rounds.len())
+}
+
+/// The rounds of a run's log.csv, read and checked as `imitate` reads it:
+/// (column names, one list of values per column).
+#[pyfunction]
+fn read_log(dir: PathBuf) -> PyResult<(Vec<String>, Vec<Vec<f64>>)> {
+    let path = if dir.is_dir() {
+        dir.join("log.csv")
+    } else {
+        dir.clone()
+    };
+    if !path.is_file() {
+        return Err(pyo3::exceptions::PyFileNotFoundError::new_err(format!(
+            "{}: no log.csv (a run directory or its log.csv)",
+            dir.display()
+        )));
+    }
+    let records = imitate_learner::log::read(&path)
+        .map_err(|e| PyValueError::new_err(format!("{}: {e}", path.display())))?;
+    let names: Vec<String> = imitate_learner::log::HEADER
+        .split(',')
+        .map(str::to_owned)
+        .collect();
+    let mut columns = vec![Vec::with_capacity(records.len()); names.len()];
+    for rec in &records {
+        let line = rec.csv();
+        for (c, v) in columns.iter_mut().zip(line.split(',')) {
+            c.push(v.parse().unwrap_or(f64::NAN));
+        }
+    }
+    Ok((names, columns))
+}
+
+/// Runs the `imitate` command line (`args[0]` the program name) in this process and
+/// returns its exit status, as the binary would exit.
+#[pyfunction]
+fn cli(py: Python<'_>, args: Vec<String>) -> u8 {
+    py.detach(|| imitate_cli::cli(args))
+}
+
+/// `imitate run ARGS...` in this process (its roles as processes started through the
+/// host's Python, or threads with `--in-process`): (status, run directory, error).
+#[pyfunction]
+fn run(py: Python<'_>, args: Vec<String>) -> (u8, Option<PathBuf>, Option<String>) {
+    let out = py.detach(|| imitate_cli::run(args));
+    (out.status, out.dir, out.error)
+}
+
+/// What a role process started from Python runs: `python -c LOADER NATIVE_MODULE
+/// SUBCOMMAND ARGS...` loads this native module straight from its file (not the
+/// `imitate` package, so a role does not import numpy or gymnasium) and runs the command
+/// line.
+const ROLE_LOADER: &str = "import sys, importlib.util as u; \
+s = u.spec_from_file_location('_imitate', sys.argv[1]); m = u.module_from_spec(s); \
+s.loader.exec_module(m); sys.exit(m.role_main(sys.executable, sys.argv[1], sys.argv[2:]))";
+
+/// Makes this process start imitate's roles with the Python interpreter `python`
+/// loading the native module at `module` (see [`ROLE_LOADER`]); the first call wins.
+#[pyfunction]
+fn host(python: PathBuf, module: String) -> bool {
+    SelfExe::host(SelfExe {
+        program: python,
+        prefix: vec!["-c".into(), ROLE_LOADER.into(), module.into()],
+    })
+}
+
+/// The entry of a role process (`ROLE_LOADER`): the command line `args` (without the
+/// program name), its roles hosted the same way.
+#[pyfunction]
+fn role_main(py: Python<'_>, python: PathBuf, module: String, args: Vec<String>) -> u8 {
+    host(python, module);
+    let argv = std::iter::once("imitate".to_owned()).chain(args);
+    py.detach(|| imitate_cli::cli(argv))
+}
+
+/// The CPU inference kernel this build uses ("x86_64 avx512f avx2 fma", ...).
+#[pyfunction]
+fn inference_kernel() -> String {
+    imitate_policy::inference_kernel()
+}
+
+#[pymodule]
+fn _imitate(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    let py = m.py();
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add("CheckpointError", py.get_type::<CheckpointError>())?;
+    m.add("DatasetError", py.get_type::<DatasetError>())?;
+    m.add("PhysicsError", py.get_type::<PhysicsError>())?;
+    m.add_class::<Env>()?;
+    m.add_class::<VecEnv>()?;
+    m.add_class::<Policy>()?;
+    for f in [
+        wrap_pyfunction!(env_ids, m)?,
+        wrap_pyfunction!(env_spec, m)?,
+        wrap_pyfunction!(episode_seed, m)?,
+        wrap_pyfunction!(eval_seed, m)?,
+        wrap_pyfunction!(dataset_info, m)?,
+        wrap_pyfunction!(dataset_fill, m)?,
+        wrap_pyfunction!(dataset_save, m)?,
+        wrap_pyfunction!(read_log, m)?,
+        wrap_pyfunction!(cli, m)?,
+        wrap_pyfunction!(run, m)?,
+        wrap_pyfunction!(host, m)?,
+        wrap_pyfunction!(role_main, m)?,
+        wrap_pyfunction!(inference_kernel, m)?,
+    ] {
+        m.add_function(f)?;
+    }
+    Ok(())
+}
