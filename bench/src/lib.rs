@@ -115,12 +115,20 @@ pub struct PythonPeers {
 impl PythonPeers {
     /// Runs the peers script with `python` (a venv folder or an interpreter).
     fn measure(python: &Path, quick: bool) -> anyhow::Result<Self> {
-        let exe = if python.is_dir() {
-            python.join("bin").join("python")
-        } else {
-            python.to_owned()
-        };
-        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/peers.py");
+        Self::run_script(python, "peers.py", quick, &[])
+    }
+
+    /// Runs `bench/python/SCRIPT [--quick] ARGS...` with `python` and reads its lines.
+    fn run_script(
+        python: &Path,
+        script: &str,
+        quick: bool,
+        args: &[String],
+    ) -> anyhow::Result<Self> {
+        let exe = python_exe(python);
+        let script = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("python")
+            .join(script);
         anyhow::ensure!(
             script.is_file(),
             "{} is missing (the benchmarks run from a checkout)",
@@ -132,14 +140,19 @@ impl PythonPeers {
             script.display()
         );
         let mut cmd = Command::new(&exe);
-        cmd.arg(&script).stderr(Stdio::inherit());
+        cmd.arg(&script).args(args).stderr(Stdio::inherit());
         if quick {
             cmd.arg("--quick");
         }
         let out = cmd
             .output()
             .with_context(|| format!("cannot run {}", exe.display()))?;
-        anyhow::ensure!(out.status.success(), "peers.py failed ({})", out.status);
+        anyhow::ensure!(
+            out.status.success(),
+            "{} failed ({})",
+            script.display(),
+            out.status
+        );
         Ok(Self::parse(&String::from_utf8_lossy(&out.stdout)))
     }
 
@@ -174,6 +187,15 @@ impl PythonPeers {
             .map(|(k, v)| format!("{k} {v}"))
             .collect::<Vec<_>>()
             .join(", ")
+    }
+}
+
+/// The interpreter of `python`: a venv folder's `bin/python`, or `python` itself.
+fn python_exe(python: &Path) -> PathBuf {
+    if python.is_dir() {
+        python.join("bin").join("python")
+    } else {
+        python.to_owned()
     }
 }
 
@@ -1190,7 +1212,7 @@ impl Figure {
 }
 
 /// The benchmark groups, in the order `all` runs them.
-const GROUPS: [(&str, Group); 10] = [
+const GROUPS: [(&str, Group); 11] = [
     ("env", env_figures),
     ("learner", learner_figures),
     ("wire", wire_figures),
@@ -1201,6 +1223,7 @@ const GROUPS: [(&str, Group); 10] = [
     ("e2e", e2e_figures),
     ("ppo", ppo_figures),
     ("bridge", bridge_figures),
+    ("python", python_figures),
 ];
 
 type Group = fn(&Settings, &mut Vec<Figure>) -> anyhow::Result<()>;
@@ -1246,6 +1269,157 @@ pub fn run(which: &str, settings: &Settings) -> anyhow::Result<Vec<Figure>> {
     drop(_clear);
     write_outputs(&figs, settings)?;
     Ok(figs)
+}
+
+/// The Python package (`python/`) against MuJoCo through Gymnasium's API, measured by
+/// `bench/python/package.py` in the `--python` venv after installing this checkout's
+/// package into it (`pip install --no-deps ./python`): one env in one Python loop beside
+/// MuJoCo's Reacher-v5 and a no-op env, 64 envs against SyncVectorEnv, and (full runs,
+/// where torch is installed) Stable-Baselines3's PPO on `imitate/reacher` unmodified.
+fn python_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
+    let Some(python) = settings.python.as_ref() else {
+        note!(
+            "python: skipped: it measures the Python package in a venv (--python VENV, \
+             made by bench/python/setup.sh)"
+        );
+        return Ok(());
+    };
+    let exe = python_exe(python);
+    let package = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("bench/ is in the workspace")
+        .join("python");
+    note!(
+        "python: installing {} into {} (a release build of the native module)",
+        package.display(),
+        python.display()
+    );
+    let status = Command::new(&exe)
+        .args([
+            "-m",
+            "pip",
+            "install",
+            "--quiet",
+            "--disable-pip-version-check",
+        ])
+        .args(["--no-deps", "--force-reinstall"])
+        .arg(&package)
+        .stdout(Stdio::null())
+        .status()
+        .with_context(|| format!("cannot run {}", exe.display()))?;
+    anyhow::ensure!(
+        status.success(),
+        "pip install {} failed ({status})",
+        package.display()
+    );
+    let sb3_steps = if settings.quick { 0 } else { 20_480 };
+    let args: Vec<String> = if sb3_steps > 0 {
+        vec!["--sb3".into(), sb3_steps.to_string()]
+    } else {
+        Vec::new()
+    };
+    let p = PythonPeers::run_script(python, "package.py", settings.quick, &args)?;
+    note!("python: {}", p.describe());
+    for (k, why) in &p.skipped {
+        note!("python: {k} skipped: {why}");
+    }
+    let value = |k: &str| {
+        p.get(k)
+            .with_context(|| format!("bench/python/package.py printed no {k}"))
+    };
+    let ours = value("loop.imitate_reacher.steps_per_s")?;
+    let noop = value("loop.noop.steps_per_s")?;
+    let loop_label = "gym.make(...) env.step calls/s in one Python loop (random actions, \
+                      Gymnasium's default wrappers)";
+    let fig = Figure::new(
+        "python",
+        format!("imitate/reacher: {loop_label}"),
+        "steps/s",
+        ours,
+    );
+    let mujoco = p.get("loop.mujoco_reacher.steps_per_s");
+    figs.push(match mujoco {
+        Some(m) => fig
+            .against(
+                m,
+                "MuJoCo Reacher-v5, the same loop, measured now",
+                ours / m,
+            )
+            .goal(">= MuJoCo's Reacher-v5", ours >= m),
+        None => fig,
+    });
+    figs.push(Figure::new(
+        "python",
+        format!("a no-op env (Reacher-v5's spaces): {loop_label}"),
+        "steps/s",
+        noop,
+    ));
+    // A step's time beyond the no-op's is the simulator's (and its Python binding's).
+    let share = |rate: f64| 100.0 * (1.0 - rate / noop).max(0.0);
+    figs.push(Figure::new(
+        "python",
+        "imitate/reacher: share of a step in the env beyond the no-op's loop and wrappers",
+        "%",
+        share(ours),
+    ));
+    if let Some(m) = mujoco {
+        figs.push(Figure::new(
+            "python",
+            "MuJoCo Reacher-v5: share of a step in the env beyond the no-op's loop and wrappers",
+            "%",
+            share(m),
+        ));
+    }
+    let vec = value("vec64.imitate_reacher.steps_per_s")?;
+    let fig = Figure::new(
+        "python",
+        "imitate.make_vec(\"reacher\", 64): env steps/s, one step call for 64 envs",
+        "steps/s",
+        vec,
+    );
+    figs.push(match p.get("vec64.mujoco_reacher.steps_per_s") {
+        Some(m) => fig
+            .against(
+                m,
+                "gymnasium.vector.SyncVectorEnv over 64 MuJoCo Reacher-v5, measured now",
+                vec / m,
+            )
+            .goal(">= 10x SyncVectorEnv", vec >= 10.0 * m),
+        None => fig,
+    });
+    if let Some(two) = p.get("vec64.imitate_reacher_2threads.steps_per_s") {
+        let fig = Figure::new(
+            "python",
+            "imitate.make_vec(\"reacher\", 64, threads=2): env steps/s (two threads; \
+             SyncVectorEnv has one)",
+            "steps/s",
+            two,
+        );
+        figs.push(match p.get("vec64.mujoco_reacher.steps_per_s") {
+            Some(m) => fig.against(
+                m,
+                "gymnasium.vector.SyncVectorEnv over 64 MuJoCo Reacher-v5, measured now",
+                two / m,
+            ),
+            None => fig,
+        });
+    }
+    if let Some(rate) = p.get("sb3.ppo.imitate_reacher.steps_per_s") {
+        let (before, after) = (
+            value("sb3.ppo.imitate_reacher.return_before")?,
+            value("sb3.ppo.imitate_reacher.return_after")?,
+        );
+        figs.push(Figure::new(
+            "python",
+            format!(
+                "Stable-Baselines3 PPO (defaults) on imitate/reacher, unmodified: env steps/s \
+                 over {sb3_steps} steps (return of 20 episodes {before:.2} before, {after:.2} after)"
+            ),
+            "steps/s",
+            rate,
+        ));
+    }
+    Ok(())
 }
 
 /// Env steps/s per core, actor steps/s, batch-1 and batch-8 inference.

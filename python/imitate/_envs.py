@@ -123,6 +123,9 @@ class ImitateVectorEnv(VectorEnv):
     runs exactly what `gym.make("imitate/<id>")` does after `reset(seed=s + i)`, resets
     without a seed included. `infos` hold `distance` and `success` (with Gymnasium's
     `_distance` / `_success` masks: false for a sub-env reset in that step).
+
+    `threads` > 1 steps contiguous groups of sub-envs on that many threads (a pool of its
+    own; the GIL is released meanwhile); the numbers do not depend on it.
     """
 
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
@@ -134,10 +137,11 @@ class ImitateVectorEnv(VectorEnv):
         seed: int | None = None,
         copy: bool = True,
         max_episode_steps: int | None = None,
+        threads: int = 1,
     ):
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be at least 1, not {num_envs}")
-        self._envs = _imitate.VecEnv(env_id, int(num_envs))
+        self._envs = _imitate.VecEnv(env_id, int(num_envs), int(threads))
         spec = self._envs.spec
         if max_episode_steps is not None and int(max_episode_steps) != spec["max_episode_steps"]:
             raise ValueError(
@@ -225,10 +229,13 @@ def make(env_id: str, **kwargs) -> gym.Env:
     return gym.make(f"{NAMESPACE}/{env_id}", **kwargs)
 
 
-def make_vec(env_id: str, num_envs: int = 1, seed: int | None = None, copy: bool = True) -> ImitateVectorEnv:
+def make_vec(
+    env_id: str, num_envs: int = 1, seed: int | None = None, copy: bool = True, threads: int = 1
+) -> ImitateVectorEnv:
     """`num_envs` envs of `env_id` as one Gymnasium VectorEnv stepped in Rust; `seed` is
-    the seed of the first `reset()` (sub-env i: seed + i)."""
-    return ImitateVectorEnv(env_id, num_envs=num_envs, seed=seed, copy=copy)
+    the seed of the first `reset()` (sub-env i: seed + i); `threads` steps them on that
+    many threads (the same numbers)."""
+    return ImitateVectorEnv(env_id, num_envs=num_envs, seed=seed, copy=copy, threads=threads)
 
 
 def register_envs() -> None:

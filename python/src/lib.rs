@@ -255,69 +255,169 @@ impl Env {
 /// slot whose episode ended is reset by the following `step`, which ignores its action
 /// and reports reward 0 and no termination for it. Slot `i` reset with base seed `s`
 /// runs episodes `s`, then `episode_seed(s, 1)`, `episode_seed(s, 2)`, ... (the single
-/// env's rule for `reset(seed=s)` followed by unseeded resets).
+/// env's rule for `reset(seed=s)` followed by unseeded resets). With `threads` > 1 the
+/// slots are split into that many contiguous shards stepped in parallel; every slot's
+/// numbers are the same whatever the thread count.
 #[pyclass(unsendable)]
 struct VecEnv {
+    shards: Vec<Shard>,
+    /// Slots per shard (the last may hold fewer).
+    per_shard: usize,
+    spec: EnvSpec,
+    len: usize,
+    actions: Vec<f32>,
+    pool: Option<rayon::ThreadPool>,
+}
+
+/// One thread's slots of a [`VecEnv`].
+struct Shard {
     envs: imitate_envs::VecEnv,
+    /// Index of its first slot in the whole vector.
+    first: usize,
     base: Vec<u64>,
     next: Vec<u32>,
     /// The slot's episode ended on the last step: the next step resets it.
     pending: Vec<bool>,
-    actions: Vec<f32>,
+}
+
+/// What one shard's step writes, each its slots' part of the caller's arrays.
+struct Out<'a> {
+    obs: &'a mut [f32],
+    rewards: &'a mut [f64],
+    terminated: &'a mut [u8],
+    truncated: &'a mut [u8],
+    distance: &'a mut [f32],
+    success: &'a mut [u8],
+}
+
+/// A slot that could not step: its index in the whole vector and why.
+enum SlotError {
+    Env(usize, EnvError),
+    NotRunning(usize),
+}
+
+impl Shard {
+    fn step(&mut self, actions: &[f32], out: Out<'_>) -> Result<(), SlotError> {
+        if let Some((i, e)) = self.envs.step(actions) {
+            // The other slots stepped; none is reset here.
+            return Err(SlotError::Env(self.first + i, e));
+        }
+        for i in 0..self.envs.len() {
+            if self.pending[i] {
+                let seed = imitate_protocol::seeds::episode_seed(self.base[i], self.next[i]);
+                self.next[i] += 1;
+                self.envs.reset_slot(i, seed);
+                self.pending[i] = false;
+                out.rewards[i] = 0.0;
+                (out.terminated[i], out.truncated[i]) = (0, 0);
+                (out.distance[i], out.success[i]) = (f32::NAN, 0);
+                continue;
+            }
+            let o = self
+                .envs
+                .outcome(i)
+                .ok_or(SlotError::NotRunning(self.first + i))?;
+            out.rewards[i] = o.reward as f64;
+            (out.terminated[i], out.truncated[i]) = (o.terminated as u8, o.truncated as u8);
+            (out.distance[i], out.success[i]) = (o.info.distance, o.info.success as u8);
+            self.pending[i] = o.done();
+        }
+        out.obs.copy_from_slice(self.envs.obs());
+        Ok(())
+    }
 }
 
 #[pymethods]
 impl VecEnv {
     #[new]
-    fn new(id: &str, num_envs: usize) -> PyResult<Self> {
+    #[pyo3(signature = (id, num_envs, threads=1))]
+    fn new(id: &str, num_envs: usize, threads: usize) -> PyResult<Self> {
         if num_envs == 0 {
             return Err(PyValueError::new_err("num_envs must be at least 1"));
         }
-        let envs = imitate_envs::VecEnv::new(id, num_envs).map_err(env_error)?;
-        let act = envs.spec().act_dim;
+        if threads == 0 || threads > 256 {
+            return Err(PyValueError::new_err(format!(
+                "threads must be 1 to 256, not {threads}"
+            )));
+        }
+        let spec = imitate_envs::spec(id).map_err(env_error)?;
+        let per_shard = num_envs.div_ceil(threads.min(num_envs));
+        let mut shards = Vec::new();
+        for first in (0..num_envs).step_by(per_shard) {
+            let k = per_shard.min(num_envs - first);
+            shards.push(Shard {
+                envs: imitate_envs::VecEnv::new(id, k).map_err(env_error)?,
+                first,
+                base: vec![0; k],
+                next: vec![1; k],
+                pending: vec![false; k],
+            });
+        }
+        let pool = if shards.len() > 1 {
+            Some(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(shards.len())
+                    .thread_name(|i| format!("imitate-vec-{i}"))
+                    .build()
+                    .map_err(|e| PyRuntimeError::new_err(e.to_string()))?,
+            )
+        } else {
+            None
+        };
         Ok(Self {
-            envs,
-            base: vec![0; num_envs],
-            next: vec![1; num_envs],
-            pending: vec![false; num_envs],
-            actions: vec![0.0; num_envs * act],
+            actions: vec![0.0; num_envs * spec.act_dim],
+            len: num_envs,
+            per_shard,
+            spec,
+            shards,
+            pool,
         })
     }
 
     #[getter]
     fn spec<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
-        spec_dict(py, self.envs.spec())
+        spec_dict(py, &self.spec)
     }
 
     #[getter]
     fn num_envs(&self) -> usize {
-        self.envs.len()
+        self.len
+    }
+
+    #[getter]
+    fn threads(&self) -> usize {
+        self.shards.len()
     }
 
     /// Resets slot i from `seeds[i]`; writes the observations into `obs` (K x obs_dim).
     fn reset(&mut self, py: Python<'_>, seeds: Vec<u64>, obs: &Bound<'_, PyAny>) -> PyResult<()> {
-        let k = self.envs.len();
-        if seeds.len() != k {
+        if seeds.len() != self.len {
             return Err(PyValueError::new_err(format!(
-                "{} seeds for {k} envs",
-                seeds.len()
+                "{} seeds for {} envs",
+                seeds.len(),
+                self.len
             )));
         }
-        for (i, &s) in seeds.iter().enumerate() {
-            self.envs.reset_slot(i, s);
-            self.base[i] = s;
-            self.next[i] = 1;
-            self.pending[i] = false;
-        }
+        let od = self.spec.obs_dim;
         let buf = PyBuffer::<f32>::get(obs)?;
-        view_mut(py, &buf, self.envs.obs().len(), "obs")?.copy_from_slice(self.envs.obs());
+        let out = view_mut(py, &buf, self.len * od, "obs")?;
+        for shard in &mut self.shards {
+            for i in 0..shard.envs.len() {
+                let s = seeds[shard.first + i];
+                shard.envs.reset_slot(i, s);
+                (shard.base[i], shard.next[i], shard.pending[i]) = (s, 1, false);
+            }
+            let at = shard.first * od;
+            out[at..at + shard.envs.obs().len()].copy_from_slice(shard.envs.obs());
+        }
         Ok(())
     }
 
     /// Steps every slot with its row of `actions` (K x act_dim float32) and writes the
     /// observations (K x obs_dim float32), rewards (K float64), terminated, truncated (K
-    /// uint8 views of bool arrays), distance (K float32) and success (K uint8) in place. An error (a NaN action,
-    /// a physics blow-up) names its slot; reset before stepping again.
+    /// uint8 views of bool arrays), distance (K float32) and success (K uint8) in place.
+    /// An error (a NaN action, a physics blow-up) names its slot; reset before stepping
+    /// again.
     #[allow(clippy::too_many_arguments)]
     fn step(
         &mut self,
@@ -330,57 +430,83 @@ impl VecEnv {
         distance: &Bound<'_, PyAny>,
         success: &Bound<'_, PyAny>,
     ) -> PyResult<()> {
-        let k = self.envs.len();
+        use rayon::prelude::*;
+        let (k, od, ad) = (self.len, self.spec.obs_dim, self.spec.act_dim);
         let a = PyBuffer::<f32>::get(actions)?;
-        let n = self.actions.len();
-        self.actions.copy_from_slice(view(py, &a, n, "actions")?);
-        if let Some((i, e)) = self.envs.step(&self.actions) {
-            // The other slots stepped; none is reset here.
-            let message = format!("env {i}: {e}");
-            return Err(match e {
-                EnvError::NonFiniteState { .. } => PhysicsError::new_err(message),
-                _ => PyValueError::new_err(message),
-            });
-        }
-        let (rb, tb, ub, db, sb) = (
+        self.actions
+            .copy_from_slice(view(py, &a, k * ad, "actions")?);
+        let (ob, rb, tb, ub, db, sb) = (
+            PyBuffer::<f32>::get(obs)?,
             PyBuffer::<f64>::get(rewards)?,
             PyBuffer::<u8>::get(terminated)?,
             PyBuffer::<u8>::get(truncated)?,
             PyBuffer::<f32>::get(distance)?,
             PyBuffer::<u8>::get(success)?,
         );
-        let (r, t, u, d, s) = (
+        let (o, r, t, u, d, s) = (
+            view_mut(py, &ob, k * od, "obs")?,
             view_mut(py, &rb, k, "rewards")?,
             view_mut(py, &tb, k, "terminated")?,
             view_mut(py, &ub, k, "truncated")?,
             view_mut(py, &db, k, "distance")?,
             view_mut(py, &sb, k, "success")?,
         );
-        for i in 0..k {
-            if self.pending[i] {
-                let seed = imitate_protocol::seeds::episode_seed(self.base[i], self.next[i]);
-                self.next[i] += 1;
-                self.envs.reset_slot(i, seed);
-                self.pending[i] = false;
-                (r[i], t[i], u[i], d[i], s[i]) = (0.0, 0, 0, f32::NAN, 0);
-                continue;
+        let n = self.per_shard;
+        let result = match &self.pool {
+            None => self.shards[0].step(
+                &self.actions,
+                Out {
+                    obs: o,
+                    rewards: r,
+                    terminated: t,
+                    truncated: u,
+                    distance: d,
+                    success: s,
+                },
+            ),
+            Some(pool) => {
+                let (shards, actions) = (&mut self.shards, &self.actions);
+                py.detach(|| {
+                    pool.install(|| {
+                        shards
+                            .par_iter_mut()
+                            .zip(actions.par_chunks(n * ad))
+                            .zip(o.par_chunks_mut(n * od))
+                            .zip(r.par_chunks_mut(n))
+                            .zip(t.par_chunks_mut(n))
+                            .zip(u.par_chunks_mut(n))
+                            .zip(d.par_chunks_mut(n))
+                            .zip(s.par_chunks_mut(n))
+                            .map(|(((((((shard, a), o), r), t), u), d), s)| {
+                                shard.step(
+                                    a,
+                                    Out {
+                                        obs: o,
+                                        rewards: r,
+                                        terminated: t,
+                                        truncated: u,
+                                        distance: d,
+                                        success: s,
+                                    },
+                                )
+                            })
+                            .collect::<Result<(), SlotError>>()
+                    })
+                })
             }
-            match self.envs.outcome(i) {
-                Some(o) => {
-                    (r[i], t[i], u[i]) = (o.reward as f64, o.terminated as u8, o.truncated as u8);
-                    (d[i], s[i]) = (o.info.distance, o.info.success as u8);
-                    self.pending[i] = o.done();
-                }
-                None => {
-                    return Err(PyRuntimeError::new_err(format!(
-                        "env {i} is not running (an earlier error stopped it): reset first"
-                    )));
+        };
+        result.map_err(|e| match e {
+            SlotError::Env(i, e) => {
+                let message = format!("env {i}: {e}");
+                match e {
+                    EnvError::NonFiniteState { .. } => PhysicsError::new_err(message),
+                    _ => PyValueError::new_err(message),
                 }
             }
-        }
-        let ob = PyBuffer::<f32>::get(obs)?;
-        view_mut(py, &ob, self.envs.obs().len(), "obs")?.copy_from_slice(self.envs.obs());
-        Ok(())
+            SlotError::NotRunning(i) => PyRuntimeError::new_err(format!(
+                "env {i} is not running (an earlier error stopped it): reset first"
+            )),
+        })
     }
 }
 

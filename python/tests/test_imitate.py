@@ -137,6 +137,25 @@ def test_vector_env_is_the_single_env_per_slot_with_next_step_autoreset():
             assert (rewards[i], terminated[i], truncated[i]) == (np.float32(r), te, tr)
             done[i] = te or tr
     assert resets == 2 * k
+    # Threads step groups of slots; the numbers are the same.
+    runs = []
+    for threads in (1, 2, 3):
+        v = imitate.make_vec("pointmaze-fork", num_envs=7, seed=5, threads=threads)
+        assert v.unwrapped._envs.threads == threads
+        out = [v.reset()[0]]
+        acts = np.random.default_rng(1).uniform(-1, 1, size=(400, 7, 2)).astype(np.float32)
+        for a in acts:
+            o, r, te, tr, _ = v.step(a)
+            out += [o, r, te, tr]
+        runs.append(out)
+    assert sum(int(tr.sum()) for tr in runs[0][4::4]) >= 7, "every slot crossed an episode end"
+    for other in runs[1:]:
+        for x, y in zip(runs[0], other):
+            np.testing.assert_array_equal(x, y)
+    with pytest.raises(ValueError, match="env 4: .*NaN"):
+        bad = np.zeros((7, 2), np.float32)
+        bad[4, 1] = np.nan
+        v.step(bad)
     # gym.make_vec reaches the same class through the registered vector entry point.
     v = gym.make_vec("imitate/reacher", num_envs=2, vectorization_mode="vector_entry_point")
     assert isinstance(v.unwrapped, imitate.ImitateVectorEnv) and v.num_envs == 2

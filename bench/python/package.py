@@ -1,0 +1,181 @@
+"""The `imitate` Python package against MuJoCo through Gymnasium, for `imitate bench python`;
+run with a venv's python that has `gymnasium[mujoco]` and the package (`pip install ./python`).
+
+Prints one `key value` line per figure (values are plain floats):
+  loop.<env>.steps_per_s     env.step calls/s of `gym.make(ID)` (Gymnasium's default
+                             wrappers: order enforcing, the passive env checker, TimeLimit)
+                             in one plain Python loop with pre-generated random actions,
+                             resetting on terminated/truncated (reset time counts); median
+                             of 5 windows of 2 s. <env>: imitate_reacher (`imitate/reacher`),
+                             mujoco_reacher (`Reacher-v5`), noop (a registered env that does
+                             nothing: same spaces as Reacher-v5, 50-step episodes, a
+                             preallocated observation), all in this one process.
+  loop.<env>.us_per_step     the same as microseconds per step.
+  vec64.imitate_reacher.steps_per_s  env steps/s of `imitate.make_vec("reacher", 64)`, one
+                             `step` call for the 64 envs (stepped in Rust), random actions.
+  vec64.imitate_reacher_2threads.steps_per_s  the same with `threads=2`.
+  vec64.mujoco_reacher.steps_per_s   env steps/s of `gymnasium.vector.SyncVectorEnv` over 64
+                             `Reacher-v5` envs, the same loop.
+  sb3.ppo.imitate_reacher.steps_per_s  (with --sb3 N) Stable-Baselines3 PPO with its
+                             defaults on `imitate/reacher`, unmodified: env steps/s over N steps.
+  sb3.ppo.imitate_reacher.return_before / return_after / success_after: mean return (and
+                             success rate) of 20 deterministic episodes before and after.
+--quick: 3 windows of 0.5 s. A part whose imports fail prints `skip.<key> <reason>`.
+Also prints `python <version>` and `version.<pkg> <version>` lines.
+"""
+
+import platform
+import sys
+import time
+import warnings
+from importlib.metadata import PackageNotFoundError, version
+
+QUICK = "--quick" in sys.argv
+WINDOWS, SECONDS = (3, 0.5) if QUICK else (5, 2.0)
+
+
+def median(xs):
+    xs = sorted(xs)
+    return xs[len(xs) // 2]
+
+
+def loop_rate(env, actions):
+    """Median env.step calls/s over the windows, resetting when an episode ends."""
+    env.reset(seed=0)
+    n_actions = len(actions)
+    rates = []
+    i = 0
+    for _ in range(WINDOWS):
+        n, t = 0, time.perf_counter()
+        while time.perf_counter() - t < SECONDS:
+            for _ in range(100):
+                _, _, terminated, truncated, _ = env.step(actions[i % n_actions])
+                i += 1
+                if terminated or truncated:
+                    env.reset()
+            n += 100
+        rates.append(n / (time.perf_counter() - t))
+    return median(rates)
+
+
+def vec_rate(envs, actions):
+    envs.reset(seed=0)
+    k = envs.num_envs
+    rates = []
+    i = 0
+    for _ in range(WINDOWS):
+        n, t = 0, time.perf_counter()
+        while time.perf_counter() - t < SECONDS:
+            envs.step(actions[i % len(actions)])
+            i += 1
+            n += k
+        rates.append(n / (time.perf_counter() - t))
+    return median(rates)
+
+
+def main():
+    print(f"python {platform.python_version()}")
+    for pkg in ("imitate", "gymnasium", "mujoco", "numpy", "stable-baselines3", "torch"):
+        try:
+            print(f"version.{pkg} {version(pkg)}")
+        except PackageNotFoundError:
+            pass
+    warnings.filterwarnings("ignore")
+    import gymnasium as gym
+    import numpy as np
+
+    import imitate
+
+    class NoOp(gym.Env):
+        """Reacher-v5's spaces and nothing else: the cost of the loop and the wrappers."""
+
+        def __init__(self):
+            self.observation_space = gym.spaces.Box(-np.inf, np.inf, (10,), np.float64)
+            self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+            self._obs = np.zeros(10)
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            return self._obs, {}
+
+        def step(self, action):
+            return self._obs, 0.0, False, False, {}
+
+    gym.register("bench/NoOp-v0", entry_point=NoOp, max_episode_steps=50)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, size=(4096, 2)).astype(np.float32)
+    envs = {"imitate_reacher": "imitate/reacher", "noop": "bench/NoOp-v0"}
+    try:
+        import mujoco  # noqa: F401
+
+        envs["mujoco_reacher"] = "Reacher-v5"
+    except Exception as e:  # noqa: BLE001
+        print(f"skip.loop.mujoco_reacher {type(e).__name__}: {e}")
+    # Interleaved rounds, so a change in the machine's load hits every env alike.
+    rates = {name: [] for name in envs}
+    made = {name: gym.make(env_id) for name, env_id in envs.items()}
+    for _ in range(3):
+        for name, env in made.items():
+            rates[name].append(loop_rate(env, actions))
+    for name, rs in rates.items():
+        r = median(rs)
+        print(f"loop.{name}.steps_per_s {r:.1f}")
+        print(f"loop.{name}.us_per_step {1e6 / r:.3f}")
+
+    k = 64
+    vec_actions = rng.uniform(-1, 1, size=(256, k, 2)).astype(np.float32)
+    ours = imitate.make_vec("reacher", num_envs=k)
+    print(f"vec64.imitate_reacher.steps_per_s {vec_rate(ours, vec_actions):.1f}")
+    ours2 = imitate.make_vec("reacher", num_envs=k, threads=2)
+    print(f"vec64.imitate_reacher_2threads.steps_per_s {vec_rate(ours2, vec_actions):.1f}")
+    if "mujoco_reacher" in envs:
+        sync = gym.vector.SyncVectorEnv([lambda: gym.make("Reacher-v5") for _ in range(k)])
+        print(f"vec64.mujoco_reacher.steps_per_s {vec_rate(sync, vec_actions):.1f}")
+
+    if "--sb3" in sys.argv:
+        steps = int(sys.argv[sys.argv.index("--sb3") + 1])
+        try:
+            sb3(steps)
+        except ImportError as e:
+            print(f"skip.sb3.ppo.imitate_reacher {type(e).__name__}: {e}")
+
+
+def evaluate(model, env, episodes=20):
+    returns, successes = [], []
+    for j in range(episodes):
+        obs, _ = env.reset(seed=10_000 + j)
+        done, total = False, 0.0
+        while not done:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, reward, terminated, truncated, info = env.step(action)
+            total += reward
+            done = terminated or truncated
+        returns.append(total)
+        successes.append(bool(info["success"]))
+    return sum(returns) / len(returns), sum(successes) / len(successes)
+
+
+def sb3(steps):
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_checker import check_env
+
+    import imitate  # noqa: F401  (registers imitate/*)
+
+    check_env(gym.make("imitate/reacher").unwrapped)
+    env = gym.make("imitate/reacher")
+    model = PPO("MlpPolicy", env, seed=0, device="cpu")
+    before, _ = evaluate(model, gym.make("imitate/reacher"))
+    t = time.perf_counter()
+    model.learn(total_timesteps=steps)
+    seconds = time.perf_counter() - t
+    after, success = evaluate(model, gym.make("imitate/reacher"))
+    print(f"sb3.ppo.imitate_reacher.steps_per_s {steps / seconds:.1f}")
+    print(f"sb3.ppo.imitate_reacher.steps {steps}")
+    print(f"sb3.ppo.imitate_reacher.return_before {before:.3f}")
+    print(f"sb3.ppo.imitate_reacher.return_after {after:.3f}")
+    print(f"sb3.ppo.imitate_reacher.success_after {success:.3f}")
+
+
+if __name__ == "__main__":
+    main()
