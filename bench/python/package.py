@@ -11,6 +11,10 @@ Prints one `key value` line per figure (values are plain floats):
                              nothing: same spaces as Reacher-v5, 50-step episodes, a
                              preallocated observation), all in this one process.
   loop.<env>.us_per_step     the same as microseconds per step.
+  sim.imitate_reacher.us_per_step   the native step alone (`imitate._imitate.Env.step`, the
+                             Rust env behind imitate/reacher) in a tight Python loop.
+  sim.mujoco_reacher.us_per_step    `mujoco.mj_step(model, data, nstep=frame_skip)` alone on
+                             Reacher-v5's model with random controls, in a tight Python loop.
   vec64.imitate_reacher.steps_per_s  env steps/s of `imitate.make_vec("reacher", 64)`, one
                              `step` call for the 64 envs (stepped in Rust), random actions.
   vec64.imitate_reacher_2threads.steps_per_s  the same with `threads=2`.
@@ -18,9 +22,10 @@ Prints one `key value` line per figure (values are plain floats):
                              `Reacher-v5` envs, the same loop.
   sb3.ppo.imitate_reacher.steps_per_s  (with --sb3 N) Stable-Baselines3 PPO with its
                              defaults on `imitate/reacher`, unmodified: env steps/s over N steps.
-  sb3.ppo.imitate_reacher.return_before / return_after / success_after: mean return (and
-                             success rate) of 20 deterministic episodes before and after.
---quick: 3 windows of 0.5 s. A part whose imports fail prints `skip.<key> <reason>`.
+  sb3.ppo.imitate_reacher.{return,success,distance}_{before,after}: mean return, success
+                             rate (final distance <= 0.02) and final distance of 20
+                             deterministic episodes before and after training.
+--quick: 3 windows of 0.5 s. --sb3-only: only the Stable-Baselines3 part. A part whose imports fail prints `skip.<key> <reason>`.
 Also prints `python <version>` and `version.<pkg> <version>` lines.
 """
 
@@ -73,8 +78,25 @@ def vec_rate(envs, actions):
     return median(rates)
 
 
+def sim_us(step, windows=WINDOWS):
+    """Median microseconds per call of `step` over the windows."""
+    rates = []
+    for _ in range(windows):
+        n, t = 0, time.perf_counter()
+        while time.perf_counter() - t < SECONDS:
+            for _ in range(100):
+                step()
+            n += 100
+        rates.append((time.perf_counter() - t) / n * 1e6)
+    return median(rates)
+
+
 def main():
     print(f"python {platform.python_version()}")
+    if "--sb3-only" in sys.argv:
+        warnings.filterwarnings("ignore")
+        sb3(int(sys.argv[sys.argv.index("--sb3") + 1]) if "--sb3" in sys.argv else 200_000)
+        return
     for pkg in ("imitate", "gymnasium", "mujoco", "numpy", "stable-baselines3", "torch"):
         try:
             print(f"version.{pkg} {version(pkg)}")
@@ -122,6 +144,33 @@ def main():
         print(f"loop.{name}.steps_per_s {r:.1f}")
         print(f"loop.{name}.us_per_step {1e6 / r:.3f}")
 
+    # The simulators alone, without their Gymnasium env's Python code.
+    native = imitate._imitate.Env("reacher")
+    obs = np.zeros(10, dtype=np.float32)
+    native.reset(0, obs)
+    state = {"i": 0, "episode": 0}
+
+    def native_step():
+        i = state["i"] = (state["i"] + 1) % len(actions)
+        r = native.step(actions[i], obs)
+        if r[1] or r[2]:
+            state["episode"] += 1
+            native.reset(state["episode"], obs)
+
+    print(f"sim.imitate_reacher.us_per_step {sim_us(native_step):.3f}")
+    if "mujoco_reacher" in envs:
+        import mujoco
+
+        u = made["mujoco_reacher"].unwrapped
+        model, data, skip = u.model, u.data, u.frame_skip
+
+        def mj_step():
+            i = state["i"] = (state["i"] + 1) % len(actions)
+            data.ctrl[:] = actions[i]
+            mujoco.mj_step(model, data, nstep=skip)
+
+        print(f"sim.mujoco_reacher.us_per_step {sim_us(mj_step):.3f}")
+
     k = 64
     vec_actions = rng.uniform(-1, 1, size=(256, k, 2)).astype(np.float32)
     ours = imitate.make_vec("reacher", num_envs=k)
@@ -141,7 +190,7 @@ def main():
 
 
 def evaluate(model, env, episodes=20):
-    returns, successes = [], []
+    returns, successes, distances = [], [], []
     for j in range(episodes):
         obs, _ = env.reset(seed=10_000 + j)
         done, total = False, 0.0
@@ -152,7 +201,9 @@ def evaluate(model, env, episodes=20):
             done = terminated or truncated
         returns.append(total)
         successes.append(bool(info["success"]))
-    return sum(returns) / len(returns), sum(successes) / len(successes)
+        distances.append(float(info["distance"]))
+    n = len(returns)
+    return sum(returns) / n, sum(successes) / n, sum(distances) / n
 
 
 def sb3(steps):
@@ -165,16 +216,19 @@ def sb3(steps):
     check_env(gym.make("imitate/reacher").unwrapped)
     env = gym.make("imitate/reacher")
     model = PPO("MlpPolicy", env, seed=0, device="cpu")
-    before, _ = evaluate(model, gym.make("imitate/reacher"))
+    before, success_before, distance_before = evaluate(model, gym.make("imitate/reacher"))
     t = time.perf_counter()
     model.learn(total_timesteps=steps)
     seconds = time.perf_counter() - t
-    after, success = evaluate(model, gym.make("imitate/reacher"))
+    after, success, distance = evaluate(model, gym.make("imitate/reacher"))
     print(f"sb3.ppo.imitate_reacher.steps_per_s {steps / seconds:.1f}")
     print(f"sb3.ppo.imitate_reacher.steps {steps}")
     print(f"sb3.ppo.imitate_reacher.return_before {before:.3f}")
+    print(f"sb3.ppo.imitate_reacher.success_before {success_before:.3f}")
     print(f"sb3.ppo.imitate_reacher.return_after {after:.3f}")
     print(f"sb3.ppo.imitate_reacher.success_after {success:.3f}")
+    print(f"sb3.ppo.imitate_reacher.distance_before {distance_before:.4f}")
+    print(f"sb3.ppo.imitate_reacher.distance_after {distance:.4f}")
 
 
 if __name__ == "__main__":

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
+import threading
 from pathlib import Path
 
 from . import _imitate
@@ -12,10 +15,25 @@ class RunError(RuntimeError):
     """`imitate.run` failed; the message is the command line's error."""
 
 
+@contextlib.contextmanager
+def _python_keeps_its_signals():
+    """The Rust side installs its own SIGINT/SIGTERM handlers (a Ctrl-C stops a run
+    cleanly); afterwards Python's are put back, so Ctrl-C raises KeyboardInterrupt again."""
+    main = threading.current_thread() is threading.main_thread()
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
+    try:
+        yield
+    finally:
+        for s, handler in saved.items():
+            if handler is not None:
+                signal.signal(s, handler)
+
+
 def cli(args: list[str]) -> int:
     """Runs `imitate ARGS...` in this process and returns its exit status (0 done, 1
     failed, 2 a usage error, 130 interrupted), as the binary would exit."""
-    return _imitate.cli(["imitate", *map(os.fspath, args)])
+    with _python_keeps_its_signals():
+        return _imitate.cli(["imitate", *map(os.fspath, args)])
 
 
 def run(
@@ -57,7 +75,8 @@ def run(
             args.append(f"{flag}={text}")
     if in_process:
         args.append("--in-process")
-    status, directory, error = _imitate.run(args)
+    with _python_keeps_its_signals():
+        status, directory, error = _imitate.run(args)
     if status == 0:
         return Path(directory)
     if status == 130:

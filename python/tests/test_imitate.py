@@ -271,3 +271,21 @@ def test_the_command_line_from_the_package():
     if script.exists():
         out = subprocess.run([script, "--help"], capture_output=True, text=True, timeout=60)
         assert out.returncode == 0 and "imitate" in out.stdout
+
+
+def test_ctrl_c_still_raises_keyboard_interrupt_after_a_run(tmp_path):
+    # The roles install their own signal handlers; Python's are put back afterwards.
+    import signal
+    import threading
+    import time
+
+    config = (REPO / "configs" / "reacher-bc.toml").read_text()
+    assert "episodes = 100 " in config, "configs/reacher-bc.toml changed shape"
+    path = tmp_path / "bc.toml"
+    path.write_text(config.replace("episodes = 100 ", "episodes = 5 "))
+    imitate.run(path, in_process=True, out=tmp_path / "runs")
+    timer = threading.Timer(0.2, lambda: os.kill(os.getpid(), signal.SIGINT))
+    timer.start()
+    with pytest.raises(KeyboardInterrupt):
+        time.sleep(10)
+    timer.join()
