@@ -6,7 +6,7 @@ Prints one `key value` line per figure (values are plain floats):
                              wrappers: order enforcing, the passive env checker, TimeLimit)
                              in one plain Python loop with pre-generated random actions,
                              resetting on terminated/truncated (reset time counts); median
-                             of 5 windows of 2 s. <env>: imitate_reacher (`imitate/reacher`),
+                             of 5 windows of 1 s, in 3 interleaved rounds (the median of their medians). <env>: imitate_reacher (`imitate/reacher`),
                              mujoco_reacher (`Reacher-v5`), noop (a registered env that does
                              nothing: same spaces as Reacher-v5, 50-step episodes, a
                              preallocated observation), all in this one process.
@@ -36,7 +36,7 @@ import warnings
 from importlib.metadata import PackageNotFoundError, version
 
 QUICK = "--quick" in sys.argv
-WINDOWS, SECONDS = (3, 0.5) if QUICK else (5, 2.0)
+WINDOWS, SECONDS = (3, 0.5) if QUICK else (5, 1.0)
 
 
 def median(xs):
@@ -173,13 +173,21 @@ def main():
 
     k = 64
     vec_actions = rng.uniform(-1, 1, size=(256, k, 2)).astype(np.float32)
-    ours = imitate.make_vec("reacher", num_envs=k)
-    print(f"vec64.imitate_reacher.steps_per_s {vec_rate(ours, vec_actions):.1f}")
-    ours2 = imitate.make_vec("reacher", num_envs=k, threads=2)
-    print(f"vec64.imitate_reacher_2threads.steps_per_s {vec_rate(ours2, vec_actions):.1f}")
+    vecs = {
+        "imitate_reacher": imitate.make_vec("reacher", num_envs=k),
+        "imitate_reacher_2threads": imitate.make_vec("reacher", num_envs=k, threads=2),
+    }
     if "mujoco_reacher" in envs:
-        sync = gym.vector.SyncVectorEnv([lambda: gym.make("Reacher-v5") for _ in range(k)])
-        print(f"vec64.mujoco_reacher.steps_per_s {vec_rate(sync, vec_actions):.1f}")
+        vecs["mujoco_reacher"] = gym.vector.SyncVectorEnv(
+            [lambda: gym.make("Reacher-v5") for _ in range(k)]
+        )
+    # Interleaved rounds here too.
+    vec_rates = {name: [] for name in vecs}
+    for _ in range(3):
+        for name, v in vecs.items():
+            vec_rates[name].append(vec_rate(v, vec_actions))
+    for name, rs in vec_rates.items():
+        print(f"vec64.{name}.steps_per_s {median(rs):.1f}")
 
     if "--sb3" in sys.argv:
         steps = int(sys.argv[sys.argv.index("--sb3") + 1])

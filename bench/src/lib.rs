@@ -1354,21 +1354,29 @@ fn python_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result
         "steps/s",
         noop,
     ));
-    // A step's time beyond the no-op's is the simulator's (and its Python binding's).
-    let share = |rate: f64| 100.0 * (1.0 - rate / noop).max(0.0);
-    figs.push(Figure::new(
-        "python",
-        "imitate/reacher: share of a step in the env beyond the no-op's loop and wrappers",
-        "%",
-        share(ours),
-    ));
-    if let Some(m) = mujoco {
+    // Where a step's time goes: the loop and Gymnasium's wrappers (the no-op's time), the
+    // env's own Python code, and the simulator alone (its native step in a tight loop).
+    let noop_us = 1e6 / noop;
+    let mut breakdown = |name: &str, rate: f64, sim_key: &str| -> anyhow::Result<()> {
+        let (total, sim) = (1e6 / rate, value(sim_key)?);
+        let python = (total - noop_us - sim).max(0.0);
         figs.push(Figure::new(
             "python",
-            "MuJoCo Reacher-v5: share of a step in the env beyond the no-op's loop and wrappers",
-            "%",
-            share(m),
+            format!(
+                "{name}: us per step in that loop: {noop_us:.2} loop and wrappers ({:.0}%), \
+                 {python:.2} the env's Python code ({:.0}%), {sim:.2} the simulator alone ({:.0}%)",
+                100.0 * noop_us / total,
+                100.0 * python / total,
+                100.0 * sim / total,
+            ),
+            "us",
+            total,
         ));
+        Ok(())
+    };
+    breakdown("imitate/reacher", ours, "sim.imitate_reacher.us_per_step")?;
+    if let Some(m) = mujoco {
+        breakdown("MuJoCo Reacher-v5", m, "sim.mujoco_reacher.us_per_step")?;
     }
     let vec = value("vec64.imitate_reacher.steps_per_s")?;
     let fig = Figure::new(
@@ -2712,8 +2720,8 @@ pub fn run_and_report(
     let figs = run(which, &settings)?;
     let out = &settings.out;
     print(&figs);
-    let peers = match settings.peers.get() {
-        Some(Some(p)) => format!(
+    let peers = match (settings.peers.get(), &settings.python) {
+        (Some(Some(p)), _) => format!(
             "Python peers measured in this run: {}.{}",
             p.describe(),
             if p.skipped.is_empty() {
@@ -2729,6 +2737,10 @@ pub fn run_and_report(
                 )
             }
         ),
+        (None, Some(_)) => "No group of this run needed peers.py; the python group measures \
+                            its peers (MuJoCo through Gymnasium) beside the package in \
+                            bench/python/package.py, in this run."
+            .into(),
         _ => "No Python peers in this run: their figures are quoted (no ratio, no verdict); \
               `bench/python/setup.sh VENV` then `--python VENV` measures them."
             .into(),
