@@ -19,6 +19,30 @@ pub const EXIT_SIGNALLED: u8 = 130;
 /// of replacing it.
 pub const EXIT_LEARNER_GONE: u8 = 3;
 
+/// The file this process's tracing goes to. The subscriber is installed once per
+/// process; a process that runs one run after another (`imitate.run` called twice from
+/// Python, in-process) points it at each run's log in turn.
+static LOG_FILE: std::sync::Mutex<Option<std::fs::File>> = std::sync::Mutex::new(None);
+
+/// Writes to [`LOG_FILE`] (nothing while there is none).
+struct CurrentLog;
+
+impl std::io::Write for CurrentLog {
+    fn write(&mut self, bytes: &[u8]) -> std::io::Result<usize> {
+        match LOG_FILE.lock().as_deref_mut() {
+            Ok(Some(f)) => f.write(bytes),
+            _ => Ok(bytes.len()),
+        }
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        match LOG_FILE.lock().as_deref_mut() {
+            Ok(Some(f)) => f.flush(),
+            _ => Ok(()),
+        }
+    }
+}
+
 /// Sends the tracing of this process to `logs/<name>.log` of the run (appended to).
 pub fn init_logging(run: &RunDir, name: &str) -> anyhow::Result<()> {
     let path = run.log_path(name);
@@ -27,19 +51,26 @@ pub fn init_logging(run: &RunDir, name: &str) -> anyhow::Result<()> {
         .append(true)
         .open(&path)
         .with_context(|| format!("cannot open log file {}", path.display()))?;
-    let mut filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    if name == "bridge" {
-        // zenoh says why it refused a host (a wrong or missing secret) only at debug.
-        if let Ok(d) = "zenoh_transport::unicast::establishment::accept=debug".parse() {
-            filter = filter.add_directive(d);
-        }
+    if let Ok(mut current) = LOG_FILE.lock() {
+        *current = Some(file);
     }
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::sync::Mutex::new(file))
-        .with_ansi(false)
-        .init();
+    static INSTALLED: std::sync::Once = std::sync::Once::new();
+    INSTALLED.call_once(|| {
+        let mut filter = tracing_subscriber::EnvFilter::try_from_default_env()
+            .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+        if name == "bridge" {
+            // zenoh says why it refused a host (a wrong or missing secret) only at debug.
+            if let Ok(d) = "zenoh_transport::unicast::establishment::accept=debug".parse() {
+                filter = filter.add_directive(d);
+            }
+        }
+        // A host that installed a subscriber of its own keeps it.
+        let _ = tracing_subscriber::fmt()
+            .with_env_filter(filter)
+            .with_writer(|| CurrentLog)
+            .with_ansi(false)
+            .try_init();
+    });
     Ok(())
 }
 

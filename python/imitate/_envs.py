@@ -76,6 +76,8 @@ class ImitateEnv(gym.Env):
                 f"render_mode {render_mode!r} is not supported: {self.metadata['render_modes']}"
             )
         self.render_mode = render_mode
+        if render_mode == "rgb_array":
+            self._env.keep_trail()
         self.metadata = {**self.metadata, "render_fps": max(1, round(1.0 / spec["step_dt"]))}
         self._width = width
         self._obs = np.zeros(spec["obs_dim"], dtype=np.float32)

@@ -223,6 +223,12 @@ impl Env {
         ))
     }
 
+    /// Keeps the effector's positions from now on (for the trail `render` draws); the
+    /// Python env calls it when made with `render_mode="rgb_array"`.
+    fn keep_trail(&mut self) {
+        self.trail.get_or_insert_with(Vec::new);
+    }
+
     /// The env now as an RGB picture `width` pixels wide (its height from the scene's
     /// aspect), drawn as `imitate render` draws a frame: (height, width, bytes).
     fn render(&mut self, width: u32) -> PyResult<(u32, u32, Vec<u8>)> {

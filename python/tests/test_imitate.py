@@ -70,6 +70,9 @@ def test_gymnasium_env_checker_passes(env_id):
     frame = env.render()
     assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
     assert frame.shape[1] == 400 and frame.std() > 0, "the frame shows something"
+    for _ in range(5):
+        env.step(np.asarray(env.action_space.high))
+    assert (env.render() != frame).any(), "the picture follows the env"
     spec = imitate.env_spec(env_id)
     assert env.observation_space.shape == (spec["obs_dim"],)
     assert env.action_space.shape == (spec["act_dim"],)
