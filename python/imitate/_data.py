@@ -41,7 +41,9 @@ def load_dataset(run: str | os.PathLike) -> Dataset:
         step=np.empty(rows, dtype=np.uint32),
         round=np.empty(rows, dtype=np.uint32),
     )
-    _imitate.dataset_fill(os.fspath(run), d["obs"], d["actions"], d["episode"], d["step"], d["round"])
+    _imitate.dataset_fill(
+        os.fspath(run), rows, d["obs"], d["actions"], d["episode"], d["step"], d["round"]
+    )
     d.env, d.obs_dim, d.act_dim, d.path = env, od, ad, Path(folder)
     return d
 

@@ -122,8 +122,10 @@ class ImitateVectorEnv(VectorEnv):
     sub-env's episode ended resets it, ignores its action and reports reward 0.
 
     `reset(seed=s)` seeds sub-env i with `s + i` (as `SyncVectorEnv` does), so sub-env i
-    runs exactly what `gym.make("imitate/<id>")` does after `reset(seed=s + i)`, resets
-    without a seed included. `infos` hold `distance` and `success` (with Gymnasium's
+    runs exactly what `gym.make("imitate/<id>")` does after `reset(seed=s + i)`, autoresets
+    and later `reset()`s without a seed included (each goes on with its chain,
+    `episode_seed(s + i, k)`); a first unseeded reset draws the seeds from `np_random`.
+    `infos` hold `distance` and `success` (with Gymnasium's
     `_distance` / `_success` masks: false for a sub-env reset in that step).
 
     `threads` > 1 steps contiguous groups of sub-envs on that many threads (a pool of its
@@ -172,25 +174,30 @@ class ImitateVectorEnv(VectorEnv):
         self._truncated_u8 = self._truncated.view(np.uint8)
         self._success_u8 = self._success.view(np.uint8)
         self._was_done = np.zeros(k, dtype=np.bool_)
+        self._seeded = False
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
         if seed is None and self._first_seed is not None:
             seed, self._first_seed = self._first_seed, None
-        if seed is None:
-            rng = np.random.default_rng()
-            seeds = [int(s) for s in rng.integers(SEED_LIMIT, size=self.num_envs)]
-        elif isinstance(seed, (list, tuple, np.ndarray)):
+        self._first_seed = None
+        if isinstance(seed, (list, tuple, np.ndarray)):
             if len(seed) != self.num_envs:
                 raise ValueError(f"{len(seed)} seeds for {self.num_envs} envs")
             seeds = [_seed_of(s) for s in seed]
-        else:
+        elif seed is not None:
+            super().reset(seed=_seed_of(seed))
             base = _seed_of(seed)
             seeds = [(base + i) % 2**64 for i in range(self.num_envs)]
-        self._first_seed = None
-        self._envs.reset(seeds, self._obs)
+        elif self._seeded:
+            # Each sub-env goes on with its own chain, as the single env does.
+            seeds = None
+        else:
+            seeds = [int(s) for s in self.np_random.integers(SEED_LIMIT, size=self.num_envs)]
+        used = self._envs.reset(seeds, self._obs)
+        self._seeded = True
         self._was_done[:] = False
         obs = self._obs.copy() if self.copy else self._obs
-        return obs, {"seed": np.asarray(seeds, dtype=np.uint64)}
+        return obs, {"seed": np.asarray(used, dtype=np.uint64)}
 
     def step(self, actions):
         a = np.ascontiguousarray(actions, dtype=np.float32)

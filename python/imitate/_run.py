@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import contextlib
 import os
-import signal
-import threading
 from pathlib import Path
 
 from . import _imitate
@@ -15,25 +12,12 @@ class RunError(RuntimeError):
     """`imitate.run` failed; the message is the command line's error."""
 
 
-@contextlib.contextmanager
-def _python_keeps_its_signals():
-    """The Rust side installs its own SIGINT/SIGTERM handlers (a Ctrl-C stops a run
-    cleanly); afterwards Python's are put back, so Ctrl-C raises KeyboardInterrupt again."""
-    main = threading.current_thread() is threading.main_thread()
-    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
-    try:
-        yield
-    finally:
-        for s, handler in saved.items():
-            if handler is not None:
-                signal.signal(s, handler)
-
-
 def cli(args: list[str]) -> int:
     """Runs `imitate ARGS...` in this process and returns its exit status (0 done, 1
-    failed, 2 a usage error, 130 interrupted), as the binary would exit."""
-    with _python_keeps_its_signals():
-        return _imitate.cli(["imitate", *map(os.fspath, args)])
+    failed, 2 a usage error, 130 interrupted), as the binary would exit. While it runs,
+    SIGINT and SIGTERM are the command line's (a Ctrl-C stops a run cleanly); afterwards
+    Python's again."""
+    return _imitate.cli(["imitate", *map(os.fspath, args)])
 
 
 def run(
@@ -75,8 +59,7 @@ def run(
             args.append(f"{flag}={text}")
     if in_process:
         args.append("--in-process")
-    with _python_keeps_its_signals():
-        status, directory, error = _imitate.run(args)
+    status, directory, error = _imitate.run(args)
     if status == 0:
         return Path(directory)
     if status == 130:

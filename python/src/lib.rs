@@ -74,9 +74,26 @@ fn view_mut<'a, T: Element + Copy>(
     }
     let ptr = contiguous(buf, len, what)?;
     // SAFETY: as in `view`, and the buffer is writable; every caller takes each output
-    // buffer once, after copying its inputs out, so nothing else reads or writes this
-    // memory while the slice lives.
+    // buffer once, after copying its inputs out, and checks that its outputs do not
+    // overlap (`disjoint`), so no other slice of ours aliases this one. The arrays belong
+    // to the caller: the threaded step releases the GIL, and Python code must not touch
+    // them from another thread during the call.
     Ok(unsafe { std::slice::from_raw_parts_mut(ptr.cast::<T>().as_ptr(), len) })
+}
+
+/// Refuses output arrays that share memory: each becomes a `&mut` slice of its own.
+fn disjoint(outputs: &[(&str, &pyo3::buffer::PyUntypedBuffer)]) -> PyResult<()> {
+    for (i, (a, x)) in outputs.iter().enumerate() {
+        for (b, y) in &outputs[i + 1..] {
+            let (x0, y0) = (x.buf_ptr() as usize, y.buf_ptr() as usize);
+            if x0 < y0 + y.len_bytes() && y0 < x0 + x.len_bytes() {
+                return Err(PyValueError::new_err(format!(
+                    "{a} and {b} share memory: give each its own array"
+                )));
+            }
+        }
+    }
+    Ok(())
 }
 
 fn contiguous<T: Element>(
@@ -395,8 +412,30 @@ impl VecEnv {
         self.shards.len()
     }
 
-    /// Resets slot i from `seeds[i]`; writes the observations into `obs` (K x obs_dim).
-    fn reset(&mut self, py: Python<'_>, seeds: Vec<u64>, obs: &Bound<'_, PyAny>) -> PyResult<()> {
+    /// Resets slot i from `seeds[i]` (or, with `None`, each slot from the next seed of its
+    /// chain, as an unseeded single env does); writes the observations into `obs` (K x
+    /// obs_dim) and returns the episode seeds.
+    fn reset(
+        &mut self,
+        py: Python<'_>,
+        seeds: Option<Vec<u64>>,
+        obs: &Bound<'_, PyAny>,
+    ) -> PyResult<Vec<u64>> {
+        let continued = seeds.is_none();
+        let seeds = match seeds {
+            Some(s) => s,
+            None => self
+                .shards
+                .iter_mut()
+                .flat_map(|sh| {
+                    let seeds: Vec<u64> = (0..sh.envs.len())
+                        .map(|i| imitate_protocol::seeds::episode_seed(sh.base[i], sh.next[i]))
+                        .collect();
+                    sh.next.iter_mut().for_each(|n| *n += 1);
+                    seeds
+                })
+                .collect(),
+        };
         if seeds.len() != self.len {
             return Err(PyValueError::new_err(format!(
                 "{} seeds for {} envs",
@@ -411,12 +450,15 @@ impl VecEnv {
             for i in 0..shard.envs.len() {
                 let s = seeds[shard.first + i];
                 shard.envs.reset_slot(i, s);
-                (shard.base[i], shard.next[i], shard.pending[i]) = (s, 1, false);
+                if !continued {
+                    (shard.base[i], shard.next[i]) = (s, 1);
+                }
+                shard.pending[i] = false;
             }
             let at = shard.first * od;
             out[at..at + shard.envs.obs().len()].copy_from_slice(shard.envs.obs());
         }
-        Ok(())
+        Ok(seeds)
     }
 
     /// Steps every slot with its row of `actions` (K x act_dim float32) and writes the
@@ -441,6 +483,16 @@ impl VecEnv {
         let a = PyBuffer::<f32>::get(actions)?;
         self.actions
             .copy_from_slice(view(py, &a, k * ad, "actions")?);
+        // Checked before any slot steps, so a bad action stops nothing.
+        if let Some(j) = self.actions.iter().position(|v| !v.is_finite()) {
+            return Err(PyValueError::new_err(format!(
+                "env {}: action component {} is {} (NaN or infinite actions are refused); \
+                 no env was stepped",
+                j / ad,
+                j % ad,
+                self.actions[j]
+            )));
+        }
         let (ob, rb, tb, ub, db, sb) = (
             PyBuffer::<f32>::get(obs)?,
             PyBuffer::<f64>::get(rewards)?,
@@ -449,6 +501,14 @@ impl VecEnv {
             PyBuffer::<f32>::get(distance)?,
             PyBuffer::<u8>::get(success)?,
         );
+        disjoint(&[
+            ("obs", &ob),
+            ("rewards", &rb),
+            ("terminated", &tb),
+            ("truncated", &ub),
+            ("distance", &db),
+            ("success", &sb),
+        ])?;
         let (o, r, t, u, d, s) = (
             view_mut(py, &ob, k * od, "obs")?,
             view_mut(py, &rb, k, "rewards")?,
@@ -629,6 +689,7 @@ fn dataset_info(dir: PathBuf) -> PyResult<(PathBuf, String, usize, usize, usize)
 fn dataset_fill(
     py: Python<'_>,
     dir: PathBuf,
+    expected_rows: usize,
     obs: &Bound<'_, PyAny>,
     actions: &Bound<'_, PyAny>,
     episode: &Bound<'_, PyAny>,
@@ -636,6 +697,13 @@ fn dataset_fill(
     round: &Bound<'_, PyAny>,
 ) -> PyResult<()> {
     let (_, env, od, ad, rows) = dataset_info(dir.clone())?;
+    if rows != expected_rows {
+        return Err(DatasetError::new_err(format!(
+            "{}: the dataset changed while it was read ({expected_rows} rows, then {rows}): \
+             read it again",
+            dir.display()
+        )));
+    }
     let (ob, ab, eb, sb, rb) = (
         PyBuffer::<f32>::get(obs)?,
         PyBuffer::<f32>::get(actions)?,
@@ -643,6 +711,13 @@ fn dataset_fill(
         PyBuffer::<u32>::get(step)?,
         PyBuffer::<u32>::get(round)?,
     );
+    disjoint(&[
+        ("obs", &ob),
+        ("actions", &ab),
+        ("episode", &eb),
+        ("step", &sb),
+        ("round", &rb),
+    ])?;
     let (o, a, e, s, r) = (
         view_mut(py, &ob, rows * od, "obs")?,
         view_mut(py, &ab, rows * ad, "actions")?,
@@ -743,10 +818,25 @@ fn dataset_save(
             )));
         }
     }
-    let mut w =
-        imitate_learner::shards::ShardWriter::create(&dir, env, od, ad).map_err(dataset_error)?;
-    for (round, rows) in &rounds {
-        w.append(*round, rows).map_err(dataset_error)?;
+    let created = !dir.exists();
+    let written = (|| {
+        let mut w = imitate_learner::shards::ShardWriter::create(&dir, env, od, ad)?;
+        for (round, rows) in &rounds {
+            w.append(*round, rows)?;
+        }
+        Ok::<_, imitate_learner::shards::ShardError>(())
+    })();
+    if let Err(e) = written {
+        // Nothing half-written is left to look like a dataset.
+        if created {
+            let _ = std::fs::remove_dir_all(&dir);
+        } else {
+            let _ = std::fs::remove_file(dir.join("manifest.json"));
+            for round in rounds.keys() {
+                let _ = std::fs::remove_file(dir.join(format!("round-{round:03}.safetensors")));
+            }
+        }
+        return Err(dataset_error(e));
     }
     Ok(rounds.len())
 }
@@ -782,10 +872,68 @@ fn read_log(dir: PathBuf) -> PyResult<(Vec<String>, Vec<Vec<f64>>)> {
     Ok((names, columns))
 }
 
+/// SIGINT and SIGTERM as the command line left them when its last call in this process
+/// returned: put back when it runs again (its handlers are installed once per process).
+static RUST_SIGNALS: std::sync::Mutex<Option<[libc::sigaction; 2]>> = std::sync::Mutex::new(None);
+
+const SIGNALS: [libc::c_int; 2] = [libc::SIGINT, libc::SIGTERM];
+
+extern "C" fn ignore_signal(_: libc::c_int) {}
+
+/// While it lives, SIGINT and SIGTERM are the command line's (a Ctrl-C stops a run
+/// cleanly, as in the binary); dropped, they are the host's (Python's) again. Before the
+/// first call a do-nothing handler stands in for Python's, so the handlers the command
+/// line installs, which call the one they replaced, do not also raise KeyboardInterrupt.
+struct CliSignals {
+    host: [libc::sigaction; 2],
+}
+
+impl CliSignals {
+    fn enter() -> Self {
+        // SAFETY: sigaction with valid pointers to zeroed or read-back structs.
+        unsafe {
+            let mut host: [libc::sigaction; 2] = std::mem::zeroed();
+            for (sig, old) in SIGNALS.iter().zip(host.iter_mut()) {
+                libc::sigaction(*sig, std::ptr::null(), old);
+            }
+            let saved = RUST_SIGNALS.lock().ok().and_then(|g| *g);
+            for (i, sig) in SIGNALS.iter().enumerate() {
+                let action = match saved {
+                    Some(r) => r[i],
+                    None => {
+                        let mut a: libc::sigaction = std::mem::zeroed();
+                        a.sa_sigaction = ignore_signal as extern "C" fn(libc::c_int) as usize;
+                        libc::sigemptyset(&mut a.sa_mask);
+                        a
+                    }
+                };
+                libc::sigaction(*sig, &action, std::ptr::null_mut());
+            }
+            CliSignals { host }
+        }
+    }
+}
+
+impl Drop for CliSignals {
+    fn drop(&mut self) {
+        // SAFETY: as in `enter`.
+        unsafe {
+            let mut left: [libc::sigaction; 2] = std::mem::zeroed();
+            for ((sig, host), now) in SIGNALS.iter().zip(&self.host).zip(left.iter_mut()) {
+                libc::sigaction(*sig, host, now);
+            }
+            if let Ok(mut g) = RUST_SIGNALS.lock() {
+                *g = Some(left);
+            }
+        }
+    }
+}
+
 /// Runs the `imitate` command line (`args[0]` the program name) in this process and
 /// returns its exit status, as the binary would exit.
 #[pyfunction]
 fn cli(py: Python<'_>, args: Vec<String>) -> u8 {
+    let _signals = CliSignals::enter();
     py.detach(|| imitate_cli::cli(args))
 }
 
@@ -793,6 +941,7 @@ fn cli(py: Python<'_>, args: Vec<String>) -> u8 {
 /// host's Python, or threads with `--in-process`): (status, run directory, error).
 #[pyfunction]
 fn run(py: Python<'_>, args: Vec<String>) -> (u8, Option<PathBuf>, Option<String>) {
+    let _signals = CliSignals::enter();
     let out = py.detach(|| imitate_cli::run(args));
     (out.status, out.dir, out.error)
 }
@@ -821,6 +970,7 @@ fn host(python: PathBuf, module: String) -> bool {
 fn role_main(py: Python<'_>, python: PathBuf, module: String, args: Vec<String>) -> u8 {
     host(python, module);
     let argv = std::iter::once("imitate".to_owned()).chain(args);
+    let _signals = CliSignals::enter();
     py.detach(|| imitate_cli::cli(argv))
 }
 

@@ -86,6 +86,7 @@ def test_steps_match_the_rust_env_bit_for_bit(env_id, tmp_path):
     # writes every observation, action, reward and flag; the Gymnasium env, reset with
     # that seed and given those actions, must give the same numbers exactly.
     episodes = eval_trace(tmp_path, subject_of(env_id), episodes=3, seed=7)
+    assert len(episodes) == 3
     env = gym.make(f"imitate/{env_id}")
     base = imitate.seeds.eval_seed(7)
     for j, steps in episodes.items():
@@ -134,6 +135,7 @@ def test_vector_env_is_the_single_env_per_slot_with_next_step_autoreset():
                 assert not infos["_distance"][i]
             else:
                 o, r, te, tr, info = e.step(actions[i])
+                assert infos["_distance"][i] and infos["_success"][i]
                 assert infos["distance"][i] == np.float32(info["distance"])
                 assert infos["success"][i] == info["success"]
             np.testing.assert_array_equal(obs[i], o)
@@ -155,10 +157,28 @@ def test_vector_env_is_the_single_env_per_slot_with_next_step_autoreset():
     for other in runs[1:]:
         for x, y in zip(runs[0], other):
             np.testing.assert_array_equal(x, y)
-    with pytest.raises(ValueError, match="env 4: .*NaN"):
-        bad = np.zeros((7, 2), np.float32)
-        bad[4, 1] = np.nan
+    # A NaN action is refused before any sub-env steps: the others go on.
+    before = v.step(np.zeros((7, 2), np.float32))[0]
+    bad = np.zeros((7, 2), np.float32)
+    bad[4, 1] = np.nan
+    with pytest.raises(ValueError, match="env 4: .*NaN.*no env was stepped"):
         v.step(bad)
+    after = v.step(np.zeros((7, 2), np.float32))[0]
+    assert after.shape == before.shape
+    # Output arrays that share memory are refused (each becomes a Rust &mut slice).
+    u = v.unwrapped
+    with pytest.raises(ValueError, match="share memory"):
+        u._envs.step(np.zeros((7, 2), np.float32), u._obs, u._rewards, u._terminated_u8, u._terminated_u8, u._distance, u._success_u8)
+    # A reset without a seed goes on with each sub-env's chain, as the single env does.
+    w = imitate.make_vec("reacher", num_envs=3)
+    w.reset(seed=20)
+    obs, info = w.reset()
+    for i in range(3):
+        e = gym.make("imitate/reacher")
+        e.reset(seed=20 + i)
+        o, single = e.reset()
+        assert info["seed"][i] == single["seed"] == imitate.seeds.episode_seed(20 + i, 1)
+        np.testing.assert_array_equal(obs[i], o)
     # gym.make_vec reaches the same class through the registered vector entry point.
     v = gym.make_vec("imitate/reacher", num_envs=2, vectorization_mode="vector_entry_point")
     assert isinstance(v.unwrapped, imitate.ImitateVectorEnv) and v.num_envs == 2
@@ -276,8 +296,9 @@ def test_the_command_line_from_the_package():
         assert out.returncode == 0 and "imitate" in out.stdout
 
 
-def test_ctrl_c_still_raises_keyboard_interrupt_after_a_run(tmp_path):
-    # The roles install their own signal handlers; Python's are put back afterwards.
+def test_ctrl_c_stops_a_second_run_and_python_keeps_its_own_afterwards(tmp_path):
+    # The command line's signal handlers are installed once per process; each run gets
+    # them back, and Python gets its own back after each.
     import signal
     import threading
     import time
@@ -287,6 +308,18 @@ def test_ctrl_c_still_raises_keyboard_interrupt_after_a_run(tmp_path):
     path = tmp_path / "bc.toml"
     path.write_text(config.replace("episodes = 100 ", "episodes = 5 "))
     imitate.run(path, in_process=True, out=tmp_path / "runs")
+    long = (REPO / "configs" / "reacher-dagger.toml").read_text()
+    assert "rounds = 5 " in long, "configs/reacher-dagger.toml changed shape"
+    long_path = tmp_path / "long.toml"
+    long_path.write_text(long.replace("rounds = 5 ", "rounds = 400 "))
+    timer = threading.Timer(1.5, lambda: os.kill(os.getpid(), signal.SIGINT))
+    start = time.monotonic()
+    timer.start()
+    with pytest.raises(KeyboardInterrupt):
+        imitate.run(long_path, in_process=True, out=tmp_path / "runs")
+    timer.join()
+    assert time.monotonic() - start < 30, "the Ctrl-C stopped the run, not its end"
+    assert len(imitate.read_log(tmp_path / "runs" / "reacher-dagger")["round"]) < 400
     timer = threading.Timer(0.2, lambda: os.kill(os.getpid(), signal.SIGINT))
     timer.start()
     with pytest.raises(KeyboardInterrupt):
