@@ -1355,7 +1355,8 @@ fn python_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result
         noop,
     ));
     // Where a step's time goes: the loop and Gymnasium's wrappers (the no-op's time), the
-    // env's own Python code, and the simulator alone (its native step in a tight loop).
+    // env's own Python code, and the simulator's native step alone (called from Python in a
+    // tight loop, so the call's own cost is in it).
     let noop_us = 1e6 / noop;
     let mut breakdown = |name: &str, rate: f64, sim_key: &str| -> anyhow::Result<()> {
         let (total, sim) = (1e6 / rate, value(sim_key)?);
@@ -1364,7 +1365,7 @@ fn python_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result
             "python",
             format!(
                 "{name}: us per step in that loop: {noop_us:.2} loop and wrappers ({:.0}%), \
-                 {python:.2} the env's Python code ({:.0}%), {sim:.2} the simulator alone ({:.0}%)",
+                 {python:.2} the env's Python code ({:.0}%), {sim:.2} the simulator's native step called alone ({:.0}%)",
                 100.0 * noop_us / total,
                 100.0 * python / total,
                 100.0 * sim / total,

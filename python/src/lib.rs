@@ -581,6 +581,9 @@ impl VecEnv {
 struct Policy {
     policy: imitate_policy::Policy,
     rng: ChaCha8Rng,
+    /// The observations of the last `act`, copied out of the caller's array (which may be
+    /// the output array too); reused, so acting allocates only when a batch grows.
+    obs: Vec<f32>,
 }
 
 #[pymethods]
@@ -598,6 +601,7 @@ impl Policy {
         Ok(Self {
             policy,
             rng: ChaCha8Rng::seed_from_u64(0),
+            obs: Vec::new(),
         })
     }
 
@@ -615,7 +619,8 @@ impl Policy {
     ) -> PyResult<()> {
         let (od, ad) = (self.policy.meta.obs_dim, self.policy.meta.act_dim);
         let ob = PyBuffer::<f32>::get(obs)?;
-        let o = view(py, &ob, n * od, "obs")?.to_vec();
+        self.obs.clear();
+        self.obs.extend_from_slice(view(py, &ob, n * od, "obs")?);
         let ab = PyBuffer::<f32>::get(out)?;
         let a = view_mut(py, &ab, n * ad, "out")?;
         let mode = if sample {
@@ -623,7 +628,7 @@ impl Policy {
         } else {
             imitate_policy::ActMode::Deterministic
         };
-        self.policy.act(&o, a, mode, &mut self.rng);
+        self.policy.act(&self.obs, a, mode, &mut self.rng);
         Ok(())
     }
 
