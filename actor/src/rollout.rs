@@ -5,7 +5,7 @@ use imitate_envs::{EnvError, VecEnv};
 use imitate_expert::Oracle;
 use imitate_policy::{ActMode, DiffusionMeta, Policy};
 use imitate_protocol::messages::{TransitionLayout, row_flags};
-use imitate_protocol::seeds::{episode_key, episode_seed};
+use imitate_protocol::seeds::{episode_actions_seed, episode_key, episode_seed};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -426,7 +426,7 @@ impl Rollout {
         if feed.watches() {
             feed.watch(slot, j, &self.envs);
         }
-        self.slot_rng[slot] = ChaCha8Rng::seed_from_u64(seed ^ 0xA5A5_5A5A);
+        self.slot_rng[slot] = ChaCha8Rng::seed_from_u64(episode_actions_seed(seed));
         if chunking {
             self.chunks.start(slot, self.envs.slot_obs(slot));
         }
@@ -479,7 +479,7 @@ impl Rollout {
                 && let Some(p) = policy.as_deref_mut()
             {
                 if settings.on_policy {
-                    self.logp[slot] = p.add_noise_logp(row, rng);
+                    self.logp[slot] = p.add_noise_logp(slot, row, rng);
                 } else if p.samples_per_row() {
                     // Sequential sampling per dimension, from this episode's own RNG.
                     p.act(self.envs.slot_obs(slot), row, ActMode::Sample, rng);
@@ -617,6 +617,18 @@ mod tests {
         run_with(k, episodes, settings, None)
     }
 
+    /// A PPO rollout's settings: the policy samples, no expert, rows with log-probabilities.
+    fn on_policy() -> RolloutSettings {
+        RolloutSettings {
+            seed: 5,
+            beta: 0.0,
+            mode: ActMode::Sample,
+            record_rows: true,
+            round: 1,
+            on_policy: true,
+        }
+    }
+
     /// An untrained reacher policy of `kind` (what matters here is that it acts).
     fn policy(kind: imitate_config::PolicyKind) -> Policy {
         let meta = imitate_policy::PolicyMeta {
@@ -700,14 +712,7 @@ mod tests {
     /// truncated episode's last row is followed by its final observation.
     #[test]
     fn on_policy_rows_carry_log_probabilities_and_final_observations() {
-        let settings = RolloutSettings {
-            seed: 5,
-            beta: 0.0,
-            mode: ActMode::Sample,
-            record_rows: true,
-            round: 1,
-            on_policy: true,
-        };
+        let settings = on_policy();
         let mut p = policy(imitate_config::PolicyKind::Gaussian);
         let (rows, eps) = run_with(3, &[0, 1, 2, 3, 4], settings, Some(p.clone()));
         let layout = TransitionLayout {
@@ -752,6 +757,47 @@ mod tests {
                 (logp - layout.logp(row)).abs() < 1e-3,
                 "{logp} vs {}",
                 layout.logp(row)
+            );
+        }
+    }
+
+    /// Actor/learner parity: the rows of a real on-policy rollout, scored by the learner's
+    /// PPO model whose export acted (with and without running normalisation), give an
+    /// update's first ratio of 1 on every row, to float rounding. Not to the bit: the
+    /// actor's inference sums its dot products in another order than the learner's gemm
+    /// (whose order itself changes below 64 rows), which moves a log-probability by an ulp
+    /// or two (2.4e-7 measured here). A wrong space, scale, std or normaliser moves it by
+    /// orders of magnitude more.
+    #[test]
+    fn the_learners_first_ratio_on_a_real_rollout_is_one() {
+        use imitate_policy::ppo::{PpoModel, PpoSettings};
+        let settings = PpoSettings::from_config(&Default::default(), 3e-4, 0.0);
+        let layout = TransitionLayout {
+            obs_dim: 10,
+            act_dim: 2,
+        };
+        for running in [false, true] {
+            let mut meta = policy(imitate_config::PolicyKind::Gaussian).meta;
+            meta.hidden = vec![64, 64];
+            let mut model = PpoModel::new(meta, &[16], -0.5, running, settings, 3);
+            let rollout = on_policy();
+            let episodes: Vec<u32> = (0..8).collect();
+            let (rows, _) = run_with(3, &episodes, rollout, Some(model.export(1, 0)));
+            let (mut obs, mut act, mut logp) = (Vec::new(), Vec::new(), Vec::new());
+            for row in rows.chunks_exact(layout.stride()) {
+                if layout.flags(row) & row_flags::FINAL_OBS != 0 {
+                    continue;
+                }
+                obs.extend_from_slice(layout.obs(row));
+                act.extend_from_slice(layout.action(row));
+                logp.push(layout.logp(row));
+            }
+            assert_eq!(logp.len(), 8 * 50);
+            let ratios = model.log_ratios(&obs, &act, &logp);
+            let worst = ratios.iter().fold(0.0f32, |m, r| m.max(r.abs()));
+            assert!(
+                worst < 1e-5,
+                "running normalisation {running}: |log ratio| up to {worst}"
             );
         }
     }

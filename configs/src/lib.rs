@@ -372,15 +372,24 @@ pub struct PpoSection {
     /// into each checkpoint's normaliser; a run from `train.init_from` keeps the
     /// checkpoint's normaliser fixed, the inputs its weights were trained on).
     pub normalise_observations: bool,
+    /// Running normalisation clips each whitened observation to `±` this (CleanRL's
+    /// `TransformObservation` clip, 10; 0: no clip). Saved with the checkpoint's
+    /// normaliser, so actors and `imitate eval` clip the same way. A fine-tuned run's
+    /// fixed normaliser is the checkpoint's, unclipped unless it was.
+    pub clip_observations: f32,
     /// Divide rewards by the running standard deviation of the discounted return.
     pub scale_rewards: bool,
+    /// Scaled rewards are clipped to `±` this (CleanRL's `TransformReward` clip, 10; 0: no
+    /// clip). Only with `scale_rewards`.
+    pub clip_rewards: f32,
     /// Updates at the start that train the value network alone, the policy held as it is
     /// (a critic warm-up: fine-tuning a good policy with a fresh value network otherwise
     /// starts from noise advantages). Their rollouts count in the run's env steps.
     pub value_warmup: u32,
-    /// Stop an update's policy epochs early once the approximate KL between the updated
-    /// policy and the rollout's passes this (CleanRL's `target_kl`, unset by default);
-    /// checked after every epoch on the whole rollout.
+    /// Stop an update's epochs early, the policy's and the value network's alike, once the
+    /// approximate KL between the updated policy and the rollout's passes this (CleanRL's
+    /// `target_kl`, unset by default); checked after every epoch on the whole rollout
+    /// (CleanRL checks the last minibatch's estimate).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub target_kl: Option<f32>,
     /// Fine-tuning (`train.init_from`): start the policy's log-std here instead of at the
@@ -406,7 +415,9 @@ impl Default for PpoSection {
             anneal_lr: true,
             value_hidden: vec![64, 64],
             normalise_observations: true,
+            clip_observations: 10.0,
             scale_rewards: true,
+            clip_rewards: 10.0,
             value_warmup: 0,
             target_kl: None,
             init_log_std: None,
@@ -853,6 +864,8 @@ impl Config {
             ("ppo.vf_coef", p.vf_coef),
             ("ppo.entropy", p.entropy),
             ("ppo.max_grad_norm", p.max_grad_norm),
+            ("ppo.clip_observations", p.clip_observations),
+            ("ppo.clip_rewards", p.clip_rewards),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return invalid(field, "must be a number >= 0");

@@ -807,6 +807,7 @@ async fn supervise(
 ) -> anyhow::Result<ExitCode> {
     let exe = SelfExe::current().context("cannot find the imitate executable")?;
     // Signal streams first: a Ctrl-C while children start must still reach the stop path.
+    imitate_protocol::signals::install();
     let mut sigint = signal(SignalKind::interrupt()).context("cannot handle SIGINT")?;
     let mut sigterm = signal(SignalKind::terminate()).context("cannot handle SIGTERM")?;
     let (tx, mut rx) = mpsc::unbounded_channel::<(usize, std::io::Result<ExitStatus>)>();
@@ -888,8 +889,14 @@ async fn supervise(
                 let Some((i, status)) = msg else { break };
                 sup.exited(run, i, status);
             }
-            _ = sigint.recv() => sup.sigint(),
-            _ = sigterm.recv() => sup.begin_stop(Stop::Interrupted("terminated: stopping every role ...".into())),
+            // A stream may hold a signal from before this call (a library host runs one
+            // call after another in one process: a Ctrl-C of an earlier run on threads
+            // reached tokio's handler too); the process's own flag, cleared at each call's
+            // start and set by every SIGINT and SIGTERM, says whether it is this run's.
+            _ = sigint.recv() => if imitate_protocol::signals::received().is_some() { sup.sigint() },
+            _ = sigterm.recv() => if imitate_protocol::signals::received().is_some() {
+                sup.begin_stop(Stop::Interrupted("terminated: stopping every role ...".into()))
+            },
             _ = async { sleep_until(deadline.unwrap_or_else(Instant::now)).await }, if deadline.is_some() && !sup.killed => {
                 sup.deadline_passed();
             }

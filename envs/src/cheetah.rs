@@ -14,8 +14,10 @@
 //! - **Action** (6): torques in [-1, 1]^6 times the gears 120, 90, 60, 120, 60, 30 N·m, in
 //!   the joint order above. Clipped for the physics and counted; NaN is an error.
 //! - **Time**: physics dt 0.01 s, frame skip 5, so one step is 0.05 s; 1000 steps, no
-//!   termination. Contacts are predicted 0.1 m ahead (rapier's default 0.02 let fast feet
-//!   sink 9 cm into the floor at this step).
+//!   termination. Each physics step runs one rapier solver iteration
+//!   (`num_solver_iterations = 1`), and contacts are predicted 0.1 m ahead
+//!   (`normalized_prediction_distance`; rapier's default 0.02 let fast feet sink 9 cm
+//!   into the floor at this step).
 //! - **Observation** (17): `qpos[1..]` (root z relative to its start height 0.7, pitch, six
 //!   joint angles) and `qvel` (x', z', pitch', six joint rates), not clipped. Angles carry
 //!   MuJoCo's sign (its hinges turn about +y, so a positive pitch lowers the nose).
@@ -25,8 +27,10 @@
 //!   given.
 //! - **Success**: every episode runs its 1000 steps (the cheetah cannot fall); returns are
 //!   the figure to read.
-//! - **Differences from HalfCheetah-v5**: rapier's semi-implicit integrator, hard limits
-//!   (MuJoCo's are soft, `solreflimit .02 1`) and contacts; returns are not MuJoCo's.
+//! - **Differences from HalfCheetah-v5**: rapier's semi-implicit integrator (MuJoCo's
+//!   `half_cheetah.xml` sets no integrator, so it uses MuJoCo's default Euler, with
+//!   implicit joint damping; the hopper and walker use RK4), hard limits (MuJoCo's are
+//!   soft, `solreflimit .02 1`) and contacts; returns are not MuJoCo's.
 
 use crate::EnvSpec;
 use crate::locomotion::{
@@ -214,8 +218,10 @@ pub fn spec() -> EnvSpec {
         &TASK,
         "Gymnasium HalfCheetah-v5 on rapier2d: MuJoCo's masses (total 14 kg), poses, gears, \
          armature, joint stiffness and damping, ranges, friction (0.4), frame skip (5 x 0.01 \
-         s), observation, reward and reset noise; rapier's semi-implicit integrator, hard \
-         joint limits and contacts instead of MuJoCo's soft ones, so returns are not MuJoCo's",
+         s), observation, reward and reset noise; one rapier solver iteration per physics \
+         step, contacts predicted 0.1 m ahead; rapier's semi-implicit integrator (MuJoCo: \
+         Euler, its default), hard joint limits and contacts instead of MuJoCo's soft ones, \
+         so returns are not MuJoCo's",
         "x velocity - 0.1 |action|^2 (the action as given)",
         "root z - 0.7, pitch, bthigh, bshin, bfoot, fthigh, fshin, ffoot angles, then x', z', \
          pitch' and the six joint rates (not clipped)",

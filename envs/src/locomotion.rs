@@ -951,6 +951,160 @@ mod tests {
         }
     }
 
+    /// One link of mass 1.5 kg (COM 0.2 m out, inertia 0.03 about it) on a torso a million
+    /// times heavier, in zero gravity and far from the floor, with `drive`'s passive terms:
+    /// the joint angle and rate after each of `steps` physics steps of `dt` from
+    /// `(theta0, omega0)`, with the inertia about the joint (armature included).
+    fn one_joint(
+        drive: Drive,
+        dt: f32,
+        theta0: f32,
+        omega0: f32,
+        steps: usize,
+    ) -> (f32, Vec<(f32, f32)>) {
+        let link = Link::new(
+            "arm",
+            None,
+            [0.0, 0.0],
+            [-3.0, 3.0],
+            drive,
+            Part {
+                capsule: Capsule {
+                    a: [0.0, 0.0],
+                    b: [0.4, 0.0],
+                    radius: 0.03,
+                },
+                inertial: Inertial {
+                    mass: 1.5,
+                    com: [0.2, 0.0],
+                    inertia: 0.03,
+                },
+            },
+            0.4,
+        );
+        let links: &'static [Link] = Box::leak(Box::new([link]));
+        let torso: &'static [Capsule] = Box::leak(Box::new([Capsule {
+            a: [-0.4, 0.0],
+            b: [0.0, 0.0],
+            radius: 0.03,
+        }]));
+        let model: &'static Model = Box::leak(Box::new(Model {
+            torso_capsules: torso,
+            torso: Inertial {
+                mass: 1.5e6,
+                com: [-0.2, 0.0],
+                inertia: 1e6,
+            },
+            torso_friction: 0.4,
+            pivot: [-0.2, 0.0],
+            z_offset: 0.0,
+            pitch_sign: -1.0,
+            links,
+            floor_friction: 0.4,
+            self_contacts: SelfContacts::None,
+            physics_dt: dt,
+            physics_steps: 1,
+            substeps: 1,
+            prediction_distance: 0.02,
+        }));
+        // Ten metres up: the floor is never near.
+        let mut robot = Robot::new(model, &[0.0, 10.0, 0.0, theta0], &[0.0, 0.0, 0.0, omega0]);
+        robot.world.gravity = Vector::ZERO;
+        let (mut q, mut qd) = ([0.0f32; 4], [0.0f32; 4]);
+        let mut path = Vec::with_capacity(steps);
+        for _ in 0..steps {
+            robot.step(&[0.0]);
+            robot.state(&mut q, &mut qd);
+            path.push((q[3], qd[3]));
+        }
+        (0.03 + 1.5 * 0.2 * 0.2 + drive.armature, path)
+    }
+
+    /// The passive terms of a joint against the hand solution of one joint: with the
+    /// cheetah's bthigh spring, damping and armature (240 N m/rad, 6, 0.1) the free
+    /// response of a damped oscillator, `theta(t) = e^(-zeta w t) (theta0 cos(w_d t) +
+    /// zeta w theta0 / w_d sin(w_d t))` with `w = sqrt(k / I)`, `zeta = c / (2 sqrt(k I))`;
+    /// with the hopper's damping and armature (1, 1) and no spring, a rate that decays as
+    /// `omega0 e^(-c t / I)`; with the walker's (0.1, 0.01), the same. `I` is the link's
+    /// inertia about the joint plus the armature: a wrong armature moves the period, a
+    /// wrong damping the decay, a wrong stiffness both. rapier integrates the spring and
+    /// damping implicitly, so the fine step (1 ms) keeps its error to a fraction of a
+    /// percent of the oscillation.
+    #[test]
+    fn a_joints_damping_armature_and_spring_match_the_hand_solution() {
+        let spring = Drive {
+            sign: 1.0,
+            gear: 1.0,
+            damping: 6.0,
+            armature: 0.1,
+            stiffness: 240.0,
+        };
+        let theta0 = 0.3;
+        // The largest error over 0.4 s (2.3 periods) against the hand solution.
+        let error = |dt: f32| {
+            let (inertia, path) = one_joint(spring, dt, theta0, 0.0, (0.4 / dt) as usize);
+            let (k, c) = (spring.stiffness, spring.damping);
+            let w = (k / inertia).sqrt();
+            let zeta = c / (2.0 * (k * inertia).sqrt());
+            let wd = w * (1.0 - zeta * zeta).sqrt();
+            let mut worst = 0.0f32;
+            for (i, &(theta, _)) in path.iter().enumerate() {
+                let t = (i + 1) as f32 * dt;
+                let want = (-zeta * w * t).exp()
+                    * (theta0 * (wd * t).cos() + zeta * w * theta0 / wd * (wd * t).sin());
+                worst = worst.max((theta - want).abs());
+            }
+            worst
+        };
+        // rapier's implicit spring and damping are first-order accurate: the error is a
+        // couple of percent at 1 ms and halves with the step, so it converges to the hand
+        // solution (measured: 4.6e-3 rad at 1 ms, 2.3e-3 at 0.5 ms; a missing armature or
+        // damping is off by a tenth of a radian).
+        let (coarse, fine) = (error(0.001), error(0.0005));
+        assert!(
+            coarse < 0.02 * theta0,
+            "spring: off by up to {coarse} rad (of {theta0})"
+        );
+        assert!(
+            fine < 0.55 * coarse,
+            "spring: {fine} rad at 0.5 ms against {coarse} at 1 ms: not converging"
+        );
+        let dt = 0.0005;
+        for (name, drive) in [
+            (
+                "hopper",
+                Drive {
+                    sign: 1.0,
+                    gear: 1.0,
+                    damping: 1.0,
+                    armature: 1.0,
+                    stiffness: 0.0,
+                },
+            ),
+            (
+                "walker",
+                Drive {
+                    sign: 1.0,
+                    gear: 1.0,
+                    damping: 0.1,
+                    armature: 0.01,
+                    stiffness: 0.0,
+                },
+            ),
+        ] {
+            let omega0 = 1.0;
+            let (inertia, path) = one_joint(drive, dt, 0.0, omega0, 1000);
+            for (i, &(_, omega)) in path.iter().enumerate().step_by(100) {
+                let t = (i + 1) as f32 * dt;
+                let want = omega0 * (-drive.damping * t / inertia).exp();
+                assert!(
+                    (omega - want).abs() < 0.003 * omega0,
+                    "{name}: rate {omega} at {t} s, not {want}"
+                );
+            }
+        }
+    }
+
     /// Ten thousand steps of random and bang-bang torques (no termination: the robot falls
     /// and flails on the ground): the state stays finite, the links joined, above the
     /// floor and on the ground.

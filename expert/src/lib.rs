@@ -4,7 +4,8 @@
 //!   so any process (the labeller, or an actor executing the expert) gives the same label.
 //! - [`oracle_for`]: the oracle of an env id.
 //! - [`expert_for`]: the expert a config names: its env's oracle, or a trained policy
-//!   ([`PolicyExpert`], `expert.kind = "policy"`).
+//!   ([`PolicyExpert`], `expert.kind = "policy"`), its actions clipped to the env's bounds
+//!   ([`Bounded`]): a label is what the env would execute.
 //! - [`labeller`]: the `imitate expert` role: transitions in, labelled rows out.
 
 pub mod labeller;
@@ -13,7 +14,7 @@ mod network;
 pub mod pusher;
 pub mod reacher;
 
-pub use network::{PolicyExpert, expert_for};
+pub use network::{Bounded, PolicyExpert, expert_for};
 
 /// An expert that labels observations.
 ///

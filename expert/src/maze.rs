@@ -67,7 +67,7 @@ impl MazeOracle {
         }
         let is_best = |&(r, c): &(usize, usize)| d[r * w + c] == best;
         let count = neighbours(l, here.0, here.1).filter(is_best).count();
-        let coin = imitate_protocol::seeds::splitmix(episode) as usize;
+        let coin = imitate_protocol::seeds::route_coin(episode) as usize;
         match neighbours(l, here.0, here.1)
             .filter(is_best)
             .nth(coin % count.max(1))

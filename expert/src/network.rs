@@ -14,18 +14,67 @@ use crate::{ExpertError, Oracle, oracle_for};
 
 /// The expert a config names: `expert.kind = "oracle"` (the default) gives the env's
 /// oracle, `"policy"` the checkpoint at `expert.checkpoint`, refused unless it is a policy
-/// of this env with this env's dimensions.
+/// of this env with this env's dimensions. Either way its actions are clipped to the
+/// env's action bounds ([`Bounded`]): a label is what the env would execute.
 pub fn expert_for(config: &Config) -> Result<Box<dyn Oracle>, ExpertError> {
-    match config.expert.kind {
-        ExpertKind::Oracle => oracle_for(&config.env.id),
+    let inner: Box<dyn Oracle> = match config.expert.kind {
+        ExpertKind::Oracle => oracle_for(&config.env.id)?,
         ExpertKind::Policy => {
             let path = config
                 .expert
                 .checkpoint
                 .as_deref()
                 .ok_or(ExpertError::NoCheckpoint)?;
-            Ok(Box::new(PolicyExpert::load(path, &config.env.id)?))
+            Box::new(PolicyExpert::load(path, &config.env.id)?)
         }
+    };
+    let spec = imitate_envs::spec(&config.env.id)
+        .map_err(|_| ExpertError::NoOracle(config.env.id.clone()))?;
+    Ok(Box::new(Bounded::new(
+        inner,
+        &spec.action_low,
+        &spec.action_high,
+    )))
+}
+
+/// An expert whose actions are clipped to the env's action bounds, as the env clips what
+/// it executes: a network expert's deterministic mean can leave them (the shipped legged
+/// experts' did, in 28-45 % of components, up to 3.77), and BC and DAgger would learn the
+/// unclipped value as the label. A NaN stays NaN (the env refuses it).
+pub struct Bounded {
+    inner: Box<dyn Oracle>,
+    low: Vec<f32>,
+    high: Vec<f32>,
+}
+
+impl Bounded {
+    pub fn new(inner: Box<dyn Oracle>, low: &[f32], high: &[f32]) -> Self {
+        Self {
+            inner,
+            low: low.to_vec(),
+            high: high.to_vec(),
+        }
+    }
+
+    fn clip(&self, actions: &mut [f32]) {
+        let d = self.low.len().max(1);
+        for row in actions.chunks_exact_mut(d) {
+            for ((a, lo), hi) in row.iter_mut().zip(&self.low).zip(&self.high) {
+                *a = a.clamp(*lo, *hi);
+            }
+        }
+    }
+}
+
+impl Oracle for Bounded {
+    fn act(&self, obs: &[f32], episode: u64, action: &mut [f32]) {
+        self.inner.act(obs, episode, action);
+        self.clip(action);
+    }
+
+    fn act_batch(&self, obs: &[f32], episodes: &[u64], actions: &mut [f32]) {
+        self.inner.act_batch(obs, episodes, actions);
+        self.clip(actions);
     }
 }
 

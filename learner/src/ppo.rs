@@ -19,7 +19,7 @@ use imitate_envs::EnvSpec;
 use imitate_policy::Policy;
 use imitate_policy::ppo::{PpoModel, PpoSettings, Rollout};
 use imitate_protocol::messages::{TransitionLayout, phase, row_flags};
-use imitate_protocol::seeds::{command_seed, splitmix};
+use imitate_protocol::seeds::{command_seed, ppo_seed};
 use imitate_protocol::{Service, Wire};
 
 use crate::advantage::{Step, gae};
@@ -83,20 +83,11 @@ pub(crate) fn run<S: Service>(
 
 /// The PPO settings of `config`.
 pub fn settings(config: &Config) -> PpoSettings {
-    let p = &config.ppo;
-    PpoSettings {
-        epochs: p.epochs,
-        minibatches: p.minibatches,
-        clip: p.clip,
-        value_clip: p.value_clip,
-        vf_coef: p.vf_coef,
-        entropy: p.entropy,
-        max_grad_norm: p.max_grad_norm,
-        adam_eps: p.adam_eps,
-        lr: config.train.lr as f32,
-        bc_weight: config.algorithm.bc_weight,
-        target_kl: p.target_kl,
-    }
+    PpoSettings::from_config(
+        &config.ppo,
+        config.train.lr as f32,
+        config.algorithm.bc_weight,
+    )
 }
 
 /// The model: fresh, or the policy of `train.init_from` with a fresh value network; with
@@ -107,7 +98,7 @@ fn build_model(
     progress: &mut dyn FnMut(Progress),
 ) -> Result<PpoModel, LearnerError> {
     let meta = policy_meta(config, spec);
-    let seed = splitmix(config.run.seed ^ 0x9907);
+    let seed = ppo_seed(config.run.seed);
     let (s, p) = (settings(config), &config.ppo);
     let mut model = match &config.train.init_from {
         Some(path) => {
@@ -219,12 +210,11 @@ impl<S: Service> Ppo<'_, '_, S> {
                 ),
             });
         }
-        let rounds = self.config.algorithm.rounds.max(1);
-        let fraction = if self.config.ppo.anneal_lr {
-            1.0 - (round - 1) as f32 / rounds as f32
-        } else {
-            1.0
-        };
+        let fraction = lr_fraction(
+            round,
+            self.config.algorithm.rounds,
+            self.config.ppo.anneal_lr,
+        );
         let warming = round <= self.config.ppo.value_warmup;
         let stats = model.update_parts(&batch.rollout(), fraction, !warming)?;
         let train_seconds = t1.elapsed().as_secs_f64();
@@ -358,70 +348,98 @@ impl<S: Service> Ppo<'_, '_, S> {
 
     /// Values, scaled rewards, GAE and returns of a round's sorted rows.
     fn prepare(&mut self, rows: &[f32], model: &mut PpoModel) -> Batch {
-        let l = self.layout;
-        let (ad, stride) = (l.act_dim, l.stride());
-        let mut b = Batch::default();
-        // Final observations (flat) and the index of the step row each follows.
-        let (mut final_obs, mut final_at) = (Vec::new(), Vec::new());
-        let mut rewards = Vec::new();
-        let mut flags = Vec::new();
-        let mut episodes = Vec::new();
-        for row in rows.chunks_exact(stride) {
-            let f = l.flags(row);
-            if f & row_flags::FINAL_OBS != 0 {
-                if let Some(last) = b.logp.len().checked_sub(1)
-                    && episodes.last() == Some(&l.episode(row))
-                {
-                    final_obs.extend_from_slice(l.obs(row));
-                    final_at.push(last);
-                }
-                continue;
-            }
-            b.obs.extend_from_slice(l.obs(row));
-            b.actions.extend_from_slice(l.action(row));
-            b.logp.push(l.logp(row));
-            rewards.push(l.reward(row));
-            flags.push(f);
-            episodes.push(l.episode(row));
-        }
-        debug_assert_eq!(b.actions.len(), b.logp.len() * ad);
-        let n = b.logp.len();
-        model.values(&b.obs, &mut b.values);
-        let mut final_values = Vec::new();
-        model.values(&final_obs, &mut final_values);
-        let mut next_value = vec![f32::NAN; n];
-        for (&i, &v) in final_at.iter().zip(&final_values) {
-            next_value[i] = v;
-        }
-        if self.config.ppo.scale_rewards {
-            self.rewards.scale(&mut rewards, &episodes);
-        }
-        let steps: Vec<Step> = (0..n)
-            .map(|i| {
-                let same_next = i + 1 < n && episodes[i + 1] == episodes[i];
-                let terminated = flags[i] & row_flags::TERMINATED != 0;
-                // An episode that stopped without an end (an env error) is cut like a
-                // truncation that bootstraps from its own last value.
-                let truncated = flags[i] & row_flags::TRUNCATED != 0 || !same_next;
-                let next = if same_next {
-                    b.values[i + 1]
-                } else if next_value[i].is_finite() {
-                    next_value[i]
-                } else {
-                    b.values[i]
-                };
-                Step {
-                    reward: rewards[i],
-                    value: b.values[i],
-                    next_value: next,
-                    terminated,
-                    truncated,
-                }
-            })
-            .collect();
         let p = &self.config.ppo;
-        (b.advantages, b.returns) = gae(&steps, p.gamma, p.gae_lambda);
-        b
+        let scaler = p
+            .scale_rewards
+            .then_some((&mut self.rewards, p.clip_rewards));
+        prepare(rows, self.layout, model, scaler, p.gamma, p.gae_lambda)
+    }
+}
+
+/// Values, scaled rewards (with `scaler` and its clip), GAE and returns of a round's rows
+/// sorted by (episode, step). A truncated step bootstraps from the value of the
+/// `FINAL_OBS` row after it; a step that ends its episode without a flag (an env error) or
+/// a truncation without its final observation bootstraps from its own value.
+fn prepare(
+    rows: &[f32],
+    l: TransitionLayout,
+    model: &mut PpoModel,
+    scaler: Option<(&mut RewardScaler, f32)>,
+    gamma: f32,
+    lambda: f32,
+) -> Batch {
+    let (ad, stride) = (l.act_dim, l.stride());
+    let mut b = Batch::default();
+    // Final observations (flat) and the index of the step row each follows.
+    let (mut final_obs, mut final_at) = (Vec::new(), Vec::new());
+    let mut rewards = Vec::new();
+    let mut flags = Vec::new();
+    let mut episodes = Vec::new();
+    for row in rows.chunks_exact(stride) {
+        let f = l.flags(row);
+        if f & row_flags::FINAL_OBS != 0 {
+            if let Some(last) = b.logp.len().checked_sub(1)
+                && episodes.last() == Some(&l.episode(row))
+            {
+                final_obs.extend_from_slice(l.obs(row));
+                final_at.push(last);
+            }
+            continue;
+        }
+        b.obs.extend_from_slice(l.obs(row));
+        b.actions.extend_from_slice(l.action(row));
+        b.logp.push(l.logp(row));
+        rewards.push(l.reward(row));
+        flags.push(f);
+        episodes.push(l.episode(row));
+    }
+    debug_assert_eq!(b.actions.len(), b.logp.len() * ad);
+    let n = b.logp.len();
+    model.values(&b.obs, &mut b.values);
+    let mut final_values = Vec::new();
+    model.values(&final_obs, &mut final_values);
+    let mut next_value = vec![f32::NAN; n];
+    for (&i, &v) in final_at.iter().zip(&final_values) {
+        next_value[i] = v;
+    }
+    if let Some((scaler, clip)) = scaler {
+        scaler.scale(&mut rewards, &episodes, clip);
+    }
+    let steps: Vec<Step> = (0..n)
+        .map(|i| {
+            let same_next = i + 1 < n && episodes[i + 1] == episodes[i];
+            let terminated = flags[i] & row_flags::TERMINATED != 0;
+            // An episode that stopped without an end (an env error) is cut like a
+            // truncation that bootstraps from its own last value.
+            let truncated = flags[i] & row_flags::TRUNCATED != 0 || !same_next;
+            let next = if same_next {
+                b.values[i + 1]
+            } else if next_value[i].is_finite() {
+                next_value[i]
+            } else {
+                b.values[i]
+            };
+            Step {
+                reward: rewards[i],
+                value: b.values[i],
+                next_value: next,
+                terminated,
+                truncated,
+            }
+        })
+        .collect();
+    (b.advantages, b.returns) = gae(&steps, gamma, lambda);
+    b
+}
+
+/// The fraction of `train.lr` update `round` (1-based) of `rounds` trains at: CleanRL's
+/// linear annealing, `1 - (round - 1) / rounds` (1 for the first update, `1 / rounds` for
+/// the last), or 1 without annealing.
+fn lr_fraction(round: u32, rounds: u32, anneal: bool) -> f32 {
+    if anneal {
+        1.0 - round.saturating_sub(1) as f32 / rounds.max(1) as f32
+    } else {
+        1.0
     }
 }
 
@@ -479,7 +497,9 @@ fn sort_rows(rows: Vec<f32>, l: TransitionLayout) -> Vec<f32> {
 
 /// Reward scaling (gymnasium's `NormalizeReward`, as CleanRL uses it): rewards divided by
 /// the running standard deviation of the discounted return, accumulated per episode in
-/// step order over every rollout so far.
+/// step order over every rollout so far, then clipped (CleanRL's `TransformReward`).
+/// One difference: the statistics take a whole rollout before its rewards are scaled
+/// (CleanRL's wrapper updates with every step).
 struct RewardScaler {
     gamma: f64,
     count: f64,
@@ -498,8 +518,9 @@ impl RewardScaler {
     }
 
     /// Updates the statistics with this rollout's discounted returns, then scales
-    /// `rewards` (rows in (episode, step) order, `episodes` their episode ids).
-    fn scale(&mut self, rewards: &mut [f32], episodes: &[u32]) {
+    /// `rewards` (rows in (episode, step) order, `episodes` their episode ids) and clips
+    /// them to `±clip` (0: no clip).
+    fn scale(&mut self, rewards: &mut [f32], episodes: &[u32], clip: f32) {
         let mut g = 0.0f64;
         for (i, &r) in rewards.iter().enumerate() {
             if i == 0 || episodes[i] != episodes[i - 1] {
@@ -517,8 +538,9 @@ impl RewardScaler {
             1.0
         };
         let inv = 1.0 / (var + 1e-8).sqrt();
+        let clip = if clip > 0.0 { clip } else { f32::INFINITY };
         for r in rewards.iter_mut() {
-            *r = (*r as f64 * inv) as f32;
+            *r = ((*r as f64 * inv) as f32).clamp(-clip, clip);
         }
     }
 }
@@ -528,19 +550,141 @@ mod tests {
     use super::*;
 
     /// Rewards are divided by the standard deviation of the discounted returns, which
-    /// restart with every episode.
+    /// restart with every episode: every row checked.
     #[test]
     fn rewards_scale_by_the_discounted_returns_spread() {
         let mut s = RewardScaler::new(0.5);
         let mut r = [1.0f32, 1.0, 2.0, 0.0];
         // Episode 0: g = 1, 1.5; episode 1: g = 2, 1.
-        s.scale(&mut r, &[0, 0, 1, 1]);
+        s.scale(&mut r, &[0, 0, 1, 1], 0.0);
         let g = [1.0f64, 1.5, 2.0, 1.0];
         let m = g.iter().sum::<f64>() / 4.0;
         let var = g.iter().map(|x| (x - m).powi(2)).sum::<f64>() / 4.0;
-        let want = 1.0 / var.sqrt();
-        assert!((r[0] as f64 - want).abs() < 1e-5, "{} vs {want}", r[0]);
-        assert!((r[2] as f64 - 2.0 * want).abs() < 1e-5);
+        let inv = 1.0 / (var + 1e-8).sqrt();
+        for (got, raw) in r.iter().zip([1.0f64, 1.0, 2.0, 0.0]) {
+            assert!((*got as f64 - raw * inv).abs() < 1e-5, "{r:?}");
+        }
+        // The statistics go on over the next rollout (Welford over all six returns).
+        let mut r2 = [3.0f32, -1.0];
+        s.scale(&mut r2, &[2, 2], 0.0);
+        let g = [1.0f64, 1.5, 2.0, 1.0, 3.0, 0.5];
+        let m = g.iter().sum::<f64>() / 6.0;
+        let var = g.iter().map(|x| (x - m).powi(2)).sum::<f64>() / 6.0;
+        let inv = 1.0 / (var + 1e-8).sqrt();
+        assert!((r2[0] as f64 - 3.0 * inv).abs() < 1e-5, "{r2:?}");
+        assert!((r2[1] as f64 + inv).abs() < 1e-5, "{r2:?}");
+    }
+
+    /// Scaled rewards are clipped to the configured bound (CleanRL's 10): one reward of
+    /// 1 among 199 zeros has a return spread of about 0.07, so it scales to about 14.
+    #[test]
+    fn scaled_rewards_are_clipped() {
+        let episodes: Vec<u32> = (0..200).collect();
+        let raw: Vec<f32> = (0..200).map(|i| if i == 7 { 1.0 } else { 0.0 }).collect();
+        let mut clipped = raw.clone();
+        RewardScaler::new(0.0).scale(&mut clipped, &episodes, 10.0);
+        let mut free = raw.clone();
+        RewardScaler::new(0.0).scale(&mut free, &episodes, 0.0);
+        assert!(free[7] > 14.0 && free[7] < 14.2, "{}", free[7]);
+        assert_eq!(clipped[7], 10.0);
+        assert!(clipped.iter().enumerate().all(|(i, v)| i == 7 || *v == 0.0));
+    }
+
+    /// CleanRL's annealing: `1 - (update - 1) / updates`.
+    #[test]
+    fn the_learning_rate_anneals_linearly_to_one_step_above_zero() {
+        let f: Vec<f32> = (1..=4).map(|r| lr_fraction(r, 4, true)).collect();
+        assert_eq!(f, [1.0, 0.75, 0.5, 0.25]);
+        assert_eq!(lr_fraction(3, 4, false), 1.0);
+    }
+
+    /// Hand-built rollouts through `prepare`: a truncated episode bootstraps from its final
+    /// observation's value; a terminated one from nothing; one that stops without a flag
+    /// (an env error) and a truncation whose final observation never came both bootstrap
+    /// from their own last value; final-observation rows are not training rows.
+    #[test]
+    fn prepare_bootstraps_truncations_from_the_final_observation() {
+        use imitate_policy::ppo::PpoModel;
+        let l = TransitionLayout {
+            obs_dim: 3,
+            act_dim: 2,
+        };
+        let config = Config::parse(
+            "[env]\nid = \"reacher\"\n[algorithm]\nkind = \"ppo\"\n[policy]\nhidden = [8]\n",
+            std::path::Path::new("t.toml"),
+        )
+        .unwrap();
+        let spec = imitate_envs::spec("reacher").unwrap();
+        let mut meta = crate::inputs::policy_meta(&config, &spec);
+        // Three observations, two actions: small enough to write the rows by hand.
+        meta.obs_dim = 3;
+        let settings = super::settings(&config);
+        let mut model = PpoModel::new(meta, &[8], 0.0, false, settings, 1);
+        // (episode, step, flags, obs seed): the rows as the learner sorts them.
+        let spec = [
+            (0u32, 0u32, 0u32, 1.0f32),
+            (0, 1, row_flags::TRUNCATED, 2.0),
+            (0, 2, row_flags::FINAL_OBS, 3.0),
+            (1, 0, 0, 4.0),
+            (1, 1, row_flags::TERMINATED, 5.0),
+            (2, 0, 0, 6.0),
+            (2, 1, 0, 7.0),
+            (3, 0, row_flags::TRUNCATED, 8.0),
+        ];
+        let mut rows = Vec::new();
+        for &(e, st, f, o) in &spec {
+            let mut row = vec![0.0; l.stride()];
+            let obs = [o * 0.1, -o * 0.2, o * 0.05];
+            l.write(&mut row, &obs, &[0.1, -0.1], o, f, e, st);
+            l.set_logp(&mut row, -1.0);
+            rows.extend(row);
+        }
+        let (gamma, lambda) = (0.9f32, 0.8f32);
+        let b = prepare(&rows, l, &mut model, None, gamma, lambda);
+        assert_eq!(
+            b.logp.len(),
+            7,
+            "the final observation is not a training row"
+        );
+        let value = |m: &mut PpoModel, o: f32| {
+            let mut v = Vec::new();
+            m.values(&[o * 0.1, -o * 0.2, o * 0.05], &mut v);
+            v[0]
+        };
+        let v: Vec<f32> = [1.0, 2.0, 4.0, 5.0, 6.0, 7.0, 8.0]
+            .iter()
+            .map(|&o| value(&mut model, o))
+            .collect();
+        let v_final = value(&mut model, 3.0);
+        let r = [1.0f32, 2.0, 4.0, 5.0, 6.0, 7.0, 8.0];
+        // Per step: (next value used, whether the recursion carries on from the next step).
+        let next = [
+            (v[1], true),
+            (v_final, false),
+            (v[3], true),
+            (0.0, false),
+            (v[5], true),
+            (v[5], false),
+            (v[6], false),
+        ];
+        let mut want = [0.0f32; 7];
+        let mut carry = 0.0f32;
+        for t in (0..7).rev() {
+            let (nv, goes_on) = next[t];
+            let delta = r[t] + gamma * nv - v[t];
+            let c = if goes_on { carry } else { 0.0 };
+            carry = delta + gamma * lambda * c;
+            want[t] = carry;
+        }
+        for t in 0..7 {
+            assert!(
+                (b.advantages[t] - want[t]).abs() < 1e-5,
+                "step {t}: {} vs {}",
+                b.advantages[t],
+                want[t]
+            );
+            assert!((b.returns[t] - (want[t] + v[t])).abs() < 1e-5);
+        }
     }
 
     #[test]

@@ -22,7 +22,7 @@ use imitate_protocol::messages::{
     ActorReport, BatchHeader, Grant, LabelledLayout, RoundCommand, TransitionLayout, UNKNOWN_US,
     WeightsHeader, batch_kind, monotonic_ns, phase, report_kind,
 };
-use imitate_protocol::seeds::{command_seed, eval_seed, splitmix};
+use imitate_protocol::seeds::{command_seed, eval_seed, trainer_seed};
 use imitate_protocol::{Receiver, Sender, Service, StopCause, WaitOutcome, Wire, WireError};
 use tracing::{info, warn};
 
@@ -169,7 +169,7 @@ fn build_trainer(
     meta: &PolicyMeta,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<Trainer, LearnerError> {
-    let seed = splitmix(config.run.seed ^ 0x7EA1);
+    let seed = trainer_seed(config.run.seed);
     let t = &config.train;
     let mut trainer = match &t.init_from {
         Some(path) => {

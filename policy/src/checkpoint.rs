@@ -3,7 +3,8 @@
 //! Tensors (all `F32`, readable from Python with `safetensors.numpy.load_file`):
 //! `layers.{i}.weight` `[out, in]`, `layers.{i}.bias` `[out]` (MLP kinds), or
 //! `heads.{d}.layers.{i}.*` (one head per action dimension, autoregressive), `log_std`
-//! `[act_dim]` (Gaussian only), `obs_mean` and `obs_std` `[obs_dim]`. Files are written to a
+//! `[act_dim]` (Gaussian only), `obs_mean` and `obs_std` `[obs_dim]`, and `obs_clip` `[1]`
+//! where the normaliser clips its outputs (PPO's running normalisation). Files are written to a
 //! temporary name, fsynced and renamed, so a crash never leaves a torn checkpoint. The
 //! metadata's field `crc32` holds the CRC-32 of every tensor (name and bytes, in name
 //! order), checked when a checkpoint file is loaded: a flipped byte in the weights is an
@@ -116,6 +117,9 @@ impl Policy {
         let d = self.meta.obs_dim;
         named.push(("obs_mean".into(), vec![d], f32_bytes(&self.normaliser.mean)));
         named.push(("obs_std".into(), vec![d], f32_bytes(&self.normaliser.std)));
+        if let Some(c) = self.normaliser.clip {
+            named.push(("obs_clip".into(), vec![1], f32_bytes(&[c])));
+        }
         let views: Vec<(String, TensorView<'_>)> = named
             .iter()
             .map(|(n, s, b)| {
@@ -222,13 +226,23 @@ impl Policy {
                 Vec::new()
             }
         };
+        let clip = match st.tensor("obs_clip") {
+            Err(_) => None,
+            Ok(_) => Some(get("obs_clip", &[1])?[0]),
+        };
         let normaliser = Normaliser {
             mean: get("obs_mean", &[meta.obs_dim])?,
             std: get("obs_std", &[meta.obs_dim])?,
+            clip,
         };
         if normaliser.std.iter().any(|&s| s <= 0.0) {
             return Err(CheckpointError::NonFinite {
                 name: "obs_std".into(),
+            });
+        }
+        if normaliser.clip.is_some_and(|c| c <= 0.0) {
+            return Err(CheckpointError::NonFinite {
+                name: "obs_clip".into(),
             });
         }
         Ok(Policy::from_parts(meta, normaliser, layers, heads, log_std))
@@ -269,6 +283,24 @@ impl Policy {
                 expected: self.meta.describe(),
             });
         }
+        // A clip is part of the normaliser: a version that adds or drops one is another
+        // policy's input, not new weights.
+        if header.info("obs_clip").is_some() != self.normaliser.clip.is_some() {
+            let clip = |c: bool| if c { "clipped" } else { "unclipped" };
+            return Err(CheckpointError::Architecture {
+                found: format!(
+                    "{} ({} observations)",
+                    meta.describe(),
+                    clip(header.info("obs_clip").is_some())
+                ),
+                expected: format!(
+                    "{} ({} observations)",
+                    self.meta.describe(),
+                    clip(self.normaliser.clip.is_some())
+                ),
+            });
+        }
+        let mut clip = self.normaliser.clip.map(|c| vec![c]);
         // `read_metadata` checked that the offsets tile the data section exactly.
         let data = &bytes[8 + header_len..];
         let mut targets: Vec<(String, &mut Vec<f32>)> = Vec::new();
@@ -287,6 +319,9 @@ impl Policy {
         }
         targets.push(("obs_mean".into(), &mut self.normaliser.mean));
         targets.push(("obs_std".into(), &mut self.normaliser.std));
+        if let Some(c) = clip.as_mut() {
+            targets.push(("obs_clip".into(), c));
+        }
         let mut views = Vec::with_capacity(targets.len());
         for (name, dst) in &targets {
             let t = header
@@ -311,6 +346,9 @@ impl Policy {
             copy_le(dst, bytes);
         }
         drop(targets);
+        if let Some(c) = clip {
+            self.normaliser.clip = Some(c[0]);
+        }
         self.weights_changed();
         self.meta = meta;
         Ok(())

@@ -23,7 +23,9 @@ pub mod state;
 mod train;
 
 pub use checkpoint::CheckpointError;
-pub use meta::{ActionScale, DiffusionMeta, FORMAT_VERSION, Normaliser, PolicyMeta};
+pub use meta::{
+    ActionScale, DiffusionMeta, FORMAT_VERSION, Normaliser, PolicyMeta, gaussian_log_prob,
+};
 pub use mlp::{ActMode, Policy, inference_kernel};
 pub use rows::{Flat, RowSource, Rows, Strided};
 pub use state::{NetState, TrainerState};

@@ -243,12 +243,34 @@ impl PolicyMeta {
     }
 }
 
+/// `log N(a; mu, diag(exp(log_std))^2)` of one action in the policy's unit action space,
+/// the log-std already clamped to its bounds. One order of operations for every caller
+/// (the actor that draws an action, the learner's ratios and its loss), so the same
+/// numbers give the same bits wherever they are scored: an update's first ratio is 1.
+pub fn gaussian_log_prob(
+    a: impl IntoIterator<Item = f32>,
+    mu: &[f32],
+    log_std: impl IntoIterator<Item = f32>,
+) -> f32 {
+    let half_ln_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln();
+    let mut logp = 0.0f32;
+    for ((a, m), l) in a.into_iter().zip(mu).zip(log_std) {
+        let z = (a - m) * (-l).exp();
+        logp -= 0.5 * z * z + l + half_ln_2pi;
+    }
+    logp
+}
+
 /// Observation whitening: `(obs - mean) / std`, with std floored so constant features
-/// stay finite.
+/// stay finite, and optionally clipped to `[-clip, clip]` (PPO's running normalisation,
+/// as CleanRL clips it to 10; a fitted BC normaliser has none).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Normaliser {
     pub mean: Vec<f32>,
     pub std: Vec<f32>,
+    /// Whitened values beyond `±clip` are clipped (saved as the `obs_clip` tensor only
+    /// when set, so a checkpoint without it is byte for byte what it was before).
+    pub clip: Option<f32>,
 }
 
 impl Normaliser {
@@ -258,7 +280,14 @@ impl Normaliser {
         Self {
             mean: vec![0.0; dim],
             std: vec![1.0; dim],
+            clip: None,
         }
+    }
+
+    /// This normaliser with its outputs clipped to `±clip` (`None` or 0: not clipped).
+    pub fn with_clip(mut self, clip: Option<f32>) -> Self {
+        self.clip = clip.filter(|&c| c > 0.0);
+        self
     }
 
     /// Statistics of rows of `data` (`[n * dim]`); identity when there are no rows.
@@ -286,6 +315,7 @@ impl Normaliser {
                 .iter()
                 .map(|&v| ((v / n as f64).sqrt() as f32).max(Self::MIN_STD))
                 .collect(),
+            clip: None,
         }
     }
 
@@ -295,6 +325,12 @@ impl Normaliser {
             for (((o, x), m), s) in o.iter_mut().zip(x).zip(&self.mean).zip(&self.std) {
                 *o = (x - m) / s;
             }
+        }
+        if let Some(c) = self.clip {
+            // NaN stays NaN (clamp keeps it), so a broken observation is still refused.
+            out[..obs.len()]
+                .iter_mut()
+                .for_each(|o| *o = o.clamp(-c, c));
         }
     }
 }

@@ -6,7 +6,7 @@ use rand_distr::StandardNormal;
 
 use crate::diffusion::{self, Schedule};
 use crate::meta::MAX_LOG_STD;
-use crate::meta::{ActionScale, Normaliser, PolicyMeta};
+use crate::meta::{ActionScale, Normaliser, PolicyMeta, gaussian_log_prob};
 
 /// How a policy turns its distribution into an action.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -274,6 +274,9 @@ struct Scratch {
     /// Diffusion `act`: one repeated observation stack and one plan.
     stack: Vec<f32>,
     chunk: Vec<f32>,
+    /// Gaussian: the last `act`'s means in unit space, the network's own output, which
+    /// [`Policy::add_noise_logp`] scores its draw against.
+    mu: Vec<f32>,
 }
 
 fn grow(v: &mut Vec<f32>, n: usize) {
@@ -495,6 +498,10 @@ impl Policy {
             }
             _ => {
                 self.mean_unit(obs, n, actions);
+                if self.meta.kind == PolicyKind::Gaussian {
+                    grow(&mut self.scratch.mu, n * ad);
+                    self.scratch.mu[..n * ad].copy_from_slice(&actions[..n * ad]);
+                }
                 if mode == ActMode::Sample && self.meta.kind == PolicyKind::Gaussian {
                     for row in actions[..n * ad].chunks_exact_mut(ad) {
                         for (a, l) in row.iter_mut().zip(&self.log_std) {
@@ -537,23 +544,33 @@ impl Policy {
         &self.scale
     }
 
-    /// [`Policy::add_noise`] that also returns the log-probability of the action drawn,
-    /// in the unit action space (the network's, where PPO computes its ratios): the
-    /// Gaussian's density of `z`, with the log-std clamped as acting clamps it. NaN for
-    /// kinds other than Gaussian (nothing is drawn).
-    pub fn add_noise_logp(&self, action: &mut [f32], rng: &mut impl Rng) -> f32 {
+    /// [`Policy::add_noise`] on row `row` of the last [`Policy::act`] call's actions
+    /// (`action`, its deterministic env actions), returning the log-probability of the
+    /// action drawn in the unit action space (the network's, where PPO computes its
+    /// ratios): the drawn env action taken back to unit space, scored against the network's
+    /// own mean by [`gaussian_log_prob`], exactly as the learner scores the row, so an
+    /// update's first ratio is exactly 1. NaN for kinds other than Gaussian (nothing is
+    /// drawn).
+    pub fn add_noise_logp(&self, row: usize, action: &mut [f32], rng: &mut impl Rng) -> f32 {
         if self.meta.kind != PolicyKind::Gaussian {
             return f32::NAN;
         }
-        let half_ln_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln();
-        let mut logp = 0.0f32;
+        let ad = self.meta.act_dim;
+        let Some(mu) = self.scratch.mu.get(row * ad..(row + 1) * ad) else {
+            return f32::NAN;
+        };
+        let (lo, hi) = (self.meta.min_log_std, MAX_LOG_STD);
         for ((a, l), h) in action.iter_mut().zip(&self.log_std).zip(&self.scale.half) {
             let z: f32 = rng.sample(StandardNormal);
-            let l = l.clamp(self.meta.min_log_std, MAX_LOG_STD);
-            *a += h * l.exp() * z;
-            logp -= 0.5 * z * z + l + half_ln_2pi;
+            *a += h * l.clamp(lo, hi).exp() * z;
         }
-        logp
+        let unit = action
+            .iter()
+            .zip(&self.scale.centre)
+            .zip(&self.scale.half)
+            .map(|((a, c), h)| (a - c) / h);
+        let ls = self.log_std.iter().map(|l| l.clamp(lo, hi));
+        gaussian_log_prob(unit, mu, ls)
     }
 
     /// Network output (the mean, in [-1, 1] units) for `n` observations.

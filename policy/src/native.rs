@@ -545,11 +545,9 @@ impl Layout {
                     .zip(y.chunks_exact(ad + PPO_TARGET_EXTRA))
                 {
                     let (a, old, adv, w, bc) = (&t[..ad], t[ad], t[ad + 1], t[ad + 2], t[ad + 3]);
-                    let mut logp = -ls_sum - half_ln_2pi * ad as f32;
-                    for j in 0..ad {
-                        let z = (a[j] - m[j]) * inv_std[j];
-                        logp -= 0.5 * z * z;
-                    }
+                    // The actors' order of operations, so a ratio of the same numbers is 1.
+                    let logp =
+                        crate::meta::gaussian_log_prob(a.iter().copied(), m, ls.iter().copied());
                     // The row's loss and its derivative by log p(a).
                     let (loss, g) = if bc != 0.0 {
                         (-w * logp, -w)

@@ -7,15 +7,22 @@
 //! for fresh networks; advantages normalised per minibatch; minibatches are a fresh
 //! permutation of the rollout each epoch; actions and log-probabilities in the policy's
 //! unit action space (the network's output space, `[-1, 1]` per dimension), where the
-//! actors computed them. One difference: each network's gradient is clipped to
-//! `max_grad_norm` on its own (CleanRL clips the two together; they share one optimiser
-//! there).
+//! actors computed them; running observation normalisation clipped to
+//! `±clip_observations` (CleanRL's 10); `target_kl` ends the update's epochs for both
+//! networks; the value loss reported without `vf_coef`, as CleanRL logs it.
+//!
+//! Differences, each on purpose: each network's gradient is clipped to `max_grad_norm` on
+//! its own (CleanRL clips the two together; they share one optimiser there); the
+//! normaliser's statistics are frozen for a rollout and its update, and advance after it
+//! (CleanRL's wrapper advances with every step), so the actors and the learner see the
+//! same inputs; `target_kl` is checked on the whole rollout after each epoch (CleanRL
+//! checks the last minibatch's estimate).
 
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 
-use crate::meta::{ActionScale, MAX_LOG_STD, Normaliser, PolicyMeta};
+use crate::meta::{ActionScale, MAX_LOG_STD, Normaliser, PolicyMeta, gaussian_log_prob};
 use crate::mlp::{Dense, Policy};
 use crate::native::{Loss, NativeMlp, PPO_TARGET_EXTRA};
 use crate::train::TrainError;
@@ -37,8 +44,32 @@ pub struct PpoSettings {
     pub lr: f32,
     /// Weight of the joint behaviour-cloning loss (0: none).
     pub bc_weight: f32,
-    /// Stop an update's epochs once the approximate KL to the rollout's policy passes it.
+    /// Stop an update's epochs (both networks') once the approximate KL to the rollout's
+    /// policy passes it.
     pub target_kl: Option<f32>,
+    /// Running normalisation clips whitened observations to `±` this (0: no clip).
+    pub clip_observations: f32,
+}
+
+impl PpoSettings {
+    /// The settings of a config's `[ppo]` section, with the run's learning rate
+    /// (`train.lr`) and joint-loss weight (`algorithm.bc_weight`).
+    pub fn from_config(p: &imitate_config::PpoSection, lr: f32, bc_weight: f32) -> Self {
+        Self {
+            epochs: p.epochs,
+            minibatches: p.minibatches,
+            clip: p.clip,
+            value_clip: p.value_clip,
+            vf_coef: p.vf_coef,
+            entropy: p.entropy,
+            max_grad_norm: p.max_grad_norm,
+            adam_eps: p.adam_eps,
+            lr,
+            bc_weight,
+            target_kl: p.target_kl,
+            clip_observations: p.clip_observations,
+        }
+    }
 }
 
 /// One rollout, rows in (episode, step) order, ready for [`PpoModel::update`].
@@ -61,7 +92,8 @@ pub struct Rollout<'a> {
 pub struct PpoStats {
     /// Mean surrogate loss (BC term included) over the update's minibatch steps.
     pub policy_loss: f32,
-    /// Mean value loss (without `vf_coef`) over the update's steps.
+    /// Mean value loss (`0.5 (V - R)^2`, clipped, without `vf_coef`) over the update's
+    /// minibatch steps.
     pub value_loss: f32,
     /// The policy's entropy after the update (per action, nats).
     pub entropy: f32,
@@ -76,6 +108,8 @@ pub struct PpoStats {
     /// Epochs the policy trained (fewer than configured when `target_kl` stopped it; 0 in
     /// a value warm-up).
     pub policy_epochs: u32,
+    /// Epochs the value network trained (as the policy's, or all of them in a warm-up).
+    pub value_epochs: u32,
 }
 
 /// The policy and value networks, the observation normaliser and the optimisers.
@@ -89,8 +123,10 @@ pub struct PpoModel {
     value: NativeMlp,
     settings: PpoSettings,
     rng: ChaCha8Rng,
-    /// Demonstrations of the joint loss: normalised observations and unit actions.
+    /// Demonstrations of the joint loss: raw observations and unit actions; normalised
+    /// anew for every update, with the normaliser its rollout's rows are (`demo_x`).
     demos: Option<(Vec<f32>, Vec<f32>)>,
+    demo_x: Vec<f32>,
     xb: Vec<f32>,
     yb: Vec<f32>,
     vb: Vec<f32>,
@@ -115,9 +151,10 @@ impl PpoModel {
         let policy_layers = orthogonal_layers(&meta.layer_dims(), 0.01, &mut rng);
         let log_std = vec![init_log_std.clamp(meta.min_log_std, MAX_LOG_STD); meta.act_dim];
         let od = meta.obs_dim;
+        let clip = running_norm.then_some(settings.clip_observations);
         Self::assemble(
             meta,
-            Normaliser::identity(od),
+            Normaliser::identity(od).with_clip(clip),
             running_norm,
             policy_layers,
             log_std,
@@ -198,6 +235,7 @@ impl PpoModel {
             settings,
             rng,
             demos: None,
+            demo_x: Vec::new(),
             xb: Vec::new(),
             yb: Vec::new(),
             vb: Vec::new(),
@@ -230,14 +268,48 @@ impl PpoModel {
         &self.normaliser
     }
 
-    /// The demonstrations of the joint BC loss (raw observations, env-unit actions),
-    /// normalised with the normaliser as it is now (the fixed one of a fine-tuned run).
+    /// The demonstrations of the joint BC loss (raw observations, env-unit actions). Each
+    /// update normalises them with the normaliser its rollout was gathered with, so with
+    /// running normalisation the BC term sees the inputs the policy acts on.
     pub fn set_demonstrations(&mut self, obs: &[f32], actions: &[f32]) {
-        let mut o = vec![0.0; obs.len()];
-        self.normaliser.apply(obs, &mut o);
         let mut a = actions.to_vec();
         self.scale.to_unit(&mut a);
-        self.demos = Some((o, a));
+        self.demos = Some((obs.to_vec(), a));
+    }
+
+    /// The demonstrations normalised with the normaliser as it is now, into `demo_x`.
+    fn normalise_demonstrations(&mut self) {
+        if let Some((obs, _)) = &self.demos {
+            self.demo_x.resize(obs.len(), 0.0);
+            self.normaliser.apply(obs, &mut self.demo_x);
+        }
+    }
+
+    /// The joint loss's BC term (the mean NLL of the demonstration rows `rows`, without
+    /// `bc_weight`) as the next update would compute it: the same rows through the same
+    /// normalisation and loss. None without demonstrations.
+    pub fn demonstration_nll(&mut self, rows: &[usize]) -> Option<f32> {
+        self.normalise_demonstrations();
+        let (_, da) = self.demos.as_ref()?;
+        let (od, ad) = (self.meta.obs_dim, self.meta.act_dim);
+        self.xb.clear();
+        self.yb.clear();
+        let w = 1.0 / rows.len().max(1) as f32;
+        for &j in rows {
+            push_demonstration(&mut self.xb, &mut self.yb, &self.demo_x, da, j, od, ad, w);
+        }
+        // The loss of a batch of BC rows alone is their weighted NLL less the entropy bonus.
+        let loss = self.policy.loss(&self.xb, &self.yb, rows.len());
+        Some(loss + self.settings.entropy * self.entropy())
+    }
+
+    /// The policy's entropy (per action, nats) as its log-std is now.
+    fn entropy(&self) -> f32 {
+        let ls = &self.policy.params[self.policy.layout.log_std_at..];
+        let half_ln_2pi_e = 0.5 * (2.0 * std::f32::consts::PI * std::f32::consts::E).ln();
+        ls.iter()
+            .map(|l| l.clamp(self.meta.min_log_std, MAX_LOG_STD) + half_ln_2pi_e)
+            .sum::<f32>()
     }
 
     /// The value network's values of raw observations `obs` (`[n * obs_dim]`) into `out`.
@@ -276,14 +348,18 @@ impl PpoModel {
             return Err(TrainError::EmptyDataset);
         }
         let lr = self.settings.lr * lr_fraction.clamp(0.0, 1.0);
-        // Inputs as the acting policy saw them; actions in its unit space.
+        // Inputs as the acting policy saw them; actions in its unit space; the
+        // demonstrations through the same normaliser.
         let mut x = vec![0.0; n * od];
         self.normaliser.apply(r.obs, &mut x);
         let mut a = r.actions.to_vec();
         self.scale.to_unit(&mut a);
+        if train_policy {
+            self.normalise_demonstrations();
+        }
         let parts = (self.settings.minibatches as usize).clamp(1, n);
         // Every epoch's permutation first: the two networks then walk the same minibatches
-        // independently (on two threads with `set_threads`), joined once per update.
+        // independently (on two threads with `set_threads`), joined once per epoch.
         let mut order: Vec<usize> = (0..n).collect();
         let orders: Vec<Vec<usize>> = (0..self.settings.epochs)
             .map(|_| {
@@ -291,16 +367,18 @@ impl PpoModel {
                 order.clone()
             })
             .collect();
-        let minibatches = || {
-            orders
-                .iter()
-                .flat_map(move |o| (0..parts).map(move |p| &o[p * n / parts..(p + 1) * n / parts]))
-        };
-        let steps = orders.len() * parts;
+        // Each epoch's minibatches: `parts` contiguous ranges of its permutation.
+        let slices: Vec<(usize, usize)> = (0..parts)
+            .map(|p| (p * n / parts, (p + 1) * n / parts))
+            .collect();
+        let demos = self
+            .demos
+            .as_ref()
+            .map(|(_, da)| (self.demo_x.as_slice(), da.as_slice()));
         let mut policy_pass = PolicyPass {
             net: &mut self.policy,
             settings: &self.settings,
-            demos: self.demos.as_ref(),
+            demos,
             rng: &mut self.rng,
             xb: &mut self.xb,
             yb: &mut self.yb,
@@ -312,43 +390,48 @@ impl PpoModel {
             xb: &mut self.norm,
             yb: &mut self.vb,
             od,
+            coef: self.settings.vf_coef,
         };
-        let meta = &self.meta;
-        let run_policy = || {
+        let (meta, pool) = (&self.meta, &self.pool);
+        let (mut policy_loss, mut value_loss) = (0.0f64, 0.0f64);
+        let (mut policy_epochs, mut value_epochs) = (0u32, 0u32);
+        for o in &orders {
+            let mut run_policy = || {
+                if !train_policy {
+                    return 0.0;
+                }
+                slices
+                    .iter()
+                    .map(|&(lo, hi)| policy_pass.step(r, &x, &a, &o[lo..hi], lr) as f64)
+                    .sum::<f64>()
+            };
+            let mut run_value = || {
+                slices
+                    .iter()
+                    .map(|&(lo, hi)| value_pass.step(r, &x, &o[lo..hi], lr) as f64)
+                    .sum::<f64>()
+            };
+            let (p, v) = match pool {
+                Some(pool) => pool.join(run_policy, run_value),
+                None => (run_policy(), run_value()),
+            };
+            policy_loss += p;
+            value_loss += v;
+            value_epochs += 1;
             if !train_policy {
-                return (f64::NAN, 0);
+                continue;
             }
-            let (mut loss, mut epochs) = (0.0f64, 0);
-            for o in &orders {
-                for p in 0..parts {
-                    let rows = &o[p * n / parts..(p + 1) * n / parts];
-                    loss += policy_pass.step(r, &x, &a, rows, lr) as f64;
-                }
-                epochs += 1;
-                // CleanRL's `target_kl`: no further epoch once the policy has moved this far.
-                if let Some(target) = policy_pass.settings.target_kl {
-                    let clip = policy_pass.settings.clip;
-                    let (kl, _) = ratio_stats(policy_pass.net, meta, clip, &x, &a, r.logp);
-                    if kl > target {
-                        break;
-                    }
+            policy_epochs += 1;
+            // CleanRL's `target_kl`: no further epoch, for either network, once the policy
+            // has moved this far.
+            if let Some(target) = self.settings.target_kl {
+                let clip = self.settings.clip;
+                let (kl, _) = ratio_stats(policy_pass.net, meta, clip, &x, &a, r.logp);
+                if kl > target {
+                    break;
                 }
             }
-            (loss / (epochs * parts).max(1) as f64, epochs)
-        };
-        let run_value = || {
-            minibatches()
-                .map(|rows| value_pass.step(r, &x, rows, lr) as f64)
-                .sum::<f64>()
-        };
-        let ((policy_loss, epochs), value_loss) = match &self.pool {
-            Some(pool) => pool.join(run_policy, run_value),
-            None => {
-                let mut run_policy = run_policy;
-                let mut run_value = run_value;
-                (run_policy(), run_value())
-            }
-        };
+        }
         let (approx_kl, clip_fraction) = ratio_stats(
             &mut self.policy,
             &self.meta,
@@ -359,24 +442,44 @@ impl PpoModel {
         );
         if let (true, Some(m)) = (train_policy, &mut self.running) {
             m.add(r.obs);
-            self.normaliser = m.normaliser();
+            self.normaliser = m
+                .normaliser()
+                .with_clip(Some(self.settings.clip_observations));
         }
-        let ls = &self.policy.params[self.policy.layout.log_std_at..];
-        let half_ln_2pi_e = 0.5 * (2.0 * std::f32::consts::PI * std::f32::consts::E).ln();
-        let entropy = ls
-            .iter()
-            .map(|l| l.clamp(self.meta.min_log_std, MAX_LOG_STD) + half_ln_2pi_e)
-            .sum::<f32>();
+        let steps = |epochs: u32| (epochs as usize * parts).max(1) as f64;
         Ok(PpoStats {
-            policy_loss: policy_loss as f32,
-            value_loss: (value_loss / steps.max(1) as f64) as f32,
-            policy_epochs: epochs as u32,
-            entropy,
+            policy_loss: if train_policy {
+                (policy_loss / steps(policy_epochs)) as f32
+            } else {
+                f32::NAN
+            },
+            value_loss: (value_loss / steps(value_epochs)) as f32,
+            policy_epochs,
+            value_epochs,
+            entropy: self.entropy(),
             approx_kl,
             clip_fraction,
             explained_variance: explained_variance(r.returns, r.values),
             lr,
         })
+    }
+
+    /// `log p(a) - logp` of every row of a rollout (raw observations, env-unit actions,
+    /// the actors' log-probabilities) under the policy as it is now: all zero before an
+    /// update, when the actors acted with this policy's weights.
+    pub fn log_ratios(&mut self, obs: &[f32], actions: &[f32], logp: &[f32]) -> Vec<f32> {
+        let mut x = vec![0.0; obs.len()];
+        self.normaliser.apply(obs, &mut x);
+        let mut a = actions.to_vec();
+        self.scale.to_unit(&mut a);
+        let mut out = Vec::new();
+        let mut all = Vec::with_capacity(logp.len());
+        for chunk in (0..logp.len()).step_by(VALUE_CHUNK) {
+            let range = chunk..VALUE_CHUNK.min(logp.len() - chunk) + chunk;
+            log_ratios_into(&mut self.policy, &self.meta, &x, &a, logp, range, &mut out);
+            all.extend_from_slice(&out);
+        }
+        all
     }
 
     /// The policy as a checkpoint actors can act with.
@@ -393,7 +496,8 @@ impl PpoModel {
 struct PolicyPass<'a> {
     net: &'a mut NativeMlp,
     settings: &'a PpoSettings,
-    demos: Option<&'a (Vec<f32>, Vec<f32>)>,
+    /// The demonstrations' normalised observations and unit actions.
+    demos: Option<(&'a [f32], &'a [f32])>,
     rng: &'a mut ChaCha8Rng,
     xb: &'a mut Vec<f32>,
     yb: &'a mut Vec<f32>,
@@ -419,7 +523,7 @@ impl PolicyPass<'_> {
         // The unbiased standard deviation, as torch's `std()` gives it.
         let std = (sq / (m.max(2) - 1) as f64).sqrt() + 1e-8;
         let demos = match self.demos {
-            Some(d) if self.settings.bc_weight > 0.0 => d.1.len() / ad.max(1),
+            Some((_, da)) if self.settings.bc_weight > 0.0 => da.len() / ad.max(1),
             _ => 0,
         };
         let bc_rows = if demos > 0 { m } else { 0 };
@@ -437,9 +541,7 @@ impl PolicyPass<'_> {
             let w_bc = self.settings.bc_weight / bc_rows as f32;
             for _ in 0..bc_rows {
                 let j = self.rng.random_range(0..demos);
-                self.xb.extend_from_slice(&dx[j * od..(j + 1) * od]);
-                self.yb.extend_from_slice(&da[j * ad..(j + 1) * ad]);
-                self.yb.extend_from_slice(&[0.0, 0.0, w_bc, 1.0]);
+                push_demonstration(self.xb, self.yb, dx, da, j, od, ad, w_bc);
             }
         }
         let total = m + bc_rows;
@@ -448,15 +550,36 @@ impl PolicyPass<'_> {
     }
 }
 
+/// Demonstration `j` (its normalised observation in `dx`, unit action in `da`) as a BC
+/// row of the joint loss with weight `w`.
+#[allow(clippy::too_many_arguments)]
+fn push_demonstration(
+    xb: &mut Vec<f32>,
+    yb: &mut Vec<f32>,
+    dx: &[f32],
+    da: &[f32],
+    j: usize,
+    od: usize,
+    ad: usize,
+    w: f32,
+) {
+    xb.extend_from_slice(&dx[j * od..(j + 1) * od]);
+    yb.extend_from_slice(&da[j * ad..(j + 1) * ad]);
+    yb.extend_from_slice(&[0.0, 0.0, w, 1.0]);
+}
+
 /// The value network's side of an update: minibatches of the (clipped) value loss.
 struct ValuePass<'a> {
     net: &'a mut NativeMlp,
     xb: &'a mut Vec<f32>,
     yb: &'a mut Vec<f32>,
     od: usize,
+    /// `vf_coef`, which the loss the network steps on carries and the reported one not.
+    coef: f32,
 }
 
 impl ValuePass<'_> {
+    /// One step on the rollout rows `rows`; returns their value loss without `vf_coef`.
     fn step(&mut self, r: &Rollout<'_>, x: &[f32], rows: &[usize], lr: f32) -> f32 {
         let od = self.od;
         self.xb.clear();
@@ -465,7 +588,12 @@ impl ValuePass<'_> {
             self.xb.extend_from_slice(&x[i * od..(i + 1) * od]);
             self.yb.extend_from_slice(&[r.returns[i], r.values[i]]);
         }
-        self.net.step(self.xb, self.yb, rows.len(), lr)
+        let loss = self.net.step(self.xb, self.yb, rows.len(), lr);
+        if self.coef > 0.0 {
+            loss / self.coef
+        } else {
+            loss
+        }
     }
 }
 
@@ -479,25 +607,22 @@ fn ratio_stats(
     a: &[f32],
     old: &[f32],
 ) -> (f32, f32) {
-    let (od, ad) = (meta.obs_dim, meta.act_dim);
     let n = old.len();
-    let ls: Vec<f32> = policy.params[policy.layout.log_std_at..]
-        .iter()
-        .map(|l| l.clamp(meta.min_log_std, MAX_LOG_STD))
-        .collect();
-    let half_ln_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln();
     let (mut kl, mut clipped) = (0.0f64, 0usize);
+    let mut log_ratios = Vec::new();
     for chunk in (0..n).step_by(VALUE_CHUNK) {
         let rows = VALUE_CHUNK.min(n - chunk);
-        let mu = policy.forward(&x[chunk * od..(chunk + rows) * od], rows);
-        for r in 0..rows {
-            let i = chunk + r;
-            let mut logp = 0.0f32;
-            for j in 0..ad {
-                let z = (a[i * ad + j] - mu[r * ad + j]) * (-ls[j]).exp();
-                logp -= 0.5 * z * z + ls[j] + half_ln_2pi;
-            }
-            let log_ratio = (logp - old[i]) as f64;
+        log_ratios_into(
+            policy,
+            meta,
+            x,
+            a,
+            old,
+            chunk..chunk + rows,
+            &mut log_ratios,
+        );
+        for &log_ratio in &log_ratios {
+            let log_ratio = log_ratio as f64;
             kl += log_ratio.exp() - 1.0 - log_ratio;
             if (log_ratio.exp() - 1.0).abs() > clip as f64 {
                 clipped += 1;
@@ -505,6 +630,32 @@ fn ratio_stats(
         }
     }
     ((kl / n as f64) as f32, clipped as f32 / n as f32)
+}
+
+/// `log p(a_i) - old_i` of the rows `range` under `policy` (normalised inputs `x`, unit
+/// actions `a`) into `out`, scored as the actors score them ([`gaussian_log_prob`]).
+fn log_ratios_into(
+    policy: &mut NativeMlp,
+    meta: &PolicyMeta,
+    x: &[f32],
+    a: &[f32],
+    old: &[f32],
+    range: std::ops::Range<usize>,
+    out: &mut Vec<f32>,
+) {
+    let (od, ad) = (meta.obs_dim, meta.act_dim);
+    let ls: Vec<f32> = policy.params[policy.layout.log_std_at..]
+        .iter()
+        .map(|l| l.clamp(meta.min_log_std, MAX_LOG_STD))
+        .collect();
+    let rows = range.len();
+    let mu = policy.forward(&x[range.start * od..range.end * od], rows);
+    out.clear();
+    for (r, i) in range.enumerate() {
+        let unit = a[i * ad..(i + 1) * ad].iter().copied();
+        let logp = gaussian_log_prob(unit, &mu[r * ad..(r + 1) * ad], ls.iter().copied());
+        out.push(logp - old[i]);
+    }
 }
 
 /// Rows per forward pass when computing values and ratios.
@@ -602,6 +753,7 @@ impl RunningMoments {
                 .iter()
                 .map(|&v| ((v + 1e-8).sqrt() as f32).max(Normaliser::MIN_STD))
                 .collect(),
+            clip: None,
         }
     }
 }
@@ -614,18 +766,26 @@ mod tests {
     use rand::Rng;
 
     fn settings(bc_weight: f32) -> PpoSettings {
-        PpoSettings {
-            epochs: 10,
-            minibatches: 4,
-            clip: 0.2,
-            value_clip: 0.2,
-            vf_coef: 0.5,
-            entropy: 0.0,
-            max_grad_norm: 0.5,
-            adam_eps: 1e-5,
-            lr: 3e-3,
-            bc_weight,
-            target_kl: None,
+        let mut s = PpoSettings::from_config(&Default::default(), 3e-3, bc_weight);
+        s.minibatches = 4;
+        s
+    }
+
+    /// The rollout `r` (obs, actions, log-probabilities, rewards) with these advantages,
+    /// returns and values.
+    fn batch<'a>(
+        r: &'a [Vec<f32>],
+        advantages: &'a [f32],
+        returns: &'a [f32],
+        values: &'a [f32],
+    ) -> Rollout<'a> {
+        Rollout {
+            obs: &r[0],
+            actions: &r[1],
+            logp: &r[2],
+            advantages,
+            returns,
+            values,
         }
     }
 
@@ -639,7 +799,7 @@ mod tests {
             let o: Vec<f32> = (0..3).map(|_| rng.random_range(-1.0..1.0)).collect();
             let mut a = vec![0.0; 2];
             policy.act(&o, &mut a, ActMode::Deterministic, rng);
-            logp.push(policy.add_noise_logp(&mut a, rng));
+            logp.push(policy.add_noise_logp(0, &mut a, rng));
             let target = [0.5 * o[0], -0.4 * o[1] + 0.2];
             // Unit actions: the second dimension's range is [-2, 2].
             let r = -((a[0] - target[0]).powi(2) + (a[1] / 2.0 - target[1]).powi(2));
@@ -664,19 +824,7 @@ mod tests {
             let mut values = Vec::new();
             model.values(&r[0], &mut values);
             let adv: Vec<f32> = r[3].iter().zip(&values).map(|(r, v)| r - v).collect();
-            let stats = model
-                .update(
-                    &Rollout {
-                        obs: &r[0],
-                        actions: &r[1],
-                        logp: &r[2],
-                        advantages: &adv,
-                        returns: &r[3],
-                        values: &values,
-                    },
-                    1.0,
-                )
-                .unwrap();
+            let stats = model.update(&batch(&r, &adv, &r[3], &values), 1.0).unwrap();
             assert!(
                 stats.approx_kl.is_finite() && stats.approx_kl >= 0.0,
                 "{stats:?}"
@@ -719,17 +867,7 @@ mod tests {
             let (_, r) = rollout(&model, 128, &mut rng);
             let zeros = vec![0.0; 128];
             model
-                .update(
-                    &Rollout {
-                        obs: &r[0],
-                        actions: &r[1],
-                        logp: &r[2],
-                        advantages: &zeros,
-                        returns: &zeros,
-                        values: &zeros,
-                    },
-                    1.0,
-                )
+                .update(&batch(&r, &zeros, &zeros, &zeros), 1.0)
                 .unwrap();
         }
         let after = error(&model);
@@ -737,6 +875,224 @@ mod tests {
             after < 0.2 * before,
             "demonstration error {before} -> {after}"
         );
+    }
+
+    /// A rollout of `n` rows whose observations sit around `offset` (so running
+    /// statistics move far from the identity), with zero advantages.
+    fn update_with(
+        model: &mut PpoModel,
+        n: usize,
+        offset: f32,
+        lr: f32,
+        rng: &mut ChaCha8Rng,
+    ) -> PpoStats {
+        let (_, mut r) = rollout(model, n, rng);
+        r[0].iter_mut().for_each(|o| *o = *o * 3.0 + offset);
+        // The log-probabilities under the policy as it is (the rows' actions are its own
+        // draws for other observations: any finite values serve a zero-advantage update).
+        let logp: Vec<f32> = model
+            .log_ratios(&r[0], &r[1], &vec![0.0; n])
+            .into_iter()
+            .collect();
+        let zeros = vec![0.0; n];
+        let mut values = Vec::new();
+        model.values(&r[0], &mut values);
+        model
+            .update(
+                &Rollout {
+                    obs: &r[0],
+                    actions: &r[1],
+                    logp: &logp,
+                    advantages: &zeros,
+                    returns: &r[3],
+                    values: &values,
+                },
+                lr,
+            )
+            .unwrap()
+    }
+
+    /// The negative log-likelihood of `act` (env units) for `obs` under `p`, by hand: the
+    /// exported policy's normaliser and mean, its clamped log-std, in unit actions.
+    fn nll_by_hand(p: &mut Policy, obs: &[f32], act: &[f32]) -> f32 {
+        let mut mean = vec![0.0; act.len()];
+        p.act(
+            obs,
+            &mut mean,
+            ActMode::Deterministic,
+            &mut ChaCha8Rng::seed_from_u64(0),
+        );
+        let (c, h) = (
+            p.action_scale().centre.clone(),
+            p.action_scale().half.clone(),
+        );
+        let mut nll = 0.0f64;
+        for j in 0..act.len() {
+            let l = p.log_std()[j].clamp(p.meta.min_log_std, MAX_LOG_STD) as f64;
+            let a = ((act[j] - c[j]) / h[j]) as f64;
+            let m = ((mean[j] - c[j]) / h[j]) as f64;
+            let z = (a - m) / l.exp();
+            nll += 0.5 * z * z + l + 0.5 * (2.0 * std::f64::consts::PI).ln();
+        }
+        nll as f32
+    }
+
+    /// With running normalisation, the joint loss's BC term is computed on the
+    /// demonstrations normalised as the update's rollout is: after several updates have
+    /// moved the statistics, an update at learning rate 0 (so the policy stays put) on zero
+    /// advantages reports exactly `bc_weight` x the demonstration's NLL under the current
+    /// normaliser. (The demonstrations used to be normalised once, with the first update's
+    /// identity normaliser.)
+    #[test]
+    fn the_joint_bc_term_sees_the_normaliser_of_its_update() {
+        let meta = crate::train::tests::meta(PolicyKind::Gaussian);
+        let mut model = PpoModel::new(meta, &[16], -0.5, true, settings(0.5), 5);
+        let (demo_obs, demo_act) = ([4.0f32, -3.0, 6.0], [0.3f32, -1.2]);
+        model.set_demonstrations(&demo_obs, &demo_act);
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        for k in 0..4 {
+            update_with(&mut model, 256, 2.0 + k as f32, 1.0, &mut rng);
+        }
+        let normaliser = model.normaliser().clone();
+        assert!(
+            (normaliser.mean[0] - 3.0).abs() < 1.0 && normaliser.std[0] > 1.3,
+            "the statistics moved: {normaliser:?}"
+        );
+        let want = 0.5 * nll_by_hand(&mut model.export(1, 0), &demo_obs, &demo_act);
+        let stats = update_with(&mut model, 256, 6.0, 0.0, &mut rng);
+        assert!(
+            (stats.policy_loss - want).abs() <= 1e-4 * want.abs().max(1.0),
+            "BC term {} against {want} by hand",
+            stats.policy_loss
+        );
+    }
+
+    /// The reported value loss is `0.5 (V - R)^2` averaged, without `vf_coef` (at
+    /// learning rate 0 the values do not move, so it is known by hand).
+    #[test]
+    fn the_reported_value_loss_leaves_out_vf_coef() {
+        let meta = crate::train::tests::meta(PolicyKind::Gaussian);
+        let mut model = PpoModel::new(meta, &[16], 0.0, false, settings(0.0), 6);
+        let mut rng = ChaCha8Rng::seed_from_u64(12);
+        let (_, r) = rollout(&model, 64, &mut rng);
+        let mut values = Vec::new();
+        model.values(&r[0], &mut values);
+        let want = r[3]
+            .iter()
+            .zip(&values)
+            .map(|(ret, v)| 0.5 * ((v - ret) as f64).powi(2))
+            .sum::<f64>()
+            / 64.0;
+        let zeros = vec![0.0; 64];
+        let stats = model
+            .update(&batch(&r, &zeros, &r[3], &values), 0.0)
+            .unwrap();
+        assert!(
+            (stats.value_loss as f64 - want).abs() < 1e-5 * want.max(1e-3),
+            "{} against {want}",
+            stats.value_loss
+        );
+    }
+
+    /// `target_kl` ends the update's epochs for the value network too: a tiny target stops
+    /// both after the first epoch, leaving both networks exactly as a one-epoch update.
+    #[test]
+    fn target_kl_stops_the_policy_and_the_value_network_together() {
+        let meta = crate::train::tests::meta(PolicyKind::Gaussian);
+        let mut stopped = settings(0.0);
+        stopped.target_kl = Some(1e-12);
+        let mut one = settings(0.0);
+        one.epochs = 1;
+        let mut a = PpoModel::new(meta.clone(), &[16], 0.0, false, stopped, 7);
+        let mut b = PpoModel::new(meta, &[16], 0.0, false, one, 7);
+        let mut rng = ChaCha8Rng::seed_from_u64(13);
+        let (_, r) = rollout(&a, 128, &mut rng);
+        let mut values = Vec::new();
+        a.values(&r[0], &mut values);
+        let adv: Vec<f32> = r[3].iter().zip(&values).map(|(r, v)| r - v).collect();
+        let batch = batch(&r, &adv, &r[3], &values);
+        let sa = a.update(&batch, 1.0).unwrap();
+        let sb = b.update(&batch, 1.0).unwrap();
+        assert_eq!((sa.policy_epochs, sa.value_epochs), (1, 1), "{sa:?}");
+        assert_eq!((sb.policy_epochs, sb.value_epochs), (1, 1));
+        let (mut va, mut vb) = (Vec::new(), Vec::new());
+        a.values(&r[0], &mut va);
+        b.values(&r[0], &mut vb);
+        assert_eq!(
+            va, vb,
+            "the value network trained on after the policy stopped"
+        );
+        assert_eq!(a.export(1, 0).parameters(), b.export(1, 0).parameters());
+    }
+
+    /// Each minibatch's advantages are normalised over that minibatch (mean 0 and, with
+    /// torch's unbiased estimator, standard deviation 1), not over the rollout.
+    #[test]
+    fn advantages_are_normalised_per_minibatch() {
+        let meta = crate::train::tests::meta(PolicyKind::Gaussian);
+        let mut model = PpoModel::new(meta, &[16], 0.0, false, settings(0.0), 8);
+        let mut rng = ChaCha8Rng::seed_from_u64(14);
+        let (_, r) = rollout(&model, 40, &mut rng);
+        let adv: Vec<f32> = (0..40).map(|i| (i * i) as f32 * 0.1 - 3.0).collect();
+        let zeros = vec![0.0; 40];
+        let batch = batch(&r, &adv, &zeros, &zeros);
+        let (od, ad) = (3, 2);
+        let mut x = vec![0.0; 40 * od];
+        model.normaliser.apply(&r[0], &mut x);
+        let a = r[1].clone();
+        let rows = [3usize, 17, 25, 39, 8];
+        let mut pass = PolicyPass {
+            net: &mut model.policy,
+            settings: &model.settings,
+            demos: None,
+            rng: &mut model.rng,
+            xb: &mut model.xb,
+            yb: &mut model.yb,
+            od,
+            ad,
+        };
+        pass.step(&batch, &x, &a, &rows, 0.0);
+        let picked: Vec<f64> = rows.iter().map(|&i| adv[i] as f64).collect();
+        let mean = picked.iter().sum::<f64>() / 5.0;
+        let std = (picked.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / 4.0).sqrt();
+        for (k, row) in model.yb.chunks_exact(ad + PPO_TARGET_EXTRA).enumerate() {
+            let want = ((picked[k] - mean) / (std + 1e-8)) as f32;
+            assert!(
+                (row[ad + 1] - want).abs() < 1e-6,
+                "row {k}: {} vs {want}",
+                row[ad + 1]
+            );
+        }
+    }
+
+    /// Running normalisation clips whitened observations to `±clip_observations`, in the
+    /// learner and in the exported policy alike (saved with it).
+    #[test]
+    fn running_normalisation_clips_whitened_observations() {
+        let meta = crate::train::tests::meta(PolicyKind::Gaussian);
+        let mut model = PpoModel::new(meta, &[16], 0.0, true, settings(0.0), 9);
+        let mut rng = ChaCha8Rng::seed_from_u64(15);
+        update_with(&mut model, 256, 0.0, 1.0, &mut rng);
+        let n = model.normaliser().clone();
+        assert_eq!(n.clip, Some(10.0));
+        let far = [1e4f32, -1e4, 0.0];
+        let mut out = [0.0f32; 3];
+        n.apply(&far, &mut out);
+        assert_eq!(&out[..2], &[10.0, -10.0]);
+        let bytes = model.export(1, 0).to_safetensors();
+        let back = Policy::from_safetensors(&bytes, None).unwrap();
+        assert_eq!(back.normaliser, n);
+        let mut fixed = settings(0.0);
+        fixed.clip_observations = 0.0;
+        let unclipped = PpoModel::new(
+            crate::train::tests::meta(PolicyKind::Gaussian),
+            &[16],
+            0.0,
+            true,
+            fixed,
+            9,
+        );
+        assert_eq!(unclipped.normaliser().clip, None);
     }
 
     #[test]

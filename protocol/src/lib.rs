@@ -14,7 +14,8 @@
 //!   every wait is event-driven.
 //! - [`exe`]: how a process starts another role (this executable, or the Python
 //!   interpreter hosting the `imitate` package).
-//! - [`Shutdown`]: the one place that decides a role stops, and why ([`StopCause`]).
+//! - [`Shutdown`]: the one place that decides a role stops, and why ([`StopCause`]);
+//!   [`signals`]: SIGINT/SIGTERM recorded so that no later signal (SIGCONT) clears them.
 //!
 //! The services of a run (all under its prefix):
 //!
@@ -33,6 +34,7 @@ mod namespace;
 mod schema;
 pub mod seeds;
 mod shutdown;
+pub mod signals;
 mod wire;
 
 pub use iceoryx2::service::Service;

@@ -20,10 +20,28 @@ pub fn combine(words: &[u64]) -> u64 {
 }
 
 /// What a seed is for (the first word of its tuple), so seeds of different uses never meet.
+/// Every seed of a run is derived here, from a domain and the numbers it depends on;
+/// nothing derives one by hand (an XOR with a constant maps one use's seeds onto another's
+/// whenever the inputs differ by that constant).
 mod domain {
     pub const EPISODE: u64 = 1;
     pub const COMMAND: u64 = 2;
     pub const EVAL: u64 = 3;
+    pub const TRAINER: u64 = 4;
+    pub const PPO_MODEL: u64 = 5;
+    pub const EPISODE_ACTIONS: u64 = 6;
+    pub const ROUTE: u64 = 7;
+    /// Every domain, for the test that they never meet.
+    #[cfg(test)]
+    pub const ALL: [u64; 7] = [
+        EPISODE,
+        COMMAND,
+        EVAL,
+        TRAINER,
+        PPO_MODEL,
+        EPISODE_ACTIONS,
+        ROUTE,
+    ];
 }
 
 /// Seed of episode `j` of a command whose seed is `base`.
@@ -41,6 +59,31 @@ pub fn eval_seed(run_seed: u64) -> u64 {
     combine(&[domain::EVAL, run_seed])
 }
 
+/// Seed of the supervised trainer of a run (BC and DAgger): its initial weights and its
+/// minibatch draws.
+pub fn trainer_seed(run_seed: u64) -> u64 {
+    combine(&[domain::TRAINER, run_seed])
+}
+
+/// Seed of a PPO run's model: its initial weights (policy and value network) and its
+/// minibatch permutations.
+pub fn ppo_seed(run_seed: u64) -> u64 {
+    combine(&[domain::PPO_MODEL, run_seed])
+}
+
+/// Seed of the RNG an actor draws an episode's actions from (exploration noise, sampled
+/// actions, beta's coin, a diffusion policy's sampler), given the episode's seed `episode`
+/// (which the env's reset draws from itself).
+pub fn episode_actions_seed(episode: u64) -> u64 {
+    combine(&[domain::EPISODE_ACTIONS, episode])
+}
+
+/// The coin an expert that picks one of several equally good routes per episode throws,
+/// from the episode's key ([`episode_key`]).
+pub fn route_coin(key: u64) -> u64 {
+    combine(&[domain::ROUTE, key])
+}
+
 /// The key of episode `episode` of DAgger round `round`, as actors and labellers both
 /// compute it: an expert that makes one random choice per episode (the fork maze's route)
 /// derives it from this key, so the actor executing the expert and the labeller
@@ -53,6 +96,36 @@ pub fn episode_key(round: u32, episode: u32) -> u64 {
 mod tests {
     use super::*;
     use std::collections::HashMap;
+
+    /// No two domains give the same value for any input of a wide range, and each
+    /// derivation is the one of its domain: the streams of different uses never meet.
+    #[test]
+    fn every_domain_gives_its_own_stream() {
+        type Derivation = (u64, fn(u64) -> u64);
+        let derived: [Derivation; 5] = [
+            (domain::EVAL, eval_seed),
+            (domain::TRAINER, trainer_seed),
+            (domain::PPO_MODEL, ppo_seed),
+            (domain::EPISODE_ACTIONS, episode_actions_seed),
+            (domain::ROUTE, route_coin),
+        ];
+        for (d, f) in derived {
+            assert_eq!(f(12345), combine(&[d, 12345]), "domain {d}");
+        }
+        let mut seen: HashMap<u64, (u64, u64)> = HashMap::new();
+        for &d in &domain::ALL {
+            for x in 0..20_000u64 {
+                if let Some(other) = seen.insert(combine(&[d, x]), (d, x)) {
+                    panic!("domain {d} input {x} meets {other:?}");
+                }
+            }
+        }
+        // The hand-made derivations this replaced did meet: `s ^ 0x7EA1` is another
+        // run's `s' ^ 0x9907` whenever s' = s ^ 0x7EA1 ^ 0x9907.
+        let s = 7u64;
+        assert_eq!(s ^ 0x7EA1, (s ^ 0x7EA1 ^ 0x9907) ^ 0x9907);
+        assert_ne!(trainer_seed(s), ppo_seed(s ^ 0x7EA1 ^ 0x9907));
+    }
 
     /// Every (run seed, round, episode) of a wide range gets its own episode seed, for
     /// collection and evaluation alike: no run replays another's episodes.

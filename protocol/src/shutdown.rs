@@ -10,7 +10,7 @@
 
 use std::sync::{Arc, OnceLock};
 
-use iceoryx2_bb_posix::signal::SignalHandler;
+use crate::signals;
 
 /// Why a role stops before its work is done.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -48,9 +48,11 @@ struct Inner {
 }
 
 impl Shutdown {
-    /// Stops on SIGINT or SIGTERM to this process. Installs iceoryx2's handlers, which
-    /// only record the signal, so a role always shuts down in order.
+    /// Stops on SIGINT or SIGTERM to this process, whatever other signal follows: installs
+    /// [`signals::install`]'s handlers, which only record the signal, so a role always
+    /// shuts down in order.
     pub fn on_signals() -> Self {
+        signals::install();
         let s = Self::new(true);
         s.cause();
         s
@@ -86,7 +88,7 @@ impl Shutdown {
         // A signal this process already received is the first cause, even if nothing has
         // looked at the flag since: a Ctrl-C reaches every role at once, and a peer's BYE
         // (it took the signal too) must not be reported as the reason the run stopped.
-        if self.inner.signals && SignalHandler::termination_requested() {
+        if self.inner.signals && signals::received().is_some() {
             let _ = self.inner.cause.set(StopCause::Signal);
         }
         let _ = self.inner.cause.set(cause);
@@ -100,12 +102,12 @@ impl Shutdown {
     }
 
     /// True once the role must stop. Cheap: an atomic load, and for a handle that watches
-    /// signals one read of iceoryx2's signal flag (reading it records it here).
+    /// signals one more (the process's stop-signal flag).
     pub fn requested(&self) -> bool {
         if self.inner.cause.get().is_some() {
             return true;
         }
-        if self.inner.signals && SignalHandler::termination_requested() {
+        if self.inner.signals && signals::received().is_some() {
             self.stop(StopCause::Signal);
             return true;
         }

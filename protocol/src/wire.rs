@@ -296,16 +296,11 @@ impl<S: Service> Wire<S> {
             .as_str()
             .try_into()
             .map_err(|e| ipc_err(&role, "node name", format!("{e:?}")))?;
-        // Signals belong to the Shutdown: a node on a thread must not act on them.
-        let signals = if shutdown.watches_signals() {
-            SignalHandlingMode::HandleTerminationRequests
-        } else {
-            SignalHandlingMode::Disabled
-        };
+        // Signals belong to the Shutdown (`crate::signals`), never to iceoryx2's node.
         let node = NodeBuilder::new()
             .name(&node_name)
             .config(&cfg)
-            .signal_handling_mode(signals)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<S>()
             .map_err(|e| ipc_err(&role, "node creation", e))?;
         let listener = open_event(&node, &role, role.wake_service())?

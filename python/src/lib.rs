@@ -75,9 +75,9 @@ fn view_mut<'a, T: Element + Copy>(
     let ptr = contiguous(buf, len, what)?;
     // SAFETY: as in `view`, and the buffer is writable; every caller takes each output
     // buffer once, after copying its inputs out, and checks that its outputs do not
-    // overlap (`disjoint`), so no other slice of ours aliases this one. The arrays belong
-    // to the caller: the threaded step releases the GIL, and Python code must not touch
-    // them from another thread during the call.
+    // overlap (`disjoint`), so no other slice of ours aliases this one. No caller keeps
+    // a view while the GIL is released (the threaded step writes into memory of its own
+    // and copies out after), so no other Python thread can touch the array meanwhile.
     Ok(unsafe { std::slice::from_raw_parts_mut(ptr.cast::<T>().as_ptr(), len) })
 }
 
@@ -289,7 +289,35 @@ struct VecEnv {
     spec: EnvSpec,
     len: usize,
     actions: Vec<f32>,
+    /// Where the threaded step writes while the GIL is released: the caller's arrays are
+    /// written only from here, with the GIL held, so another Python thread touching them
+    /// never races with Rust.
+    staged: Staged,
     pool: Option<rayon::ThreadPool>,
+}
+
+/// A step's outputs in memory of our own (see [`VecEnv::staged`]).
+#[derive(Default)]
+struct Staged {
+    obs: Vec<f32>,
+    rewards: Vec<f64>,
+    terminated: Vec<u8>,
+    truncated: Vec<u8>,
+    distance: Vec<f32>,
+    success: Vec<u8>,
+}
+
+impl Staged {
+    fn new(k: usize, od: usize) -> Self {
+        Self {
+            obs: vec![0.0; k * od],
+            rewards: vec![0.0; k],
+            terminated: vec![0; k],
+            truncated: vec![0; k],
+            distance: vec![0.0; k],
+            success: vec![0; k],
+        }
+    }
 }
 
 /// One thread's slots of a [`VecEnv`].
@@ -389,6 +417,7 @@ impl VecEnv {
         };
         Ok(Self {
             actions: vec![0.0; num_envs * spec.act_dim],
+            staged: Staged::new(num_envs, spec.obs_dim),
             len: num_envs,
             per_shard,
             spec,
@@ -509,25 +538,25 @@ impl VecEnv {
             ("distance", &db),
             ("success", &sb),
         ])?;
-        let (o, r, t, u, d, s) = (
-            view_mut(py, &ob, k * od, "obs")?,
-            view_mut(py, &rb, k, "rewards")?,
-            view_mut(py, &tb, k, "terminated")?,
-            view_mut(py, &ub, k, "truncated")?,
-            view_mut(py, &db, k, "distance")?,
-            view_mut(py, &sb, k, "success")?,
-        );
+        // Every output checked (shape, writable) before any slot steps.
+        view_mut(py, &ob, k * od, "obs")?;
+        view_mut(py, &rb, k, "rewards")?;
+        view_mut(py, &tb, k, "terminated")?;
+        view_mut(py, &ub, k, "truncated")?;
+        view_mut(py, &db, k, "distance")?;
+        view_mut(py, &sb, k, "success")?;
         let n = self.per_shard;
+        let st = &mut self.staged;
         let result = match &self.pool {
             None => self.shards[0].step(
                 &self.actions,
                 Out {
-                    obs: o,
-                    rewards: r,
-                    terminated: t,
-                    truncated: u,
-                    distance: d,
-                    success: s,
+                    obs: &mut st.obs,
+                    rewards: &mut st.rewards,
+                    terminated: &mut st.terminated,
+                    truncated: &mut st.truncated,
+                    distance: &mut st.distance,
+                    success: &mut st.success,
                 },
             ),
             Some(pool) => {
@@ -537,12 +566,12 @@ impl VecEnv {
                         shards
                             .par_iter_mut()
                             .zip(actions.par_chunks(n * ad))
-                            .zip(o.par_chunks_mut(n * od))
-                            .zip(r.par_chunks_mut(n))
-                            .zip(t.par_chunks_mut(n))
-                            .zip(u.par_chunks_mut(n))
-                            .zip(d.par_chunks_mut(n))
-                            .zip(s.par_chunks_mut(n))
+                            .zip(st.obs.par_chunks_mut(n * od))
+                            .zip(st.rewards.par_chunks_mut(n))
+                            .zip(st.terminated.par_chunks_mut(n))
+                            .zip(st.truncated.par_chunks_mut(n))
+                            .zip(st.distance.par_chunks_mut(n))
+                            .zip(st.success.par_chunks_mut(n))
                             .map(|(((((((shard, a), o), r), t), u), d), s)| {
                                 shard.step(
                                     a,
@@ -561,6 +590,13 @@ impl VecEnv {
                 })
             }
         };
+        // The GIL is held again: the caller's arrays get the step's numbers in one go.
+        view_mut(py, &ob, k * od, "obs")?.copy_from_slice(&st.obs);
+        view_mut(py, &rb, k, "rewards")?.copy_from_slice(&st.rewards);
+        view_mut(py, &tb, k, "terminated")?.copy_from_slice(&st.terminated);
+        view_mut(py, &ub, k, "truncated")?.copy_from_slice(&st.truncated);
+        view_mut(py, &db, k, "distance")?.copy_from_slice(&st.distance);
+        view_mut(py, &sb, k, "success")?.copy_from_slice(&st.success);
         result.map_err(|e| match e {
             SlotError::Env(i, e) => {
                 let message = format!("env {i}: {e}");
@@ -877,43 +913,63 @@ fn read_log(dir: PathBuf) -> PyResult<(Vec<String>, Vec<Vec<f64>>)> {
     Ok((names, columns))
 }
 
-/// SIGINT and SIGTERM as the command line left them when its last call in this process
-/// returned: put back when it runs again (its handlers are installed once per process).
-static RUST_SIGNALS: std::sync::Mutex<Option<[libc::sigaction; 2]>> = std::sync::Mutex::new(None);
+/// Every catchable signal's handler as the command line left them when its last call in
+/// this process returned: put back when it runs again (a runtime's handlers, tokio's for
+/// SIGINT, SIGTERM and SIGCHLD among them, are installed once per process and must be
+/// there when it thinks they are).
+static LEFT: std::sync::Mutex<Option<Vec<(libc::c_int, libc::sigaction)>>> =
+    std::sync::Mutex::new(None);
 
-const SIGNALS: [libc::c_int; 2] = [libc::SIGINT, libc::SIGTERM];
+/// One command-line call at a time in this process: a run's signals, its log subscriber
+/// and its stop flag are the process's.
+static CALL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 extern "C" fn ignore_signal(_: libc::c_int) {}
 
-/// While it lives, SIGINT and SIGTERM are the command line's (a Ctrl-C stops a run
-/// cleanly, as in the binary); dropped, they are the host's (Python's) again. Before the
-/// first call a do-nothing handler stands in for Python's, so the handlers the command
-/// line installs, which call the one they replaced, do not also raise KeyboardInterrupt.
+/// Every signal a process can catch (1 to 31).
+fn catchable() -> impl Iterator<Item = libc::c_int> {
+    (1..32).filter(|&s| s != libc::SIGKILL && s != libc::SIGSTOP)
+}
+
+/// While it lives, the process's signals are the command line's (a Ctrl-C stops a run
+/// cleanly, as in the binary); dropped, every handler is the host's (Python's) again,
+/// whichever the call changed. Before the first call a do-nothing handler stands in for
+/// Python's SIGINT and SIGTERM, so the handlers the command line installs, which call the
+/// one they replaced, do not also raise KeyboardInterrupt.
 struct CliSignals {
-    host: [libc::sigaction; 2],
+    host: Vec<(libc::c_int, libc::sigaction)>,
 }
 
 impl CliSignals {
     fn enter() -> Self {
         // SAFETY: sigaction with valid pointers to zeroed or read-back structs.
         unsafe {
-            let mut host: [libc::sigaction; 2] = std::mem::zeroed();
-            for (sig, old) in SIGNALS.iter().zip(host.iter_mut()) {
-                libc::sigaction(*sig, std::ptr::null(), old);
+            let mut host = Vec::new();
+            for sig in catchable() {
+                let mut old: libc::sigaction = std::mem::zeroed();
+                if libc::sigaction(sig, std::ptr::null(), &mut old) == 0 {
+                    host.push((sig, old));
+                }
             }
-            let saved = RUST_SIGNALS.lock().ok().and_then(|g| *g);
-            for (i, sig) in SIGNALS.iter().enumerate() {
-                let action = match saved {
-                    Some(r) => r[i],
-                    None => {
+            let left = LEFT.lock().ok().and_then(|g| g.clone());
+            match left {
+                Some(left) => {
+                    for (sig, action) in &left {
+                        libc::sigaction(*sig, action, std::ptr::null_mut());
+                    }
+                }
+                None => {
+                    for sig in imitate_protocol::signals::STOP_SIGNALS {
                         let mut a: libc::sigaction = std::mem::zeroed();
                         a.sa_sigaction = ignore_signal as extern "C" fn(libc::c_int) as usize;
                         libc::sigemptyset(&mut a.sa_mask);
-                        a
+                        libc::sigaction(sig, &a, std::ptr::null_mut());
                     }
-                };
-                libc::sigaction(*sig, &action, std::ptr::null_mut());
+                    imitate_protocol::signals::install();
+                }
             }
+            // A stop signal of an earlier call is not this one's.
+            imitate_protocol::signals::reset();
             CliSignals { host }
         }
     }
@@ -923,31 +979,42 @@ impl Drop for CliSignals {
     fn drop(&mut self) {
         // SAFETY: as in `enter`.
         unsafe {
-            let mut left: [libc::sigaction; 2] = std::mem::zeroed();
-            for ((sig, host), now) in SIGNALS.iter().zip(&self.host).zip(left.iter_mut()) {
-                libc::sigaction(*sig, host, now);
+            let mut left = Vec::new();
+            for (sig, host) in &self.host {
+                let mut now: libc::sigaction = std::mem::zeroed();
+                if libc::sigaction(*sig, host, &mut now) == 0 {
+                    left.push((*sig, now));
+                }
             }
-            if let Ok(mut g) = RUST_SIGNALS.lock() {
+            if let Ok(mut g) = LEFT.lock() {
                 *g = Some(left);
             }
         }
     }
 }
 
+/// Runs `f` as the only command-line call of this process, with the command line's
+/// signals, and the GIL released.
+fn exclusive<R: Send>(py: Python<'_>, f: impl FnOnce() -> R + Send) -> R {
+    py.detach(|| {
+        let _one = CALL.lock().unwrap_or_else(|e| e.into_inner());
+        let _signals = CliSignals::enter();
+        f()
+    })
+}
+
 /// Runs the `imitate` command line (`args[0]` the program name) in this process and
 /// returns its exit status, as the binary would exit.
 #[pyfunction]
 fn cli(py: Python<'_>, args: Vec<String>) -> u8 {
-    let _signals = CliSignals::enter();
-    py.detach(|| imitate_cli::cli(args))
+    exclusive(py, || imitate_cli::cli(args))
 }
 
 /// `imitate run ARGS...` in this process (its roles as processes started through the
 /// host's Python, or threads with `--in-process`): (status, run directory, error).
 #[pyfunction]
 fn run(py: Python<'_>, args: Vec<String>) -> (u8, Option<PathBuf>, Option<String>) {
-    let _signals = CliSignals::enter();
-    let out = py.detach(|| imitate_cli::run(args));
+    let out = exclusive(py, || imitate_cli::run(args));
     (out.status, out.dir, out.error)
 }
 
@@ -974,9 +1041,8 @@ fn host(python: PathBuf, module: String) -> bool {
 #[pyfunction]
 fn role_main(py: Python<'_>, python: PathBuf, module: String, args: Vec<String>) -> u8 {
     host(python, module);
-    let argv = std::iter::once("imitate".to_owned()).chain(args);
-    let _signals = CliSignals::enter();
-    py.detach(|| imitate_cli::cli(argv))
+    let argv: Vec<String> = std::iter::once("imitate".to_owned()).chain(args).collect();
+    exclusive(py, || imitate_cli::cli(argv))
 }
 
 /// The CPU inference kernel this build uses ("x86_64 avx512f avx2 fma", ...).

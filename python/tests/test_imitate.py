@@ -325,3 +325,129 @@ def test_ctrl_c_stops_a_second_run_and_python_keeps_its_own_afterwards(tmp_path)
     with pytest.raises(KeyboardInterrupt):
         time.sleep(10)
     timer.join()
+
+
+def _signal_masks() -> dict[str, int]:
+    """This process's caught and ignored signals, as the kernel reports them."""
+    masks = {}
+    with open("/proc/self/status") as f:
+        for line in f:
+            key, _, value = line.partition(":")
+            if key in ("SigCgt", "SigIgn"):
+                masks[key] = int(value.strip(), 16)
+    return masks
+
+
+def _short_run_config(tmp_path: Path) -> Path:
+    config = (REPO / "configs" / "reacher-bc.toml").read_text()
+    assert "episodes = 100 " in config, "configs/reacher-bc.toml changed shape"
+    path = tmp_path / "short.toml"
+    path.write_text(config.replace("episodes = 100 ", "episodes = 5 "))
+    return path
+
+
+def test_a_run_leaves_every_signal_as_it_found_it(tmp_path):
+    # iceoryx2 catches a dozen signals when it first runs (SIGTSTP, SIGQUIT, SIGCONT,
+    # SIGUSR1, SIGPROF, ...); a call must hand every one back as it was, and a Python
+    # handler of any of them must still run afterwards.
+    import signal
+
+    hits = []
+    previous = signal.signal(signal.SIGUSR1, lambda *_: hits.append(1))
+    try:
+        before = _signal_masks()
+        imitate.run(_short_run_config(tmp_path), in_process=True, out=tmp_path / "a")
+        imitate.run(_short_run_config(tmp_path), out=tmp_path / "b")
+        assert _signal_masks() == before, "a call left signals caught or ignored"
+        os.kill(os.getpid(), signal.SIGUSR1)
+        assert hits == [1], "Python's SIGUSR1 handler no longer runs"
+    finally:
+        signal.signal(signal.SIGUSR1, previous)
+
+
+def test_two_threads_calling_at_once_are_serialised(tmp_path):
+    import threading
+
+    before = _signal_masks()
+    path = _short_run_config(tmp_path)
+    results, errors = {}, []
+
+    def run(name):
+        try:
+            results[name] = imitate.run(path, in_process=True, name=name, out=tmp_path / "runs")
+        except Exception as e:  # noqa: BLE001 - the test reports any failure
+            errors.append(e)
+
+    threads = [threading.Thread(target=run, args=(f"t{i}",)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    assert not errors, errors
+    assert sorted(results) == ["t0", "t1"]
+    for name in results:
+        assert len(imitate.read_log(results[name])["round"]) == 1
+    # Interleaved calls would each put back what the other had installed.
+    assert _signal_masks() == before
+
+
+def test_another_thread_cannot_corrupt_a_threaded_vector_step():
+    # The threaded step runs with the GIL released; the caller's arrays are written only
+    # after, with the GIL held. A thread filling the observation array with NaN as fast as
+    # it can therefore sees each step's observations land whole: after a step the array
+    # is the step's (the same as a reference stepped alone) or all NaN (filled after it),
+    # never a mix. 7 cheetahs on 2 threads: shards of 4 and 3 envs, so one finishes tens
+    # of microseconds before the other (a window the other thread's fill would land in);
+    # 7 x 17 floats, small enough that numpy's fill keeps the GIL.
+    import threading
+
+    from imitate import _imitate
+
+    k = 7
+    envs = _imitate.VecEnv("cheetah", k, 2)
+    reference = _imitate.VecEnv("cheetah", k, 1)
+    spec = envs.spec
+    od, ad = spec["obs_dim"], spec["act_dim"]
+
+    def arrays():
+        return (
+            np.zeros((k, od), np.float32),
+            np.zeros(k, np.float64),
+            np.zeros(k, np.uint8),
+            np.zeros(k, np.uint8),
+            np.zeros(k, np.float32),
+            np.zeros(k, np.uint8),
+        )
+
+    out, ref = arrays(), arrays()
+    seeds = list(range(k))
+    envs.reset(seeds, out[0])
+    reference.reset(seeds, ref[0])
+    stop = threading.Event()
+
+    def vandal():
+        while not stop.is_set():
+            out[0].fill(np.nan)
+
+    rng = np.random.default_rng(0)
+    t = threading.Thread(target=vandal)
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)
+    t.start()
+    try:
+        mixed = 0
+        for _ in range(2000):
+            actions = rng.uniform(-1, 1, size=(k, ad)).astype(np.float32)
+            envs.step(actions, *out)
+            snapshot = out[0].copy()
+            reference.step(actions, *ref)
+            nan = np.isnan(snapshot)
+            if nan.any() and not nan.all():
+                mixed += 1
+            elif not nan.any():
+                np.testing.assert_array_equal(snapshot, ref[0])
+    finally:
+        stop.set()
+        t.join()
+        sys.setswitchinterval(old)
+    assert mixed == 0, f"{mixed} steps left a mix of the step's numbers and another thread's"

@@ -21,7 +21,7 @@ fn repo() -> PathBuf {
 }
 
 /// The imitate binary built beside this test (cargo builds workspace binaries for tests).
-fn imitate() -> Command {
+fn imitate_bin() -> PathBuf {
     let exe = std::env::current_exe().unwrap();
     let dir = exe.parent().unwrap().parent().unwrap();
     let bin = dir.join("imitate");
@@ -30,7 +30,11 @@ fn imitate() -> Command {
         "{} is missing: build it with `cargo build -p imitate` (cargo test --workspace does)",
         bin.display()
     );
-    let mut cmd = Command::new(bin);
+    bin
+}
+
+fn imitate() -> Command {
+    let mut cmd = Command::new(imitate_bin());
     cmd.current_dir(repo());
     cmd
 }
@@ -682,6 +686,107 @@ fn ctrl_c_stops_everything_cleanly() {
     let _ = std::fs::remove_dir_all(&out);
 }
 
+/// `signal` and, at once, SIGCONT to `pid`: what systemd and GNU `timeout` send. The
+/// process is stopped first, so both are pending when it resumes and it takes them one
+/// right after the other, before it runs anything else: what happens to a process that
+/// sleeps in a wait when the two arrive (a running one may look at its flag in between).
+fn signal_then_cont(pid: i32, signal: libc::c_int) {
+    // SAFETY: kill(2) on a pid this test started (or one of its children).
+    unsafe {
+        assert_eq!(libc::kill(pid, libc::SIGSTOP), 0);
+        assert_eq!(libc::kill(pid, signal), 0);
+        assert_eq!(libc::kill(pid, libc::SIGCONT), 0);
+    }
+}
+
+/// Waits until no process's command line names `dir`.
+fn wait_until_gone(dir: &Path, what: &str, limit: Duration) {
+    let deadline = Instant::now() + limit;
+    while !pids_with(&[dir.to_str().unwrap()]).is_empty() {
+        assert!(
+            Instant::now() < deadline,
+            "{what}: still running after {limit:?}"
+        );
+        // /proc has no event to wait on; poll briefly.
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// `timeout -s TERM 3 imitate run` of a run that would go on for minutes: timeout sends
+/// SIGTERM and then SIGCONT to the launcher and to its whole process group (every role).
+/// Everything stops within the launcher's grace period and leaves no process and no
+/// shared memory.
+#[test]
+fn a_timeout_stops_a_run_whatever_signal_follows() {
+    let out = scratch("timeout");
+    let config = rounds_config(&out, 2000);
+    let started = Instant::now();
+    let mut child = Command::new("timeout")
+        .args(["-s", "TERM", "3"])
+        .arg(imitate_bin())
+        .args(["run", &config, "--name", "timeout", "--out"])
+        .arg(&out)
+        .current_dir(repo())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let status = wait_with_deadline(&mut child, Duration::from_secs(3 + 10 + 5));
+    assert_eq!(status.code(), Some(124), "timeout's own status: {status}");
+    let dir = out.join("timeout");
+    wait_until_gone(&dir, "roles after timeout", Duration::from_secs(5));
+    assert!(started.elapsed() < Duration::from_secs(3 + 10 + 5));
+    assert_eq!(residue(&dir), Vec::<PathBuf>::new());
+    let learner = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
+    assert!(learner.contains("learner stopped by signal"), "{learner}");
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// SIGTERM immediately followed by SIGCONT stops what it is sent to: an actor (which
+/// leaves the run, not replaced), the bridge role (the run then stops), a launcher
+/// hosting every role on threads, and a launcher of processes.
+#[test]
+fn term_then_cont_stops_an_actor_the_bridge_and_each_launcher() {
+    let out = scratch("term-cont");
+    let config = rounds_config(&out, 2000);
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let mut a = run(&config, &out, &["--name", "bridged", "--listen", &endpoint]);
+    let rx = lines(&mut a);
+    wait_for_line(&rx, "round  0", Duration::from_secs(60));
+    let dir = out.join("bridged");
+    let actor = role_pid("actor --index 0", &dir);
+    signal_then_cont(actor, libc::SIGTERM);
+    wait_for_line(&rx, "actor-0 left the run", Duration::from_secs(15));
+    let bridge = role_pid("bridge --listen", &dir);
+    signal_then_cont(bridge, libc::SIGTERM);
+    let status = wait_with_deadline(&mut a, Duration::from_secs(30));
+    assert!(
+        !status.success(),
+        "a run whose bridge stopped finished: {status}"
+    );
+    wait_until_gone(&dir, "the bridged run's roles", Duration::from_secs(5));
+    assert_eq!(residue(&dir), Vec::<PathBuf>::new());
+    for extra in [&["--in-process"][..], &[][..]] {
+        let name = if extra.is_empty() {
+            "processes"
+        } else {
+            "threads"
+        };
+        let mut args = vec!["--name", name];
+        args.extend_from_slice(extra);
+        let mut child = run(&config, &out, &args);
+        let rx = lines(&mut child);
+        wait_for_line(&rx, "round  0", Duration::from_secs(60));
+        signal_then_cont(child.id() as i32, libc::SIGTERM);
+        let status = wait_with_deadline(&mut child, Duration::from_secs(20));
+        assert!(!status.success(), "{name}: {status}");
+        let dir = out.join(name);
+        wait_until_gone(&dir, name, Duration::from_secs(5));
+        assert_eq!(residue(&dir), Vec::<PathBuf>::new(), "{name}");
+    }
+    let _ = std::fs::remove_dir_all(&out);
+}
+
 /// A peer started with another schema is refused at start, naming both sides.
 #[test]
 fn a_peer_with_another_schema_is_refused() {
@@ -901,6 +1006,22 @@ fn hopper_dagger_with_the_shipped_expert_beats_bc() {
         dr > br + 200.0,
         "DAgger return {dr} does not beat BC's {br}"
     );
+    // The labels are what the env executes: the expert's deterministic mean clipped to
+    // the action bounds (it leaves them in about a quarter of its components).
+    for name in ["e2e-hopper-dagger", "e2e-hopper-bc"] {
+        let rows = imitate_learner::shards::load(&out.join(name).join("dataset"), "hopper", 11, 3)
+            .unwrap();
+        assert!(!rows.actions.is_empty());
+        let outside = rows
+            .actions
+            .iter()
+            .filter(|a| !(-1.0..=1.0).contains(*a))
+            .count();
+        assert_eq!(
+            outside, 0,
+            "{name}: {outside} label components outside [-1, 1]"
+        );
+    }
     for name in ["e2e-hopper-dagger", "e2e-hopper-bc"] {
         assert_eq!(residue(&out.join(name)), Vec::<PathBuf>::new(), "{name}");
     }
