@@ -76,6 +76,13 @@ pub struct ExpertSection {
     /// `b % processes == m`, so rows are labelled exactly as by one. More than one helps
     /// when the expert is a network and labelling is the bottleneck.
     pub processes: usize,
+    /// Label with what the env executes: the expert's action clipped to the env's action
+    /// bounds (the default). `false` keeps a network expert's unclipped mean as the label,
+    /// which the clone then learns past the bound: measured on the legged robots (same
+    /// seeds, AVX2 machine), a clone of clipped labels reaches the bound at only half the
+    /// components where the expert saturates, and ends 9-22 % lower in return (README,
+    /// "Legged robots"). The oracles' actions are within the bounds either way.
+    pub clip_labels: bool,
 }
 
 impl Default for ExpertSection {
@@ -84,6 +91,7 @@ impl Default for ExpertSection {
             kind: ExpertKind::Oracle,
             checkpoint: None,
             processes: 1,
+            clip_labels: true,
         }
     }
 }

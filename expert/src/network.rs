@@ -15,7 +15,8 @@ use crate::{ExpertError, Oracle, oracle_for};
 /// The expert a config names: `expert.kind = "oracle"` (the default) gives the env's
 /// oracle, `"policy"` the checkpoint at `expert.checkpoint`, refused unless it is a policy
 /// of this env with this env's dimensions. Either way its actions are clipped to the
-/// env's action bounds ([`Bounded`]): a label is what the env would execute.
+/// env's action bounds ([`Bounded`]): a label is what the env would execute (unless
+/// `expert.clip_labels = false`).
 pub fn expert_for(config: &Config) -> Result<Box<dyn Oracle>, ExpertError> {
     let inner: Box<dyn Oracle> = match config.expert.kind {
         ExpertKind::Oracle => oracle_for(&config.env.id)?,
@@ -28,6 +29,9 @@ pub fn expert_for(config: &Config) -> Result<Box<dyn Oracle>, ExpertError> {
             Box::new(PolicyExpert::load(path, &config.env.id)?)
         }
     };
+    if !config.expert.clip_labels {
+        return Ok(inner);
+    }
     let spec = imitate_envs::spec(&config.env.id)
         .map_err(|_| ExpertError::NoOracle(config.env.id.clone()))?;
     Ok(Box::new(Bounded::new(
@@ -220,5 +224,68 @@ mod tests {
         assert!(e.contains("reacher") && e.contains("pusher"), "{e}");
         assert!(PolicyExpert::load(&path, "reacher").is_ok());
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// The shipped hopper expert's labels, from the config: within the action bounds by
+    /// default (its mean leaves them in about a quarter of the components, as here), its
+    /// unclipped mean with `expert.clip_labels = false`; NaN stays NaN.
+    #[test]
+    fn labels_are_clipped_to_the_bounds_unless_the_config_says_otherwise() {
+        let ckpt =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../experts/hopper.safetensors");
+        let config = |clip: bool| {
+            imitate_config::Config::parse(
+                &format!(
+                    "[env]\nid = \"hopper\"\n[expert]\nkind = \"policy\"\ncheckpoint = {:?}\nclip_labels = {clip}\n",
+                    ckpt.display().to_string()
+                ),
+                std::path::Path::new("t.toml"),
+            )
+            .unwrap()
+        };
+        // States the expert visits: an episode it drives itself.
+        let mut env = imitate_envs::make("hopper").unwrap();
+        let mut o = vec![0.0; 11];
+        env.reset(3, &mut o);
+        let mut obs = vec![o.clone()];
+        let raw = expert_for(&config(false)).unwrap();
+        let mut a = vec![0.0; 3];
+        for _ in 0..200 {
+            raw.act(&o, 0, &mut a);
+            let out = env.step(&a, &mut o).unwrap();
+            if out.terminated || out.truncated {
+                break;
+            }
+            obs.push(o.clone());
+        }
+        let flat: Vec<f32> = obs.concat();
+        let n = obs.len();
+        let (mut clipped, mut unclipped) = (vec![0.0; n * 3], vec![0.0; n * 3]);
+        expert_for(&config(true))
+            .unwrap()
+            .act_batch(&flat, &vec![0; n], &mut clipped);
+        raw.act_batch(&flat, &vec![0; n], &mut unclipped);
+        assert!(clipped.iter().all(|a| (-1.0..=1.0).contains(a)));
+        let outside = unclipped.iter().filter(|a| a.abs() > 1.0).count();
+        assert!(
+            outside * 10 > n * 3,
+            "only {outside} of {} components outside",
+            n * 3
+        );
+        for (c, u) in clipped.iter().zip(&unclipped) {
+            assert_eq!(*c, u.clamp(-1.0, 1.0));
+        }
+        let nan = Bounded::new(Box::new(Nan), &[-1.0], &[1.0]);
+        let mut one = [0.0];
+        nan.act(&[0.0], 0, &mut one);
+        assert!(one[0].is_nan());
+    }
+
+    /// An expert that answers NaN.
+    struct Nan;
+    impl Oracle for Nan {
+        fn act(&self, _: &[f32], _: u64, action: &mut [f32]) {
+            action.fill(f32::NAN);
+        }
     }
 }

@@ -1000,8 +1000,9 @@ fn hopper_dagger_with_the_shipped_expert_beats_bc() {
     }
     assert!(d.rows.stored > b.rows.stored, "{d:?} {b:?}");
     let (dr, br) = (d.eval.return_mean, b.eval.return_mean);
-    // Measured with seeds 0-4 (10 episodes each): DAgger 1292-2626, BC 580-1958, DAgger
-    // ahead by 423-1439 (seed 0, the config's: 1292 against 735).
+    // Measured with seeds 0-4 (10 episodes each, clipped labels, AMD EPYC): DAgger
+    // 1192-2119, BC 357-1374, DAgger ahead by 251-1577 (seed 0, the config's: 1192
+    // against 496).
     assert!(
         dr > br + 200.0,
         "DAgger return {dr} does not beat BC's {br}"
