@@ -271,11 +271,16 @@ fn lines(child: &mut Child) -> mpsc::Receiver<String> {
 }
 
 fn wait_for_line(rx: &mpsc::Receiver<String>, needle: &str, limit: Duration) -> String {
-    let deadline = Instant::now() + limit;
+    let start = Instant::now();
+    let deadline = start + limit;
     let mut seen = String::new();
     while let Some(left) = deadline.checked_duration_since(Instant::now()) {
         match rx.recv_timeout(left) {
-            Ok(line) if line.contains(needle) => return line,
+            Ok(line) if line.contains(needle) => {
+                // Shown with the test's output when it fails: how long each step took.
+                eprintln!("{needle:?} after {:.1?}", start.elapsed());
+                return line;
+            }
             Ok(line) => {
                 seen.push_str(&line);
                 seen.push('\n');
@@ -1467,15 +1472,49 @@ fn free_port() -> u16 {
 }
 
 /// `imitate join ENDPOINT --actors 1 --out OUT EXTRA...`, waiting for the run to listen.
+/// `imitate join` with one actor; its stderr goes to `OUT.N.err` beside `OUT` (shown by
+/// [`LogsOnPanic`] when the test fails).
 fn join(endpoint: &str, out: &Path, extra: &[&str]) -> Child {
+    let err = (0..)
+        .map(|n| out.with_extension(format!("{n}.err")))
+        .find(|p| !p.exists())
+        .unwrap();
+    let err = std::fs::File::create(err).unwrap();
     imitate()
         .args(["join", endpoint, "--actors", "1", "--wait", "60", "--out"])
         .arg(out)
         .args(extra)
         .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
+        .stderr(err)
         .spawn()
         .unwrap()
+}
+
+/// On a failing test, prints the last lines of every `.log` and `.err` file under its
+/// roots (the roles' logs, a joined host's stderr): what a hang was waiting for.
+struct LogsOnPanic(Vec<PathBuf>);
+
+impl Drop for LogsOnPanic {
+    fn drop(&mut self) {
+        if !std::thread::panicking() {
+            return;
+        }
+        let mut stack = self.0.clone();
+        while let Some(p) = stack.pop() {
+            if p.is_dir() {
+                if let Ok(rd) = std::fs::read_dir(&p) {
+                    stack.extend(rd.filter_map(|e| e.ok()).map(|e| e.path()));
+                }
+            } else if p.extension().is_some_and(|x| x == "log" || x == "err") {
+                let text = std::fs::read_to_string(&p).unwrap_or_default();
+                let lines: Vec<&str> = text.lines().collect();
+                eprintln!("--- {} (last 40 lines)", p.display());
+                for l in &lines[lines.len().saturating_sub(40)..] {
+                    eprintln!("{l}");
+                }
+            }
+        }
+    }
 }
 
 /// Two "hosts" on one machine: the run with one actor and a bridge on loopback, and
@@ -1486,6 +1525,7 @@ fn join(endpoint: &str, out: &Path, extra: &[&str]) -> Child {
 #[test]
 fn a_run_across_two_hosts_gives_one_hosts_data_and_survives_losing_one() {
     let out = scratch("bridge");
+    let _logs = LogsOnPanic(vec![out.clone()]);
     let config = rounds_config(&out, 24);
     run_ok(&config, &out, &["--name", "one-host", "--actors", "1"]);
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
