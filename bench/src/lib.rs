@@ -67,6 +67,9 @@ pub struct Figure {
 
 pub struct Settings {
     pub quick: bool,
+    /// The smallest budgets (implies `quick`): proves every benchmark runs end to end (the
+    /// test suite's check); its figures measure nothing and the outputs say so.
+    pub smoke: bool,
     pub out: PathBuf,
     /// The Python that runs `bench/python/peers.py` (a venv made by
     /// `bench/python/setup.sh`, or its `bin/python`); `None`: peers are quoted.
@@ -79,6 +82,7 @@ impl Settings {
     pub fn new(quick: bool, out: PathBuf, python: Option<PathBuf>) -> Self {
         Self {
             quick,
+            smoke: false,
             out,
             python,
             peers: std::cell::OnceCell::new(),
@@ -200,12 +204,35 @@ fn python_exe(python: &Path) -> PathBuf {
 }
 
 impl Settings {
+    /// The smallest budgets (see [`Settings::smoke`]).
+    pub fn smoke(mut self) -> Self {
+        self.smoke = true;
+        self.quick = true;
+        self
+    }
+
+    /// `smoke`, `quick` or `full`, by the run's budget.
+    fn pick<T>(&self, smoke: T, quick: T, full: T) -> T {
+        if self.smoke {
+            smoke
+        } else if self.quick {
+            quick
+        } else {
+            full
+        }
+    }
+
     fn repeats(&self) -> usize {
-        if self.quick { 3 } else { 5 }
+        self.pick(1, 3, 5)
     }
 
     fn seconds(&self) -> f64 {
-        if self.quick { 0.2 } else { 1.0 }
+        self.pick(0.05, 0.2, 1.0)
+    }
+
+    /// What `bench` was run with, as its command line says it.
+    fn flags(&self) -> &'static str {
+        self.pick(" --smoke", " --quick", "")
     }
 }
 
@@ -1520,7 +1547,7 @@ fn env_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()
         .against(env, "raw env rate measured above", actor / env)
         .goal(">= 50% of raw env rate", actor >= 0.5 * env),
     );
-    let calls = if settings.quick { 2000 } else { 20_000 };
+    let calls = settings.pick(300, 2000, 20_000);
     let lat = repeat(r, || inference_latency_us(calls, vec![256, 256]))?;
     let fig = Figure::new(
         "env",
@@ -1566,7 +1593,7 @@ fn learner_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Resul
     })?;
     note!("learner: {ours:.0} samples/s");
     let peers = settings.peers();
-    let probe = gemm_probe_gflops(if settings.quick { 0.3 } else { 1.0 });
+    let probe = gemm_probe_gflops(settings.pick(0.05, 0.3, 1.0));
     for (threads, batch) in [(1, 256), (2, 256), (1, 1024), (2, 1024)] {
         let rate = if (threads, batch) == (1, 256) {
             ours
@@ -1643,14 +1670,8 @@ fn learner_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Resul
         dtrain,
     ));
     for (sampler, calls) in [
-        (
-            imitate_config::Sampler::Ddim,
-            if settings.quick { 50 } else { 500 },
-        ),
-        (
-            imitate_config::Sampler::Ddpm,
-            if settings.quick { 10 } else { 100 },
-        ),
+        (imitate_config::Sampler::Ddim, settings.pick(5, 50, 500)),
+        (imitate_config::Sampler::Ddpm, settings.pick(2, 10, 100)),
     ] {
         let lat = repeat(r, || plan_latency_us(sampler, calls))?;
         figs.push(Figure::new(
@@ -1660,7 +1681,7 @@ fn learner_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Resul
             lat,
         ));
     }
-    let calls = if settings.quick { 2000 } else { 20_000 };
+    let calls = settings.pick(300, 2000, 20_000);
     let ar_lat = repeat(r, || {
         inference_latency_of(bench_ar_meta(), calls, ActMode::Sample)
     })?;
@@ -1732,14 +1753,14 @@ fn wire_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<(
 
 /// Checkpoint update in place and weight-broadcast latency to 8 actor processes.
 fn weights_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
-    let parse = parse_latency_us(if settings.quick { 50 } else { 300 })?;
+    let parse = parse_latency_us(settings.pick(10, 50, 300))?;
     figs.push(Figure::new(
         "weights",
         "checkpoint update in place, ~100k parameters (each actor, each version)",
         "us",
         parse,
     ));
-    let versions = if settings.quick { 100 } else { 1000 };
+    let versions = settings.pick(20, 100, 1000);
     // One actor first: the cost of one wake-up, update and report, for scale.
     let one = weights_latency(1, versions)?;
     figs.push(Figure::new(
@@ -1808,7 +1829,7 @@ fn weights_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Resul
 /// weights, on the host's monotonic clock) from log.csv. Returns the rounds measured and
 /// their p50 and p99.
 fn run_broadcast(settings: &Settings, actors: usize) -> anyhow::Result<(usize, f64, f64)> {
-    let rounds = if settings.quick { 40 } else { 400 };
+    let rounds = settings.pick(10, 40, 400);
     let cfg = format!(
         "[run]\nname = \"bench-broadcast\"\nactors = {actors}\n[env]\nid = \"reacher\"\n\
          [algorithm]\nkind = \"dagger\"\nrounds = {rounds}\nexpert_episodes = 16\n\
@@ -1872,7 +1893,7 @@ fn cpu_list(cpu: &std::collections::BTreeMap<String, f64>) -> Vec<String> {
 
 /// Actor scaling through the real system: N = 1, 2, 4, 8 actors in real runs.
 fn scaling_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
-    let (episodes, rounds) = if settings.quick { (400, 2) } else { (3000, 6) };
+    let (episodes, rounds) = settings.pick((100, 2), (400, 2), (3000, 6));
     let mut rates = Vec::new();
     for n in [1usize, 2, 4, 8] {
         let (rate, cpu) = run_scaling(settings, n, episodes, rounds)?;
@@ -1987,11 +2008,7 @@ fn now_of_day() -> f64 {
 /// replacement's first claim (the launcher's back-off of 0.5 s included).
 fn fault_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
     use std::sync::atomic::{AtomicBool, Ordering};
-    let (episodes, rounds) = if settings.quick {
-        (4000, 2)
-    } else {
-        (20000, 5)
-    };
+    let (episodes, rounds) = settings.pick((600, 2), (4000, 2), (20000, 5));
     let median_collect =
         |rs: &[RoundRecord]| median(rs.iter().map(|r| r.collect_seconds).collect());
     let healthy = fault_run(settings, "healthy", 2, episodes, rounds, |_, _, _| {})?;
@@ -2104,7 +2121,7 @@ fn fault_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<
 /// runs; collect rows/s of the DAgger rounds (median) and each role's CPU seconds, which
 /// say whether labelling was the bottleneck.
 fn labeller_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
-    let (episodes, rounds) = if settings.quick { (32, 2) } else { (256, 4) };
+    let (episodes, rounds) = settings.pick((16, 2), (32, 2), (256, 4));
     let mut rates = Vec::new();
     for m in [1usize, 2] {
         let dir = settings.out.join(format!("labellers-{m}"));
@@ -2167,7 +2184,8 @@ fn ppo_run(settings: &Settings, actors: usize) -> anyhow::Result<(f64, f64, f64)
     let mut text = include_str!("../../configs/reacher-ppo.toml")
         .replace("actors = 2 ", &format!("actors = {actors} "));
     if settings.quick {
-        text = text.replace("rounds = 150 ", "rounds = 20 ");
+        let rounds = settings.pick(6, 20, 150);
+        text = text.replace("rounds = 150 ", &format!("rounds = {rounds} "));
     }
     let config = out.join("reacher-ppo.toml");
     std::fs::write(&config, text)?;
@@ -2320,12 +2338,15 @@ fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result
     let out = settings.out.join("bridge");
     let _ = std::fs::remove_dir_all(&out);
     std::fs::create_dir_all(&out)?;
-    let rounds = if settings.quick { 12 } else { 40 };
+    let (rounds, episodes) = settings.pick((6, 200), (12, 400), (40, 400));
     let text = include_str!("../../configs/reacher-dagger.toml")
         .replace("rounds = 5 ", &format!("rounds = {rounds} "))
-        .replace("episodes_per_round = 20 ", "episodes_per_round = 400 ");
+        .replace(
+            "episodes_per_round = 20 ",
+            &format!("episodes_per_round = {episodes} "),
+        );
     anyhow::ensure!(
-        text.contains("episodes_per_round = 400"),
+        text.contains(&format!("episodes_per_round = {episodes} ")),
         "configs/reacher-dagger.toml changed shape"
     );
     let config = out.join("bridge.toml");
@@ -2552,7 +2573,7 @@ fn e2e_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()
         )
         .goal("<= 1 s", total <= 1.0),
     );
-    let target = if settings.quick { 1_000_000 } else { 6_000_000 };
+    let target = settings.pick(200_000, 1_000_000, 6_000_000);
     let g = dataset_growth_in_process_of_its_own(target)?;
     let at = |rows: usize| -> f64 {
         // The median of the rounds nearest `rows` (within 3 of it), so one slow round
@@ -2616,7 +2637,7 @@ fn e2e_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()
 
 /// Rows/s through the wire with 2 actors and the oracle, from a real run's round 0.
 fn wire_rows(settings: &Settings) -> anyhow::Result<(f64, f64)> {
-    let episodes = if settings.quick { 200 } else { 2000 };
+    let episodes = settings.pick(50, 200, 2000);
     let cfg = format!(
         "[run]\nname = \"bench-wire\"\nactors = 2\n[env]\nid = \"reacher\"\n\
          [algorithm]\nkind = \"bc\"\nexpert_episodes = {episodes}\n\
@@ -2721,6 +2742,12 @@ pub fn run_and_report(
     let figs = run(which, &settings)?;
     let out = &settings.out;
     print(&figs);
+    if settings.smoke {
+        println!(
+            "\n--smoke: every benchmark ran, on the smallest budgets; these figures measure \
+             nothing (use --quick or no flag for figures)"
+        );
+    }
     let peers = match (settings.peers.get(), &settings.python) {
         (Some(Some(p)), _) => format!(
             "Python peers measured in this run: {}.{}",
@@ -2749,9 +2776,14 @@ pub fn run_and_report(
     println!("\n{peers}");
     println!("written: {0}/bench.json, {0}/bench.md", out.display());
     if let Some(path) = markdown {
+        let smoke = if settings.smoke {
+            "\n**A --smoke run: these figures measure nothing.**\n"
+        } else {
+            ""
+        };
         let text = format!(
-            "# Benchmarks\n\nGenerated by `imitate bench {which}{}{}` on {} cores ({}); load average before the run: {}.\n{peers}\n\n{}",
-            if settings.quick { " --quick" } else { "" },
+            "# Benchmarks\n{smoke}\nGenerated by `imitate bench {which}{}{}` on {} cores ({}); load average before the run: {}.\n{peers}\n\n{}",
+            settings.flags(),
             if settings.python.is_some() {
                 " --python VENV"
             } else {

@@ -375,6 +375,10 @@ enum Command {
         /// Short runs: proves the benchmarks work, figures are noisier.
         #[arg(long)]
         quick: bool,
+        /// The smallest runs: only checks that every benchmark runs end to end (what the
+        /// test suite does); the figures measure nothing, and the outputs say so.
+        #[arg(long, conflicts_with = "quick")]
+        smoke: bool,
         /// Folder for bench.json, bench.md and the runs benchmarks start.
         #[arg(long, default_value = "target/bench")]
         out: PathBuf,
@@ -683,14 +687,18 @@ fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
         Command::Bench {
             which,
             quick,
+            smoke,
             out,
             markdown,
             python,
-        } => imitate_bench::run_and_report(
-            &which,
-            imitate_bench::Settings::new(quick, out, python),
-            markdown,
-        )
+        } => {
+            let settings = imitate_bench::Settings::new(quick, out, python);
+            imitate_bench::run_and_report(
+                &which,
+                if smoke { settings.smoke() } else { settings },
+                markdown,
+            )
+        }
         .map(|_| ExitCode::SUCCESS),
         Command::BenchPeer {
             kind,

@@ -4,6 +4,11 @@
 //!
 //! Every test synchronises on process exits and on lines the processes print, with
 //! deadlines; none sleeps to wait for something to happen.
+//!
+//! One test binary (fewer link steps, and its long tests overlap): these end-to-end runs
+//! and the command line's own surface (`cli.rs`).
+
+mod cli;
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -20,17 +25,10 @@ fn repo() -> PathBuf {
         .to_owned()
 }
 
-/// The imitate binary built beside this test (cargo builds workspace binaries for tests).
+/// The imitate binary cargo built for this test (an integration test of the package that
+/// owns it: `cargo test -p imitate` rebuilds it first).
 fn imitate_bin() -> PathBuf {
-    let exe = std::env::current_exe().unwrap();
-    let dir = exe.parent().unwrap().parent().unwrap();
-    let bin = dir.join("imitate");
-    assert!(
-        bin.exists(),
-        "{} is missing: build it with `cargo build -p imitate` (cargo test --workspace does)",
-        bin.display()
-    );
-    bin
+    PathBuf::from(env!("CARGO_BIN_EXE_imitate"))
 }
 
 fn imitate() -> Command {

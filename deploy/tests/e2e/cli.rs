@@ -1,5 +1,4 @@
-//! The CLI's own surface. (Having an integration test here also makes
-//! `cargo test --workspace` build the `imitate` binary that `tests/` drives.)
+//! The CLI's own surface: help, errors, `envs`, `eval --trace`, every benchmark group.
 
 use std::process::Command;
 
@@ -106,19 +105,25 @@ fn eval_trace_has_every_step() {
 #[test]
 fn every_benchmark_group_runs() {
     let out = std::env::temp_dir().join(format!("imitate-bench-{}", std::process::id()));
-    let (ok, text) = imitate(&["bench", "all", "--quick", "--out", out.to_str().unwrap()]);
+    let (ok, text) = imitate(&["bench", "all", "--smoke", "--out", out.to_str().unwrap()]);
     assert!(ok, "{text}");
     let json = std::fs::read_to_string(out.join("bench.json")).unwrap();
     for group in [
-        "\"env\"",
-        "\"learner\"",
-        "\"wire\"",
-        "\"weights\"",
-        "\"scaling\"",
-        "\"e2e\"",
+        "env",
+        "learner",
+        "wire",
+        "weights",
+        "scaling",
+        "faults",
+        "labellers",
+        "e2e",
+        "ppo",
+        "bridge",
     ] {
-        assert!(json.contains(group), "no {group} figures in {json}");
+        let group = format!("\"group\": \"{group}\"");
+        assert!(json.contains(&group), "no {group} figures in {json}");
     }
+    assert!(text.contains("these figures measure nothing"), "{text}");
     assert!(
         std::fs::read_to_string(out.join("bench.md"))
             .unwrap()
