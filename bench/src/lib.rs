@@ -2338,7 +2338,9 @@ fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result
     let out = settings.out.join("bridge");
     let _ = std::fs::remove_dir_all(&out);
     std::fs::create_dir_all(&out)?;
-    let (rounds, episodes) = settings.pick((6, 200), (12, 400), (40, 400));
+    // No fewer episodes with --smoke: the run must still be going when `join` comes in
+    // (it joins in round 1, 0.24 s after the run's round 0 on the AMD EPYC).
+    let (rounds, episodes) = settings.pick((6, 400), (12, 400), (40, 400));
     let text = include_str!("../../configs/reacher-dagger.toml")
         .replace("rounds = 5 ", &format!("rounds = {rounds} "))
         .replace(
@@ -2352,13 +2354,19 @@ fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result
     let config = out.join("bridge.toml");
     std::fs::write(&config, text)?;
     let exe = SelfExe::current()?;
-    let start = |args: &[&str]| -> anyhow::Result<std::process::Child> {
+    // Each process's stderr goes to OUT/NAME.err: a failure below quotes it.
+    let start = |name: &str, args: &[&str]| -> anyhow::Result<std::process::Child> {
         Ok(exe
             .command()
             .args(args)
             .stdout(Stdio::piped())
-            .stderr(Stdio::null())
+            .stderr(std::fs::File::create(out.join(format!("{name}.err")))?)
             .spawn()?)
+    };
+    let said = |name: &str| {
+        let text = std::fs::read_to_string(out.join(format!("{name}.err"))).unwrap_or_default();
+        let lines: Vec<&str> = text.lines().collect();
+        lines[lines.len().saturating_sub(12)..].join("\n")
     };
     let secs = settings.seconds();
     note!("bridge: capacity, one sender through the loopback bridge");
@@ -2397,16 +2405,19 @@ fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result
             "bridge: pair {}/{pairs}: the run on one host (2 actors)",
             pair + 1
         );
-        let mut local = start(&[
-            "run",
-            &config_s,
-            "--name",
+        let mut local = start(
             &local_name,
-            "--actors",
-            "2",
-            "--out",
-            &out_s,
-        ])?;
+            &[
+                "run",
+                &config_s,
+                "--name",
+                &local_name,
+                "--actors",
+                "2",
+                "--out",
+                &out_s,
+            ],
+        )?;
         anyhow::ensure!(local.wait()?.success(), "the one-host benchmark run failed");
         let port = std::net::TcpListener::bind("127.0.0.1:0")?
             .local_addr()?
@@ -2416,30 +2427,41 @@ fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result
             "bridge: pair {}/{pairs}: 1 actor here and 1 joined over {endpoint}",
             pair + 1
         );
-        let mut a = start(&[
-            "run",
-            &config_s,
-            "--name",
+        let mut a = start(
             &bridged_name,
-            "--actors",
-            "1",
-            "--listen",
-            &endpoint,
-            "--out",
-            &out_s,
-        ])?;
+            &[
+                "run",
+                &config_s,
+                "--name",
+                &bridged_name,
+                "--actors",
+                "1",
+                "--listen",
+                &endpoint,
+                "--out",
+                &out_s,
+            ],
+        )?;
         let rx_a = child_lines(&mut a)?;
         line_with(&rx_a, "round  0", Duration::from_secs(120))?;
         let b_out = out.join(format!("joined-{pair}"));
         let b_out_s = b_out.to_string_lossy();
-        let mut b = start(&["join", &endpoint, "--actors", "1", "--out", &b_out_s])?;
+        let join_name = format!("joined-{pair}");
+        let mut b = start(
+            &join_name,
+            &["join", &endpoint, "--actors", "1", "--out", &b_out_s],
+        )?;
         let rx_b = child_lines(&mut b)?;
-        let first = line_with(&rx_b, "first rows sent", Duration::from_secs(60))?;
-        let summary = line_with(&rx_b, "weights broadcast", Duration::from_secs(600))?;
+        let first = line_with(&rx_b, "first rows sent", Duration::from_secs(60))
+            .with_context(|| format!("imitate join said:\n{}", said(&join_name)))?;
+        let summary = line_with(&rx_b, "weights broadcast", Duration::from_secs(600))
+            .with_context(|| format!("imitate join said:\n{}", said(&join_name)))?;
         let (sa, sb) = (a.wait()?, b.wait()?);
         anyhow::ensure!(
             sa.success() && sb.success(),
-            "the bridged run failed ({sa}, {sb})"
+            "the bridged run failed ({sa}, {sb}):\n{}\n{}",
+            said(&bridged_name),
+            said(&join_name)
         );
         let (one, two) = (read(&local_name)?, read(&bridged_name)?);
         anyhow::ensure!(

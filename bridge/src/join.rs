@@ -423,6 +423,33 @@ impl Joined {
     }
 }
 
+/// What a roster from host A says of this host.
+#[derive(Debug, PartialEq, Eq)]
+enum RosterVerdict {
+    /// It lists this host: its nodes are vouched for.
+    Current,
+    /// It predates this host's admission (host A took the list, then admitted this host,
+    /// and this host's subscriber, declared before it asked, got the older list): ignored.
+    Stale,
+    /// Host A restarted (another epoch) or dropped this host after listing it.
+    Forgotten,
+}
+
+/// Judges roster `r` for host `host` of run epoch `epoch`; `listed_before`: an earlier
+/// roster listed this host. Rosters arrive in the order host A sent them, so only one
+/// after a listing can mean this host was dropped.
+fn roster_verdict(r: &Roster, (epoch, host): (u64, u32), listed_before: bool) -> RosterVerdict {
+    if r.epoch != epoch {
+        RosterVerdict::Forgotten
+    } else if r.hosts.contains(&host) {
+        RosterVerdict::Current
+    } else if listed_before {
+        RosterVerdict::Forgotten
+    } else {
+        RosterVerdict::Stale
+    }
+}
+
 /// The receiving thread: the run's control, weights and grants republished on this host,
 /// and host A's nodes vouched for.
 #[allow(clippy::too_many_arguments)]
@@ -492,20 +519,27 @@ fn republish_down<S: Service>(
                         None => Ok(()),
                     },
                     frames::DOWN_ROSTER => match serde_json::from_slice::<Roster>(&f.payload) {
-                        Ok(r) if r.epoch != epoch || !r.hosts.contains(&host) => {
-                            sh.set_lost(format!(
-                                "the run's bridge at {endpoint} no longer knows this host \
+                        Ok(r) => match roster_verdict(
+                            &r,
+                            (epoch, host),
+                            sh.vouched.load(Ordering::SeqCst),
+                        ) {
+                            RosterVerdict::Forgotten => {
+                                sh.set_lost(format!(
+                                    "the run's bridge at {endpoint} no longer knows this host \
                                      (it restarted, or took this host for lost); join again"
-                            ));
-                            vouch = Vouch::default();
-                            peers.send(vouch).map(|_| ())
-                        }
-                        Ok(r) => {
-                            vouch = Vouch::of(r.nodes.iter().map(|(i, n)| Vouched::new(*i, n)));
-                            let sent = peers.send(vouch).map(|_| ());
-                            sh.vouched.store(true, Ordering::SeqCst);
-                            sent
-                        }
+                                ));
+                                vouch = Vouch::default();
+                                peers.send(vouch).map(|_| ())
+                            }
+                            RosterVerdict::Stale => Ok(()),
+                            RosterVerdict::Current => {
+                                vouch = Vouch::of(r.nodes.iter().map(|(i, n)| Vouched::new(*i, n)));
+                                let sent = peers.send(vouch).map(|_| ());
+                                sh.vouched.store(true, Ordering::SeqCst);
+                                sent
+                            }
+                        },
                         Err(_) => Ok(()),
                     },
                     _ => Ok(()),
@@ -654,5 +688,43 @@ fn send_up<S: Service>(
             send_roster(&mut vouched)?;
             last_roster = Some(Instant::now());
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn roster(hosts: &[u32], epoch: u64) -> Roster {
+        Roster {
+            nodes: Vec::new(),
+            hosts: hosts.to_vec(),
+            epoch,
+        }
+    }
+
+    /// The race CI hit: host A takes its roster, admits host 2, and host 2's subscriber
+    /// gets that roster (host 1 only). It is stale, not a sign host 2 was dropped; once
+    /// a roster listed host 2, one without it is.
+    #[test]
+    fn a_roster_from_before_the_admission_is_stale_not_a_loss() {
+        let me = (7, 2);
+        assert_eq!(
+            roster_verdict(&roster(&[1], 7), me, false),
+            RosterVerdict::Stale
+        );
+        assert_eq!(
+            roster_verdict(&roster(&[1, 2], 7), me, false),
+            RosterVerdict::Current
+        );
+        assert_eq!(
+            roster_verdict(&roster(&[1], 7), me, true),
+            RosterVerdict::Forgotten
+        );
+        // Another epoch: host A restarted, whatever it lists.
+        assert_eq!(
+            roster_verdict(&roster(&[2], 8), me, false),
+            RosterVerdict::Forgotten
+        );
     }
 }

@@ -283,7 +283,12 @@ fn wait_for_line(rx: &mpsc::Receiver<String>, needle: &str, limit: Duration) -> 
                 seen.push_str(&line);
                 seen.push('\n');
             }
-            Err(_) => break,
+            Err(mpsc::RecvTimeoutError::Timeout) => break,
+            Err(mpsc::RecvTimeoutError::Disconnected) => panic!(
+                "the process closed its stdout after {:.1?} without a line containing \
+                 {needle:?}; saw:\n{seen}",
+                start.elapsed()
+            ),
         }
     }
     panic!("no line containing {needle:?} within {limit:?}; saw:\n{seen}");
@@ -397,8 +402,10 @@ fn kill(pid: i32, sig: &str) {
 /// reacher DAgger with rounds long enough (2000 gradient steps) for a fault to land in
 /// one, and a restart budget for three faults.
 fn fault_config(dir: &Path) -> String {
-    rounds_config(dir, 12)
+    rounds_config(dir, FAULT_ROUNDS)
 }
+
+const FAULT_ROUNDS: u32 = 12;
 
 /// reacher DAgger with `rounds` rounds of 2000 gradient steps.
 fn rounds_config(dir: &Path, rounds: u32) -> String {
@@ -413,6 +420,49 @@ fn rounds_config(dir: &Path, rounds: u32) -> String {
     let path = dir.join(format!("rounds-{rounds}.toml"));
     std::fs::write(&path, text).unwrap();
     path.to_str().unwrap().to_owned()
+}
+
+/// The unfaulted run of `rounds_config(rounds)` (its 2 actors), run once for every test of
+/// this binary that compares a faulted run with it (a run's data do not depend on its
+/// actor count, hosts or faults: that is what they test). It lives in its own folder,
+/// never a test's scratch; a later test binary removes those of binaries that are gone.
+fn clean_run(rounds: u32) -> PathBuf {
+    use std::collections::HashMap;
+    use std::sync::{Arc, Mutex, OnceLock};
+    static RUNS: OnceLock<Mutex<HashMap<u32, Arc<OnceLock<PathBuf>>>>> = OnceLock::new();
+    let cell = RUNS
+        .get_or_init(|| {
+            // Reference runs of test binaries that are no longer running.
+            if let Ok(rd) = std::fs::read_dir(std::env::temp_dir()) {
+                for e in rd.filter_map(|e| e.ok()) {
+                    let name = e.file_name().to_string_lossy().into_owned();
+                    if let Some(pid) = name
+                        .strip_prefix("imitate-e2e-clean-")
+                        .and_then(|r| r.split('-').next())
+                        .and_then(|p| p.parse::<u32>().ok())
+                        && !Path::new(&format!("/proc/{pid}")).exists()
+                    {
+                        let _ = std::fs::remove_dir_all(e.path());
+                    }
+                }
+            }
+            Mutex::new(HashMap::new())
+        })
+        .lock()
+        .unwrap_or_else(|p| p.into_inner())
+        .entry(rounds)
+        .or_default()
+        .clone();
+    cell.get_or_init(|| {
+        let out =
+            std::env::temp_dir().join(format!("imitate-e2e-clean-{}-{rounds}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        std::fs::create_dir_all(&out).unwrap();
+        let config = rounds_config(&out, rounds);
+        run_ok(&config, &out, &["--name", "clean"]);
+        out.join("clean")
+    })
+    .clone()
 }
 
 /// Every file of a run's dataset/ folder, by name.
@@ -444,7 +494,6 @@ fn role_pid(role: &str, dir: &Path) -> i32 {
 fn killed_and_stopped_roles_are_replaced_and_the_data_do_not_change() {
     let out = scratch("faults");
     let config = fault_config(&out);
-    run_ok(&config, &out, &["--name", "clean"]);
     let mut child = run(&config, &out, &["--name", "faulted"]);
     let rx = lines(&mut child);
     let dir = out.join("faulted");
@@ -462,13 +511,14 @@ fn killed_and_stopped_roles_are_replaced_and_the_data_do_not_change() {
     let mut stderr = String::new();
     std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
     assert!(status.success(), "{status}: {stderr}");
-    let (clean, faulted) = (last_round(&out.join("clean")), last_round(&dir));
+    let clean_dir = clean_run(FAULT_ROUNDS);
+    let (clean, faulted) = (last_round(&clean_dir), last_round(&dir));
     assert_eq!(faulted.rows.produced, clean.rows.produced, "{faulted:?}");
     assert_eq!(faulted.rows.stored, faulted.rows.produced, "{faulted:?}");
     assert_eq!(faulted.rows.unaccounted(), 0, "{faulted:?}");
     assert!(faulted.peers_left >= 2, "{faulted:?}");
     assert!(
-        dataset_files(&out.join("clean")) == dataset_files(&dir),
+        dataset_files(&clean_dir) == dataset_files(&dir),
         "the faulted run's dataset differs from the clean run's"
     );
     assert_eq!(residue(&dir), Vec::<PathBuf>::new());
@@ -484,7 +534,6 @@ fn killed_and_stopped_roles_are_replaced_and_the_data_do_not_change() {
 fn a_killed_learner_is_resumed_by_its_launcher() {
     let out = scratch("learner-killed");
     let config = fault_config(&out);
-    run_ok(&config, &out, &["--name", "clean"]);
     let mut child = run(&config, &out, &["--name", "lk"]);
     let rx = lines(&mut child);
     let dir = out.join("lk");
@@ -504,7 +553,7 @@ fn a_killed_learner_is_resumed_by_its_launcher() {
         (13_000, 13_000),
         "{last:?}"
     );
-    let clean = out.join("clean");
+    let clean = clean_run(FAULT_ROUNDS);
     assert!(
         dataset_files(&clean) == dataset_files(&dir),
         "the resumed run's dataset differs from the clean run's"
@@ -524,7 +573,6 @@ fn a_killed_learner_is_resumed_by_its_launcher() {
 fn actors_join_and_leave_a_live_run_without_changing_its_data() {
     let out = scratch("scale");
     let config = rounds_config(&out, 24);
-    run_ok(&config, &out, &["--name", "clean"]);
     let mut child = run(&config, &out, &["--name", "scaled"]);
     let rx = lines(&mut child);
     let dir = out.join("scaled");
@@ -560,10 +608,11 @@ fn actors_join_and_leave_a_live_run_without_changing_its_data() {
     // The hand-started actor leaves on the learner's STOP.
     assert!(wait_with_deadline(&mut hand, Duration::from_secs(30)).success());
     let last = last_round(&dir);
-    assert_eq!(last.rows.stored, last_round(&out.join("clean")).rows.stored);
+    let clean = clean_run(24);
+    assert_eq!(last.rows.stored, last_round(&clean).rows.stored);
     assert!(last.peers_left >= 2, "{last:?}");
     assert!(
-        dataset_files(&out.join("clean")) == dataset_files(&dir),
+        dataset_files(&clean) == dataset_files(&dir),
         "scaling changed the dataset"
     );
     let config_toml = std::fs::read_to_string(dir.join("config.toml")).unwrap();
@@ -1525,7 +1574,6 @@ fn a_run_across_two_hosts_gives_one_hosts_data_and_survives_losing_one() {
     let out = scratch("bridge");
     let _logs = LogsOnPanic(vec![out.clone()]);
     let config = rounds_config(&out, 24);
-    run_ok(&config, &out, &["--name", "one-host", "--actors", "1"]);
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let mut a = run(
         &config,
@@ -1569,7 +1617,8 @@ fn a_run_across_two_hosts_gives_one_hosts_data_and_survives_losing_one() {
         "{b2_said:?}"
     );
     let dir = out.join("two-hosts");
-    let (last, one) = (last_round(&dir), last_round(&out.join("one-host")));
+    let one_host = clean_run(24);
+    let (last, one) = (last_round(&dir), last_round(&one_host));
     assert_eq!(last.rows.stored, one.rows.stored);
     assert_eq!(last.rows.produced, last.rows.stored, "{last:?}");
     assert!(
@@ -1577,7 +1626,7 @@ fn a_run_across_two_hosts_gives_one_hosts_data_and_survives_losing_one() {
         "the lost host's actor went unnoticed: {last:?}"
     );
     assert!(
-        dataset_files(&out.join("one-host")) == dataset_files(&dir),
+        dataset_files(&one_host) == dataset_files(&dir),
         "the dataset depends on which host ran a block"
     );
     let learner_log = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
