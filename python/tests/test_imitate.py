@@ -324,7 +324,24 @@ def test_ctrl_c_stops_a_second_run_and_python_keeps_its_own_afterwards(tmp_path)
     timer.start()
     with pytest.raises(KeyboardInterrupt):
         time.sleep(10)
+        # Seen once in CI, not reproduced since: say where the signal went.
+        pytest.fail(f"SIGINT did not reach Python; each thread's masks: {_thread_masks()}")
     timer.join()
+
+
+def _thread_masks() -> dict[str, dict[str, str]]:
+    """Every thread's pending, blocked, ignored and caught signals (/proc)."""
+    out = {}
+    for task in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{task}/status") as f:
+                fields = dict(line.rstrip("\n").split(":\t", 1) for line in f if ":\t" in line)
+        except OSError:
+            continue
+        out[f"{task} {fields.get('Name', '')}"] = {
+            k: fields.get(k, "") for k in ("SigPnd", "ShdPnd", "SigBlk", "SigIgn", "SigCgt")
+        }
+    return out
 
 
 def _signal_masks() -> dict[str, int]:
