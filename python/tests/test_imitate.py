@@ -303,6 +303,21 @@ def test_ctrl_c_stops_a_second_run_and_python_keeps_its_own_afterwards(tmp_path)
     import threading
     import time
 
+    # Python's own handler to get back: a process started in the background (`cmd &`,
+    # nohup) inherits SIGINT ignored, and Python then installs none (that is what the
+    # package restored when this test failed under a backgrounded .ci/run).
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        _ctrl_c_twice(tmp_path)
+    finally:
+        signal.signal(signal.SIGINT, before)
+
+
+def _ctrl_c_twice(tmp_path):
+    import signal
+    import threading
+    import time
+
     config = (REPO / "configs" / "reacher-bc.toml").read_text()
     assert "episodes = 100 " in config, "configs/reacher-bc.toml changed shape"
     path = tmp_path / "bc.toml"
@@ -324,7 +339,7 @@ def test_ctrl_c_stops_a_second_run_and_python_keeps_its_own_afterwards(tmp_path)
     timer.start()
     with pytest.raises(KeyboardInterrupt):
         time.sleep(10)
-        # Seen once in CI, not reproduced since: say where the signal went.
+        # Say where the signal went (each thread's pending, blocked, ignored, caught).
         pytest.fail(f"SIGINT did not reach Python; each thread's masks: {_thread_masks()}")
     timer.join()
 
