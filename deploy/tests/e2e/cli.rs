@@ -125,6 +125,11 @@ fn every_benchmark_group_runs() {
     }
     assert!(text.contains("these figures measure nothing"), "{text}");
     assert!(
+        !json.contains("\"goal_met\": true") && !json.contains("\"goal_met\": false"),
+        "a smoke run judged a goal: {json}"
+    );
+    assert!(json.contains("\"budget\": \"smoke\""), "{json}");
+    assert!(
         std::fs::read_to_string(out.join("bench.md"))
             .unwrap()
             .contains("| figure |")
