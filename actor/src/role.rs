@@ -9,7 +9,7 @@
 
 use std::time::Duration;
 
-use imitate_config::{AlgorithmKind, Config, RolloutActions};
+use imitate_config::{Config, RolloutActions, RowsTo, RunPlan};
 use imitate_expert::Oracle;
 use imitate_policy::ActMode;
 use imitate_protocol::messages::{
@@ -21,6 +21,19 @@ use tracing::{debug, info, warn};
 
 use crate::rollout::{EpisodeRecord, Feed, Rollout, RolloutError, RolloutSettings};
 use crate::weights::{HeldPolicy, WeightsError};
+
+/// The actor's side of `transitions` for `plan`'s reader (the labellers, or the learner
+/// itself on-policy), batches of up to `max_floats` floats.
+pub fn rows_sender<S: Service>(
+    wire: &Wire<S>,
+    plan: &RunPlan,
+    max_floats: usize,
+) -> Result<Sender<S, [f32], BatchHeader>, WireError> {
+    match plan.rows_to {
+        RowsTo::Labellers => wire.transitions_sender(max_floats),
+        RowsTo::Learner => wire.on_policy_sender(max_floats),
+    }
+}
 
 #[derive(Debug, thiserror::Error)]
 pub enum ActorError {
@@ -99,11 +112,7 @@ pub fn run<S: Service>(
         control: wire.control_receiver()?,
         grants: wire.grants_receiver()?,
         weights: wire.weights_receiver()?,
-        transitions: if config.algorithm.kind == AlgorithmKind::Ppo {
-            wire.on_policy_sender(config.actor.batch_rows * stride)?
-        } else {
-            wire.transitions_sender(config.actor.batch_rows * stride)?
-        },
+        transitions: rows_sender(wire, &config.plan(), config.actor.batch_rows * stride)?,
         reports: wire.reports_sender()?,
         batch_rows: config.actor.batch_rows,
         slots: config.actor.envs_per_actor as u32,

@@ -8,6 +8,9 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+mod plan;
+pub use plan::{Learning, RowsTo, RunPlan};
+
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("cannot read config {path}: {source}")]
@@ -434,14 +437,6 @@ impl Default for PpoSection {
 }
 
 impl AlgorithmSection {
-    /// Rounds after round 0 that this algorithm runs.
-    pub fn dagger_rounds(&self) -> u32 {
-        match self.kind {
-            AlgorithmKind::Bc => 0,
-            AlgorithmKind::Dagger | AlgorithmKind::Ppo => self.rounds,
-        }
-    }
-
     /// Probability of executing the expert's action in round `round`.
     pub fn beta(&self, round: u32) -> f32 {
         if round == 0 {
@@ -1055,7 +1050,5 @@ mod tests {
         assert_eq!(a.beta(2), 0.5);
         a.beta = BetaSchedule::Exponential;
         assert_eq!(a.beta(2), 0.25);
-        a.kind = AlgorithmKind::Bc;
-        assert_eq!(a.dagger_rounds(), 0);
     }
 }

@@ -111,17 +111,12 @@ pub fn run(
         Wire::<local::Service>::connect(ns, schema.clone(), role, shutdown.clone())
     };
     Ok(thread::scope(|scope| {
-        let labels = config.algorithm.kind != imitate_config::AlgorithmKind::Ppo;
-        // One thread per labeller (`expert.processes`), each labelling its partition.
-        let processes = config.expert.processes as u32;
+        // One thread per labeller, each labelling its partition.
+        let processes = config.plan().labellers;
         let experts: Vec<_> = (0..processes)
             .map(|m| {
                 scope.spawn(move || {
                     stops_all_on_failure(handles, || {
-                        // PPO's rows go to the learner: no expert runs.
-                        if !labels {
-                            return Ok(LabellerSummary::default());
-                        }
                         let oracle = oracle().map_err(LabellerError::from)?;
                         let wire = connect(Role::Labeller(m), &handles.expert)?;
                         let (od, ad, batch) = (spec.obs_dim, spec.act_dim, config.actor.batch_rows);
@@ -162,7 +157,7 @@ pub fn run(
         let learner = scope.spawn(|| {
             stops_all_on_failure(handles, || {
                 let wire = connect(Role::Learner, &handles.learner)?;
-                imitate_learner::role::run(&wire, config, &spec, &run.path, resume, progress)
+                imitate_learner::run(&wire, config, &spec, &run.path, resume, progress)
             })
         });
         let learner = learner.join().unwrap_or_else(|p| {
@@ -367,7 +362,7 @@ mod tests {
                     .unwrap();
                 let ckpt = |round: u32| {
                     imitate_policy::Policy::load(
-                        &imitate_learner::RunFiles::checkpoint_path(&run.path, round),
+                        &imitate_learner::RunPaths::new(&run.path).checkpoint(round),
                         Some("reacher"),
                     )
                     .unwrap()
@@ -489,7 +484,7 @@ mod tests {
         let spec = imitate_envs::spec(&run.config.env.id).unwrap();
         let oracle = imitate_expert::expert_for(&run.config).unwrap();
         match role {
-            Role::Learner => Ended::Learner(imitate_learner::role::run(
+            Role::Learner => Ended::Learner(imitate_learner::run(
                 &wire,
                 &run.config,
                 &spec,
@@ -549,11 +544,7 @@ mod tests {
             act_dim: 2,
         }
         .stride();
-        let transitions = if run.config.algorithm.kind == imitate_config::AlgorithmKind::Ppo {
-            wire.on_policy_sender(64 * stride)?
-        } else {
-            wire.transitions_sender(64 * stride)?
-        };
+        let transitions = imitate_actor::role::rows_sender(&wire, &run.config.plan(), 64 * stride)?;
         let report = |c: &RoundCommand, kind: u32, rows: u64, claim: u32| {
             reports.send(ActorReport {
                 seq: c.seq,
@@ -646,7 +637,7 @@ mod tests {
         + Send,
     ) -> RunSummary {
         let handles = Handles::separate(1);
-        let labels = run.config.algorithm.kind != imitate_config::AlgorithmKind::Ppo;
+        let labels = run.config.plan().labelled();
         let learner = std::thread::scope(|s| {
             let fake = s.spawn(|| fake_actor(run, 0, collect));
             let learner = s.spawn(|| real(run, Role::Learner, &handles.learner));
@@ -883,20 +874,13 @@ mod tests {
                 let learner = s.spawn(|| {
                     let wire = connect_as(&run, Role::Learner, &handles.learner);
                     let spec = imitate_envs::spec("reacher").unwrap();
-                    imitate_learner::role::run(
-                        &wire,
-                        &run.config,
-                        &spec,
-                        &run.path,
-                        false,
-                        &mut |p| {
-                            if let Progress::Status(s) = p
-                                && s.contains("waiting for the expert")
-                            {
-                                let _ = ready_tx.send(());
-                            }
-                        },
-                    )
+                    imitate_learner::run(&wire, &run.config, &spec, &run.path, false, &mut |p| {
+                        if let Progress::Status(s) = p
+                            && s.contains("waiting for the expert")
+                        {
+                            let _ = ready_tx.send(());
+                        }
+                    })
                 });
                 ready_rx.recv().unwrap();
                 // Same run, but a deterministic policy where the run has a Gaussian one.

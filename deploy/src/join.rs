@@ -110,11 +110,9 @@ pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
     }
     // Only ours: this host's roles fail if the run's paths (a network expert's
     // checkpoint) are not here.
-    if config.algorithm.kind != imitate_config::AlgorithmKind::Ppo {
-        crate::roles::actor_expert(&config).context(
-            "this host cannot load the run's expert (a checkpoint must be at the same path here)",
-        )?;
-    }
+    crate::roles::actor_expert(&config).context(
+        "this host cannot load the run's expert (a checkpoint must be at the same path here)",
+    )?;
     let run = RunDir::create(args.out, config)?;
     init_logging(&run, "join")?;
     let request = JoinRequest {

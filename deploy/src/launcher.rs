@@ -504,8 +504,6 @@ struct Supervisor {
     target_actors: usize,
     /// A role left after the learner's `STOP`: the run is ending, nothing is replaced.
     finishing: bool,
-    /// Whether a crashed learner can be resumed (PPO runs cannot yet).
-    resumable: bool,
     /// Where the bridge to other hosts listens, if the run has one.
     listen: Option<Listen>,
 }
@@ -607,15 +605,13 @@ impl Supervisor {
         // A learner that reported an error of its own would meet it again: only a crash
         // (killed, or a panic) is restarted. Actors and labellers are replaced either way.
         let crashed = status.signal().is_some() || status.code() == Some(101);
-        let restart = if kind == Kind::Learner && (!crashed || self.finishing || !self.resumable) {
+        let restart = if kind == Kind::Learner && (!crashed || self.finishing) {
             None
         } else {
             self.take_restart(&name)
         };
         let Some((k, wait)) = restart else {
-            let spent = if kind == Kind::Learner && crashed && !self.resumable {
-                " (a PPO run cannot be resumed yet, so its learner is not restarted)".to_owned()
-            } else if self.budget > 0 && (crashed || kind != Kind::Learner) {
+            let spent = if self.budget > 0 && (crashed || kind != Kind::Learner) {
                 format!(" (its {} restart(s) are spent)", self.budget)
             } else {
                 String::new()
@@ -734,19 +730,17 @@ impl Supervisor {
     }
 }
 
-/// The processes of a run: the learner first, then the labellers (unless PPO) and the
-/// actors.
+/// The processes of a run: the learner first, then the labellers (none where the
+/// learner reads the rows itself) and the actors.
 fn role_kinds(config: &Config, bridge: bool) -> Vec<Kind> {
+    let plan = config.plan();
     let mut roles = vec![Kind::Learner];
     if bridge {
         // Before the others: a joined host's actors find it listening once the run is.
         roles.push(Kind::Bridge);
     }
-    // Only an algorithm whose rows the expert labels needs it (PPO's go to the learner).
-    if config.algorithm.kind != imitate_config::AlgorithmKind::Ppo {
-        roles.extend((0..config.expert.processes as u32).map(Kind::Expert));
-    }
-    roles.extend((0..config.run.actors as u32).map(Kind::Actor));
+    roles.extend((0..plan.labellers).map(Kind::Expert));
+    roles.extend((0..plan.actors).map(Kind::Actor));
     roles
 }
 
@@ -825,7 +819,6 @@ async fn supervise(
         relaunch: None,
         target_actors: run.config.run.actors,
         finishing: false,
-        resumable: run.config.algorithm.kind != imitate_config::AlgorithmKind::Ppo,
         listen,
     };
     // A scale request left by an earlier launcher of this directory is stale.

@@ -241,19 +241,19 @@ pub fn learner(dir: &Path, resume: bool) -> anyhow::Result<ExitCode> {
     let spec = imitate_envs::spec(&run.config.env.id)?;
     let wire = connect(&run, Role::Learner)?;
     let mut progress = print_progress(&spec);
-    let result =
-        imitate_learner::role::run(&wire, &run.config, &spec, &run.path, resume, &mut progress);
+    let result = imitate_learner::run(&wire, &run.config, &spec, &run.path, resume, &mut progress);
     report_learner(&run, &spec, result)
 }
 
 pub fn expert(dir: &Path, index: u32) -> anyhow::Result<ExitCode> {
     let run = RunDir::open(dir)?;
+    let plan = run.config.plan();
     anyhow::ensure!(
-        run.config.algorithm.kind != imitate_config::AlgorithmKind::Ppo,
+        plan.labelled(),
         "{} is a PPO run: its actors' rows go to the learner and no expert labels them",
         dir.display()
     );
-    let processes = run.config.expert.processes as u32;
+    let processes = plan.labellers;
     anyhow::ensure!(
         index < processes,
         "expert index {index} is out of range: the run has expert.processes = {processes} \
@@ -328,7 +328,7 @@ pub fn bridge(dir: &Path, listen: &str, secret_file: Option<&Path>) -> anyhow::R
         build: host_build(),
         config_toml: run.config.to_toml(),
         schema: schema.describe(),
-        on_policy: run.config.algorithm.kind == imitate_config::AlgorithmKind::Ppo,
+        on_policy: run.config.plan().on_policy(),
         epoch: random_u64(),
         boot_id: imitate_bridge::boot_id(),
     };
@@ -382,7 +382,7 @@ pub fn random_u64() -> u64 {
 pub fn actor_expert(
     config: &imitate_config::Config,
 ) -> Result<Option<Box<dyn imitate_expert::Oracle>>, imitate_expert::ExpertError> {
-    if config.algorithm.kind == imitate_config::AlgorithmKind::Ppo {
+    if !config.plan().labelled() {
         return Ok(None);
     }
     imitate_expert::expert_for(config).map(Some)

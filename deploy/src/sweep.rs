@@ -5,8 +5,8 @@
 //!
 //! The sweep's folder holds `sweep.toml` (what it sweeps), `configs/` (each point's
 //! config), `runs/` and `logs/` (each run's output). Started again on the same folder, a
-//! sweep skips the runs that finished, resumes those that were interrupted (PPO runs,
-//! which cannot resume, start over) and starts the rest.
+//! sweep skips the runs that finished, resumes those that were interrupted and starts
+//! the rest.
 
 use imitate_protocol::exe::SelfExe;
 use std::collections::BTreeMap;
@@ -15,7 +15,7 @@ use std::process::{Child, ExitCode, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
-use imitate_config::{AlgorithmKind, Config};
+use imitate_config::Config;
 use imitate_protocol::Shutdown;
 use imitate_viz::{Chart, Panel, Series};
 
@@ -235,7 +235,7 @@ fn state(dir: &Path, config: &Config) -> State {
     };
     match imitate_learner::ResumePoint::load(dir, config, &spec) {
         Err(imitate_learner::LearnerError::AlreadyFinished { .. }) => State::Finished,
-        Ok(Some(_)) if config.algorithm.kind != AlgorithmKind::Ppo => State::Partial,
+        Ok(Some(_)) => State::Partial,
         _ => State::Fresh,
     }
 }

@@ -123,13 +123,13 @@ pub fn memory_budget(config: &Config) -> Option<u64> {
 pub fn dataset_bound(config: &Config, spec: &EnvSpec, loaded_rows: Option<u64>) -> (u64, u64) {
     let a = &config.algorithm;
     let steps = spec.max_episode_steps as u64;
-    let rows = if a.kind == imitate_config::AlgorithmKind::Ppo {
+    let rows = if config.plan().on_policy() {
         // One rollout at a time (with its final observations), plus the demonstrations.
         let rollout = (a.episodes_per_round as u64).saturating_mul(steps + 1);
         rollout.saturating_add(loaded_rows.unwrap_or(0))
     } else {
         let first = loaded_rows.unwrap_or((a.expert_episodes as u64).saturating_mul(steps));
-        let later = (a.dagger_rounds() as u64)
+        let later = (config.plan().last_round as u64)
             .saturating_mul(a.episodes_per_round as u64)
             .saturating_mul(steps);
         first.saturating_add(later)
@@ -166,7 +166,7 @@ fn check_memory(
              to {} steps each), {} MiB prepared for training, more than the learner's memory \
              budget of {} MiB (train.memory_budget_mb{}): collect fewer episodes or rounds, \
              or raise the budget",
-            a.dagger_rounds(),
+            config.plan().last_round,
             a.episodes_per_round,
             spec.max_episode_steps,
             bytes >> 20,

@@ -1,4 +1,4 @@
-//! The `imitate learner` role for PPO: synchronous on-policy rounds over the same wire.
+//! PPO: synchronous on-policy rounds over the same wire.
 //!
 //! Round 0 evaluates the initial policy (fresh, or `train.init_from`'s checkpoint). Each
 //! round `r >= 1` then: the actors roll out `episodes_per_round` whole episodes with the
@@ -10,76 +10,28 @@
 //! publishes and checkpoints the new weights, evaluates them and logs the round. Episode
 //! `j` of a round is seeded from the run seed, the round and `j` alone and runs on actor
 //! `j % N`, so a run's data depend on its seed, not on the actor count.
+//!
+//! Every round's checkpoint comes with the model's whole state (both networks and their
+//! Adam moments, the minibatch RNG, the running observation moments) and the reward
+//! scaler's statistics, so a resumed run makes exactly the updates it would have made.
 
-use std::path::Path;
 use std::time::Instant;
 
 use imitate_config::Config;
 use imitate_envs::EnvSpec;
-use imitate_policy::Policy;
 use imitate_policy::ppo::{PpoModel, PpoSettings, Rollout};
+use imitate_policy::{Policy, PolicyMeta, TrainerState};
+use imitate_protocol::Service;
 use imitate_protocol::messages::{TransitionLayout, phase, row_flags};
 use imitate_protocol::seeds::{command_seed, ppo_seed};
-use imitate_protocol::{Service, Wire};
 
+use crate::LearnerError;
 use crate::advantage::{Step, gae};
+use crate::algorithm::{Algorithm, RoundContext};
 use crate::inputs::policy_meta;
 use crate::log::{PpoColumns, RoundRecord};
-use crate::resume::refuse_finished_rounds;
-use crate::role::{LearnerError, Peers, Progress, RunSummary};
-use crate::run_files::RunFiles;
-
-/// Runs a PPO experiment as the learner of `wire`'s run, writing into `run_dir`.
-pub(crate) fn run<S: Service>(
-    wire: &Wire<S>,
-    config: &Config,
-    spec: &EnvSpec,
-    run_dir: &Path,
-    resume: bool,
-    progress: &mut dyn FnMut(Progress),
-) -> Result<RunSummary, LearnerError> {
-    let start = Instant::now();
-    if resume {
-        return Err(LearnerError::Resume {
-            message: "PPO runs cannot be resumed yet (the optimiser, value network and \
-                      reward statistics are not checkpointed); start a new run, e.g. \
-                      with --init-from this run's policy.safetensors"
-                .into(),
-        });
-    }
-    crate::inputs::check_inputs(config, spec)?;
-    let mut model = build_model(config, spec, progress)?;
-    refuse_finished_rounds(run_dir)?;
-    let files = RunFiles::open(run_dir, config, spec, None)?;
-    let probe = model.export(0, 0).to_safetensors().len();
-    let peers = Peers::open(wire, config, spec, probe)?;
-    let meta = model.meta().clone();
-    progress(Progress::Status(&format!(
-        "learner: PPO, {} on {}, {} parameters, waiting for {} actor(s)",
-        meta.describe(),
-        spec.id,
-        meta.parameter_count(),
-        peers.actors
-    )));
-    let mut ppo = Ppo {
-        peers,
-        config,
-        spec,
-        files,
-        start,
-        version: 0,
-        rewards: RewardScaler::new(config.ppo.gamma),
-        progress,
-        layout: TransitionLayout {
-            obs_dim: spec.obs_dim,
-            act_dim: spec.act_dim,
-        },
-    };
-    let result = ppo.run_rounds(&mut model);
-    let version = ppo.version;
-    let rounds = config.algorithm.rounds;
-    ppo.peers.finish(result, rounds, version, &ppo.files, start)
-}
+use crate::resume::ResumePoint;
+use crate::service::Progress;
 
 /// The PPO settings of `config`.
 pub fn settings(config: &Config) -> PpoSettings {
@@ -90,65 +42,13 @@ pub fn settings(config: &Config) -> PpoSettings {
     )
 }
 
-/// The model: fresh, or the policy of `train.init_from` with a fresh value network; with
-/// `algorithm.bc_weight`, the demonstrations of `algorithm.bc_dataset`.
-fn build_model(
-    config: &Config,
-    spec: &EnvSpec,
-    progress: &mut dyn FnMut(Progress),
-) -> Result<PpoModel, LearnerError> {
-    let meta = policy_meta(config, spec);
-    let seed = ppo_seed(config.run.seed);
-    let (s, p) = (settings(config), &config.ppo);
-    let mut model = match &config.train.init_from {
-        Some(path) => {
-            let policy = Policy::load(path, Some(spec.id))?;
-            let log_std = match p.init_log_std {
-                Some(l) => format!("log-std set to {l}"),
-                None => "its log-std".into(),
-            };
-            progress(Progress::Status(&format!(
-                "learner: fine-tuning {} ({log_std}, its normaliser; a fresh value network)",
-                path.display()
-            )));
-            PpoModel::from_policy(meta, &policy, p.init_log_std, &p.value_hidden, s, seed)?
-        }
-        None => PpoModel::new(
-            meta,
-            &p.value_hidden,
-            config.policy.init_log_std,
-            p.normalise_observations,
-            s,
-            seed,
-        ),
-    };
-    if let (true, Some(dir)) = (
-        config.algorithm.bc_weight > 0.0,
-        &config.algorithm.bc_dataset,
-    ) {
-        let rows = crate::shards::load(dir, spec.id, spec.obs_dim, spec.act_dim)?;
-        progress(Progress::Status(&format!(
-            "learner: joint loss {} x BC on {} demonstration rows from {}",
-            config.algorithm.bc_weight,
-            rows.len(),
-            dir.display()
-        )));
-        model.set_demonstrations(&rows.obs, &rows.actions);
-    }
-    model.set_threads(config.train.threads)?;
-    Ok(model)
-}
-
-/// A PPO run in progress.
-struct Ppo<'a, 'p, S: Service> {
-    peers: Peers<'a, S>,
+/// A PPO run's model and reward statistics.
+pub(crate) struct Ppo<'a> {
     config: &'a Config,
     spec: &'a EnvSpec,
-    files: RunFiles,
-    start: Instant,
+    model: PpoModel,
     version: u64,
     rewards: RewardScaler,
-    progress: &'p mut dyn FnMut(Progress),
     layout: TransitionLayout,
 }
 
@@ -161,67 +61,105 @@ struct Gathered {
     episodes: usize,
 }
 
-impl<S: Service> Ppo<'_, '_, S> {
-    fn run_rounds(&mut self, model: &mut PpoModel) -> Result<(), LearnerError> {
-        self.peers.connect(&mut *self.progress)?;
-        // Round 0: the initial policy, evaluated as it is.
-        let t0 = Instant::now();
-        self.version = 1;
-        let policy = model.export(self.version, 0);
-        self.peers.publish(&policy)?;
-        self.files.checkpoint(0, &policy, None)?;
-        let rec = self.evaluate_and_log(0, t0, &policy, None)?;
-        (self.progress)(Progress::Round(&rec));
-        for round in 1..=self.config.algorithm.rounds {
-            let rec = self.round(round, model)?;
-            (self.progress)(Progress::Round(&rec));
+/// The name of the reward scaler's statistics in a [`TrainerState`].
+const REWARDS: &str = "ppo.rewards";
+
+impl<'a> Ppo<'a> {
+    /// The model: fresh, or the policy of `train.init_from` with a fresh value network;
+    /// with `algorithm.bc_weight`, the demonstrations of `algorithm.bc_dataset`.
+    pub(crate) fn build(
+        config: &'a Config,
+        spec: &'a EnvSpec,
+        progress: &mut dyn FnMut(Progress),
+    ) -> Result<Self, LearnerError> {
+        let meta = policy_meta(config, spec);
+        let seed = ppo_seed(config.run.seed);
+        let (s, p) = (settings(config), &config.ppo);
+        let mut model = match &config.train.init_from {
+            Some(path) => {
+                let policy = Policy::load(path, Some(spec.id))?;
+                let log_std = match p.init_log_std {
+                    Some(l) => format!("log-std set to {l}"),
+                    None => "its log-std".into(),
+                };
+                progress(Progress::Status(&format!(
+                    "learner: fine-tuning {} ({log_std}, its normaliser; a fresh value network)",
+                    path.display()
+                )));
+                PpoModel::from_policy(meta, &policy, p.init_log_std, &p.value_hidden, s, seed)?
+            }
+            None => PpoModel::new(
+                meta,
+                &p.value_hidden,
+                config.policy.init_log_std,
+                p.normalise_observations,
+                s,
+                seed,
+            ),
+        };
+        if let (true, Some(dir)) = (
+            config.algorithm.bc_weight > 0.0,
+            &config.algorithm.bc_dataset,
+        ) {
+            let rows = crate::shards::load(dir, spec.id, spec.obs_dim, spec.act_dim)?;
+            progress(Progress::Status(&format!(
+                "learner: joint loss {} x BC on {} demonstration rows from {}",
+                config.algorithm.bc_weight,
+                rows.len(),
+                dir.display()
+            )));
+            model.set_demonstrations(&rows.obs, &rows.actions);
         }
-        Ok(())
+        model.set_threads(config.train.threads)?;
+        Ok(Self {
+            config,
+            spec,
+            model,
+            version: 0,
+            rewards: RewardScaler::new(config.ppo.gamma),
+            layout: TransitionLayout {
+                obs_dim: spec.obs_dim,
+                act_dim: spec.act_dim,
+            },
+        })
     }
 
-    /// One round: roll out, update, publish and checkpoint, evaluate, log.
-    fn round(&mut self, round: u32, model: &mut PpoModel) -> Result<RoundRecord, LearnerError> {
+    /// Round 0: the initial policy, published, checkpointed and evaluated as it is.
+    fn initial<S: Service>(
+        &mut self,
+        ctx: &mut RoundContext<'_, '_, S>,
+    ) -> Result<RoundRecord, LearnerError> {
+        let t0 = Instant::now();
+        self.version = 1;
+        let policy = self.publish_and_checkpoint(ctx, 0)?;
+        self.evaluate_and_log(ctx, 0, t0, &policy, None)
+    }
+
+    /// A rollout round: roll out, update, publish and checkpoint, evaluate, log.
+    fn update<S: Service>(
+        &mut self,
+        ctx: &mut RoundContext<'_, '_, S>,
+        round: u32,
+    ) -> Result<RoundRecord, LearnerError> {
         let t0 = Instant::now();
         let episodes = self.config.algorithm.episodes_per_round;
-        let g = self.gather(round, episodes)?;
+        let g = self.gather(ctx, round, episodes)?;
         let collect_seconds = t0.elapsed().as_secs_f64();
         let t1 = Instant::now();
-        let batch = self.prepare(&g.rows, model);
-        if batch.logp.is_empty() {
-            return Err(LearnerError::Rollout {
-                round,
-                message: "the rollout brought no rows of this weights version to train on".into(),
-            });
-        }
-        // Actors stop an episode at a non-finite action or state; anything else is a bug
-        // to report, not to train on.
-        let bad = (0..batch.logp.len()).find(|&i| {
-            !(batch.logp[i].is_finite()
-                && batch.advantages[i].is_finite()
-                && batch.returns[i].is_finite())
-        });
-        if let Some(i) = bad {
-            return Err(LearnerError::Rollout {
-                round,
-                message: format!(
-                    "row {i} of the rollout has a non-finite log-probability, advantage or \
-                     return (log-probability {}, advantage {}, return {})",
-                    batch.logp[i], batch.advantages[i], batch.returns[i]
-                ),
-            });
-        }
+        let batch = self.prepare(&g.rows);
+        check_batch(&batch, round)?;
         let fraction = lr_fraction(
             round,
             self.config.algorithm.rounds,
             self.config.ppo.anneal_lr,
         );
         let warming = round <= self.config.ppo.value_warmup;
-        let stats = model.update_parts(&batch.rollout(), fraction, !warming)?;
+        let stats = self
+            .model
+            .update_parts(&batch.rollout(), fraction, !warming)?;
         let train_seconds = t1.elapsed().as_secs_f64();
         self.version += 1;
-        let policy = model.export(self.version, round);
-        self.peers.publish(&policy)?;
-        self.files.checkpoint(round, &policy, None)?;
+        let policy = self.publish_and_checkpoint(ctx, round)?;
         let steps = batch.logp.len() as u64;
         let n = g.returns.len().max(1) as f64;
         let mean = g.returns.iter().sum::<f64>() / n;
@@ -238,23 +176,38 @@ impl<S: Service> Ppo<'_, '_, S> {
             // Set with the round's log line, over the round's whole wall time.
             steps_per_second: f64::NAN,
         };
-        self.evaluate_and_log(
-            round,
-            t0,
-            &policy,
-            Some(RoundParts {
-                collect_seconds,
-                train_seconds,
-                rollout_return: mean,
-                steps,
-                ppo,
-            }),
-        )
+        let parts = RoundParts {
+            collect_seconds,
+            train_seconds,
+            rollout_return: mean,
+            steps,
+            ppo,
+        };
+        self.evaluate_and_log(ctx, round, t0, &policy, Some(parts))
+    }
+
+    /// The policy as weights version `self.version`: broadcast, and saved as the round's
+    /// checkpoint with everything the next update needs.
+    fn publish_and_checkpoint<S: Service>(
+        &mut self,
+        ctx: &mut RoundContext<'_, '_, S>,
+        round: u32,
+    ) -> Result<Policy, LearnerError> {
+        let policy = self.model.export(self.version, round);
+        ctx.svc.publish(&policy)?;
+        let mut state = self.model.state(round);
+        let r = &self.rewards;
+        state
+            .extras
+            .insert(REWARDS.into(), vec![r.count, r.mean, r.m2]);
+        ctx.files.checkpoint(round, &policy, Some(&state))?;
+        Ok(policy)
     }
 
     /// Evaluates the weights just published and logs the round.
-    fn evaluate_and_log(
+    fn evaluate_and_log<S: Service>(
         &mut self,
+        ctx: &mut RoundContext<'_, '_, S>,
         round: u32,
         t0: Instant,
         policy: &Policy,
@@ -263,14 +216,14 @@ impl<S: Service> Ppo<'_, '_, S> {
         let t2 = Instant::now();
         let c = self.config;
         let at = (round, self.version);
-        let (eval, broadcast_us) = self.peers.evaluate(at, c, self.spec, &mut *self.progress)?;
+        let (eval, broadcast_us) = ctx.svc.evaluate(at, c, self.spec, &mut *ctx.progress)?;
         let eval_seconds = t2.elapsed().as_secs_f64();
-        let before = self.files.records().last().map_or(0, |r| r.env_steps);
+        let before = ctx.files.records().last().map_or(0, |r| r.env_steps);
         let mut rec = RoundRecord {
             round,
             beta: 0.0,
             samples: 0,
-            wall_seconds: self.start.elapsed().as_secs_f64(),
+            wall_seconds: ctx.wall_seconds(),
             collect_seconds: 0.0,
             train_seconds: 0.0,
             eval_seconds,
@@ -279,17 +232,15 @@ impl<S: Service> Ppo<'_, '_, S> {
             train_samples_per_second: f64::NAN,
             rollout_return: f64::NAN,
             eval,
-            rows: self.peers.rows,
+            rows: ctx.svc.rows,
             weights_version: self.version,
             broadcast_us,
             env_steps: before,
             ppo: PpoColumns::default(),
-            peers_left: self.peers.peers_left(),
-            resumes: self.peers.resumes,
+            peers_left: ctx.svc.peers_left(),
+            resumes: ctx.svc.resumes,
         };
-
         if let Some(p) = parts {
-            let c = self.config;
             let steps_per_update = (c.ppo.epochs * c.ppo.minibatches) as f64;
             rec.samples = p.steps as usize;
             rec.collect_seconds = p.collect_seconds;
@@ -304,14 +255,19 @@ impl<S: Service> Ppo<'_, '_, S> {
         }
         let seconds = t0.elapsed().as_secs_f64().max(1e-9);
         rec.ppo.steps_per_second = (rec.env_steps - before) as f64 / seconds;
-        self.files.finish_round(&rec, policy)?;
+        ctx.files.finish_round(&rec, policy)?;
         Ok(rec)
     }
 
     /// Sends `ROLLOUT` and gathers its rows: every block's kept attempt (its end-of-block
     /// marker and `DONE`). Rows of another weights version are counted stale and left out.
-    fn gather(&mut self, round: u32, episodes: u32) -> Result<Gathered, LearnerError> {
-        let peers = &mut self.peers;
+    fn gather<S: Service>(
+        &mut self,
+        ctx: &mut RoundContext<'_, '_, S>,
+        round: u32,
+        episodes: u32,
+    ) -> Result<Gathered, LearnerError> {
+        let peers = &mut *ctx.svc;
         peers.at = (round, "rolling out");
         let seed = command_seed(self.config.run.seed, round, phase::ROLLOUT);
         let version = self.version;
@@ -319,7 +275,7 @@ impl<S: Service> Ppo<'_, '_, S> {
         let mut rows = Vec::new();
         let (mut returns, mut successes, mut reported) = (Vec::new(), 0, 0);
         let cmd = peers.command(phase::ROLLOUT, round, 0.0, episodes, version, seed)?;
-        peers.gather(cmd, &mut *self.progress, |a, acc| {
+        peers.gather(cmd, &mut *ctx.progress, |a, acc| {
             rows.extend_from_slice(&a.rows);
             for r in &a.reports {
                 reported += 1;
@@ -334,10 +290,7 @@ impl<S: Service> Ppo<'_, '_, S> {
         // In episode order, so sums over them do not depend on who ran what.
         returns.sort_by_key(|(j, _)| *j);
         let returns: Vec<f64> = returns.into_iter().map(|(_, r)| r).collect();
-        let mut acc = peers.rows;
-        let count = rows.len() / stride;
-        acc.stored += count as u64;
-        peers.rows = acc;
+        peers.rows.stored += (rows.len() / stride) as u64;
         Ok(Gathered {
             rows: sort_rows(rows, self.layout),
             returns,
@@ -347,12 +300,99 @@ impl<S: Service> Ppo<'_, '_, S> {
     }
 
     /// Values, scaled rewards, GAE and returns of a round's sorted rows.
-    fn prepare(&mut self, rows: &[f32], model: &mut PpoModel) -> Batch {
+    fn prepare(&mut self, rows: &[f32]) -> Batch {
         let p = &self.config.ppo;
         let scaler = p
             .scale_rewards
             .then_some((&mut self.rewards, p.clip_rewards));
+        let model = &mut self.model;
         prepare(rows, self.layout, model, scaler, p.gamma, p.gae_lambda)
+    }
+}
+
+impl Algorithm for Ppo<'_> {
+    fn meta(&self) -> &PolicyMeta {
+        self.model.meta()
+    }
+
+    fn describe(&self) -> String {
+        format!("PPO, {}", self.model.meta().describe())
+    }
+
+    fn version(&self) -> u64 {
+        self.version
+    }
+
+    fn export(&self, version: u64, round: u32) -> Result<Policy, LearnerError> {
+        Ok(self.model.export(version, round))
+    }
+
+    /// The model's state and the reward statistics saved with the last finished round's
+    /// checkpoint, and that checkpoint's normaliser.
+    fn resume(
+        &mut self,
+        point: &ResumePoint,
+        progress: &mut dyn FnMut(Progress),
+    ) -> Result<(), LearnerError> {
+        let last = point.last();
+        let missing = |what: &str| LearnerError::Resume {
+            message: format!("round {}'s checkpoint has no {what}", last.round),
+        };
+        let state: &TrainerState = point.state.as_ref().ok_or_else(|| missing("PPO state"))?;
+        self.model.restore(state, &point.policy.normaliser)?;
+        if self.config.ppo.scale_rewards {
+            let r = state.extras.get(REWARDS).ok_or_else(|| missing(REWARDS))?;
+            let [count, mean, m2] = r[..] else {
+                return Err(missing("reward statistics of three numbers"));
+            };
+            (self.rewards.count, self.rewards.mean, self.rewards.m2) = (count, mean, m2);
+        }
+        self.version = last.weights_version;
+        progress(Progress::Status(&format!(
+            "learner: resuming PPO after round {} (weights version {}; networks, optimisers, \
+             normaliser and reward statistics restored: training goes on exactly)",
+            last.round, self.version
+        )));
+        Ok(())
+    }
+
+    fn round<S: Service>(
+        &mut self,
+        ctx: &mut RoundContext<'_, '_, S>,
+        round: u32,
+    ) -> Result<RoundRecord, LearnerError> {
+        match round {
+            0 => self.initial(ctx),
+            _ => self.update(ctx, round),
+        }
+    }
+}
+
+/// A rollout the update can train on: some rows, every log-probability, advantage and
+/// return finite. Actors stop an episode at a non-finite action or state; anything else
+/// is a bug to report, not to train on.
+fn check_batch(batch: &Batch, round: u32) -> Result<(), LearnerError> {
+    if batch.logp.is_empty() {
+        return Err(LearnerError::Rollout {
+            round,
+            message: "the rollout brought no rows of this weights version to train on".into(),
+        });
+    }
+    let bad = (0..batch.logp.len()).find(|&i| {
+        !(batch.logp[i].is_finite()
+            && batch.advantages[i].is_finite()
+            && batch.returns[i].is_finite())
+    });
+    match bad {
+        None => Ok(()),
+        Some(i) => Err(LearnerError::Rollout {
+            round,
+            message: format!(
+                "row {i} of the rollout has a non-finite log-probability, advantage or \
+                 return (log-probability {}, advantage {}, return {})",
+                batch.logp[i], batch.advantages[i], batch.returns[i]
+            ),
+        }),
     }
 }
 

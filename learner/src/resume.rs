@@ -10,7 +10,7 @@ use imitate_envs::EnvSpec;
 use imitate_policy::Policy;
 
 use crate::log::{self, RoundRecord};
-use crate::run_files::RunFiles;
+use crate::paths::RunPaths;
 use crate::{LearnerError, shards};
 
 /// The state of a run after its last finished round.
@@ -48,14 +48,15 @@ impl ResumePoint {
         let Some(last) = records.last().copied() else {
             return Ok(None);
         };
-        if last.round >= config.algorithm.dagger_rounds() {
+        if last.round >= config.plan().last_round {
             return Err(LearnerError::AlreadyFinished {
                 rounds: last.round,
                 dir: run_dir.to_owned(),
             });
         }
         let resume = |message: String| LearnerError::Resume { message };
-        let ckpt = RunFiles::checkpoint_path(run_dir, last.round);
+        let paths = RunPaths::new(run_dir);
+        let ckpt = paths.checkpoint(last.round);
         let policy = Policy::load(&ckpt, Some(spec.id))
             .map_err(|e| resume(format!("{}: {e}", ckpt.display())))?;
         if policy.meta.weights_version != last.weights_version {
@@ -66,33 +67,11 @@ impl ResumePoint {
                 last.weights_version
             )));
         }
-        let dataset = RunFiles::dataset_dir(run_dir);
-        let (_, manifest) = shards::open(&dataset, spec.id, spec.obs_dim, spec.act_dim)?;
-        if let Some(s) = manifest
-            .shards
-            .iter()
-            .find(|s| s.rounds().contains(&last.round) && s.round != last.round)
-        {
-            return Err(resume(format!(
-                "{} holds rounds {:?}, past the last finished round {}",
-                s.file,
-                s.rounds(),
-                last.round
-            )));
+        let dataset = paths.dataset();
+        if config.plan().labelled() {
+            check_dataset(&dataset, spec, last)?;
         }
-        let stored: usize = manifest
-            .shards
-            .iter()
-            .filter(|s| s.round <= last.round)
-            .map(|s| s.rows)
-            .sum();
-        if stored != last.samples {
-            return Err(resume(format!(
-                "the dataset holds {} rows up to round {}, log.csv says {}",
-                stored, last.round, last.samples
-            )));
-        }
-        let state_path = RunFiles::state_path(run_dir, last.round);
+        let state_path = paths.state(last.round);
         let state = if state_path.exists() {
             let s = imitate_policy::TrainerState::load(&state_path)
                 .map_err(|e| resume(format!("{}: {e}", state_path.display())))?;
@@ -117,6 +96,37 @@ impl ResumePoint {
     }
 }
 
+/// The labelled rows on disk are exactly the finished rounds' (`last` and before).
+fn check_dataset(dataset: &Path, spec: &EnvSpec, last: RoundRecord) -> Result<(), LearnerError> {
+    let resume = |message: String| LearnerError::Resume { message };
+    let (_, manifest) = shards::open(dataset, spec.id, spec.obs_dim, spec.act_dim)?;
+    if let Some(s) = manifest
+        .shards
+        .iter()
+        .find(|s| s.rounds().contains(&last.round) && s.round != last.round)
+    {
+        return Err(resume(format!(
+            "{} holds rounds {:?}, past the last finished round {}",
+            s.file,
+            s.rounds(),
+            last.round
+        )));
+    }
+    let stored: usize = manifest
+        .shards
+        .iter()
+        .filter(|s| s.round <= last.round)
+        .map(|s| s.rows)
+        .sum();
+    if stored != last.samples {
+        return Err(resume(format!(
+            "the dataset holds {} rows up to round {}, log.csv says {}",
+            stored, last.round, last.samples
+        )));
+    }
+    Ok(())
+}
+
 /// Refuses to start a new run over a directory that already holds finished rounds.
 pub fn refuse_finished_rounds(run_dir: &Path) -> Result<(), LearnerError> {
     let records = read_log(run_dir)?;
@@ -134,7 +144,7 @@ pub fn refuse_finished_rounds(run_dir: &Path) -> Result<(), LearnerError> {
 }
 
 fn read_log(run_dir: &Path) -> Result<Vec<RoundRecord>, LearnerError> {
-    log::read(&RunFiles::log_path(run_dir)).map_err(|e| LearnerError::Resume {
+    log::read(&RunPaths::new(run_dir).log()).map_err(|e| LearnerError::Resume {
         message: e.to_string(),
     })
 }

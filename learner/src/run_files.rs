@@ -2,7 +2,7 @@
 //! `policy.safetensors` and `dataset/`. A round is complete once its `log.csv` line is
 //! written, after its shard, checkpoint and evaluation.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use imitate_config::{AlgorithmKind, Config};
 use imitate_envs::EnvSpec;
@@ -11,12 +11,13 @@ use imitate_policy::Policy;
 use crate::LearnerError;
 use crate::dataset::RoundRows;
 use crate::log::{RoundRecord, RunLog};
+use crate::paths::RunPaths;
 use crate::resume::ResumePoint;
 use crate::shards::ShardWriter;
 
 /// The open files of a run being written.
 pub struct RunFiles {
-    dir: PathBuf,
+    paths: RunPaths,
     log: RunLog,
     shards: ShardWriter,
     curve_title: String,
@@ -34,29 +35,6 @@ fn io(what: &'static str) -> impl FnOnce(std::io::Error) -> LearnerError {
 }
 
 impl RunFiles {
-    pub fn log_path(run_dir: &Path) -> PathBuf {
-        run_dir.join("log.csv")
-    }
-
-    pub fn dataset_dir(run_dir: &Path) -> PathBuf {
-        run_dir.join("dataset")
-    }
-
-    /// The checkpoint written after `round`.
-    pub fn checkpoint_path(run_dir: &Path, round: u32) -> PathBuf {
-        run_dir
-            .join("checkpoints")
-            .join(format!("round-{round:03}.safetensors"))
-    }
-
-    /// The trainer's state after `round` ([`imitate_policy::TrainerState`]): what a
-    /// resume needs to train on exactly as before the stop.
-    pub fn state_path(run_dir: &Path, round: u32) -> PathBuf {
-        run_dir
-            .join("checkpoints")
-            .join(format!("round-{round:03}.trainer.safetensors"))
-    }
-
     /// Creates the files of a new run, or reopens those of `resumed` (the log and the
     /// dataset keep exactly its finished rounds).
     pub fn open(
@@ -65,7 +43,8 @@ impl RunFiles {
         spec: &EnvSpec,
         resumed: Option<&ResumePoint>,
     ) -> Result<Self, LearnerError> {
-        let (log_path, dataset) = (Self::log_path(dir), Self::dataset_dir(dir));
+        let paths = RunPaths::new(dir);
+        let (log_path, dataset) = (paths.log(), paths.dataset());
         let (od, ad) = (spec.obs_dim, spec.act_dim);
         let (log, shards) = match resumed {
             Some(point) => (
@@ -77,18 +56,18 @@ impl RunFiles {
                 ShardWriter::create(&dataset, spec.id, od, ad)?,
             ),
         };
-        std::fs::create_dir_all(dir.join("checkpoints")).map_err(io("checkpoints/"))?;
+        std::fs::create_dir_all(paths.checkpoints()).map_err(io("checkpoints/"))?;
         let algorithm = match config.algorithm.kind {
             AlgorithmKind::Bc => "BC",
             AlgorithmKind::Dagger => "DAgger",
             AlgorithmKind::Ppo => "PPO",
         };
         Ok(Self {
-            dir: dir.to_owned(),
+            paths,
             log,
             shards,
             keep_checkpoints: config.train.keep_checkpoints,
-            last_round: config.algorithm.dagger_rounds(),
+            last_round: config.plan().last_round,
             curve_drawn: None,
             curve_title: format!(
                 "{}: {algorithm} on {}, {} policy",
@@ -117,9 +96,9 @@ impl RunFiles {
         policy: &Policy,
         state: Option<&imitate_policy::TrainerState>,
     ) -> Result<(), LearnerError> {
-        policy.save(&Self::checkpoint_path(&self.dir, round))?;
+        policy.save(&self.paths.checkpoint(round))?;
         if let Some(s) = state {
-            s.save(&Self::state_path(&self.dir, round))?;
+            s.save(&self.paths.state(round))?;
         }
         Ok(())
     }
@@ -135,18 +114,20 @@ impl RunFiles {
             .is_none_or(|t| t.elapsed() >= std::time::Duration::from_secs(1));
         if due || rec.round >= self.last_round {
             // A picture that cannot be drawn costs the run nothing: log.csv holds it all.
-            if let Err(e) = crate::curve::write(&self.dir, &self.curve_title, self.log.records()) {
+            if let Err(e) =
+                crate::curve::write(&self.paths.dir, &self.curve_title, self.log.records())
+            {
                 tracing::warn!("the learning curve: {e}");
             }
             self.curve_drawn = Some(std::time::Instant::now());
         }
-        policy.save(&self.dir.join("policy.safetensors"))?;
+        policy.save(&self.paths.policy())?;
         self.shards.compact()?;
         self.prune_checkpoints()?;
         // A resume needs the state of the last finished round only; the round before it
         // stays too, for a crash between this round's state and its log line.
         if let Some(old) = rec.round.checked_sub(2) {
-            match std::fs::remove_file(Self::state_path(&self.dir, old)) {
+            match std::fs::remove_file(self.paths.state(old)) {
                 Ok(()) => {}
                 Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
                 Err(e) => return Err(io("checkpoints/")(e)),
@@ -189,7 +170,7 @@ impl RunFiles {
             if Some(round) == now_best || kept.iter().any(|r| r.round == round) {
                 continue;
             }
-            let path = Self::checkpoint_path(&self.dir, round);
+            let path = self.paths.checkpoint(round);
             match std::fs::remove_file(&path) {
                 Ok(()) => {}
                 Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
@@ -207,7 +188,7 @@ mod tests {
     /// A fresh run directory with `train.keep_checkpoints = keep`, its files, and a policy
     /// to save as every round's checkpoint.
     struct Fixture {
-        dir: PathBuf,
+        dir: std::path::PathBuf,
         files: RunFiles,
         policy: Policy,
     }
@@ -244,7 +225,7 @@ mod tests {
 
         fn kept(&self) -> Vec<u32> {
             (0..10)
-                .filter(|&r| RunFiles::checkpoint_path(&self.dir, r).exists())
+                .filter(|&r| RunPaths::new(&self.dir).checkpoint(r).exists())
                 .collect()
         }
     }

@@ -69,6 +69,13 @@ pub(crate) struct Layout {
     pub(crate) log_std_at: usize,
 }
 
+impl Layout {
+    /// The layer widths, input first.
+    pub(crate) fn dims(&self) -> &[usize] {
+        &self.dims
+    }
+}
+
 /// One part of a batch's forward and backward buffers, and the gradient of that part.
 #[derive(Clone, Default)]
 struct Scratch {

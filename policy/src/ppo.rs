@@ -25,6 +25,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::meta::{ActionScale, MAX_LOG_STD, Normaliser, PolicyMeta, gaussian_log_prob};
 use crate::mlp::{Dense, Policy};
 use crate::native::{Loss, NativeMlp, PPO_TARGET_EXTRA};
+use crate::state::{NetState, TrainerState};
 use crate::train::TrainError;
 
 /// PPO's optimisation settings (the `[ppo]` config section's, resolved).
@@ -482,6 +483,84 @@ impl PpoModel {
         all
     }
 
+    /// Everything the next update needs after round `round`, beyond the checkpoint's
+    /// normaliser: both networks with their Adam moments and steps, the minibatch RNG's
+    /// position and the running observation moments (`ppo.running`: count, means,
+    /// variances). [`PpoModel::restore`] takes it back.
+    pub fn state(&self, round: u32) -> TrainerState {
+        let mut extras = std::collections::BTreeMap::new();
+        if let Some(m) = &self.running {
+            let mut v = vec![m.count];
+            v.extend_from_slice(&m.mean);
+            v.extend_from_slice(&m.var);
+            extras.insert(RUNNING.to_owned(), v);
+        }
+        TrainerState {
+            round,
+            architecture: self.architecture(),
+            nets: vec![self.policy.state(), self.value.state()],
+            ema: None,
+            rng_seed: self.rng.get_seed(),
+            rng_stream: self.rng.get_stream(),
+            rng_word_pos: self.rng.get_word_pos(),
+            extras,
+        }
+    }
+
+    /// Goes on from `state` and the normaliser of the same round's checkpoint, as if the
+    /// model had never stopped: the next update is the one it would have made.
+    pub fn restore(
+        &mut self,
+        state: &TrainerState,
+        normaliser: &Normaliser,
+    ) -> Result<(), TrainError> {
+        let ours = self.architecture();
+        if state.architecture != ours {
+            return Err(TrainError::Incompatible(format!(
+                "PPO state is for {}, this model is {ours}",
+                state.architecture
+            )));
+        }
+        let od = self.meta.obs_dim;
+        let running = state.extras.get(RUNNING);
+        let fits = state.nets.len() == 2
+            && normaliser.mean.len() == od
+            && match (&self.running, running) {
+                (Some(_), Some(v)) => v.len() == 1 + 2 * od,
+                (None, None) => true,
+                _ => false,
+            };
+        let sizes = |net: &NativeMlp, s: &NetState| {
+            [s.params.len(), s.m.len(), s.v.len()] == [net.params.len(); 3]
+        };
+        if !(fits && sizes(&self.policy, &state.nets[0]) && sizes(&self.value, &state.nets[1])) {
+            return Err(TrainError::Incompatible(
+                "PPO state does not fit this model's networks or normalisation".into(),
+            ));
+        }
+        self.policy.restore(&state.nets[0]);
+        self.value.restore(&state.nets[1]);
+        if let (Some(m), Some(v)) = (&mut self.running, running) {
+            m.count = v[0];
+            m.mean.copy_from_slice(&v[1..1 + od]);
+            m.var.copy_from_slice(&v[1 + od..]);
+        }
+        self.normaliser = normaliser.clone();
+        self.rng = ChaCha8Rng::from_seed(state.rng_seed);
+        self.rng.set_stream(state.rng_stream);
+        self.rng.set_word_pos(state.rng_word_pos);
+        Ok(())
+    }
+
+    /// The policy's architecture and the value network's widths: what a state fits.
+    fn architecture(&self) -> String {
+        format!(
+            "{} value {:?}",
+            self.meta.architecture(),
+            self.value.layout.dims()
+        )
+    }
+
     /// The policy as a checkpoint actors can act with.
     pub fn export(&self, version: u64, round: u32) -> Policy {
         let (layers, log_std) = self.policy.export();
@@ -699,6 +778,9 @@ fn orthogonal_layers(dims: &[usize], head_gain: f32, rng: &mut ChaCha8Rng) -> Ve
         .collect()
 }
 
+/// The name of the running observation moments in a [`TrainerState`].
+const RUNNING: &str = "ppo.running";
+
 /// Running mean and variance over every row seen (Chan et al.'s parallel update, as
 /// gymnasium's `RunningMeanStd`).
 #[derive(Debug, Clone)]
@@ -809,6 +891,43 @@ mod tests {
         }
         let mean = rew.iter().sum::<f32>() / n as f32;
         (mean, vec![obs, act, logp, rew])
+    }
+
+    /// A model rebuilt from the seed and restored from a saved state (through its bytes)
+    /// and the checkpoint's normaliser makes the same next update as the model that never
+    /// stopped: byte-identical weights, value network included, with running
+    /// normalisation; a state of another value network is refused.
+    #[test]
+    fn a_restored_model_makes_the_update_the_running_one_makes() {
+        let meta = crate::train::tests::meta(PolicyKind::Gaussian);
+        let fresh = || PpoModel::new(meta.clone(), &[16], 0.0, true, settings(0.0), 3);
+        let update = |m: &mut PpoModel, seed: u64| {
+            let (_, r) = rollout(m, 200, &mut ChaCha8Rng::seed_from_u64(seed));
+            let mut values = Vec::new();
+            m.values(&r[0], &mut values);
+            let adv: Vec<f32> = r[3].iter().zip(&values).map(|(r, v)| r - v).collect();
+            m.update(&batch(&r, &adv, &r[3], &values), 0.7).unwrap();
+        };
+        let mut going = fresh();
+        update(&mut going, 1);
+        let bytes = going.state(1).to_safetensors();
+        let checkpoint = going.export(2, 1);
+        update(&mut going, 2);
+        let mut back = fresh();
+        let state = TrainerState::from_safetensors(&bytes).unwrap();
+        back.restore(&state, &checkpoint.normaliser).unwrap();
+        update(&mut back, 2);
+        assert_eq!(
+            going.export(3, 2).to_safetensors(),
+            back.export(3, 2).to_safetensors()
+        );
+        let (mut v1, mut v2) = (Vec::new(), Vec::new());
+        going.values(&[0.3, -0.2, 0.9], &mut v1);
+        back.values(&[0.3, -0.2, 0.9], &mut v2);
+        assert_eq!(v1[0].to_bits(), v2[0].to_bits());
+        let mut other = PpoModel::new(meta.clone(), &[8], 0.0, true, settings(0.0), 3);
+        let e = other.restore(&state, &checkpoint.normaliser).unwrap_err();
+        assert!(e.to_string().contains("PPO state is for"), "{e}");
     }
 
     /// PPO improves the one-step task's reward well past what the initial policy gets

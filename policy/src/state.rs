@@ -1,13 +1,15 @@
 //! The trainer's whole state between rounds (native backends): every network's
-//! parameters and Adam moments, Adam's step count, the EMA of a diffusion policy and the
-//! minibatch RNG's position. A learner that resumes from it trains exactly as if it had
+//! parameters and Adam moments, Adam's step count, the EMA of a diffusion policy, the
+//! minibatch RNG's position and named f64 statistics (PPO: the running observation
+//! moments and the reward scaler's). A learner that resumes from it trains exactly as if it had
 //! never stopped, so a restarted run's later rounds collect the same data.
 //!
-//! It is a safetensors file (`net.{i}.params`, `net.{i}.m`, `net.{i}.v`, `ema`) whose
+//! It is a safetensors file (`net.{i}.params`, `net.{i}.m`, `net.{i}.v`, `ema`, and an F64
+//! tensor `extra.{name}` per statistic) whose
 //! metadata key `imitate-trainer-state` holds the round, the policy architecture, the step
 //! counts, the RNG position and the CRC-32 of the tensors (checked on load).
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
@@ -15,6 +17,8 @@ use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use crate::checkpoint::{CheckpointError, f32_bytes, tensors_crc as crc};
 
 const KEY: &str = "imitate-trainer-state";
+/// The name prefix of an f64 statistic's tensor.
+const EXTRA: &str = "extra.";
 
 /// One native network's parameters, Adam moments and step count.
 #[derive(Debug, Clone, PartialEq)]
@@ -37,6 +41,9 @@ pub struct TrainerState {
     pub rng_seed: [u8; 32],
     pub rng_stream: u64,
     pub rng_word_pos: u128,
+    /// Named statistics in f64, exactly as their owner keeps them (e.g. `ppo.running`,
+    /// `ppo.rewards`): stored bit for bit, so a resumed run goes on with the same sums.
+    pub extras: BTreeMap<String, Vec<f64>>,
 }
 
 impl TrainerState {
@@ -50,6 +57,11 @@ impl TrainerState {
         if let Some(e) = &self.ema {
             named.push(("ema".into(), f32_bytes(e)));
         }
+        let f32s = named.len();
+        for (name, xs) in &self.extras {
+            let bytes = xs.iter().flat_map(|x| x.to_le_bytes()).collect();
+            named.push((format!("{EXTRA}{name}"), bytes));
+        }
         let sum = crc(named.iter().map(|(n, b)| (n.as_str(), &b[..])).collect());
         let meta = serde_json::json!({
             "round": self.round,
@@ -62,8 +74,14 @@ impl TrainerState {
         });
         let views: Vec<(String, TensorView<'_>)> = named
             .iter()
-            .map(|(n, b)| {
-                let view = TensorView::new(Dtype::F32, vec![b.len() / 4], b)
+            .enumerate()
+            .map(|(i, (n, b))| {
+                let (dtype, width) = if i < f32s {
+                    (Dtype::F32, 4)
+                } else {
+                    (Dtype::F64, 8)
+                };
+                let view = TensorView::new(dtype, vec![b.len() / width], b)
                     .unwrap_or_else(|e| unreachable!("tensor view {n}: {e}"));
                 (n.clone(), view)
             })
@@ -118,6 +136,18 @@ impl TrainerState {
         } else {
             None
         };
+        let mut extras = BTreeMap::new();
+        for (name, t) in st.tensors() {
+            let Some(key) = name.strip_prefix(EXTRA) else {
+                continue;
+            };
+            if t.dtype() != Dtype::F64 {
+                return Err(bad(&format!("{name} is {:?}, not F64", t.dtype())));
+            }
+            let xs = t.data().chunks_exact(8);
+            let xs = xs.map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])));
+            extras.insert(key.to_owned(), xs.collect());
+        }
         let hex = meta["rng_seed"].as_str().ok_or_else(|| bad("rng_seed"))?;
         let mut rng_seed = [0u8; 32];
         if hex.len() != 64 {
@@ -142,6 +172,7 @@ impl TrainerState {
             rng_word_pos: number("rng_word_pos")?
                 .parse()
                 .map_err(|_| bad("rng_word_pos"))?,
+            extras,
         })
     }
 
@@ -182,6 +213,10 @@ mod tests {
             rng_seed: [9; 32],
             rng_stream: 3,
             rng_word_pos: 1 << 70,
+            extras: BTreeMap::from([
+                ("ppo.rewards".into(), vec![3.0, 0.1 + 0.2, -1e-300]),
+                ("ppo.running".into(), vec![f64::MAX, 7.5]),
+            ]),
         }
     }
 

@@ -233,6 +233,7 @@ impl Trainer {
             rng_seed: self.rng.get_seed(),
             rng_stream: self.rng.get_stream(),
             rng_word_pos: self.rng.get_word_pos(),
+            extras: Default::default(),
         })
     }
 

@@ -526,6 +526,19 @@ fn killed_and_stopped_roles_are_replaced_and_the_data_do_not_change() {
     let _ = std::fs::remove_dir_all(&out);
 }
 
+/// Kills the learner of `dir`'s run (launched as `child`) outright once the run prints
+/// `after`, then waits for the launcher to resume the run and for it to finish by itself.
+fn kill_learner_mid_run(mut child: Child, dir: &Path, after: &str) {
+    let rx = lines(&mut child);
+    wait_for_line(&rx, after, Duration::from_secs(60));
+    kill(role_pid("learner --run", dir), "-KILL");
+    wait_for_line(&rx, "resuming the run", Duration::from_secs(30));
+    let status = wait_with_deadline(&mut child, Duration::from_secs(120));
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    assert!(status.success(), "{status}: {stderr}");
+}
+
 /// A learner killed outright is restarted by its launcher, which resumes the run from
 /// its last finished round with the trainer's saved state: every round is logged once,
 /// the interrupted one done again, and the dataset and final policy are byte for byte an
@@ -534,16 +547,8 @@ fn killed_and_stopped_roles_are_replaced_and_the_data_do_not_change() {
 fn a_killed_learner_is_resumed_by_its_launcher() {
     let out = scratch("learner-killed");
     let config = fault_config(&out);
-    let mut child = run(&config, &out, &["--name", "lk"]);
-    let rx = lines(&mut child);
     let dir = out.join("lk");
-    wait_for_line(&rx, "round  2", Duration::from_secs(60));
-    kill(role_pid("learner --run", &dir), "-KILL");
-    wait_for_line(&rx, "resuming the run", Duration::from_secs(30));
-    let status = wait_with_deadline(&mut child, Duration::from_secs(120));
-    let mut stderr = String::new();
-    std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
-    assert!(status.success(), "{status}: {stderr}");
+    kill_learner_mid_run(run(&config, &out, &["--name", "lk"]), &dir, "round  2");
     assert_eq!(rounds_logged(&dir), (0..=12).collect::<Vec<_>>());
     let last = last_round(&dir);
     assert_eq!(last.resumes, 1, "{last:?}");
@@ -1318,6 +1323,46 @@ fn ppo_results_do_not_depend_on_the_actor_count() {
         std::fs::read(out.join("one/policy.safetensors")).unwrap(),
         std::fs::read(out.join("three/policy.safetensors")).unwrap()
     );
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// A PPO learner killed outright mid-run is resumed by its launcher from its last
+/// finished round with the model's whole saved state (both networks and their Adam
+/// moments, the running observation moments, the reward scaler, the RNG): every round is
+/// logged once and the run finishes by itself with the unfaulted run's policy, byte for
+/// byte.
+#[test]
+fn a_killed_ppo_learner_is_resumed_and_trains_the_same_policy() {
+    let out = scratch("ppo-killed");
+    let _logs = LogsOnPanic(vec![out.clone()]);
+    let text = std::fs::read_to_string(repo().join("tests/configs/e2e-ppo.toml"))
+        .unwrap()
+        .replace("rounds = 40", "rounds = 10");
+    assert!(
+        text.contains("rounds = 10"),
+        "tests/configs/e2e-ppo.toml changed shape"
+    );
+    let config = out.join("ppo-10.toml");
+    std::fs::write(&config, text).unwrap();
+    let config = config.to_str().unwrap();
+    run_ok(config, &out, &["--name", "clean"]);
+    let dir = out.join("killed");
+    kill_learner_mid_run(run(config, &out, &["--name", "killed"]), &dir, "round  3");
+    assert_eq!(rounds_logged(&dir), (0..=10).collect::<Vec<_>>());
+    let (last, clean) = (last_round(&dir), last_round(&out.join("clean")));
+    assert_eq!(last.resumes, 1, "{last:?}");
+    assert_eq!(last.env_steps, 10 * 40 * 50, "{last:?}");
+    assert_eq!(
+        last.eval.return_mean.to_bits(),
+        clean.eval.return_mean.to_bits(),
+        "{last:?} vs {clean:?}"
+    );
+    assert_eq!(
+        std::fs::read(out.join("clean/policy.safetensors")).unwrap(),
+        std::fs::read(dir.join("policy.safetensors")).unwrap(),
+        "the resumed PPO run's policy differs from the clean run's"
+    );
+    assert_eq!(residue(&dir), Vec::<PathBuf>::new());
     let _ = std::fs::remove_dir_all(&out);
 }
 
