@@ -3,13 +3,14 @@
 //! Asks the run's bridge for its config, prepares a local run directory (the run's
 //! config, this host's namespace, `logs/`), asks to join with the schema this build
 //! computes, starts the bridge's threads in this process and the roles as child
-//! processes, and supervises them: a crashed role is replaced (three times at most), a
-//! signal stops them all (each gives its blocks back) before the bridge leaves, and the
-//! run's end or loss ends the join.
+//! processes, and supervises them ([`crate::supervisor`]): a crashed role is replaced
+//! (`run.restarts` times at most), a signal stops them all (each gives its blocks back)
+//! before the bridge leaves, and the run's end or loss ends the join (a lost run stops
+//! this host's roles: their blocks go to the run's others).
 
 use imitate_protocol::exe::SelfExe;
 use std::path::Path;
-use std::process::{Child, ExitCode, ExitStatus, Stdio};
+use std::process::{ExitCode, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
@@ -21,6 +22,7 @@ use tracing::{info, warn};
 use crate::launcher::{exit_with_parent, sweep_abandoned};
 use crate::roles::{EXIT_LEARNER_GONE, EXIT_SIGNALLED, host_build, init_logging};
 use crate::rundir::{RunDir, schema};
+use crate::supervisor::{Action, Exit, GRACE, Host, Phase, Rules, Stop, Supervisor};
 
 pub struct JoinArgs<'a> {
     pub endpoint: &'a str,
@@ -33,19 +35,6 @@ pub struct JoinArgs<'a> {
     pub wait: Duration,
     /// `actor.claim_ahead` of this host's actors.
     pub claim_ahead: usize,
-}
-
-/// Restarts each role may have.
-const RESTARTS: u32 = 3;
-/// How long roles get to exit after SIGTERM.
-const GRACE: Duration = Duration::from_secs(10);
-
-struct Proc {
-    role: Role,
-    child: Option<Child>,
-    status: Option<ExitStatus>,
-    restarts: u32,
-    respawn_at: Option<Instant>,
 }
 
 pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
@@ -135,16 +124,9 @@ pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
     run.namespace.make_owner_only();
     let reply = joined.reply().clone();
     let exe = SelfExe::current().context("cannot find the imitate executable")?;
-    let mut procs: Vec<Proc> = (0..args.actors)
+    let roles: Vec<Role> = (0..args.actors)
         .map(|i| Role::Actor(reply.index_base + i))
         .chain((0..args.labellers).map(Role::Labeller))
-        .map(|role| Proc {
-            role,
-            child: None,
-            status: None,
-            restarts: 0,
-            respawn_at: Some(Instant::now()),
-        })
         .collect();
     say!(
         "joined run {} as host {}: actor-{}..actor-{}{}, {}; logs in {}",
@@ -162,110 +144,29 @@ pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
     );
     info!(host = reply.host, run = %info.run_id, "joined");
 
-    let mut stopping: Option<Instant> = None;
-    let mut lost_said = false;
-    let mut first_rows_said = false;
-    let mut failure: Option<String> = None;
-    loop {
-        let now = Instant::now();
-        if stopping.is_none() && shutdown.requested() {
-            say!("stopping this host's roles (they give their blocks back) ...");
-            stopping = Some(now);
-            for p in &mut procs {
-                p.respawn_at = None;
-                signal(p, libc::SIGTERM);
-            }
-        }
-        if let Some(t) = stopping
-            && now.duration_since(t) > GRACE
-        {
-            for p in &mut procs {
-                if p.child.is_some() {
-                    eprintln!(
-                        "{} did not exit within {GRACE:?}: killing it",
-                        p.role.name()
-                    );
-                    signal(p, libc::SIGKILL);
-                }
-            }
-        }
-        if !lost_said && let Some(why) = joined.lost() {
-            lost_said = true;
-            eprintln!("{why}; this host's roles stop (their blocks go to the run's others)");
-        }
-        if !first_rows_said && let Some(t) = joined.first_rows() {
-            first_rows_said = true;
-            say!(
-                "first rows sent to the run {:.2} s after `imitate join` started",
-                t.duration_since(started).as_secs_f64()
-            );
-        }
-        for p in &mut procs {
-            if let Some(at) = p.respawn_at
-                && at <= now
-                && stopping.is_none()
-            {
-                p.respawn_at = None;
-                match spawn(&exe, &run, p.role) {
-                    Ok(c) => {
-                        p.child = Some(c);
-                        p.status = None;
-                    }
-                    Err(e) => {
-                        failure.get_or_insert(format!("{e:#}"));
-                    }
-                }
-            }
-            let Some(child) = p.child.as_mut() else {
-                continue;
-            };
-            let Ok(Some(status)) = child.try_wait() else {
-                continue;
-            };
-            p.child = None;
-            p.status = Some(status);
-            let name = p.role.name();
-            let expected = status.success()
-                || stopping.is_some()
-                || lost_said
-                || status.code() == Some(i32::from(EXIT_LEARNER_GONE))
-                || status.code() == Some(i32::from(EXIT_SIGNALLED));
-            if expected {
-                continue;
-            }
-            if p.restarts < RESTARTS {
-                p.restarts += 1;
-                let wait = Duration::from_millis(500 << p.restarts.min(4));
-                say!(
-                    "{name} died ({status}); replacing it in {wait:.1?} (restart {} of {RESTARTS})",
-                    p.restarts
-                );
-                p.respawn_at = Some(now + wait);
-            } else {
-                let why = format!(
-                    "{name} failed ({status}), its {RESTARTS} restarts spent; its log: {}",
-                    run.log_path(&name).display()
-                );
-                eprintln!("{why}");
-                failure.get_or_insert(why);
-            }
-        }
-        if failure.is_some() && stopping.is_none() {
-            stopping = Some(now);
-            for p in &mut procs {
-                p.respawn_at = None;
-                signal(p, libc::SIGTERM);
-            }
-        }
-        if procs
-            .iter()
-            .all(|p| p.child.is_none() && p.respawn_at.is_none())
-        {
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let finished = procs.iter().all(|p| p.status.is_some_and(|s| s.success()));
+    let mut host = JoinedRoles {
+        exe,
+        run: &run,
+        joined: &joined,
+        started,
+        first_rows_said: false,
+        lost: None,
+    };
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?;
+    let report = rt.block_on(async {
+        let mut sup = Supervisor::new(Rules {
+            restarts: run.config.run.restarts,
+            grace: GRACE,
+            tick: Duration::from_millis(200),
+            children: "this host's roles (they give their blocks back)",
+        })?;
+        sup.start_all(&mut host, &roles, false)?;
+        sup.run(&mut host).await
+    });
+    let lost = host.lost.take();
     let summary = joined.leave();
     run.namespace.remove_residue();
     let summary = summary?;
@@ -286,24 +187,90 @@ pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
         batches = summary.batches_up,
         "left the run"
     );
-    if let Some(f) = failure {
+    let report = report?;
+    if let Some(line) = report.restarts_line() {
+        say!("{line}");
+    }
+    if let Some(f) = report.failure {
         eprintln!("join failed: {f}");
         return Ok(ExitCode::FAILURE);
     }
-    if stopping.is_some() {
-        say!("left the run");
-        return Ok(ExitCode::from(EXIT_SIGNALLED));
-    }
-    if let Some(why) = summary.lost {
+    if let Some(why) = lost.or(summary.lost) {
         eprintln!("{why}");
         return Ok(ExitCode::FAILURE);
     }
-    if finished {
-        say!("the run finished");
+    if report.interrupted {
+        say!("left the run");
+        return Ok(ExitCode::from(EXIT_SIGNALLED));
     }
+    say!("the run finished");
     Ok(ExitCode::SUCCESS)
 }
 
+/// A joined host's children: its actors and labellers, supervised until the run ends
+/// for them (each exits on the run's `STOP`), the host loses the run, or a signal.
+struct JoinedRoles<'a> {
+    exe: SelfExe,
+    run: &'a RunDir,
+    joined: &'a imitate_bridge::Joined,
+    started: Instant,
+    first_rows_said: bool,
+    /// The run was lost (nothing heard from it): why.
+    lost: Option<String>,
+}
+
+impl Host for JoinedRoles<'_> {
+    type Kind = Role;
+
+    fn name(&self, role: Role) -> String {
+        role.name()
+    }
+
+    fn spawn(&mut self, role: Role, _again: bool) -> anyhow::Result<tokio::process::Child> {
+        spawn(&self.exe, self.run, role)
+    }
+
+    fn judge(&mut self, _role: Role, status: ExitStatus, phase: Phase) -> Exit {
+        let expected = status.success()
+            || phase.stopping
+            || self.lost.is_some()
+            || status.code() == Some(i32::from(EXIT_LEARNER_GONE))
+            || status.code() == Some(i32::from(EXIT_SIGNALLED));
+        if expected {
+            Exit::Expected
+        } else {
+            Exit::Replace
+        }
+    }
+
+    fn failure_note(&self, role: Role) -> String {
+        format!("its log: {}", self.run.log_path(&role.name()).display())
+    }
+
+    /// The bridge's news: the first rows sent, or the run lost (this host's roles then
+    /// stop: their blocks go to the run's others).
+    fn tick(&mut self, _kept: &[Role]) -> Vec<Action<Role>> {
+        if !self.first_rows_said
+            && let Some(t) = self.joined.first_rows()
+        {
+            self.first_rows_said = true;
+            say!(
+                "first rows sent to the run {:.2} s after `imitate join` started",
+                t.duration_since(self.started).as_secs_f64()
+            );
+        }
+        if self.lost.is_none()
+            && let Some(why) = self.joined.lost()
+        {
+            eprintln!("{why}; this host's roles stop (their blocks go to the run's others)");
+            self.lost = Some(why.clone());
+            return vec![Action::Stop(Stop::Interrupted(String::new()))];
+        }
+        Vec::new()
+    }
+}
+
+/// How this host's clock
 /// How this host's clock relates to the run's, for the user.
 fn clock_note(same: bool, offset_ns: i64, rtt_us: u64) -> String {
     if same {
@@ -317,17 +284,8 @@ fn clock_note(same: bool, offset_ns: i64, rtt_us: u64) -> String {
     }
 }
 
-fn signal(p: &mut Proc, sig: libc::c_int) {
-    if let Some(c) = &p.child
-        && let Ok(pid) = libc::pid_t::try_from(c.id())
-    {
-        // SAFETY: kill(2) on our own child, which is not reaped yet (try_wait said so).
-        unsafe { libc::kill(pid, sig) };
-    }
-}
-
 /// Starts a role of this host's run directory (it dies with this process).
-fn spawn(exe: &SelfExe, run: &RunDir, role: Role) -> anyhow::Result<Child> {
+fn spawn(exe: &SelfExe, run: &RunDir, role: Role) -> anyhow::Result<tokio::process::Child> {
     let name = role.name();
     let stderr_path = run.stderr_path(&name);
     let stderr = std::fs::OpenOptions::new()
@@ -335,7 +293,7 @@ fn spawn(exe: &SelfExe, run: &RunDir, role: Role) -> anyhow::Result<Child> {
         .append(true)
         .open(&stderr_path)
         .with_context(|| format!("cannot create {}", stderr_path.display()))?;
-    let mut cmd = exe.command();
+    let mut cmd = tokio::process::Command::from(exe.command());
     match role {
         Role::Actor(i) => cmd.args(["actor", "--index", &i.to_string()]),
         Role::Labeller(m) => cmd.args(["expert", "--index", &m.to_string()]),
@@ -347,8 +305,9 @@ fn spawn(exe: &SelfExe, run: &RunDir, role: Role) -> anyhow::Result<Child> {
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(stderr);
-    exit_with_parent(&mut cmd);
-    cmd.spawn()
+    exit_with_parent(cmd.as_std_mut());
+    cmd.kill_on_drop(true)
+        .spawn()
         .with_context(|| format!("cannot start the {name} process ({exe})"))
 }
 

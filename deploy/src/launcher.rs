@@ -2,12 +2,14 @@
 //! with `--in-process`, as a thread of this one), supervise them, shut down on
 //! completion, failure, Ctrl-C or SIGTERM, and sweep the run's shared-memory namespace.
 //!
-//! Shutdown is one path, [`Supervisor::begin_stop`]: a reason to stop (the learner
-//! finished, a role failed, a signal) sends SIGTERM to every child still running (unless
-//! the learner finished: they exit on its `STOP`), waits a grace period, then SIGKILLs
-//! stragglers; every child is reaped before the namespace is swept.
+//! The roles are supervised by [`crate::supervisor`], whose one stop path sends SIGTERM
+//! to every child still running (unless the learner finished: they exit on its `STOP`),
+//! waits a grace period, then SIGKILLs stragglers; `Roles` says what each role's exit
+//! means (a dead actor or labeller is replaced, a crashed learner resumes the run, an
+//! actor scaled away leaves). Every child is reaped before the namespace is swept.
 
 use imitate_protocol::exe::SelfExe;
+use std::collections::BTreeMap;
 use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
 use std::process::{ExitCode, ExitStatus, Stdio};
@@ -16,18 +18,13 @@ use std::time::Duration;
 use anyhow::Context;
 use imitate_config::Config;
 use tokio::process::Command;
-use tokio::signal::unix::{SignalKind, signal};
-use tokio::sync::mpsc;
-use tokio::time::{Instant, sleep_until};
 
 use imitate_protocol::{Namespace, Shutdown};
 
 use crate::roles::{EXIT_LEARNER_GONE, EXIT_SIGNALLED};
 use crate::rundir::RunDir;
+use crate::supervisor::{Action, Exit, GRACE, Host, Phase, Rules, Stop, Supervisor};
 use crate::{BridgeArgs, RunArgs};
-
-/// How long children get to exit after the learner finished or after SIGTERM.
-const GRACE: Duration = Duration::from_secs(10);
 
 /// Loads a config, applies the command-line overrides and creates its run directory.
 pub fn prepare(args: &RunArgs) -> anyhow::Result<RunDir> {
@@ -290,17 +287,6 @@ fn run_in_process(run: &RunDir, resume: bool) -> anyhow::Result<ExitCode> {
     crate::roles::report_learner(run, &spec, outcome.learner)
 }
 
-struct ChildInfo {
-    name: String,
-    kind: Kind,
-    /// Asked to leave (`imitate scale` down): its exit is expected.
-    leaving: bool,
-    /// Length of its stderr file when it started (the file is appended to by resumes).
-    stderr_from: u64,
-    pid: Option<u32>,
-    status: Option<ExitStatus>,
-}
-
 fn spawn_role(
     exe: &SelfExe,
     run: &RunDir,
@@ -385,34 +371,12 @@ pub(crate) fn exit_with_parent(cmd: &mut std::process::Command) {
     let _ = cmd;
 }
 
-fn signal_child(pid: Option<u32>, sig: libc::c_int) {
-    if let Some(pid) = pid {
-        // SAFETY: kill(2) only. The pid is one we spawned whose exit the loop has not yet
-        // seen; exits are handled before signals (`biased`), so the only window for reuse
-        // is between the reaper task's wait and its message, which a new process would have
-        // to fill with the same pid.
-        unsafe {
-            libc::kill(pid as libc::pid_t, sig);
-        }
-    }
-}
-
 /// The last `lines` lines written to `path` after byte `from`.
 fn tail(path: &PathBuf, from: u64, lines: usize) -> String {
     let bytes = std::fs::read(path).unwrap_or_default();
     let text = String::from_utf8_lossy(bytes.get(from as usize..).unwrap_or_default());
     let all: Vec<&str> = text.lines().collect();
     all[all.len().saturating_sub(lines)..].join("\n    ")
-}
-
-/// Why the supervisor stops the run.
-enum Stop {
-    /// The learner finished and sent `STOP`: the others exit by themselves.
-    Finished,
-    /// A signal, to this process or to a role (the terminal signals the whole group).
-    Interrupted(String),
-    /// A role failed: the run cannot go on.
-    Failed(String),
 }
 
 /// What a child process is.
@@ -476,260 +440,6 @@ impl Kind {
     }
 }
 
-/// How long a role waits before its `k`-th restart (k from 0): 0.5 s, doubling, at most 8 s.
-fn backoff(k: u32) -> Duration {
-    Duration::from_millis(500u64.saturating_mul(1 << k.min(4)))
-}
-
-/// The launcher's children and the one path by which the run stops.
-struct Supervisor {
-    children: Vec<ChildInfo>,
-    learner_done: bool,
-    interrupted: bool,
-    failure: Option<String>,
-    /// When stragglers get SIGKILL.
-    deadline: Option<Instant>,
-    killed: bool,
-    /// SIGINTs this process received itself (a child exiting on the terminal's SIGINT
-    /// first does not count as the first Ctrl-C).
-    ctrl_c: u32,
-    /// Restarts each role had (by name), and the budget per role (`run.restarts`).
-    restarts: std::collections::BTreeMap<String, u32>,
-    budget: u32,
-    /// Roles to start again, and when.
-    respawn: Vec<(Instant, Kind)>,
-    /// The learner died: once every child is gone, the run resumes (at this moment).
-    relaunch: Option<Instant>,
-    /// Actors the launcher keeps alive (`imitate scale` changes it).
-    target_actors: usize,
-    /// A role left after the learner's `STOP`: the run is ending, nothing is replaced.
-    finishing: bool,
-    /// Where the bridge to other hosts listens, if the run has one.
-    listen: Option<Listen>,
-}
-
-impl Supervisor {
-    fn live(&self) -> impl Iterator<Item = &ChildInfo> {
-        self.children.iter().filter(|c| c.status.is_none())
-    }
-
-    fn signal_all(&self, sig: libc::c_int) {
-        for c in self.live() {
-            signal_child(c.pid, sig);
-        }
-    }
-
-    fn stopping(&self) -> bool {
-        self.learner_done || self.interrupted || self.failure.is_some() || self.finishing
-    }
-
-    /// The one stop path: records why (the first failure is the one reported), sends
-    /// SIGTERM to every child still running unless the learner finished (they exit on its
-    /// `STOP`), and gives them [`GRACE`] before SIGKILL. Restarts due are cancelled.
-    fn begin_stop(&mut self, stop: Stop) {
-        match stop {
-            Stop::Finished => self.learner_done = true,
-            Stop::Interrupted(note) => {
-                if !self.interrupted {
-                    eprintln!("{note}");
-                }
-                self.interrupted = true;
-                self.signal_all(libc::SIGTERM);
-            }
-            Stop::Failed(why) => {
-                self.failure.get_or_insert(why);
-                self.signal_all(libc::SIGTERM);
-            }
-        }
-        self.respawn.clear();
-        self.relaunch = None;
-        self.deadline.get_or_insert(Instant::now() + GRACE);
-    }
-
-    /// Counts a restart of `name` if its budget allows one; the back-off before it.
-    fn take_restart(&mut self, name: &str) -> Option<(u32, Duration)> {
-        let used = self.restarts.entry(name.to_owned()).or_default();
-        if *used >= self.budget {
-            return None;
-        }
-        *used += 1;
-        Some((*used, backoff(*used - 1)))
-    }
-
-    /// Child `i` exited with `status`.
-    fn exited(&mut self, run: &RunDir, i: usize, status: std::io::Result<ExitStatus>) {
-        self.children[i].pid = None;
-        let status = match status {
-            Ok(s) => s,
-            Err(e) => {
-                // Cannot happen for a child we spawned; count it as failed.
-                self.children[i].status = Some(ExitStatus::from_raw(1 << 8));
-                let why = format!("cannot wait for {}: {e}", self.children[i].name);
-                return self.begin_stop(Stop::Failed(why));
-            }
-        };
-        self.children[i].status = Some(status);
-        let (name, kind) = (self.children[i].name.clone(), self.children[i].kind);
-        let signalled = status.code() == Some(EXIT_SIGNALLED as i32);
-        let stopped = self.learner_done || self.interrupted || self.failure.is_some();
-        if kind == Kind::Learner && status.success() {
-            return self.begin_stop(Stop::Finished);
-        }
-        if stopped || self.relaunch.is_some() || self.children[i].leaving {
-            // Expected: stopping, restarting the learner, or an actor asked to leave.
-            return;
-        }
-        if status.success() {
-            // A role leaves with 0 only after the learner's STOP; the learner may still
-            // be writing its files.
-            self.finishing = true;
-            return;
-        }
-        if signalled && !matches!(kind, Kind::Actor(_)) {
-            // A role stopped on SIGINT/SIGTERM before this process saw its own.
-            return self.begin_stop(Stop::Interrupted(format!(
-                "{name} stopped by a signal: stopping every role ..."
-            )));
-        }
-        if signalled {
-            // An actor asked to leave by someone (kill -TERM): it gave its blocks back.
-            say!("{name} left the run (stopped by a signal); not replaced");
-            self.target_actors = self.target_actors.saturating_sub(1);
-            return;
-        }
-        if kind != Kind::Learner && status.code() == Some(EXIT_LEARNER_GONE as i32) {
-            // The learner died: its exit, which follows, restarts every role.
-            return;
-        }
-        let tail = tail(&run.stderr_path(&name), self.children[i].stderr_from, 6);
-        // A learner that reported an error of its own would meet it again: only a crash
-        // (killed, or a panic) is restarted. Actors and labellers are replaced either way.
-        let crashed = status.signal().is_some() || status.code() == Some(101);
-        let restart = if kind == Kind::Learner && (!crashed || self.finishing) {
-            None
-        } else {
-            self.take_restart(&name)
-        };
-        let Some((k, wait)) = restart else {
-            let spent = if self.budget > 0 && (crashed || kind != Kind::Learner) {
-                format!(" (its {} restart(s) are spent)", self.budget)
-            } else {
-                String::new()
-            };
-            let why = format!(
-                "{name} failed ({status}){spent}; its log: {}\n    {tail}",
-                run.log_path(&name).display(),
-            );
-            return self.begin_stop(Stop::Failed(why));
-        };
-        let budget = self.budget;
-        let at = Instant::now() + wait;
-        if kind == Kind::Learner {
-            say!(
-                "learner failed ({status}); resuming the run from its last finished round in \
-                 {wait:.1?} (restart {k} of {budget}); its log: {}",
-                run.log_path(&name).display()
-            );
-            // Every role goes, then the run resumes under a fresh namespace.
-            self.signal_all(libc::SIGTERM);
-            self.deadline = Some(Instant::now() + GRACE);
-            self.relaunch = Some(at);
-        } else {
-            say!("{name} died ({status}); replacing it in {wait:.1?} (restart {k} of {budget})");
-            self.respawn.push((at, kind));
-        }
-    }
-
-    fn sigint(&mut self) {
-        self.ctrl_c += 1;
-        if self.ctrl_c > 1 {
-            eprintln!("interrupted again: killing every role");
-            self.signal_all(libc::SIGKILL);
-            self.killed = true;
-        } else {
-            // The terminal sent SIGINT to the children too; make sure of it.
-            self.begin_stop(Stop::Interrupted(
-                "interrupted: stopping every role (Ctrl-C again to kill) ...".into(),
-            ));
-        }
-    }
-
-    fn deadline_passed(&mut self) {
-        for c in self.live() {
-            eprintln!("{} did not exit within {:?}: killing it", c.name, GRACE);
-            signal_child(c.pid, libc::SIGKILL);
-        }
-        self.killed = true;
-        self.deadline = None;
-    }
-
-    /// The live actors that are not leaving, and the actors about to be started again.
-    fn actors(&self) -> Vec<u32> {
-        let mut a: Vec<u32> = self
-            .live()
-            .filter(|c| !c.leaving)
-            .filter_map(|c| match c.kind {
-                Kind::Actor(i) => Some(i),
-                _ => None,
-            })
-            .chain(self.respawn.iter().filter_map(|(_, k)| match k {
-                Kind::Actor(i) => Some(*i),
-                _ => None,
-            }))
-            .collect();
-        a.sort_unstable();
-        a
-    }
-
-    /// Starts or asks to leave actors until [`Supervisor::target_actors`] are kept alive:
-    /// new ones take the lowest free indices, the highest indices leave first (SIGTERM:
-    /// each gives its blocks back and exits).
-    fn reconcile_actors(&mut self) -> Vec<Kind> {
-        let mut have = self.actors();
-        let mut start = Vec::new();
-        while have.len() < self.target_actors {
-            let i = (0..).find(|i| !have.contains(i)).unwrap_or_default();
-            have.push(i);
-            start.push(Kind::Actor(i));
-        }
-        while have.len() > self.target_actors {
-            let Some(i) = have.pop() else { break };
-            self.respawn.retain(|(_, k)| *k != Kind::Actor(i));
-            for c in self.children.iter_mut() {
-                if c.kind == Kind::Actor(i) && c.status.is_none() && !c.leaving {
-                    c.leaving = true;
-                    signal_child(c.pid, libc::SIGTERM);
-                }
-            }
-        }
-        start
-    }
-
-    /// The run's exit code once every child is reaped.
-    fn outcome(self, run: &RunDir) -> anyhow::Result<ExitCode> {
-        if !self.restarts.is_empty() {
-            let list: Vec<String> = self
-                .restarts
-                .iter()
-                .map(|(name, n)| format!("{name} {n}"))
-                .collect();
-            say!("restarts: {}", list.join(", "));
-        }
-        if let Some(f) = self.failure {
-            eprintln!("run failed: {f}");
-            return Ok(ExitCode::FAILURE);
-        }
-        if self.interrupted {
-            eprintln!("run stopped; partial results in {}", run.path.display());
-            return Ok(ExitCode::from(EXIT_SIGNALLED));
-        }
-        if !self.learner_done {
-            anyhow::bail!("the learner ended without finishing the run");
-        }
-        Ok(ExitCode::SUCCESS)
-    }
-}
-
 /// The processes of a run: the learner first, then the labellers (none where the
 /// learner reads the rows itself) and the actors.
 fn role_kinds(config: &Config, bridge: bool) -> Vec<Kind> {
@@ -749,36 +459,6 @@ pub fn scale_file(run_dir: &Path) -> PathBuf {
     run_dir.join("scale")
 }
 
-/// Starts role `kind` and a task that reports its exit on `tx`.
-fn start(
-    sup: &mut Supervisor,
-    exe: &SelfExe,
-    run: &RunDir,
-    kind: Kind,
-    resume: bool,
-    tx: &mpsc::UnboundedSender<(usize, std::io::Result<ExitStatus>)>,
-) -> anyhow::Result<()> {
-    let name = kind.name();
-    let (args, threads, stdout) = kind.command(resume, &run.config, sup.listen.as_ref());
-    let stderr_from = std::fs::metadata(run.stderr_path(&name)).map_or(0, |m| m.len());
-    let mut child = spawn_role(exe, run, &name, &args, threads, stdout)?;
-    let i = sup.children.len();
-    sup.children.push(ChildInfo {
-        name,
-        kind,
-        stderr_from,
-        pid: child.id(),
-        status: None,
-        leaving: false,
-    });
-    let tx = tx.clone();
-    tokio::spawn(async move {
-        let status = child.wait().await;
-        let _ = tx.send((i, status));
-    });
-    Ok(())
-}
-
 /// After the learner died and every role is gone: sweeps the namespace and checks the
 /// run can resume (a learner that finished its last round but died before exiting leaves
 /// nothing to resume: the run is finished).
@@ -794,133 +474,188 @@ fn prepare_relaunch(run: &mut RunDir) -> anyhow::Result<bool> {
     Ok(true)
 }
 
+/// The launcher's children: the run's roles.
+struct Roles<'a> {
+    exe: SelfExe,
+    run: &'a mut RunDir,
+    /// The learner resumes the run (and does after every relaunch).
+    resume: bool,
+    listen: Option<Listen>,
+    /// Actors the launcher keeps alive (`imitate scale` changes it).
+    target_actors: usize,
+    /// A role left after the learner's `STOP`: the run is ending, nothing is replaced.
+    finishing: bool,
+    /// Length of each role's stderr file when it last started (the file is appended to
+    /// by restarts and resumes).
+    stderr_from: BTreeMap<String, u64>,
+}
+
+impl Host for Roles<'_> {
+    type Kind = Kind;
+
+    fn name(&self, kind: Kind) -> String {
+        kind.name()
+    }
+
+    fn spawn(&mut self, kind: Kind, again: bool) -> anyhow::Result<tokio::process::Child> {
+        let name = kind.name();
+        let resume = self.resume || again;
+        let (args, threads, stdout) = kind.command(resume, &self.run.config, self.listen.as_ref());
+        let from = std::fs::metadata(self.run.stderr_path(&name)).map_or(0, |m| m.len());
+        self.stderr_from.insert(name.clone(), from);
+        spawn_role(&self.exe, self.run, &name, &args, threads, stdout)
+    }
+
+    fn judge(&mut self, kind: Kind, status: ExitStatus, phase: Phase) -> Exit {
+        let name = kind.name();
+        if kind == Kind::Learner && status.success() {
+            return Exit::Stop(Stop::Finished);
+        }
+        if phase.stopping || phase.relaunching || phase.leaving {
+            // Expected: stopping, restarting the learner, or an actor asked to leave.
+            return Exit::Expected;
+        }
+        if status.success() {
+            // A role leaves with 0 only after the learner's STOP; the learner may still
+            // be writing its files.
+            self.finishing = true;
+            return Exit::Expected;
+        }
+        let signalled = status.code() == Some(EXIT_SIGNALLED as i32);
+        if signalled && !matches!(kind, Kind::Actor(_)) {
+            // A role stopped on SIGINT/SIGTERM before this process saw its own.
+            return Exit::Stop(Stop::Interrupted(format!(
+                "{name} stopped by a signal: stopping every role ..."
+            )));
+        }
+        if signalled {
+            // An actor asked to leave by someone (kill -TERM): it gave its blocks back.
+            say!("{name} left the run (stopped by a signal); not replaced");
+            self.target_actors = self.target_actors.saturating_sub(1);
+            return Exit::Expected;
+        }
+        if kind != Kind::Learner && status.code() == Some(EXIT_LEARNER_GONE as i32) {
+            // The learner died: its exit, which follows, restarts every role.
+            return Exit::Expected;
+        }
+        // A learner that reported an error of its own would meet it again: only a crash
+        // (killed, or a panic) is restarted, by resuming the run. Actors and labellers
+        // are replaced either way.
+        let crashed = status.signal().is_some() || status.code() == Some(101);
+        match kind {
+            Kind::Learner if !crashed || self.finishing => Exit::Fail,
+            Kind::Learner => Exit::Relaunch("resuming the run from its last finished round"),
+            _ => Exit::Replace,
+        }
+    }
+
+    fn failure_note(&self, kind: Kind) -> String {
+        let name = kind.name();
+        let from = self.stderr_from.get(&name).copied().unwrap_or(0);
+        let tail = tail(&self.run.stderr_path(&name), from, 6);
+        format!(
+            "its log: {}\n    {tail}",
+            self.run.log_path(&name).display()
+        )
+    }
+
+    /// `imitate scale`: starts or asks to leave actors until `target_actors` are kept
+    /// alive: new ones take the lowest free indices, the highest indices leave first
+    /// (SIGTERM: each gives its blocks back and exits).
+    fn tick(&mut self, kept: &[Kind]) -> Vec<Action<Kind>> {
+        if let Some(n) = read_scale(&self.run.path)
+            && n != self.target_actors
+        {
+            say!("scaling to {n} actor(s) (from {})", self.target_actors);
+            self.target_actors = n;
+            self.run.config.run.actors = n;
+            if let Err(e) = self.run.write_config() {
+                eprintln!("warning: {e:#}");
+            }
+        }
+        let mut have: Vec<u32> = kept
+            .iter()
+            .filter_map(|k| match k {
+                Kind::Actor(i) => Some(*i),
+                _ => None,
+            })
+            .collect();
+        have.sort_unstable();
+        let mut actions = Vec::new();
+        while have.len() < self.target_actors {
+            let i = (0..).find(|i| !have.contains(i)).unwrap_or_default();
+            have.push(i);
+            actions.push(Action::Start(Kind::Actor(i)));
+        }
+        while have.len() > self.target_actors {
+            let Some(i) = have.pop() else { break };
+            actions.push(Action::Leave(Kind::Actor(i)));
+        }
+        actions
+    }
+
+    /// The learner died and every role is gone: the run resumes under a fresh namespace
+    /// with the actors it had.
+    fn relaunch(&mut self) -> anyhow::Result<Option<Vec<Kind>>> {
+        self.finishing = false;
+        if !prepare_relaunch(self.run).context("cannot resume after the learner died")? {
+            return Ok(None);
+        }
+        let mut kinds = role_kinds(&self.run.config, self.listen.is_some());
+        kinds.retain(|k| !matches!(k, Kind::Actor(_)));
+        kinds.extend((0..self.target_actors as u32).map(Kind::Actor));
+        say!(
+            "resume {} (namespace {})",
+            self.run.path.display(),
+            self.run.namespace.id()
+        );
+        Ok(Some(kinds))
+    }
+}
+
 async fn supervise(
     run: &mut RunDir,
     resume: bool,
     listen: Option<Listen>,
 ) -> anyhow::Result<ExitCode> {
     let exe = SelfExe::current().context("cannot find the imitate executable")?;
-    // Signal streams first: a Ctrl-C while children start must still reach the stop path.
-    imitate_protocol::signals::install();
-    let mut sigint = signal(SignalKind::interrupt()).context("cannot handle SIGINT")?;
-    let mut sigterm = signal(SignalKind::terminate()).context("cannot handle SIGTERM")?;
-    let (tx, mut rx) = mpsc::unbounded_channel::<(usize, std::io::Result<ExitStatus>)>();
-    let mut sup = Supervisor {
-        children: Vec::new(),
-        learner_done: false,
-        interrupted: false,
-        failure: None,
-        deadline: None,
-        killed: false,
-        ctrl_c: 0,
-        restarts: Default::default(),
-        budget: run.config.run.restarts,
-        respawn: Vec::new(),
-        relaunch: None,
-        target_actors: run.config.run.actors,
-        finishing: false,
-        listen,
-    };
+    let sup = Supervisor::new(Rules {
+        restarts: run.config.run.restarts,
+        grace: GRACE,
+        tick: Duration::from_millis(500),
+        children: "every role",
+    })?;
     // A scale request left by an earlier launcher of this directory is stale.
     let _ = std::fs::remove_file(scale_file(&run.path));
-    for kind in role_kinds(&run.config, sup.listen.is_some()) {
-        if let Err(e) = start(&mut sup, &exe, run, kind, resume, &tx) {
-            sup.signal_all(libc::SIGKILL);
-            return Err(e);
-        }
+    let kinds = role_kinds(&run.config, listen.is_some());
+    let mut roles = Roles {
+        exe,
+        target_actors: run.config.run.actors,
+        run,
+        resume,
+        listen,
+        finishing: false,
+        stderr_from: BTreeMap::new(),
+    };
+    let mut sup = sup;
+    sup.start_all(&mut roles, &kinds, false)?;
+    let report = sup.run(&mut roles).await?;
+    if let Some(line) = report.restarts_line() {
+        say!("{line}");
     }
-    let mut tick = tokio::time::interval(Duration::from_millis(500));
-    loop {
-        if sup.live().next().is_none() {
-            match sup.relaunch {
-                Some(at) if !sup.stopping() => {
-                    tokio::time::sleep_until(at).await;
-                    sup.relaunch = None;
-                    sup.deadline = None;
-                    sup.killed = false;
-                    sup.finishing = false;
-                    match prepare_relaunch(run) {
-                        Ok(true) => {}
-                        Ok(false) => {
-                            sup.learner_done = true;
-                            break;
-                        }
-                        Err(e) => {
-                            sup.failure =
-                                Some(format!("cannot resume after the learner died: {e:#}"));
-                            break;
-                        }
-                    }
-                    sup.respawn.clear();
-                    let mut kinds = role_kinds(&run.config, sup.listen.is_some());
-                    kinds.retain(|k| !matches!(k, Kind::Actor(_)));
-                    kinds.extend((0..sup.target_actors as u32).map(Kind::Actor));
-                    say!(
-                        "resume {} (namespace {})",
-                        run.path.display(),
-                        run.namespace.id()
-                    );
-                    for kind in kinds {
-                        if let Err(e) = start(&mut sup, &exe, run, kind, true, &tx) {
-                            sup.signal_all(libc::SIGKILL);
-                            return Err(e);
-                        }
-                    }
-                    continue;
-                }
-                _ if sup.respawn.is_empty() || sup.stopping() => break,
-                _ => {}
-            }
-        }
-        let deadline = sup.deadline;
-        let next_respawn = sup.respawn.iter().map(|(at, _)| *at).min();
-        tokio::select! {
-            // Exits first, so a child that has just been reaped is marked before any
-            // signal branch could address its pid.
-            biased;
-            msg = rx.recv() => {
-                let Some((i, status)) = msg else { break };
-                sup.exited(run, i, status);
-            }
-            // A stream may hold a signal from before this call (a library host runs one
-            // call after another in one process: a Ctrl-C of an earlier run on threads
-            // reached tokio's handler too); the process's own flag, cleared at each call's
-            // start and set by every SIGINT and SIGTERM, says whether it is this run's.
-            _ = sigint.recv() => if imitate_protocol::signals::received().is_some() { sup.sigint() },
-            _ = sigterm.recv() => if imitate_protocol::signals::received().is_some() {
-                sup.begin_stop(Stop::Interrupted("terminated: stopping every role ...".into()))
-            },
-            _ = async { sleep_until(deadline.unwrap_or_else(Instant::now)).await }, if deadline.is_some() && !sup.killed => {
-                sup.deadline_passed();
-            }
-            _ = async { sleep_until(next_respawn.unwrap_or_else(Instant::now)).await }, if next_respawn.is_some() => {
-                let now = Instant::now();
-                let due: Vec<Kind> = sup.respawn.iter().filter(|(at, _)| *at <= now).map(|(_, k)| *k).collect();
-                sup.respawn.retain(|(at, _)| *at > now);
-                for kind in due {
-                    if let Err(e) = start(&mut sup, &exe, run, kind, resume, &tx) {
-                        sup.begin_stop(Stop::Failed(format!("cannot restart {}: {e:#}", kind.name())));
-                    }
-                }
-            }
-            _ = tick.tick(), if !sup.stopping() && sup.relaunch.is_none() => {
-                if let Some(n) = read_scale(&run.path) && n != sup.target_actors {
-                    say!("scaling to {n} actor(s) (from {})", sup.target_actors);
-                    sup.target_actors = n;
-                    run.config.run.actors = n;
-                    if let Err(e) = run.write_config() {
-                        eprintln!("warning: {e:#}");
-                    }
-                }
-                for kind in sup.reconcile_actors() {
-                    if let Err(e) = start(&mut sup, &exe, run, kind, resume, &tx) {
-                        sup.begin_stop(Stop::Failed(format!("cannot start {}: {e:#}", kind.name())));
-                    }
-                }
-            }
-        }
+    let run = roles.run;
+    if let Some(f) = report.failure {
+        eprintln!("run failed: {f}");
+        return Ok(ExitCode::FAILURE);
     }
-    sup.outcome(run)
+    if report.interrupted {
+        eprintln!("run stopped; partial results in {}", run.path.display());
+        return Ok(ExitCode::from(EXIT_SIGNALLED));
+    }
+    if !report.finished {
+        anyhow::bail!("the learner ended without finishing the run");
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 /// The actor count `imitate scale` asked for, if it asked.

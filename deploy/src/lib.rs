@@ -36,6 +36,7 @@ mod plots;
 mod render;
 mod roles;
 mod rundir;
+mod supervisor;
 mod sweep;
 
 use std::path::PathBuf;

@@ -11,15 +11,15 @@
 use imitate_protocol::exe::SelfExe;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::{Child, ExitCode, Stdio};
+use std::process::{ExitCode, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use imitate_config::Config;
-use imitate_protocol::Shutdown;
 use imitate_viz::{Chart, Panel, Series};
 
 use crate::plots::mean_std;
+use crate::supervisor::{Action, Exit, GRACE, Host, Phase, Rules, Stop, Supervisor};
 
 /// What `imitate sweep` was asked.
 pub struct SweepArgs<'a> {
@@ -358,7 +358,6 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<ExitCode> {
     // interrupted ones.
     let _lock = crate::rundir::lock_folder(&out, "another imitate sweep")?;
     let exe = SelfExe::current().context("cannot find this executable")?;
-    let shutdown = Shutdown::on_signals();
     let total = points.len();
     say!(
         "sweep {} -> {} ({} run(s): {} over seed(s) {:?}; {} at a time)",
@@ -381,9 +380,7 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<ExitCode> {
         parallel
     );
 
-    let mut bar = imitate_viz::Progress::on_terminal();
     let mut done = 0usize;
-    let mut failed: Vec<String> = Vec::new();
     let mut queue: Vec<usize> = Vec::new();
     for (i, (p, c)) in points.iter().zip(&configs).enumerate() {
         let dir = out.join("runs").join(&p.name);
@@ -395,82 +392,38 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<ExitCode> {
     if done > 0 {
         say!("{done} run(s) finished before: kept");
     }
-    let mut running: Vec<(usize, Child, Instant)> = Vec::new();
-    let mut next = queue.into_iter();
-    let mut interrupted = false;
-    loop {
-        while !interrupted && running.len() < parallel {
-            let Some(i) = next.next() else { break };
-            match start(&exe, &out, &points[i], &configs[i], args.actors) {
-                Ok(child) => running.push((i, child, Instant::now())),
-                // One run that cannot start costs the others nothing.
-                Err(e) => {
-                    bar.println(&format!(
-                        "[{done}/{total}] {}: cannot start: {e:#}",
-                        label(&axes, &points[i])
-                    ));
-                    failed.push(points[i].name.clone());
-                }
-            }
-        }
-        if running.is_empty() {
-            break;
-        }
-        bar.update("sweep", done as u64, total as u64, "runs");
-        std::thread::sleep(Duration::from_millis(100));
-        if shutdown.cause().is_some() && !interrupted {
-            interrupted = true;
-            bar.println("sweep: interrupted; stopping the runs in progress");
-            for (_, c, _) in &running {
-                // SAFETY: kill(2) of a child we have not reaped.
-                unsafe {
-                    libc::kill(c.id() as libc::pid_t, libc::SIGTERM);
-                }
-            }
-        }
-        let mut k = 0;
-        while k < running.len() {
-            let status = match running[k].1.try_wait() {
-                Ok(Some(status)) => Some(status),
-                Ok(None) => {
-                    k += 1;
-                    continue;
-                }
-                // Not ours to wait for any more (cannot happen for a child we spawned and
-                // did not reap): counted as failed.
-                Err(_) => None,
-            };
-            let (i, _, t0) = running.remove(k);
-            let p = &points[i];
-            let dir = out.join("runs").join(&p.name);
-            let label = label(&axes, p);
-            if status.is_some_and(|s| s.success()) {
-                done += 1;
-                let brief = last_row(&dir)
-                    .map(|r| {
-                        format!(
-                            "{} {}, return {}",
-                            args.metric,
-                            r.get(args.metric).map_or("?", String::as_str),
-                            r.get("test_return_mean").map_or("?", String::as_str)
-                        )
-                    })
-                    .unwrap_or_else(|e| format!("{e:#}"));
-                bar.println(&format!(
-                    "[{done}/{total}] {label}: {brief} ({:.1} s)",
-                    t0.elapsed().as_secs_f64()
-                ));
-            } else if !interrupted {
-                let log = out.join("logs").join(format!("{}.log", p.name));
-                let how = status.map_or("its exit was lost".to_owned(), |s| s.to_string());
-                bar.println(&format!(
-                    "[{done}/{total}] {label}: FAILED ({how}); see {}",
-                    log.display()
-                ));
-                failed.push(p.name.clone());
-            }
-        }
-    }
+    let mut runs = Runs {
+        exe,
+        out: &out,
+        points: &points,
+        configs: &configs,
+        axes: &axes,
+        actors: args.actors,
+        metric: args.metric,
+        queue: queue.into_iter(),
+        parallel,
+        started: BTreeMap::new(),
+        done,
+        total,
+        failed: Vec::new(),
+        bar: imitate_viz::Progress::on_terminal(),
+    };
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?;
+    let report = rt.block_on(async {
+        let sup = Supervisor::new(Rules {
+            restarts: 0,
+            // Each run's launcher stops its roles within its own grace period.
+            grace: 3 * GRACE,
+            tick: Duration::from_millis(100),
+            children: "the runs in progress",
+        })?;
+        sup.run(&mut runs).await
+    })?;
+    let (mut bar, done, failed) = (runs.bar, runs.done, runs.failed);
+    let interrupted = report.interrupted;
     bar.clear();
     let rows = write_results(&out, &axes, &points, args.metric)?;
     if interrupted {
@@ -498,6 +451,100 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<ExitCode> {
         );
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// A sweep's children: its runs (by grid index), `parallel` at a time from the queue.
+/// One that fails, or cannot start, is reported and costs the others nothing.
+struct Runs<'a> {
+    exe: SelfExe,
+    out: &'a Path,
+    points: &'a [Point],
+    configs: &'a [Config],
+    axes: &'a [Axis],
+    actors: Option<usize>,
+    metric: &'a str,
+    queue: std::vec::IntoIter<usize>,
+    parallel: usize,
+    started: BTreeMap<usize, Instant>,
+    done: usize,
+    total: usize,
+    failed: Vec<String>,
+    bar: imitate_viz::Progress,
+}
+
+impl Host for Runs<'_> {
+    type Kind = usize;
+
+    fn name(&self, i: usize) -> String {
+        self.points[i].name.clone()
+    }
+
+    fn spawn(&mut self, i: usize, _again: bool) -> anyhow::Result<tokio::process::Child> {
+        let child = start(
+            &self.exe,
+            self.out,
+            &self.points[i],
+            &self.configs[i],
+            self.actors,
+        )?;
+        self.started.insert(i, Instant::now());
+        Ok(child)
+    }
+
+    fn judge(&mut self, i: usize, status: ExitStatus, phase: Phase) -> Exit {
+        let p = &self.points[i];
+        let (done, total) = (&mut self.done, self.total);
+        let label = label(self.axes, p);
+        let seconds = self
+            .started
+            .get(&i)
+            .map_or(0.0, |t| t.elapsed().as_secs_f64());
+        if status.success() {
+            *done += 1;
+            let metric = self.metric;
+            let brief = last_row(&self.out.join("runs").join(&p.name))
+                .map(|r| {
+                    format!(
+                        "{metric} {}, return {}",
+                        r.get(metric).map_or("?", String::as_str),
+                        r.get("test_return_mean").map_or("?", String::as_str)
+                    )
+                })
+                .unwrap_or_else(|e| format!("{e:#}"));
+            self.bar.println(&format!(
+                "[{done}/{total}] {label}: {brief} ({seconds:.1} s)"
+            ));
+        } else if !phase.stopping {
+            let log = self.out.join("logs").join(format!("{}.log", p.name));
+            self.bar.println(&format!(
+                "[{done}/{total}] {label}: FAILED ({status}); see {}",
+                log.display()
+            ));
+            self.failed.push(p.name.clone());
+        }
+        Exit::Expected
+    }
+
+    /// Starts runs from the queue until `parallel` run.
+    fn tick(&mut self, kept: &[usize]) -> Vec<Action<usize>> {
+        self.bar
+            .update("sweep", self.done as u64, self.total as u64, "runs");
+        let free = self.parallel.saturating_sub(kept.len());
+        self.queue.by_ref().take(free).map(Action::Start).collect()
+    }
+
+    fn pending(&self) -> bool {
+        self.queue.len() > 0
+    }
+
+    fn start_failed(&mut self, i: usize, e: anyhow::Error) -> Option<Stop> {
+        let (done, total) = (self.done, self.total);
+        let label = label(self.axes, &self.points[i]);
+        self.bar
+            .println(&format!("[{done}/{total}] {label}: cannot start: {e:#}"));
+        self.failed.push(self.points[i].name.clone());
+        None
+    }
 }
 
 /// `train.lr=3e-4 seed 0`.
@@ -584,12 +631,12 @@ fn start(
     p: &Point,
     config: &Config,
     actors: Option<usize>,
-) -> anyhow::Result<Child> {
+) -> anyhow::Result<tokio::process::Child> {
     let dir = out.join("runs").join(&p.name);
     let config_path = out.join("configs").join(format!("{}.toml", p.name));
     imitate_durable::write_atomically(&config_path, config.to_toml().as_bytes())
         .with_context(|| format!("cannot write {}", config_path.display()))?;
-    let mut cmd = exe.command();
+    let mut cmd = tokio::process::Command::from(exe.command());
     match state(&dir, config) {
         State::Partial => {
             cmd.arg("resume").arg(&dir);
@@ -622,9 +669,10 @@ fn start(
     // Its own process group: Ctrl-C reaches the sweep alone, which asks each run to stop
     // once (a launcher that got the terminal's SIGINT and then the sweep's SIGTERM would
     // take the second as "interrupted again" and kill its roles).
-    std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
-    crate::launcher::exit_with_parent(&mut cmd);
-    cmd.spawn()
+    cmd.process_group(0);
+    crate::launcher::exit_with_parent(cmd.as_std_mut());
+    cmd.kill_on_drop(true)
+        .spawn()
         .with_context(|| format!("cannot start the run {} ({exe})", p.name))
 }
 
