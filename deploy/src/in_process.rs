@@ -11,8 +11,9 @@ use std::thread;
 use imitate_actor::{ActorError, ActorSummary};
 use imitate_expert::labeller::{LabellerError, LabellerSummary};
 use imitate_learner::{LearnerError, Progress, RunSummary};
-use imitate_protocol::{Role, Shutdown, Wire, local};
+use imitate_protocol::{Shutdown, Wire, local};
 
+use crate::role_host::{Ended, RoleSpec};
 use crate::rundir::{RunDir, schema};
 
 /// The stop handles of a run's roles.
@@ -65,12 +66,13 @@ pub enum RoleFailure {
     Panicked { role: String, message: String },
 }
 
-/// Runs one role's loop; if it fails or panics, every other role is stopped too, so
-/// nothing is left waiting on it (the failure itself is returned, or the panic goes on).
-fn stops_all_on_failure<T, E>(
+/// Runs one role; if it fails (cannot start, or its loop ends in an error) or panics,
+/// every other role is stopped too, so nothing is left waiting on it (the failure itself
+/// is returned, or the panic goes on).
+fn stops_all_on_failure(
     handles: &Handles,
-    role: impl FnOnce() -> Result<T, E>,
-) -> Result<T, E> {
+    role: impl FnOnce() -> Result<Ended, RoleFailure>,
+) -> Result<Ended, RoleFailure> {
     struct Guard<'a>(&'a Handles, bool);
     impl Drop for Guard<'_> {
         fn drop(&mut self) {
@@ -81,7 +83,12 @@ fn stops_all_on_failure<T, E>(
     }
     let mut guard = Guard(handles, true);
     let result = role();
-    guard.1 = result.is_err();
+    guard.1 = match &result {
+        Err(_) => true,
+        Ok(Ended::Learner(r)) => r.is_err(),
+        Ok(Ended::Labeller(r)) => r.is_err(),
+        Ok(Ended::Actor(r)) => r.is_err(),
+    };
     result
 }
 
@@ -98,112 +105,103 @@ pub fn run(
     let schema = schema(config)?;
     // Checked here once; each role builds its own (an expert is not shared between threads,
     // as it is not between processes).
-    crate::roles::actor_expert(config)?;
+    crate::role_host::actor_expert(config)?;
     anyhow::ensure!(
         handles.actors.len() == config.run.actors,
         "{} actor handles for {} actors",
         handles.actors.len(),
         config.run.actors
     );
-    let oracle = || imitate_expert::expert_for(config);
     let ns = &run.namespace;
-    let connect = |role: Role, shutdown: &Shutdown| {
-        Wire::<local::Service>::connect(ns, schema.clone(), role, shutdown.clone())
+    // The handle that stops a role alone.
+    let handle = |role: RoleSpec| match role {
+        RoleSpec::Learner { .. } => &handles.learner,
+        RoleSpec::Labeller(_) => &handles.expert,
+        RoleSpec::Actor(i) => &handles.actors[i as usize],
     };
+    let roles = RoleSpec::all(config, resume);
+    let mut learner_progress = Some(progress);
     Ok(thread::scope(|scope| {
-        // One thread per labeller, each labelling its partition.
-        let processes = config.plan().labellers;
-        let experts: Vec<_> = (0..processes)
-            .map(|m| {
+        let threads: Vec<_> = roles
+            .iter()
+            .map(|&role| {
+                let shutdown = handle(role);
+                let schema = schema.clone();
+                let spec = &spec;
+                let progress = match role {
+                    RoleSpec::Learner { .. } => learner_progress.take(),
+                    _ => None,
+                };
                 scope.spawn(move || {
                     stops_all_on_failure(handles, || {
-                        let oracle = oracle().map_err(LabellerError::from)?;
-                        let wire = connect(Role::Labeller(m), &handles.expert)?;
-                        let (od, ad, batch) = (spec.obs_dim, spec.act_dim, config.actor.batch_rows);
-                        let partition = imitate_expert::labeller::Partition {
-                            index: m,
-                            of: processes,
+                        let loaded = role.load(config)?;
+                        let wire = Wire::<local::Service>::connect(
+                            ns,
+                            schema,
+                            role.role(),
+                            shutdown.clone(),
+                        )?;
+                        let mut quiet = |_: Progress| {};
+                        let progress: &mut dyn FnMut(Progress) = match progress {
+                            Some(p) => p,
+                            None => &mut quiet,
                         };
-                        Ok::<_, RoleFailure>(imitate_expert::labeller::run(
-                            &wire,
-                            oracle.as_ref(),
-                            od,
-                            ad,
-                            batch,
-                            partition,
-                        )?)
+                        Ok(loaded.run(&wire, config, spec, &run.path, progress))
                     })
                 })
             })
             .collect();
-        let actors: Vec<_> = (0..config.run.actors)
-            .map(|i| {
-                let shutdown = &handles.actors[i];
-                scope.spawn(move || {
-                    stops_all_on_failure(handles, || {
-                        let expert = crate::roles::actor_expert(config)?;
-                        let wire = connect(Role::Actor(i as u32), shutdown)?;
-                        let index = i as u32;
-                        Ok::<_, RoleFailure>(imitate_actor::role::run(
-                            &wire,
-                            config,
-                            index,
-                            expert.as_deref(),
-                        )?)
-                    })
-                })
-            })
-            .collect();
-        let learner = scope.spawn(|| {
-            stops_all_on_failure(handles, || {
-                let wire = connect(Role::Learner, &handles.learner)?;
-                imitate_learner::run(&wire, config, &spec, &run.path, resume, progress)
-            })
-        });
-        let learner = learner.join().unwrap_or_else(|p| {
-            Err(LearnerError::Input {
-                message: format!("the learner panicked: {}", panic_message(&p)),
-            })
+        let mut learner = Err(LearnerError::Input {
+            message: "the learner did not run".into(),
         });
         // The labellers' summaries added up; the first that failed, if one did.
         let mut expert = Ok(LabellerSummary::default());
-        for (m, e) in experts.into_iter().enumerate() {
-            let e = e.join().unwrap_or_else(|p| {
+        let mut actors = Vec::new();
+        for (role, thread) in roles.iter().zip(threads) {
+            let ended = thread.join().unwrap_or_else(|p| {
                 Err(RoleFailure::Panicked {
-                    role: Role::Labeller(m as u32).name(),
+                    role: role.role().name(),
                     message: panic_message(&p),
                 })
             });
-            expert = match (expert, e) {
-                (Ok(sum), Ok(one)) => Ok(LabellerSummary {
-                    received: sum.received + one.received,
-                    labelled: sum.labelled + one.labelled,
-                    dropped_non_finite_obs: sum.dropped_non_finite_obs + one.dropped_non_finite_obs,
-                    dropped_non_finite_label: sum.dropped_non_finite_label
-                        + one.dropped_non_finite_label,
-                    stopped: sum.stopped.or(one.stopped),
-                }),
-                (Err(e), _) | (_, Err(e)) => Err(e),
-            };
-        }
-        let actors = actors
-            .into_iter()
-            .enumerate()
-            .map(|(i, a)| {
-                a.join().unwrap_or_else(|p| {
-                    Err(RoleFailure::Panicked {
-                        role: format!("actor-{i}"),
-                        message: panic_message(&p),
+            match (role, ended) {
+                (_, Ok(Ended::Learner(r))) => learner = r,
+                (_, Ok(Ended::Labeller(r))) => {
+                    expert = add_labeller(expert, r.map_err(RoleFailure::from))
+                }
+                (_, Ok(Ended::Actor(r))) => actors.push(r.map_err(RoleFailure::from)),
+                (RoleSpec::Learner { .. }, Err(e)) => {
+                    learner = Err(LearnerError::Input {
+                        message: format!("the {e}"),
                     })
-                })
-            })
-            .collect();
+                }
+                (RoleSpec::Labeller(_), Err(e)) => expert = add_labeller(expert, Err(e)),
+                (RoleSpec::Actor(_), Err(e)) => actors.push(Err(e)),
+            }
+        }
         Outcome {
             learner,
             expert,
             actors,
         }
     }))
+}
+
+/// The labellers' summaries so far and one more: added up, or the first failure.
+fn add_labeller(
+    sum: Result<LabellerSummary, RoleFailure>,
+    one: Result<LabellerSummary, RoleFailure>,
+) -> Result<LabellerSummary, RoleFailure> {
+    match (sum, one) {
+        (Ok(sum), Ok(one)) => Ok(LabellerSummary {
+            received: sum.received + one.received,
+            labelled: sum.labelled + one.labelled,
+            dropped_non_finite_obs: sum.dropped_non_finite_obs + one.dropped_non_finite_obs,
+            dropped_non_finite_label: sum.dropped_non_finite_label + one.dropped_non_finite_label,
+            stopped: sum.stopped.or(one.stopped),
+        }),
+        (Err(e), _) | (_, Err(e)) => Err(e),
+    }
 }
 
 fn panic_message(p: &Box<dyn std::any::Any + Send>) -> String {
@@ -226,7 +224,7 @@ mod tests {
     use imitate_protocol::messages::{
         ActorReport, BatchHeader, RoundCommand, TransitionLayout, batch_kind, phase, report_kind,
     };
-    use imitate_protocol::{Schema, Sender, StopCause, WaitOutcome, WireError};
+    use imitate_protocol::{Role, Schema, Sender, StopCause, WaitOutcome, WireError};
 
     use super::*;
 
@@ -470,47 +468,17 @@ mod tests {
         Wire::connect(&run.namespace, schema, role, shutdown.clone()).unwrap()
     }
 
-    /// How a real role's loop ended (the test runs the others as fakes).
-    #[derive(Debug)]
-    enum Ended {
-        Learner(Result<RunSummary, LearnerError>),
-        Expert(Result<LabellerSummary, LabellerError>),
-        Actor(Result<ActorSummary, ActorError>),
+    /// Runs the real loop of `role` of `run` on this thread, as the thread host does.
+    fn real(run: &RunDir, role: RoleSpec, shutdown: &Shutdown) -> Ended {
+        let loaded = role.load(&run.config).unwrap();
+        let wire = connect_as(run, role.role(), shutdown);
+        let spec = imitate_envs::spec(&run.config.env.id).unwrap();
+        loaded.run(&wire, &run.config, &spec, &run.path, &mut |_| {})
     }
 
-    /// Runs the real loop of `role` of `run` on this thread.
-    fn real(run: &RunDir, role: Role, shutdown: &Shutdown) -> Ended {
-        let wire = connect_as(run, role, shutdown);
-        let spec = imitate_envs::spec(&run.config.env.id).unwrap();
-        let oracle = imitate_expert::expert_for(&run.config).unwrap();
-        match role {
-            Role::Learner => Ended::Learner(imitate_learner::run(
-                &wire,
-                &run.config,
-                &spec,
-                &run.path,
-                false,
-                &mut |_| {},
-            )),
-            Role::Labeller(m) => Ended::Expert(imitate_expert::labeller::run(
-                &wire,
-                oracle.as_ref(),
-                spec.obs_dim,
-                spec.act_dim,
-                run.config.actor.batch_rows,
-                imitate_expert::labeller::Partition {
-                    index: m,
-                    of: run.config.expert.processes as u32,
-                },
-            )),
-            Role::Actor(i) => Ended::Actor(imitate_actor::role::run(
-                &wire,
-                &run.config,
-                i,
-                Some(oracle.as_ref()),
-            )),
-            Role::Bridge | Role::BridgeOut => panic!("these tests run no bridge"),
-        }
+    /// The first labeller of `run`.
+    fn labeller(run: &RunDir) -> RoleSpec {
+        RoleSpec::all(&run.config, false)[1]
     }
 
     /// What a fake actor does with the one block it claims of a COLLECT command.
@@ -640,9 +608,10 @@ mod tests {
         let labels = run.config.plan().labelled();
         let learner = std::thread::scope(|s| {
             let fake = s.spawn(|| fake_actor(run, 0, collect));
-            let learner = s.spawn(|| real(run, Role::Learner, &handles.learner));
+            let learner =
+                s.spawn(|| real(run, RoleSpec::Learner { resume: false }, &handles.learner));
             // PPO runs no expert.
-            let expert = labels.then(|| s.spawn(|| real(run, Role::Labeller(0), &handles.expert)));
+            let expert = labels.then(|| s.spawn(|| real(run, labeller(run), &handles.expert)));
             fake.join().unwrap().unwrap();
             if let Some(e) = expert {
                 e.join().unwrap();
@@ -668,9 +637,10 @@ mod tests {
             let handles = Handles::separate(2);
             let (learner, expert, actor) = std::thread::scope(|s| {
                 let fake = s.spawn(|| fake_actor(&run, 1, |_, _, _| Collect::Vanish));
-                let learner = s.spawn(|| real(&run, Role::Learner, &handles.learner));
-                let expert = s.spawn(|| real(&run, Role::Labeller(0), &handles.expert));
-                let actor = s.spawn(|| real(&run, Role::Actor(0), &handles.actors[0]));
+                let learner =
+                    s.spawn(|| real(&run, RoleSpec::Learner { resume: false }, &handles.learner));
+                let expert = s.spawn(|| real(&run, labeller(&run), &handles.expert));
+                let actor = s.spawn(|| real(&run, RoleSpec::Actor(0), &handles.actors[0]));
                 fake.join().unwrap().unwrap();
                 (
                     learner.join().unwrap(),
@@ -687,7 +657,7 @@ mod tests {
             assert_eq!(s.rounds.last().unwrap().peers_left, 1);
             // The others leave on the learner's STOP.
             assert!(
-                matches!(expert, Ended::Expert(Ok(ref s)) if s.stopped.is_none()),
+                matches!(expert, Ended::Labeller(Ok(ref s)) if s.stopped.is_none()),
                 "{expert:?}"
             );
             assert!(

@@ -99,7 +99,7 @@ pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
     }
     // Only ours: this host's roles fail if the run's paths (a network expert's
     // checkpoint) are not here.
-    crate::roles::actor_expert(&config).context(
+    crate::role_host::actor_expert(&config).context(
         "this host cannot load the run's expert (a checkpoint must be at the same path here)",
     )?;
     let run = RunDir::create(args.out, config)?;
@@ -163,7 +163,7 @@ pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
             tick: Duration::from_millis(200),
             children: "this host's roles (they give their blocks back)",
         })?;
-        sup.start_all(&mut host, &roles, false)?;
+        sup.start_all(&mut host, &roles)?;
         sup.run(&mut host).await
     });
     let lost = host.lost.take();
@@ -226,7 +226,7 @@ impl Host for JoinedRoles<'_> {
         role.name()
     }
 
-    fn spawn(&mut self, role: Role, _again: bool) -> anyhow::Result<tokio::process::Child> {
+    fn spawn(&mut self, role: Role) -> anyhow::Result<tokio::process::Child> {
         spawn(&self.exe, self.run, role)
     }
 

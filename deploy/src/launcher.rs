@@ -21,6 +21,7 @@ use tokio::process::Command;
 
 use imitate_protocol::{Namespace, Shutdown};
 
+use crate::role_host::RoleSpec;
 use crate::roles::{EXIT_LEARNER_GONE, EXIT_SIGNALLED};
 use crate::rundir::RunDir;
 use crate::supervisor::{Action, Exit, GRACE, Host, Phase, Rules, Stop, Supervisor};
@@ -65,7 +66,7 @@ pub fn prepare(args: &RunArgs) -> anyhow::Result<RunDir> {
         config.algorithm.dataset = Some(abs);
     }
     // The expert is loaded and checked before any process starts.
-    crate::roles::actor_expert(&config)?;
+    crate::role_host::actor_expert(&config)?;
     if let Some(c) = &config.expert.checkpoint {
         let abs = c
             .canonicalize()
@@ -379,12 +380,10 @@ fn tail(path: &PathBuf, from: u64, lines: usize) -> String {
     all[all.len().saturating_sub(lines)..].join("\n    ")
 }
 
-/// What a child process is.
+/// What a child process is: a role of the run, or the bridge to other hosts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Kind {
-    Learner,
-    Expert(u32),
-    Actor(u32),
+    Role(RoleSpec),
     /// The bridge to other hosts (`--listen`).
     Bridge,
 }
@@ -392,39 +391,43 @@ enum Kind {
 impl Kind {
     fn name(&self) -> String {
         match self {
-            Kind::Learner => "learner".into(),
-            Kind::Expert(m) => imitate_protocol::Role::Labeller(*m).name(),
-            Kind::Actor(i) => imitate_protocol::Role::Actor(*i).name(),
+            Kind::Role(r) => r.role().name(),
             Kind::Bridge => imitate_protocol::Role::Bridge.name(),
         }
     }
 
-    /// The role's command line (before `--run DIR`), its training threads, and whether
-    /// its stdout is the launcher's (the learner's progress is what users read).
-    fn command(
-        &self,
-        resume: bool,
-        config: &Config,
-        listen: Option<&Listen>,
-    ) -> (Vec<String>, usize, bool) {
+    fn is_learner(&self) -> bool {
+        matches!(self, Kind::Role(RoleSpec::Learner { .. }))
+    }
+
+    fn actor(&self) -> Option<u32> {
         match self {
-            Kind::Learner => {
-                let mut args = vec!["learner".to_owned()];
-                if resume {
-                    args.push("--resume".into());
-                }
-                (args, config.train.threads, true)
+            Kind::Role(RoleSpec::Actor(i)) => Some(*i),
+            _ => None,
+        }
+    }
+
+    /// The process's command line (before `--run DIR`: what `imitate` parses back into
+    /// the role), its training threads, and whether its stdout is the launcher's (the
+    /// learner's progress and the bridge's notes are what users read).
+    fn command(&self, config: &Config, listen: Option<&Listen>) -> (Vec<String>, usize, bool) {
+        match self {
+            Kind::Role(r) => {
+                let args = match *r {
+                    RoleSpec::Learner { resume } => {
+                        let mut a = vec!["learner".to_owned()];
+                        a.extend(resume.then(|| "--resume".to_owned()));
+                        a
+                    }
+                    RoleSpec::Labeller(p) => {
+                        vec!["expert".into(), "--index".into(), p.index.to_string()]
+                    }
+                    RoleSpec::Actor(i) => vec!["actor".into(), "--index".into(), i.to_string()],
+                };
+                let learner = self.is_learner();
+                let threads = if learner { config.train.threads } else { 1 };
+                (args, threads, learner)
             }
-            Kind::Expert(m) => (
-                vec!["expert".into(), "--index".into(), m.to_string()],
-                1,
-                false,
-            ),
-            Kind::Actor(i) => (
-                vec!["actor".into(), "--index".into(), i.to_string()],
-                1,
-                false,
-            ),
             Kind::Bridge => {
                 let mut args = vec!["bridge".to_owned()];
                 if let Some(l) = listen {
@@ -433,24 +436,23 @@ impl Kind {
                         args.extend(["--secret-file".into(), f.display().to_string()]);
                     }
                 }
-                // Its notes (hosts joining, leaving, lost) are for the run's user.
                 (args, 1, true)
             }
         }
     }
 }
 
-/// The processes of a run: the learner first, then the labellers (none where the
-/// learner reads the rows itself) and the actors.
-fn role_kinds(config: &Config, bridge: bool) -> Vec<Kind> {
-    let plan = config.plan();
-    let mut roles = vec![Kind::Learner];
+/// The processes of a run: the learner first (resuming or not), then the bridge, the
+/// labellers (none where the learner reads the rows itself) and the actors.
+fn role_kinds(config: &Config, resume: bool, bridge: bool) -> Vec<Kind> {
+    let mut roles: Vec<Kind> = RoleSpec::all(config, resume)
+        .into_iter()
+        .map(Kind::Role)
+        .collect();
     if bridge {
         // Before the others: a joined host's actors find it listening once the run is.
-        roles.push(Kind::Bridge);
+        roles.insert(1, Kind::Bridge);
     }
-    roles.extend((0..plan.labellers).map(Kind::Expert));
-    roles.extend((0..plan.actors).map(Kind::Actor));
     roles
 }
 
@@ -478,8 +480,6 @@ fn prepare_relaunch(run: &mut RunDir) -> anyhow::Result<bool> {
 struct Roles<'a> {
     exe: SelfExe,
     run: &'a mut RunDir,
-    /// The learner resumes the run (and does after every relaunch).
-    resume: bool,
     listen: Option<Listen>,
     /// Actors the launcher keeps alive (`imitate scale` changes it).
     target_actors: usize,
@@ -497,10 +497,9 @@ impl Host for Roles<'_> {
         kind.name()
     }
 
-    fn spawn(&mut self, kind: Kind, again: bool) -> anyhow::Result<tokio::process::Child> {
+    fn spawn(&mut self, kind: Kind) -> anyhow::Result<tokio::process::Child> {
         let name = kind.name();
-        let resume = self.resume || again;
-        let (args, threads, stdout) = kind.command(resume, &self.run.config, self.listen.as_ref());
+        let (args, threads, stdout) = kind.command(&self.run.config, self.listen.as_ref());
         let from = std::fs::metadata(self.run.stderr_path(&name)).map_or(0, |m| m.len());
         self.stderr_from.insert(name.clone(), from);
         spawn_role(&self.exe, self.run, &name, &args, threads, stdout)
@@ -508,7 +507,7 @@ impl Host for Roles<'_> {
 
     fn judge(&mut self, kind: Kind, status: ExitStatus, phase: Phase) -> Exit {
         let name = kind.name();
-        if kind == Kind::Learner && status.success() {
+        if kind.is_learner() && status.success() {
             return Exit::Stop(Stop::Finished);
         }
         if phase.stopping || phase.relaunching || phase.leaving {
@@ -522,7 +521,7 @@ impl Host for Roles<'_> {
             return Exit::Expected;
         }
         let signalled = status.code() == Some(EXIT_SIGNALLED as i32);
-        if signalled && !matches!(kind, Kind::Actor(_)) {
+        if signalled && kind.actor().is_none() {
             // A role stopped on SIGINT/SIGTERM before this process saw its own.
             return Exit::Stop(Stop::Interrupted(format!(
                 "{name} stopped by a signal: stopping every role ..."
@@ -534,7 +533,7 @@ impl Host for Roles<'_> {
             self.target_actors = self.target_actors.saturating_sub(1);
             return Exit::Expected;
         }
-        if kind != Kind::Learner && status.code() == Some(EXIT_LEARNER_GONE as i32) {
+        if !kind.is_learner() && status.code() == Some(EXIT_LEARNER_GONE as i32) {
             // The learner died: its exit, which follows, restarts every role.
             return Exit::Expected;
         }
@@ -542,10 +541,10 @@ impl Host for Roles<'_> {
         // (killed, or a panic) is restarted, by resuming the run. Actors and labellers
         // are replaced either way.
         let crashed = status.signal().is_some() || status.code() == Some(101);
-        match kind {
-            Kind::Learner if !crashed || self.finishing => Exit::Fail,
-            Kind::Learner => Exit::Relaunch("resuming the run from its last finished round"),
-            _ => Exit::Replace,
+        match kind.is_learner() {
+            true if !crashed || self.finishing => Exit::Fail,
+            true => Exit::Relaunch("resuming the run from its last finished round"),
+            false => Exit::Replace,
         }
     }
 
@@ -573,23 +572,17 @@ impl Host for Roles<'_> {
                 eprintln!("warning: {e:#}");
             }
         }
-        let mut have: Vec<u32> = kept
-            .iter()
-            .filter_map(|k| match k {
-                Kind::Actor(i) => Some(*i),
-                _ => None,
-            })
-            .collect();
+        let mut have: Vec<u32> = kept.iter().filter_map(Kind::actor).collect();
         have.sort_unstable();
         let mut actions = Vec::new();
         while have.len() < self.target_actors {
             let i = (0..).find(|i| !have.contains(i)).unwrap_or_default();
             have.push(i);
-            actions.push(Action::Start(Kind::Actor(i)));
+            actions.push(Action::Start(Kind::Role(RoleSpec::Actor(i))));
         }
         while have.len() > self.target_actors {
             let Some(i) = have.pop() else { break };
-            actions.push(Action::Leave(Kind::Actor(i)));
+            actions.push(Action::Leave(Kind::Role(RoleSpec::Actor(i))));
         }
         actions
     }
@@ -601,9 +594,9 @@ impl Host for Roles<'_> {
         if !prepare_relaunch(self.run).context("cannot resume after the learner died")? {
             return Ok(None);
         }
-        let mut kinds = role_kinds(&self.run.config, self.listen.is_some());
-        kinds.retain(|k| !matches!(k, Kind::Actor(_)));
-        kinds.extend((0..self.target_actors as u32).map(Kind::Actor));
+        let mut kinds = role_kinds(&self.run.config, true, self.listen.is_some());
+        kinds.retain(|k| k.actor().is_none());
+        kinds.extend((0..self.target_actors as u32).map(|i| Kind::Role(RoleSpec::Actor(i))));
         say!(
             "resume {} (namespace {})",
             self.run.path.display(),
@@ -627,18 +620,17 @@ async fn supervise(
     })?;
     // A scale request left by an earlier launcher of this directory is stale.
     let _ = std::fs::remove_file(scale_file(&run.path));
-    let kinds = role_kinds(&run.config, listen.is_some());
+    let kinds = role_kinds(&run.config, resume, listen.is_some());
     let mut roles = Roles {
         exe,
         target_actors: run.config.run.actors,
         run,
-        resume,
         listen,
         finishing: false,
         stderr_from: BTreeMap::new(),
     };
     let mut sup = sup;
-    sup.start_all(&mut roles, &kinds, false)?;
+    sup.start_all(&mut roles, &kinds)?;
     let report = sup.run(&mut roles).await?;
     if let Some(line) = report.restarts_line() {
         say!("{line}");

@@ -34,6 +34,7 @@ mod join;
 mod launcher;
 mod plots;
 mod render;
+mod role_host;
 mod roles;
 mod rundir;
 mod supervisor;

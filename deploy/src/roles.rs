@@ -10,6 +10,7 @@ use imitate_policy::Policy;
 use imitate_protocol::{Role, Shutdown, StopCause, Wire, ipc};
 use tracing::{error, info};
 
+use crate::role_host::{Ended, RoleSpec};
 use crate::rundir::{RunDir, schema};
 
 /// Exit code of a role stopped by SIGINT/SIGTERM (128 + SIGINT, as shells report it).
@@ -236,49 +237,13 @@ pub fn report_learner(
 }
 
 pub fn learner(dir: &Path, resume: bool) -> anyhow::Result<ExitCode> {
-    let run = RunDir::open(dir)?;
-    init_logging(&run, "learner")?;
-    let spec = imitate_envs::spec(&run.config.env.id)?;
-    let wire = connect(&run, Role::Learner)?;
-    let mut progress = print_progress(&spec);
-    let result = imitate_learner::run(&wire, &run.config, &spec, &run.path, resume, &mut progress);
-    report_learner(&run, &spec, result)
+    host(RunDir::open(dir)?, RoleSpec::Learner { resume })
 }
 
 pub fn expert(dir: &Path, index: u32) -> anyhow::Result<ExitCode> {
     let run = RunDir::open(dir)?;
-    let plan = run.config.plan();
-    anyhow::ensure!(
-        plan.labelled(),
-        "{} is a PPO run: its actors' rows go to the learner and no expert labels them",
-        dir.display()
-    );
-    let processes = plan.labellers;
-    anyhow::ensure!(
-        index < processes,
-        "expert index {index} is out of range: the run has expert.processes = {processes} \
-         labeller(s), 0 .. {}",
-        processes - 1
-    );
-    let role = Role::Labeller(index);
-    init_logging(&run, &role.name())?;
-    let spec = imitate_envs::spec(&run.config.env.id)?;
-    let oracle = imitate_expert::expert_for(&run.config)?;
-    let wire = connect(&run, role)?;
-    let batch = run.config.actor.batch_rows;
-    let partition = imitate_expert::labeller::Partition {
-        index,
-        of: processes,
-    };
-    let result = imitate_expert::labeller::run(
-        &wire,
-        oracle.as_ref(),
-        spec.obs_dim,
-        spec.act_dim,
-        batch,
-        partition,
-    );
-    finish(&role.name(), result.map(|s| s.stopped))
+    let role = RoleSpec::labeller(&run.config, index, dir)?;
+    host(run, role)
 }
 
 /// `imitate actor --run DIR [--index I]`: joins the run (started by the launcher, or by
@@ -301,12 +266,23 @@ pub fn actor(dir: &Path, index: Option<u32>) -> anyhow::Result<ExitCode> {
         "actor index {index} is out of range: a run has at most {max} actors, 0 .. {}",
         max - 1
     );
-    let name = Role::Actor(index).name();
+    host(run, RoleSpec::Actor(index))
+}
+
+/// This process as `role` of `run`: its log, what it needs, its connection, its loop,
+/// and the exit code of how that ended.
+fn host(run: RunDir, role: RoleSpec) -> anyhow::Result<ExitCode> {
+    let name = role.role().name();
     init_logging(&run, &name)?;
-    let oracle = actor_expert(&run.config)?;
-    let wire = connect(&run, Role::Actor(index))?;
-    let result = imitate_actor::role::run(&wire, &run.config, index, oracle.as_deref());
-    finish(&name, result.map(|s| s.stopped))
+    let spec = imitate_envs::spec(&run.config.env.id)?;
+    let loaded = role.load(&run.config)?;
+    let wire = connect(&run, role.role())?;
+    let mut progress = print_progress(&spec);
+    match loaded.run(&wire, &run.config, &spec, &run.path, &mut progress) {
+        Ended::Learner(result) => report_learner(&run, &spec, result),
+        Ended::Labeller(result) => finish(&name, result.map(|s| s.stopped)),
+        Ended::Actor(result) => finish(&name, result.map(|s| s.stopped)),
+    }
 }
 
 /// `imitate bridge --run DIR --listen ENDPOINT`: the run's bridge to other hosts
@@ -375,17 +351,6 @@ pub fn random_u64() -> u64 {
     h.write_u64(imitate_protocol::messages::monotonic_ns());
     h.write_u32(std::process::id());
     h.finish()
-}
-
-/// The expert an actor executes where beta says so: none for PPO (its actors only act
-/// with the policy, so an env without an oracle can still be trained).
-pub fn actor_expert(
-    config: &imitate_config::Config,
-) -> Result<Option<Box<dyn imitate_expert::Oracle>>, imitate_expert::ExpertError> {
-    if !config.plan().labelled() {
-        return Ok(None);
-    }
-    imitate_expert::expert_for(config).map(Some)
 }
 
 /// Turns how a role's loop ended into the process's exit code: 0 when the learner said

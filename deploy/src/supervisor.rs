@@ -92,8 +92,9 @@ pub(crate) trait Host {
     /// The child's name, in messages and restart counts.
     fn name(&self, kind: Self::Kind) -> String;
 
-    /// Starts `kind`; `again` when it is a restart or a relaunch.
-    fn spawn(&mut self, kind: Self::Kind, again: bool) -> anyhow::Result<tokio::process::Child>;
+    /// Starts `kind` (a restart starts it as it was first started; a relaunch's children
+    /// are what [`Host::relaunch`] gives).
+    fn spawn(&mut self, kind: Self::Kind) -> anyhow::Result<tokio::process::Child>;
 
     /// What `kind` exiting with `status` means.
     fn judge(&mut self, kind: Self::Kind, status: ExitStatus, phase: Phase) -> Exit;
@@ -232,13 +233,8 @@ impl<K: Copy + Eq + Debug> Supervisor<K> {
     }
 
     /// Starts `kind` and a task that reports its exit.
-    pub fn start<H: Host<Kind = K>>(
-        &mut self,
-        host: &mut H,
-        kind: K,
-        again: bool,
-    ) -> anyhow::Result<()> {
-        let mut child = host.spawn(kind, again)?;
+    pub fn start<H: Host<Kind = K>>(&mut self, host: &mut H, kind: K) -> anyhow::Result<()> {
+        let mut child = host.spawn(kind)?;
         let i = self.children.len();
         self.children.push(Child {
             name: host.name(kind),
@@ -260,10 +256,9 @@ impl<K: Copy + Eq + Debug> Supervisor<K> {
         &mut self,
         host: &mut H,
         kinds: &[K],
-        again: bool,
     ) -> anyhow::Result<()> {
         for &kind in kinds {
-            if let Err(e) = self.start(host, kind, again) {
+            if let Err(e) = self.start(host, kind) {
                 self.signal_all(libc::SIGKILL);
                 return Err(e);
             }
@@ -398,7 +393,7 @@ impl<K: Copy + Eq + Debug> Supervisor<K> {
         for a in actions {
             match a {
                 Action::Start(kind) => {
-                    if let Err(e) = self.start(host, kind, false)
+                    if let Err(e) = self.start(host, kind)
                         && let Some(stop) = host.start_failed(kind, e)
                     {
                         self.begin_stop(stop);
@@ -424,7 +419,7 @@ impl<K: Copy + Eq + Debug> Supervisor<K> {
         self.respawn.clear();
         match host.relaunch() {
             Ok(Some(kinds)) => {
-                self.start_all(host, &kinds, true)?;
+                self.start_all(host, &kinds)?;
                 Ok(true)
             }
             Ok(None) => {
@@ -493,7 +488,7 @@ impl<K: Copy + Eq + Debug> Supervisor<K> {
                     let due: Vec<K> = self.respawn.iter().filter(|(at, _)| *at <= now).map(|(_, k)| *k).collect();
                     self.respawn.retain(|(at, _)| *at > now);
                     for kind in due {
-                        if let Err(e) = self.start(host, kind, true) {
+                        if let Err(e) = self.start(host, kind) {
                             let name = host.name(kind);
                             self.begin_stop(Stop::Failed(format!("cannot restart {name}: {e:#}")));
                         }

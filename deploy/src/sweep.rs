@@ -479,7 +479,7 @@ impl Host for Runs<'_> {
         self.points[i].name.clone()
     }
 
-    fn spawn(&mut self, i: usize, _again: bool) -> anyhow::Result<tokio::process::Child> {
+    fn spawn(&mut self, i: usize) -> anyhow::Result<tokio::process::Child> {
         let child = start(
             &self.exe,
             self.out,
