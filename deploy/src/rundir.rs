@@ -34,9 +34,11 @@ impl RunDir {
         }
         std::fs::create_dir_all(path.join("logs"))?;
         let namespace = Namespace::fresh();
-        std::fs::write(path.join("config.toml"), config.to_toml())
+        imitate_durable::write_atomically(&path.join("config.toml"), config.to_toml().as_bytes())
             .with_context(|| format!("cannot write {}/config.toml", path.display()))?;
-        std::fs::write(path.join("namespace"), format!("{}\n", namespace.id()))?;
+        let id = format!("{}\n", namespace.id());
+        imitate_durable::write_atomically(&path.join("namespace"), id.as_bytes())
+            .with_context(|| format!("cannot write {}/namespace", path.display()))?;
         let run = Self {
             path,
             config,

@@ -21,11 +21,13 @@
 //!
 //! | service | payload | from -> to | QoS |
 //! |---|---|---|---|
-//! | `transitions` | `[f32]` rows + [`messages::BatchHeader`] | actors -> labeller | no overflow, publisher blocks |
+//! | `transitions` | `[f32]` rows + [`messages::BatchHeader`] | actors -> labellers (PPO: learner) | no overflow, publisher blocks |
 //! | `labelled` | `[f32]` rows + [`messages::BatchHeader`] | labeller -> learner | no overflow, publisher blocks |
 //! | `weights` | `[u8]` safetensors + [`messages::WeightsHeader`] | learner -> actors | history 1, newest wins |
 //! | `control` | [`messages::RoundCommand`] | learner -> actors, labeller | history 1, newest wins |
 //! | `reports` | [`messages::ActorReport`] | actors -> learner | no overflow, publisher blocks |
+//! | `grants` | [`messages::Grant`] | learner -> actors | oldest make way (a lost grant is a claim the learner's backups cover) |
+//! | `peers` | the nodes of other hosts a bridge vouches for | bridge -> every role | history 1, newest wins |
 //! | `wake/<role>` | event | any -> role | one listener per process |
 
 pub mod exe;
