@@ -26,7 +26,7 @@ figures() {
     END {print m, s, r}'
 }
 for env in hopper walker cheetah; do
-  read -r em es er < <(figures "experts/$env.safetensors")
+  read -r em es er < <(figures "assets/experts/$env.safetensors")
   echo "$env expert - $em $es $er" | tee -a "$table"
   bc_sum=0
   for s in 0 1 2; do

@@ -770,7 +770,7 @@ mod tests {
     /// orders of magnitude more.
     #[test]
     fn the_learners_first_ratio_on_a_real_rollout_is_one() {
-        use imitate_policy::ppo::{PpoModel, PpoSettings};
+        use imitate_policy::ppo_model::{PpoModel, PpoSettings};
         let settings = PpoSettings::from_config(&Default::default(), 3e-4, 0.0);
         let layout = TransitionLayout {
             obs_dim: 10,

@@ -529,6 +529,10 @@ mod tests {
         };
         report(&RoundCommand::default(), report_kind::HELLO, 0, 0)?;
         let (mut last, mut current, mut asked) = (0, None::<RoundCommand>, false);
+        // Grants of a command not seen yet: the learner sends a command and then its
+        // grants, and this loop may read the grants between the two (as the real actor,
+        // it keeps them for the command).
+        let mut early = Vec::new();
         loop {
             control.drain(|c| {
                 if c.seq > last {
@@ -537,13 +541,15 @@ mod tests {
                     asked = false;
                 }
             })?;
-            let mut granted = Vec::new();
             grants.drain(|g| {
-                if g.incarnation == me && current.is_some_and(|c| c.seq == g.seq) && g.episodes > 0
-                {
-                    granted.push(g);
+                if g.incarnation == me && g.episodes > 0 && g.seq >= last {
+                    early.push(g);
                 }
             })?;
+            let seq = current.map(|c| c.seq);
+            let (granted, later): (Vec<_>, Vec<_>) =
+                early.drain(..).partition(|g| Some(g.seq) == seq);
+            early = later.into_iter().filter(|g| g.seq > last).collect();
             if let Some(c) = current {
                 match c.phase {
                     phase::IDLE => {

@@ -30,29 +30,47 @@ use crate::{BridgeArgs, RunArgs};
 /// Loads a config, applies the command-line overrides and creates its run directory.
 pub fn prepare(args: &RunArgs) -> anyhow::Result<RunDir> {
     let config_path = &args.config;
-    let mut config = Config::load(config_path)?;
-    if let Some(a) = args.actors {
-        config.run.actors = a;
-    }
-    if let Some(n) = &args.name {
-        config.run.name = n.clone();
-    }
+    let config = Config::load(config_path)?;
     if let Some(s) = args.seed {
-        config.run.seed = s;
+        anyhow::ensure!(
+            i64::try_from(s).is_ok(),
+            "--seed {s}: at most {} (what a config file's integer holds)",
+            i64::MAX
+        );
     }
-    if let Some(d) = &args.dataset {
-        config.algorithm.dataset = Some(d.clone());
-    }
-    if let Some(c) = &args.init_from {
-        config.train.init_from = Some(c.clone());
-    }
-    if let Some(d) = &args.bc_dataset {
-        config.algorithm.bc_dataset = Some(d.clone());
-    }
-    if let Some(c) = &args.expert {
-        config.expert.kind = imitate_config::ExpertKind::Policy;
-        config.expert.checkpoint = Some(c.clone());
-    }
+    // Every override is a field set by its path, checked once with the others.
+    let path = |p: &Path| toml::Value::String(p.display().to_string());
+    let mut fields: Vec<(&str, toml::Value)> = args
+        .set
+        .iter()
+        .map(|(f, v)| (f.as_str(), v.clone()))
+        .collect();
+    let typed = [
+        (
+            "run.actors",
+            args.actors.map(|a| toml::Value::Integer(a as i64)),
+        ),
+        ("run.name", args.name.clone().map(toml::Value::String)),
+        (
+            "run.seed",
+            args.seed.map(|s| toml::Value::Integer(s as i64)),
+        ),
+        ("algorithm.dataset", args.dataset.as_deref().map(path)),
+        ("train.init_from", args.init_from.as_deref().map(path)),
+        ("algorithm.bc_dataset", args.bc_dataset.as_deref().map(path)),
+        (
+            "expert.kind",
+            args.expert
+                .as_ref()
+                .map(|_| toml::Value::String("policy".into())),
+        ),
+        ("expert.checkpoint", args.expert.as_deref().map(path)),
+    ];
+    fields.extend(typed.into_iter().filter_map(|(f, v)| Some((f, v?))));
+    let mut config = config.with_fields(&fields, config_path).map_err(|e| {
+        let given: Vec<String> = fields.iter().map(|(f, v)| format!("{f}={v}")).collect();
+        anyhow::anyhow!("{}: {}", given.join(" "), e.reason())
+    })?;
     config.check(config_path)?;
     let spec = imitate_envs::spec(&config.env.id)
         .with_context(|| format!("in {}", config_path.display()))?;

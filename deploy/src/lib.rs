@@ -30,7 +30,7 @@ macro_rules! say {
 }
 
 mod in_process;
-mod join;
+mod joined_host;
 mod launcher;
 mod plots;
 mod render;
@@ -110,6 +110,15 @@ pub struct RunArgs {
     /// of the same env; sets expert.kind = "policy" and expert.checkpoint).
     #[arg(long, value_name = "CKPT")]
     pub expert: Option<PathBuf>,
+    /// Set any config field by its dotted path, e.g. --set train.lr=3e-4 --set
+    /// policy.hidden=[256,256] (the value is TOML; a bare word is a string). Checked as
+    /// the file is; the flags above win over it.
+    #[arg(long = "set", value_name = "FIELD=VALUE", value_parser = parse_assignment)]
+    pub set: Vec<(String, toml::Value)>,
+}
+
+fn parse_assignment(arg: &str) -> Result<(String, toml::Value), String> {
+    imitate_config::parse_assignment(arg)
 }
 
 /// `run` and `resume`: a bridge for other hosts (`imitate join`).
@@ -567,7 +576,7 @@ fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
             out,
             wait,
             claim_ahead,
-        } => join::join(&join::JoinArgs {
+        } => joined_host::join(&joined_host::JoinArgs {
             claim_ahead,
             wait: std::time::Duration::from_secs_f64(wait.clamp(0.0, 86_400.0)),
             endpoint: &endpoint,

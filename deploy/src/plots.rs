@@ -136,7 +136,7 @@ pub fn groups(args: &[String]) -> anyhow::Result<Vec<Group>> {
         .map(|(key, mut g)| {
             if key.is_some() && g.dirs.len() > 1 {
                 // Runs of one seed twice (a rerun) are runs, not seeds.
-                let mut seeds: Vec<Option<i64>> = g.dirs.iter().map(|d| seed_of(d)).collect();
+                let mut seeds: Vec<Option<u64>> = g.dirs.iter().map(|d| seed_of(d)).collect();
                 seeds.sort();
                 seeds.dedup();
                 let what = if seeds.len() == g.dirs.len() {
@@ -151,24 +151,19 @@ pub fn groups(args: &[String]) -> anyhow::Result<Vec<Group>> {
         .collect())
 }
 
-/// A run's config.toml without what does not change what it learns but its seed:
+/// A run's config without what does not change what it learns but its seed:
 /// `run.seed`, `run.name`, `run.actors` (`None` without a readable config).
 fn seedless_config(dir: &Path) -> Option<String> {
-    let text = std::fs::read_to_string(dir.join("config.toml")).ok()?;
-    let mut table: toml::Table = text.parse().ok()?;
-    if let Some(toml::Value::Table(run)) = table.get_mut("run") {
-        for k in ["seed", "name", "actors"] {
-            run.remove(k);
-        }
-    }
-    Some(table.to_string())
+    let mut c = imitate_config::Config::load(&dir.join("config.toml")).ok()?;
+    (c.run.seed, c.run.name, c.run.actors) = (0, String::new(), 0);
+    Some(c.to_toml())
 }
 
 /// A run's `run.seed` from its config.toml.
-fn seed_of(dir: &Path) -> Option<i64> {
-    let text = std::fs::read_to_string(dir.join("config.toml")).ok()?;
-    let table: toml::Table = text.parse().ok()?;
-    table.get("run")?.get("seed")?.as_integer()
+fn seed_of(dir: &Path) -> Option<u64> {
+    imitate_config::Config::load(&dir.join("config.toml"))
+        .ok()
+        .map(|c| c.run.seed)
 }
 
 /// `reacher-dagger-s3` -> `reacher-dagger`.
@@ -183,28 +178,24 @@ fn strip_seed(name: &str) -> &str {
     }
 }
 
-/// `[(x, y)]` of two columns of a run's log.csv (rows where both parse); a column it
-/// does not have is an error that lists those it has.
+/// `[(x, y)]` of two columns of a run's log.csv (every round), read by
+/// `log::read`; a column it does not have is an error that lists those it has.
 pub fn log_column(dir: &Path, y: &str, x: &str) -> anyhow::Result<Vec<(f64, f64)>> {
     let log = dir.join("log.csv");
-    let text =
-        std::fs::read_to_string(&log).with_context(|| format!("cannot read {}", log.display()))?;
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
-    let column = |c: &str| {
-        header.iter().position(|h| *h == c).ok_or_else(|| {
-            anyhow::anyhow!(
-                "{} has no column `{c}`; it has: {}",
-                log.display(),
-                header.join(", ")
-            )
-        })
-    };
-    let (xi, yi) = (column(x)?, column(y)?);
-    let get = |v: &[&str], i: usize| v.get(i).and_then(|s| s.parse::<f64>().ok());
-    Ok(lines
-        .map(|l| l.split(',').collect::<Vec<_>>())
-        .filter_map(|v| Some((get(&v, xi)?, get(&v, yi)?)))
+    let header = imitate_learner::log::HEADER;
+    for c in [x, y] {
+        anyhow::ensure!(
+            header.split(',').any(|h| h == c),
+            "{} has no column `{c}`; it has: {}",
+            log.display(),
+            header.replace(',', ", ")
+        );
+    }
+    let records = imitate_learner::log::read(&log)
+        .with_context(|| format!("cannot read {}", log.display()))?;
+    Ok(records
+        .iter()
+        .filter_map(|r| Some((r.column(x)?, r.column(y)?)))
         .collect())
 }
 

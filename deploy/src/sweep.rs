@@ -19,7 +19,7 @@ use imitate_config::Config;
 use imitate_viz::{Chart, Panel, Series};
 
 use crate::plots::mean_std;
-use crate::supervisor::{Action, Exit, GRACE, Host, Phase, Rules, Stop, Supervisor};
+use crate::supervisor::{Action, Exit, GRACE, Host, Phase, Report, Rules, Stop, Supervisor};
 
 /// What `imitate sweep` was asked.
 pub struct SweepArgs<'a> {
@@ -103,10 +103,7 @@ pub fn parse_set(arg: &str) -> anyhow::Result<Axis> {
         if raw.is_empty() {
             bail!("--set {arg}: an empty value");
         }
-        let value = match format!("v = {raw}").parse::<toml::Table>() {
-            Ok(mut t) => t.remove("v").unwrap_or(toml::Value::String(raw.to_owned())),
-            Err(_) => toml::Value::String(raw.to_owned()),
-        };
+        let value = imitate_config::parse_value(raw);
         if let Some((r, _)) = out
             .iter()
             .find(|(_, v): &&(String, toml::Value)| *v == value)
@@ -121,50 +118,21 @@ pub fn parse_set(arg: &str) -> anyhow::Result<Axis> {
     })
 }
 
-/// Sets `field` (dotted) of `table` to `value`, making the sections it needs.
-fn set_field(table: &mut toml::Table, field: &str, value: toml::Value) -> anyhow::Result<()> {
-    let mut keys: Vec<&str> = field.split('.').collect();
-    let last = keys.pop().unwrap_or_default();
-    let mut t = table;
-    for k in keys {
-        let entry = t
-            .entry(k.to_owned())
-            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
-        t = match entry {
-            toml::Value::Table(t) => t,
-            _ => bail!("--set {field}: `{k}` is a value, not a section"),
-        };
-    }
-    t.insert(last.to_owned(), value);
-    Ok(())
-}
-
-/// The base config with `values` set, checked as `imitate run` checks a config; an error
-/// names the field and value.
+/// The base config with `values` set (`(field, as given, value)`), checked as `imitate
+/// run` checks a config; an error names the fields and values as given.
 fn configure(
-    base: &toml::Table,
+    base: &Config,
     path: &Path,
     values: &[(&str, &str, &toml::Value)],
 ) -> anyhow::Result<Config> {
-    let mut t = base.clone();
-    for (field, _, v) in values {
-        set_field(&mut t, field, (*v).clone())?;
-    }
-    Config::parse(&t.to_string(), path).map_err(|e| {
-        let given = values
+    let fields: Vec<(&str, toml::Value)> =
+        values.iter().map(|(f, _, v)| (*f, (*v).clone())).collect();
+    base.with_fields(&fields, path).map_err(|e| {
+        let given: Vec<String> = values
             .iter()
             .map(|(f, raw, _)| format!("{f}={raw}"))
-            .collect::<Vec<_>>()
-            .join(" ");
-        // serde's message (the last line of toml's) says what is wrong: an unknown field
-        // with the fields that exist, or the type it expected.
-        let text = e.to_string();
-        let why = text
-            .lines()
-            .rev()
-            .find(|l| !l.trim().is_empty())
-            .unwrap_or(&text);
-        anyhow::anyhow!("--set {given}: {}", why.trim())
+            .collect();
+        anyhow::anyhow!("--set {}: {}", given.join(" "), e.reason())
     })
 }
 
@@ -240,20 +208,18 @@ fn state(dir: &Path, config: &Config) -> State {
     }
 }
 
-/// The last line of a run's log.csv as column -> text.
+/// The last round of a run's log.csv (read by `log::read`) as column -> text.
 fn last_row(dir: &Path) -> anyhow::Result<BTreeMap<String, String>> {
     let log = dir.join("log.csv");
-    let text =
-        std::fs::read_to_string(&log).with_context(|| format!("cannot read {}", log.display()))?;
-    let mut lines = text.lines().filter(|l| !l.trim().is_empty());
-    let header = lines.next().unwrap_or_default();
-    let last = lines
-        .next_back()
+    let records = imitate_learner::log::read(&log)
+        .with_context(|| format!("cannot read {}", log.display()))?;
+    let last = records
+        .last()
         .with_context(|| format!("{} has no round", log.display()))?;
-    Ok(header
-        .split(',')
-        .zip(last.split(','))
-        .map(|(h, v)| (h.to_owned(), v.to_owned()))
+    Ok(last
+        .fields()
+        .into_iter()
+        .map(|(h, v)| (h.to_owned(), v))
         .collect())
 }
 
@@ -263,91 +229,13 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<ExitCode> {
     let text = std::fs::read_to_string(args.config)
         .with_context(|| format!("cannot read config {}", args.config.display()))?;
     let base_config = Config::parse(&text, args.config)?;
-    let base: toml::Table = text
-        .parse()
-        .with_context(|| format!("invalid config {}", args.config.display()))?;
-    if args.sets.is_empty() {
-        bail!("give at least one --set FIELD=V1,V2,... (e.g. --set train.lr=3e-4,1e-3)");
-    }
-    let axes = args
-        .sets
-        .iter()
-        .map(|s| parse_set(s))
-        .collect::<anyhow::Result<Vec<_>>>()?;
-    for (i, a) in axes.iter().enumerate() {
-        if axes[..i].iter().any(|b| b.field == a.field) {
-            bail!("--set {}: the field is swept twice", a.field);
-        }
-        for (raw, v) in &a.values {
-            configure(&base, args.config, &[(&a.field, raw, v)])?;
-        }
-    }
-    let columns: Vec<&str> = imitate_learner::log::HEADER.split(',').collect();
-    if !columns.contains(&args.metric) {
-        bail!(
-            "--metric {}: not a log.csv column; the columns are: {}",
-            args.metric,
-            columns.join(", ")
-        );
-    }
-    let seeds = args
-        .seeds
-        .map(<[u64]>::to_vec)
-        .unwrap_or_else(|| vec![base_config.run.seed]);
-    if seeds.is_empty() {
-        bail!("--seeds: give at least one seed");
-    }
-    if let Some(s) = seeds
-        .iter()
-        .enumerate()
-        .find_map(|(i, s)| seeds[..i].contains(s).then_some(s))
-    {
-        bail!("--seeds: seed {s} is given twice");
-    }
-    if let Some(n) = args.actors
-        && !(1..=64).contains(&n)
-    {
-        bail!("--actors {n}: 1 to 64");
-    }
+    let Grid {
+        axes,
+        seeds,
+        points,
+        configs,
+    } = grid_of(args, &base_config)?;
     let parallel = args.parallel.clamp(1, 64);
-    let points = grid(&axes, &seeds);
-    // Values that differ may still make the same folder name (`a/b` and `a:b`).
-    for (i, p) in points.iter().enumerate() {
-        if let Some(q) = points[..i].iter().find(|q| q.name == p.name) {
-            bail!(
-                "--set: {} and {} would both be run {}; give values that differ in letters, \
-                 digits, '.' or '-'",
-                label(&axes, q),
-                label(&axes, p),
-                p.name
-            );
-        }
-        if p.name.len() > 200 {
-            bail!(
-                "--set: the run name {} is too long for a folder ({} bytes, at most 200); sweep \
-                 fewer fields or shorter values",
-                p.name,
-                p.name.len()
-            );
-        }
-    }
-    let mut configs = Vec::with_capacity(points.len());
-    for p in &points {
-        let values: Vec<(&str, &str, &toml::Value)> = axes
-            .iter()
-            .zip(&p.at)
-            .map(|(a, &i)| (a.field.as_str(), a.values[i].0.as_str(), &a.values[i].1))
-            .collect();
-        let mut c = configure(&base, args.config, &values)?;
-        c.run.seed = p.seed;
-        c.run.name = p.name.clone();
-        if let Some(n) = args.actors {
-            c.run.actors = n;
-        }
-        c.check(args.config)?;
-        configs.push(c);
-    }
-
     let out = match args.out {
         Some(o) => o.to_owned(),
         None => PathBuf::from("sweeps").join(&base_config.run.name),
@@ -379,7 +267,6 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<ExitCode> {
         seeds,
         parallel
     );
-
     let mut done = 0usize;
     let mut queue: Vec<usize> = Vec::new();
     for (i, (p, c)) in points.iter().zip(&configs).enumerate() {
@@ -408,25 +295,11 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<ExitCode> {
         failed: Vec::new(),
         bar: imitate_viz::Progress::on_terminal(),
     };
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .context("cannot start the async runtime")?;
-    let report = rt.block_on(async {
-        let sup = Supervisor::new(Rules {
-            restarts: 0,
-            // Each run's launcher stops its roles within its own grace period.
-            grace: 3 * GRACE,
-            tick: Duration::from_millis(100),
-            children: "the runs in progress",
-        })?;
-        sup.run(&mut runs).await
-    })?;
+    let report = runs.supervise()?;
     let (mut bar, done, failed) = (runs.bar, runs.done, runs.failed);
-    let interrupted = report.interrupted;
     bar.clear();
     let rows = write_results(&out, &axes, &points, args.metric)?;
-    if interrupted {
+    if report.interrupted {
         say!(
             "sweep interrupted: {done} of {total} run(s) finished; the same command goes on \
              where it stopped"
@@ -453,6 +326,104 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// A sweep's grid, checked: its axes, seeds, runs and each run's config.
+struct Grid {
+    axes: Vec<Axis>,
+    seeds: Vec<u64>,
+    points: Vec<Point>,
+    configs: Vec<Config>,
+}
+
+/// The grid `args` asks for over `base_config`; anything that could not run is refused.
+fn grid_of(args: &SweepArgs, base_config: &Config) -> anyhow::Result<Grid> {
+    if args.sets.is_empty() {
+        bail!("give at least one --set FIELD=V1,V2,... (e.g. --set train.lr=3e-4,1e-3)");
+    }
+    let axes = args
+        .sets
+        .iter()
+        .map(|s| parse_set(s))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    for (i, a) in axes.iter().enumerate() {
+        if axes[..i].iter().any(|b| b.field == a.field) {
+            bail!("--set {}: the field is swept twice", a.field);
+        }
+        for (raw, v) in &a.values {
+            configure(base_config, args.config, &[(&a.field, raw, v)])?;
+        }
+    }
+    let columns: Vec<&str> = imitate_learner::log::HEADER.split(',').collect();
+    if !columns.contains(&args.metric) {
+        bail!(
+            "--metric {}: not a log.csv column; the columns are: {}",
+            args.metric,
+            columns.join(", ")
+        );
+    }
+    let seeds = args
+        .seeds
+        .map(<[u64]>::to_vec)
+        .unwrap_or_else(|| vec![base_config.run.seed]);
+    if seeds.is_empty() {
+        bail!("--seeds: give at least one seed");
+    }
+    if let Some(s) = seeds
+        .iter()
+        .enumerate()
+        .find_map(|(i, s)| seeds[..i].contains(s).then_some(s))
+    {
+        bail!("--seeds: seed {s} is given twice");
+    }
+    if let Some(n) = args.actors
+        && !(1..=64).contains(&n)
+    {
+        bail!("--actors {n}: 1 to 64");
+    }
+    let points = grid(&axes, &seeds);
+    // Values that differ may still make the same folder name (`a/b` and `a:b`).
+    for (i, p) in points.iter().enumerate() {
+        if let Some(q) = points[..i].iter().find(|q| q.name == p.name) {
+            bail!(
+                "--set: {} and {} would both be run {}; give values that differ in letters, \
+                 digits, '.' or '-'",
+                label(&axes, q),
+                label(&axes, p),
+                p.name
+            );
+        }
+        if p.name.len() > 200 {
+            bail!(
+                "--set: the run name {} is too long for a folder ({} bytes, at most 200); sweep \
+                 fewer fields or shorter values",
+                p.name,
+                p.name.len()
+            );
+        }
+    }
+    let mut configs = Vec::with_capacity(points.len());
+    for p in &points {
+        let values: Vec<(&str, &str, &toml::Value)> = axes
+            .iter()
+            .zip(&p.at)
+            .map(|(a, &i)| (a.field.as_str(), a.values[i].0.as_str(), &a.values[i].1))
+            .collect();
+        let mut c = configure(base_config, args.config, &values)?;
+        c.run.seed = p.seed;
+        c.run.name = p.name.clone();
+        if let Some(n) = args.actors {
+            c.run.actors = n;
+        }
+        c.check(args.config)?;
+        configs.push(c);
+    }
+    Ok(Grid {
+        axes,
+        seeds,
+        points,
+        configs,
+    })
+}
+
 /// A sweep's children: its runs (by grid index), `parallel` at a time from the queue.
 /// One that fails, or cannot start, is reported and costs the others nothing.
 struct Runs<'a> {
@@ -470,6 +441,26 @@ struct Runs<'a> {
     total: usize,
     failed: Vec<String>,
     bar: imitate_viz::Progress,
+}
+
+impl Runs<'_> {
+    /// Runs the queue to its end (or a signal), `parallel` at a time.
+    fn supervise(&mut self) -> anyhow::Result<Report> {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .context("cannot start the async runtime")?;
+        rt.block_on(async {
+            let sup = Supervisor::new(Rules {
+                restarts: 0,
+                // Each run's launcher stops its roles within its own grace period.
+                grace: 3 * GRACE,
+                tick: Duration::from_millis(100),
+                children: "the runs in progress",
+            })?;
+            sup.run(self).await
+        })
+    }
 }
 
 impl Host for Runs<'_> {

@@ -48,7 +48,7 @@ pub trait Oracle: Send {
 #[derive(Debug, thiserror::Error)]
 pub enum ExpertError {
     #[error(
-        "env `{0}` has no oracle expert, only a trained one: label with it in a config ([expert] kind = \"policy\", checkpoint = \"experts/{0}.safetensors\", or `imitate run CONFIG --expert CKPT`), or evaluate it with `imitate eval experts/{0}.safetensors`"
+        "env `{0}` has no oracle expert, only a trained one: label with it in a config ([expert] kind = \"policy\", checkpoint = \"assets/experts/{0}.safetensors\", or `imitate run CONFIG --expert CKPT`), or evaluate it with `imitate eval assets/experts/{0}.safetensors`"
     )]
     NoOracle(String),
     #[error("expert.checkpoint {path}: {source}")]

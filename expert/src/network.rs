@@ -231,8 +231,8 @@ mod tests {
     /// unclipped mean with `expert.clip_labels = false`; NaN stays NaN.
     #[test]
     fn labels_are_clipped_to_the_bounds_unless_the_config_says_otherwise() {
-        let ckpt =
-            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../experts/hopper.safetensors");
+        let ckpt = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../assets/experts/hopper.safetensors");
         let config = |clip: bool| {
             imitate_config::Config::parse(
                 &format!(

@@ -8,6 +8,7 @@
 
 use std::path::Path;
 
+use imitate_config::Learning;
 use imitate_viz::{Chart, ChartError, Panel, Series};
 
 use crate::log::RoundRecord;
@@ -17,20 +18,21 @@ pub const SIZE: (u32, u32) = (800, 900);
 
 /// Writes `curve.png` and `curve.svg` of `records` into `dir` (each through a temporary
 /// file and a rename, so a reader never sees half a picture).
-pub fn write(dir: &Path, title: &str, records: &[RoundRecord]) -> Result<(), ChartError> {
-    let chart = chart(title, records);
+pub fn write(
+    dir: &Path,
+    title: &str,
+    records: &[RoundRecord],
+    learning: Learning,
+) -> Result<(), ChartError> {
+    let chart = chart(title, records, learning);
     chart.write(&dir.join("curve.png"))?;
     chart.write(&dir.join("curve.svg"))
 }
 
-/// Whether `records` are a PPO run's (its rounds are updates on fresh rollouts).
-fn is_ppo(records: &[RoundRecord]) -> bool {
-    records.iter().any(|r| r.ppo.approx_kl.is_finite())
-}
-
-/// The chart of a run's rounds.
-pub fn chart(title: &str, records: &[RoundRecord]) -> Chart {
-    let ppo = is_ppo(records);
+/// The chart of a run's rounds: against the samples learned from when they are labelled
+/// and aggregated, against env steps when each round learns from fresh rollouts.
+pub fn chart(title: &str, records: &[RoundRecord], learning: Learning) -> Chart {
+    let ppo = learning == Learning::OnPolicy;
     let x = |r: &RoundRecord| {
         if ppo {
             r.env_steps as f64
@@ -110,14 +112,13 @@ mod tests {
         r.eval.loose_success_rate = 0.2 * round as f64;
         r.eval.return_mean = -10.0 + round as f64;
         r.eval.return_std = 1.0;
-        r.ppo.approx_kl = f32::NAN;
         r
     }
 
     #[test]
     fn the_curve_draws_a_point_per_round_with_the_experts_level() {
         let records: Vec<_> = (0..5).map(record).collect();
-        let c = chart("t", &records);
+        let c = chart("t", &records, Learning::Imitation);
         assert_eq!(c.panels.len(), 3);
         assert_eq!(c.panels[0].series[0].points.len(), 5);
         assert_eq!(
@@ -133,10 +134,9 @@ mod tests {
     fn a_ppo_run_is_drawn_against_env_steps() {
         let mut records: Vec<_> = (0..3).map(record).collect();
         for (i, r) in records.iter_mut().enumerate() {
-            r.ppo.approx_kl = 0.01;
             r.env_steps = 5000 * (i as u64 + 1);
         }
-        let c = chart("t", &records);
+        let c = chart("t", &records, Learning::OnPolicy);
         assert_eq!(c.x_label, "env steps");
         assert_eq!(c.panels[0].series[0].points[2].0, 15000.0);
     }
@@ -146,6 +146,6 @@ mod tests {
         let mut records: Vec<_> = (0..3).map(record).collect();
         records[1].train_loss = f32::NAN;
         records[1].eval.return_mean = f64::NAN;
-        assert!(chart("t", &records).svg().is_ok());
+        assert!(chart("t", &records, Learning::Imitation).svg().is_ok());
     }
 }

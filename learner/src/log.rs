@@ -141,6 +141,21 @@ impl RoundRecord {
             self.resumes
         )
     }
+
+    /// Every column as log.csv writes it: `(name, text)` in [`HEADER`] order.
+    pub fn fields(&self) -> Vec<(&'static str, String)> {
+        HEADER
+            .split(',')
+            .zip(self.csv().split(',').map(str::to_owned))
+            .collect()
+    }
+
+    /// The column `name` as log.csv writes it, read back as a number (NaN written as
+    /// `NaN` reads as NaN); `None` for a column log.csv does not have.
+    pub fn column(&self, name: &str) -> Option<f64> {
+        let i = HEADER.split(',').position(|h| h == name)?;
+        self.csv().split(',').nth(i)?.parse().ok()
+    }
 }
 
 /// The open `log.csv` of a run, and the rounds so far for its curve.

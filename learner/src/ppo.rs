@@ -6,7 +6,7 @@
 //! truncated episode followed by its final observation); the learner drops and counts
 //! rows stamped with another weights version, computes values, scales rewards, computes
 //! GAE (truncations bootstrap from the final observation's value, see
-//! [`crate::advantage`]), runs one PPO update ([`imitate_policy::ppo::PpoModel`]),
+//! [`crate::advantage`]), runs one PPO update ([`imitate_policy::ppo_model::PpoModel`]),
 //! publishes and checkpoints the new weights, evaluates them and logs the round. Episode
 //! `j` of a round is seeded from the run seed, the round and `j` alone and runs on actor
 //! `j % N`, so a run's data depend on its seed, not on the actor count.
@@ -19,7 +19,7 @@ use std::time::Instant;
 
 use imitate_config::Config;
 use imitate_envs::EnvSpec;
-use imitate_policy::ppo::{PpoModel, PpoSettings, Rollout};
+use imitate_policy::ppo_model::{PpoModel, PpoSettings, UpdateBatch};
 use imitate_policy::{Policy, PolicyMeta, TrainerState};
 use imitate_protocol::Service;
 use imitate_protocol::messages::{TransitionLayout, phase, row_flags};
@@ -156,7 +156,7 @@ impl<'a> Ppo<'a> {
         let warming = round <= self.config.ppo.value_warmup;
         let stats = self
             .model
-            .update_parts(&batch.rollout(), fraction, !warming)?;
+            .update_parts(&batch.update_batch(), fraction, !warming)?;
         let train_seconds = t1.elapsed().as_secs_f64();
         self.version += 1;
         let policy = self.publish_and_checkpoint(ctx, round)?;
@@ -504,8 +504,8 @@ struct Batch {
 }
 
 impl Batch {
-    fn rollout(&self) -> Rollout<'_> {
-        Rollout {
+    fn update_batch(&self) -> UpdateBatch<'_> {
+        UpdateBatch {
             obs: &self.obs,
             actions: &self.actions,
             logp: &self.logp,
@@ -644,7 +644,7 @@ mod tests {
     /// from their own last value; final-observation rows are not training rows.
     #[test]
     fn prepare_bootstraps_truncations_from_the_final_observation() {
-        use imitate_policy::ppo::PpoModel;
+        use imitate_policy::ppo_model::PpoModel;
         let l = TransitionLayout {
             obs_dim: 3,
             act_dim: 2,

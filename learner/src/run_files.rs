@@ -21,6 +21,8 @@ pub struct RunFiles {
     log: RunLog,
     shards: ShardWriter,
     curve_title: String,
+    /// How the run learns (what its curve is drawn against).
+    learning: imitate_config::Learning,
     /// `train.keep_checkpoints` (0: all).
     keep_checkpoints: u32,
     /// The run's last round, and when the curve was last drawn (it is redrawn at most
@@ -69,6 +71,7 @@ impl RunFiles {
             keep_checkpoints: config.train.keep_checkpoints,
             last_round: config.plan().last_round,
             curve_drawn: None,
+            learning: config.plan().learning,
             curve_title: format!(
                 "{}: {algorithm} on {}, {} policy",
                 config.run.name,
@@ -114,9 +117,12 @@ impl RunFiles {
             .is_none_or(|t| t.elapsed() >= std::time::Duration::from_secs(1));
         if due || rec.round >= self.last_round {
             // A picture that cannot be drawn costs the run nothing: log.csv holds it all.
-            if let Err(e) =
-                crate::curve::write(&self.paths.dir, &self.curve_title, self.log.records())
-            {
+            if let Err(e) = crate::curve::write(
+                &self.paths.dir,
+                &self.curve_title,
+                self.log.records(),
+                self.learning,
+            ) {
                 tracing::warn!("the learning curve: {e}");
             }
             self.curve_drawn = Some(std::time::Instant::now());

@@ -17,7 +17,7 @@ pub mod init;
 mod meta;
 mod mlp;
 mod native;
-pub mod ppo;
+pub mod ppo_model;
 mod rows;
 pub mod state;
 mod train;

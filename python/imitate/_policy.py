@@ -1,4 +1,4 @@
-"""Policy checkpoints (`policy.safetensors`, `experts/*.safetensors`) for inference, with
+"""Policy checkpoints (`policy.safetensors`, `assets/experts/*.safetensors`) for inference, with
 the Rust code actors and `imitate eval` act with."""
 
 from __future__ import annotations

@@ -1375,7 +1375,7 @@ fn every_env_renders_a_gif_with_a_frame_per_state() {
     let skip = 7;
     for entry in imitate_envs::REGISTRY {
         let id = entry.id;
-        let expert = repo().join(format!("experts/{id}.safetensors"));
+        let expert = repo().join(format!("assets/experts/{id}.safetensors"));
         let (gif, trace) = (out.join(format!("{id}.gif")), out.join(format!("{id}.csv")));
         let mut cmd = imitate();
         cmd.arg("eval");

@@ -75,7 +75,7 @@ impl PpoSettings {
 
 /// One rollout, rows in (episode, step) order, ready for [`PpoModel::update`].
 #[derive(Debug, Clone, Copy)]
-pub struct Rollout<'a> {
+pub struct UpdateBatch<'a> {
     /// Raw observations `[n * obs_dim]`.
     pub obs: &'a [f32],
     /// Executed actions in env units `[n * act_dim]` (before the env's clipping).
@@ -331,7 +331,11 @@ impl PpoModel {
     /// step of both networks, at learning rate `lr_fraction` x the initial one. Then, with
     /// running normalisation, the rollout's observations join the statistics the next
     /// checkpoint's normaliser is made from.
-    pub fn update(&mut self, r: &Rollout<'_>, lr_fraction: f32) -> Result<PpoStats, TrainError> {
+    pub fn update(
+        &mut self,
+        r: &UpdateBatch<'_>,
+        lr_fraction: f32,
+    ) -> Result<PpoStats, TrainError> {
         self.update_parts(r, lr_fraction, true)
     }
 
@@ -339,7 +343,7 @@ impl PpoModel {
     /// (a critic warm-up: the policy, and the normaliser, stay as they are).
     pub fn update_parts(
         &mut self,
-        r: &Rollout<'_>,
+        r: &UpdateBatch<'_>,
         lr_fraction: f32,
         train_policy: bool,
     ) -> Result<PpoStats, TrainError> {
@@ -588,7 +592,7 @@ impl PolicyPass<'_> {
     /// One step on the rollout rows `rows` (normalised inputs `x`, unit actions `a`):
     /// their advantages normalised over the minibatch, plus as many demonstrations
     /// (drawn with replacement) with the joint loss. Returns the loss.
-    fn step(&mut self, r: &Rollout<'_>, x: &[f32], a: &[f32], rows: &[usize], lr: f32) -> f32 {
+    fn step(&mut self, r: &UpdateBatch<'_>, x: &[f32], a: &[f32], rows: &[usize], lr: f32) -> f32 {
         let (od, ad) = (self.od, self.ad);
         let m = rows.len();
         let (mut mean, mut sq) = (0.0f64, 0.0f64);
@@ -659,7 +663,7 @@ struct ValuePass<'a> {
 
 impl ValuePass<'_> {
     /// One step on the rollout rows `rows`; returns their value loss without `vf_coef`.
-    fn step(&mut self, r: &Rollout<'_>, x: &[f32], rows: &[usize], lr: f32) -> f32 {
+    fn step(&mut self, r: &UpdateBatch<'_>, x: &[f32], rows: &[usize], lr: f32) -> f32 {
         let od = self.od;
         self.xb.clear();
         self.yb.clear();
@@ -860,8 +864,8 @@ mod tests {
         advantages: &'a [f32],
         returns: &'a [f32],
         values: &'a [f32],
-    ) -> Rollout<'a> {
-        Rollout {
+    ) -> UpdateBatch<'a> {
+        UpdateBatch {
             obs: &r[0],
             actions: &r[1],
             logp: &r[2],
@@ -1018,7 +1022,7 @@ mod tests {
         model.values(&r[0], &mut values);
         model
             .update(
-                &Rollout {
+                &UpdateBatch {
                     obs: &r[0],
                     actions: &r[1],
                     logp: &logp,

@@ -9,7 +9,9 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 mod plan;
+mod set;
 pub use plan::{Learning, RowsTo, RunPlan};
+pub use set::{parse_assignment, parse_value};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
@@ -914,8 +916,9 @@ impl Config {
 mod tests {
     use super::*;
 
+    /// The shipped experiment files, `configs/` at the repository's root.
     fn configs_dir() -> PathBuf {
-        Path::new(env!("CARGO_MANIFEST_DIR")).to_owned()
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs")
     }
 
     #[test]
@@ -923,7 +926,7 @@ mod tests {
         let mut n = 0;
         for entry in std::fs::read_dir(configs_dir()).unwrap() {
             let path = entry.unwrap().path();
-            if path.extension().is_some_and(|e| e == "toml") && !path.ends_with("Cargo.toml") {
+            if path.extension().is_some_and(|e| e == "toml") {
                 let c = Config::load(&path).unwrap_or_else(|e| panic!("{e}"));
                 // The resolved form round-trips.
                 let again = Config::parse(&c.to_toml(), &path).unwrap();

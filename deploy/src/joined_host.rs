@@ -22,7 +22,7 @@ use tracing::{info, warn};
 use crate::launcher::{exit_with_parent, sweep_abandoned};
 use crate::roles::{EXIT_LEARNER_GONE, EXIT_SIGNALLED, host_build, init_logging};
 use crate::rundir::{RunDir, schema};
-use crate::supervisor::{Action, Exit, GRACE, Host, Phase, Rules, Stop, Supervisor};
+use crate::supervisor::{Action, Exit, GRACE, Host, Phase, Report, Rules, Stop, Supervisor};
 
 pub struct JoinArgs<'a> {
     pub endpoint: &'a str,
@@ -51,57 +51,14 @@ pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
         args.labellers
     );
     sweep_abandoned();
-    let secret = args
-        .secret_file
-        .map(imitate_bridge::read_secret)
-        .transpose()?;
     let own_config = args.config.map(Config::load).transpose()?;
-    // Signals from now on stop this host's part of the run, not this process outright.
-    let shutdown = Shutdown::on_signals();
-    say!("joining {} ...", args.endpoint);
-    let opts = JoinOptions {
-        endpoint: args.endpoint.to_owned(),
-        secret,
-    };
-    let joining = loop {
-        match Joining::connect(&opts) {
-            Ok(j) => break j,
-            Err(_) if started.elapsed() < args.wait && !shutdown.requested() => {
-                std::thread::sleep(Duration::from_millis(200));
-            }
-            Err(e) => return Err(e.into()),
-        }
-    };
+    let joining = reach(args, started)?;
     let info = joining.info().clone();
-    let origin = Path::new("<the run's config.toml>");
-    let mut config = Config::parse(&info.config_toml, origin).with_context(|| {
-        format!(
-            "this build (imitate {}) cannot read run {}'s config (imitate {})",
-            env!("CARGO_PKG_VERSION"),
-            info.name,
-            info.build.version
-        )
-    })?;
-    let theirs = schema(&config)?;
+    let (config, theirs) = local_config(args, &info)?;
     let ours = match &own_config {
         Some(c) => schema(c)?,
         None => theirs.clone(),
     };
-    config.run.actors = args.actors as usize;
-    config.run.name = format!("{}-joined", info.name);
-    config.actor.claim_ahead = args.claim_ahead;
-    config
-        .check(origin)
-        .with_context(|| format!("--claim-ahead {}", args.claim_ahead))?;
-    if args.labellers > 0 {
-        // This host's labellers split its own blocks among themselves.
-        config.expert.processes = args.labellers as usize;
-    }
-    // Only ours: this host's roles fail if the run's paths (a network expert's
-    // checkpoint) are not here.
-    crate::role_host::actor_expert(&config).context(
-        "this host cannot load the run's expert (a checkpoint must be at the same path here)",
-    )?;
     let run = RunDir::create(args.out, config)?;
     init_logging(&run, "join")?;
     let request = JoinRequest {
@@ -123,11 +80,6 @@ pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
     };
     run.namespace.make_owner_only();
     let reply = joined.reply().clone();
-    let exe = SelfExe::current().context("cannot find the imitate executable")?;
-    let roles: Vec<Role> = (0..args.actors)
-        .map(|i| Role::Actor(reply.index_base + i))
-        .chain((0..args.labellers).map(Role::Labeller))
-        .collect();
     say!(
         "joined run {} as host {}: actor-{}..actor-{}{}, {}; logs in {}",
         info.name,
@@ -143,33 +95,88 @@ pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
         run.path.join("logs").display()
     );
     info!(host = reply.host, run = %info.run_id, "joined");
-
+    let roles: Vec<Role> = (0..args.actors)
+        .map(|i| Role::Actor(reply.index_base + i))
+        .chain((0..args.labellers).map(Role::Labeller))
+        .collect();
     let mut host = JoinedRoles {
-        exe,
+        exe: SelfExe::current().context("cannot find the imitate executable")?,
         run: &run,
         joined: &joined,
         started,
         first_rows_said: false,
         lost: None,
     };
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .context("cannot start the async runtime")?;
-    let report = rt.block_on(async {
-        let mut sup = Supervisor::new(Rules {
-            restarts: run.config.run.restarts,
-            grace: GRACE,
-            tick: Duration::from_millis(200),
-            children: "this host's roles (they give their blocks back)",
-        })?;
-        sup.start_all(&mut host, &roles)?;
-        sup.run(&mut host).await
-    });
+    let report = host.supervise(&roles);
     let lost = host.lost.take();
     let summary = joined.leave();
     run.namespace.remove_residue();
     let summary = summary?;
+    say_summary(&summary);
+    outcome(report?, lost.or(summary.lost))
+}
+
+/// Connects to the run's bridge, trying again until `--wait` is over; a signal meanwhile
+/// gives up.
+fn reach(args: &JoinArgs, started: Instant) -> anyhow::Result<Joining> {
+    let secret = args
+        .secret_file
+        .map(imitate_bridge::read_secret)
+        .transpose()?;
+    // Signals from now on stop this host's part of the run, not this process outright.
+    let shutdown = Shutdown::on_signals();
+    say!("joining {} ...", args.endpoint);
+    let opts = JoinOptions {
+        endpoint: args.endpoint.to_owned(),
+        secret,
+    };
+    loop {
+        match Joining::connect(&opts) {
+            Ok(j) => return Ok(j),
+            Err(_) if started.elapsed() < args.wait && !shutdown.requested() => {
+                std::thread::sleep(Duration::from_millis(200));
+            }
+            Err(e) => return Err(e.into()),
+        }
+    }
+}
+
+/// This host's config of the run (the run's, with this host's actors, labellers, name
+/// and claim-ahead), checked, and the run's schema.
+fn local_config(
+    args: &JoinArgs,
+    info: &imitate_bridge::RunInfo,
+) -> anyhow::Result<(Config, imitate_protocol::Schema)> {
+    let origin = Path::new("<the run's config.toml>");
+    let mut config = Config::parse(&info.config_toml, origin).with_context(|| {
+        format!(
+            "this build (imitate {}) cannot read run {}'s config (imitate {})",
+            env!("CARGO_PKG_VERSION"),
+            info.name,
+            info.build.version
+        )
+    })?;
+    let theirs = schema(&config)?;
+    config.run.actors = args.actors as usize;
+    config.run.name = format!("{}-joined", info.name);
+    config.actor.claim_ahead = args.claim_ahead;
+    config
+        .check(origin)
+        .with_context(|| format!("--claim-ahead {}", args.claim_ahead))?;
+    if args.labellers > 0 {
+        // This host's labellers split its own blocks among themselves.
+        config.expert.processes = args.labellers as usize;
+    }
+    // Only ours: this host's roles fail if the run's paths (a network expert's
+    // checkpoint) are not here.
+    crate::role_host::actor_expert(&config).context(
+        "this host cannot load the run's expert (a checkpoint must be at the same path here)",
+    )?;
+    Ok((config, theirs))
+}
+
+/// What this host gave the run and how the weights reached it.
+fn say_summary(summary: &imitate_bridge::JoinSummary) {
     let mut lat = summary.weights_us.clone();
     say!(
         "host {}: {} rows in {} batches sent to the run; weights broadcast to this host \
@@ -187,7 +194,10 @@ pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
         batches = summary.batches_up,
         "left the run"
     );
-    let report = report?;
+}
+
+/// The join's exit: a role that failed, the run lost, a signal, or the run's end.
+fn outcome(report: Report, lost: Option<String>) -> anyhow::Result<ExitCode> {
     if let Some(line) = report.restarts_line() {
         say!("{line}");
     }
@@ -195,7 +205,7 @@ pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
         eprintln!("join failed: {f}");
         return Ok(ExitCode::FAILURE);
     }
-    if let Some(why) = lost.or(summary.lost) {
+    if let Some(why) = lost {
         eprintln!("{why}");
         return Ok(ExitCode::FAILURE);
     }
@@ -217,6 +227,26 @@ struct JoinedRoles<'a> {
     first_rows_said: bool,
     /// The run was lost (nothing heard from it): why.
     lost: Option<String>,
+}
+
+impl JoinedRoles<'_> {
+    /// Starts `roles` and supervises them until each has ended.
+    fn supervise(&mut self, roles: &[Role]) -> anyhow::Result<Report> {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .context("cannot start the async runtime")?;
+        rt.block_on(async {
+            let mut sup = Supervisor::new(Rules {
+                restarts: self.run.config.run.restarts,
+                grace: GRACE,
+                tick: Duration::from_millis(200),
+                children: "this host's roles (they give their blocks back)",
+            })?;
+            sup.start_all(self, roles)?;
+            sup.run(self).await
+        })
+    }
 }
 
 impl Host for JoinedRoles<'_> {

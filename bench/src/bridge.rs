@@ -1,0 +1,361 @@
+//! The `bridge` group: rows through the loopback bridge, and a real run across two hosts against the same run on one.
+
+use super::*;
+
+/// Rows per second one sender pushes through the bridge over loopback, and MB/s: a
+/// source on "host B" (a namespace of its own) publishing 256-row batches on
+/// `transitions` as fast as it can, B's bridge, zenoh over TCP, host A's bridge, and a
+/// sink reading A's `transitions`; all in this process, on this machine's two cores.
+pub(crate) fn bridge_capacity(seconds: f64) -> anyhow::Result<(f64, f64)> {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let (a_ns, b_ns) = (Namespace::scratch(), Namespace::scratch());
+    let schema = bench_schema(imitate_envs::reacher::OBS_DIM);
+    let stride = 16;
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let build = imitate_bridge::Build::here("bench", &imitate_policy::inference_kernel());
+    let info = imitate_bridge::RunInfo {
+        run_id: a_ns.id().to_owned(),
+        name: "bench".into(),
+        build: build.clone(),
+        config_toml: String::new(),
+        schema: schema.describe(),
+        on_policy: false,
+        epoch: 1,
+        boot_id: imitate_bridge::boot_id(),
+    };
+    let opts = imitate_bridge::ServeOptions {
+        endpoint: endpoint.clone(),
+        secret: None,
+        dictionary: std::env::temp_dir().join("imitate-bench-bridge.users"),
+        batch_floats: 256 * stride,
+        first_remote_index: 32,
+        say: |_| {},
+    };
+    let stop = Shutdown::manual();
+    let host_a = {
+        let (ns, schema, stop) = ((*a_ns).clone(), schema.clone(), stop.clone());
+        std::thread::spawn(move || {
+            imitate_bridge::serve::<ipc::Service>(&ns, schema, info, opts, stop)
+        })
+    };
+    let sink = connect(&a_ns, schema.clone(), Role::Labeller(0))?;
+    let rx = sink.transitions_receiver()?;
+    let asked = Instant::now();
+    let joining = loop {
+        match imitate_bridge::Joining::connect(&imitate_bridge::JoinOptions {
+            endpoint: endpoint.clone(),
+            secret: None,
+        }) {
+            Ok(j) => break j,
+            Err(_) if asked.elapsed() < Duration::from_secs(10) => {
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            Err(e) => return Err(e.into()),
+        }
+    };
+    let request = imitate_bridge::JoinRequest {
+        build,
+        schema: schema.describe(),
+        host_name: "bench".into(),
+        actors: 1,
+        labellers: 0,
+    };
+    let joined = joining.join::<ipc::Service>(&b_ns, &schema, request)?;
+    let done = Arc::new(AtomicBool::new(false));
+    let source = {
+        let (ns, schema, done) = ((*b_ns).clone(), schema.clone(), done.clone());
+        std::thread::spawn(move || -> anyhow::Result<()> {
+            let wire =
+                Wire::<ipc::Service>::connect(&ns, schema, Role::Actor(0), Shutdown::manual())?;
+            let tx = wire.transitions_sender(256 * stride)?;
+            let batch = vec![0.5f32; 256 * stride];
+            let header = BatchHeader {
+                kind: batch_kind::ROWS,
+                rows: 256,
+                incarnation: wire.incarnation(),
+                ..Default::default()
+            };
+            while !done.load(Ordering::Relaxed) {
+                tx.send(header, &batch)?;
+            }
+            Ok(())
+        })
+    };
+    // From the first rows on: the join and the source's start are not the bridge's rate.
+    let mut rows = 0u64;
+    let mut started: Option<Instant> = None;
+    while started.is_none_or(|t| t.elapsed().as_secs_f64() < seconds) {
+        if asked.elapsed() > Duration::from_secs(30) && started.is_none() {
+            anyhow::bail!("no rows came through the bridge within 30 s");
+        }
+        sink.wait(Duration::from_millis(10));
+        rx.drain(|h, _| {
+            if started.is_some() {
+                rows += u64::from(h.rows);
+            }
+            started.get_or_insert_with(Instant::now);
+        })?;
+    }
+    let elapsed = started.map_or(1.0, |t| t.elapsed().as_secs_f64());
+    done.store(true, Ordering::Relaxed);
+    // Keep draining until the source has stopped (it may block on a full buffer).
+    while !source.is_finished() {
+        sink.wait(Duration::from_millis(10));
+        rx.drain(|_, _| {})?;
+    }
+    source
+        .join()
+        .map_err(|_| anyhow::anyhow!("the source thread panicked"))??;
+    joined.leave()?;
+    stop.trigger();
+    host_a
+        .join()
+        .map_err(|_| anyhow::anyhow!("host A's bridge thread panicked"))??;
+    let rate = rows as f64 / elapsed;
+    Ok((rate, rate * (stride * 4) as f64 / 1e6))
+}
+
+/// Collection rows per second over the rounds after `after` (rows collected / collection
+/// seconds, both summed).
+pub(crate) fn collect_rate_after(records: &[RoundRecord], after: u32) -> f64 {
+    let mut rows = 0.0;
+    let mut seconds = 0.0;
+    for w in records.windows(2) {
+        if w[1].round > after {
+            rows += (w[1].samples - w[0].samples) as f64;
+            seconds += w[1].collect_seconds;
+        }
+    }
+    rows / seconds.max(1e-9)
+}
+
+/// `imitate bench bridge`: the same DAgger run (reacher, 400 episodes a round) with two
+/// actors on one host, and with one actor on the run's host and one on a second "host"
+/// (`imitate join`, its own namespace) through the zenoh bridge over loopback; both on
+/// this machine, so the two hosts share its cores.
+pub(crate) fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
+    let out = settings.out.join("bridge");
+    let _ = std::fs::remove_dir_all(&out);
+    std::fs::create_dir_all(&out)?;
+    // No fewer episodes with --smoke: the run must still be going when `join` comes in
+    // (it joins in round 1, 0.24 s after the run's round 0 on the AMD EPYC).
+    let (rounds, episodes) = settings.pick((6, 400), (12, 400), (40, 400));
+    let text = include_str!("../../configs/reacher-dagger.toml")
+        .replace("rounds = 5 ", &format!("rounds = {rounds} "))
+        .replace(
+            "episodes_per_round = 20 ",
+            &format!("episodes_per_round = {episodes} "),
+        );
+    anyhow::ensure!(
+        text.contains(&format!("episodes_per_round = {episodes} ")),
+        "configs/reacher-dagger.toml changed shape"
+    );
+    let config = out.join("bridge.toml");
+    std::fs::write(&config, text)?;
+    let exe = SelfExe::current()?;
+    // Each process's stderr goes to OUT/NAME.err: a failure below quotes it.
+    let start = |name: &str, args: &[&str]| -> anyhow::Result<std::process::Child> {
+        Ok(exe
+            .command()
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(std::fs::File::create(out.join(format!("{name}.err")))?)
+            .spawn()?)
+    };
+    let said = |name: &str| {
+        let text = std::fs::read_to_string(out.join(format!("{name}.err"))).unwrap_or_default();
+        let lines: Vec<&str> = text.lines().collect();
+        lines[lines.len().saturating_sub(12)..].join("\n")
+    };
+    let secs = settings.seconds();
+    note!("bridge: capacity, one sender through the loopback bridge");
+    let (capacity, mb) = bridge_capacity(secs)?;
+    let local = wire_alone_rate(secs)?;
+    figs.push(
+        Figure::new(
+            "bridge",
+            format!(
+                "bridge capacity: rows/s of one sender, 256-row batches of 16 floats, over loopback ({mb:.0} MB/s)"
+            ),
+            "rows/s",
+            capacity,
+        )
+        .against(local, "iceoryx2 alone on one host, one core (measured now)", capacity / local),
+    );
+    let (config_s, out_s) = (config.to_string_lossy(), out.to_string_lossy());
+    let read = |name: &str| imitate_learner::log::read(&out.join(name).join("log.csv"));
+    let files = |run: &str| -> anyhow::Result<Vec<(std::ffi::OsString, Vec<u8>)>> {
+        let mut v: Vec<_> = std::fs::read_dir(out.join(run).join("dataset"))?
+            .map(|e| {
+                let e = e?;
+                Ok((e.file_name(), std::fs::read(e.path())?))
+            })
+            .collect::<anyhow::Result<_>>()?;
+        v.sort();
+        Ok(v)
+    };
+    // Pairs of runs, one host then two, so a change in the machine's load hits both.
+    let pairs = if settings.quick { 1 } else { 5 };
+    let mut m = Vec::new();
+    let mut from = 0;
+    for pair in 0..pairs {
+        let (local_name, bridged_name) = (format!("local-{pair}"), format!("bridged-{pair}"));
+        note!(
+            "bridge: pair {}/{pairs}: the run on one host (2 actors)",
+            pair + 1
+        );
+        let mut local = start(
+            &local_name,
+            &[
+                "run",
+                &config_s,
+                "--name",
+                &local_name,
+                "--actors",
+                "2",
+                "--out",
+                &out_s,
+            ],
+        )?;
+        anyhow::ensure!(local.wait()?.success(), "the one-host benchmark run failed");
+        let port = std::net::TcpListener::bind("127.0.0.1:0")?
+            .local_addr()?
+            .port();
+        let endpoint = format!("tcp/127.0.0.1:{port}");
+        note!(
+            "bridge: pair {}/{pairs}: 1 actor here and 1 joined over {endpoint}",
+            pair + 1
+        );
+        let mut a = start(
+            &bridged_name,
+            &[
+                "run",
+                &config_s,
+                "--name",
+                &bridged_name,
+                "--actors",
+                "1",
+                "--listen",
+                &endpoint,
+                "--out",
+                &out_s,
+            ],
+        )?;
+        let rx_a = child_lines(&mut a)?;
+        line_with(&rx_a, "round  0", Duration::from_secs(120))?;
+        let b_out = out.join(format!("joined-{pair}"));
+        let b_out_s = b_out.to_string_lossy();
+        let join_name = format!("joined-{pair}");
+        let mut b = start(
+            &join_name,
+            &["join", &endpoint, "--actors", "1", "--out", &b_out_s],
+        )?;
+        let rx_b = child_lines(&mut b)?;
+        let first = line_with(&rx_b, "first rows sent", Duration::from_secs(60))
+            .with_context(|| format!("imitate join said:\n{}", said(&join_name)))?;
+        let summary = line_with(&rx_b, "weights broadcast", Duration::from_secs(600))
+            .with_context(|| format!("imitate join said:\n{}", said(&join_name)))?;
+        let (sa, sb) = (a.wait()?, b.wait()?);
+        anyhow::ensure!(
+            sa.success() && sb.success(),
+            "the bridged run failed ({sa}, {sb}):\n{}\n{}",
+            said(&bridged_name),
+            said(&join_name)
+        );
+        let (one, two) = (read(&local_name)?, read(&bridged_name)?);
+        anyhow::ensure!(
+            files(&local_name)? == files(&bridged_name)?,
+            "the bridged run's dataset differs from the one-host run's"
+        );
+        // The rounds the joined actor was there for from their start.
+        let log = std::fs::read_to_string(out.join(&bridged_name).join("logs/learner.log"))?;
+        let joined = log
+            .lines()
+            .find(|l| l.contains("actor-32 joined"))
+            .and_then(|l| number_after(l, "round="))
+            .context("the joined actor never reached the learner")? as u32;
+        anyhow::ensure!(
+            joined + 1 < rounds,
+            "the joined actor came in round {joined} of {rounds}: no round to measure"
+        );
+        from = from.max(joined + 1);
+        let stored = two.last().map_or(f64::NAN, |r| r.rows.stored as f64);
+        m.push([
+            collect_rate_after(&one, joined),
+            collect_rate_after(&two, joined),
+            number_after(&summary, "p50").unwrap_or(f64::NAN),
+            number_after(&summary, "p99").unwrap_or(f64::NAN),
+            number_after(&first, "the run").unwrap_or(f64::NAN),
+            100.0 * number_after(&summary, ":").unwrap_or(f64::NAN) / stored,
+            median(
+                one.iter()
+                    .skip(1)
+                    .map(|r| r.broadcast_us / 1000.0)
+                    .collect(),
+            ),
+            number_after(&summary, "over").unwrap_or(0.0),
+        ]);
+    }
+    let med = |i: usize| median(m.iter().map(|r| r[i]).collect());
+    let (r1, r2) = (med(0), med(1));
+    let each: Vec<String> = m.iter().map(|r| format!("{:.2}", r[1] / r[0])).collect();
+    note!(
+        "bridge: each pair's collection ratio (bridged / one host): {}",
+        each.join(", ")
+    );
+    figs.push(
+        Figure::new(
+            "bridge",
+            format!(
+                "DAgger collection, 1 actor here + 1 joined over the loopback bridge (median of {pairs})"
+            ),
+            "rows/s",
+            r2,
+        )
+        .against(r1, "the same run, 2 actors on one host (measured)", r2 / r1)
+        .goal(">= 0.9x the one-host run", r2 >= 0.9 * r1),
+    );
+    figs.push(
+        Figure::new(
+            "bridge",
+            format!(
+                "weights broadcast across the bridge, p50 ({:.0} versions a run)",
+                med(7)
+            ),
+            "ms",
+            med(2),
+        )
+        .against(
+            med(6),
+            "one host: median slowest actor (measured)",
+            med(6) / med(2),
+        ),
+    );
+    figs.push(Figure::new(
+        "bridge",
+        "weights broadcast across the bridge, p99",
+        "ms",
+        med(3),
+    ));
+    figs.push(Figure::new(
+        "bridge",
+        "  share of the run's rows that crossed the bridge (the joined host's)",
+        "%",
+        med(5),
+    ));
+    figs.push(Figure::new(
+        "bridge",
+        "`imitate join` started -> its first rows sent to the run",
+        "s",
+        med(4),
+    ));
+    note!(
+        "bridge: rounds {from}..{rounds} measured (the joined actor's); every pair's datasets \
+         byte-identical"
+    );
+    Ok(())
+}
