@@ -249,7 +249,10 @@ mod tests {
             std::fs::create_dir_all(&d).unwrap();
             std::fs::write(
                 d.join("config.toml"),
-                format!("[run]\nname = \"{name}\"\nseed = {seed}\n[train]\nlr = {lr}\n"),
+                format!(
+                    "[run]\nname = \"{name}\"\nseed = {seed}\n[env]\nid = \"reacher\"\n\
+                     [train]\nlr = {lr}\n"
+                ),
             )
             .unwrap();
             d.to_string_lossy().into_owned()
