@@ -58,7 +58,7 @@ def eval_trace(tmp_path: Path, subject: list[str], episodes: int, seed: int = 0)
 
 def subject_of(env_id: str) -> list[str]:
     if env_id in LEGGED:
-        return [str(REPO / "experts" / f"{env_id}.safetensors")]
+        return [str(REPO / "assets" / "experts" / f"{env_id}.safetensors")]
     return ["--expert", env_id]
 
 
@@ -105,7 +105,7 @@ def test_steps_match_the_rust_env_bit_for_bit(env_id, tmp_path):
 @pytest.mark.parametrize("env_id", LEGGED)
 def test_policy_act_equals_eval_trace_actions(env_id, tmp_path):
     episodes = eval_trace(tmp_path, subject_of(env_id), episodes=2)
-    policy = imitate.load_policy(REPO / "experts" / f"{env_id}.safetensors", env=env_id)
+    policy = imitate.load_policy(REPO / "assets" / "experts" / f"{env_id}.safetensors", env=env_id)
     assert policy.env_id == env_id and policy.kind == "gaussian"
     obs = np.stack([s[1] for steps in episodes.values() for s in steps])
     actions = np.stack([s[2] for steps in episodes.values() for s in steps])
@@ -256,13 +256,13 @@ def test_errors_are_python_exceptions_with_the_rust_message(tmp_path):
         with pytest.raises(ValueError, match="known envs: reacher, pointmaze-umaze"):
             call()
     corrupt = tmp_path / "corrupt.safetensors"
-    raw = bytearray((REPO / "experts" / "hopper.safetensors").read_bytes())
+    raw = bytearray((REPO / "assets" / "experts" / "hopper.safetensors").read_bytes())
     raw[len(raw) // 2] ^= 0x01
     corrupt.write_bytes(bytes(raw))
     with pytest.raises(imitate.CheckpointError, match="CRC"):
         imitate.load_policy(corrupt)
     with pytest.raises(imitate.CheckpointError) as other:
-        imitate.load_policy(REPO / "experts" / "hopper.safetensors", env="walker")
+        imitate.load_policy(REPO / "assets" / "experts" / "hopper.safetensors", env="walker")
     assert "hopper" in str(other.value) and "walker" in str(other.value)
     with pytest.raises(imitate.CheckpointError, match="missing.safetensors"):
         imitate.load_policy(tmp_path / "missing.safetensors")
