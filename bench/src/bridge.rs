@@ -272,12 +272,9 @@ pub(crate) fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> any
             "the bridged run's dataset differs from the one-host run's"
         );
         // The rounds the joined actor was there for from their start.
-        let log = std::fs::read_to_string(out.join(&bridged_name).join("logs/learner.log"))?;
-        let joined = log
-            .lines()
-            .find(|l| l.contains("actor-32 joined"))
-            .and_then(|l| number_after(l, "round="))
-            .context("the joined actor never reached the learner")? as u32;
+        let events = run_events(&out.join(&bridged_name))?;
+        let (_, joined) = peer_event(&events, "actor-32", "joined", 0.0)
+            .context("the joined actor never reached the learner")?;
         anyhow::ensure!(
             joined + 1 < rounds,
             "the joined actor came in round {joined} of {rounds}: no round to measure"

@@ -119,26 +119,17 @@ pub(crate) fn fault_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyh
     let replaced = fault_run(settings, "replaced", 2, episodes, 1, |pid, _, done| {
         std::thread::sleep(Duration::from_millis(1500));
         if let (Some(p), false) = (role_pid(pid, "actor-1"), done.load(Ordering::Relaxed)) {
-            *killed.lock().unwrap_or_else(|e| e.into_inner()) = Some(now_of_day());
+            *killed.lock().unwrap_or_else(|e| e.into_inner()) = Some(unix_now());
             // SAFETY: kill(2) on a child of the run we started.
             unsafe { libc::kill(p as libc::pid_t, libc::SIGKILL) };
         }
     })?;
     let left = replaced.last().map_or(0, |r| r.peers_left);
-    let log = std::fs::read_to_string(settings.out.join("faults-replaced/bench/logs/learner.log"))
-        .unwrap_or_default();
-    let at = |needle: &str, after: f64| {
-        log.lines()
-            .filter(|l| l.contains(needle))
-            .filter_map(log_time)
-            .find(|t| *t >= after)
-    };
+    let events = run_events(&settings.out.join("faults-replaced/bench")).unwrap_or_default();
+    let at = |change: &str, after: f64| peer_event(&events, "actor-1", change, after).map(|e| e.0);
     let killed = killed.into_inner().unwrap_or_else(|e| e.into_inner());
     let (noticed, joined) = match killed {
-        Some(k) => (
-            at("actor-1 died", k).map(|t| t - k),
-            at("actor-1 joined", k).map(|t| t - k),
-        ),
+        Some(k) => (at("died", k).map(|t| t - k), at("joined", k).map(|t| t - k)),
         None => (None, None),
     };
     figs.push(Figure::new(

@@ -271,17 +271,16 @@ fn run_and_watch(
     out: &Path,
     sample_cpu: bool,
 ) -> anyhow::Result<(Vec<Watched>, f64, std::collections::BTreeMap<String, f64>)> {
-    use std::io::BufRead;
     let _ = std::fs::remove_dir_all(out.join("bench"));
     std::fs::create_dir_all(out)?;
-    let start = Instant::now();
+    let (start, started_at) = (Instant::now(), unix_now());
     let mut child = SelfExe::current()?
         .command()
         .arg("run")
         .arg(config)
         .args(["--name", "bench", "--out"])
         .arg(out)
-        .stdout(Stdio::piped())
+        .stdout(Stdio::null())
         .spawn()?;
     let pid = child.id();
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
@@ -299,13 +298,6 @@ fn run_and_watch(
         })
     };
     let log = out.join("bench").join("log.csv");
-    let mut arrivals = Vec::new();
-    let stdout = child.stdout.take().context("no stdout")?;
-    for line in std::io::BufReader::new(stdout).lines() {
-        if line?.starts_with("round ") {
-            arrivals.push(start.elapsed().as_secs_f64());
-        }
-    }
     let status = child.wait()?;
     let seconds = start.elapsed().as_secs_f64();
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
@@ -318,6 +310,12 @@ fn run_and_watch(
     let records = imitate_learner::log::read(&log)
         .with_context(|| format!("cannot read {}", log.display()))?;
     anyhow::ensure!(!records.is_empty(), "{} holds no round", log.display());
+    // Each round's moment from the learner's own report of it.
+    let arrivals: Vec<f64> = run_events(&out.join("bench"))?
+        .iter()
+        .filter(|e| e["event"] == "round")
+        .filter_map(|e| Some(e["t"].as_f64()? - started_at))
+        .collect();
     anyhow::ensure!(
         records.len() == arrivals.len(),
         "{} rounds logged, {} reported",
@@ -506,20 +504,39 @@ fn role_pid(parent: u32, role: &str) -> Option<u32> {
         .map(|(pid, _, _)| pid)
 }
 
-/// Seconds of the day (UTC) of a tracing log line's timestamp, `2026-12-15T18:52:19.98Z`.
-fn log_time(line: &str) -> Option<f64> {
-    let t = line.split_whitespace().next()?.split_once('T')?.1;
-    let t = t.trim_end_matches('Z');
-    let mut parts = t.split(':');
-    let (h, m, s) = (parts.next()?, parts.next()?, parts.next()?);
-    Some(h.parse::<f64>().ok()? * 3600.0 + m.parse::<f64>().ok()? * 60.0 + s.parse::<f64>().ok()?)
+/// Seconds since the Unix epoch (the clock of `events.jsonl`).
+fn unix_now() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
 }
 
-fn now_of_day() -> f64 {
-    let t = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0.0, |d| d.as_secs_f64());
-    t % 86400.0
+/// The events a run's learner reported (`events.jsonl`, see `imitate_cli`'s `Events`):
+/// one JSON object each, a torn last line left out.
+fn run_events(run_dir: &Path) -> anyhow::Result<Vec<serde_json::Value>> {
+    let path = run_dir.join("events.jsonl");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    Ok(text
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect())
+}
+
+/// When peer `name` had `change` (joined, left, died, replaced) at or after `after`
+/// (Unix seconds), and in which round, from a run's events.
+fn peer_event(
+    events: &[serde_json::Value],
+    name: &str,
+    change: &str,
+    after: f64,
+) -> Option<(f64, u32)> {
+    events.iter().find_map(|e| {
+        let t = e["t"].as_f64()?;
+        (e["event"] == "peer" && e["name"] == name && e["change"] == change && t >= after)
+            .then(|| Some((t, e["round"].as_u64()? as u32)))
+            .flatten()
+    })
 }
 
 /// Lines a child prints, read on a thread (so a wait for one has a deadline).

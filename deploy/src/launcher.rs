@@ -282,7 +282,7 @@ fn run_in_process(run: &RunDir, resume: bool) -> anyhow::Result<ExitCode> {
     crate::roles::init_logging(run, "in-process")?;
     let spec = imitate_envs::spec(&run.config.env.id)?;
     let handles = crate::in_process::Handles::shared(Shutdown::on_signals(), run.config.run.actors);
-    let mut progress = crate::roles::print_progress(&spec);
+    let mut progress = crate::roles::print_progress(run, &spec);
     let outcome = crate::in_process::run(run, resume, &handles, &mut progress)?;
     let failures: Vec<String> = std::iter::once(
         outcome

@@ -88,22 +88,92 @@ fn connect(run: &RunDir, role: Role) -> anyhow::Result<Wire<ipc::Service>> {
     Ok(wire)
 }
 
-/// Prints the learner's progress: status lines as they are, one line per round, and on a
-/// terminal a bar for the work within a round (blocks collected or evaluated, steps
-/// trained), cleared when the round's line is printed.
-pub fn print_progress(spec: &EnvSpec) -> impl FnMut(Progress) + Send + '_ {
+/// Prints the learner's progress: status lines as they are, one line per round, peers
+/// that come and go, and on a terminal a bar for the work within a round (blocks
+/// collected or evaluated, steps trained), cleared when the round's line is printed.
+/// Everything but the work also goes to the run's `events.jsonl` ([`Events`]).
+pub fn print_progress<'a>(run: &RunDir, spec: &'a EnvSpec) -> impl FnMut(Progress) + Send + 'a {
     let mut bar = imitate_viz::Progress::on_terminal();
-    move |p| match p {
-        Progress::Work {
-            phase,
-            done,
-            total,
-            unit,
-        } => bar.update(phase, done, total, unit),
-        Progress::Status(s) => bar.println(s),
-        Progress::Round(r) => {
-            bar.clear();
-            say!("{}", round_line(spec, r));
+    let mut events = Events::open(&run.path);
+    move |p| {
+        events.record(&p);
+        match p {
+            Progress::Work {
+                phase,
+                done,
+                total,
+                unit,
+            } => bar.update(phase, done, total, unit),
+            Progress::Status(s) => bar.println(s),
+            Progress::Peer { event, .. } => bar.println(&format!("learner: {event}")),
+            Progress::Round(r) => {
+                bar.clear();
+                say!("{}", round_line(spec, r));
+            }
+        }
+    }
+}
+
+/// `events.jsonl` in a run directory: what the learner reported, one JSON object a line,
+/// each with `t` (seconds since the Unix epoch) and `event`: `status` (`text`), `round`
+/// (`round` and every log.csv column by name, as log.csv writes it, NaN as null) or `peer` (`round`, `name`,
+/// `change`: joined, left, died, replaced). Programs read it instead of the printed
+/// lines (the benchmarks do); appended to by every learner of the run (a resumed one
+/// too), a torn last line is what a crash can leave.
+pub struct Events {
+    file: Option<std::fs::File>,
+}
+
+impl Events {
+    pub fn path(run_dir: &Path) -> std::path::PathBuf {
+        run_dir.join("events.jsonl")
+    }
+
+    /// Opens the file for appending; without it (a read-only folder) nothing is
+    /// recorded, and the run goes on (its log.csv holds every round).
+    fn open(run_dir: &Path) -> Self {
+        let path = Self::path(run_dir);
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path);
+        if let Err(e) = &file {
+            tracing::warn!("cannot write {}: {e}", path.display());
+        }
+        Self { file: file.ok() }
+    }
+
+    fn record(&mut self, p: &Progress) {
+        let t = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0.0, |d| d.as_secs_f64());
+        let line = match p {
+            Progress::Work { .. } => return,
+            Progress::Status(text) => {
+                serde_json::json!({"t": t, "event": "status", "text": text})
+            }
+            Progress::Round(r) => {
+                let mut o = serde_json::Map::new();
+                o.insert("t".into(), t.into());
+                o.insert("event".into(), "round".into());
+                // Each column as log.csv writes it (integers stay integers); NaN is null.
+                for (name, text) in r.fields() {
+                    let v = serde_json::from_str(&text).unwrap_or(serde_json::Value::Null);
+                    o.insert(name.into(), v);
+                }
+                serde_json::Value::Object(o)
+            }
+            Progress::Peer { round, event } => serde_json::json!({
+                "t": t, "event": "peer", "round": round, "name": event.name, "change": event.change,
+            }),
+        };
+        if let Some(f) = &mut self.file {
+            use std::io::Write;
+            // One write per line, so a reader never sees half of one (but after a crash).
+            if let Err(e) = f.write_all(format!("{line}\n").as_bytes()) {
+                tracing::warn!("events.jsonl: {e}");
+                self.file = None;
+            }
         }
     }
 }
@@ -277,7 +347,7 @@ fn host(run: RunDir, role: RoleSpec) -> anyhow::Result<ExitCode> {
     let spec = imitate_envs::spec(&run.config.env.id)?;
     let loaded = role.load(&run.config)?;
     let wire = connect(&run, role.role())?;
-    let mut progress = print_progress(&spec);
+    let mut progress = print_progress(&run, &spec);
     match loaded.run(&wire, &run.config, &spec, &run.path, &mut progress) {
         Ended::Learner(result) => report_learner(&run, &spec, result),
         Ended::Labeller(result) => finish(&name, result.map(|s| s.stopped)),

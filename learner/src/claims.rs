@@ -38,6 +38,44 @@ pub enum Gone {
     Labeller(u32),
 }
 
+/// A peer that came or went, as the learner tells its user (`actor-3 joined`).
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct PeerEvent {
+    /// The peer's role name (`actor-3`, `expert-1`).
+    pub name: String,
+    pub change: PeerChange,
+}
+
+/// See [`PeerEvent`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PeerChange {
+    Joined,
+    Left,
+    /// Its node is gone without a word.
+    Died,
+    /// A labeller of the same partition said hello: the old one is gone.
+    Replaced,
+}
+
+impl PeerEvent {
+    fn new(name: String, change: PeerChange) -> Self {
+        Self { name, change }
+    }
+}
+
+impl std::fmt::Display for PeerEvent {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let what = match self.change {
+            PeerChange::Joined => "joined",
+            PeerChange::Left => "left",
+            PeerChange::Died => "died",
+            PeerChange::Replaced => "was replaced",
+        };
+        write!(f, "{} {what}", self.name)
+    }
+}
+
 /// The roles of the run the learner knows, each by its node's incarnation.
 #[derive(Debug)]
 pub struct Roster {
@@ -48,7 +86,7 @@ pub struct Roster {
     /// Actors and labellers that left the run while it went on.
     pub left: u64,
     /// What the learner should tell its user (peers that came or went).
-    pub events: Vec<String>,
+    pub events: Vec<PeerEvent>,
     checked: Instant,
     short_since: Option<Instant>,
     last_gone: Option<String>,
@@ -72,7 +110,8 @@ impl Roster {
     pub fn actor(&mut self, index: u32, incarnation: u64, announce: bool) -> bool {
         let new = self.actors.insert(incarnation, index).is_none();
         if new && announce {
-            self.events.push(format!("actor-{index} joined"));
+            self.events
+                .push(PeerEvent::new(format!("actor-{index}"), PeerChange::Joined));
         }
         new
     }
@@ -87,12 +126,12 @@ impl Roster {
             Some(old) if old != h.incarnation => {
                 self.left += 1;
                 self.events
-                    .push(format!("{} was replaced", labeller_name(h.actor)));
+                    .push(PeerEvent::new(labeller_name(h.actor), PeerChange::Replaced));
                 Some(Gone::Labeller(h.actor))
             }
             None if announce => {
                 self.events
-                    .push(format!("{} joined", labeller_name(h.actor)));
+                    .push(PeerEvent::new(labeller_name(h.actor), PeerChange::Joined));
                 None
             }
             _ => None,
@@ -104,7 +143,8 @@ impl Roster {
         let index = self.actors.remove(&incarnation)?;
         self.left += 1;
         let name = format!("actor-{index}");
-        self.events.push(format!("{name} left"));
+        self.events
+            .push(PeerEvent::new(name.clone(), PeerChange::Left));
         self.last_gone = Some(name);
         Some(Gone::Actor(incarnation))
     }
@@ -127,7 +167,8 @@ impl Roster {
             let index = self.actors.remove(&inc).unwrap_or_default();
             self.left += 1;
             let name = format!("actor-{index}");
-            self.events.push(format!("{name} died"));
+            self.events
+                .push(PeerEvent::new(name.clone(), PeerChange::Died));
             self.last_gone = Some(name);
             gone.push(Gone::Actor(inc));
         }
@@ -138,7 +179,8 @@ impl Roster {
                 *slot = None;
                 self.left += 1;
                 let name = labeller_name(m as u32);
-                self.events.push(format!("{name} died"));
+                self.events
+                    .push(PeerEvent::new(name.clone(), PeerChange::Died));
                 self.last_gone = Some(name);
                 gone.push(Gone::Labeller(m as u32));
             }

@@ -33,10 +33,16 @@ pub struct RunSummary {
     pub final_eval: EvalSummary,
 }
 
-/// What the learner tells its caller while it works (the binary prints it).
+/// What the learner tells its caller while it works (the binary prints it, and writes
+/// all but the work to the run's `events.jsonl`).
 pub enum Progress<'a> {
     Status(&'a str),
     Round(&'a RoundRecord),
+    /// A peer came or went during `round` (the learner says `learner: <event>`).
+    Peer {
+        round: u32,
+        event: &'a crate::claims::PeerEvent,
+    },
     /// Work within a round: `done` of `total` units (blocks of episodes, gradient steps)
     /// of `phase` (e.g. "round 3 collecting"), for a progress bar.
     Work {
@@ -416,7 +422,7 @@ impl<'a, S: Service> RoundService<'a, S> {
             }
             for e in roster.events.drain(..) {
                 info!(round, "{e}");
-                progress(Progress::Status(&format!("learner: {e}")));
+                progress(Progress::Peer { round, event: &e });
             }
             let short = roster.short(labelled);
             if let Some((missing, _)) = &short

@@ -174,6 +174,32 @@ fn dagger_beats_bc_and_concurrent_runs_stay_apart() {
         ] {
             assert!(dir.join(f).exists(), "{name}/{f} missing");
         }
+        // events.jsonl: a `round` event per log.csv round with its columns by name, in
+        // order, and the learner's status lines; every line a JSON object with its time.
+        let records = imitate_learner::log::read(&dir.join("log.csv")).unwrap();
+        let events: Vec<serde_json::Value> = std::fs::read_to_string(dir.join("events.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert!(
+            events
+                .iter()
+                .all(|e| e["t"].as_f64().is_some_and(|t| t > 1e9))
+        );
+        let rounds: Vec<&serde_json::Value> =
+            events.iter().filter(|e| e["event"] == "round").collect();
+        assert_eq!(rounds.len(), records.len(), "{name}/events.jsonl");
+        for (e, r) in rounds.iter().zip(&records) {
+            assert_eq!(e["round"].as_u64(), Some(u64::from(r.round)));
+            assert_eq!(e["rows_stored"].as_u64(), Some(r.rows.stored));
+            assert_eq!(e["success_rate"].as_f64(), r.column("success_rate"));
+        }
+        assert!(
+            events.iter().any(|e| e["event"] == "status"
+                && e["text"].as_str().is_some_and(|t| t.contains("connected"))),
+            "{name}/events.jsonl has no status line"
+        );
         // iceoryx2's tools started in the run directory read the run's prefix there.
         let id = std::fs::read_to_string(dir.join("namespace")).unwrap();
         let iox2 = std::fs::read_to_string(dir.join("config/iceoryx2.toml")).unwrap();
@@ -1677,6 +1703,22 @@ fn a_run_across_two_hosts_gives_one_hosts_data_and_survives_losing_one() {
     let learner_log = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
     assert!(learner_log.contains("actor-32 joined"), "{learner_log}");
     assert!(learner_log.contains("actor-33 joined"), "{learner_log}");
+    // The same, structured, in events.jsonl: both joined, and the lost host's actor went.
+    let events = std::fs::read_to_string(dir.join("events.jsonl")).unwrap();
+    let peer = |name: &str, change: &str| {
+        events.lines().any(|l| {
+            let e: serde_json::Value = serde_json::from_str(l).unwrap();
+            e["event"] == "peer" && e["name"] == name && e["change"] == change
+        })
+    };
+    assert!(
+        peer("actor-32", "joined") && peer("actor-33", "joined"),
+        "{events}"
+    );
+    assert!(
+        peer("actor-32", "died") || peer("actor-32", "left"),
+        "{events}"
+    );
     assert_eq!(residue(&dir), Vec::<PathBuf>::new());
     // The killed host's namespace is left to `imitate clean` (or the next run's sweep);
     // the host that stayed cleaned up after itself.
