@@ -300,7 +300,7 @@ pub fn report_learner(
         say!("  rows loaded from the dataset: {}", rows.loaded);
     }
     say!(
-        "  files: config.toml, log.csv, curve.png, curve.svg, policy.safetensors, checkpoints/, dataset/, logs/"
+        "  files: config.toml, log.csv, events.jsonl, curve.png, curve.svg, policy.safetensors, checkpoints/, dataset/, logs/"
     );
     info!(?rows, wall = s.wall_seconds, "learner finished");
     Ok(ExitCode::SUCCESS)
