@@ -19,9 +19,10 @@ use imitate_config::Config;
 use imitate_protocol::{Role, Shutdown, ipc};
 use tracing::{info, warn};
 
-use crate::launcher::{exit_with_parent, sweep_abandoned};
 use crate::roles::{EXIT_LEARNER_GONE, EXIT_SIGNALLED, host_build, init_logging};
+use crate::rundir::sweep_abandoned;
 use crate::rundir::{RunDir, schema};
+use crate::supervisor::exit_with_parent;
 use crate::supervisor::{Action, Exit, GRACE, Host, Phase, Report, Rules, Stop, Supervisor};
 
 pub struct JoinArgs<'a> {

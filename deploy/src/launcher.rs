@@ -19,11 +19,12 @@ use anyhow::Context;
 use imitate_config::Config;
 use tokio::process::Command;
 
-use imitate_protocol::{Namespace, Shutdown};
+use imitate_protocol::Shutdown;
 
 use crate::role_host::RoleSpec;
 use crate::roles::{EXIT_LEARNER_GONE, EXIT_SIGNALLED};
-use crate::rundir::RunDir;
+use crate::rundir::{RunDir, sweep_abandoned};
+use crate::supervisor::exit_with_parent;
 use crate::supervisor::{Action, Exit, GRACE, Host, Phase, Rules, Stop, Supervisor};
 use crate::{BridgeArgs, RunArgs};
 
@@ -337,57 +338,6 @@ fn spawn_role(
     exit_with_parent(cmd.as_std_mut());
     cmd.spawn()
         .with_context(|| format!("cannot start the {name} process ({exe})"))
-}
-
-/// How long a dead run's files must have been left alone before a sweep removes them: a
-/// run that is just starting has files before its first node is listed alive.
-const ABANDONED_AFTER: Duration = Duration::from_secs(60);
-
-/// Removes the shared-memory files of every run whose processes are all gone (killed,
-/// crashed, or outlived by their files), wherever its run directory is; `run`, `resume`
-/// and `clean` call it first.
-pub fn sweep_abandoned() {
-    for ns in Namespace::abandoned(ABANDONED_AFTER) {
-        // iceoryx2 releases a dead node's resources itself first; count them all.
-        let before = ns.residue().len();
-        ns.remove_residue();
-        let removed = before.saturating_sub(ns.residue().len());
-        if removed > 0 {
-            say!(
-                "swept {removed} shared-memory file(s) of dead run {} (its processes are gone)",
-                ns.id()
-            );
-        }
-    }
-}
-
-/// The role gets SIGTERM when this launcher dies, however it dies (`kill -9` included), and
-/// stops cleanly as on Ctrl-C instead of running on alone. Linux's parent-death signal
-/// follows the thread that spawned the child: the launcher spawns every role from its
-/// one runtime thread, the main thread, which lives until the run is over (and `sweep`
-/// its runs from its main thread).
-pub(crate) fn exit_with_parent(cmd: &mut std::process::Command) {
-    #[cfg(target_os = "linux")]
-    {
-        // SAFETY: getpid(2) here; prctl(2), getppid(2) and raise(3) between fork and exec
-        // are async-signal-safe and touch no memory of the parent.
-        use std::os::unix::process::CommandExt as _;
-        let parent = unsafe { libc::getpid() };
-        unsafe {
-            cmd.pre_exec(move || {
-                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
-                    return Err(std::io::Error::last_os_error());
-                }
-                // The launcher died before prctl: the signal would never come.
-                if libc::getppid() != parent {
-                    libc::raise(libc::SIGTERM);
-                }
-                Ok(())
-            });
-        }
-    }
-    #[cfg(not(target_os = "linux"))]
-    let _ = cmd;
 }
 
 /// The last `lines` lines written to `path` after byte `from`.

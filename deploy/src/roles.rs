@@ -620,7 +620,7 @@ fn eval(
 
 /// `imitate clean`: sweep a run's namespace once none of its processes is alive.
 pub fn clean(dir: &Path) -> anyhow::Result<ExitCode> {
-    crate::launcher::sweep_abandoned();
+    crate::rundir::sweep_abandoned();
     let run = RunDir::open(dir)?;
     let alive = run.namespace.alive_nodes();
     anyhow::ensure!(

@@ -4,6 +4,7 @@
 //! `curve.png`, `curve.svg`, `policy.safetensors`, `checkpoints/`, `dataset/`).
 
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 use anyhow::{Context, bail};
 use imitate_config::Config;
@@ -148,4 +149,26 @@ pub fn lock_folder(dir: &Path, holder: &str) -> anyhow::Result<std::fs::File> {
         );
     }
     Ok(file)
+}
+
+/// How long a dead run's files must have been left alone before a sweep removes them: a
+/// run that is just starting has files before its first node is listed alive.
+const ABANDONED_AFTER: Duration = Duration::from_secs(60);
+
+/// Removes the shared-memory files of every run whose processes are all gone (killed,
+/// crashed, or outlived by their files), wherever its run directory is; `run`, `resume`
+/// and `clean` call it first.
+pub fn sweep_abandoned() {
+    for ns in Namespace::abandoned(ABANDONED_AFTER) {
+        // iceoryx2 releases a dead node's resources itself first; count them all.
+        let before = ns.residue().len();
+        ns.remove_residue();
+        let removed = before.saturating_sub(ns.residue().len());
+        if removed > 0 {
+            say!(
+                "swept {removed} shared-memory file(s) of dead run {} (its processes are gone)",
+                ns.id()
+            );
+        }
+    }
 }

@@ -504,6 +504,35 @@ impl<K: Copy + Eq + Debug> Supervisor<K> {
     }
 }
 
+/// The role gets SIGTERM when this launcher dies, however it dies (`kill -9` included), and
+/// stops cleanly as on Ctrl-C instead of running on alone. Linux's parent-death signal
+/// follows the thread that spawned the child: the launcher spawns every role from its
+/// one runtime thread, the main thread, which lives until the run is over (and `sweep`
+/// its runs from its main thread).
+pub(crate) fn exit_with_parent(cmd: &mut std::process::Command) {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: getpid(2) here; prctl(2), getppid(2) and raise(3) between fork and exec
+        // are async-signal-safe and touch no memory of the parent.
+        use std::os::unix::process::CommandExt as _;
+        let parent = unsafe { libc::getpid() };
+        unsafe {
+            cmd.pre_exec(move || {
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                // The launcher died before prctl: the signal would never come.
+                if libc::getppid() != parent {
+                    libc::raise(libc::SIGTERM);
+                }
+                Ok(())
+            });
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = cmd;
+}
+
 fn signal_child(pid: Option<u32>, sig: libc::c_int) {
     if let Some(pid) = pid {
         // SAFETY: kill(2) only. The pid is one we spawned whose exit the loop has not yet

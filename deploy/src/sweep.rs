@@ -661,7 +661,7 @@ fn start(
     // once (a launcher that got the terminal's SIGINT and then the sweep's SIGTERM would
     // take the second as "interrupted again" and kill its roles).
     cmd.process_group(0);
-    crate::launcher::exit_with_parent(cmd.as_std_mut());
+    crate::supervisor::exit_with_parent(cmd.as_std_mut());
     cmd.kill_on_drop(true)
         .spawn()
         .with_context(|| format!("cannot start the run {} ({exe})", p.name))

@@ -2,9 +2,10 @@
 //! aggregation, training, PPO updates, weight broadcast, evaluation bookkeeping, logs
 //! and checkpoints.
 //!
-//! - [`algorithm`]: the `imitate learner` role, generic over the transport (processes or
+//! - [`driver`]: the `imitate learner` role, generic over the transport (processes or
 //!   threads): one driver for every algorithm (inputs, resume point, files, connect,
-//!   rounds, `STOP`), and the [`algorithm::Algorithm`] interface its algorithms implement.
+//!   rounds, `STOP`).
+//! - [`algorithm`]: the [`algorithm::Algorithm`] interface the algorithms implement.
 //! - [`dagger`]: DAgger and BC rounds: gather labelled rows, aggregate, train, publish,
 //!   evaluate.
 //! - [`ppo`]: PPO rounds: on-policy rollout, GAE, one PPO update, publish, evaluate.
@@ -31,6 +32,7 @@ pub mod claims;
 pub mod curve;
 pub mod dagger;
 pub mod dataset;
+pub mod driver;
 pub mod error;
 pub mod inputs;
 pub mod log;
@@ -41,9 +43,9 @@ pub mod run_files;
 pub mod service;
 pub mod shards;
 
-pub use algorithm::run;
 pub use dagger::VALIDATION_ROWS;
 pub use dataset::{Dataset, RoundRows, RowAccounting};
+pub use driver::run;
 pub use error::LearnerError;
 pub use inputs::{check_inputs, policy_meta};
 pub use log::{RoundRecord, RunLog};
