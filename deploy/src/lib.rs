@@ -32,7 +32,6 @@ macro_rules! say {
 mod in_process;
 mod joined_host;
 mod launcher;
-mod plots;
 mod render;
 mod role_host;
 mod roles;
@@ -665,7 +664,7 @@ fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
             parallel,
             actors,
             metric,
-        } => sweep::sweep(&sweep::SweepArgs {
+        } => sweep::sweep(&imitate_experiments::sweep::SweepArgs {
             config: &config,
             sets: &sets,
             seeds: seeds.as_deref(),
@@ -682,15 +681,28 @@ fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
             out,
             title,
             size,
-        } => plots::plot(&plots::PlotArgs {
-            runs: &runs,
-            y: &y,
-            x: x.as_deref(),
-            levels: &levels,
-            out: &out,
-            title: &title,
-            size,
-        }),
+        } => {
+            let groups = imitate_experiments::plot::plot(&imitate_experiments::plot::PlotArgs {
+                runs: &runs,
+                y: &y,
+                x: x.as_deref(),
+                levels: &levels,
+                out: &out,
+                title: &title,
+                size,
+            })?;
+            let lines: Vec<String> = groups
+                .iter()
+                .map(|g| format!("{} ({} run(s))", g.name, g.dirs.len()))
+                .collect();
+            say!(
+                "wrote {} ({} line(s): {})",
+                out.display(),
+                groups.len(),
+                lines.join(", ")
+            );
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Envs => {
             roles::list_envs();
             Ok(ExitCode::SUCCESS)

@@ -1,8 +1,8 @@
 //! `imitate plot`: log.csv columns of several runs on one chart, a line per run or per
-//! seed group (their mean with a ±std band).
+//! seed group (their mean with a ±std band); seed groups are runs whose configs differ in
+//! nothing but `run.seed`, `run.name` and `run.actors`.
 
 use std::path::{Path, PathBuf};
-use std::process::ExitCode;
 
 use anyhow::Context;
 use imitate_viz::{Chart, Panel, Series};
@@ -29,8 +29,9 @@ pub struct Group {
     pub dirs: Vec<PathBuf>,
 }
 
-/// `imitate plot`: one log.csv column of several runs (or seed groups) against another.
-pub fn plot(args: &PlotArgs) -> anyhow::Result<ExitCode> {
+/// `imitate plot`: one log.csv column of several runs (or seed groups) against another,
+/// drawn to `args.out`; the lines drawn.
+pub fn plot(args: &PlotArgs) -> anyhow::Result<Vec<Group>> {
     let groups = groups(args.runs)?;
     let levels = parse_levels(args.levels)?;
     // One x column for every run: env steps if any run has them, else rounds.
@@ -70,17 +71,7 @@ pub fn plot(args: &PlotArgs) -> anyhow::Result<ExitCode> {
         x_axis: None,
     });
     chart.write(args.out)?;
-    say!(
-        "wrote {} ({} line(s): {})",
-        args.out.display(),
-        groups.len(),
-        groups
-            .iter()
-            .map(|g| format!("{} ({} run(s))", g.name, g.dirs.len()))
-            .collect::<Vec<_>>()
-            .join(", ")
-    );
-    Ok(ExitCode::SUCCESS)
+    Ok(groups)
 }
 
 /// `NAME=VALUE` levels.
