@@ -590,6 +590,15 @@ pub const MAX_EPISODES: u32 = 1_000_000;
 /// Most DAgger rounds after round 0.
 pub const MAX_ROUNDS: u32 = 100_000;
 
+/// The error for `field` of the config file at `path`.
+fn invalid(path: &Path, field: &'static str, message: &str) -> Result<(), ConfigError> {
+    Err(ConfigError::Invalid {
+        path: path.to_owned(),
+        field,
+        message: message.to_owned(),
+    })
+}
+
 impl Config {
     /// Reads, parses and checks a config file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
@@ -612,15 +621,8 @@ impl Config {
 
     /// Semantic checks that serde cannot express.
     pub fn check(&self, path: &Path) -> Result<(), ConfigError> {
-        let invalid = |field: &'static str, message: &str| {
-            Err(ConfigError::Invalid {
-                path: path.to_owned(),
-                field,
-                message: message.to_owned(),
-            })
-        };
         if self.run.actors == 0 || self.run.actors > 64 {
-            return invalid("run.actors", "must be between 1 and 64");
+            return invalid(path, "run.actors", "must be between 1 and 64");
         }
         if self.run.name.is_empty()
             || !self
@@ -629,10 +631,22 @@ impl Config {
                 .chars()
                 .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.')
         {
-            return invalid("run.name", "use letters, digits, '-', '_' and '.' only");
+            return invalid(
+                path,
+                "run.name",
+                "use letters, digits, '-', '_' and '.' only",
+            );
         }
+        self.check_policy(path)?;
+        self.check_algorithm(path)?;
+        self.check_sizes(path)
+    }
+
+    /// `[policy]`: widths, the log-std range and each family's settings.
+    fn check_policy(&self, path: &Path) -> Result<(), ConfigError> {
         if self.policy.hidden.is_empty() || self.policy.hidden.contains(&0) {
             return invalid(
+                path,
                 "policy.hidden",
                 "needs at least one layer, each wider than 0",
             );
@@ -640,43 +654,47 @@ impl Config {
         let (init, min) = (self.policy.init_log_std, self.policy.min_log_std);
         if !(init.is_finite() && min.is_finite()) {
             return invalid(
+                path,
                 "policy.init_log_std",
                 "init_log_std and min_log_std must be numbers",
             );
         }
         if min >= init || init >= 4.0 {
             return invalid(
+                path,
                 "policy.min_log_std",
                 "needs min_log_std < init_log_std < 4 (the log-std is clamped to [min, 4])",
             );
         }
         if !(2..=256).contains(&self.policy.bins) {
-            return invalid("policy.bins", "must be between 2 and 256");
+            return invalid(path, "policy.bins", "must be between 2 and 256");
         }
         let p = &self.policy;
         if p.obs_horizon == 0 || p.obs_horizon > 16 {
-            return invalid("policy.obs_horizon", "must be between 1 and 16");
+            return invalid(path, "policy.obs_horizon", "must be between 1 and 16");
         }
         if p.pred_horizon == 0 || p.pred_horizon > 64 {
-            return invalid("policy.pred_horizon", "must be between 1 and 64");
+            return invalid(path, "policy.pred_horizon", "must be between 1 and 64");
         }
         if p.action_horizon == 0 || p.action_horizon > p.pred_horizon {
             return invalid(
+                path,
                 "policy.action_horizon",
                 "must be between 1 and policy.pred_horizon",
             );
         }
         if p.diffusion_steps < 2 || p.diffusion_steps > 1000 {
-            return invalid("policy.diffusion_steps", "must be between 2 and 1000");
+            return invalid(path, "policy.diffusion_steps", "must be between 2 and 1000");
         }
         if p.sampler_steps == 0 || p.sampler_steps > p.diffusion_steps {
             return invalid(
+                path,
                 "policy.sampler_steps",
                 "must be between 1 and policy.diffusion_steps",
             );
         }
         if !(0.0..1.0).contains(&p.ema_decay) {
-            return invalid("policy.ema_decay", "must be in [0, 1)");
+            return invalid(path, "policy.ema_decay", "must be in [0, 1)");
         }
         if matches!(
             self.policy.kind,
@@ -684,15 +702,22 @@ impl Config {
         ) && self.train.backend == TrainBackend::Candle
         {
             return invalid(
+                path,
                 "train.backend",
                 "the candle backend trains gaussian and deterministic policies; use native",
             );
         }
+        Ok(())
+    }
+
+    /// `[algorithm]`, `[ppo]` and `[expert]`: rounds, episodes, the expert each kind uses.
+    fn check_algorithm(&self, path: &Path) -> Result<(), ConfigError> {
         if self.algorithm.expert_episodes == 0 {
-            return invalid("algorithm.expert_episodes", "must be at least 1");
+            return invalid(path, "algorithm.expert_episodes", "must be at least 1");
         }
         if self.algorithm.kind != AlgorithmKind::Bc && self.algorithm.episodes_per_round == 0 {
             return invalid(
+                path,
                 "algorithm.episodes_per_round",
                 "must be at least 1 for dagger and ppo",
             );
@@ -701,34 +726,43 @@ impl Config {
         match (self.expert.kind, &self.expert.checkpoint) {
             (ExpertKind::Policy, None) => {
                 return invalid(
+                    path,
                     "expert.checkpoint",
                     "expert.kind = \"policy\" needs the checkpoint (a policy.safetensors)",
                 );
             }
             (ExpertKind::Oracle, Some(_)) => {
                 return invalid(
+                    path,
                     "expert.kind",
                     "expert.checkpoint is set: say kind = \"policy\" to label with it",
                 );
             }
             (ExpertKind::Policy, Some(_)) if self.algorithm.kind == AlgorithmKind::Ppo => {
-                return invalid("expert.kind", "PPO runs use no expert");
+                return invalid(path, "expert.kind", "PPO runs use no expert");
             }
             _ => {}
         }
         if !(0.0..=1.0).contains(&self.algorithm.beta_decay) {
-            return invalid("algorithm.beta_decay", "must be in [0, 1]");
+            return invalid(path, "algorithm.beta_decay", "must be in [0, 1]");
         }
+        Ok(())
+    }
+
+    /// Every size (batch, steps, widths, episodes, rounds, threads, rows) within its bound.
+    fn check_sizes(&self, path: &Path) -> Result<(), ConfigError> {
         // Sizes are bounded up front: a size the machine cannot hold must be an error here,
         // not an allocation that grows until the process is killed.
         if self.train.batch_size == 0 || self.train.batch_size > MAX_BATCH {
             return invalid(
+                path,
                 "train.batch_size",
                 &format!("must be between 1 and {MAX_BATCH}"),
             );
         }
         if self.train.steps_per_round > MAX_STEPS_PER_ROUND {
             return invalid(
+                path,
                 "train.steps_per_round",
                 &format!("must be at most {MAX_STEPS_PER_ROUND}"),
             );
@@ -737,6 +771,7 @@ impl Config {
             || self.policy.hidden.iter().any(|&w| w > MAX_WIDTH)
         {
             return invalid(
+                path,
                 "policy.hidden",
                 &format!("at most {MAX_LAYERS} layers of at most {MAX_WIDTH} units"),
             );
@@ -744,74 +779,81 @@ impl Config {
         let a = &self.algorithm;
         if a.expert_episodes > MAX_EPISODES || a.episodes_per_round > MAX_EPISODES {
             return invalid(
+                path,
                 "algorithm.expert_episodes",
                 &format!("expert_episodes and episodes_per_round must be at most {MAX_EPISODES}"),
             );
         }
         if a.rounds > MAX_ROUNDS {
-            return invalid("algorithm.rounds", &format!("must be at most {MAX_ROUNDS}"));
+            return invalid(
+                path,
+                "algorithm.rounds",
+                &format!("must be at most {MAX_ROUNDS}"),
+            );
         }
         if self.eval.episodes == 0 || self.eval.episodes > MAX_EPISODES {
             return invalid(
+                path,
                 "eval.episodes",
                 &format!("must be between 1 and {MAX_EPISODES}"),
             );
         }
         if !(self.train.lr > 0.0 && self.train.lr.is_finite()) {
-            return invalid("train.lr", "must be a positive number");
+            return invalid(path, "train.lr", "must be a positive number");
         }
         if !(0.0..0.9).contains(&self.train.validation_fraction) {
-            return invalid("train.validation_fraction", "must be in [0, 0.9)");
+            return invalid(path, "train.validation_fraction", "must be in [0, 0.9)");
         }
         if self.train.threads == 0 || self.train.threads > MAX_THREADS {
             return invalid(
+                path,
                 "train.threads",
                 &format!("must be between 1 and {MAX_THREADS}"),
             );
         }
         if self.train.memory_budget_mb == Some(0) {
-            return invalid("train.memory_budget_mb", "must be at least 1");
+            return invalid(path, "train.memory_budget_mb", "must be at least 1");
         }
+        self.check_roles(path)
+    }
+
+    /// `[actor]`, `[expert]` and `[run]`: what each role process is given.
+    fn check_roles(&self, path: &Path) -> Result<(), ConfigError> {
         if self.actor.envs_per_actor == 0 || self.actor.envs_per_actor > 1024 {
-            return invalid("actor.envs_per_actor", "must be between 1 and 1024");
+            return invalid(path, "actor.envs_per_actor", "must be between 1 and 1024");
         }
         if self.actor.claim_ahead == 0 || self.actor.claim_ahead > 16 {
-            return invalid("actor.claim_ahead", "must be between 1 and 16");
+            return invalid(path, "actor.claim_ahead", "must be between 1 and 16");
         }
         if self.actor.batch_rows == 0 || self.actor.batch_rows > 65536 {
-            return invalid("actor.batch_rows", "must be between 1 and 65536");
+            return invalid(path, "actor.batch_rows", "must be between 1 and 65536");
         }
         if self.actor.block_episodes > 65536 {
             return invalid(
+                path,
                 "actor.block_episodes",
                 "must be at most 65536 (0: automatic)",
             );
         }
         if self.expert.processes == 0 || self.expert.processes > 8 {
-            return invalid("expert.processes", "must be between 1 and 8");
+            return invalid(path, "expert.processes", "must be between 1 and 8");
         }
         if self.run.restarts > 1000 {
-            return invalid("run.restarts", "must be at most 1000");
+            return invalid(path, "run.restarts", "must be at most 1000");
         }
         Ok(())
     }
 
     /// The `[ppo]` section and PPO's fields of `[algorithm]`.
     fn check_ppo(&self, path: &Path) -> Result<(), ConfigError> {
-        let invalid = |field: &'static str, message: &str| {
-            Err(ConfigError::Invalid {
-                path: path.to_owned(),
-                field,
-                message: message.to_owned(),
-            })
-        };
         let (a, p) = (&self.algorithm, &self.ppo);
         let ppo = a.kind == AlgorithmKind::Ppo;
         if !(a.bc_weight.is_finite() && a.bc_weight >= 0.0) {
-            return invalid("algorithm.bc_weight", "must be a number >= 0");
+            return invalid(path, "algorithm.bc_weight", "must be a number >= 0");
         }
         if !ppo && (a.bc_weight > 0.0 || a.bc_dataset.is_some()) {
             return invalid(
+                path,
                 "algorithm.bc_weight",
                 "bc_weight and bc_dataset are PPO's joint loss: set algorithm.kind = \"ppo\"",
             );
@@ -821,49 +863,64 @@ impl Config {
         }
         if a.bc_weight > 0.0 && a.bc_dataset.is_none() {
             return invalid(
+                path,
                 "algorithm.bc_dataset",
                 "bc_weight > 0 needs the demonstrations: bc_dataset = \"runs/<bc run>\"",
             );
         }
         if a.dataset.is_some() {
             return invalid(
+                path,
                 "algorithm.dataset",
                 "PPO collects its own rollouts; for demonstrations use bc_dataset",
             );
         }
         if self.policy.kind != PolicyKind::Gaussian {
             return invalid(
+                path,
                 "policy.kind",
                 "PPO trains a gaussian policy (its log-probabilities are the surrogate's)",
             );
         }
         if self.train.backend != TrainBackend::Native {
-            return invalid("train.backend", "PPO trains on the native backend");
+            return invalid(path, "train.backend", "PPO trains on the native backend");
         }
         if p.value_hidden.is_empty() || p.value_hidden.contains(&0) {
             return invalid(
+                path,
                 "ppo.value_hidden",
                 "PPO needs a value network: at least one hidden layer, each wider than 0",
             );
         }
         if p.value_hidden.len() > MAX_LAYERS || p.value_hidden.iter().any(|&w| w > MAX_WIDTH) {
             return invalid(
+                path,
                 "ppo.value_hidden",
                 &format!("at most {MAX_LAYERS} layers of at most {MAX_WIDTH} units"),
             );
         }
+        self.check_ppo_settings(path)
+    }
+
+    /// `[ppo]`'s numbers: discounts, clips, optimiser, epochs and minibatches.
+    fn check_ppo_settings(&self, path: &Path) -> Result<(), ConfigError> {
+        let (a, p) = (&self.algorithm, &self.ppo);
         let unit = |v: f32| v.is_finite() && (0.0..=1.0).contains(&v);
         if !unit(p.gamma) {
-            return invalid("ppo.gamma", "must be in [0, 1]");
+            return invalid(path, "ppo.gamma", "must be in [0, 1]");
         }
         if !unit(p.gae_lambda) {
-            return invalid("ppo.gae_lambda", "must be in [0, 1]");
+            return invalid(path, "ppo.gae_lambda", "must be in [0, 1]");
         }
         if !(p.clip.is_finite() && p.clip > 0.0 && p.clip < 1.0) {
-            return invalid("ppo.clip", "must be in (0, 1)");
+            return invalid(path, "ppo.clip", "must be in (0, 1)");
         }
         if !(p.value_clip.is_finite() && p.value_clip >= 0.0) {
-            return invalid("ppo.value_clip", "must be >= 0 (0: unclipped value loss)");
+            return invalid(
+                path,
+                "ppo.value_clip",
+                "must be >= 0 (0: unclipped value loss)",
+            );
         }
         for (field, v) in [
             ("ppo.vf_coef", p.vf_coef),
@@ -873,31 +930,33 @@ impl Config {
             ("ppo.clip_rewards", p.clip_rewards),
         ] {
             if !(v.is_finite() && v >= 0.0) {
-                return invalid(field, "must be a number >= 0");
+                return invalid(path, field, "must be a number >= 0");
             }
         }
         if !(p.adam_eps.is_finite() && p.adam_eps > 0.0) {
-            return invalid("ppo.adam_eps", "must be a positive number");
+            return invalid(path, "ppo.adam_eps", "must be a positive number");
         }
         if p.epochs == 0 || p.epochs > 1000 {
-            return invalid("ppo.epochs", "must be between 1 and 1000");
+            return invalid(path, "ppo.epochs", "must be between 1 and 1000");
         }
         if p.minibatches == 0 || p.minibatches > 65_536 {
-            return invalid("ppo.minibatches", "must be between 1 and 65536");
+            return invalid(path, "ppo.minibatches", "must be between 1 and 65536");
         }
         if let Some(l) = p.init_log_std
             && !(l.is_finite() && l > self.policy.min_log_std && l < 4.0)
         {
             return invalid(
+                path,
                 "ppo.init_log_std",
                 "must be between policy.min_log_std and 4 (the log-std is clamped there)",
             );
         }
         if p.target_kl.is_some_and(|k| !(k.is_finite() && k > 0.0)) {
-            return invalid("ppo.target_kl", "must be a positive number");
+            return invalid(path, "ppo.target_kl", "must be a positive number");
         }
         if p.value_warmup >= a.rounds.max(1) {
             return invalid(
+                path,
                 "ppo.value_warmup",
                 "must be fewer than algorithm.rounds (the policy would never be trained)",
             );

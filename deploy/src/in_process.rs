@@ -151,40 +151,48 @@ pub fn run(
                 })
             })
             .collect();
-        let mut learner = Err(LearnerError::Input {
-            message: "the learner did not run".into(),
-        });
-        // The labellers' summaries added up; the first that failed, if one did.
-        let mut expert = Ok(LabellerSummary::default());
-        let mut actors = Vec::new();
-        for (role, thread) in roles.iter().zip(threads) {
+        let ended = roles.iter().zip(threads).map(|(role, thread)| {
             let ended = thread.join().unwrap_or_else(|p| {
                 Err(RoleFailure::Panicked {
                     role: role.role().name(),
                     message: panic_message(&p),
                 })
             });
-            match (role, ended) {
-                (_, Ok(Ended::Learner(r))) => learner = r,
-                (_, Ok(Ended::Labeller(r))) => {
-                    expert = add_labeller(expert, r.map_err(RoleFailure::from))
-                }
-                (_, Ok(Ended::Actor(r))) => actors.push(r.map_err(RoleFailure::from)),
-                (RoleSpec::Learner { .. }, Err(e)) => {
-                    learner = Err(LearnerError::Input {
-                        message: format!("the {e}"),
-                    })
-                }
-                (RoleSpec::Labeller(_), Err(e)) => expert = add_labeller(expert, Err(e)),
-                (RoleSpec::Actor(_), Err(e)) => actors.push(Err(e)),
-            }
-        }
-        Outcome {
-            learner,
-            expert,
-            actors,
-        }
+            (*role, ended)
+        });
+        outcome(ended.collect())
     }))
+}
+
+/// How each role's loop ended, from what each role thread returned.
+fn outcome(ended: Vec<(RoleSpec, Result<Ended, RoleFailure>)>) -> Outcome {
+    let mut learner = Err(LearnerError::Input {
+        message: "the learner did not run".into(),
+    });
+    // The labellers' summaries added up; the first that failed, if one did.
+    let mut expert = Ok(LabellerSummary::default());
+    let mut actors = Vec::new();
+    for (role, ended) in ended {
+        match (role, ended) {
+            (_, Ok(Ended::Learner(r))) => learner = r,
+            (_, Ok(Ended::Labeller(r))) => {
+                expert = add_labeller(expert, r.map_err(RoleFailure::from))
+            }
+            (_, Ok(Ended::Actor(r))) => actors.push(r.map_err(RoleFailure::from)),
+            (RoleSpec::Learner { .. }, Err(e)) => {
+                learner = Err(LearnerError::Input {
+                    message: format!("the {e}"),
+                })
+            }
+            (RoleSpec::Labeller(_), Err(e)) => expert = add_labeller(expert, Err(e)),
+            (RoleSpec::Actor(_), Err(e)) => actors.push(Err(e)),
+        }
+    }
+    Outcome {
+        learner,
+        expert,
+        actors,
+    }
 }
 
 /// The labellers' summaries so far and one more: added up, or the first failure.

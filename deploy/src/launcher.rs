@@ -77,6 +77,23 @@ pub fn prepare(args: &RunArgs) -> anyhow::Result<RunDir> {
         .with_context(|| format!("in {}", config_path.display()))?;
     // Checked before any process starts.
     imitate_learner::check_inputs(&config, &spec)?;
+    absolute_inputs(&mut config)?;
+    let mut run = RunDir::create(&args.out, config)?;
+    if let Some(src) = run.config.train.init_from.clone() {
+        // A copy in the run directory: the source may be overwritten (a live run's
+        // policy.safetensors) or moved, and a resume must start from the same weights.
+        let dst = run.path.join("init.safetensors");
+        std::fs::copy(&src, &dst)
+            .with_context(|| format!("cannot copy {} into the run", src.display()))?;
+        run.config.train.init_from = Some(dst.canonicalize()?);
+        run.write_config()?;
+    }
+    Ok(run)
+}
+
+/// The config's input paths made absolute (every role finds them wherever it starts),
+/// the expert loaded and checked on the way.
+fn absolute_inputs(config: &mut Config) -> anyhow::Result<()> {
     if let Some(d) = &config.algorithm.dataset {
         // Stored absolute, so every role finds it.
         let abs = d
@@ -85,7 +102,7 @@ pub fn prepare(args: &RunArgs) -> anyhow::Result<RunDir> {
         config.algorithm.dataset = Some(abs);
     }
     // The expert is loaded and checked before any process starts.
-    crate::role_host::actor_expert(&config)?;
+    crate::role_host::actor_expert(config)?;
     if let Some(c) = &config.expert.checkpoint {
         let abs = c
             .canonicalize()
@@ -98,17 +115,7 @@ pub fn prepare(args: &RunArgs) -> anyhow::Result<RunDir> {
             .with_context(|| format!("cannot resolve the demonstrations folder {}", d.display()))?;
         config.algorithm.bc_dataset = Some(abs);
     }
-    let mut run = RunDir::create(&args.out, config)?;
-    if let Some(src) = run.config.train.init_from.clone() {
-        // A copy in the run directory: the source may be overwritten (a live run's
-        // policy.safetensors) or moved, and a resume must start from the same weights.
-        let dst = run.path.join("init.safetensors");
-        std::fs::copy(&src, &dst)
-            .with_context(|| format!("cannot copy {} into the run", src.display()))?;
-        run.config.train.init_from = Some(dst.canonicalize()?);
-        run.write_config()?;
-    }
-    Ok(run)
+    Ok(())
 }
 
 /// Where a run's bridge to other hosts listens (`--listen`), checked.

@@ -43,35 +43,13 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<ExitCode> {
     let _lock = crate::rundir::lock_folder(&out, "another imitate sweep")?;
     let exe = SelfExe::current().context("cannot find this executable")?;
     let total = points.len();
-    say!(
-        "sweep {} -> {} ({} run(s): {} over seed(s) {:?}; {} at a time)",
-        args.config.display(),
-        out.display(),
-        total,
-        axes.iter()
-            .map(|a| format!(
-                "{} in {}",
-                a.field,
-                a.values
-                    .iter()
-                    .map(|v| v.0.as_str())
-                    .collect::<Vec<_>>()
-                    .join("|")
-            ))
-            .collect::<Vec<_>>()
-            .join(", "),
-        seeds,
-        parallel
-    );
-    let mut done = 0usize;
-    let mut queue: Vec<usize> = Vec::new();
-    for (i, (p, c)) in points.iter().zip(&configs).enumerate() {
-        let dir = out.join("runs").join(&p.name);
-        match state(&dir, c) {
-            State::Finished => done += 1,
-            _ => queue.push(i),
-        }
-    }
+    say!("{}", describe(args, &out, &axes, &seeds, parallel));
+    // The runs that finished before are kept; the others are queued.
+    let (finished, queue): (Vec<usize>, Vec<usize>) = (0..points.len()).partition(|&i| {
+        let dir = out.join("runs").join(&points[i].name);
+        matches!(state(&dir, &configs[i]), State::Finished)
+    });
+    let done = finished.len();
     if done > 0 {
         say!("{done} run(s) finished before: kept");
     }
@@ -120,6 +98,27 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<ExitCode> {
         );
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// `sweep CONFIG -> OUT (N run(s): FIELD in A|B over seed(s) [..]; K at a time)`.
+fn describe(args: &SweepArgs, out: &Path, axes: &[Axis], seeds: &[u64], parallel: usize) -> String {
+    let fields: Vec<String> = axes
+        .iter()
+        .map(|a| {
+            let values: Vec<&str> = a.values.iter().map(|v| v.0.as_str()).collect();
+            format!("{} in {}", a.field, values.join("|"))
+        })
+        .collect();
+    let total: usize = seeds.len() * axes.iter().map(|a| a.values.len()).product::<usize>();
+    format!(
+        "sweep {} -> {} ({} run(s): {} over seed(s) {:?}; {} at a time)",
+        args.config.display(),
+        out.display(),
+        total,
+        fields.join(", "),
+        seeds,
+        parallel
+    )
 }
 
 /// A sweep's children: its runs (by grid index), `parallel` at a time from the queue.

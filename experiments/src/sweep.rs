@@ -214,6 +214,31 @@ pub fn last_row(dir: &Path) -> anyhow::Result<BTreeMap<String, String>> {
         .collect())
 }
 
+/// Every point's run name is its own and fits a folder name.
+fn check_names(axes: &[Axis], points: &[Point]) -> anyhow::Result<()> {
+    // Values that differ may still make the same folder name (`a/b` and `a:b`).
+    for (i, p) in points.iter().enumerate() {
+        if let Some(q) = points[..i].iter().find(|q| q.name == p.name) {
+            bail!(
+                "--set: {} and {} would both be run {}; give values that differ in letters, \
+                 digits, '.' or '-'",
+                label(axes, q),
+                label(axes, p),
+                p.name
+            );
+        }
+        if p.name.len() > 200 {
+            bail!(
+                "--set: the run name {} is too long for a folder ({} bytes, at most 200); sweep \
+                 fewer fields or shorter values",
+                p.name,
+                p.name.len()
+            );
+        }
+    }
+    Ok(())
+}
+
 /// A sweep's grid, checked: its axes, seeds, runs and each run's config.
 pub struct Grid {
     pub axes: Vec<Axis>,
@@ -268,26 +293,7 @@ pub fn grid_of(args: &SweepArgs, base_config: &Config) -> anyhow::Result<Grid> {
         bail!("--actors {n}: 1 to 64");
     }
     let points = grid(&axes, &seeds);
-    // Values that differ may still make the same folder name (`a/b` and `a:b`).
-    for (i, p) in points.iter().enumerate() {
-        if let Some(q) = points[..i].iter().find(|q| q.name == p.name) {
-            bail!(
-                "--set: {} and {} would both be run {}; give values that differ in letters, \
-                 digits, '.' or '-'",
-                label(&axes, q),
-                label(&axes, p),
-                p.name
-            );
-        }
-        if p.name.len() > 200 {
-            bail!(
-                "--set: the run name {} is too long for a folder ({} bytes, at most 200); sweep \
-                 fewer fields or shorter values",
-                p.name,
-                p.name.len()
-            );
-        }
-    }
+    check_names(&axes, &points)?;
     let mut configs = Vec::with_capacity(points.len());
     for p in &points {
         let values: Vec<(&str, &str, &toml::Value)> = axes
