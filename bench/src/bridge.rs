@@ -254,11 +254,8 @@ pub(crate) fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> any
             &join_name,
             &["join", &endpoint, "--actors", "1", "--out", &b_out_s],
         )?;
-        let rx_b = child_lines(&mut b)?;
-        let first = line_with(&rx_b, "first rows sent", Duration::from_secs(60))
-            .with_context(|| format!("imitate join said:\n{}", said(&join_name)))?;
-        let summary = line_with(&rx_b, "weights broadcast", Duration::from_secs(600))
-            .with_context(|| format!("imitate join said:\n{}", said(&join_name)))?;
+        // Read, so neither blocks on a full pipe; their figures come from their files.
+        let _rx_b = child_lines(&mut b)?;
         let (sa, sb) = (a.wait()?, b.wait()?);
         anyhow::ensure!(
             sa.success() && sb.success(),
@@ -281,20 +278,28 @@ pub(crate) fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> any
         );
         from = from.max(joined + 1);
         let stored = two.last().map_or(f64::NAN, |r| r.rows.stored as f64);
+        // The joined host's own events (its run directory is the run's name + `-joined`).
+        let host = run_events(&b_out.join(format!("{bridged_name}-joined")))?;
+        let of = |event: &str, key: &str| {
+            host.iter()
+                .find(|e| e["event"] == event)
+                .and_then(|e| e[key].as_f64())
+                .unwrap_or(f64::NAN)
+        };
         m.push([
             collect_rate_after(&one, joined),
             collect_rate_after(&two, joined),
-            number_after(&summary, "p50").unwrap_or(f64::NAN),
-            number_after(&summary, "p99").unwrap_or(f64::NAN),
-            number_after(&first, "the run").unwrap_or(f64::NAN),
-            100.0 * number_after(&summary, ":").unwrap_or(f64::NAN) / stored,
+            of("host_summary", "weights_p50_ms"),
+            of("host_summary", "weights_p99_ms"),
+            of("first_rows", "seconds"),
+            100.0 * of("host_summary", "rows_up") / stored,
             median(
                 one.iter()
                     .skip(1)
                     .map(|r| r.broadcast_us / 1000.0)
                     .collect(),
             ),
-            number_after(&summary, "over").unwrap_or(0.0),
+            of("host_summary", "versions"),
         ]);
     }
     let med = |i: usize| median(m.iter().map(|r| r[i]).collect());

@@ -579,15 +579,6 @@ fn line_with(
     anyhow::bail!("no line with {needle:?} within {limit:?}")
 }
 
-/// The number after `before` in `line` (up to the next space).
-fn number_after(line: &str, before: &str) -> Option<f64> {
-    let rest = line.split_once(before)?.1.trim_start();
-    rest.split(|c: char| c.is_whitespace() || c == ',')
-        .next()?
-        .parse()
-        .ok()
-}
-
 /// The line that heads a smoke run's tables.
 const SMOKE_NOTE: &str = "**A --smoke run: these figures measure nothing.**\n\n";
 

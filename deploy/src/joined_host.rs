@@ -113,7 +113,7 @@ pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
     let summary = joined.leave();
     run.namespace.remove_residue();
     let summary = summary?;
-    say_summary(&summary);
+    say_summary(&run, &summary);
     outcome(report?, lost.or(summary.lost))
 }
 
@@ -177,19 +177,29 @@ fn local_config(
 }
 
 /// What this host gave the run and how the weights reached it.
-fn say_summary(summary: &imitate_bridge::JoinSummary) {
+/// (Printed, and written to this host's `events.jsonl` as `host_summary`.)
+fn say_summary(run: &RunDir, summary: &imitate_bridge::JoinSummary) {
     let mut lat = summary.weights_us.clone();
+    let p50 = f64::from(imitate_bridge::percentile(&mut lat, 50.0)) / 1000.0;
+    let p99 = f64::from(imitate_bridge::percentile(&mut lat, 99.0)) / 1000.0;
     say!(
         "host {}: {} rows in {} batches sent to the run; weights broadcast to this host \
-         p50 {:.2} ms, p99 {:.2} ms over {} version(s); {}",
+         p50 {p50:.2} ms, p99 {p99:.2} ms over {} version(s); {}",
         summary.host,
         summary.rows_up,
         summary.batches_up,
-        f64::from(imitate_bridge::percentile(&mut lat, 50.0)) / 1000.0,
-        f64::from(imitate_bridge::percentile(&mut lat, 99.0)) / 1000.0,
         lat.len(),
         clock_note(summary.same_clock, summary.offset_ns, summary.rtt_us)
     );
+    let fields = serde_json::json!({
+        "host": summary.host,
+        "rows_up": summary.rows_up,
+        "batches_up": summary.batches_up,
+        "weights_p50_ms": p50,
+        "weights_p99_ms": p99,
+        "versions": lat.len(),
+    });
+    crate::roles::Events::append(&run.path, "host_summary", fields);
     info!(
         rows = summary.rows_up,
         batches = summary.batches_up,
@@ -285,10 +295,10 @@ impl Host for JoinedRoles<'_> {
             && let Some(t) = self.joined.first_rows()
         {
             self.first_rows_said = true;
-            say!(
-                "first rows sent to the run {:.2} s after `imitate join` started",
-                t.duration_since(self.started).as_secs_f64()
-            );
+            let seconds = t.duration_since(self.started).as_secs_f64();
+            say!("first rows sent to the run {seconds:.2} s after `imitate join` started");
+            let fields = serde_json::json!({ "seconds": seconds });
+            crate::roles::Events::append(&self.run.path, "first_rows", fields);
         }
         if self.lost.is_none()
             && let Some(why) = self.joined.lost()

@@ -129,6 +129,30 @@ impl Events {
         run_dir.join("events.jsonl")
     }
 
+    /// Appends one event of another kind (a joined host's: `first_rows`, `host_summary`)
+    /// to `run_dir`'s file, with its time; a file that cannot be written costs nothing.
+    pub fn append(run_dir: &Path, event: &str, fields: serde_json::Value) {
+        let mut o = serde_json::Map::new();
+        o.insert("t".into(), unix_seconds().into());
+        o.insert("event".into(), event.into());
+        if let serde_json::Value::Object(f) = fields {
+            o.extend(f);
+        }
+        let mut events = Self::open(run_dir);
+        events.write(&serde_json::Value::Object(o));
+    }
+
+    fn write(&mut self, line: &serde_json::Value) {
+        if let Some(f) = &mut self.file {
+            use std::io::Write;
+            // One write per line, so a reader never sees half of one (but after a crash).
+            if let Err(e) = f.write_all(format!("{line}\n").as_bytes()) {
+                tracing::warn!("events.jsonl: {e}");
+                self.file = None;
+            }
+        }
+    }
+
     /// Opens the file for appending; without it (a read-only folder) nothing is
     /// recorded, and the run goes on (its log.csv holds every round).
     fn open(run_dir: &Path) -> Self {
@@ -144,9 +168,7 @@ impl Events {
     }
 
     fn record(&mut self, p: &Progress) {
-        let t = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0.0, |d| d.as_secs_f64());
+        let t = unix_seconds();
         let line = match p {
             Progress::Work { .. } => return,
             Progress::Status(text) => {
@@ -167,15 +189,15 @@ impl Events {
                 "t": t, "event": "peer", "round": round, "name": event.name, "change": event.change,
             }),
         };
-        if let Some(f) = &mut self.file {
-            use std::io::Write;
-            // One write per line, so a reader never sees half of one (but after a crash).
-            if let Err(e) = f.write_all(format!("{line}\n").as_bytes()) {
-                tracing::warn!("events.jsonl: {e}");
-                self.file = None;
-            }
-        }
+        self.write(&line);
     }
+}
+
+/// Seconds since the Unix epoch, the time of an event.
+fn unix_seconds() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
 }
 
 /// The one line a finished round prints.

@@ -1727,6 +1727,23 @@ fn a_run_across_two_hosts_gives_one_hosts_data_and_survives_losing_one() {
         .map(|e| e.unwrap().path())
         .collect();
     assert_eq!(joined.len(), 2, "{joined:?}");
+    // The host that stayed wrote what it gave the run to its events.jsonl.
+    let summaries: Vec<serde_json::Value> = joined
+        .iter()
+        .filter_map(|d| std::fs::read_to_string(d.join("events.jsonl")).ok())
+        .flat_map(|t| {
+            t.lines()
+                .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+                .collect::<Vec<_>>()
+        })
+        .filter(|e| e["event"] == "host_summary")
+        .collect();
+    assert!(
+        summaries
+            .iter()
+            .any(|e| e["rows_up"].as_u64().is_some_and(|r| r > 0)),
+        "{summaries:?}"
+    );
     for d in &joined {
         let gone = pids_with(&["actor", d.to_str().unwrap()]);
         assert!(
