@@ -29,7 +29,7 @@ pub fn rows_sender<S: Service>(
     plan: &RunPlan,
     max_floats: usize,
 ) -> Result<Sender<S, [f32], BatchHeader>, WireError> {
-    match plan.rows_to {
+    match plan.rows_to() {
         RowsTo::Labellers => wire.transitions_sender(max_floats),
         RowsTo::Learner => wire.on_policy_sender(max_floats),
     }

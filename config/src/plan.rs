@@ -2,7 +2,7 @@
 //! rows and how many rounds there are. The launcher, a
 //! joined host, the thread host, the actors and the learner read it instead of each
 //! asking the config "is this PPO?"; the one place the algorithm itself is chosen is the
-//! learner's `algorithm::run`.
+//! learner's `driver::run`.
 
 use crate::{AlgorithmKind, Config};
 
@@ -27,13 +27,11 @@ pub enum RowsTo {
 /// See the module docs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RunPlan {
-    pub algorithm: AlgorithmKind,
     pub learning: Learning,
     /// Labeller processes the run starts (0 when nothing is labelled).
     pub labellers: u32,
     /// Actor processes the run starts with.
     pub actors: u32,
-    pub rows_to: RowsTo,
     /// The last round (round 0 comes first; BC has no other). Every algorithm
     /// checkpoints what its next round needs, so any run resumes after its last finished
     /// round.
@@ -50,6 +48,14 @@ impl RunPlan {
     pub fn on_policy(&self) -> bool {
         self.learning == Learning::OnPolicy
     }
+
+    /// Who reads the actors' rows.
+    pub fn rows_to(&self) -> RowsTo {
+        match self.learning {
+            Learning::Imitation => RowsTo::Labellers,
+            Learning::OnPolicy => RowsTo::Learner,
+        }
+    }
 }
 
 impl Config {
@@ -60,16 +66,13 @@ impl Config {
             AlgorithmKind::Bc | AlgorithmKind::Dagger => Learning::Imitation,
             AlgorithmKind::Ppo => Learning::OnPolicy,
         };
-        let (labellers, rows_to) = match learning {
-            Learning::Imitation => (self.expert.processes as u32, RowsTo::Labellers),
-            Learning::OnPolicy => (0, RowsTo::Learner),
-        };
         RunPlan {
-            algorithm: a.kind,
             learning,
-            labellers,
+            labellers: match learning {
+                Learning::Imitation => self.expert.processes as u32,
+                Learning::OnPolicy => 0,
+            },
             actors: self.run.actors as u32,
-            rows_to,
             last_round: match a.kind {
                 AlgorithmKind::Bc => 0,
                 AlgorithmKind::Dagger | AlgorithmKind::Ppo => a.rounds,
@@ -96,13 +99,13 @@ mod tests {
     fn each_algorithm_plans_its_roles_and_rounds() {
         let bc = plan("bc", 2);
         assert_eq!((bc.labellers, bc.actors, bc.last_round), (2, 3, 0));
-        assert_eq!(bc.rows_to, RowsTo::Labellers);
+        assert_eq!(bc.rows_to(), RowsTo::Labellers);
         assert!(bc.labelled() && !bc.on_policy());
         let dagger = plan("dagger", 1);
         assert_eq!((dagger.labellers, dagger.last_round), (1, 4));
         let ppo = plan("ppo", 2);
         assert_eq!((ppo.labellers, ppo.last_round), (0, 4));
-        assert_eq!(ppo.rows_to, RowsTo::Learner);
+        assert_eq!(ppo.rows_to(), RowsTo::Learner);
         assert!(ppo.on_policy() && !ppo.labelled());
     }
 }

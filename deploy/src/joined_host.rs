@@ -303,9 +303,10 @@ impl Host for JoinedRoles<'_> {
         if self.lost.is_none()
             && let Some(why) = self.joined.lost()
         {
-            eprintln!("{why}; this host's roles stop (their blocks go to the run's others)");
-            self.lost = Some(why.clone());
-            return vec![Action::Stop(Stop::Interrupted(String::new()))];
+            let note =
+                format!("{why}; this host's roles stop (their blocks go to the run's others)");
+            self.lost = Some(why);
+            return vec![Action::Stop(Stop::Interrupted(note))];
         }
         Vec::new()
     }

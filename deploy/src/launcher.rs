@@ -40,7 +40,23 @@ pub fn prepare(args: &RunArgs) -> anyhow::Result<RunDir> {
         );
     }
     // Every override is a field set by its path, checked once with the others.
-    let path = |p: &Path| toml::Value::String(p.display().to_string());
+    // A config's paths are TOML strings: UTF-8.
+    for p in [
+        &args.dataset,
+        &args.init_from,
+        &args.bc_dataset,
+        &args.expert,
+    ]
+    .into_iter()
+    .flatten()
+    {
+        anyhow::ensure!(
+            p.to_str().is_some(),
+            "{}: a path in a config must be UTF-8",
+            p.display()
+        );
+    }
+    let path = |p: &Path| toml::Value::String(p.to_string_lossy().into_owned());
     let mut fields: Vec<(&str, toml::Value)> = args
         .set
         .iter()

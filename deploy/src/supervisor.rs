@@ -45,7 +45,7 @@ pub(crate) enum Stop {
     /// The work is done: the children exit by themselves (the learner sent `STOP`).
     Finished,
     /// A signal, to this process or to a child first (the terminal signals the group), or
-    /// the host's own reason to stop its children; the note is printed (unless empty).
+    /// the host's own reason to stop its children; the note (why) is printed once.
     Interrupted(String),
     /// Something failed: nothing can go on.
     Failed(String),
@@ -273,7 +273,7 @@ impl<K: Copy + Eq + Debug> Supervisor<K> {
         match stop {
             Stop::Finished => self.report.finished = true,
             Stop::Interrupted(note) => {
-                if !self.report.interrupted && !note.is_empty() {
+                if !self.report.interrupted {
                     eprintln!("{note}");
                 }
                 self.report.interrupted = true;

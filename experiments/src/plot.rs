@@ -173,6 +173,11 @@ fn strip_seed(name: &str) -> &str {
 /// `log::read`; a column it does not have is an error that lists those it has.
 pub fn log_column(dir: &Path, y: &str, x: &str) -> anyhow::Result<Vec<(f64, f64)>> {
     let log = dir.join("log.csv");
+    anyhow::ensure!(
+        log.exists(),
+        "{} has no log.csv: is it a run directory?",
+        dir.display()
+    );
     let header = imitate_learner::log::HEADER;
     for c in [x, y] {
         anyhow::ensure!(

@@ -224,8 +224,7 @@ pub fn read(path: &Path) -> std::io::Result<Vec<RoundRecord>> {
     let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
     if header != HEADER.split(',').collect::<Vec<_>>() {
         return Err(bad(format!(
-            "{} has other columns than this build writes (another version of imitate?); \
-             it cannot be resumed",
+            "{} has other columns than this build writes (another version of imitate?)",
             path.display()
         )));
     }

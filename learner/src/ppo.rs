@@ -336,7 +336,12 @@ impl Algorithm for Ppo<'_> {
     ) -> Result<(), LearnerError> {
         let last = point.last();
         let missing = |what: &str| LearnerError::Resume {
-            message: format!("round {}'s checkpoint has no {what}", last.round),
+            message: format!(
+                "round {r}'s checkpoint has no {what} (checkpoints/round-{r:03}.trainer.\
+                 safetensors: a PPO run of an imitate that did not save it cannot go on \
+                 exactly); start a new run, e.g. with --init-from this run's policy.safetensors",
+                r = last.round
+            ),
         };
         let state: &TrainerState = point.state.as_ref().ok_or_else(|| missing("PPO state"))?;
         self.model.restore(state, &point.policy.normaliser)?;

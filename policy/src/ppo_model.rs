@@ -499,14 +499,15 @@ impl PpoModel {
             v.extend_from_slice(&m.var);
             extras.insert(RUNNING.to_owned(), v);
         }
+        let (rng_seed, rng_stream, rng_word_pos) = TrainerState::rng_of(&self.rng);
         TrainerState {
             round,
             architecture: self.architecture(),
             nets: vec![self.policy.state(), self.value.state()],
             ema: None,
-            rng_seed: self.rng.get_seed(),
-            rng_stream: self.rng.get_stream(),
-            rng_word_pos: self.rng.get_word_pos(),
+            rng_seed,
+            rng_stream,
+            rng_word_pos,
             extras,
         }
     }
@@ -550,9 +551,7 @@ impl PpoModel {
             m.var.copy_from_slice(&v[1 + od..]);
         }
         self.normaliser = normaliser.clone();
-        self.rng = ChaCha8Rng::from_seed(state.rng_seed);
-        self.rng.set_stream(state.rng_stream);
-        self.rng.set_word_pos(state.rng_word_pos);
+        self.rng = state.rng();
         Ok(())
     }
 

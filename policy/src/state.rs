@@ -47,6 +47,20 @@ pub struct TrainerState {
 }
 
 impl TrainerState {
+    /// The minibatch RNG's position, to store with the rest.
+    pub(crate) fn rng_of(rng: &rand_chacha::ChaCha8Rng) -> ([u8; 32], u64, u128) {
+        (rng.get_seed(), rng.get_stream(), rng.get_word_pos())
+    }
+
+    /// The minibatch RNG where it was saved.
+    pub(crate) fn rng(&self) -> rand_chacha::ChaCha8Rng {
+        use rand::SeedableRng;
+        let mut rng = rand_chacha::ChaCha8Rng::from_seed(self.rng_seed);
+        rng.set_stream(self.rng_stream);
+        rng.set_word_pos(self.rng_word_pos);
+        rng
+    }
+
     pub fn to_safetensors(&self) -> Vec<u8> {
         let mut named: Vec<(String, Vec<u8>)> = Vec::new();
         for (i, n) in self.nets.iter().enumerate() {

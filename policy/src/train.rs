@@ -225,14 +225,15 @@ impl Trainer {
             Backend::Autoregressive(heads) => (heads.iter().map(|h| h.state()).collect(), None),
             Backend::Diffusion { net, ema, .. } => (vec![net.state()], Some(ema.clone())),
         };
+        let (rng_seed, rng_stream, rng_word_pos) = TrainerState::rng_of(&self.rng);
         Some(TrainerState {
             round,
             architecture: self.meta.architecture(),
             nets,
             ema,
-            rng_seed: self.rng.get_seed(),
-            rng_stream: self.rng.get_stream(),
-            rng_word_pos: self.rng.get_word_pos(),
+            rng_seed,
+            rng_stream,
+            rng_word_pos,
             extras: Default::default(),
         })
     }
@@ -268,9 +269,7 @@ impl Trainer {
                 "trainer state does not fit this trainer's backend or sizes".into(),
             ));
         }
-        self.rng = ChaCha8Rng::from_seed(state.rng_seed);
-        self.rng.set_stream(state.rng_stream);
-        self.rng.set_word_pos(state.rng_word_pos);
+        self.rng = state.rng();
         Ok(())
     }
 

@@ -1756,6 +1756,40 @@ fn a_run_across_two_hosts_gives_one_hosts_data_and_survives_losing_one() {
     let _ = std::fs::remove_dir_all(&out);
 }
 
+/// A joined host whose run's bridge goes away mid-run (killed outright: the launcher
+/// starts a new one, which does not know the host) stops its roles and exits saying why,
+/// instead of waiting on them; the run goes on with its own actor.
+#[test]
+fn a_joined_host_that_loses_its_run_stops_its_roles() {
+    let out = scratch("bridge-lost");
+    let _logs = LogsOnPanic(vec![out.clone()]);
+    let config = rounds_config(&out, 24);
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let args = ["--name", "lost", "--actors", "1", "--listen", &endpoint];
+    let mut a = run(&config, &out, &args);
+    let rx = lines(&mut a);
+    let b_out = out.join("b");
+    let mut b = join(&endpoint, &b_out, &[]);
+    let rx_b = lines(&mut b);
+    wait_for_line(&rx_b, "first rows sent to the run", Duration::from_secs(90));
+    let dir = out.join("lost");
+    kill(role_pid("bridge --listen", &dir), "-KILL");
+    let status = wait_with_deadline(&mut b, Duration::from_secs(30));
+    assert!(!status.success(), "{status}");
+    let said = std::fs::read_to_string(b_out.with_extension("0.err")).unwrap();
+    assert!(said.contains("this host's roles stop"), "{said}");
+    let b_dir = b_out.to_str().unwrap();
+    assert!(
+        pids_with(&["actor", b_dir]).is_empty(),
+        "the joined host's actor runs on"
+    );
+    // The run itself is still going: a round after the loss, then it is stopped.
+    wait_for_line(&rx, "round ", Duration::from_secs(60));
+    kill(a.id() as i32, "-INT");
+    wait_with_deadline(&mut a, Duration::from_secs(60));
+    let _ = std::fs::remove_dir_all(&out);
+}
+
 /// A host that cannot prove the run's secret, or whose config gives another schema, is
 /// refused, and both sides say why; listening off loopback needs a secret.
 #[test]
