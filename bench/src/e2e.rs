@@ -2,9 +2,9 @@
 
 use super::*;
 
-/// The default DAgger run timed from outside: `(seconds from starting the command until
-/// the round whose evaluation first reached success >= 0.9 was reported, the learner's own
-/// clock at that round, the whole command, the final success)`.
+/// The default DAgger run, its start timed from outside: `(seconds from starting the
+/// command until the learner reported the round whose evaluation first reached success
+/// >= 0.9, the learner's own clock at that round, the whole command, the final success)`.
 pub(crate) fn e2e_wall(settings: &Settings) -> anyhow::Result<(f64, f64, f64, f64)> {
     let out = settings.out.join("e2e-runs");
     std::fs::create_dir_all(&out)?;
@@ -35,7 +35,7 @@ pub(crate) fn e2e_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow
         Figure::new(
             "e2e",
             format!(
-                "reacher-dagger: `imitate run` started -> success >= 0.9 at 0.02 reported (from outside; final {last:.2})"
+                "reacher-dagger: `imitate run` started -> success >= 0.9 at 0.02 reported (from the command's start; final {last:.2})"
             ),
             "s",
             outside,

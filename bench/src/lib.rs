@@ -248,7 +248,8 @@ fn peers(kind: &str, n: usize, extra: &[String]) -> anyhow::Result<Vec<std::proc
 }
 
 /// A round as a watched run reported it: its log.csv record, and when (seconds since the
-/// command started) the launcher printed it.
+/// bench started the command, both moments on this machine's clock) the learner reported
+/// it in events.jsonl.
 struct Watched {
     record: RoundRecord,
     arrived: f64,

@@ -2,8 +2,6 @@
 
 use super::*;
 
-/// The default DAgger run timed from outside, and what the learner's dataset costs as
-/// it grows.
 /// PPO from scratch on reacher (the shipped `configs/reacher-ppo.toml`, embedded; fewer
 /// updates with `--quick`) through real `imitate run`s with N = 1 and 2 actors: env steps
 /// over the whole command's wall time (launcher, process start, every rollout, update,

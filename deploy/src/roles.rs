@@ -116,10 +116,10 @@ pub fn print_progress<'a>(run: &RunDir, spec: &'a EnvSpec) -> impl FnMut(Progres
 
 /// `events.jsonl` in a run directory: what the learner reported, one JSON object a line,
 /// each with `t` (seconds since the Unix epoch) and `event`: `status` (`text`), `round`
-/// (`round` and every log.csv column by name, as log.csv writes it, NaN as null) or `peer` (`round`, `name`,
-/// `change`: joined, left, died, replaced). Programs read it instead of the printed
-/// lines (the benchmarks do); appended to by every learner of the run (a resumed one
-/// too), a torn last line is what a crash can leave.
+/// (`round` and every log.csv column by name, as log.csv writes it, NaN as null) or
+/// `peer` (`round`, `name`, `change`: joined, left, died, replaced). Programs read it
+/// instead of the printed lines (the benchmarks do); appended to by every learner of the
+/// run (a resumed one too), a torn last line is what a crash can leave.
 pub struct Events {
     file: Option<std::fs::File>,
 }
@@ -369,8 +369,15 @@ fn host(run: RunDir, role: RoleSpec) -> anyhow::Result<ExitCode> {
     let spec = imitate_envs::spec(&run.config.env.id)?;
     let loaded = role.load(&run.config)?;
     let wire = connect(&run, role.role())?;
-    let mut progress = print_progress(&run, &spec);
-    match loaded.run(&wire, &run.config, &spec, &run.path, &mut progress) {
+    // Only the learner reports progress (printed, and written to events.jsonl).
+    let ended = match role {
+        RoleSpec::Learner { .. } => {
+            let mut progress = print_progress(&run, &spec);
+            loaded.run(&wire, &run.config, &spec, &run.path, &mut progress)
+        }
+        _ => loaded.run(&wire, &run.config, &spec, &run.path, &mut |_| {}),
+    };
+    match ended {
         Ended::Learner(result) => report_learner(&run, &spec, result),
         Ended::Labeller(result) => finish(&name, result.map(|s| s.stopped)),
         Ended::Actor(result) => finish(&name, result.map(|s| s.stopped)),
