@@ -245,8 +245,13 @@ pub(crate) fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> any
                 &out_s,
             ],
         )?;
-        let rx_a = child_lines(&mut a)?;
-        line_with(&rx_a, "round  0", Duration::from_secs(120))?;
+        let _rx_a = child_lines(&mut a)?;
+        wait_for_round(
+            &out.join(&bridged_name),
+            0,
+            &mut a,
+            Duration::from_secs(120),
+        )?;
         let b_out = out.join(format!("joined-{pair}"));
         let b_out_s = b_out.to_string_lossy();
         let join_name = format!("joined-{pair}");

@@ -560,24 +560,31 @@ fn child_lines(
     Ok(rx)
 }
 
-/// The first line holding `needle` within `limit`.
-fn line_with(
-    rx: &std::sync::mpsc::Receiver<String>,
-    needle: &str,
+/// Waits until the run in `run_dir` reports `round` (a `round` event in its
+/// `events.jsonl`), while `child` (its launcher) runs; an error if the child ends first or
+/// `limit` passes.
+fn wait_for_round(
+    run_dir: &Path,
+    round: u64,
+    child: &mut std::process::Child,
     limit: Duration,
-) -> anyhow::Result<String> {
+) -> anyhow::Result<()> {
     let deadline = Instant::now() + limit;
-    while let Some(left) = deadline.checked_duration_since(Instant::now()) {
-        match rx.recv_timeout(left) {
-            Ok(line) if line.contains(needle) => return Ok(line),
-            Ok(_) => {}
-            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => break,
-            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
-                anyhow::bail!("the process ended without printing {needle:?}")
-            }
+    while Instant::now() < deadline {
+        let done = run_events(run_dir).is_ok_and(|events| {
+            events
+                .iter()
+                .any(|e| e["event"] == "round" && e["round"].as_u64() == Some(round))
+        });
+        if done {
+            return Ok(());
         }
+        if let Some(status) = child.try_wait()? {
+            anyhow::bail!("the run ended ({status}) before it reported round {round}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
     }
-    anyhow::bail!("no line with {needle:?} within {limit:?}")
+    anyhow::bail!("the run reported no round {round} within {limit:?}")
 }
 
 /// The line that heads a smoke run's tables.

@@ -11,34 +11,12 @@
 //! its own process ([`cli`], [`run`]); its roles are then started through the host's
 //! program ([`imitate_protocol::exe::SelfExe`]).
 
-/// `println!` for what a user reads: a closed stdout (`imitate run ... | head -3`) must
-/// not stop or crash a run, so a failed write is dropped (log.csv and `logs/` keep it all).
-macro_rules! say {
-    () => {
-        say!("")
-    };
-    ($($t:tt)*) => {{
-        use std::io::{IsTerminal as _, Write as _};
-        let mut out = std::io::stdout();
-        // On a terminal another process's progress bar may be on this line (the
-        // learner's, under its launcher's lines): clear it first; the bar redraws itself.
-        if out.is_terminal() {
-            let _ = write!(out, "\r\x1b[2K");
-        }
-        let _ = writeln!(out, $($t)*);
-    }};
-}
-
-mod in_process;
-mod joined_host;
-mod launcher;
+mod commands;
 mod render;
-mod role_host;
-mod roles;
-mod rundir;
-mod supervisor;
-mod sweep;
 
+use imitate_launch::say;
+pub use imitate_launch::{BridgeArgs, RunArgs};
+use imitate_launch::{joined_host, launcher, roles, sweep};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -74,66 +52,6 @@ const EXAMPLES: &str = "Examples:
   imitate envs
 
 Logs of every role go to <run dir>/logs/<role>.log (level from RUST_LOG, default info).";
-
-/// What `run` and `prepare` take: a config and its command-line overrides.
-#[derive(Args)]
-pub struct RunArgs {
-    /// Experiment config (TOML); see configs/ for documented examples.
-    pub config: PathBuf,
-    /// Number of actor processes (overrides run.actors).
-    #[arg(long)]
-    pub actors: Option<usize>,
-    /// Run name (overrides run.name); the run directory is <out>/<name>, with a numeric
-    /// suffix if that exists already.
-    #[arg(long)]
-    pub name: Option<String>,
-    /// Folder that holds run directories.
-    #[arg(long, default_value = "runs")]
-    pub out: PathBuf,
-    /// Master seed (overrides run.seed).
-    #[arg(long)]
-    pub seed: Option<u64>,
-    /// Train round 0 on a saved dataset (a run directory or its dataset/ folder) instead
-    /// of collecting expert demonstrations (overrides algorithm.dataset).
-    #[arg(long, value_name = "DIR")]
-    pub dataset: Option<PathBuf>,
-    /// Start training from this checkpoint's weights and normaliser (same env and
-    /// architecture) instead of a random init (overrides train.init_from).
-    #[arg(long, value_name = "CKPT")]
-    pub init_from: Option<PathBuf>,
-    /// PPO's joint loss: the demonstrations (a run directory or its dataset/ folder) the
-    /// BC term is computed on (overrides algorithm.bc_dataset).
-    #[arg(long, value_name = "DIR")]
-    pub bc_dataset: Option<PathBuf>,
-    /// Label with this trained policy instead of the env's oracle (a policy.safetensors
-    /// of the same env; sets expert.kind = "policy" and expert.checkpoint).
-    #[arg(long, value_name = "CKPT")]
-    pub expert: Option<PathBuf>,
-    /// Set any config field by its dotted path, e.g. --set train.lr=3e-4 --set
-    /// policy.hidden=[256,256] (the value is TOML; a bare word is a string). Checked as
-    /// the file is; the flags above win over it.
-    #[arg(long = "set", value_name = "FIELD=VALUE", value_parser = parse_assignment)]
-    pub set: Vec<(String, toml::Value)>,
-}
-
-fn parse_assignment(arg: &str) -> Result<(String, toml::Value), String> {
-    imitate_config::parse_assignment(arg)
-}
-
-/// `run` and `resume`: a bridge for other hosts (`imitate join`).
-#[derive(Args)]
-pub struct BridgeArgs {
-    /// Listen for other hosts on this zenoh endpoint (tcp/HOST:PORT): `imitate join
-    /// ENDPOINT` there adds actors (and labellers) to this run. A loopback address
-    /// (tcp/127.0.0.1:7447) is the default kind; any other needs --secret-file.
-    #[arg(long, value_name = "ENDPOINT")]
-    pub listen: Option<String>,
-    /// The shared secret hosts must present to join (the file's first line; give the
-    /// same file to `imitate join`). Zenoh's user/password authentication: it refuses a
-    /// host without it, but does not encrypt the data.
-    #[arg(long, value_name = "FILE")]
-    pub secret_file: Option<PathBuf>,
-}
 
 /// How `run` and `resume` start the roles.
 #[derive(Args)]
@@ -188,37 +106,7 @@ enum Command {
     /// same kernels, or the run refuses it (both sides say why). The roles here claim
     /// blocks, receive weights and send rows through a bridge; Ctrl-C (or this host going
     /// away) hands their blocks to the run's other actors. Ends when the run does.
-    Join {
-        /// The run's bridge, as its --listen says (tcp/HOST:PORT).
-        endpoint: String,
-        /// Actor processes on this host.
-        #[arg(long, default_value_t = 1)]
-        actors: u32,
-        /// Labeller processes on this host, for this host's rows (the run's own label
-        /// the rest): rows then cross already labelled.
-        #[arg(long, default_value_t = 0)]
-        labellers: u32,
-        /// The run's shared secret (the same file as its --secret-file).
-        #[arg(long, value_name = "FILE")]
-        secret_file: Option<PathBuf>,
-        /// Join only if this config gives the run's schema (env, dims, policy): a check
-        /// that this host is set up for the run it thinks it is.
-        #[arg(long, value_name = "CONFIG")]
-        config: Option<PathBuf>,
-        /// Folder for this host's run directory (<out>/<run name>-joined: its config and
-        /// logs).
-        #[arg(long, default_value = "runs")]
-        out: PathBuf,
-        /// Waves of each actor's env slots it keeps claimed ahead (actor.claim_ahead): a
-        /// claim's answer crosses both bridges, so a joined actor asks earlier than a local
-        /// one (1 to 16). The data do not depend on it.
-        #[arg(long, default_value_t = 4)]
-        claim_ahead: usize,
-        /// Keep trying to reach the run for this many seconds (a join started before the
-        /// run listens); 0: try once.
-        #[arg(long, value_name = "SECONDS", default_value_t = 0.0)]
-        wait: f64,
-    },
+    Join(JoinCmd),
     /// Role: the bridge of a run to other hosts (started by `run --listen`).
     #[command(hide = true)]
     Bridge {
@@ -250,158 +138,28 @@ enum Command {
         run: PathBuf,
     },
     /// Evaluate a checkpoint in this process: success rate, returns, final distance.
-    Eval {
-        /// A policy.safetensors written by imitate.
-        #[arg(required_unless_present = "expert", conflicts_with = "expert")]
-        checkpoint: Option<PathBuf>,
-        /// Evaluate the oracle expert of this env instead of a checkpoint.
-        #[arg(long, value_name = "ENV")]
-        expert: Option<String>,
-        /// Number of evaluation episodes.
-        #[arg(long, default_value_t = 100)]
-        episodes: u32,
-        /// Seed of the evaluation episodes (runs evaluate with their run.seed; 0 by default).
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Envs stepped together.
-        #[arg(long, default_value_t = 16)]
-        envs: usize,
-        /// Sample actions from the policy's distribution instead of its most likely one
-        /// (Gaussian: the mean; autoregressive: each dimension's most likely bin). Refused
-        /// for diffusion policies, which always sample (from each episode's seeded RNG).
-        #[arg(long)]
-        sample: bool,
-        /// Also write every step to this CSV: episode, step, the observation acted in, the
-        /// action, reward, terminated, truncated (episodes interleave; sort to read one).
-        #[arg(long, value_name = "FILE")]
-        trace: Option<PathBuf>,
-        /// Also draw the first episodes into this GIF (see `imitate render`).
-        #[arg(long, value_name = "FILE")]
-        gif: Option<PathBuf>,
-        /// Episodes the GIF shows.
-        #[arg(long, default_value_t = 3)]
-        gif_episodes: u32,
-        /// Draw every k-th state into the GIF (and each episode's last).
-        #[arg(long, default_value_t = 1)]
-        frame_skip: u32,
-    },
+    Eval(EvalCmd),
     /// Draw one log.csv column of several runs against another into a PNG or SVG, one
     /// line per run or per seed group (their mean with a band of one standard deviation),
     /// e.g. BC against DAgger, or DAgger's return per round over three seeds against the
     /// expert's.
     #[command(alias = "compare")]
-    Plot {
-        /// Runs as RUN_DIR (runs whose config.toml differ only in run.seed, run.name or
-        /// run.actors are averaged into one line), NAME=DIR1,DIR2,... (one named line,
-        /// their mean), or NAME=RUN_DIR.
-        #[arg(required = true)]
-        runs: Vec<String>,
-        /// The log.csv column along y (e.g. success_rate, test_return_mean, train_loss).
-        #[arg(long, alias = "metric", default_value = "success_rate")]
-        y: String,
-        /// The log.csv column along x (default: env_steps, or round for runs without).
-        #[arg(long)]
-        x: Option<String>,
-        /// A dashed horizontal line NAME=VALUE (repeatable), e.g. --level expert=3400.
-        #[arg(long = "level", value_name = "NAME=VALUE")]
-        levels: Vec<String>,
-        /// The picture to write: .png, or .svg (its text stays text).
-        #[arg(long, default_value = "plot.png")]
-        out: PathBuf,
-        /// Title above the chart.
-        #[arg(long, default_value = "")]
-        title: String,
-        /// Width and height in pixels.
-        #[arg(long, default_value = "900x560", value_parser = parse_size)]
-        size: (u32, u32),
-    },
+    Plot(PlotCmd),
     /// Sweep config values: run a grid of --set values over --seeds, each run its own set
     /// of processes in its own namespace, and write sweep.csv (a row per run: the values,
     /// the seed, the final figures) and sweep.png (the final metric against each value,
     /// mean ± std over the seeds). Run the same command again to go on after an
     /// interruption: finished runs are kept, interrupted ones resumed.
-    Sweep {
-        /// The experiment config the values are set in.
-        config: PathBuf,
-        /// FIELD=V1,V2,... (repeatable: the grid is every combination). FIELD is a dotted
-        /// config path (train.lr, policy.hidden, algorithm.rounds); values are TOML
-        /// (3e-4, true, [64,64], or a bare word for a string). Checked before anything
-        /// starts.
-        #[arg(long = "set", value_name = "FIELD=V1,V2,...", required = true)]
-        sets: Vec<String>,
-        /// Seeds each point runs with (default: the config's run.seed).
-        #[arg(long, value_delimiter = ',')]
-        seeds: Option<Vec<u64>>,
-        /// The sweep's folder (default: sweeps/<run.name>).
-        #[arg(long)]
-        out: Option<PathBuf>,
-        /// Runs at once (each with its own learner, expert and actors).
-        #[arg(long, default_value_t = 1)]
-        parallel: usize,
-        /// Actors of each run (overrides run.actors; the data do not depend on it).
-        #[arg(long)]
-        actors: Option<usize>,
-        /// The log.csv column sweep.png draws (its last round's value).
-        #[arg(long, default_value = "success_rate")]
-        metric: String,
-    },
+    Sweep(SweepCmd),
     /// Draw a few episodes of a checkpoint (or an env's oracle expert) into an animated
     /// GIF: bodies, joints, target or goal, walls and the effector's trail, with the step,
     /// return and distance on each frame; also prints the episodes' figures.
-    Render {
-        /// A policy.safetensors written by imitate.
-        #[arg(required_unless_present = "expert", conflicts_with = "expert")]
-        checkpoint: Option<PathBuf>,
-        /// Draw the oracle expert of this env instead of a checkpoint.
-        #[arg(long, value_name = "ENV")]
-        expert: Option<String>,
-        /// Episodes drawn, one after another.
-        #[arg(long, default_value_t = 3)]
-        episodes: u32,
-        /// Seed of the episodes (as `imitate eval --seed`: the same episodes).
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// The GIF to write.
-        #[arg(long, default_value = "episodes.gif")]
-        out: PathBuf,
-        /// Draw every k-th state (and each episode's last).
-        #[arg(long, default_value_t = 1)]
-        frame_skip: u32,
-        /// Width of the GIF in pixels (64 to 2048; the height follows the env's view).
-        #[arg(long, default_value_t = 400)]
-        width: u32,
-        /// Sample actions from the policy's distribution (as `imitate eval --sample`).
-        #[arg(long)]
-        sample: bool,
-    },
+    Render(RenderCmd),
     /// List the environments with their spaces, limits and success rule.
     Envs,
     /// Benchmarks: print each figure beside its reference and goal, and write
     /// bench.json and bench.md (medians over repeated runs; never a pass/fail on time).
-    Bench {
-        /// all, env, wire, weights, learner, scaling, faults, labellers, e2e, ppo or bridge.
-        #[arg(default_value = "all")]
-        which: String,
-        /// Short runs: proves the benchmarks work, figures are noisier.
-        #[arg(long)]
-        quick: bool,
-        /// The smallest runs: only checks that every benchmark runs end to end (what the
-        /// test suite does); the figures measure nothing, and the outputs say so.
-        #[arg(long, conflicts_with = "quick")]
-        smoke: bool,
-        /// Folder for bench.json, bench.md and the runs benchmarks start.
-        #[arg(long, default_value = "target/bench")]
-        out: PathBuf,
-        /// Also write the table, with the machine's load, to this Markdown file
-        /// (e.g. BENCHMARKS.md).
-        #[arg(long)]
-        markdown: Option<PathBuf>,
-        /// Measure the Python peers (PyTorch, Gymnasium) in this run with this Python: a
-        /// venv made by `bench/python/setup.sh VENV`, or an interpreter. Without it, peer
-        /// figures are quoted, with no ratio and no verdict.
-        #[arg(long, value_name = "VENV_OR_PYTHON")]
-        python: Option<PathBuf>,
-    },
+    Bench(BenchCmd),
     /// One process of a multi-process benchmark (started by `bench`).
     #[command(hide = true)]
     BenchPeer {
@@ -441,6 +199,184 @@ enum Command {
         #[arg(long)]
         index: Option<u32>,
     },
+}
+
+#[derive(Args)]
+struct JoinCmd {
+    /// The run's bridge, as its --listen says (tcp/HOST:PORT).
+    endpoint: String,
+    /// Actor processes on this host.
+    #[arg(long, default_value_t = 1)]
+    actors: u32,
+    /// Labeller processes on this host, for this host's rows (the run's own label
+    /// the rest): rows then cross already labelled.
+    #[arg(long, default_value_t = 0)]
+    labellers: u32,
+    /// The run's shared secret (the same file as its --secret-file).
+    #[arg(long, value_name = "FILE")]
+    secret_file: Option<PathBuf>,
+    /// Join only if this config gives the run's schema (env, dims, policy): a check
+    /// that this host is set up for the run it thinks it is.
+    #[arg(long, value_name = "CONFIG")]
+    config: Option<PathBuf>,
+    /// Folder for this host's run directory (<out>/<run name>-joined: its config and
+    /// logs).
+    #[arg(long, default_value = "runs")]
+    out: PathBuf,
+    /// Waves of each actor's env slots it keeps claimed ahead (actor.claim_ahead): a
+    /// claim's answer crosses both bridges, so a joined actor asks earlier than a local
+    /// one (1 to 16). The data do not depend on it.
+    #[arg(long, default_value_t = 4)]
+    claim_ahead: usize,
+    /// Keep trying to reach the run for this many seconds (a join started before the
+    /// run listens); 0: try once.
+    #[arg(long, value_name = "SECONDS", default_value_t = 0.0)]
+    wait: f64,
+}
+
+#[derive(Args)]
+struct EvalCmd {
+    /// A policy.safetensors written by imitate.
+    #[arg(required_unless_present = "expert", conflicts_with = "expert")]
+    checkpoint: Option<PathBuf>,
+    /// Evaluate the oracle expert of this env instead of a checkpoint.
+    #[arg(long, value_name = "ENV")]
+    expert: Option<String>,
+    /// Number of evaluation episodes.
+    #[arg(long, default_value_t = 100)]
+    episodes: u32,
+    /// Seed of the evaluation episodes (runs evaluate with their run.seed; 0 by default).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Envs stepped together.
+    #[arg(long, default_value_t = 16)]
+    envs: usize,
+    /// Sample actions from the policy's distribution instead of its most likely one
+    /// (Gaussian: the mean; autoregressive: each dimension's most likely bin). Refused
+    /// for diffusion policies, which always sample (from each episode's seeded RNG).
+    #[arg(long)]
+    sample: bool,
+    /// Also write every step to this CSV: episode, step, the observation acted in, the
+    /// action, reward, terminated, truncated (episodes interleave; sort to read one).
+    #[arg(long, value_name = "FILE")]
+    trace: Option<PathBuf>,
+    /// Also draw the first episodes into this GIF (see `imitate render`).
+    #[arg(long, value_name = "FILE")]
+    gif: Option<PathBuf>,
+    /// Episodes the GIF shows.
+    #[arg(long, default_value_t = 3)]
+    gif_episodes: u32,
+    /// Draw every k-th state into the GIF (and each episode's last).
+    #[arg(long, default_value_t = 1)]
+    frame_skip: u32,
+}
+
+#[derive(Args)]
+struct PlotCmd {
+    /// Runs as RUN_DIR (runs whose config.toml differ only in run.seed, run.name or
+    /// run.actors are averaged into one line), NAME=DIR1,DIR2,... (one named line,
+    /// their mean), or NAME=RUN_DIR.
+    #[arg(required = true)]
+    runs: Vec<String>,
+    /// The log.csv column along y (e.g. success_rate, test_return_mean, train_loss).
+    #[arg(long, alias = "metric", default_value = "success_rate")]
+    y: String,
+    /// The log.csv column along x (default: env_steps, or round for runs without).
+    #[arg(long)]
+    x: Option<String>,
+    /// A dashed horizontal line NAME=VALUE (repeatable), e.g. --level expert=3400.
+    #[arg(long = "level", value_name = "NAME=VALUE")]
+    levels: Vec<String>,
+    /// The picture to write: .png, or .svg (its text stays text).
+    #[arg(long, default_value = "plot.png")]
+    out: PathBuf,
+    /// Title above the chart.
+    #[arg(long, default_value = "")]
+    title: String,
+    /// Width and height in pixels.
+    #[arg(long, default_value = "900x560", value_parser = parse_size)]
+    size: (u32, u32),
+}
+
+#[derive(Args)]
+struct SweepCmd {
+    /// The experiment config the values are set in.
+    config: PathBuf,
+    /// FIELD=V1,V2,... (repeatable: the grid is every combination). FIELD is a dotted
+    /// config path (train.lr, policy.hidden, algorithm.rounds); values are TOML
+    /// (3e-4, true, [64,64], or a bare word for a string). Checked before anything
+    /// starts.
+    #[arg(long = "set", value_name = "FIELD=V1,V2,...", required = true)]
+    sets: Vec<String>,
+    /// Seeds each point runs with (default: the config's run.seed).
+    #[arg(long, value_delimiter = ',')]
+    seeds: Option<Vec<u64>>,
+    /// The sweep's folder (default: sweeps/<run.name>).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Runs at once (each with its own learner, expert and actors).
+    #[arg(long, default_value_t = 1)]
+    parallel: usize,
+    /// Actors of each run (overrides run.actors; the data do not depend on it).
+    #[arg(long)]
+    actors: Option<usize>,
+    /// The log.csv column sweep.png draws (its last round's value).
+    #[arg(long, default_value = "success_rate")]
+    metric: String,
+}
+
+#[derive(Args)]
+struct RenderCmd {
+    /// A policy.safetensors written by imitate.
+    #[arg(required_unless_present = "expert", conflicts_with = "expert")]
+    checkpoint: Option<PathBuf>,
+    /// Draw the oracle expert of this env instead of a checkpoint.
+    #[arg(long, value_name = "ENV")]
+    expert: Option<String>,
+    /// Episodes drawn, one after another.
+    #[arg(long, default_value_t = 3)]
+    episodes: u32,
+    /// Seed of the episodes (as `imitate eval --seed`: the same episodes).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// The GIF to write.
+    #[arg(long, default_value = "episodes.gif")]
+    out: PathBuf,
+    /// Draw every k-th state (and each episode's last).
+    #[arg(long, default_value_t = 1)]
+    frame_skip: u32,
+    /// Width of the GIF in pixels (64 to 2048; the height follows the env's view).
+    #[arg(long, default_value_t = 400)]
+    width: u32,
+    /// Sample actions from the policy's distribution (as `imitate eval --sample`).
+    #[arg(long)]
+    sample: bool,
+}
+
+#[derive(Args)]
+struct BenchCmd {
+    /// all, env, wire, weights, learner, scaling, faults, labellers, e2e, ppo or bridge.
+    #[arg(default_value = "all")]
+    which: String,
+    /// Short runs: proves the benchmarks work, figures are noisier.
+    #[arg(long)]
+    quick: bool,
+    /// The smallest runs: only checks that every benchmark runs end to end (what the
+    /// test suite does); the figures measure nothing, and the outputs say so.
+    #[arg(long, conflicts_with = "quick")]
+    smoke: bool,
+    /// Folder for bench.json, bench.md and the runs benchmarks start.
+    #[arg(long, default_value = "target/bench")]
+    out: PathBuf,
+    /// Also write the table, with the machine's load, to this Markdown file
+    /// (e.g. BENCHMARKS.md).
+    #[arg(long)]
+    markdown: Option<PathBuf>,
+    /// Measure the Python peers (PyTorch, Gymnasium) in this run with this Python: a
+    /// venv made by `bench/python/setup.sh VENV`, or an interpreter. Without it, peer
+    /// figures are quoted, with no ratio and no verdict.
+    #[arg(long, value_name = "VENV_OR_PYTHON")]
+    python: Option<PathBuf>,
 }
 
 /// `WIDTHxHEIGHT` in pixels.
@@ -558,7 +494,7 @@ fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
             say!("{}", run.path.display());
             ExitCode::SUCCESS
         }),
-        Command::Clean { run } => roles::clean(&run),
+        Command::Clean { run } => commands::clean(&run),
         Command::Scale { run, actors } => launcher::scale(&run, actors).map(|()| ExitCode::SUCCESS),
         Command::Resume {
             run,
@@ -566,163 +502,21 @@ fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
             mode,
             bridge,
         } => launcher::resume(&run, actors, mode.mode(), &bridge),
-        Command::Join {
-            endpoint,
-            actors,
-            labellers,
-            secret_file,
-            config,
-            out,
-            wait,
-            claim_ahead,
-        } => joined_host::join(&joined_host::JoinArgs {
-            claim_ahead,
-            wait: std::time::Duration::from_secs_f64(wait.clamp(0.0, 86_400.0)),
-            endpoint: &endpoint,
-            actors,
-            labellers,
-            secret_file: secret_file.as_deref(),
-            config: config.as_deref(),
-            out: &out,
-        }),
+        Command::Join(c) => c.run(),
         Command::Bridge {
             run,
             listen,
             secret_file,
         } => roles::bridge(&run, &listen, secret_file.as_deref()),
-        Command::Eval {
-            checkpoint,
-            expert,
-            episodes,
-            seed,
-            envs,
-            sample,
-            trace,
-            gif,
-            gif_episodes,
-            frame_skip,
-        } => {
-            let options = imitate_actor::EvalOptions {
-                episodes,
-                seed,
-                envs,
-                trace: trace.as_deref(),
-                watch: 0,
-                progress: None,
-            };
-            let gif = gif.as_deref().map(|path| render::GifArgs {
-                path,
-                episodes: gif_episodes,
-                frame_skip,
-                width: 400,
-            });
-            roles::eval_of(
-                checkpoint.as_deref(),
-                expert.as_deref(),
-                sample,
-                options,
-                gif,
-            )
-        }
-        Command::Render {
-            checkpoint,
-            expert,
-            episodes,
-            seed,
-            out,
-            frame_skip,
-            width,
-            sample,
-        } => {
-            let options = imitate_actor::EvalOptions {
-                episodes,
-                seed,
-                envs: 16,
-                trace: None,
-                watch: 0,
-                progress: None,
-            };
-            let gif = render::GifArgs {
-                path: &out,
-                episodes,
-                frame_skip,
-                width,
-            };
-            roles::eval_of(
-                checkpoint.as_deref(),
-                expert.as_deref(),
-                sample,
-                options,
-                Some(gif),
-            )
-        }
-        Command::Sweep {
-            config,
-            sets,
-            seeds,
-            out,
-            parallel,
-            actors,
-            metric,
-        } => sweep::sweep(&imitate_experiments::sweep::SweepArgs {
-            config: &config,
-            sets: &sets,
-            seeds: seeds.as_deref(),
-            out: out.as_deref(),
-            parallel,
-            actors,
-            metric: &metric,
-        }),
-        Command::Plot {
-            runs,
-            y,
-            x,
-            levels,
-            out,
-            title,
-            size,
-        } => {
-            let groups = imitate_experiments::plot::plot(&imitate_experiments::plot::PlotArgs {
-                runs: &runs,
-                y: &y,
-                x: x.as_deref(),
-                levels: &levels,
-                out: &out,
-                title: &title,
-                size,
-            })?;
-            let lines: Vec<String> = groups
-                .iter()
-                .map(|g| format!("{} ({} run(s))", g.name, g.dirs.len()))
-                .collect();
-            say!(
-                "wrote {} ({} line(s): {})",
-                out.display(),
-                groups.len(),
-                lines.join(", ")
-            );
-            Ok(ExitCode::SUCCESS)
-        }
+        Command::Eval(c) => c.run(),
+        Command::Render(c) => c.run(),
+        Command::Sweep(c) => c.run(),
+        Command::Plot(c) => c.run(),
         Command::Envs => {
-            roles::list_envs();
+            commands::list_envs();
             Ok(ExitCode::SUCCESS)
         }
-        Command::Bench {
-            which,
-            quick,
-            smoke,
-            out,
-            markdown,
-            python,
-        } => {
-            let settings = imitate_bench::Settings::new(quick, out, python);
-            imitate_bench::run_and_report(
-                &which,
-                if smoke { settings.smoke() } else { settings },
-                markdown,
-            )
-        }
-        .map(|_| ExitCode::SUCCESS),
+        Command::Bench(c) => c.run(),
         Command::BenchPeer {
             kind,
             index,
@@ -731,5 +525,124 @@ fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
         Command::Learner { run, resume } => roles::learner(&run, resume),
         Command::Expert { run, index } => roles::expert(&run, index),
         Command::Actor { run, index } => roles::actor(&run, index),
+    }
+}
+
+impl JoinCmd {
+    fn run(self) -> anyhow::Result<ExitCode> {
+        joined_host::join(&joined_host::JoinArgs {
+            claim_ahead: self.claim_ahead,
+            wait: std::time::Duration::from_secs_f64(self.wait.clamp(0.0, 86_400.0)),
+            endpoint: &self.endpoint,
+            actors: self.actors,
+            labellers: self.labellers,
+            secret_file: self.secret_file.as_deref(),
+            config: self.config.as_deref(),
+            out: &self.out,
+        })
+    }
+}
+
+impl EvalCmd {
+    fn run(self) -> anyhow::Result<ExitCode> {
+        let options = imitate_actor::EvalOptions {
+            episodes: self.episodes,
+            seed: self.seed,
+            envs: self.envs,
+            trace: self.trace.as_deref(),
+            watch: 0,
+            progress: None,
+        };
+        let gif = self.gif.as_deref().map(|path| render::GifArgs {
+            path,
+            episodes: self.gif_episodes,
+            frame_skip: self.frame_skip,
+            width: 400,
+        });
+        commands::eval_of(
+            self.checkpoint.as_deref(),
+            self.expert.as_deref(),
+            self.sample,
+            options,
+            gif,
+        )
+    }
+}
+
+impl RenderCmd {
+    fn run(self) -> anyhow::Result<ExitCode> {
+        let options = imitate_actor::EvalOptions {
+            episodes: self.episodes,
+            seed: self.seed,
+            envs: 16,
+            trace: None,
+            watch: 0,
+            progress: None,
+        };
+        let gif = render::GifArgs {
+            path: &self.out,
+            episodes: self.episodes,
+            frame_skip: self.frame_skip,
+            width: self.width,
+        };
+        commands::eval_of(
+            self.checkpoint.as_deref(),
+            self.expert.as_deref(),
+            self.sample,
+            options,
+            Some(gif),
+        )
+    }
+}
+
+impl SweepCmd {
+    fn run(self) -> anyhow::Result<ExitCode> {
+        sweep::sweep(&imitate_experiments::sweep::SweepArgs {
+            config: &self.config,
+            sets: &self.sets,
+            seeds: self.seeds.as_deref(),
+            out: self.out.as_deref(),
+            parallel: self.parallel,
+            actors: self.actors,
+            metric: &self.metric,
+        })
+    }
+}
+
+impl PlotCmd {
+    fn run(self) -> anyhow::Result<ExitCode> {
+        let groups = imitate_experiments::plot::plot(&imitate_experiments::plot::PlotArgs {
+            runs: &self.runs,
+            y: &self.y,
+            x: self.x.as_deref(),
+            levels: &self.levels,
+            out: &self.out,
+            title: &self.title,
+            size: self.size,
+        })?;
+        let lines: Vec<String> = groups
+            .iter()
+            .map(|g| format!("{} ({} run(s))", g.name, g.dirs.len()))
+            .collect();
+        say!(
+            "wrote {} ({} line(s): {})",
+            self.out.display(),
+            groups.len(),
+            lines.join(", ")
+        );
+        Ok(ExitCode::SUCCESS)
+    }
+}
+
+impl BenchCmd {
+    fn run(self) -> anyhow::Result<ExitCode> {
+        let settings = imitate_bench::Settings::new(self.quick, self.out, self.python);
+        let settings = if self.smoke {
+            settings.smoke()
+        } else {
+            settings
+        };
+        imitate_bench::run_and_report(&self.which, settings, self.markdown)?;
+        Ok(ExitCode::SUCCESS)
     }
 }

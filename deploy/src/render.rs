@@ -18,6 +18,27 @@ pub struct GifArgs<'a> {
     pub width: u32,
 }
 
+impl GifArgs<'_> {
+    /// Refuses what cannot be drawn: another file type, no episodes, no frames, a size
+    /// out of range.
+    pub fn check(&self) -> anyhow::Result<()> {
+        let ext = self.path.extension().and_then(|e| e.to_str());
+        anyhow::ensure!(
+            ext.is_some_and(|e| e.eq_ignore_ascii_case("gif")),
+            "{}: an animation is written as a .gif file",
+            self.path.display()
+        );
+        anyhow::ensure!(self.episodes >= 1, "draw at least 1 episode");
+        anyhow::ensure!(self.frame_skip >= 1, "--frame-skip must be at least 1");
+        anyhow::ensure!(
+            (64..=2048).contains(&self.width),
+            "--width {}: 64 to 2048 pixels",
+            self.width
+        );
+        Ok(())
+    }
+}
+
 /// Draws `report`'s watched episodes into `gif.path`; returns the frames written.
 pub fn write_gif(report: &EvalReport, title: &str, gif: &GifArgs) -> anyhow::Result<u32> {
     let spec = &report.spec;

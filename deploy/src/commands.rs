@@ -1,0 +1,226 @@
+//! The commands that run in this process and print what users read: `eval`/`render`,
+//! `clean` and `envs`.
+
+use std::path::Path;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use imitate_launch::rundir::RunDir;
+use imitate_launch::say;
+use imitate_policy::Policy;
+
+/// What `imitate eval` evaluates.
+pub enum EvalTarget<'a> {
+    Checkpoint(&'a Path),
+    Expert(&'a str),
+}
+
+/// `imitate eval` and `imitate render`: the checkpoint, or else the env's expert.
+pub fn eval_of(
+    checkpoint: Option<&Path>,
+    expert: Option<&str>,
+    sample: bool,
+    options: imitate_actor::EvalOptions,
+    gif: Option<crate::render::GifArgs>,
+) -> anyhow::Result<ExitCode> {
+    let target = match (checkpoint, expert) {
+        (Some(path), _) => EvalTarget::Checkpoint(path),
+        (None, Some(env)) => EvalTarget::Expert(env),
+        (None, None) => anyhow::bail!("give a checkpoint or --expert ENV"),
+    };
+    eval(target, sample, options, gif).map(|()| ExitCode::SUCCESS)
+}
+
+/// `imitate eval`: runs episodes in this process and prints what users read.
+fn eval(
+    target: EvalTarget,
+    sample: bool,
+    mut options: imitate_actor::EvalOptions,
+    gif: Option<crate::render::GifArgs>,
+) -> anyhow::Result<()> {
+    if let Some(g) = &gif {
+        g.check()?;
+        options.watch = g.episodes.min(options.episodes);
+    }
+    if let (Some(t), EvalTarget::Checkpoint(c)) = (options.trace, &target)
+        && (t == *c
+            || t.canonicalize()
+                .ok()
+                .is_some_and(|t| Some(t) == c.canonicalize().ok()))
+    {
+        anyhow::bail!(
+            "--trace {} is the checkpoint itself; give another file",
+            t.display()
+        );
+    }
+    // A bar over the episodes, on a terminal; cleared before the figures print.
+    let bar = std::cell::RefCell::new(imitate_viz::Progress::on_terminal());
+    let tick = |done: u32, total: u32| {
+        bar.borrow_mut()
+            .update("evaluating", done.into(), total.into(), "episodes");
+    };
+    let options = imitate_actor::EvalOptions {
+        progress: Some(&tick),
+        ..options
+    };
+    let (report, what, policy) = evaluate(target, sample, options)?;
+    bar.borrow_mut().clear();
+    print_report(&report, &what, policy.as_ref());
+    if let Some(path) = options.trace {
+        say!("  every step written to {}", path.display());
+    }
+    if let Some(g) = &gif {
+        let spec = &report.spec;
+        let title = match &policy {
+            Some(p) => format!(
+                "{}: {} policy, round {}",
+                spec.id,
+                p.meta.kind.as_str(),
+                p.meta.round
+            ),
+            None => format!("{}: oracle expert", spec.id),
+        };
+        let frames = crate::render::write_gif(&report, &title, g)?;
+        say!(
+            "  the first {} episode(s) drawn in {} ({frames} frames)",
+            report.frames.len(),
+            g.path.display()
+        );
+    }
+    Ok(())
+}
+
+/// Evaluates `target`: its report, what it was (for the first line) and the policy.
+fn evaluate(
+    target: EvalTarget,
+    sample: bool,
+    options: imitate_actor::EvalOptions,
+) -> anyhow::Result<(imitate_actor::EvalReport, String, Option<Policy>)> {
+    Ok(match target {
+        EvalTarget::Checkpoint(path) => {
+            let mut p = Policy::load(path, None)
+                .with_context(|| format!("cannot load {}", path.display()))?;
+            anyhow::ensure!(
+                !(sample && p.meta.kind == imitate_config::PolicyKind::Diffusion),
+                "--sample changes nothing for a diffusion policy: it always samples, its noise \
+                 drawn from each episode's seeded RNG (so its evaluation is reproducible)"
+            );
+            let env = p.meta.env_id.clone();
+            let subject = imitate_actor::Subject::Policy {
+                policy: &mut p,
+                sample,
+            };
+            let report = imitate_actor::evaluate(&env, subject, options)?;
+            let what = format!("{}: {}", path.display(), p.meta.describe());
+            (report, what, Some(p))
+        }
+        EvalTarget::Expert(env) => {
+            let oracle = imitate_expert::oracle_for(env)?;
+            let subject = imitate_actor::Subject::Expert(oracle.as_ref());
+            let report = imitate_actor::evaluate(env, subject, options)?;
+            (report, format!("oracle expert of {env}"), None)
+        }
+    })
+}
+
+/// The evaluation's figures, as `imitate eval` prints them.
+fn print_report(report: &imitate_actor::EvalReport, what: &str, policy: Option<&Policy>) {
+    let (spec, s) = (&report.spec, &report.summary);
+    say!("{what}");
+    if let Some(p) = policy {
+        say!(
+            "  weights version {}, trained after round {}",
+            p.meta.weights_version,
+            p.meta.round
+        );
+    }
+    say!("  episodes               {}", s.episodes);
+    say!(
+        "  success rate           {:.2}  ({})",
+        s.success_rate,
+        spec.success.describe(spec.success_radius)
+    );
+    if spec.success.uses_distance() {
+        say!(
+            "  success rate (loose)   {:.2}  (final distance <= {})",
+            s.loose_success_rate,
+            spec.loose_success_radius
+        );
+    }
+    say!(
+        "  return, all episodes   {:.3} ± {:.3}",
+        s.return_mean,
+        s.return_std
+    );
+    say!("  return, successful     {:.3}", s.success_return_mean);
+    if spec.success.uses_distance() {
+        say!(
+            "  final distance to goal {:.4} ± {:.4}",
+            s.final_distance_mean,
+            s.final_distance_std
+        );
+    }
+    let blocked = &spec.blocked;
+    if blocked.always || s.blocked_rate > 0.0 {
+        say!(
+            "  {:<23}{:.2}  ({})",
+            blocked.label,
+            s.blocked_rate,
+            blocked.meaning
+        );
+    }
+    if s.failed > 0 {
+        say!(
+            "  failed episodes        {} (non-finite action or state)",
+            s.failed
+        );
+    }
+    say!("  ({:.2} s)", report.seconds);
+}
+
+/// `imitate clean`: sweep a run's namespace once none of its processes is alive.
+pub fn clean(dir: &Path) -> anyhow::Result<ExitCode> {
+    imitate_launch::rundir::sweep_abandoned();
+    let run = RunDir::open(dir)?;
+    let alive = run.namespace.alive_nodes();
+    anyhow::ensure!(
+        alive == 0,
+        "{alive} process(es) of run {} are still alive; stop them first",
+        run.namespace.id()
+    );
+    let removed = run.namespace.remove_residue();
+    say!("removed {removed} file(s) of run {}", run.namespace.id());
+    Ok(ExitCode::SUCCESS)
+}
+
+pub fn list_envs() {
+    for entry in imitate_envs::REGISTRY {
+        let s = (entry.spec)();
+        say!("{}", s.id);
+        say!("  observation  {} : {}", s.obs_dim, s.observation);
+        say!(
+            "  action       {} in [{:?}, {:?}] (clipped, counted)",
+            s.act_dim,
+            s.action_low,
+            s.action_high
+        );
+        say!(
+            "  time         {} s per step ({} physics steps), {} steps per episode",
+            s.step_dt,
+            s.frame_skip,
+            s.max_episode_steps
+        );
+        say!("  reward       {}", s.reward);
+        if s.success.uses_distance() {
+            say!(
+                "  success      {} (also reported: final distance <= {})",
+                s.success.describe(s.success_radius),
+                s.loose_success_radius
+            );
+        } else {
+            say!("  success      {}", s.success.describe(s.success_radius));
+        }
+        say!("  modelled on  {}", s.reference);
+        say!("  blocked      {}: {}", s.blocked.label, s.blocked.meaning);
+    }
+}
