@@ -2,21 +2,15 @@
 
 use super::*;
 
-/// Rows per second one sender pushes through the bridge over loopback, and MB/s: a
-/// source on "host B" (a namespace of its own) publishing 256-row batches on
-/// `transitions` as fast as it can, B's bridge, zenoh over TCP, host A's bridge, and a
-/// sink reading A's `transitions`; all in this process, on this machine's two cores.
-pub(crate) fn bridge_capacity(seconds: f64) -> anyhow::Result<(f64, f64)> {
-    use std::sync::Arc;
-    use std::sync::atomic::{AtomicBool, Ordering};
-    let (a_ns, b_ns) = (Namespace::scratch(), Namespace::scratch());
-    let schema = bench_schema(imitate_envs::reacher::OBS_DIM);
-    let stride = 16;
-    let port = std::net::TcpListener::bind("127.0.0.1:0")?
-        .local_addr()?
-        .port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let build = imitate_bridge::Build::here("bench", &imitate_policy::inference_kernel());
+/// Host A's bridge for the capacity benchmark, serving `a_ns` on `endpoint` until `stop`.
+fn serve_a(
+    a_ns: &Namespace,
+    schema: &Schema,
+    endpoint: &str,
+    build: &imitate_bridge::Build,
+    stride: usize,
+    stop: &Shutdown,
+) -> std::thread::JoinHandle<Result<imitate_bridge::ServeSummary, imitate_bridge::BridgeError>> {
     let info = imitate_bridge::RunInfo {
         run_id: a_ns.id().to_owned(),
         name: "bench".into(),
@@ -28,26 +22,28 @@ pub(crate) fn bridge_capacity(seconds: f64) -> anyhow::Result<(f64, f64)> {
         boot_id: imitate_bridge::boot_id(),
     };
     let opts = imitate_bridge::ServeOptions {
-        endpoint: endpoint.clone(),
+        endpoint: endpoint.to_owned(),
         secret: None,
         dictionary: std::env::temp_dir().join("imitate-bench-bridge.users"),
         batch_floats: 256 * stride,
         first_remote_index: 32,
         say: |_| {},
     };
-    let stop = Shutdown::manual();
-    let host_a = {
-        let (ns, schema, stop) = ((*a_ns).clone(), schema.clone(), stop.clone());
-        std::thread::spawn(move || {
-            imitate_bridge::serve::<ipc::Service>(&ns, schema, info, opts, stop)
-        })
-    };
-    let sink = connect(&a_ns, schema.clone(), Role::Labeller(0))?;
-    let rx = sink.transitions_receiver()?;
+    let (ns, schema, stop) = (a_ns.clone(), schema.clone(), stop.clone());
+    std::thread::spawn(move || imitate_bridge::serve::<ipc::Service>(&ns, schema, info, opts, stop))
+}
+
+/// Host B joins A's bridge at `endpoint` (retrying for 10 s while A starts listening).
+fn join_b(
+    b_ns: &Namespace,
+    schema: &Schema,
+    endpoint: &str,
+    build: imitate_bridge::Build,
+) -> anyhow::Result<imitate_bridge::Joined> {
     let asked = Instant::now();
     let joining = loop {
         match imitate_bridge::Joining::connect(&imitate_bridge::JoinOptions {
-            endpoint: endpoint.clone(),
+            endpoint: endpoint.to_owned(),
             secret: None,
         }) {
             Ok(j) => break j,
@@ -64,7 +60,30 @@ pub(crate) fn bridge_capacity(seconds: f64) -> anyhow::Result<(f64, f64)> {
         actors: 1,
         labellers: 0,
     };
-    let joined = joining.join::<ipc::Service>(&b_ns, &schema, request)?;
+    Ok(joining.join::<ipc::Service>(b_ns, schema, request)?)
+}
+
+/// Rows per second one sender pushes through the bridge over loopback, and MB/s: a
+/// source on "host B" (a namespace of its own) publishing 256-row batches on
+/// `transitions` as fast as it can, B's bridge, zenoh over TCP, host A's bridge, and a
+/// sink reading A's `transitions`; all in this process, on this machine's two cores.
+pub(crate) fn bridge_capacity(seconds: f64) -> anyhow::Result<(f64, f64)> {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let (a_ns, b_ns) = (Namespace::scratch(), Namespace::scratch());
+    let schema = bench_schema(imitate_envs::reacher::OBS_DIM);
+    let stride = 16;
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let build = imitate_bridge::Build::here("bench", &imitate_policy::inference_kernel());
+    let stop = Shutdown::manual();
+    let host_a = serve_a(&a_ns, &schema, &endpoint, &build, stride, &stop);
+    let sink = connect(&a_ns, schema.clone(), Role::Labeller(0))?;
+    let rx = sink.transitions_receiver()?;
+    let asked = Instant::now();
+    let joined = join_b(&b_ns, &schema, &endpoint, build)?;
     let done = Arc::new(AtomicBool::new(false));
     let source = {
         let (ns, schema, done) = ((*b_ns).clone(), schema.clone(), done.clone());
@@ -156,21 +175,6 @@ pub(crate) fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> any
     );
     let config = out.join("bridge.toml");
     std::fs::write(&config, text)?;
-    let exe = SelfExe::current()?;
-    // Each process's stderr goes to OUT/NAME.err: a failure below quotes it.
-    let start = |name: &str, args: &[&str]| -> anyhow::Result<std::process::Child> {
-        Ok(exe
-            .command()
-            .args(args)
-            .stdout(Stdio::piped())
-            .stderr(std::fs::File::create(out.join(format!("{name}.err")))?)
-            .spawn()?)
-    };
-    let said = |name: &str| {
-        let text = std::fs::read_to_string(out.join(format!("{name}.err"))).unwrap_or_default();
-        let lines: Vec<&str> = text.lines().collect();
-        lines[lines.len().saturating_sub(12)..].join("\n")
-    };
     let secs = settings.seconds();
     note!("bridge: capacity, one sender through the loopback bridge");
     let (capacity, mb) = bridge_capacity(secs)?;
@@ -186,10 +190,64 @@ pub(crate) fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> any
         )
         .against(local, "iceoryx2 alone on one host, one core (measured now)", capacity / local),
     );
-    let (config_s, out_s) = (config.to_string_lossy(), out.to_string_lossy());
-    let read = |name: &str| imitate_learner::log::read(&out.join(name).join("log.csv"));
-    let files = |run: &str| -> anyhow::Result<Vec<(std::ffi::OsString, Vec<u8>)>> {
-        let mut v: Vec<_> = std::fs::read_dir(out.join(run).join("dataset"))?
+    let runs = PairRuns {
+        exe: SelfExe::current()?,
+        config: config.to_string_lossy().into_owned(),
+        out_text: out.to_string_lossy().into_owned(),
+        out,
+        rounds,
+    };
+    // Pairs of runs, one host then two, so a change in the machine's load hits both.
+    let pairs = if settings.quick { 1 } else { 5 };
+    let mut m = Vec::new();
+    let mut from = 0;
+    for pair in 0..pairs {
+        let (figures, joined) = runs.pair(pair, pairs)?;
+        m.push(figures);
+        from = from.max(joined + 1);
+    }
+    push_pair_figures(&m, figs);
+    note!(
+        "bridge: rounds {from}..{rounds} measured (the joined actor's); every pair's datasets \
+         byte-identical"
+    );
+    Ok(())
+}
+
+/// The runs of the bridge benchmark's pairs: the run on one host, then the same run with
+/// one actor joined from a second "host".
+struct PairRuns {
+    exe: SelfExe,
+    config: String,
+    out: std::path::PathBuf,
+    /// `out` as the command lines give it.
+    out_text: String,
+    rounds: u32,
+}
+
+impl PairRuns {
+    /// Starts `imitate ARGS`; its stderr goes to OUT/NAME.err (a failure quotes it).
+    fn start(&self, name: &str, args: &[&str]) -> anyhow::Result<std::process::Child> {
+        Ok(self
+            .exe
+            .command()
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(std::fs::File::create(self.out.join(format!("{name}.err")))?)
+            .spawn()?)
+    }
+
+    /// The last lines `name` wrote on stderr.
+    fn said(&self, name: &str) -> String {
+        let path = self.out.join(format!("{name}.err"));
+        let text = std::fs::read_to_string(path).unwrap_or_default();
+        let lines: Vec<&str> = text.lines().collect();
+        lines[lines.len().saturating_sub(12)..].join("\n")
+    }
+
+    /// Run `name`'s dataset files, sorted by name.
+    fn files(&self, run: &str) -> anyhow::Result<Vec<(std::ffi::OsString, Vec<u8>)>> {
+        let mut v: Vec<_> = std::fs::read_dir(self.out.join(run).join("dataset"))?
             .map(|e| {
                 let e = e?;
                 Ok((e.file_name(), std::fs::read(e.path())?))
@@ -197,30 +255,24 @@ pub(crate) fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> any
             .collect::<anyhow::Result<_>>()?;
         v.sort();
         Ok(v)
-    };
-    // Pairs of runs, one host then two, so a change in the machine's load hits both.
-    let pairs = if settings.quick { 1 } else { 5 };
-    let mut m = Vec::new();
-    let mut from = 0;
-    for pair in 0..pairs {
+    }
+
+    /// `imitate run` of the benchmark's config as `name` with `args` added.
+    fn run_args<'a>(&'a self, name: &'a str, args: &[&'a str]) -> Vec<&'a str> {
+        let mut v = vec!["run", &self.config, "--name", name, "--out", &self.out_text];
+        v.extend_from_slice(args);
+        v
+    }
+
+    /// One pair: the figures of [`push_pair_figures`] and the round the joined actor
+    /// reached the learner in.
+    fn pair(&self, pair: usize, pairs: usize) -> anyhow::Result<([f64; 8], u32)> {
         let (local_name, bridged_name) = (format!("local-{pair}"), format!("bridged-{pair}"));
         note!(
             "bridge: pair {}/{pairs}: the run on one host (2 actors)",
             pair + 1
         );
-        let mut local = start(
-            &local_name,
-            &[
-                "run",
-                &config_s,
-                "--name",
-                &local_name,
-                "--actors",
-                "2",
-                "--out",
-                &out_s,
-            ],
-        )?;
+        let mut local = self.start(&local_name, &self.run_args(&local_name, &["--actors", "2"]))?;
         anyhow::ensure!(local.wait()?.success(), "the one-host benchmark run failed");
         let port = std::net::TcpListener::bind("127.0.0.1:0")?
             .local_addr()?
@@ -230,32 +282,19 @@ pub(crate) fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> any
             "bridge: pair {}/{pairs}: 1 actor here and 1 joined over {endpoint}",
             pair + 1
         );
-        let mut a = start(
-            &bridged_name,
-            &[
-                "run",
-                &config_s,
-                "--name",
-                &bridged_name,
-                "--actors",
-                "1",
-                "--listen",
-                &endpoint,
-                "--out",
-                &out_s,
-            ],
-        )?;
+        let args = ["--actors", "1", "--listen", &endpoint];
+        let mut a = self.start(&bridged_name, &self.run_args(&bridged_name, &args))?;
         let _rx_a = child_lines(&mut a)?;
         wait_for_round(
-            &out.join(&bridged_name),
+            &self.out.join(&bridged_name),
             0,
             &mut a,
             Duration::from_secs(120),
         )?;
-        let b_out = out.join(format!("joined-{pair}"));
+        let b_out = self.out.join(format!("joined-{pair}"));
         let b_out_s = b_out.to_string_lossy();
         let join_name = format!("joined-{pair}");
-        let mut b = start(
+        let mut b = self.start(
             &join_name,
             &["join", &endpoint, "--actors", "1", "--out", &b_out_s],
         )?;
@@ -265,49 +304,68 @@ pub(crate) fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> any
         anyhow::ensure!(
             sa.success() && sb.success(),
             "the bridged run failed ({sa}, {sb}):\n{}\n{}",
-            said(&bridged_name),
-            said(&join_name)
+            self.said(&bridged_name),
+            self.said(&join_name)
         );
+        let read = |name: &str| imitate_learner::log::read(&self.out.join(name).join("log.csv"));
         let (one, two) = (read(&local_name)?, read(&bridged_name)?);
         anyhow::ensure!(
-            files(&local_name)? == files(&bridged_name)?,
+            self.files(&local_name)? == self.files(&bridged_name)?,
             "the bridged run's dataset differs from the one-host run's"
         );
         // The rounds the joined actor was there for from their start.
-        let events = run_events(&out.join(&bridged_name))?;
+        let events = run_events(&self.out.join(&bridged_name))?;
         let (_, joined) = peer_event(&events, "actor-32", "joined", 0.0)
             .context("the joined actor never reached the learner")?;
         anyhow::ensure!(
-            joined + 1 < rounds,
-            "the joined actor came in round {joined} of {rounds}: no round to measure"
+            joined + 1 < self.rounds,
+            "the joined actor came in round {joined} of {}: no round to measure",
+            self.rounds
         );
-        from = from.max(joined + 1);
-        let stored = two.last().map_or(f64::NAN, |r| r.rows.stored as f64);
         // The joined host's own events (its run directory is the run's name + `-joined`).
         let host = run_events(&b_out.join(format!("{bridged_name}-joined")))?;
-        let of = |event: &str, key: &str| {
-            host.iter()
-                .find(|e| e["event"] == event)
-                .and_then(|e| e[key].as_f64())
-                .unwrap_or(f64::NAN)
-        };
-        m.push([
-            collect_rate_after(&one, joined),
-            collect_rate_after(&two, joined),
-            of("host_summary", "weights_p50_ms"),
-            of("host_summary", "weights_p99_ms"),
-            of("first_rows", "seconds"),
-            100.0 * of("host_summary", "rows_up") / stored,
-            median(
-                one.iter()
-                    .skip(1)
-                    .map(|r| r.broadcast_us / 1000.0)
-                    .collect(),
-            ),
-            of("host_summary", "versions"),
-        ]);
+        Ok((pair_figures(&one, &two, joined, &host), joined))
     }
+}
+
+/// A pair's figures (see [`push_pair_figures`]): its runs' rounds on one host and two, the
+/// round the joined actor came in, and the joined host's events.
+fn pair_figures(
+    one: &[RoundRecord],
+    two: &[RoundRecord],
+    joined: u32,
+    host: &[serde_json::Value],
+) -> [f64; 8] {
+    let stored = two.last().map_or(f64::NAN, |r| r.rows.stored as f64);
+    let of = |event: &str, key: &str| {
+        host.iter()
+            .find(|e| e["event"] == event)
+            .and_then(|e| e[key].as_f64())
+            .unwrap_or(f64::NAN)
+    };
+    [
+        collect_rate_after(one, joined),
+        collect_rate_after(two, joined),
+        of("host_summary", "weights_p50_ms"),
+        of("host_summary", "weights_p99_ms"),
+        of("first_rows", "seconds"),
+        100.0 * of("host_summary", "rows_up") / stored,
+        median(
+            one.iter()
+                .skip(1)
+                .map(|r| r.broadcast_us / 1000.0)
+                .collect(),
+        ),
+        of("host_summary", "versions"),
+    ]
+}
+
+/// The bridge benchmark's figures from each pair's: collection rates one host and two,
+/// the weights broadcast across the bridge (p50, p99) and on one host, the first rows'
+/// time, the share of rows that crossed and the versions broadcast.
+fn push_pair_figures(m: &[[f64; 8]], figs: &mut Vec<Figure>) {
     let med = |i: usize| median(m.iter().map(|r| r[i]).collect());
+    let pairs = m.len();
     let (r1, r2) = (med(0), med(1));
     let each: Vec<String> = m.iter().map(|r| format!("{:.2}", r[1] / r[0])).collect();
     note!(
@@ -360,9 +418,4 @@ pub(crate) fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> any
         "s",
         med(4),
     ));
-    note!(
-        "bridge: rounds {from}..{rounds} measured (the joined actor's); every pair's datasets \
-         byte-identical"
-    );
-    Ok(())
 }

@@ -61,6 +61,12 @@ pub(crate) fn e2e_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow
         )
         .goal("<= 1 s", total <= 1.0),
     );
+    growth_figures(settings, figs)
+}
+
+/// The learner's round overhead as its dataset grows (in a process of its own), and its
+/// peak memory against the data's bytes.
+fn growth_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
     let target = settings.pick(200_000, 1_000_000, 6_000_000);
     let g = dataset_growth_in_process_of_its_own(target)?;
     let at = |rows: usize| -> f64 {

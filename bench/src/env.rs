@@ -138,6 +138,27 @@ pub(crate) fn policy_label_rate(seconds: f64) -> anyhow::Result<f64> {
 
 /// Env steps/s per core, actor steps/s, batch-1 and batch-8 inference.
 pub(crate) fn env_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
+    let env = planar_figures(settings, figs)?;
+    legged_figures(settings, figs)?;
+    let (r, secs) = (settings.repeats(), settings.seconds());
+    let actor = repeat(r, || actor_rate(secs, 8, 0.0))?;
+    note!("actor: {actor:.0} steps/s");
+    figs.push(
+        Figure::new(
+            "env",
+            "actor steps/s, one core, K = 8, policy 64x64 + publishing",
+            "steps/s",
+            actor,
+        )
+        .against(env, "raw env rate measured above", actor / env)
+        .goal(">= 50% of raw env rate", actor >= 0.5 * env),
+    );
+    inference_figures(settings, figs)
+}
+
+/// The reacher, point-maze and pusher envs' steps/s (against Gymnasium's where the peers
+/// ran); the reacher's rate.
+fn planar_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<f64> {
     let (r, secs) = (settings.repeats(), settings.seconds());
     let env = repeat(r, || env_rate("reacher", secs))?;
     note!("env: {env:.0} steps/s");
@@ -183,6 +204,13 @@ pub(crate) fn env_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow
             None => fig,
         });
     }
+    Ok(env)
+}
+
+/// The legged robots' steps/s against Gymnasium's MuJoCo models.
+fn legged_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
+    let (r, secs) = (settings.repeats(), settings.seconds());
+    let peers = settings.peers();
     // The legged robots against Gymnasium's MuJoCo models, random actions (hopper and
     // walker fall within ~20 steps, so resets are in both figures).
     for (id, key, peer) in [
@@ -213,18 +241,13 @@ pub(crate) fn env_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow
             None => fig,
         });
     }
-    let actor = repeat(r, || actor_rate(secs, 8, 0.0))?;
-    note!("actor: {actor:.0} steps/s");
-    figs.push(
-        Figure::new(
-            "env",
-            "actor steps/s, one core, K = 8, policy 64x64 + publishing",
-            "steps/s",
-            actor,
-        )
-        .against(env, "raw env rate measured above", actor / env)
-        .goal(">= 50% of raw env rate", actor >= 0.5 * env),
-    );
+    Ok(())
+}
+
+/// Policy inference latency, batch 1 (against PyTorch's) and per row of a batch of 8.
+fn inference_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
+    let r = settings.repeats();
+    let peers = settings.peers();
     let calls = settings.pick(300, 2000, 20_000);
     let lat = repeat(r, || inference_latency_us(calls, vec![256, 256]))?;
     let fig = Figure::new(

@@ -44,17 +44,14 @@ pub(crate) fn fault_run(
         .with_context(|| format!("cannot read {}", run_dir.join("log.csv").display()))
 }
 
-/// Straggler tolerance and replacement time through real runs (issue 14's figures): a
-/// round with one of three actors stopped for 1 s every 3 s, against two healthy actors
-/// alone (the healthy share of the work); and an actor killed outright, timed to its
-/// replacement's first claim (the launcher's back-off of 0.5 s included).
-pub(crate) fn fault_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
+/// A real run with 3 actors whose actor-2 is stopped (SIGSTOP) for 1 s every 3 s: its
+/// rounds and the stops made.
+fn straggler_run(
+    settings: &Settings,
+    episodes: u32,
+    rounds: u32,
+) -> anyhow::Result<(Vec<RoundRecord>, u32)> {
     use std::sync::atomic::{AtomicBool, Ordering};
-    let (episodes, rounds) = settings.pick((600, 2), (4000, 2), (20000, 5));
-    let median_collect =
-        |rs: &[RoundRecord]| median(rs.iter().map(|r| r.collect_seconds).collect());
-    let healthy = fault_run(settings, "healthy", 2, episodes, rounds, |_, _, _| {})?;
-    let three = fault_run(settings, "healthy-3", 3, episodes, rounds, |_, _, _| {})?;
     let stops = std::sync::Mutex::new(0u32);
     let straggler = fault_run(
         settings,
@@ -83,6 +80,20 @@ pub(crate) fn fault_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyh
         },
     )?;
     let stops = *stops.lock().unwrap_or_else(|e| e.into_inner());
+    Ok((straggler, stops))
+}
+
+/// Straggler tolerance and replacement time through real runs (issue 14's figures): a
+/// round with one of three actors stopped for 1 s every 3 s, against two healthy actors
+/// alone (the healthy share of the work); and an actor killed outright, timed to its
+/// replacement's first claim (the launcher's back-off of 0.5 s included).
+pub(crate) fn fault_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
+    let (episodes, rounds) = settings.pick((600, 2), (4000, 2), (20000, 5));
+    let median_collect =
+        |rs: &[RoundRecord]| median(rs.iter().map(|r| r.collect_seconds).collect());
+    let healthy = fault_run(settings, "healthy", 2, episodes, rounds, |_, _, _| {})?;
+    let three = fault_run(settings, "healthy-3", 3, episodes, rounds, |_, _, _| {})?;
+    let (straggler, stops) = straggler_run(settings, episodes, rounds)?;
     let (h, st) = (median_collect(&healthy), median_collect(&straggler));
     let worst = straggler
         .iter()
@@ -115,6 +126,17 @@ pub(crate) fn fault_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyh
         .against(h, "2 healthy actors (their share of the work)", h / st)
         .goal(format!("<= healthy share + one block ({:.2} s)", h + block), worst <= h + block),
     );
+    replaced_figures(settings, episodes, figs)
+}
+
+/// A real run whose actor-1 is killed -9 1.5 s in: how long until the learner notices,
+/// and until its replacement's first claim.
+fn replaced_figures(
+    settings: &Settings,
+    episodes: u32,
+    figs: &mut Vec<Figure>,
+) -> anyhow::Result<()> {
+    use std::sync::atomic::Ordering;
     let killed = std::sync::Mutex::new(None::<f64>);
     let replaced = fault_run(settings, "replaced", 2, episodes, 1, |pid, _, done| {
         std::thread::sleep(Duration::from_millis(1500));

@@ -312,6 +312,24 @@ pub(crate) fn learner_figures(settings: &Settings, figs: &mut Vec<Figure>) -> an
         learner_rate(secs * 2.0, imitate_policy::TrainBackend::Candle)
     })?;
     note!("learner: {ours:.0} samples/s");
+    mlp_figures(settings, ours, figs)?;
+    other_kind_figures(settings, figs)?;
+    figs.push(
+        Figure::new(
+            "learner",
+            "BC samples/s, same net, candle backend (train.backend = candle)",
+            "samples/s",
+            candle,
+        )
+        .against(ours, "native backend above", candle / ours),
+    );
+    Ok(())
+}
+
+/// The MLP's training rate at 1 and 2 threads, batch 256 and 1024 (`ours`: 1 thread,
+/// 256, measured already), against PyTorch's, and the arithmetic rate of a step.
+fn mlp_figures(settings: &Settings, ours: f64, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
+    let (r, secs) = (settings.repeats(), settings.seconds());
     let peers = settings.peers();
     let probe = gemm_probe_gflops(settings.pick(0.05, 0.3, 1.0));
     for (threads, batch) in [(1, 256), (2, 256), (1, 1024), (2, 1024)] {
@@ -367,6 +385,12 @@ pub(crate) fn learner_figures(settings: &Settings, figs: &mut Vec<Figure>) -> an
             );
         }
     }
+    Ok(())
+}
+
+/// The autoregressive and diffusion policies: training rates and decision latencies.
+fn other_kind_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
+    let (r, secs) = (settings.repeats(), settings.seconds());
     let ar = repeat(r, || {
         learner_rate_of(
             bench_ar_meta(),
@@ -411,14 +435,5 @@ pub(crate) fn learner_figures(settings: &Settings, figs: &mut Vec<Figure>) -> an
         "us",
         ar_lat,
     ));
-    figs.push(
-        Figure::new(
-            "learner",
-            "BC samples/s, same net, candle backend (train.backend = candle)",
-            "samples/s",
-            candle,
-        )
-        .against(ours, "native backend above", candle / ours),
-    );
     Ok(())
 }

@@ -9,6 +9,8 @@ pub struct PythonPeers {
     pub values: std::collections::BTreeMap<String, f64>,
     pub skipped: std::collections::BTreeMap<String, String>,
     pub versions: std::collections::BTreeMap<String, String>,
+    /// The script that printed them (`bench/python/SCRIPT`).
+    pub script: String,
 }
 
 impl PythonPeers {
@@ -52,7 +54,10 @@ impl PythonPeers {
             script.display(),
             out.status
         );
-        Ok(Self::parse(&String::from_utf8_lossy(&out.stdout)))
+        Ok(Self {
+            script: script.display().to_string(),
+            ..Self::parse(&String::from_utf8_lossy(&out.stdout))
+        })
     }
 
     fn parse(text: &str) -> Self {
@@ -77,6 +82,12 @@ impl PythonPeers {
 
     pub(crate) fn get(&self, key: &str) -> Option<f64> {
         self.values.get(key).copied().filter(|v| v.is_finite())
+    }
+
+    /// [`get`](Self::get), or an error naming the script that did not print `key`.
+    pub(crate) fn value(&self, key: &str) -> anyhow::Result<f64> {
+        self.get(key)
+            .with_context(|| format!("{} printed no {key}", self.script))
     }
 
     /// `torch 2.15.0, gymnasium 1.4.0, ...`
@@ -111,6 +122,40 @@ pub(crate) fn python_figures(settings: &Settings, figs: &mut Vec<Figure>) -> any
         );
         return Ok(());
     };
+    install_package(python)?;
+    let sb3_steps = if settings.quick { 0 } else { 20_480 };
+    let args: Vec<String> = if sb3_steps > 0 {
+        vec!["--sb3".into(), sb3_steps.to_string()]
+    } else {
+        Vec::new()
+    };
+    let p = PythonPeers::run_script(python, "package.py", settings.quick, &args)?;
+    note!("python: {}", p.describe());
+    for (k, why) in &p.skipped {
+        note!("python: {k} skipped: {why}");
+    }
+    loop_figures(&p, figs)?;
+    vec_figures(&p, figs)?;
+    if let Some(rate) = p.get("sb3.ppo.imitate_reacher.steps_per_s") {
+        let (before, after) = (
+            p.value("sb3.ppo.imitate_reacher.return_before")?,
+            p.value("sb3.ppo.imitate_reacher.return_after")?,
+        );
+        figs.push(Figure::new(
+            "python",
+            format!(
+                "Stable-Baselines3 PPO (defaults) on imitate/reacher, unmodified: env steps/s \
+                 over {sb3_steps} steps (return of 20 episodes {before:.2} before, {after:.2} after)"
+            ),
+            "steps/s",
+            rate,
+        ));
+    }
+    Ok(())
+}
+
+/// Installs the Python package (a release build of its native module) into `python`.
+fn install_package(python: &Path) -> anyhow::Result<()> {
     let exe = python_exe(python);
     let package = Path::new(env!("CARGO_MANIFEST_DIR"))
         .parent()
@@ -139,21 +184,13 @@ pub(crate) fn python_figures(settings: &Settings, figs: &mut Vec<Figure>) -> any
         "pip install {} failed ({status})",
         package.display()
     );
-    let sb3_steps = if settings.quick { 0 } else { 20_480 };
-    let args: Vec<String> = if sb3_steps > 0 {
-        vec!["--sb3".into(), sb3_steps.to_string()]
-    } else {
-        Vec::new()
-    };
-    let p = PythonPeers::run_script(python, "package.py", settings.quick, &args)?;
-    note!("python: {}", p.describe());
-    for (k, why) in &p.skipped {
-        note!("python: {k} skipped: {why}");
-    }
-    let value = |k: &str| {
-        p.get(k)
-            .with_context(|| format!("bench/python/package.py printed no {k}"))
-    };
+    Ok(())
+}
+
+/// One Python loop of `env.step` calls: ours, MuJoCo's Reacher-v5 and a no-op env, and
+/// where a step's time goes.
+fn loop_figures(p: &PythonPeers, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
+    let value = |k: &str| p.value(k);
     let ours = value("loop.imitate_reacher.steps_per_s")?;
     let noop = value("loop.noop.steps_per_s")?;
     let loop_label = "gym.make(...) env.step calls/s in one Python loop (random actions, \
@@ -206,7 +243,12 @@ pub(crate) fn python_figures(settings: &Settings, figs: &mut Vec<Figure>) -> any
     if let Some(m) = mujoco {
         breakdown("MuJoCo Reacher-v5", m, "sim.mujoco_reacher.us_per_step")?;
     }
-    let vec = value("vec64.imitate_reacher.steps_per_s")?;
+    Ok(())
+}
+
+/// `imitate.make_vec` against Gymnasium's SyncVectorEnv over MuJoCo, one and two threads.
+fn vec_figures(p: &PythonPeers, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
+    let vec = p.value("vec64.imitate_reacher.steps_per_s")?;
     let fig = Figure::new(
         "python",
         "imitate.make_vec(\"reacher\", 64): env steps/s, one step call for 64 envs",
@@ -239,21 +281,6 @@ pub(crate) fn python_figures(settings: &Settings, figs: &mut Vec<Figure>) -> any
             ),
             None => fig,
         });
-    }
-    if let Some(rate) = p.get("sb3.ppo.imitate_reacher.steps_per_s") {
-        let (before, after) = (
-            value("sb3.ppo.imitate_reacher.return_before")?,
-            value("sb3.ppo.imitate_reacher.return_after")?,
-        );
-        figs.push(Figure::new(
-            "python",
-            format!(
-                "Stable-Baselines3 PPO (defaults) on imitate/reacher, unmodified: env steps/s \
-                 over {sb3_steps} steps (return of 20 episodes {before:.2} before, {after:.2} after)"
-            ),
-            "steps/s",
-            rate,
-        ));
     }
     Ok(())
 }
