@@ -77,6 +77,82 @@ impl Hosts {
         self.hosts.keys().copied().collect()
     }
 
+    /// A message came from `host`: true if it has joined (and is not lost).
+    fn seen(&mut self, host: u32) -> bool {
+        match self.hosts.get_mut(&host) {
+            Some(s) => {
+                s.last_seen = Instant::now();
+                true
+            }
+            None => false,
+        }
+    }
+
+    /// A host's node list or its leaving (`f`); true if the run's vouch changed.
+    fn membership(&mut self, f: &Frame, say: fn(&str)) -> bool {
+        match f.tag {
+            frames::UP_ROSTER => {
+                if let (Some(s), Ok(r)) = (
+                    self.hosts.get_mut(&f.host),
+                    serde_json::from_slice::<Roster>(&f.payload),
+                ) {
+                    s.nodes = r.nodes;
+                }
+                true
+            }
+            frames::UP_LEAVE => {
+                if let Some(s) = self.hosts.remove(&f.host) {
+                    info!(host = f.host, name = %s.name, "host left");
+                    say(&format!("host {} ({}) left", f.host, s.name));
+                }
+                true
+            }
+            _ => false,
+        }
+    }
+
+    /// One more data message of `host` republished: the acknowledgement to send, every
+    /// [`ACK_EVERY`].
+    fn consumed(&mut self, host: u32) -> Option<Vec<u8>> {
+        let s = self.hosts.get_mut(&host)?;
+        s.consumed += 1;
+        if s.consumed - s.acked < ACK_EVERY {
+            return None;
+        }
+        s.acked = s.consumed;
+        Some(frames::bare(
+            frames::DOWN_ACK,
+            host,
+            &s.consumed.to_le_bytes(),
+        ))
+    }
+
+    /// Every host with data republished but not yet acknowledged, and its count (now
+    /// counted as acknowledged).
+    fn unacknowledged(&mut self) -> Vec<(u32, u64)> {
+        self.hosts
+            .iter_mut()
+            .filter(|(_, s)| s.acked != s.consumed)
+            .map(|(&n, s)| {
+                s.acked = s.consumed;
+                (n, s.consumed)
+            })
+            .collect()
+    }
+
+    /// Removes the hosts heard nothing from for [`HOST_TIMEOUT`]: their numbers and names.
+    fn remove_lost(&mut self) -> Vec<(u32, String)> {
+        let gone: Vec<u32> = self
+            .hosts
+            .iter()
+            .filter(|(_, s)| s.last_seen.elapsed() > HOST_TIMEOUT)
+            .map(|(&n, _)| n)
+            .collect();
+        gone.into_iter()
+            .filter_map(|n| self.hosts.remove(&n).map(|s| (n, s.name)))
+            .collect()
+    }
+
     fn vouch(&self) -> Vouch {
         Vouch::of(
             self.hosts
@@ -108,20 +184,7 @@ pub fn serve<S: Service>(
     opts: ServeOptions,
     shutdown: Shutdown,
 ) -> Result<ServeSummary, BridgeError> {
-    check_listen(&opts.endpoint, opts.secret.is_some())?;
-    let mut cfg = base_config();
-    cfg["mode"] = "router".into();
-    cfg["listen"] = serde_json::json!({ "endpoints": [opts.endpoint] });
-    if let Some(secret) = &opts.secret {
-        write_dictionary(&opts.dictionary, secret)?;
-        cfg["transport"]["auth"] = serde_json::json!({ "usrpwd": {
-            "user": USER, "password": secret,
-            "dictionary_file": opts.dictionary.display().to_string(),
-        }});
-    }
-    let session = zenoh::open(zenoh_config(cfg)?)
-        .wait()
-        .map_err(|e| zerr(&format!("cannot listen on {}", opts.endpoint), e))?;
+    let session = open_router(&opts)?;
     info!(endpoint = %opts.endpoint, run = %info.run_id, secret = opts.secret.is_some(), "bridge listening");
     let base = format!("imitate/{}", info.run_id);
     let hosts = Arc::new(Mutex::new(Hosts {
@@ -152,33 +215,7 @@ pub fn serve<S: Service>(
             .map_err(|e| zerr("publisher", e))?,
     );
 
-    let hello = serde_json::to_vec(&info).map_err(|e| BridgeError::Setup(e.to_string()))?;
-    let _hello = session
-        .declare_queryable(format!("{base}/hello"))
-        .callback(move |q| {
-            let _ = q.reply(q.key_expr().clone(), hello.clone()).wait();
-        })
-        .wait()
-        .map_err(|e| zerr("queryable", e))?;
-    let (h2, info2, say) = (hosts.clone(), info.clone(), opts.say);
-    let _join = session
-        .declare_queryable(format!("{base}/join"))
-        .callback(move |q| {
-            let req: Option<JoinRequest> = q
-                .payload()
-                .and_then(|p| serde_json::from_slice(&p.to_bytes()).ok());
-            match admit(&h2, &info2, req, say) {
-                Ok(reply) => {
-                    let bytes = serde_json::to_vec(&reply).unwrap_or_default();
-                    let _ = q.reply(q.key_expr().clone(), bytes).wait();
-                }
-                Err(why) => {
-                    let _ = q.reply_err(why.into_bytes()).wait();
-                }
-            }
-        })
-        .wait()
-        .map_err(|e| zerr("queryable", e))?;
+    let _answers = answer(&session, &base, &info, &hosts, opts.say)?;
 
     let done = Arc::new(AtomicBool::new(false));
     let out = {
@@ -212,6 +249,63 @@ pub fn serve<S: Service>(
     summary.refused = h.refused;
     summary.stopped = if stop { None } else { summary.stopped };
     Ok(summary)
+}
+
+/// Opens host A's zenoh router on `opts.endpoint` (with the secret's dictionary, if any).
+fn open_router(opts: &ServeOptions) -> Result<zenoh::Session, BridgeError> {
+    check_listen(&opts.endpoint, opts.secret.is_some())?;
+    let mut cfg = base_config();
+    cfg["mode"] = "router".into();
+    cfg["listen"] = serde_json::json!({ "endpoints": [opts.endpoint] });
+    if let Some(secret) = &opts.secret {
+        write_dictionary(&opts.dictionary, secret)?;
+        cfg["transport"]["auth"] = serde_json::json!({ "usrpwd": {
+            "user": USER, "password": secret,
+            "dictionary_file": opts.dictionary.display().to_string(),
+        }});
+    }
+    zenoh::open(zenoh_config(cfg)?)
+        .wait()
+        .map_err(|e| zerr(&format!("cannot listen on {}", opts.endpoint), e))
+}
+
+/// Answers joining hosts while the returned queryables live: `hello` (which run this
+/// is) and `join` ([`admit`]).
+fn answer(
+    session: &zenoh::Session,
+    base: &str,
+    info: &RunInfo,
+    hosts: &Arc<Mutex<Hosts>>,
+    say: fn(&str),
+) -> Result<[zenoh::query::Queryable<()>; 2], BridgeError> {
+    let hello = serde_json::to_vec(info).map_err(|e| BridgeError::Setup(e.to_string()))?;
+    let hello = session
+        .declare_queryable(format!("{base}/hello"))
+        .callback(move |q| {
+            let _ = q.reply(q.key_expr().clone(), hello.clone()).wait();
+        })
+        .wait()
+        .map_err(|e| zerr("queryable", e))?;
+    let (h2, info2) = (hosts.clone(), info.clone());
+    let join = session
+        .declare_queryable(format!("{base}/join"))
+        .callback(move |q| {
+            let req: Option<JoinRequest> = q
+                .payload()
+                .and_then(|p| serde_json::from_slice(&p.to_bytes()).ok());
+            match admit(&h2, &info2, req, say) {
+                Ok(reply) => {
+                    let bytes = serde_json::to_vec(&reply).unwrap_or_default();
+                    let _ = q.reply(q.key_expr().clone(), bytes).wait();
+                }
+                Err(why) => {
+                    let _ = q.reply_err(why.into_bytes()).wait();
+                }
+            }
+        })
+        .wait()
+        .map_err(|e| zerr("queryable", e))?;
+    Ok([hello, join])
 }
 
 /// Decides a join request: a host number and its actors' first index, or why not.
@@ -365,20 +459,7 @@ fn send_down<S: Service>(
         };
         if resend {
             // A joined host's roles need the command in force and the newest weights.
-            if let Some(c) = latest_control {
-                put(
-                    down,
-                    frames::attachment(frames::DOWN_CONTROL, 0, &c),
-                    Vec::new(),
-                )?;
-            }
-            if let Some((h, bytes)) = &latest_weights {
-                put(
-                    down,
-                    frames::attachment(frames::DOWN_WEIGHTS, 0, h),
-                    bytes.clone(),
-                )?;
-            }
+            send_again(down, latest_control.as_ref(), latest_weights.as_ref())?;
         }
         if resend || last_roster.is_none_or(|t| t.elapsed() >= HEARTBEAT) {
             last_roster = Some(Instant::now());
@@ -397,6 +478,43 @@ fn send_down<S: Service>(
     }
 }
 
+/// Removes the hosts heard nothing from for [`HOST_TIMEOUT`] and says so; how many.
+fn report_lost(hosts: &Mutex<Hosts>, say: fn(&str)) -> u32 {
+    let lost = lock(hosts).remove_lost();
+    for (n, name) in &lost {
+        let why = format!(
+            "host {n} ({name}) lost: nothing heard for {HOST_TIMEOUT:?}; its actors' blocks \
+             are handed out again"
+        );
+        warn!("{why}");
+        say(&why);
+    }
+    lost.len() as u32
+}
+
+/// Sends the command in force and the newest weights down again (for a host that joined).
+fn send_again(
+    down: &zenoh::pubsub::Publisher<'static>,
+    control: Option<&RoundCommand>,
+    weights: Option<&(WeightsHeader, Vec<u8>)>,
+) -> Result<(), BridgeError> {
+    if let Some(c) = control {
+        put(
+            down,
+            frames::attachment(frames::DOWN_CONTROL, 0, c),
+            Vec::new(),
+        )?;
+    }
+    if let Some((h, bytes)) = weights {
+        put(
+            down,
+            frames::attachment(frames::DOWN_WEIGHTS, 0, h),
+            bytes.clone(),
+        )?;
+    }
+    Ok(())
+}
+
 /// The receiving loop: what joined hosts send, republished on this host's services.
 #[allow(clippy::too_many_arguments)]
 fn republish_up<S: Service>(
@@ -411,13 +529,15 @@ fn republish_up<S: Service>(
     done: &AtomicBool,
 ) -> Result<ServeSummary, BridgeError> {
     let wire = Wire::<S>::connect(ns, schema, Role::Bridge, shutdown.clone())?;
-    let rows = if info.on_policy {
-        wire.on_policy_sender(opts.batch_floats)?
-    } else {
-        wire.transitions_sender(opts.batch_floats)?
+    let senders = UpSenders {
+        rows: if info.on_policy {
+            wire.on_policy_sender(opts.batch_floats)?
+        } else {
+            wire.transitions_sender(opts.batch_floats)?
+        },
+        labelled: wire.labelled_sender(opts.batch_floats)?,
+        reports: wire.reports_sender()?,
     };
-    let labelled = wire.labelled_sender(opts.batch_floats)?;
-    let reports = wire.reports_sender()?;
     let peers = wire.peers_sender()?;
     peers.send(Vouch::default())?;
     let mut summary = ServeSummary::default();
@@ -430,74 +550,29 @@ fn republish_up<S: Service>(
             summary.stopped = shutdown.cause();
             return Ok(summary);
         }
-        let mut next = match rx.recv_timeout(HEARTBEAT / 2) {
-            Ok(f) => Some(f),
-            Err(RecvTimeoutError::Timeout) => None,
-            Err(RecvTimeoutError::Disconnected) => {
-                return Err(BridgeError::Zenoh("the session's subscriber closed".into()));
-            }
-        };
+        let mut next = next_frame(rx)?;
         while let Some(f) = next.take() {
-            let known = {
-                let mut h = lock(hosts);
-                match h.hosts.get_mut(&f.host) {
-                    Some(s) => {
-                        s.last_seen = Instant::now();
-                        true
-                    }
-                    None => false,
-                }
-            };
+            let known = lock(hosts).seen(f.host);
             if !known {
-                if !unknown.contains(&f.host) {
-                    unknown.push(f.host);
-                    warn!(
-                        host = f.host,
-                        "dropping messages of a host that has not joined (or was lost)"
-                    );
-                }
+                warn_unknown(&mut unknown, f.host);
             } else {
-                let data = republish(&f, &rows, &labelled, &reports, &mut floats, &mut summary)
-                    .inspect_err(|e| {
-                        if shutdown.requested() {
-                            summary.stopped = shutdown.cause();
-                        } else {
-                            warn!("{e}");
-                        }
-                    });
+                let data = republish(&f, &senders, &mut floats, &mut summary);
                 let data = match data {
                     Ok(d) => d,
-                    Err(_) if shutdown.requested() => return Ok(summary),
-                    Err(e) => return Err(e),
+                    Err(_) if shutdown.requested() => {
+                        summary.stopped = shutdown.cause();
+                        return Ok(summary);
+                    }
+                    Err(e) => {
+                        warn!("{e}");
+                        return Err(e);
+                    }
                 };
                 let mut h = lock(hosts);
-                match f.tag {
-                    frames::UP_ROSTER => {
-                        if let (Some(s), Ok(r)) = (
-                            h.hosts.get_mut(&f.host),
-                            serde_json::from_slice::<Roster>(&f.payload),
-                        ) {
-                            s.nodes = r.nodes;
-                        }
-                        vouch_dirty = true;
-                    }
-                    frames::UP_LEAVE => {
-                        if let Some(s) = h.hosts.remove(&f.host) {
-                            info!(host = f.host, name = %s.name, "host left");
-                            (opts.say)(&format!("host {} ({}) left", f.host, s.name));
-                        }
-                        vouch_dirty = true;
-                    }
-                    _ => {}
-                }
-                if data && let Some(s) = h.hosts.get_mut(&f.host) {
-                    s.consumed += 1;
-                    if s.consumed - s.acked >= ACK_EVERY {
-                        s.acked = s.consumed;
-                        let ack = frames::bare(frames::DOWN_ACK, f.host, &s.consumed.to_le_bytes());
-                        drop(h);
-                        put(down, ack, Vec::new())?;
-                    }
+                vouch_dirty |= h.membership(&f, opts.say);
+                if data && let Some(ack) = h.consumed(f.host) {
+                    drop(h);
+                    put(down, ack, Vec::new())?;
                 }
             }
             if vouch_dirty {
@@ -510,47 +585,10 @@ fn republish_up<S: Service>(
             next = rx.try_recv().ok();
         }
         // Nothing waiting: acknowledge what each host has had republished.
-        let acks: Vec<(u32, u64)> = {
-            let mut h = lock(hosts);
-            h.hosts
-                .iter_mut()
-                .filter(|(_, s)| s.acked != s.consumed)
-                .map(|(&n, s)| {
-                    s.acked = s.consumed;
-                    (n, s.consumed)
-                })
-                .collect()
-        };
-        for (n, c) in acks {
-            put(
-                down,
-                frames::bare(frames::DOWN_ACK, n, &c.to_le_bytes()),
-                Vec::new(),
-            )?;
-        }
+        acknowledge(down, hosts)?;
         if tick.elapsed() >= HEARTBEAT {
             tick = Instant::now();
-            let lost: Vec<(u32, String)> = {
-                let mut h = lock(hosts);
-                let gone: Vec<u32> = h
-                    .hosts
-                    .iter()
-                    .filter(|(_, s)| s.last_seen.elapsed() > HOST_TIMEOUT)
-                    .map(|(&n, _)| n)
-                    .collect();
-                gone.into_iter()
-                    .filter_map(|n| h.hosts.remove(&n).map(|s| (n, s.name)))
-                    .collect()
-            };
-            for (n, name) in &lost {
-                summary.lost += 1;
-                let why = format!(
-                    "host {n} ({name}) lost: nothing heard for {HOST_TIMEOUT:?}; its actors' \
-                     blocks are handed out again"
-                );
-                warn!("{why}");
-                (opts.say)(&why);
-            }
+            summary.lost += report_lost(hosts, opts.say);
             // Republished every heartbeat: a role that subscribes later gets it as history.
             let v = lock(hosts).vouch();
             peers.send(v)?;
@@ -558,13 +596,61 @@ fn republish_up<S: Service>(
     }
 }
 
+/// The next frame from joined hosts, within half a heartbeat.
+fn next_frame(rx: &mpsc::Receiver<Frame>) -> Result<Option<Frame>, BridgeError> {
+    match rx.recv_timeout(HEARTBEAT / 2) {
+        Ok(f) => Ok(Some(f)),
+        Err(RecvTimeoutError::Timeout) => Ok(None),
+        Err(RecvTimeoutError::Disconnected) => {
+            Err(BridgeError::Zenoh("the session's subscriber closed".into()))
+        }
+    }
+}
+
+/// Where joined hosts' messages are republished on this host: their rows (transitions,
+/// or on-policy rows in a PPO run), their labelled rows and their reports.
+struct UpSenders<S: Service> {
+    rows: imitate_protocol::Sender<S, [f32], BatchHeader>,
+    labelled: imitate_protocol::Sender<S, [f32], BatchHeader>,
+    reports: imitate_protocol::Sender<S, ActorReport, ()>,
+}
+
+/// Warns of the first message of a host that has not joined (or was lost).
+fn warn_unknown(unknown: &mut Vec<u32>, host: u32) {
+    if !unknown.contains(&host) {
+        unknown.push(host);
+        warn!(
+            host,
+            "dropping messages of a host that has not joined (or was lost)"
+        );
+    }
+}
+
+/// Acknowledges to each host what it has had republished since the last acknowledgement.
+fn acknowledge(
+    down: &zenoh::pubsub::Publisher<'static>,
+    hosts: &Mutex<Hosts>,
+) -> Result<(), BridgeError> {
+    let acks = lock(hosts).unacknowledged();
+    for (n, c) in acks {
+        put(
+            down,
+            frames::bare(frames::DOWN_ACK, n, &c.to_le_bytes()),
+            Vec::new(),
+        )?;
+    }
+    Ok(())
+}
+
 /// Republishes one message of a joined host; true for a data message (counted against
 /// the host's credit window).
 fn republish<S: Service>(
     f: &Frame,
-    rows: &imitate_protocol::Sender<S, [f32], BatchHeader>,
-    labelled: &imitate_protocol::Sender<S, [f32], BatchHeader>,
-    reports: &imitate_protocol::Sender<S, ActorReport, ()>,
+    UpSenders {
+        rows,
+        labelled,
+        reports,
+    }: &UpSenders<S>,
     floats: &mut Vec<f32>,
     summary: &mut ServeSummary,
 ) -> Result<bool, BridgeError> {

@@ -13,7 +13,9 @@ use imitate_protocol::messages::{
     ActorReport, BatchHeader, Grant, RoundCommand, Vouch, Vouched, WeightsHeader, batch_kind,
     monotonic_ns,
 };
-use imitate_protocol::{Namespace, Role, Schema, Service, Shutdown, WaitOutcome, Wire};
+use imitate_protocol::{
+    Namespace, Role, Schema, Sender, Service, Shutdown, WaitOutcome, Wire, WireError,
+};
 use tracing::{info, warn};
 use zenoh::Wait;
 use zenoh::qos::CongestionControl;
@@ -125,6 +127,74 @@ impl Joining {
         let base = format!("imitate/{}", self.info.run_id);
         let shared = Arc::new(Shared::default());
         // Subscribed before asking: what host A sends on accepting must find us.
+        let (subscriber, rx) = self.subscribe_down(&base, &shared)?;
+        let (reply, t0, t1) = self.ask(&base, &req)?;
+        shared.host.store(reply.host, Ordering::SeqCst);
+        // Host A's clock minus ours: none on one machine (one monotonic clock), else an
+        // estimate good to half the round trip.
+        let same_clock = !self.info.boot_id.is_empty() && self.info.boot_id == crate::boot_id();
+        let offset = if same_clock {
+            0
+        } else {
+            reply.now_ns as i64 - ((t0 + t1) / 2) as i64
+        };
+        let rtt_us = (t1 - t0) / 1000;
+        let up = Arc::new(self.publish_up(&base, reply.host)?);
+        info!(
+            host = reply.host,
+            first_actor = reply.index_base,
+            offset_ns = offset,
+            rtt_us,
+            "joined"
+        );
+        let stop = Shutdown::manual();
+        let down_thread = {
+            let (ns, schema, stop, sh) = (ns.clone(), schema.clone(), stop.clone(), shared.clone());
+            let (endpoint, epoch, host) = (self.endpoint.clone(), reply.epoch, reply.host);
+            spawn("bridge-in", move || {
+                republish_down::<S>(
+                    &ns,
+                    schema,
+                    stop,
+                    &rx,
+                    &sh,
+                    &endpoint,
+                    (epoch, host),
+                    offset,
+                    t1,
+                )
+            })?
+        };
+        let up_thread = {
+            let (ns, schema, stop, sh) = (ns.clone(), schema.clone(), stop.clone(), shared.clone());
+            let (host, labelled) = (reply.host, req.labellers > 0);
+            spawn("bridge-out", move || {
+                send_up::<S>(&ns, schema, stop, &up, &sh, host, labelled)
+            })?
+        };
+        let joined = Joined {
+            session: self.session,
+            _subscriber: subscriber,
+            info: self.info,
+            reply,
+            offset_ns: offset,
+            rtt_us,
+            same_clock,
+            stop,
+            shared,
+            threads: vec![down_thread, up_thread],
+        };
+        joined.wait_vouched()?;
+        Ok(joined)
+    }
+
+    /// Subscribes to what host A sends down: acknowledgements go straight to the waiting
+    /// sender (`shared.acked`), every other frame to the returned channel.
+    fn subscribe_down(
+        &self,
+        base: &str,
+        shared: &Arc<Shared>,
+    ) -> Result<(zenoh::pubsub::Subscriber<()>, mpsc::Receiver<Frame>), BridgeError> {
         let (tx, rx) = mpsc::channel::<Frame>();
         let sh = shared.clone();
         let subscriber = self
@@ -155,7 +225,12 @@ impl Joining {
             })
             .wait()
             .map_err(|e| zerr("subscriber", e))?;
-        let body = serde_json::to_vec(&req).map_err(|e| BridgeError::Setup(e.to_string()))?;
+        Ok((subscriber, rx))
+    }
+
+    /// Sends the join request; host A's reply and the monotonic times before and after.
+    fn ask(&self, base: &str, req: &JoinRequest) -> Result<(JoinReply, u64, u64), BridgeError> {
+        let body = serde_json::to_vec(req).map_err(|e| BridgeError::Setup(e.to_string()))?;
         let t0 = monotonic_ns();
         let replies = self
             .session
@@ -180,19 +255,18 @@ impl Joining {
                 return Err(BridgeError::Refused(why));
             }
         };
-        shared.host.store(reply.host, Ordering::SeqCst);
-        // Host A's clock minus ours: none on one machine (one monotonic clock), else an
-        // estimate good to half the round trip.
-        let same_clock = !self.info.boot_id.is_empty() && self.info.boot_id == crate::boot_id();
-        let offset = if same_clock {
-            0
-        } else {
-            reply.now_ns as i64 - ((t0 + t1) / 2) as i64
-        };
-        let rtt_us = (t1 - t0) / 1000;
+        Ok((reply, t0, t1))
+    }
+
+    /// The publisher of this host's messages to host A, once A's bridge subscribes.
+    fn publish_up(
+        &self,
+        base: &str,
+        host: u32,
+    ) -> Result<zenoh::pubsub::Publisher<'static>, BridgeError> {
         let up = self
             .session
-            .declare_publisher(format!("{base}/up/{}", reply.host))
+            .declare_publisher(format!("{base}/up/{host}"))
             .congestion_control(CongestionControl::Block)
             .wait()
             .map_err(|e| zerr("publisher", e))?;
@@ -206,77 +280,19 @@ impl Joining {
             }
             std::thread::sleep(Duration::from_millis(5));
         }
-        info!(
-            host = reply.host,
-            first_actor = reply.index_base,
-            offset_ns = offset,
-            rtt_us,
-            "joined"
-        );
-
-        let stop = Shutdown::manual();
-        let up = Arc::new(up);
-        let down_thread = {
-            let (ns, schema, stop, sh) = (ns.clone(), schema.clone(), stop.clone(), shared.clone());
-            let (endpoint, epoch, host) = (self.endpoint.clone(), reply.epoch, reply.host);
-            std::thread::Builder::new()
-                .name("bridge-in".into())
-                .spawn(move || {
-                    republish_down::<S>(
-                        &ns,
-                        schema,
-                        stop,
-                        &rx,
-                        &sh,
-                        &endpoint,
-                        (epoch, host),
-                        offset,
-                        t1,
-                    )
-                })
-                .map_err(|e| BridgeError::Setup(format!("cannot start a thread: {e}")))?
-        };
-        let up_thread = {
-            let (ns, schema, stop, sh, up) = (
-                ns.clone(),
-                schema.clone(),
-                stop.clone(),
-                shared.clone(),
-                up.clone(),
-            );
-            let (host, labelled) = (reply.host, req.labellers > 0);
-            std::thread::Builder::new()
-                .name("bridge-out".into())
-                .spawn(move || send_up::<S>(&ns, schema, stop, &up, &sh, host, labelled))
-                .map_err(|e| BridgeError::Setup(format!("cannot start a thread: {e}")))?
-        };
-        let joined = Joined {
-            session: self.session,
-            _subscriber: subscriber,
-            info: self.info,
-            reply,
-            offset_ns: offset,
-            rtt_us,
-            same_clock,
-            stop,
-            shared,
-            threads: vec![down_thread, up_thread],
-        };
-        // The run's nodes vouched for here, or the local actors would find no learner.
-        let wait = Instant::now();
-        while !joined.shared.vouched.load(Ordering::SeqCst) {
-            if let Some(why) = joined.lost() {
-                return Err(BridgeError::Zenoh(why));
-            }
-            if wait.elapsed() > ANSWER_TIMEOUT {
-                return Err(BridgeError::Zenoh(format!(
-                    "the run sent no node list within {ANSWER_TIMEOUT:?}"
-                )));
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        Ok(joined)
+        Ok(up)
     }
+}
+
+/// Starts a bridge thread.
+fn spawn(
+    name: &str,
+    f: impl FnOnce() -> Result<(), BridgeError> + Send + 'static,
+) -> Result<std::thread::JoinHandle<Result<(), BridgeError>>, BridgeError> {
+    std::thread::Builder::new()
+        .name(name.into())
+        .spawn(f)
+        .map_err(|e| BridgeError::Setup(format!("cannot start a thread: {e}")))
 }
 
 #[derive(Default)]
@@ -296,6 +312,36 @@ struct Shared {
 }
 
 impl Shared {
+    /// The credit window: waits while host A has republished fewer than `sent - WINDOW`
+    /// of this host's data messages; false if the bridge stops or the run is lost first.
+    fn wait_for_credit(&self, sent: u64, stop: &Shutdown) -> bool {
+        let mut acked = self.acked.0.lock().unwrap_or_else(|p| p.into_inner());
+        while sent.saturating_sub(*acked) >= WINDOW {
+            if stop.requested() || self.lost.lock().map(|l| l.is_some()).unwrap_or(true) {
+                return false;
+            }
+            acked = self
+                .acked
+                .1
+                .wait_timeout(acked, HEARTBEAT)
+                .unwrap_or_else(|p| p.into_inner())
+                .0;
+        }
+        true
+    }
+
+    /// Counts a batch sent up (and its rows, and the first rows' time).
+    fn count_up(&self, h: &BatchHeader) {
+        if h.kind == batch_kind::ROWS {
+            self.rows_up.fetch_add(u64::from(h.rows), Ordering::Relaxed);
+            self.first_rows
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .get_or_insert_with(Instant::now);
+        }
+        self.batches_up.fetch_add(1, Ordering::Relaxed);
+    }
+
     fn set_lost(&self, why: String) {
         let mut l = self.lost.lock().unwrap_or_else(|p| p.into_inner());
         if l.is_none() {
@@ -337,6 +383,24 @@ pub struct JoinSummary {
 impl Joined {
     pub fn info(&self) -> &RunInfo {
         &self.info
+    }
+
+    /// Waits until the run's nodes are vouched for here, or the local actors would find
+    /// no learner.
+    fn wait_vouched(&self) -> Result<(), BridgeError> {
+        let wait = Instant::now();
+        while !self.shared.vouched.load(Ordering::SeqCst) {
+            if let Some(why) = self.lost() {
+                return Err(BridgeError::Zenoh(why));
+            }
+            if wait.elapsed() > ANSWER_TIMEOUT {
+                return Err(BridgeError::Zenoh(format!(
+                    "the run sent no node list within {ANSWER_TIMEOUT:?}"
+                )));
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        Ok(())
     }
 
     pub fn reply(&self) -> &JoinReply {
@@ -465,16 +529,24 @@ fn republish_down<S: Service>(
     joined_ns: u64,
 ) -> Result<(), BridgeError> {
     let wire = Wire::<S>::connect(ns, schema, Role::Bridge, stop.clone())?;
-    let control = wire.control_sender()?;
-    let weights = wire.weights_sender(1 << 16)?;
-    let grants = wire.grants_sender()?;
-    let peers = wire.peers_sender()?;
-    peers.send(Vouch::default())?;
-    let (mut last_seq, mut last_version) = (None::<u64>, None::<u64>);
+    let mut down = Down {
+        control: wire.control_sender()?,
+        weights: wire.weights_sender(1 << 16)?,
+        grants: wire.grants_sender()?,
+        peers: wire.peers_sender()?,
+        last_seq: None,
+        last_version: None,
+        vouch: Vouch::default(),
+        sh,
+        endpoint,
+        me: (epoch, host),
+        offset_ns,
+        joined_ns,
+    };
+    down.peers.send(Vouch::default())?;
     let mut last_seen = Instant::now();
     let mut tick = Instant::now();
     let mut local = 0;
-    let mut vouch = Vouch::default();
     loop {
         if stop.requested() {
             return Ok(());
@@ -485,66 +557,7 @@ fn republish_down<S: Service>(
                     continue;
                 }
                 last_seen = Instant::now();
-                let sent = match f.tag {
-                    frames::DOWN_CONTROL => match f.header::<RoundCommand>() {
-                        Some(c) if last_seq.is_none_or(|s| c.seq > s) => {
-                            last_seq = Some(c.seq);
-                            control.send(c).map(|_| ())
-                        }
-                        _ => Ok(()),
-                    },
-                    frames::DOWN_WEIGHTS => match f.header::<WeightsHeader>() {
-                        Some(mut h) if last_version.is_none_or(|v| h.version > v) => {
-                            last_version = Some(h.version);
-                            // Host A's clock, moved to ours, so actors time the broadcast
-                            // from its publication as local ones do.
-                            if h.published_ns != 0 {
-                                h.published_ns = (h.published_ns as i64 - offset_ns).max(1) as u64;
-                                // Weights published before the join were sent again for
-                                // it: their age is no broadcast latency.
-                                if h.published_ns >= joined_ns {
-                                    let us = monotonic_ns().saturating_sub(h.published_ns) / 1000;
-                                    sh.weights_us
-                                        .lock()
-                                        .unwrap_or_else(|p| p.into_inner())
-                                        .push(us.min(u64::from(u32::MAX)) as u32);
-                                }
-                            }
-                            weights.send(h, &f.payload).map(|_| ())
-                        }
-                        _ => Ok(()),
-                    },
-                    frames::DOWN_GRANT => match f.header::<Grant>() {
-                        Some(g) => grants.send(g).map(|_| ()),
-                        None => Ok(()),
-                    },
-                    frames::DOWN_ROSTER => match serde_json::from_slice::<Roster>(&f.payload) {
-                        Ok(r) => match roster_verdict(
-                            &r,
-                            (epoch, host),
-                            sh.vouched.load(Ordering::SeqCst),
-                        ) {
-                            RosterVerdict::Forgotten => {
-                                sh.set_lost(format!(
-                                    "the run's bridge at {endpoint} no longer knows this host \
-                                     (it restarted, or took this host for lost); join again"
-                                ));
-                                vouch = Vouch::default();
-                                peers.send(vouch).map(|_| ())
-                            }
-                            RosterVerdict::Stale => Ok(()),
-                            RosterVerdict::Current => {
-                                vouch = Vouch::of(r.nodes.iter().map(|(i, n)| Vouched::new(*i, n)));
-                                let sent = peers.send(vouch).map(|_| ());
-                                sh.vouched.store(true, Ordering::SeqCst);
-                                sent
-                            }
-                        },
-                        Err(_) => Ok(()),
-                    },
-                    _ => Ok(()),
-                };
-                if let Err(e) = sent {
+                if let Err(e) = down.republish(&f) {
                     if stop.requested() {
                         return Ok(());
                     }
@@ -564,18 +577,135 @@ fn republish_down<S: Service>(
                 sh.set_lost(format!(
                     "lost the run: nothing heard from {endpoint} for {HOST_TIMEOUT:?}"
                 ));
-                vouch = Vouch::default();
+                down.vouch = Vouch::default();
             }
-            peers.send(vouch)?;
+            down.peers.send(down.vouch)?;
             // A role that started since gets the command in force and the newest weights.
             let n = wire.local_nodes().len();
             if n > local {
-                control.deliver_history();
-                weights.deliver_history();
+                down.control.deliver_history();
+                down.weights.deliver_history();
             }
             local = n;
         }
     }
+}
+
+/// This host's side of what host A sends down: the services it is republished on, and
+/// what was republished last (a repeated or older command or weights version is not).
+struct Down<'a, S: Service> {
+    control: Sender<S, RoundCommand, ()>,
+    weights: Sender<S, [u8], WeightsHeader>,
+    grants: Sender<S, Grant, ()>,
+    peers: Sender<S, Vouch, ()>,
+    last_seq: Option<u64>,
+    last_version: Option<u64>,
+    /// The node list in force here.
+    vouch: Vouch,
+    sh: &'a Shared,
+    endpoint: &'a str,
+    /// Host A's epoch and this host's number.
+    me: (u64, u32),
+    /// Host A's clock minus ours.
+    offset_ns: i64,
+    /// When this host joined (its clock).
+    joined_ns: u64,
+}
+
+impl<S: Service> Down<'_, S> {
+    /// Republishes one frame from host A on this host's services.
+    fn republish(&mut self, f: &Frame) -> Result<(), WireError> {
+        match f.tag {
+            frames::DOWN_CONTROL => match f.header::<RoundCommand>() {
+                Some(c) if self.last_seq.is_none_or(|s| c.seq > s) => {
+                    self.last_seq = Some(c.seq);
+                    self.control.send(c).map(|_| ())
+                }
+                _ => Ok(()),
+            },
+            frames::DOWN_WEIGHTS => match f.header::<WeightsHeader>() {
+                Some(h) if self.last_version.is_none_or(|v| h.version > v) => {
+                    self.last_version = Some(h.version);
+                    let h = self.moved_to_our_clock(h);
+                    self.weights.send(h, &f.payload).map(|_| ())
+                }
+                _ => Ok(()),
+            },
+            frames::DOWN_GRANT => match f.header::<Grant>() {
+                Some(g) => self.grants.send(g).map(|_| ()),
+                None => Ok(()),
+            },
+            frames::DOWN_ROSTER => match serde_json::from_slice::<Roster>(&f.payload) {
+                Ok(r) => self.roster(&r),
+                Err(_) => Ok(()),
+            },
+            _ => Ok(()),
+        }
+    }
+
+    /// Host A's publication time of weights `h`, moved to our clock, so actors time the
+    /// broadcast from its publication as local ones do; records the latency of weights
+    /// published after the join.
+    fn moved_to_our_clock(&self, mut h: WeightsHeader) -> WeightsHeader {
+        if h.published_ns != 0 {
+            h.published_ns = (h.published_ns as i64 - self.offset_ns).max(1) as u64;
+            // Weights published before the join were sent again for it: their age is no
+            // broadcast latency.
+            if h.published_ns >= self.joined_ns {
+                let us = monotonic_ns().saturating_sub(h.published_ns) / 1000;
+                self.sh
+                    .weights_us
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .push(us.min(u64::from(u32::MAX)) as u32);
+            }
+        }
+        h
+    }
+
+    /// The run's node list from host A: vouched for here, or, if host A no longer knows
+    /// this host, the run lost.
+    fn roster(&mut self, r: &Roster) -> Result<(), WireError> {
+        match roster_verdict(r, self.me, self.sh.vouched.load(Ordering::SeqCst)) {
+            RosterVerdict::Forgotten => {
+                self.sh.set_lost(format!(
+                    "the run's bridge at {} no longer knows this host (it restarted, or took \
+                     this host for lost); join again",
+                    self.endpoint
+                ));
+                self.vouch = Vouch::default();
+                self.peers.send(self.vouch).map(|_| ())
+            }
+            RosterVerdict::Stale => Ok(()),
+            RosterVerdict::Current => {
+                self.vouch = Vouch::of(r.nodes.iter().map(|(i, n)| Vouched::new(*i, n)));
+                let sent = self.peers.send(self.vouch).map(|_| ());
+                self.sh.vouched.store(true, Ordering::SeqCst);
+                sent
+            }
+        }
+    }
+}
+
+/// Sends this host's node list up (the nodes of `wire`'s namespace that are its own);
+/// `vouched` becomes their incarnations.
+fn send_roster<S: Service>(
+    wire: &Wire<S>,
+    up: &zenoh::pubsub::Publisher<'static>,
+    host: u32,
+    vouched: &mut BTreeSet<u64>,
+) -> Result<(), BridgeError> {
+    let nodes = own_nodes(wire);
+    *vouched = nodes.iter().map(|(i, _)| *i).collect();
+    let roster = Roster {
+        nodes,
+        ..Default::default()
+    };
+    put(
+        up,
+        frames::bare(frames::UP_ROSTER, host, &[]),
+        serde_json::to_vec(&roster).unwrap_or_default(),
+    )
 }
 
 /// The sending thread: this host's rows (transitions, or labelled rows when it has its
@@ -604,19 +734,7 @@ fn send_up<S: Service>(
     let mut vouched: BTreeSet<u64> = BTreeSet::new();
     let mut sent: u64 = 0;
     let mut last_roster: Option<Instant> = None;
-    let send_roster = |vouched: &mut BTreeSet<u64>| -> Result<(), BridgeError> {
-        let nodes = own_nodes(&wire);
-        *vouched = nodes.iter().map(|(i, _)| *i).collect();
-        let roster = Roster {
-            nodes,
-            ..Default::default()
-        };
-        put(
-            up,
-            frames::bare(frames::UP_ROSTER, host, &[]),
-            serde_json::to_vec(&roster).unwrap_or_default(),
-        )
-    };
+    let send_roster = |vouched: &mut BTreeSet<u64>| send_roster(&wire, up, host, vouched);
     loop {
         let stopping = wire.wait(HEARTBEAT) == WaitOutcome::Stop;
         // Reports first: an actor's CLAIM and HELLO are how the learner learns of it.
@@ -645,20 +763,9 @@ fn send_up<S: Service>(
                 failed = Some(e);
                 return;
             }
-            // The credit window: wait while host A has not republished enough of ours.
-            let mut acked = sh.acked.0.lock().unwrap_or_else(|p| p.into_inner());
-            while sent.saturating_sub(*acked) >= WINDOW {
-                if stop.requested() || sh.lost.lock().map(|l| l.is_some()).unwrap_or(true) {
-                    return;
-                }
-                acked = sh
-                    .acked
-                    .1
-                    .wait_timeout(acked, HEARTBEAT)
-                    .unwrap_or_else(|p| p.into_inner())
-                    .0;
+            if !sh.wait_for_credit(sent, &stop) {
+                return;
             }
-            drop(acked);
             if let Err(e) = put(
                 up,
                 frames::attachment(tag, host, h),
@@ -668,14 +775,7 @@ fn send_up<S: Service>(
                 return;
             }
             sent += 1;
-            if h.kind == batch_kind::ROWS {
-                sh.rows_up.fetch_add(u64::from(h.rows), Ordering::Relaxed);
-                sh.first_rows
-                    .lock()
-                    .unwrap_or_else(|p| p.into_inner())
-                    .get_or_insert_with(Instant::now);
-            }
-            sh.batches_up.fetch_add(1, Ordering::Relaxed);
+            sh.count_up(h);
         })?;
         if let Some(e) = failed {
             return Err(e);
