@@ -158,45 +158,7 @@ impl Policy {
         }
         let st =
             SafeTensors::deserialize(bytes).map_err(|e| CheckpointError::Corrupt(e.to_string()))?;
-        let get = |name: &str, shape: &[usize]| -> Result<Vec<f32>, CheckpointError> {
-            let t = st
-                .tensor(name)
-                .map_err(|_| CheckpointError::MissingTensor {
-                    name: name.to_owned(),
-                })?;
-            if t.dtype() != Dtype::F32 || t.shape() != shape {
-                return Err(CheckpointError::TensorShape {
-                    name: name.to_owned(),
-                    found: t.shape().to_vec(),
-                    expected: shape.to_vec(),
-                    dtype: format!("{:?}", t.dtype()),
-                });
-            }
-            let xs: Vec<f32> = t
-                .data()
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect();
-            if !xs.iter().all(|x| x.is_finite()) {
-                return Err(CheckpointError::NonFinite {
-                    name: name.to_owned(),
-                });
-            }
-            Ok(xs)
-        };
-        let read_layers = |prefix: &str, dims: &[usize]| -> Result<Vec<Dense>, CheckpointError> {
-            dims.windows(2)
-                .enumerate()
-                .map(|(i, w)| {
-                    Ok(Dense {
-                        weight: get(&format!("{prefix}layers.{i}.weight"), &[w[1], w[0]])?,
-                        bias: get(&format!("{prefix}layers.{i}.bias"), &[w[1]])?,
-                        inputs: w[0],
-                        outputs: w[1],
-                    })
-                })
-                .collect()
-        };
+        let get = |name: &str, shape: &[usize]| read_f32(&st, name, shape);
         let (layers, heads) = match meta.kind {
             PolicyKind::Autoregressive => {
                 if meta.bins < 2 {
@@ -206,7 +168,7 @@ impl Policy {
                     )));
                 }
                 let heads = (0..meta.act_dim)
-                    .map(|h| read_layers(&format!("heads.{h}."), &meta.head_dims(h)))
+                    .map(|h| read_layers(&st, &format!("heads.{h}."), &meta.head_dims(h)))
                     .collect::<Result<Vec<_>, _>>()?;
                 (Vec::new(), heads)
             }
@@ -216,9 +178,9 @@ impl Policy {
                         "diffusion checkpoint without its horizons".into(),
                     ));
                 }
-                (read_layers("", &meta.diffusion_dims())?, Vec::new())
+                (read_layers(&st, "", &meta.diffusion_dims())?, Vec::new())
             }
-            _ => (read_layers("", &meta.layer_dims())?, Vec::new()),
+            _ => (read_layers(&st, "", &meta.layer_dims())?, Vec::new()),
         };
         let log_std = match meta.kind {
             PolicyKind::Gaussian => get("log_std", &[meta.act_dim])?,
@@ -226,25 +188,7 @@ impl Policy {
                 Vec::new()
             }
         };
-        let clip = match st.tensor("obs_clip") {
-            Err(_) => None,
-            Ok(_) => Some(get("obs_clip", &[1])?[0]),
-        };
-        let normaliser = Normaliser {
-            mean: get("obs_mean", &[meta.obs_dim])?,
-            std: get("obs_std", &[meta.obs_dim])?,
-            clip,
-        };
-        if normaliser.std.iter().any(|&s| s <= 0.0) {
-            return Err(CheckpointError::NonFinite {
-                name: "obs_std".into(),
-            });
-        }
-        if normaliser.clip.is_some_and(|c| c <= 0.0) {
-            return Err(CheckpointError::NonFinite {
-                name: "obs_clip".into(),
-            });
-        }
+        let normaliser = read_normaliser(&st, meta.obs_dim)?;
         Ok(Policy::from_parts(meta, normaliser, layers, heads, log_std))
     }
 
@@ -256,72 +200,11 @@ impl Policy {
         let (header_len, header) = SafeTensors::read_metadata(bytes)
             .map_err(|e| CheckpointError::Corrupt(e.to_string()))?;
         let meta = meta_of(&header)?;
-        let same = |a: &PolicyMeta, b: &PolicyMeta| {
-            (
-                &a.env_id,
-                a.obs_dim,
-                a.act_dim,
-                a.kind,
-                &a.hidden,
-                a.activation,
-                a.bins,
-                a.diffusion,
-            ) == (
-                &b.env_id,
-                b.obs_dim,
-                b.act_dim,
-                b.kind,
-                &b.hidden,
-                b.activation,
-                b.bins,
-                b.diffusion,
-            )
-        };
-        if !same(&meta, &self.meta) {
-            return Err(CheckpointError::Architecture {
-                found: meta.describe(),
-                expected: self.meta.describe(),
-            });
-        }
-        // A clip is part of the normaliser: a version that adds or drops one is another
-        // policy's input, not new weights.
-        if header.info("obs_clip").is_some() != self.normaliser.clip.is_some() {
-            let clip = |c: bool| if c { "clipped" } else { "unclipped" };
-            return Err(CheckpointError::Architecture {
-                found: format!(
-                    "{} ({} observations)",
-                    meta.describe(),
-                    clip(header.info("obs_clip").is_some())
-                ),
-                expected: format!(
-                    "{} ({} observations)",
-                    self.meta.describe(),
-                    clip(self.normaliser.clip.is_some())
-                ),
-            });
-        }
+        self.check_update(&meta, &header)?;
         let mut clip = self.normaliser.clip.map(|c| vec![c]);
         // `read_metadata` checked that the offsets tile the data section exactly.
         let data = &bytes[8 + header_len..];
-        let mut targets: Vec<(String, &mut Vec<f32>)> = Vec::new();
-        for (i, l) in self.layers.iter_mut().enumerate() {
-            targets.push((format!("layers.{i}.weight"), &mut l.weight));
-            targets.push((format!("layers.{i}.bias"), &mut l.bias));
-        }
-        for (h, head) in self.heads.iter_mut().enumerate() {
-            for (i, l) in head.iter_mut().enumerate() {
-                targets.push((format!("heads.{h}.layers.{i}.weight"), &mut l.weight));
-                targets.push((format!("heads.{h}.layers.{i}.bias"), &mut l.bias));
-            }
-        }
-        if !self.log_std.is_empty() {
-            targets.push(("log_std".into(), &mut self.log_std));
-        }
-        targets.push(("obs_mean".into(), &mut self.normaliser.mean));
-        targets.push(("obs_std".into(), &mut self.normaliser.std));
-        if let Some(c) = clip.as_mut() {
-            targets.push(("obs_clip".into(), c));
-        }
+        let mut targets = self.weight_targets(clip.as_mut());
         let mut views = Vec::with_capacity(targets.len());
         for (name, dst) in &targets {
             let t = header
@@ -352,6 +235,88 @@ impl Policy {
         self.weights_changed();
         self.meta = meta;
         Ok(())
+    }
+
+    /// Refuses an update whose checkpoint has another architecture than this policy's, or
+    /// a normaliser with or without a clip where this one has none or one.
+    fn check_update(
+        &self,
+        meta: &PolicyMeta,
+        header: &safetensors::tensor::Metadata,
+    ) -> Result<(), CheckpointError> {
+        let same = |a: &PolicyMeta, b: &PolicyMeta| {
+            (
+                &a.env_id,
+                a.obs_dim,
+                a.act_dim,
+                a.kind,
+                &a.hidden,
+                a.activation,
+                a.bins,
+                a.diffusion,
+            ) == (
+                &b.env_id,
+                b.obs_dim,
+                b.act_dim,
+                b.kind,
+                &b.hidden,
+                b.activation,
+                b.bins,
+                b.diffusion,
+            )
+        };
+        if !same(meta, &self.meta) {
+            return Err(CheckpointError::Architecture {
+                found: meta.describe(),
+                expected: self.meta.describe(),
+            });
+        }
+        // A clip is part of the normaliser: a version that adds or drops one is another
+        // policy's input, not new weights.
+        if header.info("obs_clip").is_some() != self.normaliser.clip.is_some() {
+            let clip = |c: bool| if c { "clipped" } else { "unclipped" };
+            return Err(CheckpointError::Architecture {
+                found: format!(
+                    "{} ({} observations)",
+                    meta.describe(),
+                    clip(header.info("obs_clip").is_some())
+                ),
+                expected: format!(
+                    "{} ({} observations)",
+                    self.meta.describe(),
+                    clip(self.normaliser.clip.is_some())
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    /// Every weight buffer of this policy (and `clip`, the normaliser's clip as a
+    /// tensor) with the name of its tensor in a checkpoint.
+    fn weight_targets<'a>(
+        &'a mut self,
+        clip: Option<&'a mut Vec<f32>>,
+    ) -> Vec<(String, &'a mut Vec<f32>)> {
+        let mut targets: Vec<(String, &mut Vec<f32>)> = Vec::new();
+        for (i, l) in self.layers.iter_mut().enumerate() {
+            targets.push((format!("layers.{i}.weight"), &mut l.weight));
+            targets.push((format!("layers.{i}.bias"), &mut l.bias));
+        }
+        for (h, head) in self.heads.iter_mut().enumerate() {
+            for (i, l) in head.iter_mut().enumerate() {
+                targets.push((format!("heads.{h}.layers.{i}.weight"), &mut l.weight));
+                targets.push((format!("heads.{h}.layers.{i}.bias"), &mut l.bias));
+            }
+        }
+        if !self.log_std.is_empty() {
+            targets.push(("log_std".into(), &mut self.log_std));
+        }
+        targets.push(("obs_mean".into(), &mut self.normaliser.mean));
+        targets.push(("obs_std".into(), &mut self.normaliser.std));
+        if let Some(c) = clip {
+            targets.push(("obs_clip".into(), c));
+        }
+        targets
     }
 
     /// Reads a checkpoint file, checking its tensors against the CRC-32 recorded in it.
@@ -501,6 +466,78 @@ fn copy_le(dst: &mut [f32], bytes: &[u8]) {
     for (d, c) in dst[..n].iter_mut().zip(bytes.chunks_exact(4)) {
         *d = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
     }
+}
+
+/// The f32 tensor `name` of `st`, which must have `shape` and finite values.
+fn read_f32(st: &SafeTensors, name: &str, shape: &[usize]) -> Result<Vec<f32>, CheckpointError> {
+    let t = st
+        .tensor(name)
+        .map_err(|_| CheckpointError::MissingTensor {
+            name: name.to_owned(),
+        })?;
+    if t.dtype() != Dtype::F32 || t.shape() != shape {
+        return Err(CheckpointError::TensorShape {
+            name: name.to_owned(),
+            found: t.shape().to_vec(),
+            expected: shape.to_vec(),
+            dtype: format!("{:?}", t.dtype()),
+        });
+    }
+    let xs: Vec<f32> = t
+        .data()
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    if !xs.iter().all(|x| x.is_finite()) {
+        return Err(CheckpointError::NonFinite {
+            name: name.to_owned(),
+        });
+    }
+    Ok(xs)
+}
+
+/// The dense layers `PREFIXlayers.i.{weight,bias}` of `st` for layer widths `dims`.
+fn read_layers(
+    st: &SafeTensors,
+    prefix: &str,
+    dims: &[usize],
+) -> Result<Vec<Dense>, CheckpointError> {
+    dims.windows(2)
+        .enumerate()
+        .map(|(i, w)| {
+            Ok(Dense {
+                weight: read_f32(st, &format!("{prefix}layers.{i}.weight"), &[w[1], w[0]])?,
+                bias: read_f32(st, &format!("{prefix}layers.{i}.bias"), &[w[1]])?,
+                inputs: w[0],
+                outputs: w[1],
+            })
+        })
+        .collect()
+}
+
+/// The observation normaliser of `st` (`obs_mean`, `obs_std`, `obs_clip` if there):
+/// positive deviations, a positive clip.
+fn read_normaliser(st: &SafeTensors, obs_dim: usize) -> Result<Normaliser, CheckpointError> {
+    let clip = match st.tensor("obs_clip") {
+        Err(_) => None,
+        Ok(_) => Some(read_f32(st, "obs_clip", &[1])?[0]),
+    };
+    let normaliser = Normaliser {
+        mean: read_f32(st, "obs_mean", &[obs_dim])?,
+        std: read_f32(st, "obs_std", &[obs_dim])?,
+        clip,
+    };
+    if normaliser.std.iter().any(|&s| s <= 0.0) {
+        return Err(CheckpointError::NonFinite {
+            name: "obs_std".into(),
+        });
+    }
+    if normaliser.clip.is_some_and(|c| c <= 0.0) {
+        return Err(CheckpointError::NonFinite {
+            name: "obs_clip".into(),
+        });
+    }
+    Ok(normaliser)
 }
 
 #[cfg(test)]

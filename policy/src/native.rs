@@ -475,155 +475,33 @@ impl Layout {
         let inv_b = 1.0 / batch as f32;
         // The share of the batch-level terms (the Gaussian's log-std) this part carries.
         let share = rows as f32 * inv_b;
+        let delta = &mut s.delta;
+        let log_std = || LogStd {
+            raw: &params[self.log_std_at..self.log_std_at + ad],
+            min: self.min_log_std,
+        };
+        let at = self.log_std_at;
         match self.kind {
-            Loss::CrossEntropy => {
-                let mut nll = 0.0f64;
-                for ((d, z), t) in s.delta.chunks_exact_mut(ad).zip(mu.chunks_exact(ad)).zip(y) {
-                    let target = *t as usize;
-                    let max = z.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-                    let mut sum = 0.0f32;
-                    for (di, &zi) in d.iter_mut().zip(z) {
-                        *di = (zi - max).exp();
-                        sum += *di;
-                    }
-                    nll += (sum.ln() - (z[target] - max)) as f64;
-                    for di in d.iter_mut() {
-                        *di = *di / sum * inv_b;
-                    }
-                    d[target] -= inv_b;
-                }
-                nll as f32 * inv_b
-            }
-            Loss::Gaussian => {
-                let raw = &params[self.log_std_at..self.log_std_at + ad];
-                // [clamped log-std | inverse variance | per-dimension sum of z^2], reused.
-                s.stats.resize(3 * ad, 0.0);
-                let (ls, rest) = s.stats.split_at_mut(ad);
-                let (inv_var, per_dim) = rest.split_at_mut(ad);
-                for ((l, iv), r) in ls.iter_mut().zip(inv_var.iter_mut()).zip(raw) {
-                    *l = r.clamp(self.min_log_std, MAX_LOG_STD);
-                    *iv = (-2.0 * *l).exp();
-                }
-                per_dim.iter_mut().for_each(|p| *p = 0.0);
-                let mut quad = 0.0f64;
-                for ((d, m), t) in s
-                    .delta
-                    .chunks_exact_mut(ad)
-                    .zip(mu.chunks_exact(ad))
-                    .zip(y.chunks_exact(ad))
-                {
-                    for j in 0..ad {
-                        let e = m[j] - t[j];
-                        let z2 = e * e * inv_var[j];
-                        quad += z2 as f64;
-                        per_dim[j] += z2;
-                        d[j] = e * inv_var[j] * inv_b;
-                    }
-                }
-                // The raw log-std is kept inside its bounds by projection after every step
-                // (`adam`), so the clamp above is the identity in training and this is the
-                // true gradient even at a bound: a log-std at its lower bound comes back up
-                // as soon as the data want a wider policy.
-                let at = self.log_std_at;
-                for (g, p) in grads[at..at + ad].iter_mut().zip(per_dim.iter()) {
-                    *g = share - p * inv_b;
-                }
-                let half_ln_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln() * ad as f32;
-                (0.5 * quad as f32 * inv_b) + (ls.iter().sum::<f32>() + half_ln_2pi) * share
-            }
-            Loss::PpoClip { clip, entropy } => {
-                let raw = &params[self.log_std_at..self.log_std_at + ad];
-                // [clamped log-std | 1 / std | per-dimension log-std gradient], reused.
-                s.stats.resize(3 * ad, 0.0);
-                let (ls, rest) = s.stats.split_at_mut(ad);
-                let (inv_std, g_ls) = rest.split_at_mut(ad);
-                for ((l, is), r) in ls.iter_mut().zip(inv_std.iter_mut()).zip(raw) {
-                    *l = r.clamp(self.min_log_std, MAX_LOG_STD);
-                    *is = (-*l).exp();
-                }
-                g_ls.iter_mut().for_each(|g| *g = 0.0);
-                let half_ln_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln();
-                let ls_sum: f32 = ls.iter().sum();
-                let mut surrogate = 0.0f64;
-                for ((d, m), t) in s
-                    .delta
-                    .chunks_exact_mut(ad)
-                    .zip(mu.chunks_exact(ad))
-                    .zip(y.chunks_exact(ad + PPO_TARGET_EXTRA))
-                {
-                    let (a, old, adv, w, bc) = (&t[..ad], t[ad], t[ad + 1], t[ad + 2], t[ad + 3]);
-                    // The actors' order of operations, so a ratio of the same numbers is 1.
-                    let logp =
-                        crate::meta::gaussian_log_prob(a.iter().copied(), m, ls.iter().copied());
-                    // The row's loss and its derivative by log p(a).
-                    let (loss, g) = if bc != 0.0 {
-                        (-w * logp, -w)
-                    } else {
-                        let ratio = (logp - old).exp();
-                        let unclipped = ratio * adv;
-                        let clipped = ratio.clamp(1.0 - clip, 1.0 + clip) * adv;
-                        // d(-min)/d log p: the unclipped term's when it is the smaller
-                        // one, else zero (the clipped term does not depend on the
-                        // parameters).
-                        if unclipped <= clipped {
-                            (-w * unclipped, -w * unclipped)
-                        } else {
-                            (-w * clipped, 0.0)
-                        }
-                    };
-                    surrogate += loss as f64;
-                    for j in 0..ad {
-                        let z = (a[j] - m[j]) * inv_std[j];
-                        // d log p / d mu = z / std; d log p / d log-std = z^2 - 1.
-                        d[j] = g * z * inv_std[j];
-                        g_ls[j] += g * (z * z - 1.0);
-                    }
-                }
-                // The entropy, sum(log-std) + const per dimension, is a batch-level term.
-                let at = self.log_std_at;
-                for (gr, g) in grads[at..at + ad].iter_mut().zip(g_ls.iter()) {
-                    *gr = g - entropy * share;
-                }
-                let ent = ls_sum + ad as f32 * (0.5 + half_ln_2pi);
-                surrogate as f32 - entropy * ent * share
-            }
-            Loss::ValueClip { clip, coef } => {
-                let mut total = 0.0f64;
-                for ((d, v), t) in s.delta.iter_mut().zip(mu.iter()).zip(y.chunks_exact(2)) {
-                    let (ret, old) = (t[0], t[1]);
-                    let unclipped = v - ret;
-                    let moved = (v - old).clamp(-clip, clip);
-                    let clipped = old + moved - ret;
-                    // The larger of the two; the clipped one depends on v only inside the
-                    // clip range.
-                    let (e, grad) = if clip <= 0.0 || unclipped * unclipped >= clipped * clipped {
-                        (unclipped, unclipped)
-                    } else if (v - old).abs() < clip {
-                        (clipped, clipped)
-                    } else {
-                        (clipped, 0.0)
-                    };
-                    total += 0.5 * (e * e) as f64;
-                    *d = coef * grad * inv_b;
-                }
-                coef * total as f32 * inv_b
-            }
-            Loss::Mse => {
-                let mut sq = 0.0f64;
-                for ((d, m), t) in s
-                    .delta
-                    .chunks_exact_mut(ad)
-                    .zip(mu.chunks_exact(ad))
-                    .zip(y.chunks_exact(ad))
-                {
-                    for j in 0..ad {
-                        let e = m[j] - t[j];
-                        sq += (e * e) as f64;
-                        d[j] = 2.0 * e * inv_b;
-                    }
-                }
-                sq as f32 * inv_b
-            }
+            Loss::CrossEntropy => cross_entropy(delta, mu, y, ad, inv_b),
+            Loss::Gaussian => gaussian_nll(
+                delta,
+                &mut s.stats,
+                &mut grads[at..at + ad],
+                (mu, y),
+                log_std(),
+                (inv_b, share),
+            ),
+            Loss::PpoClip { clip, entropy } => ppo_clip(
+                delta,
+                &mut s.stats,
+                &mut grads[at..at + ad],
+                (mu, y),
+                log_std(),
+                (clip, entropy),
+                share,
+            ),
+            Loss::ValueClip { clip, coef } => value_clip(delta, mu, y, (clip, coef), inv_b),
+            Loss::Mse => mse(delta, mu, y, ad, inv_b),
         }
     }
 
@@ -701,6 +579,187 @@ impl Layout {
         }
         loss
     }
+}
+
+/// The raw log-std parameters of a Gaussian head and their lower bound.
+struct LogStd<'a> {
+    raw: &'a [f32],
+    min: f32,
+}
+
+/// Cross-entropy of the logits `mu` (`ad` per row) against the bins `y`; the gradient
+/// into `delta`.
+fn cross_entropy(delta: &mut [f32], mu: &[f32], y: &[f32], ad: usize, inv_b: f32) -> f32 {
+    let mut nll = 0.0f64;
+    for ((d, z), t) in delta.chunks_exact_mut(ad).zip(mu.chunks_exact(ad)).zip(y) {
+        let target = *t as usize;
+        let max = z.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+        let mut sum = 0.0f32;
+        for (di, &zi) in d.iter_mut().zip(z) {
+            *di = (zi - max).exp();
+            sum += *di;
+        }
+        nll += (sum.ln() - (z[target] - max)) as f64;
+        for di in d.iter_mut() {
+            *di = *di / sum * inv_b;
+        }
+        d[target] -= inv_b;
+    }
+    nll as f32 * inv_b
+}
+
+/// The Gaussian negative log-likelihood of the targets `y` under means `mu` and the
+/// log-std; the gradient w.r.t. the means into `delta`, w.r.t. the log-std into
+/// `log_std_grads` (`stats`: scratch).
+fn gaussian_nll(
+    delta: &mut [f32],
+    stats: &mut Vec<f32>,
+    log_std_grads: &mut [f32],
+    (mu, y): (&[f32], &[f32]),
+    log_std: LogStd,
+    (inv_b, share): (f32, f32),
+) -> f32 {
+    let ad = log_std.raw.len();
+    // [clamped log-std | inverse variance | per-dimension sum of z^2], reused.
+    stats.resize(3 * ad, 0.0);
+    let (ls, rest) = stats.split_at_mut(ad);
+    let (inv_var, per_dim) = rest.split_at_mut(ad);
+    for ((l, iv), r) in ls.iter_mut().zip(inv_var.iter_mut()).zip(log_std.raw) {
+        *l = r.clamp(log_std.min, MAX_LOG_STD);
+        *iv = (-2.0 * *l).exp();
+    }
+    per_dim.iter_mut().for_each(|p| *p = 0.0);
+    let mut quad = 0.0f64;
+    for ((d, m), t) in delta
+        .chunks_exact_mut(ad)
+        .zip(mu.chunks_exact(ad))
+        .zip(y.chunks_exact(ad))
+    {
+        for j in 0..ad {
+            let e = m[j] - t[j];
+            let z2 = e * e * inv_var[j];
+            quad += z2 as f64;
+            per_dim[j] += z2;
+            d[j] = e * inv_var[j] * inv_b;
+        }
+    }
+    // The raw log-std is kept inside its bounds by projection after every step (`adam`),
+    // so the clamp above is the identity in training and this is the true gradient even
+    // at a bound: a log-std at its lower bound comes back up as soon as the data want a
+    // wider policy.
+    for (g, p) in log_std_grads.iter_mut().zip(per_dim.iter()) {
+        *g = share - p * inv_b;
+    }
+    let half_ln_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln() * ad as f32;
+    (0.5 * quad as f32 * inv_b) + (ls.iter().sum::<f32>() + half_ln_2pi) * share
+}
+
+/// PPO's clipped surrogate (rows with `bc != 0` the joint loss's weighted log-likelihood)
+/// minus the entropy bonus; the gradients as [`gaussian_nll`]'s.
+fn ppo_clip(
+    delta: &mut [f32],
+    stats: &mut Vec<f32>,
+    log_std_grads: &mut [f32],
+    (mu, y): (&[f32], &[f32]),
+    log_std: LogStd,
+    (clip, entropy): (f32, f32),
+    share: f32,
+) -> f32 {
+    let ad = log_std.raw.len();
+    // [clamped log-std | 1 / std | per-dimension log-std gradient], reused.
+    stats.resize(3 * ad, 0.0);
+    let (ls, rest) = stats.split_at_mut(ad);
+    let (inv_std, g_ls) = rest.split_at_mut(ad);
+    for ((l, is), r) in ls.iter_mut().zip(inv_std.iter_mut()).zip(log_std.raw) {
+        *l = r.clamp(log_std.min, MAX_LOG_STD);
+        *is = (-*l).exp();
+    }
+    g_ls.iter_mut().for_each(|g| *g = 0.0);
+    let half_ln_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln();
+    let ls_sum: f32 = ls.iter().sum();
+    let mut surrogate = 0.0f64;
+    for ((d, m), t) in delta
+        .chunks_exact_mut(ad)
+        .zip(mu.chunks_exact(ad))
+        .zip(y.chunks_exact(ad + PPO_TARGET_EXTRA))
+    {
+        let (a, old, adv, w, bc) = (&t[..ad], t[ad], t[ad + 1], t[ad + 2], t[ad + 3]);
+        // The actors' order of operations, so a ratio of the same numbers is 1.
+        let logp = crate::meta::gaussian_log_prob(a.iter().copied(), m, ls.iter().copied());
+        // The row's loss and its derivative by log p(a).
+        let (loss, g) = if bc != 0.0 {
+            (-w * logp, -w)
+        } else {
+            let ratio = (logp - old).exp();
+            let unclipped = ratio * adv;
+            let clipped = ratio.clamp(1.0 - clip, 1.0 + clip) * adv;
+            // d(-min)/d log p: the unclipped term's when it is the smaller one, else zero
+            // (the clipped term does not depend on the parameters).
+            if unclipped <= clipped {
+                (-w * unclipped, -w * unclipped)
+            } else {
+                (-w * clipped, 0.0)
+            }
+        };
+        surrogate += loss as f64;
+        for j in 0..ad {
+            let z = (a[j] - m[j]) * inv_std[j];
+            // d log p / d mu = z / std; d log p / d log-std = z^2 - 1.
+            d[j] = g * z * inv_std[j];
+            g_ls[j] += g * (z * z - 1.0);
+        }
+    }
+    // The entropy, sum(log-std) + const per dimension, is a batch-level term.
+    for (gr, g) in log_std_grads.iter_mut().zip(g_ls.iter()) {
+        *gr = g - entropy * share;
+    }
+    let ent = ls_sum + ad as f32 * (0.5 + half_ln_2pi);
+    surrogate as f32 - entropy * ent * share
+}
+
+/// PPO's clipped value loss of the values `mu` against (return, old value) pairs `y`.
+fn value_clip(
+    delta: &mut [f32],
+    mu: &[f32],
+    y: &[f32],
+    (clip, coef): (f32, f32),
+    inv_b: f32,
+) -> f32 {
+    let mut total = 0.0f64;
+    for ((d, v), t) in delta.iter_mut().zip(mu.iter()).zip(y.chunks_exact(2)) {
+        let (ret, old) = (t[0], t[1]);
+        let unclipped = v - ret;
+        let moved = (v - old).clamp(-clip, clip);
+        let clipped = old + moved - ret;
+        // The larger of the two; the clipped one depends on v only inside the clip range.
+        let (e, grad) = if clip <= 0.0 || unclipped * unclipped >= clipped * clipped {
+            (unclipped, unclipped)
+        } else if (v - old).abs() < clip {
+            (clipped, clipped)
+        } else {
+            (clipped, 0.0)
+        };
+        total += 0.5 * (e * e) as f64;
+        *d = coef * grad * inv_b;
+    }
+    coef * total as f32 * inv_b
+}
+
+/// Mean squared error of `mu` against `y`.
+fn mse(delta: &mut [f32], mu: &[f32], y: &[f32], ad: usize, inv_b: f32) -> f32 {
+    let mut sq = 0.0f64;
+    for ((d, m), t) in delta
+        .chunks_exact_mut(ad)
+        .zip(mu.chunks_exact(ad))
+        .zip(y.chunks_exact(ad))
+    {
+        for j in 0..ad {
+            let e = m[j] - t[j];
+            sq += (e * e) as f64;
+            d[j] = 2.0 * e * inv_b;
+        }
+    }
+    sq as f32 * inv_b
 }
 
 #[cfg(test)]

@@ -347,96 +347,17 @@ impl PpoModel {
         lr_fraction: f32,
         train_policy: bool,
     ) -> Result<PpoStats, TrainError> {
-        let od = self.meta.obs_dim;
         let n = r.logp.len();
         if n == 0 {
             return Err(TrainError::EmptyDataset);
         }
         let lr = self.settings.lr * lr_fraction.clamp(0.0, 1.0);
-        // Inputs as the acting policy saw them; actions in its unit space; the
-        // demonstrations through the same normaliser.
-        let mut x = vec![0.0; n * od];
-        self.normaliser.apply(r.obs, &mut x);
-        let mut a = r.actions.to_vec();
-        self.scale.to_unit(&mut a);
-        if train_policy {
-            self.normalise_demonstrations();
-        }
+        let (x, a) = self.update_inputs(r, train_policy);
         let parts = (self.settings.minibatches as usize).clamp(1, n);
-        // Every epoch's permutation first: the two networks then walk the same minibatches
-        // independently (on two threads with `set_threads`), joined once per epoch.
-        let mut order: Vec<usize> = (0..n).collect();
-        let orders: Vec<Vec<usize>> = (0..self.settings.epochs)
-            .map(|_| {
-                order.shuffle(&mut self.rng);
-                order.clone()
-            })
-            .collect();
-        // Each epoch's minibatches: `parts` contiguous ranges of its permutation.
-        let slices: Vec<(usize, usize)> = (0..parts)
-            .map(|p| (p * n / parts, (p + 1) * n / parts))
-            .collect();
-        let demos = self
-            .demos
-            .as_ref()
-            .map(|(_, da)| (self.demo_x.as_slice(), da.as_slice()));
-        let mut policy_pass = PolicyPass {
-            net: &mut self.policy,
-            settings: &self.settings,
-            demos,
-            rng: &mut self.rng,
-            xb: &mut self.xb,
-            yb: &mut self.yb,
-            od,
-            ad: self.meta.act_dim,
-        };
-        let mut value_pass = ValuePass {
-            net: &mut self.value,
-            xb: &mut self.norm,
-            yb: &mut self.vb,
-            od,
-            coef: self.settings.vf_coef,
-        };
-        let (meta, pool) = (&self.meta, &self.pool);
-        let (mut policy_loss, mut value_loss) = (0.0f64, 0.0f64);
-        let (mut policy_epochs, mut value_epochs) = (0u32, 0u32);
-        for o in &orders {
-            let mut run_policy = || {
-                if !train_policy {
-                    return 0.0;
-                }
-                slices
-                    .iter()
-                    .map(|&(lo, hi)| policy_pass.step(r, &x, &a, &o[lo..hi], lr) as f64)
-                    .sum::<f64>()
-            };
-            let mut run_value = || {
-                slices
-                    .iter()
-                    .map(|&(lo, hi)| value_pass.step(r, &x, &o[lo..hi], lr) as f64)
-                    .sum::<f64>()
-            };
-            let (p, v) = match pool {
-                Some(pool) => pool.join(run_policy, run_value),
-                None => (run_policy(), run_value()),
-            };
-            policy_loss += p;
-            value_loss += v;
-            value_epochs += 1;
-            if !train_policy {
-                continue;
-            }
-            policy_epochs += 1;
-            // CleanRL's `target_kl`: no further epoch, for either network, once the policy
-            // has moved this far.
-            if let Some(target) = self.settings.target_kl {
-                let clip = self.settings.clip;
-                let (kl, _) = ratio_stats(policy_pass.net, meta, clip, &x, &a, r.logp);
-                if kl > target {
-                    break;
-                }
-            }
-        }
+        let orders = self.epoch_orders(n);
+        let (losses, policy_epochs, value_epochs) =
+            self.run_epochs(r, (&x, &a), &orders, parts, lr, train_policy);
+        let (policy_loss, value_loss) = losses;
         let (approx_kl, clip_fraction) = ratio_stats(
             &mut self.policy,
             &self.meta,
@@ -467,6 +388,114 @@ impl PpoModel {
             explained_variance: explained_variance(r.returns, r.values),
             lr,
         })
+    }
+
+    /// The update's epochs over `orders` (each in `parts` minibatches), the value network
+    /// always and the policy when `train_policy`, until `target_kl` stops them: the summed
+    /// (policy, value) losses and the epochs each network ran.
+    fn run_epochs(
+        &mut self,
+        r: &UpdateBatch<'_>,
+        (x, a): (&[f32], &[f32]),
+        orders: &[Vec<usize>],
+        parts: usize,
+        lr: f32,
+        train_policy: bool,
+    ) -> ((f64, f64), u32, u32) {
+        let (n, od) = (r.logp.len(), self.meta.obs_dim);
+        // Each epoch's minibatches: `parts` contiguous ranges of its permutation.
+        let slices: Vec<(usize, usize)> = (0..parts)
+            .map(|p| (p * n / parts, (p + 1) * n / parts))
+            .collect();
+        let demos = self
+            .demos
+            .as_ref()
+            .map(|(_, da)| (self.demo_x.as_slice(), da.as_slice()));
+        let mut policy_pass = PolicyPass {
+            net: &mut self.policy,
+            settings: &self.settings,
+            demos,
+            rng: &mut self.rng,
+            xb: &mut self.xb,
+            yb: &mut self.yb,
+            od,
+            ad: self.meta.act_dim,
+        };
+        let mut value_pass = ValuePass {
+            net: &mut self.value,
+            xb: &mut self.norm,
+            yb: &mut self.vb,
+            od,
+            coef: self.settings.vf_coef,
+        };
+        let (meta, pool) = (&self.meta, &self.pool);
+        let (mut policy_loss, mut value_loss) = (0.0f64, 0.0f64);
+        let (mut policy_epochs, mut value_epochs) = (0u32, 0u32);
+        for o in orders {
+            let mut run_policy = || {
+                if !train_policy {
+                    return 0.0;
+                }
+                slices
+                    .iter()
+                    .map(|&(lo, hi)| policy_pass.step(r, x, a, &o[lo..hi], lr) as f64)
+                    .sum::<f64>()
+            };
+            let mut run_value = || {
+                slices
+                    .iter()
+                    .map(|&(lo, hi)| value_pass.step(r, x, &o[lo..hi], lr) as f64)
+                    .sum::<f64>()
+            };
+            let (p, v) = match pool {
+                Some(pool) => pool.join(run_policy, run_value),
+                None => (run_policy(), run_value()),
+            };
+            policy_loss += p;
+            value_loss += v;
+            value_epochs += 1;
+            if !train_policy {
+                continue;
+            }
+            policy_epochs += 1;
+            // CleanRL's `target_kl`: no further epoch, for either network, once the policy
+            // has moved this far.
+            if let Some(target) = self.settings.target_kl {
+                let clip = self.settings.clip;
+                let (kl, _) = ratio_stats(policy_pass.net, meta, clip, x, a, r.logp);
+                if kl > target {
+                    break;
+                }
+            }
+        }
+        ((policy_loss, value_loss), policy_epochs, value_epochs)
+    }
+
+    /// An update's inputs as the acting policy saw them (through the normaliser) and its
+    /// actions in the policy's unit space; the demonstrations, when the policy trains,
+    /// through the same normaliser.
+    fn update_inputs(&mut self, r: &UpdateBatch<'_>, train_policy: bool) -> (Vec<f32>, Vec<f32>) {
+        let mut x = vec![0.0; r.logp.len() * self.meta.obs_dim];
+        self.normaliser.apply(r.obs, &mut x);
+        let mut a = r.actions.to_vec();
+        self.scale.to_unit(&mut a);
+        if train_policy {
+            self.normalise_demonstrations();
+        }
+        (x, a)
+    }
+
+    /// Every epoch's permutation of `n` rows, drawn first: the two networks then walk the
+    /// same minibatches independently (on two threads with `set_threads`), joined once
+    /// per epoch.
+    fn epoch_orders(&mut self, n: usize) -> Vec<Vec<usize>> {
+        let mut order: Vec<usize> = (0..n).collect();
+        (0..self.settings.epochs)
+            .map(|_| {
+                order.shuffle(&mut self.rng);
+                order.clone()
+            })
+            .collect()
     }
 
     /// `log p(a) - logp` of every row of a rollout (raw observations, env-unit actions,

@@ -150,26 +150,8 @@ impl TrainerState {
         } else {
             None
         };
-        let mut extras = BTreeMap::new();
-        for (name, t) in st.tensors() {
-            let Some(key) = name.strip_prefix(EXTRA) else {
-                continue;
-            };
-            if t.dtype() != Dtype::F64 {
-                return Err(bad(&format!("{name} is {:?}, not F64", t.dtype())));
-            }
-            let xs = t.data().chunks_exact(8);
-            let xs = xs.map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])));
-            extras.insert(key.to_owned(), xs.collect());
-        }
-        let hex = meta["rng_seed"].as_str().ok_or_else(|| bad("rng_seed"))?;
-        let mut rng_seed = [0u8; 32];
-        if hex.len() != 64 {
-            return Err(bad("rng_seed"));
-        }
-        for (i, b) in rng_seed.iter_mut().enumerate() {
-            *b = u8::from_str_radix(&hex[2 * i..2 * i + 2], 16).map_err(|_| bad("rng_seed"))?;
-        }
+        let extras = read_extras(&st)?;
+        let rng_seed = read_seed(&meta["rng_seed"]).ok_or_else(|| bad("rng_seed"))?;
         let number = |k: &str| meta[k].as_str().ok_or_else(|| bad(k));
         Ok(Self {
             round: meta["round"].as_u64().ok_or_else(|| bad("round"))? as u32,
@@ -207,6 +189,39 @@ impl TrainerState {
             }
         })
     }
+}
+
+/// The `extra.*` tensors of a trainer state (F64), by their names without the prefix.
+fn read_extras(st: &SafeTensors) -> Result<BTreeMap<String, Vec<f64>>, CheckpointError> {
+    let mut extras = BTreeMap::new();
+    for (name, t) in st.tensors() {
+        let Some(key) = name.strip_prefix(EXTRA) else {
+            continue;
+        };
+        if t.dtype() != Dtype::F64 {
+            return Err(CheckpointError::BadMetadata(format!(
+                "trainer state: {name} is {:?}, not F64",
+                t.dtype()
+            )));
+        }
+        let xs = t.data().chunks_exact(8);
+        let xs = xs.map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])));
+        extras.insert(key.to_owned(), xs.collect());
+    }
+    Ok(extras)
+}
+
+/// The RNG seed, 32 bytes written as 64 hex digits.
+fn read_seed(hex: &serde_json::Value) -> Option<[u8; 32]> {
+    let hex = hex.as_str()?;
+    if hex.len() != 64 {
+        return None;
+    }
+    let mut seed = [0u8; 32];
+    for (i, b) in seed.iter_mut().enumerate() {
+        *b = u8::from_str_radix(hex.get(2 * i..2 * i + 2)?, 16).ok()?;
+    }
+    Some(seed)
 }
 
 #[cfg(test)]

@@ -476,6 +476,59 @@ impl Trainer {
         }
     }
 
+    /// One step on the gathered batch (`xb`, `yb`; the diffusion's and the heads' rows
+    /// made from them): its loss (the candle backend reads it only `in_tail`).
+    fn step_batch(&mut self, batch_size: usize, in_tail: bool) -> Result<f32, TrainError> {
+        let (od, ad) = (self.meta.obs_dim, self.meta.act_dim);
+        Ok(match &mut self.backend {
+            Backend::Native(mlp) => mlp.step(&self.xb, &self.yb, batch_size, self.lr as f32),
+            Backend::Diffusion { net, ema, .. } => {
+                let l = net.step(&self.hb, &self.tb, batch_size, self.lr as f32);
+                let d = self.ema_decay;
+                for (e, p) in ema.iter_mut().zip(&net.params) {
+                    *e = d * *e + (1.0 - d) * p;
+                }
+                l
+            }
+            Backend::Autoregressive(heads) => {
+                let mut total = 0.0;
+                for (i, head) in heads.iter_mut().enumerate() {
+                    head_batch(
+                        &self.meta,
+                        i,
+                        &self.xb,
+                        &self.yb,
+                        &mut self.hb,
+                        &mut self.tb,
+                    );
+                    total += head.step(&self.hb, &self.tb, batch_size, self.lr as f32);
+                }
+                total
+            }
+            Backend::Candle {
+                layers,
+                log_std,
+                opt,
+            } => {
+                let x = Tensor::from_slice(&self.xb, (batch_size, od), &self.device)?;
+                let y = Tensor::from_slice(&self.yb, (batch_size, ad), &self.device)?;
+                let loss = candle_loss(&self.meta, layers, log_std, &x, &y)?;
+                opt.backward_step(&loss)?;
+                if let Some(ls) = log_std {
+                    // Projected, as the native step does: never past its clamp.
+                    let min = self.meta.min_log_std as f64;
+                    ls.set(&ls.as_tensor().clamp(min, crate::meta::MAX_LOG_STD as f64)?)?;
+                }
+                // Reading the scalar synchronises; only the tail is reported.
+                if in_tail {
+                    loss.to_scalar::<f32>()?
+                } else {
+                    0.0
+                }
+            }
+        })
+    }
+
     /// `steps` Adam steps on minibatches drawn with replacement from prepared rows.
     pub fn train_on<R: RowSource + ?Sized>(
         &mut self,
@@ -489,7 +542,6 @@ impl Trainer {
         let start = Instant::now();
         let tail_from = steps - steps.div_ceil(10);
         let (mut tail_sum, mut tail_n) = (0.0f64, 0u32);
-        let (od, ad) = (self.meta.obs_dim, self.meta.act_dim);
         for step in 0..steps {
             self.gather(data, batch_size);
             if self.meta.kind == PolicyKind::Diffusion {
@@ -498,53 +550,7 @@ impl Trainer {
                 (self.xb, self.yb) = (xb, yb);
             }
             let in_tail = step >= tail_from;
-            let loss = match &mut self.backend {
-                Backend::Native(mlp) => mlp.step(&self.xb, &self.yb, batch_size, self.lr as f32),
-                Backend::Diffusion { net, ema, .. } => {
-                    let l = net.step(&self.hb, &self.tb, batch_size, self.lr as f32);
-                    let d = self.ema_decay;
-                    for (e, p) in ema.iter_mut().zip(&net.params) {
-                        *e = d * *e + (1.0 - d) * p;
-                    }
-                    l
-                }
-                Backend::Autoregressive(heads) => {
-                    let mut total = 0.0;
-                    for (i, head) in heads.iter_mut().enumerate() {
-                        head_batch(
-                            &self.meta,
-                            i,
-                            &self.xb,
-                            &self.yb,
-                            &mut self.hb,
-                            &mut self.tb,
-                        );
-                        total += head.step(&self.hb, &self.tb, batch_size, self.lr as f32);
-                    }
-                    total
-                }
-                Backend::Candle {
-                    layers,
-                    log_std,
-                    opt,
-                } => {
-                    let x = Tensor::from_slice(&self.xb, (batch_size, od), &self.device)?;
-                    let y = Tensor::from_slice(&self.yb, (batch_size, ad), &self.device)?;
-                    let loss = candle_loss(&self.meta, layers, log_std, &x, &y)?;
-                    opt.backward_step(&loss)?;
-                    if let Some(ls) = log_std {
-                        // Projected, as the native step does: never past its clamp.
-                        let min = self.meta.min_log_std as f64;
-                        ls.set(&ls.as_tensor().clamp(min, crate::meta::MAX_LOG_STD as f64)?)?;
-                    }
-                    // Reading the scalar synchronises; only the tail is reported.
-                    if in_tail {
-                        loss.to_scalar::<f32>()?
-                    } else {
-                        0.0
-                    }
-                }
-            };
+            let loss = self.step_batch(batch_size, in_tail)?;
             if in_tail {
                 if !loss.is_finite() {
                     return Err(TrainError::Diverged { loss, step });
@@ -829,42 +835,49 @@ fn make_backend(
         TrainBackend::Native => {
             Backend::Native(NativeMlp::new(meta, Loss::of(meta.kind), &dense, &log_std))
         }
-        TrainBackend::Candle => {
-            let mut layers = Vec::new();
-            for d in &dense {
-                let w = Tensor::from_slice(&d.weight, (d.outputs, d.inputs), dev)?;
-                let b = Tensor::from_slice(&d.bias, d.outputs, dev)?;
-                layers.push((Var::from_tensor(&w)?, Var::from_tensor(&b)?));
-            }
-            let log_std = match meta.kind {
-                PolicyKind::Gaussian => Some(Var::from_tensor(&Tensor::from_slice(
-                    &log_std,
-                    meta.act_dim,
-                    dev,
-                )?)?),
-                PolicyKind::Deterministic | PolicyKind::Autoregressive | PolicyKind::Diffusion => {
-                    None
-                }
-            };
-            let mut vars: Vec<Var> = layers
-                .iter()
-                .flat_map(|(w, b)| [w.clone(), b.clone()])
-                .collect();
-            vars.extend(log_std.iter().cloned());
-            let opt = AdamW::new(
-                vars,
-                ParamsAdamW {
-                    lr,
-                    weight_decay: 0.0,
-                    ..Default::default()
-                },
-            )?;
-            Backend::Candle {
-                layers,
-                log_std,
-                opt,
-            }
-        }
+        TrainBackend::Candle => candle_backend(meta, &dense, &log_std, lr, dev)?,
+    })
+}
+
+/// The candle backend of an MLP policy with these layers and log-std (AdamW, no decay).
+fn candle_backend(
+    meta: &PolicyMeta,
+    dense: &[Dense],
+    log_std: &[f32],
+    lr: f64,
+    dev: &Device,
+) -> Result<Backend, TrainError> {
+    let mut layers = Vec::new();
+    for d in dense {
+        let w = Tensor::from_slice(&d.weight, (d.outputs, d.inputs), dev)?;
+        let b = Tensor::from_slice(&d.bias, d.outputs, dev)?;
+        layers.push((Var::from_tensor(&w)?, Var::from_tensor(&b)?));
+    }
+    let log_std = match meta.kind {
+        PolicyKind::Gaussian => Some(Var::from_tensor(&Tensor::from_slice(
+            log_std,
+            meta.act_dim,
+            dev,
+        )?)?),
+        PolicyKind::Deterministic | PolicyKind::Autoregressive | PolicyKind::Diffusion => None,
+    };
+    let mut vars: Vec<Var> = layers
+        .iter()
+        .flat_map(|(w, b)| [w.clone(), b.clone()])
+        .collect();
+    vars.extend(log_std.iter().cloned());
+    let opt = AdamW::new(
+        vars,
+        ParamsAdamW {
+            lr,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )?;
+    Ok(Backend::Candle {
+        layers,
+        log_std,
+        opt,
     })
 }
 
