@@ -349,17 +349,7 @@ impl<'a, S: Service> RoundService<'a, S> {
         let labelled = phase == phase::COLLECT;
         let direct = phase == phase::ROLLOUT;
         let stamped = if beta >= 1.0 && labelled { 0 } else { version };
-        let partitions = if labelled {
-            self.roster.labellers.len() as u32
-        } else {
-            0
-        };
-        let stride = if direct {
-            self.transition_stride
-        } else {
-            self.layout.stride()
-        };
-        let mut book = Book::new(cmd, labelled || direct, partitions, stride);
+        let mut book = self.book_for(cmd, labelled, direct);
         // Every known actor is granted a wave's worth of blocks with the command, without
         // waiting for its claims (it expects them: see the actor's `Work`); later blocks
         // are claimed as its slots free up.
@@ -372,17 +362,7 @@ impl<'a, S: Service> RoundService<'a, S> {
         let phase_name = format!("round {round} {}", self.at.1);
         let mut shown = None;
         while !book.finished() {
-            let (left, _) = book.progress();
-            if shown != Some(left) {
-                shown = Some(left);
-                let total = u64::from(cmd.blocks());
-                progress(Progress::Work {
-                    phase: &phase_name,
-                    done: total.saturating_sub(u64::from(left)),
-                    total,
-                    unit: "blocks",
-                });
-            }
+            report_work(&book, &phase_name, &mut shown, progress);
             let (roster, acc) = (&mut self.roster, &mut self.rows);
             let mut gone = Vec::new();
             let mut n = self.labelled.drain(|h, data| match h.kind {
@@ -424,33 +404,64 @@ impl<'a, S: Service> RoundService<'a, S> {
                 info!(round, "{e}");
                 progress(Progress::Peer { round, event: &e });
             }
-            let short = roster.short(labelled);
-            if let Some((missing, _)) = &short
-                && !waiting
-            {
-                progress(Progress::Status(&format!(
-                    "learner: waiting up to {} s for: {missing}",
-                    PEER_TIMEOUT.as_secs()
-                )));
-            }
-            waiting = short.is_some();
-            if let Some((missing, since)) = short
-                && since > PEER_TIMEOUT
-            {
-                let (left, running) = book.progress();
-                return Err(LearnerError::PeersMissing {
-                    missing: format!(
-                        "{missing} during round {round} ({}; {left} block(s) of {} left, \
-                         {running} running)",
-                        self.at.1,
-                        cmd.blocks()
-                    ),
-                    seconds: PEER_TIMEOUT.as_secs(),
-                });
-            }
+            self.check_peers(labelled, &mut waiting, &book, progress)?;
             if n == 0 {
                 self.wait_briefly()?;
             }
+        }
+        Ok(())
+    }
+
+    /// The book of command `cmd`'s blocks: rows come labelled (collection), directly (PPO
+    /// rollouts) or not at all.
+    fn book_for(&self, cmd: RoundCommand, labelled: bool, direct: bool) -> Book {
+        let partitions = if labelled {
+            self.roster.labellers.len() as u32
+        } else {
+            0
+        };
+        let stride = if direct {
+            self.transition_stride
+        } else {
+            self.layout.stride()
+        };
+        Book::new(cmd, labelled || direct, partitions, stride)
+    }
+
+    /// Says once when the run is short of an actor (or, `labelled`, of a labeller for a
+    /// partition), and fails once it has been for [`PEER_TIMEOUT`], naming who is missing
+    /// and where the command stands.
+    fn check_peers(
+        &mut self,
+        labelled: bool,
+        waiting: &mut bool,
+        book: &Book,
+        progress: &mut dyn FnMut(Progress),
+    ) -> Result<(), LearnerError> {
+        let short = self.roster.short(labelled);
+        if let Some((missing, _)) = &short
+            && !*waiting
+        {
+            progress(Progress::Status(&format!(
+                "learner: waiting up to {} s for: {missing}",
+                PEER_TIMEOUT.as_secs()
+            )));
+        }
+        *waiting = short.is_some();
+        if let Some((missing, since)) = short
+            && since > PEER_TIMEOUT
+        {
+            let (left, running) = book.progress();
+            return Err(LearnerError::PeersMissing {
+                missing: format!(
+                    "{missing} during round {} ({}; {left} block(s) of {} left, {running} \
+                     running)",
+                    book.cmd.round,
+                    self.at.1,
+                    book.cmd.blocks()
+                ),
+                seconds: PEER_TIMEOUT.as_secs(),
+            });
         }
         Ok(())
     }
@@ -497,5 +508,25 @@ impl<'a, S: Service> RoundService<'a, S> {
         results.sort_by_key(|(j, _)| *j);
         let results: Vec<_> = results.into_iter().map(|(_, r)| r).collect();
         Ok((EvalSummary::new(spec, &results, failed), broadcast_us))
+    }
+}
+
+/// The blocks of `book` done, for the progress bar, when that changed since `shown`.
+fn report_work(
+    book: &Book,
+    phase: &str,
+    shown: &mut Option<u32>,
+    progress: &mut dyn FnMut(Progress),
+) {
+    let (left, _) = book.progress();
+    if *shown != Some(left) {
+        *shown = Some(left);
+        let total = u64::from(book.cmd.blocks());
+        progress(Progress::Work {
+            phase,
+            done: total.saturating_sub(u64::from(left)),
+            total,
+            unit: "blocks",
+        });
     }
 }

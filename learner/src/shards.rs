@@ -484,6 +484,95 @@ pub fn visit_rounds(
     Ok(())
 }
 
+/// The metadata of shard `bytes`, which must agree with the manifest `m` and its entry;
+/// else why not.
+fn shard_meta(bytes: &[u8], m: &Manifest, entry: &ShardEntry) -> Result<ShardMeta, String> {
+    let (obs_dim, act_dim) = (m.obs_dim, m.act_dim);
+    let (_, info) = SafeTensors::read_metadata(bytes).map_err(|e| e.to_string())?;
+    let meta: ShardMeta = info
+        .metadata()
+        .as_ref()
+        .and_then(|h| h.get(META_KEY))
+        .ok_or_else(|| "no imitate metadata".to_owned())
+        .and_then(|s| serde_json::from_str(s).map_err(|e| e.to_string()))?;
+    if (
+        &meta.env_id,
+        meta.obs_dim,
+        meta.act_dim,
+        meta.rows,
+        meta.round,
+        meta.first_round,
+    ) != (
+        &m.env_id,
+        obs_dim,
+        act_dim,
+        entry.rows,
+        entry.round,
+        entry.first_round,
+    ) {
+        return Err(format!(
+            "holds {} rows of {} (obs {}, act {}, round {}); the manifest says {} rows of {} \
+             (obs {obs_dim}, act {act_dim}, round {})",
+            meta.rows,
+            meta.env_id,
+            meta.obs_dim,
+            meta.act_dim,
+            meta.round,
+            entry.rows,
+            m.env_id,
+            entry.round
+        ));
+    }
+    Ok(meta)
+}
+
+/// A shard's columns, as read.
+struct ShardRows<'a> {
+    obs: &'a [f32],
+    act: &'a [f32],
+    episode: &'a [[u8; 4]],
+    step: &'a [[u8; 4]],
+    round: &'a [u32],
+}
+
+impl ShardRows<'_> {
+    /// The rows grouped by round, which must be sorted by round and, within each of the
+    /// entry's rounds, by (episode, step); else why not.
+    fn by_round(
+        &self,
+        entry: &ShardEntry,
+        (obs_dim, act_dim): (usize, usize),
+    ) -> Result<Vec<(u32, RoundRows)>, String> {
+        let mut out: Vec<(u32, RoundRows)> = Vec::new();
+        for (i, &r) in self.round.iter().enumerate() {
+            match out.last() {
+                Some((last, _)) if *last == r => {}
+                Some((last, _)) if *last > r => {
+                    return Err("rows are not sorted by round".into());
+                }
+                _ => out.push((r, RoundRows::default())),
+            }
+            let rows = &mut out.last_mut().expect("a round just pushed").1;
+            rows.push(
+                u32::from_le_bytes(self.episode[i]),
+                u32::from_le_bytes(self.step[i]),
+                &self.obs[i * obs_dim..(i + 1) * obs_dim],
+                &self.act[i * act_dim..(i + 1) * act_dim],
+            );
+        }
+        if out
+            .iter()
+            .any(|(r, rows)| !entry.rounds().contains(r) || !rows.is_sorted())
+        {
+            return Err(format!(
+                "rows are not sorted by (episode, step) within rounds {:?}",
+                entry.rounds()
+            ));
+        }
+        Ok(out)
+    }
+}
+
 /// One shard's rows as `(round, rows)` (several rounds for a compacted shard).
 fn read_shard(
     path: &Path,
@@ -505,41 +594,7 @@ fn read_shard(
             )));
         }
     }
-    let (_, info) = SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
-    let meta: ShardMeta = info
-        .metadata()
-        .as_ref()
-        .and_then(|h| h.get(META_KEY))
-        .ok_or_else(|| bad("no imitate metadata".into()))
-        .and_then(|s| serde_json::from_str(s).map_err(|e| bad(e.to_string())))?;
-    if (
-        &meta.env_id,
-        meta.obs_dim,
-        meta.act_dim,
-        meta.rows,
-        meta.round,
-        meta.first_round,
-    ) != (
-        &m.env_id,
-        obs_dim,
-        act_dim,
-        entry.rows,
-        entry.round,
-        entry.first_round,
-    ) {
-        return Err(bad(format!(
-            "holds {} rows of {} (obs {}, act {}, round {}); the manifest says {} rows of {} \
-             (obs {obs_dim}, act {act_dim}, round {})",
-            meta.rows,
-            meta.env_id,
-            meta.obs_dim,
-            meta.act_dim,
-            meta.round,
-            entry.rows,
-            m.env_id,
-            entry.round
-        )));
-    }
+    let meta = shard_meta(&bytes, m, entry).map_err(bad)?;
     let st = SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
     let n = meta.rows;
     let get = |name: &str, dtype: Dtype, shape: &[usize]| {
@@ -578,34 +633,14 @@ fn read_shard(
             .collect(),
         None => vec![meta.round; n],
     };
-    let mut out: Vec<(u32, RoundRows)> = Vec::new();
-    for i in 0..n {
-        let r = round[i];
-        match out.last() {
-            Some((last, _)) if *last == r => {}
-            Some((last, _)) if *last > r => {
-                return Err(bad("rows are not sorted by round".into()));
-            }
-            _ => out.push((r, RoundRows::default())),
-        }
-        let rows = &mut out.last_mut().expect("a round just pushed").1;
-        rows.push(
-            u32::from_le_bytes(episode[i]),
-            u32::from_le_bytes(step[i]),
-            &obs[i * obs_dim..(i + 1) * obs_dim],
-            &act[i * act_dim..(i + 1) * act_dim],
-        );
-    }
-    if out
-        .iter()
-        .any(|(r, rows)| !entry.rounds().contains(r) || !rows.is_sorted())
-    {
-        return Err(bad(format!(
-            "rows are not sorted by (episode, step) within rounds {:?}",
-            entry.rounds()
-        )));
-    }
-    Ok(out)
+    let rows = ShardRows {
+        obs: &obs,
+        act: &act,
+        episode: &episode,
+        step: &step,
+        round: &round,
+    };
+    rows.by_round(entry, (obs_dim, act_dim)).map_err(bad)
 }
 
 #[cfg(test)]
