@@ -273,71 +273,9 @@ impl Chart {
         mesh.draw().map_err(draw_error)?;
 
         // Bands under the lines, then the lines, then the levels.
-        for s in &panel.series {
-            let (r, g, b) = colour(s.colour);
-            for run in runs(s) {
-                if run.iter().all(|p| band(p) == 0.0) {
-                    continue;
-                }
-                let mut outline: Vec<(f64, f64)> =
-                    run.iter().map(|p| (p.0, p.1 + band(p))).collect();
-                outline.extend(run.iter().rev().map(|p| (p.0, p.1 - band(p))));
-                chart
-                    .draw_series(std::iter::once(Polygon::new(
-                        outline,
-                        RGBColor(r, g, b).mix(0.18).filled(),
-                    )))
-                    .map_err(draw_error)?;
-            }
-        }
-        for s in &panel.series {
-            let (r, g, b) = colour(s.colour);
-            let style = RGBColor(r, g, b).stroke_width(2);
-            let mut labelled = s.name.is_empty();
-            for run in runs(s) {
-                let pts: Vec<(f64, f64)> = run.iter().map(|p| (p.0, p.1)).collect();
-                let anno = if s.dashed {
-                    chart
-                        .draw_series(DashedLineSeries::new(pts.clone(), 8, 5, style))
-                        .map_err(draw_error)?
-                } else {
-                    chart
-                        .draw_series(LineSeries::new(pts.clone(), style))
-                        .map_err(draw_error)?
-                };
-                if !labelled {
-                    labelled = true;
-                    let dashed = s.dashed;
-                    anno.label(s.name.clone())
-                        .legend(move |p| legend_line(p, RGBColor(r, g, b).stroke_width(2), dashed));
-                }
-                // A lone point would draw nothing as a line.
-                if s.markers || pts.len() == 1 {
-                    chart
-                        .draw_series(
-                            pts.iter()
-                                .map(|&p| Circle::new(p, 3, RGBColor(r, g, b).filled())),
-                        )
-                        .map_err(draw_error)?;
-                }
-            }
-        }
-        for (k, (name, value)) in panel.levels.iter().enumerate() {
-            if !value.is_finite() {
-                continue;
-            }
-            let c = RGBColor(60, 60, 60).mix(if k == 0 { 0.9 } else { 0.55 });
-            chart
-                .draw_series(DashedLineSeries::new(
-                    vec![(x0, *value), (x1, *value)],
-                    6,
-                    4,
-                    c.stroke_width(1),
-                ))
-                .map_err(draw_error)?
-                .label(format!("{name} ({})", number(*value)))
-                .legend(move |p| legend_line(p, c.stroke_width(1), true));
-        }
+        draw_bands(&mut chart, panel)?;
+        draw_lines(&mut chart, panel)?;
+        draw_levels(&mut chart, panel, (x0, x1))?;
         let named = panel.series.iter().any(|s| !s.name.is_empty()) || !panel.levels.is_empty();
         if named {
             chart
@@ -465,6 +403,102 @@ pub fn decode_png(bytes: &[u8]) -> Result<(u32, u32, Vec<u8>, usize), String> {
     let info = reader.next_frame(&mut buf).map_err(|e| e.to_string())?;
     buf.truncate(info.buffer_size());
     Ok((info.width, info.height, buf, info.color_type.samples()))
+}
+
+/// A panel's chart: f64 along both axes.
+type PanelChart<'a, DB> = ChartContext<
+    'a,
+    DB,
+    Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+>;
+
+/// Each series' band (its ± spread), filled under the lines.
+fn draw_bands<DB: DrawingBackend>(
+    chart: &mut PanelChart<'_, DB>,
+    panel: &Panel,
+) -> Result<(), ChartError> {
+    for s in &panel.series {
+        let (r, g, b) = colour(s.colour);
+        for run in runs(s) {
+            if run.iter().all(|p| band(p) == 0.0) {
+                continue;
+            }
+            let mut outline: Vec<(f64, f64)> = run.iter().map(|p| (p.0, p.1 + band(p))).collect();
+            outline.extend(run.iter().rev().map(|p| (p.0, p.1 - band(p))));
+            chart
+                .draw_series(std::iter::once(Polygon::new(
+                    outline,
+                    RGBColor(r, g, b).mix(0.18).filled(),
+                )))
+                .map_err(draw_error)?;
+        }
+    }
+    Ok(())
+}
+
+/// Each series' line (dashed where asked), its markers, and its legend entry.
+fn draw_lines<DB: DrawingBackend>(
+    chart: &mut PanelChart<'_, DB>,
+    panel: &Panel,
+) -> Result<(), ChartError> {
+    for s in &panel.series {
+        let (r, g, b) = colour(s.colour);
+        let style = RGBColor(r, g, b).stroke_width(2);
+        let mut labelled = s.name.is_empty();
+        for run in runs(s) {
+            let pts: Vec<(f64, f64)> = run.iter().map(|p| (p.0, p.1)).collect();
+            let anno = if s.dashed {
+                chart
+                    .draw_series(DashedLineSeries::new(pts.clone(), 8, 5, style))
+                    .map_err(draw_error)?
+            } else {
+                chart
+                    .draw_series(LineSeries::new(pts.clone(), style))
+                    .map_err(draw_error)?
+            };
+            if !labelled {
+                labelled = true;
+                let dashed = s.dashed;
+                anno.label(s.name.clone())
+                    .legend(move |p| legend_line(p, RGBColor(r, g, b).stroke_width(2), dashed));
+            }
+            // A lone point would draw nothing as a line.
+            if s.markers || pts.len() == 1 {
+                chart
+                    .draw_series(
+                        pts.iter()
+                            .map(|&p| Circle::new(p, 3, RGBColor(r, g, b).filled())),
+                    )
+                    .map_err(draw_error)?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The panel's levels: dashed horizontal lines across `x0..x1`, named in the legend.
+fn draw_levels<DB: DrawingBackend>(
+    chart: &mut PanelChart<'_, DB>,
+    panel: &Panel,
+    (x0, x1): (f64, f64),
+) -> Result<(), ChartError> {
+    for (k, (name, value)) in panel.levels.iter().enumerate() {
+        if !value.is_finite() {
+            continue;
+        }
+        let c = RGBColor(60, 60, 60).mix(if k == 0 { 0.9 } else { 0.55 });
+        chart
+            .draw_series(DashedLineSeries::new(
+                vec![(x0, *value), (x1, *value)],
+                6,
+                4,
+                c.stroke_width(1),
+            ))
+            .map_err(draw_error)?
+            .label(format!("{name} ({})", number(*value)))
+            .legend(move |p| legend_line(p, c.stroke_width(1), true));
+    }
+    Ok(())
 }
 
 #[cfg(test)]

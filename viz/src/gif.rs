@@ -296,67 +296,7 @@ impl Painter {
             }
         }
         for shape in &scene.shapes {
-            match *shape {
-                Shape::Circle {
-                    centre,
-                    radius,
-                    fill,
-                    outline,
-                    outline_width,
-                } => {
-                    if let Some(path) = PathBuilder::from_circle(centre[0], centre[1], radius) {
-                        self.pixmap
-                            .fill_path(&path, &paint_of(fill), FillRule::Winding, ts, None);
-                        if outline_width > 0.0 {
-                            let stroke = Stroke {
-                                width: outline_width,
-                                ..Stroke::default()
-                            };
-                            self.pixmap
-                                .stroke_path(&path, &paint_of(outline), &stroke, ts, None);
-                        }
-                    }
-                }
-                Shape::Segment {
-                    a,
-                    b,
-                    width,
-                    colour,
-                } => {
-                    let mut pb = PathBuilder::new();
-                    pb.move_to(a[0], a[1]);
-                    pb.line_to(b[0], b[1]);
-                    if let Some(path) = pb.finish() {
-                        let stroke = Stroke {
-                            width,
-                            line_cap: LineCap::Round,
-                            ..Stroke::default()
-                        };
-                        self.pixmap
-                            .stroke_path(&path, &paint_of(colour), &stroke, ts, None);
-                    }
-                }
-                Shape::Rect { min, max, fill } => {
-                    if let Some(r) = Rect::from_ltrb(min[0], min[1], max[0], max[1]) {
-                        self.pixmap.fill_rect(r, &paint_of(fill), ts, None);
-                    }
-                }
-                Shape::Ring {
-                    centre,
-                    radius,
-                    width,
-                    colour,
-                } => {
-                    if let Some(path) = PathBuilder::from_circle(centre[0], centre[1], radius) {
-                        let stroke = Stroke {
-                            width,
-                            ..Stroke::default()
-                        };
-                        self.pixmap
-                            .stroke_path(&path, &paint_of(colour), &stroke, ts, None);
-                    }
-                }
-            }
+            draw_shape(&mut self.pixmap, shape, ts);
         }
     }
 
@@ -415,6 +355,67 @@ impl Painter {
                         *ch = (*ch as f32 * (1.0 - a) + ink * a).round() as u8;
                     }
                 });
+            }
+        }
+    }
+}
+
+/// Draws one shape of a scene onto `pixmap` through the view transform `ts`.
+fn draw_shape(pixmap: &mut Pixmap, shape: &Shape, ts: Transform) {
+    match *shape {
+        Shape::Circle {
+            centre,
+            radius,
+            fill,
+            outline,
+            outline_width,
+        } => {
+            if let Some(path) = PathBuilder::from_circle(centre[0], centre[1], radius) {
+                pixmap.fill_path(&path, &paint_of(fill), FillRule::Winding, ts, None);
+                if outline_width > 0.0 {
+                    let stroke = Stroke {
+                        width: outline_width,
+                        ..Stroke::default()
+                    };
+                    pixmap.stroke_path(&path, &paint_of(outline), &stroke, ts, None);
+                }
+            }
+        }
+        Shape::Segment {
+            a,
+            b,
+            width,
+            colour,
+        } => {
+            let mut pb = PathBuilder::new();
+            pb.move_to(a[0], a[1]);
+            pb.line_to(b[0], b[1]);
+            if let Some(path) = pb.finish() {
+                let stroke = Stroke {
+                    width,
+                    line_cap: LineCap::Round,
+                    ..Stroke::default()
+                };
+                pixmap.stroke_path(&path, &paint_of(colour), &stroke, ts, None);
+            }
+        }
+        Shape::Rect { min, max, fill } => {
+            if let Some(r) = Rect::from_ltrb(min[0], min[1], max[0], max[1]) {
+                pixmap.fill_rect(r, &paint_of(fill), ts, None);
+            }
+        }
+        Shape::Ring {
+            centre,
+            radius,
+            width,
+            colour,
+        } => {
+            if let Some(path) = PathBuilder::from_circle(centre[0], centre[1], radius) {
+                let stroke = Stroke {
+                    width,
+                    ..Stroke::default()
+                };
+                pixmap.stroke_path(&path, &paint_of(colour), &stroke, ts, None);
             }
         }
     }
