@@ -37,6 +37,24 @@ pub enum Subject<'a> {
     Expert(&'a dyn Oracle),
 }
 
+impl<'a> Subject<'a> {
+    /// What the rollout acts with: the policy or the expert, beta (1: the expert acts)
+    /// and how the policy chooses its action.
+    fn parts(self) -> (Option<&'a mut Policy>, Option<&'a dyn Oracle>, f32, ActMode) {
+        match self {
+            Subject::Policy { policy, sample } => {
+                let mode = if sample {
+                    ActMode::Sample
+                } else {
+                    ActMode::Deterministic
+                };
+                (Some(policy), None, 0.0, mode)
+            }
+            Subject::Expert(oracle) => (None, Some(oracle), 1.0, ActMode::Deterministic),
+        }
+    }
+}
+
 /// How many episodes, from which seed, on how many envs at once, and where to trace.
 #[derive(Clone, Copy)]
 pub struct EvalOptions<'a> {
@@ -70,6 +88,21 @@ pub struct EpisodeFrame {
     pub success: bool,
 }
 
+impl EpisodeFrame {
+    /// The state of slot `slot` of `envs` now; `first`: its reset state (no outcome).
+    fn of(envs: &imitate_envs::VecEnv, slot: usize, first: bool) -> Self {
+        let outcome = envs.outcome(slot).filter(|_| !first);
+        Self {
+            step: envs.episode_step(slot),
+            scene: envs.scene(slot),
+            episode_return: envs.episode_return(slot),
+            distance: outcome.map_or(f32::NAN, |o| o.info.distance),
+            done: outcome.is_some_and(|o| o.done()),
+            success: outcome.is_some_and(|o| o.info.success),
+        }
+    }
+}
+
 /// What evaluation found.
 #[derive(Debug, Clone)]
 pub struct EvalReport {
@@ -93,25 +126,9 @@ pub fn evaluate(
         let path = path.to_owned();
         move |source| EvalError::Trace { path, source }
     };
-    let mut trace = match options.trace {
-        Some(path) => {
-            Some(Trace::create(path, spec.obs_dim, spec.act_dim).map_err(trace_error(path))?)
-        }
-        None => None,
-    };
-    let (policy, expert, beta, mode) = match subject {
-        Subject::Policy { policy, sample } => (
-            Some(policy),
-            None,
-            0.0,
-            if sample {
-                ActMode::Sample
-            } else {
-                ActMode::Deterministic
-            },
-        ),
-        Subject::Expert(oracle) => (None, Some(oracle), 1.0, ActMode::Deterministic),
-    };
+    let create = |path| Trace::create(path, spec.obs_dim, spec.act_dim).map_err(trace_error(path));
+    let mut trace = options.trace.map(create).transpose()?;
+    let (policy, expert, beta, mode) = subject.parts();
     let layout = rollout.layout();
     let mut results = Vec::new();
     let mut failed = 0;
@@ -120,18 +137,9 @@ pub fn evaluate(
     let watched = options.watch.min(options.episodes);
     let mut frames: Vec<Vec<EpisodeFrame>> = vec![Vec::new(); watched as usize];
     let mut watch = |slot: usize, episode: u32, envs: &imitate_envs::VecEnv| {
-        let Some(f) = frames.get_mut(episode as usize) else {
-            return;
-        };
-        let outcome = envs.outcome(slot).filter(|_| !f.is_empty());
-        f.push(EpisodeFrame {
-            step: envs.episode_step(slot),
-            scene: envs.scene(slot),
-            episode_return: envs.episode_return(slot),
-            distance: outcome.map_or(f32::NAN, |o| o.info.distance),
-            done: outcome.is_some_and(|o| o.done()),
-            success: outcome.is_some_and(|o| o.info.success),
-        });
+        if let Some(f) = frames.get_mut(episode as usize) {
+            f.push(EpisodeFrame::of(envs, slot, f.is_empty()));
+        }
     };
     let settings = RolloutSettings {
         seed: imitate_protocol::seeds::eval_seed(options.seed),
