@@ -218,6 +218,100 @@ pub struct Robot {
     link_ids: Vec<usize>,
 }
 
+/// A fresh physics world for `model`: its step, solver and contact settings, and the
+/// ground.
+fn world_of(model: &Model) -> PhysicsWorld {
+    let mut world = PhysicsWorld::new();
+    let p = &mut world.integration_parameters;
+    p.dt = model.physics_dt;
+    p.num_solver_iterations = model.substeps;
+    p.length_unit = 1.0;
+    // rapier's CCD moves a fast link's body pose by itself, behind the multibody's back:
+    // with it on, the cheetah's links drifted up to 4 cm off their joints under random
+    // torques (the next step reads the moved root pose back). Speculative contacts
+    // still keep links out of the ground.
+    p.max_ccd_substeps = 0;
+    p.normalized_prediction_distance = model.prediction_distance;
+    let ground = world.insert_body(RigidBodyBuilder::fixed());
+    world.insert_collider(
+        ColliderBuilder::cuboid(GROUND_HALF_LENGTH, 1.0)
+            .translation(Vector::new(0.0, -1.0))
+            .friction(model.floor_friction)
+            .friction_combine_rule(CoefficientCombineRule::Max),
+        Some(ground),
+    );
+    world
+}
+
+/// The torso and every link as dynamic bodies (with MuJoCo's masses and inertias about
+/// their origins) and their capsules; the handles in model order, torso first.
+fn insert_bodies(world: &mut PhysicsWorld, model: &Model) -> Vec<RigidBodyHandle> {
+    let mut bodies = Vec::with_capacity(model.links.len() + 1);
+    let parts = std::iter::once((model.torso_capsules, model.torso, model.torso_friction)).chain(
+        model.links.iter().map(|l| {
+            (
+                std::slice::from_ref(&l.part.capsule),
+                l.part.inertial,
+                l.friction,
+            )
+        }),
+    );
+    for (i, (capsules, inertial, friction)) in parts.enumerate() {
+        let origin = model.origin(i);
+        // Poses here do not matter: forward kinematics below places every body.
+        let body = world.insert_body(
+            RigidBodyBuilder::dynamic()
+                .additional_mass_properties(MassProperties::new(
+                    v(inertial.com) - origin,
+                    inertial.mass,
+                    inertial.inertia,
+                ))
+                .can_sleep(false),
+        );
+        for c in capsules {
+            world.insert_collider(
+                ColliderBuilder::capsule_from_endpoints(v(c.a) - origin, v(c.b) - origin, c.radius)
+                    .density(0.0)
+                    .friction(friction)
+                    .friction_combine_rule(CoefficientCombineRule::Max),
+                Some(body),
+            );
+        }
+        bodies.push(body);
+    }
+    bodies
+}
+
+/// Every link's revolute joint to its parent, in one multibody; a joint's handle.
+fn insert_joints(
+    world: &mut PhysicsWorld,
+    model: &Model,
+    bodies: &[RigidBodyHandle],
+) -> MultibodyJointHandle {
+    let mut handle = None;
+    for (i, link) in model.links.iter().enumerate() {
+        let parent = link.parent.map_or(0, |p| p + 1);
+        let r = link.range;
+        let limits = if link.drive.sign > 0.0 {
+            [r[0], r[1]]
+        } else {
+            [-r[1], -r[0]]
+        };
+        let joint = RevoluteJointBuilder::new()
+            .local_anchor1(v(link.joint) - model.origin(parent))
+            .local_anchor2(Vector::ZERO)
+            .limits(limits)
+            .contacts_enabled(false);
+        handle = world.insert_multibody_joint(bodies[parent], bodies[i + 1], joint);
+        assert!(
+            handle.is_some(),
+            "{}: a tree is a valid multibody",
+            link.name
+        );
+    }
+    handle.unwrap_or_else(|| unreachable!("every model has a link"))
+}
+
 impl Robot {
     /// Builds a fresh world with the robot in MuJoCo state (`qpos`, `qvel`). A fresh world
     /// per episode keeps no solver warm start from the last one, so a seed alone fixes the
@@ -230,83 +324,9 @@ impl Robot {
             "a model has at most {} links below its torso",
             MAX_BODIES - 1
         );
-        let mut world = PhysicsWorld::new();
-        let p = &mut world.integration_parameters;
-        p.dt = model.physics_dt;
-        p.num_solver_iterations = model.substeps;
-        p.length_unit = 1.0;
-        // rapier's CCD moves a fast link's body pose by itself, behind the multibody's back:
-        // with it on, the cheetah's links drifted up to 4 cm off their joints under random
-        // torques (the next step reads the moved root pose back). Speculative contacts
-        // still keep links out of the ground.
-        p.max_ccd_substeps = 0;
-        p.normalized_prediction_distance = model.prediction_distance;
-        let ground = world.insert_body(RigidBodyBuilder::fixed());
-        world.insert_collider(
-            ColliderBuilder::cuboid(GROUND_HALF_LENGTH, 1.0)
-                .translation(Vector::new(0.0, -1.0))
-                .friction(model.floor_friction)
-                .friction_combine_rule(CoefficientCombineRule::Max),
-            Some(ground),
-        );
-        let mut bodies = Vec::with_capacity(model.links.len() + 1);
-        let parts = std::iter::once((model.torso_capsules, model.torso, model.torso_friction))
-            .chain(model.links.iter().map(|l| {
-                (
-                    std::slice::from_ref(&l.part.capsule),
-                    l.part.inertial,
-                    l.friction,
-                )
-            }));
-        for (i, (capsules, inertial, friction)) in parts.enumerate() {
-            let origin = model.origin(i);
-            // Poses here do not matter: forward kinematics below places every body.
-            let body = world.insert_body(
-                RigidBodyBuilder::dynamic()
-                    .additional_mass_properties(MassProperties::new(
-                        v(inertial.com) - origin,
-                        inertial.mass,
-                        inertial.inertia,
-                    ))
-                    .can_sleep(false),
-            );
-            for c in capsules {
-                world.insert_collider(
-                    ColliderBuilder::capsule_from_endpoints(
-                        v(c.a) - origin,
-                        v(c.b) - origin,
-                        c.radius,
-                    )
-                    .density(0.0)
-                    .friction(friction)
-                    .friction_combine_rule(CoefficientCombineRule::Max),
-                    Some(body),
-                );
-            }
-            bodies.push(body);
-        }
-        let mut handle = None;
-        for (i, link) in model.links.iter().enumerate() {
-            let parent = link.parent.map_or(0, |p| p + 1);
-            let r = link.range;
-            let limits = if link.drive.sign > 0.0 {
-                [r[0], r[1]]
-            } else {
-                [-r[1], -r[0]]
-            };
-            let joint = RevoluteJointBuilder::new()
-                .local_anchor1(v(link.joint) - model.origin(parent))
-                .local_anchor2(Vector::ZERO)
-                .limits(limits)
-                .contacts_enabled(false);
-            handle = world.insert_multibody_joint(bodies[parent], bodies[i + 1], joint);
-            assert!(
-                handle.is_some(),
-                "{}: a tree is a valid multibody",
-                link.name
-            );
-        }
-        let handle = handle.unwrap_or_else(|| unreachable!("every model has a link"));
+        let mut world = world_of(model);
+        let bodies = insert_bodies(&mut world, model);
+        let handle = insert_joints(&mut world, model, &bodies);
         let mut robot = Self {
             model,
             world,
