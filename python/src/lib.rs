@@ -507,7 +507,6 @@ impl VecEnv {
         distance: &Bound<'_, PyAny>,
         success: &Bound<'_, PyAny>,
     ) -> PyResult<()> {
-        use rayon::prelude::*;
         let (k, od, ad) = (self.len, self.spec.obs_dim, self.spec.act_dim);
         let a = PyBuffer::<f32>::get(actions)?;
         self.actions
@@ -545,9 +544,28 @@ impl VecEnv {
         view_mut(py, &ub, k, "truncated")?;
         view_mut(py, &db, k, "distance")?;
         view_mut(py, &sb, k, "success")?;
+        let result = self.step_shards(py);
+        let st = &self.staged;
+        // The GIL is held again: the caller's arrays get the step's numbers in one go.
+        view_mut(py, &ob, k * od, "obs")?.copy_from_slice(&st.obs);
+        view_mut(py, &rb, k, "rewards")?.copy_from_slice(&st.rewards);
+        view_mut(py, &tb, k, "terminated")?.copy_from_slice(&st.terminated);
+        view_mut(py, &ub, k, "truncated")?.copy_from_slice(&st.truncated);
+        view_mut(py, &db, k, "distance")?.copy_from_slice(&st.distance);
+        view_mut(py, &sb, k, "success")?.copy_from_slice(&st.success);
+        result.map_err(slot_error)
+    }
+}
+
+impl VecEnv {
+    /// Steps every shard with its actions into the staged outputs: on the pool's threads
+    /// with the GIL released, or here when there is one shard.
+    fn step_shards(&mut self, py: Python<'_>) -> Result<(), SlotError> {
+        use rayon::prelude::*;
+        let (od, ad) = (self.spec.obs_dim, self.spec.act_dim);
         let n = self.per_shard;
         let st = &mut self.staged;
-        let result = match &self.pool {
+        match &self.pool {
             None => self.shards[0].step(
                 &self.actions,
                 Out {
@@ -589,26 +607,23 @@ impl VecEnv {
                     })
                 })
             }
-        };
-        // The GIL is held again: the caller's arrays get the step's numbers in one go.
-        view_mut(py, &ob, k * od, "obs")?.copy_from_slice(&st.obs);
-        view_mut(py, &rb, k, "rewards")?.copy_from_slice(&st.rewards);
-        view_mut(py, &tb, k, "terminated")?.copy_from_slice(&st.terminated);
-        view_mut(py, &ub, k, "truncated")?.copy_from_slice(&st.truncated);
-        view_mut(py, &db, k, "distance")?.copy_from_slice(&st.distance);
-        view_mut(py, &sb, k, "success")?.copy_from_slice(&st.success);
-        result.map_err(|e| match e {
-            SlotError::Env(i, e) => {
-                let message = format!("env {i}: {e}");
-                match e {
-                    EnvError::NonFiniteState { .. } => PhysicsError::new_err(message),
-                    _ => PyValueError::new_err(message),
-                }
+        }
+    }
+}
+
+/// The Python exception of a slot's step error.
+fn slot_error(e: SlotError) -> PyErr {
+    match e {
+        SlotError::Env(i, e) => {
+            let message = format!("env {i}: {e}");
+            match e {
+                EnvError::NonFiniteState { .. } => PhysicsError::new_err(message),
+                _ => PyValueError::new_err(message),
             }
-            SlotError::NotRunning(i) => PyRuntimeError::new_err(format!(
-                "env {i} is not running (an earlier error stopped it): reset first"
-            )),
-        })
+        }
+        SlotError::NotRunning(i) => PyRuntimeError::new_err(format!(
+            "env {i} is not running (an earlier error stopped it): reset first"
+        )),
     }
 }
 
@@ -791,6 +806,36 @@ fn dataset_fill(
     Ok(())
 }
 
+/// Writes `rounds` as a dataset in `dir`; on failure nothing half-written is left to
+/// look like a dataset.
+fn write_rounds(
+    dir: &std::path::Path,
+    env: &str,
+    (od, ad): (usize, usize),
+    rounds: &std::collections::BTreeMap<u32, imitate_learner::RoundRows>,
+) -> PyResult<()> {
+    let created = !dir.exists();
+    let written = (|| {
+        let mut w = imitate_learner::shards::ShardWriter::create(dir, env, od, ad)?;
+        for (round, rows) in rounds {
+            w.append(*round, rows)?;
+        }
+        Ok::<_, imitate_learner::shards::ShardError>(())
+    })();
+    if let Err(e) = written {
+        if created {
+            let _ = std::fs::remove_dir_all(dir);
+        } else {
+            let _ = std::fs::remove_file(dir.join("manifest.json"));
+            for round in rounds.keys() {
+                let _ = std::fs::remove_file(dir.join(format!("round-{round:03}.safetensors")));
+            }
+        }
+        return Err(dataset_error(e));
+    }
+    Ok(())
+}
+
 /// Writes a dataset folder `dir` as runs write theirs (one shard per round, the
 /// manifest last), so `imitate run --dataset DIR` trains on it. Refuses a folder that
 /// already holds a dataset, unknown envs, wrong dimensions, non-finite values and a
@@ -859,26 +904,7 @@ fn dataset_save(
             )));
         }
     }
-    let created = !dir.exists();
-    let written = (|| {
-        let mut w = imitate_learner::shards::ShardWriter::create(&dir, env, od, ad)?;
-        for (round, rows) in &rounds {
-            w.append(*round, rows)?;
-        }
-        Ok::<_, imitate_learner::shards::ShardError>(())
-    })();
-    if let Err(e) = written {
-        // Nothing half-written is left to look like a dataset.
-        if created {
-            let _ = std::fs::remove_dir_all(&dir);
-        } else {
-            let _ = std::fs::remove_file(dir.join("manifest.json"));
-            for round in rounds.keys() {
-                let _ = std::fs::remove_file(dir.join(format!("round-{round:03}.safetensors")));
-            }
-        }
-        return Err(dataset_error(e));
-    }
+    write_rounds(&dir, env, (od, ad), &rounds)?;
     Ok(rounds.len())
 }
 
