@@ -512,7 +512,7 @@ fn unix_now() -> f64 {
         .map_or(0.0, |d| d.as_secs_f64())
 }
 
-/// The events a run's learner reported (`events.jsonl`, see `imitate_cli`'s `Events`):
+/// The events a run's learner reported (`events.jsonl`, see `imitate_launch::roles::Events`):
 /// one JSON object each, a torn last line left out.
 fn run_events(run_dir: &Path) -> anyhow::Result<Vec<serde_json::Value>> {
     let path = run_dir.join("events.jsonl");
