@@ -194,7 +194,7 @@ pub fn clean(dir: &Path) -> anyhow::Result<ExitCode> {
 }
 
 pub fn list_envs() {
-    for entry in imitate_envs::REGISTRY {
+    for entry in imitate_envs::entries() {
         let s = (entry.spec)();
         say!("{}", s.id);
         say!("  observation  {} : {}", s.obs_dim, s.observation);

@@ -5,7 +5,9 @@
 //!   allocates per step.
 //! - [`EnvSpec`]: the spaces, bounds, time step, limits and success rule of an env.
 //! - [`VecEnv`]: K envs of one kind stepped together over flat row-major buffers.
-//! - [`make`] / [`REGISTRY`]: envs by id.
+//! - [`make`] / [`spec`]: envs by id: the built-in [`REGISTRY`] and those another crate
+//!   added with [`register`] (a binary of its own that registers its envs, then runs the
+//!   command line: every role it starts runs the same binary, so every role sees them).
 //! - [`reacher`]: planar 2-link arm on rapier2d; [`pusher`]: the 6.884 puck pusher;
 //!   [`maze`]: D4RL-style point mazes.
 //! - [`hopper`], [`walker`], [`cheetah`]: Gymnasium v5's planar legged robots on rapier2d
@@ -160,6 +162,10 @@ pub struct StepInfo {
 pub enum EnvError {
     #[error("unknown env `{0}`; known envs: {known}", known = known_ids())]
     UnknownEnv(String),
+    #[error("env `{0}` is registered already (each id names one env)")]
+    DuplicateEnv(String),
+    #[error("env `{id}` cannot be registered: {why}")]
+    BadEntry { id: String, why: String },
     #[error("{env}: action has {got} components, expected {expected}")]
     ActionDim {
         env: &'static str,
@@ -195,13 +201,14 @@ pub trait Env: Send {
 }
 
 /// An entry of the env registry.
+#[derive(Clone, Copy)]
 pub struct EnvEntry {
     pub id: &'static str,
     pub make: fn() -> Box<dyn Env>,
     pub spec: fn() -> EnvSpec,
 }
 
-/// Every env this build knows.
+/// The envs built into this crate (see [`entries`] for every env this process knows).
 pub const REGISTRY: &[EnvEntry] = &[
     EnvEntry {
         id: reacher::ID,
@@ -267,30 +274,93 @@ pub fn maze_layout(id: &str) -> Option<&'static maze::Layout> {
         .find(|l| id == l.name || id.strip_suffix("-dense") == Some(l.name))
 }
 
+/// The envs registered by [`register`], after the built-in ones.
+static REGISTERED: std::sync::RwLock<Vec<EnvEntry>> = std::sync::RwLock::new(Vec::new());
+
+/// Adds an env of another crate to this process's registry, so [`make`] and [`spec`]
+/// (and with them every role, `imitate envs` and `imitate eval`) know it. The entry's
+/// spec must be the env's own (`spec().id == id`, dimensions matching its bounds); an id
+/// already known is refused.
+///
+/// A crate with its own envs ships a binary that registers them first and then runs
+/// the command line (`imitate_cli::cli`); the roles a run starts are that binary too.
+pub fn register(entry: EnvEntry) -> Result<(), EnvError> {
+    let spec = (entry.spec)();
+    let bad = |why: String| {
+        Err(EnvError::BadEntry {
+            id: entry.id.to_owned(),
+            why,
+        })
+    };
+    if entry.id.is_empty() || entry.id.chars().any(|c| c.is_whitespace()) {
+        return bad("an id is one word, e.g. `double-integrator`".into());
+    }
+    if spec.id != entry.id {
+        return bad(format!("its spec says id `{}`", spec.id));
+    }
+    if spec.obs_dim == 0 || spec.act_dim == 0 {
+        return bad("observations and actions need at least one component".into());
+    }
+    if spec.action_low.len() != spec.act_dim || spec.action_high.len() != spec.act_dim {
+        return bad(format!(
+            "{} lower and {} upper action bounds for {} action components",
+            spec.action_low.len(),
+            spec.action_high.len(),
+            spec.act_dim
+        ));
+    }
+    let ordered = |(l, h): (&f32, &f32)| l.is_finite() && h.is_finite() && l < h;
+    if !spec.action_low.iter().zip(&spec.action_high).all(ordered) {
+        return bad("every action bound needs finite low < high".into());
+    }
+    if spec.max_episode_steps == 0 {
+        return bad("max_episode_steps must be at least 1".into());
+    }
+    let mut registered = REGISTERED.write().unwrap_or_else(|p| p.into_inner());
+    if REGISTRY
+        .iter()
+        .chain(registered.iter())
+        .any(|e| e.id == entry.id)
+    {
+        return Err(EnvError::DuplicateEnv(entry.id.to_owned()));
+    }
+    registered.push(entry);
+    Ok(())
+}
+
+/// Every env this process knows: the built-in ones, then the registered ones.
+pub fn entries() -> Vec<EnvEntry> {
+    let registered = REGISTERED.read().unwrap_or_else(|p| p.into_inner());
+    REGISTRY.iter().chain(registered.iter()).copied().collect()
+}
+
+fn entry(id: &str) -> Result<EnvEntry, EnvError> {
+    entries()
+        .into_iter()
+        .find(|e| e.id == id)
+        .ok_or_else(|| EnvError::UnknownEnv(id.to_owned()))
+}
+
 fn known_ids() -> String {
-    REGISTRY.iter().map(|e| e.id).collect::<Vec<_>>().join(", ")
+    entries()
+        .iter()
+        .map(|e| e.id)
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 /// Builds an env by id.
 pub fn make(id: &str) -> Result<Box<dyn Env>, EnvError> {
-    REGISTRY
-        .iter()
-        .find(|e| e.id == id)
-        .map(|e| (e.make)())
-        .ok_or_else(|| EnvError::UnknownEnv(id.to_owned()))
+    entry(id).map(|e| (e.make)())
 }
 
 /// The spec of an env by id, without building it.
 pub fn spec(id: &str) -> Result<EnvSpec, EnvError> {
-    REGISTRY
-        .iter()
-        .find(|e| e.id == id)
-        .map(|e| (e.spec)())
-        .ok_or_else(|| EnvError::UnknownEnv(id.to_owned()))
+    entry(id).map(|e| (e.spec)())
 }
 
 /// A non-finite observation after a step is a physics blow-up: an error, never data.
-pub(crate) fn ensure_finite(obs: &[f32], env: &'static str, step: u32) -> Result<(), EnvError> {
+pub fn ensure_finite(obs: &[f32], env: &'static str, step: u32) -> Result<(), EnvError> {
     if obs.iter().all(|x| x.is_finite()) {
         Ok(())
     } else {
@@ -329,6 +399,98 @@ pub fn clip_action(spec: &EnvSpec, action: &[f32], out: &mut [f32]) -> Result<u3
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The reacher under another id: what another crate's env looks like to the registry.
+    fn reacher_as(id: &'static str) -> EnvSpec {
+        EnvSpec {
+            id,
+            ..reacher::spec()
+        }
+    }
+
+    #[test]
+    fn a_registered_env_is_made_listed_and_named_like_a_built_in_one() {
+        // Each test registers ids of its own: the registry is the process's.
+        let entry = EnvEntry {
+            id: "test-registered",
+            make: || Box::new(reacher::Reacher::new()),
+            spec: || reacher_as("test-registered"),
+        };
+        register(entry).unwrap();
+        assert_eq!(spec("test-registered").unwrap().id, "test-registered");
+        assert_eq!(
+            make("test-registered").unwrap().spec().obs_dim,
+            reacher::OBS_DIM
+        );
+        let ids: Vec<_> = entries().iter().map(|e| e.id).collect();
+        assert_eq!(
+            ids[..REGISTRY.len()],
+            REGISTRY.iter().map(|e| e.id).collect::<Vec<_>>()[..]
+        );
+        assert!(ids.contains(&"test-registered"));
+        let unknown = make("test-nothing").err().unwrap().to_string();
+        assert!(
+            unknown.contains("test-registered") && unknown.contains("reacher"),
+            "{unknown}"
+        );
+        // An id taken, by a built-in env or a registered one, is refused.
+        assert_eq!(
+            register(entry).unwrap_err(),
+            EnvError::DuplicateEnv("test-registered".into())
+        );
+        let reacher = EnvEntry {
+            id: reacher::ID,
+            make: entry.make,
+            spec: reacher::spec,
+        };
+        assert_eq!(
+            register(reacher).unwrap_err(),
+            EnvError::DuplicateEnv("reacher".into())
+        );
+    }
+
+    #[test]
+    fn an_entry_whose_spec_does_not_fit_is_refused_naming_why() {
+        let why = |entry: EnvEntry| match register(entry) {
+            Err(EnvError::BadEntry { why, .. }) => why,
+            other => panic!("{other:?}"),
+        };
+        let make = || -> Box<dyn Env> { Box::new(reacher::Reacher::new()) };
+        let other_id = EnvEntry {
+            id: "test-a",
+            make,
+            spec: || reacher_as("test-b"),
+        };
+        assert!(why(other_id).contains("`test-b`"));
+        let bounds = EnvEntry {
+            id: "test-c",
+            make,
+            spec: || EnvSpec {
+                action_low: vec![-1.0],
+                ..reacher_as("test-c")
+            },
+        };
+        assert!(why(bounds).contains("1 lower and 2 upper"));
+        let inverted = EnvEntry {
+            id: "test-d",
+            make,
+            spec: || EnvSpec {
+                action_low: vec![1.0, 1.0],
+                ..reacher_as("test-d")
+            },
+        };
+        assert!(why(inverted).contains("low < high"));
+        let spaced = EnvEntry {
+            id: "test e",
+            make,
+            spec: || reacher_as("test e"),
+        };
+        assert!(why(spaced).contains("one word"));
+        assert!(
+            spec("test-a").is_err() && spec("test-c").is_err(),
+            "nothing refused is kept"
+        );
+    }
 
     #[test]
     fn unknown_env_names_the_known_ones() {

@@ -2,7 +2,8 @@
 //!
 //! - [`Oracle`]: an expert that maps an observation to an action, with no state of its own,
 //!   so any process (the labeller, or an actor executing the expert) gives the same label.
-//! - [`oracle_for`]: the oracle of an env id.
+//! - [`oracle_for`]: the oracle of an env id (this crate's, or one another crate added with
+//!   [`register_oracle`] for its own env).
 //! - [`expert_for`]: the expert a config names: its env's oracle, or a trained policy
 //!   ([`PolicyExpert`], `expert.kind = "policy"`), its actions clipped to the env's bounds
 //!   ([`Bounded`]): a label is what the env would execute.
@@ -51,6 +52,10 @@ pub enum ExpertError {
         "env `{0}` has no oracle expert, only a trained one: label with it in a config ([expert] kind = \"policy\", checkpoint = \"assets/experts/{0}.safetensors\", or `imitate run CONFIG --expert CKPT`), or evaluate it with `imitate eval assets/experts/{0}.safetensors`"
     )]
     NoOracle(String),
+    #[error("cannot register the oracle: {0}")]
+    Register(String),
+    #[error(transparent)]
+    Env(#[from] imitate_envs::EnvError),
     #[error("expert.checkpoint {path}: {source}")]
     Checkpoint {
         path: std::path::PathBuf,
@@ -78,14 +83,107 @@ pub enum ExpertError {
     Sampling { path: std::path::PathBuf },
 }
 
-/// The oracle expert of an env.
+/// The oracles registered by [`register_oracle`], by env id.
+type MakeOracle = fn() -> Box<dyn Oracle>;
+static REGISTERED: std::sync::RwLock<Vec<(&'static str, MakeOracle)>> =
+    std::sync::RwLock::new(Vec::new());
+
+/// Gives an env registered by another crate ([`imitate_envs::register`]) its oracle
+/// expert, so labellers, actors executing the expert and `imitate eval --expert` use it.
+/// Refused for an env that is not registered, or that has an oracle already.
+pub fn register_oracle(env_id: &'static str, make: MakeOracle) -> Result<(), ExpertError> {
+    imitate_envs::spec(env_id).map_err(|e| ExpertError::Register(e.to_string()))?;
+    let mut registered = REGISTERED.write().unwrap_or_else(|p| p.into_inner());
+    if registered.iter().any(|(id, _)| *id == env_id) || builtin_oracle(env_id).is_some() {
+        return Err(ExpertError::Register(format!(
+            "env `{env_id}` has an oracle already"
+        )));
+    }
+    registered.push((env_id, make));
+    Ok(())
+}
+
+/// The oracle expert of an env: a registered one, or one built into this crate.
 pub fn oracle_for(env_id: &str) -> Result<Box<dyn Oracle>, ExpertError> {
+    let registered = REGISTERED.read().unwrap_or_else(|p| p.into_inner());
+    if let Some((_, make)) = registered.iter().find(|(id, _)| *id == env_id) {
+        return Ok(make());
+    }
+    drop(registered);
+    match builtin_oracle(env_id) {
+        Some(oracle) => Ok(oracle),
+        None => {
+            // An env nobody knows is named as such (with the known ones), not as one
+            // without an oracle.
+            imitate_envs::spec(env_id)?;
+            Err(ExpertError::NoOracle(env_id.to_owned()))
+        }
+    }
+}
+
+/// The oracles of this crate's envs.
+fn builtin_oracle(env_id: &str) -> Option<Box<dyn Oracle>> {
     match env_id {
-        imitate_envs::reacher::ID => Ok(Box::new(reacher::ReacherOracle::default())),
-        imitate_envs::pusher::ID => Ok(Box::new(pusher::PusherOracle::default())),
-        other => match imitate_envs::maze_layout(other) {
-            Some(layout) => Ok(Box::new(maze::MazeOracle::new(layout))),
-            None => Err(ExpertError::NoOracle(other.to_owned())),
-        },
+        imitate_envs::reacher::ID => Some(Box::new(reacher::ReacherOracle::default())),
+        imitate_envs::pusher::ID => Some(Box::new(pusher::PusherOracle::default())),
+        other => imitate_envs::maze_layout(other)
+            .map(|layout| Box::new(maze::MazeOracle::new(layout)) as Box<dyn Oracle>),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Pushes every action component to 0.25.
+    struct Quarter;
+
+    impl Oracle for Quarter {
+        fn act(&self, _obs: &[f32], _episode: u64, action: &mut [f32]) {
+            action.fill(0.25);
+        }
+    }
+
+    #[test]
+    fn a_registered_env_gets_its_oracle_and_nothing_else_does() {
+        imitate_envs::register(imitate_envs::EnvEntry {
+            id: "test-oracle-env",
+            make: || Box::new(imitate_envs::reacher::Reacher::new()),
+            spec: || imitate_envs::EnvSpec {
+                id: "test-oracle-env",
+                ..imitate_envs::reacher::spec()
+            },
+        })
+        .unwrap();
+        // No oracle yet: said so, as for the legged robots.
+        assert!(matches!(
+            oracle_for("test-oracle-env"),
+            Err(ExpertError::NoOracle(_))
+        ));
+        register_oracle("test-oracle-env", || Box::new(Quarter)).unwrap();
+        let mut a = [0.0; 2];
+        oracle_for("test-oracle-env")
+            .unwrap()
+            .act(&[0.0; 11], 0, &mut a);
+        assert_eq!(a, [0.25, 0.25]);
+        let twice = register_oracle("test-oracle-env", || Box::new(Quarter));
+        assert!(
+            twice
+                .unwrap_err()
+                .to_string()
+                .contains("has an oracle already")
+        );
+        let builtin = register_oracle(imitate_envs::reacher::ID, || Box::new(Quarter));
+        assert!(
+            builtin
+                .unwrap_err()
+                .to_string()
+                .contains("has an oracle already")
+        );
+        let unknown = register_oracle("test-no-env", || Box::new(Quarter));
+        assert!(unknown.unwrap_err().to_string().contains("unknown env"));
+        // An env nobody registered is unknown, not merely without an oracle.
+        let e = oracle_for("test-no-env").err().unwrap();
+        assert!(matches!(e, ExpertError::Env(_)), "{e}");
     }
 }

@@ -136,7 +136,7 @@ fn spec_dict<'py>(py: Python<'py>, s: &EnvSpec) -> PyResult<Bound<'py, pyo3::typ
 /// The ids of every env, as `imitate envs` lists them.
 #[pyfunction]
 fn env_ids() -> Vec<&'static str> {
-    imitate_envs::REGISTRY.iter().map(|e| e.id).collect()
+    imitate_envs::entries().iter().map(|e| e.id).collect()
 }
 
 /// The spec of env `id` as a dict (raises ValueError listing the known ids).
