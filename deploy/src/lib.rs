@@ -1,10 +1,11 @@
-//! `imitate`: every role of the system as a subcommand, plus the launcher.
+//! `imitate`: every role of the system as a subcommand, plus the launcher's commands.
 //!
 //! `imitate run` prepares a run directory and re-executes this program once per role
 //! (`imitate learner|expert|actor --run DIR`), so each role is a separate OS process that
 //! a user can also start by hand; `--in-process` runs the same role loops as threads of
-//! one process instead. The binary only wires and supervises: the loops live in the
-//! `actor`, `expert` and `learner` crates, the benchmarks in `bench`.
+//! one process instead. This crate is only the command line: the loops live in the
+//! `actor`, `expert` and `learner` crates, starting and supervising them in `launch`, the
+//! benchmarks in `bench`.
 //!
 //! A library as well as the binary (`src/main.rs` is [`cli`] on the process's
 //! arguments), so that a host such as the Python package runs the same command line in
