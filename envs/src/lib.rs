@@ -335,9 +335,12 @@ pub fn entries() -> Vec<EnvEntry> {
 }
 
 fn entry(id: &str) -> Result<EnvEntry, EnvError> {
-    entries()
-        .into_iter()
+    let registered = REGISTERED.read().unwrap_or_else(|p| p.into_inner());
+    REGISTRY
+        .iter()
+        .chain(registered.iter())
         .find(|e| e.id == id)
+        .copied()
         .ok_or_else(|| EnvError::UnknownEnv(id.to_owned()))
 }
 

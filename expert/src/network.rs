@@ -32,8 +32,7 @@ pub fn expert_for(config: &Config) -> Result<Box<dyn Oracle>, ExpertError> {
     if !config.expert.clip_labels {
         return Ok(inner);
     }
-    let spec = imitate_envs::spec(&config.env.id)
-        .map_err(|_| ExpertError::NoOracle(config.env.id.clone()))?;
+    let spec = imitate_envs::spec(&config.env.id)?;
     Ok(Box::new(Bounded::new(
         inner,
         &spec.action_low,
@@ -98,7 +97,7 @@ impl PolicyExpert {
                 path: path.to_owned(),
                 source,
             })?;
-        let spec = imitate_envs::spec(env_id).map_err(|_| ExpertError::NoOracle(env_id.into()))?;
+        let spec = imitate_envs::spec(env_id)?;
         if policy.meta.kind == imitate_config::PolicyKind::Diffusion {
             return Err(ExpertError::Sampling {
                 path: path.to_owned(),

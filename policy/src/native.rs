@@ -587,6 +587,24 @@ struct LogStd<'a> {
     min: f32,
 }
 
+impl LogStd<'_> {
+    /// `stats` as three slices of one per action dimension: the clamped log-std, `exp(k *
+    /// log-std)` (k = -2: the inverse variance, -1: the inverse std), and zeros to sum
+    /// into.
+    fn split<'s>(&self, stats: &'s mut Vec<f32>, k: f32) -> (&'s [f32], &'s [f32], &'s mut [f32]) {
+        let ad = self.raw.len();
+        stats.resize(3 * ad, 0.0);
+        let (ls, rest) = stats.split_at_mut(ad);
+        let (scaled, sums) = rest.split_at_mut(ad);
+        for ((l, e), r) in ls.iter_mut().zip(scaled.iter_mut()).zip(self.raw) {
+            *l = r.clamp(self.min, MAX_LOG_STD);
+            *e = (k * *l).exp();
+        }
+        sums.iter_mut().for_each(|x| *x = 0.0);
+        (ls, scaled, sums)
+    }
+}
+
 /// Cross-entropy of the logits `mu` (`ad` per row) against the bins `y`; the gradient
 /// into `delta`.
 fn cross_entropy(delta: &mut [f32], mu: &[f32], y: &[f32], ad: usize, inv_b: f32) -> f32 {
@@ -621,14 +639,7 @@ fn gaussian_nll(
 ) -> f32 {
     let ad = log_std.raw.len();
     // [clamped log-std | inverse variance | per-dimension sum of z^2], reused.
-    stats.resize(3 * ad, 0.0);
-    let (ls, rest) = stats.split_at_mut(ad);
-    let (inv_var, per_dim) = rest.split_at_mut(ad);
-    for ((l, iv), r) in ls.iter_mut().zip(inv_var.iter_mut()).zip(log_std.raw) {
-        *l = r.clamp(log_std.min, MAX_LOG_STD);
-        *iv = (-2.0 * *l).exp();
-    }
-    per_dim.iter_mut().for_each(|p| *p = 0.0);
+    let (ls, inv_var, per_dim) = log_std.split(stats, -2.0);
     let mut quad = 0.0f64;
     for ((d, m), t) in delta
         .chunks_exact_mut(ad)
@@ -667,14 +678,7 @@ fn ppo_clip(
 ) -> f32 {
     let ad = log_std.raw.len();
     // [clamped log-std | 1 / std | per-dimension log-std gradient], reused.
-    stats.resize(3 * ad, 0.0);
-    let (ls, rest) = stats.split_at_mut(ad);
-    let (inv_std, g_ls) = rest.split_at_mut(ad);
-    for ((l, is), r) in ls.iter_mut().zip(inv_std.iter_mut()).zip(log_std.raw) {
-        *l = r.clamp(log_std.min, MAX_LOG_STD);
-        *is = (-*l).exp();
-    }
-    g_ls.iter_mut().for_each(|g| *g = 0.0);
+    let (ls, inv_std, g_ls) = log_std.split(stats, -1.0);
     let half_ln_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln();
     let ls_sum: f32 = ls.iter().sum();
     let mut surrogate = 0.0f64;

@@ -67,20 +67,14 @@ fn a_dagger_run_of_role_processes_learns_the_registered_env() {
         .unwrap();
     let text = stdout(&out);
     let run = out_dir.join("double-integrator-dagger");
-    let log = std::fs::read_to_string(run.join("log.csv")).unwrap();
-    let header: Vec<&str> = log.lines().next().unwrap().split(',').collect();
-    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
-    let last: Vec<&str> = log.lines().last().unwrap().split(',').collect();
-    let rounds = log.lines().count() - 1;
-    assert_eq!(rounds, 4, "round 0 and 3 DAgger rounds:\n{log}");
+    let log = imitate_learner::log::read(&run.join("log.csv")).unwrap();
+    assert_eq!(log.len(), 4, "round 0 and 3 DAgger rounds:\n{text}");
     // Every round's rows labelled by the PD oracle in the expert process and stored.
-    let stored: u64 = last[col("rows_stored")].parse().unwrap();
-    assert!(stored >= 80 * 100, "{stored} rows stored:\n{log}");
-    let loose: f64 = last[col("success_rate_loose")].parse().unwrap();
-    assert!(
-        loose >= 0.8,
-        "final success within 0.1 m {loose}:\n{text}\n{log}"
-    );
+    let last = log.last().unwrap();
+    assert!(last.rows.stored >= 80 * 100, "{:?}\n{text}", last.rows);
+    assert_eq!(last.rows.labelled, last.rows.stored, "{:?}", last.rows);
+    let loose = last.eval.loose_success_rate;
+    assert!(loose >= 0.8, "final success within 0.1 m {loose}:\n{text}");
     assert!(run.join("policy.safetensors").is_file());
     // The policy it wrote is the registered env's, evaluated by the same binary.
     let text = stdout(
