@@ -12,7 +12,9 @@
 # reacher-dagger run bridged across two "hosts" on loopback (`--listen` and `imitate
 # join`). Budgets are cut (rounds, episodes, steps) so the whole set takes a few minutes
 # on 2 cores; seeds and shapes are the configs' own. Run from the repository root
-# (hopper's expert checkpoint path is relative to it).
+# (hopper's expert checkpoint path is relative to it). BIN needs the `hosts` feature for
+# the two-hosts run (`cargo build --features hosts`; the test build's target/debug/imitate
+# has it).
 set -euo pipefail
 BIN=${1:?usage: scripts/identical-runs.sh BIN OUT}
 OUT=${2:?usage: scripts/identical-runs.sh BIN OUT}

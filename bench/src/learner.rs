@@ -308,12 +308,19 @@ pub(crate) fn learner_figures(settings: &Settings, figs: &mut Vec<Figure>) -> an
     let ours = repeat(r, || {
         learner_rate(secs * 2.0, imitate_policy::TrainBackend::Native)
     })?;
-    let candle = repeat(r, || {
-        learner_rate(secs * 2.0, imitate_policy::TrainBackend::Candle)
-    })?;
     note!("learner: {ours:.0} samples/s");
     mlp_figures(settings, ours, figs)?;
     other_kind_figures(settings, figs)?;
+    if !imitate_policy::HAS_CANDLE {
+        note!(
+            "learner: the candle backend's figure skipped: {}",
+            imitate_policy::NO_CANDLE
+        );
+        return Ok(());
+    }
+    let candle = repeat(r, || {
+        learner_rate(secs * 2.0, imitate_policy::TrainBackend::Candle)
+    })?;
     figs.push(
         Figure::new(
             "learner",

@@ -56,7 +56,22 @@ fn note_line(line: &str) {
     }
 }
 
+#[cfg(feature = "hosts")]
 mod bridge;
+/// `imitate bench bridge` in a build without hosts (cargo feature `hosts`): nothing to run.
+#[cfg(not(feature = "hosts"))]
+mod bridge {
+    pub(crate) fn bridge_figures(
+        _: &super::Settings,
+        _: &mut Vec<super::Figure>,
+    ) -> anyhow::Result<()> {
+        note!(
+            "bridge: skipped: this build of imitate has no runs across hosts (rebuild with \
+             `--features hosts`)"
+        );
+        Ok(())
+    }
+}
 mod e2e;
 mod env;
 mod faults;
@@ -538,53 +553,6 @@ fn peer_event(
             .then(|| Some((t, e["round"].as_u64()? as u32)))
             .flatten()
     })
-}
-
-/// Lines a child prints, read on a thread (so a wait for one has a deadline).
-fn child_lines(
-    child: &mut std::process::Child,
-) -> anyhow::Result<std::sync::mpsc::Receiver<String>> {
-    use std::io::BufRead;
-    let stdout = child.stdout.take().context("no stdout")?;
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in std::io::BufReader::new(stdout)
-            .lines()
-            .map_while(Result::ok)
-        {
-            if tx.send(line).is_err() {
-                break;
-            }
-        }
-    });
-    Ok(rx)
-}
-
-/// Waits until the run in `run_dir` reports `round` (a `round` event in its
-/// `events.jsonl`), while `child` (its launcher) runs; an error if the child ends first or
-/// `limit` passes.
-fn wait_for_round(
-    run_dir: &Path,
-    round: u64,
-    child: &mut std::process::Child,
-    limit: Duration,
-) -> anyhow::Result<()> {
-    let deadline = Instant::now() + limit;
-    while Instant::now() < deadline {
-        let done = run_events(run_dir).is_ok_and(|events| {
-            events
-                .iter()
-                .any(|e| e["event"] == "round" && e["round"].as_u64() == Some(round))
-        });
-        if done {
-            return Ok(());
-        }
-        if let Some(status) = child.try_wait()? {
-            anyhow::bail!("the run ended ({status}) before it reported round {round}");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    anyhow::bail!("the run reported no round {round} within {limit:?}")
 }
 
 /// The line that heads a smoke run's tables.

@@ -15,9 +15,11 @@
 mod commands;
 mod render;
 
+#[cfg(feature = "hosts")]
+use imitate_launch::joined_host;
 use imitate_launch::say;
 pub use imitate_launch::{BridgeArgs, RunArgs};
-use imitate_launch::{joined_host, launcher, roles, sweep};
+use imitate_launch::{launcher, roles, sweep};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -107,6 +109,7 @@ enum Command {
     /// same kernels, or the run refuses it (both sides say why). The roles here claim
     /// blocks, receive weights and send rows through a bridge; Ctrl-C (or this host going
     /// away) hands their blocks to the run's other actors. Ends when the run does.
+    /// (A build with the cargo feature `hosts`: `cargo build --release --features hosts`.)
     Join(JoinCmd),
     /// Role: the bridge of a run to other hosts (started by `run --listen`).
     #[command(hide = true)]
@@ -530,6 +533,12 @@ fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
 }
 
 impl JoinCmd {
+    #[cfg(not(feature = "hosts"))]
+    fn run(self) -> anyhow::Result<ExitCode> {
+        anyhow::bail!(imitate_launch::NO_HOSTS)
+    }
+
+    #[cfg(feature = "hosts")]
     fn run(self) -> anyhow::Result<ExitCode> {
         joined_host::join(&joined_host::JoinArgs {
             claim_ahead: self.claim_ahead,

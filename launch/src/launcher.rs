@@ -156,8 +156,10 @@ impl BridgeArgs {
             "--listen bridges the run's shared-memory services to other hosts; with \
              --in-process they are threads' local services: drop one of the two"
         );
+        anyhow::ensure!(crate::HAS_HOSTS, crate::NO_HOSTS);
         let secret_file = match &self.secret_file {
             Some(f) => {
+                #[cfg(feature = "hosts")]
                 imitate_bridge::read_secret(f)?;
                 Some(
                     f.canonicalize()
@@ -166,6 +168,7 @@ impl BridgeArgs {
             }
             None => None,
         };
+        #[cfg(feature = "hosts")]
         imitate_bridge::check_listen(endpoint, secret_file.is_some())?;
         Ok(Some(Listen {
             endpoint: endpoint.clone(),

@@ -24,6 +24,7 @@ macro_rules! say {
 }
 
 pub mod in_process;
+#[cfg(feature = "hosts")]
 pub mod joined_host;
 pub mod launcher;
 mod role_host;
@@ -35,6 +36,15 @@ pub mod sweep;
 use std::path::PathBuf;
 
 use clap::Args;
+
+/// Whether this build runs across hosts (cargo feature `hosts`: the zenoh bridge,
+/// `imitate run --listen`, `imitate join`).
+pub const HAS_HOSTS: bool = cfg!(feature = "hosts");
+
+/// Why `--listen`, `join` and `bridge` fail in a build without the `hosts` feature.
+pub const NO_HOSTS: &str = "this build of imitate runs on one host: runs across hosts \
+     (`run --listen`, `join`) need the cargo feature `hosts` (cargo build --release \
+     --features hosts; the Python package has it)";
 
 /// What `run` and `prepare` take: a config and its command-line overrides.
 #[derive(Args)]
@@ -86,7 +96,8 @@ fn parse_assignment(arg: &str) -> Result<(String, toml::Value), String> {
 pub struct BridgeArgs {
     /// Listen for other hosts on this zenoh endpoint (tcp/HOST:PORT): `imitate join
     /// ENDPOINT` there adds actors (and labellers) to this run. A loopback address
-    /// (tcp/127.0.0.1:7447) is the default kind; any other needs --secret-file.
+    /// (tcp/127.0.0.1:7447) is the default kind; any other needs --secret-file. (A build
+    /// with the cargo feature `hosts`.)
     #[arg(long, value_name = "ENDPOINT")]
     pub listen: Option<String>,
     /// The shared secret hosts must present to join (the file's first line; give the

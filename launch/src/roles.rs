@@ -385,6 +385,7 @@ fn host(run: RunDir, role: RoleSpec) -> anyhow::Result<ExitCode> {
 
 /// `imitate bridge --run DIR --listen ENDPOINT`: the run's bridge to other hosts
 /// (started by `imitate run --listen`); it ends after the run's `STOP` has gone down.
+#[cfg(feature = "hosts")]
 pub fn bridge(dir: &Path, listen: &str, secret_file: Option<&Path>) -> anyhow::Result<ExitCode> {
     let run = RunDir::open(dir)?;
     init_logging(&run, "bridge")?;
@@ -434,7 +435,14 @@ pub fn bridge(dir: &Path, listen: &str, secret_file: Option<&Path>) -> anyhow::R
     }
 }
 
+/// The bridge role in a build without the `hosts` feature: refused.
+#[cfg(not(feature = "hosts"))]
+pub fn bridge(_: &Path, _: &str, _: Option<&Path>) -> anyhow::Result<ExitCode> {
+    anyhow::bail!(crate::NO_HOSTS)
+}
+
 /// This host's build as the bridge compares it.
+#[cfg(feature = "hosts")]
 pub fn host_build() -> imitate_bridge::Build {
     imitate_bridge::Build::here(
         env!("CARGO_PKG_VERSION"),

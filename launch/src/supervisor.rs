@@ -82,6 +82,8 @@ pub(crate) enum Action<K> {
     /// SIGTERM to the live child of this kind, whose exit is then expected (an actor
     /// scaled away gives its blocks back); a pending restart of it is cancelled.
     Leave(K),
+    /// (Only the joined host stops from a tick: its run is lost.)
+    #[cfg_attr(not(feature = "hosts"), allow(dead_code))]
     Stop(Stop),
 }
 

@@ -47,6 +47,11 @@ pub fn policy_meta(config: &Config, spec: &EnvSpec) -> PolicyMeta {
 /// (`algorithm.dataset`: recorded on this env, with rows) and its initial checkpoint
 /// (`train.init_from`: loads, and fits this run's policy).
 pub fn check_inputs(config: &Config, spec: &EnvSpec) -> Result<(), LearnerError> {
+    if config.train.backend == imitate_config::TrainBackend::Candle && !imitate_policy::HAS_CANDLE {
+        return Err(LearnerError::Input {
+            message: imitate_policy::NO_CANDLE.into(),
+        });
+    }
     let mut loaded_rows = None;
     if let Some(d) = &config.algorithm.dataset {
         let (_, manifest) = shards::open(d, spec.id, spec.obs_dim, spec.act_dim).map_err(|e| {

@@ -5,12 +5,16 @@
 //! - [`Policy`]: inference without autograd on plain `f32` buffers, used by actors and
 //!   evaluation; loaded from and saved to safetensors ([`checkpoint`]).
 //! - [`Trainer`]: the learner's model and Adam state, on the native backend (every
-//!   family) or candle (the MLP kinds); exports a [`Policy`] with identical outputs.
+//!   family) or, with the cargo feature `candle`, candle autograd (the MLP kinds: the
+//!   reference the native step is tested against); exports a [`Policy`] with identical
+//!   outputs.
 //! - [`Normaliser`], [`ActionScale`]: observation whitening and action-bound mapping; the
 //!   network sees normalised observations and predicts actions in [-1, 1] units.
 //!
 //! This crate knows nothing of processes or the wire.
 
+#[cfg(feature = "candle")]
+mod candle;
 pub mod checkpoint;
 pub mod diffusion;
 pub mod init;
@@ -29,7 +33,7 @@ pub use meta::{
 pub use mlp::{ActMode, Policy, inference_kernel};
 pub use rows::{Flat, RowSource, Rows, Strided};
 pub use state::{NetState, TrainerState};
-pub use train::{EVAL_BATCH, TrainBackend, TrainError, TrainStats, Trainer};
+pub use train::{EVAL_BATCH, HAS_CANDLE, NO_CANDLE, TrainBackend, TrainError, TrainStats, Trainer};
 
 #[cfg(test)]
 mod tests;

@@ -153,6 +153,7 @@ fn fast_tanh_matches_libm() {
     assert!(crate::mlp::fast_tanh(f32::INFINITY) <= 1.0);
 }
 
+#[cfg(feature = "candle")]
 #[test]
 fn native_and_candle_backends_agree_step_for_step() {
     use crate::TrainBackend;

@@ -5,10 +5,8 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use candle_core::{Device, Tensor, Var};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use imitate_config::PolicyKind;
 pub use imitate_config::TrainBackend;
-use imitate_config::{Activation, PolicyKind};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -19,13 +17,20 @@ use crate::native::{Loss, NativeMlp};
 use crate::rows::{Flat, RowSource};
 use crate::state::TrainerState;
 
+/// Why `train.backend = "candle"` fails in a build without the `candle` feature.
+pub const NO_CANDLE: &str = "train.backend = \"candle\" (the reference backend) is not in this \
+     build of imitate: rebuild with `--features candle`, or use train.backend = \"native\"";
+
+/// Whether this build has the candle backend (cargo feature `candle`).
+pub const HAS_CANDLE: bool = cfg!(feature = "candle");
+
 /// Rows per batch when a loss is evaluated over a whole set.
 pub const EVAL_BATCH: usize = 4096;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
-    #[error("tensor backend: {0}")]
-    Candle(#[from] candle_core::Error),
+    #[error("candle backend: {0}")]
+    Candle(String),
     #[error("the dataset is empty: nothing to train on")]
     EmptyDataset,
     #[error("training diverged: loss became {loss} at step {step} (try a lower train.lr)")]
@@ -57,12 +62,9 @@ pub struct TrainStats {
 }
 
 enum Backend {
-    /// candle tensors and autograd, AdamW without weight decay.
-    Candle {
-        layers: Vec<(Var, Var)>,
-        log_std: Option<Var>,
-        opt: AdamW,
-    },
+    /// candle tensors and autograd, AdamW without weight decay (feature `candle`).
+    #[cfg(feature = "candle")]
+    Candle(crate::candle::CandleMlp),
     /// The same mathematics by hand on flat buffers.
     Native(NativeMlp),
     /// One native categorical head per action dimension.
@@ -105,7 +107,6 @@ pub struct Trainer {
     lr: f64,
     init_log_std: f32,
     rng: ChaCha8Rng,
-    device: Device,
     ema_decay: f32,
     /// Diffusion: one noisy chunk, reused.
     noisy: Vec<f32>,
@@ -144,16 +145,8 @@ impl Trainer {
         seed: u64,
         kind: TrainBackend,
     ) -> Result<Self, TrainError> {
-        let device = Device::Cpu;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let backend = make_backend(
-            &meta,
-            init_log_std,
-            lr,
-            kind,
-            Init::Random(&mut rng),
-            &device,
-        )?;
+        let backend = make_backend(&meta, init_log_std, lr, kind, Init::Random(&mut rng))?;
         Ok(Self {
             normaliser: Normaliser::identity(meta.obs_dim),
             scale: ActionScale::new(&meta.action_low, &meta.action_high),
@@ -163,7 +156,6 @@ impl Trainer {
             lr,
             init_log_std,
             rng,
-            device,
             ema_decay: 0.995,
             noisy: Vec::new(),
             xb: Vec::new(),
@@ -209,7 +201,6 @@ impl Trainer {
             self.lr,
             self.kind,
             Init::From(policy),
-            &self.device,
         )?;
         self.apply_threads();
         self.normaliser = policy.normaliser.clone();
@@ -220,7 +211,8 @@ impl Trainer {
     /// candle backend, whose optimiser state stays inside candle.
     pub fn state(&self, round: u32) -> Option<TrainerState> {
         let (nets, ema) = match &self.backend {
-            Backend::Candle { .. } => return None,
+            #[cfg(feature = "candle")]
+            Backend::Candle(_) => return None,
             Backend::Native(net) => (vec![net.state()], None),
             Backend::Autoregressive(heads) => (heads.iter().map(|h| h.state()).collect(), None),
             Backend::Diffusion { net, ema, .. } => (vec![net.state()], Some(ema.clone())),
@@ -250,7 +242,8 @@ impl Trainer {
             )));
         }
         let fits = match &mut self.backend {
-            Backend::Candle { .. } => false,
+            #[cfg(feature = "candle")]
+            Backend::Candle(_) => false,
             Backend::Native(net) => state.nets.len() == 1 && net.restore(&state.nets[0]),
             Backend::Autoregressive(heads) => {
                 heads.len() == state.nets.len()
@@ -297,14 +290,7 @@ impl Trainer {
             Some(p) => Init::From(p),
             None => Init::Random(&mut self.rng),
         };
-        self.backend = make_backend(
-            &self.meta,
-            self.init_log_std,
-            self.lr,
-            self.kind,
-            init,
-            &self.device,
-        )?;
+        self.backend = make_backend(&self.meta, self.init_log_std, self.lr, self.kind, init)?;
         self.apply_threads();
         Ok(())
     }
@@ -343,7 +329,8 @@ impl Trainer {
             Backend::Autoregressive(heads) => {
                 heads.iter_mut().for_each(|h| h.set_pool(pool.clone()))
             }
-            Backend::Candle { .. } => {}
+            #[cfg(feature = "candle")]
+            Backend::Candle(_) => {}
         }
     }
 
@@ -479,7 +466,8 @@ impl Trainer {
     /// One step on the gathered batch (`xb`, `yb`; the diffusion's and the heads' rows
     /// made from them): its loss (the candle backend reads it only `in_tail`).
     fn step_batch(&mut self, batch_size: usize, in_tail: bool) -> Result<f32, TrainError> {
-        let (od, ad) = (self.meta.obs_dim, self.meta.act_dim);
+        #[cfg(not(feature = "candle"))]
+        let _ = in_tail;
         Ok(match &mut self.backend {
             Backend::Native(mlp) => mlp.step(&self.xb, &self.yb, batch_size, self.lr as f32),
             Backend::Diffusion { net, ema, .. } => {
@@ -505,26 +493,10 @@ impl Trainer {
                 }
                 total
             }
-            Backend::Candle {
-                layers,
-                log_std,
-                opt,
-            } => {
-                let x = Tensor::from_slice(&self.xb, (batch_size, od), &self.device)?;
-                let y = Tensor::from_slice(&self.yb, (batch_size, ad), &self.device)?;
-                let loss = candle_loss(&self.meta, layers, log_std, &x, &y)?;
-                opt.backward_step(&loss)?;
-                if let Some(ls) = log_std {
-                    // Projected, as the native step does: never past its clamp.
-                    let min = self.meta.min_log_std as f64;
-                    ls.set(&ls.as_tensor().clamp(min, crate::meta::MAX_LOG_STD as f64)?)?;
-                }
-                // Reading the scalar synchronises; only the tail is reported.
-                if in_tail {
-                    loss.to_scalar::<f32>()?
-                } else {
-                    0.0
-                }
+            // Reading the loss synchronises; only the tail is reported.
+            #[cfg(feature = "candle")]
+            Backend::Candle(mlp) => {
+                mlp.step(&self.meta, &self.xb, &self.yb, batch_size, in_tail)?
             }
         })
     }
@@ -621,7 +593,6 @@ impl Trainer {
         n: usize,
         noise: &mut ChaCha8Rng,
     ) -> Result<f32, TrainError> {
-        let (od, ad) = (self.meta.obs_dim, self.meta.act_dim);
         if self.meta.kind == PolicyKind::Diffusion {
             self.diffusion_rows(obs, act, Some(noise));
         }
@@ -636,13 +607,8 @@ impl Trainer {
                 }
                 Ok(total)
             }
-            Backend::Candle {
-                layers, log_std, ..
-            } => {
-                let x = Tensor::from_slice(obs, (n, od), &self.device)?;
-                let y = Tensor::from_slice(act, (n, ad), &self.device)?;
-                Ok(candle_loss(&self.meta, layers, log_std, &x, &y)?.to_scalar::<f32>()?)
-            }
+            #[cfg(feature = "candle")]
+            Backend::Candle(mlp) => mlp.loss(&self.meta, obs, act, n),
         }
     }
 
@@ -656,25 +622,8 @@ impl Trainer {
                 (Vec::new(), Vec::new())
             }
             Backend::Diffusion { net, ema, .. } => net.export_with(ema),
-            Backend::Candle {
-                layers, log_std, ..
-            } => {
-                let mut dense = Vec::with_capacity(layers.len());
-                for (w, b) in layers {
-                    let (outputs, inputs) = w.as_tensor().dims2()?;
-                    dense.push(Dense {
-                        weight: w.as_tensor().flatten_all()?.to_vec1::<f32>()?,
-                        bias: b.as_tensor().to_vec1::<f32>()?,
-                        inputs,
-                        outputs,
-                    });
-                }
-                let ls = match log_std {
-                    Some(v) => v.as_tensor().to_vec1::<f32>()?,
-                    None => Vec::new(),
-                };
-                (dense, ls)
-            }
+            #[cfg(feature = "candle")]
+            Backend::Candle(mlp) => mlp.export()?,
         };
         let mut meta = self.meta.clone();
         meta.weights_version = version;
@@ -687,50 +636,6 @@ impl Trainer {
             log_std,
         ))
     }
-}
-
-fn candle_forward(
-    layers: &[(Var, Var)],
-    activation: Activation,
-    x: &Tensor,
-) -> Result<Tensor, TrainError> {
-    let mut h = x.clone();
-    let last = layers.len() - 1;
-    for (i, (w, b)) in layers.iter().enumerate() {
-        h = h
-            .matmul(&w.as_tensor().t()?)?
-            .broadcast_add(b.as_tensor())?;
-        if i != last {
-            h = match activation {
-                Activation::Tanh => h.tanh()?,
-                Activation::Relu => h.relu()?,
-            };
-        }
-    }
-    Ok(h)
-}
-
-fn candle_loss(
-    meta: &PolicyMeta,
-    layers: &[(Var, Var)],
-    log_std: &Option<Var>,
-    x: &Tensor,
-    y: &Tensor,
-) -> Result<Tensor, TrainError> {
-    let mu = candle_forward(layers, meta.activation, x)?;
-    let loss = match (meta.kind, log_std) {
-        (PolicyKind::Gaussian, Some(log_std)) => {
-            let ls = log_std
-                .as_tensor()
-                .clamp(meta.min_log_std, crate::meta::MAX_LOG_STD)?;
-            let z = (y - &mu)?.broadcast_div(&ls.exp()?)?;
-            let half_ln_2pi = 0.5 * (2.0 * std::f64::consts::PI).ln() * meta.act_dim as f64;
-            let quad = (z.sqr()?.sum(1)?.mean(0)? * 0.5)?;
-            (quad + ls.sum_all()?)?.affine(1.0, half_ln_2pi)?
-        }
-        _ => (y - &mu)?.sqr()?.sum(1)?.mean(0)?,
-    };
-    Ok(loss)
 }
 
 /// Seeded initial parameters (uniform in +-1/sqrt(fan_in)), the same for both backends.
@@ -774,7 +679,6 @@ fn make_backend(
     lr: f64,
     kind: TrainBackend,
     init: Init<'_>,
-    dev: &Device,
 ) -> Result<Backend, TrainError> {
     if meta.kind == PolicyKind::Autoregressive {
         if kind == TrainBackend::Candle {
@@ -835,49 +739,15 @@ fn make_backend(
         TrainBackend::Native => {
             Backend::Native(NativeMlp::new(meta, Loss::of(meta.kind), &dense, &log_std))
         }
-        TrainBackend::Candle => candle_backend(meta, &dense, &log_std, lr, dev)?,
-    })
-}
-
-/// The candle backend of an MLP policy with these layers and log-std (AdamW, no decay).
-fn candle_backend(
-    meta: &PolicyMeta,
-    dense: &[Dense],
-    log_std: &[f32],
-    lr: f64,
-    dev: &Device,
-) -> Result<Backend, TrainError> {
-    let mut layers = Vec::new();
-    for d in dense {
-        let w = Tensor::from_slice(&d.weight, (d.outputs, d.inputs), dev)?;
-        let b = Tensor::from_slice(&d.bias, d.outputs, dev)?;
-        layers.push((Var::from_tensor(&w)?, Var::from_tensor(&b)?));
-    }
-    let log_std = match meta.kind {
-        PolicyKind::Gaussian => Some(Var::from_tensor(&Tensor::from_slice(
-            log_std,
-            meta.act_dim,
-            dev,
-        )?)?),
-        PolicyKind::Deterministic | PolicyKind::Autoregressive | PolicyKind::Diffusion => None,
-    };
-    let mut vars: Vec<Var> = layers
-        .iter()
-        .flat_map(|(w, b)| [w.clone(), b.clone()])
-        .collect();
-    vars.extend(log_std.iter().cloned());
-    let opt = AdamW::new(
-        vars,
-        ParamsAdamW {
-            lr,
-            weight_decay: 0.0,
-            ..Default::default()
-        },
-    )?;
-    Ok(Backend::Candle {
-        layers,
-        log_std,
-        opt,
+        #[cfg(feature = "candle")]
+        TrainBackend::Candle => {
+            Backend::Candle(crate::candle::CandleMlp::new(meta, &dense, &log_std, lr)?)
+        }
+        #[cfg(not(feature = "candle"))]
+        TrainBackend::Candle => {
+            let _ = lr;
+            return Err(TrainError::Unsupported(NO_CANDLE));
+        }
     })
 }
 
@@ -886,7 +756,7 @@ pub(crate) mod tests {
     //! The trainer's own forward pass against the exported policy, and the two backends'
     //! parameters against each other.
 
-    use imitate_config::Sampler;
+    use imitate_config::{Activation, Sampler};
 
     use super::*;
     use crate::ActMode;
@@ -961,8 +831,10 @@ pub(crate) mod tests {
         let n = 40;
         let cases = [
             (PolicyKind::Gaussian, TrainBackend::Native),
+            #[cfg(feature = "candle")]
             (PolicyKind::Gaussian, TrainBackend::Candle),
             (PolicyKind::Deterministic, TrainBackend::Native),
+            #[cfg(feature = "candle")]
             (PolicyKind::Deterministic, TrainBackend::Candle),
             (PolicyKind::Autoregressive, TrainBackend::Native),
             (PolicyKind::Diffusion, TrainBackend::Native),
@@ -981,14 +853,9 @@ pub(crate) mod tests {
                     p.act(&obs, &mut act, ActMode::Deterministic, rng);
                     (mean, act)
                 }
-                Backend::Candle { layers, .. } => {
-                    let xt = Tensor::from_slice(&x, (n, 3), &t.device).unwrap();
-                    let mut mean = candle_forward(layers, t.meta.activation, &xt)
-                        .unwrap()
-                        .flatten_all()
-                        .unwrap()
-                        .to_vec1::<f32>()
-                        .unwrap();
+                #[cfg(feature = "candle")]
+                Backend::Candle(mlp) => {
+                    let mut mean = mlp.forward(&t.meta, &x, n).unwrap();
                     t.scale.from_unit(&mut mean);
                     let mut act = vec![0.0; n * 2];
                     p.act(&obs, &mut act, ActMode::Deterministic, rng);
@@ -1083,6 +950,7 @@ pub(crate) mod tests {
 
     /// The native step and candle autograd + AdamW end with the same parameters, not only
     /// the same losses, after 100 steps on the same minibatches.
+    #[cfg(feature = "candle")]
     #[test]
     fn native_and_candle_parameters_agree_after_training() {
         for kind in [PolicyKind::Gaussian, PolicyKind::Deterministic] {
