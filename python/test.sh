@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Builds the Python package (python/) into a venv and runs its tests.
 #   usage: python/test.sh [VENV_DIR]      (default: target/python-venv)
-# The venv gets python/ci-requirements.txt from PyPI (numpy, gymnasium, pytest, maturin);
+# The venv gets python/ci-requirements.txt from PyPI (numpy, gymnasium with MuJoCo, pytest, maturin);
 # `maturin develop` builds the native module in cargo's dev profile, reusing what `cargo
 # test --workspace` built. Needs python3 with venv and pip. Without it, or without PyPI,
 # it says so and exits 0, unless IMITATE_PYTHON_TESTS=require (then 1): the Rust build

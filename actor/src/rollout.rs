@@ -22,6 +22,19 @@ pub enum RolloutError {
         env_obs: usize,
         env_act: usize,
     },
+    /// The expert this actor executes failed (a Python function that raised).
+    #[error(transparent)]
+    Expert(Box<imitate_expert::ExpertError>),
+    /// A Python env's own code raised in `reset` or `step`: it would fail again, so the
+    /// rollout stops (an actor then ends, and its blocks go to the others).
+    #[error("episode {episode}: {source}")]
+    Env { episode: u32, source: Box<EnvError> },
+}
+
+impl From<imitate_expert::ExpertError> for RolloutError {
+    fn from(e: imitate_expert::ExpertError) -> Self {
+        RolloutError::Expert(Box::new(e))
+    }
 }
 
 /// How to run a set of episodes.
@@ -322,14 +335,23 @@ impl Rollout {
         }
         let chunking = chunking.is_some();
         for slot in 0..k {
-            self.start_next(slot, feed, &settings, chunking);
+            self.start_next(slot, feed, &settings, chunking)?;
         }
         while self.envs.any_running() {
-            self.choose_actions(&settings, policy.as_deref_mut(), expert, chunking);
+            self.choose_actions(&settings, policy.as_deref_mut(), expert, chunking)?;
             if settings.record_rows {
                 self.prev_obs.copy_from_slice(self.envs.obs());
             }
-            let error = self.envs.step(&self.actions);
+            let error = match self.envs.step(&self.actions) {
+                Some((slot, e)) if e.is_foreign() => {
+                    let episode = self.slot_episode[slot].unwrap_or_default();
+                    return Err(RolloutError::Env {
+                        episode,
+                        source: Box::new(e),
+                    });
+                }
+                other => other,
+            };
             let failed = error.map(|(slot, e)| (slot, ErrorKind::of(&e)));
             if feed.watches() {
                 for slot in (0..k).filter(|&s| self.envs.outcome(s).is_some()) {
@@ -366,7 +388,7 @@ impl Rollout {
             // during the step).
             for slot in 0..k {
                 if self.slot_episode[slot].is_none() {
-                    self.start_next(slot, feed, &settings, chunking);
+                    self.start_next(slot, feed, &settings, chunking)?;
                 }
             }
         }
@@ -409,19 +431,25 @@ impl Rollout {
     }
 
     /// Starts the feed's next episode in `slot`, or leaves the slot idle when it has none.
+    /// Fails only if the env's reset does (a Python env that raised).
     fn start_next(
         &mut self,
         slot: usize,
         feed: &mut dyn Feed,
         settings: &RolloutSettings,
         chunking: bool,
-    ) {
+    ) -> Result<(), RolloutError> {
         let Some(j) = feed.next_episode() else {
             self.slot_episode[slot] = None;
-            return;
+            return Ok(());
         };
         let seed = episode_seed(settings.seed, j);
-        self.envs.reset_slot(slot, seed);
+        self.envs
+            .reset_slot(slot, seed)
+            .map_err(|e| RolloutError::Env {
+                episode: j,
+                source: Box::new(e),
+            })?;
         self.slot_episode[slot] = Some(j);
         if feed.watches() {
             feed.watch(slot, j, &self.envs);
@@ -430,18 +458,20 @@ impl Rollout {
         if chunking {
             self.chunks.start(slot, self.envs.slot_obs(slot));
         }
+        Ok(())
     }
 
     /// Writes every running slot's action for this step into `self.actions`: the policy's
     /// (one batched call, or the slot's plan), or with probability beta the expert's, then
-    /// per-slot exploration noise or sampling, each from the episode's own RNG.
+    /// per-slot exploration noise or sampling, each from the episode's own RNG. Fails
+    /// only if the expert does.
     fn choose_actions(
         &mut self,
         settings: &RolloutSettings,
         mut policy: Option<&mut Policy>,
         expert: Option<&dyn Oracle>,
         chunking: bool,
-    ) {
+    ) -> Result<(), RolloutError> {
         let ad = self.layout.act_dim;
         if settings.beta < 1.0
             && !chunking
@@ -467,11 +497,11 @@ impl Rollout {
                     self.chunks.interrupt(slot);
                 }
                 if let Some(e) = expert {
-                    e.act(
+                    e.try_act(
                         self.envs.slot_obs(slot),
                         episode_key(settings.round, j),
                         row,
-                    );
+                    )?;
                 }
             } else if let (true, Some(p)) = (chunking, policy.as_deref_mut()) {
                 self.chunks.next_action(slot, p, rng, row);
@@ -489,6 +519,7 @@ impl Rollout {
             }
             self.expert_acted[slot] = use_expert;
         }
+        Ok(())
     }
 
     /// Appends a transition row for every slot that stepped (on-policy: with its

@@ -36,6 +36,7 @@ pub enum ConfigError {
 pub struct Config {
     #[serde(default)]
     pub run: RunSection,
+    #[serde(default)]
     pub env: EnvSection,
     #[serde(default)]
     pub policy: PolicySection,
@@ -64,14 +65,27 @@ pub enum ExpertKind {
     /// A trained policy (`expert.checkpoint`), acting deterministically: the Gaussian's
     /// mean, each dimension's most likely bin.
     Policy,
+    /// A Python function (`expert.callable`), called with a float32 array `[n, obs_dim]`
+    /// and returning `[n, act_dim]`; runs where every role is a Python process (the
+    /// Python package's `imitate` command and `imitate.run`).
+    Python,
 }
 
 /// `[expert]`: the expert of BC and DAgger runs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ExpertSection {
-    /// `oracle` (default) or `policy`.
+    /// `oracle` (default), `policy` or `python`.
     pub kind: ExpertKind,
+    /// `kind = "python"`: the function, `package.module:function` (the function may be an
+    /// attribute path, `module:object.method`). Its module is imported from
+    /// `expert.python_path`, then `PYTHONPATH` and the interpreter's own paths.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub callable: Option<String>,
+    /// `kind = "python"`: the folder searched first for the callable's module; the
+    /// launcher sets it to the config file's folder (absolute) when it is not given.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub python_path: Option<std::path::PathBuf>,
     /// `kind = "policy"`: the checkpoint (a `policy.safetensors` of this env, e.g. a PPO
     /// run's). A relative path is taken from the current directory; the run's config.toml
     /// stores it absolute. `imitate run --expert CKPT` sets both fields.
@@ -94,6 +108,8 @@ impl Default for ExpertSection {
     fn default() -> Self {
         Self {
             kind: ExpertKind::Oracle,
+            callable: None,
+            python_path: None,
             checkpoint: None,
             processes: 1,
             clip_labels: true,
@@ -133,12 +149,114 @@ impl Default for RunSection {
     }
 }
 
-/// `[env]`: which environment.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// `[env]`: which environment: one of ours (`id`), a Gymnasium env (`gymnasium`) or a
+/// factory's (`factory`), the last two hosted in Python.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EnvSection {
-    /// Registry id (`imitate envs` lists them), e.g. `reacher`.
+    /// Registry id (`imitate envs` lists them), e.g. `reacher`. For a Python env, parsing
+    /// sets it to `gymnasium:ID` or `factory:MODULE:FUNCTION`, the id every role and
+    /// checkpoint knows it by.
+    #[serde(default)]
     pub id: String,
+    /// A Gymnasium id (`gymnasium.make(ID, **kwargs)`), e.g. `HalfCheetah-v5`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gymnasium: Option<String>,
+    /// `gymnasium.make`'s keyword arguments (with `gymnasium` only).
+    #[serde(default, skip_serializing_if = "toml::Table::is_empty")]
+    pub kwargs: toml::Table,
+    /// `package.module:function`, called with no arguments, returning a Gymnasium env;
+    /// its module is imported from `python_path` first, then `PYTHONPATH`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub factory: Option<String>,
+    /// The `info` key that says an episode succeeded (default `is_success`; an env
+    /// without it reports returns only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub success_key: Option<String>,
+    /// The folder searched first for a factory's module; the launcher sets it to the
+    /// config file's folder (absolute) when it is not given.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub python_path: Option<std::path::PathBuf>,
+}
+
+impl EnvSection {
+    /// Whether this env is hosted in Python (a Gymnasium env or a factory's).
+    pub fn is_python(&self) -> bool {
+        self.gymnasium.is_some() || self.factory.is_some()
+    }
+
+    /// Sets `id` for a Python env; refuses anything but exactly one of `id`,
+    /// `gymnasium` and `factory` (a resolved config's `id` is its Python env's own).
+    fn resolve(&mut self, path: &Path) -> Result<(), ConfigError> {
+        let derived = match (&self.gymnasium, &self.factory) {
+            (Some(_), Some(_)) => {
+                return invalid(
+                    path,
+                    "env.factory",
+                    "give one of env.gymnasium and env.factory",
+                );
+            }
+            (Some(g), None) => format!("gymnasium:{g}"),
+            (None, Some(f)) if !is_callable_path(f) => {
+                return invalid(
+                    path,
+                    "env.factory",
+                    "must be `package.module:function` (dotted Python names)",
+                );
+            }
+            (None, Some(f)) => format!("factory:{f}"),
+            (None, None) => {
+                if self.id.is_empty() {
+                    return invalid(
+                        path,
+                        "env.id",
+                        "say which env: id = \"reacher\" (`imitate envs` lists them), \
+                         gymnasium = \"HalfCheetah-v5\", or factory = \"package.module:function\"",
+                    );
+                }
+                let extras = [
+                    ("env.kwargs", !self.kwargs.is_empty()),
+                    ("env.success_key", self.success_key.is_some()),
+                    ("env.python_path", self.python_path.is_some()),
+                ];
+                if let Some((field, _)) = extras.iter().find(|(_, given)| *given) {
+                    return invalid(
+                        path,
+                        field,
+                        "is for a Python env (env.gymnasium or env.factory)",
+                    );
+                }
+                return Ok(());
+            }
+        };
+        if self
+            .gymnasium
+            .as_deref()
+            .is_some_and(|g| g.trim().is_empty() || g.contains(char::is_whitespace))
+        {
+            return invalid(
+                path,
+                "env.gymnasium",
+                "must be a registered id, e.g. \"HalfCheetah-v5\"",
+            );
+        }
+        if self.factory.is_some() && !self.kwargs.is_empty() {
+            return invalid(
+                path,
+                "env.kwargs",
+                "is for env.gymnasium (a factory takes no arguments)",
+            );
+        }
+        if !self.id.is_empty() && self.id != derived {
+            return invalid(
+                path,
+                "env.id",
+                "give one of env.id, env.gymnasium and env.factory",
+            );
+        }
+        self.id = derived;
+        Ok(())
+    }
 }
 
 /// Which policy family.
@@ -591,6 +709,20 @@ pub const MAX_EPISODES: u32 = 1_000_000;
 pub const MAX_ROUNDS: u32 = 100_000;
 
 /// The error for `field` of the config file at `path`.
+/// `module.path:attr.path`: dotted Python identifiers on both sides of one colon.
+fn is_callable_path(text: &str) -> bool {
+    let dotted = |part: &str| {
+        !part.is_empty()
+            && part.split('.').all(|name| {
+                let mut chars = name.chars();
+                chars.next().is_some_and(|c| c == '_' || c.is_alphabetic())
+                    && chars.all(|c| c == '_' || c.is_alphanumeric())
+            })
+    };
+    text.split_once(':')
+        .is_some_and(|(module, function)| dotted(module) && dotted(function))
+}
+
 fn invalid(path: &Path, field: &'static str, message: &str) -> Result<(), ConfigError> {
     Err(ConfigError::Invalid {
         path: path.to_owned(),
@@ -611,10 +743,11 @@ impl Config {
 
     /// Parses and checks config text; `path` is only used in messages.
     pub fn parse(text: &str, path: &Path) -> Result<Self, ConfigError> {
-        let config: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
+        let mut config: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
             path: path.to_owned(),
             message: e.to_string(),
         })?;
+        config.env.resolve(path)?;
         config.check(path)?;
         Ok(config)
     }
@@ -723,6 +856,7 @@ impl Config {
             );
         }
         self.check_ppo(path)?;
+        self.check_python_expert(path)?;
         match (self.expert.kind, &self.expert.checkpoint) {
             (ExpertKind::Policy, None) => {
                 return invalid(
@@ -731,14 +865,16 @@ impl Config {
                     "expert.kind = \"policy\" needs the checkpoint (a policy.safetensors)",
                 );
             }
-            (ExpertKind::Oracle, Some(_)) => {
+            (ExpertKind::Oracle | ExpertKind::Python, Some(_)) => {
                 return invalid(
                     path,
                     "expert.kind",
                     "expert.checkpoint is set: say kind = \"policy\" to label with it",
                 );
             }
-            (ExpertKind::Policy, Some(_)) if self.algorithm.kind == AlgorithmKind::Ppo => {
+            (ExpertKind::Policy | ExpertKind::Python, _)
+                if self.algorithm.kind == AlgorithmKind::Ppo =>
+            {
                 return invalid(path, "expert.kind", "PPO runs use no expert");
             }
             _ => {}
@@ -747,6 +883,35 @@ impl Config {
             return invalid(path, "algorithm.beta_decay", "must be in [0, 1]");
         }
         Ok(())
+    }
+
+    /// `expert.callable` is given exactly for `kind = "python"`, as `module:function`.
+    fn check_python_expert(&self, path: &Path) -> Result<(), ConfigError> {
+        let e = &self.expert;
+        match (e.kind, &e.callable) {
+            (ExpertKind::Python, None) => invalid(
+                path,
+                "expert.callable",
+                "expert.kind = \"python\" needs callable = \"package.module:function\"",
+            ),
+            (ExpertKind::Python, Some(c)) if !is_callable_path(c) => invalid(
+                path,
+                "expert.callable",
+                "must be `package.module:function` (Python names, dotted; the function may be \
+                 an attribute path)",
+            ),
+            (ExpertKind::Oracle | ExpertKind::Policy, Some(_)) => invalid(
+                path,
+                "expert.kind",
+                "expert.callable is set: say kind = \"python\" to label with it",
+            ),
+            _ if e.python_path.is_some() && e.kind != ExpertKind::Python => invalid(
+                path,
+                "expert.python_path",
+                "is where a python expert's module is found: only with kind = \"python\"",
+            ),
+            _ => Ok(()),
+        }
     }
 
     /// Every size (batch, steps, widths, episodes, rounds, threads, rows) within its bound.
@@ -1050,6 +1215,67 @@ mod tests {
         }
     }
 
+    /// `[env]` names one env: ours by id, a Gymnasium id (with kwargs) or a factory;
+    /// parsing gives a Python env its registry id, and a resolved config parses again.
+    #[test]
+    fn the_env_is_one_of_id_gymnasium_and_factory() {
+        let parse = |t: &str| Config::parse(t, Path::new("env.toml"));
+        let gym =
+            parse("[env]\ngymnasium = \"HalfCheetah-v5\"\nkwargs = { reset_noise_scale = 0.2 }\n")
+                .unwrap();
+        assert_eq!(gym.env.id, "gymnasium:HalfCheetah-v5");
+        assert!(gym.env.is_python());
+        assert_eq!(parse(&gym.to_toml()).unwrap().env, gym.env);
+        let factory = parse("[env]\nfactory = \"my.envs:make\"\n").unwrap();
+        assert_eq!(factory.env.id, "factory:my.envs:make");
+        assert!(!parse("[env]\nid = \"reacher\"\n").unwrap().env.is_python());
+        for (text, field) in [
+            ("[env]\n", "env.id"),
+            ("[run]\nseed = 1\n", "env.id"),
+            (
+                "[env]\nid = \"reacher\"\ngymnasium = \"Hopper-v5\"\n",
+                "env.id",
+            ),
+            (
+                "[env]\ngymnasium = \"Hopper-v5\"\nfactory = \"m:f\"\n",
+                "env.factory",
+            ),
+            ("[env]\nfactory = \"m\"\n", "env.factory"),
+            (
+                "[env]\nfactory = \"m:f\"\nkwargs = { a = 1 }\n",
+                "env.kwargs",
+            ),
+            ("[env]\ngymnasium = \"Hopper v5\"\n", "env.gymnasium"),
+            (
+                "[env]\nid = \"reacher\"\nkwargs = { a = 1 }\n",
+                "env.kwargs",
+            ),
+            (
+                "[env]\nid = \"reacher\"\nsuccess_key = \"ok\"\n",
+                "env.success_key",
+            ),
+        ] {
+            let e = parse(text).unwrap_err().to_string();
+            assert!(e.contains(field), "{text}: {e}");
+        }
+        // Naming the env anew with --set replaces the old one.
+        let swapped = gym
+            .with_fields(
+                &[("env.gymnasium", toml::Value::String("Walker2d-v5".into()))],
+                Path::new("env.toml"),
+            )
+            .unwrap();
+        assert_eq!(swapped.env.id, "gymnasium:Walker2d-v5");
+        let ours = gym
+            .with_fields(
+                &[("env.id", toml::Value::String("reacher".into()))],
+                Path::new("e"),
+            )
+            .unwrap_err()
+            .to_string();
+        assert!(ours.contains("env.kwargs"), "{ours}");
+    }
+
     /// A policy expert needs its checkpoint, a checkpoint needs `kind = "policy"`.
     #[test]
     fn expert_fields_are_checked() {
@@ -1061,10 +1287,42 @@ mod tests {
                 "[algorithm]\nkind = \"ppo\"\n[expert]\nkind = \"policy\"\ncheckpoint = \"e\"\n",
                 "expert.kind",
             ),
+            ("[expert]\nkind = \"python\"\n", "expert.callable"),
+            (
+                "[expert]\nkind = \"python\"\ncallable = \"mod\"\n",
+                "expert.callable",
+            ),
+            (
+                "[expert]\nkind = \"python\"\ncallable = \"m:f:g\"\n",
+                "expert.callable",
+            ),
+            (
+                "[expert]\nkind = \"python\"\ncallable = \"1m:f\"\n",
+                "expert.callable",
+            ),
+            (
+                "[expert]\nkind = \"python\"\ncallable = \"m.:f\"\n",
+                "expert.callable",
+            ),
+            ("[expert]\ncallable = \"m:f\"\n", "expert.kind"),
+            ("[expert]\npython_path = \"/x\"\n", "expert.python_path"),
+            (
+                "[expert]\nkind = \"python\"\ncallable = \"m:f\"\ncheckpoint = \"e\"\n",
+                "expert.kind",
+            ),
+            (
+                "[algorithm]\nkind = \"ppo\"\n[expert]\nkind = \"python\"\ncallable = \"m:f\"\n",
+                "expert.kind",
+            ),
         ] {
             let e = Config::parse(&format!("{base}{extra}"), Path::new("x.toml")).unwrap_err();
             assert!(e.to_string().contains(field), "{extra}: {e}");
         }
+        let python =
+            format!("{base}[expert]\nkind = \"python\"\ncallable = \"pkg.experts:Pd.act\"\n");
+        let c = Config::parse(&python, Path::new("ok.toml")).unwrap();
+        assert_eq!(c.expert.kind, ExpertKind::Python);
+        assert_eq!(c.expert.callable.as_deref(), Some("pkg.experts:Pd.act"));
         let ok = format!("{base}[expert]\nkind = \"policy\"\ncheckpoint = \"e.safetensors\"\n");
         assert_eq!(
             Config::parse(&ok, Path::new("ok.toml"))

@@ -54,6 +54,15 @@ impl Config {
             message,
         };
         let mut table = toml::Table::try_from(self).map_err(|e| parse(e.to_string()))?;
+        // Naming the env anew replaces it: one of env.id, env.gymnasium, env.factory.
+        let which = ["env.id", "env.gymnasium", "env.factory"];
+        if fields.iter().any(|(f, _)| which.contains(f))
+            && let Some(toml::Value::Table(env)) = table.get_mut("env")
+        {
+            for key in ["id", "gymnasium", "factory"] {
+                env.remove(key);
+            }
+        }
         for (field, value) in fields {
             set(&mut table, field, value.clone()).map_err(parse)?;
         }

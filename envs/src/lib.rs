@@ -8,6 +8,8 @@
 //! - [`make`] / [`spec`]: envs by id: the built-in [`REGISTRY`] and those another crate
 //!   added with [`register`] (a binary of its own that registers its envs, then runs the
 //!   command line: every role it starts runs the same binary, so every role sees them).
+//! - [`load_foreign`]: a Gymnasium env or a factory's (`[env] gymnasium` / `factory`), made
+//!   by the Python package's native module where it is loaded.
 //! - [`reacher`]: planar 2-link arm on rapier2d; [`pusher`]: the 6.884 puck pusher;
 //!   [`maze`]: D4RL-style point mazes.
 //! - [`hopper`], [`walker`], [`cheetah`]: Gymnasium v5's planar legged robots on rapier2d
@@ -16,6 +18,7 @@
 //! This crate knows nothing of processes, policies or the wire.
 
 pub mod cheetah;
+mod foreign;
 pub mod hopper;
 pub mod locomotion;
 pub mod maze;
@@ -25,6 +28,7 @@ pub mod scene;
 mod vec_env;
 pub mod walker;
 
+pub use foreign::{ForeignEnv, ForeignSource, MakeForeign, load_foreign, register_foreign_maker};
 pub use scene::{Colour, Scene, Shape};
 pub use vec_env::{EpisodeEnd, VecEnv};
 
@@ -77,6 +81,9 @@ pub enum SuccessRule {
     /// No goal: an episode succeeds when it runs to its step limit without terminating
     /// (a legged robot that did not fall). Returns are the figure to read.
     Survived,
+    /// The env says (a Gymnasium env's `info[success_key]` at the episode's last step);
+    /// an env that never says has no success figure: read its returns.
+    Reported,
 }
 
 impl SuccessRule {
@@ -94,12 +101,17 @@ impl SuccessRule {
             SuccessRule::Survived => {
                 "the episode reaches its step limit without terminating (no fall)".to_owned()
             }
+            SuccessRule::Reported => {
+                "the env's info says so at the episode's last step (`is_success` or \
+                 env.success_key); without it, returns only"
+                    .to_owned()
+            }
         }
     }
 
     /// Whether success is judged by a distance to a goal (and distances mean anything).
     pub fn uses_distance(self) -> bool {
-        !matches!(self, SuccessRule::Survived)
+        !matches!(self, SuccessRule::Survived | SuccessRule::Reported)
     }
 }
 
@@ -184,6 +196,15 @@ pub enum EnvError {
     NonFiniteState { env: &'static str, step: u32 },
     #[error("{env}: step called before reset or after the episode ended")]
     NotRunning { env: &'static str },
+    #[error(
+        "env `{0}` is a Python env: install the Python package (pip install ./python) and \
+         run the config with its command (`python -m imitate run CONFIG`) or \
+         `imitate.run(CONFIG)`, whose roles are Python processes"
+    )]
+    NoPython(String),
+    /// A Python env failed: where and why (the traceback's last line).
+    #[error("{env}: {message}")]
+    Foreign { env: &'static str, message: String },
 }
 
 /// A Gymnasium-style environment.
@@ -192,6 +213,12 @@ pub trait Env: Send {
     /// Starts an episode; the same seed gives the same initial state and, with the same
     /// actions, the same trajectory. Writes the first observation into `obs`.
     fn reset(&mut self, seed: u64, obs: &mut [f32]);
+    /// [`Env::reset`] for an env that can fail (a Python env that raises): what
+    /// [`VecEnv`] calls. The default never fails.
+    fn try_reset(&mut self, seed: u64, obs: &mut [f32]) -> Result<(), EnvError> {
+        self.reset(seed, obs);
+        Ok(())
+    }
     /// Advances one step; writes the next observation into `obs`.
     fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Result<StepOutcome, EnvError>;
     /// What the env looks like now (after `reset` or `step`), read from its physics
@@ -286,17 +313,36 @@ static REGISTERED: std::sync::RwLock<Vec<EnvEntry>> = std::sync::RwLock::new(Vec
 /// the command line (`imitate_cli::cli`); the roles a run starts are that binary too.
 pub fn register(entry: EnvEntry) -> Result<(), EnvError> {
     let spec = (entry.spec)();
+    if spec.id != entry.id {
+        return Err(EnvError::BadEntry {
+            id: entry.id.to_owned(),
+            why: format!("its spec says id `{}`", spec.id),
+        });
+    }
+    check_spec(&spec)?;
+    let mut registered = REGISTERED.write().unwrap_or_else(|p| p.into_inner());
+    if REGISTRY
+        .iter()
+        .chain(registered.iter())
+        .any(|e| e.id == entry.id)
+    {
+        return Err(EnvError::DuplicateEnv(entry.id.to_owned()));
+    }
+    registered.push(entry);
+    Ok(())
+}
+
+/// What every env added at run time must be: a one-word id, at least one observation and
+/// action component, one finite `low < high` pair per action component, a step limit.
+fn check_spec(spec: &EnvSpec) -> Result<(), EnvError> {
     let bad = |why: String| {
         Err(EnvError::BadEntry {
-            id: entry.id.to_owned(),
+            id: spec.id.to_owned(),
             why,
         })
     };
-    if entry.id.is_empty() || entry.id.chars().any(|c| c.is_whitespace()) {
+    if spec.id.is_empty() || spec.id.chars().any(|c| c.is_whitespace()) {
         return bad("an id is one word, e.g. `double-integrator`".into());
-    }
-    if spec.id != entry.id {
-        return bad(format!("its spec says id `{}`", spec.id));
     }
     if spec.obs_dim == 0 || spec.act_dim == 0 {
         return bad("observations and actions need at least one component".into());
@@ -316,15 +362,6 @@ pub fn register(entry: EnvEntry) -> Result<(), EnvError> {
     if spec.max_episode_steps == 0 {
         return bad("max_episode_steps must be at least 1".into());
     }
-    let mut registered = REGISTERED.write().unwrap_or_else(|p| p.into_inner());
-    if REGISTRY
-        .iter()
-        .chain(registered.iter())
-        .any(|e| e.id == entry.id)
-    {
-        return Err(EnvError::DuplicateEnv(entry.id.to_owned()));
-    }
-    registered.push(entry);
     Ok(())
 }
 
@@ -348,18 +385,52 @@ fn known_ids() -> String {
     entries()
         .iter()
         .map(|e| e.id)
+        .chain(foreign::loaded_ids())
         .collect::<Vec<_>>()
         .join(", ")
 }
 
-/// Builds an env by id.
+/// Builds an env by id (a foreign env's making can fail: its Python raised).
 pub fn make(id: &str) -> Result<Box<dyn Env>, EnvError> {
-    entry(id).map(|e| (e.make)())
+    match foreign_env(id)? {
+        Some(f) => (f.make)(),
+        None => entry(id).map(|e| (e.make)()),
+    }
 }
 
 /// The spec of an env by id, without building it.
 pub fn spec(id: &str) -> Result<EnvSpec, EnvError> {
-    entry(id).map(|e| (e.spec)())
+    match foreign_env(id)? {
+        Some(f) => Ok(f.spec.clone()),
+        None => entry(id).map(|e| (e.spec)()),
+    }
+}
+
+/// The foreign env of `id`: one loaded already, or (for `gymnasium:ID`, e.g. the env of a
+/// checkpoint being evaluated) the Gymnasium env of that id made with no keyword
+/// arguments.
+fn foreign_env(id: &str) -> Result<Option<std::sync::Arc<ForeignEnv>>, EnvError> {
+    if let Some(f) = foreign::loaded(id) {
+        return Ok(Some(f));
+    }
+    let Some(gym) = id.strip_prefix("gymnasium:") else {
+        return Ok(None);
+    };
+    load_foreign(&ForeignSource {
+        id: id.to_owned(),
+        gymnasium: Some(gym.to_owned()),
+        kwargs_json: "{}".into(),
+        ..Default::default()
+    })?;
+    Ok(foreign::loaded(id))
+}
+
+impl EnvError {
+    /// An error of a Python env's own code (it raised): it would recur, so a rollout
+    /// stops on it instead of going on with the next episode.
+    pub fn is_foreign(&self) -> bool {
+        matches!(self, EnvError::Foreign { .. })
+    }
 }
 
 /// A non-finite observation after a step is a physics blow-up: an error, never data.

@@ -96,15 +96,20 @@ impl VecEnv {
         self.slots[i].len
     }
 
-    pub fn reset_slot(&mut self, i: usize, seed: u64) {
+    /// Starts an episode in slot `i`; a failed reset (a Python env that raised) leaves it
+    /// idle.
+    pub fn reset_slot(&mut self, i: usize, seed: u64) -> Result<(), EnvError> {
         let d = self.spec.obs_dim;
         let slot = &mut self.slots[i];
-        slot.env.reset(seed, &mut self.obs[i * d..(i + 1) * d]);
+        slot.running = false;
+        slot.env
+            .try_reset(seed, &mut self.obs[i * d..(i + 1) * d])?;
         slot.running = true;
         slot.seed = seed;
         slot.ret = 0.0;
         slot.len = 0;
         slot.clipped = 0;
+        Ok(())
     }
 
     /// Stops slot `i` without reporting an episode end (e.g. after an error).
@@ -187,7 +192,7 @@ mod tests {
         let mut singles: Vec<_> = (0..3).map(|_| crate::make("reacher").unwrap()).collect();
         let mut obs = vec![vec![0.0; 10]; 3];
         for i in 0..3 {
-            v.reset_slot(i, 100 + i as u64);
+            v.reset_slot(i, 100 + i as u64).unwrap();
             singles[i].reset(100 + i as u64, &mut obs[i]);
         }
         let actions = [0.3, -0.2, 1.0, 1.0, -0.7, 0.1];

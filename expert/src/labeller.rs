@@ -118,20 +118,22 @@ pub fn run<S: Service>(
     let mut summary = l.relabel.summary;
     match result {
         Ok(()) => info!(?summary, "stop requested by the learner"),
-        Err(e) => match e.stop_cause() {
+        Err(LabellerError::Wire(e)) => match e.stop_cause() {
             Some(cause) => {
                 info!(?summary, %cause, "stopping");
                 summary.stopped = Some(cause.clone());
             }
             None => return Err(e.into()),
         },
+        Err(e) => return Err(e),
     }
     Ok(summary)
 }
 
 impl<S: Service> Labeller<'_, S> {
-    /// Until the learner's `STOP` (Ok) or a stop of this role (`WireError::Stopped`).
-    fn serve(&mut self) -> Result<(), WireError> {
+    /// Until the learner's `STOP` (Ok), a stop of this role (`WireError::Stopped`) or an
+    /// expert that failed.
+    fn serve(&mut self) -> Result<(), LabellerError> {
         loop {
             let (mut stop, mut hello) = (false, false);
             let last_seq = &mut self.last_seq;
@@ -151,12 +153,12 @@ impl<S: Service> Labeller<'_, S> {
             if stop {
                 // A signal of our own that came with the learner's STOP is the cause.
                 if self.wire.stop_requested() {
-                    return Err(self.wire.stopped());
+                    return Err(self.wire.stopped().into());
                 }
                 return Ok(());
             }
             if batches == 0 && self.wire.wait(Duration::from_millis(200)) == WaitOutcome::Stop {
-                return Err(self.wire.stopped());
+                return Err(self.wire.stopped().into());
             }
         }
     }
@@ -174,22 +176,26 @@ impl<S: Service> Labeller<'_, S> {
     }
 
     /// Relabels and forwards every batch waiting now; returns how many there were.
-    fn relabel_waiting(&mut self) -> Result<usize, WireError> {
-        let mut send_error = None;
+    fn relabel_waiting(&mut self) -> Result<usize, LabellerError> {
+        let mut send_error: Option<LabellerError> = None;
         let batches = self.transitions.drain(|h, rows| {
             if send_error.is_some() || !self.partition.owns(h.block) {
                 return;
             }
             let result = match h.kind {
-                batch_kind::ROWS => {
-                    let dropped = self.relabel.batch(h.round, rows);
-                    if dropped > 0 {
-                        *self.dropped.entry(h.claim).or_default() += dropped;
+                batch_kind::ROWS => match self.relabel.batch(h.round, rows) {
+                    Ok(dropped) => {
+                        if dropped > 0 {
+                            *self.dropped.entry(h.claim).or_default() += dropped;
+                        }
+                        let out = &self.relabel.out;
+                        let rows = (out.len() / self.relabel.ll.stride()) as u32;
+                        self.labelled
+                            .send(BatchHeader { rows, ..*h }, out)
+                            .map_err(LabellerError::from)
                     }
-                    let out = &self.relabel.out;
-                    let rows = (out.len() / self.relabel.ll.stride()) as u32;
-                    self.labelled.send(BatchHeader { rows, ..*h }, out)
-                }
+                    Err(e) => Err(e.into()),
+                },
                 batch_kind::END_OF_BLOCK => {
                     let d = self.dropped.remove(&h.claim).unwrap_or(0);
                     if d > 0 {
@@ -201,7 +207,9 @@ impl<S: Service> Labeller<'_, S> {
                             "rows dropped"
                         );
                     }
-                    self.labelled.send(BatchHeader { dropped: d, ..*h }, &[])
+                    self.labelled
+                        .send(BatchHeader { dropped: d, ..*h }, &[])
+                        .map_err(LabellerError::from)
                 }
                 _ => Ok(0),
             };
@@ -219,8 +227,9 @@ impl<S: Service> Labeller<'_, S> {
 impl Relabel<'_> {
     /// Labels the transition rows of one batch of `round` into `self.out` (the expert
     /// labels the batch's finite observations in one call); rows whose observation or
-    /// label is not finite are left out and counted. Returns how many.
-    fn batch(&mut self, round: u32, rows: &[f32]) -> u64 {
+    /// label is not finite are left out and counted. Returns how many; an expert that
+    /// failed (a Python function that raised) is an error.
+    fn batch(&mut self, round: u32, rows: &[f32]) -> Result<u64, crate::ExpertError> {
         let (tl, ll) = (self.tl, self.ll);
         let s = &mut self.summary;
         self.out.clear();
@@ -241,7 +250,7 @@ impl Relabel<'_> {
         self.labels.resize(self.keys.len() * ll.act_dim, 0.0);
         if !self.keys.is_empty() {
             self.oracle
-                .act_batch(&self.obs, &self.keys, &mut self.labels);
+                .try_act_batch(&self.obs, &self.keys, &mut self.labels)?;
         }
         let mut labels = self.labels.chunks_exact(ll.act_dim);
         for row in rows.chunks_exact(tl.stride()) {
@@ -266,6 +275,6 @@ impl Relabel<'_> {
             );
         }
         s.labelled += rows.len() as u64 / tl.stride() as u64 - dropped;
-        dropped
+        Ok(dropped)
     }
 }

@@ -4,9 +4,11 @@
 //!   so any process (the labeller, or an actor executing the expert) gives the same label.
 //! - [`oracle_for`]: the oracle of an env id (this crate's, or one another crate added with
 //!   [`register_oracle`] for its own env).
-//! - [`expert_for`]: the expert a config names: its env's oracle, or a trained policy
-//!   ([`PolicyExpert`], `expert.kind = "policy"`), its actions clipped to the env's bounds
-//!   ([`Bounded`]): a label is what the env would execute.
+//! - [`expert_for`]: the expert a config names: its env's oracle, a trained policy
+//!   ([`PolicyExpert`], `expert.kind = "policy"`) or a Python function (`expert.kind =
+//!   "python"`, made by what the Python package registers with
+//!   [`register_python_experts`]), its actions clipped to the env's bounds ([`Bounded`]):
+//!   a label is what the env would execute.
 //! - [`labeller`]: the `imitate expert` role: transitions in, labelled rows out.
 
 pub mod labeller;
@@ -44,6 +46,25 @@ pub trait Oracle: Send {
             self.act(o, e, a);
         }
     }
+
+    /// [`Oracle::act`] for an expert that can fail (a Python function that raises or
+    /// returns the wrong shape): what the actors executing the expert call. The default
+    /// never fails.
+    fn try_act(&self, obs: &[f32], episode: u64, action: &mut [f32]) -> Result<(), ExpertError> {
+        self.act(obs, episode, action);
+        Ok(())
+    }
+
+    /// [`Oracle::act_batch`] for an expert that can fail: what the labeller calls.
+    fn try_act_batch(
+        &self,
+        obs: &[f32],
+        episodes: &[u64],
+        actions: &mut [f32],
+    ) -> Result<(), ExpertError> {
+        self.act_batch(obs, episodes, actions);
+        Ok(())
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -76,11 +97,37 @@ pub enum ExpertError {
     #[error("expert.kind = \"policy\" needs expert.checkpoint = PATH (a policy.safetensors)")]
     NoCheckpoint,
     #[error(
+        "expert.kind = \"python\" calls a Python function, so every role must be a Python \
+         process: install the Python package (pip install ./python) and run the config with \
+         its command (`python -m imitate run CONFIG`) or `imitate.run(CONFIG)`"
+    )]
+    NoPython,
+    /// The Python expert failed: what and why (the callable is named).
+    #[error("{0}")]
+    Python(String),
+    #[error(
         "expert.checkpoint {path} is a diffusion policy, which samples every action: an \
          expert must give the same label wherever it runs (use a gaussian, deterministic or \
          autoregressive policy)"
     )]
     Sampling { path: std::path::PathBuf },
+}
+
+/// Makes the expert of `expert.kind = "python"` from the config (the Python package's
+/// native module registers it with [`register_python_experts`] when it loads).
+pub type MakePythonExpert = fn(&imitate_config::Config) -> Result<Box<dyn Oracle>, ExpertError>;
+static PYTHON_EXPERTS: std::sync::OnceLock<MakePythonExpert> = std::sync::OnceLock::new();
+
+/// Lets [`expert_for`] make `expert.kind = "python"` experts in this process (the first
+/// call wins): the Python package's native module calls it, so its processes, and the
+/// roles they start, label with Python functions.
+pub fn register_python_experts(make: MakePythonExpert) {
+    let _ = PYTHON_EXPERTS.set(make);
+}
+
+fn python_expert(config: &imitate_config::Config) -> Result<Box<dyn Oracle>, ExpertError> {
+    let make = PYTHON_EXPERTS.get().ok_or(ExpertError::NoPython)?;
+    make(config)
 }
 
 /// The oracles registered by [`register_oracle`], by env id.

@@ -28,6 +28,7 @@ pub fn expert_for(config: &Config) -> Result<Box<dyn Oracle>, ExpertError> {
                 .ok_or(ExpertError::NoCheckpoint)?;
             Box::new(PolicyExpert::load(path, &config.env.id)?)
         }
+        ExpertKind::Python => crate::python_expert(config)?,
     };
     if !config.expert.clip_labels {
         return Ok(inner);
@@ -78,6 +79,23 @@ impl Oracle for Bounded {
     fn act_batch(&self, obs: &[f32], episodes: &[u64], actions: &mut [f32]) {
         self.inner.act_batch(obs, episodes, actions);
         self.clip(actions);
+    }
+
+    fn try_act(&self, obs: &[f32], episode: u64, action: &mut [f32]) -> Result<(), ExpertError> {
+        self.inner.try_act(obs, episode, action)?;
+        self.clip(action);
+        Ok(())
+    }
+
+    fn try_act_batch(
+        &self,
+        obs: &[f32],
+        episodes: &[u64],
+        actions: &mut [f32],
+    ) -> Result<(), ExpertError> {
+        self.inner.try_act_batch(obs, episodes, actions)?;
+        self.clip(actions);
+        Ok(())
     }
 }
 

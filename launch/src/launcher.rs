@@ -89,6 +89,8 @@ pub fn prepare(args: &RunArgs) -> anyhow::Result<RunDir> {
         anyhow::anyhow!("{}: {}", given.join(" "), e.reason())
     })?;
     config.check(config_path)?;
+    python_paths(&mut config, config_path)?;
+    crate::rundir::load_env(&config).with_context(|| format!("in {}", config_path.display()))?;
     let spec = imitate_envs::spec(&config.env.id)
         .with_context(|| format!("in {}", config_path.display()))?;
     // Checked before any process starts.
@@ -105,6 +107,32 @@ pub fn prepare(args: &RunArgs) -> anyhow::Result<RunDir> {
         run.write_config()?;
     }
     Ok(run)
+}
+
+/// Where a Python env's factory and a Python expert's module are found first: the given
+/// folder, or the config file's; absolute, so every role finds them.
+fn python_paths(config: &mut Config, config_path: &Path) -> anyhow::Result<()> {
+    let beside = config_path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let expert = config.expert.kind == imitate_config::ExpertKind::Python;
+    let env = config.env.factory.is_some();
+    for (wanted, field, name) in [
+        (expert, &mut config.expert.python_path, "expert.python_path"),
+        (env, &mut config.env.python_path, "env.python_path"),
+    ] {
+        if wanted && field.is_none() {
+            *field = Some(beside.to_path_buf());
+        }
+        if let Some(d) = field.as_deref() {
+            let abs = d
+                .canonicalize()
+                .with_context(|| format!("cannot resolve {name} {}", d.display()))?;
+            *field = Some(abs);
+        }
+    }
+    Ok(())
 }
 
 /// The config's input paths made absolute (every role finds them wherever it starts),
@@ -631,8 +659,8 @@ async fn supervise(
     }
     let run = roles.run;
     if let Some(f) = report.failure {
-        eprintln!("run failed: {f}");
-        return Ok(ExitCode::FAILURE);
+        // An error, not only a line: `imitate.run` raises it with this message.
+        anyhow::bail!("run failed: {f}");
     }
     if report.interrupted {
         eprintln!("run stopped; partial results in {}", run.path.display());

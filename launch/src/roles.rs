@@ -246,6 +246,8 @@ fn success_brief(spec: &EnvSpec, e: &EvalSummary) -> String {
             "success {:.2} (<{}: {:.2})  dist {:.4}",
             e.success_rate, spec.loose_success_radius, e.loose_success_rate, e.final_distance_mean
         )
+    } else if spec.success == imitate_envs::SuccessRule::Reported {
+        format!("success (env info) {:.2}", e.success_rate)
     } else {
         format!("no fall {:.2}", e.success_rate)
     }
@@ -300,8 +302,12 @@ pub fn report_learner(
             e.final_distance_std
         );
     } else {
+        let what = match spec.success {
+            imitate_envs::SuccessRule::Reported => "succeeded as the env's info reports it",
+            _ => "ran to the step limit without falling",
+        };
         say!(
-            "  evaluation ({} episodes): return {:.2} ± {:.2}, {:.2} ran to the step limit without falling",
+            "  evaluation ({} episodes): return {:.2} ± {:.2}, {:.2} {what}",
             e.episodes,
             e.return_mean,
             e.return_std,

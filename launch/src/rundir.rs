@@ -72,6 +72,7 @@ impl RunDir {
             );
         }
         let config = Config::load(&config_path)?;
+        load_env(&config)?;
         let ns_path = path.join("namespace");
         let text = std::fs::read_to_string(&ns_path)
             .with_context(|| format!("cannot read {}", ns_path.display()))?;
@@ -171,4 +172,23 @@ pub fn sweep_abandoned() {
             );
         }
     }
+}
+
+/// Makes a config's Python env (`[env] gymnasium` or `factory`) known to this process, so
+/// `imitate_envs::spec` and `make` find it under `env.id`; nothing for one of ours.
+/// Fails where no Python is loaded (the plain binary) or the env cannot be made.
+pub fn load_env(config: &Config) -> anyhow::Result<()> {
+    let env = &config.env;
+    if !env.is_python() {
+        return Ok(());
+    }
+    imitate_envs::load_foreign(&imitate_envs::ForeignSource {
+        id: env.id.clone(),
+        gymnasium: env.gymnasium.clone(),
+        kwargs_json: serde_json::to_string(&env.kwargs)?,
+        factory: env.factory.clone(),
+        python_path: env.python_path.clone(),
+        success_key: env.success_key.clone(),
+    })?;
+    Ok(())
 }

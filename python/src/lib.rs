@@ -9,6 +9,9 @@
 //! so stepping an env allocates nothing on the Rust side. Errors arrive as Python
 //! exceptions carrying the Rust message.
 
+mod expert;
+mod gym;
+
 use std::path::PathBuf;
 
 use imitate_envs::{EnvError, EnvSpec};
@@ -357,7 +360,9 @@ impl Shard {
             if self.pending[i] {
                 let seed = imitate_protocol::seeds::episode_seed(self.base[i], self.next[i]);
                 self.next[i] += 1;
-                self.envs.reset_slot(i, seed);
+                self.envs
+                    .reset_slot(i, seed)
+                    .map_err(|e| SlotError::Env(self.first + i, e))?;
                 self.pending[i] = false;
                 out.rewards[i] = 0.0;
                 (out.terminated[i], out.truncated[i]) = (0, 0);
@@ -478,7 +483,7 @@ impl VecEnv {
         for shard in &mut self.shards {
             for i in 0..shard.envs.len() {
                 let s = seeds[shard.first + i];
-                shard.envs.reset_slot(i, s);
+                shard.envs.reset_slot(i, s).map_err(env_error)?;
                 if !continued {
                     (shard.base[i], shard.next[i]) = (s, 1);
                 }
@@ -628,7 +633,9 @@ fn slot_error(e: SlotError) -> PyErr {
 }
 
 /// A policy checkpoint loaded for inference, the code actors and `imitate eval` act with.
-#[pyclass(unsendable)]
+/// Usable from any thread (a Python expert that wraps one is made on the caller's thread
+/// and called on a run's own with `in_process=True`); its methods hold the GIL.
+#[pyclass]
 struct Policy {
     policy: imitate_policy::Policy,
     rng: ChaCha8Rng,
@@ -1047,10 +1054,13 @@ fn run(py: Python<'_>, args: Vec<String>) -> (u8, Option<PathBuf>, Option<String
 /// What a role process started from Python runs: `python -c LOADER NATIVE_MODULE
 /// SUBCOMMAND ARGS...` loads this native module straight from its file (not the
 /// `imitate` package, so a role does not import numpy or gymnasium) and runs the command
-/// line.
+/// line. The module is loaded as `imitate._imitate`, the name the package imports it by,
+/// so a Python expert that imports `imitate` in a role finds it loaded (a second load of
+/// a PyO3 module in one interpreter fails).
 const ROLE_LOADER: &str = "import sys, importlib.util as u; \
-s = u.spec_from_file_location('_imitate', sys.argv[1]); m = u.module_from_spec(s); \
-s.loader.exec_module(m); sys.exit(m.role_main(sys.executable, sys.argv[1], sys.argv[2:]))";
+s = u.spec_from_file_location('imitate._imitate', sys.argv[1]); m = u.module_from_spec(s); \
+sys.modules[s.name] = m; s.loader.exec_module(m); \
+sys.exit(m.role_main(sys.executable, sys.argv[1], sys.argv[2:]))";
 
 /// Makes this process start imitate's roles with the Python interpreter `python`
 /// loading the native module at `module` (see [`ROLE_LOADER`]); the first call wins.
@@ -1080,6 +1090,10 @@ fn inference_kernel() -> String {
 #[pymodule]
 fn _imitate(m: &Bound<'_, PyModule>) -> PyResult<()> {
     let py = m.py();
+    // `expert.kind = "python"` runs in every process that loads this module.
+    imitate_expert::register_python_experts(expert::make);
+    // So does `[env] gymnasium` / `factory`.
+    imitate_envs::register_foreign_maker(gym::make);
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add("CheckpointError", py.get_type::<CheckpointError>())?;
     m.add("DatasetError", py.get_type::<DatasetError>())?;

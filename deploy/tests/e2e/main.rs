@@ -972,6 +972,20 @@ fn bad_inputs_are_clear_errors() {
         err.contains("bc_dataset") && err.contains("nowhere"),
         "{err}"
     );
+    // A Python expert needs Python roles: the binary says how to get them.
+    let err = fails("[env]\nid = \"reacher\"\n[expert]\nkind = \"python\"\ncallable = \"m:f\"\n");
+    assert!(
+        err.contains("expert.kind = \"python\"") && err.contains("python -m imitate run"),
+        "{err}"
+    );
+    let err = fails("[env]\nid = \"reacher\"\n[expert]\nkind = \"python\"\ncallable = \"m\"\n");
+    assert!(err.contains("expert.callable"), "{err}");
+    // So does a Gymnasium env.
+    let err = fails("[env]\ngymnasium = \"HalfCheetah-v5\"\n");
+    assert!(
+        err.contains("gymnasium:HalfCheetah-v5") && err.contains("python -m imitate run"),
+        "{err}"
+    );
 
     let ckpt = dir.join("broken.safetensors");
     std::fs::write(&ckpt, b"\x10\x00\x00\x00\x00\x00\x00\x00{\"a\":").unwrap();

@@ -1,0 +1,165 @@
+"""Gymnasium envs in a run's actors (`[env] gymnasium = ...` or `factory = ...`): a DAgger
+run of role processes on a factory's env and on MuJoCo's HalfCheetah-v5, the same dataset
+with 1 and 2 actors; spaces imitate cannot carry refused before anything starts; an env
+that raises stops the run with a message naming it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+import imitate
+from _helpers import same_data
+
+# Written beside the configs: a deterministic 1-D point env (a factory's), its PD expert,
+# and envs that fail.
+MODULE = '''
+import gymnasium as gym
+import numpy as np
+from gymnasium.wrappers import TimeLimit
+
+
+class Point(gym.Env):
+    """x' = x + 0.1 a; the goal is the origin; success within 0.05 at the end."""
+
+    def __init__(self, fail_at=None):
+        self.observation_space = gym.spaces.Box(-10.0, 10.0, (2,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.fail_at = fail_at
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = float(self.np_random.uniform(-2.0, 2.0))
+        self.t = 0
+        return self._obs(), {}
+
+    def _obs(self):
+        return np.array([self.x, self.t / 50.0], dtype=np.float32)
+
+    def step(self, action):
+        self.t += 1
+        if self.fail_at is not None and self.t == self.fail_at:
+            raise RuntimeError("the point left the plane")
+        self.x += 0.1 * float(action[0])
+        done = abs(self.x) < 0.05
+        return self._obs(), -abs(self.x), done, False, {"is_success": done}
+
+
+def point():
+    return TimeLimit(Point(), max_episode_steps=50)
+
+
+def failing_point():
+    return TimeLimit(Point(fail_at=7), max_episode_steps=50)
+
+
+def dict_space():
+    env = point()
+    env.unwrapped.observation_space = gym.spaces.Dict({"x": gym.spaces.Box(-1, 1, (1,))})
+    return env
+
+
+def pd(obs):
+    return np.clip(-5.0 * obs[:, :1], -1.0, 1.0)
+
+
+def cheetah_expert(obs):
+    # Deterministic and state dependent: enough to check the plumbing, not to run well.
+    return np.tanh(obs[:, 2:8] * 0.5)
+'''
+
+TEMPLATE = """
+[run]
+name = "{name}"
+seed = 3
+actors = {actors}
+restarts = 0
+
+[env]
+{env}
+
+[expert]
+kind = "python"
+callable = "{expert}"
+
+[policy]
+kind = "gaussian"
+hidden = [32, 32]
+
+[algorithm]
+kind = "dagger"
+rounds = 2
+expert_episodes = {episodes}
+episodes_per_round = {episodes}
+beta = "zero"
+
+[train]
+steps_per_round = 50
+batch_size = 64
+
+[eval]
+episodes = 4
+
+[actor]
+envs_per_actor = 2
+batch_rows = 64
+"""
+
+
+def _config(tmp_path: Path, name: str, env: str, expert: str, actors: int = 1, episodes: int = 6) -> Path:
+    (tmp_path / "point_envs.py").write_text(MODULE)
+    path = tmp_path / f"{name}.toml"
+    path.write_text(TEMPLATE.format(name=name, env=env, expert=expert, actors=actors, episodes=episodes))
+    return path
+
+
+def test_a_factory_env_trains_and_its_data_do_not_depend_on_the_actor_count(tmp_path):
+    out = tmp_path / "runs"
+    env = 'factory = "point_envs:point"'
+    one = imitate.run(_config(tmp_path, "point-1", env, "point_envs:pd", actors=1), out=out)
+    two = imitate.run(_config(tmp_path, "point-2", env, "point_envs:pd", actors=2), out=out)
+    same_data(one, two)
+    log = imitate.read_log(one)
+    assert list(log["round"]) == [0, 1, 2]
+    assert log["rows_stored"][-1] == len(imitate.load_dataset(one)["obs"])
+    # The expert's own episodes reach the goal: success comes from info["is_success"].
+    assert (one / "config.toml").read_text().count('id = "factory:point_envs:point"') == 1
+
+
+def test_halfcheetah_from_mujoco_same_data_with_one_and_two_actors(tmp_path):
+    pytest.importorskip("mujoco")
+    out = tmp_path / "runs"
+    env = 'gymnasium = "HalfCheetah-v5"\nkwargs = { reset_noise_scale = 0.1 }'
+    a = imitate.run(_config(tmp_path, "cheetah-1", env, "point_envs:cheetah_expert", 1, episodes=2), out=out)
+    b = imitate.run(_config(tmp_path, "cheetah-2", env, "point_envs:cheetah_expert", 2, episodes=2), out=out)
+    same_data(a, b)
+    data = imitate.load_dataset(a)
+    assert data["obs"].shape[1] == 17 and data["actions"].shape[1] == 6
+    # 2 expert episodes + 2 per round for 2 rounds, 1000 steps each.
+    assert len(data["obs"]) == 6 * 1000
+
+
+@pytest.mark.parametrize(
+    "env, message",
+    [
+        ('gymnasium = "CartPole-v1"', r"action_space is Discrete\(2\).*1-D Box spaces"),
+        ('factory = "point_envs:dict_space"', r"observation_space is Dict"),
+        ('gymnasium = "NoSuchEnv-v0"', r"gymnasium:NoSuchEnv-v0: cannot make it: .*NoSuchEnv"),
+        ('factory = "point_envs:no_such_factory"', r"has no attribute 'no_such_factory'"),
+    ],
+)
+def test_spaces_and_envs_imitate_cannot_use_are_refused_before_anything_starts(tmp_path, env, message):
+    config = _config(tmp_path, "refused", env, "point_envs:pd")
+    with pytest.raises(imitate.RunError, match=message):
+        imitate.run(config, out=tmp_path / "runs")
+    assert not (tmp_path / "runs" / "refused").exists()
+
+
+def test_an_env_that_raises_stops_the_run_naming_it_and_the_episode(tmp_path):
+    config = _config(tmp_path, "failing", 'factory = "point_envs:failing_point"', "point_envs:pd")
+    with pytest.raises(
+        imitate.RunError,
+        match=r"factory:point_envs:failing_point: step 6: raised RuntimeError: the point left the plane",
+    ):
+        imitate.run(config, out=tmp_path / "runs")
