@@ -46,6 +46,11 @@ pub fn register_foreign_maker(make: MakeForeign) {
     let _ = MAKER.set(make);
 }
 
+/// Whether this process can make foreign envs.
+pub fn has_foreign_maker() -> bool {
+    MAKER.get().is_some()
+}
+
 /// Makes the env `source` describes known to this process under its id (once: a second
 /// call with the same source finds it), and returns its spec. Refused without a maker, or
 /// for another source under the same id.

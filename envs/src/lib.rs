@@ -28,7 +28,9 @@ pub mod scene;
 mod vec_env;
 pub mod walker;
 
-pub use foreign::{ForeignEnv, ForeignSource, MakeForeign, load_foreign, register_foreign_maker};
+pub use foreign::{
+    ForeignEnv, ForeignSource, MakeForeign, has_foreign_maker, load_foreign, register_foreign_maker,
+};
 pub use scene::{Colour, Scene, Shape};
 pub use vec_env::{EpisodeEnd, VecEnv};
 

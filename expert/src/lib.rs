@@ -125,6 +125,11 @@ pub fn register_python_experts(make: MakePythonExpert) {
     let _ = PYTHON_EXPERTS.set(make);
 }
 
+/// Whether this process can make `expert.kind = "python"` experts.
+pub fn has_python_experts() -> bool {
+    PYTHON_EXPERTS.get().is_some()
+}
+
 fn python_expert(config: &imitate_config::Config) -> Result<Box<dyn Oracle>, ExpertError> {
     let make = PYTHON_EXPERTS.get().ok_or(ExpertError::NoPython)?;
     make(config)

@@ -226,6 +226,11 @@ pub fn run_reporting(
 ) -> anyhow::Result<ExitCode> {
     sweep_abandoned();
     let bridge = bridge.check(mode)?;
+    // A config that needs Python runs as the Python package's command (errors in the
+    // file are prepare's to report).
+    if let Ok(config) = Config::load(&args.config) {
+        crate::python_host::hand_over(&config)?;
+    }
     let run = prepare(args)?;
     *dir = Some(run.path.clone());
     let config_path = &args.config;
@@ -268,6 +273,9 @@ pub fn resume(
 ) -> anyhow::Result<ExitCode> {
     sweep_abandoned();
     let bridge = bridge.check(mode)?;
+    if let Ok(config) = Config::load(&dir.join("config.toml")) {
+        crate::python_host::hand_over(&config)?;
+    }
     let mut run = RunDir::open(dir)?;
     // Taken before the liveness check, so a second `resume` of the same run waits for
     // nothing and is refused at once.

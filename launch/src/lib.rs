@@ -27,6 +27,7 @@ pub mod in_process;
 #[cfg(feature = "hosts")]
 pub mod joined_host;
 pub mod launcher;
+pub mod python_host;
 mod role_host;
 pub mod roles;
 pub mod rundir;

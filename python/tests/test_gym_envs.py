@@ -5,12 +5,17 @@ that raises stops the run with a message naming it."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 import imitate
 from _helpers import same_data
+
+REPO = Path(__file__).resolve().parents[2]
 
 # Written beside the configs: a deterministic 1-D point env (a factory's), its PD expert,
 # and envs that fail.
@@ -163,3 +168,18 @@ def test_an_env_that_raises_stops_the_run_naming_it_and_the_episode(tmp_path):
         match=r"factory:point_envs:failing_point: step 6: raised RuntimeError: the point left the plane",
     ):
         imitate.run(config, out=tmp_path / "runs")
+
+
+def test_the_binary_hands_a_python_run_to_the_package(tmp_path):
+    binary = REPO / "target" / "debug" / "imitate"
+    if not binary.exists():
+        pytest.skip("no target/debug/imitate: `cargo test --workspace` builds it")
+    config = _config(tmp_path, "from-binary", 'factory = "point_envs:point"', "point_envs:pd")
+    done = subprocess.run(
+        [str(binary), "run", str(config), "--out", str(tmp_path / "runs")],
+        capture_output=True, text=True, timeout=300,
+        env={**os.environ, "IMITATE_PYTHON": sys.executable},
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert f"handing this command to {sys.executable} -m imitate" in done.stdout
+    assert list(imitate.read_log(tmp_path / "runs" / "from-binary")["round"]) == [0, 1, 2]

@@ -934,11 +934,13 @@ fn bad_inputs_are_clear_errors() {
     // `imitate run` on a config with this text fails; returns its stderr.
     let fails = |toml: &str| {
         std::fs::write(&cfg, toml).unwrap();
+        // (A config that needs Python goes to IMITATE_PYTHON's `imitate`: none here.)
         let o = imitate()
             .arg("run")
             .arg(&cfg)
             .arg("--out")
             .arg(&dir)
+            .env("IMITATE_PYTHON", "/nonexistent/python3")
             .output()
             .unwrap();
         assert!(!o.status.success(), "{}", text(&o));
@@ -975,7 +977,9 @@ fn bad_inputs_are_clear_errors() {
     // A Python expert needs Python roles: the binary says how to get them.
     let err = fails("[env]\nid = \"reacher\"\n[expert]\nkind = \"python\"\ncallable = \"m:f\"\n");
     assert!(
-        err.contains("expert.kind = \"python\"") && err.contains("python -m imitate run"),
+        err.contains("expert.kind = \"python\"")
+            && err.contains("/nonexistent/python3")
+            && err.contains("pip install ./python"),
         "{err}"
     );
     let err = fails("[env]\nid = \"reacher\"\n[expert]\nkind = \"python\"\ncallable = \"m\"\n");
@@ -983,7 +987,7 @@ fn bad_inputs_are_clear_errors() {
     // So does a Gymnasium env.
     let err = fails("[env]\ngymnasium = \"HalfCheetah-v5\"\n");
     assert!(
-        err.contains("gymnasium:HalfCheetah-v5") && err.contains("python -m imitate run"),
+        err.contains("gymnasium:HalfCheetah-v5") && err.contains("pip install ./python"),
         "{err}"
     );
 

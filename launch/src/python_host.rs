@@ -1,0 +1,80 @@
+//! A config that needs Python (a Gymnasium env, a Python expert) started from the plain
+//! binary: the binary hands the whole command to the Python package's command
+//! (`PYTHON -m imitate ARGS`, the same arguments), whose processes load the native module
+//! and so make Python envs and experts. The interpreter is `IMITATE_PYTHON` or `python3`
+//! on `PATH`; one without the package is named with what to install.
+
+use std::os::unix::process::CommandExt as _;
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+
+use imitate_config::{Config, ExpertKind};
+
+/// Whether this process makes Python envs and experts (the package's native module is
+/// loaded in it).
+pub fn in_python() -> bool {
+    imitate_envs::has_foreign_maker() && imitate_expert::has_python_experts()
+}
+
+/// What of `config` needs Python, if anything: its env or its expert.
+pub fn needs_python(config: &Config) -> Option<String> {
+    if config.env.is_python() {
+        return Some(format!("its env `{}`", config.env.id));
+    }
+    (config.expert.kind == ExpertKind::Python)
+        .then(|| "its expert (expert.kind = \"python\")".into())
+}
+
+/// Nothing if `config` needs no Python or this process has it; otherwise replaces this
+/// process with `PYTHON -m imitate` and this process's arguments, returning only with
+/// the reason it cannot (no interpreter, or one without the package).
+pub fn hand_over(config: &Config) -> anyhow::Result<()> {
+    let Some(what) = needs_python(config) else {
+        return Ok(());
+    };
+    if in_python() {
+        return Ok(());
+    }
+    let (python, named) = match std::env::var_os("IMITATE_PYTHON") {
+        Some(p) => (PathBuf::from(p), "IMITATE_PYTHON"),
+        None => (PathBuf::from("python3"), "python3 on PATH"),
+    };
+    let install = "install the Python package into an interpreter (pip install ./python) and \
+                   set IMITATE_PYTHON to it, or run the Python command (python -m imitate run \
+                   CONFIG)";
+    let probe = Command::new(&python)
+        .args(["-c", "import imitate"])
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .output();
+    match probe {
+        Err(e) => anyhow::bail!(
+            "this run needs Python for {what}, and {} ({named}) cannot be run ({e}): {install}",
+            python.display()
+        ),
+        Ok(out) if !out.status.success() => {
+            let text = String::from_utf8_lossy(&out.stderr);
+            let why = text
+                .lines()
+                .rev()
+                .find(|l| !l.trim().is_empty())
+                .unwrap_or("");
+            anyhow::bail!(
+                "this run needs Python for {what}, and {} ({named}) has no imitate package \
+                 ({why}): {install}",
+                python.display()
+            )
+        }
+        Ok(_) => {}
+    }
+    crate::say!(
+        "{what} needs Python: handing this command to {} -m imitate",
+        python.display()
+    );
+    let error = Command::new(&python)
+        .args(["-m", "imitate"])
+        .args(std::env::args_os().skip(1))
+        .exec();
+    anyhow::bail!("cannot run {} -m imitate: {error}", python.display())
+}
