@@ -13,9 +13,10 @@ use std::path::Path;
 
 use imitate_config::Config;
 use imitate_expert::{ExpertError, Oracle};
+use pyo3::buffer::PyBuffer;
 use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
-use pyo3::types::{PyBytes, PyDict, PyList};
+use pyo3::types::{PyDict, PyList};
 
 /// A loaded `module:function` and the dimensions it must map between.
 struct PyExpert {
@@ -98,7 +99,7 @@ impl PyExpert {
         let returned = self
             .invoke(py, &np, obs, n)
             .map_err(|e| format!("raised {e}"))?;
-        let (shape, raw) = as_f32(py, &np, &returned)
+        let (shape, array) = as_f32(py, &np, &returned)
             .map_err(|e| format!("returned what is not an array of numbers ({e})"))?;
         if shape != [n, self.act_dim] {
             return Err(format!(
@@ -107,9 +108,9 @@ impl PyExpert {
                 self.obs_dim, self.act_dim, self.act_dim
             ));
         }
-        for (a, b) in actions.iter_mut().zip(raw.chunks_exact(4)) {
-            *a = f32::from_ne_bytes([b[0], b[1], b[2], b[3]]);
-        }
+        PyBuffer::<f32>::get(&array)
+            .and_then(|b| b.copy_to_slice(py, actions))
+            .map_err(|e| e.to_string())?;
         match actions.iter().position(|a| !a.is_finite()) {
             Some(i) => Err(format!(
                 "returned a non-finite action ({}) for row {} of {n}",
@@ -128,27 +129,23 @@ impl PyExpert {
         obs: &[f32],
         n: usize,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let bytes: Vec<u8> = obs.iter().flat_map(|v| v.to_ne_bytes()).collect();
-        let input = np
-            .call_method1("frombuffer", (PyBytes::new(py, &bytes), "float32"))?
-            .call_method1("reshape", ((n, self.obs_dim),))?
-            .call_method0("copy")?;
+        let input = np.call_method1("empty", ((n, self.obs_dim), "float32"))?;
+        PyBuffer::<f32>::get(&input)?.copy_from_slice(py, obs)?;
         self.function.bind(py).call1((input,))
     }
 }
 
-/// `value` as a C-contiguous float32 array: its shape and bytes.
+/// `value` as a C-contiguous float32 array, and its shape.
 fn as_f32<'py>(
     py: Python<'py>,
     np: &Bound<'py, PyModule>,
     value: &Bound<'py, PyAny>,
-) -> PyResult<(Vec<usize>, Vec<u8>)> {
+) -> PyResult<(Vec<usize>, Bound<'py, PyAny>)> {
     let kwargs = PyDict::new(py);
     kwargs.set_item("dtype", "float32")?;
     let array = np.call_method("ascontiguousarray", (value,), Some(&kwargs))?;
     let shape: Vec<usize> = array.getattr("shape")?.extract()?;
-    let raw = array.call_method0("tobytes")?.cast_into::<PyBytes>()?;
-    Ok((shape, raw.as_bytes().to_vec()))
+    Ok((shape, array))
 }
 
 impl Oracle for PyExpert {

@@ -16,16 +16,16 @@ use imitate_envs::{
     BlockedReport, Env, EnvError, EnvSpec, ForeignEnv, ForeignSource, Scene, StepInfo, StepOutcome,
     SuccessRule,
 };
+use pyo3::buffer::PyBuffer;
 use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
-use pyo3::types::{PyBytes, PyDict};
+use pyo3::types::PyDict;
 
 /// One Gymnasium env object and what a step needs to read from it.
 struct PyEnv {
     spec: EnvSpec,
     env: Py<PyAny>,
     success_key: String,
-    action: Py<PyAny>,
     steps: u32,
 }
 
@@ -51,13 +51,9 @@ pub(crate) fn make(source: &ForeignSource) -> Result<ForeignEnv, EnvError> {
             let spec = template.clone();
             Python::attach(|py| -> PyResult<Box<dyn Env>> {
                 let env = create(py, &source)?;
-                let action = py
-                    .import("numpy")?
-                    .call_method1("zeros", (spec.act_dim, "float32"))?;
                 Ok(Box::new(PyEnv {
                     success_key: source.success_key.clone().unwrap_or("is_success".into()),
                     env: env.unbind(),
-                    action: action.unbind(),
                     spec,
                     steps: 0,
                 }))
@@ -186,7 +182,8 @@ fn step_limit(env: &Bound<'_, PyAny>) -> Result<u32, String> {
 }
 
 impl PyEnv {
-    /// `obs` (any array-like) into `out` as float32, checked for its length.
+    /// `obs` (any array-like) into `out` as float32, checked for its length: one numpy
+    /// conversion, then a copy through the buffer protocol.
     fn read_obs(
         &self,
         py: Python<'_>,
@@ -197,24 +194,19 @@ impl PyEnv {
         kwargs
             .set_item("dtype", "float32")
             .map_err(|e| e.to_string())?;
-        let raw = py
+        let array = py
             .import("numpy")
             .and_then(|np| np.call_method("ascontiguousarray", (obs,), Some(&kwargs)))
-            .and_then(|a| a.call_method0("tobytes"))
-            .and_then(|b| Ok(b.cast_into::<PyBytes>()?))
             .map_err(|e| format!("its observation is not an array of numbers ({e})"))?;
-        let bytes = raw.as_bytes();
-        if bytes.len() != out.len() * 4 {
+        let buf = PyBuffer::<f32>::get(&array).map_err(|e| e.to_string())?;
+        if buf.item_count() != out.len() {
             return Err(format!(
                 "its observation has {} numbers, its observation_space {}",
-                bytes.len() / 4,
+                buf.item_count(),
                 out.len()
             ));
         }
-        for (o, b) in out.iter_mut().zip(bytes.chunks_exact(4)) {
-            *o = f32::from_ne_bytes([b[0], b[1], b[2], b[3]]);
-        }
-        Ok(())
+        buf.copy_to_slice(py, out).map_err(|e| e.to_string())
     }
 
     fn error(&self, what: &str, message: String) -> EnvError {
@@ -244,11 +236,16 @@ impl PyEnv {
         clipped: u32,
         obs: &mut [f32],
     ) -> Result<StepOutcome, String> {
-        let action = self.action.bind(py);
         let python = |e: PyErr| format!("raised {e}");
-        for (i, a) in clipped_action.iter().enumerate() {
-            action.set_item(i, *a).map_err(python)?;
-        }
+        // A new array each step (the env may keep the one it was given), filled through
+        // the buffer protocol.
+        let action = py
+            .import("numpy")
+            .and_then(|np| np.call_method1("empty", (clipped_action.len(), "float32")))
+            .map_err(|e| e.to_string())?;
+        PyBuffer::<f32>::get(&action)
+            .and_then(|b| b.copy_from_slice(py, clipped_action))
+            .map_err(|e| e.to_string())?;
         let (next, reward, terminated, truncated, info): (
             Bound<'_, PyAny>,
             f64,
