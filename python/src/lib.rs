@@ -1055,8 +1055,8 @@ fn run(py: Python<'_>, args: Vec<String>) -> (u8, Option<PathBuf>, Option<String
 /// SUBCOMMAND ARGS...` loads this native module straight from its file (not the
 /// `imitate` package, so a role does not import numpy or gymnasium) and runs the command
 /// line. The module is loaded as `imitate._imitate`, the name the package imports it by,
-/// so a Python expert that imports `imitate` in a role finds it loaded (a second load of
-/// a PyO3 module in one interpreter fails).
+/// so code of the run that imports `imitate` in a role (a Python expert wrapping
+/// `imitate.load_policy`) gets this module object, not a second one.
 const ROLE_LOADER: &str = "import sys, importlib.util as u; \
 s = u.spec_from_file_location('imitate._imitate', sys.argv[1]); m = u.module_from_spec(s); \
 sys.modules[s.name] = m; s.loader.exec_module(m); \
