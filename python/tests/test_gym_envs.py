@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import imitate
@@ -183,3 +184,52 @@ def test_the_binary_hands_a_python_run_to_the_package(tmp_path):
     assert done.returncode == 0, done.stdout + done.stderr
     assert f"handing this command to {sys.executable} -m imitate" in done.stdout
     assert list(imitate.read_log(tmp_path / "runs" / "from-binary")["round"]) == [0, 1, 2]
+
+
+PPO = """
+[run]
+name = "{name}"
+seed = 1
+actors = {actors}
+restarts = 0
+
+[env]
+factory = "point_envs:point"
+
+[policy]
+kind = "gaussian"
+hidden = [16, 16]
+init_log_std = 0.0
+
+[algorithm]
+kind = "ppo"
+rounds = 4
+episodes_per_round = 8
+
+[ppo]
+epochs = 2
+minibatches = 4
+
+[train]
+lr = 3e-3
+
+[eval]
+episodes = 4
+
+[actor]
+envs_per_actor = 2
+"""
+
+
+def test_ppo_on_a_factory_env_and_its_data_do_not_depend_on_the_actor_count(tmp_path):
+    (tmp_path / "point_envs.py").write_text(MODULE)
+    runs = []
+    for actors in (1, 2):
+        path = tmp_path / f"ppo-{actors}.toml"
+        path.write_text(PPO.format(name=f"ppo-{actors}", actors=actors))
+        runs.append(imitate.run(path, out=tmp_path / "runs"))
+    logs = [imitate.read_log(r) for r in runs]
+    assert list(logs[0]["round"]) == [0, 1, 2, 3, 4]
+    # On-policy: the updates and their evaluations are the same whatever the actor count.
+    np.testing.assert_array_equal(logs[0]["test_return_mean"], logs[1]["test_return_mean"])
+    assert (runs[0] / "policy.safetensors").read_bytes() == (runs[1] / "policy.safetensors").read_bytes()
