@@ -52,19 +52,15 @@ pub fn has_foreign_maker() -> bool {
 }
 
 /// Makes the env `source` describes known to this process under its id (once: a second
-/// call with the same source finds it), and returns its spec. Refused without a maker, or
-/// for another source under the same id.
+/// call with the same source finds it), and returns its spec. Another source under the
+/// same id (other kwargs, another factory folder: a later run of the same process)
+/// replaces it; envs made from the old one keep running. (A process runs one run at a
+/// time: the command line's calls are serialised.) Refused without a maker.
 pub fn load_foreign(source: &ForeignSource) -> Result<EnvSpec, EnvError> {
     let id = source.id.clone();
     {
         let loaded = LOADED.read().unwrap_or_else(|p| p.into_inner());
-        if let Some((s, env)) = loaded.iter().find(|(_, e)| e.spec.id == id) {
-            if s != source {
-                return Err(EnvError::BadEntry {
-                    id,
-                    why: "loaded already with other settings (kwargs, success_key, path)".into(),
-                });
-            }
+        if let Some((_, env)) = loaded.iter().find(|(s, _)| s == source) {
             return Ok(env.spec.clone());
         }
     }
@@ -79,9 +75,8 @@ pub fn load_foreign(source: &ForeignSource) -> Result<EnvSpec, EnvError> {
     crate::check_spec(&env.spec)?;
     let spec = env.spec.clone();
     let mut loaded = LOADED.write().unwrap_or_else(|p| p.into_inner());
-    if !loaded.iter().any(|(_, e)| e.spec.id == id) {
-        loaded.push((source.clone(), Arc::new(env)));
-    }
+    loaded.retain(|(_, e)| e.spec.id != id);
+    loaded.push((source.clone(), Arc::new(env)));
     Ok(spec)
 }
 
