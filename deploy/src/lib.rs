@@ -63,10 +63,19 @@ pub struct ModeArgs {
     /// process each: the same loops and the same data, one process to debug or profile.
     #[arg(long)]
     pub in_process: bool,
+    /// The Python interpreter, with the imitate package installed, that a config needing
+    /// Python (a Gymnasium env, a Python expert) is handed to (default: $IMITATE_PYTHON,
+    /// then python3 on PATH).
+    #[arg(long, value_name = "PYTHON")]
+    pub python: Option<PathBuf>,
 }
 
 impl ModeArgs {
+    /// The mode (and `--python`, made the interpreter a Python config is handed to).
     fn mode(&self) -> launcher::Mode {
+        if let Some(p) = &self.python {
+            imitate_launch::python_host::use_interpreter(p);
+        }
         if self.in_process {
             launcher::Mode::InProcess
         } else {

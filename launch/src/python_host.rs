@@ -1,14 +1,21 @@
 //! A config that needs Python (a Gymnasium env, a Python expert) started from the plain
 //! binary: the binary hands the whole command to the Python package's command
 //! (`PYTHON -m imitate ARGS`, the same arguments), whose processes load the native module
-//! and so make Python envs and experts. The interpreter is `IMITATE_PYTHON` or `python3`
-//! on `PATH`; one without the package is named with what to install.
+//! and so make Python envs and experts. The interpreter is `--python`, `IMITATE_PYTHON` or
+//! `python3` on `PATH`; one without the package is named with what to install.
 
 use std::os::unix::process::CommandExt as _;
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
 
 use imitate_config::{Config, ExpertKind};
+
+static INTERPRETER: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+
+/// The interpreter to hand over to (`--python`), before `IMITATE_PYTHON` and `python3`.
+pub fn use_interpreter(python: &std::path::Path) {
+    let _ = INTERPRETER.set(python.to_path_buf());
+}
 
 /// Whether this process makes Python envs and experts (the package's native module is
 /// loaded in it).
@@ -35,12 +42,13 @@ pub fn hand_over(config: &Config) -> anyhow::Result<()> {
     if in_python() {
         return Ok(());
     }
-    let (python, named) = match std::env::var_os("IMITATE_PYTHON") {
-        Some(p) => (PathBuf::from(p), "IMITATE_PYTHON"),
-        None => (PathBuf::from("python3"), "python3 on PATH"),
+    let (python, named) = match (INTERPRETER.get(), std::env::var_os("IMITATE_PYTHON")) {
+        (Some(p), _) => (p.clone(), "--python"),
+        (None, Some(p)) => (PathBuf::from(p), "IMITATE_PYTHON"),
+        (None, None) => (PathBuf::from("python3"), "python3 on PATH"),
     };
     let install = "install the Python package into an interpreter (pip install ./python) and \
-                   set IMITATE_PYTHON to it, or run the Python command (python -m imitate run \
+                   give it as --python (or IMITATE_PYTHON), or run the Python command (python -m imitate run \
                    CONFIG)";
     let probe = Command::new(&python)
         .args(["-c", "import imitate"])

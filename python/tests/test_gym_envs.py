@@ -184,6 +184,15 @@ def test_the_binary_hands_a_python_run_to_the_package(tmp_path):
     assert done.returncode == 0, done.stdout + done.stderr
     assert f"handing this command to {sys.executable} -m imitate" in done.stdout
     assert list(imitate.read_log(tmp_path / "runs" / "from-binary")["round"]) == [0, 1, 2]
+    # --python names the interpreter instead (over IMITATE_PYTHON).
+    done = subprocess.run(
+        [str(binary), "run", str(config), "--name", "flag", "--out", str(tmp_path / "runs"),
+         "--python", sys.executable],
+        capture_output=True, text=True, timeout=300,
+        env={**os.environ, "IMITATE_PYTHON": "/nonexistent/python3"},
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert list(imitate.read_log(tmp_path / "runs" / "flag")["round"]) == [0, 1, 2]
 
 
 PPO = """
