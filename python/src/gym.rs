@@ -26,6 +26,8 @@ struct PyEnv {
     spec: EnvSpec,
     env: Py<PyAny>,
     success_key: String,
+    /// The clipped action of a step, reused (no allocation per step on the Rust side).
+    clipped: Vec<f32>,
     steps: u32,
 }
 
@@ -54,6 +56,7 @@ pub(crate) fn make(source: &ForeignSource) -> Result<ForeignEnv, EnvError> {
                 Ok(Box::new(PyEnv {
                     success_key: source.success_key.clone().unwrap_or("is_success".into()),
                     env: env.unbind(),
+                    clipped: vec![0.0; spec.act_dim],
                     spec,
                     steps: 0,
                 }))
@@ -306,11 +309,15 @@ impl Env for PyEnv {
     }
 
     fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Result<StepOutcome, EnvError> {
-        let mut clipped_action = vec![0.0; self.spec.act_dim];
-        let clipped = imitate_envs::clip_action(&self.spec, action, &mut clipped_action)?;
+        let mut clipped_action = std::mem::take(&mut self.clipped);
+        let clipped = imitate_envs::clip_action(&self.spec, action, &mut clipped_action);
         let step = self.steps;
-        let out = Python::attach(|py| self.step_in(py, &clipped_action, clipped, obs))
-            .map_err(|e| self.error(&format!("step {step}"), e))?;
+        let out = clipped.and_then(|clipped| {
+            Python::attach(|py| self.step_in(py, &clipped_action, clipped, obs))
+                .map_err(|e| self.error(&format!("step {step}"), e))
+        });
+        self.clipped = clipped_action;
+        let out = out?;
         imitate_envs::ensure_finite(obs, self.spec.id, step)?;
         Ok(out)
     }
