@@ -135,11 +135,18 @@ fn print_report(report: &imitate_actor::EvalReport, what: &str, policy: Option<&
         );
     }
     say!("  episodes               {}", s.episodes);
-    say!(
-        "  success rate           {:.2}  ({})",
-        s.success_rate,
-        spec.success.describe(spec.success_radius)
-    );
+    if spec.success.has_success() {
+        say!(
+            "  success rate           {:.2}  ({})",
+            s.success_rate,
+            spec.success.describe(spec.success_radius)
+        );
+    } else {
+        say!(
+            "  success rate           -  ({})",
+            spec.success.describe(spec.success_radius)
+        );
+    }
     if spec.success.uses_distance() {
         say!(
             "  success rate (loose)   {:.2}  (final distance <= {})",
@@ -152,7 +159,9 @@ fn print_report(report: &imitate_actor::EvalReport, what: &str, policy: Option<&
         s.return_mean,
         s.return_std
     );
-    say!("  return, successful     {:.3}", s.success_return_mean);
+    if spec.success.has_success() {
+        say!("  return, successful     {:.3}", s.success_return_mean);
+    }
     if spec.success.uses_distance() {
         say!(
             "  final distance to goal {:.4} ± {:.4}",
@@ -222,5 +231,64 @@ pub fn list_envs() {
         }
         say!("  modelled on  {}", s.reference);
         say!("  blocked      {}: {}", s.blocked.label, s.blocked.meaning);
+    }
+}
+
+/// `imitate envs --gymnasium [FILTER]`: every id of Gymnasium's registry (containing
+/// `filter`), made once each with no keyword arguments: its spaces, step limit and
+/// success figure as a config's `[env] gymnasium = "ID"` would get them, or why imitate
+/// cannot run it (a Discrete or image space, a missing dependency).
+pub fn list_gymnasium(filter: Option<&str>) -> anyhow::Result<ExitCode> {
+    let ids = imitate_envs::gymnasium_ids()?;
+    let chosen: Vec<&String> = ids
+        .iter()
+        .filter(|id| filter.is_none_or(|f| id.contains(f)))
+        .collect();
+    anyhow::ensure!(
+        !chosen.is_empty(),
+        "none of Gymnasium's {} ids contains `{}`",
+        ids.len(),
+        filter.unwrap_or("")
+    );
+    let mut usable = 0;
+    for name in &chosen {
+        let source = imitate_envs::gymnasium_source(name);
+        match imitate_envs::load_foreign(&source) {
+            Ok(s) => {
+                usable += 1;
+                say!("{name}");
+                say!(
+                    "  observation {}, action {} in {}, {} steps per episode",
+                    s.obs_dim,
+                    s.act_dim,
+                    bounds(&s.action_low, &s.action_high),
+                    s.max_episode_steps
+                );
+                say!("  success     {}", s.success.describe(s.success_radius));
+            }
+            Err(e) => {
+                let text = e.to_string();
+                let why = text
+                    .strip_prefix(&format!("{}: ", source.id))
+                    .unwrap_or(&text);
+                say!("{name}");
+                say!("  not usable  {why}");
+            }
+        }
+    }
+    say!(
+        "{usable} of {} id(s) usable as [env] gymnasium = \"ID\"",
+        chosen.len()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Action bounds as `[-1, 1]` when every dimension has the same, else both vectors.
+fn bounds(low: &[f32], high: &[f32]) -> String {
+    let same = |v: &[f32]| v.iter().all(|x| *x == v[0]);
+    if !low.is_empty() && same(low) && same(high) {
+        format!("[{}, {}]", low[0], high[0])
+    } else {
+        format!("[{low:?}, {high:?}]")
     }
 }

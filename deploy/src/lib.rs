@@ -53,6 +53,7 @@ const EXAMPLES: &str = "Examples:
   imitate render --expert pointmaze-medium --out maze.gif
   imitate bench all --markdown BENCHMARKS.md            # the speed figures
   imitate envs
+  imitate envs --gymnasium v5                          # what Gymnasium can make (Python package)
 
 Logs of every role go to <run dir>/logs/<role>.log (level from RUST_LOG, default info).";
 
@@ -168,8 +169,10 @@ enum Command {
     /// GIF: bodies, joints, target or goal, walls and the effector's trail, with the step,
     /// return and distance on each frame; also prints the episodes' figures.
     Render(RenderCmd),
-    /// List the environments with their spaces, limits and success rule.
-    Envs,
+    /// List the environments with their spaces, limits and success rule; with
+    /// --gymnasium, the ids Gymnasium can make in the Python interpreter instead, each
+    /// with what imitate reads of it or why it cannot run it.
+    Envs(EnvsCmd),
     /// Benchmarks: print each figure beside its reference and goal, and write
     /// bench.json and bench.md (medians over repeated runs; never a pass/fail on time).
     Bench(BenchCmd),
@@ -282,6 +285,35 @@ struct EvalCmd {
     /// Draw every k-th state into the GIF (and each episode's last).
     #[arg(long, default_value_t = 1)]
     frame_skip: u32,
+}
+
+#[derive(Args)]
+struct EnvsCmd {
+    /// List Gymnasium's registry in the interpreter with the imitate package (the plain
+    /// binary hands the command to it: --python, $IMITATE_PYTHON, python3): each id is
+    /// made once to read its spaces.
+    #[arg(long)]
+    gymnasium: bool,
+    /// Only the Gymnasium ids containing this text (e.g. v5, Hopper).
+    #[arg(requires = "gymnasium")]
+    filter: Option<String>,
+    /// The Python interpreter for --gymnasium (default: $IMITATE_PYTHON, then python3).
+    #[arg(long, value_name = "PYTHON", requires = "gymnasium")]
+    python: Option<PathBuf>,
+}
+
+impl EnvsCmd {
+    fn run(self) -> anyhow::Result<ExitCode> {
+        if !self.gymnasium {
+            commands::list_envs();
+            return Ok(ExitCode::SUCCESS);
+        }
+        if let Some(p) = &self.python {
+            imitate_launch::python_host::use_interpreter(p);
+        }
+        imitate_launch::python_host::hand_over_for("listing Gymnasium's envs needs Python")?;
+        commands::list_gymnasium(self.filter.as_deref())
+    }
 }
 
 #[derive(Args)]
@@ -525,10 +557,7 @@ fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
         Command::Render(c) => c.run(),
         Command::Sweep(c) => c.run(),
         Command::Plot(c) => c.run(),
-        Command::Envs => {
-            commands::list_envs();
-            Ok(ExitCode::SUCCESS)
-        }
+        Command::Envs(c) => c.run(),
         Command::Bench(c) => c.run(),
         Command::BenchPeer {
             kind,

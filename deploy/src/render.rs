@@ -67,7 +67,7 @@ pub fn write_gif(report: &EvalReport, title: &str, gif: &GifArgs) -> anyhow::Res
                     f.distance,
                     if f.success { "  success" } else { "" }
                 ));
-            } else if f.done && !spec.success.uses_distance() {
+            } else if f.done && spec.success == imitate_envs::SuccessRule::Survived {
                 caption.push(if f.success { "survived" } else { "fell" }.to_owned());
             }
             rec.state(&f.scene, &caption, k + 1 == frames.len())?;

@@ -38,7 +38,12 @@ pub struct ForeignEnv {
 /// Makes the [`ForeignEnv`] a source describes (the Python package's native module).
 pub type MakeForeign = fn(&ForeignSource) -> Result<ForeignEnv, EnvError>;
 
+/// The ids `gymnasium.make` knows in this process's interpreter (the Python package's
+/// native module), sorted.
+pub type ListGymnasium = fn() -> Result<Vec<String>, EnvError>;
+
 static MAKER: OnceLock<MakeForeign> = OnceLock::new();
+static LISTER: OnceLock<ListGymnasium> = OnceLock::new();
 static LOADED: RwLock<Vec<(ForeignSource, Arc<ForeignEnv>)>> = RwLock::new(Vec::new());
 
 /// Lets this process make foreign envs (the first call wins).
@@ -49,6 +54,31 @@ pub fn register_foreign_maker(make: MakeForeign) {
 /// Whether this process can make foreign envs.
 pub fn has_foreign_maker() -> bool {
     MAKER.get().is_some()
+}
+
+/// Lets this process list Gymnasium's registry (the first call wins).
+pub fn register_gymnasium_lister(list: ListGymnasium) {
+    let _ = LISTER.set(list);
+}
+
+/// Every id Gymnasium's registry holds in this process's interpreter; refused without
+/// the Python package's native module.
+pub fn gymnasium_ids() -> Result<Vec<String>, EnvError> {
+    let list = LISTER
+        .get()
+        .ok_or_else(|| EnvError::NoPython("gymnasium".into()))?;
+    list()
+}
+
+/// The source of a registered Gymnasium id with no keyword arguments, as a config's
+/// `[env] gymnasium = "ID"` gives it.
+pub fn gymnasium_source(name: &str) -> ForeignSource {
+    ForeignSource {
+        id: format!("gymnasium:{name}"),
+        gymnasium: Some(name.to_owned()),
+        kwargs_json: "{}".into(),
+        ..ForeignSource::default()
+    }
 }
 
 /// Makes the env `source` describes known to this process under its id (once: a second

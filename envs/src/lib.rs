@@ -29,7 +29,8 @@ mod vec_env;
 pub mod walker;
 
 pub use foreign::{
-    ForeignEnv, ForeignSource, MakeForeign, has_foreign_maker, load_foreign, register_foreign_maker,
+    ForeignEnv, ForeignSource, ListGymnasium, MakeForeign, gymnasium_ids, gymnasium_source,
+    has_foreign_maker, load_foreign, register_foreign_maker, register_gymnasium_lister,
 };
 pub use scene::{Colour, Scene, Shape};
 pub use vec_env::{EpisodeEnd, VecEnv};
@@ -83,9 +84,12 @@ pub enum SuccessRule {
     /// No goal: an episode succeeds when it runs to its step limit without terminating
     /// (a legged robot that did not fall). Returns are the figure to read.
     Survived,
-    /// The env says (a Gymnasium env's `info[success_key]` at the episode's last step);
-    /// an env that never says has no success figure: read its returns.
+    /// The env says (a Gymnasium env's `info[success_key]` at the episode's last step).
     Reported,
+    /// No success figure: the env does not say (a Gymnasium env whose info has no
+    /// `is_success`, as MuJoCo's locomotion envs). Returns are the figure to read; the
+    /// success columns of `log.csv` are NaN.
+    None,
 }
 
 impl SuccessRule {
@@ -105,7 +109,12 @@ impl SuccessRule {
             }
             SuccessRule::Reported => {
                 "the env's info says so at the episode's last step (`is_success` or \
-                 env.success_key); without it, returns only"
+                 env.success_key)"
+                    .to_owned()
+            }
+            SuccessRule::None => {
+                "none: the env's info has no `is_success` (set env.success_key to name \
+                 another); returns only"
                     .to_owned()
             }
         }
@@ -113,7 +122,12 @@ impl SuccessRule {
 
     /// Whether success is judged by a distance to a goal (and distances mean anything).
     pub fn uses_distance(self) -> bool {
-        !matches!(self, SuccessRule::Survived | SuccessRule::Reported)
+        matches!(self, SuccessRule::FinalDistance | SuccessRule::ReachedGoal)
+    }
+
+    /// Whether the env has a success figure at all.
+    pub fn has_success(self) -> bool {
+        self != SuccessRule::None
     }
 }
 
@@ -418,12 +432,7 @@ fn foreign_env(id: &str) -> Result<Option<std::sync::Arc<ForeignEnv>>, EnvError>
     let Some(gym) = id.strip_prefix("gymnasium:") else {
         return Ok(None);
     };
-    load_foreign(&ForeignSource {
-        id: id.to_owned(),
-        gymnasium: Some(gym.to_owned()),
-        kwargs_json: "{}".into(),
-        ..Default::default()
-    })?;
+    load_foreign(&gymnasium_source(gym))?;
     Ok(foreign::loaded(id))
 }
 
@@ -653,13 +662,18 @@ impl EvalSummary {
             episodes.iter().filter(|e| f(e)).count() as f64 / total
         };
         let loose = spec.loose_success_radius;
+        let success_rate = if spec.success.has_success() {
+            rate(&|e| e.success)
+        } else {
+            f64::NAN
+        };
         Self {
             episodes: n + failed,
-            success_rate: rate(&|e| e.success),
+            success_rate,
             loose_success_rate: if spec.success.uses_distance() {
                 rate(&|e| within(e.final_distance, loose))
             } else {
-                rate(&|e| e.success)
+                success_rate
             },
             return_mean,
             return_std,

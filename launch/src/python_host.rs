@@ -36,9 +36,16 @@ pub fn needs_python(config: &Config) -> Option<String> {
 /// process with `PYTHON -m imitate` and this process's arguments, returning only with
 /// the reason it cannot (no interpreter, or one without the package).
 pub fn hand_over(config: &Config) -> anyhow::Result<()> {
-    let Some(what) = needs_python(config) else {
-        return Ok(());
-    };
+    match needs_python(config) {
+        Some(what) => hand_over_for(&format!("this run needs Python for {what}")),
+        None => Ok(()),
+    }
+}
+
+/// Nothing if this process has Python; otherwise replaces it with `PYTHON -m imitate`
+/// and its arguments, or says why it cannot: `why` begins that sentence ("this run needs
+/// Python for its env `gymnasium:Hopper-v5`").
+pub fn hand_over_for(why: &str) -> anyhow::Result<()> {
     if in_python() {
         return Ok(());
     }
@@ -48,8 +55,8 @@ pub fn hand_over(config: &Config) -> anyhow::Result<()> {
         (None, None) => (PathBuf::from("python3"), "python3 on PATH"),
     };
     let install = "install the Python package into an interpreter (pip install ./python) and \
-                   give it as --python (or IMITATE_PYTHON), or run the Python command (python -m imitate run \
-                   CONFIG)";
+                   give it as --python (or IMITATE_PYTHON), or run the Python command (python -m imitate and \
+                   the same arguments)";
     let probe = Command::new(&python)
         .args(["-c", "import imitate"])
         .stdin(Stdio::null())
@@ -58,7 +65,7 @@ pub fn hand_over(config: &Config) -> anyhow::Result<()> {
         .output();
     match probe {
         Err(e) => anyhow::bail!(
-            "this run needs Python for {what}, and {} ({named}) cannot be run ({e}): {install}",
+            "{why}, and {} ({named}) cannot be run ({e}): {install}",
             python.display()
         ),
         Ok(out) if !out.status.success() => {
@@ -69,7 +76,7 @@ pub fn hand_over(config: &Config) -> anyhow::Result<()> {
                 .find(|l| !l.trim().is_empty())
                 .unwrap_or("");
             anyhow::bail!(
-                "this run needs Python for {what}, and {} ({named}) has no imitate package \
+                "{why}, and {} ({named}) has no imitate package \
                  ({why}): {install}",
                 python.display()
             )
@@ -77,7 +84,7 @@ pub fn hand_over(config: &Config) -> anyhow::Result<()> {
         Ok(_) => {}
     }
     crate::say!(
-        "{what} needs Python: handing this command to {} -m imitate",
+        "{why}: handing this command to {} -m imitate",
         python.display()
     );
     let error = Command::new(&python)

@@ -248,6 +248,8 @@ fn success_brief(spec: &EnvSpec, e: &EvalSummary) -> String {
         )
     } else if spec.success == imitate_envs::SuccessRule::Reported {
         format!("success (env info) {:.2}", e.success_rate)
+    } else if !spec.success.has_success() {
+        "no success figure".to_owned()
     } else {
         format!("no fall {:.2}", e.success_rate)
     }
@@ -300,6 +302,13 @@ pub fn report_learner(
             e.success_return_mean,
             e.final_distance_mean,
             e.final_distance_std
+        );
+    } else if !spec.success.has_success() {
+        say!(
+            "  evaluation ({} episodes): return {:.2} ± {:.2} (the env reports no success)",
+            e.episodes,
+            e.return_mean,
+            e.return_std
         );
     } else {
         let what = match spec.success {

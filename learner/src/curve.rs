@@ -49,16 +49,19 @@ pub fn chart(title: &str, records: &[RoundRecord], learning: Learning) -> Chart 
         "labelled rows in the dataset"
     };
     let mut chart = Chart::new(title, x_label, SIZE);
-    chart.panels.push(Panel {
-        y_label: "success rate".into(),
-        series: vec![
-            Series::line("success radius", 0, points(&|r| r.eval.success_rate)).with_markers(),
-            Series::line("loose radius", 0, points(&|r| r.eval.loose_success_rate)).dashed(),
-        ],
-        levels: Vec::new(),
-        y_range: Some((0.0, 1.02)),
-        x_axis: None,
-    });
+    // An env without a success figure (SuccessRule::None) logs NaN rates: returns only.
+    if records.iter().any(|r| !r.eval.success_rate.is_nan()) || records.is_empty() {
+        chart.panels.push(Panel {
+            y_label: "success rate".into(),
+            series: vec![
+                Series::line("success radius", 0, points(&|r| r.eval.success_rate)).with_markers(),
+                Series::line("loose radius", 0, points(&|r| r.eval.loose_success_rate)).dashed(),
+            ],
+            levels: Vec::new(),
+            y_range: Some((0.0, 1.02)),
+            x_axis: None,
+        });
+    }
     let mut ret = Series::line("evaluation return (± std)", 1, Vec::new()).with_markers();
     ret.points = records
         .iter()

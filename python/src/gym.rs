@@ -8,7 +8,8 @@
 //! anything else (`Discrete`, `Dict`, images) is refused when the env is first made,
 //! naming the space. `reset(seed=...)` gets the episode's seed, so with a deterministic
 //! env the data depend on the run's seed only. `terminated`/`truncated` are the env's;
-//! success is `info[success_key]` (default `is_success`) where the env gives it. An
+//! success is `info[success_key]` (default `is_success`) where the env gives it; an env
+//! whose info has no `is_success` (and no `success_key` set) reports returns only. An
 //! exception in `reset` or `step` is an error naming the env and the exception (the
 //! traceback's last line).
 
@@ -41,7 +42,13 @@ pub(crate) fn make(source: &ForeignSource) -> Result<ForeignEnv, EnvError> {
     };
     let spec = Python::attach(|py| -> Result<EnvSpec, String> {
         let env = create(py, source).map_err(|e| format!("cannot make it: {e}"))?;
-        let spec = spec_of(py, id, &env);
+        let mut spec = spec_of(py, id, &env);
+        if let Ok(s) = &mut spec
+            && source.success_key.is_none()
+            && !reports_success(py, &env, s)
+        {
+            s.success = SuccessRule::None;
+        }
         let _ = env.call_method0("close");
         spec
     })
@@ -66,6 +73,24 @@ pub(crate) fn make(source: &ForeignSource) -> Result<ForeignEnv, EnvError> {
                 message: format!("cannot make it: {e}"),
             })
         }),
+    })
+}
+
+/// Every id of `gymnasium.registry`, sorted (for `imitate envs --gymnasium`).
+pub(crate) fn registered_ids() -> Result<Vec<String>, EnvError> {
+    Python::attach(|py| -> PyResult<Vec<String>> {
+        let registry = py.import("gymnasium")?.getattr("registry")?;
+        let mut ids = registry
+            .call_method0("keys")?
+            .try_iter()?
+            .map(|k| k?.extract::<String>())
+            .collect::<PyResult<Vec<_>>>()?;
+        ids.sort();
+        Ok(ids)
+    })
+    .map_err(|e| EnvError::Foreign {
+        env: "gymnasium",
+        message: format!("cannot read its registry: {e}"),
     })
 }
 
@@ -160,6 +185,34 @@ fn spec_of(py: Python<'_>, id: &'static str, env: &Bound<'_, PyAny>) -> Result<E
             always: false,
         },
     })
+}
+
+/// Whether the env's info has `is_success`, after `reset(seed=0)` or one step of the
+/// middle of the action bounds (on the env made to read the spaces, never one that
+/// collects). Goal envs (Gymnasium-Robotics' mazes and arms) say it at every step;
+/// MuJoCo's locomotion envs never do. An env that raises here is taken to report it:
+/// the run's own reset or step then names the error.
+fn reports_success(py: Python<'_>, env: &Bound<'_, PyAny>, spec: &EnvSpec) -> bool {
+    let has = |info: &Bound<'_, PyAny>| info.contains("is_success").unwrap_or(false);
+    let probe = || -> PyResult<bool> {
+        let kwargs = PyDict::new(py);
+        kwargs.set_item("seed", 0)?;
+        let (_, info): (Bound<'_, PyAny>, Bound<'_, PyAny>) =
+            env.call_method("reset", (), Some(&kwargs))?.extract()?;
+        if has(&info) {
+            return Ok(true);
+        }
+        let middle: Vec<f32> = (spec.action_low.iter().zip(&spec.action_high))
+            .map(|(l, h)| 0.5 * (l + h))
+            .collect();
+        let action = py
+            .import("numpy")?
+            .call_method1("asarray", (middle, "float32"))?;
+        // (obs, reward, terminated, truncated, info)
+        let info = env.call_method1("step", (action,))?.get_item(4)?;
+        Ok(has(&info))
+    };
+    probe().unwrap_or(true)
 }
 
 /// The registered step limit, or a TimeLimit wrapper's (a factory's env is not

@@ -1094,6 +1094,7 @@ fn _imitate(m: &Bound<'_, PyModule>) -> PyResult<()> {
     imitate_expert::register_python_experts(expert::make);
     // So does `[env] gymnasium` / `factory`.
     imitate_envs::register_foreign_maker(gym::make);
+    imitate_envs::register_gymnasium_lister(gym::registered_ids);
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add("CheckpointError", py.get_type::<CheckpointError>())?;
     m.add("DatasetError", py.get_type::<DatasetError>())?;

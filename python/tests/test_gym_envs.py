@@ -129,8 +129,9 @@ def test_a_factory_env_trains_and_its_data_do_not_depend_on_the_actor_count(tmp_
     log = imitate.read_log(one)
     assert list(log["round"]) == [0, 1, 2]
     assert log["rows_stored"][-1] == len(imitate.load_dataset(one)["obs"])
-    # The expert's own episodes reach the goal: success comes from info["is_success"].
     assert (one / "config.toml").read_text().count('id = "factory:point_envs:point"') == 1
+    # Success comes from info["is_success"], which this env gives: a rate, not NaN.
+    assert np.isfinite(log["success_rate"]).all() and log["success_rate"][0] > 0
 
 
 def test_halfcheetah_from_mujoco_same_data_with_one_and_two_actors(tmp_path):
@@ -144,6 +145,9 @@ def test_halfcheetah_from_mujoco_same_data_with_one_and_two_actors(tmp_path):
     assert data["obs"].shape[1] == 17 and data["actions"].shape[1] == 6
     # 2 expert episodes + 2 per round for 2 rounds, 1000 steps each.
     assert len(data["obs"]) == 6 * 1000
+    # HalfCheetah's info has no is_success: returns only, no success figure (NaN, not 0).
+    log = imitate.read_log(a)
+    assert np.isnan(log["success_rate"]).all() and np.isfinite(log["test_return_mean"]).all()
 
 
 @pytest.mark.parametrize(
@@ -193,6 +197,32 @@ def test_the_binary_hands_a_python_run_to_the_package(tmp_path):
     )
     assert done.returncode == 0, done.stdout + done.stderr
     assert list(imitate.read_log(tmp_path / "runs" / "flag")["round"]) == [0, 1, 2]
+    # `envs --gymnasium` is handed over the same way.
+    done = subprocess.run(
+        [str(binary), "envs", "--gymnasium", "CartPole-v1", "--python", sys.executable],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "CartPole-v1\n  not usable  its action_space is Discrete(2)" in done.stdout
+
+
+def test_envs_gymnasium_lists_what_the_interpreter_can_make():
+    pytest.importorskip("mujoco")
+    done = subprocess.run(
+        [sys.executable, "-m", "imitate", "envs", "--gymnasium", "v5"],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    text = done.stdout
+    assert "HalfCheetah-v5\n  observation 17, action 6 in [-1, 1], 1000 steps per episode" in text
+    assert "Reacher-v5\n  observation 10, action 2 in [-1, 1], 50 steps per episode" in text
+    assert "returns only" in text and "CartPole" not in text
+    assert text.rstrip().endswith('usable as [env] gymnasium = "ID"')
+    done = subprocess.run(
+        [sys.executable, "-m", "imitate", "envs", "--gymnasium", "NoSuchThing"],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert done.returncode != 0 and "contains `NoSuchThing`" in done.stderr
 
 
 PPO = """

@@ -50,6 +50,28 @@ fn envs_lists_reacher_with_its_spec() {
     );
 }
 
+/// `envs --gymnasium` from the plain binary needs the Python package: with no usable
+/// interpreter it says which it tried and what to install (the listing itself is
+/// tested from the Python suite, through this binary and the package).
+#[test]
+fn envs_gymnasium_without_python_names_what_to_install() {
+    let out = Command::new(env!("CARGO_BIN_EXE_imitate"))
+        .args(["envs", "--gymnasium", "v5"])
+        .env("IMITATE_PYTHON", "/nonexistent/python3")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("listing Gymnasium's envs needs Python")
+            && err.contains("/nonexistent/python3")
+            && err.contains("pip install ./python"),
+        "{err}"
+    );
+    let (ok, text) = imitate(&["envs", "v5"]);
+    assert!(!ok && text.contains("--gymnasium"), "{text}");
+}
+
 #[test]
 fn a_missing_config_is_a_clear_error() {
     let (ok, text) = imitate(&["run", "no/such/config.toml"]);
