@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Builds the Python package (python/) into a venv and runs its tests.
-#   usage: python/test.sh [VENV_DIR]      (default: target/python-venv)
+#   usage: python/test.sh [VENV_DIR]      (default: target/python-venv; the benchmark venv of
+#   bench/python/setup.sh also runs test_sb3.py, which needs its torch and stable-baselines3)
 # The venv gets python/ci-requirements.txt from PyPI (numpy, gymnasium with MuJoCo, pytest, maturin);
 # `maturin develop` builds the native module in cargo's dev profile, reusing what `cargo
 # test --workspace` built. Needs python3 with venv and pip. Without it, or without PyPI,

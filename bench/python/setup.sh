@@ -14,7 +14,7 @@ venv=$1
 pins=(
     "torch==2.15.0"
     "gymnasium[mujoco]==1.4.0"
-    "mujoco==4.0.1"   # 4.1.0 needs mujoco-core==4.1.0, which PyPI here lacks
+    "mujoco==4.2.0"   # the version python/ci-requirements.txt pins: python/test.sh VENV runs here too
     "gymnasium-robotics==1.4.2"
     "numpy==2.4.6"
     "stable-baselines3==2.9.2"

@@ -69,13 +69,18 @@ pub enum ExpertKind {
     /// and returning `[n, act_dim]`; runs where every role is a Python process (the
     /// Python package's `imitate` command and `imitate.run`).
     Python,
+    /// A Stable-Baselines3 model (`expert.checkpoint = "model.zip"` of PPO, SAC, TD3, A2C
+    /// or DDPG; `expert.vecnormalize` its VecNormalize statistics), its deterministic
+    /// `predict` batched in the labeller; Python roles with `stable-baselines3`
+    /// installed, as for `python`.
+    Sb3,
 }
 
 /// `[expert]`: the expert of BC and DAgger runs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ExpertSection {
-    /// `oracle` (default), `policy` or `python`.
+    /// `oracle` (default), `policy`, `python` or `sb3`.
     pub kind: ExpertKind,
     /// `kind = "python"`: the function, `package.module:function` (the function may be an
     /// attribute path, `module:object.method`). Its module is imported from
@@ -89,8 +94,14 @@ pub struct ExpertSection {
     /// `kind = "policy"`: the checkpoint (a `policy.safetensors` of this env, e.g. a PPO
     /// run's). A relative path is taken from the current directory; the run's config.toml
     /// stores it absolute. `imitate run --expert CKPT` sets both fields.
+    /// `kind = "sb3"`: the model's `.zip` (what `model.save` wrote), taken the same way.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub checkpoint: Option<std::path::PathBuf>,
+    /// `kind = "sb3"`: the VecNormalize statistics the model was trained with (what
+    /// `VecNormalize.save` wrote): observations are normalised with them before
+    /// `predict`. Taken as `checkpoint` is.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub vecnormalize: Option<std::path::PathBuf>,
     /// Labeller processes (1 to 8): labeller `m` labels the blocks `b` with
     /// `b % processes == m`, so rows are labelled exactly as by one. More than one helps
     /// when the expert is a network and labelling is the bottleneck.
@@ -111,6 +122,7 @@ impl Default for ExpertSection {
             callable: None,
             python_path: None,
             checkpoint: None,
+            vecnormalize: None,
             processes: 1,
             clip_labels: true,
         }
@@ -865,14 +877,29 @@ impl Config {
                     "expert.kind = \"policy\" needs the checkpoint (a policy.safetensors)",
                 );
             }
+            (ExpertKind::Sb3, None) => {
+                return invalid(
+                    path,
+                    "expert.checkpoint",
+                    "expert.kind = \"sb3\" needs the checkpoint (the model's .zip)",
+                );
+            }
             (ExpertKind::Oracle | ExpertKind::Python, Some(_)) => {
                 return invalid(
                     path,
                     "expert.kind",
-                    "expert.checkpoint is set: say kind = \"policy\" to label with it",
+                    "expert.checkpoint is set: say kind = \"policy\" (a policy.safetensors) or \
+                     \"sb3\" (a Stable-Baselines3 .zip) to label with it",
                 );
             }
-            (ExpertKind::Policy | ExpertKind::Python, _)
+            (_, _) if self.expert.vecnormalize.is_some() && self.expert.kind != ExpertKind::Sb3 => {
+                return invalid(
+                    path,
+                    "expert.vecnormalize",
+                    "is a Stable-Baselines3 model's statistics: only with kind = \"sb3\"",
+                );
+            }
+            (ExpertKind::Policy | ExpertKind::Python | ExpertKind::Sb3, _)
                 if self.algorithm.kind == AlgorithmKind::Ppo =>
             {
                 return invalid(path, "expert.kind", "PPO runs use no expert");
@@ -900,7 +927,7 @@ impl Config {
                 "must be `package.module:function` (Python names, dotted; the function may be \
                  an attribute path)",
             ),
-            (ExpertKind::Oracle | ExpertKind::Policy, Some(_)) => invalid(
+            (ExpertKind::Oracle | ExpertKind::Policy | ExpertKind::Sb3, Some(_)) => invalid(
                 path,
                 "expert.kind",
                 "expert.callable is set: say kind = \"python\" to label with it",
@@ -1314,6 +1341,19 @@ mod tests {
                 "[algorithm]\nkind = \"ppo\"\n[expert]\nkind = \"python\"\ncallable = \"m:f\"\n",
                 "expert.kind",
             ),
+            ("[expert]\nkind = \"sb3\"\n", "expert.checkpoint"),
+            (
+                "[expert]\nkind = \"sb3\"\ncheckpoint = \"m.zip\"\ncallable = \"m:f\"\n",
+                "expert.kind",
+            ),
+            (
+                "[expert]\nkind = \"policy\"\ncheckpoint = \"e\"\nvecnormalize = \"v.pkl\"\n",
+                "expert.vecnormalize",
+            ),
+            (
+                "[algorithm]\nkind = \"ppo\"\n[expert]\nkind = \"sb3\"\ncheckpoint = \"m.zip\"\n",
+                "expert.kind",
+            ),
         ] {
             let e = Config::parse(&format!("{base}{extra}"), Path::new("x.toml")).unwrap_err();
             assert!(e.to_string().contains(field), "{extra}: {e}");
@@ -1323,6 +1363,12 @@ mod tests {
         let c = Config::parse(&python, Path::new("ok.toml")).unwrap();
         assert_eq!(c.expert.kind, ExpertKind::Python);
         assert_eq!(c.expert.callable.as_deref(), Some("pkg.experts:Pd.act"));
+        let sb3 = format!(
+            "{base}[expert]\nkind = \"sb3\"\ncheckpoint = \"m.zip\"\nvecnormalize = \"v.pkl\"\n"
+        );
+        let c = Config::parse(&sb3, Path::new("ok.toml")).unwrap();
+        assert_eq!(c.expert.kind, ExpertKind::Sb3);
+        assert_eq!(c.expert.vecnormalize.as_deref(), Some(Path::new("v.pkl")));
         let ok = format!("{base}[expert]\nkind = \"policy\"\ncheckpoint = \"e.safetensors\"\n");
         assert_eq!(
             Config::parse(&ok, Path::new("ok.toml"))

@@ -28,7 +28,7 @@ pub fn expert_for(config: &Config) -> Result<Box<dyn Oracle>, ExpertError> {
                 .ok_or(ExpertError::NoCheckpoint)?;
             Box::new(PolicyExpert::load(path, &config.env.id)?)
         }
-        ExpertKind::Python => crate::python_expert(config)?,
+        ExpertKind::Python | ExpertKind::Sb3 => crate::python_expert(config)?,
     };
     if !config.expert.clip_labels {
         return Ok(inner);

@@ -147,11 +147,19 @@ fn absolute_inputs(config: &mut Config) -> anyhow::Result<()> {
     }
     // The expert is loaded and checked before any process starts.
     crate::role_host::actor_expert(config)?;
-    if let Some(c) = &config.expert.checkpoint {
-        let abs = c
-            .canonicalize()
-            .with_context(|| format!("cannot resolve the expert checkpoint {}", c.display()))?;
-        config.expert.checkpoint = Some(abs);
+    for (field, what) in [
+        (&mut config.expert.checkpoint, "the expert checkpoint"),
+        (
+            &mut config.expert.vecnormalize,
+            "the expert's VecNormalize statistics",
+        ),
+    ] {
+        if let Some(c) = field.as_deref() {
+            let abs = c
+                .canonicalize()
+                .with_context(|| format!("cannot resolve {what} {}", c.display()))?;
+            *field = Some(abs);
+        }
     }
     if let Some(d) = &config.algorithm.bc_dataset {
         let abs = d

@@ -28,8 +28,11 @@ pub fn needs_python(config: &Config) -> Option<String> {
     if config.env.is_python() {
         return Some(format!("its env `{}`", config.env.id));
     }
-    (config.expert.kind == ExpertKind::Python)
-        .then(|| "its expert (expert.kind = \"python\")".into())
+    match config.expert.kind {
+        ExpertKind::Python => Some("its expert (expert.kind = \"python\")".into()),
+        ExpertKind::Sb3 => Some("its expert (expert.kind = \"sb3\")".into()),
+        _ => None,
+    }
 }
 
 /// Nothing if `config` needs no Python or this process has it; otherwise replaces this

@@ -1,4 +1,5 @@
-//! `expert.kind = "python"`: a Python function as a run's expert. This module registers
+//! `expert.kind = "python"`: a Python function as a run's expert (and `"sb3"`: the
+//! function `imitate._sb3` makes of a Stable-Baselines3 model). This module registers
 //! its maker with `imitate_expert` when it loads, so every process that loads it (the
 //! `imitate` command of the package, `imitate.run`, and the role processes they start,
 //! which load this module too) labels with the function; the plain binary refuses such a
@@ -11,7 +12,7 @@
 
 use std::path::Path;
 
-use imitate_config::Config;
+use imitate_config::{Config, ExpertKind};
 use imitate_expert::{ExpertError, Oracle};
 use pyo3::buffer::PyBuffer;
 use pyo3::exceptions::PyTypeError;
@@ -20,29 +21,59 @@ use pyo3::types::{PyDict, PyList};
 
 /// A loaded `module:function` and the dimensions it must map between.
 struct PyExpert {
-    /// `expert.callable`, for messages.
+    /// `expert.callable M:F` or `expert.checkpoint PATH (Stable-Baselines3 SAC)`, for
+    /// messages.
     name: String,
     function: Py<PyAny>,
     obs_dim: usize,
     act_dim: usize,
 }
 
-/// The expert of a config with `expert.kind = "python"`: its function imported (from
-/// `expert.python_path` first) and checked to be callable.
+/// The expert of a config with `expert.kind = "python"` (its function imported from
+/// `expert.python_path` first, and checked to be callable) or `"sb3"` (the function
+/// `imitate._sb3.load` makes of the model).
 pub(crate) fn make(config: &Config) -> Result<Box<dyn Oracle>, ExpertError> {
     let spec = imitate_envs::spec(&config.env.id)?;
-    let name = config.expert.callable.clone().ok_or_else(|| {
-        ExpertError::Python("expert.kind = \"python\" needs expert.callable".into())
-    })?;
-    let function =
-        Python::attach(|py| import_callable(py, &name, config.expert.python_path.as_deref()))
-            .map_err(|e| ExpertError::Python(format!("expert.callable {name}: {e}")))?;
+    let (name, function) = if config.expert.kind == ExpertKind::Sb3 {
+        sb3(config)?
+    } else {
+        let callable = config.expert.callable.clone().ok_or_else(|| {
+            ExpertError::Python("expert.kind = \"python\" needs expert.callable".into())
+        })?;
+        let name = format!("expert.callable {callable}");
+        let function = Python::attach(|py| {
+            import_callable(py, &callable, config.expert.python_path.as_deref())
+        })
+        .map_err(|e| ExpertError::Python(format!("{name}: {e}")))?;
+        (name, function)
+    };
     Ok(Box::new(PyExpert {
         name,
         function,
         obs_dim: spec.obs_dim,
         act_dim: spec.act_dim,
     }))
+}
+
+/// A Stable-Baselines3 model's expert function (`imitate._sb3.load`), named for messages
+/// by its checkpoint and algorithm.
+fn sb3(config: &Config) -> Result<(String, Py<PyAny>), ExpertError> {
+    let checkpoint = config.expert.checkpoint.as_deref().ok_or_else(|| {
+        ExpertError::Python("expert.kind = \"sb3\" needs expert.checkpoint".into())
+    })?;
+    let label = format!("expert.checkpoint {}", checkpoint.display());
+    Python::attach(|py| -> PyResult<(String, Py<PyAny>)> {
+        let vecnormalize = config.expert.vecnormalize.as_deref();
+        let function = py
+            .import("imitate._sb3")?
+            .call_method1("load", (checkpoint, vecnormalize))?;
+        let algorithm: String = function.getattr("algorithm")?.extract()?;
+        Ok((
+            format!("{label} (Stable-Baselines3 {algorithm})"),
+            function.unbind(),
+        ))
+    })
+    .map_err(|e| ExpertError::Python(format!("{label}: {e}")))
 }
 
 /// Imports `module` of `module:attr.path` (with `folder` first on `sys.path`), follows
@@ -83,7 +114,7 @@ impl PyExpert {
     fn call(&self, obs: &[f32], actions: &mut [f32]) -> Result<(), ExpertError> {
         let n = obs.len() / self.obs_dim.max(1);
         Python::attach(|py| self.call_in(py, obs, n, actions))
-            .map_err(|e| ExpertError::Python(format!("expert.callable {}: {e}", self.name)))
+            .map_err(|e| ExpertError::Python(format!("{}: {e}", self.name)))
     }
 
     fn call_in(

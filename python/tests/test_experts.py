@@ -130,3 +130,22 @@ def test_the_package_command_runs_a_python_expert(tmp_path):
     )
     assert done.returncode == 0, done.stderr
     assert len(imitate.read_log(tmp_path / "runs" / "from-command")["round"]) == 2
+
+
+def test_an_sb3_expert_without_stable_baselines3_names_what_to_install(tmp_path):
+    """CI's venv has no stable-baselines3 (torch is several GB): the run is refused before
+    anything starts, saying what to install. (With it, test_sb3.py runs the real models.)"""
+    try:
+        import stable_baselines3  # noqa: F401
+        pytest.skip("stable-baselines3 is installed here: test_sb3.py loads real models")
+    except ImportError:
+        pass
+    import json
+    import zipfile
+    model = tmp_path / "model.zip"
+    with zipfile.ZipFile(model, "w") as z:
+        z.writestr("data", json.dumps({"policy_class": {"__module__": "stable_baselines3.sac.policies"}}))
+    config = _config(tmp_path, f'kind = "sb3"\ncheckpoint = "{model}"\n', "sb3")
+    with pytest.raises(imitate.RunError, match=r"model.zip: ImportError: .*pip install stable-baselines3"):
+        imitate.run(config, out=tmp_path / "runs")
+    assert not (tmp_path / "runs" / "sb3").exists()
