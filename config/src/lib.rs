@@ -185,6 +185,18 @@ pub struct EnvSection {
     /// without it reports returns only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub success_key: Option<String>,
+    /// The `info` key holding the distance to the goal (a number, every step): success is
+    /// then that distance at the episode's last step within `success_radius` (also
+    /// reported: within `loose_success_radius`), as our goal envs judge it, and
+    /// evaluation reports final distances.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub distance_key: Option<String>,
+    /// With `distance_key`: the success radius (e.g. 0.02 for Reacher-v5, as 579 grades).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub success_radius: Option<f32>,
+    /// With `distance_key`: a looser radius also reported (default `success_radius`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub loose_success_radius: Option<f32>,
     /// The folder searched first for a factory's module; the launcher sets it to the
     /// config file's folder (absolute) when it is not given.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -229,6 +241,12 @@ impl EnvSection {
                 let extras = [
                     ("env.kwargs", !self.kwargs.is_empty()),
                     ("env.success_key", self.success_key.is_some()),
+                    ("env.distance_key", self.distance_key.is_some()),
+                    ("env.success_radius", self.success_radius.is_some()),
+                    (
+                        "env.loose_success_radius",
+                        self.loose_success_radius.is_some(),
+                    ),
                     ("env.python_path", self.python_path.is_some()),
                 ];
                 if let Some((field, _)) = extras.iter().find(|(_, given)| *given) {
@@ -266,8 +284,38 @@ impl EnvSection {
                 "give one of env.id, env.gymnasium and env.factory",
             );
         }
+        self.check_distance(path)?;
         self.id = derived;
         Ok(())
+    }
+
+    /// `distance_key` comes with a positive `success_radius` (and an optional looser one),
+    /// instead of `success_key`; the radii come only with it.
+    fn check_distance(&self, path: &Path) -> Result<(), ConfigError> {
+        let positive = |r: Option<f32>| r.is_none_or(|r| r.is_finite() && r > 0.0);
+        match (&self.distance_key, self.success_radius) {
+            (Some(_), None) => invalid(
+                path,
+                "env.success_radius",
+                "env.distance_key needs the radius success is judged by (e.g. 0.02)",
+            ),
+            (Some(_), Some(_)) if self.success_key.is_some() => invalid(
+                path,
+                "env.success_key",
+                "give one of env.success_key and env.distance_key (the distance judges success)",
+            ),
+            (None, _) if self.success_radius.is_some() || self.loose_success_radius.is_some() => {
+                invalid(
+                    path,
+                    "env.distance_key",
+                    "the radii judge the distance in info[env.distance_key]: name that key",
+                )
+            }
+            _ if !positive(self.success_radius) || !positive(self.loose_success_radius) => {
+                invalid(path, "env.success_radius", "radii must be positive numbers")
+            }
+            _ => Ok(()),
+        }
     }
 }
 
@@ -1175,7 +1223,9 @@ mod tests {
     #[test]
     fn every_shipped_config_loads() {
         let mut n = 0;
-        for entry in std::fs::read_dir(configs_dir()).unwrap() {
+        let top = std::fs::read_dir(configs_dir()).unwrap();
+        let mujoco = std::fs::read_dir(configs_dir().join("mujoco")).unwrap();
+        for entry in top.chain(mujoco) {
             let path = entry.unwrap().path();
             if path.extension().is_some_and(|e| e == "toml") {
                 let c = Config::load(&path).unwrap_or_else(|e| panic!("{e}"));
@@ -1185,7 +1235,7 @@ mod tests {
                 n += 1;
             }
         }
-        assert!(n >= 2, "expected the shipped configs, found {n}");
+        assert!(n >= 30, "expected the shipped configs, found {n}");
     }
 
     #[test]
@@ -1255,6 +1305,12 @@ mod tests {
         assert_eq!(parse(&gym.to_toml()).unwrap().env, gym.env);
         let factory = parse("[env]\nfactory = \"my.envs:make\"\n").unwrap();
         assert_eq!(factory.env.id, "factory:my.envs:make");
+        let judged = parse(
+            "[env]\nfactory = \"m:f\"\ndistance_key = \"distance\"\nsuccess_radius = 0.02\n\
+             loose_success_radius = 0.1\n",
+        )
+        .unwrap();
+        assert_eq!(parse(&judged.to_toml()).unwrap().env, judged.env);
         assert!(!parse("[env]\nid = \"reacher\"\n").unwrap().env.is_python());
         for (text, field) in [
             ("[env]\n", "env.id"),
@@ -1279,6 +1335,26 @@ mod tests {
             ),
             (
                 "[env]\nid = \"reacher\"\nsuccess_key = \"ok\"\n",
+                "env.success_key",
+            ),
+            (
+                "[env]\nid = \"reacher\"\ndistance_key = \"d\"\nsuccess_radius = 0.02\n",
+                "env.distance_key",
+            ),
+            (
+                "[env]\nfactory = \"m:f\"\ndistance_key = \"d\"\n",
+                "env.success_radius",
+            ),
+            (
+                "[env]\nfactory = \"m:f\"\nsuccess_radius = 0.02\n",
+                "env.distance_key",
+            ),
+            (
+                "[env]\nfactory = \"m:f\"\ndistance_key = \"d\"\nsuccess_radius = -1.0\n",
+                "env.success_radius",
+            ),
+            (
+                "[env]\nfactory = \"m:f\"\ndistance_key = \"d\"\nsuccess_radius = 0.1\nsuccess_key = \"ok\"\n",
                 "env.success_key",
             ),
         ] {

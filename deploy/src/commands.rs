@@ -63,6 +63,9 @@ fn eval(
         progress: Some(&tick),
         ..options
     };
+    if let EvalTarget::Checkpoint(c) = &target {
+        python_env_of(c, gif.is_some())?;
+    }
     let (report, what, policy) = evaluate(target, sample, options)?;
     bar.borrow_mut().clear();
     print_report(&report, &what, policy.as_ref());
@@ -91,6 +94,30 @@ fn eval(
 }
 
 /// Evaluates `target`: its report, what it was (for the first line) and the policy.
+/// A checkpoint of a Python env: this process is handed to the Python package where it
+/// has none, then the env is loaded from the checkpoint's run; a GIF of one is refused (a
+/// Python env has no scene to draw).
+fn python_env_of(checkpoint: &Path, drawing: bool) -> anyhow::Result<()> {
+    let bytes = std::fs::read(checkpoint)
+        .with_context(|| format!("cannot read {}", checkpoint.display()))?;
+    let Ok(meta) = imitate_policy::checkpoint::read_meta(&bytes) else {
+        return Ok(()); // Policy::load says what is wrong with it.
+    };
+    let env = &meta.env_id;
+    if !(env.starts_with("gymnasium:") || env.starts_with("factory:")) {
+        return Ok(());
+    }
+    anyhow::ensure!(
+        !drawing,
+        "`{env}` is a Python env: imitate draws its own envs' scenes only (record a Python \
+         env with its own render_mode and a Gymnasium RecordVideo wrapper)"
+    );
+    imitate_launch::python_host::hand_over_for(&format!(
+        "evaluating a policy of `{env}` needs Python"
+    ))?;
+    imitate_launch::rundir::load_env_of_checkpoint(checkpoint, env)
+}
+
 fn evaluate(
     target: EvalTarget,
     sample: bool,

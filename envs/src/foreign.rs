@@ -27,6 +27,9 @@ pub struct ForeignSource {
     pub python_path: Option<PathBuf>,
     /// The `info` key that says an episode succeeded (default `is_success`).
     pub success_key: Option<String>,
+    /// The `info` key holding the distance to the goal, with the success radius and the
+    /// looser one: success is then [`crate::SuccessRule::FinalDistance`].
+    pub distance: Option<(String, f32, f32)>,
 }
 
 /// A foreign env: its spec (read from its spaces once) and how to make another.

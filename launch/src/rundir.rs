@@ -174,6 +174,31 @@ pub fn sweep_abandoned() {
     }
 }
 
+/// Makes the Python env of a checkpoint (env id `gymnasium:ID` or `factory:M:F`) known to
+/// this process: from the `config.toml` of the run it belongs to (beside it, or one
+/// folder up for `checkpoints/`), which says where a factory's module is and with what
+/// keyword arguments and success rule; a Gymnasium id without such a run is made with
+/// no keyword arguments. Nothing for one of ours.
+pub fn load_env_of_checkpoint(checkpoint: &Path, env_id: &str) -> anyhow::Result<()> {
+    if !(env_id.starts_with("gymnasium:") || env_id.starts_with("factory:")) {
+        return Ok(());
+    }
+    let folder = checkpoint.parent().unwrap_or(Path::new("."));
+    let runs = [folder.join("config.toml"), folder.join("../config.toml")];
+    for path in runs.iter().filter(|p| p.exists()) {
+        let config = Config::load(path)?;
+        if config.env.id == env_id {
+            return load_env(&config);
+        }
+    }
+    anyhow::ensure!(
+        env_id.starts_with("gymnasium:"),
+        "{} is a policy of `{env_id}`, and no config.toml of its run beside it says where          that factory's module is: evaluate the run's own checkpoint (RUN/policy.safetensors)",
+        checkpoint.display()
+    );
+    Ok(())
+}
+
 /// Makes a config's Python env (`[env] gymnasium` or `factory`) known to this process, so
 /// `imitate_envs::spec` and `make` find it under `env.id`; nothing for one of ours.
 /// Fails where no Python is loaded (the plain binary) or the env cannot be made.
@@ -189,6 +214,14 @@ pub fn load_env(config: &Config) -> anyhow::Result<()> {
         factory: env.factory.clone(),
         python_path: env.python_path.clone(),
         success_key: env.success_key.clone(),
+        distance: env
+            .distance_key
+            .clone()
+            .zip(env.success_radius)
+            .map(|(key, r)| {
+                let loose = env.loose_success_radius.unwrap_or(r);
+                (key, r, loose)
+            }),
     })?;
     Ok(())
 }

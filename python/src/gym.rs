@@ -9,7 +9,8 @@
 //! naming the space. `reset(seed=...)` gets the episode's seed, so with a deterministic
 //! env the data depend on the run's seed only. `terminated`/`truncated` are the env's;
 //! success is `info[success_key]` (default `is_success`) where the env gives it; an env
-//! whose info has no `is_success` (and no `success_key` set) reports returns only. An
+//! whose info has no `is_success` (and no `success_key` set) reports returns only; with
+//! `distance_key`, success is `info[distance_key]` at the last step within the radius. An
 //! exception in `reset` or `step` is an error naming the env and the exception (the
 //! traceback's last line).
 
@@ -27,6 +28,8 @@ struct PyEnv {
     spec: EnvSpec,
     env: Py<PyAny>,
     success_key: String,
+    /// `[env] distance_key`: success is this info number within the spec's radius.
+    distance_key: Option<String>,
     /// The clipped action of a step, reused (no allocation per step on the Rust side).
     clipped: Vec<f32>,
     steps: u32,
@@ -43,11 +46,14 @@ pub(crate) fn make(source: &ForeignSource) -> Result<ForeignEnv, EnvError> {
     let spec = Python::attach(|py| -> Result<EnvSpec, String> {
         let env = create(py, source).map_err(|e| format!("cannot make it: {e}"))?;
         let mut spec = spec_of(py, id, &env);
-        if let Ok(s) = &mut spec
-            && source.success_key.is_none()
-            && !reports_success(py, &env, s)
-        {
-            s.success = SuccessRule::None;
+        if let Ok(s) = &mut spec {
+            if let Some((_, radius, loose)) = &source.distance {
+                s.success = SuccessRule::FinalDistance;
+                s.success_radius = *radius;
+                s.loose_success_radius = *loose;
+            } else if source.success_key.is_none() && !reports_success(py, &env, s) {
+                s.success = SuccessRule::None;
+            }
         }
         let _ = env.call_method0("close");
         spec
@@ -62,6 +68,7 @@ pub(crate) fn make(source: &ForeignSource) -> Result<ForeignEnv, EnvError> {
                 let env = create(py, &source)?;
                 Ok(Box::new(PyEnv {
                     success_key: source.success_key.clone().unwrap_or("is_success".into()),
+                    distance_key: source.distance.as_ref().map(|(k, _, _)| k.clone()),
                     env: env.unbind(),
                     clipped: vec![0.0; spec.act_dim],
                     spec,
@@ -316,17 +323,28 @@ impl PyEnv {
             .map_err(python)?;
         self.read_obs(py, &next, obs)?;
         self.steps += 1;
-        let success = info
-            .get_item(&self.success_key)
-            .ok()
-            .and_then(|v| v.is_truthy().ok())
-            .unwrap_or(false);
+        let (distance, success) = match &self.distance_key {
+            Some(key) => {
+                let d: f32 = info.get_item(key).and_then(|v| v.extract()).map_err(|_| {
+                    format!("its info has no number under `{key}` (env.distance_key)")
+                })?;
+                (d, imitate_envs::within(d, self.spec.success_radius))
+            }
+            None => {
+                let reported = info
+                    .get_item(&self.success_key)
+                    .ok()
+                    .and_then(|v| v.is_truthy().ok())
+                    .unwrap_or(false);
+                (f32::NAN, reported)
+            }
+        };
         Ok(StepOutcome {
             reward: reward as f32,
             terminated,
             truncated,
             info: StepInfo {
-                distance: f32::NAN,
+                distance,
                 success,
                 clipped,
                 blocked: false,

@@ -49,7 +49,7 @@ class Point(gym.Env):
             raise RuntimeError("the point left the plane")
         self.x += 0.1 * float(action[0])
         done = abs(self.x) < 0.05
-        return self._obs(), -abs(self.x), done, False, {"is_success": done}
+        return self._obs(), -abs(self.x), done, False, {"is_success": done, "distance": abs(self.x)}
 
 
 def point():
@@ -148,6 +148,23 @@ def test_halfcheetah_from_mujoco_same_data_with_one_and_two_actors(tmp_path):
     # HalfCheetah's info has no is_success: returns only, no success figure (NaN, not 0).
     log = imitate.read_log(a)
     assert np.isnan(log["success_rate"]).all() and np.isfinite(log["test_return_mean"]).all()
+
+
+def test_a_distance_in_the_info_judges_success_as_our_goal_envs_do(tmp_path):
+    env = ('factory = "point_envs:point"\ndistance_key = "distance"\nsuccess_radius = 0.05\n'
+           'loose_success_radius = 0.5')
+    run = imitate.run(_config(tmp_path, "judged", env, "point_envs:pd"), out=tmp_path / "runs")
+    log = imitate.read_log(run)
+    # Final distances are the env's; the loose radius passes at least what the tight one does.
+    assert np.isfinite(log["final_distance_mean"]).all()
+    assert (log["success_rate_loose"] >= log["success_rate"]).all()
+    # A radius past any distance of the plane: every episode succeeds.
+    wide = env.replace("success_radius = 0.05", "success_radius = 25.0").replace("0.5", "30.0")
+    wide_run = imitate.run(_config(tmp_path, "wide", wide, "point_envs:pd"), out=tmp_path / "runs")
+    assert (imitate.read_log(wide_run)["success_rate"] == 1.0).all()
+    wrong = env.replace('distance_key = "distance"', 'distance_key = "nope"')
+    with pytest.raises(imitate.RunError, match=r"its info has no number under `nope` \(env.distance_key\)"):
+        imitate.run(_config(tmp_path, "wrong-key", wrong, "point_envs:pd"), out=tmp_path / "runs")
 
 
 @pytest.mark.parametrize(
