@@ -162,6 +162,20 @@ def test_a_distance_in_the_info_judges_success_as_our_goal_envs_do(tmp_path):
     wide = env.replace("success_radius = 0.05", "success_radius = 25.0").replace("0.5", "30.0")
     wide_run = imitate.run(_config(tmp_path, "wide", wide, "point_envs:pd"), out=tmp_path / "runs")
     assert (imitate.read_log(wide_run)["success_rate"] == 1.0).all()
+    # `eval` of its checkpoint finds the factory through the run's config.toml; a copy
+    # without its run cannot, and a GIF of a Python env is refused.
+    imitate_cmd = [sys.executable, "-m", "imitate", "eval"]
+    done = subprocess.run(imitate_cmd + [str(run / "policy.safetensors"), "--episodes", "3"],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "episodes               3" in done.stdout and "final distance to goal" in done.stdout
+    alone = tmp_path / "alone.safetensors"
+    alone.write_bytes((run / "policy.safetensors").read_bytes())
+    done = subprocess.run(imitate_cmd + [str(alone)], capture_output=True, text=True, timeout=120)
+    assert done.returncode != 0 and "no config.toml of its run" in done.stderr, done.stderr
+    done = subprocess.run(imitate_cmd + [str(run / "policy.safetensors"), "--gif", str(tmp_path / "x.gif")],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode != 0 and "is a Python env" in done.stderr, done.stderr
     wrong = env.replace('distance_key = "distance"', 'distance_key = "nope"')
     with pytest.raises(imitate.RunError, match=r"its info has no number under `nope` \(env.distance_key\)"):
         imitate.run(_config(tmp_path, "wrong-key", wrong, "point_envs:pd"), out=tmp_path / "runs")
@@ -221,6 +235,15 @@ def test_the_binary_hands_a_python_run_to_the_package(tmp_path):
     )
     assert done.returncode == 0, done.stdout + done.stderr
     assert "CartPole-v1\n  not usable  its action_space is Discrete(2)" in done.stdout
+    # So is `eval` of a Python env's checkpoint.
+    done = subprocess.run(
+        [str(binary), "eval", str(tmp_path / "runs" / "flag" / "policy.safetensors"), "--episodes", "2"],
+        capture_output=True, text=True, timeout=120,
+        env={**os.environ, "IMITATE_PYTHON": sys.executable},
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "needs Python: handing this command to" in done.stdout
+    assert "episodes               2" in done.stdout
 
 
 def test_envs_gymnasium_lists_what_the_interpreter_can_make():
