@@ -38,7 +38,9 @@ evaluate() {
 }
 
 expert=$out/reacher-v5-ppo-expert/policy.safetensors
-if [ ! -f "$expert" ]; then
+# An expert run that did not finish (its policy.safetensors is written every round) is
+# trained again.
+if ! grep -qs '^run finished' "$out/expert.txt"; then
     rm -rf "$out/reacher-v5-ppo-expert"
     imitate run configs/mujoco/reacher-v5-ppo-expert.toml --out "$out" > "$out/expert.txt"
 fi
@@ -56,11 +58,11 @@ done
 # "seed-0 value (min-max over the seeds)" of column `col` for config `c`.
 cell() {
     awk -v c="$1" -v col="$2" -v fmt="$3" '
-      $1 == c {v[$2] = $col; if (n++ == 0 || $col < lo) lo = $col; if ($col > hi) hi = $col}
+      $1 == c {v[$2] = $col; if (n == 0 || $col < lo) lo = $col; if (n == 0 || $col > hi) hi = $col; n++}
       END {
         if (n == 1) printf fmt, v[0];
         else if (lo == hi) printf fmt " (all)", v[0];
-        else printf fmt " (" fmt "-" fmt ")", v[0], lo, hi
+        else printf fmt " (" fmt " to " fmt ")", v[0], lo, hi
       }' "$table"
 }
 echo

@@ -20,6 +20,12 @@ Prints one `key value` line per figure (values are plain floats):
   vec64.imitate_reacher_2threads.steps_per_s  the same with `threads=2`.
   vec64.mujoco_reacher.steps_per_s   env steps/s of `gymnasium.vector.SyncVectorEnv` over 64
                              `Reacher-v5` envs, the same loop.
+  hosted.halfcheetah.loop.steps_per_s  env.step calls/s of gym.make("HalfCheetah-v5") in the
+                             plain loop above (median of 3).
+  hosted.halfcheetah.actors<N>.steps_per_s  env steps/s of a real PPO run (imitate.run) on
+                             `[env] gymnasium = "HalfCheetah-v5"` with N = 1 and 2 actors
+                             (16 envs in all, 16 episodes of 1000 steps a round): rows of a
+                             round / its collect seconds, median over rounds 1..
   sb3.ppo.imitate_reacher.steps_per_s  (with --sb3 N) Stable-Baselines3 PPO with its
                              defaults on `imitate/reacher`, unmodified: env steps/s over N steps.
   sb3.ppo.imitate_reacher.{return,success,distance}_{before,after}: mean return, success
@@ -189,12 +195,87 @@ def main():
     for name, rs in vec_rates.items():
         print(f"vec64.{name}.steps_per_s {median(rs):.1f}")
 
+    if "mujoco_reacher" in envs:
+        hosted(gym, np, imitate)
+    else:
+        print("skip.hosted.halfcheetah mujoco is not installed")
+
     if "--sb3" in sys.argv:
         steps = int(sys.argv[sys.argv.index("--sb3") + 1])
         try:
             sb3(steps)
         except ImportError as e:
             print(f"skip.sb3.ppo.imitate_reacher {type(e).__name__}: {e}")
+
+
+HOSTED = """
+[run]
+name = "hosted-{actors}"
+seed = 0
+actors = {actors}
+restarts = 0
+
+[env]
+gymnasium = "HalfCheetah-v5"
+
+[policy]
+kind = "gaussian"
+hidden = [64, 64]
+
+[algorithm]
+kind = "ppo"
+rounds = {rounds}
+episodes_per_round = 16
+
+[ppo]
+epochs = 1
+minibatches = 4
+
+[eval]
+episodes = 1
+
+[actor]
+envs_per_actor = {envs}
+"""
+
+
+def quietly(f, *args, **kwargs):
+    """`f(...)` with this process's stdout (file descriptor 1, where the run's Rust code
+    prints its round lines) sent to /dev/null, so only `key value` lines reach the bench."""
+    import os
+
+    sys.stdout.flush()
+    saved, null = os.dup(1), os.open(os.devnull, os.O_WRONLY)
+    os.dup2(null, 1)
+    try:
+        return f(*args, **kwargs)
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(null)
+
+
+def hosted(gym, np, imitate):
+    """Gymnasium's HalfCheetah-v5 hosted in a run's actors (PPO, so no labeller shares the
+    cores: each actor steps its envs with the policy's actions) against the same env in a
+    plain loop, in this process."""
+    import tempfile
+    from pathlib import Path
+
+    env = gym.make("HalfCheetah-v5")
+    actions = np.random.default_rng(1).uniform(-1, 1, size=(4096, 6)).astype(np.float32)
+    print(f"hosted.halfcheetah.loop.steps_per_s {median([loop_rate(env, actions) for _ in range(3)]):.1f}")
+    rounds = 3 if QUICK else 6
+    with tempfile.TemporaryDirectory() as d:
+        for actors in (1, 2):
+            config = Path(d) / f"hosted-{actors}.toml"
+            # 16 episodes a round over the actors' envs: 16 envs in all either way.
+            config.write_text(HOSTED.format(actors=actors, rounds=rounds, envs=16 // actors))
+            run = quietly(imitate.run, config, out=Path(d) / "runs")
+            log = imitate.read_log(run)
+            # Rounds >= 1 collect (round 0 evaluates the initial policy): rows / collect seconds.
+            rates = [s / c for r, s, c in zip(log["round"], log["samples"], log["collect_seconds"]) if r >= 1]
+            print(f"hosted.halfcheetah.actors{actors}.steps_per_s {median(rates):.1f}")
 
 
 def evaluate(model, env, episodes=20):

@@ -136,6 +136,7 @@ pub(crate) fn python_figures(settings: &Settings, figs: &mut Vec<Figure>) -> any
     }
     loop_figures(&p, figs)?;
     vec_figures(&p, figs)?;
+    hosted_figures(&p, figs);
     if let Some(rate) = p.get("sb3.ppo.imitate_reacher.steps_per_s") {
         let (before, after) = (
             p.value("sb3.ppo.imitate_reacher.return_before")?,
@@ -283,4 +284,42 @@ fn vec_figures(p: &PythonPeers, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
         });
     }
     Ok(())
+}
+
+/// Gymnasium's HalfCheetah-v5 in a real run's actors (PPO: no labeller shares the cores)
+/// against the same env in a plain Python loop, and 2 actors against 1.
+fn hosted_figures(p: &PythonPeers, figs: &mut Vec<Figure>) {
+    let (Some(one), Some(two), Some(plain)) = (
+        p.get("hosted.halfcheetah.actors1.steps_per_s"),
+        p.get("hosted.halfcheetah.actors2.steps_per_s"),
+        p.get("hosted.halfcheetah.loop.steps_per_s"),
+    ) else {
+        return;
+    };
+    let run = "a PPO run on [env] gymnasium = \"HalfCheetah-v5\" (imitate.run, 16 envs in \
+               all, rows / collect seconds)";
+    figs.push(
+        Figure::new(
+            "python",
+            format!("{run}, 1 actor: env steps/s"),
+            "steps/s",
+            one,
+        )
+        .against(
+            plain,
+            "gym.make(\"HalfCheetah-v5\") in a plain Python loop (random actions), measured now",
+            one / plain,
+        )
+        .goal(">= 0.8x the plain loop", one >= 0.8 * plain),
+    );
+    figs.push(
+        Figure::new(
+            "python",
+            format!("{run}, 2 actors: env steps/s"),
+            "steps/s",
+            two,
+        )
+        .against(one, "the same run with 1 actor, measured now", two / one)
+        .goal(">= 1.7x one actor", two >= 1.7 * one),
+    );
 }

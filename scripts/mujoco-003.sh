@@ -1,0 +1,70 @@
+#!/usr/bin/env bash
+# 003 on the env it was run on: MuJoCo's HalfCheetah-v5 (Gymnasium, hosted in Python in
+# the actors). Trains the expert with our PPO through the service (configs/mujoco/
+# halfcheetah-v5-ppo-expert.toml, seed 0, 2M env steps), then BC and DAgger with 003's
+# protocol (configs/mujoco/halfcheetah-v5-{bc,dagger}.toml: its 3 x 50 ReLU MSE network,
+# 100 expert rollouts, 500,000 training steps) for seeds 0-2, each final policy and the
+# expert evaluated on 100 episodes, and prints the README's table (return mean ± std over
+# the 100 episodes per seed; the mean over seeds ± their std). About 50 minutes on 2 cores.
+#   scripts/mujoco-003.sh [OUT_DIR]          (default runs/mujoco-003)
+# The interpreter: $IMITATE_PYTHON if set (it must have the package and gymnasium[mujoco]),
+# else target/mujoco-venv, made here as scripts/mujoco-579.sh makes it.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+out=${1:-runs/mujoco-003}
+if [ -n "${IMITATE_PYTHON:-}" ]; then
+    py=$IMITATE_PYTHON
+else
+    venv=$(realpath -m target/mujoco-venv)
+    [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
+    "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -r python/ci-requirements.txt
+    (cd python && VIRTUAL_ENV="$venv" PATH="$venv/bin:$PATH" maturin develop --release --quiet)
+    py=$venv/bin/python
+fi
+imitate() { "$py" -m imitate "$@"; }
+mkdir -p "$out"
+table="$out/table.txt"
+: > "$table"
+
+# "config seed return_mean return_std" of a checkpoint's 100 episodes.
+evaluate() {
+    imitate eval "$3" --episodes 100 | awk -v c="$1" -v s="$2" '
+      /^  return, all episodes/ {m = $4; d = $6}
+      END {print c, s, m, d}' | tee -a "$table"
+}
+
+expert=$out/halfcheetah-v5-ppo-expert/policy.safetensors
+# An expert run that did not finish (its policy.safetensors is written every round) is
+# trained again.
+if ! grep -qs '^run finished' "$out/expert.txt"; then
+    rm -rf "$out/halfcheetah-v5-ppo-expert"
+    imitate run configs/mujoco/halfcheetah-v5-ppo-expert.toml --out "$out" > "$out/expert.txt"
+fi
+evaluate expert 0 "$expert"
+for c in halfcheetah-v5-bc halfcheetah-v5-dagger; do
+    for s in 0 1 2; do
+        rm -rf "$out/$c-$s"
+        imitate run "configs/mujoco/$c.toml" --seed "$s" --out "$out" --name "$c-$s" \
+            --expert "$expert" > /dev/null
+        evaluate "$c" "$s" "$out/$c-$s/policy.safetensors"
+    done
+done
+
+# "seed 0: mean ± std; seeds 0-2: mean of the means ± their std" for config `c`.
+cell() {
+    awk -v c="$1" '
+      $1 == c {m[$2] = $3; s[$2] = $4; sum += $3; sq += $3 * $3; n++}
+      END {
+        if (n == 1) { printf "%.0f ± %.0f", m[0], s[0]; exit }
+        mean = sum / n; var = sq / n - mean * mean; if (var < 0) var = 0
+        printf "%.0f ± %.0f; %.0f ± %.0f", m[0], s[0], mean, sqrt(var)
+      }' "$table"
+}
+echo
+scripts/stamp.sh "scripts/mujoco-003.sh $out"
+echo
+echo "| HalfCheetah-v5 (MuJoCo) | return: seed 0 (100 episodes, mean ± std); seeds 0-2 (mean ± std of their means) |"
+echo "|---|---|"
+echo "| PPO expert (\`halfcheetah-v5-ppo-expert.toml\`, seed 0) | $(cell expert) |"
+echo "| BC (\`halfcheetah-v5-bc.toml\`) | $(cell halfcheetah-v5-bc) |"
+echo "| DAgger (\`halfcheetah-v5-dagger.toml\`) | $(cell halfcheetah-v5-dagger) |"
