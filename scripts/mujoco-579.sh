@@ -4,7 +4,7 @@
 # reacher-v5-ppo-expert.toml, seed 0, 500k env steps), then DAgger, budget-matched BC and
 # BC with 579's protocol (configs/mujoco/reacher-v5-*.toml, the rapier reacher's configs
 # on Reacher-v5) for seeds 0-2, each final policy evaluated on 100 episodes, and prints
-# the README's table (success within 0.02 and 0.1 at the last step, return). About 12
+# the README's table (success within 0.02 and 0.1 at the last step, return). About 5
 # minutes on 2 cores, plus the package's release build the first time.
 #   scripts/mujoco-579.sh [OUT_DIR]          (default runs/mujoco-579)
 # The interpreter: $IMITATE_PYTHON if set (it must have the package and gymnasium[mujoco]),
