@@ -533,6 +533,17 @@ where
 }
 
 fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
+    // A run directory whose config needs Python (its roles are Python processes): the
+    // command is the Python package's, handed to it from the plain binary.
+    match &command {
+        Command::Prepare(args) => python_config(&args.config)?,
+        Command::Clean { run }
+        | Command::Scale { run, .. }
+        | Command::Learner { run, .. }
+        | Command::Expert { run, .. }
+        | Command::Actor { run, .. } => python_config(&run.join("config.toml"))?,
+        _ => {}
+    }
     match command {
         Command::Run { args, mode, bridge } => launcher::run(&args, mode.mode(), &bridge),
         Command::Prepare(args) => launcher::prepare(&args).map(|run| {
@@ -567,6 +578,15 @@ fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
         Command::Learner { run, resume } => roles::learner(&run, resume),
         Command::Expert { run, index } => roles::expert(&run, index),
         Command::Actor { run, index } => roles::actor(&run, index),
+    }
+}
+
+/// Hands this process to the Python package if the config at `path` needs Python (one
+/// that does not load is the command's own to report).
+fn python_config(path: &std::path::Path) -> anyhow::Result<()> {
+    match imitate_config::Config::load(path) {
+        Ok(config) => imitate_launch::python_host::hand_over(&config),
+        Err(_) => Ok(()),
     }
 }
 

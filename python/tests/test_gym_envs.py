@@ -235,6 +235,17 @@ def test_the_binary_hands_a_python_run_to_the_package(tmp_path):
     )
     assert done.returncode == 0, done.stdout + done.stderr
     assert "CartPole-v1\n  not usable  its action_space is Discrete(2)" in done.stdout
+    # And `prepare`, and a command on a prepared run's directory (`clean`).
+    py_env = {**os.environ, "IMITATE_PYTHON": sys.executable}
+    done = subprocess.run(
+        [str(binary), "prepare", str(config), "--name", "prepared", "--out", str(tmp_path / "runs")],
+        capture_output=True, text=True, timeout=120, env=py_env,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert (tmp_path / "runs" / "prepared" / "config.toml").exists()
+    done = subprocess.run([str(binary), "clean", "--run", str(tmp_path / "runs" / "prepared")],
+                          capture_output=True, text=True, timeout=120, env=py_env)
+    assert done.returncode == 0 and "removed" in done.stdout, done.stdout + done.stderr
     # So is `eval` of a Python env's checkpoint.
     done = subprocess.run(
         [str(binary), "eval", str(tmp_path / "runs" / "flag" / "policy.safetensors"), "--episodes", "2"],
