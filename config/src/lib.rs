@@ -148,6 +148,10 @@ pub struct RunSection {
     /// restarted by resuming the run. Once a role's budget is spent, its next death stops
     /// the run. 0: any death stops the run.
     pub restarts: u32,
+    /// Also write TensorBoard event files under `<run>/tensorboard/` (every `log.csv`
+    /// column each round, the config as text): `tensorboard --logdir runs` shows the runs,
+    /// live. `false`: none.
+    pub tensorboard: bool,
 }
 
 impl Default for RunSection {
@@ -157,6 +161,7 @@ impl Default for RunSection {
             seed: 0,
             actors: 2,
             restarts: 3,
+            tensorboard: true,
         }
     }
 }

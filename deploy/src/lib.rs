@@ -89,7 +89,8 @@ impl ModeArgs {
 enum Command {
     /// Run an experiment: start the learner, the expert and N actors, supervise them, and
     /// leave config.toml, log.csv, curve.png and curve.svg, policy.safetensors,
-    /// checkpoints/ and dataset/ in the run directory.
+    /// checkpoints/, dataset/ and tensorboard/ (TensorBoard's event files) in the run
+    /// directory.
     Run {
         #[command(flatten)]
         args: RunArgs,

@@ -336,7 +336,12 @@ pub fn report_learner(
         say!("  rows loaded from the dataset: {}", rows.loaded);
     }
     say!(
-        "  files: config.toml, log.csv, events.jsonl, curve.png, curve.svg, policy.safetensors, checkpoints/, dataset/, logs/"
+        "  files: config.toml, log.csv, events.jsonl, curve.png, curve.svg, policy.safetensors, checkpoints/, dataset/, logs/{}",
+        if run.path.join("tensorboard").is_dir() {
+            ", tensorboard/ (tensorboard --logdir DIR)"
+        } else {
+            ""
+        }
     );
     info!(?rows, wall = s.wall_seconds, "learner finished");
     Ok(ExitCode::SUCCESS)

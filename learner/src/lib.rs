@@ -42,6 +42,7 @@ pub mod resume;
 pub mod run_files;
 pub mod service;
 pub mod shards;
+pub mod tensorboard;
 
 pub use dagger::VALIDATION_ROWS;
 pub use dataset::{Dataset, RoundRows, RowAccounting};

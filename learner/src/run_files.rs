@@ -1,5 +1,5 @@
 //! The learner's files in a run directory: `log.csv`, `curve.png` and `curve.svg`, `checkpoints/`,
-//! `policy.safetensors` and `dataset/`. A round is complete once its `log.csv` line is
+//! `policy.safetensors`, `dataset/` and `tensorboard/`. A round is complete once its `log.csv` line is
 //! written, after its shard, checkpoint and evaluation.
 
 use std::path::Path;
@@ -30,6 +30,9 @@ pub struct RunFiles {
     /// spend O(rounds) per round drawing it).
     last_round: u32,
     curve_drawn: Option<std::time::Instant>,
+    /// `tensorboard/`'s event file (`run.tensorboard`); dropped after a write fails (a
+    /// warning: log.csv holds it all).
+    board: Option<crate::tensorboard::RunBoard>,
 }
 
 fn io(what: &'static str) -> impl FnOnce(std::io::Error) -> LearnerError {
@@ -64,7 +67,14 @@ impl RunFiles {
             AlgorithmKind::Dagger => "DAgger",
             AlgorithmKind::Ppo => "PPO",
         };
+        let board = config.run.tensorboard.then(|| {
+            let by_env_steps = config.plan().learning == imitate_config::Learning::OnPolicy;
+            crate::tensorboard::RunBoard::open(dir, &config.to_toml(), by_env_steps)
+                .map_err(|e| tracing::warn!("tensorboard/: cannot write its event file: {e}"))
+                .ok()
+        });
         Ok(Self {
+            board: board.flatten(),
             paths,
             log,
             shards,
@@ -112,6 +122,16 @@ impl RunFiles {
     /// old checkpoints pruned.
     pub fn finish_round(&mut self, rec: &RoundRecord, policy: &Policy) -> Result<(), LearnerError> {
         self.log.append(rec).map_err(io("log.csv"))?;
+        if let Some(board) = &mut self.board
+            && let Err(e) = board.round(rec)
+        {
+            tracing::warn!(
+                "{}: cannot write round {}: {e}; no more TensorBoard events for this run",
+                board.path().display(),
+                rec.round
+            );
+            self.board = None;
+        }
         let due = self
             .curve_drawn
             .is_none_or(|t| t.elapsed() >= std::time::Duration::from_secs(1));
