@@ -21,11 +21,13 @@ Prints one `key value` line per figure (values are plain floats):
   vec64.mujoco_reacher.steps_per_s   env steps/s of `gymnasium.vector.SyncVectorEnv` over 64
                              `Reacher-v5` envs, the same loop.
   hosted.halfcheetah.loop.steps_per_s  env.step calls/s of gym.make("HalfCheetah-v5") in the
-                             plain loop above (median of 3).
+                             plain loop above; interleaved with the runs below, three times,
+                             median of the three (each figure; --quick: once).
   hosted.halfcheetah.actors<N>.steps_per_s  env steps/s of a real PPO run (imitate.run) on
                              `[env] gymnasium = "HalfCheetah-v5"` with N = 1 and 2 actors
-                             (16 envs in all, 16 episodes of 1000 steps a round): rows of a
+                             (16 envs in all, 48 episodes of 1000 steps a round; --quick 16): rows of a
                              round / its collect seconds, median over rounds 1..
+  hosted.halfcheetah.<key>.lo / .hi   the lowest and highest of the three.
   sb3.ppo.imitate_reacher.steps_per_s  (with --sb3 N) Stable-Baselines3 PPO with its
                              defaults on `imitate/reacher`, unmodified: env steps/s over N steps.
   sb3.ppo.imitate_reacher.{return,success,distance}_{before,after}: mean return, success
@@ -225,7 +227,7 @@ hidden = [64, 64]
 [algorithm]
 kind = "ppo"
 rounds = {rounds}
-episodes_per_round = 16
+episodes_per_round = {episodes}
 
 [ppo]
 epochs = 1
@@ -255,27 +257,41 @@ def quietly(f, *args, **kwargs):
         os.close(null)
 
 
+# Episodes of 1000 steps a round in the hosted runs: rounds of a few seconds, so the
+# round's own fixed costs (weights, claims, the last rows) weigh little.
+EPISODES = 16 if QUICK else 48
+
+
 def hosted(gym, np, imitate):
     """Gymnasium's HalfCheetah-v5 hosted in a run's actors (PPO, so no labeller shares the
     cores: each actor steps its envs with the policy's actions) against the same env in a
-    plain loop, in this process."""
+    plain loop, in this process. The machine's speed drifts over minutes, so the loop and
+    the 1- and 2-actor runs are interleaved, three times, and each figure is the median of
+    its three."""
     import tempfile
     from pathlib import Path
 
     env = gym.make("HalfCheetah-v5")
     actions = np.random.default_rng(1).uniform(-1, 1, size=(4096, 6)).astype(np.float32)
-    print(f"hosted.halfcheetah.loop.steps_per_s {median([loop_rate(env, actions) for _ in range(3)]):.1f}")
-    rounds = 3 if QUICK else 6
+    rounds = 3 if QUICK else 4
+    loops, runs = [], {1: [], 2: []}
     with tempfile.TemporaryDirectory() as d:
-        for actors in (1, 2):
-            config = Path(d) / f"hosted-{actors}.toml"
-            # 16 episodes a round over the actors' envs: 16 envs in all either way.
-            config.write_text(HOSTED.format(actors=actors, rounds=rounds, envs=16 // actors))
-            run = quietly(imitate.run, config, out=Path(d) / "runs")
-            log = imitate.read_log(run)
-            # Rounds >= 1 collect (round 0 evaluates the initial policy): rows / collect seconds.
-            rates = [s / c for r, s, c in zip(log["round"], log["samples"], log["collect_seconds"]) if r >= 1]
-            print(f"hosted.halfcheetah.actors{actors}.steps_per_s {median(rates):.1f}")
+        for rep in range(1 if QUICK else 3):
+            loops.append(loop_rate(env, actions))
+            for actors in (1, 2):
+                config = Path(d) / f"hosted-{actors}.toml"
+                # 16 envs in all either way.
+                config.write_text(HOSTED.format(actors=actors, rounds=rounds, envs=16 // actors,
+                                                episodes=EPISODES))
+                run = quietly(imitate.run, config, out=Path(d) / "runs", name=f"hosted-{actors}-{rep}")
+                log = imitate.read_log(run)
+                # Rounds >= 1 collect (round 0 evaluates the initial policy): rows / collect seconds.
+                rates = [s / c for r, s, c in zip(log["round"], log["samples"], log["collect_seconds"]) if r >= 1]
+                runs[actors].append(median(rates))
+    for key, rs in (("loop", loops), ("actors1", runs[1]), ("actors2", runs[2])):
+        print(f"hosted.halfcheetah.{key}.steps_per_s {median(rs):.1f}")
+        print(f"hosted.halfcheetah.{key}.lo {min(rs):.1f}")
+        print(f"hosted.halfcheetah.{key}.hi {max(rs):.1f}")
 
 
 def evaluate(model, env, episodes=20):

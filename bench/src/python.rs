@@ -296,18 +296,30 @@ fn hosted_figures(p: &PythonPeers, figs: &mut Vec<Figure>) {
     ) else {
         return;
     };
+    let range = |key: &str| match (
+        p.get(&format!("hosted.halfcheetah.{key}.lo")),
+        p.get(&format!("hosted.halfcheetah.{key}.hi")),
+    ) {
+        (Some(lo), Some(hi)) => format!("; {lo:.0}-{hi:.0} over the three"),
+        _ => String::new(),
+    };
     let run = "a PPO run on [env] gymnasium = \"HalfCheetah-v5\" (imitate.run, 16 envs in \
-               all, rows / collect seconds)";
+               all, 48 episodes a round, rows / collect seconds, median round; the loop and \
+               the runs interleaved three times, medians)";
     figs.push(
         Figure::new(
             "python",
-            format!("{run}, 1 actor: env steps/s"),
+            format!("{run}, 1 actor: env steps/s{}", range("actors1")),
             "steps/s",
             one,
         )
         .against(
             plain,
-            "gym.make(\"HalfCheetah-v5\") in a plain Python loop (random actions), measured now",
+            format!(
+                "gym.make(\"HalfCheetah-v5\") in a plain Python loop (random actions), \
+                 measured now{}",
+                range("loop")
+            ),
             one / plain,
         )
         .goal(">= 0.8x the plain loop", one >= 0.8 * plain),
@@ -315,7 +327,7 @@ fn hosted_figures(p: &PythonPeers, figs: &mut Vec<Figure>) {
     figs.push(
         Figure::new(
             "python",
-            format!("{run}, 2 actors: env steps/s"),
+            format!("{run}, 2 actors: env steps/s{}", range("actors2")),
             "steps/s",
             two,
         )

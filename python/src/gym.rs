@@ -32,6 +32,10 @@ struct PyEnv {
     distance_key: Option<String>,
     /// The clipped action of a step, reused (no allocation per step on the Rust side).
     clipped: Vec<f32>,
+    /// A float64 observation read through the buffer protocol, reused.
+    wide: Vec<f64>,
+    /// `numpy`, imported once (a step makes its action array with it).
+    numpy: Py<PyModule>,
     steps: u32,
 }
 
@@ -71,6 +75,8 @@ pub(crate) fn make(source: &ForeignSource) -> Result<ForeignEnv, EnvError> {
                     distance_key: source.distance.as_ref().map(|(k, _, _)| k.clone()),
                     env: env.unbind(),
                     clipped: vec![0.0; spec.act_dim],
+                    wide: Vec::new(),
+                    numpy: py.import("numpy")?.unbind(),
                     spec,
                     steps: 0,
                 }))
@@ -245,14 +251,32 @@ fn step_limit(env: &Bound<'_, PyAny>) -> Result<u32, String> {
 }
 
 impl PyEnv {
-    /// `obs` (any array-like) into `out` as float32, checked for its length: one numpy
-    /// conversion, then a copy through the buffer protocol.
+    /// `obs` (any array-like) into `out` as float32, checked for its length. A float64
+    /// array (MuJoCo's) or a float32 one is read through the buffer protocol with no numpy
+    /// call (float64 rounded to the nearest float32, as numpy's `astype` rounds); anything
+    /// else goes through one numpy conversion first.
     fn read_obs(
-        &self,
+        &mut self,
         py: Python<'_>,
         obs: &Bound<'_, PyAny>,
         out: &mut [f32],
     ) -> Result<(), String> {
+        if let Ok(buf) = PyBuffer::<f64>::get(obs)
+            && buf.item_count() == out.len()
+        {
+            self.wide.resize(out.len(), 0.0);
+            buf.copy_to_slice(py, &mut self.wide)
+                .map_err(|e| e.to_string())?;
+            for (o, w) in out.iter_mut().zip(&self.wide) {
+                *o = *w as f32;
+            }
+            return Ok(());
+        }
+        if let Ok(buf) = PyBuffer::<f32>::get(obs)
+            && buf.item_count() == out.len()
+        {
+            return buf.copy_to_slice(py, out).map_err(|e| e.to_string());
+        }
         let kwargs = PyDict::new(py);
         kwargs
             .set_item("dtype", "float32")
@@ -302,9 +326,10 @@ impl PyEnv {
         let python = |e: PyErr| format!("raised {e}");
         // A new array each step (the env may keep the one it was given), filled through
         // the buffer protocol.
-        let action = py
-            .import("numpy")
-            .and_then(|np| np.call_method1("empty", (clipped_action.len(), "float32")))
+        let action = self
+            .numpy
+            .bind(py)
+            .call_method1("empty", (clipped_action.len(), "float32"))
             .map_err(|e| e.to_string())?;
         PyBuffer::<f32>::get(&action)
             .and_then(|b| b.copy_from_slice(py, clipped_action))
