@@ -1,17 +1,21 @@
 #!/usr/bin/env bash
-# 003 on the env it was run on: MuJoCo's HalfCheetah-v5 (Gymnasium, hosted in Python in
-# the actors). Trains the expert with our PPO through the service (configs/mujoco/
-# halfcheetah-v5-ppo-expert.toml, seed 0, 2M env steps), then BC and DAgger with 003's
-# protocol (configs/mujoco/halfcheetah-v5-{bc,dagger}.toml: its 3 x 50 ReLU MSE network,
-# 100 expert rollouts, 500,000 training steps) for seeds 0-2, each final policy and the
-# expert evaluated on 100 episodes, and prints the README's table (return mean ± std over
-# the 100 episodes per seed; the mean over seeds ± their std). About 50 minutes on 2 cores.
-#   scripts/mujoco-003.sh [OUT_DIR]          (default runs/mujoco-003)
+# 003 on MuJoCo's own envs (Gymnasium, hosted in Python in the actors): HalfCheetah-v5,
+# the env 003 ran, and Hopper-v5, where falls make the difference. For each env, trains
+# the expert with our PPO through the service (configs/mujoco/<env>-v5-ppo-expert.toml,
+# seed 0), then BC and DAgger with 003's protocol (configs/mujoco/<env>-v5-{bc,dagger}.toml:
+# its 3 x 50 ReLU MSE network, 100 expert rollouts, 500,000 training steps) for seeds
+# 0-2, each final policy and the expert evaluated on 100 episodes, and prints the README's
+# table (return mean ± std over the 100 episodes per seed; the mean over seeds ± their
+# std). HalfCheetah: about 14 minutes for the expert and 19 for the rest, on 2 cores.
+#   scripts/mujoco-003.sh [OUT_DIR [ENV...]]   (default runs/mujoco-003 halfcheetah; ENV:
+#                                              halfcheetah, hopper)
 # The interpreter: $IMITATE_PYTHON if set (it must have the package and gymnasium[mujoco]),
 # else target/mujoco-venv, made here as scripts/mujoco-579.sh makes it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-runs/mujoco-003}
+shift || true
+envs=("${@:-halfcheetah}")
 if [ -n "${IMITATE_PYTHON:-}" ]; then
     py=$IMITATE_PYTHON
 else
@@ -33,20 +37,22 @@ evaluate() {
       END {print c, s, m, d}' | tee -a "$table"
 }
 
-expert=$out/halfcheetah-v5-ppo-expert/policy.safetensors
-# An expert run that did not finish (its policy.safetensors is written every round) is
-# trained again.
-if ! grep -qs '^run finished' "$out/expert.txt"; then
-    rm -rf "$out/halfcheetah-v5-ppo-expert"
-    imitate run configs/mujoco/halfcheetah-v5-ppo-expert.toml --out "$out" > "$out/expert.txt"
-fi
-evaluate expert 0 "$expert"
-for c in halfcheetah-v5-bc halfcheetah-v5-dagger; do
-    for s in 0 1 2; do
-        rm -rf "$out/$c-$s"
-        imitate run "configs/mujoco/$c.toml" --seed "$s" --out "$out" --name "$c-$s" \
-            --expert "$expert" > /dev/null
-        evaluate "$c" "$s" "$out/$c-$s/policy.safetensors"
+for env in "${envs[@]}"; do
+    expert=$out/$env-v5-ppo-expert/policy.safetensors
+    # An expert run that did not finish (its policy.safetensors is written every round)
+    # is trained again.
+    if ! grep -qs '^run finished' "$out/$env-expert.txt"; then
+        rm -rf "$out/$env-v5-ppo-expert"
+        imitate run "configs/mujoco/$env-v5-ppo-expert.toml" --out "$out" > "$out/$env-expert.txt"
+    fi
+    evaluate "$env-expert" 0 "$expert"
+    for c in "$env-v5-bc" "$env-v5-dagger"; do
+        for s in 0 1 2; do
+            rm -rf "$out/$c-$s"
+            imitate run "configs/mujoco/$c.toml" --seed "$s" --out "$out" --name "$c-$s" \
+                --expert "$expert" > /dev/null
+            evaluate "$c" "$s" "$out/$c-$s/policy.safetensors"
+        done
     done
 done
 
@@ -61,10 +67,12 @@ cell() {
       }' "$table"
 }
 echo
-scripts/stamp.sh "scripts/mujoco-003.sh $out"
+scripts/stamp.sh "scripts/mujoco-003.sh $out ${envs[*]}"
 echo
-echo "| HalfCheetah-v5 (MuJoCo) | return: seed 0 (100 episodes, mean ± std); seeds 0-2 (mean ± std of their means) |"
-echo "|---|---|"
-echo "| PPO expert (\`halfcheetah-v5-ppo-expert.toml\`, seed 0) | $(cell expert) |"
-echo "| BC (\`halfcheetah-v5-bc.toml\`) | $(cell halfcheetah-v5-bc) |"
-echo "| DAgger (\`halfcheetah-v5-dagger.toml\`) | $(cell halfcheetah-v5-dagger) |"
+echo "| env (MuJoCo) | run | return: seed 0 (100 episodes, mean ± std); seeds 0-2 (mean ± std of their means) |"
+echo "|---|---|---|"
+for env in "${envs[@]}"; do
+    echo "| $env-v5 | PPO expert (\`$env-v5-ppo-expert.toml\`, seed 0) | $(cell "$env-expert") |"
+    echo "| $env-v5 | BC (\`$env-v5-bc.toml\`) | $(cell "$env-v5-bc") |"
+    echo "| $env-v5 | DAgger (\`$env-v5-dagger.toml\`) | $(cell "$env-v5-dagger") |"
+done
