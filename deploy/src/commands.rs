@@ -259,6 +259,11 @@ pub fn list_envs() {
         say!("  modelled on  {}", s.reference);
         say!("  blocked      {}: {}", s.blocked.label, s.blocked.meaning);
     }
+    say!();
+    say!(
+        "Any Gymnasium env runs too ([env] gymnasium = \"ID\", or a factory): `imitate envs \
+         --gymnasium` lists what the Python package's interpreter can make."
+    );
 }
 
 /// `imitate envs --gymnasium [FILTER]`: every id of Gymnasium's registry (containing

@@ -48,6 +48,7 @@ fn envs_lists_reacher_with_its_spec() {
         text.contains("reacher") && text.contains("0.02") && text.contains("50 steps"),
         "{text}"
     );
+    assert!(text.contains("imitate envs --gymnasium"), "{text}");
 }
 
 /// `envs --gymnasium` from the plain binary needs the Python package: with no usable
