@@ -16,19 +16,7 @@ cd "$(dirname "$0")/.."
 out=${1:-runs/mujoco-003}
 shift || true
 envs=("${@:-halfcheetah}")
-if [ -n "${IMITATE_PYTHON:-}" ]; then
-    py=$IMITATE_PYTHON
-else
-    venv=$(realpath -m target/mujoco-venv)
-    [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
-    "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -r python/ci-requirements.txt
-    (cd python && VIRTUAL_ENV="$venv" PATH="$venv/bin:$PATH" maturin develop --release --quiet)
-    py=$venv/bin/python
-fi
-imitate() { "$py" -m imitate "$@"; }
-mkdir -p "$out"
-table="$out/table.txt"
-: > "$table"
+. scripts/mujoco-python.sh   # $py, imitate(), an empty $table
 
 # "config seed return_mean return_std" of a checkpoint's 100 episodes.
 evaluate() {
