@@ -104,7 +104,7 @@ fn python_env_of(checkpoint: &Path, drawing: bool) -> anyhow::Result<()> {
         return Ok(()); // Policy::load says what is wrong with it.
     };
     let env = &meta.env_id;
-    if !(env.starts_with("gymnasium:") || env.starts_with("factory:")) {
+    if !imitate_envs::is_foreign_id(env) {
         return Ok(());
     }
     anyhow::ensure!(

@@ -73,6 +73,12 @@ pub fn gymnasium_ids() -> Result<Vec<String>, EnvError> {
     list()
 }
 
+/// Whether `id` names a Python-hosted env (`gymnasium:ID` or `factory:M:F`, as a config's
+/// `[env] gymnasium` or `factory` is known to every role, log and checkpoint).
+pub fn is_foreign_id(id: &str) -> bool {
+    id.starts_with("gymnasium:") || id.starts_with("factory:")
+}
+
 /// The source of a registered Gymnasium id with no keyword arguments, as a config's
 /// `[env] gymnasium = "ID"` gives it.
 pub fn gymnasium_source(name: &str) -> ForeignSource {

@@ -30,7 +30,8 @@ pub mod walker;
 
 pub use foreign::{
     ForeignEnv, ForeignSource, ListGymnasium, MakeForeign, gymnasium_ids, gymnasium_source,
-    has_foreign_maker, load_foreign, register_foreign_maker, register_gymnasium_lister,
+    has_foreign_maker, is_foreign_id, load_foreign, register_foreign_maker,
+    register_gymnasium_lister,
 };
 pub use scene::{Colour, Scene, Shape};
 pub use vec_env::{EpisodeEnd, VecEnv};

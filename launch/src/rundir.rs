@@ -180,7 +180,7 @@ pub fn sweep_abandoned() {
 /// keyword arguments and success rule; a Gymnasium id without such a run is made with
 /// no keyword arguments. Nothing for one of ours.
 pub fn load_env_of_checkpoint(checkpoint: &Path, env_id: &str) -> anyhow::Result<()> {
-    if !(env_id.starts_with("gymnasium:") || env_id.starts_with("factory:")) {
+    if !imitate_envs::is_foreign_id(env_id) {
         return Ok(());
     }
     let folder = checkpoint.parent().unwrap_or(Path::new("."));
