@@ -148,6 +148,7 @@ pub fn evaluate(
         record_rows: trace.is_some(),
         round: 0,
         on_policy: false,
+        final_obs: false,
     };
     let on_step = |rows: &mut Vec<f32>| {
         if let Some(t) = &mut trace {

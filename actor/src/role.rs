@@ -65,6 +65,8 @@ impl ActorError {
 pub struct ActorSummary {
     pub commands: u32,
     pub episodes: u64,
+    /// Rows published: steps, and after each collected episode that ended its
+    /// final-observation row.
     pub rows: u64,
     pub failed_episodes: u64,
     pub env_steps: u64,
@@ -612,6 +614,7 @@ fn rollout_settings(cmd: &RoundCommand, actions: RolloutActions) -> RolloutSetti
         record_rows: collect || on_policy,
         round: cmd.round,
         on_policy,
+        final_obs: collect,
     }
 }
 

@@ -55,6 +55,10 @@ pub struct RolloutSettings {
     /// truncated episode's last row is followed by a
     /// [`row_flags::FINAL_OBS`] row holding the observation it ended in.
     pub on_policy: bool,
+    /// Off-policy rows (collection): every episode that ended (terminated or truncated)
+    /// is followed by a [`row_flags::FINAL_OBS`] row holding the observation it ended in,
+    /// so the dataset keeps whole episodes (Minari's observations).
+    pub final_obs: bool,
 }
 
 /// One finished (or failed) episode.
@@ -366,7 +370,7 @@ impl Rollout {
                 }
             }
             if settings.record_rows {
-                self.write_rows(settings.on_policy);
+                self.write_rows(settings.on_policy, settings.final_obs);
             }
             // Report every slot whose episode ended (or failed) this step. The VecEnv
             // returns only the first error of a step; any other slot that stopped without
@@ -523,8 +527,9 @@ impl Rollout {
     }
 
     /// Appends a transition row for every slot that stepped (on-policy: with its
-    /// log-probability, and after a truncated episode's last row its final observation).
-    fn write_rows(&mut self, on_policy: bool) {
+    /// log-probability, and after a truncated episode's last row its final observation;
+    /// with `final_obs`, after every ended episode's last row its final observation).
+    fn write_rows(&mut self, on_policy: bool, final_obs: bool) {
         let (od, ad, stride) = (
             self.layout.obs_dim,
             self.layout.act_dim,
@@ -555,11 +560,15 @@ impl Rollout {
                 j,
                 self.envs.episode_step(slot) - 1,
             );
-            if !on_policy {
-                continue;
+            if on_policy {
+                self.layout.set_logp(&mut self.rows[at..], self.logp[slot]);
             }
-            self.layout.set_logp(&mut self.rows[at..], self.logp[slot]);
-            if out.truncated && !out.terminated {
+            let final_row = if on_policy {
+                out.truncated && !out.terminated
+            } else {
+                final_obs && (out.truncated || out.terminated)
+            };
+            if final_row {
                 let at = self.rows.len();
                 self.rows.resize(at + stride, 0.0);
                 self.layout.write(
@@ -644,6 +653,7 @@ mod tests {
             record_rows: true,
             round: 0,
             on_policy: false,
+            final_obs: false,
         };
         run_with(k, episodes, settings, None)
     }
@@ -657,6 +667,7 @@ mod tests {
             record_rows: true,
             round: 1,
             on_policy: true,
+            final_obs: false,
         }
     }
 
@@ -726,6 +737,7 @@ mod tests {
                 record_rows: true,
                 round: 2,
                 on_policy: false,
+                final_obs: false,
             };
             let episodes = [0, 1, 2, 3, 4];
             let (rows1, mut eps1) = run_with(1, &episodes, settings, Some(policy(kind)));
@@ -736,6 +748,86 @@ mod tests {
             assert_eq!(rows1.len(), 5 * 50 * 17, "{kind:?}");
             assert_eq!(row_set(&rows1), row_set(&rows3), "{kind:?}");
         }
+    }
+
+    /// Collection with `final_obs`: every episode that ended, terminated (a maze reached)
+    /// or truncated, is followed by one row holding the observation it ended in, and the
+    /// other rows are exactly those of the same collection without them.
+    #[test]
+    fn collected_episodes_end_with_their_final_observation() {
+        let layout = TransitionLayout {
+            obs_dim: 6,
+            act_dim: 2,
+        };
+        let collect = |final_obs: bool| {
+            let mut r = Rollout::new("pointmaze-umaze", 3).unwrap();
+            let oracle = imitate_expert::oracle_for("pointmaze-umaze").unwrap();
+            let (mut rows, mut eps) = (Vec::new(), Vec::new());
+            let settings = RolloutSettings {
+                seed: 11,
+                beta: 1.0,
+                mode: ActMode::Deterministic,
+                record_rows: true,
+                round: 0,
+                on_policy: false,
+                final_obs,
+            };
+            let episodes: Vec<u32> = (0..6).collect();
+            r.run(
+                &episodes,
+                settings,
+                None,
+                Some(oracle.as_ref()),
+                |buf| {
+                    rows.append(buf);
+                    true
+                },
+                |rec| eps.push(rec),
+            )
+            .unwrap();
+            (rows, eps)
+        };
+        let (with, eps) = collect(true);
+        let (without, _) = collect(false);
+        let rows: Vec<&[f32]> = with.chunks_exact(layout.stride()).collect();
+        let finals: Vec<usize> = (0..rows.len())
+            .filter(|&i| layout.flags(rows[i]) & row_flags::FINAL_OBS != 0)
+            .collect();
+        assert_eq!(finals.len(), eps.len());
+        let ends = |mask| {
+            finals
+                .iter()
+                .filter(|&&i| layout.flags(rows[i - 1]) & mask != 0)
+                .count()
+        };
+        assert!(
+            ends(row_flags::TERMINATED) > 0,
+            "no maze episode reached its goal"
+        );
+        assert_eq!(
+            ends(row_flags::TERMINATED | row_flags::TRUNCATED),
+            eps.len()
+        );
+        for &i in &finals {
+            let last = rows[i - 1];
+            assert_eq!(layout.episode(last), layout.episode(rows[i]));
+            assert_eq!(layout.step(last) + 1, layout.step(rows[i]));
+            let rec = eps
+                .iter()
+                .find(|e| e.episode == layout.episode(last))
+                .unwrap();
+            assert_eq!(layout.step(rows[i]), rec.end.length);
+            assert_ne!(layout.obs(last), layout.obs(rows[i]));
+        }
+        // By bits: the log-probability column is NaN off-policy.
+        let steps: Vec<u32> = rows
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| !finals.contains(i))
+            .flat_map(|(_, r)| r.iter().map(|v| v.to_bits()))
+            .collect();
+        let without: Vec<u32> = without.iter().map(|v| v.to_bits()).collect();
+        assert!(steps == without, "the final rows changed the other rows");
     }
 
     /// On-policy rows carry the log-probability of their action under the acting
@@ -844,6 +936,7 @@ mod tests {
             record_rows: true,
             round: 1,
             on_policy: false,
+            final_obs: false,
         };
         let episodes: Vec<u32> = (0..20).collect();
         let (rows, _) = run_with(
@@ -916,6 +1009,7 @@ mod tests {
             record_rows: true,
             round: 1,
             on_policy: false,
+            final_obs: false,
         };
         let mut rows = Vec::new();
         let mut eps = Vec::new();

@@ -55,6 +55,7 @@ pub(crate) fn actor_rate(seconds: f64, k: usize, beta: f32) -> anyhow::Result<f6
             record_rows: true,
             round: 0,
             on_policy: false,
+            final_obs: false,
         },
         Some(&mut policy),
         Some(expert.as_ref()),

@@ -54,6 +54,8 @@ const EXAMPLES: &str = "Examples:
   imitate bench all --markdown BENCHMARKS.md            # the speed figures
   imitate envs
   imitate envs --gymnasium v5                          # what Gymnasium can make (Python package)
+  imitate import minari mujoco/reacher/expert-v0 --out demos   # a Minari dataset (Python package)
+  imitate export minari runs/reacher-dagger --name imitate/reacher-dagger-v0
 
 Logs of every role go to <run dir>/logs/<role>.log (level from RUST_LOG, default info).";
 
@@ -174,6 +176,13 @@ enum Command {
     /// --gymnasium, the ids Gymnasium can make in the Python interpreter instead, each
     /// with what imitate reads of it or why it cannot run it.
     Envs(EnvsCmd),
+    /// Bring a dataset of another format in as an imitate dataset (`imitate run CONFIG
+    /// --dataset DIR` then trains on it).
+    #[command(subcommand)]
+    Import(ImportCmd),
+    /// Write a run's dataset in another format.
+    #[command(subcommand)]
+    Export(ExportCmd),
     /// Benchmarks: print each figure beside its reference and goal, and write
     /// bench.json and bench.md (medians over repeated runs; never a pass/fail on time).
     Bench(BenchCmd),
@@ -314,6 +323,114 @@ impl EnvsCmd {
         }
         imitate_launch::python_host::hand_over_for("listing Gymnasium's envs needs Python")?;
         commands::list_gymnasium(self.filter.as_deref())
+    }
+}
+
+#[derive(Subcommand)]
+enum ImportCmd {
+    /// A local Minari dataset (Gymnasium's offline-data format; the Python package with
+    /// `minari` and `h5py`: the plain binary hands the command to it) as an imitate
+    /// dataset: each episode's steps become rows (obs, actions, reward, terminated and
+    /// truncated), its last observation the episode's final one. Its env must be one
+    /// imitate runs: `imitate/<id>` is ours, any other id a Gymnasium-hosted env
+    /// (`gymnasium:<id>`, made once to check its spaces). Refused: dict, tuple or image
+    /// observations, discrete actions, episodes whose observations are not one more than
+    /// their actions, non-finite values.
+    Minari {
+        /// The dataset: its folder (holding data/), or its id (NAMESPACE/NAME-v0) in the
+        /// local Minari root (--root, else $MINARI_DATASETS_PATH, else ~/.minari/datasets).
+        source: String,
+        /// The folder to write the imitate dataset to (must not hold one).
+        #[arg(long)]
+        out: PathBuf,
+        /// The local Minari root an id is looked up in.
+        #[arg(long, value_name = "ROOT")]
+        root: Option<PathBuf>,
+        /// The Python interpreter with the imitate package and minari (default:
+        /// $IMITATE_PYTHON, then python3 on PATH).
+        #[arg(long, value_name = "PYTHON")]
+        python: Option<PathBuf>,
+    },
+}
+
+#[derive(Subcommand)]
+enum ExportCmd {
+    /// A run's dataset as a Minari dataset that `minari.load_dataset(NAME)` opens (the
+    /// Python package with `minari` and `h5py`): one Minari episode per stored episode,
+    /// in round order, its observations the rows' and the one it ended in, its actions
+    /// the expert's labels (what a clone learns from), rewards, terminations and
+    /// truncations those of the executed actions, and infos `round` and `expert_acted`
+    /// (whether the executed action was the expert's). The env spec is
+    /// `imitate/<id>` for ours, the real id for a Gymnasium-hosted env. A dataset written
+    /// before final observations were kept (format 1) is refused.
+    Minari {
+        /// The run directory (or its dataset/ folder).
+        run: PathBuf,
+        /// The Minari dataset id, NAMESPACE/NAME-v0 (or NAME-v0).
+        #[arg(long)]
+        name: String,
+        /// The Minari root to write into (default: $MINARI_DATASETS_PATH, else
+        /// ~/.minari/datasets).
+        #[arg(long, value_name = "ROOT")]
+        out: Option<PathBuf>,
+        /// The Python interpreter with the imitate package and minari (default:
+        /// $IMITATE_PYTHON, then python3 on PATH).
+        #[arg(long, value_name = "PYTHON")]
+        python: Option<PathBuf>,
+    },
+}
+
+fn path_arg(p: &Option<PathBuf>) -> Option<String> {
+    p.as_ref().map(|p| p.to_string_lossy().into_owned())
+}
+
+impl ImportCmd {
+    fn run(self) -> anyhow::Result<ExitCode> {
+        let Self::Minari {
+            source,
+            out,
+            root,
+            python,
+        } = self;
+        if let Some(p) = &python {
+            imitate_launch::python_host::use_interpreter(p);
+        }
+        imitate_launch::python_host::call_python(
+            "reading a Minari dataset needs Python (minari)",
+            "imitate._minari",
+            "import_minari",
+            &[
+                ("source", Some(source)),
+                ("out", path_arg(&Some(out))),
+                ("root", path_arg(&root)),
+            ],
+        )?;
+        Ok(ExitCode::SUCCESS)
+    }
+}
+
+impl ExportCmd {
+    fn run(self) -> anyhow::Result<ExitCode> {
+        let Self::Minari {
+            run,
+            name,
+            out,
+            python,
+        } = self;
+        if let Some(p) = &python {
+            imitate_launch::python_host::use_interpreter(p);
+        }
+        imitate_launch::python_host::call_python(
+            "writing a Minari dataset needs Python (minari)",
+            "imitate._minari",
+            "export_minari",
+            &[
+                ("run", path_arg(&Some(run))),
+                ("name", Some(name)),
+                ("out", path_arg(&out)),
+            ],
+        )?;
+        Ok(ExitCode::SUCCESS)
     }
 }
 
@@ -570,6 +687,8 @@ fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
         Command::Sweep(c) => c.run(),
         Command::Plot(c) => c.run(),
         Command::Envs(c) => c.run(),
+        Command::Import(c) => c.run(),
+        Command::Export(c) => c.run(),
         Command::Bench(c) => c.run(),
         Command::BenchPeer {
             kind,

@@ -10,7 +10,7 @@ use std::collections::HashMap;
 use std::time::Duration;
 
 use imitate_protocol::messages::{
-    BatchHeader, LabelledLayout, RoundCommand, TransitionLayout, batch_kind, phase,
+    BatchHeader, LabelledLayout, RoundCommand, TransitionLayout, batch_kind, phase, row_flags,
 };
 use imitate_protocol::seeds::episode_key;
 use imitate_protocol::{Receiver, Role, Sender, Service, StopCause, WaitOutcome, Wire, WireError};
@@ -226,9 +226,10 @@ impl<S: Service> Labeller<'_, S> {
 
 impl Relabel<'_> {
     /// Labels the transition rows of one batch of `round` into `self.out` (the expert
-    /// labels the batch's finite observations in one call); rows whose observation or
-    /// label is not finite are left out and counted. Returns how many; an expert that
-    /// failed (a Python function that raised) is an error.
+    /// labels the batch's finite observations in one call; a [`row_flags::FINAL_OBS`] row
+    /// is passed through unlabelled); rows whose observation or label is not finite are
+    /// left out and counted. Returns how many; an expert that failed (a Python function
+    /// that raised) is an error.
     fn batch(&mut self, round: u32, rows: &[f32]) -> Result<u64, crate::ExpertError> {
         let (tl, ll) = (self.tl, self.ll);
         let s = &mut self.summary;
@@ -236,6 +237,7 @@ impl Relabel<'_> {
         self.obs.clear();
         self.keys.clear();
         let mut dropped = 0;
+        let is_final = |row: &[f32]| tl.flags(row) & row_flags::FINAL_OBS != 0;
         for row in rows.chunks_exact(tl.stride()) {
             s.received += 1;
             let obs = tl.obs(row);
@@ -244,8 +246,10 @@ impl Relabel<'_> {
                 dropped += 1;
                 continue;
             }
-            self.obs.extend_from_slice(obs);
-            self.keys.push(episode_key(round, tl.episode(row)));
+            if !is_final(row) {
+                self.obs.extend_from_slice(obs);
+                self.keys.push(episode_key(round, tl.episode(row)));
+            }
         }
         self.labels.resize(self.keys.len() * ll.act_dim, 0.0);
         if !self.keys.is_empty() {
@@ -253,23 +257,31 @@ impl Relabel<'_> {
                 .try_act_batch(&self.obs, &self.keys, &mut self.labels)?;
         }
         let mut labels = self.labels.chunks_exact(ll.act_dim);
+        let unlabelled = vec![0.0; ll.act_dim];
         for row in rows.chunks_exact(tl.stride()) {
             let obs = tl.obs(row);
             if !obs.iter().all(|x| x.is_finite()) {
                 continue;
             }
-            let Some(label) = labels.next() else { break };
-            if !label.iter().all(|x| x.is_finite()) {
-                s.dropped_non_finite_label += 1;
-                dropped += 1;
-                continue;
-            }
+            let label = if is_final(row) {
+                &unlabelled[..]
+            } else {
+                let Some(label) = labels.next() else { break };
+                if !label.iter().all(|x| x.is_finite()) {
+                    s.dropped_non_finite_label += 1;
+                    dropped += 1;
+                    continue;
+                }
+                label
+            };
             let at = self.out.len();
             self.out.resize(at + ll.stride(), 0.0);
             ll.write(
                 &mut self.out[at..],
                 obs,
                 label,
+                tl.reward(row),
+                tl.flags(row),
                 tl.episode(row),
                 tl.step(row),
             );

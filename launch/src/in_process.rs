@@ -317,7 +317,22 @@ mod tests {
                 assert_eq!(o.expert.unwrap().stopped, None);
                 let actors: Vec<ActorSummary> = o.actors.into_iter().map(Result::unwrap).collect();
                 assert!(actors.iter().all(|a| a.stopped.is_none()), "{actors:?}");
-                assert_eq!(actors.iter().map(|a| a.rows).sum::<u64>(), 600);
+                // The 600 steps and each of the 12 episodes' final observation.
+                assert_eq!(actors.iter().map(|a| a.rows).sum::<u64>(), 612);
+                let data =
+                    imitate_learner::shards::load_rounds(&run.path, "reacher", 10, 2).unwrap();
+                for (_, rows) in &data {
+                    assert_eq!(rows.final_episodes, (0..6).collect::<Vec<u32>>());
+                    assert!(
+                        rows.rewards.iter().all(|r| r.is_finite()),
+                        "{:?}",
+                        rows.rewards
+                    );
+                    // Reacher's episodes run their 50 steps and are truncated.
+                    let ends: Vec<u32> = rows.flags.iter().map(|f| f & 3).collect();
+                    assert_eq!(ends.iter().filter(|&&f| f == 2).count(), 6);
+                    assert_eq!(ends.iter().filter(|&&f| f != 0).count(), 6);
+                }
                 let logged = imitate_learner::log::read(&run.path.join("log.csv")).unwrap();
                 assert_eq!(logged.len(), 2);
                 assert_eq!(logged[1].rows, r);

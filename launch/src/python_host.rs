@@ -73,14 +73,14 @@ pub fn hand_over_for(why: &str) -> anyhow::Result<()> {
         ),
         Ok(out) if !out.status.success() => {
             let text = String::from_utf8_lossy(&out.stderr);
-            let why = text
+            let reason = text
                 .lines()
                 .rev()
                 .find(|l| !l.trim().is_empty())
                 .unwrap_or("");
             anyhow::bail!(
                 "{why}, and {} ({named}) has no imitate package \
-                 ({why}): {install}",
+                 ({reason}): {install}",
                 python.display()
             )
         }
@@ -95,4 +95,33 @@ pub fn hand_over_for(why: &str) -> anyhow::Result<()> {
         .args(std::env::args_os().skip(1))
         .exec();
     anyhow::bail!("cannot run {} -m imitate: {error}", python.display())
+}
+
+/// Runs `imitate.<module>.<function>(**kwargs)` in this process's interpreter (each
+/// keyword argument a string or None); a Python exception becomes the error, its message
+/// the text. Registered by the Python package's native module.
+pub type PythonCall =
+    fn(module: &str, function: &str, kwargs: &[(&str, Option<String>)]) -> anyhow::Result<()>;
+
+static PYTHON_CALL: std::sync::OnceLock<PythonCall> = std::sync::OnceLock::new();
+
+/// Lets this process call the Python package's functions (the first call wins).
+pub fn register_python_call(call: PythonCall) {
+    let _ = PYTHON_CALL.set(call);
+}
+
+/// A command the Python package carries out (`why` begins the sentence of a hand-over,
+/// as for [`hand_over_for`]): hands this process over to Python if it has none, then
+/// calls `imitate.<module>.<function>(**kwargs)`.
+pub fn call_python(
+    why: &str,
+    module: &str,
+    function: &str,
+    kwargs: &[(&str, Option<String>)],
+) -> anyhow::Result<()> {
+    hand_over_for(why)?;
+    let call = PYTHON_CALL.get().ok_or_else(|| {
+        anyhow::anyhow!("{why}, and this build of the Python package cannot call its own Python")
+    })?;
+    call(module, function, kwargs)
 }

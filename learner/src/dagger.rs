@@ -14,7 +14,7 @@ use imitate_config::Config;
 use imitate_envs::EnvSpec;
 use imitate_policy::{Normaliser, Policy, PolicyMeta, Strided, Trainer};
 use imitate_protocol::Service;
-use imitate_protocol::messages::phase;
+use imitate_protocol::messages::{phase, row_flags};
 use imitate_protocol::seeds::{command_seed, trainer_seed};
 use tracing::warn;
 
@@ -343,24 +343,38 @@ fn collect<S: Service>(
     let mut returns = Vec::new();
     let cmd = svc.command(phase::COLLECT, round, beta, episodes, version, seed)?;
     svc.gather(cmd, &mut *ctx.progress, |a, acc| {
+        // Each episode that ended (no env error) sent one final-observation row after its
+        // steps: it is kept with the round's rows but is not a row (a step) itself.
+        let mut finals = 0;
         for row in a.rows.chunks_exact(layout.stride()) {
-            rows.push(
-                layout.episode(row),
+            let (episode, flags) = (layout.episode(row), layout.flags(row));
+            if flags & row_flags::FINAL_OBS != 0 {
+                rows.push_final(episode, layout.obs(row));
+                finals += 1;
+                continue;
+            }
+            rows.push_step(
+                episode,
                 layout.step(row),
                 layout.obs(row),
                 layout.label(row),
+                layout.reward(row),
+                flags,
             );
         }
+        let ended = a.reports.iter().filter(|r| r.error == 0).count() as u64;
         returns.extend(
             a.reports
                 .iter()
                 .filter(|r| r.error == 0)
                 .map(|r| r.episode_return as f64),
         );
-        acc.labelled += a.row_count;
-        acc.dropped_stale += a.stale;
+        acc.labelled += a.row_count - finals;
+        // The final rows not kept arrived stale (the expert never drops one: an episode
+        // whose state is not finite ends on an env error, with no final row).
+        acc.dropped_stale += a.stale.saturating_sub(ended.saturating_sub(finals));
         acc.dropped_by_expert += a.marker.map_or(0, |m| m.dropped);
-        acc.produced += a.done.map_or(0, |d| d.rows);
+        acc.produced += a.done.map_or(0, |d| d.rows.saturating_sub(ended));
     })?;
     rows.sort();
     svc.rows.stored += rows.len() as u64;

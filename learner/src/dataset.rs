@@ -39,19 +39,67 @@ impl RowAccounting {
     }
 }
 
-/// One round's rows as they arrive: flat buffers plus `(episode, step)` per row.
-#[derive(Debug, Clone, Default, PartialEq)]
+/// One round's rows as they arrive: flat buffers plus `(episode, step)`, the step's
+/// reward and its [`row_flags`](imitate_protocol::messages::row_flags) per row, and the
+/// observation each episode ended in.
+#[derive(Debug, Clone, Default)]
 pub struct RoundRows {
     pub obs: Vec<f32>,
     pub actions: Vec<f32>,
     pub keys: Vec<(u32, u32)>,
+    /// Each row's reward: NaN where it was not recorded (a dataset written before rewards
+    /// were kept, or rows saved without them).
+    pub rewards: Vec<f32>,
+    /// Each row's flags (terminated, truncated, expert acted; 0 where not recorded).
+    pub flags: Vec<u32>,
+    /// The episodes whose final observation (the one their last step led to) is held,
+    /// ascending once sorted, and those observations. An episode an env error stopped has
+    /// none, nor have datasets written before they were kept.
+    pub final_episodes: Vec<u32>,
+    pub final_obs: Vec<f32>,
+}
+
+/// Rewards compare by their bits (NaN, "not recorded", equals itself).
+impl PartialEq for RoundRows {
+    fn eq(&self, other: &Self) -> bool {
+        let bits = |r: &[f32]| r.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        self.obs == other.obs
+            && self.actions == other.actions
+            && self.keys == other.keys
+            && bits(&self.rewards) == bits(&other.rewards)
+            && self.flags == other.flags
+            && self.final_episodes == other.final_episodes
+            && self.final_obs == other.final_obs
+    }
 }
 
 impl RoundRows {
+    /// A row whose reward and flags were not recorded.
     pub fn push(&mut self, episode: u32, step: u32, obs: &[f32], action: &[f32]) {
+        self.push_step(episode, step, obs, action, f32::NAN, 0);
+    }
+
+    /// A row with its step's reward and flags.
+    pub fn push_step(
+        &mut self,
+        episode: u32,
+        step: u32,
+        obs: &[f32],
+        action: &[f32],
+        reward: f32,
+        flags: u32,
+    ) {
         self.obs.extend_from_slice(obs);
         self.actions.extend_from_slice(action);
         self.keys.push((episode, step));
+        self.rewards.push(reward);
+        self.flags.push(flags);
+    }
+
+    /// The observation `episode` ended in.
+    pub fn push_final(&mut self, episode: u32, obs: &[f32]) {
+        self.final_episodes.push(episode);
+        self.final_obs.extend_from_slice(obs);
     }
 
     pub fn len(&self) -> usize {
@@ -62,10 +110,22 @@ impl RoundRows {
         self.keys.is_empty()
     }
 
-    /// Orders the rows by (episode, step), so what follows does not depend on the order
-    /// in which actors delivered them. Done once per round, when its collection ends.
+    /// Orders the rows by (episode, step) and the final observations by episode, so what
+    /// follows does not depend on the order in which actors delivered them. Done once per
+    /// round, when its collection ends.
     pub fn sort(&mut self) {
-        if self.is_sorted() {
+        if !self.final_episodes.is_sorted() {
+            let m = self.final_episodes.len();
+            let od = self.final_obs.len() / m;
+            let mut order: Vec<usize> = (0..m).collect();
+            order.sort_by_key(|&i| self.final_episodes[i]);
+            self.final_episodes = order.iter().map(|&i| self.final_episodes[i]).collect();
+            self.final_obs = order
+                .iter()
+                .flat_map(|&i| self.final_obs[i * od..(i + 1) * od].iter().copied())
+                .collect();
+        }
+        if self.keys.is_sorted() {
             return;
         }
         let order = self.order();
@@ -76,13 +136,19 @@ impl RoundRows {
             obs: Vec::with_capacity(self.obs.len()),
             actions: Vec::with_capacity(self.actions.len()),
             keys: Vec::with_capacity(n),
+            rewards: Vec::with_capacity(n),
+            flags: Vec::with_capacity(n),
+            final_episodes: std::mem::take(&mut self.final_episodes),
+            final_obs: std::mem::take(&mut self.final_obs),
         };
         for i in order {
-            sorted.push(
+            sorted.push_step(
                 self.keys[i].0,
                 self.keys[i].1,
                 &self.obs[i * od..(i + 1) * od],
                 &self.actions[i * ad..(i + 1) * ad],
+                self.rewards[i],
+                self.flags[i],
             );
         }
         *self = sorted;
@@ -117,9 +183,10 @@ impl RoundRows {
         order
     }
 
-    /// Whether the rows are in (episode, step) order.
+    /// Whether the rows are in (episode, step) order and the final observations in
+    /// episode order.
     pub fn is_sorted(&self) -> bool {
-        self.keys.is_sorted()
+        self.keys.is_sorted() && self.final_episodes.is_sorted()
     }
 }
 

@@ -4,9 +4,18 @@
 //!
 //! - `dataset/round-RRR.safetensors`: `obs` F32 `[rows, obs_dim]`, `actions` F32
 //!   `[rows, act_dim]` (the expert's labels), `episode` U32 `[rows]`, `step` U32 `[rows]`,
-//!   rows sorted by (episode, step); metadata key `imitate` holds the [`ShardMeta`] JSON.
+//!   `reward` F32 `[rows]` (the executed action's; NaN where not recorded) and `flags` U32
+//!   `[rows]` (`row_flags`: terminated, truncated, expert acted), rows sorted by (episode,
+//!   step); `final_obs` F32 `[finals, obs_dim]` and `final_episode` U32 `[finals]`, the
+//!   observation each ended episode ended in, by episode; metadata key `imitate` holds the
+//!   [`ShardMeta`] JSON.
 //! - `dataset/rounds-FFFFFF-LLLLLL.safetensors`: rounds F to L compacted into one shard,
-//!   the same tensors plus `round` U32 `[rows]`, rows sorted by (round, episode, step).
+//!   the same tensors plus `round` U32 `[rows]` and `final_round` U32 `[finals]`, rows
+//!   sorted by (round, episode, step).
+//!
+//! Format 1 (datasets written before rewards, flags and final observations were kept)
+//! has only the first four tensors (and `round`); it is read with rewards NaN, flags 0 and
+//! no final observations.
 //! - `dataset/manifest.json`: the [`Manifest`]: env, dims and the complete shards.
 //!
 //! Every file is written to a temporary name, fsynced and renamed, and the manifest only
@@ -30,7 +39,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::dataset::RoundRows;
 
-pub const FORMAT: u32 = 1;
+pub const FORMAT: u32 = 2;
+/// The oldest format this build reads.
+pub const OLDEST_FORMAT: u32 = 1;
 const META_KEY: &str = "imitate";
 const MANIFEST: &str = "manifest.json";
 
@@ -82,9 +93,16 @@ pub struct ShardEntry {
     /// recorded (those are read unchecked).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub crc32: Option<u32>,
+    /// Final observations the shard holds (format 2; absent: none).
+    #[serde(default, skip_serializing_if = "is_zero_usize")]
+    pub finals: usize,
 }
 
 fn is_zero(v: &u32) -> bool {
+    *v == 0
+}
+
+fn is_zero_usize(v: &usize) -> bool {
     *v == 0
 }
 
@@ -116,6 +134,8 @@ pub struct ShardMeta {
     pub rows: usize,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub first_round: Option<u32>,
+    #[serde(default, skip_serializing_if = "is_zero_usize")]
+    pub finals: usize,
 }
 
 /// When shards are merged (see the module documentation).
@@ -175,6 +195,8 @@ impl ShardWriter {
         last_round: u32,
     ) -> Result<Self, ShardError> {
         let (dir, mut manifest) = open(dir, env_id, obs_dim, act_dim)?;
+        // Shards say their own format: older ones stay readable beside new ones.
+        manifest.format = FORMAT;
         if let Some(s) = manifest
             .shards
             .iter()
@@ -238,6 +260,7 @@ impl ShardWriter {
             first_round: None,
             level: 0,
             crc32: Some(crc32),
+            finals: rows.final_episodes.len(),
         });
         self.write_manifest()
     }
@@ -246,7 +269,7 @@ impl ShardWriter {
     /// only once every round it may merge is finished (its log line written).
     pub fn compact(&mut self) -> Result<(), ShardError> {
         let Compaction { fan_in, max_bytes } = self.compaction;
-        let row_bytes = (self.manifest.obs_dim + self.manifest.act_dim + 2) * 4;
+        let row_bytes = (self.manifest.obs_dim + self.manifest.act_dim + 4) * 4;
         loop {
             let shards = &self.manifest.shards;
             if fan_in < 2 || shards.len() < fan_in {
@@ -280,6 +303,7 @@ impl ShardWriter {
                 first_round: Some(first),
                 level: level + 1,
                 crc32: Some(crc32),
+                finals: rounds.iter().map(|(_, r)| r.final_episodes.len()).sum(),
             });
             self.write_manifest()?;
             for f in old {
@@ -295,22 +319,38 @@ impl ShardWriter {
         let m = &self.manifest;
         let (od, ad) = (m.obs_dim, m.act_dim);
         let n: usize = rounds.iter().map(|(_, r)| r.len()).sum();
-        let (mut obs, mut act) = (
-            Vec::with_capacity(n * od * 4),
-            Vec::with_capacity(n * ad * 4),
+        let finals: usize = rounds.iter().map(|(_, r)| r.final_episodes.len()).sum();
+        let le = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+        let le_u32 =
+            |v: &mut dyn Iterator<Item = u32>| v.flat_map(u32::to_le_bytes).collect::<Vec<u8>>();
+        let all = |f: &dyn Fn(&RoundRows) -> &[f32]| {
+            rounds
+                .iter()
+                .flat_map(|(_, r)| le(f(r)))
+                .collect::<Vec<u8>>()
+        };
+        let obs = all(&|r| &r.obs);
+        let act = all(&|r| &r.actions);
+        let reward = all(&|r| &r.rewards);
+        let final_obs = all(&|r| &r.final_obs);
+        let episode = le_u32(&mut rounds.iter().flat_map(|(_, r)| r.keys.iter().map(|k| k.0)));
+        let step = le_u32(&mut rounds.iter().flat_map(|(_, r)| r.keys.iter().map(|k| k.1)));
+        let flags = le_u32(&mut rounds.iter().flat_map(|(_, r)| r.flags.iter().copied()));
+        let final_episode = le_u32(
+            &mut rounds
+                .iter()
+                .flat_map(|(_, r)| r.final_episodes.iter().copied()),
         );
-        let (mut episode, mut step, mut round) = (
-            Vec::with_capacity(n * 4),
-            Vec::with_capacity(n * 4),
-            Vec::with_capacity(n * 4),
+        let round = le_u32(
+            &mut rounds
+                .iter()
+                .flat_map(|(round, r)| std::iter::repeat_n(*round, r.len())),
         );
-        for (r, rows) in rounds {
-            obs.extend(rows.obs.iter().flat_map(|v| v.to_le_bytes()));
-            act.extend(rows.actions.iter().flat_map(|v| v.to_le_bytes()));
-            episode.extend(rows.keys.iter().flat_map(|k| k.0.to_le_bytes()));
-            step.extend(rows.keys.iter().flat_map(|k| k.1.to_le_bytes()));
-            round.extend(std::iter::repeat_n(r.to_le_bytes(), rows.len()).flatten());
-        }
+        let final_round = le_u32(
+            &mut rounds
+                .iter()
+                .flat_map(|(round, r)| std::iter::repeat_n(*round, r.final_episodes.len())),
+        );
         let (first, last) = (rounds[0].0, rounds[rounds.len() - 1].0);
         let compacted = rounds.len() > 1;
         let meta = ShardMeta {
@@ -321,15 +361,21 @@ impl ShardWriter {
             round: last,
             rows: n,
             first_round: compacted.then_some(first),
+            finals,
         };
         let mut tensors = vec![
             ("obs", Dtype::F32, vec![n, od], &obs),
             ("actions", Dtype::F32, vec![n, ad], &act),
             ("episode", Dtype::U32, vec![n], &episode),
             ("step", Dtype::U32, vec![n], &step),
+            ("reward", Dtype::F32, vec![n], &reward),
+            ("flags", Dtype::U32, vec![n], &flags),
+            ("final_obs", Dtype::F32, vec![finals, od], &final_obs),
+            ("final_episode", Dtype::U32, vec![finals], &final_episode),
         ];
         if compacted {
             tensors.push(("round", Dtype::U32, vec![n], &round));
+            tensors.push(("final_round", Dtype::U32, vec![finals], &final_round));
         }
         let views: Vec<(&str, TensorView<'_>)> = tensors
             .iter()
@@ -389,10 +435,13 @@ pub fn read_manifest(dir: &Path) -> Result<(PathBuf, Manifest), ShardError> {
         path: path.clone(),
         message: e.to_string(),
     })?;
-    if m.format != FORMAT {
+    if !(OLDEST_FORMAT..=FORMAT).contains(&m.format) {
         return Err(ShardError::Corrupt {
             path,
-            message: format!("format {} (this build reads {FORMAT})", m.format),
+            message: format!(
+                "format {} (this build reads {OLDEST_FORMAT} to {FORMAT})",
+                m.format
+            ),
         });
     }
     Ok((d, m))
@@ -439,14 +488,24 @@ pub fn load(
                 next_episode += 1;
                 next_episode - 1
             });
-            out.push(
+            out.push_step(
                 e,
                 step,
                 &rows.obs[i * obs_dim..(i + 1) * obs_dim],
                 &rows.actions[i * act_dim..(i + 1) * act_dim],
+                rows.rewards[i],
+                rows.flags[i],
             );
         }
+        for (i, &episode) in rows.final_episodes.iter().enumerate() {
+            let e = *renumber.entry(episode).or_insert_with(|| {
+                next_episode += 1;
+                next_episode - 1
+            });
+            out.push_final(e, &rows.final_obs[i * obs_dim..(i + 1) * obs_dim]);
+        }
     }
+    out.sort();
     Ok(out)
 }
 
@@ -502,6 +561,7 @@ fn shard_meta(bytes: &[u8], m: &Manifest, entry: &ShardEntry) -> Result<ShardMet
         meta.rows,
         meta.round,
         meta.first_round,
+        meta.finals,
     ) != (
         &m.env_id,
         obs_dim,
@@ -509,6 +569,7 @@ fn shard_meta(bytes: &[u8], m: &Manifest, entry: &ShardEntry) -> Result<ShardMet
         entry.rows,
         entry.round,
         entry.first_round,
+        entry.finals,
     ) {
         return Err(format!(
             "holds {} rows of {} (obs {}, act {}, round {}); the manifest says {} rows of {} \
@@ -530,36 +591,64 @@ fn shard_meta(bytes: &[u8], m: &Manifest, entry: &ShardEntry) -> Result<ShardMet
 struct ShardRows<'a> {
     obs: &'a [f32],
     act: &'a [f32],
-    episode: &'a [[u8; 4]],
-    step: &'a [[u8; 4]],
+    episode: &'a [u32],
+    step: &'a [u32],
     round: &'a [u32],
+    reward: &'a [f32],
+    flags: &'a [u32],
+    final_obs: &'a [f32],
+    final_episode: &'a [u32],
+    final_round: &'a [u32],
 }
 
 impl ShardRows<'_> {
     /// The rows grouped by round, which must be sorted by round and, within each of the
-    /// entry's rounds, by (episode, step); else why not.
+    /// entry's rounds, by (episode, step) (final observations by episode); else why not.
     fn by_round(
         &self,
         entry: &ShardEntry,
         (obs_dim, act_dim): (usize, usize),
     ) -> Result<Vec<(u32, RoundRows)>, String> {
         let mut out: Vec<(u32, RoundRows)> = Vec::new();
-        for (i, &r) in self.round.iter().enumerate() {
-            match out.last() {
-                Some((last, _)) if *last == r => {}
-                Some((last, _)) if *last > r => {
-                    return Err("rows are not sorted by round".into());
+        let at = |out: &mut Vec<(u32, RoundRows)>, r: u32| -> Result<usize, String> {
+            match out.iter().position(|(round, _)| *round == r) {
+                Some(i) if i + 1 == out.len() => Ok(i),
+                Some(_) => Err("rows are not sorted by round".into()),
+                None if out.last().is_some_and(|(last, _)| *last > r) => {
+                    Err("rows are not sorted by round".into())
                 }
-                _ => out.push((r, RoundRows::default())),
+                None => {
+                    out.push((r, RoundRows::default()));
+                    Ok(out.len() - 1)
+                }
             }
-            let rows = &mut out.last_mut().expect("a round just pushed").1;
-            rows.push(
-                u32::from_le_bytes(self.episode[i]),
-                u32::from_le_bytes(self.step[i]),
+        };
+        for (i, &r) in self.round.iter().enumerate() {
+            let k = at(&mut out, r)?;
+            out[k].1.push_step(
+                self.episode[i],
+                self.step[i],
                 &self.obs[i * obs_dim..(i + 1) * obs_dim],
                 &self.act[i * act_dim..(i + 1) * act_dim],
+                self.reward[i],
+                self.flags[i],
             );
         }
+        for (i, &r) in self.final_round.iter().enumerate() {
+            // (A round may hold final observations of episodes none of whose rows it kept.)
+            let k = match out.iter().position(|(round, _)| *round == r) {
+                Some(k) => k,
+                None => {
+                    out.push((r, RoundRows::default()));
+                    out.len() - 1
+                }
+            };
+            out[k].1.push_final(
+                self.final_episode[i],
+                &self.final_obs[i * obs_dim..(i + 1) * obs_dim],
+            );
+        }
+        out.sort_by_key(|(r, _)| *r);
         if out
             .iter()
             .any(|(r, rows)| !entry.rounds().contains(r) || !rows.is_sorted())
@@ -595,8 +684,14 @@ fn read_shard(
         }
     }
     let meta = shard_meta(&bytes, m, entry).map_err(bad)?;
+    if !(OLDEST_FORMAT..=FORMAT).contains(&meta.format) {
+        return Err(bad(format!(
+            "format {} (this build reads {OLDEST_FORMAT} to {FORMAT})",
+            meta.format
+        )));
+    }
     let st = SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
-    let n = meta.rows;
+    let (n, finals) = (meta.rows, meta.finals);
     let get = |name: &str, dtype: Dtype, shape: &[usize]| {
         let t = st
             .tensor(name)
@@ -613,25 +708,53 @@ fn read_shard(
             .map(|c| [c[0], c[1], c[2], c[3]])
             .collect::<Vec<[u8; 4]>>())
     };
-    let obs: Vec<f32> = get("obs", Dtype::F32, &[n, obs_dim])?
-        .into_iter()
-        .map(f32::from_le_bytes)
-        .collect();
-    let act: Vec<f32> = get("actions", Dtype::F32, &[n, act_dim])?
-        .into_iter()
-        .map(f32::from_le_bytes)
-        .collect();
+    let f32s = |name: &str, shape: &[usize]| -> Result<Vec<f32>, ShardError> {
+        Ok(get(name, Dtype::F32, shape)?
+            .into_iter()
+            .map(f32::from_le_bytes)
+            .collect())
+    };
+    let u32s = |name: &str, shape: &[usize]| -> Result<Vec<u32>, ShardError> {
+        Ok(get(name, Dtype::U32, shape)?
+            .into_iter()
+            .map(u32::from_le_bytes)
+            .collect())
+    };
+    let obs = f32s("obs", &[n, obs_dim])?;
+    let act = f32s("actions", &[n, act_dim])?;
     if !obs.iter().chain(&act).all(|v| v.is_finite()) {
         return Err(bad("non-finite observation or action".into()));
     }
-    let episode = get("episode", Dtype::U32, &[n])?;
-    let step = get("step", Dtype::U32, &[n])?;
-    let round = match meta.first_round {
-        Some(_) => get("round", Dtype::U32, &[n])?
-            .into_iter()
-            .map(u32::from_le_bytes)
-            .collect(),
-        None => vec![meta.round; n],
+    let episode = u32s("episode", &[n])?;
+    let step = u32s("step", &[n])?;
+    let compacted = meta.first_round.is_some();
+    let round = match compacted {
+        true => u32s("round", &[n])?,
+        false => vec![meta.round; n],
+    };
+    let (reward, flags, final_obs, final_episode, final_round) = if meta.format >= 2 {
+        let final_obs = f32s("final_obs", &[finals, obs_dim])?;
+        if !final_obs.iter().all(|v| v.is_finite()) {
+            return Err(bad("non-finite final observation".into()));
+        }
+        (
+            f32s("reward", &[n])?,
+            u32s("flags", &[n])?,
+            final_obs,
+            u32s("final_episode", &[finals])?,
+            match compacted {
+                true => u32s("final_round", &[finals])?,
+                false => vec![meta.round; finals],
+            },
+        )
+    } else {
+        (
+            vec![f32::NAN; n],
+            vec![0; n],
+            Vec::new(),
+            Vec::new(),
+            Vec::new(),
+        )
     };
     let rows = ShardRows {
         obs: &obs,
@@ -639,6 +762,11 @@ fn read_shard(
         episode: &episode,
         step: &step,
         round: &round,
+        reward: &reward,
+        flags: &flags,
+        final_obs: &final_obs,
+        final_episode: &final_episode,
+        final_round: &final_round,
     };
     rows.by_round(entry, (obs_dim, act_dim)).map_err(bad)
 }
@@ -647,13 +775,19 @@ fn read_shard(
 mod tests {
     use super::*;
 
+    /// Two episodes of two steps; episode 1 of an odd round has no final observation (an
+    /// env error stopped it).
     fn rows(round: u32) -> RoundRows {
         let mut r = RoundRows::default();
         // Arrival order is any order; a round is sorted by (episode, step) once.
         for (e, s) in [(1, 0), (0, 1), (0, 0), (1, 1)] {
             let v = (round * 100 + e * 10 + s) as f32;
-            r.push(e, s, &[v, -v, 0.5], &[v * 0.01]);
+            r.push_step(e, s, &[v, -v, 0.5], &[v * 0.01], -v, s * 2);
         }
+        if round.is_multiple_of(2) {
+            r.push_final(1, &[round as f32, 1.0, 9.0]);
+        }
+        r.push_final(0, &[round as f32, 0.0, 9.0]);
         r.sort();
         r
     }
@@ -688,6 +822,12 @@ mod tests {
         );
         assert_eq!(&back.obs[..6], &[0.0, -0.0, 0.5, 1.0, -1.0, 0.5]);
         assert_eq!(back.actions[7], 111.0f32 * 0.01);
+        // Rewards, flags and final observations come back with their rows' episodes.
+        assert_eq!(back.rewards[7], -111.0);
+        assert_eq!(back.flags[..2], [0, 2]);
+        assert_eq!(back.final_episodes, vec![0, 1, 2]);
+        assert_eq!(back.final_obs[3..6], [0.0, 1.0, 9.0]);
+        assert_eq!(back.final_obs[6..9], [1.0, 0.0, 9.0]);
         assert!(!dir.join("dataset/manifest.tmp").exists());
         std::fs::remove_dir_all(&dir).unwrap();
     }
@@ -739,6 +879,65 @@ mod tests {
         std::fs::write(dir.join("manifest.json"), "{").unwrap();
         let e = load(&dir, "pointmaze-umaze", 3, 1).unwrap_err().to_string();
         assert!(e.contains("manifest.json"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// A dataset of format 1 (written before rewards, flags and final observations were
+    /// kept) is read with rewards NaN, flags 0 and no final observations; resuming it
+    /// writes format-2 shards beside the old one.
+    #[test]
+    fn a_format_1_dataset_is_still_read() {
+        let dir = temp("format1");
+        std::fs::create_dir_all(&dir).unwrap();
+        let le = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+        let (obs, act) = (le(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]), le(&[0.5, -0.5]));
+        let (episode, step) = (
+            [0u32, 0]
+                .iter()
+                .flat_map(|x| x.to_le_bytes())
+                .collect::<Vec<u8>>(),
+            [0u32, 1]
+                .iter()
+                .flat_map(|x| x.to_le_bytes())
+                .collect::<Vec<u8>>(),
+        );
+        let views = vec![
+            (
+                "obs",
+                TensorView::new(Dtype::F32, vec![2, 3], &obs).unwrap(),
+            ),
+            (
+                "actions",
+                TensorView::new(Dtype::F32, vec![2, 1], &act).unwrap(),
+            ),
+            (
+                "episode",
+                TensorView::new(Dtype::U32, vec![2], &episode).unwrap(),
+            ),
+            ("step", TensorView::new(Dtype::U32, vec![2], &step).unwrap()),
+        ];
+        let meta =
+            r#"{"format":1,"env_id":"pointmaze-umaze","obs_dim":3,"act_dim":1,"round":0,"rows":2}"#;
+        let bytes = serialize(
+            views,
+            Some(HashMap::from([(META_KEY.to_owned(), meta.to_owned())])),
+        )
+        .unwrap();
+        std::fs::write(dir.join("round-000.safetensors"), &bytes).unwrap();
+        let manifest = format!(
+            r#"{{"format":1,"env_id":"pointmaze-umaze","obs_dim":3,"act_dim":1,"shards":[{{"file":"round-000.safetensors","round":0,"rows":2,"crc32":{}}}]}}"#,
+            crc32fast::hash(&bytes)
+        );
+        std::fs::write(dir.join(MANIFEST), manifest).unwrap();
+        let back = load(&dir, "pointmaze-umaze", 3, 1).unwrap();
+        assert_eq!(back.obs, [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+        assert!(back.rewards.iter().all(|r| r.is_nan()) && back.flags == [0, 0]);
+        assert!(back.final_episodes.is_empty());
+        let mut w = ShardWriter::reopen(&dir, "pointmaze-umaze", 3, 1, 0).unwrap();
+        w.append(1, &rows(1)).unwrap();
+        let rounds = load_rounds(&dir, "pointmaze-umaze", 3, 1).unwrap();
+        assert_eq!(rounds[1].1, rows(1));
+        assert!(rounds[0].1.final_episodes.is_empty());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -47,5 +47,6 @@ pub use schema::Schema;
 pub use shutdown::{Shutdown, StopCause};
 pub use wire::{MAX_ACTORS, Receiver, Role, SchemaMismatch, Sender, WaitOutcome, Wire, WireError};
 
-/// Version of the wire format; part of every service's schema.
-pub const PROTOCOL_VERSION: u32 = 2;
+/// Version of the wire format; part of every service's schema. 3: labelled rows carry the
+/// step's reward and flags, and COLLECT sends every episode's final observation.
+pub const PROTOCOL_VERSION: u32 = 3;

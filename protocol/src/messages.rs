@@ -228,9 +228,11 @@ pub mod row_flags {
     pub const TRUNCATED: u32 = 2;
     /// The executed action was the expert's (beta mixing).
     pub const EXPERT_ACTED: u32 = 4;
-    /// Not a step: the observation a truncated episode ended in (its step is the
-    /// episode's length), for bootstrapping its value. Only [`super::phase::ROLLOUT`]
-    /// sends these.
+    /// Not a step: the observation an episode ended in (its step is the episode's
+    /// length). [`super::phase::ROLLOUT`] sends one after a truncated episode (for
+    /// bootstrapping its value), [`super::phase::COLLECT`] after every episode that ended
+    /// (terminated or truncated; not one an env error stopped), for the dataset's
+    /// episodes (Minari's observations are one longer than its actions).
     pub const FINAL_OBS: u32 = 8;
 }
 
@@ -302,7 +304,9 @@ impl TransitionLayout {
     }
 }
 
-/// Layout of a labelled row: obs, expert action, episode, step.
+/// Layout of a labelled row: obs, expert action, the step's reward and [`row_flags`] (as
+/// the actor sent them), episode, step. A [`row_flags::FINAL_OBS`] row is not a step: it
+/// holds the observation its episode ended in, passed through unlabelled (label zeros).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct LabelledLayout {
     pub obs_dim: usize,
@@ -311,15 +315,27 @@ pub struct LabelledLayout {
 
 impl LabelledLayout {
     pub fn stride(&self) -> usize {
-        self.obs_dim + self.act_dim + 2
+        self.obs_dim + self.act_dim + 4
     }
 
-    pub fn write(&self, row: &mut [f32], obs: &[f32], label: &[f32], episode: u32, step: u32) {
+    #[allow(clippy::too_many_arguments)]
+    pub fn write(
+        &self,
+        row: &mut [f32],
+        obs: &[f32],
+        label: &[f32],
+        reward: f32,
+        flags: u32,
+        episode: u32,
+        step: u32,
+    ) {
         let (o, a) = (self.obs_dim, self.act_dim);
         row[..o].copy_from_slice(obs);
         row[o..o + a].copy_from_slice(label);
-        row[o + a] = f32::from_bits(episode);
-        row[o + a + 1] = f32::from_bits(step);
+        row[o + a] = reward;
+        row[o + a + 1] = f32::from_bits(flags);
+        row[o + a + 2] = f32::from_bits(episode);
+        row[o + a + 3] = f32::from_bits(step);
     }
 
     pub fn obs<'a>(&self, row: &'a [f32]) -> &'a [f32] {
@@ -330,12 +346,20 @@ impl LabelledLayout {
         &row[self.obs_dim..self.obs_dim + self.act_dim]
     }
 
+    pub fn reward(&self, row: &[f32]) -> f32 {
+        row[self.obs_dim + self.act_dim]
+    }
+
+    pub fn flags(&self, row: &[f32]) -> u32 {
+        row[self.obs_dim + self.act_dim + 1].to_bits()
+    }
+
     pub fn episode(&self, row: &[f32]) -> u32 {
-        row[self.obs_dim + self.act_dim].to_bits()
+        row[self.obs_dim + self.act_dim + 2].to_bits()
     }
 
     pub fn step(&self, row: &[f32]) -> u32 {
-        row[self.obs_dim + self.act_dim + 1].to_bits()
+        row[self.obs_dim + self.act_dim + 3].to_bits()
     }
 }
 

@@ -736,35 +736,41 @@ fn dataset_error(e: impl std::fmt::Display) -> PyErr {
 }
 
 /// The manifest of a dataset (a run directory or its `dataset/`):
-/// (dataset folder, env id, obs_dim, act_dim, rows).
+/// (dataset folder, env id, obs_dim, act_dim, rows, final observations).
 #[pyfunction]
-fn dataset_info(dir: PathBuf) -> PyResult<(PathBuf, String, usize, usize, usize)> {
+fn dataset_info(dir: PathBuf) -> PyResult<(PathBuf, String, usize, usize, usize, usize)> {
     let (d, m) = imitate_learner::shards::read_manifest(&dir).map_err(dataset_error)?;
     let rows = m.shards.iter().map(|s| s.rows).sum();
-    Ok((d, m.env_id, m.obs_dim, m.act_dim, rows))
+    let finals = m.shards.iter().map(|s| s.finals).sum();
+    Ok((d, m.env_id, m.obs_dim, m.act_dim, rows, finals))
 }
 
 /// Reads every shard the manifest names (each checked against its CRC-32) in round order
 /// into the arrays: obs (rows x obs_dim float32), actions (rows x act_dim float32),
-/// episode, step and round (rows uint32).
+/// episode, step and round (rows uint32), reward (rows float32, NaN where not recorded),
+/// flags (rows uint32); final_obs (finals x obs_dim float32), final_episode and
+/// final_round (finals uint32): the observation each ended episode ended in.
 #[pyfunction]
 #[allow(clippy::too_many_arguments)]
 fn dataset_fill(
     py: Python<'_>,
     dir: PathBuf,
-    expected_rows: usize,
+    expected: (usize, usize),
     obs: &Bound<'_, PyAny>,
     actions: &Bound<'_, PyAny>,
     episode: &Bound<'_, PyAny>,
     step: &Bound<'_, PyAny>,
     round: &Bound<'_, PyAny>,
+    reward: &Bound<'_, PyAny>,
+    flags: &Bound<'_, PyAny>,
+    finals: (Bound<'_, PyAny>, Bound<'_, PyAny>, Bound<'_, PyAny>),
 ) -> PyResult<()> {
-    let (_, env, od, ad, rows) = dataset_info(dir.clone())?;
-    if rows != expected_rows {
+    let (_, env, od, ad, rows, nf) = dataset_info(dir.clone())?;
+    if (rows, nf) != expected {
         return Err(DatasetError::new_err(format!(
-            "{}: the dataset changed while it was read ({expected_rows} rows, then {rows}): \
-             read it again",
-            dir.display()
+            "{}: the dataset changed while it was read ({} rows, then {rows}): read it again",
+            dir.display(),
+            expected.0
         )));
     }
     let (ob, ab, eb, sb, rb) = (
@@ -774,12 +780,23 @@ fn dataset_fill(
         PyBuffer::<u32>::get(step)?,
         PyBuffer::<u32>::get(round)?,
     );
+    let (wb, fb) = (PyBuffer::<f32>::get(reward)?, PyBuffer::<u32>::get(flags)?);
+    let (fob, feb, frb) = (
+        PyBuffer::<f32>::get(&finals.0)?,
+        PyBuffer::<u32>::get(&finals.1)?,
+        PyBuffer::<u32>::get(&finals.2)?,
+    );
     disjoint(&[
         ("obs", &ob),
         ("actions", &ab),
         ("episode", &eb),
         ("step", &sb),
         ("round", &rb),
+        ("reward", &wb),
+        ("flags", &fb),
+        ("final_obs", &fob),
+        ("final_episode", &feb),
+        ("final_round", &frb),
     ])?;
     let (o, a, e, s, r) = (
         view_mut(py, &ob, rows * od, "obs")?,
@@ -788,25 +805,42 @@ fn dataset_fill(
         view_mut(py, &sb, rows, "step")?,
         view_mut(py, &rb, rows, "round")?,
     );
-    let mut at = 0;
+    let (w, f) = (
+        view_mut(py, &wb, rows, "reward")?,
+        view_mut(py, &fb, rows, "flags")?,
+    );
+    let (fo, fe, fr) = (
+        view_mut(py, &fob, nf * od, "final_obs")?,
+        view_mut(py, &feb, nf, "final_episode")?,
+        view_mut(py, &frb, nf, "final_round")?,
+    );
+    let (mut at, mut at_final) = (0, 0);
     let mut overflow = false;
     imitate_learner::shards::visit_rounds(&dir, &env, od, ad, |round, rows| {
-        let n = rows.len();
-        if at + n > e.len() {
+        let (n, m) = (rows.len(), rows.final_episodes.len());
+        if at + n > e.len() || at_final + m > fe.len() {
             overflow = true;
             return;
         }
         o[at * od..(at + n) * od].copy_from_slice(&rows.obs);
         a[at * ad..(at + n) * ad].copy_from_slice(&rows.actions);
+        w[at..at + n].copy_from_slice(&rows.rewards);
+        f[at..at + n].copy_from_slice(&rows.flags);
         for (i, &(ep, st)) in rows.keys.iter().enumerate() {
             (e[at + i], s[at + i], r[at + i]) = (ep, st, round);
         }
+        fo[at_final * od..(at_final + m) * od].copy_from_slice(&rows.final_obs);
+        for (i, &ep) in rows.final_episodes.iter().enumerate() {
+            (fe[at_final + i], fr[at_final + i]) = (ep, round);
+        }
         at += n;
+        at_final += m;
     })
     .map_err(dataset_error)?;
-    if overflow || at != rows {
+    if overflow || at != rows || at_final != nf {
         return Err(DatasetError::new_err(format!(
-            "{}: the shards hold other row counts than the manifest records ({rows})",
+            "{}: the shards hold other row counts than the manifest records ({rows} rows, \
+             {nf} final observations)",
             dir.display()
         )));
     }
@@ -843,11 +877,24 @@ fn write_rounds(
     Ok(())
 }
 
+/// Final observations handed to `dataset_save`: their count, `final_obs` (float32),
+/// `final_episode` and `final_round` (uint32).
+type Finals<'py> = (
+    usize,
+    Bound<'py, PyAny>,
+    Bound<'py, PyAny>,
+    Bound<'py, PyAny>,
+);
+
 /// Writes a dataset folder `dir` as runs write theirs (one shard per round, the
 /// manifest last), so `imitate run --dataset DIR` trains on it. Refuses a folder that
 /// already holds a dataset, unknown envs, wrong dimensions, non-finite values and a
-/// repeated (round, episode, step).
+/// repeated (round, episode, step) or (round, episode) of a final observation. `steps`
+/// (reward float32, flags uint32 per row) and `finals` (count, final_obs, final_episode,
+/// final_round) are optional: without them rewards are NaN and flags 0, and no final
+/// observation is kept.
 #[pyfunction]
+#[pyo3(signature = (dir, env, n, obs, actions, episode, step, round, steps=None, finals=None))]
 #[allow(clippy::too_many_arguments)]
 fn dataset_save(
     py: Python<'_>,
@@ -859,6 +906,8 @@ fn dataset_save(
     episode: &Bound<'_, PyAny>,
     step: &Bound<'_, PyAny>,
     round: &Bound<'_, PyAny>,
+    steps: Option<(Bound<'_, PyAny>, Bound<'_, PyAny>)>,
+    finals: Option<Finals<'_>>,
 ) -> PyResult<usize> {
     let spec = imitate_envs::spec(env).map_err(env_error)?;
     let (od, ad) = (spec.obs_dim, spec.act_dim);
@@ -882,11 +931,47 @@ fn dataset_save(
         view(py, &sb, n, "step")?,
         view(py, &rb, n, "round")?,
     );
-    if let Some(i) = o.iter().chain(a).position(|v| !v.is_finite()) {
+    let step_bufs = match &steps {
+        Some((w, f)) => Some((PyBuffer::<f32>::get(w)?, PyBuffer::<u32>::get(f)?)),
+        None => None,
+    };
+    let (w, f) = match &step_bufs {
+        Some((wb, fb)) => (
+            Some(view(py, wb, n, "reward")?),
+            Some(view(py, fb, n, "flags")?),
+        ),
+        None => (None, None),
+    };
+    let final_bufs = match &finals {
+        Some((m, fo, fe, fr)) => Some((
+            *m,
+            PyBuffer::<f32>::get(fo)?,
+            PyBuffer::<u32>::get(fe)?,
+            PyBuffer::<u32>::get(fr)?,
+        )),
+        None => None,
+    };
+    let final_views = match &final_bufs {
+        Some((m, fo, fe, fr)) => Some((
+            *m,
+            view(py, fo, m * od, "final_obs")?,
+            view(py, fe, *m, "final_episode")?,
+            view(py, fr, *m, "final_round")?,
+        )),
+        None => None,
+    };
+    let non_finite = o
+        .iter()
+        .chain(a)
+        .chain(final_views.iter().flat_map(|v| v.1.iter()))
+        .position(|v| !v.is_finite());
+    if let Some(i) = non_finite {
         let (what, row) = if i < o.len() {
             ("obs", i / od)
-        } else {
+        } else if i < o.len() + a.len() {
             ("actions", (i - o.len()) / ad)
+        } else {
+            ("final_obs", (i - o.len() - a.len()) / od)
         };
         return Err(DatasetError::new_err(format!(
             "{what} of row {row} is not finite: a dataset holds only finite values"
@@ -895,12 +980,26 @@ fn dataset_save(
     let mut rounds: std::collections::BTreeMap<u32, imitate_learner::RoundRows> =
         Default::default();
     for i in 0..n {
-        rounds.entry(r[i]).or_default().push(
+        let (reward, flags) = match (w, f) {
+            (Some(w), Some(f)) => (w[i], f[i]),
+            _ => (f32::NAN, 0),
+        };
+        rounds.entry(r[i]).or_default().push_step(
             e[i],
             s[i],
             &o[i * od..(i + 1) * od],
             &a[i * ad..(i + 1) * ad],
+            reward,
+            flags,
         );
+    }
+    if let Some((m, fo, fe, fr)) = final_views {
+        for i in 0..m {
+            rounds
+                .entry(fr[i])
+                .or_default()
+                .push_final(fe[i], &fo[i * od..(i + 1) * od]);
+        }
     }
     for (round, rows) in &mut rounds {
         rows.sort();
@@ -908,6 +1007,12 @@ fn dataset_save(
             return Err(DatasetError::new_err(format!(
                 "round {round} has episode {} step {} twice",
                 k[0].0, k[0].1
+            )));
+        }
+        if let Some(k) = rows.final_episodes.windows(2).find(|k| k[0] == k[1]) {
+            return Err(DatasetError::new_err(format!(
+                "round {round} has two final observations of episode {}",
+                k[0]
             )));
         }
     }
@@ -1087,6 +1192,37 @@ fn inference_kernel() -> String {
     imitate_policy::inference_kernel()
 }
 
+/// `imitate.<module>.<function>(**kwargs)` for the command line
+/// (`imitate_launch::python_host::call_python`): a ValueError (DatasetError, PhysicsError
+/// and a refused input among them) or a missing file is its message alone; any other
+/// exception also names its type and prints its traceback.
+fn python_call(
+    module: &str,
+    function: &str,
+    kwargs: &[(&str, Option<String>)],
+) -> anyhow::Result<()> {
+    Python::attach(|py| {
+        let call = || -> PyResult<()> {
+            let kw = pyo3::types::PyDict::new(py);
+            for (k, v) in kwargs {
+                kw.set_item(k, v)?;
+            }
+            py.import(module)?.getattr(function)?.call((), Some(&kw))?;
+            Ok(())
+        };
+        call().map_err(|e| {
+            let expected = e.is_instance_of::<PyValueError>(py)
+                || e.is_instance_of::<pyo3::exceptions::PyFileNotFoundError>(py);
+            if expected {
+                anyhow::anyhow!("{}", e.value(py))
+            } else {
+                e.display(py);
+                anyhow::anyhow!("{module}.{function} failed: {e}")
+            }
+        })
+    })
+}
+
 #[pymodule]
 fn _imitate(m: &Bound<'_, PyModule>) -> PyResult<()> {
     let py = m.py();
@@ -1095,6 +1231,8 @@ fn _imitate(m: &Bound<'_, PyModule>) -> PyResult<()> {
     // So does `[env] gymnasium` / `factory`.
     imitate_envs::register_foreign_maker(gym::make);
     imitate_envs::register_gymnasium_lister(gym::registered_ids);
+    // And commands the Python package carries out (Minari's datasets).
+    imitate_launch::python_host::register_python_call(python_call);
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add("CheckpointError", py.get_type::<CheckpointError>())?;
     m.add("DatasetError", py.get_type::<DatasetError>())?;

@@ -21,6 +21,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import imitate
+from _helpers import TINY_DAGGER, small_config
 
 REPO = Path(__file__).resolve().parents[2]
 LEGGED = ("hopper", "walker", "cheetah")
@@ -185,16 +186,7 @@ def test_vector_env_is_the_single_env_per_slot_with_next_step_autoreset():
 
 
 def test_a_run_from_python_and_its_dataset_log_and_policy(tmp_path):
-    config = (REPO / "configs" / "reacher-dagger.toml").read_text()
-    for old, new in [
-        ("rounds = 5 ", "rounds = 2 "),
-        ("steps_per_round = 1000 ", "steps_per_round = 200 "),
-        ("episodes = 100 ", "episodes = 10 "),
-    ]:
-        assert old in config, "configs/reacher-dagger.toml changed shape"
-        config = config.replace(old, new)
-    path = tmp_path / "tiny.toml"
-    path.write_text(config)
+    path = small_config(tmp_path, "reacher-dagger.toml", TINY_DAGGER)
     # Roles as processes: this interpreter loading the native module.
     run = imitate.run(path, actors=1, out=tmp_path / "runs")
     assert run == tmp_path / "runs" / "reacher-dagger"

@@ -1872,7 +1872,10 @@ fn hosts_without_the_secret_or_with_another_schema_are_refused() {
             "--config",
             pusher.to_str().unwrap(),
         ],
-        "the host has: protocol=2 env=pusher",
+        &format!(
+            "the host has: protocol={} env=pusher",
+            imitate_protocol::PROTOCOL_VERSION
+        ),
     );
     let said = wait_for_line(&rx, "refused host", Duration::from_secs(10));
     assert!(said.contains("schema differs"), "{said}");
