@@ -8,7 +8,7 @@
 # table (return mean ± std over the 100 episodes per seed; the mean over seeds ± their
 # std). HalfCheetah: about 14 minutes for the expert and 19 for the rest, on 2 cores.
 #   scripts/mujoco-003.sh [OUT_DIR [ENV...]]   (default runs/mujoco-003 halfcheetah; ENV:
-#                                              halfcheetah, hopper)
+#                                              halfcheetah, hopper, walker2d)
 # The interpreter: $IMITATE_PYTHON if set (it must have the package and gymnasium[mujoco]),
 # else target/mujoco-venv, made here as scripts/mujoco-579.sh makes it.
 set -euo pipefail

@@ -18,6 +18,10 @@ pins=(
     "gymnasium-robotics==1.4.2"
     "numpy==2.4.6"
     "stable-baselines3==2.9.2"
+    # LeRobot's dataset reader and writer without the rest of lerobot (whose 0.4 pins
+    # torch below 2.11): python/tests/test_lerobot.py and `imitate export lerobot`.
+    "lerobot-dataset==0.4.4"
+    "torchvision==0.29.2"
 )
 
 # Prints nothing and exits 0 when every pin is installed at its version.

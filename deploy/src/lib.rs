@@ -56,6 +56,7 @@ const EXAMPLES: &str = "Examples:
   imitate envs --gymnasium v5                          # what Gymnasium can make (Python package)
   imitate import minari mujoco/reacher/expert-v0 --out demos   # a Minari dataset (Python package)
   imitate export minari runs/reacher-dagger --name imitate/reacher-dagger-v0
+  imitate export lerobot runs/reacher-dagger --out reacher-lerobot
 
 Logs of every role go to <run dir>/logs/<role>.log (level from RUST_LOG, default info).";
 
@@ -378,10 +379,45 @@ enum ExportCmd {
         #[arg(long, value_name = "PYTHON")]
         python: Option<PathBuf>,
     },
+    /// A run's dataset as a state-only LeRobot dataset, written by LeRobot's own writer
+    /// (the Python package with `lerobot`, or the standalone `lerobot-dataset`, and torch):
+    /// one LeRobot episode per stored episode, in round order, frames of
+    /// `observation.state`, `action` (the expert's labels), `next.reward`, `next.done`,
+    /// `next.truncated`, `expert_acted` and `round`, at the env's control rate. The
+    /// format version is the one that package writes (v3.0 for lerobot 0.4).
+    Lerobot {
+        /// The run directory (or its dataset/ folder).
+        run: PathBuf,
+        /// The folder to write (must not exist).
+        #[arg(long)]
+        out: PathBuf,
+        /// The dataset's repo id in its metadata (default: imitate/<run name>).
+        #[arg(long)]
+        repo_id: Option<String>,
+        /// The Python interpreter with the imitate package and lerobot (default:
+        /// $IMITATE_PYTHON, then python3 on PATH).
+        #[arg(long, value_name = "PYTHON")]
+        python: Option<PathBuf>,
+    },
 }
 
 fn path_arg(p: &Option<PathBuf>) -> Option<String> {
     p.as_ref().map(|p| p.to_string_lossy().into_owned())
+}
+
+/// Runs `imitate.<module>.<function>(**kwargs)` in the Python package (handing this
+/// process to it, with `python` as the interpreter if given).
+fn python_command(
+    python: Option<PathBuf>,
+    why: &str,
+    (module, function): (&str, &str),
+    kwargs: &[(&str, Option<String>)],
+) -> anyhow::Result<ExitCode> {
+    if let Some(p) = &python {
+        imitate_launch::python_host::use_interpreter(p);
+    }
+    imitate_launch::python_host::call_python(why, module, function, kwargs)?;
+    Ok(ExitCode::SUCCESS)
 }
 
 impl ImportCmd {
@@ -392,45 +428,53 @@ impl ImportCmd {
             root,
             python,
         } = self;
-        if let Some(p) = &python {
-            imitate_launch::python_host::use_interpreter(p);
-        }
-        imitate_launch::python_host::call_python(
+        python_command(
+            python,
             "reading a Minari dataset needs Python (minari)",
-            "imitate._minari",
-            "import_minari",
+            ("imitate._minari", "import_minari"),
             &[
                 ("source", Some(source)),
                 ("out", path_arg(&Some(out))),
                 ("root", path_arg(&root)),
             ],
-        )?;
-        Ok(ExitCode::SUCCESS)
+        )
     }
 }
 
 impl ExportCmd {
     fn run(self) -> anyhow::Result<ExitCode> {
-        let Self::Minari {
-            run,
-            name,
-            out,
-            python,
-        } = self;
-        if let Some(p) = &python {
-            imitate_launch::python_host::use_interpreter(p);
+        match self {
+            Self::Minari {
+                run,
+                name,
+                out,
+                python,
+            } => python_command(
+                python,
+                "writing a Minari dataset needs Python (minari)",
+                ("imitate._minari", "export_minari"),
+                &[
+                    ("run", path_arg(&Some(run))),
+                    ("name", Some(name)),
+                    ("out", path_arg(&out)),
+                ],
+            ),
+            Self::Lerobot {
+                run,
+                out,
+                repo_id,
+                python,
+            } => python_command(
+                python,
+                "writing a LeRobot dataset needs Python (lerobot)",
+                ("imitate._lerobot", "export_lerobot"),
+                &[
+                    ("run", path_arg(&Some(run))),
+                    ("out", path_arg(&Some(out))),
+                    ("repo_id", repo_id),
+                ],
+            ),
         }
-        imitate_launch::python_host::call_python(
-            "writing a Minari dataset needs Python (minari)",
-            "imitate._minari",
-            "export_minari",
-            &[
-                ("run", path_arg(&Some(run))),
-                ("name", Some(name)),
-                ("out", path_arg(&out)),
-            ],
-        )?;
-        Ok(ExitCode::SUCCESS)
     }
 }
 

@@ -1,0 +1,94 @@
+"""`imitate export lerobot`: a run's dataset as a state-only LeRobot dataset.
+
+LeRobot keeps a dataset as frames (parquet files of `observation.state`, `action`, ...,
+with `episode_index`, `frame_index`, `timestamp` and a task) and its meta files
+(`meta/info.json`, the episodes' and tasks' tables, the statistics). The dataset is
+written through LeRobot's own `LeRobotDataset.create` / `add_frame` / `save_episode` /
+`finalize` (from `lerobot`, or the standalone `lerobot-dataset` package), so its format is
+the version that package writes (v3.0 for 0.4.x) and its reader opens what was written.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from . import _imitate
+from ._data import EXPERT_ACTED, TERMINATED, TRUNCATED, load_dataset
+
+DatasetError = _imitate.DatasetError
+
+
+def _lerobot_dataset():
+    """LeRobot's dataset class: `lerobot`'s, else the standalone `lerobot-dataset`'s."""
+    errors = []
+    for module in ("lerobot.datasets.lerobot_dataset", "ledataset.datasets.lerobot_dataset"):
+        try:
+            m = __import__(module, fromlist=["LeRobotDataset"])
+            return m.LeRobotDataset, m.CODEBASE_VERSION
+        except ImportError as e:
+            errors.append(f"{module}: {e}")
+    raise DatasetError(
+        f"LeRobot datasets are written by LeRobot's own writer, which this interpreter "
+        f"({sys.executable}) cannot import ({'; '.join(errors)}): pip install lerobot (or the "
+        "standalone lerobot-dataset, with torch and torchvision)"
+    )
+
+
+def export_lerobot(run: str, out: str, repo_id: str | None = None) -> None:
+    """`imitate export lerobot RUN --out DIR [--repo-id ID]`."""
+    LeRobotDataset, version = _lerobot_dataset()
+    d = load_dataset(run)
+    rows = len(d["step"])
+    if not rows:
+        raise DatasetError(f"{d.path}: the dataset holds no rows")
+    if Path(out).exists():
+        raise DatasetError(f"{out} exists: LeRobot writes a new folder; choose another")
+    spec = _imitate.env_spec(d.env)
+    fps = max(1, round(1.0 / spec["step_dt"])) if spec.get("step_dt") else 1
+    od, ad = d.obs_dim, d.act_dim
+    recorded = np.isfinite(d["reward"]).all()
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (od,), "names": [f"obs_{i}" for i in range(od)]},
+        "action": {"dtype": "float32", "shape": (ad,), "names": [f"act_{i}" for i in range(ad)]},
+        "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
+        "next.done": {"dtype": "bool", "shape": (1,), "names": None},
+        "next.truncated": {"dtype": "bool", "shape": (1,), "names": None},
+        "expert_acted": {"dtype": "bool", "shape": (1,), "names": None},
+        "round": {"dtype": "int64", "shape": (1,), "names": None},
+    }
+    repo_id = repo_id or f"imitate/{Path(d.path).parent.name or 'dataset'}"
+    try:
+        ds = LeRobotDataset.create(repo_id, fps, features, root=out, robot_type=d.env, use_videos=False)
+    except Exception as e:  # noqa: BLE001 (LeRobot's own refusals)
+        raise DatasetError(f"{out}: LeRobot refused to create the dataset ({type(e).__name__}: {e})") from None
+    task = f"{d.env} (imitate; actions are the expert's labels)"
+    key = d["round"].astype(np.uint64) << np.uint64(32) | d["episode"].astype(np.uint64)
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    ends = np.r_[starts[1:], rows]
+    for n, (s, e) in enumerate(zip(starts, ends)):
+        for i in range(s, e):
+            f = int(d["flags"][i])
+            ds.add_frame(
+                {
+                    "observation.state": d["obs"][i],
+                    "action": d["actions"][i],
+                    "next.reward": np.array([d["reward"][i] if recorded else np.nan], np.float32),
+                    "next.done": np.array([f & (TERMINATED | TRUNCATED) != 0]),
+                    "next.truncated": np.array([f & TRUNCATED != 0]),
+                    "expert_acted": np.array([f & EXPERT_ACTED != 0]),
+                    "round": np.array([d["round"][i]], np.int64),
+                    "task": task,
+                }
+            )
+        ds.save_episode()
+        if (n + 1) % 100 == 0:
+            print(f"wrote {n + 1} of {len(starts)} episodes", flush=True)
+    ds.finalize()
+    print(
+        f"exported {len(starts)} episodes ({rows} frames) of {d.env} as LeRobot dataset "
+        f"{repo_id} (format {version}, {fps} fps) in {out}",
+        flush=True,
+    )
