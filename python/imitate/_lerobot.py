@@ -11,6 +11,7 @@ the version that package writes (v3.0 for 0.4.x) and its reader opens what was w
 from __future__ import annotations
 
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +41,10 @@ def _lerobot_dataset():
 def export_lerobot(run: str, out: str, repo_id: str | None = None) -> None:
     """`imitate export lerobot RUN --out DIR [--repo-id ID]`."""
     LeRobotDataset, version = _lerobot_dataset()
+    import datasets
+
+    # Two progress bars an episode from datasets' Map; this prints its own every 100.
+    datasets.disable_progress_bars()
     d = load_dataset(run)
     rows = len(d["step"])
     if not rows:
@@ -69,21 +74,31 @@ def export_lerobot(run: str, out: str, repo_id: str | None = None) -> None:
     starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
     ends = np.r_[starts[1:], rows]
     for n, (s, e) in enumerate(zip(starts, ends)):
-        for i in range(s, e):
-            f = int(d["flags"][i])
-            ds.add_frame(
-                {
-                    "observation.state": d["obs"][i],
-                    "action": d["actions"][i],
-                    "next.reward": np.array([d["reward"][i] if recorded else np.nan], np.float32),
-                    "next.done": np.array([f & (TERMINATED | TRUNCATED) != 0]),
-                    "next.truncated": np.array([f & TRUNCATED != 0]),
-                    "expert_acted": np.array([f & EXPERT_ACTED != 0]),
-                    "round": np.array([d["round"][i]], np.int64),
-                    "task": task,
-                }
-            )
-        ds.save_episode()
+        # A whole episode at once (`save_episode(episode_data=...)`), its scalar features
+        # as one number per frame, as LeRobot's own timestamps are: `add_frame` takes them
+        # as arrays of shape (1,), which datasets 4.1 cannot convert under numpy 2.4.
+        t = int(e - s)
+        fl = d["flags"][s:e].astype(np.int64)
+        ep = ds.create_episode_buffer()
+        ep.update(
+            {
+                "size": t,
+                "task": [task] * t,
+                "frame_index": list(range(t)),
+                "timestamp": [i / fps for i in range(t)],
+                "observation.state": list(d["obs"][s:e]),
+                "action": list(d["actions"][s:e]),
+                "next.reward": [float(r) if recorded else float("nan") for r in d["reward"][s:e]],
+                "next.done": [bool(f & (TERMINATED | TRUNCATED)) for f in fl],
+                "next.truncated": [bool(f & TRUNCATED) for f in fl],
+                "expert_acted": [bool(f & EXPERT_ACTED) for f in fl],
+                "round": [int(r) for r in d["round"][s:e]],
+            }
+        )
+        with warnings.catch_warnings():
+            # (its statistics histogram the bool features as uint8, and say so each time)
+            warnings.filterwarnings("ignore", "Converting input from bool", RuntimeWarning)
+            ds.save_episode(episode_data=ep)
         if (n + 1) % 100 == 0:
             print(f"wrote {n + 1} of {len(starts)} episodes", flush=True)
     ds.finalize()
