@@ -53,7 +53,8 @@ fn envs_lists_reacher_with_its_spec() {
 
 /// `envs --gymnasium` from the plain binary needs the Python package: with no usable
 /// interpreter it says which it tried and what to install (the listing itself is
-/// tested from the Python suite, through this binary and the package).
+/// tested from the Python suite, through this binary and the package); so do `import
+/// minari`, `export minari` and `export lerobot` (tested there too).
 #[test]
 fn envs_gymnasium_without_python_names_what_to_install() {
     let out = Command::new(env!("CARGO_BIN_EXE_imitate"))
@@ -71,6 +72,33 @@ fn envs_gymnasium_without_python_names_what_to_install() {
     );
     let (ok, text) = imitate(&["envs", "v5"]);
     assert!(!ok && text.contains("--gymnasium"), "{text}");
+    // The same for the formats the Python package reads and writes, with --python.
+    for (args, why) in [
+        (
+            &["import", "minari", "a/b-v0", "--out", "x"][..],
+            "reading a Minari dataset needs Python (minari)",
+        ),
+        (
+            &["export", "minari", "runs/r", "--name", "a/b-v0"][..],
+            "writing a Minari dataset needs Python (minari)",
+        ),
+        (
+            &["export", "lerobot", "runs/r", "--out", "x"][..],
+            "writing a LeRobot dataset needs Python (lerobot)",
+        ),
+    ] {
+        let out = Command::new(env!("CARGO_BIN_EXE_imitate"))
+            .args(args)
+            .args(["--python", "/nonexistent/python3"])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?}");
+        assert!(
+            err.contains(why) && err.contains("/nonexistent/python3 (--python)"),
+            "{args:?}: {err}"
+        );
+    }
 }
 
 #[test]
