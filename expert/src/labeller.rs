@@ -286,7 +286,12 @@ impl Relabel<'_> {
                 tl.step(row),
             );
         }
-        s.labelled += rows.len() as u64 / tl.stride() as u64 - dropped;
+        // Final-observation rows went through unlabelled: not counted as labelled.
+        let finals = rows
+            .chunks_exact(tl.stride())
+            .filter(|r| is_final(r))
+            .count() as u64;
+        s.labelled += (rows.len() / tl.stride()) as u64 - dropped - finals;
         Ok(dropped)
     }
 }

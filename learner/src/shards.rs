@@ -611,6 +611,10 @@ impl ShardRows<'_> {
     ) -> Result<Vec<(u32, RoundRows)>, String> {
         let mut out: Vec<(u32, RoundRows)> = Vec::new();
         let at = |out: &mut Vec<(u32, RoundRows)>, r: u32| -> Result<usize, String> {
+            // Rows come in round order: the last round is the usual answer.
+            if out.last().is_some_and(|(last, _)| *last == r) {
+                return Ok(out.len() - 1);
+            }
             match out.iter().position(|(round, _)| *round == r) {
                 Some(i) if i + 1 == out.len() => Ok(i),
                 Some(_) => Err("rows are not sorted by round".into()),

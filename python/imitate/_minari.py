@@ -12,6 +12,7 @@ storage): what `minari.load_dataset` opens is what was written.
 from __future__ import annotations
 
 import os
+import shutil
 import sys
 import tomllib
 import warnings
@@ -47,14 +48,14 @@ def _data_folder(source: str, root: str | None) -> Path:
     p = Path(source)
     for d in (p / "data", p):
         if (d / "metadata.json").is_file():
-            return d
+            return d.resolve()
     if root is None:
         root = os.environ.get("MINARI_DATASETS_PATH") or os.path.join(
             os.path.expanduser("~"), ".minari", "datasets"
         )
     d = Path(root) / source / "data"
     if (d / "metadata.json").is_file():
-        return d
+        return d.resolve()
     raise DatasetError(
         f"{source}: no Minari dataset there (no data/metadata.json in that folder, nor in "
         f"{d.parent} of the local Minari root {root})"
@@ -219,6 +220,12 @@ def export_minari(run: str, name: str, out: str | None = None) -> None:
     import gymnasium as gym
     from minari.data_collector import EpisodeBuffer
 
+    from minari.dataset.minari_dataset import parse_dataset_id
+
+    try:
+        parse_dataset_id(name)
+    except ValueError as e:
+        raise DatasetError(str(e)) from None
     d = load_dataset(run)
     rows = len(d["step"])
     if rows and not len(d["final_episode"]):
@@ -226,8 +233,6 @@ def export_minari(run: str, name: str, out: str | None = None) -> None:
             f"{d.path}: this dataset was written before final observations and rewards were "
             "kept (format 1): a Minari episode needs the observation its last step led to"
         )
-    if out is not None:
-        os.environ["MINARI_DATASETS_PATH"] = os.fspath(out)
     finals = {
         (int(r), int(e)): i
         for i, (r, e) in enumerate(zip(d["final_round"], d["final_episode"]))
@@ -279,6 +284,13 @@ def export_minari(run: str, name: str, out: str | None = None) -> None:
                 np.asarray(spec["action_high"], np.float32),
             ),
         )
+    # The root for this call only: a Python session calling this keeps its own.
+    before = os.environ.get("MINARI_DATASETS_PATH")
+    if out is not None:
+        # Absolute: minari joins a relative root into its data path twice.
+        os.environ["MINARI_DATASETS_PATH"] = os.path.abspath(out)
+    target = minari.storage.get_dataset_path(name)
+    existed = target.exists()
     try:
         # (minari warns of every metadata field left out: author_email, eval_env, ...)
         with warnings.catch_warnings():
@@ -297,8 +309,19 @@ def export_minari(run: str, name: str, out: str | None = None) -> None:
                 ),
                 **spaces,
             )
-    except ValueError as e:
-        raise DatasetError(f"{name}: {e}") from None
+    except BaseException as e:
+        # (a refusal, a failure or Ctrl-C mid-way: no half-written dataset left under that
+        # name; an existing name is refused before anything is written)
+        if not existed:
+            shutil.rmtree(target, ignore_errors=True)
+        if isinstance(e, ValueError):
+            raise DatasetError(f"{name}: {e}") from None
+        raise
+    finally:
+        if before is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = before
     note = ""
     if skipped:
         note = f"; {len(skipped)} episodes left out (no final observation: an env error ended them, or steps the expert dropped): {skipped[:5]}"

@@ -1201,6 +1201,36 @@ fn python_call(
     function: &str,
     kwargs: &[(&str, Option<String>)],
 ) -> anyhow::Result<()> {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    // The command line's handlers only record SIGINT and SIGTERM (Python's are out of the
+    // way while a command runs): a watcher hands a stop signal to the Python code as a
+    // KeyboardInterrupt, so a long import or export stops (and cleans up after itself).
+    let done = std::sync::Arc::new(AtomicBool::new(false));
+    let watcher = {
+        let done = done.clone();
+        std::thread::spawn(move || {
+            while !done.load(Ordering::Relaxed) {
+                if imitate_protocol::signals::received().is_some() {
+                    // SAFETY: PyErr_SetInterrupt may be called from any thread, without
+                    // the GIL; it only sets Python's pending-SIGINT flag.
+                    unsafe { pyo3::ffi::PyErr_SetInterrupt() };
+                    return;
+                }
+                std::thread::sleep(std::time::Duration::from_millis(50));
+            }
+        })
+    };
+    let result = python_call_now(module, function, kwargs);
+    done.store(true, Ordering::Relaxed);
+    let _ = watcher.join();
+    result
+}
+
+fn python_call_now(
+    module: &str,
+    function: &str,
+    kwargs: &[(&str, Option<String>)],
+) -> anyhow::Result<()> {
     Python::attach(|py| {
         let call = || -> PyResult<()> {
             let kw = pyo3::types::PyDict::new(py);
@@ -1211,6 +1241,12 @@ fn python_call(
             Ok(())
         };
         call().map_err(|e| {
+            if e.is_instance_of::<pyo3::exceptions::PyKeyboardInterrupt>(py) {
+                return anyhow::anyhow!(
+                    "{module}.{function} stopped by a signal before it finished (nothing \
+                     half-written is left)"
+                );
+            }
             let expected = e.is_instance_of::<PyValueError>(py)
                 || e.is_instance_of::<pyo3::exceptions::PyFileNotFoundError>(py);
             if expected {
