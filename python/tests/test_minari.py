@@ -20,7 +20,10 @@ from imitate._data import EXPERT_ACTED, TERMINATED, TRUNCATED
 
 from _helpers import TINY_DAGGER, small_config
 # minari's advice on metadata a test dataset leaves out (author, description, ...).
-pytestmark = pytest.mark.filterwarnings("ignore:.*is set to None:UserWarning")
+pytestmark = [
+    pytest.mark.filterwarnings("ignore:.*is set to None:UserWarning"),
+    pytest.mark.filterwarnings("ignore:env_spec is None:UserWarning"),
+]
 
 
 @pytest.fixture
@@ -152,6 +155,25 @@ def test_torn_corrupt_and_unsupported_datasets_are_clear_errors(root, tmp_path, 
     record("CartPole-v1", "test/cartpole-v0", episodes=2)
     assert imitate.cli(["import", "minari", "test/cartpole-v0", "--out", str(tmp_path / "c")]) == 1
     assert "discrete actions" in capfd.readouterr().err
+    # Dict observations, and a dataset that records no env (spaces only).
+    from minari.data_collector import EpisodeBuffer
+
+    def buffers(obs):
+        return [EpisodeBuffer(id=0, observations=obs, actions=np.zeros((2, 2), np.float32),
+                              rewards=[0.0, 0.0], terminations=[False, False], truncations=[False, True])]
+
+    box = gym.spaces.Box(-1, 1, (2,), np.float32)
+    minari.create_dataset_from_buffers(
+        "test/dict-v0", buffers({"a": np.zeros((3, 2), np.float32)}),
+        observation_space=gym.spaces.Dict({"a": box}), action_space=box,
+    )
+    assert imitate.cli(["import", "minari", "test/dict-v0", "--out", str(tmp_path / "e")]) == 1
+    assert "Dict space" in capfd.readouterr().err
+    minari.create_dataset_from_buffers(
+        "test/noenv-v0", buffers(np.zeros((3, 2), np.float32)), observation_space=box, action_space=box
+    )
+    assert imitate.cli(["import", "minari", "test/noenv-v0", "--out", str(tmp_path / "f")]) == 1
+    assert "records no env" in capfd.readouterr().err
     # No such dataset.
     assert imitate.cli(["import", "minari", "test/nothing-v0", "--out", str(tmp_path / "d")]) == 1
     assert "no Minari dataset there" in capfd.readouterr().err
