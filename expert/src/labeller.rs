@@ -78,6 +78,8 @@ struct Relabel<'a> {
     obs: Vec<f32>,
     keys: Vec<u64>,
     labels: Vec<f32>,
+    /// The label a final-observation row carries (zeros: it is not labelled).
+    unlabelled: Vec<f32>,
     summary: LabellerSummary,
 }
 
@@ -105,6 +107,7 @@ pub fn run<S: Service>(
             obs: Vec::with_capacity(max_batch_rows * obs_dim),
             keys: Vec::with_capacity(max_batch_rows),
             labels: Vec::with_capacity(max_batch_rows * act_dim),
+            unlabelled: vec![0.0; act_dim],
             summary: LabellerSummary::default(),
         },
         dropped: HashMap::new(),
@@ -236,7 +239,7 @@ impl Relabel<'_> {
         self.out.clear();
         self.obs.clear();
         self.keys.clear();
-        let mut dropped = 0;
+        let (mut dropped, mut finals) = (0, 0);
         let is_final = |row: &[f32]| tl.flags(row) & row_flags::FINAL_OBS != 0;
         for row in rows.chunks_exact(tl.stride()) {
             s.received += 1;
@@ -246,7 +249,9 @@ impl Relabel<'_> {
                 dropped += 1;
                 continue;
             }
-            if !is_final(row) {
+            if is_final(row) {
+                finals += 1;
+            } else {
                 self.obs.extend_from_slice(obs);
                 self.keys.push(episode_key(round, tl.episode(row)));
             }
@@ -257,14 +262,13 @@ impl Relabel<'_> {
                 .try_act_batch(&self.obs, &self.keys, &mut self.labels)?;
         }
         let mut labels = self.labels.chunks_exact(ll.act_dim);
-        let unlabelled = vec![0.0; ll.act_dim];
         for row in rows.chunks_exact(tl.stride()) {
             let obs = tl.obs(row);
             if !obs.iter().all(|x| x.is_finite()) {
                 continue;
             }
             let label = if is_final(row) {
-                &unlabelled[..]
+                &self.unlabelled[..]
             } else {
                 let Some(label) = labels.next() else { break };
                 if !label.iter().all(|x| x.is_finite()) {
@@ -287,10 +291,6 @@ impl Relabel<'_> {
             );
         }
         // Final-observation rows went through unlabelled: not counted as labelled.
-        let finals = rows
-            .chunks_exact(tl.stride())
-            .filter(|r| is_final(r))
-            .count() as u64;
         s.labelled += (rows.len() / tl.stride()) as u64 - dropped - finals;
         Ok(dropped)
     }

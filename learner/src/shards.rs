@@ -610,26 +610,16 @@ impl ShardRows<'_> {
         (obs_dim, act_dim): (usize, usize),
     ) -> Result<Vec<(u32, RoundRows)>, String> {
         let mut out: Vec<(u32, RoundRows)> = Vec::new();
-        let at = |out: &mut Vec<(u32, RoundRows)>, r: u32| -> Result<usize, String> {
-            // Rows come in round order: the last round is the usual answer.
-            if out.last().is_some_and(|(last, _)| *last == r) {
-                return Ok(out.len() - 1);
-            }
-            match out.iter().position(|(round, _)| *round == r) {
-                Some(i) if i + 1 == out.len() => Ok(i),
-                Some(_) => Err("rows are not sorted by round".into()),
-                None if out.last().is_some_and(|(last, _)| *last > r) => {
-                    Err("rows are not sorted by round".into())
-                }
-                None => {
-                    out.push((r, RoundRows::default()));
-                    Ok(out.len() - 1)
-                }
-            }
-        };
         for (i, &r) in self.round.iter().enumerate() {
-            let k = at(&mut out, r)?;
-            out[k].1.push_step(
+            match out.last() {
+                Some((last, _)) if *last == r => {}
+                Some((last, _)) if *last > r => {
+                    return Err("rows are not sorted by round".into());
+                }
+                _ => out.push((r, RoundRows::default())),
+            }
+            let rows = &mut out.last_mut().expect("a round just pushed").1;
+            rows.push_step(
                 self.episode[i],
                 self.step[i],
                 &self.obs[i * obs_dim..(i + 1) * obs_dim],
@@ -640,11 +630,11 @@ impl ShardRows<'_> {
         }
         for (i, &r) in self.final_round.iter().enumerate() {
             // (A round may hold final observations of episodes none of whose rows it kept.)
-            let k = match out.iter().position(|(round, _)| *round == r) {
-                Some(k) => k,
-                None => {
-                    out.push((r, RoundRows::default()));
-                    out.len() - 1
+            let k = match out.binary_search_by_key(&r, |(round, _)| *round) {
+                Ok(k) => k,
+                Err(k) => {
+                    out.insert(k, (r, RoundRows::default()));
+                    k
                 }
             };
             out[k].1.push_final(
@@ -652,7 +642,6 @@ impl ShardRows<'_> {
                 &self.final_obs[i * obs_dim..(i + 1) * obs_dim],
             );
         }
-        out.sort_by_key(|(r, _)| *r);
         if out
             .iter()
             .any(|(r, rows)| !entry.rounds().contains(r) || !rows.is_sorted())

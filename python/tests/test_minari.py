@@ -8,6 +8,7 @@ Needs `minari` with its HDF5 storage, and jax for `DataCollector` (python/ci-req
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import gymnasium as gym
@@ -91,7 +92,7 @@ def test_a_datacollector_dataset_on_imitate_reacher_imports_row_for_row_and_trai
     assert np.isfinite(log["train_loss"]).all()
 
 
-def test_an_exported_run_opens_with_minari_and_equals_its_shards(root, tmp_path):
+def test_an_exported_run_opens_with_minari_and_equals_its_shards(root, tmp_path, monkeypatch):
     tiny = small_config(tmp_path, "reacher-dagger.toml", TINY_DAGGER)
     run = imitate.run(tiny, in_process=True, out=tmp_path / "runs")
     assert imitate.cli(["export", "minari", str(run), "--name", "imitate/tiny-dagger-v0", "--out", str(root)]) == 0
@@ -130,6 +131,11 @@ def test_an_exported_run_opens_with_minari_and_equals_its_shards(root, tmp_path)
     assert obs.shape == (10,)
     # The same name again is refused, not overwritten.
     assert imitate.cli(["export", "minari", str(run), "--name", "imitate/tiny-dagger-v0", "--out", str(root)]) == 1
+    # A relative root, from this session: written there, and this session's root kept.
+    monkeypatch.chdir(tmp_path)
+    assert imitate.cli(["export", "minari", str(run), "--name", "imitate/rel-v0", "--out", "rel"]) == 0
+    assert os.environ["MINARI_DATASETS_PATH"] == str(root)
+    assert minari.MinariDataset(tmp_path / "rel" / "imitate" / "rel-v0" / "data").total_steps == ds.total_steps
 
 
 def test_torn_corrupt_and_unsupported_datasets_are_clear_errors(root, tmp_path, capfd):
