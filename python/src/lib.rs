@@ -768,9 +768,11 @@ fn dataset_fill(
     let (_, env, od, ad, rows, nf) = dataset_info(dir.clone())?;
     if (rows, nf) != expected {
         return Err(DatasetError::new_err(format!(
-            "{}: the dataset changed while it was read ({} rows, then {rows}): read it again",
+            "{}: the dataset changed while it was read ({} rows and {} final observations, \
+             then {rows} and {nf}): read it again",
             dir.display(),
-            expected.0
+            expected.0,
+            expected.1
         )));
     }
     let (ob, ab, eb, sb, rb) = (
