@@ -25,8 +25,9 @@ Prints one `key value` line per figure (values are plain floats):
                              median of the three (each figure; --quick: once).
   hosted.halfcheetah.actors<N>.steps_per_s  env steps/s of a real PPO run (imitate.run) on
                              `[env] gymnasium = "HalfCheetah-v5"` with N = 1 and 2 actors
-                             (16 envs in all, 48 episodes of 1000 steps a round; --quick 16): rows of a
-                             round / its collect seconds, median over rounds 1..
+                             (one env per actor, as the plain loop steps one; 48 episodes
+                             of 1000 steps a round; --quick 16): rows of a round / its
+                             collect seconds, median over rounds 1..
   hosted.halfcheetah.<key>.lo / .hi   the lowest and highest of the three.
   sb3.ppo.imitate_reacher.steps_per_s  (with --sb3 N) Stable-Baselines3 PPO with its
                              defaults on `imitate/reacher`, unmodified: env steps/s over N steps.
@@ -280,8 +281,12 @@ def hosted(gym, np, imitate):
             loops.append(loop_rate(env, actions))
             for actors in (1, 2):
                 config = Path(d) / f"hosted-{actors}.toml"
-                # 16 envs in all either way.
-                config.write_text(HOSTED.format(actors=actors, rounds=rounds, envs=16 // actors,
+                # One env per actor: a Python env gains nothing from batched inference
+                # (the policy is a few percent of a step), and HalfCheetah's episodes all
+                # run their 1000 steps, so slots of one actor free up together and a
+                # round's last wave waits on whichever actor claimed more (2 actors of 8
+                # envs measured about 1.0x of one of 16 here; of one env each, 2.0x).
+                config.write_text(HOSTED.format(actors=actors, rounds=rounds, envs=1,
                                                 episodes=EPISODES))
                 run = quietly(imitate.run, config, out=Path(d) / "runs", name=f"hosted-{actors}-{rep}")
                 log = imitate.read_log(run)

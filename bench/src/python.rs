@@ -303,9 +303,9 @@ fn hosted_figures(p: &PythonPeers, figs: &mut Vec<Figure>) {
         (Some(lo), Some(hi)) => format!("; {lo:.0}-{hi:.0} over the three"),
         _ => String::new(),
     };
-    let run = "a PPO run on [env] gymnasium = \"HalfCheetah-v5\" (imitate.run, 16 envs in \
-               all, 48 episodes a round, rows / collect seconds, median round; the loop and \
-               the runs interleaved three times, medians)";
+    let run = "a PPO run on [env] gymnasium = \"HalfCheetah-v5\" (imitate.run, one env per \
+               actor, 48 episodes a round, rows / collect seconds, median round; the loop \
+               and the runs interleaved three times, medians)";
     figs.push(
         Figure::new(
             "python",

@@ -20,22 +20,29 @@ use imitate_envs::{
 };
 use pyo3::buffer::PyBuffer;
 use pyo3::exceptions::PyTypeError;
+use pyo3::intern;
 use pyo3::prelude::*;
-use pyo3::types::PyDict;
+use pyo3::types::{PyDict, PyString, PyTuple};
 
 /// One Gymnasium env object and what a step needs to read from it.
 struct PyEnv {
     spec: EnvSpec,
     env: Py<PyAny>,
-    success_key: String,
+    /// `info`'s success key, made a Python string once.
+    success_key: Py<PyString>,
     /// `[env] distance_key`: success is this info number within the spec's radius.
     distance_key: Option<String>,
     /// The clipped action of a step, reused (no allocation per step on the Rust side).
     clipped: Vec<f32>,
     /// A float64 observation read through the buffer protocol, reused.
     wide: Vec<f64>,
-    /// `numpy`, imported once (a step makes its action array with it).
-    numpy: Py<PyModule>,
+    /// `numpy.empty` and its arguments `(act_dim, numpy.float32)`, made once: a step
+    /// makes its action array with one call (no dtype string parsed, no tuple built).
+    empty: Py<PyAny>,
+    empty_args: Py<PyTuple>,
+    /// Whether a step reads `info[success_key]`: not for an env found to report no
+    /// success (MuJoCo's locomotion envs), whose every lookup would raise a KeyError.
+    reads_success: bool,
     steps: u32,
 }
 
@@ -70,13 +77,27 @@ pub(crate) fn make(source: &ForeignSource) -> Result<ForeignEnv, EnvError> {
             let spec = template.clone();
             Python::attach(|py| -> PyResult<Box<dyn Env>> {
                 let env = create(py, &source)?;
+                let numpy = py.import("numpy")?;
+                let empty_args = PyTuple::new(
+                    py,
+                    [
+                        spec.act_dim.into_pyobject(py)?.into_any(),
+                        numpy.getattr("float32")?,
+                    ],
+                )?;
                 Ok(Box::new(PyEnv {
-                    success_key: source.success_key.clone().unwrap_or("is_success".into()),
+                    success_key: PyString::new(
+                        py,
+                        source.success_key.as_deref().unwrap_or("is_success"),
+                    )
+                    .unbind(),
                     distance_key: source.distance.as_ref().map(|(k, _, _)| k.clone()),
                     env: env.unbind(),
                     clipped: vec![0.0; spec.act_dim],
                     wide: Vec::new(),
-                    numpy: py.import("numpy")?.unbind(),
+                    empty: numpy.getattr("empty")?.unbind(),
+                    empty_args: empty_args.unbind(),
+                    reads_success: spec.success != SuccessRule::None,
                     spec,
                     steps: 0,
                 }))
@@ -305,11 +326,13 @@ impl PyEnv {
 
     fn reset_in(&mut self, py: Python<'_>, seed: u64, obs: &mut [f32]) -> Result<(), String> {
         let kwargs = PyDict::new(py);
-        kwargs.set_item("seed", seed).map_err(|e| e.to_string())?;
+        kwargs
+            .set_item(intern!(py, "seed"), seed)
+            .map_err(|e| e.to_string())?;
         let (first, _info): (Bound<'_, PyAny>, Bound<'_, PyAny>) = self
             .env
             .bind(py)
-            .call_method("reset", (), Some(&kwargs))
+            .call_method(intern!(py, "reset"), (), Some(&kwargs))
             .and_then(|r| r.extract())
             .map_err(|e| format!("raised {e}"))?;
         self.steps = 0;
@@ -327,9 +350,9 @@ impl PyEnv {
         // A new array each step (the env may keep the one it was given), filled through
         // the buffer protocol.
         let action = self
-            .numpy
+            .empty
             .bind(py)
-            .call_method1("empty", (clipped_action.len(), "float32"))
+            .call1(self.empty_args.bind(py))
             .map_err(|e| e.to_string())?;
         PyBuffer::<f32>::get(&action)
             .and_then(|b| b.copy_from_slice(py, clipped_action))
@@ -343,7 +366,7 @@ impl PyEnv {
         ) = self
             .env
             .bind(py)
-            .call_method1("step", (action,))
+            .call_method1(intern!(py, "step"), (action,))
             .and_then(|r| r.extract())
             .map_err(python)?;
         self.read_obs(py, &next, obs)?;
@@ -355,12 +378,15 @@ impl PyEnv {
                 })?;
                 (d, imitate_envs::within(d, self.spec.success_radius))
             }
+            None if !self.reads_success => (f32::NAN, false),
             None => {
-                let reported = info
-                    .get_item(&self.success_key)
-                    .ok()
-                    .and_then(|v| v.is_truthy().ok())
-                    .unwrap_or(false);
+                // A dict's lookup raises nothing for a missing key; another mapping's may.
+                let key = self.success_key.bind(py);
+                let value = match info.cast::<PyDict>() {
+                    Ok(d) => d.get_item(key).ok().flatten(),
+                    Err(_) => info.get_item(key).ok(),
+                };
+                let reported = value.and_then(|v| v.is_truthy().ok()).unwrap_or(false);
                 (f32::NAN, reported)
             }
         };
