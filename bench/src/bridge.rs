@@ -72,7 +72,12 @@ pub(crate) fn bridge_capacity(seconds: f64) -> anyhow::Result<(f64, f64)> {
     use std::sync::atomic::{AtomicBool, Ordering};
     let (a_ns, b_ns) = (Namespace::scratch(), Namespace::scratch());
     let schema = bench_schema(imitate_envs::reacher::OBS_DIM);
-    let stride = 16;
+    // The run's transition rows (a bridge forwards only rows of its run's layout).
+    let stride = imitate_protocol::messages::TransitionLayout {
+        obs_dim: schema.obs_dim,
+        act_dim: schema.act_dim,
+    }
+    .stride();
     let port = std::net::TcpListener::bind("127.0.0.1:0")?
         .local_addr()?
         .port();

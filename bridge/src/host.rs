@@ -10,8 +10,8 @@ use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use imitate_protocol::messages::{
-    ActorReport, BatchHeader, Grant, RoundCommand, Vouch, Vouched, WeightsHeader, phase,
-    report_kind,
+    ActorReport, BadBatch, BatchHeader, Grant, LabelledLayout, RoundCommand, TransitionLayout,
+    Vouch, Vouched, WeightsHeader, batch_kind, check_rows, phase, report_kind,
 };
 use imitate_protocol::{Namespace, Role, Schema, Service, Shutdown, StopCause, WaitOutcome, Wire};
 use tracing::{info, warn};
@@ -49,6 +49,9 @@ pub struct ServeSummary {
     pub lost: u32,
     pub batches_in: u64,
     pub rows_in: u64,
+    /// Row batches not forwarded: a payload that is not its header's rows of the run's
+    /// layout, non-finite rows, or more than the local services carry.
+    pub refused_batches: u64,
     /// Why it stopped: `None` when the run ended (`STOP` went down to every host).
     pub stopped: Option<StopCause>,
 }
@@ -528,6 +531,7 @@ fn republish_up<S: Service>(
     hosts: &Mutex<Hosts>,
     done: &AtomicBool,
 ) -> Result<ServeSummary, BridgeError> {
+    let (obs_dim, act_dim) = (schema.obs_dim, schema.act_dim);
     let wire = Wire::<S>::connect(ns, schema, Role::Bridge, shutdown.clone())?;
     let senders = UpSenders {
         rows: if info.on_policy {
@@ -537,6 +541,10 @@ fn republish_up<S: Service>(
         },
         labelled: wire.labelled_sender(opts.batch_floats)?,
         reports: wire.reports_sender()?,
+        row_stride: TransitionLayout { obs_dim, act_dim }.stride(),
+        labelled_stride: LabelledLayout { obs_dim, act_dim }.stride(),
+        finite: obs_dim + act_dim,
+        max_floats: opts.batch_floats,
     };
     let peers = wire.peers_sender()?;
     peers.send(Vouch::default())?;
@@ -607,12 +615,46 @@ fn next_frame(rx: &mpsc::Receiver<Frame>) -> Result<Option<Frame>, BridgeError> 
     }
 }
 
+/// Whether a joined host's batch may be republished here: a row batch of whole floats
+/// that are its header's rows of `stride` (the first `finite` of each finite), a marker
+/// or hello with no payload, never more than `max_floats` (what the local services
+/// carry).
+fn check_batch(
+    h: &BatchHeader,
+    payload_bytes: usize,
+    floats: &[f32],
+    stride: usize,
+    finite: usize,
+    max_floats: usize,
+) -> Result<(), BadBatch> {
+    let length = BadBatch::Length {
+        rows: h.rows,
+        numbers: floats.len(),
+    };
+    if !payload_bytes.is_multiple_of(4) || floats.len() > max_floats {
+        Err(length)
+    } else if h.kind == batch_kind::ROWS {
+        check_rows(h.rows, floats, stride, finite)
+    } else if floats.is_empty() {
+        Ok(())
+    } else {
+        Err(length)
+    }
+}
+
 /// Where joined hosts' messages are republished on this host: their rows (transitions,
 /// or on-policy rows in a PPO run), their labelled rows and their reports.
 struct UpSenders<S: Service> {
     rows: imitate_protocol::Sender<S, [f32], BatchHeader>,
     labelled: imitate_protocol::Sender<S, [f32], BatchHeader>,
     reports: imitate_protocol::Sender<S, ActorReport, ()>,
+    /// The run's row layouts: a batch is forwarded only if its payload is its header's
+    /// rows of them, their observations and actions (or labels) finite.
+    row_stride: usize,
+    labelled_stride: usize,
+    finite: usize,
+    /// The largest batch the local services carry.
+    max_floats: usize,
 }
 
 /// Warns of the first message of a host that has not joined (or was lost).
@@ -650,6 +692,10 @@ fn republish<S: Service>(
         rows,
         labelled,
         reports,
+        row_stride,
+        labelled_stride,
+        finite,
+        max_floats,
     }: &UpSenders<S>,
     floats: &mut Vec<f32>,
     summary: &mut ServeSummary,
@@ -660,11 +706,21 @@ fn republish<S: Service>(
                 return Ok(true);
             };
             f.floats(floats);
-            let to = if f.tag == frames::UP_ROWS {
-                rows
+            let (to, stride) = if f.tag == frames::UP_ROWS {
+                (rows, *row_stride)
             } else {
-                labelled
+                (labelled, *labelled_stride)
             };
+            let checked = check_batch(&h, f.payload.len(), floats, stride, *finite, *max_floats);
+            if let Err(why) = checked {
+                // Consumed (its credit is acknowledged) but not forwarded.
+                summary.refused_batches += 1;
+                warn!(
+                    "refused a batch of host {} (actor-{}, claim {}): {why}; {} refused so far",
+                    f.host, h.actor, h.claim, summary.refused_batches
+                );
+                return Ok(true);
+            }
             to.send(h, floats)?;
             summary.batches_in += 1;
             summary.rows_in += u64::from(h.rows);
@@ -682,5 +738,43 @@ fn republish<S: Service>(
             Ok(false)
         }
         _ => Ok(false),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// What a joined host sends is checked before it reaches this host's services: a
+    /// header counting rows its payload does not hold (which panicked the learner), a
+    /// torn float, a NaN observation, rows on a marker, a batch larger than the local
+    /// services carry.
+    #[test]
+    fn a_joined_hosts_batches_are_checked_before_they_are_republished() {
+        let rows = |n: u32| BatchHeader {
+            kind: batch_kind::ROWS,
+            rows: n,
+            ..Default::default()
+        };
+        let marker = BatchHeader {
+            kind: batch_kind::END_OF_BLOCK,
+            ..Default::default()
+        };
+        let two = [1.0, 2.0, 0.0, 3.0, 4.0, 0.0];
+        let length = |rows, numbers| Err(BadBatch::Length { rows, numbers });
+        assert_eq!(check_batch(&rows(2), 24, &two, 3, 2, 64), Ok(()));
+        assert_eq!(check_batch(&marker, 0, &[], 3, 2, 64), Ok(()));
+        assert_eq!(
+            check_batch(&rows(1000), 24, &two, 3, 2, 64),
+            length(1000, 6)
+        );
+        assert_eq!(check_batch(&rows(2), 26, &two, 3, 2, 64), length(2, 6));
+        assert_eq!(check_batch(&rows(2), 24, &two, 3, 2, 4), length(2, 6));
+        assert_eq!(check_batch(&marker, 24, &two, 3, 2, 64), length(0, 6));
+        let nan = [1.0, f32::NAN, 0.0];
+        assert_eq!(
+            check_batch(&rows(1), 12, &nan, 3, 2, 64),
+            Err(BadBatch::NotFinite { row: 0 })
+        );
     }
 }

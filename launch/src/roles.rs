@@ -447,6 +447,7 @@ pub fn bridge(dir: &Path, listen: &str, secret_file: Option<&Path>) -> anyhow::R
                 lost = s.lost,
                 batches = s.batches_in,
                 rows = s.rows_in,
+                refused_batches = s.refused_batches,
                 "bridge finished"
             );
             finish("bridge", Ok::<_, imitate_bridge::BridgeError>(s.stopped))

@@ -15,7 +15,9 @@
 use std::collections::{BTreeMap, VecDeque};
 use std::time::{Duration, Instant};
 
-use imitate_protocol::messages::{ActorReport, BatchHeader, Grant, RoundCommand, batch_kind};
+use imitate_protocol::messages::{
+    ActorReport, BadBatch, BatchHeader, Grant, RoundCommand, batch_kind, check_rows,
+};
 
 use crate::dataset::RowAccounting;
 
@@ -253,10 +255,20 @@ pub struct Book {
     parked: VecDeque<u64>,
     durations: Vec<f64>,
     stride: usize,
+    /// Leading numbers of every row that must be finite.
+    finite: usize,
 }
 
 impl Book {
-    pub fn new(cmd: RoundCommand, markers: bool, partitions: u32, stride: usize) -> Self {
+    /// A book whose rows are `stride` numbers, the first `finite` of them finite.
+    pub fn new(
+        cmd: RoundCommand,
+        markers: bool,
+        partitions: u32,
+        stride: usize,
+        finite: usize,
+    ) -> Self {
+        assert!(finite <= stride && stride > 0);
         let blocks = cmd.blocks();
         Self {
             cmd,
@@ -269,6 +281,7 @@ impl Book {
             parked: VecDeque::new(),
             durations: Vec::new(),
             stride,
+            finite,
         }
     }
 
@@ -289,27 +302,39 @@ impl Book {
     /// A batch on `labelled` (or, for PPO, `transitions`): rows of a known attempt are
     /// kept with it (unless stamped with another weights version); rows of an attempt
     /// the book no longer has (given back, cancelled, another command's) are discarded.
-    pub fn batch(&mut self, h: &BatchHeader, data: &[f32], stamped: u64, acc: &mut RowAccounting) {
-        let Some(a) = self
-            .attempts
-            .get_mut(&h.claim)
-            .filter(|a| a.incarnation == h.incarnation)
-        else {
+    /// A batch of a known attempt whose payload is not its header's rows, or whose rows
+    /// are not finite, drops that attempt (its block is done again) and is returned.
+    pub fn batch(
+        &mut self,
+        h: &BatchHeader,
+        data: &[f32],
+        stamped: u64,
+        acc: &mut RowAccounting,
+    ) -> Option<BadBatch> {
+        let known = |a: &&mut Attempt| a.incarnation == h.incarnation;
+        if self.attempts.get_mut(&h.claim).filter(known).is_none() {
             if h.kind == batch_kind::ROWS {
                 acc.discarded += u64::from(h.rows);
             }
-            return;
-        };
+            return None;
+        }
+        if h.kind == batch_kind::ROWS
+            && let Err(bad) = check_rows(h.rows, data, self.stride, self.finite)
+        {
+            self.drop_attempt(h.claim, acc);
+            return Some(bad);
+        }
+        let a = self.attempts.get_mut(&h.claim)?;
         match h.kind {
             batch_kind::ROWS if h.weights_version != stamped => a.stale += u64::from(h.rows),
             batch_kind::ROWS => {
-                a.rows
-                    .extend_from_slice(&data[..h.rows as usize * self.stride]);
+                a.rows.extend_from_slice(data);
                 a.row_count += u64::from(h.rows);
             }
             batch_kind::END_OF_BLOCK => a.marker = Some(*h),
             _ => {}
         }
+        None
     }
 
     /// An `EPISODE` or `DONE` report of this command.
@@ -523,15 +548,20 @@ mod tests {
         r
     }
 
-    fn finish(book: &mut Book, g: &Grant, rows: u32) {
-        let h = BatchHeader {
+    /// The header of `rows` rows of grant `g`.
+    fn rows_of(g: &Grant, rows: u32) -> BatchHeader {
+        BatchHeader {
             kind: batch_kind::ROWS,
             claim: g.claim,
             block: g.block,
             incarnation: g.incarnation,
             rows,
             ..Default::default()
-        };
+        }
+    }
+
+    fn finish(book: &mut Book, g: &Grant, rows: u32) {
+        let h = rows_of(g, rows);
         let mut acc = RowAccounting::default();
         book.batch(&h, &vec![1.0; rows as usize], 0, &mut acc);
         book.batch(
@@ -565,7 +595,7 @@ mod tests {
     #[test]
     fn a_dead_actors_blocks_go_to_the_others_and_its_rows_are_discarded() {
         let r = roster(&[1, 2], 1);
-        let mut book = Book::new(command(8, 2), true, 1, 1);
+        let mut book = Book::new(command(8, 2), true, 1, 1, 1);
         let mut next = 0;
         book.claim(1);
         book.claim(1);
@@ -617,10 +647,62 @@ mod tests {
         assert_eq!(acc.discarded, 5);
     }
 
+    /// A batch from another host is not trusted: a header counting more rows than its
+    /// payload holds (which sliced past the payload's end and panicked the learner) or a
+    /// NaN in a row drops the attempt, whose block is granted again, and is reported.
+    #[test]
+    fn a_malformed_or_non_finite_batch_is_refused_and_its_block_done_again() {
+        let r = roster(&[1, 2], 0);
+        // Rows of 3 numbers, the first 2 finite (the third may be NaN, as a transition
+        // row's log-probability slot).
+        let mut book = Book::new(command(4, 2), true, 0, 3, 2);
+        let (mut next, mut acc) = (0, RowAccounting::default());
+        let blocks = |g: &[Grant]| g.iter().map(|g| g.block).collect::<Vec<_>>();
+        for a in [1, 2] {
+            book.claim(a);
+        }
+        let g = book.grants(&r, &mut next);
+        assert_eq!(blocks(&g), [0, 1]);
+        let rows = rows_of;
+        // One good row of block 0 first: it is discarded with its attempt.
+        assert_eq!(
+            book.batch(&rows(&g[0], 1), &[1.0, 2.0, f32::NAN], 0, &mut acc),
+            None
+        );
+        assert_eq!(
+            book.batch(&rows(&g[0], u32::MAX), &[1.0], 0, &mut acc),
+            Some(BadBatch::Length {
+                rows: u32::MAX,
+                numbers: 1
+            })
+        );
+        assert_eq!(acc.discarded, 1);
+        let nan = [1.0, 2.0, 0.0, 1.0, f32::NAN, 0.0];
+        assert_eq!(
+            book.batch(&rows(&g[1], 2), &nan, 0, &mut acc),
+            Some(BadBatch::NotFinite { row: 1 })
+        );
+        // Both blocks are free again; the attempts' later rows are discarded, unchecked.
+        assert_eq!(book.batch(&rows(&g[0], 7), &[], 0, &mut acc), None);
+        assert_eq!(acc.discarded, 8);
+        for a in [2, 2] {
+            book.claim(a);
+        }
+        assert_eq!(blocks(&book.grants(&r, &mut next)), [0, 1]);
+        assert_eq!(
+            BadBatch::Length {
+                rows: 5,
+                numbers: 2
+            }
+            .to_string(),
+            "its header counts 5 rows but its payload holds 2 numbers"
+        );
+    }
+
     #[test]
     fn a_block_done_twice_is_kept_once_and_its_twin_cancelled() {
         let r = roster(&[1, 2], 0);
-        let mut book = Book::new(command(4, 2), true, 0, 1);
+        let mut book = Book::new(command(4, 2), true, 0, 1, 1);
         let mut next = 0;
         book.claim(1);
         book.claim(1);
@@ -649,7 +731,7 @@ mod tests {
     #[test]
     fn a_labellers_partition_waits_for_its_labeller() {
         let mut r = roster(&[1], 2);
-        let mut book = Book::new(command(4, 1), true, 2, 1);
+        let mut book = Book::new(command(4, 1), true, 2, 1, 1);
         let mut next = 0;
         let mut acc = RowAccounting::default();
         let gone = r.check(|| vec![1, 100]);

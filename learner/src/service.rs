@@ -16,7 +16,7 @@ use imitate_protocol::messages::{
 };
 use imitate_protocol::seeds::eval_seed;
 use imitate_protocol::{Receiver, Sender, Service, StopCause, WaitOutcome, Wire, WireError};
-use tracing::info;
+use tracing::{info, warn};
 
 use crate::LearnerError;
 use crate::claims::{Attempt, Book, PEER_TIMEOUT, Roster, labeller_name};
@@ -81,6 +81,9 @@ pub(crate) struct RoundService<'a, S: Service> {
     pub(crate) left_before: u64,
     pub(crate) resumes: u64,
     pub(crate) rows: RowAccounting,
+    /// Batches refused so far (a payload that is not its header's rows, or rows that
+    /// are not finite): each dropped its attempt, whose block was done again.
+    pub(crate) refused_batches: u64,
     /// Where the run is, for a stop's message.
     pub(crate) at: (u32, &'static str),
 }
@@ -122,6 +125,7 @@ impl<'a, S: Service> RoundService<'a, S> {
             left_before: 0,
             resumes: 0,
             rows: RowAccounting::default(),
+            refused_batches: 0,
             at: (0, "starting"),
         })
     }
@@ -365,14 +369,29 @@ impl<'a, S: Service> RoundService<'a, S> {
             report_work(&book, &phase_name, &mut shown, progress);
             let (roster, acc) = (&mut self.roster, &mut self.rows);
             let mut gone = Vec::new();
+            let mut refused = Vec::new();
             let mut n = self.labelled.drain(|h, data| match h.kind {
                 batch_kind::HELLO => gone.extend(roster.labeller(h, true)),
-                _ if labelled => book.batch(h, data, stamped, acc),
+                _ if labelled => refused.extend(book.batch(h, data, stamped, acc).map(|b| (*h, b))),
                 batch_kind::ROWS => acc.discarded += u64::from(h.rows),
                 _ => {}
             })?;
             if let Some(t) = &self.transitions {
-                n += t.drain(|h, data| book.batch(h, data, stamped, acc))?;
+                n += t.drain(|h, data| {
+                    refused.extend(book.batch(h, data, stamped, acc).map(|b| (*h, b)))
+                })?;
+            }
+            for (h, why) in refused {
+                self.refused_batches += 1;
+                warn!(
+                    round,
+                    "refused a batch of actor-{} (claim {}, block {}): {why}; its block is done \
+                     again ({} batch(es) refused in this run)",
+                    h.actor,
+                    h.claim,
+                    h.block,
+                    self.refused_batches
+                );
             }
             n += self.reports.drain(|r| match r.kind {
                 // A new actor gets its first blocks as those known at the start did.
@@ -425,7 +444,11 @@ impl<'a, S: Service> RoundService<'a, S> {
         } else {
             self.layout.stride()
         };
-        Book::new(cmd, labelled || direct, partitions, stride)
+        // Observations and actions (or labels) are finite in every row a role sends: envs
+        // check their observations, a policy's NaN writes no rows, the labeller drops a
+        // non-finite label.
+        let finite = self.layout.obs_dim + self.layout.act_dim;
+        Book::new(cmd, labelled || direct, partitions, stride, finite)
     }
 
     /// Says once when the run is short of an actor (or, `labelled`, of a labeller for a

@@ -470,9 +470,74 @@ pub fn plain_from<T: Plain>(bytes: &[u8]) -> Option<T> {
     Some(unsafe { std::ptr::read_unaligned(bytes.as_ptr().cast::<T>()) })
 }
 
+/// Why a batch of rows is refused rather than kept or forwarded (it may come from another
+/// host, past a bridge: nothing in it is trusted).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BadBatch {
+    /// The payload does not hold the rows the header counts.
+    Length { rows: u32, numbers: usize },
+    /// A row has a NaN or infinity where the layout holds only finite numbers (its
+    /// observation and its action or label).
+    NotFinite { row: usize },
+}
+
+impl std::fmt::Display for BadBatch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            BadBatch::Length { rows, numbers } => write!(
+                f,
+                "its header counts {rows} rows but its payload holds {numbers} numbers"
+            ),
+            BadBatch::NotFinite { row } => write!(f, "its row {row} is not finite"),
+        }
+    }
+}
+
+/// Whether `data` is `rows` rows of `stride` numbers whose first `finite` are finite.
+pub fn check_rows(rows: u32, data: &[f32], stride: usize, finite: usize) -> Result<(), BadBatch> {
+    if stride == 0 || (rows as usize).checked_mul(stride) != Some(data.len()) {
+        return Err(BadBatch::Length {
+            rows,
+            numbers: data.len(),
+        });
+    }
+    let finite = finite.min(stride);
+    match data
+        .chunks_exact(stride)
+        .position(|r| r[..finite].iter().any(|v| !v.is_finite()))
+    {
+        Some(row) => Err(BadBatch::NotFinite { row }),
+        None => Ok(()),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Rows from another host are checked against the layout before anything slices
+    /// them: a header's count that the payload does not hold (however large), a stride of
+    /// zero, a NaN or infinity in the checked part of a row (not in the rest).
+    #[test]
+    fn rows_are_checked_against_their_header_and_layout() {
+        let rows = [1.0, 2.0, f32::NAN, 3.0, 4.0, f32::NAN];
+        assert_eq!(check_rows(2, &rows, 3, 2), Ok(()));
+        assert_eq!(check_rows(0, &[], 3, 2), Ok(()));
+        let length = |rows, numbers| Err(BadBatch::Length { rows, numbers });
+        assert_eq!(check_rows(3, &rows, 3, 2), length(3, 6));
+        assert_eq!(check_rows(u32::MAX, &rows, 3, 2), length(u32::MAX, 6));
+        assert_eq!(check_rows(1, &rows[..4], 3, 2), length(1, 4));
+        assert_eq!(check_rows(2, &rows, 0, 0), length(2, 6));
+        assert_eq!(
+            check_rows(2, &rows, 3, 3),
+            Err(BadBatch::NotFinite { row: 0 })
+        );
+        let inf = [1.0, 2.0, 0.0, f32::INFINITY, 4.0, 0.0];
+        assert_eq!(
+            check_rows(2, &inf, 3, 2),
+            Err(BadBatch::NotFinite { row: 1 })
+        );
+    }
 
     #[test]
     fn integer_fields_survive_exactly() {
