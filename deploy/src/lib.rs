@@ -562,7 +562,8 @@ struct RenderCmd {
 
 #[derive(Args)]
 struct BenchCmd {
-    /// all, env, wire, weights, learner, scaling, faults, labellers, e2e, ppo or bridge.
+    /// all, env, wire, weights, learner, scaling, faults, labellers, e2e, ppo, bridge or python (the
+    /// last needs --python).
     #[arg(default_value = "all")]
     which: String,
     /// Short runs: proves the benchmarks work, figures are noisier.

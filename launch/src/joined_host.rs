@@ -312,7 +312,6 @@ impl Host for JoinedRoles<'_> {
     }
 }
 
-/// How this host's clock
 /// How this host's clock relates to the run's, for the user.
 fn clock_note(same: bool, offset_ns: i64, rtt_us: u64) -> String {
     if same {

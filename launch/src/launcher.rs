@@ -610,19 +610,8 @@ impl Host for Roles<'_> {
                 eprintln!("warning: {e:#}");
             }
         }
-        let mut have: Vec<u32> = kept.iter().filter_map(Kind::actor).collect();
-        have.sort_unstable();
-        let mut actions = Vec::new();
-        while have.len() < self.target_actors {
-            let i = (0..).find(|i| !have.contains(i)).unwrap_or_default();
-            have.push(i);
-            actions.push(Action::Start(Kind::Role(RoleSpec::Actor(i))));
-        }
-        while have.len() > self.target_actors {
-            let Some(i) = have.pop() else { break };
-            actions.push(Action::Leave(Kind::Role(RoleSpec::Actor(i))));
-        }
-        actions
+        let have: Vec<u32> = kept.iter().filter_map(Kind::actor).collect();
+        scale_actions(have, self.target_actors, self.finishing)
     }
 
     /// The learner died and every role is gone: the run resumes under a fresh namespace
@@ -722,4 +711,58 @@ pub fn scale(dir: &Path, actors: usize) -> anyhow::Result<()> {
         dir.display()
     );
     Ok(())
+}
+
+/// What keeps `target` actors alive, given the actors `have` (live or about to restart):
+/// new ones take the lowest free indices, the highest indices leave first. Once
+/// `finishing` (an actor left with 0, after the learner's STOP) nothing new starts: the
+/// run is ending, and an actor started then would wait for a learner that is writing its
+/// last files and then gone, until the grace period killed it.
+fn scale_actions(mut have: Vec<u32>, target: usize, finishing: bool) -> Vec<Action<Kind>> {
+    have.sort_unstable();
+    let mut actions = Vec::new();
+    while !finishing && have.len() < target {
+        let i = (0..).find(|i| !have.contains(i)).unwrap_or_default();
+        have.push(i);
+        actions.push(Action::Start(Kind::Role(RoleSpec::Actor(i))));
+    }
+    while have.len() > target {
+        let Some(i) = have.pop() else { break };
+        actions.push(Action::Leave(Kind::Role(RoleSpec::Actor(i))));
+    }
+    actions
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn actors(actions: &[Action<Kind>]) -> Vec<(bool, u32)> {
+        actions
+            .iter()
+            .filter_map(|a| match a {
+                Action::Start(k) => k.actor().map(|i| (true, i)),
+                Action::Leave(k) => k.actor().map(|i| (false, i)),
+                Action::Stop(_) => None,
+            })
+            .collect()
+    }
+
+    /// Scaling starts the lowest free indices and lets the highest leave; once the run is
+    /// finishing (its actors leave with 0 after the learner's STOP, the learner still
+    /// writing), none is started in their place: a hosted HalfCheetah run started two
+    /// new actors there, which waited 10 s for a learner that had gone and were killed.
+    #[test]
+    fn actors_are_started_to_the_target_but_not_once_the_run_is_finishing() {
+        assert_eq!(
+            actors(&scale_actions(vec![2, 0], 4, false)),
+            [(true, 1), (true, 3)]
+        );
+        assert_eq!(
+            actors(&scale_actions(vec![0, 3, 1], 1, false)),
+            [(false, 3), (false, 1)]
+        );
+        assert_eq!(actors(&scale_actions(vec![], 2, true)), []);
+        assert_eq!(actors(&scale_actions(vec![0, 1], 1, true)), [(false, 1)]);
+    }
 }
