@@ -49,8 +49,8 @@ pub struct ServeSummary {
     pub lost: u32,
     pub batches_in: u64,
     pub rows_in: u64,
-    /// Row batches not forwarded: a payload that is not its header's rows of the run's
-    /// layout, non-finite rows, or more than the local services carry.
+    /// Row batches whose rows were not forwarded (their header was, with none): a
+    /// payload that is not its header's rows of the run's layout.
     pub refused_batches: u64,
     /// Why it stopped: `None` when the run ended (`STOP` went down to every host).
     pub stopped: Option<StopCause>,
@@ -543,8 +543,6 @@ fn republish_up<S: Service>(
         reports: wire.reports_sender()?,
         row_stride: TransitionLayout { obs_dim, act_dim }.stride(),
         labelled_stride: LabelledLayout { obs_dim, act_dim }.stride(),
-        finite: obs_dim + act_dim,
-        max_floats: opts.batch_floats,
     };
     let peers = wire.peers_sender()?;
     peers.send(Vouch::default())?;
@@ -615,26 +613,22 @@ fn next_frame(rx: &mpsc::Receiver<Frame>) -> Result<Option<Frame>, BridgeError> 
     }
 }
 
-/// Whether a joined host's batch may be republished here: a row batch of whole floats
-/// that are its header's rows of `stride` (the first `finite` of each finite), a marker
-/// or hello with no payload, never more than `max_floats` (what the local services
-/// carry).
+/// Whether a joined host's batch payload may be republished here: a row batch's whole
+/// floats that are its header's rows of `stride`, or no payload on a marker or hello.
 fn check_batch(
     h: &BatchHeader,
     payload_bytes: usize,
     floats: &[f32],
     stride: usize,
-    finite: usize,
-    max_floats: usize,
 ) -> Result<(), BadBatch> {
     let length = BadBatch::Length {
         rows: h.rows,
         numbers: floats.len(),
     };
-    if !payload_bytes.is_multiple_of(4) || floats.len() > max_floats {
+    if !payload_bytes.is_multiple_of(4) {
         Err(length)
     } else if h.kind == batch_kind::ROWS {
-        check_rows(h.rows, floats, stride, finite)
+        check_rows(h.rows, floats, stride, 0)
     } else if floats.is_empty() {
         Ok(())
     } else {
@@ -648,13 +642,10 @@ struct UpSenders<S: Service> {
     rows: imitate_protocol::Sender<S, [f32], BatchHeader>,
     labelled: imitate_protocol::Sender<S, [f32], BatchHeader>,
     reports: imitate_protocol::Sender<S, ActorReport, ()>,
-    /// The run's row layouts: a batch is forwarded only if its payload is its header's
-    /// rows of them, their observations and actions (or labels) finite.
+    /// The run's row layouts: a batch's payload is forwarded only if it is its header's
+    /// rows of them.
     row_stride: usize,
     labelled_stride: usize,
-    finite: usize,
-    /// The largest batch the local services carry.
-    max_floats: usize,
 }
 
 /// Warns of the first message of a host that has not joined (or was lost).
@@ -694,8 +685,6 @@ fn republish<S: Service>(
         reports,
         row_stride,
         labelled_stride,
-        finite,
-        max_floats,
     }: &UpSenders<S>,
     floats: &mut Vec<f32>,
     summary: &mut ServeSummary,
@@ -711,15 +700,19 @@ fn republish<S: Service>(
             } else {
                 (labelled, *labelled_stride)
             };
-            let checked = check_batch(&h, f.payload.len(), floats, stride, *finite, *max_floats);
-            if let Err(why) = checked {
-                // Consumed (its credit is acknowledged) but not forwarded.
+            if let Err(why) = check_batch(&h, f.payload.len(), floats, stride) {
+                // Its header goes on with no rows: the learner (the labeller first, for
+                // rows to label) sees a batch short of its rows and has the block done
+                // again, where a batch left out would leave a hole in a block it keeps.
+                // Whole rows that are not finite go on: the labeller and the learner judge
+                // them as they judge a local actor's.
                 summary.refused_batches += 1;
                 warn!(
-                    "refused a batch of host {} (actor-{}, claim {}): {why}; {} refused so far",
+                    "refused the rows of a batch of host {} (actor-{}, claim {}): {why}; {} \
+                     refused so far",
                     f.host, h.actor, h.claim, summary.refused_batches
                 );
-                return Ok(true);
+                floats.clear();
             }
             to.send(h, floats)?;
             summary.batches_in += 1;
@@ -745,10 +738,10 @@ fn republish<S: Service>(
 mod tests {
     use super::*;
 
-    /// What a joined host sends is checked before it reaches this host's services: a
+    /// What a joined host sends is checked before its rows reach this host's services: a
     /// header counting rows its payload does not hold (which panicked the learner), a
-    /// torn float, a NaN observation, rows on a marker, a batch larger than the local
-    /// services carry.
+    /// torn float, rows on a marker. Non-finite rows pass (the labeller and the learner
+    /// judge them), as do batches larger than the batch size (an actor's batch grows).
     #[test]
     fn a_joined_hosts_batches_are_checked_before_they_are_republished() {
         let rows = |n: u32| BatchHeader {
@@ -762,19 +755,16 @@ mod tests {
         };
         let two = [1.0, 2.0, 0.0, 3.0, 4.0, 0.0];
         let length = |rows, numbers| Err(BadBatch::Length { rows, numbers });
-        assert_eq!(check_batch(&rows(2), 24, &two, 3, 2, 64), Ok(()));
-        assert_eq!(check_batch(&marker, 0, &[], 3, 2, 64), Ok(()));
+        assert_eq!(check_batch(&rows(2), 24, &two, 3), Ok(()));
+        assert_eq!(check_batch(&marker, 0, &[], 3), Ok(()));
+        assert_eq!(check_batch(&rows(1000), 24, &two, 3), length(1000, 6));
         assert_eq!(
-            check_batch(&rows(1000), 24, &two, 3, 2, 64),
-            length(1000, 6)
+            check_batch(&rows(u32::MAX), 24, &two, 3),
+            length(u32::MAX, 6)
         );
-        assert_eq!(check_batch(&rows(2), 26, &two, 3, 2, 64), length(2, 6));
-        assert_eq!(check_batch(&rows(2), 24, &two, 3, 2, 4), length(2, 6));
-        assert_eq!(check_batch(&marker, 24, &two, 3, 2, 64), length(0, 6));
+        assert_eq!(check_batch(&rows(2), 26, &two, 3), length(2, 6));
+        assert_eq!(check_batch(&marker, 24, &two, 3), length(0, 6));
         let nan = [1.0, f32::NAN, 0.0];
-        assert_eq!(
-            check_batch(&rows(1), 12, &nan, 3, 2, 64),
-            Err(BadBatch::NotFinite { row: 0 })
-        );
+        assert_eq!(check_batch(&rows(1), 12, &nan, 3), Ok(()));
     }
 }

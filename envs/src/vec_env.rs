@@ -102,8 +102,11 @@ impl VecEnv {
         let d = self.spec.obs_dim;
         let slot = &mut self.slots[i];
         slot.running = false;
-        slot.env
-            .try_reset(seed, &mut self.obs[i * d..(i + 1) * d])?;
+        let obs = &mut self.obs[i * d..(i + 1) * d];
+        slot.env.try_reset(seed, obs)?;
+        // A first observation that is not finite is an error, as a step's is (an env of
+        // another crate or from Python may not check it).
+        crate::ensure_finite(obs, self.spec.id, 0)?;
         slot.running = true;
         slot.seed = seed;
         slot.ret = 0.0;

@@ -10,7 +10,8 @@ use std::collections::HashMap;
 use std::time::Duration;
 
 use imitate_protocol::messages::{
-    BatchHeader, LabelledLayout, RoundCommand, TransitionLayout, batch_kind, phase, row_flags,
+    BatchHeader, LabelledLayout, RoundCommand, TransitionLayout, batch_kind, check_rows, phase,
+    row_flags,
 };
 use imitate_protocol::seeds::episode_key;
 use imitate_protocol::{Receiver, Role, Sender, Service, StopCause, WaitOutcome, Wire, WireError};
@@ -185,7 +186,20 @@ impl<S: Service> Labeller<'_, S> {
             if send_error.is_some() || !self.partition.owns(h.block) {
                 return;
             }
+            let stride = self.relabel.tl.stride();
             let result = match h.kind {
+                // Not the rows its header counts (a joined host's, past its bridge): passed
+                // on with none, so the learner refuses it and has the block done again.
+                batch_kind::ROWS if check_rows(h.rows, rows, stride, 0).is_err() => {
+                    warn!(
+                        actor = h.actor,
+                        claim = h.claim,
+                        rows = h.rows,
+                        numbers = rows.len(),
+                        "a batch is not the rows its header counts: passed on without them"
+                    );
+                    self.labelled.send(*h, &[]).map_err(LabellerError::from)
+                }
                 batch_kind::ROWS => match self.relabel.batch(h.round, rows) {
                     Ok(dropped) => {
                         if dropped > 0 {

@@ -582,6 +582,12 @@ impl Host for Roles<'_> {
         match kind.is_learner() {
             true if !crashed || self.finishing => Exit::Fail,
             true => Exit::Relaunch("resuming the run from its last finished round"),
+            false if self.finishing => {
+                // The learner's STOP came: a replacement would wait for a learner that is
+                // about to go. Said, not hidden.
+                say!("{name} failed ({status}) as the run was finishing; not replaced");
+                Exit::Expected
+            }
             false => Exit::Replace,
         }
     }

@@ -257,6 +257,19 @@ pub struct Book {
     stride: usize,
     /// Leading numbers of every row that must be finite.
     finite: usize,
+    /// Attempts dropped for a refused batch, to be cancelled at their actor.
+    refused: Vec<Grant>,
+    /// Refused batches of each block so far.
+    refusals: BTreeMap<u32, u32>,
+}
+
+/// A refused batch ([`Book::batch`]): its block, how many of that block's batches were
+/// refused so far, and why.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Refused {
+    pub block: u32,
+    pub times: u32,
+    pub why: BadBatch,
 }
 
 impl Book {
@@ -282,6 +295,8 @@ impl Book {
             durations: Vec::new(),
             stride,
             finite,
+            refused: Vec::new(),
+            refusals: BTreeMap::new(),
         }
     }
 
@@ -303,14 +318,15 @@ impl Book {
     /// kept with it (unless stamped with another weights version); rows of an attempt
     /// the book no longer has (given back, cancelled, another command's) are discarded.
     /// A batch of a known attempt whose payload is not its header's rows, or whose rows
-    /// are not finite, drops that attempt (its block is done again) and is returned.
+    /// are not finite, drops that attempt (its block is done again, the attempt is
+    /// cancelled at its actor by the next [`Book::complete`]) and is returned.
     pub fn batch(
         &mut self,
         h: &BatchHeader,
         data: &[f32],
         stamped: u64,
         acc: &mut RowAccounting,
-    ) -> Option<BadBatch> {
+    ) -> Option<Refused> {
         let known = |a: &&mut Attempt| a.incarnation == h.incarnation;
         if self.attempts.get_mut(&h.claim).filter(known).is_none() {
             if h.kind == batch_kind::ROWS {
@@ -319,10 +335,27 @@ impl Book {
             return None;
         }
         if h.kind == batch_kind::ROWS
-            && let Err(bad) = check_rows(h.rows, data, self.stride, self.finite)
+            && let Err(why) = check_rows(h.rows, data, self.stride, self.finite)
         {
+            // The header's count is not trusted: the rows that came are what is discarded.
+            acc.discarded += (data.len() / self.stride) as u64;
+            let block = self.attempts.get(&h.claim).map_or(h.block, |a| a.block);
             self.drop_attempt(h.claim, acc);
-            return Some(bad);
+            self.refused.push(Grant {
+                seq: self.cmd.seq,
+                incarnation: h.incarnation,
+                claim: h.claim,
+                block,
+                first_episode: 0,
+                episodes: 0,
+            });
+            let times = self.refusals.entry(block).or_default();
+            *times += 1;
+            return Some(Refused {
+                block,
+                times: *times,
+                why,
+            });
         }
         let a = self.attempts.get_mut(&h.claim)?;
         match h.kind {
@@ -390,8 +423,10 @@ impl Book {
     }
 
     /// Attempts that are complete: the first of each block is returned (kept), any other
-    /// is discarded; `cancel` receives the attempts made pointless by a kept one.
+    /// is discarded; `cancel` receives the attempts made pointless by a kept one, and
+    /// those dropped for a refused batch.
     pub fn complete(&mut self, acc: &mut RowAccounting, cancel: &mut Vec<Grant>) -> Vec<Attempt> {
+        cancel.append(&mut self.refused);
         let ready: Vec<u32> = self
             .attempts
             .iter()
@@ -669,26 +704,51 @@ mod tests {
             book.batch(&rows(&g[0], 1), &[1.0, 2.0, f32::NAN], 0, &mut acc),
             None
         );
+        let length = BadBatch::Length {
+            rows: u32::MAX,
+            numbers: 1,
+        };
+        let refused = |block, times, why| Some(Refused { block, times, why });
         assert_eq!(
             book.batch(&rows(&g[0], u32::MAX), &[1.0], 0, &mut acc),
-            Some(BadBatch::Length {
-                rows: u32::MAX,
-                numbers: 1
-            })
+            refused(0, 1, length)
         );
-        assert_eq!(acc.discarded, 1);
+        assert_eq!(acc.discarded, 1, "the header's count is not trusted");
         let nan = [1.0, 2.0, 0.0, 1.0, f32::NAN, 0.0];
+        let not_finite = BadBatch::NotFinite { row: 1 };
         assert_eq!(
             book.batch(&rows(&g[1], 2), &nan, 0, &mut acc),
-            Some(BadBatch::NotFinite { row: 1 })
+            refused(1, 1, not_finite)
         );
-        // Both blocks are free again; the attempts' later rows are discarded, unchecked.
+        assert_eq!(acc.discarded, 3);
+        // Both attempts are cancelled at their actors; their later rows are discarded,
+        // unchecked.
+        let mut cancel = Vec::new();
+        assert!(book.complete(&mut acc, &mut cancel).is_empty());
+        let cancelled: Vec<(u32, u64, u32)> = cancel
+            .iter()
+            .map(|c| (c.claim, c.incarnation, c.episodes))
+            .collect();
+        assert_eq!(cancelled, [(g[0].claim, 1, 0), (g[1].claim, 2, 0)]);
         assert_eq!(book.batch(&rows(&g[0], 7), &[], 0, &mut acc), None);
-        assert_eq!(acc.discarded, 8);
+        assert_eq!(acc.discarded, 10);
         for a in [2, 2] {
             book.claim(a);
         }
-        assert_eq!(blocks(&book.grants(&r, &mut next)), [0, 1]);
+        let again = book.grants(&r, &mut next);
+        assert_eq!(blocks(&again), [0, 1]);
+        // The same block refused again: counted per block.
+        assert_eq!(
+            book.batch(&rows(&again[0], 1), &[], 0, &mut acc),
+            refused(
+                0,
+                2,
+                BadBatch::Length {
+                    rows: 1,
+                    numbers: 0
+                }
+            )
+        );
         assert_eq!(
             BadBatch::Length {
                 rows: 5,

@@ -48,6 +48,18 @@ pub enum LearnerError {
         stage: &'static str,
         cause: StopCause,
     },
+    /// A block whose rows keep coming malformed or non-finite: redoing it would not end.
+    #[error(
+        "learner: round {round}: the rows of block {block} were refused {times} times (the \
+         last: {why}); an actor or a joined host keeps sending rows the run cannot use (see \
+         the logs folder)"
+    )]
+    RefusedRows {
+        round: u32,
+        block: u32,
+        times: u32,
+        why: String,
+    },
     #[error(
         "learner: no {missing} after {seconds} s; is every role running? (see the logs folder)"
     )]

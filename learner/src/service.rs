@@ -56,6 +56,11 @@ pub enum Progress<'a> {
 /// How long the learner waits for all roles to connect.
 pub const CONNECT_TIMEOUT: Duration = Duration::from_secs(60);
 
+/// Refused batches of one block after which the run stops: its rows are the same on every
+/// attempt (an episode's seed and RNG streams come from its index), so a block whose rows
+/// keep being refused would be redone forever.
+const MAX_REFUSALS: u32 = 3;
+
 /// The learner's side of the wire: its ports, the commands it has sent, the peers it
 /// waits on, and the row accounting of what arrived.
 pub(crate) struct RoundService<'a, S: Service> {
@@ -381,17 +386,26 @@ impl<'a, S: Service> RoundService<'a, S> {
                     refused.extend(book.batch(h, data, stamped, acc).map(|b| (*h, b)))
                 })?;
             }
-            for (h, why) in refused {
+            for (h, r) in refused {
                 self.refused_batches += 1;
                 warn!(
                     round,
-                    "refused a batch of actor-{} (claim {}, block {}): {why}; its block is done \
+                    "refused a batch of actor-{} (claim {}, block {}): {}; its block is done \
                      again ({} batch(es) refused in this run)",
                     h.actor,
                     h.claim,
-                    h.block,
+                    r.block,
+                    r.why,
                     self.refused_batches
                 );
+                if r.times >= MAX_REFUSALS {
+                    return Err(LearnerError::RefusedRows {
+                        round,
+                        block: r.block,
+                        times: r.times,
+                        why: r.why.to_string(),
+                    });
+                }
             }
             n += self.reports.drain(|r| match r.kind {
                 // A new actor gets its first blocks as those known at the start did.

@@ -380,9 +380,10 @@ impl PyEnv {
             }
             None if !self.reads_success => (f32::NAN, false),
             None => {
-                // A dict's lookup raises nothing for a missing key; another mapping's may.
+                // A plain dict's lookup raises nothing for a missing key; any other
+                // mapping (a subclass too: its own `__getitem__`, `__missing__`) is asked.
                 let key = self.success_key.bind(py);
-                let value = match info.cast::<PyDict>() {
+                let value = match info.cast_exact::<PyDict>() {
                     Ok(d) => d.get_item(key).ok().flatten(),
                     Err(_) => info.get_item(key).ok(),
                 };

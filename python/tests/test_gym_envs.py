@@ -60,6 +60,16 @@ def failing_point():
     return TimeLimit(Point(fail_at=7), max_episode_steps=50)
 
 
+class NanStart(Point):
+    def reset(self, seed=None, options=None):
+        _, info = super().reset(seed=seed)
+        return np.array([np.nan, 0.0], dtype=np.float32), info
+
+
+def nan_start():
+    return TimeLimit(NanStart(), max_episode_steps=50)
+
+
 def dict_space():
     env = point()
     env.unwrapped.observation_space = gym.spaces.Dict({"x": gym.spaces.Box(-1, 1, (1,))})
@@ -203,6 +213,12 @@ def test_an_env_that_raises_stops_the_run_naming_it_and_the_episode(tmp_path):
         imitate.RunError,
         match=r"factory:point_envs:failing_point: step 6: raised RuntimeError: the point left the plane",
     ):
+        imitate.run(config, out=tmp_path / "runs")
+
+
+def test_an_env_whose_first_observation_is_not_finite_stops_the_run_naming_it(tmp_path):
+    config = _config(tmp_path, "nan-start", 'factory = "point_envs:nan_start"', "point_envs:pd")
+    with pytest.raises(imitate.RunError, match=r"factory:point_envs:nan_start: .*non-finite at step 0"):
         imitate.run(config, out=tmp_path / "runs")
 
 
