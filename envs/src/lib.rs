@@ -211,6 +211,11 @@ pub enum EnvError {
         "{env}: the physics state became non-finite at step {step} (a blow-up); the episode is discarded"
     )]
     NonFiniteState { env: &'static str, step: u32 },
+    #[error(
+        "{env}: its reset returned an observation that is not finite (NaN or infinity): no \
+         episode can start from it"
+    )]
+    NonFiniteReset { env: &'static str },
     #[error("{env}: step called before reset or after the episode ended")]
     NotRunning { env: &'static str },
     #[error(

@@ -106,7 +106,9 @@ impl VecEnv {
         slot.env.try_reset(seed, obs)?;
         // A first observation that is not finite is an error, as a step's is (an env of
         // another crate or from Python may not check it).
-        crate::ensure_finite(obs, self.spec.id, 0)?;
+        if !obs.iter().all(|x| x.is_finite()) {
+            return Err(EnvError::NonFiniteReset { env: self.spec.id });
+        }
         slot.running = true;
         slot.seed = seed;
         slot.ret = 0.0;

@@ -327,19 +327,22 @@ impl Book {
         stamped: u64,
         acc: &mut RowAccounting,
     ) -> Option<Refused> {
-        let known = |a: &&mut Attempt| a.incarnation == h.incarnation;
-        if self.attempts.get_mut(&h.claim).filter(known).is_none() {
+        let Some(block) = self
+            .attempts
+            .get(&h.claim)
+            .filter(|a| a.incarnation == h.incarnation)
+            .map(|a| a.block)
+        else {
             if h.kind == batch_kind::ROWS {
                 acc.discarded += u64::from(h.rows);
             }
             return None;
-        }
+        };
         if h.kind == batch_kind::ROWS
             && let Err(why) = check_rows(h.rows, data, self.stride, self.finite)
         {
             // The header's count is not trusted: the rows that came are what is discarded.
             acc.discarded += (data.len() / self.stride) as u64;
-            let block = self.attempts.get(&h.claim).map_or(h.block, |a| a.block);
             self.drop_attempt(h.claim, acc);
             self.refused.push(Grant {
                 seq: self.cmd.seq,

@@ -218,7 +218,7 @@ def test_an_env_that_raises_stops_the_run_naming_it_and_the_episode(tmp_path):
 
 def test_an_env_whose_first_observation_is_not_finite_stops_the_run_naming_it(tmp_path):
     config = _config(tmp_path, "nan-start", 'factory = "point_envs:nan_start"', "point_envs:pd")
-    with pytest.raises(imitate.RunError, match=r"factory:point_envs:nan_start: .*non-finite at step 0"):
+    with pytest.raises(imitate.RunError, match=r"factory:point_envs:nan_start: its reset returned an observation that is not finite"):
         imitate.run(config, out=tmp_path / "runs")
 
 
