@@ -285,7 +285,7 @@ def hosted(gym, np, imitate):
                 # (the policy is a few percent of a step), and HalfCheetah's episodes all
                 # run their 1000 steps, so slots of one actor free up together and a
                 # round's last wave waits on whichever actor claimed more (2 actors of 8
-                # envs measured about 1.0x of one of 16 here; of one env each, 2.0x).
+                # envs measured about 1.0x of one of 16 on the AMD EPYC; of one env each, 2.0x).
                 config.write_text(HOSTED.format(actors=actors, rounds=rounds, envs=1,
                                                 episodes=EPISODES))
                 run = quietly(imitate.run, config, out=Path(d) / "runs", name=f"hosted-{actors}-{rep}")
