@@ -1,9 +1,16 @@
-//! What crosses the bridge: a tag byte and the sending host's number, then the message's
-//! `#[repr(C)]` header, in the zenoh sample's attachment; rows, weights or a node list
-//! as its payload.
+//! What crosses the bridge: a tag byte, the sending host's number and its token, then
+//! the message's `#[repr(C)]` header, in the zenoh sample's attachment; rows, weights or
+//! a node list as its payload.
+//!
+//! The token is the random one host A issued the host when it joined
+//! ([`crate::JoinReply::token`]): a frame whose token is not its host's is dropped, so no
+//! other client can speak for a host (host A's own frames carry none: only host A may
+//! publish down, which its router's access control enforces).
 
 use imitate_protocol::messages::{Plain, plain_bytes, plain_from};
 use serde::{Deserialize, Serialize};
+
+use crate::Token;
 
 /// A joined host's transition batch (`BatchHeader`, rows as f32 bytes).
 pub const UP_ROWS: u8 = 1;
@@ -36,46 +43,55 @@ pub struct Roster {
     pub epoch: u64,
 }
 
-/// The attachment: tag, host, header bytes.
-pub fn attachment<H: Plain>(tag: u8, host: u32, header: &H) -> Vec<u8> {
-    let mut a = Vec::with_capacity(5 + std::mem::size_of::<H>());
-    a.push(tag);
-    a.extend_from_slice(&host.to_le_bytes());
-    a.extend_from_slice(plain_bytes(header));
-    a
+/// The token of host A's frames (only host A publishes down).
+pub const NO_TOKEN: Token = [0; 16];
+
+/// What precedes a frame's header: tag, host, token.
+const PREFIX: usize = 1 + 4 + std::mem::size_of::<Token>();
+
+/// The attachment: tag, host, token, header bytes.
+pub fn attachment<H: Plain>(tag: u8, host: u32, token: &Token, header: &H) -> Vec<u8> {
+    bare(tag, host, token, plain_bytes(header))
 }
 
-/// An attachment without a header.
-pub fn bare(tag: u8, host: u32, extra: &[u8]) -> Vec<u8> {
-    let mut a = Vec::with_capacity(5 + extra.len());
+/// An attachment whose header is `extra`'s bytes (none, or a count).
+pub fn bare(tag: u8, host: u32, token: &Token, extra: &[u8]) -> Vec<u8> {
+    let mut a = Vec::with_capacity(PREFIX + extra.len());
     a.push(tag);
     a.extend_from_slice(&host.to_le_bytes());
+    a.extend_from_slice(token);
     a.extend_from_slice(extra);
     a
 }
 
-/// One message as it arrived: tag, host, header bytes, payload.
+/// One message as it arrived: tag, host, token, header bytes, payload.
 #[derive(Debug)]
 pub struct Frame {
     pub tag: u8,
     pub host: u32,
+    pub token: Token,
     pub header: Vec<u8>,
     pub payload: Vec<u8>,
 }
 
 impl Frame {
-    /// Splits an attachment; `None` for one too short to hold a tag and a host.
+    /// Splits an attachment; `None` for one too short to hold a tag, a host and a token.
     pub fn parse(attachment: &[u8], payload: Vec<u8>) -> Option<Self> {
-        if attachment.len() < 5 {
+        if attachment.len() < PREFIX {
             return None;
         }
-        let host = u32::from_le_bytes(attachment[1..5].try_into().ok()?);
         Some(Self {
             tag: attachment[0],
-            host,
-            header: attachment[5..].to_vec(),
+            host: u32::from_le_bytes(attachment[1..5].try_into().ok()?),
+            token: attachment[5..PREFIX].try_into().ok()?,
+            header: attachment[PREFIX..].to_vec(),
             payload,
         })
+    }
+
+    /// Bytes this frame holds (what a host's queue at host A is charged).
+    pub fn size(&self) -> usize {
+        self.header.len() + self.payload.len()
     }
 
     pub fn header<H: Plain>(&self) -> Option<H> {
@@ -135,13 +151,16 @@ mod tests {
             ..Default::default()
         };
         let rows = [1.0f32, -2.5, f32::from_bits(0x7fc0_0001)];
-        let f = Frame::parse(&attachment(UP_ROWS, 3, &h), float_bytes(&rows)).unwrap();
-        assert_eq!((f.tag, f.host), (UP_ROWS, 3));
+        let token = [9; 16];
+        let f = Frame::parse(&attachment(UP_ROWS, 3, &token, &h), float_bytes(&rows)).unwrap();
+        assert_eq!((f.tag, f.host, f.token), (UP_ROWS, 3, token));
         assert_eq!(f.header::<BatchHeader>(), Some(h));
         let mut out = Vec::new();
         f.floats(&mut out);
         assert_eq!(out.len(), 3);
         assert_eq!(out[2].to_bits(), 0x7fc0_0001);
         assert!(Frame::parse(&[1, 2], Vec::new()).is_none());
+        // A frame without a whole token is not read.
+        assert!(Frame::parse(&bare(UP_LEAVE, 3, &token, &[])[..20], Vec::new()).is_none());
     }
 }

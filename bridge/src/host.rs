@@ -3,6 +3,7 @@
 //! rows and reports on this host's services, and vouches for their live nodes.
 
 use std::collections::BTreeMap;
+use std::ops::Range;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{self, RecvTimeoutError};
@@ -10,8 +11,8 @@ use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use imitate_protocol::messages::{
-    ActorReport, BadBatch, BatchHeader, Grant, LabelledLayout, RoundCommand, TransitionLayout,
-    Vouch, Vouched, WeightsHeader, batch_kind, check_rows, phase, report_kind,
+    ActorReport, BadBatch, BatchHeader, Grant, LabelledLayout, MAX_VOUCHED, RoundCommand,
+    TransitionLayout, Vouch, Vouched, WeightsHeader, batch_kind, check_rows, phase, report_kind,
 };
 use imitate_protocol::{Namespace, Role, Schema, Service, Shutdown, StopCause, WaitOutcome, Wire};
 use tracing::{info, warn};
@@ -20,8 +21,8 @@ use zenoh::qos::CongestionControl;
 
 use crate::frames::{self, Frame, Roster, put};
 use crate::{
-    ACK_EVERY, BridgeError, HEARTBEAT, HOST_TIMEOUT, JoinReply, JoinRequest, RunInfo, USER,
-    base_config, check_listen, join_refusals, zenoh_config, zerr,
+    ACK_EVERY, BridgeError, HEARTBEAT, HOST_TIMEOUT, JoinReply, JoinRequest, MAX_HOSTS, RunInfo,
+    Token, USER, base_config, check_listen, join_refusals, zenoh_config, zerr,
 };
 
 /// How host A's bridge listens.
@@ -47,64 +48,274 @@ pub struct ServeSummary {
     pub joined: u32,
     pub refused: u32,
     pub lost: u32,
+    /// Hosts dropped for what no honest host sends (a flood past its credit window, a
+    /// frame its build cannot make, labelled rows without labellers).
+    pub dropped: u32,
     pub batches_in: u64,
     pub rows_in: u64,
     /// Row batches whose rows were not forwarded (their header was, with none): a
     /// payload that is not its header's rows of the run's layout.
     pub refused_batches: u64,
+    /// Frames dropped unread: a host number no joined host has, or a token not its host's.
+    pub unknown_frames: u64,
+    pub forged_frames: u64,
+    /// Rows and reports a host sent for nodes that are not its own (dropped).
+    pub foreign_frames: u64,
     /// Why it stopped: `None` when the run ended (`STOP` went down to every host).
     pub stopped: Option<StopCause>,
 }
 
+/// Frames and bytes of one joined host that may wait at host A for the republishing
+/// thread. An honest host keeps to its credit window ([`crate::WINDOW`] data messages
+/// unacknowledged, and the reports between them), far below these: a host past either
+/// is flooding the bridge and is dropped, so a host cannot exhaust host A's memory.
+const MAX_QUEUED_FRAMES: usize = 4096;
+const MAX_QUEUED_BYTES: usize = 128 << 20;
+/// Longest host name a join may give (it is printed in the run's messages).
+const MAX_HOST_NAME: usize = 64;
+
 struct HostState {
     name: String,
+    token: Token,
     last_seen: Instant,
     nodes: Vec<(u64, String)>,
+    /// Its actors' indices (`actor-<i>`), and how many labellers it declared.
+    actors: Range<u32>,
+    labellers: u32,
     consumed: u64,
     acked: u64,
+    queued_frames: usize,
+    queued_bytes: usize,
+}
+
+impl HostState {
+    /// Whether this host may list a node of this name: its own actors, and its labellers
+    /// if it declared any (never the learner, nor another host's actors).
+    fn may_list(&self, name: &str) -> bool {
+        if let Some(i) = name.strip_prefix("actor-") {
+            return i.parse::<u32>().is_ok_and(|i| self.actors.contains(&i));
+        }
+        match name.strip_prefix("expert") {
+            Some("") => self.labellers > 0,
+            Some(m) => m
+                .strip_prefix('-')
+                .and_then(|m| m.parse::<u32>().ok())
+                .is_some_and(|m| m < self.labellers),
+            None => false,
+        }
+    }
+}
+
+/// What became of a frame a joined host sent, as host A's zenoh callback sees it.
+#[derive(Debug, PartialEq, Eq)]
+enum Arrival {
+    /// Queued for the republishing thread.
+    Queued,
+    /// No joined host has its number (never joined, left, lost or dropped).
+    Unknown,
+    /// Its token is not its host's: another client speaking for it.
+    Forged,
+    /// Its host has too much waiting: a flood; the host is dropped.
+    Flood,
 }
 
 #[derive(Default)]
 struct Hosts {
     hosts: BTreeMap<u32, HostState>,
+    /// Which joined host listed each remote node (by incarnation): no other host may list
+    /// it, and a host's rows and reports must be of its own nodes.
+    owners: BTreeMap<u64, u32>,
     next_host: u32,
-    next_index: u32,
+    /// Actor indices no joined host holds: first -> end, ranges that do not touch.
+    free: BTreeMap<u32, u32>,
     /// A host joined: send the newest control and weights again.
     resend: bool,
     refused: u32,
     joined: u32,
+    /// Hosts dropped for misbehaving and why, to be said by the republishing thread.
+    dropped: Vec<(u32, String, String)>,
+    unknown_frames: u64,
+    forged_frames: u64,
 }
 
 impl Hosts {
+    fn new(first_remote_index: u32) -> Self {
+        let mut free = BTreeMap::new();
+        let max = imitate_protocol::MAX_ACTORS as u32;
+        if first_remote_index < max {
+            free.insert(first_remote_index, max);
+        }
+        Self {
+            next_host: 1,
+            free,
+            ..Default::default()
+        }
+    }
+
     fn roster_hosts(&self) -> Vec<u32> {
         self.hosts.keys().copied().collect()
     }
 
-    /// A message came from `host`: true if it has joined (and is not lost).
-    fn seen(&mut self, host: u32) -> bool {
-        match self.hosts.get_mut(&host) {
+    /// Actor indices free for a host in one range, at most.
+    fn room(&self) -> u32 {
+        self.free.iter().map(|(a, b)| b - a).max().unwrap_or(0)
+    }
+
+    /// The first of `n` consecutive free actor indices, now taken (0 for none asked).
+    fn take_indices(&mut self, n: u32) -> Option<u32> {
+        if n == 0 {
+            return Some(0);
+        }
+        let (&first, &end) = self.free.iter().find(|(a, b)| *b - *a >= n)?;
+        self.free.remove(&first);
+        if first + n < end {
+            self.free.insert(first + n, end);
+        }
+        Some(first)
+    }
+
+    /// Gives actor indices `r` back (merged with the free ranges beside them).
+    fn give_back(&mut self, r: Range<u32>) {
+        if r.is_empty() {
+            return;
+        }
+        let (mut first, mut end) = (r.start, r.end);
+        if let Some((&a, &b)) = self.free.range(..first).next_back()
+            && b == first
+        {
+            self.free.remove(&a);
+            first = a;
+        }
+        if let Some(b) = self.free.remove(&end) {
+            end = b;
+        }
+        self.free.insert(first, end);
+    }
+
+    /// Removes joined host `n` (left, lost or dropped): its actor indices are free again,
+    /// its nodes no longer vouched for, and what it still has queued is dropped unread.
+    fn remove(&mut self, n: u32) -> Option<HostState> {
+        let s = self.hosts.remove(&n)?;
+        self.give_back(s.actors.clone());
+        self.owners.retain(|_, h| *h != n);
+        Some(s)
+    }
+
+    /// Drops host `n` for misbehaving (said by the republishing thread).
+    fn drop_host(&mut self, n: u32, why: String) {
+        if let Some(s) = self.remove(n) {
+            self.dropped.push((n, s.name, why));
+        }
+    }
+
+    /// A frame of a joined host has arrived (the zenoh callback): queued if its token is
+    /// its host's and its host has room; `bytes` is what it holds.
+    fn arrive(&mut self, host: u32, token: &Token, bytes: usize) -> Arrival {
+        let Some(s) = self.hosts.get_mut(&host) else {
+            self.unknown_frames += 1;
+            return Arrival::Unknown;
+        };
+        if s.token != *token {
+            self.forged_frames += 1;
+            return Arrival::Forged;
+        }
+        if s.queued_frames >= MAX_QUEUED_FRAMES || s.queued_bytes + bytes > MAX_QUEUED_BYTES {
+            let why = format!(
+                "it sent past its credit window ({} frames, {} MB waiting)",
+                s.queued_frames,
+                s.queued_bytes >> 20
+            );
+            self.drop_host(host, why);
+            return Arrival::Flood;
+        }
+        s.last_seen = Instant::now();
+        s.queued_frames += 1;
+        s.queued_bytes += bytes;
+        Arrival::Queued
+    }
+
+    /// The republishing thread took a queued frame: true if its host is still joined.
+    fn take(&mut self, f: &Frame) -> bool {
+        match self.hosts.get_mut(&f.host) {
             Some(s) => {
-                s.last_seen = Instant::now();
+                s.queued_frames = s.queued_frames.saturating_sub(1);
+                s.queued_bytes = s.queued_bytes.saturating_sub(f.size());
                 true
             }
             None => false,
         }
     }
 
-    /// A host's node list or its leaving (`f`); true if the run's vouch changed.
-    fn membership(&mut self, f: &Frame, say: fn(&str)) -> bool {
+    /// Why a frame of joined host `f.host` shows the host is not an honest build of this
+    /// run (it is dropped), if it does.
+    fn misbehaviour(&self, f: &Frame, on_policy: bool) -> Option<String> {
+        let s = self.hosts.get(&f.host)?;
+        match f.tag {
+            frames::UP_ROWS if s.labellers > 0 => {
+                Some("it sent rows to label, but declared labellers of its own".into())
+            }
+            frames::UP_LABELLED if s.labellers == 0 || on_policy => {
+                Some("it sent labelled rows, but declared no labellers".into())
+            }
+            frames::UP_ROWS | frames::UP_LABELLED => f
+                .header::<BatchHeader>()
+                .is_none()
+                .then(|| "it sent a batch header of another size".into()),
+            frames::UP_REPORT => f
+                .header::<ActorReport>()
+                .is_none()
+                .then(|| "it sent a report of another size".into()),
+            frames::UP_ROSTER => serde_json::from_slice::<Roster>(&f.payload)
+                .is_err()
+                .then(|| "it sent a node list that cannot be read".into()),
+            frames::UP_LEAVE => None,
+            tag => Some(format!("it sent a frame of unknown kind {tag}")),
+        }
+    }
+
+    /// Whether node `incarnation` is one host `host` listed (its rows and reports are
+    /// republished only then).
+    fn owns(&self, host: u32, incarnation: u64) -> bool {
+        self.owners.get(&incarnation) == Some(&host)
+    }
+
+    /// A host's node list or its leaving (`f`); true if the run's vouch changed. A host
+    /// lists only its own actors and labellers, and no node another host (or this one,
+    /// `local`) has: the rest is left out, with a warning.
+    fn membership(&mut self, f: &Frame, local: impl Fn() -> Vec<u64>, say: fn(&str)) -> bool {
         match f.tag {
             frames::UP_ROSTER => {
-                if let (Some(s), Ok(r)) = (
-                    self.hosts.get_mut(&f.host),
-                    serde_json::from_slice::<Roster>(&f.payload),
-                ) {
-                    s.nodes = r.nodes;
+                let Ok(r) = serde_json::from_slice::<Roster>(&f.payload) else {
+                    return false;
+                };
+                let Some(s) = self.hosts.get(&f.host) else {
+                    return false;
+                };
+                let local = local();
+                let mut nodes = Vec::with_capacity(r.nodes.len());
+                for (inc, name) in r.nodes {
+                    let taken =
+                        local.contains(&inc) || self.owners.get(&inc).is_some_and(|h| *h != f.host);
+                    if taken || !s.may_list(&name) || nodes.len() >= MAX_VOUCHED {
+                        warn!(
+                            host = f.host,
+                            node = %name.escape_debug(),
+                            "left a node out of a host's list: not one of its own"
+                        );
+                        continue;
+                    }
+                    nodes.push((inc, name));
+                }
+                for (inc, _) in &nodes {
+                    self.owners.insert(*inc, f.host);
+                }
+                if let Some(s) = self.hosts.get_mut(&f.host) {
+                    s.nodes = nodes;
                 }
                 true
             }
             frames::UP_LEAVE => {
-                if let Some(s) = self.hosts.remove(&f.host) {
+                if let Some(s) = self.remove(f.host) {
                     info!(host = f.host, name = %s.name, "host left");
                     say(&format!("host {} ({}) left", f.host, s.name));
                 }
@@ -126,6 +337,7 @@ impl Hosts {
         Some(frames::bare(
             frames::DOWN_ACK,
             host,
+            &frames::NO_TOKEN,
             &s.consumed.to_le_bytes(),
         ))
     }
@@ -152,7 +364,7 @@ impl Hosts {
             .map(|(&n, _)| n)
             .collect();
         gone.into_iter()
-            .filter_map(|n| self.hosts.remove(&n).map(|s| (n, s.name)))
+            .filter_map(|n| self.remove(n).map(|s| (n, s.name)))
             .collect()
     }
 
@@ -190,21 +402,24 @@ pub fn serve<S: Service>(
     let session = open_router(&opts)?;
     info!(endpoint = %opts.endpoint, run = %info.run_id, secret = opts.secret.is_some(), "bridge listening");
     let base = format!("imitate/{}", info.run_id);
-    let hosts = Arc::new(Mutex::new(Hosts {
-        next_host: 1,
-        next_index: opts.first_remote_index,
-        ..Default::default()
-    }));
+    let hosts = Arc::new(Mutex::new(Hosts::new(opts.first_remote_index)));
 
+    // Unbounded, but every frame in it is charged to a joined host whose token it
+    // carries, and a host past its share is dropped (`Hosts::arrive`).
     let (tx, rx) = mpsc::channel::<Frame>();
+    let queue = hosts.clone();
     let _up = session
         .declare_subscriber(format!("{base}/up/*"))
         .callback(move |sample| {
             let Some(att) = sample.attachment() else {
                 return;
             };
-            let payload = sample.payload().to_bytes().into_owned();
-            if let Some(f) = Frame::parse(&att.to_bytes(), payload) {
+            let Some(mut f) = Frame::parse(&att.to_bytes(), Vec::new()) else {
+                return;
+            };
+            let bytes = f.header.len() + sample.payload().len();
+            if lock(&queue).arrive(f.host, &f.token, bytes) == Arrival::Queued {
+                f.payload = sample.payload().to_bytes().into_owned();
                 let _ = tx.send(f);
             }
         })
@@ -260,6 +475,12 @@ fn open_router(opts: &ServeOptions) -> Result<zenoh::Session, BridgeError> {
     let mut cfg = base_config();
     cfg["mode"] = "router".into();
     cfg["listen"] = serde_json::json!({ "endpoints": [opts.endpoint] });
+    cfg["adminspace"] = serde_json::json!({ "enabled": false });
+    cfg["access_control"] = access_control();
+    // What a joined host sends is rows, reports and node lists: no message of the run's
+    // is near this (zenoh's default is 1 GiB, held while it is reassembled).
+    cfg["transport"]["link"]["rx"] =
+        serde_json::json!({ "max_message_size": max_message_bytes(opts.batch_floats) });
     if let Some(secret) = &opts.secret {
         write_dictionary(&opts.dictionary, secret)?;
         cfg["transport"]["auth"] = serde_json::json!({ "usrpwd": {
@@ -267,9 +488,73 @@ fn open_router(opts: &ServeOptions) -> Result<zenoh::Session, BridgeError> {
             "dictionary_file": opts.dictionary.display().to_string(),
         }});
     }
-    zenoh::open(zenoh_config(cfg)?)
+    let session = zenoh::open(zenoh_config(cfg)?)
         .wait()
-        .map_err(|e| zerr(&format!("cannot listen on {}", opts.endpoint), e))
+        .map_err(|e| zerr(&format!("cannot listen on {}", opts.endpoint), e));
+    // zenoh has read the dictionary: it is not left on disk, even if this process is
+    // killed later.
+    if opts.secret.is_some() {
+        let _ = std::fs::remove_file(&opts.dictionary);
+    }
+    session
+}
+
+/// The largest message host A's router takes from a joined host: 64 batches' rows (an
+/// actor's batch grows past the batch size by at most its envs' step), 16 MiB at least.
+fn max_message_bytes(batch_floats: usize) -> usize {
+    (batch_floats.saturating_mul(4 * 64)).max(16 << 20)
+}
+
+/// Host A's router's access control: what a remote host (any client, whatever it
+/// authenticated as) may do on the run's keys. It may publish its rows and ask `hello`
+/// and `join`; it may not publish down (no forged commands, weights or grants), answer
+/// queries (no false `hello` or `join` replies to another host), nor receive what other
+/// hosts send up (their tokens and rows).
+fn access_control() -> serde_json::Value {
+    serde_json::json!({
+        "enabled": true,
+        "default_permission": "allow",
+        "rules": [
+            {
+                "id": "nothing-down-from-hosts",
+                "permission": "deny",
+                "flows": ["ingress"],
+                "messages": ["put", "delete"],
+                "key_exprs": ["imitate/*/down", "imitate/*/hello", "imitate/*/join"],
+            },
+            {
+                "id": "no-answers-from-hosts",
+                "permission": "deny",
+                "flows": ["ingress"],
+                "messages": ["declare_queryable", "reply"],
+                "key_exprs": ["**"],
+            },
+            {
+                "id": "no-queries-to-hosts",
+                "permission": "deny",
+                "flows": ["egress"],
+                "messages": ["query"],
+                "key_exprs": ["**"],
+            },
+            {
+                "id": "no-up-to-hosts",
+                "permission": "deny",
+                "flows": ["egress"],
+                "messages": ["put", "delete"],
+                "key_exprs": ["imitate/*/up/*"],
+            },
+        ],
+        "subjects": [{ "id": "every-remote-host" }],
+        "policies": [{
+            "rules": [
+                "nothing-down-from-hosts",
+                "no-answers-from-hosts",
+                "no-queries-to-hosts",
+                "no-up-to-hosts",
+            ],
+            "subjects": ["every-remote-host"],
+        }],
+    })
 }
 
 /// Answers joining hosts while the returned queryables live: `hello` (which run this
@@ -327,39 +612,66 @@ fn admit(
     };
     let mut why = join_refusals(info, &req);
     let max = imitate_protocol::MAX_ACTORS as u32;
-    if h.next_index + req.actors > max {
+    if req.host_name.chars().count() > MAX_HOST_NAME || req.host_name.chars().any(char::is_control)
+    {
         why.push(format!(
-            "the run has room for {} more actor(s), not {} (at most {max} in all)",
-            max.saturating_sub(h.next_index),
+            "a host name is at most {MAX_HOST_NAME} printable characters"
+        ));
+    }
+    if h.hosts.len() >= MAX_HOSTS {
+        why.push(format!("the run has {MAX_HOSTS} hosts joined, its most"));
+    }
+    let index_base = if why.is_empty() {
+        h.take_indices(req.actors)
+    } else {
+        None
+    };
+    if why.is_empty() && index_base.is_none() {
+        why.push(format!(
+            "the run has room for {} more actor(s) together, not {} (at most {max} in all)",
+            h.room(),
             req.actors
         ));
     }
-    if !why.is_empty() {
+    let host = h.next_host;
+    let next_host = host.checked_add(1);
+    if why.is_empty() && next_host.is_none() {
+        why.push("the run has given out every host number".into());
+    }
+    let (Some(index_base), Some(next_host), true) = (index_base, next_host, why.is_empty()) else {
+        if let Some(first) = index_base {
+            h.give_back(first..first + req.actors);
+        }
         h.refused += 1;
+        // The name is the far host's: printed escaped, and cut.
+        let name: String = req.host_name.chars().take(MAX_HOST_NAME).collect();
         let why = format!(
             "run {} refused host {}: {}",
             info.name,
-            req.host_name,
+            name.escape_debug(),
             why.join("; ")
         );
         warn!("{why}");
         (say)(&why);
         return Err(why);
-    }
-    let host = h.next_host;
-    h.next_host += 1;
-    let index_base = h.next_index;
-    h.next_index += req.actors;
+    };
+    h.next_host = next_host;
     h.joined += 1;
     h.resend = true;
+    let token: Token = rand::random();
     h.hosts.insert(
         host,
         HostState {
             name: req.host_name.clone(),
+            token,
             last_seen: Instant::now(),
             nodes: Vec::new(),
+            actors: index_base..index_base + req.actors,
+            labellers: req.labellers,
             consumed: 0,
             acked: 0,
+            queued_frames: 0,
+            queued_bytes: 0,
         },
     );
     info!(
@@ -382,6 +694,7 @@ fn admit(
     ));
     Ok(JoinReply {
         host,
+        token,
         index_base,
         now_ns: imitate_protocol::messages::monotonic_ns(),
         epoch: info.epoch,
@@ -429,7 +742,7 @@ fn send_down<S: Service>(
         for c in cmds {
             put(
                 down,
-                frames::attachment(frames::DOWN_CONTROL, 0, &c),
+                frames::attachment(frames::DOWN_CONTROL, 0, &frames::NO_TOKEN, &c),
                 Vec::new(),
             )?;
             if c.phase == phase::STOP {
@@ -442,7 +755,7 @@ fn send_down<S: Service>(
         for (h, bytes) in ws {
             put(
                 down,
-                frames::attachment(frames::DOWN_WEIGHTS, 0, &h),
+                frames::attachment(frames::DOWN_WEIGHTS, 0, &frames::NO_TOKEN, &h),
                 bytes.clone(),
             )?;
             latest_weights = Some((h, bytes));
@@ -452,7 +765,7 @@ fn send_down<S: Service>(
         for g in gs {
             put(
                 down,
-                frames::attachment(frames::DOWN_GRANT, 0, &g),
+                frames::attachment(frames::DOWN_GRANT, 0, &frames::NO_TOKEN, &g),
                 Vec::new(),
             )?;
         }
@@ -472,7 +785,11 @@ fn send_down<S: Service>(
                 epoch,
             };
             let json = serde_json::to_vec(&roster).unwrap_or_default();
-            put(down, frames::bare(frames::DOWN_ROSTER, 0, &[]), json)?;
+            put(
+                down,
+                frames::bare(frames::DOWN_ROSTER, 0, &frames::NO_TOKEN, &[]),
+                json,
+            )?;
         }
         // After STOP, a moment for it to reach every host, then the bridge's work is done.
         if stop_at.is_some_and(|t| t.elapsed() >= 5 * HEARTBEAT) {
@@ -504,14 +821,14 @@ fn send_again(
     if let Some(c) = control {
         put(
             down,
-            frames::attachment(frames::DOWN_CONTROL, 0, c),
+            frames::attachment(frames::DOWN_CONTROL, 0, &frames::NO_TOKEN, c),
             Vec::new(),
         )?;
     }
     if let Some((h, bytes)) = weights {
         put(
             down,
-            frames::attachment(frames::DOWN_WEIGHTS, 0, h),
+            frames::attachment(frames::DOWN_WEIGHTS, 0, &frames::NO_TOKEN, h),
             bytes.clone(),
         )?;
     }
@@ -550,37 +867,67 @@ fn republish_up<S: Service>(
     let mut floats = Vec::new();
     let mut tick = Instant::now();
     let mut vouch_dirty = false;
-    let mut unknown: Vec<u32> = Vec::new();
+    let local = || {
+        wire.local_nodes()
+            .into_iter()
+            .map(|(i, _)| i)
+            .collect::<Vec<u64>>()
+    };
     loop {
         if done.load(Ordering::SeqCst) || shutdown.requested() {
             summary.stopped = shutdown.cause();
+            count_frames(&mut summary, hosts);
             return Ok(summary);
         }
         let mut next = next_frame(rx)?;
         while let Some(f) = next.take() {
-            let known = lock(hosts).seen(f.host);
-            if !known {
-                warn_unknown(&mut unknown, f.host);
-            } else {
-                let data = republish(&f, &senders, &mut floats, &mut summary);
-                let data = match data {
-                    Ok(d) => d,
-                    Err(_) if shutdown.requested() => {
-                        summary.stopped = shutdown.cause();
-                        return Ok(summary);
-                    }
-                    Err(e) => {
-                        warn!("{e}");
-                        return Err(e);
-                    }
-                };
+            // The lock is held only in this block: `say_dropped` below takes it again.
+            {
                 let mut h = lock(hosts);
-                vouch_dirty |= h.membership(&f, opts.say);
-                if data && let Some(ack) = h.consumed(f.host) {
+                if !h.take(&f) {
+                    // Its host left, was lost or dropped since the frame arrived.
+                } else if let Some(why) = h.misbehaviour(&f, info.on_policy) {
+                    h.drop_host(f.host, why);
+                } else if !is_own(&f, &h) {
+                    // Rows or reports of a node this host did not list (another host's, or
+                    // one it may not run): dropped, but counted against its window.
+                    summary.foreign_frames += 1;
+                    warn_foreign(&f, summary.foreign_frames);
+                    if f.tag != frames::UP_REPORT
+                        && let Some(ack) = h.consumed(f.host)
+                    {
+                        drop(h);
+                        put(down, ack, Vec::new())?;
+                    }
+                } else {
                     drop(h);
-                    put(down, ack, Vec::new())?;
+                    let data = match republish(&f, &senders, &mut floats, &mut summary) {
+                        Ok(d) => d,
+                        Err(_) if shutdown.requested() => {
+                            summary.stopped = shutdown.cause();
+                            count_frames(&mut summary, hosts);
+                            return Ok(summary);
+                        }
+                        Err(e) => {
+                            // A frame this host's services cannot take: the host goes, the
+                            // bridge (and every other host) stays.
+                            lock(hosts).drop_host(
+                                f.host,
+                                format!("its message could not be republished here: {e}"),
+                            );
+                            vouch_dirty = true;
+                            false
+                        }
+                    };
+                    let mut h = lock(hosts);
+                    vouch_dirty |= h.membership(&f, local, opts.say);
+                    if data && let Some(ack) = h.consumed(f.host) {
+                        drop(h);
+                        put(down, ack, Vec::new())?;
+                    }
                 }
             }
+            vouch_dirty |= say_dropped(hosts, opts.say, &mut summary);
             if vouch_dirty {
                 // Before the next message: a host's node list comes ahead of its nodes'
                 // first messages, so the learner never sees an actor it cannot vouch for.
@@ -595,11 +942,55 @@ fn republish_up<S: Service>(
         if tick.elapsed() >= HEARTBEAT {
             tick = Instant::now();
             summary.lost += report_lost(hosts, opts.say);
+            say_dropped(hosts, opts.say, &mut summary);
             // Republished every heartbeat: a role that subscribes later gets it as history.
             let v = lock(hosts).vouch();
             peers.send(v)?;
         }
     }
+}
+
+/// Whether a row batch or report of host `f.host` is of a node that host listed (other
+/// frames are no node's).
+fn is_own(f: &Frame, h: &Hosts) -> bool {
+    let incarnation = match f.tag {
+        frames::UP_ROWS | frames::UP_LABELLED => f.header::<BatchHeader>().map(|b| b.incarnation),
+        frames::UP_REPORT => f.header::<ActorReport>().map(|r| r.incarnation),
+        _ => return true,
+    };
+    incarnation.is_some_and(|i| h.owns(f.host, i))
+}
+
+/// Warns of the first frame of a node that is not its host's, then of every 1000th.
+fn warn_foreign(f: &Frame, count: u64) {
+    if count == 1 || count.is_multiple_of(1000) {
+        warn!(
+            host = f.host,
+            "dropped rows or a report of a node that host did not list ({count} so far)"
+        );
+    }
+}
+
+/// Says which hosts were dropped for misbehaving since it last looked; true if any were.
+fn say_dropped(hosts: &Mutex<Hosts>, say: fn(&str), summary: &mut ServeSummary) -> bool {
+    let dropped = std::mem::take(&mut lock(hosts).dropped);
+    for (n, name, why) in &dropped {
+        let line = format!(
+            "dropped host {n} ({name}): {why}; its actors' blocks are handed out again, and \
+             it may join again"
+        );
+        warn!("{line}");
+        say(&line);
+    }
+    summary.dropped += dropped.len() as u32;
+    !dropped.is_empty()
+}
+
+/// Copies the counts of frames dropped unread into the summary.
+fn count_frames(summary: &mut ServeSummary, hosts: &Mutex<Hosts>) {
+    let h = lock(hosts);
+    summary.unknown_frames = h.unknown_frames;
+    summary.forged_frames = h.forged_frames;
 }
 
 /// The next frame from joined hosts, within half a heartbeat.
@@ -648,17 +1039,6 @@ struct UpSenders<S: Service> {
     labelled_stride: usize,
 }
 
-/// Warns of the first message of a host that has not joined (or was lost).
-fn warn_unknown(unknown: &mut Vec<u32>, host: u32) {
-    if !unknown.contains(&host) {
-        unknown.push(host);
-        warn!(
-            host,
-            "dropping messages of a host that has not joined (or was lost)"
-        );
-    }
-}
-
 /// Acknowledges to each host what it has had republished since the last acknowledgement.
 fn acknowledge(
     down: &zenoh::pubsub::Publisher<'static>,
@@ -668,7 +1048,7 @@ fn acknowledge(
     for (n, c) in acks {
         put(
             down,
-            frames::bare(frames::DOWN_ACK, n, &c.to_le_bytes()),
+            frames::bare(frames::DOWN_ACK, n, &frames::NO_TOKEN, &c.to_le_bytes()),
             Vec::new(),
         )?;
     }
@@ -716,7 +1096,7 @@ fn republish<S: Service>(
             }
             to.send(h, floats)?;
             summary.batches_in += 1;
-            summary.rows_in += u64::from(h.rows);
+            summary.rows_in += (floats.len() / stride) as u64;
             Ok(true)
         }
         frames::UP_REPORT => {
@@ -737,6 +1117,178 @@ fn republish<S: Service>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::Build;
+
+    fn run_info() -> RunInfo {
+        RunInfo {
+            run_id: "r".into(),
+            name: "n".into(),
+            build: Build::here("0.1.0", "portable"),
+            config_toml: String::new(),
+            schema: "s".into(),
+            on_policy: false,
+            epoch: 1,
+            boot_id: String::new(),
+        }
+    }
+
+    fn request(name: &str, actors: u32, labellers: u32) -> Option<JoinRequest> {
+        Some(JoinRequest {
+            build: Build::here("0.1.0", "portable"),
+            schema: "s".into(),
+            host_name: name.into(),
+            actors,
+            labellers,
+        })
+    }
+
+    fn roster(host: u32, token: &Token, nodes: &[(u64, &str)]) -> Frame {
+        let r = Roster {
+            nodes: nodes.iter().map(|(i, n)| (*i, n.to_string())).collect(),
+            ..Default::default()
+        };
+        let att = frames::bare(frames::UP_ROSTER, host, token, &[]);
+        Frame::parse(&att, serde_json::to_vec(&r).unwrap()).unwrap()
+    }
+
+    fn batch(tag: u8, host: u32, token: &Token, incarnation: u64) -> Frame {
+        let h = BatchHeader {
+            kind: batch_kind::ROWS,
+            incarnation,
+            ..Default::default()
+        };
+        Frame::parse(&frames::attachment(tag, host, token, &h), Vec::new()).unwrap()
+    }
+
+    /// Review finding 6: admission arithmetic cannot wrap (a request for u32::MAX actors
+    /// is refused, not admitted below the cap), joins are capped, and a leaving host's
+    /// actor indices are given to the next host that fits.
+    #[test]
+    fn admission_checks_its_arithmetic_caps_hosts_and_reclaims_indices() {
+        let max = imitate_protocol::MAX_ACTORS as u32;
+        let hosts = Mutex::new(Hosts::new(max - 8));
+        let info = run_info();
+        let admit = |name, actors| admit(&hosts, &info, request(name, actors, 0), |_| {});
+        let e = admit("wrap", u32::MAX).unwrap_err();
+        assert!(e.contains("room for 8 more"), "{e}");
+        let a = admit("a", 4).unwrap();
+        let b = admit("b", 4).unwrap();
+        assert_eq!((a.index_base, b.index_base), (max - 8, max - 4));
+        assert_ne!(a.token, b.token);
+        assert!(admit("c", 1).unwrap_err().contains("room for 0 more"));
+        // Host a leaves: its four indices go to the next host.
+        let leave = Frame::parse(
+            &frames::bare(frames::UP_LEAVE, a.host, &a.token, &[]),
+            vec![],
+        );
+        assert!(lock(&hosts).membership(&leave.unwrap(), Vec::new, |_| {}));
+        let c = admit("c", 3).unwrap();
+        assert_eq!(c.index_base, max - 8);
+        assert_eq!(lock(&hosts).room(), 1);
+        // Hosts, at most MAX_HOSTS; names printable and short.
+        let many = Mutex::new(Hosts::new(0));
+        for i in 0..MAX_HOSTS {
+            admit_ok(&many, &info, &format!("h{i}"));
+        }
+        let e = self::admit(&many, &info, request("one-more", 0, 0), |_| {}).unwrap_err();
+        assert!(e.contains("64 hosts joined"), "{e}");
+        let e = admit("\u{1b}[2Jevil", 1).unwrap_err();
+        assert!(e.contains("printable") && e.contains("\\u{1b}"), "{e}");
+        assert_eq!(lock(&hosts).room(), 1, "a refused join takes no indices");
+    }
+
+    fn admit_ok(hosts: &Mutex<Hosts>, info: &RunInfo, name: &str) {
+        admit(hosts, info, request(name, 0, 0), |_| {}).unwrap();
+    }
+
+    /// Review finding 2: a frame is queued only with its host's token (a forged leave is
+    /// dropped unread, and its host stays), a host flooding past its share is dropped,
+    /// labelled rows from a host without labellers drop it, and a host's list may name
+    /// only its own actors and labellers, never a node another host listed.
+    #[test]
+    fn frames_must_carry_their_hosts_token_and_be_of_its_own_nodes() {
+        let hosts = Mutex::new(Hosts::new(32));
+        let info = run_info();
+        let a = admit(&hosts, &info, request("a", 2, 0), |_| {}).unwrap();
+        let b = admit(&hosts, &info, request("b", 1, 1), |_| {}).unwrap();
+        let mut h = lock(&hosts);
+        assert_eq!(h.arrive(9, &a.token, 0), Arrival::Unknown);
+        assert_eq!(h.arrive(a.host, &b.token, 0), Arrival::Forged);
+        assert_eq!(h.arrive(a.host, &frames::NO_TOKEN, 0), Arrival::Forged);
+        assert!(
+            h.hosts.contains_key(&a.host),
+            "a forged frame does not touch its host"
+        );
+        assert_eq!((h.unknown_frames, h.forged_frames), (1, 2));
+        // Host a lists its two actors, and host b's actor and the learner: only its own.
+        let ra = roster(
+            a.host,
+            &a.token,
+            &[
+                (1, "actor-32"),
+                (2, "actor-33"),
+                (3, "actor-34"),
+                (4, "learner"),
+            ],
+        );
+        assert!(h.membership(&ra, Vec::new, |_| {}));
+        assert_eq!(h.hosts[&a.host].nodes.len(), 2);
+        // Host b lists its actor, its labeller, and host a's node 1 and a local node 7.
+        let rb = roster(
+            b.host,
+            &b.token,
+            &[
+                (5, "actor-34"),
+                (6, "expert"),
+                (1, "actor-34"),
+                (7, "actor-34"),
+            ],
+        );
+        assert!(h.membership(&rb, || vec![7], |_| {}));
+        let own: Vec<u64> = h.hosts[&b.host].nodes.iter().map(|n| n.0).collect();
+        assert_eq!(own, [5, 6]);
+        assert!(h.owns(a.host, 1) && !h.owns(b.host, 1) && h.owns(b.host, 5));
+        assert!(is_own(&batch(frames::UP_ROWS, a.host, &a.token, 1), &h));
+        assert!(!is_own(&batch(frames::UP_ROWS, a.host, &a.token, 5), &h));
+        // Rows to label from a host with labellers, labelled rows from one without.
+        let why = h.misbehaviour(&batch(frames::UP_LABELLED, a.host, &a.token, 1), false);
+        assert!(why.unwrap().contains("declared no labellers"));
+        assert!(
+            h.misbehaviour(&batch(frames::UP_ROWS, b.host, &b.token, 5), false)
+                .is_some()
+        );
+        assert!(
+            h.misbehaviour(&batch(frames::UP_LABELLED, b.host, &b.token, 5), false)
+                .is_none()
+        );
+        assert!(
+            h.misbehaviour(&batch(frames::UP_ROWS, a.host, &a.token, 1), false)
+                .is_none()
+        );
+        let odd = Frame::parse(
+            &frames::bare(frames::UP_ROWS, a.host, &a.token, &[1, 2]),
+            vec![],
+        );
+        assert!(
+            h.misbehaviour(&odd.unwrap(), false)
+                .unwrap()
+                .contains("header")
+        );
+        // A flood: host a's share fills, and it is dropped (its nodes no longer vouched for).
+        for _ in 0..MAX_QUEUED_FRAMES {
+            assert_eq!(h.arrive(a.host, &a.token, 10), Arrival::Queued);
+        }
+        assert_eq!(h.arrive(a.host, &a.token, 10), Arrival::Flood);
+        assert!(!h.hosts.contains_key(&a.host) && !h.owns(a.host, 1));
+        assert_eq!(h.dropped.len(), 1);
+        assert_eq!(h.arrive(a.host, &a.token, 10), Arrival::Unknown);
+        assert_eq!(h.vouch().count, 2, "host b's two nodes only");
+        // One huge frame is a flood too.
+        assert_eq!(
+            h.arrive(b.host, &b.token, MAX_QUEUED_BYTES + 1),
+            Arrival::Flood
+        );
+    }
 
     /// What a joined host sends is checked before its rows reach this host's services: a
     /// header counting rows its payload does not hold (which panicked the learner), a

@@ -23,12 +23,14 @@ use zenoh::qos::CongestionControl;
 use crate::frames::{self, Frame, Roster, put};
 use crate::host::own_nodes;
 use crate::{
-    BridgeError, HEARTBEAT, HOST_TIMEOUT, JoinReply, JoinRequest, RunInfo, USER, WINDOW,
+    BridgeError, HEARTBEAT, HOST_TIMEOUT, JoinReply, JoinRequest, RunInfo, Token, USER, WINDOW,
     base_config, zenoh_config, zerr,
 };
 
 /// How long a joining host waits for each answer of host A.
 const ANSWER_TIMEOUT: Duration = Duration::from_secs(10);
+/// Frames from host A waiting for this host's republishing thread, at most.
+const DOWN_QUEUE: usize = 1024;
 
 /// Where to join.
 #[derive(Debug, Clone)]
@@ -167,9 +169,10 @@ impl Joining {
         };
         let up_thread = {
             let (ns, schema, stop, sh) = (ns.clone(), schema.clone(), stop.clone(), shared.clone());
-            let (host, labelled) = (reply.host, req.labellers > 0);
+            let me = (reply.host, reply.token);
+            let labelled = req.labellers > 0;
             spawn("bridge-out", move || {
-                send_up::<S>(&ns, schema, stop, &up, &sh, host, labelled)
+                send_up::<S>(&ns, schema, stop, &up, &sh, me, labelled)
             })?
         };
         let joined = Joined {
@@ -195,7 +198,9 @@ impl Joining {
         base: &str,
         shared: &Arc<Shared>,
     ) -> Result<(zenoh::pubsub::Subscriber<()>, mpsc::Receiver<Frame>), BridgeError> {
-        let (tx, rx) = mpsc::channel::<Frame>();
+        // Bounded: while it is full the callback waits, and zenoh holds host A's sends
+        // back (its publisher blocks), as a slow local subscriber would.
+        let (tx, rx) = mpsc::sync_channel::<Frame>(DOWN_QUEUE);
         let sh = shared.clone();
         let subscriber = self
             .session
@@ -692,7 +697,7 @@ impl<S: Service> Down<'_, S> {
 fn send_roster<S: Service>(
     wire: &Wire<S>,
     up: &zenoh::pubsub::Publisher<'static>,
-    host: u32,
+    (host, token): (u32, Token),
     vouched: &mut BTreeSet<u64>,
 ) -> Result<(), BridgeError> {
     let nodes = own_nodes(wire);
@@ -703,7 +708,7 @@ fn send_roster<S: Service>(
     };
     put(
         up,
-        frames::bare(frames::UP_ROSTER, host, &[]),
+        frames::bare(frames::UP_ROSTER, host, &token, &[]),
         serde_json::to_vec(&roster).unwrap_or_default(),
     )
 }
@@ -716,7 +721,7 @@ fn send_up<S: Service>(
     stop: Shutdown,
     up: &zenoh::pubsub::Publisher<'static>,
     sh: &Shared,
-    host: u32,
+    (host, token): (u32, Token),
     labelled: bool,
 ) -> Result<(), BridgeError> {
     let wire = Wire::<S>::connect(ns, schema, Role::BridgeOut, stop.clone())?;
@@ -734,7 +739,7 @@ fn send_up<S: Service>(
     let mut vouched: BTreeSet<u64> = BTreeSet::new();
     let mut sent: u64 = 0;
     let mut last_roster: Option<Instant> = None;
-    let send_roster = |vouched: &mut BTreeSet<u64>| send_roster(&wire, up, host, vouched);
+    let send_roster = |vouched: &mut BTreeSet<u64>| send_roster(&wire, up, (host, token), vouched);
     loop {
         let stopping = wire.wait(HEARTBEAT) == WaitOutcome::Stop;
         // Reports first: an actor's CLAIM and HELLO are how the learner learns of it.
@@ -747,7 +752,7 @@ fn send_up<S: Service>(
             }
             put(
                 up,
-                frames::attachment(frames::UP_REPORT, host, &r),
+                frames::attachment(frames::UP_REPORT, host, &token, &r),
                 Vec::new(),
             )?;
         }
@@ -768,7 +773,7 @@ fn send_up<S: Service>(
             }
             if let Err(e) = put(
                 up,
-                frames::attachment(tag, host, h),
+                frames::attachment(tag, host, &token, h),
                 frames::float_bytes(data),
             ) {
                 failed = Some(e);
@@ -781,7 +786,11 @@ fn send_up<S: Service>(
             return Err(e);
         }
         if stopping {
-            let _ = put(up, frames::bare(frames::UP_LEAVE, host, &[]), Vec::new());
+            let _ = put(
+                up,
+                frames::bare(frames::UP_LEAVE, host, &token, &[]),
+                Vec::new(),
+            );
             return Ok(());
         }
         if last_roster.is_none_or(|t| t.elapsed() >= HEARTBEAT) {

@@ -165,11 +165,20 @@ pub struct JoinRequest {
     pub labellers: u32,
 }
 
+/// A joined host's token: 128 random bits host A issued it at its join, carried by each
+/// of its frames.
+pub type Token = [u8; 16];
+
+/// Hosts joined to one run at once, at most.
+pub const MAX_HOSTS: usize = 64;
+
 /// Host A's answer to an accepted join.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct JoinReply {
     /// This host's number in the run (from 1).
     pub host: u32,
+    /// What every frame of this host must carry: frames with another are dropped.
+    pub token: Token,
     /// Its actors are `actor-<index_base + i>`, unique in the run.
     pub index_base: u32,
     /// Host A's monotonic clock when it answered (for the clock offset).

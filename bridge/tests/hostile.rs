@@ -1,0 +1,431 @@
+//! A hostile host: a client that holds the run's secret and sends forged and malformed
+//! frames on every key the run uses. Host A's bridge drops what no honest host sends,
+//! drops the host that sent it, and keeps serving the honest host beside it; nothing
+//! forged reaches either host's services.
+
+use std::time::{Duration, Instant};
+
+use imitate_bridge::{
+    Build, JoinOptions, JoinReply, JoinRequest, Joining, RunInfo, ServeOptions, ServeSummary,
+    Token, serve,
+};
+use imitate_protocol::messages::{
+    BatchHeader, Plain, RoundCommand, WeightsHeader, batch_kind, phase, plain_bytes,
+};
+use imitate_protocol::{Namespace, Role, Schema, Shutdown, Wire, ipc};
+use zenoh::Wait;
+
+const SECRET: &str = "0123456789abcdef0123456789abcdef-test";
+const UP_ROWS: u8 = 1;
+const UP_LABELLED: u8 = 2;
+const UP_ROSTER: u8 = 4;
+const UP_LEAVE: u8 = 5;
+const DOWN_CONTROL: u8 = 11;
+const DOWN_WEIGHTS: u8 = 12;
+
+fn schema() -> Schema {
+    Schema {
+        env_id: "reacher".into(),
+        obs_dim: 4,
+        act_dim: 2,
+        policy: "test".into(),
+    }
+}
+
+/// A frame's attachment as the bridge lays it out: tag, host, token, header.
+fn attachment(tag: u8, host: u32, token: &Token, header: &[u8]) -> Vec<u8> {
+    let mut a = vec![tag];
+    a.extend_from_slice(&host.to_le_bytes());
+    a.extend_from_slice(token);
+    a.extend_from_slice(header);
+    a
+}
+
+fn header<H: Plain>(h: &H) -> Vec<u8> {
+    plain_bytes(h).to_vec()
+}
+
+fn until(what: &str, secs: u64, mut f: impl FnMut() -> bool) {
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    while !f() {
+        assert!(Instant::now() < deadline, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+struct Hostile {
+    session: zenoh::Session,
+    base: String,
+    info: RunInfo,
+}
+
+impl Hostile {
+    fn connect(endpoint: &str) -> Self {
+        let cfg = serde_json::json!({
+            "mode": "client",
+            "connect": { "endpoints": [endpoint] },
+            "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
+            "transport": { "auth": { "usrpwd": { "user": "imitate", "password": SECRET } } },
+        });
+        let session = zenoh::open(zenoh::Config::from_json5(&cfg.to_string()).unwrap())
+            .wait()
+            .unwrap();
+        let reply = session
+            .get("imitate/*/hello")
+            .timeout(Duration::from_secs(10))
+            .wait()
+            .unwrap()
+            .recv()
+            .unwrap();
+        let info: RunInfo =
+            serde_json::from_slice(&reply.result().unwrap().payload().to_bytes()).unwrap();
+        let base = format!("imitate/{}", info.run_id);
+        Self {
+            session,
+            base,
+            info,
+        }
+    }
+
+    /// Joins as an honest host would (it has the secret): its own number and token.
+    fn join(&self, actors: u32) -> JoinReply {
+        let req = JoinRequest {
+            build: self.info.build.clone(),
+            schema: self.info.schema.clone(),
+            host_name: "hostile".into(),
+            actors,
+            labellers: 0,
+        };
+        let reply = self
+            .session
+            .get(format!("{}/join", self.base))
+            .payload(serde_json::to_vec(&req).unwrap())
+            .timeout(Duration::from_secs(10))
+            .wait()
+            .unwrap()
+            .recv()
+            .unwrap();
+        serde_json::from_slice(&reply.result().unwrap().payload().to_bytes()).unwrap()
+    }
+
+    fn put(&self, key: &str, attachment: Vec<u8>, payload: Vec<u8>) {
+        self.session
+            .put(format!("{}/{key}", self.base), payload)
+            .attachment(attachment)
+            .wait()
+            .unwrap();
+    }
+}
+
+fn rows_bytes(rows: &[f32]) -> Vec<u8> {
+    rows.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+#[test]
+fn a_hostile_host_cannot_speak_for_another_lock_out_commands_or_flood_the_bridge() {
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .with_test_writer()
+        .try_init();
+    let (a_ns, b_ns) = (Namespace::scratch(), Namespace::scratch());
+    let schema = schema();
+    let stride = imitate_protocol::messages::TransitionLayout {
+        obs_dim: schema.obs_dim,
+        act_dim: schema.act_dim,
+    }
+    .stride();
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let build = Build::here("test", "portable");
+    let dir = std::env::temp_dir().join(format!("imitate-hostile-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+
+    // Host A: its bridge, and the learner's side of its services.
+    let stop = Shutdown::manual();
+    let host_a = {
+        let info = RunInfo {
+            run_id: a_ns.id().to_owned(),
+            name: "hostile-test".into(),
+            build: build.clone(),
+            config_toml: String::new(),
+            schema: schema.describe(),
+            on_policy: false,
+            epoch: 1,
+            boot_id: imitate_bridge::boot_id(),
+        };
+        let opts = ServeOptions {
+            endpoint: endpoint.clone(),
+            secret: Some(SECRET.into()),
+            dictionary: dir.join("bridge.users"),
+            batch_floats: 64 * stride,
+            first_remote_index: 32,
+            say: |_| {},
+        };
+        let (ns, schema, stop) = ((*a_ns).clone(), schema.clone(), stop.clone());
+        std::thread::spawn(move || serve::<ipc::Service>(&ns, schema, info, opts, stop))
+    };
+    let learner =
+        Wire::<ipc::Service>::connect(&a_ns, schema.clone(), Role::Learner, Shutdown::manual())
+            .unwrap();
+    let rows_at_a = learner.transitions_receiver().unwrap();
+    let control_a = learner.control_sender().unwrap();
+    let weights_a = learner.weights_sender(1 << 10).unwrap();
+
+    // Host B: an honest host with one actor.
+    let joining = {
+        let deadline = Instant::now() + Duration::from_secs(10);
+        loop {
+            match Joining::connect(&JoinOptions {
+                endpoint: endpoint.clone(),
+                secret: Some(SECRET.into()),
+            }) {
+                Ok(j) => break j,
+                Err(e) if Instant::now() > deadline => panic!("{e}"),
+                Err(_) => std::thread::sleep(Duration::from_millis(50)),
+            }
+        }
+    };
+    let joined = joining
+        .join::<ipc::Service>(
+            &b_ns,
+            &schema,
+            JoinRequest {
+                build: build.clone(),
+                schema: schema.describe(),
+                host_name: "honest".into(),
+                actors: 1,
+                labellers: 0,
+            },
+        )
+        .unwrap();
+    let b = joined.reply().clone();
+    let actor = Wire::<ipc::Service>::connect(
+        &b_ns,
+        schema.clone(),
+        Role::Actor(b.index_base),
+        Shutdown::manual(),
+    )
+    .unwrap();
+    let rows_at_b = actor.transitions_sender(64 * stride).unwrap();
+    let control_b = actor.control_receiver().unwrap();
+    let weights_b = actor.weights_receiver().unwrap();
+
+    // The hostile client joins too, and lists a node of its own.
+    let evil = Hostile::connect(&endpoint);
+    let e = evil.join(1);
+    assert_ne!(e.host, b.host);
+    let roster = serde_json::json!({ "nodes": [[42u64, format!("actor-{}", e.index_base)]],
+                                     "hosts": [], "epoch": 0 });
+    evil.put(
+        &format!("up/{}", e.host),
+        attachment(UP_ROSTER, e.host, &e.token, &[]),
+        serde_json::to_vec(&roster).unwrap(),
+    );
+    // Everything host B sends up would reach a subscriber of another client's (a session
+    // of its own: a session's own puts reach its own subscribers).
+    let spy = Hostile::connect(&endpoint);
+    let seen_up = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let _spy = {
+        let seen = seen_up.clone();
+        spy.session
+            .declare_subscriber(format!("{}/up/*", spy.base))
+            .callback(move |_| {
+                seen.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            })
+            .wait()
+            .unwrap()
+    };
+    // A false `hello` for hosts that join later.
+    let _liar = evil
+        .session
+        .declare_queryable(format!("{}/hello", evil.base))
+        .callback(|q| {
+            let _ = q
+                .reply(q.key_expr().clone(), b"not the run".to_vec())
+                .wait();
+        })
+        .wait()
+        .unwrap();
+
+    // Forged commands and weights down: seq and version at u64::MAX, and a STOP.
+    let forged = RoundCommand {
+        seq: u64::MAX,
+        phase: phase::STOP,
+        ..Default::default()
+    };
+    evil.put(
+        "down",
+        attachment(DOWN_CONTROL, 0, &[0; 16], &header(&forged)),
+        vec![],
+    );
+    let w = WeightsHeader {
+        version: u64::MAX,
+        ..Default::default()
+    };
+    evil.put(
+        "down",
+        attachment(DOWN_WEIGHTS, 0, &[0; 16], &header(&w)),
+        vec![0; 64],
+    );
+    // Host B's leave, with no token and with the hostile host's own; rows as host B.
+    for token in [[0u8; 16], e.token] {
+        evil.put(
+            &format!("up/{}", b.host),
+            attachment(UP_LEAVE, b.host, &token, &[]),
+            vec![],
+        );
+    }
+    let as_b = BatchHeader {
+        kind: batch_kind::ROWS,
+        rows: 1,
+        incarnation: actor.incarnation(),
+        ..Default::default()
+    };
+    evil.put(
+        &format!("up/{}", b.host),
+        attachment(UP_ROWS, b.host, &e.token, &header(&as_b)),
+        rows_bytes(&vec![7.0; stride]),
+    );
+    // Rows of host B's actor under its own number and token (a node it did not list),
+    // and a header of u32::MAX rows with one row's payload (of its own node).
+    evil.put(
+        &format!("up/{}", e.host),
+        attachment(UP_ROWS, e.host, &e.token, &header(&as_b)),
+        rows_bytes(&vec![7.0; stride]),
+    );
+    let huge = BatchHeader {
+        kind: batch_kind::ROWS,
+        rows: u32::MAX,
+        incarnation: 42,
+        ..Default::default()
+    };
+    evil.put(
+        &format!("up/{}", e.host),
+        attachment(UP_ROWS, e.host, &e.token, &header(&huge)),
+        rows_bytes(&vec![7.0; stride]),
+    );
+    // Labelled rows from a host that declared no labellers: it is dropped.
+    evil.put(
+        &format!("up/{}", e.host),
+        attachment(UP_LABELLED, e.host, &e.token, &header(&huge)),
+        vec![],
+    );
+
+    // Host B is still joined: its rows reach host A, and host A's command reaches host B.
+    std::thread::sleep(Duration::from_millis(500));
+    let honest = BatchHeader {
+        kind: batch_kind::ROWS,
+        rows: 2,
+        incarnation: actor.incarnation(),
+        claim: 5,
+        ..Default::default()
+    };
+    rows_at_b.send(honest, &vec![0.5; 2 * stride]).unwrap();
+    let mut got: Vec<(BatchHeader, usize)> = Vec::new();
+    until("host B's rows at host A", 10, || {
+        rows_at_a
+            .drain(|h, data| got.push((*h, data.len())))
+            .unwrap();
+        got.iter().any(|(h, _)| h.claim == 5)
+    });
+    for (h, n) in &got {
+        let from_b = h.incarnation == actor.incarnation() && h.claim == 5 && *n == 2 * stride;
+        let bare_hostile = h.incarnation == 42 && *n == 0;
+        assert!(
+            from_b || bare_hostile,
+            "a forged batch reached host A: {h:?}, {n} numbers"
+        );
+    }
+    assert_eq!(got.iter().filter(|(h, _)| h.claim == 5).count(), 1);
+    let real = RoundCommand {
+        seq: 1,
+        phase: phase::COLLECT,
+        episodes: 4,
+        block: 1,
+        ..Default::default()
+    };
+    control_a.send(real).unwrap();
+    let mut commands = Vec::new();
+    until("host A's command at host B", 10, || {
+        control_b.drain(|c| commands.push(c)).unwrap();
+        commands.iter().any(|c| c.seq == 1)
+    });
+    assert!(
+        commands.iter().all(|c| c.seq == 1),
+        "a forged command reached host B: {commands:?}"
+    );
+    let real = WeightsHeader {
+        version: 1,
+        bytes: 8,
+        ..Default::default()
+    };
+    weights_a.send(real, &[1; 8]).unwrap();
+    let mut versions = Vec::new();
+    until("host A's weights at host B", 10, || {
+        weights_b.drain(|h, _| versions.push(h.version)).unwrap();
+        versions.contains(&1)
+    });
+    assert_eq!(versions, [1], "forged weights reached host B");
+    assert_eq!(
+        seen_up.load(std::sync::atomic::Ordering::SeqCst),
+        0,
+        "host B's frames reached another client"
+    );
+    // A host that joins now is answered by the run, not by the hostile client.
+    let again = Joining::connect(&JoinOptions {
+        endpoint: endpoint.clone(),
+        secret: Some(SECRET.into()),
+    })
+    .unwrap();
+    assert_eq!(again.info().run_id, a_ns.id());
+    drop(again);
+
+    // The hostile host joins again and floods: it is dropped; host A's memory is bounded
+    // by its share, and host B stays.
+    let f = evil.join(1);
+    let big = vec![0u8; 64 << 10];
+    for _ in 0..500 {
+        evil.put(
+            &format!("up/{}", f.host),
+            attachment(UP_ROWS, f.host, &f.token, &header(&huge)),
+            big.clone(),
+        );
+    }
+    // Host A's bridge still republishes host B's rows.
+    let after = BatchHeader { claim: 6, ..honest };
+    rows_at_b.send(after, &vec![0.5; 2 * stride]).unwrap();
+    until("host B's rows after the flood", 20, || {
+        rows_at_a
+            .drain(|h, data| got.push((*h, data.len())))
+            .unwrap();
+        got.iter().any(|(h, _)| h.claim == 6)
+    });
+    assert!(
+        joined.lost().is_none(),
+        "host B lost the run: {:?}",
+        joined.lost()
+    );
+
+    let summary_b = joined.leave().unwrap();
+    assert!(summary_b.lost.is_none(), "{:?}", summary_b.lost);
+    stop.trigger();
+    let s: ServeSummary = host_a.join().unwrap().unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+    assert_eq!(s.joined, 3, "{s:?}");
+    assert!(
+        s.forged_frames >= 3,
+        "forged leave x2 and rows as host B: {s:?}"
+    );
+    assert_eq!(s.refused_batches, 1, "{s:?}");
+    assert_eq!(s.rows_in, 4, "host B's rows only: {s:?}");
+    // The flood's frames are of a node it did not list: each is dropped as it is read,
+    // or, should they come faster than that, the host once its share is full.
+    assert!(
+        s.dropped >= 1 && s.foreign_frames + u64::from(s.dropped) >= 3,
+        "{s:?}"
+    );
+}
