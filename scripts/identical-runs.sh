@@ -81,15 +81,16 @@ fi
 if wanted two-hosts; then
     c=$(small reacher-dagger rounds=8 steps_per_round=5000 episodes=10 name='"two-hosts"')
     port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])')
+    rm -f "$OUT/key" && "$BIN" secret "$OUT/key" > /dev/null
     "$BIN" run "$c" --out "$OUT/runs" --actors 1 --listen "tcp/127.0.0.1:$port" \
-        > "$OUT/two-hosts.out" 2>&1 &
+        --secret-file "$OUT/key" > "$OUT/two-hosts.out" 2>&1 &
     run_pid=$!
     for _ in $(seq 100); do
         grep -q "listening for hosts" "$OUT/two-hosts.out" 2>/dev/null && break
         sleep 0.1
     done
-    "$BIN" join "tcp/127.0.0.1:$port" --actors 1 --wait 60 --out "$OUT/joined" \
-        > "$OUT/joined.out" 2>&1 &
+    "$BIN" join "tcp/127.0.0.1:$port" --actors 1 --wait 60 --secret-file "$OUT/key" \
+        --out "$OUT/joined" > "$OUT/joined.out" 2>&1 &
     join_pid=$!
     wait "$run_pid" || { cat "$OUT/two-hosts.out" >&2; exit 1; }
     wait "$join_pid" || { cat "$OUT/joined.out" >&2; exit 1; }

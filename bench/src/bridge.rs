@@ -6,7 +6,7 @@ use super::*;
 fn serve_a(
     a_ns: &Namespace,
     schema: &Schema,
-    endpoint: &str,
+    (endpoint, secret): (&str, &str),
     build: &imitate_bridge::Build,
     stride: usize,
     stop: &Shutdown,
@@ -23,8 +23,9 @@ fn serve_a(
     };
     let opts = imitate_bridge::ServeOptions {
         endpoint: endpoint.to_owned(),
-        secret: None,
-        dictionary: std::env::temp_dir().join("imitate-bench-bridge.users"),
+        secret: Some(secret.to_owned()),
+        dictionary: std::env::temp_dir()
+            .join(format!("imitate-bench-bridge-{}.users", std::process::id())),
         batch_floats: 256 * stride,
         first_remote_index: 32,
         say: |_| {},
@@ -37,14 +38,14 @@ fn serve_a(
 fn join_b(
     b_ns: &Namespace,
     schema: &Schema,
-    endpoint: &str,
+    (endpoint, secret): (&str, &str),
     build: imitate_bridge::Build,
 ) -> anyhow::Result<imitate_bridge::Joined> {
     let asked = Instant::now();
     let joining = loop {
         match imitate_bridge::Joining::connect(&imitate_bridge::JoinOptions {
             endpoint: endpoint.to_owned(),
-            secret: None,
+            secret: Some(secret.to_owned()),
         }) {
             Ok(j) => break j,
             Err(_) if asked.elapsed() < Duration::from_secs(10) => {
@@ -84,11 +85,13 @@ pub(crate) fn bridge_capacity(seconds: f64) -> anyhow::Result<(f64, f64)> {
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let build = imitate_bridge::Build::here("bench", &imitate_policy::inference_kernel());
     let stop = Shutdown::manual();
-    let host_a = serve_a(&a_ns, &schema, &endpoint, &build, stride, &stop);
+    // A secret, as every run across hosts has (zenoh's authentication is part of the cost).
+    let secret = imitate_bridge::random_secret();
+    let host_a = serve_a(&a_ns, &schema, (&endpoint, &secret), &build, stride, &stop);
     let sink = connect(&a_ns, schema.clone(), Role::Labeller(0))?;
     let rx = sink.transitions_receiver()?;
     let asked = Instant::now();
-    let joined = join_b(&b_ns, &schema, &endpoint, build)?;
+    let joined = join_b(&b_ns, &schema, (&endpoint, &secret), build)?;
     let done = Arc::new(AtomicBool::new(false));
     let source = {
         let (ns, schema, done) = ((*b_ns).clone(), schema.clone(), done.clone());
@@ -287,7 +290,18 @@ impl PairRuns {
             "bridge: pair {}/{pairs}: 1 actor here and 1 joined over {endpoint}",
             pair + 1
         );
-        let args = ["--actors", "1", "--listen", &endpoint];
+        let key = self.out.join(format!("key-{pair}"));
+        let _ = std::fs::remove_file(&key);
+        imitate_bridge::write_secret(&key)?;
+        let key = key.to_string_lossy().into_owned();
+        let args = [
+            "--actors",
+            "1",
+            "--listen",
+            &endpoint,
+            "--secret-file",
+            &key,
+        ];
         let mut a = self.start(&bridged_name, &self.run_args(&bridged_name, &args))?;
         let _rx_a = child_lines(&mut a)?;
         wait_for_round(
@@ -301,7 +315,16 @@ impl PairRuns {
         let join_name = format!("joined-{pair}");
         let mut b = self.start(
             &join_name,
-            &["join", &endpoint, "--actors", "1", "--out", &b_out_s],
+            &[
+                "join",
+                &endpoint,
+                "--actors",
+                "1",
+                "--secret-file",
+                &key,
+                "--out",
+                &b_out_s,
+            ],
         )?;
         // Read, so neither blocks on a full pipe; their figures come from their files.
         let _rx_b = child_lines(&mut b)?;

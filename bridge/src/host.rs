@@ -702,17 +702,8 @@ fn admit(
 }
 
 fn write_dictionary(path: &std::path::Path, secret: &str) -> Result<(), BridgeError> {
-    use std::io::Write;
-    use std::os::unix::fs::OpenOptionsExt;
     let _ = std::fs::remove_file(path);
-    let mut f = std::fs::OpenOptions::new()
-        .write(true)
-        .create_new(true)
-        .mode(0o600)
-        .open(path)
-        .map_err(|e| BridgeError::Setup(format!("cannot write {}: {e}", path.display())))?;
-    writeln!(f, "{USER}:{secret}")
-        .map_err(|e| BridgeError::Setup(format!("cannot write {}: {e}", path.display())))
+    crate::write_owner_only(path, &format!("{USER}:{secret}"))
 }
 
 /// The sending thread: the run's control, weights and grants, and this host's node

@@ -202,7 +202,8 @@ pub fn join_refusals(run: &RunInfo, req: &JoinRequest) -> Vec<String> {
     why
 }
 
-/// Refuses an endpoint this build cannot use, and one off loopback without a secret.
+/// Refuses an endpoint this build cannot use, and any without a secret: on loopback too,
+/// where any other user of the machine could otherwise join.
 pub fn check_listen(endpoint: &str, secret: bool) -> Result<(), BridgeError> {
     let (proto, addr) = endpoint.split_once('/').ok_or_else(|| {
         BridgeError::Refused(format!(
@@ -214,34 +215,78 @@ pub fn check_listen(endpoint: &str, secret: bool) -> Result<(), BridgeError> {
             "--listen {endpoint}: this build bridges over tcp only (tcp/HOST:PORT)"
         )));
     }
-    let host = addr
+    if addr
         .rsplit_once(':')
-        .map(|(h, _)| h)
-        .ok_or_else(|| BridgeError::Refused(format!("--listen {endpoint}: no port")))?;
-    let host = host.trim_start_matches('[').trim_end_matches(']');
-    let loopback = host == "localhost"
-        || host
-            .parse::<std::net::IpAddr>()
-            .is_ok_and(|ip| ip.is_loopback());
-    if !loopback && !secret {
+        .is_none_or(|(_, port)| port.parse::<u16>().is_err())
+    {
         return Err(BridgeError::Refused(format!(
-            "--listen {endpoint} would accept hosts from the network: give a shared secret \
-             with --secret-file FILE (the same file on every host), or listen on \
-             tcp/127.0.0.1:PORT"
+            "--listen {endpoint}: no port"
+        )));
+    }
+    if !secret {
+        return Err(BridgeError::Refused(format!(
+            "--listen {endpoint} needs a shared secret, on loopback too (any user of this \
+             machine can reach it): make one with `imitate secret FILE`, copy FILE to every \
+             host (owner-only), and give --secret-file FILE here and to `imitate join`"
         )));
     }
     Ok(())
 }
 
-/// Reads a shared secret: the file's first line, which must not be empty.
+/// Characters a secret has at least: 32 hex digits are 128 bits.
+pub const MIN_SECRET_CHARS: usize = 32;
+
+/// A fresh secret: 256 random bits as 64 hex digits.
+pub fn random_secret() -> String {
+    let bits: [u8; 32] = rand::random();
+    bits.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Writes a fresh secret ([`random_secret`]) to a new file readable by its owner only
+/// (`imitate secret FILE`); an existing file is left as it is.
+pub fn write_secret(path: &std::path::Path) -> Result<(), BridgeError> {
+    write_owner_only(path, &random_secret())
+}
+
+/// Writes `line` to a new file at `path` that only its owner can read.
+fn write_owner_only(path: &std::path::Path, line: &str) -> Result<(), BridgeError> {
+    use std::io::Write;
+    use std::os::unix::fs::OpenOptionsExt;
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .mode(0o600)
+        .open(path)
+        .map_err(|e| BridgeError::Setup(format!("cannot create {}: {e}", path.display())))?;
+    writeln!(f, "{line}")
+        .map_err(|e| BridgeError::Setup(format!("cannot write {}: {e}", path.display())))
+}
+
+/// Reads a shared secret: the first line of a file only its owner can read, at least
+/// [`MIN_SECRET_CHARS`] long.
 pub fn read_secret(path: &std::path::Path) -> Result<String, BridgeError> {
+    use std::os::unix::fs::PermissionsExt;
+    let mode = std::fs::metadata(path)
+        .map_err(|e| BridgeError::Setup(format!("cannot read {}: {e}", path.display())))?
+        .permissions()
+        .mode();
+    if mode & 0o077 != 0 {
+        return Err(BridgeError::Setup(format!(
+            "{}: the secret file is readable by other users (mode {:o}): `chmod 600 {}`",
+            path.display(),
+            mode & 0o777,
+            path.display()
+        )));
+    }
     let text = std::fs::read_to_string(path)
         .map_err(|e| BridgeError::Setup(format!("cannot read {}: {e}", path.display())))?;
     let secret = text.lines().next().unwrap_or("").trim().to_owned();
-    if secret.is_empty() {
+    if secret.chars().count() < MIN_SECRET_CHARS {
         return Err(BridgeError::Setup(format!(
-            "{}: the secret file is empty (its first line is the secret)",
-            path.display()
+            "{}: the secret (its first line) is {} characters, fewer than {MIN_SECRET_CHARS} \
+             (128 random bits as hex): make one with `imitate secret FILE`",
+            path.display(),
+            secret.chars().count()
         )));
     }
     if secret.contains(':') {
@@ -280,16 +325,45 @@ pub fn percentile(values: &mut [u32], p: f64) -> u32 {
 mod tests {
     use super::*;
 
+    /// Review finding 3: a secret is needed on loopback too, must be long, and its file
+    /// owner-only; `write_secret` makes one that passes.
     #[test]
-    fn listening_off_loopback_needs_a_secret() {
-        assert!(check_listen("tcp/127.0.0.1:7447", false).is_ok());
-        assert!(check_listen("tcp/localhost:7447", false).is_ok());
-        assert!(check_listen("tcp/[::1]:7447", false).is_ok());
-        let e = check_listen("tcp/0.0.0.0:7447", false).unwrap_err();
-        assert!(e.to_string().contains("--secret-file"), "{e}");
+    fn listening_needs_a_long_secret_in_an_owner_only_file() {
+        use std::os::unix::fs::PermissionsExt;
+        assert!(check_listen("tcp/127.0.0.1:7447", true).is_ok());
         assert!(check_listen("tcp/0.0.0.0:7447", true).is_ok());
-        assert!(check_listen("udp/127.0.0.1:7447", false).is_err());
-        assert!(check_listen("127.0.0.1:7447", false).is_err());
+        for loopback in ["tcp/127.0.0.1:7447", "tcp/localhost:7447", "tcp/[::1]:7447"] {
+            let e = check_listen(loopback, false).unwrap_err().to_string();
+            assert!(
+                e.contains("on loopback too") && e.contains("imitate secret"),
+                "{e}"
+            );
+        }
+        assert!(check_listen("udp/127.0.0.1:7447", true).is_err());
+        assert!(check_listen("127.0.0.1:7447", true).is_err());
+        assert!(check_listen("tcp/127.0.0.1", true).is_err());
+
+        let dir = std::env::temp_dir().join(format!("imitate-secret-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let made = dir.join("made");
+        let _ = std::fs::remove_file(&made);
+        write_secret(&made).unwrap();
+        let secret = read_secret(&made).unwrap();
+        assert_eq!(secret.len(), 64);
+        assert!(
+            write_secret(&made).is_err(),
+            "an existing file is not overwritten"
+        );
+        assert_ne!(random_secret(), random_secret());
+        let short = dir.join("short");
+        std::fs::write(&short, "a\n").unwrap();
+        std::fs::set_permissions(&short, std::fs::Permissions::from_mode(0o600)).unwrap();
+        let e = read_secret(&short).unwrap_err().to_string();
+        assert!(e.contains("1 characters, fewer than 32"), "{e}");
+        std::fs::set_permissions(&made, std::fs::Permissions::from_mode(0o644)).unwrap();
+        let e = read_secret(&made).unwrap_err().to_string();
+        assert!(e.contains("readable by other users (mode 644)"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

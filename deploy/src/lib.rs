@@ -45,6 +45,7 @@ const EXAMPLES: &str = "Examples:
   imitate run configs/reacher-dagger.toml --init-from runs/bc-baseline/policy.safetensors
   imitate resume runs/reacher-dagger                    # after Ctrl-C or a crash
   imitate run configs/reacher-dagger.toml --listen tcp/0.0.0.0:7447 --secret-file key
+  imitate secret key                                   # then copy key to every host
   imitate join tcp/hostA:7447 --actors 8 --secret-file key   # on another host
   imitate run configs/reacher-dagger.toml --in-process  # every role as a thread of one process
   imitate plot runs/reacher-dagger runs/reacher-bc --y success_rate --out compare.png
@@ -125,6 +126,13 @@ enum Command {
     /// away) hands their blocks to the run's other actors. Ends when the run does.
     /// (A build with the cargo feature `hosts`: `cargo build --release --features hosts`.)
     Join(JoinCmd),
+    /// Write a fresh shared secret for runs across hosts (256 random bits as hex) to a new
+    /// file readable by its owner only; copy it to every host and give it to `run
+    /// --listen` and `join` as --secret-file.
+    Secret {
+        /// The file to create (an existing one is left as it is).
+        file: PathBuf,
+    },
     /// Role: the bridge of a run to other hosts (started by `run --listen`).
     #[command(hide = true)]
     Bridge {
@@ -722,6 +730,7 @@ fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
             bridge,
         } => launcher::resume(&run, actors, mode.mode(), &bridge),
         Command::Join(c) => c.run(),
+        Command::Secret { file } => secret(&file),
         Command::Bridge {
             run,
             listen,
@@ -753,6 +762,23 @@ fn python_config(path: &std::path::Path) -> anyhow::Result<()> {
         Ok(config) => imitate_launch::python_host::hand_over(&config),
         Err(_) => Ok(()),
     }
+}
+
+/// `imitate secret FILE`.
+#[cfg(feature = "hosts")]
+fn secret(file: &std::path::Path) -> anyhow::Result<ExitCode> {
+    joined_host::write_secret(file)?;
+    say!(
+        "wrote a secret to {} (owner-only): copy it to every host, and give it to `imitate \
+         run --listen` and `imitate join` as --secret-file",
+        file.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(not(feature = "hosts"))]
+fn secret(_: &std::path::Path) -> anyhow::Result<ExitCode> {
+    anyhow::bail!(imitate_launch::NO_HOSTS)
 }
 
 impl JoinCmd {

@@ -117,13 +117,21 @@ pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
     outcome(report?, lost.or(summary.lost))
 }
 
+/// `imitate secret FILE`: a fresh secret for runs across hosts, owner-only.
+pub fn write_secret(file: &Path) -> anyhow::Result<()> {
+    Ok(imitate_bridge::write_secret(file)?)
+}
+
 /// Connects to the run's bridge, trying again until `--wait` is over; a signal meanwhile
 /// gives up.
 fn reach(args: &JoinArgs, started: Instant) -> anyhow::Result<Joining> {
-    let secret = args
-        .secret_file
-        .map(imitate_bridge::read_secret)
-        .transpose()?;
+    let Some(secret_file) = args.secret_file else {
+        anyhow::bail!(
+            "joining needs the run's secret: --secret-file FILE, the file the run's \
+             --secret-file names (copied here, owner-only)"
+        );
+    };
+    let secret = Some(imitate_bridge::read_secret(secret_file)?);
     // Signals from now on stop this host's part of the run, not this process outright.
     let shutdown = Shutdown::on_signals();
     say!("joining {} ...", args.endpoint);
@@ -329,11 +337,7 @@ fn clock_note(same: bool, offset_ns: i64, rtt_us: u64) -> String {
 fn spawn(exe: &SelfExe, run: &RunDir, role: Role) -> anyhow::Result<tokio::process::Child> {
     let name = role.name();
     let stderr_path = run.stderr_path(&name);
-    let stderr = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&stderr_path)
-        .with_context(|| format!("cannot create {}", stderr_path.display()))?;
+    let stderr = RunDir::open_log(&stderr_path)?;
     let mut cmd = tokio::process::Command::from(exe.command());
     match role {
         Role::Actor(i) => cmd.args(["actor", "--index", &i.to_string()]),

@@ -387,11 +387,7 @@ fn spawn_role(
 ) -> anyhow::Result<tokio::process::Child> {
     let stderr_path = run.stderr_path(name);
     // Appended to, so a resumed run keeps what its first processes said.
-    let stderr = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&stderr_path)
-        .with_context(|| format!("cannot create {}", stderr_path.display()))?;
+    let stderr = RunDir::open_log(&stderr_path)?;
     let mut cmd = Command::from(exe.command());
     cmd.args(args)
         .arg("--run")

@@ -95,15 +95,16 @@ fn parse_assignment(arg: &str) -> Result<(String, toml::Value), String> {
 /// `run` and `resume`: a bridge for other hosts (`imitate join`).
 #[derive(Args)]
 pub struct BridgeArgs {
-    /// Listen for other hosts on this zenoh endpoint (tcp/HOST:PORT): `imitate join
-    /// ENDPOINT` there adds actors (and labellers) to this run. A loopback address
-    /// (tcp/127.0.0.1:7447) is the default kind; any other needs --secret-file. (A build
-    /// with the cargo feature `hosts`.)
+    /// Listen for other hosts on this zenoh endpoint (tcp/HOST:PORT, such as
+    /// tcp/0.0.0.0:7447, or tcp/127.0.0.1:7447 for hosts on this machine): `imitate join
+    /// ENDPOINT` there adds actors (and labellers) to this run. Needs --secret-file. (A
+    /// build with the cargo feature `hosts`.)
     #[arg(long, value_name = "ENDPOINT")]
     pub listen: Option<String>,
-    /// The shared secret hosts must present to join (the file's first line; give the
-    /// same file to `imitate join`). Zenoh's user/password authentication: it refuses a
-    /// host without it, but does not encrypt the data.
+    /// The shared secret hosts must present to join: a file only its owner can read,
+    /// whose first line is at least 32 characters (`imitate secret FILE` makes one);
+    /// give the same file to `imitate join`. Zenoh's user/password authentication: it
+    /// refuses a host without it, but does not encrypt the data.
     #[arg(long, value_name = "FILE")]
     pub secret_file: Option<PathBuf>,
 }

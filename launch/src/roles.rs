@@ -3,7 +3,6 @@
 use std::path::Path;
 use std::process::ExitCode;
 
-use anyhow::Context;
 use imitate_envs::{EnvSpec, EvalSummary};
 use imitate_learner::{LearnerError, Progress, RunSummary};
 use imitate_protocol::{Role, Shutdown, StopCause, Wire, ipc};
@@ -46,11 +45,7 @@ impl std::io::Write for CurrentLog {
 /// Sends the tracing of this process to `logs/<name>.log` of the run (appended to).
 pub fn init_logging(run: &RunDir, name: &str) -> anyhow::Result<()> {
     let path = run.log_path(name);
-    let file = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&path)
-        .with_context(|| format!("cannot open log file {}", path.display()))?;
+    let file = RunDir::open_log(&path)?;
     if let Ok(mut current) = LOG_FILE.lock() {
         *current = Some(file);
     }
@@ -65,13 +60,28 @@ pub fn init_logging(run: &RunDir, name: &str) -> anyhow::Result<()> {
             }
         }
         // A host that installed a subscriber of its own keeps it.
-        let _ = tracing_subscriber::fmt()
-            .with_env_filter(filter)
+        use tracing_subscriber::layer::{Layer, SubscriberExt};
+        use tracing_subscriber::util::SubscriberInitExt;
+        let layer = tracing_subscriber::fmt::layer()
             .with_writer(|| CurrentLog)
             .with_ansi(false)
-            .try_init();
+            .with_filter(filter)
+            .with_filter(tracing_subscriber::filter::filter_fn(|m| {
+                secret_safe(m.target(), *m.level())
+            }));
+        let _ = tracing_subscriber::registry().with(layer).try_init();
     });
     Ok(())
+}
+
+/// Whether an event of `target` at `level` may be logged, whatever `RUST_LOG` asks: zenoh
+/// logs its whole config (the run's secret with it) at debug, so zenoh's crates log at
+/// info at most, but for why it refused a host (the handshake's debug lines).
+fn secret_safe(target: &str, level: tracing::Level) -> bool {
+    !target.starts_with("zenoh")
+        || level <= tracing::Level::INFO
+        || (level <= tracing::Level::DEBUG
+            && target.starts_with("zenoh_transport::unicast::establishment::accept"))
 }
 
 /// Connects a role process to its run; it stops on SIGINT/SIGTERM. Logs and returns the

@@ -33,6 +33,9 @@ impl RunDir {
             n += 1;
             path = out.join(format!("{base}-{n}"));
         }
+        // Owner-only: its config, logs and data are the user's (a run across hosts has a
+        // secret's file beside it, and its logs name the hosts).
+        owner_only(&path)?;
         std::fs::create_dir_all(path.join("logs"))?;
         let namespace = Namespace::fresh();
         imitate_durable::write_atomically(&path.join("config.toml"), config.to_toml().as_bytes())
@@ -109,6 +112,17 @@ impl RunDir {
         self.write_iceoryx2_config()
     }
 
+    /// Opens (appending, creating it owner-only) the log or stderr file at `path`.
+    pub fn open_log(path: &Path) -> anyhow::Result<std::fs::File> {
+        use std::os::unix::fs::OpenOptionsExt;
+        std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .mode(0o600)
+            .open(path)
+            .with_context(|| format!("cannot open {}", path.display()))
+    }
+
     pub fn log_path(&self, role: &str) -> PathBuf {
         self.path.join("logs").join(format!("{role}.log"))
     }
@@ -117,6 +131,13 @@ impl RunDir {
     pub fn stderr_path(&self, role: &str) -> PathBuf {
         self.path.join("logs").join(format!("{role}.stderr"))
     }
+}
+
+/// Makes directory `path` readable by its owner only.
+pub fn owner_only(path: &Path) -> anyhow::Result<()> {
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o700))
+        .with_context(|| format!("cannot make {} owner-only", path.display()))
 }
 
 /// The schema of a config's services: env, dims and the policy's architecture.

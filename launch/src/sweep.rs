@@ -270,11 +270,7 @@ fn start(
         cmd.arg("--actors").arg(n.to_string());
     }
     let log_path = out.join("logs").join(format!("{}.log", p.name));
-    let log = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&log_path)
-        .with_context(|| format!("cannot open {}", log_path.display()))?;
+    let log = crate::rundir::RunDir::open_log(&log_path)?;
     let err = log.try_clone().context("cannot share the log file")?;
     cmd.stdin(Stdio::null()).stdout(log).stderr(err);
     // Its own process group: Ctrl-C reaches the sweep alone, which asks each run to stop

@@ -833,7 +833,16 @@ fn term_then_cont_stops_an_actor_the_bridge_and_each_launcher() {
     let out = scratch("term-cont");
     let config = rounds_config(&out, 2000);
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let mut a = run(&config, &out, &["--name", "bridged", "--listen", &endpoint]);
+    let key = secret_file(&out);
+    let args = [
+        "--name",
+        "bridged",
+        "--listen",
+        &endpoint,
+        "--secret-file",
+        &key,
+    ];
+    let mut a = run(&config, &out, &args);
     let rx = lines(&mut a);
     wait_for_line(&rx, "round  0", Duration::from_secs(60));
     let dir = out.join("bridged");
@@ -1607,17 +1616,26 @@ fn free_port() -> u16 {
         .port()
 }
 
-/// `imitate join ENDPOINT --actors 1 --out OUT EXTRA...`, waiting for the run to listen.
-/// `imitate join` with one actor; its stderr goes to `OUT.N.err` beside `OUT` (shown by
+/// A fresh secret in `dir/key`, made by `imitate secret` as a user would.
+fn secret_file(dir: &Path) -> String {
+    let key = dir.join("key");
+    let o = imitate().arg("secret").arg(&key).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    key.to_str().unwrap().to_owned()
+}
+
+/// `imitate join ENDPOINT --actors 1 --secret-file KEY --out OUT EXTRA...`, waiting for
+/// the run to listen; its stderr goes to `OUT.N.err` beside `OUT` (shown by
 /// [`LogsOnPanic`] when the test fails).
-fn join(endpoint: &str, out: &Path, extra: &[&str]) -> Child {
+fn join(endpoint: &str, key: &str, out: &Path, extra: &[&str]) -> Child {
     let err = (0..)
         .map(|n| out.with_extension(format!("{n}.err")))
         .find(|p| !p.exists())
         .unwrap();
     let err = std::fs::File::create(err).unwrap();
     imitate()
-        .args(["join", endpoint, "--actors", "1", "--wait", "60", "--out"])
+        .args(["join", endpoint, "--actors", "1", "--wait", "60"])
+        .args(["--secret-file", key, "--out"])
         .arg(out)
         .args(extra)
         .stdout(Stdio::piped())
@@ -1664,6 +1682,7 @@ fn a_run_across_two_hosts_gives_one_hosts_data_and_survives_losing_one() {
     let _logs = LogsOnPanic(vec![out.clone()]);
     let config = rounds_config(&out, 24);
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let key = secret_file(&out);
     let mut a = run(
         &config,
         &out,
@@ -1674,11 +1693,13 @@ fn a_run_across_two_hosts_gives_one_hosts_data_and_survives_losing_one() {
             "1",
             "--listen",
             &endpoint,
+            "--secret-file",
+            &key,
         ],
     );
     let rx = lines(&mut a);
     let b_out = out.join("b");
-    let mut b = join(&endpoint, &b_out, &[]);
+    let mut b = join(&endpoint, &key, &b_out, &[]);
     let rx_b = lines(&mut b);
     wait_for_line(
         &rx_b,
@@ -1690,7 +1711,7 @@ fn a_run_across_two_hosts_gives_one_hosts_data_and_survives_losing_one() {
     // Host B goes away at once: its bridge with it (its actor follows by parent-death).
     kill(b.id() as i32, "-KILL");
     let _ = b.wait();
-    let mut b2 = join(&endpoint, &b_out, &[]);
+    let mut b2 = join(&endpoint, &key, &b_out, &[]);
     let rx_b2 = lines(&mut b2);
     wait_for_line(&rx_b2, "as host 2", Duration::from_secs(60));
     wait_for_line(&rx, ") lost: nothing heard", Duration::from_secs(30));
@@ -1776,18 +1797,41 @@ fn a_run_across_two_hosts_gives_one_hosts_data_and_survives_losing_one() {
 
 /// A joined host whose run's bridge goes away mid-run (killed outright: the launcher
 /// starts a new one, which does not know the host) stops its roles and exits saying why,
-/// instead of waiting on them; the run goes on with its own actor.
+/// instead of waiting on them; the run goes on with its own actor. Both hosts log at
+/// `RUST_LOG=trace`, and the secret's text is in no file of either run directory, which
+/// are owner-only.
 #[test]
 fn a_joined_host_that_loses_its_run_stops_its_roles() {
+    use std::os::unix::fs::PermissionsExt;
     let out = scratch("bridge-lost");
     let _logs = LogsOnPanic(vec![out.clone()]);
     let config = rounds_config(&out, 24);
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let key = secret_file(&out);
+    let secret = std::fs::read_to_string(&key).unwrap().trim().to_owned();
     let args = ["--name", "lost", "--actors", "1", "--listen", &endpoint];
-    let mut a = run(&config, &out, &args);
+    let mut a = imitate()
+        .args(["run", &config, "--out"])
+        .arg(&out)
+        .args(args)
+        .args(["--secret-file", &key])
+        .env("RUST_LOG", "trace")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
     let rx = lines(&mut a);
     let b_out = out.join("b");
-    let mut b = join(&endpoint, &b_out, &[]);
+    let mut b = {
+        let mut cmd = imitate();
+        cmd.args(["join", &endpoint, "--actors", "1", "--wait", "60"])
+            .args(["--secret-file", &key, "--out"])
+            .arg(&b_out)
+            .env("RUST_LOG", "trace")
+            .stdout(Stdio::piped())
+            .stderr(std::fs::File::create(b_out.with_extension("0.err")).unwrap());
+        cmd.spawn().unwrap()
+    };
     let rx_b = lines(&mut b);
     wait_for_line(&rx_b, "first rows sent to the run", Duration::from_secs(90));
     let dir = out.join("lost");
@@ -1805,31 +1849,80 @@ fn a_joined_host_that_loses_its_run_stops_its_roles() {
     wait_for_line(&rx, "round ", Duration::from_secs(60));
     kill(a.id() as i32, "-INT");
     wait_with_deadline(&mut a, Duration::from_secs(60));
+    // Review finding 4: zenoh logs its config (the password in it) at debug.
+    let joined = b_out.join("lost-joined");
+    for run_dir in [&dir, &joined] {
+        let mode = std::fs::metadata(run_dir).unwrap().permissions().mode();
+        assert_eq!(mode & 0o777, 0o700, "{}", run_dir.display());
+    }
+    let mut stack = vec![dir.clone(), b_out.clone()];
+    let mut logged = 0;
+    while let Some(p) = stack.pop() {
+        if p.is_dir() {
+            stack.extend(std::fs::read_dir(&p).unwrap().map(|e| e.unwrap().path()));
+        } else {
+            let bytes = std::fs::read(&p).unwrap();
+            logged += bytes.len();
+            let found = bytes.windows(secret.len()).any(|w| w == secret.as_bytes());
+            assert!(!found, "the secret is in {}", p.display());
+        }
+    }
+    let bridge_log = std::fs::read_to_string(dir.join("logs/bridge.log")).unwrap();
+    // RUST_LOG took effect (nothing of ours logs at trace; debug lines show it).
+    assert!(
+        bridge_log.contains("DEBUG"),
+        "not logged past info: {bridge_log}"
+    );
+    assert!(logged > 10_000, "{logged} bytes in the run directories");
     let _ = std::fs::remove_dir_all(&out);
 }
 
 /// A host that cannot prove the run's secret, or whose config gives another schema, is
-/// refused, and both sides say why; listening off loopback needs a secret.
+/// refused, and both sides say why; listening needs a secret (on loopback too) of at
+/// least 32 characters in an owner-only file.
 #[test]
 fn hosts_without_the_secret_or_with_another_schema_are_refused() {
+    use std::os::unix::fs::PermissionsExt;
     use std::os::unix::process::CommandExt;
     let out = scratch("bridge-refusals");
     let config = long_config(&out);
-    fails_with(
-        &[
+    for endpoint in ["tcp/0.0.0.0:7447", "tcp/127.0.0.1:7447"] {
+        let args = [
             "run",
             &config,
             "--listen",
-            "tcp/0.0.0.0:7447",
+            endpoint,
             "--out",
             "/nonexistent",
-        ],
-        "--secret-file",
-    );
-    let key = out.join("key");
-    std::fs::write(&key, "correct horse\n").unwrap();
+        ];
+        fails_with(&args, "--secret-file");
+    }
+    let key = secret_file(&out);
+    let weak = out.join("weak");
+    std::fs::write(&weak, "correct horse\n").unwrap();
+    std::fs::set_permissions(&weak, std::fs::Permissions::from_mode(0o600)).unwrap();
+    let shared = out.join("shared");
+    std::fs::copy(&key, &shared).unwrap();
+    std::fs::set_permissions(&shared, std::fs::Permissions::from_mode(0o644)).unwrap();
+    for (file, why) in [
+        (&weak, "fewer than 32"),
+        (&shared, "readable by other users"),
+    ] {
+        let file = file.to_str().unwrap();
+        let args = [
+            "run",
+            &config,
+            "--listen",
+            "tcp/127.0.0.1:7447",
+            "--secret-file",
+            file,
+        ];
+        fails_with(&args, why);
+    }
     let wrong = out.join("wrong");
-    std::fs::write(&wrong, "battery staple\n").unwrap();
+    let o = imitate().arg("secret").arg(&wrong).output().unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    fails_with(&["secret", wrong.to_str().unwrap()], "File exists");
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let mut a = imitate()
         .args([
@@ -1862,16 +1955,11 @@ fn hosts_without_the_secret_or_with_another_schema_are_refused() {
         assert!(!o.status.success(), "{extra:?} joined: {}", text(&o));
         assert!(text(&o).contains(needle), "{extra:?}: {}", text(&o));
     };
-    refused(&[], "cannot join");
+    refused(&[], "joining needs the run's secret");
     refused(&["--secret-file", wrong.to_str().unwrap()], "cannot join");
     let pusher = repo().join("configs/pusher-dagger.toml");
     refused(
-        &[
-            "--secret-file",
-            key.to_str().unwrap(),
-            "--config",
-            pusher.to_str().unwrap(),
-        ],
+        &["--secret-file", &key, "--config", pusher.to_str().unwrap()],
         &format!(
             "the host has: protocol={} env=pusher",
             imitate_protocol::PROTOCOL_VERSION
