@@ -203,6 +203,15 @@ fn a_hostile_host_cannot_speak_for_another_lock_out_commands_or_flood_the_bridge
         )
         .unwrap();
     let b = joined.reply().clone();
+    // Review finding 7: only host B's bridge has opened its namespace so far, and none of
+    // its files is writable by others (iceoryx2 makes its management segment 0666).
+    let files = b_ns.residue();
+    assert!(!files.is_empty());
+    for f in &files {
+        use std::os::unix::fs::PermissionsExt;
+        let mode = std::fs::metadata(f).unwrap().permissions().mode();
+        assert_eq!(mode & 0o022, 0, "{} is mode {mode:o}", f.display());
+    }
     let actor = Wire::<ipc::Service>::connect(
         &b_ns,
         schema.clone(),

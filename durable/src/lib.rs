@@ -11,15 +11,20 @@ use std::path::{Path, PathBuf};
 
 /// Writes `bytes` to `path` so that readers see the old file or the whole new one: a
 /// temporary file ([`temporary_path`]), fsynced, renamed, and the folder fsynced so the
-/// rename itself survives a crash.
+/// rename itself survives a crash. A write or rename that fails removes the temporary.
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let tmp = temporary_path(path);
-    {
+    let staged = (|| {
         let mut f = std::fs::File::create(&tmp)?;
         f.write_all(bytes)?;
         f.sync_all()?;
+        drop(f);
+        std::fs::rename(&tmp, path)
+    })();
+    if let Err(e) = staged {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
     }
-    std::fs::rename(&tmp, path)?;
     if let Some(dir) = path.parent()
         && let Ok(d) = std::fs::File::open(dir)
     {
@@ -51,6 +56,11 @@ mod tests {
         assert!(!temporary_path(&path).exists());
         // A missing folder is an error, not a silent success.
         assert!(write_atomically(&dir.join("no/such/file"), b"x").is_err());
+        // A rename that fails (onto a folder) leaves no temporary behind.
+        let folder = dir.join("taken.json");
+        std::fs::create_dir_all(folder.join("inside")).unwrap();
+        assert!(write_atomically(&folder, b"x").is_err());
+        assert!(!temporary_path(&folder).exists(), "the temporary stayed");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -79,7 +79,6 @@ pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
             return Err(e.into());
         }
     };
-    run.namespace.make_owner_only();
     let reply = joined.reply().clone();
     say!(
         "joined run {} as host {}: actor-{}..actor-{}{}, {}; logs in {}",

@@ -90,9 +90,6 @@ fn connect(run: &RunDir, role: Role) -> anyhow::Result<Wire<ipc::Service>> {
     let schema = schema(&run.config)?;
     let wire = Wire::connect(&run.namespace, schema, role, Shutdown::on_signals())
         .inspect_err(|e| error!("{e}"))?;
-    // The node has created the namespace's management segment (world-writable as
-    // iceoryx2 makes it) if no role had yet.
-    run.namespace.make_owner_only();
     info!(role = %role.name(), namespace = run.namespace.id(), "connected");
     Ok(wire)
 }

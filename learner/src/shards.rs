@@ -444,7 +444,39 @@ pub fn read_manifest(dir: &Path) -> Result<(PathBuf, Manifest), ShardError> {
             ),
         });
     }
+    // A shard is a file of the dataset folder: a name, never a path that leads elsewhere
+    // (an absolute path or `..` would read any file a manifest names).
+    if let Some(s) = m.shards.iter().find(|s| !is_plain_name(&s.file)) {
+        return Err(ShardError::Corrupt {
+            path,
+            message: format!(
+                "shard file {:?} is not a file name in the dataset folder",
+                s.file
+            ),
+        });
+    }
+    // Counts that sum past any real dataset's: the sums callers take of them never wrap.
+    let sum = |f: fn(&ShardEntry) -> usize| {
+        m.shards
+            .iter()
+            .try_fold(0u64, |a, s| a.checked_add(f(s) as u64))
+            .filter(|&t| t <= u64::from(u32::MAX) << 16)
+    };
+    if sum(|s| s.rows).is_none() || sum(|s| s.finals).is_none() {
+        return Err(ShardError::Corrupt {
+            path,
+            message: "its shards' row counts add up past any dataset's".into(),
+        });
+    }
     Ok((d, m))
+}
+
+/// Whether `file` is one plain file name (no folder, no `..`, not absolute).
+fn is_plain_name(file: &str) -> bool {
+    let mut parts = Path::new(file).components();
+    matches!(parts.next(), Some(std::path::Component::Normal(_)))
+        && parts.next().is_none()
+        && !file.contains('/')
 }
 
 /// Reads the manifest of `dir` (a run directory or its `dataset/`) and checks that it was
@@ -869,6 +901,24 @@ mod tests {
         std::fs::write(&shard, &bytes[..bytes.len() / 2]).unwrap();
         let e = load(&dir, "pointmaze-umaze", 3, 1).unwrap_err().to_string();
         assert!(e.contains("round-000.safetensors"), "{e}");
+        // Review finding 7: a manifest naming a file outside the dataset folder.
+        std::fs::write(&shard, &bytes).unwrap();
+        let good = std::fs::read_to_string(dir.join("manifest.json")).unwrap();
+        for outside in [
+            "/etc/passwd",
+            "../round-000.safetensors",
+            "a/round-000.safetensors",
+        ] {
+            let bad = good.replace("round-000.safetensors", outside);
+            std::fs::write(dir.join("manifest.json"), bad).unwrap();
+            let e = load(&dir, "pointmaze-umaze", 3, 1).unwrap_err().to_string();
+            assert!(e.contains("not a file name in the dataset folder"), "{e}");
+        }
+        let huge = good.replace("\"rows\": 4", &format!("\"rows\": {}", usize::MAX));
+        assert_ne!(huge, good);
+        std::fs::write(dir.join("manifest.json"), huge).unwrap();
+        let e = load(&dir, "pointmaze-umaze", 3, 1).unwrap_err().to_string();
+        assert!(e.contains("add up past"), "{e}");
         std::fs::write(dir.join("manifest.json"), "{").unwrap();
         let e = load(&dir, "pointmaze-umaze", 3, 1).unwrap_err().to_string();
         assert!(e.contains("manifest.json"), "{e}");

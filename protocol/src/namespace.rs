@@ -143,6 +143,30 @@ impl Namespace {
             .count()
     }
 
+    /// Refuses iceoryx2's shared folder (`/tmp/iceoryx2`, made by the first process of
+    /// any user to need it) and its `nodes` and `services` if another user could change
+    /// what is in them: one owned by someone else (but root), or writable by others
+    /// without the sticky bit. A missing folder is iceoryx2's to make (owner-only).
+    pub fn check_shared_folders() -> Result<(), String> {
+        use std::os::unix::fs::{MetadataExt, PermissionsExt};
+        let me = std::fs::metadata("/proc/self").map(|m| m.uid()).ok();
+        let root = Path::new(IOX2_ROOT);
+        for dir in [root.to_owned(), root.join("nodes"), root.join("services")] {
+            if let Ok(m) = std::fs::symlink_metadata(&dir) {
+                let verdict = folder_verdict(m.is_dir(), m.uid(), m.permissions().mode(), me);
+                verdict.map_err(|why| {
+                    format!(
+                        "iceoryx2's shared folder {} {why}: another user could read or change \
+                         this run's shared memory; remove it (iceoryx2 makes it again, \
+                         owner-only)",
+                        dir.display()
+                    )
+                })?;
+            }
+        }
+        Ok(())
+    }
+
     /// Removes every file of this namespace; call it only when no process of the run is
     /// left. Dead nodes' stale resources are released first, then files are swept by prefix.
     /// Returns how many files were removed.
@@ -229,6 +253,24 @@ impl Drop for ScratchNamespace {
     }
 }
 
+/// Whether a shared folder of owner `uid` and `mode` is safe for user `me`: a folder (not
+/// a link), owned by `me` or root, not writable by others unless sticky.
+fn folder_verdict(is_dir: bool, uid: u32, mode: u32, me: Option<u32>) -> Result<(), String> {
+    if !is_dir {
+        return Err("is not a folder (a link?)".into());
+    }
+    if uid != 0 && Some(uid) != me {
+        return Err(format!("belongs to user {uid}, not to this user"));
+    }
+    if mode & 0o022 != 0 && mode & 0o1000 == 0 {
+        return Err(format!(
+            "is writable by other users (mode {:o}, not sticky)",
+            mode & 0o7777
+        ));
+    }
+    Ok(())
+}
+
 fn collect_prefixed(dir: &Path, prefix: &str, recurse: bool, out: &mut Vec<PathBuf>) {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return;
@@ -249,6 +291,23 @@ fn collect_prefixed(dir: &Path, prefix: &str, recurse: bool, out: &mut Vec<PathB
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Review finding 7: iceoryx2's shared folder is refused when another user owns it or
+    /// could write into it (a sticky folder like /tmp is fine), or when it is a link.
+    #[test]
+    fn a_shared_folder_another_user_could_change_is_refused() {
+        let me = Some(1000);
+        assert_eq!(folder_verdict(true, 1000, 0o40750, me), Ok(()));
+        assert_eq!(folder_verdict(true, 0, 0o40755, me), Ok(()));
+        assert_eq!(folder_verdict(true, 0, 0o41777, me), Ok(()));
+        let e = folder_verdict(true, 1001, 0o40700, me).unwrap_err();
+        assert!(e.contains("belongs to user 1001"), "{e}");
+        let e = folder_verdict(true, 1000, 0o40777, me).unwrap_err();
+        assert!(e.contains("mode 777"), "{e}");
+        assert!(folder_verdict(false, 1000, 0o120777, me).is_err());
+        // This machine's own folder passes.
+        assert_eq!(Namespace::check_shared_folders(), Ok(()));
+    }
 
     /// iceoryx2's own config loader reads the written file back as this namespace's
     /// config: its tools run from a run directory see the run's prefix.

@@ -291,6 +291,7 @@ impl<S: Service> Wire<S> {
         shutdown: Shutdown,
     ) -> Result<Self, WireError> {
         let cfg = ns.config().map_err(|m| ipc_err(&role, "config", m))?;
+        Namespace::check_shared_folders().map_err(|m| ipc_err(&role, "setup", m))?;
         let node_name: NodeName = role
             .name()
             .as_str()
@@ -321,6 +322,9 @@ impl<S: Service> Wire<S> {
         if !matches!(role, Role::Bridge | Role::BridgeOut) {
             wire.open_vouches();
         }
+        // The node has created the namespace's management segment (world-writable as
+        // iceoryx2 makes it) if no node had yet: every node, the bridge's too, fixes it.
+        ns.make_owner_only();
         Ok(wire)
     }
 
