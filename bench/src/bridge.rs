@@ -6,7 +6,7 @@ use super::*;
 fn serve_a(
     a_ns: &Namespace,
     schema: &Schema,
-    (endpoint, secret): (&str, &str),
+    (endpoint, secret, tls): (&str, &str, Option<imitate_bridge::Tls>),
     build: &imitate_bridge::Build,
     stride: usize,
     stop: &Shutdown,
@@ -26,6 +26,7 @@ fn serve_a(
         secret: Some(secret.to_owned()),
         dictionary: std::env::temp_dir()
             .join(format!("imitate-bench-bridge-{}.users", std::process::id())),
+        tls,
         batch_floats: 256 * stride,
         first_remote_index: 32,
         say: |_| {},
@@ -38,7 +39,7 @@ fn serve_a(
 fn join_b(
     b_ns: &Namespace,
     schema: &Schema,
-    (endpoint, secret): (&str, &str),
+    (endpoint, secret, tls): (&str, &str, Option<imitate_bridge::Tls>),
     build: imitate_bridge::Build,
 ) -> anyhow::Result<imitate_bridge::Joined> {
     let asked = Instant::now();
@@ -46,6 +47,7 @@ fn join_b(
         match imitate_bridge::Joining::connect(&imitate_bridge::JoinOptions {
             endpoint: endpoint.to_owned(),
             secret: Some(secret.to_owned()),
+            tls: tls.clone(),
         }) {
             Ok(j) => break j,
             Err(_) if asked.elapsed() < Duration::from_secs(10) => {
@@ -68,7 +70,9 @@ fn join_b(
 /// source on "host B" (a namespace of its own) publishing 256-row batches on
 /// `transitions` as fast as it can, B's bridge, zenoh over TCP, host A's bridge, and a
 /// sink reading A's `transitions`; all in this process, on this machine's two cores.
-pub(crate) fn bridge_capacity(seconds: f64) -> anyhow::Result<(f64, f64)> {
+/// With `certs` (a folder of [`imitate_bridge::make_certs`] for `127.0.0.1` and `b`),
+/// over TLS.
+pub(crate) fn bridge_capacity(seconds: f64, certs: Option<&Path>) -> anyhow::Result<(f64, f64)> {
     use std::sync::Arc;
     use std::sync::atomic::{AtomicBool, Ordering};
     let (a_ns, b_ns) = (Namespace::scratch(), Namespace::scratch());
@@ -82,16 +86,32 @@ pub(crate) fn bridge_capacity(seconds: f64) -> anyhow::Result<(f64, f64)> {
     let port = std::net::TcpListener::bind("127.0.0.1:0")?
         .local_addr()?
         .port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let proto = if certs.is_some() { "tls" } else { "tcp" };
+    let endpoint = format!("{proto}/127.0.0.1:{port}");
+    let tls = |host: &str| -> anyhow::Result<Option<imitate_bridge::Tls>> {
+        let Some(d) = certs else { return Ok(None) };
+        Ok(imitate_bridge::Tls::from_args(
+            Some(&d.join("ca.pem")),
+            Some(&d.join(format!("{host}.pem"))),
+            Some(&d.join(format!("{host}.key"))),
+        )?)
+    };
     let build = imitate_bridge::Build::here("bench", &imitate_policy::inference_kernel());
     let stop = Shutdown::manual();
     // A secret, as every run across hosts has (zenoh's authentication is part of the cost).
     let secret = imitate_bridge::random_secret();
-    let host_a = serve_a(&a_ns, &schema, (&endpoint, &secret), &build, stride, &stop);
+    let host_a = serve_a(
+        &a_ns,
+        &schema,
+        (&endpoint, &secret, tls("127.0.0.1")?),
+        &build,
+        stride,
+        &stop,
+    );
     let sink = connect(&a_ns, schema.clone(), Role::Labeller(0))?;
     let rx = sink.transitions_receiver()?;
     let asked = Instant::now();
-    let joined = join_b(&b_ns, &schema, (&endpoint, &secret), build)?;
+    let joined = join_b(&b_ns, &schema, (&endpoint, &secret, tls("b")?), build)?;
     let done = Arc::new(AtomicBool::new(false));
     let source = {
         let (ns, schema, done) = ((*b_ns).clone(), schema.clone(), done.clone());
@@ -184,8 +204,12 @@ pub(crate) fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> any
     let config = out.join("bridge.toml");
     std::fs::write(&config, text)?;
     let secs = settings.seconds();
+    // The run's certificates, as `imitate certs` makes them: host A is 127.0.0.1.
+    let certs = out.join("certs");
+    imitate_bridge::make_certs(&certs, &["127.0.0.1".into(), "b".into()])?;
     note!("bridge: capacity, one sender through the loopback bridge");
-    let (capacity, mb) = bridge_capacity(secs)?;
+    let (capacity, mb) = bridge_capacity(secs, None)?;
+    let (capacity_tls, mb_tls) = bridge_capacity(secs, Some(&certs))?;
     let local = wire_alone_rate(secs)?;
     figs.push(
         Figure::new(
@@ -198,23 +222,36 @@ pub(crate) fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> any
         )
         .against(local, "iceoryx2 alone on one host, one core (measured now)", capacity / local),
     );
+    figs.push(
+        Figure::new(
+            "bridge",
+            format!("  the same over TLS (mutual authentication; {mb_tls:.0} MB/s)"),
+            "rows/s",
+            capacity_tls,
+        )
+        .against(capacity, "over TCP (measured now)", capacity_tls / capacity),
+    );
     let runs = PairRuns {
         exe: SelfExe::current()?,
         config: config.to_string_lossy().into_owned(),
         out_text: out.to_string_lossy().into_owned(),
         out,
         rounds,
+        certs,
     };
-    // Pairs of runs, one host then two, so a change in the machine's load hits both.
+    // Sets of runs, one host then two over TCP then two over TLS, so a change in the
+    // machine's load hits each.
     let pairs = if settings.quick { 1 } else { 5 };
-    let mut m = Vec::new();
+    let (mut m, mut m_tls) = (Vec::new(), Vec::new());
     let mut from = 0;
     for pair in 0..pairs {
-        let (figures, joined) = runs.pair(pair, pairs)?;
-        m.push(figures);
+        let (tcp, tls, joined) = runs.pair(pair, pairs)?;
+        m.push(tcp);
+        m_tls.push(tls);
         from = from.max(joined + 1);
     }
     push_pair_figures(&m, figs);
+    push_tls_figures(&m, &m_tls, figs);
     note!(
         "bridge: rounds {from}..{rounds} measured (the joined actor's); every pair's datasets \
          byte-identical"
@@ -231,6 +268,8 @@ struct PairRuns {
     /// `out` as the command lines give it.
     out_text: String,
     rounds: u32,
+    /// The runs' TLS files ([`imitate_bridge::make_certs`] for `127.0.0.1` and `b`).
+    certs: std::path::PathBuf,
 }
 
 impl PairRuns {
@@ -272,36 +311,67 @@ impl PairRuns {
         v
     }
 
-    /// One pair: the figures of [`push_pair_figures`] and the round the joined actor
-    /// reached the learner in.
-    fn pair(&self, pair: usize, pairs: usize) -> anyhow::Result<([f64; 8], u32)> {
-        let (local_name, bridged_name) = (format!("local-{pair}"), format!("bridged-{pair}"));
+    /// One set: the run on one host, then bridged over TCP and over TLS; the bridged
+    /// runs' figures ([`pair_figures`]) and the latest round the joined actor reached
+    /// the learner in.
+    fn pair(&self, pair: usize, pairs: usize) -> anyhow::Result<([f64; 8], [f64; 8], u32)> {
+        let local_name = format!("local-{pair}");
         note!(
             "bridge: pair {}/{pairs}: the run on one host (2 actors)",
             pair + 1
         );
         let mut local = self.start(&local_name, &self.run_args(&local_name, &["--actors", "2"]))?;
         anyhow::ensure!(local.wait()?.success(), "the one-host benchmark run failed");
-        let port = std::net::TcpListener::bind("127.0.0.1:0")?
-            .local_addr()?
-            .port();
-        let endpoint = format!("tcp/127.0.0.1:{port}");
-        note!(
-            "bridge: pair {}/{pairs}: 1 actor here and 1 joined over {endpoint}",
-            pair + 1
-        );
+        let one = imitate_learner::log::read(&self.out.join(&local_name).join("log.csv"))?;
         let key = self.out.join(format!("key-{pair}"));
         let _ = std::fs::remove_file(&key);
         imitate_bridge::write_secret(&key)?;
         let key = key.to_string_lossy().into_owned();
-        let args = [
-            "--actors",
-            "1",
-            "--listen",
-            &endpoint,
-            "--secret-file",
-            &key,
-        ];
+        let (tcp, j1) = self.bridged(pair, pairs, &key, false, &local_name, &one)?;
+        let (tls, j2) = self.bridged(pair, pairs, &key, true, &local_name, &one)?;
+        Ok((tcp, tls, j1.max(j2)))
+    }
+
+    /// The run with one actor here and one joined over the loopback bridge (TLS or
+    /// TCP), checked byte for byte against the one-host run `local_name`: its figures
+    /// and the round the joined actor came in.
+    fn bridged(
+        &self,
+        pair: usize,
+        pairs: usize,
+        key: &str,
+        tls: bool,
+        local_name: &str,
+        one: &[RoundRecord],
+    ) -> anyhow::Result<([f64; 8], u32)> {
+        let proto = if tls { "tls" } else { "tcp" };
+        let bridged_name = format!("bridged-{proto}-{pair}");
+        let port = std::net::TcpListener::bind("127.0.0.1:0")?
+            .local_addr()?
+            .port();
+        let endpoint = format!("{proto}/127.0.0.1:{port}");
+        note!(
+            "bridge: pair {}/{pairs}: 1 actor here and 1 joined over {endpoint}",
+            pair + 1
+        );
+        let files = |host: &str| -> Vec<String> {
+            let f = |name: String| self.certs.join(name).to_string_lossy().into_owned();
+            vec![
+                "--tls-ca".into(),
+                f("ca.pem".into()),
+                "--tls-cert".into(),
+                f(format!("{host}.pem")),
+                "--tls-key".into(),
+                f(format!("{host}.key")),
+            ]
+        };
+        let mut args: Vec<String> = ["--actors", "1", "--listen", &endpoint, "--secret-file", key]
+            .map(String::from)
+            .to_vec();
+        if tls {
+            args.extend(files("127.0.0.1"));
+        }
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
         let mut a = self.start(&bridged_name, &self.run_args(&bridged_name, &args))?;
         let _rx_a = child_lines(&mut a)?;
         wait_for_round(
@@ -310,22 +380,26 @@ impl PairRuns {
             &mut a,
             Duration::from_secs(120),
         )?;
-        let b_out = self.out.join(format!("joined-{pair}"));
-        let b_out_s = b_out.to_string_lossy();
-        let join_name = format!("joined-{pair}");
-        let mut b = self.start(
-            &join_name,
-            &[
-                "join",
-                &endpoint,
-                "--actors",
-                "1",
-                "--secret-file",
-                &key,
-                "--out",
-                &b_out_s,
-            ],
-        )?;
+        let join_name = format!("joined-{proto}-{pair}");
+        let b_out = self.out.join(&join_name);
+        let b_out_s = b_out.to_string_lossy().into_owned();
+        let mut join: Vec<String> = [
+            "join",
+            &endpoint,
+            "--actors",
+            "1",
+            "--secret-file",
+            key,
+            "--out",
+            &b_out_s,
+        ]
+        .map(String::from)
+        .to_vec();
+        if tls {
+            join.extend(files("b"));
+        }
+        let join: Vec<&str> = join.iter().map(String::as_str).collect();
+        let mut b = self.start(&join_name, &join)?;
         // Read, so neither blocks on a full pipe; their figures come from their files.
         let _rx_b = child_lines(&mut b)?;
         let (sa, sb) = (a.wait()?, b.wait()?);
@@ -335,11 +409,10 @@ impl PairRuns {
             self.said(&bridged_name),
             self.said(&join_name)
         );
-        let read = |name: &str| imitate_learner::log::read(&self.out.join(name).join("log.csv"));
-        let (one, two) = (read(&local_name)?, read(&bridged_name)?);
+        let two = imitate_learner::log::read(&self.out.join(&bridged_name).join("log.csv"))?;
         anyhow::ensure!(
-            self.files(&local_name)? == self.files(&bridged_name)?,
-            "the bridged run's dataset differs from the one-host run's"
+            self.files(local_name)? == self.files(&bridged_name)?,
+            "the run bridged over {proto} has another dataset than the one-host run's"
         );
         // The rounds the joined actor was there for from their start.
         let events = run_events(&self.out.join(&bridged_name))?;
@@ -352,7 +425,7 @@ impl PairRuns {
         );
         // The joined host's own events (its run directory is the run's name + `-joined`).
         let host = run_events(&b_out.join(format!("{bridged_name}-joined")))?;
-        Ok((pair_figures(&one, &two, joined, &host), joined))
+        Ok((pair_figures(one, &two, joined, &host), joined))
     }
 }
 
@@ -445,6 +518,46 @@ fn push_pair_figures(m: &[[f64; 8]], figs: &mut Vec<Figure>) {
         "`imitate join` started -> its first rows sent to the run",
         "s",
         med(4),
+    ));
+}
+
+/// What TLS costs the bridged run: its collection rate and weights broadcast over TLS
+/// against over TCP, each set's runs back to back.
+fn push_tls_figures(tcp: &[[f64; 8]], tls: &[[f64; 8]], figs: &mut Vec<Figure>) {
+    let med = |m: &[[f64; 8]], i: usize| median(m.iter().map(|r| r[i]).collect());
+    let pairs = tls.len();
+    figs.push(
+        Figure::new(
+            "bridge",
+            format!("  the same over TLS (mutual authentication; median of {pairs})"),
+            "rows/s",
+            med(tls, 1),
+        )
+        .against(
+            med(tcp, 1),
+            "over TCP (measured)",
+            med(tls, 1) / med(tcp, 1),
+        )
+        .goal(">= 0.9x the one-host run", med(tls, 1) >= 0.9 * med(tls, 0)),
+    );
+    figs.push(
+        Figure::new(
+            "bridge",
+            "  weights broadcast over TLS, p50",
+            "ms",
+            med(tls, 2),
+        )
+        .against(
+            med(tcp, 2),
+            "over TCP (measured)",
+            med(tcp, 2) / med(tls, 2),
+        ),
+    );
+    figs.push(Figure::new(
+        "bridge",
+        "  weights broadcast over TLS, p99",
+        "ms",
+        med(tls, 3),
     ));
 }
 

@@ -22,7 +22,7 @@ use zenoh::qos::CongestionControl;
 use crate::frames::{self, Frame, Roster, put};
 use crate::{
     ACK_EVERY, BridgeError, HEARTBEAT, HOST_TIMEOUT, JoinReply, JoinRequest, MAX_HOSTS, RunInfo,
-    Token, USER, base_config, check_listen, join_refusals, zenoh_config, zerr,
+    Tls, Token, USER, base_config, check_listen, join_refusals, zenoh_config, zerr,
 };
 
 /// How host A's bridge listens.
@@ -34,6 +34,8 @@ pub struct ServeOptions {
     pub secret: Option<String>,
     /// Where zenoh's `user:password` file is written (owner-only) when there is a secret.
     pub dictionary: PathBuf,
+    /// TLS with mutual authentication (the endpoint is then `tls/HOST:PORT`).
+    pub tls: Option<Tls>,
     /// Floats of one batch (the first allocation of the republishing senders).
     pub batch_floats: usize,
     /// Joined hosts' actors are numbered from here up (below [`imitate_protocol::MAX_ACTORS`]).
@@ -471,8 +473,8 @@ pub fn serve<S: Service>(
 
 /// Opens host A's zenoh router on `opts.endpoint` (with the secret's dictionary, if any).
 fn open_router(opts: &ServeOptions) -> Result<zenoh::Session, BridgeError> {
-    check_listen(&opts.endpoint, opts.secret.is_some())?;
-    let mut cfg = base_config();
+    check_listen(&opts.endpoint, opts.secret.is_some(), opts.tls.is_some())?;
+    let mut cfg = base_config(&opts.endpoint, opts.tls.as_ref().map(|t| (t, true)));
     cfg["mode"] = "router".into();
     cfg["listen"] = serde_json::json!({ "endpoints": [opts.endpoint] });
     cfg["adminspace"] = serde_json::json!({ "enabled": false });

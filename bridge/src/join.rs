@@ -23,8 +23,8 @@ use zenoh::qos::CongestionControl;
 use crate::frames::{self, Frame, Roster, put};
 use crate::host::own_nodes;
 use crate::{
-    BridgeError, HEARTBEAT, HOST_TIMEOUT, JoinReply, JoinRequest, RunInfo, Token, USER, WINDOW,
-    base_config, zenoh_config, zerr,
+    BridgeError, HEARTBEAT, HOST_TIMEOUT, JoinReply, JoinRequest, RunInfo, Tls, Token, USER,
+    WINDOW, base_config, zenoh_config, zerr,
 };
 
 /// How long a joining host waits for each answer of host A.
@@ -39,6 +39,9 @@ pub struct JoinOptions {
     pub endpoint: String,
     /// The run's shared secret, when it has one.
     pub secret: Option<String>,
+    /// TLS with mutual authentication (the endpoint is then `tls/HOST:PORT`, HOST as host
+    /// A's certificate names it).
+    pub tls: Option<Tls>,
 }
 
 /// Connected to host A's bridge, told the run's config; not yet part of the run.
@@ -51,7 +54,7 @@ pub struct Joining {
 impl Joining {
     /// Connects to host A's bridge and asks which run it serves.
     pub fn connect(opts: &JoinOptions) -> Result<Self, BridgeError> {
-        let mut cfg = base_config();
+        let mut cfg = base_config(&opts.endpoint, opts.tls.as_ref().map(|t| (t, false)));
         cfg["mode"] = "client".into();
         cfg["connect"] = serde_json::json!({ "endpoints": [opts.endpoint] });
         if let Some(secret) = &opts.secret {

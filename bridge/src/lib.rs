@@ -36,6 +36,7 @@
 mod frames;
 mod host;
 mod join;
+mod tls;
 
 use std::time::Duration;
 
@@ -43,6 +44,7 @@ use serde::{Deserialize, Serialize};
 
 pub use host::{ServeOptions, ServeSummary, serve};
 pub use join::{JoinOptions, JoinSummary, Joined, Joining};
+pub use tls::{Tls, make_certs};
 
 /// How often a bridge tells the other side which nodes live on its host.
 pub const HEARTBEAT: Duration = Duration::from_millis(100);
@@ -203,17 +205,32 @@ pub fn join_refusals(run: &RunInfo, req: &JoinRequest) -> Vec<String> {
 }
 
 /// Refuses an endpoint this build cannot use, and any without a secret: on loopback too,
-/// where any other user of the machine could otherwise join.
-pub fn check_listen(endpoint: &str, secret: bool) -> Result<(), BridgeError> {
+/// where any other user of the machine could otherwise join. `tls/HOST:PORT` goes with
+/// TLS files (`tls`), `tcp/HOST:PORT` without.
+pub fn check_listen(endpoint: &str, secret: bool, tls: bool) -> Result<(), BridgeError> {
     let (proto, addr) = endpoint.split_once('/').ok_or_else(|| {
         BridgeError::Refused(format!(
             "--listen {endpoint}: expected PROTOCOL/HOST:PORT, such as tcp/127.0.0.1:7447"
         ))
     })?;
-    if proto != "tcp" {
-        return Err(BridgeError::Refused(format!(
-            "--listen {endpoint}: this build bridges over tcp only (tcp/HOST:PORT)"
-        )));
+    match (proto, tls) {
+        ("tcp", false) | ("tls", true) => {}
+        ("tcp", true) => {
+            return Err(BridgeError::Refused(format!(
+                "--listen {endpoint}: with --tls-* files the endpoint is tls/HOST:PORT"
+            )));
+        }
+        ("tls", false) => {
+            return Err(BridgeError::Refused(format!(
+                "--listen {endpoint}: tls/ needs --tls-ca, --tls-cert and --tls-key \
+                 (`imitate certs` makes them)"
+            )));
+        }
+        _ => {
+            return Err(BridgeError::Refused(format!(
+                "--listen {endpoint}: this build bridges over tcp/HOST:PORT or tls/HOST:PORT"
+            )));
+        }
     }
     if addr
         .rsplit_once(':')
@@ -248,6 +265,24 @@ pub fn write_secret(path: &std::path::Path) -> Result<(), BridgeError> {
     write_owner_only(path, &random_secret())
 }
 
+/// Refuses a file others may read (`what` names it).
+fn owner_only(path: &std::path::Path, what: &str) -> Result<(), BridgeError> {
+    use std::os::unix::fs::PermissionsExt;
+    let mode = std::fs::metadata(path)
+        .map_err(|e| BridgeError::Setup(format!("cannot read {}: {e}", path.display())))?
+        .permissions()
+        .mode();
+    if mode & 0o077 != 0 {
+        return Err(BridgeError::Setup(format!(
+            "{}: {what} is readable by other users (mode {:o}): `chmod 600 {}`",
+            path.display(),
+            mode & 0o777,
+            path.display()
+        )));
+    }
+    Ok(())
+}
+
 /// Writes `line` to a new file at `path` that only its owner can read.
 fn write_owner_only(path: &std::path::Path, line: &str) -> Result<(), BridgeError> {
     use std::io::Write;
@@ -265,19 +300,7 @@ fn write_owner_only(path: &std::path::Path, line: &str) -> Result<(), BridgeErro
 /// Reads a shared secret: the first line of a file only its owner can read, at least
 /// [`MIN_SECRET_CHARS`] long.
 pub fn read_secret(path: &std::path::Path) -> Result<String, BridgeError> {
-    use std::os::unix::fs::PermissionsExt;
-    let mode = std::fs::metadata(path)
-        .map_err(|e| BridgeError::Setup(format!("cannot read {}: {e}", path.display())))?
-        .permissions()
-        .mode();
-    if mode & 0o077 != 0 {
-        return Err(BridgeError::Setup(format!(
-            "{}: the secret file is readable by other users (mode {:o}): `chmod 600 {}`",
-            path.display(),
-            mode & 0o777,
-            path.display()
-        )));
-    }
+    owner_only(path, "the secret file")?;
     let text = std::fs::read_to_string(path)
         .map_err(|e| BridgeError::Setup(format!("cannot read {}: {e}", path.display())))?;
     let secret = text.lines().next().unwrap_or("").trim().to_owned();
@@ -303,12 +326,18 @@ fn zenoh_config(json: serde_json::Value) -> Result<zenoh::Config, BridgeError> {
 }
 
 /// The settings every bridge session shares: no scouting (a run's hosts are named on
-/// the command line), tcp only.
-fn base_config() -> serde_json::Value {
-    serde_json::json!({
+/// the command line), the one protocol of `endpoint` (tcp, or tls with `tls`'s files).
+fn base_config(endpoint: &str, tls: Option<(&Tls, bool)>) -> serde_json::Value {
+    let proto = if tls.is_some() { "tls" } else { "tcp" };
+    let mut cfg = serde_json::json!({
         "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
-        "transport": { "link": { "protocols": ["tcp"] } },
-    })
+        "transport": { "link": { "protocols": [proto] } },
+    });
+    if let Some((tls, listen)) = tls {
+        cfg["transport"]["link"]["tls"] = tls.zenoh(listen);
+    }
+    debug_assert!(endpoint.starts_with(proto));
+    cfg
 }
 
 /// Percentile `p` (0..=100) of `values` (sorted here); 0 when there are none.
@@ -330,18 +359,29 @@ mod tests {
     #[test]
     fn listening_needs_a_long_secret_in_an_owner_only_file() {
         use std::os::unix::fs::PermissionsExt;
-        assert!(check_listen("tcp/127.0.0.1:7447", true).is_ok());
-        assert!(check_listen("tcp/0.0.0.0:7447", true).is_ok());
+        assert!(check_listen("tcp/127.0.0.1:7447", true, false).is_ok());
+        assert!(check_listen("tcp/0.0.0.0:7447", true, false).is_ok());
         for loopback in ["tcp/127.0.0.1:7447", "tcp/localhost:7447", "tcp/[::1]:7447"] {
-            let e = check_listen(loopback, false).unwrap_err().to_string();
+            let e = check_listen(loopback, false, false)
+                .unwrap_err()
+                .to_string();
             assert!(
                 e.contains("on loopback too") && e.contains("imitate secret"),
                 "{e}"
             );
         }
-        assert!(check_listen("udp/127.0.0.1:7447", true).is_err());
-        assert!(check_listen("127.0.0.1:7447", true).is_err());
-        assert!(check_listen("tcp/127.0.0.1", true).is_err());
+        assert!(check_listen("tls/0.0.0.0:7447", true, true).is_ok());
+        let e = check_listen("tcp/0.0.0.0:7447", true, true)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("tls/HOST:PORT"), "{e}");
+        let e = check_listen("tls/0.0.0.0:7447", true, false)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("--tls-cert"), "{e}");
+        assert!(check_listen("udp/127.0.0.1:7447", true, false).is_err());
+        assert!(check_listen("127.0.0.1:7447", true, false).is_err());
+        assert!(check_listen("tcp/127.0.0.1", true, false).is_err());
 
         let dir = std::env::temp_dir().join(format!("imitate-secret-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();

@@ -3,34 +3,24 @@
 //! drops the host that sent it, and keeps serving the honest host beside it; nothing
 //! forged reaches either host's services.
 
-use std::time::{Duration, Instant};
+mod common;
 
-use imitate_bridge::{
-    Build, JoinOptions, JoinReply, JoinRequest, Joining, RunInfo, ServeOptions, ServeSummary,
-    Token, serve,
-};
+use std::time::Duration;
+
+use common::{SECRET, schema, stride, until};
+use imitate_bridge::{JoinReply, JoinRequest, RunInfo, ServeSummary, Token};
 use imitate_protocol::messages::{
     BatchHeader, Plain, RoundCommand, WeightsHeader, batch_kind, phase, plain_bytes,
 };
-use imitate_protocol::{Namespace, Role, Schema, Shutdown, Wire, ipc};
+use imitate_protocol::{Namespace, Role, Shutdown, Wire, ipc};
 use zenoh::Wait;
 
-const SECRET: &str = "0123456789abcdef0123456789abcdef-test";
 const UP_ROWS: u8 = 1;
 const UP_LABELLED: u8 = 2;
 const UP_ROSTER: u8 = 4;
 const UP_LEAVE: u8 = 5;
 const DOWN_CONTROL: u8 = 11;
 const DOWN_WEIGHTS: u8 = 12;
-
-fn schema() -> Schema {
-    Schema {
-        env_id: "reacher".into(),
-        obs_dim: 4,
-        act_dim: 2,
-        policy: "test".into(),
-    }
-}
 
 /// A frame's attachment as the bridge lays it out: tag, host, token, header.
 fn attachment(tag: u8, host: u32, token: &Token, header: &[u8]) -> Vec<u8> {
@@ -43,14 +33,6 @@ fn attachment(tag: u8, host: u32, token: &Token, header: &[u8]) -> Vec<u8> {
 
 fn header<H: Plain>(h: &H) -> Vec<u8> {
     plain_bytes(h).to_vec()
-}
-
-fn until(what: &str, secs: u64, mut f: impl FnMut() -> bool) {
-    let deadline = Instant::now() + Duration::from_secs(secs);
-    while !f() {
-        assert!(Instant::now() < deadline, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(20));
-    }
 }
 
 struct Hostile {
@@ -123,51 +105,17 @@ fn rows_bytes(rows: &[f32]) -> Vec<u8> {
 
 #[test]
 fn a_hostile_host_cannot_speak_for_another_lock_out_commands_or_flood_the_bridge() {
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
-        .with_test_writer()
-        .try_init();
+    common::log_to_test_output();
     let (a_ns, b_ns) = (Namespace::scratch(), Namespace::scratch());
     let schema = schema();
-    let stride = imitate_protocol::messages::TransitionLayout {
-        obs_dim: schema.obs_dim,
-        act_dim: schema.act_dim,
-    }
-    .stride();
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let build = Build::here("test", "portable");
+    let stride = stride();
+    let endpoint = format!("tcp/127.0.0.1:{}", common::free_port());
     let dir = std::env::temp_dir().join(format!("imitate-hostile-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
 
     // Host A: its bridge, and the learner's side of its services.
     let stop = Shutdown::manual();
-    let host_a = {
-        let info = RunInfo {
-            run_id: a_ns.id().to_owned(),
-            name: "hostile-test".into(),
-            build: build.clone(),
-            config_toml: String::new(),
-            schema: schema.describe(),
-            on_policy: false,
-            epoch: 1,
-            boot_id: imitate_bridge::boot_id(),
-        };
-        let opts = ServeOptions {
-            endpoint: endpoint.clone(),
-            secret: Some(SECRET.into()),
-            dictionary: dir.join("bridge.users"),
-            batch_floats: 64 * stride,
-            first_remote_index: 32,
-            say: |_| {},
-        };
-        let (ns, schema, stop) = ((*a_ns).clone(), schema.clone(), stop.clone());
-        std::thread::spawn(move || serve::<ipc::Service>(&ns, schema, info, opts, stop))
-    };
+    let host_a = common::serve_a(&a_ns, &endpoint, None, &dir, &stop);
     let learner =
         Wire::<ipc::Service>::connect(&a_ns, schema.clone(), Role::Learner, Shutdown::manual())
             .unwrap();
@@ -176,32 +124,7 @@ fn a_hostile_host_cannot_speak_for_another_lock_out_commands_or_flood_the_bridge
     let weights_a = learner.weights_sender(1 << 10).unwrap();
 
     // Host B: an honest host with one actor.
-    let joining = {
-        let deadline = Instant::now() + Duration::from_secs(10);
-        loop {
-            match Joining::connect(&JoinOptions {
-                endpoint: endpoint.clone(),
-                secret: Some(SECRET.into()),
-            }) {
-                Ok(j) => break j,
-                Err(e) if Instant::now() > deadline => panic!("{e}"),
-                Err(_) => std::thread::sleep(Duration::from_millis(50)),
-            }
-        }
-    };
-    let joined = joining
-        .join::<ipc::Service>(
-            &b_ns,
-            &schema,
-            JoinRequest {
-                build: build.clone(),
-                schema: schema.describe(),
-                host_name: "honest".into(),
-                actors: 1,
-                labellers: 0,
-            },
-        )
-        .unwrap();
+    let joined = common::join(common::connect(&endpoint, None).unwrap(), &b_ns, "honest");
     let b = joined.reply().clone();
     // Review finding 7: only host B's bridge has opened its namespace so far, and none of
     // its files is writable by others (iceoryx2 makes its management segment 0666).
@@ -385,11 +308,7 @@ fn a_hostile_host_cannot_speak_for_another_lock_out_commands_or_flood_the_bridge
         "host B's frames reached another client"
     );
     // A host that joins now is answered by the run, not by the hostile client.
-    let again = Joining::connect(&JoinOptions {
-        endpoint: endpoint.clone(),
-        secret: Some(SECRET.into()),
-    })
-    .unwrap();
+    let again = common::connect(&endpoint, None).unwrap();
     assert_eq!(again.info().run_id, a_ns.id());
     drop(again);
 

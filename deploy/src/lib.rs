@@ -46,6 +46,7 @@ const EXAMPLES: &str = "Examples:
   imitate resume runs/reacher-dagger                    # after Ctrl-C or a crash
   imitate run configs/reacher-dagger.toml --listen tcp/0.0.0.0:7447 --secret-file key
   imitate secret key                                   # then copy key to every host
+  imitate certs tls --host hostA --host hostB          # TLS: tls/hostA:7447, --tls-*
   imitate join tcp/hostA:7447 --actors 8 --secret-file key   # on another host
   imitate run configs/reacher-dagger.toml --in-process  # every role as a thread of one process
   imitate plot runs/reacher-dagger runs/reacher-bc --y success_rate --out compare.png
@@ -133,6 +134,19 @@ enum Command {
         /// The file to create (an existing one is left as it is).
         file: PathBuf,
     },
+    /// Make a run's TLS certificates in DIR: a certificate authority (ca.pem; ca.key to
+    /// make more later, which stays on this host) and for each --host a certificate and
+    /// key (HOST.pem, HOST.key, owner-only). Give every host ca.pem and its own pair
+    /// (--tls-ca, --tls-cert, --tls-key); host A's --host is the name or address joining
+    /// hosts reach it at (tls/HOST:PORT). Existing files are kept: run it again with new
+    /// hosts to add them.
+    Certs {
+        /// Where the files go.
+        dir: PathBuf,
+        /// A host name or IP address to make a certificate for (one flag per host).
+        #[arg(long = "host", value_name = "NAME", required = true)]
+        hosts: Vec<String>,
+    },
     /// Role: the bridge of a run to other hosts (started by `run --listen`).
     #[command(hide = true)]
     Bridge {
@@ -142,6 +156,8 @@ enum Command {
         listen: String,
         #[arg(long)]
         secret_file: Option<PathBuf>,
+        #[command(flatten)]
+        tls: imitate_launch::TlsArgs,
     },
     /// Change the number of actors of a live run: its launcher starts new actors, or asks
     /// the highest-numbered to leave (each gives its claimed blocks back first), within
@@ -250,6 +266,10 @@ struct JoinCmd {
     /// The run's shared secret (the same file as its --secret-file).
     #[arg(long, value_name = "FILE")]
     secret_file: Option<PathBuf>,
+    /// TLS: the run's endpoint is tls/HOST:PORT; this host's certificate and key, and
+    /// the run's certificate authority.
+    #[command(flatten)]
+    tls: imitate_launch::TlsArgs,
     /// Join only if this config gives the run's schema (env, dims, policy): a check
     /// that this host is set up for the run it thinks it is.
     #[arg(long, value_name = "CONFIG")]
@@ -731,11 +751,13 @@ fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
         } => launcher::resume(&run, actors, mode.mode(), &bridge),
         Command::Join(c) => c.run(),
         Command::Secret { file } => secret(&file),
+        Command::Certs { dir, hosts } => certs(&dir, &hosts),
         Command::Bridge {
             run,
             listen,
             secret_file,
-        } => roles::bridge(&run, &listen, secret_file.as_deref()),
+            tls,
+        } => roles::bridge(&run, &listen, secret_file.as_deref(), &tls),
         Command::Eval(c) => c.run(),
         Command::Render(c) => c.run(),
         Command::Sweep(c) => c.run(),
@@ -781,6 +803,25 @@ fn secret(_: &std::path::Path) -> anyhow::Result<ExitCode> {
     anyhow::bail!(imitate_launch::NO_HOSTS)
 }
 
+/// `imitate certs DIR --host NAME...`.
+#[cfg(feature = "hosts")]
+fn certs(dir: &std::path::Path, hosts: &[String]) -> anyhow::Result<ExitCode> {
+    for f in joined_host::make_certs(dir, hosts)? {
+        say!("wrote {}", f.display());
+    }
+    say!(
+        "give each host {} and its own HOST.pem and HOST.key: --tls-ca, --tls-cert, \
+         --tls-key on `imitate run --listen tls/HOST:PORT` and `imitate join tls/HOST:PORT`",
+        dir.join("ca.pem").display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(not(feature = "hosts"))]
+fn certs(_: &std::path::Path, _: &[String]) -> anyhow::Result<ExitCode> {
+    anyhow::bail!(imitate_launch::NO_HOSTS)
+}
+
 impl JoinCmd {
     #[cfg(not(feature = "hosts"))]
     fn run(self) -> anyhow::Result<ExitCode> {
@@ -796,6 +837,7 @@ impl JoinCmd {
             actors: self.actors,
             labellers: self.labellers,
             secret_file: self.secret_file.as_deref(),
+            tls: &self.tls,
             config: self.config.as_deref(),
             out: &self.out,
         })

@@ -30,6 +30,7 @@ pub struct JoinArgs<'a> {
     pub actors: u32,
     pub labellers: u32,
     pub secret_file: Option<&'a Path>,
+    pub tls: &'a crate::TlsArgs,
     pub config: Option<&'a Path>,
     pub out: &'a Path,
     /// How long to keep trying to reach the run.
@@ -116,6 +117,11 @@ pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
     outcome(report?, lost.or(summary.lost))
 }
 
+/// `imitate certs DIR --host NAME...`: a run's TLS certificates; the files made.
+pub fn make_certs(dir: &Path, hosts: &[String]) -> anyhow::Result<Vec<std::path::PathBuf>> {
+    Ok(imitate_bridge::make_certs(dir, hosts)?)
+}
+
 /// `imitate secret FILE`: a fresh secret for runs across hosts, owner-only.
 pub fn write_secret(file: &Path) -> anyhow::Result<()> {
     Ok(imitate_bridge::write_secret(file)?)
@@ -134,9 +140,17 @@ fn reach(args: &JoinArgs, started: Instant) -> anyhow::Result<Joining> {
     // Signals from now on stop this host's part of the run, not this process outright.
     let shutdown = Shutdown::on_signals();
     say!("joining {} ...", args.endpoint);
+    let tls = args.tls.tls()?;
+    anyhow::ensure!(
+        args.endpoint.starts_with("tls/") == tls.is_some(),
+        "{}: tls/HOST:PORT goes with --tls-ca, --tls-cert and --tls-key, tcp/HOST:PORT \
+         without them",
+        args.endpoint
+    );
     let opts = JoinOptions {
         endpoint: args.endpoint.to_owned(),
         secret,
+        tls,
     };
     loop {
         match Joining::connect(&opts) {

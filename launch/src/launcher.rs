@@ -175,6 +175,8 @@ fn absolute_inputs(config: &mut Config) -> anyhow::Result<()> {
 pub struct Listen {
     pub endpoint: String,
     pub secret_file: Option<PathBuf>,
+    /// TLS files, absolute.
+    pub tls: crate::TlsArgs,
 }
 
 impl BridgeArgs {
@@ -182,8 +184,8 @@ impl BridgeArgs {
     pub fn check(&self, mode: Mode) -> anyhow::Result<Option<Listen>> {
         let Some(endpoint) = &self.listen else {
             anyhow::ensure!(
-                self.secret_file.is_none(),
-                "--secret-file is the secret of --listen: give both"
+                self.secret_file.is_none() && !self.tls.given(),
+                "--secret-file and --tls-* are for --listen: give --listen too"
             );
             return Ok(None);
         };
@@ -205,10 +207,22 @@ impl BridgeArgs {
             None => None,
         };
         #[cfg(feature = "hosts")]
-        imitate_bridge::check_listen(endpoint, secret_file.is_some())?;
+        let tls = match self.tls.tls()? {
+            Some(t) => crate::TlsArgs {
+                tls_ca: Some(t.ca),
+                tls_cert: Some(t.cert),
+                tls_key: Some(t.key),
+            },
+            None => crate::TlsArgs::default(),
+        };
+        #[cfg(not(feature = "hosts"))]
+        let tls = crate::TlsArgs::default();
+        #[cfg(feature = "hosts")]
+        imitate_bridge::check_listen(endpoint, secret_file.is_some(), tls.given())?;
         Ok(Some(Listen {
             endpoint: endpoint.clone(),
             secret_file,
+            tls,
         }))
     }
 }
@@ -469,6 +483,7 @@ impl Kind {
                     if let Some(f) = &l.secret_file {
                         args.extend(["--secret-file".into(), f.display().to_string()]);
                     }
+                    args.extend(l.tls.to_args());
                 }
                 (args, 1, true)
             }

@@ -96,15 +96,64 @@ fn parse_assignment(arg: &str) -> Result<(String, toml::Value), String> {
 #[derive(Args)]
 pub struct BridgeArgs {
     /// Listen for other hosts on this zenoh endpoint (tcp/HOST:PORT, such as
-    /// tcp/0.0.0.0:7447, or tcp/127.0.0.1:7447 for hosts on this machine): `imitate join
-    /// ENDPOINT` there adds actors (and labellers) to this run. Needs --secret-file. (A
-    /// build with the cargo feature `hosts`.)
+    /// tcp/0.0.0.0:7447, or tcp/127.0.0.1:7447 for hosts on this machine; tls/HOST:PORT
+    /// with the --tls-* files): `imitate join ENDPOINT` there adds actors (and labellers)
+    /// to this run. Needs --secret-file. (A build with the cargo feature `hosts`.)
     #[arg(long, value_name = "ENDPOINT")]
     pub listen: Option<String>,
     /// The shared secret hosts must present to join: a file only its owner can read,
     /// whose first line is at least 32 characters (`imitate secret FILE` makes one);
     /// give the same file to `imitate join`. Zenoh's user/password authentication: it
-    /// refuses a host without it, but does not encrypt the data.
+    /// refuses a host without it, but does not encrypt the data (TLS does).
     #[arg(long, value_name = "FILE")]
     pub secret_file: Option<PathBuf>,
+    #[command(flatten)]
+    pub tls: TlsArgs,
+}
+
+/// TLS between hosts, with mutual authentication (`imitate certs` makes the files).
+#[derive(Args, Debug, Clone, Default)]
+pub struct TlsArgs {
+    /// The run's certificate authority (`ca.pem` of `imitate certs`), the same on every
+    /// host: the other side's certificate must be signed by it.
+    #[arg(long, value_name = "FILE")]
+    pub tls_ca: Option<PathBuf>,
+    /// This host's certificate (`HOST.pem`); host A's must name the HOST of the
+    /// tls/HOST:PORT that joining hosts connect to.
+    #[arg(long, value_name = "FILE")]
+    pub tls_cert: Option<PathBuf>,
+    /// This host's private key (`HOST.key`, owner-only).
+    #[arg(long, value_name = "FILE")]
+    pub tls_key: Option<PathBuf>,
+}
+
+impl TlsArgs {
+    pub fn given(&self) -> bool {
+        self.tls_ca.is_some() || self.tls_cert.is_some() || self.tls_key.is_some()
+    }
+
+    /// The files, checked (all three or none), with absolute paths.
+    #[cfg(feature = "hosts")]
+    pub fn tls(&self) -> anyhow::Result<Option<imitate_bridge::Tls>> {
+        Ok(imitate_bridge::Tls::from_args(
+            self.tls_ca.as_deref(),
+            self.tls_cert.as_deref(),
+            self.tls_key.as_deref(),
+        )?)
+    }
+
+    /// The flags that give these files to another process.
+    pub fn to_args(&self) -> Vec<String> {
+        let mut a = Vec::new();
+        for (flag, f) in [
+            ("--tls-ca", &self.tls_ca),
+            ("--tls-cert", &self.tls_cert),
+            ("--tls-key", &self.tls_key),
+        ] {
+            if let Some(f) = f {
+                a.extend([flag.to_owned(), f.display().to_string()]);
+            }
+        }
+        a
+    }
 }

@@ -413,11 +413,17 @@ fn host(run: RunDir, role: RoleSpec) -> anyhow::Result<ExitCode> {
 /// `imitate bridge --run DIR --listen ENDPOINT`: the run's bridge to other hosts
 /// (started by `imitate run --listen`); it ends after the run's `STOP` has gone down.
 #[cfg(feature = "hosts")]
-pub fn bridge(dir: &Path, listen: &str, secret_file: Option<&Path>) -> anyhow::Result<ExitCode> {
+pub fn bridge(
+    dir: &Path,
+    listen: &str,
+    secret_file: Option<&Path>,
+    tls: &crate::TlsArgs,
+) -> anyhow::Result<ExitCode> {
     let run = RunDir::open(dir)?;
     init_logging(&run, "bridge")?;
     let schema = schema(&run.config)?;
     let secret = secret_file.map(imitate_bridge::read_secret).transpose()?;
+    let tls = tls.tls()?;
     let spec = imitate_envs::spec(&run.config.env.id)?;
     let stride = imitate_protocol::messages::TransitionLayout {
         obs_dim: spec.obs_dim,
@@ -438,6 +444,7 @@ pub fn bridge(dir: &Path, listen: &str, secret_file: Option<&Path>) -> anyhow::R
         endpoint: listen.to_owned(),
         secret,
         dictionary: run.path.join("bridge.users"),
+        tls,
         batch_floats: run.config.actor.batch_rows * stride,
         first_remote_index: (run.config.run.actors as u32).max(32),
         say: |line| say!("{line}"),
@@ -465,7 +472,7 @@ pub fn bridge(dir: &Path, listen: &str, secret_file: Option<&Path>) -> anyhow::R
 
 /// The bridge role in a build without the `hosts` feature: refused.
 #[cfg(not(feature = "hosts"))]
-pub fn bridge(_: &Path, _: &str, _: Option<&Path>) -> anyhow::Result<ExitCode> {
+pub fn bridge(_: &Path, _: &str, _: Option<&Path>, _: &crate::TlsArgs) -> anyhow::Result<ExitCode> {
     anyhow::bail!(crate::NO_HOSTS)
 }
 

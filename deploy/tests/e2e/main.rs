@@ -1797,24 +1797,45 @@ fn a_run_across_two_hosts_gives_one_hosts_data_and_survives_losing_one() {
 
 /// A joined host whose run's bridge goes away mid-run (killed outright: the launcher
 /// starts a new one, which does not know the host) stops its roles and exits saying why,
-/// instead of waiting on them; the run goes on with its own actor. Both hosts log at
-/// `RUST_LOG=trace`, and the secret's text is in no file of either run directory, which
-/// are owner-only.
+/// instead of waiting on them; the run goes on with its own actor. The hosts speak TLS
+/// with certificates of `imitate certs`, and both log at `RUST_LOG=trace`: the secret's
+/// text is in no file of either run directory, which are owner-only.
 #[test]
 fn a_joined_host_that_loses_its_run_stops_its_roles() {
     use std::os::unix::fs::PermissionsExt;
     let out = scratch("bridge-lost");
     let _logs = LogsOnPanic(vec![out.clone()]);
     let config = rounds_config(&out, 24);
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let endpoint = format!("tls/127.0.0.1:{}", free_port());
     let key = secret_file(&out);
     let secret = std::fs::read_to_string(&key).unwrap().trim().to_owned();
+    let certs = out.join("certs");
+    let o = imitate()
+        .arg("certs")
+        .arg(&certs)
+        .args(["--host", "127.0.0.1", "--host", "b"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let tls = |host: &str| {
+        let f = |name: &str| certs.join(name).to_str().unwrap().to_owned();
+        let (pem, key) = (format!("{host}.pem"), format!("{host}.key"));
+        [
+            "--tls-ca".into(),
+            f("ca.pem"),
+            "--tls-cert".into(),
+            f(&pem),
+            "--tls-key".into(),
+            f(&key),
+        ]
+    };
     let args = ["--name", "lost", "--actors", "1", "--listen", &endpoint];
     let mut a = imitate()
         .args(["run", &config, "--out"])
         .arg(&out)
         .args(args)
         .args(["--secret-file", &key])
+        .args(tls("127.0.0.1"))
         .env("RUST_LOG", "trace")
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
@@ -1825,7 +1846,9 @@ fn a_joined_host_that_loses_its_run_stops_its_roles() {
     let mut b = {
         let mut cmd = imitate();
         cmd.args(["join", &endpoint, "--actors", "1", "--wait", "60"])
-            .args(["--secret-file", &key, "--out"])
+            .args(["--secret-file", &key])
+            .args(tls("b"))
+            .arg("--out")
             .arg(&b_out)
             .env("RUST_LOG", "trace")
             .stdout(Stdio::piped())
@@ -1855,6 +1878,9 @@ fn a_joined_host_that_loses_its_run_stops_its_roles() {
         let mode = std::fs::metadata(run_dir).unwrap().permissions().mode();
         assert_eq!(mode & 0o777, 0o700, "{}", run_dir.display());
     }
+    // A line of host B's private key, as well.
+    let private = std::fs::read_to_string(certs.join("b.key")).unwrap();
+    let private = private.lines().nth(1).unwrap().to_owned();
     let mut stack = vec![dir.clone(), b_out.clone()];
     let mut logged = 0;
     while let Some(p) = stack.pop() {
@@ -1863,8 +1889,10 @@ fn a_joined_host_that_loses_its_run_stops_its_roles() {
         } else {
             let bytes = std::fs::read(&p).unwrap();
             logged += bytes.len();
-            let found = bytes.windows(secret.len()).any(|w| w == secret.as_bytes());
-            assert!(!found, "the secret is in {}", p.display());
+            for needle in [&secret, &private] {
+                let found = bytes.windows(needle.len()).any(|w| w == needle.as_bytes());
+                assert!(!found, "the secret or a private key is in {}", p.display());
+            }
         }
     }
     let bridge_log = std::fs::read_to_string(dir.join("logs/bridge.log")).unwrap();
