@@ -115,9 +115,10 @@ pub(crate) fn bridge_capacity(seconds: f64, certs: Option<&Path>) -> anyhow::Res
     let done = Arc::new(AtomicBool::new(false));
     let source = {
         let (ns, schema, done) = ((*b_ns).clone(), schema.clone(), done.clone());
+        // One of the actors host A admitted host B with (it vouches for no other).
+        let me = Role::Actor(joined.reply().index_base);
         std::thread::spawn(move || -> anyhow::Result<()> {
-            let wire =
-                Wire::<ipc::Service>::connect(&ns, schema, Role::Actor(0), Shutdown::manual())?;
+            let wire = Wire::<ipc::Service>::connect(&ns, schema, me, Shutdown::manual())?;
             let tx = wire.transitions_sender(256 * stride)?;
             let batch = vec![0.5f32; 256 * stride];
             let header = BatchHeader {

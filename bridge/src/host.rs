@@ -853,6 +853,7 @@ fn republish_up<S: Service>(
         reports: wire.reports_sender()?,
         row_stride: TransitionLayout { obs_dim, act_dim }.stride(),
         labelled_stride: LabelledLayout { obs_dim, act_dim }.stride(),
+        finite: obs_dim + act_dim,
     };
     let peers = wire.peers_sender()?;
     peers.send(Vouch::default())?;
@@ -895,7 +896,12 @@ fn republish_up<S: Service>(
                 } else {
                     drop(h);
                     let data = match republish(&f, &senders, &mut floats, &mut summary) {
-                        Ok(d) => d,
+                        Ok(Ok(d)) => d,
+                        Ok(Err(why)) => {
+                            lock(hosts).drop_host(f.host, why);
+                            vouch_dirty = true;
+                            false
+                        }
                         Err(_) if shutdown.requested() => {
                             summary.stopped = shutdown.cause();
                             count_frames(&mut summary, hosts);
@@ -998,12 +1004,14 @@ fn next_frame(rx: &mpsc::Receiver<Frame>) -> Result<Option<Frame>, BridgeError> 
 }
 
 /// Whether a joined host's batch payload may be republished here: a row batch's whole
-/// floats that are its header's rows of `stride`, or no payload on a marker or hello.
+/// floats that are its header's rows of `stride`, the first `finite` of each finite (an
+/// honest actor never sends others), or no payload on a marker or hello.
 fn check_batch(
     h: &BatchHeader,
     payload_bytes: usize,
     floats: &[f32],
     stride: usize,
+    finite: usize,
 ) -> Result<(), BadBatch> {
     let length = BadBatch::Length {
         rows: h.rows,
@@ -1012,7 +1020,7 @@ fn check_batch(
     if !payload_bytes.is_multiple_of(4) {
         Err(length)
     } else if h.kind == batch_kind::ROWS {
-        check_rows(h.rows, floats, stride, 0)
+        check_rows(h.rows, floats, stride, finite)
     } else if floats.is_empty() {
         Ok(())
     } else {
@@ -1027,9 +1035,10 @@ struct UpSenders<S: Service> {
     labelled: imitate_protocol::Sender<S, [f32], BatchHeader>,
     reports: imitate_protocol::Sender<S, ActorReport, ()>,
     /// The run's row layouts: a batch's payload is forwarded only if it is its header's
-    /// rows of them.
+    /// rows of them, their first `finite` numbers (observation and action) finite.
     row_stride: usize,
     labelled_stride: usize,
+    finite: usize,
 }
 
 /// Acknowledges to each host what it has had republished since the last acknowledgement.
@@ -1048,8 +1057,11 @@ fn acknowledge(
     Ok(())
 }
 
-/// Republishes one message of a joined host; true for a data message (counted against
-/// the host's credit window).
+/// Republishes one message of a joined host: true for a data message (counted against
+/// the host's credit window), or why the host is dropped (a batch that is not whole,
+/// finite rows of the run's layout: no honest host sends one; nothing of it goes on, and
+/// its attempt goes with the host's nodes, so its block is done again without a
+/// refusal counted against the block).
 fn republish<S: Service>(
     f: &Frame,
     UpSenders {
@@ -1058,14 +1070,15 @@ fn republish<S: Service>(
         reports,
         row_stride,
         labelled_stride,
+        finite,
     }: &UpSenders<S>,
     floats: &mut Vec<f32>,
     summary: &mut ServeSummary,
-) -> Result<bool, BridgeError> {
+) -> Result<Result<bool, String>, BridgeError> {
     match f.tag {
         frames::UP_ROWS | frames::UP_LABELLED => {
             let Some(h) = f.header::<BatchHeader>() else {
-                return Ok(true);
+                return Ok(Ok(true));
             };
             f.floats(floats);
             let (to, stride) = if f.tag == frames::UP_ROWS {
@@ -1073,24 +1086,17 @@ fn republish<S: Service>(
             } else {
                 (labelled, *labelled_stride)
             };
-            if let Err(why) = check_batch(&h, f.payload.len(), floats, stride) {
-                // Its header goes on with no rows: the learner (the labeller first, for
-                // rows to label) sees a batch short of its rows and has the block done
-                // again, where a batch left out would leave a hole in a block it keeps.
-                // Whole rows that are not finite go on: the labeller and the learner judge
-                // them as they judge a local actor's.
+            if let Err(why) = check_batch(&h, f.payload.len(), floats, stride, *finite) {
                 summary.refused_batches += 1;
-                warn!(
-                    "refused the rows of a batch of host {} (actor-{}, claim {}): {why}; {} \
-                     refused so far",
-                    f.host, h.actor, h.claim, summary.refused_batches
-                );
-                floats.clear();
+                return Ok(Err(format!(
+                    "it sent a batch that is not rows of the run (actor-{}, claim {}): {why}",
+                    h.actor, h.claim
+                )));
             }
             to.send(h, floats)?;
             summary.batches_in += 1;
             summary.rows_in += (floats.len() / stride) as u64;
-            Ok(true)
+            Ok(Ok(true))
         }
         frames::UP_REPORT => {
             if let Some(r) = f.header::<ActorReport>() {
@@ -1101,9 +1107,9 @@ fn republish<S: Service>(
                     reports.send(r)?;
                 }
             }
-            Ok(false)
+            Ok(Ok(false))
         }
-        _ => Ok(false),
+        _ => Ok(Ok(false)),
     }
 }
 
@@ -1285,8 +1291,9 @@ mod tests {
 
     /// What a joined host sends is checked before its rows reach this host's services: a
     /// header counting rows its payload does not hold (which panicked the learner), a
-    /// torn float, rows on a marker. Non-finite rows pass (the labeller and the learner
-    /// judge them), as do batches larger than the batch size (an actor's batch grows).
+    /// torn float, rows on a marker, a NaN or infinity in an observation or action (not
+    /// in the columns after them). Batches larger than the batch size pass (an actor's
+    /// batch grows).
     #[test]
     fn a_joined_hosts_batches_are_checked_before_they_are_republished() {
         let rows = |n: u32| BatchHeader {
@@ -1300,16 +1307,21 @@ mod tests {
         };
         let two = [1.0, 2.0, 0.0, 3.0, 4.0, 0.0];
         let length = |rows, numbers| Err(BadBatch::Length { rows, numbers });
-        assert_eq!(check_batch(&rows(2), 24, &two, 3), Ok(()));
-        assert_eq!(check_batch(&marker, 0, &[], 3), Ok(()));
-        assert_eq!(check_batch(&rows(1000), 24, &two, 3), length(1000, 6));
+        assert_eq!(check_batch(&rows(2), 24, &two, 3, 2), Ok(()));
+        assert_eq!(check_batch(&marker, 0, &[], 3, 2), Ok(()));
+        assert_eq!(check_batch(&rows(1000), 24, &two, 3, 2), length(1000, 6));
         assert_eq!(
-            check_batch(&rows(u32::MAX), 24, &two, 3),
+            check_batch(&rows(u32::MAX), 24, &two, 3, 2),
             length(u32::MAX, 6)
         );
-        assert_eq!(check_batch(&rows(2), 26, &two, 3), length(2, 6));
-        assert_eq!(check_batch(&marker, 24, &two, 3), length(0, 6));
+        assert_eq!(check_batch(&rows(2), 26, &two, 3, 2), length(2, 6));
+        assert_eq!(check_batch(&marker, 24, &two, 3, 2), length(0, 6));
         let nan = [1.0, f32::NAN, 0.0];
-        assert_eq!(check_batch(&rows(1), 12, &nan, 3), Ok(()));
+        let not_finite = Err(BadBatch::NotFinite { row: 0 });
+        assert_eq!(check_batch(&rows(1), 12, &nan, 3, 2), not_finite);
+        let inf = [f32::INFINITY, 1.0, 0.0];
+        assert_eq!(check_batch(&rows(1), 12, &inf, 3, 2), not_finite);
+        let later = [1.0, 2.0, f32::NAN];
+        assert_eq!(check_batch(&rows(1), 12, &later, 3, 2), Ok(()));
     }
 }

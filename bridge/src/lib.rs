@@ -33,6 +33,7 @@
 //! Zenoh runs its own tokio runtimes: call this crate from plain threads, never from
 //! inside a tokio runtime.
 
+pub mod chaos;
 mod frames;
 mod host;
 mod join;

@@ -8,93 +8,37 @@ mod common;
 use std::time::Duration;
 
 use common::{SECRET, schema, stride, until};
-use imitate_bridge::{JoinReply, JoinRequest, RunInfo, ServeSummary, Token};
-use imitate_protocol::messages::{
-    BatchHeader, Plain, RoundCommand, WeightsHeader, batch_kind, phase, plain_bytes,
-};
+use imitate_bridge::chaos::{Hostile, Tag, header};
+use imitate_bridge::{ServeSummary, Token};
+use imitate_protocol::messages::{BatchHeader, RoundCommand, WeightsHeader, batch_kind, phase};
 use imitate_protocol::{Namespace, Role, Shutdown, Wire, ipc};
 use zenoh::Wait;
 
-const UP_ROWS: u8 = 1;
-const UP_LABELLED: u8 = 2;
-const UP_ROSTER: u8 = 4;
-const UP_LEAVE: u8 = 5;
-const DOWN_CONTROL: u8 = 11;
-const DOWN_WEIGHTS: u8 = 12;
-
-/// A frame's attachment as the bridge lays it out: tag, host, token, header.
-fn attachment(tag: u8, host: u32, token: &Token, header: &[u8]) -> Vec<u8> {
-    let mut a = vec![tag];
-    a.extend_from_slice(&host.to_le_bytes());
-    a.extend_from_slice(token);
-    a.extend_from_slice(header);
-    a
+/// A frame's attachment as the test forges it: tag, host, token, header.
+fn attachment(tag: Tag, host: u32, token: &Token, header: &[u8]) -> (Tag, u32, Token, Vec<u8>) {
+    (tag, host, *token, header.to_vec())
 }
 
-fn header<H: Plain>(h: &H) -> Vec<u8> {
-    plain_bytes(h).to_vec()
-}
+/// The hostile client, its sends unwrapped.
+struct Evil(Hostile);
 
-struct Hostile {
-    session: zenoh::Session,
-    base: String,
-    info: RunInfo,
-}
-
-impl Hostile {
+impl Evil {
     fn connect(endpoint: &str) -> Self {
-        let cfg = serde_json::json!({
-            "mode": "client",
-            "connect": { "endpoints": [endpoint] },
-            "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
-            "transport": { "auth": { "usrpwd": { "user": "imitate", "password": SECRET } } },
-        });
-        let session = zenoh::open(zenoh::Config::from_json5(&cfg.to_string()).unwrap())
-            .wait()
-            .unwrap();
-        let reply = session
-            .get("imitate/*/hello")
-            .timeout(Duration::from_secs(10))
-            .wait()
-            .unwrap()
-            .recv()
-            .unwrap();
-        let info: RunInfo =
-            serde_json::from_slice(&reply.result().unwrap().payload().to_bytes()).unwrap();
-        let base = format!("imitate/{}", info.run_id);
-        Self {
-            session,
-            base,
-            info,
-        }
+        Self(Hostile::connect(endpoint, SECRET, None).unwrap())
     }
 
-    /// Joins as an honest host would (it has the secret): its own number and token.
-    fn join(&self, actors: u32) -> JoinReply {
-        let req = JoinRequest {
-            build: self.info.build.clone(),
-            schema: self.info.schema.clone(),
-            host_name: "hostile".into(),
-            actors,
-            labellers: 0,
-        };
-        let reply = self
-            .session
-            .get(format!("{}/join", self.base))
-            .payload(serde_json::to_vec(&req).unwrap())
-            .timeout(Duration::from_secs(10))
-            .wait()
-            .unwrap()
-            .recv()
-            .unwrap();
-        serde_json::from_slice(&reply.result().unwrap().payload().to_bytes()).unwrap()
+    fn join(&self, actors: u32) -> imitate_bridge::JoinReply {
+        self.0.join(actors, 0).unwrap()
     }
 
-    fn put(&self, key: &str, attachment: Vec<u8>, payload: Vec<u8>) {
-        self.session
-            .put(format!("{}/{key}", self.base), payload)
-            .attachment(attachment)
-            .wait()
+    fn put(
+        &self,
+        key: &str,
+        (tag, host, token, header): (Tag, u32, Token, Vec<u8>),
+        payload: Vec<u8>,
+    ) {
+        self.0
+            .put(key, (tag, host, &token), &header, payload)
             .unwrap();
     }
 }
@@ -147,24 +91,25 @@ fn a_hostile_host_cannot_speak_for_another_lock_out_commands_or_flood_the_bridge
     let weights_b = actor.weights_receiver().unwrap();
 
     // The hostile client joins too, and lists a node of its own.
-    let evil = Hostile::connect(&endpoint);
+    let evil = Evil::connect(&endpoint);
     let e = evil.join(1);
     assert_ne!(e.host, b.host);
     let roster = serde_json::json!({ "nodes": [[42u64, format!("actor-{}", e.index_base)]],
                                      "hosts": [], "epoch": 0 });
     evil.put(
         &format!("up/{}", e.host),
-        attachment(UP_ROSTER, e.host, &e.token, &[]),
+        attachment(Tag::Roster, e.host, &e.token, &[]),
         serde_json::to_vec(&roster).unwrap(),
     );
     // Everything host B sends up would reach a subscriber of another client's (a session
     // of its own: a session's own puts reach its own subscribers).
-    let spy = Hostile::connect(&endpoint);
+    let spy = Evil::connect(&endpoint);
     let seen_up = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
     let _spy = {
         let seen = seen_up.clone();
-        spy.session
-            .declare_subscriber(format!("{}/up/*", spy.base))
+        spy.0
+            .session()
+            .declare_subscriber(spy.0.key("up/*"))
             .callback(move |_| {
                 seen.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
             })
@@ -173,8 +118,9 @@ fn a_hostile_host_cannot_speak_for_another_lock_out_commands_or_flood_the_bridge
     };
     // A false `hello` for hosts that join later.
     let _liar = evil
-        .session
-        .declare_queryable(format!("{}/hello", evil.base))
+        .0
+        .session()
+        .declare_queryable(evil.0.key("hello"))
         .callback(|q| {
             let _ = q
                 .reply(q.key_expr().clone(), b"not the run".to_vec())
@@ -191,7 +137,7 @@ fn a_hostile_host_cannot_speak_for_another_lock_out_commands_or_flood_the_bridge
     };
     evil.put(
         "down",
-        attachment(DOWN_CONTROL, 0, &[0; 16], &header(&forged)),
+        attachment(Tag::Control, 0, &[0; 16], &header(&forged)),
         vec![],
     );
     let w = WeightsHeader {
@@ -200,14 +146,14 @@ fn a_hostile_host_cannot_speak_for_another_lock_out_commands_or_flood_the_bridge
     };
     evil.put(
         "down",
-        attachment(DOWN_WEIGHTS, 0, &[0; 16], &header(&w)),
+        attachment(Tag::Weights, 0, &[0; 16], &header(&w)),
         vec![0; 64],
     );
     // Host B's leave, with no token and with the hostile host's own; rows as host B.
     for token in [[0u8; 16], e.token] {
         evil.put(
             &format!("up/{}", b.host),
-            attachment(UP_LEAVE, b.host, &token, &[]),
+            attachment(Tag::Leave, b.host, &token, &[]),
             vec![],
         );
     }
@@ -219,14 +165,15 @@ fn a_hostile_host_cannot_speak_for_another_lock_out_commands_or_flood_the_bridge
     };
     evil.put(
         &format!("up/{}", b.host),
-        attachment(UP_ROWS, b.host, &e.token, &header(&as_b)),
+        attachment(Tag::Rows, b.host, &e.token, &header(&as_b)),
         rows_bytes(&vec![7.0; stride]),
     );
-    // Rows of host B's actor under its own number and token (a node it did not list),
-    // and a header of u32::MAX rows with one row's payload (of its own node).
+    // Rows of host B's actor under its own number and token (a node it did not list:
+    // dropped), and a header of u32::MAX rows with one row's payload (of its own node:
+    // the host is dropped, nothing of the batch goes on).
     evil.put(
         &format!("up/{}", e.host),
-        attachment(UP_ROWS, e.host, &e.token, &header(&as_b)),
+        attachment(Tag::Rows, e.host, &e.token, &header(&as_b)),
         rows_bytes(&vec![7.0; stride]),
     );
     let huge = BatchHeader {
@@ -237,13 +184,14 @@ fn a_hostile_host_cannot_speak_for_another_lock_out_commands_or_flood_the_bridge
     };
     evil.put(
         &format!("up/{}", e.host),
-        attachment(UP_ROWS, e.host, &e.token, &header(&huge)),
+        attachment(Tag::Rows, e.host, &e.token, &header(&huge)),
         rows_bytes(&vec![7.0; stride]),
     );
-    // Labelled rows from a host that declared no labellers: it is dropped.
+    // It joins again. Labelled rows from a host that declared no labellers: dropped.
+    let e2 = evil.join(1);
     evil.put(
-        &format!("up/{}", e.host),
-        attachment(UP_LABELLED, e.host, &e.token, &header(&huge)),
+        &format!("up/{}", e2.host),
+        attachment(Tag::Labelled, e2.host, &e2.token, &header(&huge)),
         vec![],
     );
 
@@ -266,11 +214,7 @@ fn a_hostile_host_cannot_speak_for_another_lock_out_commands_or_flood_the_bridge
     });
     for (h, n) in &got {
         let from_b = h.incarnation == actor.incarnation() && h.claim == 5 && *n == 2 * stride;
-        let bare_hostile = h.incarnation == 42 && *n == 0;
-        assert!(
-            from_b || bare_hostile,
-            "a forged batch reached host A: {h:?}, {n} numbers"
-        );
+        assert!(from_b, "a forged batch reached host A: {h:?}, {n} numbers");
     }
     assert_eq!(got.iter().filter(|(h, _)| h.claim == 5).count(), 1);
     let real = RoundCommand {
@@ -319,7 +263,7 @@ fn a_hostile_host_cannot_speak_for_another_lock_out_commands_or_flood_the_bridge
     for _ in 0..500 {
         evil.put(
             &format!("up/{}", f.host),
-            attachment(UP_ROWS, f.host, &f.token, &header(&huge)),
+            attachment(Tag::Rows, f.host, &f.token, &header(&huge)),
             big.clone(),
         );
     }
@@ -343,7 +287,7 @@ fn a_hostile_host_cannot_speak_for_another_lock_out_commands_or_flood_the_bridge
     stop.trigger();
     let s: ServeSummary = host_a.join().unwrap().unwrap();
     let _ = std::fs::remove_dir_all(&dir);
-    assert_eq!(s.joined, 3, "{s:?}");
+    assert_eq!(s.joined, 4, "{s:?}");
     assert!(
         s.forged_frames >= 3,
         "forged leave x2 and rows as host B: {s:?}"
@@ -352,8 +296,10 @@ fn a_hostile_host_cannot_speak_for_another_lock_out_commands_or_flood_the_bridge
     assert_eq!(s.rows_in, 4, "host B's rows only: {s:?}");
     // The flood's frames are of a node it did not list: each is dropped as it is read,
     // or, should they come faster than that, the host once its share is full.
+    // Dropped: the huge batch's host, the labelled rows' (and the flood's, should it
+    // come faster than the frames are read; else each is dropped as foreign).
     assert!(
-        s.dropped >= 1 && s.foreign_frames + u64::from(s.dropped) >= 3,
+        s.dropped >= 2 && s.foreign_frames + u64::from(s.dropped) >= 4,
         "{s:?}"
     );
 }

@@ -287,6 +287,11 @@ struct JoinCmd {
     /// run listens); 0: try once.
     #[arg(long, value_name = "SECONDS", default_value_t = 0.0)]
     wait: f64,
+    /// When the run is lost (nothing heard for 3 s: a partition; or its bridge
+    /// restarted), stop this host's roles and join again, trying for --wait seconds,
+    /// instead of exiting. Its blocks went to the run's others meanwhile.
+    #[arg(long)]
+    rejoin: bool,
 }
 
 #[derive(Args)]
@@ -832,6 +837,7 @@ impl JoinCmd {
     fn run(self) -> anyhow::Result<ExitCode> {
         joined_host::join(&joined_host::JoinArgs {
             claim_ahead: self.claim_ahead,
+            rejoin: self.rejoin,
             wait: std::time::Duration::from_secs_f64(self.wait.clamp(0.0, 86_400.0)),
             endpoint: &self.endpoint,
             actors: self.actors,

@@ -37,6 +37,9 @@ pub struct JoinArgs<'a> {
     pub wait: Duration,
     /// `actor.claim_ahead` of this host's actors.
     pub claim_ahead: usize,
+    /// Join again (trying for `wait`) when the run is lost (a partition, host A's
+    /// bridge restarted), instead of exiting.
+    pub rejoin: bool,
 }
 
 pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
@@ -54,10 +57,35 @@ pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
     );
     sweep_abandoned();
     let own_config = args.config.map(Config::load).transpose()?;
+    let mut started = started;
+    loop {
+        match join_once(args, own_config.as_ref(), started)? {
+            JoinEnd::Ended(code) => return Ok(code),
+            JoinEnd::Lost(why) => {
+                say!("{why}; joining again (for up to {:?})", args.wait);
+                started = Instant::now();
+            }
+        }
+    }
+}
+
+/// How one join ended: the join's exit, or (with `--rejoin`) the run lost.
+enum JoinEnd {
+    Ended(ExitCode),
+    Lost(String),
+}
+
+/// Reaches the run, joins it and supervises this host's roles until the run ends for
+/// them.
+fn join_once(
+    args: &JoinArgs,
+    own_config: Option<&Config>,
+    started: Instant,
+) -> anyhow::Result<JoinEnd> {
     let joining = reach(args, started)?;
     let info = joining.info().clone();
     let (config, theirs) = local_config(args, &info)?;
-    let ours = match &own_config {
+    let ours = match own_config {
         Some(c) => schema(c)?,
         None => theirs.clone(),
     };
@@ -114,7 +142,17 @@ pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
     run.namespace.remove_residue();
     let summary = summary?;
     say_summary(&run, &summary);
-    outcome(report?, lost.or(summary.lost))
+    let report = report?;
+    let lost = lost.or(summary.lost);
+    // Lost (its roles were stopped for it), not stopped by a signal nor failed.
+    if let Some(why) = &lost
+        && args.rejoin
+        && imitate_protocol::signals::received().is_none()
+        && report.failure.is_none()
+    {
+        return Ok(JoinEnd::Lost(why.clone()));
+    }
+    outcome(report, lost).map(JoinEnd::Ended)
 }
 
 /// `imitate certs DIR --host NAME...`: a run's TLS certificates; the files made.

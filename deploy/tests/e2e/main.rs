@@ -9,6 +9,7 @@
 //! and the command line's own surface (`cli.rs`).
 
 mod cli;
+mod hosts;
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -1607,6 +1608,21 @@ fn a_sweep_runs_its_grid_and_goes_on_where_it_stopped() {
     let _ = std::fs::remove_dir_all(&out);
 }
 
+/// Checks that the finished run in `dir` (of `rounds_config(rounds)`) has the one-host
+/// run's dataset byte for byte, every row it produced stored; its last round.
+fn has_one_hosts_data(dir: &Path, rounds: u32) -> RoundRecord {
+    let one_host = clean_run(rounds);
+    let (last, one) = (last_round(dir), last_round(&one_host));
+    assert_eq!(last.rows.stored, one.rows.stored);
+    assert_eq!(last.rows.produced, last.rows.stored, "{last:?}");
+    assert!(
+        dataset_files(&one_host) == dataset_files(dir),
+        "the dataset of {} depends on which host ran a block",
+        dir.display()
+    );
+    last
+}
+
 /// A free TCP port on loopback (the OS's choice; released for the test to listen on).
 fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")
@@ -1727,17 +1743,10 @@ fn a_run_across_two_hosts_gives_one_hosts_data_and_survives_losing_one() {
         "{b2_said:?}"
     );
     let dir = out.join("two-hosts");
-    let one_host = clean_run(24);
-    let (last, one) = (last_round(&dir), last_round(&one_host));
-    assert_eq!(last.rows.stored, one.rows.stored);
-    assert_eq!(last.rows.produced, last.rows.stored, "{last:?}");
+    let last = has_one_hosts_data(&dir, 24);
     assert!(
         last.peers_left >= 1,
         "the lost host's actor went unnoticed: {last:?}"
-    );
-    assert!(
-        dataset_files(&one_host) == dataset_files(&dir),
-        "the dataset depends on which host ran a block"
     );
     let learner_log = std::fs::read_to_string(dir.join("logs/learner.log")).unwrap();
     assert!(learner_log.contains("actor-32 joined"), "{learner_log}");

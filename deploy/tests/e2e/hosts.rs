@@ -1,0 +1,270 @@
+//! Runs across hosts that cannot hurt them: hosts that are network namespaces of their
+//! own, each with its own address (`ip netns`, veth pairs, made and removed by the test;
+//! addresses only inside them; skipped, saying so, where namespaces cannot be made: not
+//! root, no `ip`), a partition, and a hostile host.
+
+use super::*;
+
+/// Network namespaces for one test: host A (index 0) with a veth pair to each other
+/// host; host `i` reaches A at [`Net::a_addr`]`(i)`. Removed when dropped.
+struct Net {
+    names: Vec<String>,
+    /// Host `i`'s end of its pair with A (for taking its link down).
+    links: Vec<String>,
+    subnet: (u32, u32),
+}
+
+fn ip(args: &[&str]) -> Result<(), String> {
+    let o = Command::new("ip")
+        .args(args)
+        .output()
+        .map_err(|e| format!("ip: {e}"))?;
+    if o.status.success() {
+        Ok(())
+    } else {
+        Err(format!(
+            "ip {}: {}",
+            args.join(" "),
+            String::from_utf8_lossy(&o.stderr).trim()
+        ))
+    }
+}
+
+impl Net {
+    /// `hosts` namespaces (A and `hosts - 1` others), or why they cannot be made.
+    fn new(tag: u32, hosts: usize) -> Result<Self, String> {
+        let id = std::process::id() & 0xffff;
+        let mut net = Self {
+            names: (0..hosts).map(|i| format!("imx{id:x}t{tag}h{i}")).collect(),
+            links: Vec::new(),
+            subnet: (20 + (id % 200), tag),
+        };
+        for n in &net.names {
+            ip(&["netns", "add", n])?;
+            ip(&["-n", n, "link", "set", "lo", "up"])?;
+        }
+        for i in 1..hosts {
+            let (a_end, b_end) = (format!("ix{id:x}t{tag}a{i}"), format!("ix{id:x}t{tag}b{i}"));
+            ip(&[
+                "link", "add", &a_end, "type", "veth", "peer", "name", &b_end,
+            ])?;
+            ip(&["link", "set", &a_end, "netns", &net.names[0]])?;
+            ip(&["link", "set", &b_end, "netns", &net.names[i]])?;
+            let (a, b) = (net.addr(i, 1), net.addr(i, 2));
+            ip(&[
+                "-n",
+                &net.names[0],
+                "addr",
+                "add",
+                &format!("{a}/24"),
+                "dev",
+                &a_end,
+            ])?;
+            ip(&[
+                "-n",
+                &net.names[i],
+                "addr",
+                "add",
+                &format!("{b}/24"),
+                "dev",
+                &b_end,
+            ])?;
+            ip(&["-n", &net.names[0], "link", "set", &a_end, "up"])?;
+            ip(&["-n", &net.names[i], "link", "set", &b_end, "up"])?;
+            net.links.push(b_end);
+        }
+        Ok(net)
+    }
+
+    /// Address `end` (1: A's side, 2: the host's) of host `i`'s pair with A.
+    fn addr(&self, i: usize, end: u32) -> String {
+        format!(
+            "10.{}.{}.{end}",
+            self.subnet.0,
+            self.subnet.1 * 16 + i as u32
+        )
+    }
+
+    /// Host A's address as host `i` reaches it.
+    fn a_addr(&self, i: usize) -> String {
+        self.addr(i, 1)
+    }
+
+    /// `imitate ARGS` inside host `i`'s namespace.
+    fn imitate(&self, i: usize) -> Command {
+        let mut cmd = Command::new("ip");
+        cmd.args(["netns", "exec", &self.names[i]])
+            .arg(imitate_bin())
+            .current_dir(repo());
+        cmd
+    }
+
+    /// Takes host `i`'s link to A down, or up again.
+    fn link(&self, i: usize, up: bool) {
+        let state = if up { "up" } else { "down" };
+        ip(&[
+            "-n",
+            &self.names[i],
+            "link",
+            "set",
+            &self.links[i - 1],
+            state,
+        ])
+        .unwrap();
+    }
+}
+
+impl Drop for Net {
+    fn drop(&mut self) {
+        // Deleting a namespace deletes the veth ends inside it.
+        for n in &self.names {
+            let _ = ip(&["netns", "del", n]);
+        }
+    }
+}
+
+/// Three hosts, each a network namespace with its own address: the run with one actor
+/// on A, and one actor joined from each of B and C over real veth links. B's link is
+/// taken down for 5 s mid-run: A declares it lost and hands its blocks out, B's roles
+/// stop, and when the link returns B joins again (`--rejoin`). The dataset is the
+/// one-host run's byte for byte, with B gone and back and C there throughout.
+#[test]
+fn a_run_across_three_network_namespaces_survives_a_partition_with_one_hosts_data() {
+    let net = match Net::new(1, 3) {
+        Ok(n) => n,
+        Err(why) => {
+            eprintln!("skipped: cannot make network namespaces here ({why})");
+            return;
+        }
+    };
+    let out = scratch("netns");
+    let _logs = LogsOnPanic(vec![out.clone()]);
+    let config = rounds_config(&out, 24);
+    let key = secret_file(&out);
+    let port = 7447;
+    let mut a = net
+        .imitate(0)
+        .args(["run", &config, "--out"])
+        .arg(&out)
+        .args(["--name", "netns", "--actors", "1"])
+        .args([
+            "--listen",
+            &format!("tcp/0.0.0.0:{port}"),
+            "--secret-file",
+            &key,
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let rx = lines(&mut a);
+    wait_for_line(&rx, "listening for hosts", Duration::from_secs(60));
+    let join = |i: usize, name: &str| {
+        let b_out = out.join(name);
+        let err = std::fs::File::create(out.join(format!("{name}.err"))).unwrap();
+        let endpoint = format!("tcp/{}:{port}", net.a_addr(i));
+        let mut child = net
+            .imitate(i)
+            .args([
+                "join", &endpoint, "--actors", "1", "--wait", "60", "--rejoin",
+            ])
+            .args(["--secret-file", &key, "--out"])
+            .arg(&b_out)
+            .stdout(Stdio::piped())
+            .stderr(err)
+            .spawn()
+            .unwrap();
+        let rx = lines(&mut child);
+        (child, rx)
+    };
+    let (mut b, rx_b) = join(1, "b");
+    let (mut c, rx_c) = join(2, "c");
+    wait_for_line(&rx_b, "first rows sent to the run", Duration::from_secs(90));
+    wait_for_line(&rx_c, "first rows sent to the run", Duration::from_secs(90));
+    // The partition: B's link down for 5 s.
+    net.link(1, false);
+    let down = Instant::now();
+    wait_for_line(&rx, ") lost: nothing heard", Duration::from_secs(30));
+    std::thread::sleep(Duration::from_secs(5).saturating_sub(down.elapsed()));
+    net.link(1, true);
+    let back = wait_for_line(&rx_b, "as host 3", Duration::from_secs(60));
+    assert!(back.contains("joined run netns"), "{back}");
+    let status = wait_with_deadline(&mut a, Duration::from_secs(240));
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(a.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    assert!(status.success(), "{status}: {stderr}");
+    for (child, rx, name) in [(&mut b, &rx_b, "b"), (&mut c, &rx_c, "c")] {
+        let status = wait_with_deadline(child, Duration::from_secs(60));
+        let said: Vec<String> = rx.try_iter().collect();
+        assert!(status.success(), "host {name}: {status}: {said:?}");
+    }
+    let dir = out.join("netns");
+    let last = has_one_hosts_data(&dir, 24);
+    assert!(last.peers_left >= 1, "B's loss went unnoticed: {last:?}");
+    assert_eq!(residue(&dir), Vec::<PathBuf>::new());
+    drop(net);
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// A hostile host (it holds the run's secret) attacks a run across two hosts on loopback
+/// for 8 s with forged commands, weights, leaves and rows for other hosts, malformed and
+/// NaN rows, labelled rows without labellers and floods (`imitate_bridge::chaos`),
+/// joining again each time it is dropped. The learner never fails, the honest host stays,
+/// host A names and drops the hostile one, and the dataset is the one-host run's.
+#[test]
+fn a_hostile_host_changes_nothing_a_run_computes() {
+    let out = scratch("hostile");
+    let _logs = LogsOnPanic(vec![out.clone()]);
+    let config = rounds_config(&out, 24);
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let key = secret_file(&out);
+    let args = ["--name", "attacked", "--actors", "1", "--listen", &endpoint];
+    let mut a = run(
+        &config,
+        &out,
+        &[&args[..], &["--secret-file", &key]].concat(),
+    );
+    let rx = lines(&mut a);
+    let b_out = out.join("b");
+    let mut b = join(&endpoint, &key, &b_out, &[]);
+    let rx_b = lines(&mut b);
+    wait_for_line(&rx_b, "first rows sent to the run", Duration::from_secs(90));
+    let secret = std::fs::read_to_string(&key).unwrap().trim().to_owned();
+    let attacker = {
+        let endpoint = endpoint.clone();
+        std::thread::spawn(move || {
+            let spec = imitate_envs::spec("reacher").unwrap();
+            let stride = imitate_protocol::messages::TransitionLayout {
+                obs_dim: spec.obs_dim,
+                act_dim: spec.act_dim,
+            }
+            .stride();
+            let evil = imitate_bridge::chaos::Hostile::connect(&endpoint, &secret, None)?;
+            evil.attack(Duration::from_secs(8), stride)
+        })
+    };
+    let sent = attacker.join().unwrap();
+    // The run may have finished under the attack: a join refused then ends it.
+    let sent = match sent {
+        Ok(n) => n,
+        Err(e) => {
+            let said: Vec<String> = rx.try_iter().collect();
+            assert!(said.iter().any(|l| l.contains("round ")), "{e}: {said:?}");
+            0
+        }
+    };
+    let status = wait_with_deadline(&mut a, Duration::from_secs(240));
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(a.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    assert!(status.success(), "{status}: {stderr}");
+    let status_b = wait_with_deadline(&mut b, Duration::from_secs(60));
+    assert!(status_b.success(), "the honest host: {status_b}");
+    let said: Vec<String> = rx.try_iter().collect();
+    assert!(
+        said.iter()
+            .any(|l| l.contains("dropped host") && l.contains("(hostile)")),
+        "host A did not name the hostile host ({sent} frames sent): {said:?}"
+    );
+    has_one_hosts_data(&out.join("attacked"), 24);
+    let _ = std::fs::remove_dir_all(&out);
+}
