@@ -124,7 +124,8 @@ impl Drop for Net {
 }
 
 /// Three hosts, each a network namespace with its own address: the run with one actor
-/// on A, and one actor joined from each of B and C over real veth links. B's link is
+/// on A, and one actor joined from each of B and C (C with a labeller of its own, so its
+/// rows cross labelled) over real veth links. B's link is
 /// taken down for 5 s mid-run: A declares it lost and hands its blocks out, B's roles
 /// stop, and when the link returns B joins again (`--rejoin`). The dataset is the
 /// one-host run's byte for byte, with B gone and back and C there throughout.
@@ -159,7 +160,7 @@ fn a_run_across_three_network_namespaces_survives_a_partition_with_one_hosts_dat
         .unwrap();
     let rx = lines(&mut a);
     wait_for_line(&rx, "listening for hosts", Duration::from_secs(60));
-    let join = |i: usize, name: &str| {
+    let join = |i: usize, name: &str, extra: &[&str]| {
         let b_out = out.join(name);
         let err = std::fs::File::create(out.join(format!("{name}.err"))).unwrap();
         let endpoint = format!("tcp/{}:{port}", net.a_addr(i));
@@ -170,6 +171,7 @@ fn a_run_across_three_network_namespaces_survives_a_partition_with_one_hosts_dat
             ])
             .args(["--secret-file", &key, "--out"])
             .arg(&b_out)
+            .args(extra)
             .stdout(Stdio::piped())
             .stderr(err)
             .spawn()
@@ -177,8 +179,9 @@ fn a_run_across_three_network_namespaces_survives_a_partition_with_one_hosts_dat
         let rx = lines(&mut child);
         (child, rx)
     };
-    let (mut b, rx_b) = join(1, "b");
-    let (mut c, rx_c) = join(2, "c");
+    let (mut b, rx_b) = join(1, "b", &[]);
+    // C labels its own rows: they cross labelled.
+    let (mut c, rx_c) = join(2, "c", &["--labellers", "1"]);
     wait_for_line(&rx_b, "first rows sent to the run", Duration::from_secs(90));
     wait_for_line(&rx_c, "first rows sent to the run", Duration::from_secs(90));
     // The partition: B's link down for 5 s.
