@@ -253,6 +253,7 @@ pub(crate) fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> any
     }
     push_pair_figures(&m, figs);
     push_tls_figures(&m, &m_tls, figs);
+    netns_figures(&runs, settings, figs)?;
     note!(
         "bridge: rounds {from}..{rounds} measured (the joined actor's); every pair's datasets \
          byte-identical"
@@ -274,11 +275,23 @@ struct PairRuns {
 }
 
 impl PairRuns {
-    /// Starts `imitate ARGS`; its stderr goes to OUT/NAME.err (a failure quotes it).
-    fn start(&self, name: &str, args: &[&str]) -> anyhow::Result<std::process::Child> {
-        Ok(self
-            .exe
-            .command()
+    /// Starts `imitate ARGS`, inside host `i`'s namespace of `net` if given; its stderr
+    /// goes to OUT/NAME.err (a failure quotes it).
+    fn start_in(
+        &self,
+        ns: Option<(&crate::netns::Net, usize)>,
+        name: &str,
+        args: &[&str],
+    ) -> anyhow::Result<std::process::Child> {
+        let mut cmd = match ns {
+            Some((net, i)) => {
+                let mut c = net.command(i, &self.exe.program);
+                c.args(&self.exe.prefix);
+                c
+            }
+            None => self.exe.command(),
+        };
+        Ok(cmd
             .args(args)
             .stdout(Stdio::piped())
             .stderr(std::fs::File::create(self.out.join(format!("{name}.err")))?)
@@ -316,44 +329,77 @@ impl PairRuns {
     /// runs' figures ([`pair_figures`]) and the latest round the joined actor reached
     /// the learner in.
     fn pair(&self, pair: usize, pairs: usize) -> anyhow::Result<([f64; 8], [f64; 8], u32)> {
-        let local_name = format!("local-{pair}");
+        let (local_name, one) = self.one_host(None, &format!("local-{pair}"), pair, pairs)?;
+        let key = self.key(&format!("key-{pair}"))?;
+        let loopback = |tls: bool| {
+            let proto = if tls { "tls" } else { "tcp" };
+            let endpoint = format!("{proto}/127.0.0.1:{}", free_port()?);
+            anyhow::Ok(Placement {
+                label: proto.into(),
+                tls,
+                net: None,
+                listen: endpoint.clone(),
+                join: endpoint,
+                join_extra: Vec::new(),
+                proxy: None,
+            })
+        };
+        let (tcp, j1) = self.bridged(pair, pairs, &key, &loopback(false)?, &local_name, &one)?;
+        let (tls, j2) = self.bridged(pair, pairs, &key, &loopback(true)?, &local_name, &one)?;
+        Ok((tcp, tls, j1.max(j2)))
+    }
+
+    /// The run on one host (2 actors) as `name`, in host A's namespace of `net` if given:
+    /// its name and rounds.
+    fn one_host(
+        &self,
+        net: Option<&crate::netns::Net>,
+        name: &str,
+        pair: usize,
+        pairs: usize,
+    ) -> anyhow::Result<(String, Vec<RoundRecord>)> {
         note!(
             "bridge: pair {}/{pairs}: the run on one host (2 actors)",
             pair + 1
         );
-        let mut local = self.start(&local_name, &self.run_args(&local_name, &["--actors", "2"]))?;
+        let ns = net.map(|n| (n, 0));
+        let mut local = self.start_in(ns, name, &self.run_args(name, &["--actors", "2"]))?;
         anyhow::ensure!(local.wait()?.success(), "the one-host benchmark run failed");
-        let one = imitate_learner::log::read(&self.out.join(&local_name).join("log.csv"))?;
-        let key = self.out.join(format!("key-{pair}"));
-        let _ = std::fs::remove_file(&key);
-        imitate_bridge::write_secret(&key)?;
-        let key = key.to_string_lossy().into_owned();
-        let (tcp, j1) = self.bridged(pair, pairs, &key, false, &local_name, &one)?;
-        let (tls, j2) = self.bridged(pair, pairs, &key, true, &local_name, &one)?;
-        Ok((tcp, tls, j1.max(j2)))
+        let one = imitate_learner::log::read(&self.out.join(name).join("log.csv"))?;
+        Ok((name.to_owned(), one))
     }
 
-    /// The run with one actor here and one joined over the loopback bridge (TLS or
-    /// TCP), checked byte for byte against the one-host run `local_name`: its figures
-    /// and the round the joined actor came in.
+    /// A fresh secret's file in the output folder.
+    fn key(&self, name: &str) -> anyhow::Result<String> {
+        let key = self.out.join(name);
+        let _ = std::fs::remove_file(&key);
+        imitate_bridge::write_secret(&key)?;
+        Ok(key.to_string_lossy().into_owned())
+    }
+
+    /// The run with one actor on host A and one joined from host B as `at` places them,
+    /// checked byte for byte against the one-host run `local_name`: its figures and the
+    /// round the joined actor came in.
     fn bridged(
         &self,
         pair: usize,
         pairs: usize,
         key: &str,
-        tls: bool,
+        at: &Placement,
         local_name: &str,
         one: &[RoundRecord],
     ) -> anyhow::Result<([f64; 8], u32)> {
-        let proto = if tls { "tls" } else { "tcp" };
-        let bridged_name = format!("bridged-{proto}-{pair}");
-        let port = std::net::TcpListener::bind("127.0.0.1:0")?
-            .local_addr()?
-            .port();
-        let endpoint = format!("{proto}/127.0.0.1:{port}");
+        let slug: String = at
+            .label
+            .chars()
+            .map(|c| if c.is_ascii_alphanumeric() { c } else { '-' })
+            .collect();
+        let bridged_name = format!("bridged-{slug}-{pair}");
         note!(
-            "bridge: pair {}/{pairs}: 1 actor here and 1 joined over {endpoint}",
-            pair + 1
+            "bridge: pair {}/{pairs}: 1 actor here and 1 joined over {} ({})",
+            pair + 1,
+            at.join,
+            at.label
         );
         let files = |host: &str| -> Vec<String> {
             let f = |name: String| self.certs.join(name).to_string_lossy().into_owned();
@@ -366,14 +412,22 @@ impl PairRuns {
                 f(format!("{host}.key")),
             ]
         };
-        let mut args: Vec<String> = ["--actors", "1", "--listen", &endpoint, "--secret-file", key]
-            .map(String::from)
-            .to_vec();
-        if tls {
+        let mut args: Vec<String> = [
+            "--actors",
+            "1",
+            "--listen",
+            &at.listen,
+            "--secret-file",
+            key,
+        ]
+        .map(String::from)
+        .to_vec();
+        if at.tls {
             args.extend(files("127.0.0.1"));
         }
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
-        let mut a = self.start(&bridged_name, &self.run_args(&bridged_name, &args))?;
+        let (a_ns, b_ns) = (at.net.map(|n| (n, 0)), at.net.map(|n| (n, 1)));
+        let mut a = self.start_in(a_ns, &bridged_name, &self.run_args(&bridged_name, &args))?;
         let _rx_a = child_lines(&mut a)?;
         wait_for_round(
             &self.out.join(&bridged_name),
@@ -381,14 +435,36 @@ impl PairRuns {
             &mut a,
             Duration::from_secs(120),
         )?;
-        let join_name = format!("joined-{proto}-{pair}");
+        let proxy = match &at.proxy {
+            Some((listen, to, ms)) => {
+                let ms = ms.to_string();
+                let args = [
+                    "bench-proxy",
+                    "--listen",
+                    listen,
+                    "--to",
+                    to,
+                    "--delay-ms",
+                    &ms,
+                ];
+                Some(Killed(self.start_in(
+                    b_ns,
+                    &format!("proxy-{slug}-{pair}"),
+                    &args,
+                )?))
+            }
+            None => None,
+        };
+        let join_name = format!("joined-{slug}-{pair}");
         let b_out = self.out.join(&join_name);
         let b_out_s = b_out.to_string_lossy().into_owned();
         let mut join: Vec<String> = [
             "join",
-            &endpoint,
+            &at.join,
             "--actors",
             "1",
+            "--wait",
+            "30",
             "--secret-file",
             key,
             "--out",
@@ -396,14 +472,16 @@ impl PairRuns {
         ]
         .map(String::from)
         .to_vec();
-        if tls {
+        if at.tls {
             join.extend(files("b"));
         }
+        join.extend(at.join_extra.iter().cloned());
         let join: Vec<&str> = join.iter().map(String::as_str).collect();
-        let mut b = self.start(&join_name, &join)?;
+        let mut b = self.start_in(b_ns, &join_name, &join)?;
         // Read, so neither blocks on a full pipe; their figures come from their files.
         let _rx_b = child_lines(&mut b)?;
         let (sa, sb) = (a.wait()?, b.wait()?);
+        drop(proxy);
         anyhow::ensure!(
             sa.success() && sb.success(),
             "the bridged run failed ({sa}, {sb}):\n{}\n{}",
@@ -413,7 +491,8 @@ impl PairRuns {
         let two = imitate_learner::log::read(&self.out.join(&bridged_name).join("log.csv"))?;
         anyhow::ensure!(
             self.files(local_name)? == self.files(&bridged_name)?,
-            "the run bridged over {proto} has another dataset than the one-host run's"
+            "the run bridged over {} has another dataset than the one-host run's",
+            at.label
         );
         // The rounds the joined actor was there for from their start.
         let events = run_events(&self.out.join(&bridged_name))?;
@@ -428,6 +507,123 @@ impl PairRuns {
         let host = run_events(&b_out.join(format!("{bridged_name}-joined")))?;
         Ok((pair_figures(one, &two, joined, &host), joined))
     }
+}
+
+/// Where a bridged run's two hosts are and how B reaches A.
+struct Placement<'a> {
+    /// What the figures call it (`tcp`, `tls`, `netns 10 ms`, ...).
+    label: String,
+    tls: bool,
+    /// Host A in namespace 0, host B in namespace 1; or both on this host's loopback.
+    net: Option<&'a crate::netns::Net>,
+    /// Host A's `--listen`, and the endpoint host B joins.
+    listen: String,
+    join: String,
+    join_extra: Vec<String>,
+    /// A delaying proxy in host B's namespace: listen, forward to, delay each way (ms).
+    proxy: Option<(String, String, f64)>,
+}
+
+/// A child killed when dropped (a proxy runs until killed).
+struct Killed(std::process::Child);
+
+impl Drop for Killed {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn free_port() -> anyhow::Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port())
+}
+
+/// DAgger collection with one actor on each of two network namespaces (hosts A and B on
+/// a veth link of their own), at 0 ms and 10 ms added round trip (a proxy in B's
+/// namespace delays each way by 5 ms), the latter with the default claim-ahead (4 waves)
+/// and with 16; against the same run on one host, in host A's namespace, in each set.
+fn netns_figures(
+    runs: &PairRuns,
+    settings: &Settings,
+    figs: &mut Vec<Figure>,
+) -> anyhow::Result<()> {
+    let net = match crate::netns::Net::new(15, 2) {
+        Ok(n) => n,
+        Err(why) => {
+            note!("bridge: across network namespaces: skipped ({why}; it needs root and `ip`)");
+            return Ok(());
+        }
+    };
+    let sets = if settings.quick { 1 } else { 3 };
+    let port = 7447;
+    let a = net.a_addr(1);
+    let placements = [
+        ("netns 0 ms", 0.0, 4),
+        ("netns 10 ms", 5.0, 4),
+        ("netns 10 ms", 5.0, 16),
+    ];
+    let mut m: Vec<Vec<[f64; 8]>> = vec![Vec::new(); placements.len()];
+    for set in 0..sets {
+        let (local_name, one) =
+            runs.one_host(Some(&net), &format!("netns-local-{set}"), set, sets)?;
+        let key = runs.key(&format!("netns-key-{set}"))?;
+        for (k, (label, delay, ahead)) in placements.iter().enumerate() {
+            let proxy_port = 7448 + k as u16;
+            let (join, proxy) = if *delay > 0.0 {
+                let listen = format!("127.0.0.1:{proxy_port}");
+                (
+                    format!("tcp/{listen}"),
+                    Some((listen, format!("{a}:{port}"), *delay)),
+                )
+            } else {
+                (format!("tcp/{a}:{port}"), None)
+            };
+            let at = Placement {
+                label: format!("{label}, claim-ahead {ahead}"),
+                tls: false,
+                net: Some(&net),
+                listen: format!("tcp/0.0.0.0:{port}"),
+                join,
+                join_extra: vec!["--claim-ahead".into(), ahead.to_string()],
+                proxy,
+            };
+            let (f, _) = runs.bridged(set, sets, &key, &at, &local_name, &one)?;
+            m[k].push(f);
+        }
+    }
+    let med = |m: &[[f64; 8]], i: usize| median(m.iter().map(|r| r[i]).collect());
+    for (k, (label, _, ahead)) in placements.iter().enumerate() {
+        let (r1, r2) = (med(&m[k], 0), med(&m[k], 1));
+        let mut f = Figure::new(
+            "bridge",
+            format!(
+                "DAgger collection, 1 actor on each of 2 network namespaces, {label} added round \
+                 trip, claim-ahead {ahead} (median of {sets})"
+            ),
+            "rows/s",
+            r2,
+        )
+        .against(r1, "the same run, 2 actors on one host (measured)", r2 / r1);
+        if k == 0 {
+            f = f.goal(">= 0.9x the one-host run", r2 >= 0.9 * r1);
+        }
+        figs.push(f);
+        figs.push(Figure::new(
+            "bridge",
+            format!("  weights broadcast across, {label}, claim-ahead {ahead}, p50"),
+            "ms",
+            med(&m[k], 2),
+        ));
+        figs.push(Figure::new(
+            "bridge",
+            format!("  weights broadcast across, {label}, claim-ahead {ahead}, p99"),
+            "ms",
+            med(&m[k], 3),
+        ));
+    }
+    Ok(())
 }
 
 /// A pair's figures (see [`push_pair_figures`]): its runs' rounds on one host and two, the

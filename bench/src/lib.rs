@@ -76,6 +76,7 @@ mod e2e;
 mod env;
 mod faults;
 mod learner;
+pub mod netns;
 mod ppo;
 mod python;
 mod scaling;

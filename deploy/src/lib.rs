@@ -220,6 +220,17 @@ enum Command {
         #[arg(long)]
         namespace: Option<String>,
     },
+    /// A TCP proxy that delays what it forwards, both ways (`bench bridge` adds latency
+    /// between hosts with it: this kernel has no netem).
+    #[command(hide = true)]
+    BenchProxy {
+        #[arg(long)]
+        listen: String,
+        #[arg(long)]
+        to: String,
+        #[arg(long)]
+        delay_ms: f64,
+    },
     /// Role: the learner of a prepared run directory (started by `run`, or by hand).
     Learner {
         /// Run directory holding config.toml and namespace.
@@ -771,6 +782,16 @@ fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
         Command::Import(c) => c.run(),
         Command::Export(c) => c.run(),
         Command::Bench(c) => c.run(),
+        Command::BenchProxy {
+            listen,
+            to,
+            delay_ms,
+        } => imitate_bench::netns::proxy(
+            &listen,
+            &to,
+            std::time::Duration::from_secs_f64(delay_ms.max(0.0) / 1000.0),
+        )
+        .map(|()| ExitCode::SUCCESS),
         Command::BenchPeer {
             kind,
             index,

@@ -5,122 +5,13 @@
 
 use super::*;
 
-/// Network namespaces for one test: host A (index 0) with a veth pair to each other
-/// host; host `i` reaches A at [`Net::a_addr`]`(i)`. Removed when dropped.
-struct Net {
-    names: Vec<String>,
-    /// Host `i`'s end of its pair with A (for taking its link down).
-    links: Vec<String>,
-    subnet: (u32, u32),
-}
+use imitate_bench::netns::Net;
 
-fn ip(args: &[&str]) -> Result<(), String> {
-    let o = Command::new("ip")
-        .args(args)
-        .output()
-        .map_err(|e| format!("ip: {e}"))?;
-    if o.status.success() {
-        Ok(())
-    } else {
-        Err(format!(
-            "ip {}: {}",
-            args.join(" "),
-            String::from_utf8_lossy(&o.stderr).trim()
-        ))
-    }
-}
-
-impl Net {
-    /// `hosts` namespaces (A and `hosts - 1` others), or why they cannot be made.
-    fn new(tag: u32, hosts: usize) -> Result<Self, String> {
-        let id = std::process::id() & 0xffff;
-        let mut net = Self {
-            names: (0..hosts).map(|i| format!("imx{id:x}t{tag}h{i}")).collect(),
-            links: Vec::new(),
-            subnet: (20 + (id % 200), tag),
-        };
-        for n in &net.names {
-            ip(&["netns", "add", n])?;
-            ip(&["-n", n, "link", "set", "lo", "up"])?;
-        }
-        for i in 1..hosts {
-            let (a_end, b_end) = (format!("ix{id:x}t{tag}a{i}"), format!("ix{id:x}t{tag}b{i}"));
-            ip(&[
-                "link", "add", &a_end, "type", "veth", "peer", "name", &b_end,
-            ])?;
-            ip(&["link", "set", &a_end, "netns", &net.names[0]])?;
-            ip(&["link", "set", &b_end, "netns", &net.names[i]])?;
-            let (a, b) = (net.addr(i, 1), net.addr(i, 2));
-            ip(&[
-                "-n",
-                &net.names[0],
-                "addr",
-                "add",
-                &format!("{a}/24"),
-                "dev",
-                &a_end,
-            ])?;
-            ip(&[
-                "-n",
-                &net.names[i],
-                "addr",
-                "add",
-                &format!("{b}/24"),
-                "dev",
-                &b_end,
-            ])?;
-            ip(&["-n", &net.names[0], "link", "set", &a_end, "up"])?;
-            ip(&["-n", &net.names[i], "link", "set", &b_end, "up"])?;
-            net.links.push(b_end);
-        }
-        Ok(net)
-    }
-
-    /// Address `end` (1: A's side, 2: the host's) of host `i`'s pair with A.
-    fn addr(&self, i: usize, end: u32) -> String {
-        format!(
-            "10.{}.{}.{end}",
-            self.subnet.0,
-            self.subnet.1 * 16 + i as u32
-        )
-    }
-
-    /// Host A's address as host `i` reaches it.
-    fn a_addr(&self, i: usize) -> String {
-        self.addr(i, 1)
-    }
-
-    /// `imitate ARGS` inside host `i`'s namespace.
-    fn imitate(&self, i: usize) -> Command {
-        let mut cmd = Command::new("ip");
-        cmd.args(["netns", "exec", &self.names[i]])
-            .arg(imitate_bin())
-            .current_dir(repo());
-        cmd
-    }
-
-    /// Takes host `i`'s link to A down, or up again.
-    fn link(&self, i: usize, up: bool) {
-        let state = if up { "up" } else { "down" };
-        ip(&[
-            "-n",
-            &self.names[i],
-            "link",
-            "set",
-            &self.links[i - 1],
-            state,
-        ])
-        .unwrap();
-    }
-}
-
-impl Drop for Net {
-    fn drop(&mut self) {
-        // Deleting a namespace deletes the veth ends inside it.
-        for n in &self.names {
-            let _ = ip(&["netns", "del", n]);
-        }
-    }
+/// `imitate ARGS` inside host `i`'s namespace of `net`.
+fn imitate_in(net: &Net, i: usize) -> Command {
+    let mut cmd = net.command(i, &imitate_bin());
+    cmd.current_dir(repo());
+    cmd
 }
 
 /// Three hosts, each a network namespace with its own address: the run with one actor
@@ -143,8 +34,7 @@ fn a_run_across_three_network_namespaces_survives_a_partition_with_one_hosts_dat
     let config = rounds_config(&out, 24);
     let key = secret_file(&out);
     let port = 7447;
-    let mut a = net
-        .imitate(0)
+    let mut a = imitate_in(&net, 0)
         .args(["run", &config, "--out"])
         .arg(&out)
         .args(["--name", "netns", "--actors", "1"])
@@ -164,8 +54,7 @@ fn a_run_across_three_network_namespaces_survives_a_partition_with_one_hosts_dat
         let b_out = out.join(name);
         let err = std::fs::File::create(out.join(format!("{name}.err"))).unwrap();
         let endpoint = format!("tcp/{}:{port}", net.a_addr(i));
-        let mut child = net
-            .imitate(i)
+        let mut child = imitate_in(&net, i)
             .args([
                 "join", &endpoint, "--actors", "1", "--wait", "60", "--rejoin",
             ])
@@ -185,11 +74,11 @@ fn a_run_across_three_network_namespaces_survives_a_partition_with_one_hosts_dat
     wait_for_line(&rx_b, "first rows sent to the run", Duration::from_secs(90));
     wait_for_line(&rx_c, "first rows sent to the run", Duration::from_secs(90));
     // The partition: B's link down for 5 s.
-    net.link(1, false);
+    net.link(1, false).unwrap();
     let down = Instant::now();
     wait_for_line(&rx, ") lost: nothing heard", Duration::from_secs(30));
     std::thread::sleep(Duration::from_secs(5).saturating_sub(down.elapsed()));
-    net.link(1, true);
+    net.link(1, true).unwrap();
     let back = wait_for_line(&rx_b, "as host 3", Duration::from_secs(60));
     assert!(back.contains("joined run netns"), "{back}");
     let status = wait_with_deadline(&mut a, Duration::from_secs(240));
