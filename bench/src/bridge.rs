@@ -328,7 +328,7 @@ impl PairRuns {
     /// One set: the run on one host, then bridged over TCP and over TLS; the bridged
     /// runs' figures ([`pair_figures`]) and the latest round the joined actor reached
     /// the learner in.
-    fn pair(&self, pair: usize, pairs: usize) -> anyhow::Result<([f64; 8], [f64; 8], u32)> {
+    fn pair(&self, pair: usize, pairs: usize) -> anyhow::Result<([f64; 9], [f64; 9], u32)> {
         let (local_name, one) = self.one_host(None, &format!("local-{pair}"), pair, pairs)?;
         let key = self.key(&format!("key-{pair}"))?;
         let loopback = |tls: bool| {
@@ -388,7 +388,7 @@ impl PairRuns {
         at: &Placement,
         local_name: &str,
         one: &[RoundRecord],
-    ) -> anyhow::Result<([f64; 8], u32)> {
+    ) -> anyhow::Result<([f64; 9], u32)> {
         let slug: String = at
             .label
             .chars()
@@ -465,6 +465,9 @@ impl PairRuns {
             "1",
             "--wait",
             "30",
+            // A link that breaks (zenoh's TLS link does under load) takes frames with it:
+            // the host is dropped, and joins again.
+            "--rejoin",
             "--secret-file",
             key,
             "--out",
@@ -479,9 +482,13 @@ impl PairRuns {
         let join: Vec<&str> = join.iter().map(String::as_str).collect();
         let mut b = self.start_in(b_ns, &join_name, &join)?;
         // Read, so neither blocks on a full pipe; their figures come from their files.
-        let _rx_b = child_lines(&mut b)?;
+        let rx_b = child_lines(&mut b)?;
         let (sa, sb) = (a.wait()?, b.wait()?);
         drop(proxy);
+        let joins = rx_b
+            .try_iter()
+            .filter(|l| l.starts_with("joined run"))
+            .count();
         anyhow::ensure!(
             sa.success() && sb.success(),
             "the bridged run failed ({sa}, {sb}):\n{}\n{}",
@@ -505,7 +512,9 @@ impl PairRuns {
         );
         // The joined host's own events (its run directory is the run's name + `-joined`).
         let host = run_events(&b_out.join(format!("{bridged_name}-joined")))?;
-        Ok((pair_figures(one, &two, joined, &host), joined))
+        let mut f = pair_figures(one, &two, joined, &host);
+        f[8] = joins.saturating_sub(1) as f64;
+        Ok((f, joined))
     }
 }
 
@@ -564,7 +573,7 @@ fn netns_figures(
         ("netns 10 ms", 5.0, 4),
         ("netns 10 ms", 5.0, 16),
     ];
-    let mut m: Vec<Vec<[f64; 8]>> = vec![Vec::new(); placements.len()];
+    let mut m: Vec<Vec<[f64; 9]>> = vec![Vec::new(); placements.len()];
     for set in 0..sets {
         let (local_name, one) =
             runs.one_host(Some(&net), &format!("netns-local-{set}"), set, sets)?;
@@ -593,7 +602,7 @@ fn netns_figures(
             m[k].push(f);
         }
     }
-    let med = |m: &[[f64; 8]], i: usize| median(m.iter().map(|r| r[i]).collect());
+    let med = |m: &[[f64; 9]], i: usize| median(m.iter().map(|r| r[i]).collect());
     for (k, (label, _, ahead)) in placements.iter().enumerate() {
         let (r1, r2) = (med(&m[k], 0), med(&m[k], 1));
         let mut f = Figure::new(
@@ -633,7 +642,7 @@ fn pair_figures(
     two: &[RoundRecord],
     joined: u32,
     host: &[serde_json::Value],
-) -> [f64; 8] {
+) -> [f64; 9] {
     let stored = two.last().map_or(f64::NAN, |r| r.rows.stored as f64);
     let of = |event: &str, key: &str| {
         host.iter()
@@ -655,13 +664,15 @@ fn pair_figures(
                 .collect(),
         ),
         of("host_summary", "versions"),
+        // Times the joined host joined again (its caller counts them).
+        0.0,
     ]
 }
 
 /// The bridge benchmark's figures from each pair's: collection rates one host and two,
 /// the weights broadcast across the bridge (p50, p99) and on one host, the first rows'
 /// time, the share of rows that crossed and the versions broadcast.
-fn push_pair_figures(m: &[[f64; 8]], figs: &mut Vec<Figure>) {
+fn push_pair_figures(m: &[[f64; 9]], figs: &mut Vec<Figure>) {
     let med = |i: usize| median(m.iter().map(|r| r[i]).collect());
     let pairs = m.len();
     let (r1, r2) = (med(0), med(1));
@@ -720,8 +731,8 @@ fn push_pair_figures(m: &[[f64; 8]], figs: &mut Vec<Figure>) {
 
 /// What TLS costs the bridged run: its collection rate and weights broadcast over TLS
 /// against over TCP, each set's runs back to back.
-fn push_tls_figures(tcp: &[[f64; 8]], tls: &[[f64; 8]], figs: &mut Vec<Figure>) {
-    let med = |m: &[[f64; 8]], i: usize| median(m.iter().map(|r| r[i]).collect());
+fn push_tls_figures(tcp: &[[f64; 9]], tls: &[[f64; 9]], figs: &mut Vec<Figure>) {
+    let med = |m: &[[f64; 9]], i: usize| median(m.iter().map(|r| r[i]).collect());
     let pairs = tls.len();
     figs.push(
         Figure::new(
@@ -756,6 +767,17 @@ fn push_tls_figures(tcp: &[[f64; 8]], tls: &[[f64; 8]], figs: &mut Vec<Figure>) 
         "ms",
         med(tls, 3),
     ));
+    // zenoh 1.10's TLS link breaks under two-way load and takes frames with it: the
+    // bridge sees the gap, drops the host, and it joins again.
+    for (m, over) in [(tls, "TLS"), (tcp, "TCP")] {
+        let total: f64 = m.iter().map(|r| r[8]).sum();
+        figs.push(Figure::new(
+            "bridge",
+            format!("  link breaks over {over}: times the joined host joined again, {pairs} runs"),
+            "joins",
+            total,
+        ));
+    }
 }
 
 /// Lines a child prints, read on a thread (so a wait for one has a deadline).

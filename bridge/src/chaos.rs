@@ -50,6 +50,9 @@ pub struct Hostile {
     session: zenoh::Session,
     base: String,
     info: RunInfo,
+    /// The host it joined as last, and the number of its next frame as that host: its
+    /// frames are numbered as an honest host's are, so they meet the checks behind that.
+    own: std::sync::Mutex<Option<(u32, u64)>>,
 }
 
 impl Hostile {
@@ -79,6 +82,7 @@ impl Hostile {
             base: format!("imitate/{}", info.run_id),
             session,
             info,
+            own: std::sync::Mutex::new(None),
         })
     }
 
@@ -116,11 +120,14 @@ impl Hostile {
         let sample = reply.result().map_err(|e| {
             BridgeError::Refused(String::from_utf8_lossy(&e.payload().to_bytes()).into_owned())
         })?;
-        serde_json::from_slice(&sample.payload().to_bytes())
-            .map_err(|e| BridgeError::Refused(format!("unreadable join reply: {e}")))
+        let reply: JoinReply = serde_json::from_slice(&sample.payload().to_bytes())
+            .map_err(|e| BridgeError::Refused(format!("unreadable join reply: {e}")))?;
+        *self.own.lock().unwrap_or_else(|p| p.into_inner()) = Some((reply.host, 0));
+        Ok(reply)
     }
 
-    /// Publishes a frame on the run's key `key` claiming to be `tag` of host `host`.
+    /// Publishes a frame on the run's key `key` claiming to be `tag` of host `host` (the
+    /// next number of the host it joined as, another's a random one).
     pub fn put(
         &self,
         key: &str,
@@ -128,9 +135,18 @@ impl Hostile {
         header: &[u8],
         payload: Vec<u8>,
     ) -> Result<(), BridgeError> {
+        let seq = match self.own.lock().unwrap_or_else(|p| p.into_inner()).as_mut() {
+            Some((own, next)) if *own == host => {
+                *next += 1;
+                *next - 1
+            }
+            _ => rand::random(),
+        };
+        let mut attachment = frames::bare(tag.byte(), host, token, header);
+        frames::number(&mut attachment, seq);
         self.session
             .put(self.key(key), payload)
-            .attachment(frames::bare(tag.byte(), host, token, header))
+            .attachment(attachment)
             .wait()
             .map_err(|e| zerr("put", e))
     }

@@ -1,6 +1,11 @@
-//! What crosses the bridge: a tag byte, the sending host's number and its token, then
-//! the message's `#[repr(C)]` header, in the zenoh sample's attachment; rows, weights or
-//! a node list as its payload.
+//! What crosses the bridge: a tag byte, the sending host's number and its token, the
+//! frame's number in its direction ([`Sequenced`]), then the message's `#[repr(C)]`
+//! header, in the zenoh sample's attachment; rows, weights or a node list as its payload.
+//!
+//! Frames are numbered because a link can break under zenoh's session (its TLS link
+//! drops under load and zenoh reconnects it) and take frames with it: a receiver that
+//! sees a number skipped knows the other side's frames are incomplete and treats the
+//! host as lost, where it would otherwise wait for rows or credit that never come.
 //!
 //! The token is the random one host A issued the host when it joined
 //! ([`crate::JoinReply::token`]): a frame whose token is not its host's is dropped, so no
@@ -46,8 +51,9 @@ pub struct Roster {
 /// The token of host A's frames (only host A publishes down).
 pub const NO_TOKEN: Token = [0; 16];
 
-/// What precedes a frame's header: tag, host, token.
-const PREFIX: usize = 1 + 4 + std::mem::size_of::<Token>();
+/// Where a frame's number lies, and what precedes its header: tag, host, token, number.
+const SEQ_AT: usize = 1 + 4 + std::mem::size_of::<Token>();
+const PREFIX: usize = SEQ_AT + 8;
 
 /// The attachment: tag, host, token, header bytes.
 pub fn attachment<H: Plain>(tag: u8, host: u32, token: &Token, header: &H) -> Vec<u8> {
@@ -60,8 +66,57 @@ pub fn bare(tag: u8, host: u32, token: &Token, extra: &[u8]) -> Vec<u8> {
     a.push(tag);
     a.extend_from_slice(&host.to_le_bytes());
     a.extend_from_slice(token);
+    // The frame's number: [`Sequenced::put`] writes it.
+    a.extend_from_slice(&0u64.to_le_bytes());
     a.extend_from_slice(extra);
     a
+}
+
+/// Writes frame number `seq` into an attachment of [`bare`] or [`attachment`].
+pub fn number(attachment: &mut [u8], seq: u64) {
+    if let Some(at) = attachment.get_mut(SEQ_AT..PREFIX) {
+        at.copy_from_slice(&seq.to_le_bytes());
+    }
+}
+
+/// One direction's publisher, numbering the frames it sends from 0 (under one lock, so
+/// frames sent from several threads are numbered in the order they are put).
+pub struct Sequenced {
+    publisher: zenoh::pubsub::Publisher<'static>,
+    next: std::sync::Mutex<u64>,
+}
+
+impl Sequenced {
+    pub fn new(publisher: zenoh::pubsub::Publisher<'static>) -> Self {
+        Self {
+            publisher,
+            next: std::sync::Mutex::new(0),
+        }
+    }
+
+    /// Sends a frame (an attachment of [`bare`] or [`attachment`]) with the next number.
+    pub fn put(&self, mut attachment: Vec<u8>, payload: Vec<u8>) -> Result<(), crate::BridgeError> {
+        let mut next = self.next.lock().unwrap_or_else(|p| p.into_inner());
+        number(&mut attachment, *next);
+        put(&self.publisher, attachment, payload)?;
+        *next += 1;
+        Ok(())
+    }
+}
+
+/// Checks frame numbers as they arrive: `None` while they follow on, or the number that
+/// was skipped (the first frame seen sets where they start).
+#[derive(Debug, Default)]
+pub struct Gaps {
+    next: Option<u64>,
+}
+
+impl Gaps {
+    pub fn check(&mut self, seq: u64) -> Option<u64> {
+        let gap = self.next.filter(|&n| n != seq);
+        self.next = Some(seq.wrapping_add(1));
+        gap
+    }
 }
 
 /// One message as it arrived: tag, host, token, header bytes, payload.
@@ -70,6 +125,8 @@ pub struct Frame {
     pub tag: u8,
     pub host: u32,
     pub token: Token,
+    /// Its number in its direction.
+    pub seq: u64,
     pub header: Vec<u8>,
     pub payload: Vec<u8>,
 }
@@ -83,7 +140,8 @@ impl Frame {
         Some(Self {
             tag: attachment[0],
             host: u32::from_le_bytes(attachment[1..5].try_into().ok()?),
-            token: attachment[5..PREFIX].try_into().ok()?,
+            token: attachment[5..SEQ_AT].try_into().ok()?,
+            seq: u64::from_le_bytes(attachment[SEQ_AT..PREFIX].try_into().ok()?),
             header: attachment[PREFIX..].to_vec(),
             payload,
         })
@@ -160,7 +218,12 @@ mod tests {
         assert_eq!(out.len(), 3);
         assert_eq!(out[2].to_bits(), 0x7fc0_0001);
         assert!(Frame::parse(&[1, 2], Vec::new()).is_none());
-        // A frame without a whole token is not read.
-        assert!(Frame::parse(&bare(UP_LEAVE, 3, &token, &[])[..20], Vec::new()).is_none());
+        // A frame without a whole token and number is not read.
+        assert!(Frame::parse(&bare(UP_LEAVE, 3, &token, &[])[..28], Vec::new()).is_none());
+        let mut gaps = Gaps::default();
+        assert_eq!(
+            [5, 6, 7, 9, 10].map(|s| gaps.check(s)),
+            [None, None, None, Some(8), None]
+        );
     }
 }

@@ -19,7 +19,7 @@ use tracing::{info, warn};
 use zenoh::Wait;
 use zenoh::qos::CongestionControl;
 
-use crate::frames::{self, Frame, Roster, put};
+use crate::frames::{self, Frame, Roster, Sequenced};
 use crate::{
     ACK_EVERY, BridgeError, HEARTBEAT, HOST_TIMEOUT, JoinReply, JoinRequest, MAX_HOSTS, RunInfo,
     Tls, Token, USER, base_config, check_listen, join_refusals, zenoh_config, zerr,
@@ -88,6 +88,8 @@ struct HostState {
     acked: u64,
     queued_frames: usize,
     queued_bytes: usize,
+    /// The numbers of its frames so far.
+    gaps: frames::Gaps,
 }
 
 impl HostState {
@@ -119,6 +121,8 @@ enum Arrival {
     Forged,
     /// Its host has too much waiting: a flood; the host is dropped.
     Flood,
+    /// A frame of its host's before it never came (its link broke): the host is dropped.
+    Gap,
 }
 
 #[derive(Default)]
@@ -212,7 +216,7 @@ impl Hosts {
 
     /// A frame of a joined host has arrived (the zenoh callback): queued if its token is
     /// its host's and its host has room; `bytes` is what it holds.
-    fn arrive(&mut self, host: u32, token: &Token, bytes: usize) -> Arrival {
+    fn arrive(&mut self, host: u32, token: &Token, seq: u64, bytes: usize) -> Arrival {
         let Some(s) = self.hosts.get_mut(&host) else {
             self.unknown_frames += 1;
             return Arrival::Unknown;
@@ -220,6 +224,14 @@ impl Hosts {
         if s.token != *token {
             self.forged_frames += 1;
             return Arrival::Forged;
+        }
+        if let Some(missing) = s.gaps.check(seq) {
+            let why = format!(
+                "its frame {missing} never came (frame {seq} did): its link broke and took \
+                 frames with it"
+            );
+            self.drop_host(host, why);
+            return Arrival::Gap;
         }
         if s.queued_frames >= MAX_QUEUED_FRAMES || s.queued_bytes + bytes > MAX_QUEUED_BYTES {
             let why = format!(
@@ -420,20 +432,20 @@ pub fn serve<S: Service>(
                 return;
             };
             let bytes = f.header.len() + sample.payload().len();
-            if lock(&queue).arrive(f.host, &f.token, bytes) == Arrival::Queued {
+            if lock(&queue).arrive(f.host, &f.token, f.seq, bytes) == Arrival::Queued {
                 f.payload = sample.payload().to_bytes().into_owned();
                 let _ = tx.send(f);
             }
         })
         .wait()
         .map_err(|e| zerr("subscriber", e))?;
-    let down = Arc::new(
+    let down = Arc::new(Sequenced::new(
         session
             .declare_publisher(format!("{base}/down"))
             .congestion_control(CongestionControl::Block)
             .wait()
             .map_err(|e| zerr("publisher", e))?,
-    );
+    ));
 
     let _answers = answer(&session, &base, &info, &hosts, opts.say)?;
 
@@ -674,6 +686,7 @@ fn admit(
             acked: 0,
             queued_frames: 0,
             queued_bytes: 0,
+            gaps: frames::Gaps::default(),
         },
     );
     info!(
@@ -714,7 +727,7 @@ fn send_down<S: Service>(
     ns: &Namespace,
     schema: Schema,
     shutdown: Shutdown,
-    down: &zenoh::pubsub::Publisher<'static>,
+    down: &Sequenced,
     hosts: &Mutex<Hosts>,
     epoch: u64,
 ) -> Result<bool, BridgeError> {
@@ -733,8 +746,7 @@ fn send_down<S: Service>(
         let mut cmds = Vec::new();
         control.drain(|c| cmds.push(c))?;
         for c in cmds {
-            put(
-                down,
+            down.put(
                 frames::attachment(frames::DOWN_CONTROL, 0, &frames::NO_TOKEN, &c),
                 Vec::new(),
             )?;
@@ -746,8 +758,7 @@ fn send_down<S: Service>(
         let mut ws = Vec::new();
         weights.drain(|h, bytes| ws.push((*h, bytes.to_vec())))?;
         for (h, bytes) in ws {
-            put(
-                down,
+            down.put(
                 frames::attachment(frames::DOWN_WEIGHTS, 0, &frames::NO_TOKEN, &h),
                 bytes.clone(),
             )?;
@@ -756,8 +767,7 @@ fn send_down<S: Service>(
         let mut gs: Vec<Grant> = Vec::new();
         grants.drain(|g| gs.push(g))?;
         for g in gs {
-            put(
-                down,
+            down.put(
                 frames::attachment(frames::DOWN_GRANT, 0, &frames::NO_TOKEN, &g),
                 Vec::new(),
             )?;
@@ -778,8 +788,7 @@ fn send_down<S: Service>(
                 epoch,
             };
             let json = serde_json::to_vec(&roster).unwrap_or_default();
-            put(
-                down,
+            down.put(
                 frames::bare(frames::DOWN_ROSTER, 0, &frames::NO_TOKEN, &[]),
                 json,
             )?;
@@ -807,20 +816,18 @@ fn report_lost(hosts: &Mutex<Hosts>, say: fn(&str)) -> u32 {
 
 /// Sends the command in force and the newest weights down again (for a host that joined).
 fn send_again(
-    down: &zenoh::pubsub::Publisher<'static>,
+    down: &Sequenced,
     control: Option<&RoundCommand>,
     weights: Option<&(WeightsHeader, Vec<u8>)>,
 ) -> Result<(), BridgeError> {
     if let Some(c) = control {
-        put(
-            down,
+        down.put(
             frames::attachment(frames::DOWN_CONTROL, 0, &frames::NO_TOKEN, c),
             Vec::new(),
         )?;
     }
     if let Some((h, bytes)) = weights {
-        put(
-            down,
+        down.put(
             frames::attachment(frames::DOWN_WEIGHTS, 0, &frames::NO_TOKEN, h),
             bytes.clone(),
         )?;
@@ -837,7 +844,7 @@ fn republish_up<S: Service>(
     opts: &ServeOptions,
     shutdown: &Shutdown,
     rx: &mpsc::Receiver<Frame>,
-    down: &zenoh::pubsub::Publisher<'static>,
+    down: &Sequenced,
     hosts: &Mutex<Hosts>,
     done: &AtomicBool,
 ) -> Result<ServeSummary, BridgeError> {
@@ -891,7 +898,7 @@ fn republish_up<S: Service>(
                         && let Some(ack) = h.consumed(f.host)
                     {
                         drop(h);
-                        put(down, ack, Vec::new())?;
+                        down.put(ack, Vec::new())?;
                     }
                 } else {
                     drop(h);
@@ -922,7 +929,7 @@ fn republish_up<S: Service>(
                     vouch_dirty |= h.membership(&f, local, opts.say);
                     if data && let Some(ack) = h.consumed(f.host) {
                         drop(h);
-                        put(down, ack, Vec::new())?;
+                        down.put(ack, Vec::new())?;
                     }
                 }
             }
@@ -1042,14 +1049,10 @@ struct UpSenders<S: Service> {
 }
 
 /// Acknowledges to each host what it has had republished since the last acknowledgement.
-fn acknowledge(
-    down: &zenoh::pubsub::Publisher<'static>,
-    hosts: &Mutex<Hosts>,
-) -> Result<(), BridgeError> {
+fn acknowledge(down: &Sequenced, hosts: &Mutex<Hosts>) -> Result<(), BridgeError> {
     let acks = lock(hosts).unacknowledged();
     for (n, c) in acks {
-        put(
-            down,
+        down.put(
             frames::bare(frames::DOWN_ACK, n, &frames::NO_TOKEN, &c.to_le_bytes()),
             Vec::new(),
         )?;
@@ -1159,6 +1162,25 @@ mod tests {
         Frame::parse(&frames::attachment(tag, host, token, &h), Vec::new()).unwrap()
     }
 
+    /// Frames of a joined host are numbered: one skipped (lost with a broken link) drops
+    /// the host, as its rows and credit would never be complete.
+    #[test]
+    fn a_host_whose_frames_skip_a_number_is_dropped() {
+        let hosts = Mutex::new(Hosts::new(32));
+        let a = admit(&hosts, &run_info(), request("a", 1, 0), |_| {}).unwrap();
+        let mut h = lock(&hosts);
+        for seq in 0..3 {
+            assert_eq!(h.arrive(a.host, &a.token, seq, 1), Arrival::Queued);
+        }
+        assert_eq!(h.arrive(a.host, &a.token, 4, 1), Arrival::Gap);
+        assert!(
+            h.dropped[0].2.contains("frame 3 never came"),
+            "{:?}",
+            h.dropped
+        );
+        assert_eq!(h.arrive(a.host, &a.token, 5, 1), Arrival::Unknown);
+    }
+
     /// Review finding 6: admission arithmetic cannot wrap (a request for u32::MAX actors
     /// is refused, not admitted below the cap), joins are capped, and a leaving host's
     /// actor indices are given to the next host that fits.
@@ -1211,9 +1233,9 @@ mod tests {
         let a = admit(&hosts, &info, request("a", 2, 0), |_| {}).unwrap();
         let b = admit(&hosts, &info, request("b", 1, 1), |_| {}).unwrap();
         let mut h = lock(&hosts);
-        assert_eq!(h.arrive(9, &a.token, 0), Arrival::Unknown);
-        assert_eq!(h.arrive(a.host, &b.token, 0), Arrival::Forged);
-        assert_eq!(h.arrive(a.host, &frames::NO_TOKEN, 0), Arrival::Forged);
+        assert_eq!(h.arrive(9, &a.token, 0, 0), Arrival::Unknown);
+        assert_eq!(h.arrive(a.host, &b.token, 0, 0), Arrival::Forged);
+        assert_eq!(h.arrive(a.host, &frames::NO_TOKEN, 0, 0), Arrival::Forged);
         assert!(
             h.hosts.contains_key(&a.host),
             "a forged frame does not touch its host"
@@ -1274,17 +1296,18 @@ mod tests {
                 .contains("header")
         );
         // A flood: host a's share fills, and it is dropped (its nodes no longer vouched for).
-        for _ in 0..MAX_QUEUED_FRAMES {
-            assert_eq!(h.arrive(a.host, &a.token, 10), Arrival::Queued);
+        for seq in 0..MAX_QUEUED_FRAMES as u64 {
+            assert_eq!(h.arrive(a.host, &a.token, seq, 10), Arrival::Queued);
         }
-        assert_eq!(h.arrive(a.host, &a.token, 10), Arrival::Flood);
+        let next = MAX_QUEUED_FRAMES as u64;
+        assert_eq!(h.arrive(a.host, &a.token, next, 10), Arrival::Flood);
         assert!(!h.hosts.contains_key(&a.host) && !h.owns(a.host, 1));
         assert_eq!(h.dropped.len(), 1);
-        assert_eq!(h.arrive(a.host, &a.token, 10), Arrival::Unknown);
+        assert_eq!(h.arrive(a.host, &a.token, next + 1, 10), Arrival::Unknown);
         assert_eq!(h.vouch().count, 2, "host b's two nodes only");
         // One huge frame is a flood too.
         assert_eq!(
-            h.arrive(b.host, &b.token, MAX_QUEUED_BYTES + 1),
+            h.arrive(b.host, &b.token, 0, MAX_QUEUED_BYTES + 1),
             Arrival::Flood
         );
     }

@@ -20,7 +20,7 @@ use tracing::{info, warn};
 use zenoh::Wait;
 use zenoh::qos::CongestionControl;
 
-use crate::frames::{self, Frame, Roster, put};
+use crate::frames::{self, Frame, Roster, Sequenced};
 use crate::host::own_nodes;
 use crate::{
     BridgeError, HEARTBEAT, HOST_TIMEOUT, JoinReply, JoinRequest, RunInfo, Tls, Token, USER,
@@ -144,7 +144,7 @@ impl Joining {
             reply.now_ns as i64 - ((t0 + t1) / 2) as i64
         };
         let rtt_us = (t1 - t0) / 1000;
-        let up = Arc::new(self.publish_up(&base, reply.host)?);
+        let up = Arc::new(Sequenced::new(self.publish_up(&base, reply.host)?));
         info!(
             host = reply.host,
             first_actor = reply.index_base,
@@ -213,11 +213,27 @@ impl Joining {
                     return;
                 };
                 let att = att.to_bytes();
+                let Some(mut f) = Frame::parse(&att, Vec::new()) else {
+                    return;
+                };
+                // Every frame of host A's is numbered: one skipped was lost with a link.
+                let gap = sh
+                    .gaps
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .check(f.seq);
+                if let Some(missing) = gap {
+                    sh.set_lost(format!(
+                        "frame {missing} of the run's never came (frame {} did): the link to \
+                         it broke and took frames with it; join again",
+                        f.seq
+                    ));
+                    return;
+                }
                 // Acknowledgements go straight to the waiting sender, never through a queue
                 // that data could be stuck behind.
-                if att.first() == Some(&frames::DOWN_ACK) {
-                    if let Some(f) = Frame::parse(&att, Vec::new())
-                        && f.host == sh.host.load(Ordering::SeqCst)
+                if f.tag == frames::DOWN_ACK {
+                    if f.host == sh.host.load(Ordering::SeqCst)
                         && let Ok(b) = <[u8; 8]>::try_from(&f.header[..f.header.len().min(8)])
                     {
                         let mut acked = sh.acked.0.lock().unwrap_or_else(|p| p.into_inner());
@@ -226,10 +242,8 @@ impl Joining {
                     }
                     return;
                 }
-                let payload = sample.payload().to_bytes().into_owned();
-                if let Some(f) = Frame::parse(&att, payload) {
-                    let _ = tx.send(f);
-                }
+                f.payload = sample.payload().to_bytes().into_owned();
+                let _ = tx.send(f);
             })
             .wait()
             .map_err(|e| zerr("subscriber", e))?;
@@ -310,6 +324,8 @@ struct Shared {
     acked: (Mutex<u64>, Condvar),
     /// Host A's node list has been vouched for on this host.
     vouched: AtomicBool,
+    /// The numbers of host A's frames so far.
+    gaps: Mutex<frames::Gaps>,
     lost: Mutex<Option<String>>,
     rows_up: AtomicU64,
     batches_up: AtomicU64,
@@ -699,7 +715,7 @@ impl<S: Service> Down<'_, S> {
 /// `vouched` becomes their incarnations.
 fn send_roster<S: Service>(
     wire: &Wire<S>,
-    up: &zenoh::pubsub::Publisher<'static>,
+    up: &Sequenced,
     (host, token): (u32, Token),
     vouched: &mut BTreeSet<u64>,
 ) -> Result<(), BridgeError> {
@@ -709,8 +725,7 @@ fn send_roster<S: Service>(
         nodes,
         ..Default::default()
     };
-    put(
-        up,
+    up.put(
         frames::bare(frames::UP_ROSTER, host, &token, &[]),
         serde_json::to_vec(&roster).unwrap_or_default(),
     )
@@ -722,7 +737,7 @@ fn send_up<S: Service>(
     ns: &Namespace,
     schema: Schema,
     stop: Shutdown,
-    up: &zenoh::pubsub::Publisher<'static>,
+    up: &Sequenced,
     sh: &Shared,
     (host, token): (u32, Token),
     labelled: bool,
@@ -753,8 +768,7 @@ fn send_up<S: Service>(
                 send_roster(&mut vouched)?;
                 last_roster = Some(Instant::now());
             }
-            put(
-                up,
+            up.put(
                 frames::attachment(frames::UP_REPORT, host, &token, &r),
                 Vec::new(),
             )?;
@@ -774,8 +788,7 @@ fn send_up<S: Service>(
             if !sh.wait_for_credit(sent, &stop) {
                 return;
             }
-            if let Err(e) = put(
-                up,
+            if let Err(e) = up.put(
                 frames::attachment(tag, host, &token, h),
                 frames::float_bytes(data),
             ) {
@@ -789,8 +802,7 @@ fn send_up<S: Service>(
             return Err(e);
         }
         if stopping {
-            let _ = put(
-                up,
+            let _ = up.put(
                 frames::bare(frames::UP_LEAVE, host, &token, &[]),
                 Vec::new(),
             );

@@ -265,7 +265,8 @@ enum Command {
 
 #[derive(Args)]
 struct JoinCmd {
-    /// The run's bridge, as its --listen says (tcp/HOST:PORT).
+    /// The run's bridge, as its --listen says (tcp/HOST:PORT, or tls/HOST:PORT with the
+    /// --tls-* files).
     endpoint: String,
     /// Actor processes on this host.
     #[arg(long, default_value_t = 1)]
