@@ -102,7 +102,8 @@ fn a_run_across_three_network_namespaces_survives_a_partition_with_one_hosts_dat
 /// for 8 s with forged commands, weights, leaves and rows for other hosts, malformed and
 /// NaN rows, labelled rows without labellers and floods (`imitate_bridge::chaos`),
 /// joining again each time it is dropped. The learner never fails, the honest host stays,
-/// host A names and drops the hostile one, and the dataset is the one-host run's.
+/// host A names and drops the hostile one, its bridge's memory peaks under 256 MiB, and
+/// the dataset is the one-host run's.
 #[test]
 fn a_hostile_host_changes_nothing_a_run_computes() {
     let out = scratch("hostile");
@@ -135,7 +136,25 @@ fn a_hostile_host_changes_nothing_a_run_computes() {
             evil.attack(Duration::from_secs(8), stride)
         })
     };
+    // Host A's bridge holds a few frames per host, never the flood: its peak memory
+    // (what the attack could have grown) stays small while the attack goes on.
+    let bridge = role_pid("bridge --listen", &out.join("attacked"));
+    let mut peak_kb = 0u64;
+    while !attacker.is_finished() {
+        let status = std::fs::read_to_string(format!("/proc/{bridge}/status"));
+        let hwm = status.unwrap_or_default().lines().find_map(|l| {
+            let v = l.strip_prefix("VmHWM:")?;
+            v.trim().trim_end_matches("kB").trim().parse::<u64>().ok()
+        });
+        peak_kb = peak_kb.max(hwm.unwrap_or(0));
+        std::thread::sleep(Duration::from_millis(200));
+    }
     let sent = attacker.join().unwrap();
+    eprintln!("host A's bridge peaked at {peak_kb} kB under the attack");
+    assert!(
+        peak_kb > 0 && peak_kb < 256 * 1024,
+        "host A's bridge peaked at {peak_kb} kB under the attack"
+    );
     // The run may have finished under the attack: a join refused then ends it.
     let sent = match sent {
         Ok(n) => n,
