@@ -72,7 +72,11 @@ fn join_b(
 /// sink reading A's `transitions`; all in this process, on this machine's two cores.
 /// With `certs` (a folder of [`imitate_bridge::make_certs`] for `127.0.0.1` and `b`),
 /// over TLS.
-pub(crate) fn bridge_capacity(seconds: f64, certs: Option<&Path>) -> anyhow::Result<(f64, f64)> {
+/// Whether the link broke meanwhile (the host was dropped) comes third.
+pub(crate) fn bridge_capacity(
+    seconds: f64,
+    certs: Option<&Path>,
+) -> anyhow::Result<(f64, f64, bool)> {
     use std::sync::Arc;
     use std::sync::atomic::{AtomicBool, Ordering};
     let (a_ns, b_ns) = (Namespace::scratch(), Namespace::scratch());
@@ -158,13 +162,16 @@ pub(crate) fn bridge_capacity(seconds: f64, certs: Option<&Path>) -> anyhow::Res
     source
         .join()
         .map_err(|_| anyhow::anyhow!("the source thread panicked"))??;
-    joined.leave()?;
+    let lost = joined.leave()?.lost;
     stop.trigger();
-    host_a
+    let served = host_a
         .join()
         .map_err(|_| anyhow::anyhow!("host A's bridge thread panicked"))??;
     let rate = rows as f64 / elapsed;
-    Ok((rate, rate * (stride * 4) as f64 / 1e6))
+    // A link that broke took frames with it: host A dropped the sender's host, and the
+    // rows stopped; the figure then says so.
+    let broke = lost.is_some() || served.dropped > 0;
+    Ok((rate, rate * (stride * 4) as f64 / 1e6, broke))
 }
 
 /// Collection rows per second over the rounds after `after` (rows collected / collection
@@ -181,10 +188,12 @@ pub(crate) fn collect_rate_after(records: &[RoundRecord], after: u32) -> f64 {
     rows / seconds.max(1e-9)
 }
 
-/// `imitate bench bridge`: the same DAgger run (reacher, 400 episodes a round) with two
-/// actors on one host, and with one actor on the run's host and one on a second "host"
-/// (`imitate join`, its own namespace) through the zenoh bridge over loopback; both on
-/// this machine, so the two hosts share its cores.
+/// `imitate bench bridge`: the bridge's capacity over TCP and TLS, then the same DAgger
+/// run (reacher, 400 episodes a round) with two actors on one host, and with one actor on
+/// the run's host and one on a second "host" (`imitate join`, its own namespace) through
+/// the zenoh bridge: over loopback TCP and TLS, and (with root) between two network
+/// namespaces at 0 and 10 ms added round trip; all on this machine, so the two hosts
+/// share its cores.
 pub(crate) fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
     let out = settings.out.join("bridge");
     let _ = std::fs::remove_dir_all(&out);
@@ -209,8 +218,12 @@ pub(crate) fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> any
     let certs = out.join("certs");
     imitate_bridge::make_certs(&certs, &["127.0.0.1".into(), "b".into()])?;
     note!("bridge: capacity, one sender through the loopback bridge");
-    let (capacity, mb) = bridge_capacity(secs, None)?;
-    let (capacity_tls, mb_tls) = bridge_capacity(secs, Some(&certs))?;
+    let (capacity, mb, broke_tcp) = bridge_capacity(secs, None)?;
+    anyhow::ensure!(
+        !broke_tcp,
+        "the loopback TCP link broke during the capacity benchmark (the host was dropped)"
+    );
+    let (capacity_tls, mb_tls, broke) = bridge_capacity(secs, Some(&certs))?;
     let local = wire_alone_rate(secs)?;
     figs.push(
         Figure::new(
@@ -226,7 +239,14 @@ pub(crate) fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> any
     figs.push(
         Figure::new(
             "bridge",
-            format!("  the same over TLS (mutual authentication; {mb_tls:.0} MB/s)"),
+            format!(
+                "  the same over TLS (mutual authentication; {mb_tls:.0} MB/s){}",
+                if broke {
+                    "; zenoh's TLS link broke during it and the sender's host was dropped"
+                } else {
+                    ""
+                }
+            ),
             "rows/s",
             capacity_tls,
         )
