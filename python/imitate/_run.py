@@ -34,6 +34,9 @@ def run(
     expert: str | os.PathLike | None = None,
     listen: str | None = None,
     secret_file: str | os.PathLike | None = None,
+    tls_ca: str | os.PathLike | None = None,
+    tls_cert: str | os.PathLike | None = None,
+    tls_key: str | os.PathLike | None = None,
 ) -> Path:
     """`imitate run CONFIG` with the CLI's flags as keywords: the learner, expert and
     actors as processes (this interpreter loading imitate's native module), or threads of
@@ -52,6 +55,9 @@ def run(
         "--expert": expert,
         "--listen": listen,
         "--secret-file": secret_file,
+        "--tls-ca": tls_ca,
+        "--tls-cert": tls_cert,
+        "--tls-key": tls_key,
     }
     for flag, value in flags.items():
         if value is not None:
