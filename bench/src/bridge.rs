@@ -92,13 +92,10 @@ pub(crate) fn bridge_capacity(
         .port();
     let proto = if certs.is_some() { "tls" } else { "tcp" };
     let endpoint = format!("{proto}/127.0.0.1:{port}");
-    let tls = |host: &str| -> anyhow::Result<Option<imitate_bridge::Tls>> {
-        let Some(d) = certs else { return Ok(None) };
-        Ok(imitate_bridge::Tls::from_args(
-            Some(&d.join("ca.pem")),
-            Some(&d.join(format!("{host}.pem"))),
-            Some(&d.join(format!("{host}.key"))),
-        )?)
+    let tls = |host: &str| {
+        certs
+            .map(|d| imitate_bridge::Tls::of_host(d, host))
+            .transpose()
     };
     let build = imitate_bridge::Build::here("bench", &imitate_policy::inference_kernel());
     let stop = Shutdown::manual();
@@ -421,17 +418,7 @@ impl PairRuns {
             at.join,
             at.label
         );
-        let files = |host: &str| -> Vec<String> {
-            let f = |name: String| self.certs.join(name).to_string_lossy().into_owned();
-            vec![
-                "--tls-ca".into(),
-                f("ca.pem".into()),
-                "--tls-cert".into(),
-                f(format!("{host}.pem")),
-                "--tls-key".into(),
-                f(format!("{host}.key")),
-            ]
-        };
+        let files = |host: &str| imitate_bridge::Tls::of_host(&self.certs, host).map(|t| t.flags());
         let mut args: Vec<String> = [
             "--actors",
             "1",
@@ -443,7 +430,7 @@ impl PairRuns {
         .map(String::from)
         .to_vec();
         if at.tls {
-            args.extend(files("127.0.0.1"));
+            args.extend(files("127.0.0.1")?);
         }
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
         let (a_ns, b_ns) = (at.net.map(|n| (n, 0)), at.net.map(|n| (n, 1)));
@@ -496,7 +483,7 @@ impl PairRuns {
         .map(String::from)
         .to_vec();
         if at.tls {
-            join.extend(files("b"));
+            join.extend(files("b")?);
         }
         join.extend(at.join_extra.iter().cloned());
         let join: Vec<&str> = join.iter().map(String::as_str).collect();

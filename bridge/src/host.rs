@@ -868,11 +868,18 @@ fn republish_up<S: Service>(
     let mut floats = Vec::new();
     let mut tick = Instant::now();
     let mut vouch_dirty = false;
+    // This host's nodes, listed at most once a heartbeat (every joined host's node list
+    // asks, each heartbeat: a listing reads iceoryx2's node folder).
+    let listed: std::cell::RefCell<(Option<Instant>, Vec<u64>)> = Default::default();
     let local = || {
-        wire.local_nodes()
-            .into_iter()
-            .map(|(i, _)| i)
-            .collect::<Vec<u64>>()
+        let mut l = listed.borrow_mut();
+        if l.0.is_none_or(|t| t.elapsed() >= HEARTBEAT) {
+            *l = (
+                Some(Instant::now()),
+                wire.local_nodes().into_iter().map(|(i, _)| i).collect(),
+            );
+        }
+        l.1.clone()
     };
     loop {
         if done.load(Ordering::SeqCst) || shutdown.requested() {

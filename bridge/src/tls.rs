@@ -43,6 +43,25 @@ impl Tls {
         }
     }
 
+    /// Host `host`'s files in a folder [`make_certs`] wrote, checked.
+    pub fn of_host(dir: &Path, host: &str) -> Result<Self, BridgeError> {
+        let files = |ext: &str| dir.join(format!("{host}.{ext}"));
+        let (ca, cert, key) = (dir.join("ca.pem"), files("pem"), files("key"));
+        Self::from_args(Some(&ca), Some(&cert), Some(&key)).map(|t| t.expect("all three given"))
+    }
+
+    /// The command-line flags that give these files (`--tls-ca FILE ...`).
+    pub fn flags(&self) -> Vec<String> {
+        [
+            ("--tls-ca", &self.ca),
+            ("--tls-cert", &self.cert),
+            ("--tls-key", &self.key),
+        ]
+        .into_iter()
+        .flat_map(|(flag, f)| [flag.to_owned(), f.display().to_string()])
+        .collect()
+    }
+
     /// Refuses files that cannot serve: unreadable, not PEM, a key others can read.
     pub fn check(&self) -> Result<(), BridgeError> {
         for (what, path, label) in [
@@ -53,7 +72,12 @@ impl Tls {
             let text = std::fs::read_to_string(path).map_err(|e| {
                 BridgeError::Setup(format!("{what} {}: cannot read it: {e}", path.display()))
             })?;
-            if !text.contains(&format!("-----BEGIN {label}-----")) {
+            // A key may be PKCS#8 (`BEGIN PRIVATE KEY`), SEC1 (`BEGIN EC PRIVATE KEY`) or
+            // PKCS#1 (`BEGIN RSA PRIVATE KEY`): zenoh reads all three.
+            let begins = text
+                .lines()
+                .any(|l| l.starts_with("-----BEGIN ") && l.ends_with(&format!("{label}-----")));
+            if !begins {
                 return Err(BridgeError::Setup(format!(
                     "{what} {}: not a PEM file holding a {} (`imitate certs` makes them)",
                     path.display(),
@@ -193,4 +217,42 @@ fn write_new(path: &Path, text: &str) -> Result<(), BridgeError> {
         .map_err(|e| BridgeError::Setup(format!("cannot create {}: {e}", path.display())))?;
     f.write_all(text.as_bytes())
         .map_err(|e| BridgeError::Setup(format!("cannot write {}: {e}", path.display())))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A key in any of the PEM forms zenoh reads passes the check (PKCS#8, SEC1, PKCS#1);
+    /// a file that holds no private key does not.
+    #[test]
+    fn a_private_key_of_any_pem_form_passes_and_a_public_key_does_not() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = std::env::temp_dir().join(format!("imitate-tls-pem-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let cert = dir.join("c.pem");
+        std::fs::write(&cert, "-----BEGIN CERTIFICATE-----\nAA==\n").unwrap();
+        let tls = |key_text: &str| {
+            let key = dir.join("k.key");
+            std::fs::write(&key, key_text).unwrap();
+            std::fs::set_permissions(&key, std::fs::Permissions::from_mode(0o600)).unwrap();
+            Tls {
+                ca: cert.clone(),
+                cert: cert.clone(),
+                key,
+            }
+            .check()
+        };
+        for label in ["PRIVATE KEY", "EC PRIVATE KEY", "RSA PRIVATE KEY"] {
+            assert!(
+                tls(&format!("-----BEGIN {label}-----\nAA==\n")).is_ok(),
+                "{label}"
+            );
+        }
+        let e = tls("-----BEGIN PUBLIC KEY-----\nAA==\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("not a PEM file holding a private key"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

@@ -13,13 +13,7 @@ use imitate_protocol::messages::{BatchHeader, batch_kind};
 use imitate_protocol::{Namespace, Role, Shutdown, Wire, ipc};
 
 fn tls(dir: &Path, host: &str) -> Tls {
-    Tls::from_args(
-        Some(&dir.join("ca.pem")),
-        Some(&dir.join(format!("{host}.pem"))),
-        Some(&dir.join(format!("{host}.key"))),
-    )
-    .unwrap()
-    .unwrap()
+    Tls::of_host(dir, host).unwrap()
 }
 
 #[test]

@@ -1826,18 +1826,7 @@ fn a_joined_host_that_loses_its_run_stops_its_roles() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", text(&o));
-    let tls = |host: &str| {
-        let f = |name: &str| certs.join(name).to_str().unwrap().to_owned();
-        let (pem, key) = (format!("{host}.pem"), format!("{host}.key"));
-        [
-            "--tls-ca".into(),
-            f("ca.pem"),
-            "--tls-cert".into(),
-            f(&pem),
-            "--tls-key".into(),
-            f(&key),
-        ]
-    };
+    let tls = |host: &str| imitate_bridge::Tls::of_host(&certs, host).unwrap().flags();
     let args = ["--name", "lost", "--actors", "1", "--listen", &endpoint];
     let mut a = imitate()
         .args(["run", &config, "--out"])
