@@ -197,7 +197,9 @@ pub(crate) fn bridge_figures(settings: &Settings, figs: &mut Vec<Figure>) -> any
     std::fs::create_dir_all(&out)?;
     // No fewer episodes with --smoke: the run must still be going when `join` comes in
     // (it joins in round 1, 0.24 s after the run's round 0 on the AMD EPYC).
-    let (rounds, episodes) = settings.pick((6, 400), (12, 400), (40, 400));
+    // Rounds 2.. are measured (the joined actor's): 5 rounds with --smoke leave it 3 even
+    // when a slow machine's join comes in round 2.
+    let (rounds, episodes) = settings.pick((5, 400), (12, 400), (40, 400));
     let text = include_str!("../../configs/reacher-dagger.toml")
         .replace("rounds = 5 ", &format!("rounds = {rounds} "))
         .replace(
@@ -575,11 +577,14 @@ fn netns_figures(
     let sets = if settings.quick { 1 } else { 3 };
     let port = 7447;
     let a = net.a_addr(1);
-    let placements = [
+    let all = [
         ("netns 0 ms", 0.0, 4),
         ("netns 10 ms", 5.0, 4),
         ("netns 10 ms", 5.0, 16),
     ];
+    // --smoke runs the placement that takes every path (namespaces, the delaying proxy,
+    // a claim-ahead flag); its figures measure nothing either way.
+    let placements = if settings.smoke { &all[2..] } else { &all[..] };
     let mut m: Vec<Vec<[f64; 9]>> = vec![Vec::new(); placements.len()];
     for set in 0..sets {
         let (local_name, one) =
@@ -610,7 +615,7 @@ fn netns_figures(
         }
     }
     let med = |m: &[[f64; 9]], i: usize| median(m.iter().map(|r| r[i]).collect());
-    for (k, (label, _, ahead)) in placements.iter().enumerate() {
+    for (k, (label, delay, ahead)) in placements.iter().enumerate() {
         let (r1, r2) = (med(&m[k], 0), med(&m[k], 1));
         let mut f = Figure::new(
             "bridge",
@@ -622,7 +627,7 @@ fn netns_figures(
             r2,
         )
         .against(r1, "the same run, 2 actors on one host (measured)", r2 / r1);
-        if k == 0 {
+        if *delay == 0.0 {
             f = f.goal(">= 0.9x the one-host run", r2 >= 0.9 * r1);
         }
         figs.push(f);

@@ -31,7 +31,7 @@ fn a_run_across_three_network_namespaces_survives_a_partition_with_one_hosts_dat
     };
     let out = scratch("netns");
     let _logs = LogsOnPanic(vec![out.clone()]);
-    let config = rounds_config(&out, 24);
+    let config = rounds_config(&out, RUN_ROUNDS);
     let key = secret_file(&out);
     let port = 7447;
     let mut a = imitate_in(&net, 0)
@@ -91,7 +91,7 @@ fn a_run_across_three_network_namespaces_survives_a_partition_with_one_hosts_dat
         assert!(status.success(), "host {name}: {status}: {said:?}");
     }
     let dir = out.join("netns");
-    let last = has_one_hosts_data(&dir, 24);
+    let last = has_one_hosts_data(&dir, RUN_ROUNDS);
     assert!(last.peers_left >= 1, "B's loss went unnoticed: {last:?}");
     assert_eq!(residue(&dir), Vec::<PathBuf>::new());
     drop(net);
@@ -108,7 +108,7 @@ fn a_run_across_three_network_namespaces_survives_a_partition_with_one_hosts_dat
 fn a_hostile_host_changes_nothing_a_run_computes() {
     let out = scratch("hostile");
     let _logs = LogsOnPanic(vec![out.clone()]);
-    let config = rounds_config(&out, 24);
+    let config = rounds_config(&out, RUN_ROUNDS);
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let key = secret_file(&out);
     let args = ["--name", "attacked", "--actors", "1", "--listen", &endpoint];
@@ -176,6 +176,6 @@ fn a_hostile_host_changes_nothing_a_run_computes() {
             .any(|l| l.contains("dropped host") && l.contains("(hostile)")),
         "host A did not name the hostile host ({sent} frames sent): {said:?}"
     );
-    has_one_hosts_data(&out.join("attacked"), 24);
+    has_one_hosts_data(&out.join("attacked"), RUN_ROUNDS);
     let _ = std::fs::remove_dir_all(&out);
 }

@@ -429,10 +429,17 @@ fn kill(pid: i32, sig: &str) {
 /// reacher DAgger with rounds long enough (2000 gradient steps) for a fault to land in
 /// one, and a restart budget for three faults.
 fn fault_config(dir: &Path) -> String {
-    rounds_config(dir, FAULT_ROUNDS)
+    rounds_config(dir, RUN_ROUNDS)
 }
 
-const FAULT_ROUNDS: u32 = 12;
+/// The rounds of the runs the fault, scaling and host tests make and compare with one
+/// shared unfaulted run ([`clean_run`]): 12 rounds of 2000 steps, about 10 s alone on the
+/// AMD EPYC, slower under the suite's load. Every event those tests cause is over by about
+/// 9 s of a run alone (the hostile host's 8 s attack; the netns partition's rejoin at
+/// about 7 s; the others' by 4 s), and the event timers (the 3 s loss timeout, the 5 s
+/// partition) do not stretch with load as rounds do. (They were 24 rounds: twice the
+/// CPU, and a second reference run, for rounds in which nothing happened.)
+const RUN_ROUNDS: u32 = 12;
 
 /// reacher DAgger with `rounds` rounds of 2000 gradient steps.
 fn rounds_config(dir: &Path, rounds: u32) -> String {
@@ -538,7 +545,7 @@ fn killed_and_stopped_roles_are_replaced_and_the_data_do_not_change() {
     let mut stderr = String::new();
     std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
     assert!(status.success(), "{status}: {stderr}");
-    let clean_dir = clean_run(FAULT_ROUNDS);
+    let clean_dir = clean_run(RUN_ROUNDS);
     let (clean, faulted) = (last_round(&clean_dir), last_round(&dir));
     assert_eq!(faulted.rows.produced, clean.rows.produced, "{faulted:?}");
     assert_eq!(faulted.rows.stored, faulted.rows.produced, "{faulted:?}");
@@ -585,7 +592,7 @@ fn a_killed_learner_is_resumed_by_its_launcher() {
         (13_000, 13_000),
         "{last:?}"
     );
-    let clean = clean_run(FAULT_ROUNDS);
+    let clean = clean_run(RUN_ROUNDS);
     assert!(
         dataset_files(&clean) == dataset_files(&dir),
         "the resumed run's dataset differs from the clean run's"
@@ -604,7 +611,7 @@ fn a_killed_learner_is_resumed_by_its_launcher() {
 #[test]
 fn actors_join_and_leave_a_live_run_without_changing_its_data() {
     let out = scratch("scale");
-    let config = rounds_config(&out, 24);
+    let config = rounds_config(&out, RUN_ROUNDS);
     let mut child = run(&config, &out, &["--name", "scaled"]);
     let rx = lines(&mut child);
     let dir = out.join("scaled");
@@ -640,7 +647,7 @@ fn actors_join_and_leave_a_live_run_without_changing_its_data() {
     // The hand-started actor leaves on the learner's STOP.
     assert!(wait_with_deadline(&mut hand, Duration::from_secs(30)).success());
     let last = last_round(&dir);
-    let clean = clean_run(24);
+    let clean = clean_run(RUN_ROUNDS);
     assert_eq!(last.rows.stored, last_round(&clean).rows.stored);
     assert!(last.peers_left >= 2, "{last:?}");
     assert!(
@@ -1696,7 +1703,7 @@ impl Drop for LogsOnPanic {
 fn a_run_across_two_hosts_gives_one_hosts_data_and_survives_losing_one() {
     let out = scratch("bridge");
     let _logs = LogsOnPanic(vec![out.clone()]);
-    let config = rounds_config(&out, 24);
+    let config = rounds_config(&out, RUN_ROUNDS);
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let key = secret_file(&out);
     let mut a = run(
@@ -1743,7 +1750,7 @@ fn a_run_across_two_hosts_gives_one_hosts_data_and_survives_losing_one() {
         "{b2_said:?}"
     );
     let dir = out.join("two-hosts");
-    let last = has_one_hosts_data(&dir, 24);
+    let last = has_one_hosts_data(&dir, RUN_ROUNDS);
     assert!(
         last.peers_left >= 1,
         "the lost host's actor went unnoticed: {last:?}"
@@ -1814,7 +1821,7 @@ fn a_joined_host_that_loses_its_run_stops_its_roles() {
     use std::os::unix::fs::PermissionsExt;
     let out = scratch("bridge-lost");
     let _logs = LogsOnPanic(vec![out.clone()]);
-    let config = rounds_config(&out, 24);
+    let config = rounds_config(&out, RUN_ROUNDS);
     let endpoint = format!("tls/127.0.0.1:{}", free_port());
     let key = secret_file(&out);
     let secret = std::fs::read_to_string(&key).unwrap().trim().to_owned();
