@@ -3,11 +3,9 @@
 //! without a certificate, and one that takes host A for a name its certificate does not
 //! name are refused.
 
-mod common;
-
 use std::path::Path;
 
-use common::{stride, until};
+use crate::common::{self, stride, until};
 use imitate_bridge::{Tls, make_certs};
 use imitate_protocol::messages::{BatchHeader, batch_kind};
 use imitate_protocol::{Namespace, Role, Shutdown, Wire, ipc};

@@ -3,11 +3,9 @@
 //! drops the host that sent it, and keeps serving the honest host beside it; nothing
 //! forged reaches either host's services.
 
-mod common;
-
 use std::time::Duration;
 
-use common::{SECRET, schema, stride, until};
+use crate::common::{self, SECRET, schema, stride, until};
 use imitate_bridge::chaos::{Hostile, Tag, header};
 use imitate_bridge::{ServeSummary, Token};
 use imitate_protocol::messages::{BatchHeader, RoundCommand, WeightsHeader, batch_kind, phase};

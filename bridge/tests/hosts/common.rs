@@ -1,8 +1,6 @@
 //! What the bridge's integration tests share: host A's bridge on a namespace of its own,
 //! and a joining host B.
 
-#![allow(dead_code)]
-
 use std::path::Path;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
