@@ -166,8 +166,9 @@ impl Default for RunSection {
     }
 }
 
-/// `[env]`: which environment: one of ours (`id`), a Gymnasium env (`gymnasium`) or a
-/// factory's (`factory`), the last two hosted in Python.
+/// `[env]`: which environment: one of ours (`id`), a robot read from a URDF file (`urdf`),
+/// a Gymnasium env (`gymnasium`) or a factory's (`factory`), the last two hosted in
+/// Python.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EnvSection {
@@ -206,6 +207,18 @@ pub struct EnvSection {
     /// config file's folder (absolute) when it is not given.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub python_path: Option<std::path::PathBuf>,
+    /// A robot's URDF file (relative to the config file's folder; parsing makes it
+    /// absolute), on rapier3d: its arm reaches targets (`task`). Parsing sets `id` to
+    /// `urdf:PATH` (`urdf:PATH#END_EFFECTOR` with `end_effector`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub urdf: Option<std::path::PathBuf>,
+    /// With `urdf`: the task, `reach` (the default and, for now, the only one).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub task: Option<String>,
+    /// With `urdf`: the link whose origin reaches the target (default: the file's last
+    /// link).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub end_effector: Option<String>,
 }
 
 impl EnvSection {
@@ -217,6 +230,17 @@ impl EnvSection {
     /// Sets `id` for a Python env; refuses anything but exactly one of `id`,
     /// `gymnasium` and `factory` (a resolved config's `id` is its Python env's own).
     fn resolve(&mut self, path: &Path) -> Result<(), ConfigError> {
+        if self.urdf.is_some() {
+            return self.resolve_urdf(path);
+        }
+        for (field, given) in [
+            ("env.task", self.task.is_some()),
+            ("env.end_effector", self.end_effector.is_some()),
+        ] {
+            if given {
+                return invalid(path, field, "is for a URDF robot (env.urdf)");
+            }
+        }
         let derived = match (&self.gymnasium, &self.factory) {
             (Some(_), Some(_)) => {
                 return invalid(
@@ -243,18 +267,7 @@ impl EnvSection {
                          gymnasium = \"HalfCheetah-v5\", or factory = \"package.module:function\"",
                     );
                 }
-                let extras = [
-                    ("env.kwargs", !self.kwargs.is_empty()),
-                    ("env.success_key", self.success_key.is_some()),
-                    ("env.distance_key", self.distance_key.is_some()),
-                    ("env.success_radius", self.success_radius.is_some()),
-                    (
-                        "env.loose_success_radius",
-                        self.loose_success_radius.is_some(),
-                    ),
-                    ("env.python_path", self.python_path.is_some()),
-                ];
-                if let Some((field, _)) = extras.iter().find(|(_, given)| *given) {
+                if let Some(field) = self.python_field() {
                     return invalid(
                         path,
                         field,
@@ -290,6 +303,80 @@ impl EnvSection {
             );
         }
         self.check_distance(path)?;
+        self.id = derived;
+        Ok(())
+    }
+
+    /// The first field given that only a Python env takes (beside `gymnasium` and
+    /// `factory` themselves).
+    fn python_field(&self) -> Option<&'static str> {
+        [
+            ("env.kwargs", !self.kwargs.is_empty()),
+            ("env.success_key", self.success_key.is_some()),
+            ("env.distance_key", self.distance_key.is_some()),
+            ("env.success_radius", self.success_radius.is_some()),
+            (
+                "env.loose_success_radius",
+                self.loose_success_radius.is_some(),
+            ),
+            ("env.python_path", self.python_path.is_some()),
+        ]
+        .into_iter()
+        .find_map(|(field, given)| given.then_some(field))
+    }
+
+    /// `urdf`: no Python env's fields beside it, the task `reach`, a plain end effector
+    /// name; the path made absolute (against the config file's folder) and the id set.
+    fn resolve_urdf(&mut self, path: &Path) -> Result<(), ConfigError> {
+        let python = match (&self.gymnasium, &self.factory) {
+            (Some(_), _) => Some("env.gymnasium"),
+            (_, Some(_)) => Some("env.factory"),
+            _ => self.python_field(),
+        };
+        if let Some(field) = python {
+            return invalid(
+                path,
+                field,
+                "is for a Python env, not a URDF robot (env.urdf)",
+            );
+        }
+        match self.task.as_deref() {
+            None | Some("reach") => {}
+            Some(_) => {
+                return invalid(path, "env.task", "the URDF robots' task is \"reach\"");
+            }
+        }
+        if let Some(e) = &self.end_effector
+            && (e.is_empty() || e.contains(['#', '\n']))
+        {
+            return invalid(
+                path,
+                "env.end_effector",
+                "must be a link name of the URDF file",
+            );
+        }
+        let file = self.urdf.clone().unwrap_or_default();
+        let text = file.to_string_lossy();
+        if text.is_empty() || text.contains('#') {
+            return invalid(path, "env.urdf", "must be a file path without `#`");
+        }
+        let file = if file.is_absolute() {
+            file
+        } else {
+            let folder = path.parent().unwrap_or(Path::new(""));
+            std::path::absolute(folder.join(&file)).unwrap_or_else(|_| folder.join(&file))
+        };
+        // One file, one id, however a config spells its path (`..`, links); a file not
+        // there (yet) keeps its absolute spelling, and loading it names it.
+        let file = std::fs::canonicalize(&file).unwrap_or(file);
+        let derived = match &self.end_effector {
+            Some(e) => format!("urdf:{}#{e}", file.display()),
+            None => format!("urdf:{}", file.display()),
+        };
+        if !self.id.is_empty() && self.id != derived {
+            return invalid(path, "env.id", "give one of env.id and env.urdf");
+        }
+        self.urdf = Some(file);
         self.id = derived;
         Ok(())
     }
@@ -1382,6 +1469,62 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(ours.contains("env.kwargs"), "{ours}");
+    }
+
+    /// `[env] urdf` makes the path absolute against the config's folder (canonical where
+    /// the file exists) and sets the id;
+    /// a URDF robot's fields are refused beside another env's and another task.
+    #[test]
+    fn a_urdf_robot_is_named_by_its_absolute_path() {
+        let at = Path::new("/robots/runs/reach.toml");
+        let c = Config::parse("[env]\nurdf = \"../arms/panda.urdf\"\n", at).unwrap();
+        assert_eq!(c.env.id, "urdf:/robots/runs/../arms/panda.urdf");
+        assert_eq!(
+            c.env.urdf.as_deref(),
+            Some(Path::new("/robots/runs/../arms/panda.urdf"))
+        );
+        let ee = Config::parse(
+            "[env]\nurdf = \"/a/panda.urdf\"\ntask = \"reach\"\nend_effector = \"panda_hand\"\n",
+            at,
+        )
+        .unwrap();
+        assert_eq!(ee.env.id, "urdf:/a/panda.urdf#panda_hand");
+        // A resolved config (a run's config.toml) parses to itself.
+        let again = Config::parse(&toml::to_string(&ee).unwrap(), at).unwrap();
+        assert_eq!(again.env, ee.env);
+        let moved = ee
+            .with_fields(
+                &[(
+                    "env.end_effector",
+                    toml::Value::String("panda_link7".into()),
+                )],
+                at,
+            )
+            .unwrap();
+        assert_eq!(moved.env.id, "urdf:/a/panda.urdf#panda_link7");
+        let ours = ee
+            .with_fields(&[("env.id", toml::Value::String("reacher".into()))], at)
+            .unwrap();
+        assert_eq!(
+            (ours.env.id.as_str(), ours.env.urdf.as_ref()),
+            ("reacher", None)
+        );
+        for (text, field) in [
+            ("[env]\nurdf = \"a.urdf\"\ntask = \"push\"\n", "env.task"),
+            (
+                "[env]\nurdf = \"a.urdf\"\ngymnasium = \"Hopper-v5\"\n",
+                "env.gymnasium",
+            ),
+            ("[env]\nurdf = \"a.urdf\"\nid = \"reacher\"\n", "env.id"),
+            (
+                "[env]\nid = \"reacher\"\nend_effector = \"tip\"\n",
+                "env.end_effector",
+            ),
+            ("[env]\nurdf = \"\"\n", "env.urdf"),
+        ] {
+            let e = Config::parse(text, at).unwrap_err().to_string();
+            assert!(e.contains(field), "{text}: {e}");
+        }
     }
 
     /// A policy expert needs its checkpoint, a checkpoint needs `kind = "policy"`.

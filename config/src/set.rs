@@ -54,13 +54,17 @@ impl Config {
             message,
         };
         let mut table = toml::Table::try_from(self).map_err(|e| parse(e.to_string()))?;
-        // Naming the env anew replaces it: one of env.id, env.gymnasium, env.factory.
-        let which = ["env.id", "env.gymnasium", "env.factory"];
-        if fields.iter().any(|(f, _)| which.contains(f))
-            && let Some(toml::Value::Table(env)) = table.get_mut("env")
-        {
-            for key in ["id", "gymnasium", "factory"] {
-                env.remove(key);
+        // Naming the env anew replaces it (and a URDF robot's task and end effector): one
+        // of env.id, env.gymnasium, env.factory, env.urdf; another end effector gives the
+        // URDF env another id.
+        let which = ["env.id", "env.gymnasium", "env.factory", "env.urdf"];
+        if let Some(toml::Value::Table(env)) = table.get_mut("env") {
+            if fields.iter().any(|(f, _)| which.contains(f)) {
+                for key in ["id", "gymnasium", "factory", "urdf", "task", "end_effector"] {
+                    env.remove(key);
+                }
+            } else if fields.iter().any(|(f, _)| *f == "env.end_effector") {
+                env.remove("id");
             }
         }
         for (field, value) in fields {

@@ -231,7 +231,40 @@ pub fn clean(dir: &Path) -> anyhow::Result<ExitCode> {
 
 pub fn list_envs() {
     for entry in imitate_envs::entries() {
-        let s = (entry.spec)();
+        show_spec(&(entry.spec)());
+    }
+    say!();
+    say!(
+        "Any Gymnasium env runs too ([env] gymnasium = \"ID\", or a factory): `imitate envs \
+         --gymnasium` lists what the Python package's interpreter can make. A robot arm from \
+         a URDF file reaches targets ([env] urdf = \"robot.urdf\"): `imitate envs --urdf \
+         FILE` shows its spec."
+    );
+}
+
+/// `imitate envs --urdf FILE`: the reach env a config's `[env] urdf = FILE` gets, with
+/// each actuated joint's range and effort.
+pub fn show_urdf(path: &Path, end_effector: Option<String>) -> anyhow::Result<ExitCode> {
+    let path = std::path::absolute(path)?;
+    let arm = imitate_envs::urdf::load(&imitate_envs::urdf::UrdfSource { path, end_effector })?;
+    show_spec(&arm.spec);
+    say!("  end effector {}", arm.end_effector);
+    for j in &arm.joints {
+        say!(
+            "  joint        {} ({:?}) in [{}, {}], effort {}, damping {}",
+            j.name,
+            j.motion,
+            j.range[0],
+            j.range[1],
+            j.effort,
+            j.damping
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn show_spec(s: &imitate_envs::EnvSpec) {
+    {
         say!("{}", s.id);
         say!("  observation  {} : {}", s.obs_dim, s.observation);
         say!(
@@ -259,11 +292,6 @@ pub fn list_envs() {
         say!("  modelled on  {}", s.reference);
         say!("  blocked      {}: {}", s.blocked.label, s.blocked.meaning);
     }
-    say!();
-    say!(
-        "Any Gymnasium env runs too ([env] gymnasium = \"ID\", or a factory): `imitate envs \
-         --gymnasium` lists what the Python package's interpreter can make."
-    );
 }
 
 /// `imitate envs --gymnasium [FILTER]`: every id of Gymnasium's registry (containing

@@ -356,10 +356,20 @@ struct EnvsCmd {
     /// The Python interpreter for --gymnasium (default: $IMITATE_PYTHON, then python3).
     #[arg(long, value_name = "PYTHON", requires = "gymnasium")]
     python: Option<PathBuf>,
+    /// Read this URDF robot as `[env] urdf = FILE` would and show its reach env's spec
+    /// (its actuated joints, ranges and efforts), or why it cannot be used.
+    #[arg(long, value_name = "FILE", conflicts_with = "gymnasium")]
+    urdf: Option<PathBuf>,
+    /// With --urdf: the end effector link (default: the file's last link).
+    #[arg(long, value_name = "LINK", requires = "urdf")]
+    end_effector: Option<String>,
 }
 
 impl EnvsCmd {
     fn run(self) -> anyhow::Result<ExitCode> {
+        if let Some(path) = self.urdf {
+            return commands::show_urdf(&path, self.end_effector);
+        }
         if !self.gymnasium {
             commands::list_envs();
             return Ok(ExitCode::SUCCESS);

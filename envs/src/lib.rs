@@ -14,6 +14,8 @@
 //!   [`maze`]: D4RL-style point mazes.
 //! - [`hopper`], [`walker`], [`cheetah`]: Gymnasium v5's planar legged robots on rapier2d
 //!   multibodies ([`locomotion`] holds what they share).
+//! - [`urdf`]: a robot arm read from a URDF file reaching a target, on a rapier3d multibody
+//!   (`[env] urdf = "robot.urdf"`; id `urdf:PATH`).
 //!
 //! This crate knows nothing of processes, policies or the wire.
 
@@ -25,6 +27,7 @@ pub mod maze;
 pub mod pusher;
 pub mod reacher;
 pub mod scene;
+pub mod urdf;
 mod vec_env;
 pub mod walker;
 
@@ -408,12 +411,16 @@ fn known_ids() -> String {
         .iter()
         .map(|e| e.id)
         .chain(foreign::loaded_ids())
+        .chain(urdf::loaded_ids())
         .collect::<Vec<_>>()
         .join(", ")
 }
 
 /// Builds an env by id (a foreign env's making can fail: its Python raised).
 pub fn make(id: &str) -> Result<Box<dyn Env>, EnvError> {
+    if let Some(arm) = urdf::arm(id)? {
+        return Ok(Box::new(urdf::Reach::new(arm)));
+    }
     match foreign_env(id)? {
         Some(f) => (f.make)(),
         None => entry(id).map(|e| (e.make)()),
@@ -422,6 +429,9 @@ pub fn make(id: &str) -> Result<Box<dyn Env>, EnvError> {
 
 /// The spec of an env by id, without building it.
 pub fn spec(id: &str) -> Result<EnvSpec, EnvError> {
+    if let Some(arm) = urdf::arm(id)? {
+        return Ok(arm.spec.clone());
+    }
     match foreign_env(id)? {
         Some(f) => Ok(f.spec.clone()),
         None => entry(id).map(|e| (e.spec)()),

@@ -16,6 +16,7 @@ pub mod maze;
 mod network;
 pub mod pusher;
 pub mod reacher;
+pub mod urdf;
 
 pub use network::{Bounded, PolicyExpert, expert_for};
 
@@ -178,6 +179,10 @@ fn builtin_oracle(env_id: &str) -> Option<Box<dyn Oracle>> {
     match env_id {
         imitate_envs::reacher::ID => Some(Box::new(reacher::ReacherOracle::default())),
         imitate_envs::pusher::ID => Some(Box::new(pusher::PusherOracle::default())),
+        other if other.starts_with(imitate_envs::urdf::PREFIX) => imitate_envs::urdf::arm(other)
+            .ok()
+            .flatten()
+            .map(|arm| Box::new(urdf::UrdfReachOracle::new(arm)) as Box<dyn Oracle>),
         other => imitate_envs::maze_layout(other)
             .map(|layout| Box::new(maze::MazeOracle::new(layout)) as Box<dyn Oracle>),
     }

@@ -1300,6 +1300,84 @@ fn an_interrupted_run_resumes_where_it_stopped() {
     let _ = std::fs::remove_dir_all(&out);
 }
 
+/// A robot arm read from a URDF file (`configs/arm3-dagger.toml`: `robots/arm3.urdf`,
+/// its path relative to the config) through the real processes on a small budget: the
+/// inverse-kinematics expert labels, DAgger's final distance falls well below round 0's
+/// (measured: 0.79 m at round 0, 0.07 at round 3 on the AMD EPYC), every row is accounted
+/// for, the policy's episodes render (the 3-D arm drawn from the side), and a URDF file
+/// that cannot be used is refused before anything starts, naming the element.
+#[test]
+fn a_urdf_robot_learns_to_reach_by_dagger_through_real_processes() {
+    let out = scratch("urdf");
+    let small = [
+        "--set",
+        "algorithm.rounds=3",
+        "--set",
+        "algorithm.episodes_per_round=20",
+        "--set",
+        "train.steps_per_round=500",
+        "--set",
+        "eval.episodes=20",
+        "--set",
+        "policy.hidden=[64,64]",
+    ];
+    let o = run_ok("configs/arm3-dagger.toml", &out, &small);
+    let dir = out.join("arm3-dagger");
+    let rounds = imitate_learner::log::read(&dir.join("log.csv")).unwrap();
+    assert_eq!(rounds.len(), 4, "{}", text(&o));
+    let (first, last) = (&rounds[0], &rounds[3]);
+    assert!(
+        last.eval.final_distance_mean <= 0.5 * first.eval.final_distance_mean,
+        "final distance {} -> {}",
+        first.eval.final_distance_mean,
+        last.eval.final_distance_mean
+    );
+    assert_eq!(last.rows.produced, last.rows.stored, "{last:?}");
+    let config = std::fs::read_to_string(dir.join("config.toml")).unwrap();
+    let urdf = repo().join("robots/arm3.urdf");
+    assert!(
+        config.contains(&format!("urdf:{}", urdf.display())),
+        "{config}"
+    );
+    let gif = out.join("arm3.gif");
+    let e = imitate()
+        .arg("eval")
+        .arg(dir.join("policy.safetensors"))
+        .args(["--episodes", "2", "--gif"])
+        .arg(&gif)
+        .output()
+        .unwrap();
+    assert!(e.status.success(), "{}", text(&e));
+    assert!(std::fs::metadata(&gif).unwrap().len() > 1000);
+    assert_eq!(residue(&dir), Vec::<PathBuf>::new());
+    // A robot whose chain to its end effector has no movable joint.
+    let bad = out.join("bad.urdf");
+    std::fs::write(
+        &bad,
+        "<robot name=\"r\"><link name=\"a\"/><link name=\"b\"/><joint name=\"j\" \
+         type=\"fixed\"><parent link=\"a\"/><child link=\"b\"/></joint></robot>",
+    )
+    .unwrap();
+    let o = imitate()
+        .args(["run", "configs/arm3-dagger.toml", "--out"])
+        .arg(&out)
+        .args(["--name", "bad", "--set"])
+        .arg(format!("env.urdf=\"{}\"", bad.display()))
+        .output()
+        .unwrap();
+    assert!(!o.status.success(), "{}", text(&o));
+    let said = text(&o);
+    assert!(
+        said.contains("no movable joint") && said.contains("bad.urdf"),
+        "{said}"
+    );
+    assert!(
+        !out.join("bad/logs").exists(),
+        "roles started for a robot that cannot be used"
+    );
+    let _ = std::fs::remove_dir_all(&out);
+}
+
 /// PPO from scratch through the real processes (no expert process runs): on a small
 /// budget the deterministic policy's return and final distance improve well past the
 /// initial policy's (a sign error in the surrogate makes them worse). Measured with seeds
