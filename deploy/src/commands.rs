@@ -245,7 +245,8 @@ pub fn list_envs() {
 /// `imitate envs --urdf FILE`: the reach env a config's `[env] urdf = FILE` gets, with
 /// each actuated joint's range and effort.
 pub fn show_urdf(path: &Path, end_effector: Option<String>) -> anyhow::Result<ExitCode> {
-    let path = std::path::absolute(path)?;
+    // The id a config naming this file gets (canonical where the file exists).
+    let path = std::fs::canonicalize(path).or_else(|_| std::path::absolute(path))?;
     let arm = imitate_envs::urdf::load(&imitate_envs::urdf::UrdfSource { path, end_effector })?;
     show_spec(&arm.spec);
     say!("  end effector {}", arm.end_effector);
@@ -263,35 +264,34 @@ pub fn show_urdf(path: &Path, end_effector: Option<String>) -> anyhow::Result<Ex
     Ok(ExitCode::SUCCESS)
 }
 
+/// One env's spec, as `imitate envs` prints it.
 fn show_spec(s: &imitate_envs::EnvSpec) {
-    {
-        say!("{}", s.id);
-        say!("  observation  {} : {}", s.obs_dim, s.observation);
+    say!("{}", s.id);
+    say!("  observation  {} : {}", s.obs_dim, s.observation);
+    say!(
+        "  action       {} in [{:?}, {:?}] (clipped, counted)",
+        s.act_dim,
+        s.action_low,
+        s.action_high
+    );
+    say!(
+        "  time         {} s per step ({} physics steps), {} steps per episode",
+        s.step_dt,
+        s.frame_skip,
+        s.max_episode_steps
+    );
+    say!("  reward       {}", s.reward);
+    if s.success.uses_distance() {
         say!(
-            "  action       {} in [{:?}, {:?}] (clipped, counted)",
-            s.act_dim,
-            s.action_low,
-            s.action_high
+            "  success      {} (also reported: final distance <= {})",
+            s.success.describe(s.success_radius),
+            s.loose_success_radius
         );
-        say!(
-            "  time         {} s per step ({} physics steps), {} steps per episode",
-            s.step_dt,
-            s.frame_skip,
-            s.max_episode_steps
-        );
-        say!("  reward       {}", s.reward);
-        if s.success.uses_distance() {
-            say!(
-                "  success      {} (also reported: final distance <= {})",
-                s.success.describe(s.success_radius),
-                s.loose_success_radius
-            );
-        } else {
-            say!("  success      {}", s.success.describe(s.success_radius));
-        }
-        say!("  modelled on  {}", s.reference);
-        say!("  blocked      {}: {}", s.blocked.label, s.blocked.meaning);
+    } else {
+        say!("  success      {}", s.success.describe(s.success_radius));
     }
+    say!("  modelled on  {}", s.reference);
+    say!("  blocked      {}: {}", s.blocked.label, s.blocked.meaning);
 }
 
 /// `imitate envs --gymnasium [FILTER]`: every id of Gymnasium's registry (containing
