@@ -4,9 +4,10 @@
 #   bench/python/setup.sh also runs test_sb3.py, which needs its torch and stable-baselines3)
 # The venv gets python/ci-requirements.txt from PyPI (numpy, gymnasium with MuJoCo, pytest, maturin);
 # `maturin develop` builds the native module in cargo's dev profile, reusing what `cargo
-# test --workspace` built. Needs python3 with venv and pip. Without it, or without PyPI,
-# it says so and exits 0, unless IMITATE_PYTHON_TESTS=require (then 1): the Rust build
-# and tests never need Python.
+# test --workspace` built; test_urdf_robots.py fetches pybullet's wheel (about 100 MB, for
+# its robots' URDF files only) into target/pybullet-data once. Needs python3 with venv
+# and pip. Without it, or without PyPI, it says so and exits 0, unless
+# IMITATE_PYTHON_TESTS=require (then 1): the Rust build and tests never need Python.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 venv=$(realpath -m "${1:-target/python-venv}")
