@@ -20,7 +20,7 @@
 //! range asks twenty times less. On `robots/arm3.urdf`, DAgger's success after 8 rounds
 //! was 0.06 with absolute targets and 0.25 with changes of a tenth and the end effector's
 //! offset observed; after 12 rounds of a larger budget, 0.71 with changes of a tenth and
-//! 0.83 with a twentieth.) The arm is gravity-compensated (its world has no gravity), as a
+//! 0.83 with a twentieth; AMD EPYC.) The arm is gravity-compensated (its world has no gravity), as a
 //! torque-controlled arm's controller makes it. Observation: joint positions, joint
 //! velocities, the target (x, y, z in the root link's frame), then the end effector's
 //! offset from the target (as Reacher-v5 observes its fingertip's). The target is the end
@@ -64,7 +64,7 @@ pub const LOOSE_SUCCESS_RADIUS: f32 = 0.05;
 /// acceleration-based motor model: 5 Hz, critically damped, whatever a link's mass). At
 /// 2 Hz the joints lagged their targets so far that the pybullet robots' links swung past
 /// a target the expert had stopped at (its success: the Panda's 88 of 100 episodes, the
-/// xArm6's 92; 100 of 100 for both at 5 Hz).
+/// xArm6's 92; 100 of 100 for both at 5 Hz; AMD EPYC).
 pub const STIFFNESS: f32 = 987.0;
 pub const DAMPING: f32 = 63.0;
 /// The share of each joint's range the target's joint positions are drawn from (its
@@ -355,23 +355,22 @@ impl Arm {
         })
     }
 
-    /// Forward kinematics at joint positions `q` (one per actuated joint).
-    pub fn kinematics(&self, q: &[f32]) -> Kinematics {
-        let n = self.joints.len();
-        let mut k = Kinematics {
-            joint_origin: Vec::with_capacity(n),
-            joint_axis: Vec::with_capacity(n),
-            end_effector: Vector::ZERO,
-            points: Vec::with_capacity(self.chain.len() + 1),
-        };
+    /// Walks the chain at joint positions `q` (one per actuated joint): `joint(i, origin,
+    /// axis)` at each actuated joint (its origin and axis in the root frame), `point(p)` at
+    /// the root and after every step; returns the end effector's position.
+    fn walk(
+        &self,
+        q: &[f32],
+        mut joint: impl FnMut(usize, Vector, Vector),
+        mut point: impl FnMut(Vector),
+    ) -> Vector {
         let mut t = Pose::IDENTITY;
-        k.points.push(t.translation);
+        point(t.translation);
         for step in &self.chain {
             t *= step.origin;
             if let Some(i) = step.joint {
                 let j = &self.joints[i];
-                k.joint_origin.push(t.translation);
-                k.joint_axis.push(t.rotation * j.axis);
+                joint(i, t.translation, t.rotation * j.axis);
                 t *= match j.motion {
                     Motion::Revolute => {
                         Pose::from_rotation(Rotation::from_axis_angle(j.axis, q[i]))
@@ -379,10 +378,36 @@ impl Arm {
                     Motion::Prismatic => Pose::from_translation(j.axis * q[i]),
                 };
             }
-            k.points.push(t.translation);
+            point(t.translation);
         }
-        k.end_effector = t.translation;
-        k
+        t.translation
+    }
+
+    /// The end effector's position at joint positions `q` (nothing allocated: every env
+    /// step asks).
+    pub fn end_effector(&self, q: &[f32]) -> Vector {
+        self.walk(q, |_, _, _| {}, |_| {})
+    }
+
+    /// Forward kinematics at joint positions `q` (one per actuated joint).
+    pub fn kinematics(&self, q: &[f32]) -> Kinematics {
+        let n = self.joints.len();
+        let (mut joint_origin, mut joint_axis) = (Vec::with_capacity(n), Vec::with_capacity(n));
+        let mut points = Vec::with_capacity(self.chain.len() + 1);
+        let end_effector = self.walk(
+            q,
+            |_, origin, axis| {
+                joint_origin.push(origin);
+                joint_axis.push(axis);
+            },
+            |p| points.push(p),
+        );
+        Kinematics {
+            joint_origin,
+            joint_axis,
+            end_effector,
+            points,
+        }
     }
 
     /// The end effector's position Jacobian at `q` (3 rows of `joints.len()`, row-major)
@@ -533,6 +558,10 @@ pub struct Reach {
     target: Vector,
     q: Vec<f32>,
     qd: Vec<f32>,
+    /// The end effector minus the target, read with `q`.
+    offset: Vector,
+    /// The clipped action (kept: no allocation per step).
+    clipped: Vec<f32>,
     steps: u32,
     running: bool,
 }
@@ -549,15 +578,13 @@ impl Reach {
             target: Vector::ZERO,
             q: vec![0.0; n],
             qd: vec![0.0; n],
+            offset: Vector::ZERO,
+            clipped: vec![0.0; n],
             steps: 0,
             running: false,
         };
         env.build(&vec![0.0; n]);
         env
-    }
-
-    pub fn arm(&self) -> &Arc<Arm> {
-        &self.arm
     }
 
     /// A fresh world with the robot at joint positions `q`, at rest.
@@ -672,16 +699,12 @@ impl Reach {
                 self.qd[k] = v[link.assembly_id()];
             }
         }
+        self.offset = self.arm.end_effector(&self.q) - self.target;
     }
 
     /// Joint positions and velocities now.
     pub fn state(&self) -> (&[f32], &[f32]) {
         (&self.q, &self.qd)
-    }
-
-    /// The target now.
-    pub fn target(&self) -> Vector {
-        self.target
     }
 
     /// Every link body's world pose (the root's first), as rapier holds them, by name.
@@ -705,12 +728,7 @@ impl Reach {
         obs[..n].copy_from_slice(&self.q);
         obs[n..2 * n].copy_from_slice(&self.qd);
         obs[2 * n..2 * n + 3].copy_from_slice(&self.target.to_array());
-        let offset = self.arm.kinematics(&self.q).end_effector - self.target;
-        obs[2 * n + 3..2 * n + 6].copy_from_slice(&offset.to_array());
-    }
-
-    fn distance(&self) -> f32 {
-        (self.arm.kinematics(&self.q).end_effector - self.target).length()
+        obs[2 * n + 3..2 * n + 6].copy_from_slice(&self.offset.to_array());
     }
 }
 
@@ -733,7 +751,7 @@ impl Env for Reach {
                 mid + TARGET_SPAN * half * rng.random_range(-1.0f32..1.0)
             })
             .collect();
-        self.target = arm.kinematics(&goal).end_effector;
+        self.target = arm.end_effector(&goal);
         let start: Vec<f32> = arm
             .home()
             .iter()
@@ -754,8 +772,7 @@ impl Env for Reach {
                 env: self.arm.spec.id,
             });
         }
-        let mut clipped = vec![0.0; action.len()];
-        let clips = crate::clip_action(&self.arm.spec, action, &mut clipped)?;
+        let clips = crate::clip_action(&self.arm.spec, action, &mut self.clipped)?;
         if let Some((mb, _)) = self
             .handle
             .and_then(|h| self.world.multibody_joints.get_mut(h))
@@ -766,7 +783,7 @@ impl Env for Reach {
                     Motion::Prismatic => JointAxis::LinX,
                 };
                 let j = &self.arm.joints[k];
-                let target = (self.q[k] + clipped[k]).clamp(j.range[0], j.range[1]);
+                let target = (self.q[k] + self.clipped[k]).clamp(j.range[0], j.range[1]);
                 if let Some(link) = mb.link_mut(id) {
                     link.joint
                         .data
@@ -787,7 +804,7 @@ impl Env for Reach {
                 step: self.steps,
             });
         }
-        let distance = self.distance();
+        let distance = self.offset.length();
         let truncated = self.steps >= MAX_EPISODE_STEPS;
         self.running = !truncated;
         Ok(StepOutcome {

@@ -21,6 +21,8 @@
 //! It reaches every target of `robots/arm3.urdf`, the Panda and the xArm6 (100 of 100
 //! episodes each, final distance under 0.1 mm, AMD EPYC).
 
+use std::cell::RefCell;
+use std::collections::{HashMap, VecDeque};
 use std::sync::Arc;
 
 use imitate_envs::urdf::Arm;
@@ -45,11 +47,18 @@ const SOLVED: f32 = 1e-3;
 /// and a batch interleaves up to a few hundred episodes).
 const REMEMBERED: usize = 1024;
 
+/// The latest targets' poses, by the target's bits, and the order they came in.
+#[derive(Default)]
+struct Poses {
+    by_target: HashMap<[u32; 3], Vec<f32>>,
+    order: VecDeque<[u32; 3]>,
+}
+
 pub struct UrdfReachOracle {
     arm: Arc<Arm>,
     starts: Vec<Vec<f32>>,
-    /// The latest targets' poses, oldest first.
-    poses: std::sync::Mutex<std::collections::VecDeque<([u32; 3], Vec<f32>)>>,
+    /// One oracle labels on one thread (`Oracle` is `Send`, not `Sync`): no lock per row.
+    poses: RefCell<Poses>,
 }
 
 impl UrdfReachOracle {
@@ -73,23 +82,25 @@ impl UrdfReachOracle {
         Self {
             arm,
             starts,
-            poses: Default::default(),
+            poses: RefCell::default(),
         }
     }
 
-    /// [`UrdfReachOracle::pose_for`], remembered for the latest targets.
-    fn remembered_pose(&self, target: Vector) -> Vec<f32> {
+    /// [`UrdfReachOracle::pose_for`], remembered for the latest targets; `f` is given it.
+    fn with_pose<R>(&self, target: Vector, f: impl FnOnce(&[f32]) -> R) -> R {
         let key = target.to_array().map(f32::to_bits);
-        let mut poses = self.poses.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some((_, pose)) = poses.iter().find(|(k, _)| *k == key) {
-            return pose.clone();
+        let mut poses = self.poses.borrow_mut();
+        if !poses.by_target.contains_key(&key) {
+            let pose = self.pose_for(target);
+            if poses.order.len() == REMEMBERED
+                && let Some(oldest) = poses.order.pop_front()
+            {
+                poses.by_target.remove(&oldest);
+            }
+            poses.order.push_back(key);
+            poses.by_target.insert(key, pose);
         }
-        let pose = self.pose_for(target);
-        if poses.len() == REMEMBERED {
-            poses.pop_front();
-        }
-        poses.push_back((key, pose.clone()));
-        pose
+        f(&poses.by_target[&key])
     }
 
     /// One damped-least-squares step at `q` toward `target`, clipped into the ranges;
@@ -156,7 +167,7 @@ impl UrdfReachOracle {
             for _ in 0..ITERATIONS {
                 self.dls_step(&mut q, target, &mut jac);
             }
-            let error = (self.arm.kinematics(&q).end_effector - target).length();
+            let error = (self.arm.end_effector(&q) - target).length();
             let solved = error <= SOLVED;
             let away: f32 = q.iter().zip(&home).map(|(a, b)| (a - b) * (a - b)).sum();
             // Solved beats unsolved; among solved, nearest home; among unsolved, nearest
@@ -179,19 +190,20 @@ impl Oracle for UrdfReachOracle {
         let n = self.arm.joints.len();
         let q = &obs[..n];
         let target = Vector::new(obs[2 * n], obs[2 * n + 1], obs[2 * n + 2]);
-        let pose = self.remembered_pose(target);
         // Near the target, one damped-least-squares step from the arm's own pose (a
         // smooth function of the pose and the end effector's offset, which a policy can
         // learn to the millimetre); far from it, straight toward the solved pose; between,
         // a blend by distance.
         let mut jac = vec![0.0f32; 3 * n];
-        let (local, distance) = self.local_step(q, target, Some(&pose), &mut jac);
-        let w = (distance / NEAR).min(1.0);
-        for (i, (a, j)) in action.iter_mut().zip(&self.arm.joints).enumerate() {
-            let m = j.max_change();
-            let change = w * (pose[i] - q[i]) + (1.0 - w) * local[i];
-            *a = change.clamp(-m, m);
-        }
+        self.with_pose(target, |pose| {
+            let (local, distance) = self.local_step(q, target, Some(pose), &mut jac);
+            let w = (distance / NEAR).min(1.0);
+            for (i, (a, j)) in action.iter_mut().zip(&self.arm.joints).enumerate() {
+                let m = j.max_change();
+                let change = w * (pose[i] - q[i]) + (1.0 - w) * local[i];
+                *a = change.clamp(-m, m);
+            }
+        });
     }
 }
 
