@@ -220,28 +220,13 @@ pub fn load_env_of_checkpoint(checkpoint: &Path, env_id: &str) -> anyhow::Result
     Ok(())
 }
 
-/// Makes a config's Python env (`[env] gymnasium` or `factory`) or URDF robot
-/// (`[env] urdf`) known to this process, so `imitate_envs::spec` and `make` find it under
-/// `env.id`; nothing for one of ours. Fails where no Python is loaded (the plain binary)
-/// or the env cannot be made (a URDF file that cannot be used, naming what).
+/// Makes a config's Python env (`[env] gymnasium` or `factory`) known to this process, so
+/// `imitate_envs::spec` and `make` find it under `env.id`; nothing for one of ours (a URDF
+/// robot's `urdf:PATH` id is read from its file by `spec` and `make` themselves, the
+/// launcher's first `spec` refusing a file that cannot be used before any role starts).
+/// Fails where no Python is loaded (the plain binary) or the env cannot be made.
 pub fn load_env(config: &Config) -> anyhow::Result<()> {
     let env = &config.env;
-    if let Some(path) = &env.urdf {
-        // Read and checked now, so a robot that cannot be used stops the run before any
-        // role starts; every role finds it again by its id.
-        let source = imitate_envs::urdf::UrdfSource {
-            path: path.clone(),
-            end_effector: env.end_effector.clone(),
-        };
-        anyhow::ensure!(
-            source.id() == env.id,
-            "env.id `{}` is not the id of env.urdf `{}`",
-            env.id,
-            source.id()
-        );
-        imitate_envs::urdf::load(&source)?;
-        return Ok(());
-    }
     if !env.is_python() {
         return Ok(());
     }
