@@ -474,8 +474,8 @@ impl PairRuns {
             "1",
             "--wait",
             "30",
-            // A link that breaks (zenoh's TLS link does under load) takes frames with it:
-            // the host is dropped, and joins again.
+            // A link that breaks takes frames with it: the host is dropped, and joins
+            // again (counted: each pair's rejoins are a figure).
             "--rejoin",
             "--secret-file",
             key,

@@ -2,8 +2,9 @@
 //! frame's number in its direction ([`Sequenced`]), then the message's `#[repr(C)]`
 //! header, in the zenoh sample's attachment; rows, weights or a node list as its payload.
 //!
-//! Frames are numbered because a link can break under zenoh's session (its TLS link
-//! drops under load and zenoh reconnects it) and take frames with it: a receiver that
+//! Frames are numbered because a link can break under zenoh's session (a cut cable, a
+//! lease that expires; zenoh 1.10.2's TLS link did under two-way load until
+//! `vendor/zenoh-link-tls`) and zenoh reconnects it, taking frames with it: a receiver that
 //! sees a number skipped knows the other side's frames are incomplete and treats the
 //! host as lost, where it would otherwise wait for rows or credit that never come.
 //!
