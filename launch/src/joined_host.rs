@@ -58,12 +58,27 @@ pub fn join(args: &JoinArgs) -> anyhow::Result<ExitCode> {
     sweep_abandoned();
     let own_config = args.config.map(Config::load).transpose()?;
     let mut started = started;
+    let mut lost: Option<String> = None;
     loop {
-        match join_once(args, own_config.as_ref(), started)? {
+        let end = join_once(args, own_config.as_ref(), started);
+        // A rejoin that fails is the lost run's end: say so (the run may have finished
+        // while this host was cut off from it; only host A knows).
+        let end = match lost.take() {
+            Some(why) => end.with_context(|| {
+                format!(
+                    "{why}; joining again failed for {:?} (the run may have finished \
+                     meanwhile: host A's output says)",
+                    args.wait
+                )
+            })?,
+            None => end?,
+        };
+        match end {
             JoinEnd::Ended(code) => return Ok(code),
             JoinEnd::Lost(why) => {
                 say!("{why}; joining again (for up to {:?})", args.wait);
                 started = Instant::now();
+                lost = Some(why);
             }
         }
     }
