@@ -114,9 +114,13 @@ pub(crate) fn label_rate(seconds: f64) -> anyhow::Result<f64> {
 
 /// Labels/s of a 64x64 Gaussian policy as the expert (`expert.kind = "policy"`), as the
 /// labeller calls it: one `act_batch` per 256-row batch of reacher observations.
-pub(crate) fn policy_label_rate(seconds: f64) -> anyhow::Result<f64> {
+pub(crate) fn policy_label_rate(
+    seconds: f64,
+    kernel: imitate_policy::kernel::Kernel,
+) -> anyhow::Result<f64> {
     use imitate_expert::Oracle as _;
-    let policy = Trainer::new(bench_meta(vec![64, 64]), -0.5, 1e-3, 1)?.export(1, 0)?;
+    let mut policy = Trainer::new(bench_meta(vec![64, 64]), -0.5, 1e-3, 1)?.export(1, 0)?;
+    policy.set_kernel(kernel).map_err(anyhow::Error::msg)?;
     let (od, ad) = (policy.meta.obs_dim, policy.meta.act_dim);
     let expert = imitate_expert::PolicyExpert::new(policy);
     let rows = 256;
@@ -245,41 +249,90 @@ fn legged_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result
     Ok(())
 }
 
-/// Policy inference latency, batch 1 (against PyTorch's) and per row of a batch of 8.
+/// Policy inference latency, batch 1 (against PyTorch's) and per row of a batch of 8, on
+/// every kernel this CPU runs (the others forced, as `IMITATE_KERNEL` would), each against
+/// the FLOP-limit time: the net's multiply-adds at the rate this core's gemm reaches on a
+/// large product, measured beside them.
 fn inference_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
+    use imitate_policy::kernel::{self, Kernel};
     let r = settings.repeats();
     let peers = settings.peers();
     let calls = settings.pick(300, 2000, 20_000);
-    let lat = repeat(r, || inference_latency_us(calls, vec![256, 256]))?;
-    let fig = Figure::new(
-        "env",
-        "policy inference latency, batch 1, 11-256-256-2",
-        "us",
-        lat,
+    let dims = [11usize, 256, 256, 2];
+    let flop: f64 = dims.windows(2).map(|w| 2.0 * (w[0] * w[1]) as f64).sum();
+    // The limit before and after, as this machine's speed wanders: their mean.
+    let probe_s = settings.pick(0.05, 0.3, 1.0);
+    let before = crate::learner::gemm_probe_gflops(probe_s);
+    let ours = kernel::kernel();
+    // This process's kernel first (IMITATE_KERNEL's or the best), then the others.
+    let kernels = std::iter::once(ours).chain(
+        Kernel::ALL
+            .into_iter()
+            .rev()
+            .filter(|k| *k != ours && k.available()),
     );
-    figs.push(
-        match peers.and_then(|p| p.get("torch.infer.b1_us")) {
-            Some(t) => fig.against(t, "PyTorch, one thread, no_grad, measured now", t / lat),
-            None => fig.quoted(26.4, "PyTorch 2.15, one thread, no_grad"),
-        }
-        .goal("<= 4 us", lat <= 4.0),
+    let mut measured = Vec::new();
+    for k in kernels {
+        let lat = repeat(r, || {
+            batch_latency_of(
+                bench_meta(vec![256, 256]),
+                1,
+                calls,
+                ActMode::Deterministic,
+                k,
+            )
+        })?;
+        let batch = repeat(r, || {
+            batch_latency_of(
+                bench_meta(vec![256, 256]),
+                8,
+                calls / 4,
+                ActMode::Deterministic,
+                k,
+            )
+        })?;
+        measured.push((k, lat, batch / 8.0));
+    }
+    let gflops = (before + crate::learner::gemm_probe_gflops(probe_s)) / 2.0;
+    let limit = flop / (gflops * 1e3);
+    let limit_label = format!(
+        "{:.0} kFLOP at this core's gemm rate, {gflops:.0} GFLOP/s (measured now): {limit:.2} us",
+        flop / 1e3
     );
-    let batch = repeat(r, || {
-        batch_latency_of(
-            bench_meta(vec![256, 256]),
-            8,
-            calls / 4,
-            ActMode::Deterministic,
-        )
-    })?;
-    figs.push(
-        Figure::new(
+    for (i, (k, lat, per_row)) in measured.into_iter().enumerate() {
+        let which = if i == 0 {
+            format!("{} kernel, this process's", k.name())
+        } else {
+            format!("{} kernel, forced", k.name())
+        };
+        let fig = Figure::new(
             "env",
-            "policy inference per row, batch 8 (an actor's K), 11-256-256-2",
+            format!("policy inference latency, batch 1, 11-256-256-2 ({which})"),
             "us",
-            batch / 8.0,
-        )
-        .against(lat, "batch 1 above", lat / (batch / 8.0)),
-    );
+            lat,
+        );
+        let fig = match (i, peers.and_then(|p| p.get("torch.infer.b1_us"))) {
+            (0, Some(t)) => fig.against(t, "PyTorch, one thread, no_grad, measured now", t / lat),
+            (0, None) => fig.quoted(26.4, "PyTorch 2.15, one thread, no_grad"),
+            _ => fig.against(limit, limit_label.clone(), lat / limit),
+        };
+        figs.push(fig.goal(
+            format!("<= 2.5x the FLOP limit ({limit:.2} us)"),
+            lat <= 2.5 * limit,
+        ));
+        figs.push(
+            Figure::new(
+                "env",
+                format!("  per row at batch 8 (an actor's K), {} kernel", k.name()),
+                "us",
+                per_row,
+            )
+            .against(limit, limit_label.clone(), per_row / limit)
+            .goal(
+                format!("<= 2.5x the FLOP limit ({limit:.2} us)"),
+                per_row <= 2.5 * limit,
+            ),
+        );
+    }
     Ok(())
 }

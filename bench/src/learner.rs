@@ -18,27 +18,24 @@ pub(crate) fn parse_latency_us(calls: usize) -> anyhow::Result<f64> {
     Ok(median(times))
 }
 
-/// Median latency in microseconds of one batch-1 inference.
-pub(crate) fn inference_latency_us(calls: usize, hidden: Vec<usize>) -> anyhow::Result<f64> {
-    inference_latency_of(bench_meta(hidden), calls, ActMode::Deterministic)
-}
-
 pub(crate) fn inference_latency_of(
     meta: PolicyMeta,
     calls: usize,
     mode: ActMode,
 ) -> anyhow::Result<f64> {
-    batch_latency_of(meta, 1, calls, mode)
+    batch_latency_of(meta, 1, calls, mode, imitate_policy::kernel::kernel())
 }
 
-/// Median microseconds of one inference call on `rows` observations at once.
+/// Median microseconds of one inference call on `rows` observations at once, on `kernel`.
 pub(crate) fn batch_latency_of(
     meta: PolicyMeta,
     rows: usize,
     calls: usize,
     mode: ActMode,
+    kernel: imitate_policy::kernel::Kernel,
 ) -> anyhow::Result<f64> {
     let mut p = Trainer::new(meta, -0.5, 1e-3, 1)?.export(1, 0)?;
+    p.set_kernel(kernel).map_err(anyhow::Error::msg)?;
     let obs: Vec<f32> = (0..rows * 11).map(|i| (i % 7) as f32 * 0.1).collect();
     let mut act = vec![0.0f32; rows * 2];
     let mut rng = ChaCha8Rng::seed_from_u64(0);

@@ -217,16 +217,31 @@ pub(crate) fn wire_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyho
         "rows/s",
         labels,
     ));
-    let network = repeat(r, || policy_label_rate(secs))?;
-    figs.push(
-        Figure::new(
-            "wire",
-            "policy-expert labels/s, 11-64-64-2 Gaussian, 256-row batches, one core",
-            "rows/s",
-            network,
-        )
-        .goal(">= 1M rows/s", network >= 1e6),
-    );
+    // This process's kernel, then every other this CPU runs (forced, as IMITATE_KERNEL
+    // would: the slower paths measured on the faster machine).
+    use imitate_policy::kernel::{self, Kernel};
+    let ours = kernel::kernel();
+    let others = Kernel::ALL
+        .into_iter()
+        .rev()
+        .filter(|k| *k != ours && k.available());
+    for (i, k) in std::iter::once(ours).chain(others).enumerate() {
+        let network = repeat(r, || policy_label_rate(secs, k))?;
+        let which = if i == 0 { "this process's" } else { "forced" };
+        figs.push(
+            Figure::new(
+                "wire",
+                format!(
+                    "policy-expert labels/s, 11-64-64-2 Gaussian, 256-row batches, one core \
+                     ({} kernel, {which})",
+                    k.name()
+                ),
+                "rows/s",
+                network,
+            )
+            .goal(">= 1M rows/s", network >= 1e6),
+        );
+    }
     Ok(())
 }
 

@@ -60,7 +60,9 @@ const EXAMPLES: &str = "Examples:
   imitate export minari runs/reacher-dagger --name imitate/reacher-dagger-v0
   imitate export lerobot runs/reacher-dagger --out reacher-lerobot
 
-Logs of every role go to <run dir>/logs/<role>.log (level from RUST_LOG, default info).";
+Logs of every role go to <run dir>/logs/<role>.log (level from RUST_LOG, default info).
+Policy inference takes the fastest kernel this CPU has (AVX-512, AVX2+FMA, portable);
+IMITATE_KERNEL=portable|avx2|avx512 forces one (hosts of one run must take the same).";
 
 /// How `run` and `resume` start the roles.
 #[derive(Args)]
@@ -736,6 +738,9 @@ where
         Ok(_) => unreachable!("the command line starts with `run`"),
         Err(e) => return failed(2, e.render().to_string().trim_end().to_owned()),
     };
+    if let Err(e) = imitate_policy::kernel::check_env() {
+        return failed(1, e);
+    }
     let mut dir = None;
     match launcher::run_reporting(&args, mode.mode(), &bridge, &mut dir) {
         Ok(code) => RunOutcome {
@@ -751,6 +756,8 @@ where
 }
 
 fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
+    // IMITATE_KERNEL names a path this CPU cannot run (or none): said before anything.
+    imitate_policy::kernel::check_env().map_err(anyhow::Error::msg)?;
     // A run directory whose config needs Python (its roles are Python processes): the
     // command is the Python package's, handed to it from the plain binary.
     match &command {

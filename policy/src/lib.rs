@@ -18,6 +18,7 @@ mod candle;
 pub mod checkpoint;
 pub mod diffusion;
 pub mod init;
+pub mod kernel;
 mod meta;
 mod mlp;
 mod native;

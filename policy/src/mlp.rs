@@ -5,6 +5,7 @@ use rand::Rng;
 use rand_distr::StandardNormal;
 
 use crate::diffusion::{self, Schedule};
+use crate::kernel::{self, Kernel};
 use crate::meta::MAX_LOG_STD;
 use crate::meta::{ActionScale, Normaliser, PolicyMeta, gaussian_log_prob};
 
@@ -30,8 +31,7 @@ pub(crate) struct Dense {
 }
 
 impl Dense {
-    fn forward(&self, x: &[f32], n: usize, out: &mut [f32]) {
-        let dot = dot_kernel();
+    fn forward(&self, k: Kernel, x: &[f32], n: usize, out: &mut [f32]) {
         for r in 0..n {
             let xr = &x[r * self.inputs..(r + 1) * self.inputs];
             let or = &mut out[r * self.outputs..(r + 1) * self.outputs];
@@ -39,224 +39,65 @@ impl Dense {
                 .iter_mut()
                 .zip(self.weight.chunks_exact(self.inputs).zip(&self.bias))
             {
-                *o = b + dot(w, xr);
+                *o = b + kernel::dot(k, w, xr);
             }
         }
     }
 }
 
-/// The kernels this CPU's inference takes, as one line: the hand-written AVX-512 paths
-/// and gemm's choice both follow these features, and two kernels sum in another order,
-/// so hosts that act for one run must print the same line (the bridge checks it).
+/// The kernel this process's inference takes, as one line (`x86_64 avx2+fma`): kernels
+/// sum in other orders, so hosts that act for one run must print the same line (the
+/// bridge checks it). `IMITATE_KERNEL` forces one ([`crate::kernel`]).
 pub fn inference_kernel() -> String {
-    #[cfg(target_arch = "x86_64")]
-    {
-        let mut f = vec!["x86_64"];
-        for (name, has) in [
-            ("avx512f", std::arch::is_x86_feature_detected!("avx512f")),
-            ("avx2", std::arch::is_x86_feature_detected!("avx2")),
-            ("fma", std::arch::is_x86_feature_detected!("fma")),
-        ] {
-            if has {
-                f.push(name);
-            }
-        }
-        f.join(" ")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        std::env::consts::ARCH.to_owned()
-    }
+    let k = kernel::kernel();
+    let name = match k {
+        Kernel::Portable => "portable",
+        Kernel::Avx2 => "avx2+fma",
+        Kernel::Avx512 => "avx512f",
+    };
+    format!("{} {name}", std::env::consts::ARCH)
 }
 
 impl Dense {
-    /// The same as [`Dense::forward`] with the weights also given transposed (`[in, out]`,
-    /// see [`Transposed`]): on AVX-512, for a layer of at least 16 outputs, each row is a
+    /// The same as [`Dense::forward`] with the weights also given packed for kernel `k`
+    /// (`wt`, see [`Packed`]): on AVX2 or AVX-512, for a layer wide enough, each row is a
     /// sum of scaled weight rows with the outputs in registers, which needs no horizontal
-    /// sums (a narrow layer is a few dot products, which the other kernel does better).
-    fn forward_t(&self, wt: &[f32], x: &[f32], n: usize, out: &mut [f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if self.outputs >= 16
-            && wt.len() == self.weight.len()
-            && std::arch::is_x86_feature_detected!("avx512f")
-        {
-            for r in 0..n {
-                let xr = &x[r * self.inputs..(r + 1) * self.inputs];
-                let or = &mut out[r * self.outputs..(r + 1) * self.outputs];
-                // SAFETY: the CPU has AVX-512F (checked above); `wt` holds inputs x outputs.
-                unsafe { matvec_t_avx512(wt, &self.bias, xr, or) };
-            }
+    /// sums.
+    fn forward_t(&self, k: Kernel, wt: &[f32], x: &[f32], n: usize, out: &mut [f32]) {
+        if kernel::has_packed(k, self.outputs) && wt.len() == self.weight.len() {
+            kernel::product_packed(k, wt, &self.bias, x, n, out);
             return;
         }
-        let _ = wt;
-        self.forward(x, n, out)
+        self.forward(k, x, n, out)
     }
 }
 
-/// `out = bias + x W` for weights transposed to `[in, out]`: outputs in blocks of 256 (16
-/// accumulators of 16 lanes, the tail masked), one broadcast input at a time.
-///
-/// # Safety
-/// The CPU must have AVX-512F; `wt.len() == x.len() * out.len()`, `bias.len() == out.len()`.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn matvec_t_avx512(wt: &[f32], bias: &[f32], x: &[f32], out: &mut [f32]) {
-    use std::arch::x86_64::*;
-    const ACC: usize = 16;
-    let (inputs, outputs) = (x.len(), out.len());
-    assert!(wt.len() == inputs * outputs && bias.len() == outputs);
-    let lanes = |start: usize| -> __mmask16 {
-        let left = outputs.saturating_sub(start).min(16);
-        if left == 16 {
-            0xFFFF
-        } else {
-            ((1u32 << left) - 1) as __mmask16
-        }
-    };
-    let mut block = 0;
-    while block < outputs {
-        let mut masks = [0 as __mmask16; ACC];
-        let mut acc = [_mm512_setzero_ps(); ACC];
-        // SAFETY (all loads and stores): a lane is read or written only where its mask is
-        // set, i.e. at an output index below `outputs`, and input rows are below `inputs`.
-        for j in 0..ACC {
-            masks[j] = lanes(block + 16 * j);
-            if masks[j] != 0 {
-                acc[j] =
-                    unsafe { _mm512_maskz_loadu_ps(masks[j], bias.as_ptr().add(block + 16 * j)) };
-            }
-        }
-        for (i, &xi) in x.iter().enumerate() {
-            let xv = _mm512_set1_ps(xi);
-            let row = unsafe { wt.as_ptr().add(i * outputs + block) };
-            for j in 0..ACC {
-                if masks[j] != 0 {
-                    let w = unsafe { _mm512_maskz_loadu_ps(masks[j], row.add(16 * j)) };
-                    acc[j] = _mm512_fmadd_ps(w, xv, acc[j]);
-                }
-            }
-        }
-        for j in 0..ACC {
-            if masks[j] != 0 {
-                unsafe {
-                    _mm512_mask_storeu_ps(out.as_mut_ptr().add(block + 16 * j), masks[j], acc[j])
-                };
-            }
-        }
-        block += 16 * ACC;
-    }
-}
-
-/// Each layer's weights transposed to `[in, out]`, built on first use after the weights
-/// change (an actor's update in place only marks them stale, so a weight broadcast does
-/// not pay for it).
+/// Each layer's weights packed for a kernel's product ([`kernel::pack`]), built on first
+/// use after the weights change (an actor's update in place only marks them stale, so a
+/// weight broadcast does not pay for it) or the kernel does.
 #[derive(Debug, Clone, Default)]
-struct Transposed {
-    fresh: bool,
+struct Packed {
+    /// The kernel they are packed for; `None`: stale.
+    built: Option<Kernel>,
     layers: Vec<Vec<f32>>,
 }
 
-impl Transposed {
-    /// The transposed weights of `layers`; none (nothing built, nothing copied) on a CPU
-    /// without the kernel that reads them.
-    fn of<'a>(&'a mut self, layers: &[Dense]) -> &'a [Vec<f32>] {
-        #[cfg(target_arch = "x86_64")]
-        let kernel = std::arch::is_x86_feature_detected!("avx512f");
-        #[cfg(not(target_arch = "x86_64"))]
-        let kernel = false;
-        if !kernel {
+impl Packed {
+    /// The packed weights of `layers` for kernel `k`; none (nothing built, nothing
+    /// copied) for a kernel without a packed product.
+    fn of<'a>(&'a mut self, k: Kernel, layers: &[Dense]) -> &'a [Vec<f32>] {
+        if k == Kernel::Portable {
             return &[];
         }
-        if !self.fresh {
+        if self.built != Some(k) {
             self.layers.resize(layers.len(), Vec::new());
             for (t, l) in self.layers.iter_mut().zip(layers) {
-                t.resize(l.weight.len(), 0.0);
-                for (o, row) in l.weight.chunks_exact(l.inputs).enumerate() {
-                    for (i, w) in row.iter().enumerate() {
-                        t[i * l.outputs + o] = *w;
-                    }
-                }
+                kernel::pack(k, &l.weight, l.inputs, l.outputs, t);
             }
-            self.fresh = true;
+            self.built = Some(k);
         }
         &self.layers
     }
-}
-
-/// The fastest dot product this CPU runs: AVX-512 where the CPU has it (decided once per
-/// layer call; the check is a cached load), else the portable one.
-fn dot_kernel() -> fn(&[f32], &[f32]) -> f32 {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
-        return |a, b| {
-            // SAFETY: the CPU has AVX-512F (checked just above).
-            unsafe { dot_avx512(a, b) }
-        };
-    }
-    dot
-}
-
-/// A dot product written so the compiler vectorises it (8 independent accumulators).
-#[inline]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0.0f32; 8];
-    let ca = a.chunks_exact(8);
-    let cb = b.chunks_exact(8);
-    let (ra, rb) = (ca.remainder(), cb.remainder());
-    for (x, y) in ca.zip(cb) {
-        for i in 0..8 {
-            acc[i] += x[i] * y[i];
-        }
-    }
-    let mut s: f32 = acc.iter().sum();
-    for (x, y) in ra.iter().zip(rb) {
-        s += x * y;
-    }
-    s
-}
-
-/// The dot product on 16-lane fused multiply-adds, two accumulators, the tail masked.
-///
-/// # Safety
-/// The CPU must have AVX-512F.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn dot_avx512(a: &[f32], b: &[f32]) -> f32 {
-    use std::arch::x86_64::*;
-    let n = a.len().min(b.len());
-    let (pa, pb) = (a.as_ptr(), b.as_ptr());
-    let (mut s0, mut s1) = (_mm512_setzero_ps(), _mm512_setzero_ps());
-    let mut i = 0;
-    // SAFETY (all loads): every offset read is below `n`, the length of both slices; the
-    // tail's mask covers only the `n - i` lanes left.
-    while i + 32 <= n {
-        unsafe {
-            s0 = _mm512_fmadd_ps(_mm512_loadu_ps(pa.add(i)), _mm512_loadu_ps(pb.add(i)), s0);
-            s1 = _mm512_fmadd_ps(
-                _mm512_loadu_ps(pa.add(i + 16)),
-                _mm512_loadu_ps(pb.add(i + 16)),
-                s1,
-            );
-        }
-        i += 32;
-    }
-    while i < n {
-        let left = (n - i).min(16);
-        let mask: __mmask16 = if left == 16 {
-            0xFFFF
-        } else {
-            (1u16 << left) - 1
-        };
-        unsafe {
-            s0 = _mm512_fmadd_ps(
-                _mm512_maskz_loadu_ps(mask, pa.add(i)),
-                _mm512_maskz_loadu_ps(mask, pb.add(i)),
-                s0,
-            );
-        }
-        i += left;
-    }
-    _mm512_reduce_add_ps(_mm512_add_ps(s0, s1))
 }
 
 /// Reusable buffers, so acting never allocates once warm.
@@ -285,13 +126,14 @@ fn grow(v: &mut Vec<f32>, n: usize) {
     }
 }
 
-/// A network to run: its layers, their transposed weights (empty: not used), the
-/// activation between layers.
+/// A network to run: its layers, their packed weights (empty: not used), the
+/// activation between layers, the kernel.
 #[derive(Clone, Copy)]
 struct Net<'a> {
     layers: &'a [Dense],
     transposed: &'a [Vec<f32>],
     activation: Activation,
+    kernel: Kernel,
 }
 
 /// Runs `net` on `n` rows of `input`, writing the last layer's outputs into `out`.
@@ -307,6 +149,7 @@ fn forward_layers(
         layers,
         transposed,
         activation,
+        kernel,
     } = net;
     let widest = layers.iter().map(|l| l.outputs).max().unwrap_or(0);
     grow(a, n * widest.max(layers[0].inputs));
@@ -317,10 +160,10 @@ fn forward_layers(
     for (i, layer) in layers.iter().enumerate() {
         let wt = transposed.get(i).map_or(&[][..], Vec::as_slice);
         if i == last {
-            layer.forward_t(wt, src, n, &mut out[..n * layer.outputs]);
+            layer.forward_t(kernel, wt, src, n, &mut out[..n * layer.outputs]);
         } else {
-            layer.forward_t(wt, src, n, dst);
-            activate(activation, &mut dst[..n * layer.outputs]);
+            layer.forward_t(kernel, wt, src, n, dst);
+            activate(kernel, activation, &mut dst[..n * layer.outputs]);
             std::mem::swap(&mut src, &mut dst);
         }
     }
@@ -341,8 +184,10 @@ pub struct Policy {
     /// The noise schedule (diffusion only).
     schedule: Option<Schedule>,
     scratch: Scratch,
-    /// `layers` transposed, for the batch-1 kernel.
-    transposed: Transposed,
+    /// `layers` packed, for the vector kernels' products.
+    transposed: Packed,
+    /// The inference kernel ([`crate::kernel::kernel`] unless set).
+    kernel: Kernel,
 }
 
 impl Policy {
@@ -366,13 +211,29 @@ impl Policy {
             log_std,
             scale,
             scratch: Scratch::default(),
-            transposed: Transposed::default(),
+            transposed: Packed::default(),
+            kernel: kernel::kernel(),
         }
+    }
+
+    /// The inference kernel this policy takes.
+    pub fn kernel(&self) -> Kernel {
+        self.kernel
+    }
+
+    /// Makes this policy act on kernel `k` (tests and benchmarks compare the paths in one
+    /// process; runs take `IMITATE_KERNEL`'s): an error if this CPU cannot run it.
+    pub fn set_kernel(&mut self, k: Kernel) -> Result<(), String> {
+        if !k.available() {
+            return Err(format!("this CPU cannot run the {} kernel", k.name()));
+        }
+        self.kernel = k;
+        Ok(())
     }
 
     /// Marks the transposed weights stale (the layers' weights changed in place).
     pub(crate) fn weights_changed(&mut self) {
-        self.transposed.fresh = false;
+        self.transposed.built = None;
     }
 
     /// Every trainable parameter in checkpoint order (layers, heads, log-std), to compare
@@ -438,8 +299,8 @@ impl Policy {
         grow(eps, n);
         let width = n + d.time_dim + d.obs_horizon * od;
         grow(input, width);
-        let (layers, act) = (&self.layers, self.meta.activation);
-        let wt = self.transposed.of(layers);
+        let (layers, act, k) = (&self.layers, self.meta.activation, self.kernel);
+        let wt = self.transposed.of(k, layers);
         diffusion::sample(
             &d,
             schedule,
@@ -455,6 +316,7 @@ impl Policy {
                     layers,
                     transposed: wt,
                     activation: act,
+                    kernel: k,
                 };
                 forward_layers(net, inp, 1, out, a, b)
             },
@@ -580,11 +442,12 @@ impl Policy {
         grow(&mut sc.norm, n * od);
         self.normaliser
             .apply(&obs[..n * od], &mut sc.norm[..n * od]);
-        let wt = self.transposed.of(&self.layers);
+        let wt = self.transposed.of(self.kernel, &self.layers);
         let net = Net {
             layers: &self.layers,
             transposed: wt,
             activation: self.meta.activation,
+            kernel: self.kernel,
         };
         forward_layers(net, &sc.norm, n, out, &mut sc.a, &mut sc.b);
     }
@@ -606,6 +469,7 @@ impl Policy {
             layers: &self.heads[i],
             transposed: &[],
             activation: self.meta.activation,
+            kernel: self.kernel,
         };
         forward_layers(net, &sc.input, n, &mut sc.logits, &mut sc.a, &mut sc.b);
     }
@@ -695,23 +559,33 @@ fn sample_softmax(z: &[f32], rng: &mut impl Rng) -> usize {
     z.len() - 1
 }
 
-pub(crate) fn activate(act: Activation, xs: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU has AVX-512F (checked just above).
-        return unsafe { activate_avx512(act, xs) };
+/// The activation on kernel `k`: every path is bit-identical (the same loop compiled for
+/// wider vectors; each element's arithmetic is unchanged: no reassociation, no fused
+/// multiply-add).
+pub(crate) fn activate(k: Kernel, act: Activation, xs: &mut [f32]) {
+    match k {
+        // SAFETY (both): a kernel is only ever one its CPU can run.
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx512 => unsafe { activate_avx512(act, xs) },
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx2 => unsafe { activate_avx2(act, xs) },
+        _ => activate_portable(act, xs),
     }
-    activate_portable(act, xs)
 }
 
-/// The same loop compiled for 16-lane vectors: each element's arithmetic is unchanged
-/// (no reassociation, no fused multiply-add), so the results are bit-identical.
-///
 /// # Safety
 /// The CPU must have AVX-512F.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn activate_avx512(act: Activation, xs: &mut [f32]) {
+    activate_portable(act, xs)
+}
+
+/// # Safety
+/// The CPU must have AVX2 (FMA is not enabled: the compiler would not fuse anyway).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn activate_avx2(act: Activation, xs: &mut [f32]) {
     activate_portable(act, xs)
 }
 
@@ -750,32 +624,20 @@ pub fn fast_tanh(x: f32) -> f32 {
 
 #[cfg(test)]
 mod kernel_tests {
-    /// The dispatched dot product agrees with the portable one at every length, tails
-    /// included (on a CPU without AVX-512 both are the portable one).
-    #[test]
-    fn the_dispatched_dot_product_matches_the_portable_one() {
-        let kernel = super::dot_kernel();
-        for n in 0..100 {
-            let a: Vec<f32> = (0..n).map(|i| ((i * 7 % 13) as f32 - 6.0) * 0.1).collect();
-            let b: Vec<f32> = (0..n).map(|i| ((i * 5 % 11) as f32 - 5.0) * 0.3).collect();
-            let (want, got) = (super::dot(&a, &b), kernel(&a, &b));
-            assert!(
-                (want - got).abs() <= 1e-5 * want.abs().max(1.0),
-                "{n}: {want} {got}"
-            );
-        }
-    }
+    use crate::kernel::Kernel;
 
-    /// The dispatched activation is bit-identical to the portable loop.
+    /// Every kernel's activation is bit-identical to the portable loop.
     #[test]
-    fn the_dispatched_activation_is_bit_identical() {
+    fn every_kernels_activation_is_bit_identical() {
         use imitate_config::Activation;
         let xs: Vec<f32> = (0..1000).map(|i| (i as f32 - 500.0) * 0.021).collect();
-        for act in [Activation::Tanh, Activation::Relu] {
-            let (mut a, mut b) = (xs.clone(), xs.clone());
-            super::activate(act, &mut a);
-            super::activate_portable(act, &mut b);
-            assert_eq!(a, b);
+        for k in Kernel::ALL.into_iter().filter(|k| k.available()) {
+            for act in [Activation::Tanh, Activation::Relu] {
+                let (mut a, mut b) = (xs.clone(), xs.clone());
+                super::activate(k, act, &mut a);
+                super::activate_portable(act, &mut b);
+                assert_eq!(a, b, "{k:?}");
+            }
         }
     }
 }

@@ -451,7 +451,7 @@ impl Layout {
                 row.iter_mut().zip(bias).for_each(|(o, b)| *o += b);
             }
             if l != last {
-                activate(self.activation, out);
+                activate(crate::kernel::kernel(), self.activation, out);
             }
         }
     }

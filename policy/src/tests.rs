@@ -582,3 +582,59 @@ fn a_restored_trainer_state_goes_on_exactly() {
         assert_eq!(bits(&a), bits(&b), "{kind:?}");
     }
 }
+
+/// Every inference kernel this CPU runs acts as the portable one to a tolerance, for
+/// every policy family, at batch 1 and at a batch (the kernels sum in other orders, so
+/// bit-identity is not asked; a sampled action draws the same noise on each).
+#[test]
+fn every_kernel_acts_as_the_portable_one() {
+    use crate::kernel::Kernel;
+    let wide = PolicyMeta {
+        hidden: vec![70, 33, 9],
+        ..meta(PolicyKind::Gaussian)
+    };
+    let nets = [
+        Trainer::new(wide, -0.5, 3e-3, 1).unwrap(),
+        trained(PolicyKind::Deterministic),
+        Trainer::new(ar_meta(7), -0.5, 3e-3, 1).unwrap(),
+        Trainer::new(diffusion_meta(imitate_config::Sampler::Ddim), -0.5, 3e-3, 1).unwrap(),
+    ];
+    let (obs, _) = dataset(16);
+    for t in nets {
+        let mut p = t.export(1, 0).unwrap();
+        let kind = p.meta.kind;
+        let ad = p.meta.act_dim;
+        let acts = |p: &mut Policy, n: usize, mode: ActMode| {
+            let mut rng = ChaCha8Rng::seed_from_u64(5);
+            let mut a = vec![0.0f32; n * ad];
+            p.act(&obs[..n * 3], &mut a, mode, &mut rng);
+            a
+        };
+        assert_eq!(p.kernel(), crate::kernel::kernel());
+        p.set_kernel(Kernel::Portable).unwrap();
+        let want: Vec<_> = [1, 16]
+            .map(|n| [ActMode::Deterministic, ActMode::Sample].map(|m| acts(&mut p, n, m)))
+            .into();
+        for k in Kernel::ALL {
+            if p.set_kernel(k).is_err() {
+                assert!(!k.available());
+                continue;
+            }
+            for (i, n) in [1, 16].into_iter().enumerate() {
+                for (j, m) in [ActMode::Deterministic, ActMode::Sample]
+                    .into_iter()
+                    .enumerate()
+                {
+                    let got = acts(&mut p, n, m);
+                    for (w, g) in want[i][j].iter().zip(&got) {
+                        assert!(
+                            (w - g).abs() <= 1e-4 * w.abs().max(1.0),
+                            "{kind:?} on {k:?}, batch {n}, {m:?}: {:?} vs {got:?}",
+                            want[i][j]
+                        );
+                    }
+                }
+            }
+        }
+    }
+}

@@ -1188,7 +1188,8 @@ fn role_main(py: Python<'_>, python: PathBuf, module: String, args: Vec<String>)
     exclusive(py, || imitate_cli::cli(argv))
 }
 
-/// The CPU inference kernel this build uses ("x86_64 avx512f avx2 fma", ...).
+/// The inference kernel this process takes ("x86_64 avx2+fma", ...; `IMITATE_KERNEL`
+/// forces one).
 #[pyfunction]
 fn inference_kernel() -> String {
     imitate_policy::inference_kernel()
@@ -1264,6 +1265,9 @@ fn python_call_now(
 #[pymodule]
 fn _imitate(m: &Bound<'_, PyModule>) -> PyResult<()> {
     let py = m.py();
+    // IMITATE_KERNEL names a path this CPU cannot run (or none): refused at import, as
+    // the binary refuses it before any command.
+    imitate_policy::kernel::check_env().map_err(pyo3::exceptions::PyValueError::new_err)?;
     // `expert.kind = "python"` runs in every process that loads this module.
     imitate_expert::register_python_experts(expert::make);
     // So does `[env] gymnasium` / `factory`.
