@@ -423,20 +423,29 @@ fn read_meta_of(header: &safetensors::tensor::Metadata) -> Result<PolicyMeta, Ch
 }
 
 /// Whether every little-endian f32 in `bytes` is finite: a branch-free pass (no early
-/// exit, so it vectorises), on 16-lane vectors where the CPU has AVX-512. An actor runs it
-/// over every tensor of every weight update.
+/// exit, so it vectorises), on the process's kernel's vectors (16 lanes on AVX-512, 8 on
+/// AVX2). An actor runs it over every tensor of every weight update.
 fn all_finite_le(bytes: &[u8]) -> bool {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU has AVX-512F (checked just above).
-        return unsafe { all_finite_le_avx512(bytes) };
+    use crate::kernel::Kernel;
+    match crate::kernel::kernel() {
+        // SAFETY (both): a kernel is only ever one its CPU can run.
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx512 => unsafe { all_finite_le_avx512(bytes) },
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx2 => unsafe { all_finite_le_avx2(bytes) },
+        _ => all_finite_le_portable(bytes),
     }
-    all_finite_le_portable(bytes)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn all_finite_le_avx512(bytes: &[u8]) -> bool {
+    all_finite_le_portable(bytes)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn all_finite_le_avx2(bytes: &[u8]) -> bool {
     all_finite_le_portable(bytes)
 }
 
