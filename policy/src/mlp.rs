@@ -184,8 +184,9 @@ pub struct Policy {
     /// The noise schedule (diffusion only).
     schedule: Option<Schedule>,
     scratch: Scratch,
-    /// `layers` packed, for the vector kernels' products.
+    /// `layers` packed, for the vector kernels' products; each head's likewise.
     transposed: Packed,
+    heads_packed: Vec<Packed>,
     /// The inference kernel ([`crate::kernel::kernel`] unless set).
     kernel: Kernel,
 }
@@ -212,6 +213,7 @@ impl Policy {
             scale,
             scratch: Scratch::default(),
             transposed: Packed::default(),
+            heads_packed: Vec::new(),
             kernel: kernel::kernel(),
         }
     }
@@ -234,6 +236,7 @@ impl Policy {
     /// Marks the transposed weights stale (the layers' weights changed in place).
     pub(crate) fn weights_changed(&mut self) {
         self.transposed.built = None;
+        self.heads_packed.iter_mut().for_each(|p| p.built = None);
     }
 
     /// Every trainable parameter in checkpoint order (layers, heads, log-std), to compare
@@ -465,9 +468,11 @@ impl Policy {
             row[..od].copy_from_slice(&sc.norm[r * od..(r + 1) * od]);
             row[od..].copy_from_slice(&chosen[r * ad..r * ad + i]);
         }
+        self.heads_packed.resize_with(self.heads.len(), Packed::default);
+        let wt = self.heads_packed[i].of(self.kernel, &self.heads[i]);
         let net = Net {
             layers: &self.heads[i],
-            transposed: &[],
+            transposed: wt,
             activation: self.meta.activation,
             kernel: self.kernel,
         };
