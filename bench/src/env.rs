@@ -249,6 +249,51 @@ fn legged_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result
     Ok(())
 }
 
+/// This core's rate of reading a buffer of `bytes` over and over (its floats summed into
+/// 64 accumulators, 8 vectors of AVX2: enough independent adds that the loads, not the
+/// adds' latency, set the pace), in GB/s: the limit of a product that reads each weight
+/// once, as batch-1 inference does, when the weights do not fit in L1.
+pub(crate) fn cache_read_gbs(bytes: usize, seconds: f64) -> f64 {
+    #[inline(always)]
+    fn sum(xs: &[f32]) -> f32 {
+        let mut acc = [0.0f32; 64];
+        for c in xs.chunks_exact(64) {
+            for i in 0..64 {
+                acc[i] += c[i];
+            }
+        }
+        acc.iter().sum()
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn sum_avx2(xs: &[f32]) -> f32 {
+        sum(xs)
+    }
+    let xs: Vec<f32> = (0..bytes / 4).map(|i| (i % 7) as f32).collect();
+    #[cfg(target_arch = "x86_64")]
+    let avx2 = std::arch::is_x86_feature_detected!("avx2");
+    #[cfg(not(target_arch = "x86_64"))]
+    let avx2 = false;
+    let pass = |xs: &[f32]| {
+        if avx2 {
+            // SAFETY: the CPU has AVX2 (checked above).
+            #[cfg(target_arch = "x86_64")]
+            return unsafe { sum_avx2(xs) };
+        }
+        sum(xs)
+    };
+    let mut total = pass(&xs); // warm: the buffer in the caches
+    let (mut n, start) = (0usize, Instant::now());
+    while start.elapsed().as_secs_f64() < seconds {
+        for _ in 0..50 {
+            total += pass(std::hint::black_box(&xs));
+        }
+        n += 50;
+    }
+    std::hint::black_box(total);
+    (n * xs.len() * 4) as f64 / start.elapsed().as_secs_f64() / 1e9
+}
+
 /// Policy inference latency, batch 1 (against PyTorch's) and per row of a batch of 8, on
 /// every kernel this CPU runs (the others forced, as `IMITATE_KERNEL` would), each against
 /// the FLOP-limit time: the net's multiply-adds at the rate this core's gemm reaches on a
@@ -295,6 +340,15 @@ fn inference_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Res
     }
     let gflops = (before + crate::learner::gemm_probe_gflops(probe_s)) / 2.0;
     let limit = flop / (gflops * 1e3);
+    // Batch 1 reads each weight once: its other limit is the weights' bytes at the rate
+    // this core reads a buffer of their size (it does not fit in L1).
+    let weights_bytes = 4.0
+        * dims
+            .windows(2)
+            .map(|w| (w[0] * w[1] + w[1]) as f64)
+            .sum::<f64>();
+    let gbs = cache_read_gbs(weights_bytes as usize, probe_s);
+    let read_limit = weights_bytes / (gbs * 1e3);
     let limit_label = format!(
         "{:.0} kFLOP at this core's gemm rate, {gflops:.0} GFLOP/s (measured now): {limit:.2} us",
         flop / 1e3
@@ -320,6 +374,26 @@ fn inference_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Res
             format!("<= 2.5x the FLOP limit ({limit:.2} us)"),
             lat <= 2.5 * limit,
         ));
+        figs.push(
+            Figure::new(
+                "env",
+                format!(
+                    "  the same against reading its weights once, {} kernel",
+                    k.name()
+                ),
+                "us",
+                lat,
+            )
+            .against(
+                read_limit,
+                format!(
+                    "{:.0} KB at this core's read rate for a buffer that size, {gbs:.0} GB/s \
+                     (measured now): {read_limit:.2} us",
+                    weights_bytes / 1024.0
+                ),
+                lat / read_limit,
+            ),
+        );
         figs.push(
             Figure::new(
                 "env",

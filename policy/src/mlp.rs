@@ -468,7 +468,8 @@ impl Policy {
             row[..od].copy_from_slice(&sc.norm[r * od..(r + 1) * od]);
             row[od..].copy_from_slice(&chosen[r * ad..r * ad + i]);
         }
-        self.heads_packed.resize_with(self.heads.len(), Packed::default);
+        self.heads_packed
+            .resize_with(self.heads.len(), Packed::default);
         let wt = self.heads_packed[i].of(self.kernel, &self.heads[i]);
         let net = Net {
             layers: &self.heads[i],
