@@ -31,4 +31,5 @@ fi
     || skip "pip could not install python/ci-requirements.txt (no PyPI?)"
 echo "python/test.sh: building the package into $venv ($("$venv/bin/python" --version))"
 (cd python && VIRTUAL_ENV="$venv" PATH="$venv/bin:$PATH" maturin develop --quiet)
-"$venv/bin/python" -m pytest -q python/tests -W ignore::UserWarning:gymnasium.utils.env_checker
+"$venv/bin/python" -m pytest -q -n auto --dist loadfile python/tests \
+    -W ignore::UserWarning:gymnasium.utils.env_checker
