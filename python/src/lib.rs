@@ -161,11 +161,19 @@ fn eval_seed(seed: u64) -> u64 {
     imitate_protocol::seeds::eval_seed(seed)
 }
 
+/// What a mutex of `&mut self` holds (no lock taken: nothing else can hold it), poisoned
+/// or not.
+fn unpoisoned<T>(m: &mut std::sync::Mutex<T>) -> &mut T {
+    m.get_mut().unwrap_or_else(|p| p.into_inner())
+}
+
 /// One env, stepped in place: `reset(seed, obs)` and `step(action, obs)` write the
 /// observation into the float32 array `obs`.
-#[pyclass(unsendable)]
+/// (Its env behind a mutex, only ever taken through `&mut self`, so the class is `Sync`:
+/// an `Env` may be dropped on any thread, as Python's garbage collector does.)
+#[pyclass]
 struct Env {
-    env: Box<dyn imitate_envs::Env>,
+    env: std::sync::Mutex<Box<dyn imitate_envs::Env>>,
     spec: EnvSpec,
     action: Vec<f32>,
     /// The effector's positions this episode, kept only once `render` was called.
@@ -176,7 +184,7 @@ struct Env {
 impl Env {
     fn remember_effector(&mut self) {
         if let Some(t) = &mut self.trail
-            && let Some(p) = self.env.scene().effector
+            && let Some(p) = unpoisoned(&mut self.env).scene().effector
         {
             t.push(p);
         }
@@ -192,7 +200,7 @@ impl Env {
         Ok(Self {
             action: vec![0.0; spec.act_dim],
             spec,
-            env,
+            env: std::sync::Mutex::new(env),
             trail: None,
             painter: None,
         })
@@ -208,7 +216,7 @@ impl Env {
     fn reset(&mut self, py: Python<'_>, seed: u64, obs: &Bound<'_, PyAny>) -> PyResult<()> {
         let buf = PyBuffer::<f32>::get(obs)?;
         let out = view_mut(py, &buf, self.spec.obs_dim, "obs")?;
-        self.env.reset(seed, out);
+        unpoisoned(&mut self.env).reset(seed, out);
         if let Some(t) = &mut self.trail {
             t.clear();
         }
@@ -230,7 +238,9 @@ impl Env {
             .copy_from_slice(view(py, &a, self.spec.act_dim, "action")?);
         let o = PyBuffer::<f32>::get(obs)?;
         let out = view_mut(py, &o, self.spec.obs_dim, "obs")?;
-        let r = self.env.step(&self.action, out).map_err(env_error)?;
+        let r = unpoisoned(&mut self.env)
+            .step(&self.action, out)
+            .map_err(env_error)?;
         self.remember_effector();
         Ok((
             r.reward as f64,
@@ -252,7 +262,7 @@ impl Env {
     /// The env now as an RGB picture `width` pixels wide (its height from the scene's
     /// aspect), drawn as `imitate render` draws a frame: (height, width, bytes).
     fn render(&mut self, width: u32) -> PyResult<(u32, u32, Vec<u8>)> {
-        let scene = self.env.scene();
+        let scene = unpoisoned(&mut self.env).scene();
         let fresh = self.painter.as_ref().is_none_or(|p| p.width() != width);
         if fresh {
             self.painter = Some(
@@ -284,9 +294,11 @@ impl Env {
 /// env's rule for `reset(seed=s)` followed by unseeded resets). With `threads` > 1 the
 /// slots are split into that many contiguous shards stepped in parallel; every slot's
 /// numbers are the same whatever the thread count.
-#[pyclass(unsendable)]
+/// (Its shards behind a mutex, only ever taken through `&mut self`, so the class is
+/// `Sync`, as [`Env`]'s env.)
+#[pyclass]
 struct VecEnv {
-    shards: Vec<Shard>,
+    shards: std::sync::Mutex<Vec<Shard>>,
     /// Slots per shard (the last may hold fewer).
     per_shard: usize,
     spec: EnvSpec,
@@ -426,7 +438,7 @@ impl VecEnv {
             len: num_envs,
             per_shard,
             spec,
-            shards,
+            shards: std::sync::Mutex::new(shards),
             pool,
         })
     }
@@ -443,7 +455,7 @@ impl VecEnv {
 
     #[getter]
     fn threads(&self) -> usize {
-        self.shards.len()
+        self.shards.lock().unwrap_or_else(|p| p.into_inner()).len()
     }
 
     /// Resets slot i from `seeds[i]` (or, with `None`, each slot from the next seed of its
@@ -458,8 +470,7 @@ impl VecEnv {
         let continued = seeds.is_none();
         let seeds = match seeds {
             Some(s) => s,
-            None => self
-                .shards
+            None => unpoisoned(&mut self.shards)
                 .iter_mut()
                 .flat_map(|sh| {
                     let seeds: Vec<u64> = (0..sh.envs.len())
@@ -480,7 +491,7 @@ impl VecEnv {
         let od = self.spec.obs_dim;
         let buf = PyBuffer::<f32>::get(obs)?;
         let out = view_mut(py, &buf, self.len * od, "obs")?;
-        for shard in &mut self.shards {
+        for shard in unpoisoned(&mut self.shards) {
             for i in 0..shard.envs.len() {
                 let s = seeds[shard.first + i];
                 shard.envs.reset_slot(i, s).map_err(env_error)?;
@@ -571,7 +582,7 @@ impl VecEnv {
         let n = self.per_shard;
         let st = &mut self.staged;
         match &self.pool {
-            None => self.shards[0].step(
+            None => unpoisoned(&mut self.shards)[0].step(
                 &self.actions,
                 Out {
                     obs: &mut st.obs,
@@ -583,7 +594,7 @@ impl VecEnv {
                 },
             ),
             Some(pool) => {
-                let (shards, actions) = (&mut self.shards, &self.actions);
+                let (shards, actions) = (unpoisoned(&mut self.shards), &self.actions);
                 py.detach(|| {
                     pool.install(|| {
                         shards

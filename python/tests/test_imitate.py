@@ -475,3 +475,26 @@ def test_another_thread_cannot_corrupt_a_threaded_vector_step():
         t.join()
         sys.setswitchinterval(old)
     assert mixed == 0, f"{mixed} steps left a mix of the step's numbers and another thread's"
+
+
+def test_an_env_made_on_one_thread_may_be_dropped_on_another():
+    # Python's garbage collector drops objects on whichever thread runs it (a role thread
+    # of an in-process run, say): an env class that pyo3 pinned to its thread raised
+    # "RuntimeError: _imitate::Env is unsendable, but is being dropped on another thread"
+    # there, as an unraisable exception, and leaked the env.
+    import threading
+
+    from imitate import _imitate
+
+    held = [_imitate.Env("reacher"), _imitate.VecEnv("cheetah", 3, 2)]
+    raised = []
+    before = sys.unraisablehook
+    sys.unraisablehook = lambda u: raised.append(u.exc_value)
+    try:
+        t = threading.Thread(target=held.clear)
+        t.start()
+        t.join()
+    finally:
+        sys.unraisablehook = before
+    assert not held
+    assert raised == []
