@@ -299,7 +299,7 @@ pub(crate) fn cache_read_gbs(bytes: usize, seconds: f64) -> f64 {
 /// the FLOP-limit time: the net's multiply-adds at the rate this core's gemm reaches on a
 /// large product, measured beside them.
 fn inference_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Result<()> {
-    use imitate_policy::kernel::{self, Kernel};
+    use imitate_policy::kernel::Kernel;
     let r = settings.repeats();
     let peers = settings.peers();
     let calls = settings.pick(300, 2000, 20_000);
@@ -308,16 +308,9 @@ fn inference_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyhow::Res
     // The limit before and after, as this machine's speed wanders: their mean.
     let probe_s = settings.pick(0.05, 0.3, 1.0);
     let before = crate::learner::gemm_probe_gflops(probe_s);
-    let ours = kernel::kernel();
     // This process's kernel first (IMITATE_KERNEL's or the best), then the others.
-    let kernels = std::iter::once(ours).chain(
-        Kernel::ALL
-            .into_iter()
-            .rev()
-            .filter(|k| *k != ours && k.available()),
-    );
     let mut measured = Vec::new();
-    for k in kernels {
+    for k in Kernel::this_then_others() {
         let lat = repeat(r, || {
             batch_latency_of(
                 bench_meta(vec![256, 256]),

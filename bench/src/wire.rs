@@ -219,13 +219,7 @@ pub(crate) fn wire_figures(settings: &Settings, figs: &mut Vec<Figure>) -> anyho
     ));
     // This process's kernel, then every other this CPU runs (forced, as IMITATE_KERNEL
     // would: the slower paths measured on the faster machine).
-    use imitate_policy::kernel::{self, Kernel};
-    let ours = kernel::kernel();
-    let others = Kernel::ALL
-        .into_iter()
-        .rev()
-        .filter(|k| *k != ours && k.available());
-    for (i, k) in std::iter::once(ours).chain(others).enumerate() {
+    for (i, k) in imitate_policy::kernel::Kernel::this_then_others().enumerate() {
         let network = repeat(r, || policy_label_rate(secs, k))?;
         let which = if i == 0 { "this process's" } else { "forced" };
         figs.push(

@@ -61,6 +61,18 @@ impl Kernel {
             .unwrap_or(&Kernel::Portable)
     }
 
+    /// This process's kernel ([`kernel`]) first, then every other this CPU runs, fastest
+    /// first: what a benchmark measures to compare the paths in one process.
+    pub fn this_then_others() -> impl Iterator<Item = Kernel> {
+        let ours = kernel();
+        std::iter::once(ours).chain(
+            Kernel::ALL
+                .into_iter()
+                .rev()
+                .filter(move |k| *k != ours && k.available()),
+        )
+    }
+
     /// The kernel `IMITATE_KERNEL`'s value asks for (`auto` or empty: the best).
     pub fn from_name(value: &str) -> Result<Kernel, String> {
         let value = value.trim();
@@ -173,42 +185,32 @@ pub(crate) fn product_packed(
     let outputs = bias.len();
     let inputs = packed.len() / outputs.max(1);
     assert!(packed.len() == inputs * outputs && x.len() >= n * inputs && out.len() >= n * outputs);
-    match k {
-        // SAFETY (all): a kernel is only ever one its CPU can run; the sizes are checked
-        // just above.
+    // The AVX2 kernel takes whole groups of 4 rows first.
+    let grouped = if k == Kernel::Avx2 { n / 4 * 4 } else { 0 };
+    // SAFETY (all): a kernel is only ever one its CPU can run; the sizes are checked
+    // above and each call gets its rows' slices.
+    for r in (0..grouped).step_by(4) {
+        let (xr, or) = (
+            &x[r * inputs..(r + 4) * inputs],
+            &mut out[r * outputs..(r + 4) * outputs],
+        );
         #[cfg(target_arch = "x86_64")]
-        Kernel::Avx512 => {
-            for r in 0..n {
-                let (xr, or) = (
-                    &x[r * inputs..(r + 1) * inputs],
-                    &mut out[r * outputs..(r + 1) * outputs],
-                );
-                unsafe { matvec_t_avx512(packed, bias, xr, or) };
-            }
+        unsafe {
+            matvec4_avx2(packed, bias, xr, or)
+        };
+    }
+    for r in grouped..n {
+        let (xr, or) = (
+            &x[r * inputs..(r + 1) * inputs],
+            &mut out[r * outputs..(r + 1) * outputs],
+        );
+        match k {
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx512 => unsafe { matvec_t_avx512(packed, bias, xr, or) },
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx2 => unsafe { matvec_avx2(packed, bias, xr, or) },
+            _ => unreachable!("the portable path has no packed product"),
         }
-        #[cfg(target_arch = "x86_64")]
-        Kernel::Avx2 => {
-            let mut r = 0;
-            while r + 4 <= n {
-                unsafe {
-                    matvec4_avx2(
-                        packed,
-                        bias,
-                        &x[r * inputs..(r + 4) * inputs],
-                        &mut out[r * outputs..(r + 4) * outputs],
-                    )
-                };
-                r += 4;
-            }
-            for r in r..n {
-                let (xr, or) = (
-                    &x[r * inputs..(r + 1) * inputs],
-                    &mut out[r * outputs..(r + 1) * outputs],
-                );
-                unsafe { matvec_avx2(packed, bias, xr, or) };
-            }
-        }
-        _ => unreachable!("the portable path has no packed product"),
     }
 }
 

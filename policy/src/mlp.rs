@@ -45,17 +45,11 @@ impl Dense {
     }
 }
 
-/// The kernel this process's inference takes, as one line (`x86_64 avx2+fma`): kernels
-/// sum in other orders, so hosts that act for one run must print the same line (the
-/// bridge checks it). `IMITATE_KERNEL` forces one ([`crate::kernel`]).
+/// The kernel this process's inference takes, as one line (`x86_64 avx2`, its name as
+/// `IMITATE_KERNEL` takes it): kernels sum in other orders, so hosts that act for one run
+/// must print the same line (the bridge checks it).
 pub fn inference_kernel() -> String {
-    let k = kernel::kernel();
-    let name = match k {
-        Kernel::Portable => "portable",
-        Kernel::Avx2 => "avx2+fma",
-        Kernel::Avx512 => "avx512f",
-    };
-    format!("{} {name}", std::env::consts::ARCH)
+    format!("{} {}", std::env::consts::ARCH, kernel::kernel().name())
 }
 
 impl Dense {

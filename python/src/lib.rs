@@ -294,8 +294,8 @@ impl Env {
 /// env's rule for `reset(seed=s)` followed by unseeded resets). With `threads` > 1 the
 /// slots are split into that many contiguous shards stepped in parallel; every slot's
 /// numbers are the same whatever the thread count.
-/// (Its shards behind a mutex, only ever taken through `&mut self`, so the class is
-/// `Sync`, as [`Env`]'s env.)
+/// (Its shards behind a mutex, so the class is `Sync`, as [`Env`]'s env: reached through
+/// `&mut self` without locking, but for the `threads` getter's length.)
 #[pyclass]
 struct VecEnv {
     shards: std::sync::Mutex<Vec<Shard>>,
@@ -1199,7 +1199,7 @@ fn role_main(py: Python<'_>, python: PathBuf, module: String, args: Vec<String>)
     exclusive(py, || imitate_cli::cli(argv))
 }
 
-/// The inference kernel this process takes ("x86_64 avx2+fma", ...; `IMITATE_KERNEL`
+/// The inference kernel this process takes ("x86_64 avx2", ...; `IMITATE_KERNEL`
 /// forces one).
 #[pyfunction]
 fn inference_kernel() -> String {
